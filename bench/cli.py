@@ -1,0 +1,263 @@
+"""compass-bench: the command line, a thin layer over drivers/ and the bench procedures.
+
+Every user mistake ends in one line on stderr and a non-zero exit code (README, "Exit
+codes"); a traceback means a bug in this tool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any, Callable, NoReturn, Sequence
+
+from drivers import (CompassBoard, CompassError, CompassTimeoutError, DeviceError, LinkError, PortSpecError,
+                     ProtocolError, open_board)
+from firmware_protocol.messages import Axis
+
+from . import __version__
+from .conditioning import bridge_to_field_a_per_m, flip_signal
+
+EXIT_OK = 0
+EXIT_USAGE = 2  # bad arguments, port string, profile or file
+EXIT_LINK = 3  # the port cannot be opened or failed
+EXIT_TIMEOUT = 4  # nothing answered in time
+EXIT_PROTOCOL = 5  # something answered, but not the protocol
+EXIT_DEVICE = 6  # the board answered with an error
+EXIT_INTERNAL = 70
+
+MOCK_HINT = "the built-in simulated board is --port mock:// (e.g. 'mock://?profile=typical&seed=1')"
+
+
+class UsageError(Exception):
+    """A mistake in what the user asked for; exits with EXIT_USAGE."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _emit(args: argparse.Namespace, human: str, data: dict[str, Any]) -> None:
+    if args.json:
+        print(json.dumps(data, allow_nan=False))
+    else:
+        print(human)
+
+
+def _available_ports() -> str:
+    try:
+        from serial.tools import list_ports
+        ports = [f"{p.device} ({p.description})" if p.description and p.description != "n/a" else p.device
+                 for p in list_ports.comports()]
+    except Exception:  # listing is a courtesy; never fail because of it
+        ports = []
+    return ", ".join(ports) if ports else "none found"
+
+
+def _port(args: argparse.Namespace) -> str:
+    port = args.port or os.environ.get("COMPASS_PORT", "")
+    if not port:
+        raise UsageError(f"no port given: use --port PORT or set COMPASS_PORT; serial ports here: "
+                         f"{_available_ports()}; {MOCK_HINT}")
+    return port
+
+
+def _open(args: argparse.Namespace) -> CompassBoard:
+    import mocks  # the mock:// URL handler; the simulator is loaded only when such a port is opened
+    mocks.register()
+    port = _port(args)
+    try:
+        return open_board(port, timeout_s=args.timeout)
+    except ValueError as exc:  # a mock:// string the simulator refused
+        raise PortSpecError(str(exc), port=port) from None
+
+
+# --- commands ---------------------------------------------------------------------------------
+
+def cmd_info(args: argparse.Namespace) -> int:
+    with _open(args) as board:
+        info = board.info.as_dict()
+        info["port"] = board.port
+    lines = [f"{k:34s} {v}" for k, v in info.items()]
+    _emit(args, "\n".join(lines), info)
+    return EXIT_OK
+
+
+def _axis_name(axis: Axis) -> str:
+    return axis.name.lower()
+
+
+def cmd_read(args: argparse.Namespace) -> int:
+    if args.averaging < 1:
+        raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
+    with _open(args) as board:
+        info = board.info
+        if args.averaging > info.max_averaging:
+            raise UsageError(f"--averaging {args.averaging}: this board averages at most {info.max_averaging}")
+        temperature = board.read_temperature_c()
+        accel = board.read_accel().as_tuple() if info.accelerometer else None
+        axes: dict[str, dict[str, float]] = {}
+        if args.no_flip:
+            raw = board.read_raw(averaging=args.averaging)
+            clipped = raw.clipped
+            for axis, code in zip(raw.axes, raw.level_code):
+                level = info.code_to_bridge_mv_per_v(code)
+                axes[_axis_name(axis)] = {"level_code": code, "level_mv_per_v": level,
+                                          "field_a_per_m": float(bridge_to_field_a_per_m(level))}
+        else:
+            flipped = board.read_flipped(averaging=args.averaging)
+            clipped = flipped.clipped
+            signal, offset = flip_signal(flipped.set_code, flipped.reset_code)
+            for i, axis in enumerate(flipped.axes):
+                signal_mv = info.code_to_bridge_mv_per_v(float(signal[i]))
+                axes[_axis_name(axis)] = {
+                    "set_code": flipped.set_code[i], "reset_code": flipped.reset_code[i],
+                    "signal_code": float(signal[i]), "offset_code": float(offset[i]),
+                    "signal_mv_per_v": signal_mv,
+                    "offset_mv_per_v": info.code_to_bridge_mv_per_v(float(offset[i])),
+                    "field_a_per_m": float(bridge_to_field_a_per_m(signal_mv)),
+                }
+    data: dict[str, Any] = {
+        "port": board.port, "serial_number": info.serial_number, "flip": not args.no_flip,
+        "averaging": args.averaging, "temperature_c": temperature, "axes": axes,
+        "clipped": [_axis_name(a) for a in clipped],
+        "field_note": "field_a_per_m uses the KMZ52's nominal 16 (mV/V)/(kA/m) and the board's nominal gain",
+    }
+    if accel is not None:
+        data["accel_g"] = list(accel)
+    mode = "single polarity, offset NOT cancelled" if args.no_flip else "offset cancelled by flipping"
+    lines = [f"board {info.serial_number} on {board.port}: {mode}, averaging {args.averaging}, "
+             f"{temperature:.2f} degC"]
+    keys = list(next(iter(axes.values())).keys())
+    lines.append("axis " + " ".join(f"{k:>16s}" for k in keys))
+    for name, values in axes.items():
+        lines.append(f"{name:4s} " + " ".join(f"{values[k]:16.4f}" for k in keys))
+    if accel is not None:
+        lines.append("accel_g " + " ".join(f"{v:+.4f}" for v in accel))
+    if clipped:
+        lines.append("WARNING: ADC clipped on " + ",".join(data["clipped"]) + ": those values are not valid")
+    _emit(args, "\n".join(lines), data)
+    return EXIT_OK
+
+
+def cmd_mock(args: argparse.Namespace) -> int:
+    from mocks.config import KEYS, MockConfigError, parse_mock_url
+    from mocks.firmware import SimulatedBoard
+
+    if args.keys:
+        for spec in KEYS:
+            print(f"{spec.name:36s} {spec.kind.__name__:6s} {spec.default!s:10s} {spec.doc}")
+        return EXIT_OK
+    url = args.describe or args.mockport or "mock://"
+    try:
+        _, config = parse_mock_url(url)
+    except MockConfigError as exc:
+        raise UsageError(str(exc)) from None
+    if args.describe:
+        from mocks.physics import draw_parameters
+        truth = draw_parameters(config).as_dict()
+        _emit(args, "\n".join(f"{k:36s} {v}" for k, v in truth.items()), truth)
+        return EXIT_OK
+    if bool(args.pty) == bool(args.tcp):
+        raise UsageError("mock: give exactly one of --pty, --tcp HOST:PORT, --describe MOCKPORT, --keys")
+    from mocks import server
+    board = SimulatedBoard(config)
+    if args.pty:
+        server.serve_pty(board)
+        return EXIT_OK
+    host, sep, port_text = args.tcp.rpartition(":")
+    if not sep or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        raise UsageError(f"--tcp {args.tcp!r}: expected HOST:PORT, e.g. 127.0.0.1:0 (0 picks a free port)")
+    if host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("127."):
+        raise UsageError(f"--tcp {args.tcp!r}: the simulator serves on loopback only (127.0.0.1)")
+    try:
+        server.serve_tcp(board, host, int(port_text))
+    except OSError as exc:
+        raise UsageError(f"--tcp {args.tcp!r}: cannot listen: {exc.strerror or exc}") from None
+    return EXIT_OK
+
+
+# --- parser -----------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--port", default=argparse.SUPPRESS,
+                        help="device path or pyserial URL (mock:// for the simulator); default $COMPASS_PORT")
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output")
+    common.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
+                        help="reply deadline per command in seconds, before work time (default 0.25)")
+
+    parser = _Parser(prog="compass-bench", description="Host tool for KMZ52 compass boards (AN00022).",
+                     parents=[common])
+    parser.add_argument("--version", action="version", version=f"compass-bench {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    p = sub.add_parser("info", parents=[common], help="identify the board")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("read", parents=[common], help="read raw levels, offset cancelled by flipping")
+    p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
+    p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in")
+    p.set_defaults(func=cmd_read)
+
+    p = sub.add_parser("mock", parents=[common], help="serve a simulated board on a pty or TCP port")
+    p.add_argument("mockport", nargs="?", help="mock://?key=value&... choosing the simulated board")
+    p.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal")
+    p.add_argument("--tcp", metavar="HOST:PORT", help="serve on loopback TCP (port 0: a free one)")
+    p.add_argument("--describe", metavar="MOCKPORT", help="print the true parameters of that simulated board")
+    p.add_argument("--keys", action="store_true", help="list every simulator key with its default")
+    p.set_defaults(func=cmd_mock)
+    return parser
+
+
+def _exit_code(exc: CompassError) -> int:
+    if isinstance(exc, PortSpecError):
+        return EXIT_USAGE
+    if isinstance(exc, LinkError):
+        return EXIT_LINK
+    if isinstance(exc, CompassTimeoutError):
+        return EXIT_TIMEOUT
+    if isinstance(exc, ProtocolError):
+        return EXIT_PROTOCOL
+    if isinstance(exc, DeviceError):
+        return EXIT_DEVICE
+    return EXIT_DEVICE
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name, default in (("port", None), ("json", False), ("timeout", 0.25)):
+        if not hasattr(args, name):
+            setattr(args, name, default)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    if not args.timeout > 0:
+        parser.error(f"--timeout {args.timeout}: must be a positive number of seconds")
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except UsageError as exc:
+        print(f"compass-bench: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except CompassError as exc:
+        print(f"compass-bench: error: {exc}", file=sys.stderr)
+        return _exit_code(exc)
+    except KeyboardInterrupt:
+        print("compass-bench: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return EXIT_OK
+    except Exception as exc:  # a bug: say so in one line; COMPASS_DEBUG=1 shows the traceback
+        if os.environ.get("COMPASS_DEBUG"):
+            raise
+        print(f"compass-bench: internal error: {type(exc).__name__}: {exc} (set COMPASS_DEBUG=1 for the "
+              f"traceback and please report it)", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

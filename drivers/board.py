@@ -1,0 +1,439 @@
+"""The typed compass board: every protocol command as a method, readings as frozen dataclasses.
+
+Units are in names. Raw levels stay in ADC codes (means of the averaged conversions);
+:class:`BoardInfo` converts them to volts and to bridge mV/V with the figures the
+board reports about itself. Offset cancellation and everything else that is
+signal processing belongs to bench/, not here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+from firmware_protocol import messages as m
+from firmware_protocol.crc import crc16_ccitt_false
+from firmware_protocol.framing import HeaderFlag
+from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
+
+from .clock import Clock, SystemClock
+from .errors import BoardResetError, CompassError, DeviceError, PortSpecError, ProtocolError
+from .serial_link import SerialLink
+from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport, Reply
+
+COMMAND_SLACK_S = 0.02  # PROTOCOL.md §6: response latency a board may add to the work itself
+
+
+@dataclass(frozen=True)
+class BoardInfo:
+    """What a board says about itself in IDENTIFY."""
+
+    protocol_version: int
+    firmware_version: str
+    serial_number: str
+    boot_counter: int
+    axes: tuple[Axis, ...]
+    accelerometer: bool
+    adc_bits: int
+    adc_full_scale_v: float
+    preamp_gain: float
+    sensor_supply_v: float
+    dac_bits: int
+    dac_full_scale_ma: float
+    coil_field_factor_a_per_m_per_ma: tuple[float, ...]  # per fitted axis
+    flip_current_a: float
+    conversion_time_us: int
+    flip_settle_us: int
+    max_payload: int
+    max_averaging: int
+    cal_capacity: int
+
+    @classmethod
+    def from_reply(cls, r: m.IdentifyReply) -> "BoardInfo":
+        axes = m.mask_to_axes(r.axes_mask)
+        factors = (r.coil_field_factor_x_a_per_m_per_ma, r.coil_field_factor_y_a_per_m_per_ma,
+                   r.coil_field_factor_z_a_per_m_per_ma)
+        return cls(r.protocol_version, r.firmware_version, r.serial_number, r.boot_counter, axes,
+                   bool(r.features & m.Feature.ACCELEROMETER), r.adc_bits, r.adc_full_scale_v, r.preamp_gain,
+                   r.sensor_supply_v, r.dac_bits, r.dac_full_scale_ma,
+                   tuple(factors[a] for a in axes), r.flip_current_a, r.conversion_time_us, r.flip_settle_us,
+                   r.max_payload, r.max_averaging, r.cal_capacity)
+
+    @property
+    def adc_lsb_v(self) -> float:
+        return self.adc_full_scale_v / float(1 << (self.adc_bits - 1))
+
+    @property
+    def adc_max_code(self) -> int:
+        return (1 << (self.adc_bits - 1)) - 1
+
+    def code_to_v(self, code: float) -> float:
+        return code * self.adc_lsb_v
+
+    def code_to_bridge_mv_per_v(self, code: float) -> float:
+        """ADC code to bridge output in mV per volt of supply, through the nominal preamp gain."""
+        return self.code_to_v(code) / self.preamp_gain / self.sensor_supply_v * 1000.0
+
+    def dac_code_to_ma(self, code: int) -> float:
+        return code / float(1 << (self.dac_bits - 1)) * self.dac_full_scale_ma
+
+    def ma_to_dac_code(self, current_ma: float) -> int:
+        return int(round(current_ma / self.dac_full_scale_ma * float(1 << (self.dac_bits - 1))))
+
+    @property
+    def dac_code_range(self) -> tuple[int, int]:
+        half = 1 << (self.dac_bits - 1)
+        return -half, half - 1
+
+    def as_dict(self) -> dict:
+        return {
+            "protocol_version": self.protocol_version, "firmware_version": self.firmware_version,
+            "serial_number": self.serial_number, "boot_counter": self.boot_counter,
+            "axes": "".join(a.name.lower() for a in self.axes), "accelerometer": self.accelerometer,
+            "adc_bits": self.adc_bits, "adc_full_scale_v": self.adc_full_scale_v,
+            "preamp_gain": self.preamp_gain, "sensor_supply_v": self.sensor_supply_v,
+            "dac_bits": self.dac_bits, "dac_full_scale_ma": self.dac_full_scale_ma,
+            "coil_field_factor_a_per_m_per_ma": list(self.coil_field_factor_a_per_m_per_ma),
+            "flip_current_a": self.flip_current_a, "conversion_time_us": self.conversion_time_us,
+            "flip_settle_us": self.flip_settle_us, "max_payload": self.max_payload,
+            "max_averaging": self.max_averaging, "cal_capacity": self.cal_capacity,
+        }
+
+
+@dataclass(frozen=True)
+class RawReading:
+    """Mean ADC code per axis at one polarity."""
+
+    axes: tuple[Axis, ...]
+    polarity: Polarity
+    averaging: int
+    level_code: tuple[float, ...]
+    clipped: tuple[Axis, ...] = ()
+
+
+@dataclass(frozen=True)
+class FlippedReading:
+    """One SET and one RESET level per axis (mean ADC codes), taken back to back."""
+
+    axes: tuple[Axis, ...]
+    averaging: int
+    set_code: tuple[float, ...]
+    reset_code: tuple[float, ...]
+    clipped: tuple[Axis, ...] = ()
+
+
+@dataclass(frozen=True)
+class AccelReading:
+    """Specific force along the board axes, g (level and at rest: (0, 0, -1))."""
+
+    x_g: float
+    y_g: float
+    z_g: float
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (self.x_g, self.y_g, self.z_g)
+
+
+@dataclass(frozen=True)
+class CalInfo:
+    valid: bool
+    slot: int | None
+    generation: int
+    length: int
+    record_crc: int
+    record_format: int
+    capacity: int
+
+
+@dataclass(frozen=True)
+class BoardState:
+    polarity: Polarity
+    dac_codes: tuple[int, int, int]
+    streaming: bool
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    axes: tuple[Axis, ...]
+    flip: bool
+    averaging: int
+    period_us: int
+    sample_size: int
+    samples_per_frame: int
+
+
+@dataclass
+class _Applied:
+    """State the host has set, to re-apply after a board reset."""
+
+    polarity: Polarity | None = None
+    dac_codes: dict[Axis, int] = field(default_factory=dict)
+
+
+class CompassBoard:
+    """A compass board over a transport. Use :func:`open_board` to get one."""
+
+    def __init__(self, transport: FramedTransport, *, identify: bool = True) -> None:
+        self.transport = transport
+        self.port = transport.port
+        self.clock = transport.clock
+        self._info: BoardInfo | None = None
+        self._applied = _Applied()
+        self.resets_detected = 0
+        if identify:
+            self.identify()
+
+    # --- plumbing -----------------------------------------------------------------------------
+    def _request(self, message: m.Message, *, idempotent: bool = True, work_s: float = 0.0) -> m.Message:
+        for _ in range(2):
+            reply = self.transport.request(message, idempotent=idempotent, work_s=work_s + COMMAND_SLACK_S)
+            if not (reply.flags & HeaderFlag.RESET) or self._info is None or \
+                    isinstance(message, m.Identify):
+                return reply.message
+            self._recover_from_reset()
+            if not idempotent:
+                raise BoardResetError("the board reset during this command; it was not repeated",
+                                      port=self.port, command=m.MessageType(message.TYPE).name)
+        raise BoardResetError("the board keeps resetting", port=self.port,
+                              command=m.MessageType(message.TYPE).name)
+
+    def _recover_from_reset(self) -> None:
+        """The board lost its state: identify again and re-apply what the host had set."""
+        self.resets_detected += 1
+        self.identify()
+        if self._applied.polarity is not None:
+            self.transport.request(m.Flip(self._applied.polarity), idempotent=True)
+        for axis, code in self._applied.dac_codes.items():
+            self.transport.request(m.SetCompensation(axis, code), idempotent=True)
+
+    @property
+    def info(self) -> BoardInfo:
+        if self._info is None:
+            self.identify()
+        assert self._info is not None
+        return self._info
+
+    def _conversion_s(self, n_axes: int, averaging: int) -> float:
+        info = self._info
+        us = info.conversion_time_us if info else 1000
+        return n_axes * averaging * us * 1e-6
+
+    def _axes(self, axes: Iterable[Axis] | None) -> tuple[Axis, ...]:
+        if axes is None:
+            return self.info.axes
+        out = tuple(Axis(a) for a in axes)
+        missing = [a.name.lower() for a in out if a not in self.info.axes]
+        if missing:
+            raise CompassError(f"axis {','.join(missing)} is not fitted on this board (fitted: "
+                               f"{''.join(a.name.lower() for a in self.info.axes)})", port=self.port)
+        return out
+
+    def _check_averaging(self, averaging: int) -> int:
+        if not 1 <= averaging <= self.info.max_averaging:
+            raise CompassError(f"averaging {averaging} outside 1..{self.info.max_averaging}", port=self.port)
+        return averaging
+
+    # --- commands -----------------------------------------------------------------------------
+    def identify(self) -> BoardInfo:
+        reply = self.transport.request(m.Identify(), idempotent=True, work_s=COMMAND_SLACK_S).message
+        assert isinstance(reply, m.IdentifyReply)
+        self._info = BoardInfo.from_reply(reply)
+        return self._info
+
+    def ping(self, data: bytes = b"") -> float:
+        """Round trip in seconds; the echo is checked."""
+        start = self.clock.monotonic()
+        reply = self._request(m.Ping(data))
+        assert isinstance(reply, m.PingReply)
+        if reply.data != data:
+            raise ProtocolError("ping echo differs from what was sent", port=self.port, command="PING")
+        return self.clock.monotonic() - start
+
+    def flip(self, polarity: Polarity) -> None:
+        polarity = Polarity(polarity)
+        self._request(m.Flip(polarity), work_s=self.info.flip_settle_us * 1e-6)
+        self._applied.polarity = polarity
+
+    def set_compensation(self, axis: Axis, dac_code: int) -> None:
+        axis = self._axes([axis])[0]
+        low, high = self.info.dac_code_range
+        if not low <= dac_code <= high:
+            raise CompassError(f"DAC code {dac_code} outside {low}..{high}", port=self.port,
+                               command="SET_COMPENSATION")
+        self._request(m.SetCompensation(axis, int(dac_code)))
+        self._applied.dac_codes[axis] = int(dac_code)
+
+    def set_compensation_ma(self, axis: Axis, current_ma: float) -> int:
+        code = self.info.ma_to_dac_code(current_ma)
+        self.set_compensation(axis, code)
+        return code
+
+    def read_raw(self, axes: Iterable[Axis] | None = None, averaging: int = 1) -> RawReading:
+        axes = self._axes(axes)
+        self._check_averaging(averaging)
+        reply = self._request(m.ReadRaw(m.axes_to_mask(axes), averaging),
+                              work_s=self._conversion_s(len(axes), averaging))
+        assert isinstance(reply, m.ReadRawReply)
+        if reply.axes_mask != m.axes_to_mask(axes) or reply.averaging != averaging:
+            raise ProtocolError("reply is for other axes or averaging than asked", port=self.port,
+                                command="READ_RAW")
+        return RawReading(axes, Polarity(reply.polarity), averaging,
+                          tuple(s / averaging for s in reply.sums),
+                          tuple(a for a in axes if reply.clipped_mask & a.bit))
+
+    def read_temperature_c(self) -> float:
+        reply = self._request(m.ReadTemperature(), work_s=self._conversion_s(1, 1))
+        assert isinstance(reply, m.ReadTemperatureReply)
+        return reply.temperature_mdeg_c / 1000.0
+
+    def read_accel(self, averaging: int = 1) -> AccelReading:
+        if not self.info.accelerometer:
+            raise CompassError("no accelerometer is fitted on this board", port=self.port, command="READ_ACCEL")
+        reply = self._request(m.ReadAccel(averaging), work_s=averaging * 1e-3)
+        assert isinstance(reply, m.ReadAccelReply)
+        return AccelReading(reply.x_ug / 1e6, reply.y_ug / 1e6, reply.z_ug / 1e6)
+
+    def run_sequence(self, steps: Sequence[SequenceStep], repeat: int = 1) -> m.RunSequenceReply:
+        work = 0.0
+        for step in steps:
+            if step.op == SequenceOp.FLIP:
+                work += self.info.flip_settle_us * 1e-6
+            elif step.op == SequenceOp.SETTLE:
+                work += step.arg_b * 1e-6
+            elif step.op == SequenceOp.SAMPLE:
+                work += self._conversion_s(bin(step.arg_a).count("1"), step.arg_b)
+        reply = self._request(m.RunSequence(repeat, tuple(steps)), work_s=work * repeat)
+        assert isinstance(reply, m.RunSequenceReply)
+        flips = [s.arg_a for s in steps if s.op == SequenceOp.FLIP]
+        if flips:
+            self._applied.polarity = Polarity(flips[-1])
+        return reply
+
+    def read_flipped(self, axes: Iterable[Axis] | None = None, averaging: int = 16,
+                     settle_us: int = 0) -> FlippedReading:
+        """A SET level and a RESET level per axis in one measurement sequence (note eq. 4, 5)."""
+        axes = self._axes(axes)
+        self._check_averaging(averaging)
+        mask = m.axes_to_mask(axes)
+        steps = [SequenceStep(SequenceOp.FLIP, Polarity.SET), SequenceStep(SequenceOp.SETTLE, 0, settle_us),
+                 SequenceStep(SequenceOp.SAMPLE, mask, averaging),
+                 SequenceStep(SequenceOp.FLIP, Polarity.RESET), SequenceStep(SequenceOp.SETTLE, 0, settle_us),
+                 SequenceStep(SequenceOp.SAMPLE, mask, averaging)]
+        reply = self.run_sequence(steps)
+        set_sample, reset_sample = reply.samples
+        if set_sample.polarity != Polarity.SET or reset_sample.polarity != Polarity.RESET:
+            raise ProtocolError("sequence samples came back with the wrong polarity", port=self.port,
+                                command="RUN_SEQUENCE")
+        clipped = tuple(a for a in axes if (set_sample.clipped_mask | reset_sample.clipped_mask) & a.bit)
+        return FlippedReading(axes, averaging, tuple(s / averaging for s in set_sample.sums),
+                              tuple(s / averaging for s in reset_sample.sums), clipped)
+
+    def get_state(self) -> BoardState:
+        reply = self._request(m.GetState())
+        assert isinstance(reply, m.GetStateReply)
+        return BoardState(Polarity(reply.polarity), (reply.dac_code_x, reply.dac_code_y, reply.dac_code_z),
+                          bool(reply.streaming))
+
+    def reset(self) -> None:
+        """Reset the board; it answers first, then reboots (boot counter + 1, reset flag set)."""
+        self._request(m.Reset(), idempotent=False)
+        self._applied = _Applied()
+        self._info = None
+        self.clock.sleep(0.01)
+        self.identify()
+
+    # --- streaming ----------------------------------------------------------------------------
+    def start_stream(self, axes: Iterable[Axis] | None = None, *, flip: bool = True, averaging: int = 1,
+                     period_us: int = 0) -> StreamConfig:
+        axes = self._axes(axes)
+        self._check_averaging(averaging)
+        flags = m.StreamFlag.FLIP if flip else m.StreamFlag.NONE
+        reply = self._request(m.StreamStart(m.axes_to_mask(axes), int(flags), averaging, period_us))
+        assert isinstance(reply, m.StreamStartReply)
+        return StreamConfig(axes, flip, averaging, reply.period_us, reply.sample_size, reply.samples_per_frame)
+
+    def stop_stream(self) -> tuple[int, int]:
+        """Stop; returns (samples sent, samples dropped) as the board counted them."""
+        reply = self._request(m.StreamStop())
+        assert isinstance(reply, m.StreamStopReply)
+        return reply.samples_sent, reply.samples_dropped
+
+    def stream_frames(self, timeout_s: float = 0.1) -> list[m.StreamData]:
+        return self.transport.stream_frames(timeout_s)
+
+    # --- calibration storage ------------------------------------------------------------------
+    def cal_info(self) -> CalInfo:
+        r = self._request(m.CalInfo())
+        assert isinstance(r, m.CalInfoReply)
+        return CalInfo(bool(r.valid), None if r.active_slot == 0xFF else r.active_slot, r.generation, r.length,
+                       r.record_crc, r.record_format, r.capacity)
+
+    def cal_read(self) -> tuple[int, bytes] | None:
+        """(record format, record bytes) of the active calibration, or None when there is none."""
+        info = self.cal_info()
+        if not info.valid:
+            return None
+        data = bytearray()
+        while len(data) < info.length:
+            chunk = min(m.MAX_CAL_CHUNK, info.length - len(data))
+            r = self._request(m.CalRead(len(data), chunk))
+            assert isinstance(r, m.CalReadReply)
+            if r.offset != len(data) or len(r.data) != chunk:
+                raise ProtocolError("calibration read came back out of order", port=self.port, command="CAL_READ")
+            data += r.data
+        if crc16_ccitt_false(bytes(data)) != info.record_crc:
+            raise ProtocolError("calibration record read back with a bad CRC", port=self.port, command="CAL_READ")
+        return info.record_format, bytes(data)
+
+    def cal_write(self, record: bytes, record_format: int) -> int:
+        """Write a record into the inactive slot and commit it; returns its generation.
+
+        Atomic on the board: until the commit's slot header is whole, the old record stays
+        the valid one (PROTOCOL.md §5).
+        """
+        if not 0 < len(record) <= self.info.cal_capacity:
+            raise CompassError(f"calibration record of {len(record)} bytes; this board holds 1.."
+                               f"{self.info.cal_capacity}", port=self.port, command="CAL_WRITE_BEGIN")
+        crc = crc16_ccitt_false(record)
+        self._request(m.CalWriteBegin(len(record), crc, record_format), idempotent=False, work_s=0.05)
+        for offset in range(0, len(record), m.MAX_CAL_CHUNK):
+            chunk = record[offset:offset + m.MAX_CAL_CHUNK]
+            self._request(m.CalWriteData(offset, chunk), work_s=len(chunk) * 50e-6)
+        r = self._request(m.CalWriteCommit(), idempotent=False, work_s=0.05)
+        assert isinstance(r, m.CalWriteCommitReply)
+        back = self.cal_read()
+        if back is None or back != (record_format, record):
+            raise ProtocolError("calibration read back differs from what was written", port=self.port,
+                                command="CAL_WRITE_COMMIT")
+        return r.generation
+
+    def cal_erase(self) -> None:
+        self._request(m.CalErase(), work_s=0.05)
+
+    # --- life cycle ---------------------------------------------------------------------------
+    def close(self) -> None:
+        self.transport.close()
+
+    def __enter__(self) -> "CompassBoard":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
+               retries: int = DEFAULT_RETRIES, identify: bool = True, baudrate: int = 115200,
+               serial_instance=None) -> CompassBoard:
+    """Open the board on ``port``: a device path or a pyserial URL (mock:// once mocks.register() ran)."""
+    if not port or not isinstance(port, str):
+        raise PortSpecError("no port given")
+    if port.lower().startswith(("i2c:", "mock-i2c:")):
+        raise PortSpecError("I2C ports are not supported by this version of the driver", port=port)
+    link = SerialLink(port, baudrate=baudrate, serial_instance=serial_instance)
+    transport = FramedTransport(link, clock=clock or SystemClock(), timeout_s=timeout_s, retries=retries)
+    try:
+        return CompassBoard(transport, identify=identify)
+    except BaseException:
+        transport.close()
+        raise

@@ -1,0 +1,50 @@
+"""One exception tree for everything that can go wrong between host and board.
+
+Every message names the port and, where there is one, the command, so a single line
+tells the user what failed and where.
+"""
+
+from __future__ import annotations
+
+
+class CompassError(Exception):
+    """Root of the driver's errors."""
+
+    def __init__(self, message: str, *, port: str = "", command: str = "") -> None:
+        self.port = port
+        self.command = command
+        where = ": ".join(part for part in (port, command) if part)
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+class PortSpecError(CompassError):
+    """The port string is not one this tool can open (unknown scheme, malformed, bad parameter)."""
+
+
+class LinkError(CompassError):
+    """The link itself failed: cannot open, I/O error, device gone."""
+
+
+class PortNotFoundError(LinkError):
+    """No device at that path."""
+
+
+class CompassTimeoutError(CompassError, TimeoutError):
+    """No valid reply within the command's deadline (after any retries)."""
+
+
+class ProtocolError(CompassError):
+    """Bytes arrived that are not a valid answer: garbage, a wrong type, a bad payload."""
+
+
+class DeviceError(CompassError):
+    """The board answered with an ERROR reply."""
+
+    def __init__(self, message: str, *, code: int, detail: int = 0, port: str = "", command: str = "") -> None:
+        self.code = code
+        self.detail = detail
+        super().__init__(message, port=port, command=command)
+
+
+class BoardResetError(CompassError):
+    """The board reset during a command that cannot be safely repeated."""

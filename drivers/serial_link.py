@@ -1,0 +1,67 @@
+"""A byte link over pyserial: a device path or any pyserial URL (socket://, rfc2217://, loop://, mock://).
+
+It only moves bytes. Framing, sequence numbers and retries live in drivers.transport.
+"""
+
+from __future__ import annotations
+
+import serial
+
+from .errors import LinkError, PortNotFoundError, PortSpecError
+
+DEFAULT_BAUD = 115200
+
+
+class SerialLink:
+    def __init__(self, port: str, *, baudrate: int = DEFAULT_BAUD, serial_instance: serial.SerialBase | None = None,
+                 **serial_kwargs) -> None:
+        self.port = port
+        if serial_instance is not None:
+            self.serial = serial_instance
+            return
+        try:
+            self.serial = serial.serial_for_url(port, baudrate=baudrate, timeout=0, write_timeout=2.0,
+                                                **serial_kwargs)
+        except ValueError as exc:
+            # pyserial: unknown URL scheme or bad setting
+            raise PortSpecError(f"cannot open: {exc}", port=port) from None
+        except serial.SerialException as exc:
+            text = str(exc)
+            if "No such file" in text or "could not open port" in text and "Errno 2" in text:
+                raise PortNotFoundError("no such device (is the board plugged in? "
+                                        "'compass-bench info' without --port lists the ports found)",
+                                        port=port) from None
+            if "Permission denied" in text or "Errno 13" in text:
+                raise LinkError("permission denied (add yourself to the 'dialout' group, or check the "
+                                "device's owner)", port=port) from None
+            raise LinkError(f"cannot open: {text}", port=port) from None
+        except OSError as exc:
+            raise LinkError(f"cannot open: {exc}", port=port) from None
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.serial.write(data)
+            self.serial.flush()
+        except (serial.SerialException, OSError) as exc:
+            raise LinkError(f"write failed: {exc}", port=self.port) from None
+
+    def read(self, timeout_s: float) -> bytes:
+        """What has arrived, waiting up to ``timeout_s`` for the first byte."""
+        try:
+            self.serial.timeout = max(timeout_s, 0.0)
+            waiting = self.serial.in_waiting
+            return self.serial.read(max(1, waiting))
+        except (serial.SerialException, OSError) as exc:
+            raise LinkError(f"read failed: {exc}", port=self.port) from None
+
+    def discard_input(self) -> None:
+        try:
+            self.serial.reset_input_buffer()
+        except (serial.SerialException, OSError) as exc:
+            raise LinkError(f"cannot flush input: {exc}", port=self.port) from None
+
+    def close(self) -> None:
+        try:
+            self.serial.close()
+        except (serial.SerialException, OSError):
+            pass

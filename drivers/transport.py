@@ -1,0 +1,171 @@
+"""Request/response over a byte link: framing, sequence numbers, deadlines, retries.
+
+One request is in flight at a time. A reply is taken only if its CRC is good, its
+sequence number is the request's and its type is the request's response (or ERROR);
+anything else is stale or garbage and is discarded. Stream frames that arrive
+meanwhile are kept for the reader. Idempotent requests are retried with the same
+sequence number, so a board that did answer the first time answers again from its
+cache without acting twice (PROTOCOL.md §3.3).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Protocol
+
+from firmware_protocol import PROTOCOL_VERSION
+from firmware_protocol import messages as m
+from firmware_protocol.framing import Frame, FrameDecoder, FrameError
+
+from .clock import Clock, SystemClock
+from .errors import CompassTimeoutError, DeviceError, ProtocolError
+
+DEFAULT_TIMEOUT_S = 0.25  # PROTOCOL.md §6: board answers within 20 ms plus the command's work
+DEFAULT_RETRIES = 2
+
+
+class ByteLink(Protocol):
+    port: str
+
+    def write(self, data: bytes) -> None: ...
+    def read(self, timeout_s: float) -> bytes: ...
+    def discard_input(self) -> None: ...
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Reply:
+    message: m.Message
+    flags: int
+    attempts: int
+
+
+@dataclass
+class LinkStats:
+    requests: int = 0
+    retries: int = 0
+    timeouts: int = 0
+    frame_errors: int = 0
+    stale_replies: int = 0
+    stream_frames: int = 0
+
+
+class FramedTransport:
+    def __init__(self, link: ByteLink, *, clock: Clock | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
+                 retries: int = DEFAULT_RETRIES, stream_backlog: int = 4096) -> None:
+        self.link = link
+        self.port = link.port
+        self.clock = clock or SystemClock()
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.decoder = FrameDecoder()
+        self.stats = LinkStats()
+        self._seq = 0
+        self._stream: deque[tuple[m.StreamData, int]] = deque(maxlen=stream_backlog)
+        self.last_flags = 0
+
+    def next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFFFF
+        return self._seq
+
+    def request(self, message: m.Message, *, idempotent: bool, work_s: float = 0.0) -> Reply:
+        """Send ``message`` and return its reply; raise DeviceError for an ERROR reply."""
+        name = m.MessageType(message.TYPE).name
+        seq = self.next_seq()
+        wire = m.encode_message(message, seq)
+        attempts = 1 + (self.retries if idempotent else 0)
+        deadline_s = self.timeout_s + work_s
+        self.stats.requests += 1
+        for attempt in range(1, attempts + 1):
+            if attempt > 1:
+                self.stats.retries += 1
+            self.link.write(wire)
+            frame = self._await(seq, int(message.TYPE), deadline_s, name)
+            if frame is None:
+                continue
+            self.last_flags = frame.flags
+            try:
+                reply = m.decode_message(frame)
+            except m.MessageError as exc:
+                raise ProtocolError(f"malformed reply: {exc}", port=self.port, command=name) from None
+            if isinstance(reply, m.ErrorReply):
+                raise _device_error(reply, self.port, name)
+            return Reply(reply, frame.flags, attempt)
+        self.stats.timeouts += 1
+        tried = f" ({attempts} attempts)" if attempts > 1 else ""
+        raise CompassTimeoutError(f"no reply within {deadline_s:.3f} s{tried}; is a compass board on this port, "
+                                  f"powered, at the right baud rate?", port=self.port, command=name)
+
+    def _await(self, seq: int, msg_type: int, deadline_s: float, name: str) -> Frame | None:
+        deadline = self.clock.monotonic() + deadline_s
+        wanted = {msg_type | m.RESPONSE_BIT, int(m.MessageType.ERROR)}
+        while True:
+            remaining = deadline - self.clock.monotonic()
+            if remaining <= 0:
+                return None
+            for item in self.decoder.feed(self.link.read(remaining)):
+                if isinstance(item, FrameError):
+                    self.stats.frame_errors += 1
+                    continue
+                if item.msg_type == m.MessageType.STREAM_DATA:
+                    self._keep_stream(item)
+                    continue
+                if item.version != PROTOCOL_VERSION and item.msg_type != m.MessageType.ERROR:
+                    raise ProtocolError(f"board speaks protocol version {item.version}, this host "
+                                        f"{PROTOCOL_VERSION}", port=self.port, command=name)
+                if item.seq != seq or item.msg_type not in wanted:
+                    self.stats.stale_replies += 1
+                    continue
+                return item
+
+    def _keep_stream(self, frame: Frame) -> None:
+        try:
+            data = m.decode_message(frame)
+        except m.MessageError:
+            self.stats.frame_errors += 1
+            return
+        assert isinstance(data, m.StreamData)
+        self.stats.stream_frames += 1
+        self._stream.append((data, frame.flags))
+
+    def stream_frames(self, timeout_s: float) -> list[m.StreamData]:
+        """Stream frames received so far, waiting up to ``timeout_s`` if there are none yet."""
+        if not self._stream:
+            deadline = self.clock.monotonic() + timeout_s
+            while not self._stream:
+                remaining = deadline - self.clock.monotonic()
+                if remaining <= 0:
+                    break
+                for item in self.decoder.feed(self.link.read(remaining)):
+                    if isinstance(item, FrameError):
+                        self.stats.frame_errors += 1
+                    elif item.msg_type == m.MessageType.STREAM_DATA:
+                        self._keep_stream(item)
+                    else:
+                        self.stats.stale_replies += 1
+        out = [data for data, _ in self._stream]
+        self._stream.clear()
+        return out
+
+    def close(self) -> None:
+        self.link.close()
+
+
+def _device_error(reply: m.ErrorReply, port: str, command: str) -> DeviceError:
+    try:
+        code = m.ErrorCode(reply.code)
+        label = code.name
+    except ValueError:
+        label = f"error code {reply.code}"
+    hints = {
+        m.ErrorCode.NOT_FITTED: "that part is not fitted on this board",
+        m.ErrorCode.BAD_ARGUMENT: "an argument is out of the board's range",
+        m.ErrorCode.NO_CALIBRATION: "the board holds no calibration",
+        m.ErrorCode.STREAMING: "stop the stream first",
+        m.ErrorCode.UNSUPPORTED_VERSION: f"the board supports protocol versions {reply.detail & 0xFF}.."
+                                         f"{reply.detail >> 8}",
+    }
+    hint = hints.get(reply.code, "")
+    text = f"board replied {label} (detail {reply.detail})" + (f": {hint}" if hint else "")
+    return DeviceError(text, code=reply.code, detail=reply.detail, port=port, command=command)

@@ -1,0 +1,682 @@
+"""Every message of the serial protocol as a frozen dataclass with exact byte layout.
+
+PROTOCOL.md §4 is normative; this module is its executable form. ``pack()`` gives a
+message's payload bytes, ``unpack(payload)`` the message; ``encode_message`` and
+``decode_message`` add and interpret the frame header. Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from dataclasses import dataclass, field, fields
+from typing import ClassVar, Iterable
+
+from . import PROTOCOL_VERSION
+from .framing import MAX_PAYLOAD, Frame, encode_frame
+
+RESPONSE_BIT = 0x80
+
+
+class MessageType(enum.IntEnum):
+    PING = 0x01
+    IDENTIFY = 0x02
+    FLIP = 0x03
+    SET_COMPENSATION = 0x04
+    READ_RAW = 0x05
+    READ_TEMPERATURE = 0x06
+    READ_ACCEL = 0x07
+    RUN_SEQUENCE = 0x08
+    STREAM_START = 0x09
+    STREAM_STOP = 0x0A
+    CAL_INFO = 0x0B
+    CAL_READ = 0x0C
+    CAL_WRITE_BEGIN = 0x0D
+    CAL_WRITE_DATA = 0x0E
+    CAL_WRITE_COMMIT = 0x0F
+    CAL_ERASE = 0x10
+    RESET = 0x11
+    GET_STATE = 0x12
+    STREAM_DATA = 0x40  # unsolicited, board to host
+    ERROR = 0xFF  # board to host, in place of a response
+
+
+class ErrorCode(enum.IntEnum):
+    UNKNOWN_TYPE = 1
+    BAD_LENGTH = 2
+    BAD_ARGUMENT = 3
+    NOT_FITTED = 4
+    BUSY = 5
+    UNSUPPORTED_VERSION = 6
+    PAYLOAD_TOO_LARGE = 7
+    STORAGE_ERROR = 8
+    NO_CALIBRATION = 9
+    WRITE_SEQUENCE = 10
+    CRC_MISMATCH = 11
+    STREAMING = 12
+
+
+class Axis(enum.IntEnum):
+    X = 0
+    Y = 1
+    Z = 2
+
+    @property
+    def bit(self) -> int:
+        return 1 << self.value
+
+
+def axes_to_mask(axes: Iterable[Axis]) -> int:
+    mask = 0
+    for axis in axes:
+        mask |= Axis(axis).bit
+    return mask
+
+
+def mask_to_axes(mask: int) -> tuple[Axis, ...]:
+    return tuple(axis for axis in Axis if mask & axis.bit)
+
+
+class Polarity(enum.IntEnum):
+    """Magnetisation state of the sensors, as left by the last flip pulse."""
+
+    SET = 1
+    RESET = 2
+
+    @property
+    def sign(self) -> int:
+        return 1 if self is Polarity.SET else -1
+
+
+class Feature(enum.IntFlag):
+    NONE = 0
+    ACCELEROMETER = 0x01
+    TEMPERATURE = 0x02
+    CAL_STORAGE = 0x04
+
+
+class StreamFlag(enum.IntFlag):
+    NONE = 0
+    FLIP = 0x01  # each sample is a SET and a RESET level per axis
+
+
+class SequenceOp(enum.IntEnum):
+    FLIP = 1  # arg_a: Polarity
+    SETTLE = 2  # arg_b: microseconds
+    SAMPLE = 3  # arg_a: axes mask, arg_b: averaging count
+
+
+class MessageError(ValueError):
+    """A payload does not match its message type's layout."""
+
+
+def shortest_f32(value: float) -> float:
+    """The shortest decimal that is the same float32, so 2.048 reads back as 2.048."""
+    packed = struct.pack("<f", value)
+    for digits in range(1, 10):
+        candidate = float(f"{value:.{digits}g}")
+        if struct.pack("<f", candidate) == packed:
+            return candidate
+    return value
+
+
+def _check_len(name: str, payload: bytes, expected: int) -> None:
+    if len(payload) != expected:
+        raise MessageError(f"{name} payload is {len(payload)} bytes, expected {expected}")
+
+
+@dataclass(frozen=True)
+class Message:
+    """Base of every message: a type code and a fixed struct layout over the fields."""
+
+    TYPE: ClassVar[int]
+    STRUCT: ClassVar[struct.Struct | None] = None
+
+    def pack(self) -> bytes:
+        assert self.STRUCT is not None
+        return self.STRUCT.pack(*(getattr(self, f.name) for f in fields(self)))
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "Message":
+        assert cls.STRUCT is not None
+        _check_len(cls.__name__, payload, cls.STRUCT.size)
+        return cls(*cls.STRUCT.unpack(payload))
+
+
+@dataclass(frozen=True)
+class Empty(Message):
+    def pack(self) -> bytes:
+        return b""
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "Message":
+        _check_len(cls.__name__, payload, 0)
+        return cls()
+
+
+# --- requests -----------------------------------------------------------------------------
+
+MAX_PING_DATA = 64
+
+
+@dataclass(frozen=True)
+class Ping(Message):
+    TYPE = MessageType.PING
+    data: bytes = b""
+
+    def pack(self) -> bytes:
+        if len(self.data) > MAX_PING_DATA:
+            raise MessageError(f"ping data of {len(self.data)} bytes, at most {MAX_PING_DATA}")
+        return bytes(self.data)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "Ping":
+        if len(payload) > MAX_PING_DATA:
+            raise MessageError(f"Ping payload is {len(payload)} bytes, at most {MAX_PING_DATA}")
+        return cls(bytes(payload))
+
+
+@dataclass(frozen=True)
+class Identify(Empty):
+    TYPE = MessageType.IDENTIFY
+
+
+@dataclass(frozen=True)
+class Flip(Message):
+    TYPE = MessageType.FLIP
+    STRUCT = struct.Struct("<B")
+    polarity: int
+
+
+@dataclass(frozen=True)
+class SetCompensation(Message):
+    TYPE = MessageType.SET_COMPENSATION
+    STRUCT = struct.Struct("<Bi")
+    axis: int
+    dac_code: int
+
+
+@dataclass(frozen=True)
+class ReadRaw(Message):
+    TYPE = MessageType.READ_RAW
+    STRUCT = struct.Struct("<BH")
+    axes_mask: int
+    averaging: int
+
+
+@dataclass(frozen=True)
+class ReadTemperature(Empty):
+    TYPE = MessageType.READ_TEMPERATURE
+
+
+@dataclass(frozen=True)
+class ReadAccel(Message):
+    TYPE = MessageType.READ_ACCEL
+    STRUCT = struct.Struct("<H")
+    averaging: int
+
+
+@dataclass(frozen=True)
+class SequenceStep:
+    op: int
+    arg_a: int = 0
+    arg_b: int = 0
+
+
+_STEP = struct.Struct("<BBH")
+MAX_SEQUENCE_STEPS = 16
+
+
+@dataclass(frozen=True)
+class RunSequence(Message):
+    TYPE = MessageType.RUN_SEQUENCE
+    repeat: int
+    steps: tuple[SequenceStep, ...]
+
+    def pack(self) -> bytes:
+        if not 1 <= len(self.steps) <= MAX_SEQUENCE_STEPS:
+            raise MessageError(f"a sequence has 1..{MAX_SEQUENCE_STEPS} steps, not {len(self.steps)}")
+        out = struct.pack("<HB", self.repeat, len(self.steps))
+        for step in self.steps:
+            out += _STEP.pack(step.op, step.arg_a, step.arg_b)
+        return out
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "RunSequence":
+        if len(payload) < 3:
+            raise MessageError(f"RunSequence payload is {len(payload)} bytes, at least 3")
+        repeat, count = struct.unpack_from("<HB", payload)
+        _check_len("RunSequence", payload, 3 + count * _STEP.size)
+        steps = tuple(SequenceStep(*_STEP.unpack_from(payload, 3 + i * _STEP.size)) for i in range(count))
+        return cls(repeat, steps)
+
+
+@dataclass(frozen=True)
+class StreamStart(Message):
+    TYPE = MessageType.STREAM_START
+    STRUCT = struct.Struct("<BBHI")
+    axes_mask: int
+    stream_flags: int
+    averaging: int
+    period_us: int
+
+
+@dataclass(frozen=True)
+class StreamStop(Empty):
+    TYPE = MessageType.STREAM_STOP
+
+
+@dataclass(frozen=True)
+class CalInfo(Empty):
+    TYPE = MessageType.CAL_INFO
+
+
+MAX_CAL_CHUNK = 512
+
+
+@dataclass(frozen=True)
+class CalRead(Message):
+    TYPE = MessageType.CAL_READ
+    STRUCT = struct.Struct("<HH")
+    offset: int
+    length: int
+
+
+@dataclass(frozen=True)
+class CalWriteBegin(Message):
+    TYPE = MessageType.CAL_WRITE_BEGIN
+    STRUCT = struct.Struct("<HHH")
+    length: int
+    record_crc: int
+    record_format: int
+
+
+@dataclass(frozen=True)
+class CalWriteData(Message):
+    TYPE = MessageType.CAL_WRITE_DATA
+    offset: int
+    data: bytes
+
+    def pack(self) -> bytes:
+        if len(self.data) > MAX_CAL_CHUNK:
+            raise MessageError(f"calibration chunk of {len(self.data)} bytes, at most {MAX_CAL_CHUNK}")
+        return struct.pack("<H", self.offset) + bytes(self.data)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "CalWriteData":
+        if not 2 <= len(payload) <= 2 + MAX_CAL_CHUNK:
+            raise MessageError(f"CalWriteData payload is {len(payload)} bytes, 2..{2 + MAX_CAL_CHUNK}")
+        return cls(struct.unpack_from("<H", payload)[0], bytes(payload[2:]))
+
+
+@dataclass(frozen=True)
+class CalWriteCommit(Empty):
+    TYPE = MessageType.CAL_WRITE_COMMIT
+
+
+@dataclass(frozen=True)
+class CalErase(Empty):
+    TYPE = MessageType.CAL_ERASE
+
+
+@dataclass(frozen=True)
+class Reset(Empty):
+    TYPE = MessageType.RESET
+
+
+@dataclass(frozen=True)
+class GetState(Empty):
+    TYPE = MessageType.GET_STATE
+
+
+# --- responses ----------------------------------------------------------------------------
+
+SERIAL_NUMBER_SIZE = 16
+
+
+@dataclass(frozen=True)
+class PingReply(Ping):
+    TYPE = MessageType.PING | RESPONSE_BIT
+
+
+@dataclass(frozen=True)
+class IdentifyReply(Message):
+    TYPE = MessageType.IDENTIFY | RESPONSE_BIT
+    STRUCT = struct.Struct("<BBBB16sIBBBB8fIIHHH")
+    protocol_version: int
+    firmware_major: int
+    firmware_minor: int
+    firmware_patch: int
+    serial_number: str
+    boot_counter: int
+    axes_mask: int
+    features: int
+    adc_bits: int
+    dac_bits: int
+    adc_full_scale_v: float
+    preamp_gain: float
+    sensor_supply_v: float
+    dac_full_scale_ma: float
+    coil_field_factor_x_a_per_m_per_ma: float
+    coil_field_factor_y_a_per_m_per_ma: float
+    coil_field_factor_z_a_per_m_per_ma: float
+    flip_current_a: float
+    conversion_time_us: int
+    flip_settle_us: int
+    max_payload: int
+    max_averaging: int
+    cal_capacity: int
+
+    def pack(self) -> bytes:
+        serial = self.serial_number.encode("ascii")
+        if len(serial) > SERIAL_NUMBER_SIZE:
+            raise MessageError(f"serial number longer than {SERIAL_NUMBER_SIZE} characters")
+        values = [getattr(self, f.name) for f in fields(self)]
+        values[4] = serial.ljust(SERIAL_NUMBER_SIZE, b"\x00")
+        return self.STRUCT.pack(*values)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "IdentifyReply":
+        _check_len(cls.__name__, payload, cls.STRUCT.size)
+        values = list(cls.STRUCT.unpack(payload))
+        raw_serial = values[4].split(b"\x00", 1)[0]
+        try:
+            values[4] = raw_serial.decode("ascii")
+        except UnicodeDecodeError:
+            raise MessageError("serial number is not ASCII") from None
+        values = [shortest_f32(v) if isinstance(v, float) else v for v in values]
+        return cls(*values)
+
+    @property
+    def firmware_version(self) -> str:
+        return f"{self.firmware_major}.{self.firmware_minor}.{self.firmware_patch}"
+
+
+@dataclass(frozen=True)
+class FlipReply(Flip):
+    TYPE = MessageType.FLIP | RESPONSE_BIT
+
+
+@dataclass(frozen=True)
+class SetCompensationReply(SetCompensation):
+    TYPE = MessageType.SET_COMPENSATION | RESPONSE_BIT
+
+
+def _pack_levels(mask: int, sums: tuple[int, ...]) -> bytes:
+    if len(sums) != len(mask_to_axes(mask)):
+        raise MessageError(f"{len(sums)} levels for axes mask 0x{mask:02X}")
+    return struct.pack(f"<{len(sums)}i", *sums)
+
+
+@dataclass(frozen=True)
+class ReadRawReply(Message):
+    """Sums (not means) of ``averaging`` conversions per axis, in ADC codes."""
+
+    TYPE = MessageType.READ_RAW | RESPONSE_BIT
+    axes_mask: int
+    averaging: int
+    polarity: int
+    clipped_mask: int
+    sums: tuple[int, ...]
+
+    def pack(self) -> bytes:
+        return struct.pack("<BHBB", self.axes_mask, self.averaging, self.polarity, self.clipped_mask) + \
+            _pack_levels(self.axes_mask, self.sums)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "ReadRawReply":
+        if len(payload) < 5:
+            raise MessageError(f"ReadRawReply payload is {len(payload)} bytes, at least 5")
+        mask, averaging, polarity, clipped = struct.unpack_from("<BHBB", payload)
+        n = len(mask_to_axes(mask))
+        _check_len(cls.__name__, payload, 5 + 4 * n)
+        return cls(mask, averaging, polarity, clipped, struct.unpack_from(f"<{n}i", payload, 5))
+
+
+@dataclass(frozen=True)
+class ReadTemperatureReply(Message):
+    TYPE = MessageType.READ_TEMPERATURE | RESPONSE_BIT
+    STRUCT = struct.Struct("<i")
+    temperature_mdeg_c: int
+
+
+@dataclass(frozen=True)
+class ReadAccelReply(Message):
+    TYPE = MessageType.READ_ACCEL | RESPONSE_BIT
+    STRUCT = struct.Struct("<iii")
+    x_ug: int
+    y_ug: int
+    z_ug: int
+
+
+@dataclass(frozen=True)
+class SequenceSample:
+    polarity: int
+    clipped_mask: int
+    sums: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class RunSequenceReply(Message):
+    """Self-describing: the axes mask of every SAMPLE step precedes the data."""
+
+    TYPE = MessageType.RUN_SEQUENCE | RESPONSE_BIT
+    repeat: int
+    sample_masks: tuple[int, ...]
+    samples: tuple[SequenceSample, ...]  # repeat * len(sample_masks), in execution order
+
+    def pack(self) -> bytes:
+        if len(self.samples) != self.repeat * len(self.sample_masks):
+            raise MessageError("sample count is not repeat x samples per repetition")
+        out = bytearray(struct.pack("<HB", self.repeat, len(self.sample_masks)))
+        out += bytes(self.sample_masks)
+        for i, sample in enumerate(self.samples):
+            mask = self.sample_masks[i % len(self.sample_masks)]
+            out += struct.pack("<BB", sample.polarity, sample.clipped_mask) + _pack_levels(mask, sample.sums)
+        return bytes(out)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "RunSequenceReply":
+        if len(payload) < 3:
+            raise MessageError(f"RunSequenceReply payload is {len(payload)} bytes, at least 3")
+        repeat, per_rep = struct.unpack_from("<HB", payload)
+        if len(payload) < 3 + per_rep:
+            raise MessageError("RunSequenceReply truncated in its sample masks")
+        masks = tuple(payload[3:3 + per_rep])
+        sizes = [2 + 4 * len(mask_to_axes(m)) for m in masks]
+        _check_len(cls.__name__, payload, 3 + per_rep + repeat * sum(sizes))
+        pos = 3 + per_rep
+        samples = []
+        for _ in range(repeat):
+            for mask in masks:
+                n = len(mask_to_axes(mask))
+                polarity, clipped = struct.unpack_from("<BB", payload, pos)
+                sums = struct.unpack_from(f"<{n}i", payload, pos + 2)
+                samples.append(SequenceSample(polarity, clipped, sums))
+                pos += 2 + 4 * n
+        return cls(repeat, masks, tuple(samples))
+
+
+@dataclass(frozen=True)
+class StreamStartReply(Message):
+    TYPE = MessageType.STREAM_START | RESPONSE_BIT
+    STRUCT = struct.Struct("<HHI")
+    sample_size: int
+    samples_per_frame: int
+    period_us: int
+
+
+@dataclass(frozen=True)
+class StreamStopReply(Message):
+    TYPE = MessageType.STREAM_STOP | RESPONSE_BIT
+    STRUCT = struct.Struct("<II")
+    samples_sent: int
+    samples_dropped: int
+
+
+@dataclass(frozen=True)
+class CalInfoReply(Message):
+    TYPE = MessageType.CAL_INFO | RESPONSE_BIT
+    STRUCT = struct.Struct("<BBIHHHH")
+    valid: int
+    active_slot: int  # 0 or 1; 0xFF when none is valid
+    generation: int
+    length: int
+    record_crc: int
+    record_format: int
+    capacity: int
+
+
+@dataclass(frozen=True)
+class CalReadReply(Message):
+    TYPE = MessageType.CAL_READ | RESPONSE_BIT
+    offset: int
+    data: bytes
+
+    def pack(self) -> bytes:
+        return struct.pack("<H", self.offset) + bytes(self.data)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "CalReadReply":
+        if not 2 <= len(payload) <= 2 + MAX_CAL_CHUNK:
+            raise MessageError(f"CalReadReply payload is {len(payload)} bytes, 2..{2 + MAX_CAL_CHUNK}")
+        return cls(struct.unpack_from("<H", payload)[0], bytes(payload[2:]))
+
+
+@dataclass(frozen=True)
+class CalWriteBeginReply(Empty):
+    TYPE = MessageType.CAL_WRITE_BEGIN | RESPONSE_BIT
+
+
+@dataclass(frozen=True)
+class CalWriteDataReply(Message):
+    TYPE = MessageType.CAL_WRITE_DATA | RESPONSE_BIT
+    STRUCT = struct.Struct("<HH")
+    offset: int
+    length: int
+
+
+@dataclass(frozen=True)
+class CalWriteCommitReply(Message):
+    TYPE = MessageType.CAL_WRITE_COMMIT | RESPONSE_BIT
+    STRUCT = struct.Struct("<I")
+    generation: int
+
+
+@dataclass(frozen=True)
+class CalEraseReply(Empty):
+    TYPE = MessageType.CAL_ERASE | RESPONSE_BIT
+
+
+@dataclass(frozen=True)
+class ResetReply(Empty):
+    TYPE = MessageType.RESET | RESPONSE_BIT
+
+
+@dataclass(frozen=True)
+class GetStateReply(Message):
+    TYPE = MessageType.GET_STATE | RESPONSE_BIT
+    STRUCT = struct.Struct("<BiiiB")
+    polarity: int
+    dac_code_x: int
+    dac_code_y: int
+    dac_code_z: int
+    streaming: int
+
+
+@dataclass(frozen=True)
+class ErrorReply(Message):
+    TYPE = MessageType.ERROR
+    STRUCT = struct.Struct("<BBH")
+    request_type: int
+    code: int
+    detail: int = 0
+
+
+@dataclass(frozen=True)
+class StreamData(Message):
+    """Unsolicited frame of consecutive samples; the header's seq counts stream frames.
+
+    Each sample: per axis in ``axes_mask`` the SET level (i32) and, with
+    StreamFlag.FLIP, the RESET level (i32); then the temperature in centi-degC (i16).
+    ``data`` holds the samples' bytes unparsed, so batch decoders can view it at once.
+    """
+
+    TYPE = MessageType.STREAM_DATA
+    HEAD: ClassVar[struct.Struct] = struct.Struct("<IHBBI")
+    first_counter: int
+    sample_count: int
+    axes_mask: int
+    stream_flags: int
+    dropped_total: int
+    data: bytes = field(repr=False, default=b"")
+
+    def pack(self) -> bytes:
+        if len(self.data) != self.sample_count * stream_sample_size(self.axes_mask, self.stream_flags):
+            raise MessageError("stream data length is not sample_count x sample size")
+        return self.HEAD.pack(self.first_counter, self.sample_count, self.axes_mask, self.stream_flags,
+                              self.dropped_total) + bytes(self.data)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "StreamData":
+        if len(payload) < cls.HEAD.size:
+            raise MessageError(f"StreamData payload is {len(payload)} bytes, at least {cls.HEAD.size}")
+        first, count, mask, flags, dropped = cls.HEAD.unpack_from(payload)
+        _check_len(cls.__name__, payload, cls.HEAD.size + count * stream_sample_size(mask, flags))
+        return cls(first, count, mask, flags, dropped, bytes(payload[cls.HEAD.size:]))
+
+    def samples(self) -> list[tuple[tuple[int, ...], int]]:
+        """Per sample: the levels (SET, [RESET] per axis, in axis order) and centi-degC."""
+        per_axis = 2 if self.stream_flags & StreamFlag.FLIP else 1
+        n = len(mask_to_axes(self.axes_mask)) * per_axis
+        fmt = struct.Struct(f"<{n}ih")
+        return [(values[:-1], values[-1]) for values in fmt.iter_unpack(self.data)]
+
+
+def stream_sample_size(axes_mask: int, stream_flags: int) -> int:
+    per_axis = 2 if stream_flags & StreamFlag.FLIP else 1
+    return 4 * per_axis * len(mask_to_axes(axes_mask)) + 2
+
+
+def stream_samples_per_frame(axes_mask: int, stream_flags: int) -> int:
+    return (MAX_PAYLOAD - StreamData.HEAD.size) // stream_sample_size(axes_mask, stream_flags)
+
+
+# --- registry -----------------------------------------------------------------------------
+
+REQUESTS: dict[int, type[Message]] = {cls.TYPE: cls for cls in (
+    Ping, Identify, Flip, SetCompensation, ReadRaw, ReadTemperature, ReadAccel, RunSequence,
+    StreamStart, StreamStop, CalInfo, CalRead, CalWriteBegin, CalWriteData, CalWriteCommit,
+    CalErase, Reset, GetState)}
+REPLIES: dict[int, type[Message]] = {cls.TYPE: cls for cls in (
+    PingReply, IdentifyReply, FlipReply, SetCompensationReply, ReadRawReply, ReadTemperatureReply,
+    ReadAccelReply, RunSequenceReply, StreamStartReply, StreamStopReply, CalInfoReply, CalReadReply,
+    CalWriteBeginReply, CalWriteDataReply, CalWriteCommitReply, CalEraseReply, ResetReply,
+    GetStateReply, ErrorReply, StreamData)}
+ALL_MESSAGES: dict[int, type[Message]] = {**REQUESTS, **REPLIES}
+
+
+class UnknownMessageType(MessageError):
+    def __init__(self, msg_type: int) -> None:
+        super().__init__(f"unknown message type 0x{msg_type:02X}")
+        self.msg_type = msg_type
+
+
+def encode_message(message: Message, seq: int, flags: int = 0, version: int = PROTOCOL_VERSION) -> bytes:
+    """Wire bytes (delimiter included) of ``message`` in a frame with ``seq`` and ``flags``."""
+    payload = message.pack()
+    if len(payload) > MAX_PAYLOAD:
+        raise MessageError(f"{type(message).__name__} payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    return encode_frame(Frame(msg_type=int(message.TYPE), seq=seq, payload=payload, flags=int(flags),
+                              version=version))
+
+
+def decode_message(frame: Frame) -> Message:
+    """Interpret a frame's payload by its type; raises UnknownMessageType or MessageError."""
+    cls = ALL_MESSAGES.get(frame.msg_type)
+    if cls is None:
+        raise UnknownMessageType(frame.msg_type)
+    try:
+        return cls.unpack(frame.payload)
+    except struct.error as exc:
+        raise MessageError(f"{cls.__name__}: {exc}") from None

@@ -1,0 +1,83 @@
+"""Calibration storage container: two slots, a generation counter and CRCs (PROTOCOL.md §5).
+
+Pure functions over the bytes of a non-volatile memory image, shared by the simulated
+board and by host-side checks. What a record *holds* is defined elsewhere (the
+calibration record); here it is opaque bytes with a format number.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+from .crc import crc16_ccitt_false
+
+SLOT_MAGIC = b"KMZC"
+SLOT_HEADER = struct.Struct("<4sIHHHH")  # magic, generation, format, length, record crc, header crc
+SLOT_HEADER_SIZE = SLOT_HEADER.size  # 16
+SLOT_SIZE = 1024
+SLOT_COUNT = 2
+RECORD_CAPACITY = SLOT_SIZE - SLOT_HEADER_SIZE  # 1008
+STORAGE_SIZE = SLOT_SIZE * SLOT_COUNT
+ERASED_BYTE = 0xFF
+ERASED_GENERATION = 0xFFFFFFFF
+
+
+@dataclass(frozen=True)
+class SlotHeader:
+    generation: int
+    record_format: int
+    length: int
+    record_crc: int
+
+    def pack(self) -> bytes:
+        head = struct.pack("<4sIHHH", SLOT_MAGIC, self.generation, self.record_format, self.length,
+                           self.record_crc)
+        return head + struct.pack("<H", crc16_ccitt_false(head))
+
+
+@dataclass(frozen=True)
+class StoredRecord:
+    slot: int
+    header: SlotHeader
+    data: bytes
+
+
+def slot_offset(slot: int) -> int:
+    return slot * SLOT_SIZE
+
+
+def parse_slot(image: bytes, slot: int) -> StoredRecord | None:
+    """The record in ``slot`` if its header and data are intact, else None."""
+    base = slot_offset(slot)
+    raw = bytes(image[base:base + SLOT_SIZE])
+    if len(raw) < SLOT_HEADER_SIZE:
+        return None
+    magic, generation, record_format, length, record_crc, header_crc = SLOT_HEADER.unpack_from(raw)
+    if magic != SLOT_MAGIC or crc16_ccitt_false(raw[:SLOT_HEADER_SIZE - 2]) != header_crc:
+        return None
+    if generation == ERASED_GENERATION or length > RECORD_CAPACITY:
+        return None
+    data = raw[SLOT_HEADER_SIZE:SLOT_HEADER_SIZE + length]
+    if crc16_ccitt_false(data) != record_crc:
+        return None
+    return StoredRecord(slot, SlotHeader(generation, record_format, length, record_crc), data)
+
+
+def active_record(image: bytes) -> StoredRecord | None:
+    """The valid record with the highest generation, or None when no slot is valid."""
+    records = [r for r in (parse_slot(image, s) for s in range(SLOT_COUNT)) if r is not None]
+    if not records:
+        return None
+    return max(records, key=lambda r: r.header.generation)
+
+
+def target_slot(image: bytes) -> int:
+    """The slot a new record goes to: never the active one."""
+    active = active_record(image)
+    return 0 if active is None else 1 - active.slot
+
+
+def next_generation(image: bytes) -> int:
+    active = active_record(image)
+    return 1 if active is None else active.header.generation + 1

@@ -1,0 +1,259 @@
+"""Simulated-board configuration: every key, its type, default and meaning, in one table.
+
+A configuration is built from the defaults (the ``typical`` board), then a profile
+(a built-in name or a TOML file), then URL query parameters. An unknown key or a
+malformed value raises MockConfigError naming the key and what would be right.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+import urllib.parse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+PROFILE_DIR = Path(__file__).with_name("profiles")
+BUILTIN_PROFILES = ("ideal", "typical", "worst")
+
+
+class MockConfigError(ValueError):
+    """A mock:// port string, profile or key value is not acceptable."""
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    name: str
+    kind: type
+    default: Any
+    doc: str
+    check: Callable[[Any], bool] | None = None
+    expect: str = ""
+
+
+def _nonneg(v: float) -> bool:
+    return v >= 0 and math.isfinite(v)
+
+
+def _finite(v: float) -> bool:
+    return math.isfinite(v)
+
+
+def _positive(v: float) -> bool:
+    return v > 0 and math.isfinite(v)
+
+
+def _rate(v: float) -> bool:
+    return 0.0 <= v <= 1.0
+
+
+KEYS: tuple[KeySpec, ...] = (
+    # board and front end
+    KeySpec("serial_number", str, "", "board serial number; empty: derived from the seed",
+            lambda v: len(v.encode("ascii", "replace")) <= 16 and v.isascii(), "up to 16 ASCII characters"),
+    KeySpec("axes", str, "xy", "fitted field axes: xy (KMZ52) or xyz (KMZ52 + KMZ51)",
+            lambda v: v in ("xy", "xyz"), "xy or xyz"),
+    KeySpec("accelerometer", bool, False, "accelerometer fitted"),
+    KeySpec("supply_v", float, 5.0, "bridge supply voltage", _positive, "a positive number"),
+    KeySpec("preamp_gain", float, 100.0, "nominal pre-amplifier gain", _positive, "a positive number"),
+    KeySpec("adc_bits", int, 16, "ADC resolution", lambda v: 8 <= v <= 24, "8..24"),
+    KeySpec("adc_full_scale_v", float, 2.048, "ADC input range is +/- this", _positive, "a positive number"),
+    KeySpec("dac_bits", int, 16, "compensation DAC resolution", lambda v: 8 <= v <= 24, "8..24"),
+    KeySpec("dac_full_scale_ma", float, 10.0, "compensation current range is +/- this per coil",
+            _positive, "a positive number"),
+    KeySpec("coil_field_factor_a_per_m_per_ma", float, 22.0, "compensation coil field factor at 25 degC",
+            _positive, "a positive number"),
+    KeySpec("coil_tempco_pct_per_k", float, 0.01, "coil field factor temperature coefficient", _finite,
+            "a number"),
+    KeySpec("flip_current_a", float, 1.0, "flip pulse current", _positive, "a positive number"),
+    KeySpec("flip_coil", str, "ok", "flip coil state: ok or dead (a flip pulse does nothing)",
+            lambda v: v in ("ok", "dead"), "ok or dead"),
+    KeySpec("conversion_time_us", int, 100, "ADC conversion time", lambda v: 1 <= v <= 1_000_000,
+            "1..1000000"),
+    KeySpec("flip_settle_us", int, 50, "settling time after a flip pulse", lambda v: 0 <= v <= 1_000_000,
+            "0..1000000"),
+    # sensor (KMZ52 / KMZ51 data-sheet figures by default)
+    KeySpec("sensitivity_mv_per_v_per_ka_per_m", float, 16.0, "nominal bridge sensitivity at 25 degC",
+            _positive, "a positive number"),
+    KeySpec("sensitivity_tempco_pct_per_k", float, -0.31, "bridge sensitivity temperature coefficient",
+            _finite, "a number"),
+    KeySpec("linear_range_a_per_m", float, 200.0, "field magnitude up to which the bridge is linear",
+            _positive, "a positive number"),
+    KeySpec("saturation_a_per_m", float, 300.0, "asymptotic sensed field beyond the linear range",
+            _positive, "a positive number"),
+    KeySpec("upset_field_a_per_m", float, 1000.0,
+            "field against the magnetisation, along the easy axis, that flips a sensor unprompted",
+            _positive, "a positive number"),
+    KeySpec("hysteresis_a_per_m", float, 0.3,
+            "residual field error after an excursion beyond the linear range, until the next flip",
+            _nonneg, "a non-negative number"),
+    KeySpec("noise_a_per_m", float, 0.02, "RMS field noise per axis per conversion", _nonneg,
+            "a non-negative number"),
+    KeySpec("accel_noise_g", float, 0.0005, "RMS accelerometer noise per axis per reading", _nonneg,
+            "a non-negative number"),
+    # tolerances drawn per board (the seed chooses the board)
+    KeySpec("draw", str, "uniform", "how toleranced values are drawn: uniform within, or limit (at it)",
+            lambda v: v in ("uniform", "limit"), "uniform or limit"),
+    KeySpec("offset_tol_mv_per_v", float, 1.5, "bridge offset tolerance at 25 degC", _nonneg,
+            "a non-negative number"),
+    KeySpec("offset_drift_tol_uv_per_v_per_k", float, 3.0, "bridge offset drift tolerance", _nonneg,
+            "a non-negative number"),
+    KeySpec("beta_tol_deg", float, 2.0, "non-orthogonality tolerance", _nonneg, "a non-negative number"),
+    KeySpec("delta_s_tol_pct", float, 5.0, "sensitivity difference tolerance between channels", _nonneg,
+            "a non-negative number"),
+    KeySpec("gain_tol_pct", float, 1.0, "pre-amplifier gain tolerance", _nonneg, "a non-negative number"),
+    KeySpec("misalignment_tol_deg", float, 1.0, "KMZ51 and accelerometer mounting misalignment", _nonneg,
+            "a non-negative number"),
+    KeySpec("hard_iron_tol_pct", float, 20.0, "hard-iron field magnitude, % of the horizontal field",
+            _nonneg, "a non-negative number"),
+    KeySpec("soft_iron_tol_pct", float, 5.0, "soft-iron matrix deviation from identity, %", _nonneg,
+            "a non-negative number"),
+    # explicit values, overriding the draw (NaN: drawn)
+    KeySpec("beta_deg", float, math.nan, "non-orthogonality of the y sensor towards +x"),
+    KeySpec("delta_s_pct", float, math.nan, "y channel sensitivity relative to x, %"),
+    KeySpec("offset_x_mv_per_v", float, math.nan, "x bridge offset at 25 degC"),
+    KeySpec("offset_y_mv_per_v", float, math.nan, "y bridge offset at 25 degC"),
+    KeySpec("offset_z_mv_per_v", float, math.nan, "z bridge offset at 25 degC"),
+    KeySpec("hard_iron_x_a_per_m", float, math.nan, "hard-iron field, board x"),
+    KeySpec("hard_iron_y_a_per_m", float, math.nan, "hard-iron field, board y"),
+    KeySpec("hard_iron_z_a_per_m", float, math.nan, "hard-iron field, board z"),
+    # environment and attitude (also settable at run time)
+    KeySpec("earth_field_a_per_m", float, 48.0, "earth field strength (48 A/m: the note's Hamburg)",
+            _nonneg, "a non-negative number"),
+    KeySpec("inclination_deg", float, 67.0, "earth field inclination, positive down",
+            lambda v: -90 <= v <= 90, "-90..90"),
+    KeySpec("declination_deg", float, 0.0, "declination, east positive", lambda v: -180 <= v <= 180,
+            "-180..180"),
+    KeySpec("heading_deg", float, 0.0, "magnetic heading, clockwise from magnetic north", _finite,
+            "a number"),
+    KeySpec("pitch_deg", float, 0.0, "pitch, nose up positive", lambda v: -90 <= v <= 90, "-90..90"),
+    KeySpec("roll_deg", float, 0.0, "roll, right side down positive", lambda v: -180 <= v <= 180,
+            "-180..180"),
+    KeySpec("temperature_c", float, 25.0, "board temperature", lambda v: -60 <= v <= 150, "-60..150"),
+    KeySpec("magnet_a_per_m", float, 0.0, "field of a magnet near the board, along board (x+y)/sqrt2",
+            _nonneg, "a non-negative number"),
+    # simulation
+    KeySpec("seed", int, 1, "random seed: chooses the board's drawn values and its noise",
+            lambda v: 0 <= v < 2**63, "0..2^63-1"),
+    KeySpec("nvm_file", str, "", "file keeping the board's non-volatile memory between runs; empty: in memory"),
+    KeySpec("tx_buffer_bytes", int, 65536, "board transmit buffer; stream samples that do not fit are dropped",
+            lambda v: 1024 <= v <= 1 << 26, "1024..67108864"),
+)
+
+KEY_BY_NAME: dict[str, KeySpec] = {k.name: k for k in KEYS}
+RUNTIME_KEYS = ("heading_deg", "pitch_deg", "roll_deg", "temperature_c", "magnet_a_per_m",
+                "earth_field_a_per_m", "inclination_deg", "declination_deg")
+
+
+def _coerce(spec: KeySpec, value: Any, origin: str) -> Any:
+    try:
+        if spec.kind is bool:
+            if isinstance(value, bool):
+                out: Any = value
+            elif isinstance(value, str) and value.lower() in ("1", "true", "yes", "on"):
+                out = True
+            elif isinstance(value, str) and value.lower() in ("0", "false", "no", "off"):
+                out = False
+            else:
+                raise ValueError
+        elif spec.kind is int:
+            if isinstance(value, bool) or isinstance(value, float):
+                raise ValueError
+            out = int(value, 0) if isinstance(value, str) else int(value)
+        elif spec.kind is float:
+            if isinstance(value, bool):
+                raise ValueError
+            out = float(value)
+            if math.isnan(out) and not math.isnan(spec.default):
+                raise ValueError
+        else:
+            if not isinstance(value, str):
+                raise ValueError
+            out = value
+    except (ValueError, TypeError):
+        kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}[spec.kind]
+        raise MockConfigError(f"{_where(origin)}{spec.name}={value!r} is not {kind}") from None
+    if spec.check is not None and not (isinstance(out, float) and math.isnan(out)) and not spec.check(out):
+        raise MockConfigError(f"{_where(origin)}{spec.name}={value!r} is out of range, expected {spec.expect}")
+    return out
+
+
+def _where(origin: str) -> str:
+    return f"{origin}: " if origin else ""
+
+
+def _unknown(key: str, origin: str) -> MockConfigError:
+    close = difflib.get_close_matches(key, [k.name for k in KEYS] + ["profile"], n=3, cutoff=0.6)
+    hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+    return MockConfigError(f"{_where(origin)}unknown key {key!r}{hint}; 'compass-bench mock --keys' lists them")
+
+
+def load_profile(profile: str) -> dict[str, Any]:
+    """Keys of a built-in profile name or a TOML file path, validated."""
+    if profile in BUILTIN_PROFILES:
+        path = PROFILE_DIR / f"{profile}.toml"
+        origin = f"profile {profile}"
+    else:
+        path = Path(profile)
+        origin = f"profile {profile}"
+        if not path.is_file():
+            raise MockConfigError(
+                f"profile {profile!r} is neither a built-in ({', '.join(BUILTIN_PROFILES)}) nor a TOML file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MockConfigError(f"{origin}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise MockConfigError(f"{origin}: not valid TOML: {exc}") from None
+    out: dict[str, Any] = {}
+    base = data.pop("profile", None)
+    if base is not None:
+        if base not in BUILTIN_PROFILES or path.parent == PROFILE_DIR:
+            raise MockConfigError(f"{origin}: profile = {base!r} must name a built-in profile "
+                                  f"({', '.join(BUILTIN_PROFILES)})")
+        out.update(load_profile(base))
+    for key, value in data.items():
+        spec = KEY_BY_NAME.get(key)
+        if spec is None:
+            raise _unknown(key, origin)
+        out[key] = _coerce(spec, value, origin)
+    return out
+
+
+def build_config(params: dict[str, Any], origin: str = "") -> dict[str, Any]:
+    """Defaults, then the profile named in ``params`` (if any), then the other params."""
+    config = {k.name: k.default for k in KEYS}
+    params = dict(params)
+    profile = params.pop("profile", None)
+    if profile is not None:
+        config.update(load_profile(str(profile)))
+    for key, value in params.items():
+        spec = KEY_BY_NAME.get(key)
+        if spec is None:
+            raise _unknown(key, origin)
+        config[key] = _coerce(spec, value, origin)
+    return config
+
+
+def parse_mock_url(url: str, scheme: str = "mock") -> tuple[str, dict[str, Any]]:
+    """Split ``mock://[netloc][?k=v&...]`` into (netloc, configuration)."""
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme.lower() != scheme:
+        raise MockConfigError(f"{url!r} is not a {scheme}:// port string")
+    if parts.path not in ("", "/") or parts.fragment:
+        raise MockConfigError(f"expected {scheme}://?key=value&... with no path")
+    params: dict[str, str] = {}
+    if parts.query:
+        for item in parts.query.split("&"):
+            if not item:
+                continue
+            key, sep, value = item.partition("=")
+            key = urllib.parse.unquote_plus(key)
+            if not sep or not key:
+                raise MockConfigError(f"query item {item!r} is not key=value")
+            if key in params:
+                raise MockConfigError(f"key {key!r} given twice")
+            params[key] = urllib.parse.unquote_plus(value)
+    return parts.netloc, build_config(params)

@@ -1,0 +1,496 @@
+"""The simulated board's firmware: the serial protocol served over the forward physics.
+
+`SimulatedBoard` is fed the bytes the host sends and queues the bytes it answers, each
+with the time at which a real board would have it on the line (conversion, settle and
+flip times). Transports (the in-process pyserial handler, the pty and TCP servers)
+move those bytes; nothing here does I/O except the optional NVM file.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drivers.clock import Clock, SystemClock
+from firmware_protocol import PROTOCOL_VERSION
+from firmware_protocol import messages as m
+from firmware_protocol import storage
+from firmware_protocol.crc import crc16_ccitt_false
+from firmware_protocol.framing import MAX_PAYLOAD, Frame, FrameDecoder, HeaderFlag
+
+from .nvm import Nvm
+from .physics import Environment, SensorModel, TrueParameters, draw_parameters
+
+FIRMWARE_VERSION = (0, 1, 0)
+COMMAND_LATENCY_S = 50e-6  # parse, dispatch and answer
+BOOT_COUNTER_OFFSET = storage.STORAGE_SIZE
+NVM_SIZE = storage.STORAGE_SIZE + 64
+STREAM_FLUSH_S = 0.02  # a partly filled stream frame goes out after this long
+
+
+class BoardError(Exception):
+    """Raised inside a handler; becomes an ERROR reply."""
+
+    def __init__(self, code: m.ErrorCode, detail: int = 0) -> None:
+        super().__init__(code.name)
+        self.code = code
+        self.detail = detail
+
+
+@dataclass
+class _Stream:
+    axes: tuple[int, ...]
+    flags: int
+    averaging: int
+    period_s: float
+    next_time: float
+    counter: int = 0
+    sent: int = 0
+    dropped: int = 0
+    frame_seq: int = 0
+    pending: bytearray | None = None
+    pending_first: int = 0
+    pending_count: int = 0
+    pending_since: float = 0.0
+
+
+def max_averaging(adc_bits: int) -> int:
+    """Largest count whose sum of full-scale codes still fits an int32 (PROTOCOL.md §4.5)."""
+    return min(0xFFFF, 1 << (32 - adc_bits))
+
+
+def _f32(value: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+class SimulatedBoard:
+    def __init__(self, config: dict[str, Any], clock: Clock | None = None) -> None:
+        self.config = config
+        self.clock: Clock = clock or SystemClock()
+        self.params: TrueParameters = draw_parameters(config)
+        self.env = Environment.from_config(config)
+        self.nvm = Nvm(NVM_SIZE, config["nvm_file"] or None)
+        self._noise_seed = config["seed"]
+        self._boot_time = self.clock.monotonic()
+        self.boot_counter = 0
+        self._outbox: deque[tuple[float, bytes]] = deque()
+        self._outbox_bytes = 0
+        self._busy_until = self._boot_time
+        self.tx_buffer_bytes: int = config["tx_buffer_bytes"]
+        self._power_up()
+
+    # --- life cycle -----------------------------------------------------------------------
+    def _power_up(self) -> None:
+        (stored,) = struct.unpack("<I", self.nvm.read(BOOT_COUNTER_OFFSET, 4))
+        self.boot_counter = 1 if stored == 0xFFFFFFFF else stored + 1
+        self.nvm.write(BOOT_COUNTER_OFFSET, struct.pack("<I", self.boot_counter))
+        rng = np.random.default_rng([self._noise_seed, 1, self.boot_counter])
+        self.sensor = SensorModel(self.params, self.env, rng)
+        self.polarity = m.Polarity.SET
+        self.sensor.flip(+1)
+        self.reset_flag = True
+        self.decoder = FrameDecoder()
+        self.stream: _Stream | None = None
+        self._last_request: tuple[int, int, bytes] | None = None
+        self._last_reply: bytes = b""
+        self._cal_write: dict[str, int] | None = None
+
+    # --- transport side -------------------------------------------------------------------
+    def receive(self, data: bytes) -> None:
+        """Bytes from the host; answers are queued for :meth:`read_output`."""
+        for item in self.decoder.feed(data):
+            if isinstance(item, Frame):
+                self._handle(item)
+            # bad frames are dropped silently: the host retries on its deadline
+
+    def read_output(self, max_bytes: int | None = None) -> bytes:
+        """Bytes due on the line by now (stream frames generated as time passed)."""
+        now = self.clock.monotonic()
+        self._service_stream(now)
+        out = bytearray()
+        while self._outbox and self._outbox[0][0] <= now:
+            ready, data = self._outbox[0]
+            if max_bytes is not None and len(out) + len(data) > max_bytes:
+                take = max_bytes - len(out)
+                if take <= 0:
+                    break
+                out += data[:take]
+                self._outbox[0] = (ready, data[take:])
+                self._outbox_bytes -= take
+                break
+            out += data
+            self._outbox.popleft()
+            self._outbox_bytes -= len(data)
+        return bytes(out)
+
+    def next_output_time(self) -> float | None:
+        """When the next bytes will be due, or None if nothing is pending or streaming."""
+        times = []
+        if self._outbox:
+            times.append(self._outbox[0][0])
+        if self.stream is not None:
+            times.append(min(self.stream.next_time, self.stream.pending_since + STREAM_FLUSH_S)
+                         if self.stream.pending_count else self.stream.next_time)
+        return min(times) if times else None
+
+    def output_pending(self) -> int:
+        return self._outbox_bytes
+
+    def _queue(self, data: bytes, ready: float) -> None:
+        self._outbox.append((ready, data))
+        self._outbox_bytes += len(data)
+
+    # --- run-time control (not part of the board protocol) ---------------------------------
+    def set_runtime(self, key: str, value: float) -> None:
+        from .config import KEY_BY_NAME, RUNTIME_KEYS, MockConfigError, _coerce
+        if key == "sensitivity_scale":
+            if not (value > 0 and math.isfinite(value)):
+                raise MockConfigError("sensitivity_scale must be a positive number")
+            self.env.sensitivity_scale = float(value)
+            return
+        if key not in RUNTIME_KEYS:
+            raise MockConfigError(f"{key!r} cannot be set at run time; settable: "
+                                  f"{', '.join(RUNTIME_KEYS + ('sensitivity_scale', 'field_a_per_m'))}")
+        setattr(self.env, key, _coerce(KEY_BY_NAME[key], value, "control"))
+
+    def set_field_override(self, field: tuple[float, float, float] | None) -> None:
+        self.env.field_override_a_per_m = None if field is None else tuple(float(v) for v in field)
+
+    def true_field_at_sensors(self) -> tuple[float, ...]:
+        """External field along each fitted sensor axis, A/m (coil field excluded)."""
+        return tuple(float(np.array(self.params.sensor_directions[i]) @ self.sensor.field_at_board())
+                     for i in range(self.params.n_axes))
+
+    # --- protocol ---------------------------------------------------------------------------
+    def _flags(self) -> int:
+        flags = HeaderFlag.NONE
+        if self.reset_flag:
+            flags |= HeaderFlag.RESET
+        if self.stream is not None:
+            flags |= HeaderFlag.STREAMING
+        if storage.active_record(self.nvm.read(0, storage.STORAGE_SIZE)) is not None:
+            flags |= HeaderFlag.CAL_VALID
+        return int(flags)
+
+    def _handle(self, frame: Frame) -> None:
+        now = self.clock.monotonic()
+        start = max(now, self._busy_until)
+        key = (frame.msg_type, frame.seq, frame.payload)
+        if self._last_request == key and self._last_reply:
+            self._queue(self._last_reply, start + COMMAND_LATENCY_S)  # a retry: answer again, do not redo
+            return
+        work_s = 0.0
+        reset_after = False
+        if frame.version != PROTOCOL_VERSION:
+            reply: m.Message = m.ErrorReply(frame.msg_type, m.ErrorCode.UNSUPPORTED_VERSION,
+                                            PROTOCOL_VERSION | (PROTOCOL_VERSION << 8))
+        else:
+            try:
+                reply, work_s = self._dispatch(frame)
+                reset_after = frame.msg_type == m.MessageType.RESET
+            except BoardError as exc:
+                reply = m.ErrorReply(frame.msg_type, exc.code, exc.detail)
+        ready = start + COMMAND_LATENCY_S + work_s
+        self._busy_until = ready
+        wire = m.encode_message(reply, frame.seq, self._flags())
+        self._last_request, self._last_reply = key, wire
+        self._queue(wire, ready)
+        if reset_after:
+            self._power_up()
+            self._busy_until = ready
+
+    def _dispatch(self, frame: Frame) -> tuple[m.Message, float]:
+        cls = m.REQUESTS.get(frame.msg_type)
+        if cls is None:
+            raise BoardError(m.ErrorCode.UNKNOWN_TYPE)
+        try:
+            request = cls.unpack(frame.payload)
+        except (m.MessageError, struct.error):
+            raise BoardError(m.ErrorCode.BAD_LENGTH) from None
+        handler = getattr(self, "_on_" + m.MessageType(frame.msg_type).name.lower())
+        return handler(request)
+
+    # each handler returns (reply, seconds of work)
+    def _on_ping(self, req: m.Ping) -> tuple[m.Message, float]:
+        return m.PingReply(req.data), 0.0
+
+    def identify_reply(self) -> m.IdentifyReply:
+        p = self.params
+        features = m.Feature.TEMPERATURE | m.Feature.CAL_STORAGE
+        if p.accelerometer:
+            features |= m.Feature.ACCELEROMETER
+        k = p.coil_field_factor_a_per_m_per_ma
+        return m.IdentifyReply(
+            PROTOCOL_VERSION, *FIRMWARE_VERSION, p.serial_number, self.boot_counter,
+            (1 << p.n_axes) - 1, int(features), p.adc_bits, p.dac_bits,
+            _f32(p.adc_full_scale_v), _f32(self.config["preamp_gain"]), _f32(p.supply_v),
+            _f32(p.dac_full_scale_ma), _f32(k[0]), _f32(k[1]), _f32(k[2]), _f32(p.flip_current_a),
+            p.conversion_time_us, p.flip_settle_us, MAX_PAYLOAD, max_averaging(p.adc_bits),
+            storage.RECORD_CAPACITY)
+
+    def _on_identify(self, req: m.Identify) -> tuple[m.Message, float]:
+        reply = self.identify_reply()
+        self.reset_flag = False
+        return reply, 0.0
+
+    def _polarity(self, value: int) -> m.Polarity:
+        try:
+            return m.Polarity(value)
+        except ValueError:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, value) from None
+
+    def _on_flip(self, req: m.Flip) -> tuple[m.Message, float]:
+        self._not_streaming()
+        polarity = self._polarity(req.polarity)
+        self._do_flip(polarity)
+        return m.FlipReply(polarity), self.params.flip_settle_us * 1e-6
+
+    def _do_flip(self, polarity: m.Polarity) -> None:
+        self.polarity = polarity
+        self.sensor.flip(polarity.sign)
+
+    def _on_set_compensation(self, req: m.SetCompensation) -> tuple[m.Message, float]:
+        if not 0 <= req.axis < 3:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, req.axis)
+        if req.axis >= self.params.n_axes:
+            raise BoardError(m.ErrorCode.NOT_FITTED, req.axis)
+        half = 1 << (self.params.dac_bits - 1)
+        if not -half <= req.dac_code < half:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, 0)
+        self.sensor.dac_codes[req.axis] = req.dac_code
+        return m.SetCompensationReply(req.axis, req.dac_code), 0.0
+
+    def _axes(self, mask: int) -> tuple[int, ...]:
+        if mask == 0 or mask & ~0x07:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, mask)
+        if mask >> self.params.n_axes:
+            raise BoardError(m.ErrorCode.NOT_FITTED, mask)
+        return tuple(a.value for a in m.mask_to_axes(mask))
+
+    def _averaging(self, count: int) -> int:
+        if not 1 <= count <= max_averaging(self.params.adc_bits):
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, max_averaging(self.params.adc_bits))
+        return count
+
+    def _conversion_s(self, axes: tuple[int, ...], count: int) -> float:
+        return len(axes) * count * self.params.conversion_time_us * 1e-6
+
+    def _on_read_raw(self, req: m.ReadRaw) -> tuple[m.Message, float]:
+        self._not_streaming()
+        axes = self._axes(req.axes_mask)
+        count = self._averaging(req.averaging)
+        sums, clipped = self.sensor.convert(axes, count)
+        return m.ReadRawReply(req.axes_mask, count, self.polarity, clipped, tuple(sums)), \
+            self._conversion_s(axes, count)
+
+    def _on_read_temperature(self, req: m.ReadTemperature) -> tuple[m.Message, float]:
+        return m.ReadTemperatureReply(int(round(self.env.temperature_c * 1000))), \
+            self.params.conversion_time_us * 1e-6
+
+    def _on_read_accel(self, req: m.ReadAccel) -> tuple[m.Message, float]:
+        if not self.params.accelerometer:
+            raise BoardError(m.ErrorCode.NOT_FITTED)
+        if not 1 <= req.averaging <= 1024:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, 1024)
+        mean = np.mean([self.sensor.accelerometer_g() for _ in range(req.averaging)], axis=0)
+        ug = tuple(int(round(v * 1e6)) for v in mean)
+        return m.ReadAccelReply(*ug), req.averaging * 1e-3
+
+    def _on_run_sequence(self, req: m.RunSequence) -> tuple[m.Message, float]:
+        self._not_streaming()
+        if req.repeat < 1 or not 1 <= len(req.steps) <= m.MAX_SEQUENCE_STEPS:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT)
+        masks: list[int] = []
+        for step in req.steps:
+            if step.op == m.SequenceOp.FLIP:
+                self._polarity(step.arg_a)
+            elif step.op == m.SequenceOp.SETTLE:
+                pass
+            elif step.op == m.SequenceOp.SAMPLE:
+                self._axes(step.arg_a)
+                self._averaging(step.arg_b)
+                masks.append(step.arg_a)
+            else:
+                raise BoardError(m.ErrorCode.BAD_ARGUMENT, step.op)
+        size = 3 + len(masks) + req.repeat * sum(2 + 4 * bin(mask).count("1") for mask in masks)
+        if size > MAX_PAYLOAD:
+            raise BoardError(m.ErrorCode.PAYLOAD_TOO_LARGE, MAX_PAYLOAD)
+        samples = []
+        work = 0.0
+        for _ in range(req.repeat):
+            for step in req.steps:
+                if step.op == m.SequenceOp.FLIP:
+                    self._do_flip(m.Polarity(step.arg_a))
+                    work += self.params.flip_settle_us * 1e-6
+                elif step.op == m.SequenceOp.SETTLE:
+                    work += step.arg_b * 1e-6
+                else:
+                    axes = self._axes(step.arg_a)
+                    sums, clipped = self.sensor.convert(axes, step.arg_b)
+                    samples.append(m.SequenceSample(self.polarity, clipped, tuple(sums)))
+                    work += self._conversion_s(axes, step.arg_b)
+        return m.RunSequenceReply(req.repeat, tuple(masks), tuple(samples)), work
+
+    # --- streaming ---------------------------------------------------------------------------
+    def _not_streaming(self) -> None:
+        if self.stream is not None:
+            raise BoardError(m.ErrorCode.STREAMING)
+
+    def _sample_time_s(self, axes: tuple[int, ...], flags: int, averaging: int) -> float:
+        per = self._conversion_s(axes, averaging)
+        if flags & m.StreamFlag.FLIP:
+            return 2 * (per + self.params.flip_settle_us * 1e-6)
+        return per
+
+    def _on_stream_start(self, req: m.StreamStart) -> tuple[m.Message, float]:
+        axes = self._axes(req.axes_mask)
+        averaging = self._averaging(req.averaging)
+        if req.stream_flags & ~int(m.StreamFlag.FLIP):
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, req.stream_flags)
+        minimum = self._sample_time_s(axes, req.stream_flags, averaging)
+        period = max(minimum, req.period_us * 1e-6)
+        now = self.clock.monotonic()
+        self.stream = _Stream(axes, req.stream_flags, averaging, period, next_time=now + period)
+        size = m.stream_sample_size(req.axes_mask, req.stream_flags)
+        return m.StreamStartReply(size, m.stream_samples_per_frame(req.axes_mask, req.stream_flags),
+                                  int(round(period * 1e6))), 0.0
+
+    def _on_stream_stop(self, req: m.StreamStop) -> tuple[m.Message, float]:
+        if self.stream is None:
+            return m.StreamStopReply(0, 0), 0.0
+        self._service_stream(self.clock.monotonic())
+        self._flush_stream_frame(self.clock.monotonic())
+        stream, self.stream = self.stream, None
+        return m.StreamStopReply(stream.sent, stream.dropped), 0.0
+
+    def _service_stream(self, now: float) -> None:
+        s = self.stream
+        if s is None:
+            return
+        mask = sum(1 << a for a in s.axes)
+        per_frame = m.stream_samples_per_frame(mask, s.flags)
+        sample_fmt = struct.Struct(f"<{len(s.axes) * (2 if s.flags & m.StreamFlag.FLIP else 1)}ih")
+        frame_wire = MAX_PAYLOAD + 16  # upper bound of one full frame on the wire
+        while s.next_time <= now:
+            t = s.next_time
+            s.next_time += s.period_s
+            room = self.tx_buffer_bytes - self._outbox_bytes - (len(s.pending) if s.pending else 0)
+            if room < frame_wire // per_frame + 16:
+                s.dropped += 1  # the ring buffer is full: the sample is lost, and counted
+                s.counter += 1
+                continue
+            if s.pending is None:
+                s.pending, s.pending_first, s.pending_count, s.pending_since = bytearray(), s.counter, 0, t
+            levels = self._stream_levels(s)
+            s.pending += sample_fmt.pack(*levels, int(round(self.env.temperature_c * 100)))
+            s.pending_count += 1
+            s.counter += 1
+            if s.pending_count >= per_frame:
+                self._flush_stream_frame(t)
+        if s.pending_count and now - s.pending_since >= STREAM_FLUSH_S:
+            self._flush_stream_frame(now)
+
+    def _stream_levels(self, s: _Stream) -> list[int]:
+        if not s.flags & m.StreamFlag.FLIP:
+            sums, _ = self.sensor.convert(s.axes, s.averaging)
+            return sums
+        self._do_flip(m.Polarity.SET)
+        set_sums, _ = self.sensor.convert(s.axes, s.averaging)
+        self._do_flip(m.Polarity.RESET)
+        reset_sums, _ = self.sensor.convert(s.axes, s.averaging)
+        out: list[int] = []
+        for a, b in zip(set_sums, reset_sums):
+            out += [a, b]
+        return out
+
+    def _flush_stream_frame(self, t: float) -> None:
+        s = self.stream
+        if s is None or not s.pending_count or s.pending is None:
+            return
+        mask = sum(1 << a for a in s.axes)
+        msg = m.StreamData(s.pending_first & 0xFFFFFFFF, s.pending_count, mask, s.flags,
+                           s.dropped & 0xFFFFFFFF, bytes(s.pending))
+        wire = m.encode_message(msg, s.frame_seq & 0xFFFF, self._flags())
+        s.frame_seq += 1
+        s.sent += s.pending_count
+        s.pending, s.pending_count = None, 0
+        self._queue(wire, t)
+
+    # --- calibration storage -------------------------------------------------------------------
+    def _image(self) -> bytes:
+        return self.nvm.read(0, storage.STORAGE_SIZE)
+
+    def _on_cal_info(self, req: m.CalInfo) -> tuple[m.Message, float]:
+        record = storage.active_record(self._image())
+        if record is None:
+            return m.CalInfoReply(0, 0xFF, 0, 0, 0, 0, storage.RECORD_CAPACITY), 0.0
+        h = record.header
+        return m.CalInfoReply(1, record.slot, h.generation, h.length, h.record_crc, h.record_format,
+                              storage.RECORD_CAPACITY), 0.0
+
+    def _on_cal_read(self, req: m.CalRead) -> tuple[m.Message, float]:
+        record = storage.active_record(self._image())
+        if record is None:
+            raise BoardError(m.ErrorCode.NO_CALIBRATION)
+        if req.length > m.MAX_CAL_CHUNK or req.offset + req.length > record.header.length:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, record.header.length)
+        return m.CalReadReply(req.offset, record.data[req.offset:req.offset + req.length]), 0.0
+
+    def _on_cal_write_begin(self, req: m.CalWriteBegin) -> tuple[m.Message, float]:
+        self._not_streaming()
+        if not 0 < req.length <= storage.RECORD_CAPACITY:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, storage.RECORD_CAPACITY)
+        slot = storage.target_slot(self._image())
+        self.nvm.erase(storage.slot_offset(slot), storage.SLOT_SIZE)
+        self._cal_write = {"slot": slot, "length": req.length, "crc": req.record_crc,
+                           "format": req.record_format, "written": 0}
+        return m.CalWriteBeginReply(), 0.005
+
+    def _on_cal_write_data(self, req: m.CalWriteData) -> tuple[m.Message, float]:
+        w = self._cal_write
+        if w is None:
+            raise BoardError(m.ErrorCode.WRITE_SEQUENCE)
+        if req.offset != w["written"] and req.offset + len(req.data) != w["written"]:
+            raise BoardError(m.ErrorCode.WRITE_SEQUENCE, w["written"])
+        if req.offset + len(req.data) > w["length"]:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, w["length"])
+        base = storage.slot_offset(w["slot"]) + storage.SLOT_HEADER_SIZE
+        self.nvm.write(base + req.offset, req.data)
+        w["written"] = req.offset + len(req.data)
+        return m.CalWriteDataReply(req.offset, len(req.data)), len(req.data) * 20e-6
+
+    def _on_cal_write_commit(self, req: m.CalWriteCommit) -> tuple[m.Message, float]:
+        w = self._cal_write
+        if w is None or w["written"] != w["length"]:
+            raise BoardError(m.ErrorCode.WRITE_SEQUENCE, 0 if w is None else w["written"])
+        base = storage.slot_offset(w["slot"])
+        data = self.nvm.read(base + storage.SLOT_HEADER_SIZE, w["length"])
+        if crc16_ccitt_false(data) != w["crc"]:
+            self._cal_write = None
+            raise BoardError(m.ErrorCode.CRC_MISMATCH, crc16_ccitt_false(data))
+        generation = storage.next_generation(self._image())
+        header = storage.SlotHeader(generation, w["format"], w["length"], w["crc"])
+        self.nvm.write(base, header.pack())  # the header goes last: until it is whole, the old slot rules
+        self._cal_write = None
+        return m.CalWriteCommitReply(generation), 0.002
+
+    def _on_cal_erase(self, req: m.CalErase) -> tuple[m.Message, float]:
+        self._not_streaming()
+        active = storage.active_record(self._image())
+        order = [0, 1] if active is None else [1 - active.slot, active.slot]  # older first
+        for slot in order:
+            self.nvm.erase(storage.slot_offset(slot), storage.SLOT_HEADER_SIZE)
+        self._cal_write = None
+        return m.CalEraseReply(), 0.01
+
+    def _on_reset(self, req: m.Reset) -> tuple[m.Message, float]:
+        return m.ResetReply(), 0.0
+
+    def _on_get_state(self, req: m.GetState) -> tuple[m.Message, float]:
+        c = self.sensor.dac_codes
+        return m.GetStateReply(self.polarity, c[0], c[1], c[2], int(self.stream is not None)), 0.0

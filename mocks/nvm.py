@@ -1,0 +1,61 @@
+"""Byte-addressed non-volatile memory of the simulated board, optionally kept in a file.
+
+Erased bytes read 0xFF. The file, when given, is rewritten atomically (temporary file
+and rename) after every change, so a killed simulator never leaves a torn image.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+ERASED = 0xFF
+
+
+class Nvm:
+    def __init__(self, size: int, path: str | os.PathLike[str] | None = None) -> None:
+        self.size = size
+        self.path = Path(path) if path else None
+        self.data = bytearray([ERASED] * size)
+        self.bytes_written = 0  # programmed bytes since power-up
+        if self.path is not None and self.path.exists():
+            stored = self.path.read_bytes()
+            self.data[: min(size, len(stored))] = stored[:size]
+
+    def read(self, offset: int, length: int) -> bytes:
+        self._check(offset, length)
+        return bytes(self.data[offset:offset + length])
+
+    def write(self, offset: int, data: bytes) -> None:
+        self._check(offset, len(data))
+        self.data[offset:offset + len(data)] = data
+        self.bytes_written += len(data)
+        self._persist()
+
+    def erase(self, offset: int, length: int) -> None:
+        self._check(offset, length)
+        self.data[offset:offset + length] = bytes([ERASED] * length)
+        self._persist()
+
+    def _check(self, offset: int, length: int) -> None:
+        if offset < 0 or length < 0 or offset + length > self.size:
+            raise IndexError(f"NVM access {offset}+{length} outside 0..{self.size}")
+
+    def _persist(self) -> None:
+        if self.path is None:
+            return
+        directory = self.path.parent if str(self.path.parent) else Path(".")
+        fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", dir=directory)
+        try:
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(self.data)
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(tmp, self.path)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            raise

@@ -1,0 +1,326 @@
+"""Forward physics of a KMZ52 compass board: field at the board, bridges, front end, ADC.
+
+Runs forward only: from the true parameters and the environment to ADC codes. Nothing
+here estimates anything; the host's algorithms live in bench/ and never see this.
+
+Conventions (README "Conventions"): board frame x forward, y right, z down; passive
+rotations R3(heading), R2(pitch), R1(roll); h_b = W R1 R2 R3 (H_north, 0, H_down) + h_hard.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+AXIS_NAMES = ("x", "y", "z")
+REFERENCE_TEMPERATURE_C = 25.0
+
+
+def r1(phi: float) -> np.ndarray:
+    c, s = math.cos(phi), math.sin(phi)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+
+
+def r2(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+
+def r3(psi: float) -> np.ndarray:
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def attitude_matrix(heading_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """Earth (north, east, down) to board frame: R1(roll) R2(pitch) R3(heading)."""
+    return r1(math.radians(roll_deg)) @ r2(math.radians(pitch_deg)) @ r3(math.radians(heading_deg))
+
+
+def small_rotation(rx: float, ry: float, rz: float) -> np.ndarray:
+    """Rotation by small angles (radians) about x, y, z, built exactly (Rodrigues)."""
+    v = np.array([rx, ry, rz])
+    angle = float(np.linalg.norm(v))
+    if angle == 0.0:
+        return np.eye(3)
+    k = v / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
+
+
+@dataclass(frozen=True)
+class TrueParameters:
+    """What the simulated board really is; `compass-bench mock --describe` prints this."""
+
+    serial_number: str
+    axes: str
+    accelerometer: bool
+    supply_v: float
+    adc_bits: int
+    adc_full_scale_v: float
+    dac_bits: int
+    dac_full_scale_ma: float
+    coil_field_factor_a_per_m_per_ma: tuple[float, float, float]
+    coil_tempco_pct_per_k: float
+    preamp_gain: tuple[float, float, float]
+    sensitivity_mv_per_v_per_ka_per_m: tuple[float, float, float]  # at 25 degC
+    sensitivity_tempco_pct_per_k: float
+    offset_mv_per_v: tuple[float, float, float]  # at 25 degC
+    offset_drift_uv_per_v_per_k: tuple[float, float, float]
+    beta_deg: float
+    delta_s_pct: float
+    sensor_directions: tuple[tuple[float, float, float], ...]  # unit vectors, board frame
+    accel_alignment: tuple[tuple[float, float, float], ...]  # matrix, board frame to accelerometer
+    hard_iron_a_per_m: tuple[float, float, float]
+    soft_iron: tuple[tuple[float, float, float], ...]
+    noise_a_per_m: float
+    accel_noise_g: float
+    linear_range_a_per_m: float
+    saturation_a_per_m: float
+    upset_field_a_per_m: float
+    hysteresis_a_per_m: float
+    conversion_time_us: int
+    flip_settle_us: int
+    flip_current_a: float
+    flip_coil_ok: bool
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @property
+    def n_axes(self) -> int:
+        return len(self.axes)
+
+
+def _draw(rng: np.random.Generator, tol: float, limit: bool) -> float:
+    """A value within +/-tol (uniform) or at +/-tol (limit, random sign)."""
+    if tol == 0.0:
+        return 0.0
+    if limit:
+        return float(tol if rng.random() < 0.5 else -tol)
+    return float(rng.uniform(-tol, tol))
+
+
+def _unit_vector(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def draw_parameters(config: dict[str, Any]) -> TrueParameters:
+    """Draw one board from a configuration; the same seed always gives the same board."""
+    rng = np.random.default_rng([config["seed"], 0x4B4D5A])  # parameters: a stream of their own
+    limit = config["draw"] == "limit"
+
+    def pick(explicit: float, tol: float) -> float:
+        drawn = _draw(rng, tol, limit)  # always draw, so other values do not move with overrides
+        return drawn if math.isnan(explicit) else float(explicit)
+
+    offsets = tuple(pick(config[f"offset_{a}_mv_per_v"], config["offset_tol_mv_per_v"]) for a in AXIS_NAMES)
+    drifts = tuple(_draw(rng, config["offset_drift_tol_uv_per_v_per_k"], limit) for _ in AXIS_NAMES)
+    beta = pick(config["beta_deg"], config["beta_tol_deg"])
+    delta_s = pick(config["delta_s_pct"], config["delta_s_tol_pct"])
+    gains = tuple(config["preamp_gain"] * (1 + _draw(rng, config["gain_tol_pct"], limit) / 100)
+                  for _ in AXIS_NAMES)
+    s0 = config["sensitivity_mv_per_v_per_ka_per_m"]
+    z_delta_s = _draw(rng, config["delta_s_tol_pct"], limit)
+    sens = (s0, s0 * (1 + delta_s / 100), s0 * (1 + z_delta_s / 100))
+
+    mis = math.radians(config["misalignment_tol_deg"])
+    z_rot = small_rotation(_draw(rng, mis, limit), _draw(rng, mis, limit), 0.0)
+    accel_rot = small_rotation(_draw(rng, mis, limit), _draw(rng, mis, limit), _draw(rng, mis, limit))
+    b = math.radians(beta)
+    directions = (
+        (1.0, 0.0, 0.0),
+        (math.sin(b), math.cos(b), 0.0),
+        tuple(float(v) for v in z_rot @ np.array([0.0, 0.0, 1.0])),
+    )
+
+    horizontal = config["earth_field_a_per_m"] * math.cos(math.radians(config["inclination_deg"]))
+    hard_mag = config["hard_iron_tol_pct"] / 100 * horizontal
+    if limit:
+        hard = _unit_vector(rng) * hard_mag
+    else:
+        hard = _unit_vector(rng) * hard_mag * rng.random() ** (1 / 3)
+    hard = tuple(pick(config[f"hard_iron_{a}_a_per_m"], 0.0) if not math.isnan(config[f"hard_iron_{a}_a_per_m"])
+                 else float(hard[i]) for i, a in enumerate(AXIS_NAMES))
+    soft_tol = config["soft_iron_tol_pct"] / 100
+    m = rng.uniform(-1, 1, size=(3, 3))
+    m = (m + m.T) / 2
+    norm = np.abs(m).max()
+    if norm > 0 and soft_tol > 0:
+        scale = soft_tol if limit else soft_tol * rng.random()
+        soft = np.eye(3) + m / norm * scale
+    else:
+        soft = np.eye(3)
+
+    serial = config["serial_number"] or f"SIM-{config['seed'] & 0xFFFFFFFF:08X}"
+    k = config["coil_field_factor_a_per_m_per_ma"]
+    return TrueParameters(
+        serial_number=serial,
+        axes=config["axes"],
+        accelerometer=config["accelerometer"],
+        supply_v=config["supply_v"],
+        adc_bits=config["adc_bits"],
+        adc_full_scale_v=config["adc_full_scale_v"],
+        dac_bits=config["dac_bits"],
+        dac_full_scale_ma=config["dac_full_scale_ma"],
+        coil_field_factor_a_per_m_per_ma=(k, k, k if config["axes"] == "xyz" else 0.0),
+        coil_tempco_pct_per_k=config["coil_tempco_pct_per_k"],
+        preamp_gain=gains,
+        sensitivity_mv_per_v_per_ka_per_m=sens,
+        sensitivity_tempco_pct_per_k=config["sensitivity_tempco_pct_per_k"],
+        offset_mv_per_v=offsets,
+        offset_drift_uv_per_v_per_k=drifts,
+        beta_deg=beta,
+        delta_s_pct=delta_s,
+        sensor_directions=directions,
+        accel_alignment=tuple(tuple(float(v) for v in row) for row in accel_rot),
+        hard_iron_a_per_m=hard,
+        soft_iron=tuple(tuple(float(v) for v in row) for row in soft),
+        noise_a_per_m=config["noise_a_per_m"],
+        accel_noise_g=config["accel_noise_g"],
+        linear_range_a_per_m=config["linear_range_a_per_m"],
+        saturation_a_per_m=max(config["saturation_a_per_m"], config["linear_range_a_per_m"] * 1.0001),
+        upset_field_a_per_m=config["upset_field_a_per_m"],
+        hysteresis_a_per_m=config["hysteresis_a_per_m"],
+        conversion_time_us=config["conversion_time_us"],
+        flip_settle_us=config["flip_settle_us"],
+        flip_current_a=config["flip_current_a"],
+        flip_coil_ok=config["flip_coil"] == "ok",
+    )
+
+
+@dataclass
+class Environment:
+    """What the board is exposed to; changed at run time through the control interface."""
+
+    heading_deg: float
+    pitch_deg: float
+    roll_deg: float
+    temperature_c: float
+    magnet_a_per_m: float
+    earth_field_a_per_m: float
+    inclination_deg: float
+    declination_deg: float
+    sensitivity_scale: float = 1.0  # multiplies every bridge sensitivity (ageing, a test's lever)
+    field_override_a_per_m: tuple[float, float, float] | None = None  # board-frame field, replaces all
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> "Environment":
+        return cls(**{k: config[k] for k in ("heading_deg", "pitch_deg", "roll_deg", "temperature_c",
+                                                 "magnet_a_per_m", "earth_field_a_per_m", "inclination_deg",
+                                                 "declination_deg")})
+
+
+MAGNET_DIRECTION = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+EASY_AXES = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # magnetisation axis per sensor
+
+
+class SensorModel:
+    """The analogue chain of the board: external field to ADC codes, with state.
+
+    State: the magnetisation of each sensor (+1 after SET, -1 after RESET), the
+    compensation DAC codes, and the hysteresis residue left by a strong field.
+    """
+
+    def __init__(self, params: TrueParameters, env: Environment, noise_rng: np.random.Generator) -> None:
+        self.p = params
+        self.env = env
+        self.rng = noise_rng
+        self.magnetisation = np.ones(3)
+        self.dac_codes = [0, 0, 0]
+        self.residue_a_per_m = np.zeros(3)
+        self._directions = np.array(params.sensor_directions)
+        self._soft = np.array(params.soft_iron)
+        self._hard = np.array(params.hard_iron_a_per_m)
+        self._accel = np.array(params.accel_alignment)
+
+    # --- field --------------------------------------------------------------------------
+    def earth_field_ned(self) -> np.ndarray:
+        inc = math.radians(self.env.inclination_deg)
+        h = self.env.earth_field_a_per_m
+        return np.array([h * math.cos(inc), 0.0, h * math.sin(inc)])
+
+    def attitude(self) -> np.ndarray:
+        return attitude_matrix(self.env.heading_deg, self.env.pitch_deg, self.env.roll_deg)
+
+    def field_at_board(self) -> np.ndarray:
+        """External field in the board frame, A/m (earth through soft iron, plus hard iron, magnet)."""
+        if self.env.field_override_a_per_m is not None:
+            return np.array(self.env.field_override_a_per_m, dtype=float)
+        h = self._soft @ (self.attitude() @ self.earth_field_ned()) + self._hard
+        return h + MAGNET_DIRECTION * self.env.magnet_a_per_m
+
+    def coil_current_ma(self, axis: int) -> float:
+        return self.dac_codes[axis] / float(1 << (self.p.dac_bits - 1)) * self.p.dac_full_scale_ma
+
+    def coil_field_factor(self, axis: int) -> float:
+        dt = self.env.temperature_c - REFERENCE_TEMPERATURE_C
+        return self.p.coil_field_factor_a_per_m_per_ma[axis] * (1 + self.p.coil_tempco_pct_per_k / 100 * dt)
+
+    def sensed_field(self, axis: int) -> float:
+        """Field along a sensor's sensitive axis, coil field included, noise excluded."""
+        external = float(self._directions[axis] @ self.field_at_board())
+        return external + self.coil_field_factor(axis) * self.coil_current_ma(axis)
+
+    def _saturate(self, h: np.ndarray) -> np.ndarray:
+        """Linear up to the applicable range, then a smooth approach to saturation."""
+        lin, sat = self.p.linear_range_a_per_m, self.p.saturation_a_per_m
+        span = sat - lin
+        magnitude = np.abs(h)
+        compressed = lin + span * np.tanh((magnitude - lin) / span)
+        return np.where(magnitude <= lin, h, np.copysign(compressed, h))
+
+    # --- flips ---------------------------------------------------------------------------
+    def flip(self, sign: int) -> None:
+        if not self.p.flip_coil_ok:
+            return
+        self.magnetisation[:] = sign
+        self.residue_a_per_m[:] = 0.0
+
+    def _check_upset(self) -> None:
+        h = self.field_at_board()
+        for axis in range(3):
+            along = float(EASY_AXES[axis] @ h) * self.magnetisation[axis]
+            if along < -self.p.upset_field_a_per_m:
+                self.magnetisation[axis] = -self.magnetisation[axis]
+
+    # --- conversion ----------------------------------------------------------------------
+    def bridge_mv_per_v(self, axis: int, sensed_a_per_m: np.ndarray) -> np.ndarray:
+        dt = self.env.temperature_c - REFERENCE_TEMPERATURE_C
+        s = self.p.sensitivity_mv_per_v_per_ka_per_m[axis] * self.env.sensitivity_scale * \
+            (1 + self.p.sensitivity_tempco_pct_per_k / 100 * dt)
+        offset = self.p.offset_mv_per_v[axis] + self.p.offset_drift_uv_per_v_per_k[axis] / 1000 * dt
+        return self.magnetisation[axis] * s * self._saturate(sensed_a_per_m) / 1000.0 + offset
+
+    def convert(self, axes: tuple[int, ...], count: int) -> tuple[list[int], int]:
+        """Sum of ``count`` conversions per axis, and the mask of axes that clipped."""
+        self._check_upset()
+        top = (1 << (self.p.adc_bits - 1)) - 1
+        bottom = -(1 << (self.p.adc_bits - 1))
+        lsb = self.p.adc_full_scale_v / float(1 << (self.p.adc_bits - 1))
+        sums: list[int] = []
+        clipped = 0
+        for axis in axes:
+            h = self.sensed_field(axis)
+            if abs(h) > self.p.linear_range_a_per_m and self.p.hysteresis_a_per_m > 0:
+                self.residue_a_per_m[axis] = math.copysign(self.p.hysteresis_a_per_m, h)
+            h += self.residue_a_per_m[axis]
+            if self.p.noise_a_per_m > 0:
+                fields = h + self.rng.normal(0.0, self.p.noise_a_per_m, size=count)
+            else:
+                fields = np.full(count, h)
+            volts = self.bridge_mv_per_v(axis, fields) * self.p.supply_v / 1000.0 * self.p.preamp_gain[axis]
+            codes = np.rint(volts / lsb)
+            if np.any(codes > top) or np.any(codes < bottom):
+                clipped |= 1 << axis
+            sums.append(int(np.clip(codes, bottom, top).astype(np.int64).sum()))
+        return sums, clipped
+
+    def accelerometer_g(self) -> np.ndarray:
+        f = self._accel @ (self.attitude() @ np.array([0.0, 0.0, -1.0]))
+        if self.p.accel_noise_g > 0:
+            f = f + self.rng.normal(0.0, self.p.accel_noise_g, size=3)
+        return f
