@@ -228,15 +228,18 @@ def _exit_code(exc: CompassError) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    for name, default in (("port", None), ("json", False), ("timeout", 0.25)):
-        if not hasattr(args, name):
-            setattr(args, name, default)
-    if args.command is None:
-        parser.print_help()
-        return EXIT_USAGE
-    if not args.timeout > 0:
-        parser.error(f"--timeout {args.timeout}: must be a positive number of seconds")
+    try:
+        args = parser.parse_args(argv)
+        for name, default in (("port", None), ("json", False), ("timeout", 0.25)):
+            if not hasattr(args, name):
+                setattr(args, name, default)
+        if args.command is None:
+            parser.print_help()
+            return EXIT_USAGE
+        if not args.timeout > 0:
+            parser.error(f"--timeout {args.timeout}: must be a positive number of seconds")
+    except SystemExit as exc:  # argparse's own exits (--help, --version, a usage error)
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)

@@ -77,6 +77,7 @@ class FramedTransport:
         attempts = 1 + (self.retries if idempotent else 0)
         deadline_s = self.timeout_s + work_s
         self.stats.requests += 1
+        errors_before = self.stats.frame_errors
         for attempt in range(1, attempts + 1):
             if attempt > 1:
                 self.stats.retries += 1
@@ -94,6 +95,11 @@ class FramedTransport:
             return Reply(reply, frame.flags, attempt)
         self.stats.timeouts += 1
         tried = f" ({attempts} attempts)" if attempts > 1 else ""
+        garbage = self.stats.frame_errors - errors_before
+        if garbage:
+            raise ProtocolError(f"no valid reply within {deadline_s:.3f} s{tried}, only {garbage} damaged or "
+                                f"foreign frames: wrong baud rate, or not a compass board?",
+                                port=self.port, command=name)
         raise CompassTimeoutError(f"no reply within {deadline_s:.3f} s{tried}; is a compass board on this port, "
                                   f"powered, at the right baud rate?", port=self.port, command=name)
 

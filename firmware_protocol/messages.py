@@ -680,3 +680,48 @@ def decode_message(frame: Frame) -> Message:
         return cls.unpack(frame.payload)
     except struct.error as exc:
         raise MessageError(f"{cls.__name__}: {exc}") from None
+
+
+# --- plain-data form (test vectors, logs) -------------------------------------------------------
+
+MESSAGE_CLASSES: dict[str, type[Message]] = {cls.__name__: cls for cls in ALL_MESSAGES.values()}
+
+
+def message_to_dict(message: Message) -> dict:
+    """JSON-ready form: {"type": class name, field: value}; bytes as hex, nested steps and samples as dicts."""
+    out: dict = {"type": type(message).__name__}
+    for f in fields(message):
+        value = getattr(message, f.name)
+        if isinstance(value, (bytes, bytearray)):
+            value = bytes(value).hex()
+        elif isinstance(value, tuple):
+            value = [(v.__dict__.copy() if hasattr(v, "__dict__") else v) for v in value]
+            value = [{k: (list(x) if isinstance(x, tuple) else int(x)) for k, x in v.items()}
+                     if isinstance(v, dict) else v for v in value]
+        elif isinstance(value, enum.Enum):
+            value = int(value.value)
+        out[f.name] = value
+    return out
+
+
+def message_from_dict(data: dict) -> Message:
+    data = dict(data)
+    name = data.pop("type")
+    cls = MESSAGE_CLASSES.get(name)
+    if cls is None:
+        raise MessageError(f"no message named {name!r}")
+    kwargs = {}
+    for f in fields(cls):
+        if f.name not in data:
+            continue
+        value = data[f.name]
+        if f.name == "data":
+            value = bytes.fromhex(value)
+        elif f.name == "steps":
+            value = tuple(SequenceStep(**s) for s in value)
+        elif f.name == "samples":
+            value = tuple(SequenceSample(s["polarity"], s["clipped_mask"], tuple(s["sums"])) for s in value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)

@@ -237,11 +237,13 @@ def build_config(params: dict[str, Any], origin: str = "") -> dict[str, Any]:
     return config
 
 
-def parse_mock_url(url: str, scheme: str = "mock") -> tuple[str, dict[str, Any]]:
+def parse_mock_url(url: str, scheme: str = "mock", allow_netloc: bool = False) -> tuple[str, dict[str, Any]]:
     """Split ``mock://[netloc][?k=v&...]`` into (netloc, configuration)."""
     parts = urllib.parse.urlsplit(url)
     if parts.scheme.lower() != scheme:
         raise MockConfigError(f"{url!r} is not a {scheme}:// port string")
+    if parts.netloc and not allow_netloc:
+        raise MockConfigError(f"{scheme}:// takes no host part and no path: use {scheme}://?key=value&...")
     if parts.path not in ("", "/") or parts.fragment:
         raise MockConfigError(f"expected {scheme}://?key=value&... with no path")
     params: dict[str, str] = {}

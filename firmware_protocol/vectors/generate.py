@@ -1,0 +1,141 @@
+"""Regenerate the test vectors from the codec: run only when the protocol version changes.
+
+    python -m firmware_protocol.vectors.generate
+
+The files are committed; the tests hold the codec to them, so any change to the bytes
+of version 1 fails the tests instead of silently rewriting the contract.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from firmware_protocol import messages as m
+from firmware_protocol.cobs import cobs_encode
+from firmware_protocol.crc import crc16_ccitt_false
+from firmware_protocol.framing import HEADER, MAX_PAYLOAD, Frame, encode_frame
+
+HERE = Path(__file__).parent
+
+# (name, message, seq, flags): every type, zeros in payloads, a maximum-length frame
+MESSAGES: list[tuple[str, m.Message, int, int]] = [
+    ("ping_empty", m.Ping(), 1, 0),
+    ("ping_zeros", m.Ping(bytes([0, 0, 0, 1, 0])), 2, 0),
+    ("ping_max", m.Ping(bytes(range(64))), 0xFFFF, 0),
+    ("identify", m.Identify(), 3, 0),
+    ("flip_set", m.Flip(m.Polarity.SET), 4, 0),
+    ("flip_reset", m.Flip(m.Polarity.RESET), 5, 0),
+    ("set_compensation", m.SetCompensation(m.Axis.Y, -1234), 6, 0),
+    ("set_compensation_zero", m.SetCompensation(m.Axis.X, 0), 0x0100, 0),
+    ("read_raw", m.ReadRaw(0x03, 16), 7, 0),
+    ("read_temperature", m.ReadTemperature(), 8, 0),
+    ("read_accel", m.ReadAccel(4), 9, 0),
+    ("run_sequence_flipped", m.RunSequence(1, (
+        m.SequenceStep(m.SequenceOp.FLIP, m.Polarity.SET), m.SequenceStep(m.SequenceOp.SETTLE, 0, 50),
+        m.SequenceStep(m.SequenceOp.SAMPLE, 0x03, 16), m.SequenceStep(m.SequenceOp.FLIP, m.Polarity.RESET),
+        m.SequenceStep(m.SequenceOp.SETTLE, 0, 50), m.SequenceStep(m.SequenceOp.SAMPLE, 0x03, 16))), 10, 0),
+    ("stream_start", m.StreamStart(0x07, int(m.StreamFlag.FLIP), 1, 1000), 11, 0),
+    ("stream_stop", m.StreamStop(), 12, 0),
+    ("cal_info", m.CalInfo(), 13, 0),
+    ("cal_read", m.CalRead(0, 512), 14, 0),
+    ("cal_write_begin", m.CalWriteBegin(100, 0xBEEF, 1), 15, 0),
+    ("cal_write_data", m.CalWriteData(0, bytes([1, 0, 2, 0, 0, 3])), 16, 0),
+    ("cal_write_commit", m.CalWriteCommit(), 17, 0),
+    ("cal_erase", m.CalErase(), 18, 0),
+    ("reset", m.Reset(), 19, 0),
+    ("get_state", m.GetState(), 20, 0),
+    # responses
+    ("ping_reply", m.PingReply(b"\x00hello\x00"), 2, 0x01),
+    ("identify_reply", m.IdentifyReply(1, 0, 1, 0, "SIM-00000001", 7, 0x07, 0x07, 16, 16, 2.048, 100.0, 5.0,
+                                       10.0, 22.0, 22.0, 22.0, 1.0, 100, 50, 1024, 65535, 1008), 3, 0x01),
+    ("flip_reply", m.FlipReply(m.Polarity.SET), 4, 0),
+    ("set_compensation_reply", m.SetCompensationReply(m.Axis.Y, -1234), 6, 0),
+    ("read_raw_reply", m.ReadRawReply(0x03, 16, m.Polarity.SET, 0, (218624, -16)), 7, 0x04),
+    ("read_raw_reply_clipped", m.ReadRawReply(0x07, 1, m.Polarity.RESET, 0x04, (0, -1, 32767)), 7, 0),
+    ("read_temperature_reply", m.ReadTemperatureReply(-12500), 8, 0),
+    ("read_accel_reply", m.ReadAccelReply(0, 500000, -1000000), 9, 0),
+    ("run_sequence_reply", m.RunSequenceReply(1, (0x03, 0x03), (
+        m.SequenceSample(1, 0, (218624, 120000)), m.SequenceSample(2, 0, (-100000, 0)))), 10, 0),
+    ("stream_start_reply", m.StreamStartReply(26, 38, 1000), 11, 0x02),
+    ("stream_stop_reply", m.StreamStopReply(1234, 5), 12, 0),
+    ("cal_info_reply", m.CalInfoReply(1, 0, 3, 100, 0xBEEF, 1, 1008), 13, 0x04),
+    ("cal_info_reply_empty", m.CalInfoReply(0, 0xFF, 0, 0, 0, 0, 1008), 13, 0),
+    ("cal_read_reply", m.CalReadReply(0, bytes([0, 1, 2, 3, 0])), 14, 0x04),
+    ("cal_write_begin_reply", m.CalWriteBeginReply(), 15, 0),
+    ("cal_write_data_reply", m.CalWriteDataReply(0, 6), 16, 0),
+    ("cal_write_commit_reply", m.CalWriteCommitReply(4), 17, 0x04),
+    ("cal_erase_reply", m.CalEraseReply(), 18, 0),
+    ("reset_reply", m.ResetReply(), 19, 0),
+    ("get_state_reply", m.GetStateReply(2, 100, -100, 0, 0), 20, 0),
+    ("error_reply", m.ErrorReply(m.MessageType.READ_ACCEL, m.ErrorCode.NOT_FITTED, 0), 9, 0),
+    ("error_unsupported_version", m.ErrorReply(m.MessageType.IDENTIFY, m.ErrorCode.UNSUPPORTED_VERSION, 0x0101),
+     3, 0x01),
+]
+
+
+def _stream_max() -> m.StreamData:
+    size = m.stream_sample_size(0x03, m.StreamFlag.FLIP)
+    count = m.stream_samples_per_frame(0x03, m.StreamFlag.FLIP)
+    data = b"".join(bytes(i % 251 for i in range(k, k + size)) for k in range(count))
+    return m.StreamData(4_000_000_000, count, 0x03, int(m.StreamFlag.FLIP), 17, data)
+
+
+def _raw_frame(msg_type: int, seq: int, payload: bytes, crc_xor: int = 0, length: int | None = None) -> bytes:
+    raw = HEADER.pack(1, msg_type, 0, seq, len(payload) if length is None else length) + payload
+    crc = crc16_ccitt_false(raw) ^ crc_xor
+    return cobs_encode(raw + crc.to_bytes(2, "little")) + b"\x00"
+
+
+def message_cases() -> list[dict]:
+    cases = []
+    all_messages = MESSAGES + [
+        ("stream_data_small", m.StreamData(7, 2, 0x01, 0, 0, bytes.fromhex("10000000c409" "eeffffffc409")), 0, 0x02),
+        ("stream_data_max_frame", _stream_max(), 0xFFFE, 0x02),
+    ]
+    for name, message, seq, flags in all_messages:
+        wire = m.encode_message(message, seq, flags)
+        cases.append({"name": name, "message": m.message_to_dict(message), "seq": seq, "flags": flags,
+                      "wire": wire.hex()})
+    return cases
+
+
+def error_cases() -> list[dict]:
+    good = m.encode_message(m.Ping(b"abc"), 42)
+    too_big = encode_frame(Frame(0x01, 1, b"\x01" * MAX_PAYLOAD))[:-1] + b"\x01" * 8 + b"\x00"
+    return [
+        {"name": "bad_crc", "wire": _raw_frame(0x01, 42, b"abc", crc_xor=0x0001).hex(), "error": "crc"},
+        {"name": "truncated", "wire": (good[:-3] + b"\x00").hex(), "error": "cobs"},
+        {"name": "length_mismatch", "wire": _raw_frame(0x01, 42, b"abc", length=5).hex(), "error": "length"},
+        {"name": "short", "wire": (cobs_encode(b"\x01\x02\x03") + b"\x00").hex(), "error": "short"},
+        {"name": "oversize", "wire": too_big.hex(), "error": "oversize"},
+        {"name": "unknown_type", "wire": _raw_frame(0x3E, 1, b"").hex(), "error": "unknown_type"},
+    ]
+
+
+COBS_CASES = [  # the published examples (Cheshire and Baker; the Wikipedia table)
+    ("00", "0101"),
+    ("0000", "010101"),
+    ("00110000", "0102110101"),
+    ("11220033", "0311220233"),
+    ("11223344", "0511223344"),
+    ("11000000", "0211010101"),
+    (bytes(range(0x01, 0xFF)).hex(), "ff" + bytes(range(0x01, 0xFF)).hex()),
+    (bytes(range(0x00, 0xFF)).hex(), "01ff" + bytes(range(0x01, 0xFF)).hex()),
+    (bytes(range(0x01, 0x100)).hex(), "ff" + bytes(range(0x01, 0xFF)).hex() + "02ff"),
+    (bytes(range(0x02, 0x100)).hex() + "00", "ff" + bytes(range(0x02, 0x100)).hex() + "0101"),
+    (bytes(range(0x03, 0x100)).hex() + "0001", "fe" + bytes(range(0x03, 0x100)).hex() + "0201"),
+]
+
+
+def main() -> None:
+    (HERE / "messages.json").write_text(json.dumps(message_cases(), indent=1) + "\n")
+    (HERE / "frame_errors.json").write_text(json.dumps(error_cases(), indent=1) + "\n")
+    (HERE / "cobs.json").write_text(json.dumps([{"decoded": d, "encoded": e} for d, e in COBS_CASES],
+                                               indent=1) + "\n")
+    (HERE / "crc.json").write_text(json.dumps([{"input_ascii": "123456789", "crc16_ccitt_false": "29b1"},
+                                               {"input_ascii": "", "crc16_ccitt_false": "ffff"}], indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,231 @@
+"""compass-bench from the outside: JSON output, the pty and TCP simulators, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from typing import Iterator
+
+import pytest
+
+from bench.cli import EXIT_DEVICE, EXIT_LINK, EXIT_PROTOCOL, EXIT_TIMEOUT, EXIT_USAGE, main
+from firmware_protocol import messages as m
+from firmware_protocol.framing import Frame, FrameDecoder
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_info_json_has_the_contract_keys(capsys) -> None:
+    code, out, err = run(capsys, "--port", "mock://", "info", "--json")
+    assert code == 0, err
+    info = json.loads(out)
+    assert {"protocol_version", "firmware_version", "serial_number", "axes"} <= info.keys()
+    assert info["protocol_version"] == 1 and info["axes"] == "xy"
+
+
+def test_port_after_the_command_and_from_the_environment(capsys, monkeypatch) -> None:
+    code, out, _ = run(capsys, "info", "--port", "mock://?serial_number=BENCH-7", "--json")
+    assert code == 0 and json.loads(out)["serial_number"] == "BENCH-7"
+    monkeypatch.setenv("COMPASS_PORT", "mock://?serial_number=ENV-1")
+    code, out, _ = run(capsys, "info", "--json")
+    assert code == 0 and json.loads(out)["serial_number"] == "ENV-1"
+
+
+def test_read_json_flip_cancels_the_offset(capsys) -> None:
+    url = "mock://?profile=typical&seed=9&noise_a_per_m=0"
+    from mocks import simulation_for_url
+    truth = simulation_for_url(url)
+    code, out, err = run(capsys, "read", "--port", url, "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    for i, name in enumerate(("x", "y")):
+        axis = data["axes"][name]
+        expected = truth.params.offset_mv_per_v[i] * truth.params.preamp_gain[i] / 100.0
+        assert axis["offset_mv_per_v"] == pytest.approx(expected, abs=2e-4)
+        field = truth.true_field_at_sensors()[i] * (1 + (truth.params.delta_s_pct / 100 if i else 0)) * \
+            truth.params.preamp_gain[i] / 100.0
+        assert axis["field_a_per_m"] == pytest.approx(field, abs=0.02)
+    code, out, _ = run(capsys, "read", "--port", url, "--json", "--no-flip")
+    raw = json.loads(out)
+    assert raw["flip"] is False and "level_mv_per_v" in raw["axes"]["x"]
+
+
+def _spawn_mock(*args: str) -> tuple[subprocess.Popen, list[str]]:
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "mock", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    lines = [proc.stdout.readline().strip(), proc.stdout.readline().strip()]
+    if not lines[0]:
+        proc.kill()
+        raise AssertionError(f"mock did not start: {proc.stderr.read() if proc.stderr else ''}")
+    return proc, lines
+
+
+@contextmanager
+def mock_process(*args: str) -> Iterator[list[str]]:
+    proc, lines = _spawn_mock(*args)
+    try:
+        yield lines
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def _control(address: str, line: str) -> str:
+    host, port = address.split(":")
+    with socket.create_connection((host, int(port)), timeout=5) as s:
+        s.sendall(line.encode() + b"\n")
+        return s.makefile().readline().strip()
+
+
+@pytest.mark.parametrize("transport", ["--pty", "--tcp"])
+def test_separate_process_serves_info_and_read(capsys, transport: str) -> None:
+    args = [transport] + (["127.0.0.1:0"] if transport == "--tcp" else []) + \
+        ["mock://?profile=ideal&heading_deg=30"]
+    with mock_process(*args) as lines:
+        port, control = lines
+        assert control.startswith("control: 127.0.0.1:")
+        if transport == "--tcp":
+            assert port.startswith("socket://127.0.0.1:")
+        else:
+            assert port.startswith("/dev/")
+        code, out, err = run(capsys, "--port", port, "info", "--json")
+        assert code == 0, err
+        assert json.loads(out)["adc_bits"] == 24
+        code, out, err = run(capsys, "--port", port, "read", "--json")
+        assert code == 0, err
+        first = json.loads(out)["axes"]
+        assert first["x"]["field_a_per_m"] == pytest.approx(48 * 0.390731 * 0.866025, abs=0.01)
+        address = control.split(" ", 1)[1]
+        assert _control(address, "set heading_deg 90") == "ok"
+        code, out, _ = run(capsys, "--port", port, "read", "--json")
+        turned = json.loads(out)["axes"]
+        assert turned["x"]["field_a_per_m"] == pytest.approx(0.0, abs=0.01)
+        assert turned["y"]["field_a_per_m"] == pytest.approx(-48 * 0.390731, abs=0.01)
+        assert _control(address, "set heading_deg north").startswith("error")
+        truth = json.loads(_control(address, "truth")[3:])
+        assert truth["heading_deg"] == 90.0
+
+
+def test_mock_describe_prints_the_true_parameters(capsys) -> None:
+    code, out, _ = run(capsys, "mock", "--describe", "mock://?profile=worst&seed=3", "--json")
+    assert code == 0
+    truth = json.loads(out)
+    assert abs(truth["beta_deg"]) == 2.0
+
+
+# --- bad input: one line on stderr, a non-zero exit, no traceback ------------------------------
+
+def _one_line_error(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.mark.parametrize("argv, code, fragment", [
+    (["info", "--port", "/dev/ttyNOPE-compass"], EXIT_LINK, "no such device"),
+    (["info", "--port", "mock://?noise_a_per_m=loud"], EXIT_USAGE, "noise_a_per_m='loud' is not a number"),
+    (["info", "--port", "mock://?profile=nowhere.toml"], EXIT_USAGE, "neither a built-in"),
+    (["info", "--port", "mock://?nose_a_per_m=1"], EXIT_USAGE, "did you mean noise_a_per_m"),
+    (["info", "--port", "bogus://x"], EXIT_USAGE, "protocol 'bogus' not known"),
+    (["read", "--port", "mock://", "--averaging", "0"], EXIT_USAGE, "--averaging 0"),
+    (["read", "--port", "mock://", "--averaging", "many"], EXIT_USAGE, "invalid int value"),
+    (["info", "--port", "mock://", "--timeout", "-1"], EXIT_USAGE, "--timeout"),
+    (["nonsense"], EXIT_USAGE, "invalid choice"),
+    (["mock", "--tcp", "10.0.0.1:5000"], EXIT_USAGE, "loopback only"),
+    (["mock", "--tcp", "nonsense"], EXIT_USAGE, "HOST:PORT"),
+])
+def test_bad_input_gets_one_clear_line(capsys, argv: list[str], code: int, fragment: str) -> None:
+    got, _, err = run(capsys, *argv)
+    assert got == code
+    assert fragment in _one_line_error(err)
+
+
+def test_no_port_lists_ports_and_shows_the_mock_form(capsys, monkeypatch) -> None:
+    monkeypatch.delenv("COMPASS_PORT", raising=False)
+    code, _, err = run(capsys, "info")
+    line = _one_line_error(err)
+    assert code == EXIT_USAGE and "serial ports here:" in line and "mock://" in line
+
+
+def test_port_where_nothing_answers_times_out_within_the_deadline(capsys) -> None:
+    master, slave = os.openpty()
+    try:
+        path = os.ttyname(slave)
+        start = time.monotonic()
+        code, _, err = run(capsys, "info", "--port", path, "--timeout", "0.1")
+        elapsed = time.monotonic() - start
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert code == EXIT_TIMEOUT
+    assert "no reply within" in _one_line_error(err)
+    assert elapsed < 3 * (0.1 + 0.04) + 1.0
+
+
+@contextmanager
+def fake_board_server(answer) -> Iterator[str]:
+    """A TCP peer that answers each request frame with ``answer(frame)`` bytes."""
+    server = socket.create_server(("127.0.0.1", 0))
+    stop = threading.Event()
+
+    def serve() -> None:
+        server.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                conn, _ = server.accept()
+            except OSError:
+                continue
+            decoder = FrameDecoder()
+            conn.settimeout(0.2)
+            with conn:
+                while not stop.is_set():
+                    try:
+                        data = conn.recv(4096)
+                    except socket.timeout:
+                        continue
+                    except OSError:
+                        break
+                    if not data:
+                        break
+                    for item in decoder.feed(data):
+                        if isinstance(item, Frame):
+                            conn.sendall(answer(item))
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield f"socket://127.0.0.1:{server.getsockname()[1]}"
+    finally:
+        stop.set()
+        thread.join(timeout=2)
+        server.close()
+
+
+def test_garbage_on_the_line_is_a_protocol_error(capsys) -> None:
+    with fake_board_server(lambda frame: bytes(range(1, 200)) + b"\x00") as port:
+        code, _, err = run(capsys, "info", "--port", port, "--timeout", "0.1")
+    assert code == EXIT_PROTOCOL
+    assert "damaged or foreign" in _one_line_error(err)
+
+
+def test_error_reply_is_reported_with_its_code(capsys) -> None:
+    def busy(frame: Frame) -> bytes:
+        return m.encode_message(m.ErrorReply(frame.msg_type, m.ErrorCode.BUSY, 0), frame.seq)
+
+    with fake_board_server(busy) as port:
+        code, _, err = run(capsys, "info", "--port", port)
+    assert code == EXIT_DEVICE
+    line = _one_line_error(err)
+    assert "BUSY" in line and "IDENTIFY" in line and port in line

@@ -1,0 +1,235 @@
+"""The simulated board's physics, held against its own true parameters through the real driver."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.conditioning import flip_signal
+from drivers import DeviceError
+from firmware_protocol import messages as m
+from firmware_protocol.framing import HeaderFlag
+from mocks.config import MockConfigError, parse_mock_url
+from mocks.physics import draw_parameters
+
+from .conftest import open_sim
+
+QUIET = "mock://?profile=typical&noise_a_per_m=0&hysteresis_a_per_m=0&seed=5"
+
+
+def _codes_per_a_per_m(sim, axis: int) -> float:
+    """ADC codes per A/m of sensed field, at 25 degC, from the true parameters."""
+    p = sim.params
+    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
+    return p.sensitivity_mv_per_v_per_ka_per_m[axis] / 1e6 * p.supply_v * p.preamp_gain[axis] / lsb
+
+
+def test_flipped_signal_is_proportional_to_the_field() -> None:
+    board, sim = open_sim(QUIET)
+    for axis in (0, 1):
+        fields = np.array([-60.0, -20.0, 0.0, 15.0, 45.0])
+        signals = []
+        for h in fields:
+            vector = [0.0, 0.0, 0.0]
+            vector[axis] = h
+            sim.set_field_override(tuple(vector))
+            true_sensed = sim.true_field_at_sensors()[axis]
+            reading = board.read_flipped(averaging=8)
+            signal, _ = flip_signal(reading.set_code, reading.reset_code)
+            signals.append((signal[axis], true_sensed))
+        got = np.array([s for s, _ in signals])
+        expected = np.array([t for _, t in signals]) * _codes_per_a_per_m(sim, axis)
+        assert np.max(np.abs(got - expected)) <= 0.5 + 1e-9  # within half an LSB of quantisation
+
+
+def test_flipped_mean_is_the_bridge_offset() -> None:
+    board, sim = open_sim(QUIET)
+    reading = board.read_flipped(averaging=8)
+    _, offset = flip_signal(reading.set_code, reading.reset_code)
+    p = sim.params
+    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
+    for axis in (0, 1):
+        expected = p.offset_mv_per_v[axis] / 1000 * p.supply_v * p.preamp_gain[axis] / lsb
+        assert offset[axis] == pytest.approx(expected, abs=0.5)
+        assert abs(p.offset_mv_per_v[axis]) <= 1.5
+
+
+def test_sensitivity_falls_by_0_31_percent_per_kelvin() -> None:
+    board, sim = open_sim(QUIET.replace("profile=typical", "profile=ideal"))
+    sim.set_field_override((30.0, 0.0, 0.0))
+    signal = {}
+    for t in (0.0, 25.0, 75.0):
+        sim.set_runtime("temperature_c", t)
+        r = board.read_flipped(averaging=4)
+        signal[t] = flip_signal(r.set_code, r.reset_code)[0][0]
+    assert signal[75.0] / signal[25.0] == pytest.approx(1 - 0.0031 * 50, rel=1e-5)
+    assert signal[0.0] / signal[25.0] == pytest.approx(1 + 0.0031 * 25, rel=1e-5)
+    assert board.read_temperature_c() == 75.0
+
+
+def test_compensation_current_shifts_the_field_by_factor_times_current() -> None:
+    board, sim = open_sim(QUIET)
+    sim.set_field_override((10.0, -5.0, 0.0))
+    info = board.info
+    base = flip_signal(*_pair(board))[0]
+    code = info.ma_to_dac_code(0.5)  # 0.5 mA through the x coil
+    board.set_compensation(m.Axis.X, code)
+    shifted = flip_signal(*_pair(board))[0]
+    current_ma = info.dac_code_to_ma(code)
+    expected_shift = info.coil_field_factor_a_per_m_per_ma[0] * current_ma * _codes_per_a_per_m(sim, 0)
+    assert shifted[0] - base[0] == pytest.approx(expected_shift, abs=1.0)
+    assert shifted[1] == pytest.approx(base[1], abs=0.5)  # the y coil carries nothing
+    assert board.get_state().dac_codes[0] == code
+
+
+def _pair(board):
+    r = board.read_flipped(averaging=4)
+    return r.set_code, r.reset_code
+
+
+def test_adc_clips_at_full_scale_and_says_so() -> None:
+    board, sim = open_sim(QUIET + "&magnet_a_per_m=2000&upset_field_a_per_m=100000")
+    reading = board.read_raw(averaging=4)
+    top = 2 ** (sim.params.adc_bits - 1) - 1
+    assert set(reading.clipped) == {m.Axis.X, m.Axis.Y}
+    assert max(abs(c) for c in reading.level_code) in (top, top + 1)
+
+
+def test_reset_flag_and_boot_counter_after_reset() -> None:
+    board, sim = open_sim(QUIET)
+    transport = board.transport
+    boot = board.info.boot_counter
+    transport.request(m.Ping(), idempotent=True)
+    assert not transport.last_flags & HeaderFlag.RESET  # identify cleared it
+    transport.request(m.Reset(), idempotent=False)
+    transport.request(m.Ping(), idempotent=True)
+    assert transport.last_flags & HeaderFlag.RESET
+    info = board.identify()
+    assert info.boot_counter == boot + 1
+    transport.request(m.Ping(), idempotent=True)
+    assert not transport.last_flags & HeaderFlag.RESET
+
+
+def test_flip_reverses_the_signal_not_the_offset() -> None:
+    board, sim = open_sim(QUIET)
+    sim.set_field_override((20.0, 0.0, 0.0))
+    board.flip(m.Polarity.SET)
+    up = board.read_raw(averaging=4).level_code[0]
+    board.flip(m.Polarity.RESET)
+    down = board.read_raw(averaging=4).level_code[0]
+    p = sim.params
+    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
+    offset = p.offset_mv_per_v[0] / 1000 * p.supply_v * p.preamp_gain[0] / lsb
+    assert up - offset == pytest.approx(-(down - offset), abs=1.0)
+
+
+def test_strong_field_flips_the_sensor_and_leaves_hysteresis_until_the_next_flip() -> None:
+    board, sim = open_sim("mock://?profile=ideal&hysteresis_a_per_m=0.5")
+    sim.set_field_override((5.0, 0.0, 0.0))
+    before = flip_signal(*_pair(board))[0][0]
+    board.flip(m.Polarity.SET)
+    sim.set_field_override((5.0, -1500.0, 0.0))  # along the x sensor's easy axis, against it
+    board.read_raw()
+    assert sim.sensor.magnetisation[0] == -1  # flipped unprompted
+    sim.set_field_override((250.0, 0.0, 0.0))  # beyond the linear range: leaves a residue
+    board.read_raw()
+    sim.set_field_override((5.0, 0.0, 0.0))
+    board.flip(m.Polarity.SET)
+    after = flip_signal(*_pair(board))[0][0]
+    assert after == pytest.approx(before, abs=1.0)  # the next flips restore the sensor
+
+
+def test_noise_matches_its_rms() -> None:
+    board, sim = open_sim("mock://?profile=ideal&noise_a_per_m=0.5")
+    sim.set_field_override((10.0, 10.0, 0.0))
+    values = [board.read_raw(averaging=1).level_code[0] for _ in range(400)]
+    rms_a_per_m = np.std(values) / _codes_per_a_per_m(sim, 0)
+    assert rms_a_per_m == pytest.approx(0.5, rel=0.15)
+
+
+def test_level_board_reads_h_cos_psi_minus_h_sin_psi() -> None:
+    board, sim = open_sim("mock://?profile=ideal&heading_deg=30")
+    h = 48.0 * np.cos(np.radians(67.0))
+    r = board.read_flipped(averaging=1)
+    signal = flip_signal(r.set_code, r.reset_code)[0] / _codes_per_a_per_m(sim, 0)
+    assert signal[0] == pytest.approx(h * np.cos(np.radians(30)), abs=1e-3)
+    assert signal[1] == pytest.approx(-h * np.sin(np.radians(30)), abs=1e-3)
+
+
+def test_accelerometer_reads_minus_one_g_level_and_follows_pitch() -> None:
+    board, sim = open_sim("mock://?profile=ideal&accelerometer=1&axes=xyz&pitch_deg=20&roll_deg=0")
+    a = board.read_accel()
+    assert a.x_g == pytest.approx(np.sin(np.radians(20)), abs=1e-5)
+    assert a.z_g == pytest.approx(-np.cos(np.radians(20)), abs=1e-5)
+    sim.set_runtime("pitch_deg", 0.0)
+    sim.set_runtime("roll_deg", 30.0)
+    a = board.read_accel()
+    assert a.y_g == pytest.approx(-np.sin(np.radians(30)), abs=1e-5)  # right side down
+
+
+def test_unfitted_parts_are_refused_by_the_board() -> None:
+    board, sim = open_sim("mock://?profile=ideal")
+    with pytest.raises(DeviceError):
+        board.transport.request(m.ReadRaw(0x04, 1), idempotent=True)
+    with pytest.raises(DeviceError):
+        board.transport.request(m.SetCompensation(2, 5), idempotent=True)
+
+
+def test_dead_flip_coil_leaves_no_flip_effect() -> None:
+    board, sim = open_sim("mock://?profile=ideal&flip_coil=dead&heading_deg=45")
+    r = board.read_flipped(averaging=1)
+    signal, _ = flip_signal(r.set_code, r.reset_code)
+    assert np.all(np.abs(signal) < 1.0)
+
+
+def test_same_seed_same_board_other_seed_other_board() -> None:
+    a = draw_parameters(parse_mock_url("mock://?seed=11")[1])
+    b = draw_parameters(parse_mock_url("mock://?seed=11")[1])
+    c = draw_parameters(parse_mock_url("mock://?seed=12")[1])
+    assert a == b and a != c
+
+
+def test_worst_profile_puts_each_tolerance_at_its_limit() -> None:
+    p = draw_parameters(parse_mock_url("mock://?profile=worst&seed=4")[1])
+    assert abs(p.beta_deg) == 2.0 and abs(p.delta_s_pct) == 5.0
+    assert all(abs(o) == 1.5 for o in p.offset_mv_per_v)
+    h = 48.0 * np.cos(np.radians(67.0))
+    assert np.linalg.norm(p.hard_iron_a_per_m) == pytest.approx(0.5 * h)
+
+
+@pytest.mark.parametrize("url, fragment", [
+    ("mock://?bogus=1", "unknown key 'bogus'"),
+    ("mock://?noise_a_per_m=lots", "is not a number"),
+    ("mock://?adc_bits=40", "out of range"),
+    ("mock://?axes=xz", "xy or xyz"),
+    ("mock://?seed=1&seed=2", "given twice"),
+    ("mock://?profile=missing", "neither a built-in"),
+    ("mock://path", "no path") ,
+])
+def test_bad_configuration_is_named(url: str, fragment: str) -> None:
+    with pytest.raises(MockConfigError, match=fragment):
+        parse_mock_url(url)
+
+
+def test_profile_file_overlays_a_builtin(tmp_path) -> None:
+    path = tmp_path / "mine.toml"
+    path.write_text('profile = "ideal"\nnoise_a_per_m = 0.1\n')
+    config = parse_mock_url(f"mock://?profile={path}")[1]
+    assert config["noise_a_per_m"] == 0.1 and config["adc_bits"] == 24
+    path.write_text("noise_a_per_m = [1, 2]\n")
+    with pytest.raises(MockConfigError, match="noise_a_per_m"):
+        parse_mock_url(f"mock://?profile={path}")
+    path.write_text("noise_a_per_m = \n")
+    with pytest.raises(MockConfigError, match="not valid TOML"):
+        parse_mock_url(f"mock://?profile={path}")
+
+
+def test_nvm_file_keeps_calibration_and_boot_counter(tmp_path) -> None:
+    url = f"mock://?profile=ideal&nvm_file={tmp_path / 'board.nvm'}"
+    board, _ = open_sim(url)
+    board.cal_write(b"\x01\x02\x00\x03", record_format=7)
+    first_boot = board.info.boot_counter
+    board.close()
+    again, _ = open_sim(url)
+    assert again.cal_read() == (7, b"\x01\x02\x00\x03")
+    assert again.info.boot_counter == first_boot + 1
