@@ -1,0 +1,93 @@
+"""Streaming and calibration storage through the driver, against the simulated board."""
+
+from __future__ import annotations
+
+import pytest
+
+from drivers import DeviceError
+from firmware_protocol import messages as m
+from firmware_protocol import storage
+
+from .conftest import open_sim
+
+
+def test_stream_delivers_consecutive_samples_with_their_counter(clock) -> None:
+    board, sim = open_sim("mock://?profile=ideal&heading_deg=10", clock=clock)
+    config = board.start_stream(flip=True, averaging=1, period_us=2000)
+    assert config.period_us == 2000 and config.sample_size == 18
+    clock.sleep(1.0)
+    frames = board.stream_frames(timeout_s=0.1)
+    sent, dropped = board.stop_stream()
+    frames += board.stream_frames(timeout_s=0.0)
+    counters = []
+    for frame in frames:
+        counters += range(frame.first_counter, frame.first_counter + frame.sample_count)
+        for levels, centi_c in frame.samples():
+            assert levels[0] == -levels[1] and levels[0] > 0  # x: SET and RESET levels, offset-free board
+            assert centi_c == 2500
+    assert counters == list(range(len(counters)))
+    assert len(counters) == sent == pytest.approx(500, abs=2) and dropped == 0
+
+
+def test_stream_loss_is_visible_and_counted(clock) -> None:
+    board, sim = open_sim("mock://?profile=ideal&tx_buffer_bytes=4096", clock=clock)
+    board.start_stream(flip=False, averaging=1, period_us=100)
+    clock.sleep(2.0)  # the host does not read for 2 s: the board's buffer overflows
+    frames = board.stream_frames(timeout_s=0.1)
+    for _ in range(10):  # then it keeps up again
+        clock.sleep(0.01)
+        frames += board.stream_frames(timeout_s=0.1)
+    sent, dropped = board.stop_stream()
+    frames += board.stream_frames(timeout_s=0.0)
+    received = sum(f.sample_count for f in frames)
+    assert dropped > 0 and received == sent
+    last = frames[-1]
+    gaps = (last.first_counter + last.sample_count) - received
+    assert gaps == dropped == last.dropped_total
+
+
+def test_commands_that_disturb_a_stream_are_refused(clock) -> None:
+    board, _ = open_sim("mock://?profile=ideal", clock=clock)
+    board.start_stream()
+    with pytest.raises(DeviceError, match="STREAMING"):
+        board.read_raw()
+    assert board.read_temperature_c() == 25.0  # harmless requests are served between samples
+    board.stop_stream()
+    board.read_raw()
+
+
+def test_calibration_write_read_erase_and_generations(clock) -> None:
+    board, sim = open_sim("mock://?profile=ideal", clock=clock)
+    assert board.cal_read() is None
+    record = bytes(range(256)) * 3  # 768 bytes: two chunks, zeros included
+    assert board.cal_write(record, record_format=1) == 1
+    assert board.cal_read() == (1, record)
+    assert board.cal_write(b"second", record_format=2) == 2
+    info = board.cal_info()
+    assert info.valid and info.generation == 2 and info.slot == 1
+    image = sim.nvm.read(0, storage.STORAGE_SIZE)
+    assert storage.parse_slot(image, 0).data == record  # the previous one is still intact
+    board.cal_erase()
+    assert board.cal_read() is None
+
+
+def test_calibration_record_too_large_is_refused_before_writing(clock) -> None:
+    board, _ = open_sim("mock://?profile=ideal", clock=clock)
+    with pytest.raises(Exception, match="1..1008"):
+        board.cal_write(bytes(2000), record_format=1)
+
+
+def test_commit_with_a_wrong_crc_keeps_the_old_record(clock) -> None:
+    board, sim = open_sim("mock://?profile=ideal", clock=clock)
+    board.cal_write(b"good", record_format=1)
+    t = board.transport
+    t.request(m.CalWriteBegin(4, 0x1234, 1), idempotent=False)
+    t.request(m.CalWriteData(0, b"evil"), idempotent=True)
+    with pytest.raises(DeviceError, match="CRC_MISMATCH"):
+        t.request(m.CalWriteCommit(), idempotent=False)
+    assert board.cal_read() == (1, b"good")
+
+
+def test_ping_echo_and_round_trip(clock) -> None:
+    board, _ = open_sim("mock://", clock=clock)
+    assert board.ping(b"\x00\x01\x00") >= 0.0
