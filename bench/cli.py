@@ -142,6 +142,43 @@ def cmd_read(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_heading(args: argparse.Namespace) -> int:
+    from .procedures import read_heading
+    if args.count is not None and args.count < 1:
+        raise UsageError(f"--count {args.count}: must be 1 or more")
+    if args.averaging < 1:
+        raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
+    if not args.interval >= 0:
+        raise UsageError(f"--interval {args.interval}: must be 0 or more seconds")
+    live = args.count is None and not args.json and sys.stdout.isatty()
+    with _open(args) as board:
+        if args.averaging > board.info.max_averaging:
+            raise UsageError(f"--averaging {args.averaging}: this board averages at most "
+                             f"{board.info.max_averaging}")
+        n = 0
+        while args.count is None or n < args.count:
+            reading = read_heading(board, averaging=args.averaging, flip=not args.no_flip)
+            n += 1
+            data = reading.as_dict()
+            data["calibration"] = "none"
+            if args.json:
+                print(json.dumps(data, allow_nan=False), flush=True)
+            else:
+                tilt = (f"  pitch {reading.pitch_deg:+6.1f}  roll {reading.roll_deg:+6.1f}"
+                        if reading.pitch_deg is not None else "")
+                warn = "  ADC CLIPPED" if reading.clipped else ""
+                text = (f"heading {reading.heading_deg:7.2f} deg  {reading.segment.name:2s}{tilt}"
+                        f"  {'flipped' if reading.flip else 'NO FLIP'}  uncalibrated{warn}")
+                if live:
+                    sys.stdout.write("\r\x1b[K" + text)
+                    sys.stdout.flush()
+                else:
+                    print(text, flush=True)
+            if args.count is None or n < args.count:
+                board.clock.sleep(args.interval)
+    return EXIT_OK
+
+
 def cmd_mock(args: argparse.Namespace) -> int:
     from mocks.config import KEYS, MockConfigError, parse_mock_url
     from mocks.firmware import SimulatedBoard
@@ -202,6 +239,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in")
     p.set_defaults(func=cmd_read)
 
+    p = sub.add_parser("heading", parents=[common], help="live heading (or --count N readings)")
+    p.add_argument("--count", type=int, help="take N readings and stop (default: live until Ctrl-C)")
+    p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
+    p.add_argument("--interval", type=float, default=0.2, help="seconds between live readings (default 0.2)")
+    p.add_argument("--no-flip", action="store_true", help="no offset cancellation, for comparison")
+    p.set_defaults(func=cmd_heading)
+
     p = sub.add_parser("mock", parents=[common], help="serve a simulated board on a pty or TCP port")
     p.add_argument("mockport", nargs="?", help="mock://?key=value&... choosing the simulated board")
     p.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal")
@@ -250,7 +294,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"compass-bench: error: {exc}", file=sys.stderr)
         return _exit_code(exc)
     except KeyboardInterrupt:
-        print("compass-bench: interrupted", file=sys.stderr)
+        print("\ncompass-bench: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return EXIT_OK

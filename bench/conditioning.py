@@ -1,9 +1,18 @@
-"""Signal conditioning in software: offset cancellation by flipping (AN00022 §5.2).
+"""Signal conditioning in software (AN00022 §5): flipping, offset refresh, ΔS and β correction.
 
-Pure numpy functions; they know nothing of boards or links.
+Pure numpy functions over arrays of levels; they know nothing of boards or links.
+
+Sign convention. The note writes its formulas for Vy = +H sin α. This project's board
+frame (x forward, y right, heading ψ clockwise) gives a level board
+Vx = Vmax cos ψ and, with the y sensor rotated by β from +y towards +x,
+Vy = -Vmax sin(ψ - β). Eq. 8 rewritten for that sign is derived in
+:func:`correct_nonorthogonality`; it happens to keep the note's printed form, with β
+meaning the rotation of the y axis towards +x.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -21,8 +30,134 @@ def flip_signal(set_level: ArrayLike, reset_level: ArrayLike) -> tuple[np.ndarra
     return (vp - vn) / 2.0, (vp + vn) / 2.0
 
 
+def refresh_signal(set_level: ArrayLike, stored_offset: ArrayLike) -> np.ndarray:
+    """Offset refresh mode, eq. 6: V = Vp - Vo with Vo stored from the last flip pair."""
+    return np.asarray(set_level, dtype=float) - np.asarray(stored_offset, dtype=float)
+
+
 def bridge_to_field_a_per_m(bridge_mv_per_v: ArrayLike,
                             sensitivity_mv_per_v_per_ka_per_m: float = kmz52.SENSITIVITY_MV_PER_V_PER_KA_PER_M
                             ) -> np.ndarray:
-    """Field in A/m from an offset-free bridge signal in mV/V (open loop, note eq. 10)."""
+    """Field in A/m from an offset-free bridge signal in mV/V: open loop, the inverse of eq. 10."""
     return np.asarray(bridge_mv_per_v, dtype=float) / sensitivity_mv_per_v_per_ka_per_m * 1000.0
+
+
+# --- sensitivity difference (eq. 7) -----------------------------------------------------------
+
+def peak_to_peak(values: ArrayLike) -> float:
+    v = np.asarray(values, dtype=float)
+    return float(v.max() - v.min())
+
+
+def sensitivity_ratio_from_rotation(vx: ArrayLike, vy: ArrayLike) -> float:
+    """Vx,pp / Vy,pp over a full rotation: the factor of eq. 7 (= S / (S + ΔS))."""
+    vy_pp = peak_to_peak(vy)
+    if vy_pp <= 0:
+        raise ValueError("the y signal does not swing: no rotation in the data")
+    return peak_to_peak(vx) / vy_pp
+
+
+def correct_sensitivity(vy: ArrayLike, ratio: float) -> np.ndarray:
+    """Eq. 7: Vy,corrected = Vy,measured · Vx,pp / Vy,pp."""
+    return np.asarray(vy, dtype=float) * ratio
+
+
+# --- non-orthogonality (§5.4, eq. 8) ----------------------------------------------------------
+
+@dataclass(frozen=True)
+class RotationFit:
+    """First-harmonic description of a full rotation of a level board."""
+
+    offset_x: float
+    offset_y: float
+    amplitude_x: float
+    amplitude_y: float
+    beta_deg: float  # y axis rotated by beta from +y towards +x
+    residual_rms: float
+
+    @property
+    def sensitivity_ratio(self) -> float:
+        """amplitude_x / amplitude_y: eq. 7's factor, from fitted amplitudes rather than extremes."""
+        return self.amplitude_x / self.amplitude_y
+
+
+def fit_rotation(vx: ArrayLike, vy: ArrayLike, heading_deg: ArrayLike | None = None) -> RotationFit:
+    """Offsets, amplitudes and the phase difference β of Vx and Vy over a rotation.
+
+    With known headings (a turntable): least squares of Vx = ox + A cos ψ + a sin ψ and
+    Vy = oy + c cos ψ + d sin ψ. The model Vy = oy - B sin(ψ - β) gives
+    c = B sin β and d = -B cos β, so β = atan2(c, -d): the phase difference of the two
+    fundamentals minus the nominal 90°. Any spacing of headings works.
+
+    Without headings (a free rotation): a conic fit. With x = (Vx-ox)/A and
+    y = (Vy-oy)/B the ellipse is x² - 2 sin β · x y + y² = cos² β, so the fitted quadratic
+    form [[p, q/2], [q/2, r]] gives sin β = -q / (2 sqrt(p r)) and B/A = sqrt(p/r).
+    """
+    x = np.asarray(vx, dtype=float)
+    y = np.asarray(vy, dtype=float)
+    if x.shape != y.shape or x.ndim != 1 or len(x) < 6:
+        raise ValueError("fit_rotation needs two equal 1-D arrays of at least 6 samples")
+    if heading_deg is not None:
+        psi = np.radians(np.asarray(heading_deg, dtype=float))
+        design = np.column_stack([np.ones_like(psi), np.cos(psi), np.sin(psi)])
+        (ox, ax, bx), *_ = np.linalg.lstsq(design, x, rcond=None)
+        (oy, c, d), *_ = np.linalg.lstsq(design, y, rcond=None)
+        amp_x = float(np.hypot(ax, bx))
+        amp_y = float(np.hypot(c, d))
+        beta = float(np.degrees(np.arctan2(c, -d)))
+        # the x phase is taken as the reference: a constant heading error moves both alike
+        phase_x = float(np.degrees(np.arctan2(bx, ax)))
+        beta -= phase_x
+        res = np.concatenate([x - design @ [ox, ax, bx], y - design @ [oy, c, d]])
+        return RotationFit(float(ox), float(oy), amp_x, amp_y, _wrap180(beta), float(np.sqrt(np.mean(res ** 2))))
+    conic = fit_conic(x, y)
+    p, q, r = conic.quadratic
+    sin_beta = -q / (2.0 * np.sqrt(p * r))
+    beta = float(np.degrees(np.arcsin(np.clip(sin_beta, -1.0, 1.0))))
+    amp_x, amp_y = conic.semi_amplitudes(beta)
+    return RotationFit(conic.center[0], conic.center[1], amp_x, amp_y, beta, conic.residual_rms)
+
+
+def _wrap180(angle_deg: float) -> float:
+    return float((angle_deg + 180.0) % 360.0 - 180.0)
+
+
+@dataclass(frozen=True)
+class Conic:
+    center: tuple[float, float]
+    quadratic: tuple[float, float, float]  # p, q, r of p x'^2 + q x'y' + r y'^2 = 1 about the centre
+    residual_rms: float
+
+    def semi_amplitudes(self, beta_deg: float) -> tuple[float, float]:
+        """Amplitudes A, B of the model x = A cos ψ, y = -B sin(ψ - β) for this ellipse."""
+        p, _, r = self.quadratic
+        c2 = np.cos(np.radians(beta_deg)) ** 2
+        return float(np.sqrt(c2 / p)), float(np.sqrt(c2 / r))
+
+
+def fit_conic(x: np.ndarray, y: np.ndarray) -> Conic:
+    """Least-squares ellipse a x² + b xy + c y² + d x + e y = 1, recentred."""
+    design = np.column_stack([x * x, x * y, y * y, x, y])
+    coef, *_ = np.linalg.lstsq(design, np.ones_like(x), rcond=None)
+    a, b, c, d, e = coef
+    m = np.array([[2 * a, b], [b, 2 * c]])
+    if np.linalg.det(m) <= 0 or a <= 0:
+        raise ValueError("the points do not lie on an ellipse: is this a full rotation?")
+    cx, cy = np.linalg.solve(m, [-d, -e])
+    k = 1.0 + a * cx * cx + b * cx * cy + c * cy * cy  # constant after moving the centre to 0
+    p, q, r = a / k, b / k, c / k
+    xc, yc = x - cx, y - cy
+    level = p * xc * xc + q * xc * yc + r * yc * yc
+    radius = np.sqrt(np.clip(level, 0, None))
+    residual = float(np.sqrt(np.mean((radius - 1.0) ** 2)))
+    return Conic((float(cx), float(cy)), (float(p), float(q), float(r)), residual)
+
+
+def correct_nonorthogonality(vx: ArrayLike, vy: ArrayLike, beta_deg: float) -> np.ndarray:
+    """Eq. 8 in this project's sign: Vy,corrected = Vy / cos β - Vx · tan β.
+
+    Derivation: Vy = -Vmax sin(ψ - β) = -Vmax (sin ψ cos β - cos ψ sin β) and Vx = Vmax cos ψ,
+    so -Vmax sin ψ = (Vy - Vx sin β) / cos β: the corrected Vy of an orthogonal pair.
+    """
+    beta = np.radians(beta_deg)
+    return np.asarray(vy, dtype=float) / np.cos(beta) - np.asarray(vx, dtype=float) * np.tan(beta)

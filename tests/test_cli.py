@@ -229,3 +229,49 @@ def test_error_reply_is_reported_with_its_code(capsys) -> None:
     assert code == EXIT_DEVICE
     line = _one_line_error(err)
     assert "BUSY" in line and "IDENTIFY" in line and port in line
+
+
+@pytest.mark.parametrize("heading", [0.0, 33.3, 90.0, 141.0, 180.0, 222.2, 270.0, 301.5, 359.96])
+def test_heading_on_an_ideal_board_within_0_05_deg(capsys, heading: float) -> None:
+    code, out, err = run(capsys, "heading", "--port", f"mock://?profile=ideal&heading_deg={heading}",
+                         "--count", "3", "--json", "--interval", "0")
+    assert code == 0, err
+    lines = [json.loads(line) for line in out.splitlines()]
+    assert len(lines) == 3
+    for reading in lines:
+        assert abs((reading["heading_deg"] - heading + 180) % 360 - 180) < 0.05
+        assert reading["segment"] in ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
+        assert reading["calibration"] == "none"
+
+
+def test_heading_no_flip_carries_the_offset_flip_does_not(capsys) -> None:
+    url = "mock://?profile=typical&seed=21&heading_deg=100&hard_iron_tol_pct=0&soft_iron_tol_pct=0&beta_tol_deg=0"
+    from mocks import simulation_for_url
+    sim = simulation_for_url(url)
+    true_field = sim.true_field_at_sensors()
+    p = sim.params
+    results = {}
+    for flag in ([], ["--no-flip"]):
+        code, out, err = run(capsys, "heading", "--port", url, "--count", "1", "--json", *flag)
+        assert code == 0, err
+        results[bool(flag)] = json.loads(out)["field_a_per_m"]
+    for i in range(2):
+        gain = p.preamp_gain[i] / 100.0 * p.sensitivity_mv_per_v_per_ka_per_m[i] / 16.0
+        offset_a_per_m = p.offset_mv_per_v[i] * p.preamp_gain[i] / 100.0 / 16.0 * 1000.0
+        assert results[False][i] == pytest.approx(true_field[i] * gain, abs=0.05)
+        assert results[True][i] == pytest.approx(true_field[i] * gain + offset_a_per_m, abs=0.05)
+
+
+def test_heading_tilt_compensated_on_a_three_axis_board(capsys) -> None:
+    url = "mock://?profile=ideal&axes=xyz&accelerometer=1&heading_deg=250&pitch_deg=-35&roll_deg=50"
+    code, out, err = run(capsys, "heading", "--port", url, "--count", "1", "--json")
+    assert code == 0, err
+    reading = json.loads(out)
+    assert reading["tilt_compensated"] is True
+    assert reading["heading_deg"] == pytest.approx(250.0, abs=0.1)
+    assert reading["pitch_deg"] == pytest.approx(-35.0, abs=0.05)
+
+
+def test_heading_bad_count(capsys) -> None:
+    code, _, err = run(capsys, "heading", "--port", "mock://", "--count", "0")
+    assert code == EXIT_USAGE and "--count 0" in _one_line_error(err)

@@ -1,0 +1,227 @@
+"""Measurement procedures: a board (through drivers/) and the pure algorithms, orchestrated.
+
+Nothing here knows of the simulator: these run the same on a real board.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from drivers import CompassBoard, CompassError
+from drivers.board import BoardInfo
+from firmware_protocol.messages import Axis, Polarity
+
+from . import kmz52
+from .conditioning import bridge_to_field_a_per_m, flip_signal, refresh_signal
+from .direction import Segment, heading_deg, segment, segment_of_heading
+from .feedback import PIController, field_from_feedback_a_per_m
+from .tilt import pitch_roll_deg, tilt_compensated_heading_deg
+
+
+class ProcedureError(CompassError):
+    """A measurement could not give a trustworthy number (saturation, no convergence)."""
+
+
+class FeedbackSaturated(ProcedureError):
+    """The field along an axis is beyond what the compensation coil can cancel."""
+
+
+def codes_per_a_per_m_nominal(info: BoardInfo) -> float:
+    """ADC codes per A/m of sensed field for the KMZ52's nominal sensitivity and the board's figures."""
+    bridge_mv_per_v = kmz52.SENSITIVITY_MV_PER_V_PER_KA_PER_M / 1000.0  # per A/m
+    volts = bridge_mv_per_v / 1000.0 * info.sensor_supply_v * info.preamp_gain
+    return volts / info.adc_lsb_v
+
+
+def codes_to_field_a_per_m(info: BoardInfo, codes: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Open-loop field (note eq. 10 inverted) from offset-free signals in ADC codes."""
+    mv_per_v = np.array([info.code_to_bridge_mv_per_v(float(c)) for c in np.atleast_1d(codes)])
+    return bridge_to_field_a_per_m(mv_per_v)
+
+
+@dataclass(frozen=True)
+class FieldReading:
+    axes: tuple[Axis, ...]
+    field_a_per_m: tuple[float, ...]
+    signal_code: tuple[float, ...]
+    offset_code: tuple[float, ...] | None  # None when not flipped
+    flip: bool
+    clipped: tuple[Axis, ...] = ()
+
+
+def read_field(board: CompassBoard, averaging: int = 16, flip: bool = True,
+               axes: Iterable[Axis] | None = None) -> FieldReading:
+    """Open-loop field per axis: offset cancelled by flipping (eq. 4, 5), or one polarity."""
+    info = board.info
+    if flip:
+        r = board.read_flipped(axes, averaging=averaging)
+        signal, offset = flip_signal(r.set_code, r.reset_code)
+        return FieldReading(r.axes, _floats(codes_to_field_a_per_m(info, signal)), _floats(signal),
+                            _floats(offset), True, r.clipped)
+    board.flip(Polarity.SET)
+    raw = board.read_raw(axes, averaging=averaging)
+    signal = np.array(raw.level_code)
+    return FieldReading(raw.axes, _floats(codes_to_field_a_per_m(info, signal)), _floats(signal), None, False,
+                        raw.clipped)
+
+
+def _floats(values: Iterable[float]) -> tuple[float, ...]:
+    return tuple(float(v) for v in values)
+
+
+class OffsetRefresher:
+    """Offset refresh mode (eq. 6): flip only every ``every_n`` samples or ``every_s`` seconds.
+
+    Between refreshes one polarity (SET) is read and the stored offset Vo subtracted.
+    """
+
+    def __init__(self, board: CompassBoard, every_n: int | None = None, every_s: float | None = None,
+                 averaging: int = 16, axes: Iterable[Axis] | None = None) -> None:
+        if every_n is None and every_s is None:
+            raise ValueError("give every_n, every_s or both")
+        if every_n is not None and every_n < 1:
+            raise ValueError("every_n must be 1 or more")
+        self.board = board
+        self.every_n = every_n
+        self.every_s = every_s
+        self.averaging = averaging
+        self.axes = tuple(axes) if axes is not None else board.info.axes
+        self._offset: np.ndarray | None = None
+        self._since = 0
+        self._refreshed_at = 0.0
+        self.refreshes = 0
+
+    def _due(self) -> bool:
+        if self._offset is None:
+            return True
+        if self.every_n is not None and self._since >= self.every_n:
+            return True
+        return self.every_s is not None and self.board.clock.monotonic() - self._refreshed_at >= self.every_s
+
+    def read(self) -> tuple[np.ndarray, bool]:
+        """(signal per axis in ADC codes, whether this sample refreshed the offset)."""
+        if self._due():
+            r = self.board.read_flipped(self.axes, averaging=self.averaging)
+            signal, self._offset = flip_signal(r.set_code, r.reset_code)
+            self.board.flip(Polarity.SET)
+            self._since = 1
+            self._refreshed_at = self.board.clock.monotonic()
+            self.refreshes += 1
+            return signal, True
+        raw = self.board.read_raw(self.axes, averaging=self.averaging)
+        self._since += 1
+        assert self._offset is not None
+        return refresh_signal(raw.level_code, self._offset), False
+
+
+@dataclass(frozen=True)
+class FeedbackResult:
+    axes: tuple[Axis, ...]
+    field_a_per_m: tuple[float, ...]
+    current_ma: tuple[float, ...]
+    dac_code: tuple[int, ...]
+    residual_a_per_m: tuple[float, ...]
+    iterations: int
+    converged: bool
+
+
+def measure_feedback(board: CompassBoard, axes: Iterable[Axis] | None = None, averaging: int = 16,
+                     max_iterations: int = 40, tolerance_a_per_m: float = 0.02, gain: float = 0.8,
+                     leave_compensation: bool = False) -> FeedbackResult:
+    """Closed-loop field measurement: null each flipped bridge signal with its coil current.
+
+    The loop needs only the sign and rough size of its gain; the result does not depend
+    on the bridge sensitivity (eq. 9), only on the coil's field factor. A field beyond
+    the coil's range raises FeedbackSaturated naming the axis and the current it needed.
+    """
+    info = board.info
+    axes = tuple(axes) if axes is not None else info.axes
+    factors = {a: info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] for a in axes}
+    for a, k in factors.items():
+        if not k > 0:
+            raise ProcedureError(f"axis {a.name.lower()} reports no compensation coil", port=board.port)
+    per_code = codes_per_a_per_m_nominal(info)
+    controllers = {a: PIController(gain / factors[a], limit_ma=info.dac_full_scale_ma) for a in axes}
+    residual = np.zeros(len(axes))
+    codes = [0] * len(axes)
+    converged = False
+    iterations = 0
+    try:
+        for iterations in range(1, max_iterations + 1):
+            reading = board.read_flipped(axes, averaging=averaging)
+            if reading.clipped:
+                raise ProcedureError(f"ADC clipped on {','.join(a.name.lower() for a in reading.clipped)} "
+                                     f"during feedback: a field far beyond the sensor's range?", port=board.port)
+            signal, _ = flip_signal(reading.set_code, reading.reset_code)
+            residual = signal / per_code
+            steps = []
+            for i, a in enumerate(axes):
+                current = controllers[a].update(float(residual[i]))
+                code = info.ma_to_dac_code(current)
+                steps.append(abs(code - codes[i]))
+                codes[i] = code
+                board.set_compensation(a, code)
+            saturated = [a for a in axes if controllers[a].saturated]
+            if saturated and iterations >= 3:
+                a = saturated[0]
+                need = controllers[a].current_ma - controllers[a].ki_ma_per_a_per_m * float(residual[axes.index(a)])
+                raise FeedbackSaturated(
+                    f"axis {a.name.lower()}: the field needs about {abs(need):.2f} mA, the coil driver gives "
+                    f"±{info.dac_full_scale_ma:g} mA (±{factors[a] * info.dac_full_scale_ma:.0f} A/m)",
+                    port=board.port)
+            if not saturated and (np.all(np.abs(residual) < tolerance_a_per_m) or max(steps) == 0):
+                converged = True
+                break
+        final = board.read_flipped(axes, averaging=averaging)
+        residual = flip_signal(final.set_code, final.reset_code)[0] / per_code
+    finally:
+        if not leave_compensation:
+            for a in axes:
+                board.set_compensation(a, 0)
+    currents = tuple(info.dac_code_to_ma(c) for c in codes)
+    fields = tuple(field_from_feedback_a_per_m(currents[i], factors[a], float(residual[i]))
+                   for i, a in enumerate(axes))
+    return FeedbackResult(axes, fields, currents, tuple(codes), tuple(float(r) for r in residual), iterations,
+                          converged)
+
+
+@dataclass(frozen=True)
+class HeadingReading:
+    heading_deg: float
+    segment: Segment
+    field_a_per_m: tuple[float, ...]
+    flip: bool
+    tilt_compensated: bool
+    pitch_deg: float | None = None
+    roll_deg: float | None = None
+    clipped: tuple[Axis, ...] = ()
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        out = {"heading_deg": self.heading_deg, "segment": self.segment.name,
+               "field_a_per_m": list(self.field_a_per_m), "flip": self.flip,
+               "tilt_compensated": self.tilt_compensated, "clipped": [a.name.lower() for a in self.clipped]}
+        if self.pitch_deg is not None:
+            out["pitch_deg"] = self.pitch_deg
+            out["roll_deg"] = self.roll_deg
+        out.update(self.extra)
+        return out
+
+
+def read_heading(board: CompassBoard, averaging: int = 16, flip: bool = True,
+                 accel_averaging: int = 4) -> HeadingReading:
+    """One uncalibrated heading: flipped field, tilt-compensated when the board has z and an accelerometer."""
+    info = board.info
+    reading = read_field(board, averaging=averaging, flip=flip)
+    b = np.array(reading.field_a_per_m)
+    if Axis.Z in info.axes and info.accelerometer:
+        accel = board.read_accel(accel_averaging).as_tuple()
+        pitch, roll = pitch_roll_deg(accel)
+        heading = float(tilt_compensated_heading_deg(b, accel))
+        return HeadingReading(heading, segment_of_heading(heading), _floats(b), flip, True, float(pitch),
+                              float(roll), reading.clipped)
+    heading = float(heading_deg(b[0], b[1]))
+    return HeadingReading(heading, segment(b[0], b[1]), _floats(b), flip, False, clipped=reading.clipped)
