@@ -65,11 +65,19 @@ def _port(args: argparse.Namespace) -> str:
 
 
 def _open(args: argparse.Namespace) -> CompassBoard:
-    import mocks  # the mock:// URL handler; the simulator is loaded only when such a port is opened
+    return open_port(_port(args), timeout_s=args.timeout)
+
+
+def open_port(port: str, **kwargs: Any) -> CompassBoard:
+    """Any port string the tool accepts, the simulator's included (mock://, mock-i2c://)."""
+    import mocks  # the mock:// URL handler; the simulator itself loads only when such a port is opened
     mocks.register()
-    port = _port(args)
     try:
-        return open_board(port, timeout_s=args.timeout)
+        if port.lower().startswith("mock-i2c:"):
+            from mocks.i2c import bus_for_url
+            bus, _ = bus_for_url(port, clock=kwargs.get("clock"))
+            return open_board(port, i2c_bus=bus, **kwargs)
+        return open_board(port, **kwargs)
     except ValueError as exc:  # a mock:// string the simulator refused
         raise PortSpecError(str(exc), port=port) from None
 

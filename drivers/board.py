@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 from firmware_protocol import messages as m
 from firmware_protocol.crc import crc16_ccitt_false
@@ -20,7 +20,10 @@ from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
 from .clock import Clock, SystemClock
 from .errors import BoardResetError, CompassError, DeviceError, PortSpecError, ProtocolError
 from .serial_link import SerialLink
-from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport, Reply
+from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport
+
+if TYPE_CHECKING:
+    from .register_transport import RegisterTransport
 
 COMMAND_SLACK_S = 0.02  # PROTOCOL.md §6: response latency a board may add to the work itself
 
@@ -174,7 +177,7 @@ class _Applied:
 class CompassBoard:
     """A compass board over a transport. Use :func:`open_board` to get one."""
 
-    def __init__(self, transport: FramedTransport, *, identify: bool = True) -> None:
+    def __init__(self, transport: "FramedTransport | RegisterTransport", *, identify: bool = True) -> None:
         self.transport = transport
         self.port = transport.port
         self.clock = transport.clock
@@ -424,14 +427,34 @@ class CompassBoard:
 
 def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
                retries: int = DEFAULT_RETRIES, identify: bool = True, baudrate: int = 115200,
-               serial_instance=None) -> CompassBoard:
-    """Open the board on ``port``: a device path or a pyserial URL (mock:// once mocks.register() ran)."""
+               serial_instance=None, i2c_bus=None) -> CompassBoard:
+    """Open the board on ``port``.
+
+    - a device path or any pyserial URL (``mock://`` once ``mocks.register()`` ran): serial;
+    - ``i2c:BUS[:ADDR]``: I2C over smbus2 on /dev/i2c-BUS (ADDR defaults to 0x2C);
+    - ``mock-i2c://[ADDR]``: I2C on the bus object passed as ``i2c_bus`` (the simulator's).
+    """
     if not port or not isinstance(port, str):
         raise PortSpecError("no port given")
-    if port.lower().startswith(("i2c:", "mock-i2c:")):
-        raise PortSpecError("I2C ports are not supported by this version of the driver", port=port)
-    link = SerialLink(port, baudrate=baudrate, serial_instance=serial_instance)
-    transport = FramedTransport(link, clock=clock or SystemClock(), timeout_s=timeout_s, retries=retries)
+    clock = clock or SystemClock()
+    lowered = port.lower()
+    if lowered.startswith("i2c:") or lowered.startswith("mock-i2c:"):
+        from .i2c_link import I2CLink, open_smbus, parse_address, parse_i2c_port
+        from .register_transport import RegisterTransport
+        if lowered.startswith("i2c:"):
+            bus_number, address = parse_i2c_port(port)
+            bus = i2c_bus if i2c_bus is not None else open_smbus(bus_number, port)
+        else:
+            if i2c_bus is None:
+                raise PortSpecError("mock-i2c:// is the simulator's bus: open it through compass-bench or "
+                                    "mocks.i2c.bus_for_url", port=port)
+            netloc = port.split("://", 1)[1].split("?", 1)[0]
+            address = parse_address(netloc, port) if netloc else 0x2C
+            bus = i2c_bus
+        transport = RegisterTransport(I2CLink(port, bus, address, clock), clock=clock, timeout_s=timeout_s)
+    else:
+        link = SerialLink(port, baudrate=baudrate, serial_instance=serial_instance)
+        transport = FramedTransport(link, clock=clock, timeout_s=timeout_s, retries=retries)
     try:
         return CompassBoard(transport, identify=identify)
     except BaseException:

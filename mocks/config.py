@@ -31,6 +31,7 @@ class KeySpec:
     doc: str
     check: Callable[[Any], bool] | None = None
     expect: str = ""
+    link: str = ""  # "serial" or "i2c" when the key means something on one link only
 
 
 def _nonneg(v: float) -> bool:
@@ -138,8 +139,16 @@ KEYS: tuple[KeySpec, ...] = (
     KeySpec("seed", int, 1, "random seed: chooses the board's drawn values and its noise",
             lambda v: 0 <= v < 2**63, "0..2^63-1"),
     KeySpec("nvm_file", str, "", "file keeping the board's non-volatile memory between runs; empty: in memory"),
-    KeySpec("tx_buffer_bytes", int, 65536, "board transmit buffer; stream samples that do not fit are dropped",
-            lambda v: 1024 <= v <= 1 << 26, "1024..67108864"),
+    KeySpec("tx_buffer_bytes", int, 65536, "board transmit buffer (serial) or FIFO (I2C); stream samples "
+            "that do not fit are dropped", lambda v: 1024 <= v <= 1 << 26, "1024..67108864"),
+    # I2C target
+    KeySpec("board_address", int, 0x2C, "7-bit I2C address the simulated board answers at",
+            lambda v: 0x08 <= v <= 0x77, "0x08..0x77", link="i2c"),
+    KeySpec("nack_rate", float, 0.0, "probability that a transfer is NACKed", _rate, "0..1", link="i2c"),
+    KeySpec("nack_at", int, 0, "from the Nth transfer on, every transfer NACKs in its data phase (0: never)",
+            lambda v: v >= 0, "0 or more", link="i2c"),
+    KeySpec("bit_flip_rate", float, 0.0, "probability that a transferred bit is flipped (either direction)",
+            _rate, "0..1", link="i2c"),
 )
 
 KEY_BY_NAME: dict[str, KeySpec] = {k.name: k for k in KEYS}
@@ -222,7 +231,7 @@ def load_profile(profile: str) -> dict[str, Any]:
     return out
 
 
-def build_config(params: dict[str, Any], origin: str = "") -> dict[str, Any]:
+def build_config(params: dict[str, Any], origin: str = "", link: str = "serial") -> dict[str, Any]:
     """Defaults, then the profile named in ``params`` (if any), then the other params."""
     config = {k.name: k.default for k in KEYS}
     params = dict(params)
@@ -233,6 +242,9 @@ def build_config(params: dict[str, Any], origin: str = "") -> dict[str, Any]:
         spec = KEY_BY_NAME.get(key)
         if spec is None:
             raise _unknown(key, origin)
+        if spec.link and spec.link != link:
+            other = "mock-i2c://" if spec.link == "i2c" else "mock://"
+            raise MockConfigError(f"{_where(origin)}{key} applies to the {spec.link} link only ({other})")
         config[key] = _coerce(spec, value, origin)
     return config
 
@@ -258,4 +270,4 @@ def parse_mock_url(url: str, scheme: str = "mock", allow_netloc: bool = False) -
             if key in params:
                 raise MockConfigError(f"key {key!r} given twice")
             params[key] = urllib.parse.unquote_plus(value)
-    return parts.netloc, build_config(params)
+    return parts.netloc, build_config(params, link="i2c" if scheme == "mock-i2c" else "serial")

@@ -12,7 +12,7 @@ import math
 import struct
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -82,6 +82,7 @@ class SimulatedBoard:
         self._outbox_bytes = 0
         self._busy_until = self._boot_time
         self.tx_buffer_bytes: int = config["tx_buffer_bytes"]
+        self.stream_sink: Callable[[int, bytes], bool] | None = None  # I2C: the FIFO takes samples
         self._power_up()
 
     # --- life cycle -----------------------------------------------------------------------
@@ -99,6 +100,7 @@ class SimulatedBoard:
         self._last_request: tuple[int, int, bytes] | None = None
         self._last_reply: bytes = b""
         self._cal_write: dict[str, int] | None = None
+        self._reset_pending = False
 
     # --- transport side -------------------------------------------------------------------
     def receive(self, data: bytes) -> None:
@@ -185,35 +187,43 @@ class SimulatedBoard:
             self._queue(self._last_reply, start + COMMAND_LATENCY_S)  # a retry: answer again, do not redo
             return
         work_s = 0.0
-        reset_after = False
         if frame.version != PROTOCOL_VERSION:
             reply: m.Message = m.ErrorReply(frame.msg_type, m.ErrorCode.UNSUPPORTED_VERSION,
                                             PROTOCOL_VERSION | (PROTOCOL_VERSION << 8))
         else:
-            try:
-                reply, work_s = self._dispatch(frame)
-                reset_after = frame.msg_type == m.MessageType.RESET
-            except BoardError as exc:
-                reply = m.ErrorReply(frame.msg_type, exc.code, exc.detail)
+            cls = m.REQUESTS.get(frame.msg_type)
+            if cls is None:
+                reply = m.ErrorReply(frame.msg_type, m.ErrorCode.UNKNOWN_TYPE, 0)
+            else:
+                try:
+                    request = cls.unpack(frame.payload)
+                except (m.MessageError, struct.error):
+                    reply = m.ErrorReply(frame.msg_type, m.ErrorCode.BAD_LENGTH, 0)
+                else:
+                    reply, work_s = self.execute(request)
         ready = start + COMMAND_LATENCY_S + work_s
         self._busy_until = ready
         wire = m.encode_message(reply, frame.seq, self._flags())
         self._last_request, self._last_reply = key, wire
         self._queue(wire, ready)
-        if reset_after:
-            self._power_up()
-            self._busy_until = ready
+        self.complete_reset()
 
-    def _dispatch(self, frame: Frame) -> tuple[m.Message, float]:
-        cls = m.REQUESTS.get(frame.msg_type)
-        if cls is None:
-            raise BoardError(m.ErrorCode.UNKNOWN_TYPE)
+    def execute(self, request: m.Message) -> tuple[m.Message, float]:
+        """Run one request as the firmware's dispatcher does, for any front end (serial or I2C).
+
+        Returns the reply (an ErrorReply when refused) and the seconds of work it took. After
+        a RESET request the front end sends its reply, then calls :meth:`complete_reset`.
+        """
+        handler = getattr(self, "_on_" + m.MessageType(request.TYPE).name.lower())
         try:
-            request = cls.unpack(frame.payload)
-        except (m.MessageError, struct.error):
-            raise BoardError(m.ErrorCode.BAD_LENGTH) from None
-        handler = getattr(self, "_on_" + m.MessageType(frame.msg_type).name.lower())
-        return handler(request)
+            return handler(request)
+        except BoardError as exc:
+            return m.ErrorReply(int(request.TYPE), exc.code, exc.detail), 0.0
+
+    def complete_reset(self) -> None:
+        if self._reset_pending:
+            self._reset_pending = False
+            self._power_up()
 
     # each handler returns (reply, seconds of work)
     def _on_ping(self, req: m.Ping) -> tuple[m.Message, float]:
@@ -360,6 +370,10 @@ class SimulatedBoard:
         return m.StreamStartReply(size, m.stream_samples_per_frame(req.axes_mask, req.stream_flags),
                                   int(round(period * 1e6))), 0.0
 
+    def service(self) -> None:
+        """Let simulated time act (stream samples fall due); front ends call it before reading."""
+        self._service_stream(self.clock.monotonic())
+
     def _on_stream_stop(self, req: m.StreamStop) -> tuple[m.Message, float]:
         if self.stream is None:
             return m.StreamStopReply(0, 0), 0.0
@@ -379,6 +393,14 @@ class SimulatedBoard:
         while s.next_time <= now:
             t = s.next_time
             s.next_time += s.period_s
+            if self.stream_sink is not None:
+                sample = sample_fmt.pack(*self._stream_levels(s), int(round(self.env.temperature_c * 100)))
+                if self.stream_sink(s.counter, sample):
+                    s.sent += 1
+                else:
+                    s.dropped += 1
+                s.counter += 1
+                continue
             room = self.tx_buffer_bytes - self._outbox_bytes - (len(s.pending) if s.pending else 0)
             if room < frame_wire // per_frame + 16:
                 s.dropped += 1  # the ring buffer is full: the sample is lost, and counted
@@ -489,6 +511,7 @@ class SimulatedBoard:
         return m.CalEraseReply(), 0.01
 
     def _on_reset(self, req: m.Reset) -> tuple[m.Message, float]:
+        self._reset_pending = True
         return m.ResetReply(), 0.0
 
     def _on_get_state(self, req: m.GetState) -> tuple[m.Message, float]:

@@ -11,8 +11,8 @@ from firmware_protocol import storage
 from .conftest import open_sim
 
 
-def test_stream_delivers_consecutive_samples_with_their_counter(clock) -> None:
-    board, sim = open_sim("mock://?profile=ideal&heading_deg=10", clock=clock)
+def test_stream_delivers_consecutive_samples_with_their_counter(clock, link) -> None:
+    board, sim = open_sim("mock://?profile=ideal&heading_deg=10", clock=clock, link=link)
     config = board.start_stream(flip=True, averaging=1, period_us=2000)
     assert config.period_us == 2000 and config.sample_size == 18
     clock.sleep(1.0)
@@ -29,8 +29,8 @@ def test_stream_delivers_consecutive_samples_with_their_counter(clock) -> None:
     assert len(counters) == sent == pytest.approx(500, abs=2) and dropped == 0
 
 
-def test_stream_loss_is_visible_and_counted(clock) -> None:
-    board, sim = open_sim("mock://?profile=ideal&tx_buffer_bytes=4096", clock=clock)
+def test_stream_loss_is_visible_and_counted(clock, link) -> None:
+    board, sim = open_sim("mock://?profile=ideal&tx_buffer_bytes=4096", clock=clock, link=link)
     board.start_stream(flip=False, averaging=1, period_us=100)
     clock.sleep(2.0)  # the host does not read for 2 s: the board's buffer overflows
     frames = board.stream_frames(timeout_s=0.1)
@@ -46,8 +46,8 @@ def test_stream_loss_is_visible_and_counted(clock) -> None:
     assert gaps == dropped == last.dropped_total
 
 
-def test_commands_that_disturb_a_stream_are_refused(clock) -> None:
-    board, _ = open_sim("mock://?profile=ideal", clock=clock)
+def test_commands_that_disturb_a_stream_are_refused(clock, link) -> None:
+    board, _ = open_sim("mock://?profile=ideal", clock=clock, link=link)
     board.start_stream()
     with pytest.raises(DeviceError, match="STREAMING"):
         board.read_raw()
@@ -56,8 +56,8 @@ def test_commands_that_disturb_a_stream_are_refused(clock) -> None:
     board.read_raw()
 
 
-def test_calibration_write_read_erase_and_generations(clock) -> None:
-    board, sim = open_sim("mock://?profile=ideal", clock=clock)
+def test_calibration_write_read_erase_and_generations(clock, link) -> None:
+    board, sim = open_sim("mock://?profile=ideal", clock=clock, link=link)
     assert board.cal_read() is None
     record = bytes(range(256)) * 3  # 768 bytes: two chunks, zeros included
     assert board.cal_write(record, record_format=1) == 1
@@ -71,14 +71,14 @@ def test_calibration_write_read_erase_and_generations(clock) -> None:
     assert board.cal_read() is None
 
 
-def test_calibration_record_too_large_is_refused_before_writing(clock) -> None:
-    board, _ = open_sim("mock://?profile=ideal", clock=clock)
+def test_calibration_record_too_large_is_refused_before_writing(clock, link) -> None:
+    board, _ = open_sim("mock://?profile=ideal", clock=clock, link=link)
     with pytest.raises(Exception, match="1..1008"):
         board.cal_write(bytes(2000), record_format=1)
 
 
-def test_commit_with_a_wrong_crc_keeps_the_old_record(clock) -> None:
-    board, sim = open_sim("mock://?profile=ideal", clock=clock)
+def test_commit_with_a_wrong_crc_keeps_the_old_record(clock, link) -> None:
+    board, sim = open_sim("mock://?profile=ideal", clock=clock, link=link)
     board.cal_write(b"good", record_format=1)
     t = board.transport
     t.request(m.CalWriteBegin(4, 0x1234, 1), idempotent=False)
@@ -88,6 +88,6 @@ def test_commit_with_a_wrong_crc_keeps_the_old_record(clock) -> None:
     assert board.cal_read() == (1, b"good")
 
 
-def test_ping_echo_and_round_trip(clock) -> None:
-    board, _ = open_sim("mock://", clock=clock)
+def test_ping_echo_and_round_trip(clock, link) -> None:
+    board, _ = open_sim("mock://", clock=clock, link=link)
     assert board.ping(b"\x00\x01\x00") >= 0.0

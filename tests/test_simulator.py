@@ -24,8 +24,8 @@ def _codes_per_a_per_m(sim, axis: int) -> float:
     return p.sensitivity_mv_per_v_per_ka_per_m[axis] / 1e6 * p.supply_v * p.preamp_gain[axis] / lsb
 
 
-def test_flipped_signal_is_proportional_to_the_field() -> None:
-    board, sim = open_sim(QUIET)
+def test_flipped_signal_is_proportional_to_the_field(link) -> None:
+    board, sim = open_sim(QUIET, link=link)
     for axis in (0, 1):
         fields = np.array([-60.0, -20.0, 0.0, 15.0, 45.0])
         signals = []
@@ -42,8 +42,8 @@ def test_flipped_signal_is_proportional_to_the_field() -> None:
         assert np.max(np.abs(got - expected)) <= 0.5 + 1e-9  # within half an LSB of quantisation
 
 
-def test_flipped_mean_is_the_bridge_offset() -> None:
-    board, sim = open_sim(QUIET)
+def test_flipped_mean_is_the_bridge_offset(link) -> None:
+    board, sim = open_sim(QUIET, link=link)
     reading = board.read_flipped(averaging=8)
     _, offset = flip_signal(reading.set_code, reading.reset_code)
     p = sim.params
@@ -54,8 +54,8 @@ def test_flipped_mean_is_the_bridge_offset() -> None:
         assert abs(p.offset_mv_per_v[axis]) <= 1.5
 
 
-def test_sensitivity_falls_by_0_31_percent_per_kelvin() -> None:
-    board, sim = open_sim(QUIET.replace("profile=typical", "profile=ideal"))
+def test_sensitivity_falls_by_0_31_percent_per_kelvin(link) -> None:
+    board, sim = open_sim(QUIET.replace("profile=typical", "profile=ideal"), link=link)
     sim.set_field_override((30.0, 0.0, 0.0))
     signal = {}
     for t in (0.0, 25.0, 75.0):
@@ -67,8 +67,8 @@ def test_sensitivity_falls_by_0_31_percent_per_kelvin() -> None:
     assert board.read_temperature_c() == 75.0
 
 
-def test_compensation_current_shifts_the_field_by_factor_times_current() -> None:
-    board, sim = open_sim(QUIET)
+def test_compensation_current_shifts_the_field_by_factor_times_current(link) -> None:
+    board, sim = open_sim(QUIET, link=link)
     sim.set_field_override((10.0, -5.0, 0.0))
     info = board.info
     base = flip_signal(*_pair(board))[0]
@@ -87,16 +87,16 @@ def _pair(board):
     return r.set_code, r.reset_code
 
 
-def test_adc_clips_at_full_scale_and_says_so() -> None:
-    board, sim = open_sim(QUIET + "&magnet_a_per_m=2000&upset_field_a_per_m=100000")
+def test_adc_clips_at_full_scale_and_says_so(link) -> None:
+    board, sim = open_sim(QUIET + "&magnet_a_per_m=2000&upset_field_a_per_m=100000", link=link)
     reading = board.read_raw(averaging=4)
     top = 2 ** (sim.params.adc_bits - 1) - 1
     assert set(reading.clipped) == {m.Axis.X, m.Axis.Y}
     assert max(abs(c) for c in reading.level_code) in (top, top + 1)
 
 
-def test_reset_flag_and_boot_counter_after_reset() -> None:
-    board, sim = open_sim(QUIET)
+def test_reset_flag_and_boot_counter_after_reset(link) -> None:
+    board, sim = open_sim(QUIET, link=link)
     transport = board.transport
     boot = board.info.boot_counter
     transport.request(m.Ping(), idempotent=True)
@@ -110,8 +110,8 @@ def test_reset_flag_and_boot_counter_after_reset() -> None:
     assert not transport.last_flags & HeaderFlag.RESET
 
 
-def test_flip_reverses_the_signal_not_the_offset() -> None:
-    board, sim = open_sim(QUIET)
+def test_flip_reverses_the_signal_not_the_offset(link) -> None:
+    board, sim = open_sim(QUIET, link=link)
     sim.set_field_override((20.0, 0.0, 0.0))
     board.flip(m.Polarity.SET)
     up = board.read_raw(averaging=4).level_code[0]
@@ -123,8 +123,8 @@ def test_flip_reverses_the_signal_not_the_offset() -> None:
     assert up - offset == pytest.approx(-(down - offset), abs=1.0)
 
 
-def test_strong_field_flips_the_sensor_and_leaves_hysteresis_until_the_next_flip() -> None:
-    board, sim = open_sim("mock://?profile=ideal&hysteresis_a_per_m=0.5")
+def test_strong_field_flips_the_sensor_and_leaves_hysteresis_until_the_next_flip(link) -> None:
+    board, sim = open_sim("mock://?profile=ideal&hysteresis_a_per_m=0.5", link=link)
     sim.set_field_override((5.0, 0.0, 0.0))
     before = flip_signal(*_pair(board))[0][0]
     board.flip(m.Polarity.SET)
@@ -139,16 +139,16 @@ def test_strong_field_flips_the_sensor_and_leaves_hysteresis_until_the_next_flip
     assert after == pytest.approx(before, abs=1.0)  # the next flips restore the sensor
 
 
-def test_noise_matches_its_rms() -> None:
-    board, sim = open_sim("mock://?profile=ideal&noise_a_per_m=0.5")
+def test_noise_matches_its_rms(link) -> None:
+    board, sim = open_sim("mock://?profile=ideal&noise_a_per_m=0.5", link=link)
     sim.set_field_override((10.0, 10.0, 0.0))
     values = [board.read_raw(averaging=1).level_code[0] for _ in range(400)]
     rms_a_per_m = np.std(values) / _codes_per_a_per_m(sim, 0)
     assert rms_a_per_m == pytest.approx(0.5, rel=0.15)
 
 
-def test_level_board_reads_h_cos_psi_minus_h_sin_psi() -> None:
-    board, sim = open_sim("mock://?profile=ideal&heading_deg=30")
+def test_level_board_reads_h_cos_psi_minus_h_sin_psi(link) -> None:
+    board, sim = open_sim("mock://?profile=ideal&heading_deg=30", link=link)
     h = 48.0 * np.cos(np.radians(67.0))
     r = board.read_flipped(averaging=1)
     signal = flip_signal(r.set_code, r.reset_code)[0] / _codes_per_a_per_m(sim, 0)
@@ -156,8 +156,8 @@ def test_level_board_reads_h_cos_psi_minus_h_sin_psi() -> None:
     assert signal[1] == pytest.approx(-h * np.sin(np.radians(30)), abs=1e-3)
 
 
-def test_accelerometer_reads_minus_one_g_level_and_follows_pitch() -> None:
-    board, sim = open_sim("mock://?profile=ideal&accelerometer=1&axes=xyz&pitch_deg=20&roll_deg=0")
+def test_accelerometer_reads_minus_one_g_level_and_follows_pitch(link) -> None:
+    board, sim = open_sim("mock://?profile=ideal&accelerometer=1&axes=xyz&pitch_deg=20&roll_deg=0", link=link)
     a = board.read_accel()
     assert a.x_g == pytest.approx(np.sin(np.radians(20)), abs=1e-5)
     assert a.z_g == pytest.approx(-np.cos(np.radians(20)), abs=1e-5)
@@ -167,16 +167,16 @@ def test_accelerometer_reads_minus_one_g_level_and_follows_pitch() -> None:
     assert a.y_g == pytest.approx(-np.sin(np.radians(30)), abs=1e-5)  # right side down
 
 
-def test_unfitted_parts_are_refused_by_the_board() -> None:
-    board, sim = open_sim("mock://?profile=ideal")
+def test_unfitted_parts_are_refused_by_the_board(link) -> None:
+    board, sim = open_sim("mock://?profile=ideal", link=link)
     with pytest.raises(DeviceError):
         board.transport.request(m.ReadRaw(0x04, 1), idempotent=True)
     with pytest.raises(DeviceError):
         board.transport.request(m.SetCompensation(2, 5), idempotent=True)
 
 
-def test_dead_flip_coil_leaves_no_flip_effect() -> None:
-    board, sim = open_sim("mock://?profile=ideal&flip_coil=dead&heading_deg=45")
+def test_dead_flip_coil_leaves_no_flip_effect(link) -> None:
+    board, sim = open_sim("mock://?profile=ideal&flip_coil=dead&heading_deg=45", link=link)
     r = board.read_flipped(averaging=1)
     signal, _ = flip_signal(r.set_code, r.reset_code)
     assert np.all(np.abs(signal) < 1.0)
@@ -224,12 +224,12 @@ def test_profile_file_overlays_a_builtin(tmp_path) -> None:
         parse_mock_url(f"mock://?profile={path}")
 
 
-def test_nvm_file_keeps_calibration_and_boot_counter(tmp_path) -> None:
+def test_nvm_file_keeps_calibration_and_boot_counter(tmp_path, link) -> None:
     url = f"mock://?profile=ideal&nvm_file={tmp_path / 'board.nvm'}"
-    board, _ = open_sim(url)
+    board, _ = open_sim(url, link=link)
     board.cal_write(b"\x01\x02\x00\x03", record_format=7)
     first_boot = board.info.boot_counter
     board.close()
-    again, _ = open_sim(url)
+    again, _ = open_sim(url, link=link)
     assert again.cal_read() == (7, b"\x01\x02\x00\x03")
     assert again.info.boot_counter == first_boot + 1

@@ -135,6 +135,53 @@ def main() -> None:
                                                indent=1) + "\n")
     (HERE / "crc.json").write_text(json.dumps([{"input_ascii": "123456789", "crc16_ccitt_false": "29b1"},
                                                {"input_ascii": "", "crc16_ccitt_false": "ffff"}], indent=1) + "\n")
+    write_i2c()
+
+
+def i2c_cases() -> list[dict]:
+    """Register transactions as a bus analyser shows them after the address byte, PEC included."""
+    import struct as _struct
+
+    from firmware_protocol import registers as r
+
+    a = r.DEFAULT_ADDRESS
+    writes = [
+        ("control_flip_set", r.Reg.CONTROL, bytes([r.Control.FLIP_SET])),
+        ("control_start_sequence", r.Reg.CONTROL, bytes([r.Control.START_SEQUENCE])),
+        ("dac_y", r.Reg.DAC_Y, _struct.pack("<i", -1234)),
+        ("meas_config", r.Reg.MEAS_CONFIG, _struct.pack("<BH", 0x03, 16)),
+        ("seq_config", r.Reg.SEQ_CONFIG, _struct.pack("<HB", 1, 6)),
+        ("result_page", r.Reg.RESULT_PAGE, bytes([1])),
+        ("cal_write", r.Reg.CAL_WRITE, _struct.pack("<H", 24) + bytes(range(24))),
+        ("cal_command_commit", r.Reg.CAL_COMMAND, _struct.pack("<BHHH", r.CalOp.COMMIT, 0, 0, 0)),
+        ("fifo_pop", r.Reg.FIFO_POP, _struct.pack("<IB", 100, 1)),
+        ("address", r.Reg.ADDRESS, bytes([0x2D, r.ADDRESS_CHANGE_KEY])),
+    ]
+    reads = [
+        ("who_am_i", r.Reg.WHO_AM_I, bytes([r.WHO_AM_I_VALUE])),
+        ("status_reset_cal_valid", r.Reg.STATUS, bytes([r.Status.RESET | r.Status.CAL_VALID])),
+        ("error_not_fitted", r.Reg.ERROR, _struct.pack("<BBH", m.ErrorCode.NOT_FITTED, m.MessageType.READ_ACCEL, 0)),
+        ("temperature", r.Reg.TEMPERATURE, _struct.pack("<i", 25000)),
+        ("levels", r.Reg.LEVELS, r.LEVELS.pack(218624, -16, 0, -218624, 16, 0, 2, 0, 16)),
+        ("fifo_status", r.Reg.FIFO_STATUS, r.FIFO_STATUS.pack(3, 18, 1000, 2, 1005)),
+        ("info_0", r.Reg.INFO_0, m.IdentifyReply(1, 0, 1, 0, "SIM-00000001", 7, 0x07, 0x07, 16, 16, 2.048, 100.0,
+                                                5.0, 10.0, 22.0, 22.0, 22.0, 1.0, 100, 50, 1024, 65535,
+                                                1008).pack()[:25]),
+    ]
+    out = []
+    for name, reg, data in writes:
+        out.append({"name": name, "address": a, "reg": int(reg), "kind": "write", "data": data.hex(),
+                    "wire": r.encode_write(a, reg, data).hex()})
+    for name, reg, data in reads:
+        out.append({"name": name, "address": a, "reg": int(reg), "kind": "read", "data": data.hex(),
+                    "wire": r.encode_read_reply(a, reg, data).hex()})
+    return out
+
+
+def write_i2c() -> None:
+    (HERE / "i2c.json").write_text(json.dumps(i2c_cases(), indent=1) + "\n")
+    (HERE / "crc8_smbus.json").write_text(json.dumps([{"input_ascii": "123456789", "crc8_smbus": "f4"}],
+                                                     indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,250 @@
+"""The protocol's requests carried over the I2C register map (PROTOCOL.md §7).
+
+Offers the same ``request`` as the framed serial transport, so CompassBoard runs
+unchanged over either link: each request becomes register writes, a command bit, status
+polling with a deadline, and register reads. Stream frames are rebuilt from the FIFO.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+from firmware_protocol import messages as m
+from firmware_protocol import registers as r
+from firmware_protocol.framing import HeaderFlag
+from firmware_protocol.registers import Control, Reg, Status
+
+from .clock import Clock
+from .errors import CompassTimeoutError, ProtocolError
+from .i2c_link import I2CLink
+from .transport import DEFAULT_TIMEOUT_S, Reply, _device_error
+
+POLL_INTERVAL_S = 0.0005
+
+
+@dataclass
+class RegisterStats:
+    requests: int = 0
+    polls: int = 0
+
+
+class RegisterTransport:
+    def __init__(self, link: I2CLink, *, clock: Clock, timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
+        self.link = link
+        self.port = link.port
+        self.clock = clock
+        self.timeout_s = timeout_s
+        self.stats = RegisterStats()
+        self.last_flags = 0
+        self._stream: m.StreamStartReply | None = None
+        self._stream_config: tuple[int, int] = (0, 0)
+        self._stream_seq = 0
+
+    # --- plumbing ---------------------------------------------------------------------------
+    def _status(self) -> int:
+        status = self.link.read(Reg.STATUS)[0]
+        flags = HeaderFlag.NONE
+        if status & Status.RESET:
+            flags |= HeaderFlag.RESET
+        if status & Status.STREAMING:
+            flags |= HeaderFlag.STREAMING
+        if status & Status.CAL_VALID:
+            flags |= HeaderFlag.CAL_VALID
+        self.last_flags = int(flags)
+        return status
+
+    def _command(self, bits: Control, name: str, work_s: float, *, retry: bool = True) -> int:
+        self.link.write(Reg.CONTROL, bytes([int(bits)]), retry=retry)
+        return self._wait(name, work_s)
+
+    def _wait(self, name: str, work_s: float) -> int:
+        deadline = self.clock.monotonic() + self.timeout_s + work_s
+        while True:
+            status = self._status()
+            self.stats.polls += 1
+            if not status & Status.BUSY:
+                if status & Status.ERROR:
+                    code, request, detail = struct.unpack("<BBH", self.link.read(Reg.ERROR))
+                    raise _device_error(m.ErrorReply(request, code, detail), self.port, name)
+                return status
+            remaining = deadline - self.clock.monotonic()
+            if remaining <= 0:
+                raise CompassTimeoutError(f"still busy after {self.timeout_s + work_s:.3f} s", port=self.port,
+                                          command=name)
+            self.clock.sleep(min(POLL_INTERVAL_S, remaining))
+
+    def _write_checked(self, reg: Reg, data: bytes, name: str) -> None:
+        """A register write whose effect the board may refuse: the refusal is read back from ERROR."""
+        self.link.write(reg, data)
+        self._wait(name, 0.0)
+
+    # --- requests -----------------------------------------------------------------------------
+    def request(self, message: m.Message, *, idempotent: bool, work_s: float = 0.0) -> Reply:
+        name = m.MessageType(message.TYPE).name
+        self.stats.requests += 1
+        handler = getattr(self, f"_do_{name.lower()}")
+        reply = handler(message, name, work_s)
+        return Reply(reply, self.last_flags, 1)
+
+    def _do_ping(self, msg: m.Ping, name: str, work_s: float) -> m.Message:
+        who = self.link.read(Reg.WHO_AM_I)[0]
+        if who != r.WHO_AM_I_VALUE:
+            raise ProtocolError(f"WHO_AM_I reads 0x{who:02X}, a compass board answers 0x{r.WHO_AM_I_VALUE:02X}: "
+                                f"another device at this address?", port=self.port, command=name)
+        self._status()
+        return m.PingReply(msg.data)
+
+    def _do_identify(self, msg: m.Identify, name: str, work_s: float) -> m.Message:
+        self._do_ping(m.Ping(), name, work_s)
+        payload = self.link.read(Reg.INFO_0) + self.link.read(Reg.INFO_1) + self.link.read(Reg.INFO_2)
+        try:
+            reply = m.IdentifyReply.unpack(payload)
+        except m.MessageError as exc:
+            raise ProtocolError(f"identification registers: {exc}", port=self.port, command=name) from None
+        self._status()  # the flags as they were before the acknowledge, like a serial IDENTIFY reply
+        flags = self.last_flags
+        self.link.write(Reg.CONTROL, bytes([int(Control.ACK_RESET)]))
+        self.last_flags = flags
+        return reply
+
+    def _do_flip(self, msg: m.Flip, name: str, work_s: float) -> m.Message:
+        bit = Control.FLIP_SET if msg.polarity == m.Polarity.SET else Control.FLIP_RESET
+        self._command(bit, name, work_s)
+        return m.FlipReply(msg.polarity)
+
+    def _do_set_compensation(self, msg: m.SetCompensation, name: str, work_s: float) -> m.Message:
+        reg = (Reg.DAC_X, Reg.DAC_Y, Reg.DAC_Z)[msg.axis]
+        self._write_checked(reg, struct.pack("<i", msg.dac_code), name)
+        return m.SetCompensationReply(msg.axis, msg.dac_code)
+
+    def _do_read_raw(self, msg: m.ReadRaw, name: str, work_s: float) -> m.Message:
+        self.link.write(Reg.MEAS_CONFIG, struct.pack("<BH", msg.axes_mask, msg.averaging))
+        self._command(Control.START_MEASUREMENT, name, work_s)
+        levels = r.LEVELS.unpack(self.link.read(Reg.LEVELS))
+        polarity, clipped, averaging = levels[6:]
+        row = levels[0:3] if polarity == m.Polarity.SET else levels[3:6]
+        sums = tuple(row[a.value] for a in m.mask_to_axes(msg.axes_mask))
+        return m.ReadRawReply(msg.axes_mask, averaging, polarity, clipped, sums)
+
+    def _do_read_temperature(self, msg: m.ReadTemperature, name: str, work_s: float) -> m.Message:
+        return m.ReadTemperatureReply.unpack(self.link.read(Reg.TEMPERATURE))
+
+    def _do_read_accel(self, msg: m.ReadAccel, name: str, work_s: float) -> m.Message:
+        self._write_checked(Reg.ACCEL_AVERAGING, struct.pack("<H", msg.averaging), name)
+        return m.ReadAccelReply.unpack(self.link.read(Reg.ACCEL))
+
+    def _do_run_sequence(self, msg: m.RunSequence, name: str, work_s: float) -> m.Message:
+        steps = list(msg.steps) + [m.SequenceStep(0, 0, 0)] * (m.MAX_SEQUENCE_STEPS - len(msg.steps))
+        self.link.write(Reg.SEQ_CONFIG, struct.pack("<HB", msg.repeat, len(msg.steps)))
+        pages = (Reg.SEQ_STEPS_0, Reg.SEQ_STEPS_1, Reg.SEQ_STEPS_2, Reg.SEQ_STEPS_3)
+        for page in range((len(msg.steps) + r.SEQ_STEPS_PER_PAGE - 1) // r.SEQ_STEPS_PER_PAGE):
+            chunk = steps[page * r.SEQ_STEPS_PER_PAGE:(page + 1) * r.SEQ_STEPS_PER_PAGE]
+            self.link.write(pages[page], b"".join(struct.pack("<BBH", s.op, s.arg_a, s.arg_b) for s in chunk))
+        self._command(Control.START_SEQUENCE, name, work_s)
+        (length,) = struct.unpack("<H", self.link.read(Reg.RESULT_LENGTH))
+        result = bytearray()
+        for page in range((length + r.MAX_REGISTER_DATA - 1) // r.MAX_REGISTER_DATA):
+            self.link.write(Reg.RESULT_PAGE, bytes([page]))
+            result += self.link.read(Reg.RESULT_DATA)
+        try:
+            return m.RunSequenceReply.unpack(bytes(result[:length]))
+        except m.MessageError as exc:
+            raise ProtocolError(f"sequence result: {exc}", port=self.port, command=name) from None
+
+    def _do_get_state(self, msg: m.GetState, name: str, work_s: float) -> m.Message:
+        return m.GetStateReply.unpack(self.link.read(Reg.STATE))
+
+    def _do_reset(self, msg: m.Reset, name: str, work_s: float) -> m.Message:
+        self.link.write(Reg.CONTROL, bytes([int(Control.RESET)]), retry=False)
+        self._stream = None
+        return m.ResetReply()
+
+    # --- calibration storage ------------------------------------------------------------------
+    def _do_cal_info(self, msg: m.CalInfo, name: str, work_s: float) -> m.Message:
+        return m.CalInfoReply.unpack(self.link.read(Reg.CAL_INFO))
+
+    def _do_cal_read(self, msg: m.CalRead, name: str, work_s: float) -> m.Message:
+        info = m.CalInfoReply.unpack(self.link.read(Reg.CAL_INFO))
+        if not info.valid:
+            raise _device_error(m.ErrorReply(msg.TYPE, m.ErrorCode.NO_CALIBRATION, 0), self.port, name)
+        data = bytearray()
+        offset = msg.offset
+        end = min(msg.offset + msg.length, info.length)
+        while offset < end:
+            self.link.write(Reg.CAL_POINTER, struct.pack("<H", offset))
+            chunk = self.link.read(Reg.CAL_DATA)[:min(r.CAL_CHUNK, end - offset)]
+            data += chunk
+            offset += len(chunk)
+        return m.CalReadReply(msg.offset, bytes(data))
+
+    def _cal_command(self, op: r.CalOp, name: str, work_s: float, length: int = 0, crc: int = 0,
+                     fmt: int = 0) -> None:
+        self.link.write(Reg.CAL_COMMAND, struct.pack("<BHHH", op, length, crc, fmt), retry=False)
+        self._wait(name, work_s)
+
+    def _do_cal_write_begin(self, msg: m.CalWriteBegin, name: str, work_s: float) -> m.Message:
+        self._cal_command(r.CalOp.BEGIN, name, work_s, msg.length, msg.record_crc, msg.record_format)
+        return m.CalWriteBeginReply()
+
+    def _do_cal_write_data(self, msg: m.CalWriteData, name: str, work_s: float) -> m.Message:
+        for start in range(0, len(msg.data), r.CAL_CHUNK):
+            chunk = msg.data[start:start + r.CAL_CHUNK]
+            self.link.write(Reg.CAL_WRITE, struct.pack("<H", msg.offset + start) + chunk)
+            self._wait(name, work_s)
+        return m.CalWriteDataReply(msg.offset, len(msg.data))
+
+    def _do_cal_write_commit(self, msg: m.CalWriteCommit, name: str, work_s: float) -> m.Message:
+        self._cal_command(r.CalOp.COMMIT, name, work_s)
+        info = m.CalInfoReply.unpack(self.link.read(Reg.CAL_INFO))
+        return m.CalWriteCommitReply(info.generation)
+
+    def _do_cal_erase(self, msg: m.CalErase, name: str, work_s: float) -> m.Message:
+        self._cal_command(r.CalOp.ERASE, name, work_s)
+        return m.CalEraseReply()
+
+    # --- streaming through the FIFO ---------------------------------------------------------------
+    def _do_stream_start(self, msg: m.StreamStart, name: str, work_s: float) -> m.Message:
+        self.link.write(Reg.FIFO_CONFIG, struct.pack("<BBHI", msg.axes_mask, msg.stream_flags, msg.averaging,
+                                                     msg.period_us))
+        self._command(Control.FIFO_START, name, work_s)
+        size = m.stream_sample_size(msg.axes_mask, msg.stream_flags)
+        per_read = (r.MAX_REGISTER_DATA - 5) // size
+        self._stream_config = (msg.axes_mask, msg.stream_flags)
+        period = msg.period_us
+        self._stream = m.StreamStartReply(size, per_read, period)
+        return self._stream
+
+    def _do_stream_stop(self, msg: m.StreamStop, name: str, work_s: float) -> m.Message:
+        self._command(Control.FIFO_STOP, name, work_s)
+        _, _, _, dropped, taken = r.FIFO_STATUS.unpack(self.link.read(Reg.FIFO_STATUS))
+        self._stream = None  # what the FIFO still holds stays readable through stream_frames
+        return m.StreamStopReply(taken, dropped)
+
+    def stream_frames(self, timeout_s: float) -> list[m.StreamData]:
+        """Drain the FIFO into StreamData messages, waiting up to ``timeout_s`` for the first sample."""
+        mask, flags = self._stream_config
+        size = m.stream_sample_size(mask, flags) if mask else 0
+        deadline = self.clock.monotonic() + timeout_s
+        out: list[m.StreamData] = []
+        while True:
+            held, fifo_size, oldest, dropped, _ = r.FIFO_STATUS.unpack(self.link.read(Reg.FIFO_STATUS))
+            if held == 0:
+                if out or self.clock.monotonic() >= deadline or not mask:
+                    return out
+                self.clock.sleep(min(POLL_INTERVAL_S * 4, max(deadline - self.clock.monotonic(), 0.0)))
+                continue
+            if fifo_size != size:
+                raise ProtocolError(f"FIFO sample size {fifo_size}, expected {size}", port=self.port,
+                                    command="FIFO_DATA")
+            data = self.link.read(Reg.FIFO_DATA)
+            first, count = struct.unpack_from("<IB", data)
+            if count == 0:
+                continue
+            samples = data[5:5 + count * size]
+            self.link.write(Reg.FIFO_POP, struct.pack("<IB", first, count))
+            out.append(m.StreamData(first, count, mask, flags, dropped, samples))
+            self._stream_seq += 1
+
+    def close(self) -> None:
+        self.link.close()

@@ -1,0 +1,532 @@
+"""The simulated board as an I2C target, behind an object with the smbus2 SMBus interface.
+
+`I2CRegisterFile` is the register map of PROTOCOL.md §7 in front of the same firmware
+core the serial link uses (SimulatedBoard.execute), so physics, noise and timing are the
+same over both links. `FakeSMBus` carries real smbus2 ``i2c_msg`` objects to it, NACKs
+wrong addresses, enforces the 32-byte SMBus block limit, and injects the link's faults.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import struct
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from firmware_protocol import PROTOCOL_VERSION
+from firmware_protocol import messages as m
+from firmware_protocol import registers as r
+from firmware_protocol import storage
+from firmware_protocol.registers import Control, Reg, Status
+
+from .config import MockConfigError, parse_mock_url
+from .firmware import SimulatedBoard
+
+I2C_M_RD = 0x0001
+SMBUS_BLOCK_MAX = 32
+
+
+class Nack(Exception):
+    """The target did not acknowledge a byte."""
+
+
+def _nack_error(what: str) -> OSError:
+    return OSError(errno.EREMOTEIO, f"Remote I/O error ({what})")
+
+
+class I2CRegisterFile:
+    def __init__(self, board: SimulatedBoard, address: int) -> None:
+        self.board = board
+        self.address = address
+        self.board.stream_sink = self._fifo_push
+        self._reboot_state()
+
+    def _reboot_state(self) -> None:
+        self.meas_config = (0x03, 1)
+        self.seq_config = (1, 0)
+        self.seq_steps = [m.SequenceStep(0, 0, 0)] * m.MAX_SEQUENCE_STEPS
+        self.result = b""
+        self.result_page = 0
+        self.levels = [[0, 0, 0], [0, 0, 0]]  # [SET, RESET][axis]
+        self.level_info = (0, 0, 0)  # polarity, clipped mask, averaging
+        self.data_ready = False
+        self.error: tuple[int, int, int] | None = None  # code, request type, detail
+        self.busy_until = 0.0
+        self.accel_averaging = 1
+        self.fifo_config = (0x03, int(m.StreamFlag.FLIP), 1, 0)
+        self.fifo: deque[tuple[int, bytes]] = deque()
+        self.fifo_capacity = 0
+        self.fifo_dropped = 0
+        self.fifo_taken = 0
+        self.cal_pointer = 0
+        self.pending_address: int | None = None
+
+    # --- FIFO (the board's stream goes here instead of into frames) ----------------------------
+    def _fifo_push(self, counter: int, sample: bytes) -> bool:
+        if len(self.fifo) >= self.fifo_capacity:
+            self.fifo_dropped += 1
+            return False
+        self.fifo.append((counter, sample))
+        return True
+
+    # --- bus side -------------------------------------------------------------------------------
+    def _now(self) -> float:
+        return self.board.clock.monotonic()
+
+    def _busy(self) -> bool:
+        return self._now() < self.busy_until
+
+    def status(self) -> int:
+        s = Status.NONE
+        if self._busy():
+            s |= Status.BUSY
+        if self.data_ready and not self._busy():
+            s |= Status.DATA_READY
+        if self.board.reset_flag:
+            s |= Status.RESET
+        if self.error is not None:
+            s |= Status.ERROR
+        if self.fifo_dropped:
+            s |= Status.FIFO_OVERFLOW
+        if storage.active_record(self.board.nvm.read(0, storage.STORAGE_SIZE)) is not None:
+            s |= Status.CAL_VALID
+        if self.board.stream is not None:
+            s |= Status.STREAMING
+        return int(s)
+
+    def write(self, wire: bytes) -> None:
+        """A write message: register, data, CRC-16, PEC. Raises Nack for what a target would NACK."""
+        self.board.service()
+        try:
+            reg, data = r.decode_write(self.address, wire)
+        except r.IntegrityError:
+            raise Nack("integrity") from None
+        try:
+            register = Reg(reg)
+        except ValueError:
+            raise Nack(f"no register 0x{reg:02X}") from None
+        handler = getattr(self, f"_write_{register.name.lower()}", None)
+        if handler is None:
+            raise Nack(f"register {register.name} is read-only")
+        handler(bytes(data))
+
+    def read(self, reg: int) -> bytes:
+        """The bytes the target clocks out after the pointer ``reg``: data, CRC-16, PEC."""
+        self.board.service()
+        try:
+            register = Reg(reg)
+        except ValueError:
+            raise Nack(f"no register 0x{reg:02X}") from None
+        handler = getattr(self, f"_read_{register.name.lower()}", None)
+        if handler is None:
+            raise Nack(f"register {register.name} is write-only")
+        data = handler()
+        size = r.REGISTER_SIZES[register]
+        data = data.ljust(size, b"\x00")[:size]
+        return r.encode_read_reply(self.address, reg, data)
+
+    # --- commands -------------------------------------------------------------------------------
+    def _run(self, request: m.Message) -> m.Message | None:
+        """Execute through the firmware core; a refusal lands in ERROR, the reply otherwise."""
+        self.error = None
+        reply, work = self.board.execute(request)
+        self.busy_until = self._now() + work
+        if isinstance(reply, m.ErrorReply):
+            self.error = (reply.code, reply.request_type, reply.detail)
+            return None
+        return reply
+
+    def _refuse(self, code: m.ErrorCode, request_type: int = 0, detail: int = 0) -> None:
+        self.error = (int(code), request_type, detail)
+
+    def _write_control(self, data: bytes) -> None:
+        if len(data) != 1:
+            raise Nack("CONTROL takes one byte")
+        bits = data[0]
+        if self._busy() and bits != Control.ACK_RESET:
+            self._refuse(m.ErrorCode.BUSY)
+            return
+        if bin(bits).count("1") != 1:
+            self._refuse(m.ErrorCode.BAD_ARGUMENT, 0, bits)
+            return
+        command = Control(bits)
+        if command is Control.FLIP_SET:
+            self._run(m.Flip(m.Polarity.SET))
+        elif command is Control.FLIP_RESET:
+            self._run(m.Flip(m.Polarity.RESET))
+        elif command is Control.START_MEASUREMENT:
+            self.data_ready = False
+            mask, averaging = self.meas_config
+            reply = self._run(m.ReadRaw(mask, averaging))
+            if isinstance(reply, m.ReadRawReply):
+                self._store_levels(mask, reply.polarity, reply.clipped_mask, reply.sums, averaging)
+                self.data_ready = True
+        elif command is Control.START_SEQUENCE:
+            self.data_ready = False
+            repeat, count = self.seq_config
+            reply = self._run(m.RunSequence(repeat, tuple(self.seq_steps[:count])))
+            if isinstance(reply, m.RunSequenceReply):
+                self.result = reply.pack()
+                for i, sample in enumerate(reply.samples):
+                    mask = reply.sample_masks[i % len(reply.sample_masks)]
+                    averaging = [s.arg_b for s in self.seq_steps[:count] if s.op == m.SequenceOp.SAMPLE]
+                    avg = averaging[(i % len(reply.sample_masks))]
+                    self._store_levels(mask, sample.polarity, sample.clipped_mask, sample.sums, avg)
+                self.data_ready = True
+        elif command is Control.RESET:
+            self._run(m.Reset())
+            self.board.complete_reset()
+            self.board.stream_sink = self._fifo_push
+            new_address = self.pending_address
+            self._reboot_state()
+            if new_address is not None:
+                self.address = new_address
+        elif command is Control.ACK_RESET:
+            self.board.reset_flag = False
+        elif command is Control.FIFO_START:
+            mask, flags, averaging, period = self.fifo_config
+            reply = self._run(m.StreamStart(mask, flags, averaging, period))
+            if isinstance(reply, m.StreamStartReply):
+                self.fifo.clear()
+                self.fifo_dropped = 0
+                self.fifo_taken = 0
+                self.fifo_capacity = max(1, self.board.tx_buffer_bytes // reply.sample_size)
+        elif command is Control.FIFO_STOP:
+            reply = self._run(m.StreamStop())
+            if isinstance(reply, m.StreamStopReply):
+                self.fifo_taken = reply.samples_sent
+
+    def _store_levels(self, mask: int, polarity: int, clipped: int, sums: tuple[int, ...], averaging: int) -> None:
+        row = 0 if polarity == m.Polarity.SET else 1
+        for axis, value in zip(m.mask_to_axes(mask), sums):
+            self.levels[row][axis.value] = value
+        self.level_info = (polarity, clipped, averaging)
+
+    # --- registers ------------------------------------------------------------------------------
+    def _read_who_am_i(self) -> bytes:
+        return bytes([r.WHO_AM_I_VALUE])
+
+    def _read_protocol_version(self) -> bytes:
+        return bytes([PROTOCOL_VERSION])
+
+    def _info(self, start: int, end: int) -> bytes:
+        return self.board.identify_reply().pack()[start:end]
+
+    def _read_info_0(self) -> bytes:
+        return self._info(0, 25)
+
+    def _read_info_1(self) -> bytes:
+        return self._info(25, 50)
+
+    def _read_info_2(self) -> bytes:
+        return self._info(50, 74)
+
+    def _read_status(self) -> bytes:
+        return bytes([self.status()])
+
+    def _read_error(self) -> bytes:
+        code, request, detail = self.error or (0, 0, 0)
+        return struct.pack("<BBH", code, request, detail)
+
+    def _write_meas_config(self, data: bytes) -> None:
+        self.meas_config = struct.unpack("<BH", self._exact(data, 3))
+
+    def _read_meas_config(self) -> bytes:
+        return struct.pack("<BH", *self.meas_config)
+
+    def _read_state(self) -> bytes:
+        reply, _ = self.board.execute(m.GetState())
+        return reply.pack()
+
+    def _write_seq_config(self, data: bytes) -> None:
+        repeat, count = struct.unpack("<HB", self._exact(data, 3))
+        self.seq_config = (repeat, min(count, m.MAX_SEQUENCE_STEPS))
+
+    def _read_seq_config(self) -> bytes:
+        return struct.pack("<HB", *self.seq_config)
+
+    def _steps_page(self, page: int, data: bytes | None) -> bytes:
+        base = page * r.SEQ_STEPS_PER_PAGE
+        if data is not None:
+            raw = self._exact(data, 16)
+            for i in range(r.SEQ_STEPS_PER_PAGE):
+                self.seq_steps[base + i] = m.SequenceStep(*struct.unpack_from("<BBH", raw, 4 * i))
+            return b""
+        return b"".join(struct.pack("<BBH", s.op, s.arg_a, s.arg_b)
+                        for s in self.seq_steps[base:base + r.SEQ_STEPS_PER_PAGE])
+
+    def _write_seq_steps_0(self, data: bytes) -> None:
+        self._steps_page(0, data)
+
+    def _write_seq_steps_1(self, data: bytes) -> None:
+        self._steps_page(1, data)
+
+    def _write_seq_steps_2(self, data: bytes) -> None:
+        self._steps_page(2, data)
+
+    def _write_seq_steps_3(self, data: bytes) -> None:
+        self._steps_page(3, data)
+
+    def _read_seq_steps_0(self) -> bytes:
+        return self._steps_page(0, None)
+
+    def _read_seq_steps_1(self) -> bytes:
+        return self._steps_page(1, None)
+
+    def _read_seq_steps_2(self) -> bytes:
+        return self._steps_page(2, None)
+
+    def _read_seq_steps_3(self) -> bytes:
+        return self._steps_page(3, None)
+
+    def _read_result_length(self) -> bytes:
+        return struct.pack("<H", len(self.result))
+
+    def _write_result_page(self, data: bytes) -> None:
+        self.result_page = self._exact(data, 1)[0]
+
+    def _read_result_page(self) -> bytes:
+        return bytes([self.result_page])
+
+    def _read_result_data(self) -> bytes:
+        start = self.result_page * r.MAX_REGISTER_DATA
+        return self.result[start:start + r.MAX_REGISTER_DATA]
+
+    def _read_levels(self) -> bytes:
+        return r.LEVELS.pack(*self.levels[0], *self.levels[1], *self.level_info)
+
+    def _dac(self, axis: int, data: bytes | None) -> bytes:
+        if data is not None:
+            (code,) = struct.unpack("<i", self._exact(data, 4))
+            self._run(m.SetCompensation(axis, code))
+            return b""
+        return struct.pack("<i", self.board.sensor.dac_codes[axis])
+
+    def _write_dac_x(self, data: bytes) -> None:
+        self._dac(0, data)
+
+    def _write_dac_y(self, data: bytes) -> None:
+        self._dac(1, data)
+
+    def _write_dac_z(self, data: bytes) -> None:
+        self._dac(2, data)
+
+    def _read_dac_x(self) -> bytes:
+        return self._dac(0, None)
+
+    def _read_dac_y(self) -> bytes:
+        return self._dac(1, None)
+
+    def _read_dac_z(self) -> bytes:
+        return self._dac(2, None)
+
+    def _read_temperature(self) -> bytes:
+        reply, _ = self.board.execute(m.ReadTemperature())
+        return reply.pack()
+
+    def _read_accel(self) -> bytes:
+        reply, _ = self.board.execute(m.ReadAccel(self.accel_averaging))
+        if isinstance(reply, m.ErrorReply):
+            raise Nack("no accelerometer on this board")
+        return reply.pack()
+
+    def _write_accel_averaging(self, data: bytes) -> None:
+        (value,) = struct.unpack("<H", self._exact(data, 2))
+        if not 1 <= value <= 1024:
+            self._refuse(m.ErrorCode.BAD_ARGUMENT, m.MessageType.READ_ACCEL, 1024)
+            return
+        self.accel_averaging = value
+
+    def _read_accel_averaging(self) -> bytes:
+        return struct.pack("<H", self.accel_averaging)
+
+    def _write_fifo_config(self, data: bytes) -> None:
+        self.fifo_config = struct.unpack("<BBHI", self._exact(data, 8))
+
+    def _read_fifo_config(self) -> bytes:
+        return struct.pack("<BBHI", *self.fifo_config)
+
+    def _sample_size(self) -> int:
+        mask, flags, _, _ = self.fifo_config
+        return m.stream_sample_size(mask, flags)
+
+    def _read_fifo_status(self) -> bytes:
+        oldest = self.fifo[0][0] if self.fifo else (self.board.stream.counter if self.board.stream else 0)
+        taken = self.board.stream.sent if self.board.stream else self.fifo_taken
+        return r.FIFO_STATUS.pack(len(self.fifo), self._sample_size(), oldest & 0xFFFFFFFF,
+                                  self.fifo_dropped & 0xFFFFFFFF, taken & 0xFFFFFFFF)
+
+    def _read_fifo_data(self) -> bytes:
+        size = self._sample_size()
+        fit = (r.MAX_REGISTER_DATA - 5) // size
+        take = list(self.fifo)[:fit]
+        first = take[0][0] if take else 0
+        return struct.pack("<IB", first & 0xFFFFFFFF, len(take)) + b"".join(s for _, s in take)
+
+    def _write_fifo_pop(self, data: bytes) -> None:
+        first, count = struct.unpack("<IB", self._exact(data, 5))
+        # idempotent: only samples from ``first`` on are released, so a repeated pop is harmless
+        while count and self.fifo and self.fifo[0][0] == first:
+            self.fifo.popleft()
+            first += 1
+            count -= 1
+
+    def _read_cal_info(self) -> bytes:
+        reply, _ = self.board.execute(m.CalInfo())
+        return reply.pack()
+
+    def _write_cal_pointer(self, data: bytes) -> None:
+        (self.cal_pointer,) = struct.unpack("<H", self._exact(data, 2))
+
+    def _read_cal_pointer(self) -> bytes:
+        return struct.pack("<H", self.cal_pointer)
+
+    def _read_cal_data(self) -> bytes:
+        record = storage.active_record(self.board.nvm.read(0, storage.STORAGE_SIZE))
+        if record is None:
+            return b""
+        return record.data[self.cal_pointer:self.cal_pointer + r.CAL_CHUNK]
+
+    def _write_cal_write(self, data: bytes) -> None:
+        if len(data) < 2 or len(data) > 2 + r.CAL_CHUNK:
+            raise Nack("CAL_WRITE takes an offset and up to 24 bytes")
+        (offset,) = struct.unpack_from("<H", data)
+        self._run(m.CalWriteData(offset, data[2:]))
+
+    def _write_cal_command(self, data: bytes) -> None:
+        op, length, crc, fmt = struct.unpack("<BHHH", self._exact(data, 7))
+        if op == r.CalOp.BEGIN:
+            self._run(m.CalWriteBegin(length, crc, fmt))
+        elif op == r.CalOp.COMMIT:
+            self._run(m.CalWriteCommit())
+        elif op == r.CalOp.ERASE:
+            self._run(m.CalErase())
+        else:
+            self._refuse(m.ErrorCode.BAD_ARGUMENT, 0, op)
+
+    def _write_address(self, data: bytes) -> None:
+        new, key = self._exact(data, 2)
+        if key != r.ADDRESS_CHANGE_KEY or not 0x08 <= new <= 0x77:
+            self._refuse(m.ErrorCode.BAD_ARGUMENT, 0, new)
+            return
+        self.pending_address = new
+
+    @staticmethod
+    def _exact(data: bytes, size: int) -> bytes:
+        if len(data) != size:
+            raise Nack(f"{len(data)} data bytes, the register holds {size}")
+        return data
+
+
+class FakeSMBus:
+    """The part of smbus2.SMBus the I2C link uses, with a simulated board on the bus."""
+
+    def __init__(self, target: I2CRegisterFile, bus: int = 0, *, nack_rate: float = 0.0, nack_at: int = 0,
+                 bit_flip_rate: float = 0.0, seed: int = 1) -> None:
+        self.target = target
+        self.bus = bus
+        self.pec = True
+        self.transfers = 0
+        self.nack_rate = nack_rate
+        self.nack_at = nack_at
+        self.bit_flip_rate = bit_flip_rate
+        self.bits_flipped = 0
+        self._rng = np.random.default_rng([seed, 0x12C])
+        self.closed = False
+
+    # --- faults ---------------------------------------------------------------------------------
+    def _flip_bits(self, data: bytes) -> bytes:
+        if self.bit_flip_rate <= 0 or not data:
+            return data
+        bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8))
+        flips = self._rng.random(bits.size) < self.bit_flip_rate
+        if not flips.any():
+            return data
+        self.bits_flipped += int(flips.sum())
+        return np.packbits(bits ^ flips.astype(np.uint8)).tobytes()
+
+    def _data_phase_nack(self) -> bool:
+        if self.nack_at and self.transfers >= self.nack_at:
+            return True
+        return self.nack_rate > 0 and self._rng.random() < self.nack_rate
+
+    # --- smbus2 interface -----------------------------------------------------------------------
+    def i2c_rdwr(self, *msgs: Any) -> None:
+        if self.closed:
+            raise OSError(errno.EBADF, "Bad file descriptor")
+        self.transfers += 1
+        for msg in msgs:
+            if msg.addr != self.target.address:
+                raise _nack_error(f"no device at 0x{msg.addr:02X}")
+        nack = self._data_phase_nack()
+        if len(msgs) == 1 and not msgs[0].flags & I2C_M_RD:
+            if nack:
+                raise _nack_error("data phase")
+            try:
+                self.target.write(self._flip_bits(bytes(msgs[0])))
+            except Nack as exc:
+                raise _nack_error(str(exc)) from None
+            return
+        if len(msgs) == 2 and not msgs[0].flags & I2C_M_RD and msgs[1].flags & I2C_M_RD and len(msgs[0]) == 1:
+            if nack:
+                raise _nack_error("data phase")
+            reg = self._flip_bits(bytes(msgs[0]))[0]
+            try:
+                reply = self.target.read(reg)
+            except Nack as exc:
+                raise _nack_error(str(exc)) from None
+            out = self._flip_bits(reply.ljust(msgs[1].len, b"\xff")[:msgs[1].len])
+            ctypes.memmove(msgs[1].buf, out, len(out))
+            return
+        raise OSError(errno.EINVAL, "unsupported combination of I2C messages")
+
+    def read_byte_data(self, i2c_addr: int, register: int, force: bool | None = None) -> int:
+        return self.read_i2c_block_data(i2c_addr, register, 1)[0]
+
+    def write_byte_data(self, i2c_addr: int, register: int, value: int, force: bool | None = None) -> None:
+        self.write_i2c_block_data(i2c_addr, register, [value])
+
+    def read_i2c_block_data(self, i2c_addr: int, register: int, length: int, force: bool | None = None) -> list[int]:
+        if length > SMBUS_BLOCK_MAX:
+            raise ValueError(f"Desired block length over {SMBUS_BLOCK_MAX} bytes")
+        from smbus2 import i2c_msg
+        write, read = i2c_msg.write(i2c_addr, [register]), i2c_msg.read(i2c_addr, length)
+        self.i2c_rdwr(write, read)
+        return list(read)
+
+    def write_i2c_block_data(self, i2c_addr: int, register: int, data: list[int], force: bool | None = None) -> None:
+        if len(data) > SMBUS_BLOCK_MAX:
+            raise ValueError(f"Data length cannot exceed {SMBUS_BLOCK_MAX} bytes")
+        from smbus2 import i2c_msg
+        self.i2c_rdwr(i2c_msg.write(i2c_addr, [register, *data]))
+
+    def close(self) -> None:
+        self.closed = True
+
+    def __enter__(self) -> "FakeSMBus":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def bus_for_url(url: str, clock=None) -> tuple[FakeSMBus, int]:
+    """The fake bus a ``mock-i2c://[ADDR][?...]`` string describes, and the address the host uses."""
+    netloc, config = parse_mock_url(url, scheme="mock-i2c", allow_netloc=True)
+    if netloc:
+        try:
+            host_address = int(netloc, 0)
+        except ValueError:
+            raise MockConfigError(f"mock-i2c://{netloc}: the address must be a number such as 0x2c") from None
+        if not 0x08 <= host_address <= 0x77:
+            raise MockConfigError(f"mock-i2c://{netloc}: a 7-bit address is 0x08..0x77")
+    else:
+        host_address = r.DEFAULT_ADDRESS
+    board = SimulatedBoard(config, clock=clock)
+    target = I2CRegisterFile(board, config["board_address"])
+    bus = FakeSMBus(target, nack_rate=config["nack_rate"], nack_at=config["nack_at"],
+                    bit_flip_rate=config["bit_flip_rate"], seed=config["seed"])
+    return bus, host_address
