@@ -108,7 +108,7 @@ class I2CRegisterFile:
             register = Reg(reg)
         except ValueError:
             raise Nack(f"no register 0x{reg:02X}") from None
-        handler = getattr(self, f"_write_{register.name.lower()}", None)
+        handler = self._paged_writers().get(register) or getattr(self, f"_write_{register.name.lower()}", None)
         if handler is None:
             raise Nack(f"register {register.name} is read-only")
         handler(bytes(data))
@@ -120,13 +120,27 @@ class I2CRegisterFile:
             register = Reg(reg)
         except ValueError:
             raise Nack(f"no register 0x{reg:02X}") from None
-        handler = getattr(self, f"_read_{register.name.lower()}", None)
+        handler = self._paged_readers().get(register) or getattr(self, f"_read_{register.name.lower()}", None)
         if handler is None:
             raise Nack(f"register {register.name} is write-only")
         data = handler()
         size = r.REGISTER_SIZES[register]
         data = data.ljust(size, b"\x00")[:size]
         return r.encode_read_reply(self.address, reg, data)
+
+    _STEP_PAGES = (Reg.SEQ_STEPS_0, Reg.SEQ_STEPS_1, Reg.SEQ_STEPS_2, Reg.SEQ_STEPS_3)
+    _DACS = (Reg.DAC_X, Reg.DAC_Y, Reg.DAC_Z)
+
+    def _paged_writers(self) -> dict:
+        """Registers that are one of a family (sequence pages, DACs), written through one method."""
+        out = {reg: (lambda data, i=i: self._steps_page(i, data)) for i, reg in enumerate(self._STEP_PAGES)}
+        out.update({reg: (lambda data, i=i: self._dac(i, data)) for i, reg in enumerate(self._DACS)})
+        return out
+
+    def _paged_readers(self) -> dict:
+        out = {reg: (lambda i=i: self._steps_page(i, None)) for i, reg in enumerate(self._STEP_PAGES)}
+        out.update({reg: (lambda i=i: self._dac(i, None)) for i, reg in enumerate(self._DACS)})
+        return out
 
     # --- commands -------------------------------------------------------------------------------
     def _run(self, request: m.Message) -> m.Message | None:
@@ -258,30 +272,6 @@ class I2CRegisterFile:
         return b"".join(struct.pack("<BBH", s.op, s.arg_a, s.arg_b)
                         for s in self.seq_steps[base:base + r.SEQ_STEPS_PER_PAGE])
 
-    def _write_seq_steps_0(self, data: bytes) -> None:
-        self._steps_page(0, data)
-
-    def _write_seq_steps_1(self, data: bytes) -> None:
-        self._steps_page(1, data)
-
-    def _write_seq_steps_2(self, data: bytes) -> None:
-        self._steps_page(2, data)
-
-    def _write_seq_steps_3(self, data: bytes) -> None:
-        self._steps_page(3, data)
-
-    def _read_seq_steps_0(self) -> bytes:
-        return self._steps_page(0, None)
-
-    def _read_seq_steps_1(self) -> bytes:
-        return self._steps_page(1, None)
-
-    def _read_seq_steps_2(self) -> bytes:
-        return self._steps_page(2, None)
-
-    def _read_seq_steps_3(self) -> bytes:
-        return self._steps_page(3, None)
-
     def _read_result_length(self) -> bytes:
         return struct.pack("<H", len(self.result))
 
@@ -304,24 +294,6 @@ class I2CRegisterFile:
             self._run(m.SetCompensation(axis, code))
             return b""
         return struct.pack("<i", self.board.sensor.dac_codes[axis])
-
-    def _write_dac_x(self, data: bytes) -> None:
-        self._dac(0, data)
-
-    def _write_dac_y(self, data: bytes) -> None:
-        self._dac(1, data)
-
-    def _write_dac_z(self, data: bytes) -> None:
-        self._dac(2, data)
-
-    def _read_dac_x(self) -> bytes:
-        return self._dac(0, None)
-
-    def _read_dac_y(self) -> bytes:
-        return self._dac(1, None)
-
-    def _read_dac_z(self) -> bytes:
-        return self._dac(2, None)
 
     def _read_temperature(self) -> bytes:
         reply, _ = self.board.execute(m.ReadTemperature())
