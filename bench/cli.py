@@ -16,6 +16,8 @@ from drivers import (CompassBoard, CompassError, CompassTimeoutError, DeviceErro
                      ProtocolError, open_board)
 from firmware_protocol.messages import Axis
 
+import numpy as np
+
 from . import __version__
 from .conditioning import bridge_to_field_a_per_m, flip_signal
 
@@ -159,24 +161,31 @@ def cmd_heading(args: argparse.Namespace) -> int:
     if not args.interval >= 0:
         raise UsageError(f"--interval {args.interval}: must be 0 or more seconds")
     live = args.count is None and not args.json and sys.stdout.isatty()
+    if args.cal and args.raw:
+        raise UsageError("--cal and --raw exclude each other: --raw uses no calibration at all")
+    file_record = _load_cal_file(args.cal) if args.cal else None
     with _open(args) as board:
         if args.averaging > board.info.max_averaging:
             raise UsageError(f"--averaging {args.averaging}: this board averages at most "
                              f"{board.info.max_averaging}")
+        record, source = _calibration_for(board, file_record, args)
         n = 0
         while args.count is None or n < args.count:
             reading = read_heading(board, averaging=args.averaging, flip=not args.no_flip)
             n += 1
             data = reading.as_dict()
-            data["calibration"] = "none"
+            if record is not None:
+                data.update(_apply_record_to_reading(board, record, reading))
+            data["calibration"] = source
             if args.json:
                 print(json.dumps(data, allow_nan=False), flush=True)
             else:
                 tilt = (f"  pitch {reading.pitch_deg:+6.1f}  roll {reading.roll_deg:+6.1f}"
                         if reading.pitch_deg is not None else "")
                 warn = "  ADC CLIPPED" if reading.clipped else ""
-                text = (f"heading {reading.heading_deg:7.2f} deg  {reading.segment.name:2s}{tilt}"
-                        f"  {'flipped' if reading.flip else 'NO FLIP'}  uncalibrated{warn}")
+                true = f"  true {data['true_heading_deg']:7.2f}" if "true_heading_deg" in data else ""
+                text = (f"heading {data['heading_deg']:7.2f} deg  {data['segment']:2s}{true}{tilt}"
+                        f"  {'flipped' if reading.flip else 'NO FLIP'}  calibration: {source}{warn}")
                 if live:
                     sys.stdout.write("\r\x1b[K" + text)
                     sys.stdout.flush()
@@ -185,6 +194,68 @@ def cmd_heading(args: argparse.Namespace) -> int:
             if args.count is None or n < args.count:
                 board.clock.sleep(args.interval)
     return EXIT_OK
+
+
+def _load_cal_file(path: str):
+    from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
+    try:
+        text = open(path, encoding="utf-8").read()
+    except FileNotFoundError:
+        raise UsageError(f"--cal {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--cal {path}: cannot read: {exc}") from None
+    try:
+        return CalibrationRecord.from_json_dict(json.loads(text))
+    except json.JSONDecodeError as exc:
+        raise UsageError(f"--cal {path}: not JSON: {exc.msg} at line {exc.lineno}") from None
+    except CalibrationRecordError as exc:
+        raise UsageError(f"--cal {path}: {exc}") from None
+
+
+def _board_record(board: CompassBoard):
+    from firmware_protocol.calibration import RECORD_FORMAT, CalibrationRecord, CalibrationRecordError
+    stored = board.cal_read()
+    if stored is None:
+        return None
+    fmt, data = stored
+    if fmt != RECORD_FORMAT:
+        raise ProtocolError(f"the board holds a calibration of record format {fmt}; this tool reads "
+                            f"format {RECORD_FORMAT}", port=board.port)
+    try:
+        return CalibrationRecord.unpack(data)
+    except CalibrationRecordError as exc:
+        raise ProtocolError(f"the board's calibration record is not valid: {exc}", port=board.port) from None
+
+
+def _calibration_for(board: CompassBoard, file_record, args: argparse.Namespace):
+    if args.raw:
+        return None, "none"
+    if file_record is not None:
+        return file_record, f"file {args.cal}"
+    record = _board_record(board)
+    if record is None:
+        return None, "none"
+    return record, "board"
+
+
+def _apply_record_to_reading(board: CompassBoard, record, reading) -> dict:
+    from .calibration import calibrated_heading_deg
+    from .direction import segment_of_heading
+    b = np.array(reading.field_a_per_m)
+    accel = None
+    if record.dims == 3 and len(b) == 3 and board.info.accelerometer:
+        accel = np.array(board.read_accel(4).as_tuple())
+    if record.dims == 2:
+        b = b[:2]
+    elif len(b) != 3:
+        raise UsageError(f"the calibration is 3-D but the board on {board.port} has axes "
+                         f"{''.join(a.name.lower() for a in board.info.axes)}")
+    heading = float(calibrated_heading_deg(record, b, accel)[0])
+    out = {"heading_deg": heading, "segment": segment_of_heading(heading).name, "uncalibrated_heading_deg":
+           reading.heading_deg}
+    if record.declination_deg is not None:
+        out["true_heading_deg"] = (heading + record.declination_deg) % 360.0
+    return out
 
 
 def cmd_mock(args: argparse.Namespace) -> int:
@@ -252,7 +323,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
     p.add_argument("--interval", type=float, default=0.2, help="seconds between live readings (default 0.2)")
     p.add_argument("--no-flip", action="store_true", help="no offset cancellation, for comparison")
+    p.add_argument("--cal", metavar="FILE", help="use this calibration (JSON) instead of the board's stored one")
+    p.add_argument("--raw", action="store_true", help="use no calibration at all")
     p.set_defaults(func=cmd_heading)
+
+    from . import cli_cal
+    cli_cal.register(sub, common)
 
     p = sub.add_parser("mock", parents=[common], help="serve a simulated board on a pty or TCP port")
     p.add_argument("mockport", nargs="?", help="mock://?key=value&... choosing the simulated board")

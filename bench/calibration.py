@@ -1,0 +1,76 @@
+"""Calibration records in use: made from a fit, applied to readings (pure functions).
+
+The record's layout is the wire contract (firmware_protocol.calibration); this module is
+what the host does with one.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from firmware_protocol.calibration import IDENTITY3, CalibrationRecord
+
+from . import __version__
+from .direction import heading_deg
+from .fit import FitResult
+from .tilt import pitch_roll_deg, tilt_compensated_heading_deg
+
+
+def _pad3(matrix: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
+    m = np.eye(3)
+    a = np.array(matrix)
+    m[: a.shape[0], : a.shape[1]] = a
+    return tuple(tuple(float(x) for x in row) for row in m)
+
+
+def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", board_serial: str = "",
+                    accel_alignment: np.ndarray | None = None, declination_deg: float | None = None,
+                    now: float | None = None) -> CalibrationRecord:
+    report = {"gates": [g.as_dict() for g in fit.gates], "notes": list(fit.notes),
+              "offset_sigma": list(fit.offset_sigma), "n_excluded": fit.n_excluded, **fit.extra}
+    return CalibrationRecord(
+        model=fit.model.name, dims=fit.dims, offset=fit.offset, matrix=_pad3(fit.matrix),
+        rotation=_pad3(fit.rotation),
+        accel_alignment=IDENTITY3 if accel_alignment is None else tuple(tuple(float(x) for x in r)
+                                                                        for r in accel_alignment),
+        heading_offset_deg=fit.heading_offset_deg, declination_deg=declination_deg,
+        field_strength=fit.field_strength, residual_rms=fit.residual_rms, coverage=fit.coverage,
+        n_points=fit.n_points, created_unix_s=time.time() if now is None else now, unit=unit,
+        created_by=(created_by or f"compass-bench {__version__}")[:32], board_serial=board_serial[:16],
+        report=report)
+
+
+def corrected_field(record: CalibrationRecord, m: ArrayLike) -> np.ndarray:
+    """corrected = rotation @ matrix @ (m - offset), for readings of 2 or 3 components."""
+    v = np.atleast_2d(np.asarray(m, dtype=float))
+    n = v.shape[1]
+    full = np.zeros((len(v), 3))
+    full[:, :n] = v
+    c = (full - np.array(record.offset)) @ np.array(record.matrix).T @ np.array(record.rotation).T
+    return c[:, :n]
+
+
+def calibrated_heading_deg(record: CalibrationRecord, m: ArrayLike, accel_g: ArrayLike | None = None
+                           ) -> np.ndarray:
+    """Magnetic heading of readings under a calibration; tilt-compensated when 3-D with accelerometer."""
+    v = np.atleast_2d(np.asarray(m, dtype=float))
+    c = corrected_field(record, v)
+    if v.shape[1] == 3 and accel_g is not None:
+        f = np.atleast_2d(np.asarray(accel_g, dtype=float)) @ np.array(record.accel_alignment).T
+        h = tilt_compensated_heading_deg(c, f)
+    else:
+        h = heading_deg(c[:, 0], c[:, 1])
+    return (h + record.heading_offset_deg) % 360.0
+
+
+def accel_from_pitch_roll(pitch_deg: ArrayLike, roll_deg: ArrayLike) -> np.ndarray:
+    """The specific force a board at rest reads at that pitch and roll (inverse of pitch_roll_deg)."""
+    t = np.radians(np.asarray(pitch_deg, dtype=float))
+    p = np.radians(np.asarray(roll_deg, dtype=float))
+    return np.stack([np.sin(t), -np.sin(p) * np.cos(t), -np.cos(p) * np.cos(t)], axis=-1)
+
+
+__all__ = ["record_from_fit", "corrected_field", "calibrated_heading_deg", "accel_from_pitch_roll", "pitch_roll_deg"]

@@ -1,0 +1,292 @@
+"""Rotation captures: the rows a calibration is fitted from, their CSV form, and their coverage.
+
+CSV: a header row, then one reading per row. Columns x, y (required), z, pitch_deg,
+roll_deg, heading_deg (the known angle), flagged (1: saturated or upset, kept out of fits).
+Any consistent field unit. Other columns are ignored and said so.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Protocol, Sequence
+
+import numpy as np
+
+from drivers import CompassBoard
+from firmware_protocol.messages import Axis
+
+from .fit import coverage_2d, coverage_3d, fit_sphere, missing_directions
+from .procedures import read_field
+from .tilt import pitch_roll_deg
+
+KNOWN_COLUMNS = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "flagged")
+MAX_CSV_ROWS = 2_000_000
+
+
+class CaptureFileError(ValueError):
+    """A capture file that cannot be read as one: names the line and column."""
+
+
+@dataclass
+class Capture:
+    x: list[float] = field(default_factory=list)
+    y: list[float] = field(default_factory=list)
+    z: list[float] | None = None
+    pitch_deg: list[float] | None = None
+    roll_deg: list[float] | None = None
+    heading_deg: list[float] | None = None
+    flagged: list[bool] = field(default_factory=list)
+    ignored_columns: tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    @property
+    def dims(self) -> int:
+        return 3 if self.z is not None else 2
+
+    def field_array(self) -> np.ndarray:
+        cols = [self.x, self.y] + ([self.z] if self.z is not None else [])
+        return np.column_stack([np.asarray(c, dtype=float) for c in cols]) if len(self) else np.zeros((0, self.dims))
+
+    def columns(self) -> list[str]:
+        out = ["x", "y"]
+        for name in ("z", "pitch_deg", "roll_deg", "heading_deg"):
+            if getattr(self, name) is not None:
+                out.append(name)
+        return out + ["flagged"]
+
+    def append(self, b: Sequence[float], *, heading: float | None = None, pitch: float | None = None,
+               roll: float | None = None, flagged: bool = False) -> None:
+        self.x.append(float(b[0]))
+        self.y.append(float(b[1]))
+        if len(b) > 2:
+            if self.z is None:
+                self.z = []
+            self.z.append(float(b[2]))
+        for name, value in (("heading_deg", heading), ("pitch_deg", pitch), ("roll_deg", roll)):
+            if value is not None:
+                if getattr(self, name) is None:
+                    setattr(self, name, [])
+                getattr(self, name).append(float(value))
+        self.flagged.append(bool(flagged))
+
+    # --- CSV -------------------------------------------------------------------------------------
+    def to_csv_text(self) -> str:
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        names = self.columns()
+        writer.writerow(names)
+        for i in range(len(self)):
+            row = []
+            for name in names:
+                if name == "flagged":
+                    row.append(int(self.flagged[i]))
+                else:
+                    row.append(repr(float(getattr(self, name)[i])))
+            writer.writerow(row)
+        return out.getvalue()
+
+    def write_csv(self, path: str | os.PathLike[str]) -> None:
+        """Atomically: a killed capture leaves the old file or the whole new one, never half."""
+        write_atomic(Path(path), self.to_csv_text())
+
+
+def write_atomic(path: Path, text: str) -> None:
+    directory = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def read_csv(path: str | os.PathLike[str]) -> Capture:
+    try:
+        with open(path, newline="", encoding="utf-8") as handle:
+            return parse_csv(handle.read(), str(path))
+    except FileNotFoundError:
+        raise CaptureFileError(f"{path}: no such file") from None
+    except UnicodeDecodeError:
+        raise CaptureFileError(f"{path}: not a text (UTF-8) CSV file") from None
+    except IsADirectoryError:
+        raise CaptureFileError(f"{path}: is a directory, not a CSV file") from None
+
+
+def parse_csv(text: str, name: str = "capture") -> Capture:
+    rows = csv.reader(io.StringIO(text))
+    try:
+        header = next(rows)
+    except StopIteration:
+        raise CaptureFileError(f"{name}: empty file; expected a header row such as 'x,y' or 'x,y,z'") from None
+    except csv.Error as exc:
+        raise CaptureFileError(f"{name}: line 1: {exc}") from None
+    names = [h.strip().lower() for h in header]
+    if "x" not in names or "y" not in names:
+        raise CaptureFileError(f"{name}: line 1: the header needs columns x and y (found {','.join(names) or 'none'})")
+    if len(set(names)) != len(names):
+        raise CaptureFileError(f"{name}: line 1: a column name appears twice")
+    index = {n: i for i, n in enumerate(names)}
+    if ("pitch_deg" in index) != ("roll_deg" in index):
+        raise CaptureFileError(f"{name}: line 1: pitch_deg and roll_deg come together")
+    capture = Capture(ignored_columns=tuple(n for n in names if n not in KNOWN_COLUMNS))
+    for col in ("z", "pitch_deg", "roll_deg", "heading_deg"):
+        if col in index:
+            setattr(capture, col, [])
+    try:
+        for line_no, row in enumerate(rows, start=2):
+            if not row or all(not cell.strip() for cell in row):
+                continue
+            if len(capture) >= MAX_CSV_ROWS:
+                raise CaptureFileError(f"{name}: more than {MAX_CSV_ROWS} rows")
+            if len(row) != len(names):
+                raise CaptureFileError(f"{name}: line {line_no}: {len(row)} fields, the header has {len(names)}")
+            for col in ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg"):
+                if col not in index:
+                    continue
+                cell = row[index[col]].strip()
+                try:
+                    value = float(cell)
+                except ValueError:
+                    raise CaptureFileError(f"{name}: line {line_no}: {col}={cell!r} is not a number") from None
+                if not math.isfinite(value):
+                    raise CaptureFileError(f"{name}: line {line_no}: {col}={cell!r} is not finite")
+                target = capture.x if col == "x" else capture.y if col == "y" else getattr(capture, col)
+                target.append(value)
+            flag = row[index["flagged"]].strip() if "flagged" in index else "0"
+            if flag not in ("0", "1", ""):
+                raise CaptureFileError(f"{name}: line {line_no}: flagged={flag!r} must be 0 or 1")
+            capture.flagged.append(flag == "1")
+    except csv.Error as exc:
+        raise CaptureFileError(f"{name}: {exc}") from None
+    if len(capture) == 0:
+        raise CaptureFileError(f"{name}: a header but no readings")
+    return capture
+
+
+# --- coverage ------------------------------------------------------------------------------------
+
+def coverage(capture: Capture) -> tuple[float, str]:
+    """(fraction covered, what is missing) for a live display: sectors of the circle, or of the sphere."""
+    if len(capture) < 3:
+        return 0.0, "too few readings yet"
+    v = capture.field_array()
+    if capture.dims == 2:
+        center = fit_sphere(v)[0] if len(capture) >= 4 else v.mean(axis=0)
+        frac = coverage_2d(v, center)
+        angles = np.degrees(np.arctan2(v[:, 1] - center[1], v[:, 0] - center[0])) % 360
+        have = set((angles // 15).astype(int))
+        missing = [k for k in range(24) if k not in have]
+        return frac, "missing: " + _ranges(missing) if missing else "full circle"
+    center = fit_sphere(v)[0] if len(capture) >= 5 else v.mean(axis=0)
+    frac = coverage_3d(v, center)
+    gaps = missing_directions(v, center)
+    return frac, (f"{len(gaps)} of 50 sphere directions missing" if len(gaps) else "whole sphere")
+
+
+def _ranges(sectors: list[int]) -> str:
+    out, start, prev = [], None, None
+    for s in sectors + [None]:
+        if start is None:
+            start = prev = s
+        elif s is not None and s == prev + 1:
+            prev = s
+        else:
+            out.append(f"{start * 15}-{(prev + 1) * 15} deg")
+            start = prev = s
+    return ", ".join(out)
+
+
+# --- procedures ----------------------------------------------------------------------------------
+
+class Stage(Protocol):
+    """Something that turns the board: a turntable, a person, or the simulator."""
+
+    supports_tilt: bool
+
+    def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None: ...
+    def close(self) -> None: ...
+
+
+Progress = Callable[[int, int, str], None]
+
+
+def _reading(board: CompassBoard, averaging: int, accel_tilt: np.ndarray | None) -> tuple:
+    r = read_field(board, averaging=averaging)
+    pitch = roll = None
+    if board.info.accelerometer and Axis.Z in board.info.axes:
+        f = np.array(board.read_accel(4).as_tuple())
+        if accel_tilt is not None:
+            f = accel_tilt @ f
+        p, q = pitch_roll_deg(f)
+        pitch, roll = float(p), float(q)
+    return r.field_a_per_m, pitch, roll, bool(r.clipped)
+
+
+def level_accel(board: CompassBoard, stage: Stage | None, readings: int = 10) -> np.ndarray | None:
+    """The accelerometer's mean level reading (board level on the stage), or None without one."""
+    if not board.info.accelerometer:
+        return None
+    if stage is not None:
+        stage.move_to(0.0, 0.0, 0.0)
+    return np.mean([board.read_accel(4).as_tuple() for _ in range(readings)], axis=0)
+
+
+def capture_turntable(board: CompassBoard, stage: Stage, angles_deg: Iterable[float], *, averaging: int = 16,
+                      accel_tilt: np.ndarray | None = None, progress: Progress | None = None) -> Capture:
+    """Step the stage through known headings; each row records the angle as heading_deg."""
+    angles = list(angles_deg)
+    capture = Capture()
+    for i, angle in enumerate(angles):
+        stage.move_to(float(angle))
+        b, pitch, roll, clipped = _reading(board, averaging, accel_tilt)
+        capture.append(b, heading=float(angle) % 360.0, pitch=pitch, roll=roll, flagged=clipped)
+        if progress:
+            progress(i + 1, len(angles), coverage(capture)[1])
+    return capture
+
+
+def tumble_attitudes(count: int, max_tilt_deg: float, seed: int = 0) -> list[tuple[float, float, float]]:
+    """A deterministic path of (heading, pitch, roll) covering headings and tilts up to the limit."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        heading = (i * 360.0 * 0.618034) % 360.0
+        pitch = float(rng.uniform(-max_tilt_deg, max_tilt_deg))
+        roll = float(rng.uniform(-max_tilt_deg, max_tilt_deg))
+        out.append((heading, pitch, roll))
+    return out
+
+
+def capture_free(board: CompassBoard, count: int, *, stage: Stage | None = None, max_tilt_deg: float = 0.0,
+                 averaging: int = 16, interval_s: float = 0.0, accel_tilt: np.ndarray | None = None,
+                 progress: Progress | None = None, seed: int = 0) -> Capture:
+    """Readings while the board is turned by hand (no known angles). With a simulated stage the
+    'hand' follows :func:`tumble_attitudes` (level when max_tilt_deg is 0)."""
+    capture = Capture()
+    path = tumble_attitudes(count, max_tilt_deg, seed)
+    for i in range(count):
+        if stage is not None:
+            h, p, r = path[i]
+            stage.move_to(h, p if stage.supports_tilt else 0.0, r if stage.supports_tilt else 0.0)
+        elif interval_s > 0:
+            board.clock.sleep(interval_s)
+        b, pitch, roll, clipped = _reading(board, averaging, accel_tilt)
+        capture.append(b, pitch=pitch, roll=roll, flagged=clipped)
+        if progress:
+            progress(i + 1, count, coverage(capture)[1])
+    return capture

@@ -1,0 +1,328 @@
+"""compass-bench commands for calibration and true north: capture, fit, apply, cal, budget, declination."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers import CompassBoard
+
+from .cli import EXIT_OK, UsageError, _board_record, _emit, _load_cal_file, _open
+from .progress import ProgressBar
+
+
+def _finite(value: float, flag: str) -> float:
+    if not math.isfinite(value):
+        raise UsageError(f"{flag} {value}: must be a finite number")
+    return value
+
+
+# --- capture --------------------------------------------------------------------------------------
+
+def simulation_behind(board: CompassBoard):
+    """The in-process simulated board behind a mock:// or mock-i2c:// port, or None."""
+    link = getattr(board.transport, "link", None)
+    serial_port = getattr(link, "serial", None)
+    sim = getattr(serial_port, "simulation", None)
+    if sim is not None:
+        return sim
+    bus = getattr(link, "bus", None)
+    target = getattr(bus, "target", None)
+    return getattr(target, "board", None)
+
+
+def open_stage(spec: str, board: CompassBoard):
+    if spec == "mock":
+        sim = simulation_behind(board)
+        if sim is None:
+            raise UsageError("--stage mock turns the in-process simulated board: use it with --port mock://... "
+                             "or mock-i2c://...")
+        from mocks.stage import SimulatedStage
+        return SimulatedStage(sim)
+    raise UsageError(f"--stage {spec!r}: this version knows the stage 'mock' (the simulated turntable)")
+
+
+def cmd_capture(args: argparse.Namespace) -> int:
+    from .capture import capture_free, capture_turntable, coverage, level_accel
+    from .fit import FitRefused, accel_tilt_from_level, fit_capture
+    from .plots import lissajous_png
+
+    if args.steps < 4:
+        raise UsageError(f"--steps {args.steps}: a rotation needs at least 4 steps (36 recommended)")
+    if args.stage is None and not args.free:
+        raise UsageError("capture needs --stage STAGE (turntable steps) or --free (turned by hand)")
+    csv_path = Path(args.csv)
+    if not csv_path.parent.exists() and str(csv_path.parent):
+        raise UsageError(f"--csv {args.csv}: the folder {csv_path.parent} does not exist")
+    with _open(args) as board:
+        stage = open_stage(args.stage, board) if args.stage else None
+        progress = ProgressBar("capture", quiet=args.json)
+        level = level_accel(board, stage)
+        tilt = accel_tilt_from_level(level) if level is not None else None
+        if args.free:
+            capture = capture_free(board, args.steps, stage=stage, max_tilt_deg=args.tumble_deg,
+                                   averaging=args.averaging, interval_s=args.interval, accel_tilt=tilt,
+                                   progress=progress)
+        else:
+            angles = [i * 360.0 / args.steps for i in range(args.steps)]
+            capture = capture_turntable(board, stage, angles, averaging=args.averaging, accel_tilt=tilt,
+                                        progress=progress)
+        if stage is not None:
+            stage.move_to(0.0)
+    capture.write_csv(csv_path)
+    frac, missing = coverage(capture)
+    data: dict[str, Any] = {"csv": str(csv_path), "rows": len(capture), "coverage": frac, "missing": missing,
+                            "flagged": sum(capture.flagged)}
+    raw = capture.field_array()
+    corrected = strength = None
+    try:
+        fit = fit_capture(raw, heading_deg_known=capture.heading_deg,
+                          accel_g=_accel_of(capture), flags=capture.flagged)
+        corrected, strength = fit.apply(raw), fit.field_strength
+        data["fit_model"] = fit.model.name
+        data["field_strength"] = strength
+    except FitRefused as exc:
+        data["fit_refused"] = str(exc)
+    png = Path(args.png) if args.png else csv_path.with_suffix(".png")
+    lissajous_png(png, raw, corrected, strength=strength, title=f"Lissajous test diagram: {csv_path.name}")
+    data["png"] = str(png)
+    lines = [f"captured {len(capture)} readings to {csv_path} ({missing}, coverage {frac:.0%})",
+             f"Lissajous diagram: {png}"]
+    if "fit_refused" in data:
+        lines.append(data["fit_refused"])
+    _emit(args, "\n".join(lines), data)
+    return EXIT_OK
+
+
+def _accel_of(capture) -> np.ndarray | None:
+    if capture.pitch_deg is None or capture.z is None:
+        return None
+    from .calibration import accel_from_pitch_roll
+    return accel_from_pitch_roll(capture.pitch_deg, capture.roll_deg)
+
+
+# --- offline fit and apply ------------------------------------------------------------------------
+
+def _read_capture(path: str):
+    from .capture import CaptureFileError, read_csv
+    try:
+        return read_csv(path)
+    except CaptureFileError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    from .calibration import record_from_fit
+    from .fit import FitRefused, fit_capture
+    capture = _read_capture(args.file)
+    expected = None if args.expected_field is None else _finite(args.expected_field, "--expected-field")
+    if expected is not None and expected <= 0:
+        raise UsageError(f"--expected-field {expected}: must be positive, in the file's unit")
+    try:
+        fit = fit_capture(capture.field_array(), heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
+                          flags=capture.flagged, expected_strength=expected)
+    except FitRefused as exc:
+        raise UsageError(f"{args.file}: {exc}") from None
+    record = record_from_fit(fit, unit=args.unit, created_by=f"compass-bench fit {Path(args.file).name}"[:32])
+    data = record.to_json_dict()
+    if capture.ignored_columns:
+        data["report"]["ignored_columns"] = list(capture.ignored_columns)
+    if args.out:
+        from .capture import write_atomic
+        write_atomic(Path(args.out), json.dumps(data, indent=1) + "\n")
+    human = (f"model {record.model}, field strength {record.field_strength:.5g} {record.unit}, residual "
+             f"{record.residual_rms:.3%}, coverage {record.coverage:.0%}, {record.n_points} points\n"
+             f"offset {', '.join(f'{x:.5g}' for x in record.offset[:record.dims])}")
+    _emit(args, human, data)
+    return EXIT_OK
+
+
+def _declination_arg(args: argparse.Namespace) -> float | None:
+    if args.declination is not None:
+        if not -180 <= args.declination <= 180:
+            raise UsageError(f"--declination {args.declination}: must be within -180..180 (east positive)")
+        return args.declination
+    if args.lat is not None or args.lon is not None:
+        if args.lat is None or args.lon is None:
+            raise UsageError("--lat and --lon come together")
+        from .truenorth import wmm_field
+        try:
+            return wmm_field(args.lat, args.lon, args.alt_km, args.date).declination_deg
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    return None
+
+
+def cmd_apply(args: argparse.Namespace) -> int:
+    import sys
+
+    from .calibration import calibrated_heading_deg
+    from .direction import segment_of_heading
+    record = _load_cal_file(args.cal)
+    capture = _read_capture(args.file)
+    if record.dims == 3 and capture.dims != 3:
+        raise UsageError(f"{args.file}: the calibration is 3-D but the file has no z column")
+    declination = _declination_arg(args)
+    if declination is None:
+        declination = record.declination_deg
+    m = capture.field_array()[:, :record.dims]
+    accel = _accel_of(capture) if record.dims == 3 else None
+    headings = calibrated_heading_deg(record, m, accel)
+    for i, heading in enumerate(headings):
+        row: dict[str, Any] = {"heading_deg": float(heading), "segment": segment_of_heading(float(heading)).name,
+                               "tilt_compensated": accel is not None}
+        if declination is not None:
+            row["true_heading_deg"] = float((heading + declination) % 360.0)
+        if capture.heading_deg is not None:
+            row["reference_heading_deg"] = capture.heading_deg[i]
+        if capture.flagged[i]:
+            row["flagged"] = True
+        if args.json:
+            sys.stdout.write(json.dumps(row) + "\n")
+        else:
+            true = f"  true {row['true_heading_deg']:7.2f}" if "true_heading_deg" in row else ""
+            sys.stdout.write(f"{row['heading_deg']:7.2f} deg {row['segment']:2s}{true}\n")
+    return EXIT_OK
+
+
+# --- the board's calibration storage ------------------------------------------------------------------
+
+def cmd_cal(args: argparse.Namespace) -> int:
+    from firmware_protocol.calibration import RECORD_FORMAT
+    record = _load_cal_file(args.file) if args.action == "write" else None
+    with _open(args) as board:
+        if args.action == "show":
+            info = board.cal_info()
+            current = _board_record(board)
+            if current is None:
+                _emit(args, f"board {board.info.serial_number}: no calibration stored",
+                      {"calibration": None, "serial_number": board.info.serial_number})
+                return EXIT_OK
+            data = current.to_json_dict()
+            data["storage"] = {"generation": info.generation, "slot": info.slot, "length": info.length}
+            _emit(args, json.dumps(data, indent=1), data)
+        elif args.action == "write":
+            assert record is not None
+            generation = board.cal_write(record.pack(), RECORD_FORMAT)
+            _emit(args, f"calibration written to {board.info.serial_number} (generation {generation}) and read "
+                        f"back identical", {"written": True, "generation": generation})
+        else:
+            board.cal_erase()
+            _emit(args, f"calibration erased on {board.info.serial_number}", {"erased": True})
+    return EXIT_OK
+
+
+# --- budget and declination ---------------------------------------------------------------------------
+
+def cmd_budget(args: argparse.Namespace) -> int:
+    from .budget import budget
+    given = {k: getattr(args, k) for k in ("offset_pct", "ds_pct", "beta_deg", "interference_pct",
+                                           "declination_error_deg", "tilt_deg", "inclination_deg", "adc_bits",
+                                           "signal_fs_pct")}
+    for key, value in given.items():
+        if value is not None:
+            _finite(float(value), "--" + key.replace("_", "-"))
+    if args.adc_bits is not None and not 2 <= args.adc_bits <= 32:
+        raise UsageError(f"--adc-bits {args.adc_bits}: must be 2..32")
+    if args.signal_fs_pct is not None and not 0 < args.signal_fs_pct <= 100:
+        raise UsageError(f"--signal-fs-pct {args.signal_fs_pct}: must be within (0, 100]")
+    if args.inclination_deg is not None and not -90 <= args.inclination_deg <= 90:
+        raise UsageError(f"--inclination-deg {args.inclination_deg}: must be within -90..90")
+    if all(v is None for v in given.values()):
+        raise UsageError("budget needs at least one error source, e.g. --offset-pct 1 --ds-pct 1 --beta-deg 1")
+    try:
+        result = budget(**given)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    lines = [f"{name:18s} {value:8.3f} deg" for name, value in result["terms"].items()]
+    lines.append(f"{'total (RSS)':18s} {result['total_deg']:8.3f} deg")
+    _emit(args, "\n".join(lines), result)
+    return EXIT_OK
+
+
+def cmd_declination(args: argparse.Namespace) -> int:
+    import sys
+
+    from .truenorth import wmm_field
+    try:
+        result = wmm_field(args.lat, args.lon, args.alt_km, args.date)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if result.warning:
+        print(f"compass-bench: warning: {result.warning}", file=sys.stderr)
+    human = (f"declination {result.declination_deg:+.2f} deg (east positive), inclination "
+             f"{result.inclination_deg:+.2f} deg, total {result.total_intensity_nt:.0f} nT, horizontal "
+             f"{result.horizontal_intensity_nt:.0f} nT ({result.model}, {result.decimal_year:.3f})")
+    _emit(args, human, result.as_dict())
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("capture", parents=[common], help="capture a rotation (turntable or free) to CSV + Lissajous PNG")
+    p.add_argument("--stage", help="the turntable: mock (the simulated one)")
+    p.add_argument("--csv", required=True, help="the CSV file to write")
+    p.add_argument("--free", action="store_true", help="turned by hand: no known angles")
+    p.add_argument("--steps", type=int, default=36, help="turntable steps, or readings with --free (default 36)")
+    p.add_argument("--tumble-deg", type=float, default=0.0, help="with --free on a simulated stage: tilt up to this")
+    p.add_argument("--interval", type=float, default=0.2, help="seconds between --free readings by hand")
+    p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level")
+    p.add_argument("--png", help="the Lissajous diagram (default: the CSV's name with .png)")
+    p.set_defaults(func=cmd_capture)
+
+    p = sub.add_parser("fit", parents=[common], help="fit a calibration to a capture file (offline)")
+    p.add_argument("file")
+    p.add_argument("--expected-field", type=float, help="the field strength expected, in the file's unit")
+    p.add_argument("--unit", default="A/m", help="the file's field unit, recorded (default A/m)")
+    p.add_argument("--out", help="also write the calibration JSON to this file")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("apply", parents=[common], help="headings of a capture file under a calibration (offline)")
+    p.add_argument("file")
+    p.add_argument("--cal", required=True, help="calibration JSON")
+    _true_north_args(p)
+    p.set_defaults(func=cmd_apply)
+
+    p = sub.add_parser("cal", parents=[common], help="the board's stored calibration: show, write FILE, erase")
+    p.add_argument("action", choices=("show", "write", "erase"))
+    p.add_argument("file", nargs="?", help="with write: the calibration JSON")
+    p.set_defaults(func=_cal_checked)
+
+    p = sub.add_parser("budget", parents=[common], help="system error budget (note Table 2, eq. 16)")
+    p.add_argument("--offset-pct", type=float, help="Vox = Voy = P %% of the signal amplitude")
+    p.add_argument("--ds-pct", type=float, help="sensitivity difference, %%")
+    p.add_argument("--beta-deg", type=float, help="non-orthogonality, degrees")
+    p.add_argument("--interference-pct", type=float, help="hard iron Hix = Hiy = P %% of He")
+    p.add_argument("--declination-error-deg", type=float, help="declination error, degrees")
+    p.add_argument("--tilt-deg", type=float, help="tilt, degrees (with --inclination-deg)")
+    p.add_argument("--inclination-deg", type=float, help="inclination, degrees")
+    p.add_argument("--adc-bits", type=int, help="ADC resolution (with --signal-fs-pct)")
+    p.add_argument("--signal-fs-pct", type=float, help="signal amplitude as %% of the ADC's positive full scale")
+    p.set_defaults(func=cmd_budget)
+
+    p = sub.add_parser("declination", parents=[common], help="declination and inclination from WMM2025")
+    p.add_argument("--lat", type=float, required=True)
+    p.add_argument("--lon", type=float, required=True)
+    p.add_argument("--alt-km", type=float, default=0.0)
+    p.add_argument("--date", help="YYYY-MM-DD or a decimal year (default today)")
+    p.set_defaults(func=cmd_declination)
+
+
+def _true_north_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--declination", type=float, help="declination, degrees east positive")
+    p.add_argument("--lat", type=float, help="latitude for WMM2025 declination")
+    p.add_argument("--lon", type=float, help="longitude for WMM2025 declination")
+    p.add_argument("--alt-km", type=float, default=0.0)
+    p.add_argument("--date", help="YYYY-MM-DD or a decimal year (default today)")
+
+
+def _cal_checked(args: argparse.Namespace) -> int:
+    if args.action == "write" and not args.file:
+        raise UsageError("cal write needs the calibration file: compass-bench cal write FILE")
+    if args.action != "write" and args.file:
+        raise UsageError(f"cal {args.action} takes no file")
+    return cmd_cal(args)

@@ -1,0 +1,164 @@
+"""The calibration record: what a calibration holds, as JSON and as the board's stored bytes.
+
+PROTOCOL.md §5.1 is normative. Both forms carry the same fields and convert into each
+other losslessly (floats are binary64 in both). The record is what the two-slot storage
+(§5) keeps, with record format 1.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+RECORD_FORMAT = 1
+MODEL_NAMES = ("NONE", "BIDIRECTIONAL", "ELLIPSE", "REFERENCE_ANGLE", "ELLIPSOID", "ELLIPSOID_ALIGNED")
+_LAYOUT = struct.Struct("<HBB3d9d9d9d5dId8s32s16s")
+IDENTITY3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+class CalibrationRecordError(ValueError):
+    """A calibration record (bytes or JSON) that does not hold a valid calibration."""
+
+
+def _matrix(value: Any, name: str) -> tuple[tuple[float, ...], ...]:
+    try:
+        rows = tuple(tuple(float(x) for x in row) for row in value)
+    except (TypeError, ValueError):
+        raise CalibrationRecordError(f"{name} must be a 3x3 (or 2x2) matrix of numbers") from None
+    if len(rows) == 2 and all(len(r) == 2 for r in rows):
+        rows = ((rows[0][0], rows[0][1], 0.0), (rows[1][0], rows[1][1], 0.0), (0.0, 0.0, 1.0))
+    if len(rows) != 3 or any(len(r) != 3 for r in rows) or not all(math.isfinite(x) for r in rows for x in r):
+        raise CalibrationRecordError(f"{name} must be a 3x3 (or 2x2) matrix of finite numbers")
+    return rows
+
+
+def _text(value: Any, name: str, size: int) -> str:
+    if not isinstance(value, str) or not value.isascii() or len(value) > size or "\x00" in value:
+        raise CalibrationRecordError(f"{name} must be ASCII text of at most {size} characters")
+    return value
+
+
+@dataclass(frozen=True)
+class CalibrationRecord:
+    """corrected = rotation @ matrix @ (m - offset); heading += heading_offset_deg (+ declination for true)."""
+
+    model: str
+    dims: int
+    offset: tuple[float, float, float]
+    matrix: tuple[tuple[float, ...], ...]
+    rotation: tuple[tuple[float, ...], ...] = IDENTITY3
+    accel_alignment: tuple[tuple[float, ...], ...] = IDENTITY3
+    heading_offset_deg: float = 0.0
+    declination_deg: float | None = None
+    field_strength: float = 0.0
+    residual_rms: float = 0.0
+    coverage: float = 0.0
+    n_points: int = 0
+    created_unix_s: float = 0.0
+    unit: str = "A/m"
+    created_by: str = ""
+    board_serial: str = ""
+    format: int = RECORD_FORMAT
+    report: dict = field(default_factory=dict, compare=False)  # JSON only: gates, notes; not stored
+
+    def __post_init__(self) -> None:
+        if self.format != RECORD_FORMAT:
+            raise CalibrationRecordError(f"record format {self.format}; this tool reads format {RECORD_FORMAT}")
+        if self.model not in MODEL_NAMES:
+            raise CalibrationRecordError(f"model {self.model!r} is not one of {', '.join(MODEL_NAMES)}")
+        if self.dims not in (2, 3):
+            raise CalibrationRecordError(f"dims {self.dims} must be 2 or 3")
+        offset = tuple(float(x) for x in self.offset)
+        if len(offset) == 2:
+            offset = offset + (0.0,)
+        if len(offset) != 3 or not all(math.isfinite(x) for x in offset):
+            raise CalibrationRecordError("offset must hold 2 or 3 finite numbers")
+        object.__setattr__(self, "offset", offset)
+        for name in ("matrix", "rotation", "accel_alignment"):
+            object.__setattr__(self, name, _matrix(getattr(self, name), name))
+        for name in ("heading_offset_deg", "field_strength", "residual_rms", "coverage", "created_unix_s"):
+            value = float(getattr(self, name))
+            if not math.isfinite(value):
+                raise CalibrationRecordError(f"{name} must be a finite number")
+            object.__setattr__(self, name, value)
+        if self.declination_deg is not None:
+            d = float(self.declination_deg)
+            if not -180.0 <= d <= 180.0:
+                raise CalibrationRecordError("declination_deg must be within -180..180 or null")
+            object.__setattr__(self, "declination_deg", d)
+        if not isinstance(self.n_points, int) or not 0 <= self.n_points < 2 ** 32:
+            raise CalibrationRecordError("n_points must be a whole number 0..2^32-1")
+        _text(self.unit, "unit", 8)
+        _text(self.created_by, "created_by", 32)
+        _text(self.board_serial, "board_serial", 16)
+
+    # --- bytes -----------------------------------------------------------------------------------
+    def pack(self) -> bytes:
+        flat = lambda m: [x for row in m for x in row]  # noqa: E731
+        return _LAYOUT.pack(self.format, MODEL_NAMES.index(self.model), self.dims, *self.offset,
+                            *flat(self.matrix), *flat(self.rotation), *flat(self.accel_alignment),
+                            self.heading_offset_deg, math.nan if self.declination_deg is None else self.declination_deg,
+                            self.field_strength, self.residual_rms, self.coverage, self.n_points,
+                            self.created_unix_s, self.unit.encode(), self.created_by.encode(),
+                            self.board_serial.encode())
+
+    @classmethod
+    def unpack(cls, data: bytes) -> "CalibrationRecord":
+        if len(data) != _LAYOUT.size:
+            raise CalibrationRecordError(f"record of {len(data)} bytes, format {RECORD_FORMAT} has {_LAYOUT.size}")
+        v = _LAYOUT.unpack(data)
+        fmt, model, dims = v[0], v[1], v[2]
+        if model >= len(MODEL_NAMES):
+            raise CalibrationRecordError(f"model code {model} is unknown")
+        mat = lambda a: tuple(tuple(v[a + 3 * i:a + 3 * i + 3]) for i in range(3))  # noqa: E731
+        text = lambda b: b.split(b"\x00", 1)[0].decode("ascii", "replace")  # noqa: E731
+        decl = v[34]
+        return cls(model=MODEL_NAMES[model], dims=dims, offset=tuple(v[3:6]), matrix=mat(6), rotation=mat(15),
+                   accel_alignment=mat(24), heading_offset_deg=v[33],
+                   declination_deg=None if math.isnan(decl) else decl, field_strength=v[35], residual_rms=v[36],
+                   coverage=v[37], n_points=v[38], created_unix_s=v[39], unit=text(v[40]), created_by=text(v[41]),
+                   board_serial=text(v[42]), format=fmt)
+
+    # --- JSON ------------------------------------------------------------------------------------
+    def to_json_dict(self) -> dict:
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, tuple):
+                value = [list(row) if isinstance(row, tuple) else row for row in value]
+            out[f.name] = value
+        if not self.report:
+            out.pop("report")
+        return out
+
+    @classmethod
+    def from_json_dict(cls, data: Any) -> "CalibrationRecord":
+        if not isinstance(data, dict):
+            raise CalibrationRecordError("a calibration file holds one JSON object")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise CalibrationRecordError(f"unknown key {unknown[0]!r} in the calibration")
+        missing = [k for k in ("model", "dims", "offset", "matrix") if k not in data]
+        if missing:
+            raise CalibrationRecordError(f"the calibration lacks {missing[0]!r}")
+        kwargs = dict(data)
+        if not isinstance(kwargs.get("report", {}), dict):
+            raise CalibrationRecordError("report must be an object")
+        for key in ("dims", "n_points", "format"):
+            if key in kwargs and (isinstance(kwargs[key], bool) or not isinstance(kwargs[key], int)):
+                raise CalibrationRecordError(f"{key} must be a whole number")
+        for key in ("model", "unit", "created_by", "board_serial"):
+            if key in kwargs and not isinstance(kwargs[key], str):
+                raise CalibrationRecordError(f"{key} must be text")
+        try:
+            return cls(**kwargs)
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, CalibrationRecordError):
+                raise
+            raise CalibrationRecordError(f"malformed calibration: {exc}") from None
+
+
+RECORD_SIZE = _LAYOUT.size
