@@ -64,6 +64,8 @@ class FitLimits:
     max_flagged_fraction: float = 0.1
     max_field_deviation: float = 0.15  # |found - expected| / expected
     min_reference_points: int = 10
+    min_direction_spread_3d: float = 0.2  # 3 x smallest eigenvalue of the directions' scatter (sphere: 1)
+    max_axis_ratio: float = 2.0  # longest / shortest axis of the fitted ellipse or ellipsoid
 
 
 DEFAULT_LIMITS = FitLimits()
@@ -162,6 +164,19 @@ def missing_directions(points: np.ndarray, center: np.ndarray, radius_deg: float
     u = u / np.linalg.norm(u, axis=1, keepdims=True)
     cosines = SPHERE_DIRECTIONS @ u.T
     return SPHERE_DIRECTIONS[np.max(cosines, axis=1) < math.cos(math.radians(radius_deg))]
+
+
+def direction_spread(points: np.ndarray, center: np.ndarray) -> float:
+    """3 x the smallest eigenvalue of the unit directions' scatter: 1 for a full sphere, 0 for a ring."""
+    u = points - center
+    u = u / np.linalg.norm(u, axis=1, keepdims=True)
+    return float(3.0 * np.min(np.linalg.eigvalsh(u.T @ u / len(u))))
+
+
+def _axis_ratio_gate(a: np.ndarray, limits: FitLimits) -> Gate:
+    s = np.linalg.svd(a, compute_uv=False)
+    return _gate_max("axis ratio", float(s.max() / s.min()), limits.max_axis_ratio,
+                     "a distortion this strong is a magnet or steel nearby, or data that is not one rotation")
 
 
 def _check_strength(found: float, expected: float | None, limits: FitLimits) -> list[Gate]:
@@ -337,6 +352,7 @@ def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, expected_streng
     gates.append(_gate_min("coverage", coverage, limits.min_coverage_2d,
                            "turn the board through the missing directions"))
     c, a, cov = refine_geometric(v, center, _sqrtm_spd(q))
+    gates.append(_axis_ratio_gate(a, limits))
     return _result(Model.ELLIPSE, v, c, a, cov, gates, excluded, coverage_2d(v, c), expected_strength, limits,
                    notes=("a constant heading rotation is invisible to an ellipse: it is taken from a reference "
                           "heading (align_heading) or left at 0",))
@@ -410,6 +426,8 @@ def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, expected_stre
     v, excluded, gates = _prepare(m, 3, flags, limits)
     gates.append(_gate_min("points", len(v), limits.min_points_3d, "tumble the board through more attitudes"))
     center, q = _algebraic_quadric(v)
+    gates.append(_gate_min("direction spread", direction_spread(v, center), limits.min_direction_spread_3d,
+                           "the readings lie near a plane: tilt the board, not only turn it"))
     coverage = coverage_3d(v, center)
     gates.append(_gate_min("coverage", coverage, limits.min_coverage_3d,
                            "tumble the board so every direction of the sphere is visited"))
@@ -417,6 +435,7 @@ def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, expected_stre
     cov = None
     if refine:
         center, a, cov = refine_geometric(v, center, a)
+    gates.append(_axis_ratio_gate(a, limits))
     return _result(Model.ELLIPSOID, v, center, a, cov, gates, excluded, coverage_3d(v, center), expected_strength,
                    limits, notes=("symmetric correction: a constant misalignment rotation remains unless resolved "
                                   "from the accelerometer (align_to_gravity)",))
@@ -540,3 +559,52 @@ def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, acc
             result = align_to_gravity(result, v[keep], np.asarray(accel_g, dtype=float)[keep])
         return result
     return fit_ellipse(v, flags=flags, expected_strength=expected_strength, limits=limits)
+
+
+def _rz(angle_deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def align_heading_3d(result: FitResult, m_level: ArrayLike, accel_level: ArrayLike, reference_heading_deg: float,
+                     accel_tilt: np.ndarray | None = None, limits: FitLimits = DEFAULT_LIMITS
+                     ) -> tuple[FitResult, np.ndarray]:
+    """The accelerometer's yaw against the board, from level readings at a known heading.
+
+    After :func:`align_to_gravity` the field is in the accelerometer's frame; a level capture
+    fixes that frame's tilt but not its yaw. A yaw shows as a heading offset that changes
+    with tilt, so it is applied as a rotation about z to the field *and* the accelerometer
+    (not as a constant offset). Returns the new result and the accelerometer alignment.
+    """
+    from .tilt import tilt_compensated_heading_deg
+
+    v = np.atleast_2d(np.asarray(m_level, dtype=float))
+    f = np.atleast_2d(np.asarray(accel_level, dtype=float))
+    gate = _gate_min("reference readings", len(v), limits.min_reference_points,
+                     "average at least 10 readings at the reference heading")
+    tilt = np.eye(3) if accel_tilt is None else np.asarray(accel_tilt)
+    u = result.apply(v)
+    fa = f @ tilt.T
+
+    def mean_error(yaw: float) -> float:
+        rz = _rz(yaw)
+        h = tilt_compensated_heading_deg(u @ rz.T, fa @ rz.T)
+        d = np.radians(reference_heading_deg - h)
+        return math.degrees(math.atan2(np.mean(np.sin(d)), np.mean(np.cos(d))))
+
+    yaw = 0.0
+    for _ in range(4):  # heading(Rz(yaw) v) moves one-for-one with yaw (sign found by the derivative)
+        e0 = mean_error(yaw)
+        slope = (mean_error(yaw + 0.01) - e0) / 0.01
+        if abs(e0) < 1e-9 or slope == 0:
+            break
+        yaw -= e0 / slope
+    rz = _rz(yaw)
+    rotation = rz @ np.array(result.rotation)
+    notes = result.notes + (f"accelerometer yaw {yaw:+.3f} deg from {len(v)} level readings at "
+                            f"{reference_heading_deg:g} deg",)
+    aligned = FitResult(result.model, result.offset, result.matrix,
+                        tuple(tuple(float(x) for x in row) for row in rotation), 0.0, result.field_strength,
+                        result.residual_rms, result.coverage, result.n_points, result.n_excluded,
+                        result.offset_sigma, result.gates + (gate,), notes, dict(result.extra))
+    return aligned, rz @ tilt

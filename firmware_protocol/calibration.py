@@ -70,7 +70,10 @@ class CalibrationRecord:
             raise CalibrationRecordError(f"model {self.model!r} is not one of {', '.join(MODEL_NAMES)}")
         if self.dims not in (2, 3):
             raise CalibrationRecordError(f"dims {self.dims} must be 2 or 3")
-        offset = tuple(float(x) for x in self.offset)
+        try:
+            offset = tuple(float(x) for x in self.offset)
+        except (TypeError, ValueError):
+            raise CalibrationRecordError("offset must hold 2 or 3 numbers") from None
         if len(offset) == 2:
             offset = offset + (0.0,)
         if len(offset) != 3 or not all(math.isfinite(x) for x in offset):
@@ -79,12 +82,18 @@ class CalibrationRecord:
         for name in ("matrix", "rotation", "accel_alignment"):
             object.__setattr__(self, name, _matrix(getattr(self, name), name))
         for name in ("heading_offset_deg", "field_strength", "residual_rms", "coverage", "created_unix_s"):
-            value = float(getattr(self, name))
+            try:
+                value = float(getattr(self, name))
+            except (TypeError, ValueError):
+                raise CalibrationRecordError(f"{name} must be a number") from None
             if not math.isfinite(value):
                 raise CalibrationRecordError(f"{name} must be a finite number")
             object.__setattr__(self, name, value)
         if self.declination_deg is not None:
-            d = float(self.declination_deg)
+            try:
+                d = float(self.declination_deg)
+            except (TypeError, ValueError):
+                raise CalibrationRecordError("declination_deg must be a number or null") from None
             if not -180.0 <= d <= 180.0:
                 raise CalibrationRecordError("declination_deg must be within -180..180 or null")
             object.__setattr__(self, "declination_deg", d)
