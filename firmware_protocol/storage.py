@@ -21,6 +21,7 @@ RECORD_CAPACITY = SLOT_SIZE - SLOT_HEADER_SIZE  # 1008
 STORAGE_SIZE = SLOT_SIZE * SLOT_COUNT
 ERASED_BYTE = 0xFF
 ERASED_GENERATION = 0xFFFFFFFF
+RETIRED_MAGIC_UNIT = bytes(8)  # programmed over the first 8 bytes of the older slot after a commit
 
 
 @dataclass(frozen=True)

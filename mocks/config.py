@@ -141,6 +141,8 @@ KEYS: tuple[KeySpec, ...] = (
     KeySpec("nvm_file", str, "", "file keeping the board's non-volatile memory between runs; empty: in memory"),
     KeySpec("tx_buffer_bytes", int, 65536, "board transmit buffer (serial) or FIFO (I2C); stream samples "
             "that do not fit are dropped", lambda v: 1024 <= v <= 1 << 26, "1024..67108864"),
+    KeySpec("power_cut_at_byte", int, 0, "lose power at the Nth byte programmed by the next calibration write "
+            "(0: never); the board then stays dead until power-cycled", lambda v: v >= 0, "0 or more"),
     # I2C target
     KeySpec("board_address", int, 0x2C, "7-bit I2C address the simulated board answers at",
             lambda v: 0x08 <= v <= 0x77, "0x08..0x77", link="i2c"),

@@ -23,7 +23,7 @@ from firmware_protocol import storage
 from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.framing import MAX_PAYLOAD, Frame, FrameDecoder, HeaderFlag
 
-from .nvm import Nvm
+from .nvm import Nvm, PowerCut
 from .physics import Environment, SensorModel, TrueParameters, draw_parameters
 
 FIRMWARE_VERSION = (0, 1, 0)
@@ -83,6 +83,8 @@ class SimulatedBoard:
         self._busy_until = self._boot_time
         self.tx_buffer_bytes: int = config["tx_buffer_bytes"]
         self.stream_sink: Callable[[int, bytes], bool] | None = None  # I2C: the FIFO takes samples
+        self.powered = True
+        self._power_cut_at = int(config.get("power_cut_at_byte", 0))
         self._power_up()
 
     # --- life cycle -----------------------------------------------------------------------
@@ -103,8 +105,17 @@ class SimulatedBoard:
         self._reset_pending = False
 
     # --- transport side -------------------------------------------------------------------
+    def power_cycle(self) -> None:
+        """Switch the board off and on: volatile state is gone, the NVM keeps what was programmed."""
+        self.powered = True
+        self._outbox.clear()
+        self._outbox_bytes = 0
+        self._power_up()
+
     def receive(self, data: bytes) -> None:
         """Bytes from the host; answers are queued for :meth:`read_output`."""
+        if not self.powered:
+            return  # a board without power hears nothing
         for item in self.decoder.feed(data):
             if isinstance(item, Frame):
                 self._handle(item)
@@ -200,7 +211,10 @@ class SimulatedBoard:
                 except (m.MessageError, struct.error):
                     reply = m.ErrorReply(frame.msg_type, m.ErrorCode.BAD_LENGTH, 0)
                 else:
-                    reply, work_s = self.execute(request)
+                    try:
+                        reply, work_s = self.execute(request)
+                    except PowerCut:
+                        return  # dead: no answer, ever, until power_cycle()
         ready = start + COMMAND_LATENCY_S + work_s
         self._busy_until = ready
         wire = m.encode_message(reply, frame.seq, self._flags())
@@ -214,11 +228,18 @@ class SimulatedBoard:
         Returns the reply (an ErrorReply when refused) and the seconds of work it took. After
         a RESET request the front end sends its reply, then calls :meth:`complete_reset`.
         """
+        if not self.powered:
+            raise PowerCut("the board has no power")
         handler = getattr(self, "_on_" + m.MessageType(request.TYPE).name.lower())
         try:
             return handler(request)
         except BoardError as exc:
             return m.ErrorReply(int(request.TYPE), exc.code, exc.detail), 0.0
+        except PowerCut:
+            self.powered = False
+            self._outbox.clear()
+            self._outbox_bytes = 0
+            raise
 
     def complete_reset(self) -> None:
         if self._reset_pending:
@@ -469,6 +490,9 @@ class SimulatedBoard:
             raise BoardError(m.ErrorCode.BAD_ARGUMENT, storage.RECORD_CAPACITY)
         slot = storage.target_slot(self._image())
         self.nvm.erase(storage.slot_offset(slot), storage.SLOT_SIZE)
+        if self._power_cut_at:
+            self.nvm.arm_power_cut(self._power_cut_at)  # counts this write's bytes, header included
+            self._power_cut_at = 0
         self._cal_write = {"slot": slot, "length": req.length, "crc": req.record_crc,
                            "format": req.record_format, "written": 0}
         return m.CalWriteBeginReply(), 0.005
@@ -497,8 +521,12 @@ class SimulatedBoard:
             raise BoardError(m.ErrorCode.CRC_MISMATCH, crc16_ccitt_false(data))
         generation = storage.next_generation(self._image())
         header = storage.SlotHeader(generation, w["format"], w["length"], w["crc"])
-        self.nvm.write(base, header.pack())  # the header goes last: until it is whole, the old slot rules
         self._cal_write = None
+        self.nvm.write(base, header.pack())  # the header goes last: until it is whole, the old slot rules
+        older = 1 - w["slot"]
+        if storage.parse_slot(self._image(), older) is not None:
+            # retire the older copy (program its magic to zero, no erase needed): one valid slot remains
+            self.nvm.write(storage.slot_offset(older), storage.RETIRED_MAGIC_UNIT)
         return m.CalWriteCommitReply(generation), 0.002
 
     def _on_cal_erase(self, req: m.CalErase) -> tuple[m.Message, float]:

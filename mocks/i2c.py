@@ -24,6 +24,7 @@ from firmware_protocol.registers import Control, Reg, Status
 
 from .config import MockConfigError, parse_mock_url
 from .firmware import SimulatedBoard
+from .nvm import PowerCut
 
 I2C_M_RD = 0x0001
 SMBUS_BLOCK_MAX = 32
@@ -99,6 +100,8 @@ class I2CRegisterFile:
 
     def write(self, wire: bytes) -> None:
         """A write message: register, data, CRC-16, PEC. Raises Nack for what a target would NACK."""
+        if not self.board.powered:
+            raise Nack("no power")
         self.board.service()
         try:
             reg, data = r.decode_write(self.address, wire)
@@ -111,10 +114,15 @@ class I2CRegisterFile:
         handler = self._paged_writers().get(register) or getattr(self, f"_write_{register.name.lower()}", None)
         if handler is None:
             raise Nack(f"register {register.name} is read-only")
-        handler(bytes(data))
+        try:
+            handler(bytes(data))
+        except PowerCut:
+            raise Nack("power lost") from None
 
     def read(self, reg: int) -> bytes:
         """The bytes the target clocks out after the pointer ``reg``: data, CRC-16, PEC."""
+        if not self.board.powered:
+            raise Nack("no power")
         self.board.service()
         try:
             register = Reg(reg)

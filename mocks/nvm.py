@@ -11,14 +11,27 @@ import tempfile
 from pathlib import Path
 
 ERASED = 0xFF
+WRITE_GRANULARITY = 8  # bytes programmed at once, in aligned units, as on a small flash
+
+
+class PowerCut(Exception):
+    """The simulated supply failed in the middle of programming."""
 
 
 class Nvm:
+    """Erased state 0xFF, programming in aligned 8-byte units, and a power cut at byte N on request.
+
+    ``arm_power_cut(n)`` makes the n-th byte programmed from then on never arrive: the
+    bytes before it (in whole units, as the flash programs them) are kept, the rest of
+    that write is lost, and PowerCut is raised for the firmware to die on.
+    """
+
     def __init__(self, size: int, path: str | os.PathLike[str] | None = None) -> None:
         self.size = size
         self.path = Path(path) if path else None
         self.data = bytearray([ERASED] * size)
         self.bytes_written = 0  # programmed bytes since power-up
+        self._cut_countdown: int | None = None
         if self.path is not None and self.path.exists():
             stored = self.path.read_bytes()
             self.data[: min(size, len(stored))] = stored[:size]
@@ -27,8 +40,22 @@ class Nvm:
         self._check(offset, length)
         return bytes(self.data[offset:offset + length])
 
+    def arm_power_cut(self, at_byte: int | None) -> None:
+        self._cut_countdown = at_byte if at_byte and at_byte > 0 else None
+
     def write(self, offset: int, data: bytes) -> None:
         self._check(offset, len(data))
+        if self._cut_countdown is not None and self._cut_countdown <= len(data):
+            kept = self._cut_countdown - 1
+            kept -= (offset + kept) % WRITE_GRANULARITY if kept else 0  # a unit in progress is not programmed
+            kept = max(kept, 0)
+            self.data[offset:offset + kept] = data[:kept]
+            self.bytes_written += kept
+            self._cut_countdown = None
+            self._persist()
+            raise PowerCut(f"power lost at byte {offset + kept} of the NVM")
+        if self._cut_countdown is not None:
+            self._cut_countdown -= len(data)
         self.data[offset:offset + len(data)] = data
         self.bytes_written += len(data)
         self._persist()

@@ -66,7 +66,8 @@ def test_calibration_write_read_erase_and_generations(clock, link) -> None:
     info = board.cal_info()
     assert info.valid and info.generation == 2 and info.slot == 1
     image = sim.nvm.read(0, storage.STORAGE_SIZE)
-    assert storage.parse_slot(image, 0).data == record  # the previous one is still intact
+    assert storage.parse_slot(image, 0) is None  # the older copy was retired after the commit
+    assert image[storage.SLOT_HEADER_SIZE:storage.SLOT_HEADER_SIZE + 16] == record[:16]  # retired, not erased
     board.cal_erase()
     assert board.cal_read() is None
 

@@ -21,10 +21,14 @@ DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 
 
 def _datasets_dir() -> Path:
-    for candidate in (DATASETS, Path(__file__).resolve().parents[1].parent / "shared" / "datasets"):
-        if candidate.is_dir():
-            return candidate
-    pytest.skip("the third-party captures (../shared/datasets) are not beside this checkout")
+    """../shared/datasets beside the checkout (or $COMPASS_DATASETS): CI always has it, so there it must exist."""
+    import os
+    candidate = Path(os.environ.get("COMPASS_DATASETS", DATASETS))
+    if candidate.is_dir():
+        return candidate
+    if os.environ.get("CI"):
+        pytest.fail(f"the third-party captures are missing: {candidate} (CI lays shared/ beside the clone)")
+    pytest.skip(f"the third-party captures are not at {candidate}: set COMPASS_DATASETS to run these tests")
 
 
 def _wrap(x):
