@@ -185,6 +185,10 @@ def coverage(capture: Capture) -> tuple[float, str]:
     if len(capture) < 3:
         return 0.0, "too few readings yet"
     v = capture.field_array()
+    if capture.heading_deg is not None:  # a turntable: the known angles say what is covered
+        have = set((np.round(np.asarray(capture.heading_deg) % 360, 6) // 15).astype(int))
+        missing = [k for k in range(24) if k not in have]
+        return len(have) / 24, "missing: " + _ranges(missing) if missing else "full circle"
     if capture.dims == 2:
         center = fit_sphere(v)[0] if len(capture) >= 4 else v.mean(axis=0)
         frac = coverage_2d(v, center)

@@ -278,10 +278,16 @@ def cmd_mock(args: argparse.Namespace) -> int:
         return EXIT_OK
     if bool(args.pty) == bool(args.tcp):
         raise UsageError("mock: give exactly one of --pty, --tcp HOST:PORT, --describe MOCKPORT, --keys")
+    if args.grbl and not args.pty:
+        raise UsageError("mock --grbl serves the simulated turntable on a second pty: use it with --pty")
     from mocks import server
     board = SimulatedBoard(config)
     if args.pty:
-        server.serve_pty(board)
+        grbl = None
+        if args.grbl:
+            from mocks.grbl import GrblSimulator
+            grbl = GrblSimulator(board, speed_deg_s=args.grbl_speed, accel_deg_s2=args.grbl_accel)
+        server.serve_pty(board, grbl=grbl)
         return EXIT_OK
     host, sep, port_text = args.tcp.rpartition(":")
     if not sep or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
@@ -327,8 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--raw", action="store_true", help="use no calibration at all")
     p.set_defaults(func=cmd_heading)
 
-    from . import cli_cal
+    from . import cli_cal, cli_station
     cli_cal.register(sub, common)
+    cli_station.register(sub, common)
 
     p = sub.add_parser("mock", parents=[common], help="serve a simulated board on a pty or TCP port")
     p.add_argument("mockport", nargs="?", help="mock://?key=value&... choosing the simulated board")
@@ -336,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tcp", metavar="HOST:PORT", help="serve on loopback TCP (port 0: a free one)")
     p.add_argument("--describe", metavar="MOCKPORT", help="print the true parameters of that simulated board")
     p.add_argument("--keys", action="store_true", help="list every simulator key with its default")
+    p.add_argument("--grbl", action="store_true", help="with --pty: also a GRBL turntable turning this board")
+    p.add_argument("--grbl-speed", type=float, default=360.0, help="simulated turntable speed, deg/s")
+    p.add_argument("--grbl-accel", type=float, default=1440.0, help="simulated turntable acceleration, deg/s^2")
     p.set_defaults(func=cmd_mock)
     return parser
 

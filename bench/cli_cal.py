@@ -24,27 +24,12 @@ def _finite(value: float, flag: str) -> float:
 
 # --- capture --------------------------------------------------------------------------------------
 
-def simulation_behind(board: CompassBoard):
-    """The in-process simulated board behind a mock:// or mock-i2c:// port, or None."""
-    link = getattr(board.transport, "link", None)
-    serial_port = getattr(link, "serial", None)
-    sim = getattr(serial_port, "simulation", None)
-    if sim is not None:
-        return sim
-    bus = getattr(link, "bus", None)
-    target = getattr(bus, "target", None)
-    return getattr(target, "board", None)
-
-
-def open_stage(spec: str, board: CompassBoard):
-    if spec == "mock":
-        sim = simulation_behind(board)
-        if sim is None:
-            raise UsageError("--stage mock turns the in-process simulated board: use it with --port mock://... "
-                             "or mock-i2c://...")
-        from mocks.stage import SimulatedStage
-        return SimulatedStage(sim)
-    raise UsageError(f"--stage {spec!r}: this version knows the stage 'mock' (the simulated turntable)")
+def open_stage(spec: str, board: CompassBoard, axis: str = "X"):
+    from .stages import UnknownStage, open_stage as _open_stage
+    try:
+        return _open_stage(spec, board, axis=axis)
+    except UnknownStage as exc:
+        raise UsageError(str(exc)) from None
 
 
 def cmd_capture(args: argparse.Namespace) -> int:

@@ -70,21 +70,26 @@ class _ControlClients:
 
 
 def _run_loop(board: SimulatedBoard, selector: selectors.BaseSelector, send: Callable[[bytes], None],
-              stop: list[bool]) -> None:
+              stop: list[bool], tick: Callable[[], None] | None = None) -> None:
     while not stop[0]:
         due = board.next_output_time()
         now = board.clock.monotonic()
-        timeout = IDLE_WAKE_S if due is None else min(IDLE_WAKE_S, max(0.0, due - now))
+        wake = IDLE_WAKE_S if tick is None else 0.005
+        timeout = wake if due is None else min(wake, max(0.0, due - now))
         for key, mask in selector.select(timeout):
             key.data(mask)
+        if tick is not None:
+            tick()
         out = board.read_output()
         if out:
             send(out)
 
 
-def _announce(out: TextIO, port: str, control: tuple) -> None:
+def _announce(out: TextIO, port: str, control: tuple, extra: list[tuple[str, str]] = ()) -> None:
     out.write(f"{port}\n")
     out.write(f"control: {control[0]}:{control[1]}\n")
+    for name, address in extra:
+        out.write(f"{name}: {address}\n")
     out.flush()
 
 
@@ -99,46 +104,76 @@ def _install_stop() -> list[bool]:
     return stop
 
 
-def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout) -> None:
-    master, slave = os.openpty()
-    tty.setraw(slave)  # no echo, no newline translation: a binary line
-    os.set_blocking(master, False)
-    path = os.ttyname(slave)  # the slave fd stays open, so the master never reads EIO when the host closes
-    selector = selectors.DefaultSelector()
-    control = _ControlClients(selector, board)
-    pending = bytearray()
+class _Pty:
+    """A pseudo-terminal in raw mode whose master side a simulated device serves."""
 
-    def on_master(_mask: int) -> None:
+    def __init__(self, receive: Callable[[bytes], None], limit: int) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)  # no echo, no newline translation: a binary line
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self.slave)  # the slave fd stays open: the master never reads EIO on host close
+        self.receive = receive
+        self.limit = limit
+        self.pending = bytearray()
+
+    def on_readable(self, _mask: int) -> None:
         try:
-            data = os.read(master, 65536)
+            data = os.read(self.master, 65536)
         except OSError as exc:
             if exc.errno in (errno.EAGAIN, errno.EIO):
                 return
             raise
-        board.receive(data)
+        self.receive(data)
 
-    def send(data: bytes) -> None:
-        pending.extend(data)
-        while pending:
+    def send(self, data: bytes) -> None:
+        self.pending.extend(data)
+        while self.pending:
             try:
-                written = os.write(master, pending)
+                written = os.write(self.master, self.pending)
             except OSError as exc:
                 if exc.errno == errno.EAGAIN:
-                    # the host is not reading: like a UART, the bytes wait (bounded by the board's buffer)
-                    if len(pending) > board.tx_buffer_bytes:
-                        del pending[: len(pending) - board.tx_buffer_bytes]
+                    # the host is not reading: like a UART, the bytes wait (bounded by the device's buffer)
+                    if len(self.pending) > self.limit:
+                        del self.pending[: len(self.pending) - self.limit]
                     return
                 raise
-            del pending[:written]
+            del self.pending[:written]
 
-    selector.register(master, selectors.EVENT_READ, on_master)
+    def close(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)
+
+
+def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> None:
+    """Serve ``board`` on a pty (and a GRBL simulator turning it on a second pty, if given)."""
+    selector = selectors.DefaultSelector()
+    device = _Pty(board.receive, board.tx_buffer_bytes)
+    control = _ControlClients(selector, board)
+    selector.register(device.master, selectors.EVENT_READ, device.on_readable)
+    extra: list[tuple[str, str]] = []
+    grbl_pty = None
+    if grbl is not None:
+        grbl_pty = _Pty(grbl.receive, 65536)
+        selector.register(grbl_pty.master, selectors.EVENT_READ, grbl_pty.on_readable)
+        extra.append(("grbl", grbl_pty.path))
     stop = _install_stop()
-    _announce(out, path, control.address)
+    _announce(out, device.path, control.address, extra)
+
+    def send(data: bytes) -> None:
+        device.send(data)
+
+    def tick() -> None:
+        if grbl is not None and grbl_pty is not None:
+            reply = grbl.read_output()
+            if reply:
+                grbl_pty.send(reply)
+
     try:
-        _run_loop(board, selector, send, stop)
+        _run_loop(board, selector, send, stop, tick)
     finally:
-        os.close(master)
-        os.close(slave)
+        device.close()
+        if grbl_pty is not None:
+            grbl_pty.close()
 
 
 def serve_tcp(board: SimulatedBoard, host: str, port: int, out: TextIO = sys.stdout) -> None:

@@ -1,0 +1,251 @@
+"""compass-bench commands of the production station: calibrate, verify, results."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from drivers import CompassError
+
+from .cli import EXIT_OK, UsageError, _emit, open_port
+from .limits import Limits, LimitsError, Verdict, load_limits
+from .progress import ProgressBar
+from .results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
+
+EXIT_BOARD_FAILED = 1
+
+
+@dataclass(frozen=True)
+class Fixture:
+    name: str
+    port: str
+    stage: str
+
+
+def _limits(path: str | None) -> Limits:
+    try:
+        return load_limits(path)
+    except LimitsError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _store(url: str) -> ResultsStore:
+    try:
+        return ResultsStore(url)
+    except ResultsError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
+    station: dict[str, Any] = {}
+    fixtures: list[Fixture] = []
+    if args.station:
+        try:
+            station = tomllib.loads(Path(args.station).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise UsageError(f"--station {args.station}: no such file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise UsageError(f"--station {args.station}: not valid TOML: {exc}") from None
+        unknown = sorted(set(station) - {"station_id", "operator", "db", "limits", "fixture", "stage_axis"})
+        if unknown:
+            raise UsageError(f"--station {args.station}: unknown key {unknown[0]!r}")
+        for i, f in enumerate(station.get("fixture", []), start=1):
+            if not isinstance(f, dict) or "port" not in f or "stage" not in f:
+                raise UsageError(f"--station {args.station}: [[fixture]] {i} needs port and stage")
+            fixtures.append(Fixture(str(f.get("name", i)), str(f["port"]), str(f["stage"])))
+    for i, spec in enumerate(args.fixture or [], start=len(fixtures) + 1):
+        port, sep, stage = spec.rpartition("=")
+        if not sep or not port or not stage:
+            raise UsageError(f"--fixture {spec!r}: expected PORT=STAGE, e.g. /dev/ttyUSB0=grbl:/dev/ttyACM0")
+        fixtures.append(Fixture(str(i), port, stage))
+    if args.port:
+        if not args.stage:
+            raise UsageError("calibrate needs --stage STAGE with --port (mock, manual or grbl:PORT)")
+        fixtures.insert(0, Fixture("1", args.port, args.stage))
+    if not fixtures:
+        raise UsageError("calibrate needs a board: --port PORT --stage STAGE, --fixture PORT=STAGE, or --station FILE")
+    return fixtures, station
+
+
+def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits: Limits, store: ResultsStore,
+                 out_dir: Path, settings_kw: dict, outcomes: list, lock: threading.Lock, quiet: bool,
+                 prefix: str) -> None:
+    from .report import board_report
+    from .stages import UnknownStage, open_stage
+    from .station import StationSettings, banner, calibrate_board
+
+    for cycle in range(1, cycles + 1):
+        port = fixture.port.replace("{n}", str(cycle))
+        bar = ProgressBar(f"{prefix}calibrate", quiet=quiet)
+        try:
+            board = open_port(port, timeout_s=args.timeout)
+        except CompassError as exc:
+            with lock:
+                print(f"{prefix}compass-bench: error: {exc}", file=sys.stderr, flush=True)
+                outcomes.append(("error", fixture.name, str(exc)))
+            continue
+        try:
+            try:
+                stage = open_stage(fixture.stage, board, axis=args.stage_axis)
+            except UnknownStage as exc:
+                raise UsageError(str(exc)) from None
+            settings = StationSettings(fixture=fixture.name, **settings_kw)
+            outcome = calibrate_board(board, stage, limits, settings,
+                                      progress=lambda step, d, t, note: bar(d, t, f"{step} {note}".strip()))
+            stage.close()
+        finally:
+            board.close()
+        run_id = store.record(outcome.run)  # committed before the next board
+        html_path, _ = board_report(outcome, out_dir)
+        with lock:
+            outcomes.append(("run", fixture.name, outcome.run, run_id))
+            if args.json:
+                data = outcome.run.as_dict()
+                data["report_html"] = str(html_path)
+                data["run_id"] = run_id
+                print(json.dumps(data), flush=True)
+            else:
+                print(banner(outcome.run.verdict, outcome.run.board_serial, outcome.run.failed_limits), flush=True)
+                print(f"{prefix}report: {html_path}", flush=True)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from .report import station_report
+
+    fixtures, station = _fixtures(args)
+    limits = _limits(args.limits or station.get("limits"))
+    db = args.db or station.get("db") or DEFAULT_DB_URL
+    store = _store(db)
+    if args.boards < 1:
+        raise UsageError(f"--boards {args.boards}: must be 1 or more")
+    out_dir = Path(args.out)
+    settings_kw = {"station_id": args.station_id or station.get("station_id", "station"),
+                   "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps}
+    outcomes: list = []
+    lock = threading.Lock()
+    quiet = args.json or len(fixtures) > 1
+    threads = []
+    errors: list[BaseException] = []
+
+    def worker(fixture: Fixture) -> None:
+        try:
+            _run_fixture(fixture, args.boards, args, limits, store, out_dir, settings_kw, outcomes, lock, quiet,
+                         f"[fixture {fixture.name}] " if len(fixtures) > 1 else "")
+        except BaseException as exc:  # one fixture's failure must not stop the others
+            errors.append(exc)
+            with lock:
+                print(f"[fixture {fixture.name}] compass-bench: error: {exc}", file=sys.stderr, flush=True)
+
+    if len(fixtures) == 1:
+        _run_fixture(fixtures[0], args.boards, args, limits, store, out_dir, settings_kw, outcomes, lock, quiet, "")
+    else:
+        for fixture in fixtures:
+            t = threading.Thread(target=worker, args=(fixture,), name=f"fixture-{fixture.name}")
+            t.start()
+            threads.append(t)
+        for t in threads:
+            t.join()
+    runs = [o for o in outcomes if o[0] == "run"]
+    if len(fixtures) > 1 or args.boards > 1:
+        mine = {o[2].run_uuid for o in runs}
+        rows = [r for r in store.runs() if r["run_uuid"] in mine]
+        path = station_report(summarise(rows), rows, out_dir / "station-summary.html")
+        if not args.json:
+            print(f"station summary: {path}")
+    store.close()
+    if any(isinstance(e, UsageError) for e in errors):
+        raise next(e for e in errors if isinstance(e, UsageError))
+    if not runs or any(o[2].verdict is Verdict.FAIL for o in runs) or any(o[0] == "error" for o in outcomes):
+        return EXIT_BOARD_FAILED
+    return EXIT_OK
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from .stages import UnknownStage, open_stage
+    from .station import banner, verify_board
+
+    if not args.stage:
+        raise UsageError("verify needs --stage STAGE (mock, manual or grbl:PORT)")
+    limits = _limits(args.limits)
+    from .cli import _port
+    board = open_port(_port(args), timeout_s=args.timeout)
+    with board:
+        try:
+            stage = open_stage(args.stage, board, axis=args.stage_axis)
+        except UnknownStage as exc:
+            raise UsageError(str(exc)) from None
+        verdict, rows, points = verify_board(board, stage, limits)
+        stage.close()
+        serial = board.info.serial_number
+    failed = [r.name for r in rows if r.verdict is Verdict.FAIL]
+    data = {"serial_number": serial, "verdict": verdict.value, "failed_limits": failed,
+            "measurements": {r.name: {"value": r.value, "low": r.low, "high": r.high, "verdict": r.verdict.value}
+                             for r in rows},
+            "points": [{"angle_deg": a, "error_deg": e} for a, e in points]}
+    human = "\n".join([f"{a:6.1f} deg: {e:+.3f}" for a, e in points] + [banner(verdict, serial, failed)])
+    _emit(args, human, data)
+    return EXIT_BOARD_FAILED if verdict is Verdict.FAIL else EXIT_OK
+
+
+def cmd_results(args: argparse.Namespace) -> int:
+    store = _store(args.db or DEFAULT_DB_URL)
+    try:
+        runs = store.runs(serial=args.serial, verdict=args.verdict, station=args.station_id, limit=args.limit)
+        if args.csv:
+            from .capture import write_atomic
+            write_atomic(Path(args.csv), runs_to_csv(runs))
+        summary = summarise(runs)
+        if args.report:
+            from .report import station_report
+            station_report(summary, runs, Path(args.report))
+    finally:
+        store.close()
+    data = {"runs": runs, "summary": summary}
+    lines = [f"{r['id']:5d} {r['board_serial']:16s} {r['verdict']:8s} {r['finished_utc']} "
+             f"{', '.join(r['failed_limits'])}" for r in runs]
+    y = summary["yield"]
+    lines.append(f"{summary['runs']} runs, yield {'-' if y is None else f'{y:.1%}'}")
+    for name, p in summary["parameters"].items():
+        c = "" if p["cpk"] is None else f" Cpk {p['cpk']:.2f}"
+        lines.append(f"  {name:26s} mean {p['mean']:.5g} std {p['std']:.3g}{c}")
+    _emit(args, "\n".join(lines), data)
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("calibrate", parents=[common], help="the station procedure: calibrate boards, PASS/FAIL")
+    p.add_argument("--stage", help="mock, manual or grbl:PORT")
+    p.add_argument("--stage-axis", default="X", help="GRBL axis of the turntable, X (default) or A")
+    p.add_argument("--fixture", action="append", metavar="PORT=STAGE", help="a fixture; repeat for several")
+    p.add_argument("--station", metavar="FILE", help="station TOML: fixtures, limits, database")
+    p.add_argument("--limits", metavar="FILE", help="limits TOML (default: the shipped default limits)")
+    p.add_argument("--db", metavar="URL", help=f"results database (default {DEFAULT_DB_URL})")
+    p.add_argument("--station-id", help="recorded with each result")
+    p.add_argument("--operator", help="recorded with each result")
+    p.add_argument("--boards", type=int, default=1, help="boards per fixture, one after another ({n} in a port "
+                                                          "string is the board's number)")
+    p.add_argument("--steps", type=int, default=36, help="turntable steps of the capture (default 36)")
+    p.add_argument("--out", default="compass-reports", help="folder for the reports (default compass-reports)")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("verify", parents=[common], help="verify a calibrated board at 8 reference angles")
+    p.add_argument("--stage", help="mock, manual or grbl:PORT")
+    p.add_argument("--stage-axis", default="X")
+    p.add_argument("--limits", metavar="FILE")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("results", parents=[common], help="list, filter, export and summarise station results")
+    p.add_argument("--db", metavar="URL", help=f"results database (default {DEFAULT_DB_URL})")
+    p.add_argument("--serial", help="only this board")
+    p.add_argument("--verdict", choices=("PASS", "MARGINAL", "FAIL"))
+    p.add_argument("--station-id")
+    p.add_argument("--limit", type=int, help="at most this many runs")
+    p.add_argument("--csv", metavar="FILE", help="export the runs as CSV")
+    p.add_argument("--report", metavar="FILE", help="write the station summary report (HTML)")
+    p.set_defaults(func=cmd_results)

@@ -1,0 +1,359 @@
+"""Station results: SQLite by default, PostgreSQL through the same code, a versioned schema.
+
+Each board's run is written in one transaction, run row and measurements together, with
+``complete = 1``: a process killed at any moment leaves every earlier run whole and no
+part of the one in flight. Migrations are numbered; the database records the version it
+has reached and is brought forward on open.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import threading
+import urllib.parse
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from .limits import Verdict
+
+DEFAULT_DB_URL = "sqlite:///compass-results.sqlite"
+
+
+class ResultsError(ValueError):
+    """A results database that cannot be opened or used: the URL or the server."""
+
+
+MIGRATIONS: tuple[tuple[int, str, tuple[str, ...]], ...] = (
+    (1, "runs and measurements", (
+        """CREATE TABLE runs (
+            id {serial} PRIMARY KEY,
+            run_uuid TEXT NOT NULL UNIQUE,
+            board_serial TEXT NOT NULL,
+            firmware_version TEXT NOT NULL,
+            software_version TEXT NOT NULL,
+            station_id TEXT NOT NULL,
+            operator TEXT NOT NULL,
+            fixture TEXT NOT NULL,
+            port TEXT NOT NULL,
+            started_utc TEXT NOT NULL,
+            finished_utc TEXT NOT NULL,
+            limits_version TEXT NOT NULL,
+            verdict TEXT NOT NULL,
+            failed_limits TEXT NOT NULL,
+            error TEXT NOT NULL,
+            fit_json TEXT NOT NULL,
+            calibration_json TEXT NOT NULL,
+            capture_csv TEXT NOT NULL,
+            complete INTEGER NOT NULL
+        )""",
+        """CREATE TABLE measurements (
+            run_id INTEGER NOT NULL REFERENCES runs(id),
+            name TEXT NOT NULL,
+            value DOUBLE PRECISION,
+            unit TEXT NOT NULL,
+            low DOUBLE PRECISION,
+            high DOUBLE PRECISION,
+            verdict TEXT NOT NULL
+        )""",
+        "CREATE INDEX runs_serial ON runs(board_serial)",
+        "CREATE INDEX measurements_run ON measurements(run_id)",
+    )),
+    (2, "a column for each run's measurement count, checked on read", (
+        "ALTER TABLE runs ADD COLUMN measurement_count INTEGER NOT NULL DEFAULT 0",
+    )),
+)
+SCHEMA_VERSION = MIGRATIONS[-1][0]
+
+
+@dataclass(frozen=True)
+class MeasurementRow:
+    name: str
+    value: float
+    unit: str
+    low: float | None
+    high: float | None
+    verdict: Verdict
+
+
+@dataclass
+class RunRecord:
+    board_serial: str
+    firmware_version: str
+    software_version: str
+    station_id: str
+    operator: str
+    fixture: str
+    port: str
+    started_utc: str
+    finished_utc: str
+    limits_version: str
+    verdict: Verdict
+    measurements: list[MeasurementRow]
+    failed_limits: list[str] = field(default_factory=list)
+    error: str = ""
+    fit: dict = field(default_factory=dict)
+    calibration: dict = field(default_factory=dict)
+    capture_csv: str = ""
+    run_uuid: str = field(default_factory=lambda: str(uuid.uuid4()))
+
+    def as_dict(self) -> dict:
+        return {
+            "run_uuid": self.run_uuid, "board_serial": self.board_serial, "firmware_version": self.firmware_version,
+            "software_version": self.software_version, "station_id": self.station_id, "operator": self.operator,
+            "fixture": self.fixture, "port": self.port, "started_utc": self.started_utc,
+            "finished_utc": self.finished_utc, "limits_version": self.limits_version, "verdict": self.verdict.value,
+            "failed_limits": self.failed_limits, "error": self.error,
+            "measurements": [{"name": m.name, "value": m.value, "unit": m.unit, "low": m.low, "high": m.high,
+                              "verdict": m.verdict.value} for m in self.measurements],
+            "fit": self.fit, "calibration": self.calibration,
+        }
+
+
+def parse_db_url(url: str) -> tuple[str, str]:
+    """('sqlite', path) or ('postgresql', url); ResultsError naming what would be right."""
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme == "sqlite":
+        if parts.netloc or not parts.path.startswith("/") or len(parts.path) < 2:
+            raise ResultsError(f"--db {url!r}: a SQLite URL is sqlite:///relative/file or sqlite:////absolute/file")
+        return "sqlite", parts.path[1:]
+    if parts.scheme in ("postgresql", "postgres"):
+        if not parts.netloc and not parts.query:
+            raise ResultsError(f"--db {url!r}: a PostgreSQL URL is postgresql://user@host:port/database")
+        return "postgresql", url
+    raise ResultsError(f"--db {url!r}: use sqlite:///FILE (the default, {DEFAULT_DB_URL}) or "
+                       f"postgresql://user@host:port/database")
+
+
+class ResultsStore:
+    """One results database; safe to share between fixture threads (one lock per store)."""
+
+    def __init__(self, url: str = DEFAULT_DB_URL) -> None:
+        self.url = url
+        self.kind, target = parse_db_url(url)
+        self._lock = threading.Lock()
+        if self.kind == "sqlite":
+            import sqlite3
+            path = Path(target)
+            if path.parent and not path.parent.exists():
+                raise ResultsError(f"--db {url!r}: the folder {path.parent} does not exist")
+            try:
+                self.conn = sqlite3.connect(target, timeout=30.0, check_same_thread=False, isolation_level=None)
+                self.conn.execute("PRAGMA journal_mode=WAL")
+                self.conn.execute("PRAGMA synchronous=FULL")
+                self.conn.execute("PRAGMA foreign_keys=ON")
+            except sqlite3.Error as exc:
+                raise ResultsError(f"--db {url!r}: cannot open: {exc}") from None
+            self._param = "?"
+            self._serial = "INTEGER"
+            self._errors: tuple[type[BaseException], ...] = (sqlite3.Error,)
+        else:
+            try:
+                import psycopg
+            except ImportError:
+                raise ResultsError("PostgreSQL results need psycopg: pip install 'psycopg[binary]'") from None
+            try:
+                self.conn = psycopg.connect(target, autocommit=True, connect_timeout=10)
+            except psycopg.Error as exc:
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise ResultsError(f"--db {_redact(url)}: cannot connect: {first}") from None
+            self._param = "%s"
+            self._serial = "BIGSERIAL"
+            self._errors = (psycopg.Error,)
+        self._migrate()
+
+    # --- plumbing -------------------------------------------------------------------------------
+    def _sql(self, text: str) -> str:
+        return text.replace("?", self._param)
+
+    def _execute(self, cur: Any, text: str, params: Sequence[Any] = ()) -> Any:
+        cur.execute(self._sql(text), tuple(params))
+        return cur
+
+    def _begin(self, cur: Any) -> None:
+        cur.execute("BEGIN IMMEDIATE" if self.kind == "sqlite" else "BEGIN")
+
+    def _migrate(self) -> None:
+        with self._lock:
+            cur = self.conn.cursor()
+            try:
+                self._begin(cur)
+                cur.execute("CREATE TABLE IF NOT EXISTS schema_version (version INTEGER NOT NULL)")
+                cur.execute("SELECT version FROM schema_version")
+                row = cur.fetchone()
+                current = row[0] if row else 0
+                if current > SCHEMA_VERSION:
+                    raise ResultsError(f"--db {_redact(self.url)}: schema version {current} is newer than this tool's "
+                                       f"{SCHEMA_VERSION}: upgrade compass-bench")
+                for version, _, statements in MIGRATIONS:
+                    if version <= current:
+                        continue
+                    for statement in statements:
+                        cur.execute(statement.format(serial=self._serial))
+                if row is None:
+                    cur.execute(self._sql("INSERT INTO schema_version (version) VALUES (?)"), (SCHEMA_VERSION,))
+                else:
+                    cur.execute(self._sql("UPDATE schema_version SET version = ?"), (SCHEMA_VERSION,))
+                cur.execute("COMMIT")
+            except self._errors as exc:
+                cur.execute("ROLLBACK")
+                raise ResultsError(f"--db {_redact(self.url)}: schema migration failed: {exc}") from None
+            except BaseException:
+                cur.execute("ROLLBACK")
+                raise
+
+    @property
+    def schema_version(self) -> int:
+        cur = self.conn.cursor()
+        cur.execute("SELECT version FROM schema_version")
+        return int(cur.fetchone()[0])
+
+    # --- writing ---------------------------------------------------------------------------------
+    def record(self, run: RunRecord) -> int:
+        """Store one board's run in a single transaction; returns its id."""
+        with self._lock:
+            cur = self.conn.cursor()
+            try:
+                self._begin(cur)
+                values = (run.run_uuid, run.board_serial, run.firmware_version, run.software_version, run.station_id,
+                          run.operator, run.fixture, run.port, run.started_utc, run.finished_utc, run.limits_version,
+                          run.verdict.value, json.dumps(run.failed_limits), run.error, json.dumps(run.fit),
+                          json.dumps(run.calibration), run.capture_csv, 0, len(run.measurements))
+                text = ("INSERT INTO runs (run_uuid, board_serial, firmware_version, software_version, station_id, "
+                        "operator, fixture, port, started_utc, finished_utc, limits_version, verdict, failed_limits, "
+                        "error, fit_json, calibration_json, capture_csv, complete, measurement_count) "
+                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+                if self.kind == "postgresql":
+                    self._execute(cur, text + " RETURNING id", values)
+                    run_id = int(cur.fetchone()[0])
+                else:
+                    self._execute(cur, text, values)
+                    run_id = int(cur.lastrowid)
+                for m in run.measurements:
+                    self._execute(cur, "INSERT INTO measurements (run_id, name, value, unit, low, high, verdict) "
+                                       "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                                  (run_id, m.name, m.value if math.isfinite(m.value) else None, m.unit, m.low, m.high,
+                                   m.verdict.value))
+                self._execute(cur, "UPDATE runs SET complete = 1 WHERE id = ?", (run_id,))
+                cur.execute("COMMIT")
+                return run_id
+            except BaseException:
+                try:
+                    cur.execute("ROLLBACK")
+                except self._errors:
+                    pass
+                raise
+
+    # --- reading ---------------------------------------------------------------------------------
+    def runs(self, *, serial: str | None = None, verdict: str | None = None, station: str | None = None,
+             limit: int | None = None) -> list[dict]:
+        where, params = ["complete = 1"], []
+        if serial:
+            where.append("board_serial = ?")
+            params.append(serial)
+        if verdict:
+            where.append("verdict = ?")
+            params.append(verdict)
+        if station:
+            where.append("station_id = ?")
+            params.append(station)
+        text = ("SELECT id, run_uuid, board_serial, firmware_version, software_version, station_id, operator, fixture, "
+                "port, started_utc, finished_utc, limits_version, verdict, failed_limits, error, fit_json, "
+                "calibration_json, measurement_count FROM runs WHERE " + " AND ".join(where) + " ORDER BY id")
+        if limit:
+            text += f" LIMIT {int(limit)}"
+        with self._lock:
+            cur = self.conn.cursor()
+            rows = self._execute(cur, text, params).fetchall()
+            out = []
+            for r in rows:
+                ms = self._execute(cur, "SELECT name, value, unit, low, high, verdict FROM measurements WHERE run_id = ? "
+                                        "ORDER BY name", (r[0],)).fetchall()
+                out.append({
+                    "id": r[0], "run_uuid": r[1], "board_serial": r[2], "firmware_version": r[3],
+                    "software_version": r[4], "station_id": r[5], "operator": r[6], "fixture": r[7], "port": r[8],
+                    "started_utc": r[9], "finished_utc": r[10], "limits_version": r[11], "verdict": r[12],
+                    "failed_limits": json.loads(r[13]), "error": r[14], "fit": json.loads(r[15]),
+                    "calibration": json.loads(r[16]), "measurement_count": r[17],
+                    "measurements": {m[0]: {"value": m[1], "unit": m[2], "low": m[3], "high": m[4], "verdict": m[5]}
+                                     for m in ms},
+                })
+            return out
+
+    def capture_csv(self, run_id: int) -> str:
+        with self._lock:
+            cur = self.conn.cursor()
+            row = self._execute(cur, "SELECT capture_csv FROM runs WHERE id = ?", (run_id,)).fetchone()
+        return row[0] if row else ""
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except self._errors:
+            pass
+
+
+def _redact(url: str) -> str:
+    parts = urllib.parse.urlsplit(url)
+    if parts.password:
+        netloc = parts.netloc.replace(f":{parts.password}@", ":***@")
+        return urllib.parse.urlunsplit(parts._replace(netloc=netloc))
+    return url
+
+
+# --- summaries --------------------------------------------------------------------------------------
+
+def cpk(values: Sequence[float], low: float | None, high: float | None) -> float | None:
+    """Process capability: min(USL - mean, mean - LSL) / (3 sigma); None without limits or spread."""
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    if len(v) < 2 or (low is None and high is None):
+        return None
+    mean = sum(v) / len(v)
+    sigma = math.sqrt(sum((x - mean) ** 2 for x in v) / (len(v) - 1))
+    if sigma == 0:
+        return None
+    sides = [(high - mean) if high is not None else math.inf, (mean - low) if low is not None else math.inf]
+    return min(sides) / (3 * sigma)
+
+
+def summarise(runs: list[dict]) -> dict:
+    total = len(runs)
+    passed = sum(1 for r in runs if r["verdict"] in (Verdict.PASS.value, Verdict.MARGINAL.value))
+    names = sorted({name for r in runs for name in r["measurements"]})
+    params = {}
+    for name in names:
+        entries = [r["measurements"][name] for r in runs if name in r["measurements"]]
+        values = [e["value"] for e in entries if e["value"] is not None]
+        if not values:
+            continue
+        low, high = entries[-1]["low"], entries[-1]["high"]
+        mean = sum(values) / len(values)
+        params[name] = {"n": len(values), "mean": mean, "min": min(values), "max": max(values),
+                        "std": (math.sqrt(sum((x - mean) ** 2 for x in values) / (len(values) - 1))
+                                if len(values) > 1 else 0.0),
+                        "low": low, "high": high, "cpk": cpk(values, low, high)}
+    failures: dict[str, int] = {}
+    for r in runs:
+        for name in r["failed_limits"]:
+            failures[name] = failures.get(name, 0) + 1
+    return {"runs": total, "passed": passed, "failed": total - passed,
+            "yield": (passed / total) if total else None, "failures_by_limit": failures, "parameters": params}
+
+
+def runs_to_csv(runs: Iterable[dict]) -> str:
+    runs = list(runs)
+    names = sorted({name for r in runs for name in r["measurements"]})
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    base = ["id", "run_uuid", "board_serial", "firmware_version", "software_version", "station_id", "operator",
+            "fixture", "started_utc", "finished_utc", "limits_version", "verdict", "failed_limits", "error"]
+    writer.writerow(base + names)
+    for r in runs:
+        row = [r[k] if k != "failed_limits" else ";".join(r[k]) for k in base]
+        row += [r["measurements"].get(n, {}).get("value", "") for n in names]
+        writer.writerow(row)
+    return out.getvalue()

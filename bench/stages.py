@@ -1,0 +1,69 @@
+"""Turntables by name: ``mock`` (the in-process simulated stage), ``manual`` (the operator turns
+the fixture when prompted), ``grbl:PORT`` (a GRBL 1.1 controller; the axis from --stage-axis)."""
+
+from __future__ import annotations
+
+import sys
+from typing import TextIO
+
+from drivers import CompassBoard, CompassError
+
+
+class StageError(CompassError):
+    """The stage could not reach or confirm a position."""
+
+
+class ManualStage:
+    """The operator sets each angle and confirms; 'q' aborts the run."""
+
+    supports_tilt = False
+
+    def __init__(self, prompt_stream: TextIO | None = None, answer_stream: TextIO | None = None) -> None:
+        self.out = prompt_stream or sys.stderr
+        self.inp = answer_stream or sys.stdin
+        self.position: float | None = None
+
+    def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
+        if self.position is not None and abs(((heading_deg - self.position) + 180) % 360 - 180) < 1e-9:
+            return
+        self.out.write(f"turn the fixture to {heading_deg % 360:.1f} deg, then press Enter (q aborts): ")
+        self.out.flush()
+        answer = self.inp.readline()
+        if answer == "" or answer.strip().lower() in ("q", "quit", "abort"):
+            raise StageError("the operator aborted the run at the manual stage")
+        self.position = heading_deg
+
+    def close(self) -> None:
+        pass
+
+
+def simulation_behind(board: CompassBoard):
+    """The in-process simulated board behind a mock:// or mock-i2c:// port, or None."""
+    link = getattr(board.transport, "link", None)
+    sim = getattr(getattr(link, "serial", None), "simulation", None)
+    if sim is not None:
+        return sim
+    return getattr(getattr(getattr(link, "bus", None), "target", None), "board", None)
+
+
+class UnknownStage(ValueError):
+    pass
+
+
+def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock=None):
+    if spec == "mock":
+        sim = simulation_behind(board)
+        if sim is None:
+            raise UnknownStage("--stage mock turns the in-process simulated board: use it with --port mock://... "
+                               "or mock-i2c://...; for a separate simulator process use --stage grbl:PORT")
+        from mocks.stage import SimulatedStage
+        return SimulatedStage(sim)
+    if spec == "manual":
+        return ManualStage()
+    if spec.startswith("grbl:"):
+        port = spec[5:]
+        if not port:
+            raise UnknownStage("--stage grbl:PORT needs the controller's port, e.g. grbl:/dev/ttyACM0")
+        from drivers.grbl import GrblStage
+        return GrblStage(port, axis=axis, clock=clock or board.clock)
+    raise UnknownStage(f"--stage {spec!r}: expected mock, manual or grbl:PORT")
