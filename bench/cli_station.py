@@ -92,7 +92,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
             continue
         try:
             try:
-                stage = open_stage(fixture.stage, board, axis=args.stage_axis)
+                stage = open_stage(fixture.stage, board, axis=args.stage_axis, settle_s=args.stage_settle)
             except UnknownStage as exc:
                 raise UsageError(str(exc)) from None
             settings = StationSettings(fixture=fixture.name, **settings_kw)
@@ -222,6 +222,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("calibrate", parents=[common], help="the station procedure: calibrate boards, PASS/FAIL")
     p.add_argument("--stage", help="mock, manual or grbl:PORT")
     p.add_argument("--stage-axis", default="X", help="GRBL axis of the turntable, X (default) or A")
+    p.add_argument("--stage-settle", type=float, default=0.0, help="seconds of mechanical settling after each move")
     p.add_argument("--fixture", action="append", metavar="PORT=STAGE", help="a fixture; repeat for several")
     p.add_argument("--station", metavar="FILE", help="station TOML: fixtures, limits, database")
     p.add_argument("--limits", metavar="FILE", help="limits TOML (default: the shipped default limits)")

@@ -50,7 +50,7 @@ class UnknownStage(ValueError):
     pass
 
 
-def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock=None):
+def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock=None, settle_s: float = 0.0):
     if spec == "mock":
         sim = simulation_behind(board)
         if sim is None:
@@ -65,5 +65,5 @@ def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock=None):
         if not port:
             raise UnknownStage("--stage grbl:PORT needs the controller's port, e.g. grbl:/dev/ttyACM0")
         from drivers.grbl import GrblStage
-        return GrblStage(port, axis=axis, clock=clock or board.clock)
+        return GrblStage(port, axis=axis, clock=clock or board.clock, settle_s=settle_s)
     raise UnknownStage(f"--stage {spec!r}: expected mock, manual or grbl:PORT")

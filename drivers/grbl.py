@@ -58,8 +58,9 @@ class GrblStage:
     supports_tilt = False
 
     def __init__(self, port: str, *, axis: str = "X", clock: Clock | None = None, baudrate: int = 115200,
-                 reply_timeout_s: float = 2.0, move_timeout_s: float = 60.0, poll_s: float = 0.02,
-                 tolerance_deg: float = 0.01, serial_instance: serial.SerialBase | None = None) -> None:
+                 reply_timeout_s: float = 2.0, move_timeout_s: float = 60.0, poll_s: float = 0.005,
+                 tolerance_deg: float = 0.01, settle_s: float = 0.0,
+                 serial_instance: serial.SerialBase | None = None) -> None:
         axis = axis.upper()
         if axis not in AXES:
             raise PortSpecError(f"--stage-axis {axis!r}: GRBL axes are X, Y, Z or A", port=port)
@@ -71,6 +72,7 @@ class GrblStage:
         self.move_timeout_s = move_timeout_s
         self.poll_s = poll_s
         self.tolerance_deg = tolerance_deg
+        self.settle_s = settle_s  # mechanical settling after the controller reports Idle at the target
         self._buffer = bytearray()
         try:
             self.serial = serial_instance or serial.serial_for_url(port, baudrate=baudrate, timeout=0)
@@ -164,6 +166,8 @@ class GrblStage:
         while True:
             state, position = self.status()
             if state == "Idle" and abs(position - target) <= self.tolerance_deg:
+                if self.settle_s:
+                    self.clock.sleep(self.settle_s)
                 return
             if state == "Idle" and self.clock.monotonic() > deadline - self.move_timeout_s + 1.0:
                 raise CompassError(f"the turntable stopped at {position:.3f} deg, not {target:.3f}", port=self.port,

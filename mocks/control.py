@@ -13,7 +13,7 @@ import math
 from .config import RUNTIME_KEYS, MockConfigError
 from .firmware import SimulatedBoard
 
-HELP = ("commands: ping | get KEY | set KEY VALUE | field X Y Z | field none | describe | truth | help; "
+HELP = ("commands: ping | get KEY | set KEY VALUE | field X Y Z | field none | describe | truth | stats | help; "
         f"keys: {', '.join(RUNTIME_KEYS + ('sensitivity_scale',))}")
 
 
@@ -75,6 +75,9 @@ def execute(board: SimulatedBoard, line: str) -> str:
             return "ok " + _json(board.params.as_dict())
         if command == "truth" and not args:
             return "ok " + _json(truth(board))
+        if command == "stats" and not args:
+            return "ok " + _json({"board_work_s": board.work_s_total,
+                                  "turntable_motion_s": getattr(board, "turntable_motion_s", lambda: 0.0)()})
     except MockConfigError as exc:
         return f"error {exc}"
     return f"error cannot parse {line.strip()!r}; {HELP}"

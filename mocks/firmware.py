@@ -84,6 +84,7 @@ class SimulatedBoard:
         self.tx_buffer_bytes: int = config["tx_buffer_bytes"]
         self.stream_sink: Callable[[int, bytes], bool] | None = None  # I2C: the FIFO takes samples
         self.powered = True
+        self.work_s_total = 0.0  # time the board spent working: the physics' share of a host's run
         self._power_cut_at = int(config.get("power_cut_at_byte", 0))
         self._power_up()
 
@@ -217,6 +218,7 @@ class SimulatedBoard:
                         return  # dead: no answer, ever, until power_cycle()
         ready = start + COMMAND_LATENCY_S + work_s
         self._busy_until = ready
+        self.work_s_total += COMMAND_LATENCY_S + work_s
         wire = m.encode_message(reply, frame.seq, self._flags())
         self._last_request, self._last_reply = key, wire
         self._queue(wire, ready)

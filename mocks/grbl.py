@@ -30,6 +30,7 @@ class GrblSimulator:
         self.alarm: int | None = None
         self._move: tuple[float, float, float, float] | None = None  # start time, from, to, duration
         self._line = bytearray()
+        self.motion_s_total = 0.0  # seconds spent moving
         self._out = bytearray(b"\r\nGrbl 1.1h ['$' for help]\r\n")
 
     # --- motion -----------------------------------------------------------------------------
@@ -149,3 +150,4 @@ class GrblSimulator:
     def _start_move(self, target: float) -> None:
         start = self.position[self.axis]
         self._move = (self.clock.monotonic(), start, target, self._duration(target - start))
+        self.motion_s_total += self._move[3]

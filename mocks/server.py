@@ -153,6 +153,7 @@ def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> Non
     extra: list[tuple[str, str]] = []
     grbl_pty = None
     if grbl is not None:
+        board.turntable_motion_s = lambda: grbl.motion_s_total  # for the control endpoint's stats
         grbl_pty = _Pty(grbl.receive, 65536)
         selector.register(grbl_pty.master, selectors.EVENT_READ, grbl_pty.on_readable)
         extra.append(("grbl", grbl_pty.path))

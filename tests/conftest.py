@@ -43,3 +43,27 @@ def clock() -> ManualClock:
 def link(request) -> str:
     """Board-level tests take this to run over both links."""
     return request.param
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request, tmp_path) -> str:
+    """A fresh, empty results database of each kind. PostgreSQL comes from $COMPASS_TEST_POSTGRES
+    (.ci/run starts a server and sets it); under CI a missing server is a failure, not a skip."""
+    import os
+    import uuid
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'results.sqlite'}"
+        return
+    admin = os.environ.get("COMPASS_TEST_POSTGRES")
+    if not admin:
+        if os.environ.get("CI"):
+            pytest.fail("CI needs a PostgreSQL server: .ci/run starts one and sets COMPASS_TEST_POSTGRES")
+        pytest.skip("no PostgreSQL server: set COMPASS_TEST_POSTGRES=postgresql://user@host:port/db to test it")
+    import psycopg
+    name = f"compass_test_{uuid.uuid4().hex[:12]}"
+    with psycopg.connect(admin, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    base, _, _ = admin.rpartition("/")
+    yield f"{base}/{name}"
+    with psycopg.connect(admin, autocommit=True) as conn:
+        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')

@@ -60,11 +60,11 @@ def test_read_json_flip_cancels_the_offset(capsys) -> None:
     assert raw["flip"] is False and "level_mv_per_v" in raw["axes"]["x"]
 
 
-def _spawn_mock(*args: str) -> tuple[subprocess.Popen, list[str]]:
+def _spawn_mock(*args: str, count: int = 2) -> tuple[subprocess.Popen, list[str]]:
     proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "mock", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None
-    lines = [proc.stdout.readline().strip(), proc.stdout.readline().strip()]
+    lines = [proc.stdout.readline().strip() for _ in range(count)]
     if not lines[0]:
         proc.kill()
         raise AssertionError(f"mock did not start: {proc.stderr.read() if proc.stderr else ''}")
@@ -72,8 +72,8 @@ def _spawn_mock(*args: str) -> tuple[subprocess.Popen, list[str]]:
 
 
 @contextmanager
-def mock_process(*args: str) -> Iterator[list[str]]:
-    proc, lines = _spawn_mock(*args)
+def mock_process(*args: str, count: int = 2) -> Iterator[list[str]]:
+    proc, lines = _spawn_mock(*args, count=count)
     try:
         yield lines
     finally:
