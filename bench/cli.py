@@ -196,6 +196,38 @@ def cmd_heading(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_stream(args: argparse.Namespace) -> int:
+    from .progress import ProgressBar
+    from .streaming import record_stream
+    if not args.seconds > 0:
+        raise UsageError(f"--seconds {args.seconds}: must be positive")
+    if args.averaging < 1 or args.period_us < 0:
+        raise UsageError("--averaging must be 1 or more and --period-us 0 or more")
+    bar = ProgressBar("stream", quiet=not sys.stderr.isatty())
+    handle = None
+    if args.csv:
+        try:
+            handle = open(args.csv, "w", encoding="utf-8", newline="")
+        except OSError as exc:
+            raise UsageError(f"--csv {args.csv}: cannot write: {exc.strerror or exc}") from None
+    try:
+        with _open(args) as board:
+            report = record_stream(board, args.seconds, csv=handle, flip=not args.no_flip, averaging=args.averaging,
+                                   period_us=args.period_us,
+                                   progress=lambda done, total, note: bar(int(done * 10), int(total * 10), note))
+    finally:
+        if handle is not None:
+            handle.close()
+    data = report.as_dict()
+    if args.csv:
+        data["csv"] = args.csv
+    human = (f"{report.samples_received} samples in {report.seconds:.2f} s ({report.rate_per_s:.0f}/s), "
+             f"{report.samples_lost} lost by the counter, {report.board_dropped} dropped by the board"
+             + (f", CSV {args.csv}" if args.csv else ""))
+    _emit(args, human, data)
+    return EXIT_OK
+
+
 def _load_cal_file(path: str):
     from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
     try:
@@ -267,6 +299,8 @@ def cmd_mock(args: argparse.Namespace) -> int:
             print(f"{spec.name:36s} {spec.kind.__name__:6s} {spec.default!s:10s} {spec.doc}")
         return EXIT_OK
     url = args.describe or args.mockport or "mock://"
+    if args.line_baud is not None:
+        url += ("&" if "?" in url else "?") + f"line_baud={args.line_baud}"
     try:
         _, config = parse_mock_url(url)
     except MockConfigError as exc:
@@ -337,12 +371,21 @@ def build_parser() -> argparse.ArgumentParser:
     cli_cal.register(sub, common)
     cli_station.register(sub, common)
 
+    p = sub.add_parser("stream", parents=[common], help="record the board's stream for S seconds (CSV as it goes)")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--csv", metavar="FILE", help="write every sample to this CSV file as it arrives")
+    p.add_argument("--no-flip", action="store_true", help="one polarity per sample (no offset cancellation)")
+    p.add_argument("--averaging", type=int, default=1)
+    p.add_argument("--period-us", type=int, default=0, help="sample period; 0: as fast as the board converts")
+    p.set_defaults(func=cmd_stream)
+
     p = sub.add_parser("mock", parents=[common], help="serve a simulated board on a pty or TCP port")
     p.add_argument("mockport", nargs="?", help="mock://?key=value&... choosing the simulated board")
     p.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal")
     p.add_argument("--tcp", metavar="HOST:PORT", help="serve on loopback TCP (port 0: a free one)")
     p.add_argument("--describe", metavar="MOCKPORT", help="print the true parameters of that simulated board")
     p.add_argument("--keys", action="store_true", help="list every simulator key with its default")
+    p.add_argument("--line-baud", type=int, help="pace the board's output as a UART at this baud rate (8N1)")
     p.add_argument("--grbl", action="store_true", help="with --pty: also a GRBL turntable turning this board")
     p.add_argument("--grbl-speed", type=float, default=360.0, help="simulated turntable speed, deg/s")
     p.add_argument("--grbl-accel", type=float, default=1440.0, help="simulated turntable acceleration, deg/s^2")

@@ -365,6 +365,19 @@ class CompassBoard:
     def stream_frames(self, timeout_s: float = 0.1) -> list[m.StreamData]:
         return self.transport.stream_frames(timeout_s)
 
+    def read_stream_batch(self, timeout_s: float = 0.05):
+        """The stream at wire speed: numpy arrays of every sample received (firmware_protocol.batch).
+
+        Over I2C the FIFO's frames are turned into the same result.
+        """
+        reader = getattr(self.transport, "read_stream_batch", None)
+        if reader is not None:
+            return reader(timeout_s)
+        from firmware_protocol.batch import decode_stream_buffer
+        frames = self.transport.stream_frames(timeout_s)
+        wire = b"".join(m.encode_message(f, 0) for f in frames)
+        return decode_stream_buffer(wire)
+
     # --- calibration storage ------------------------------------------------------------------
     def cal_info(self) -> CalInfo:
         r = self._request(m.CalInfo())

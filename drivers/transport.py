@@ -64,6 +64,8 @@ class FramedTransport:
         self._seq = 0
         self._stream: deque[tuple[m.StreamData, int]] = deque(maxlen=stream_backlog)
         self.last_flags = 0
+        self._batch_carry = b""
+        self.bytes_in = 0  # every byte read from the link
 
     def next_seq(self) -> int:
         self._seq = (self._seq + 1) & 0xFFFF
@@ -110,7 +112,7 @@ class FramedTransport:
             remaining = deadline - self.clock.monotonic()
             if remaining <= 0:
                 return None
-            for item in self.decoder.feed(self.link.read(remaining)):
+            for item in self.decoder.feed(self._read(remaining)):
                 if isinstance(item, FrameError):
                     self.stats.frame_errors += 1
                     continue
@@ -143,7 +145,7 @@ class FramedTransport:
                 remaining = deadline - self.clock.monotonic()
                 if remaining <= 0:
                     break
-                for item in self.decoder.feed(self.link.read(remaining)):
+                for item in self.decoder.feed(self._read(remaining)):
                     if isinstance(item, FrameError):
                         self.stats.frame_errors += 1
                     elif item.msg_type == m.MessageType.STREAM_DATA:
@@ -153,6 +155,29 @@ class FramedTransport:
         out = [data for data, _ in self._stream]
         self._stream.clear()
         return out
+
+    def read_stream_batch(self, timeout_s: float):
+        """Raw bytes to numpy arrays at wire speed (firmware_protocol.batch): for long streams.
+
+        Returns a BatchResult; any partial frame is carried over to the next call.
+        """
+        from firmware_protocol.batch import decode_stream_buffer
+        if self._stream:  # frames the incremental decoder already parsed while a reply was awaited
+            pending = b"".join(m.encode_message(d, 0, f) for d, f in self._stream)
+            self._stream.clear()
+        else:
+            pending = b""
+        data = self._read(timeout_s)
+        result = decode_stream_buffer(pending + data, carry=self._batch_carry)
+        self._batch_carry = result.rest[-8192:] if len(result.rest) > 8192 else result.rest
+        self.stats.frame_errors += result.bad_blocks
+        self.stats.stream_frames += result.frames - result.other_frames
+        return result
+
+    def _read(self, timeout_s: float) -> bytes:
+        data = self.link.read(timeout_s)
+        self.bytes_in += len(data)
+        return data
 
     def close(self) -> None:
         self.link.close()

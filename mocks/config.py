@@ -143,6 +143,8 @@ KEYS: tuple[KeySpec, ...] = (
             "that do not fit are dropped", lambda v: 1024 <= v <= 1 << 26, "1024..67108864"),
     KeySpec("power_cut_at_byte", int, 0, "lose power at the Nth byte programmed by the next calibration write "
             "(0: never); the board then stays dead until power-cycled", lambda v: v >= 0, "0 or more"),
+    KeySpec("line_baud", int, 0, "pace the serial output as a UART at this baud rate, 8N1 (0: as fast as the host "
+            "reads)", lambda v: v == 0 or 300 <= v <= 20_000_000, "0, or 300..20000000", link="serial"),
     # I2C target
     KeySpec("board_address", int, 0x2C, "7-bit I2C address the simulated board answers at",
             lambda v: 0x08 <= v <= 0x77, "0x08..0x77", link="i2c"),

@@ -31,6 +31,7 @@ COMMAND_LATENCY_S = 50e-6  # parse, dispatch and answer
 BOOT_COUNTER_OFFSET = storage.STORAGE_SIZE
 NVM_SIZE = storage.STORAGE_SIZE + 64
 STREAM_FLUSH_S = 0.02  # a partly filled stream frame goes out after this long
+MAX_CATCH_UP_S = 0.05  # the stream simulation never works off more than this much of the past at once
 
 
 class BoardError(Exception):
@@ -78,10 +79,13 @@ class SimulatedBoard:
         self._noise_seed = config["seed"]
         self._boot_time = self.clock.monotonic()
         self.boot_counter = 0
-        self._outbox: deque[tuple[float, bytes]] = deque()
+        self._outbox: deque[tuple[float, bytes, int]] = deque()  # ready time, bytes, stream samples in them
         self._outbox_bytes = 0
         self._busy_until = self._boot_time
         self.tx_buffer_bytes: int = config["tx_buffer_bytes"]
+        baud = int(config.get("line_baud", 0))
+        self.byte_time_s = 10.0 / baud if baud else 0.0  # 8N1: ten bits a byte
+        self._line_free = self._boot_time  # when the UART finishes what it was given
         self.stream_sink: Callable[[int, bytes], bool] | None = None  # I2C: the FIFO takes samples
         self.powered = True
         self.work_s_total = 0.0  # time the board spent working: the physics' share of a host's run
@@ -128,13 +132,13 @@ class SimulatedBoard:
         self._service_stream(now)
         out = bytearray()
         while self._outbox and self._outbox[0][0] <= now:
-            ready, data = self._outbox[0]
+            ready, data, samples = self._outbox[0]
             if max_bytes is not None and len(out) + len(data) > max_bytes:
                 take = max_bytes - len(out)
                 if take <= 0:
                     break
                 out += data[:take]
-                self._outbox[0] = (ready, data[take:])
+                self._outbox[0] = (ready, data[take:], 0)  # partly sent: no longer discardable
                 self._outbox_bytes -= take
                 break
             out += data
@@ -148,16 +152,43 @@ class SimulatedBoard:
         if self._outbox:
             times.append(self._outbox[0][0])
         if self.stream is not None:
-            times.append(min(self.stream.next_time, self.stream.pending_since + STREAM_FLUSH_S)
-                         if self.stream.pending_count else self.stream.next_time)
+            times.append(self.stream.next_time)
+            if self.stream.pending_count:  # a partial frame leaves after the flush delay, once the line is idle
+                times.append(max(self.stream.pending_since + STREAM_FLUSH_S, self._line_free))
         return min(times) if times else None
 
     def output_pending(self) -> int:
         return self._outbox_bytes
 
-    def _queue(self, data: bytes, ready: float) -> None:
-        self._outbox.append((ready, data))
+    def _queue(self, data: bytes, ready: float, samples: int = 0) -> None:
+        """Queue bytes for the line; with line_baud they arrive when the UART has shifted them out.
+
+        A reply overtakes stream frames the UART has not begun (a second, priority queue in
+        firmware), so a slow line's backlog never holds an answer past its deadline.
+        """
+        if not self.byte_time_s:
+            self._outbox.append((ready, data, samples))
+            self._outbox_bytes += len(data)
+            return
+        duration = len(data) * self.byte_time_s
+        if samples == 0:
+            for i, (r, d, n) in enumerate(self._outbox):
+                begins = r - len(d) * self.byte_time_s
+                if n and begins > ready:
+                    at = max(ready, begins)
+                    entry = (at + duration, data, 0)
+                    later = [(rr + duration, dd, nn) for rr, dd, nn in list(self._outbox)[i:]]
+                    self._outbox = deque(list(self._outbox)[:i] + [entry] + later)
+                    self._line_free += duration
+                    self._outbox_bytes += len(data)
+                    return
+        start = max(ready, self._line_free)
+        self._line_free = start + duration
+        self._outbox.append((self._line_free, data, samples))
         self._outbox_bytes += len(data)
+
+    def line_idle(self, t: float) -> bool:
+        return not self._outbox or self._line_free <= t
 
     # --- run-time control (not part of the board protocol) ---------------------------------
     def set_runtime(self, key: str, value: float) -> None:
@@ -181,13 +212,20 @@ class SimulatedBoard:
                      for i in range(self.params.n_axes))
 
     # --- protocol ---------------------------------------------------------------------------
+    def active_calibration(self) -> storage.StoredRecord | None:
+        """The valid record, re-parsed only when the NVM changed (firmware keeps it in RAM too)."""
+        if getattr(self, "_cal_cache_key", None) != self.nvm.changes:
+            self._cal_cache = storage.active_record(self.nvm.read(0, storage.STORAGE_SIZE))
+            self._cal_cache_key = self.nvm.changes
+        return self._cal_cache
+
     def _flags(self) -> int:
         flags = HeaderFlag.NONE
         if self.reset_flag:
             flags |= HeaderFlag.RESET
         if self.stream is not None:
             flags |= HeaderFlag.STREAMING
-        if storage.active_record(self.nvm.read(0, storage.STORAGE_SIZE)) is not None:
+        if self.active_calibration() is not None:
             flags |= HeaderFlag.CAL_VALID
         return int(flags)
 
@@ -400,8 +438,9 @@ class SimulatedBoard:
     def _on_stream_stop(self, req: m.StreamStop) -> tuple[m.Message, float]:
         if self.stream is None:
             return m.StreamStopReply(0, 0), 0.0
-        self._service_stream(self.clock.monotonic())
-        self._flush_stream_frame(self.clock.monotonic())
+        now = self.clock.monotonic()
+        self._service_stream(now)
+        self._flush_stream_frame(now)
         stream, self.stream = self.stream, None
         return m.StreamStopReply(stream.sent, stream.dropped), 0.0
 
@@ -413,6 +452,14 @@ class SimulatedBoard:
         per_frame = m.stream_samples_per_frame(mask, s.flags)
         sample_fmt = struct.Struct(f"<{len(s.axes) * (2 if s.flags & m.StreamFlag.FLIP else 1)}ih")
         frame_wire = MAX_PAYLOAD + 16  # upper bound of one full frame on the wire
+        behind = now - s.next_time
+        if behind > MAX_CATCH_UP_S and isinstance(self.clock, SystemClock):
+            # the simulation fell behind real time (the host machine, not the physics): the samples it
+            # cannot take in time are lost as a real board's would be, and counted as dropped
+            missed = int(behind // s.period_s) - int(MAX_CATCH_UP_S // s.period_s)
+            s.counter += missed
+            s.dropped += missed
+            s.next_time += missed * s.period_s
         while s.next_time <= now:
             t = s.next_time
             s.next_time += s.period_s
@@ -426,9 +473,12 @@ class SimulatedBoard:
                 continue
             room = self.tx_buffer_bytes - self._outbox_bytes - (len(s.pending) if s.pending else 0)
             if room < frame_wire // per_frame + 16:
-                s.dropped += 1  # the ring buffer is full: the sample is lost, and counted
-                s.counter += 1
-                continue
+                # the ring buffer is full: every sample due until now is lost, and counted
+                missed = int((now - s.next_time) // s.period_s) + 2
+                s.dropped += missed
+                s.counter += missed
+                s.next_time = t + missed * s.period_s
+                break
             if s.pending is None:
                 s.pending, s.pending_first, s.pending_count, s.pending_since = bytearray(), s.counter, 0, t
             levels = self._stream_levels(s)
@@ -437,8 +487,8 @@ class SimulatedBoard:
             s.counter += 1
             if s.pending_count >= per_frame:
                 self._flush_stream_frame(t)
-        if s.pending_count and now - s.pending_since >= STREAM_FLUSH_S:
-            self._flush_stream_frame(now)
+        if s.pending_count and now >= s.pending_since + STREAM_FLUSH_S and self.line_idle(now):
+            self._flush_stream_frame(now)  # a partial frame goes out only while the line is idle
 
     def _stream_levels(self, s: _Stream) -> list[int]:
         if not s.flags & m.StreamFlag.FLIP:
@@ -463,8 +513,8 @@ class SimulatedBoard:
         wire = m.encode_message(msg, s.frame_seq & 0xFFFF, self._flags())
         s.frame_seq += 1
         s.sent += s.pending_count
+        self._queue(wire, t, s.pending_count)
         s.pending, s.pending_count = None, 0
-        self._queue(wire, t)
 
     # --- calibration storage -------------------------------------------------------------------
     def _image(self) -> bytes:

@@ -92,7 +92,7 @@ class I2CRegisterFile:
             s |= Status.ERROR
         if self.fifo_dropped:
             s |= Status.FIFO_OVERFLOW
-        if storage.active_record(self.board.nvm.read(0, storage.STORAGE_SIZE)) is not None:
+        if self.board.active_calibration() is not None:
             s |= Status.CAL_VALID
         if self.board.stream is not None:
             s |= Status.STREAMING

@@ -32,6 +32,7 @@ class Nvm:
         self.data = bytearray([ERASED] * size)
         self.bytes_written = 0  # programmed bytes since power-up
         self._cut_countdown: int | None = None
+        self.changes = 0  # bumped by every write and erase, so readers can cache what they parsed
         if self.path is not None and self.path.exists():
             stored = self.path.read_bytes()
             self.data[: min(size, len(stored))] = stored[:size]
@@ -70,6 +71,7 @@ class Nvm:
             raise IndexError(f"NVM access {offset}+{length} outside 0..{self.size}")
 
     def _persist(self) -> None:
+        self.changes += 1
         if self.path is None:
             return
         directory = self.path.parent if str(self.path.parent) else Path(".")

@@ -70,7 +70,8 @@ class _ControlClients:
 
 
 def _run_loop(board: SimulatedBoard, selector: selectors.BaseSelector, send: Callable[[bytes], None],
-              stop: list[bool], tick: Callable[[], None] | None = None) -> None:
+              stop: list[bool], tick: Callable[[], None] | None = None,
+              backlog: Callable[[], bool] | None = None) -> None:
     while not stop[0]:
         due = board.next_output_time()
         now = board.clock.monotonic()
@@ -80,6 +81,8 @@ def _run_loop(board: SimulatedBoard, selector: selectors.BaseSelector, send: Cal
             key.data(mask)
         if tick is not None:
             tick()
+        if backlog is not None and backlog():
+            continue  # the host is not reading: leave the bytes in the board, whose buffer then fills
         out = board.read_output()
         if out:
             send(out)
@@ -146,7 +149,7 @@ class _Pty:
 
 def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> None:
     """Serve ``board`` on a pty (and a GRBL simulator turning it on a second pty, if given)."""
-    selector = selectors.DefaultSelector()
+    selector = selectors.SelectSelector()  # select() takes microsecond timeouts; epoll rounds up to 1 ms
     device = _Pty(board.receive, board.tx_buffer_bytes)
     control = _ControlClients(selector, board)
     selector.register(device.master, selectors.EVENT_READ, device.on_readable)
@@ -169,8 +172,13 @@ def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> Non
             if reply:
                 grbl_pty.send(reply)
 
+    def backlog() -> bool:
+        if device.pending:
+            device.send(b"")  # try to move what waits
+        return bool(device.pending)
+
     try:
-        _run_loop(board, selector, send, stop, tick)
+        _run_loop(board, selector, send, stop, tick, backlog)
     finally:
         device.close()
         if grbl_pty is not None:
@@ -178,7 +186,7 @@ def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> Non
 
 
 def serve_tcp(board: SimulatedBoard, host: str, port: int, out: TextIO = sys.stdout) -> None:
-    selector = selectors.DefaultSelector()
+    selector = selectors.SelectSelector()  # select() takes microsecond timeouts; epoll rounds up to 1 ms
     listener = socket.create_server((host, port))
     listener.setblocking(False)
     control = _ControlClients(selector, board, host=host)

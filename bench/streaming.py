@@ -1,0 +1,128 @@
+"""Recording a stream at wire speed: raw levels (and derived fields) to CSV as they come, with
+the loss counted from the sample counter and held against the board's own drop count."""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass, field
+from typing import Callable, TextIO
+
+import numpy as np
+
+from drivers import CompassBoard
+from firmware_protocol.messages import Axis, StreamFlag, mask_to_axes
+
+from .procedures import codes_per_a_per_m_nominal
+
+DRAIN_S = 10.0  # after the stop, how long to read on for what the board had queued
+
+
+@dataclass
+class StreamReport:
+    seconds: float = 0.0
+    samples_received: int = 0
+    samples_lost: int = 0  # gaps in the counter
+    board_dropped: int = 0  # what the board says it dropped
+    board_sent: int = 0
+    wire_bytes: int = 0
+    payload_bytes: int = 0
+    bad_frames: int = 0
+    host_cpu_s: float = 0.0
+    sample_period_us: int = 0
+    first_counter: int | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def rate_per_s(self) -> float:
+        return self.samples_received / self.seconds if self.seconds > 0 else 0.0
+
+    def as_dict(self) -> dict:
+        return {"seconds": self.seconds, "samples_received": self.samples_received, "samples_lost": self.samples_lost,
+                "board_dropped": self.board_dropped, "board_sent": self.board_sent,
+                "achieved_rate_per_s": self.rate_per_s, "sample_period_us": self.sample_period_us,
+                "wire_bytes": self.wire_bytes, "payload_bytes": self.payload_bytes,
+                "payload_fraction": (self.payload_bytes / self.wire_bytes) if self.wire_bytes else None,
+                "bad_frames": self.bad_frames, "host_cpu_s": self.host_cpu_s,
+                "host_cpu_s_per_sample": (self.host_cpu_s / self.samples_received) if self.samples_received else None,
+                **self.extra}
+
+
+def _header(axes: tuple[Axis, ...], flip: bool) -> str:
+    cols = ["counter"]
+    for a in axes:
+        n = a.name.lower()
+        cols += [f"{n}_set_code", f"{n}_reset_code"] if flip else [f"{n}_code"]
+    cols.append("temperature_c")
+    if flip:
+        cols += [f"{a.name.lower()}_field_a_per_m" for a in axes]
+    return ",".join(cols) + "\n"
+
+
+def record_stream(board: CompassBoard, seconds: float, *, csv: TextIO | None = None, flip: bool = True,
+                  averaging: int = 1, period_us: int = 0, axes=None,
+                  progress: Callable[[float, float, str], None] | None = None) -> StreamReport:
+    """Stream for ``seconds`` (the board's clock), writing each batch to ``csv`` as it arrives."""
+    info = board.info
+    config = board.start_stream(axes, flip=flip, averaging=averaging, period_us=period_us)
+    report = StreamReport(sample_period_us=config.period_us)
+    per_code = codes_per_a_per_m_nominal(info)
+    if csv is not None:
+        csv.write(_header(config.axes, flip))
+    expected: int | None = None
+    clock = board.clock
+    cpu0 = time.process_time()
+    start = clock.monotonic()
+    bytes0 = getattr(board.transport, "bytes_in", 0)
+
+    def take(result) -> None:
+        nonlocal expected
+        report.bad_frames += result.bad_blocks
+        for batch in result.batches:
+            n = len(batch)
+            if not n:
+                continue
+            counter = batch.counter.astype(np.int64)
+            if report.first_counter is None:
+                report.first_counter = int(counter[0])
+            previous = np.concatenate([[(expected if expected is not None else counter[0]) - 1], counter[:-1]])
+            report.samples_lost += int(np.sum(((counter - previous) % (1 << 32)) - 1))  # the counter wraps at 2^32
+            expected = int(counter[-1]) + 1
+            report.samples_received += n
+            report.board_dropped = max(report.board_dropped, batch.dropped_total)
+            report.payload_bytes += n * (batch.levels.shape[1] * 4 + 2)
+            if csv is not None:
+                cols = [counter[:, None], batch.levels, (batch.temperature_centi_c / 100.0)[:, None]]
+                fmt = ["%d"] * (1 + batch.levels.shape[1]) + ["%.2f"]
+                if batch.stream_flags & StreamFlag.FLIP:
+                    signal = (batch.levels[:, 0::2] - batch.levels[:, 1::2]) / 2.0
+                    cols.append(signal / per_code)
+                    fmt += ["%.5f"] * signal.shape[1]
+                buf = io.StringIO()
+                np.savetxt(buf, np.hstack([c.astype(float) if c.dtype.kind == "f" else c for c in cols]), fmt=fmt,
+                           delimiter=",")
+                csv.write(buf.getvalue())
+
+    last_note = start
+    while True:
+        now = clock.monotonic()
+        if now - start >= seconds:
+            break
+        take(board.read_stream_batch(min(0.05, max(seconds - (now - start), 0.0))))
+        if progress and now - last_note >= 0.25:
+            last_note = now
+            progress(now - start, seconds, f"{report.samples_received} samples, {report.samples_lost} lost")
+    sent, dropped = board.stop_stream()
+    drain_deadline = clock.monotonic() + DRAIN_S
+    while report.samples_received < sent and clock.monotonic() < drain_deadline:
+        take(board.read_stream_batch(0.05))  # what the board queued before it answered the stop
+    report.seconds = clock.monotonic() - start
+    report.board_sent, report.board_dropped = sent, dropped
+    # every sample the board took is accounted for: received, or lost (a gap, or never arrived)
+    report.samples_lost = (sent + dropped) - report.samples_received
+    report.wire_bytes = getattr(board.transport, "bytes_in", 0) - bytes0 or report.payload_bytes
+    report.host_cpu_s = time.process_time() - cpu0
+    report.extra["axes"] = "".join(a.name.lower() for a in mask_to_axes(sum(a.bit for a in config.axes)))
+    if progress:
+        progress(seconds, seconds, f"{report.samples_received} samples, {report.samples_lost} lost")
+    return report
