@@ -238,7 +238,7 @@ def _reading(board: CompassBoard, averaging: int, accel_tilt: np.ndarray | None)
             f = accel_tilt @ f
         p, q = pitch_roll_deg(f)
         pitch, roll = float(p), float(q)
-    return r.field_a_per_m, pitch, roll, bool(r.clipped)
+    return r.field_a_per_m, pitch, roll, r.flagged
 
 
 def level_accel(board: CompassBoard, stage: Stage | None, readings: int = 10) -> np.ndarray | None:

@@ -80,27 +80,65 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
     from .stages import UnknownStage, open_stage
     from .station import StationSettings, banner, calibrate_board
 
+    import time
+
+    from drivers import LinkError
+
+    def say(text: str) -> None:
+        with lock:
+            print(f"{prefix}{text}", file=sys.stderr, flush=True)
+
+    ever_opened = False  # only a port seen before is waited for: a wrong name fails at once
     for cycle in range(1, cycles + 1):
         port = fixture.port.replace("{n}", str(cycle))
         bar = ProgressBar(f"{prefix}calibrate", quiet=quiet)
-        try:
-            board = open_port(port, timeout_s=args.timeout)
-        except CompassError as exc:
-            with lock:
-                print(f"{prefix}compass-bench: error: {exc}", file=sys.stderr, flush=True)
-                outcomes.append(("error", fixture.name, str(exc)))
-            continue
-        try:
+        outcome = None
+        waited_since: float | None = None
+        while outcome is None:
             try:
-                stage = open_stage(fixture.stage, board, axis=args.stage_axis, settle_s=args.stage_settle)
-            except UnknownStage as exc:
-                raise UsageError(str(exc)) from None
-            settings = StationSettings(fixture=fixture.name, **settings_kw)
-            outcome = calibrate_board(board, stage, limits, settings,
-                                      progress=lambda step, d, t, note: bar(d, t, f"{step} {note}".strip()))
-            stage.close()
-        finally:
-            board.close()
+                board = open_port(port, timeout_s=args.timeout)
+            except LinkError as exc:
+                # unplugged: a clear line, then wait for the fixture to come back (--replug-wait)
+                now = time.monotonic()
+                if waited_since is None:
+                    say(f"compass-bench: error: {exc}")
+                    if args.replug_wait <= 0 or not ever_opened:
+                        with lock:
+                            outcomes.append(("error", fixture.name, str(exc)))
+                        break
+                    say(f"waiting up to {args.replug_wait:g} s for {port} to come back")
+                    waited_since = now
+                elif now - waited_since > args.replug_wait:
+                    say(f"compass-bench: error: {port} did not come back within {args.replug_wait:g} s")
+                    with lock:
+                        outcomes.append(("error", fixture.name, str(exc)))
+                    break
+                time.sleep(0.2)
+                continue
+            ever_opened = True
+            if waited_since is not None:
+                say(f"{port} is back: resuming this fixture")
+                waited_since = None
+            try:
+                try:
+                    stage = open_stage(fixture.stage, board, axis=args.stage_axis, settle_s=args.stage_settle)
+                except UnknownStage as exc:
+                    raise UsageError(str(exc)) from None
+                settings = StationSettings(fixture=fixture.name, **settings_kw)
+                outcome = calibrate_board(board, stage, limits, settings,
+                                          progress=lambda step, d, t, note: bar(d, t, f"{step} {note}".strip()))
+                stage.close()
+            except LinkError as exc:
+                say(f"compass-bench: error: {exc} (the board is run again when the port returns)")
+                waited_since = time.monotonic() if args.replug_wait > 0 else None
+                if args.replug_wait <= 0:
+                    with lock:
+                        outcomes.append(("error", fixture.name, str(exc)))
+                    break
+            finally:
+                board.close()
+        if outcome is None:
+            continue
         run_id = store.record(outcome.run)  # committed before the next board
         html_path, _ = board_report(outcome, out_dir)
         with lock:
@@ -233,6 +271,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                                                           "string is the board's number)")
     p.add_argument("--steps", type=int, default=36, help="turntable steps of the capture (default 36)")
     p.add_argument("--out", default="compass-reports", help="folder for the reports (default compass-reports)")
+    p.add_argument("--replug-wait", type=float, default=60.0,
+                   help="seconds to wait for an unplugged fixture to come back (0: give it up at once)")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("verify", parents=[common], help="verify a calibrated board at 8 reference angles")

@@ -5,6 +5,7 @@ Nothing here knows of the simulator: these run the same on a real board.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
@@ -50,6 +51,38 @@ class FieldReading:
     offset_code: tuple[float, ...] | None  # None when not flipped
     flip: bool
     clipped: tuple[Axis, ...] = ()
+    upset: tuple[Axis, ...] = ()  # the offset jumped: a sensor flipped unprompted during the pair
+
+    @property
+    def flagged(self) -> bool:
+        """Not to be trusted (saturated or upset): kept out of calibrations."""
+        return bool(self.clipped or self.upset)
+
+
+_LAST_OFFSET: "weakref.WeakKeyDictionary[CompassBoard, dict]" = weakref.WeakKeyDictionary()
+UPSET_MIN_CODES = 50.0
+UPSET_SIGNAL_FRACTION = 0.25
+
+
+def _upset_axes(board: CompassBoard, axes: tuple[Axis, ...], signal: np.ndarray, offset: np.ndarray
+                ) -> tuple[Axis, ...]:
+    """Axes whose flip offset Vo jumped since the last reading.
+
+    Vo drifts slowly (µV/V per kelvin); a sensor that flips unprompted between the SET and
+    the RESET sample makes both read the same polarity, and Vo jumps by about the signal.
+    """
+    last = _LAST_OFFSET.setdefault(board, {})
+    out = []
+    for i, axis in enumerate(axes):
+        previous = last.get(axis)
+        if previous is not None:
+            prev_offset, prev_signal = previous
+            threshold = max(UPSET_MIN_CODES, UPSET_SIGNAL_FRACTION * abs(prev_signal))
+            if abs(offset[i] - prev_offset) > threshold:
+                out.append(axis)
+                continue  # keep the trusted reference
+        last[axis] = (float(offset[i]), float(signal[i]))
+    return tuple(out)
 
 
 def read_field(board: CompassBoard, averaging: int = 16, flip: bool = True,
@@ -60,7 +93,7 @@ def read_field(board: CompassBoard, averaging: int = 16, flip: bool = True,
         r = board.read_flipped(axes, averaging=averaging)
         signal, offset = flip_signal(r.set_code, r.reset_code)
         return FieldReading(r.axes, _floats(codes_to_field_a_per_m(info, signal)), _floats(signal),
-                            _floats(offset), True, r.clipped)
+                            _floats(offset), True, r.clipped, _upset_axes(board, r.axes, signal, offset))
     board.flip(Polarity.SET)
     raw = board.read_raw(axes, averaging=averaging)
     signal = np.array(raw.level_code)

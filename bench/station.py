@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from drivers import CompassBoard, CompassError
+from drivers import CompassBoard, CompassError, LinkError
 from firmware_protocol.calibration import RECORD_FORMAT, CalibrationRecord
 from firmware_protocol.messages import Axis
 
@@ -182,6 +182,8 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         outcome.run.error = f"{step_now}: {exc}"
         collect.rows.append(MeasurementRow(exc.gate.name.replace(" ", "_"), exc.gate.value, "", None, exc.gate.threshold,
                                            Verdict.FAIL))
+    except LinkError:
+        raise  # the board went away mid-run: not a verdict; the station waits and runs it again
     except CompassError as exc:
         outcome.run.error = f"{step_now}: {exc}"
     step("judge")

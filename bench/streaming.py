@@ -16,6 +16,7 @@ from firmware_protocol.messages import Axis, StreamFlag, mask_to_axes
 from .procedures import codes_per_a_per_m_nominal
 
 DRAIN_S = 10.0  # after the stop, how long to read on for what the board had queued
+READ_EVERY_S = 0.02
 
 
 @dataclass
@@ -109,6 +110,9 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: TextIO | None = N
         if now - start >= seconds:
             break
         take(board.read_stream_batch(min(0.05, max(seconds - (now - start), 0.0))))
+        # let ~20 ms of stream collect between reads: one decode call per few frames, not per byte
+        # (the line keeps filling the OS buffer meanwhile; the board's ring buffer holds seconds)
+        clock.sleep(max(0.0, READ_EVERY_S - (clock.monotonic() - now)))
         if progress and now - last_note >= 0.25:
             last_note = now
             progress(now - start, seconds, f"{report.samples_received} samples, {report.samples_lost} lost")

@@ -53,6 +53,8 @@ class SerialLink:
             return self.serial.read(max(1, waiting))
         except (serial.SerialException, OSError) as exc:
             raise LinkError(f"read failed: {exc}", port=self.port) from None
+        except TypeError:  # pyserial's posix read after the device vanished mid-call
+            raise LinkError("read failed: the device disappeared", port=self.port) from None
 
     def discard_input(self) -> None:
         try:

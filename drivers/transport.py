@@ -22,7 +22,7 @@ from .clock import Clock, SystemClock
 from .errors import CompassTimeoutError, DeviceError, ProtocolError
 
 DEFAULT_TIMEOUT_S = 0.25  # PROTOCOL.md §6: board answers within 20 ms plus the command's work
-DEFAULT_RETRIES = 2
+DEFAULT_RETRIES = 4  # five attempts: a line losing 1 byte in 1000 still fails a command less than once in 10^5
 
 
 class ByteLink(Protocol):
@@ -112,9 +112,11 @@ class FramedTransport:
             remaining = deadline - self.clock.monotonic()
             if remaining <= 0:
                 return None
+            damaged = False
             for item in self.decoder.feed(self._read(remaining)):
                 if isinstance(item, FrameError):
                     self.stats.frame_errors += 1
+                    damaged = True
                     continue
                 if item.msg_type == m.MessageType.STREAM_DATA:
                     self._keep_stream(item)
@@ -126,6 +128,8 @@ class FramedTransport:
                     self.stats.stale_replies += 1
                     continue
                 return item
+            if damaged and not self.decoder.pending:
+                return None  # most likely our reply, damaged: ask again now (the board answers from its cache)
 
     def _keep_stream(self, frame: Frame) -> None:
         try:

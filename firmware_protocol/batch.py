@@ -10,6 +10,7 @@ bytes, garbage included.
 
 from __future__ import annotations
 
+import binascii
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +63,16 @@ class BatchResult:
     @property
     def samples(self) -> int:
         return sum(len(b) for b in self.batches)
+
+
+LOCKSTEP_CRC_MIN_FRAMES = 256  # below this, C's crc_hqx frame by frame beats the lock-step loop
+
+
+def _crc16_each(decoded: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The same CRCs through binascii.crc_hqx (CRC-16/CCITT with init 0xFFFF is CCITT-FALSE)."""
+    view = memoryview(decoded.tobytes())
+    return np.fromiter((binascii.crc_hqx(view[s:s + n], 0xFFFF) for s, n in zip(starts.tolist(), lengths.tolist())),
+                       dtype=np.uint16, count=len(starts))
 
 
 def _crc16_frames(decoded: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -170,7 +181,8 @@ def decode_stream_buffer(buffer: bytes | bytearray | memoryview, carry: bytes = 
     payload_len = at(5).astype(np.int64) | (at(6).astype(np.int64) << 8)
     ok &= dec_len == HEADER_SIZE + payload_len + CRC_SIZE
     body_len = np.where(ok, dec_len - CRC_SIZE, 0)
-    crc = _crc16_frames(padded, dec_start, body_len)
+    crc = _crc16_frames(padded, dec_start, body_len) if n >= LOCKSTEP_CRC_MIN_FRAMES else \
+        _crc16_each(padded, dec_start, body_len)
     received = at(body_len).astype(np.uint16) | (at(body_len + 1).astype(np.uint16) << 8)
     ok &= crc == received
     bad += int((~ok).sum())

@@ -145,6 +145,20 @@ KEYS: tuple[KeySpec, ...] = (
             "(0: never); the board then stays dead until power-cycled", lambda v: v >= 0, "0 or more"),
     KeySpec("line_baud", int, 0, "pace the serial output as a UART at this baud rate, 8N1 (0: as fast as the host "
             "reads)", lambda v: v == 0 or 300 <= v <= 20_000_000, "0, or 300..20000000", link="serial"),
+    # faults
+    KeySpec("byte_drop_rate", float, 0.0, "probability that a byte on the serial line is lost (either direction)",
+            _rate, "0..1", link="serial"),
+    KeySpec("byte_corrupt_rate", float, 0.0, "probability that a byte on the serial line has a bit flipped",
+            _rate, "0..1", link="serial"),
+    KeySpec("stall_ms", float, 0.0, "every reply is delayed by this long (a slow or busy board)",
+            lambda v: 0 <= v <= 60_000, "0..60000", link="serial"),
+    KeySpec("reset_every", int, 0, "the board resets itself after every N commands (0: never)", lambda v: v >= 0,
+            "0 or more"),
+    KeySpec("upset_flip_after", int, 0, "a disturbing field flips the x sensor unprompted at the Nth reading "
+            "(0: never)", lambda v: v >= 0, "0 or more"),
+    KeySpec("unplug_after", int, 0, "the port goes away after N commands (0: never)", lambda v: v >= 0, "0 or more"),
+    KeySpec("replug_after", float, 0.0, "seconds after an unplug at which the port comes back (0: never)",
+            lambda v: 0 <= v <= 3600, "0..3600"),
     # I2C target
     KeySpec("board_address", int, 0x2C, "7-bit I2C address the simulated board answers at",
             lambda v: 0x08 <= v <= 0x77, "0x08..0x77", link="i2c"),

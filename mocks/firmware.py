@@ -88,6 +88,13 @@ class SimulatedBoard:
         self._line_free = self._boot_time  # when the UART finishes what it was given
         self.stream_sink: Callable[[int, bytes], bool] | None = None  # I2C: the FIFO takes samples
         self.powered = True
+        self.fault_rng = np.random.default_rng([config["seed"], 0xFA17])  # faults: a stream of their own
+        self.byte_drop_rate = float(config.get("byte_drop_rate", 0.0))
+        self.byte_corrupt_rate = float(config.get("byte_corrupt_rate", 0.0))
+        self.stall_s = float(config.get("stall_ms", 0.0)) / 1000.0
+        self.reset_every = int(config.get("reset_every", 0))
+        self.commands = 0
+        self.bytes_damaged = 0
         self.work_s_total = 0.0  # time the board spent working: the physics' share of a host's run
         self._power_cut_at = int(config.get("power_cut_at_byte", 0))
         self._power_up()
@@ -99,6 +106,7 @@ class SimulatedBoard:
         self.nvm.write(BOOT_COUNTER_OFFSET, struct.pack("<I", self.boot_counter))
         rng = np.random.default_rng([self._noise_seed, 1, self.boot_counter])
         self.sensor = SensorModel(self.params, self.env, rng)
+        self.sensor.upset_at = int(self.config.get("upset_flip_after", 0)) if self.boot_counter_at_start() else 0
         self.polarity = m.Polarity.SET
         self.sensor.flip(+1)
         self.reset_flag = True
@@ -110,6 +118,28 @@ class SimulatedBoard:
         self._reset_pending = False
 
     # --- transport side -------------------------------------------------------------------
+    def boot_counter_at_start(self) -> bool:
+        """True on the first power-up of this simulation (faults that happen once do not recur)."""
+        if not hasattr(self, "_first_boot"):
+            self._first_boot = self.boot_counter
+        return self.boot_counter == self._first_boot
+
+    def _damage(self, data: bytes) -> bytes:
+        """The serial line's faults: lost and corrupted bytes."""
+        if not (self.byte_drop_rate or self.byte_corrupt_rate) or not data:
+            return data
+        arr = np.frombuffer(data, dtype=np.uint8).copy()
+        if self.byte_corrupt_rate:
+            hit = self.fault_rng.random(len(arr)) < self.byte_corrupt_rate
+            if hit.any():
+                arr[hit] ^= (1 << self.fault_rng.integers(0, 8, int(hit.sum()))).astype(np.uint8)
+                self.bytes_damaged += int(hit.sum())
+        if self.byte_drop_rate:
+            keep = self.fault_rng.random(len(arr)) >= self.byte_drop_rate
+            self.bytes_damaged += int((~keep).sum())
+            arr = arr[keep]
+        return arr.tobytes()
+
     def power_cycle(self) -> None:
         """Switch the board off and on: volatile state is gone, the NVM keeps what was programmed."""
         self.powered = True
@@ -121,7 +151,7 @@ class SimulatedBoard:
         """Bytes from the host; answers are queued for :meth:`read_output`."""
         if not self.powered:
             return  # a board without power hears nothing
-        for item in self.decoder.feed(data):
+        for item in self.decoder.feed(self._damage(data)):
             if isinstance(item, Frame):
                 self._handle(item)
             # bad frames are dropped silently: the host retries on its deadline
@@ -144,7 +174,7 @@ class SimulatedBoard:
             out += data
             self._outbox.popleft()
             self._outbox_bytes -= len(data)
-        return bytes(out)
+        return self._damage(bytes(out))
 
     def next_output_time(self) -> float | None:
         """When the next bytes will be due, or None if nothing is pending or streaming."""
@@ -259,8 +289,11 @@ class SimulatedBoard:
         self.work_s_total += COMMAND_LATENCY_S + work_s
         wire = m.encode_message(reply, frame.seq, self._flags())
         self._last_request, self._last_reply = key, wire
-        self._queue(wire, ready)
+        self._queue(wire, ready + self.stall_s)
         self.complete_reset()
+        self.commands += 1
+        if self.reset_every and self.commands % self.reset_every == 0:
+            self._power_up()  # a brown-out: volatile state gone, RESET flag set, boot counter + 1
 
     def execute(self, request: m.Message) -> tuple[m.Message, float]:
         """Run one request as the firmware's dispatcher does, for any front end (serial or I2C).

@@ -232,6 +232,8 @@ class SensorModel:
         self.magnetisation = np.ones(3)
         self.dac_codes = [0, 0, 0]
         self.residue_a_per_m = np.zeros(3)
+        self.conversions = 0  # conversion calls, for the upset_flip_after fault
+        self.upset_at = 0
         self._directions = np.array(params.sensor_directions)
         self._soft = np.array(params.soft_iron)
         self._hard = np.array(params.hard_iron_a_per_m)
@@ -298,6 +300,9 @@ class SensorModel:
     def convert(self, axes: tuple[int, ...], count: int) -> tuple[list[int], int]:
         """Sum of ``count`` conversions per axis, and the mask of axes that clipped."""
         self._check_upset()
+        self.conversions += 1
+        if self.upset_at and self.conversions == self.upset_at:
+            self.magnetisation[0] = -self.magnetisation[0]  # a disturbing field pulse, between flips
         top = (1 << (self.p.adc_bits - 1)) - 1
         bottom = -(1 << (self.p.adc_bits - 1))
         lsb = self.p.adc_full_scale_v / float(1 << (self.p.adc_bits - 1))

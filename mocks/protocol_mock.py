@@ -6,10 +6,20 @@ pyserial finds this module as ``<package>.protocol_mock`` once ``mocks`` is in
 
 from __future__ import annotations
 
+import errno
+
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from .config import parse_mock_url
 from .firmware import Clock, SimulatedBoard
+
+# boards with unplug_after: the same simulated board comes back when its port is replugged
+_UNPLUGGABLE: dict[str, tuple[SimulatedBoard, float | None]] = {}  # url -> (board, replugged at; None: plugged)
+
+
+def _gone() -> SerialException:
+    return SerialException("device reports readiness to read but returned no data (device disconnected or "
+                           "multiple access on port?)")
 
 
 class Serial(SerialBase):
@@ -29,7 +39,21 @@ class Serial(SerialBase):
             raise SerialException("Port must be configured before it can be used.")
         if self.simulation is None:
             _, config = parse_mock_url(self._port)  # MockConfigError is a ValueError: a bad port string
-            self.simulation = SimulatedBoard(config, clock=self._clock)
+            known = _UNPLUGGABLE.get(self._port)
+            if known is not None:
+                board, back_at = known
+                if back_at is not None:
+                    if back_at == float("inf") or board.clock.monotonic() < back_at:
+                        raise SerialException(errno.ENOENT, f"could not open port {self._port}: [Errno 2] No such "
+                                                            f"file or directory")
+                    board.power_cycle()  # replugged: a USB-powered board boots again
+                    _UNPLUGGABLE[self._port] = (board, None)
+                self.simulation = board
+            else:
+                self.simulation = SimulatedBoard(config, clock=self._clock)
+                if config["unplug_after"]:
+                    _UNPLUGGABLE[self._port] = (self.simulation, None)
+                    self.simulation.unplug_plan = (config["unplug_after"], config["replug_after"])
         self.is_open = True
 
     def close(self) -> None:
@@ -42,7 +66,18 @@ class Serial(SerialBase):
     def _require_open(self) -> SimulatedBoard:
         if not self.is_open or self.simulation is None:
             raise PortNotOpenError()
-        return self.simulation
+        sim = self.simulation
+        plan = getattr(sim, "unplug_plan", None)
+        if plan is not None:
+            after, replug = plan
+            state = _UNPLUGGABLE.get(self._port)
+            if state is not None and state[1] is not None:
+                raise _gone()
+            if sim.commands >= after:
+                sim.unplug_plan = None  # it happens once
+                _UNPLUGGABLE[self._port] = (sim, sim.clock.monotonic() + replug if replug else float("inf"))
+                raise _gone()
+        return sim
 
     def _pump(self) -> None:
         sim = self._require_open()
