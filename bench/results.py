@@ -116,7 +116,10 @@ class RunRecord:
 
 def parse_db_url(url: str) -> tuple[str, str]:
     """('sqlite', path) or ('postgresql', url); ResultsError naming what would be right."""
-    parts = urllib.parse.urlsplit(url)
+    try:
+        parts = urllib.parse.urlsplit(url)
+    except ValueError as exc:
+        raise ResultsError(f"--db {url!r}: not a valid URL: {exc}") from None
     if parts.scheme == "sqlite":
         if parts.netloc or not parts.path.startswith("/") or len(parts.path) < 2:
             raise ResultsError(f"--db {url!r}: a SQLite URL is sqlite:///relative/file or sqlite:////absolute/file")

@@ -23,6 +23,10 @@ from .transport import DEFAULT_TIMEOUT_S, Reply, _device_error
 POLL_INTERVAL_S = 0.0005
 
 
+class _BoardReset(Exception):
+    """STATUS.RESET appeared during a command: its results are gone with the board's RAM."""
+
+
 @dataclass
 class RegisterStats:
     requests: int = 0
@@ -40,6 +44,7 @@ class RegisterTransport:
         self._stream: m.StreamStartReply | None = None
         self._stream_config: tuple[int, int] = (0, 0)
         self._stream_seq = 0
+        self._expect_identified = False  # after an IDENTIFY, STATUS.RESET means the board rebooted
 
     # --- plumbing ---------------------------------------------------------------------------
     def _status(self) -> int:
@@ -63,6 +68,8 @@ class RegisterTransport:
         while True:
             status = self._status()
             self.stats.polls += 1
+            if not status & Status.BUSY and status & Status.RESET and self._expect_identified:
+                raise _BoardReset()
             if not status & Status.BUSY:
                 if status & Status.ERROR:
                     code, request, detail = struct.unpack("<BBH", self.link.read(Reg.ERROR))
@@ -84,7 +91,13 @@ class RegisterTransport:
         name = m.MessageType(message.TYPE).name
         self.stats.requests += 1
         handler = getattr(self, f"_do_{name.lower()}")
-        reply = handler(message, name, work_s)
+        try:
+            reply = handler(message, name, work_s)
+        except _BoardReset:
+            self._expect_identified = False
+            return Reply(m.ErrorReply(message.TYPE, 0, 0), int(HeaderFlag.RESET), 1)  # CompassBoard recovers
+        if isinstance(message, m.Identify):
+            self._expect_identified = True
         return Reply(reply, self.last_flags, 1)
 
     def _do_ping(self, msg: m.Ping, name: str, work_s: float) -> m.Message:

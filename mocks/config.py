@@ -269,7 +269,11 @@ def build_config(params: dict[str, Any], origin: str = "", link: str = "serial")
 
 def parse_mock_url(url: str, scheme: str = "mock", allow_netloc: bool = False) -> tuple[str, dict[str, Any]]:
     """Split ``mock://[netloc][?k=v&...]`` into (netloc, configuration)."""
-    parts = urllib.parse.urlsplit(url)
+    try:
+        parts = urllib.parse.urlsplit(url)
+        parts.port  # noqa: B018  (raises on a malformed host:port)
+    except ValueError as exc:
+        raise MockConfigError(f"{url!r} is not a valid {scheme}:// port string: {exc}") from None
     if parts.scheme.lower() != scheme:
         raise MockConfigError(f"{url!r} is not a {scheme}:// port string")
     if parts.netloc and not allow_netloc:

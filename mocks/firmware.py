@@ -291,9 +291,6 @@ class SimulatedBoard:
         self._last_request, self._last_reply = key, wire
         self._queue(wire, ready + self.stall_s)
         self.complete_reset()
-        self.commands += 1
-        if self.reset_every and self.commands % self.reset_every == 0:
-            self._power_up()  # a brown-out: volatile state gone, RESET flag set, boot counter + 1
 
     def execute(self, request: m.Message) -> tuple[m.Message, float]:
         """Run one request as the firmware's dispatcher does, for any front end (serial or I2C).
@@ -303,6 +300,9 @@ class SimulatedBoard:
         """
         if not self.powered:
             raise PowerCut("the board has no power")
+        self.commands += 1
+        if self.reset_every and self.commands % self.reset_every == 0:
+            self._reset_pending = True  # a brown-out right after this command: its reply still goes out
         handler = getattr(self, "_on_" + m.MessageType(request.TYPE).name.lower())
         try:
             return handler(request)

@@ -154,7 +154,12 @@ class I2CRegisterFile:
     def _run(self, request: m.Message) -> m.Message | None:
         """Execute through the firmware core; a refusal lands in ERROR, the reply otherwise."""
         self.error = None
+        boot = self.board.boot_counter
         reply, work = self.board.execute(request)
+        if not isinstance(request, m.Reset):
+            self.board.complete_reset()
+            if self.board.boot_counter != boot:  # the board browned out: the register file starts afresh
+                self._reboot_state()
         self.busy_until = self._now() + work
         if isinstance(reply, m.ErrorReply):
             self.error = (reply.code, reply.request_type, reply.detail)
@@ -183,18 +188,19 @@ class I2CRegisterFile:
             self.data_ready = False
             mask, averaging = self.meas_config
             reply = self._run(m.ReadRaw(mask, averaging))
-            if isinstance(reply, m.ReadRawReply):
+            if isinstance(reply, m.ReadRawReply) and not self.board.reset_flag:
                 self._store_levels(mask, reply.polarity, reply.clipped_mask, reply.sums, averaging)
                 self.data_ready = True
         elif command is Control.START_SEQUENCE:
             self.data_ready = False
             repeat, count = self.seq_config
-            reply = self._run(m.RunSequence(repeat, tuple(self.seq_steps[:count])))
-            if isinstance(reply, m.RunSequenceReply):
+            steps = tuple(self.seq_steps[:count])
+            reply = self._run(m.RunSequence(repeat, steps))
+            if isinstance(reply, m.RunSequenceReply) and not self.board.reset_flag:
                 self.result = reply.pack()
                 for i, sample in enumerate(reply.samples):
                     mask = reply.sample_masks[i % len(reply.sample_masks)]
-                    averaging = [s.arg_b for s in self.seq_steps[:count] if s.op == m.SequenceOp.SAMPLE]
+                    averaging = [s.arg_b for s in steps if s.op == m.SequenceOp.SAMPLE]
                     avg = averaging[(i % len(reply.sample_masks))]
                     self._store_levels(mask, sample.polarity, sample.clipped_mask, sample.sums, avg)
                 self.data_ready = True

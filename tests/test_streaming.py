@@ -137,7 +137,7 @@ def test_record_stream_over_i2c(clock) -> None:
     board, _ = open_sim("mock://?profile=typical", clock=clock, link="i2c")
     report = record_stream(board, 3.0, period_us=2000)
     assert report.samples_lost == 0 == report.board_dropped
-    assert report.samples_received == report.board_sent == pytest.approx(1500, abs=3)
+    assert report.samples_received == report.board_sent == pytest.approx(500 * report.seconds, abs=3)
 
 
 def test_stream_command(tmp_path, capsys) -> None:
