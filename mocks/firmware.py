@@ -31,7 +31,7 @@ COMMAND_LATENCY_S = 50e-6  # parse, dispatch and answer
 BOOT_COUNTER_OFFSET = storage.STORAGE_SIZE
 NVM_SIZE = storage.STORAGE_SIZE + 64
 STREAM_FLUSH_S = 0.02  # a partly filled stream frame goes out after this long
-MAX_CATCH_UP_S = 0.05  # the stream simulation never works off more than this much of the past at once
+MAX_CATCH_UP_S = 1.0  # the stream simulation never works off more than this much of the past at once
 
 
 class BoardError(Exception):
