@@ -228,6 +228,31 @@ def cmd_stream(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_characterise(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .characterise import characterise
+    from .characterise_report import _clean, write_characterisation
+    from .progress import ProgressBar
+    bar = ProgressBar("characterise", quiet=args.json)
+    with _open(args) as board:
+        stage = None
+        if args.stage:
+            from .stages import UnknownStage, open_stage
+            try:
+                stage = open_stage(args.stage, board)
+            except UnknownStage as exc:
+                raise UsageError(str(exc)) from None
+        result = characterise(board, stage, progress=lambda d, t, note: bar(d, t, note))
+    paths = write_characterisation(result, Path(args.out))
+    figures = _clean(result.figures)
+    figures["files"] = {k: str(v) for k, v in paths.items()}
+    lines = [f"{k:44s} {v}" for k, v in figures.items() if k not in ("budget", "files")]
+    lines.append(f"report: {paths['html']}")
+    _emit(args, "\n".join(lines), figures)
+    return EXIT_OK
+
+
 def _load_cal_file(path: str):
     from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
     try:
@@ -302,18 +327,24 @@ def cmd_mock(args: argparse.Namespace) -> int:
     if args.line_baud is not None:
         url += ("&" if "?" in url else "?") + f"line_baud={args.line_baud}"
     try:
-        _, config = parse_mock_url(url)
+        if url.lower().startswith("mock-i2c://"):  # the same board as an I2C target: describe it too
+            _, config = parse_mock_url(url, scheme="mock-i2c", allow_netloc=True)
+        else:
+            _, config = parse_mock_url(url)
     except MockConfigError as exc:
         raise UsageError(str(exc)) from None
     if args.describe:
         from mocks.physics import draw_parameters
-        truth = draw_parameters(config).as_dict()
-        _emit(args, "\n".join(f"{k:36s} {v}" for k, v in truth.items()), truth)
+        params = draw_parameters(config)
+        truth = {**params.characterisation_keys(config["preamp_gain"]), "parameters": params.as_dict()}
+        _emit(args, "\n".join(f"{k:44s} {v}" for k, v in truth.items() if k != "parameters"), truth)
         return EXIT_OK
     if bool(args.pty) == bool(args.tcp):
         raise UsageError("mock: give exactly one of --pty, --tcp HOST:PORT, --describe MOCKPORT, --keys")
     if args.grbl and not args.pty:
         raise UsageError("mock --grbl serves the simulated turntable on a second pty: use it with --pty")
+    if url.lower().startswith("mock-i2c://"):
+        raise UsageError("mock --pty/--tcp serve the serial protocol: give a mock:// port string")
     from mocks import server
     board = SimulatedBoard(config)
     if args.pty:
@@ -370,6 +401,11 @@ def build_parser() -> argparse.ArgumentParser:
     from . import cli_cal, cli_station
     cli_cal.register(sub, common)
     cli_station.register(sub, common)
+
+    p = sub.add_parser("characterise", parents=[common], help="bench characterisation: every figure, a report")
+    p.add_argument("--stage", help="with a stage: non-orthogonality and dS from a rotation")
+    p.add_argument("--out", required=True, help="folder for report.html, figures.json and the raw CSVs")
+    p.set_defaults(func=cmd_characterise)
 
     p = sub.add_parser("stream", parents=[common], help="record the board's stream for S seconds (CSV as it goes)")
     p.add_argument("--seconds", type=float, default=10.0)

@@ -145,6 +145,8 @@ KEYS: tuple[KeySpec, ...] = (
             "(0: never); the board then stays dead until power-cycled", lambda v: v >= 0, "0 or more"),
     KeySpec("line_baud", int, 0, "pace the serial output as a UART at this baud rate, 8N1 (0: as fast as the host "
             "reads)", lambda v: v == 0 or 300 <= v <= 20_000_000, "0, or 300..20000000", link="serial"),
+    KeySpec("temperature_ramp_c_per_s", float, 0.0, "the board warms (or cools) at this rate from the start, like "
+            "a board in a climate chamber", lambda v: abs(v) <= 10, "-10..10"),
     # faults
     KeySpec("byte_drop_rate", float, 0.0, "probability that a byte on the serial line is lost (either direction)",
             _rate, "0..1", link="serial"),

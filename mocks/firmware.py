@@ -75,6 +75,7 @@ class SimulatedBoard:
         self.clock: Clock = clock or SystemClock()
         self.params: TrueParameters = draw_parameters(config)
         self.env = Environment.from_config(config)
+        self.env.clock = self.clock
         self.nvm = Nvm(NVM_SIZE, config["nvm_file"] or None)
         self._noise_seed = config["seed"]
         self._boot_time = self.clock.monotonic()
@@ -393,7 +394,7 @@ class SimulatedBoard:
             self._conversion_s(axes, count)
 
     def _on_read_temperature(self, req: m.ReadTemperature) -> tuple[m.Message, float]:
-        return m.ReadTemperatureReply(int(round(self.env.temperature_c * 1000))), \
+        return m.ReadTemperatureReply(int(round(self.env.now_temperature_c() * 1000))), \
             self.params.conversion_time_us * 1e-6
 
     def _on_read_accel(self, req: m.ReadAccel) -> tuple[m.Message, float]:
@@ -497,7 +498,7 @@ class SimulatedBoard:
             t = s.next_time
             s.next_time += s.period_s
             if self.stream_sink is not None:
-                sample = sample_fmt.pack(*self._stream_levels(s), int(round(self.env.temperature_c * 100)))
+                sample = sample_fmt.pack(*self._stream_levels(s), int(round(self.env.now_temperature_c() * 100)))
                 if self.stream_sink(s.counter, sample):
                     s.sent += 1
                 else:
@@ -515,7 +516,7 @@ class SimulatedBoard:
             if s.pending is None:
                 s.pending, s.pending_first, s.pending_count, s.pending_since = bytearray(), s.counter, 0, t
             levels = self._stream_levels(s)
-            s.pending += sample_fmt.pack(*levels, int(round(self.env.temperature_c * 100)))
+            s.pending += sample_fmt.pack(*levels, int(round(self.env.now_temperature_c() * 100)))
             s.pending_count += 1
             s.counter += 1
             if s.pending_count >= per_frame:

@@ -89,6 +89,21 @@ class TrueParameters:
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def characterisation_keys(self, nominal_gain: float) -> dict[str, Any]:
+        """The truth under the key names `compass-bench characterise` reports, so one holds against the other."""
+        out: dict[str, Any] = {}
+        for i, name in enumerate(AXIS_NAMES[: self.n_axes]):
+            out[f"offset_{name}_mv_per_v"] = self.offset_mv_per_v[i]
+            out[f"offset_drift_{name}_uv_per_v_per_k"] = self.offset_drift_uv_per_v_per_k[i]
+            out[f"bridge_to_adc_{name}_mv_per_v_per_ka_per_m"] = \
+                self.sensitivity_mv_per_v_per_ka_per_m[i] * self.preamp_gain[i] / nominal_gain
+            out[f"noise_{name}_a_per_m"] = self.noise_a_per_m
+        out["sensitivity_tempco_pct_per_k"] = self.sensitivity_tempco_pct_per_k
+        out["beta_deg"] = self.beta_deg
+        s = out.get("bridge_to_adc_y_mv_per_v_per_ka_per_m"), out.get("bridge_to_adc_x_mv_per_v_per_ka_per_m")
+        out["delta_s_pct"] = (s[0] / s[1] - 1.0) * 100.0
+        return out
+
     @property
     def n_axes(self) -> int:
         return len(self.axes)
@@ -205,13 +220,27 @@ class Environment:
     inclination_deg: float
     declination_deg: float
     sensitivity_scale: float = 1.0  # multiplies every bridge sensitivity (ageing, a test's lever)
+    temperature_ramp_c_per_s: float = 0.0
+    ramp_start_s: float | None = None
+    clock: object = None
     field_override_a_per_m: tuple[float, float, float] | None = None  # board-frame field, replaces all
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> "Environment":
-        return cls(**{k: config[k] for k in ("heading_deg", "pitch_deg", "roll_deg", "temperature_c",
-                                                 "magnet_a_per_m", "earth_field_a_per_m", "inclination_deg",
-                                                 "declination_deg")})
+        env = cls(**{k: config[k] for k in ("heading_deg", "pitch_deg", "roll_deg", "temperature_c",
+                                                "magnet_a_per_m", "earth_field_a_per_m", "inclination_deg",
+                                                "declination_deg")})
+        env.temperature_ramp_c_per_s = config.get("temperature_ramp_c_per_s", 0.0)
+        return env
+
+    def now_temperature_c(self) -> float:
+        """The board's temperature now: the set value, plus the ramp since the start if there is one."""
+        if not self.temperature_ramp_c_per_s or self.clock is None:
+            return self.temperature_c
+        now = self.clock.monotonic()
+        if self.ramp_start_s is None:
+            self.ramp_start_s = now
+        return self.temperature_c + self.temperature_ramp_c_per_s * (now - self.ramp_start_s)
 
 
 MAGNET_DIRECTION = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
@@ -259,7 +288,7 @@ class SensorModel:
         return self.dac_codes[axis] / float(1 << (self.p.dac_bits - 1)) * self.p.dac_full_scale_ma
 
     def coil_field_factor(self, axis: int) -> float:
-        dt = self.env.temperature_c - REFERENCE_TEMPERATURE_C
+        dt = self.env.now_temperature_c() - REFERENCE_TEMPERATURE_C
         return self.p.coil_field_factor_a_per_m_per_ma[axis] * (1 + self.p.coil_tempco_pct_per_k / 100 * dt)
 
     def sensed_field(self, axis: int) -> float:
@@ -291,7 +320,7 @@ class SensorModel:
 
     # --- conversion ----------------------------------------------------------------------
     def bridge_mv_per_v(self, axis: int, sensed_a_per_m: np.ndarray) -> np.ndarray:
-        dt = self.env.temperature_c - REFERENCE_TEMPERATURE_C
+        dt = self.env.now_temperature_c() - REFERENCE_TEMPERATURE_C
         s = self.p.sensitivity_mv_per_v_per_ka_per_m[axis] * self.env.sensitivity_scale * \
             (1 + self.p.sensitivity_tempco_pct_per_k / 100 * dt)
         offset = self.p.offset_mv_per_v[axis] + self.p.offset_drift_uv_per_v_per_k[axis] / 1000 * dt
