@@ -98,6 +98,12 @@ class RegisterTransport:
             return Reply(m.ErrorReply(message.TYPE, 0, 0), int(HeaderFlag.RESET), 1)  # CompassBoard recovers
         if isinstance(message, m.Identify):
             self._expect_identified = True
+        elif isinstance(message, m.Reset):
+            self.last_flags = 0  # as on serial, the answer to RESET precedes the reboot
+        else:
+            status = self._status()  # every answer carries the board's flags, as a serial reply does
+            if status & Status.RESET and self._expect_identified:
+                self._expect_identified = False
         return Reply(reply, self.last_flags, 1)
 
     def _do_ping(self, msg: m.Ping, name: str, work_s: float) -> m.Message:

@@ -1,0 +1,82 @@
+"""pytest plugin: one board-level test suite for the simulator (in CI) and a real board (on the bench).
+
+    pytest --compass-port /dev/ttyUSB0 tests/board      # a real board
+    pytest tests/board                                   # the simulated board (the default)
+
+Fixtures: ``compass_port``, ``compass_board`` (an opened CompassBoard, closed afterwards) and
+``compass_simulation`` (the simulated board behind an in-process mock:// port; skips on a
+real board). Markers: ``needs_simulator_truth``, ``needs_stage``, ``needs_hardware`` skip with
+the reason when what they need is absent.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+DEFAULT_PORT = "mock://?profile=typical&seed=1"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("compass-bench")
+    group.addoption("--compass-port", default=None,
+                    help=f"the board under test: a device path, pyserial URL, i2c:BUS:ADDR, mock:// (default "
+                         f"{DEFAULT_PORT})")
+    group.addoption("--compass-stage", default=None, help="a stage for the tests that turn the board (mock, "
+                                                          "manual, grbl:PORT)")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "needs_simulator_truth: compares with the simulated board's true parameters")
+    config.addinivalue_line("markers", "needs_stage: turns the board on a stage")
+    config.addinivalue_line("markers", "needs_hardware: only meaningful on a real board")
+
+
+def _port(config: pytest.Config) -> str:
+    return config.getoption("--compass-port") or DEFAULT_PORT
+
+
+def _simulated(port: str) -> bool:
+    return port.lower().startswith(("mock://", "mock-i2c://"))
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    port = _port(item.config)
+    if item.get_closest_marker("needs_simulator_truth") and not _simulated(port):
+        pytest.skip(f"needs the simulator's truth; the board under test is {port}")
+    if item.get_closest_marker("needs_hardware") and _simulated(port):
+        pytest.skip("needs a real board: give --compass-port")
+    if item.get_closest_marker("needs_stage") and not (item.config.getoption("--compass-stage") or _simulated(port)):
+        pytest.skip("needs a stage: give --compass-stage")
+
+
+@pytest.fixture
+def compass_port(request: pytest.FixtureRequest) -> str:
+    return _port(request.config)
+
+
+@pytest.fixture
+def compass_board(compass_port: str):
+    from bench.cli import open_port
+    board = open_port(compass_port)
+    try:
+        yield board
+    finally:
+        board.close()
+
+
+@pytest.fixture
+def compass_simulation(compass_board):
+    from bench.stages import simulation_behind
+    sim = simulation_behind(compass_board)
+    if sim is None:
+        pytest.skip("the board under test is not an in-process simulation")
+    return sim
+
+
+@pytest.fixture
+def compass_stage(request: pytest.FixtureRequest, compass_board):
+    from bench.stages import open_stage
+    spec = request.config.getoption("--compass-stage") or "mock"
+    stage = open_stage(spec, compass_board)
+    yield stage
+    stage.close()

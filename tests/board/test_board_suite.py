@@ -1,0 +1,119 @@
+"""Board-level tests for any compass board: the simulator by default, a real one with --compass-port.
+
+They use only the protocol and physics every KMZ52 board shares; tests that need the
+simulator's truth are marked and skip on a real board.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.conditioning import flip_signal
+from bench.procedures import codes_per_a_per_m_nominal
+from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
+
+
+def test_identify(compass_board) -> None:
+    info = compass_board.info
+    assert info.protocol_version == 1
+    assert {Axis.X, Axis.Y} <= set(info.axes)
+    assert info.serial_number and 8 <= info.adc_bits <= 24 and info.dac_bits >= 8
+
+
+def test_ping_echoes(compass_board) -> None:
+    assert compass_board.ping(b"\x00compass\x00") < 1.0
+
+
+def test_flip_reverses_the_signal_and_keeps_the_offset(compass_board) -> None:
+    compass_board.flip(Polarity.SET)
+    up = np.array(compass_board.read_raw(averaging=16).level_code)
+    compass_board.flip(Polarity.RESET)
+    down = np.array(compass_board.read_raw(averaging=16).level_code)
+    signal, offset = flip_signal(up, down)
+    r = compass_board.read_flipped(averaging=16)
+    assert np.allclose(flip_signal(r.set_code, r.reset_code)[1], offset, atol=20)  # the offset stays
+    assert np.max(np.abs(signal)) > 100  # the earth field is visible in some axis
+
+
+def test_compensation_current_moves_the_signal(compass_board) -> None:
+    info = compass_board.info
+    base = flip_signal(*_pair(compass_board))[0]
+    compass_board.set_compensation_ma(Axis.X, 0.5)
+    moved = flip_signal(*_pair(compass_board))[0]
+    compass_board.set_compensation(Axis.X, 0)
+    expected = info.coil_field_factor_a_per_m_per_ma[0] * 0.5 * codes_per_a_per_m_nominal(info)
+    assert (moved[0] - base[0]) == pytest.approx(expected, rel=0.3)  # within the sensitivity tolerance
+    assert compass_board.get_state().dac_codes[0] == 0
+
+
+def _pair(board):
+    r = board.read_flipped(averaging=16)
+    return r.set_code, r.reset_code
+
+
+def test_levels_are_inside_the_adc_range(compass_board) -> None:
+    r = compass_board.read_raw(averaging=4)
+    assert not r.clipped
+    assert max(abs(c) for c in r.level_code) < compass_board.info.adc_max_code
+
+
+def test_measurement_sequence_returns_every_sample(compass_board) -> None:
+    mask = sum(a.bit for a in compass_board.info.axes)
+    steps = [SequenceStep(SequenceOp.FLIP, Polarity.SET), SequenceStep(SequenceOp.SAMPLE, mask, 2),
+             SequenceStep(SequenceOp.FLIP, Polarity.RESET), SequenceStep(SequenceOp.SAMPLE, mask, 2)]
+    reply = compass_board.run_sequence(steps, repeat=3)
+    assert len(reply.samples) == 6
+    assert [s.polarity for s in reply.samples] == [1, 2] * 3
+
+
+def test_stream_counter_is_continuous(compass_board) -> None:
+    compass_board.start_stream(flip=True, period_us=2000)
+    compass_board.clock.sleep(0.3)
+    result = compass_board.read_stream_batch(0.2)
+    compass_board.stop_stream()
+    counters = np.concatenate([b.counter for b in result.batches]) if result.batches else np.array([])
+    assert len(counters) > 10
+    assert np.all(np.diff(counters.astype(np.int64)) == 1)
+
+
+def test_calibration_storage_round_trip_keeps_what_was_there(compass_board) -> None:
+    before = compass_board.cal_read()
+    try:
+        compass_board.cal_write(b"\x01\x00board-suite\x00\x02", record_format=0x7FFF)
+        assert compass_board.cal_read() == (0x7FFF, b"\x01\x00board-suite\x00\x02")
+    finally:
+        if before is None:
+            compass_board.cal_erase()
+        else:
+            compass_board.cal_write(before[1], before[0])
+    assert compass_board.cal_read() == before
+
+
+def test_reset_is_detected(compass_board) -> None:
+    boot = compass_board.info.boot_counter
+    compass_board.reset()
+    assert compass_board.info.boot_counter == boot + 1
+    compass_board.read_raw()
+
+
+@pytest.mark.needs_simulator_truth
+def test_flipped_field_matches_the_truth(compass_board, compass_simulation) -> None:
+    r = compass_board.read_flipped(averaging=64)
+    signal, _ = flip_signal(r.set_code, r.reset_code)
+    p = compass_simulation.params
+    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
+    for i in range(2):
+        per = p.sensitivity_mv_per_v_per_ka_per_m[i] / 1e6 * p.supply_v * p.preamp_gain[i] / lsb
+        assert signal[i] / per == pytest.approx(compass_simulation.true_field_at_sensors()[i], abs=0.05)
+
+
+@pytest.mark.needs_stage
+def test_heading_follows_the_stage(compass_board, compass_stage) -> None:
+    from bench.procedures import read_heading
+    headings = []
+    for angle in (0.0, 90.0, 180.0, 270.0):
+        compass_stage.move_to(angle)
+        headings.append(read_heading(compass_board).heading_deg)
+    steps = np.diff(np.unwrap(np.radians(headings)))
+    assert np.all(np.degrees(steps) > 45)  # clockwise, roughly a quarter turn each (uncalibrated)
