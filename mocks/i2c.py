@@ -107,13 +107,7 @@ class I2CRegisterFile:
             reg, data = r.decode_write(self.address, wire)
         except r.IntegrityError:
             raise Nack("integrity") from None
-        try:
-            register = Reg(reg)
-        except ValueError:
-            raise Nack(f"no register 0x{reg:02X}") from None
-        handler = self._paged_writers().get(register) or getattr(self, f"_write_{register.name.lower()}", None)
-        if handler is None:
-            raise Nack(f"register {register.name} is read-only")
+        _, handler = self._handler(reg, "write")
         try:
             handler(bytes(data))
         except PowerCut:
@@ -124,17 +118,23 @@ class I2CRegisterFile:
         if not self.board.powered:
             raise Nack("no power")
         self.board.service()
-        try:
-            register = Reg(reg)
-        except ValueError:
-            raise Nack(f"no register 0x{reg:02X}") from None
-        handler = self._paged_readers().get(register) or getattr(self, f"_read_{register.name.lower()}", None)
-        if handler is None:
-            raise Nack(f"register {register.name} is write-only")
+        register, handler = self._handler(reg, "read")
         data = handler()
         size = r.REGISTER_SIZES[register]
         data = data.ljust(size, b"\x00")[:size]
         return r.encode_read_reply(self.address, reg, data)
+
+    def _handler(self, reg: int, kind: str):
+        """(register, its read or write method); Nack for an unknown register or the wrong direction."""
+        try:
+            register = Reg(reg)
+        except ValueError:
+            raise Nack(f"no register 0x{reg:02X}") from None
+        family = self._paged_writers() if kind == "write" else self._paged_readers()
+        handler = family.get(register) or getattr(self, f"_{kind}_{register.name.lower()}", None)
+        if handler is None:
+            raise Nack(f"register {register.name} is {'read' if kind == 'write' else 'write'}-only")
+        return register, handler
 
     _STEP_PAGES = (Reg.SEQ_STEPS_0, Reg.SEQ_STEPS_1, Reg.SEQ_STEPS_2, Reg.SEQ_STEPS_3)
     _DACS = (Reg.DAC_X, Reg.DAC_Y, Reg.DAC_Z)
