@@ -76,6 +76,11 @@ class FramedTransport:
         name = m.MessageType(message.TYPE).name
         seq = self.next_seq()
         wire = m.encode_message(message, seq)
+        if self._batch_carry:  # a stream frame's start the batch reader kept: its rest comes now
+            for item in self.decoder.feed(self._batch_carry):
+                if isinstance(item, Frame) and item.msg_type == m.MessageType.STREAM_DATA:
+                    self._keep_stream(item)
+            self._batch_carry = b""
         attempts = 1 + (self.retries if idempotent else 0)
         deadline_s = self.timeout_s + work_s
         self.stats.requests += 1
@@ -172,7 +177,13 @@ class FramedTransport:
         else:
             pending = b""
         data = self._read(timeout_s)
-        result = decode_stream_buffer(pending + data, carry=self._batch_carry)
+        partial = b""
+        if self.decoder.pending:  # the incremental decoder holds a frame's start: the batch reader takes it
+            partial = bytes(self.decoder._buffer)
+            self.decoder.reset()
+        # in stream order: what the batch reader kept (only when no request came between), the frames
+        # parsed while a reply was awaited, a frame the incremental decoder had begun, then the new bytes
+        result = decode_stream_buffer(pending + partial + data, carry=self._batch_carry)
         self._batch_carry = result.rest[-8192:] if len(result.rest) > 8192 else result.rest
         self.stats.frame_errors += result.bad_blocks
         self.stats.stream_frames += result.frames - result.other_frames
