@@ -230,9 +230,17 @@ class RegisterTransport:
         size = m.stream_sample_size(msg.axes_mask, msg.stream_flags)
         per_read = (r.MAX_REGISTER_DATA - 5) // size
         self._stream_config = (msg.axes_mask, msg.stream_flags)
-        period = msg.period_us
-        self._stream = m.StreamStartReply(size, per_read, period)
+        self._stream = m.StreamStartReply(size, per_read, self._period_us(msg))
         return self._stream
+
+    def _period_us(self, msg: m.StreamStart) -> int:
+        """The period the board uses (§4.9): the one asked for, or the conversions' time if longer."""
+        info = m.IdentifyReply.unpack(self.link.read(Reg.INFO_0) + self.link.read(Reg.INFO_1) +
+                                      self.link.read(Reg.INFO_2))
+        n = bin(msg.axes_mask).count("1")
+        per = n * msg.averaging * info.conversion_time_us
+        minimum = 2 * (per + info.flip_settle_us) if msg.stream_flags & m.StreamFlag.FLIP else per
+        return max(int(msg.period_us), int(minimum))
 
     def _do_stream_stop(self, msg: m.StreamStop, name: str, work_s: float) -> m.Message:
         self._command(Control.FIFO_STOP, name, work_s)

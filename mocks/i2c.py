@@ -434,6 +434,26 @@ class FakeSMBus:
         self.bits_flipped += int(flips.sum())
         return np.packbits(bits ^ flips.astype(np.uint8)).tobytes()
 
+    def _unplugged(self) -> bool:
+        """unplug_after/replug_after: the board leaves the bus after N transfers, and comes back."""
+        plan = getattr(self, "unplug_plan", None)
+        if plan is None:
+            return False
+        after, replug, gone_since = plan
+        now = self.target.board.clock.monotonic()
+        if gone_since is None:
+            if self.transfers < after:
+                return False
+            self.unplug_plan = (after, replug, now)
+            return True
+        if replug and now >= gone_since + replug:
+            self.unplug_plan = None  # it happens once
+            self.target.board.power_cycle()  # back on the bus: the board boots again
+            self.target.board.stream_sink = self.target._fifo_push
+            self.target._reboot_state()
+            return False
+        return True
+
     def _data_phase_nack(self) -> bool:
         if self.nack_at and self.transfers >= self.nack_at:
             return True
@@ -445,7 +465,7 @@ class FakeSMBus:
             raise OSError(errno.EBADF, "Bad file descriptor")
         self.transfers += 1
         for msg in msgs:
-            if msg.addr != self.target.address:
+            if msg.addr != self.target.address or self._unplugged():
                 raise _nack_error(f"no device at 0x{msg.addr:02X}")
         nack = self._data_phase_nack()
         if len(msgs) == 1 and not msgs[0].flags & I2C_M_RD:
@@ -499,9 +519,16 @@ class FakeSMBus:
         self.close()
 
 
+_UNPLUGGABLE: dict[str, "FakeSMBus"] = {}  # url -> bus, for boards that leave the bus and come back
+
+
 def bus_for_url(url: str, clock=None) -> tuple[FakeSMBus, int]:
     """The fake bus a ``mock-i2c://[ADDR][?...]`` string describes, and the address the host uses."""
     netloc, config = parse_mock_url(url, scheme="mock-i2c", allow_netloc=True)
+    if url in _UNPLUGGABLE:
+        bus = _UNPLUGGABLE[url]
+        bus.closed = False
+        return bus, int(netloc, 0) if netloc else r.DEFAULT_ADDRESS
     if netloc:
         try:
             host_address = int(netloc, 0)
@@ -515,4 +542,7 @@ def bus_for_url(url: str, clock=None) -> tuple[FakeSMBus, int]:
     target = I2CRegisterFile(board, config["board_address"])
     bus = FakeSMBus(target, nack_rate=config["nack_rate"], nack_at=config["nack_at"],
                     bit_flip_rate=config["bit_flip_rate"], seed=config["seed"])
+    if config["unplug_after"]:
+        bus.unplug_plan = (config["unplug_after"], config["replug_after"], None)
+        _UNPLUGGABLE[url] = bus
     return bus, host_address

@@ -81,13 +81,14 @@ def test_strong_magnet_saturates_and_is_flagged() -> None:
     assert reading.clipped and reading.flagged
 
 
-def test_station_resumes_a_fixture_when_its_port_returns(tmp_path, capsys) -> None:
+@pytest.mark.parametrize("port", ["mock://?profile=typical&seed=31&unplug_after=50&replug_after=0.5",
+                                  "mock-i2c://?profile=typical&seed=32&unplug_after=400&replug_after=0.5"])
+def test_station_resumes_a_fixture_when_its_port_returns(tmp_path, capsys, port: str) -> None:
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
-    port = "mock://?profile=typical&seed=31&unplug_after=50&replug_after=0.5"
     code, out, err = run(capsys, "calibrate", "--port", port, "--stage", "mock", "--db", db, "--out",
                          str(tmp_path), "--json")
     assert code == 0, err
-    assert "device disconnected" in err and "is back: resuming" in err
+    assert ("device disconnected" in err or "no acknowledge" in err) and "is back: resuming" in err
     from bench.results import ResultsStore
     runs = ResultsStore(db).runs()
     assert len(runs) == 1 and runs[0]["verdict"] in ("PASS", "MARGINAL")  # one whole record, not a torn one

@@ -20,8 +20,7 @@ def test_power_cut_at_every_byte(link) -> None:
     # every byte programmed: the record, its header, then the retirement of the older slot
     total = len(NEW.pack()) + storage.SLOT_HEADER_SIZE + len(storage.RETIRED_MAGIC_UNIT)
     outcomes = {"old": 0, "new": 0}
-    step = 1 if link == "serial" else 3  # I2C: every third byte keeps the run short; units are 8 bytes anyway
-    for cut in list(range(1, total + 1, step)) + [total]:
+    for cut in range(1, total + 1):  # every byte programmed, over serial and over I2C paged writes
         board, sim = open_sim(f"mock://?profile=ideal&power_cut_at_byte=0", link=link)
         board.cal_write(OLD.pack(), RECORD_FORMAT)
         sim._power_cut_at = cut
