@@ -1,0 +1,71 @@
+/*
+ * KMZ52 compass board protocol, version 1: the framing layer in portable C99.
+ * No heap, no operating system: every buffer is the caller's. PROTOCOL.md is normative;
+ * the JSON files in ../vectors hold this code to the same bytes as the Python codec.
+ */
+#ifndef KMZ_PROTOCOL_H
+#define KMZ_PROTOCOL_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define KMZ_PROTOCOL_VERSION 1u
+#define KMZ_HEADER_SIZE 7u
+#define KMZ_CRC_SIZE 2u
+#define KMZ_MAX_PAYLOAD 1024u
+#define KMZ_MAX_RAW_FRAME (KMZ_HEADER_SIZE + KMZ_MAX_PAYLOAD + KMZ_CRC_SIZE)
+#define KMZ_MAX_ENCODED_FRAME (KMZ_MAX_RAW_FRAME + KMZ_MAX_RAW_FRAME / 254u + 1u)
+
+/* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF; check value 0x29B1 over "123456789". */
+uint16_t kmz_crc16(const uint8_t *data, size_t length, uint16_t crc);
+#define KMZ_CRC16_INIT 0xFFFFu
+
+/* SMBus PEC: CRC-8, poly 0x07, init 0; check value 0xF4 over "123456789". */
+uint8_t kmz_crc8_smbus(const uint8_t *data, size_t length, uint8_t crc);
+
+/* COBS. Encode: returns the encoded length (no delimiter), or 0 if out_size is too small.
+ * Decode: returns the decoded length, or -1 for a malformed block or a too small buffer. */
+size_t kmz_cobs_encode(const uint8_t *in, size_t length, uint8_t *out, size_t out_size);
+long kmz_cobs_decode(const uint8_t *in, size_t length, uint8_t *out, size_t out_size);
+
+typedef enum {
+    KMZ_FRAME_OK = 0,
+    KMZ_FRAME_COBS,     /* not a valid COBS block */
+    KMZ_FRAME_SHORT,    /* fewer bytes than a header and a CRC */
+    KMZ_FRAME_LENGTH,   /* the header's length disagrees with the frame */
+    KMZ_FRAME_CRC,      /* CRC mismatch */
+    KMZ_FRAME_OVERSIZE  /* longer than the largest frame */
+} kmz_frame_status;
+
+typedef struct {
+    uint8_t version;
+    uint8_t type;
+    uint8_t flags;
+    uint16_t seq;
+    uint16_t length;
+    const uint8_t *payload; /* points into the caller's decode buffer */
+} kmz_frame;
+
+/* Wire bytes of a frame, delimiter included; returns their count, or 0 if it does not fit. */
+size_t kmz_frame_encode(uint8_t type, uint8_t flags, uint16_t seq, const uint8_t *payload, uint16_t length,
+                        uint8_t *out, size_t out_size);
+
+/* Decode one block (the bytes between two delimiters, delimiter excluded) using `work`
+ * (at least KMZ_MAX_RAW_FRAME bytes) to hold the unstuffed frame. */
+kmz_frame_status kmz_frame_decode(const uint8_t *block, size_t length, uint8_t *work, size_t work_size,
+                                  kmz_frame *frame);
+
+/* Incremental receiver: feed bytes as they arrive; a complete block is handed to `on_block`.
+ * Memory is the struct itself; a run longer than the largest frame is dropped as it arrives. */
+typedef void (*kmz_block_handler)(void *context, const uint8_t *block, size_t length, int overflowed);
+typedef struct {
+    uint8_t buffer[KMZ_MAX_ENCODED_FRAME];
+    size_t used;
+    int overflowed;
+} kmz_receiver;
+
+void kmz_receiver_init(kmz_receiver *rx);
+void kmz_receiver_feed(kmz_receiver *rx, const uint8_t *data, size_t length, kmz_block_handler on_block,
+                       void *context);
+
+#endif
