@@ -1,0 +1,470 @@
+/* The command dispatcher: every request of PROTOCOL.md 4, answered over the HAL. */
+#include <string.h>
+
+#include "kmz_board.h"
+
+enum {
+    T_PING = 0x01, T_IDENTIFY, T_FLIP, T_SET_COMPENSATION, T_READ_RAW, T_READ_TEMPERATURE, T_READ_ACCEL,
+    T_RUN_SEQUENCE, T_STREAM_START, T_STREAM_STOP, T_CAL_INFO, T_CAL_READ, T_CAL_WRITE_BEGIN, T_CAL_WRITE_DATA,
+    T_CAL_WRITE_COMMIT, T_CAL_ERASE, T_RESET, T_GET_STATE, T_STREAM_DATA = 0x40, T_ERROR = 0xFF
+};
+enum {
+    E_UNKNOWN_TYPE = 1, E_BAD_LENGTH, E_BAD_ARGUMENT, E_NOT_FITTED, E_BUSY, E_UNSUPPORTED_VERSION,
+    E_PAYLOAD_TOO_LARGE, E_STORAGE_ERROR, E_NO_CALIBRATION, E_WRITE_SEQUENCE, E_CRC_MISMATCH, E_STREAMING
+};
+#define FLAG_RESET 0x01u
+#define FLAG_STREAMING 0x02u
+#define FLAG_CAL_VALID 0x04u
+#define STREAM_FLIP 0x01u
+#define STREAM_HEAD 12u
+#define FLUSH_US 20000u
+
+static void put16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
+static void put32(uint8_t *p, uint32_t v) { put16(p, (uint16_t)v); put16(p + 2, (uint16_t)(v >> 16)); }
+static void putf(uint8_t *p, float f) { uint32_t v; memcpy(&v, &f, 4); put32(p, v); }
+static uint16_t get16(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
+static uint32_t get32(const uint8_t *p) { return (uint32_t)get16(p) | ((uint32_t)get16(p + 2) << 16); }
+
+static uint8_t image[KMZ_STORAGE_SIZE]; /* a working copy of the storage for parsing (static: no heap) */
+
+static kmz_slot_info active(kmz_board *b)
+{
+    b->hal.nvm_read(b->hal.ctx, 0, image, KMZ_STORAGE_SIZE);
+    return kmz_storage_active(image);
+}
+
+static uint8_t flags(kmz_board *b)
+{
+    uint8_t f = 0;
+    if (b->reset_flag) f |= FLAG_RESET;
+    if (b->streaming) f |= FLAG_STREAMING;
+    if (active(b).valid) f |= FLAG_CAL_VALID;
+    return f;
+}
+
+static void power_up(kmz_board *b)
+{
+    uint8_t raw[4];
+    b->hal.nvm_read(b->hal.ctx, KMZ_BOOT_COUNTER_ADDRESS, raw, 4);
+    b->boot_counter = get32(raw) == 0xFFFFFFFFu ? 1u : get32(raw) + 1u;
+    put32(raw, b->boot_counter);
+    b->hal.nvm_erase(b->hal.ctx, KMZ_BOOT_COUNTER_ADDRESS, 4);
+    b->hal.nvm_write(b->hal.ctx, KMZ_BOOT_COUNTER_ADDRESS, raw, 4);
+    b->polarity = 1;
+    b->hal.flip_pulse(b->hal.ctx, 1);
+    memset(b->dac, 0, sizeof b->dac);
+    b->hal.write_dac(b->hal.ctx, 0, 0); b->hal.write_dac(b->hal.ctx, 1, 0); b->hal.write_dac(b->hal.ctx, 2, 0);
+    b->reset_flag = 1;
+    b->reset_pending = 0;
+    b->have_last = 0;
+    b->streaming = 0;
+    b->cal_writing = 0;
+    kmz_receiver_init(&b->rx);
+}
+
+void kmz_board_init(kmz_board *board, const kmz_hal *hal, const kmz_board_config *config)
+{
+    memset(board, 0, sizeof *board);
+    board->hal = *hal;
+    board->cfg = *config;
+    power_up(board);
+}
+
+static void send_frame(kmz_board *b, uint8_t type, uint16_t seq, const uint8_t *payload, uint16_t length, int cache)
+{
+    uint8_t wire[KMZ_MAX_ENCODED_FRAME + 1];
+    size_t n = kmz_frame_encode(type, flags(b), seq, payload, length, wire, sizeof wire);
+    if (cache) {
+        memcpy(b->last_reply, wire, n);
+        b->last_reply_length = n;
+    }
+    b->hal.send(b->hal.ctx, wire, n);
+}
+
+static uint32_t max_averaging(const kmz_board *b)
+{
+    uint32_t m = 1u << (32 - b->cfg.adc_bits);
+    return m > 0xFFFFu ? 0xFFFFu : m;
+}
+
+static int axes_ok(const kmz_board *b, uint8_t mask, uint8_t *error)
+{
+    if (mask == 0 || (mask & ~7u)) { *error = E_BAD_ARGUMENT; return 0; }
+    if (mask & ~b->cfg.axes_mask) { *error = E_NOT_FITTED; return 0; }
+    return 1;
+}
+
+static int32_t convert_sum(kmz_board *b, uint8_t axis, uint16_t count, uint8_t *clipped)
+{
+    int32_t sum = 0, code, top = (int32_t)((1u << (b->cfg.adc_bits - 1)) - 1u);
+    uint16_t i;
+    for (i = 0; i < count; i++) {
+        code = b->hal.read_adc(b->hal.ctx, axis);
+        if (code >= top || code <= -top - 1) *clipped |= (uint8_t)(1u << axis);
+        sum += code;
+    }
+    return sum;
+}
+
+static void do_flip(kmz_board *b, uint8_t polarity)
+{
+    b->polarity = polarity;
+    b->hal.flip_pulse(b->hal.ctx, polarity);
+    b->hal.delay_us(b->hal.ctx, b->cfg.flip_settle_us);
+}
+
+/* One request: fills reply (payload) and returns its length, or sets *error. */
+static uint16_t dispatch(kmz_board *b, uint8_t type, const uint8_t *p, uint16_t n, uint8_t *r, uint8_t *error,
+                         uint16_t *detail)
+{
+    uint16_t i, k, avg;
+    uint8_t mask, clipped = 0;
+    kmz_slot_info info;
+    *error = 0;
+    *detail = 0;
+    switch (type) {
+    case T_PING:
+        if (n > 64) { *error = E_BAD_LENGTH; return 0; }
+        memcpy(r, p, n);
+        return n;
+    case T_IDENTIFY:
+        if (n) { *error = E_BAD_LENGTH; return 0; }
+        r[0] = KMZ_PROTOCOL_VERSION; r[1] = b->cfg.firmware[0]; r[2] = b->cfg.firmware[1]; r[3] = b->cfg.firmware[2];
+        memset(r + 4, 0, 16);
+        memcpy(r + 4, b->cfg.serial_number, strlen(b->cfg.serial_number) > 16 ? 16 : strlen(b->cfg.serial_number));
+        put32(r + 20, b->boot_counter);
+        r[24] = b->cfg.axes_mask; r[25] = b->cfg.features; r[26] = b->cfg.adc_bits; r[27] = b->cfg.dac_bits;
+        putf(r + 28, b->cfg.adc_full_scale_v); putf(r + 32, b->cfg.preamp_gain); putf(r + 36, b->cfg.sensor_supply_v);
+        putf(r + 40, b->cfg.dac_full_scale_ma);
+        putf(r + 44, b->cfg.coil_field_factor[0]); putf(r + 48, b->cfg.coil_field_factor[1]);
+        putf(r + 52, b->cfg.coil_field_factor[2]); putf(r + 56, b->cfg.flip_current_a);
+        put32(r + 60, b->cfg.conversion_time_us); put32(r + 64, b->cfg.flip_settle_us);
+        put16(r + 68, KMZ_MAX_PAYLOAD); put16(r + 70, (uint16_t)max_averaging(b)); put16(r + 72, KMZ_RECORD_CAPACITY);
+        b->reset_flag = 0;
+        return 74;
+    case T_FLIP:
+        if (n != 1) { *error = E_BAD_LENGTH; return 0; }
+        if (b->streaming) { *error = E_STREAMING; return 0; }
+        if (p[0] != 1 && p[0] != 2) { *error = E_BAD_ARGUMENT; *detail = p[0]; return 0; }
+        do_flip(b, p[0]);
+        r[0] = p[0];
+        return 1;
+    case T_SET_COMPENSATION: {
+        int32_t code, half = (int32_t)(1u << (b->cfg.dac_bits - 1));
+        if (n != 5) { *error = E_BAD_LENGTH; return 0; }
+        if (p[0] > 2) { *error = E_BAD_ARGUMENT; *detail = p[0]; return 0; }
+        if (!(b->cfg.axes_mask & (1u << p[0]))) { *error = E_NOT_FITTED; *detail = p[0]; return 0; }
+        code = (int32_t)get32(p + 1);
+        if (code < -half || code >= half) { *error = E_BAD_ARGUMENT; return 0; }
+        b->dac[p[0]] = code;
+        b->hal.write_dac(b->hal.ctx, p[0], code);
+        memcpy(r, p, 5);
+        return 5;
+    }
+    case T_READ_RAW:
+        if (n != 3) { *error = E_BAD_LENGTH; return 0; }
+        if (b->streaming) { *error = E_STREAMING; return 0; }
+        mask = p[0];
+        avg = get16(p + 1);
+        if (!axes_ok(b, mask, error)) { *detail = mask; return 0; }
+        if (avg < 1 || avg > max_averaging(b)) { *error = E_BAD_ARGUMENT; *detail = (uint16_t)max_averaging(b); return 0; }
+        r[0] = mask; put16(r + 1, avg); r[3] = b->polarity;
+        k = 5;
+        for (i = 0; i < 3; i++) {
+            if (mask & (1u << i)) { put32(r + k, (uint32_t)convert_sum(b, (uint8_t)i, avg, &clipped)); k += 4; }
+        }
+        r[4] = clipped;
+        return k;
+    case T_READ_TEMPERATURE:
+        if (n) { *error = E_BAD_LENGTH; return 0; }
+        put32(r, (uint32_t)b->hal.temperature_mdeg_c(b->hal.ctx));
+        return 4;
+    case T_READ_ACCEL: {
+        int32_t a[3];
+        if (n != 2) { *error = E_BAD_LENGTH; return 0; }
+        if (b->hal.accel_ug(b->hal.ctx, a) != 0) { *error = E_NOT_FITTED; return 0; }
+        put32(r, (uint32_t)a[0]); put32(r + 4, (uint32_t)a[1]); put32(r + 8, (uint32_t)a[2]);
+        return 12;
+    }
+    case T_RUN_SEQUENCE: {
+        uint16_t repeat, rep, size = 3, count;
+        uint8_t steps, s, masks = 0;
+        if (n < 3) { *error = E_BAD_LENGTH; return 0; }
+        if (b->streaming) { *error = E_STREAMING; return 0; }
+        repeat = get16(p);
+        steps = p[2];
+        if (n != 3u + 4u * steps) { *error = E_BAD_LENGTH; return 0; }
+        if (repeat < 1 || steps < 1 || steps > 16) { *error = E_BAD_ARGUMENT; return 0; }
+        for (s = 0; s < steps; s++) {
+            const uint8_t *st = p + 3 + 4 * s;
+            if (st[0] == 1) { if (st[1] != 1 && st[1] != 2) { *error = E_BAD_ARGUMENT; return 0; } }
+            else if (st[0] == 3) {
+                if (!axes_ok(b, st[1], error)) return 0;
+                count = get16(st + 2);
+                if (count < 1 || count > max_averaging(b)) { *error = E_BAD_ARGUMENT; return 0; }
+                r[3 + masks++] = st[1];
+            } else if (st[0] != 2) { *error = E_BAD_ARGUMENT; *detail = st[0]; return 0; }
+        }
+        size = (uint16_t)(3u + masks);
+        for (s = 0; s < steps; s++) {
+            const uint8_t *st = p + 3 + 4 * s;
+            if (st[0] == 3) {
+                uint16_t bits = 0;
+                for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((st[1] >> i) & 1u));
+                if ((uint32_t)size + (uint32_t)repeat * (2u + 4u * bits) > KMZ_MAX_PAYLOAD) {
+                    *error = E_PAYLOAD_TOO_LARGE; *detail = KMZ_MAX_PAYLOAD; return 0;
+                }
+                size = (uint16_t)(size + repeat * (2u + 4u * bits));
+            }
+        }
+        put16(r, repeat); r[2] = masks;
+        k = (uint16_t)(3u + masks);
+        for (rep = 0; rep < repeat; rep++) {
+            for (s = 0; s < steps; s++) {
+                const uint8_t *st = p + 3 + 4 * s;
+                if (st[0] == 1) do_flip(b, st[1]);
+                else if (st[0] == 2) b->hal.delay_us(b->hal.ctx, get16(st + 2));
+                else {
+                    clipped = 0;
+                    r[k] = b->polarity;
+                    k = (uint16_t)(k + 2u);
+                    for (i = 0; i < 3; i++) {
+                        if (st[1] & (1u << i)) {
+                            put32(r + k, (uint32_t)convert_sum(b, (uint8_t)i, get16(st + 2), &clipped));
+                            k = (uint16_t)(k + 4u);
+                        }
+                    }
+                    /* the clipped mask sits after the polarity of this sample */
+                    {
+                        uint16_t bits = 0;
+                        for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((st[1] >> i) & 1u));
+                        r[k - 4u * bits - 1u] = clipped;
+                    }
+                }
+            }
+        }
+        return k;
+    }
+    case T_STREAM_START: {
+        uint16_t bits = 0, size;
+        uint32_t minimum;
+        if (n != 8) { *error = E_BAD_LENGTH; return 0; }
+        if (!axes_ok(b, p[0], error)) return 0;
+        if (p[1] & ~STREAM_FLIP) { *error = E_BAD_ARGUMENT; return 0; }
+        avg = get16(p + 2);
+        if (avg < 1 || avg > max_averaging(b)) { *error = E_BAD_ARGUMENT; return 0; }
+        for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((p[0] >> i) & 1u));
+        minimum = bits * avg * b->cfg.conversion_time_us;
+        if (p[1] & STREAM_FLIP) minimum = 2u * (minimum + b->cfg.flip_settle_us);
+        b->stream_mask = p[0]; b->stream_flags = p[1]; b->stream_averaging = avg;
+        b->stream_period_us = get32(p + 4) > minimum ? get32(p + 4) : minimum;
+        if (b->stream_period_us == 0) b->stream_period_us = 1;
+        b->stream_next_us = b->hal.now_us(b->hal.ctx) + b->stream_period_us;
+        b->stream_counter = b->stream_sent = b->stream_dropped = 0;
+        b->stream_used = 0; b->stream_count = 0; b->stream_frame_seq = 0;
+        b->streaming = 1;
+        size = (uint16_t)(4u * bits * ((p[1] & STREAM_FLIP) ? 2u : 1u) + 2u);
+        put16(r, size); put16(r + 2, (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / size));
+        put32(r + 4, b->stream_period_us);
+        return 8;
+    }
+    case T_STREAM_STOP:
+        if (n) { *error = E_BAD_LENGTH; return 0; }
+        if (b->streaming) {
+            kmz_board_poll(b);
+            if (b->stream_count) {
+                /* flushed by poll's caller below */
+            }
+        }
+        put32(r, b->stream_sent); put32(r + 4, b->stream_dropped);
+        return 8;
+    case T_CAL_INFO:
+        if (n) { *error = E_BAD_LENGTH; return 0; }
+        info = active(b);
+        r[0] = (uint8_t)info.valid; r[1] = info.valid ? info.slot : 0xFF;
+        put32(r + 2, info.valid ? info.generation : 0); put16(r + 6, info.valid ? info.length : 0);
+        put16(r + 8, info.valid ? info.record_crc : 0); put16(r + 10, info.valid ? info.format : 0);
+        put16(r + 12, KMZ_RECORD_CAPACITY);
+        return 14;
+    case T_CAL_READ: {
+        uint16_t off, len;
+        if (n != 4) { *error = E_BAD_LENGTH; return 0; }
+        info = active(b);
+        if (!info.valid) { *error = E_NO_CALIBRATION; return 0; }
+        off = get16(p); len = get16(p + 2);
+        if (len > 512 || (uint32_t)off + len > info.length) { *error = E_BAD_ARGUMENT; *detail = info.length; return 0; }
+        put16(r, off);
+        memcpy(r + 2, image + (uint32_t)info.slot * KMZ_SLOT_SIZE + KMZ_SLOT_HEADER_SIZE + off, len);
+        return (uint16_t)(2u + len);
+    }
+    case T_CAL_WRITE_BEGIN:
+        if (n != 6) { *error = E_BAD_LENGTH; return 0; }
+        if (b->streaming) { *error = E_STREAMING; return 0; }
+        if (get16(p) < 1 || get16(p) > KMZ_RECORD_CAPACITY) { *error = E_BAD_ARGUMENT; *detail = KMZ_RECORD_CAPACITY; return 0; }
+        info = active(b);
+        b->cal_slot = info.valid ? (uint8_t)(1u - info.slot) : 0u;
+        b->hal.nvm_erase(b->hal.ctx, (uint32_t)b->cal_slot * KMZ_SLOT_SIZE, KMZ_SLOT_SIZE);
+        b->cal_length = get16(p); b->cal_crc = get16(p + 2); b->cal_format = get16(p + 4); b->cal_written = 0;
+        b->cal_writing = 1;
+        return 0;
+    case T_CAL_WRITE_DATA: {
+        uint16_t off, len;
+        if (n < 2 || n > 514) { *error = E_BAD_LENGTH; return 0; }
+        if (!b->cal_writing) { *error = E_WRITE_SEQUENCE; return 0; }
+        off = get16(p); len = (uint16_t)(n - 2u);
+        if (off != b->cal_written && (uint32_t)off + len != b->cal_written) { *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; }
+        if ((uint32_t)off + len > b->cal_length) { *error = E_BAD_ARGUMENT; *detail = b->cal_length; return 0; }
+        b->hal.nvm_write(b->hal.ctx, (uint32_t)b->cal_slot * KMZ_SLOT_SIZE + KMZ_SLOT_HEADER_SIZE + off, p + 2, len);
+        b->cal_written = (uint16_t)(off + len);
+        put16(r, off); put16(r + 2, len);
+        return 4;
+    }
+    case T_CAL_WRITE_COMMIT: {
+        uint8_t header[KMZ_SLOT_HEADER_SIZE], retire[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+        uint32_t base, generation;
+        uint16_t crc;
+        kmz_slot_info older;
+        if (n) { *error = E_BAD_LENGTH; return 0; }
+        if (!b->cal_writing || b->cal_written != b->cal_length) { *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; }
+        base = (uint32_t)b->cal_slot * KMZ_SLOT_SIZE;
+        b->hal.nvm_read(b->hal.ctx, 0, image, KMZ_STORAGE_SIZE);
+        crc = kmz_crc16(image + base + KMZ_SLOT_HEADER_SIZE, b->cal_length, KMZ_CRC16_INIT);
+        b->cal_writing = 0;
+        if (crc != b->cal_crc) { *error = E_CRC_MISMATCH; *detail = crc; return 0; }
+        info = kmz_storage_active(image);
+        generation = info.valid ? info.generation + 1u : 1u;
+        kmz_storage_header(generation, b->cal_format, b->cal_length, b->cal_crc, header);
+        b->hal.nvm_write(b->hal.ctx, base, header, KMZ_SLOT_HEADER_SIZE); /* the header last */
+        older = kmz_storage_parse(image, (uint8_t)(1u - b->cal_slot));
+        if (older.valid) {
+            b->hal.nvm_write(b->hal.ctx, (uint32_t)(1u - b->cal_slot) * KMZ_SLOT_SIZE, retire, 8);
+        }
+        put32(r, generation);
+        return 4;
+    }
+    case T_CAL_ERASE:
+        if (n) { *error = E_BAD_LENGTH; return 0; }
+        if (b->streaming) { *error = E_STREAMING; return 0; }
+        info = active(b);
+        if (info.valid) {
+            b->hal.nvm_erase(b->hal.ctx, (uint32_t)(1u - info.slot) * KMZ_SLOT_SIZE, KMZ_SLOT_HEADER_SIZE);
+            b->hal.nvm_erase(b->hal.ctx, (uint32_t)info.slot * KMZ_SLOT_SIZE, KMZ_SLOT_HEADER_SIZE);
+        } else {
+            b->hal.nvm_erase(b->hal.ctx, 0, KMZ_SLOT_HEADER_SIZE);
+            b->hal.nvm_erase(b->hal.ctx, KMZ_SLOT_SIZE, KMZ_SLOT_HEADER_SIZE);
+        }
+        b->cal_writing = 0;
+        return 0;
+    case T_RESET:
+        if (n) { *error = E_BAD_LENGTH; return 0; }
+        b->reset_pending = 1;
+        return 0;
+    case T_GET_STATE:
+        if (n) { *error = E_BAD_LENGTH; return 0; }
+        r[0] = b->polarity;
+        put32(r + 1, (uint32_t)b->dac[0]); put32(r + 5, (uint32_t)b->dac[1]); put32(r + 9, (uint32_t)b->dac[2]);
+        r[13] = (uint8_t)b->streaming;
+        return 14;
+    default:
+        *error = E_UNKNOWN_TYPE;
+        return 0;
+    }
+}
+
+static void flush_stream(kmz_board *b)
+{
+    uint8_t payload[KMZ_MAX_PAYLOAD];
+    if (!b->stream_count) return;
+    put32(payload, b->stream_first); put16(payload + 4, b->stream_count);
+    payload[6] = b->stream_mask; payload[7] = b->stream_flags; put32(payload + 8, b->stream_dropped);
+    memcpy(payload + STREAM_HEAD, b->stream_payload, b->stream_used);
+    send_frame(b, T_STREAM_DATA, b->stream_frame_seq++, payload, (uint16_t)(STREAM_HEAD + b->stream_used), 0);
+    b->stream_sent += b->stream_count;
+    b->stream_count = 0;
+    b->stream_used = 0;
+}
+
+static void on_block(void *context, const uint8_t *block, size_t length, int overflowed)
+{
+    kmz_board *b = (kmz_board *)context;
+    uint8_t work[KMZ_MAX_RAW_FRAME], reply[KMZ_MAX_PAYLOAD], error, err[4];
+    uint16_t detail, n, payload_crc;
+    kmz_frame f;
+    if (overflowed || kmz_frame_decode(block, length, work, sizeof work, &f) != KMZ_FRAME_OK) {
+        return; /* damaged: dropped silently, the host retries */
+    }
+    payload_crc = kmz_crc16(f.payload, f.length, KMZ_CRC16_INIT);
+    if (b->have_last && f.type == b->last_type && f.seq == b->last_seq && payload_crc == b->last_payload_crc) {
+        b->hal.send(b->hal.ctx, b->last_reply, b->last_reply_length); /* a repeat: answer again, do not redo */
+        return;
+    }
+    if (f.version != KMZ_PROTOCOL_VERSION) {
+        err[0] = f.type; err[1] = E_UNSUPPORTED_VERSION; put16(err + 2, (uint16_t)(KMZ_PROTOCOL_VERSION | (KMZ_PROTOCOL_VERSION << 8)));
+        send_frame(b, T_ERROR, f.seq, err, 4, 1);
+    } else {
+        n = dispatch(b, f.type, f.payload, f.length, reply, &error, &detail);
+        if (f.type == T_STREAM_STOP && b->streaming) {
+            flush_stream(b);
+            b->streaming = 0;
+            put32(reply, b->stream_sent); put32(reply + 4, b->stream_dropped);
+        }
+        if (error) {
+            err[0] = f.type; err[1] = error; put16(err + 2, detail);
+            send_frame(b, T_ERROR, f.seq, err, 4, 1);
+        } else {
+            send_frame(b, (uint8_t)(f.type | 0x80u), f.seq, reply, n, 1);
+        }
+    }
+    b->have_last = 1;
+    b->last_type = f.type;
+    b->last_seq = f.seq;
+    b->last_payload_crc = payload_crc;
+    if (b->reset_pending) {
+        power_up(b);
+    }
+}
+
+void kmz_board_receive(kmz_board *board, const uint8_t *data, size_t length)
+{
+    kmz_receiver_feed(&board->rx, data, length, on_block, board);
+}
+
+void kmz_board_poll(kmz_board *b)
+{
+    uint32_t now;
+    uint16_t i, size, per_frame, bits = 0;
+    uint8_t clipped = 0;
+    if (!b->streaming) return;
+    for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((b->stream_mask >> i) & 1u));
+    size = (uint16_t)(4u * bits * ((b->stream_flags & STREAM_FLIP) ? 2u : 1u) + 2u);
+    per_frame = (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / size);
+    now = b->hal.now_us(b->hal.ctx);
+    while ((int32_t)(now - b->stream_next_us) >= 0) {
+        uint8_t *s = b->stream_payload + b->stream_used;
+        uint16_t k = 0;
+        if (b->stream_count == 0) {
+            b->stream_first = b->stream_counter;
+            b->stream_since_us = now;
+        }
+        for (i = 0; i < 3; i++) {
+            if (!(b->stream_mask & (1u << i))) continue;
+            if (b->stream_flags & STREAM_FLIP) {
+                do_flip(b, 1);
+                put32(s + k, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
+                do_flip(b, 2);
+                put32(s + k + 4, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
+                k = (uint16_t)(k + 8u);
+            } else {
+                put32(s + k, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
+                k = (uint16_t)(k + 4u);
+            }
+        }
+        put16(s + k, (uint16_t)(int16_t)(b->hal.temperature_mdeg_c(b->hal.ctx) / 10));
+        b->stream_used += size;
+        b->stream_count++;
+        b->stream_counter++;
+        b->stream_next_us += b->stream_period_us;
+        if (b->stream_count >= per_frame) flush_stream(b);
+    }
+    if (b->stream_count && (uint32_t)(now - b->stream_since_us) >= FLUSH_US) flush_stream(b);
+}

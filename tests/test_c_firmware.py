@@ -1,0 +1,84 @@
+"""Interoperability: the C board firmware on a pty, driven by this host tool unchanged.
+
+Needs the C build (.ci/run makes it and sets COMPASS_C_BUILD; by hand:
+cmake -S firmware_protocol/c -B firmware_protocol/c/build && cmake --build firmware_protocol/c/build).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+
+from bench.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _program() -> Path:
+    build = Path(os.environ.get("COMPASS_C_BUILD", ROOT / "firmware_protocol" / "c" / "build"))
+    program = build / "kmz_sim_board"
+    if program.exists():
+        return program
+    if os.environ.get("CI"):
+        pytest.fail(f"the C firmware was not built: {program} (.ci/run builds it)")
+    pytest.skip(f"the C firmware is not built at {program}: see this module's docstring")
+
+
+@contextmanager
+def c_board(*args: str) -> Iterator[str]:
+    proc = subprocess.Popen([str(_program()), *args], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    port = proc.stdout.readline().strip()
+    try:
+        yield port
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_info_read_and_heading_against_the_c_firmware(capsys) -> None:
+    with c_board("30") as port:
+        assert main(["info", "--port", port, "--json"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["serial_number"] == "C-SIM-0001" and info["protocol_version"] == 1
+        assert main(["read", "--port", port, "--json"]) == 0
+        read = json.loads(capsys.readouterr().out)
+        assert read["axes"]["x"]["offset_mv_per_v"] == pytest.approx(0.4, abs=1e-3)
+        assert main(["heading", "--port", port, "--count", "2", "--json"]) == 0
+        for line in capsys.readouterr().out.splitlines():
+            assert json.loads(line)["heading_deg"] == pytest.approx(30.0, abs=0.05)
+
+
+def test_board_level_suite_against_the_c_firmware() -> None:
+    with c_board() as port:
+        result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "tests/board", "--compass-port", port,
+                                 "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "needs the simulator's truth" in result.stdout  # the tests that need the Python simulator skip
+
+
+def test_calibration_written_by_the_host_is_read_by_the_firmware(tmp_path, capsys) -> None:
+    csv_path = tmp_path / "c.csv"
+    import math
+    rows = ["x,y,heading_deg"] + [f"{18.75 * math.cos(math.radians(p)) + 1.0},{-18.75 * math.sin(math.radians(p))},{p}"
+                                  for p in range(0, 360, 10)]
+    csv_path.write_text("\n".join(rows) + "\n")
+    cal = tmp_path / "cal.json"
+    assert main(["fit", str(csv_path), "--out", str(cal), "--json"]) == 0
+    capsys.readouterr()
+    with c_board() as port:
+        assert main(["cal", "write", str(cal), "--port", port]) == 0
+        capsys.readouterr()
+        assert main(["cal", "show", "--port", port, "--json"]) == 0
+        shown = json.loads(capsys.readouterr().out)
+        assert shown["model"] == "REFERENCE_ANGLE" and shown["storage"]["generation"] == 1
+        assert main(["heading", "--port", port, "--count", "1", "--json"]) == 0
+        reading = json.loads(capsys.readouterr().out)
+        assert reading["calibration"] == "board"
