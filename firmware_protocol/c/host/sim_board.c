@@ -20,83 +20,7 @@
 #include <unistd.h>
 
 #include "kmz_board.h"
-
-typedef struct {
-    int master;
-    double field[3];       /* A/m, board frame */
-    double offset_mv_per_v[3];
-    int magnetisation[3];
-    int32_t dac[3];
-    uint8_t nvm[KMZ_STORAGE_SIZE + 64];
-} sim_hw;
-
-static const double SENSITIVITY = 16.0, SUPPLY = 5.0, GAIN = 100.0, FULL_SCALE = 2.048, COIL = 22.0, DAC_MA = 10.0;
-
-static int32_t read_adc(void *ctx, uint8_t axis)
-{
-    sim_hw *hw = (sim_hw *)ctx;
-    double coil_ma = (double)hw->dac[axis] / 32768.0 * DAC_MA;
-    double h = hw->field[axis] + COIL * coil_ma;
-    double bridge = hw->magnetisation[axis] * SENSITIVITY * h / 1000.0 + hw->offset_mv_per_v[axis];
-    double code = bridge / 1000.0 * SUPPLY * GAIN / (FULL_SCALE / 32768.0);
-    if (code > 32767.0) code = 32767.0;
-    if (code < -32768.0) code = -32768.0;
-    return (int32_t)lround(code);
-}
-
-static void write_dac(void *ctx, uint8_t axis, int32_t code) { ((sim_hw *)ctx)->dac[axis] = code; }
-
-static void flip_pulse(void *ctx, uint8_t polarity)
-{
-    sim_hw *hw = (sim_hw *)ctx;
-    int i;
-    for (i = 0; i < 3; i++) hw->magnetisation[i] = polarity == 1 ? 1 : -1;
-}
-
-static int32_t temperature(void *ctx) { (void)ctx; return 25000; }
-static int accel(void *ctx, int32_t out[3]) { (void)ctx; (void)out; return -1; }
-
-static int nvm_read(void *ctx, uint32_t address, uint8_t *data, uint32_t length)
-{
-    memcpy(data, ((sim_hw *)ctx)->nvm + address, length);
-    return 0;
-}
-
-static int nvm_write(void *ctx, uint32_t address, const uint8_t *data, uint32_t length)
-{
-    memcpy(((sim_hw *)ctx)->nvm + address, data, length);
-    return 0;
-}
-
-static int nvm_erase(void *ctx, uint32_t address, uint32_t length)
-{
-    memset(((sim_hw *)ctx)->nvm + address, 0xFF, length);
-    return 0;
-}
-
-static void delay_us(void *ctx, uint32_t us) { (void)ctx; (void)us; }
-
-static uint32_t now_us(void *ctx)
-{
-    struct timespec t;
-    (void)ctx;
-    clock_gettime(CLOCK_MONOTONIC, &t);
-    return (uint32_t)((uint64_t)t.tv_sec * 1000000u + (uint64_t)t.tv_nsec / 1000u);
-}
-
-static void send_bytes(void *ctx, const uint8_t *data, size_t length)
-{
-    sim_hw *hw = (sim_hw *)ctx;
-    size_t done = 0;
-    while (done < length) {
-        ssize_t n = write(hw->master, data + done, length - done);
-        if (n < 0) {
-            if (errno == EAGAIN || errno == EINTR) { usleep(200); continue; }
-            return;
-        }
-        done += (size_t)n;
-    }
-}
+#include "sim_hal.h"
 
 static volatile sig_atomic_t stop = 0;
 static void on_signal(int sig) { (void)sig; stop = 1; }
@@ -105,20 +29,12 @@ int main(int argc, char **argv)
 {
     static sim_hw hw;
     static kmz_board board;
-    kmz_hal hal = {read_adc, write_dac, flip_pulse, temperature, accel, nvm_read, nvm_write, nvm_erase,
-                   delay_us, now_us, send_bytes, &hw};
-    kmz_board_config cfg = {"C-SIM-0001", {0, 1, 0}, 0x03, 0x06, 16, 16, 2.048f, 100.0f, 5.0f, 10.0f,
-                            {22.0f, 22.0f, 0.0f}, 1.0f, 100, 50};
-    double heading = argc > 1 ? atof(argv[1]) * M_PI / 180.0 : 0.0, horizontal = 48.0 * cos(67.0 * M_PI / 180.0);
+    kmz_hal hal;
+    kmz_board_config cfg;
     struct termios raw;
     int slave;
     uint8_t buffer[4096];
-    memset(hw.nvm, 0xFF, sizeof hw.nvm);
-    hw.field[0] = horizontal * cos(heading);
-    hw.field[1] = -horizontal * sin(heading);
-    hw.field[2] = 48.0 * sin(67.0 * M_PI / 180.0);
-    hw.offset_mv_per_v[0] = 0.4;
-    hw.offset_mv_per_v[1] = -0.6;
+    sim_hal_setup(&hw, &hal, &cfg, argc > 1 ? atof(argv[1]) : 0.0);
     hw.master = posix_openpt(O_RDWR | O_NOCTTY);
     if (hw.master < 0 || grantpt(hw.master) || unlockpt(hw.master)) {
         perror("pty");

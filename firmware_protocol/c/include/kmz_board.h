@@ -71,6 +71,9 @@ typedef struct {
     uint32_t stream_since_us;
     uint8_t stream_payload[KMZ_MAX_PAYLOAD];
     size_t stream_used;
+    /* I2C: stream samples go to the register file's FIFO instead of frames (returns 0 when full) */
+    int (*stream_sink)(void *ctx, uint32_t counter, const uint8_t *sample, uint16_t size);
+    void *stream_sink_ctx;
     /* a calibration write in progress */
     int cal_writing;
     uint8_t cal_slot;
@@ -80,5 +83,9 @@ typedef struct {
 void kmz_board_init(kmz_board *board, const kmz_hal *hal, const kmz_board_config *config);
 void kmz_board_receive(kmz_board *board, const uint8_t *data, size_t length);
 void kmz_board_poll(kmz_board *board);
+/* For other front ends (the I2C register file): run one request; reply payload length, or *error set. */
+uint16_t kmz_board_execute(kmz_board *board, uint8_t type, const uint8_t *payload, uint16_t length, uint8_t *reply,
+                           uint8_t *error, uint16_t *detail);
+void kmz_board_power_up(kmz_board *board);
 
 #endif

@@ -42,7 +42,7 @@ static uint8_t flags(kmz_board *b)
     return f;
 }
 
-static void power_up(kmz_board *b)
+void kmz_board_power_up(kmz_board *b)
 {
     uint8_t raw[4];
     b->hal.nvm_read(b->hal.ctx, KMZ_BOOT_COUNTER_ADDRESS, raw, 4);
@@ -67,7 +67,7 @@ void kmz_board_init(kmz_board *board, const kmz_hal *hal, const kmz_board_config
     memset(board, 0, sizeof *board);
     board->hal = *hal;
     board->cfg = *config;
-    power_up(board);
+    kmz_board_power_up(board);
 }
 
 static void send_frame(kmz_board *b, uint8_t type, uint16_t seq, const uint8_t *payload, uint16_t length, int cache)
@@ -114,8 +114,8 @@ static void do_flip(kmz_board *b, uint8_t polarity)
 }
 
 /* One request: fills reply (payload) and returns its length, or sets *error. */
-static uint16_t dispatch(kmz_board *b, uint8_t type, const uint8_t *p, uint16_t n, uint8_t *r, uint8_t *error,
-                         uint16_t *detail)
+uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_t n, uint8_t *r, uint8_t *error,
+                           uint16_t *detail)
 {
     uint16_t i, k, avg;
     uint8_t mask, clipped = 0;
@@ -375,6 +375,11 @@ static void flush_stream(kmz_board *b)
 {
     uint8_t payload[KMZ_MAX_PAYLOAD];
     if (!b->stream_count) return;
+    if (b->stream_sink) { /* I2C: the samples went to the FIFO one by one */
+        b->stream_count = 0;
+        b->stream_used = 0;
+        return;
+    }
     put32(payload, b->stream_first); put16(payload + 4, b->stream_count);
     payload[6] = b->stream_mask; payload[7] = b->stream_flags; put32(payload + 8, b->stream_dropped);
     memcpy(payload + STREAM_HEAD, b->stream_payload, b->stream_used);
@@ -402,7 +407,7 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
         err[0] = f.type; err[1] = E_UNSUPPORTED_VERSION; put16(err + 2, (uint16_t)(KMZ_PROTOCOL_VERSION | (KMZ_PROTOCOL_VERSION << 8)));
         send_frame(b, T_ERROR, f.seq, err, 4, 1);
     } else {
-        n = dispatch(b, f.type, f.payload, f.length, reply, &error, &detail);
+        n = kmz_board_execute(b, f.type, f.payload, f.length, reply, &error, &detail);
         if (f.type == T_STREAM_STOP && b->streaming) {
             flush_stream(b);
             b->streaming = 0;
@@ -420,7 +425,7 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
     b->last_seq = f.seq;
     b->last_payload_crc = payload_crc;
     if (b->reset_pending) {
-        power_up(b);
+        kmz_board_power_up(b);
     }
 }
 
@@ -460,6 +465,13 @@ void kmz_board_poll(kmz_board *b)
             }
         }
         put16(s + k, (uint16_t)(int16_t)(b->hal.temperature_mdeg_c(b->hal.ctx) / 10));
+        if (b->stream_sink) {
+            if (b->stream_sink(b->stream_sink_ctx, b->stream_counter, s, size)) b->stream_sent++;
+            else b->stream_dropped++;
+            b->stream_counter++;
+            b->stream_next_us += b->stream_period_us;
+            continue;
+        }
         b->stream_used += size;
         b->stream_count++;
         b->stream_counter++;

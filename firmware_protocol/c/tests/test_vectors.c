@@ -3,6 +3,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "kmz_i2c.h"
 #include "kmz_protocol.h"
 
 static char text[1 << 18];
@@ -168,6 +169,47 @@ static void test_frame_errors(const char *dir)
     }
 }
 
+static void test_i2c(const char *dir)
+{
+    const char *p;
+    char kind[16];
+    long address, reg;
+    size_t nd, nw, n;
+    uint8_t out[64], data[64], got_reg;
+    int cases = 0;
+    load(dir, "crc8_smbus.json");
+    p = text;
+    while (next_string(&p, "input_ascii", hexbuf, sizeof hexbuf)) {
+        next_string(&p, "crc8_smbus", hexbuf2, sizeof hexbuf2);
+        CHECK(kmz_crc8_smbus((const uint8_t *)hexbuf, strlen(hexbuf), 0) == strtoul(hexbuf2, NULL, 16), "crc8 vector");
+    }
+    load(dir, "i2c.json");
+    p = text;
+    for (;;) {
+        address = next_number(&p, "address");
+        if (address < 0) break;
+        reg = next_number(&p, "reg");
+        next_string(&p, "kind", kind, sizeof kind);
+        next_string(&p, "data", hexbuf, sizeof hexbuf);
+        next_string(&p, "wire", hexbuf2, sizeof hexbuf2);
+        nd = unhex(hexbuf, a, sizeof a);
+        nw = unhex(hexbuf2, b, sizeof b);
+        cases++;
+        if (strcmp(kind, "write") == 0) {
+            n = kmz_i2c_encode_write((uint8_t)address, (uint8_t)reg, a, nd, out);
+            CHECK(n == nw && memcmp(out, b, nw) == 0, "i2c write vector %d encodes", cases);
+            CHECK(kmz_i2c_decode_write((uint8_t)address, b, nw, &got_reg, data) == (long)nd && got_reg == reg &&
+                  memcmp(data, a, nd) == 0, "i2c write vector %d decodes", cases);
+        } else {
+            n = kmz_i2c_encode_read_reply((uint8_t)address, (uint8_t)reg, a, nd, out);
+            CHECK(n == nw && memcmp(out, b, nw) == 0, "i2c read vector %d encodes", cases);
+            CHECK(kmz_i2c_decode_read_reply((uint8_t)address, (uint8_t)reg, b, nw, nd) == 0,
+                  "i2c read vector %d decodes", cases);
+        }
+    }
+    CHECK(cases >= 15, "i2c.json: only %d cases", cases);
+}
+
 static int blocks_good;
 static void count_block(void *context, const uint8_t *block, size_t length, int overflowed)
 {
@@ -206,6 +248,7 @@ int main(int argc, char **argv)
     test_cobs(dir);
     test_messages(dir);
     test_frame_errors(dir);
+    test_i2c(dir);
     test_receiver();
     printf("%d checks, %d failed\n", checks, failures);
     return failures ? 1 : 0;

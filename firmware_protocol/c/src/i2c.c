@@ -1,0 +1,382 @@
+/* The I2C register file: each register a front end over kmz_board_execute (PROTOCOL.md 7). */
+#include <string.h>
+
+#include "kmz_i2c.h"
+
+enum {
+    R_WHO_AM_I = 0x00, R_PROTOCOL_VERSION = 0x01, R_INFO_0 = 0x10, R_INFO_1, R_INFO_2, R_STATUS = 0x20, R_ERROR,
+    R_CONTROL, R_MEAS_CONFIG = 0x24, R_STATE = 0x26, R_SEQ_CONFIG = 0x30, R_SEQ_STEPS_0, R_SEQ_STEPS_1,
+    R_SEQ_STEPS_2, R_SEQ_STEPS_3, R_RESULT_LENGTH = 0x38, R_RESULT_PAGE, R_RESULT_DATA, R_LEVELS = 0x40,
+    R_DAC_X = 0x50, R_DAC_Y, R_DAC_Z, R_TEMPERATURE = 0x58, R_ACCEL, R_ACCEL_AVERAGING, R_FIFO_CONFIG = 0x60,
+    R_FIFO_STATUS, R_FIFO_DATA, R_FIFO_POP, R_CAL_INFO = 0x70, R_CAL_POINTER, R_CAL_DATA, R_CAL_WRITE,
+    R_CAL_COMMAND, R_ADDRESS = 0x7E
+};
+
+uint8_t kmz_i2c_register_size(uint8_t reg)
+{
+    switch (reg) {
+    case R_WHO_AM_I: case R_PROTOCOL_VERSION: case R_STATUS: case R_CONTROL: case R_RESULT_PAGE: return 1;
+    case R_INFO_0: case R_INFO_1: return 25;
+    case R_INFO_2: return 24;
+    case R_ERROR: case R_DAC_X: case R_DAC_Y: case R_DAC_Z: case R_TEMPERATURE: return 4;
+    case R_MEAS_CONFIG: case R_SEQ_CONFIG: return 3;
+    case R_STATE: case R_CAL_INFO: return 14;
+    case R_SEQ_STEPS_0: case R_SEQ_STEPS_1: case R_SEQ_STEPS_2: case R_SEQ_STEPS_3: case R_FIFO_STATUS: return 16;
+    case R_RESULT_LENGTH: case R_ACCEL_AVERAGING: case R_CAL_POINTER: case R_ADDRESS: return 2;
+    case R_RESULT_DATA: case R_LEVELS: case R_FIFO_DATA: return 28;
+    case R_ACCEL: return 12;
+    case R_FIFO_CONFIG: return 8;
+    case R_FIFO_POP: return 5;
+    case R_CAL_DATA: return 24;
+    case R_CAL_WRITE: return 26;
+    case R_CAL_COMMAND: return 7;
+    default: return 0;
+    }
+}
+
+static void put16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
+static void put32(uint8_t *p, uint32_t v) { put16(p, (uint16_t)v); put16(p + 2, (uint16_t)(v >> 16)); }
+static uint16_t get16(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
+static uint32_t get32(const uint8_t *p) { return (uint32_t)get16(p) | ((uint32_t)get16(p + 2) << 16); }
+
+size_t kmz_i2c_encode_write(uint8_t address, uint8_t reg, const uint8_t *data, size_t length, uint8_t *out)
+{
+    uint8_t a = (uint8_t)(address << 1);
+    size_t n = 0, i;
+    uint16_t crc;
+    out[n++] = reg;
+    for (i = 0; i < length; i++) out[n++] = data[i];
+    if (kmz_i2c_register_size(reg) > 1) {
+        crc = kmz_crc16(out, n, KMZ_CRC16_INIT);
+        out[n++] = (uint8_t)crc;
+        out[n++] = (uint8_t)(crc >> 8);
+    }
+    out[n] = kmz_crc8_smbus(out, n, kmz_crc8_smbus(&a, 1, 0));
+    return n + 1;
+}
+
+long kmz_i2c_decode_write(uint8_t address, const uint8_t *wire, size_t length, uint8_t *reg, uint8_t *data_out)
+{
+    uint8_t a = (uint8_t)(address << 1);
+    size_t data_length;
+    if (length < 2 || kmz_crc8_smbus(wire, length - 1, kmz_crc8_smbus(&a, 1, 0)) != wire[length - 1]) {
+        return -1;
+    }
+    *reg = wire[0];
+    data_length = length - 2;
+    if (kmz_i2c_register_size(wire[0]) > 1) {
+        if (data_length < 3 || kmz_crc16(wire, length - 3, KMZ_CRC16_INIT) != get16(wire + length - 3)) {
+            return -1;
+        }
+        data_length -= 2;
+    }
+    memcpy(data_out, wire + 1, data_length);
+    return (long)data_length;
+}
+
+size_t kmz_i2c_encode_read_reply(uint8_t address, uint8_t reg, const uint8_t *data, size_t length, uint8_t *out)
+{
+    uint8_t head[3];
+    size_t n = length;
+    uint16_t crc;
+    memcpy(out, data, length);
+    if (kmz_i2c_register_size(reg) > 1) {
+        crc = kmz_crc16(&reg, 1, KMZ_CRC16_INIT);
+        crc = kmz_crc16(data, length, crc);
+        out[n++] = (uint8_t)crc;
+        out[n++] = (uint8_t)(crc >> 8);
+    }
+    head[0] = (uint8_t)(address << 1);
+    head[1] = reg;
+    head[2] = (uint8_t)((address << 1) | 1u);
+    out[n] = kmz_crc8_smbus(out, n, kmz_crc8_smbus(head, 3, 0));
+    return n + 1;
+}
+
+int kmz_i2c_decode_read_reply(uint8_t address, uint8_t reg, const uint8_t *wire, size_t length, size_t data_length)
+{
+    uint8_t head[3];
+    uint16_t crc;
+    size_t wide = kmz_i2c_register_size(reg) > 1 ? 2u : 0u;
+    if (length != data_length + wide + 1u) return -1;
+    head[0] = (uint8_t)(address << 1);
+    head[1] = reg;
+    head[2] = (uint8_t)((address << 1) | 1u);
+    if (kmz_crc8_smbus(wire, length - 1, kmz_crc8_smbus(head, 3, 0)) != wire[length - 1]) return -1;
+    if (wide) {
+        crc = kmz_crc16(&reg, 1, KMZ_CRC16_INIT);
+        if (kmz_crc16(wire, data_length, crc) != get16(wire + data_length)) return -1;
+    }
+    return 0;
+}
+
+static int fifo_push(void *ctx, uint32_t counter, const uint8_t *sample, uint16_t size)
+{
+    kmz_i2c_target *t = (kmz_i2c_target *)ctx;
+    uint16_t slot;
+    if (t->fifo_held >= KMZ_I2C_FIFO_SAMPLES || size > KMZ_I2C_FIFO_SAMPLE_MAX) {
+        t->fifo_dropped++;
+        return 0;
+    }
+    slot = (uint16_t)((t->fifo_head + t->fifo_held) % KMZ_I2C_FIFO_SAMPLES);
+    memcpy(t->fifo[slot], sample, size);
+    t->fifo_counter[slot] = counter;
+    t->fifo_held++;
+    t->fifo_taken++;
+    t->fifo_size = size;
+    return 1;
+}
+
+void kmz_i2c_init(kmz_i2c_target *target, kmz_board *board, uint8_t address)
+{
+    memset(target, 0, sizeof *target);
+    target->board = board;
+    target->address = address;
+    target->meas_mask = 3;
+    target->meas_averaging = 1;
+    target->seq_repeat = 1;
+    target->accel_averaging = 1;
+    board->stream_sink = fifo_push;
+    board->stream_sink_ctx = target;
+}
+
+static uint16_t run(kmz_i2c_target *t, uint8_t type, const uint8_t *payload, uint16_t length, uint8_t *reply)
+{
+    uint8_t error;
+    uint16_t detail, n;
+    t->has_error = 0;
+    n = kmz_board_execute(t->board, type, payload, length, reply, &error, &detail);
+    if (error) {
+        t->has_error = 1;
+        t->error_code = error;
+        t->error_type = type;
+        t->error_detail = detail;
+        return 0;
+    }
+    if (t->board->reset_pending) {
+        kmz_board_power_up(t->board);
+    }
+    return n;
+}
+
+static void store_levels(kmz_i2c_target *t, uint8_t mask, uint8_t polarity, uint8_t clipped, const uint8_t *sums,
+                         uint16_t averaging)
+{
+    int row = polarity == 1 ? 0 : 1, i, k = 0;
+    for (i = 0; i < 3; i++) {
+        if (mask & (1u << i)) { t->levels[row][i] = (int32_t)get32(sums + 4 * k); k++; }
+    }
+    t->level_polarity = polarity;
+    t->level_clipped = clipped;
+    t->level_averaging = averaging;
+}
+
+static int control(kmz_i2c_target *t, uint8_t bits)
+{
+    uint8_t req[80] = {0}, reply[KMZ_MAX_PAYLOAD];
+    uint16_t n, i, k, rep;
+    if (bits == 0 || (bits & (bits - 1u))) {
+        t->has_error = 1; t->error_code = 3; t->error_type = 0; t->error_detail = bits;
+        return 0;
+    }
+    switch (bits) {
+    case 0x01: case 0x02:
+        req[0] = bits == 0x01 ? 1 : 2;
+        run(t, 0x03, req, 1, reply);
+        break;
+    case 0x04:
+        t->data_ready = 0;
+        req[0] = t->meas_mask; put16(req + 1, t->meas_averaging);
+        n = run(t, 0x05, req, 3, reply);
+        if (n && !t->board->reset_flag) {
+            store_levels(t, reply[0], reply[3], reply[4], reply + 5, get16(reply + 1));
+            t->data_ready = 1;
+        }
+        break;
+    case 0x08:
+        t->data_ready = 0;
+        put16(req, t->seq_repeat); req[2] = t->seq_count;
+        memcpy(req + 3, t->steps, 4u * t->seq_count);
+        n = run(t, 0x08, req, (uint16_t)(3u + 4u * t->seq_count), reply);
+        if (n) {
+            uint8_t per = reply[2];
+            memcpy(t->result, reply, n);
+            t->result_length = n;
+            k = (uint16_t)(3u + per);
+            for (rep = 0; rep < get16(reply); rep++) {
+                for (i = 0; i < per; i++) {
+                    uint8_t mask = reply[3 + i], bits_set = 0, s, sample_step = 0;
+                    uint16_t averaging = 1;
+                    for (s = 0; s < 3; s++) bits_set = (uint8_t)(bits_set + ((mask >> s) & 1u));
+                    for (s = 0; s < t->seq_count; s++) {
+                        if (t->steps[4 * s] == 3) {
+                            if (sample_step == i) { averaging = get16(t->steps + 4 * s + 2); break; }
+                            sample_step++;
+                        }
+                    }
+                    store_levels(t, mask, reply[k], reply[k + 1], reply + k + 2, averaging);
+                    k = (uint16_t)(k + 2u + 4u * bits_set);
+                }
+            }
+            t->data_ready = 1;
+        }
+        break;
+    case 0x10:
+        run(t, 0x11, req, 0, reply);
+        kmz_i2c_init(t, t->board, t->address);
+        break;
+    case 0x20:
+        t->board->reset_flag = 0;
+        break;
+    case 0x40:
+        n = run(t, 0x09, t->fifo_config, 8, reply);
+        if (n) { t->fifo_head = 0; t->fifo_held = 0; t->fifo_dropped = 0; t->fifo_taken = 0; t->fifo_size = get16(reply); }
+        break;
+    default: /* 0x80 */
+        run(t, 0x0A, req, 0, reply);
+        break;
+    }
+    return 0;
+}
+
+int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
+{
+    uint8_t reg, data[40], reply[KMZ_MAX_PAYLOAD], req[40] = {0};
+    long n = kmz_i2c_decode_write(t->address, wire, length, &reg, data);
+    uint8_t size;
+    if (n < 0) return -1;
+    size = kmz_i2c_register_size(reg);
+    if (size == 0 || (reg != R_CAL_WRITE && (size_t)n != size)) return -1;
+    switch (reg) {
+    case R_CONTROL: return control(t, data[0]);
+    case R_MEAS_CONFIG: t->meas_mask = data[0]; t->meas_averaging = get16(data + 1); return 0;
+    case R_SEQ_CONFIG: t->seq_repeat = get16(data); t->seq_count = data[2] > 16 ? 16 : data[2]; return 0;
+    case R_SEQ_STEPS_0: case R_SEQ_STEPS_1: case R_SEQ_STEPS_2: case R_SEQ_STEPS_3:
+        memcpy(t->steps + 16 * (reg - R_SEQ_STEPS_0), data, 16); return 0;
+    case R_RESULT_PAGE: t->result_page = data[0]; return 0;
+    case R_DAC_X: case R_DAC_Y: case R_DAC_Z:
+        req[0] = (uint8_t)(reg - R_DAC_X); memcpy(req + 1, data, 4); run(t, 0x04, req, 5, reply); return 0;
+    case R_ACCEL_AVERAGING: t->accel_averaging = get16(data); return 0;
+    case R_FIFO_CONFIG: memcpy(t->fifo_config, data, 8); return 0;
+    case R_FIFO_POP: {
+        uint32_t first = get32(data);
+        uint8_t count = data[4];
+        while (count && t->fifo_held && t->fifo_counter[t->fifo_head] == first) {
+            t->fifo_head = (uint16_t)((t->fifo_head + 1u) % KMZ_I2C_FIFO_SAMPLES);
+            t->fifo_held--; first++; count--;
+        }
+        return 0;
+    }
+    case R_CAL_POINTER: t->cal_pointer = get16(data); return 0;
+    case R_CAL_WRITE:
+        if (n < 2) return -1;
+        run(t, 0x0E, data, (uint16_t)n, reply); return 0;
+    case R_CAL_COMMAND:
+        if (data[0] == 1) run(t, 0x0D, data + 1, 6, reply);
+        else if (data[0] == 2) run(t, 0x0F, req, 0, reply);
+        else if (data[0] == 3) run(t, 0x10, req, 0, reply);
+        else { t->has_error = 1; t->error_code = 3; t->error_type = 0; t->error_detail = data[0]; }
+        return 0;
+    case R_ADDRESS:
+        return data[1] == 0xA5u && data[0] >= 0x08 && data[0] <= 0x77 ? 0 : -1;
+    default:
+        return -1; /* read-only */
+    }
+}
+
+long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
+{
+    uint8_t data[KMZ_MAX_PAYLOAD], reply[KMZ_MAX_PAYLOAD], req[4] = {0, 0, 0, 0};
+    uint8_t length = kmz_i2c_register_size(reg), status;
+    uint16_t n, i;
+    if (length == 0 || size < (size_t)length + 3u) return -1;
+    memset(data, 0, sizeof data);
+    switch (reg) {
+    case R_WHO_AM_I: data[0] = KMZ_I2C_WHO_AM_I; break;
+    case R_PROTOCOL_VERSION: data[0] = KMZ_PROTOCOL_VERSION; break;
+    case R_INFO_0: case R_INFO_1: case R_INFO_2: {
+        int reset = t->board->reset_flag;
+        kmz_board_execute(t->board, 0x02, req, 0, reply, &status, &n);
+        t->board->reset_flag = reset; /* reading identification does not acknowledge a reset: ACK_RESET does */
+        memcpy(data, reply + 25 * (reg - R_INFO_0), length);
+        break;
+    }
+    case R_STATUS:
+        status = 0;
+        if (t->data_ready) status |= 0x02;
+        if (t->board->reset_flag) status |= 0x04;
+        if (t->has_error) status |= 0x08;
+        if (t->fifo_dropped) status |= 0x10;
+        kmz_board_execute(t->board, 0x0B, req, 0, reply, &data[1], &n);
+        if (reply[0]) status |= 0x20;
+        if (t->board->streaming) status |= 0x40;
+        data[0] = status;
+        data[1] = 0;
+        break;
+    case R_ERROR:
+        if (t->has_error) { data[0] = t->error_code; data[1] = t->error_type; put16(data + 2, t->error_detail); }
+        break;
+    case R_MEAS_CONFIG: data[0] = t->meas_mask; put16(data + 1, t->meas_averaging); break;
+    case R_STATE: kmz_board_execute(t->board, 0x12, req, 0, data, &status, &n); break;
+    case R_SEQ_CONFIG: put16(data, t->seq_repeat); data[2] = t->seq_count; break;
+    case R_SEQ_STEPS_0: case R_SEQ_STEPS_1: case R_SEQ_STEPS_2: case R_SEQ_STEPS_3:
+        memcpy(data, t->steps + 16 * (reg - R_SEQ_STEPS_0), 16); break;
+    case R_RESULT_LENGTH: put16(data, t->result_length); break;
+    case R_RESULT_PAGE: data[0] = t->result_page; break;
+    case R_RESULT_DATA:
+        for (i = 0; i < KMZ_I2C_MAX_DATA; i++) {
+            uint32_t at = (uint32_t)t->result_page * KMZ_I2C_MAX_DATA + i;
+            data[i] = at < t->result_length ? t->result[at] : 0;
+        }
+        break;
+    case R_LEVELS:
+        for (i = 0; i < 3; i++) { put32(data + 4 * i, (uint32_t)t->levels[0][i]); put32(data + 12 + 4 * i, (uint32_t)t->levels[1][i]); }
+        data[24] = t->level_polarity; data[25] = t->level_clipped; put16(data + 26, t->level_averaging);
+        break;
+    case R_DAC_X: case R_DAC_Y: case R_DAC_Z: put32(data, (uint32_t)t->board->dac[reg - R_DAC_X]); break;
+    case R_TEMPERATURE: kmz_board_execute(t->board, 0x06, req, 0, data, &status, &n); break;
+    case R_ACCEL:
+        put16(req, t->accel_averaging);
+        kmz_board_execute(t->board, 0x07, req, 2, data, &status, &n);
+        if (status) return -1; /* no accelerometer: NACK */
+        break;
+    case R_ACCEL_AVERAGING: put16(data, t->accel_averaging); break;
+    case R_FIFO_CONFIG: memcpy(data, t->fifo_config, 8); break;
+    case R_FIFO_STATUS:
+        kmz_board_poll(t->board);
+        put16(data, t->fifo_held); put16(data + 2, t->fifo_size);
+        put32(data + 4, t->fifo_held ? t->fifo_counter[t->fifo_head] : t->board->stream_counter);
+        put32(data + 8, t->fifo_dropped); put32(data + 12, t->fifo_taken);
+        break;
+    case R_FIFO_DATA: {
+        uint16_t fit = t->fifo_size ? (uint16_t)((KMZ_I2C_MAX_DATA - 5u) / t->fifo_size) : 0, take;
+        kmz_board_poll(t->board);
+        take = t->fifo_held < fit ? t->fifo_held : fit;
+        put32(data, take ? t->fifo_counter[t->fifo_head] : 0);
+        data[4] = (uint8_t)take;
+        for (i = 0; i < take; i++) {
+            memcpy(data + 5 + i * t->fifo_size, t->fifo[(t->fifo_head + i) % KMZ_I2C_FIFO_SAMPLES], t->fifo_size);
+        }
+        break;
+    }
+    case R_CAL_INFO: kmz_board_execute(t->board, 0x0B, req, 0, data, &status, &n); break;
+    case R_CAL_POINTER: put16(data, t->cal_pointer); break;
+    case R_CAL_DATA: {
+        kmz_board_execute(t->board, 0x0B, req, 0, reply, &status, &n);
+        if (reply[0]) {
+            uint16_t have = get16(reply + 6), len;
+            len = t->cal_pointer < have ? (uint16_t)(have - t->cal_pointer) : 0;
+            if (len > 24) len = 24;
+            if (len) {
+                put16(req, t->cal_pointer); put16(req + 2, len);
+                kmz_board_execute(t->board, 0x0C, req, 4, reply, &status, &n);
+                if (!status) memcpy(data, reply + 2, len);
+            }
+        }
+        break;
+    }
+    default:
+        return -1; /* write-only or unknown */
+    }
+    return (long)kmz_i2c_encode_read_reply(t->address, reg, data, length, out);
+}
