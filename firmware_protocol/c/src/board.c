@@ -451,15 +451,23 @@ void kmz_board_poll(kmz_board *b)
             b->stream_first = b->stream_counter;
             b->stream_since_us = now;
         }
-        for (i = 0; i < 3; i++) {
-            if (!(b->stream_mask & (1u << i))) continue;
-            if (b->stream_flags & STREAM_FLIP) {
-                do_flip(b, 1);
+        if (b->stream_flags & STREAM_FLIP) { /* one SET pulse, every axis; one RESET pulse, every axis */
+            do_flip(b, 1);
+            for (i = 0; i < 3; i++) {
+                if (!(b->stream_mask & (1u << i))) continue;
                 put32(s + k, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
-                do_flip(b, 2);
+                k = (uint16_t)(k + 8u);
+            }
+            do_flip(b, 2);
+            k = 0;
+            for (i = 0; i < 3; i++) {
+                if (!(b->stream_mask & (1u << i))) continue;
                 put32(s + k + 4, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
                 k = (uint16_t)(k + 8u);
-            } else {
+            }
+        } else {
+            for (i = 0; i < 3; i++) {
+                if (!(b->stream_mask & (1u << i))) continue;
                 put32(s + k, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
                 k = (uint16_t)(k + 4u);
             }

@@ -129,9 +129,11 @@ static int fifo_push(void *ctx, uint32_t counter, const uint8_t *sample, uint16_
 
 void kmz_i2c_init(kmz_i2c_target *target, kmz_board *board, uint8_t address)
 {
+    uint8_t stored = 0xFF;
     memset(target, 0, sizeof *target);
     target->board = board;
-    target->address = address;
+    board->hal.nvm_read(board->hal.ctx, KMZ_I2C_ADDRESS_ADDRESS, &stored, 1);
+    target->address = stored >= 0x08 && stored <= 0x77 ? stored : address; /* a changed address survives resets */
     target->meas_mask = 3;
     target->meas_averaging = 1;
     target->seq_repeat = 1;
@@ -277,8 +279,14 @@ int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
         else if (data[0] == 3) run(t, 0x10, req, 0, reply);
         else { t->has_error = 1; t->error_code = 3; t->error_type = 0; t->error_detail = data[0]; }
         return 0;
-    case R_ADDRESS:
-        return data[1] == 0xA5u && data[0] >= 0x08 && data[0] <= 0x77 ? 0 : -1;
+    case R_ADDRESS: /* stored, and used from the next reset on (PROTOCOL.md 7.1) */
+        if (data[1] != 0xA5u || data[0] < 0x08 || data[0] > 0x77) {
+            t->has_error = 1; t->error_code = 3; t->error_type = 0; t->error_detail = data[0];
+            return 0;
+        }
+        t->board->hal.nvm_erase(t->board->hal.ctx, KMZ_I2C_ADDRESS_ADDRESS, 1);
+        t->board->hal.nvm_write(t->board->hal.ctx, KMZ_I2C_ADDRESS_ADDRESS, data, 1);
+        return 0;
     default:
         return -1; /* read-only */
     }

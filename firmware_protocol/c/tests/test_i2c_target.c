@@ -79,6 +79,13 @@ int main(void)
     CHECK(read_reg(0x20, d) == 0 && (d[0] & 0x08), "STATUS.ERROR");
     CHECK(read_reg(0x21, d) == 0 && d[0] == 4, "ERROR = NOT_FITTED");
     CHECK(kmz_i2c_read(&target, 0x59, wire, sizeof wire) == -1, "ACCEL NACKs without an accelerometer");
+    /* a new address is kept and used after the next reset */
+    d[0] = 0x2D; d[1] = 0xA5;
+    CHECK(write_reg(0x7E, d, 2) == 0, "ADDRESS write");
+    CHECK(target.address == A, "the address changes only at the next reset");
+    d[0] = 0x10; /* CONTROL RESET */
+    write_reg(0x22, d, 1);
+    CHECK(target.address == 0x2D, "after the reset the board answers at 0x2D");
     printf("%d checks, %d failed\n", checks, failures);
     return failures ? 1 : 0;
 }
