@@ -11,8 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from drivers import CompassError
-
 from .cli import EXIT_OK, UsageError, _emit, open_port
 from .limits import Limits, LimitsError, Verdict, load_limits
 from .progress import ProgressBar

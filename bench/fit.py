@@ -388,12 +388,10 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
     psi_all = np.asarray(heading_deg_known, dtype=float)
     if psi_all.shape != (len(np.asarray(m)),):
         raise ValueError("one known heading per reading")
-    bad = np.ones(len(psi_all), dtype=bool)
     keep = np.all(np.isfinite(np.asarray(m, dtype=float)), axis=1)
     if flags is not None:
         keep &= ~np.asarray(flags, dtype=bool)
     psi = np.radians(psi_all[keep])
-    del bad
     gates.append(_gate_min("points", len(v), limits.min_points_2d, "take readings at more turntable angles"))
     sectors = len(np.unique((np.round(np.degrees(psi) % 360, 6) // 15).astype(int))) / 24
     gates.append(_gate_min("coverage", sectors, limits.min_coverage_2d, "the known angles must span the circle"))

@@ -8,7 +8,6 @@ signal processing belongs to bench/, not here.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Iterable, Sequence
 
@@ -18,7 +17,7 @@ from firmware_protocol.framing import HeaderFlag
 from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
 
 from .clock import Clock, SystemClock
-from .errors import BoardResetError, CompassError, DeviceError, PortSpecError, ProtocolError
+from .errors import BoardResetError, CompassError, PortSpecError, ProtocolError
 from .serial_link import SerialLink
 from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport
 

@@ -128,7 +128,6 @@ def decode_stream_buffer(buffer: bytes | bytearray | memoryview, carry: bytes = 
     data_i = data.astype(np.int32)
     starts, ends = starts.astype(np.int32), ends.astype(np.int32)
     pos = starts.copy()
-    alive = np.ones(n, dtype=bool)
     ok = np.ones(n, dtype=bool)
     code_positions = []
     zero_targets = []  # where a group that a zero follows ends: that code byte becomes the zero

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
 from bench.capture import capture_free
@@ -107,4 +106,3 @@ def test_fault_keys_are_validated(capsys) -> None:
                           ("mock-i2c://?stall_ms=5", "serial link only")]:
         code, _, err = run(capsys, "info", "--port", url)
         assert code == 2 and fragment in err
-    assert np.isfinite(1.0)

@@ -21,7 +21,7 @@ def test_power_cut_at_every_byte(link) -> None:
     total = len(NEW.pack()) + storage.SLOT_HEADER_SIZE + len(storage.RETIRED_MAGIC_UNIT)
     outcomes = {"old": 0, "new": 0}
     for cut in range(1, total + 1):  # every byte programmed, over serial and over I2C paged writes
-        board, sim = open_sim(f"mock://?profile=ideal&power_cut_at_byte=0", link=link)
+        board, sim = open_sim("mock://?profile=ideal&power_cut_at_byte=0", link=link)
         board.cal_write(OLD.pack(), RECORD_FORMAT)
         sim._power_cut_at = cut
         with pytest.raises(CompassError):
