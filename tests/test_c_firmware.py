@@ -1,13 +1,14 @@
 """Interoperability: the C board firmware on a pty, driven by this host tool unchanged.
 
-Needs the C build (.ci/run makes it and sets COMPASS_C_BUILD; by hand:
-cmake -S firmware_protocol/c -B firmware_protocol/c/build && cmake --build firmware_protocol/c/build).
+Uses .ci/run's build (COMPASS_C_BUILD), or builds firmware_protocol/c/build itself when cmake and a
+C compiler are installed.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -22,13 +23,19 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _program() -> Path:
+    """The C firmware: .ci/run's build, or one made here when cmake and a C compiler are at hand."""
     build = Path(os.environ.get("COMPASS_C_BUILD", ROOT / "firmware_protocol" / "c" / "build"))
     program = build / "kmz_sim_board"
     if program.exists():
         return program
+    if shutil.which("cmake") and (shutil.which("cc") or shutil.which("gcc")):
+        subprocess.run(["cmake", "-S", str(ROOT / "firmware_protocol" / "c"), "-B", str(build)], check=True,
+                       capture_output=True)
+        subprocess.run(["cmake", "--build", str(build), "--target", "kmz_sim_board"], check=True, capture_output=True)
+        return program
     if os.environ.get("CI"):
         pytest.fail(f"the C firmware was not built: {program} (.ci/run builds it)")
-    pytest.skip(f"the C firmware is not built at {program}: see this module's docstring")
+    pytest.skip("the C firmware needs cmake and a C compiler to build; neither is on this machine's PATH")
 
 
 @contextmanager
