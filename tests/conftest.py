@@ -45,20 +45,85 @@ def link(request) -> str:
     return request.param
 
 
+def _local_postgres_bin() -> str | None:
+    import glob
+    import shutil
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    if found:
+        return found[-1].rsplit("/", 1)[0]
+    initdb = shutil.which("initdb")
+    return initdb.rsplit("/", 1)[0] if initdb else None
+
+
+@pytest.fixture(scope="session")
+def postgres_admin_url() -> str | None:
+    """$COMPASS_TEST_POSTGRES, or a throwaway server of our own when PostgreSQL is installed here."""
+    import os
+    import shutil
+    import socket
+    import subprocess
+    url = os.environ.get("COMPASS_TEST_POSTGRES")
+    if url:
+        yield url
+        return
+    import tempfile
+    bin_dir = _local_postgres_bin()
+    if bin_dir is None:
+        yield None
+        return
+    work = tempfile.mkdtemp(prefix="compass-test-pg.")  # not under pytest's 0700 folder: postgres must enter it
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    as_root = os.geteuid() == 0
+
+    def run(*args: str) -> None:
+        command = " ".join(args)
+        if as_root:  # the server refuses to run as root: as the postgres user, as .ci/run does
+            shutil.chown(work, "postgres")
+            subprocess.run(["su", "postgres", "-s", "/bin/sh", "-c", command], check=True, capture_output=True)
+        else:
+            subprocess.run(["sh", "-c", command], check=True, capture_output=True)
+
+    try:
+        run(f"{bin_dir}/initdb", "-D", f"{work}/data", "-A", "trust", "-U", "postgres")
+        run(f"{bin_dir}/pg_ctl", "-D", f"{work}/data", "-o",
+            f"'-p {port} -k {work} -c listen_addresses=127.0.0.1'", "-l", f"{work}/log", "-w", "start")
+    except (subprocess.CalledProcessError, KeyError, LookupError, OSError) as exc:
+        detail = getattr(exc, "stderr", b"") or b""
+        yield f"unstartable:{bin_dir}: {detail.decode(errors='replace').strip()[:200] or exc}"
+        shutil.rmtree(work, ignore_errors=True)
+        return
+    try:
+        yield f"postgresql://postgres@127.0.0.1:{port}/postgres"
+    finally:
+        try:
+            run(f"{bin_dir}/pg_ctl", "-D", f"{work}/data", "-m", "fast", "stop")
+        except (subprocess.CalledProcessError, OSError):
+            pass
+        shutil.rmtree(work, ignore_errors=True)
+
+
 @pytest.fixture(params=["sqlite", "postgresql"])
 def db_url(request, tmp_path) -> str:
     """A fresh, empty results database of each kind. PostgreSQL comes from $COMPASS_TEST_POSTGRES
-    (.ci/run starts a server and sets it); under CI a missing server is a failure, not a skip."""
+    (.ci/run starts a server and sets it) or a server started here when PostgreSQL is installed;
+    under CI a missing server is a failure, not a skip."""
     import os
     import uuid
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path / 'results.sqlite'}"
         return
-    admin = os.environ.get("COMPASS_TEST_POSTGRES")
+    admin = request.getfixturevalue("postgres_admin_url")
+    if admin and admin.startswith("unstartable:"):
+        if os.environ.get("CI"):
+            pytest.fail(f"CI needs a PostgreSQL server, and one could not be started: {admin[12:]}")
+        pytest.skip(f"PostgreSQL is installed but a test server could not be started: {admin[12:]}")
     if not admin:
         if os.environ.get("CI"):
             pytest.fail("CI needs a PostgreSQL server: .ci/run starts one and sets COMPASS_TEST_POSTGRES")
-        pytest.skip("no PostgreSQL server: set COMPASS_TEST_POSTGRES=postgresql://user@host:port/db to test it")
+        pytest.skip("PostgreSQL is not installed here (no initdb): install it, or set "
+                    "COMPASS_TEST_POSTGRES=postgresql://user@host:port/db, to test the PostgreSQL results store")
     import psycopg
     name = f"compass_test_{uuid.uuid4().hex[:12]}"
     with psycopg.connect(admin, autocommit=True) as conn:
