@@ -270,18 +270,22 @@ def _load_cal_file(path: str):
 
 
 def _board_record(board: CompassBoard):
-    from firmware_protocol.calibration import RECORD_FORMAT, CalibrationRecord, CalibrationRecordError
+    from firmware_protocol.calibration import RECORD_FORMATS, CalibrationRecord, CalibrationRecordError
     stored = board.cal_read()
     if stored is None:
         return None
     fmt, data = stored
-    if fmt != RECORD_FORMAT:
+    if fmt not in RECORD_FORMATS:
         raise ProtocolError(f"the board holds a calibration of record format {fmt}; this tool reads "
-                            f"format {RECORD_FORMAT}", port=board.port)
+                            f"formats {', '.join(str(f) for f in RECORD_FORMATS)}", port=board.port)
     try:
-        return CalibrationRecord.unpack(data)
+        record = CalibrationRecord.unpack(data)
     except CalibrationRecordError as exc:
         raise ProtocolError(f"the board's calibration record is not valid: {exc}", port=board.port) from None
+    if record.format != fmt:
+        raise ProtocolError(f"the board's slot says record format {fmt} but the record says {record.format}",
+                            port=board.port)
+    return record
 
 
 def _calibration_for(board: CompassBoard, file_record, args: argparse.Namespace):

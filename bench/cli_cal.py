@@ -178,7 +178,6 @@ def cmd_apply(args: argparse.Namespace) -> int:
 # --- the board's calibration storage ------------------------------------------------------------------
 
 def cmd_cal(args: argparse.Namespace) -> int:
-    from firmware_protocol.calibration import RECORD_FORMAT
     record = _load_cal_file(args.file) if args.action == "write" else None
     with _open(args) as board:
         if args.action == "show":
@@ -193,7 +192,7 @@ def cmd_cal(args: argparse.Namespace) -> int:
             _emit(args, json.dumps(data, indent=1), data)
         elif args.action == "write":
             assert record is not None
-            generation = board.cal_write(record.pack(), RECORD_FORMAT)
+            generation = board.cal_write(record.pack(), record.format)
             _emit(args, f"calibration written to {board.info.serial_number} (generation {generation}) and read "
                         f"back identical", {"written": True, "generation": generation})
         else:

@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 
 from drivers import CompassBoard, CompassError, LinkError
-from firmware_protocol.calibration import RECORD_FORMAT, CalibrationRecord
+from firmware_protocol.calibration import CalibrationRecord
 from firmware_protocol.messages import Axis
 
 from . import __version__
@@ -156,7 +156,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
                            "coverage": fit.coverage, "offset_sigma": list(fit.offset_sigma)}
         # --- write into the board and read back
         step("write")
-        board.cal_write(record.pack(), RECORD_FORMAT)
+        board.cal_write(record.pack(), record.format)
         stored = board.cal_read()
         if stored is None:
             raise CompassError("the board holds no calibration after the write", port=board.port)

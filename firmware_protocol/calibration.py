@@ -2,7 +2,9 @@
 
 PROTOCOL.md §5.1 is normative. Both forms carry the same fields and convert into each
 other losslessly (floats are binary64 in both). The record is what the two-slot storage
-(§5) keeps, with record format 1.
+(§5) keeps. Record format 2 (the one written) is format 1 plus the calibration
+temperature, the measurement mode and the record flags (FORCED); format 1 stays readable
+and counts as open loop, made at an unknown temperature, not forced.
 """
 
 from __future__ import annotations
@@ -12,9 +14,18 @@ import struct
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-RECORD_FORMAT = 1
+RECORD_FORMAT = 2
+"""The format this tool writes."""
+RECORD_FORMATS = (1, 2)
+"""The formats this tool reads."""
 MODEL_NAMES = ("NONE", "BIDIRECTIONAL", "ELLIPSE", "REFERENCE_ANGLE", "ELLIPSOID", "ELLIPSOID_ALIGNED")
-_LAYOUT = struct.Struct("<HBB3d9d9d9d5dId8s32s16s")
+MEASUREMENT_MODES = ("open_loop", "feedback")
+"""Record byte 360: 0 open_loop, 1 feedback (PROTOCOL.md §5.1)."""
+FLAG_FORCED = 0x01
+"""Record byte 361, bit 0: written with --force past a failed check (another board's, implausible)."""
+_LAYOUT_1 = struct.Struct("<HBB3d9d9d9d5dId8s32s16s")
+_EXTENSION_2 = struct.Struct("<dBBH")  # calibration_temperature_c, measurement_mode, flags, reserved (0)
+_SIZES = {1: _LAYOUT_1.size, 2: _LAYOUT_1.size + _EXTENSION_2.size}
 IDENTITY3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
@@ -60,12 +71,33 @@ class CalibrationRecord:
     unit: str = "A/m"
     created_by: str = ""
     board_serial: str = ""
+    calibration_temperature_c: float | None = None
+    measurement_mode: str = "open_loop"
+    forced: bool = False
     format: int = RECORD_FORMAT
     report: dict = field(default_factory=dict, compare=False)  # JSON only: gates, notes; not stored
 
     def __post_init__(self) -> None:
-        if self.format != RECORD_FORMAT:
-            raise CalibrationRecordError(f"record format {self.format}; this tool reads format {RECORD_FORMAT}")
+        if self.format not in RECORD_FORMATS:
+            raise CalibrationRecordError(f"record format {self.format}; this tool reads formats "
+                                         f"{', '.join(str(f) for f in RECORD_FORMATS)}")
+        if self.measurement_mode not in MEASUREMENT_MODES:
+            raise CalibrationRecordError(f"measurement_mode {self.measurement_mode!r} is not one of "
+                                         f"{', '.join(MEASUREMENT_MODES)}")
+        if not isinstance(self.forced, bool):
+            raise CalibrationRecordError("forced must be true or false")
+        if self.calibration_temperature_c is not None:
+            try:
+                t = float(self.calibration_temperature_c)
+            except (TypeError, ValueError):
+                raise CalibrationRecordError("calibration_temperature_c must be a number or null") from None
+            if not -273.15 <= t <= 1000.0:
+                raise CalibrationRecordError("calibration_temperature_c must be within -273.15..1000 or null")
+            object.__setattr__(self, "calibration_temperature_c", t)
+        if self.format == 1 and (self.measurement_mode != "open_loop" or self.forced
+                                 or self.calibration_temperature_c is not None):
+            raise CalibrationRecordError("record format 1 holds no calibration temperature, measurement mode "
+                                         "or forced mark: use format 2")
         if self.model not in MODEL_NAMES:
             raise CalibrationRecordError(f"model {self.model!r} is not one of {', '.join(MODEL_NAMES)}")
         if self.dims not in (2, 3):
@@ -104,21 +136,46 @@ class CalibrationRecord:
         _text(self.board_serial, "board_serial", 16)
 
     # --- bytes -----------------------------------------------------------------------------------
+    @property
+    def size(self) -> int:
+        return _SIZES[self.format]
+
     def pack(self) -> bytes:
         flat = lambda m: [x for row in m for x in row]  # noqa: E731
-        return _LAYOUT.pack(self.format, MODEL_NAMES.index(self.model), self.dims, *self.offset,
+        base = _LAYOUT_1.pack(self.format, MODEL_NAMES.index(self.model), self.dims, *self.offset,
                             *flat(self.matrix), *flat(self.rotation), *flat(self.accel_alignment),
                             self.heading_offset_deg, math.nan if self.declination_deg is None else self.declination_deg,
                             self.field_strength, self.residual_rms, self.coverage, self.n_points,
                             self.created_unix_s, self.unit.encode(), self.created_by.encode(),
                             self.board_serial.encode())
+        if self.format == 1:
+            return base
+        temp = self.calibration_temperature_c
+        return base + _EXTENSION_2.pack(math.nan if temp is None else temp,
+                                        MEASUREMENT_MODES.index(self.measurement_mode),
+                                        FLAG_FORCED if self.forced else 0, 0)
 
     @classmethod
     def unpack(cls, data: bytes) -> "CalibrationRecord":
-        if len(data) != _LAYOUT.size:
-            raise CalibrationRecordError(f"record of {len(data)} bytes, format {RECORD_FORMAT} has {_LAYOUT.size}")
-        v = _LAYOUT.unpack(data)
-        fmt, model, dims = v[0], v[1], v[2]
+        if len(data) < 2:
+            raise CalibrationRecordError(f"record of {len(data)} bytes is too short to hold its format")
+        fmt = struct.unpack_from("<H", data)[0]
+        if fmt not in _SIZES:
+            raise CalibrationRecordError(f"record format {fmt}; this tool reads formats "
+                                         f"{', '.join(str(f) for f in RECORD_FORMATS)}")
+        if len(data) != _SIZES[fmt]:
+            raise CalibrationRecordError(f"record of {len(data)} bytes, format {fmt} has {_SIZES[fmt]}")
+        v = _LAYOUT_1.unpack_from(data)
+        model, dims = v[1], v[2]
+        extra: dict[str, Any] = {}
+        if fmt == 2:
+            temp, mode, flags, _reserved = _EXTENSION_2.unpack_from(data, _LAYOUT_1.size)
+            if mode >= len(MEASUREMENT_MODES):
+                raise CalibrationRecordError(f"measurement mode code {mode} is unknown")
+            if flags & ~FLAG_FORCED:
+                raise CalibrationRecordError(f"record flags 0x{flags:02x} hold bits this tool does not know")
+            extra = {"calibration_temperature_c": None if math.isnan(temp) else temp,
+                     "measurement_mode": MEASUREMENT_MODES[mode], "forced": bool(flags & FLAG_FORCED)}
         if model >= len(MODEL_NAMES):
             raise CalibrationRecordError(f"model code {model} is unknown")
         mat = lambda a: tuple(tuple(v[a + 3 * i:a + 3 * i + 3]) for i in range(3))  # noqa: E731
@@ -128,7 +185,7 @@ class CalibrationRecord:
                    accel_alignment=mat(24), heading_offset_deg=v[33],
                    declination_deg=None if math.isnan(decl) else decl, field_strength=v[35], residual_rms=v[36],
                    coverage=v[37], n_points=v[38], created_unix_s=v[39], unit=text(v[40]), created_by=text(v[41]),
-                   board_serial=text(v[42]), format=fmt)
+                   board_serial=text(v[42]), format=fmt, **extra)
 
     # --- JSON ------------------------------------------------------------------------------------
     def to_json_dict(self) -> dict:
@@ -159,7 +216,9 @@ class CalibrationRecord:
         for key in ("dims", "n_points", "format"):
             if key in kwargs and (isinstance(kwargs[key], bool) or not isinstance(kwargs[key], int)):
                 raise CalibrationRecordError(f"{key} must be a whole number")
-        for key in ("model", "unit", "created_by", "board_serial"):
+        if "forced" in kwargs and not isinstance(kwargs["forced"], bool):
+            raise CalibrationRecordError("forced must be true or false")
+        for key in ("model", "unit", "created_by", "board_serial", "measurement_mode"):
             if key in kwargs and not isinstance(kwargs[key], str):
                 raise CalibrationRecordError(f"{key} must be text")
         try:
@@ -170,4 +229,6 @@ class CalibrationRecord:
             raise CalibrationRecordError(f"malformed calibration: {exc}") from None
 
 
-RECORD_SIZE = _LAYOUT.size
+RECORD_SIZE = _SIZES[RECORD_FORMAT]
+"""Bytes of a record of the format this tool writes."""
+RECORD_SIZES = dict(_SIZES)
