@@ -17,18 +17,12 @@ from mocks.physics import small_rotation
 
 from .conftest import open_sim
 
-DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+DATASETS = Path(__file__).resolve().parent / "data" / "third_party"
 
 
 def _datasets_dir() -> Path:
-    """../shared/datasets beside the checkout (or $COMPASS_DATASETS): CI always has it, so there it must exist."""
-    import os
-    candidate = Path(os.environ.get("COMPASS_DATASETS", DATASETS))
-    if candidate.is_dir():
-        return candidate
-    if os.environ.get("CI"):
-        pytest.fail(f"the third-party captures are missing: {candidate} (CI lays shared/ beside the clone)")
-    pytest.skip(f"the third-party captures are not at {candidate}: set COMPASS_DATASETS to run these tests")
+    """The third-party captures copied into the repository (tests/data/third_party, licences beside them)."""
+    return DATASETS
 
 
 def _wrap(x):
@@ -213,3 +207,13 @@ def test_headings_from_the_simulator_after_an_ellipse_fit() -> None:
         assert abs(_wrap(fit.heading(m)[0] - psi)) < 0.1
         raw_errors.append(_wrap(heading_deg(m[0], m[1]) - psi))
     assert np.sqrt(np.mean(np.square(raw_errors))) > 1.0  # the worst board needs the calibration
+
+
+def test_every_third_party_capture_travels_with_its_licence_and_source() -> None:
+    readme = (DATASETS / "README.md").read_text(encoding="utf-8")
+    captures = sorted(p.name for p in DATASETS.glob("*.csv"))
+    assert captures == ["bazhin_mag_counts.csv", "ck_acc_mag_log.csv", "px4_mag_gauss.csv"]
+    for name in captures:
+        assert f"`{name}`" in readme
+    for licence in ("LICENSE-px4.txt", "LICENSE-bazhin.txt", "LICENSE-ck-explorer.txt"):
+        assert (DATASETS / licence).stat().st_size > 500 and licence in readme
