@@ -8,7 +8,13 @@ from __future__ import annotations
 
 
 class CompassError(Exception):
-    """Root of the driver's errors."""
+    """Root of the driver's errors.
+
+    Each class carries the exit code the command line ends with (README, "Exit codes"), so the CLI
+    needs no isinstance ladder and a new error class states its own code where it is defined.
+    """
+
+    exit_code = 6
 
     def __init__(self, message: str, *, port: str = "", command: str = "") -> None:
         self.port = port
@@ -20,9 +26,13 @@ class CompassError(Exception):
 class PortSpecError(CompassError):
     """The port string is not one this tool can open (unknown scheme, malformed, bad parameter)."""
 
+    exit_code = 2
+
 
 class LinkError(CompassError):
     """The link itself failed: cannot open, I/O error, device gone."""
+
+    exit_code = 3
 
 
 class PortNotFoundError(LinkError):
@@ -32,13 +42,19 @@ class PortNotFoundError(LinkError):
 class CompassTimeoutError(CompassError, TimeoutError):
     """No valid reply within the command's deadline (after any retries)."""
 
+    exit_code = 4
+
 
 class ProtocolError(CompassError):
     """Bytes arrived that are not a valid answer: garbage, a wrong type, a bad payload."""
 
+    exit_code = 5
+
 
 class DeviceError(CompassError):
     """The board answered with an ERROR reply."""
+
+    exit_code = 6
 
     def __init__(self, message: str, *, code: int, detail: int = 0, port: str = "", command: str = "") -> None:
         self.code = code

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from bench.cli import EXIT_USAGE, main
-from bench.cli_station import EXIT_BOARD_FAILED
+from bench.cli.station_cmds import EXIT_BOARD_FAILED
 from bench.limits import LimitsError, Verdict, load_limits
 from bench.results import ResultsError, ResultsStore, cpk, parse_db_url
 from bench.stages import ManualStage, StageError

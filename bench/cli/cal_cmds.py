@@ -10,10 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers import CompassBoard
 
-from .cli import EXIT_OK, UsageError, _board_record, _emit, _load_cal_file, _open
-from .progress import ProgressBar
+from ..progress import ProgressBar
+from .context import EXIT_OK, UsageError, board_record, emit, load_cal_file, open_from_args, open_stage
 
 
 def _finite(value: float, flag: str) -> float:
@@ -24,18 +23,10 @@ def _finite(value: float, flag: str) -> float:
 
 # --- capture --------------------------------------------------------------------------------------
 
-def open_stage(spec: str, board: CompassBoard, axis: str = "X"):
-    from .stages import UnknownStage, open_stage as _open_stage
-    try:
-        return _open_stage(spec, board, axis=axis)
-    except UnknownStage as exc:
-        raise UsageError(str(exc)) from None
-
-
 def cmd_capture(args: argparse.Namespace) -> int:
-    from .capture import capture_free, capture_turntable, coverage, level_accel
-    from .fit import FitRefused, accel_tilt_from_level, fit_capture
-    from .plots import lissajous_png
+    from ..capture import capture_free, capture_turntable, coverage, level_accel
+    from ..fit import FitRefused, accel_tilt_from_level, fit_capture
+    from ..plots import lissajous_png
 
     if args.steps < 4:
         raise UsageError(f"--steps {args.steps}: a rotation needs at least 4 steps (36 recommended)")
@@ -44,7 +35,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
     csv_path = Path(args.csv)
     if not csv_path.parent.exists() and str(csv_path.parent):
         raise UsageError(f"--csv {args.csv}: the folder {csv_path.parent} does not exist")
-    with _open(args) as board:
+    with open_from_args(args) as board:
         stage = open_stage(args.stage, board) if args.stage else None
         progress = ProgressBar("capture", quiet=args.json)
         level = level_accel(board, stage)
@@ -80,21 +71,21 @@ def cmd_capture(args: argparse.Namespace) -> int:
              f"Lissajous diagram: {png}"]
     if "fit_refused" in data:
         lines.append(data["fit_refused"])
-    _emit(args, "\n".join(lines), data)
+    emit(args, "\n".join(lines), data)
     return EXIT_OK
 
 
 def _accel_of(capture) -> np.ndarray | None:
     if capture.pitch_deg is None or capture.z is None:
         return None
-    from .calibration import accel_from_pitch_roll
+    from ..calibration import accel_from_pitch_roll
     return accel_from_pitch_roll(capture.pitch_deg, capture.roll_deg)
 
 
 # --- offline fit and apply ------------------------------------------------------------------------
 
 def _read_capture(path: str):
-    from .capture import CaptureFileError, read_csv
+    from ..capture import CaptureFileError, read_csv
     try:
         return read_csv(path)
     except CaptureFileError as exc:
@@ -102,8 +93,8 @@ def _read_capture(path: str):
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from .calibration import record_from_fit
-    from .fit import FitRefused, fit_capture
+    from ..calibration import record_from_fit
+    from ..fit import FitRefused, fit_capture
     capture = _read_capture(args.file)
     expected = None if args.expected_field is None else _finite(args.expected_field, "--expected-field")
     if expected is not None and expected <= 0:
@@ -118,12 +109,12 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if capture.ignored_columns:
         data["report"]["ignored_columns"] = list(capture.ignored_columns)
     if args.out:
-        from .capture import write_atomic
+        from ..capture import write_atomic
         write_atomic(Path(args.out), json.dumps(data, indent=1) + "\n")
     human = (f"model {record.model}, field strength {record.field_strength:.5g} {record.unit}, residual "
              f"{record.residual_rms:.3%}, coverage {record.coverage:.0%}, {record.n_points} points\n"
              f"offset {', '.join(f'{x:.5g}' for x in record.offset[:record.dims])}")
-    _emit(args, human, data)
+    emit(args, human, data)
     return EXIT_OK
 
 
@@ -135,7 +126,7 @@ def _declination_arg(args: argparse.Namespace) -> float | None:
     if args.lat is not None or args.lon is not None:
         if args.lat is None or args.lon is None:
             raise UsageError("--lat and --lon come together")
-        from .truenorth import wmm_field
+        from ..truenorth import wmm_field
         try:
             return wmm_field(args.lat, args.lon, args.alt_km, args.date).declination_deg
         except ValueError as exc:
@@ -146,9 +137,9 @@ def _declination_arg(args: argparse.Namespace) -> float | None:
 def cmd_apply(args: argparse.Namespace) -> int:
     import sys
 
-    from .calibration import calibrated_heading_deg
-    from .direction import segment_of_heading
-    record = _load_cal_file(args.cal)
+    from ..calibration import calibrated_heading_deg
+    from ..direction import segment_of_heading
+    record = load_cal_file(args.cal)
     capture = _read_capture(args.file)
     if record.dims == 3 and capture.dims != 3:
         raise UsageError(f"{args.file}: the calibration is 3-D but the file has no z column")
@@ -178,33 +169,33 @@ def cmd_apply(args: argparse.Namespace) -> int:
 # --- the board's calibration storage ------------------------------------------------------------------
 
 def cmd_cal(args: argparse.Namespace) -> int:
-    record = _load_cal_file(args.file) if args.action == "write" else None
-    with _open(args) as board:
+    record = load_cal_file(args.file) if args.action == "write" else None
+    with open_from_args(args) as board:
         if args.action == "show":
             info = board.cal_info()
-            current = _board_record(board)
+            current = board_record(board)
             if current is None:
-                _emit(args, f"board {board.info.serial_number}: no calibration stored",
+                emit(args, f"board {board.info.serial_number}: no calibration stored",
                       {"calibration": None, "serial_number": board.info.serial_number})
                 return EXIT_OK
             data = current.to_json_dict()
             data["storage"] = {"generation": info.generation, "slot": info.slot, "length": info.length}
-            _emit(args, json.dumps(data, indent=1), data)
+            emit(args, json.dumps(data, indent=1), data)
         elif args.action == "write":
             assert record is not None
             generation = board.cal_write(record.pack(), record.format)
-            _emit(args, f"calibration written to {board.info.serial_number} (generation {generation}) and read "
+            emit(args, f"calibration written to {board.info.serial_number} (generation {generation}) and read "
                         f"back identical", {"written": True, "generation": generation})
         else:
             board.cal_erase()
-            _emit(args, f"calibration erased on {board.info.serial_number}", {"erased": True})
+            emit(args, f"calibration erased on {board.info.serial_number}", {"erased": True})
     return EXIT_OK
 
 
 # --- budget and declination ---------------------------------------------------------------------------
 
 def cmd_budget(args: argparse.Namespace) -> int:
-    from .budget import budget
+    from ..budget import budget
     given = {k: getattr(args, k) for k in ("offset_pct", "ds_pct", "beta_deg", "interference_pct",
                                            "declination_error_deg", "tilt_deg", "inclination_deg", "adc_bits",
                                            "signal_fs_pct")}
@@ -225,14 +216,14 @@ def cmd_budget(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     lines = [f"{name:18s} {value:8.3f} deg" for name, value in result["terms"].items()]
     lines.append(f"{'total (RSS)':18s} {result['total_deg']:8.3f} deg")
-    _emit(args, "\n".join(lines), result)
+    emit(args, "\n".join(lines), result)
     return EXIT_OK
 
 
 def cmd_declination(args: argparse.Namespace) -> int:
     import sys
 
-    from .truenorth import wmm_field
+    from ..truenorth import wmm_field
     try:
         result = wmm_field(args.lat, args.lon, args.alt_km, args.date)
     except ValueError as exc:
@@ -242,7 +233,7 @@ def cmd_declination(args: argparse.Namespace) -> int:
     human = (f"declination {result.declination_deg:+.2f} deg (east positive), inclination "
              f"{result.inclination_deg:+.2f} deg, total {result.total_intensity_nt:.0f} nT, horizontal "
              f"{result.horizontal_intensity_nt:.0f} nT ({result.model}, {result.decimal_year:.3f})")
-    _emit(args, human, result.as_dict())
+    emit(args, human, result.as_dict())
     return EXIT_OK
 
 

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .cli import EXIT_OK, UsageError, _emit, open_port
-from .limits import Limits, LimitsError, Verdict, load_limits
-from .progress import ProgressBar
-from .results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
+from ..limits import Limits, LimitsError, Verdict, load_limits
+from ..progress import ProgressBar
+from ..results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
+from .context import EXIT_OK, UsageError, emit, open_port, open_stage, port_of
 
 EXIT_BOARD_FAILED = 1
 
@@ -74,9 +74,8 @@ def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
 def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits: Limits, store: ResultsStore,
                  out_dir: Path, settings_kw: dict, outcomes: list, lock: threading.Lock, quiet: bool,
                  prefix: str) -> None:
-    from .report import board_report
-    from .stages import UnknownStage, open_stage
-    from .station import StationSettings, banner, calibrate_board
+    from ..report import board_report
+    from ..station import StationSettings, banner, calibrate_board
 
     import time
 
@@ -118,10 +117,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 say(f"{port} is back: resuming this fixture")
                 waited_since = None
             try:
-                try:
-                    stage = open_stage(fixture.stage, board, axis=args.stage_axis, settle_s=args.stage_settle)
-                except UnknownStage as exc:
-                    raise UsageError(str(exc)) from None
+                stage = open_stage(fixture.stage, board, axis=args.stage_axis, settle_s=args.stage_settle)
                 settings = StationSettings(fixture=fixture.name, **settings_kw)
                 outcome = calibrate_board(board, stage, limits, settings,
                                           progress=lambda step, d, t, note: bar(d, t, f"{step} {note}".strip()))
@@ -152,7 +148,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from .report import station_report
+    from ..report import station_report
 
     fixtures, station = _fixtures(args)
     limits = _limits(args.limits or station.get("limits"))
@@ -203,19 +199,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from .stages import UnknownStage, open_stage
-    from .station import banner, verify_board
+    from ..station import banner, verify_board
 
     if not args.stage:
         raise UsageError("verify needs --stage STAGE (mock, manual or grbl:PORT)")
     limits = _limits(args.limits)
-    from .cli import _port
-    board = open_port(_port(args), timeout_s=args.timeout)
+    board = open_port(port_of(args), timeout_s=args.timeout)
     with board:
-        try:
-            stage = open_stage(args.stage, board, axis=args.stage_axis)
-        except UnknownStage as exc:
-            raise UsageError(str(exc)) from None
+        stage = open_stage(args.stage, board, axis=args.stage_axis)
         verdict, rows, points = verify_board(board, stage, limits)
         stage.close()
         serial = board.info.serial_number
@@ -225,7 +216,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
                              for r in rows},
             "points": [{"angle_deg": a, "error_deg": e} for a, e in points]}
     human = "\n".join([f"{a:6.1f} deg: {e:+.3f}" for a, e in points] + [banner(verdict, serial, failed)])
-    _emit(args, human, data)
+    emit(args, human, data)
     return EXIT_BOARD_FAILED if verdict is Verdict.FAIL else EXIT_OK
 
 
@@ -234,11 +225,11 @@ def cmd_results(args: argparse.Namespace) -> int:
     try:
         runs = store.runs(serial=args.serial, verdict=args.verdict, station=args.station_id, limit=args.limit)
         if args.csv:
-            from .capture import write_atomic
+            from ..capture import write_atomic
             write_atomic(Path(args.csv), runs_to_csv(runs))
         summary = summarise(runs)
         if args.report:
-            from .report import station_report
+            from ..report import station_report
             station_report(summary, runs, Path(args.report))
     finally:
         store.close()
@@ -250,7 +241,7 @@ def cmd_results(args: argparse.Namespace) -> int:
     for name, p in summary["parameters"].items():
         c = "" if p["cpk"] is None else f" Cpk {p['cpk']:.2f}"
         lines.append(f"  {name:26s} mean {p['mean']:.5g} std {p['std']:.3g}{c}")
-    _emit(args, "\n".join(lines), data)
+    emit(args, "\n".join(lines), data)
     return EXIT_OK
 
 

@@ -1,0 +1,7 @@
+"""`python -m bench`: the same program as the `compass-bench` entry point."""
+
+import sys
+
+from .cli.app import main
+
+sys.exit(main())

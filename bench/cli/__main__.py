@@ -1,0 +1,7 @@
+"""`python -m bench.cli`: the same program as the `compass-bench` entry point."""
+
+import sys
+
+from .app import main
+
+sys.exit(main())

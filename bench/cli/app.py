@@ -1,0 +1,72 @@
+"""compass-bench: the command line, a thin layer over drivers/ and the bench procedures.
+
+This module (app) builds the parser from the command modules and runs one command; every error ends in
+one line on stderr and the exit code its class carries (README, "Exit codes"; context.exit_code_for).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Callable, Sequence
+
+from .. import __version__
+from . import board_cmds, cal_cmds, mock_cmds, station_cmds
+from .context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for
+
+COMMAND_MODULES = (board_cmds, cal_cmds, station_cmds, mock_cmds)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole command line: common options, then each command module's commands."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--port", default=argparse.SUPPRESS,
+                        help="device path or pyserial URL (mock:// for the simulator); default $COMPASS_PORT")
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output")
+    common.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
+                        help="reply deadline per command in seconds, before work time (default 0.25)")
+
+    parser = Parser(prog="compass-bench", description="Host tool for KMZ52 compass boards (AN00022).",
+                    parents=[common])
+    parser.add_argument("--version", action="version", version=f"compass-bench {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    for module in COMMAND_MODULES:
+        module.register(sub, common)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; returns its exit code."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        for name, default in (("port", None), ("json", False), ("timeout", 0.25)):
+            if not hasattr(args, name):
+                setattr(args, name, default)
+        if args.command is None:
+            parser.print_help()
+            return EXIT_USAGE
+        if not 0 < args.timeout < float("inf"):
+            parser.error(f"--timeout {args.timeout}: must be a positive, finite number of seconds")
+    except SystemExit as exc:  # argparse's own exits (--help, --version, a usage error)
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except KeyboardInterrupt:
+        print("\ncompass-bench: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return EXIT_OK
+    except Exception as exc:
+        code = exit_code_for(exc)
+        if code != EXIT_INTERNAL:  # an error this tool knows: one line, its own exit code
+            print(f"compass-bench: error: {exc}", file=sys.stderr)
+            return code
+        if os.environ.get("COMPASS_DEBUG"):  # a bug: say so in one line; COMPASS_DEBUG=1 shows the traceback
+            raise
+        print(f"compass-bench: internal error: {type(exc).__name__}: {exc} (set COMPASS_DEBUG=1 for the "
+              f"traceback and please report it)", file=sys.stderr)
+        return EXIT_INTERNAL
+

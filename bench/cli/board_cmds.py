@@ -1,0 +1,210 @@
+"""compass-bench commands that talk to a board: info, read, heading, stream, characterise."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from firmware_protocol.messages import Axis
+
+from ..conditioning import bridge_to_field_a_per_m, flip_signal
+from .context import (EXIT_OK, UsageError, apply_record_to_reading, calibration_for, emit, load_cal_file,
+                      open_from_args, open_stage)
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    with open_from_args(args) as board:
+        info = board.info.as_dict()
+        info["port"] = board.port
+    lines = [f"{k:34s} {v}" for k, v in info.items()]
+    emit(args, "\n".join(lines), info)
+    return EXIT_OK
+
+
+def _axis_name(axis: Axis) -> str:
+    return axis.name.lower()
+
+
+def cmd_read(args: argparse.Namespace) -> int:
+    if args.averaging < 1:
+        raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
+    with open_from_args(args) as board:
+        info = board.info
+        if args.averaging > info.max_averaging:
+            raise UsageError(f"--averaging {args.averaging}: this board averages at most {info.max_averaging}")
+        temperature = board.read_temperature_c()
+        accel = board.read_accel().as_tuple() if info.accelerometer else None
+        axes: dict[str, dict[str, float]] = {}
+        if args.no_flip:
+            raw = board.read_raw(averaging=args.averaging)
+            clipped = raw.clipped
+            for axis, code in zip(raw.axes, raw.level_code):
+                level = info.code_to_bridge_mv_per_v(code)
+                axes[_axis_name(axis)] = {"level_code": code, "level_mv_per_v": level,
+                                          "field_a_per_m": float(bridge_to_field_a_per_m(level))}
+        else:
+            flipped = board.read_flipped(averaging=args.averaging)
+            clipped = flipped.clipped
+            signal, offset = flip_signal(flipped.set_code, flipped.reset_code)
+            for i, axis in enumerate(flipped.axes):
+                signal_mv = info.code_to_bridge_mv_per_v(float(signal[i]))
+                axes[_axis_name(axis)] = {
+                    "set_code": flipped.set_code[i], "reset_code": flipped.reset_code[i],
+                    "signal_code": float(signal[i]), "offset_code": float(offset[i]),
+                    "signal_mv_per_v": signal_mv,
+                    "offset_mv_per_v": info.code_to_bridge_mv_per_v(float(offset[i])),
+                    "field_a_per_m": float(bridge_to_field_a_per_m(signal_mv)),
+                }
+    data: dict[str, Any] = {
+        "port": board.port, "serial_number": info.serial_number, "flip": not args.no_flip,
+        "averaging": args.averaging, "temperature_c": temperature, "axes": axes,
+        "clipped": [_axis_name(a) for a in clipped],
+        "field_note": "field_a_per_m uses the KMZ52's nominal 16 (mV/V)/(kA/m) and the board's nominal gain",
+    }
+    if accel is not None:
+        data["accel_g"] = list(accel)
+    mode = "single polarity, offset NOT cancelled" if args.no_flip else "offset cancelled by flipping"
+    lines = [f"board {info.serial_number} on {board.port}: {mode}, averaging {args.averaging}, "
+             f"{temperature:.2f} degC"]
+    keys = list(next(iter(axes.values())).keys())
+    lines.append("axis " + " ".join(f"{k:>16s}" for k in keys))
+    for name, values in axes.items():
+        lines.append(f"{name:4s} " + " ".join(f"{values[k]:16.4f}" for k in keys))
+    if accel is not None:
+        lines.append("accel_g " + " ".join(f"{v:+.4f}" for v in accel))
+    if clipped:
+        lines.append("WARNING: ADC clipped on " + ",".join(data["clipped"]) + ": those values are not valid")
+    emit(args, "\n".join(lines), data)
+    return EXIT_OK
+
+
+def cmd_heading(args: argparse.Namespace) -> int:
+    from ..procedures import read_heading
+    if args.count is not None and args.count < 1:
+        raise UsageError(f"--count {args.count}: must be 1 or more")
+    if args.averaging < 1:
+        raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
+    if not args.interval >= 0:
+        raise UsageError(f"--interval {args.interval}: must be 0 or more seconds")
+    live = args.count is None and not args.json and sys.stdout.isatty()
+    if args.cal and args.raw:
+        raise UsageError("--cal and --raw exclude each other: --raw uses no calibration at all")
+    file_record = load_cal_file(args.cal) if args.cal else None
+    with open_from_args(args) as board:
+        if args.averaging > board.info.max_averaging:
+            raise UsageError(f"--averaging {args.averaging}: this board averages at most "
+                             f"{board.info.max_averaging}")
+        record, source = calibration_for(board, file_record, args)
+        n = 0
+        while args.count is None or n < args.count:
+            reading = read_heading(board, averaging=args.averaging, flip=not args.no_flip)
+            n += 1
+            data = reading.as_dict()
+            if record is not None:
+                data.update(apply_record_to_reading(board, record, reading))
+            data["calibration"] = source
+            if args.json:
+                print(json.dumps(data, allow_nan=False), flush=True)
+            else:
+                tilt = (f"  pitch {reading.pitch_deg:+6.1f}  roll {reading.roll_deg:+6.1f}"
+                        if reading.pitch_deg is not None else "")
+                warn = "  ADC CLIPPED" if reading.clipped else ""
+                true = f"  true {data['true_heading_deg']:7.2f}" if "true_heading_deg" in data else ""
+                text = (f"heading {data['heading_deg']:7.2f} deg  {data['segment']:2s}{true}{tilt}"
+                        f"  {'flipped' if reading.flip else 'NO FLIP'}  calibration: {source}{warn}")
+                if live:
+                    sys.stdout.write("\r\x1b[K" + text)
+                    sys.stdout.flush()
+                else:
+                    print(text, flush=True)
+            if args.count is None or n < args.count:
+                board.clock.sleep(args.interval)
+    return EXIT_OK
+
+
+def cmd_stream(args: argparse.Namespace) -> int:
+    from ..progress import ProgressBar
+    from ..streaming import record_stream
+    if not args.seconds > 0:
+        raise UsageError(f"--seconds {args.seconds}: must be positive")
+    if args.averaging < 1 or args.period_us < 0:
+        raise UsageError("--averaging must be 1 or more and --period-us 0 or more")
+    bar = ProgressBar("stream", quiet=not sys.stderr.isatty())
+    handle = None
+    if args.csv:
+        try:
+            handle = open(args.csv, "w", encoding="utf-8", newline="")
+        except OSError as exc:
+            raise UsageError(f"--csv {args.csv}: cannot write: {exc.strerror or exc}") from None
+    try:
+        with open_from_args(args) as board:
+            report = record_stream(board, args.seconds, csv=handle, flip=not args.no_flip, averaging=args.averaging,
+                                   period_us=args.period_us,
+                                   progress=lambda done, total, note: bar(int(done * 10), int(total * 10), note))
+    finally:
+        if handle is not None:
+            handle.close()
+    data = report.as_dict()
+    if args.csv:
+        data["csv"] = args.csv
+    human = (f"{report.samples_received} samples in {report.seconds:.2f} s ({report.rate_per_s:.0f}/s), "
+             f"{report.samples_lost} lost by the counter, {report.board_dropped} dropped by the board"
+             + (f", CSV {args.csv}" if args.csv else ""))
+    emit(args, human, data)
+    return EXIT_OK
+
+
+def cmd_characterise(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ..characterise import characterise
+    from ..characterise_report import _clean, write_characterisation
+    from ..progress import ProgressBar
+    bar = ProgressBar("characterise", quiet=args.json)
+    with open_from_args(args) as board:
+        stage = None
+        if args.stage:
+            stage = open_stage(args.stage, board)
+        result = characterise(board, stage, progress=lambda d, t, note: bar(d, t, note))
+    paths = write_characterisation(result, Path(args.out))
+    figures = _clean(result.figures)
+    figures["files"] = {k: str(v) for k, v in paths.items()}
+    lines = [f"{k:44s} {v}" for k, v in figures.items() if k not in ("budget", "files")]
+    lines.append(f"report: {paths['html']}")
+    emit(args, "\n".join(lines), figures)
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add this module's commands to the parser."""
+    p = sub.add_parser("info", parents=[common], help="identify the board")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("read", parents=[common], help="read raw levels, offset cancelled by flipping")
+    p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
+    p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in")
+    p.set_defaults(func=cmd_read)
+
+    p = sub.add_parser("heading", parents=[common], help="live heading (or --count N readings)")
+    p.add_argument("--count", type=int, help="take N readings and stop (default: live until Ctrl-C)")
+    p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
+    p.add_argument("--interval", type=float, default=0.2, help="seconds between live readings (default 0.2)")
+    p.add_argument("--no-flip", action="store_true", help="no offset cancellation, for comparison")
+    p.add_argument("--cal", metavar="FILE", help="use this calibration (JSON) instead of the board's stored one")
+    p.add_argument("--raw", action="store_true", help="use no calibration at all")
+    p.set_defaults(func=cmd_heading)
+
+    p = sub.add_parser("characterise", parents=[common], help="bench characterisation: every figure, a report")
+    p.add_argument("--stage", help="with a stage: non-orthogonality and dS from a rotation")
+    p.add_argument("--out", required=True, help="folder for report.html, figures.json and the raw CSVs")
+    p.set_defaults(func=cmd_characterise)
+
+    p = sub.add_parser("stream", parents=[common], help="record the board's stream for S seconds (CSV as it goes)")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--csv", metavar="FILE", help="write every sample to this CSV file as it arrives")
+    p.add_argument("--no-flip", action="store_true", help="one polarity per sample (no offset cancellation)")
+    p.add_argument("--averaging", type=int, default=1)
+    p.add_argument("--period-us", type=int, default=0, help="sample period; 0: as fast as the board converts")
+    p.set_defaults(func=cmd_stream)

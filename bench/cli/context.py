@@ -1,0 +1,176 @@
+"""The shared ground of every compass-bench command: exit codes, port opening, output, calibration look-up.
+
+Command modules (board_cmds, cal_cmds, station_cmds, mock_cmds) import this module and nothing of each
+other; __main__ builds the parser from them. Every user mistake ends in one line on stderr and a non-zero
+exit code (README, "Exit codes"); a traceback means a bug in this tool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from typing import Any, NoReturn
+
+import numpy as np
+
+from drivers import CompassBoard, CompassError, PortSpecError, ProtocolError, open_board
+
+EXIT_OK = 0
+EXIT_USAGE = 2  # bad arguments, port string, profile or file
+EXIT_LINK = 3  # the port cannot be opened or failed
+EXIT_TIMEOUT = 4  # nothing answered in time
+EXIT_PROTOCOL = 5  # something answered, but not the protocol
+EXIT_DEVICE = 6  # the board answered with an error
+EXIT_INTERNAL = 70
+
+MOCK_HINT = "the built-in simulated board is --port mock:// (e.g. 'mock://?profile=typical&seed=1')"
+
+
+class UsageError(Exception):
+    """A mistake in what the user asked for; exits with EXIT_USAGE."""
+
+    exit_code = EXIT_USAGE
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with the tool's exit code for a usage error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def emit(args: argparse.Namespace, human: str, data: dict[str, Any]) -> None:
+    """Print the human text, or with --json the data as one JSON line."""
+    if args.json:
+        print(json.dumps(data, allow_nan=False))
+    else:
+        print(human)
+
+
+def available_ports() -> str:
+    """The serial ports this machine lists, for a helpful error message."""
+    try:
+        from serial.tools import list_ports
+        ports = [f"{p.device} ({p.description})" if p.description and p.description != "n/a" else p.device
+                 for p in list_ports.comports()]
+    except Exception:  # listing is a courtesy; never fail because of it
+        ports = []
+    return ", ".join(ports) if ports else "none found"
+
+
+def port_of(args: argparse.Namespace) -> str:
+    """--port, else $COMPASS_PORT, else a usage error that lists what there is."""
+    port = args.port or os.environ.get("COMPASS_PORT", "")
+    if not port:
+        raise UsageError(f"no port given: use --port PORT or set COMPASS_PORT; serial ports here: "
+                         f"{available_ports()}; {MOCK_HINT}")
+    return port
+
+
+def open_from_args(args: argparse.Namespace) -> CompassBoard:
+    """The board named by --port, with the command's --timeout."""
+    return open_port(port_of(args), timeout_s=args.timeout)
+
+
+def open_port(port: str, **kwargs: Any) -> CompassBoard:
+    """Any port string the tool accepts, the simulator's included (mock://, mock-i2c://)."""
+    import mocks  # the mock:// URL handler; the simulator itself loads only when such a port is opened
+    mocks.register()
+    try:
+        if port.lower().startswith("mock-i2c:"):
+            from mocks.i2c import bus_for_url
+            bus, _ = bus_for_url(port, clock=kwargs.get("clock"))
+            return open_board(port, i2c_bus=bus, **kwargs)
+        return open_board(port, **kwargs)
+    except ValueError as exc:  # a mock:// string the simulator refused
+        raise PortSpecError(str(exc), port=port) from None
+
+
+def open_stage(spec: str, board: CompassBoard, **kwargs: Any) -> Any:
+    """The stage named by --stage; an unknown name is a usage error."""
+    from ..stages import UnknownStage
+    from ..stages import open_stage as _open_stage
+    try:
+        return _open_stage(spec, board, **kwargs)
+    except UnknownStage as exc:
+        raise UsageError(str(exc)) from None
+
+
+def load_cal_file(path: str) -> Any:
+    """A calibration JSON file given with --cal; a bad one is a usage error."""
+    from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
+    try:
+        text = open(path, encoding="utf-8").read()
+    except FileNotFoundError:
+        raise UsageError(f"--cal {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--cal {path}: cannot read: {exc}") from None
+    try:
+        return CalibrationRecord.from_json_dict(json.loads(text))
+    except json.JSONDecodeError as exc:
+        raise UsageError(f"--cal {path}: not JSON: {exc.msg} at line {exc.lineno}") from None
+    except CalibrationRecordError as exc:
+        raise UsageError(f"--cal {path}: {exc}") from None
+
+
+def board_record(board: CompassBoard) -> Any:
+    """The calibration record stored in the board, or None."""
+    from firmware_protocol.calibration import RECORD_FORMATS, CalibrationRecord, CalibrationRecordError
+    stored = board.cal_read()
+    if stored is None:
+        return None
+    fmt, data = stored
+    if fmt not in RECORD_FORMATS:
+        raise ProtocolError(f"the board holds a calibration of record format {fmt}; this tool reads "
+                            f"formats {', '.join(str(f) for f in RECORD_FORMATS)}", port=board.port)
+    try:
+        record = CalibrationRecord.unpack(data)
+    except CalibrationRecordError as exc:
+        raise ProtocolError(f"the board's calibration record is not valid: {exc}", port=board.port) from None
+    if record.format != fmt:
+        raise ProtocolError(f"the board's slot says record format {fmt} but the record says {record.format}",
+                            port=board.port)
+    return record
+
+
+def calibration_for(board: CompassBoard, file_record: Any, args: argparse.Namespace) -> tuple[Any, str]:
+    """The record to use (--raw: none; --cal: the file; else the board's) and where it came from."""
+    if args.raw:
+        return None, "none"
+    if file_record is not None:
+        return file_record, f"file {args.cal}"
+    record = board_record(board)
+    if record is None:
+        return None, "none"
+    return record, "board"
+
+
+def apply_record_to_reading(board: CompassBoard, record: Any, reading: Any) -> dict[str, Any]:
+    """The calibrated heading (and true heading) of one reading under a record."""
+    from ..calibration import calibrated_heading_deg
+    from ..direction import segment_of_heading
+    b = np.array(reading.field_a_per_m)
+    accel = None
+    if record.dims == 3 and len(b) == 3 and board.info.accelerometer:
+        accel = np.array(board.read_accel(4).as_tuple())
+    if record.dims == 2:
+        b = b[:2]
+    elif len(b) != 3:
+        raise UsageError(f"the calibration is 3-D but the board on {board.port} has axes "
+                         f"{''.join(a.name.lower() for a in board.info.axes)}")
+    heading = float(calibrated_heading_deg(record, b, accel)[0])
+    out = {"heading_deg": heading, "segment": segment_of_heading(heading).name, "uncalibrated_heading_deg":
+           reading.heading_deg}
+    if record.declination_deg is not None:
+        out["true_heading_deg"] = (heading + record.declination_deg) % 360.0
+    return out
+
+
+
+def exit_code_for(exc: BaseException) -> int:
+    """The exit code an error carries (README, "Exit codes"); EXIT_DEVICE for a driver error without one."""
+    code = getattr(exc, "exit_code", None)
+    if isinstance(code, int):
+        return code
+    return EXIT_DEVICE if isinstance(exc, CompassError) else EXIT_INTERNAL

@@ -1,0 +1,74 @@
+"""compass-bench mock: serve a simulated board on a pty or TCP port, or describe one."""
+
+from __future__ import annotations
+
+import argparse
+
+from .context import EXIT_OK, UsageError, emit
+
+
+def cmd_mock(args: argparse.Namespace) -> int:
+    from mocks.config import KEYS, MockConfigError, parse_mock_url
+    from mocks.firmware import SimulatedBoard
+
+    if args.keys:
+        for spec in KEYS:
+            print(f"{spec.name:36s} {spec.kind.__name__:6s} {spec.default!s:10s} {spec.doc}")
+        return EXIT_OK
+    url = args.describe or args.mockport or "mock://"
+    if args.line_baud is not None:
+        url += ("&" if "?" in url else "?") + f"line_baud={args.line_baud}"
+    try:
+        if url.lower().startswith("mock-i2c://"):  # the same board as an I2C target: describe it too
+            _, config = parse_mock_url(url, scheme="mock-i2c", allow_netloc=True)
+        else:
+            _, config = parse_mock_url(url)
+    except MockConfigError as exc:
+        raise UsageError(str(exc)) from None
+    if args.describe:
+        from mocks.physics import draw_parameters
+        params = draw_parameters(config)
+        truth = {**params.characterisation_keys(config["preamp_gain"]), "parameters": params.as_dict()}
+        emit(args, "\n".join(f"{k:44s} {v}" for k, v in truth.items() if k != "parameters"), truth)
+        return EXIT_OK
+    if bool(args.pty) == bool(args.tcp):
+        raise UsageError("mock: give exactly one of --pty, --tcp HOST:PORT, --describe MOCKPORT, --keys")
+    if args.grbl and not args.pty:
+        raise UsageError("mock --grbl serves the simulated turntable on a second pty: use it with --pty")
+    if url.lower().startswith("mock-i2c://"):
+        raise UsageError("mock --pty/--tcp serve the serial protocol: give a mock:// port string")
+    from mocks import server
+    board = SimulatedBoard(config)
+    if args.pty:
+        grbl = None
+        if args.grbl:
+            from mocks.grbl import GrblSimulator
+            grbl = GrblSimulator(board, speed_deg_s=args.grbl_speed, accel_deg_s2=args.grbl_accel)
+        server.serve_pty(board, grbl=grbl)
+        return EXIT_OK
+    host, sep, port_text = args.tcp.rpartition(":")
+    if not sep or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        raise UsageError(f"--tcp {args.tcp!r}: expected HOST:PORT, e.g. 127.0.0.1:0 (0 picks a free port)")
+    if host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("127."):
+        raise UsageError(f"--tcp {args.tcp!r}: the simulator serves on loopback only (127.0.0.1)")
+    try:
+        server.serve_tcp(board, host, int(port_text))
+    except OSError as exc:
+        raise UsageError(f"--tcp {args.tcp!r}: cannot listen: {exc.strerror or exc}") from None
+    return EXIT_OK
+
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add this module's commands to the parser."""
+    p = sub.add_parser("mock", parents=[common], help="serve a simulated board on a pty or TCP port")
+    p.add_argument("mockport", nargs="?", help="mock://?key=value&... choosing the simulated board")
+    p.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal")
+    p.add_argument("--tcp", metavar="HOST:PORT", help="serve on loopback TCP (port 0: a free one)")
+    p.add_argument("--describe", metavar="MOCKPORT", help="print the true parameters of that simulated board")
+    p.add_argument("--keys", action="store_true", help="list every simulator key with its default")
+    p.add_argument("--line-baud", type=int, help="pace the board's output as a UART at this baud rate (8N1)")
+    p.add_argument("--grbl", action="store_true", help="with --pty: also a GRBL turntable turning this board")
+    p.add_argument("--grbl-speed", type=float, default=360.0, help="simulated turntable speed, deg/s")
+    p.add_argument("--grbl-accel", type=float, default=1440.0, help="simulated turntable acceleration, deg/s^2")
+    p.set_defaults(func=cmd_mock)
