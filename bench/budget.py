@@ -10,7 +10,7 @@ do not depend on that sign.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -6,8 +6,8 @@ Nothing here knows of the simulator: these run the same on a real board.
 from __future__ import annotations
 
 import weakref
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -59,7 +59,7 @@ class FieldReading:
         return bool(self.clipped or self.upset)
 
 
-_LAST_OFFSET: "weakref.WeakKeyDictionary[CompassBoard, dict]" = weakref.WeakKeyDictionary()
+_LAST_OFFSET: weakref.WeakKeyDictionary[CompassBoard, dict] = weakref.WeakKeyDictionary()
 UPSET_MIN_CODES = 50.0
 UPSET_SIGNAL_FRACTION = 0.25
 

@@ -15,9 +15,10 @@ import math
 import threading
 import urllib.parse
 import uuid
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 from .limits import Verdict
 

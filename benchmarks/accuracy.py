@@ -30,8 +30,15 @@ import serial  # noqa: E402
 
 import mocks  # noqa: E402
 from bench.direction import heading_deg  # noqa: E402
-from bench.fit import (accel_tilt_from_level, align_heading_3d, align_to_gravity,  # noqa: E402
-                       fit_bidirectional, fit_ellipse, fit_ellipsoid, fit_reference_angle)
+from bench.fit import (  # noqa: E402
+    accel_tilt_from_level,
+    align_heading_3d,
+    align_to_gravity,
+    fit_bidirectional,
+    fit_ellipse,
+    fit_ellipsoid,
+    fit_reference_angle,
+)
 from bench.procedures import read_field  # noqa: E402
 from bench.tilt import tilt_compensated_heading_deg  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402

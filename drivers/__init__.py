@@ -5,8 +5,16 @@ Drivers never import mocks/ or bench/. ``open_board(port)`` is the one way in.
 
 from .board import BoardInfo, CompassBoard, FlippedReading, RawReading, open_board
 from .clock import Clock, ManualClock, SystemClock
-from .errors import (BoardResetError, CompassError, CompassTimeoutError, DeviceError, LinkError,
-                     PortNotFoundError, PortSpecError, ProtocolError)
+from .errors import (
+                     BoardResetError,
+                     CompassError,
+                     CompassTimeoutError,
+                     DeviceError,
+                     LinkError,
+                     PortNotFoundError,
+                     PortSpecError,
+                     ProtocolError,
+)
 
 __all__ = [
     "BoardInfo", "CompassBoard", "FlippedReading", "RawReading", "open_board",

@@ -8,8 +8,9 @@ signal processing belongs to bench/, not here.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Iterable, Sequence
+from typing import TYPE_CHECKING
 
 from firmware_protocol import messages as m
 from firmware_protocol.crc import crc16_ccitt_false
@@ -52,7 +53,7 @@ class BoardInfo:
     cal_capacity: int
 
     @classmethod
-    def from_reply(cls, r: m.IdentifyReply) -> "BoardInfo":
+    def from_reply(cls, r: m.IdentifyReply) -> BoardInfo:
         axes = m.mask_to_axes(r.axes_mask)
         factors = (r.coil_field_factor_x_a_per_m_per_ma, r.coil_field_factor_y_a_per_m_per_ma,
                    r.coil_field_factor_z_a_per_m_per_ma)
@@ -176,7 +177,7 @@ class _Applied:
 class CompassBoard:
     """A compass board over a transport. Use :func:`open_board` to get one."""
 
-    def __init__(self, transport: "FramedTransport | RegisterTransport", *, identify: bool = True) -> None:
+    def __init__(self, transport: FramedTransport | RegisterTransport, *, identify: bool = True) -> None:
         self.transport = transport
         self.port = transport.port
         self.clock = transport.clock
@@ -430,7 +431,7 @@ class CompassBoard:
     def close(self) -> None:
         self.transport.close()
 
-    def __enter__(self) -> "CompassBoard":
+    def __enter__(self) -> CompassBoard:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -156,7 +156,7 @@ class CalibrationRecord:
                                         FLAG_FORCED if self.forced else 0, 0)
 
     @classmethod
-    def unpack(cls, data: bytes) -> "CalibrationRecord":
+    def unpack(cls, data: bytes) -> CalibrationRecord:
         if len(data) < 2:
             raise CalibrationRecordError(f"record of {len(data)} bytes is too short to hold its format")
         fmt = struct.unpack_from("<H", data)[0]
@@ -200,7 +200,7 @@ class CalibrationRecord:
         return out
 
     @classmethod
-    def from_json_dict(cls, data: Any) -> "CalibrationRecord":
+    def from_json_dict(cls, data: Any) -> CalibrationRecord:
         if not isinstance(data, dict):
             raise CalibrationRecordError("a calibration file holds one JSON object")
         known = {f.name for f in fields(cls)}

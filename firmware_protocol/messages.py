@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import enum
 import struct
+from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
-from typing import ClassVar, Iterable
+from typing import ClassVar
 
 from . import PROTOCOL_VERSION
 from .framing import MAX_PAYLOAD, Frame, encode_frame
@@ -137,7 +138,7 @@ class Message:
         return self.STRUCT.pack(*(getattr(self, f.name) for f in fields(self)))
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "Message":
+    def unpack(cls, payload: bytes) -> Message:
         assert cls.STRUCT is not None
         _check_len(cls.__name__, payload, cls.STRUCT.size)
         return cls(*cls.STRUCT.unpack(payload))
@@ -149,7 +150,7 @@ class Empty(Message):
         return b""
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "Message":
+    def unpack(cls, payload: bytes) -> Message:
         _check_len(cls.__name__, payload, 0)
         return cls()
 
@@ -170,7 +171,7 @@ class Ping(Message):
         return bytes(self.data)
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "Ping":
+    def unpack(cls, payload: bytes) -> Ping:
         if len(payload) > MAX_PING_DATA:
             raise MessageError(f"Ping payload is {len(payload)} bytes, at most {MAX_PING_DATA}")
         return cls(bytes(payload))
@@ -242,7 +243,7 @@ class RunSequence(Message):
         return out
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "RunSequence":
+    def unpack(cls, payload: bytes) -> RunSequence:
         if len(payload) < 3:
             raise MessageError(f"RunSequence payload is {len(payload)} bytes, at least 3")
         repeat, count = struct.unpack_from("<HB", payload)
@@ -303,7 +304,7 @@ class CalWriteData(Message):
         return struct.pack("<H", self.offset) + bytes(self.data)
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "CalWriteData":
+    def unpack(cls, payload: bytes) -> CalWriteData:
         if not 2 <= len(payload) <= 2 + MAX_CAL_CHUNK:
             raise MessageError(f"CalWriteData payload is {len(payload)} bytes, 2..{2 + MAX_CAL_CHUNK}")
         return cls(struct.unpack_from("<H", payload)[0], bytes(payload[2:]))
@@ -376,7 +377,7 @@ class IdentifyReply(Message):
         return self.STRUCT.pack(*values)
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "IdentifyReply":
+    def unpack(cls, payload: bytes) -> IdentifyReply:
         _check_len(cls.__name__, payload, cls.STRUCT.size)
         values = list(cls.STRUCT.unpack(payload))
         raw_serial = values[4].split(b"\x00", 1)[0]
@@ -424,7 +425,7 @@ class ReadRawReply(Message):
             _pack_levels(self.axes_mask, self.sums)
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "ReadRawReply":
+    def unpack(cls, payload: bytes) -> ReadRawReply:
         if len(payload) < 5:
             raise MessageError(f"ReadRawReply payload is {len(payload)} bytes, at least 5")
         mask, averaging, polarity, clipped = struct.unpack_from("<BHBB", payload)
@@ -476,7 +477,7 @@ class RunSequenceReply(Message):
         return bytes(out)
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "RunSequenceReply":
+    def unpack(cls, payload: bytes) -> RunSequenceReply:
         if len(payload) < 3:
             raise MessageError(f"RunSequenceReply payload is {len(payload)} bytes, at least 3")
         repeat, per_rep = struct.unpack_from("<HB", payload)
@@ -537,7 +538,7 @@ class CalReadReply(Message):
         return struct.pack("<H", self.offset) + bytes(self.data)
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "CalReadReply":
+    def unpack(cls, payload: bytes) -> CalReadReply:
         if not 2 <= len(payload) <= 2 + MAX_CAL_CHUNK:
             raise MessageError(f"CalReadReply payload is {len(payload)} bytes, 2..{2 + MAX_CAL_CHUNK}")
         return cls(struct.unpack_from("<H", payload)[0], bytes(payload[2:]))
@@ -618,7 +619,7 @@ class StreamData(Message):
                               self.dropped_total) + bytes(self.data)
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "StreamData":
+    def unpack(cls, payload: bytes) -> StreamData:
         if len(payload) < cls.HEAD.size:
             raise MessageError(f"StreamData payload is {len(payload)} bytes, at least {cls.HEAD.size}")
         first, count, mask, flags, dropped = cls.HEAD.unpack_from(payload)

@@ -11,15 +11,15 @@ from __future__ import annotations
 import math
 import struct
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from drivers.clock import Clock, SystemClock
-from firmware_protocol import PROTOCOL_VERSION
+from firmware_protocol import PROTOCOL_VERSION, storage
 from firmware_protocol import messages as m
-from firmware_protocol import storage
 from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.framing import MAX_PAYLOAD, Frame, FrameDecoder, HeaderFlag
 

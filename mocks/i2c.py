@@ -16,10 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from firmware_protocol import PROTOCOL_VERSION
+from firmware_protocol import PROTOCOL_VERSION, storage
 from firmware_protocol import messages as m
 from firmware_protocol import registers as r
-from firmware_protocol import storage
 from firmware_protocol.registers import Control, Reg, Status
 
 from .config import MockConfigError, parse_mock_url
@@ -512,14 +511,14 @@ class FakeSMBus:
     def close(self) -> None:
         self.closed = True
 
-    def __enter__(self) -> "FakeSMBus":
+    def __enter__(self) -> FakeSMBus:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
 
-_UNPLUGGABLE: dict[str, "FakeSMBus"] = {}  # url -> bus, for boards that leave the bus and come back
+_UNPLUGGABLE: dict[str, FakeSMBus] = {}  # url -> bus, for boards that leave the bus and come back
 
 
 def bus_for_url(url: str, clock=None) -> tuple[FakeSMBus, int]:

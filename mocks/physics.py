@@ -226,7 +226,7 @@ class Environment:
     field_override_a_per_m: tuple[float, float, float] | None = None  # board-frame field, replaces all
 
     @classmethod
-    def from_config(cls, config: dict[str, Any]) -> "Environment":
+    def from_config(cls, config: dict[str, Any]) -> Environment:
         env = cls(**{k: config[k] for k in ("heading_deg", "pitch_deg", "roll_deg", "temperature_c",
                                                 "magnet_a_per_m", "earth_field_a_per_m", "inclination_deg",
                                                 "declination_deg")})

@@ -14,7 +14,8 @@ import signal
 import socket
 import sys
 import tty
-from typing import Callable, TextIO
+from collections.abc import Callable
+from typing import TextIO
 
 from .control import execute
 from .firmware import SimulatedBoard

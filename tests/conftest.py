@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import serial
 import pytest
+import serial
 
 import mocks
 from drivers import CompassBoard, ManualClock, open_board

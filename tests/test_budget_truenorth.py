@@ -6,10 +6,16 @@ import math
 
 import pytest
 
-from bench.budget import (budget, interference_error_deg, nonorthogonality_error_deg, offset_error_deg,
-                          quantisation_error_deg, sensitivity_error_deg)
+from bench.budget import (
+    budget,
+    interference_error_deg,
+    nonorthogonality_error_deg,
+    offset_error_deg,
+    quantisation_error_deg,
+    sensitivity_error_deg,
+)
 from bench.tilt import tilt_error_eq14_deg
-from bench.truenorth import declination_from_true_north_reading, decimal_year, true_heading_deg, wmm_field
+from bench.truenorth import decimal_year, declination_from_true_north_reading, true_heading_deg, wmm_field
 
 
 def test_table2_linear_factors() -> None:

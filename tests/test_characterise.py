@@ -9,8 +9,8 @@ import pytest
 
 from bench.characterise import characterise
 from bench.cli import main
-from mocks.physics import draw_parameters
 from mocks.config import parse_mock_url
+from mocks.physics import draw_parameters
 from mocks.stage import SimulatedStage
 
 from .conftest import open_sim

@@ -9,8 +9,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 import pytest
 
@@ -193,7 +193,7 @@ def fake_board_server(answer) -> Iterator[str]:
                 while not stop.is_set():
                     try:
                         data = conn.recv(4096)
-                    except socket.timeout:
+                    except TimeoutError:
                         continue
                     except OSError:
                         break

@@ -11,8 +11,15 @@ import pytest
 from firmware_protocol import messages as m
 from firmware_protocol.cobs import CobsDecodeError, cobs_decode, cobs_encode, cobs_max_encoded_length
 from firmware_protocol.crc import crc16_ccitt_false
-from firmware_protocol.framing import (MAX_ENCODED_FRAME, MAX_PAYLOAD, Frame, FrameDecodeError, FrameErrorKind,
-                                       decode_frame, encode_frame)
+from firmware_protocol.framing import (
+    MAX_ENCODED_FRAME,
+    MAX_PAYLOAD,
+    Frame,
+    FrameDecodeError,
+    FrameErrorKind,
+    decode_frame,
+    encode_frame,
+)
 
 VECTORS = Path(__file__).parents[1] / "firmware_protocol" / "vectors"
 

@@ -5,12 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.conditioning import (correct_nonorthogonality, correct_sensitivity, fit_rotation, flip_signal,
-                                sensitivity_ratio_from_rotation)
+from bench.conditioning import (
+    correct_nonorthogonality,
+    correct_sensitivity,
+    fit_rotation,
+    flip_signal,
+    sensitivity_ratio_from_rotation,
+)
 from bench.direction import heading_deg
 from bench.feedback import PIController
-from bench.procedures import (FeedbackSaturated, OffsetRefresher, codes_per_a_per_m_nominal, measure_feedback,
-                              read_field)
+from bench.procedures import FeedbackSaturated, OffsetRefresher, codes_per_a_per_m_nominal, measure_feedback, read_field
 from firmware_protocol.messages import Axis
 
 from .conftest import open_sim

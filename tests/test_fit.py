@@ -9,9 +9,20 @@ import numpy as np
 import pytest
 
 from bench.direction import heading_deg
-from bench.fit import (FitLimits, FitRefused, Model, accel_tilt_from_level, align_heading, fit_bidirectional,
-                       fit_capture, fit_ellipse, fit_ellipsoid, fit_reference_angle, fit_sphere,
-                       magnitude_spread)
+from bench.fit import (
+    FitLimits,
+    FitRefused,
+    Model,
+    accel_tilt_from_level,
+    align_heading,
+    fit_bidirectional,
+    fit_capture,
+    fit_ellipse,
+    fit_ellipsoid,
+    fit_reference_angle,
+    fit_sphere,
+    magnitude_spread,
+)
 from bench.procedures import read_field
 from mocks.physics import small_rotation
 

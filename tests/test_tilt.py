@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bench.procedures import read_heading
-from bench.tilt import (horizontal_components, pitch_roll_deg, tilt_error_eq14_deg, tilt_error_worst_deg)
+from bench.tilt import horizontal_components, pitch_roll_deg, tilt_error_eq14_deg, tilt_error_worst_deg
 from mocks.physics import attitude_matrix
 
 from .conftest import open_sim

@@ -7,8 +7,17 @@
 from __future__ import annotations
 
 from .app import build_parser, main
-from .context import (EXIT_DEVICE, EXIT_INTERNAL, EXIT_LINK, EXIT_OK, EXIT_PROTOCOL, EXIT_TIMEOUT, EXIT_USAGE,
-                      UsageError, open_port)
+from .context import (
+                      EXIT_DEVICE,
+                      EXIT_INTERNAL,
+                      EXIT_LINK,
+                      EXIT_OK,
+                      EXIT_PROTOCOL,
+                      EXIT_TIMEOUT,
+                      EXIT_USAGE,
+                      UsageError,
+                      open_port,
+)
 
 __all__ = ["EXIT_DEVICE", "EXIT_INTERNAL", "EXIT_LINK", "EXIT_OK", "EXIT_PROTOCOL", "EXIT_TIMEOUT", "EXIT_USAGE",
            "UsageError", "build_parser", "main", "open_port"]

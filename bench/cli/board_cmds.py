@@ -10,8 +10,16 @@ from typing import Any
 from firmware_protocol.messages import Axis
 
 from ..conditioning import bridge_to_field_a_per_m, flip_signal
-from .context import (EXIT_OK, UsageError, apply_record_to_reading, calibration_for, emit, load_cal_file,
-                      open_from_args, open_stage)
+from .context import (
+    EXIT_OK,
+    UsageError,
+    apply_record_to_reading,
+    calibration_for,
+    emit,
+    load_cal_file,
+    open_from_args,
+    open_stage,
+)
 
 
 def cmd_info(args: argparse.Namespace) -> int:

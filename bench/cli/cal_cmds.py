@@ -10,7 +10,6 @@ from typing import Any
 
 import numpy as np
 
-
 from ..progress import ProgressBar
 from .context import EXIT_OK, UsageError, board_record, emit, load_cal_file, open_from_args, open_stage
 

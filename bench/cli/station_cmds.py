@@ -74,12 +74,12 @@ def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
 def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits: Limits, store: ResultsStore,
                  out_dir: Path, settings_kw: dict, outcomes: list, lock: threading.Lock, quiet: bool,
                  prefix: str) -> None:
-    from ..report import board_report
-    from ..station import StationSettings, banner, calibrate_board
-
     import time
 
     from drivers import LinkError
+
+    from ..report import board_report
+    from ..station import StationSettings, banner, calibrate_board
 
     def say(text: str) -> None:
         with lock:
