@@ -56,6 +56,7 @@ typedef struct {
     int reset_flag;
     int reset_pending;
     /* the last request and its reply: a repeat is answered again, not executed again */
+    uint8_t last_version;
     uint8_t last_type;
     uint16_t last_seq;
     uint16_t last_payload_crc;

@@ -87,12 +87,18 @@ static uint32_t max_averaging(const kmz_board *b)
     return m > 0xFFFFu ? 0xFFFFu : m;
 }
 
-static int axes_ok(const kmz_board *b, uint8_t mask, uint8_t *error)
+/* PROTOCOL.md 4: an axes mask is BAD_ARGUMENT (empty, bits above 2) before NOT_FITTED; detail: the mask */
+static int axes_ok(const kmz_board *b, uint8_t mask, uint8_t *error, uint16_t *detail)
 {
-    if (mask == 0 || (mask & ~7u)) { *error = E_BAD_ARGUMENT; return 0; }
-    if (mask & ~b->cfg.axes_mask) { *error = E_NOT_FITTED; return 0; }
+    if (mask == 0 || (mask & ~7u)) { *error = E_BAD_ARGUMENT; *detail = mask; return 0; }
+    if (mask & ~b->cfg.axes_mask) { *error = E_NOT_FITTED; *detail = mask; return 0; }
     return 1;
 }
+
+#define FEATURE_TEMPERATURE 0x02u
+#define FEATURE_CAL_STORAGE 0x04u
+
+static void flush_stream(kmz_board *b);
 
 static int32_t convert_sum(kmz_board *b, uint8_t axis, uint16_t count, uint8_t *clipped)
 {
@@ -122,6 +128,13 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
     kmz_slot_info info;
     *error = 0;
     *detail = 0;
+    if (type >= T_CAL_INFO && type <= T_CAL_ERASE && !(b->cfg.features & FEATURE_CAL_STORAGE)) {
+        static const uint8_t cal_lengths[] = {0, 4, 6, 0xFF, 0, 0}; /* 0xFF: CAL_WRITE_DATA, 2..514 */
+        uint8_t want = cal_lengths[type - T_CAL_INFO];
+        if (want == 0xFF ? (n < 2 || n > 514) : n != want) { *error = E_BAD_LENGTH; return 0; }
+        *error = E_NOT_FITTED;
+        return 0;
+    }
     switch (type) {
     case T_PING:
         if (n > 64) { *error = E_BAD_LENGTH; return 0; }
@@ -166,7 +179,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         if (b->streaming) { *error = E_STREAMING; return 0; }
         mask = p[0];
         avg = get16(p + 1);
-        if (!axes_ok(b, mask, error)) { *detail = mask; return 0; }
+        if (!axes_ok(b, mask, error, detail)) return 0;
         if (avg < 1 || avg > max_averaging(b)) { *error = E_BAD_ARGUMENT; *detail = (uint16_t)max_averaging(b); return 0; }
         r[0] = mask; put16(r + 1, avg); r[3] = b->polarity;
         k = 5;
@@ -177,31 +190,44 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         return k;
     case T_READ_TEMPERATURE:
         if (n) { *error = E_BAD_LENGTH; return 0; }
+        if (!(b->cfg.features & FEATURE_TEMPERATURE)) { *error = E_NOT_FITTED; return 0; }
         put32(r, (uint32_t)b->hal.temperature_mdeg_c(b->hal.ctx));
         return 4;
-    case T_READ_ACCEL: {
+    case T_READ_ACCEL: { /* the mean of `averaging` readings, 1..1024 (PROTOCOL.md 4.7) */
         int32_t a[3];
+        int64_t total[3] = {0, 0, 0};
         if (n != 2) { *error = E_BAD_LENGTH; return 0; }
         if (b->hal.accel_ug(b->hal.ctx, a) != 0) { *error = E_NOT_FITTED; return 0; }
-        put32(r, (uint32_t)a[0]); put32(r + 4, (uint32_t)a[1]); put32(r + 8, (uint32_t)a[2]);
+        avg = get16(p);
+        if (avg < 1 || avg > 1024) { *error = E_BAD_ARGUMENT; *detail = 1024; return 0; }
+        for (i = 0; i < avg; i++) {
+            if (i && b->hal.accel_ug(b->hal.ctx, a) != 0) { *error = E_NOT_FITTED; return 0; }
+            total[0] += a[0]; total[1] += a[1]; total[2] += a[2];
+        }
+        for (i = 0; i < 3; i++) {
+            int64_t q = total[i] >= 0 ? (total[i] + avg / 2) / avg : -((-total[i] + avg / 2) / avg);
+            put32(r + 4u * i, (uint32_t)(int32_t)q);
+        }
         return 12;
     }
     case T_RUN_SEQUENCE: {
         uint16_t repeat, rep, size = 3, count;
         uint8_t steps, s, masks = 0;
         if (n < 3) { *error = E_BAD_LENGTH; return 0; }
-        if (b->streaming) { *error = E_STREAMING; return 0; }
         repeat = get16(p);
         steps = p[2];
         if (n != 3u + 4u * steps) { *error = E_BAD_LENGTH; return 0; }
+        if (b->streaming) { *error = E_STREAMING; return 0; }
         if (repeat < 1 || steps < 1 || steps > 16) { *error = E_BAD_ARGUMENT; return 0; }
         for (s = 0; s < steps; s++) {
             const uint8_t *st = p + 3 + 4 * s;
-            if (st[0] == 1) { if (st[1] != 1 && st[1] != 2) { *error = E_BAD_ARGUMENT; return 0; } }
+            if (st[0] == 1) { if (st[1] != 1 && st[1] != 2) { *error = E_BAD_ARGUMENT; *detail = st[1]; return 0; } }
             else if (st[0] == 3) {
-                if (!axes_ok(b, st[1], error)) return 0;
+                if (!axes_ok(b, st[1], error, detail)) return 0;
                 count = get16(st + 2);
-                if (count < 1 || count > max_averaging(b)) { *error = E_BAD_ARGUMENT; return 0; }
+                if (count < 1 || count > max_averaging(b)) {
+                    *error = E_BAD_ARGUMENT; *detail = (uint16_t)max_averaging(b); return 0;
+                }
                 r[3 + masks++] = st[1];
             } else if (st[0] != 2) { *error = E_BAD_ARGUMENT; *detail = st[0]; return 0; }
         }
@@ -249,10 +275,11 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         uint16_t bits = 0, size;
         uint32_t minimum;
         if (n != 8) { *error = E_BAD_LENGTH; return 0; }
-        if (!axes_ok(b, p[0], error)) return 0;
-        if (p[1] & ~STREAM_FLIP) { *error = E_BAD_ARGUMENT; return 0; }
+        if (b->streaming) { *error = E_STREAMING; return 0; }
+        if (!axes_ok(b, p[0], error, detail)) return 0;
+        if (p[1] & ~STREAM_FLIP) { *error = E_BAD_ARGUMENT; *detail = p[1]; return 0; }
         avg = get16(p + 2);
-        if (avg < 1 || avg > max_averaging(b)) { *error = E_BAD_ARGUMENT; return 0; }
+        if (avg < 1 || avg > max_averaging(b)) { *error = E_BAD_ARGUMENT; *detail = (uint16_t)max_averaging(b); return 0; }
         for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((p[0] >> i) & 1u));
         minimum = bits * avg * b->cfg.conversion_time_us;
         if (p[1] & STREAM_FLIP) minimum = 2u * (minimum + b->cfg.flip_settle_us);
@@ -268,14 +295,12 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         put32(r + 4, b->stream_period_us);
         return 8;
     }
-    case T_STREAM_STOP:
+    case T_STREAM_STOP: /* the same over serial and I2C: the partial frame goes out, the stream ends */
         if (n) { *error = E_BAD_LENGTH; return 0; }
-        if (b->streaming) {
-            kmz_board_poll(b);
-            if (b->stream_count) {
-                /* flushed by poll's caller below */
-            }
-        }
+        if (!b->streaming) { put32(r, 0); put32(r + 4, 0); return 8; }
+        kmz_board_poll(b);
+        flush_stream(b);
+        b->streaming = 0;
         put32(r, b->stream_sent); put32(r + 4, b->stream_dropped);
         return 8;
     case T_CAL_INFO:
@@ -321,6 +346,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
     }
     case T_CAL_WRITE_COMMIT: {
         uint8_t header[KMZ_SLOT_HEADER_SIZE], retire[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+
         uint32_t base, generation;
         uint16_t crc;
         kmz_slot_info older;
@@ -332,6 +358,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         b->cal_writing = 0;
         if (crc != b->cal_crc) { *error = E_CRC_MISMATCH; *detail = crc; return 0; }
         info = kmz_storage_active(image);
+        if (info.valid && info.generation >= 0xFFFFFFFEu) { *error = E_STORAGE_ERROR; return 0; } /* 5: erase first */
         generation = info.valid ? info.generation + 1u : 1u;
         kmz_storage_header(generation, b->cal_format, b->cal_length, b->cal_crc, header);
         b->hal.nvm_write(b->hal.ctx, base, header, KMZ_SLOT_HEADER_SIZE); /* the header last */
@@ -372,7 +399,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
 }
 
 static void flush_stream(kmz_board *b)
-{
+{ /* also called from kmz_board_execute (STREAM_STOP) */
     uint8_t payload[KMZ_MAX_PAYLOAD];
     if (!b->stream_count) return;
     if (b->stream_sink) { /* I2C: the samples went to the FIFO one by one */
@@ -399,7 +426,8 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
         return; /* damaged: dropped silently, the host retries */
     }
     payload_crc = kmz_crc16(f.payload, f.length, KMZ_CRC16_INIT);
-    if (b->have_last && f.type == b->last_type && f.seq == b->last_seq && payload_crc == b->last_payload_crc) {
+    if (b->have_last && f.version == b->last_version && f.type == b->last_type && f.seq == b->last_seq &&
+        payload_crc == b->last_payload_crc) { /* the key: version, type, seq, payload (PROTOCOL.md 3.3) */
         b->hal.send(b->hal.ctx, b->last_reply, b->last_reply_length); /* a repeat: answer again, do not redo */
         return;
     }
@@ -408,11 +436,6 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
         send_frame(b, T_ERROR, f.seq, err, 4, 1);
     } else {
         n = kmz_board_execute(b, f.type, f.payload, f.length, reply, &error, &detail);
-        if (f.type == T_STREAM_STOP && b->streaming) {
-            flush_stream(b);
-            b->streaming = 0;
-            put32(reply, b->stream_sent); put32(reply + 4, b->stream_dropped);
-        }
         if (error) {
             err[0] = f.type; err[1] = error; put16(err + 2, detail);
             send_frame(b, T_ERROR, f.seq, err, 4, 1);
@@ -421,6 +444,7 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
         }
     }
     b->have_last = 1;
+    b->last_version = f.version;
     b->last_type = f.type;
     b->last_seq = f.seq;
     b->last_payload_crc = payload_crc;

@@ -79,6 +79,21 @@ int main(void)
     CHECK(read_reg(0x20, d) == 0 && (d[0] & 0x08), "STATUS.ERROR");
     CHECK(read_reg(0x21, d) == 0 && d[0] == 4, "ERROR = NOT_FITTED");
     CHECK(kmz_i2c_read(&target, 0x59, wire, sizeof wire) == -1, "ACCEL NACKs without an accelerometer");
+    /* FIFO_STOP stops the stream as STREAM_STOP does (PROTOCOL.md 7.4): STREAMING clears, a measurement runs */
+    memset(d, 0, 8);
+    d[0] = 0x03; d[1] = 0x01; d[2] = 1; /* x,y, FLIP, averaging 1, period 0 */
+    CHECK(write_reg(0x60, d, 8) == 0, "FIFO_CONFIG");
+    d[0] = 0x40;
+    write_reg(0x22, d, 1);
+    CHECK(read_reg(0x20, d) == 0 && (d[0] & 0x40) && !(d[0] & 0x08), "FIFO_START: STATUS.STREAMING");
+    d[0] = 0x80;
+    write_reg(0x22, d, 1);
+    CHECK(read_reg(0x20, d) == 0 && !(d[0] & 0x40) && !(d[0] & 0x08), "FIFO_STOP clears STATUS.STREAMING");
+    d[0] = 0x03; d[1] = 1; d[2] = 0;
+    write_reg(0x24, d, 3);
+    d[0] = 0x04;
+    write_reg(0x22, d, 1);
+    CHECK(read_reg(0x20, d) == 0 && !(d[0] & 0x08) && (d[0] & 0x02), "a measurement after FIFO_STOP runs");
     /* a new address is kept and used after the next reset */
     d[0] = 0x2D; d[1] = 0xA5;
     CHECK(write_reg(0x7E, d, 2) == 0, "ADDRESS write");
