@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .capture import write_atomic
+from .output import make_dir, write_atomic
 from .characterise import Characterisation
 from .report import STYLE, _png_data
 
@@ -29,7 +29,7 @@ def _clean(value):
 def write_characterisation(result: Characterisation, directory: Path) -> dict[str, Path]:
     from .plots import _pyplot
     plt = _pyplot()
-    directory.mkdir(parents=True, exist_ok=True)
+    make_dir(directory, "--out")
     paths: dict[str, Path] = {}
     figures = _clean(result.figures)
     paths["json"] = directory / "figures.json"

@@ -18,7 +18,7 @@ def _pyplot():
 
 
 def lissajous_png(path: str | Path, raw: np.ndarray, corrected: np.ndarray | None, *, strength: float | None = None,
-                  title: str = "", unit: str = "A/m") -> Path:
+                  title: str = "", unit: str = "A/m", flag: str = "--png") -> Path:
     """Vy against Vx over a rotation: raw and corrected side by side (AN00022 Figure 20).
 
     A perfect, interference-free board draws a circle centred on (0, 0) with the field's
@@ -46,7 +46,11 @@ def lissajous_png(path: str | Path, raw: np.ndarray, corrected: np.ndarray | Non
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    from .output import figure_png, write_atomic
+    try:
+        png = figure_png(fig, dpi=110)
+    finally:
+        plt.close(fig)
     path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    write_atomic(path, png, flag)  # atomic: a kill during rendering leaves the old picture or none
     return path

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .capture import write_atomic
+from .output import make_dir, write_atomic
 from .station import BoardOutcome
 
 STYLE = """body{font-family:sans-serif;margin:2em;max-width:70em}table{border-collapse:collapse}
@@ -65,7 +65,7 @@ def _figures(outcome: BoardOutcome) -> list[tuple[str, str]]:
 
 def board_report(outcome: BoardOutcome, directory: Path) -> tuple[Path, Path]:
     """Write BOARD-UUID.html and .json into ``directory``; returns both paths."""
-    directory.mkdir(parents=True, exist_ok=True)
+    make_dir(directory, "--out")
     run = outcome.run
     stem = f"{run.board_serial or 'unknown'}-{run.run_uuid[:8]}"
     data = run.as_dict()

@@ -123,7 +123,7 @@ KEYS: tuple[KeySpec, ...] = (
     KeySpec("hard_iron_z_a_per_m", float, math.nan, "hard-iron field, board z"),
     # environment and attitude (also settable at run time)
     KeySpec("earth_field_a_per_m", float, 48.0, "earth field strength (48 A/m: the note's Hamburg)",
-            _nonneg, "a non-negative number"),
+            lambda v: 0 <= v <= 1e5, "0..100000"),
     KeySpec("inclination_deg", float, 67.0, "earth field inclination, positive down",
             lambda v: -90 <= v <= 90, "-90..90"),
     KeySpec("declination_deg", float, 0.0, "declination, east positive", lambda v: -180 <= v <= 180,
@@ -135,7 +135,7 @@ KEYS: tuple[KeySpec, ...] = (
             "-180..180"),
     KeySpec("temperature_c", float, 25.0, "board temperature", lambda v: -60 <= v <= 150, "-60..150"),
     KeySpec("magnet_a_per_m", float, 0.0, "field of a magnet near the board, along board (x+y)/sqrt2",
-            _nonneg, "a non-negative number"),
+            lambda v: 0 <= v <= 1e5, "0..100000"),
     # simulation
     KeySpec("seed", int, 1, "random seed: chooses the board's drawn values and its noise",
             lambda v: 0 <= v < 2**63, "0..2^63-1"),

@@ -13,6 +13,8 @@ import math
 from .config import RUNTIME_KEYS, MockConfigError
 from .firmware import SimulatedBoard
 
+FIELD_LIMIT_A_PER_M = 1e5  # far past the KMZ52's range (it saturates at a few kA/m): the ADC clips long before
+
 HELP = ("commands: ping | get KEY | set KEY VALUE | field X Y Z | field none | describe | truth | stats | help; "
         f"keys: {', '.join(RUNTIME_KEYS + ('sensitivity_scale',))}")
 
@@ -69,6 +71,9 @@ def execute(board: SimulatedBoard, line: str) -> str:
                 vector = tuple(float(a) for a in args)
             except ValueError:
                 return "error field takes three numbers (A/m, board frame) or 'none'"
+            if not all(math.isfinite(v) and abs(v) <= FIELD_LIMIT_A_PER_M for v in vector):
+                return (f"error field {' '.join(args)}: each component must be a finite number within "
+                        f"+-{FIELD_LIMIT_A_PER_M:g} A/m")
             board.set_field_override(vector)  # type: ignore[arg-type]
             return "ok"
         if command == "describe" and not args:

@@ -225,8 +225,8 @@ class SimulatedBoard:
     def set_runtime(self, key: str, value: float) -> None:
         from .config import KEY_BY_NAME, RUNTIME_KEYS, MockConfigError, _coerce
         if key == "sensitivity_scale":
-            if not (value > 0 and math.isfinite(value)):
-                raise MockConfigError("sensitivity_scale must be a positive number")
+            if not (1e-3 <= value <= 1e3):
+                raise MockConfigError(f"sensitivity_scale={value!r} is out of range, expected 0.001..1000")
             self.env.sensitivity_scale = float(value)
             return
         if key not in RUNTIME_KEYS:

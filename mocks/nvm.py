@@ -1,12 +1,15 @@
 """Byte-addressed non-volatile memory of the simulated board, optionally kept in a file.
 
 Erased bytes read 0xFF. The file, when given, is rewritten atomically (temporary file
-and rename) after every change, so a killed simulator never leaves a torn image.
+and rename, in the folder of a symbolic link's target) after every change, so a killed
+simulator never leaves a torn image. An existing file is taken only if it is an NVM image
+(exactly the memory's size, or empty); anything else is refused, never overwritten.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -28,12 +31,14 @@ class Nvm:
 
     def __init__(self, size: int, path: str | os.PathLike[str] | None = None) -> None:
         self.size = size
-        self.path = Path(path) if path else None
+        self.path = _nvm_path(Path(path), size) if path else None
         self.data = bytearray([ERASED] * size)
         self.bytes_written = 0  # programmed bytes since power-up
         self._cut_countdown: int | None = None
         self.changes = 0  # bumped by every write and erase, so readers can cache what they parsed
+        self._mode = 0o666 & ~_umask()
         if self.path is not None and self.path.exists():
+            self._mode = stat.S_IMODE(self.path.stat().st_mode)
             stored = self.path.read_bytes()
             self.data[: min(size, len(stored))] = stored[:size]
 
@@ -74,9 +79,10 @@ class Nvm:
         self.changes += 1
         if self.path is None:
             return
-        directory = self.path.parent if str(self.path.parent) else Path(".")
+        directory = self.path.parent
         fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", dir=directory)
         try:
+            os.fchmod(fd, self._mode)
             with os.fdopen(fd, "wb") as handle:
                 handle.write(self.data)
                 handle.flush()
@@ -88,3 +94,30 @@ class Nvm:
             except OSError:
                 pass
             raise
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _nvm_path(path: Path, size: int) -> Path:
+    """The real file behind ``nvm_file``; ValueError for anything that is not (or cannot be) an NVM image."""
+    real = Path(os.path.realpath(path))
+    try:
+        st = os.stat(real)
+    except FileNotFoundError:
+        if not real.parent.is_dir():
+            raise ValueError(f"nvm_file={path}: the folder {real.parent} does not exist") from None
+        if not os.access(real.parent, os.W_OK | os.X_OK):
+            raise ValueError(f"nvm_file={path}: cannot write in the folder {real.parent}: permission denied") from None
+        return real
+    except OSError as exc:
+        raise ValueError(f"nvm_file={path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"nvm_file={path}: not a regular file (a folder, device, FIFO or socket)")
+    if st.st_size not in (0, size):
+        raise ValueError(f"nvm_file={path}: not an NVM image of this board ({st.st_size} bytes, an image has "
+                         f"{size}): refusing to overwrite it")
+    return real

@@ -23,51 +23,176 @@ from .firmware import SimulatedBoard
 IDLE_WAKE_S = 0.05
 
 
+MAX_CONTROL_CLIENTS = 16
+CONTROL_OUT_LIMIT = 256 * 1024  # answers held for a control client that does not read; beyond: dropped
+CONTROL_LINE_LIMIT = 65536
+LINES_PER_READ = 64  # a client sending a flood of lines cannot hold the board: the rest waits a turn
+
+
+def loopback_address(host: str, port: int = 0) -> tuple[int, str]:
+    """(family, address) of ``host`` resolved; ValueError unless every address it names is loopback."""
+    import ipaddress
+    name = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        infos = socket.getaddrinfo(name, port, type=socket.SOCK_STREAM, flags=socket.AI_NUMERICHOST)
+    except socket.gaierror:
+        if name != "localhost":  # a name: only localhost, whose address is then checked like any other
+            raise ValueError(f"{host!r}: the simulator serves on loopback only (127.0.0.1, ::1 or localhost)") \
+                from None
+        try:
+            infos = socket.getaddrinfo(name, port, type=socket.SOCK_STREAM)
+        except socket.gaierror as exc:
+            raise ValueError(f"{host!r}: cannot resolve: {exc}") from None
+    for family, _, _, _, sockaddr in infos:
+        address = str(sockaddr[0]).split("%", 1)[0]
+        if not ipaddress.ip_address(address).is_loopback:
+            raise ValueError(f"{host!r} is {address}: the simulator serves on loopback only (127.0.0.1, ::1)")
+    family, _, _, _, sockaddr = infos[0]
+    return family, str(sockaddr[0])
+
+
+def _listen(host: str, port: int) -> socket.socket:
+    family, address = loopback_address(host, port)
+    listener = socket.create_server((address, port), family=family)
+    listener.setblocking(False)
+    return listener
+
+
+def format_address(address: tuple) -> str:
+    host, port = address[0], address[1]
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+def _answer(board: SimulatedBoard, line: str) -> str:
+    """One control line's answer; whatever goes wrong inside is an ``error`` line, the board lives on."""
+    try:
+        return execute(board, line)
+    except Exception as exc:  # noqa: BLE001 - a control client must never stop the board
+        return f"error {type(exc).__name__}: {exc}".replace("\n", " ")
+
+
+class _ControlClient:
+    def __init__(self, conn: socket.socket) -> None:
+        self.conn = conn
+        self.inbox = bytearray()
+        self.outbox = bytearray()
+        self.writing = False
+
+
 class _ControlClients:
-    """Line-based control connections on loopback TCP."""
+    """Line-based control connections on loopback TCP.
+
+    At most MAX_CONTROL_CLIENTS at once (the next one is told so and closed); every socket is
+    non-blocking, each client's unsent answers are bounded (a client that does not read is
+    dropped), and an exception in a handler becomes an ``error`` answer.
+    """
 
     def __init__(self, selector: selectors.BaseSelector, board: SimulatedBoard, host: str = "127.0.0.1") -> None:
         self.board = board
         self.selector = selector
-        self.listener = socket.create_server((host, 0))
-        self.listener.setblocking(False)
+        self.listener = _listen(host, 0)
         self.address = self.listener.getsockname()
-        self.buffers: dict[socket.socket, bytearray] = {}
+        self.clients: dict[socket.socket, _ControlClient] = {}
         selector.register(self.listener, selectors.EVENT_READ, self._accept)
 
     def _accept(self, _mask: int) -> None:
-        conn, _ = self.listener.accept()
-        conn.setblocking(True)
-        self.buffers[conn] = bytearray()
-        self.selector.register(conn, selectors.EVENT_READ, lambda mask, c=conn: self._read(c))
-
-    def _read(self, conn: socket.socket) -> None:
         try:
-            data = conn.recv(4096)
+            conn, _ = self.listener.accept()
+        except OSError:  # the client gave up, or no descriptor left: the endpoint itself goes on
+            return
+        conn.setblocking(False)
+        if len(self.clients) >= MAX_CONTROL_CLIENTS:
+            self._reap()
+        if len(self.clients) >= MAX_CONTROL_CLIENTS:
+            try:
+                conn.send(f"error busy: {MAX_CONTROL_CLIENTS} control clients are connected already; close one "
+                          f"and retry\n".encode())
+            except OSError:
+                pass
+            conn.close()
+            return
+        client = _ControlClient(conn)
+        self.clients[conn] = client
+        self.selector.register(conn, selectors.EVENT_READ, lambda mask, c=client: self._event(c, mask))
+
+    def _reap(self) -> None:
+        """Drop clients that have closed but whose close this loop has not seen yet."""
+        for client in list(self.clients.values()):
+            try:
+                if client.conn.recv(1, socket.MSG_PEEK) == b"":
+                    self._drop(client)
+            except BlockingIOError:
+                pass
+            except OSError:
+                self._drop(client)
+
+    def _event(self, client: _ControlClient, mask: int) -> None:
+        if mask & selectors.EVENT_WRITE:
+            self._flush(client)
+        if client.conn not in self.clients:
+            return
+        if mask & selectors.EVENT_READ:
+            self._read(client)
+        elif b"\n" in client.inbox:
+            self._serve(client)  # lines held back by LINES_PER_READ
+
+    def _read(self, client: _ControlClient) -> None:
+        try:
+            data = client.conn.recv(4096)
+        except BlockingIOError:
+            return
         except OSError:
             data = b""
         if not data:
-            self._drop(conn)
+            self._drop(client)
             return
-        buffer = self.buffers[conn]
-        buffer += data
-        if len(buffer) > 65536:
-            self._drop(conn)
-            return
-        while b"\n" in buffer:
-            line, _, rest = bytes(buffer).partition(b"\n")
-            buffer[:] = rest
-            answer = execute(self.board, line.decode("utf-8", "replace"))
-            try:
-                conn.sendall(answer.encode() + b"\n")
-            except OSError:
-                self._drop(conn)
-                return
+        client.inbox += data
+        self._serve(client)
 
-    def _drop(self, conn: socket.socket) -> None:
-        self.selector.unregister(conn)
-        self.buffers.pop(conn, None)
-        conn.close()
+    def _serve(self, client: _ControlClient) -> None:
+        served = 0
+        while b"\n" in client.inbox and served < LINES_PER_READ:
+            line, _, rest = bytes(client.inbox).partition(b"\n")
+            client.inbox[:] = rest
+            client.outbox += _answer(self.board, line.decode("utf-8", "replace")).encode() + b"\n"
+            served += 1
+        if len(client.inbox) > CONTROL_LINE_LIMIT:
+            self._drop(client)
+            return
+        self._flush(client)
+
+    def _flush(self, client: _ControlClient) -> None:
+        while client.outbox:
+            try:
+                sent = client.conn.send(client.outbox)
+            except BlockingIOError:
+                break
+            except OSError:
+                self._drop(client)
+                return
+            del client.outbox[:sent]
+        if len(client.outbox) > CONTROL_OUT_LIMIT:
+            self._drop(client)  # it sends and never reads: it does not get to hold the board
+            return
+        want_write = bool(client.outbox) or b"\n" in client.inbox
+        if want_write != client.writing:
+            client.writing = want_write
+            events = selectors.EVENT_READ | (selectors.EVENT_WRITE if want_write else 0)
+            self.selector.modify(client.conn, events, lambda mask, c=client: self._event(c, mask))
+
+    def _drop(self, client: _ControlClient) -> None:
+        if self.clients.pop(client.conn, None) is None:
+            return
+        try:
+            self.selector.unregister(client.conn)
+        except (KeyError, ValueError):
+            pass
+        client.conn.close()
+
+    def close(self) -> None:
+        for client in list(self.clients.values()):
+            self._drop(client)
+        self.listener.close()
 
 
 def _run_loop(board: SimulatedBoard, selector: selectors.BaseSelector, send: Callable[[bytes], None],
@@ -79,7 +204,10 @@ def _run_loop(board: SimulatedBoard, selector: selectors.BaseSelector, send: Cal
         wake = IDLE_WAKE_S if tick is None else 0.005
         timeout = wake if due is None else min(wake, max(0.0, due - now))
         for key, mask in selector.select(timeout):
-            key.data(mask)
+            try:
+                key.data(mask)
+            except Exception as exc:  # noqa: BLE001 - nothing a client sends may stop the simulated board
+                sys.stderr.write(f"mock: {type(exc).__name__}: {exc} (the board goes on)\n")
         if tick is not None:
             tick()
         if backlog is not None and backlog():
@@ -91,7 +219,7 @@ def _run_loop(board: SimulatedBoard, selector: selectors.BaseSelector, send: Cal
 
 def _announce(out: TextIO, port: str, control: tuple, extra: list[tuple[str, str]] = ()) -> None:
     out.write(f"{port}\n")
-    out.write(f"control: {control[0]}:{control[1]}\n")
+    out.write(f"control: {format_address(control)}\n")
     for name, address in extra:
         out.write(f"{name}: {address}\n")
     out.flush()
@@ -150,7 +278,7 @@ class _Pty:
 
 def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> None:
     """Serve ``board`` on a pty (and a GRBL simulator turning it on a second pty, if given)."""
-    selector = selectors.SelectSelector()  # select() takes microsecond timeouts; epoll rounds up to 1 ms
+    selector = _selector()
     device = _Pty(board.receive, board.tx_buffer_bytes)
     control = _ControlClients(selector, board)
     selector.register(device.master, selectors.EVENT_READ, device.on_readable)
@@ -186,51 +314,109 @@ def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> Non
             grbl_pty.close()
 
 
-def serve_tcp(board: SimulatedBoard, host: str, port: int, out: TextIO = sys.stdout) -> None:
-    selector = selectors.SelectSelector()  # select() takes microsecond timeouts; epoll rounds up to 1 ms
-    listener = socket.create_server((host, port))
-    listener.setblocking(False)
-    control = _ControlClients(selector, board, host=host)
-    client: list[socket.socket | None] = [None]
+def _selector() -> selectors.BaseSelector:
+    """poll(): no limit on descriptor numbers (select() fails past 1023); millisecond timeouts are enough."""
+    return selectors.PollSelector() if hasattr(selectors, "PollSelector") else selectors.DefaultSelector()
 
-    def on_client(_mask: int) -> None:
-        conn = client[0]
-        assert conn is not None
+
+class _TcpHost:
+    """The one host connection of ``mock --tcp``: a serial line has one host at a time.
+
+    A second connection while the first is open is told the board is in use and closed; the
+    first one's close or reset frees the line at once. Writes never block: bytes the host does
+    not read wait, bounded like the board's transmit buffer (then the oldest are lost, as on a UART).
+    """
+
+    def __init__(self, selector: selectors.BaseSelector, board: SimulatedBoard, listener: socket.socket) -> None:
+        self.selector = selector
+        self.board = board
+        self.listener = listener
+        self.conn: socket.socket | None = None
+        self.pending = bytearray()
+        self.limit = board.tx_buffer_bytes
+        selector.register(listener, selectors.EVENT_READ, self._accept)
+
+    def _accept(self, _mask: int) -> None:
         try:
-            data = conn.recv(65536)
+            conn, peer = self.listener.accept()
         except OSError:
-            data = b""
-        if not data:
-            selector.unregister(conn)
-            conn.close()
-            client[0] = None
             return
-        board.receive(data)
-
-    def on_accept(_mask: int) -> None:
-        conn, _ = listener.accept()
-        if client[0] is not None:  # one host at a time, as on a serial line: the newer one wins
-            selector.unregister(client[0])
-            client[0].close()
-        conn.setblocking(True)
+        if self.conn is not None:
+            try:
+                conn.setblocking(False)
+                conn.send(b"error: the simulated board is in use by another host connection; "
+                          b"close that one first\n")
+            except OSError:
+                pass
+            conn.close()
+            return
+        conn.setblocking(False)
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        client[0] = conn
-        selector.register(conn, selectors.EVENT_READ, on_client)
+        self.conn = conn
+        self.pending.clear()
+        self.selector.register(conn, selectors.EVENT_READ, self._event)
 
-    def send(data: bytes) -> None:
-        conn = client[0]
-        if conn is None:
+    def _event(self, mask: int) -> None:
+        if mask & selectors.EVENT_WRITE:
+            self.send(b"")
+        if mask & selectors.EVENT_READ and self.conn is not None:
+            try:
+                data = self.conn.recv(65536)
+            except BlockingIOError:
+                return
+            except OSError:
+                data = b""
+            if not data:
+                self._close()
+                return
+            self.board.receive(data)
+
+    def _close(self) -> None:
+        conn, self.conn = self.conn, None
+        self.pending.clear()
+        if conn is not None:
+            try:
+                self.selector.unregister(conn)
+            except (KeyError, ValueError):
+                pass
+            conn.close()
+
+    def send(self, data: bytes) -> None:
+        if self.conn is None:
             return  # nobody listening: the bytes go nowhere, as on an unplugged line
+        self.pending += data
+        while self.pending:
+            try:
+                sent = self.conn.send(self.pending)
+            except BlockingIOError:
+                break
+            except OSError:
+                self._close()
+                return
+            del self.pending[:sent]
+        if len(self.pending) > self.limit:
+            del self.pending[: len(self.pending) - self.limit]
+        events = selectors.EVENT_READ | (selectors.EVENT_WRITE if self.pending else 0)
         try:
-            conn.sendall(data)
-        except OSError:
+            self.selector.modify(self.conn, events, self._event)
+        except (KeyError, ValueError):
             pass
 
-    selector.register(listener, selectors.EVENT_READ, on_accept)
+    def backlog(self) -> bool:
+        return self.conn is not None and bool(self.pending)
+
+
+def serve_tcp(board: SimulatedBoard, host: str, port: int, out: TextIO = sys.stdout) -> None:
+    """Serve ``board`` on loopback TCP; ValueError if ``host`` is not a loopback address."""
+    selector = _selector()
+    listener = _listen(host, port)
+    control = _ControlClients(selector, board, host=host)
+    line = _TcpHost(selector, board, listener)
     stop = _install_stop()
     bound = listener.getsockname()
-    _announce(out, f"socket://{bound[0]}:{bound[1]}", control.address)
+    _announce(out, f"socket://{format_address(bound)}", control.address)
     try:
-        _run_loop(board, selector, send, stop)
+        _run_loop(board, selector, line.send, stop, backlog=line.backlog)
     finally:
+        control.close()
         listener.close()

@@ -108,7 +108,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if capture.ignored_columns:
         data["report"]["ignored_columns"] = list(capture.ignored_columns)
     if args.out:
-        from ..capture import write_atomic
+        from ..output import write_atomic
         write_atomic(Path(args.out), json.dumps(data, indent=1) + "\n")
     human = (f"model {record.model}, field strength {record.field_strength:.5g} {record.unit}, residual "
              f"{record.residual_rms:.3%}, coverage {record.coverage:.0%}, {record.n_points} points\n"

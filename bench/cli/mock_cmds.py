@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from .context import EXIT_OK, UsageError, emit
+import sys
+
+from .context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit
 
 
 def cmd_mock(args: argparse.Namespace) -> int:
@@ -38,7 +40,10 @@ def cmd_mock(args: argparse.Namespace) -> int:
     if url.lower().startswith("mock-i2c://"):
         raise UsageError("mock --pty/--tcp serve the serial protocol: give a mock:// port string")
     from mocks import server
-    board = SimulatedBoard(config)
+    try:
+        board = SimulatedBoard(config)
+    except ValueError as exc:  # e.g. an nvm_file that is not an NVM image
+        raise UsageError(f"{url}: {exc}") from None
     if args.pty:
         grbl = None
         if args.grbl:
@@ -49,14 +54,56 @@ def cmd_mock(args: argparse.Namespace) -> int:
     host, sep, port_text = args.tcp.rpartition(":")
     if not sep or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
         raise UsageError(f"--tcp {args.tcp!r}: expected HOST:PORT, e.g. 127.0.0.1:0 (0 picks a free port)")
-    if host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("127."):
-        raise UsageError(f"--tcp {args.tcp!r}: the simulator serves on loopback only (127.0.0.1)")
     try:
-        server.serve_tcp(board, host, int(port_text))
+        server.serve_tcp(board, host, int(port_text))  # checks the resolved address is loopback
+    except ValueError as exc:
+        raise UsageError(f"--tcp {exc}") from None
     except OSError as exc:
         raise UsageError(f"--tcp {args.tcp!r}: cannot listen: {exc.strerror or exc}") from None
     return EXIT_OK
 
+
+CONTROL_TIMEOUT_S = 10.0
+
+
+def _control_failure(address: str, text: str, code: int) -> int:
+    print(f"compass-bench: error: mock-control {address}: {text}", file=sys.stderr)
+    return code
+
+
+def cmd_mock_control(args: argparse.Namespace) -> int:
+    """Send control lines to a simulator's control endpoint and print each answer."""
+    import socket
+
+    host, sep, port_text = args.address.rpartition(":")
+    if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) <= 65535:
+        raise UsageError(f"mock-control {args.address!r}: expected HOST:PORT, the 'control:' line of "
+                         f"compass-bench mock")
+    lines = [part.strip() for part in " ".join(args.words).split(";") if part.strip()]
+    if not lines:
+        raise UsageError("mock-control: give a command, e.g. 'set heading_deg 135' or 'help'")
+    try:
+        sock = socket.create_connection((host.strip("[]"), int(port_text)), timeout=CONTROL_TIMEOUT_S)
+    except TimeoutError:
+        return _control_failure(args.address, f"no answer within {CONTROL_TIMEOUT_S:g} s", EXIT_TIMEOUT)
+    except OSError as exc:
+        return _control_failure(args.address, f"cannot connect: {exc.strerror or exc}", EXIT_LINK)
+    failed = False
+    with sock:
+        reader = sock.makefile("rb")
+        for line in lines:
+            try:
+                sock.sendall(line.encode("utf-8") + b"\n")
+                answer = reader.readline().decode("utf-8", "replace").strip()
+            except TimeoutError:
+                return _control_failure(args.address, f"no answer within {CONTROL_TIMEOUT_S:g} s", EXIT_TIMEOUT)
+            except OSError as exc:
+                return _control_failure(args.address, str(exc.strerror or exc), EXIT_LINK)
+            if not answer:
+                return _control_failure(args.address, "the endpoint closed the connection", EXIT_LINK)
+            print(answer, flush=True)
+            failed = failed or not answer.startswith("ok")
+    return EXIT_DEVICE if failed else EXIT_OK
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -72,3 +119,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--grbl-speed", type=float, default=360.0, help="simulated turntable speed, deg/s")
     p.add_argument("--grbl-accel", type=float, default=1440.0, help="simulated turntable acceleration, deg/s^2")
     p.set_defaults(func=cmd_mock)
+
+    p = sub.add_parser("mock-control", parents=[common], help="send control lines to a running simulator")
+    p.add_argument("address", metavar="HOST:PORT", help="the 'control:' address that compass-bench mock printed")
+    p.add_argument("words", nargs="+", metavar="CMD",
+                   help="a control line, e.g. set heading_deg 135 (';' separates several); 'help' lists them")
+    p.set_defaults(func=cmd_mock_control)

@@ -225,7 +225,7 @@ def cmd_results(args: argparse.Namespace) -> int:
     try:
         runs = store.runs(serial=args.serial, verdict=args.verdict, station=args.station_id, limit=args.limit)
         if args.csv:
-            from ..capture import write_atomic
+            from ..output import write_atomic
             write_atomic(Path(args.csv), runs_to_csv(runs))
         summary = summarise(runs)
         if args.report:
