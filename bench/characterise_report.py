@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .output import make_dir, write_atomic
 from .characterise import Characterisation
+from .output import make_dir, write_atomic
 from .report import STYLE, _png_data
 
 PLOTS = ("sweep", "spectrum", "allan", "rotation")

@@ -27,8 +27,9 @@ import stat
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
+from typing import Any
 
 EXIT_BAD_PATH = 2  # the path cannot be an output: a folder, a device, a missing parent folder
 EXIT_IO = 3  # permission denied, read-only file system, disk full
@@ -218,7 +219,7 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def figure_png(fig, **savefig_kw) -> bytes:
+def figure_png(fig: Any, **savefig_kw: Any) -> bytes:
     """A matplotlib figure as PNG bytes, so that it can be written atomically."""
     import io
     buf = io.BytesIO()

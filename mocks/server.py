@@ -15,7 +15,7 @@ import socket
 import sys
 import tty
 from collections.abc import Callable
-from typing import TextIO
+from typing import Any, TextIO
 
 from .control import execute
 from .firmware import SimulatedBoard
@@ -43,7 +43,7 @@ def loopback_address(host: str, port: int = 0) -> tuple[int, str]:
             infos = socket.getaddrinfo(name, port, type=socket.SOCK_STREAM)
         except socket.gaierror as exc:
             raise ValueError(f"{host!r}: cannot resolve: {exc}") from None
-    for family, _, _, _, sockaddr in infos:
+    for _family, _, _, _, sockaddr in infos:
         address = str(sockaddr[0]).split("%", 1)[0]
         if not ipaddress.ip_address(address).is_loopback:
             raise ValueError(f"{host!r} is {address}: the simulator serves on loopback only (127.0.0.1, ::1)")
@@ -58,7 +58,7 @@ def _listen(host: str, port: int) -> socket.socket:
     return listener
 
 
-def format_address(address: tuple) -> str:
+def format_address(address: tuple[Any, ...]) -> str:
     host, port = address[0], address[1]
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 

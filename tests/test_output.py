@@ -8,8 +8,7 @@ import stat
 
 import pytest
 
-from bench.output import (EXIT_BAD_PATH, EXIT_IO, OutputError, PartialFile, check_output, check_output_dir,
-                          write_atomic)
+from bench.output import EXIT_BAD_PATH, EXIT_IO, OutputError, PartialFile, check_output, check_output_dir, write_atomic
 
 
 def _mode(path) -> int:
