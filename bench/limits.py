@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
-import enum
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+
+from .outcome import Judgement, Verdict
+
+__all__ = ["DEFAULT_LIMITS_FILE", "MEASUREMENTS", "Judgement", "Limit", "Limits", "LimitsError", "Verdict",
+           "load_limits"]
 
 DEFAULT_LIMITS_FILE = Path(__file__).with_name("limits") / "default.toml"
 
@@ -15,10 +19,17 @@ class LimitsError(ValueError):
     """A limits file that cannot be used: names the file, the measurement and the field."""
 
 
-class Verdict(enum.Enum):
-    PASS = "PASS"
-    MARGINAL = "MARGINAL"  # passes, but within the marginal band of a limit
-    FAIL = "FAIL"
+# Every measurement the station makes. A limit for any other name could never apply, so a
+# limits file naming one (a typing error, a measurement of another tool) is refused.
+MEASUREMENTS: tuple[str, ...] = (
+    "temperature_c",
+    "flip_effect_x_a_per_m", "flip_effect_y_a_per_m",
+    "adc_use_x_pct", "adc_use_y_pct",
+    "coil_response_x_ratio", "coil_response_y_ratio",
+    "offset_x_mv_per_v", "offset_y_mv_per_v",
+    "field_strength_a_per_m", "hard_iron_pct", "soft_iron_axis_ratio", "fit_residual_pct",
+    "verify_max_error_deg", "verify_rms_error_deg",
+)
 
 
 @dataclass(frozen=True)
@@ -29,15 +40,15 @@ class Limit:
     marginal: float = 0.0
     unit: str = ""
 
-    def judge(self, value: float) -> Verdict:
+    def judge(self, value: float) -> Judgement:
         if not math.isfinite(value):
-            return Verdict.FAIL
+            return Judgement.FAIL
         if (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
-            return Verdict.FAIL
+            return Judgement.FAIL
         if self.marginal and ((self.low is not None and value < self.low + self.marginal) or
                               (self.high is not None and value > self.high - self.marginal)):
-            return Verdict.MARGINAL
-        return Verdict.PASS
+            return Judgement.MARGINAL
+        return Judgement.PASS
 
     def describe(self) -> str:
         if self.low is not None and self.high is not None:
@@ -57,7 +68,8 @@ class Limits:
         return self.limits.get(name)
 
 
-def load_limits(path: str | Path | None = None) -> Limits:
+def load_limits(path: str | Path | None = None, known: tuple[str, ...] = MEASUREMENTS) -> Limits:
+    """Read a limits file; every name must be one of ``known`` (the station's measurements)."""
     path = Path(path) if path else DEFAULT_LIMITS_FILE
     where = str(path)
     try:
@@ -79,6 +91,12 @@ def load_limits(path: str | Path | None = None) -> Limits:
         raise LimitsError(f"limits {where}: unknown key {unknown_top[0]!r} (expected version and [limits.*])")
     out: dict[str, Limit] = {}
     for name, spec in table.items():
+        if name not in known:
+            import difflib
+            near = difflib.get_close_matches(name, known, n=1)
+            hint = f"did you mean {near[0]!r}?" if near else "known: " + ", ".join(known)
+            raise LimitsError(f"limits {where}: limits.{name}: no such measurement, so this limit could never "
+                              f"apply ({hint})")
         if not isinstance(spec, dict):
             raise LimitsError(f"limits {where}: limits.{name} must be a table with low/high")
         unknown = sorted(set(spec) - {"low", "high", "marginal", "unit"})

@@ -1,9 +1,42 @@
-"""Progress on long work: a bar on a terminal, plain lines otherwise (logs, CI)."""
+"""Progress on long work: a bar on a terminal, plain lines otherwise (logs, CI).
+
+Every call of a :class:`ProgressBar` is a *progress event*, numbered from 1 in a process. For
+tests of interruption at any moment (the kill harness), two environment variables act on them:
+
+- ``COMPASS_KILL_AT_EVENT=N`` sends this process a signal at its N-th event (SIGINT, as Ctrl-C;
+  ``COMPASS_KILL_SIGNAL=TERM`` or ``KILL`` or any other name chooses another);
+- ``COMPASS_PROGRESS_TRACE=1`` writes ``progress-event N: LABEL NOTE`` to stderr at each event, so a
+  test can count a command's events and pick some at random.
+
+``tests/killharness.py`` runs a command under both.
+"""
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
+import threading
 from typing import TextIO
+
+_events = 0
+_events_lock = threading.Lock()
+
+
+def progress_event(label: str = "", note: str = "") -> int:
+    """Count one progress event; act on COMPASS_KILL_AT_EVENT / COMPASS_PROGRESS_TRACE. Returns its number."""
+    global _events
+    with _events_lock:
+        _events += 1
+        n = _events
+    if os.environ.get("COMPASS_PROGRESS_TRACE"):
+        sys.stderr.write(f"progress-event {n}: {label} {note}".rstrip() + "\n")
+        sys.stderr.flush()
+    at = os.environ.get("COMPASS_KILL_AT_EVENT")
+    if at and at.strip().isdigit() and int(at) == n:
+        name = os.environ.get("COMPASS_KILL_SIGNAL", "INT").upper().removeprefix("SIG")
+        os.kill(os.getpid(), getattr(signal, f"SIG{name}"))
+    return n
 
 
 class ProgressBar:
@@ -16,6 +49,7 @@ class ProgressBar:
         self._last_tenth = -1
 
     def __call__(self, done: int, total: int, note: str = "") -> None:
+        progress_event(self.label, note)
         if self.quiet or total <= 0:
             return
         if self.tty:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .limits import Verdict
+from .outcome import CalibrationState, Judgement, Verdict
 
 DEFAULT_DB_URL = "sqlite:///compass-results.sqlite"
 
@@ -67,6 +67,11 @@ MIGRATIONS: tuple[tuple[int, str, tuple[str, ...]], ...] = (
     (2, "a column for each run's measurement count, checked on read", (
         "ALTER TABLE runs ADD COLUMN measurement_count INTEGER NOT NULL DEFAULT 0",
     )),
+    (3, "the outcome model: the step a run stopped in, what the board holds afterwards, the verification points", (
+        "ALTER TABLE runs ADD COLUMN failed_step TEXT NOT NULL DEFAULT ''",
+        "ALTER TABLE runs ADD COLUMN calibration_state TEXT NOT NULL DEFAULT ''",
+        "ALTER TABLE runs ADD COLUMN verify_json TEXT NOT NULL DEFAULT '[]'",
+    )),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -78,7 +83,7 @@ class MeasurementRow:
     unit: str
     low: float | None
     high: float | None
-    verdict: Verdict
+    verdict: Judgement
 
 
 @dataclass
@@ -101,6 +106,9 @@ class RunRecord:
     calibration: dict = field(default_factory=dict)
     capture_csv: str = ""
     run_uuid: str = field(default_factory=lambda: str(uuid.uuid4()))
+    failed_step: str = ""  # the step the run stopped in ("" when it ran to the end)
+    calibration_state: CalibrationState = CalibrationState.OLD
+    verify: list[tuple[float, float]] = field(default_factory=list)  # (reference angle, heading error), deg
 
     def as_dict(self) -> dict:
         return {
@@ -108,10 +116,12 @@ class RunRecord:
             "software_version": self.software_version, "station_id": self.station_id, "operator": self.operator,
             "fixture": self.fixture, "port": self.port, "started_utc": self.started_utc,
             "finished_utc": self.finished_utc, "limits_version": self.limits_version, "verdict": self.verdict.value,
-            "failed_limits": self.failed_limits, "error": self.error,
+            "failed_limits": self.failed_limits, "failed_step": self.failed_step,
+            "calibration_state": self.calibration_state.value, "error": self.error,
             "measurements": [{"name": m.name, "value": m.value, "unit": m.unit, "low": m.low, "high": m.high,
                               "verdict": m.verdict.value} for m in self.measurements],
             "fit": self.fit, "calibration": self.calibration,
+            "verify": [{"angle_deg": a, "error_deg": e} for a, e in self.verify],
         }
 
 
@@ -226,11 +236,13 @@ class ResultsStore:
                 values = (run.run_uuid, run.board_serial, run.firmware_version, run.software_version, run.station_id,
                           run.operator, run.fixture, run.port, run.started_utc, run.finished_utc, run.limits_version,
                           run.verdict.value, json.dumps(run.failed_limits), run.error, json.dumps(run.fit),
-                          json.dumps(run.calibration), run.capture_csv, 0, len(run.measurements))
+                          json.dumps(run.calibration), run.capture_csv, 0, len(run.measurements), run.failed_step,
+                          run.calibration_state.value, json.dumps([list(p) for p in run.verify]))
                 text = ("INSERT INTO runs (run_uuid, board_serial, firmware_version, software_version, station_id, "
                         "operator, fixture, port, started_utc, finished_utc, limits_version, verdict, failed_limits, "
-                        "error, fit_json, calibration_json, capture_csv, complete, measurement_count) "
-                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+                        "error, fit_json, calibration_json, capture_csv, complete, measurement_count, failed_step, "
+                        "calibration_state, verify_json) "
+                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
                 if self.kind == "postgresql":
                     self._execute(cur, text + " RETURNING id", values)
                     run_id = int(cur.fetchone()[0])
@@ -267,7 +279,7 @@ class ResultsStore:
             params.append(station)
         text = ("SELECT id, run_uuid, board_serial, firmware_version, software_version, station_id, operator, fixture, "
                 "port, started_utc, finished_utc, limits_version, verdict, failed_limits, error, fit_json, "
-                "calibration_json, measurement_count FROM runs WHERE " + " AND ".join(where) + " ORDER BY id")
+                "calibration_json, measurement_count, failed_step, calibration_state, verify_json FROM runs WHERE " + " AND ".join(where) + " ORDER BY id")
         if limit:
             text += f" LIMIT {int(limit)}"
         with self._lock:
@@ -282,7 +294,9 @@ class ResultsStore:
                     "software_version": r[4], "station_id": r[5], "operator": r[6], "fixture": r[7], "port": r[8],
                     "started_utc": r[9], "finished_utc": r[10], "limits_version": r[11], "verdict": r[12],
                     "failed_limits": json.loads(r[13]), "error": r[14], "fit": json.loads(r[15]),
-                    "calibration": json.loads(r[16]), "measurement_count": r[17],
+                    "calibration": json.loads(r[16]), "measurement_count": r[17], "failed_step": r[18],
+                    "calibration_state": r[19],
+                    "verify": [{"angle_deg": a, "error_deg": e} for a, e in json.loads(r[20])],
                     "measurements": {m[0]: {"value": m[1], "unit": m[2], "low": m[3], "high": m[4], "verdict": m[5]}
                                      for m in ms},
                 })
@@ -325,13 +339,29 @@ def cpk(values: Sequence[float], low: float | None, high: float | None) -> float
 
 
 def summarise(runs: list[dict]) -> dict:
+    """Counts by verdict, yield and first-pass yield, and the distribution of every measurement.
+
+    The yield counts the judged runs only (PASS, MARGINAL, FAIL): an ERROR or ABORTED run says
+    nothing about the board. The first-pass yield is the share of boards (serial numbers) whose
+    first judged run passed, runs in the order they were recorded.
+    """
     total = len(runs)
-    passed = sum(1 for r in runs if r["verdict"] in (Verdict.PASS.value, Verdict.MARGINAL.value))
+    by_verdict = {v.value: 0 for v in Verdict}
+    for r in runs:
+        by_verdict[r["verdict"]] = by_verdict.get(r["verdict"], 0) + 1
+    passed = by_verdict[Verdict.PASS.value] + by_verdict[Verdict.MARGINAL.value]
+    judged = passed + by_verdict[Verdict.FAIL.value]
+    first: dict[str, str] = {}
+    for r in sorted(runs, key=lambda r: r.get("id", 0)):
+        if r["verdict"] in (Verdict.PASS.value, Verdict.MARGINAL.value, Verdict.FAIL.value):
+            first.setdefault(r["board_serial"], r["verdict"])
+    first_passed = sum(1 for v in first.values() if v != Verdict.FAIL.value)
     names = sorted({name for r in runs for name in r["measurements"]})
     params = {}
     for name in names:
         entries = [r["measurements"][name] for r in runs if name in r["measurements"]]
-        values = [e["value"] for e in entries if e["value"] is not None]
+        values = [e["value"] for e in entries
+                  if e["value"] is not None and e["verdict"] != Judgement.NOT_MEASURED.value]
         if not values:
             continue
         low, high = entries[-1]["low"], entries[-1]["high"]
@@ -344,8 +374,11 @@ def summarise(runs: list[dict]) -> dict:
     for r in runs:
         for name in r["failed_limits"]:
             failures[name] = failures.get(name, 0) + 1
-    return {"runs": total, "passed": passed, "failed": total - passed,
-            "yield": (passed / total) if total else None, "failures_by_limit": failures, "parameters": params}
+    return {"runs": total, "judged": judged, "passed": passed, "failed": by_verdict[Verdict.FAIL.value],
+            "errors": by_verdict[Verdict.ERROR.value], "aborted": by_verdict[Verdict.ABORTED.value],
+            "by_verdict": by_verdict, "yield": (passed / judged) if judged else None,
+            "boards": len(first), "first_pass_yield": (first_passed / len(first)) if first else None,
+            "failures_by_limit": failures, "parameters": params}
 
 
 def runs_to_csv(runs: Iterable[dict]) -> str:
@@ -354,7 +387,8 @@ def runs_to_csv(runs: Iterable[dict]) -> str:
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     base = ["id", "run_uuid", "board_serial", "firmware_version", "software_version", "station_id", "operator",
-            "fixture", "started_utc", "finished_utc", "limits_version", "verdict", "failed_limits", "error"]
+            "fixture", "started_utc", "finished_utc", "limits_version", "verdict", "failed_step", "calibration_state",
+            "failed_limits", "error"]
     writer.writerow(base + names)
     for r in runs:
         row = [r[k] if k != "failed_limits" else ";".join(r[k]) for k in base]

@@ -4,6 +4,7 @@ verify, judge and record. Knows nothing of the simulator: it drives a board and 
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import math
 from collections.abc import Callable
@@ -19,8 +20,9 @@ from . import __version__
 from .calibration import calibrated_heading_deg, record_from_fit
 from .capture import Capture, Stage, capture_turntable
 from .conditioning import flip_signal
-from .fit import FitRefused, fit_reference_angle
-from .limits import Limits, Verdict
+from .fit import FitLimits, FitRefused, fit_reference_angle
+from .limits import Limits
+from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
 from .procedures import codes_per_a_per_m_nominal, read_field
 from .results import MeasurementRow, RunRecord
 
@@ -46,6 +48,7 @@ class BoardOutcome:
     raw: np.ndarray | None = None
     corrected: np.ndarray | None = None
     field_strength: float | None = None
+    link_lost: bool = False  # the run ended because the link failed: the board is run again when it returns
 
 
 def _utc() -> str:
@@ -63,28 +66,48 @@ class _Collector:
 
     def add(self, name: str, value: float, unit: str = "") -> None:
         limit = self.limits.get(name)
-        verdict = limit.judge(value) if limit else Verdict.PASS
+        verdict = limit.judge(value) if limit else (Judgement.PASS if math.isfinite(value) else Judgement.FAIL)
         self.rows.append(MeasurementRow(name, float(value), limit.unit if limit else unit,
                                         limit.low if limit else None, limit.high if limit else None, verdict))
 
+    def not_measured(self, name: str, unit: str = "") -> None:
+        limit = self.limits.get(name)
+        self.rows.append(MeasurementRow(name, math.nan, limit.unit if limit else unit, limit.low if limit else None,
+                                        limit.high if limit else None, Judgement.NOT_MEASURED))
+
     @property
     def failed(self) -> list[str]:
-        return [r.name for r in self.rows if r.verdict is Verdict.FAIL]
+        return [r.name for r in self.rows if r.verdict is Judgement.FAIL]
+
+
+Finish = Callable[[BoardOutcome], None]
+
+
+def min_capture_steps() -> int:
+    """The fewest equally spaced turntable steps whose capture the fit's coverage gate accepts."""
+    limits = FitLimits()
+    return max(limits.min_points_2d, limits.min_reference_points, math.ceil(limits.min_coverage_2d * 24))
 
 
 def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
-                    progress: Progress | None = None) -> BoardOutcome:
-    """Run the station procedure on the board in the fixture; always returns a judged record.
+                    progress: Progress | None = None, abort: AbortSwitch | None = None,
+                    finish: Finish | None = None) -> BoardOutcome:
+    """Run the station procedure on the board in the fixture; every run that started returns a record.
 
-    A step that cannot complete (no reply, a refused fit) ends the run as FAIL with the step
-    named; the record is still returned, for the database.
+    The verdict is PASS or MARGINAL (the board is good), FAIL (out of limits: the failing step
+    and limits named), ERROR (the station, stage or link failed: the step named) or ABORTED
+    (``abort`` was requested: checked at every progress event). A run that wrote a calibration
+    and did not pass puts the board's earlier record back (``restored``), so what the board holds
+    is always what the record says. ``finish`` (record, report, print) runs with Ctrl-C deferred,
+    together with that restore, so the database, the board and the report agree.
     """
     started = _utc()
     collect = _Collector(limits)
     info = board.info
     outcome = BoardOutcome(RunRecord(info.serial_number, info.firmware_version, __version__, settings.station_id,
                                      settings.operator, settings.fixture, board.port, started, "", limits.version,
-                                     Verdict.FAIL, []))
+                                     Verdict.ERROR, []))
+    run = outcome.run
     step_now = "identify"
 
     def step(name: str, done: int = 0, total: int = 1, note: str = "") -> None:
@@ -92,14 +115,22 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         step_now = name
         if progress:
             progress(name, done, total, note)
+        if abort is not None:
+            abort.check()
 
     axes = tuple(a for a in info.axes if a in (Axis.X, Axis.Y))
     names = {Axis.X: "x", Axis.Y: "y"}
+    before: tuple[int, bytes] | None = None
+    wrote = False  # a write into the board was begun: what it holds must be found out afterwards
     try:
         step("identify", 1, 1, info.serial_number)
+        before = board.cal_read()
         # --- self-test: temperature, flip effect at two headings, coil response, ADC use
         step("self-test")
-        collect.add("temperature_c", board.read_temperature_c(), "degC")
+        if info.temperature:
+            collect.add("temperature_c", board.read_temperature_c(), "degC")
+        else:
+            collect.not_measured("temperature_c", "degC")
         flip_effect = {a: 0.0 for a in axes}
         adc_use = {a: 0.0 for a in axes}
         for heading in (0.0, 90.0):
@@ -136,7 +167,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         capture = capture_turntable(board, stage, angles, averaging=settings.averaging,
                                     progress=lambda d, t, note: step("capture", d, t, note))
         outcome.capture = capture
-        outcome.run.capture_csv = capture.to_csv_text()
+        run.capture_csv = capture.to_csv_text()
         # --- fit
         step("fit")
         m = capture.field_array()[:, :2]
@@ -151,17 +182,18 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         if collect.failed:
             raise _StopAfterFailure("fit")  # a board out of limits keeps the calibration it had
         record = record_from_fit(fit, created_by=f"compass-bench {__version__} station", board_serial=info.serial_number)
-        outcome.run.fit = {"model": fit.model.name, "offset": list(fit.offset), "matrix": [list(r) for r in fit.matrix],
-                           "field_strength": fit.field_strength, "residual_rms": fit.residual_rms,
-                           "coverage": fit.coverage, "offset_sigma": list(fit.offset_sigma)}
+        run.fit = {"model": fit.model.name, "offset": list(fit.offset), "matrix": [list(r) for r in fit.matrix],
+                   "field_strength": fit.field_strength, "residual_rms": fit.residual_rms,
+                   "coverage": fit.coverage, "offset_sigma": list(fit.offset_sigma)}
         # --- write into the board and read back
         step("write")
+        wrote = True
         board.cal_write(record.pack(), record.format)
         stored = board.cal_read()
         if stored is None:
             raise CompassError("the board holds no calibration after the write", port=board.port)
         held = CalibrationRecord.unpack(stored[1])
-        outcome.run.calibration = held.to_json_dict()
+        run.calibration = held.to_json_dict()
         # --- verify at reference angles with what the board now holds
         verify_angles = [22.5 + k * 360.0 / settings.verify_angles for k in range(settings.verify_angles)]
         errors = []
@@ -176,28 +208,60 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         collect.add("verify_max_error_deg", float(np.max(np.abs(errors))), "deg")
         collect.add("verify_rms_error_deg", float(np.sqrt(np.mean(np.square(errors)))), "deg")
         stage.move_to(0.0)
+        step("judge")
+        run.verdict = run_verdict(r.verdict for r in collect.rows)
+        run.failed_step = "verify" if run.verdict is Verdict.FAIL else ""
     except _StopAfterFailure as exc:
-        outcome.run.error = f"stopped after {exc}: limits failed, no calibration written"
+        run.verdict, run.failed_step = Verdict.FAIL, str(exc)
+        run.error = f"stopped after {exc}: limits failed, no calibration written"
     except FitRefused as exc:
-        outcome.run.error = f"{step_now}: {exc}"
+        run.verdict, run.failed_step = Verdict.FAIL, step_now
+        run.error = f"{step_now}: {exc}"
         collect.rows.append(MeasurementRow(exc.gate.name.replace(" ", "_"), exc.gate.value, "", None, exc.gate.threshold,
-                                           Verdict.FAIL))
-    except LinkError:
-        raise  # the board went away mid-run: not a verdict; the station waits and runs it again
-    except CompassError as exc:
-        outcome.run.error = f"{step_now}: {exc}"
-    step("judge")
-    outcome.run.measurements = collect.rows
-    stopped_on_error = outcome.run.error and not outcome.run.error.startswith("stopped after")
-    outcome.run.failed_limits = collect.failed + ([f"step:{step_now}"] if stopped_on_error else [])
-    if outcome.run.failed_limits:
-        outcome.run.verdict = Verdict.FAIL
-    elif any(r.verdict is Verdict.MARGINAL for r in collect.rows):
-        outcome.run.verdict = Verdict.MARGINAL
-    else:
-        outcome.run.verdict = Verdict.PASS
-    outcome.run.finished_utc = _utc()
+                                           Judgement.FAIL))
+    except (RunAborted, KeyboardInterrupt):
+        run.verdict, run.failed_step = Verdict.ABORTED, step_now
+        run.error = f"{step_now}: stopped by the operator"
+    except LinkError as exc:
+        run.verdict, run.failed_step = Verdict.ERROR, step_now
+        run.error = f"{step_now}: {exc}"
+        outcome.link_lost = True  # the station waits for the port and runs the board again
+    except CompassError as exc:  # the stage, the board's replies, a board that reset mid-command
+        run.verdict, run.failed_step = Verdict.ERROR, step_now
+        run.error = f"{step_now}: {exc}"
+    except Exception as exc:  # a bug in this tool: still a recorded run, and said so
+        run.verdict, run.failed_step = Verdict.ERROR, step_now
+        run.error = f"{step_now}: internal error: {type(exc).__name__}: {exc}"
+    with abort.deferred() if abort is not None else contextlib.nullcontext():
+        run.measurements = collect.rows
+        run.failed_limits = collect.failed
+        run.verify = list(outcome.verify)
+        run.calibration_state = _settle_calibration(board, run, before, wrote)
+        run.finished_utc = _utc()
+        if finish is not None:
+            finish(outcome)
     return outcome
+
+
+def _settle_calibration(board: CompassBoard, run: RunRecord, before: tuple[int, bytes] | None,
+                        wrote: bool) -> CalibrationState:
+    """What the board holds now; a run that wrote and did not pass puts the earlier record back."""
+    if not wrote:
+        return CalibrationState.OLD if before is not None else CalibrationState.NONE
+    if run.verdict.passed:
+        return CalibrationState.NEW
+    try:
+        now = board.cal_read()
+        if now == before:
+            return CalibrationState.OLD if before is not None else CalibrationState.NONE
+        if before is not None:
+            board.cal_write(before[1], before[0])
+            return CalibrationState.RESTORED
+        board.cal_erase()
+        return CalibrationState.NONE
+    except CompassError as exc:
+        run.error += f"; the board's calibration could not be checked or put back: {exc}"
+        return CalibrationState.UNKNOWN
 
 
 def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int = 8, averaging: int = 16
@@ -219,18 +283,27 @@ def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int 
     collect.add("verify_max_error_deg", float(np.max(np.abs(errs))), "deg")
     collect.add("verify_rms_error_deg", float(np.sqrt(np.mean(errs ** 2))), "deg")
     stage.move_to(0.0)
-    verdict = Verdict.FAIL if collect.failed else (
-        Verdict.MARGINAL if any(r.verdict is Verdict.MARGINAL for r in collect.rows) else Verdict.PASS)
-    return verdict, collect.rows, points
+    return run_verdict(r.verdict for r in collect.rows), collect.rows, points
 
 
-def banner(verdict: Verdict, serial: str, failed: list[str]) -> str:
-    """The big, unambiguous end of a run, naming every failed limit."""
-    word = {"PASS": "PASS", "MARGINAL": "PASS (MARGINAL)", "FAIL": "FAIL"}[verdict.value]
+def banner(verdict: Verdict, serial: str, failed: list[str], failed_step: str = "",
+           calibration_state: CalibrationState | None = None, error: str = "") -> str:
+    """The big, unambiguous end of a run, naming every failed limit, the step it stopped in and what
+    the board holds now."""
+    word = {"PASS": "PASS", "MARGINAL": "PASS (MARGINAL)", "FAIL": "FAIL", "ERROR": "ERROR (station, stage or link)",
+            "ABORTED": "ABORTED (stopped by the operator)"}[verdict.value]
     line = "=" * 60
     text = [line, f"  {word}   board {serial}", line]
+    extra = []
     if failed:
-        text.insert(2, "  failed: " + ", ".join(failed))
+        extra.append("  failed: " + ", ".join(failed))
+    if failed_step:
+        extra.append(f"  stopped in: {failed_step}")
+    if error and not verdict.judged:
+        extra.append(f"  error: {error.split(': ', 1)[-1] if error.startswith(failed_step + ': ') else error}")
+    if calibration_state is not None:
+        extra.append(f"  calibration: {calibration_state.value}")
+    text[2:2] = extra
     return "\n".join(text)
 
 

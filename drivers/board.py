@@ -51,6 +51,7 @@ class BoardInfo:
     max_payload: int
     max_averaging: int
     cal_capacity: int
+    temperature: bool = True  # a temperature sensor is fitted (Feature.TEMPERATURE)
 
     @classmethod
     def from_reply(cls, r: m.IdentifyReply) -> BoardInfo:
@@ -61,7 +62,7 @@ class BoardInfo:
                    bool(r.features & m.Feature.ACCELEROMETER), r.adc_bits, r.adc_full_scale_v, r.preamp_gain,
                    r.sensor_supply_v, r.dac_bits, r.dac_full_scale_ma,
                    tuple(factors[a] for a in axes), r.flip_current_a, r.conversion_time_us, r.flip_settle_us,
-                   r.max_payload, r.max_averaging, r.cal_capacity)
+                   r.max_payload, r.max_averaging, r.cal_capacity, bool(r.features & m.Feature.TEMPERATURE))
 
     @property
     def adc_lsb_v(self) -> float:
@@ -101,6 +102,7 @@ class BoardInfo:
             "flip_current_a": self.flip_current_a, "conversion_time_us": self.conversion_time_us,
             "flip_settle_us": self.flip_settle_us, "max_payload": self.max_payload,
             "max_averaging": self.max_averaging, "cal_capacity": self.cal_capacity,
+            "temperature": self.temperature,
         }
 
 

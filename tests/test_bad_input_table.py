@@ -71,7 +71,7 @@ def _argv(name: str, tmp_path) -> list[str]:
         return ["info", "--port", f"mock://?profile={path}"]
     if name.startswith("limits: low above high"):
         path = tmp_path / "limits.toml"
-        path.write_text('version = "x"\n[limits.a]\nlow = 2\nhigh = 1\n')
+        path.write_text('version = "x"\n[limits.hard_iron_pct]\nlow = 2\nhigh = 1\n')
         return ["calibrate", "--port", "mock://", "--stage", "mock", "--limits", str(path), "--out", str(tmp_path)]
     if name.startswith("capture file"):
         path = tmp_path / "c.csv"

@@ -90,7 +90,10 @@ def test_station_resumes_a_fixture_when_its_port_returns(tmp_path, capsys, port:
     assert ("device disconnected" in err or "no acknowledge" in err) and "is back: resuming" in err
     from bench.results import ResultsStore
     runs = ResultsStore(db).runs()
-    assert len(runs) == 1 and runs[0]["verdict"] in ("PASS", "MARGINAL")  # one whole record, not a torn one
+    # every run that started is recorded: the one the unplug ended (ERROR, its step named), then the whole one
+    assert [r["verdict"] for r in runs[:-1]] == ["ERROR"] * (len(runs) - 1) and len(runs) >= 2
+    assert all(r["failed_step"] and r["calibration_state"] in ("none", "unknown") for r in runs[:-1])
+    assert runs[-1]["verdict"] in ("PASS", "MARGINAL") and runs[-1]["calibration_state"] == "new"
 
 
 def test_i2c_faults_never_give_a_wrong_reading() -> None:

@@ -15,7 +15,8 @@ import pytest
 
 from bench.cli import EXIT_USAGE, main
 from bench.cli.station_cmds import EXIT_BOARD_FAILED
-from bench.limits import LimitsError, Verdict, load_limits
+from bench.limits import Judgement, LimitsError, load_limits
+from bench.outcome import EXIT_ERROR
 from bench.results import ResultsError, ResultsStore, cpk, parse_db_url
 from bench.stages import ManualStage, StageError
 
@@ -153,7 +154,7 @@ def test_several_fixtures_at_once_one_of_them_unplugged(tmp_path, capsys) -> Non
     code, out, err = run(capsys, "calibrate", "--fixture", "mock://?profile=typical&seed=11=mock",
                          "--fixture", "mock://?profile=typical&seed=12=mock", "--fixture", "/dev/ttyNOPE-7=mock",
                          "--db", db, "--out", str(tmp_path), "--json")
-    assert code == EXIT_BOARD_FAILED  # the missing fixture is reported ...
+    assert code == EXIT_ERROR  # the missing fixture is a station error, the worst of the three ...
     assert "ttyNOPE-7" in err
     runs = ResultsStore(db).runs()
     assert sorted(r["board_serial"] for r in runs) == ["SIM-0000000B", "SIM-0000000C"]  # ... the others ran
@@ -208,10 +209,11 @@ def test_cpk() -> None:
 @pytest.mark.parametrize("text, fragment", [
     ("", "needs a version"),
     ('version = "x"\n', r"needs a \[limits\.NAME\]"),
-    ('version = "x"\n[limits.a]\nunit = "A/m"\n', "needs low, high or both"),
-    ('version = "x"\n[limits.a]\nlow = 2\nhigh = 1\n', "low 2 is above high 1"),
-    ('version = "x"\n[limits.a]\nlow = "one"\n', "not a finite number"),
-    ('version = "x"\n[limits.a]\nlow = 1\nbogus = 2\n', "unknown key 'bogus'"),
+    ('version = "x"\n[limits.hard_iron_pct]\nunit = "A/m"\n', "needs low, high or both"),
+    ('version = "x"\n[limits.hard_iron_pct]\nlow = 2\nhigh = 1\n', "low 2 is above high 1"),
+    ('version = "x"\n[limits.hard_iron_pct]\nlow = "one"\n', "not a finite number"),
+    ('version = "x"\n[limits.hard_iron_pct]\nlow = 1\nbogus = 2\n', "unknown key 'bogus'"),
+    ('version = "x"\n[limits.hard_iron_pc]\nhigh = 60\n', "no such measurement.*did you mean 'hard_iron_pct'"),
     ('version = "x"\n[limits.a\n', "not valid TOML"),
 ])
 def test_bad_limits_files_are_named(tmp_path, text: str, fragment: str) -> None:
@@ -223,10 +225,10 @@ def test_bad_limits_files_are_named(tmp_path, text: str, fragment: str) -> None:
 
 def test_limit_verdicts() -> None:
     limit = load_limits().get("offset_x_mv_per_v")
-    assert limit.judge(0.0) is Verdict.PASS
-    assert limit.judge(1.4) is Verdict.MARGINAL
-    assert limit.judge(1.6) is Verdict.FAIL
-    assert limit.judge(float("nan")) is Verdict.FAIL
+    assert limit.judge(0.0) is Judgement.PASS
+    assert limit.judge(1.4) is Judgement.MARGINAL
+    assert limit.judge(1.6) is Judgement.FAIL
+    assert limit.judge(float("nan")) is Judgement.FAIL
 
 
 @pytest.mark.parametrize("url, fragment", [

@@ -11,12 +11,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..limits import Limits, LimitsError, Verdict, load_limits
+from ..limits import Limits, LimitsError, load_limits
+from ..outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
 from ..progress import ProgressBar
 from ..results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
 from .context import EXIT_OK, UsageError, emit, open_port, open_stage, port_of
 
-EXIT_BOARD_FAILED = 1
+EXIT_BOARD_FAILED = EXIT_FAIL  # kept for callers of the earlier name
 
 
 @dataclass(frozen=True)
@@ -73,13 +74,13 @@ def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
 
 def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits: Limits, store: ResultsStore,
                  out_dir: Path, settings_kw: dict, outcomes: list, lock: threading.Lock, quiet: bool,
-                 prefix: str) -> None:
+                 prefix: str, abort: AbortSwitch) -> None:
+    from ..report import board_report
+    from ..station import BoardOutcome, StationSettings, banner, calibrate_board
+
     import time
 
     from drivers import LinkError
-
-    from ..report import board_report
-    from ..station import StationSettings, banner, calibrate_board
 
     def say(text: str) -> None:
         with lock:
@@ -87,11 +88,33 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
 
     ever_opened = False  # only a port seen before is waited for: a wrong name fails at once
     for cycle in range(1, cycles + 1):
+        if abort.requested.is_set():
+            break
         port = fixture.port.replace("{n}", str(cycle))
         bar = ProgressBar(f"{prefix}calibrate", quiet=quiet)
-        outcome = None
+
+        def finish(outcome: BoardOutcome) -> None:
+            """Record, report and print one run: Ctrl-C is held off until all three are done."""
+            bar(0, 1, "record")
+            run_id = store.record(outcome.run)  # committed before the next board: the source of truth
+            bar(0, 1, "report")
+            html_path, _ = board_report(outcome, out_dir)
+            run = outcome.run
+            with lock:
+                outcomes.append(("run", fixture.name, run, run_id, cycle))
+                if args.json:
+                    data = run.as_dict()
+                    data["report_html"] = str(html_path)
+                    data["run_id"] = run_id
+                    print(json.dumps(data), flush=True)
+                else:
+                    print(banner(run.verdict, run.board_serial, run.failed_limits, run.failed_step,
+                                 run.calibration_state, run.error), flush=True)
+                    print(f"{prefix}report: {html_path}", flush=True)
+
+        done = False
         waited_since: float | None = None
-        while outcome is None:
+        while not done and not abort.requested.is_set():
             try:
                 board = open_port(port, timeout_s=args.timeout)
             except LinkError as exc:
@@ -101,14 +124,14 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                     say(f"compass-bench: error: {exc}")
                     if args.replug_wait <= 0 or not ever_opened:
                         with lock:
-                            outcomes.append(("error", fixture.name, str(exc)))
+                            outcomes.append(("error", fixture.name, exc))
                         break
                     say(f"waiting up to {args.replug_wait:g} s for {port} to come back")
                     waited_since = now
                 elif now - waited_since > args.replug_wait:
                     say(f"compass-bench: error: {port} did not come back within {args.replug_wait:g} s")
                     with lock:
-                        outcomes.append(("error", fixture.name, str(exc)))
+                        outcomes.append(("error", fixture.name, exc))
                     break
                 time.sleep(0.2)
                 continue
@@ -119,32 +142,19 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
             try:
                 stage = open_stage(fixture.stage, board, axis=args.stage_axis, settle_s=args.stage_settle)
                 settings = StationSettings(fixture=fixture.name, **settings_kw)
-                outcome = calibrate_board(board, stage, limits, settings,
+                outcome = calibrate_board(board, stage, limits, settings, abort=abort, finish=finish,
                                           progress=lambda step, d, t, note: bar(d, t, f"{step} {note}".strip()))
-                stage.close()
-            except LinkError as exc:
-                say(f"compass-bench: error: {exc} (the board is run again when the port returns)")
-                waited_since = time.monotonic() if args.replug_wait > 0 else None
-                if args.replug_wait <= 0:
-                    with lock:
-                        outcomes.append(("error", fixture.name, str(exc)))
-                    break
+                try:
+                    stage.close()
+                except Exception:  # the run is recorded; a stage that will not close is not a second verdict
+                    pass
             finally:
                 board.close()
-        if outcome is None:
-            continue
-        run_id = store.record(outcome.run)  # committed before the next board
-        html_path, _ = board_report(outcome, out_dir)
-        with lock:
-            outcomes.append(("run", fixture.name, outcome.run, run_id))
-            if args.json:
-                data = outcome.run.as_dict()
-                data["report_html"] = str(html_path)
-                data["run_id"] = run_id
-                print(json.dumps(data), flush=True)
-            else:
-                print(banner(outcome.run.verdict, outcome.run.board_serial, outcome.run.failed_limits), flush=True)
-                print(f"{prefix}report: {html_path}", flush=True)
+            done = True
+            if outcome.link_lost and args.replug_wait > 0 and not abort.requested.is_set():
+                say(f"compass-bench: error: {outcome.run.error} (the board is run again when the port returns)")
+                waited_since = time.monotonic()
+                done = False
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -156,6 +166,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     store = _store(db)
     if args.boards < 1:
         raise UsageError(f"--boards {args.boards}: must be 1 or more")
+    from ..station import min_capture_steps
+    if args.steps < min_capture_steps():
+        raise UsageError(f"--steps {args.steps}: the fit needs at least {min_capture_steps()} turntable steps "
+                         f"to cover the circle (default 36)")
     out_dir = Path(args.out)
     settings_kw = {"station_id": args.station_id or station.get("station_id", "station"),
                    "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps}
@@ -164,25 +178,29 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     quiet = args.json or len(fixtures) > 1
     threads = []
     errors: list[BaseException] = []
+    abort = AbortSwitch()
 
     def worker(fixture: Fixture) -> None:
         try:
             _run_fixture(fixture, args.boards, args, limits, store, out_dir, settings_kw, outcomes, lock, quiet,
-                         f"[fixture {fixture.name}] " if len(fixtures) > 1 else "")
+                         f"[fixture {fixture.name}] " if len(fixtures) > 1 else "", abort)
         except BaseException as exc:  # one fixture's failure must not stop the others
             errors.append(exc)
             with lock:
                 print(f"[fixture {fixture.name}] compass-bench: error: {exc}", file=sys.stderr, flush=True)
 
-    if len(fixtures) == 1:
-        _run_fixture(fixtures[0], args.boards, args, limits, store, out_dir, settings_kw, outcomes, lock, quiet, "")
-    else:
-        for fixture in fixtures:
-            t = threading.Thread(target=worker, args=(fixture,), name=f"fixture-{fixture.name}")
-            t.start()
-            threads.append(t)
-        for t in threads:
-            t.join()
+    with abort:
+        if len(fixtures) == 1:
+            _run_fixture(fixtures[0], args.boards, args, limits, store, out_dir, settings_kw, outcomes, lock, quiet,
+                         "", abort)
+        else:
+            for fixture in fixtures:
+                t = threading.Thread(target=worker, args=(fixture,), name=f"fixture-{fixture.name}")
+                t.start()
+                threads.append(t)
+            for t in threads:
+                while t.is_alive():  # joined in slices, so Ctrl-C reaches the main thread's handler
+                    t.join(0.2)
     runs = [o for o in outcomes if o[0] == "run"]
     if len(fixtures) > 1 or args.boards > 1:
         mine = {o[2].run_uuid for o in runs}
@@ -193,9 +211,18 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     store.close()
     if any(isinstance(e, UsageError) for e in errors):
         raise next(e for e in errors if isinstance(e, UsageError))
-    if not runs or any(o[2].verdict is Verdict.FAIL for o in runs) or any(o[0] == "error" for o in outcomes):
-        return EXIT_BOARD_FAILED
-    return EXIT_OK
+    not_run = [o[2] for o in outcomes if o[0] == "error"]
+    if not runs and not_run and len(fixtures) == 1 and not abort.requested.is_set():
+        raise not_run[0]  # no run started: the port's own error and exit code (3, 4, 5)
+    last: dict[tuple[str, int], Verdict] = {}
+    for o in runs:  # a board run again after its link came back: its last run is its outcome
+        last[(o[1], o[4])] = o[2].verdict
+    verdicts = list(last.values())
+    # a fixture that never started or did not come back, beside others that ran: the station failed
+    verdicts += [Verdict.ERROR] * len(not_run) + [Verdict.ERROR] * len(errors)
+    if abort.requested.is_set():
+        verdicts.append(Verdict.ABORTED)
+    return worst_exit_code(verdicts)
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
@@ -210,7 +237,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         verdict, rows, points = verify_board(board, stage, limits)
         stage.close()
         serial = board.info.serial_number
-    failed = [r.name for r in rows if r.verdict is Verdict.FAIL]
+    failed = [r.name for r in rows if r.verdict.value == "FAIL"]
     data = {"serial_number": serial, "verdict": verdict.value, "failed_limits": failed,
             "measurements": {r.name: {"value": r.value, "low": r.low, "high": r.high, "verdict": r.verdict.value}
                              for r in rows},
@@ -236,8 +263,11 @@ def cmd_results(args: argparse.Namespace) -> int:
     data = {"runs": runs, "summary": summary}
     lines = [f"{r['id']:5d} {r['board_serial']:16s} {r['verdict']:8s} {r['finished_utc']} "
              f"{', '.join(r['failed_limits'])}" for r in runs]
-    y = summary["yield"]
-    lines.append(f"{summary['runs']} runs, yield {'-' if y is None else f'{y:.1%}'}")
+    y, fpy = summary["yield"], summary["first_pass_yield"]
+    counts = ", ".join(f"{n} {v}" for v, n in summary["by_verdict"].items() if n)
+    lines.append(f"{summary['runs']} runs ({counts or 'none'}), yield {'-' if y is None else f'{y:.1%}'} of "
+                 f"{summary['judged']} judged, first-pass yield {'-' if fpy is None else f'{fpy:.1%}'} of "
+                 f"{summary['boards']} boards")
     for name, p in summary["parameters"].items():
         c = "" if p["cpk"] is None else f" Cpk {p['cpk']:.2f}"
         lines.append(f"  {name:26s} mean {p['mean']:.5g} std {p['std']:.3g}{c}")
@@ -273,7 +303,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("results", parents=[common], help="list, filter, export and summarise station results")
     p.add_argument("--db", metavar="URL", help=f"results database (default {DEFAULT_DB_URL})")
     p.add_argument("--serial", help="only this board")
-    p.add_argument("--verdict", choices=("PASS", "MARGINAL", "FAIL"))
+    p.add_argument("--verdict", choices=tuple(v.value for v in Verdict))
     p.add_argument("--station-id")
     p.add_argument("--limit", type=int, help="at most this many runs")
     p.add_argument("--csv", metavar="FILE", help="export the runs as CSV")
