@@ -19,7 +19,8 @@ import enum
 import signal
 import sys
 import threading
-from typing import Any, Iterable, Iterator
+from collections.abc import Iterable, Iterator
+from typing import Any
 
 
 class Verdict(enum.Enum):
@@ -150,7 +151,7 @@ class AbortSwitch:
             if pending:
                 raise KeyboardInterrupt
 
-    def install(self) -> "AbortSwitch":
+    def install(self) -> AbortSwitch:
         if threading.current_thread() is threading.main_thread():
             self._previous = signal.signal(signal.SIGINT, self._handler)
         return self
@@ -160,7 +161,7 @@ class AbortSwitch:
             signal.signal(signal.SIGINT, self._previous)
             self._previous = None
 
-    def __enter__(self) -> "AbortSwitch":
+    def __enter__(self) -> AbortSwitch:
         return self.install()
 
     def __exit__(self, *exc: object) -> None:

@@ -279,7 +279,8 @@ class ResultsStore:
             params.append(station)
         text = ("SELECT id, run_uuid, board_serial, firmware_version, software_version, station_id, operator, fixture, "
                 "port, started_utc, finished_utc, limits_version, verdict, failed_limits, error, fit_json, "
-                "calibration_json, measurement_count, failed_step, calibration_state, verify_json FROM runs WHERE " + " AND ".join(where) + " ORDER BY id")
+                "calibration_json, measurement_count, failed_step, calibration_state, verify_json FROM runs WHERE "
+                + " AND ".join(where) + " ORDER BY id")
         if limit:
             text += f" LIMIT {int(limit)}"
         with self._lock:
@@ -287,8 +288,8 @@ class ResultsStore:
             rows = self._execute(cur, text, params).fetchall()
             out = []
             for r in rows:
-                ms = self._execute(cur, "SELECT name, value, unit, low, high, verdict FROM measurements WHERE run_id = ? "
-                                        "ORDER BY name", (r[0],)).fetchall()
+                ms = self._execute(cur, "SELECT name, value, unit, low, high, verdict FROM measurements "
+                                        "WHERE run_id = ? ORDER BY name", (r[0],)).fetchall()
                 out.append({
                     "id": r[0], "run_uuid": r[1], "board_serial": r[2], "firmware_version": r[3],
                     "software_version": r[4], "station_id": r[5], "operator": r[6], "fixture": r[7], "port": r[8],

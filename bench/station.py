@@ -89,6 +89,38 @@ def min_capture_steps() -> int:
     return max(limits.min_points_2d, limits.min_reference_points, math.ceil(limits.min_coverage_2d * 24))
 
 
+def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tuple[Axis, ...], averaging: int) -> None:
+    """Temperature, flip effect at two headings 90 deg apart, ADC use and the compensation coils' response."""
+    info = board.info
+    names = {Axis.X: "x", Axis.Y: "y"}
+    if info.temperature:
+        collect.add("temperature_c", board.read_temperature_c(), "degC")
+    else:
+        collect.not_measured("temperature_c", "degC")
+    flip_effect = {a: 0.0 for a in axes}
+    adc_use = {a: 0.0 for a in axes}
+    for heading in (0.0, 90.0):
+        stage.move_to(heading)
+        r = board.read_flipped(axes, averaging=averaging)
+        signal, _ = flip_signal(r.set_code, r.reset_code)
+        for i, a in enumerate(axes):
+            flip_effect[a] = max(flip_effect[a], abs(signal[i]) / codes_per_a_per_m_nominal(info))
+            level = max(abs(r.set_code[i]), abs(r.reset_code[i])) / info.adc_max_code * 100
+            adc_use[a] = max(adc_use[a], 100.0 if a in r.clipped else level)
+    for a in axes:
+        collect.add(f"flip_effect_{names[a]}_a_per_m", flip_effect[a], "A/m")
+        collect.add(f"adc_use_{names[a]}_pct", adc_use[a], "%")
+    base = np.array(read_field(board, averaging=averaging, axes=axes).field_a_per_m)
+    current_ma = 0.5
+    for i, a in enumerate(axes):
+        board.set_compensation_ma(a, current_ma)
+        moved = np.array(read_field(board, averaging=averaging, axes=axes).field_a_per_m)
+        board.set_compensation(a, 0)
+        expected = info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] * \
+            info.dac_code_to_ma(info.ma_to_dac_code(current_ma))
+        collect.add(f"coil_response_{names[a]}_ratio", (moved[i] - base[i]) / expected if expected else math.nan)
+
+
 def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
                     progress: Progress | None = None, abort: AbortSwitch | None = None,
                     finish: Finish | None = None) -> BoardOutcome:
@@ -127,32 +159,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         before = board.cal_read()
         # --- self-test: temperature, flip effect at two headings, coil response, ADC use
         step("self-test")
-        if info.temperature:
-            collect.add("temperature_c", board.read_temperature_c(), "degC")
-        else:
-            collect.not_measured("temperature_c", "degC")
-        flip_effect = {a: 0.0 for a in axes}
-        adc_use = {a: 0.0 for a in axes}
-        for heading in (0.0, 90.0):
-            stage.move_to(heading)
-            r = board.read_flipped(axes, averaging=settings.averaging)
-            signal, _ = flip_signal(r.set_code, r.reset_code)
-            for i, a in enumerate(axes):
-                flip_effect[a] = max(flip_effect[a], abs(signal[i]) / codes_per_a_per_m_nominal(info))
-                level = max(abs(r.set_code[i]), abs(r.reset_code[i])) / info.adc_max_code * 100
-                adc_use[a] = max(adc_use[a], 100.0 if a in r.clipped else level)
-        for a in axes:
-            collect.add(f"flip_effect_{names[a]}_a_per_m", flip_effect[a], "A/m")
-            collect.add(f"adc_use_{names[a]}_pct", adc_use[a], "%")
-        base = np.array(read_field(board, averaging=settings.averaging, axes=axes).field_a_per_m)
-        current_ma = 0.5
-        for i, a in enumerate(axes):
-            board.set_compensation_ma(a, current_ma)
-            moved = np.array(read_field(board, averaging=settings.averaging, axes=axes).field_a_per_m)
-            board.set_compensation(a, 0)
-            expected = info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] * \
-                info.dac_code_to_ma(info.ma_to_dac_code(current_ma))
-            collect.add(f"coil_response_{names[a]}_ratio", (moved[i] - base[i]) / expected if expected else math.nan)
+        _self_test(board, stage, collect, axes, settings.averaging)
         step("self-test", 1, 1)
         if collect.failed:
             raise _StopAfterFailure("self-test")
@@ -181,7 +188,8 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         outcome.raw, outcome.corrected, outcome.field_strength = m, fit.apply(m), fit.field_strength
         if collect.failed:
             raise _StopAfterFailure("fit")  # a board out of limits keeps the calibration it had
-        record = record_from_fit(fit, created_by=f"compass-bench {__version__} station", board_serial=info.serial_number)
+        record = record_from_fit(fit, created_by=f"compass-bench {__version__} station",
+                                 board_serial=info.serial_number)
         run.fit = {"model": fit.model.name, "offset": list(fit.offset), "matrix": [list(r) for r in fit.matrix],
                    "field_strength": fit.field_strength, "residual_rms": fit.residual_rms,
                    "coverage": fit.coverage, "offset_sigma": list(fit.offset_sigma)}
@@ -217,8 +225,8 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
     except FitRefused as exc:
         run.verdict, run.failed_step = Verdict.FAIL, step_now
         run.error = f"{step_now}: {exc}"
-        collect.rows.append(MeasurementRow(exc.gate.name.replace(" ", "_"), exc.gate.value, "", None, exc.gate.threshold,
-                                           Judgement.FAIL))
+        collect.rows.append(MeasurementRow(exc.gate.name.replace(" ", "_"), exc.gate.value, "", None,
+                                           exc.gate.threshold, Judgement.FAIL))
     except (RunAborted, KeyboardInterrupt):
         run.verdict, run.failed_step = Verdict.ABORTED, step_now
         run.error = f"{step_now}: stopped by the operator"

@@ -7,8 +7,7 @@ import json
 import pytest
 
 from bench.cli import EXIT_USAGE, main
-from bench.outcome import (EXIT_ABORTED, EXIT_ERROR, EXIT_FAIL, EXIT_PASS, AbortSwitch, Verdict, worst,
-                           worst_exit_code)
+from bench.outcome import EXIT_ABORTED, EXIT_ERROR, EXIT_FAIL, EXIT_PASS, AbortSwitch, Verdict, worst, worst_exit_code
 from bench.results import ResultsStore, summarise
 
 
@@ -68,7 +67,8 @@ def test_an_abort_is_recorded_with_its_step_and_the_verdict_printed(tmp_path, ca
     printed = json.loads(out.strip().splitlines()[-1])
     assert printed["verdict"] == "ABORTED" and printed["failed_step"] == "capture"
     stored = ResultsStore(db).runs()
-    assert [(r["verdict"], r["failed_step"], r["calibration_state"]) for r in stored] == [("ABORTED", "capture", "none")]
+    outcome = [(r["verdict"], r["failed_step"], r["calibration_state"]) for r in stored]
+    assert outcome == [("ABORTED", "capture", "none")]
 
 
 def test_schema_3_adds_the_outcome_columns(tmp_path) -> None:

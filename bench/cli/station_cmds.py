@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import threading
@@ -72,15 +73,19 @@ def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
     return fixtures, station
 
 
+def _show_step(bar: ProgressBar, step: str, done: int, total: int, note: str) -> None:
+    bar(done, total, f"{step} {note}".strip())
+
+
 def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits: Limits, store: ResultsStore,
                  out_dir: Path, settings_kw: dict, outcomes: list, lock: threading.Lock, quiet: bool,
                  prefix: str, abort: AbortSwitch) -> None:
-    from ..report import board_report
-    from ..station import BoardOutcome, StationSettings, banner, calibrate_board
-
     import time
 
     from drivers import LinkError
+
+    from ..report import board_report
+    from ..station import BoardOutcome, StationSettings, banner, calibrate_board
 
     def say(text: str) -> None:
         with lock:
@@ -93,7 +98,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
         port = fixture.port.replace("{n}", str(cycle))
         bar = ProgressBar(f"{prefix}calibrate", quiet=quiet)
 
-        def finish(outcome: BoardOutcome) -> None:
+        def finish(outcome: BoardOutcome, bar: ProgressBar = bar, cycle: int = cycle) -> None:
             """Record, report and print one run: Ctrl-C is held off until all three are done."""
             bar(0, 1, "record")
             run_id = store.record(outcome.run)  # committed before the next board: the source of truth
@@ -143,7 +148,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 stage = open_stage(fixture.stage, board, axis=args.stage_axis, settle_s=args.stage_settle)
                 settings = StationSettings(fixture=fixture.name, **settings_kw)
                 outcome = calibrate_board(board, stage, limits, settings, abort=abort, finish=finish,
-                                          progress=lambda step, d, t, note: bar(d, t, f"{step} {note}".strip()))
+                                          progress=functools.partial(_show_step, bar))
                 try:
                     stage.close()
                 except Exception:  # the run is recorded; a stage that will not close is not a second verdict
