@@ -9,6 +9,7 @@ do not depend on that sign.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -63,14 +64,17 @@ def interference_error_deg(interference_pct: float) -> float:
     return offset_error_deg(interference_pct)
 
 
+def _quantised_angle(amplitude: float, ex: float, ey: float, a: np.ndarray) -> np.ndarray:
+    return np.arctan2(amplitude * np.sin(a) + ey, amplitude * np.cos(a) + ex)
+
+
 def quantisation_error_deg(adc_bits: int, signal_fs_pct: float) -> float:
     """Worst case of ±½ LSB on both channels, signal amplitude at P % of the ADC's positive full scale."""
     amplitude = signal_fs_pct / 100.0 * (2 ** (adc_bits - 1) - 1)
     worst = 0.0
     for ex in (-0.5, 0.5):
         for ey in (-0.5, 0.5):
-            worst = max(worst, _max_error_deg(lambda a: np.arctan2(amplitude * np.sin(a) + ey,
-                                                                   amplitude * np.cos(a) + ex)))
+            worst = max(worst, _max_error_deg(functools.partial(_quantised_angle, amplitude, ex, ey)))
     return worst
 
 

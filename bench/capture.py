@@ -84,7 +84,7 @@ class Capture:
         names = self.columns()
         writer.writerow(names)
         for i in range(len(self)):
-            row = []
+            row: list[int | str] = []
             for name in names:
                 if name == "flagged":
                     row.append(int(self.flagged[i]))
@@ -192,15 +192,14 @@ def coverage(capture: Capture) -> tuple[float, str]:
 
 
 def _ranges(sectors: list[int]) -> str:
-    out, start, prev = [], None, None
-    for s in sectors + [None]:
-        if start is None:
-            start = prev = s
-        elif s is not None and s == prev + 1:
-            prev = s
+    out: list[str] = []
+    runs: list[list[int]] = []
+    for s in sectors:
+        if runs and s == runs[-1][-1] + 1:
+            runs[-1].append(s)
         else:
-            out.append(f"{start * 15}-{(prev + 1) * 15} deg")
-            start = prev = s
+            runs.append([s])
+    out = [f"{run[0] * 15}-{(run[-1] + 1) * 15} deg" for run in runs]
     return ", ".join(out)
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -44,11 +45,11 @@ def _bridge_per_code(board: CompassBoard) -> float:
 
 def offsets(board: CompassBoard, out: Characterisation, repeats: int = 20, averaging: int = 16) -> None:
     per = _bridge_per_code(board)
-    values = []
+    readings = []
     for _ in range(repeats):
         r = board.read_flipped(averaging=averaging)
-        values.append(flip_signal(r.set_code, r.reset_code)[1] * per)
-    values = np.array(values)
+        readings.append(flip_signal(r.set_code, r.reset_code)[1] * per)
+    values = np.array(readings)
     for i, axis in enumerate(board.info.axes):
         out.figures[f"offset_{_name(axis)}_mv_per_v"] = float(values[:, i].mean())
         out.figures[f"offset_repeatability_{_name(axis)}_mv_per_v"] = float(values[:, i].std(ddof=1))
@@ -66,7 +67,9 @@ def coil_sweeps(board: CompassBoard, out: Characterisation, steps: int = 21, ave
         # find the usable current: step out until the ADC clips or the coil's range ends
         limit_ma = info.dac_full_scale_ma * 0.98
         currents = np.linspace(-limit_ma, limit_ma, steps)
-        up, down, clipped_at = [], [], []
+        up: list[tuple[float, Any, bool]] = []
+        down: list[tuple[float, Any, bool]] = []
+        clipped_at: list[float] = []
         for direction, store in ((currents, up), (currents[::-1], down)):
             for current in direction:
                 board.set_compensation_ma(axis, float(current))
@@ -96,7 +99,7 @@ def coil_sweeps(board: CompassBoard, out: Characterisation, steps: int = 21, ave
             if usable.any() else None
         out.figures[f"sweep_limit_{name}"] = "adc" if clipped_at else "coil range"
         out.series[f"sweep_{name}"] = np.column_stack([up_a[:, 0], up_a[:, 1], down_a[:, 1]])
-    if "bridge_to_adc_x_mv_per_v_per_ka_per_m" in out.figures and "bridge_to_adc_y_mv_per_v_per_ka_per_m" in out.figures:
+    if {"bridge_to_adc_x_mv_per_v_per_ka_per_m", "bridge_to_adc_y_mv_per_v_per_ka_per_m"} <= out.figures.keys():
         sx = out.figures["bridge_to_adc_x_mv_per_v_per_ka_per_m"]
         sy = out.figures["bridge_to_adc_y_mv_per_v_per_ka_per_m"]
         out.figures["delta_s_pct"] = (sy / sx - 1.0) * 100.0
@@ -190,7 +193,7 @@ def temperature_coefficients(board: CompassBoard, out: Characterisation, probes:
                          (info.coil_field_factor_a_per_m_per_ma[idx] * step_ma))
         rows.append([t] + gains + list(o0 * per))
         board.clock.sleep(0.5)
-    data = np.array(rows)
+    data: np.ndarray = np.array(rows)
     out.series["temperature_probes"] = data
     span = float(np.ptp(data[:, 0]))
     out.figures["temperature_span_k"] = span

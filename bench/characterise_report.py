@@ -36,7 +36,8 @@ def write_characterisation(result: Characterisation, directory: Path) -> dict[st
     write_atomic(paths["json"], json.dumps(figures, indent=1) + "\n")
     for name, data in result.series.items():
         path = directory / f"{name}.csv"
-        header = {"sweep": "current_ma,signal_up_code,signal_down_code", "spectrum": "frequency_hz,density_a_per_m_per_rthz",
+        header = {"sweep": "current_ma,signal_up_code,signal_down_code",
+                  "spectrum": "frequency_hz,density_a_per_m_per_rthz",
                   "allan": "tau_s,allan_deviation_a_per_m", "rotation": "heading_deg,vx_code,vy_code"}
         head = next((v for k, v in header.items() if name.startswith(k)), "")
         import io

@@ -223,8 +223,8 @@ def _algebraic_quadric(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         q[i, j] = q[j, i] = coef[k]
     lin = coef[len(pairs):]
     center = -np.linalg.solve(q, lin)
-    k = 1.0 + center @ q @ center
-    q = q / k
+    level = float(1.0 + center @ q @ center)  # the quadric's right-hand side, normalised to 1
+    q = q / level
     if np.any(np.linalg.eigvalsh(q) <= 0):
         raise FitRefused(Gate("ellipsoid definiteness", float(np.min(np.linalg.eigvalsh(q))), 0.0, False, ">"),
                          "the points do not lie on an ellipse/ellipsoid: too little rotation, or mixed data")
@@ -516,7 +516,8 @@ def align_to_gravity(result: FitResult, m: ArrayLike, accel_g: ArrayLike,
     for _ in range(20):
         ru = u @ rot.T
         r = np.einsum("ij,ij->i", down, ru) - k
-        jac_w = np.cross(ru, down)  # d/dw of d . (R (I + [w]x) u) = d . (R [w]x u) = (R u x d) . w for left perturbation
+        # d/dw of d . (R (I + [w]x) u) = d . (R [w]x u) = (R u x d) . w for left perturbation
+        jac_w = np.cross(ru, down)
         jac = np.column_stack([jac_w, -np.ones(len(u))])
         step, *_ = np.linalg.lstsq(jac, -r, rcond=None)
         rot = _rotvec_matrix(step[:3]) @ rot
@@ -525,8 +526,9 @@ def align_to_gravity(result: FitResult, m: ArrayLike, accel_g: ArrayLike,
             break
     ru = u @ rot.T
     dip_spread = float(np.std(np.degrees(np.arcsin(np.clip(np.einsum("ij,ij->i", down, ru), -1, 1)))))
-    notes = result.notes[:-1] + (f"misalignment resolved from gravity: dip {math.degrees(math.asin(np.clip(k, -1, 1))):.2f} "
-                                 f"deg, spread {dip_spread:.3f} deg",)
+    dip_deg = math.degrees(math.asin(np.clip(k, -1, 1)))
+    notes = result.notes[:-1] + (f"misalignment resolved from gravity: dip {dip_deg:.2f} deg, "
+                                 f"spread {dip_spread:.3f} deg",)
     extra = dict(result.extra)
     extra["dip_deg"] = math.degrees(math.asin(float(np.clip(k, -1, 1))))
     extra["dip_spread_deg"] = dip_spread

@@ -76,7 +76,8 @@ def board_report(outcome: BoardOutcome, directory: Path) -> tuple[Path, Path]:
         f"<td class='l'>{html.escape(m.unit)}</td><td>{'' if m.low is None else f'{m.low:g}'}</td>"
         f"<td>{'' if m.high is None else f'{m.high:g}'}</td><td class='l'>{m.verdict.value}</td></tr>"
         for m in run.measurements)
-    pictures = "".join(f"<h2>{html.escape(title)}</h2><img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>"
+    pictures = "".join(f"<h2>{html.escape(title)}</h2>"
+                       f"<img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>"
                        for title, b64 in _figures(outcome))
     failed = (f"<p><b>Failed:</b> {html.escape(', '.join(run.failed_limits))}</p>" if run.failed_limits else "")
     error = f"<p><b>Error:</b> {html.escape(run.error)}</p>" if run.error else ""

@@ -156,7 +156,7 @@ class ResultsStore:
             if path.parent and not path.parent.exists():
                 raise ResultsError(f"--db {url!r}: the folder {path.parent} does not exist")
             try:
-                self.conn = sqlite3.connect(target, timeout=30.0, check_same_thread=False, isolation_level=None)
+                self.conn: Any = sqlite3.connect(target, timeout=30.0, check_same_thread=False, isolation_level=None)
                 self.conn.execute("PRAGMA journal_mode=WAL")
                 self.conn.execute("PRAGMA synchronous=FULL")
                 self.conn.execute("PRAGMA foreign_keys=ON")
@@ -248,7 +248,7 @@ class ResultsStore:
                     run_id = int(cur.fetchone()[0])
                 else:
                     self._execute(cur, text, values)
-                    run_id = int(cur.lastrowid)
+                    run_id = int(cur.lastrowid or 0)
                 for m in run.measurements:
                     self._execute(cur, "INSERT INTO measurements (run_id, name, value, unit, low, high, verdict) "
                                        "VALUES (?, ?, ?, ?, ?, ?, ?)",

@@ -178,6 +178,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         # --- fit
         step("fit")
         m = capture.field_array()[:, :2]
+        assert capture.heading_deg is not None  # a turntable capture knows its angles
         fit = fit_reference_angle(m, capture.heading_deg, flags=capture.flagged)
         matrix = np.array(fit.matrix)
         sv = np.linalg.svd(matrix, compute_uv=False)

@@ -36,7 +36,8 @@ def main() -> None:
     per = {(r["points"], r["dims"]): r["us_per_point"] for r in rows}
     print(json.dumps({"rows": rows,
                       "ratio_per_point_100k_to_10k_3d": per[(100_000, 3)] / per[(10_000, 3)],
-                      "seconds_100k_3d": next(r["seconds"] for r in rows if r["points"] == 100_000 and r["dims"] == 3)}))
+                      "seconds_100k_3d": next(r["seconds"] for r in rows
+                                              if r["points"] == 100_000 and r["dims"] == 3)}))
 
 
 if __name__ == "__main__":

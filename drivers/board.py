@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from firmware_protocol import messages as m
 from firmware_protocol.crc import crc16_ccitt_false
@@ -23,6 +23,8 @@ from .serial_link import SerialLink
 from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport
 
 if TYPE_CHECKING:
+    from firmware_protocol.batch import BatchResult
+
     from .register_transport import RegisterTransport
 
 COMMAND_SLACK_S = 0.02  # PROTOCOL.md §6: response latency a board may add to the work itself
@@ -55,6 +57,7 @@ class BoardInfo:
 
     @classmethod
     def from_reply(cls, r: m.IdentifyReply) -> BoardInfo:
+        """The board's description from its IDENTIFY reply."""
         axes = m.mask_to_axes(r.axes_mask)
         factors = (r.coil_field_factor_x_a_per_m_per_ma, r.coil_field_factor_y_a_per_m_per_ma,
                    r.coil_field_factor_z_a_per_m_per_ma)
@@ -66,13 +69,16 @@ class BoardInfo:
 
     @property
     def adc_lsb_v(self) -> float:
+        """One ADC code in volts at the ADC input."""
         return self.adc_full_scale_v / float(1 << (self.adc_bits - 1))
 
     @property
     def adc_max_code(self) -> int:
+        """The largest positive ADC code."""
         return (1 << (self.adc_bits - 1)) - 1
 
     def code_to_v(self, code: float) -> float:
+        """ADC codes to volts at the ADC input."""
         return code * self.adc_lsb_v
 
     def code_to_bridge_mv_per_v(self, code: float) -> float:
@@ -80,17 +86,21 @@ class BoardInfo:
         return self.code_to_v(code) / self.preamp_gain / self.sensor_supply_v * 1000.0
 
     def dac_code_to_ma(self, code: int) -> float:
+        """A compensation DAC code to coil current in mA."""
         return code / float(1 << (self.dac_bits - 1)) * self.dac_full_scale_ma
 
     def ma_to_dac_code(self, current_ma: float) -> int:
+        """A coil current in mA to the nearest DAC code (not clamped)."""
         return int(round(current_ma / self.dac_full_scale_ma * float(1 << (self.dac_bits - 1))))
 
     @property
     def dac_code_range(self) -> tuple[int, int]:
+        """The DAC's lowest and highest code."""
         half = 1 << (self.dac_bits - 1)
         return -half, half - 1
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready form, as `compass-bench info --json` prints it."""
         return {
             "protocol_version": self.protocol_version, "firmware_version": self.firmware_version,
             "serial_number": self.serial_number, "boot_counter": self.boot_counter,
@@ -137,11 +147,14 @@ class AccelReading:
     z_g: float
 
     def as_tuple(self) -> tuple[float, float, float]:
+        """(x, y, z) in g."""
         return (self.x_g, self.y_g, self.z_g)
 
 
 @dataclass(frozen=True)
 class CalInfo:
+    """What CAL_INFO says of the stored calibration: valid, slot, generation, format, length, CRC."""
+
     valid: bool
     slot: int | None
     generation: int
@@ -153,6 +166,8 @@ class CalInfo:
 
 @dataclass(frozen=True)
 class BoardState:
+    """The volatile state the board reports (GET_STATE): polarity and compensation codes."""
+
     polarity: Polarity
     dac_codes: tuple[int, int, int]
     streaming: bool
@@ -160,6 +175,8 @@ class BoardState:
 
 @dataclass(frozen=True)
 class StreamConfig:
+    """What a started stream delivers: axes, flip, averaging and the period the board uses."""
+
     axes: tuple[Axis, ...]
     flip: bool
     averaging: int
@@ -214,6 +231,7 @@ class CompassBoard:
 
     @property
     def info(self) -> BoardInfo:
+        """The board's IDENTIFY description (asked once, on first use)."""
         if self._info is None:
             self.identify()
         assert self._info is not None
@@ -241,6 +259,11 @@ class CompassBoard:
 
     # --- commands -----------------------------------------------------------------------------
     def identify(self) -> BoardInfo:
+        """Ask the board who it is (IDENTIFY) and remember the answer.
+
+        Raises:
+            CompassError: the link failed, nothing answered in time, or the answer was not valid.
+        """
         reply = self.transport.request(m.Identify(), idempotent=True, work_s=COMMAND_SLACK_S).message
         assert isinstance(reply, m.IdentifyReply)
         self._info = BoardInfo.from_reply(reply)
@@ -256,11 +279,22 @@ class CompassBoard:
         return self.clock.monotonic() - start
 
     def flip(self, polarity: Polarity) -> None:
+        """Pulse the flip coils to ``polarity`` and wait the board's settle time.
+
+        Raises:
+            CompassError: the link failed, nothing answered in time, or the board refused.
+        """
         polarity = Polarity(polarity)
         self._request(m.Flip(polarity), work_s=self.info.flip_settle_us * 1e-6)
         self._applied.polarity = polarity
 
     def set_compensation(self, axis: Axis, dac_code: int) -> None:
+        """Set one axis's compensation coil DAC code.
+
+        Raises:
+            ValueError: the code is outside the DAC's range.
+            CompassError: the link failed, nothing answered in time, or the board refused.
+        """
         axis = self._axes([axis])[0]
         low, high = self.info.dac_code_range
         if not low <= dac_code <= high:
@@ -270,11 +304,23 @@ class CompassBoard:
         self._applied.dac_codes[axis] = int(dac_code)
 
     def set_compensation_ma(self, axis: Axis, current_ma: float) -> int:
+        """Set one axis's compensation current in mA; returns the DAC code used.
+
+        Raises:
+            ValueError: the current is outside the DAC's range.
+            CompassError: as set_compensation.
+        """
         code = self.info.ma_to_dac_code(current_ma)
         self.set_compensation(axis, code)
         return code
 
     def read_raw(self, axes: Iterable[Axis] | None = None, averaging: int = 1) -> RawReading:
+        """One polarity's levels of ``axes``, averaged over ``averaging`` conversions.
+
+        Raises:
+            ValueError: an averaging the board cannot do.
+            CompassError: the link failed, nothing answered in time, or the board refused.
+        """
         axes = self._axes(axes)
         self._check_averaging(averaging)
         reply = self._request(m.ReadRaw(m.axes_to_mask(axes), averaging),
@@ -288,11 +334,21 @@ class CompassBoard:
                           tuple(a for a in axes if reply.clipped_mask & a.bit))
 
     def read_temperature_c(self) -> float:
+        """The board's temperature sensor, in degrees C.
+
+        Raises:
+            CompassError: no sensor is fitted (DeviceError NOT_FITTED), or the command failed.
+        """
         reply = self._request(m.ReadTemperature(), work_s=self._conversion_s(1, 1))
         assert isinstance(reply, m.ReadTemperatureReply)
         return reply.temperature_mdeg_c / 1000.0
 
     def read_accel(self, averaging: int = 1) -> AccelReading:
+        """The accelerometer, in g.
+
+        Raises:
+            CompassError: no accelerometer is fitted, or the command failed.
+        """
         if not self.info.accelerometer:
             raise CompassError("no accelerometer is fitted on this board", port=self.port, command="READ_ACCEL")
         reply = self._request(m.ReadAccel(averaging), work_s=averaging * 1e-3)
@@ -300,6 +356,11 @@ class CompassBoard:
         return AccelReading(reply.x_ug / 1e6, reply.y_ug / 1e6, reply.z_ug / 1e6)
 
     def run_sequence(self, steps: Sequence[SequenceStep], repeat: int = 1) -> m.RunSequenceReply:
+        """Run flips and samples on the board in one command (PROTOCOL.md §4.8).
+
+        Raises:
+            CompassError: the link failed, nothing answered in time, or the board refused.
+        """
         work = 0.0
         for step in steps:
             if step.op == SequenceOp.FLIP:
@@ -335,6 +396,11 @@ class CompassBoard:
                               tuple(s / averaging for s in reset_sample.sums), clipped)
 
     def get_state(self) -> BoardState:
+        """The board's volatile state as it reports it (GET_STATE).
+
+        Raises:
+            CompassError: the command failed.
+        """
         reply = self._request(m.GetState())
         assert isinstance(reply, m.GetStateReply)
         return BoardState(Polarity(reply.polarity), (reply.dac_code_x, reply.dac_code_y, reply.dac_code_z),
@@ -351,6 +417,12 @@ class CompassBoard:
     # --- streaming ----------------------------------------------------------------------------
     def start_stream(self, axes: Iterable[Axis] | None = None, *, flip: bool = True, averaging: int = 1,
                      period_us: int = 0) -> StreamConfig:
+        """Start the board's stream (PROTOCOL.md §4.9); returns what it will deliver.
+
+        Raises:
+            ValueError: an averaging or period the board cannot do.
+            CompassError: the command failed.
+        """
         axes = self._axes(axes)
         self._check_averaging(averaging)
         flags = m.StreamFlag.FLIP if flip else m.StreamFlag.NONE
@@ -365,23 +437,28 @@ class CompassBoard:
         return reply.samples_sent, reply.samples_dropped
 
     def stream_frames(self, timeout_s: float = 0.1) -> list[m.StreamData]:
+        """The STREAM_DATA frames received within ``timeout_s``."""
         return self.transport.stream_frames(timeout_s)
 
-    def read_stream_batch(self, timeout_s: float = 0.05):
+    def read_stream_batch(self, timeout_s: float = 0.05) -> BatchResult:
         """The stream at wire speed: numpy arrays of every sample received (firmware_protocol.batch).
 
         Over I2C the FIFO's frames are turned into the same result.
         """
-        reader = getattr(self.transport, "read_stream_batch", None)
-        if reader is not None:
-            return reader(timeout_s)
         from firmware_protocol.batch import decode_stream_buffer
+        if isinstance(self.transport, FramedTransport):
+            return self.transport.read_stream_batch(timeout_s)
         frames = self.transport.stream_frames(timeout_s)
         wire = b"".join(m.encode_message(f, 0) for f in frames)
         return decode_stream_buffer(wire)
 
     # --- calibration storage ------------------------------------------------------------------
     def cal_info(self) -> CalInfo:
+        """What the board says of its stored calibration (CAL_INFO).
+
+        Raises:
+            CompassError: the command failed.
+        """
         r = self._request(m.CalInfo())
         assert isinstance(r, m.CalInfoReply)
         return CalInfo(bool(r.valid), None if r.active_slot == 0xFF else r.active_slot, r.generation, r.length,
@@ -427,10 +504,16 @@ class CompassBoard:
         return r.generation
 
     def cal_erase(self) -> None:
+        """Erase the stored calibration (CAL_ERASE).
+
+        Raises:
+            CompassError: the command failed.
+        """
         self._request(m.CalErase(), work_s=0.05)
 
     # --- life cycle ---------------------------------------------------------------------------
     def close(self) -> None:
+        """Close the link; the board keeps its state."""
         self.transport.close()
 
     def __enter__(self) -> CompassBoard:
@@ -442,7 +525,7 @@ class CompassBoard:
 
 def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
                retries: int = DEFAULT_RETRIES, identify: bool = True, baudrate: int = 115200,
-               serial_instance=None, i2c_bus=None) -> CompassBoard:
+               serial_instance: Any = None, i2c_bus: Any = None) -> CompassBoard:
     """Open the board on ``port``.
 
     - a device path or any pyserial URL (``mock://`` once ``mocks.register()`` ran): serial;
@@ -466,7 +549,8 @@ def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFA
             netloc = port.split("://", 1)[1].split("?", 1)[0]
             address = parse_address(netloc, port) if netloc else 0x2C
             bus = i2c_bus
-        transport = RegisterTransport(I2CLink(port, bus, address, clock), clock=clock, timeout_s=timeout_s)
+        transport: FramedTransport | RegisterTransport = RegisterTransport(
+            I2CLink(port, bus, address, clock), clock=clock, timeout_s=timeout_s)
     else:
         link = SerialLink(port, baudrate=baudrate, serial_instance=serial_instance)
         transport = FramedTransport(link, clock=clock, timeout_s=timeout_s, retries=retries)

@@ -41,6 +41,8 @@ AXES = "XYZA"
 
 
 class GrblError(CompassError):
+    """GRBL answered a command with error:N; the code is named from GRBL 1.1's error table."""
+
     def __init__(self, code: int, port: str, command: str) -> None:
         self.code = code
         super().__init__(f"GRBL error:{code}: {GRBL_ERRORS.get(code, 'see the GRBL error table')}", port=port,
@@ -48,6 +50,8 @@ class GrblError(CompassError):
 
 
 class GrblAlarm(CompassError):
+    """GRBL raised ALARM:N; the code is named from GRBL 1.1's alarm table."""
+
     def __init__(self, code: int, port: str, command: str = "") -> None:
         self.code = code
         super().__init__(f"GRBL ALARM:{code}: {GRBL_ALARMS.get(code, 'see the GRBL alarm table')}; check the "
@@ -55,6 +59,8 @@ class GrblAlarm(CompassError):
 
 
 class GrblStage:
+    """A turntable on a GRBL 1.1 controller, turned through one of its axes (degrees as GRBL's mm)."""
+
     supports_tilt = False
 
     def __init__(self, port: str, *, axis: str = "X", clock: Clock | None = None, baudrate: int = 115200,
@@ -159,6 +165,12 @@ class GrblStage:
 
     # --- the Stage interface --------------------------------------------------------------------
     def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
+        """Turn to ``heading_deg`` and wait until GRBL reports Idle there.
+
+        Raises:
+            GrblError, GrblAlarm: the controller refused or alarmed.
+            StageError: the table did not arrive in time or stopped elsewhere.
+        """
         target = float(heading_deg)
         gcode = f"G0 {self.axis}{target:.3f}"
         self.command(gcode)
@@ -179,6 +191,7 @@ class GrblStage:
             self.clock.sleep(self.poll_s)
 
     def close(self) -> None:
+        """Close the controller's port."""
         try:
             self.serial.close()
         except (serial.SerialException, OSError):

@@ -7,6 +7,7 @@ package works on machines without it (and the simulator hands in a bus of its ow
 from __future__ import annotations
 
 import errno
+from collections.abc import Callable
 from typing import Any
 
 from firmware_protocol import registers as r
@@ -35,6 +36,11 @@ def parse_i2c_port(port: str) -> tuple[int, int]:
 
 
 def parse_address(text: str, port: str) -> int:
+    """A 7-bit I2C address from text (decimal or 0x hex).
+
+    Raises:
+        PortSpecError: not a number, or outside 0x08..0x77.
+    """
     try:
         address = int(text, 0)
     except ValueError:
@@ -45,6 +51,12 @@ def parse_address(text: str, port: str) -> int:
 
 
 def open_smbus(bus: int, port: str) -> Any:
+    """Open /dev/i2c-BUS with smbus2.
+
+    Raises:
+        PortSpecError: smbus2 is not installed.
+        LinkError: the bus cannot be opened.
+    """
     try:
         import smbus2
     except ImportError:
@@ -62,6 +74,8 @@ def open_smbus(bus: int, port: str) -> Any:
 
 
 class I2CLink:
+    """Register reads and writes to one I2C target, PEC and CRC-16 checked, NACKs and damage retried."""
+
     def __init__(self, port: str, bus: Any, address: int, clock: Clock, *, attempts: int = 10) -> None:
         self.port = port
         self.bus = bus
@@ -72,11 +86,11 @@ class I2CLink:
         self.nacks = 0
         self.retries = 0
 
-    def _msgs(self):
+    def _msgs(self) -> Any:
         from smbus2 import i2c_msg  # only the message type: no bus is opened
         return i2c_msg
 
-    def _transfer(self, what: str, action) -> Any:
+    def _transfer(self, what: str, action: Callable[[], Any]) -> Any:
         last: Exception | None = None
         for attempt in range(self.attempts):
             if attempt:
@@ -108,7 +122,8 @@ class I2CLink:
             self.bus.i2c_rdwr(write, read)
             return r.decode_read_reply(self.address, reg, bytes(read), size)
 
-        return self._transfer(f"read {r.Reg(reg).name}", action)
+        data: bytes = self._transfer(f"read {r.Reg(reg).name}", action)
+        return data
 
     def write(self, reg: int, data: bytes, *, retry: bool = True) -> None:
         """Write a register; a NACK (the target refused a damaged write) is repeated if ``retry``."""
@@ -128,6 +143,7 @@ class I2CLink:
             self.attempts = saved
 
     def close(self) -> None:
+        """Close the bus."""
         try:
             self.bus.close()
         except Exception:

@@ -29,11 +29,15 @@ class _BoardReset(Exception):
 
 @dataclass
 class RegisterStats:
+    """Counters of the I2C transport: commands, retries, integrity errors, NACKs."""
+
     requests: int = 0
     polls: int = 0
 
 
 class RegisterTransport:
+    """The board's messages over the I2C register file (PROTOCOL.md §7): the same requests as serial."""
+
     def __init__(self, link: I2CLink, *, clock: Clock, timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
         self.link = link
         self.port = link.port
@@ -88,6 +92,13 @@ class RegisterTransport:
 
     # --- requests -----------------------------------------------------------------------------
     def request(self, message: m.Message, *, idempotent: bool, work_s: float = 0.0) -> Reply:
+        """Carry out one request through the registers and return its reply.
+
+        Raises:
+            CompassTimeoutError: the board stayed busy past the deadline.
+            DeviceError: the board reported an error.
+            LinkError: the bus failed.
+        """
         name = m.MessageType(message.TYPE).name
         self.stats.requests += 1
         handler = getattr(self, f"_do_{name.lower()}")
@@ -274,4 +285,5 @@ class RegisterTransport:
             self._stream_seq += 1
 
     def close(self) -> None:
+        """Close the bus."""
         self.link.close()

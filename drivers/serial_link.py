@@ -5,6 +5,8 @@ It only moves bytes. Framing, sequence numbers and retries live in drivers.trans
 
 from __future__ import annotations
 
+from typing import Any
+
 import serial
 
 from .errors import LinkError, PortNotFoundError, PortSpecError
@@ -13,8 +15,10 @@ DEFAULT_BAUD = 115200
 
 
 class SerialLink:
+    """Bytes to and from a board on a serial port or any pyserial URL; nothing else."""
+
     def __init__(self, port: str, *, baudrate: int = DEFAULT_BAUD, serial_instance: serial.SerialBase | None = None,
-                 **serial_kwargs) -> None:
+                 **serial_kwargs: Any) -> None:
         self.port = port
         if serial_instance is not None:
             self.serial = serial_instance
@@ -39,6 +43,11 @@ class SerialLink:
             raise LinkError(f"cannot open: {exc}", port=port) from None
 
     def write(self, data: bytes) -> None:
+        """Send bytes.
+
+        Raises:
+            LinkError: the port failed or the device is gone.
+        """
         try:
             self.serial.write(data)
             self.serial.flush()
@@ -50,19 +59,22 @@ class SerialLink:
         try:
             self.serial.timeout = max(timeout_s, 0.0)
             waiting = self.serial.in_waiting
-            return self.serial.read(max(1, waiting))
+            data: bytes = self.serial.read(max(1, waiting))
+            return data
         except (serial.SerialException, OSError) as exc:
             raise LinkError(f"read failed: {exc}", port=self.port) from None
         except TypeError:  # pyserial's posix read after the device vanished mid-call
             raise LinkError("read failed: the device disappeared", port=self.port) from None
 
     def discard_input(self) -> None:
+        """Drop whatever the port has received and not yet read."""
         try:
             self.serial.reset_input_buffer()
         except (serial.SerialException, OSError) as exc:
             raise LinkError(f"cannot flush input: {exc}", port=self.port) from None
 
     def close(self) -> None:
+        """Close the port."""
         try:
             self.serial.close()
         except (serial.SerialException, OSError):

@@ -12,7 +12,10 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    from firmware_protocol.batch import BatchResult
 
 from firmware_protocol import PROTOCOL_VERSION
 from firmware_protocol import messages as m
@@ -26,16 +29,24 @@ DEFAULT_RETRIES = 4  # five attempts: a line losing 1 byte in 1000 still fails a
 
 
 class ByteLink(Protocol):
+    """What the framed transport needs of a link: write, read with a deadline, discard, close."""
+
     port: str
 
-    def write(self, data: bytes) -> None: ...
-    def read(self, timeout_s: float) -> bytes: ...
-    def discard_input(self) -> None: ...
-    def close(self) -> None: ...
+    def write(self, data: bytes) -> None:
+        """Send bytes."""
+    def read(self, timeout_s: float) -> bytes:
+        """Bytes that arrive within ``timeout_s`` (may be empty)."""
+    def discard_input(self) -> None:
+        """Drop unread input."""
+    def close(self) -> None:
+        """Close the link."""
 
 
 @dataclass(frozen=True)
 class Reply:
+    """A decoded reply with the frame's header flags."""
+
     message: m.Message
     flags: int
     attempts: int
@@ -43,6 +54,8 @@ class Reply:
 
 @dataclass
 class LinkStats:
+    """Counters of the framed transport: requests, retries, dropped frames, stale replies."""
+
     requests: int = 0
     retries: int = 0
     timeouts: int = 0
@@ -52,6 +65,8 @@ class LinkStats:
 
 
 class FramedTransport:
+    """Requests and replies over a byte link (PROTOCOL.md §2-3): framing, deadlines, retries, stream frames."""
+
     def __init__(self, link: ByteLink, *, clock: Clock | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
                  retries: int = DEFAULT_RETRIES, stream_backlog: int = 4096) -> None:
         self.link = link
@@ -68,6 +83,7 @@ class FramedTransport:
         self.bytes_in = 0  # every byte read from the link
 
     def next_seq(self) -> int:
+        """The next request's sequence number (1..255, wrapping)."""
         self._seq = (self._seq + 1) & 0xFFFF
         return self._seq
 
@@ -165,7 +181,7 @@ class FramedTransport:
         self._stream.clear()
         return out
 
-    def read_stream_batch(self, timeout_s: float):
+    def read_stream_batch(self, timeout_s: float) -> BatchResult:
         """Raw bytes to numpy arrays at wire speed (firmware_protocol.batch): for long streams.
 
         Returns a BatchResult; any partial frame is carried over to the next call.
@@ -195,6 +211,7 @@ class FramedTransport:
         return data
 
     def close(self) -> None:
+        """Close the link."""
         self.link.close()
 
 
@@ -204,7 +221,7 @@ def _device_error(reply: m.ErrorReply, port: str, command: str) -> DeviceError:
         label = code.name
     except ValueError:
         label = f"error code {reply.code}"
-    hints = {
+    hints: dict[int, str] = {
         m.ErrorCode.NOT_FITTED: "that part is not fitted on this board",
         m.ErrorCode.BAD_ARGUMENT: "an argument is out of the board's range",
         m.ErrorCode.NO_CALIBRATION: "the board holds no calibration",

@@ -54,6 +54,8 @@ class StreamBatch:
 
 @dataclass(frozen=True)
 class BatchResult:
+    """The samples of a run of STREAM_DATA frames as numpy arrays, with the frames' accounting."""
+
     batches: list[StreamBatch]
     frames: int  # good frames of any type
     bad_blocks: int  # blocks dropped (COBS, length, CRC, oversize)
@@ -62,6 +64,7 @@ class BatchResult:
 
     @property
     def samples(self) -> int:
+        """How many samples the batch holds."""
         return sum(len(b) for b in self.batches)
 
 

@@ -57,7 +57,7 @@ class CalibrationRecord:
 
     model: str
     dims: int
-    offset: tuple[float, float, float]
+    offset: tuple[float, ...]  # 2 or 3 given; always 3 after __post_init__
     matrix: tuple[tuple[float, ...], ...]
     rotation: tuple[tuple[float, ...], ...] = IDENTITY3
     accel_alignment: tuple[tuple[float, ...], ...] = IDENTITY3
@@ -75,9 +75,16 @@ class CalibrationRecord:
     measurement_mode: str = "open_loop"
     forced: bool = False
     format: int = RECORD_FORMAT
-    report: dict = field(default_factory=dict, compare=False)  # JSON only: gates, notes; not stored
+    report: dict[str, Any] = field(default_factory=dict, compare=False)  # JSON only: gates, notes; not stored
 
     def __post_init__(self) -> None:
+        # raises CalibrationRecordError naming the first field that is wrong
+        self._check_format_fields()
+        self._check_geometry()
+        self._check_numbers()
+
+    def _check_format_fields(self) -> None:
+        """Format, measurement mode, forced mark and calibration temperature (record format 2)."""
         if self.format not in RECORD_FORMATS:
             raise CalibrationRecordError(f"record format {self.format}; this tool reads formats "
                                          f"{', '.join(str(f) for f in RECORD_FORMATS)}")
@@ -98,6 +105,9 @@ class CalibrationRecord:
                                  or self.calibration_temperature_c is not None):
             raise CalibrationRecordError("record format 1 holds no calibration temperature, measurement mode "
                                          "or forced mark: use format 2")
+
+    def _check_geometry(self) -> None:
+        """Model, dimensions, offset and the three matrices."""
         if self.model not in MODEL_NAMES:
             raise CalibrationRecordError(f"model {self.model!r} is not one of {', '.join(MODEL_NAMES)}")
         if self.dims not in (2, 3):
@@ -113,6 +123,9 @@ class CalibrationRecord:
         object.__setattr__(self, "offset", offset)
         for name in ("matrix", "rotation", "accel_alignment"):
             object.__setattr__(self, name, _matrix(getattr(self, name), name))
+
+    def _check_numbers(self) -> None:
+        """The scalar figures, declination, point count and the text fields."""
         for name in ("heading_offset_deg", "field_strength", "residual_rms", "coverage", "created_unix_s"):
             try:
                 value = float(getattr(self, name))
@@ -138,10 +151,14 @@ class CalibrationRecord:
     # --- bytes -----------------------------------------------------------------------------------
     @property
     def size(self) -> int:
+        """The packed record's size in bytes for its format."""
         return _SIZES[self.format]
 
     def pack(self) -> bytes:
-        flat = lambda m: [x for row in m for x in row]  # noqa: E731
+        """The record as stored in the board (PROTOCOL.md §5.1)."""
+        def flat(m: tuple[tuple[float, ...], ...]) -> list[float]:
+            return [x for row in m for x in row]
+
         base = _LAYOUT_1.pack(self.format, MODEL_NAMES.index(self.model), self.dims, *self.offset,
                             *flat(self.matrix), *flat(self.rotation), *flat(self.accel_alignment),
                             self.heading_offset_deg, math.nan if self.declination_deg is None else self.declination_deg,
@@ -157,6 +174,11 @@ class CalibrationRecord:
 
     @classmethod
     def unpack(cls, data: bytes) -> CalibrationRecord:
+        """The record stored in a slot.
+
+        Raises:
+            CalibrationRecordError: the bytes are not a record of a known format, or its values are invalid.
+        """
         if len(data) < 2:
             raise CalibrationRecordError(f"record of {len(data)} bytes is too short to hold its format")
         fmt = struct.unpack_from("<H", data)[0]
@@ -178,8 +200,12 @@ class CalibrationRecord:
                      "measurement_mode": MEASUREMENT_MODES[mode], "forced": bool(flags & FLAG_FORCED)}
         if model >= len(MODEL_NAMES):
             raise CalibrationRecordError(f"model code {model} is unknown")
-        mat = lambda a: tuple(tuple(v[a + 3 * i:a + 3 * i + 3]) for i in range(3))  # noqa: E731
-        text = lambda b: b.split(b"\x00", 1)[0].decode("ascii", "replace")  # noqa: E731
+        def mat(a: int) -> Any:
+            return tuple(tuple(v[a + 3 * i:a + 3 * i + 3]) for i in range(3))
+
+        def text(b: bytes) -> str:
+            return b.split(b"\x00", 1)[0].decode("ascii", "replace")
+
         decl = v[34]
         return cls(model=MODEL_NAMES[model], dims=dims, offset=tuple(v[3:6]), matrix=mat(6), rotation=mat(15),
                    accel_alignment=mat(24), heading_offset_deg=v[33],
@@ -188,7 +214,8 @@ class CalibrationRecord:
                    board_serial=text(v[42]), format=fmt, **extra)
 
     # --- JSON ------------------------------------------------------------------------------------
-    def to_json_dict(self) -> dict:
+    def to_json_dict(self) -> dict[str, Any]:
+        """The record as JSON-ready data (lossless: from_json_dict reads it back equal)."""
         out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
@@ -201,6 +228,11 @@ class CalibrationRecord:
 
     @classmethod
     def from_json_dict(cls, data: Any) -> CalibrationRecord:
+        """The record of a JSON calibration file.
+
+        Raises:
+            CalibrationRecordError: a key is missing or unknown, or a value is of the wrong kind or out of range.
+        """
         if not isinstance(data, dict):
             raise CalibrationRecordError("a calibration file holds one JSON object")
         known = {f.name for f in fields(cls)}

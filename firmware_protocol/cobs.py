@@ -1,5 +1,6 @@
-"""Consistent Overhead Byte Stuffing (Cheshire and Baker, 1999): removes every 0x00
-from a frame so that 0x00 can delimit frames on the line (PROTOCOL.md §2.1).
+"""Consistent Overhead Byte Stuffing (Cheshire and Baker, 1999).
+
+It removes every 0x00 from a frame so that 0x00 can delimit frames on the line (PROTOCOL.md §2.1).
 """
 
 from __future__ import annotations

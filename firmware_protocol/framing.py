@@ -33,6 +33,8 @@ class HeaderFlag(enum.IntFlag):
 
 
 class FrameErrorKind(enum.Enum):
+    """Why a receiver dropped a frame (PROTOCOL.md §2.5)."""
+
     COBS = "cobs"  # not a valid COBS block
     SHORT = "short"  # fewer bytes than a header and a CRC
     LENGTH = "length"  # header length disagrees with the bytes received (truncated or padded)
@@ -132,6 +134,7 @@ class FrameDecoder:
         self.errors = 0
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame | FrameError]:
+        """Feed received bytes; returns the frames and frame errors they complete, in order."""
         out: list[Frame | FrameError] = []
         data = bytes(data)
         start = 0
@@ -178,5 +181,6 @@ class FrameDecoder:
         return len(self._buffer) + self._overflowed
 
     def reset(self) -> None:
+        """Forget any partial frame (after the link was reopened)."""
         self._buffer.clear()
         self._overflowed = 0

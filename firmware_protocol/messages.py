@@ -11,7 +11,7 @@ import enum
 import struct
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
-from typing import ClassVar
+from typing import Any, ClassVar, Self
 
 from . import PROTOCOL_VERSION
 from .framing import MAX_PAYLOAD, Frame, encode_frame
@@ -20,6 +20,8 @@ RESPONSE_BIT = 0x80
 
 
 class MessageType(enum.IntEnum):
+    """Message type codes (PROTOCOL.md §4); a reply's code has RESPONSE_BIT set."""
+
     PING = 0x01
     IDENTIFY = 0x02
     FLIP = 0x03
@@ -43,6 +45,8 @@ class MessageType(enum.IntEnum):
 
 
 class ErrorCode(enum.IntEnum):
+    """The codes an ERROR reply carries (PROTOCOL.md §4.20)."""
+
     UNKNOWN_TYPE = 1
     BAD_LENGTH = 2
     BAD_ARGUMENT = 3
@@ -58,16 +62,20 @@ class ErrorCode(enum.IntEnum):
 
 
 class Axis(enum.IntEnum):
+    """A sensor axis and its bit in an axes mask (PROTOCOL.md §4.5)."""
+
     X = 0
     Y = 1
     Z = 2
 
     @property
     def bit(self) -> int:
+        """This axis's bit in an axes mask."""
         return 1 << self.value
 
 
 def axes_to_mask(axes: Iterable[Axis]) -> int:
+    """The axes mask of a set of axes."""
     mask = 0
     for axis in axes:
         mask |= Axis(axis).bit
@@ -75,6 +83,7 @@ def axes_to_mask(axes: Iterable[Axis]) -> int:
 
 
 def mask_to_axes(mask: int) -> tuple[Axis, ...]:
+    """The axes of a mask, in mask-bit order."""
     return tuple(axis for axis in Axis if mask & axis.bit)
 
 
@@ -86,10 +95,13 @@ class Polarity(enum.IntEnum):
 
     @property
     def sign(self) -> int:
+        """+1 for SET, -1 for RESET: the sign the flip gives the bridge signal."""
         return 1 if self is Polarity.SET else -1
 
 
 class Feature(enum.IntFlag):
+    """IDENTIFY's feature bits: the optional parts a board has (PROTOCOL.md §4.2)."""
+
     NONE = 0
     ACCELEROMETER = 0x01
     TEMPERATURE = 0x02
@@ -97,11 +109,15 @@ class Feature(enum.IntFlag):
 
 
 class StreamFlag(enum.IntFlag):
+    """STREAM_START's flags (PROTOCOL.md §4.9)."""
+
     NONE = 0
     FLIP = 0x01  # each sample is a SET and a RESET level per axis
 
 
 class SequenceOp(enum.IntEnum):
+    """The step operations of RUN_SEQUENCE (PROTOCOL.md §4.8)."""
+
     FLIP = 1  # arg_a: Polarity
     SETTLE = 2  # arg_b: microseconds
     SAMPLE = 3  # arg_a: axes mask, arg_b: averaging count
@@ -134,11 +150,21 @@ class Message:
     STRUCT: ClassVar[struct.Struct | None] = None
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         assert self.STRUCT is not None
         return self.STRUCT.pack(*(getattr(self, f.name) for f in fields(self)))
 
     @classmethod
-    def unpack(cls, payload: bytes) -> Message:
+    def unpack(cls, payload: bytes) -> Self:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         assert cls.STRUCT is not None
         _check_len(cls.__name__, payload, cls.STRUCT.size)
         return cls(*cls.STRUCT.unpack(payload))
@@ -146,11 +172,23 @@ class Message:
 
 @dataclass(frozen=True)
 class Empty(Message):
+    """A message without payload."""
+
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         return b""
 
     @classmethod
-    def unpack(cls, payload: bytes) -> Message:
+    def unpack(cls, payload: bytes) -> Self:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         _check_len(cls.__name__, payload, 0)
         return cls()
 
@@ -162,16 +200,28 @@ MAX_PING_DATA = 64
 
 @dataclass(frozen=True)
 class Ping(Message):
-    TYPE = MessageType.PING
+    """The PING request (PROTOCOL.md §4.1)."""
+
+    TYPE: ClassVar[int] = MessageType.PING
     data: bytes = b""
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         if len(self.data) > MAX_PING_DATA:
             raise MessageError(f"ping data of {len(self.data)} bytes, at most {MAX_PING_DATA}")
         return bytes(self.data)
 
     @classmethod
     def unpack(cls, payload: bytes) -> Ping:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         if len(payload) > MAX_PING_DATA:
             raise MessageError(f"Ping payload is {len(payload)} bytes, at most {MAX_PING_DATA}")
         return cls(bytes(payload))
@@ -179,19 +229,25 @@ class Ping(Message):
 
 @dataclass(frozen=True)
 class Identify(Empty):
+    """The IDENTIFY request (PROTOCOL.md §4.2)."""
+
     TYPE = MessageType.IDENTIFY
 
 
 @dataclass(frozen=True)
 class Flip(Message):
-    TYPE = MessageType.FLIP
+    """The FLIP request (PROTOCOL.md §4.3)."""
+
+    TYPE: ClassVar[int] = MessageType.FLIP
     STRUCT = struct.Struct("<B")
     polarity: int
 
 
 @dataclass(frozen=True)
 class SetCompensation(Message):
-    TYPE = MessageType.SET_COMPENSATION
+    """The SET_COMPENSATION request (PROTOCOL.md §4.4)."""
+
+    TYPE: ClassVar[int] = MessageType.SET_COMPENSATION
     STRUCT = struct.Struct("<Bi")
     axis: int
     dac_code: int
@@ -199,6 +255,8 @@ class SetCompensation(Message):
 
 @dataclass(frozen=True)
 class ReadRaw(Message):
+    """The READ_RAW request (PROTOCOL.md §4.5)."""
+
     TYPE = MessageType.READ_RAW
     STRUCT = struct.Struct("<BH")
     axes_mask: int
@@ -207,11 +265,15 @@ class ReadRaw(Message):
 
 @dataclass(frozen=True)
 class ReadTemperature(Empty):
+    """The READ_TEMPERATURE request (PROTOCOL.md §4.6)."""
+
     TYPE = MessageType.READ_TEMPERATURE
 
 
 @dataclass(frozen=True)
 class ReadAccel(Message):
+    """The READ_ACCEL request (PROTOCOL.md §4.7)."""
+
     TYPE = MessageType.READ_ACCEL
     STRUCT = struct.Struct("<H")
     averaging: int
@@ -219,6 +281,8 @@ class ReadAccel(Message):
 
 @dataclass(frozen=True)
 class SequenceStep:
+    """One step of a RUN_SEQUENCE: an operation and its two arguments (PROTOCOL.md §4.8)."""
+
     op: int
     arg_a: int = 0
     arg_b: int = 0
@@ -230,11 +294,18 @@ MAX_SEQUENCE_STEPS = 16
 
 @dataclass(frozen=True)
 class RunSequence(Message):
+    """The RUN_SEQUENCE request (PROTOCOL.md §4.8)."""
+
     TYPE = MessageType.RUN_SEQUENCE
     repeat: int
     steps: tuple[SequenceStep, ...]
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         if not 1 <= len(self.steps) <= MAX_SEQUENCE_STEPS:
             raise MessageError(f"a sequence has 1..{MAX_SEQUENCE_STEPS} steps, not {len(self.steps)}")
         out = struct.pack("<HB", self.repeat, len(self.steps))
@@ -244,6 +315,11 @@ class RunSequence(Message):
 
     @classmethod
     def unpack(cls, payload: bytes) -> RunSequence:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         if len(payload) < 3:
             raise MessageError(f"RunSequence payload is {len(payload)} bytes, at least 3")
         repeat, count = struct.unpack_from("<HB", payload)
@@ -254,6 +330,8 @@ class RunSequence(Message):
 
 @dataclass(frozen=True)
 class StreamStart(Message):
+    """The STREAM_START request (PROTOCOL.md §4.9)."""
+
     TYPE = MessageType.STREAM_START
     STRUCT = struct.Struct("<BBHI")
     axes_mask: int
@@ -264,11 +342,15 @@ class StreamStart(Message):
 
 @dataclass(frozen=True)
 class StreamStop(Empty):
+    """The STREAM_STOP request (PROTOCOL.md §4.10)."""
+
     TYPE = MessageType.STREAM_STOP
 
 
 @dataclass(frozen=True)
 class CalInfo(Empty):
+    """The CAL_INFO request (PROTOCOL.md §4.11)."""
+
     TYPE = MessageType.CAL_INFO
 
 
@@ -277,6 +359,8 @@ MAX_CAL_CHUNK = 512
 
 @dataclass(frozen=True)
 class CalRead(Message):
+    """The CAL_READ request (PROTOCOL.md §4.12)."""
+
     TYPE = MessageType.CAL_READ
     STRUCT = struct.Struct("<HH")
     offset: int
@@ -285,6 +369,8 @@ class CalRead(Message):
 
 @dataclass(frozen=True)
 class CalWriteBegin(Message):
+    """The CAL_WRITE_BEGIN request (PROTOCOL.md §4.13)."""
+
     TYPE = MessageType.CAL_WRITE_BEGIN
     STRUCT = struct.Struct("<HHH")
     length: int
@@ -294,17 +380,29 @@ class CalWriteBegin(Message):
 
 @dataclass(frozen=True)
 class CalWriteData(Message):
+    """The CAL_WRITE_DATA request (PROTOCOL.md §4.14)."""
+
     TYPE = MessageType.CAL_WRITE_DATA
     offset: int
     data: bytes
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         if len(self.data) > MAX_CAL_CHUNK:
             raise MessageError(f"calibration chunk of {len(self.data)} bytes, at most {MAX_CAL_CHUNK}")
         return struct.pack("<H", self.offset) + bytes(self.data)
 
     @classmethod
     def unpack(cls, payload: bytes) -> CalWriteData:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         if not 2 <= len(payload) <= 2 + MAX_CAL_CHUNK:
             raise MessageError(f"CalWriteData payload is {len(payload)} bytes, 2..{2 + MAX_CAL_CHUNK}")
         return cls(struct.unpack_from("<H", payload)[0], bytes(payload[2:]))
@@ -312,21 +410,29 @@ class CalWriteData(Message):
 
 @dataclass(frozen=True)
 class CalWriteCommit(Empty):
+    """The CAL_WRITE_COMMIT request (PROTOCOL.md §4.15)."""
+
     TYPE = MessageType.CAL_WRITE_COMMIT
 
 
 @dataclass(frozen=True)
 class CalErase(Empty):
+    """The CAL_ERASE request (PROTOCOL.md §4.16)."""
+
     TYPE = MessageType.CAL_ERASE
 
 
 @dataclass(frozen=True)
 class Reset(Empty):
+    """The RESET request (PROTOCOL.md §4.17)."""
+
     TYPE = MessageType.RESET
 
 
 @dataclass(frozen=True)
 class GetState(Empty):
+    """The GET_STATE request (PROTOCOL.md §4.18)."""
+
     TYPE = MessageType.GET_STATE
 
 
@@ -337,11 +443,15 @@ SERIAL_NUMBER_SIZE = 16
 
 @dataclass(frozen=True)
 class PingReply(Ping):
+    """The board's reply to PING (PROTOCOL.md §4.1)."""
+
     TYPE = MessageType.PING | RESPONSE_BIT
 
 
 @dataclass(frozen=True)
 class IdentifyReply(Message):
+    """The board's reply to IDENTIFY (PROTOCOL.md §4.2)."""
+
     TYPE = MessageType.IDENTIFY | RESPONSE_BIT
     STRUCT = struct.Struct("<BBBB16sIBBBB8fIIHHH")
     protocol_version: int
@@ -369,6 +479,11 @@ class IdentifyReply(Message):
     cal_capacity: int
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         serial = self.serial_number.encode("ascii")
         if len(serial) > SERIAL_NUMBER_SIZE:
             raise MessageError(f"serial number longer than {SERIAL_NUMBER_SIZE} characters")
@@ -378,6 +493,11 @@ class IdentifyReply(Message):
 
     @classmethod
     def unpack(cls, payload: bytes) -> IdentifyReply:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         _check_len(cls.__name__, payload, cls.STRUCT.size)
         values = list(cls.STRUCT.unpack(payload))
         raw_serial = values[4].split(b"\x00", 1)[0]
@@ -390,16 +510,21 @@ class IdentifyReply(Message):
 
     @property
     def firmware_version(self) -> str:
+        """The firmware version as major.minor.patch."""
         return f"{self.firmware_major}.{self.firmware_minor}.{self.firmware_patch}"
 
 
 @dataclass(frozen=True)
 class FlipReply(Flip):
+    """The board's reply to FLIP (PROTOCOL.md §4.3)."""
+
     TYPE = MessageType.FLIP | RESPONSE_BIT
 
 
 @dataclass(frozen=True)
 class SetCompensationReply(SetCompensation):
+    """The board's reply to SET_COMPENSATION (PROTOCOL.md §4.4)."""
+
     TYPE = MessageType.SET_COMPENSATION | RESPONSE_BIT
 
 
@@ -421,11 +546,21 @@ class ReadRawReply(Message):
     sums: tuple[int, ...]
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         return struct.pack("<BHBB", self.axes_mask, self.averaging, self.polarity, self.clipped_mask) + \
             _pack_levels(self.axes_mask, self.sums)
 
     @classmethod
     def unpack(cls, payload: bytes) -> ReadRawReply:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         if len(payload) < 5:
             raise MessageError(f"ReadRawReply payload is {len(payload)} bytes, at least 5")
         mask, averaging, polarity, clipped = struct.unpack_from("<BHBB", payload)
@@ -436,6 +571,8 @@ class ReadRawReply(Message):
 
 @dataclass(frozen=True)
 class ReadTemperatureReply(Message):
+    """The board's reply to READ_TEMPERATURE (PROTOCOL.md §4.6)."""
+
     TYPE = MessageType.READ_TEMPERATURE | RESPONSE_BIT
     STRUCT = struct.Struct("<i")
     temperature_mdeg_c: int
@@ -443,6 +580,8 @@ class ReadTemperatureReply(Message):
 
 @dataclass(frozen=True)
 class ReadAccelReply(Message):
+    """The board's reply to READ_ACCEL (PROTOCOL.md §4.7)."""
+
     TYPE = MessageType.READ_ACCEL | RESPONSE_BIT
     STRUCT = struct.Struct("<iii")
     x_ug: int
@@ -452,6 +591,8 @@ class ReadAccelReply(Message):
 
 @dataclass(frozen=True)
 class SequenceSample:
+    """One SAMPLE step's result in a RUN_SEQUENCE reply: polarity, clipped axes and sums."""
+
     polarity: int
     clipped_mask: int
     sums: tuple[int, ...]
@@ -467,6 +608,11 @@ class RunSequenceReply(Message):
     samples: tuple[SequenceSample, ...]  # repeat * len(sample_masks), in execution order
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         if len(self.samples) != self.repeat * len(self.sample_masks):
             raise MessageError("sample count is not repeat x samples per repetition")
         out = bytearray(struct.pack("<HB", self.repeat, len(self.sample_masks)))
@@ -478,6 +624,11 @@ class RunSequenceReply(Message):
 
     @classmethod
     def unpack(cls, payload: bytes) -> RunSequenceReply:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         if len(payload) < 3:
             raise MessageError(f"RunSequenceReply payload is {len(payload)} bytes, at least 3")
         repeat, per_rep = struct.unpack_from("<HB", payload)
@@ -500,6 +651,8 @@ class RunSequenceReply(Message):
 
 @dataclass(frozen=True)
 class StreamStartReply(Message):
+    """The board's reply to STREAM_START (PROTOCOL.md §4.9)."""
+
     TYPE = MessageType.STREAM_START | RESPONSE_BIT
     STRUCT = struct.Struct("<HHI")
     sample_size: int
@@ -509,6 +662,8 @@ class StreamStartReply(Message):
 
 @dataclass(frozen=True)
 class StreamStopReply(Message):
+    """The board's reply to STREAM_STOP (PROTOCOL.md §4.10)."""
+
     TYPE = MessageType.STREAM_STOP | RESPONSE_BIT
     STRUCT = struct.Struct("<II")
     samples_sent: int
@@ -517,6 +672,8 @@ class StreamStopReply(Message):
 
 @dataclass(frozen=True)
 class CalInfoReply(Message):
+    """The board's reply to CAL_INFO (PROTOCOL.md §4.11)."""
+
     TYPE = MessageType.CAL_INFO | RESPONSE_BIT
     STRUCT = struct.Struct("<BBIHHHH")
     valid: int
@@ -530,15 +687,27 @@ class CalInfoReply(Message):
 
 @dataclass(frozen=True)
 class CalReadReply(Message):
+    """The board's reply to CAL_READ (PROTOCOL.md §4.12)."""
+
     TYPE = MessageType.CAL_READ | RESPONSE_BIT
     offset: int
     data: bytes
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         return struct.pack("<H", self.offset) + bytes(self.data)
 
     @classmethod
     def unpack(cls, payload: bytes) -> CalReadReply:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         if not 2 <= len(payload) <= 2 + MAX_CAL_CHUNK:
             raise MessageError(f"CalReadReply payload is {len(payload)} bytes, 2..{2 + MAX_CAL_CHUNK}")
         return cls(struct.unpack_from("<H", payload)[0], bytes(payload[2:]))
@@ -546,11 +715,15 @@ class CalReadReply(Message):
 
 @dataclass(frozen=True)
 class CalWriteBeginReply(Empty):
+    """The board's reply to CAL_WRITE_BEGIN (PROTOCOL.md §4.13)."""
+
     TYPE = MessageType.CAL_WRITE_BEGIN | RESPONSE_BIT
 
 
 @dataclass(frozen=True)
 class CalWriteDataReply(Message):
+    """The board's reply to CAL_WRITE_DATA (PROTOCOL.md §4.14)."""
+
     TYPE = MessageType.CAL_WRITE_DATA | RESPONSE_BIT
     STRUCT = struct.Struct("<HH")
     offset: int
@@ -559,6 +732,8 @@ class CalWriteDataReply(Message):
 
 @dataclass(frozen=True)
 class CalWriteCommitReply(Message):
+    """The board's reply to CAL_WRITE_COMMIT (PROTOCOL.md §4.15)."""
+
     TYPE = MessageType.CAL_WRITE_COMMIT | RESPONSE_BIT
     STRUCT = struct.Struct("<I")
     generation: int
@@ -566,16 +741,22 @@ class CalWriteCommitReply(Message):
 
 @dataclass(frozen=True)
 class CalEraseReply(Empty):
+    """The board's reply to CAL_ERASE (PROTOCOL.md §4.16)."""
+
     TYPE = MessageType.CAL_ERASE | RESPONSE_BIT
 
 
 @dataclass(frozen=True)
 class ResetReply(Empty):
+    """The board's reply to RESET (PROTOCOL.md §4.17)."""
+
     TYPE = MessageType.RESET | RESPONSE_BIT
 
 
 @dataclass(frozen=True)
 class GetStateReply(Message):
+    """The board's reply to GET_STATE (PROTOCOL.md §4.18)."""
+
     TYPE = MessageType.GET_STATE | RESPONSE_BIT
     STRUCT = struct.Struct("<BiiiB")
     polarity: int
@@ -587,6 +768,8 @@ class GetStateReply(Message):
 
 @dataclass(frozen=True)
 class ErrorReply(Message):
+    """The board's reply to ERROR (PROTOCOL.md §4.20)."""
+
     TYPE = MessageType.ERROR
     STRUCT = struct.Struct("<BBH")
     request_type: int
@@ -613,6 +796,11 @@ class StreamData(Message):
     data: bytes = field(repr=False, default=b"")
 
     def pack(self) -> bytes:
+        """The message's payload bytes.
+
+        Raises:
+            MessageError: a field does not fit its place in the layout.
+        """
         if len(self.data) != self.sample_count * stream_sample_size(self.axes_mask, self.stream_flags):
             raise MessageError("stream data length is not sample_count x sample size")
         return self.HEAD.pack(self.first_counter, self.sample_count, self.axes_mask, self.stream_flags,
@@ -620,6 +808,11 @@ class StreamData(Message):
 
     @classmethod
     def unpack(cls, payload: bytes) -> StreamData:
+        """The message a payload encodes.
+
+        Raises:
+            MessageError: the payload's length or contents do not match this message's layout.
+        """
         if len(payload) < cls.HEAD.size:
             raise MessageError(f"StreamData payload is {len(payload)} bytes, at least {cls.HEAD.size}")
         first, count, mask, flags, dropped = cls.HEAD.unpack_from(payload)
@@ -635,11 +828,13 @@ class StreamData(Message):
 
 
 def stream_sample_size(axes_mask: int, stream_flags: int) -> int:
+    """Bytes per stream sample for an axes mask and stream flags (PROTOCOL.md §4.9)."""
     per_axis = 2 if stream_flags & StreamFlag.FLIP else 1
     return 4 * per_axis * len(mask_to_axes(axes_mask)) + 2
 
 
 def stream_samples_per_frame(axes_mask: int, stream_flags: int) -> int:
+    """How many stream samples fit in one STREAM_DATA frame of the largest payload."""
     return (MAX_PAYLOAD - StreamData.HEAD.size) // stream_sample_size(axes_mask, stream_flags)
 
 
@@ -658,6 +853,8 @@ ALL_MESSAGES: dict[int, type[Message]] = {**REQUESTS, **REPLIES}
 
 
 class UnknownMessageType(MessageError):
+    """A frame's type code names no message of this protocol version."""
+
     def __init__(self, msg_type: int) -> None:
         super().__init__(f"unknown message type 0x{msg_type:02X}")
         self.msg_type = msg_type
@@ -688,9 +885,9 @@ def decode_message(frame: Frame) -> Message:
 MESSAGE_CLASSES: dict[str, type[Message]] = {cls.__name__: cls for cls in ALL_MESSAGES.values()}
 
 
-def message_to_dict(message: Message) -> dict:
+def message_to_dict(message: Message) -> dict[str, Any]:
     """JSON-ready form: {"type": class name, field: value}; bytes as hex, nested steps and samples as dicts."""
-    out: dict = {"type": type(message).__name__}
+    out: dict[str, Any] = {"type": type(message).__name__}
     for f in fields(message):
         value = getattr(message, f.name)
         if isinstance(value, (bytes, bytearray)):
@@ -705,7 +902,12 @@ def message_to_dict(message: Message) -> dict:
     return out
 
 
-def message_from_dict(data: dict) -> Message:
+def message_from_dict(data: dict[str, Any]) -> Message:
+    """The message of a plain-data form (message_to_dict's inverse).
+
+    Raises:
+        MessageError: an unknown type name or a field the message does not have.
+    """
     data = dict(data)
     name = data.pop("type")
     cls = MESSAGE_CLASSES.get(name)

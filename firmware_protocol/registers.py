@@ -14,13 +14,16 @@ from dataclasses import dataclass
 
 from .crc import crc16_ccitt_false
 
-DEFAULT_ADDRESS = 0x2C  # clear of HMC5883 (0x1E), QMC5883 (0x0D), LIS3MDL (0x1C/0x1E), MMC56x3 (0x30), AK89xx (0x0C-0x0F), BMM150 (0x10-0x13)
+# clear of HMC5883 (0x1E), QMC5883 (0x0D), LIS3MDL (0x1C/0x1E), MMC56x3 (0x30), AK89xx (0x0C-0x0F), BMM150 (0x10-0x13)
+DEFAULT_ADDRESS = 0x2C
 WHO_AM_I_VALUE = 0xC5
 MAX_REGISTER_DATA = 28  # data + CRC-16 + PEC stays within the SMBus 32-byte block
 ADDRESS_CHANGE_KEY = 0xA5
 
 
 class Reg(enum.IntEnum):
+    """The I2C register map (PROTOCOL.md §7.3): addresses, with width and access in the comments."""
+
     WHO_AM_I = 0x00  # u8, RO
     PROTOCOL_VERSION = 0x01  # u8, RO
     INFO_0 = 0x10  # the IDENTIFY reply payload, bytes 0..24
@@ -59,6 +62,8 @@ class Reg(enum.IntEnum):
 
 
 class Status(enum.IntFlag):
+    """Bits of the STATUS register (PROTOCOL.md §7.4)."""
+
     NONE = 0
     BUSY = 0x01
     DATA_READY = 0x02
@@ -70,6 +75,8 @@ class Status(enum.IntFlag):
 
 
 class Control(enum.IntFlag):
+    """Bits of the CONTROL register: the commands a write starts (PROTOCOL.md §7.4)."""
+
     FLIP_SET = 0x01
     FLIP_RESET = 0x02
     START_MEASUREMENT = 0x04  # READ_RAW at the present polarity, per MEAS_CONFIG
@@ -81,6 +88,8 @@ class Control(enum.IntFlag):
 
 
 class CalOp(enum.IntEnum):
+    """Operations of the CAL_OP register (PROTOCOL.md §7.6)."""
+
     BEGIN = 1
     COMMIT = 2
     ERASE = 3

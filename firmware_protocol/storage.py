@@ -26,12 +26,15 @@ RETIRED_MAGIC_UNIT = bytes(8)  # programmed over the first 8 bytes of the older 
 
 @dataclass(frozen=True)
 class SlotHeader:
+    """The header of a calibration slot: generation, record format, length and CRC (PROTOCOL.md §5)."""
+
     generation: int
     record_format: int
     length: int
     record_crc: int
 
     def pack(self) -> bytes:
+        """The header's bytes, its own CRC included."""
         head = struct.pack("<4sIHHH", SLOT_MAGIC, self.generation, self.record_format, self.length,
                            self.record_crc)
         return head + struct.pack("<H", crc16_ccitt_false(head))
@@ -39,12 +42,15 @@ class SlotHeader:
 
 @dataclass(frozen=True)
 class StoredRecord:
+    """A valid record found in a slot, with its header."""
+
     slot: int
     header: SlotHeader
     data: bytes
 
 
 def slot_offset(slot: int) -> int:
+    """Where slot ``slot`` starts in the storage image."""
     return slot * SLOT_SIZE
 
 
@@ -80,5 +86,6 @@ def target_slot(image: bytes) -> int:
 
 
 def next_generation(image: bytes) -> int:
+    """The generation the next committed record gets (one past the active one, 1 when none)."""
     active = active_record(image)
     return 1 if active is None else active.header.generation + 1

@@ -82,7 +82,7 @@ def execute(board: SimulatedBoard, line: str) -> str:
             return "ok " + _json(truth(board))
         if command == "stats" and not args:
             return "ok " + _json({"board_work_s": board.work_s_total,
-                                  "turntable_motion_s": getattr(board, "turntable_motion_s", lambda: 0.0)()})
+                                  "turntable_motion_s": board.turntable_motion_s()})
     except MockConfigError as exc:
         return f"error {exc}"
     return f"error cannot parse {line.strip()!r}; {HELP}"

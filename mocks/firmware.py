@@ -8,7 +8,6 @@ move those bytes; nothing here does I/O except the optional NVM file.
 
 from __future__ import annotations
 
-import math
 import struct
 from collections import deque
 from collections.abc import Callable
@@ -17,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.clock import Clock, SystemClock
 from firmware_protocol import PROTOCOL_VERSION, storage
 from firmware_protocol import messages as m
+from firmware_protocol.clock import Clock, SystemClock
 from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.framing import MAX_PAYLOAD, Frame, FrameDecoder, HeaderFlag
 
@@ -88,6 +87,10 @@ class SimulatedBoard:
         self.byte_time_s = 10.0 / baud if baud else 0.0  # 8N1: ten bits a byte
         self._line_free = self._boot_time  # when the UART finishes what it was given
         self.stream_sink: Callable[[int, bytes], bool] | None = None  # I2C: the FIFO takes samples
+        # the serial front end's unplug plan (unplug_after, replug_after), and the turntable's motion total for
+        # the control endpoint's stats; set by mocks.protocol_mock and mocks.server
+        self.unplug_plan: tuple[float, float] | None = None
+        self.turntable_motion_s: Callable[[], float] = lambda: 0.0
         self.powered = True
         self.fault_rng = np.random.default_rng([config["seed"], 0xFA17])  # faults: a stream of their own
         self.byte_drop_rate = float(config.get("byte_drop_rate", 0.0))
@@ -235,7 +238,8 @@ class SimulatedBoard:
         setattr(self.env, key, _coerce(KEY_BY_NAME[key], value, "control"))
 
     def set_field_override(self, field: tuple[float, float, float] | None) -> None:
-        self.env.field_override_a_per_m = None if field is None else tuple(float(v) for v in field)
+        self.env.field_override_a_per_m = None if field is None else (float(field[0]), float(field[1]),
+                                                                       float(field[2]))
 
     def true_field_at_sensors(self) -> tuple[float, ...]:
         """External field along each fitted sensor axis, A/m (coil field excluded)."""

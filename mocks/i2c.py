@@ -199,8 +199,8 @@ class I2CRegisterFile:
                 self.result = reply.pack()
                 for i, sample in enumerate(reply.samples):
                     mask = reply.sample_masks[i % len(reply.sample_masks)]
-                    averaging = [s.arg_b for s in steps if s.op == m.SequenceOp.SAMPLE]
-                    avg = averaging[(i % len(reply.sample_masks))]
+                    averages = [s.arg_b for s in steps if s.op == m.SequenceOp.SAMPLE]
+                    avg = averages[(i % len(reply.sample_masks))]
                     self._store_levels(mask, sample.polarity, sample.clipped_mask, sample.sums, avg)
                 self.data_ready = True
         elif command is Control.RESET:
@@ -421,6 +421,7 @@ class FakeSMBus:
         self.bits_flipped = 0
         self._rng = np.random.default_rng([seed, 0x12C])
         self.closed = False
+        self.unplug_plan: tuple[float, float, float | None] | None = None  # (after, replug, gone since)
 
     # --- faults ---------------------------------------------------------------------------------
     def _flip_bits(self, data: bytes) -> bytes:
@@ -435,7 +436,7 @@ class FakeSMBus:
 
     def _unplugged(self) -> bool:
         """unplug_after/replug_after: the board leaves the bus after N transfers, and comes back."""
-        plan = getattr(self, "unplug_plan", None)
+        plan = self.unplug_plan
         if plan is None:
             return False
         after, replug, gone_since = plan
@@ -500,7 +501,7 @@ class FakeSMBus:
         from smbus2 import i2c_msg
         write, read = i2c_msg.write(i2c_addr, [register]), i2c_msg.read(i2c_addr, length)
         self.i2c_rdwr(write, read)
-        return list(read)
+        return [int(b) for b in bytes(read)]
 
     def write_i2c_block_data(self, i2c_addr: int, register: int, data: list[int], force: bool | None = None) -> None:
         if len(data) > SMBUS_BLOCK_MAX:

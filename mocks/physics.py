@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from firmware_protocol.clock import Clock
 
 AXIS_NAMES = ("x", "y", "z")
 REFERENCE_TEMPERATURE_C = 25.0
@@ -100,8 +103,8 @@ class TrueParameters:
             out[f"noise_{name}_a_per_m"] = self.noise_a_per_m
         out["sensitivity_tempco_pct_per_k"] = self.sensitivity_tempco_pct_per_k
         out["beta_deg"] = self.beta_deg
-        s = out.get("bridge_to_adc_y_mv_per_v_per_ka_per_m"), out.get("bridge_to_adc_x_mv_per_v_per_ka_per_m")
-        out["delta_s_pct"] = (s[0] / s[1] - 1.0) * 100.0
+        s_y, s_x = out["bridge_to_adc_y_mv_per_v_per_ka_per_m"], out["bridge_to_adc_x_mv_per_v_per_ka_per_m"]
+        out["delta_s_pct"] = (s_y / s_x - 1.0) * 100.0
         return out
 
     @property
@@ -123,6 +126,14 @@ def _unit_vector(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def _vec3(v: Any) -> tuple[float, float, float]:
+    return float(v[0]), float(v[1]), float(v[2])
+
+
+def _mat3(a: Any) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+    return _vec3(a[0]), _vec3(a[1]), _vec3(a[2])
+
+
 def draw_parameters(config: dict[str, Any]) -> TrueParameters:
     """Draw one board from a configuration; the same seed always gives the same board."""
     rng = np.random.default_rng([config["seed"], 0x4B4D5A])  # parameters: a stream of their own
@@ -132,8 +143,10 @@ def draw_parameters(config: dict[str, Any]) -> TrueParameters:
         drawn = _draw(rng, tol, limit)  # always draw, so other values do not move with overrides
         return drawn if math.isnan(explicit) else float(explicit)
 
-    offsets = tuple(pick(config[f"offset_{a}_mv_per_v"], config["offset_tol_mv_per_v"]) for a in AXIS_NAMES)
-    drifts = tuple(_draw(rng, config["offset_drift_tol_uv_per_v_per_k"], limit) for _ in AXIS_NAMES)
+    ox, oy, oz = (pick(config[f"offset_{a}_mv_per_v"], config["offset_tol_mv_per_v"]) for a in AXIS_NAMES)
+    offsets = (ox, oy, oz)
+    dx, dy, dz = (_draw(rng, config["offset_drift_tol_uv_per_v_per_k"], limit) for _ in AXIS_NAMES)
+    drifts = (dx, dy, dz)
     beta = pick(config["beta_deg"], config["beta_tol_deg"])
     delta_s = pick(config["delta_s_pct"], config["delta_s_tol_pct"])
     gains = tuple(config["preamp_gain"] * (1 + _draw(rng, config["gain_tol_pct"], limit) / 100)
@@ -149,7 +162,7 @@ def draw_parameters(config: dict[str, Any]) -> TrueParameters:
     directions = (
         (1.0, 0.0, 0.0),
         (math.sin(b), math.cos(b), 0.0),
-        tuple(float(v) for v in z_rot @ np.array([0.0, 0.0, 1.0])),
+        _vec3(z_rot @ np.array([0.0, 0.0, 1.0])),
     )
 
     horizontal = config["earth_field_a_per_m"] * math.cos(math.radians(config["inclination_deg"]))
@@ -191,9 +204,9 @@ def draw_parameters(config: dict[str, Any]) -> TrueParameters:
         beta_deg=beta,
         delta_s_pct=delta_s,
         sensor_directions=directions,
-        accel_alignment=tuple(tuple(float(v) for v in row) for row in accel_rot),
+        accel_alignment=_mat3(accel_rot),
         hard_iron_a_per_m=hard,
-        soft_iron=tuple(tuple(float(v) for v in row) for row in soft),
+        soft_iron=_mat3(soft),
         noise_a_per_m=config["noise_a_per_m"],
         accel_noise_g=config["accel_noise_g"],
         linear_range_a_per_m=config["linear_range_a_per_m"],
@@ -222,7 +235,7 @@ class Environment:
     sensitivity_scale: float = 1.0  # multiplies every bridge sensitivity (ageing, a test's lever)
     temperature_ramp_c_per_s: float = 0.0
     ramp_start_s: float | None = None
-    clock: object = None
+    clock: Clock | None = None
     field_override_a_per_m: tuple[float, float, float] | None = None  # board-frame field, replaces all
 
     @classmethod

@@ -7,11 +7,14 @@ pyserial finds this module as ``<package>.protocol_mock`` once ``mocks`` is in
 from __future__ import annotations
 
 import errno
+from typing import Any
 
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
+from firmware_protocol.clock import Clock
+
 from .config import parse_mock_url
-from .firmware import Clock, SimulatedBoard
+from .firmware import SimulatedBoard
 
 # boards with unplug_after: the same simulated board comes back when its port is replugged
 _UNPLUGGABLE: dict[str, tuple[SimulatedBoard, float | None]] = {}  # url -> (board, replugged at; None: plugged)
@@ -25,8 +28,10 @@ def _gone() -> SerialException:
 class Serial(SerialBase):
     """A pyserial port whose far end is a :class:`SimulatedBoard`."""
 
-    def __init__(self, *args, clock: Clock | None = None, simulation: SimulatedBoard | None = None,
-                 **kwargs) -> None:
+    is_open: bool  # set by SerialBase
+
+    def __init__(self, *args: Any, clock: Clock | None = None, simulation: SimulatedBoard | None = None,
+                 **kwargs: Any) -> None:
         self.simulation: SimulatedBoard | None = simulation
         self._clock = clock
         self._rx = bytearray()
@@ -67,7 +72,7 @@ class Serial(SerialBase):
         if not self.is_open or self.simulation is None:
             raise PortNotOpenError()
         sim = self.simulation
-        plan = getattr(sim, "unplug_plan", None)
+        plan = sim.unplug_plan
         if plan is not None:
             after, replug = plan
             state = _UNPLUGGABLE.get(self._port)

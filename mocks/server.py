@@ -14,7 +14,7 @@ import signal
 import socket
 import sys
 import tty
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, TextIO
 
 from .control import execute
@@ -217,7 +217,7 @@ def _run_loop(board: SimulatedBoard, selector: selectors.BaseSelector, send: Cal
             send(out)
 
 
-def _announce(out: TextIO, port: str, control: tuple, extra: list[tuple[str, str]] = ()) -> None:
+def _announce(out: TextIO, port: str, control: tuple[str, int], extra: Sequence[tuple[str, str]] = ()) -> None:
     out.write(f"{port}\n")
     out.write(f"control: {format_address(control)}\n")
     for name, address in extra:

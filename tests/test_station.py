@@ -286,7 +286,7 @@ def _kill_run(db: str, out_dir: Path, boards: int, delay: float) -> None:
 
 def test_sigkill_at_random_moments_loses_no_completed_record(tmp_path, db_url) -> None:
     rng = random.Random(1)
-    for attempt in range(4):
+    for _attempt in range(4):
         _kill_run(db_url, tmp_path, 12, rng.uniform(1.0, 4.0))
     store = ResultsStore(db_url)
     runs = store.runs()

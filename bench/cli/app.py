@@ -12,10 +12,14 @@ import sys
 from collections.abc import Callable, Sequence
 
 from .. import __version__
-from . import board_cmds, cal_cmds, mock_cmds, station_cmds
+from .board_cmds import register as register_board_cmds
+from .cal_cmds import register as register_cal_cmds
 from .context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for
+from .mock_cmds import register as register_mock_cmds
+from .station_cmds import register as register_station_cmds
 
-COMMAND_MODULES = (board_cmds, cal_cmds, station_cmds, mock_cmds)
+# each command module adds its commands; the order is the order of --help
+REGISTRARS = (register_board_cmds, register_cal_cmds, register_station_cmds, register_mock_cmds)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,8 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
                     parents=[common])
     parser.add_argument("--version", action="version", version=f"compass-bench {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
-    for module in COMMAND_MODULES:
-        module.register(sub, common)
+    for register in REGISTRARS:
+        register(sub, common)
     return parser
 
 

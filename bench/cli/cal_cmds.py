@@ -44,6 +44,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
                                    averaging=args.averaging, interval_s=args.interval, accel_tilt=tilt,
                                    progress=progress)
         else:
+            assert stage is not None  # checked with the arguments above
             angles = [i * 360.0 / args.steps for i in range(args.steps)]
             capture = capture_turntable(board, stage, angles, averaging=args.averaging, accel_tilt=tilt,
                                         progress=progress)
@@ -237,7 +238,8 @@ def cmd_declination(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("capture", parents=[common], help="capture a rotation (turntable or free) to CSV + Lissajous PNG")
+    p = sub.add_parser("capture", parents=[common],
+                       help="capture a rotation (turntable or free) to CSV + Lissajous PNG")
     p.add_argument("--stage", help="the turntable: mock (the simulated one)")
     p.add_argument("--csv", required=True, help="the CSV file to write")
     p.add_argument("--free", action="store_true", help="turned by hand: no known angles")

@@ -1,6 +1,6 @@
 """Regenerate vectors/heading.json: stored calibrations, level readings and their float headings.
 
-    python -m firmware_protocol.vectors.generate_heading
+    python -m tools.gen_heading_vectors
 
 A developer's tool beside the data (it uses bench/ and mocks/; the codec never imports it):
 the C fixed-point heading is held to these float references within 0.05 degrees.
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).parent
+HERE = Path(__file__).resolve().parent.parent / "firmware_protocol" / "vectors"  # where the committed vectors live
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Regenerate the test vectors from the codec: run only when the protocol version changes.
 
-    python -m firmware_protocol.vectors.generate
+    python -m tools.gen_vectors
 
 The files are committed; the tests hold the codec to them, so any change to the bytes
 of version 1 fails the tests instead of silently rewriting the contract.
@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 from firmware_protocol import messages as m
 from firmware_protocol.cobs import cobs_encode
 from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.framing import HEADER, MAX_PAYLOAD, Frame, encode_frame
 
-HERE = Path(__file__).parent
+HERE = Path(__file__).resolve().parent.parent / "firmware_protocol" / "vectors"  # where the committed vectors live
 
 # (name, message, seq, flags): every type, zeros in payloads, a maximum-length frame
 MESSAGES: list[tuple[str, m.Message, int, int]] = [
@@ -87,7 +88,7 @@ def _raw_frame(msg_type: int, seq: int, payload: bytes, crc_xor: int = 0, length
     return cobs_encode(raw + crc.to_bytes(2, "little")) + b"\x00"
 
 
-def message_cases() -> list[dict]:
+def message_cases() -> list[dict[str, Any]]:
     cases = []
     all_messages = MESSAGES + [
         ("stream_data_small", m.StreamData(7, 2, 0x01, 0, 0, bytes.fromhex("10000000c409" "eeffffffc409")), 0, 0x02),
@@ -100,7 +101,7 @@ def message_cases() -> list[dict]:
     return cases
 
 
-def error_cases() -> list[dict]:
+def error_cases() -> list[dict[str, Any]]:
     good = m.encode_message(m.Ping(b"abc"), 42)
     too_big = encode_frame(Frame(0x01, 1, b"\x01" * MAX_PAYLOAD))[:-1] + b"\x01" * 8 + b"\x00"
     return [
@@ -138,7 +139,7 @@ def main() -> None:
     write_i2c()
 
 
-def i2c_cases() -> list[dict]:
+def i2c_cases() -> list[dict[str, Any]]:
     """Register transactions as a bus analyser shows them after the address byte, PEC included."""
     import struct as _struct
 
