@@ -12,6 +12,7 @@ import serial
 from .errors import LinkError, PortNotFoundError, PortSpecError
 
 DEFAULT_BAUD = 115200
+READ_CHUNK = 1 << 16  # the most one read returns; far more than a stream frame
 
 
 class SerialLink:
@@ -54,13 +55,23 @@ class SerialLink:
         except (serial.SerialException, OSError) as exc:
             raise LinkError(f"write failed: {exc}", port=self.port) from None
 
+    def _timeout(self, timeout_s: float) -> None:
+        if self.serial.timeout != timeout_s:  # a posix port re-applies its termios on every change
+            self.serial.timeout = timeout_s
+
     def read(self, timeout_s: float) -> bytes:
-        """What has arrived, waiting up to ``timeout_s`` for the first byte."""
+        """What has arrived, waiting up to ``timeout_s`` for the first byte.
+
+        ``in_waiting`` is not a byte count on every URL (``socket://`` says 0 or 1), so the rest is
+        read without waiting: every pyserial backend returns what it holds at timeout 0.
+        """
         try:
-            self.serial.timeout = max(timeout_s, 0.0)
-            waiting = self.serial.in_waiting
-            data: bytes = self.serial.read(max(1, waiting))
-            return data
+            self._timeout(max(timeout_s, 0.0))
+            first = bytes(self.serial.read(1))
+            if not first:
+                return b""
+            self._timeout(0.0)
+            return first + bytes(self.serial.read(READ_CHUNK))
         except (serial.SerialException, OSError) as exc:
             raise LinkError(f"read failed: {exc}", port=self.port) from None
         except TypeError:  # pyserial's posix read after the device vanished mid-call

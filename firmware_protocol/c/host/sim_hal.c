@@ -34,24 +34,6 @@ static void flip_pulse(void *ctx, uint8_t polarity)
 static int32_t temperature(void *ctx) { (void)ctx; return 25000; }
 static int accel(void *ctx, int32_t out[3]) { (void)ctx; (void)out; return -1; }
 
-static int nvm_read(void *ctx, uint32_t address, uint8_t *data, uint32_t length)
-{
-    memcpy(data, ((sim_hw *)ctx)->nvm + address, length);
-    return 0;
-}
-
-static int nvm_write(void *ctx, uint32_t address, const uint8_t *data, uint32_t length)
-{
-    memcpy(((sim_hw *)ctx)->nvm + address, data, length);
-    return 0;
-}
-
-static int nvm_erase(void *ctx, uint32_t address, uint32_t length)
-{
-    memset(((sim_hw *)ctx)->nvm + address, 0xFF, length);
-    return 0;
-}
-
 static void delay_us(void *ctx, uint32_t us) { (void)ctx; (void)us; }
 
 static uint32_t now_us(void *ctx)
@@ -62,32 +44,35 @@ static uint32_t now_us(void *ctx)
     return (uint32_t)((uint64_t)t.tv_sec * 1000000u + (uint64_t)t.tv_nsec / 1000u);
 }
 
-static void send_bytes(void *ctx, const uint8_t *data, size_t length)
+static int send_bytes(void *ctx, const uint8_t *data, uint16_t length, int priority)
 {
     sim_hw *hw = (sim_hw *)ctx;
     size_t done = 0;
     while (done < length) {
         ssize_t n;
-        if (hw->master < 0) return;
+        if (hw->master < 0) return 0;
         n = write(hw->master, data + done, length - done);
         if (n < 0) {
             if (errno == EAGAIN || errno == EINTR) { usleep(200); continue; }
-            return;
+            return 0; /* the line is gone: what was sent is lost, as on a cable pulled */
         }
         done += (size_t)n;
     }
+    (void)priority; /* a pty takes whole frames in order (it blocks when full): no queue to overtake */
+    return 0;
 }
 
 
 void sim_hal_setup(sim_hw *hw, kmz_hal *hal, kmz_board_config *cfg, double heading_deg)
 {
     static const kmz_board_config config = {"C-SIM-0001", {0, 1, 0}, 0x03, 0x06, 16, 16, 2.048f, 100.0f, 5.0f,
-                                            10.0f, {22.0f, 22.0f, 0.0f}, 1.0f, 100, 50};
+                                            10.0f, {22.0f, 22.0f, 0.0f}, 1.0f, 100, 50, 0};
     double heading = heading_deg * M_PI / 180.0, horizontal = 48.0 * cos(67.0 * M_PI / 180.0);
-    kmz_hal h = {read_adc, write_dac, flip_pulse, temperature, accel, nvm_read, nvm_write, nvm_erase,
-                 delay_us, now_us, send_bytes, hw};
+    kmz_hal h = {read_adc, write_dac, flip_pulse, temperature, accel, delay_us, now_us, send_bytes, NULL,
+                 {NULL, NULL, NULL, NULL, 0, 0, 0, 0, 0}, hw};
     memset(hw, 0, sizeof *hw);
-    memset(hw->nvm, 0xFF, sizeof hw->nvm);
+    kmz_flash_model_init(&hw->flash, hw->nvm, sizeof hw->nvm);
+    kmz_flash_model_nvm(&hw->flash, &h.nvm, SIM_PAGE, 4, SIM_PAGE, 2u * SIM_PAGE);
     hw->master = -1;
     hw->field[0] = horizontal * cos(heading);
     hw->field[1] = -horizontal * sin(heading);

@@ -2,7 +2,12 @@
 #ifndef SIM_HAL_H
 #define SIM_HAL_H
 
+#include "flash_model.h"
 #include "kmz_board.h"
+
+/* the same flash geometry as the Cortex-M3 port: 1 KiB pages, 4-byte words, 1 KiB slots, a two-page boot log */
+#define SIM_PAGE 1024u
+#define SIM_NVM_SIZE (5u * SIM_PAGE)
 
 typedef struct {
     int master; /* where send() writes; -1: nowhere (tests) */
@@ -10,7 +15,8 @@ typedef struct {
     double offset_mv_per_v[3];
     int magnetisation[3];
     int32_t dac[3];
-    uint8_t nvm[KMZ_STORAGE_SIZE + 64];
+    uint8_t nvm[SIM_NVM_SIZE + 8u];
+    kmz_flash_model flash;
 } sim_hw;
 
 void sim_hal_setup(sim_hw *hw, kmz_hal *hal, kmz_board_config *cfg, double heading_deg);

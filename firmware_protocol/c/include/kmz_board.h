@@ -1,10 +1,11 @@
 /*
  * The board side of the protocol: command dispatcher, streaming and calibration storage,
- * over a hardware abstraction the firmware fills in. Portable C99, no heap, no OS.
+ * over a hardware abstraction the firmware fills in. Portable C99, no heap, no OS, 16-bit int safe.
  *
  * To port: implement the kmz_hal functions for your hardware, fill a kmz_board_config,
  * call kmz_board_init once, kmz_board_receive with every byte from the UART, and
- * kmz_board_poll often (it takes stream samples when they fall due).
+ * kmz_board_poll often (it takes stream samples when they fall due and hands waiting frames on).
+ * Sizes are set at build time: KMZ_MAX_PAYLOAD (kmz_protocol.h); the storage geometry in kmz_nvm.
  */
 #ifndef KMZ_BOARD_H
 #define KMZ_BOARD_H
@@ -12,18 +13,25 @@
 #include "kmz_protocol.h"
 #include "kmz_storage.h"
 
+/* send() priorities: a reply overtakes stream frames that wait in the transmit queue (PROTOCOL.md 4.10) */
+#define KMZ_SEND_STREAM 0
+#define KMZ_SEND_REPLY 1
+
 typedef struct {
     int32_t (*read_adc)(void *ctx, uint8_t axis);            /* one conversion of axis 0..2, ADC code */
     void (*write_dac)(void *ctx, uint8_t axis, int32_t code); /* compensation coil current */
-    void (*flip_pulse)(void *ctx, uint8_t polarity);          /* 1 SET, 2 RESET: pulse, then settle */
+    void (*flip_pulse)(void *ctx, uint8_t polarity);          /* 1 SET, 2 RESET: the pulse (the board waits) */
     int32_t (*temperature_mdeg_c)(void *ctx);
     int (*accel_ug)(void *ctx, int32_t out[3]);               /* 0, or -1 when none is fitted */
-    int (*nvm_read)(void *ctx, uint32_t address, uint8_t *data, uint32_t length);
-    int (*nvm_write)(void *ctx, uint32_t address, const uint8_t *data, uint32_t length);
-    int (*nvm_erase)(void *ctx, uint32_t address, uint32_t length);
     void (*delay_us)(void *ctx, uint32_t us);
     uint32_t (*now_us)(void *ctx);                           /* a free-running microsecond counter */
-    void (*send)(void *ctx, const uint8_t *data, size_t length); /* bytes to the UART */
+    /* Queue a whole frame for the UART: 0 when queued, -1 when the queue has no room for all of it
+     * (nothing queued). A KMZ_SEND_REPLY frame goes out before queued KMZ_SEND_STREAM frames. */
+    int (*send)(void *ctx, const uint8_t *data, uint16_t length, int priority);
+    /* After the RESET reply: reboot the part (NULL: the board re-runs its power-up in software). The
+     * port returns from it only when it cannot reset; it waits for the reply to leave the UART first. */
+    void (*reset)(void *ctx);
+    kmz_nvm nvm;                                             /* calibration storage and boot log */
     void *ctx;
 } kmz_hal;
 
@@ -42,51 +50,48 @@ typedef struct {
     float flip_current_a;
     uint32_t conversion_time_us;
     uint32_t flip_settle_us;
+    uint32_t baud; /* the UART's bit rate: a stream's period covers its bytes on the line; 0: USB, no limit */
 } kmz_board_config;
-
-#define KMZ_BOOT_COUNTER_ADDRESS KMZ_STORAGE_SIZE
 
 typedef struct {
     kmz_hal hal;
     kmz_board_config cfg;
-    kmz_receiver rx;
+    kmz_receiver rx; /* a request is unstuffed where it arrived */
     uint8_t polarity;
     int32_t dac[3];
     uint32_t boot_counter;
-    int reset_flag;
-    int reset_pending;
-    /* the last request and its reply: a repeat is answered again, not executed again */
-    uint8_t last_version;
-    uint8_t last_type;
-    uint16_t last_seq;
-    uint16_t last_payload_crc;
-    int have_last;
-    uint8_t last_reply[KMZ_MAX_ENCODED_FRAME + 1];
-    size_t last_reply_length;
-    /* streaming */
-    int streaming;
-    uint8_t stream_mask, stream_flags;
-    uint16_t stream_averaging;
+    uint8_t reset_flag, reset_pending;
+    kmz_slot_info active; /* the active record, kept: frames carry CAL_VALID without reading storage */
+    /* the last request and its reply, encoded where it was built: a repeat is answered again, not executed again */
+    uint8_t last_version, last_type, have_last;
+    uint16_t last_seq, last_payload_crc;
+    uint8_t reply[KMZ_FRAME_BUFFER_SIZE];
+    uint16_t reply_length;
+    /* streaming: samples go straight into the frame buffer; a frame the queue had no room for waits */
+    uint8_t streaming, stream_mask, stream_flags, stream_waiting;
+    uint16_t stream_averaging, stream_size, stream_per_frame;
     uint32_t stream_period_us, stream_next_us, stream_counter, stream_sent, stream_dropped, stream_first;
-    uint16_t stream_count, stream_frame_seq;
+    uint16_t stream_count, stream_frame_seq, stream_wire_length, stream_waiting_count;
     uint32_t stream_since_us;
-    uint8_t stream_payload[KMZ_MAX_PAYLOAD];
-    size_t stream_used;
+    uint8_t stream[KMZ_FRAME_BUFFER_SIZE];
     /* I2C: stream samples go to the register file's FIFO instead of frames (returns 0 when full) */
     int (*stream_sink)(void *ctx, uint32_t counter, const uint8_t *sample, uint16_t size);
     void *stream_sink_ctx;
-    /* a calibration write in progress */
-    int cal_writing;
-    uint8_t cal_slot;
-    uint16_t cal_length, cal_crc, cal_format, cal_written;
+    /* a calibration write in progress; bytes short of a whole word wait in cal_tail */
+    uint8_t cal_writing, cal_slot, cal_tail_used;
+    uint8_t cal_tail[KMZ_MAX_WORD];
+    uint16_t cal_length, cal_crc, cal_format, cal_written, cal_last_offset;
 } kmz_board;
 
 void kmz_board_init(kmz_board *board, const kmz_hal *hal, const kmz_board_config *config);
 void kmz_board_receive(kmz_board *board, const uint8_t *data, size_t length);
 void kmz_board_poll(kmz_board *board);
-/* For other front ends (the I2C register file): run one request; reply payload length, or *error set. */
+/* For other front ends (the I2C register file): run one request; reply payload length, or *error set.
+ * reply must hold KMZ_MAX_PAYLOAD bytes. */
 uint16_t kmz_board_execute(kmz_board *board, uint8_t type, const uint8_t *payload, uint16_t length, uint8_t *reply,
                            uint8_t *error, uint16_t *detail);
 void kmz_board_power_up(kmz_board *board);
+/* The stream's minimum period: conversions and flip settling, and the sample's bytes on the UART. */
+uint32_t kmz_board_min_period_us(const kmz_board *board, uint8_t mask, uint8_t stream_flags, uint16_t averaging);
 
 #endif

@@ -14,7 +14,7 @@
 #define KMZ_I2C_MAX_DATA 28u
 #define KMZ_I2C_FIFO_SAMPLES 256u
 #define KMZ_I2C_FIFO_SAMPLE_MAX 26u
-#define KMZ_I2C_ADDRESS_ADDRESS (KMZ_BOOT_COUNTER_ADDRESS + 4u) /* NVM byte holding a changed address */
+/* a changed address is kept in the first byte of the storage's settings page (kmz_storage.h) */
 
 /* Data bytes of a register (0: no such register). Wide registers (> 1 byte) carry a CRC-16. */
 uint8_t kmz_i2c_register_size(uint8_t reg);

@@ -12,9 +12,24 @@
 #define KMZ_PROTOCOL_VERSION 1u
 #define KMZ_HEADER_SIZE 7u
 #define KMZ_CRC_SIZE 2u
+/* The largest payload this build sends or accepts (PROTOCOL.md 2.4: at most 1024; IDENTIFY's
+ * 74-byte reply needs at least 74). A port sets it at build time, -DKMZ_MAX_PAYLOAD=80, and the
+ * board advertises it in IDENTIFY; every buffer below is sized from it. */
+#ifndef KMZ_MAX_PAYLOAD
 #define KMZ_MAX_PAYLOAD 1024u
+#endif
+#if KMZ_MAX_PAYLOAD < 74 || KMZ_MAX_PAYLOAD > 1024
+#error "KMZ_MAX_PAYLOAD must be 74..1024"
+#endif
 #define KMZ_MAX_RAW_FRAME (KMZ_HEADER_SIZE + KMZ_MAX_PAYLOAD + KMZ_CRC_SIZE)
-#define KMZ_MAX_ENCODED_FRAME (KMZ_MAX_RAW_FRAME + KMZ_MAX_RAW_FRAME / 254u + 1u)
+#define KMZ_COBS_OVERHEAD(n) (1u + (n) / 254u)
+#define KMZ_MAX_ENCODED_FRAME (KMZ_MAX_RAW_FRAME + KMZ_COBS_OVERHEAD(KMZ_MAX_RAW_FRAME))
+/* A frame buffer for in-place encoding: the payload is written at KMZ_FRAME_PAYLOAD_AT, the header
+ * goes in front of it, the CRC after it, and the frame is stuffed in place to the buffer's start
+ * (COBS output never overtakes its input when the input starts KMZ_FRAME_OFFSET bytes in). */
+#define KMZ_FRAME_OFFSET KMZ_COBS_OVERHEAD(KMZ_MAX_RAW_FRAME)
+#define KMZ_FRAME_PAYLOAD_AT (KMZ_FRAME_OFFSET + KMZ_HEADER_SIZE)
+#define KMZ_FRAME_BUFFER_SIZE (KMZ_MAX_ENCODED_FRAME + 1u) /* with the delimiter */
 
 /* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF; check value 0x29B1 over "123456789". */
 uint16_t kmz_crc16(const uint8_t *data, size_t length, uint16_t crc);
@@ -50,10 +65,16 @@ typedef struct {
 size_t kmz_frame_encode(uint8_t type, uint8_t flags, uint16_t seq, const uint8_t *payload, uint16_t length,
                         uint8_t *out, size_t out_size);
 
+/* In place: the payload (length bytes) already sits at buffer + KMZ_FRAME_PAYLOAD_AT of a
+ * KMZ_FRAME_BUFFER_SIZE buffer; returns the wire length (delimiter included) at buffer[0]. */
+size_t kmz_frame_encode_in_place(uint8_t *buffer, uint8_t type, uint8_t flags, uint16_t seq, uint16_t length);
+
 /* Decode one block (the bytes between two delimiters, delimiter excluded) using `work`
  * (at least KMZ_MAX_RAW_FRAME bytes) to hold the unstuffed frame. */
 kmz_frame_status kmz_frame_decode(const uint8_t *block, size_t length, uint8_t *work, size_t work_size,
                                   kmz_frame *frame);
+/* The same, unstuffing the block where it lies (no second frame-sized buffer); frame->payload points into it. */
+kmz_frame_status kmz_frame_decode_in_place(uint8_t *block, size_t length, kmz_frame *frame);
 
 /* Incremental receiver: feed bytes as they arrive; a complete block is handed to `on_block`.
  * Memory is the struct itself; a run longer than the largest frame is dropped as it arrives. */

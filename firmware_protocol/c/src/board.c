@@ -1,4 +1,6 @@
-/* The command dispatcher: every request of PROTOCOL.md 4, answered over the HAL. */
+/* The command dispatcher: every request of PROTOCOL.md 4, answered over the HAL.
+ * Requests are unstuffed where they arrived (the receiver's buffer), replies and stream frames are
+ * built and stuffed where they will be sent from: no frame-sized buffer on the stack. */
 #include <string.h>
 
 #include "kmz_board.h"
@@ -18,46 +20,49 @@ enum {
 #define STREAM_FLIP 0x01u
 #define STREAM_HEAD 12u
 #define FLUSH_US 20000u
+#define CATCH_UP_US 100000u
+#define REPLY_WAIT_US 200000u /* how long a reply may wait for room in the transmit queue */
+/* the largest calibration chunk: PROTOCOL.md's 512, or what a payload of this build holds */
+#define CAL_CHUNK (KMZ_MAX_PAYLOAD - 2u < 512u ? KMZ_MAX_PAYLOAD - 2u : 512u)
+#define PAYLOAD(buffer) ((buffer) + KMZ_FRAME_PAYLOAD_AT)
+#define NVM_OK(call) do { if ((call) != 0) { *error = E_STORAGE_ERROR; return 0; } } while (0)
 
 static void put16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
 static void put32(uint8_t *p, uint32_t v) { put16(p, (uint16_t)v); put16(p + 2, (uint16_t)(v >> 16)); }
-static void putf(uint8_t *p, float f) { uint32_t v; memcpy(&v, &f, 4); put32(p, v); }
-static uint16_t get16(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
-static uint32_t get32(const uint8_t *p) { return (uint32_t)get16(p) | ((uint32_t)get16(p + 2) << 16); }
-
-static uint8_t image[KMZ_STORAGE_SIZE]; /* a working copy of the storage for parsing (static: no heap) */
-
-static kmz_slot_info active(kmz_board *b)
+static void putf(uint8_t *p, float f)
 {
-    b->hal.nvm_read(b->hal.ctx, 0, image, KMZ_STORAGE_SIZE);
-    return kmz_storage_active(image);
+    uint32_t v = 0;
+    memcpy(&v, &f, sizeof f < 4u ? sizeof f : 4u); /* IEEE-754 binary32 on every target this builds for */
+    put32(p, v);
 }
+static uint16_t get16(const uint8_t *p) { return (uint16_t)((unsigned)p[0] | ((unsigned)p[1] << 8)); }
+static uint32_t get32(const uint8_t *p) { return (uint32_t)get16(p) | ((uint32_t)get16(p + 2) << 16); }
+static uint16_t bits3(uint8_t mask) { return (uint16_t)((mask & 1u) + ((mask >> 1) & 1u) + ((mask >> 2) & 1u)); }
 
-static uint8_t flags(kmz_board *b)
+static uint8_t flags(const kmz_board *b)
 {
     uint8_t f = 0;
     if (b->reset_flag) f |= FLAG_RESET;
     if (b->streaming) f |= FLAG_STREAMING;
-    if (active(b).valid) f |= FLAG_CAL_VALID;
+    if (b->active.valid) f |= FLAG_CAL_VALID;
     return f;
 }
 
 void kmz_board_power_up(kmz_board *b)
 {
-    uint8_t raw[4];
-    b->hal.nvm_read(b->hal.ctx, KMZ_BOOT_COUNTER_ADDRESS, raw, 4);
-    b->boot_counter = get32(raw) == 0xFFFFFFFFu ? 1u : get32(raw) + 1u;
-    put32(raw, b->boot_counter);
-    b->hal.nvm_erase(b->hal.ctx, KMZ_BOOT_COUNTER_ADDRESS, 4);
-    b->hal.nvm_write(b->hal.ctx, KMZ_BOOT_COUNTER_ADDRESS, raw, 4);
+    if (kmz_storage_boot(&b->hal.nvm, &b->boot_counter)) b->boot_counter = 0; /* 0: the memory failed */
+    if (kmz_storage_active(&b->hal.nvm, &b->active)) b->active.valid = 0;
     b->polarity = 1;
     b->hal.flip_pulse(b->hal.ctx, 1);
+    b->hal.delay_us(b->hal.ctx, b->cfg.flip_settle_us);
     memset(b->dac, 0, sizeof b->dac);
     b->hal.write_dac(b->hal.ctx, 0, 0); b->hal.write_dac(b->hal.ctx, 1, 0); b->hal.write_dac(b->hal.ctx, 2, 0);
     b->reset_flag = 1;
     b->reset_pending = 0;
     b->have_last = 0;
+    b->reply_length = 0;
     b->streaming = 0;
+    b->stream_waiting = 0;
     b->cal_writing = 0;
     kmz_receiver_init(&b->rx);
 }
@@ -70,21 +75,29 @@ void kmz_board_init(kmz_board *board, const kmz_hal *hal, const kmz_board_config
     kmz_board_power_up(board);
 }
 
-static void send_frame(kmz_board *b, uint8_t type, uint16_t seq, const uint8_t *payload, uint16_t length, int cache)
+/* The reply in b->reply: a reply must go, so it waits (bounded) for room; the UART drains by itself. */
+static void send_reply(kmz_board *b)
 {
-    uint8_t wire[KMZ_MAX_ENCODED_FRAME + 1];
-    size_t n = kmz_frame_encode(type, flags(b), seq, payload, length, wire, sizeof wire);
-    if (cache) {
-        memcpy(b->last_reply, wire, n);
-        b->last_reply_length = n;
+    uint32_t since = b->hal.now_us(b->hal.ctx);
+    while (b->hal.send(b->hal.ctx, b->reply, b->reply_length, KMZ_SEND_REPLY) != 0) {
+        if ((uint32_t)(b->hal.now_us(b->hal.ctx) - since) > REPLY_WAIT_US) return; /* the host retries */
     }
-    b->hal.send(b->hal.ctx, wire, n);
 }
 
 static uint32_t max_averaging(const kmz_board *b)
 {
-    uint32_t m = 1u << (32 - b->cfg.adc_bits);
+    uint32_t m = b->cfg.adc_bits <= 16u ? 0xFFFFu : (uint32_t)1 << (32u - b->cfg.adc_bits);
     return m > 0xFFFFu ? 0xFFFFu : m;
+}
+
+uint32_t kmz_board_min_period_us(const kmz_board *b, uint8_t mask, uint8_t stream_flags, uint16_t averaging)
+{
+    uint32_t conversions = (uint32_t)bits3(mask) * (uint32_t)averaging * b->cfg.conversion_time_us, line = 0;
+    uint32_t size = 4u * bits3(mask) * ((stream_flags & STREAM_FLIP) ? 2u : 1u) + 2u;
+    if (stream_flags & STREAM_FLIP) conversions = 2u * (conversions + b->cfg.flip_settle_us);
+    if (b->cfg.baud) line = (size * 10u * 1000000u + b->cfg.baud - 1u) / b->cfg.baud; /* 8N1: 10 bits a byte */
+    conversions = conversions > line ? conversions : line;
+    return conversions ? conversions : 1u;
 }
 
 /* PROTOCOL.md 4: an axes mask is BAD_ARGUMENT (empty, bits above 2) before NOT_FITTED; detail: the mask */
@@ -98,11 +111,11 @@ static int axes_ok(const kmz_board *b, uint8_t mask, uint8_t *error, uint16_t *d
 #define FEATURE_TEMPERATURE 0x02u
 #define FEATURE_CAL_STORAGE 0x04u
 
-static void flush_stream(kmz_board *b);
+static void stop_stream(kmz_board *b);
 
 static int32_t convert_sum(kmz_board *b, uint8_t axis, uint16_t count, uint8_t *clipped)
 {
-    int32_t sum = 0, code, top = (int32_t)((1u << (b->cfg.adc_bits - 1)) - 1u);
+    int32_t sum = 0, code, top = (int32_t)(((uint32_t)1 << (b->cfg.adc_bits - 1u)) - 1u);
     uint16_t i;
     for (i = 0; i < count; i++) {
         code = b->hal.read_adc(b->hal.ctx, axis);
@@ -119,19 +132,70 @@ static void do_flip(kmz_board *b, uint8_t polarity)
     b->hal.delay_us(b->hal.ctx, b->cfg.flip_settle_us);
 }
 
+/* --- calibration records, by whole words --------------------------------------------------- */
+static uint32_t record_address(const kmz_board *b, uint8_t slot)
+{
+    return KMZ_STORAGE_SLOT(&b->hal.nvm, slot) + KMZ_SLOT_HEADER_SIZE;
+}
+
+/* Append bytes to the record being written: whole words go to the memory, a partial word waits. */
+static int cal_append(kmz_board *b, const uint8_t *data, uint16_t length)
+{
+    const kmz_nvm *nvm = &b->hal.nvm;
+    uint8_t w = nvm->word_size;
+    uint32_t at = record_address(b, b->cal_slot) + b->cal_written - b->cal_tail_used;
+    uint16_t k;
+    while (length) {
+        if (b->cal_tail_used || length < w) {
+            b->cal_tail[b->cal_tail_used++] = *data++;
+            length--;
+            if (b->cal_tail_used == w) {
+                if (nvm->program(nvm->ctx, at, b->cal_tail, w)) return -1;
+                at += w;
+                b->cal_tail_used = 0;
+            }
+        } else {
+            k = (uint16_t)(length - length % w);
+            if (nvm->program(nvm->ctx, at, data, k)) return -1;
+            at += k; data += k; length = (uint16_t)(length - k);
+        }
+    }
+    return 0;
+}
+
+/* A resent chunk: already written (or waiting in the tail); 1 when it is what is there. */
+static int cal_same(kmz_board *b, uint16_t offset, const uint8_t *data, uint16_t length, uint8_t *error)
+{
+    uint16_t i, programmed = (uint16_t)(b->cal_written - b->cal_tail_used);
+    uint8_t byte;
+    for (i = 0; i < length; i++) {
+        uint16_t at = (uint16_t)(offset + i);
+        if (at < programmed) {
+            if (b->hal.nvm.read(b->hal.nvm.ctx, record_address(b, b->cal_slot) + at, &byte, 1)) {
+                *error = E_STORAGE_ERROR;
+                return 0;
+            }
+        } else {
+            byte = b->cal_tail[at - programmed];
+        }
+        if (byte != data[i]) return 0;
+    }
+    return 1;
+}
+
 /* One request: fills reply (payload) and returns its length, or sets *error. */
 uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_t n, uint8_t *r, uint8_t *error,
                            uint16_t *detail)
 {
     uint16_t i, k, avg;
     uint8_t mask, clipped = 0;
-    kmz_slot_info info;
+    const kmz_nvm *nvm = &b->hal.nvm;
     *error = 0;
     *detail = 0;
     if (type >= T_CAL_INFO && type <= T_CAL_ERASE && !(b->cfg.features & FEATURE_CAL_STORAGE)) {
-        static const uint8_t cal_lengths[] = {0, 4, 6, 0xFF, 0, 0}; /* 0xFF: CAL_WRITE_DATA, 2..514 */
+        static const uint8_t cal_lengths[] = {0, 4, 6, 0xFF, 0, 0}; /* 0xFF: CAL_WRITE_DATA, 2..2 + chunk */
         uint8_t want = cal_lengths[type - T_CAL_INFO];
-        if (want == 0xFF ? (n < 2 || n > 514) : n != want) { *error = E_BAD_LENGTH; return 0; }
+        if (want == 0xFF ? (n < 2 || n > 2u + CAL_CHUNK) : n != want) { *error = E_BAD_LENGTH; return 0; }
         *error = E_NOT_FITTED;
         return 0;
     }
@@ -152,7 +216,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         putf(r + 44, b->cfg.coil_field_factor[0]); putf(r + 48, b->cfg.coil_field_factor[1]);
         putf(r + 52, b->cfg.coil_field_factor[2]); putf(r + 56, b->cfg.flip_current_a);
         put32(r + 60, b->cfg.conversion_time_us); put32(r + 64, b->cfg.flip_settle_us);
-        put16(r + 68, KMZ_MAX_PAYLOAD); put16(r + 70, (uint16_t)max_averaging(b)); put16(r + 72, KMZ_RECORD_CAPACITY);
+        put16(r + 68, KMZ_MAX_PAYLOAD); put16(r + 70, (uint16_t)max_averaging(b)); put16(r + 72, KMZ_STORAGE_CAPACITY(&b->hal.nvm));
         b->reset_flag = 0;
         return 74;
     case T_FLIP:
@@ -163,7 +227,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         r[0] = p[0];
         return 1;
     case T_SET_COMPENSATION: {
-        int32_t code, half = (int32_t)(1u << (b->cfg.dac_bits - 1));
+        int32_t code, half = (int32_t)((uint32_t)1 << (b->cfg.dac_bits - 1u));
         if (n != 5) { *error = E_BAD_LENGTH; return 0; }
         if (p[0] > 2) { *error = E_BAD_ARGUMENT; *detail = p[0]; return 0; }
         if (!(b->cfg.axes_mask & (1u << p[0]))) { *error = E_NOT_FITTED; *detail = p[0]; return 0; }
@@ -271,8 +335,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         }
         return k;
     }
-    case T_STREAM_START: {
-        uint16_t bits = 0, size;
+        case T_STREAM_START: {
         uint32_t minimum;
         if (n != 8) { *error = E_BAD_LENGTH; return 0; }
         if (b->streaming) { *error = E_STREAMING; return 0; }
@@ -280,108 +343,111 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         if (p[1] & ~STREAM_FLIP) { *error = E_BAD_ARGUMENT; *detail = p[1]; return 0; }
         avg = get16(p + 2);
         if (avg < 1 || avg > max_averaging(b)) { *error = E_BAD_ARGUMENT; *detail = (uint16_t)max_averaging(b); return 0; }
-        for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((p[0] >> i) & 1u));
-        minimum = bits * avg * b->cfg.conversion_time_us;
-        if (p[1] & STREAM_FLIP) minimum = 2u * (minimum + b->cfg.flip_settle_us);
+        minimum = kmz_board_min_period_us(b, p[0], p[1], avg);
         b->stream_mask = p[0]; b->stream_flags = p[1]; b->stream_averaging = avg;
         b->stream_period_us = get32(p + 4) > minimum ? get32(p + 4) : minimum;
-        if (b->stream_period_us == 0) b->stream_period_us = 1;
         b->stream_next_us = b->hal.now_us(b->hal.ctx) + b->stream_period_us;
         b->stream_counter = b->stream_sent = b->stream_dropped = 0;
-        b->stream_used = 0; b->stream_count = 0; b->stream_frame_seq = 0;
+        b->stream_count = 0; b->stream_frame_seq = 0; b->stream_waiting = 0;
+        b->stream_size = (uint16_t)(4u * bits3(p[0]) * ((p[1] & STREAM_FLIP) ? 2u : 1u) + 2u);
+        b->stream_per_frame = (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / b->stream_size);
         b->streaming = 1;
-        size = (uint16_t)(4u * bits * ((p[1] & STREAM_FLIP) ? 2u : 1u) + 2u);
-        put16(r, size); put16(r + 2, (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / size));
+        put16(r, b->stream_size); put16(r + 2, b->stream_per_frame);
         put32(r + 4, b->stream_period_us);
         return 8;
     }
     case T_STREAM_STOP: /* the same over serial and I2C: the partial frame goes out, the stream ends */
         if (n) { *error = E_BAD_LENGTH; return 0; }
         if (!b->streaming) { put32(r, 0); put32(r + 4, 0); return 8; }
-        kmz_board_poll(b);
-        flush_stream(b);
-        b->streaming = 0;
+        stop_stream(b);
         put32(r, b->stream_sent); put32(r + 4, b->stream_dropped);
         return 8;
     case T_CAL_INFO:
         if (n) { *error = E_BAD_LENGTH; return 0; }
-        info = active(b);
-        r[0] = (uint8_t)info.valid; r[1] = info.valid ? info.slot : 0xFF;
-        put32(r + 2, info.valid ? info.generation : 0); put16(r + 6, info.valid ? info.length : 0);
-        put16(r + 8, info.valid ? info.record_crc : 0); put16(r + 10, info.valid ? info.format : 0);
-        put16(r + 12, KMZ_RECORD_CAPACITY);
+        r[0] = (uint8_t)b->active.valid; r[1] = b->active.valid ? b->active.slot : 0xFF;
+        put32(r + 2, b->active.valid ? b->active.generation : 0); put16(r + 6, b->active.valid ? b->active.length : 0);
+        put16(r + 8, b->active.valid ? b->active.record_crc : 0); put16(r + 10, b->active.valid ? b->active.format : 0);
+        put16(r + 12, KMZ_STORAGE_CAPACITY(nvm));
         return 14;
     case T_CAL_READ: {
         uint16_t off, len;
         if (n != 4) { *error = E_BAD_LENGTH; return 0; }
-        info = active(b);
-        if (!info.valid) { *error = E_NO_CALIBRATION; return 0; }
+        if (!b->active.valid) { *error = E_NO_CALIBRATION; return 0; }
         off = get16(p); len = get16(p + 2);
-        if (len > 512 || (uint32_t)off + len > info.length) { *error = E_BAD_ARGUMENT; *detail = info.length; return 0; }
+        if (len > CAL_CHUNK || (uint32_t)off + len > b->active.length) {
+            *error = E_BAD_ARGUMENT; *detail = b->active.length; return 0;
+        }
         put16(r, off);
-        memcpy(r + 2, image + (uint32_t)info.slot * KMZ_SLOT_SIZE + KMZ_SLOT_HEADER_SIZE + off, len);
+        NVM_OK(nvm->read(nvm->ctx, record_address(b, b->active.slot) + off, r + 2, len));
         return (uint16_t)(2u + len);
     }
     case T_CAL_WRITE_BEGIN:
         if (n != 6) { *error = E_BAD_LENGTH; return 0; }
         if (b->streaming) { *error = E_STREAMING; return 0; }
-        if (get16(p) < 1 || get16(p) > KMZ_RECORD_CAPACITY) { *error = E_BAD_ARGUMENT; *detail = KMZ_RECORD_CAPACITY; return 0; }
-        info = active(b);
-        b->cal_slot = info.valid ? (uint8_t)(1u - info.slot) : 0u;
-        b->hal.nvm_erase(b->hal.ctx, (uint32_t)b->cal_slot * KMZ_SLOT_SIZE, KMZ_SLOT_SIZE);
-        b->cal_length = get16(p); b->cal_crc = get16(p + 2); b->cal_format = get16(p + 4); b->cal_written = 0;
+        if (get16(p) < 1 || get16(p) > KMZ_STORAGE_CAPACITY(nvm)) {
+            *error = E_BAD_ARGUMENT; *detail = KMZ_STORAGE_CAPACITY(nvm); return 0;
+        }
+        b->cal_writing = 0;
+        b->cal_slot = b->active.valid ? (uint8_t)(1u - b->active.slot) : 0u;
+        /* rewritable memory needs only the header made invalid; flash needs every word erased */
+        NVM_OK(kmz_storage_erase(nvm, KMZ_STORAGE_SLOT(nvm, b->cal_slot), nvm->rewritable ? 1u : nvm->slot_size));
+        b->cal_length = get16(p); b->cal_crc = get16(p + 2); b->cal_format = get16(p + 4);
+        b->cal_written = 0; b->cal_last_offset = 0; b->cal_tail_used = 0;
         b->cal_writing = 1;
         return 0;
     case T_CAL_WRITE_DATA: {
         uint16_t off, len;
-        if (n < 2 || n > 514) { *error = E_BAD_LENGTH; return 0; }
+        if (n < 2 || n > 2u + CAL_CHUNK) { *error = E_BAD_LENGTH; *detail = CAL_CHUNK; return 0; }
         if (!b->cal_writing) { *error = E_WRITE_SEQUENCE; return 0; }
         off = get16(p); len = (uint16_t)(n - 2u);
-        if (off != b->cal_written && (uint32_t)off + len != b->cal_written) { *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; }
-        if ((uint32_t)off + len > b->cal_length) { *error = E_BAD_ARGUMENT; *detail = b->cal_length; return 0; }
-        b->hal.nvm_write(b->hal.ctx, (uint32_t)b->cal_slot * KMZ_SLOT_SIZE + KMZ_SLOT_HEADER_SIZE + off, p + 2, len);
-        b->cal_written = (uint16_t)(off + len);
+        if (off == b->cal_written) {
+            if ((uint32_t)off + len > b->cal_length) { *error = E_BAD_ARGUMENT; *detail = b->cal_length; return 0; }
+            if (cal_append(b, p + 2, len)) { b->cal_writing = 0; *error = E_STORAGE_ERROR; return 0; }
+            b->cal_written = (uint16_t)(off + len);
+            b->cal_last_offset = off;
+        } else if (off != b->cal_last_offset || (uint32_t)off + len != b->cal_written || !cal_same(b, off, p + 2, len, error)) {
+            if (*error) return 0;
+            *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; /* a gap, or a resend that differs */
+        }
         put16(r, off); put16(r + 2, len);
         return 4;
     }
     case T_CAL_WRITE_COMMIT: {
-        uint8_t header[KMZ_SLOT_HEADER_SIZE], retire[8] = {0, 0, 0, 0, 0, 0, 0, 0};
-
-        uint32_t base, generation;
+        uint8_t header[KMZ_SLOT_HEADER_SIZE];
+        uint32_t generation;
         uint16_t crc;
-        kmz_slot_info older;
         if (n) { *error = E_BAD_LENGTH; return 0; }
         if (!b->cal_writing || b->cal_written != b->cal_length) { *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; }
-        base = (uint32_t)b->cal_slot * KMZ_SLOT_SIZE;
-        b->hal.nvm_read(b->hal.ctx, 0, image, KMZ_STORAGE_SIZE);
-        crc = kmz_crc16(image + base + KMZ_SLOT_HEADER_SIZE, b->cal_length, KMZ_CRC16_INIT);
         b->cal_writing = 0;
-        if (crc != b->cal_crc) { *error = E_CRC_MISMATCH; *detail = crc; return 0; }
-        info = kmz_storage_active(image);
-        if (info.valid && info.generation >= 0xFFFFFFFEu) { *error = E_STORAGE_ERROR; return 0; } /* 5: erase first */
-        generation = info.valid ? info.generation + 1u : 1u;
-        kmz_storage_header(generation, b->cal_format, b->cal_length, b->cal_crc, header);
-        b->hal.nvm_write(b->hal.ctx, base, header, KMZ_SLOT_HEADER_SIZE); /* the header last */
-        older = kmz_storage_parse(image, (uint8_t)(1u - b->cal_slot));
-        if (older.valid) {
-            b->hal.nvm_write(b->hal.ctx, (uint32_t)(1u - b->cal_slot) * KMZ_SLOT_SIZE, retire, 8);
+        if (b->cal_tail_used) { /* the last partial word, padded as erased */
+            uint8_t pad = (uint8_t)(nvm->word_size - b->cal_tail_used);
+            memset(b->cal_tail + b->cal_tail_used, 0xFF, pad);
+            NVM_OK(nvm->program(nvm->ctx, record_address(b, b->cal_slot) + b->cal_written - b->cal_tail_used,
+                                b->cal_tail, nvm->word_size));
+            b->cal_tail_used = 0;
         }
+        NVM_OK(kmz_storage_crc(nvm, record_address(b, b->cal_slot), b->cal_length, &crc));
+        if (crc != b->cal_crc) { *error = E_CRC_MISMATCH; *detail = crc; return 0; }
+        if (b->active.valid && b->active.generation >= 0xFFFFFFFEu) { *error = E_STORAGE_ERROR; return 0; } /* 5: erase first */
+        generation = b->active.valid ? b->active.generation + 1u : 1u;
+        kmz_storage_header(generation, b->cal_format, b->cal_length, b->cal_crc, header);
+        NVM_OK(nvm->program(nvm->ctx, KMZ_STORAGE_SLOT(nvm, b->cal_slot), header, KMZ_SLOT_HEADER_SIZE)); /* last */
+        if (b->active.valid) NVM_OK(kmz_storage_retire(nvm, b->active.slot)); /* the new one wins already */
+        NVM_OK(kmz_storage_parse(nvm, b->cal_slot, &b->active));
+        if (!b->active.valid) { *error = E_STORAGE_ERROR; return 0; } /* programmed, but does not read back */
         put32(r, generation);
         return 4;
     }
-    case T_CAL_ERASE:
+    case T_CAL_ERASE: {
+        uint8_t older = b->active.valid ? (uint8_t)(1u - b->active.slot) : 0u;
         if (n) { *error = E_BAD_LENGTH; return 0; }
         if (b->streaming) { *error = E_STREAMING; return 0; }
-        info = active(b);
-        if (info.valid) {
-            b->hal.nvm_erase(b->hal.ctx, (uint32_t)(1u - info.slot) * KMZ_SLOT_SIZE, KMZ_SLOT_HEADER_SIZE);
-            b->hal.nvm_erase(b->hal.ctx, (uint32_t)info.slot * KMZ_SLOT_SIZE, KMZ_SLOT_HEADER_SIZE);
-        } else {
-            b->hal.nvm_erase(b->hal.ctx, 0, KMZ_SLOT_HEADER_SIZE);
-            b->hal.nvm_erase(b->hal.ctx, KMZ_SLOT_SIZE, KMZ_SLOT_HEADER_SIZE);
-        }
         b->cal_writing = 0;
+        NVM_OK(kmz_storage_retire(nvm, older)); /* the older first: an interrupted erase never brings it back */
+        NVM_OK(kmz_storage_retire(nvm, (uint8_t)(1u - older)));
+        b->active.valid = 0;
         return 0;
+    }
     case T_RESET:
         if (n) { *error = E_BAD_LENGTH; return 0; }
         b->reset_pending = 1;
@@ -398,57 +464,159 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
     }
 }
 
-static void flush_stream(kmz_board *b)
-{ /* also called from kmz_board_execute (STREAM_STOP) */
-    uint8_t payload[KMZ_MAX_PAYLOAD];
-    if (!b->stream_count) return;
-    if (b->stream_sink) { /* I2C: the samples went to the FIFO one by one */
-        b->stream_count = 0;
-        b->stream_used = 0;
-        return;
-    }
-    put32(payload, b->stream_first); put16(payload + 4, b->stream_count);
-    payload[6] = b->stream_mask; payload[7] = b->stream_flags; put32(payload + 8, b->stream_dropped);
-    memcpy(payload + STREAM_HEAD, b->stream_payload, b->stream_used);
-    send_frame(b, T_STREAM_DATA, b->stream_frame_seq++, payload, (uint16_t)(STREAM_HEAD + b->stream_used), 0);
-    b->stream_sent += b->stream_count;
+/* --- streaming ---------------------------------------------------------------------------- */
+/* Hand the encoded frame to the UART queue; 0 when taken. */
+static int hand_on(kmz_board *b)
+{
+    if (b->hal.send(b->hal.ctx, b->stream, b->stream_wire_length, KMZ_SEND_STREAM) != 0) return -1;
+    b->stream_sent += b->stream_waiting_count;
+    b->stream_waiting = 0;
     b->stream_count = 0;
-    b->stream_used = 0;
+    return 0;
+}
+
+/* Close the frame being filled: head, stuffing in place, then to the queue if it has room. */
+static void close_frame(kmz_board *b)
+{
+    uint8_t *head = PAYLOAD(b->stream);
+    put32(head, b->stream_first); put16(head + 4, b->stream_count);
+    head[6] = b->stream_mask; head[7] = b->stream_flags; put32(head + 8, b->stream_dropped);
+    b->stream_wire_length = (uint16_t)kmz_frame_encode_in_place(
+        b->stream, T_STREAM_DATA, flags(b), b->stream_frame_seq++,
+        (uint16_t)(STREAM_HEAD + (uint32_t)b->stream_count * b->stream_size));
+    b->stream_waiting = 1;
+    b->stream_waiting_count = b->stream_count;
+    hand_on(b);
+}
+
+/* One sample into s (stream_size bytes). */
+static void take_sample(kmz_board *b, uint8_t *s)
+{
+    uint16_t i, k = 0;
+    uint8_t clipped = 0;
+    if (b->stream_flags & STREAM_FLIP) { /* one SET pulse, every axis; one RESET pulse, every axis */
+        do_flip(b, 1);
+        for (i = 0; i < 3; i++) {
+            if (!(b->stream_mask & (1u << i))) continue;
+            put32(s + k, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
+            k = (uint16_t)(k + 8u);
+        }
+        do_flip(b, 2);
+        k = 0;
+        for (i = 0; i < 3; i++) {
+            if (!(b->stream_mask & (1u << i))) continue;
+            put32(s + k + 4, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
+            k = (uint16_t)(k + 8u);
+        }
+    } else {
+        for (i = 0; i < 3; i++) {
+            if (!(b->stream_mask & (1u << i))) continue;
+            put32(s + k, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
+            k = (uint16_t)(k + 4u);
+        }
+    }
+    put16(s + k, (uint16_t)(int16_t)(b->hal.temperature_mdeg_c(b->hal.ctx) / 10));
+}
+
+/* At most one sample a call, so requests are served between samples. A board that fell behind
+ * catches up on at most CATCH_UP_US of samples; periods missed beyond that are counted as dropped
+ * (the counter still advances for them) instead of catching up without limit. */
+void kmz_board_poll(kmz_board *b)
+{
+    uint32_t now, late;
+    uint8_t *s;
+    if (!b->streaming) return;
+    if (b->stream_waiting) hand_on(b);
+    now = b->hal.now_us(b->hal.ctx);
+    if ((int32_t)(now - b->stream_next_us) >= 0) {
+        late = now - b->stream_next_us;
+        if (late > CATCH_UP_US) {
+            late = (late - CATCH_UP_US) / b->stream_period_us + 1u;
+            b->stream_counter += late;
+            b->stream_dropped += late;
+            b->stream_next_us += late * b->stream_period_us;
+        }
+        b->stream_next_us += b->stream_period_us;
+        if (b->stream_sink) { /* I2C: one sample at a time into the register file's FIFO */
+            s = PAYLOAD(b->stream) + STREAM_HEAD;
+            take_sample(b, s);
+            if (b->stream_sink(b->stream_sink_ctx, b->stream_counter, s, b->stream_size)) b->stream_sent++;
+            else b->stream_dropped++;
+        } else if (b->stream_waiting) {
+            b->stream_dropped++; /* the transmit queue is full and this frame waits: no room */
+        } else {
+            if (b->stream_count == 0) {
+                b->stream_first = b->stream_counter;
+                b->stream_since_us = now;
+            }
+            take_sample(b, PAYLOAD(b->stream) + STREAM_HEAD + (uint32_t)b->stream_count * b->stream_size);
+            b->stream_count++;
+            if (b->stream_count >= b->stream_per_frame) close_frame(b);
+        }
+        b->stream_counter++;
+    }
+    if (b->stream_count && !b->stream_waiting && (uint32_t)(now - b->stream_since_us) >= FLUSH_US) close_frame(b);
+}
+
+/* STREAM_STOP: what the transmit queue takes is sent, what it cannot take is dropped (a reply must not
+ * wait for a slow line's backlog; it overtakes the queued frames). Over I2C the samples are in the FIFO. */
+static void stop_stream(kmz_board *b)
+{
+    if (b->stream_waiting && hand_on(b) != 0) {
+        b->stream_dropped += b->stream_waiting_count;
+        b->stream_waiting = 0;
+        b->stream_count = 0;
+    }
+    if (b->stream_count) {
+        close_frame(b);
+        if (b->stream_waiting) {
+            b->stream_dropped += b->stream_waiting_count;
+            b->stream_waiting = 0;
+            b->stream_count = 0;
+        }
+    }
+    b->streaming = 0;
 }
 
 static void on_block(void *context, const uint8_t *block, size_t length, int overflowed)
 {
     kmz_board *b = (kmz_board *)context;
-    uint8_t work[KMZ_MAX_RAW_FRAME], reply[KMZ_MAX_PAYLOAD], error, err[4];
+    uint8_t *r = PAYLOAD(b->reply), error, type;
     uint16_t detail, n, payload_crc;
     kmz_frame f;
-    if (overflowed || kmz_frame_decode(block, length, work, sizeof work, &f) != KMZ_FRAME_OK) {
+    (void)block; /* it is b->rx.buffer, which is unstuffed where it lies */
+    if (overflowed || kmz_frame_decode_in_place(b->rx.buffer, length, &f) != KMZ_FRAME_OK) {
         return; /* damaged: dropped silently, the host retries */
     }
     payload_crc = kmz_crc16(f.payload, f.length, KMZ_CRC16_INIT);
     if (b->have_last && f.version == b->last_version && f.type == b->last_type && f.seq == b->last_seq &&
         payload_crc == b->last_payload_crc) { /* the key: version, type, seq, payload (PROTOCOL.md 3.3) */
-        b->hal.send(b->hal.ctx, b->last_reply, b->last_reply_length); /* a repeat: answer again, do not redo */
+        send_reply(b); /* a repeat: answer again, do not redo */
         return;
     }
     if (f.version != KMZ_PROTOCOL_VERSION) {
-        err[0] = f.type; err[1] = E_UNSUPPORTED_VERSION; put16(err + 2, (uint16_t)(KMZ_PROTOCOL_VERSION | (KMZ_PROTOCOL_VERSION << 8)));
-        send_frame(b, T_ERROR, f.seq, err, 4, 1);
+        r[0] = f.type; r[1] = E_UNSUPPORTED_VERSION;
+        put16(r + 2, (uint16_t)(KMZ_PROTOCOL_VERSION | (KMZ_PROTOCOL_VERSION << 8)));
+        type = T_ERROR;
+        n = 4;
     } else {
-        n = kmz_board_execute(b, f.type, f.payload, f.length, reply, &error, &detail);
+        n = kmz_board_execute(b, f.type, f.payload, f.length, r, &error, &detail);
+        type = (uint8_t)(f.type | 0x80u);
         if (error) {
-            err[0] = f.type; err[1] = error; put16(err + 2, detail);
-            send_frame(b, T_ERROR, f.seq, err, 4, 1);
-        } else {
-            send_frame(b, (uint8_t)(f.type | 0x80u), f.seq, reply, n, 1);
+            r[0] = f.type; r[1] = error; put16(r + 2, detail);
+            type = T_ERROR;
+            n = 4;
         }
     }
+    b->reply_length = (uint16_t)kmz_frame_encode_in_place(b->reply, type, flags(b), f.seq, n);
     b->have_last = 1;
     b->last_version = f.version;
     b->last_type = f.type;
     b->last_seq = f.seq;
     b->last_payload_crc = payload_crc;
+    send_reply(b);
     if (b->reset_pending) {
+        if (b->hal.reset) b->hal.reset(b->hal.ctx); /* returns only when the part cannot reset */
         kmz_board_power_up(b);
     }
 }
@@ -456,59 +624,4 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
 void kmz_board_receive(kmz_board *board, const uint8_t *data, size_t length)
 {
     kmz_receiver_feed(&board->rx, data, length, on_block, board);
-}
-
-void kmz_board_poll(kmz_board *b)
-{
-    uint32_t now;
-    uint16_t i, size, per_frame, bits = 0;
-    uint8_t clipped = 0;
-    if (!b->streaming) return;
-    for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((b->stream_mask >> i) & 1u));
-    size = (uint16_t)(4u * bits * ((b->stream_flags & STREAM_FLIP) ? 2u : 1u) + 2u);
-    per_frame = (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / size);
-    now = b->hal.now_us(b->hal.ctx);
-    while ((int32_t)(now - b->stream_next_us) >= 0) {
-        uint8_t *s = b->stream_payload + b->stream_used;
-        uint16_t k = 0;
-        if (b->stream_count == 0) {
-            b->stream_first = b->stream_counter;
-            b->stream_since_us = now;
-        }
-        if (b->stream_flags & STREAM_FLIP) { /* one SET pulse, every axis; one RESET pulse, every axis */
-            do_flip(b, 1);
-            for (i = 0; i < 3; i++) {
-                if (!(b->stream_mask & (1u << i))) continue;
-                put32(s + k, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
-                k = (uint16_t)(k + 8u);
-            }
-            do_flip(b, 2);
-            k = 0;
-            for (i = 0; i < 3; i++) {
-                if (!(b->stream_mask & (1u << i))) continue;
-                put32(s + k + 4, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
-                k = (uint16_t)(k + 8u);
-            }
-        } else {
-            for (i = 0; i < 3; i++) {
-                if (!(b->stream_mask & (1u << i))) continue;
-                put32(s + k, (uint32_t)convert_sum(b, (uint8_t)i, b->stream_averaging, &clipped));
-                k = (uint16_t)(k + 4u);
-            }
-        }
-        put16(s + k, (uint16_t)(int16_t)(b->hal.temperature_mdeg_c(b->hal.ctx) / 10));
-        if (b->stream_sink) {
-            if (b->stream_sink(b->stream_sink_ctx, b->stream_counter, s, size)) b->stream_sent++;
-            else b->stream_dropped++;
-            b->stream_counter++;
-            b->stream_next_us += b->stream_period_us;
-            continue;
-        }
-        b->stream_used += size;
-        b->stream_count++;
-        b->stream_counter++;
-        b->stream_next_us += b->stream_period_us;
-        if (b->stream_count >= per_frame) flush_stream(b);
-    }
-    if (b->stream_count && (uint32_t)(now - b->stream_since_us) >= FLUSH_US) flush_stream(b);
 }

@@ -6,7 +6,7 @@ uint16_t kmz_crc16(const uint8_t *data, size_t length, uint16_t crc)
     size_t i;
     int bit;
     for (i = 0; i < length; i++) {
-        crc = (uint16_t)(crc ^ ((uint16_t)data[i] << 8));
+        crc = (uint16_t)(crc ^ (uint16_t)((unsigned)data[i] << 8)); /* unsigned: a 16-bit int would overflow */
         for (bit = 0; bit < 8; bit++) {
             crc = (crc & 0x8000u) ? (uint16_t)((crc << 1) ^ 0x1021u) : (uint16_t)(crc << 1);
         }

@@ -1,15 +1,16 @@
-/* Frames: header, payload, CRC, stuffed and delimited (PROTOCOL.md 2). */
+/* Frames: header, payload, CRC, stuffed and delimited (PROTOCOL.md 2). No frame-sized stack buffer:
+ * encoding and decoding work in the caller's buffer. */
+#include <string.h>
+
 #include "kmz_protocol.h"
 
-size_t kmz_frame_encode(uint8_t type, uint8_t flags, uint16_t seq, const uint8_t *payload, uint16_t length,
-                        uint8_t *out, size_t out_size)
+static uint16_t get16(const uint8_t *p) { return (uint16_t)((unsigned)p[0] | ((unsigned)p[1] << 8)); }
+
+/* Header and CRC around the payload at raw + KMZ_HEADER_SIZE; returns the unstuffed length. */
+static size_t wrap(uint8_t *raw, uint8_t type, uint8_t flags, uint16_t seq, uint16_t length)
 {
-    uint8_t raw[KMZ_MAX_RAW_FRAME];
-    size_t n, i, encoded;
+    size_t n = KMZ_HEADER_SIZE + (size_t)length;
     uint16_t crc;
-    if (length > KMZ_MAX_PAYLOAD) {
-        return 0;
-    }
     raw[0] = (uint8_t)KMZ_PROTOCOL_VERSION;
     raw[1] = type;
     raw[2] = flags;
@@ -17,22 +18,42 @@ size_t kmz_frame_encode(uint8_t type, uint8_t flags, uint16_t seq, const uint8_t
     raw[4] = (uint8_t)(seq >> 8);
     raw[5] = (uint8_t)(length & 0xFFu);
     raw[6] = (uint8_t)(length >> 8);
-    for (i = 0; i < length; i++) {
-        raw[KMZ_HEADER_SIZE + i] = payload[i];
-    }
-    n = KMZ_HEADER_SIZE + length;
     crc = kmz_crc16(raw, n, KMZ_CRC16_INIT);
     raw[n++] = (uint8_t)(crc & 0xFFu);
     raw[n++] = (uint8_t)(crc >> 8);
-    if (out_size < 2) {
-        return 0;
-    }
-    encoded = kmz_cobs_encode(raw, n, out, out_size - 1);
+    return n;
+}
+
+/* Stuff the n bytes at buffer + offset to buffer[0..]; offset >= KMZ_COBS_OVERHEAD(n) keeps every write
+ * at or behind the byte being read. */
+static size_t stuff(uint8_t *buffer, size_t offset, size_t n, size_t size)
+{
+    size_t encoded = kmz_cobs_encode(buffer + offset, n, buffer, size - 1u);
     if (encoded == 0) {
         return 0;
     }
-    out[encoded] = 0;
-    return encoded + 1;
+    buffer[encoded] = 0;
+    return encoded + 1u;
+}
+
+size_t kmz_frame_encode(uint8_t type, uint8_t flags, uint16_t seq, const uint8_t *payload, uint16_t length,
+                        uint8_t *out, size_t out_size)
+{
+    size_t n = KMZ_HEADER_SIZE + (size_t)length + KMZ_CRC_SIZE, offset = KMZ_COBS_OVERHEAD(n);
+    if (length > KMZ_MAX_PAYLOAD || out_size < offset + n + 1u) {
+        return 0;
+    }
+    memmove(out + offset + KMZ_HEADER_SIZE, payload, length);
+    return stuff(out, offset, wrap(out + offset, type, flags, seq, length), out_size);
+}
+
+size_t kmz_frame_encode_in_place(uint8_t *buffer, uint8_t type, uint8_t flags, uint16_t seq, uint16_t length)
+{
+    if (length > KMZ_MAX_PAYLOAD) {
+        return 0;
+    }
+    return stuff(buffer, KMZ_FRAME_OFFSET, wrap(buffer + KMZ_FRAME_OFFSET, type, flags, seq, length),
+                 KMZ_FRAME_BUFFER_SIZE);
 }
 
 kmz_frame_status kmz_frame_decode(const uint8_t *block, size_t length, uint8_t *work, size_t work_size,
@@ -43,28 +64,33 @@ kmz_frame_status kmz_frame_decode(const uint8_t *block, size_t length, uint8_t *
     if (length > KMZ_MAX_ENCODED_FRAME) {
         return KMZ_FRAME_OVERSIZE;
     }
-    n = kmz_cobs_decode(block, length, work, work_size);
+    n = kmz_cobs_decode(block, length, work, work_size); /* unstuffing never overtakes: work may be block */
     if (n < 0) {
         return KMZ_FRAME_COBS;
     }
     if ((size_t)n < KMZ_HEADER_SIZE + KMZ_CRC_SIZE) {
         return KMZ_FRAME_SHORT;
     }
-    payload_length = (uint16_t)(work[5] | (work[6] << 8));
-    if ((size_t)n != KMZ_HEADER_SIZE + payload_length + KMZ_CRC_SIZE) {
+    payload_length = get16(work + 5);
+    if ((size_t)n != KMZ_HEADER_SIZE + (size_t)payload_length + KMZ_CRC_SIZE) {
         return KMZ_FRAME_LENGTH;
     }
-    crc = (uint16_t)(work[n - 2] | (work[n - 1] << 8));
+    crc = get16(work + n - 2);
     if (kmz_crc16(work, (size_t)n - KMZ_CRC_SIZE, KMZ_CRC16_INIT) != crc) {
         return KMZ_FRAME_CRC;
     }
     frame->version = work[0];
     frame->type = work[1];
     frame->flags = work[2];
-    frame->seq = (uint16_t)(work[3] | (work[4] << 8));
+    frame->seq = get16(work + 3);
     frame->length = payload_length;
     frame->payload = work + KMZ_HEADER_SIZE;
     return KMZ_FRAME_OK;
+}
+
+kmz_frame_status kmz_frame_decode_in_place(uint8_t *block, size_t length, kmz_frame *frame)
+{
+    return kmz_frame_decode(block, length, block, length, frame);
 }
 
 void kmz_receiver_init(kmz_receiver *rx)

@@ -42,14 +42,29 @@ int32_t kmz_cordic_atan2_q16(int32_t y0, int32_t x0)
     return angle;
 }
 
+/* An IEEE-754 binary64 as the record stores it, little-endian. Where double is binary64 the bits are
+ * copied; where it is narrower (avr-gcc: 4 bytes) the value is assembled from sign, exponent and mantissa. */
 static double f64(const uint8_t *p)
 {
-    uint64_t v = 0;
-    double d;
-    int i;
-    for (i = 7; i >= 0; i--) v = (v << 8) | p[i];
-    memcpy(&d, &v, 8); /* IEEE-754 binary64, as the record stores it */
-    return d;
+    uint32_t lo = (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) | ((uint32_t)p[3] << 24);
+    uint32_t hi = (uint32_t)p[4] | ((uint32_t)p[5] << 8) | ((uint32_t)p[6] << 16) | ((uint32_t)p[7] << 24);
+    int exponent = (int)((hi >> 20) & 0x7FFu);
+    double mantissa, d;
+    if (sizeof(double) == 8) {
+        uint64_t v = ((uint64_t)hi << 32) | lo;
+        memcpy(&d, &v, sizeof d);
+        return d;
+    }
+    if (exponent == 0x7FF) { /* NaN or infinity */
+        d = 0.0;
+        return ((hi & 0xFFFFFu) | lo) ? d / d : ((hi >> 31) ? -1.0 / d : 1.0 / d);
+    }
+    if (exponent == 0) return 0.0; /* zero and subnormals: below any narrower double */
+    mantissa = 1.0 + (double)(hi & 0xFFFFFu) / 1048576.0 + (double)lo / 4503599627370496.0;
+    exponent -= 1023;
+    for (; exponent > 0; exponent--) mantissa *= 2.0;
+    for (; exponent < 0; exponent++) mantissa /= 2.0;
+    return (hi >> 31) ? -mantissa : mantissa;
 }
 
 static int32_t fixed(double value, double scale)
@@ -62,7 +77,7 @@ int kmz_calibration_load(const uint8_t *r, uint32_t length, kmz_calibration *cal
 {
     double m[3][3], rot[3][3], combined, hd, decl;
     int i, j, k;
-    if (length != 352 || (r[0] | (r[1] << 8)) != 1 || (r[3] != 2 && r[3] != 3)) {
+    if (length != 352 || ((unsigned)r[0] | ((unsigned)r[1] << 8)) != 1u || (r[3] != 2 && r[3] != 3)) {
         return -1;
     }
     cal->dims = r[3];

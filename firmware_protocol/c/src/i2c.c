@@ -36,7 +36,7 @@ uint8_t kmz_i2c_register_size(uint8_t reg)
 
 static void put16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
 static void put32(uint8_t *p, uint32_t v) { put16(p, (uint16_t)v); put16(p + 2, (uint16_t)(v >> 16)); }
-static uint16_t get16(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
+static uint16_t get16(const uint8_t *p) { return (uint16_t)((unsigned)p[0] | ((unsigned)p[1] << 8)); }
 static uint32_t get32(const uint8_t *p) { return (uint32_t)get16(p) | ((uint32_t)get16(p + 2) << 16); }
 
 size_t kmz_i2c_encode_write(uint8_t address, uint8_t reg, const uint8_t *data, size_t length, uint8_t *out)
@@ -132,7 +132,7 @@ void kmz_i2c_init(kmz_i2c_target *target, kmz_board *board, uint8_t address)
     uint8_t stored = 0xFF;
     memset(target, 0, sizeof *target);
     target->board = board;
-    board->hal.nvm_read(board->hal.ctx, KMZ_I2C_ADDRESS_ADDRESS, &stored, 1);
+    if (board->hal.nvm.read(board->hal.nvm.ctx, KMZ_STORAGE_SETTINGS(&board->hal.nvm), &stored, 1)) stored = 0xFF;
     target->address = stored >= 0x08 && stored <= 0x77 ? stored : address; /* a changed address survives resets */
     target->meas_mask = 3;
     target->meas_averaging = 1;
@@ -284,8 +284,16 @@ int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
             t->has_error = 1; t->error_code = 3; t->error_type = 0; t->error_detail = data[0];
             return 0;
         }
-        t->board->hal.nvm_erase(t->board->hal.ctx, KMZ_I2C_ADDRESS_ADDRESS, 1);
-        t->board->hal.nvm_write(t->board->hal.ctx, KMZ_I2C_ADDRESS_ADDRESS, data, 1);
+        { /* its own page, so no power cut while it is written touches anything else */
+            const kmz_nvm *nvm = &t->board->hal.nvm;
+            uint8_t word[KMZ_MAX_WORD];
+            memset(word, 0xFF, sizeof word);
+            word[0] = data[0];
+            if (kmz_storage_erase(nvm, KMZ_STORAGE_SETTINGS(nvm), nvm->page_size) ||
+                nvm->program(nvm->ctx, KMZ_STORAGE_SETTINGS(nvm), word, nvm->word_size)) {
+                t->has_error = 1; t->error_code = 8; t->error_type = 0; t->error_detail = 0;
+            }
+        }
         return 0;
     default:
         return -1; /* read-only */
@@ -303,7 +311,7 @@ long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
     case R_WHO_AM_I: data[0] = KMZ_I2C_WHO_AM_I; break;
     case R_PROTOCOL_VERSION: data[0] = KMZ_PROTOCOL_VERSION; break;
     case R_INFO_0: case R_INFO_1: case R_INFO_2: {
-        int reset = t->board->reset_flag;
+        uint8_t reset = t->board->reset_flag;
         kmz_board_execute(t->board, 0x02, req, 0, reply, &status, &n);
         t->board->reset_flag = reset; /* reading identification does not acknowledge a reset: ACK_RESET does */
         memcpy(data, reply + 25 * (reg - R_INFO_0), length);
