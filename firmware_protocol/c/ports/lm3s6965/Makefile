@@ -1,0 +1,31 @@
+# The board firmware for QEMU's lm3s6965evb:  make -C firmware_protocol/c/ports/lm3s6965 [BUILD=dir]
+BUILD ?= build
+C := ../..
+CC := arm-none-eabi-gcc
+SIZE := arm-none-eabi-size
+MAX_PAYLOAD ?= 1024
+CFLAGS := -mcpu=cortex-m3 -mthumb -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage \
+          -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Werror -DKMZ_MAX_PAYLOAD=$(MAX_PAYLOAD)u \
+          -I$(C)/include -I../common -I.
+LDFLAGS := -nostartfiles -Wl,--gc-sections -Wl,-T,link.ld -Wl,-Map,$(BUILD)/kmz_lm3s6965.map --specs=nano.specs \
+           --specs=nosys.specs
+PORTABLE := crc.c cobs.c frame.c storage.c board.c
+SRC := $(addprefix $(C)/src/,$(PORTABLE)) ../common/flash_model.c ../common/sensor_model.c startup.c main.c
+OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
+vpath %.c $(C)/src ../common .
+
+all: $(BUILD)/kmz_lm3s6965.elf
+
+$(BUILD)/%.o: %.c | $(BUILD)
+	$(CC) $(CFLAGS) -c $< -o $@
+
+$(BUILD)/kmz_lm3s6965.elf: $(OBJ) link.ld
+	$(CC) $(CFLAGS) $(LDFLAGS) $(OBJ) -o $@
+	$(SIZE) -A $@ > $(BUILD)/size.txt
+
+$(BUILD):
+	mkdir -p $@
+
+clean:
+	rm -rf $(BUILD)
+.PHONY: all clean
