@@ -63,12 +63,13 @@ typedef struct {
     uint8_t reset_flag, reset_pending;
     kmz_slot_info active; /* the active record, kept: frames carry CAL_VALID without reading storage */
     /* the last request and its reply, encoded where it was built: a repeat is answered again, not executed again */
+    uint8_t version; /* of the request being answered */
     uint8_t last_version, last_type, have_last;
     uint16_t last_seq, last_payload_crc;
     uint8_t reply[KMZ_FRAME_BUFFER_SIZE];
     uint16_t reply_length;
     /* streaming: samples go straight into the frame buffer; a frame the queue had no room for waits */
-    uint8_t streaming, stream_mask, stream_flags, stream_waiting;
+    uint8_t streaming, stream_mask, stream_flags, stream_waiting, stream_version;
     uint16_t stream_averaging, stream_size, stream_per_frame;
     uint32_t stream_period_us, stream_next_us, stream_counter, stream_sent, stream_dropped, stream_first;
     uint16_t stream_count, stream_frame_seq, stream_wire_length, stream_waiting_count;

@@ -21,6 +21,16 @@
 #if KMZ_MAX_PAYLOAD < 74 || KMZ_MAX_PAYLOAD > 1024
 #error "KMZ_MAX_PAYLOAD must be 74..1024"
 #endif
+/* The versions a board built from this code speaks (PROTOCOL.md 3.4): version 2 lets a board set its
+ * own max_payload; version 1 requires 1024, so a smaller build speaks 2 only (unless told otherwise). */
+#define KMZ_PROTOCOL_MAX 2u
+#ifndef KMZ_PROTOCOL_MIN
+#if KMZ_MAX_PAYLOAD == 1024
+#define KMZ_PROTOCOL_MIN 1u
+#else
+#define KMZ_PROTOCOL_MIN 2u
+#endif
+#endif
 #define KMZ_MAX_RAW_FRAME (KMZ_HEADER_SIZE + KMZ_MAX_PAYLOAD + KMZ_CRC_SIZE)
 #define KMZ_COBS_OVERHEAD(n) (1u + (n) / 254u)
 #define KMZ_MAX_ENCODED_FRAME (KMZ_MAX_RAW_FRAME + KMZ_COBS_OVERHEAD(KMZ_MAX_RAW_FRAME))
@@ -67,7 +77,8 @@ size_t kmz_frame_encode(uint8_t type, uint8_t flags, uint16_t seq, const uint8_t
 
 /* In place: the payload (length bytes) already sits at buffer + KMZ_FRAME_PAYLOAD_AT of a
  * KMZ_FRAME_BUFFER_SIZE buffer; returns the wire length (delimiter included) at buffer[0]. */
-size_t kmz_frame_encode_in_place(uint8_t *buffer, uint8_t type, uint8_t flags, uint16_t seq, uint16_t length);
+size_t kmz_frame_encode_in_place(uint8_t *buffer, uint8_t version, uint8_t type, uint8_t flags, uint16_t seq,
+                                 uint16_t length);
 
 /* Decode one block (the bytes between two delimiters, delimiter excluded) using `work`
  * (at least KMZ_MAX_RAW_FRAME bytes) to hold the unstuffed frame. */

@@ -59,6 +59,7 @@ void kmz_board_power_up(kmz_board *b)
     b->hal.write_dac(b->hal.ctx, 0, 0); b->hal.write_dac(b->hal.ctx, 1, 0); b->hal.write_dac(b->hal.ctx, 2, 0);
     b->reset_flag = 1;
     b->reset_pending = 0;
+    b->version = KMZ_PROTOCOL_MIN; /* until a request says otherwise (the I2C front end never does) */
     b->have_last = 0;
     b->reply_length = 0;
     b->streaming = 0;
@@ -206,7 +207,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         return n;
     case T_IDENTIFY:
         if (n) { *error = E_BAD_LENGTH; return 0; }
-        r[0] = KMZ_PROTOCOL_VERSION; r[1] = b->cfg.firmware[0]; r[2] = b->cfg.firmware[1]; r[3] = b->cfg.firmware[2];
+        r[0] = b->version; r[1] = b->cfg.firmware[0]; r[2] = b->cfg.firmware[1]; r[3] = b->cfg.firmware[2];
         memset(r + 4, 0, 16);
         memcpy(r + 4, b->cfg.serial_number, strlen(b->cfg.serial_number) > 16 ? 16 : strlen(b->cfg.serial_number));
         put32(r + 20, b->boot_counter);
@@ -349,6 +350,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         b->stream_next_us = b->hal.now_us(b->hal.ctx) + b->stream_period_us;
         b->stream_counter = b->stream_sent = b->stream_dropped = 0;
         b->stream_count = 0; b->stream_frame_seq = 0; b->stream_waiting = 0;
+        b->stream_version = b->version;
         b->stream_size = (uint16_t)(4u * bits3(p[0]) * ((p[1] & STREAM_FLIP) ? 2u : 1u) + 2u);
         b->stream_per_frame = (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / b->stream_size);
         b->streaming = 1;
@@ -482,7 +484,7 @@ static void close_frame(kmz_board *b)
     put32(head, b->stream_first); put16(head + 4, b->stream_count);
     head[6] = b->stream_mask; head[7] = b->stream_flags; put32(head + 8, b->stream_dropped);
     b->stream_wire_length = (uint16_t)kmz_frame_encode_in_place(
-        b->stream, T_STREAM_DATA, flags(b), b->stream_frame_seq++,
+        b->stream, b->stream_version, T_STREAM_DATA, flags(b), b->stream_frame_seq++,
         (uint16_t)(STREAM_HEAD + (uint32_t)b->stream_count * b->stream_size));
     b->stream_waiting = 1;
     b->stream_waiting_count = b->stream_count;
@@ -594,12 +596,14 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
         send_reply(b); /* a repeat: answer again, do not redo */
         return;
     }
-    if (f.version != KMZ_PROTOCOL_VERSION) {
+    if (f.version < KMZ_PROTOCOL_MIN || f.version > KMZ_PROTOCOL_MAX) { /* answered in our highest version */
         r[0] = f.type; r[1] = E_UNSUPPORTED_VERSION;
-        put16(r + 2, (uint16_t)(KMZ_PROTOCOL_VERSION | (KMZ_PROTOCOL_VERSION << 8)));
+        put16(r + 2, (uint16_t)(KMZ_PROTOCOL_MIN | (KMZ_PROTOCOL_MAX << 8)));
         type = T_ERROR;
         n = 4;
+        b->version = KMZ_PROTOCOL_MAX;
     } else {
+        b->version = f.version; /* the reply is written in the request's version */
         n = kmz_board_execute(b, f.type, f.payload, f.length, r, &error, &detail);
         type = (uint8_t)(f.type | 0x80u);
         if (error) {
@@ -608,7 +612,7 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
             n = 4;
         }
     }
-    b->reply_length = (uint16_t)kmz_frame_encode_in_place(b->reply, type, flags(b), f.seq, n);
+    b->reply_length = (uint16_t)kmz_frame_encode_in_place(b->reply, b->version, type, flags(b), f.seq, n);
     b->have_last = 1;
     b->last_version = f.version;
     b->last_type = f.type;

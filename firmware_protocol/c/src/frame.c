@@ -7,11 +7,11 @@
 static uint16_t get16(const uint8_t *p) { return (uint16_t)((unsigned)p[0] | ((unsigned)p[1] << 8)); }
 
 /* Header and CRC around the payload at raw + KMZ_HEADER_SIZE; returns the unstuffed length. */
-static size_t wrap(uint8_t *raw, uint8_t type, uint8_t flags, uint16_t seq, uint16_t length)
+static size_t wrap(uint8_t *raw, uint8_t version, uint8_t type, uint8_t flags, uint16_t seq, uint16_t length)
 {
     size_t n = KMZ_HEADER_SIZE + (size_t)length;
     uint16_t crc;
-    raw[0] = (uint8_t)KMZ_PROTOCOL_VERSION;
+    raw[0] = version;
     raw[1] = type;
     raw[2] = flags;
     raw[3] = (uint8_t)(seq & 0xFFu);
@@ -44,15 +44,16 @@ size_t kmz_frame_encode(uint8_t type, uint8_t flags, uint16_t seq, const uint8_t
         return 0;
     }
     memmove(out + offset + KMZ_HEADER_SIZE, payload, length);
-    return stuff(out, offset, wrap(out + offset, type, flags, seq, length), out_size);
+    return stuff(out, offset, wrap(out + offset, (uint8_t)KMZ_PROTOCOL_VERSION, type, flags, seq, length), out_size);
 }
 
-size_t kmz_frame_encode_in_place(uint8_t *buffer, uint8_t type, uint8_t flags, uint16_t seq, uint16_t length)
+size_t kmz_frame_encode_in_place(uint8_t *buffer, uint8_t version, uint8_t type, uint8_t flags, uint16_t seq,
+                                 uint16_t length)
 {
     if (length > KMZ_MAX_PAYLOAD) {
         return 0;
     }
-    return stuff(buffer, KMZ_FRAME_OFFSET, wrap(buffer + KMZ_FRAME_OFFSET, type, flags, seq, length),
+    return stuff(buffer, KMZ_FRAME_OFFSET, wrap(buffer + KMZ_FRAME_OFFSET, version, type, flags, seq, length),
                  KMZ_FRAME_BUFFER_SIZE);
 }
 

@@ -1,0 +1,142 @@
+"""The C firmware on emulated microcontrollers, for the tests: build, boot, talk, measure.
+
+- Cortex-M3: ``firmware_protocol/c/ports/lm3s6965`` under ``qemu-system-arm -M lm3s6965evb``;
+  UART0 (the protocol) on a pty, UART1 (the console) on a Unix socket.
+- ATmega328P: ``firmware_protocol/c/ports/atmega328p`` under libsimavr (``kmz_simavr``), its UART on a pty.
+
+The toolchains are Debian's (gcc-arm-none-eabi, libnewlib-arm-none-eabi, qemu-system-arm, gcc-avr,
+avr-libc, simavr, libsimavr-dev); ``.ci/run`` installs them and builds the ports (COMPASS_MCU_BUILD).
+Without them the tests skip and say which package is missing; under CI they fail instead.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PORTS = ROOT / "firmware_protocol" / "c" / "ports"
+
+
+def need(*tools: tuple[str, str]) -> None:
+    """Skip (fail under CI) unless every (program, Debian package) is installed."""
+    missing = [package for program, package in tools if not shutil.which(program)]
+    if missing:
+        why = f"needs {', '.join(missing)} (apt-get install {' '.join(missing)}; .ci/run installs them)"
+        if os.environ.get("CI") or os.environ.get("COMPASS_MCU_BUILD"):
+            pytest.fail(why)
+        pytest.skip(why)
+
+
+def build(port: str, build_dir: Path | None = None) -> Path:
+    """``make`` the port (into COMPASS_MCU_BUILD/<port> when CI built it already); the build directory."""
+    prebuilt = os.environ.get("COMPASS_MCU_BUILD")
+    out = Path(prebuilt) / port if prebuilt else (build_dir or PORTS / port / "build")
+    subprocess.run(["make", "-s", "-C", str(PORTS / port), f"BUILD={out}"], check=True, capture_output=True,
+                   text=True)
+    return out
+
+
+class Console:
+    """A line console on a Unix socket (the Cortex-M3's UART1)."""
+
+    def __init__(self, path: str) -> None:
+        self.sock = socket.socket(socket.AF_UNIX)
+        self.sock.settimeout(10.0)
+        self.sock.connect(path)
+        self.buffer = b""
+
+    BANNER = "kmz board ready"  # printed at every boot
+
+    def command(self, line: str) -> str:
+        self.sock.sendall(line.encode() + b"\n")
+        while True:
+            while b"\n" not in self.buffer:
+                chunk = self.sock.recv(256)
+                if not chunk:
+                    raise ConnectionError("the console closed")
+                self.buffer += chunk
+            reply, self.buffer = self.buffer.split(b"\n", 1)
+            if reply.decode() != self.BANNER:
+                return reply.decode()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class Qemu:
+    """qemu-system-arm running the Cortex-M3 firmware; ``port`` is the protocol UART's pty."""
+
+    def __init__(self, elf: Path) -> None:
+        self.dir = tempfile.mkdtemp(prefix="kmz-qemu-")
+        console = os.path.join(self.dir, "console.sock")
+        self.proc = subprocess.Popen(
+            ["qemu-system-arm", "-M", "lm3s6965evb", "-display", "none", "-monitor", "none", "-serial", "pty",
+             "-chardev", f"socket,id=console,path={console},server=on,wait=off", "-serial", "chardev:console",
+             "-kernel", str(elf)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        found = re.search(r"(/dev/pts/\d+)", line)
+        if not found:
+            self.proc.kill()
+            raise RuntimeError(f"qemu did not say where its UART is: {line!r}")
+        self.port = found.group(1)
+        # held open for QEMU's lifetime: a pty whose other side is closed makes QEMU drop and stall
+        self._hold = os.open(self.port, os.O_RDWR | os.O_NOCTTY)
+        deadline = time.monotonic() + 10
+        while not os.path.exists(console):
+            if time.monotonic() > deadline:
+                raise RuntimeError("qemu's console socket did not appear")
+            time.sleep(0.01)
+        self.console = Console(console)
+
+    def close(self) -> None:
+        self.console.close()
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+        os.close(self._hold)
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def sizes(elf: Path, size_tool: str) -> dict[str, int]:
+    """Section sizes (``size -A``)."""
+    out = subprocess.run([size_tool, "-A", str(elf)], check=True, capture_output=True, text=True).stdout
+    result = {}
+    for row in out.splitlines():
+        parts = row.split()
+        if len(parts) >= 2 and parts[0].startswith(".") and parts[1].isdigit():
+            result[parts[0]] = int(parts[1])
+    return result
+
+
+def symbol_sizes(path: Path, nm_tool: str) -> dict[str, tuple[str, int]]:
+    """Data symbols (nm -S): name -> (section letter, size)."""
+    out = subprocess.run([nm_tool, "-S", str(path)], check=True, capture_output=True, text=True).stdout
+    result = {}
+    for row in out.splitlines():
+        parts = row.split()
+        if len(parts) == 4 and parts[2].lower() in "bdg":
+            result[parts[3]] = (parts[2], int(parts[1], 16))
+    return result
+
+
+def worst_stack_frame(build_dir: Path) -> tuple[str, int]:
+    """The largest single frame -fstack-usage reports: (function, bytes)."""
+    worst = ("", 0)
+    for su in build_dir.glob("*.su"):
+        for row in su.read_text().splitlines():
+            where, size, _kind = row.rsplit("\t", 2)
+            if int(size) > worst[1]:
+                worst = (where.rsplit(":", 1)[-1], int(size))
+    return worst

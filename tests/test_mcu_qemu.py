@@ -1,0 +1,131 @@
+"""The C firmware on a Cortex-M3 (QEMU's lm3s6965evb), driven by the unchanged host.
+
+The part paces its UART at 115200 baud itself (QEMU sends at once), so the line's limits are real:
+a stream at the minimum period overruns while replies overtake it, and every sample it cannot send
+is counted. The calibration flash is a RAM model that refuses anything but page erases and single
+word programming. "In time" below means "answered without a host retry"; nothing here times anything.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from bench.cli import main
+from drivers.board import open_board
+from tests.mcu_harness import ROOT, Qemu, build, need, sizes, symbol_sizes, worst_stack_frame
+
+BAUD = 115200
+PORTABLE_OBJECTS = ("crc.o", "cobs.o", "frame.o", "storage.o", "board.o")
+
+
+@pytest.fixture(scope="module")
+def firmware(tmp_path_factory: pytest.TempPathFactory):
+    need(("arm-none-eabi-gcc", "gcc-arm-none-eabi"), ("make", "make"))
+    return build("lm3s6965", tmp_path_factory.mktemp("lm3s6965"))
+
+
+@pytest.fixture(scope="module")
+def qemu(firmware) -> Iterator[Qemu]:
+    need(("qemu-system-arm", "qemu-system-arm"))
+    machine = Qemu(firmware / "kmz_lm3s6965.elf")
+    try:
+        yield machine
+    finally:
+        machine.close()
+
+
+def test_board_suite_passes_on_the_cortex_m3(qemu: Qemu) -> None:
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "tests/board", "--compass-port", qemu.port,
+                             "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "failed" not in result.stdout
+
+
+def test_heading_follows_the_board_turned_on_the_console(qemu: Qemu, capsys) -> None:
+    for heading in (30.0, 200.0):
+        assert qemu.console.command(f"heading {heading}") == "ok"
+        assert main(["heading", "--port", qemu.port, "--count", "2", "--json"]) == 0
+        for line in capsys.readouterr().out.splitlines():
+            # the emulated sensor: 18.75 A/m horizontal, 2400 codes; offsets cancelled by flipping
+            assert json.loads(line)["heading_deg"] == pytest.approx(heading, abs=0.1)
+    assert qemu.console.command("heading 0") == "ok"
+
+
+def test_calibration_written_is_read_back_through_the_flash_rules(qemu: Qemu) -> None:
+    record = bytes((i * 37 + 11) & 0xFF for i in range(353))  # odd length: the last word is padded
+    with open_board(qemu.port) as board:
+        before = board.cal_info().generation
+        for n in range(3):  # both slots, and a slot written again after its page was erased
+            assert board.cal_write(record[n:], 0x7FF0 + n) == before + n + 1
+            assert board.cal_read() == (0x7FF0 + n, record[n:])
+        board.cal_erase()
+        assert board.cal_read() is None
+        assert board.transport.stats.retries == 0
+    stats = dict(zip(*[iter(qemu.console.command("stats").split())] * 2))
+    assert stats["flash_refused"] == "0"  # never a word programmed twice, never a partial page erased
+
+
+def test_stream_at_the_minimum_period_overruns_the_line_and_counts_every_drop(qemu: Qemu) -> None:
+    with open_board(qemu.port) as board:
+        config = board.start_stream(flip=True, period_us=0)
+        # 2 axes, SET and RESET sums, temperature: 18 bytes a sample, 10 bits a byte on the line
+        assert config.sample_size == 18
+        assert config.period_us == math.ceil(18 * 10 * 1e6 / BAUD)
+        frames = []
+        retries = board.transport.stats.retries
+        for i in range(60):  # replies overtake the queued stream frames, and take line time from it
+            board.ping(bytes([i]) * 64)
+            frames += board.stream_frames(0.0)
+        sent, dropped = board.stop_stream()
+        assert board.transport.stats.retries == retries  # every reply, STREAM_STOP's too, came at once
+        while sum(f.sample_count for f in frames) < sent:
+            more = board.stream_frames(1.0)
+            assert more, "the samples STREAM_STOP counted as sent did not all arrive"
+            frames += more
+    counters = np.concatenate([np.arange(f.first_counter, f.first_counter + f.sample_count) for f in frames])
+    assert len(counters) == sent
+    assert dropped > 0  # the line cannot carry it all
+    assert counters[-1] + 1 <= sent + dropped  # every sample taken was sent or counted as dropped
+    gaps = np.diff(counters) - 1
+    assert gaps.sum() <= dropped  # every gap the host sees is a counted drop
+    totals = [f.dropped_total for f in frames]
+    assert totals == sorted(totals) and totals[-1] <= dropped
+
+
+def test_reset_reboots_the_part_and_keeps_the_flash(qemu: Qemu) -> None:
+    with open_board(qemu.port) as board:
+        board.cal_write(b"kept across a reset", 0x7FFF)
+        boot = board.info.boot_counter
+        board.reset()
+        assert board.info.boot_counter == boot + 1
+        assert board.cal_read() == (0x7FFF, b"kept across a reset")
+        board.cal_erase()
+    stats = dict(zip(*[iter(qemu.console.command("stats").split())] * 2))
+    assert int(stats["tx_bytes"]) < 4096  # the counters of a freshly booted part: the reset was a real one
+
+
+def test_memory_budget_of_the_cortex_m3(qemu: Qemu, firmware) -> None:
+    """Issue 19's budget with max_payload 1024 (after the tests above have run the deepest paths)."""
+    elf = firmware / "kmz_lm3s6965.elf"
+    section = sizes(elf, "arm-none-eabi-size")
+    image_static = section.get(".data", 0) + section[".bss"]
+    symbols = symbol_sizes(elf, "arm-none-eabi-nm")
+    portable = symbols["board"][1] + sum(size for obj in PORTABLE_OBJECTS
+                                         for size in (s for _, s in symbol_sizes(firmware / obj,
+                                                                                "arm-none-eabi-nm").values()))
+    stack = int(qemu.console.command("stack").split()[1])
+    frame_fn, frame = worst_stack_frame(firmware)
+    print(json.dumps({"port": "lm3s6965", "max_payload": 1024, "static_ram_bytes": image_static,
+                      "portable_static_ram_bytes": portable, "stack_high_water_bytes": stack,
+                      "largest_stack_frame": [frame_fn, frame],
+                      "flash_bytes": section[".text"] + section.get(".data", 0)}))
+    assert portable <= 4096
+    assert image_static <= 6144
+    assert stack <= 1024
