@@ -4,7 +4,7 @@ the fixture when prompted), ``grbl:PORT`` (a GRBL 1.1 controller; the axis from 
 from __future__ import annotations
 
 import sys
-from typing import TextIO
+from typing import Any, TextIO
 
 from drivers import CompassBoard, CompassError
 
@@ -37,13 +37,10 @@ class ManualStage:
         pass
 
 
-def simulation_behind(board: CompassBoard):
+def simulation_behind(board: CompassBoard) -> Any:
     """The in-process simulated board behind a mock:// or mock-i2c:// port, or None."""
-    link = getattr(board.transport, "link", None)
-    sim = getattr(getattr(link, "serial", None), "simulation", None)
-    if sim is not None:
-        return sim
-    return getattr(getattr(getattr(link, "bus", None), "target", None), "board", None)
+    from mocks import simulation_behind as behind  # bench starts and turns simulators; mocks never imports bench
+    return behind(board.endpoint)
 
 
 class UnknownStage(ValueError):

@@ -206,6 +206,17 @@ class CompassBoard:
         if identify:
             self.identify()
 
+    @property
+    def endpoint(self) -> Any:
+        """What the link moves bytes through: the pyserial port object or the I2C bus object (None for others).
+
+        For tools that know what is behind it (the simulator's ``mocks.simulation_behind``); the driver
+        itself never looks inside.
+        """
+        from .i2c_link import I2CLink
+        link = self.transport.link
+        return link.endpoint if isinstance(link, (SerialLink, I2CLink)) else None
+
     # --- plumbing -----------------------------------------------------------------------------
     def _request(self, message: m.Message, *, idempotent: bool = True, work_s: float = 0.0) -> m.Message:
         for _ in range(2):
@@ -525,30 +536,36 @@ class CompassBoard:
 
 def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
                retries: int = DEFAULT_RETRIES, identify: bool = True, baudrate: int = 115200,
-               serial_instance: Any = None, i2c_bus: Any = None) -> CompassBoard:
+               serial_instance: Any = None, i2c_bus: Any = None, i2c_address: int | None = None
+               ) -> CompassBoard:
     """Open the board on ``port``.
 
-    - a device path or any pyserial URL (``mock://`` once ``mocks.register()`` ran): serial;
+    - with ``i2c_bus`` (any object with smbus2's ``i2c_rdwr``, e.g. a simulator's bus): I2C on that bus at
+      ``i2c_address`` (default 0x2C); ``port`` is then only the name used in messages;
     - ``i2c:BUS[:ADDR]``: I2C over smbus2 on /dev/i2c-BUS (ADDR defaults to 0x2C);
-    - ``mock-i2c://[ADDR]``: I2C on the bus object passed as ``i2c_bus`` (the simulator's).
+    - anything else: a device path or any pyserial URL (``mock://`` once ``mocks.register()`` ran).
+
+    The driver knows no simulator scheme: whoever builds a bus object hands it over here.
+
+    Raises:
+        PortSpecError: the port string is empty or malformed.
+        LinkError: the port or bus cannot be opened.
+        CompassError: the board did not identify itself (timeout, garbage, an error reply).
     """
     if not port or not isinstance(port, str):
         raise PortSpecError("no port given")
     clock = clock or SystemClock()
     lowered = port.lower()
-    if lowered.startswith("i2c:") or lowered.startswith("mock-i2c:"):
-        from .i2c_link import I2CLink, open_smbus, parse_address, parse_i2c_port
+    if i2c_bus is not None or lowered.startswith("i2c:"):
+        from firmware_protocol.registers import DEFAULT_ADDRESS
+
+        from .i2c_link import I2CLink, open_smbus, parse_i2c_port
         from .register_transport import RegisterTransport
-        if lowered.startswith("i2c:"):
-            bus_number, address = parse_i2c_port(port)
-            bus = i2c_bus if i2c_bus is not None else open_smbus(bus_number, port)
+        if i2c_bus is not None:
+            bus, address = i2c_bus, DEFAULT_ADDRESS if i2c_address is None else i2c_address
         else:
-            if i2c_bus is None:
-                raise PortSpecError("mock-i2c:// is the simulator's bus: open it through compass-bench or "
-                                    "mocks.i2c.bus_for_url", port=port)
-            netloc = port.split("://", 1)[1].split("?", 1)[0]
-            address = parse_address(netloc, port) if netloc else 0x2C
-            bus = i2c_bus
+            bus_number, address = parse_i2c_port(port)
+            bus = open_smbus(bus_number, port)
         transport: FramedTransport | RegisterTransport = RegisterTransport(
             I2CLink(port, bus, address, clock), clock=clock, timeout_s=timeout_s)
     else:

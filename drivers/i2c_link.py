@@ -86,6 +86,11 @@ class I2CLink:
         self.nacks = 0
         self.retries = 0
 
+    @property
+    def endpoint(self) -> Any:
+        """The smbus2-like bus object the transfers go through."""
+        return self.bus
+
     def _msgs(self) -> Any:
         from smbus2 import i2c_msg  # only the message type: no bus is opened
         return i2c_msg

@@ -43,6 +43,11 @@ class SerialLink:
         except OSError as exc:
             raise LinkError(f"cannot open: {exc}", port=port) from None
 
+    @property
+    def endpoint(self) -> serial.SerialBase:
+        """The pyserial port object the bytes go through."""
+        return self.serial
+
     def write(self, data: bytes) -> None:
         """Send bytes.
 

@@ -26,8 +26,8 @@ def open_sim(url: str = "mock://", clock: ManualClock | None = None, link: str =
     if link == "i2c":
         from mocks.i2c import bus_for_url
         i2c_url = "mock-i2c://" + url.split("://", 1)[1]
-        bus, _ = bus_for_url(i2c_url, clock=clock)
-        board = open_board(i2c_url, clock=clock, i2c_bus=bus, **kwargs)
+        bus, address = bus_for_url(i2c_url, clock=clock)
+        board = open_board(i2c_url, clock=clock, i2c_bus=bus, i2c_address=address, **kwargs)
         return board, bus.target.board
     port = serial.serial_for_url(url, clock=clock)
     board = open_board(url, clock=clock, serial_instance=port, **kwargs)

@@ -132,9 +132,10 @@ def test_mid_session_nack_is_a_typed_error_naming_the_address() -> None:
 
 def test_board_answering_at_another_address() -> None:
     clock = ManualClock()
-    bus, _ = bus_for_url("mock-i2c://0x2d?board_address=0x2d", clock=clock)
+    bus, address = bus_for_url("mock-i2c://0x2d?board_address=0x2d", clock=clock)
+    assert address == 0x2D
     from drivers import open_board
-    board = open_board("mock-i2c://0x2d", clock=clock, i2c_bus=bus)
+    board = open_board("mock-i2c://0x2d", clock=clock, i2c_bus=bus, i2c_address=address)
     assert board.info.serial_number.startswith("SIM-")
 
 

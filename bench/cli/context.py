@@ -80,8 +80,8 @@ def open_port(port: str, **kwargs: Any) -> CompassBoard:
     try:
         if port.lower().startswith("mock-i2c:"):
             from mocks.i2c import bus_for_url
-            bus, _ = bus_for_url(port, clock=kwargs.get("clock"))
-            return open_board(port, i2c_bus=bus, **kwargs)
+            bus, address = bus_for_url(port, clock=kwargs.get("clock"))
+            return open_board(port, i2c_bus=bus, i2c_address=address, **kwargs)
         return open_board(port, **kwargs)
     except ValueError as exc:  # a mock:// string the simulator refused
         raise PortSpecError(str(exc), port=port) from None
