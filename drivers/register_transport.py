@@ -18,7 +18,7 @@ from firmware_protocol.registers import Control, Reg, Status
 from .clock import Clock
 from .errors import CompassTimeoutError, ProtocolError
 from .i2c_link import I2CLink
-from .transport import DEFAULT_TIMEOUT_S, Reply, _device_error
+from .transport import DEFAULT_TIMEOUT_S, Reply, device_error
 
 POLL_INTERVAL_S = 0.0005
 
@@ -77,7 +77,7 @@ class RegisterTransport:
             if not status & Status.BUSY:
                 if status & Status.ERROR:
                     code, request, detail = struct.unpack("<BBH", self.link.read(Reg.ERROR))
-                    raise _device_error(m.ErrorReply(request, code, detail), self.port, name)
+                    raise device_error(m.ErrorReply(request, code, detail), self.port, name)
                 return status
             remaining = deadline - self.clock.monotonic()
             if remaining <= 0:
@@ -197,7 +197,7 @@ class RegisterTransport:
     def _do_cal_read(self, msg: m.CalRead, name: str, work_s: float) -> m.Message:
         info = m.CalInfoReply.unpack(self.link.read(Reg.CAL_INFO))
         if not info.valid:
-            raise _device_error(m.ErrorReply(msg.TYPE, m.ErrorCode.NO_CALIBRATION, 0), self.port, name)
+            raise device_error(m.ErrorReply(msg.TYPE, m.ErrorCode.NO_CALIBRATION, 0), self.port, name)
         data = bytearray()
         offset = msg.offset
         end = min(msg.offset + msg.length, info.length)

@@ -114,7 +114,7 @@ class FramedTransport:
             except m.MessageError as exc:
                 raise ProtocolError(f"malformed reply: {exc}", port=self.port, command=name) from None
             if isinstance(reply, m.ErrorReply):
-                raise _device_error(reply, self.port, name)
+                raise device_error(reply, self.port, name)
             return Reply(reply, frame.flags, attempt)
         self.stats.timeouts += 1
         tried = f" ({attempts} attempts)" if attempts > 1 else ""
@@ -195,8 +195,7 @@ class FramedTransport:
         data = self._read(timeout_s)
         partial = b""
         if self.decoder.pending:  # the incremental decoder holds a frame's start: the batch reader takes it
-            partial = bytes(self.decoder._buffer)
-            self.decoder.reset()
+            partial = self.decoder.take_partial()
         # in stream order: what the batch reader kept (only when no request came between), the frames
         # parsed while a reply was awaited, a frame the incremental decoder had begun, then the new bytes
         result = decode_stream_buffer(pending + partial + data, carry=self._batch_carry)
@@ -215,7 +214,8 @@ class FramedTransport:
         self.link.close()
 
 
-def _device_error(reply: m.ErrorReply, port: str, command: str) -> DeviceError:
+def device_error(reply: m.ErrorReply, port: str, command: str) -> DeviceError:
+    """The DeviceError for an ERROR reply: the code named, with a hint of what it means (PROTOCOL.md §4.20)."""
     try:
         code = m.ErrorCode(reply.code)
         label = code.name

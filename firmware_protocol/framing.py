@@ -180,6 +180,12 @@ class FrameDecoder:
         """Bytes held waiting for a delimiter."""
         return len(self._buffer) + self._overflowed
 
+    def take_partial(self) -> bytes:
+        """Hand over the start of a frame held waiting for its delimiter, and forget it (for a batch reader)."""
+        partial = bytes(self._buffer)
+        self.reset()
+        return partial
+
     def reset(self) -> None:
         """Forget any partial frame (after the link was reopened)."""
         self._buffer.clear()

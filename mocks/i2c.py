@@ -41,6 +41,10 @@ class I2CRegisterFile:
     def __init__(self, board: SimulatedBoard, address: int) -> None:
         self.board = board
         self.address = address
+        self.reconnect()
+
+    def reconnect(self) -> None:
+        """The board (re)joins the bus after power-up: its stream goes to the FIFO, the registers start anew."""
         self.board.stream_sink = self._fifo_push
         self._reboot_state()
 
@@ -449,8 +453,7 @@ class FakeSMBus:
         if replug and now >= gone_since + replug:
             self.unplug_plan = None  # it happens once
             self.target.board.power_cycle()  # back on the bus: the board boots again
-            self.target.board.stream_sink = self.target._fifo_push
-            self.target._reboot_state()
+            self.target.reconnect()
             return False
         return True
 
