@@ -357,10 +357,13 @@ def summarise(runs: list[dict]) -> dict:
         if r["verdict"] in (Verdict.PASS.value, Verdict.MARGINAL.value, Verdict.FAIL.value):
             first.setdefault(r["board_serial"], r["verdict"])
     first_passed = sum(1 for v in first.values() if v != Verdict.FAIL.value)
-    names = sorted({name for r in runs for name in r["measurements"]})
+    # the distributions (and Cpk) of judged runs only: an ERROR run's figures may come from a faulty stage
+    judged_runs = [r for r in runs if r["verdict"] in (Verdict.PASS.value, Verdict.MARGINAL.value,
+                                                       Verdict.FAIL.value)]
+    names = sorted({name for r in judged_runs for name in r["measurements"]})
     params = {}
     for name in names:
-        entries = [r["measurements"][name] for r in runs if name in r["measurements"]]
+        entries = [r["measurements"][name] for r in judged_runs if name in r["measurements"]]
         values = [e["value"] for e in entries
                   if e["value"] is not None and e["verdict"] != Judgement.NOT_MEASURED.value]
         if not values:

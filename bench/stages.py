@@ -47,14 +47,18 @@ class UnknownStage(ValueError):
     pass
 
 
-def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock=None, settle_s: float = 0.0):
+def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock=None, settle_s: float = 0.0,
+               connect: bool = True, reply_timeout_s: float = 2.0, move_timeout_s: float | None = None,
+               tolerance_deg: float | None = None, unlock: bool = False, log=None):
+    """The stage ``spec`` names. A GRBL stage's port is opened here (a bad port fails at once);
+    with ``connect=False`` the handshake waits for the station's "stage" step."""
     if spec == "mock":
         sim = simulation_behind(board)
         if sim is None:
             raise UnknownStage("--stage mock turns the in-process simulated board: use it with --port mock://... "
                                "or mock-i2c://...; for a separate simulator process use --stage grbl:PORT")
         from mocks.stage import SimulatedStage
-        return SimulatedStage(sim)
+        return SimulatedStage(sim, settle_s=settle_s)
     if spec == "manual":
         return ManualStage()
     if spec.startswith("grbl:"):
@@ -62,5 +66,7 @@ def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock=None, s
         if not port:
             raise UnknownStage("--stage grbl:PORT needs the controller's port, e.g. grbl:/dev/ttyACM0")
         from drivers.grbl import GrblStage
-        return GrblStage(port, axis=axis, clock=clock or board.clock, settle_s=settle_s)
+        return GrblStage(port, axis=axis, clock=clock or board.clock, settle_s=settle_s, connect=connect,
+                         reply_timeout_s=reply_timeout_s, move_timeout_s=move_timeout_s, tolerance_deg=tolerance_deg,
+                         unlock=unlock, log=log)
     raise UnknownStage(f"--stage {spec!r}: expected mock, manual or grbl:PORT")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers import CompassBoard, CompassError, LinkError
+from drivers import CompassBoard, CompassError, LinkError, StageFault
 from firmware_protocol.calibration import CalibrationRecord
 from firmware_protocol.messages import Axis
 
@@ -26,7 +26,7 @@ from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdi
 from .procedures import codes_per_a_per_m_nominal, read_field
 from .results import MeasurementRow, RunRecord
 
-STEPS = ("identify", "self-test", "offset", "capture", "fit", "write", "verify", "judge")
+STEPS = ("identify", "stage", "self-test", "offset", "capture", "fit", "write", "verify", "judge")
 Progress = Callable[[str, int, int, str], None]  # step, done, total, note
 
 
@@ -38,6 +38,8 @@ class StationSettings:
     station_id: str = "station"
     operator: str = ""
     fixture: str = "1"
+    mounting_deg: float = 0.0  # the board's heading when the turntable is at its 0 (the fixture's mounting)
+    mounting_tolerance_deg: float = 5.0
 
 
 @dataclass
@@ -57,6 +59,60 @@ def _utc() -> str:
 
 class _StopAfterFailure(Exception):
     """A phase failed its limits: the run stops there (fail fast) and nothing is written."""
+
+
+class StageDisagrees(StageFault):
+    """The capture contradicts the angles the stage says it turned to: the stage, not the board, is wrong."""
+
+
+STEP_AGREEMENT_FLOOR_DEG = 1.0
+STEP_AGREEMENT_SPREAD_FACTOR = 6.0
+
+
+def _wrap_deg(a: np.ndarray | float) -> np.ndarray:
+    return (np.asarray(a, dtype=float) + 180.0) % 360.0 - 180.0
+
+
+def fit_mounting_deg(correction: np.ndarray) -> float:
+    """The board's heading at table angle 0 that a reference-angle fit implies: the rotation part of
+    its model matrix D (m - c = D (cos, -sin) of the commanded angle), by polar decomposition."""
+    d = np.linalg.inv(np.asarray(correction, dtype=float))
+    u, _, vt = np.linalg.svd(d)
+    r = u @ vt
+    return float(-math.degrees(math.atan2(r[1, 0], r[0, 0])))
+
+
+def check_stage_agrees(fit, m: np.ndarray, commanded_deg: list[float], flags: list[bool],
+                       settings: StationSettings) -> None:
+    """The stage checked against the board, independently of the angles it reports.
+
+    A constant offset (a controller that restarted counting elsewhere) shows as a mounting
+    rotation the fixture does not have; a lost or extra step as one point far off the fit.
+    """
+    mounting = fit_mounting_deg(np.array(fit.matrix))
+    off = float(_wrap_deg(mounting - settings.mounting_deg))
+    if abs(off) > settings.mounting_tolerance_deg:
+        raise StageDisagrees(f"the board sits {mounting:+.1f} deg from where the turntable says it is (the fixture's "
+                             f"mounting is {settings.mounting_deg:g} deg, +-{settings.mounting_tolerance_deg:g}): "
+                             f"the turntable's angles are not the true ones (a controller that restarted "
+                             f"counting elsewhere?); nothing written")
+    corrected = fit.apply(m)
+    measured = np.degrees(np.arctan2(-corrected[:, 1], corrected[:, 0]))
+    keep = ~np.asarray(flags, dtype=bool)
+    commanded = np.asarray(commanded_deg, dtype=float)[keep]
+    measured = measured[keep]
+    if len(measured) < 3:
+        return
+    step_err = _wrap_deg(np.diff(measured) - np.diff(commanded))
+    # the spread of a step's error, robustly (one slipped step must not widen its own allowance)
+    spread = 1.4826 * float(np.median(np.abs(step_err - np.median(step_err))))
+    worst = int(np.argmax(np.abs(step_err)))
+    limit = max(STEP_AGREEMENT_FLOOR_DEG, STEP_AGREEMENT_SPREAD_FACTOR * spread)
+    if abs(step_err[worst]) > limit:
+        raise StageDisagrees(f"the capture's step from {commanded[worst]:.1f} to {commanded[worst + 1]:.1f} deg "
+                             f"turned the board {step_err[worst]:+.2f} deg more than commanded (the steps' scatter, "
+                             f"{spread:.2f} deg, allows {limit:.2f}): the turntable lost or gained steps; nothing "
+                             f"written")
 
 
 class _Collector:
@@ -157,6 +213,10 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
     try:
         step("identify", 1, 1, info.serial_number)
         before = board.cal_read()
+        step("stage")
+        connect = getattr(stage, "connect", None)
+        if connect is not None and not getattr(stage, "connected", True):
+            connect()
         # --- self-test: temperature, flip effect at two headings, coil response, ADC use
         step("self-test")
         _self_test(board, stage, collect, axes, settings.averaging)
@@ -171,6 +231,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
             collect.add(f"offset_{names[a]}_mv_per_v", info.code_to_bridge_mv_per_v(float(offset[i])), "mV/V")
         # --- rotation capture on the turntable
         angles = [k * 360.0 / settings.capture_steps for k in range(settings.capture_steps)]
+        step("capture", 0, len(angles))  # announced as it starts: a fault in its first move is the capture's
         capture = capture_turntable(board, stage, angles, averaging=settings.averaging,
                                     progress=lambda d, t, note: step("capture", d, t, note))
         outcome.capture = capture
@@ -187,6 +248,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         collect.add("soft_iron_axis_ratio", float(sv.max() / sv.min()))
         collect.add("fit_residual_pct", fit.residual_rms * 100, "%")
         outcome.raw, outcome.corrected, outcome.field_strength = m, fit.apply(m), fit.field_strength
+        check_stage_agrees(fit, m, capture.heading_deg, capture.flagged, settings)
         if collect.failed:
             raise _StopAfterFailure("fit")  # a board out of limits keeps the calibration it had
         record = record_from_fit(fit, created_by=f"compass-bench {__version__} station",
@@ -205,6 +267,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         run.calibration = held.to_json_dict()
         # --- verify at reference angles with what the board now holds
         verify_angles = [22.5 + k * 360.0 / settings.verify_angles for k in range(settings.verify_angles)]
+        step("verify", 0, len(verify_angles))
         errors = []
         for k, angle in enumerate(verify_angles):
             stage.move_to(angle)
@@ -231,6 +294,11 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
     except (RunAborted, KeyboardInterrupt):
         run.verdict, run.failed_step = Verdict.ABORTED, step_now
         run.error = f"{step_now}: stopped by the operator"
+    except StageFault as exc:  # the turntable failed: an ERROR, never the board's FAIL nor a lost board link
+        if exc.exit_code == 2:
+            raise  # asked of the stage what it cannot do (an axis it lacks): the operator's to fix, not a run
+        run.verdict, run.failed_step = Verdict.ERROR, step_now
+        run.error = f"{step_now}: {exc}"
     except LinkError as exc:
         run.verdict, run.failed_step = Verdict.ERROR, step_now
         run.error = f"{step_now}: {exc}"

@@ -14,11 +14,12 @@ from .errors import (
                      PortNotFoundError,
                      PortSpecError,
                      ProtocolError,
+                     StageFault,
 )
 
 __all__ = [
     "BoardInfo", "CompassBoard", "FlippedReading", "RawReading", "open_board",
     "Clock", "ManualClock", "SystemClock",
     "BoardResetError", "CompassError", "CompassTimeoutError", "DeviceError", "LinkError",
-    "PortNotFoundError", "PortSpecError", "ProtocolError",
+    "PortNotFoundError", "PortSpecError", "ProtocolError", "StageFault",
 ]

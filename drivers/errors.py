@@ -64,3 +64,9 @@ class DeviceError(CompassError):
 
 class BoardResetError(CompassError):
     """The board reset during a command that cannot be safely repeated."""
+
+
+class StageFault(CompassError):
+    """The turntable (stage) failed, not the board: a station records it as ERROR, never as a board FAIL."""
+
+    exit_code = 7

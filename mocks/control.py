@@ -15,7 +15,8 @@ from .firmware import SimulatedBoard
 
 FIELD_LIMIT_A_PER_M = 1e5  # far past the KMZ52's range (it saturates at a few kA/m): the ADC clips long before
 
-HELP = ("commands: ping | get KEY | set KEY VALUE | field X Y Z | field none | describe | truth | stats | help; "
+HELP = ("commands: ping | get KEY | set KEY VALUE | field X Y Z | field none | describe | truth | stats | "
+        "grbl power-cycle | grbl latency MS | grbl hold | grbl resume | grbl door open|close | grbl state | help; "
         f"keys: {', '.join(RUNTIME_KEYS + ('sensitivity_scale',))}")
 
 
@@ -76,6 +77,12 @@ def execute(board: SimulatedBoard, line: str) -> str:
                         f"+-{FIELD_LIMIT_A_PER_M:g} A/m")
             board.set_field_override(vector)  # type: ignore[arg-type]
             return "ok"
+        if command == "grbl":
+            grbl = getattr(board, "grbl", None)
+            if grbl is None:
+                return "error no simulated GRBL here: start the simulator with mock --pty --grbl"
+            from .grbl import control as grbl_control
+            return grbl_control(grbl, args)
         if command == "describe" and not args:
             return "ok " + _json(board.params.as_dict())
         if command == "truth" and not args:

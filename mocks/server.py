@@ -8,11 +8,14 @@ endpoint); then the process serves until it is killed.
 from __future__ import annotations
 
 import errno
+import fcntl
 import os
 import selectors
 import signal
 import socket
+import struct
 import sys
+import termios
 import tty
 from collections.abc import Callable, Sequence
 from typing import Any, TextIO
@@ -239,10 +242,16 @@ def _install_stop() -> list[bool]:
 class _Pty:
     """A pseudo-terminal in raw mode whose master side a simulated device serves."""
 
-    def __init__(self, receive: Callable[[bytes], None], limit: int) -> None:
+    def __init__(self, receive: Callable[[bytes], None], limit: int,
+                 on_open: Callable[[], None] | None = None) -> None:
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)  # no echo, no newline translation: a binary line
         os.set_blocking(self.master, False)
+        self.on_open = on_open
+        if on_open is not None:
+            # packet mode: the master also learns of the host's tcflush, which pyserial's open() does:
+            # the moment a DTR line would reset an Arduino
+            fcntl.ioctl(self.master, termios.TIOCPKT, struct.pack("i", 1))
         self.path = os.ttyname(self.slave)  # the slave fd stays open: the master never reads EIO on host close
         self.receive = receive
         self.limit = limit
@@ -255,6 +264,12 @@ class _Pty:
             if exc.errno in (errno.EAGAIN, errno.EIO):
                 return
             raise
+        if self.on_open is not None:
+            if data[:1] != b"\x00":
+                if data and data[0] & 0x03:  # TIOCPKT_FLUSHREAD / FLUSHWRITE
+                    self.on_open()
+                return
+            data = data[1:]
         self.receive(data)
 
     def send(self, data: bytes) -> None:
@@ -286,7 +301,8 @@ def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> Non
     grbl_pty = None
     if grbl is not None:
         board.turntable_motion_s = lambda: grbl.motion_s_total  # for the control endpoint's stats
-        grbl_pty = _Pty(grbl.receive, 65536)
+        board.grbl = grbl  # type: ignore[attr-defined]  # the control endpoint's `grbl ...` commands
+        grbl_pty = _Pty(grbl.receive, 65536, on_open=grbl.port_opened)
         selector.register(grbl_pty.master, selectors.EVENT_READ, grbl_pty.on_readable)
         extra.append(("grbl", grbl_pty.path))
     stop = _install_stop()

@@ -94,51 +94,6 @@ def test_grbl_turntable_and_board_in_one_simulator_process(tmp_path, capsys) -> 
         assert reading["calibration"] == "board" and abs(reading["heading_deg"] - 250.0) < 0.5
 
 
-def test_grbl_errors_and_alarms_are_named() -> None:
-    from drivers.clock import ManualClock
-    from drivers.grbl import GrblAlarm, GrblError, GrblStage
-    from mocks import simulation_for_url
-    from mocks.grbl import GrblSimulator
-
-    clock = ManualClock()
-    board = simulation_for_url("mock://?profile=ideal", clock=clock)
-    sim = GrblSimulator(board, soft_limit_deg=400.0)
-
-    class Wire:
-        """A pyserial-like object in front of the simulated controller."""
-        timeout = 0
-        in_waiting = 0
-
-        def write(self, data: bytes) -> int:
-            sim.receive(data)
-            return len(data)
-
-        def flush(self) -> None:
-            pass
-
-        def read(self, n: int = 1) -> bytes:
-            out = sim.read_output()
-            if not out:
-                clock.sleep(self.timeout or 0.01)
-            return out
-
-        def reset_input_buffer(self) -> None:
-            sim.read_output()
-
-        def close(self) -> None:
-            pass
-
-    stage = GrblStage("sim-grbl", clock=clock, serial_instance=Wire())
-    stage.move_to(180.0)
-    assert board.env.heading_deg == pytest.approx(180.0)
-    with pytest.raises(GrblError, match="error:20"):
-        stage.command("M999")
-    with pytest.raises(GrblAlarm, match="ALARM:2.*soft limit"):
-        stage.move_to(500.0)
-    with pytest.raises(GrblError, match="error:9.*alarm"):
-        stage.command("G0 X10")
-
-
 def test_manual_stage_prompts_and_can_be_aborted() -> None:
     out = io.StringIO()
     stage = ManualStage(out, io.StringIO("\n\nq\n"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 from .context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit
 
@@ -34,6 +35,10 @@ def cmd_mock(args: argparse.Namespace) -> int:
         return EXIT_OK
     if bool(args.pty) == bool(args.tcp):
         raise UsageError("mock: give exactly one of --pty, --tcp HOST:PORT, --describe MOCKPORT, --keys")
+    grbl_flags = (args.grbl_fast or args.grbl_axes != 3 or args.grbl_speed is not None or args.grbl_accel is not None
+                  or args.grbl_setting or args.grbl_reset_on_open)
+    if grbl_flags and not args.grbl:
+        raise UsageError("mock --grbl-* flags shape the simulated GRBL turntable: add --grbl")
     if args.grbl and not args.pty:
         raise UsageError("mock --grbl serves the simulated turntable on a second pty: use it with --pty")
     if url.lower().startswith("mock-i2c://"):
@@ -46,8 +51,7 @@ def cmd_mock(args: argparse.Namespace) -> int:
     if args.pty:
         grbl = None
         if args.grbl:
-            from mocks.grbl import GrblSimulator
-            grbl = GrblSimulator(board, speed_deg_s=args.grbl_speed, accel_deg_s2=args.grbl_accel)
+            grbl = _grbl_simulator(board, args)
         server.serve_pty(board, grbl=grbl)
         return EXIT_OK
     host, sep, port_text = args.tcp.rpartition(":")
@@ -103,6 +107,26 @@ def cmd_mock_control(args: argparse.Namespace) -> int:
             print(answer, flush=True)
             failed = failed or not answer.startswith("ok")
     return EXIT_DEVICE if failed else EXIT_OK
+def _grbl_simulator(board: Any, args: argparse.Namespace) -> Any:
+    """GRBL 1.1h as it ships ($110=500, $120=10, 3 axes), then --grbl-fast, speed/accel, --grbl-setting."""
+    from mocks.grbl import DEFAULT_SETTINGS, FAST_TABLE, GrblSimulator
+    settings: dict[int, float] = dict(FAST_TABLE) if args.grbl_fast else {}
+    for name, value, key, scale in (("--grbl-speed", args.grbl_speed, 110, 60.0),
+                                    ("--grbl-accel", args.grbl_accel, 120, 1.0)):
+        if value is not None:
+            if not (value > 0 and value < 1e7):
+                raise UsageError(f"{name} {value}: must be a positive number")
+            settings[key] = value * scale
+    for text in args.grbl_setting or []:
+        key_text, sep, value_text = text.lstrip("$").partition("=")
+        try:
+            key, value = int(key_text), float(value_text)
+        except ValueError:
+            key, value = -1, 0.0
+        if not sep or (key not in DEFAULT_SETTINGS and not 100 <= key <= 133) or not value >= 0:
+            raise UsageError(f"--grbl-setting {text!r}: expected $N=VALUE with a GRBL setting number, e.g. $110=500")
+        settings[key] = value
+    return GrblSimulator(board, axes=args.grbl_axes, settings=settings, reset_on_open=args.grbl_reset_on_open)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -115,8 +139,17 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--keys", action="store_true", help="list every simulator key with its default")
     p.add_argument("--line-baud", type=int, help="pace the board's output as a UART at this baud rate (8N1)")
     p.add_argument("--grbl", action="store_true", help="with --pty: also a GRBL turntable turning this board")
-    p.add_argument("--grbl-speed", type=float, default=360.0, help="simulated turntable speed, deg/s")
-    p.add_argument("--grbl-accel", type=float, default=1440.0, help="simulated turntable acceleration, deg/s^2")
+    p.add_argument("--grbl-axes", type=int, choices=(3, 4), default=3,
+                   help="3 (stock GRBL 1.1h, the default) or 4 (a grblHAL-like controller with an A axis)")
+    p.add_argument("--grbl-fast", action="store_true",
+                   help="a fast table for CI: $110=5400 deg/min (90 deg/s), $120=180 deg/s^2 (default: GRBL's own "
+                        "$110=500, $120=10)")
+    p.add_argument("--grbl-speed", type=float, help="turntable max rate, deg/s (sets $110 = 60 x this)")
+    p.add_argument("--grbl-accel", type=float, help="turntable acceleration, deg/s^2 (sets $120)")
+    p.add_argument("--grbl-setting", action="append", metavar="$N=VALUE",
+                   help="any GRBL setting, as stored in its EEPROM, e.g. $10=0 or $100=8.889; repeat for several")
+    p.add_argument("--grbl-reset-on-open", action="store_true",
+                   help="an Arduino that resets (1 s in its bootloader) each time the port is opened")
     p.set_defaults(func=cmd_mock)
 
     p = sub.add_parser("mock-control", parents=[common], help="send control lines to a running simulator")

@@ -26,6 +26,7 @@ class Fixture:
     name: str
     port: str
     stage: str
+    mounting_deg: float = 0.0  # the board's heading when the turntable is at 0
 
 
 def _limits(path: str | None) -> Limits:
@@ -58,7 +59,11 @@ def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
         for i, f in enumerate(station.get("fixture", []), start=1):
             if not isinstance(f, dict) or "port" not in f or "stage" not in f:
                 raise UsageError(f"--station {args.station}: [[fixture]] {i} needs port and stage")
-            fixtures.append(Fixture(str(f.get("name", i)), str(f["port"]), str(f["stage"])))
+            mounting = f.get("mounting_deg", 0.0)
+            if isinstance(mounting, bool) or not isinstance(mounting, (int, float)) or not -360 <= mounting <= 360:
+                raise UsageError(f"--station {args.station}: [[fixture]] {i} mounting_deg must be a number of "
+                                 f"degrees, -360..360")
+            fixtures.append(Fixture(str(f.get("name", i)), str(f["port"]), str(f["stage"]), float(mounting)))
     for i, spec in enumerate(args.fixture or [], start=len(fixtures) + 1):
         port, sep, stage = spec.rpartition("=")
         if not sep or not port or not stage:
@@ -82,7 +87,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                  prefix: str, abort: AbortSwitch) -> None:
     import time
 
-    from drivers import LinkError
+    from drivers import LinkError, StageFault
 
     from ..report import board_report
     from ..station import BoardOutcome, StationSettings, banner, calibrate_board
@@ -105,6 +110,8 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
             bar(0, 1, "report")
             html_path, _ = board_report(outcome, out_dir)
             run = outcome.run
+            if run.verdict is Verdict.ERROR:
+                say(f"compass-bench: error: {run.error} (recorded as ERROR: no verdict on the board)")
             with lock:
                 outcomes.append(("run", fixture.name, run, run_id, cycle))
                 if args.json:
@@ -145,15 +152,25 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 say(f"{port} is back: resuming this fixture")
                 waited_since = None
             try:
-                stage = open_stage(fixture.stage, board, axis=args.stage_axis, settle_s=args.stage_settle)
-                settings = StationSettings(fixture=fixture.name, **settings_kw)
+                stage = open_stage(fixture.stage, board, connect=False, log=say, **stage_options(args))
+            except StageFault as exc:  # the stage's port never opened: one line, no run, no retry
+                board.close()
+                if exc.exit_code == 2:
+                    raise UsageError(str(exc)) from None
+                if prefix:  # beside other fixtures; alone, the command ends with this error and its code
+                    say(f"compass-bench: error: {exc}")
+                with lock:
+                    outcomes.append(("error", fixture.name, exc))
+                return
+            try:
+                settings = StationSettings(fixture=fixture.name, mounting_deg=fixture.mounting_deg, **settings_kw)
                 outcome = calibrate_board(board, stage, limits, settings, abort=abort, finish=finish,
                                           progress=functools.partial(_show_step, bar))
+            finally:
                 try:
                     stage.close()
                 except Exception:  # the run is recorded; a stage that will not close is not a second verdict
                     pass
-            finally:
                 board.close()
             done = True
             if outcome.link_lost and args.replug_wait > 0 and not abort.requested.is_set():
@@ -238,9 +255,11 @@ def cmd_verify(args: argparse.Namespace) -> int:
     limits = _limits(args.limits)
     board = open_port(port_of(args), timeout_s=args.timeout)
     with board:
-        stage = open_stage(args.stage, board, axis=args.stage_axis)
-        verdict, rows, points = verify_board(board, stage, limits)
-        stage.close()
+        stage = open_stage(args.stage, board, **stage_options(args))
+        try:
+            verdict, rows, points = verify_board(board, stage, limits)
+        finally:
+            stage.close()
         serial = board.info.serial_number
     failed = [r.name for r in rows if r.verdict.value == "FAIL"]
     data = {"serial_number": serial, "verdict": verdict.value, "failed_limits": failed,
@@ -280,10 +299,34 @@ def cmd_results(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def stage_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The --stage-* flags, as open_stage takes them."""
+    return {"axis": args.stage_axis, "settle_s": getattr(args, "stage_settle", 0.0),
+            "reply_timeout_s": args.stage_reply_timeout, "move_timeout_s": args.stage_timeout,
+            "tolerance_deg": args.stage_tolerance, "unlock": args.stage_unlock}
+
+
+def stage_flags(p: argparse.ArgumentParser) -> None:
+    """The GRBL turntable's flags, for every command that takes --stage."""
+    p.add_argument("--stage-axis", default="X", type=str.upper, choices=("X", "Y", "Z", "A"),
+                   help="GRBL axis of the turntable: X (default), Y or Z; A only on a 4-axis controller (grblHAL): "
+                        "stock GRBL 1.1 has 3 axes")
+    p.add_argument("--stage-timeout", type=float, metavar="S",
+                   help="GRBL: deadline of each move in seconds (default: from the controller's $110 and $120)")
+    p.add_argument("--stage-reply-timeout", type=float, default=2.0, metavar="S",
+                   help="GRBL: seconds to wait for each ok and status report (default 2)")
+    p.add_argument("--stage-tolerance", type=float, metavar="DEG",
+                   help="GRBL: how close to the target a move must end (default and minimum: half a step, "
+                        "from $100)")
+    p.add_argument("--stage-unlock", action="store_true",
+                   help="GRBL: unlock a controller found in Alarm ($X), e.g. the $22 homing lock; only after "
+                        "checking the table")
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("calibrate", parents=[common], help="the station procedure: calibrate boards, PASS/FAIL")
     p.add_argument("--stage", help="mock, manual or grbl:PORT")
-    p.add_argument("--stage-axis", default="X", help="GRBL axis of the turntable, X (default) or A")
+    stage_flags(p)
     p.add_argument("--stage-settle", type=float, default=0.0, help="seconds of mechanical settling after each move")
     p.add_argument("--fixture", action="append", metavar="PORT=STAGE", help="a fixture; repeat for several")
     p.add_argument("--station", metavar="FILE", help="station TOML: fixtures, limits, database")
@@ -301,7 +344,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
     p = sub.add_parser("verify", parents=[common], help="verify a calibrated board at 8 reference angles")
     p.add_argument("--stage", help="mock, manual or grbl:PORT")
-    p.add_argument("--stage-axis", default="X")
+    stage_flags(p)
     p.add_argument("--limits", metavar="FILE")
     p.set_defaults(func=cmd_verify)
 
