@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -32,6 +32,41 @@ class Model(enum.IntEnum):
     ELLIPSOID_ALIGNED = 5
 
 
+class Cause(enum.StrEnum):
+    """Why a fit was refused: machine-readable, one per gate (``FitRefused.cause``, ``--json`` ``cause``)."""
+
+    TOO_FEW_POINTS = "too_few_points"
+    PARTIAL_COVERAGE = "partial_coverage"
+    OUTLIERS = "outliers"
+    FLAGGED = "flagged_readings"
+    ZERO_ROWS = "zero_rows"
+    STILL_BOARD = "still_board"
+    TURN_NOT_IN_PLANE = "turn_not_in_plane"
+    WRONG_UNIT = "wrong_unit"
+    FIELD_FAR_FROM_EXPECTED = "field_far_from_expected"
+    RESIDUAL = "residual"
+    DISTORTION = "distortion"
+    AXES_MIRRORED = "axes_mirrored"
+    TOO_FEW_REFERENCE_READINGS = "too_few_reference_readings"
+    NOT_ONE_ROTATION = "not_one_rotation"
+
+
+class Exclusion(enum.StrEnum):
+    """Why one reading was kept out of a fit (``FitResult.excluded``)."""
+
+    FLAGGED = "flagged"  # saturated or an unprompted flip, as the board reported it
+    NON_FINITE = "non_finite"
+    ZERO = "zero_reading"  # every component exactly 0: a failed bus read, not a field
+    OUTLIER = "outlier"  # off the fitted ellipse/ellipsoid by more than FitLimits.outlier_sigmas robust sigmas
+
+
+class FieldKind(enum.StrEnum):
+    """Which field an expected strength is: a level turn sees the horizontal one, a tumble the total."""
+
+    HORIZONTAL = "horizontal"
+    TOTAL = "total"
+
+
 @dataclass(frozen=True)
 class Gate:
     name: str
@@ -39,29 +74,54 @@ class Gate:
     threshold: float
     passed: bool
     rule: str  # e.g. ">=" or "<="
+    cause: str = ""  # a Cause value: what a failure of this gate means
 
     def as_dict(self) -> dict:
         return {"name": self.name, "value": self.value, "threshold": self.threshold, "passed": self.passed,
-                "rule": self.rule}
+                "rule": self.rule, "cause": self.cause}
 
 
 class FitRefused(ValueError):
-    """The data cannot give a trustworthy calibration; ``gate`` says which check failed."""
+    """The data cannot give a trustworthy calibration; ``gate`` says which check failed, ``cause`` why.
 
-    def __init__(self, gate: Gate, hint: str = "") -> None:
+    ``gates`` holds every gate judged up to and including the failing one; ``excluded`` the
+    readings kept out so far (index, reason).
+    """
+
+    def __init__(self, gate: Gate, hint: str = "", gates: tuple[Gate, ...] = (),
+                 excluded: tuple[tuple[int, str], ...] = ()) -> None:
         self.gate = gate
-        text = (f"fit refused: {gate.name} is {gate.value:.4g}, needs {gate.rule} {gate.threshold:.4g}"
-                + (f" ({hint})" if hint else ""))
+        self.cause = gate.cause
+        self.hint = hint
+        self.gates = gates or (gate,)
+        self.excluded = excluded
+        text = (f"fit refused ({gate.cause or 'gate'}): {gate.name} is {gate.value:.4g}, needs {gate.rule} "
+                f"{gate.threshold:.4g}" + (f" ({hint})" if hint else ""))
         super().__init__(text)
+
+    def as_dict(self) -> dict:
+        return {"refused": True, "cause": self.cause, "message": str(self), "gate": self.gate.as_dict(),
+                "gates": [g.as_dict() for g in self.gates], "n_excluded": len(self.excluded),
+                "excluded": [{"row": i, "reason": r} for i, r in self.excluded]}
 
 
 @dataclass(frozen=True)
 class FitLimits:
     min_points_2d: int = 12
-    min_points_3d: int = 30
-    min_coverage_2d: float = 0.75  # of 10-degree sectors
-    min_coverage_3d: float = 0.5  # of 50 directions within 35 degrees
+    min_points_3d: int = 80
+    min_coverage_2d: float = 0.8  # of the circle outside the largest gap between directions
+    min_coverage_3d: float = 0.8  # of the 32 equal-area cells of the unit sphere holding a direction
+    max_direction_imbalance: float = 0.35  # |mean unit direction|: 0 balanced, 0.5 a hemisphere, 1 one direction
     max_flagged_fraction: float = 0.1
+    max_zero_fraction: float = 0.1
+    max_outlier_fraction: float = 0.2
+    max_still_fraction: float = 0.25  # of the readings in one spot (within 2 % of the field)
+    outlier_sigmas: float = 5.0  # robust (MAD) sigmas off the fit that make a reading an outlier
+    min_sigma_relative: float = 1e-3  # the robust sigma is never taken below this (noise-free data)
+    max_residual_rms: float = 0.05  # RMS of (|corrected| - strength) / strength over the kept readings
+    max_heading_residual_deg: float = 2.0  # reference angle: RMS of corrected heading - known angle
+    min_in_plane_fraction: float = 0.9  # reference angle with z: share of the turning field in x, y
+    min_turn_flatness_2d: float = 0.05  # 2-D: sqrt(smaller / larger scatter eigenvalue); a line is 0
     max_field_deviation: float = 0.15  # |found - expected| / expected
     min_reference_points: int = 10
     min_direction_spread_3d: float = 0.2  # 3 x smallest eigenvalue of the directions' scatter (sphere: 1)
@@ -79,14 +139,15 @@ class FitResult:
     rotation: tuple[tuple[float, ...], ...]
     heading_offset_deg: float
     field_strength: float
-    residual_rms: float  # RMS of (|corrected| - strength) / strength
-    coverage: float
-    n_points: int
+    residual_rms: float  # RMS of (|corrected| - strength) / strength, over the readings kept
+    coverage: float  # the figure the coverage gate judged
+    n_points: int  # readings the fit used
     n_excluded: int
     offset_sigma: tuple[float, ...]
     gates: tuple[Gate, ...]
     notes: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)
+    excluded: tuple[tuple[int, str], ...] = ()  # (index into the input, Exclusion value)
 
     @property
     def dims(self) -> int:
@@ -103,90 +164,252 @@ class FitResult:
         c = np.atleast_2d(self.apply(m))
         return (heading_deg(c[:, 0], c[:, 1]) + self.heading_offset_deg) % 360.0
 
+    def gate(self, name: str) -> Gate | None:
+        return next((g for g in self.gates if g.name == name), None)
+
 
 # --- gates -------------------------------------------------------------------------------------
 
-def _gate_min(name: str, value: float, threshold: float, hint: str = "") -> Gate:
-    gate = Gate(name, float(value), float(threshold), bool(value >= threshold), ">=")
-    if not gate.passed:
-        raise FitRefused(gate, hint)
-    return gate
+class _Judge:
+    """Collects gates in order; the first failing one refuses with every gate so far."""
+
+    def __init__(self) -> None:
+        self.gates: list[Gate] = []
+        self.excluded: tuple[tuple[int, str], ...] = ()
+
+    def _add(self, gate: Gate, hint: str) -> Gate:
+        self.gates.append(gate)
+        if not gate.passed:
+            raise FitRefused(gate, hint, tuple(self.gates), self.excluded)
+        return gate
+
+    def at_least(self, name: str, value: float, threshold: float, cause: Cause, hint: str = "") -> Gate:
+        return self._add(Gate(name, float(value), float(threshold), bool(value >= threshold), ">=", cause.value),
+                         hint)
+
+    def at_most(self, name: str, value: float, threshold: float, cause: Cause, hint: str = "") -> Gate:
+        return self._add(Gate(name, float(value), float(threshold), bool(value <= threshold), "<=", cause.value),
+                         hint)
+
+    def refuse(self, name: str, value: float, threshold: float, rule: str, cause: Cause, hint: str) -> None:
+        self._add(Gate(name, float(value), float(threshold), False, rule, cause.value), hint)
 
 
-def _gate_max(name: str, value: float, threshold: float, hint: str = "") -> Gate:
-    gate = Gate(name, float(value), float(threshold), bool(value <= threshold), "<=")
-    if not gate.passed:
-        raise FitRefused(gate, hint)
-    return gate
+def _weights(w: ArrayLike | None, n: int) -> np.ndarray:
+    if w is None:
+        return np.ones(n)
+    out = np.asarray(w, dtype=float)
+    if out.shape != (n,):
+        raise ValueError(f"weights must be one per reading ({n}), not shape {out.shape}")
+    if not np.all(np.isfinite(out)) or np.any(out < 0):
+        raise ValueError("weights must be finite and not negative")
+    return out
 
 
-def _prepare(m: ArrayLike, dims: int, flags: ArrayLike | None, limits: FitLimits) -> tuple[np.ndarray, int, list[Gate]]:
+@dataclass
+class _Screened:
+    v: np.ndarray  # every reading, as given
+    w: np.ndarray  # per-reading weight
+    reason: list[str | None]  # why a reading is out, or None
+    judge: _Judge
+
+    @property
+    def usable(self) -> np.ndarray:
+        return np.array([r is None for r in self.reason]) & (self.w > 0)
+
+    def excluded(self) -> tuple[tuple[int, str], ...]:
+        return tuple((i, r) for i, r in enumerate(self.reason) if r is not None)
+
+
+def _screen(m: ArrayLike, dims: int, flags: ArrayLike | None, weights: ArrayLike | None, limits: FitLimits,
+            min_points: int) -> _Screened:
+    """Flagged, non-finite and all-zero readings out, each with its reason; the gates on what is left."""
     v = np.asarray(m, dtype=float)
     if v.ndim != 2 or v.shape[1] != dims:
         raise ValueError(f"readings must be an (n, {dims}) array, not {v.shape}")
-    gates = []
+    n = len(v)
+    w = _weights(weights, n)
+    flagged = np.zeros(n, dtype=bool) if flags is None else np.asarray(flags, dtype=bool)
+    if flagged.shape != (n,):
+        raise ValueError("one flag per reading")
     finite = np.all(np.isfinite(v), axis=1)
-    flagged = np.zeros(len(v), dtype=bool) if flags is None else np.asarray(flags, dtype=bool)
-    bad = flagged | ~finite
-    fraction = float(bad.mean()) if len(v) else 0.0
-    gates.append(_gate_max("flagged fraction", fraction, limits.max_flagged_fraction,
-                           "saturated, unprompted-flip or non-finite samples; capture again away from magnets"))
-    return v[~bad], int(bad.sum()), gates
+    zero = finite & np.all(v == 0.0, axis=1)
+    reason: list[str | None] = [None] * n
+    for i in np.flatnonzero(zero):
+        reason[i] = Exclusion.ZERO.value
+    for i in np.flatnonzero(~finite):
+        reason[i] = Exclusion.NON_FINITE.value
+    for i in np.flatnonzero(flagged):
+        reason[i] = Exclusion.FLAGGED.value
+    s = _Screened(v, w, reason, _Judge())
+    s.judge.excluded = s.excluded()
+    judge = s.judge
+    if n == 0:
+        judge.refuse("points", 0, min_points, ">=", Cause.TOO_FEW_POINTS, "the capture holds no readings")
+    judge.at_most("flagged fraction", float((flagged | ~finite).mean()), limits.max_flagged_fraction, Cause.FLAGGED,
+                  "saturated, unprompted-flip or non-finite samples; capture again away from magnets")
+    judge.at_most("zero rows fraction", float(zero.mean()), limits.max_zero_fraction, Cause.ZERO_ROWS,
+                  "readings that are exactly 0 in every axis are failed reads, not a field: check the bus or link")
+    if s.usable.sum() < dims + 2:
+        _points_gate(judge, int(s.usable.sum()), min_points, dims)
+    return s
+
+
+def _points_gate(judge: _Judge, n: int, min_points: int, dims: int, u: np.ndarray | None = None,
+                 limits: FitLimits = DEFAULT_LIMITS) -> None:
+    """Enough readings; when there are too few and they also crowd to one side (unit directions ``u``),
+    the crowding is named first: a few readings on one side are a partial turn, not just a short one."""
+    if n < min_points and u is not None and len(u):
+        judge.at_most("direction imbalance", _imbalance(u), limits.max_direction_imbalance, Cause.PARTIAL_COVERAGE,
+                      "the few readings there are crowd to one side: turn the board all the way round")
+    judge.at_least("points", n, min_points, Cause.TOO_FEW_POINTS,
+                   "take more readings while turning the board" if dims == 2 else
+                   "tumble the board through more attitudes")
+
+
+def _still_fraction(v: np.ndarray) -> float:
+    """The largest share of readings within about 2 % of the field of one spot (a board left lying still)."""
+    if len(v) < 2:
+        return 1.0
+    med = np.median(v, axis=0)
+    scale = max(float(np.median(np.linalg.norm(v - med, axis=1))), float(np.median(np.linalg.norm(v, axis=1))))
+    if not scale > 0:
+        return 1.0
+    cell = 0.02 * scale
+    best = 0
+    for shift in (0.0, 0.5):
+        keys = np.floor(v / cell + shift).astype(np.int64)
+        _, counts = np.unique(keys, axis=0, return_counts=True)
+        best = max(best, int(counts.max()))
+    return best / len(v)
+
+
+def _circle_coverage(angles_rad: np.ndarray) -> float:
+    """Share of the circle outside the largest gap between consecutive directions (1 - gap / 360)."""
+    if len(angles_rad) < 2:
+        return 0.0
+    a = np.sort(np.mod(angles_rad, 2 * np.pi))
+    gaps = np.diff(np.concatenate([a, [a[0] + 2 * np.pi]]))
+    return float(1.0 - gaps.max() / (2 * np.pi))
+
+
+SPHERE_BANDS, SPHERE_SECTORS = 4, 8  # 32 cells of equal area: bands of equal height in z (Archimedes)
+
+
+def sphere_cells(u: np.ndarray) -> np.ndarray:
+    """The equal-area cell (0..31) of each unit direction."""
+    z = np.clip(u[:, 2], -1.0, 1.0)
+    band = np.minimum(((z + 1.0) / 2.0 * SPHERE_BANDS).astype(int), SPHERE_BANDS - 1)
+    lon = np.mod(np.arctan2(u[:, 1], u[:, 0]), 2 * np.pi)
+    sector = np.minimum((lon / (2 * np.pi) * SPHERE_SECTORS).astype(int), SPHERE_SECTORS - 1)
+    return band * SPHERE_SECTORS + sector
+
+
+def _sphere_coverage(u: np.ndarray) -> float:
+    return float(len(np.unique(sphere_cells(u))) / (SPHERE_BANDS * SPHERE_SECTORS))
+
+
+def _unit(d: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return d / np.where(n > 0, n, 1.0)
 
 
 def coverage_2d(points: np.ndarray, center: np.ndarray, sectors: int = 24) -> float:
-    """Fraction of ``sectors`` equal sectors of the circle holding at least one point."""
-    angles = np.degrees(np.arctan2(points[:, 1] - center[1], points[:, 0] - center[0])) % 360.0
-    return float(len(np.unique((angles // (360.0 / sectors)).astype(int))) / sectors)
-
-
-def _fibonacci_sphere(n: int) -> np.ndarray:
-    i = np.arange(n) + 0.5
-    phi = np.arccos(1 - 2 * i / n)
-    theta = np.pi * (1 + 5 ** 0.5) * i
-    return np.column_stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)])
-
-
-SPHERE_DIRECTIONS = _fibonacci_sphere(50)
+    """Share of the circle about ``center`` outside the largest gap between directions (``sectors`` unused)."""
+    return _circle_coverage(np.arctan2(points[:, 1] - center[1], points[:, 0] - center[0]))
 
 
 def coverage_3d(points: np.ndarray, center: np.ndarray, radius_deg: float = 35.0) -> float:
-    """Fraction of 50 evenly spread directions with a point within ``radius_deg`` of them."""
-    u = points - center
-    u = u / np.linalg.norm(u, axis=1, keepdims=True)
-    cosines = SPHERE_DIRECTIONS @ u.T
-    return float(np.mean(np.max(cosines, axis=1) >= math.cos(math.radians(radius_deg))))
+    """Share of the 32 equal-area cells of the unit sphere holding a direction from ``center``."""
+    return _sphere_coverage(_unit(points - center))
 
 
 def missing_directions(points: np.ndarray, center: np.ndarray, radius_deg: float = 35.0) -> np.ndarray:
-    """The directions of SPHERE_DIRECTIONS no point is near yet (for live coverage display)."""
-    u = points - center
-    u = u / np.linalg.norm(u, axis=1, keepdims=True)
-    cosines = SPHERE_DIRECTIONS @ u.T
-    return SPHERE_DIRECTIONS[np.max(cosines, axis=1) < math.cos(math.radians(radius_deg))]
+    """The centres of the sphere cells no direction from ``center`` falls in yet (for live display)."""
+    have = set(sphere_cells(_unit(points - center)).tolist())
+    out = []
+    for band in range(SPHERE_BANDS):
+        z = -1.0 + (band + 0.5) * 2.0 / SPHERE_BANDS
+        for sector in range(SPHERE_SECTORS):
+            if band * SPHERE_SECTORS + sector in have:
+                continue
+            lon = (sector + 0.5) * 2 * np.pi / SPHERE_SECTORS
+            r = math.sqrt(1 - z * z)
+            out.append((r * math.cos(lon), r * math.sin(lon), z))
+    return np.array(out).reshape(-1, 3)
 
 
 def direction_spread(points: np.ndarray, center: np.ndarray) -> float:
     """3 x the smallest eigenvalue of the unit directions' scatter: 1 for a full sphere, 0 for a ring."""
-    u = points - center
-    u = u / np.linalg.norm(u, axis=1, keepdims=True)
+    u = _unit(points - center)
     return float(3.0 * np.min(np.linalg.eigvalsh(u.T @ u / len(u))))
 
 
-def _axis_ratio_gate(a: np.ndarray, limits: FitLimits) -> Gate:
+def _imbalance(u: np.ndarray) -> float:
+    return float(np.linalg.norm(u.mean(axis=0)))
+
+
+def _coverage_gates(judge: _Judge, u: np.ndarray, limits: FitLimits) -> float:
+    """The coverage and balance of the unit directions ``u``; the coverage figure is the one judged and kept."""
+    if u.shape[1] == 2:
+        cov = _circle_coverage(np.arctan2(u[:, 1], u[:, 0]))
+        judge.at_least("coverage", cov, limits.min_coverage_2d, Cause.PARTIAL_COVERAGE,
+                       "turn the board through the missing directions: the readings leave a gap in the circle")
+    else:
+        cov = _sphere_coverage(u)
+        judge.at_least("coverage", cov, limits.min_coverage_3d, Cause.PARTIAL_COVERAGE,
+                       "tumble the board so every direction of the sphere is visited (a cap or a hemisphere "
+                       "leaves cells empty)")
+    judge.at_most("direction imbalance", _imbalance(u), limits.max_direction_imbalance, Cause.PARTIAL_COVERAGE,
+                  "the directions crowd to one side: turn the board through the other side as well")
+    return cov
+
+
+def _axis_ratio_gate(judge: _Judge, a: np.ndarray, limits: FitLimits) -> Gate:
     s = np.linalg.svd(a, compute_uv=False)
-    return _gate_max("axis ratio", float(s.max() / s.min()), limits.max_axis_ratio,
-                     "a distortion this strong is a magnet or steel nearby, or data that is not one rotation")
+    return judge.at_most("axis ratio", float(s.max() / s.min()), limits.max_axis_ratio, Cause.DISTORTION,
+                         "a distortion this strong is a magnet or steel nearby, a turn not level, or data that is "
+                         "not one rotation")
 
 
-def _check_strength(found: float, expected: float | None, limits: FitLimits) -> list[Gate]:
+# Field units as multiples of one microtesla (in air: 1 G = 1 Oe = 100 uT = 79.577 A/m)
+_UNITS_UT = {"T": 1e6, "mT": 1e3, "uT": 1.0, "nT": 1e-3, "G": 100.0, "mG": 0.1, "A/m": 4e-7 * math.pi * 1e6}
+
+
+def _unit_mixup(ratio: float, tolerance: float) -> tuple[str, str] | None:
+    """(file unit, expected unit) whose conversion factor explains found / expected = ratio, if any."""
+    best = None
+    for a, ka in _UNITS_UT.items():
+        for b, kb in _UNITS_UT.items():
+            factor = kb / ka  # a reading x in unit a of a field given as y in unit b: x / y = kb / ka
+            if a == b or abs(factor - 1.0) < 0.5:
+                continue
+            err = abs(ratio / factor - 1.0)
+            if err <= tolerance and (best is None or err < best[0]):
+                best = (err, a, b)
+    return None if best is None else (best[1], best[2])
+
+
+def _check_strength(judge: _Judge, found: float, expected: float | None, kind: FieldKind,
+                    limits: FitLimits) -> None:
     if expected is None:
-        return []
-    if not expected > 0:
+        return
+    if not expected > 0 or not math.isfinite(expected):
         raise ValueError("expected field strength must be positive")
     deviation = abs(found - expected) / expected
-    return [_gate_max("field strength deviation", deviation, limits.max_field_deviation,
-                      f"found {found:.4g}, expected {expected:.4g}: interference, a wrong unit, or the wrong place")]
+    name = "field strength deviation"
+    if deviation <= limits.max_field_deviation:
+        judge.at_most(name, deviation, limits.max_field_deviation, Cause.FIELD_FAR_FROM_EXPECTED)
+        return
+    mixup = _unit_mixup(found / expected, limits.max_field_deviation)
+    if mixup is not None:
+        judge.refuse(name, deviation, limits.max_field_deviation, "<=", Cause.WRONG_UNIT,
+                     f"found {found:.4g}, expected {expected:.4g} {kind.value}: a factor of {found / expected:.4g}, "
+                     f"as if the readings were in {mixup[0]} and the expected field in {mixup[1]}; give the file's "
+                     f"unit (--unit) and the expected field in that unit")
+    judge.refuse(name, deviation, limits.max_field_deviation, "<=", Cause.FIELD_FAR_FROM_EXPECTED,
+                 f"found {found:.4g}, expected {expected:.4g} {kind.value}: interference (steel or a magnet "
+                 f"nearby), the wrong place, or the wrong field kind (--expected-field-kind)")
 
 
 # --- shared geometry ------------------------------------------------------------------------------
@@ -206,8 +429,12 @@ def _unit_det(a: np.ndarray) -> tuple[np.ndarray, float]:
     return a * strength, strength
 
 
-def _algebraic_quadric(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares quadric through the points; (centre, Q) with (m-c)^T Q (m-c) = 1."""
+class _NotAQuadric(Exception):
+    """The points give no ellipse/ellipsoid (the caller decides what that means)."""
+
+
+def _algebraic_quadric(v: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares quadric through the points; (centre, Q) with (m-c)^T Q (m-c) = 1."""
     n = v.shape[1]
     scale = float(np.max(np.abs(v))) or 1.0
     u = v / scale
@@ -217,18 +444,73 @@ def _algebraic_quadric(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cols.append(u[:, i] * u[:, j] * (1.0 if i == j else 2.0))
     cols += [2.0 * u[:, i] for i in range(n)]
     design = np.column_stack(cols)
-    coef, *_ = np.linalg.lstsq(design, np.ones(len(u)), rcond=None)
+    rhs = np.ones(len(u))
+    if w is not None:
+        sw = np.sqrt(w)
+        design, rhs = design * sw[:, None], rhs * sw
+    coef, *_ = np.linalg.lstsq(design, rhs, rcond=None)
     q = np.zeros((n, n))
     for k, (i, j) in enumerate(pairs):
         q[i, j] = q[j, i] = coef[k]
     lin = coef[len(pairs):]
-    center = -np.linalg.solve(q, lin)
+    try:
+        center = -np.linalg.solve(q, lin)
+    except np.linalg.LinAlgError:
+        raise _NotAQuadric("singular quadric") from None
     level = float(1.0 + center @ q @ center)  # the quadric's right-hand side, normalised to 1
     q = q / level
-    if np.any(np.linalg.eigvalsh(q) <= 0):
-        raise FitRefused(Gate("ellipsoid definiteness", float(np.min(np.linalg.eigvalsh(q))), 0.0, False, ">"),
-                         "the points do not lie on an ellipse/ellipsoid: too little rotation, or mixed data")
+    if not np.all(np.isfinite(q)) or np.any(np.linalg.eigvalsh(q) <= 0):
+        raise _NotAQuadric("not an ellipse/ellipsoid")
     return center * scale, q / scale ** 2
+
+
+def _sphere_through(v: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    design = np.column_stack([2 * v, np.ones(len(v))])
+    rhs = np.sum(v * v, axis=1)
+    if w is not None:
+        sw = np.sqrt(w)
+        design, rhs = design * sw[:, None], rhs * sw
+    coef, *_ = np.linalg.lstsq(design, rhs, rcond=None)
+    center = coef[:-1]
+    return center, float(math.sqrt(max(coef[-1] + center @ center, 0.0)))
+
+
+def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = 0, quantile: float = 0.75) -> tuple[np.ndarray, float]:
+    """Least-quantile sphere (circle) through random minimal sets: the robust start.
+
+    Scored by the ``quantile`` of the radial residuals, so it is blind to up to a
+    quarter of the readings being anything at all, yet cannot settle on a sphere through
+    half of an uneven tumble (as the median would).
+    """
+    n, d = v.shape
+    rng = np.random.default_rng(seed)
+    probe = v if n <= 2000 else v[rng.choice(n, 2000, replace=False)]
+    best: tuple[float, np.ndarray, float] | None = None
+    idx = rng.integers(0, n, size=(trials, d + 1))
+    a = np.concatenate([2 * v[idx], np.ones((trials, d + 1, 1))], axis=2)
+    b = np.sum(v[idx] ** 2, axis=2)
+    ok = np.abs(np.linalg.det(a)) > 1e-12 * np.max(np.abs(a), axis=(1, 2)) ** (d + 1)
+    if np.any(ok):
+        coef = np.linalg.solve(a[ok], b[ok][..., None])[..., 0]
+        centers = coef[:, :d]
+        r2 = coef[:, d] + np.sum(centers ** 2, axis=1)
+        good = r2 > 0
+        centers, radii = centers[good], np.sqrt(r2[good])
+        lo, hi = np.quantile(probe, 0.02, axis=0), np.quantile(probe, 0.98, axis=0)
+        r_max = 2.0 * float(np.linalg.norm(hi - lo))  # a sphere far larger than the data is a plane in disguise
+        for c, r in zip(centers, radii):
+            if not r < r_max:
+                continue
+            score = float(np.quantile(np.abs(np.linalg.norm(probe - c, axis=1) - r), quantile))
+            if best is None or score < best[0]:
+                best = (score, c, float(r))
+    if best is None:
+        return _sphere_through(v)
+    c, r = best[1], best[2]
+    keep = np.abs(np.linalg.norm(v - c, axis=1) / r - 1.0) < 0.5
+    if keep.sum() > d + 1:
+        c, r = _sphere_through(v[keep])
+    return c, r
 
 
 def _sym_from_params(p: np.ndarray, n: int) -> np.ndarray:
@@ -237,15 +519,16 @@ def _sym_from_params(p: np.ndarray, n: int) -> np.ndarray:
     return a + np.triu(a, 1).T
 
 
-def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iterations: int = 50
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Levenberg-Marquardt on r_i = |A (m_i - c)| - 1 over symmetric A and c.
+def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iterations: int = 50,
+                     weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt on sqrt(w_i) (|A (m_i - c)| - 1) over symmetric A and c.
 
     Returns (centre, A, covariance of [c, upper(A)] in units of the residual variance).
     """
     n = v.shape[1]
     iu = np.triu_indices(n)
     params = np.concatenate([center, a[iu]])
+    sw = np.ones(len(v)) if weights is None else np.sqrt(np.asarray(weights, dtype=float))
     lam = 1e-3
 
     def residuals(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -264,30 +547,30 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
             if i != j:
                 col = col + unit[:, j] * d[:, i]
             jac_a.append(col)
-        return r, np.column_stack([jac_c] + jac_a)
+        return r * sw, np.column_stack([jac_c] + jac_a) * sw[:, None]
 
     r, jac = residuals(params)
     cost = float(r @ r)
     for _ in range(iterations):
         jtj = jac.T @ jac
-        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jac.T @ r)
-        trial = params + step
         try:
-            r_new, jac_new = residuals(trial)
-        except FloatingPointError:
-            lam *= 10
-            continue
+            step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jac.T @ r)
+        except np.linalg.LinAlgError:
+            break
+        trial = params + step
+        r_new, jac_new = residuals(trial)
         cost_new = float(r_new @ r_new)
-        if cost_new < cost:
+        if np.isfinite(cost_new) and cost_new < cost:
+            gain = cost - cost_new
             params, r, jac, cost = trial, r_new, jac_new, cost_new
             lam = max(lam / 10, 1e-12)
-            if np.max(np.abs(step)) < 1e-12 * (1 + np.max(np.abs(params))):
+            if np.max(np.abs(step)) < 1e-12 * (1 + np.max(np.abs(params))) or gain <= 1e-13 * cost:
                 break
         else:
             lam *= 10
             if lam > 1e8:
                 break
-    dof = max(len(r) - len(params), 1)
+    dof = max(float(np.sum(sw ** 2)) * (len(r) - len(params)) / max(len(r), 1), 1.0)
     sigma2 = cost / dof
     try:
         cov = np.linalg.inv(jac.T @ jac) * sigma2
@@ -296,25 +579,121 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
     return params[:n], _sym_from_params(params[n:], n), cov
 
 
-def _residual_rms(corrected: np.ndarray, strength: float) -> float:
-    return float(np.sqrt(np.mean((np.linalg.norm(corrected, axis=1) / strength - 1.0) ** 2)))
+def _residual_rms(corrected: np.ndarray, strength: float, w: np.ndarray | None = None) -> float:
+    r2 = (np.linalg.norm(corrected, axis=1) / strength - 1.0) ** 2
+    return float(np.sqrt(np.average(r2, weights=w)))
 
 
-def _result(model: Model, v: np.ndarray, center: np.ndarray, a_unit: np.ndarray, cov: np.ndarray | None,
-            gates: list[Gate], excluded: int, coverage: float, expected: float | None, limits: FitLimits,
-            rotation: np.ndarray | None = None, heading_offset: float = 0.0, notes: tuple[str, ...] = (),
-            extra: dict | None = None) -> FitResult:
+def _robust_sigma(r: np.ndarray, limits: FitLimits) -> float:
+    return max(1.4826 * float(np.median(np.abs(r))), limits.min_sigma_relative)
+
+
+@dataclass
+class _QuadricFit:
+    center: np.ndarray
+    a: np.ndarray
+    cov: np.ndarray
+    inliers: np.ndarray  # bool over every reading
+    outliers: np.ndarray  # bool over every reading: usable but off the fit
+
+
+def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True) -> _QuadricFit:
+    """Trimmed geometric fit from a robust start.
+
+    Least-median sphere -> readings within 50 % of it -> weighted algebraic quadric ->
+    Levenberg-Marquardt; then every usable reading more than ``outlier_sigmas`` robust
+    sigmas off the ellipsoid is set aside and the fit repeated until the set stops changing.
+    The final fit uses only the kept readings: an excluded reading does not move it.
+    """
+    usable = s.usable
+    v, w = s.v, s.w
+    c0, r0 = _robust_sphere(v[usable])
+    inl = usable & (np.abs(np.linalg.norm(v - c0, axis=1) / r0 - 1.0) < 0.5)
+    if inl.sum() <= v.shape[1] * 3:
+        inl = usable.copy()
+    center, q = _algebraic_quadric(v[inl], w[inl])
+    a = _sqrtm_spd(q)
+    cov = np.full((len(center) + len(a) * (len(a) + 1) // 2,) * 2, np.nan)
+    for _ in range(8):
+        if refine:
+            center, a, cov = refine_geometric(v[inl], center, a, weights=w[inl])
+        r = np.full(len(v), np.inf)
+        r[usable] = np.linalg.norm((v[usable] - center) @ a.T, axis=1) - 1.0
+        sigma = _robust_sigma(r[inl], limits)
+        new = usable & (np.abs(r) <= limits.outlier_sigmas * sigma)
+        if np.array_equal(new, inl) or new.sum() <= v.shape[1] * 3:
+            break
+        inl = new
+        if not refine:
+            center, q = _algebraic_quadric(v[inl], w[inl])
+            a = _sqrtm_spd(q)
+    return _QuadricFit(center, a, cov, inl, usable & ~inl)
+
+
+def _mark_outliers(s: _Screened, outliers: np.ndarray) -> None:
+    for i in np.flatnonzero(outliers):
+        s.reason[i] = Exclusion.OUTLIER.value
+    s.judge.excluded = s.excluded()
+
+
+def _outlier_gate(s: _Screened, fit_outliers: np.ndarray, n_usable: int, limits: FitLimits) -> None:
+    s.judge.at_most("outlier fraction", float(fit_outliers.sum()) / max(n_usable, 1), limits.max_outlier_fraction,
+                    Cause.OUTLIERS, "many readings lie off any one ellipse: interference that comes and goes, a "
+                    "loose sensor, or glitches on the link")
+
+
+def _result(model: Model, s: _Screened, center: np.ndarray, a_unit: np.ndarray, cov: np.ndarray | None,
+            coverage: float, rotation: np.ndarray | None = None, heading_offset: float = 0.0,
+            notes: tuple[str, ...] = (), extra: dict | None = None) -> FitResult:
     m_unit, strength = _unit_det(a_unit)
-    matrix = m_unit
-    gates = gates + _check_strength(strength, expected, limits)
+    keep = s.usable
     rot = np.eye(len(center)) if rotation is None else rotation
-    corrected = (v - center) @ matrix.T
-    sigma = tuple(float(math.sqrt(max(cov[i, i], 0.0))) if cov is not None else float("nan")
-                  for i in range(len(center)))
-    return FitResult(model, tuple(float(x) for x in center), tuple(tuple(float(x) for x in row) for row in matrix),
+    corrected = (s.v[keep] - center) @ m_unit.T
+    sigma = tuple(float(math.sqrt(max(cov[i, i], 0.0))) if cov is not None and np.isfinite(cov[i, i])
+                  else float("nan") for i in range(len(center)))
+    excluded = s.excluded()
+    return FitResult(model, tuple(float(x) for x in center), tuple(tuple(float(x) for x in row) for row in m_unit),
                      tuple(tuple(float(x) for x in row) for row in rot), float(heading_offset), float(strength),
-                     _residual_rms(corrected, strength), float(coverage), int(len(v)), int(excluded), sigma,
-                     tuple(gates), notes, extra or {})
+                     _residual_rms(corrected, strength, s.w[keep]), float(coverage), int(keep.sum()),
+                     len(excluded), sigma, tuple(s.judge.gates), notes, extra or {}, excluded)
+
+
+def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tuple[_QuadricFit, float]:
+    """The robust fit and the judged coverage; a failure to find an ellipsoid is blamed on what caused it."""
+    dims = s.v.shape[1]
+    judge = s.judge
+    usable = s.usable
+    c0, _ = _robust_sphere(s.v[usable])
+    _points_gate(judge, int(usable.sum()), limits.min_points_2d if dims == 2 else limits.min_points_3d, dims,
+                 _unit(s.v[usable] - c0), limits)
+    judge.at_most("still fraction", _still_fraction(s.v[usable]), limits.max_still_fraction, Cause.STILL_BOARD,
+                  "one attitude fills much of the capture: the board lay still; turn it throughout the capture")
+    if dims == 2:
+        x = s.v[usable] - np.average(s.v[usable], axis=0)
+        ev = np.linalg.eigvalsh(x.T @ x / len(x))
+        judge.at_least("turn flatness", math.sqrt(max(ev[0], 0.0) / ev[1]) if ev[1] > 0 else 0.0,
+                       limits.min_turn_flatness_2d, Cause.TURN_NOT_IN_PLANE,
+                       "one axis hardly changes: the turn is not in the plane of these two axes (the wrong axis "
+                       "pair, or the board turned about the wrong axis)")
+    else:
+        judge.at_least("direction spread", direction_spread(s.v[usable], c0), limits.min_direction_spread_3d,
+                       Cause.PARTIAL_COVERAGE, "the readings lie near a plane: tilt the board, not only turn it")
+    try:
+        fit = _robust_quadric(s, limits, refine)
+    except (_NotAQuadric, np.linalg.LinAlgError):
+        _coverage_gates(judge, _unit(s.v[usable] - c0), limits)
+        judge.refuse("ellipsoid definiteness" if dims == 3 else "ellipse definiteness", 0.0, 0.0, ">",
+                     Cause.NOT_ONE_ROTATION, "the readings do not lie on one ellipse/ellipsoid: interference that "
+                     "changed during the capture, or readings of more than one board")
+        raise AssertionError("unreachable")
+    n_usable = int(usable.sum())
+    _mark_outliers(s, fit.outliers)
+    u = _unit((s.v[fit.inliers] - fit.center) @ fit.a.T)
+    coverage = _coverage_gates(judge, u, limits)
+    _outlier_gate(s, fit.outliers, n_usable, limits)
+    judge.at_least("points kept", int(fit.inliers.sum()), limits.min_points_2d if dims == 2 else limits.min_points_3d,
+                   Cause.TOO_FEW_POINTS, "too few readings are left once the outliers are out")
+    return fit, coverage
 
 
 # --- models ------------------------------------------------------------------------------------------
@@ -338,22 +717,36 @@ def fit_bidirectional(first: ArrayLike, second: ArrayLike) -> FitResult:
                       "stay uncorrected",))
 
 
-def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, expected_strength: float | None = None,
+def _kind(kind: FieldKind | str | None, dims: int) -> FieldKind:
+    if kind is None:
+        return FieldKind.HORIZONTAL if dims == 2 else FieldKind.TOTAL
+    return FieldKind(kind)
+
+
+def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayLike | None = None,
+                expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
                 limits: FitLimits = DEFAULT_LIMITS) -> FitResult:
     """2-D ellipse from a free rotation: hard iron, soft iron, ΔS and β in one symmetric correction.
 
-    An ellipse cannot see a constant rotation: heading_offset_deg stays 0 until
-    :func:`align_heading` sets it from a reference.
+    Robust: all-zero and flagged readings are out first, outliers are found against a
+    least-median start and set aside (``FitResult.excluded``). ``weights`` weight each
+    reading's squared residual. An ellipse cannot see a constant rotation:
+    heading_offset_deg stays 0 until :func:`align_heading` sets it from a reference. A
+    level turn measures the horizontal field, so ``expected_kind`` must be horizontal.
     """
-    v, excluded, gates = _prepare(m, 2, flags, limits)
-    gates.append(_gate_min("points", len(v), limits.min_points_2d, "rotate the board through a full turn"))
-    center, q = _algebraic_quadric(v)
-    coverage = coverage_2d(v, center)
-    gates.append(_gate_min("coverage", coverage, limits.min_coverage_2d,
-                           "turn the board through the missing directions"))
-    c, a, cov = refine_geometric(v, center, _sqrtm_spd(q))
-    gates.append(_axis_ratio_gate(a, limits))
-    return _result(Model.ELLIPSE, v, c, a, cov, gates, excluded, coverage_2d(v, c), expected_strength, limits,
+    kind = _kind(expected_kind, 2)
+    if expected_strength is not None and kind is not FieldKind.HORIZONTAL:
+        raise ValueError("a level turn (x, y) measures the horizontal field only: expect the horizontal field")
+    s = _screen(m, 2, flags, weights, limits, limits.min_points_2d)
+    fit, coverage = _quadric_model(s, limits)
+    judge = s.judge
+    m_unit, strength = _unit_det(fit.a)
+    judge.at_most("residual", _residual_rms((s.v[fit.inliers] - fit.center) @ m_unit.T, strength, s.w[fit.inliers]),
+                  limits.max_residual_rms, Cause.RESIDUAL,
+                  "the kept readings do not lie on one ellipse: interference that changed during the turn")
+    _axis_ratio_gate(judge, fit.a, limits)
+    _check_strength(judge, strength, expected_strength, kind, limits)
+    return _result(Model.ELLIPSE, s, fit.center, fit.a, fit.cov, coverage,
                    notes=("a constant heading rotation is invisible to an ellipse: it is taken from a reference "
                           "heading (align_heading) or left at 0",))
 
@@ -365,78 +758,176 @@ def align_heading(result: FitResult, m: ArrayLike, reference_heading_deg: ArrayL
     ref = np.atleast_1d(np.asarray(reference_heading_deg, dtype=float))
     if len(ref) == 1 and len(v) > 1:
         ref = np.full(len(v), ref[0])
-    gate = _gate_min("reference readings", len(v), limits.min_reference_points,
-                     "average at least 10 readings at the reference heading")
+    judge = _Judge()
+    gate = judge.at_least("reference readings", len(v), limits.min_reference_points,
+                          Cause.TOO_FEW_REFERENCE_READINGS, "average at least 10 readings at the reference heading")
     c = result.apply(v)
     measured = heading_deg(c[:, 0], c[:, 1])
     delta = np.radians(ref - measured)
     offset = math.degrees(math.atan2(np.mean(np.sin(delta)), np.mean(np.cos(delta))))
     notes = result.notes + (f"heading rotation {offset:+.3f} deg from {len(v)} reference readings",)
-    return FitResult(result.model, result.offset, result.matrix, result.rotation, offset, result.field_strength,
-                     result.residual_rms, result.coverage, result.n_points, result.n_excluded, result.offset_sigma,
-                     result.gates + (gate,), notes, dict(result.extra))
+    return replace(result, heading_offset_deg=offset, gates=result.gates + (gate,), notes=notes,
+                   extra=dict(result.extra))
+
+
+def _lmeds_reference(design: np.ndarray, v: np.ndarray, trials: int = 150, seed: int = 0) -> np.ndarray:
+    """Least-median start of m = design @ coef over random triples of readings (robust to half outliers)."""
+    n = len(v)
+    rng = np.random.default_rng(seed)
+    best: tuple[float, np.ndarray] | None = None
+    for _ in range(trials):
+        idx = rng.choice(n, 3, replace=False)
+        try:
+            coef = np.linalg.solve(design[idx], v[idx])
+        except np.linalg.LinAlgError:
+            continue
+        det = abs(float(np.linalg.det(coef[1:, :2].T)))
+        if not det > 0:
+            continue
+        score = float(np.median(np.linalg.norm(v - design @ coef, axis=1))) / math.sqrt(det)
+        if best is None or score < best[0]:
+            best = (score, coef)
+    if best is None:
+        return np.linalg.lstsq(design, v, rcond=None)[0]
+    return best[1]
+
+
+def _weighted_lstsq(design: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    sw = np.sqrt(w)[:, None]
+    return np.linalg.lstsq(design * sw, v * sw, rcond=None)[0]
 
 
 def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: ArrayLike | None = None,
-                        expected_strength: float | None = None, limits: FitLimits = DEFAULT_LIMITS) -> FitResult:
+                        weights: ArrayLike | None = None, expected_strength: float | None = None,
+                        expected_kind: FieldKind | str | None = None,
+                        limits: FitLimits = DEFAULT_LIMITS) -> FitResult:
     """Least squares of m = c + D (cos ψ, -sin ψ) at known headings: the full 2-D model, rotation included.
 
     The correction is D^-1 scaled to the field strength sqrt(|det D|); D need not be
     symmetric, so β, ΔS, soft iron and the mounting rotation all come out of one fit.
+    ``m`` is (n, 2), or (n, 3) when z was recorded: the fit uses x and y, and z says how much
+    of the turning field stays out of the x-y plane (a turn about the wrong axis). Outliers
+    are found against a least-median start and set aside. Gates: the magnitude residual and
+    the heading residual against the known angles, besides points, coverage and the rest.
     """
-    v, excluded, gates = _prepare(m, 2, flags, limits)
+    kind = _kind(expected_kind, 2)
+    if expected_strength is not None and kind is not FieldKind.HORIZONTAL:
+        raise ValueError("a turn at known headings measures the horizontal field only: expect the horizontal field")
+    raw = np.asarray(m, dtype=float)
+    if raw.ndim != 2 or raw.shape[1] not in (2, 3):
+        raise ValueError(f"readings must be an (n, 2) or (n, 3) array, not {raw.shape}")
     psi_all = np.asarray(heading_deg_known, dtype=float)
-    if psi_all.shape != (len(np.asarray(m)),):
+    if psi_all.shape != (len(raw),):
         raise ValueError("one known heading per reading")
-    keep = np.all(np.isfinite(np.asarray(m, dtype=float)), axis=1)
-    if flags is not None:
-        keep &= ~np.asarray(flags, dtype=bool)
-    psi = np.radians(psi_all[keep])
-    gates.append(_gate_min("points", len(v), limits.min_points_2d, "take readings at more turntable angles"))
-    sectors = len(np.unique((np.round(np.degrees(psi) % 360, 6) // 15).astype(int))) / 24
-    gates.append(_gate_min("coverage", sectors, limits.min_coverage_2d, "the known angles must span the circle"))
+    flags_all = np.zeros(len(raw), dtype=bool) if flags is None else np.asarray(flags, dtype=bool).copy()
+    if flags_all.shape != (len(raw),):
+        raise ValueError("one flag per reading")
+    bad_psi = ~np.isfinite(psi_all)
+    s = _screen(np.where(bad_psi[:, None], np.nan, raw), raw.shape[1], flags_all, weights, limits,
+                limits.min_points_2d)
+    judge = s.judge
+    usable = s.usable
+    psi = np.radians(np.where(bad_psi, 0.0, psi_all))
+    _points_gate(judge, int(usable.sum()), limits.min_points_2d, 2,
+                 np.column_stack([np.cos(psi[usable]), np.sin(psi[usable])]), limits)
+    judge.at_least("coverage", _circle_coverage(psi[usable]), limits.min_coverage_2d, Cause.PARTIAL_COVERAGE,
+                   "the known angles leave a gap in the circle: step the turntable all the way round")
+    v3 = s.v
+    v = v3[:, :2]
+    judge.at_most("still fraction", _still_fraction(v[usable]), limits.max_still_fraction, Cause.STILL_BOARD,
+                  "many readings at different known angles are the same: the turntable or the board did not turn")
     design = np.column_stack([np.ones_like(psi), np.cos(psi), -np.sin(psi)])
-    coef, res, *_ = np.linalg.lstsq(design, v, rcond=None)
-    center = coef[0]
-    d = coef[1:].T  # m - c = D @ (cos, -sin)
+    coef = _lmeds_reference(design[usable], v3[usable])
+    strength0 = math.sqrt(abs(float(np.linalg.det(coef[1:, :2].T)))) or 1.0
+    err = np.full(len(v), np.inf)
+    err[usable] = np.linalg.norm(v3[usable] - design[usable] @ coef, axis=1) / strength0
+    inl = usable & (err < 0.5)
+    if inl.sum() < 3:
+        inl = usable.copy()
+    for _ in range(8):
+        coef = _weighted_lstsq(design[inl], v3[inl], s.w[inl])
+        strength0 = math.sqrt(abs(float(np.linalg.det(coef[1:, :2].T)))) or 1.0
+        err[usable] = np.linalg.norm(v3[usable] - design[usable] @ coef, axis=1) / strength0
+        sigma = max(float(np.median(err[inl])) / 1.1774, limits.min_sigma_relative)  # Rayleigh median
+        new = usable & (err <= limits.outlier_sigmas * sigma)
+        if np.array_equal(new, inl) or new.sum() < 3:
+            break
+        inl = new
+    n_usable = int(usable.sum())
+    outliers = usable & ~inl
+    _mark_outliers(s, outliers)
+    _outlier_gate(s, outliers, n_usable, limits)
+    judge.at_least("points kept", int(inl.sum()), limits.min_points_2d, Cause.TOO_FEW_POINTS,
+                   "too few readings are left once the outliers are out")
+    center = coef[0, :2]
+    d = coef[1:, :2].T  # m - c = D @ (cos, -sin)
+    if v3.shape[1] == 3:
+        turning = coef[1:].T  # 3 x 2: how each axis turns with the known angle
+        judge.at_least("in-plane fraction", float(np.sum(d ** 2) / np.sum(turning ** 2)),
+                       limits.min_in_plane_fraction, Cause.TURN_NOT_IN_PLANE,
+                       "much of the turning field is in z: the turn is not about the board's z axis (level the "
+                       "board, or the axes are mislabelled)")
+    sv = np.linalg.svd(d, compute_uv=False)
+    judge.at_least("turn flatness", float(sv.min() / sv.max()) if sv.max() > 0 else 0.0, 1.0 / limits.max_axis_ratio,
+                   Cause.TURN_NOT_IN_PLANE, "one axis hardly follows the known angle: the turn is not in the plane "
+                   "of x and y (the wrong axis pair, or the board turned about the wrong axis)")
     det = float(np.linalg.det(d))
     if det <= 0:
-        raise FitRefused(Gate("axis handedness", det, 0.0, False, ">"),
-                         "x and y appear swapped or mirrored, or the known angles run the wrong way")
+        judge.refuse("axis handedness", det, 0.0, ">", Cause.AXES_MIRRORED,
+                     "x and y appear swapped or mirrored, or the known angles run the wrong way")
     strength = math.sqrt(det)
     correction = np.linalg.inv(d) * strength
-    fitted = design @ coef
-    resid = v - fitted
-    dof = max(len(v) - 3, 1)
-    cov = np.linalg.inv(design.T @ design)
-    sigma = tuple(float(math.sqrt(cov[0, 0] * np.sum(resid[:, k] ** 2) / dof)) for k in range(2))
-    corrected = (v - center) @ correction.T
-    gates += _check_strength(strength, expected_strength, limits)
+    corrected = (v[inl] - center) @ correction.T
+    wk = s.w[inl]
+    judge.at_most("residual", _residual_rms(corrected, strength, wk), limits.max_residual_rms, Cause.RESIDUAL,
+                  "the kept readings do not follow the known angles: interference that changed, or angles that do "
+                  "not belong to the readings")
+    heading_err = (heading_deg(corrected[:, 0], corrected[:, 1]) - np.degrees(psi[inl]) + 180.0) % 360.0 - 180.0
+    judge.at_most("heading residual deg", float(np.sqrt(np.average(heading_err ** 2, weights=wk))),
+                  limits.max_heading_residual_deg, Cause.RESIDUAL,
+                  "corrected headings miss the known angles: the angles do not belong to the readings, or the "
+                  "stage slipped")
+    _check_strength(judge, strength, expected_strength, kind, limits)
+    fitted = design[inl] @ coef[:, :2]
+    resid = v[inl] - fitted
+    dof = max(int(inl.sum()) - 3, 1)
+    try:
+        cov = np.linalg.inv((design[inl] * wk[:, None]).T @ design[inl])
+        sigma_c = tuple(float(math.sqrt(cov[0, 0] * np.sum(wk * resid[:, k] ** 2) / dof)) for k in range(2))
+    except np.linalg.LinAlgError:
+        sigma_c = (float("nan"),) * 2
+    excluded = s.excluded()
     return FitResult(Model.REFERENCE_ANGLE, tuple(float(x) for x in center),
                      tuple(tuple(float(x) for x in row) for row in correction), ((1.0, 0.0), (0.0, 1.0)), 0.0,
-                     strength, _residual_rms(corrected, strength), float(sectors), len(v), excluded, sigma,
-                     tuple(gates))
+                     strength, _residual_rms(corrected, strength, wk),
+                     float(judge.gates[[g.name for g in judge.gates].index("coverage")].value), int(inl.sum()),
+                     len(excluded), sigma_c, tuple(judge.gates), (), {}, excluded)
 
 
-def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, expected_strength: float | None = None,
+def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayLike | None = None,
+                  expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
                   limits: FitLimits = DEFAULT_LIMITS, refine: bool = True) -> FitResult:
-    """3-D ellipsoid from a tumble: algebraic quadric, then refined geometrically (|A(m - c)| - 1)."""
-    v, excluded, gates = _prepare(m, 3, flags, limits)
-    gates.append(_gate_min("points", len(v), limits.min_points_3d, "tumble the board through more attitudes"))
-    center, q = _algebraic_quadric(v)
-    gates.append(_gate_min("direction spread", direction_spread(v, center), limits.min_direction_spread_3d,
-                           "the readings lie near a plane: tilt the board, not only turn it"))
-    coverage = coverage_3d(v, center)
-    gates.append(_gate_min("coverage", coverage, limits.min_coverage_3d,
-                           "tumble the board so every direction of the sphere is visited"))
-    a = _sqrtm_spd(q)
-    cov = None
-    if refine:
-        center, a, cov = refine_geometric(v, center, a)
-    gates.append(_axis_ratio_gate(a, limits))
-    return _result(Model.ELLIPSOID, v, center, a, cov, gates, excluded, coverage_3d(v, center), expected_strength,
-                   limits, notes=("symmetric correction: a constant misalignment rotation remains unless resolved "
-                                  "from the accelerometer (align_to_gravity)",))
+    """3-D ellipsoid from a tumble: robust start, algebraic quadric, then refined geometrically (|A(m - c)| - 1).
+
+    Outliers are set aside as in :func:`fit_ellipse`. A tumble measures the total field;
+    an expected horizontal field needs gravity, so it is judged by :func:`fit_capture`
+    after :func:`align_to_gravity` (``expected_kind="horizontal"`` is refused here).
+    """
+    kind = _kind(expected_kind, 3)
+    if expected_strength is not None and kind is not FieldKind.TOTAL:
+        raise ValueError("the horizontal field of a tumble needs the accelerometer: use fit_capture with accel_g")
+    s = _screen(m, 3, flags, weights, limits, limits.min_points_3d)
+    fit, coverage = _quadric_model(s, limits, refine)
+    judge = s.judge
+    m_unit, strength = _unit_det(fit.a)
+    judge.at_most("residual", _residual_rms((s.v[fit.inliers] - fit.center) @ m_unit.T, strength, s.w[fit.inliers]),
+                  limits.max_residual_rms, Cause.RESIDUAL,
+                  "the kept readings do not lie on one ellipsoid: interference that changed during the tumble")
+    _axis_ratio_gate(judge, fit.a, limits)
+    _check_strength(judge, strength, expected_strength, kind, limits)
+    return _result(Model.ELLIPSOID, s, fit.center, fit.a, fit.cov if refine else None, coverage,
+                   notes=("symmetric correction: a constant misalignment rotation remains unless resolved "
+                          "from the accelerometer (align_to_gravity)",))
 
 
 def fit_sphere(m: ArrayLike) -> tuple[np.ndarray, float]:
@@ -532,33 +1023,50 @@ def align_to_gravity(result: FitResult, m: ArrayLike, accel_g: ArrayLike,
     extra = dict(result.extra)
     extra["dip_deg"] = math.degrees(math.asin(float(np.clip(k, -1, 1))))
     extra["dip_spread_deg"] = dip_spread
-    return FitResult(Model.ELLIPSOID_ALIGNED, result.offset, result.matrix,
-                     tuple(tuple(float(x) for x in row) for row in rot), result.heading_offset_deg,
-                     result.field_strength, result.residual_rms, result.coverage, result.n_points, result.n_excluded,
-                     result.offset_sigma, result.gates, notes, extra)
+    return replace(result, model=Model.ELLIPSOID_ALIGNED, rotation=tuple(tuple(float(x) for x in row) for row in rot),
+                   notes=notes, extra=extra)
 
 
 def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, accel_g: ArrayLike | None = None,
-                flags: ArrayLike | None = None, expected_strength: float | None = None,
+                flags: ArrayLike | None = None, weights: ArrayLike | None = None,
+                expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
                 limits: FitLimits = DEFAULT_LIMITS) -> FitResult:
     """The model a capture's columns call for (the offline ``fit`` command's rule).
 
-    known headings: reference-angle least squares on x, y; z with pitch and roll: ellipsoid
-    aligned to gravity; z alone: ellipsoid; x and y alone: ellipse.
+    known headings: reference-angle least squares on x, y (z, when there, checks the turn's
+    plane); z with pitch and roll: ellipsoid aligned to gravity; z alone: ellipsoid; x and y
+    alone: ellipse. ``expected_kind`` defaults to horizontal for a level turn and total for
+    a tumble; the horizontal field of a tumble is judged after gravity gives the dip.
     """
     v = np.asarray(m, dtype=float)
+    if v.ndim != 2 or v.shape[1] not in (2, 3):
+        raise ValueError(f"readings must be an (n, 2) or (n, 3) array, not {v.shape}")
+    dims = 2 if heading_deg_known is not None else v.shape[1]
+    kind = _kind(expected_kind, dims)
     if heading_deg_known is not None:
-        return fit_reference_angle(v[:, :2], heading_deg_known, flags=flags, expected_strength=expected_strength,
-                                   limits=limits)
+        return fit_reference_angle(v, heading_deg_known, flags=flags, weights=weights,
+                                   expected_strength=expected_strength, expected_kind=kind, limits=limits)
     if v.shape[1] == 3:
-        result = fit_ellipsoid(v, flags=flags, expected_strength=expected_strength, limits=limits)
+        horizontal = expected_strength is not None and kind is FieldKind.HORIZONTAL
+        if horizontal and accel_g is None:
+            raise ValueError("the horizontal field of a tumble needs the accelerometer (pitch_deg, roll_deg columns) "
+                             "to split off the vertical; expect the total field instead")
+        result = fit_ellipsoid(v, flags=flags, weights=weights, expected_strength=None if horizontal else
+                               expected_strength, expected_kind=FieldKind.TOTAL, limits=limits)
         if accel_g is not None:
-            keep = np.all(np.isfinite(v), axis=1)
-            if flags is not None:
-                keep &= ~np.asarray(flags, dtype=bool)
+            keep = np.ones(len(v), dtype=bool)
+            keep[[i for i, _ in result.excluded]] = False
             result = align_to_gravity(result, v[keep], np.asarray(accel_g, dtype=float)[keep])
+            if horizontal:
+                judge = _Judge()
+                judge.gates = list(result.gates)
+                judge.excluded = result.excluded
+                h = result.field_strength * math.cos(math.radians(result.extra["dip_deg"]))
+                _check_strength(judge, h, expected_strength, FieldKind.HORIZONTAL, limits)
+                result = replace(result, gates=tuple(judge.gates), extra={**result.extra, "horizontal_field": h})
         return result
-    return fit_ellipse(v, flags=flags, expected_strength=expected_strength, limits=limits)
+    return fit_ellipse(v, flags=flags, weights=weights, expected_strength=expected_strength, expected_kind=kind,
+                       limits=limits)
 
 
 def _rz(angle_deg: float) -> np.ndarray:
@@ -580,8 +1088,8 @@ def align_heading_3d(result: FitResult, m_level: ArrayLike, accel_level: ArrayLi
 
     v = np.atleast_2d(np.asarray(m_level, dtype=float))
     f = np.atleast_2d(np.asarray(accel_level, dtype=float))
-    gate = _gate_min("reference readings", len(v), limits.min_reference_points,
-                     "average at least 10 readings at the reference heading")
+    gate = _Judge().at_least("reference readings", len(v), limits.min_reference_points,
+                             Cause.TOO_FEW_REFERENCE_READINGS, "average at least 10 readings at the reference heading")
     tilt = np.eye(3) if accel_tilt is None else np.asarray(accel_tilt)
     u = result.apply(v)
     fa = f @ tilt.T
@@ -603,8 +1111,6 @@ def align_heading_3d(result: FitResult, m_level: ArrayLike, accel_level: ArrayLi
     rotation = rz @ np.array(result.rotation)
     notes = result.notes + (f"accelerometer yaw {yaw:+.3f} deg from {len(v)} level readings at "
                             f"{reference_heading_deg:g} deg",)
-    aligned = FitResult(result.model, result.offset, result.matrix,
-                        tuple(tuple(float(x) for x in row) for row in rotation), 0.0, result.field_strength,
-                        result.residual_rms, result.coverage, result.n_points, result.n_excluded,
-                        result.offset_sigma, result.gates + (gate,), notes, dict(result.extra))
+    aligned = replace(result, rotation=tuple(tuple(float(x) for x in row) for row in rotation), heading_offset_deg=0.0,
+                      gates=result.gates + (gate,), notes=notes, extra=dict(result.extra))
     return aligned, rz @ tilt

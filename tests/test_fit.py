@@ -82,13 +82,17 @@ def test_reference_angle_recovers_the_full_2d_model() -> None:
     assert np.linalg.norm(corrected, axis=1) == pytest.approx(np.full(len(m), fit.field_strength), rel=2e-3)
 
 
-@pytest.mark.parametrize("arc, gate", [(120.0, "coverage"), (360.0, "points")])
-def test_degenerate_rotations_are_refused_naming_the_gate(arc: float, gate: str) -> None:
-    n = 40 if gate == "coverage" else 6
-    _, m, _, _ = _ellipse_data(n=n, arc_deg=arc, noise=0.01)
+@pytest.mark.parametrize("arc, gate, cause", [(120.0, "coverage", "partial_coverage"),
+                                              (360.0, "points", "too_few_points")])
+def test_degenerate_rotations_are_refused_naming_the_gate(arc: float, gate: str, cause: str) -> None:
+    if gate == "coverage":
+        _, m, _, _ = _ellipse_data(n=40, arc_deg=arc, noise=0.01)
+    else:  # six readings evenly round the circle: balanced, only too few
+        psi = np.radians(np.arange(0, 360, 60.0))
+        m = 18.8 * np.column_stack([np.cos(psi), -np.sin(psi)]) + np.array([6.0, -3.5])
     with pytest.raises(FitRefused) as info:
         fit_ellipse(m)
-    assert info.value.gate.name == gate
+    assert info.value.gate.name == gate and info.value.cause == cause
     assert f"{info.value.gate.threshold:.4g}" in str(info.value)
 
 
@@ -195,7 +199,7 @@ def test_limits_are_adjustable() -> None:
     _, m, _, _ = _ellipse_data(n=40, arc_deg=200.0, noise=0.01)
     with pytest.raises(FitRefused):
         fit_ellipse(m)
-    assert fit_ellipse(m, limits=FitLimits(min_coverage_2d=0.5)).model == Model.ELLIPSE
+    assert fit_ellipse(m, limits=FitLimits(min_coverage_2d=0.5, max_direction_imbalance=0.6)).model == Model.ELLIPSE
 
 
 def test_headings_from_the_simulator_after_an_ellipse_fit() -> None:
