@@ -685,7 +685,7 @@ def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tupl
         judge.refuse("ellipsoid definiteness" if dims == 3 else "ellipse definiteness", 0.0, 0.0, ">",
                      Cause.NOT_ONE_ROTATION, "the readings do not lie on one ellipse/ellipsoid: interference that "
                      "changed during the capture, or readings of more than one board")
-        raise AssertionError("unreachable")
+        raise AssertionError("unreachable") from None
     n_usable = int(usable.sum())
     _mark_outliers(s, fit.outliers)
     u = _unit((s.v[fit.inliers] - fit.center) @ fit.a.T)

@@ -6,7 +6,8 @@ and its clean fit (the reference: centre, strength, corrected directions) and re
 capture a user could have made instead; :func:`judge_case` says whether a fit of it is
 acceptable: accepted with the hard iron within ``HARD_IRON_BOUND`` of the field of the
 clean fit and the clean readings, corrected by it, spreading within ``SPREAD_BOUND`` of
-the clean fit's spread (or ``SPREAD_FLOOR`` of the field, for noise-limited simulated data); or refused naming the cause the case calls for.
+the clean fit's spread (or ``SPREAD_FLOOR`` of the field, for noise-limited simulated data);
+or refused naming the cause the case calls for.
 
 Used by ``tests/test_robustness.py`` (fixed seeds) and ``benchmarks/robustness.py``.
 """
@@ -14,8 +15,8 @@ Used by ``tests/test_robustness.py`` (fixed seeds) and ``benchmarks/robustness.p
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -41,7 +42,7 @@ class Reference:
     headings: np.ndarray | None = None  # known angles, when the capture has them
 
     @classmethod
-    def from_fit(cls, m: np.ndarray, fit: FitResult, headings: np.ndarray | None = None) -> "Reference":
+    def from_fit(cls, m: np.ndarray, fit: FitResult, headings: np.ndarray | None = None) -> Reference:
         c = fit.apply(m)
         u = c / np.linalg.norm(c, axis=1, keepdims=True)
         return cls(np.asarray(m, dtype=float), np.array(fit.offset), fit.field_strength, u, magnitude_spread(c),
