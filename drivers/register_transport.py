@@ -7,8 +7,9 @@ polling with a deadline, and register reads. Stream frames are rebuilt from the 
 
 from __future__ import annotations
 
-import struct
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from firmware_protocol import messages as m
 from firmware_protocol import registers as r
@@ -48,6 +49,27 @@ class RegisterTransport:
         self._stream: m.StreamStartReply | None = None
         self._stream_config: tuple[int, int] = (0, 0)
         self._stream_seq = 0
+        # every request this transport carries, by type: a missing one fails here at construction, not at run time
+        self._handlers: dict[m.MessageType, Callable[[Any, str, float], m.Message]] = {
+            m.MessageType.PING: self._do_ping,
+            m.MessageType.IDENTIFY: self._do_identify,
+            m.MessageType.FLIP: self._do_flip,
+            m.MessageType.SET_COMPENSATION: self._do_set_compensation,
+            m.MessageType.READ_RAW: self._do_read_raw,
+            m.MessageType.READ_TEMPERATURE: self._do_read_temperature,
+            m.MessageType.READ_ACCEL: self._do_read_accel,
+            m.MessageType.RUN_SEQUENCE: self._do_run_sequence,
+            m.MessageType.GET_STATE: self._do_get_state,
+            m.MessageType.RESET: self._do_reset,
+            m.MessageType.CAL_INFO: self._do_cal_info,
+            m.MessageType.CAL_READ: self._do_cal_read,
+            m.MessageType.CAL_WRITE_BEGIN: self._do_cal_write_begin,
+            m.MessageType.CAL_WRITE_DATA: self._do_cal_write_data,
+            m.MessageType.CAL_WRITE_COMMIT: self._do_cal_write_commit,
+            m.MessageType.CAL_ERASE: self._do_cal_erase,
+            m.MessageType.STREAM_START: self._do_stream_start,
+            m.MessageType.STREAM_STOP: self._do_stream_stop,
+        }
         self._expect_identified = False  # after an IDENTIFY, STATUS.RESET means the board rebooted
 
     # --- plumbing ---------------------------------------------------------------------------
@@ -76,7 +98,7 @@ class RegisterTransport:
                 raise _BoardReset()
             if not status & Status.BUSY:
                 if status & Status.ERROR:
-                    code, request, detail = struct.unpack("<BBH", self.link.read(Reg.ERROR))
+                    code, request, detail = r.unpack(Reg.ERROR, self.link.read(Reg.ERROR))
                     raise device_error(m.ErrorReply(request, code, detail), self.port, name)
                 return status
             remaining = deadline - self.clock.monotonic()
@@ -101,7 +123,7 @@ class RegisterTransport:
         """
         name = m.MessageType(message.TYPE).name
         self.stats.requests += 1
-        handler = getattr(self, f"_do_{name.lower()}")
+        handler = self._handlers[m.MessageType(message.TYPE)]
         try:
             reply = handler(message, name, work_s)
         except _BoardReset:
@@ -145,11 +167,11 @@ class RegisterTransport:
 
     def _do_set_compensation(self, msg: m.SetCompensation, name: str, work_s: float) -> m.Message:
         reg = (Reg.DAC_X, Reg.DAC_Y, Reg.DAC_Z)[msg.axis]
-        self._write_checked(reg, struct.pack("<i", msg.dac_code), name)
+        self._write_checked(reg, r.pack(reg, msg.dac_code), name)
         return m.SetCompensationReply(msg.axis, msg.dac_code)
 
     def _do_read_raw(self, msg: m.ReadRaw, name: str, work_s: float) -> m.Message:
-        self.link.write(Reg.MEAS_CONFIG, struct.pack("<BH", msg.axes_mask, msg.averaging))
+        self.link.write(Reg.MEAS_CONFIG, r.pack(Reg.MEAS_CONFIG, msg.axes_mask, msg.averaging))
         self._command(Control.START_MEASUREMENT, name, work_s)
         levels = r.LEVELS.unpack(self.link.read(Reg.LEVELS))
         polarity, clipped, averaging = levels[6:]
@@ -161,18 +183,18 @@ class RegisterTransport:
         return m.ReadTemperatureReply.unpack(self.link.read(Reg.TEMPERATURE))
 
     def _do_read_accel(self, msg: m.ReadAccel, name: str, work_s: float) -> m.Message:
-        self._write_checked(Reg.ACCEL_AVERAGING, struct.pack("<H", msg.averaging), name)
+        self._write_checked(Reg.ACCEL_AVERAGING, r.pack(Reg.ACCEL_AVERAGING, msg.averaging), name)
         return m.ReadAccelReply.unpack(self.link.read(Reg.ACCEL))
 
     def _do_run_sequence(self, msg: m.RunSequence, name: str, work_s: float) -> m.Message:
         steps = list(msg.steps) + [m.SequenceStep(0, 0, 0)] * (m.MAX_SEQUENCE_STEPS - len(msg.steps))
-        self.link.write(Reg.SEQ_CONFIG, struct.pack("<HB", msg.repeat, len(msg.steps)))
+        self.link.write(Reg.SEQ_CONFIG, r.pack(Reg.SEQ_CONFIG, msg.repeat, len(msg.steps)))
         pages = (Reg.SEQ_STEPS_0, Reg.SEQ_STEPS_1, Reg.SEQ_STEPS_2, Reg.SEQ_STEPS_3)
         for page in range((len(msg.steps) + r.SEQ_STEPS_PER_PAGE - 1) // r.SEQ_STEPS_PER_PAGE):
             chunk = steps[page * r.SEQ_STEPS_PER_PAGE:(page + 1) * r.SEQ_STEPS_PER_PAGE]
-            self.link.write(pages[page], b"".join(struct.pack("<BBH", s.op, s.arg_a, s.arg_b) for s in chunk))
+            self.link.write(pages[page], r.pack(pages[page], *(v for s in chunk for v in (s.op, s.arg_a, s.arg_b))))
         self._command(Control.START_SEQUENCE, name, work_s)
-        (length,) = struct.unpack("<H", self.link.read(Reg.RESULT_LENGTH))
+        (length,) = r.unpack(Reg.RESULT_LENGTH, self.link.read(Reg.RESULT_LENGTH))
         result = bytearray()
         for page in range((length + r.MAX_REGISTER_DATA - 1) // r.MAX_REGISTER_DATA):
             self.link.write(Reg.RESULT_PAGE, bytes([page]))
@@ -202,7 +224,7 @@ class RegisterTransport:
         offset = msg.offset
         end = min(msg.offset + msg.length, info.length)
         while offset < end:
-            self.link.write(Reg.CAL_POINTER, struct.pack("<H", offset))
+            self.link.write(Reg.CAL_POINTER, r.pack(Reg.CAL_POINTER, offset))
             chunk = self.link.read(Reg.CAL_DATA)[:min(r.CAL_CHUNK, end - offset)]
             data += chunk
             offset += len(chunk)
@@ -210,7 +232,7 @@ class RegisterTransport:
 
     def _cal_command(self, op: r.CalOp, name: str, work_s: float, length: int = 0, crc: int = 0,
                      fmt: int = 0) -> None:
-        self.link.write(Reg.CAL_COMMAND, struct.pack("<BHHH", op, length, crc, fmt), retry=False)
+        self.link.write(Reg.CAL_COMMAND, r.pack(Reg.CAL_COMMAND, op, length, crc, fmt), retry=False)
         self._wait(name, work_s)
 
     def _do_cal_write_begin(self, msg: m.CalWriteBegin, name: str, work_s: float) -> m.Message:
@@ -220,7 +242,7 @@ class RegisterTransport:
     def _do_cal_write_data(self, msg: m.CalWriteData, name: str, work_s: float) -> m.Message:
         for start in range(0, len(msg.data), r.CAL_CHUNK):
             chunk = msg.data[start:start + r.CAL_CHUNK]
-            self.link.write(Reg.CAL_WRITE, struct.pack("<H", msg.offset + start) + chunk)
+            self.link.write(Reg.CAL_WRITE, r.pack(Reg.CAL_WRITE, msg.offset + start) + chunk)
             self._wait(name, work_s)
         return m.CalWriteDataReply(msg.offset, len(msg.data))
 
@@ -235,8 +257,8 @@ class RegisterTransport:
 
     # --- streaming through the FIFO ---------------------------------------------------------------
     def _do_stream_start(self, msg: m.StreamStart, name: str, work_s: float) -> m.Message:
-        self.link.write(Reg.FIFO_CONFIG, struct.pack("<BBHI", msg.axes_mask, msg.stream_flags, msg.averaging,
-                                                     msg.period_us))
+        self.link.write(Reg.FIFO_CONFIG, r.pack(Reg.FIFO_CONFIG, msg.axes_mask, msg.stream_flags, msg.averaging,
+                                                    msg.period_us))
         self._command(Control.FIFO_START, name, work_s)
         size = m.stream_sample_size(msg.axes_mask, msg.stream_flags)
         per_read = (r.MAX_REGISTER_DATA - 5) // size
@@ -276,11 +298,11 @@ class RegisterTransport:
                 raise ProtocolError(f"FIFO sample size {fifo_size}, expected {size}", port=self.port,
                                     command="FIFO_DATA")
             data = self.link.read(Reg.FIFO_DATA)
-            first, count = struct.unpack_from("<IB", data)
+            first, count = r.unpack(Reg.FIFO_DATA, data)
             if count == 0:
                 continue
             samples = data[5:5 + count * size]
-            self.link.write(Reg.FIFO_POP, struct.pack("<IB", first, count))
+            self.link.write(Reg.FIFO_POP, r.pack(Reg.FIFO_POP, first, count))
             out.append(m.StreamData(first, count, mask, flags, dropped, samples))
             self._stream_seq += 1
 

@@ -97,21 +97,119 @@ class CalOp(enum.IntEnum):
 
 CAL_CHUNK = 24
 SEQ_STEPS_PER_PAGE = 4
-LEVELS = struct.Struct("<6iBBH")
-FIFO_STATUS = struct.Struct("<HHIII")
 
-# registers of one byte carry no CRC-16; every wider one does
-REGISTER_SIZES: dict[Reg, int] = {
-    Reg.WHO_AM_I: 1, Reg.PROTOCOL_VERSION: 1, Reg.INFO_0: 25, Reg.INFO_1: 25, Reg.INFO_2: 24,
-    Reg.STATUS: 1, Reg.ERROR: 4, Reg.CONTROL: 1, Reg.MEAS_CONFIG: 3, Reg.STATE: 14, Reg.SEQ_CONFIG: 3,
-    Reg.SEQ_STEPS_0: 16, Reg.SEQ_STEPS_1: 16, Reg.SEQ_STEPS_2: 16, Reg.SEQ_STEPS_3: 16,
-    Reg.RESULT_LENGTH: 2, Reg.RESULT_PAGE: 1, Reg.RESULT_DATA: 28, Reg.LEVELS: LEVELS.size,
-    Reg.DAC_X: 4, Reg.DAC_Y: 4, Reg.DAC_Z: 4, Reg.TEMPERATURE: 4, Reg.ACCEL: 12, Reg.ACCEL_AVERAGING: 2,
-    Reg.FIFO_CONFIG: 8, Reg.FIFO_STATUS: FIFO_STATUS.size, Reg.FIFO_DATA: 28, Reg.FIFO_POP: 5,
-    Reg.CAL_INFO: 14, Reg.CAL_POINTER: 2, Reg.CAL_DATA: CAL_CHUNK, Reg.CAL_WRITE: 2 + CAL_CHUNK,
-    Reg.CAL_COMMAND: 7, Reg.ADDRESS: 2,
-}
-VARIABLE_LENGTH = {Reg.RESULT_DATA, Reg.FIFO_DATA, Reg.CAL_DATA, Reg.CAL_WRITE}  # up to the size above
+
+class Access(enum.Enum):
+    """Which way a register can be transferred."""
+
+    RO = "RO"
+    WO = "WO"
+    RW = "RW"
+
+    @property
+    def readable(self) -> bool:
+        """A read of this register is answered."""
+        return self is not Access.WO
+
+    @property
+    def writable(self) -> bool:
+        """A write to this register is taken."""
+        return self is not Access.RO
+
+
+@dataclass(frozen=True)
+class RegisterSpec:
+    """One register of the map, declared once: address, width, access, the layout of its fields, meaning.
+
+    ``layout`` is a little-endian struct format of the fixed fields ("" for opaque bytes); a
+    ``variable`` register carries up to ``size`` bytes (its ``layout``, if any, is the head of them).
+    The host transport, the simulated register file and the C header ``kmz_registers.h``
+    (tools/gen_c_headers.py) all derive from this table.
+    """
+
+    reg: Reg
+    size: int
+    access: Access
+    layout: str
+    doc: str
+    variable: bool = False
+
+    @property
+    def fields(self) -> struct.Struct:
+        """The struct of the fixed fields."""
+        return struct.Struct(self.layout or "<")
+
+
+_RO, _WO, _RW = Access.RO, Access.WO, Access.RW
+_STEP_LAYOUT = "<" + "BBH" * SEQ_STEPS_PER_PAGE
+REGISTERS: dict[Reg, RegisterSpec] = {spec.reg: spec for spec in (
+    RegisterSpec(Reg.WHO_AM_I, 1, _RO, "<B", "0xC5 for this board"),
+    RegisterSpec(Reg.PROTOCOL_VERSION, 1, _RO, "<B", "the protocol version the register file speaks"),
+    RegisterSpec(Reg.INFO_0, 25, _RO, "", "the IDENTIFY reply payload, bytes 0..24"),
+    RegisterSpec(Reg.INFO_1, 25, _RO, "", "the IDENTIFY reply payload, bytes 25..49"),
+    RegisterSpec(Reg.INFO_2, 24, _RO, "", "the IDENTIFY reply payload, bytes 50..73"),
+    RegisterSpec(Reg.STATUS, 1, _RO, "<B", "Status bits"),
+    RegisterSpec(Reg.ERROR, 4, _RO, "<BBH", "u8 code, u8 request type, u16 detail of the last refusal"),
+    RegisterSpec(Reg.CONTROL, 1, _WO, "<B", "Control bits: the command a write starts (self-clearing)"),
+    RegisterSpec(Reg.MEAS_CONFIG, 3, _RW, "<BH", "u8 axes mask, u16 averaging of START_MEASUREMENT"),
+    RegisterSpec(Reg.STATE, 14, _RO, "<BiiiB", "u8 polarity, i32 DAC x, y, z, u8 streaming"),
+    RegisterSpec(Reg.SEQ_CONFIG, 3, _RW, "<HB", "u16 repeat, u8 step count of START_SEQUENCE"),
+    RegisterSpec(Reg.SEQ_STEPS_0, 16, _RW, _STEP_LAYOUT, "sequence steps 0..3 (u8 op, u8 arg_a, u16 arg_b each)"),
+    RegisterSpec(Reg.SEQ_STEPS_1, 16, _RW, _STEP_LAYOUT, "sequence steps 4..7"),
+    RegisterSpec(Reg.SEQ_STEPS_2, 16, _RW, _STEP_LAYOUT, "sequence steps 8..11"),
+    RegisterSpec(Reg.SEQ_STEPS_3, 16, _RW, _STEP_LAYOUT, "sequence steps 12..15"),
+    RegisterSpec(Reg.RESULT_LENGTH, 2, _RO, "<H", "u16 bytes of the last sequence's result"),
+    RegisterSpec(Reg.RESULT_PAGE, 1, _RW, "<B", "u8 page of the result RESULT_DATA shows"),
+    RegisterSpec(Reg.RESULT_DATA, 28, _RO, "", "28 bytes of the result at page * 28 (fewer on the last page)",
+                 variable=True),
+    RegisterSpec(Reg.LEVELS, 28, _RO, "<6iBBH",
+                 "i32 SET x, y, z, i32 RESET x, y, z, u8 polarity, u8 clipped mask, u16 averaging"),
+    RegisterSpec(Reg.DAC_X, 4, _RW, "<i", "i32 compensation DAC code, x"),
+    RegisterSpec(Reg.DAC_Y, 4, _RW, "<i", "i32 compensation DAC code, y"),
+    RegisterSpec(Reg.DAC_Z, 4, _RW, "<i", "i32 compensation DAC code, z"),
+    RegisterSpec(Reg.TEMPERATURE, 4, _RO, "<i", "i32 milli-degC"),
+    RegisterSpec(Reg.ACCEL, 12, _RO, "<iii", "i32 x, y, z micro-g, the mean of ACCEL_AVERAGING readings"),
+    RegisterSpec(Reg.ACCEL_AVERAGING, 2, _RW, "<H", "u16 accelerometer readings averaged"),
+    RegisterSpec(Reg.FIFO_CONFIG, 8, _RW, "<BBHI", "u8 axes mask, u8 flags, u16 averaging, u32 period_us"),
+    RegisterSpec(Reg.FIFO_STATUS, 16, _RO, "<HHIII",
+                 "u16 held, u16 sample size, u32 counter of the oldest, u32 dropped, u32 taken"),
+    RegisterSpec(Reg.FIFO_DATA, 28, _RO, "<IB", "u32 counter of the first, u8 count, then whole samples (a peek)",
+                 variable=True),
+    RegisterSpec(Reg.FIFO_POP, 5, _WO, "<IB", "u32 counter of the first sample to release, u8 count"),
+    RegisterSpec(Reg.CAL_INFO, 14, _RO, "<BBIHHHH", "the CAL_INFO reply payload"),
+    RegisterSpec(Reg.CAL_POINTER, 2, _RW, "<H", "u16 offset into the active record for CAL_DATA reads"),
+    RegisterSpec(Reg.CAL_DATA, CAL_CHUNK, _RO, "", "up to 24 bytes of the active record from CAL_POINTER",
+                 variable=True),
+    RegisterSpec(Reg.CAL_WRITE, 2 + CAL_CHUNK, _WO, "<H", "u16 offset, then up to 24 bytes of the record being "
+                 "written", variable=True),
+    RegisterSpec(Reg.CAL_COMMAND, 7, _WO, "<BHHH", "u8 op, u16 length, u16 record CRC, u16 format"),
+    RegisterSpec(Reg.ADDRESS, 2, _WO, "<BB", "u8 new 7-bit address, u8 0xA5; effective after reset"),
+)}
+
+# derived from the table; registers of one byte carry no CRC-16, every wider one does
+REGISTER_SIZES: dict[Reg, int] = {reg: spec.size for reg, spec in REGISTERS.items()}
+VARIABLE_LENGTH = {reg for reg, spec in REGISTERS.items() if spec.variable}  # up to the size above
+LEVELS = REGISTERS[Reg.LEVELS].fields
+FIFO_STATUS = REGISTERS[Reg.FIFO_STATUS].fields
+
+
+def pack(reg: Reg, *values: int) -> bytes:
+    """A register's fixed fields as bytes, by the layout the map declares.
+
+    Raises:
+        struct.error: the values do not fit the register's layout.
+    """
+    return REGISTERS[reg].fields.pack(*values)
+
+
+def unpack(reg: Reg, data: bytes) -> tuple[int, ...]:
+    """A register's fixed fields from its bytes (the head of a variable register).
+
+    Raises:
+        struct.error: fewer bytes than the layout needs.
+    """
+    values: tuple[int, ...] = REGISTERS[reg].fields.unpack_from(data)
+    return values
 
 
 def crc8_smbus(data: bytes | bytearray, crc: int = 0) -> int:

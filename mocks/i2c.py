@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import ctypes
 import errno
-import struct
+import functools
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -41,6 +42,7 @@ class I2CRegisterFile:
     def __init__(self, board: SimulatedBoard, address: int) -> None:
         self.board = board
         self.address = address
+        self._readers, self._writers = self._dispatch_tables()
         self.reconnect()
 
     def reconnect(self) -> None:
@@ -49,7 +51,7 @@ class I2CRegisterFile:
         self._reboot_state()
 
     def _reboot_state(self) -> None:
-        self.meas_config = (0x03, 1)
+        self.meas_config: tuple[int, ...] = (0x03, 1)
         self.seq_config = (1, 0)
         self.seq_steps = [m.SequenceStep(0, 0, 0)] * m.MAX_SEQUENCE_STEPS
         self.result = b""
@@ -60,7 +62,7 @@ class I2CRegisterFile:
         self.error: tuple[int, int, int] | None = None  # code, request type, detail
         self.busy_until = 0.0
         self.accel_averaging = 1
-        self.fifo_config = (0x03, int(m.StreamFlag.FLIP), 1, 0)
+        self.fifo_config: tuple[int, ...] = (0x03, int(m.StreamFlag.FLIP), 1, 0)
         self.fifo: deque[tuple[int, bytes]] = deque()
         self.fifo_capacity = 0
         self.fifo_dropped = 0
@@ -127,14 +129,13 @@ class I2CRegisterFile:
         data = data.ljust(size, b"\x00")[:size]
         return r.encode_read_reply(self.address, reg, data)
 
-    def _handler(self, reg: int, kind: str):
+    def _handler(self, reg: int, kind: str) -> tuple[Reg, Callable[..., Any]]:
         """(register, its read or write method); Nack for an unknown register or the wrong direction."""
         try:
             register = Reg(reg)
         except ValueError:
             raise Nack(f"no register 0x{reg:02X}") from None
-        family = self._paged_writers() if kind == "write" else self._paged_readers()
-        handler = family.get(register) or getattr(self, f"_{kind}_{register.name.lower()}", None)
+        handler = (self._writers if kind == "write" else self._readers).get(register)
         if handler is None:
             raise Nack(f"register {register.name} is {'read' if kind == 'write' else 'write'}-only")
         return register, handler
@@ -142,16 +143,53 @@ class I2CRegisterFile:
     _STEP_PAGES = (Reg.SEQ_STEPS_0, Reg.SEQ_STEPS_1, Reg.SEQ_STEPS_2, Reg.SEQ_STEPS_3)
     _DACS = (Reg.DAC_X, Reg.DAC_Y, Reg.DAC_Z)
 
-    def _paged_writers(self) -> dict:
-        """Registers that are one of a family (sequence pages, DACs), written through one method."""
-        out = {reg: (lambda data, i=i: self._steps_page(i, data)) for i, reg in enumerate(self._STEP_PAGES)}
-        out.update({reg: (lambda data, i=i: self._dac(i, data)) for i, reg in enumerate(self._DACS)})
-        return out
-
-    def _paged_readers(self) -> dict:
-        out = {reg: (lambda i=i: self._steps_page(i, None)) for i, reg in enumerate(self._STEP_PAGES)}
-        out.update({reg: (lambda i=i: self._dac(i, None)) for i, reg in enumerate(self._DACS)})
-        return out
+    def _dispatch_tables(self) -> tuple[dict[Reg, Callable[[], bytes]], dict[Reg, Callable[[bytes], object]]]:
+        """Every register's read and write method, by register: the access in r.REGISTERS, one place each."""
+        readers: dict[Reg, Callable[[], bytes]] = {
+            Reg.WHO_AM_I: self._read_who_am_i,
+            Reg.PROTOCOL_VERSION: self._read_protocol_version,
+            Reg.INFO_0: self._read_info_0,
+            Reg.INFO_1: self._read_info_1,
+            Reg.INFO_2: self._read_info_2,
+            Reg.STATUS: self._read_status,
+            Reg.ERROR: self._read_error,
+            Reg.MEAS_CONFIG: self._read_meas_config,
+            Reg.STATE: self._read_state,
+            Reg.SEQ_CONFIG: self._read_seq_config,
+            Reg.RESULT_LENGTH: self._read_result_length,
+            Reg.RESULT_PAGE: self._read_result_page,
+            Reg.RESULT_DATA: self._read_result_data,
+            Reg.LEVELS: self._read_levels,
+            Reg.TEMPERATURE: self._read_temperature,
+            Reg.ACCEL: self._read_accel,
+            Reg.ACCEL_AVERAGING: self._read_accel_averaging,
+            Reg.FIFO_CONFIG: self._read_fifo_config,
+            Reg.FIFO_STATUS: self._read_fifo_status,
+            Reg.FIFO_DATA: self._read_fifo_data,
+            Reg.CAL_INFO: self._read_cal_info,
+            Reg.CAL_POINTER: self._read_cal_pointer,
+            Reg.CAL_DATA: self._read_cal_data,
+        }
+        writers: dict[Reg, Callable[[bytes], object]] = {
+            Reg.CONTROL: self._write_control,
+            Reg.MEAS_CONFIG: self._write_meas_config,
+            Reg.SEQ_CONFIG: self._write_seq_config,
+            Reg.RESULT_PAGE: self._write_result_page,
+            Reg.ACCEL_AVERAGING: self._write_accel_averaging,
+            Reg.FIFO_CONFIG: self._write_fifo_config,
+            Reg.FIFO_POP: self._write_fifo_pop,
+            Reg.CAL_POINTER: self._write_cal_pointer,
+            Reg.CAL_WRITE: self._write_cal_write,
+            Reg.CAL_COMMAND: self._write_cal_command,
+            Reg.ADDRESS: self._write_address,
+        }
+        for i, reg in enumerate(self._STEP_PAGES):  # families: one method, the page or axis bound
+            readers[reg] = functools.partial(self._steps_page, i, None)
+            writers[reg] = functools.partial(self._steps_page, i)
+        for i, reg in enumerate(self._DACS):
+            readers[reg] = functools.partial(self._dac, i, None)
+            writers[reg] = functools.partial(self._dac, i)
+        return readers, writers
 
     # --- commands -------------------------------------------------------------------------------
     def _run(self, request: m.Message) -> m.Message | None:
@@ -260,37 +298,38 @@ class I2CRegisterFile:
 
     def _read_error(self) -> bytes:
         code, request, detail = self.error or (0, 0, 0)
-        return struct.pack("<BBH", code, request, detail)
+        return r.pack(Reg.ERROR, code, request, detail)
 
     def _write_meas_config(self, data: bytes) -> None:
-        self.meas_config = struct.unpack("<BH", self._exact(data, 3))
+        self.meas_config = r.unpack(Reg.MEAS_CONFIG, self._exact(data, 3))
 
     def _read_meas_config(self) -> bytes:
-        return struct.pack("<BH", *self.meas_config)
+        return r.pack(Reg.MEAS_CONFIG, *self.meas_config)
 
     def _read_state(self) -> bytes:
         reply, _ = self.board.execute(m.GetState())
         return reply.pack()
 
     def _write_seq_config(self, data: bytes) -> None:
-        repeat, count = struct.unpack("<HB", self._exact(data, 3))
+        repeat, count = r.unpack(Reg.SEQ_CONFIG, self._exact(data, 3))
         self.seq_config = (repeat, min(count, m.MAX_SEQUENCE_STEPS))
 
     def _read_seq_config(self) -> bytes:
-        return struct.pack("<HB", *self.seq_config)
+        return r.pack(Reg.SEQ_CONFIG, *self.seq_config)
 
     def _steps_page(self, page: int, data: bytes | None) -> bytes:
         base = page * r.SEQ_STEPS_PER_PAGE
         if data is not None:
             raw = self._exact(data, 16)
+            values = r.unpack(self._STEP_PAGES[page], raw)
             for i in range(r.SEQ_STEPS_PER_PAGE):
-                self.seq_steps[base + i] = m.SequenceStep(*struct.unpack_from("<BBH", raw, 4 * i))
+                self.seq_steps[base + i] = m.SequenceStep(*values[3 * i:3 * i + 3])
             return b""
-        return b"".join(struct.pack("<BBH", s.op, s.arg_a, s.arg_b)
-                        for s in self.seq_steps[base:base + r.SEQ_STEPS_PER_PAGE])
+        steps = self.seq_steps[base:base + r.SEQ_STEPS_PER_PAGE]
+        return r.pack(self._STEP_PAGES[page], *(v for s in steps for v in (s.op, s.arg_a, s.arg_b)))
 
     def _read_result_length(self) -> bytes:
-        return struct.pack("<H", len(self.result))
+        return r.pack(Reg.RESULT_LENGTH, len(self.result))
 
     def _write_result_page(self, data: bytes) -> None:
         self.result_page = self._exact(data, 1)[0]
@@ -307,10 +346,10 @@ class I2CRegisterFile:
 
     def _dac(self, axis: int, data: bytes | None) -> bytes:
         if data is not None:
-            (code,) = struct.unpack("<i", self._exact(data, 4))
+            (code,) = r.unpack(self._DACS[axis], self._exact(data, 4))
             self._run(m.SetCompensation(axis, code))
             return b""
-        return struct.pack("<i", self.board.sensor.dac_codes[axis])
+        return r.pack(self._DACS[axis], self.board.sensor.dac_codes[axis])
 
     def _read_temperature(self) -> bytes:
         reply, _ = self.board.execute(m.ReadTemperature())
@@ -323,20 +362,20 @@ class I2CRegisterFile:
         return reply.pack()
 
     def _write_accel_averaging(self, data: bytes) -> None:
-        (value,) = struct.unpack("<H", self._exact(data, 2))
+        (value,) = r.unpack(Reg.ACCEL_AVERAGING, self._exact(data, 2))
         if not 1 <= value <= 1024:
             self._refuse(m.ErrorCode.BAD_ARGUMENT, m.MessageType.READ_ACCEL, 1024)
             return
         self.accel_averaging = value
 
     def _read_accel_averaging(self) -> bytes:
-        return struct.pack("<H", self.accel_averaging)
+        return r.pack(Reg.ACCEL_AVERAGING, self.accel_averaging)
 
     def _write_fifo_config(self, data: bytes) -> None:
-        self.fifo_config = struct.unpack("<BBHI", self._exact(data, 8))
+        self.fifo_config = r.unpack(Reg.FIFO_CONFIG, self._exact(data, 8))
 
     def _read_fifo_config(self) -> bytes:
-        return struct.pack("<BBHI", *self.fifo_config)
+        return r.pack(Reg.FIFO_CONFIG, *self.fifo_config)
 
     def _sample_size(self) -> int:
         mask, flags, _, _ = self.fifo_config
@@ -353,10 +392,10 @@ class I2CRegisterFile:
         fit = (r.MAX_REGISTER_DATA - 5) // size
         take = list(self.fifo)[:fit]
         first = take[0][0] if take else 0
-        return struct.pack("<IB", first & 0xFFFFFFFF, len(take)) + b"".join(s for _, s in take)
+        return r.pack(Reg.FIFO_DATA, first & 0xFFFFFFFF, len(take)) + b"".join(s for _, s in take)
 
     def _write_fifo_pop(self, data: bytes) -> None:
-        first, count = struct.unpack("<IB", self._exact(data, 5))
+        first, count = r.unpack(Reg.FIFO_POP, self._exact(data, 5))
         # idempotent: only samples from ``first`` on are released, so a repeated pop is harmless
         while count and self.fifo and self.fifo[0][0] == first:
             self.fifo.popleft()
@@ -368,10 +407,10 @@ class I2CRegisterFile:
         return reply.pack()
 
     def _write_cal_pointer(self, data: bytes) -> None:
-        (self.cal_pointer,) = struct.unpack("<H", self._exact(data, 2))
+        (self.cal_pointer,) = r.unpack(Reg.CAL_POINTER, self._exact(data, 2))
 
     def _read_cal_pointer(self) -> bytes:
-        return struct.pack("<H", self.cal_pointer)
+        return r.pack(Reg.CAL_POINTER, self.cal_pointer)
 
     def _read_cal_data(self) -> bytes:
         record = storage.active_record(self.board.nvm.read(0, storage.STORAGE_SIZE))
@@ -382,11 +421,11 @@ class I2CRegisterFile:
     def _write_cal_write(self, data: bytes) -> None:
         if len(data) < 2 or len(data) > 2 + r.CAL_CHUNK:
             raise Nack("CAL_WRITE takes an offset and up to 24 bytes")
-        (offset,) = struct.unpack_from("<H", data)
+        (offset,) = r.unpack(Reg.CAL_WRITE, data)
         self._run(m.CalWriteData(offset, data[2:]))
 
     def _write_cal_command(self, data: bytes) -> None:
-        op, length, crc, fmt = struct.unpack("<BHHH", self._exact(data, 7))
+        op, length, crc, fmt = r.unpack(Reg.CAL_COMMAND, self._exact(data, 7))
         if op == r.CalOp.BEGIN:
             self._run(m.CalWriteBegin(length, crc, fmt))
         elif op == r.CalOp.COMMIT:
