@@ -4,15 +4,20 @@
 #include <string.h>
 
 #include "kmz_board.h"
+#include "kmz_ids.h"
 
+/* Message types and error codes are declared once, in firmware_protocol/messages.py (kmz_ids.h is generated). */
 enum {
-    T_PING = 0x01, T_IDENTIFY, T_FLIP, T_SET_COMPENSATION, T_READ_RAW, T_READ_TEMPERATURE, T_READ_ACCEL,
-    T_RUN_SEQUENCE, T_STREAM_START, T_STREAM_STOP, T_CAL_INFO, T_CAL_READ, T_CAL_WRITE_BEGIN, T_CAL_WRITE_DATA,
-    T_CAL_WRITE_COMMIT, T_CAL_ERASE, T_RESET, T_GET_STATE, T_STREAM_DATA = 0x40, T_ERROR = 0xFF
+#define KMZ_TYPE_ENUM(name, code) T_##name = code,
+    KMZ_MESSAGE_TYPES(KMZ_TYPE_ENUM)
+#undef KMZ_TYPE_ENUM
+    T_END_OF_TYPES
 };
 enum {
-    E_UNKNOWN_TYPE = 1, E_BAD_LENGTH, E_BAD_ARGUMENT, E_NOT_FITTED, E_BUSY, E_UNSUPPORTED_VERSION,
-    E_PAYLOAD_TOO_LARGE, E_STORAGE_ERROR, E_NO_CALIBRATION, E_WRITE_SEQUENCE, E_CRC_MISMATCH, E_STREAMING
+#define KMZ_ERROR_ENUM(name, code) E_##name = code,
+    KMZ_ERROR_CODES(KMZ_ERROR_ENUM)
+#undef KMZ_ERROR_ENUM
+    E_END_OF_CODES
 };
 #define FLAG_RESET 0x01u
 #define FLAG_STREAMING 0x02u

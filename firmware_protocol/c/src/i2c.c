@@ -2,34 +2,22 @@
 #include <string.h>
 
 #include "kmz_i2c.h"
+#include "kmz_registers.h"
 
+/* The register map is declared once, in firmware_protocol/registers.py; kmz_registers.h is generated from it. */
 enum {
-    R_WHO_AM_I = 0x00, R_PROTOCOL_VERSION = 0x01, R_INFO_0 = 0x10, R_INFO_1, R_INFO_2, R_STATUS = 0x20, R_ERROR,
-    R_CONTROL, R_MEAS_CONFIG = 0x24, R_STATE = 0x26, R_SEQ_CONFIG = 0x30, R_SEQ_STEPS_0, R_SEQ_STEPS_1,
-    R_SEQ_STEPS_2, R_SEQ_STEPS_3, R_RESULT_LENGTH = 0x38, R_RESULT_PAGE, R_RESULT_DATA, R_LEVELS = 0x40,
-    R_DAC_X = 0x50, R_DAC_Y, R_DAC_Z, R_TEMPERATURE = 0x58, R_ACCEL, R_ACCEL_AVERAGING, R_FIFO_CONFIG = 0x60,
-    R_FIFO_STATUS, R_FIFO_DATA, R_FIFO_POP, R_CAL_INFO = 0x70, R_CAL_POINTER, R_CAL_DATA, R_CAL_WRITE,
-    R_CAL_COMMAND, R_ADDRESS = 0x7E
+#define KMZ_REG_ENUM(name, address, size, access, variable) R_##name = address,
+    KMZ_REGISTERS(KMZ_REG_ENUM)
+#undef KMZ_REG_ENUM
+    R_END_OF_MAP
 };
 
 uint8_t kmz_i2c_register_size(uint8_t reg)
 {
     switch (reg) {
-    case R_WHO_AM_I: case R_PROTOCOL_VERSION: case R_STATUS: case R_CONTROL: case R_RESULT_PAGE: return 1;
-    case R_INFO_0: case R_INFO_1: return 25;
-    case R_INFO_2: return 24;
-    case R_ERROR: case R_DAC_X: case R_DAC_Y: case R_DAC_Z: case R_TEMPERATURE: return 4;
-    case R_MEAS_CONFIG: case R_SEQ_CONFIG: return 3;
-    case R_STATE: case R_CAL_INFO: return 14;
-    case R_SEQ_STEPS_0: case R_SEQ_STEPS_1: case R_SEQ_STEPS_2: case R_SEQ_STEPS_3: case R_FIFO_STATUS: return 16;
-    case R_RESULT_LENGTH: case R_ACCEL_AVERAGING: case R_CAL_POINTER: case R_ADDRESS: return 2;
-    case R_RESULT_DATA: case R_LEVELS: case R_FIFO_DATA: return 28;
-    case R_ACCEL: return 12;
-    case R_FIFO_CONFIG: return 8;
-    case R_FIFO_POP: return 5;
-    case R_CAL_DATA: return 24;
-    case R_CAL_WRITE: return 26;
-    case R_CAL_COMMAND: return 7;
+#define KMZ_REG_SIZE(name, address, size, access, variable) case address: return (uint8_t)size;
+    KMZ_REGISTERS(KMZ_REG_SIZE)
+#undef KMZ_REG_SIZE
     default: return 0;
     }
 }
