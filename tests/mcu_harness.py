@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import tempfile
@@ -28,7 +29,7 @@ PORTS = ROOT / "firmware_protocol" / "c" / "ports"
 
 def need(*tools: tuple[str, str]) -> None:
     """Skip (fail under CI) unless every (program, Debian package) is installed."""
-    missing = [package for program, package in tools if not shutil.which(program)]
+    missing = [package for program, package in tools if not (shutil.which(program) or Path(program).exists())]
     if missing:
         why = f"needs {', '.join(missing)} (apt-get install {' '.join(missing)}; .ci/run installs them)"
         if os.environ.get("CI") or os.environ.get("COMPASS_MCU_BUILD"):
@@ -140,3 +141,43 @@ def worst_stack_frame(build_dir: Path) -> tuple[str, int]:
             if int(size) > worst[1]:
                 worst = (where.rsplit(":", 1)[-1], int(size))
     return worst
+
+
+class Simavr:
+    """The ATmega328P firmware under libsimavr (``kmz_simavr``); ``port`` is its UART's pty."""
+
+    def __init__(self, build_dir: Path) -> None:
+        self.proc = subprocess.Popen([str(build_dir / "kmz_simavr"), str(build_dir / "kmz_atmega328p.elf")],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        self.port = ""
+        for _ in range(10):  # simavr may say what it loaded first
+            line = self.proc.stdout.readline()
+            if line.startswith("/dev/"):
+                self.port = line.strip()
+                break
+            if not line:
+                break
+        if not self.port:
+            self.proc.kill()
+            why = self.proc.stderr.read() if self.proc.stderr else ""
+            raise RuntimeError(f"kmz_simavr did not say where its UART is: {why}")
+
+    def report(self) -> dict[str, int]:
+        """The runner's figures: the painted stack's high-water mark, UART byte counts, cycles."""
+        assert self.proc.stdout is not None
+        self.proc.send_signal(signal.SIGUSR1)
+        figures: dict[str, int] = {}
+        while "cycle" not in figures:
+            words = self.proc.stdout.readline().split()
+            if not words:
+                raise RuntimeError("kmz_simavr stopped")
+            figures.update({words[i]: int(words[i + 1]) for i in range(0, len(words) - 1, 2)})
+        return figures
+
+    def close(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()

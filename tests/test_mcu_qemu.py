@@ -122,10 +122,12 @@ def test_memory_budget_of_the_cortex_m3(qemu: Qemu, firmware) -> None:
                                                                                 "arm-none-eabi-nm").values()))
     stack = int(qemu.console.command("stack").split()[1])
     frame_fn, frame = worst_stack_frame(firmware)
-    print(json.dumps({"port": "lm3s6965", "max_payload": 1024, "static_ram_bytes": image_static,
+    budget = json.dumps({"port": "lm3s6965", "max_payload": 1024, "static_ram_bytes": image_static,
                       "portable_static_ram_bytes": portable, "stack_high_water_bytes": stack,
                       "largest_stack_frame": [frame_fn, frame],
-                      "flash_bytes": section[".text"] + section.get(".data", 0)}))
+                      "flash_bytes": section[".text"] + section.get(".data", 0)})
+    print(budget)
+    (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it
     assert portable <= 4096
     assert image_static <= 6144
     assert stack <= 1024

@@ -28,6 +28,10 @@ typedef struct {
     /* Queue a whole frame for the UART: 0 when queued, -1 when the queue has no room for all of it
      * (nothing queued). A KMZ_SEND_REPLY frame goes out before queued KMZ_SEND_STREAM frames. */
     int (*send)(void *ctx, const uint8_t *data, uint16_t length, int priority);
+    /* Optional, for parts short of RAM: non-NULL when the port sends a reply straight from the board's
+     * reply buffer (no copy in a queue); it returns 1 while that reply is still going out, and the board
+     * builds no new reply in the buffer until it returns 0. */
+    int (*reply_in_flight)(void *ctx);
     /* After the RESET reply: reboot the part (NULL: the board re-runs its power-up in software). The
      * port returns from it only when it cannot reset; it waits for the reply to leave the UART first. */
     void (*reset)(void *ctx);

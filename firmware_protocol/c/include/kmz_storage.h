@@ -19,6 +19,9 @@ typedef struct {
     int (*read)(void *ctx, uint32_t address, uint8_t *data, uint16_t length);
     int (*erase_page)(void *ctx, uint32_t address);                             /* address: a page start */
     int (*program)(void *ctx, uint32_t address, const uint8_t *data, uint16_t length); /* whole, erased words */
+    /* Slow memory (an EEPROM at 3.4 ms a byte): erase_page and program may queue the work and return;
+     * busy says it is not done yet, and read waits for it. NULL: every call has finished when it returns. */
+    int (*busy)(void *ctx);
     void *ctx;
     uint16_t page_size;  /* erase unit, bytes */
     uint8_t word_size;   /* program unit, bytes: 1, 2, 4 or 8; the slot header needs 16 bytes aligned */

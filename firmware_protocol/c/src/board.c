@@ -125,7 +125,7 @@ static int32_t convert_sum(kmz_board *b, uint8_t axis, uint16_t count, uint8_t *
     uint16_t i;
     for (i = 0; i < count; i++) {
         code = b->hal.read_adc(b->hal.ctx, axis);
-        if (code >= top || code <= -top - 1) *clipped |= (uint8_t)(1u << axis);
+        if (code >= top || code <= -top - 1) *clipped = (uint8_t)(*clipped | (1u << axis));
         sum += code;
     }
     return sum;
@@ -203,6 +203,10 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         uint8_t want = cal_lengths[type - T_CAL_INFO];
         if (want == 0xFF ? (n < 2 || n > 2u + CAL_CHUNK) : n != want) { *error = E_BAD_LENGTH; return 0; }
         *error = E_NOT_FITTED;
+        return 0;
+    }
+    if (type >= T_CAL_READ && type <= T_CAL_ERASE && nvm->busy && nvm->busy(nvm->ctx)) {
+        *error = E_BUSY; /* the memory still writes: not executed, the host resends (PROTOCOL.md 6) */
         return 0;
     }
     switch (type) {
@@ -306,7 +310,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
             const uint8_t *st = p + 3 + 4 * s;
             if (st[0] == 3) {
                 uint16_t bits = 0;
-                for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((st[1] >> i) & 1u));
+                bits = bits3(st[1]);
                 if ((uint32_t)size + (uint32_t)repeat * (2u + 4u * bits) > KMZ_MAX_PAYLOAD) {
                     *error = E_PAYLOAD_TOO_LARGE; *detail = KMZ_MAX_PAYLOAD; return 0;
                 }
@@ -333,7 +337,7 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
                     /* the clipped mask sits after the polarity of this sample */
                     {
                         uint16_t bits = 0;
-                        for (i = 0; i < 3; i++) bits = (uint16_t)(bits + ((st[1] >> i) & 1u));
+                        bits = bits3(st[1]);
                         r[k - 4u * bits - 1u] = clipped;
                     }
                 }
@@ -440,8 +444,13 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         kmz_storage_header(generation, b->cal_format, b->cal_length, b->cal_crc, header);
         NVM_OK(nvm->program(nvm->ctx, KMZ_STORAGE_SLOT(nvm, b->cal_slot), header, KMZ_SLOT_HEADER_SIZE)); /* last */
         if (b->active.valid) NVM_OK(kmz_storage_retire(nvm, b->active.slot)); /* the new one wins already */
-        NVM_OK(kmz_storage_parse(nvm, b->cal_slot, &b->active));
-        if (!b->active.valid) { *error = E_STORAGE_ERROR; return 0; } /* programmed, but does not read back */
+        if (nvm->busy) { /* still being written: what it will hold */
+            b->active.valid = 1; b->active.slot = b->cal_slot; b->active.generation = generation;
+            b->active.format = b->cal_format; b->active.length = b->cal_length; b->active.record_crc = b->cal_crc;
+        } else {
+            NVM_OK(kmz_storage_parse(nvm, b->cal_slot, &b->active));
+            if (!b->active.valid) { *error = E_STORAGE_ERROR; return 0; } /* programmed, but does not read back */
+        }
         put32(r, generation);
         return 4;
     }
@@ -596,6 +605,11 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
         return; /* damaged: dropped silently, the host retries */
     }
     payload_crc = kmz_crc16(f.payload, f.length, KMZ_CRC16_INIT);
+    if (b->hal.reply_in_flight) { /* the reply buffer is on the wire: wait (bounded) before touching it */
+        uint32_t since = b->hal.now_us(b->hal.ctx);
+        while (b->hal.reply_in_flight(b->hal.ctx) && (uint32_t)(b->hal.now_us(b->hal.ctx) - since) < REPLY_WAIT_US) {
+        }
+    }
     if (b->have_last && f.version == b->last_version && f.type == b->last_type && f.seq == b->last_seq &&
         payload_crc == b->last_payload_crc) { /* the key: version, type, seq, payload (PROTOCOL.md 3.3) */
         send_reply(b); /* a repeat: answer again, do not redo */
@@ -618,7 +632,7 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
         }
     }
     b->reply_length = (uint16_t)kmz_frame_encode_in_place(b->reply, b->version, type, flags(b), f.seq, n);
-    b->have_last = 1;
+    b->have_last = !(type == T_ERROR && r[1] == E_BUSY); /* BUSY: not executed, never cached */
     b->last_version = f.version;
     b->last_type = f.type;
     b->last_seq = f.seq;

@@ -8,7 +8,7 @@ uint16_t kmz_crc16(const uint8_t *data, size_t length, uint16_t crc)
     for (i = 0; i < length; i++) {
         crc = (uint16_t)(crc ^ (uint16_t)((unsigned)data[i] << 8)); /* unsigned: a 16-bit int would overflow */
         for (bit = 0; bit < 8; bit++) {
-            crc = (crc & 0x8000u) ? (uint16_t)((crc << 1) ^ 0x1021u) : (uint16_t)(crc << 1);
+            crc = (crc & 0x8000u) ? (uint16_t)(((unsigned)crc << 1) ^ 0x1021u) : (uint16_t)((unsigned)crc << 1);
         }
     }
     return crc;
@@ -21,7 +21,7 @@ uint8_t kmz_crc8_smbus(const uint8_t *data, size_t length, uint8_t crc)
     for (i = 0; i < length; i++) {
         crc ^= data[i];
         for (bit = 0; bit < 8; bit++) {
-            crc = (crc & 0x80u) ? (uint8_t)((crc << 1) ^ 0x07u) : (uint8_t)(crc << 1);
+            crc = (crc & 0x80u) ? (uint8_t)(((unsigned)crc << 1) ^ 0x07u) : (uint8_t)((unsigned)crc << 1);
         }
     }
     return crc;

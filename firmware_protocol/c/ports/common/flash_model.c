@@ -60,6 +60,7 @@ void kmz_flash_model_nvm(kmz_flash_model *flash, kmz_nvm *nvm, uint16_t page, ui
     nvm->read = flash_read;
     nvm->erase_page = flash_erase_page;
     nvm->program = flash_program;
+    nvm->busy = NULL;
     nvm->ctx = flash;
     nvm->page_size = page;
     nvm->word_size = word;

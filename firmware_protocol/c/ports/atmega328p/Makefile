@@ -1,0 +1,34 @@
+# The board firmware for an ATmega328P, and its simavr runner:  make -C firmware_protocol/c/ports/atmega328p [BUILD=dir]
+BUILD ?= build
+C := ../..
+CC := avr-gcc
+SIZE := avr-size
+MAX_PAYLOAD ?= 140
+CFLAGS := -mmcu=atmega328p -DF_CPU=16000000UL -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage \
+          -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Werror -DKMZ_MAX_PAYLOAD=$(MAX_PAYLOAD)u \
+          -I$(C)/include -I../common -I. $(EXTRA_CFLAGS)
+LDFLAGS := -Wl,--gc-sections -Wl,-Map,$(BUILD)/kmz_atmega328p.map
+PORTABLE := crc.c cobs.c frame.c storage.c board.c
+SRC := $(addprefix $(C)/src/,$(PORTABLE)) ../common/sensor_model.c main.c
+OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
+vpath %.c $(C)/src ../common .
+
+all: $(BUILD)/kmz_atmega328p.elf $(BUILD)/kmz_simavr
+
+$(BUILD)/%.o: %.c | $(BUILD)
+	$(CC) $(CFLAGS) -c $< -o $@
+
+$(BUILD)/kmz_atmega328p.elf: $(OBJ)
+	$(CC) $(CFLAGS) $(LDFLAGS) $(OBJ) -o $@
+	$(SIZE) -A $@ > $(BUILD)/size.txt
+
+# the runner is a host program over Debian's libsimavr (libsimavr-dev)
+$(BUILD)/kmz_simavr: kmz_simavr.c | $(BUILD)
+	cc -O2 -std=c99 -Wall -Wextra -Werror -o $@ $< -lsimavr
+
+$(BUILD):
+	mkdir -p $@
+
+clean:
+	rm -rf $(BUILD)
+.PHONY: all clean

@@ -1,0 +1,189 @@
+/*
+ * The ATmega328P firmware under libsimavr, its UART0 on a pseudo-terminal: the runner for the tests.
+ *
+ *   kmz_simavr firmware.elf [eeprom.bin]
+ *
+ * The first stdout line is the pty's path (pass it to --port). The simulated part runs at 16 MHz in
+ * step with the wall clock (simavr alone runs as fast as it can, which no part does): its UART's bit
+ * times, timers, and the EEPROM's 3.4 ms writes take their real time. The host's bytes reach the UART
+ * at the line's rate (simavr paces its receiver; XON/XOFF from its FIFO hold the pty back).
+ * SIGUSR1 prints "stack_used_bytes N" (the painted stack's high-water mark) and "rx_dropped N";
+ * SIGTERM ends it, saving the EEPROM to eeprom.bin when given.
+ */
+#define _DEFAULT_SOURCE
+#define _XOPEN_SOURCE 600
+#include <errno.h>
+#include <fcntl.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <simavr/avr_eeprom.h>
+#include <simavr/avr_uart.h>
+#include <simavr/sim_avr.h>
+#include <simavr/sim_elf.h>
+
+#define F_CPU_HZ 16000000u
+#define PAINT 0xC5u
+#define RAMEND 0x08FFu
+
+static volatile sig_atomic_t stop = 0, report = 0;
+static void on_term(int sig) { (void)sig; stop = 1; }
+static void on_usr1(int sig) { (void)sig; report = 1; }
+
+static int master = -1;
+static int xon = 1;
+static uint8_t out[1 << 16];
+static size_t out_used = 0;
+static unsigned long bytes_in = 0, bytes_out = 0;
+
+static void uart_out(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq; (void)param;
+    bytes_out++;
+    if (out_used < sizeof out) out[out_used++] = (uint8_t)value; /* the host reads; a pty buffer this big never fills */
+}
+static void uart_xon(struct avr_irq_t *irq, uint32_t value, void *param) { (void)irq; (void)value; (void)param; xon = 1; }
+static void uart_xoff(struct avr_irq_t *irq, uint32_t value, void *param) { (void)irq; (void)value; (void)param; xon = 0; }
+
+/* simavr's own sleep would usleep for the idle time; the loop below keeps the whole run in step instead */
+static void no_sleep(avr_t *avr, avr_cycle_count_t how_long) { (void)avr; (void)how_long; }
+
+static double now_s(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+}
+
+static unsigned stack_used(avr_t *avr)
+{
+    /* from the top of RAM down to the first 16 painted bytes in a row: never touched below that */
+    unsigned addr = RAMEND, run = 0;
+    for (;;) {
+        if (avr->data[addr] == PAINT) {
+            if (++run == 16) return RAMEND - (addr + 15u);
+        } else {
+            run = 0;
+        }
+        if (addr == 0x100u) return RAMEND - 0x100u;
+        addr--;
+    }
+}
+
+int main(int argc, char **argv)
+{
+    elf_firmware_t firmware;
+    avr_t *avr;
+    struct termios raw;
+    int slave;
+    uint8_t in[256];
+    size_t in_used = 0, in_at = 0;
+    double start, behind;
+    avr_eeprom_desc_t ee;
+    uint8_t eeprom[1024];
+    const char *eeprom_file = argc > 2 ? argv[2] : NULL;
+    if (argc < 2) {
+        fprintf(stderr, "usage: kmz_simavr firmware.elf [eeprom.bin]\n");
+        return 2;
+    }
+    memset(&firmware, 0, sizeof firmware);
+    if (elf_read_firmware(argv[1], &firmware) != 0) {
+        fprintf(stderr, "kmz_simavr: cannot read %s\n", argv[1]);
+        return 1;
+    }
+    avr = avr_make_mcu_by_name("atmega328p");
+    if (!avr) {
+        fprintf(stderr, "kmz_simavr: simavr has no atmega328p\n");
+        return 1;
+    }
+    avr_init(avr);
+    avr->log = 0;
+    avr->frequency = F_CPU_HZ;
+    avr_load_firmware(avr, &firmware);
+    avr->frequency = F_CPU_HZ;
+    avr->sleep = no_sleep;
+    avr->log = 0;
+    memset(eeprom, 0xFF, sizeof eeprom);
+    if (eeprom_file) {
+        FILE *f = fopen(eeprom_file, "rb");
+        if (f) {
+            if (fread(eeprom, 1, sizeof eeprom, f) != sizeof eeprom) memset(eeprom, 0xFF, sizeof eeprom);
+            fclose(f);
+        }
+    }
+    ee.ee = eeprom; ee.offset = 0; ee.size = sizeof eeprom;
+    avr_ioctl(avr, AVR_IOCTL_EEPROM_SET, &ee); /* erased (or the saved image) at power-up */
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT), uart_out, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON), uart_xon, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF), uart_xoff, NULL);
+
+    master = posix_openpt(O_RDWR | O_NOCTTY);
+    if (master < 0 || grantpt(master) || unlockpt(master)) {
+        perror("pty");
+        return 1;
+    }
+    slave = open(ptsname(master), O_RDWR | O_NOCTTY); /* kept open: the master never reads EIO */
+    tcgetattr(slave, &raw);
+    cfmakeraw(&raw);
+    tcsetattr(slave, TCSANOW, &raw);
+    fcntl(master, F_SETFL, O_NONBLOCK);
+    signal(SIGTERM, on_term);
+    signal(SIGINT, on_term);
+    signal(SIGUSR1, on_usr1);
+    printf("%s\n", ptsname(master));
+    fflush(stdout);
+
+    start = now_s();
+    while (!stop) {
+        int i, state = cpu_Running;
+        for (i = 0; i < 2000 && state != cpu_Done && state != cpu_Crashed; i++) state = avr_run(avr);
+        if (state == cpu_Done || state == cpu_Crashed) {
+            fprintf(stderr, "kmz_simavr: the part stopped (state %d) at pc 0x%04x\n", state, avr->pc);
+            return 1;
+        }
+        if (out_used) {
+            ssize_t n = write(master, out, out_used);
+            if (n > 0) {
+                memmove(out, out + n, out_used - (size_t)n);
+                out_used -= (size_t)n;
+            }
+        }
+        if (in_at == in_used) {
+            ssize_t n = read(master, in, sizeof in);
+            in_at = 0;
+            in_used = n > 0 ? (size_t)n : 0;
+        }
+        while (xon && in_at < in_used) {
+            avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT), in[in_at++]);
+            bytes_in++;
+        }
+        if (report) {
+            report = 0;
+            printf("stack_used_bytes %u\n", stack_used(avr));
+            printf("uart_bytes_in %lu uart_bytes_out %lu cycle %llu\n", bytes_in, bytes_out,
+                   (unsigned long long)avr->cycle);
+            fflush(stdout);
+        }
+        /* in step with the wall clock: never ahead of it */
+        behind = (double)avr->cycle / F_CPU_HZ - (now_s() - start);
+        if (behind > 0.0005) usleep((useconds_t)(behind * 1e6));
+    }
+    if (eeprom_file) {
+        FILE *f;
+        ee.ee = eeprom; ee.offset = 0; ee.size = sizeof eeprom;
+        avr_ioctl(avr, AVR_IOCTL_EEPROM_GET, &ee);
+        f = fopen(eeprom_file, "wb");
+        if (f) {
+            fwrite(ee.ee, 1, ee.size, f);
+            fclose(f);
+        }
+    }
+    close(slave);
+    close(master);
+    return 0;
+}

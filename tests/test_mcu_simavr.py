@@ -1,0 +1,106 @@
+"""The C firmware on an 8-bit ATmega328P (2 KiB SRAM, 1 KiB EEPROM) under simavr, driven by the unchanged host.
+
+The part runs in step with the wall clock (kmz_simavr), so its UART's bit times and the EEPROM's
+3.4 ms a byte are real: calibration writes answer BUSY while the memory works (PROTOCOL.md §6), and
+the host resends. max_payload is 140 (a version-2 board, §2.4), so two calibration slots of 16 + 464
+bytes, the boot counter log and the settings byte fit the 1 KiB EEPROM.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import firmware_protocol
+from drivers.board import open_board
+from tests.mcu_harness import ROOT, Simavr, build, need, sizes, symbol_sizes
+
+PORTABLE_OBJECTS = ("crc.o", "cobs.o", "frame.o", "storage.o", "board.o")
+SRAM_BYTES = 2048
+
+
+@pytest.fixture(scope="module")
+def firmware(tmp_path_factory: pytest.TempPathFactory):
+    need(("avr-gcc", "gcc-avr"), ("simavr", "simavr"), ("make", "make"))
+    for header, package in (("/usr/include/simavr/sim_avr.h", "libsimavr-dev"), ("/usr/lib/avr/include/avr/io.h",
+                                                                                  "avr-libc")):
+        if not Path(header).exists():
+            need((header, package))  # reports the package as missing
+    if 2 not in getattr(firmware_protocol, "PROTOCOL_VERSIONS", (1,)):
+        pytest.skip("the host does not speak protocol version 2 yet, which a board with max_payload 140 needs "
+                    "(PROTOCOL.md §2.4; issue 17)")
+    return build("atmega328p", tmp_path_factory.mktemp("atmega328p"))
+
+
+@pytest.fixture(scope="module")
+def avr(firmware) -> Iterator[Simavr]:
+    machine = Simavr(firmware)
+    try:
+        yield machine
+    finally:
+        machine.close()
+
+
+def test_identify_advertises_the_sizes_set_at_build_time(avr: Simavr) -> None:
+    with open_board(avr.port) as board:
+        assert board.info.max_payload == 140
+        assert board.info.cal_capacity == 464  # two slots of 16 + 464 bytes in 1 KiB, with the boot log
+
+
+def test_board_suite_passes_on_the_atmega328p(avr: Simavr) -> None:
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "tests/board", "--compass-port", avr.port,
+                             "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "failed" not in result.stdout
+
+
+def test_calibration_record_in_both_eeprom_slots(avr: Simavr) -> None:
+    record = bytes((i * 53 + 7) & 0xFF for i in range(352))  # a full calibration record's size
+    with open_board(avr.port) as board:
+        before = board.cal_info().generation
+        assert board.cal_write(record, 0x7FF1) == before + 1
+        assert board.cal_write(record[::-1], 0x7FF2) == before + 2  # the other slot
+        assert board.cal_read() == (0x7FF2, record[::-1])
+        info = board.cal_info()
+        assert info.active_slot is not None and info.capacity == 464
+        board.cal_erase()
+        assert board.cal_read() is None
+
+
+def test_stream_every_sample_sent_or_counted(avr: Simavr) -> None:
+    with open_board(avr.port) as board:
+        board.start_stream(flip=True, period_us=0)
+        frames = []
+        for _ in range(10):
+            frames += board.stream_frames(0.05)
+        sent, dropped = board.stop_stream()
+        while sum(f.sample_count for f in frames) < sent:
+            more = board.stream_frames(1.0)
+            assert more, "the samples STREAM_STOP counted as sent did not all arrive"
+            frames += more
+    counters = np.concatenate([np.arange(f.first_counter, f.first_counter + f.sample_count) for f in frames])
+    assert len(counters) == sent
+    assert (np.diff(counters) - 1).sum() <= dropped
+    assert counters[-1] + 1 <= sent + dropped
+
+
+def test_memory_budget_of_the_atmega328p(avr: Simavr, firmware) -> None:
+    """Static RAM plus the measured worst stack within 75 % of the 2 KiB (after the tests above ran)."""
+    elf = firmware / "kmz_atmega328p.elf"
+    section = sizes(elf, "avr-size")
+    static = section.get(".data", 0) + section[".bss"]
+    portable = symbol_sizes(elf, "avr-nm")["board"][1] + sum(
+        size for obj in PORTABLE_OBJECTS for _, size in symbol_sizes(firmware / obj, "avr-nm").values())
+    stack = avr.report()["stack_used_bytes"]
+    budget = json.dumps({"port": "atmega328p", "max_payload": 140, "static_ram_bytes": static,
+                      "portable_static_ram_bytes": portable, "stack_high_water_bytes": stack,
+                      "flash_bytes": section[".text"] + section.get(".data", 0)})
+    print(budget)
+    (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it
+    assert static + stack <= 0.75 * SRAM_BYTES
