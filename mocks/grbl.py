@@ -792,17 +792,7 @@ class GrblSimulator:
             return 31
         units = block.units if block.units is not None else (20 if self.inches else 21)
         scale = MM_PER_INCH if units == 20 else 1.0
-        distance = block.distance if block.distance is not None else (90 if self.absolute or jog else 91)
-        position = self._planned_position()
-        wco = self.wco()
-        target = list(position)
-        for k, value in block.axes.items():
-            if block.non_modal == 53:
-                target[k] = value * scale
-            elif distance == 90:
-                target[k] = value * scale + wco[k]
-            else:
-                target[k] = position[k] + value * scale
+        target = self._target(block, scale, jog)
         rate = None
         if jog:
             rate = block.feed * scale if block.feed else None
@@ -815,10 +805,24 @@ class GrblSimulator:
                 return 15
             self._soft_limit()
             return -1
-        if self.state == CHECK:
-            return 0
-        self._plan(target, rate, jog)
+        if self.state != CHECK:
+            self._plan(target, rate, jog)
         return 0
+
+    def _target(self, block: _BlockWords, scale: float, jog: bool) -> list[float]:
+        """The block's end in machine mm: G53 as given, else through G90 (+ WCO) or G91."""
+        distance = block.distance if block.distance is not None else (90 if self.absolute or jog else 91)
+        position = self._planned_position()
+        wco = self.wco()
+        target = list(position)
+        for k, value in block.axes.items():
+            if block.non_modal == 53:
+                target[k] = value * scale
+            elif distance == 90:
+                target[k] = value * scale + wco[k]
+            else:
+                target[k] = position[k] + value * scale
+        return target
 
     def _planned_position(self) -> list[float]:
         steps = self.blocks[-1].end_steps if self.blocks else self.steps

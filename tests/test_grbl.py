@@ -347,6 +347,28 @@ def test_arduino_reset_on_open_is_waited_for() -> None:
     assert rig.grbl.power_cycles == 1  # the port's opening reset it
     stage.move_to(45.0)
     assert rig.grbl.physical_deg() == pytest.approx(45.0)
+    stage.move_to(0.0)
+    assert rig.run(rig.stage(connect=False)).run.verdict in (Verdict.PASS, Verdict.MARGINAL)
+
+
+def test_simulator_process_grbl_resets_on_open_and_takes_control_commands() -> None:
+    """The pty served by `mock --pty --grbl`: an Arduino-like reset when the port opens, and the
+    control endpoint's grbl commands; real (wall-clock) time, a fast table."""
+    from .test_cli import _control, mock_process
+    with mock_process("--pty", "--grbl", "--grbl-fast", "--grbl-reset-on-open", "mock://?profile=ideal",
+                      count=3) as lines:
+        control, grbl = lines[1].split(" ", 1)[1], lines[2].split(" ", 1)[1]
+        stage = GrblStage(grbl)
+        try:
+            state = json.loads(_control(control, "grbl state")[3:])
+            assert state["power_cycles"] == 1 and state["state"] == "Idle"
+            stage.move_to(30.0)
+            assert json.loads(_control(control, "truth")[3:])["heading_deg"] == pytest.approx(30.0)
+            assert _control(control, "grbl power-cycle") == "ok"
+            with pytest.raises(GrblReset):
+                stage.move_to(60.0)
+        finally:
+            stage.close()
 
 
 def test_latency_beyond_the_reply_timeout_names_the_flag_that_fixes_it() -> None:
@@ -364,10 +386,7 @@ def test_a_stray_error_is_not_taken_for_the_reply_to_our_line(when: str) -> None
     rig = make_rig()
     if when == "before connect":
         rig.grbl.latency_s = 0.3
-        rig.grbl.receive(b"$H\n")  # another sender's homing, with $22=0: error:5 is on its way
-        wire = GrblSerial(rig.grbl, on_write=rig._on_write)
-        wire._rx.clear()
-        rig.clock.sleep(0.0)
+        rig.grbl.receive(b"$H\n")  # another sender's homing, with $22=0: its error:5 arrives after we open
     else:
         rig.hooks.append(lambda data: rig.grbl.receive(b"$H\n") if data == b"$$\n" else None)
     stage = rig.stage()

@@ -35,7 +35,8 @@ def cmd_capture(args: argparse.Namespace) -> int:
     if not csv_path.parent.exists() and str(csv_path.parent):
         raise UsageError(f"--csv {args.csv}: the folder {csv_path.parent} does not exist")
     with open_from_args(args) as board:
-        stage = open_stage(args.stage, board) if args.stage else None
+        from .station_cmds import stage_options
+        stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
         progress = ProgressBar("capture", quiet=args.json)
         level = level_accel(board, stage)
         tilt = accel_tilt_from_level(level) if level is not None else None
@@ -240,7 +241,10 @@ def cmd_declination(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("capture", parents=[common],
                        help="capture a rotation (turntable or free) to CSV + Lissajous PNG")
-    p.add_argument("--stage", help="the turntable: mock (the simulated one)")
+    p.add_argument("--stage", help="the turntable: mock (the simulated one), manual or grbl:PORT")
+    from .station_cmds import stage_flags
+    stage_flags(p)
+    p.add_argument("--stage-settle", type=float, default=0.0, help="seconds of mechanical settling after each move")
     p.add_argument("--csv", required=True, help="the CSV file to write")
     p.add_argument("--free", action="store_true", help="turned by hand: no known angles")
     p.add_argument("--steps", type=int, default=36, help="turntable steps, or readings with --free (default 36)")
