@@ -14,7 +14,9 @@ import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
+
+from .config_types import MockConfig
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
 BUILTIN_PROFILES = ("ideal", "typical", "worst")
@@ -252,9 +254,9 @@ def load_profile(profile: str) -> dict[str, Any]:
     return out
 
 
-def build_config(params: dict[str, Any], origin: str = "", link: str = "serial") -> dict[str, Any]:
+def build_config(params: dict[str, Any], origin: str = "", link: str = "serial") -> MockConfig:
     """Defaults, then the profile named in ``params`` (if any), then the other params."""
-    config = {k.name: k.default for k in KEYS}
+    config: dict[str, Any] = {k.name: k.default for k in KEYS}
     params = dict(params)
     profile = params.pop("profile", None)
     if profile is not None:
@@ -267,10 +269,10 @@ def build_config(params: dict[str, Any], origin: str = "", link: str = "serial")
             other = "mock-i2c://" if spec.link == "i2c" else "mock://"
             raise MockConfigError(f"{_where(origin)}{key} applies to the {spec.link} link only ({other})")
         config[key] = _coerce(spec, value, origin)
-    return config
+    return cast(MockConfig, config)  # every key of KEYS, each coerced to its kind
 
 
-def parse_mock_url(url: str, scheme: str = "mock", allow_netloc: bool = False) -> tuple[str, dict[str, Any]]:
+def parse_mock_url(url: str, scheme: str = "mock", allow_netloc: bool = False) -> tuple[str, MockConfig]:
     """Split ``mock://[netloc][?k=v&...]`` into (netloc, configuration)."""
     try:
         parts = urllib.parse.urlsplit(url)

@@ -12,7 +12,6 @@ import struct
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -22,6 +21,7 @@ from firmware_protocol.clock import Clock, SystemClock
 from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.framing import MAX_PAYLOAD, Frame, FrameDecoder, HeaderFlag
 
+from .config_types import MockConfig
 from .nvm import Nvm, PowerCut
 from .physics import Environment, SensorModel, TrueParameters, draw_parameters
 
@@ -69,7 +69,7 @@ def _f32(value: float) -> float:
 
 
 class SimulatedBoard:
-    def __init__(self, config: dict[str, Any], clock: Clock | None = None) -> None:
+    def __init__(self, config: MockConfig, clock: Clock | None = None) -> None:
         self.config = config
         self.clock: Clock = clock or SystemClock()
         self.params: TrueParameters = draw_parameters(config)

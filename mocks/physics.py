@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
+
+from .config_types import MockConfig
 
 if TYPE_CHECKING:
     from firmware_protocol.clock import Clock
@@ -134,7 +136,14 @@ def _mat3(a: Any) -> tuple[tuple[float, float, float], tuple[float, float, float
     return _vec3(a[0]), _vec3(a[1]), _vec3(a[2])
 
 
-def draw_parameters(config: dict[str, Any]) -> TrueParameters:
+def _per_axis(config: MockConfig, pattern: str) -> tuple[float, float, float]:
+    """The x, y, z values of a per-axis key family, e.g. ``offset_{}_mv_per_v``."""
+    keys = cast(dict[str, float], config)  # the names are built, so the TypedDict cannot check them here
+    x, y, z = (float(keys[pattern.format(a)]) for a in AXIS_NAMES)
+    return x, y, z
+
+
+def draw_parameters(config: MockConfig) -> TrueParameters:
     """Draw one board from a configuration; the same seed always gives the same board."""
     rng = np.random.default_rng([config["seed"], 0x4B4D5A])  # parameters: a stream of their own
     limit = config["draw"] == "limit"
@@ -143,14 +152,14 @@ def draw_parameters(config: dict[str, Any]) -> TrueParameters:
         drawn = _draw(rng, tol, limit)  # always draw, so other values do not move with overrides
         return drawn if math.isnan(explicit) else float(explicit)
 
-    ox, oy, oz = (pick(config[f"offset_{a}_mv_per_v"], config["offset_tol_mv_per_v"]) for a in AXIS_NAMES)
+    ox, oy, oz = (pick(v, config["offset_tol_mv_per_v"]) for v in _per_axis(config, "offset_{}_mv_per_v"))
     offsets = (ox, oy, oz)
     dx, dy, dz = (_draw(rng, config["offset_drift_tol_uv_per_v_per_k"], limit) for _ in AXIS_NAMES)
     drifts = (dx, dy, dz)
     beta = pick(config["beta_deg"], config["beta_tol_deg"])
     delta_s = pick(config["delta_s_pct"], config["delta_s_tol_pct"])
-    gains = tuple(config["preamp_gain"] * (1 + _draw(rng, config["gain_tol_pct"], limit) / 100)
-                  for _ in AXIS_NAMES)
+    gains = _vec3([config["preamp_gain"] * (1 + _draw(rng, config["gain_tol_pct"], limit) / 100)
+                   for _ in AXIS_NAMES])
     s0 = config["sensitivity_mv_per_v_per_ka_per_m"]
     z_delta_s = _draw(rng, config["delta_s_tol_pct"], limit)
     sens = (s0, s0 * (1 + delta_s / 100), s0 * (1 + z_delta_s / 100))
@@ -171,8 +180,8 @@ def draw_parameters(config: dict[str, Any]) -> TrueParameters:
         hard = _unit_vector(rng) * hard_mag
     else:
         hard = _unit_vector(rng) * hard_mag * rng.random() ** (1 / 3)
-    hard = tuple(pick(config[f"hard_iron_{a}_a_per_m"], 0.0) if not math.isnan(config[f"hard_iron_{a}_a_per_m"])
-                 else float(hard[i]) for i, a in enumerate(AXIS_NAMES))
+    given = _per_axis(config, "hard_iron_{}_a_per_m")
+    hard_a_per_m = _vec3([float(hard[i]) if math.isnan(v) else pick(v, 0.0) for i, v in enumerate(given)])
     soft_tol = config["soft_iron_tol_pct"] / 100
     m = rng.uniform(-1, 1, size=(3, 3))
     m = (m + m.T) / 2
@@ -205,7 +214,7 @@ def draw_parameters(config: dict[str, Any]) -> TrueParameters:
         delta_s_pct=delta_s,
         sensor_directions=directions,
         accel_alignment=_mat3(accel_rot),
-        hard_iron_a_per_m=hard,
+        hard_iron_a_per_m=hard_a_per_m,
         soft_iron=_mat3(soft),
         noise_a_per_m=config["noise_a_per_m"],
         accel_noise_g=config["accel_noise_g"],
@@ -239,11 +248,12 @@ class Environment:
     field_override_a_per_m: tuple[float, float, float] | None = None  # board-frame field, replaces all
 
     @classmethod
-    def from_config(cls, config: dict[str, Any]) -> Environment:
-        env = cls(**{k: config[k] for k in ("heading_deg", "pitch_deg", "roll_deg", "temperature_c",
-                                                "magnet_a_per_m", "earth_field_a_per_m", "inclination_deg",
-                                                "declination_deg")})
-        env.temperature_ramp_c_per_s = config.get("temperature_ramp_c_per_s", 0.0)
+    def from_config(cls, config: MockConfig) -> Environment:
+        env = cls(heading_deg=config["heading_deg"], pitch_deg=config["pitch_deg"], roll_deg=config["roll_deg"],
+                  temperature_c=config["temperature_c"], magnet_a_per_m=config["magnet_a_per_m"],
+                  earth_field_a_per_m=config["earth_field_a_per_m"], inclination_deg=config["inclination_deg"],
+                  declination_deg=config["declination_deg"])
+        env.temperature_ramp_c_per_s = config["temperature_ramp_c_per_s"]
         return env
 
     def now_temperature_c(self) -> float:
