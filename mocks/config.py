@@ -179,33 +179,50 @@ RUNTIME_KEYS = ("heading_deg", "pitch_deg", "roll_deg", "temperature_c", "magnet
                 "earth_field_a_per_m", "inclination_deg", "declination_deg")
 
 
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
+def _to_bool(value: Any, spec: KeySpec) -> bool:
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, str) and value.lower() in _TRUE + _FALSE:
+        return value.lower() in _TRUE
+    raise ValueError
+
+
+def _to_int(value: Any, spec: KeySpec) -> int:
+    if isinstance(value, (bool, float)):
+        raise ValueError
+    return int(value, 0) if isinstance(value, str) else int(value)
+
+
+def _to_float(value: Any, spec: KeySpec) -> float:
+    if isinstance(value, bool):
+        raise ValueError
+    out = float(value)
+    if math.isnan(out) and not math.isnan(spec.default):  # NaN means "drawn" only where the default is NaN
+        raise ValueError
+    return out
+
+
+def _to_str(value: Any, spec: KeySpec) -> str:
+    if not isinstance(value, str):
+        raise ValueError
+    return value
+
+
+# one converter per kind of key, and how a refusal names that kind
+_CONVERTERS: dict[type, tuple[Callable[[Any, KeySpec], Any], str]] = {
+    bool: (_to_bool, "true or false"), int: (_to_int, "an integer"), float: (_to_float, "a number"),
+    str: (_to_str, "a string"),
+}
+
+
 def _coerce(spec: KeySpec, value: Any, origin: str) -> Any:
+    convert, kind = _CONVERTERS[spec.kind]
     try:
-        if spec.kind is bool:
-            if isinstance(value, bool):
-                out: Any = value
-            elif isinstance(value, str) and value.lower() in ("1", "true", "yes", "on"):
-                out = True
-            elif isinstance(value, str) and value.lower() in ("0", "false", "no", "off"):
-                out = False
-            else:
-                raise ValueError
-        elif spec.kind is int:
-            if isinstance(value, bool) or isinstance(value, float):
-                raise ValueError
-            out = int(value, 0) if isinstance(value, str) else int(value)
-        elif spec.kind is float:
-            if isinstance(value, bool):
-                raise ValueError
-            out = float(value)
-            if math.isnan(out) and not math.isnan(spec.default):
-                raise ValueError
-        else:
-            if not isinstance(value, str):
-                raise ValueError
-            out = value
+        out = convert(value, spec)
     except (ValueError, TypeError):
-        kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}[spec.kind]
         raise MockConfigError(f"{_where(origin)}{spec.name}={value!r} is not {kind}") from None
     if spec.check is not None and not (isinstance(out, float) and math.isnan(out)) and not spec.check(out):
         raise MockConfigError(f"{_where(origin)}{spec.name}={value!r} is out of range, expected {spec.expect}")
