@@ -5,6 +5,7 @@ verify, judge and record. Knows nothing of the simulator: it drives a board and 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import math
 from collections.abc import Callable
@@ -20,7 +21,7 @@ from . import __version__
 from .calibration import calibrated_heading_deg, record_from_fit
 from .capture import Capture, Stage, capture_turntable
 from .conditioning import flip_signal
-from .fit import FitLimits, FitRefused, fit_reference_angle
+from .fit import DEFAULT_LIMITS, FitLimits, FitRefused, fit_reference_angle
 from .limits import Limits
 from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
 from .procedures import codes_per_a_per_m_nominal, read_field
@@ -82,13 +83,23 @@ def fit_mounting_deg(correction: np.ndarray) -> float:
     return float(-math.degrees(math.atan2(r[1, 0], r[0, 0])))
 
 
-def check_stage_agrees(fit, m: np.ndarray, commanded_deg: list[float], flags: list[bool],
+# the stage check's own fit: no residual gates, so a slipped stage is told apart from a bad board
+STAGE_CHECK_FIT = dataclasses.replace(DEFAULT_LIMITS, max_residual_rms=math.inf, max_heading_residual_deg=math.inf,
+                                      max_outlier_fraction=1.0, max_axis_ratio=math.inf)
+
+
+def check_stage_agrees(m: np.ndarray, commanded_deg: list[float], flags: list[bool],
                        settings: StationSettings) -> None:
-    """The stage checked against the board, independently of the angles it reports.
+    """The stage checked against the board, independently of the angles it reports, before the fit is judged.
 
     A constant offset (a controller that restarted counting elsewhere) shows as a mounting
-    rotation the fixture does not have; a lost or extra step as one point far off the fit.
+    rotation the fixture does not have; a lost or extra step as one step of the board's own
+    rotation that differs from the commanded one. Raises StageDisagrees (an ERROR).
     """
+    try:
+        fit = fit_reference_angle(m, commanded_deg, flags=flags, limits=STAGE_CHECK_FIT)
+    except (FitRefused, ValueError, np.linalg.LinAlgError):
+        return  # too few or too poor readings to tell: the fit proper refuses them and says why
     mounting = fit_mounting_deg(np.array(fit.matrix))
     off = float(_wrap_deg(mounting - settings.mounting_deg))
     if abs(off) > settings.mounting_tolerance_deg:
@@ -240,6 +251,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         step("fit")
         m = capture.field_array()[:, :2]
         assert capture.heading_deg is not None  # a turntable capture knows its angles
+        check_stage_agrees(m, capture.heading_deg, capture.flagged, settings)
         fit = fit_reference_angle(m, capture.heading_deg, flags=capture.flagged)
         matrix = np.array(fit.matrix)
         sv = np.linalg.svd(matrix, compute_uv=False)
@@ -248,7 +260,6 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         collect.add("soft_iron_axis_ratio", float(sv.max() / sv.min()))
         collect.add("fit_residual_pct", fit.residual_rms * 100, "%")
         outcome.raw, outcome.corrected, outcome.field_strength = m, fit.apply(m), fit.field_strength
-        check_stage_agrees(fit, m, capture.heading_deg, capture.flagged, settings)
         if collect.failed:
             raise _StopAfterFailure("fit")  # a board out of limits keeps the calibration it had
         record = record_from_fit(fit, created_by=f"compass-bench {__version__} station",
