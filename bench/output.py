@@ -250,6 +250,10 @@ class PartialFile:
         self.finished = False
 
     @property
+    def opened(self) -> bool:
+        return self._fd is not None
+
+    @property
     def label(self) -> str:
         return _label(self.given, self.flag)
 
@@ -274,6 +278,11 @@ class PartialFile:
         if self._now() - self._last_flush >= self.flush_every_s:
             self.flush()
         return len(text)
+
+    def tick(self) -> None:
+        """Flush if one is due: call it now and then when no data arrives, so a line never waits long."""
+        if self._fd is not None and self._now() - self._last_flush >= self.flush_every_s:
+            self.flush()
 
     def flush(self) -> None:
         """Write out every whole line held (a trailing part line waits for its end)."""

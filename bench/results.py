@@ -12,6 +12,7 @@ import csv
 import io
 import json
 import math
+import re
 import threading
 import urllib.parse
 import uuid
@@ -130,23 +131,23 @@ def parse_db_url(url: str) -> tuple[str, str]:
     try:
         parts = urllib.parse.urlsplit(url)
     except ValueError as exc:
-        raise ResultsError(f"--db {url!r}: not a valid URL: {exc}") from None
+        raise ResultsError(f"--db {redact_url(url)!r}: not a valid URL: {redact_text(str(exc), url)}") from None
     if parts.scheme == "sqlite":
         if parts.netloc or not parts.path.startswith("/") or len(parts.path) < 2:
-            raise ResultsError(f"--db {url!r}: a SQLite URL is sqlite:///relative/file or sqlite:////absolute/file")
+            raise ResultsError(f"--db {redact_url(url)!r}: a SQLite URL is sqlite:///relative/file or sqlite:////absolute/file")
         return "sqlite", parts.path[1:]
     if parts.scheme in ("postgresql", "postgres"):
         if not parts.netloc and not parts.query:
-            raise ResultsError(f"--db {url!r}: a PostgreSQL URL is postgresql://user@host:port/database")
+            raise ResultsError(f"--db {redact_url(url)!r}: a PostgreSQL URL is postgresql://user@host:port/database")
         return "postgresql", url
-    raise ResultsError(f"--db {url!r}: use sqlite:///FILE (the default, {DEFAULT_DB_URL}) or "
+    raise ResultsError(f"--db {redact_url(url)!r}: use sqlite:///FILE (the default, {DEFAULT_DB_URL}) or "
                        f"postgresql://user@host:port/database")
 
 
 class ResultsStore:
     """One results database; safe to share between fixture threads (one lock per store)."""
 
-    def __init__(self, url: str = DEFAULT_DB_URL) -> None:
+    def __init__(self, url: str = DEFAULT_DB_URL, *, must_exist: bool = False) -> None:
         self.url = url
         self.kind, target = parse_db_url(url)
         self._lock = threading.Lock()
@@ -155,6 +156,9 @@ class ResultsStore:
             path = Path(target)
             if path.parent and not path.parent.exists():
                 raise ResultsError(f"--db {url!r}: the folder {path.parent} does not exist")
+            if must_exist and not path.is_file():
+                raise ResultsError(f"--db {url!r}: no such database file {target} (calibrate creates one; "
+                                   f"check the name)")
             try:
                 self.conn: Any = sqlite3.connect(target, timeout=30.0, check_same_thread=False, isolation_level=None)
                 self.conn.execute("PRAGMA journal_mode=WAL")
@@ -174,7 +178,7 @@ class ResultsStore:
                 self.conn = psycopg.connect(target, autocommit=True, connect_timeout=10)
             except psycopg.Error as exc:
                 first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise ResultsError(f"--db {_redact(url)}: cannot connect: {first}") from None
+                raise ResultsError(f"--db {_redact(url)}: cannot connect: {redact_text(first, url)}") from None
             self._param = "%s"
             self._serial = "BIGSERIAL"
             self._errors = (psycopg.Error,)
@@ -215,7 +219,8 @@ class ResultsStore:
                 cur.execute("COMMIT")
             except self._errors as exc:
                 cur.execute("ROLLBACK")
-                raise ResultsError(f"--db {_redact(self.url)}: schema migration failed: {exc}") from None
+                raise ResultsError(f"--db {_redact(self.url)}: schema migration failed: "
+                                   f"{redact_text(str(exc), self.url)}") from None
             except BaseException:
                 cur.execute("ROLLBACK")
                 raise
@@ -316,12 +321,36 @@ class ResultsStore:
             pass
 
 
+_SECRET_KEYS = re.compile(r"(?i)\b((?:ssl)?pass(?:word|wd)?|pwd|secret|token)(\s*=\s*)('[^']*'|[^&;\s]*)")
+
+
+def redact_url(url: str) -> str:
+    """A database URL fit to print: the password of user:password@, any password= (query or key=value
+    form) replaced by ***; a URL that does not parse shows its scheme only."""
+    text = _SECRET_KEYS.sub(lambda m: f"{m.group(1)}{m.group(2)}***", url)
+    try:
+        parts = urllib.parse.urlsplit(text)
+        _ = parts.port  # raises on a malformed host:port
+    except ValueError:
+        scheme = text.split("://", 1)[0] if "://" in text else ""
+        return f"{scheme}://(a malformed URL, not shown)" if scheme else "(a malformed URL, not shown)"
+    if "@" in parts.netloc:
+        userinfo, _, host = parts.netloc.rpartition("@")
+        user, sep, _password = userinfo.partition(":")
+        netloc = f"{user}:***@{host}" if sep else parts.netloc
+        text = urllib.parse.urlunsplit(parts._replace(netloc=netloc))
+    return text
+
+
 def _redact(url: str) -> str:
-    parts = urllib.parse.urlsplit(url)
-    if parts.password:
-        netloc = parts.netloc.replace(f":{parts.password}@", ":***@")
-        return urllib.parse.urlunsplit(parts._replace(netloc=netloc))
-    return url
+    return redact_url(url)
+
+
+def redact_text(text: str, url: str) -> str:
+    """``text`` (e.g. a driver's error message) with ``url`` and any password in it hidden."""
+    if url:
+        text = text.replace(url, redact_url(url))
+    return _SECRET_KEYS.sub(lambda m: f"{m.group(1)}{m.group(2)}***", text)
 
 
 # --- summaries --------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ import io
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TextIO
+from typing import Protocol
 
 import numpy as np
 
@@ -18,6 +18,12 @@ from .procedures import codes_per_a_per_m_nominal
 
 DRAIN_S = 10.0  # after the stop, how long to read on for what the board had queued
 READ_EVERY_S = 0.02
+
+
+class LineSink(Protocol):
+    """Where the CSV text goes: a text file, or bench.output.PartialFile."""
+
+    def write(self, text: str, /) -> int: ...
 
 
 @dataclass
@@ -61,7 +67,7 @@ def _header(axes: tuple[Axis, ...], flip: bool) -> str:
     return ",".join(cols) + "\n"
 
 
-def record_stream(board: CompassBoard, seconds: float, *, csv: TextIO | None = None, flip: bool = True,
+def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None = None, flip: bool = True,
                   averaging: int = 1, period_us: int = 0, axes=None,
                   progress: Callable[[float, float, str], None] | None = None) -> StreamReport:
     """Stream for ``seconds`` (the board's clock), writing each batch to ``csv`` as it arrives."""

@@ -105,6 +105,7 @@ class SimulatedBoard:
 
     # --- life cycle -----------------------------------------------------------------------
     def _power_up(self) -> None:
+        self.nvm.arm_power_cut(None)  # a planned cut belongs to the calibration write it was armed for
         (stored,) = struct.unpack("<I", self.nvm.read(BOOT_COUNTER_OFFSET, 4))
         self.boot_counter = 1 if stored == 0xFFFFFFFF else stored + 1
         self.nvm.write(BOOT_COUNTER_OFFSET, struct.pack("<I", self.boot_counter))
@@ -617,6 +618,7 @@ class SimulatedBoard:
         if storage.parse_slot(self._image(), older) is not None:
             # retire the older copy (program its magic to zero, no erase needed): one valid slot remains
             self.nvm.write(storage.slot_offset(older), storage.RETIRED_MAGIC_UNIT)
+        self.nvm.arm_power_cut(None)  # a cut planned past this write's last byte ends with the write
         return m.CalWriteCommitReply(generation), 0.002
 
     def _on_cal_erase(self, req: m.CalErase) -> tuple[m.Message, float]:

@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from firmware_protocol.messages import Axis
 
 from ..conditioning import bridge_to_field_a_per_m, flip_signal
+from ..output import PartialFile
 from .context import (
     EXIT_OK,
     UsageError,
@@ -132,6 +136,25 @@ def cmd_heading(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+EXIT_INTERRUPTED = 130
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM ends the work as Ctrl-C does, so that what it recorded is kept."""
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def cmd_stream(args: argparse.Namespace) -> int:
     from ..progress import ProgressBar
     from ..streaming import record_stream
@@ -139,21 +162,37 @@ def cmd_stream(args: argparse.Namespace) -> int:
         raise UsageError(f"--seconds {args.seconds}: must be positive")
     if args.averaging < 1 or args.period_us < 0:
         raise UsageError("--averaging must be 1 or more and --period-us 0 or more")
+    out = PartialFile(args.csv, "--csv") if args.csv else None  # checked before the port is opened
     bar = ProgressBar("stream", quiet=not sys.stderr.isatty())
-    handle = None
-    if args.csv:
+
+    def _progress(done: float, total: float, note: str) -> None:
+        bar(int(done * 10), int(total * 10), note)
+        if out is not None:
+            out.tick()  # whole lines reach the disk at least twice a second, data or not
+
+    with _sigterm_as_interrupt():
         try:
-            handle = open(args.csv, "w", encoding="utf-8", newline="")
-        except OSError as exc:
-            raise UsageError(f"--csv {args.csv}: cannot write: {exc.strerror or exc}") from None
-    try:
-        with open_from_args(args) as board:
-            report = record_stream(board, args.seconds, csv=handle, flip=not args.no_flip, averaging=args.averaging,
-                                   period_us=args.period_us,
-                                   progress=lambda done, total, note: bar(int(done * 10), int(total * 10), note))
-    finally:
-        if handle is not None:
-            handle.close()
+            with open_from_args(args) as board:
+                report = record_stream(board, args.seconds, csv=out, flip=not args.no_flip, averaging=args.averaging,
+                                       period_us=args.period_us,
+                                       progress=lambda done, total, note: _progress(done, total, note))
+        except KeyboardInterrupt:
+            if out is not None and out.opened:
+                out.finish()  # what was recorded until the interrupt is the CSV
+                print(f"compass-bench: interrupted: the samples recorded so far are in {args.csv}", file=sys.stderr)
+                return EXIT_INTERRUPTED
+            raise
+        except BaseException:
+            kept = out.abandon() if out is not None else None
+            if kept is not None:
+                print(f"compass-bench: the samples recorded before the error are in {kept}; {args.csv} is untouched",
+                      file=sys.stderr)
+            raise
+    if out is not None:
+        out.finish()
+    if args.period_us and report.sample_period_us != args.period_us:
+        print(f"compass-bench: notice: --period-us {args.period_us}: the board streams at its own period, "
+              f"{report.sample_period_us} us", file=sys.stderr)
     data = report.as_dict()
     if args.csv:
         data["csv"] = args.csv
@@ -169,7 +208,9 @@ def cmd_characterise(args: argparse.Namespace) -> int:
 
     from ..characterise import characterise
     from ..characterise_report import _clean, write_characterisation
+    from ..output import check_output_dir
     from ..progress import ProgressBar
+    check_output_dir(args.out, "--out", names=("figures.json", "report.html"))  # before 11 s of measuring
     bar = ProgressBar("characterise", quiet=args.json)
     with open_from_args(args) as board:
         stage = None

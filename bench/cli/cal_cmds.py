@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from ..output import check_output
 from ..progress import ProgressBar
 from .context import EXIT_OK, UsageError, board_record, emit, load_cal_file, open_from_args, open_stage
 
@@ -22,18 +23,32 @@ def _finite(value: float, flag: str) -> float:
 
 # --- capture --------------------------------------------------------------------------------------
 
+def _check_capture_args(args: argparse.Namespace) -> None:
+    if args.steps < 4:
+        raise UsageError(f"--steps {args.steps}: a rotation needs at least 4 steps (36 recommended)")
+    if args.stage is None and not args.free:
+        raise UsageError("capture needs --stage STAGE (turntable steps) or --free (turned by hand)")
+    if args.tumble_deg and not args.free:
+        raise UsageError(f"--tumble-deg {args.tumble_deg}: tumbling is for --free captures (a turntable keeps "
+                         f"the board level)")
+    if not 0 <= args.tumble_deg <= 90:
+        raise UsageError(f"--tumble-deg {args.tumble_deg}: must be within 0..90 degrees")
+    if not 0 <= args.interval <= 3600:
+        raise UsageError(f"--interval {args.interval}: must be within 0..3600 seconds")
+    if args.averaging < 1:
+        raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
+
+
 def cmd_capture(args: argparse.Namespace) -> int:
     from ..capture import capture_free, capture_turntable, coverage, level_accel
     from ..fit import FitRefused, accel_tilt_from_level, fit_capture
     from ..plots import lissajous_png
 
-    if args.steps < 4:
-        raise UsageError(f"--steps {args.steps}: a rotation needs at least 4 steps (36 recommended)")
-    if args.stage is None and not args.free:
-        raise UsageError("capture needs --stage STAGE (turntable steps) or --free (turned by hand)")
+    _check_capture_args(args)
     csv_path = Path(args.csv)
-    if not csv_path.parent.exists() and str(csv_path.parent):
-        raise UsageError(f"--csv {args.csv}: the folder {csv_path.parent} does not exist")
+    png = Path(args.png) if args.png else csv_path.with_suffix(".png")
+    check_output(csv_path, "--csv")  # both before the board turns: a bad path costs nothing
+    check_output(png, "--png")
     with open_from_args(args) as board:
         from .station_cmds import stage_options
         stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
@@ -65,7 +80,6 @@ def cmd_capture(args: argparse.Namespace) -> int:
         data["field_strength"] = strength
     except FitRefused as exc:
         data["fit_refused"] = str(exc)
-    png = Path(args.png) if args.png else csv_path.with_suffix(".png")
     lissajous_png(png, raw, corrected, strength=strength, title=f"Lissajous test diagram: {csv_path.name}")
     data["png"] = str(png)
     lines = [f"captured {len(capture)} readings to {csv_path} ({missing}, coverage {frac:.0%})",
@@ -93,25 +107,51 @@ def _read_capture(path: str):
         raise UsageError(str(exc)) from None
 
 
+MAX_FIELD_VALUE = 1e12  # beyond any field unit a capture is written in (nT, ADC codes included)
+FIELD_UNITS = ("A/m", "kA/m", "uT", "nT", "mT", "G", "mG", "Oe", "counts", "codes")
+
+
+def _ascii(text: str, limit: int) -> str:
+    """Text for an ASCII-only record field: other characters become '?' (a file name may be any)."""
+    return text.encode("ascii", "replace").decode("ascii")[:limit]
+
+
+def _check_magnitude(field: np.ndarray, name: str) -> None:
+    biggest = float(np.max(np.abs(field))) if field.size else 0.0
+    if not biggest <= MAX_FIELD_VALUE:
+        raise UsageError(f"{name}: a field value of {biggest:.3g} is beyond any field unit (at most "
+                         f"{MAX_FIELD_VALUE:g}): is a column scaled wrongly?")
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     from ..calibration import record_from_fit
     from ..fit import FitRefused, fit_capture
+    from firmware_protocol.calibration import CalibrationRecordError
+
+    from ..output import write_atomic
+    if args.out:
+        check_output(args.out, "--out")
     capture = _read_capture(args.file)
     expected = None if args.expected_field is None else _finite(args.expected_field, "--expected-field")
     if expected is not None and expected <= 0:
         raise UsageError(f"--expected-field {expected}: must be positive, in the file's unit")
+    field = capture.field_array()
+    _check_magnitude(field, args.file)
     try:
-        fit = fit_capture(capture.field_array(), heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
-                          flags=capture.flagged, expected_strength=expected)
+        with np.errstate(all="ignore"):
+            fit = fit_capture(field, heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
+                              flags=capture.flagged, expected_strength=expected)
+        record = record_from_fit(fit, unit=args.unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}",
+                                                                        32))
     except FitRefused as exc:
         raise UsageError(f"{args.file}: {exc}") from None
-    record = record_from_fit(fit, unit=args.unit, created_by=f"compass-bench fit {Path(args.file).name}"[:32])
+    except CalibrationRecordError as exc:
+        raise UsageError(f"{args.file}: the fit gives no usable calibration: {exc}") from None
     data = record.to_json_dict()
     if capture.ignored_columns:
         data["report"]["ignored_columns"] = list(capture.ignored_columns)
     if args.out:
-        from ..output import write_atomic
-        write_atomic(Path(args.out), json.dumps(data, indent=1) + "\n")
+        write_atomic(Path(args.out), json.dumps(data, indent=1) + "\n", "--out")
     human = (f"model {record.model}, field strength {record.field_strength:.5g} {record.unit}, residual "
              f"{record.residual_rms:.3%}, coverage {record.coverage:.0%}, {record.n_points} points\n"
              f"offset {', '.join(f'{x:.5g}' for x in record.offset[:record.dims])}")
@@ -121,6 +161,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 def _declination_arg(args: argparse.Namespace) -> float | None:
     if args.declination is not None:
+        if args.lat is not None or args.lon is not None:
+            raise UsageError("--declination excludes --lat/--lon: give the declination, or the place to compute "
+                             "it for, not both")
         if not -180 <= args.declination <= 180:
             raise UsageError(f"--declination {args.declination}: must be within -180..180 (east positive)")
         return args.declination
@@ -257,7 +300,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("fit", parents=[common], help="fit a calibration to a capture file (offline)")
     p.add_argument("file")
     p.add_argument("--expected-field", type=float, help="the field strength expected, in the file's unit")
-    p.add_argument("--unit", default="A/m", help="the file's field unit, recorded (default A/m)")
+    p.add_argument("--unit", default="A/m", choices=FIELD_UNITS, help="the file's field unit, recorded (default A/m)")
     p.add_argument("--out", help="also write the calibration JSON to this file")
     p.set_defaults(func=cmd_fit)
 

@@ -107,11 +107,36 @@ def load_cal_file(path: str) -> Any:
     except (OSError, UnicodeDecodeError) as exc:
         raise UsageError(f"--cal {path}: cannot read: {exc}") from None
     try:
-        return CalibrationRecord.from_json_dict(json.loads(text))
+        record = CalibrationRecord.from_json_dict(json.loads(text))
     except json.JSONDecodeError as exc:
         raise UsageError(f"--cal {path}: not JSON: {exc.msg} at line {exc.lineno}") from None
     except CalibrationRecordError as exc:
         raise UsageError(f"--cal {path}: {exc}") from None
+    problem = unusable_calibration(record)
+    if problem:
+        raise UsageError(f"--cal {path}: {problem}")
+    return record
+
+
+MAX_CAL_ENTRY = 1e6  # a correction matrix scales by a few at most; 1e308 would overflow the first product
+MAX_CAL_CONDITION = 1e6  # a matrix this close to singular throws the heading away
+
+
+def unusable_calibration(record: Any) -> str:
+    """Why a calibration record cannot give a heading (singular or huge matrix, huge offset), or ''."""
+    dims = int(record.dims)
+    for name in ("matrix", "rotation", "accel_alignment"):
+        m = np.array(getattr(record, name), dtype=float)[:dims, :dims]
+        if not np.all(np.isfinite(m)) or float(np.max(np.abs(m))) > MAX_CAL_ENTRY:
+            return f"the {name} has entries beyond {MAX_CAL_ENTRY:g}: not a calibration of a compass"
+        with np.errstate(all="ignore"):
+            condition = float(np.linalg.cond(m))
+        if not condition <= MAX_CAL_CONDITION:
+            return f"the {name} is singular (condition number {condition:.3g}): it cannot correct a reading"
+    offset = np.array(record.offset, dtype=float)[:dims]
+    if not np.all(np.isfinite(offset)) or float(np.max(np.abs(offset))) > 1e12:
+        return "the offset is beyond 1e12: not a calibration of a compass"
+    return ""
 
 
 def board_record(board: CompassBoard) -> Any:

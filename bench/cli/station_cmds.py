@@ -14,6 +14,7 @@ from typing import Any
 
 from ..limits import Limits, LimitsError, load_limits
 from ..outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
+from ..output import check_output, check_output_dir, write_atomic
 from ..progress import ProgressBar
 from ..results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
 from .context import EXIT_OK, UsageError, emit, open_port, open_stage, port_of
@@ -36,9 +37,9 @@ def _limits(path: str | None) -> Limits:
         raise UsageError(str(exc)) from None
 
 
-def _store(url: str) -> ResultsStore:
+def _store(url: str, must_exist: bool = False) -> ResultsStore:
     try:
-        return ResultsStore(url)
+        return ResultsStore(url, must_exist=must_exist)
     except ResultsError as exc:
         raise UsageError(str(exc)) from None
 
@@ -105,10 +106,10 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
 
         def finish(outcome: BoardOutcome, bar: ProgressBar = bar, cycle: int = cycle) -> None:
             """Record, report and print one run: Ctrl-C is held off until all three are done."""
+            bar(0, 1, "report")
+            html_path, _ = board_report(outcome, out_dir)  # first: a run in the database always has its report
             bar(0, 1, "record")
             run_id = store.record(outcome.run)  # committed before the next board: the source of truth
-            bar(0, 1, "report")
-            html_path, _ = board_report(outcome, out_dir)
             run = outcome.run
             if run.verdict is Verdict.ERROR:
                 say(f"compass-bench: error: {run.error} (recorded as ERROR: no verdict on the board)")
@@ -179,20 +180,31 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 done = False
 
 
-def cmd_calibrate(args: argparse.Namespace) -> int:
-    from ..report import station_report
-
-    fixtures, station = _fixtures(args)
-    limits = _limits(args.limits or station.get("limits"))
-    db = args.db or station.get("db") or DEFAULT_DB_URL
-    store = _store(db)
+def _check_calibrate_args(args: argparse.Namespace) -> None:
+    from ..station import min_capture_steps
     if args.boards < 1:
         raise UsageError(f"--boards {args.boards}: must be 1 or more")
-    from ..station import min_capture_steps
     if args.steps < min_capture_steps():
         raise UsageError(f"--steps {args.steps}: the fit needs at least {min_capture_steps()} turntable steps "
                          f"to cover the circle (default 36)")
+    if args.steps > 3600:
+        raise UsageError(f"--steps {args.steps}: at most 3600 turntable steps (default 36)")
+    if not 0 <= args.stage_settle <= 600:
+        raise UsageError(f"--stage-settle {args.stage_settle}: must be within 0..600 seconds")
+    if not 0 <= args.replug_wait <= 86400:
+        raise UsageError(f"--replug-wait {args.replug_wait}: must be within 0..86400 seconds")
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from ..report import station_report
+
+    _check_calibrate_args(args)
+    fixtures, station = _fixtures(args)
+    limits = _limits(args.limits or station.get("limits"))
     out_dir = Path(args.out)
+    check_output_dir(out_dir, "--out", names=("station-summary.html",))  # before any board is calibrated
+    db = args.db or station.get("db") or DEFAULT_DB_URL
+    store = _store(db)
     settings_kw = {"station_id": args.station_id or station.get("station_id", "station"),
                    "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps}
     outcomes: list = []
@@ -272,12 +284,16 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 
 def cmd_results(args: argparse.Namespace) -> int:
-    store = _store(args.db or DEFAULT_DB_URL)
+    if args.limit is not None and args.limit < 1:
+        raise UsageError(f"--limit {args.limit}: must be 1 or more")
+    for flag, path in (("--csv", args.csv), ("--report", args.report)):
+        if path:
+            check_output(path, flag)
+    store = _store(args.db or DEFAULT_DB_URL, must_exist=True)  # a typo must not become an empty database
     try:
         runs = store.runs(serial=args.serial, verdict=args.verdict, station=args.station_id, limit=args.limit)
         if args.csv:
-            from ..output import write_atomic
-            write_atomic(Path(args.csv), runs_to_csv(runs))
+            write_atomic(Path(args.csv), runs_to_csv(runs), "--csv")
         summary = summarise(runs)
         if args.report:
             from ..report import station_report
