@@ -31,6 +31,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from .progress import progress_event
+
 EXIT_BAD_PATH = 2  # the path cannot be an output: a folder, a device, a missing parent folder
 EXIT_IO = 3  # permission denied, read-only file system, disk full
 
@@ -193,6 +195,7 @@ def write_atomic(path: str | os.PathLike[str], data: str | bytes, flag: str = ""
             os.fsync(fd)
         finally:
             os.close(fd)
+        progress_event("write", target.name)  # the kill harness may stop us here: the old file must stand
         os.replace(tmp, target)
     except BaseException as exc:
         try:

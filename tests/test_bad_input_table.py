@@ -10,6 +10,8 @@ import pytest
 
 from bench.cli import main
 
+from . import bad_input_cases
+
 TABLE = Path(__file__).resolve().parents[1] / "docs" / "bad-input.md"
 
 
@@ -112,20 +114,44 @@ def _argv(name: str, tmp_path) -> list[str]:
 
 
 def test_the_table_is_complete() -> None:
-    assert len(ROWS) >= 20
+    assert len(ROWS) >= 50
     kinds = {name.split(":")[0] for name in ROWS}
     assert kinds == {"port", "URL parameter", "profile", "limits", "capture file", "calibration file",
-                     "database URL", "stage reply"}
+                     "database URL", "stage reply", "number", "file", "output path", "simulator endpoint",
+                     "interrupted"}
+    sections = re.findall(r"^## (.+)$", TABLE.read_text(), flags=re.M)
+    assert sections[:3] == ["Ports", "Numbers", "Files"] and "Output paths" in sections
+
+
+@pytest.fixture
+def _processes():
+    yield
+    bad_input_cases.stop_processes()
 
 
 @pytest.mark.parametrize("name", sorted(ROWS))
-def test_row(name: str, tmp_path, capsys, monkeypatch) -> None:
+def test_row(name: str, tmp_path, capsys, monkeypatch, _processes) -> None:
     monkeypatch.delenv("COMPASS_PORT", raising=False)
+    monkeypatch.chdir(tmp_path)  # nothing a row writes by default (a results database) lands in the tree
     fragment, code = ROWS[name]
-    argv = _argv(name, tmp_path)
-    got = main(argv)
-    err = capsys.readouterr().err
+    made = bad_input_cases.case(name, tmp_path, monkeypatch)
+    argv, after = made if made is not None else (_argv(name, tmp_path), None)
+    if callable(argv):
+        got, out, err = argv()
+    else:
+        capsys.readouterr()  # what preparing the case printed is not the row's output
+        got = main(argv)
+        out, err = capsys.readouterr()
     assert got == code, (argv, err)
-    errors = [line for line in err.splitlines() if "error" in line]
-    assert errors and "Traceback" not in err
-    assert re.search(re.escape(fragment), errors[0]), (fragment, err)
+    assert "Traceback" not in err and "internal error" not in err, err
+    said = [line for line in err.splitlines() if "error" in line or "notice" in line or "interrupted" in line]
+    if made is not None:  # issue 18's rows: exactly one line, on stderr or (mock-control's answers) stdout
+        said = said or [line for line in out.splitlines() if line.strip()]
+        if code != 0:
+            assert len(said) == 1, err
+    assert said, err
+    assert re.search(re.escape(fragment), said[0]), (fragment, err, out)
+    if "secret" in " ".join(argv if isinstance(argv, list) else []):
+        assert "secret" not in out + err
+    if after is not None:
+        after()

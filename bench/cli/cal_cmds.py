@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..output import check_output
-from ..progress import ProgressBar
+from ..progress import ProgressBar, progress_event
 from .context import EXIT_OK, UsageError, board_record, emit, load_cal_file, open_from_args, open_stage
 
 
@@ -124,14 +124,15 @@ def _check_magnitude(field: np.ndarray, name: str) -> None:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from ..calibration import record_from_fit
-    from ..fit import FitRefused, fit_capture
     from firmware_protocol.calibration import CalibrationRecordError
 
+    from ..calibration import record_from_fit
+    from ..fit import FitRefused, fit_capture
     from ..output import write_atomic
     if args.out:
         check_output(args.out, "--out")
     capture = _read_capture(args.file)
+    progress_event("fit", "read")
     expected = None if args.expected_field is None else _finite(args.expected_field, "--expected-field")
     if expected is not None and expected <= 0:
         raise UsageError(f"--expected-field {expected}: must be positive, in the file's unit")
@@ -147,6 +148,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.file}: {exc}") from None
     except CalibrationRecordError as exc:
         raise UsageError(f"{args.file}: the fit gives no usable calibration: {exc}") from None
+    progress_event("fit", "fitted")
     data = record.to_json_dict()
     if capture.ignored_columns:
         data["report"]["ignored_columns"] = list(capture.ignored_columns)

@@ -1,0 +1,274 @@
+"""The bad-input rows of issue 18 (numbers, files, calibrations, databases, output paths, simulator
+endpoints, interrupted work): how each is produced, and what must be left untouched after it.
+
+Each case takes pytest's tmp_path and returns (argv, after): argv for bench.cli.main (or a callable
+returning (code, out, err) for a case that must run in another process), after() checks the files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import stat
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+Case = tuple[Any, Callable[[], None] | None]
+
+
+def capture_file(directory: Path, name: str = "capture.csv", scale: float = 1.0) -> Path:
+    """A 72-point capture of a slightly elliptic, offset circle with its known headings."""
+    lines = ["x,y,heading_deg"]
+    for i in range(72):
+        heading = i * 5.0
+        a = math.radians(heading)
+        lines.append(f"{scale * (3.0 + 20.0 * math.cos(a))!r},{scale * (-1.0 - 19.0 * math.sin(a))!r},{heading!r}")
+    path = directory / name
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def cal_file(directory: Path, matrix: list[list[float]] | None = None) -> Path:
+    from bench.cli import main
+    cal = directory / "cal.json"
+    assert main(["fit", str(capture_file(directory)), "--out", str(cal), "--json"]) == 0
+    if matrix is not None:
+        data = json.loads(cal.read_text())
+        data["matrix"] = matrix
+        cal.write_text(json.dumps(data))
+    return cal
+
+
+def _unchanged(path: Path) -> Callable[[], None]:
+    before = path.read_bytes()
+    mode = os.stat(path).st_mode
+
+    def check() -> None:
+        assert path.read_bytes() == before and os.stat(path).st_mode == mode, f"{path} was changed"
+    return check
+
+
+def _absent(*paths: Path) -> Callable[[], None]:
+    def check() -> None:
+        for path in paths:
+            assert not os.path.lexists(path), f"{path} was created"
+    return check
+
+
+def _kind_kept(path: Path, test: Callable[[int], bool]) -> Callable[[], None]:
+    def check() -> None:
+        assert test(os.lstat(path).st_mode), f"{path} is no longer what it was"
+    return check
+
+
+def _mock_tcp() -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([sys.executable, "-m", "bench", "mock", "--tcp", "127.0.0.1:0"], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    assert proc.stdout is not None
+    proc.stdout.readline()
+    control = proc.stdout.readline().strip().split(" ", 1)[1]
+    _LIVE.append(proc)
+    return proc, control
+
+
+_LIVE: list[subprocess.Popen] = []
+
+
+def stop_processes() -> None:
+    while _LIVE:
+        proc = _LIVE.pop()
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+# --- numbers -------------------------------------------------------------------------------------
+
+def _numbers(name: str, tmp: Path) -> Case:
+    db = f"sqlite:///{tmp / 'r.sqlite'}"
+    argv = {
+        "number: too few calibrate steps": ["calibrate", "--port", "mock://", "--stage", "mock", "--steps", "0",
+                                            "--out", str(tmp / "rep"), "--db", db],
+        "number: negative capture interval": ["capture", "--port", "mock://", "--free", "--interval", "-1",
+                                              "--csv", str(tmp / "c.csv")],
+        "number: negative stage settling": ["calibrate", "--port", "mock://", "--stage", "mock", "--stage-settle",
+                                            "-1", "--out", str(tmp / "rep"), "--db", db],
+        "number: infinite timeout": ["info", "--port", "mock://", "--timeout", "inf"],
+        "number: unknown field unit": ["fit", str(capture_file(tmp)), "--unit", "furlongs"],
+        "number: tumble without --free": ["capture", "--port", "mock://", "--stage", "mock", "--tumble-deg", "30",
+                                          "--csv", str(tmp / "c.csv")],
+        "number: negative results limit": ["results", "--db", db, "--limit", "-1"],
+        "number: period below the board's minimum (legal, with a notice)": [
+            "stream", "--port", "mock://", "--seconds", "0.2", "--period-us", "1"],
+    }.get(name)
+    if argv is not None:
+        return argv, _absent(tmp / "c.csv", tmp / "rep", tmp / "r.sqlite")
+    assert name == "number: declination and place together", name
+    return ["apply", str(capture_file(tmp)), "--cal", str(cal_file(tmp)), "--lat", "50", "--lon", "10",
+            "--declination", "3"], None
+
+
+# --- files and calibrations ------------------------------------------------------------------------
+
+def _files(name: str, tmp: Path) -> Case:
+    if name == "file: a non-ASCII name (legal)":
+        return ["fit", str(capture_file(tmp, "cäpture Ω.csv"))], None
+    if name == "file: values of 1e200":
+        return ["fit", str(capture_file(tmp, scale=1e199))], None
+    if name == "file: nvm_file is not an NVM image":
+        notes = tmp / "notes.txt"
+        notes.write_text("my notes, not an NVM image\n")
+        return ["info", "--port", f"mock://?nvm_file={notes}"], _unchanged(notes)
+    if name == "calibration file: a singular matrix":
+        cal = cal_file(tmp, [[1, 1, 0], [1, 1, 0], [0, 0, 1]])
+        return ["heading", "--port", "mock://", "--cal", str(cal), "--count", "1"], _unchanged(cal)
+    assert name == "calibration file: a 1e308 matrix", name
+    cal = cal_file(tmp, [[1e308, 0, 0], [0, 1e308, 0], [0, 0, 1]])
+    return ["apply", str(capture_file(tmp)), "--cal", str(cal)], _unchanged(cal)
+
+
+# --- databases -------------------------------------------------------------------------------------
+
+def _databases(name: str, tmp: Path) -> Case:
+    if name == "database URL: SQLite file missing":
+        return ["results", "--db", f"sqlite:///{tmp / 'typo.sqlite'}"], _absent(tmp / "typo.sqlite")
+    url = {"database URL: password in the query": "postgresql://u@127.0.0.1:1/db?password=secret",
+           "database URL: malformed, with a password": "postgresql://u:secret@[127.0.0.1/db"}[name]
+    return ["results", "--db", url], None
+
+
+# --- output paths ----------------------------------------------------------------------------------
+
+def _read_only_run(tmp: Path) -> Any:
+    """fit --out into a folder the user cannot write: as this user, or as 'nobody' when we are root."""
+    if os.geteuid() != 0:
+        ro = tmp / "ro"
+        ro.mkdir()
+        os.chmod(ro, 0o555)
+        return ["fit", str(capture_file(tmp)), "--out", str(ro / "cal.json")], _absent(ro / "cal.json")
+    if shutil.which("setpriv") is None:
+        import pytest
+        pytest.skip("running as root without setpriv: no unprivileged user to try a read-only folder with")
+    import tempfile
+    base = Path(tempfile.mkdtemp(prefix="compass-ro-"))
+    os.chmod(base, 0o755)
+    ro = base / "ro"
+    ro.mkdir()
+    os.chmod(ro, 0o555)
+    os.chmod(capture_file(base), 0o644)
+
+    def run() -> tuple[int, str, str]:
+        proc = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-m",
+                               "bench", "fit", str(base / "capture.csv"), "--out", str(ro / "cal.json")],
+                              capture_output=True, text=True, timeout=120, cwd=base)
+        return proc.returncode, proc.stdout, proc.stderr
+
+    def after() -> None:
+        assert not (ro / "cal.json").exists()
+        shutil.rmtree(base)
+    return run, after
+
+
+def _output_paths(name: str, tmp: Path) -> Case:
+    if name == "output path: a device":
+        return ["fit", str(capture_file(tmp)), "--out", "/dev/full"], _kind_kept(Path("/dev/full"), stat.S_ISCHR)
+    if name == "output path: a FIFO":
+        fifo = tmp / "fifo.csv"
+        os.mkfifo(fifo)
+        return (["capture", "--port", "mock://", "--stage", "mock", "--csv", str(fifo)],
+                _kind_kept(fifo, stat.S_ISFIFO))
+    if name == "output path: a folder":
+        return ["fit", str(capture_file(tmp)), "--out", str(tmp)], _kind_kept(tmp, stat.S_ISDIR)
+    if name == "output path: a missing folder":
+        return ["stream", "--port", "mock://", "--seconds", "0.2", "--csv", str(tmp / "nope" / "k.csv")], \
+            _absent(tmp / "nope")
+    if name == "output path: a symlink to a device":
+        from bench.results import ResultsStore
+        ResultsStore(f"sqlite:///{tmp / 'r.sqlite'}").close()
+        link = tmp / "runs.csv"
+        link.symlink_to("/dev/null")
+        return (["results", "--db", f"sqlite:///{tmp / 'r.sqlite'}", "--csv", str(link)],
+                _kind_kept(link, stat.S_ISLNK))
+    if name == "output path: characterise into a file":
+        target = tmp / "report"
+        target.write_text("a file\n")
+        return ["characterise", "--port", "mock://", "--out", str(target)], _unchanged(target)
+    if name == "output path: calibrate into a missing folder":
+        return (["calibrate", "--port", "mock://", "--stage", "mock", "--out", str(tmp / "nope" / "reports"),
+                 "--db", f"sqlite:///{tmp / 'r.sqlite'}"], _absent(tmp / "nope", tmp / "r.sqlite"))
+    if name == "output path: a read-only folder":
+        return _read_only_run(tmp)
+    assert name == "output path: the port fails first", name
+    csv = tmp / "k.csv"
+    csv.write_text("the user's earlier stream\n")
+    return ["stream", "--port", "/dev/ttyNOPE", "--csv", str(csv)], _unchanged(csv)
+
+
+# --- simulator endpoints ---------------------------------------------------------------------------
+
+def _endpoints(name: str, tmp: Path) -> Case:
+    if name == "simulator endpoint: a name that is not loopback":
+        return ["mock", "--tcp", "127.example.invalid:0"], None
+    if name == "simulator endpoint: nothing listening":
+        import socket
+        probe = socket.socket()
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        probe.close()
+        return ["mock-control", f"127.0.0.1:{port}", "ping"], None
+    proc, control = _mock_tcp()
+    words = {"simulator endpoint: a NaN field": ["field", "nan", "0", "0"],
+             "simulator endpoint: a huge sensitivity": ["set", "sensitivity_scale", "1e308"]}[name]
+
+    def still_serving() -> None:
+        from bench.cli import main
+        assert proc.poll() is None, "the simulator died"
+        assert main(["mock-control", control, "ping"]) == 0
+    return ["mock-control", control, *words], still_serving
+
+
+# --- interrupted work -----------------------------------------------------------------------------
+
+def _interrupted(name: str, tmp: Path, monkeypatch: Any) -> Case:
+    if name == "interrupted: a power cut planned past the write (legal)":
+        return ["cal", "write", str(cal_file(tmp)), "--port", "mock://?power_cut_at_byte=100000"], None
+    assert name == "interrupted: Ctrl-C during stream --csv", name
+    from bench import progress
+    monkeypatch.setattr(progress, "_events", 0)
+    monkeypatch.setenv("COMPASS_KILL_AT_EVENT", "3")  # SIGINT to ourselves at the 3rd progress event: Ctrl-C
+    csv = tmp / "k.csv"
+    csv.write_text("old\n")
+
+    def whole() -> None:
+        lines = csv.read_text().splitlines()
+        assert lines[0].startswith("counter,") and len(lines) > 10
+        assert len({line.count(",") for line in lines}) == 1, "a torn line"
+        assert not (tmp / "k.csv.partial").exists()
+    return ["stream", "--port", "mock://", "--seconds", "30", "--csv", str(csv)], whole
+
+
+def case(name: str, tmp: Path, monkeypatch: Any) -> Case | None:
+    group = name.split(":")[0]
+    if group == "number":
+        return _numbers(name, tmp)
+    if group == "file" or name.startswith("calibration file: a singular") or name.startswith(
+            "calibration file: a 1e308"):
+        return _files(name, tmp)
+    if name.startswith("database URL: ") and name in ("database URL: SQLite file missing",
+                                                      "database URL: password in the query",
+                                                      "database URL: malformed, with a password"):
+        return _databases(name, tmp)
+    if group == "output path":
+        return _output_paths(name, tmp)
+    if group == "simulator endpoint":
+        return _endpoints(name, tmp)
+    if group == "interrupted":
+        return _interrupted(name, tmp, monkeypatch)
+    return None

@@ -1,0 +1,88 @@
+"""A database password never leaves the command line it was given on (issue 18): not in a message,
+a report, a JSON line, an exported CSV or a stored record, in whatever form the URL carries it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from bench.cli import main
+from bench.results import redact_url
+
+SECRET = "s3cr3t-Pa55"
+
+
+@pytest.mark.parametrize("url, shown", [
+    (f"postgresql://u:{SECRET}@127.0.0.1:5432/db", "postgresql://u:***@127.0.0.1:5432/db"),
+    (f"postgresql://u@127.0.0.1:5432/db?password={SECRET}", "postgresql://u@127.0.0.1:5432/db?password=***"),
+    (f"postgresql://u@h/db?sslmode=require&PASSWORD={SECRET}", "postgresql://u@h/db?sslmode=require&PASSWORD=***"),
+    (f"postgresql://u:{SECRET}@[127.0.0.1/db", "postgresql://(a malformed URL, not shown)"),
+    (f"postgresql://u:{SECRET}@127.0.0.1:notaport/db", "postgresql://(a malformed URL, not shown)"),
+    (f"host=127.0.0.1 password={SECRET} dbname=x", "host=127.0.0.1 password=*** dbname=x"),
+    (f"host=127.0.0.1 password='{SECRET} x' dbname=x", "host=127.0.0.1 password=*** dbname=x"),
+    ("sqlite:///results.sqlite", "sqlite:///results.sqlite"),
+])
+def test_redact_url_hides_every_form_of_password(url: str, shown: str) -> None:
+    assert redact_url(url) == shown
+
+
+def _secret_urls(base: str) -> list[str]:
+    """The same database with the password in each place a URL can carry one."""
+    scheme, _, rest = base.partition("://")
+    userinfo, _, hostpart = rest.rpartition("@")
+    return [f"{scheme}://{userinfo}:{SECRET}@{hostpart}", f"{base}?password={SECRET}"]
+
+
+def _everything_written(folder: Path) -> str:
+    return "\n".join(p.read_bytes().decode("utf-8", "replace") for p in sorted(folder.rglob("*")) if p.is_file())
+
+
+@pytest.mark.parametrize("url", [
+    f"postgresql://nobody:{SECRET}@127.0.0.1:1/x",
+    f"postgresql://nobody@127.0.0.1:1/x?password={SECRET}",
+    f"postgresql://nobody:{SECRET}@[127.0.0.1/x",
+    f"postgresql://nobody@127.0.0.1:1/x?password={SECRET}&bogus_option=1",
+    f"password={SECRET} host=127.0.0.1",
+])
+@pytest.mark.parametrize("command", ["results", "calibrate", "station"])
+def test_no_message_shows_the_password(url: str, command: str, tmp_path, capsys) -> None:
+    if command == "results":
+        argv = ["results", "--db", url, "--json"]
+    elif command == "calibrate":
+        argv = ["calibrate", "--port", "mock://", "--stage", "mock", "--db", url, "--out", str(tmp_path / "r")]
+    else:
+        station = tmp_path / "station.toml"
+        station.write_text(f"db = {json.dumps(url)}\n[[fixture]]\nport = \"mock://\"\nstage = \"mock\"\n")
+        argv = ["calibrate", "--station", str(station), "--out", str(tmp_path / "r")]
+    code = main(argv)
+    out, err = capsys.readouterr()
+    assert code == 2 and err.startswith("compass-bench: error: --db "), err
+    assert SECRET not in out + err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("db_url", ["postgresql"], indirect=True)  # a SQLite URL carries no password
+def test_nothing_a_station_writes_holds_the_password(db_url, tmp_path, capsys) -> None:
+    for i, url in enumerate(_secret_urls(db_url)):  # the test server trusts: the password is carried, not checked
+        reports = tmp_path / f"reports{i}"
+        code = main(["calibrate", "--port", "mock://?profile=typical", "--stage", "mock", "--db", url, "--out",
+                     str(reports), "--boards", "2", "--json"])
+        out, err = capsys.readouterr()
+        assert code == 0, err
+        code = main(["results", "--db", url, "--json", "--csv", str(tmp_path / f"runs{i}.csv"), "--report",
+                     str(tmp_path / f"summary{i}.html")])
+        out2, err2 = capsys.readouterr()
+        assert code == 0, err2
+        assert SECRET not in out + err + out2 + err2
+        assert len(json.loads(out2)["runs"]) == 2 * (i + 1)
+    written = _everything_written(tmp_path)
+    assert "<html>" in written and SECRET not in written
+    import psycopg
+    with psycopg.connect(db_url) as conn:  # every stored text column of every table
+        tables = [r[0] for r in conn.execute(
+            "SELECT table_name FROM information_schema.tables WHERE table_schema = 'public'")]
+        for table in tables:
+            for row in conn.execute(f'SELECT * FROM "{table}"'):
+                assert SECRET not in repr(row), table
