@@ -8,7 +8,6 @@ import random
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -229,20 +228,22 @@ def test_schema_migrates_from_version_1(tmp_path) -> None:
     assert store.schema_version == SCHEMA_VERSION
 
 
-def _kill_run(db: str, out_dir: Path, boards: int, delay: float) -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "calibrate", "--port",
-                             "mock://?profile=typical&seed={n}", "--stage", "mock", "--boards", str(boards),
-                             "--db", db, "--out", str(out_dir), "--json"], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    time.sleep(delay)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=10)
+def _kill_run(db: str, out_dir: Path, boards: int, at_event: int) -> None:
+    """SIGKILL at a progress event (bench/progress.py's kill hook), not after a wall-clock delay: the
+    moment is the same on a loaded machine."""
+    import os
+    env = {**os.environ, "COMPASS_KILL_AT_EVENT": str(at_event), "COMPASS_KILL_SIGNAL": "KILL"}
+    proc = subprocess.run([sys.executable, "-m", "bench.cli", "calibrate", "--port",
+                           "mock://?profile=typical&seed={n}", "--stage", "mock", "--boards", str(boards),
+                           "--db", db, "--out", str(out_dir), "--json"], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL, env=env, timeout=300)
+    assert proc.returncode == -signal.SIGKILL
 
 
 def test_sigkill_at_random_moments_loses_no_completed_record(tmp_path, db_url) -> None:
     rng = random.Random(1)
-    for _attempt in range(4):
-        _kill_run(db_url, tmp_path, 12, rng.uniform(1.0, 4.0))
+    for _attempt in range(4):  # a board is some 55 events: past the first, before the twelfth
+        _kill_run(db_url, tmp_path, 12, rng.randint(60, 400))
     store = ResultsStore(db_url)
     runs = store.runs()
     assert runs, "no board finished before the kills: the test did not exercise anything"
