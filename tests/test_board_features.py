@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers import DeviceError
+from drivers import CompassError, DeviceError
 from firmware_protocol import messages as m
 from firmware_protocol import storage
 
@@ -74,8 +74,12 @@ def test_calibration_write_read_erase_and_generations(clock, link) -> None:
 
 def test_calibration_record_too_large_is_refused_before_writing(clock, link) -> None:
     board, _ = open_sim("mock://?profile=ideal", clock=clock, link=link)
-    with pytest.raises(Exception, match="1..1008"):
+    requests = board.transport.stats.requests
+    with pytest.raises(CompassError, match=r"2000 bytes; this board holds 1\.\.1008") as refused:
         board.cal_write(bytes(2000), record_format=1)
+    assert type(refused.value) is CompassError  # the host's refusal, not the board's (DeviceError) or a link's
+    assert board.transport.stats.requests == requests  # nothing was sent
+    assert board.cal_read() is None
 
 
 def test_commit_with_a_wrong_crc_keeps_the_old_record(clock, link) -> None:
@@ -89,6 +93,11 @@ def test_commit_with_a_wrong_crc_keeps_the_old_record(clock, link) -> None:
     assert board.cal_read() == (1, b"good")
 
 
-def test_ping_echo_and_round_trip(clock, link) -> None:
-    board, _ = open_sim("mock://", clock=clock, link=link)
-    assert board.ping(b"\x00\x01\x00") >= 0.0
+@pytest.mark.parametrize("baud", [9600, 115200])
+def test_ping_round_trip_is_the_echo_on_the_line(clock, baud: int) -> None:
+    board, _ = open_sim(f"mock://?line_baud={baud}", clock=clock)
+    # the echo frame (PROTOCOL.md §2): 7 header + 3 payload + 2 CRC = 12 bytes, COBS adds 1, the delimiter 1:
+    # 14 bytes of 10 bits (8N1): 14.583 ms at 9600 baud, 1.215 ms at 115200
+    line_s = 14 * 10 / baud
+    rtt = board.ping(b"\x00\x01\x00")
+    assert line_s <= rtt <= line_s + 1e-3  # the line time, plus at most a millisecond of the board's work

@@ -74,7 +74,8 @@ def test_capture_fit_store_and_use(tmp_path, capsys) -> None:
     assert record["model"] == "REFERENCE_ANGLE" and record["report"]["gates"]
     code, _, err = run(capsys, "cal", "write", str(cal_path), "--port", port)
     assert code == 0, err
-    code, out, _ = run(capsys, "cal", "show", "--port", port, "--json")
+    code, out, err = run(capsys, "cal", "show", "--port", port, "--json")
+    assert code == 0, err
     assert json.loads(out)["model"] == "REFERENCE_ANGLE"
 
     truth = simulation_for_url(port.split("&nvm_file")[0])
@@ -86,15 +87,19 @@ def test_capture_fit_store_and_use(tmp_path, capsys) -> None:
             reading = json.loads(line)
             assert reading["calibration"] == "board"
             assert abs((reading["heading_deg"] - heading + 180) % 360 - 180) < 0.1
-        code, out, _ = run(capsys, "heading", "--port", sim_port, "--count", "1", "--json", "--raw")
+        code, out, err = run(capsys, "heading", "--port", sim_port, "--count", "1", "--json", "--raw")
+        assert code == 0, err
         raw = json.loads(out)
         assert raw["calibration"] == "none"
     assert np.linalg.norm(truth.params.hard_iron_a_per_m) > 0.5  # a board that needed it
 
-    code, out, _ = run(capsys, "heading", "--port", port, "--count", "1", "--json", "--cal", str(cal_path))
+    code, out, err = run(capsys, "heading", "--port", port, "--count", "1", "--json", "--cal", str(cal_path))
+    assert code == 0, err
     assert json.loads(out)["calibration"] == f"file {cal_path}"
-    code, _, _ = run(capsys, "cal", "erase", "--port", port)
-    code, out, _ = run(capsys, "cal", "show", "--port", port, "--json")
+    code, _, err = run(capsys, "cal", "erase", "--port", port)
+    assert code == 0, err
+    code, out, err = run(capsys, "cal", "show", "--port", port, "--json")
+    assert code == 0, err
     assert json.loads(out)["calibration"] is None
 
 
@@ -114,8 +119,9 @@ def test_apply_adds_true_heading_with_a_declination(tmp_path, capsys) -> None:
     for p, row in zip(psi, lines):
         assert abs((row["heading_deg"] - p + 180) % 360 - 180) < 1e-6
         assert row["true_heading_deg"] == pytest.approx((p + 4.5) % 360, abs=1e-6)
-    code, out, _ = run(capsys, "apply", str(csv_path), "--cal", str(cal), "--lat", "53.55", "--lon", "10",
-                       "--date", "2026-12-14", "--json")
+    code, out, err = run(capsys, "apply", str(csv_path), "--cal", str(cal), "--lat", "53.55", "--lon", "10",
+                         "--date", "2026-12-14", "--json")
+    assert code == 0, err
     first = json.loads(out.splitlines()[0])
     assert first["true_heading_deg"] == pytest.approx(4.34, abs=0.05)
 
@@ -181,11 +187,13 @@ def test_bad_calibration_file_for_heading(tmp_path, capsys) -> None:
 
 
 def test_budget_and_declination_json(capsys) -> None:
-    code, out, _ = run(capsys, "budget", "--offset-pct", "1", "--ds-pct", "10", "--beta-deg", "1", "--json")
+    code, out, err = run(capsys, "budget", "--offset-pct", "1", "--ds-pct", "10", "--beta-deg", "1", "--json")
+    assert code == 0, err
     result = json.loads(out)
     assert result["terms"]["sensitivity"] == pytest.approx(2.73, abs=0.005)
-    code, out, _ = run(capsys, "declination", "--lat", "-80", "--lon", "240", "--date", "2027.5", "--alt-km",
-                       "100", "--json")
+    code, out, err = run(capsys, "declination", "--lat", "-80", "--lon", "240", "--date", "2027.5", "--alt-km",
+                         "100", "--json")
+    assert code == 0, err
     data = json.loads(out)
     assert data["declination_deg"] == pytest.approx(67.93, abs=0.01)
     assert {"inclination_deg", "total_intensity_nt", "horizontal_intensity_nt"} <= data.keys()

@@ -9,16 +9,31 @@ import pytest
 
 from bench.characterise import characterise
 from bench.cli import main
-from mocks.config import parse_mock_url
-from mocks.physics import draw_parameters
 from mocks.stage import SimulatedStage
 
+from . import oracle
 from .conftest import open_sim
 
 
-def _truth(url: str) -> dict:
-    config = parse_mock_url(url)[1]
-    return draw_parameters(config).characterisation_keys(config["preamp_gain"])
+def _truth(parameters: dict, nominal: oracle.Board) -> dict:
+    """The figures characterisation must find, from AN00022's chain (tests/oracle.py) applied to the
+    board's true parameters (`mock --describe`): what a host sees through the board's nominal gain."""
+    true = oracle.Board.from_describe(parameters)
+    out: dict = {"sensitivity_tempco_pct_per_k": parameters["sensitivity_tempco_pct_per_k"]}
+    for i, axis in enumerate(("x", "y")):
+        out[f"offset_{axis}_mv_per_v"] = oracle.host_offset_mv_per_v(true, nominal, i)
+        out[f"bridge_to_adc_{axis}_mv_per_v_per_ka_per_m"] = \
+            oracle.host_sensitivity_mv_per_v_per_ka_per_m(true, nominal, i)
+        out[f"noise_{axis}_a_per_m"] = parameters["noise_a_per_m"]
+    s_x, s_y = out["bridge_to_adc_x_mv_per_v_per_ka_per_m"], out["bridge_to_adc_y_mv_per_v_per_ka_per_m"]
+    out["delta_s_pct"] = (s_y / s_x - 1.0) * 100.0  # the note's Delta S / S between the channels (eq. 7)
+    return out
+
+
+def _describe(url: str, capsys) -> dict:
+    assert main(["mock", "--describe", url, "--json"]) == 0
+    described: dict = json.loads(capsys.readouterr().out)
+    return described
 
 
 @pytest.mark.parametrize("url", [
@@ -26,10 +41,10 @@ def _truth(url: str) -> dict:
     "mock://?profile=typical&seed=8&temperature_ramp_c_per_s=1",
     "mock://?profile=worst&seed=5&temperature_ramp_c_per_s=1",
 ])
-def test_characterisation_recovers_the_true_parameters(url: str) -> None:
+def test_characterisation_recovers_the_true_parameters(url: str, capsys) -> None:
     board, sim = open_sim(url)
     result = characterise(board).figures
-    truth = _truth(url)
+    truth = _truth(_describe(url, capsys)["parameters"], oracle.Board.nominal(board.info))
     for axis in ("x", "y"):
         assert result[f"offset_{axis}_mv_per_v"] == pytest.approx(truth[f"offset_{axis}_mv_per_v"], abs=0.02)
         key = f"bridge_to_adc_{axis}_mv_per_v_per_ka_per_m"
@@ -69,7 +84,12 @@ def test_the_report_holds_every_figure_and_plot(tmp_path, capsys) -> None:
 
 
 def test_describe_uses_the_same_keys(capsys) -> None:
-    main(["mock", "--describe", "mock://?profile=worst&seed=1", "--json"])
-    truth = json.loads(capsys.readouterr().out)
+    url = "mock://?profile=worst&seed=1"
+    truth = _describe(url, capsys)
     assert {"offset_x_mv_per_v", "bridge_to_adc_x_mv_per_v_per_ka_per_m", "sensitivity_tempco_pct_per_k",
             "noise_y_a_per_m", "beta_deg", "delta_s_pct"} <= truth.keys()
+    # and its derived figures are the chain's: the bridge-to-ADC sensitivity through the nominal gain of 100
+    board, _ = open_sim(url)
+    expected = _truth(truth["parameters"], oracle.Board.nominal(board.info))
+    for key in ("bridge_to_adc_x_mv_per_v_per_ka_per_m", "bridge_to_adc_y_mv_per_v_per_ka_per_m", "delta_s_pct"):
+        assert truth[key] == pytest.approx(expected[key], rel=1e-9), key

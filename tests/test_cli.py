@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -17,6 +17,8 @@ import pytest
 from bench.cli import EXIT_DEVICE, EXIT_LINK, EXIT_PROTOCOL, EXIT_TIMEOUT, EXIT_USAGE, main
 from firmware_protocol import messages as m
 from firmware_protocol.framing import Frame, FrameDecoder
+
+from . import oracle
 
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -44,18 +46,21 @@ def test_port_after_the_command_and_from_the_environment(capsys, monkeypatch) ->
 def test_read_json_flip_cancels_the_offset(capsys) -> None:
     url = "mock://?profile=typical&seed=9&noise_a_per_m=0"
     from mocks import simulation_for_url
-    truth = simulation_for_url(url)
+    sim = simulation_for_url(url)
+    true, sensed = oracle.true_board(sim), oracle.field_along_sensors(sim)
+    code, out, err = run(capsys, "info", "--port", url, "--json")
+    assert code == 0, err
+    nominal = oracle.Board.nominal(json.loads(out))  # Table 1's 16 (mV/V)/(kA/m) and the board's IDENTIFY
     code, out, err = run(capsys, "read", "--port", url, "--json")
     assert code == 0, err
     data = json.loads(out)
     for i, name in enumerate(("x", "y")):
         axis = data["axes"][name]
-        expected = truth.params.offset_mv_per_v[i] * truth.params.preamp_gain[i] / 100.0
-        assert axis["offset_mv_per_v"] == pytest.approx(expected, abs=2e-4)
-        field = truth.true_field_at_sensors()[i] * (1 + (truth.params.delta_s_pct / 100 if i else 0)) * \
-            truth.params.preamp_gain[i] / 100.0
-        assert axis["field_a_per_m"] == pytest.approx(field, abs=0.02)
-    code, out, _ = run(capsys, "read", "--port", url, "--json", "--no-flip")
+        assert axis["offset_mv_per_v"] == pytest.approx(oracle.host_offset_mv_per_v(true, nominal, i), abs=2e-4)
+        assert axis["field_a_per_m"] == pytest.approx(oracle.host_field_a_per_m(true, nominal, i, sensed[i]),
+                                                      abs=0.02)
+    code, out, err = run(capsys, "read", "--port", url, "--json", "--no-flip")
+    assert code == 0, err
     raw = json.loads(out)
     assert raw["flip"] is False and "level_mv_per_v" in raw["axes"]["x"]
 
@@ -108,7 +113,8 @@ def test_separate_process_serves_info_and_read(capsys, transport: str) -> None:
         assert first["x"]["field_a_per_m"] == pytest.approx(48 * 0.390731 * 0.866025, abs=0.01)
         address = control.split(" ", 1)[1]
         assert _control(address, "set heading_deg 90") == "ok"
-        code, out, _ = run(capsys, "--port", port, "read", "--json")
+        code, out, err = run(capsys, "--port", port, "read", "--json")
+        assert code == 0, err
         turned = json.loads(out)["axes"]
         assert turned["x"]["field_a_per_m"] == pytest.approx(0.0, abs=0.01)
         assert turned["y"]["field_a_per_m"] == pytest.approx(-48 * 0.390731, abs=0.01)
@@ -159,19 +165,31 @@ def test_no_port_lists_ports_and_shows_the_mock_form(capsys, monkeypatch) -> Non
     assert code == EXIT_USAGE and "serial ports here:" in line and "mock://" in line
 
 
-def test_port_where_nothing_answers_times_out_within_the_deadline(capsys) -> None:
+def test_port_where_nothing_answers_gives_up_after_its_retries(capsys) -> None:
+    """Counted, not timed: what the host wrote to a silent port is one request and its four retries."""
     master, slave = os.openpty()
     try:
         path = os.ttyname(slave)
-        start = time.monotonic()
         code, _, err = run(capsys, "info", "--port", path, "--timeout", "0.1")
-        elapsed = time.monotonic() - start
+        os.set_blocking(master, False)
+        sent = b""
+        while True:
+            try:
+                chunk = os.read(master, 4096)
+            except BlockingIOError:
+                break
+            if not chunk:
+                break
+            sent += chunk
     finally:
         os.close(master)
         os.close(slave)
     assert code == EXIT_TIMEOUT
-    assert "no reply within" in _one_line_error(err)
-    assert elapsed < 3 * (0.1 + 0.04) + 1.0
+    said = re.search(r"no reply within (\d+\.\d+) s \(5 attempts\)", _one_line_error(err))
+    assert said and 0.1 <= float(said[1]) <= 0.2  # --timeout, plus the command's own work time
+    requests = [f for f in FrameDecoder().feed(sent) if isinstance(f, Frame)]
+    assert len(requests) == 5  # PROTOCOL.md §3.3 retries; the driver's default is four, so five attempts
+    assert len({(f.msg_type, f.seq, f.payload) for f in requests}) == 1  # the same request each time
 
 
 @contextmanager
@@ -248,18 +266,21 @@ def test_heading_no_flip_carries_the_offset_flip_does_not(capsys) -> None:
     url = "mock://?profile=typical&seed=21&heading_deg=100&hard_iron_tol_pct=0&soft_iron_tol_pct=0&beta_tol_deg=0"
     from mocks import simulation_for_url
     sim = simulation_for_url(url)
-    true_field = sim.true_field_at_sensors()
-    p = sim.params
+    true, sensed = oracle.true_board(sim), oracle.field_along_sensors(sim)
+    code, out, err = run(capsys, "info", "--port", url, "--json")
+    assert code == 0, err
+    nominal = oracle.Board.nominal(json.loads(out))
     results = {}
     for flag in ([], ["--no-flip"]):
         code, out, err = run(capsys, "heading", "--port", url, "--count", "1", "--json", *flag)
         assert code == 0, err
         results[bool(flag)] = json.loads(out)["field_a_per_m"]
     for i in range(2):
-        gain = p.preamp_gain[i] / 100.0 * p.sensitivity_mv_per_v_per_ka_per_m[i] / 16.0
-        offset_a_per_m = p.offset_mv_per_v[i] * p.preamp_gain[i] / 100.0 / 16.0 * 1000.0
-        assert results[False][i] == pytest.approx(true_field[i] * gain, abs=0.05)
-        assert results[True][i] == pytest.approx(true_field[i] * gain + offset_a_per_m, abs=0.05)
+        field = oracle.host_field_a_per_m(true, nominal, i, sensed[i])
+        offset_a_per_m = true.offset_codes(i) / nominal.codes_per_a_per_m(i)  # without flips the offset stays
+        assert abs(offset_a_per_m) > 1.0  # typical offsets are tens of A/m: the test can tell them apart
+        assert results[False][i] == pytest.approx(field, abs=0.05)
+        assert results[True][i] == pytest.approx(field + offset_a_per_m, abs=0.05)
 
 
 def test_heading_tilt_compensated_on_a_three_axis_board(capsys) -> None:

@@ -14,21 +14,19 @@ from bench.conditioning import (
 )
 from bench.direction import heading_deg
 from bench.feedback import PIController
-from bench.procedures import FeedbackSaturated, OffsetRefresher, codes_per_a_per_m_nominal, measure_feedback, read_field
+from bench.procedures import FeedbackSaturated, OffsetRefresher, measure_feedback, read_field
 from firmware_protocol.messages import Axis
 
+from . import oracle
 from .conftest import open_sim
 
 
-def _true_codes(sim, axis: int, sensed_a_per_m: float) -> tuple[float, float]:
-    """(signal, offset) in ADC codes that the truth says the flipped bridge gives."""
-    p, env = sim.params, sim.env
-    dt = env.temperature_c - 25.0
-    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
-    scale = p.supply_v * p.preamp_gain[axis] / 1000.0 / lsb
-    s = p.sensitivity_mv_per_v_per_ka_per_m[axis] * (1 + p.sensitivity_tempco_pct_per_k / 100 * dt)
-    offset = p.offset_mv_per_v[axis] + p.offset_drift_uv_per_v_per_k[axis] / 1000 * dt
-    return s * sensed_a_per_m / 1000.0 * scale, offset * scale
+def _true_codes(sim, axis: int) -> tuple[float, float]:
+    """(signal, offset) in ADC codes that AN00022's chain (tests/oracle.py) gives for the board's
+    true figures, the field along its sensor and its temperature now (its `describe` and `truth`)."""
+    board, t = oracle.true_board(sim), oracle.temperature_c(sim)
+    sensed = oracle.field_along_sensors(sim)[axis]
+    return board.signal_codes(axis, sensed, t), board.offset_codes(axis, t)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
@@ -37,8 +35,9 @@ def test_flipping_gives_the_true_offset_free_field_and_no_flip_carries_the_offse
     flipped = read_field(board, averaging=64)
     single = read_field(board, averaging=64, flip=False)
     for i in range(2):
-        true_signal, true_offset = _true_codes(sim, i, sim.true_field_at_sensors()[i])
-        noise_codes = 3 * 0.02 / np.sqrt(64) * codes_per_a_per_m_nominal(board.info) + 1.0
+        true_signal, true_offset = _true_codes(sim, i)
+        # 3 sigma of 0.02 A/m noise over 64 conversions, at 128 codes per A/m (tests/test_oracle.py), + 1 code
+        noise_codes = 3 * 0.02 / np.sqrt(64) * 128.0 + 1.0
         assert flipped.signal_code[i] == pytest.approx(true_signal, abs=noise_codes)
         assert flipped.offset_code[i] == pytest.approx(true_offset, abs=noise_codes)
         assert single.signal_code[i] == pytest.approx(true_signal + true_offset, abs=noise_codes)
@@ -56,7 +55,7 @@ def test_offset_refresh_error_grows_with_the_refresh_interval() -> None:
         for k in range(120):
             sim.set_runtime("temperature_c", 10.0 + 0.5 * k)
             signal, _ = refresher.read()
-            truth = _true_codes(sim, 0, sim.true_field_at_sensors()[0])[0]
+            truth = _true_codes(sim, 0)[0]
             diffs.append(signal[0] - truth)
         errors[every_n] = float(np.sqrt(np.mean(np.square(diffs))))
         assert refresher.refreshes == -(-120 // every_n)
@@ -96,8 +95,8 @@ def test_sensitivity_difference_and_beta_from_a_rotation(seed: int) -> None:
     headings = np.arange(0, 360, 5.0)
     vx, vy = _rotation(board, sim, headings)
     p = sim.params
-    true_ratio = (p.sensitivity_mv_per_v_per_ka_per_m[0] * p.preamp_gain[0]) / \
-        (p.sensitivity_mv_per_v_per_ka_per_m[1] * p.preamp_gain[1])
+    truth = oracle.true_board(sim)
+    true_ratio = truth.codes_per_a_per_m(0) / truth.codes_per_a_per_m(1)  # eq. 7: Vx,pp / Vy,pp
     assert sensitivity_ratio_from_rotation(vx, vy) == pytest.approx(true_ratio, rel=2e-3)  # eq. 7 by extremes
     known = fit_rotation(vx, vy, headings)
     free = fit_rotation(vx, vy)

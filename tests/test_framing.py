@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import tracemalloc
 
 from firmware_protocol import messages as m
 from firmware_protocol.framing import MAX_ENCODED_FRAME, Frame, FrameDecoder, FrameError, FrameErrorKind
@@ -64,13 +65,23 @@ def test_corrupted_bytes_never_yield_a_wrong_frame() -> None:
 
 def test_oversized_run_is_dropped_and_memory_stays_bounded() -> None:
     decoder = FrameDecoder()
-    for _ in range(50):
-        assert decoder.feed(b"\x55" * 1000) == []
-        assert decoder.pending <= MAX_ENCODED_FRAME + 1000 or decoder._buffer == bytearray()
-        assert len(decoder._buffer) <= MAX_ENCODED_FRAME
+    run = b"\x55" * 1000
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        for k in range(1, 51):
+            assert decoder.feed(run) == []
+            assert decoder.pending == 1000 * k  # every byte of the run is accounted for, held or dropped
+            held, _ = tracemalloc.get_traced_memory()
+            # 50 kB fed: what the decoder keeps is one frame's worth at most (plus allocator slack)
+            assert held - before <= MAX_ENCODED_FRAME + 2048, f"{held - before} bytes held after {k} kB"
+    finally:
+        tracemalloc.stop()
     out = decoder.feed(b"\x00" + _frames(1)[0])
     assert isinstance(out[0], FrameError) and out[0].kind == FrameErrorKind.OVERSIZE
+    assert out[0].length == 50 * 1000  # reported once, with the whole run
     assert _decoded_seqs(out) == [1]
+    assert decoder.pending == 0
 
 
 def test_idle_delimiters_are_not_errors() -> None:

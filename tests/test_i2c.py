@@ -15,6 +15,7 @@ from firmware_protocol import registers as r
 from firmware_protocol.messages import Axis, Polarity
 from mocks.i2c import bus_for_url
 
+from . import oracle
 from .conftest import open_sim
 
 VECTORS = Path(__file__).parents[1] / "firmware_protocol" / "vectors"
@@ -108,12 +109,10 @@ def test_bit_flips_never_reach_a_reading() -> None:
     assert link.bus.bits_flipped > 50 and link.integrity_errors + link.nacks > 10  # they happened, and were caught
     # and the readings are the physics: the flipped signal is the true field within noise
     reading = noisy.read_flipped(averaging=64)
-    p = sim.params
-    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
+    truth, sensed = oracle.true_board(sim), oracle.field_along_sensors(sim)
     for i in range(2):
-        per = p.sensitivity_mv_per_v_per_ka_per_m[i] / 1e6 * p.supply_v * p.preamp_gain[i] / lsb
-        signal = (reading.set_code[i] - reading.reset_code[i]) / 2
-        assert signal / per == pytest.approx(sim.true_field_at_sensors()[i], abs=0.05)
+        signal = (reading.set_code[i] - reading.reset_code[i]) / 2  # eq. 4
+        assert signal == pytest.approx(truth.signal_codes(i, sensed[i]), abs=0.05 * 128)  # 0.05 A/m
 
 
 def test_random_nacks_are_retried() -> None:

@@ -12,46 +12,42 @@ from firmware_protocol.framing import HeaderFlag
 from mocks.config import MockConfigError, parse_mock_url
 from mocks.physics import draw_parameters
 
+from . import oracle
 from .conftest import open_sim
 
 QUIET = "mock://?profile=typical&noise_a_per_m=0&hysteresis_a_per_m=0&seed=5"
 
 
-def _codes_per_a_per_m(sim, axis: int) -> float:
-    """ADC codes per A/m of sensed field, at 25 degC, from the true parameters."""
-    p = sim.params
-    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
-    return p.sensitivity_mv_per_v_per_ka_per_m[axis] / 1e6 * p.supply_v * p.preamp_gain[axis] / lsb
+# The ideal profile's chain, by hand (tests/test_oracle.py): 1 A/m is 16 * 5 V * 0.001 = 0.08 mV at the
+# bridge, 8 mV after the gain of 100; 24 bits over +/-2.048 V make a code 244.140625 nV: 32768 codes.
+IDEAL_CODES_PER_A_PER_M = 32768.0
 
 
 def test_flipped_signal_is_proportional_to_the_field(link) -> None:
     board, sim = open_sim(QUIET, link=link)
+    truth = oracle.true_board(sim)
     for axis in (0, 1):
         fields = np.array([-60.0, -20.0, 0.0, 15.0, 45.0])
-        signals = []
+        got, expected = [], []
         for h in fields:
             vector = [0.0, 0.0, 0.0]
             vector[axis] = h
             sim.set_field_override(tuple(vector))
-            true_sensed = sim.true_field_at_sensors()[axis]
             reading = board.read_flipped(averaging=8)
             signal, _ = flip_signal(reading.set_code, reading.reset_code)
-            signals.append((signal[axis], true_sensed))
-        got = np.array([s for s, _ in signals])
-        expected = np.array([t for _, t in signals]) * _codes_per_a_per_m(sim, axis)
-        assert np.max(np.abs(got - expected)) <= 0.5 + 1e-9  # within half an LSB of quantisation
+            got.append(signal[axis])
+            expected.append(truth.signal_codes(axis, truth.sensed_a_per_m(axis, vector)))
+        assert np.max(np.abs(np.array(got) - np.array(expected))) <= 0.5 + 1e-9  # half an LSB of quantisation
 
 
 def test_flipped_mean_is_the_bridge_offset(link) -> None:
     board, sim = open_sim(QUIET, link=link)
     reading = board.read_flipped(averaging=8)
     _, offset = flip_signal(reading.set_code, reading.reset_code)
-    p = sim.params
-    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
+    truth = oracle.true_board(sim)
     for axis in (0, 1):
-        expected = p.offset_mv_per_v[axis] / 1000 * p.supply_v * p.preamp_gain[axis] / lsb
-        assert offset[axis] == pytest.approx(expected, abs=0.5)
-        assert abs(p.offset_mv_per_v[axis]) <= 1.5
+        assert offset[axis] == pytest.approx(truth.offset_codes(axis), abs=0.5)
+        assert abs(truth.offset_mv_per_v[axis]) <= 1.5  # Table 1
 
 
 def test_sensitivity_falls_by_0_31_percent_per_kelvin(link) -> None:
@@ -75,8 +71,9 @@ def test_compensation_current_shifts_the_field_by_factor_times_current(link) -> 
     code = info.ma_to_dac_code(0.5)  # 0.5 mA through the x coil
     board.set_compensation(m.Axis.X, code)
     shifted = flip_signal(*_pair(board))[0]
-    current_ma = info.dac_code_to_ma(code)
-    expected_shift = info.coil_field_factor_a_per_m_per_ma[0] * current_ma * _codes_per_a_per_m(sim, 0)
+    truth = oracle.true_board(sim)
+    expected_shift = truth.signal_codes(0, truth.coil_field_a_per_m(0, code))  # eq. 9, then the chain
+    assert expected_shift > 100  # 0.5 mA is 11 A/m: well above quantisation
     assert shifted[0] - base[0] == pytest.approx(expected_shift, abs=1.0)
     assert shifted[1] == pytest.approx(base[1], abs=0.5)  # the y coil carries nothing
     assert board.get_state().dac_codes[0] == code
@@ -117,10 +114,11 @@ def test_flip_reverses_the_signal_not_the_offset(link) -> None:
     up = board.read_raw(averaging=4).level_code[0]
     board.flip(m.Polarity.RESET)
     down = board.read_raw(averaging=4).level_code[0]
-    p = sim.params
-    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
-    offset = p.offset_mv_per_v[0] / 1000 * p.supply_v * p.preamp_gain[0] / lsb
-    assert up - offset == pytest.approx(-(down - offset), abs=1.0)
+    truth = oracle.true_board(sim)
+    expected_up, expected_down = oracle.flip_levels(truth.signal_codes(0, truth.sensed_a_per_m(0, (20.0, 0.0, 0.0))),
+                                                    truth.offset_codes(0))
+    assert up == pytest.approx(expected_up, abs=1.0)
+    assert down == pytest.approx(expected_down, abs=1.0)
 
 
 def test_strong_field_flips_the_sensor_and_leaves_hysteresis_until_the_next_flip(link) -> None:
@@ -143,7 +141,7 @@ def test_noise_matches_its_rms(link) -> None:
     board, sim = open_sim("mock://?profile=ideal&noise_a_per_m=0.5", link=link)
     sim.set_field_override((10.0, 10.0, 0.0))
     values = [board.read_raw(averaging=1).level_code[0] for _ in range(400)]
-    rms_a_per_m = np.std(values) / _codes_per_a_per_m(sim, 0)
+    rms_a_per_m = np.std(values) / IDEAL_CODES_PER_A_PER_M
     assert rms_a_per_m == pytest.approx(0.5, rel=0.15)
 
 
@@ -151,7 +149,7 @@ def test_level_board_reads_h_cos_psi_minus_h_sin_psi(link) -> None:
     board, sim = open_sim("mock://?profile=ideal&heading_deg=30", link=link)
     h = 48.0 * np.cos(np.radians(67.0))
     r = board.read_flipped(averaging=1)
-    signal = flip_signal(r.set_code, r.reset_code)[0] / _codes_per_a_per_m(sim, 0)
+    signal = flip_signal(r.set_code, r.reset_code)[0] / IDEAL_CODES_PER_A_PER_M
     assert signal[0] == pytest.approx(h * np.cos(np.radians(30)), abs=1e-3)
     assert signal[1] == pytest.approx(-h * np.sin(np.radians(30)), abs=1e-3)
 

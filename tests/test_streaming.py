@@ -17,6 +17,7 @@ from firmware_protocol import messages as m
 from firmware_protocol.batch import decode_stream_buffer
 from firmware_protocol.framing import Frame, FrameDecoder
 
+from . import oracle
 from .conftest import open_sim
 
 
@@ -112,8 +113,9 @@ def test_record_stream_counts_loss_against_the_boards_drops(clock) -> None:
     lines = out.getvalue().splitlines()
     assert lines[0].startswith("counter,x_set_code,x_reset_code") and len(lines) == report.samples_received + 1
     fields = [float(line.split(",")[-2]) for line in lines[1:50]]
-    p = sim.params
-    assert np.mean(fields) == pytest.approx(sim.true_field_at_sensors()[0] * p.preamp_gain[0] / 100.0, rel=0.02)
+    expected = oracle.host_field_a_per_m(oracle.true_board(sim), oracle.Board.nominal(board.info), 0,
+                                         oracle.field_along_sensors(sim)[0])
+    assert np.mean(fields) == pytest.approx(expected, rel=0.02)
 
 
 def _full_line_period_us(baud: int) -> int:

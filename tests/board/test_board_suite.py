@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from bench.conditioning import flip_signal
-from bench.procedures import codes_per_a_per_m_nominal
 from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
+
+from .. import oracle
 
 
 def test_identify(compass_board) -> None:
@@ -42,7 +43,8 @@ def test_compensation_current_moves_the_signal(compass_board) -> None:
     compass_board.set_compensation_ma(Axis.X, 0.5)
     moved = flip_signal(*_pair(compass_board))[0]
     compass_board.set_compensation(Axis.X, 0)
-    expected = info.coil_field_factor_a_per_m_per_ma[0] * 0.5 * codes_per_a_per_m_nominal(info)
+    field = info.coil_field_factor_a_per_m_per_ma[0] * 0.5  # eq. 9: the board's field factor times 0.5 mA
+    expected = oracle.Board.nominal(info).signal_codes(0, field)  # Table 1's typical sensitivity
     assert (moved[0] - base[0]) == pytest.approx(expected, rel=0.3)  # within the sensitivity tolerance
     assert compass_board.get_state().dac_codes[0] == 0
 
@@ -101,11 +103,10 @@ def test_reset_is_detected(compass_board) -> None:
 def test_flipped_field_matches_the_truth(compass_board, compass_simulation) -> None:
     r = compass_board.read_flipped(averaging=64)
     signal, _ = flip_signal(r.set_code, r.reset_code)
-    p = compass_simulation.params
-    lsb = p.adc_full_scale_v / 2 ** (p.adc_bits - 1)
+    truth = oracle.true_board(compass_simulation)
+    sensed = oracle.field_along_sensors(compass_simulation)
     for i in range(2):
-        per = p.sensitivity_mv_per_v_per_ka_per_m[i] / 1e6 * p.supply_v * p.preamp_gain[i] / lsb
-        assert signal[i] / per == pytest.approx(compass_simulation.true_field_at_sensors()[i], abs=0.05)
+        assert signal[i] / truth.codes_per_a_per_m(i) == pytest.approx(sensed[i], abs=0.05)
 
 
 @pytest.mark.needs_stage
