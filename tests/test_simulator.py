@@ -50,6 +50,20 @@ def test_flipped_mean_is_the_bridge_offset(link) -> None:
         assert abs(truth.offset_mv_per_v[axis]) <= 1.5  # Table 1
 
 
+def test_flipped_mean_drifts_with_temperature_by_the_true_drift(link) -> None:
+    board, sim = open_sim("mock://?profile=worst&noise_a_per_m=0&hysteresis_a_per_m=0&seed=5", link=link)
+    truth = oracle.true_board(sim)
+    sim.set_runtime("temperature_c", 75.0)
+    reading = board.read_flipped(averaging=8)
+    _, offset = flip_signal(reading.set_code, reading.reset_code)
+    for axis in (0, 1):
+        # the worst profile's drift is +/-3 uV/(V K): over 50 K 0.15 mV/V, 0.75 mV at 5 V, 75 mV after the
+        # gain of 100 (+/-1 %), about 1200 codes of 62.5 uV
+        moved = truth.offset_codes(axis, 75.0) - truth.offset_codes(axis)
+        assert abs(moved) > 1000
+        assert offset[axis] == pytest.approx(truth.offset_codes(axis, 75.0), abs=0.5)
+
+
 def test_sensitivity_falls_by_0_31_percent_per_kelvin(link) -> None:
     board, sim = open_sim(QUIET.replace("profile=typical", "profile=ideal"), link=link)
     sim.set_field_override((30.0, 0.0, 0.0))
