@@ -142,7 +142,9 @@ def test_geometric_refinement_beats_the_algebraic_fit() -> None:
     h, m, _, _ = _ellipsoid_data(noise=1.0, n=400)
     algebraic = fit_ellipsoid(m, refine=False)
     refined = fit_ellipsoid(m)
-    assert refined.residual_rms <= algebraic.residual_rms
+    # it lowers the geometric residual it minimises: by 0.08 % here (0.075..0.11 % over seeds 1..7), so a
+    # refinement that did nothing (ratio 1) fails; on full coverage the shape itself is no better
+    assert refined.residual_rms < algebraic.residual_rms * (1 - 5e-4)
 
 
 def test_ellipsoid_refuses_a_level_only_capture() -> None:
