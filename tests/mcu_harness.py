@@ -98,6 +98,7 @@ class Qemu:
                 raise RuntimeError("qemu's console socket did not appear")
             time.sleep(0.01)
         self.console = Console(console)
+        wait_ready(self.port)
 
     def close(self) -> None:
         self.console.close()
@@ -108,6 +109,13 @@ class Qemu:
             self.proc.kill()
         os.close(self._hold)
         shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def wait_ready(port: str) -> None:
+    """Until the board answers: QEMU notices that a pty's other side opened only on its next poll."""
+    from drivers.board import open_board
+    with open_board(port, timeout_s=2.0):
+        pass
 
 
 def sizes(elf: Path, size_tool: str) -> dict[str, int]:
@@ -162,6 +170,7 @@ class Simavr:
             self.proc.kill()
             why = self.proc.stderr.read() if self.proc.stderr else ""
             raise RuntimeError(f"kmz_simavr did not say where its UART is: {why}")
+        wait_ready(self.port)
 
     def report(self) -> dict[str, int]:
         """The runner's figures: the painted stack's high-water mark, UART byte counts, cycles."""

@@ -22,6 +22,10 @@ from drivers.board import open_board
 from tests.mcu_harness import ROOT, Qemu, build, need, sizes, symbol_sizes, worst_stack_frame
 
 BAUD = 115200
+# The host's slack before a retry (PROTOCOL.md 6: 250 ms, configurable), widened for a loaded CI machine
+# whose scheduler can hold QEMU or this process for longer than that. The board's own bound is far
+# below it: a reply waits at most for the stream frame on the wire (1 KiB at 115200: 89 ms).
+SLACK_S = 1.0
 PORTABLE_OBJECTS = ("crc.o", "cobs.o", "frame.o", "storage.o", "board.o")
 
 
@@ -60,7 +64,7 @@ def test_heading_follows_the_board_turned_on_the_console(qemu: Qemu, capsys) -> 
 
 def test_calibration_written_is_read_back_through_the_flash_rules(qemu: Qemu) -> None:
     record = bytes((i * 37 + 11) & 0xFF for i in range(353))  # odd length: the last word is padded
-    with open_board(qemu.port) as board:
+    with open_board(qemu.port, timeout_s=SLACK_S) as board:
         before = board.cal_info().generation
         for n in range(3):  # both slots, and a slot written again after its page was erased
             assert board.cal_write(record[n:], 0x7FF0 + n) == before + n + 1
@@ -73,7 +77,7 @@ def test_calibration_written_is_read_back_through_the_flash_rules(qemu: Qemu) ->
 
 
 def test_stream_at_the_minimum_period_overruns_the_line_and_counts_every_drop(qemu: Qemu) -> None:
-    with open_board(qemu.port) as board:
+    with open_board(qemu.port, timeout_s=SLACK_S) as board:
         config = board.start_stream(flip=True, period_us=0)
         # 2 axes, SET and RESET sums, temperature: 18 bytes a sample, 10 bits a byte on the line
         assert config.sample_size == 18

@@ -4,7 +4,7 @@ C := ../..
 CC := avr-gcc
 SIZE := avr-size
 MAX_PAYLOAD ?= 140
-CFLAGS := -mmcu=atmega328p -DF_CPU=16000000UL -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage \
+CFLAGS := -mmcu=atmega328p -DF_CPU=16000000UL -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage -MMD -MP \
           -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Werror -DKMZ_MAX_PAYLOAD=$(MAX_PAYLOAD)u \
           -I$(C)/include -I../common -I. $(EXTRA_CFLAGS)
 LDFLAGS := -Wl,--gc-sections -Wl,-Map,$(BUILD)/kmz_atmega328p.map
@@ -28,6 +28,8 @@ $(BUILD)/kmz_simavr: kmz_simavr.c | $(BUILD)
 
 $(BUILD):
 	mkdir -p $@
+
+-include $(OBJ:.o=.d)
 
 clean:
 	rm -rf $(BUILD)

@@ -4,7 +4,7 @@ C := ../..
 CC := arm-none-eabi-gcc
 SIZE := arm-none-eabi-size
 MAX_PAYLOAD ?= 1024
-CFLAGS := -mcpu=cortex-m3 -mthumb -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage \
+CFLAGS := -mcpu=cortex-m3 -mthumb -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage -MMD -MP \
           -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Werror -DKMZ_MAX_PAYLOAD=$(MAX_PAYLOAD)u \
           -I$(C)/include -I../common -I.
 LDFLAGS := -nostartfiles -Wl,--gc-sections -Wl,-T,link.ld -Wl,-Map,$(BUILD)/kmz_lm3s6965.map --specs=nano.specs \
@@ -25,6 +25,8 @@ $(BUILD)/kmz_lm3s6965.elf: $(OBJ) link.ld
 
 $(BUILD):
 	mkdir -p $@
+
+-include $(OBJ:.o=.d)
 
 clean:
 	rm -rf $(BUILD)
