@@ -1,5 +1,6 @@
 # The board firmware for an ATmega328P, and its simavr runner:  make -C firmware_protocol/c/ports/atmega328p [BUILD=dir]
 BUILD ?= build
+.DEFAULT_GOAL := all
 C := ../..
 CC := avr-gcc
 SIZE := avr-size
@@ -11,6 +12,8 @@ LDFLAGS := -Wl,--gc-sections -Wl,-Map,$(BUILD)/kmz_atmega328p.map
 PORTABLE := crc.c cobs.c frame.c storage.c board.c
 SRC := $(addprefix $(C)/src/,$(PORTABLE)) ../common/sensor_model.c main.c
 OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
+# header changes rebuild through the .d files; after a change of MAX_PAYLOAD or EXTRA_CFLAGS: make clean
+$(OBJ): Makefile
 vpath %.c $(C)/src ../common .
 
 all: $(BUILD)/kmz_atmega328p.elf $(BUILD)/kmz_simavr

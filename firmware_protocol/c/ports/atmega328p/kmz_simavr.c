@@ -6,7 +6,7 @@
  * The first stdout line is the pty's path (pass it to --port). The simulated part runs at 16 MHz in
  * step with the wall clock (simavr alone runs as fast as it can, which no part does): its UART's bit
  * times, timers, and the EEPROM's 3.4 ms writes take their real time. The host's bytes reach the UART
- * at the line's rate (simavr paces its receiver; XON/XOFF from its FIFO hold the pty back).
+ * at the line's rate, 10 bits a byte at 115200 (the pty itself has no rate).
  * SIGUSR1 prints "stack_used_bytes N" (the painted stack's high-water mark) and "rx_dropped N";
  * SIGTERM ends it, saving the EEPROM to eeprom.bin when given.
  */
@@ -30,6 +30,7 @@
 #define F_CPU_HZ 16000000u
 #define PAINT 0xC5u
 #define RAMEND 0x08FFu
+#define BYTE_CYCLES (F_CPU_HZ * 10u / 115200u) /* one byte on the line */
 
 static volatile sig_atomic_t stop = 0, report = 0;
 static void on_term(int sig) { (void)sig; stop = 1; }
@@ -84,6 +85,7 @@ int main(int argc, char **argv)
     uint8_t in[256];
     size_t in_used = 0, in_at = 0;
     double start, behind;
+    avr_cycle_count_t next_in = 0;
     avr_eeprom_desc_t ee;
     uint8_t eeprom[1024];
     const char *eeprom_file = argc > 2 ? argv[2] : NULL;
@@ -140,8 +142,9 @@ int main(int argc, char **argv)
 
     start = now_s();
     while (!stop) {
-        int i, state = cpu_Running;
-        for (i = 0; i < 2000 && state != cpu_Done && state != cpu_Crashed; i++) state = avr_run(avr);
+        int state = cpu_Running;
+        avr_cycle_count_t slice = avr->cycle + BYTE_CYCLES / 2u; /* a slice of half a byte time, then the I/O */
+        while (avr->cycle < slice && state != cpu_Done && state != cpu_Crashed) state = avr_run(avr);
         if (state == cpu_Done || state == cpu_Crashed) {
             fprintf(stderr, "kmz_simavr: the part stopped (state %d) at pc 0x%04x\n", state, avr->pc);
             return 1;
@@ -158,9 +161,12 @@ int main(int argc, char **argv)
             in_at = 0;
             in_used = n > 0 ? (size_t)n : 0;
         }
-        while (xon && in_at < in_used) {
+        /* the host's bytes at the line's rate (10 bits a byte), never faster than the part's UART takes them */
+        if (in_at == in_used && next_in < avr->cycle) next_in = avr->cycle; /* an idle line saves nothing up */
+        while (xon && in_at < in_used && avr->cycle >= next_in) {
             avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT), in[in_at++]);
             bytes_in++;
+            next_in += BYTE_CYCLES;
         }
         if (report) {
             report = 0;

@@ -1,5 +1,6 @@
 # The board firmware for QEMU's lm3s6965evb:  make -C firmware_protocol/c/ports/lm3s6965 [BUILD=dir]
 BUILD ?= build
+.DEFAULT_GOAL := all
 C := ../..
 CC := arm-none-eabi-gcc
 SIZE := arm-none-eabi-size
@@ -12,6 +13,8 @@ LDFLAGS := -nostartfiles -Wl,--gc-sections -Wl,-T,link.ld -Wl,-Map,$(BUILD)/kmz_
 PORTABLE := crc.c cobs.c frame.c storage.c board.c
 SRC := $(addprefix $(C)/src/,$(PORTABLE)) ../common/flash_model.c ../common/sensor_model.c startup.c main.c
 OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
+# header changes rebuild through the .d files; after a change of MAX_PAYLOAD or EXTRA_CFLAGS: make clean
+$(OBJ): Makefile
 vpath %.c $(C)/src ../common .
 
 all: $(BUILD)/kmz_lm3s6965.elf
