@@ -114,8 +114,12 @@ class Qemu:
 def wait_ready(port: str) -> None:
     """Until the board answers: QEMU notices that a pty's other side opened only on its next poll."""
     from drivers.board import open_board
-    with open_board(port, timeout_s=2.0):
-        pass
+    from drivers.errors import DeviceError
+    try:
+        with open_board(port, timeout_s=2.0):
+            pass
+    except DeviceError:
+        pass  # it answered (an ERROR reply is an answer)
 
 
 def sizes(elf: Path, size_tool: str) -> dict[str, int]:

@@ -115,6 +115,20 @@ def test_reset_reboots_the_part_and_keeps_the_flash(qemu: Qemu) -> None:
     assert int(stats["tx_bytes"]) < 4096  # the counters of a freshly booted part: the reset was a real one
 
 
+def test_conformance_checks_pass(qemu: Qemu) -> None:
+    """``compass-bench conformance`` (issue 17), the calibration and RESET checks included."""
+    try:
+        import bench.conformance  # noqa: F401
+    except ImportError:
+        pytest.skip("compass-bench conformance is not in this tree yet (issue 17)")
+    result = subprocess.run([sys.executable, "-m", "bench.cli", "conformance", "--port", qemu.port, "--destructive",
+                             "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    checks = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    failed = [c for c in checks if c["result"] == "FAIL"]
+    assert result.returncode == 0 and not failed, failed or result.stderr
+    assert sum(c["result"] == "PASS" for c in checks) >= 20
+
+
 def test_memory_budget_of_the_cortex_m3(qemu: Qemu, firmware) -> None:
     """Issue 19's budget with max_payload 1024 (after the tests above have run the deepest paths)."""
     elf = firmware / "kmz_lm3s6965.elf"

@@ -90,6 +90,20 @@ def test_stream_every_sample_sent_or_counted(avr: Simavr) -> None:
     assert counters[-1] + 1 <= sent + dropped
 
 
+def test_conformance_checks_pass(avr: Simavr) -> None:
+    """``compass-bench conformance`` (issue 17), the calibration and RESET checks included."""
+    try:
+        import bench.conformance  # noqa: F401
+    except ImportError:
+        pytest.skip("compass-bench conformance is not in this tree yet (issue 17)")
+    result = subprocess.run([sys.executable, "-m", "bench.cli", "conformance", "--port", avr.port, "--destructive",
+                             "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    checks = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    failed = [c for c in checks if c["result"] == "FAIL"]
+    assert result.returncode == 0 and not failed, failed or result.stderr
+    assert sum(c["result"] == "PASS" for c in checks) >= 20
+
+
 def test_memory_budget_of_the_atmega328p(avr: Simavr, firmware) -> None:
     """Static RAM plus the measured worst stack within 75 % of the 2 KiB (after the tests above ran)."""
     elf = firmware / "kmz_atmega328p.elf"

@@ -428,7 +428,8 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         uint32_t generation;
         uint16_t crc;
         if (n) { *error = E_BAD_LENGTH; return 0; }
-        if (!b->cal_writing || b->cal_written != b->cal_length) { *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; }
+        if (!b->cal_writing) { *error = E_WRITE_SEQUENCE; return 0; } /* none open (a COMMIT repeated): detail 0 */
+        if (b->cal_written != b->cal_length) { *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; }
         b->cal_writing = 0;
         if (b->cal_tail_used) { /* the last partial word, padded as erased */
             uint8_t pad = (uint8_t)(nvm->word_size - b->cal_tail_used);
