@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from .register_transport import RegisterTransport
 
 COMMAND_SLACK_S = 0.02  # PROTOCOL.md §6: response latency a board may add to the work itself
+MAX_RESET_RECOVERIES = 4  # a board that resets this often in a row within one command is broken
 
 
 @dataclass(frozen=True)
@@ -203,6 +204,10 @@ class CompassBoard:
         self._info: BoardInfo | None = None
         self._applied = _Applied()
         self.resets_detected = 0
+        self._streaming = False
+        self._state_lost = False  # a reset was seen and the host's state is not yet back on the board
+        self._polarity_before_stream: Polarity | None = None
+        self.stream_lost = False  # a reset ended a stream the host had started
         if identify:
             self.identify()
 
@@ -218,27 +223,70 @@ class CompassBoard:
         return link.endpoint if isinstance(link, (SerialLink, I2CLink)) else None
 
     # --- plumbing -----------------------------------------------------------------------------
+    # Board state is owned here, in one place. The board loses its volatile state (flip polarity,
+    # compensation currents, stream) at every reset; the host learns of a reset from the RESET flag
+    # of any reply, from an IDENTIFY reply whose boot counter changed (IDENTIFY clears the flag, so
+    # whoever calls identify() must not swallow the news), or from an IDENTIFY reply that still
+    # carries the flag. Whichever way, the state is re-applied before any reading is returned, and
+    # a reply that came from a board that had lost its state is never returned.
     def _request(self, message: m.Message, *, idempotent: bool = True, work_s: float = 0.0) -> m.Message:
-        for _ in range(2):
+        name = m.MessageType(message.TYPE).name
+        if self._state_lost:  # an earlier recovery was cut short (a lost reply): finish it first
+            self._recover_from_reset(counted=True)
+        for _ in range(MAX_RESET_RECOVERIES):
             reply = self.transport.request(message, idempotent=idempotent, work_s=work_s + COMMAND_SLACK_S)
-            if not (reply.flags & HeaderFlag.RESET) or self._info is None or \
-                    isinstance(message, m.Identify):
+            if not (reply.flags & HeaderFlag.RESET) or self._info is None:
                 return reply.message
+            # taken on a board that had lost its state: discarded, the state put back, asked again
             self._recover_from_reset()
             if not idempotent:
                 raise BoardResetError("the board reset during this command; it was not repeated",
-                                      port=self.port, command=m.MessageType(message.TYPE).name)
-        raise BoardResetError("the board keeps resetting", port=self.port,
-                              command=m.MessageType(message.TYPE).name)
+                                      port=self.port, command=name)
+        raise BoardResetError("the board keeps resetting", port=self.port, command=name)
 
-    def _recover_from_reset(self) -> None:
-        """The board lost its state: identify again and re-apply what the host had set."""
+    def _identify_raw(self) -> tuple[BoardInfo, bool]:
+        """IDENTIFY; returns the info and whether it shows a reset since the last one we saw."""
+        reply = self.transport.request(m.Identify(), idempotent=True, work_s=COMMAND_SLACK_S)
+        assert isinstance(reply.message, m.IdentifyReply)
+        info = BoardInfo.from_reply(reply.message)
+        previous = self._info
+        self._info = info
+        reset = previous is not None and (bool(reply.flags & HeaderFlag.RESET) or
+                                          info.boot_counter != previous.boot_counter)
+        return info, reset
+
+    def _recover_from_reset(self, counted: bool = False) -> None:
+        """The board lost its state: identify again and re-apply what the host had set, until a
+        whole re-apply went through without another reset. Until then ``_state_lost`` stays set,
+        so a recovery an error cut short is finished before the next request."""
+        if not counted:
+            self._note_reset()
+        for _ in range(MAX_RESET_RECOVERIES):
+            self._identify_raw()
+            if self._reapply():
+                self._state_lost = False
+                return
+            self._note_reset()
+        raise BoardResetError("the board keeps resetting while its state is re-applied", port=self.port)
+
+    def _note_reset(self) -> None:
         self.resets_detected += 1
-        self.identify()
+        self._state_lost = True
+        self.stream_lost = self.stream_lost or self._streaming
+        self._streaming = False
+
+    def _reapply(self) -> bool:
+        """Put back the flip polarity and compensation currents; False when the board reset meanwhile."""
+        requests: list[m.Message] = []
         if self._applied.polarity is not None:
-            self.transport.request(m.Flip(self._applied.polarity), idempotent=True)
-        for axis, code in self._applied.dac_codes.items():
-            self.transport.request(m.SetCompensation(axis, code), idempotent=True)
+            requests.append(m.Flip(self._applied.polarity))
+        requests += [m.SetCompensation(axis, code) for axis, code in self._applied.dac_codes.items()]
+        for request in requests:
+            reply = self.transport.request(request, idempotent=True, work_s=COMMAND_SLACK_S + (
+                self._info.flip_settle_us * 1e-6 if self._info and isinstance(request, m.Flip) else 0.0))
+            if reply.flags & HeaderFlag.RESET:
+                return False
+        return True
 
     @property
     def info(self) -> BoardInfo:
@@ -272,12 +320,21 @@ class CompassBoard:
     def identify(self) -> BoardInfo:
         """Ask the board who it is (IDENTIFY) and remember the answer.
 
+        When the answer shows that the board reset (its boot counter changed, or the RESET flag),
+        the state the host had set is re-applied before this returns.
+
         Raises:
             CompassError: the link failed, nothing answered in time, or the answer was not valid.
         """
-        reply = self.transport.request(m.Identify(), idempotent=True, work_s=COMMAND_SLACK_S).message
-        assert isinstance(reply, m.IdentifyReply)
-        self._info = BoardInfo.from_reply(reply)
+        info, reset = self._identify_raw()
+        if reset:
+            self._note_reset()
+        if self._state_lost:
+            if self._reapply():
+                self._state_lost = False
+            else:
+                self._recover_from_reset()
+        assert self._info is not None
         return self._info
 
     def ping(self, data: bytes = b"") -> float:
@@ -422,6 +479,7 @@ class CompassBoard:
         self._request(m.Reset(), idempotent=False)
         self._applied = _Applied()
         self._info = None
+        self._state_lost = False
         self.clock.sleep(0.01)
         self.identify()
 
@@ -437,14 +495,24 @@ class CompassBoard:
         axes = self._axes(axes)
         self._check_averaging(averaging)
         flags = m.StreamFlag.FLIP if flip else m.StreamFlag.NONE
+        discard = getattr(self.transport, "discard_stream", None)
+        if discard is not None:
+            discard()  # frames of an earlier stream that came late are not this stream's samples
         reply = self._request(m.StreamStart(m.axes_to_mask(axes), int(flags), averaging, period_us))
         assert isinstance(reply, m.StreamStartReply)
+        self._streaming, self.stream_lost = True, False
+        self._polarity_before_stream = self._applied.polarity
+        if flip:  # PROTOCOL.md §4.9: a FLIP stream leaves the polarity RESET (once it has sampled)
+            self._applied.polarity = Polarity.RESET
         return StreamConfig(axes, flip, averaging, reply.period_us, reply.sample_size, reply.samples_per_frame)
 
     def stop_stream(self) -> tuple[int, int]:
         """Stop; returns (samples sent, samples dropped) as the board counted them."""
         reply = self._request(m.StreamStop())
         assert isinstance(reply, m.StreamStopReply)
+        if self._streaming and reply.samples_sent + reply.samples_dropped == 0:
+            self._applied.polarity = self._polarity_before_stream  # it never sampled, so never flipped
+        self._streaming = False
         return reply.samples_sent, reply.samples_dropped
 
     def stream_frames(self, timeout_s: float = 0.1) -> list[m.StreamData]:

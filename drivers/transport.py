@@ -10,6 +10,7 @@ cache without acting twice (PROTOCOL.md §3.3).
 
 from __future__ import annotations
 
+import secrets
 from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
@@ -19,7 +20,7 @@ if TYPE_CHECKING:
 
 from firmware_protocol import PROTOCOL_VERSION
 from firmware_protocol import messages as m
-from firmware_protocol.framing import Frame, FrameDecoder, FrameError
+from firmware_protocol.framing import Frame, FrameDecoder, FrameError, HeaderFlag
 
 from .clock import Clock, SystemClock
 from .errors import CompassTimeoutError, DeviceError, ProtocolError
@@ -76,7 +77,10 @@ class FramedTransport:
         self.retries = retries
         self.decoder = FrameDecoder()
         self.stats = LinkStats()
-        self._seq = 0
+        # PROTOCOL.md §3.3: seq starts at a random value, so a new connection's requests do not
+        # repeat the previous connection's (whose last reply the board may still hold in its cache)
+        self._seq = secrets.randbelow(0x10000)
+        self._greeted = False  # the connection's first request, a PING with random bytes, has been answered
         self._stream: deque[tuple[m.StreamData, int]] = deque(maxlen=stream_backlog)
         self.last_flags = 0
         self._batch_carry = b""
@@ -87,8 +91,25 @@ class FramedTransport:
         self._seq = (self._seq + 1) & 0xFFFF
         return self._seq
 
+    def greet(self) -> None:
+        """The first request of a connection (PROTOCOL.md §3.3): a PING with 8 random bytes, which no
+        earlier connection's request can have matched; from its answer on, the board's reply cache
+        holds nothing of an earlier connection. Sent before the first request, whatever it is."""
+        self._greeted = True
+        token = secrets.token_bytes(8)
+        try:
+            reply = self.request(m.Ping(token), idempotent=True)
+        except BaseException:
+            self._greeted = False
+            raise
+        if not isinstance(reply.message, m.PingReply) or reply.message.data != token:
+            self._greeted = False
+            raise ProtocolError("the first PING's echo differs from what was sent", port=self.port, command="PING")
+
     def request(self, message: m.Message, *, idempotent: bool, work_s: float = 0.0) -> Reply:
         """Send ``message`` and return its reply; raise DeviceError for an ERROR reply."""
+        if not self._greeted:
+            self.greet()
         name = m.MessageType(message.TYPE).name
         seq = self.next_seq()
         wire = m.encode_message(message, seq)
@@ -162,6 +183,11 @@ class FramedTransport:
         self.stats.stream_frames += 1
         self._stream.append((data, frame.flags))
 
+    def discard_stream(self) -> None:
+        """Forget stream frames kept so far (a new stream starts: the last one's tail is not its data)."""
+        self._stream.clear()
+        self._batch_carry = b""
+
     def stream_frames(self, timeout_s: float) -> list[m.StreamData]:
         """Stream frames received so far, waiting up to ``timeout_s`` if there are none yet."""
         if not self._stream:
@@ -177,7 +203,9 @@ class FramedTransport:
                         self._keep_stream(item)
                     else:
                         self.stats.stale_replies += 1
-        out = [data for data, _ in self._stream]
+        # frames a board sent before the host had identified it after a reset were taken with the
+        # board's state lost (the RESET flag): never returned
+        out = [data for data, flags in self._stream if not flags & HeaderFlag.RESET]
         self._stream.clear()
         return out
 

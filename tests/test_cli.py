@@ -246,7 +246,7 @@ def test_error_reply_is_reported_with_its_code(capsys) -> None:
         code, _, err = run(capsys, "info", "--port", port)
     assert code == EXIT_DEVICE
     line = _one_line_error(err)
-    assert "BUSY" in line and "IDENTIFY" in line and port in line
+    assert "BUSY" in line and "PING" in line and port in line
 
 
 @pytest.mark.parametrize("heading", [0.0, 33.3, 90.0, 141.0, 180.0, 222.2, 270.0, 301.5, 359.96])

@@ -84,13 +84,15 @@ def test_deadline_is_timeout_plus_work_per_attempt(clock: ManualClock) -> None:
     elapsed = clock.monotonic() - start
     work = 2 * 100 * 100e-6 + 0.02  # two axes, 100 conversions of 100 us, plus the stated slack
     assert elapsed == pytest.approx(3 * (0.2 + work), rel=1e-6)
-    assert link.writes == 1 + 3  # identify, then three attempts
+    assert link.writes == 2 + 3  # the first request's PING, identify, then three attempts
     assert "READ_RAW" in str(info.value) and "faulty://" in str(info.value)
 
 
 def test_non_idempotent_request_is_not_retried(clock: ManualClock) -> None:
     link = FaultyLink(clock)
     transport = _transport(clock, link, timeout_s=0.1)
+    transport.greet()  # the connection's first request (PROTOCOL.md §3.3), answered
+    link.writes = 0
     link.deaf = True
     with pytest.raises(CompassTimeoutError):
         transport.request(m.CalWriteCommit(), idempotent=False)
