@@ -39,7 +39,9 @@ class StationSettings:
     station_id: str = "station"
     operator: str = ""
     fixture: str = "1"
-    mounting_deg: float = 0.0  # the board's heading when the turntable is at its 0 (the fixture's mounting)
+    # the board's true heading when the turntable is at its 0 (the fixture's mounting): the capture's
+    # angles plus this are what the calibration is fitted to, the stage check expects the fit to find it
+    mounting_deg: float = 0.0
     mounting_tolerance_deg: float = 5.0
 
 
@@ -252,7 +254,9 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         m = capture.field_array()[:, :2]
         assert capture.heading_deg is not None  # a turntable capture knows its angles
         check_stage_agrees(m, capture.heading_deg, capture.flagged, settings)
-        fit = fit_reference_angle(m, capture.heading_deg, flags=capture.flagged)
+        # the board's true headings: the table's angles plus the fixture's mounting
+        true_heading = [(a + settings.mounting_deg) % 360.0 for a in capture.heading_deg]
+        fit = fit_reference_angle(m, true_heading, flags=capture.flagged)
         matrix = np.array(fit.matrix)
         sv = np.linalg.svd(matrix, compute_uv=False)
         collect.add("field_strength_a_per_m", fit.field_strength, "A/m")
@@ -284,7 +288,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
             stage.move_to(angle)
             b = np.array(read_field(board, averaging=settings.averaging, axes=axes).field_a_per_m)
             heading = float(calibrated_heading_deg(held, b)[0])
-            err = (heading - angle + 180.0) % 360.0 - 180.0
+            err = (heading - angle - settings.mounting_deg + 180.0) % 360.0 - 180.0
             errors.append(err)
             outcome.verify.append((angle, err))
             step("verify", k + 1, len(verify_angles), f"{angle:6.1f} deg: {err:+.3f}")
@@ -352,8 +356,8 @@ def _settle_calibration(board: CompassBoard, run: RunRecord, before: tuple[int, 
         return CalibrationState.UNKNOWN
 
 
-def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int = 8, averaging: int = 16
-                 ) -> tuple[Verdict, list[MeasurementRow], list[tuple[float, float]]]:
+def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int = 8, averaging: int = 16,
+                 mounting_deg: float = 0.0) -> tuple[Verdict, list[MeasurementRow], list[tuple[float, float]]]:
     """The verification step alone, on a calibrated board, with its stored calibration."""
     stored = board.cal_read()
     if stored is None:
@@ -366,7 +370,7 @@ def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int 
         stage.move_to(angle)
         b = np.array(read_field(board, averaging=averaging).field_a_per_m)
         heading = float(calibrated_heading_deg(held, b[:held.dims] if held.dims == 2 else b)[0])
-        points.append((angle, (heading - angle + 180.0) % 360.0 - 180.0))
+        points.append((angle, (heading - angle - mounting_deg + 180.0) % 360.0 - 180.0))
     errs = np.array([e for _, e in points])
     collect.add("verify_max_error_deg", float(np.max(np.abs(errs))), "deg")
     collect.add("verify_rms_error_deg", float(np.sqrt(np.mean(errs ** 2))), "deg")

@@ -83,6 +83,7 @@ CONNECT_WAIT_S = 3.0
 RESEND_S = 0.5
 MIN_POLL_S = 0.1  # GRBL's interface notes: status reports at no more than 5-10 Hz
 IDLE_OFF_TARGET_GRACE_S = 0.5
+END_MARGIN_S = 0.02  # a poll this long after a move's planned end finds it Idle
 LOCK_MESSAGE = "'$H'|'$X' to unlock"
 AXES = "XYZA"
 
@@ -227,6 +228,7 @@ class GrblStage:
         self.connected = False
         self.stray_replies: list[str] = []
         self.status_requests = 0
+        self._last_poll = -math.inf
         self._raw_settings: dict[int, float] = {}
         self._pending: deque[str] = deque()  # lines sent whose ok/error has not come yet, oldest first
         self._replies: dict[int, int | None] = {}  # sequence number -> None (ok) or the error code
@@ -370,6 +372,10 @@ class GrblStage:
 
     def query_status(self, timeout_s: float | None = None) -> GrblStatus:
         """One '?' and its status report."""
+        wait = self._last_poll + self.poll_s - self.clock.monotonic()
+        if wait > 0:
+            self.clock.sleep(wait)  # never more than 10 status requests a second, whoever asks
+        self._last_poll = self.clock.monotonic()
         self.status = None
         self.status_requests += 1
         self._write(b"?", "?")
@@ -560,8 +566,14 @@ class GrblStage:
         t_ok = self.clock.monotonic()
         deadline = t_ok + limit
         announced: set[str] = set()
+        # the 10 Hz polls are laid on a grid that has one just after the move's planned end
+        expected_end = t_ok + self.settings.move_time_s(target - start) + END_MARGIN_S
+        next_poll = t_ok + (expected_end - t_ok) % self.poll_s
+        if next_poll - t_ok < END_MARGIN_S:
+            next_poll += self.poll_s
         while True:
-            self.clock.sleep(self.poll_s)
+            self.clock.sleep(max(next_poll - self.clock.monotonic(), 0.0))
+            next_poll += self.poll_s
             try:
                 status = self.query_status()
             except GrblNoAnswer:

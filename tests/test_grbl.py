@@ -103,6 +103,11 @@ def make_rig(url: str = BOARD, settings: dict[int, float] | None = None, fast: b
     return rig
 
 
+def held_axes(rig: Rig) -> tuple:
+    from firmware_protocol.messages import Axis
+    return tuple(a for a in rig.board.info.axes if a in (Axis.X, Axis.Y))
+
+
 def assert_error_nothing_written(rig: Rig, outcome, step: str, match: str) -> None:
     assert outcome.run.verdict is Verdict.ERROR, outcome.run.error
     assert outcome.run.failed_step == step, outcome.run.error
@@ -410,14 +415,11 @@ def test_status_is_polled_at_no_more_than_10_hz() -> None:
     rig = make_rig(fast=False)
     stage = rig.stage()
     start = rig.clock.monotonic()
-    stage.move_to(180.0)
+    for angle in (180.0, 190.0, 0.0):
+        stage.move_to(angle)
     polls = [t for t, data in rig.written if data == b"?" and t >= start]
-    assert len(polls) / (rig.clock.monotonic() - start) <= 10.0
-    per_second: dict[int, int] = {}
-    for t in polls:
-        per_second[int(t - start)] = per_second.get(int(t - start), 0) + 1
-    assert max(per_second.values()) <= 10
-
+    assert len(polls) > 100
+    assert min(b - a for a, b in zip(polls, polls[1:])) >= 0.1 - 1e-9  # GRBL's notes: 5 to 10 Hz at most
 
 def test_a_reset_in_a_move_is_alarm_3_blamed_on_the_step_it_was_in() -> None:
     rig = make_rig(fast=False)
@@ -451,6 +453,18 @@ def test_a_constant_offset_without_a_banner_is_caught_by_the_mounting_check() ->
     rig2.grbl.power_cycle()
     rig2.clock.sleep(3)
     assert rig2.run(mounting_deg=90.0).run.verdict in (Verdict.PASS, Verdict.MARGINAL)
+    # and its calibration gives the board's true heading, not the table's angle
+    from bench.calibration import calibrated_heading_deg
+    from bench.procedures import read_field
+    from firmware_protocol.calibration import CalibrationRecord
+    stored = rig2.board.cal_read()
+    assert stored is not None
+    held = CalibrationRecord.unpack(stored[1])
+    for angle in (0.0, 120.0):
+        rig2.stage().move_to(angle)
+        heading = float(calibrated_heading_deg(held, read_field(rig2.board, axes=held_axes(rig2)).field_a_per_m)[0])
+        assert abs((heading - rig2.sim.env.heading_deg + 180) % 360 - 180) < 1.0
+        assert rig2.sim.env.heading_deg == pytest.approx((angle + 90.0) % 360)
 
 
 def test_a_lost_step_in_the_capture_is_caught() -> None:
@@ -556,6 +570,30 @@ def test_cli_reply_timeout_and_tolerance_flags(cli_rig, capsys, tmp_path) -> Non
     cli_rig(settings={100: 8.889})
     code, err, _runs = _calibrate(capsys, tmp_path, "--stage-tolerance", "0.01")
     assert code == 2 and "half a step" in err
+
+
+def test_cli_station_file_mounting_deg(cli_rig, capsys, tmp_path) -> None:
+    """A fixture mounted at 90 deg says so in the station file; without it, the same fixture is an ERROR."""
+    from bench.cli.app import main
+
+    def rotated() -> None:
+        rig = cli_rig()
+        rig.send("G0 X90")
+        rig.clock.sleep(5)
+        rig.grbl.power_cycle()  # GRBL's 0 is now at the table's 90
+        rig.clock.sleep(3)
+
+    station = tmp_path / "station.toml"
+    for mounting, expected in ((90.0, 0), (None, 7)):
+        rotated()
+        line = "" if mounting is None else f"mounting_deg = {mounting}\n"
+        station.write_text(f'[[fixture]]\nport = "mock://"\nstage = "grbl:simgrbl://"\n{line}')
+        code = main(["calibrate", "--station", str(station), "--db", f"sqlite:///{tmp_path / 'r.sqlite'}",
+                     "--out", str(tmp_path), "--replug-wait", "0"])
+        _, err = capsys.readouterr()
+        assert code == expected, err
+    station.write_text('[[fixture]]\nport = "mock://"\nstage = "grbl:simgrbl://"\nmounting_deg = "east"\n')
+    assert main(["calibrate", "--station", str(station), "--db", f"sqlite:///{tmp_path / 'r.sqlite'}"]) == 2
 
 
 @pytest.mark.parametrize("command", ["calibrate", "capture"])
