@@ -256,9 +256,11 @@ class CompassBoard:
         return info, reset
 
     def _recover_from_reset(self, counted: bool = False) -> None:
-        """The board lost its state: identify again and re-apply what the host had set, until a
-        whole re-apply went through without another reset. Until then ``_state_lost`` stays set,
-        so a recovery an error cut short is finished before the next request."""
+        """Identify again and re-apply what the host had set: the board lost its state.
+
+        Repeated until a whole re-apply went through without another reset. Until then
+        ``_state_lost`` stays set, so a recovery an error cut short is finished before the next request.
+        """
         if not counted:
             self._note_reset()
         for _ in range(MAX_RESET_RECOVERIES):

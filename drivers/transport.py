@@ -92,9 +92,14 @@ class FramedTransport:
         return self._seq
 
     def greet(self) -> None:
-        """The first request of a connection (PROTOCOL.md §3.3): a PING with 8 random bytes, which no
-        earlier connection's request can have matched; from its answer on, the board's reply cache
-        holds nothing of an earlier connection. Sent before the first request, whatever it is."""
+        """Send the first request of a connection (PROTOCOL.md §3.3): a PING with 8 random bytes.
+
+        No earlier connection's request can have matched it; from its answer on, the board's reply
+        cache holds nothing of an earlier connection. Sent before the first request, whatever it is.
+
+        Raises:
+            CompassError: the link failed, nothing answered, or the echo differs.
+        """
         self._greeted = True
         token = secrets.token_bytes(8)
         try:
