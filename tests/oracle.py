@@ -38,6 +38,7 @@ says what a reading must therefore show for a board whose true figures differ.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -93,6 +94,36 @@ def coil_field_a_per_m(dac_code: int, dac_bits: int, dac_full_scale_ma: float, f
 def along(direction: Any, field: Any) -> float:
     """The component of a board-frame field along a sensor's unit direction (a dot product)."""
     return float(sum(float(d) * float(f) for d, f in zip(direction, field, strict=True)))
+
+
+# --- attitude and tilt (PROTOCOL.md §10, AN00022 section 9) --------------------------------------
+
+def specific_force_g(pitch_deg: float, roll_deg: float) -> tuple[float, float, float]:
+    """PROTOCOL.md §10: at rest f = (+sin theta, -sin phi cos theta, -cos phi cos theta) g."""
+    t, p = math.radians(pitch_deg), math.radians(roll_deg)
+    return math.sin(t), -math.sin(p) * math.cos(t), -math.cos(p) * math.cos(t)
+
+
+def board_frame(north_east_down: Any, heading_deg: float, pitch_deg: float, roll_deg: float) -> list[float]:
+    """An earth-frame (north, east, down) vector seen in the board frame (x forward, y right, z down).
+
+    The textbook direction-cosine matrix of yaw psi, then pitch theta, then roll phi, element by element;
+    tests/test_oracle.py holds it to PROTOCOL.md §10 (level: Hx = H cos psi, Hy = -H sin psi; gravity:
+    `specific_force_g`)."""
+    cy, sy = math.cos(math.radians(heading_deg)), math.sin(math.radians(heading_deg))
+    ct, st = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
+    cr, sr = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
+    dcm = (
+        (ct * cy, ct * sy, -st),
+        (sr * st * cy - cr * sy, sr * st * sy + cr * cy, sr * ct),
+        (cr * st * cy + sr * sy, cr * st * sy - sr * cy, cr * ct),
+    )
+    return [along(row, north_east_down) for row in dcm]
+
+
+def tilt_error_eq14_deg(tilt_deg: float, inclination_deg: float) -> float:
+    """Eq. (14): epsilon_max = arctan(tan delta * sin tau)."""
+    return math.degrees(math.atan(math.tan(math.radians(inclination_deg)) * math.sin(math.radians(tilt_deg))))
 
 
 # --- a board's true figures, and what the chain says it reads ------------------------------------

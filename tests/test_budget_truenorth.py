@@ -14,7 +14,6 @@ from bench.budget import (
     quantisation_error_deg,
     sensitivity_error_deg,
 )
-from bench.tilt import tilt_error_eq14_deg
 from bench.truenorth import decimal_year, declination_from_true_north_reading, true_heading_deg, wmm_field
 
 
@@ -49,7 +48,7 @@ def test_budget_terms_and_root_sum_square() -> None:
     assert set(terms) == {"offset", "sensitivity", "nonorthogonality", "interference", "declination", "tilt",
                           "tilt_worst", "quantisation"}
     assert terms["declination"] == 0.5
-    assert terms["tilt"] == pytest.approx(float(tilt_error_eq14_deg(5, 67)))
+    assert terms["tilt"] == pytest.approx(11.603, abs=5e-4)  # eq. 14: atan(tan 67 deg * sin 5 deg) = atan(0.205323)
     assert terms["tilt_worst"] >= terms["tilt"]
     expected = math.sqrt(sum(v * v for k, v in terms.items() if k != "tilt_worst"))
     assert result["total_deg"] == pytest.approx(expected)

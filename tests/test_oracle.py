@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from . import oracle
@@ -62,3 +64,25 @@ def test_host_reading_of_a_board_off_its_nominal_figures() -> None:
     assert oracle.host_field_a_per_m(true, nominal, 0, 20.0) == pytest.approx(20.0 * 0.9595)
     assert oracle.host_offset_mv_per_v(true, nominal, 0) == pytest.approx(1.01)
     assert oracle.host_sensitivity_mv_per_v_per_ka_per_m(true, nominal, 0) == pytest.approx(15.2 * 1.01)
+
+
+def test_board_frame_follows_protocol_section_10() -> None:
+    # level, heading psi, horizontal field H and vertical Z: (H cos psi, -H sin psi, Z)
+    for psi in (0.0, 30.0, 90.0, 200.0):
+        x, y, z = oracle.board_frame((18.75, 0.0, 44.18), psi, 0.0, 0.0)
+        assert (x, y, z) == pytest.approx((18.75 * math.cos(math.radians(psi)),
+                                           -18.75 * math.sin(math.radians(psi)), 44.18), abs=1e-12)
+    # at rest the accelerometer reads the upward specific force (0, 0, -1 g) turned into the board frame
+    for pitch, roll in ((0.0, 0.0), (20.0, 0.0), (0.0, 30.0), (-35.0, 50.0)):
+        assert oracle.board_frame((0.0, 0.0, -1.0), 123.0, pitch, roll) == \
+            pytest.approx(list(oracle.specific_force_g(pitch, roll)), abs=1e-12)
+    # nose up 90 deg: the nose points up, so gravity's upward force lies along +x
+    assert oracle.specific_force_g(90.0, 0.0) == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)
+    # right side down 90 deg: up is to the board's left, -y
+    assert oracle.specific_force_g(0.0, 90.0) == pytest.approx((0.0, -1.0, 0.0), abs=1e-12)
+
+
+def test_eq14_by_hand() -> None:
+    # tan 67 deg = 2.35585, sin 5 deg = 0.0871557: atan(0.205323) = 11.603 deg
+    assert oracle.tilt_error_eq14_deg(5.0, 67.0) == pytest.approx(11.603, abs=5e-4)
+    assert oracle.tilt_error_eq14_deg(90.0, 67.0) == pytest.approx(67.0)  # section 9: at 90 deg it is delta
