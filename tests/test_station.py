@@ -45,11 +45,13 @@ def test_typical_board_passes_writes_a_calibration_it_then_uses(tmp_path, capsys
     assert {"offset_x_mv_per_v", "verify_max_error_deg", "hard_iron_pct", "coil_response_y_ratio"} <= names
     verify_limit = load_limits().get("verify_max_error_deg").high
     for heading in (33.0, 187.0):
-        code, out, _ = run(capsys, "heading", "--port", port + f"&heading_deg={heading}", "--count", "1", "--json")
+        code, out, err = run(capsys, "heading", "--port", port + f"&heading_deg={heading}", "--count", "1", "--json")
+        assert code == 0, err
         reading = json.loads(out)
         assert reading["calibration"] == "board"
         assert abs((reading["heading_deg"] - heading + 180) % 360 - 180) < verify_limit
-    code, out, _ = run(capsys, "results", "--db", db_url, "--json")
+    code, out, err = run(capsys, "results", "--db", db_url, "--json")
+    assert code == 0, err
     results = json.loads(out)
     assert results["summary"]["runs"] == 1 and results["runs"][0]["station_id"] == "line-1"
     stored = results["runs"][0]
@@ -88,7 +90,8 @@ def test_grbl_turntable_and_board_in_one_simulator_process(tmp_path, capsys) -> 
         turntable.move_to(250.0)  # the turntable holds the board: it, not the control endpoint, sets the heading
         turntable.close()
         assert json.loads(_control(control, "truth")[3:])["heading_deg"] == pytest.approx(250.0)
-        code, out, _ = run(capsys, "heading", "--port", port, "--count", "1", "--json")
+        code, out, err = run(capsys, "heading", "--port", port, "--count", "1", "--json")
+        assert code == 0, err
         reading = json.loads(out)
         assert reading["calibration"] == "board" and abs(reading["heading_deg"] - 250.0) < 0.5
 
@@ -130,8 +133,9 @@ def test_verify_alone_on_a_calibrated_board(tmp_path, capsys) -> None:
     port = f"mock://?profile=typical&seed=8&nvm_file={tmp_path / 'b.nvm'}"
     code, out, err = run(capsys, "verify", "--port", port, "--stage", "mock")
     assert code != 0 and "no calibration" in err
-    run(capsys, "calibrate", "--port", port, "--stage", "mock", "--db", f"sqlite:///{tmp_path / 'r.sqlite'}",
-        "--out", str(tmp_path))
+    code, _, err = run(capsys, "calibrate", "--port", port, "--stage", "mock", "--db",
+                       f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path))
+    assert code == 0, err
     code, out, _ = run(capsys, "verify", "--port", port, "--stage", "mock", "--json")
     data = json.loads(out)
     assert code == 0 and data["verdict"] in ("PASS", "MARGINAL") and len(data["points"]) == 8
@@ -139,14 +143,19 @@ def test_verify_alone_on_a_calibrated_board(tmp_path, capsys) -> None:
 
 def test_results_filters_and_csv_export(tmp_path, capsys) -> None:
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
-    run(capsys, "calibrate", "--port", "mock://?profile=typical&seed={n}", "--stage", "mock", "--boards", "3",
-        "--db", db, "--out", str(tmp_path))
-    run(capsys, "calibrate", "--port", "mock://?flip_coil=dead", "--stage", "mock", "--db", db, "--out", str(tmp_path))
-    code, out, _ = run(capsys, "results", "--db", db, "--verdict", "FAIL", "--json")
+    code, _, err = run(capsys, "calibrate", "--port", "mock://?profile=typical&seed={n}", "--stage", "mock",
+                       "--boards", "3", "--db", db, "--out", str(tmp_path))
+    assert code == 0, err
+    code, _, _ = run(capsys, "calibrate", "--port", "mock://?flip_coil=dead", "--stage", "mock", "--db", db, "--out",
+                     str(tmp_path))
+    assert code == EXIT_BOARD_FAILED
+    code, out, err = run(capsys, "results", "--db", db, "--verdict", "FAIL", "--json")
+    assert code == 0, err
     data = json.loads(out)
     assert len(data["runs"]) == 1 and data["summary"]["yield"] == 0.0
     csv_path = tmp_path / "runs.csv"
-    code, out, _ = run(capsys, "results", "--db", db, "--csv", str(csv_path), "--json")
+    code, out, err = run(capsys, "results", "--db", db, "--csv", str(csv_path), "--json")
+    assert code == 0, err
     summary = json.loads(out)["summary"]
     assert summary["runs"] == 4 and summary["yield"] == pytest.approx(0.75)
     assert summary["parameters"]["offset_x_mv_per_v"]["cpk"] is not None
