@@ -6,7 +6,9 @@ what the host does with one.
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -15,7 +17,7 @@ from firmware_protocol.calibration import IDENTITY3, CalibrationRecord
 
 from . import __version__
 from .direction import heading_deg
-from .fit import FitResult
+from .fit import Exclusion, FitResult
 from .tilt import pitch_roll_deg, tilt_compensated_heading_deg
 
 
@@ -28,9 +30,15 @@ def _pad3(matrix: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...
 
 def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", board_serial: str = "",
                     accel_alignment: np.ndarray | None = None, declination_deg: float | None = None,
-                    now: float | None = None) -> CalibrationRecord:
-    report = {"gates": [g.as_dict() for g in fit.gates], "notes": list(fit.notes),
-              "offset_sigma": list(fit.offset_sigma), "n_excluded": fit.n_excluded, **fit.extra}
+                    now: float | None = None, lines: Sequence[int] | None = None) -> CalibrationRecord:
+    """The calibration record of a fit; its report holds the gates, notes and the readings kept out.
+
+    ``lines`` maps each reading to its line in the capture file, so ``report.excluded``
+    names both (``row``: the reading's index from 0, ``line``: the file line).
+    """
+    report = {"gates": [_finite_dict(g.as_dict()) for g in fit.gates], "notes": list(fit.notes),
+              "offset_sigma": [x if math.isfinite(x) else None for x in fit.offset_sigma],
+              "n_excluded": fit.n_excluded, "excluded": excluded_rows(fit.excluded, lines), **fit.extra}
     return CalibrationRecord(
         model=fit.model.name, dims=fit.dims, offset=fit.offset, matrix=_pad3(fit.matrix),
         rotation=_pad3(fit.rotation),
@@ -41,6 +49,45 @@ def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", 
         n_points=fit.n_points, created_unix_s=time.time() if now is None else now, unit=unit,
         created_by=(created_by or f"compass-bench {__version__}")[:32], board_serial=board_serial[:16],
         report=report)
+
+
+def _finite_dict(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+def excluded_rows(excluded: Sequence[tuple[int, str]], lines: Sequence[int] | None = None) -> list[dict]:
+    """``[{"row": i, "line": L, "reason": r}]`` for the readings a fit kept out (``line`` when known)."""
+    out = []
+    for i, reason in excluded:
+        item: dict = {"row": int(i), "reason": str(reason)}
+        if lines is not None and i < len(lines):
+            item["line"] = int(lines[i])
+        out.append(item)
+    return out
+
+
+def row_exclusions(record: CalibrationRecord, m: ArrayLike, flagged: Sequence[bool] | None = None
+                   ) -> list[str | None]:
+    """Why each reading would be kept out of a fit under this calibration, or None.
+
+    flagged by the board, all zero (a failed read), or an outlier: its corrected magnitude
+    off the field strength by more than the fit's ``report.outlier_limit`` (a record
+    without one, e.g. read back from a board, checks only the first two).
+    """
+    v = np.atleast_2d(np.asarray(m, dtype=float))
+    limit = record.report.get("outlier_limit") if record.report else None
+    magnitude = np.linalg.norm(corrected_field(record, v), axis=1) / record.field_strength - 1.0
+    out: list[str | None] = []
+    for i in range(len(v)):
+        if flagged is not None and flagged[i]:
+            out.append(Exclusion.FLAGGED.value)
+        elif np.all(v[i] == 0.0):
+            out.append(Exclusion.ZERO.value)
+        elif isinstance(limit, (int, float)) and abs(magnitude[i]) > limit:
+            out.append(Exclusion.OUTLIER.value)
+        else:
+            out.append(None)
+    return out
 
 
 def corrected_field(record: CalibrationRecord, m: ArrayLike) -> np.ndarray:
@@ -73,4 +120,5 @@ def accel_from_pitch_roll(pitch_deg: ArrayLike, roll_deg: ArrayLike) -> np.ndarr
     return np.stack([np.sin(t), -np.sin(p) * np.cos(t), -np.cos(p) * np.cos(t)], axis=-1)
 
 
-__all__ = ["record_from_fit", "corrected_field", "calibrated_heading_deg", "accel_from_pitch_roll", "pitch_roll_deg"]
+__all__ = ["record_from_fit", "excluded_rows", "row_exclusions", "corrected_field", "calibrated_heading_deg",
+           "accel_from_pitch_roll", "pitch_roll_deg"]

@@ -1,8 +1,11 @@
 """Rotation captures: the rows a calibration is fitted from, their CSV form, and their coverage.
 
-CSV: a header row, then one reading per row. Columns x, y (required), z, pitch_deg,
-roll_deg, heading_deg (the known angle), flagged (1: saturated or upset, kept out of fits).
-Any consistent field unit. Other columns are ignored and said so.
+CSV: optional ``# key: value`` metadata lines, then a header row, then one reading per row.
+Columns x, y (required), z, pitch_deg, roll_deg, heading_deg (the known angle), flagged (1:
+saturated or upset, kept out of fits). Other columns are ignored and said so. Metadata
+keys are lower case; ``unit`` is the field unit of x, y, z (``A/m``, ``uT``, ``G``,
+``counts``...); ``capture`` also writes ``source``, ``board_serial``, ``measurement_mode``
+and, when known, ``temperature_c``. Other ``#`` lines are comments.
 """
 
 from __future__ import annotations
@@ -43,6 +46,13 @@ class Capture:
     heading_deg: list[float] | None = None
     flagged: list[bool] = field(default_factory=list)
     ignored_columns: tuple[str, ...] = ()
+    metadata: dict[str, str] = field(default_factory=dict)  # the file's "# key: value" lines
+    lines: list[int] = field(default_factory=list)  # the file line of each reading (when read from a file)
+
+    @property
+    def unit(self) -> str | None:
+        """The field unit the capture states (``# unit:``), or None."""
+        return self.metadata.get("unit") or None
 
     def __len__(self) -> int:
         return len(self.x)
@@ -80,6 +90,8 @@ class Capture:
     # --- CSV -------------------------------------------------------------------------------------
     def to_csv_text(self) -> str:
         out = io.StringIO()
+        for key, value in self.metadata.items():
+            out.write(f"# {key}: {value}\n")
         writer = csv.writer(out, lineterminator="\n")
         names = self.columns()
         writer.writerow(names)
@@ -116,52 +128,86 @@ def read_csv(path: str | os.PathLike[str]) -> Capture:
         raise CaptureFileError(f"{path}: is a directory, not a CSV file") from None
 
 
-def parse_csv(text: str, name: str = "capture") -> Capture:
-    rows = csv.reader(io.StringIO(text))
-    try:
-        header = next(rows)
-    except StopIteration:
-        raise CaptureFileError(f"{name}: empty file; expected a header row such as 'x,y' or 'x,y,z'") from None
-    except csv.Error as exc:
-        raise CaptureFileError(f"{name}: line 1: {exc}") from None
-    names = [h.strip().lower() for h in header]
+def _metadata_line(line: str) -> tuple[str, str] | None:
+    body = line.lstrip()[1:].strip()
+    key, sep, value = body.partition(":")
+    key = key.strip().lower()
+    if not sep or not key or " " in key:
+        return None  # a comment
+    return key, value.strip()
+
+
+def _header(row: list[str], name: str, line_no: int) -> dict[str, int]:
+    names = [h.strip().lower() for h in row]
+    where = f"{name}: line {line_no}"
     if "x" not in names or "y" not in names:
-        raise CaptureFileError(f"{name}: line 1: the header needs columns x and y (found {','.join(names) or 'none'})")
+        raise CaptureFileError(f"{where}: the header needs columns x and y (found {','.join(names) or 'none'})")
     if len(set(names)) != len(names):
-        raise CaptureFileError(f"{name}: line 1: a column name appears twice")
+        raise CaptureFileError(f"{where}: a column name appears twice")
     index = {n: i for i, n in enumerate(names)}
     if ("pitch_deg" in index) != ("roll_deg" in index):
-        raise CaptureFileError(f"{name}: line 1: pitch_deg and roll_deg come together")
-    capture = Capture(ignored_columns=tuple(n for n in names if n not in KNOWN_COLUMNS))
-    for col in ("z", "pitch_deg", "roll_deg", "heading_deg"):
-        if col in index:
-            setattr(capture, col, [])
+        raise CaptureFileError(f"{where}: pitch_deg and roll_deg come together")
+    return index
+
+
+_NUMERIC = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg")
+
+
+def _csv_reading(row: list[str], index: dict[str, int], name: str, line_no: int) -> tuple[dict[str, float], bool]:
+    if len(row) != len(index):
+        raise CaptureFileError(f"{name}: line {line_no}: {len(row)} fields, the header has {len(index)}")
+    values = {}
+    for col in _NUMERIC:
+        if col not in index:
+            continue
+        cell = row[index[col]].strip()
+        try:
+            value = float(cell)
+        except ValueError:
+            raise CaptureFileError(f"{name}: line {line_no}: {col}={cell!r} is not a number") from None
+        if not math.isfinite(value):
+            raise CaptureFileError(f"{name}: line {line_no}: {col}={cell!r} is not finite")
+        values[col] = value
+    flag = row[index["flagged"]].strip() if "flagged" in index else "0"
+    if flag not in ("0", "1", ""):
+        raise CaptureFileError(f"{name}: line {line_no}: flagged={flag!r} must be 0 or 1")
+    return values, flag == "1"
+
+
+def parse_csv(text: str, name: str = "capture") -> Capture:
+    """A capture from CSV text; every error names the line (and the column) that is wrong."""
+    metadata: dict[str, str] = {}
+    capture: Capture | None = None
+    index: dict[str, int] = {}
     try:
-        for line_no, row in enumerate(rows, start=2):
+        for line_no, row in enumerate(csv.reader(io.StringIO(text)), start=1):
+            if row and row[0].lstrip().startswith("#"):
+                item = _metadata_line(",".join(row)) if capture is None else None
+                if item is not None:
+                    metadata[item[0]] = item[1]
+                continue
             if not row or all(not cell.strip() for cell in row):
+                continue
+            if capture is None:
+                index = _header(row, name, line_no)
+                capture = Capture(ignored_columns=tuple(n for n in index if n not in KNOWN_COLUMNS),
+                                  metadata=metadata)
+                for col in ("z", "pitch_deg", "roll_deg", "heading_deg"):
+                    if col in index:
+                        setattr(capture, col, [])
                 continue
             if len(capture) >= MAX_CSV_ROWS:
                 raise CaptureFileError(f"{name}: more than {MAX_CSV_ROWS} rows")
-            if len(row) != len(names):
-                raise CaptureFileError(f"{name}: line {line_no}: {len(row)} fields, the header has {len(names)}")
-            for col in ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg"):
-                if col not in index:
-                    continue
-                cell = row[index[col]].strip()
-                try:
-                    value = float(cell)
-                except ValueError:
-                    raise CaptureFileError(f"{name}: line {line_no}: {col}={cell!r} is not a number") from None
-                if not math.isfinite(value):
-                    raise CaptureFileError(f"{name}: line {line_no}: {col}={cell!r} is not finite")
-                target = capture.x if col == "x" else capture.y if col == "y" else getattr(capture, col)
-                target.append(value)
-            flag = row[index["flagged"]].strip() if "flagged" in index else "0"
-            if flag not in ("0", "1", ""):
-                raise CaptureFileError(f"{name}: line {line_no}: flagged={flag!r} must be 0 or 1")
-            capture.flagged.append(flag == "1")
+            values, flagged = _csv_reading(row, index, name, line_no)
+            for col, value in values.items():
+                (capture.x if col == "x" else capture.y if col == "y" else getattr(capture, col)).append(value)
+            capture.flagged.append(flagged)
+            capture.lines.append(line_no)
     except csv.Error as exc:
         raise CaptureFileError(f"{name}: {exc}") from None
+    if capture is None:
+        raise CaptureFileError(f"{name}: empty file; expected a header row such as 'x,y' or 'x,y,z'"
+                               + (" after the # lines" if metadata else ""))
     if len(capture) == 0:
         raise CaptureFileError(f"{name}: a header but no readings")
     return capture
@@ -188,7 +234,7 @@ def coverage(capture: Capture) -> tuple[float, str]:
     center = fit_sphere(v)[0] if len(capture) >= 5 else v.mean(axis=0)
     frac = coverage_3d(v, center)
     gaps = missing_directions(v, center)
-    return frac, (f"{len(gaps)} of 50 sphere directions missing" if len(gaps) else "whole sphere")
+    return frac, (f"{len(gaps)} of 32 sphere cells empty" if len(gaps) else "whole sphere")
 
 
 def _ranges(sectors: list[int]) -> str:

@@ -48,6 +48,7 @@ class Cause(enum.StrEnum):
     DISTORTION = "distortion"
     AXES_MIRRORED = "axes_mirrored"
     TOO_FEW_REFERENCE_READINGS = "too_few_reference_readings"
+    ANGLES_DISAGREE = "angles_disagree"  # known angles the readings do not follow: a slipped stage, a wrong column
     NOT_ONE_ROTATION = "not_one_rotation"
 
 
@@ -373,25 +374,40 @@ def _axis_ratio_gate(judge: _Judge, a: np.ndarray, limits: FitLimits) -> Gate:
 
 
 # Field units as multiples of one microtesla (in air: 1 G = 1 Oe = 100 uT = 79.577 A/m)
-_UNITS_UT = {"T": 1e6, "mT": 1e3, "uT": 1.0, "nT": 1e-3, "G": 100.0, "mG": 0.1, "A/m": 4e-7 * math.pi * 1e6}
+_UNITS_UT = {"T": 1e6, "mT": 1e3, "uT": 1.0, "nT": 1e-3, "G": 100.0, "mG": 0.1, "Oe": 100.0,
+             "A/m": 4e-7 * math.pi * 1e6, "kA/m": 4e-7 * math.pi * 1e9}
 
 
-def _unit_mixup(ratio: float, tolerance: float) -> tuple[str, str] | None:
-    """(file unit, expected unit) whose conversion factor explains found / expected = ratio, if any."""
-    best = None
+def _unit_key(unit: str | None) -> str | None:
+    if unit is None:
+        return None
+    u = unit.strip().replace("µ", "u").replace("μ", "u")
+    return next((k for k in _UNITS_UT if k.lower() == u.lower() and (k == u or k not in ("mT", "mG"))), None)
+
+
+def _unit_mixup(ratio: float, file_unit: str | None = None) -> tuple[float, str, str]:
+    """(log error, file unit, expected unit) of the unit pair whose factor best explains found / expected.
+
+    With the file's unit known, only mix-ups of the expected value's unit are considered.
+    """
+    best = (math.inf, "", "")
     for a, ka in _UNITS_UT.items():
+        if file_unit is not None and a != file_unit:
+            continue
         for b, kb in _UNITS_UT.items():
-            factor = kb / ka  # a reading x in unit a of a field given as y in unit b: x / y = kb / ka
-            if a == b or abs(factor - 1.0) < 0.5:
+            if a == b:
                 continue
-            err = abs(ratio / factor - 1.0)
-            if err <= tolerance and (best is None or err < best[0]):
+            err = abs(math.log(ratio / (kb / ka)))  # a reading x in unit a of a field y in unit b: x / y = kb / ka
+            if err < best[0]:
                 best = (err, a, b)
-    return None if best is None else (best[1], best[2])
+    return best
+
+
+MAX_FIELD_RATIO = 3.0  # found / expected beyond this (or below its inverse) is a unit mix-up, not interference
 
 
 def _check_strength(judge: _Judge, found: float, expected: float | None, kind: FieldKind,
-                    limits: FitLimits) -> None:
+                    limits: FitLimits, unit: str | None = None) -> None:
     if expected is None:
         return
     if not expected > 0 or not math.isfinite(expected):
@@ -401,12 +417,16 @@ def _check_strength(judge: _Judge, found: float, expected: float | None, kind: F
     if deviation <= limits.max_field_deviation:
         judge.at_most(name, deviation, limits.max_field_deviation, Cause.FIELD_FAR_FROM_EXPECTED)
         return
-    mixup = _unit_mixup(found / expected, limits.max_field_deviation)
-    if mixup is not None:
+    ratio = found / expected
+    raw = unit is not None and unit.strip().lower() in ("counts", "count", "codes", "lsb", "raw", "")
+    err, file_unit, expected_unit = _unit_mixup(ratio, _unit_key(unit))
+    if raw or err <= math.log(1 + limits.max_field_deviation) or not 1 / MAX_FIELD_RATIO <= ratio <= MAX_FIELD_RATIO:
+        what = ("the readings are raw counts (no unit): give the file's unit (--unit, or '# unit:' in the file) and "
+                "the expected field in it" if raw else
+                f"nearest unit mix-up: readings in {file_unit}, expected field in {expected_unit}; give the file's "
+                "unit (--unit) and the expected field in that unit")
         judge.refuse(name, deviation, limits.max_field_deviation, "<=", Cause.WRONG_UNIT,
-                     f"found {found:.4g}, expected {expected:.4g} {kind.value}: a factor of {found / expected:.4g}, "
-                     f"as if the readings were in {mixup[0]} and the expected field in {mixup[1]}; give the file's "
-                     f"unit (--unit) and the expected field in that unit")
+                     f"found {found:.4g}, expected {expected:.4g} {kind.value}: a factor of {ratio:.4g}; {what}")
     judge.refuse(name, deviation, limits.max_field_deviation, "<=", Cause.FIELD_FAR_FROM_EXPECTED,
                  f"found {found:.4g}, expected {expected:.4g} {kind.value}: interference (steel or a magnet "
                  f"nearby), the wrong place, or the wrong field kind (--expected-field-kind)")
@@ -642,8 +662,14 @@ def _outlier_gate(s: _Screened, fit_outliers: np.ndarray, n_usable: int, limits:
                     "loose sensor, or glitches on the link")
 
 
+def _magnitude_outlier_limit(corrected: np.ndarray, strength: float, limits: FitLimits) -> float:
+    """The |(|corrected| / strength) - 1| beyond which a reading is an outlier under this fit (for apply)."""
+    r = np.linalg.norm(corrected, axis=1) / strength - 1.0
+    return float(limits.outlier_sigmas * _robust_sigma(r - np.median(r), limits))
+
+
 def _result(model: Model, s: _Screened, center: np.ndarray, a_unit: np.ndarray, cov: np.ndarray | None,
-            coverage: float, rotation: np.ndarray | None = None, heading_offset: float = 0.0,
+            coverage: float, limits: FitLimits, rotation: np.ndarray | None = None, heading_offset: float = 0.0,
             notes: tuple[str, ...] = (), extra: dict | None = None) -> FitResult:
     m_unit, strength = _unit_det(a_unit)
     keep = s.usable
@@ -652,10 +678,11 @@ def _result(model: Model, s: _Screened, center: np.ndarray, a_unit: np.ndarray, 
     sigma = tuple(float(math.sqrt(max(cov[i, i], 0.0))) if cov is not None and np.isfinite(cov[i, i])
                   else float("nan") for i in range(len(center)))
     excluded = s.excluded()
+    extra = {**(extra or {}), "outlier_limit": _magnitude_outlier_limit(corrected, strength, limits)}
     return FitResult(model, tuple(float(x) for x in center), tuple(tuple(float(x) for x in row) for row in m_unit),
                      tuple(tuple(float(x) for x in row) for row in rot), float(heading_offset), float(strength),
                      _residual_rms(corrected, strength, s.w[keep]), float(coverage), int(keep.sum()),
-                     len(excluded), sigma, tuple(s.judge.gates), notes, extra or {}, excluded)
+                     len(excluded), sigma, tuple(s.judge.gates), notes, extra, excluded)
 
 
 def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tuple[_QuadricFit, float]:
@@ -725,7 +752,7 @@ def _kind(kind: FieldKind | str | None, dims: int) -> FieldKind:
 
 def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                 expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
-                limits: FitLimits = DEFAULT_LIMITS) -> FitResult:
+                limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None) -> FitResult:
     """2-D ellipse from a free rotation: hard iron, soft iron, ΔS and β in one symmetric correction.
 
     Robust: all-zero and flagged readings are out first, outliers are found against a
@@ -745,8 +772,8 @@ def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayL
                   limits.max_residual_rms, Cause.RESIDUAL,
                   "the kept readings do not lie on one ellipse: interference that changed during the turn")
     _axis_ratio_gate(judge, fit.a, limits)
-    _check_strength(judge, strength, expected_strength, kind, limits)
-    return _result(Model.ELLIPSE, s, fit.center, fit.a, fit.cov, coverage,
+    _check_strength(judge, strength, expected_strength, kind, limits, unit)
+    return _result(Model.ELLIPSE, s, fit.center, fit.a, fit.cov, coverage, limits,
                    notes=("a constant heading rotation is invisible to an ellipse: it is taken from a reference "
                           "heading (align_heading) or left at 0",))
 
@@ -800,7 +827,7 @@ def _weighted_lstsq(design: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndar
 def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: ArrayLike | None = None,
                         weights: ArrayLike | None = None, expected_strength: float | None = None,
                         expected_kind: FieldKind | str | None = None,
-                        limits: FitLimits = DEFAULT_LIMITS) -> FitResult:
+                        limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None) -> FitResult:
     """Least squares of m = c + D (cos ψ, -sin ψ) at known headings: the full 2-D model, rotation included.
 
     The correction is D^-1 scaled to the field strength sqrt(|det D|); D need not be
@@ -884,10 +911,10 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
                   "not belong to the readings")
     heading_err = (heading_deg(corrected[:, 0], corrected[:, 1]) - np.degrees(psi[inl]) + 180.0) % 360.0 - 180.0
     judge.at_most("heading residual deg", float(np.sqrt(np.average(heading_err ** 2, weights=wk))),
-                  limits.max_heading_residual_deg, Cause.RESIDUAL,
+                  limits.max_heading_residual_deg, Cause.ANGLES_DISAGREE,
                   "corrected headings miss the known angles: the angles do not belong to the readings, or the "
                   "stage slipped")
-    _check_strength(judge, strength, expected_strength, kind, limits)
+    _check_strength(judge, strength, expected_strength, kind, limits, unit)
     fitted = design[inl] @ coef[:, :2]
     resid = v[inl] - fitted
     dof = max(int(inl.sum()) - 3, 1)
@@ -901,12 +928,13 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
                      tuple(tuple(float(x) for x in row) for row in correction), ((1.0, 0.0), (0.0, 1.0)), 0.0,
                      strength, _residual_rms(corrected, strength, wk),
                      float(judge.gates[[g.name for g in judge.gates].index("coverage")].value), int(inl.sum()),
-                     len(excluded), sigma_c, tuple(judge.gates), (), {}, excluded)
+                     len(excluded), sigma_c, tuple(judge.gates), (),
+                     {"outlier_limit": _magnitude_outlier_limit(corrected, strength, limits)}, excluded)
 
 
 def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                   expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
-                  limits: FitLimits = DEFAULT_LIMITS, refine: bool = True) -> FitResult:
+                  limits: FitLimits = DEFAULT_LIMITS, refine: bool = True, unit: str | None = None) -> FitResult:
     """3-D ellipsoid from a tumble: robust start, algebraic quadric, then refined geometrically (|A(m - c)| - 1).
 
     Outliers are set aside as in :func:`fit_ellipse`. A tumble measures the total field;
@@ -924,8 +952,8 @@ def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, weights: Arra
                   limits.max_residual_rms, Cause.RESIDUAL,
                   "the kept readings do not lie on one ellipsoid: interference that changed during the tumble")
     _axis_ratio_gate(judge, fit.a, limits)
-    _check_strength(judge, strength, expected_strength, kind, limits)
-    return _result(Model.ELLIPSOID, s, fit.center, fit.a, fit.cov if refine else None, coverage,
+    _check_strength(judge, strength, expected_strength, kind, limits, unit)
+    return _result(Model.ELLIPSOID, s, fit.center, fit.a, fit.cov if refine else None, coverage, limits,
                    notes=("symmetric correction: a constant misalignment rotation remains unless resolved "
                           "from the accelerometer (align_to_gravity)",))
 
@@ -1030,7 +1058,7 @@ def align_to_gravity(result: FitResult, m: ArrayLike, accel_g: ArrayLike,
 def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, accel_g: ArrayLike | None = None,
                 flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                 expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
-                limits: FitLimits = DEFAULT_LIMITS) -> FitResult:
+                limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None) -> FitResult:
     """The model a capture's columns call for (the offline ``fit`` command's rule).
 
     known headings: reference-angle least squares on x, y (z, when there, checks the turn's
@@ -1045,14 +1073,14 @@ def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, acc
     kind = _kind(expected_kind, dims)
     if heading_deg_known is not None:
         return fit_reference_angle(v, heading_deg_known, flags=flags, weights=weights,
-                                   expected_strength=expected_strength, expected_kind=kind, limits=limits)
+                                   expected_strength=expected_strength, expected_kind=kind, limits=limits, unit=unit)
     if v.shape[1] == 3:
         horizontal = expected_strength is not None and kind is FieldKind.HORIZONTAL
         if horizontal and accel_g is None:
             raise ValueError("the horizontal field of a tumble needs the accelerometer (pitch_deg, roll_deg columns) "
                              "to split off the vertical; expect the total field instead")
         result = fit_ellipsoid(v, flags=flags, weights=weights, expected_strength=None if horizontal else
-                               expected_strength, expected_kind=FieldKind.TOTAL, limits=limits)
+                               expected_strength, expected_kind=FieldKind.TOTAL, limits=limits, unit=unit)
         if accel_g is not None:
             keep = np.ones(len(v), dtype=bool)
             keep[[i for i, _ in result.excluded]] = False
@@ -1062,11 +1090,11 @@ def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, acc
                 judge.gates = list(result.gates)
                 judge.excluded = result.excluded
                 h = result.field_strength * math.cos(math.radians(result.extra["dip_deg"]))
-                _check_strength(judge, h, expected_strength, FieldKind.HORIZONTAL, limits)
+                _check_strength(judge, h, expected_strength, FieldKind.HORIZONTAL, limits, unit)
                 result = replace(result, gates=tuple(judge.gates), extra={**result.extra, "horizontal_field": h})
         return result
     return fit_ellipse(v, flags=flags, weights=weights, expected_strength=expected_strength, expected_kind=kind,
-                       limits=limits)
+                       limits=limits, unit=unit)
 
 
 def _rz(angle_deg: float) -> np.ndarray:

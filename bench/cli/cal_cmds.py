@@ -66,6 +66,9 @@ def cmd_capture(args: argparse.Namespace) -> int:
                                         progress=progress)
         if stage is not None:
             stage.move_to(0.0)
+        capture.metadata = {"unit": "A/m", "source": "compass-bench capture", "board_serial": board.info.serial_number,
+                            "measurement_mode": "open_loop", "rotation": "free" if args.free else "turntable",
+                            **capture.metadata}
     capture.write_csv(csv_path)
     frac, missing = coverage(capture)
     data: dict[str, Any] = {"csv": str(csv_path), "rows": len(capture), "coverage": frac, "missing": missing,
@@ -123,6 +126,35 @@ def _check_magnitude(field: np.ndarray, name: str) -> None:
                          f"{MAX_FIELD_VALUE:g}): is a column scaled wrongly?")
 
 
+def _unit_of(args: argparse.Namespace, capture) -> str:
+    """--unit, else the file's "# unit:", else "counts" (never a physical unit the file did not state)."""
+    if args.unit is not None:
+        return str(args.unit)
+    unit = capture.unit or "counts"
+    if unit not in FIELD_UNITS:
+        raise UsageError(f"{args.file}: '# unit: {unit}' is not a field unit this tool knows "
+                         f"({', '.join(FIELD_UNITS)}); give --unit")
+    return str(unit)
+
+
+def _refusal_json(exc, capture, path: str, unit: str) -> dict[str, Any]:
+    from ..calibration import excluded_rows
+    data = exc.as_dict()
+    data["file"] = path
+    data["unit"] = unit
+    data["excluded"] = excluded_rows(exc.excluded, capture.lines)
+
+    def clean(x: Any) -> Any:
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [clean(v) for v in x]
+        return x
+    return clean(data)
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     from firmware_protocol.calibration import CalibrationRecordError
 
@@ -133,30 +165,45 @@ def cmd_fit(args: argparse.Namespace) -> int:
         check_output(args.out, "--out")
     capture = _read_capture(args.file)
     progress_event("fit", "read")
+    unit = _unit_of(args, capture)
     expected = None if args.expected_field is None else _finite(args.expected_field, "--expected-field")
     if expected is not None and expected <= 0:
         raise UsageError(f"--expected-field {expected}: must be positive, in the file's unit")
+    if args.expected_field_kind is not None and expected is None:
+        raise UsageError("--expected-field-kind goes with --expected-field")
     field = capture.field_array()
     _check_magnitude(field, args.file)
     try:
         with np.errstate(all="ignore"):
             fit = fit_capture(field, heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
-                              flags=capture.flagged, expected_strength=expected)
-        record = record_from_fit(fit, unit=args.unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}",
-                                                                        32))
+                              flags=capture.flagged, expected_strength=expected,
+                              expected_kind=args.expected_field_kind, unit=unit)
+        record = record_from_fit(fit, unit=unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}", 32),
+                                 lines=capture.lines)
     except FitRefused as exc:
+        if args.json:
+            print(json.dumps(_refusal_json(exc, capture, args.file, unit), allow_nan=False))
         raise UsageError(f"{args.file}: {exc}") from None
     except CalibrationRecordError as exc:
         raise UsageError(f"{args.file}: the fit gives no usable calibration: {exc}") from None
+    except ValueError as exc:  # a field kind the capture cannot judge
+        raise UsageError(f"{args.file}: {exc}") from None
     progress_event("fit", "fitted")
     data = record.to_json_dict()
     if capture.ignored_columns:
         data["report"]["ignored_columns"] = list(capture.ignored_columns)
     if args.out:
         write_atomic(Path(args.out), json.dumps(data, indent=1) + "\n", "--out")
+    reasons: dict[str, int] = {}
+    for _, reason in fit.excluded:
+        reasons[reason] = reasons.get(reason, 0) + 1
+    kept_out = ", ".join(f"{n} {r}" for r, n in reasons.items()) or "none"
+    coverage = fit.gate("coverage")
     human = (f"model {record.model}, field strength {record.field_strength:.5g} {record.unit}, residual "
-             f"{record.residual_rms:.3%}, coverage {record.coverage:.0%}, {record.n_points} points\n"
-             f"offset {', '.join(f'{x:.5g}' for x in record.offset[:record.dims])}")
+             f"{record.residual_rms:.3%}, coverage {record.coverage:.0%}"
+             f"{f' (needs {coverage.threshold:.0%})' if coverage else ''}, {record.n_points} points, "
+             f"{fit.n_excluded} excluded ({kept_out})\n"
+             f"offset {', '.join(f'{x:.5g}' for x in record.offset[:record.dims])} {record.unit}")
     emit(args, human, data)
     return EXIT_OK
 
@@ -183,7 +230,7 @@ def _declination_arg(args: argparse.Namespace) -> float | None:
 def cmd_apply(args: argparse.Namespace) -> int:
     import sys
 
-    from ..calibration import calibrated_heading_deg
+    from ..calibration import calibrated_heading_deg, row_exclusions
     from ..direction import segment_of_heading
     record = load_cal_file(args.cal)
     capture = _read_capture(args.file)
@@ -195,9 +242,10 @@ def cmd_apply(args: argparse.Namespace) -> int:
     m = capture.field_array()[:, :record.dims]
     accel = _accel_of(capture) if record.dims == 3 else None
     headings = calibrated_heading_deg(record, m, accel)
+    excluded = row_exclusions(record, m, capture.flagged)
     for i, heading in enumerate(headings):
         row: dict[str, Any] = {"heading_deg": float(heading), "segment": segment_of_heading(float(heading)).name,
-                               "tilt_compensated": accel is not None}
+                               "tilt_compensated": accel is not None, "excluded": excluded[i]}
         if declination is not None:
             row["true_heading_deg"] = float((heading + declination) % 360.0)
         if capture.heading_deg is not None:
@@ -208,7 +256,8 @@ def cmd_apply(args: argparse.Namespace) -> int:
             sys.stdout.write(json.dumps(row) + "\n")
         else:
             true = f"  true {row['true_heading_deg']:7.2f}" if "true_heading_deg" in row else ""
-            sys.stdout.write(f"{row['heading_deg']:7.2f} deg {row['segment']:2s}{true}\n")
+            out = f"  excluded: {row['excluded']}" if row["excluded"] else ""
+            sys.stdout.write(f"{row['heading_deg']:7.2f} deg {row['segment']:2s}{true}{out}\n")
     return EXIT_OK
 
 
@@ -302,7 +351,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("fit", parents=[common], help="fit a calibration to a capture file (offline)")
     p.add_argument("file")
     p.add_argument("--expected-field", type=float, help="the field strength expected, in the file's unit")
-    p.add_argument("--unit", default="A/m", choices=FIELD_UNITS, help="the file's field unit, recorded (default A/m)")
+    p.add_argument("--expected-field-kind", choices=("horizontal", "total"),
+                   help="whether --expected-field is the horizontal or the total field (default: horizontal for a "
+                        "level turn, total for a tumble with z)")
+    p.add_argument("--unit", choices=FIELD_UNITS,
+                   help="the file's field unit (overrides its '# unit:' line; without either: counts)")
     p.add_argument("--out", help="also write the calibration JSON to this file")
     p.set_defaults(func=cmd_fit)
 
