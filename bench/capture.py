@@ -174,6 +174,21 @@ def _csv_reading(row: list[str], index: dict[str, int], name: str, line_no: int)
     return values, flag == "1"
 
 
+def _new_capture(index: dict[str, int], metadata: dict[str, str]) -> Capture:
+    capture = Capture(ignored_columns=tuple(n for n in index if n not in KNOWN_COLUMNS), metadata=metadata)
+    for col in ("z", "pitch_deg", "roll_deg", "heading_deg"):
+        if col in index:
+            setattr(capture, col, [])
+    return capture
+
+
+def _append_reading(capture: Capture, values: dict[str, float], flagged: bool, line_no: int) -> None:
+    for col, value in values.items():
+        (capture.x if col == "x" else capture.y if col == "y" else getattr(capture, col)).append(value)
+    capture.flagged.append(flagged)
+    capture.lines.append(line_no)
+
+
 def parse_csv(text: str, name: str = "capture") -> Capture:
     """A capture from CSV text; every error names the line (and the column) that is wrong."""
     metadata: dict[str, str] = {}
@@ -185,24 +200,15 @@ def parse_csv(text: str, name: str = "capture") -> Capture:
                 item = _metadata_line(",".join(row)) if capture is None else None
                 if item is not None:
                     metadata[item[0]] = item[1]
+            elif not row or all(not cell.strip() for cell in row):
                 continue
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            if capture is None:
+            elif capture is None:
                 index = _header(row, name, line_no)
-                capture = Capture(ignored_columns=tuple(n for n in index if n not in KNOWN_COLUMNS),
-                                  metadata=metadata)
-                for col in ("z", "pitch_deg", "roll_deg", "heading_deg"):
-                    if col in index:
-                        setattr(capture, col, [])
-                continue
-            if len(capture) >= MAX_CSV_ROWS:
+                capture = _new_capture(index, metadata)
+            elif len(capture) >= MAX_CSV_ROWS:
                 raise CaptureFileError(f"{name}: more than {MAX_CSV_ROWS} rows")
-            values, flagged = _csv_reading(row, index, name, line_no)
-            for col, value in values.items():
-                (capture.x if col == "x" else capture.y if col == "y" else getattr(capture, col)).append(value)
-            capture.flagged.append(flagged)
-            capture.lines.append(line_no)
+            else:
+                _append_reading(capture, *_csv_reading(row, index, name, line_no), line_no)
     except csv.Error as exc:
         raise CaptureFileError(f"{name}: {exc}") from None
     if capture is None:

@@ -824,6 +824,47 @@ def _weighted_lstsq(design: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndar
     return np.linalg.lstsq(design * sw, v * sw, rcond=None)[0]
 
 
+def _robust_reference(design: np.ndarray, v3: np.ndarray, s: _Screened, limits: FitLimits
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Least-median start, then least squares on the readings within ``outlier_sigmas`` of it, until stable."""
+    usable = s.usable
+    coef = _lmeds_reference(design[usable], v3[usable])
+    err = np.full(len(v3), np.inf)
+
+    def errors(c: np.ndarray) -> None:
+        strength = math.sqrt(abs(float(np.linalg.det(c[1:, :2].T)))) or 1.0
+        err[usable] = np.linalg.norm(v3[usable] - design[usable] @ c, axis=1) / strength
+
+    errors(coef)
+    inl = usable & (err < 0.5)
+    if inl.sum() < 3:
+        inl = usable.copy()
+    for _ in range(8):
+        coef = _weighted_lstsq(design[inl], v3[inl], s.w[inl])
+        errors(coef)
+        sigma = max(float(np.median(err[inl])) / 1.1774, limits.min_sigma_relative)  # Rayleigh median
+        new = usable & (err <= limits.outlier_sigmas * sigma)
+        if np.array_equal(new, inl) or new.sum() < 3:
+            break
+        inl = new
+    return coef, inl
+
+
+def _turn_plane_gates(judge: _Judge, coef: np.ndarray, limits: FitLimits) -> None:
+    """The turn is about the board's z axis: little of the turning field in z, and both x and y turning."""
+    d = coef[1:, :2].T
+    if coef.shape[1] == 3:
+        turning = coef[1:].T  # 3 x 2: how each axis turns with the known angle
+        judge.at_least("in-plane fraction", float(np.sum(d ** 2) / np.sum(turning ** 2)),
+                       limits.min_in_plane_fraction, Cause.TURN_NOT_IN_PLANE,
+                       "much of the turning field is in z: the turn is not about the board's z axis (level the "
+                       "board, or the axes are mislabelled)")
+    sv = np.linalg.svd(d, compute_uv=False)
+    judge.at_least("turn flatness", float(sv.min() / sv.max()) if sv.max() > 0 else 0.0, 1.0 / limits.max_axis_ratio,
+                   Cause.TURN_NOT_IN_PLANE, "one axis hardly follows the known angle: the turn is not in the plane "
+                   "of x and y (the wrong axis pair, or the board turned about the wrong axis)")
+
+
 def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: ArrayLike | None = None,
                         weights: ArrayLike | None = None, expected_strength: float | None = None,
                         expected_kind: FieldKind | str | None = None,
@@ -864,22 +905,7 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
     judge.at_most("still fraction", _still_fraction(v[usable]), limits.max_still_fraction, Cause.STILL_BOARD,
                   "many readings at different known angles are the same: the turntable or the board did not turn")
     design = np.column_stack([np.ones_like(psi), np.cos(psi), -np.sin(psi)])
-    coef = _lmeds_reference(design[usable], v3[usable])
-    strength0 = math.sqrt(abs(float(np.linalg.det(coef[1:, :2].T)))) or 1.0
-    err = np.full(len(v), np.inf)
-    err[usable] = np.linalg.norm(v3[usable] - design[usable] @ coef, axis=1) / strength0
-    inl = usable & (err < 0.5)
-    if inl.sum() < 3:
-        inl = usable.copy()
-    for _ in range(8):
-        coef = _weighted_lstsq(design[inl], v3[inl], s.w[inl])
-        strength0 = math.sqrt(abs(float(np.linalg.det(coef[1:, :2].T)))) or 1.0
-        err[usable] = np.linalg.norm(v3[usable] - design[usable] @ coef, axis=1) / strength0
-        sigma = max(float(np.median(err[inl])) / 1.1774, limits.min_sigma_relative)  # Rayleigh median
-        new = usable & (err <= limits.outlier_sigmas * sigma)
-        if np.array_equal(new, inl) or new.sum() < 3:
-            break
-        inl = new
+    coef, inl = _robust_reference(design, v3, s, limits)
     n_usable = int(usable.sum())
     outliers = usable & ~inl
     _mark_outliers(s, outliers)
@@ -888,16 +914,7 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
                    "too few readings are left once the outliers are out")
     center = coef[0, :2]
     d = coef[1:, :2].T  # m - c = D @ (cos, -sin)
-    if v3.shape[1] == 3:
-        turning = coef[1:].T  # 3 x 2: how each axis turns with the known angle
-        judge.at_least("in-plane fraction", float(np.sum(d ** 2) / np.sum(turning ** 2)),
-                       limits.min_in_plane_fraction, Cause.TURN_NOT_IN_PLANE,
-                       "much of the turning field is in z: the turn is not about the board's z axis (level the "
-                       "board, or the axes are mislabelled)")
-    sv = np.linalg.svd(d, compute_uv=False)
-    judge.at_least("turn flatness", float(sv.min() / sv.max()) if sv.max() > 0 else 0.0, 1.0 / limits.max_axis_ratio,
-                   Cause.TURN_NOT_IN_PLANE, "one axis hardly follows the known angle: the turn is not in the plane "
-                   "of x and y (the wrong axis pair, or the board turned about the wrong axis)")
+    _turn_plane_gates(judge, coef, limits)
     det = float(np.linalg.det(d))
     if det <= 0:
         judge.refuse("axis handedness", det, 0.0, ">", Cause.AXES_MIRRORED,
