@@ -76,7 +76,7 @@ size_t kmz_i2c_encode_read_reply(uint8_t address, uint8_t reg, const uint8_t *da
     }
     head[0] = (uint8_t)(address << 1);
     head[1] = reg;
-    head[2] = (uint8_t)((address << 1) | 1u);
+    head[2] = (uint8_t)(((unsigned)address << 1) | 1u);
     out[n] = kmz_crc8_smbus(out, n, kmz_crc8_smbus(head, 3, 0));
     return n + 1;
 }
@@ -89,7 +89,7 @@ int kmz_i2c_decode_read_reply(uint8_t address, uint8_t reg, const uint8_t *wire,
     if (length != data_length + wide + 1u) return -1;
     head[0] = (uint8_t)(address << 1);
     head[1] = reg;
-    head[2] = (uint8_t)((address << 1) | 1u);
+    head[2] = (uint8_t)(((unsigned)address << 1) | 1u);
     if (kmz_crc8_smbus(wire, length - 1, kmz_crc8_smbus(head, 3, 0)) != wire[length - 1]) return -1;
     if (wide) {
         crc = kmz_crc16(&reg, 1, KMZ_CRC16_INIT);
@@ -197,7 +197,7 @@ static int control(kmz_i2c_target *t, uint8_t bits)
                 for (i = 0; i < per; i++) {
                     uint8_t mask = reply[3 + i], bits_set = 0, s, sample_step = 0;
                     uint16_t averaging = 1;
-                    for (s = 0; s < 3; s++) bits_set = (uint8_t)(bits_set + ((mask >> s) & 1u));
+                    for (s = 0; s < 3; s++) bits_set = (uint8_t)(bits_set + (((unsigned)mask >> s) & 1u));
                     for (s = 0; s < t->seq_count; s++) {
                         if (t->steps[4 * s] == 3) {
                             if (sample_step == i) { averaging = get16(t->steps + 4 * s + 2); break; }

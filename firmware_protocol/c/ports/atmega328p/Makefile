@@ -12,11 +12,13 @@ LDFLAGS := -Wl,--gc-sections -Wl,-Map,$(BUILD)/kmz_atmega328p.map
 PORTABLE := crc.c cobs.c frame.c storage.c board.c
 SRC := $(addprefix $(C)/src/,$(PORTABLE)) ../common/sensor_model.c main.c
 OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
+# compiled with this toolchain's warnings as errors too, not linked (this board has no I2C, reports no heading)
+CHECKED := $(BUILD)/i2c.o $(BUILD)/heading.o
 # header changes rebuild through the .d files; after a change of MAX_PAYLOAD or EXTRA_CFLAGS: make clean
 $(OBJ): Makefile
 vpath %.c $(C)/src ../common .
 
-all: $(BUILD)/kmz_atmega328p.elf $(BUILD)/kmz_simavr
+all: $(CHECKED) $(BUILD)/kmz_atmega328p.elf $(BUILD)/kmz_simavr
 
 $(BUILD)/%.o: %.c | $(BUILD)
 	$(CC) $(CFLAGS) -c $< -o $@
@@ -32,7 +34,7 @@ $(BUILD)/kmz_simavr: kmz_simavr.c | $(BUILD)
 $(BUILD):
 	mkdir -p $@
 
--include $(OBJ:.o=.d)
+-include $(OBJ:.o=.d) $(CHECKED:.o=.d)
 
 clean:
 	rm -rf $(BUILD)

@@ -13,11 +13,13 @@ LDFLAGS := -nostartfiles -Wl,--gc-sections -Wl,-T,link.ld -Wl,-Map,$(BUILD)/kmz_
 PORTABLE := crc.c cobs.c frame.c storage.c board.c
 SRC := $(addprefix $(C)/src/,$(PORTABLE)) ../common/flash_model.c ../common/sensor_model.c startup.c main.c
 OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
+# compiled with this toolchain's warnings as errors too, not linked (this board has no I2C, reports no heading)
+CHECKED := $(BUILD)/i2c.o $(BUILD)/heading.o
 # header changes rebuild through the .d files; after a change of MAX_PAYLOAD or EXTRA_CFLAGS: make clean
 $(OBJ): Makefile
 vpath %.c $(C)/src ../common .
 
-all: $(BUILD)/kmz_lm3s6965.elf
+all: $(CHECKED) $(BUILD)/kmz_lm3s6965.elf
 
 $(BUILD)/%.o: %.c | $(BUILD)
 	$(CC) $(CFLAGS) -c $< -o $@
@@ -29,7 +31,7 @@ $(BUILD)/kmz_lm3s6965.elf: $(OBJ) link.ld
 $(BUILD):
 	mkdir -p $@
 
--include $(OBJ:.o=.d)
+-include $(OBJ:.o=.d) $(CHECKED:.o=.d)
 
 clean:
 	rm -rf $(BUILD)
