@@ -440,9 +440,14 @@ class GrblStage:
         self._alarm_code = None
 
     def _await_controller(self) -> None:
-        """Up to 3 s for a status report, resending '?'; then one soft reset for a controller locked silent."""
-        for attempt in range(2):
-            deadline = self.clock.monotonic() + CONNECT_WAIT_S
+        """Up to 3 s (or the reply timeout, if longer) for a status report, resending '?'.
+
+        Then one soft reset, for a controller that a limit alarm left deaf, and the reply
+        timeout for its answer.
+        """
+        first = max(CONNECT_WAIT_S, self.reply_timeout_s)
+        for window in (first, self.reply_timeout_s):
+            deadline = self.clock.monotonic() + window
             while self.clock.monotonic() < deadline:
                 self.status = None
                 self.status_requests += 1
@@ -450,13 +455,12 @@ class GrblStage:
                 wait = min(RESEND_S, max(deadline - self.clock.monotonic(), 0.0))
                 if self._pump(lambda: self.status is not None, wait, "?"):
                     return
-            if attempt == 0:
-                self.log("grbl: no answer to '?' in 3 s: sending a soft reset (Ctrl-X), which a controller "
-                         "locked after a limit alarm needs")
+            if window is first:
+                self.log(f"grbl: no answer to '?' in {first:g} s: sending a soft reset (Ctrl-X), which a "
+                         f"controller locked after a limit alarm needs")
                 self._write(b"\x18", "ctrl-x")
-        raise GrblNoAnswer(f"no answer from the GRBL controller within {CONNECT_WAIT_S:g} s, nor after a soft "
-                           f"reset: is it powered, is this its port, is the line at 115200 baud?", port=self.port,
-                           command="?")
+        raise GrblNoAnswer(f"no answer from the GRBL controller within {first:g} s, nor after a soft reset: is it "
+                           f"powered, is this its port, is the line at 115200 baud?", port=self.port, command="?")
 
     def _read_settings(self) -> None:
         """``$$`` once; it is also the connection's sync.

@@ -237,6 +237,7 @@ class GrblSimulator:
             self.state = IDLE
         self.blocks: list[_Block] = []
         self.silenced = False  # a hard/soft limit alarm: only Ctrl-X is heard
+        self.soft_limit_stopping = False  # a soft limit met in motion: decelerating before the alarm
         self.hold = False
         self.door = 0
         self.door_open = False
@@ -324,6 +325,8 @@ class GrblSimulator:
                 self.motion_s_total += nxt.end_time() - nxt.t0
             elif self.state in (RUN, JOG):
                 self.state = IDLE
+        if self.soft_limit_stopping and not self._moving(now):
+            self._soft_limit(at=self.blocks[0].end_time() if self.blocks else now)
         if self.state == DOOR and self.door == 2 and not self._moving(now):
             self.door = 1 if self.door_open else 0
         self.board.set_runtime("heading_deg", self.physical_deg() % 360.0)
@@ -517,6 +520,8 @@ class GrblSimulator:
         self.log.append(raw)
         if self.state == HOME:
             return  # homing blocks the line loop; a host must not send during it
+        if self.soft_limit_stopping:
+            return  # GRBL is inside its soft-limit stop: lines wait, and the reset after it drops them
         if overflow:
             self._reply(11)
             return
@@ -837,12 +842,21 @@ class GrblSimulator:
                 return True
         return False
 
-    def _soft_limit(self) -> None:
+    def _soft_limit(self, at: float | None = None) -> None:
+        """A target beyond the travel: in motion, first a controlled stop (a feed hold, no line heard
+        meanwhile), then ALARM:2 and the critical lock; at rest, at once."""
         now = self.clock.monotonic()
+        if self.blocks and self._moving(now):
+            self.blocks[0].stop(now)
+            self.blocks[1:] = []
+            self.state = HOLD
+            self.soft_limit_stopping = True
+            return
         self._stop_motion_now(now)
+        self.soft_limit_stopping = False
         self.state = ALARM
         self.silenced = True
-        self._emit(b"ALARM:2\r\n" + MSG_RESET_TO_CONTINUE)
+        self._emit(b"ALARM:2\r\n" + MSG_RESET_TO_CONTINUE, at=at)
 
 
 class GrblSerial:

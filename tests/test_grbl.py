@@ -165,6 +165,19 @@ def test_simulated_grbl_soft_limit_silences_it_until_reset() -> None:
     assert rig.rt(b"\x18") == b"\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
 
 
+def test_simulated_grbl_soft_limit_in_motion_stops_first() -> None:
+    rig = make_rig(fast=False, settings={20: 1, 22: 1, 23: 1, 130: 100.0})
+    rig.send("$X")
+    rig.send("G0 X90")
+    rig.clock.sleep(3)  # cruising at 500 deg/min: 0.83 s to stop at 10 deg/s^2
+    assert rig.send("G0 X150") == b""  # the planner meets the limit: a controlled stop first
+    assert rig.rt(b"?").startswith(b"<Hold:1|")  # status still answered while it decelerates
+    rig.clock.sleep(2)
+    assert rig.grbl.read_output() == b"ALARM:2\r\n[MSG:Reset to continue]\r\n"
+    assert rig.rt(b"?") == b""
+    assert 0 < rig.grbl.physical_deg() < 90
+
+
 def test_simulated_grbl_homing_lock_has_no_alarm_line() -> None:
     rig = make_rig(settings={22: 1})
     wire = rig.wire()
