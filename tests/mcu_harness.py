@@ -144,10 +144,15 @@ def symbol_sizes(path: Path, nm_tool: str) -> dict[str, tuple[str, int]]:
     return result
 
 
+UNLINKED = ("i2c", "heading")  # compiled by the port Makefiles for the warnings, not part of the image
+
+
 def worst_stack_frame(build_dir: Path) -> tuple[str, int]:
-    """The largest single frame -fstack-usage reports: (function, bytes)."""
+    """The largest single frame -fstack-usage reports for the image's objects: (function, bytes)."""
     worst = ("", 0)
     for su in build_dir.glob("*.su"):
+        if su.stem in UNLINKED:
+            continue
         for row in su.read_text().splitlines():
             where, size, _kind = row.rsplit("\t", 2)
             if int(size) > worst[1]:
@@ -194,3 +199,52 @@ class Simavr:
             self.proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             self.proc.kill()
+
+
+HAL_CALLBACKS = ("read_adc", "write_dac", "flip_pulse", "temperature", "accel", "delay_us", "now_us", "send",
+                 "reply_in_flight", "reset", "flash_read", "flash_erase_page", "flash_program", "ee_read", "ee_erase",
+                 "ee_program", "ee_busy")
+
+
+def worst_call_path(build_dir: Path, root: str = "main", handlers: tuple[str, ...] = (),
+                    callbacks: tuple[str, ...] = HAL_CALLBACKS) -> tuple[int, list[str]]:
+    """The deepest stack path gcc's -fcallgraph-info=su files allow, from ``root``, plus the worst handler.
+
+    A call through a function pointer may reach any of ``callbacks`` (the HAL's functions), the
+    receiver's (kmz_receiver_feed) reaches the board's block handler; an interrupt handler adds its frame
+    and the 32 bytes the core stacks.
+    Returns (bytes, the path).
+    """
+    frames: dict[str, int] = {}
+    files: dict[str, str] = {}
+    edges: dict[str, set[str]] = {}
+    for ci in build_dir.glob("*.ci"):
+        if ci.stem in UNLINKED:
+            continue
+        text = ci.read_text()
+        node = r'node: \{ title: "([^"]+)" label: "[^\\"]*\\n([^\\"]+)\\n(\d+) bytes'
+        for title, where, size in re.findall(node, text):
+            frames[title] = int(size)
+            files[title] = Path(where.split(":")[0]).name
+        for src, dst in re.findall(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"', text):
+            edges.setdefault(src, set()).add(dst)
+    hal = {f for f in frames if f.rsplit(":", 1)[-1] in callbacks}
+
+    def deepest(fn: str, path: tuple[str, ...]) -> tuple[int, list[str]]:
+        callees = edges.get(fn, set())
+        if "__indirect_call" in callees:
+            targets = {f for f in frames if f.endswith(":on_block")} if fn == "kmz_receiver_feed" else hal
+            callees = (callees - {"__indirect_call"}) | targets
+        best: tuple[int, list[str]] = (0, [])
+        for callee in callees:
+            if callee in path or (callee not in frames and callee not in edges):
+                continue  # recursion, or a library function without a frame record
+            best = max(best, deepest(callee, (*path, callee)), key=lambda b: b[0])
+        return frames.get(fn, 0) + best[0], [fn, *best[1]]
+
+    total, path = deepest(root, (root,))
+    if handlers:
+        isr = max((deepest(h, (h,)) for h in handlers), key=lambda b: b[0])
+        total += isr[0] + 32
+        path += ["<interrupt>", *isr[1]]
+    return total, path

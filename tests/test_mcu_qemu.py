@@ -19,7 +19,7 @@ import pytest
 
 from bench.cli import main
 from drivers.board import open_board
-from tests.mcu_harness import ROOT, Qemu, build, need, sizes, symbol_sizes, worst_stack_frame
+from tests.mcu_harness import ROOT, Qemu, build, need, sizes, symbol_sizes, worst_call_path, worst_stack_frame
 
 BAUD = 115200
 # The host's slack before a retry (PROTOCOL.md 6: 250 ms, configurable), widened for a loaded CI machine
@@ -140,12 +140,15 @@ def test_memory_budget_of_the_cortex_m3(qemu: Qemu, firmware) -> None:
                                                                                 "arm-none-eabi-nm").values()))
     stack = int(qemu.console.command("stack").split()[1])
     frame_fn, frame = worst_stack_frame(firmware)
+    path_bytes, path = worst_call_path(firmware, handlers=("systick_handler", "uart0_handler"))
     budget = json.dumps({"port": "lm3s6965", "max_payload": 1024, "static_ram_bytes": image_static,
                       "portable_static_ram_bytes": portable, "stack_high_water_bytes": stack,
-                      "largest_stack_frame": [frame_fn, frame],
+                      "largest_stack_frame": [frame_fn, frame], "static_worst_path_bytes": path_bytes,
+                      "static_worst_path": path,
                       "flash_bytes": section[".text"] + section.get(".data", 0)})
     print(budget)
     (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it
     assert portable <= 4096
     assert image_static <= 6144
     assert stack <= 1024
+    assert stack <= path_bytes  # the measurement stays inside what the call graph allows
