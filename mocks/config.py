@@ -69,8 +69,8 @@ KEYS: tuple[KeySpec, ...] = (
             _positive, "a positive number"),
     KeySpec("coil_field_factor_a_per_m_per_ma", float, 22.0, "compensation coil field factor at 25 degC",
             _positive, "a positive number"),
-    KeySpec("coil_tempco_pct_per_k", float, 0.01, "coil field factor temperature coefficient", _finite,
-            "a number"),
+    KeySpec("coil_tempco_pct_per_k", float, 0.01, "coil field factor temperature coefficient, nominal (the "
+            "note's 0.01 %/K); each coil's own is drawn within coil_tempco_tol_pct_per_k of it", _finite, "a number"),
     KeySpec("flip_current_a", float, 1.0, "flip pulse current", _positive, "a positive number"),
     KeySpec("flip_coil", str, "ok", "flip coil state: ok or dead (a flip pulse does nothing)",
             lambda v: v in ("ok", "dead"), "ok or dead"),
@@ -81,7 +81,8 @@ KEYS: tuple[KeySpec, ...] = (
     # sensor (KMZ52 / KMZ51 data-sheet figures by default)
     KeySpec("sensitivity_mv_per_v_per_ka_per_m", float, 16.0, "nominal bridge sensitivity at 25 degC",
             _positive, "a positive number"),
-    KeySpec("sensitivity_tempco_pct_per_k", float, -0.31, "bridge sensitivity temperature coefficient",
+    KeySpec("sensitivity_tempco_pct_per_k", float, -0.31, "bridge sensitivity temperature coefficient, nominal "
+            "(the note's -0.31 %/K); each axis's own is drawn within sensitivity_tempco_tol_pct_per_k of it",
             _finite, "a number"),
     KeySpec("linear_range_a_per_m", float, 200.0, "field magnitude up to which the bridge is linear",
             _positive, "a positive number"),
@@ -112,6 +113,10 @@ KEYS: tuple[KeySpec, ...] = (
             "a non-negative number"),
     KeySpec("hard_iron_tol_pct", float, 20.0, "hard-iron field magnitude, % of the horizontal field",
             _nonneg, "a non-negative number"),
+    KeySpec("sensitivity_tempco_tol_pct_per_k", float, 0.05, "per-axis spread of the sensitivity tempco around "
+            "sensitivity_tempco_pct_per_k", _nonneg, "a non-negative number"),
+    KeySpec("coil_tempco_tol_pct_per_k", float, 0.001, "per-coil spread of the coil field factor tempco around "
+            "coil_tempco_pct_per_k (the coils share one die: small)", _nonneg, "a non-negative number"),
     KeySpec("soft_iron_tol_pct", float, 5.0, "soft-iron matrix deviation from identity, %", _nonneg,
             "a non-negative number"),
     # explicit values, overriding the draw (NaN: drawn)

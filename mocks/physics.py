@@ -68,10 +68,10 @@ class TrueParameters:
     dac_bits: int
     dac_full_scale_ma: float
     coil_field_factor_a_per_m_per_ma: tuple[float, float, float]
-    coil_tempco_pct_per_k: float
+    coil_tempco_pct_per_k: tuple[float, float, float]  # per coil
     preamp_gain: tuple[float, float, float]
     sensitivity_mv_per_v_per_ka_per_m: tuple[float, float, float]  # at 25 degC
-    sensitivity_tempco_pct_per_k: float
+    sensitivity_tempco_pct_per_k: tuple[float, float, float]  # per axis
     offset_mv_per_v: tuple[float, float, float]  # at 25 degC
     offset_drift_uv_per_v_per_k: tuple[float, float, float]
     beta_deg: float
@@ -103,7 +103,10 @@ class TrueParameters:
             out[f"bridge_to_adc_{name}_mv_per_v_per_ka_per_m"] = \
                 self.sensitivity_mv_per_v_per_ka_per_m[i] * self.preamp_gain[i] / nominal_gain
             out[f"noise_{name}_a_per_m"] = self.noise_a_per_m
-        out["sensitivity_tempco_pct_per_k"] = self.sensitivity_tempco_pct_per_k
+            out[f"sensitivity_tempco_{name}_pct_per_k"] = self.sensitivity_tempco_pct_per_k[i]
+            if self.coil_field_factor_a_per_m_per_ma[i] > 0:
+                out[f"coil_tempco_{name}_pct_per_k"] = self.coil_tempco_pct_per_k[i]
+        out["sensitivity_tempco_pct_per_k"] = float(np.mean(self.sensitivity_tempco_pct_per_k[: self.n_axes]))
         out["beta_deg"] = self.beta_deg
         s_y, s_x = out["bridge_to_adc_y_mv_per_v_per_ka_per_m"], out["bridge_to_adc_x_mv_per_v_per_ka_per_m"]
         out["delta_s_pct"] = (s_y / s_x - 1.0) * 100.0
@@ -192,6 +195,13 @@ def draw_parameters(config: MockConfig) -> TrueParameters:
     else:
         soft = np.eye(3)
 
+    # temperature coefficients: a stream of their own, so the boards drawn before they existed stay the same
+    trng = np.random.default_rng([config["seed"], 0x4B4D5A, 0x7C])
+    s_tempcos = tuple(config["sensitivity_tempco_pct_per_k"] + _draw(trng, config["sensitivity_tempco_tol_pct_per_k"],
+                                                                     limit) for _ in AXIS_NAMES)
+    c_tempcos = tuple(config["coil_tempco_pct_per_k"] + _draw(trng, config["coil_tempco_tol_pct_per_k"], limit)
+                      for _ in AXIS_NAMES)
+
     serial = config["serial_number"] or f"SIM-{config['seed'] & 0xFFFFFFFF:08X}"
     k = config["coil_field_factor_a_per_m_per_ma"]
     return TrueParameters(
@@ -204,10 +214,10 @@ def draw_parameters(config: MockConfig) -> TrueParameters:
         dac_bits=config["dac_bits"],
         dac_full_scale_ma=config["dac_full_scale_ma"],
         coil_field_factor_a_per_m_per_ma=(k, k, k if config["axes"] == "xyz" else 0.0),
-        coil_tempco_pct_per_k=config["coil_tempco_pct_per_k"],
+        coil_tempco_pct_per_k=c_tempcos,
         preamp_gain=gains,
         sensitivity_mv_per_v_per_ka_per_m=sens,
-        sensitivity_tempco_pct_per_k=config["sensitivity_tempco_pct_per_k"],
+        sensitivity_tempco_pct_per_k=s_tempcos,
         offset_mv_per_v=offsets,
         offset_drift_uv_per_v_per_k=drifts,
         beta_deg=beta,
@@ -312,7 +322,7 @@ class SensorModel:
 
     def coil_field_factor(self, axis: int) -> float:
         dt = self.env.now_temperature_c() - REFERENCE_TEMPERATURE_C
-        return self.p.coil_field_factor_a_per_m_per_ma[axis] * (1 + self.p.coil_tempco_pct_per_k / 100 * dt)
+        return self.p.coil_field_factor_a_per_m_per_ma[axis] * (1 + self.p.coil_tempco_pct_per_k[axis] / 100 * dt)
 
     def sensed_field(self, axis: int) -> float:
         """Field along a sensor's sensitive axis, coil field included, noise excluded."""
@@ -345,7 +355,7 @@ class SensorModel:
     def bridge_mv_per_v(self, axis: int, sensed_a_per_m: np.ndarray) -> np.ndarray:
         dt = self.env.now_temperature_c() - REFERENCE_TEMPERATURE_C
         s = self.p.sensitivity_mv_per_v_per_ka_per_m[axis] * self.env.sensitivity_scale * \
-            (1 + self.p.sensitivity_tempco_pct_per_k / 100 * dt)
+            (1 + self.p.sensitivity_tempco_pct_per_k[axis] / 100 * dt)
         offset = self.p.offset_mv_per_v[axis] + self.p.offset_drift_uv_per_v_per_k[axis] / 1000 * dt
         return self.magnetisation[axis] * s * self._saturate(sensed_a_per_m) / 1000.0 + offset
 

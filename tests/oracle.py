@@ -137,7 +137,7 @@ class Board:
     adc_full_scale_v: float
     preamp_gain: tuple[float, ...]
     sensitivity_mv_per_v_per_ka_per_m: tuple[float, ...]
-    sensitivity_tempco_pct_per_k: float = 0.0
+    sensitivity_tempco_pct_per_k: tuple[float, ...] = (0.0, 0.0, 0.0)  # each axis its own
     offset_mv_per_v: tuple[float, ...] = (0.0, 0.0, 0.0)
     offset_drift_uv_per_v_per_k: tuple[float, ...] = (0.0, 0.0, 0.0)
     dac_bits: int = 16
@@ -153,7 +153,7 @@ class Board:
             supply_v=float(p["supply_v"]), adc_bits=int(p["adc_bits"]), adc_full_scale_v=float(p["adc_full_scale_v"]),
             preamp_gain=tuple(float(g) for g in p["preamp_gain"]),
             sensitivity_mv_per_v_per_ka_per_m=tuple(float(s) for s in p["sensitivity_mv_per_v_per_ka_per_m"]),
-            sensitivity_tempco_pct_per_k=float(p["sensitivity_tempco_pct_per_k"]),
+            sensitivity_tempco_pct_per_k=tuple(float(t) for t in p["sensitivity_tempco_pct_per_k"]),
             offset_mv_per_v=tuple(float(o) for o in p["offset_mv_per_v"]),
             offset_drift_uv_per_v_per_k=tuple(float(d) for d in p["offset_drift_uv_per_v_per_k"]),
             dac_bits=int(p["dac_bits"]), dac_full_scale_ma=float(p["dac_full_scale_ma"]),
@@ -177,7 +177,7 @@ class Board:
 
     def signal_codes(self, axis: int, field_a_per_m: float, temperature_c: float = REFERENCE_TEMPERATURE_C) -> float:
         """Offset-free flipped signal (eq. 4) of ``axis`` in a sensed field, in ADC codes."""
-        s = sensitivity_at(self.sensitivity_mv_per_v_per_ka_per_m[axis], self.sensitivity_tempco_pct_per_k,
+        s = sensitivity_at(self.sensitivity_mv_per_v_per_ka_per_m[axis], self.sensitivity_tempco_pct_per_k[axis],
                            temperature_c)
         return adc_codes(bridge_output_mv(s, self.supply_v, field_a_per_m), self.preamp_gain[axis],
                          self.volts_per_code)

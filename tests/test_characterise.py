@@ -19,7 +19,8 @@ def _truth(parameters: dict, nominal: oracle.Board) -> dict:
     """The figures characterisation must find, from AN00022's chain (tests/oracle.py) applied to the
     board's true parameters (`mock --describe`): what a host sees through the board's nominal gain."""
     true = oracle.Board.from_describe(parameters)
-    out: dict = {"sensitivity_tempco_pct_per_k": parameters["sensitivity_tempco_pct_per_k"]}
+    tempcos = parameters["sensitivity_tempco_pct_per_k"]  # each axis draws its own
+    out: dict = {"sensitivity_tempco_pct_per_k": (tempcos[0] + tempcos[1]) / 2.0}
     for i, axis in enumerate(("x", "y")):
         out[f"offset_{axis}_mv_per_v"] = oracle.host_offset_mv_per_v(true, nominal, i)
         out[f"bridge_to_adc_{axis}_mv_per_v_per_ka_per_m"] = \

@@ -77,6 +77,51 @@ def test_sensitivity_falls_by_0_31_percent_per_kelvin(link) -> None:
     assert board.read_temperature_c() == 75.0
 
 
+@pytest.mark.parametrize("profile", ["typical", "worst"])
+def test_each_axis_and_coil_draws_its_own_temperature_coefficient(profile: str) -> None:
+    sens, coil = [], []
+    for seed in range(1, 41):
+        p = draw_parameters(parse_mock_url(f"mock://?profile={profile}&seed={seed}&axes=xyz")[1])
+        sens.append(p.sensitivity_tempco_pct_per_k)
+        coil.append(p.coil_tempco_pct_per_k)
+    sens_a, coil_a = np.array(sens), np.array(coil)
+    assert np.all(np.abs(sens_a + 0.31) <= 0.05 + 1e-12) and np.all(np.abs(coil_a - 0.01) <= 0.001 + 1e-12)
+    if profile == "worst":  # at the limit, either side
+        assert np.allclose(np.abs(sens_a + 0.31), 0.05) and np.allclose(np.abs(coil_a - 0.01), 0.001)
+    else:
+        assert np.std(sens_a) > 0.02 and np.std(coil_a) > 0.0004  # spread over the whole tolerance
+    assert np.mean(np.abs(sens_a[:, 0] - sens_a[:, 1])) > 0.02  # the axes differ: dS drifts with temperature
+    ideal = draw_parameters(parse_mock_url("mock://?profile=ideal&seed=3")[1])
+    assert ideal.sensitivity_tempco_pct_per_k == (-0.31,) * 3 and ideal.coil_tempco_pct_per_k == (0.01,) * 3
+
+
+def test_the_drawn_tempco_is_what_the_board_does_and_a_nominal_correction_misses_it() -> None:
+    board, sim = open_sim("mock://?profile=typical&seed=7&noise_a_per_m=0&hysteresis_a_per_m=0")
+    p = sim.params
+    sim.set_field_override((30.0, 30.0, 0.0))
+    signal = {}
+    for t in (25.0, 85.0):
+        sim.set_runtime("temperature_c", t)
+        r = board.read_flipped(averaging=4)
+        signal[t] = flip_signal(r.set_code, r.reset_code)[0]
+    misses = []
+    for axis in (0, 1):
+        ratio = signal[85.0][axis] / signal[25.0][axis]
+        assert ratio == pytest.approx(1 + p.sensitivity_tempco_pct_per_k[axis] / 100 * 60, rel=5e-4)  # 1/2 LSB
+        misses.append(ratio / (1 - 0.0031 * 60) - 1)  # what a host correcting with the nominal figure is left with
+    assert max(abs(x) for x in misses) > 0.005  # 0.5 % of scale at 85 degC: degrees of heading with hard iron
+    assert abs(misses[0] - misses[1]) > 0.002  # and a dS that the 25 degC calibration did not see
+
+
+def test_the_coil_field_factor_follows_its_drawn_tempco() -> None:
+    board, sim = open_sim("mock://?profile=typical&seed=9&noise_a_per_m=0&hysteresis_a_per_m=0")
+    for t in (-40.0, 85.0):
+        sim.set_runtime("temperature_c", t)
+        for axis in (0, 1):
+            k = sim.sensor.coil_field_factor(axis)
+            assert k == pytest.approx(22.0 * (1 + sim.params.coil_tempco_pct_per_k[axis] / 100 * (t - 25)), rel=1e-12)
+
+
 def test_compensation_current_shifts_the_field_by_factor_times_current(link) -> None:
     board, sim = open_sim(QUIET, link=link)
     sim.set_field_override((10.0, -5.0, 0.0))
