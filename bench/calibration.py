@@ -30,7 +30,9 @@ def _pad3(matrix: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...
 
 def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", board_serial: str = "",
                     accel_alignment: np.ndarray | None = None, declination_deg: float | None = None,
-                    now: float | None = None, lines: Sequence[int] | None = None) -> CalibrationRecord:
+                    now: float | None = None, lines: Sequence[int] | None = None,
+                    measurement_mode: str = "open_loop", calibration_temperature_c: float | None = None
+                    ) -> CalibrationRecord:
     """The calibration record of a fit; its report holds the gates, notes and the readings kept out.
 
     ``lines`` maps each reading to its line in the capture file, so ``report.excluded``
@@ -48,7 +50,23 @@ def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", 
         field_strength=fit.field_strength, residual_rms=fit.residual_rms, coverage=fit.coverage,
         n_points=fit.n_points, created_unix_s=time.time() if now is None else now, unit=unit,
         created_by=(created_by or f"compass-bench {__version__}")[:32], board_serial=board_serial[:16],
-        report=report)
+        measurement_mode=measurement_mode, calibration_temperature_c=calibration_temperature_c, report=report)
+
+
+class ModeMismatch(ValueError):
+    """A calibration made in one measurement mode, asked to correct readings taken in the other."""
+
+
+def check_mode(record: CalibrationRecord, mode: str, source: str = "the calibration") -> None:
+    """Refuse, in one line naming both modes, to mix a record of one mode with readings of the other.
+
+    Open-loop readings carry the bridge sensitivity S(T) of the board; feedback readings carry the
+    coil field factor instead: a correction fitted to one is wrong by their ratio on the other.
+    """
+    if record.measurement_mode != mode:
+        other = "with --open-loop" if record.measurement_mode == "open_loop" else "without --open-loop"
+        raise ModeMismatch(f"{source} was made in {record.measurement_mode} mode but these readings are {mode} "
+                           f"mode: measure {other} or calibrate again in {mode} mode")
 
 
 def _finite_dict(d: dict) -> dict:

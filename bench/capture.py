@@ -5,7 +5,11 @@ Columns x, y (required), z, pitch_deg, roll_deg, heading_deg (the known angle), 
 saturated or upset, kept out of fits). Other columns are ignored and said so. Metadata
 keys are lower case; ``unit`` is the field unit of x, y, z (``A/m``, ``uT``, ``G``,
 ``counts``...); ``capture`` also writes ``source``, ``board_serial``, ``measurement_mode``
-and, when known, ``temperature_c``. Other ``#`` lines are comments.
+and, when known, ``temperature_c``. Other ``#`` lines are comments. A capture measured
+through the feedback loop (``measurement_mode: feedback``) also carries current_x_ma,
+current_y_ma (current_z_ma), the compensation currents that nulled each reading, and
+temperature_c, the board temperature the coil factor was taken at; a file without the
+metadata line is a feedback capture when it has the current columns.
 """
 
 from __future__ import annotations
@@ -25,10 +29,11 @@ from drivers import CompassBoard
 from firmware_protocol.messages import Axis
 
 from .fit import coverage_2d, coverage_3d, fit_sphere, missing_directions
-from .procedures import read_field
+from .procedures import MeasurementMode, measure_field
 from .tilt import pitch_roll_deg
 
-KNOWN_COLUMNS = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "flagged")
+FEEDBACK_COLUMNS = ("current_x_ma", "current_y_ma", "current_z_ma", "temperature_c")
+KNOWN_COLUMNS = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "flagged") + FEEDBACK_COLUMNS
 MAX_CSV_ROWS = 2_000_000
 
 
@@ -48,6 +53,19 @@ class Capture:
     ignored_columns: tuple[str, ...] = ()
     metadata: dict[str, str] = field(default_factory=dict)  # the file's "# key: value" lines
     lines: list[int] = field(default_factory=list)  # the file line of each reading (when read from a file)
+    current_x_ma: list[float] | None = None
+    current_y_ma: list[float] | None = None
+    current_z_ma: list[float] | None = None
+    temperature_c: list[float] | None = None
+
+    @property
+    def mode(self) -> str:
+        """'feedback' or 'open_loop': as the file states (``# measurement_mode:``), else 'feedback' when
+        the rows carry the coil currents that measured them."""
+        stated = self.metadata.get("measurement_mode")
+        if stated in ("feedback", "open_loop"):
+            return stated
+        return "feedback" if self.current_x_ma is not None else "open_loop"
 
     @property
     def unit(self) -> str | None:
@@ -67,20 +85,24 @@ class Capture:
 
     def columns(self) -> list[str]:
         out = ["x", "y"]
-        for name in ("z", "pitch_deg", "roll_deg", "heading_deg"):
+        for name in ("z", "pitch_deg", "roll_deg", "heading_deg") + FEEDBACK_COLUMNS:
             if getattr(self, name) is not None:
                 out.append(name)
         return out + ["flagged"]
 
     def append(self, b: Sequence[float], *, heading: float | None = None, pitch: float | None = None,
-               roll: float | None = None, flagged: bool = False) -> None:
+               roll: float | None = None, flagged: bool = False, current_ma: Sequence[float] | None = None,
+               temperature_c: float | None = None) -> None:
         self.x.append(float(b[0]))
         self.y.append(float(b[1]))
         if len(b) > 2:
             if self.z is None:
                 self.z = []
             self.z.append(float(b[2]))
-        for name, value in (("heading_deg", heading), ("pitch_deg", pitch), ("roll_deg", roll)):
+        currents = list(current_ma) if current_ma is not None else []
+        extra = [(f"current_{a}_ma", currents[i] if i < len(currents) else None) for i, a in enumerate("xyz")]
+        for name, value in [("heading_deg", heading), ("pitch_deg", pitch), ("roll_deg", roll),
+                            ("temperature_c", temperature_c), *extra]:
             if value is not None:
                 if getattr(self, name) is None:
                     setattr(self, name, [])
@@ -147,10 +169,12 @@ def _header(row: list[str], name: str, line_no: int) -> dict[str, int]:
     index = {n: i for i, n in enumerate(names)}
     if ("pitch_deg" in index) != ("roll_deg" in index):
         raise CaptureFileError(f"{where}: pitch_deg and roll_deg come together")
+    if ("current_x_ma" in index) != ("current_y_ma" in index):
+        raise CaptureFileError(f"{where}: current_x_ma and current_y_ma come together")
     return index
 
 
-_NUMERIC = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg")
+_NUMERIC = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", *FEEDBACK_COLUMNS)
 
 
 def _csv_reading(row: list[str], index: dict[str, int], name: str, line_no: int) -> tuple[dict[str, float], bool]:
@@ -176,7 +200,7 @@ def _csv_reading(row: list[str], index: dict[str, int], name: str, line_no: int)
 
 def _new_capture(index: dict[str, int], metadata: dict[str, str]) -> Capture:
     capture = Capture(ignored_columns=tuple(n for n in index if n not in KNOWN_COLUMNS), metadata=metadata)
-    for col in ("z", "pitch_deg", "roll_deg", "heading_deg"):
+    for col in ("z", "pitch_deg", "roll_deg", "heading_deg", *FEEDBACK_COLUMNS):
         if col in index:
             setattr(capture, col, [])
     return capture
@@ -269,8 +293,9 @@ class Stage(Protocol):
 Progress = Callable[[int, int, str], None]
 
 
-def _reading(board: CompassBoard, averaging: int, accel_tilt: np.ndarray | None) -> tuple:
-    r = read_field(board, averaging=averaging)
+def _reading(board: CompassBoard, averaging: int, accel_tilt: np.ndarray | None,
+             mode: MeasurementMode | None = None) -> tuple:
+    r = measure_field(board, averaging=averaging, mode=mode)
     pitch = roll = None
     if board.info.accelerometer and Axis.Z in board.info.axes:
         f = np.array(board.read_accel(4).as_tuple())
@@ -278,7 +303,7 @@ def _reading(board: CompassBoard, averaging: int, accel_tilt: np.ndarray | None)
             f = accel_tilt @ f
         p, q = pitch_roll_deg(f)
         pitch, roll = float(p), float(q)
-    return r.field_a_per_m, pitch, roll, r.flagged
+    return r.field_a_per_m, pitch, roll, r.flagged, r.current_ma, r.temperature_c
 
 
 def level_accel(board: CompassBoard, stage: Stage | None, readings: int = 10) -> np.ndarray | None:
@@ -291,14 +316,18 @@ def level_accel(board: CompassBoard, stage: Stage | None, readings: int = 10) ->
 
 
 def capture_turntable(board: CompassBoard, stage: Stage, angles_deg: Iterable[float], *, averaging: int = 16,
-                      accel_tilt: np.ndarray | None = None, progress: Progress | None = None) -> Capture:
-    """Step the stage through known headings; each row records the angle as heading_deg."""
+                      accel_tilt: np.ndarray | None = None, progress: Progress | None = None,
+                      mode: MeasurementMode | None = None) -> Capture:
+    """Step the stage through known headings; each row records the angle as heading_deg.
+
+    ``mode`` None: feedback where the board has compensation coils, else open loop."""
     angles = list(angles_deg)
     capture = Capture()
     for i, angle in enumerate(angles):
         stage.move_to(float(angle))
-        b, pitch, roll, clipped = _reading(board, averaging, accel_tilt)
-        capture.append(b, heading=float(angle) % 360.0, pitch=pitch, roll=roll, flagged=clipped)
+        b, pitch, roll, clipped, current, temperature = _reading(board, averaging, accel_tilt, mode)
+        capture.append(b, heading=float(angle) % 360.0, pitch=pitch, roll=roll, flagged=clipped, current_ma=current,
+                       temperature_c=temperature)
         if progress:
             progress(i + 1, len(angles), coverage(capture)[1])
     return capture
@@ -318,7 +347,7 @@ def tumble_attitudes(count: int, max_tilt_deg: float, seed: int = 0) -> list[tup
 
 def capture_free(board: CompassBoard, count: int, *, stage: Stage | None = None, max_tilt_deg: float = 0.0,
                  averaging: int = 16, interval_s: float = 0.0, accel_tilt: np.ndarray | None = None,
-                 progress: Progress | None = None, seed: int = 0) -> Capture:
+                 progress: Progress | None = None, seed: int = 0, mode: MeasurementMode | None = None) -> Capture:
     """Readings while the board is turned by hand (no known angles). With a simulated stage the
     'hand' follows :func:`tumble_attitudes` (level when max_tilt_deg is 0)."""
     capture = Capture()
@@ -329,8 +358,8 @@ def capture_free(board: CompassBoard, count: int, *, stage: Stage | None = None,
             stage.move_to(h, p if stage.supports_tilt else 0.0, r if stage.supports_tilt else 0.0)
         elif interval_s > 0:
             board.clock.sleep(interval_s)
-        b, pitch, roll, clipped = _reading(board, averaging, accel_tilt)
-        capture.append(b, pitch=pitch, roll=roll, flagged=clipped)
+        b, pitch, roll, clipped, current, temperature = _reading(board, averaging, accel_tilt, mode)
+        capture.append(b, pitch=pitch, roll=roll, flagged=clipped, current_ma=current, temperature_c=temperature)
         if progress:
             progress(i + 1, count, coverage(capture)[1])
     return capture

@@ -18,13 +18,13 @@ from firmware_protocol.calibration import CalibrationRecord
 from firmware_protocol.messages import Axis
 
 from . import __version__
-from .calibration import calibrated_heading_deg, record_from_fit
+from .calibration import calibrated_heading_deg, check_mode, record_from_fit
 from .capture import Capture, Stage, capture_turntable
 from .conditioning import flip_signal
 from .fit import DEFAULT_LIMITS, FitLimits, FitRefused, fit_reference_angle
 from .limits import Limits
 from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
-from .procedures import codes_per_a_per_m_nominal, read_field
+from .procedures import MeasurementMode, codes_per_a_per_m_nominal, measure_field, read_field, resolve_mode
 from .results import MeasurementRow, RunRecord
 
 STEPS = ("identify", "stage", "self-test", "offset", "capture", "fit", "write", "verify", "judge")
@@ -43,6 +43,7 @@ class StationSettings:
     # angles plus this are what the calibration is fitted to, the stage check expects the fit to find it
     mounting_deg: float = 0.0
     mounting_tolerance_deg: float = 5.0
+    mode: MeasurementMode | None = None  # None: feedback where the board has compensation coils
 
 
 @dataclass
@@ -245,8 +246,10 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         # --- rotation capture on the turntable
         angles = [k * 360.0 / settings.capture_steps for k in range(settings.capture_steps)]
         step("capture", 0, len(angles))  # announced as it starts: a fault in its first move is the capture's
-        capture = capture_turntable(board, stage, angles, averaging=settings.averaging,
+        mode = resolve_mode(info, settings.mode, axes=axes)
+        capture = capture_turntable(board, stage, angles, averaging=settings.averaging, mode=mode,
                                     progress=lambda d, t, note: step("capture", d, t, note))
+        calibration_temperature_c = board.read_temperature_c()
         outcome.capture = capture
         run.capture_csv = capture.to_csv_text()
         # --- fit
@@ -267,7 +270,8 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         if collect.failed:
             raise _StopAfterFailure("fit")  # a board out of limits keeps the calibration it had
         record = record_from_fit(fit, created_by=f"compass-bench {__version__} station",
-                                 board_serial=info.serial_number)
+                                 board_serial=info.serial_number, measurement_mode=mode.value,
+                                 calibration_temperature_c=calibration_temperature_c)
         run.fit = {"model": fit.model.name, "offset": list(fit.offset), "matrix": [list(r) for r in fit.matrix],
                    "field_strength": fit.field_strength, "residual_rms": fit.residual_rms,
                    "coverage": fit.coverage, "offset_sigma": list(fit.offset_sigma)}
@@ -286,7 +290,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         errors = []
         for k, angle in enumerate(verify_angles):
             stage.move_to(angle)
-            b = np.array(read_field(board, averaging=settings.averaging, axes=axes).field_a_per_m)
+            b = np.array(measure_field(board, averaging=settings.averaging, axes=axes, mode=mode).field_a_per_m)
             heading = float(calibrated_heading_deg(held, b)[0])
             err = (heading - angle - settings.mounting_deg + 180.0) % 360.0 - 180.0
             errors.append(err)
@@ -357,18 +361,23 @@ def _settle_calibration(board: CompassBoard, run: RunRecord, before: tuple[int, 
 
 
 def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int = 8, averaging: int = 16,
-                 mounting_deg: float = 0.0) -> tuple[Verdict, list[MeasurementRow], list[tuple[float, float]]]:
-    """The verification step alone, on a calibrated board, with its stored calibration."""
+                 mounting_deg: float = 0.0, mode: MeasurementMode | None = None
+                 ) -> tuple[Verdict, list[MeasurementRow], list[tuple[float, float]]]:
+    """The verification step alone, on a calibrated board, with its stored calibration, in the
+    board's measurement mode (``mode`` None: feedback where it has coils); a record made in the
+    other mode is refused (ModeMismatch), never applied."""
     stored = board.cal_read()
     if stored is None:
         raise CompassError("the board holds no calibration to verify: calibrate it first", port=board.port)
     held = CalibrationRecord.unpack(stored[1])
+    mode = resolve_mode(board.info, mode)
+    check_mode(held, mode.value, "the board's calibration")
     collect = _Collector(limits)
     points = []
     for k in range(angles):
         angle = 22.5 + k * 360.0 / angles
         stage.move_to(angle)
-        b = np.array(read_field(board, averaging=averaging).field_a_per_m)
+        b = np.array(measure_field(board, averaging=averaging, mode=mode).field_a_per_m)
         heading = float(calibrated_heading_deg(held, b[:held.dims] if held.dims == 2 else b)[0])
         points.append((angle, (heading - angle - mounting_deg + 180.0) % 360.0 - 180.0))
     errs = np.array([e for _, e in points])
