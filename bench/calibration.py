@@ -56,6 +56,8 @@ def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", 
 class ModeMismatch(ValueError):
     """A calibration made in one measurement mode, asked to correct readings taken in the other."""
 
+    exit_code = 2  # what was asked for cannot be done with this record (README, "Exit codes")
+
 
 def check_mode(record: CalibrationRecord, mode: str, source: str = "the calibration") -> None:
     """Refuse, in one line naming both modes, to mix a record of one mode with readings of the other.

@@ -261,7 +261,7 @@ def measure_feedback(board: CompassBoard, axes: Iterable[Axis] | None = None, av
 
 COIL_REFERENCE_TEMPERATURE_C = 25.0  # the board reports its coils' field factor at this temperature
 TEMPERATURE_EVERY_S = 1.0  # the feedback loop re-reads the board temperature this often
-FEEDBACK_TOLERANCE_A_PER_M = 0.01  # residual left in the loop at averaging 16 (x sqrt(16/averaging) otherwise)
+FEEDBACK_TOLERANCE_A_PER_M = 0.02  # residual left in the loop at averaging 16 (x sqrt(16/averaging) otherwise)
 FEEDBACK_MAX_ITERATIONS = 12
 
 
@@ -310,6 +310,17 @@ class FeedbackTracker:
                 self.board.set_compensation(axis, 0)
                 self.codes[axis] = 0
 
+    def _nudge(self, axes: tuple[Axis, ...], wanted_ma: np.ndarray, which: np.ndarray) -> None:
+        """Set the currents that null what this reading left, without reading again: the next reading
+        starts at the null (the reading just taken stands: it was made at the old currents)."""
+        info = self.board.info
+        low, high = info.dac_code_range
+        for i, a in enumerate(axes):
+            code = min(high, max(low, info.ma_to_dac_code(float(wanted_ma[i]))))
+            if which[i] and code != self.codes.get(a, 0):
+                self.board.set_compensation(a, code)
+                self.codes[a] = code
+
     def _temperature(self) -> float:
         now = self.board.clock.monotonic()
         if self.temperature_c is None or now - self._temperature_at >= self.temperature_every_s:
@@ -352,6 +363,7 @@ class FeedbackTracker:
             fields = -k * current + residual / gain
             if not r.clipped and np.all(np.abs(residual) <= tolerance):
                 converged = True
+                self._nudge(axes, current - residual / (gain * k), np.abs(residual) > tolerance / 2)
                 break
             wanted = current - residual / (gain * k)
             raw_codes = [info.ma_to_dac_code(float(c)) for c in wanted]

@@ -86,6 +86,7 @@ def test_calibration_written_by_the_host_is_read_by_the_firmware(tmp_path, capsy
         assert main(["cal", "show", "--port", port, "--json"]) == 0
         shown = json.loads(capsys.readouterr().out)
         assert shown["model"] == "REFERENCE_ANGLE" and shown["storage"]["generation"] == 1
-        assert main(["heading", "--port", port, "--count", "1", "--json"]) == 0
+        # the CSV carries no coil currents: an open-loop record, used by an open-loop heading only
+        assert main(["heading", "--port", port, "--count", "1", "--json", "--open-loop"]) == 0
         reading = json.loads(capsys.readouterr().out)
         assert reading["calibration"] == "board"

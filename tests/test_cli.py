@@ -51,14 +51,26 @@ def test_read_json_flip_cancels_the_offset(capsys) -> None:
     code, out, err = run(capsys, "info", "--port", url, "--json")
     assert code == 0, err
     nominal = oracle.Board.nominal(json.loads(out))  # Table 1's 16 (mV/V)/(kA/m) and the board's IDENTIFY
-    code, out, err = run(capsys, "read", "--port", url, "--json")
+    code, out, err = run(capsys, "read", "--port", url, "--json", "--open-loop")
     assert code == 0, err
     data = json.loads(out)
+    assert data["mode"] == "open_loop"
     for i, name in enumerate(("x", "y")):
         axis = data["axes"][name]
         assert axis["offset_mv_per_v"] == pytest.approx(oracle.host_offset_mv_per_v(true, nominal, i), abs=2e-4)
         assert axis["field_a_per_m"] == pytest.approx(oracle.host_field_a_per_m(true, nominal, i, sensed[i]),
                                                       abs=0.02)
+    # the default, through the feedback loop (eq. 9): the field itself, whatever the bridge's sensitivity
+    # and gain; the coil current is minus the field over the coil's 22 A/m per mA
+    code, out, err = run(capsys, "read", "--port", url, "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["mode"] == "feedback"
+    for i, name in enumerate(("x", "y")):
+        axis = data["axes"][name]
+        assert axis["field_a_per_m"] == pytest.approx(sensed[i], abs=0.01)
+        assert axis["current_ma"] == pytest.approx(-sensed[i] / 22.0, abs=0.001)
+        assert axis["offset_mv_per_v"] == pytest.approx(oracle.host_offset_mv_per_v(true, nominal, i), abs=2e-4)
     code, out, err = run(capsys, "read", "--port", url, "--json", "--no-flip")
     assert code == 0, err
     raw = json.loads(out)
@@ -271,16 +283,20 @@ def test_heading_no_flip_carries_the_offset_flip_does_not(capsys) -> None:
     assert code == 0, err
     nominal = oracle.Board.nominal(json.loads(out))
     results = {}
-    for flag in ([], ["--no-flip"]):
-        code, out, err = run(capsys, "heading", "--port", url, "--count", "1", "--json", *flag)
+    modes = {}
+    for name, flags in (("open", ["--open-loop"]), ("no_flip", ["--no-flip"]), ("feedback", [])):
+        code, out, err = run(capsys, "heading", "--port", url, "--count", "1", "--json", *flags)
         assert code == 0, err
-        results[bool(flag)] = json.loads(out)["field_a_per_m"]
+        results[name] = json.loads(out)["field_a_per_m"]
+        modes[name] = json.loads(out)["mode"]
+    assert modes == {"open": "open_loop", "no_flip": "open_loop", "feedback": "feedback"}
     for i in range(2):
         field = oracle.host_field_a_per_m(true, nominal, i, sensed[i])
         offset_a_per_m = true.offset_codes(i) / nominal.codes_per_a_per_m(i)  # without flips the offset stays
         assert abs(offset_a_per_m) > 1.0  # typical offsets are tens of A/m: the test can tell them apart
-        assert results[False][i] == pytest.approx(field, abs=0.05)
-        assert results[True][i] == pytest.approx(field + offset_a_per_m, abs=0.05)
+        assert results["open"][i] == pytest.approx(field, abs=0.05)
+        assert results["no_flip"][i] == pytest.approx(field + offset_a_per_m, abs=0.05)
+        assert results["feedback"][i] == pytest.approx(sensed[i], abs=0.01)
 
 
 def test_heading_tilt_compensated_on_a_three_axis_board(capsys) -> None:

@@ -9,7 +9,7 @@ import pytest
 from bench.capture import capture_free
 from bench.cli import EXIT_TIMEOUT, main
 from bench.fit import fit_ellipse
-from bench.procedures import read_field
+from bench.procedures import MeasurementMode, read_field
 from drivers import CompassTimeoutError
 from firmware_protocol.messages import Axis
 
@@ -65,13 +65,28 @@ def test_stalled_board_from_the_command_line(capsys) -> None:
 def test_unprompted_flip_is_flagged_and_kept_out_of_the_fit() -> None:
     board, sim = open_sim("mock://?profile=typical&seed=2&upset_flip_after=41")
     from mocks.stage import SimulatedStage
-    capture = capture_free(board, 40, stage=SimulatedStage(sim))
+    capture = capture_free(board, 40, stage=SimulatedStage(sim), mode=MeasurementMode.OPEN_LOOP)
     assert sum(capture.flagged) == 1  # the one reading taken while the sensor was upset
     bad = capture.flagged.index(True)
     m = capture.field_array()
     assert abs(m[bad, 0]) < 0.5  # its x signal collapsed: both samples read the same polarity
     fit = fit_ellipse(m, flags=capture.flagged)
     assert fit.n_excluded == 1
+
+
+@pytest.mark.parametrize("upset_at", [5, 41, 77])
+def test_an_unprompted_flip_in_feedback_is_flagged_or_harmless(upset_at: int) -> None:
+    """Nulled, the sensor sits at its zero point, where its magnetisation does not matter; caught
+    mid-settling, the collapsed residual makes the flip offset jump, and the reading is flagged."""
+    board, sim = open_sim(f"mock://?profile=typical&seed=2&upset_flip_after={upset_at}")
+    from mocks.stage import SimulatedStage
+    from bench.capture import tumble_attitudes
+    capture = capture_free(board, 40, stage=SimulatedStage(sim), mode=MeasurementMode.FEEDBACK)
+    m = capture.field_array()
+    for i, (heading, _, _) in enumerate(tumble_attitudes(40, 0.0, 0)):
+        sim.set_runtime("heading_deg", heading)
+        if not capture.flagged[i]:
+            assert m[i] == pytest.approx(sim.true_field_at_sensors()[:2], abs=0.03), i
 
 
 def test_strong_magnet_saturates_and_is_flagged() -> None:

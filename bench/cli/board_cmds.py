@@ -17,6 +17,7 @@ from ..output import PartialFile
 from .context import (
     EXIT_OK,
     UsageError,
+    add_open_loop_flag,
     apply_record_to_reading,
     calibration_for,
     emit,
@@ -39,46 +40,75 @@ def _axis_name(axis: Axis) -> str:
     return axis.name.lower()
 
 
+def _read_open_loop(board: Any, args: argparse.Namespace) -> tuple[dict[str, dict[str, float]], tuple]:
+    info = board.info
+    axes: dict[str, dict[str, float]] = {}
+    if args.no_flip:
+        raw = board.read_raw(averaging=args.averaging)
+        for axis, code in zip(raw.axes, raw.level_code):
+            level = info.code_to_bridge_mv_per_v(code)
+            axes[_axis_name(axis)] = {"level_code": code, "level_mv_per_v": level,
+                                      "field_a_per_m": float(bridge_to_field_a_per_m(level))}
+        return axes, raw.clipped
+    flipped = board.read_flipped(averaging=args.averaging)
+    signal, offset = flip_signal(flipped.set_code, flipped.reset_code)
+    for i, axis in enumerate(flipped.axes):
+        signal_mv = info.code_to_bridge_mv_per_v(float(signal[i]))
+        axes[_axis_name(axis)] = {
+            "set_code": flipped.set_code[i], "reset_code": flipped.reset_code[i],
+            "signal_code": float(signal[i]), "offset_code": float(offset[i]),
+            "signal_mv_per_v": signal_mv,
+            "offset_mv_per_v": info.code_to_bridge_mv_per_v(float(offset[i])),
+            "field_a_per_m": float(bridge_to_field_a_per_m(signal_mv)),
+        }
+    return axes, flipped.clipped
+
+
+def _read_feedback(board: Any, args: argparse.Namespace) -> tuple[dict[str, dict[str, float]], tuple]:
+    from ..procedures import MeasurementMode, measure_field
+    info = board.info
+    r = measure_field(board, averaging=args.averaging, mode=MeasurementMode.FEEDBACK)
+    assert r.current_ma is not None and r.offset_code is not None
+    axes: dict[str, dict[str, float]] = {}
+    for i, axis in enumerate(r.axes):
+        axes[_axis_name(axis)] = {
+            "current_ma": r.current_ma[i], "field_a_per_m": r.field_a_per_m[i],
+            "residual_code": r.signal_code[i], "offset_code": r.offset_code[i],
+            "offset_mv_per_v": info.code_to_bridge_mv_per_v(r.offset_code[i]),
+        }
+    return axes, r.clipped
+
+
 def cmd_read(args: argparse.Namespace) -> int:
+    from ..procedures import MeasurementMode, release_compensation, resolve_mode
     if args.averaging < 1:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
     with open_from_args(args) as board:
         info = board.info
         if args.averaging > info.max_averaging:
             raise UsageError(f"--averaging {args.averaging}: this board averages at most {info.max_averaging}")
+        mode = resolve_mode(info, open_loop=args.open_loop or args.no_flip)
         temperature = board.read_temperature_c()
         accel = board.read_accel().as_tuple() if info.accelerometer else None
-        axes: dict[str, dict[str, float]] = {}
-        if args.no_flip:
-            raw = board.read_raw(averaging=args.averaging)
-            clipped = raw.clipped
-            for axis, code in zip(raw.axes, raw.level_code):
-                level = info.code_to_bridge_mv_per_v(code)
-                axes[_axis_name(axis)] = {"level_code": code, "level_mv_per_v": level,
-                                          "field_a_per_m": float(bridge_to_field_a_per_m(level))}
+        if mode is MeasurementMode.FEEDBACK:
+            axes, clipped = _read_feedback(board, args)
         else:
-            flipped = board.read_flipped(averaging=args.averaging)
-            clipped = flipped.clipped
-            signal, offset = flip_signal(flipped.set_code, flipped.reset_code)
-            for i, axis in enumerate(flipped.axes):
-                signal_mv = info.code_to_bridge_mv_per_v(float(signal[i]))
-                axes[_axis_name(axis)] = {
-                    "set_code": flipped.set_code[i], "reset_code": flipped.reset_code[i],
-                    "signal_code": float(signal[i]), "offset_code": float(offset[i]),
-                    "signal_mv_per_v": signal_mv,
-                    "offset_mv_per_v": info.code_to_bridge_mv_per_v(float(offset[i])),
-                    "field_a_per_m": float(bridge_to_field_a_per_m(signal_mv)),
-                }
+            release_compensation(board)  # no coil field left on by an earlier feedback run
+            axes, clipped = _read_open_loop(board, args)
     data: dict[str, Any] = {
-        "port": board.port, "serial_number": info.serial_number, "flip": not args.no_flip,
+        "port": board.port, "serial_number": info.serial_number, "flip": not args.no_flip, "mode": mode.value,
         "averaging": args.averaging, "temperature_c": temperature, "axes": axes,
         "clipped": [_axis_name(a) for a in clipped],
-        "field_note": "field_a_per_m uses the KMZ52's nominal 16 (mV/V)/(kA/m) and the board's nominal gain",
+        "field_note": ("field_a_per_m is minus the coil field factor (corrected to the board temperature) times "
+                       "the current that nulls the flipped bridge signal (AN00022 eq. 9), plus the residual"
+                       if mode is MeasurementMode.FEEDBACK else
+                       "field_a_per_m uses the KMZ52's nominal 16 (mV/V)/(kA/m) and the board's nominal gain"),
     }
     if accel is not None:
         data["accel_g"] = list(accel)
-    mode = "single polarity, offset NOT cancelled" if args.no_flip else "offset cancelled by flipping"
-    lines = [f"board {info.serial_number} on {board.port}: {mode}, averaging {args.averaging}, "
+    how = ("single polarity, offset NOT cancelled, open loop" if args.no_flip else
+           "offset cancelled by flipping, " + ("feedback" if mode is MeasurementMode.FEEDBACK else "open loop"))
+    lines = [f"board {info.serial_number} on {board.port}: {how}, averaging {args.averaging}, "
              f"{temperature:.2f} degC"]
     keys = list(next(iter(axes.values())).keys())
     lines.append("axis " + " ".join(f"{k:>16s}" for k in keys))
@@ -92,26 +122,46 @@ def cmd_read(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_heading(args: argparse.Namespace) -> int:
-    from ..procedures import read_heading
+def _check_heading_args(args: argparse.Namespace) -> None:
     if args.count is not None and args.count < 1:
         raise UsageError(f"--count {args.count}: must be 1 or more")
     if args.averaging < 1:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
     if not args.interval >= 0:
         raise UsageError(f"--interval {args.interval}: must be 0 or more seconds")
-    live = args.count is None and not args.json and sys.stdout.isatty()
     if args.cal and args.raw:
         raise UsageError("--cal and --raw exclude each other: --raw uses no calibration at all")
+
+
+def _heading_text(data: dict[str, Any], reading: Any, source: str) -> str:
+    tilt = (f"  pitch {reading.pitch_deg:+6.1f}  roll {reading.roll_deg:+6.1f}"
+            if reading.pitch_deg is not None else "")
+    warn = "  ADC CLIPPED" if reading.clipped else ""
+    true = f"  true {data['true_heading_deg']:7.2f}" if "true_heading_deg" in data else ""
+    how = "flipped" if reading.flip else "NO FLIP"
+    return (f"heading {data['heading_deg']:7.2f} deg  {data['segment']:2s}{true}{tilt}"
+            f"  {how}, {data['mode'].replace('_', ' ')}  calibration: {source}{warn}")
+
+
+def cmd_heading(args: argparse.Namespace) -> int:
+    from ..calibration import check_mode
+    from ..procedures import MeasurementMode, read_heading, release_compensation, resolve_mode
+    _check_heading_args(args)
+    live = args.count is None and not args.json and sys.stdout.isatty()
     file_record = load_cal_file(args.cal) if args.cal else None
     with open_from_args(args) as board:
         if args.averaging > board.info.max_averaging:
             raise UsageError(f"--averaging {args.averaging}: this board averages at most "
                              f"{board.info.max_averaging}")
+        mode = resolve_mode(board.info, open_loop=args.open_loop or args.no_flip)
         record, source = calibration_for(board, file_record, args)
+        if record is not None:  # never a correction of one mode on readings of the other
+            check_mode(record, mode.value, "the board's calibration" if source == "board" else f"--cal {args.cal}")
+        if mode is MeasurementMode.OPEN_LOOP:
+            release_compensation(board)
         n = 0
         while args.count is None or n < args.count:
-            reading = read_heading(board, averaging=args.averaging, flip=not args.no_flip)
+            reading = read_heading(board, averaging=args.averaging, flip=not args.no_flip, mode=mode)
             n += 1
             data = reading.as_dict()
             if record is not None:
@@ -119,18 +169,11 @@ def cmd_heading(args: argparse.Namespace) -> int:
             data["calibration"] = source
             if args.json:
                 print(json.dumps(data, allow_nan=False), flush=True)
+            elif live:
+                sys.stdout.write("\r\x1b[K" + _heading_text(data, reading, source))
+                sys.stdout.flush()
             else:
-                tilt = (f"  pitch {reading.pitch_deg:+6.1f}  roll {reading.roll_deg:+6.1f}"
-                        if reading.pitch_deg is not None else "")
-                warn = "  ADC CLIPPED" if reading.clipped else ""
-                true = f"  true {data['true_heading_deg']:7.2f}" if "true_heading_deg" in data else ""
-                text = (f"heading {data['heading_deg']:7.2f} deg  {data['segment']:2s}{true}{tilt}"
-                        f"  {'flipped' if reading.flip else 'NO FLIP'}  calibration: {source}{warn}")
-                if live:
-                    sys.stdout.write("\r\x1b[K" + text)
-                    sys.stdout.flush()
-                else:
-                    print(text, flush=True)
+                print(_heading_text(data, reading, source), flush=True)
             if args.count is None or n < args.count:
                 board.clock.sleep(args.interval)
     return EXIT_OK
@@ -233,14 +276,16 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
     p = sub.add_parser("read", parents=[common], help="read raw levels, offset cancelled by flipping")
     p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
-    p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in")
+    p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in (open loop)")
+    add_open_loop_flag(p)
     p.set_defaults(func=cmd_read)
 
     p = sub.add_parser("heading", parents=[common], help="live heading (or --count N readings)")
     p.add_argument("--count", type=int, help="take N readings and stop (default: live until Ctrl-C)")
     p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
     p.add_argument("--interval", type=float, default=0.2, help="seconds between live readings (default 0.2)")
-    p.add_argument("--no-flip", action="store_true", help="no offset cancellation, for comparison")
+    p.add_argument("--no-flip", action="store_true", help="no offset cancellation, for comparison (open loop)")
+    add_open_loop_flag(p)
     p.add_argument("--cal", metavar="FILE", help="use this calibration (JSON) instead of the board's stored one")
     p.add_argument("--raw", action="store_true", help="use no calibration at all")
     p.set_defaults(func=cmd_heading)

@@ -12,7 +12,16 @@ import numpy as np
 
 from ..output import check_output
 from ..progress import ProgressBar, progress_event
-from .context import EXIT_OK, UsageError, board_record, emit, load_cal_file, open_from_args, open_stage
+from .context import (
+    EXIT_OK,
+    UsageError,
+    add_open_loop_flag,
+    board_record,
+    emit,
+    load_cal_file,
+    open_from_args,
+    open_stage,
+)
 
 
 def _finite(value: float, flag: str) -> float:
@@ -49,30 +58,36 @@ def cmd_capture(args: argparse.Namespace) -> int:
     png = Path(args.png) if args.png else csv_path.with_suffix(".png")
     check_output(csv_path, "--csv")  # both before the board turns: a bad path costs nothing
     check_output(png, "--png")
+    from ..procedures import MeasurementMode, release_compensation, resolve_mode
     with open_from_args(args) as board:
         from .station_cmds import stage_options
         stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
         progress = ProgressBar("capture", quiet=args.json)
+        mode = resolve_mode(board.info, open_loop=args.open_loop)
+        if mode is MeasurementMode.OPEN_LOOP:
+            release_compensation(board)
         level = level_accel(board, stage)
         tilt = accel_tilt_from_level(level) if level is not None else None
         if args.free:
             capture = capture_free(board, args.steps, stage=stage, max_tilt_deg=args.tumble_deg,
                                    averaging=args.averaging, interval_s=args.interval, accel_tilt=tilt,
-                                   progress=progress)
+                                   progress=progress, mode=mode)
         else:
             assert stage is not None  # checked with the arguments above
             angles = [i * 360.0 / args.steps for i in range(args.steps)]
             capture = capture_turntable(board, stage, angles, averaging=args.averaging, accel_tilt=tilt,
-                                        progress=progress)
+                                        progress=progress, mode=mode)
         if stage is not None:
             stage.move_to(0.0)
+        temperature = (float(np.mean(capture.temperature_c)) if capture.temperature_c
+                       else board.read_temperature_c())
         capture.metadata = {"unit": "A/m", "source": "compass-bench capture", "board_serial": board.info.serial_number,
-                            "measurement_mode": "open_loop", "rotation": "free" if args.free else "turntable",
-                            **capture.metadata}
+                            "measurement_mode": mode.value, "temperature_c": f"{temperature:.3f}",
+                            "rotation": "free" if args.free else "turntable", **capture.metadata}
     capture.write_csv(csv_path)
     frac, missing = coverage(capture)
     data: dict[str, Any] = {"csv": str(csv_path), "rows": len(capture), "coverage": frac, "missing": missing,
-                            "flagged": sum(capture.flagged)}
+                            "flagged": sum(capture.flagged), "mode": capture.mode}
     raw = capture.field_array()
     corrected = strength = None
     try:
@@ -155,6 +170,17 @@ def _refusal_json(exc, capture, path: str, unit: str) -> dict[str, Any]:
     return clean(data)
 
 
+def _capture_temperature(capture: Any) -> float | None:
+    """The temperature a capture was made at: its rows' mean, else its ``# temperature_c:`` line, else None."""
+    if capture.temperature_c:
+        return float(np.mean(capture.temperature_c))
+    try:
+        value = float(capture.metadata.get("temperature_c", "nan"))
+    except ValueError:
+        return None
+    return value if math.isfinite(value) else None
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     from firmware_protocol.calibration import CalibrationRecordError
 
@@ -178,8 +204,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
             fit = fit_capture(field, heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
                               flags=capture.flagged, expected_strength=expected,
                               expected_kind=args.expected_field_kind, unit=unit)
+        temperature = _capture_temperature(capture)
         record = record_from_fit(fit, unit=unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}", 32),
-                                 lines=capture.lines)
+                                 lines=capture.lines, measurement_mode=capture.mode,
+                                 calibration_temperature_c=temperature)
     except FitRefused as exc:
         if args.json:
             print(json.dumps(_refusal_json(exc, capture, args.file, unit), allow_nan=False))
@@ -230,10 +258,11 @@ def _declination_arg(args: argparse.Namespace) -> float | None:
 def cmd_apply(args: argparse.Namespace) -> int:
     import sys
 
-    from ..calibration import calibrated_heading_deg, row_exclusions
+    from ..calibration import calibrated_heading_deg, check_mode, row_exclusions
     from ..direction import segment_of_heading
     record = load_cal_file(args.cal)
     capture = _read_capture(args.file)
+    check_mode(record, capture.mode, f"--cal {args.cal}")  # the file's mode: current columns mean feedback
     if record.dims == 3 and capture.dims != 3:
         raise UsageError(f"{args.file}: the calibration is 3-D but the file has no z column")
     declination = _declination_arg(args)
@@ -346,6 +375,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--interval", type=float, default=0.2, help="seconds between --free readings by hand")
     p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level")
     p.add_argument("--png", help="the Lissajous diagram (default: the CSV's name with .png)")
+    add_open_loop_flag(p)
     p.set_defaults(func=cmd_capture)
 
     p = sub.add_parser("fit", parents=[common], help="fit a calibration to a capture file (offline)")

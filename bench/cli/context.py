@@ -171,6 +171,15 @@ def calibration_for(board: CompassBoard, file_record: Any, args: argparse.Namesp
     return record, "board"
 
 
+OPEN_LOOP_HELP = ("measure open loop, off the bridge sensitivity (it drifts -0.31 %%/K), instead of through the "
+                  "electro-magnetic feedback loop, the default where the board has compensation coils")
+
+
+def add_open_loop_flag(p: argparse.ArgumentParser) -> None:
+    """--open-loop, the same on every command that measures a field."""
+    p.add_argument("--open-loop", action="store_true", help=OPEN_LOOP_HELP)
+
+
 def apply_record_to_reading(board: CompassBoard, record: Any, reading: Any) -> dict[str, Any]:
     """The calibrated heading (and true heading) of one reading under a record."""
     from ..calibration import calibrated_heading_deg
@@ -178,7 +187,8 @@ def apply_record_to_reading(board: CompassBoard, record: Any, reading: Any) -> d
     b = np.array(reading.field_a_per_m)
     accel = None
     if record.dims == 3 and len(b) == 3 and board.info.accelerometer:
-        accel = np.array(board.read_accel(4).as_tuple())
+        accel = np.array(reading.accel_g if getattr(reading, "accel_g", None) is not None
+                         else board.read_accel(4).as_tuple())
     if record.dims == 2:
         b = b[:2]
     elif len(b) != 3:

@@ -17,7 +17,7 @@ from ..outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
 from ..output import check_output, check_output_dir, write_atomic
 from ..progress import ProgressBar
 from ..results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
-from .context import EXIT_OK, UsageError, emit, open_port, open_stage, port_of
+from .context import EXIT_OK, UsageError, add_open_loop_flag, emit, open_port, open_stage, port_of
 
 EXIT_BOARD_FAILED = EXIT_FAIL  # kept for callers of the earlier name
 
@@ -206,7 +206,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     db = args.db or station.get("db") or DEFAULT_DB_URL
     store = _store(db)
     settings_kw = {"station_id": args.station_id or station.get("station_id", "station"),
-                   "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps}
+                   "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps,
+                   "mode": _mode_arg(args)}
     outcomes: list = []
     lock = threading.Lock()
     quiet = args.json or len(fixtures) > 1
@@ -259,6 +260,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return worst_exit_code(verdicts)
 
 
+def _mode_arg(args: argparse.Namespace) -> Any:
+    """--open-loop: the open-loop mode; otherwise None, the board's default (feedback where it has coils)."""
+    from ..procedures import MeasurementMode
+    return MeasurementMode.OPEN_LOOP if args.open_loop else None
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
     from ..station import banner, verify_board
 
@@ -269,7 +276,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     with board:
         stage = open_stage(args.stage, board, **stage_options(args))
         try:
-            verdict, rows, points = verify_board(board, stage, limits)
+            verdict, rows, points = verify_board(board, stage, limits, mode=_mode_arg(args))
         finally:
             stage.close()
         serial = board.info.serial_number
@@ -356,12 +363,14 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--out", default="compass-reports", help="folder for the reports (default compass-reports)")
     p.add_argument("--replug-wait", type=float, default=60.0,
                    help="seconds to wait for an unplugged fixture to come back (0: give it up at once)")
+    add_open_loop_flag(p)
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("verify", parents=[common], help="verify a calibrated board at 8 reference angles")
     p.add_argument("--stage", help="mock, manual or grbl:PORT")
     stage_flags(p)
     p.add_argument("--limits", metavar="FILE")
+    add_open_loop_flag(p)
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("results", parents=[common], help="list, filter, export and summarise station results")
