@@ -48,13 +48,13 @@ def test_an_abort_is_recorded_with_its_step_and_the_verdict_printed(tmp_path, ca
     calls = {"n": 0}
     real = station.capture_turntable
 
-    def capture_then_ctrl_c(board, stage, angles, averaging, progress):
+    def capture_then_ctrl_c(board, stage, angles, averaging, progress, **kwargs):
         def tick(done, total, note):
             calls["n"] += 1
             if calls["n"] == 5:
                 switch.request()
             progress(done, total, note)
-        return real(board, stage, angles, averaging=averaging, progress=tick)
+        return real(board, stage, angles, averaging=averaging, progress=tick, **kwargs)
 
     switch = AbortSwitch()
     monkeypatch.setattr(station, "capture_turntable", capture_then_ctrl_c)
