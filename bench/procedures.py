@@ -14,13 +14,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers import CompassBoard, CompassError
-from drivers.board import BoardInfo
+from drivers.board import BoardInfo, FlippedReading
 from firmware_protocol.messages import Axis, Polarity
 
 from . import kmz52
 from .conditioning import bridge_to_field_a_per_m, flip_signal, refresh_signal
 from .direction import Segment, heading_deg, segment, segment_of_heading
-from .feedback import PIController, field_from_feedback_a_per_m
 from .tilt import pitch_roll_deg, tilt_compensated_heading_deg
 
 
@@ -200,75 +199,51 @@ class FeedbackResult:
 
 
 def measure_feedback(board: CompassBoard, axes: Iterable[Axis] | None = None, averaging: int = 16,
-                     max_iterations: int = 40, tolerance_a_per_m: float = 0.02, gain: float = 0.8,
+                     max_iterations: int = 40, tolerance_a_per_m: float = 0.02,
                      leave_compensation: bool = False) -> FeedbackResult:
     """Closed-loop field measurement: null each flipped bridge signal with its coil current.
 
-    The loop needs only the sign and rough size of its gain; the result does not depend
-    on the bridge sensitivity (eq. 9), only on the coil's field factor. A field beyond
-    the coil's range raises FeedbackSaturated naming the axis and the current it needed.
+    The board's :class:`FeedbackTracker` does the work; the coils are released afterwards unless
+    ``leave_compensation``. The result does not depend on the bridge sensitivity (eq. 9), only on
+    the coil's field factor. A field beyond the coil's range raises FeedbackSaturated naming the
+    axis and the current it needed.
     """
-    info = board.info
-    axes = tuple(axes) if axes is not None else info.axes
-    factors = {a: info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] for a in axes}
-    for a, k in factors.items():
-        if not k > 0:
-            raise ProcedureError(f"axis {a.name.lower()} reports no compensation coil", port=board.port)
-    per_code = codes_per_a_per_m_nominal(info)
-    controllers = {a: PIController(gain / factors[a], limit_ma=info.dac_full_scale_ma) for a in axes}
-    residual = np.zeros(len(axes))
-    codes = [0] * len(axes)
-    converged = False
-    iterations = 0
+    tracker = feedback_tracker(board)
     try:
-        for iterations in range(1, max_iterations + 1):
-            reading = board.read_flipped(axes, averaging=averaging)
-            if reading.clipped:
-                raise ProcedureError(f"ADC clipped on {','.join(a.name.lower() for a in reading.clipped)} "
-                                     f"during feedback: a field far beyond the sensor's range?", port=board.port)
-            signal, _ = flip_signal(reading.set_code, reading.reset_code)
-            residual = signal / per_code
-            steps = []
-            for i, a in enumerate(axes):
-                current = controllers[a].update(float(residual[i]))
-                code = info.ma_to_dac_code(current)
-                steps.append(abs(code - codes[i]))
-                codes[i] = code
-                board.set_compensation(a, code)
-            saturated = [a for a in axes if controllers[a].saturated]
-            if saturated and iterations >= 3:
-                a = saturated[0]
-                need = controllers[a].current_ma - controllers[a].ki_ma_per_a_per_m * float(residual[axes.index(a)])
-                raise FeedbackSaturated(
-                    f"axis {a.name.lower()}: the field needs about {abs(need):.2f} mA, the coil driver gives "
-                    f"±{info.dac_full_scale_ma:g} mA (±{factors[a] * info.dac_full_scale_ma:.0f} A/m)",
-                    port=board.port)
-            if not saturated and (np.all(np.abs(residual) < tolerance_a_per_m) or max(steps) == 0):
-                converged = True
-                break
-        final = board.read_flipped(axes, averaging=averaging)
-        residual = flip_signal(final.set_code, final.reset_code)[0] / per_code
+        r = tracker.measure(axes, averaging=averaging, max_iterations=max_iterations,
+                            tolerance_a_per_m=tolerance_a_per_m, raise_saturated=True)
     finally:
         if not leave_compensation:
-            for a in axes:
-                board.set_compensation(a, 0)
-    currents = tuple(info.dac_code_to_ma(c) for c in codes)
-    fields = tuple(field_from_feedback_a_per_m(currents[i], factors[a], float(residual[i]))
-                   for i, a in enumerate(axes))
-    return FeedbackResult(axes, fields, currents, tuple(codes), tuple(float(r) for r in residual), iterations,
-                          converged)
+            tracker.release(force=True)
+    assert r.current_ma is not None
+    info = board.info
+    return FeedbackResult(r.axes, r.field_a_per_m, r.current_ma, tuple(info.ma_to_dac_code(c) for c in r.current_ma),
+                          tuple(s / codes_per_a_per_m_nominal(info) for s in r.signal_code), r.iterations,
+                          r.converged)
 
 
 COIL_REFERENCE_TEMPERATURE_C = 25.0  # the board reports its coils' field factor at this temperature
 TEMPERATURE_EVERY_S = 1.0  # the feedback loop re-reads the board temperature this often
 FEEDBACK_TOLERANCE_A_PER_M = 0.02  # residual left in the loop at averaging 16 (x sqrt(16/averaging) otherwise)
 FEEDBACK_MAX_ITERATIONS = 12
+GAIN_STEP_MIN_A_PER_M = 0.5  # a current step at least this large (in field) measures the loop gain
 
 
 def coil_factor_at_a_per_m_per_ma(factor_25_a_per_m_per_ma: float, temperature_c: float) -> float:
     """The coil's field factor at a temperature, from the note's 0.01 %/K (§5.5.7)."""
     dt = temperature_c - COIL_REFERENCE_TEMPERATURE_C
     return factor_25_a_per_m_per_ma * (1.0 + kmz52.COIL_TEMPCO_PCT_PER_K / 100.0 * dt)
+
+
+@dataclass
+class _Iteration:
+    """One bridge reading of the loop, at the currents it was taken at."""
+
+    reading: FlippedReading
+    signal: np.ndarray
+    offset: np.ndarray
+    residual: np.ndarray  # nominal A/m
+    current_ma: np.ndarray
 
 
 class FeedbackTracker:
@@ -281,6 +256,9 @@ class FeedbackTracker:
     steps; done when |r| is within the tolerance, else I -= r / (g k) and read again. The
     result depends on the coil's field factor k(T) (0.01 %/K, corrected with the board's
     temperature sensor), not on the bridge sensitivity (-0.31 %/K): r is nulled.
+
+    The currents are the board's (``CompassBoard.compensation_code``), so code that sets a
+    coil itself never leaves the tracker with a wrong idea of them.
     """
 
     def __init__(self, board: CompassBoard, tolerance_a_per_m: float = FEEDBACK_TOLERANCE_A_PER_M,
@@ -290,36 +268,37 @@ class FeedbackTracker:
         self.tolerance_a_per_m = tolerance_a_per_m
         self.max_iterations = max_iterations
         self.temperature_every_s = temperature_every_s
-        self.codes: dict[Axis, int] = {}
         self.gain: dict[Axis, float] = {}
         self.temperature_c: float | None = None
         self._temperature_at = -math.inf
+        self._left_on: dict[Axis, int] = {}  # what this tracker set last, per axis
         self.readings = 0  # bridge readings taken, for the rate figures
         self.measurements = 0
+        self._held: dict[Axis, int] = {}
         try:  # a board another process left energised: start from what it holds
             state = board.get_state()
-            for a in board.info.axes:
-                self.codes[a] = int(state.dac_codes[int(a)])
+            self._held = {a: int(state.dac_codes[int(a)]) for a in board.info.axes}
         except CompassError:
             pass
 
-    def release(self) -> None:
-        """Switch off every coil current this tracker left on (the next reading starts from zero)."""
-        for axis, code in self.codes.items():
-            if code:
-                self.board.set_compensation(axis, 0)
-                self.codes[axis] = 0
+    # --- currents ---------------------------------------------------------------------------
+    def code(self, axis: Axis) -> int:
+        """The DAC code on the axis's coil now."""
+        code = self.board.compensation_code(axis)
+        return self._held.get(axis, 0) if code is None else code
 
-    def _nudge(self, axes: tuple[Axis, ...], wanted_ma: np.ndarray, which: np.ndarray) -> None:
-        """Set the currents that null what this reading left, without reading again: the next reading
-        starts at the null (the reading just taken stands: it was made at the old currents)."""
-        info = self.board.info
-        low, high = info.dac_code_range
-        for i, a in enumerate(axes):
-            code = min(high, max(low, info.ma_to_dac_code(float(wanted_ma[i]))))
-            if which[i] and code != self.codes.get(a, 0):
-                self.board.set_compensation(a, code)
-                self.codes[a] = code
+    def _set(self, axis: Axis, code: int) -> None:
+        if code != self.code(axis):
+            self.board.set_compensation(axis, code)
+        self._left_on[axis] = code
+
+    def release(self, force: bool = False) -> None:
+        """Switch off the currents this tracker left on (``force``: every coil current)."""
+        for axis in self.board.info.axes:
+            code = self.code(axis)
+            if code and (force or self._left_on.get(axis) == code):
+                self.board.set_compensation(axis, 0)
+            self._left_on.pop(axis, None)
 
     def _temperature(self) -> float:
         now = self.board.clock.monotonic()
@@ -328,69 +307,97 @@ class FeedbackTracker:
             self._temperature_at = now
         return self.temperature_c
 
-    def measure(self, axes: Iterable[Axis] | None = None, averaging: int = 16) -> FieldReading:
+    # --- the loop ---------------------------------------------------------------------------
+    def _read(self, axes: tuple[Axis, ...], averaging: int) -> _Iteration:
+        info = self.board.info
+        self.readings += 1
+        r = self.board.read_flipped(axes, averaging=averaging)
+        signal, offset = flip_signal(r.set_code, r.reset_code)
+        current = np.array([info.dac_code_to_ma(self.code(a)) for a in axes])
+        return _Iteration(r, signal, offset, signal / codes_per_a_per_m_nominal(info), current)
+
+    def _learn_gain(self, axes: tuple[Axis, ...], k: np.ndarray, now: _Iteration, before: _Iteration) -> None:
+        """The loop gain from the residual's answer to the last current step (noise-safe steps only)."""
+        if now.reading.clipped or before.reading.clipped:
+            return
+        d_field = k * (now.current_ma - before.current_ma)
+        for i, a in enumerate(axes):
+            if abs(d_field[i]) >= GAIN_STEP_MIN_A_PER_M:
+                g = (now.residual[i] - before.residual[i]) / d_field[i]
+                if 0.3 < g < 3.0:
+                    self.gain[a] = 0.5 * self.gain.get(a, 1.0) + 0.5 * g
+
+    def _codes_for(self, wanted_ma: np.ndarray) -> tuple[list[int], list[bool]]:
+        """DAC codes for the currents, and which of them the coil driver cannot reach."""
+        info = self.board.info
+        low, high = info.dac_code_range
+        raw = [info.ma_to_dac_code(float(c)) for c in wanted_ma]
+        codes = [min(high, max(low, c)) for c in raw]
+        return codes, [c != r for c, r in zip(codes, raw, strict=True)]
+
+    def _saturation(self, axes: tuple[Axis, ...], k: np.ndarray, wanted_ma: np.ndarray, i: int
+                    ) -> FeedbackSaturated:
+        info = self.board.info
+        return FeedbackSaturated(
+            f"axis {axes[i].name.lower()}: the field needs about {abs(float(wanted_ma[i])):.2f} mA, the coil "
+            f"driver gives ±{info.dac_full_scale_ma:g} mA (±{k[i] * info.dac_full_scale_ma:.0f} A/m)",
+            port=self.board.port)
+
+    def _decide(self, axes: tuple[Axis, ...], k: np.ndarray, it: _Iteration, tolerance: float
+                ) -> tuple[str, list[int], np.ndarray, int]:
+        """What the loop does after a reading: 'done' (within the tolerance), 'stuck' (a coil at its
+        limit wants more; the axis index), 'still' (within one DAC step) or 'step' (set these codes)."""
+        gain = np.array([self.gain.get(a, 1.0) for a in axes])
+        wanted = it.current_ma - it.residual / (gain * k)
+        codes, beyond = self._codes_for(wanted)
+        if not it.reading.clipped and np.all(np.abs(it.residual) <= tolerance):
+            for i, a in enumerate(axes):  # set what nulls the rest for the next reading, without reading again
+                if abs(it.residual[i]) > tolerance / 2 and not beyond[i]:
+                    self._set(a, codes[i])
+            return "done", codes, wanted, -1
+        stuck = [i for i, a in enumerate(axes) if beyond[i] and self.code(a) == codes[i]]
+        if stuck:
+            return "stuck", codes, wanted, stuck[0]
+        if all(codes[i] == self.code(a) for i, a in enumerate(axes)):
+            return "still", codes, wanted, -1
+        return "step", codes, wanted, -1
+
+    def measure(self, axes: Iterable[Axis] | None = None, averaging: int = 16, *, max_iterations: int | None = None,
+                tolerance_a_per_m: float | None = None, raise_saturated: bool = False) -> FieldReading:
+        """One field reading through the loop. A field beyond a coil's range comes back flagged
+        (the axis in ``clipped``), or raises FeedbackSaturated with ``raise_saturated``."""
         board, info = self.board, self.board.info
         axes = tuple(axes) if axes is not None else info.axes
-        for a in axes:
-            if not info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] > 0:
-                raise ProcedureError(f"axis {a.name.lower()} reports no compensation coil: measure it with "
-                                     f"--open-loop", port=board.port)
+        if not has_compensation_coils(info, axes):
+            raise ProcedureError("an axis reports no compensation coil: measure it with --open-loop", port=board.port)
         temperature = self._temperature()
         k = np.array([coil_factor_at_a_per_m_per_ma(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)],
                                                      temperature) for a in axes])
-        per_code = codes_per_a_per_m_nominal(info)
-        low, high = info.dac_code_range
-        tolerance = self.tolerance_a_per_m * math.sqrt(16.0 / averaging)  # the noise scales so
+        tolerance = (tolerance_a_per_m or self.tolerance_a_per_m) * math.sqrt(16.0 / averaging)  # noise scales so
+        limit = max_iterations or self.max_iterations
         self.measurements += 1
-        previous: tuple[np.ndarray, np.ndarray] | None = None  # (residual, current) of the last iteration
-        iterations = 0
-        converged = False
-        while True:
-            iterations += 1
-            self.readings += 1
-            r = board.read_flipped(axes, averaging=averaging)
-            signal, offset = flip_signal(r.set_code, r.reset_code)
-            residual = signal / per_code
-            current = np.array([info.dac_code_to_ma(self.codes.get(a, 0)) for a in axes])
-            if previous is not None:  # the loop gain, from the residual's answer to the current step
-                d_field = k * (current - previous[1])
-                for i, a in enumerate(axes):
-                    if abs(d_field[i]) >= 0.5 and not r.clipped:
-                        g = (residual[i] - previous[0][i]) / d_field[i]
-                        if 0.3 < g < 3.0:
-                            self.gain[a] = 0.5 * self.gain.get(a, 1.0) + 0.5 * g
-            gain = np.array([self.gain.get(a, 1.0) for a in axes])
-            fields = -k * current + residual / gain
-            if not r.clipped and np.all(np.abs(residual) <= tolerance):
-                converged = True
-                self._nudge(axes, current - residual / (gain * k), np.abs(residual) > tolerance / 2)
-                break
-            wanted = current - residual / (gain * k)
-            raw_codes = [info.ma_to_dac_code(float(c)) for c in wanted]
-            codes = [min(high, max(low, c)) for c in raw_codes]
-            stuck = [a for i, a in enumerate(axes) if raw_codes[i] != codes[i] and self.codes.get(a, 0) == codes[i]]
-            if stuck:  # the coil is at its limit and the field wants more
-                i = axes.index(stuck[0])
-                raise FeedbackSaturated(
-                    f"axis {stuck[0].name.lower()}: the field needs about {abs(float(wanted[i])):.2f} mA, the coil "
-                    f"driver gives ±{info.dac_full_scale_ma:g} mA (±{k[i] * info.dac_full_scale_ma:.0f} A/m)",
-                    port=board.port)
-            if all(codes[i] == self.codes.get(a, 0) for i, a in enumerate(axes)):
-                converged = not r.clipped  # within one DAC step: as close as the loop gets
-                break
-            if iterations >= self.max_iterations:
-                break
-            previous = (residual, current)
+        it = self._read(axes, averaging)
+        iterations = 1
+        outcome, codes, wanted, stuck = self._decide(axes, k, it, tolerance)
+        while outcome == "step" and iterations < limit:
             for i, a in enumerate(axes):
-                if codes[i] != self.codes.get(a, 0):
-                    board.set_compensation(a, codes[i])
-                    self.codes[a] = codes[i]
-        return FieldReading(axes, _floats(fields), _floats(signal), _floats(offset), True, r.clipped,
-                            _upset_axes(board, axes, signal, offset), MeasurementMode.FEEDBACK,
-                            _floats(current), temperature, iterations, converged)
+                self._set(a, codes[i])
+            before, it = it, self._read(axes, averaging)
+            iterations += 1
+            self._learn_gain(axes, k, it, before)
+            outcome, codes, wanted, stuck = self._decide(axes, k, it, tolerance)
+        if outcome == "stuck" and raise_saturated:
+            raise self._saturation(axes, k, wanted, stuck)
+        converged = outcome == "done" or (outcome == "still" and not it.reading.clipped)
+        gain = np.array([self.gain.get(a, 1.0) for a in axes])
+        fields = -k * it.current_ma + it.residual / gain
+        clipped = tuple(a for i, a in enumerate(axes) if a in it.reading.clipped or (outcome == "stuck" and i == stuck))
+        return FieldReading(axes, _floats(fields), _floats(it.signal), _floats(it.offset), True, clipped,
+                            _upset_axes(board, axes, it.signal, it.offset), MeasurementMode.FEEDBACK,
+                            _floats(it.current_ma), temperature, iterations, converged)
 
 
-_TRACKERS: "weakref.WeakKeyDictionary[CompassBoard, FeedbackTracker]" = weakref.WeakKeyDictionary()
+_TRACKERS: weakref.WeakKeyDictionary[CompassBoard, FeedbackTracker] = weakref.WeakKeyDictionary()
 
 
 def feedback_tracker(board: CompassBoard) -> FeedbackTracker:
@@ -403,10 +410,6 @@ def feedback_tracker(board: CompassBoard) -> FeedbackTracker:
 
 def release_compensation(board: CompassBoard) -> None:
     """Zero every compensation current the board holds, whoever left it on (one state read)."""
-    tracker = _TRACKERS.get(board)
-    if tracker is not None:
-        tracker.release()
-        return
     try:
         state = board.get_state()
     except CompassError:

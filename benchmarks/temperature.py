@@ -31,10 +31,14 @@ import mocks  # noqa: E402
 from bench.calibration import calibrated_heading_deg, record_from_fit  # noqa: E402
 from bench.capture import capture_turntable  # noqa: E402
 from bench.direction import heading_deg  # noqa: E402
-from bench.fit import (accel_tilt_from_level, align_heading_3d, align_to_gravity, fit_ellipsoid,  # noqa: E402
-                       fit_reference_angle)
-from bench.procedures import (TEMPERATURE_EVERY_S, MeasurementMode, coil_factor_at_a_per_m_per_ma,  # noqa: E402
-                              measure_field, read_field)
+from bench.fit import accel_tilt_from_level, align_heading_3d, align_to_gravity, fit_ellipsoid, fit_reference_angle  # noqa: E402
+from bench.procedures import (  # noqa: E402
+    TEMPERATURE_EVERY_S,
+    MeasurementMode,
+    coil_factor_at_a_per_m_per_ma,
+    measure_field,
+    read_field,
+)
 from bench.tilt import tilt_compensated_heading_deg  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402
 

@@ -373,6 +373,13 @@ class CompassBoard:
         self._request(m.SetCompensation(axis, int(dac_code)))
         self._applied.dac_codes[axis] = int(dac_code)
 
+    def compensation_code(self, axis: Axis) -> int | None:
+        """The DAC code this host last set on the axis's compensation coil, or None.
+
+        The code is re-applied after a board reset; None: none set since the board was opened.
+        """
+        return self._applied.dac_codes.get(Axis(axis))
+
     def set_compensation_ma(self, axis: Axis, current_ma: float) -> int:
         """Set one axis's compensation current in mA; returns the DAC code used.
 

@@ -79,8 +79,8 @@ def test_an_unprompted_flip_in_feedback_is_flagged_or_harmless(upset_at: int) ->
     """Nulled, the sensor sits at its zero point, where its magnetisation does not matter; caught
     mid-settling, the collapsed residual makes the flip offset jump, and the reading is flagged."""
     board, sim = open_sim(f"mock://?profile=typical&seed=2&upset_flip_after={upset_at}")
-    from mocks.stage import SimulatedStage
     from bench.capture import tumble_attitudes
+    from mocks.stage import SimulatedStage
     capture = capture_free(board, 40, stage=SimulatedStage(sim), mode=MeasurementMode.FEEDBACK)
     m = capture.field_array()
     for i, (heading, _, _) in enumerate(tumble_attitudes(40, 0.0, 0)):

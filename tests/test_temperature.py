@@ -19,8 +19,14 @@ from bench.capture import capture_turntable
 from bench.cli import main
 from bench.direction import heading_deg
 from bench.fit import fit_reference_angle
-from bench.procedures import (TEMPERATURE_EVERY_S, MeasurementMode, feedback_tracker, measure_field, read_field,
-                              read_heading)
+from bench.procedures import (
+    TEMPERATURE_EVERY_S,
+    MeasurementMode,
+    feedback_tracker,
+    measure_field,
+    read_field,
+    read_heading,
+)
 from firmware_protocol.calibration import CalibrationRecord
 from firmware_protocol.messages import Axis
 from mocks import simulation_for_url
