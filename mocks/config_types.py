@@ -21,13 +21,13 @@ class MockConfig(TypedDict):
     dac_bits: int  # compensation DAC resolution
     dac_full_scale_ma: float  # compensation current range is +/- this per coil
     coil_field_factor_a_per_m_per_ma: float  # compensation coil field factor at 25 degC
-    coil_tempco_pct_per_k: float  # coil field factor temperature coefficient
+    coil_tempco_pct_per_k: float  # coil field factor temperature coefficient, nominal (the note's 0.01 %/K); each coil'
     flip_current_a: float  # flip pulse current
     flip_coil: str  # flip coil state: ok or dead (a flip pulse does nothing)
     conversion_time_us: int  # ADC conversion time
     flip_settle_us: int  # settling time after a flip pulse
     sensitivity_mv_per_v_per_ka_per_m: float  # nominal bridge sensitivity at 25 degC
-    sensitivity_tempco_pct_per_k: float  # bridge sensitivity temperature coefficient
+    sensitivity_tempco_pct_per_k: float  # bridge sensitivity temperature coefficient, nominal (the note's -0.31 %/K); e
     linear_range_a_per_m: float  # field magnitude up to which the bridge is linear
     saturation_a_per_m: float  # asymptotic sensed field beyond the linear range
     upset_field_a_per_m: float  # field against the magnetisation, along the easy axis, that flips a sensor unprompted
@@ -42,6 +42,8 @@ class MockConfig(TypedDict):
     gain_tol_pct: float  # pre-amplifier gain tolerance
     misalignment_tol_deg: float  # KMZ51 and accelerometer mounting misalignment
     hard_iron_tol_pct: float  # hard-iron field magnitude, % of the horizontal field
+    sensitivity_tempco_tol_pct_per_k: float  # per-axis spread of the sensitivity tempco around sensitivity_tempco_pct_p
+    coil_tempco_tol_pct_per_k: float  # per-coil spread of the coil field factor tempco around coil_tempco_pct_per_k (th
     soft_iron_tol_pct: float  # soft-iron matrix deviation from identity, %
     beta_deg: float  # non-orthogonality of the y sensor towards +x
     delta_s_pct: float  # y channel sensitivity relative to x, %

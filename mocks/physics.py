@@ -197,10 +197,12 @@ def draw_parameters(config: MockConfig) -> TrueParameters:
 
     # temperature coefficients: a stream of their own, so the boards drawn before they existed stay the same
     trng = np.random.default_rng([config["seed"], 0x4B4D5A, 0x7C])
-    s_tempcos = tuple(config["sensitivity_tempco_pct_per_k"] + _draw(trng, config["sensitivity_tempco_tol_pct_per_k"],
-                                                                     limit) for _ in AXIS_NAMES)
-    c_tempcos = tuple(config["coil_tempco_pct_per_k"] + _draw(trng, config["coil_tempco_tol_pct_per_k"], limit)
-                      for _ in AXIS_NAMES)
+    def tempcos(nominal: float, tol: float) -> tuple[float, float, float]:
+        x, y, z = (nominal + _draw(trng, tol, limit) for _ in AXIS_NAMES)
+        return (x, y, z)
+
+    s_tempcos = tempcos(config["sensitivity_tempco_pct_per_k"], config["sensitivity_tempco_tol_pct_per_k"])
+    c_tempcos = tempcos(config["coil_tempco_pct_per_k"], config["coil_tempco_tol_pct_per_k"])
 
     serial = config["serial_number"] or f"SIM-{config['seed'] & 0xFFFFFFFF:08X}"
     k = config["coil_field_factor_a_per_m_per_ma"]
