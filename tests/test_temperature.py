@@ -249,7 +249,9 @@ def test_a_feedback_capture_carries_the_currents_and_fit_and_apply_keep_its_mode
     code, out, err = run(capsys, "capture", "--port", port, "--stage", "mock", "--csv", str(csv), "--json")
     assert code == 0, err
     assert json.loads(out)["mode"] == "feedback"
-    header = csv.read_text().splitlines()[0].split(",")
+    lines = csv.read_text().splitlines()
+    assert "# measurement_mode: feedback" in lines
+    header = next(line for line in lines if not line.startswith("#")).split(",")
     assert {"current_x_ma", "current_y_ma", "temperature_c"} <= set(header)
     code, out, err = run(capsys, "fit", str(csv), "--out", str(tmp_path / "cal.json"), "--json")
     assert code == 0, err
@@ -264,7 +266,7 @@ def test_a_feedback_capture_carries_the_currents_and_fit_and_apply_keep_its_mode
     code, out, err = run(capsys, "capture", "--port", port, "--stage", "mock", "--csv", str(open_csv), "--json",
                          "--open-loop")
     assert code == 0 and json.loads(out)["mode"] == "open_loop"
-    assert "current_x_ma" not in open_csv.read_text().splitlines()[0]
+    assert "current_x_ma" not in open_csv.read_text() and "# measurement_mode: open_loop" in open_csv.read_text()
     code, _, err = run(capsys, "apply", str(open_csv), "--cal", str(tmp_path / "cal.json"))
     assert code == 2 and "feedback" in err and "open_loop" in err
 
