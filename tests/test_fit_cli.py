@@ -62,7 +62,8 @@ def test_the_coverage_printed_is_the_coverage_judged(capsys) -> None:
     record = json.loads(out)
     gate = next(g for g in record["report"]["gates"] if g["name"] == "coverage")
     assert record["coverage"] == gate["value"] and gate["passed"]
-    code, out, _ = run(capsys, "fit", str(path))
+    code, out, err = run(capsys, "fit", str(path))
+    assert code == 0, err
     assert f"coverage {gate['value']:.0%} (needs {gate['threshold']:.0%})" in out
 
 
@@ -71,9 +72,11 @@ def test_a_capture_without_a_unit_is_in_counts_and_unit_overrides_the_file(tmp_p
     assert code == 0 and "counts" in out and "A/m" not in out
     path = tmp_path / "g.csv"
     _write(path, _px4(), "# unit: G\n")
-    code, out, _ = run(capsys, "fit", str(path), "--json")
+    code, out, err = run(capsys, "fit", str(path), "--json")
+    assert code == 0, err
     assert json.loads(out)["unit"] == "G"
-    code, out, _ = run(capsys, "fit", str(path), "--json", "--unit", "uT")
+    code, out, err = run(capsys, "fit", str(path), "--json", "--unit", "uT")
+    assert code == 0, err
     assert json.loads(out)["unit"] == "uT"
     code, _, err = run(capsys, "fit", str(path), "--unit", "furlongs")
     assert code == EXIT_USAGE and len(err.strip().splitlines()) == 1
