@@ -305,6 +305,8 @@ class RegisterTransport:
             self.link.write(Reg.FIFO_POP, r.pack(Reg.FIFO_POP, first, count))
             out.append(m.StreamData(first, count, mask, flags, dropped, samples))
             self._stream_seq += 1
+            if self.clock.monotonic() >= deadline:
+                return out  # a FIFO that refills as fast as it drains must not hold the caller forever
 
     def close(self) -> None:
         """Close the bus."""

@@ -254,8 +254,31 @@ def _interrupted(name: str, tmp: Path, monkeypatch: Any) -> Case:
     return ["stream", "--port", "mock://", "--seconds", "30", "--csv", str(csv)], whole
 
 
+def _as_module(module: str, argv: list[str], cwd: Path) -> Any:
+    def run() -> tuple[int, str, str]:
+        env = {k: v for k, v in os.environ.items() if k != "COMPASS_PORT"}
+        proc = subprocess.run([sys.executable, "-m", module, *argv], capture_output=True, text=True, timeout=120,
+                              cwd=cwd, env=env)
+        return proc.returncode, proc.stdout, proc.stderr
+    return run
+
+
+def _ports(name: str, tmp: Path) -> Case:
+    if name == "port: a GRBL stage that does not exist":
+        return (["calibrate", "--port", "mock://", "--stage", "grbl:/dev/nope", "--db", f"sqlite:///{tmp / 'r.sqlite'}",
+                 "--out", str(tmp / "rep")], _absent(tmp / "rep"))
+    assert name == "port: a stream over I2C (legal: it ends)", name
+    return ["stream", "--port", "mock-i2c://", "--seconds", "0.5"], None
+
+
 def case(name: str, tmp: Path, monkeypatch: Any) -> Case | None:
     group = name.split(":")[0]
+    if name in ("port: a GRBL stage that does not exist", "port: a stream over I2C (legal: it ends)"):
+        return _ports(name, tmp)
+    if name == "invocation: python -m bench.cli, a usage error":
+        return _as_module("bench.cli", ["capture", "--port", "mock://", "--csv", "x.csv"], tmp), _absent(tmp / "x.csv")
+    if name == "invocation: python -m bench, a usage error":
+        return _as_module("bench", ["calibrate", "--port", "mock://"], tmp), None
     if group == "number":
         return _numbers(name, tmp)
     if group == "file" or name.startswith("calibration file: a singular") or name.startswith(

@@ -118,7 +118,7 @@ def test_the_table_is_complete() -> None:
     kinds = {name.split(":")[0] for name in ROWS}
     assert kinds == {"port", "URL parameter", "profile", "limits", "capture file", "calibration file",
                      "database URL", "stage reply", "number", "file", "output path", "simulator endpoint",
-                     "interrupted"}
+                     "interrupted", "invocation"}
     sections = re.findall(r"^## (.+)$", TABLE.read_text(), flags=re.M)
     assert sections[:3] == ["Ports", "Numbers", "Files"] and "Output paths" in sections
 
