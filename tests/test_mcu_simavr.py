@@ -68,7 +68,7 @@ def test_calibration_record_in_both_eeprom_slots(avr: Simavr) -> None:
         assert board.cal_write(record[::-1], 0x7FF2) == before + 2  # the other slot
         assert board.cal_read() == (0x7FF2, record[::-1])
         info = board.cal_info()
-        assert info.active_slot is not None and info.capacity == 464
+        assert info.slot is not None and info.capacity == 464
         board.cal_erase()
         assert board.cal_read() is None
 

@@ -6,7 +6,8 @@
  * The first stdout line is the pty's path (pass it to --port). The simulated part runs at 16 MHz in
  * step with the wall clock (simavr alone runs as fast as it can, which no part does): its UART's bit
  * times, timers, and the EEPROM's 3.4 ms writes take their real time. The host's bytes reach the UART
- * at the line's rate, 10 bits a byte at 115200 (the pty itself has no rate).
+ * at the line's rate, 250000 baud (the pty itself has no rate). simavr counts a parity bit in every
+ * byte (11 bits), so its line carries 10/11 of a real one's bytes.
  * SIGUSR1 prints "stack_used_bytes N" (the painted stack's high-water mark) and "rx_dropped N";
  * SIGTERM ends it, saving the EEPROM to eeprom.bin when given.
  */
@@ -30,7 +31,7 @@
 #define F_CPU_HZ 16000000u
 #define PAINT 0xC5u
 #define RAMEND 0x08FFu
-#define BYTE_CYCLES (F_CPU_HZ * 10u / 115200u) /* one byte on the line */
+#define BYTE_CYCLES (F_CPU_HZ * 11u / 250000u) /* one byte on the part's line (simavr counts 11 bits a byte) */
 
 static volatile sig_atomic_t stop = 0, report = 0;
 static void on_term(int sig) { (void)sig; stop = 1; }

@@ -1,8 +1,8 @@
 /*
  * The board firmware on an 8-bit part: the ATmega328P (16 MHz, 2 KiB SRAM, 1 KiB EEPROM) under simavr.
  *
- * max_payload 140 (set at build time, advertised in IDENTIFY), so every frame buffer is 151 bytes; 7 stream samples a frame keep a 2 ms stream inside the line.
- * UART0 at 115200 (U2X, UBRR 16): receive by interrupt into a ring; transmit by the data-register-empty
+ * max_payload 140 (set at build time, advertised in IDENTIFY), so every frame buffer is 151 bytes; 7 stream samples a frame keep a 2 ms stream well inside the line.
+ * UART0 at 250000 baud (U2X, UBRR 7; exact at 16 MHz): receive by interrupt into a ring; transmit by the data-register-empty
  * interrupt, replies straight from the board's reply buffer (no copy) before the stream queue's frames
  * (between frames). Timer1: a 1 kHz tick and a
  * 0.5 us counter. Calibration storage: the EEPROM, two slots of 16 + 464 bytes, the boot counter log and
@@ -20,7 +20,7 @@
 #include "kmz_board.h"
 #include "sensor_model.h"
 
-#define BAUD 115200u
+#define BAUD 250000u /* exact at 16 MHz (U2X, UBRR 7): twice the bytes a 115200 line carries */
 #define TX_QUEUE (KMZ_FRAME_BUFFER_SIZE + 1u)
 #define RX_RING 32u
 #define EE_QUEUE (KMZ_MAX_PAYLOAD + 8u) /* a whole CAL_WRITE_DATA chunk and its record header */
@@ -297,9 +297,9 @@ int main(void)
     MCUSR = 0; /* a watchdog reset leaves the watchdog running (15 ms: long enough to get here) */
     wdt_disable();
     for (p = &__heap_start; p < (uint8_t *)SP - 32; p++) *p = STACK_PAINT; /* the runner reads the high-water mark */
-    UBRR0 = 16; /* 16 MHz / (8 * 17) = 117647 baud, 2.1 % from 115200 */
-    UCSR0A = _BV(U2X0);
+    UCSR0A = _BV(U2X0); /* before UBRR0: simavr takes the rate when UBRR0 is written */
     UCSR0C = (uint8_t)(_BV(UCSZ01) | _BV(UCSZ00));
+    UBRR0 = 7; /* 16 MHz / (8 * 8) = 250000 baud exactly */
     UCSR0B = (uint8_t)(_BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0));
     TCCR1A = 0;
     TCCR1B = (uint8_t)(_BV(WGM12) | _BV(CS11)); /* CTC, 2 MHz */
