@@ -19,6 +19,8 @@ import pytest
 
 from bench.cli import main
 from drivers.board import open_board
+from drivers.errors import DeviceError
+from firmware_protocol.messages import ErrorCode
 from tests.mcu_harness import ROOT, Qemu, build, need, sizes, symbol_sizes, worst_call_path, worst_stack_frame
 
 BAUD = 115200
@@ -74,6 +76,18 @@ def test_calibration_written_is_read_back_through_the_flash_rules(qemu: Qemu) ->
         assert board.transport.stats.retries == 0
     stats = dict(zip(*[iter(qemu.console.command("stats").split())] * 2))
     assert stats["flash_refused"] == "0"  # never a word programmed twice, never a partial page erased
+
+
+def test_a_failing_flash_is_answered_storage_error_and_the_record_stays(qemu: Qemu) -> None:
+    with open_board(qemu.port, timeout_s=SLACK_S) as board:
+        board.cal_write(b"the record before", 0x7FFE)
+        assert qemu.console.command("flash_fail 3") == "ok"  # the flash controller fails from its 4th call on
+        with pytest.raises(DeviceError) as refused:
+            board.cal_write(bytes(range(200)), 0x7FFD)
+        assert refused.value.code == ErrorCode.STORAGE_ERROR
+        assert qemu.console.command("flash_ok") == "ok"
+        assert board.cal_read() == (0x7FFE, b"the record before")
+        board.cal_erase()
 
 
 def test_stream_at_the_minimum_period_overruns_the_line_and_counts_every_drop(qemu: Qemu) -> None:

@@ -5,17 +5,19 @@
 
 static uint16_t page_size, word_size; /* one flash per image */
 
+/* 1: in range; 0: not (refused, the board's fault); -1: an injected failure (the memory's) */
 static int allowed(kmz_flash_model *f, uint32_t address, uint32_t length)
 {
     f->operations++;
-    if (f->fail_after && f->operations > f->fail_after) return 0;
+    if (f->fail_after && f->operations > f->fail_after) return -1;
     return address < f->size && length <= f->size - address;
 }
 
 static int flash_read(void *ctx, uint32_t address, uint8_t *data, uint16_t length)
 {
     kmz_flash_model *f = (kmz_flash_model *)ctx;
-    if (!allowed(f, address, length)) { f->refused++; return -1; }
+    int ok = allowed(f, address, length);
+    if (ok <= 0) { f->refused += ok == 0; return -1; }
     memcpy(data, f->memory + address, length);
     return 0;
 }
@@ -23,7 +25,9 @@ static int flash_read(void *ctx, uint32_t address, uint8_t *data, uint16_t lengt
 static int flash_erase_page(void *ctx, uint32_t address)
 {
     kmz_flash_model *f = (kmz_flash_model *)ctx;
-    if (!allowed(f, address, page_size) || address % page_size) { f->refused++; return -1; }
+    int ok = allowed(f, address, page_size);
+    if (ok < 0) return -1;
+    if (!ok || address % page_size) { f->refused++; return -1; }
     memset(f->memory + address, 0xFF, page_size);
     return 0;
 }
@@ -32,7 +36,9 @@ static int flash_program(void *ctx, uint32_t address, const uint8_t *data, uint1
 {
     kmz_flash_model *f = (kmz_flash_model *)ctx;
     uint32_t i;
-    if (!allowed(f, address, length) || address % word_size || length % word_size) { f->refused++; return -1; }
+    int ok = allowed(f, address, length);
+    if (ok < 0) return -1;
+    if (!ok || address % word_size || length % word_size) { f->refused++; return -1; }
     for (i = 0; i < length; i++) {
         if (f->memory[address + i] != 0xFF) { f->refused++; return -1; } /* a word programmed twice: ECC forbids */
     }

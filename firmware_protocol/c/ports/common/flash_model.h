@@ -14,8 +14,8 @@
 typedef struct {
     uint8_t *memory;
     uint32_t size;
-    uint32_t refused; /* operations refused: a test reads it */
-    uint32_t fail_after; /* inject: fail every operation after this many (0: never) */
+    uint32_t refused;    /* operations a real controller refuses (the board's fault): a test reads it */
+    uint32_t fail_after; /* inject a failing memory: every operation after this many fails (0: never) */
     uint32_t operations;
 } kmz_flash_model;
 

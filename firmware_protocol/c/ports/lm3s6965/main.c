@@ -235,10 +235,19 @@ static void console_poll(void)
             console_write(" flash_refused ");
             console_number(flash.refused);
             console_write("\n");
+        } else if (strncmp(line, "flash_fail ", 11) == 0) { /* the flash controller refuses from the Nth call on */
+            uint32_t n = 0;
+            const char *d = line + 11;
+            while (*d >= '0' && *d <= '9') n = n * 10u + (uint32_t)(*d++ - '0');
+            flash.fail_after = flash.operations + n;
+            console_write("ok\n");
+        } else if (strcmp(line, "flash_ok") == 0) {
+            flash.fail_after = 0;
+            console_write("ok\n");
         } else if (kmz_sensor_model_command(&sensor, line) == 0) {
             console_write("ok\n");
         } else {
-            console_write("error: heading DEG | field X Y Z | offset X Y Z | stack | stats\n");
+            console_write("error: heading DEG | field X Y Z | offset X Y Z | flash_fail N | flash_ok | stack | stats\n");
         }
     }
 }
