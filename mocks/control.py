@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 
 from .config import RUNTIME_KEYS, MockConfigError
 from .firmware import SimulatedBoard
@@ -38,58 +39,110 @@ def truth(board: SimulatedBoard) -> dict:
     }
 
 
+Handler = Callable[[SimulatedBoard, list[str]], str]
+COMMANDS: dict[str, Handler] = {}  # the registry: another module adds a command with @command("name")
+
+
+def command(name: str) -> Callable[[Handler], Handler]:
+    """Register a control command: the handler gets the board and the words after the command's name."""
+    def register(handler: Handler) -> Handler:
+        COMMANDS[name] = handler
+        return handler
+    return register
+
+
+@command("ping")
+def _ping(board: SimulatedBoard, args: list[str]) -> str:
+    return "ok pong" if not args else _usage("ping")
+
+
+@command("help")
+def _help(board: SimulatedBoard, args: list[str]) -> str:
+    return "ok " + HELP
+
+
+@command("get")
+def _get(board: SimulatedBoard, args: list[str]) -> str:
+    if len(args) != 1:
+        return _usage("get KEY")
+    key = args[0]
+    if key == "sensitivity_scale":
+        return f"ok {board.env.sensitivity_scale!r}"
+    if key not in RUNTIME_KEYS:
+        return f"error unknown key {key!r}; {HELP}"
+    return f"ok {getattr(board.env, key)!r}"
+
+
+@command("set")
+def _set(board: SimulatedBoard, args: list[str]) -> str:
+    if len(args) != 2:
+        return _usage("set KEY VALUE")
+    try:
+        value = float(args[1])
+    except ValueError:
+        return f"error {args[1]!r} is not a number"
+    if not math.isfinite(value):
+        return f"error {args[1]!r} is not a finite number"
+    board.set_runtime(args[0], value)
+    return "ok"
+
+
+@command("field")
+def _field(board: SimulatedBoard, args: list[str]) -> str:
+    if args == ["none"]:
+        board.set_field_override(None)
+        return "ok"
+    if len(args) != 3:
+        return "error field takes three numbers (A/m, board frame) or 'none'"
+    try:
+        x, y, z = (float(a) for a in args)
+    except ValueError:
+        return "error field takes three numbers (A/m, board frame) or 'none'"
+    if not all(math.isfinite(v) and abs(v) <= FIELD_LIMIT_A_PER_M for v in (x, y, z)):
+        return (f"error field {' '.join(args)}: each component must be a finite number within "
+                f"+-{FIELD_LIMIT_A_PER_M:g} A/m")
+    board.set_field_override((x, y, z))
+    return "ok"
+
+
+@command("grbl")
+def _grbl(board: SimulatedBoard, args: list[str]) -> str:
+    if board.grbl is None:
+        return "error no simulated GRBL here: start the simulator with mock --pty --grbl"
+    from .grbl import control as grbl_control
+    return str(grbl_control(board.grbl, args))
+
+
+@command("describe")
+def _describe(board: SimulatedBoard, args: list[str]) -> str:
+    return "ok " + _json(board.params.as_dict()) if not args else _usage("describe")
+
+
+@command("truth")
+def _truth(board: SimulatedBoard, args: list[str]) -> str:
+    return "ok " + _json(truth(board)) if not args else _usage("truth")
+
+
+@command("stats")
+def _stats(board: SimulatedBoard, args: list[str]) -> str:
+    if args:
+        return _usage("stats")
+    return "ok " + _json({"board_work_s": board.work_s_total, "turntable_motion_s": board.turntable_motion_s()})
+
+
+def _usage(form: str) -> str:
+    return f"error usage: {form}; {HELP}"
+
+
 def execute(board: SimulatedBoard, line: str) -> str:
+    """Answer one control line: ``ok ...`` or ``error ...``, never an exception for a client's mistake."""
     words = line.split()
     if not words:
         return "error empty command; " + HELP
-    command, args = words[0].lower(), words[1:]
+    handler = COMMANDS.get(words[0].lower())
+    if handler is None:
+        return f"error cannot parse {line.strip()!r}; {HELP}"
     try:
-        if command == "ping" and not args:
-            return "ok pong"
-        if command == "help":
-            return "ok " + HELP
-        if command == "get" and len(args) == 1:
-            key = args[0]
-            if key == "sensitivity_scale":
-                return f"ok {board.env.sensitivity_scale!r}"
-            if key not in RUNTIME_KEYS:
-                return f"error unknown key {key!r}; {HELP}"
-            return f"ok {getattr(board.env, key)!r}"
-        if command == "set" and len(args) == 2:
-            try:
-                value = float(args[1])
-            except ValueError:
-                return f"error {args[1]!r} is not a number"
-            if not math.isfinite(value):
-                return f"error {args[1]!r} is not a finite number"
-            board.set_runtime(args[0], value)
-            return "ok"
-        if command == "field" and args == ["none"]:
-            board.set_field_override(None)
-            return "ok"
-        if command == "field" and len(args) == 3:
-            try:
-                vector = tuple(float(a) for a in args)
-            except ValueError:
-                return "error field takes three numbers (A/m, board frame) or 'none'"
-            if not all(math.isfinite(v) and abs(v) <= FIELD_LIMIT_A_PER_M for v in vector):
-                return (f"error field {' '.join(args)}: each component must be a finite number within "
-                        f"+-{FIELD_LIMIT_A_PER_M:g} A/m")
-            board.set_field_override(vector)  # type: ignore[arg-type]
-            return "ok"
-        if command == "grbl":
-            grbl = getattr(board, "grbl", None)
-            if grbl is None:
-                return "error no simulated GRBL here: start the simulator with mock --pty --grbl"
-            from .grbl import control as grbl_control
-            return grbl_control(grbl, args)
-        if command == "describe" and not args:
-            return "ok " + _json(board.params.as_dict())
-        if command == "truth" and not args:
-            return "ok " + _json(truth(board))
-        if command == "stats" and not args:
-            return "ok " + _json({"board_work_s": board.work_s_total,
-                                  "turntable_motion_s": board.turntable_motion_s()})
+        return handler(board, words[1:])
     except MockConfigError as exc:
         return f"error {exc}"
-    return f"error cannot parse {line.strip()!r}; {HELP}"

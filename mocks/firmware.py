@@ -12,6 +12,7 @@ import struct
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -91,6 +92,7 @@ class SimulatedBoard:
         # the control endpoint's stats; set by mocks.protocol_mock and mocks.server
         self.unplug_plan: tuple[float, float] | None = None
         self.turntable_motion_s: Callable[[], float] = lambda: 0.0
+        self.grbl: Any = None  # the simulated GRBL turning this board (mock --pty --grbl), for control commands
         self.powered = True
         self.fault_rng = np.random.default_rng([config["seed"], 0xFA17])  # faults: a stream of their own
         self.byte_drop_rate = float(config.get("byte_drop_rate", 0.0))

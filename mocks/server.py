@@ -301,7 +301,7 @@ def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> Non
     grbl_pty = None
     if grbl is not None:
         board.turntable_motion_s = lambda: grbl.motion_s_total  # for the control endpoint's stats
-        board.grbl = grbl  # type: ignore[attr-defined]  # the control endpoint's `grbl ...` commands
+        board.grbl = grbl  # the control endpoint's `grbl ...` commands
         grbl_pty = _Pty(grbl.receive, 65536, on_open=grbl.port_opened)
         selector.register(grbl_pty.master, selectors.EVENT_READ, grbl_pty.on_readable)
         extra.append(("grbl", grbl_pty.path))

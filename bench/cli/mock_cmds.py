@@ -9,30 +9,37 @@ from typing import Any
 from .context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit
 
 
-def cmd_mock(args: argparse.Namespace) -> int:
-    from mocks.config import KEYS, MockConfigError, parse_mock_url
-    from mocks.firmware import SimulatedBoard
+def _print_keys() -> int:
+    from mocks.config import KEYS
+    for spec in KEYS:
+        print(f"{spec.name:36s} {spec.kind.__name__:6s} {spec.default!s:10s} {spec.doc}")
+    return EXIT_OK
 
-    if args.keys:
-        for spec in KEYS:
-            print(f"{spec.name:36s} {spec.kind.__name__:6s} {spec.default!s:10s} {spec.doc}")
-        return EXIT_OK
+
+def _mock_config(args: argparse.Namespace) -> tuple[str, Any]:
+    """The port string the command names (with --line-baud folded in) and its configuration."""
+    from mocks.config import MockConfigError, parse_mock_url
     url = args.describe or args.mockport or "mock://"
     if args.line_baud is not None:
         url += ("&" if "?" in url else "?") + f"line_baud={args.line_baud}"
     try:
         if url.lower().startswith("mock-i2c://"):  # the same board as an I2C target: describe it too
-            _, config = parse_mock_url(url, scheme="mock-i2c", allow_netloc=True)
-        else:
-            _, config = parse_mock_url(url)
+            return url, parse_mock_url(url, scheme="mock-i2c", allow_netloc=True)[1]
+        return url, parse_mock_url(url)[1]
     except MockConfigError as exc:
         raise UsageError(str(exc)) from None
-    if args.describe:
-        from mocks.physics import draw_parameters
-        params = draw_parameters(config)
-        truth = {**params.characterisation_keys(config["preamp_gain"]), "parameters": params.as_dict()}
-        emit(args, "\n".join(f"{k:44s} {v}" for k, v in truth.items() if k != "parameters"), truth)
-        return EXIT_OK
+
+
+def _describe(args: argparse.Namespace, config: Any) -> int:
+    from mocks.physics import draw_parameters
+    params = draw_parameters(config)
+    truth = {**params.characterisation_keys(config["preamp_gain"]), "parameters": params.as_dict()}
+    emit(args, "\n".join(f"{k:44s} {v}" for k, v in truth.items() if k != "parameters"), truth)
+    return EXIT_OK
+
+
+def _check_serve_flags(args: argparse.Namespace, url: str) -> None:
+    """One way to serve, GRBL flags only with --grbl on a pty, and a serial port string."""
     if bool(args.pty) == bool(args.tcp):
         raise UsageError("mock: give exactly one of --pty, --tcp HOST:PORT, --describe MOCKPORT, --keys")
     grbl_flags = (args.grbl_fast or args.grbl_axes != 3 or args.grbl_speed is not None or args.grbl_accel is not None
@@ -43,26 +50,40 @@ def cmd_mock(args: argparse.Namespace) -> int:
         raise UsageError("mock --grbl serves the simulated turntable on a second pty: use it with --pty")
     if url.lower().startswith("mock-i2c://"):
         raise UsageError("mock --pty/--tcp serve the serial protocol: give a mock:// port string")
+
+
+def _serve_tcp(board: Any, spec: str) -> int:
     from mocks import server
-    try:
-        board = SimulatedBoard(config)
-    except ValueError as exc:  # e.g. an nvm_file that is not an NVM image
-        raise UsageError(f"{url}: {exc}") from None
-    if args.pty:
-        grbl = None
-        if args.grbl:
-            grbl = _grbl_simulator(board, args)
-        server.serve_pty(board, grbl=grbl)
-        return EXIT_OK
-    host, sep, port_text = args.tcp.rpartition(":")
+    host, sep, port_text = spec.rpartition(":")
     if not sep or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
-        raise UsageError(f"--tcp {args.tcp!r}: expected HOST:PORT, e.g. 127.0.0.1:0 (0 picks a free port)")
+        raise UsageError(f"--tcp {spec!r}: expected HOST:PORT, e.g. 127.0.0.1:0 (0 picks a free port)")
     try:
         server.serve_tcp(board, host, int(port_text))  # checks the resolved address is loopback
     except ValueError as exc:
         raise UsageError(f"--tcp {exc}") from None
     except OSError as exc:
-        raise UsageError(f"--tcp {args.tcp!r}: cannot listen: {exc.strerror or exc}") from None
+        raise UsageError(f"--tcp {spec!r}: cannot listen: {exc.strerror or exc}") from None
+    return EXIT_OK
+
+
+def cmd_mock(args: argparse.Namespace) -> int:
+    """Serve a simulated board on a pty or loopback TCP, describe one, or list the simulator's keys."""
+    from mocks.firmware import SimulatedBoard
+
+    if args.keys:
+        return _print_keys()
+    url, config = _mock_config(args)
+    if args.describe:
+        return _describe(args, config)
+    _check_serve_flags(args, url)
+    try:
+        board = SimulatedBoard(config)
+    except ValueError as exc:  # e.g. an nvm_file that is not an NVM image
+        raise UsageError(f"{url}: {exc}") from None
+    if args.tcp:
+        return _serve_tcp(board, args.tcp)
+    from mocks import server
+    server.serve_pty(board, grbl=_grbl_simulator(board, args) if args.grbl else None)
     return EXIT_OK
 
 
