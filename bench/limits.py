@@ -6,6 +6,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from .outcome import Judgement, Verdict
 
@@ -68,18 +69,67 @@ class Limits:
         return self.limits.get(name)
 
 
-def load_limits(path: str | Path | None = None, known: tuple[str, ...] = MEASUREMENTS) -> Limits:
-    """Read a limits file; every name must be one of ``known`` (the station's measurements)."""
-    path = Path(path) if path else DEFAULT_LIMITS_FILE
+def _read_toml(path: Path) -> dict[str, Any]:
     where = str(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise LimitsError(f"limits {where}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise LimitsError(f"limits {where}: cannot read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise LimitsError(f"limits {where}: not valid TOML: {exc}") from None
+
+
+def _check_name(name: str, known: tuple[str, ...], where: str) -> None:
+    if name in known:
+        return
+    import difflib
+    near = difflib.get_close_matches(name, known, n=1)
+    hint = f"did you mean {near[0]!r}?" if near else "known: " + ", ".join(known)
+    raise LimitsError(f"limits {where}: limits.{name}: no such measurement, so this limit could never apply ({hint})")
+
+
+def _bounds(name: str, spec: dict[str, Any], where: str) -> dict[str, float]:
+    """low, high and marginal of one limit, each a finite number, low <= high, marginal >= 0."""
+    values: dict[str, float] = {}
+    for key in ("low", "high", "marginal"):
+        if key in spec:
+            v = spec[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise LimitsError(f"limits {where}: limits.{name}.{key} = {v!r} is not a finite number")
+            values[key] = float(v)
+    if "low" not in values and "high" not in values:
+        raise LimitsError(f"limits {where}: limits.{name} needs low, high or both")
+    if "low" in values and "high" in values and values["low"] > values["high"]:
+        raise LimitsError(f"limits {where}: limits.{name}: low {values['low']:g} is above high {values['high']:g}")
+    if values.get("marginal", 0.0) < 0:
+        raise LimitsError(f"limits {where}: limits.{name}.marginal must not be negative")
+    return values
+
+
+def _limit(name: str, spec: Any, where: str) -> Limit:
+    if not isinstance(spec, dict):
+        raise LimitsError(f"limits {where}: limits.{name} must be a table with low/high")
+    unknown = sorted(set(spec) - {"low", "high", "marginal", "unit"})
+    if unknown:
+        raise LimitsError(f"limits {where}: limits.{name}: unknown key {unknown[0]!r} "
+                          f"(expected low, high, marginal, unit)")
+    values = _bounds(name, spec, where)
+    unit = spec.get("unit", "")
+    if not isinstance(unit, str):
+        raise LimitsError(f"limits {where}: limits.{name}.unit must be text")
+    return Limit(name, values.get("low"), values.get("high"), values.get("marginal", 0.0), unit)
+
+
+def load_limits(path: str | Path | None = None, known: tuple[str, ...] = MEASUREMENTS) -> Limits:
+    """Read a limits file; every name must be one of ``known`` (the station's measurements).
+
+    Raises LimitsError naming the file, the limit and what would be right.
+    """
+    path = Path(path) if path else DEFAULT_LIMITS_FILE
+    where = str(path)
+    data = _read_toml(path)
     version = data.get("version")
     if not isinstance(version, str) or not version.strip():
         raise LimitsError(f"limits {where}: needs a version = \"...\" string, recorded with every result")
@@ -91,33 +141,6 @@ def load_limits(path: str | Path | None = None, known: tuple[str, ...] = MEASURE
         raise LimitsError(f"limits {where}: unknown key {unknown_top[0]!r} (expected version and [limits.*])")
     out: dict[str, Limit] = {}
     for name, spec in table.items():
-        if name not in known:
-            import difflib
-            near = difflib.get_close_matches(name, known, n=1)
-            hint = f"did you mean {near[0]!r}?" if near else "known: " + ", ".join(known)
-            raise LimitsError(f"limits {where}: limits.{name}: no such measurement, so this limit could never "
-                              f"apply ({hint})")
-        if not isinstance(spec, dict):
-            raise LimitsError(f"limits {where}: limits.{name} must be a table with low/high")
-        unknown = sorted(set(spec) - {"low", "high", "marginal", "unit"})
-        if unknown:
-            raise LimitsError(f"limits {where}: limits.{name}: unknown key {unknown[0]!r} "
-                              f"(expected low, high, marginal, unit)")
-        values = {}
-        for key in ("low", "high", "marginal"):
-            if key in spec:
-                v = spec[key]
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise LimitsError(f"limits {where}: limits.{name}.{key} = {v!r} is not a finite number")
-                values[key] = float(v)
-        if "low" not in values and "high" not in values:
-            raise LimitsError(f"limits {where}: limits.{name} needs low, high or both")
-        if "low" in values and "high" in values and values["low"] > values["high"]:
-            raise LimitsError(f"limits {where}: limits.{name}: low {values['low']:g} is above high {values['high']:g}")
-        if values.get("marginal", 0.0) < 0:
-            raise LimitsError(f"limits {where}: limits.{name}.marginal must not be negative")
-        unit = spec.get("unit", "")
-        if not isinstance(unit, str):
-            raise LimitsError(f"limits {where}: limits.{name}.unit must be text")
-        out[name] = Limit(name, values.get("low"), values.get("high"), values.get("marginal", 0.0), unit)
+        _check_name(name, known, where)
+        out[name] = _limit(name, spec, where)
     return Limits(version.strip(), out, where)

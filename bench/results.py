@@ -368,6 +368,31 @@ def cpk(values: Sequence[float], low: float | None, high: float | None) -> float
     return min(sides) / (3 * sigma)
 
 
+_JUDGED = (Verdict.PASS.value, Verdict.MARGINAL.value, Verdict.FAIL.value)
+
+
+def _first_pass_counts(runs: list[dict]) -> tuple[int, int]:
+    """(boards judged at least once, boards whose first judged run passed), runs in recorded order."""
+    first: dict[str, str] = {}
+    for r in sorted(runs, key=lambda r: r.get("id", 0)):
+        if r["verdict"] in _JUDGED:
+            first.setdefault(r["board_serial"], r["verdict"])
+    return len(first), sum(1 for v in first.values() if v != Verdict.FAIL.value)
+
+
+def _distribution(name: str, judged_runs: list[dict]) -> dict | None:
+    """n, mean, min, max, std, the limits and Cpk of one measurement over the judged runs that measured it."""
+    entries = [r["measurements"][name] for r in judged_runs if name in r["measurements"]]
+    values = [e["value"] for e in entries if e["value"] is not None and e["verdict"] != Judgement.NOT_MEASURED.value]
+    if not values:
+        return None
+    low, high = entries[-1]["low"], entries[-1]["high"]
+    mean = sum(values) / len(values)
+    std = math.sqrt(sum((x - mean) ** 2 for x in values) / (len(values) - 1)) if len(values) > 1 else 0.0
+    return {"n": len(values), "mean": mean, "min": min(values), "max": max(values), "std": std,
+            "low": low, "high": high, "cpk": cpk(values, low, high)}
+
+
 def summarise(runs: list[dict]) -> dict:
     """Counts by verdict, yield and first-pass yield, and the distribution of every measurement.
 
@@ -375,42 +400,27 @@ def summarise(runs: list[dict]) -> dict:
     nothing about the board. The first-pass yield is the share of boards (serial numbers) whose
     first judged run passed, runs in the order they were recorded.
     """
-    total = len(runs)
     by_verdict = {v.value: 0 for v in Verdict}
     for r in runs:
         by_verdict[r["verdict"]] = by_verdict.get(r["verdict"], 0) + 1
     passed = by_verdict[Verdict.PASS.value] + by_verdict[Verdict.MARGINAL.value]
     judged = passed + by_verdict[Verdict.FAIL.value]
-    first: dict[str, str] = {}
-    for r in sorted(runs, key=lambda r: r.get("id", 0)):
-        if r["verdict"] in (Verdict.PASS.value, Verdict.MARGINAL.value, Verdict.FAIL.value):
-            first.setdefault(r["board_serial"], r["verdict"])
-    first_passed = sum(1 for v in first.values() if v != Verdict.FAIL.value)
+    boards, first_passed = _first_pass_counts(runs)
     # the distributions (and Cpk) of judged runs only: an ERROR run's figures may come from a faulty stage
-    judged_runs = [r for r in runs if r["verdict"] in (Verdict.PASS.value, Verdict.MARGINAL.value,
-                                                       Verdict.FAIL.value)]
-    names = sorted({name for r in judged_runs for name in r["measurements"]})
+    judged_runs = [r for r in runs if r["verdict"] in _JUDGED]
     params = {}
-    for name in names:
-        entries = [r["measurements"][name] for r in judged_runs if name in r["measurements"]]
-        values = [e["value"] for e in entries
-                  if e["value"] is not None and e["verdict"] != Judgement.NOT_MEASURED.value]
-        if not values:
-            continue
-        low, high = entries[-1]["low"], entries[-1]["high"]
-        mean = sum(values) / len(values)
-        params[name] = {"n": len(values), "mean": mean, "min": min(values), "max": max(values),
-                        "std": (math.sqrt(sum((x - mean) ** 2 for x in values) / (len(values) - 1))
-                                if len(values) > 1 else 0.0),
-                        "low": low, "high": high, "cpk": cpk(values, low, high)}
+    for name in sorted({name for r in judged_runs for name in r["measurements"]}):
+        distribution = _distribution(name, judged_runs)
+        if distribution is not None:
+            params[name] = distribution
     failures: dict[str, int] = {}
     for r in runs:
         for name in r["failed_limits"]:
             failures[name] = failures.get(name, 0) + 1
-    return {"runs": total, "judged": judged, "passed": passed, "failed": by_verdict[Verdict.FAIL.value],
+    return {"runs": len(runs), "judged": judged, "passed": passed, "failed": by_verdict[Verdict.FAIL.value],
             "errors": by_verdict[Verdict.ERROR.value], "aborted": by_verdict[Verdict.ABORTED.value],
             "by_verdict": by_verdict, "yield": (passed / judged) if judged else None,
-            "boards": len(first), "first_pass_yield": (first_passed / len(first)) if first else None,
+            "boards": boards, "first_pass_yield": (first_passed / boards) if boards else None,
             "failures_by_limit": failures, "parameters": params}
 
 
