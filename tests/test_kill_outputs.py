@@ -73,7 +73,9 @@ def _judge(path: Path, whole: Callable[[bytes], bool], old: bool) -> str:
 
 
 def _kills(events: int, rng: random.Random) -> list[int]:
-    return sorted(rng.sample(range(1, events + 1), min(KILLS_PER_COMMAND, events)))
+    """KILLS_PER_COMMAND events drawn at random (with replacement: a command with few events is still
+    killed that often)."""
+    return sorted(rng.randint(1, events) for _ in range(KILLS_PER_COMMAND))
 
 
 def _killed(argv: list[str], cwd: Path, at: int) -> int:
@@ -112,7 +114,7 @@ def test_capture_killed_anywhere(tmp_path) -> None:
 
 def test_stream_killed_anywhere(tmp_path) -> None:
     rng = random.Random(SEED + 1)
-    argv = ["stream", "--port", "mock://?profile=typical", "--seconds", "2", "--csv", "k.csv"]
+    argv = ["stream", "--port", "mock://?profile=typical", "--seconds", "3", "--csv", "k.csv"]
     (tmp_path / "count").mkdir()
     events = _count_events(argv, tmp_path / "count")
     partial_lines = 0

@@ -133,3 +133,23 @@ def test_partial_file_abandoned_keeps_whole_lines(tmp_path) -> None:
     assert out.abandon() == out.partial
     assert out.partial.read_text() == "h\n1\n"
     assert not (tmp_path / "k.csv").exists()
+
+
+def test_a_command_writes_through_a_link_only_when_it_succeeds(tmp_path, capsys) -> None:
+    from bench.cli import main
+
+    from .bad_input_cases import capture_file
+    target = tmp_path / "kept" / "cal.json"
+    target.parent.mkdir()
+    target.write_text("old\n")
+    link = tmp_path / "cal.json"
+    link.symlink_to(target)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y\n1,abc\n")
+    assert main(["fit", str(bad), "--out", str(link)]) == 2
+    assert link.is_symlink() and target.read_text() == "old\n"
+    assert main(["fit", str(capture_file(tmp_path)), "--out", str(link)]) == 0
+    assert link.is_symlink() and os.readlink(link) == str(target)
+    assert '"model"' in target.read_text()
+    assert sorted(p.name for p in target.parent.iterdir()) == ["cal.json"]
+    capsys.readouterr()
