@@ -100,6 +100,8 @@ def _numbers(name: str, tmp: Path) -> Case:
                                               "--csv", str(tmp / "c.csv")],
         "number: negative stage settling": ["calibrate", "--port", "mock://", "--stage", "mock", "--stage-settle",
                                             "-1", "--out", str(tmp / "rep"), "--db", db],
+        "number: zero stage reply timeout": ["calibrate", "--port", "mock://", "--stage", "mock",
+                                             "--stage-reply-timeout", "0", "--out", str(tmp / "rep"), "--db", db],
         "number: infinite timeout": ["info", "--port", "mock://", "--timeout", "inf"],
         "number: unknown field unit": ["fit", str(capture_file(tmp)), "--unit", "furlongs"],
         "number: tumble without --free": ["capture", "--port", "mock://", "--stage", "mock", "--tumble-deg", "30",

@@ -107,6 +107,8 @@ def _argv(name: str, tmp_path) -> list[str]:
                                  str(tmp_path / "none.toml")],
         "database URL: unknown kind": ["results", "--db", "mysql://x/y"],
         "database URL: no server": ["results", "--db", "postgresql://nobody@127.0.0.1:1/x"],
+        "stage reply: no such device": ["calibrate", "--port", "mock://", "--stage", "grbl:/dev/ttyNOPE-9", "--out",
+                                        str(tmp_path), "--db", f"sqlite:///{tmp_path / 'r.sqlite'}"],
         "stage reply: no answer": ["calibrate", "--port", "mock://", "--stage", "grbl:loop://", "--out",
                                    str(tmp_path), "--db", f"sqlite:///{tmp_path / 'r.sqlite'}"],
     }

@@ -410,8 +410,10 @@ def test_a_stray_error_is_not_taken_for_the_reply_to_our_line(when: str) -> None
     stage = rig.stage()
     stage.move_to(30.0)
     assert rig.grbl.physical_deg() == pytest.approx(30.0)
-    if when == "during the settings":
-        assert stage.stray_replies == ["error:5"]
+    assert stage.stray_replies == ["error:5"]
+    assert any("ignored a reply to no line of ours" in line for line in rig.log)
+    stage.move_to(0.0)
+    assert rig.run(stage).run.verdict in (Verdict.PASS, Verdict.MARGINAL)
 
 
 def test_axis_a_is_refused_on_stock_grbl_and_used_on_four_axes() -> None:
@@ -577,6 +579,9 @@ def test_cli_unlock_flag_and_a_slow_table_pass(cli_rig, capsys, tmp_path) -> Non
 
 
 def test_cli_reply_timeout_and_tolerance_flags(cli_rig, capsys, tmp_path) -> None:
+    cli_rig(latency_s=2.1)
+    code, err, runs = _calibrate(capsys, tmp_path)
+    assert code == 7 and runs[-1]["verdict"] == "ERROR" and "--stage-reply-timeout" in err
     cli_rig(latency_s=2.1, settings={100: 8.889})
     code, err, _runs = _calibrate(capsys, tmp_path, "--stage-reply-timeout", "5", "--stage-tolerance", "0.06")
     assert code == 0, err

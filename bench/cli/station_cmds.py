@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 import sys
 import threading
 import tomllib
@@ -191,6 +192,7 @@ def _check_calibrate_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--steps {args.steps}: at most 3600 turntable steps (default 36)")
     if not 0 <= args.stage_settle <= 600:
         raise UsageError(f"--stage-settle {args.stage_settle}: must be within 0..600 seconds")
+    stage_options(args)  # the --stage-* numbers, checked before anything is opened or written
     if not 0 <= args.replug_wait <= 86400:
         raise UsageError(f"--replug-wait {args.replug_wait}: must be within 0..86400 seconds")
 
@@ -323,7 +325,11 @@ def cmd_results(args: argparse.Namespace) -> int:
 
 
 def stage_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The --stage-* flags, as open_stage takes them."""
+    """The --stage-* flags, as open_stage takes them (a bad number is a usage error, whatever the stage)."""
+    for flag, value in (("--stage-reply-timeout", args.stage_reply_timeout), ("--stage-timeout", args.stage_timeout),
+                        ("--stage-tolerance", args.stage_tolerance)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{flag} {value}: must be a positive, finite number")
     return {"axis": args.stage_axis, "settle_s": getattr(args, "stage_settle", 0.0),
             "reply_timeout_s": args.stage_reply_timeout, "move_timeout_s": args.stage_timeout,
             "tolerance_deg": args.stage_tolerance, "unlock": args.stage_unlock}
