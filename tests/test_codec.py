@@ -118,3 +118,42 @@ def test_stream_sample_layout() -> None:
     assert msg.samples() == [((10, -10, 20, -20), 2512)] * 3
     assert m.stream_sample_size(0x03, m.StreamFlag.FLIP) == 18
     assert m.stream_samples_per_frame(0x03, m.StreamFlag.FLIP) == (1024 - 12) // 18
+
+
+def test_identify_reply_at_the_offsets_of_protocol_md() -> None:
+    """PROTOCOL.md §4.2, each field written at its offset in the table (not through the codec's struct)."""
+    p = bytearray(74)
+    p[0] = 1  # protocol_version
+    p[1:4] = bytes([0, 1, 2])  # firmware major, minor, patch
+    p[4:20] = b"SIM-0000002A".ljust(16, b"\x00")
+    p[20:24] = (7).to_bytes(4, "little")  # boot_counter
+    p[24], p[25], p[26], p[27] = 0b011, 0b110, 16, 12  # axes x+y; temperature and calibration; ADC, DAC bits
+    for offset, value in ((28, 2.048), (32, 100.0), (36, 5.0), (40, 10.0), (44, 22.0), (48, 21.5), (52, 0.0),
+                          (56, 1.0)):
+        p[offset:offset + 4] = struct.pack("<f", value)
+    p[60:64] = (100).to_bytes(4, "little")  # conversion_time_us
+    p[64:68] = (50).to_bytes(4, "little")  # flip_settle_us
+    p[68:70] = (1024).to_bytes(2, "little")  # max_payload
+    p[70:72] = (65535).to_bytes(2, "little")  # max_averaging: min(65535, 2^(32-16))
+    p[72:74] = (1008).to_bytes(2, "little")  # cal_capacity
+    r = m.IdentifyReply.unpack(bytes(p))
+    assert (r.protocol_version, r.firmware_major, r.firmware_minor, r.firmware_patch) == (1, 0, 1, 2)
+    assert r.serial_number == "SIM-0000002A" and r.boot_counter == 7
+    assert (r.axes_mask, r.features, r.adc_bits, r.dac_bits) == (0b011, 0b110, 16, 12)
+    assert (r.adc_full_scale_v, r.preamp_gain, r.sensor_supply_v, r.dac_full_scale_ma) == \
+        pytest.approx((2.048, 100.0, 5.0, 10.0), rel=1e-7)
+    assert (r.coil_field_factor_x_a_per_m_per_ma, r.coil_field_factor_y_a_per_m_per_ma,
+            r.coil_field_factor_z_a_per_m_per_ma, r.flip_current_a) == (22.0, 21.5, 0.0, 1.0)
+    assert (r.conversion_time_us, r.flip_settle_us, r.max_payload, r.max_averaging, r.cal_capacity) == \
+        (100, 50, 1024, 65535, 1008)
+    assert r.pack() == bytes(p)
+
+
+def test_read_raw_reply_at_the_offsets_of_protocol_md() -> None:
+    """PROTOCOL.md §4.5: u8 mask, u16 averaging, u8 polarity, u8 clipped, then an i32 sum per axis, x first."""
+    payload = bytes([0b101]) + (64).to_bytes(2, "little") + bytes([2, 0b100]) + \
+        (-123456).to_bytes(4, "little", signed=True) + (2**31 - 1).to_bytes(4, "little", signed=True)
+    r = m.ReadRawReply.unpack(payload)
+    assert (r.axes_mask, r.averaging, r.polarity, r.clipped_mask) == (0b101, 64, 2, 0b100)
+    assert r.sums == (-123456, 2**31 - 1)  # x, then z: y is not in the mask
+    assert r.pack() == payload
