@@ -12,6 +12,7 @@ from bench.cli import EXIT_LINK, EXIT_USAGE, main
 from drivers import ManualClock, PortSpecError
 from drivers.i2c_link import I2CNackError, parse_i2c_port
 from firmware_protocol import registers as r
+from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.messages import Axis, Polarity
 from mocks.i2c import bus_for_url
 
@@ -175,3 +176,28 @@ def test_register_level_identify_matches_serial_identify() -> None:
     i2c_board, _ = open_sim("mock://?profile=worst&seed=3", link="i2c")
     assert serial_board.info == i2c_board.info
     assert np.isclose(i2c_board.read_temperature_c(), 25.0)
+
+
+def _crc8_by_hand(data: bytes) -> int:
+    """PROTOCOL.md §7.2: polynomial 0x07, initial 0, no reflection, bit by bit."""
+    crc = 0
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x07) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc
+
+
+def test_register_transfers_laid_out_by_hand_from_protocol_md() -> None:
+    """§7.2 and §7.3, at address 0x2C: a DAC_X write and read (wide: CRC-16 + PEC) and a STATUS read (PEC only)."""
+    assert _crc8_by_hand(b"123456789") == 0xF4
+    addr_w, addr_r = 0x2C << 1, (0x2C << 1) | 1
+    data = (-1234).to_bytes(4, "little", signed=True)  # DAC_X, 0x50: i32 code
+    crc = crc16_ccitt_false(bytes([0x50]) + data).to_bytes(2, "little")
+    write = bytes([0x50]) + data + crc
+    assert r.encode_write(0x2C, 0x50, data) == write + bytes([_crc8_by_hand(bytes([addr_w]) + write)])
+    read = data + crc
+    assert r.encode_read_reply(0x2C, 0x50, data) == read + bytes([_crc8_by_hand(bytes([addr_w, 0x50, addr_r]) + read)])
+    status = bytes([0b0100_0100])  # STATUS, 0x20, one byte: RESET and STREAMING; no CRC-16
+    assert r.encode_read_reply(0x2C, 0x20, status) == status + bytes([_crc8_by_hand(bytes([addr_w, 0x20, addr_r]) +
+                                                                                    status)])
