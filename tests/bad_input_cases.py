@@ -226,6 +226,20 @@ def _endpoints(name: str, tmp: Path) -> Case:
         probe.close()
         return ["mock-control", f"127.0.0.1:{port}", "ping"], None
     proc, control = _mock_tcp()
+    if name == "simulator endpoint: a 17th control client":
+        import socket
+        host, _, port = control.rpartition(":")
+        held = [socket.create_connection((host, int(port)), timeout=10) for _ in range(16)]
+        for sock in held:  # each is served (the endpoint has seen all 16) before the 17th comes
+            sock.sendall(b"ping\n")
+            assert sock.recv(64) == b"ok pong\n"
+
+        def freed() -> None:
+            from bench.cli import main
+            for sock in held:
+                sock.close()
+            assert proc.poll() is None and main(["mock-control", control, "ping"]) == 0
+        return ["mock-control", control, "ping"], freed
     words = {"simulator endpoint: a NaN field": ["field", "nan", "0", "0"],
              "simulator endpoint: a huge sensitivity": ["set", "sensitivity_scale", "1e308"]}[name]
 
