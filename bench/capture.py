@@ -206,11 +206,26 @@ def _new_capture(index: dict[str, int], metadata: dict[str, str]) -> Capture:
     return capture
 
 
-def _append_reading(capture: Capture, values: dict[str, float], flagged: bool, line_no: int) -> None:
-    for col, value in values.items():
-        (capture.x if col == "x" else capture.y if col == "y" else getattr(capture, col)).append(value)
-    capture.flagged.append(flagged)
-    capture.lines.append(line_no)
+def _fill(capture: Capture, rows: list[list[str]], lines: list[int], index: dict[str, int], name: str) -> None:
+    """Every reading at once (numpy); on any bad cell, the row-by-row reader names the first bad line."""
+    try:
+        table = np.array([[row[index[c]] for c in _NUMERIC if c in index] for row in rows], dtype=float)
+        flags = [row[index["flagged"]].strip() for row in rows] if "flagged" in index else []
+        fast = bool(np.all(np.isfinite(table))) and set(flags) <= {"0", "1", ""}
+    except ValueError:
+        fast = False
+    if not fast:
+        for row, line_no in zip(rows, lines, strict=True):
+            _csv_reading(row, index, name, line_no)  # raises on the first bad row
+        raise CaptureFileError(f"{name}: unreadable readings")  # not reached: the loop names the bad row
+    for k, col in enumerate(c for c in _NUMERIC if c in index):
+        values = table[:, k].tolist() if len(rows) else []
+        if col in ("x", "y"):
+            getattr(capture, col).extend(values)
+        else:
+            setattr(capture, col, values)
+    capture.flagged = [f == "1" for f in flags] if flags else [False] * len(rows)
+    capture.lines = list(lines)
 
 
 def parse_csv(text: str, name: str = "capture") -> Capture:
@@ -218,6 +233,8 @@ def parse_csv(text: str, name: str = "capture") -> Capture:
     metadata: dict[str, str] = {}
     capture: Capture | None = None
     index: dict[str, int] = {}
+    rows: list[list[str]] = []
+    lines: list[int] = []
     try:
         for line_no, row in enumerate(csv.reader(io.StringIO(text)), start=1):
             if row and row[0].lstrip().startswith("#"):
@@ -229,17 +246,21 @@ def parse_csv(text: str, name: str = "capture") -> Capture:
             elif capture is None:
                 index = _header(row, name, line_no)
                 capture = _new_capture(index, metadata)
-            elif len(capture) >= MAX_CSV_ROWS:
+            elif len(rows) >= MAX_CSV_ROWS:
                 raise CaptureFileError(f"{name}: more than {MAX_CSV_ROWS} rows")
+            elif len(row) != len(index):
+                raise CaptureFileError(f"{name}: line {line_no}: {len(row)} fields, the header has {len(index)}")
             else:
-                _append_reading(capture, *_csv_reading(row, index, name, line_no), line_no)
+                rows.append(row)
+                lines.append(line_no)
     except csv.Error as exc:
         raise CaptureFileError(f"{name}: {exc}") from None
     if capture is None:
         raise CaptureFileError(f"{name}: empty file; expected a header row such as 'x,y' or 'x,y,z'"
                                + (" after the # lines" if metadata else ""))
-    if len(capture) == 0:
+    if not rows:
         raise CaptureFileError(f"{name}: a header but no readings")
+    _fill(capture, rows, lines, index, name)
     return capture
 
 

@@ -214,9 +214,22 @@ class _Screened:
     reason: list[str | None]  # why a reading is out, or None
     judge: _Judge
 
+    _cache: tuple[int, np.ndarray] | None = None
+    _version: int = 0
+
     @property
     def usable(self) -> np.ndarray:
-        return np.array([r is None for r in self.reason]) & (self.w > 0)
+        """Readings with no reason against them and a weight above 0 (a fresh copy)."""
+        if self._cache is None or self._cache[0] != self._version:
+            mask = np.fromiter((r is None for r in self.reason), dtype=bool, count=len(self.reason)) & (self.w > 0)
+            self._cache = (self._version, mask)
+        return self._cache[1].copy()
+
+    def mark(self, indices: np.ndarray, reason: str) -> None:
+        """Set ``reason`` against these readings (change ``reason`` only through here: ``usable`` is cached)."""
+        for i in indices:
+            self.reason[int(i)] = reason
+        self._version += 1
 
     def excluded(self) -> tuple[tuple[int, str], ...]:
         return tuple((i, r) for i, r in enumerate(self.reason) if r is not None)
@@ -278,9 +291,10 @@ def _still_fraction(v: np.ndarray) -> float:
         return 1.0
     cell = 0.02 * scale
     best = 0
-    for shift in (0.0, 0.5):
-        keys = np.floor(v / cell + shift).astype(np.int64)
-        _, counts = np.unique(keys, axis=0, return_counts=True)
+    mix = np.array([1, 1_000_003, 998_244_353], dtype=np.int64)[: v.shape[1]]  # one key per cell (collisions: rare,
+    for shift in (0.0, 0.5):  # and they only ever overstate the fraction)
+        keys = np.floor(v / cell + shift).astype(np.int64) @ mix
+        _, counts = np.unique(keys, return_counts=True)
         best = max(best, int(counts.max()))
     return best / len(v)
 
@@ -495,7 +509,11 @@ def _sphere_through(v: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndar
     return center, float(math.sqrt(max(coef[-1] + center @ center, 0.0)))
 
 
-def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = 0, quantile: float = 0.75) -> tuple[np.ndarray, float]:
+_SEED = 0x4B4D5A52  # the robust starts' own fixed seed (a fit is repeatable, and no caller's seed 0 lines up)
+
+
+def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = _SEED,
+                   quantile: float = 0.75) -> tuple[np.ndarray, float]:
     """Least-quantile sphere (circle) through random minimal sets: the robust start.
 
     Scored by the ``quantile`` of the radial residuals, so it is blind to up to a
@@ -504,7 +522,7 @@ def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = 0, quantile: fl
     """
     n, d = v.shape
     rng = np.random.default_rng(seed)
-    probe = v if n <= 2000 else v[rng.choice(n, 2000, replace=False)]
+    probe = v if n <= 800 else v[np.linspace(0, n - 1, 800).astype(int)]  # evenly through the capture
     best: tuple[float, np.ndarray, float] | None = None
     idx = rng.integers(0, n, size=(trials, d + 1))
     a = np.concatenate([2 * v[idx], np.ones((trials, d + 1, 1))], axis=2)
@@ -518,12 +536,15 @@ def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = 0, quantile: fl
         centers, radii = centers[good], np.sqrt(r2[good])
         lo, hi = np.quantile(probe, 0.02, axis=0), np.quantile(probe, 0.98, axis=0)
         r_max = 2.0 * float(np.linalg.norm(hi - lo))  # a sphere far larger than the data is a plane in disguise
-        for c, r in zip(centers, radii):
-            if not r < r_max:
-                continue
-            score = float(np.quantile(np.abs(np.linalg.norm(probe - c, axis=1) - r), quantile))
-            if best is None or score < best[0]:
-                best = (score, c, float(r))
+        plausible = radii < r_max
+        centers, radii = centers[plausible], radii[plausible]
+        if len(radii):
+            dist = np.sqrt(np.sum((probe[None, :, :] - centers[:, None, :]) ** 2, axis=2))
+            res = np.abs(dist - radii[:, None])
+            k = min(int(quantile * probe.shape[0]), probe.shape[0] - 1)
+            scores = np.partition(res, k, axis=1)[:, k]
+            i = int(np.argmin(scores))
+            best = (float(scores[i]), centers[i], float(radii[i]))
     if best is None:
         return _sphere_through(v)
     c, r = best[1], best[2]
@@ -584,7 +605,7 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
             gain = cost - cost_new
             params, r, jac, cost = trial, r_new, jac_new, cost_new
             lam = max(lam / 10, 1e-12)
-            if np.max(np.abs(step)) < 1e-12 * (1 + np.max(np.abs(params))) or gain <= 1e-13 * cost:
+            if np.max(np.abs(step)) < 1e-10 * (1 + np.max(np.abs(params))) or gain <= 1e-12 * cost:
                 break
         else:
             lam *= 10
@@ -617,24 +638,15 @@ class _QuadricFit:
     outliers: np.ndarray  # bool over every reading: usable but off the fit
 
 
-def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True) -> _QuadricFit:
-    """Trimmed geometric fit from a robust start.
+ROUNDS_SAMPLE = 3000  # the trimming rounds of a larger capture run on this many readings; the last on all
 
-    Least-median sphere -> readings within 50 % of it -> weighted algebraic quadric ->
-    Levenberg-Marquardt; then every usable reading more than ``outlier_sigmas`` robust
-    sigmas off the ellipsoid is set aside and the fit repeated until the set stops changing.
-    The final fit uses only the kept readings: an excluded reading does not move it.
-    """
-    usable = s.usable
-    v, w = s.v, s.w
-    c0, r0 = _robust_sphere(v[usable])
-    inl = usable & (np.abs(np.linalg.norm(v - c0, axis=1) / r0 - 1.0) < 0.5)
-    if inl.sum() <= v.shape[1] * 3:
-        inl = usable.copy()
-    center, q = _algebraic_quadric(v[inl], w[inl])
-    a = _sqrtm_spd(q)
+
+def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarray, center: np.ndarray,
+                 a: np.ndarray, limits: FitLimits, refine: bool, rounds: int = 8
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fit the kept readings, keep those within ``outlier_sigmas`` robust sigmas, repeat until the set is stable."""
     cov = np.full((len(center) + len(a) * (len(a) + 1) // 2,) * 2, np.nan)
-    for _ in range(8):
+    for _ in range(rounds):
         if refine:
             center, a, cov = refine_geometric(v[inl], center, a, weights=w[inl])
         r = np.full(len(v), np.inf)
@@ -647,12 +659,41 @@ def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True) -> _Qu
         if not refine:
             center, q = _algebraic_quadric(v[inl], w[inl])
             a = _sqrtm_spd(q)
+    return center, a, cov, inl
+
+
+def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
+                    start: tuple[np.ndarray, float] | None = None) -> _QuadricFit:
+    """Trimmed geometric fit from a robust start.
+
+    Least-quantile sphere -> readings within 50 % of it -> weighted algebraic quadric ->
+    Levenberg-Marquardt; then every usable reading more than ``outlier_sigmas`` robust
+    sigmas off the ellipsoid is set aside and the fit repeated until the set stops changing
+    (on a sample of ``ROUNDS_SAMPLE`` readings for a large capture, then on all of them).
+    The final fit uses only the kept readings: an excluded reading does not move it.
+    """
+    usable = s.usable
+    v, w = s.v, s.w
+    c0, r0 = start if start is not None else _robust_sphere(v[usable])
+    inl = usable & (np.abs(np.linalg.norm(v - c0, axis=1) / r0 - 1.0) < 0.5)
+    if inl.sum() <= v.shape[1] * 3:
+        inl = usable.copy()
+    center, q = _algebraic_quadric(v[inl], w[inl])
+    a = _sqrtm_spd(q)
+    if usable.sum() > ROUNDS_SAMPLE:
+        sample = np.zeros(len(v), dtype=bool)
+        candidates = np.flatnonzero(usable)
+        sample[candidates[np.linspace(0, len(candidates) - 1, ROUNDS_SAMPLE).astype(int)]] = True
+        center, a, _, _ = _trim_rounds(v, w, sample, inl & sample, center, a, limits, refine)
+        r = np.full(len(v), np.inf)
+        r[usable] = np.linalg.norm((v[usable] - center) @ a.T, axis=1) - 1.0
+        inl = usable & (np.abs(r) <= limits.outlier_sigmas * _robust_sigma(r[usable & sample], limits))
+    center, a, cov, inl = _trim_rounds(v, w, usable, inl, center, a, limits, refine)
     return _QuadricFit(center, a, cov, inl, usable & ~inl)
 
 
 def _mark_outliers(s: _Screened, outliers: np.ndarray) -> None:
-    for i in np.flatnonzero(outliers):
-        s.reason[i] = Exclusion.OUTLIER.value
+    s.mark(np.flatnonzero(outliers), Exclusion.OUTLIER.value)
     s.judge.excluded = s.excluded()
 
 
@@ -690,7 +731,7 @@ def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tupl
     dims = s.v.shape[1]
     judge = s.judge
     usable = s.usable
-    c0, _ = _robust_sphere(s.v[usable])
+    c0, r0 = _robust_sphere(s.v[usable])
     _points_gate(judge, int(usable.sum()), limits.min_points_2d if dims == 2 else limits.min_points_3d, dims,
                  _unit(s.v[usable] - c0), limits)
     judge.at_most("still fraction", _still_fraction(s.v[usable]), limits.max_still_fraction, Cause.STILL_BOARD,
@@ -706,7 +747,7 @@ def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tupl
         judge.at_least("direction spread", direction_spread(s.v[usable], c0), limits.min_direction_spread_3d,
                        Cause.PARTIAL_COVERAGE, "the readings lie near a plane: tilt the board, not only turn it")
     try:
-        fit = _robust_quadric(s, limits, refine)
+        fit = _robust_quadric(s, limits, refine, (c0, r0))
     except (_NotAQuadric, np.linalg.LinAlgError):
         _coverage_gates(judge, _unit(s.v[usable] - c0), limits)
         judge.refuse("ellipsoid definiteness" if dims == 3 else "ellipse definiteness", 0.0, 0.0, ">",
@@ -797,7 +838,7 @@ def align_heading(result: FitResult, m: ArrayLike, reference_heading_deg: ArrayL
                    extra=dict(result.extra))
 
 
-def _lmeds_reference(design: np.ndarray, v: np.ndarray, trials: int = 150, seed: int = 0) -> np.ndarray:
+def _lmeds_reference(design: np.ndarray, v: np.ndarray, trials: int = 150, seed: int = _SEED) -> np.ndarray:
     """Least-median start of m = design @ coef over random triples of readings (robust to half outliers)."""
     n = len(v)
     rng = np.random.default_rng(seed)
@@ -1037,8 +1078,8 @@ def align_to_gravity(result: FitResult, m: ArrayLike, accel_g: ArrayLike,
     u = (v - np.array(result.offset)) @ np.array(result.matrix).T
     u = u / result.field_strength
     rows = np.column_stack([np.einsum("ij,ik->ijk", down, u).reshape(len(u), 9), -np.ones(len(u))])
-    _, _, vt = np.linalg.svd(rows, full_matrices=False)
-    sol = vt[-1]
+    _, vecs = np.linalg.eigh(rows.T @ rows)  # the least-squares null vector: the normal matrix's smallest
+    sol = vecs[:, 0]
     r0 = sol[:9].reshape(3, 3)
     uu, _, wt = np.linalg.svd(r0)
     rot = uu @ wt
