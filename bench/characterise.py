@@ -107,13 +107,18 @@ def coil_sweeps(board: CompassBoard, out: Characterisation, steps: int = 21, ave
 
 def noise(board: CompassBoard, out: Characterisation, seconds: float = 2.0) -> None:
     """RMS, spectral density and Allan deviation of the flipped signal from a stream."""
+    from .streaming import stop_quietly
     config = board.start_stream(flip=True, averaging=1)
     chunks = []
     end = board.clock.monotonic() + seconds
-    while board.clock.monotonic() < end:
-        result = board.read_stream_batch(0.05)
-        chunks += [b.levels for b in result.batches]
-        board.clock.sleep(0.02)
+    try:
+        while board.clock.monotonic() < end:
+            result = board.read_stream_batch(0.05)
+            chunks += [b.levels for b in result.batches]
+            board.clock.sleep(0.02)
+    except BaseException:
+        stop_quietly(board)  # Ctrl-C or an error: never leave the board streaming
+        raise
     board.stop_stream()
     chunks += [b.levels for b in board.read_stream_batch(0.05).batches]
     if not chunks:

@@ -6,7 +6,8 @@
 Fixtures: ``compass_port``, ``compass_board`` (an opened CompassBoard, closed afterwards) and
 ``compass_simulation`` (the simulated board behind an in-process mock:// port; skips on a
 real board). Markers: ``needs_simulator_truth``, ``needs_stage``, ``needs_hardware`` skip with
-the reason when what they need is absent.
+the reason when what they need is absent; ``destructive`` (a test calibration write, RESET)
+runs on a real board only with --compass-destructive (always on the simulator).
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group.addoption("--compass-port", default=None,
                     help=f"the board under test: a device path, pyserial URL, i2c:BUS:ADDR, mock:// (default "
                          f"{DEFAULT_PORT})")
+    group.addoption("--compass-destructive", action="store_true", default=False,
+                    help="also run the tests that write a test calibration (then put the board's back) and RESET "
+                         "the board")
     group.addoption("--compass-stage", default=None, help="a stage for the tests that turn the board (mock, "
                                                           "manual, grbl:PORT)")
 
@@ -29,6 +33,7 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "needs_simulator_truth: compares with the simulated board's true parameters")
     config.addinivalue_line("markers", "needs_stage: turns the board on a stage")
     config.addinivalue_line("markers", "needs_hardware: only meaningful on a real board")
+    config.addinivalue_line("markers", "destructive: writes the calibration storage or resets the board")
 
 
 def _port(config: pytest.Config) -> str:
@@ -43,6 +48,9 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
     port = _port(item.config)
     if item.get_closest_marker("needs_simulator_truth") and not _simulated(port):
         pytest.skip(f"needs the simulator's truth; the board under test is {port}")
+    if item.get_closest_marker("destructive") and not (_simulated(port) or
+                                                       item.config.getoption("--compass-destructive")):
+        pytest.skip("changes the board (a test calibration write or RESET): give --compass-destructive")
     if item.get_closest_marker("needs_hardware") and _simulated(port):
         pytest.skip("needs a real board: give --compass-port")
     if item.get_closest_marker("needs_stage") and not (item.config.getoption("--compass-stage") or _simulated(port)):

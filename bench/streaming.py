@@ -16,8 +16,16 @@ from firmware_protocol.messages import Axis, StreamFlag, mask_to_axes
 
 from .procedures import codes_per_a_per_m_nominal
 
-DRAIN_S = 10.0  # after the stop, how long to read on for what the board had queued
 READ_EVERY_S = 0.02
+DRAIN_SLACK_S = 0.25  # PROTOCOL.md §4.10: after the stop, the backlog's line time + 2 periods + this
+LINE_BYTES_PER_S = 11_520  # the slowest line the host assumes when it does not know the baud rate (115200 8N1)
+
+
+def drain_deadline_s(outstanding_samples: int, sample_size: int, period_us: int, samples_per_frame: int) -> float:
+    """How long to read on after STREAM_STOP for the samples the reply counts as sent but not yet here."""
+    frames = -(-max(outstanding_samples, 0) // max(samples_per_frame, 1))
+    wire_bytes = max(outstanding_samples, 0) * sample_size * 1.01 + frames * 24
+    return wire_bytes / LINE_BYTES_PER_S + 2 * period_us * 1e-6 + DRAIN_SLACK_S
 
 
 class LineSink(Protocol):
@@ -54,6 +62,17 @@ class StreamReport:
                 "bad_frames": self.bad_frames, "host_cpu_s": self.host_cpu_s,
                 "host_cpu_s_per_sample": (self.host_cpu_s / self.samples_received) if self.samples_received else None,
                 **self.extra}
+
+
+def stop_quietly(board: CompassBoard) -> None:
+    """Stop the board's stream on the way out of an error or Ctrl-C, without hiding the first error."""
+    try:
+        board.stop_stream()
+        discard = getattr(board.transport, "discard_stream", None)
+        if discard is not None:
+            discard()
+    except Exception:  # noqa: BLE001 - the original error is what the user must see
+        pass
 
 
 def _header(axes: tuple[Axis, ...], flip: bool) -> str:
@@ -112,19 +131,24 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None =
                 csv.write(buf.getvalue())
 
     last_note = start
-    while True:
-        now = clock.monotonic()
-        if now - start >= seconds:
-            break
-        take(board.read_stream_batch(min(0.05, max(seconds - (now - start), 0.0))))
-        # let ~20 ms of stream collect between reads: one decode call per few frames, not per byte
-        # (the line keeps filling the OS buffer meanwhile; the board's ring buffer holds seconds)
-        clock.sleep(max(0.0, READ_EVERY_S - (clock.monotonic() - now)))
-        if progress and now - last_note >= 0.25:
-            last_note = now
-            progress(now - start, seconds, f"{report.samples_received} samples, {report.samples_lost} lost")
+    try:
+        while True:
+            now = clock.monotonic()
+            if now - start >= seconds:
+                break
+            take(board.read_stream_batch(min(0.05, max(seconds - (now - start), 0.0))))
+            # let ~20 ms of stream collect between reads: one decode call per few frames, not per byte
+            # (the line keeps filling the OS buffer meanwhile; the board's ring buffer holds seconds)
+            clock.sleep(max(0.0, READ_EVERY_S - (clock.monotonic() - now)))
+            if progress and now - last_note >= 0.25:
+                last_note = now
+                progress(now - start, seconds, f"{report.samples_received} samples, {report.samples_lost} lost")
+    except BaseException:
+        stop_quietly(board)  # Ctrl-C or an error: never leave the board streaming
+        raise
     sent, dropped = board.stop_stream()
-    drain_deadline = clock.monotonic() + DRAIN_S
+    drain_deadline = clock.monotonic() + drain_deadline_s(sent - report.samples_received, config.sample_size,
+                                                          config.period_us, config.samples_per_frame)
     while report.samples_received < sent and clock.monotonic() < drain_deadline:
         take(board.read_stream_batch(0.05))  # what the board queued before it answered the stop
     report.seconds = clock.monotonic() - start

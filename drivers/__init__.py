@@ -11,6 +11,7 @@ from .errors import (
                      CompassTimeoutError,
                      DeviceError,
                      LinkError,
+                     NotFittedError,
                      PortNotFoundError,
                      PortSpecError,
                      ProtocolError,
@@ -20,6 +21,6 @@ from .errors import (
 __all__ = [
     "BoardInfo", "CompassBoard", "FlippedReading", "RawReading", "open_board",
     "Clock", "ManualClock", "SystemClock",
-    "BoardResetError", "CompassError", "CompassTimeoutError", "DeviceError", "LinkError",
+    "BoardResetError", "CompassError", "CompassTimeoutError", "DeviceError", "LinkError", "NotFittedError",
     "PortNotFoundError", "PortSpecError", "ProtocolError", "StageFault",
 ]

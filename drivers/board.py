@@ -18,7 +18,14 @@ from firmware_protocol.framing import HeaderFlag
 from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
 
 from .clock import Clock, SystemClock
-from .errors import BoardResetError, CompassError, PortSpecError, ProtocolError
+from .errors import (
+    BoardResetError,
+    CompassError,
+    CompassTimeoutError,
+    NotFittedError,
+    PortSpecError,
+    ProtocolError,
+)
 from .serial_link import SerialLink
 from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport
 
@@ -29,6 +36,9 @@ if TYPE_CHECKING:
 
 COMMAND_SLACK_S = 0.02  # PROTOCOL.md §6: response latency a board may add to the work itself
 MAX_RESET_RECOVERIES = 4  # a board that resets this often in a row within one command is broken
+DEFAULT_RESET_WAIT_S = 3.0  # boot time (PROTOCOL.md §3.5: at most 2 s) and a USB-CDC board's re-enumeration
+NVM_WORK_S = 0.05  # PROTOCOL.md §6: CAL_WRITE_BEGIN, each CAL_WRITE_DATA, CAL_WRITE_COMMIT, CAL_ERASE
+ACCEL_READING_S = 1e-3  # PROTOCOL.md §4.7: one accelerometer reading
 
 
 @dataclass(frozen=True)
@@ -55,6 +65,7 @@ class BoardInfo:
     max_averaging: int
     cal_capacity: int
     temperature: bool = True  # a temperature sensor is fitted (Feature.TEMPERATURE)
+    calibration_storage: bool = True  # calibration storage is fitted (Feature.CAL_STORAGE)
 
     @classmethod
     def from_reply(cls, r: m.IdentifyReply) -> BoardInfo:
@@ -66,7 +77,8 @@ class BoardInfo:
                    bool(r.features & m.Feature.ACCELEROMETER), r.adc_bits, r.adc_full_scale_v, r.preamp_gain,
                    r.sensor_supply_v, r.dac_bits, r.dac_full_scale_ma,
                    tuple(factors[a] for a in axes), r.flip_current_a, r.conversion_time_us, r.flip_settle_us,
-                   r.max_payload, r.max_averaging, r.cal_capacity, bool(r.features & m.Feature.TEMPERATURE))
+                   r.max_payload, r.max_averaging, r.cal_capacity, bool(r.features & m.Feature.TEMPERATURE),
+                   bool(r.features & m.Feature.CAL_STORAGE))
 
     @property
     def adc_lsb_v(self) -> float:
@@ -113,7 +125,7 @@ class BoardInfo:
             "flip_current_a": self.flip_current_a, "conversion_time_us": self.conversion_time_us,
             "flip_settle_us": self.flip_settle_us, "max_payload": self.max_payload,
             "max_averaging": self.max_averaging, "cal_capacity": self.cal_capacity,
-            "temperature": self.temperature,
+            "temperature": self.temperature, "calibration_storage": self.calibration_storage,
         }
 
 
@@ -197,7 +209,8 @@ class _Applied:
 class CompassBoard:
     """A compass board over a transport. Use :func:`open_board` to get one."""
 
-    def __init__(self, transport: FramedTransport | RegisterTransport, *, identify: bool = True) -> None:
+    def __init__(self, transport: FramedTransport | RegisterTransport, *, identify: bool = True,
+                 reset_wait_s: float = DEFAULT_RESET_WAIT_S) -> None:
         self.transport = transport
         self.port = transport.port
         self.clock = transport.clock
@@ -208,8 +221,11 @@ class CompassBoard:
         self._state_lost = False  # a reset was seen and the host's state is not yet back on the board
         self._polarity_before_stream: Polarity | None = None
         self.stream_lost = False  # a reset ended a stream the host had started
+        self.reset_wait_s = reset_wait_s
+        self.foreign_stream_stopped = False
         if identify:
-            self.identify()
+            self._wait_for_board(reset_wait_s)
+            self._stop_foreign_stream()
 
     @property
     def endpoint(self) -> Any:
@@ -313,6 +329,30 @@ class CompassBoard:
                                f"{''.join(a.name.lower() for a in self.info.axes)})", port=self.port)
         return out
 
+    def _wait_for_board(self, wait_s: float) -> BoardInfo:
+        """IDENTIFY, retried for up to ``wait_s``: a board may still be booting (PROTOCOL.md §3.5)."""
+        deadline = self.clock.monotonic() + wait_s
+        while True:
+            try:
+                return self.identify()
+            except CompassTimeoutError:
+                if self.clock.monotonic() >= deadline:
+                    raise
+
+    def _stop_foreign_stream(self) -> None:
+        """A board left streaming (another process, an interrupted run): stop it and drop its frames."""
+        if not self.transport.last_flags & HeaderFlag.STREAMING:
+            return
+        self.transport.request(m.StreamStop(), idempotent=True, work_s=COMMAND_SLACK_S)
+        self.foreign_stream_stopped = True
+        discard = getattr(self.transport, "discard_stream", None)
+        if discard is not None:
+            discard()
+
+    def clamp_averaging(self, averaging: int) -> int:
+        """A default averaging cut to what this board allows (an explicit one is checked, not cut)."""
+        return max(1, min(int(averaging), self.info.max_averaging))
+
     def _check_averaging(self, averaging: int) -> int:
         if not 1 <= averaging <= self.info.max_averaging:
             raise CompassError(f"averaging {averaging} outside 1..{self.info.max_averaging}", port=self.port)
@@ -410,12 +450,18 @@ class CompassBoard:
                           tuple(s / averaging for s in reply.sums),
                           tuple(a for a in axes if reply.clipped_mask & a.bit))
 
+    def _need(self, present: bool, part: str, command: str) -> None:
+        if not present:
+            raise NotFittedError(f"this board has no {part} (IDENTIFY's feature bits)", port=self.port,
+                                 command=command)
+
     def read_temperature_c(self) -> float:
         """The board's temperature sensor, in degrees C.
 
         Raises:
-            CompassError: no sensor is fitted (DeviceError NOT_FITTED), or the command failed.
+            CompassError: no sensor is fitted (NotFittedError, nothing sent), or the command failed.
         """
+        self._need(self.info.temperature, "temperature sensor", "READ_TEMPERATURE")
         reply = self._request(m.ReadTemperature(), work_s=self._conversion_s(1, 1))
         assert isinstance(reply, m.ReadTemperatureReply)
         return reply.temperature_mdeg_c / 1000.0
@@ -428,7 +474,7 @@ class CompassBoard:
         """
         if not self.info.accelerometer:
             raise CompassError("no accelerometer is fitted on this board", port=self.port, command="READ_ACCEL")
-        reply = self._request(m.ReadAccel(averaging), work_s=averaging * 1e-3)
+        reply = self._request(m.ReadAccel(averaging), work_s=averaging * ACCEL_READING_S)
         assert isinstance(reply, m.ReadAccelReply)
         return AccelReading(reply.x_ug / 1e6, reply.y_ug / 1e6, reply.z_ug / 1e6)
 
@@ -484,13 +530,17 @@ class CompassBoard:
                           bool(reply.streaming))
 
     def reset(self) -> None:
-        """Reset the board; it answers first, then reboots (boot counter + 1, reset flag set)."""
+        """Reset the board; it answers first, then reboots (boot counter + 1, reset flag set).
+
+        The board is deaf while it boots (and a USB-CDC board re-enumerates): IDENTIFY is
+        retried for up to ``reset_wait_s``.
+        """
         self._request(m.Reset(), idempotent=False)
         self._applied = _Applied()
         self._info = None
         self._state_lost = False
         self.clock.sleep(0.01)
-        self.identify()
+        self._wait_for_board(self.reset_wait_s)
 
     # --- streaming ----------------------------------------------------------------------------
     def start_stream(self, axes: Iterable[Axis] | None = None, *, flip: bool = True, averaging: int = 1,
@@ -541,12 +591,19 @@ class CompassBoard:
         return decode_stream_buffer(wire)
 
     # --- calibration storage ------------------------------------------------------------------
+    def _need_storage(self, command: str) -> None:
+        if not self.info.calibration_storage:
+            raise NotFittedError("this board has no calibration storage (IDENTIFY's feature bit 2 is clear): it "
+                                 "cannot hold a calibration; keep it in a file and use --cal FILE", port=self.port,
+                                 command=command)
+
     def cal_info(self) -> CalInfo:
         """What the board says of its stored calibration (CAL_INFO).
 
         Raises:
             CompassError: the command failed.
         """
+        self._need_storage("CAL_INFO")
         r = self._request(m.CalInfo())
         assert isinstance(r, m.CalInfoReply)
         return CalInfo(bool(r.valid), None if r.active_slot == 0xFF else r.active_slot, r.generation, r.length,
@@ -558,8 +615,9 @@ class CompassBoard:
         if not info.valid:
             return None
         data = bytearray()
+        limit = m.cal_chunk_limit(self.info.max_payload)  # PROTOCOL.md §2.4: this board's max_payload
         while len(data) < info.length:
-            chunk = min(m.MAX_CAL_CHUNK, info.length - len(data))
+            chunk = min(limit, info.length - len(data))
             r = self._request(m.CalRead(len(data), chunk))
             assert isinstance(r, m.CalReadReply)
             if r.offset != len(data) or len(r.data) != chunk:
@@ -575,15 +633,17 @@ class CompassBoard:
         Atomic on the board: until the commit's slot header is whole, the old record stays
         the valid one (PROTOCOL.md §5).
         """
+        self._need_storage("CAL_WRITE_BEGIN")
         if not 0 < len(record) <= self.info.cal_capacity:
             raise CompassError(f"calibration record of {len(record)} bytes; this board holds 1.."
                                f"{self.info.cal_capacity}", port=self.port, command="CAL_WRITE_BEGIN")
         crc = crc16_ccitt_false(record)
-        self._request(m.CalWriteBegin(len(record), crc, record_format), idempotent=False, work_s=0.05)
-        for offset in range(0, len(record), m.MAX_CAL_CHUNK):
-            chunk = record[offset:offset + m.MAX_CAL_CHUNK]
-            self._request(m.CalWriteData(offset, chunk), work_s=len(chunk) * 50e-6)
-        r = self._request(m.CalWriteCommit(), idempotent=False, work_s=0.05)
+        self._request(m.CalWriteBegin(len(record), crc, record_format), idempotent=False, work_s=NVM_WORK_S)
+        limit = m.cal_chunk_limit(self.info.max_payload)  # PROTOCOL.md §2.4: this board's max_payload
+        for offset in range(0, len(record), limit):
+            chunk = record[offset:offset + limit]
+            self._request(m.CalWriteData(offset, chunk), work_s=NVM_WORK_S)
+        r = self._request(m.CalWriteCommit(), idempotent=False, work_s=NVM_WORK_S)
         assert isinstance(r, m.CalWriteCommitReply)
         back = self.cal_read()
         if back is None or back != (record_format, record):
@@ -597,7 +657,8 @@ class CompassBoard:
         Raises:
             CompassError: the command failed.
         """
-        self._request(m.CalErase(), work_s=0.05)
+        self._need_storage("CAL_ERASE")
+        self._request(m.CalErase(), work_s=NVM_WORK_S)
 
     # --- life cycle ---------------------------------------------------------------------------
     def close(self) -> None:
@@ -613,8 +674,8 @@ class CompassBoard:
 
 def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
                retries: int = DEFAULT_RETRIES, identify: bool = True, baudrate: int = 115200,
-               serial_instance: Any = None, i2c_bus: Any = None, i2c_address: int | None = None
-               ) -> CompassBoard:
+               serial_instance: Any = None, i2c_bus: Any = None, i2c_address: int | None = None,
+               reset_wait_s: float = DEFAULT_RESET_WAIT_S) -> CompassBoard:
     """Open the board on ``port``.
 
     - with ``i2c_bus`` (any object with smbus2's ``i2c_rdwr``, e.g. a simulator's bus): I2C on that bus at
@@ -649,7 +710,7 @@ def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFA
         link = SerialLink(port, baudrate=baudrate, serial_instance=serial_instance)
         transport = FramedTransport(link, clock=clock, timeout_s=timeout_s, retries=retries)
     try:
-        return CompassBoard(transport, identify=identify)
+        return CompassBoard(transport, identify=identify, reset_wait_s=reset_wait_s)
     except BaseException:
         transport.close()
         raise

@@ -62,6 +62,12 @@ class DeviceError(CompassError):
         super().__init__(message, port=port, command=command)
 
 
+class NotFittedError(CompassError):
+    """The board says (IDENTIFY's feature bits) it lacks the part a command needs; nothing was sent."""
+
+    exit_code = 6
+
+
 class BoardResetError(CompassError):
     """The board reset during a command that cannot be safely repeated."""
 

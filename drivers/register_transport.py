@@ -288,6 +288,8 @@ class RegisterTransport:
         deadline = self.clock.monotonic() + timeout_s
         out: list[m.StreamData] = []
         while True:
+            if out and self.clock.monotonic() >= deadline:
+                return out  # a FIFO that fills as fast as it is read must not hold the caller forever
             held, fifo_size, oldest, dropped, _ = r.FIFO_STATUS.unpack(self.link.read(Reg.FIFO_STATUS))
             if held == 0:
                 if out or self.clock.monotonic() >= deadline or not mask:
@@ -307,6 +309,12 @@ class RegisterTransport:
             self._stream_seq += 1
             if self.clock.monotonic() >= deadline:
                 return out  # a FIFO that refills as fast as it drains must not hold the caller forever
+
+    def discard_stream(self) -> int:
+        """After stopping a stream this host did not start: forget it (FIFO_START empties the FIFO)."""
+        self._stream = None
+        self._stream_config = (0, 0)
+        return 0
 
     def close(self) -> None:
         """Close the bus."""

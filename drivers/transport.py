@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Protocol
 if TYPE_CHECKING:
     from firmware_protocol.batch import BatchResult
 
-from firmware_protocol import PROTOCOL_VERSION
+from firmware_protocol import HIGHEST_VERSION, PROTOCOL_VERSIONS
 from firmware_protocol import messages as m
 from firmware_protocol.framing import Frame, FrameDecoder, FrameError, HeaderFlag
 
@@ -27,6 +27,8 @@ from .errors import CompassTimeoutError, DeviceError, ProtocolError
 
 DEFAULT_TIMEOUT_S = 0.25  # PROTOCOL.md §6: board answers within 20 ms plus the command's work
 DEFAULT_RETRIES = 4  # five attempts: a line losing 1 byte in 1000 still fails a command less than once in 10^5
+BUSY_POLL_S = 0.002  # PROTOCOL.md §4.20: a BUSY request is resent unchanged after at least 1 ms ...
+BUSY_LIMIT_S = 2.0  # ... for up to 2 s
 
 
 class ByteLink(Protocol):
@@ -85,6 +87,7 @@ class FramedTransport:
         self.last_flags = 0
         self._batch_carry = b""
         self.bytes_in = 0  # every byte read from the link
+        self.version = HIGHEST_VERSION  # spoken until the board says otherwise (PROTOCOL.md §3.4)
 
     def next_seq(self) -> int:
         """The next request's sequence number (1..255, wrapping)."""
@@ -112,12 +115,46 @@ class FramedTransport:
             raise ProtocolError("the first PING's echo differs from what was sent", port=self.port, command="PING")
 
     def request(self, message: m.Message, *, idempotent: bool, work_s: float = 0.0) -> Reply:
-        """Send ``message`` and return its reply; raise DeviceError for an ERROR reply."""
+        """Send ``message`` and return its reply; raise DeviceError for an ERROR reply.
+
+        Negotiates the protocol version on UNSUPPORTED_VERSION (a new ``seq``, so the board's reply
+        cache cannot answer the old attempt) and resends a request the board answered BUSY.
+        """
         if not self._greeted:
             self.greet()
+        busy_until = self.clock.monotonic() + BUSY_LIMIT_S
+        changes = 0
+        seq: int | None = None
+        while True:
+            try:
+                return self._request_once(message, idempotent=idempotent, work_s=work_s, busy_until=busy_until,
+                                          seq=seq)
+            except _VersionChange:
+                changes += 1
+                seq = None  # a new seq: the board's cache holds the refusal under the old one
+                if changes > len(PROTOCOL_VERSIONS):
+                    raise ProtocolError("the board keeps changing its protocol version", port=self.port,
+                                        command=m.MessageType(message.TYPE).name) from None
+            except _Busy as busy:
+                self.clock.sleep(BUSY_POLL_S)  # BUSY: not executed and not cached; the same request again
+                seq = busy.seq
+
+    def _negotiate(self, reply: m.ErrorReply, board_version: int, name: str) -> None:
+        low, high = reply.detail & 0xFF, reply.detail >> 8
+        if not low or high < low:
+            low = high = board_version
+        common = [v for v in PROTOCOL_VERSIONS if low <= v <= high]
+        if not common or max(common) == self.version:
+            raise ProtocolError(f"the board speaks protocol versions {low}..{high}, this host "
+                                f"{min(PROTOCOL_VERSIONS)}..{max(PROTOCOL_VERSIONS)}", port=self.port, command=name)
+        self.version = max(common)
+
+    def _request_once(self, message: m.Message, *, idempotent: bool, work_s: float, busy_until: float,
+                      seq: int | None = None) -> Reply:
         name = m.MessageType(message.TYPE).name
-        seq = self.next_seq()
-        wire = m.encode_message(message, seq)
+        if seq is None:
+            seq = self.next_seq()
+        wire = m.encode_message(message, seq, version=self.version)
         if self._batch_carry:  # a stream frame's start the batch reader kept: its rest comes now
             for item in self.decoder.feed(self._batch_carry):
                 if isinstance(item, Frame) and item.msg_type == m.MessageType.STREAM_DATA:
@@ -140,7 +177,15 @@ class FramedTransport:
             except m.MessageError as exc:
                 raise ProtocolError(f"malformed reply: {exc}", port=self.port, command=name) from None
             if isinstance(reply, m.ErrorReply):
+                if reply.code == m.ErrorCode.UNSUPPORTED_VERSION:
+                    self._negotiate(reply, frame.version, name)
+                    raise _VersionChange()
+                if reply.code == m.ErrorCode.BUSY and self.clock.monotonic() < busy_until:
+                    raise _Busy(seq)
                 raise device_error(reply, self.port, name)
+            if frame.version != self.version:
+                raise ProtocolError(f"the board answered in protocol version {frame.version}, asked in "
+                                    f"{self.version}", port=self.port, command=name)
             return Reply(reply, frame.flags, attempt)
         self.stats.timeouts += 1
         tried = f" ({attempts} attempts)" if attempts > 1 else ""
@@ -153,6 +198,7 @@ class FramedTransport:
                                   f"powered, at the right baud rate?", port=self.port, command=name)
 
     def _await(self, seq: int, msg_type: int, deadline_s: float, name: str) -> Frame | None:
+        """The reply to ``seq``; every stream frame decoded on the way, after the reply too, is kept."""
         deadline = self.clock.monotonic() + deadline_s
         wanted = {msg_type | m.RESPONSE_BIT, int(m.MessageType.ERROR)}
         while True:
@@ -160,21 +206,21 @@ class FramedTransport:
             if remaining <= 0:
                 return None
             damaged = False
+            found: Frame | None = None
             for item in self.decoder.feed(self._read(remaining)):
                 if isinstance(item, FrameError):
                     self.stats.frame_errors += 1
                     damaged = True
                     continue
                 if item.msg_type == m.MessageType.STREAM_DATA:
-                    self._keep_stream(item)
+                    self._keep_stream(item)  # also the frames a reply overtook (PROTOCOL.md §4.10)
                     continue
-                if item.version != PROTOCOL_VERSION and item.msg_type != m.MessageType.ERROR:
-                    raise ProtocolError(f"board speaks protocol version {item.version}, this host "
-                                        f"{PROTOCOL_VERSION}", port=self.port, command=name)
-                if item.seq != seq or item.msg_type not in wanted:
+                if found is not None or item.seq != seq or item.msg_type not in wanted:
                     self.stats.stale_replies += 1
                     continue
-                return item
+                found = item
+            if found is not None:
+                return found
             if damaged and not self.decoder.pending:
                 return None  # most likely our reply, damaged: ask again now (the board answers from its cache)
 
@@ -214,6 +260,20 @@ class FramedTransport:
         self._stream.clear()
         return out
 
+    def discard_stream(self, quiet_s: float = 0.05, limit_s: float = 2.0) -> int:
+        """Read and drop what a stopped stream still had on its way, until the line is quiet."""
+        deadline = self.clock.monotonic() + limit_s
+        dropped = 0
+        while self.clock.monotonic() < deadline:
+            data = self._read(quiet_s)
+            if not data:
+                break
+            dropped += sum(1 for item in self.decoder.feed(data) if isinstance(item, Frame))
+        dropped += len(self._stream)
+        self._stream.clear()
+        self._batch_carry = b""
+        return dropped
+
     def read_stream_batch(self, timeout_s: float) -> BatchResult:
         """Raw bytes to numpy arrays at wire speed (firmware_protocol.batch): for long streams.
 
@@ -245,6 +305,18 @@ class FramedTransport:
     def close(self) -> None:
         """Close the link."""
         self.link.close()
+
+
+class _VersionChange(Exception):
+    """The board asked for another protocol version; the request goes again in it."""
+
+
+class _Busy(Exception):
+    """The board answered BUSY: the request goes again unchanged, same seq (PROTOCOL.md §4.20)."""
+
+    def __init__(self, seq: int) -> None:
+        super().__init__(seq)
+        self.seq = seq
 
 
 def device_error(reply: m.ErrorReply, port: str, command: str) -> DeviceError:

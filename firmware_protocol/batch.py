@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import PROTOCOL_VERSION
+from . import PROTOCOL_VERSIONS
 from .crc import _TABLE
 from .framing import CRC_SIZE, HEADER_SIZE, MAX_ENCODED_FRAME
 from .messages import MessageType, StreamData, StreamFlag, mask_to_axes
@@ -189,7 +189,7 @@ def decode_stream_buffer(buffer: bytes | bytearray | memoryview, carry: bytes = 
     ok &= crc == received
     bad += int((~ok).sum())
     good = ok
-    stream = good & (msg_type == int(MessageType.STREAM_DATA)) & (version == PROTOCOL_VERSION)
+    stream = good & (msg_type == int(MessageType.STREAM_DATA)) & np.isin(version, PROTOCOL_VERSIONS)
     other = int((good & ~stream).sum())
 
     # --- stream payloads -----------------------------------------------------------------------------

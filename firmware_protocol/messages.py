@@ -833,9 +833,14 @@ def stream_sample_size(axes_mask: int, stream_flags: int) -> int:
     return 4 * per_axis * len(mask_to_axes(axes_mask)) + 2
 
 
-def stream_samples_per_frame(axes_mask: int, stream_flags: int) -> int:
-    """How many stream samples fit in one STREAM_DATA frame of the largest payload."""
-    return (MAX_PAYLOAD - StreamData.HEAD.size) // stream_sample_size(axes_mask, stream_flags)
+def stream_samples_per_frame(axes_mask: int, stream_flags: int, max_payload: int = MAX_PAYLOAD) -> int:
+    """Samples in a full stream frame of a board with this max_payload (PROTOCOL.md §4.9, §2.4)."""
+    return (max_payload - StreamData.HEAD.size) // stream_sample_size(axes_mask, stream_flags)
+
+
+def cal_chunk_limit(max_payload: int = MAX_PAYLOAD) -> int:
+    """Largest CAL_READ / CAL_WRITE_DATA chunk for a board with this max_payload (PROTOCOL.md §4.12, §4.14)."""
+    return min(MAX_CAL_CHUNK, max_payload - 2)
 
 
 # --- registry -----------------------------------------------------------------------------

@@ -78,6 +78,18 @@ KEYS: tuple[KeySpec, ...] = (
             "1..1000000"),
     KeySpec("flip_settle_us", int, 50, "settling time after a flip pulse", lambda v: 0 <= v <= 1_000_000,
             "0..1000000"),
+    KeySpec("temperature_sensor", bool, True, "a temperature sensor is fitted (false: READ_TEMPERATURE is "
+            "NOT_FITTED, stream samples carry -32768)"),
+    KeySpec("calibration_storage", bool, True, "calibration storage is fitted (false: every CAL_ request is "
+            "NOT_FITTED, cal_capacity 0)"),
+    KeySpec("max_payload", int, 1024, "largest payload the board sends or accepts; below 1024 the board speaks "
+            "protocol version 2 only (PROTOCOL.md 2.4)", lambda v: 74 <= v <= 1024, "74..1024"),
+    KeySpec("max_averaging", int, 0, "averaging limit the board advertises (0: the most its ADC allows, "
+            "min(65535, 2^(32-adc_bits)))", lambda v: 0 <= v <= 65535, "0..65535"),
+    KeySpec("boot_ms", float, 0.0, "deaf time after power-up and after RESET: bytes sent meanwhile are lost",
+            lambda v: 0 <= v <= 10_000, "0..10000"),
+    KeySpec("reply_overtakes_stream", bool, False, "a reply goes out before stream frames still waiting in the "
+            "transmit buffer (a priority queue; PROTOCOL.md 4.10), also without line_baud", link="serial"),
     # sensor (KMZ52 / KMZ51 data-sheet figures by default)
     KeySpec("sensitivity_mv_per_v_per_ka_per_m", float, 16.0, "nominal bridge sensitivity at 25 degC",
             _positive, "a positive number"),

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from firmware_protocol import PROTOCOL_VERSION, storage
 from firmware_protocol import messages as m
+from firmware_protocol import storage
 from firmware_protocol.clock import Clock, SystemClock
 from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.framing import MAX_PAYLOAD, Frame, FrameDecoder, HeaderFlag
@@ -58,11 +58,16 @@ class _Stream:
     pending_first: int = 0
     pending_count: int = 0
     pending_since: float = 0.0
+    version: int = 1  # the STREAM_START's: the frames are written in it (PROTOCOL.md §3.4)
 
 
-def max_averaging(adc_bits: int) -> int:
-    """Largest count whose sum of full-scale codes still fits an int32 (PROTOCOL.md §4.5)."""
-    return min(0xFFFF, 1 << (32 - adc_bits))
+def max_averaging(adc_bits: int, advertised: int = 0) -> int:
+    """Largest count whose sum of full-scale codes still fits an int32 (PROTOCOL.md §4.5), or less if advertised."""
+    limit = min(0xFFFF, 1 << (32 - adc_bits))
+    return min(limit, advertised) if advertised else limit
+
+
+TEMPERATURE_ABSENT_CDEG = -32768  # a stream sample's temperature on a board without a sensor (PROTOCOL.md §4.9)
 
 
 def _f32(value: float) -> float:
@@ -103,6 +108,14 @@ class SimulatedBoard:
         self.bytes_damaged = 0
         self.work_s_total = 0.0  # time the board spent working: the physics' share of a host's run
         self._power_cut_at = int(config.get("power_cut_at_byte", 0))
+        self.max_payload = int(config.get("max_payload", MAX_PAYLOAD))
+        self.versions = (1, 2) if self.max_payload >= MAX_PAYLOAD else (2,)  # v1 requires 1024 (§2.4)
+        self.has_temperature = bool(config.get("temperature_sensor", True))
+        self.has_storage = bool(config.get("calibration_storage", True))
+        self.max_averaging = max_averaging(self.params.adc_bits, int(config.get("max_averaging", 0)))
+        self.boot_s = float(config.get("boot_ms", 0.0)) / 1000.0
+        self.reply_overtakes_stream = bool(config.get("reply_overtakes_stream", False))
+        self._request_version = max(self.versions)  # the version being answered; I2C: the highest
         self._power_up()
 
     # --- life cycle -----------------------------------------------------------------------
@@ -119,10 +132,11 @@ class SimulatedBoard:
         self.reset_flag = True
         self.decoder = FrameDecoder()
         self.stream: _Stream | None = None
-        self._last_request: tuple[int, int, bytes] | None = None
+        self._last_request: tuple[int, int, int, bytes] | None = None  # version, type, seq, payload
         self._last_reply: bytes = b""
         self._cal_write: dict[str, int] | None = None
         self._reset_pending = False
+        self._deaf_until = self.clock.monotonic() + self.boot_s  # booting: bytes sent now are lost
 
     # --- transport side -------------------------------------------------------------------
     def boot_counter_at_start(self) -> bool:
@@ -158,6 +172,8 @@ class SimulatedBoard:
         """Bytes from the host; answers are queued for :meth:`read_output`."""
         if not self.powered:
             return  # a board without power hears nothing
+        if self.boot_s and self.clock.monotonic() < self._deaf_until:
+            return  # still booting: deaf
         for item in self.decoder.feed(self._damage(data)):
             if isinstance(item, Frame):
                 self._handle(item)
@@ -204,6 +220,14 @@ class SimulatedBoard:
         firmware), so a slow line's backlog never holds an answer past its deadline.
         """
         if not self.byte_time_s:
+            if samples == 0 and self.reply_overtakes_stream:
+                # a priority queue: the reply goes before every stream frame not yet on the line
+                i = len(self._outbox)
+                while i > 0 and self._outbox[i - 1][2]:  # whole stream frames the host has not read yet
+                    i -= 1
+                self._outbox.insert(i, (ready, data, samples))
+                self._outbox_bytes += len(data)
+                return
             self._outbox.append((ready, data, samples))
             self._outbox_bytes += len(data)
             return
@@ -270,32 +294,37 @@ class SimulatedBoard:
     def _handle(self, frame: Frame) -> None:
         now = self.clock.monotonic()
         start = max(now, self._busy_until)
-        key = (frame.msg_type, frame.seq, frame.payload)
+        key = (frame.version, frame.msg_type, frame.seq, frame.payload)  # PROTOCOL.md §3.3
         if self._last_request == key and self._last_reply:
             self._queue(self._last_reply, start + COMMAND_LATENCY_S)  # a retry: answer again, do not redo
             return
         work_s = 0.0
-        if frame.version != PROTOCOL_VERSION:
+        version = frame.version
+        if frame.version not in self.versions:
+            version = max(self.versions)  # the error's header carries the board's highest version (§3.4)
             reply: m.Message = m.ErrorReply(frame.msg_type, m.ErrorCode.UNSUPPORTED_VERSION,
-                                            PROTOCOL_VERSION | (PROTOCOL_VERSION << 8))
+                                            min(self.versions) | (max(self.versions) << 8))
         else:
             cls = m.REQUESTS.get(frame.msg_type)
             if cls is None:
                 reply = m.ErrorReply(frame.msg_type, m.ErrorCode.UNKNOWN_TYPE, 0)
             else:
                 try:
+                    if len(frame.payload) > self.max_payload:
+                        raise m.MessageError("longer than this board's max_payload")
                     request = cls.unpack(frame.payload)
                 except (m.MessageError, struct.error):
                     reply = m.ErrorReply(frame.msg_type, m.ErrorCode.BAD_LENGTH, 0)
                 else:
                     try:
+                        self._request_version = version
                         reply, work_s = self.execute(request)
                     except PowerCut:
                         return  # dead: no answer, ever, until power_cycle()
         ready = start + COMMAND_LATENCY_S + work_s
         self._busy_until = ready
         self.work_s_total += COMMAND_LATENCY_S + work_s
-        wire = m.encode_message(reply, frame.seq, self._flags())
+        wire = m.encode_message(reply, frame.seq, self._flags(), version=version)  # in the request's version
         self._last_request, self._last_reply = key, wire
         self._queue(wire, ready + self.stall_s)
         self.complete_reset()
@@ -311,8 +340,11 @@ class SimulatedBoard:
         self.commands += 1
         if self.reset_every and self.commands % self.reset_every == 0:
             self._reset_pending = True  # a brown-out right after this command: its reply still goes out
-        handler = getattr(self, "_on_" + m.MessageType(request.TYPE).name.lower())
+        name = m.MessageType(request.TYPE).name.lower()
+        handler = getattr(self, "_on_" + name)
         try:
+            if name.startswith("cal_") and not self.has_storage:
+                raise BoardError(m.ErrorCode.NOT_FITTED)  # PROTOCOL.md §4.2: no calibration storage
             return handler(request)
         except BoardError as exc:
             return m.ErrorReply(int(request.TYPE), exc.code, exc.detail), 0.0
@@ -333,17 +365,21 @@ class SimulatedBoard:
 
     def identify_reply(self) -> m.IdentifyReply:
         p = self.params
-        features = m.Feature.TEMPERATURE | m.Feature.CAL_STORAGE
+        features = m.Feature(0)
+        if self.has_temperature:
+            features |= m.Feature.TEMPERATURE
+        if self.has_storage:
+            features |= m.Feature.CAL_STORAGE
         if p.accelerometer:
             features |= m.Feature.ACCELEROMETER
         k = p.coil_field_factor_a_per_m_per_ma
         return m.IdentifyReply(
-            PROTOCOL_VERSION, *FIRMWARE_VERSION, p.serial_number, self.boot_counter,
+            self._request_version, *FIRMWARE_VERSION, p.serial_number, self.boot_counter,
             (1 << p.n_axes) - 1, int(features), p.adc_bits, p.dac_bits,
             _f32(p.adc_full_scale_v), _f32(self.config["preamp_gain"]), _f32(p.supply_v),
             _f32(p.dac_full_scale_ma), _f32(k[0]), _f32(k[1]), _f32(k[2]), _f32(p.flip_current_a),
-            p.conversion_time_us, p.flip_settle_us, MAX_PAYLOAD, max_averaging(p.adc_bits),
-            storage.RECORD_CAPACITY)
+            p.conversion_time_us, p.flip_settle_us, self.max_payload, self.max_averaging,
+            storage.RECORD_CAPACITY if self.has_storage else 0)
 
     def _on_identify(self, req: m.Identify) -> tuple[m.Message, float]:
         reply = self.identify_reply()
@@ -385,8 +421,8 @@ class SimulatedBoard:
         return tuple(a.value for a in m.mask_to_axes(mask))
 
     def _averaging(self, count: int) -> int:
-        if not 1 <= count <= max_averaging(self.params.adc_bits):
-            raise BoardError(m.ErrorCode.BAD_ARGUMENT, max_averaging(self.params.adc_bits))
+        if not 1 <= count <= self.max_averaging:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, self.max_averaging)
         return count
 
     def _conversion_s(self, axes: tuple[int, ...], count: int) -> float:
@@ -401,6 +437,8 @@ class SimulatedBoard:
             self._conversion_s(axes, count)
 
     def _on_read_temperature(self, req: m.ReadTemperature) -> tuple[m.Message, float]:
+        if not self.has_temperature:
+            raise BoardError(m.ErrorCode.NOT_FITTED)
         return m.ReadTemperatureReply(int(round(self.env.now_temperature_c() * 1000))), \
             self.params.conversion_time_us * 1e-6
 
@@ -430,8 +468,8 @@ class SimulatedBoard:
             else:
                 raise BoardError(m.ErrorCode.BAD_ARGUMENT, step.op)
         size = 3 + len(masks) + req.repeat * sum(2 + 4 * bin(mask).count("1") for mask in masks)
-        if size > MAX_PAYLOAD:
-            raise BoardError(m.ErrorCode.PAYLOAD_TOO_LARGE, MAX_PAYLOAD)
+        if size > self.max_payload:
+            raise BoardError(m.ErrorCode.PAYLOAD_TOO_LARGE, self.max_payload)
         samples = []
         work = 0.0
         for _ in range(req.repeat):
@@ -460,16 +498,19 @@ class SimulatedBoard:
         return per
 
     def _on_stream_start(self, req: m.StreamStart) -> tuple[m.Message, float]:
+        self._not_streaming()  # PROTOCOL.md §4.9: stop the running stream first
         axes = self._axes(req.axes_mask)
-        averaging = self._averaging(req.averaging)
         if req.stream_flags & ~int(m.StreamFlag.FLIP):
             raise BoardError(m.ErrorCode.BAD_ARGUMENT, req.stream_flags)
+        averaging = self._averaging(req.averaging)
         minimum = self._sample_time_s(axes, req.stream_flags, averaging)
         period = max(minimum, req.period_us * 1e-6)
         now = self.clock.monotonic()
-        self.stream = _Stream(axes, req.stream_flags, averaging, period, next_time=now + period)
+        self.stream = _Stream(axes, req.stream_flags, averaging, period, next_time=now + period,
+                              version=self._request_version)
         size = m.stream_sample_size(req.axes_mask, req.stream_flags)
-        return m.StreamStartReply(size, m.stream_samples_per_frame(req.axes_mask, req.stream_flags),
+        return m.StreamStartReply(size, m.stream_samples_per_frame(req.axes_mask, req.stream_flags,
+                                                                   self.max_payload),
                                   int(round(period * 1e6))), 0.0
 
     def service(self) -> None:
@@ -490,9 +531,9 @@ class SimulatedBoard:
         if s is None:
             return
         mask = sum(1 << a for a in s.axes)
-        per_frame = m.stream_samples_per_frame(mask, s.flags)
+        per_frame = m.stream_samples_per_frame(mask, s.flags, self.max_payload)
         sample_fmt = struct.Struct(f"<{len(s.axes) * (2 if s.flags & m.StreamFlag.FLIP else 1)}ih")
-        frame_wire = MAX_PAYLOAD + 16  # upper bound of one full frame on the wire
+        frame_wire = self.max_payload + 16  # upper bound of one full frame on the wire
         behind = now - s.next_time
         if behind > MAX_CATCH_UP_S and isinstance(self.clock, SystemClock):
             # the simulation fell behind real time (the host machine, not the physics): the samples it
@@ -505,7 +546,7 @@ class SimulatedBoard:
             t = s.next_time
             s.next_time += s.period_s
             if self.stream_sink is not None:
-                sample = sample_fmt.pack(*self._stream_levels(s), int(round(self.env.now_temperature_c() * 100)))
+                sample = sample_fmt.pack(*self._stream_levels(s), self._stream_temperature_cdeg())
                 if self.stream_sink(s.counter, sample):
                     s.sent += 1
                 else:
@@ -514,7 +555,9 @@ class SimulatedBoard:
                 continue
             room = self.tx_buffer_bytes - self._outbox_bytes - (len(s.pending) if s.pending else 0)
             if room < frame_wire // per_frame + 16:
-                # the ring buffer is full: every sample due until now is lost, and counted
+                # the ring buffer is full: every sample due until now is lost, and counted; the frame begun
+                # goes out first, so no frame spans the gap (PROTOCOL.md §4.9)
+                self._flush_stream_frame(t)
                 missed = int((now - s.next_time) // s.period_s) + 2
                 s.dropped += missed
                 s.counter += missed
@@ -523,13 +566,18 @@ class SimulatedBoard:
             if s.pending is None:
                 s.pending, s.pending_first, s.pending_count, s.pending_since = bytearray(), s.counter, 0, t
             levels = self._stream_levels(s)
-            s.pending += sample_fmt.pack(*levels, int(round(self.env.now_temperature_c() * 100)))
+            s.pending += sample_fmt.pack(*levels, self._stream_temperature_cdeg())
             s.pending_count += 1
             s.counter += 1
             if s.pending_count >= per_frame:
                 self._flush_stream_frame(t)
         if s.pending_count and now >= s.pending_since + STREAM_FLUSH_S and self.line_idle(now):
             self._flush_stream_frame(now)  # a partial frame goes out only while the line is idle
+
+    def _stream_temperature_cdeg(self) -> int:
+        if not self.has_temperature:
+            return TEMPERATURE_ABSENT_CDEG
+        return int(round(self.env.now_temperature_c() * 100))
 
     def _stream_levels(self, s: _Stream) -> list[int]:
         if not s.flags & m.StreamFlag.FLIP:
@@ -551,7 +599,8 @@ class SimulatedBoard:
         mask = sum(1 << a for a in s.axes)
         msg = m.StreamData(s.pending_first & 0xFFFFFFFF, s.pending_count, mask, s.flags,
                            s.dropped & 0xFFFFFFFF, bytes(s.pending))
-        wire = m.encode_message(msg, s.frame_seq & 0xFFFF, self._flags())
+        wire = m.encode_message(msg, s.frame_seq & 0xFFFF, self._flags(),
+                                version=s.version)
         s.frame_seq += 1
         s.sent += s.pending_count
         self._queue(wire, t, s.pending_count)
@@ -573,7 +622,7 @@ class SimulatedBoard:
         record = storage.active_record(self._image())
         if record is None:
             raise BoardError(m.ErrorCode.NO_CALIBRATION)
-        if req.length > m.MAX_CAL_CHUNK or req.offset + req.length > record.header.length:
+        if req.length > m.cal_chunk_limit(self.max_payload) or req.offset + req.length > record.header.length:
             raise BoardError(m.ErrorCode.BAD_ARGUMENT, record.header.length)
         return m.CalReadReply(req.offset, record.data[req.offset:req.offset + req.length]), 0.0
 

@@ -17,13 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from firmware_protocol import PROTOCOL_VERSION, storage
 from firmware_protocol import messages as m
 from firmware_protocol import registers as r
+from firmware_protocol import storage
 from firmware_protocol.registers import Control, Reg, Status
 
 from .config import MockConfigError, parse_mock_url
-from .firmware import SimulatedBoard
+from .firmware import BOOT_COUNTER_OFFSET, SimulatedBoard
 from .nvm import PowerCut
 
 I2C_M_RD = 0x0001
@@ -38,17 +38,26 @@ def _nack_error(what: str) -> OSError:
     return OSError(errno.EREMOTEIO, f"Remote I/O error ({what})")
 
 
+ADDRESS_NVM_OFFSET = BOOT_COUNTER_OFFSET + 4  # a changed address, kept in NVM as the C firmware does (§7.1)
+
+
 class I2CRegisterFile:
     def __init__(self, board: SimulatedBoard, address: int) -> None:
         self.board = board
-        self.address = address
+        self.default_address = address
         self._readers, self._writers = self._dispatch_tables()
         self.reconnect()
 
     def reconnect(self) -> None:
-        """The board (re)joins the bus after power-up: its stream goes to the FIFO, the registers start anew."""
+        """The board (re)joins the bus after power-up: its stream goes to the FIFO, the registers start anew,
+        at the address kept in NVM (PROTOCOL.md §7.1)."""
+        self.address = self._stored_address()
         self.board.stream_sink = self._fifo_push
         self._reboot_state()
+
+    def _stored_address(self) -> int:
+        stored = self.board.nvm.read(ADDRESS_NVM_OFFSET, 1)[0]
+        return stored if 0x08 <= stored <= 0x77 else self.default_address
 
     def _reboot_state(self) -> None:
         self.meas_config: tuple[int, ...] = (0x03, 1)
@@ -68,7 +77,6 @@ class I2CRegisterFile:
         self.fifo_dropped = 0
         self.fifo_taken = 0
         self.cal_pointer = 0
-        self.pending_address: int | None = None
 
     # --- FIFO (the board's stream goes here instead of into frames) ----------------------------
     def _fifo_push(self, counter: int, sample: bytes) -> bool:
@@ -249,10 +257,8 @@ class I2CRegisterFile:
             self._run(m.Reset())
             self.board.complete_reset()
             self.board.stream_sink = self._fifo_push
-            new_address = self.pending_address
             self._reboot_state()
-            if new_address is not None:
-                self.address = new_address
+            self.address = self._stored_address()  # a new address takes effect at the reset
         elif command is Control.ACK_RESET:
             self.board.reset_flag = False
         elif command is Control.FIFO_START:
@@ -279,7 +285,7 @@ class I2CRegisterFile:
         return bytes([r.WHO_AM_I_VALUE])
 
     def _read_protocol_version(self) -> bytes:
-        return bytes([PROTOCOL_VERSION])
+        return bytes([max(self.board.versions)])
 
     def _info(self, start: int, end: int) -> bytes:
         return self.board.identify_reply().pack()[start:end]
@@ -353,6 +359,8 @@ class I2CRegisterFile:
 
     def _read_temperature(self) -> bytes:
         reply, _ = self.board.execute(m.ReadTemperature())
+        if isinstance(reply, m.ErrorReply):
+            raise Nack("no temperature sensor on this board")
         return reply.pack()
 
     def _read_accel(self) -> bytes:
@@ -404,6 +412,8 @@ class I2CRegisterFile:
 
     def _read_cal_info(self) -> bytes:
         reply, _ = self.board.execute(m.CalInfo())
+        if isinstance(reply, m.ErrorReply):
+            raise Nack("no calibration storage on this board")
         return reply.pack()
 
     def _write_cal_pointer(self, data: bytes) -> None:
@@ -413,6 +423,8 @@ class I2CRegisterFile:
         return r.pack(Reg.CAL_POINTER, self.cal_pointer)
 
     def _read_cal_data(self) -> bytes:
+        if not self.board.has_storage:
+            raise Nack("no calibration storage on this board")
         record = storage.active_record(self.board.nvm.read(0, storage.STORAGE_SIZE))
         if record is None:
             return b""
@@ -440,7 +452,8 @@ class I2CRegisterFile:
         if key != r.ADDRESS_CHANGE_KEY or not 0x08 <= new <= 0x77:
             self._refuse(m.ErrorCode.BAD_ARGUMENT, 0, new)
             return
-        self.pending_address = new
+        self.board.nvm.erase(ADDRESS_NVM_OFFSET, 1)
+        self.board.nvm.write(ADDRESS_NVM_OFFSET, bytes([new]))  # stored; used from the next reset on (§7.1)
 
     @staticmethod
     def _exact(data: bytes, size: int) -> bytes:

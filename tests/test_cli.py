@@ -32,7 +32,7 @@ def test_info_json_has_the_contract_keys(capsys) -> None:
     assert code == 0, err
     info = json.loads(out)
     assert {"protocol_version", "firmware_version", "serial_number", "axes"} <= info.keys()
-    assert info["protocol_version"] == 1 and info["axes"] == "xy"
+    assert info["protocol_version"] in (1, 2) and info["axes"] == "xy"
 
 
 def test_port_after_the_command_and_from_the_environment(capsys, monkeypatch) -> None:
@@ -182,7 +182,7 @@ def test_port_where_nothing_answers_gives_up_after_its_retries(capsys) -> None:
     master, slave = os.openpty()
     try:
         path = os.ttyname(slave)
-        code, _, err = run(capsys, "info", "--port", path, "--timeout", "0.1")
+        code, _, err = run(capsys, "info", "--port", path, "--timeout", "0.1", "--reset-wait", "0")
         os.set_blocking(master, False)
         sent = b""
         while True:

@@ -14,12 +14,14 @@ from collections.abc import Callable, Sequence
 from .. import __version__
 from .board_cmds import register as register_board_cmds
 from .cal_cmds import register as register_cal_cmds
+from .conformance_cmds import register as register_conformance_cmds
 from .context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for
 from .mock_cmds import register as register_mock_cmds
 from .station_cmds import register as register_station_cmds
 
 # each command module adds its commands; the order is the order of --help
-REGISTRARS = (register_board_cmds, register_cal_cmds, register_station_cmds, register_mock_cmds)
+REGISTRARS = (register_board_cmds, register_cal_cmds, register_station_cmds, register_mock_cmds,
+              register_conformance_cmds)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output")
     common.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
                         help="reply deadline per command in seconds, before work time (default 0.25)")
+    common.add_argument("--reset-wait", type=float, default=argparse.SUPPRESS, metavar="S",
+                        help="how long a booting or resetting board (a USB board re-enumerating) may stay silent "
+                             "(default 3)")
 
     parser = Parser(prog="compass-bench", description="Host tool for KMZ52 compass boards (AN00022).",
                     parents=[common])
@@ -45,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        for name, default in (("port", None), ("json", False), ("timeout", 0.25)):
+        for name, default in (("port", None), ("json", False), ("timeout", 0.25), ("reset_wait", 3.0)):
             if not hasattr(args, name):
                 setattr(args, name, default)
         if args.command is None:
@@ -53,6 +58,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         if not 0 < args.timeout < float("inf"):
             parser.error(f"--timeout {args.timeout}: must be a positive, finite number of seconds")
+        if not 0 <= args.reset_wait < float("inf"):
+            parser.error(f"--reset-wait {args.reset_wait}: must be 0 or more seconds")
     except SystemExit as exc:  # argparse's own exits (--help, --version, a usage error)
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     func: Callable[[argparse.Namespace], int] = args.func

@@ -19,6 +19,7 @@ from .context import (
     UsageError,
     add_open_loop_flag,
     apply_record_to_reading,
+    averaging_of,
     calibration_for,
     emit,
     load_cal_file,
@@ -81,14 +82,13 @@ def _read_feedback(board: Any, args: argparse.Namespace) -> tuple[dict[str, dict
 
 def cmd_read(args: argparse.Namespace) -> int:
     from ..procedures import MeasurementMode, release_compensation, resolve_mode
-    if args.averaging < 1:
+    if args.averaging is not None and args.averaging < 1:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
     with open_from_args(args) as board:
         info = board.info
-        if args.averaging > info.max_averaging:
-            raise UsageError(f"--averaging {args.averaging}: this board averages at most {info.max_averaging}")
+        args.averaging = averaging_of(args, board, 16)
         mode = resolve_mode(info, open_loop=args.open_loop or args.no_flip)
-        temperature = board.read_temperature_c()
+        temperature = board.read_temperature_c() if info.temperature else None
         accel = board.read_accel().as_tuple() if info.accelerometer else None
         if mode is MeasurementMode.FEEDBACK:
             axes, clipped = _read_feedback(board, args)
@@ -108,8 +108,8 @@ def cmd_read(args: argparse.Namespace) -> int:
         data["accel_g"] = list(accel)
     how = ("single polarity, offset NOT cancelled, open loop" if args.no_flip else
            "offset cancelled by flipping, " + ("feedback" if mode is MeasurementMode.FEEDBACK else "open loop"))
-    lines = [f"board {info.serial_number} on {board.port}: {how}, averaging {args.averaging}, "
-             f"{temperature:.2f} degC"]
+    degc = f"{temperature:.2f} degC" if temperature is not None else "no temperature sensor"
+    lines = [f"board {info.serial_number} on {board.port}: {how}, averaging {args.averaging}, {degc}"]
     keys = list(next(iter(axes.values())).keys())
     lines.append("axis " + " ".join(f"{k:>16s}" for k in keys))
     for name, values in axes.items():
@@ -125,7 +125,7 @@ def cmd_read(args: argparse.Namespace) -> int:
 def _check_heading_args(args: argparse.Namespace) -> None:
     if args.count is not None and args.count < 1:
         raise UsageError(f"--count {args.count}: must be 1 or more")
-    if args.averaging < 1:
+    if args.averaging is not None and args.averaging < 1:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
     if not args.interval >= 0:
         raise UsageError(f"--interval {args.interval}: must be 0 or more seconds")
@@ -150,9 +150,7 @@ def cmd_heading(args: argparse.Namespace) -> int:
     live = args.count is None and not args.json and sys.stdout.isatty()
     file_record = load_cal_file(args.cal) if args.cal else None
     with open_from_args(args) as board:
-        if args.averaging > board.info.max_averaging:
-            raise UsageError(f"--averaging {args.averaging}: this board averages at most "
-                             f"{board.info.max_averaging}")
+        args.averaging = averaging_of(args, board, 16)
         mode = resolve_mode(board.info, open_loop=args.open_loop or args.no_flip)
         record, source = calibration_for(board, file_record, args)
         if record is not None:  # never a correction of one mode on readings of the other
@@ -203,7 +201,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
     from ..streaming import record_stream
     if not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be positive")
-    if args.averaging < 1 or args.period_us < 0:
+    if (args.averaging is not None and args.averaging < 1) or args.period_us < 0:
         raise UsageError("--averaging must be 1 or more and --period-us 0 or more")
     out = PartialFile(args.csv, "--csv") if args.csv else None  # checked before the port is opened
     bar = ProgressBar("stream", quiet=not sys.stderr.isatty())
@@ -216,6 +214,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
     with _sigterm_as_interrupt():
         try:
             with open_from_args(args) as board:
+                args.averaging = averaging_of(args, board, 1)
                 report = record_stream(board, args.seconds, csv=out, flip=not args.no_flip, averaging=args.averaging,
                                        period_us=args.period_us,
                                        progress=lambda done, total, note: _progress(done, total, note))
@@ -275,14 +274,21 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("read", parents=[common], help="read raw levels, offset cancelled by flipping")
+<<<<<<< HEAD
     p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
     p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in (open loop)")
     add_open_loop_flag(p)
+=======
+    p.add_argument("--averaging", type=int, default=None,
+                   help="conversions averaged per level (default 16, or the board's max_averaging if less)")
+    p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in")
+>>>>>>> d4be66e (Conformance: transcripts from PROTOCOL.md replayed by compass-bench conformance; a host that reads the board it has; a minimal board in the simulator)
     p.set_defaults(func=cmd_read)
 
     p = sub.add_parser("heading", parents=[common], help="live heading (or --count N readings)")
     p.add_argument("--count", type=int, help="take N readings and stop (default: live until Ctrl-C)")
-    p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
+    p.add_argument("--averaging", type=int, default=None,
+                   help="conversions averaged per level (default 16, or the board's max_averaging if less)")
     p.add_argument("--interval", type=float, default=0.2, help="seconds between live readings (default 0.2)")
     p.add_argument("--no-flip", action="store_true", help="no offset cancellation, for comparison (open loop)")
     add_open_loop_flag(p)
@@ -299,6 +305,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--csv", metavar="FILE", help="write every sample to this CSV file as it arrives")
     p.add_argument("--no-flip", action="store_true", help="one polarity per sample (no offset cancellation)")
-    p.add_argument("--averaging", type=int, default=1)
+    p.add_argument("--averaging", type=int, default=None, help="conversions averaged per level (default 1)")
     p.add_argument("--period-us", type=int, default=0, help="sample period; 0: as fast as the board converts")
     p.set_defaults(func=cmd_stream)

@@ -69,8 +69,17 @@ def port_of(args: argparse.Namespace) -> str:
 
 
 def open_from_args(args: argparse.Namespace) -> CompassBoard:
-    """The board named by --port, with the command's --timeout."""
-    return open_port(port_of(args), timeout_s=args.timeout)
+    """The board named by --port, with the command's --timeout and --reset-wait."""
+    return open_port(port_of(args), timeout_s=args.timeout, reset_wait_s=getattr(args, "reset_wait", 3.0))
+
+
+def averaging_of(args: argparse.Namespace, board: CompassBoard, default: int) -> int:
+    """--averaging if given (checked against the board), else ``default`` cut to what the board allows."""
+    if args.averaging is None:
+        return board.clamp_averaging(default)
+    if args.averaging > board.info.max_averaging:
+        raise UsageError(f"--averaging {args.averaging}: this board averages at most {board.info.max_averaging}")
+    return int(args.averaging)
 
 
 def open_port(port: str, **kwargs: Any) -> CompassBoard:
@@ -140,8 +149,10 @@ def unusable_calibration(record: Any) -> str:
 
 
 def board_record(board: CompassBoard) -> Any:
-    """The calibration record stored in the board, or None."""
+    """The calibration record stored in the board, or None (also for a board without calibration storage)."""
     from firmware_protocol.calibration import RECORD_FORMATS, CalibrationRecord, CalibrationRecordError
+    if not board.info.calibration_storage:
+        return None
     stored = board.cal_read()
     if stored is None:
         return None

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from bench.conditioning import flip_signal
+from firmware_protocol import PROTOCOL_VERSIONS
 from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
 
 from .. import oracle
@@ -17,7 +18,7 @@ from .. import oracle
 
 def test_identify(compass_board) -> None:
     info = compass_board.info
-    assert info.protocol_version == 1
+    assert info.protocol_version in PROTOCOL_VERSIONS
     assert {Axis.X, Axis.Y} <= set(info.axes)
     assert info.serial_number and 8 <= info.adc_bits <= 24 and info.dac_bits >= 8
 
@@ -27,12 +28,13 @@ def test_ping_echoes(compass_board) -> None:
 
 
 def test_flip_reverses_the_signal_and_keeps_the_offset(compass_board) -> None:
+    n = compass_board.clamp_averaging(16)  # a small board may average less (PROTOCOL.md §4.5)
     compass_board.flip(Polarity.SET)
-    up = np.array(compass_board.read_raw(averaging=16).level_code)
+    up = np.array(compass_board.read_raw(averaging=n).level_code)
     compass_board.flip(Polarity.RESET)
-    down = np.array(compass_board.read_raw(averaging=16).level_code)
+    down = np.array(compass_board.read_raw(averaging=n).level_code)
     signal, offset = flip_signal(up, down)
-    r = compass_board.read_flipped(averaging=16)
+    r = compass_board.read_flipped(averaging=n)
     assert np.allclose(flip_signal(r.set_code, r.reset_code)[1], offset, atol=20)  # the offset stays
     assert np.max(np.abs(signal)) > 100  # the earth field is visible in some axis
 
@@ -50,7 +52,7 @@ def test_compensation_current_moves_the_signal(compass_board) -> None:
 
 
 def _pair(board):
-    r = board.read_flipped(averaging=16)
+    r = board.read_flipped(averaging=board.clamp_averaging(16))
     return r.set_code, r.reset_code
 
 
@@ -79,7 +81,10 @@ def test_stream_counter_is_continuous(compass_board) -> None:
     assert np.all(np.diff(counters.astype(np.int64)) == 1)
 
 
+@pytest.mark.destructive
 def test_calibration_storage_round_trip_keeps_what_was_there(compass_board) -> None:
+    if not compass_board.info.calibration_storage:
+        pytest.skip("the board has no calibration storage (IDENTIFY feature bit 2)")
     before = compass_board.cal_read()
     try:
         compass_board.cal_write(b"\x01\x00board-suite\x00\x02", record_format=0x7FFF)
@@ -92,6 +97,7 @@ def test_calibration_storage_round_trip_keeps_what_was_there(compass_board) -> N
     assert compass_board.cal_read() == before
 
 
+@pytest.mark.destructive
 def test_reset_is_detected(compass_board) -> None:
     boot = compass_board.info.boot_counter
     compass_board.reset()
@@ -101,7 +107,7 @@ def test_reset_is_detected(compass_board) -> None:
 
 @pytest.mark.needs_simulator_truth
 def test_flipped_field_matches_the_truth(compass_board, compass_simulation) -> None:
-    r = compass_board.read_flipped(averaging=64)
+    r = compass_board.read_flipped(averaging=compass_board.clamp_averaging(64))
     signal, _ = flip_signal(r.set_code, r.reset_code)
     truth = oracle.true_board(compass_simulation)
     sensed = oracle.field_along_sensors(compass_simulation)
@@ -118,3 +124,37 @@ def test_heading_follows_the_stage(compass_board, compass_stage) -> None:
         headings.append(read_heading(compass_board).heading_deg)
     steps = np.diff(np.unwrap(np.radians(headings)))
     assert np.all(np.degrees(steps) > 45)  # clockwise, roughly a quarter turn each (uncalibrated)
+
+
+def test_temperature_only_where_fitted(compass_board) -> None:
+    from drivers import NotFittedError
+    if compass_board.info.temperature:
+        assert -60.0 < compass_board.read_temperature_c() < 150.0
+    else:
+        with pytest.raises(NotFittedError, match="no temperature sensor"):
+            compass_board.read_temperature_c()
+
+
+@pytest.mark.parametrize("check", [t["name"] for t in __import__("bench.conformance", fromlist=["x"]).load_transcripts()
+                                   if not t["destructive"]])
+def test_conformance_read_only(compass_board, check: str) -> None:
+    """PROTOCOL.md's transcripts that leave the board as it was (compass-bench conformance, without --destructive)."""
+    from bench.conformance import load_transcripts, run_conformance
+    transcript = [t for t in load_transcripts() if t["name"] == check]
+    (result,) = run_conformance(compass_board, transcripts=transcript)
+    if result.result == "SKIPPED":
+        pytest.skip(result.seen)
+    assert result.result == "PASS", result.seen
+
+
+@pytest.mark.destructive
+@pytest.mark.parametrize("check", [t["name"] for t in __import__("bench.conformance", fromlist=["x"]).load_transcripts()
+                                   if t["destructive"]])
+def test_conformance_destructive(compass_board, check: str) -> None:
+    """The transcripts that write the calibration storage or RESET the board; its calibration is put back."""
+    from bench.conformance import load_transcripts, run_conformance
+    transcript = [t for t in load_transcripts() if t["name"] == check]
+    (result,) = run_conformance(compass_board, destructive=True, transcripts=transcript)
+    if result.result == "SKIPPED":
+        pytest.skip(result.seen)
+    assert result.result == "PASS", result.seen

@@ -1,0 +1,38 @@
+"""compass-bench conformance: check any board against PROTOCOL.md on the wire."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .context import EXIT_OK, emit, open_from_args
+
+EXIT_NONCONFORMING = 1
+
+
+def cmd_conformance(args: argparse.Namespace) -> int:
+    from ..conformance import run_conformance, table
+    with open_from_args(args) as board:
+        def note(result) -> None:
+            if not args.json and sys.stderr.isatty():
+                print(f"  {result.result:7s} {result.check}", file=sys.stderr)
+
+        results = run_conformance(board, destructive=args.destructive, progress=note)
+    failed = [r for r in results if r.result == "FAIL"]
+    if args.json:
+        for r in results:
+            print(json.dumps(r.as_dict()))
+    else:
+        emit(args, table(results), {})
+    return EXIT_NONCONFORMING if failed else EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add the conformance command to the parser."""
+    p = sub.add_parser("conformance", parents=[common],
+                       help="check the board against PROTOCOL.md (read-only unless --destructive); exit 1 on a FAIL")
+    p.add_argument("--destructive", action="store_true",
+                   help="also the checks that write and erase the calibration storage and RESET the board (the "
+                        "calibration it had is written back afterwards)")
+    p.set_defaults(func=cmd_conformance)

@@ -1,0 +1,537 @@
+"""Conformance: replay PROTOCOL.md's transcripts (firmware_protocol/vectors/transcripts.json) against a board.
+
+Each transcript is a sequence of requests and the replies the spec requires (written by hand from
+the text, §9.2). Over serial the requests go out as raw frames with the sequence numbers and
+versions the transcript names; over I2C they go through the register map (§7) as the host's
+RegisterTransport sends them, and the register-level steps poke registers directly. A check
+passes when every reply matches, "*" matching anything, "$name" standing for the board's own
+IDENTIFY figures. Read-only unless ``destructive``: calibration writes and RESET only then, and the
+board's calibration is put back afterwards.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import firmware_protocol
+from drivers import CompassBoard, CompassError, DeviceError
+from firmware_protocol import messages as m
+from firmware_protocol.framing import Frame, FrameDecoder, HeaderFlag, encode_frame
+
+TRANSCRIPTS = Path(firmware_protocol.__file__).with_name("vectors") / "transcripts.json"
+STEP_DEADLINE_S = 1.0  # a step's reply: §6's 20 ms + work + the host's slack, generously
+ATTEMPTS = 3  # a lost frame is resent with the same seq (the board's cache answers, §3.3)
+QUIET_S = 0.15  # how long "no reply" is listened for
+WILDCARD = "*"
+_VAR = re.compile(r"^\$([a-z_0-9]+)([+-]\d+)?$")
+FLAG_BITS = {"reset": HeaderFlag.RESET, "streaming": HeaderFlag.STREAMING, "cal_valid": HeaderFlag.CAL_VALID}
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    check: str
+    section: str
+    result: str  # PASS, FAIL or SKIPPED
+    seen: str
+
+    def as_dict(self) -> dict[str, str]:
+        return {"check": self.check, "section": self.section, "result": self.result, "seen": self.seen}
+
+
+class Mismatch(Exception):
+    """A reply differs from what the transcript requires."""
+
+
+def load_transcripts(path: Path = TRANSCRIPTS) -> list[dict[str, Any]]:
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    if doc.get("format") != 1:
+        raise ValueError(f"{path}: transcript format {doc.get('format')!r}, this tool reads 1")
+    return list(doc["transcripts"])
+
+
+# --- values: the board's figures, wildcards, comparison -----------------------------------------
+
+def board_variables(board: CompassBoard, link: str, version: int) -> dict[str, int]:
+    """What "$name" stands for on this board (PROTOCOL.md §9.2)."""
+    info = board.info
+    mask = sum(a.bit for a in info.axes)
+    unfitted = next((1 << i for i in range(3) if not mask & (1 << i)), 0)
+    features = int(info.accelerometer) | int(info.temperature) << 1 | int(info.calibration_storage) << 2
+    half = 1 << (info.dac_bits - 1)
+    out = {"max_averaging": info.max_averaging, "max_payload": info.max_payload, "cal_capacity": info.cal_capacity,
+           "axes_mask": mask, "unfitted_mask": unfitted, "features": features, "dac_half": half,
+           "dac_half_neg": -half, "version": version, "boot_counter": info.boot_counter,
+           "highest_version": info.protocol_version if link == "i2c" else version}
+    for size in (6, 10, 14, 18, 26):
+        out[f"spf_{size}"] = (info.max_payload - m.StreamData.HEAD.size) // size
+    return out
+
+
+def resolve(value: Any, variables: dict[str, int]) -> Any:
+    """Replace "$name[+-K]" by the board's figure, recursively; other values stay."""
+    if isinstance(value, dict):
+        return {k: resolve(v, variables) for k, v in value.items()}
+    if isinstance(value, list):
+        return [resolve(v, variables) for v in value]
+    if isinstance(value, str):
+        hex_var = value.endswith("_hex") and value.startswith("$")
+        match = _VAR.match(value[:-4] if hex_var else value)
+        if match and match.group(1) in variables:
+            number = variables[match.group(1)] + int(match.group(2) or 0)
+            return f"{number:02x}" if hex_var else number
+    return value
+
+
+def compare(expected: Any, actual: Any, where: str = "") -> None:
+    """Raise Mismatch naming the first field that differs; "*" matches anything."""
+    if isinstance(expected, str) and expected == WILDCARD:
+        return
+    if isinstance(expected, dict) and isinstance(actual, dict):
+        if set(expected) != set(actual):
+            raise Mismatch(f"{where or 'reply'} has fields {sorted(actual)}, expected {sorted(expected)}")
+        for key, value in expected.items():
+            compare(value, actual[key], f"{where}.{key}" if where else key)
+        return
+    if isinstance(expected, list) and isinstance(actual, list):
+        if len(expected) != len(actual):
+            raise Mismatch(f"{where}: {len(actual)} items, expected {len(expected)}")
+        for i, (e, a) in enumerate(zip(expected, actual)):
+            compare(e, a, f"{where}[{i}]")
+        return
+    if isinstance(expected, float) or isinstance(actual, float):
+        if float(expected) == float(actual):
+            return
+    elif expected == actual:
+        return
+    raise Mismatch(f"{where or 'reply'} = {actual!r}, expected {expected!r}")
+
+
+def _describe(message: dict[str, Any] | None) -> str:
+    if message is None:
+        return "no reply"
+    if message.get("type") == "ErrorReply":
+        try:
+            name = m.ErrorCode(message["code"]).name
+        except ValueError:
+            name = f"code {message['code']}"
+        return f"ERROR {name} (detail {message['detail']})"
+    return str(message.get("type"))
+
+
+# --- the wire: how a step reaches the board ------------------------------------------------------
+
+@dataclass
+class StreamLog:
+    """Stream frames received while a transcript's stream runs (with their frame seq on serial)."""
+
+    frames: list[tuple[int, m.StreamData]] = field(default_factory=list)
+    running: bool = False
+
+
+class SerialWire:
+    """Raw frames on the board's byte link: this transcript's seq and version, resent on loss."""
+
+    link_name = "serial"
+
+    def __init__(self, board: CompassBoard) -> None:
+        self.board = board
+        self.link = board.transport.link  # type: ignore[union-attr]
+        self.clock = board.clock
+        self.version = int(getattr(board.transport, "version", 1))
+        self.decoder = FrameDecoder()
+        self.base = random.randrange(0x10000)
+        self.counter = 1000
+        self.stream = StreamLog()
+
+    def _seq(self, step: dict[str, Any]) -> int:
+        if "seq" in step:
+            return (self.base + int(step["seq"])) & 0xFFFF
+        self.counter += 1
+        return (self.base + self.counter) & 0xFFFF
+
+    def _frames(self, timeout_s: float) -> list[Frame]:
+        """The non-stream frames of one read; every stream frame in it is kept, after a reply too."""
+        out = []
+        for item in self.decoder.feed(self.link.read(timeout_s)):
+            if not isinstance(item, Frame):
+                continue
+            if item.msg_type == m.MessageType.STREAM_DATA:
+                self._keep(item)
+                continue
+            out.append(item)
+        return out
+
+    def _keep(self, frame: Frame) -> None:
+        try:
+            data = m.decode_message(frame)
+        except m.MessageError:
+            return
+        if isinstance(data, m.StreamData):
+            self.stream.frames.append((frame.seq, data))
+
+    def exchange(self, msg_type: int, payload: bytes, step: dict[str, Any]) -> tuple[dict | None, int, int]:
+        """Send one request; (reply as a dict or None, header flags, header version)."""
+        seq = self._seq(step)
+        version = int(step.get("version", self.version))
+        wire = encode_frame(Frame(msg_type=msg_type, seq=seq, payload=payload, version=version))
+        wanted = {msg_type | m.RESPONSE_BIT, int(m.MessageType.ERROR)}
+        for _ in range(ATTEMPTS):
+            self.link.write(wire)
+            deadline = self.clock.monotonic() + STEP_DEADLINE_S
+            while self.clock.monotonic() < deadline:
+                for frame in self._frames(min(0.05, max(deadline - self.clock.monotonic(), 0.0))):
+                    if frame.seq == seq and frame.msg_type in wanted:
+                        return m.message_to_dict(m.decode_message(frame)), frame.flags, frame.version
+        return None, 0, 0
+
+    def silent(self, wire: bytes) -> str | None:
+        """Send bytes that must not be answered; what came back instead, or None."""
+        self.link.write(wire)
+        deadline = self.clock.monotonic() + QUIET_S
+        while self.clock.monotonic() < deadline:
+            for frame in self._frames(0.02):
+                return f"a frame of type 0x{frame.msg_type:02X} came back"
+        return None
+
+    def wait(self, seconds: float) -> None:
+        deadline = self.clock.monotonic() + seconds
+        while self.clock.monotonic() < deadline:
+            self._frames(min(0.02, max(deadline - self.clock.monotonic(), 0.0)))
+
+    def drain(self, samples: int) -> None:
+        """After STREAM_STOP: read on until every sample the reply counts has come (§4.10)."""
+        deadline = self.clock.monotonic() + 2.0
+        while self.clock.monotonic() < deadline and sum(d.sample_count for _, d in self.stream.frames) < samples:
+            self._frames(0.02)
+        self.wait(0.05)
+
+
+class I2CWire:
+    """The register map through the host's RegisterTransport, and raw register access."""
+
+    link_name = "i2c"
+
+    def __init__(self, board: CompassBoard) -> None:
+        self.board = board
+        self.transport = board.transport
+        self.link = board.transport.link  # type: ignore[union-attr]
+        self.clock = board.clock
+        self.version = board.info.protocol_version
+        self.stream = StreamLog()
+
+    def exchange(self, message: m.Message) -> tuple[dict | None, int, int]:
+        try:
+            reply = self.transport.request(message, idempotent=True, work_s=0.1).message
+            if isinstance(reply, m.ErrorReply) and reply.code == 0:  # the transport saw STATUS.RESET: once more
+                reply = self.transport.request(message, idempotent=True, work_s=0.1).message
+        except DeviceError as exc:
+            reply = m.ErrorReply(int(message.TYPE), exc.code, exc.detail)
+        except CompassError as exc:
+            raise Mismatch(f"{type(exc).__name__}: {exc}") from None
+        return m.message_to_dict(reply), self.transport.last_flags, self.version
+
+    def wait(self, seconds: float) -> None:
+        deadline = self.clock.monotonic() + seconds
+        while self.clock.monotonic() < deadline:
+            self.collect()
+            self.clock.sleep(min(0.01, max(deadline - self.clock.monotonic(), 0.0)))
+
+    def collect(self) -> None:
+        if self.stream.running or getattr(self.transport, "_stream", None) is not None:
+            for frame in self.transport.stream_frames(0.0):
+                self.stream.frames.append((len(self.stream.frames), frame))
+
+    def drain(self, samples: int) -> None:
+        deadline = self.clock.monotonic() + 2.0
+        while self.clock.monotonic() < deadline and sum(d.sample_count for _, d in self.stream.frames) < samples:
+            before = len(self.stream.frames)
+            for frame in self.transport.stream_frames(0.02):
+                self.stream.frames.append((len(self.stream.frames), frame))
+            if len(self.stream.frames) == before:
+                break
+
+
+# --- one transcript ------------------------------------------------------------------------------
+
+def _needs_met(needs: list[str], board: CompassBoard) -> str | None:
+    """None when the board has what the transcript needs, else why not."""
+    info = board.info
+    mask = sum(a.bit for a in info.axes)
+    have = {
+        "temperature_sensor": info.temperature, "no_temperature_sensor": not info.temperature,
+        "accelerometer": info.accelerometer, "no_accelerometer": not info.accelerometer,
+        "calibration_storage": info.calibration_storage, "no_calibration_storage": not info.calibration_storage,
+        "unfitted_axis": mask != 7, "no_z_axis": not mask & 4, "averaging_limit": info.max_averaging <= 1024,
+    }
+    for need in needs:
+        if not have.get(need, False):
+            return f"needs {need.replace('_', ' ')}"
+    return None
+
+
+class Replay:
+    """Runs transcripts on one board over one wire."""
+
+    def __init__(self, board: CompassBoard, wire: SerialWire | I2CWire) -> None:
+        self.board = board
+        self.wire = wire
+        self.link = wire.link_name
+        self.variables = board_variables(board, self.link, wire.version)
+        self.version_range: int | None = None
+        self.last_stop_sent = 0
+
+    # steps ---------------------------------------------------------------------------------------
+    def _message_step(self, step: dict[str, Any]) -> str:
+        send = resolve(step["send"], self.variables)
+        expect = resolve(step["expect"], self.variables)
+        if self.link == "i2c" and isinstance(expect, dict) and "expect_i2c" in step:
+            expect = {**expect, **resolve(step["expect_i2c"], self.variables)}
+        reply, flags, version = self._send(send, step)
+        self._check_version_range(expect, reply, version)
+        if expect is None:
+            if reply is not None:
+                raise Mismatch(f"expected no reply, got {_describe(reply)}")
+            return "no reply"
+        if reply is None:
+            raise Mismatch(f"{send.get('type', send.get('msg_type'))}: no reply within {STEP_DEADLINE_S} s "
+                           f"({ATTEMPTS} attempts)")
+        try:
+            compare(expect, reply)
+        except Mismatch as exc:
+            raise Mismatch(f"{send.get('type', 'request')}: {_describe(reply)}: {exc}") from None
+        self._check_flags(step.get("flags", {}), flags)
+        if "reply_version" in step and self.link == "serial":
+            want = resolve(step["reply_version"], self.variables)
+            if version != want:
+                raise Mismatch(f"reply written in version {version}, expected {want}")
+        self._track_stream(send, reply)
+        return _describe(reply)
+
+    def _send(self, send: dict[str, Any], step: dict[str, Any]) -> tuple[dict | None, int, int]:
+        if isinstance(self.wire, SerialWire):
+            if "msg_type" in send:
+                msg_type = int(send["msg_type"])
+            else:
+                msg_type = int(m.MESSAGE_CLASSES[send["type"]].TYPE)
+            payload = bytes.fromhex(step["payload"]) if "payload" in step else m.message_from_dict(send).pack()
+            return self.wire.exchange(msg_type, payload, step)
+        return self.wire.exchange(m.message_from_dict(send))
+
+    def _check_version_range(self, expect: Any, reply: dict | None, version: int) -> None:
+        """"$version_range": the board's (min | max << 8), the same every time, holding the version spoken."""
+        if not isinstance(expect, dict) or expect.get("detail") != "$version_range" or reply is None:
+            return
+        detail = int(reply.get("detail", 0))
+        low, high = detail & 0xFF, detail >> 8
+        if self.version_range is None:
+            if not low <= self.variables["version"] <= high or version != high:
+                raise Mismatch(f"UNSUPPORTED_VERSION says {low}..{high} (header version {version}), yet the board "
+                               f"speaks version {self.variables['version']}")
+            self.version_range = detail
+        expect["detail"] = self.version_range
+        self.variables["highest_version"] = high
+
+    def _check_flags(self, wanted: dict[str, int], flags: int) -> None:
+        for name, value in wanted.items():
+            if value == WILDCARD:
+                continue
+            have = int(bool(flags & FLAG_BITS[name]))
+            if have != value:
+                raise Mismatch(f"flag {name.upper()} is {have}, expected {value}")
+
+    def _track_stream(self, send: dict[str, Any], reply: dict[str, Any]) -> None:
+        if send.get("type") == "StreamStart" and reply.get("type") == "StreamStartReply":
+            self.wire.stream = StreamLog(running=True)
+        elif send.get("type") == "StreamStop" and reply.get("type") == "StreamStopReply":
+            if self.wire.stream.running:
+                self.last_stop_sent = int(reply["samples_sent"])
+                self.wire.drain(self.last_stop_sent)
+            self.wire.stream.running = False
+
+    def _stream_check(self, spec: dict[str, Any]) -> str:
+        frames = self.wire.stream.frames
+        total = sum(d.sample_count for _, d in frames)
+        if total != self.last_stop_sent:
+            raise Mismatch(f"{total} samples in {len(frames)} frames, the STREAM_STOP reply counts "
+                           f"{self.last_stop_sent} sent")
+        if total < spec.get("min_samples", 1):
+            raise Mismatch(f"only {total} samples arrived")
+        expected_counter = 0
+        for i, (seq, data) in enumerate(frames):
+            if data.first_counter != expected_counter:
+                raise Mismatch(f"frame {i} starts at sample {data.first_counter}, expected {expected_counter}")
+            if self.link == "serial" and seq != i:
+                raise Mismatch(f"frame {i} has seq {seq}: frame seq counts from 0 (§4.9)")
+            if data.axes_mask != spec["axes_mask"] or data.stream_flags != spec["stream_flags"]:
+                raise Mismatch(f"frame {i}: axes 0x{data.axes_mask:X} flags 0x{data.stream_flags:X}")
+            if len(data.data) != data.sample_count * spec["sample_size"] or data.dropped_total:
+                raise Mismatch(f"frame {i}: {len(data.data)} bytes for {data.sample_count} samples, "
+                               f"dropped {data.dropped_total}")
+            expected_counter += data.sample_count
+        return f"{total} samples in {len(frames)} frames, counters and seq consecutive from 0"
+
+    def _register_step(self, step: dict[str, Any]) -> str:
+        from drivers.i2c_link import I2CNackError
+        link = self.wire.link
+        if "reg_read" in step:
+            reg = int(step["reg_read"])
+            want = resolve(step["expect_data"], self.variables)
+            size = _register_size(reg)
+            try:
+                got = link.read(reg, size if size else 1).hex()
+            except (I2CNackError, KeyError, ValueError):
+                got = None
+            if got != want:
+                raise Mismatch(f"register 0x{reg:02X} reads {got or 'NACK'}, expected {want or 'NACK'}")
+            return f"0x{reg:02X}: {got or 'NACK'}"
+        reg = int(step["reg_write"])
+        try:
+            link.write(reg, bytes.fromhex(step["data"]), retry=False)
+            acked = True
+        except I2CNackError:
+            acked = False
+        if acked != step["expect_ack"]:
+            raise Mismatch(f"write of 0x{reg:02X} {'ACKed' if acked else 'NACKed'}")
+        return f"0x{reg:02X} {'ACK' if acked else 'NACK'}"
+
+    def _status_step(self, wanted: dict[str, int]) -> str:
+        from firmware_protocol.registers import Reg, Status
+        status = self.wire.link.read(Reg.STATUS)[0]
+        bits = {"streaming": Status.STREAMING, "error": Status.ERROR, "reset": Status.RESET, "busy": Status.BUSY}
+        for name, value in wanted.items():
+            if int(bool(status & bits[name])) != value:
+                raise Mismatch(f"STATUS 0x{status:02X}: {name.upper()} is not {value}")
+        return f"STATUS 0x{status:02X}"
+
+    def _wait_boot(self) -> str:
+        deadline = self.board.clock.monotonic() + max(self.board.reset_wait_s, 2.0)
+        while self.board.clock.monotonic() < deadline:
+            try:
+                reply, _, _ = self._send({"type": "GetState"}, {})
+            except Mismatch:
+                reply = None
+            if reply is not None:
+                return "the board answers again"
+        raise Mismatch("the board did not answer within the boot time after RESET")
+
+    def run_step(self, step: dict[str, Any]) -> str:
+        if self.link not in step.get("links", [self.link]):
+            return "not on this link"
+        if "wait_ms" in step:
+            self.wire.wait(step["wait_ms"] / 1000.0)
+            return f"waited {step['wait_ms']} ms"
+        if "stream_check" in step:
+            return self._stream_check(step["stream_check"])
+        if "wait_boot" in step:
+            return self._wait_boot()
+        if "raw" in step:
+            assert isinstance(self.wire, SerialWire)
+            got = self.wire.silent(bytes.fromhex(step["raw"]))
+            if got:
+                raise Mismatch(f"a damaged frame was answered: {got}")
+            return "not answered"
+        if "reg_read" in step or "reg_write" in step:
+            return self._register_step(step)
+        if "status" in step:
+            return self._status_step(step["status"])
+        return self._message_step(step)
+
+    def prologue(self) -> None:
+        """The state every transcript starts from: no stream, DAC codes 0, polarity SET."""
+        self._send({"type": "StreamStop"}, {})
+        self.wire.stream = StreamLog()
+        self.wire.wait(0.05)
+        for axis in self.board.info.axes:
+            self._send({"type": "SetCompensation", "axis": axis.value, "dac_code": 0}, {})
+        self._send({"type": "Flip", "polarity": 1}, {})
+
+    def run(self, transcript: dict[str, Any]) -> CheckResult:
+        name, section = transcript["name"], "§" + transcript["section"]
+        self.prologue()
+        seen = ""
+        for i, step in enumerate(transcript["steps"], 1):
+            try:
+                seen = self.run_step(step)
+            except Mismatch as exc:
+                return CheckResult(name, section, "FAIL", f"step {i}: {exc}")
+        return CheckResult(name, section, "PASS", f"{len(transcript['steps'])} steps; last: {seen}")
+
+
+def _register_size(reg: int) -> int:
+    from firmware_protocol import registers as r
+    try:
+        return r.REGISTER_SIZES[r.Reg(reg)]
+    except ValueError:
+        return 0
+
+
+def wire_for(board: CompassBoard) -> SerialWire | I2CWire:
+    from drivers.register_transport import RegisterTransport
+    return I2CWire(board) if isinstance(board.transport, RegisterTransport) else SerialWire(board)
+
+
+def run_conformance(board: CompassBoard, *, destructive: bool = False, transcripts: list[dict] | None = None,
+                    progress: Callable[[CheckResult], None] | None = None) -> list[CheckResult]:
+    """Every transcript for this board's link: PASS, FAIL or SKIPPED (with why), in order."""
+    wire = wire_for(board)
+    replay = Replay(board, wire)
+    saved = _save_calibration(board) if destructive else None
+    results: list[CheckResult] = []
+    try:
+        for transcript in transcripts if transcripts is not None else load_transcripts():
+            result = _one(replay, transcript, destructive)
+            results.append(result)
+            if progress:
+                progress(result)
+    finally:
+        _leave_clean(board, replay, saved)
+    return results
+
+
+def _one(replay: Replay, transcript: dict[str, Any], destructive: bool) -> CheckResult:
+    name, section = transcript["name"], "§" + transcript["section"]
+    if replay.link not in transcript["links"]:
+        return CheckResult(name, section, "SKIPPED", f"{' and '.join(transcript['links'])} only")
+    if transcript.get("destructive") and not destructive:
+        return CheckResult(name, section, "SKIPPED", "changes the board (calibration or reset): --destructive")
+    why = _needs_met(transcript.get("needs", []), replay.board)
+    if why:
+        return CheckResult(name, section, "SKIPPED", why)
+    try:
+        return replay.run(transcript)
+    except (Mismatch, CompassError, m.MessageError) as exc:
+        return CheckResult(name, section, "FAIL", f"{type(exc).__name__}: {exc}")
+
+
+def _save_calibration(board: CompassBoard) -> tuple[int, bytes] | None:
+    if not board.info.calibration_storage:
+        return None
+    return board.cal_read()
+
+
+def _leave_clean(board: CompassBoard, replay: Replay, saved: tuple[int, bytes] | None) -> None:
+    """No stream, DAC 0, the calibration the board had (after a destructive run)."""
+    try:
+        replay.prologue()
+        board.identify()
+        if saved is not None:
+            board.cal_write(saved[1], saved[0])
+    except CompassError:
+        pass
+
+
+def table(results: list[CheckResult]) -> str:
+    width = max([len(r.check) for r in results] + [5])
+    lines = [f"{'check':{width}s}  {'section':14s}  {'result':7s}  seen"]
+    lines += [f"{r.check:{width}s}  {r.section:14s}  {r.result:7s}  {r.seen}" for r in results]
+    passed = sum(r.result == "PASS" for r in results)
+    failed = sum(r.result == "FAIL" for r in results)
+    skipped = sum(r.result == "SKIPPED" for r in results)
+    lines.append(f"{passed} passed, {failed} failed, {skipped} skipped")
+    return "\n".join(lines)

@@ -1,0 +1,122 @@
+"""Conformance transcripts (PROTOCOL.md §9.2): sound against the codec, passed by the simulator on both links,
+by a minimal board and a board without storage, and able to catch a drifted board."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bench.cli import main
+from bench.conformance import load_transcripts, resolve, run_conformance
+from firmware_protocol import messages as m
+from tests.conftest import open_sim
+
+MINIMAL = "temperature_sensor=false&max_payload=256&max_averaging=8&reply_overtakes_stream=true&boot_ms=1500"
+SAMPLE_VARIABLES = {"max_averaging": 8, "max_payload": 256, "cal_capacity": 1008, "axes_mask": 3, "unfitted_mask": 4,
+                    "features": 4, "dac_half": 32768, "dac_half_neg": -32768, "version": 2, "boot_counter": 1,
+                    "highest_version": 2, "spf_6": 40, "spf_10": 24, "spf_14": 17, "spf_18": 13, "spf_26": 9}
+
+
+def _messages(value):
+    if isinstance(value, dict):
+        if "type" in value and value["type"] in m.MESSAGE_CLASSES:
+            yield value
+        for v in value.values():
+            yield from _messages(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from _messages(v)
+
+
+def _concrete(message: dict) -> dict:
+    """A wildcard replaced by a value of the field's kind, so the pure codec can build the message."""
+    out = {}
+    for key, value in message.items():
+        if value == "*":
+            value = "" if key in ("data", "serial_number") else ([] if key in ("sums", "samples") else 1)
+        elif isinstance(value, list):
+            value = [_concrete(v) if isinstance(v, dict) else v for v in value]
+        out[key] = value
+    return out
+
+
+def test_every_message_in_the_transcripts_is_one_the_codec_can_encode() -> None:
+    transcripts = load_transcripts()
+    assert len(transcripts) >= 30
+    names = set()
+    for t in transcripts:
+        assert {"name", "section", "links", "destructive", "needs", "steps"} <= set(t)
+        names.add(t["name"])
+        steps = resolve(t["steps"], SAMPLE_VARIABLES)
+        parts = [s["send"] for s in steps if "send" in s and "payload" not in s] + [s.get("expect") for s in steps]
+        for message in _messages(parts):
+            if message["type"] in ("ErrorReply",) and message.get("detail") == "$version_range":
+                message = {**message, "detail": 0x0201}
+            encoded = m.message_from_dict(_concrete(message))
+            if message["type"] not in ("RunSequenceReply", "ReadRawReply"):  # those need their masks to pack
+                assert m.message_from_dict(m.message_to_dict(encoded)) == encoded
+    assert len(names) == len(transcripts)  # names are unique: they are the conformance command's check names
+
+
+def test_every_error_code_a_host_can_provoke_is_asserted() -> None:
+    codes = set()
+    for t in load_transcripts():
+        for message in _messages(t["steps"]):
+            if message["type"] == "ErrorReply":
+                codes.add(message["code"])
+    # BUSY (5) needs a slow memory and STORAGE_ERROR (8) a failing one: no transcript can provoke them on demand
+    assert codes == set(range(1, 13)) - {5, 8}
+
+
+@pytest.mark.parametrize("link", ["serial", "i2c"])
+@pytest.mark.parametrize("query", ["profile=typical", "profile=ideal&axes=xyz&accelerometer=true", MINIMAL,
+                                   "calibration_storage=false"])
+def test_the_simulator_passes_every_transcript(link: str, query: str) -> None:
+    if link == "i2c":
+        query = query.replace("&reply_overtakes_stream=true", "")
+    board, _ = open_sim(f"mock://?{query}", link=link)
+    with board:
+        results = run_conformance(board, destructive=True)
+    failed = [r for r in results if r.result == "FAIL"]
+    assert not failed, failed
+    assert sum(r.result == "PASS" for r in results) >= (15 if link == "i2c" else 22)
+
+
+def test_a_board_that_drifted_from_the_spec_fails_its_checks(monkeypatch) -> None:
+    from mocks.firmware import BoardError, SimulatedBoard
+
+    def stream_start_restarts(self, req):  # the old behaviour: STREAM_START while streaming was served
+        self.stream = None
+        return original(self, req)
+
+    original = SimulatedBoard._on_stream_start
+    monkeypatch.setattr(SimulatedBoard, "_on_stream_start", stream_start_restarts)
+    monkeypatch.setattr(SimulatedBoard, "_on_read_temperature",
+                        lambda self, req: (_ for _ in ()).throw(BoardError(m.ErrorCode.BUSY)))
+    board, _ = open_sim("mock://?profile=typical")
+    with board:
+        results = {r.check: r for r in run_conformance(board)}
+    assert results["stream_runs_and_stops"].result == "FAIL"
+    seen = results["stream_runs_and_stops"].seen
+    assert "STREAMING" in seen or "StreamStart" in seen
+    assert results["read_temperature"].result == "FAIL"
+    assert results["identify"].result == "PASS"
+
+
+def test_conformance_command_table_json_and_exit_code(capsys) -> None:
+    assert main(["conformance", "--port", "mock://?profile=ideal"]) == 0
+    out = capsys.readouterr().out
+    assert "calibration_storage" in out and "SKIPPED" in out and "--destructive" in out
+    assert main(["conformance", "--port", "mock-i2c://?profile=ideal", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert rows and all(set(r) == {"check", "section", "result", "seen"} for r in rows)
+    assert {r["result"] for r in rows} <= {"PASS", "SKIPPED"}
+
+
+def test_conformance_command_exits_1_on_a_failing_board(monkeypatch, capsys) -> None:
+    from mocks.firmware import SimulatedBoard
+    monkeypatch.setattr(SimulatedBoard, "_on_get_state", lambda self, req: (m.GetStateReply(9, 0, 0, 0, 0), 0.0))
+    assert main(["conformance", "--port", "mock://?profile=ideal", "--json"]) == 1
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert any(r["result"] == "FAIL" and "polarity" in r["seen"] for r in rows)
