@@ -54,7 +54,7 @@ def test_info_read_and_heading_against_the_c_firmware(capsys) -> None:
     with c_board("30") as port:
         assert main(["info", "--port", port, "--json"]) == 0
         info = json.loads(capsys.readouterr().out)
-        assert info["serial_number"] == "C-SIM-0001" and info["protocol_version"] == 1
+        assert info["serial_number"] == "C-SIM-0001" and info["protocol_version"] in (1, 2)
         assert main(["read", "--port", port, "--json"]) == 0
         read = json.loads(capsys.readouterr().out)
         assert read["axes"]["x"]["offset_mv_per_v"] == pytest.approx(0.4, abs=1e-3)

@@ -274,15 +274,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("read", parents=[common], help="read raw levels, offset cancelled by flipping")
-<<<<<<< HEAD
-    p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level (default 16)")
-    p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in (open loop)")
-    add_open_loop_flag(p)
-=======
     p.add_argument("--averaging", type=int, default=None,
                    help="conversions averaged per level (default 16, or the board's max_averaging if less)")
-    p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in")
->>>>>>> d4be66e (Conformance: transcripts from PROTOCOL.md replayed by compass-bench conformance; a host that reads the board it has; a minimal board in the simulator)
+    p.add_argument("--no-flip", action="store_true", help="one polarity only: the bridge offset stays in (open loop)")
+    add_open_loop_flag(p)
     p.set_defaults(func=cmd_read)
 
     p = sub.add_parser("heading", parents=[common], help="live heading (or --count N readings)")
