@@ -26,6 +26,12 @@ class MockConfig(TypedDict):
     flip_coil: str  # flip coil state: ok or dead (a flip pulse does nothing)
     conversion_time_us: int  # ADC conversion time
     flip_settle_us: int  # settling time after a flip pulse
+    temperature_sensor: bool  # a temperature sensor is fitted (false: READ_TEMPERATURE is NOT_FITTED, stream samples ca
+    calibration_storage: bool  # calibration storage is fitted (false: every CAL_ request is NOT_FITTED, cal_capacity 0)
+    max_payload: int  # largest payload the board sends or accepts; below 1024 the board speaks protocol version 2 only
+    max_averaging: int  # averaging limit the board advertises (0: the most its ADC allows, min(65535, 2^(32-adc_bits)))
+    boot_ms: float  # deaf time after power-up and after RESET: bytes sent meanwhile are lost
+    reply_overtakes_stream: bool  # a reply goes out before stream frames still waiting in the transmit buffer (a priori
     sensitivity_mv_per_v_per_ka_per_m: float  # nominal bridge sensitivity at 25 degC
     sensitivity_tempco_pct_per_k: float  # bridge sensitivity temperature coefficient, nominal (the note's -0.31 %/K); e
     linear_range_a_per_m: float  # field magnitude up to which the bridge is linear
