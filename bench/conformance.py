@@ -28,6 +28,8 @@ TRANSCRIPTS = Path(firmware_protocol.__file__).with_name("vectors") / "transcrip
 STEP_DEADLINE_S = 1.0  # a step's reply: §6's 20 ms + work + the host's slack, generously
 ATTEMPTS = 3  # a lost frame is resent with the same seq (the board's cache answers, §3.3)
 QUIET_S = 0.15  # how long "no reply" is listened for
+BUSY_POLL_S = 0.002  # §4.20: a BUSY request is resent unchanged after at least 1 ms ...
+BUSY_LIMIT_S = 2.0  # ... for up to 2 s
 WILDCARD = "*"
 _VAR = re.compile(r"^\$([a-z_0-9]+)([+-]\d+)?$")
 FLAG_BITS = {"reset": HeaderFlag.RESET, "streaming": HeaderFlag.STREAMING, "cal_valid": HeaderFlag.CAL_VALID}
@@ -180,15 +182,31 @@ class SerialWire:
         seq = self._seq(step)
         version = int(step.get("version", self.version))
         wire = encode_frame(Frame(msg_type=msg_type, seq=seq, payload=payload, version=version))
-        wanted = {msg_type | m.RESPONSE_BIT, int(m.MessageType.ERROR)}
-        for _ in range(ATTEMPTS):
-            self.link.write(wire)
-            deadline = self.clock.monotonic() + STEP_DEADLINE_S
-            while self.clock.monotonic() < deadline:
-                for frame in self._frames(min(0.05, max(deadline - self.clock.monotonic(), 0.0))):
-                    if frame.seq == seq and frame.msg_type in wanted:
-                        return m.message_to_dict(m.decode_message(frame)), frame.flags, frame.version
+        busy_until = self.clock.monotonic() + BUSY_LIMIT_S
+        attempt = 0
+        while attempt < ATTEMPTS:
+            attempt += 1
+            frame = self._attempt(wire, seq, msg_type)
+            if frame is None:
+                continue
+            reply = m.message_to_dict(m.decode_message(frame))
+            if reply.get("code") == m.ErrorCode.BUSY and reply["type"] == "ErrorReply" and \
+                    self.clock.monotonic() < busy_until:
+                self.clock.sleep(BUSY_POLL_S)  # §4.20: not executed, not cached; the same request again
+                attempt = 0
+                continue
+            return reply, frame.flags, frame.version
         return None, 0, 0
+
+    def _attempt(self, wire: bytes, seq: int, msg_type: int) -> Frame | None:
+        wanted = {msg_type | m.RESPONSE_BIT, int(m.MessageType.ERROR)}
+        self.link.write(wire)
+        deadline = self.clock.monotonic() + STEP_DEADLINE_S
+        while self.clock.monotonic() < deadline:
+            for frame in self._frames(min(0.05, max(deadline - self.clock.monotonic(), 0.0))):
+                if frame.seq == seq and frame.msg_type in wanted:
+                    return frame
+        return None
 
     def silent(self, wire: bytes) -> str | None:
         """Send bytes that must not be answered; what came back instead, or None."""

@@ -75,10 +75,12 @@ def test_stream_counter_is_continuous(compass_board) -> None:
     compass_board.start_stream(flip=True, period_us=2000)
     compass_board.clock.sleep(0.3)
     result = compass_board.read_stream_batch(0.2)
-    compass_board.stop_stream()
+    _, dropped = compass_board.stop_stream()
     counters = np.concatenate([b.counter for b in result.batches]) if result.batches else np.array([])
     assert len(counters) > 10
-    assert np.all(np.diff(counters.astype(np.int64)) == 1)
+    steps = np.diff(counters.astype(np.int64))
+    assert np.all(steps >= 1)  # in order, never repeated
+    assert (steps - 1).sum() <= dropped  # a gap is only ever a drop the board counted (a slow line, §4.9)
 
 
 @pytest.mark.destructive
