@@ -22,6 +22,7 @@ whole lines at least once a second and is renamed to ``FILE`` at the end.
 from __future__ import annotations
 
 import errno
+import glob
 import os
 import stat
 import tempfile
@@ -206,7 +207,28 @@ def write_atomic(path: str | os.PathLike[str], data: str | bytes, flag: str = ""
             raise _io_error(label, exc) from None
         raise
     _fsync_dir(target.parent)
+    _remove_stale_temporaries(target)
     return target
+
+
+STALE_TEMPORARY_S = 600.0  # a temporary file of ours this old was left by a killed writer
+
+
+def _remove_stale_temporaries(target: Path) -> None:
+    """Temporary files a killed writer of this same file left behind (``.NAME.*.tmp``, old enough
+    that no live writer can own them) go once the file has been written whole."""
+    now = time.time()
+    try:
+        candidates = list(target.parent.glob(f".{glob.escape(target.name)}.*.tmp"))
+    except OSError:
+        return
+    for path in candidates:
+        try:
+            st = os.lstat(path)
+            if stat.S_ISREG(st.st_mode) and now - st.st_mtime > STALE_TEMPORARY_S:
+                os.unlink(path)
+        except OSError:
+            pass
 
 
 def _fsync_dir(folder: Path) -> None:

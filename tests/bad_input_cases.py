@@ -283,13 +283,16 @@ def _ports(name: str, tmp: Path) -> Case:
     if name == "port: a GRBL stage that does not exist":
         return (["calibrate", "--port", "mock://", "--stage", "grbl:/dev/nope", "--db", f"sqlite:///{tmp / 'r.sqlite'}",
                  "--out", str(tmp / "rep")], _absent(tmp / "rep"))
+    if name == "port: a characterisation over I2C (legal: it ends)":
+        return ["characterise", "--port", "mock-i2c://", "--out", str(tmp / "ch")], None
     assert name == "port: a stream over I2C (legal: it ends)", name
     return ["stream", "--port", "mock-i2c://", "--seconds", "0.5"], None
 
 
 def case(name: str, tmp: Path, monkeypatch: Any) -> Case | None:
     group = name.split(":")[0]
-    if name in ("port: a GRBL stage that does not exist", "port: a stream over I2C (legal: it ends)"):
+    if name in ("port: a GRBL stage that does not exist", "port: a stream over I2C (legal: it ends)",
+                "port: a characterisation over I2C (legal: it ends)"):
         return _ports(name, tmp)
     if name == "invocation: python -m bench.cli, a usage error":
         return _as_module("bench.cli", ["capture", "--port", "mock://", "--csv", "x.csv"], tmp), _absent(tmp / "x.csv")

@@ -153,3 +153,19 @@ def test_a_command_writes_through_a_link_only_when_it_succeeds(tmp_path, capsys)
     assert '"model"' in target.read_text()
     assert sorted(p.name for p in target.parent.iterdir()) == ["cal.json"]
     capsys.readouterr()
+
+
+def test_a_whole_write_removes_what_a_killed_writer_of_the_same_file_left(tmp_path) -> None:
+    import time
+    stale = tmp_path / ".cal.json.abc123.tmp"
+    stale.write_text("half")
+    old = time.time() - 3600
+    os.utime(stale, (old, old))
+    fresh = tmp_path / ".cal.json.def456.tmp"  # may belong to a writer still at work: kept
+    fresh.write_text("in progress")
+    other = tmp_path / ".other.json.abc123.tmp"
+    other.write_text("x")
+    os.utime(other, (old, old))
+    write_atomic(tmp_path / "cal.json", "{}\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".cal.json.def456.tmp", ".other.json.abc123.tmp",
+                                                          "cal.json"]
