@@ -335,6 +335,19 @@ class GrblStage:
             detail = "reset sent (Ctrl-X) so the controller answers again; it stays in Alarm until unlocked"
         raise GrblAlarm(code, self.port, command, detail)
 
+    def _drain(self, command: str) -> None:
+        """Account for every whole line already received, without waiting."""
+        try:
+            waiting = self.serial.in_waiting
+            if waiting:
+                self._buffer += self.serial.read(waiting)
+        except (serial.SerialException, OSError) as exc:
+            raise GrblPortError(f"grbl: read failed: {exc}", port=self.port, command=command) from None
+        while b"\n" in self._buffer:
+            line, _, rest = bytes(self._buffer).partition(b"\n")
+            self._buffer[:] = rest
+            self._dispatch(line.decode("ascii", "replace").strip(), command)
+
     def _pump(self, until: Callable[[], bool], timeout_s: float, command: str) -> bool:
         """Dispatch lines until ``until()`` holds (True) or the timeout passes (False)."""
         deadline = self.clock.monotonic() + timeout_s
@@ -565,7 +578,12 @@ class GrblStage:
         target = float(heading_deg)
         gcode = f"G21 G90 G53 G0 {self.axis}{target:.4f}"
         start = self.position_deg if self.position_deg is not None else target
-        self.command(gcode)
+        self._drain(gcode)  # a banner or an alarm that came while we were not listening: before moving
+        try:
+            self.command(gcode)
+        except GrblReset:
+            self.stop()  # a controller that rebooted may run this very line from its new zero
+            raise
         limit = self.move_timeout_s(target - start)
         t_ok = self.clock.monotonic()
         deadline = t_ok + limit

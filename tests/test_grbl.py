@@ -376,7 +376,7 @@ def test_simulator_process_grbl_resets_on_open_and_takes_control_commands() -> N
     with mock_process("--pty", "--grbl", "--grbl-fast", "--grbl-reset-on-open", "mock://?profile=ideal",
                       count=3) as lines:
         control, grbl = lines[1].split(" ", 1)[1], lines[2].split(" ", 1)[1]
-        stage = GrblStage(grbl)
+        stage = GrblStage(grbl, reply_timeout_s=5.0)  # generous: the simulator shares a loaded machine
         try:
             state = json.loads(_control(control, "grbl state")[3:])
             assert state["power_cycles"] == 1 and state["state"] == "Idle"
@@ -656,6 +656,18 @@ def test_a_banner_after_connect_is_a_reset() -> None:
     rig.grbl.soft_reset()
     with pytest.raises(GrblReset, match="position is lost"):
         stage.move_to(10.0)
+
+
+def test_a_reboot_between_moves_is_caught_before_the_next_move_runs() -> None:
+    rig = make_rig()
+    stage = rig.stage()
+    stage.move_to(90.0)
+    rig.grbl.power_cycle()
+    rig.clock.sleep(5)  # booted: it would run the next G0 from its new zero
+    with pytest.raises(GrblReset):
+        stage.move_to(100.0)
+    assert not any(b"X100" in data for _, data in rig.written)  # never sent
+    assert rig.grbl.physical_deg() == pytest.approx(90.0)
 
 
 def test_alarm_mid_move_is_named() -> None:
