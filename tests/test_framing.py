@@ -66,6 +66,7 @@ def test_corrupted_bytes_never_yield_a_wrong_frame() -> None:
 def test_oversized_run_is_dropped_and_memory_stays_bounded() -> None:
     decoder = FrameDecoder()
     run = b"\x55" * 1000
+    tracing_already = tracemalloc.is_tracing()  # e.g. PYTHONTRACEMALLOC: measure, and leave it as it was
     tracemalloc.start()
     try:
         before, _ = tracemalloc.get_traced_memory()
@@ -76,7 +77,8 @@ def test_oversized_run_is_dropped_and_memory_stays_bounded() -> None:
             # 50 kB fed: what the decoder keeps is one frame's worth at most (plus allocator slack)
             assert held - before <= MAX_ENCODED_FRAME + 2048, f"{held - before} bytes held after {k} kB"
     finally:
-        tracemalloc.stop()
+        if not tracing_already:
+            tracemalloc.stop()
     out = decoder.feed(b"\x00" + _frames(1)[0])
     assert isinstance(out[0], FrameError) and out[0].kind == FrameErrorKind.OVERSIZE
     assert out[0].length == 50 * 1000  # reported once, with the whole run
