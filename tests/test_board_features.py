@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from drivers import CompassError, DeviceError
@@ -19,11 +21,14 @@ def test_stream_delivers_consecutive_samples_with_their_counter(clock, link) -> 
     frames = board.stream_frames(timeout_s=0.1)
     sent, dropped = board.stop_stream()
     frames += board.stream_frames(timeout_s=0.0)
+    # ideal board at heading 10: Hx = 48 A/m cos 67 deg cos 10 deg = 18.47 A/m, at 32768 codes per A/m
+    # (tests/test_oracle.py: 24 bits, gain 100, 16 (mV/V)/(kA/m) at 5 V)
+    x_code = 48.0 * math.cos(math.radians(67.0)) * math.cos(math.radians(10.0)) * 32768.0
     counters = []
     for frame in frames:
         counters += range(frame.first_counter, frame.first_counter + frame.sample_count)
         for levels, centi_c in frame.samples():
-            assert levels[0] == -levels[1] and levels[0] > 0  # x: SET and RESET levels, offset-free board
+            assert levels[0] == -levels[1] == pytest.approx(x_code, abs=1.0)  # x: SET and RESET, no offset
             assert centi_c == 2500
     assert counters == list(range(len(counters)))
     assert len(counters) == sent == pytest.approx(500, abs=2) and dropped == 0
