@@ -132,10 +132,6 @@ def test_reset_reboots_the_part_and_keeps_the_flash(qemu: Qemu) -> None:
 
 def test_conformance_checks_pass(qemu: Qemu) -> None:
     """``compass-bench conformance`` (issue 17), the calibration and RESET checks included."""
-    try:
-        import bench.conformance  # noqa: F401
-    except ImportError:
-        pytest.skip("compass-bench conformance is not in this tree yet (issue 17)")
     result = subprocess.run([sys.executable, "-m", "bench.cli", "conformance", "--port", qemu.port, "--destructive",
                              "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     checks = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]

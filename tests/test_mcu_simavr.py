@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import firmware_protocol
 from drivers.board import open_board
 from tests.mcu_harness import ROOT, Simavr, build, need, sizes, symbol_sizes
 
@@ -32,9 +31,6 @@ def firmware(tmp_path_factory: pytest.TempPathFactory):
                                                                                   "avr-libc")):
         if not Path(header).exists():
             need((header, package))  # reports the package as missing
-    if 2 not in getattr(firmware_protocol, "PROTOCOL_VERSIONS", (1,)):
-        pytest.skip("the host does not speak protocol version 2 yet, which a board with max_payload 140 needs "
-                    "(PROTOCOL.md §2.4; issue 17)")
     return build("atmega328p", tmp_path_factory.mktemp("atmega328p"))
 
 
@@ -92,10 +88,6 @@ def test_stream_every_sample_sent_or_counted(avr: Simavr) -> None:
 
 def test_conformance_checks_pass(avr: Simavr) -> None:
     """``compass-bench conformance`` (issue 17), the calibration and RESET checks included."""
-    try:
-        import bench.conformance  # noqa: F401
-    except ImportError:
-        pytest.skip("compass-bench conformance is not in this tree yet (issue 17)")
     result = subprocess.run([sys.executable, "-m", "bench.cli", "conformance", "--port", avr.port, "--destructive",
                              "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     checks = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
