@@ -10,6 +10,7 @@ import math
 import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -88,30 +89,87 @@ class FieldReading:
         return bool(self.clipped or self.upset)
 
 
-_LAST_OFFSET: weakref.WeakKeyDictionary[CompassBoard, dict] = weakref.WeakKeyDictionary()
-UPSET_MIN_CODES = 50.0
-UPSET_SIGNAL_FRACTION = 0.25
+_LAST_OFFSET: weakref.WeakKeyDictionary[CompassBoard, dict[Axis, tuple[float, float]]] = weakref.WeakKeyDictionary()
+UPSET_MIN_A_PER_M = 0.08  # an offset jump this large (or more) is an upset: 0.25 deg of heading in 19 A/m
+UPSET_MIN_CODES = 3.0  # and at least a few ADC codes, above quantisation
+UPSET_SIGNAL_FRACTION = 0.01  # flip asymmetry moves the flipped mean by a little of the signal
+UPSET_REMEASURES = 2  # a suspect pair is flipped and measured again this many times before it is flagged
 
 
-def _upset_axes(board: CompassBoard, axes: tuple[Axis, ...], signal: np.ndarray, offset: np.ndarray
-                ) -> tuple[Axis, ...]:
-    """Axes whose flip offset Vo jumped since the last reading.
+def _offset_jumped(offset: float, signal: float, ref_offset: float, ref_signal: float, min_codes: float) -> bool:
+    """Vo drifts slowly (µV/V per kelvin); a sensor that flipped unprompted between the SET and the
+    RESET sample reads the same polarity twice, and Vo jumps by about the signal."""
+    threshold = max(min_codes, UPSET_SIGNAL_FRACTION * max(abs(ref_signal), abs(signal)))
+    return abs(offset - ref_offset) > threshold
 
-    Vo drifts slowly (µV/V per kelvin); a sensor that flips unprompted between the SET and
-    the RESET sample makes both read the same polarity, and Vo jumps by about the signal.
+
+def _min_jump_codes(board: CompassBoard) -> float:
+    return max(UPSET_MIN_CODES, UPSET_MIN_A_PER_M * codes_per_a_per_m_nominal(board.info))
+
+
+def _suspect_axes(board: CompassBoard, axes: tuple[Axis, ...], signal: np.ndarray, offset: np.ndarray
+                  ) -> tuple[Axis, ...]:
+    """Axes whose flip offset disagrees with the trusted one of this board (none yet: none)."""
+    last = _LAST_OFFSET.get(board, {})
+    return tuple(a for i, a in enumerate(axes) if a in last and
+                 _offset_jumped(float(offset[i]), float(signal[i]), *last[a], _min_jump_codes(board)))
+
+
+def _flipped_pair(board: CompassBoard, axes: Iterable[Axis] | None, averaging: int
+                  ) -> tuple[Any, np.ndarray, np.ndarray]:
+    r = board.read_flipped(axes, averaging=averaging)
+    signal, offset = flip_signal(r.set_code, r.reset_code)
+    return r, np.asarray(signal, dtype=float), np.asarray(offset, dtype=float)
+
+
+def _trusted_pair(board: CompassBoard, axes: Iterable[Axis] | None, averaging: int
+                  ) -> tuple[Any, np.ndarray, np.ndarray, tuple[Axis, ...]]:
+    """A flip pair checked against the sensor's physics, from the first reading on.
+
+    With a trusted offset for the board, a pair whose offset jumped is flipped and measured again
+    (up to UPSET_REMEASURES times) and flagged only if it stays suspect. Without one (the first
+    reading of a process), a second pair is taken: two pairs that agree become the reference; two
+    that disagree are settled by a third (the two that agree win; no two agreeing: flagged).
     """
     last = _LAST_OFFSET.setdefault(board, {})
-    out = []
-    for i, axis in enumerate(axes):
-        previous = last.get(axis)
-        if previous is not None:
-            prev_offset, prev_signal = previous
-            threshold = max(UPSET_MIN_CODES, UPSET_SIGNAL_FRACTION * abs(prev_signal))
-            if abs(offset[i] - prev_offset) > threshold:
-                out.append(axis)
-                continue  # keep the trusted reference
-        last[axis] = (float(offset[i]), float(signal[i]))
-    return tuple(out)
+    r, signal, offset = _flipped_pair(board, axes, averaging)
+    fresh = [a for a in r.axes if a not in last]
+    if fresh:
+        pairs = [(r, signal, offset)]
+        pairs.append(_flipped_pair(board, axes, averaging))
+        agree = _agreeing(r.axes, fresh, pairs, _min_jump_codes(board))
+        if agree is None:
+            pairs.append(_flipped_pair(board, axes, averaging))
+            agree = _agreeing(r.axes, fresh, pairs, _min_jump_codes(board))
+        if agree is not None:
+            r, signal, offset = pairs[agree]
+            for i, a in enumerate(r.axes):
+                if a in fresh:
+                    last[a] = (float(offset[i]), float(signal[i]))
+        else:
+            return r, signal, offset, tuple(fresh)
+    for _ in range(UPSET_REMEASURES):
+        suspect = _suspect_axes(board, r.axes, signal, offset)
+        if not suspect:
+            break
+        r, signal, offset = _flipped_pair(board, axes, averaging)  # flip again and measure again
+    suspect = _suspect_axes(board, r.axes, signal, offset)
+    for i, a in enumerate(r.axes):
+        if a not in suspect:
+            last[a] = (float(offset[i]), float(signal[i]))  # the reference follows the slow drift
+    return r, signal, offset, suspect
+
+
+def _agreeing(axes: tuple[Axis, ...], fresh: list[Axis], pairs: list[tuple[Any, np.ndarray, np.ndarray]],
+              min_codes: float) -> int | None:
+    """Index of the latest pair that agrees with another on every fresh axis, or None."""
+    idx = [axes.index(a) for a in fresh]
+    for j in range(len(pairs) - 1, -1, -1):
+        for k in range(len(pairs)):
+            if k != j and not any(_offset_jumped(float(pairs[j][2][i]), float(pairs[j][1][i]), float(pairs[k][2][i]),
+                                                 float(pairs[k][1][i]), min_codes) for i in idx):
+                return j
+    return None
 
 
 def read_field(board: CompassBoard, averaging: int = 16, flip: bool = True,
@@ -121,16 +179,18 @@ def read_field(board: CompassBoard, averaging: int = 16, flip: bool = True,
     Coil currents a feedback loop left on in this process are switched off first, so an
     open-loop reading never carries a coil field (:func:`release_compensation` for a board
     another process may have left energised).
+
+    A flipped reading is checked for upsets (a sensor that flipped unprompted) from the first
+    reading on; an axis that stays suspect after re-measuring is in ``upset``.
     """
     info = board.info
     tracker = _TRACKERS.get(board)
     if tracker is not None:
         tracker.release()
     if flip:
-        r = board.read_flipped(axes, averaging=averaging)
-        signal, offset = flip_signal(r.set_code, r.reset_code)
+        r, signal, offset, upset = _trusted_pair(board, axes, averaging)
         return FieldReading(r.axes, _floats(codes_to_field_a_per_m(info, signal)), _floats(signal),
-                            _floats(offset), True, r.clipped, _upset_axes(board, r.axes, signal, offset))
+                            _floats(offset), True, r.clipped, upset)
     board.flip(Polarity.SET)
     raw = board.read_raw(axes, averaging=averaging)
     signal = np.array(raw.level_code)
@@ -244,6 +304,7 @@ class _Iteration:
     offset: np.ndarray
     residual: np.ndarray  # nominal A/m
     current_ma: np.ndarray
+    upset: tuple[Axis, ...] = ()  # axes still suspect after re-measuring (see _trusted_pair)
 
 
 class FeedbackTracker:
@@ -311,10 +372,9 @@ class FeedbackTracker:
     def _read(self, axes: tuple[Axis, ...], averaging: int) -> _Iteration:
         info = self.board.info
         self.readings += 1
-        r = self.board.read_flipped(axes, averaging=averaging)
-        signal, offset = flip_signal(r.set_code, r.reset_code)
+        r, signal, offset, upset = _trusted_pair(self.board, axes, averaging)  # upsets re-measured, or flagged
         current = np.array([info.dac_code_to_ma(self.code(a)) for a in axes])
-        return _Iteration(r, signal, offset, signal / codes_per_a_per_m_nominal(info), current)
+        return _Iteration(r, signal, offset, signal / codes_per_a_per_m_nominal(info), current, upset)
 
     def _learn_gain(self, axes: tuple[Axis, ...], k: np.ndarray, now: _Iteration, before: _Iteration) -> None:
         """The loop gain from the residual's answer to the last current step (noise-safe steps only)."""
@@ -393,7 +453,7 @@ class FeedbackTracker:
         fields = -k * it.current_ma + it.residual / gain
         clipped = tuple(a for i, a in enumerate(axes) if a in it.reading.clipped or (outcome == "stuck" and i == stuck))
         return FieldReading(axes, _floats(fields), _floats(it.signal), _floats(it.offset), True, clipped,
-                            _upset_axes(board, axes, it.signal, it.offset), MeasurementMode.FEEDBACK,
+                            it.upset, MeasurementMode.FEEDBACK,
                             _floats(it.current_ma), temperature, iterations, converged)
 
 
@@ -444,11 +504,18 @@ class HeadingReading:
     @property
     def mode(self) -> MeasurementMode:
         return MeasurementMode(self.extra.get("mode", MeasurementMode.OPEN_LOOP.value))
+    upset: tuple[Axis, ...] = ()  # a sensor flipped unprompted and stayed suspect after re-measuring
+
+    @property
+    def flags(self) -> list[str]:
+        """Why this reading is not to be trusted: "upset", "clipped" (empty: nothing known against it)."""
+        return (["upset"] if self.upset else []) + (["clipped"] if self.clipped else [])
 
     def as_dict(self) -> dict:
         out = {"heading_deg": self.heading_deg, "segment": self.segment.name,
                "field_a_per_m": list(self.field_a_per_m), "flip": self.flip,
-               "tilt_compensated": self.tilt_compensated, "clipped": [a.name.lower() for a in self.clipped]}
+               "tilt_compensated": self.tilt_compensated, "clipped": [a.name.lower() for a in self.clipped],
+               "upset": [a.name.lower() for a in self.upset], "flags": self.flags}
         if self.pitch_deg is not None:
             out["pitch_deg"] = self.pitch_deg
             out["roll_deg"] = self.roll_deg
@@ -476,7 +543,7 @@ def read_heading(board: CompassBoard, averaging: int = 16, flip: bool = True,
         pitch, roll = pitch_roll_deg(accel)
         heading = float(tilt_compensated_heading_deg(b, accel))
         return HeadingReading(heading, segment_of_heading(heading), _floats(b), flip, True, float(pitch),
-                              float(roll), reading.clipped, extra, accel_g=tuple(accel))
+                              float(roll), reading.clipped, extra, accel_g=tuple(accel), upset=reading.upset)
     heading = float(heading_deg(b[0], b[1]))
     return HeadingReading(heading, segment(b[0], b[1]), _floats(b), flip, False, clipped=reading.clipped,
-                          extra=extra)
+                          extra=extra, upset=reading.upset)

@@ -24,7 +24,14 @@ from .conditioning import flip_signal
 from .fit import DEFAULT_LIMITS, FitLimits, FitRefused, fit_reference_angle
 from .limits import Limits
 from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
-from .procedures import MeasurementMode, codes_per_a_per_m_nominal, measure_field, read_field, resolve_mode
+from .procedures import (
+    MeasurementMode,
+    ProcedureError,
+    codes_per_a_per_m_nominal,
+    measure_field,
+    read_field,
+    resolve_mode,
+)
 from .results import MeasurementRow, RunRecord
 
 STEPS = ("identify", "stage", "self-test", "offset", "capture", "fit", "write", "verify", "judge")
@@ -159,6 +166,21 @@ def min_capture_steps() -> int:
     return max(limits.min_points_2d, limits.min_reference_points, math.ceil(limits.min_coverage_2d * 24))
 
 
+def _trusted_field(board: CompassBoard, averaging: int, axes: tuple[Axis, ...] | None,
+                   mode: MeasurementMode | None = None) -> tuple[float, ...]:
+    """A field reading the station may use: an upset that stays after re-measuring is not judged.
+
+    Open loop without ``mode``; with one, in that measurement mode.
+    """
+    reading = (read_field(board, averaging=averaging, axes=axes) if mode is None else
+               measure_field(board, averaging=averaging, axes=axes, mode=mode))
+    if reading.upset:
+        raise ProcedureError(f"the {','.join(a.name.lower() for a in reading.upset)} sensor keeps flipping "
+                             f"unprompted (a strong field near the fixture?): its readings cannot be judged",
+                             port=board.port)
+    return reading.field_a_per_m
+
+
 def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tuple[Axis, ...], averaging: int) -> None:
     """Temperature, flip effect at two headings 90 deg apart, ADC use and the compensation coils' response."""
     info = board.info
@@ -180,11 +202,13 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
     for a in axes:
         collect.add(f"flip_effect_{names[a]}_a_per_m", flip_effect[a], "A/m")
         collect.add(f"adc_use_{names[a]}_pct", adc_use[a], "%")
-    base = np.array(read_field(board, averaging=averaging, axes=axes).field_a_per_m)
+    if collect.failed:  # a dead flip coil reads like an upset at every pair: the flip effect names it
+        raise _StopAfterFailure("self-test")
+    base = np.array(_trusted_field(board, averaging, axes))
     current_ma = 0.5
     for i, a in enumerate(axes):
         board.set_compensation_ma(a, current_ma)
-        moved = np.array(read_field(board, averaging=averaging, axes=axes).field_a_per_m)
+        moved = np.array(_trusted_field(board, averaging, axes))
         board.set_compensation(a, 0)
         expected = info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] * \
             info.dac_code_to_ma(info.ma_to_dac_code(current_ma))
@@ -290,7 +314,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
         errors = []
         for k, angle in enumerate(verify_angles):
             stage.move_to(angle)
-            b = np.array(measure_field(board, averaging=settings.averaging, axes=axes, mode=mode).field_a_per_m)
+            b = np.array(_trusted_field(board, settings.averaging, axes, mode))
             heading = float(calibrated_heading_deg(held, b)[0])
             err = (heading - angle - settings.mounting_deg + 180.0) % 360.0 - 180.0
             errors.append(err)
@@ -377,7 +401,7 @@ def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int 
     for k in range(angles):
         angle = 22.5 + k * 360.0 / angles
         stage.move_to(angle)
-        b = np.array(measure_field(board, averaging=averaging, mode=mode).field_a_per_m)
+        b = np.array(_trusted_field(board, averaging, None, mode))
         heading = float(calibrated_heading_deg(held, b[:held.dims] if held.dims == 2 else b)[0])
         points.append((angle, (heading - angle - mounting_deg + 180.0) % 360.0 - 180.0))
     errs = np.array([e for _, e in points])

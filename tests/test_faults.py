@@ -62,16 +62,20 @@ def test_stalled_board_from_the_command_line(capsys) -> None:
     assert code == EXIT_TIMEOUT and len(err.strip().splitlines()) == 1
 
 
-def test_unprompted_flip_is_flagged_and_kept_out_of_the_fit() -> None:
-    board, sim = open_sim("mock://?profile=typical&seed=2&upset_flip_after=41")
+def test_unprompted_flip_is_re_measured_and_never_enters_the_capture() -> None:
+    """The sensor flips unprompted during one flip pair of a capture: that pair is flipped and
+    measured again, so the capture holds the board's true readings (the same seed without the upset)
+    and nothing had to be flagged."""
     from mocks.stage import SimulatedStage
+    board, sim = open_sim("mock://?profile=typical&seed=2&upset_flip_after=41")
+    twin, twin_sim = open_sim("mock://?profile=typical&seed=2")
     capture = capture_free(board, 40, stage=SimulatedStage(sim), mode=MeasurementMode.OPEN_LOOP)
-    assert sum(capture.flagged) == 1  # the one reading taken while the sensor was upset
-    bad = capture.flagged.index(True)
-    m = capture.field_array()
-    assert abs(m[bad, 0]) < 0.5  # its x signal collapsed: both samples read the same polarity
-    fit = fit_ellipse(m, flags=capture.flagged)
-    assert fit.n_excluded == 1
+    truth = capture_free(twin, 40, stage=SimulatedStage(twin_sim), mode=MeasurementMode.OPEN_LOOP)
+    assert sim.sensor.conversions > twin_sim.sensor.conversions  # the upset pair was measured again
+    assert sum(capture.flagged) == 0
+    assert capture.field_array() == pytest.approx(truth.field_array(), abs=0.2)
+    fit = fit_ellipse(capture.field_array(), flags=capture.flagged)
+    assert fit.n_excluded == 0
 
 
 @pytest.mark.parametrize("upset_at", [5, 41, 77])

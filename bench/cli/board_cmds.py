@@ -136,7 +136,8 @@ def _check_heading_args(args: argparse.Namespace) -> None:
 def _heading_text(data: dict[str, Any], reading: Any, source: str) -> str:
     tilt = (f"  pitch {reading.pitch_deg:+6.1f}  roll {reading.roll_deg:+6.1f}"
             if reading.pitch_deg is not None else "")
-    warn = "  ADC CLIPPED" if reading.clipped else ""
+    warn = "".join({"clipped": "  ADC CLIPPED", "upset": "  UPSET (a sensor flipped unprompted)"}[f]
+                   for f in reading.flags)
     true = f"  true {data['true_heading_deg']:7.2f}" if "true_heading_deg" in data else ""
     how = "flipped" if reading.flip else "NO FLIP"
     return (f"heading {data['heading_deg']:7.2f} deg  {data['segment']:2s}{true}{tilt}"
