@@ -71,7 +71,7 @@ def test_board_suite_stream_test_passes_over_socket() -> None:
         port = lines[0]
         assert port.startswith("socket://")
         result = subprocess.run([sys.executable, "-m", "pytest", "-q", "tests/board", "--compass-port", port,
-                                 "-k", "stream_counter", "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True,
-                                timeout=300)
+                                 "-k", "stream_counter", "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True,
+                                text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "1 passed" in result.stdout
