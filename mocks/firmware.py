@@ -19,10 +19,12 @@ import numpy as np
 from firmware_protocol import messages as m
 from firmware_protocol import storage
 from firmware_protocol.clock import Clock, SystemClock
-from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.framing import MAX_PAYLOAD, Frame, FrameDecoder, HeaderFlag
 
+from .cal_store import CalibrationStore
 from .config_types import MockConfig
+from .errors import BoardError
+from .faults import FaultPlan
 from .nvm import Nvm, PowerCut
 from .physics import Environment, SensorModel, TrueParameters, draw_parameters
 
@@ -32,15 +34,6 @@ BOOT_COUNTER_OFFSET = storage.STORAGE_SIZE
 NVM_SIZE = storage.STORAGE_SIZE + 64
 STREAM_FLUSH_S = 0.02  # a partly filled stream frame goes out after this long
 MAX_CATCH_UP_S = 1.0  # the stream simulation never works off more than this much of the past at once
-
-
-class BoardError(Exception):
-    """Raised inside a handler; becomes an ERROR reply."""
-
-    def __init__(self, code: m.ErrorCode, detail: int = 0) -> None:
-        super().__init__(code.name)
-        self.code = code
-        self.detail = detail
 
 
 @dataclass
@@ -59,6 +52,10 @@ class _Stream:
     pending_count: int = 0
     pending_since: float = 0.0
     version: int = 1  # the STREAM_START's: the frames are written in it (PROTOCOL.md §3.4)
+
+
+_STORAGE_REQUESTS = frozenset({m.MessageType.CAL_INFO, m.MessageType.CAL_READ, m.MessageType.CAL_WRITE_BEGIN,
+                               m.MessageType.CAL_WRITE_DATA, m.MessageType.CAL_WRITE_COMMIT, m.MessageType.CAL_ERASE})
 
 
 def max_averaging(adc_bits: int, advertised: int = 0) -> int:
@@ -99,16 +96,12 @@ class SimulatedBoard:
         self.turntable_motion_s: Callable[[], float] = lambda: 0.0
         self.grbl: Any = None  # the simulated GRBL turning this board (mock --pty --grbl), for control commands
         self.powered = True
-        self.fault_rng = np.random.default_rng([config["seed"], 0xFA17])  # faults: a stream of their own
-        self.byte_drop_rate = float(config.get("byte_drop_rate", 0.0))
-        self.byte_corrupt_rate = float(config.get("byte_corrupt_rate", 0.0))
-        self.stall_s = float(config.get("stall_ms", 0.0)) / 1000.0
-        self.reset_every = int(config.get("reset_every", 0))
+        self.faults = FaultPlan(config)  # lost and damaged bytes, stalls, brown-outs: a random stream of their own
         self.commands = 0
-        self.bytes_damaged = 0
         self.work_s_total = 0.0  # time the board spent working: the physics' share of a host's run
-        self._power_cut_at = int(config.get("power_cut_at_byte", 0))
         self.max_payload = int(config.get("max_payload", MAX_PAYLOAD))
+        self.cal_store = CalibrationStore(self.nvm, max_payload=self.max_payload,
+                                          power_cut_at_byte=config["power_cut_at_byte"])
         self.versions = (1, 2) if self.max_payload >= MAX_PAYLOAD else (2,)  # v1 requires 1024 (§2.4)
         self.has_temperature = bool(config.get("temperature_sensor", True))
         self.has_storage = bool(config.get("calibration_storage", True))
@@ -116,11 +109,32 @@ class SimulatedBoard:
         self.boot_s = float(config.get("boot_ms", 0.0)) / 1000.0
         self.reply_overtakes_stream = bool(config.get("reply_overtakes_stream", False))
         self._request_version = max(self.versions)  # the version being answered; I2C: the highest
+        # the dispatcher: every request type and its handler, checked complete at construction
+        self._handlers: dict[m.MessageType, Callable[[Any], tuple[m.Message, float]]] = {
+            m.MessageType.PING: self._on_ping,
+            m.MessageType.IDENTIFY: self._on_identify,
+            m.MessageType.FLIP: self._on_flip,
+            m.MessageType.SET_COMPENSATION: self._on_set_compensation,
+            m.MessageType.READ_RAW: self._on_read_raw,
+            m.MessageType.READ_TEMPERATURE: self._on_read_temperature,
+            m.MessageType.READ_ACCEL: self._on_read_accel,
+            m.MessageType.RUN_SEQUENCE: self._on_run_sequence,
+            m.MessageType.STREAM_START: self._on_stream_start,
+            m.MessageType.STREAM_STOP: self._on_stream_stop,
+            m.MessageType.CAL_INFO: self._on_cal_info,
+            m.MessageType.CAL_READ: self._on_cal_read,
+            m.MessageType.CAL_WRITE_BEGIN: self._on_cal_write_begin,
+            m.MessageType.CAL_WRITE_DATA: self._on_cal_write_data,
+            m.MessageType.CAL_WRITE_COMMIT: self._on_cal_write_commit,
+            m.MessageType.CAL_ERASE: self._on_cal_erase,
+            m.MessageType.RESET: self._on_reset,
+            m.MessageType.GET_STATE: self._on_get_state,
+        }
         self._power_up()
 
     # --- life cycle -----------------------------------------------------------------------
     def _power_up(self) -> None:
-        self.nvm.arm_power_cut(None)  # a planned cut belongs to the calibration write it was armed for
+        self.cal_store.power_up()
         (stored,) = struct.unpack("<I", self.nvm.read(BOOT_COUNTER_OFFSET, 4))
         self.boot_counter = 1 if stored == 0xFFFFFFFF else stored + 1
         self.nvm.write(BOOT_COUNTER_OFFSET, struct.pack("<I", self.boot_counter))
@@ -134,7 +148,6 @@ class SimulatedBoard:
         self.stream: _Stream | None = None
         self._last_request: tuple[int, int, int, bytes] | None = None  # version, type, seq, payload
         self._last_reply: bytes = b""
-        self._cal_write: dict[str, int] | None = None
         self._reset_pending = False
         self._deaf_until = self.clock.monotonic() + self.boot_s  # booting: bytes sent now are lost
 
@@ -145,21 +158,10 @@ class SimulatedBoard:
             self._first_boot = self.boot_counter
         return self.boot_counter == self._first_boot
 
-    def _damage(self, data: bytes) -> bytes:
-        """The serial line's faults: lost and corrupted bytes."""
-        if not (self.byte_drop_rate or self.byte_corrupt_rate) or not data:
-            return data
-        arr = np.frombuffer(data, dtype=np.uint8).copy()
-        if self.byte_corrupt_rate:
-            hit = self.fault_rng.random(len(arr)) < self.byte_corrupt_rate
-            if hit.any():
-                arr[hit] ^= (1 << self.fault_rng.integers(0, 8, int(hit.sum()))).astype(np.uint8)
-                self.bytes_damaged += int(hit.sum())
-        if self.byte_drop_rate:
-            keep = self.fault_rng.random(len(arr)) >= self.byte_drop_rate
-            self.bytes_damaged += int((~keep).sum())
-            arr = arr[keep]
-        return arr.tobytes()
+    @property
+    def bytes_damaged(self) -> int:
+        """Bytes the line's faults lost or corrupted so far."""
+        return self.faults.bytes_damaged
 
     def power_cycle(self) -> None:
         """Switch the board off and on: volatile state is gone, the NVM keeps what was programmed."""
@@ -174,7 +176,7 @@ class SimulatedBoard:
             return  # a board without power hears nothing
         if self.boot_s and self.clock.monotonic() < self._deaf_until:
             return  # still booting: deaf
-        for item in self.decoder.feed(self._damage(data)):
+        for item in self.decoder.feed(self.faults.damage(data)):
             if isinstance(item, Frame):
                 self._handle(item)
             # bad frames are dropped silently: the host retries on its deadline
@@ -197,7 +199,7 @@ class SimulatedBoard:
             out += data
             self._outbox.popleft()
             self._outbox_bytes -= len(data)
-        return self._damage(bytes(out))
+        return self.faults.damage(bytes(out))
 
     def next_output_time(self) -> float | None:
         """When the next bytes will be due, or None if nothing is pending or streaming."""
@@ -275,11 +277,8 @@ class SimulatedBoard:
 
     # --- protocol ---------------------------------------------------------------------------
     def active_calibration(self) -> storage.StoredRecord | None:
-        """The valid record, re-parsed only when the NVM changed (firmware keeps it in RAM too)."""
-        if getattr(self, "_cal_cache_key", None) != self.nvm.changes:
-            self._cal_cache = storage.active_record(self.nvm.read(0, storage.STORAGE_SIZE))
-            self._cal_cache_key = self.nvm.changes
-        return self._cal_cache
+        """The valid calibration record (the I2C front end's CAL_VALID bit reads it too)."""
+        return self.cal_store.active()
 
     def _flags(self) -> int:
         flags = HeaderFlag.NONE
@@ -326,7 +325,7 @@ class SimulatedBoard:
         self.work_s_total += COMMAND_LATENCY_S + work_s
         wire = m.encode_message(reply, frame.seq, self._flags(), version=version)  # in the request's version
         self._last_request, self._last_reply = key, wire
-        self._queue(wire, ready + self.stall_s)
+        self._queue(wire, ready + self.faults.stall_s)
         self.complete_reset()
 
     def execute(self, request: m.Message) -> tuple[m.Message, float]:
@@ -338,12 +337,11 @@ class SimulatedBoard:
         if not self.powered:
             raise PowerCut("the board has no power")
         self.commands += 1
-        if self.reset_every and self.commands % self.reset_every == 0:
+        if self.faults.brown_out_after(self.commands):
             self._reset_pending = True  # a brown-out right after this command: its reply still goes out
-        name = m.MessageType(request.TYPE).name.lower()
-        handler = getattr(self, "_on_" + name)
+        handler = self._handlers[m.MessageType(request.TYPE)]
         try:
-            if name.startswith("cal_") and not self.has_storage:
+            if request.TYPE in _STORAGE_REQUESTS and not self.has_storage:
                 raise BoardError(m.ErrorCode.NOT_FITTED)  # PROTOCOL.md §4.2: no calibration storage
             return handler(request)
         except BoardError as exc:
@@ -606,80 +604,26 @@ class SimulatedBoard:
         self._queue(wire, t, s.pending_count)
         s.pending, s.pending_count = None, 0
 
-    # --- calibration storage -------------------------------------------------------------------
-    def _image(self) -> bytes:
-        return self.nvm.read(0, storage.STORAGE_SIZE)
-
+    # --- calibration storage: the store holds the slots and the write in progress ---------------
     def _on_cal_info(self, req: m.CalInfo) -> tuple[m.Message, float]:
-        record = storage.active_record(self._image())
-        if record is None:
-            return m.CalInfoReply(0, 0xFF, 0, 0, 0, 0, storage.RECORD_CAPACITY), 0.0
-        h = record.header
-        return m.CalInfoReply(1, record.slot, h.generation, h.length, h.record_crc, h.record_format,
-                              storage.RECORD_CAPACITY), 0.0
+        return self.cal_store.info(), 0.0
 
     def _on_cal_read(self, req: m.CalRead) -> tuple[m.Message, float]:
-        record = storage.active_record(self._image())
-        if record is None:
-            raise BoardError(m.ErrorCode.NO_CALIBRATION)
-        if req.length > m.cal_chunk_limit(self.max_payload) or req.offset + req.length > record.header.length:
-            raise BoardError(m.ErrorCode.BAD_ARGUMENT, record.header.length)
-        return m.CalReadReply(req.offset, record.data[req.offset:req.offset + req.length]), 0.0
+        return self.cal_store.read(req), 0.0
 
     def _on_cal_write_begin(self, req: m.CalWriteBegin) -> tuple[m.Message, float]:
         self._not_streaming()
-        if not 0 < req.length <= storage.RECORD_CAPACITY:
-            raise BoardError(m.ErrorCode.BAD_ARGUMENT, storage.RECORD_CAPACITY)
-        slot = storage.target_slot(self._image())
-        self.nvm.erase(storage.slot_offset(slot), storage.SLOT_SIZE)
-        if self._power_cut_at:
-            self.nvm.arm_power_cut(self._power_cut_at)  # counts this write's bytes, header included
-            self._power_cut_at = 0
-        self._cal_write = {"slot": slot, "length": req.length, "crc": req.record_crc,
-                           "format": req.record_format, "written": 0}
-        return m.CalWriteBeginReply(), 0.005
+        return self.cal_store.begin(req), 0.005
 
     def _on_cal_write_data(self, req: m.CalWriteData) -> tuple[m.Message, float]:
-        w = self._cal_write
-        if w is None:
-            raise BoardError(m.ErrorCode.WRITE_SEQUENCE)
-        if req.offset != w["written"] and req.offset + len(req.data) != w["written"]:
-            raise BoardError(m.ErrorCode.WRITE_SEQUENCE, w["written"])
-        if req.offset + len(req.data) > w["length"]:
-            raise BoardError(m.ErrorCode.BAD_ARGUMENT, w["length"])
-        base = storage.slot_offset(w["slot"]) + storage.SLOT_HEADER_SIZE
-        self.nvm.write(base + req.offset, req.data)
-        w["written"] = req.offset + len(req.data)
-        return m.CalWriteDataReply(req.offset, len(req.data)), len(req.data) * 20e-6
+        return self.cal_store.data(req), len(req.data) * 20e-6
 
     def _on_cal_write_commit(self, req: m.CalWriteCommit) -> tuple[m.Message, float]:
-        w = self._cal_write
-        if w is None or w["written"] != w["length"]:
-            raise BoardError(m.ErrorCode.WRITE_SEQUENCE, 0 if w is None else w["written"])
-        base = storage.slot_offset(w["slot"])
-        data = self.nvm.read(base + storage.SLOT_HEADER_SIZE, w["length"])
-        if crc16_ccitt_false(data) != w["crc"]:
-            self._cal_write = None
-            raise BoardError(m.ErrorCode.CRC_MISMATCH, crc16_ccitt_false(data))
-        generation = storage.next_generation(self._image())
-        header = storage.SlotHeader(generation, w["format"], w["length"], w["crc"])
-        self._cal_write = None
-        self.nvm.write(base, header.pack())  # the header goes last: until it is whole, the old slot rules
-        older = 1 - w["slot"]
-        if storage.parse_slot(self._image(), older) is not None:
-            # retire the older copy (program its magic to zero, no erase needed): one valid slot remains
-            self.nvm.write(storage.slot_offset(older), storage.RETIRED_MAGIC_UNIT)
-        self.nvm.arm_power_cut(None)  # a cut planned past this write's last byte ends with the write
-        return m.CalWriteCommitReply(generation), 0.002
+        return self.cal_store.commit(), 0.002
 
     def _on_cal_erase(self, req: m.CalErase) -> tuple[m.Message, float]:
         self._not_streaming()
-        active = storage.active_record(self._image())
-        order = [0, 1] if active is None else [1 - active.slot, active.slot]  # older first
-        for slot in order:
-            self.nvm.erase(storage.slot_offset(slot), storage.SLOT_HEADER_SIZE)
-        self._cal_write = None
-        return m.CalEraseReply(), 0.01
+        return self.cal_store.erase(), 0.01
 
     def _on_reset(self, req: m.Reset) -> tuple[m.Message, float]:
         self._reset_pending = True

@@ -23,7 +23,7 @@ def test_power_cut_at_every_byte(link) -> None:
     for cut in range(1, total + 1):  # every byte programmed, over serial and over I2C paged writes
         board, sim = open_sim("mock://?profile=ideal&power_cut_at_byte=0", link=link)
         board.cal_write(OLD.pack(), RECORD_FORMAT)
-        sim._power_cut_at = cut
+        sim.cal_store.plan_power_cut(cut)
         with pytest.raises(CompassError):
             board.cal_write(NEW.pack(), RECORD_FORMAT)
         assert not sim.powered
