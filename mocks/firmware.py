@@ -9,7 +9,6 @@ move those bytes; nothing here does I/O except the optional NVM file.
 from __future__ import annotations
 
 import struct
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -25,6 +24,7 @@ from .cal_store import CalibrationStore
 from .config_types import MockConfig
 from .errors import BoardError
 from .faults import FaultPlan
+from .line import SerialLine
 from .nvm import Nvm, PowerCut
 from .physics import Environment, SensorModel, TrueParameters, draw_parameters
 
@@ -82,13 +82,10 @@ class SimulatedBoard:
         self._noise_seed = config["seed"]
         self._boot_time = self.clock.monotonic()
         self.boot_counter = 0
-        self._outbox: deque[tuple[float, bytes, int]] = deque()  # ready time, bytes, stream samples in them
-        self._outbox_bytes = 0
         self._busy_until = self._boot_time
         self.tx_buffer_bytes: int = config["tx_buffer_bytes"]
-        baud = int(config.get("line_baud", 0))
-        self.byte_time_s = 10.0 / baud if baud else 0.0  # 8N1: ten bits a byte
-        self._line_free = self._boot_time  # when the UART finishes what it was given
+        self.line = SerialLine(line_baud=config["line_baud"], start_s=self._boot_time,
+                               reply_overtakes_stream=config["reply_overtakes_stream"])
         self.stream_sink: Callable[[int, bytes], bool] | None = None  # I2C: the FIFO takes samples
         # the serial front end's unplug plan (unplug_after, replug_after), and the turntable's motion total for
         # the control endpoint's stats; set by mocks.protocol_mock and mocks.server
@@ -107,7 +104,6 @@ class SimulatedBoard:
         self.has_storage = bool(config.get("calibration_storage", True))
         self.max_averaging = max_averaging(self.params.adc_bits, int(config.get("max_averaging", 0)))
         self.boot_s = float(config.get("boot_ms", 0.0)) / 1000.0
-        self.reply_overtakes_stream = bool(config.get("reply_overtakes_stream", False))
         self._request_version = max(self.versions)  # the version being answered; I2C: the highest
         # the dispatcher: every request type and its handler, checked complete at construction
         self._handlers: dict[m.MessageType, Callable[[Any], tuple[m.Message, float]]] = {
@@ -166,8 +162,7 @@ class SimulatedBoard:
     def power_cycle(self) -> None:
         """Switch the board off and on: volatile state is gone, the NVM keeps what was programmed."""
         self.powered = True
-        self._outbox.clear()
-        self._outbox_bytes = 0
+        self.line.clear()
         self._power_up()
 
     def receive(self, data: bytes) -> None:
@@ -185,73 +180,28 @@ class SimulatedBoard:
         """Bytes due on the line by now (stream frames generated as time passed)."""
         now = self.clock.monotonic()
         self._service_stream(now)
-        out = bytearray()
-        while self._outbox and self._outbox[0][0] <= now:
-            ready, data, samples = self._outbox[0]
-            if max_bytes is not None and len(out) + len(data) > max_bytes:
-                take = max_bytes - len(out)
-                if take <= 0:
-                    break
-                out += data[:take]
-                self._outbox[0] = (ready, data[take:], 0)  # partly sent: no longer discardable
-                self._outbox_bytes -= take
-                break
-            out += data
-            self._outbox.popleft()
-            self._outbox_bytes -= len(data)
-        return self.faults.damage(bytes(out))
+        return self.faults.damage(self.line.take(now, max_bytes))
 
     def next_output_time(self) -> float | None:
         """When the next bytes will be due, or None if nothing is pending or streaming."""
-        times = []
-        if self._outbox:
-            times.append(self._outbox[0][0])
+        due = self.line.next_due()
+        times = [] if due is None else [due]
         if self.stream is not None:
             times.append(self.stream.next_time)
             if self.stream.pending_count:  # a partial frame leaves after the flush delay, once the line is idle
-                times.append(max(self.stream.pending_since + STREAM_FLUSH_S, self._line_free))
+                times.append(max(self.stream.pending_since + STREAM_FLUSH_S, self.line.free_at))
         return min(times) if times else None
 
     def output_pending(self) -> int:
-        return self._outbox_bytes
+        """Bytes queued for the host and not yet read."""
+        return self.line.pending_bytes
 
     def _queue(self, data: bytes, ready: float, samples: int = 0) -> None:
-        """Queue bytes for the line; with line_baud they arrive when the UART has shifted them out.
-
-        A reply overtakes stream frames the UART has not begun (a second, priority queue in
-        firmware), so a slow line's backlog never holds an answer past its deadline.
-        """
-        if not self.byte_time_s:
-            if samples == 0 and self.reply_overtakes_stream:
-                # a priority queue: the reply goes before every stream frame not yet on the line
-                i = len(self._outbox)
-                while i > 0 and self._outbox[i - 1][2]:  # whole stream frames the host has not read yet
-                    i -= 1
-                self._outbox.insert(i, (ready, data, samples))
-                self._outbox_bytes += len(data)
-                return
-            self._outbox.append((ready, data, samples))
-            self._outbox_bytes += len(data)
-            return
-        duration = len(data) * self.byte_time_s
-        if samples == 0:
-            for i, (r, d, n) in enumerate(self._outbox):
-                begins = r - len(d) * self.byte_time_s
-                if n and begins > ready:
-                    at = max(ready, begins)
-                    entry = (at + duration, data, 0)
-                    later = [(rr + duration, dd, nn) for rr, dd, nn in list(self._outbox)[i:]]
-                    self._outbox = deque(list(self._outbox)[:i] + [entry] + later)
-                    self._line_free += duration
-                    self._outbox_bytes += len(data)
-                    return
-        start = max(ready, self._line_free)
-        self._line_free = start + duration
-        self._outbox.append((self._line_free, data, samples))
-        self._outbox_bytes += len(data)
+        self.line.put(data, ready, samples)
 
     def line_idle(self, t: float) -> bool:
-        return not self._outbox or self._line_free <= t
+        """The serial line has sent everything by ``t``."""
+        return self.line.idle(t)
 
     # --- run-time control (not part of the board protocol) ---------------------------------
     def set_runtime(self, key: str, value: float) -> None:
@@ -348,8 +298,7 @@ class SimulatedBoard:
             return m.ErrorReply(int(request.TYPE), exc.code, exc.detail), 0.0
         except PowerCut:
             self.powered = False
-            self._outbox.clear()
-            self._outbox_bytes = 0
+            self.line.clear()
             raise
 
     def complete_reset(self) -> None:
@@ -551,7 +500,7 @@ class SimulatedBoard:
                     s.dropped += 1
                 s.counter += 1
                 continue
-            room = self.tx_buffer_bytes - self._outbox_bytes - (len(s.pending) if s.pending else 0)
+            room = self.tx_buffer_bytes - self.line.pending_bytes - (len(s.pending) if s.pending else 0)
             if room < frame_wire // per_frame + 16:
                 # the ring buffer is full: every sample due until now is lost, and counted; the frame begun
                 # goes out first, so no frame spans the gap (PROTOCOL.md §4.9)
