@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -27,31 +26,12 @@ from .faults import FaultPlan
 from .line import SerialLine
 from .nvm import Nvm, PowerCut
 from .physics import Environment, SensorModel, TrueParameters, draw_parameters
+from .stream_engine import Stream, StreamEngine, sample_struct
 
 FIRMWARE_VERSION = (0, 1, 0)
 COMMAND_LATENCY_S = 50e-6  # parse, dispatch and answer
 BOOT_COUNTER_OFFSET = storage.STORAGE_SIZE
 NVM_SIZE = storage.STORAGE_SIZE + 64
-STREAM_FLUSH_S = 0.02  # a partly filled stream frame goes out after this long
-MAX_CATCH_UP_S = 1.0  # the stream simulation never works off more than this much of the past at once
-
-
-@dataclass
-class _Stream:
-    axes: tuple[int, ...]
-    flags: int
-    averaging: int
-    period_s: float
-    next_time: float
-    counter: int = 0
-    sent: int = 0
-    dropped: int = 0
-    frame_seq: int = 0
-    pending: bytearray | None = None
-    pending_first: int = 0
-    pending_count: int = 0
-    pending_since: float = 0.0
-    version: int = 1  # the STREAM_START's: the frames are written in it (PROTOCOL.md §3.4)
 
 
 _STORAGE_REQUESTS = frozenset({m.MessageType.CAL_INFO, m.MessageType.CAL_READ, m.MessageType.CAL_WRITE_BEGIN,
@@ -97,6 +77,7 @@ class SimulatedBoard:
         self.commands = 0
         self.work_s_total = 0.0  # time the board spent working: the physics' share of a host's run
         self.max_payload = int(config.get("max_payload", MAX_PAYLOAD))
+        self.streams = StreamEngine(self, self.clock)
         self.cal_store = CalibrationStore(self.nvm, max_payload=self.max_payload,
                                           power_cut_at_byte=config["power_cut_at_byte"])
         self.versions = (1, 2) if self.max_payload >= MAX_PAYLOAD else (2,)  # v1 requires 1024 (§2.4)
@@ -141,7 +122,7 @@ class SimulatedBoard:
         self.sensor.flip(+1)
         self.reset_flag = True
         self.decoder = FrameDecoder()
-        self.stream: _Stream | None = None
+        self.streams.current = None
         self._last_request: tuple[int, int, int, bytes] | None = None  # version, type, seq, payload
         self._last_reply: bytes = b""
         self._reset_pending = False
@@ -186,10 +167,7 @@ class SimulatedBoard:
         """When the next bytes will be due, or None if nothing is pending or streaming."""
         due = self.line.next_due()
         times = [] if due is None else [due]
-        if self.stream is not None:
-            times.append(self.stream.next_time)
-            if self.stream.pending_count:  # a partial frame leaves after the flush delay, once the line is idle
-                times.append(max(self.stream.pending_since + STREAM_FLUSH_S, self.line.free_at))
+        times += self.streams.next_times()
         return min(times) if times else None
 
     def output_pending(self) -> int:
@@ -230,7 +208,8 @@ class SimulatedBoard:
         """The valid calibration record (the I2C front end's CAL_VALID bit reads it too)."""
         return self.cal_store.active()
 
-    def _flags(self) -> int:
+    def frame_flags(self) -> int:
+        """The header flags of a frame sent now (PROTOCOL.md §2.2)."""
         flags = HeaderFlag.NONE
         if self.reset_flag:
             flags |= HeaderFlag.RESET
@@ -273,7 +252,7 @@ class SimulatedBoard:
         ready = start + COMMAND_LATENCY_S + work_s
         self._busy_until = ready
         self.work_s_total += COMMAND_LATENCY_S + work_s
-        wire = m.encode_message(reply, frame.seq, self._flags(), version=version)  # in the request's version
+        wire = m.encode_message(reply, frame.seq, self.frame_flags(), version=version)  # in the request's version
         self._last_request, self._last_reply = key, wire
         self._queue(wire, ready + self.faults.stall_s)
         self.complete_reset()
@@ -453,80 +432,46 @@ class SimulatedBoard:
         minimum = self._sample_time_s(axes, req.stream_flags, averaging)
         period = max(minimum, req.period_us * 1e-6)
         now = self.clock.monotonic()
-        self.stream = _Stream(axes, req.stream_flags, averaging, period, next_time=now + period,
-                              version=self._request_version)
+        self.streams.start(Stream(axes, req.stream_flags, averaging, period, next_time=now + period,
+                                  version=self._request_version))
         size = m.stream_sample_size(req.axes_mask, req.stream_flags)
         return m.StreamStartReply(size, m.stream_samples_per_frame(req.axes_mask, req.stream_flags,
                                                                    self.max_payload),
                                   int(round(period * 1e6))), 0.0
 
+    @property
+    def stream(self) -> Stream | None:
+        """The running stream, or None."""
+        return self.streams.current
+
+    @stream.setter
+    def stream(self, value: Stream | None) -> None:
+        self.streams.current = value
+
     def service(self) -> None:
         """Let simulated time act (stream samples fall due); front ends call it before reading."""
         self._service_stream(self.clock.monotonic())
 
+    def _service_stream(self, now: float) -> None:
+        self.streams.service(now)
+
     def _on_stream_stop(self, req: m.StreamStop) -> tuple[m.Message, float]:
-        if self.stream is None:
+        stream = self.streams.stop(self.clock.monotonic())
+        if stream is None:
             return m.StreamStopReply(0, 0), 0.0
-        now = self.clock.monotonic()
-        self._service_stream(now)
-        self._flush_stream_frame(now)
-        stream, self.stream = self.stream, None
         return m.StreamStopReply(stream.sent, stream.dropped), 0.0
 
-    def _service_stream(self, now: float) -> None:
-        s = self.stream
-        if s is None:
-            return
-        mask = sum(1 << a for a in s.axes)
-        per_frame = m.stream_samples_per_frame(mask, s.flags, self.max_payload)
-        sample_fmt = struct.Struct(f"<{len(s.axes) * (2 if s.flags & m.StreamFlag.FLIP else 1)}ih")
-        frame_wire = self.max_payload + 16  # upper bound of one full frame on the wire
-        behind = now - s.next_time
-        if behind > MAX_CATCH_UP_S and isinstance(self.clock, SystemClock):
-            # the simulation fell behind real time (the host machine, not the physics): the samples it
-            # cannot take in time are lost as a real board's would be, and counted as dropped
-            missed = int(behind // s.period_s) - int(MAX_CATCH_UP_S // s.period_s)
-            s.counter += missed
-            s.dropped += missed
-            s.next_time += missed * s.period_s
-        while s.next_time <= now:
-            t = s.next_time
-            s.next_time += s.period_s
-            if self.stream_sink is not None:
-                sample = sample_fmt.pack(*self._stream_levels(s), self._stream_temperature_cdeg())
-                if self.stream_sink(s.counter, sample):
-                    s.sent += 1
-                else:
-                    s.dropped += 1
-                s.counter += 1
-                continue
-            room = self.tx_buffer_bytes - self.line.pending_bytes - (len(s.pending) if s.pending else 0)
-            if room < frame_wire // per_frame + 16:
-                # the ring buffer is full: every sample due until now is lost, and counted; the frame begun
-                # goes out first, so no frame spans the gap (PROTOCOL.md §4.9)
-                self._flush_stream_frame(t)
-                missed = int((now - s.next_time) // s.period_s) + 2
-                s.dropped += missed
-                s.counter += missed
-                s.next_time = t + missed * s.period_s
-                break
-            if s.pending is None:
-                s.pending, s.pending_first, s.pending_count, s.pending_since = bytearray(), s.counter, 0, t
-            levels = self._stream_levels(s)
-            s.pending += sample_fmt.pack(*levels, self._stream_temperature_cdeg())
-            s.pending_count += 1
-            s.counter += 1
-            if s.pending_count >= per_frame:
-                self._flush_stream_frame(t)
-        if s.pending_count and now >= s.pending_since + STREAM_FLUSH_S and self.line_idle(now):
-            self._flush_stream_frame(now)  # a partial frame goes out only while the line is idle
+    def stream_sample(self, stream: Stream) -> bytes:
+        """One stream sample taken now: the levels (flipped pairs with FLIP), then the temperature."""
+        levels = self._stream_levels(stream)
+        return sample_struct(stream).pack(*levels, self._stream_temperature_cdeg())
 
     def _stream_temperature_cdeg(self) -> int:
         if not self.has_temperature:
             return TEMPERATURE_ABSENT_CDEG
         return int(round(self.env.now_temperature_c() * 100))
 
-    def _stream_levels(self, s: _Stream) -> list[int]:
+    def _stream_levels(self, s: Stream) -> list[int]:
         if not s.flags & m.StreamFlag.FLIP:
             sums, _ = self.sensor.convert(s.axes, s.averaging)
             return sums
@@ -538,20 +483,6 @@ class SimulatedBoard:
         for a, b in zip(set_sums, reset_sums):
             out += [a, b]
         return out
-
-    def _flush_stream_frame(self, t: float) -> None:
-        s = self.stream
-        if s is None or not s.pending_count or s.pending is None:
-            return
-        mask = sum(1 << a for a in s.axes)
-        msg = m.StreamData(s.pending_first & 0xFFFFFFFF, s.pending_count, mask, s.flags,
-                           s.dropped & 0xFFFFFFFF, bytes(s.pending))
-        wire = m.encode_message(msg, s.frame_seq & 0xFFFF, self._flags(),
-                                version=s.version)
-        s.frame_seq += 1
-        s.sent += s.pending_count
-        self._queue(wire, t, s.pending_count)
-        s.pending, s.pending_count = None, 0
 
     # --- calibration storage: the store holds the slots and the write in progress ---------------
     def _on_cal_info(self, req: m.CalInfo) -> tuple[m.Message, float]:

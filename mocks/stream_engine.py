@@ -1,0 +1,167 @@
+"""The board's stream engine (PROTOCOL.md §4.9): samples fall due on the period, fill frames, leave or drop.
+
+The same shape as the C firmware's stream in board.c: a sample is taken when it falls due in
+simulated time; over serial, samples gather into STREAM_DATA frames that go out when full, or
+part-filled after the flush delay once the line is idle; a sample that does not fit the transmit
+buffer is dropped and counted, and no frame spans the gap. Over I2C the samples go to the FIFO
+(the ``sink``). The engine asks its host (the board) for the samples and the frame flags.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+from firmware_protocol import messages as m
+from firmware_protocol.clock import Clock, SystemClock
+
+from .line import SerialLine
+
+STREAM_FLUSH_S = 0.02  # a partly filled stream frame goes out after this long
+MAX_CATCH_UP_S = 1.0  # the stream simulation never works off more than this much of the past at once
+
+
+@dataclass
+class Stream:
+    """One running stream: what STREAM_START asked for and where the engine stands."""
+
+    axes: tuple[int, ...]
+    flags: int
+    averaging: int
+    period_s: float
+    next_time: float
+    counter: int = 0
+    sent: int = 0
+    dropped: int = 0
+    frame_seq: int = 0
+    pending: bytearray | None = None
+    pending_first: int = 0
+    pending_count: int = 0
+    pending_since: float = 0.0
+    version: int = 1  # the STREAM_START's: the frames are written in it (PROTOCOL.md §3.4)
+
+    @property
+    def axes_mask(self) -> int:
+        """The axes as a mask."""
+        return sum(1 << a for a in self.axes)
+
+
+class StreamHost(Protocol):
+    """What the engine needs of the board: the line, the buffer, a sample and the frame flags."""
+
+    line: SerialLine
+    tx_buffer_bytes: int
+    max_payload: int
+    stream_sink: Callable[[int, bytes], bool] | None
+
+    def stream_sample(self, stream: Stream) -> bytes:
+        """One sample's bytes (levels, then temperature), taken now."""
+        ...
+
+    def frame_flags(self) -> int:
+        """The header flags of a frame sent now."""
+        ...
+
+
+class StreamEngine:
+    """Schedules the samples of the running stream and turns them into frames or FIFO entries."""
+
+    def __init__(self, host: StreamHost, clock: Clock) -> None:
+        self.host = host
+        self.clock = clock
+        self.current: Stream | None = None
+
+    def start(self, stream: Stream) -> None:
+        """Run ``stream`` from now on."""
+        self.current = stream
+
+    def stop(self, now: float) -> Stream | None:
+        """Take the samples due by ``now``, send the part-filled frame, end the stream; returns it."""
+        if self.current is None:
+            return None
+        self.service(now)
+        self.flush(now)
+        stream, self.current = self.current, None
+        return stream
+
+    def next_times(self) -> list[float]:
+        """When the engine next has something to do (a sample due, a part-filled frame to flush)."""
+        s = self.current
+        if s is None:
+            return []
+        times = [s.next_time]
+        if s.pending_count:  # a partial frame leaves after the flush delay, once the line is idle
+            times.append(max(s.pending_since + STREAM_FLUSH_S, self.host.line.free_at))
+        return times
+
+    def _skip_what_real_time_lost(self, s: Stream, now: float) -> None:
+        behind = now - s.next_time
+        if behind > MAX_CATCH_UP_S and isinstance(self.clock, SystemClock):
+            # the simulation fell behind real time (the host machine, not the physics): the samples it
+            # cannot take in time are lost as a real board's would be, and counted as dropped
+            missed = int(behind // s.period_s) - int(MAX_CATCH_UP_S // s.period_s)
+            s.counter += missed
+            s.dropped += missed
+            s.next_time += missed * s.period_s
+
+    def service(self, now: float) -> None:
+        """Take every sample due by ``now``."""
+        s = self.current
+        if s is None:
+            return
+        self._skip_what_real_time_lost(s, now)
+        per_frame = m.stream_samples_per_frame(s.axes_mask, s.flags, self.host.max_payload)
+        frame_wire = self.host.max_payload + 16  # upper bound of one full frame on the wire
+        while s.next_time <= now:
+            t = s.next_time
+            s.next_time += s.period_s
+            if self.host.stream_sink is not None:
+                self._to_fifo(s)
+                continue
+            room = self.host.tx_buffer_bytes - self.host.line.pending_bytes - (len(s.pending) if s.pending else 0)
+            if room < frame_wire // per_frame + 16:
+                # the ring buffer is full: every sample due until now is lost, and counted; the frame begun
+                # goes out first, so no frame spans the gap (PROTOCOL.md §4.9)
+                self.flush(t)
+                missed = int((now - s.next_time) // s.period_s) + 2
+                s.dropped += missed
+                s.counter += missed
+                s.next_time = t + missed * s.period_s
+                break
+            if s.pending is None:
+                s.pending, s.pending_first, s.pending_count, s.pending_since = bytearray(), s.counter, 0, t
+            s.pending += self.host.stream_sample(s)
+            s.pending_count += 1
+            s.counter += 1
+            if s.pending_count >= per_frame:
+                self.flush(t)
+        if s.pending_count and now >= s.pending_since + STREAM_FLUSH_S and self.host.line.idle(now):
+            self.flush(now)  # a partial frame goes out only while the line is idle
+
+    def _to_fifo(self, s: Stream) -> None:
+        assert self.host.stream_sink is not None
+        if self.host.stream_sink(s.counter, self.host.stream_sample(s)):
+            s.sent += 1
+        else:
+            s.dropped += 1
+        s.counter += 1
+
+    def flush(self, t: float) -> None:
+        """Send the part-filled frame, if there is one, at time ``t``."""
+        s = self.current
+        if s is None or not s.pending_count or s.pending is None:
+            return
+        msg = m.StreamData(s.pending_first & 0xFFFFFFFF, s.pending_count, s.axes_mask, s.flags,
+                           s.dropped & 0xFFFFFFFF, bytes(s.pending))
+        wire = m.encode_message(msg, s.frame_seq & 0xFFFF, self.host.frame_flags(), version=s.version)
+        s.frame_seq += 1
+        s.sent += s.pending_count
+        self.host.line.put(wire, t, s.pending_count)
+        s.pending, s.pending_count = None, 0
+
+
+def sample_struct(stream: Stream) -> struct.Struct:
+    """The layout of one sample: i32 per level (two per axis when flipped), then i16 temperature."""
+    return struct.Struct(f"<{len(stream.axes) * (2 if stream.flags & m.StreamFlag.FLIP else 1)}ih")
