@@ -234,11 +234,6 @@ class FramedTransport:
         self.stats.stream_frames += 1
         self._stream.append((data, frame.flags))
 
-    def discard_stream(self) -> None:
-        """Forget stream frames kept so far (a new stream starts: the last one's tail is not its data)."""
-        self._stream.clear()
-        self._batch_carry = b""
-
     def stream_frames(self, timeout_s: float) -> list[m.StreamData]:
         """Stream frames received so far, waiting up to ``timeout_s`` if there are none yet."""
         if not self._stream:
@@ -261,7 +256,10 @@ class FramedTransport:
         return out
 
     def discard_stream(self, quiet_s: float = 0.05, limit_s: float = 2.0) -> int:
-        """Read and drop what a stopped stream still had on its way, until the line is quiet."""
+        """Read and drop what a stopped stream still had on its way, until the line is quiet; returns the count.
+
+        Also forgets the frames kept so far: a new stream's samples never include an earlier one's tail.
+        """
         deadline = self.clock.monotonic() + limit_s
         dropped = 0
         while self.clock.monotonic() < deadline:
