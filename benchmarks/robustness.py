@@ -23,20 +23,24 @@ The last line printed is one JSON object with every figure.
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import io
-import json
-import math
-import subprocess
-import sys
-import tempfile
-import time
-from collections.abc import Callable
-from pathlib import Path
+import os
 
-import numpy as np
-from _common import ROOT
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the command line runs (bench/cli/__init__.py)
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from _common import ROOT  # noqa: E402
 
 from bench.fit import _algebraic_quadric, _sqrtm_spd, fit_ellipse, fit_ellipsoid, refine_geometric
 from bench.perturb import CASES_2D, CASES_3D, Reference, judge_case
@@ -170,12 +174,13 @@ def timing() -> dict:
         lines += [",".join(repr(float(x)) for x in (*b, p, r)) for b, p, r in zip(raw[:, 3:], pitch, roll, strict=True)]
         path.write_text("\n".join(lines) + "\n")
         from bench.cli import main
-        best = math.inf
-        for _ in range(3):
-            start = time.perf_counter()
+        best = cpu = math.inf
+        for _ in range(5):
+            start, start_cpu = time.perf_counter(), time.process_time()
             with contextlib.redirect_stdout(io.StringIO()) as out:
                 code = main(["fit", str(path), "--json"])
             best = min(best, time.perf_counter() - start)
+            cpu = min(cpu, time.process_time() - start_cpu)  # CPU seconds: what a machine to itself would take
         assert code == 0
         record = json.loads(out.getvalue())
         start = time.perf_counter()
@@ -194,7 +199,8 @@ def timing() -> dict:
         t0 = time.perf_counter()
         plain_lm_center(m)
         plain_s = min(plain_s, time.perf_counter() - t0)
-    return {"rows": len(raw), "model": record["model"], "in_process_s": best, "process_s": process,
+    return {"rows": len(raw), "model": record["model"], "in_process_s": best, "in_process_cpu_s": cpu,
+            "process_s": process,
             "fit_ellipsoid_s": ours_s, "plain_lm_s": plain_s, "ratio_fit_to_plain_lm": ours_s / plain_s,
             "interpreter_and_imports_s": startup, "n_excluded": record["report"]["n_excluded"]}
 

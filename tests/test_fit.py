@@ -234,3 +234,19 @@ def test_every_third_party_capture_travels_with_its_licence_and_source() -> None
         assert f"`{name}`" in readme
     for licence in ("LICENSE-px4.txt", "LICENSE-bazhin.txt", "LICENSE-ck-explorer.txt"):
         assert (DATASETS / licence).stat().st_size > 500 and licence in readme
+
+
+@pytest.mark.parametrize("n, accepted", [(12, True), (11, False)])
+def test_the_2d_points_gate_is_what_decides_for_an_even_turn(n: int, accepted: bool) -> None:
+    """12 readings evenly round the circle cover it (the largest gap is 30 degrees); 11 are too few."""
+    psi = np.radians(np.arange(n) * 360.0 / n)
+    d = np.array([[1.04, 0.03], [-0.05, 0.93]])
+    m = 18.8 * np.column_stack([np.cos(psi), -np.sin(psi)]) @ d.T + np.array([6.0, -3.5])
+    if accepted:
+        fit = fit_ellipse(m)
+        assert fit.offset == pytest.approx((6.0, -3.5), abs=1e-6)
+        assert fit.gate("coverage").value == pytest.approx(1 - 30.0 / 360.0, abs=0.02)
+    else:
+        with pytest.raises(FitRefused) as info:
+            fit_ellipse(m)
+        assert info.value.gate.name == "points" and info.value.cause == "too_few_points"

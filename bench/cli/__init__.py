@@ -6,8 +6,16 @@
 
 from __future__ import annotations
 
-from .app import build_parser, main
-from .context import (
+import os
+
+# The command line's numerics are small matrices (12,000 x 9 at most): BLAS worker threads only contend
+# for the cores, and on a busy 2-core machine they made a 12,000-row fit three times slower
+# (benchmarks/robustness.py). Set before numpy loads; a user's own setting wins.
+for _threads in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_threads, "1")
+
+from .app import build_parser, main  # noqa: E402
+from .context import (  # noqa: E402
                       EXIT_DEVICE,
                       EXIT_INTERNAL,
                       EXIT_LINK,
