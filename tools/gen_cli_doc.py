@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from bench.cli import build_parser
+from tools import generated
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "cli.md"
 COMMON = ("--port", "--json", "--timeout", "-h", "--help")
@@ -69,18 +70,8 @@ def render(text: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    args.add_argument("--check", action="store_true", help="only check; exit 1 when the page is out of date")
-    ns = args.parse_args(argv)
-    old = DOC.read_text(encoding="utf-8")
-    new = render(old)
-    if ns.check:
-        if new != old:
-            print("docs/cli.md is out of date with the parser: run python -m tools.gen_cli_doc", file=sys.stderr)
-            return 1
-        return 0
-    DOC.write_text(new, encoding="utf-8")
-    return 0
+    return generated.run(argv, __doc__.splitlines()[0], {DOC: lambda: render(DOC.read_text(encoding="utf-8"))},
+                         "tools.gen_cli_doc")
 
 
 if __name__ == "__main__":

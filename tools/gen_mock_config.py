@@ -10,11 +10,11 @@ type error instead of a KeyError at run time.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from mocks.config import KEYS
+from tools import generated
 
 TARGET = Path(__file__).resolve().parent.parent / "mocks" / "config_types.py"
 
@@ -41,17 +41,7 @@ def render() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="only compare; exit 1 on a difference")
-    args = parser.parse_args(argv)
-    text = render()
-    if args.check:
-        if not TARGET.exists() or TARGET.read_text(encoding="utf-8") != text:
-            print("mocks/config_types.py is out of date: run python -m tools.gen_mock_config", file=sys.stderr)
-            return 1
-        return 0
-    TARGET.write_text(text, encoding="utf-8")
-    return 0
+    return generated.run(argv, __doc__.splitlines()[0], {TARGET: render}, "tools.gen_mock_config")
 
 
 if __name__ == "__main__":
