@@ -8,7 +8,12 @@ Figures per axis, under the key names `compass-bench mock --describe` uses for t
   linearity error, onset of saturation, hysteresis, and whether the ADC or the sensor limits;
 - noise_<a>_a_per_m (per conversion, RMS), its spectral density and Allan deviation;
 - flip effectiveness: the offset error a strong field leaves, before and after a flip;
-- sensitivity_tempco_pct_per_k and offset_drift_<a>_uv_per_v_per_k when the temperature moves;
+- sensitivity_tempco_<a>_pct_per_k (and their mean, sensitivity_tempco_pct_per_k) and
+  offset_drift_<a>_uv_per_v_per_k when the temperature moves, the data sheet's -0.31 %/K beside;
+- closed_loop_scale_tempco_<a>_pct_per_k: the drift of the field measured through the feedback
+  loop (eq. 9, the host's 0.01 %/K coil correction applied) on each axis that carries a field,
+  and coil_tempco_<a>_pct_per_k, the coil field factor's own tempco it implies, the data sheet's
+  0.01 %/K beside (skipped with ``mode=OPEN_LOOP``, `characterise --open-loop`);
 - beta_deg and the rotation's delta_s from a stage; and the predicted error budget.
 """
 
@@ -23,9 +28,10 @@ import numpy as np
 from drivers import CompassBoard
 from firmware_protocol.messages import Axis, Polarity
 
+from . import kmz52
 from .budget import budget
 from .conditioning import fit_rotation, flip_signal
-from .procedures import codes_per_a_per_m_nominal, read_field
+from .procedures import MeasurementMode, codes_per_a_per_m_nominal, feedback_tracker, read_field, resolve_mode
 
 
 @dataclass
@@ -178,12 +184,41 @@ def flip_effectiveness(board: CompassBoard, out: Characterisation, averaging: in
         out.figures[f"flip_residue_after_{name}_a_per_m"] = float(abs(after - reference) / per)
 
 
+CLOSED_LOOP_MIN_FIELD_A_PER_M = 5.0  # an axis needs this much field for its scale drift to show
+
+
+def _closed_loop_probe(board: CompassBoard) -> list[float]:
+    """[temperature, field per axis] through the feedback loop, the coils released afterwards."""
+    tracker = feedback_tracker(board)
+    r = tracker.measure(averaging=64)
+    tracker.release()
+    return [float(r.temperature_c if r.temperature_c is not None else math.nan), *r.field_a_per_m]
+
+
+def _closed_loop_tempcos(board: CompassBoard, out: Characterisation, rows: list[list[float]]) -> None:
+    data = np.array(rows)
+    out.series["closed_loop_probes"] = data
+    for i, axis in enumerate(board.info.axes):
+        name = _name(axis)
+        slope, intercept = np.polyfit(data[:, 0], data[:, 1 + i], 1)
+        at_25 = intercept + slope * 25.0
+        if abs(at_25) < CLOSED_LOOP_MIN_FIELD_A_PER_M:
+            out.figures[f"closed_loop_scale_tempco_{name}_pct_per_k"] = None  # too little field to tell
+            out.figures[f"coil_tempco_{name}_pct_per_k"] = None
+            continue
+        tempco = float(slope / at_25 * 100.0)
+        out.figures[f"closed_loop_scale_tempco_{name}_pct_per_k"] = tempco
+        out.figures[f"coil_tempco_{name}_pct_per_k"] = kmz52.COIL_TEMPCO_PCT_PER_K - tempco
+    out.figures["coil_tempco_datasheet_pct_per_k"] = kmz52.COIL_TEMPCO_PCT_PER_K
+
+
 def temperature_coefficients(board: CompassBoard, out: Characterisation, probes: int = 12,
-                             min_span_k: float = 2.0) -> None:
-    """Sensitivity and offset against the board's own temperature readings, while it moves."""
+                             min_span_k: float = 2.0, closed_loop: bool = True) -> None:
+    """Sensitivity and offset against the board's own temperature readings, while it moves; and,
+    with ``closed_loop``, the scale drift of the field measured through the feedback loop."""
     info = board.info
     per = _bridge_per_code(board)
-    rows = []
+    rows, loop_rows = [], []
     step_ma = 1.0
     for _ in range(probes):
         t = board.read_temperature_c()
@@ -197,11 +232,14 @@ def temperature_coefficients(board: CompassBoard, out: Characterisation, probes:
             gains.append((flip_signal(r1.set_code, r1.reset_code)[0][0] - s0[idx]) /
                          (info.coil_field_factor_a_per_m_per_ma[idx] * step_ma))
         rows.append([t] + gains + list(o0 * per))
+        if closed_loop:
+            loop_rows.append(_closed_loop_probe(board))
         board.clock.sleep(0.5)
     data: np.ndarray = np.array(rows)
     out.series["temperature_probes"] = data
     span = float(np.ptp(data[:, 0]))
     out.figures["temperature_span_k"] = span
+    out.figures["sensitivity_tempco_datasheet_pct_per_k"] = kmz52.SENSITIVITY_TEMPCO_PCT_PER_K
     n = len(info.axes)
     if span < min_span_k:
         out.figures["sensitivity_tempco_pct_per_k"] = None
@@ -210,10 +248,14 @@ def temperature_coefficients(board: CompassBoard, out: Characterisation, probes:
     for i, axis in enumerate(info.axes):
         slope, intercept = np.polyfit(data[:, 0], data[:, 1 + i], 1)
         at_25 = intercept + slope * 25.0
-        tempcos.append(slope / at_25 * 100.0)
+        # the probe's field is the coil's, k(T) I: its 0.01 %/K rides on the slope; the data sheet's figure is taken off
+        tempcos.append(slope / at_25 * 100.0 - kmz52.COIL_TEMPCO_PCT_PER_K)
+        out.figures[f"sensitivity_tempco_{_name(axis)}_pct_per_k"] = float(tempcos[-1])
         drift, _ = np.polyfit(data[:, 0], data[:, 1 + n + i], 1)
         out.figures[f"offset_drift_{_name(axis)}_uv_per_v_per_k"] = float(drift * 1000.0)
     out.figures["sensitivity_tempco_pct_per_k"] = float(np.mean(tempcos))
+    if loop_rows:
+        _closed_loop_tempcos(board, out, loop_rows)
 
 
 def rotation(board: CompassBoard, stage, out: Characterisation, steps: int = 36) -> None:
@@ -247,12 +289,16 @@ def predicted_budget(board: CompassBoard, out: Characterisation) -> None:
     f["budget"] = budget(**kwargs)
 
 
-def characterise(board: CompassBoard, stage=None, progress=None) -> Characterisation:
+def characterise(board: CompassBoard, stage=None, progress=None, mode: MeasurementMode | None = None
+                 ) -> Characterisation:
+    """Every figure; ``mode`` None: the closed-loop figures too where the board has coils."""
     out = Characterisation()
     out.figures["serial_number"] = board.info.serial_number
+    closed_loop = resolve_mode(board.info, mode) is MeasurementMode.FEEDBACK
+    out.figures["mode"] = "feedback" if closed_loop else "open_loop"
     steps = [("offset", lambda: offsets(board, out)), ("coil sweep", lambda: coil_sweeps(board, out)),
              ("noise", lambda: noise(board, out)), ("flip effectiveness", lambda: flip_effectiveness(board, out)),
-             ("temperature", lambda: temperature_coefficients(board, out))]
+             ("temperature", lambda: temperature_coefficients(board, out, closed_loop=closed_loop))]
     if stage is not None:
         steps.append(("rotation", lambda: rotation(board, stage, out)))
     steps.append(("budget", lambda: predicted_budget(board, out)))

@@ -89,7 +89,8 @@ def write_characterisation(result: Characterisation, directory: Path) -> dict[st
         fig.tight_layout()
         images.append(("Lissajous test diagram", _png_data(fig)))
         plt.close(fig)
-    rows = "".join(f"<tr><td class='l'>{html.escape(k)}</td><td>{html.escape(_fmt(v))}</td></tr>"
+    rows = "".join(f"<tr><td class='l'>{html.escape(k)}</td><td>{html.escape(_fmt(v))}</td>"
+                   f"<td class='l'>{html.escape(datasheet_figure(k))}</td></tr>"
                    for k, v in figures.items() if k != "budget")
     budget = figures.get("budget") or {}
     brows = "".join(f"<tr><td class='l'>{html.escape(k)}</td><td>{v:.3f}</td></tr>"
@@ -98,13 +99,31 @@ def write_characterisation(result: Characterisation, directory: Path) -> dict[st
                    for t, b in images)
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>characterisation</title>
 <style>{STYLE}</style></head><body><h1>Characterisation of {html.escape(str(figures.get('serial_number')))}</h1>
-<h2>Figures</h2><table><tr><th>figure</th><th>value</th></tr>{rows}</table>
+<h2>Figures</h2><table><tr><th>figure</th><th>value</th><th>KMZ52 data sheet (AN00022)</th></tr>{rows}</table>
 <h2>Predicted error budget</h2><table><tr><th>term</th><th>deg</th></tr>{brows}
 <tr><td class='l'><b>total</b></td><td>{budget.get('total_deg', 0):.3f}</td></tr></table>{pics}</body></html>
 """
     paths["html"] = directory / "report.html"
     write_atomic(paths["html"], page)
     return paths
+
+
+_DATASHEET = (  # (figure name prefix, suffix, what the data sheet / the note says)
+    ("sensitivity_tempco_", "_pct_per_k", "-0.31 %/K typ. (§5.5.7)"),
+    ("coil_tempco_", "_pct_per_k", "0.01 %/K typ. for A_comp (§5.5.7)"),
+    ("closed_loop_scale_tempco_", "_pct_per_k", "A_comp's 0.01 %/K, which the host corrects: 0 left nominally"),
+    ("offset_drift_", "_uv_per_v_per_k", "±3 µV/V/K max. (§5.1)"),
+    ("offset_", "_mv_per_v", "±1.5 mV/V max. (Table 1)"),
+)
+
+
+def datasheet_figure(name: str) -> str:
+    """The data sheet's figure for a characterisation figure, or '' when it states none."""
+    for prefix, suffix, text in _DATASHEET:
+        if name.startswith(prefix) and name.endswith(suffix) and "repeatability" not in name \
+                and "datasheet" not in name:
+            return text
+    return ""
 
 
 def _fmt(v) -> str:

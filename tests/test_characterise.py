@@ -55,6 +55,26 @@ def test_characterisation_recovers_the_true_parameters(url: str, capsys) -> None
     assert result["temperature_span_k"] >= 2.0
     assert result["sensitivity_tempco_pct_per_k"] == pytest.approx(truth["sensitivity_tempco_pct_per_k"], abs=0.02)
     assert result["delta_s_pct"] == pytest.approx(truth["delta_s_pct"], abs=0.1)
+    # each axis's own tempco (the simulator draws one per axis within +/-0.05 of -0.31), the data sheet's beside
+    parameters = _describe(url, capsys)["parameters"]
+    for i, axis in enumerate(("x", "y")):
+        assert result[f"sensitivity_tempco_{axis}_pct_per_k"] == pytest.approx(
+            parameters["sensitivity_tempco_pct_per_k"][i], abs=0.015)
+    assert result["sensitivity_tempco_datasheet_pct_per_k"] == -0.31
+    # through the feedback loop the scale drifts by the coil's tempco less the host's 0.01 %/K correction:
+    # within +/-0.001 %/K on these boards, against the open loop's -0.31 %/K
+    assert result["mode"] == "feedback" and result["coil_tempco_datasheet_pct_per_k"] == 0.01
+    x = result["closed_loop_scale_tempco_x_pct_per_k"]  # the board points north: x carries the field
+    assert abs(x) < 0.005
+    assert result["coil_tempco_x_pct_per_k"] == pytest.approx(parameters["coil_tempco_pct_per_k"][0], abs=0.004)
+
+
+def test_characterise_open_loop_leaves_the_closed_loop_figures_out() -> None:
+    board, _ = open_sim("mock://?profile=typical&seed=3&temperature_ramp_c_per_s=1")
+    from bench.procedures import MeasurementMode
+    result = characterise(board, mode=MeasurementMode.OPEN_LOOP).figures
+    assert result["mode"] == "open_loop" and "closed_loop_scale_tempco_x_pct_per_k" not in result
+    assert result["sensitivity_tempco_x_pct_per_k"] is not None
 
 
 @pytest.mark.parametrize("seed", [2, 4, 6])

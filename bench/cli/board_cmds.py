@@ -252,6 +252,7 @@ def cmd_characterise(args: argparse.Namespace) -> int:
     from ..characterise import characterise
     from ..characterise_report import _clean, write_characterisation
     from ..output import check_output_dir
+    from ..procedures import MeasurementMode
     from ..progress import ProgressBar
     check_output_dir(args.out, "--out", names=("figures.json", "report.html"))  # before 11 s of measuring
     bar = ProgressBar("characterise", quiet=args.json)
@@ -259,7 +260,8 @@ def cmd_characterise(args: argparse.Namespace) -> int:
         stage = None
         if args.stage:
             stage = open_stage(args.stage, board)
-        result = characterise(board, stage, progress=lambda d, t, note: bar(d, t, note))
+        result = characterise(board, stage, progress=lambda d, t, note: bar(d, t, note),
+                              mode=MeasurementMode.OPEN_LOOP if args.open_loop else None)
     paths = write_characterisation(result, Path(args.out))
     figures = _clean(result.figures)
     figures["files"] = {k: str(v) for k, v in paths.items()}
@@ -295,6 +297,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("characterise", parents=[common], help="bench characterisation: every figure, a report")
     p.add_argument("--stage", help="with a stage: non-orthogonality and dS from a rotation")
     p.add_argument("--out", required=True, help="folder for report.html, figures.json and the raw CSVs")
+    add_open_loop_flag(p)
     p.set_defaults(func=cmd_characterise)
 
     p = sub.add_parser("stream", parents=[common], help="record the board's stream for S seconds (CSV as it goes)")
