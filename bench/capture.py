@@ -159,8 +159,13 @@ def _metadata_line(line: str) -> tuple[str, str] | None:
     return key, value.strip()
 
 
+STREAM_FIELD_COLUMNS = {"x_field_a_per_m": "x", "y_field_a_per_m": "y", "z_field_a_per_m": "z"}
+
+
 def _header(row: list[str], name: str, line_no: int) -> dict[str, int]:
     names = [h.strip().lower() for h in row]
+    if "x" not in names and "y" not in names:  # a `stream` CSV: its fields are <axis>_field_a_per_m
+        names = [STREAM_FIELD_COLUMNS.get(n, n) for n in names]
     where = f"{name}: line {line_no}"
     if "x" not in names or "y" not in names:
         raise CaptureFileError(f"{where}: the header needs columns x and y (found {','.join(names) or 'none'})")

@@ -14,7 +14,8 @@ import numpy as np
 from drivers import CompassBoard
 from firmware_protocol.messages import Axis, StreamFlag, mask_to_axes
 
-from .procedures import codes_per_a_per_m_nominal
+from . import kmz52
+from .procedures import COIL_REFERENCE_TEMPERATURE_C, codes_per_a_per_m_nominal
 
 READ_EVERY_S = 0.02
 DRAIN_SLACK_S = 0.25  # PROTOCOL.md §4.10: after the stop, the backlog's line time + 2 periods + this
@@ -75,7 +76,39 @@ def stop_quietly(board: CompassBoard) -> None:
         pass
 
 
-def _header(axes: tuple[Axis, ...], flip: bool) -> str:
+@dataclass(frozen=True)
+class FeedbackHold:
+    """A stream in feedback mode: the currents a feedback reading at rest nulled the field with,
+    held through the stream, and the scale reference taken then (the loop gain: bridge scale over
+    nominal, measured from the loop's own current steps).
+
+    The board does not close the loop itself, so each sample's field is the held coil field
+    (its factor corrected to the sample's temperature) plus what the bridge sees beyond it,
+    scaled by the reference: H = -k(T) I + r / g. What the board turned since the reference
+    is in r, whose scale drifts with the bridge's -0.31 %/K from the reference temperature on.
+    """
+
+    current_ma: tuple[float, ...]
+    coil_factor_25_a_per_m_per_ma: tuple[float, ...]
+    loop_gain: tuple[float, ...]
+    temperature_c: float
+
+    def metadata(self, axes: tuple[Axis, ...]) -> str:
+        names = [a.name.lower() for a in axes]
+        lines = ["measurement_mode: feedback", "unit: A/m",
+                 "scale_reference: held coil currents and the loop gain, measured at rest before the stream",
+                 f"reference_temperature_c: {self.temperature_c:.3f}"]
+        lines += [f"loop_gain_{n}: {g:.6f}" for n, g in zip(names, self.loop_gain, strict=True)]
+        return "".join(f"# {line}\n" for line in lines)
+
+    def fields(self, signal_a_per_m: np.ndarray, temperature_c: np.ndarray) -> np.ndarray:
+        """Per sample and axis: the feedback field from the nominal-scale signal and the temperature."""
+        dt = np.atleast_1d(temperature_c)[:, None] - COIL_REFERENCE_TEMPERATURE_C
+        k = np.array(self.coil_factor_25_a_per_m_per_ma)[None, :] * (1.0 + kmz52.COIL_TEMPCO_PCT_PER_K / 100.0 * dt)
+        return -k * np.array(self.current_ma) + signal_a_per_m / np.array(self.loop_gain)
+
+
+def _header(axes: tuple[Axis, ...], flip: bool, feedback: FeedbackHold | None = None) -> str:
     cols = ["counter"]
     for a in axes:
         n = a.name.lower()
@@ -83,19 +116,27 @@ def _header(axes: tuple[Axis, ...], flip: bool) -> str:
     cols.append("temperature_c")
     if flip:
         cols += [f"{a.name.lower()}_field_a_per_m" for a in axes]
-    return ",".join(cols) + "\n"
+    if feedback is not None:
+        cols += [f"current_{a.name.lower()}_ma" for a in axes]
+    return (feedback.metadata(axes) if feedback is not None else "") + ",".join(cols) + "\n"
 
 
 def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None = None, flip: bool = True,
                   averaging: int = 1, period_us: int = 0, axes=None,
-                  progress: Callable[[float, float, str], None] | None = None) -> StreamReport:
-    """Stream for ``seconds`` (the board's clock), writing each batch to ``csv`` as it arrives."""
+                  progress: Callable[[float, float, str], None] | None = None,
+                  feedback: FeedbackHold | None = None) -> StreamReport:
+    """Stream for ``seconds`` (the board's clock), writing each batch to ``csv`` as it arrives.
+
+    ``feedback``: the board holds these coil currents (set before the call) and each row's field
+    is the feedback field with the coil currents beside it; flipping stays on."""
+    if feedback is not None and not flip:
+        raise ValueError("a feedback stream flips: the loop nulls the flipped signal")
     info = board.info
     config = board.start_stream(axes, flip=flip, averaging=averaging, period_us=period_us)
     report = StreamReport(sample_period_us=config.period_us)
     per_code = codes_per_a_per_m_nominal(info)
     if csv is not None:
-        csv.write(_header(config.axes, flip))
+        csv.write(_header(config.axes, flip, feedback))
     expected: int | None = None
     clock = board.clock
     cpu0 = time.process_time()
@@ -122,9 +163,15 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None =
                 cols = [counter[:, None], batch.levels, (batch.temperature_centi_c / 100.0)[:, None]]
                 fmt = ["%d"] * (1 + batch.levels.shape[1]) + ["%.2f"]
                 if batch.stream_flags & StreamFlag.FLIP:
-                    signal = (batch.levels[:, 0::2] - batch.levels[:, 1::2]) / 2.0
-                    cols.append(signal / per_code)
-                    fmt += ["%.5f"] * signal.shape[1]
+                    # the levels are sums of `averaging` conversions (PROTOCOL.md): the field is of their mean
+                    signal = (batch.levels[:, 0::2] - batch.levels[:, 1::2]) / 2.0 / config.averaging
+                    if feedback is not None:
+                        cols.append(feedback.fields(signal / per_code, batch.temperature_centi_c / 100.0))
+                        cols.append(np.tile(np.array(feedback.current_ma), (n, 1)))
+                        fmt += ["%.5f"] * signal.shape[1] + ["%.6f"] * signal.shape[1]
+                    else:
+                        cols.append(signal / per_code)
+                        fmt += ["%.5f"] * signal.shape[1]
                 buf = io.StringIO()
                 np.savetxt(buf, np.hstack([c.astype(float) if c.dtype.kind == "f" else c for c in cols]), fmt=fmt,
                            delimiter=",")
@@ -157,6 +204,7 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None =
     report.samples_lost = (sent + dropped) - report.samples_received
     report.wire_bytes = getattr(board.transport, "bytes_in", 0) - bytes0 or report.payload_bytes
     report.host_cpu_s = time.process_time() - cpu0
+    report.extra["mode"] = "feedback" if feedback is not None else "open_loop"
     report.extra["axes"] = "".join(a.name.lower() for a in mask_to_axes(sum(a.bit for a in config.axes)))
     if progress:
         progress(seconds, seconds, f"{report.samples_received} samples, {report.samples_lost} lost")

@@ -150,6 +150,8 @@ def test_stream_command(tmp_path, capsys) -> None:
     assert code == 0
     data = json.loads(out)
     assert data["samples_received"] > 100 and data["samples_lost"] == 0
-    assert len(csv_path.read_text().splitlines()) == data["samples_received"] + 1
+    lines = csv_path.read_text().splitlines()
+    assert data["mode"] == "feedback" and "# measurement_mode: feedback" in lines  # the board has coils
+    assert len([line for line in lines if not line.startswith("#")]) == data["samples_received"] + 1
     code = main(["stream", "--port", "mock://", "--seconds", "0"])
     assert code == 2

@@ -278,3 +278,41 @@ def test_read_heading_reports_its_mode_and_the_coil_currents() -> None:
     assert math.isclose(closed["heading_deg"], 200.0, abs_tol=15.0)  # uncalibrated: hard iron, dS, beta
     assert read_heading(board, mode=MeasurementMode.OPEN_LOOP).as_dict()["mode"] == "open_loop"
     assert read_heading(board, flip=False).as_dict()["mode"] == "open_loop"
+
+
+def test_a_feedback_stream_carries_the_currents_and_apply_uses_it(tmp_path, capsys) -> None:
+    """The stream holds the currents a reading at rest nulled the field with; every row's field is the
+    feedback field, the currents beside it; `apply` of the stream under a feedback calibration gives the
+    heading, and an open-loop stream under it is refused."""
+    nvm = tmp_path / "b.nvm"
+    base = f"mock://?profile=typical&seed=13&nvm_file={nvm}"
+    csv = tmp_path / "cap.csv"
+    code, _, err = run(capsys, "capture", "--port", base, "--stage", "mock", "--csv", str(csv), "--json")
+    assert code == 0, err
+    code, _, err = run(capsys, "fit", str(csv), "--out", str(tmp_path / "cal.json"), "--json")
+    assert code == 0, err
+    stream = tmp_path / "s.csv"
+    port = f"{base}&heading_deg=123&temperature_c=70"
+    code, out, err = run(capsys, "stream", "--port", port, "--seconds", "0.3", "--averaging", "4", "--csv",
+                         str(stream), "--json")
+    assert code == 0, err
+    assert json.loads(out)["mode"] == "feedback"
+    truth = simulation_for_url("mock://?profile=typical&seed=13&heading_deg=123&temperature_c=70")
+    text = stream.read_text().splitlines()
+    header = next(line for line in text if not line.startswith("#")).split(",")
+    rows = np.array([[float(v) for v in line.split(",")] for line in text[len(text) - 50:]])
+    for i, a in enumerate("xy"):
+        assert "current_" + a + "_ma" in header
+        assert np.mean(rows[:, header.index(f"{a}_field_a_per_m")]) == pytest.approx(
+            truth.true_field_at_sensors()[i], abs=0.02)
+        assert np.all(np.abs(rows[:, header.index(f"current_{a}_ma")] + truth.true_field_at_sensors()[i] / 22.0)
+                      < 0.01)
+    code, out, err = run(capsys, "apply", str(stream), "--cal", str(tmp_path / "cal.json"), "--json")
+    assert code == 0, err
+    headings = np.array([json.loads(line)["heading_deg"] for line in out.splitlines()])
+    assert np.max(np.abs(_wrap(headings - 123.0))) < 0.3  # one sample each, averaging 4, at 70 degC
+    code, out, err = run(capsys, "stream", "--port", port, "--seconds", "0.2", "--csv", str(stream), "--json",
+                         "--open-loop")
+    assert code == 0 and json.loads(out)["mode"] == "open_loop"
+    code, _, err = run(capsys, "apply", str(stream), "--cal", str(tmp_path / "cal.json"))
+    assert code == 2 and "open_loop" in err and "feedback" in err

@@ -197,6 +197,26 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
+    """Feedback (the default where the board has coils): null the field at rest and hold the currents
+    through the stream, with the loop gain as the scale reference; None for an open-loop stream."""
+    from ..procedures import MeasurementMode, feedback_tracker, release_compensation, resolve_mode
+    from ..streaming import FeedbackHold
+    info = board.info
+    if resolve_mode(info, open_loop=args.open_loop or args.no_flip) is MeasurementMode.OPEN_LOOP:
+        release_compensation(board)
+        return None
+    tracker = feedback_tracker(board)
+    reading = tracker.measure(averaging=16)
+    if reading.flagged or reading.current_ma is None:
+        raise UsageError("the field at rest could not be nulled (a coil or the ADC at its limit): stream with "
+                         "--open-loop")
+    factors = tuple(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] for a in reading.axes)
+    held = tuple(info.dac_code_to_ma(tracker.code(a)) for a in reading.axes)  # the loop may have nudged them
+    return FeedbackHold(held, factors, tuple(tracker.gain.get(a, 1.0) for a in reading.axes),
+                        float(reading.temperature_c if reading.temperature_c is not None else 25.0))
+
+
 def cmd_stream(args: argparse.Namespace) -> int:
     from ..progress import ProgressBar
     from ..streaming import record_stream
@@ -216,9 +236,11 @@ def cmd_stream(args: argparse.Namespace) -> int:
         try:
             with open_from_args(args) as board:
                 args.averaging = averaging_of(args, board, 1)
+                hold = _feedback_hold(board, args)
                 report = record_stream(board, args.seconds, csv=out, flip=not args.no_flip, averaging=args.averaging,
                                        period_us=args.period_us,
-                                       progress=lambda done, total, note: _progress(done, total, note))
+                                       progress=lambda done, total, note: _progress(done, total, note),
+                                       feedback=hold)
         except KeyboardInterrupt:
             if out is not None and out.opened:
                 out.finish()  # what was recorded until the interrupt is the CSV
@@ -306,4 +328,5 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--no-flip", action="store_true", help="one polarity per sample (no offset cancellation)")
     p.add_argument("--averaging", type=int, default=None, help="conversions averaged per level (default 1)")
     p.add_argument("--period-us", type=int, default=0, help="sample period; 0: as fast as the board converts")
+    add_open_loop_flag(p)
     p.set_defaults(func=cmd_stream)
