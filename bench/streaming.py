@@ -96,7 +96,7 @@ class FeedbackHold:
     def metadata(self, axes: tuple[Axis, ...]) -> str:
         names = [a.name.lower() for a in axes]
         lines = ["measurement_mode: feedback", "unit: A/m",
-                 "scale_reference: held coil currents and the loop gain, measured at rest before the stream",
+                 "scale_reference: held coil currents and the loop gain measured at rest before the stream",
                  f"reference_temperature_c: {self.temperature_c:.3f}"]
         lines += [f"loop_gain_{n}: {g:.6f}" for n, g in zip(names, self.loop_gain, strict=True)]
         return "".join(f"# {line}\n" for line in lines)

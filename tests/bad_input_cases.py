@@ -263,7 +263,7 @@ def _interrupted(name: str, tmp: Path, monkeypatch: Any) -> Case:
     csv.write_text("old\n")
 
     def whole() -> None:
-        lines = csv.read_text().splitlines()
+        lines = [line for line in csv.read_text().splitlines() if not line.startswith("#")]  # after the metadata
         assert lines[0].startswith("counter,") and len(lines) > 10
         assert len({line.count(",") for line in lines}) == 1, "a torn line"
         assert not (tmp / "k.csv.partial").exists()

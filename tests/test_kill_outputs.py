@@ -41,7 +41,7 @@ def _count_events(argv: list[str], cwd: Path) -> int:
 
 def _csv_whole(data: bytes, rows: int | None = None) -> bool:
     text = data.decode("utf-8")
-    lines = text.splitlines()
+    lines = [line for line in text.splitlines() if not line.startswith("#")]  # "# key: value" metadata first
     return (text.endswith("\n") and len(lines) >= 2 and len({line.count(",") for line in lines}) == 1
             and (rows is None or len(lines) == rows + 1))
 
@@ -126,7 +126,7 @@ def test_stream_killed_anywhere(tmp_path) -> None:
         partial = here / "k.csv.partial"
         if partial.exists() and partial.stat().st_size:
             data = partial.read_bytes()
-            lines = data.decode("utf-8").splitlines()
+            lines = [line for line in data.decode("utf-8").splitlines() if not line.startswith("#")]  # metadata
             assert data.endswith(b"\n") and lines[0].startswith("counter,"), data[-200:]
             assert len({line.count(",") for line in lines}) == 1, "a torn line in the .partial"
             partial_lines += len(lines) - 1
