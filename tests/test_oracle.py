@@ -86,3 +86,19 @@ def test_eq14_by_hand() -> None:
     # tan 67 deg = 2.35585, sin 5 deg = 0.0871557: atan(0.205323) = 11.603 deg
     assert oracle.tilt_error_eq14_deg(5.0, 67.0) == pytest.approx(11.603, abs=5e-4)
     assert oracle.tilt_error_eq14_deg(90.0, 67.0) == pytest.approx(67.0)  # section 9: at 90 deg it is delta
+
+
+def test_no_test_takes_its_expected_reading_from_the_simulator_or_the_host() -> None:
+    """Issue 20: expected values come from this oracle or hand-computed literals. A test that needs the
+    chain calls tests/oracle.py; these names rebuild it from the code under test (mocks/ or bench/)."""
+    from pathlib import Path
+    banned = ("codes_per_a_per_m_nominal", "characterisation_keys", "attitude_matrix", "SensorModel",
+              "bridge_mv_per_v(", "adc_full_scale_v / 2 **", "tilt_error_eq14_deg(5")
+    here = Path(__file__).parent
+    found = []
+    for path in sorted(here.rglob("*.py")):
+        if path.name in ("oracle.py", "test_oracle.py"):
+            continue
+        text = path.read_text(encoding="utf-8")
+        found += [f"{path.relative_to(here)}: {name}" for name in banned if name in text]
+    assert found == [], "use tests/oracle.py for the expected value: " + "; ".join(found)
