@@ -891,12 +891,19 @@ def _robust_reference(design: np.ndarray, v3: np.ndarray, s: _Screened, limits: 
     return coef, inl
 
 
-def _turn_plane_gates(judge: _Judge, coef: np.ndarray, limits: FitLimits) -> None:
-    """The turn is about the board's z axis: little of the turning field in z, and both x and y turning."""
+def _turn_plane_gates(judge: _Judge, coef: np.ndarray, limits: FitLimits, kept: np.ndarray,
+                      w: np.ndarray) -> None:
+    """The turn is about the board's z axis: the x-y turn carries the field's whole variation, and both x and y turn.
+
+    With z recorded, the in-plane fraction is the variance the x-y turn explains over the
+    variance of all three axes: a level turn is 1, a roll or a tumble with a heading column far
+    less (z changes, and not with the known angle only).
+    """
     d = coef[1:, :2].T
     if coef.shape[1] == 3:
-        turning = coef[1:].T  # 3 x 2: how each axis turns with the known angle
-        judge.at_least("in-plane fraction", float(np.sum(d ** 2) / np.sum(turning ** 2)),
+        explained = float(np.sum(d ** 2)) / 2.0  # a turn's (a cos + b sin) has variance (a^2 + b^2) / 2
+        total = float(np.sum(np.average((kept - np.average(kept, axis=0, weights=w)) ** 2, axis=0, weights=w)))
+        judge.at_least("in-plane fraction", explained / total if total > 0 else 0.0,
                        limits.min_in_plane_fraction, Cause.TURN_NOT_IN_PLANE,
                        "much of the turning field is in z: the turn is not about the board's z axis (level the "
                        "board, or the axes are mislabelled)")
@@ -955,7 +962,7 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
                    "too few readings are left once the outliers are out")
     center = coef[0, :2]
     d = coef[1:, :2].T  # m - c = D @ (cos, -sin)
-    _turn_plane_gates(judge, coef, limits)
+    _turn_plane_gates(judge, coef, limits, v3[inl], s.w[inl])
     det = float(np.linalg.det(d))
     if det <= 0:
         judge.refuse("axis handedness", det, 0.0, ">", Cause.AXES_MIRRORED,

@@ -124,3 +124,14 @@ def test_weights_are_honoured_and_zero_weight_is_no_reading() -> None:
     heavier = fit_ellipsoid(m, weights=np.linspace(0.5, 2.0, len(m)))
     assert heavier.offset != pytest.approx(tuple(ref.center), abs=1e-9)
     assert np.linalg.norm(np.array(heavier.offset) - ref.center) / ref.strength < 0.05
+
+
+@pytest.mark.parametrize("name", sorted(REAL))
+def test_a_heading_column_beside_a_tumble_is_a_turn_not_in_the_plane(name: str) -> None:
+    """The first table's case on real data: known angles written beside readings that tumble (z changes)."""
+    m = _real(name)
+    u = fit_ellipsoid(m).apply(m)
+    psi = np.degrees(np.arctan2(-u[:, 1], u[:, 0])) % 360.0  # the heading each reading had, as a tool would write
+    with pytest.raises(FitRefused) as info:
+        fit_reference_angle(m, psi)
+    assert info.value.cause == Cause.TURN_NOT_IN_PLANE.value
