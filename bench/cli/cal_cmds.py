@@ -96,8 +96,14 @@ def cmd_capture(args: argparse.Namespace) -> int:
         corrected, strength = fit.apply(raw), fit.field_strength
         data["fit_model"] = fit.model.name
         data["field_strength"] = strength
+        data["fit_excluded"] = fit.n_excluded
+        frac = data["coverage"] = fit.coverage  # the figure the fit judged, not the live display's
     except FitRefused as exc:
         data["fit_refused"] = str(exc)
+        data["fit_refused_cause"] = exc.cause
+        judged = next((g for g in exc.gates if g.name == "coverage"), None)
+        if judged is not None:
+            frac = data["coverage"] = judged.value
     lissajous_png(png, raw, corrected, strength=strength, title=f"Lissajous test diagram: {csv_path.name}")
     data["png"] = str(png)
     lines = [f"captured {len(capture)} readings to {csv_path} ({missing}, coverage {frac:.0%})",
