@@ -21,6 +21,8 @@ from typing import Any
 
 import firmware_protocol
 from drivers import CompassBoard, CompassError, DeviceError
+from drivers.i2c_link import I2CLink
+from drivers.transport import ByteLink
 from firmware_protocol import messages as m
 from firmware_protocol.framing import Frame, FrameDecoder, HeaderFlag, encode_frame
 
@@ -143,7 +145,10 @@ class SerialWire:
 
     def __init__(self, board: CompassBoard) -> None:
         self.board = board
-        self.link = board.transport.link  # type: ignore[union-attr]
+        link = board.transport.link
+        if isinstance(link, I2CLink):
+            raise TypeError("the serial conformance wire needs a serial board")
+        self.link: ByteLink = link
         self.clock = board.clock
         self.version = int(getattr(board.transport, "version", 1))
         self.decoder = FrameDecoder()
@@ -238,7 +243,10 @@ class I2CWire:
     def __init__(self, board: CompassBoard) -> None:
         self.board = board
         self.transport = board.transport
-        self.link = board.transport.link  # type: ignore[union-attr]
+        link = board.transport.link
+        if not isinstance(link, I2CLink):
+            raise TypeError("the I2C conformance wire needs an I2C board")
+        self.link: I2CLink = link
         self.clock = board.clock
         self.version = board.info.protocol_version
         self.stream = StreamLog()
@@ -397,6 +405,8 @@ class Replay:
     def _register_step(self, step: dict[str, Any]) -> str:
         from drivers.i2c_link import I2CNackError
         link = self.wire.link
+        if not isinstance(link, I2CLink):
+            raise Mismatch("a register step runs on an I2C board only")
         if "reg_read" in step:
             reg = int(step["reg_read"])
             want = resolve(step["expect_data"], self.variables)
