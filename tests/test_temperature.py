@@ -230,6 +230,7 @@ def test_heading_refuses_a_stored_record_made_in_the_other_mode(tmp_path, capsys
     assert code == 2 and "open_loop" in err and "feedback" in err
     code, out, err = run(capsys, "verify", "--port", base, "--stage", "mock", "--json", "--open-loop")
     assert code == 0, err
+    assert json.loads(out)["mode"] == "open_loop"
 
 
 def test_a_format_1_record_counts_as_open_loop_and_is_refused_in_feedback(tmp_path, capsys) -> None:

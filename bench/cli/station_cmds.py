@@ -282,8 +282,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
         finally:
             stage.close()
         serial = board.info.serial_number
+        from ..procedures import resolve_mode
+        mode = resolve_mode(board.info, _mode_arg(args))
     failed = [r.name for r in rows if r.verdict.value == "FAIL"]
-    data = {"serial_number": serial, "verdict": verdict.value, "failed_limits": failed,
+    data = {"serial_number": serial, "verdict": verdict.value, "failed_limits": failed, "mode": mode.value,
             "measurements": {r.name: {"value": r.value, "low": r.low, "high": r.high, "verdict": r.verdict.value}
                              for r in rows},
             "points": [{"angle_deg": a, "error_deg": e} for a, e in points]}
