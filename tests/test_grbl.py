@@ -632,7 +632,7 @@ def test_a_mistyped_grbl_port_fails_at_once_with_one_line(capsys, tmp_path, comm
 
 def test_axis_a_help_and_refusal(capsys, cli_rig, tmp_path) -> None:
     from bench.cli.app import main
-    main(["calibrate", "--help"])
+    assert main(["calibrate", "--help"]) == 0
     out, _ = capsys.readouterr()
     assert "stock GRBL 1.1 has 3 axes" in " ".join(out.split())
     cli_rig()

@@ -105,6 +105,7 @@ def test_the_default_heading_with_the_stored_calibration_stays_true_at_minus_40_
                              f"sqlite:///{tmp_path / 'results.db'}", "--out", str(tmp_path / "reports"), "--json")
         assert code == 0, err
         code, out, err = run(capsys, "cal", "show", "--port", base, "--json")
+        assert code == 0, err
         stored = json.loads(out)
         assert stored["measurement_mode"] == "feedback" and stored["calibration_temperature_c"] == 25.0
         sim = simulation_for_url(f"mock://?profile=typical&seed={seed}")
