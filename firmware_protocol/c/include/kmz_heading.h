@@ -21,6 +21,9 @@ typedef struct {
 /* Load a record (352 bytes, format 1); returns 0, or -1 for a record this code cannot use. */
 int kmz_calibration_load(const uint8_t *record, uint32_t length, kmz_calibration *cal);
 
+/* A little-endian IEEE-754 binary64 decoded arithmetically (what a target with a 4-byte double uses). */
+double kmz_f64_by_hand(const uint8_t *p);
+
 /* atan2(y, x) in Q16.16 degrees, -180..180. */
 int32_t kmz_cordic_atan2_q16(int32_t y, int32_t x);
 

@@ -42,22 +42,16 @@ int32_t kmz_cordic_atan2_q16(int32_t y0, int32_t x0)
     return angle;
 }
 
-/* An IEEE-754 binary64 as the record stores it, little-endian. Where double is binary64 the bits are
- * copied; where it is narrower (avr-gcc: 4 bytes) the value is assembled from sign, exponent and mantissa. */
-static double f64(const uint8_t *p)
+/* An IEEE-754 binary64, little-endian, assembled from sign, exponent and mantissa: for targets whose
+ * double is narrower (avr-gcc: 4 bytes), where the bits cannot be copied. */
+double kmz_f64_by_hand(const uint8_t *p)
 {
     uint32_t lo = (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) | ((uint32_t)p[3] << 24);
     uint32_t hi = (uint32_t)p[4] | ((uint32_t)p[5] << 8) | ((uint32_t)p[6] << 16) | ((uint32_t)p[7] << 24);
     int exponent = (int)((hi >> 20) & 0x7FFu);
-    double mantissa, d;
-    if (sizeof(double) == 8) {
-        uint64_t v = ((uint64_t)hi << 32) | lo;
-        memcpy(&d, &v, sizeof d);
-        return d;
-    }
+    double mantissa, zero = 0.0;
     if (exponent == 0x7FF) { /* NaN or infinity */
-        d = 0.0;
-        return ((hi & 0xFFFFFu) | lo) ? d / d : ((hi >> 31) ? -1.0 / d : 1.0 / d);
+        return ((hi & 0xFFFFFu) | lo) ? zero / zero : ((hi >> 31) ? -1.0 / zero : 1.0 / zero);
     }
     if (exponent == 0) return 0.0; /* zero and subnormals: below any narrower double */
     mantissa = 1.0 + (double)(hi & 0xFFFFFu) / 1048576.0 + (double)lo / 4503599627370496.0;
@@ -65,6 +59,18 @@ static double f64(const uint8_t *p)
     for (; exponent > 0; exponent--) mantissa *= 2.0;
     for (; exponent < 0; exponent++) mantissa /= 2.0;
     return (hi >> 31) ? -mantissa : mantissa;
+}
+
+/* An IEEE-754 binary64 as the record stores it: the bits copied where double is binary64. */
+static double f64(const uint8_t *p)
+{
+    uint64_t v = 0;
+    double d;
+    int i;
+    if (sizeof(double) != 8) return kmz_f64_by_hand(p);
+    for (i = 7; i >= 0; i--) v = (v << 8) | p[i];
+    memcpy(&d, &v, sizeof d);
+    return d;
 }
 
 static int32_t fixed(double value, double scale)

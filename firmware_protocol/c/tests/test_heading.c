@@ -26,6 +26,35 @@ static int load(const char *dir)
     return 0;
 }
 
+/* The arithmetic binary64 decoder (for a 4-byte double) against the host's own binary64 bits. */
+static int by_hand_decodes(void)
+{
+    static const double values[] = {0.0, 1.0, -2.5, 0.1, 48.0, -1e-3, 3.141592653589793, 1e300, -7.25e-200, 65536.5};
+    uint8_t raw[8];
+    uint64_t bits;
+    double got, nan_bits, inf_bits;
+    size_t i, k;
+    int bad = 0;
+    for (i = 0; i < sizeof values / sizeof values[0]; i++) {
+        memcpy(&bits, &values[i], 8);
+        for (k = 0; k < 8; k++) raw[k] = (uint8_t)(bits >> (8 * k));
+        got = kmz_f64_by_hand(raw);
+        if (got != values[i]) {
+            fprintf(stderr, "binary64 by hand: %.17g read as %.17g\n", values[i], got);
+            bad++;
+        }
+    }
+    memset(raw, 0, 8); raw[6] = 0xF8; raw[7] = 0x7F; /* a quiet NaN: "no declination" in a record */
+    nan_bits = kmz_f64_by_hand(raw);
+    raw[6] = 0xF0; raw[7] = 0xFF; /* minus infinity */
+    inf_bits = kmz_f64_by_hand(raw);
+    if (nan_bits == nan_bits || !(inf_bits < -1e308)) {
+        fprintf(stderr, "binary64 by hand: NaN or infinity misread\n");
+        bad++;
+    }
+    return bad;
+}
+
 int main(int argc, char **argv)
 {
     const char *dir = argc > 1 ? argv[1] : "../vectors";
@@ -86,5 +115,6 @@ int main(int argc, char **argv)
     printf("%d calibrations, %d readings: fixed-point heading worst %.4f deg (limit 0.05); CORDIC worst %.4f deg "
            "(limit 0.01)\n", cases, points, worst, worst_cordic);
     if (cases < 4 || points < 100 || worst > 0.05 || worst_cordic > 0.01) failures++;
+    failures += by_hand_decodes();
     return failures ? 1 : 0;
 }
