@@ -24,11 +24,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _program() -> Path:
     """The C firmware: .ci/run's build, or one made here when cmake and a C compiler are at hand."""
-    build = Path(os.environ.get("COMPASS_C_BUILD", ROOT / "firmware_protocol" / "c" / "build"))
+    prebuilt = os.environ.get("COMPASS_C_BUILD")  # .ci/run's fresh build of this tree
+    build = Path(prebuilt) if prebuilt else ROOT / "firmware_protocol" / "c" / "build"
     program = build / "kmz_sim_board"
-    if program.exists():
+    if prebuilt and program.exists():
         return program
     if shutil.which("cmake") and (shutil.which("cc") or shutil.which("gcc")):
+        # built again every run (cmake rebuilds what changed): a build left from older sources would be tested instead
         subprocess.run(["cmake", "-S", str(ROOT / "firmware_protocol" / "c"), "-B", str(build)], check=True,
                        capture_output=True)
         subprocess.run(["cmake", "--build", str(build), "--target", "kmz_sim_board"], check=True, capture_output=True)
