@@ -21,7 +21,7 @@ from . import __version__
 from .calibration import calibrated_heading_deg, check_mode, record_from_fit
 from .capture import Capture, Stage, capture_turntable
 from .conditioning import flip_signal
-from .fit import DEFAULT_LIMITS, FitLimits, FitRefused, fit_reference_angle
+from .fit import DEFAULT_LIMITS, FitLimits, FitRefused, FitResult, fit_reference_angle
 from .limits import Limits
 from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
 from .procedures import (
@@ -215,6 +215,204 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
         collect.add(f"coil_response_{names[a]}_ratio", (moved[i] - base[i]) / expected if expected else math.nan)
 
 
+class StationRun:
+    """One board's run at the station, one method per phase, driven in the order of STEPS.
+
+    Each phase announces itself (``step``) before it acts, so a fault is blamed on the step it
+    happened in; the phases are public so a station page or an OpenHTF phase can call them rather
+    than copy them. ``run`` turns whatever happened into the outcome model (bench/outcome.py).
+    """
+
+    def __init__(self, board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
+                 progress: Progress | None = None, abort: AbortSwitch | None = None) -> None:
+        self.board, self.stage, self.limits, self.settings = board, stage, limits, settings
+        self.progress, self.abort = progress, abort
+        self.collect = _Collector(limits)
+        info = board.info
+        self.outcome = BoardOutcome(RunRecord(info.serial_number, info.firmware_version, __version__,
+                                              settings.station_id, settings.operator, settings.fixture, board.port,
+                                              _utc(), "", limits.version, Verdict.ERROR, []))
+        self.step_now = "identify"
+        self.axes = tuple(a for a in info.axes if a in (Axis.X, Axis.Y))
+        self.before: tuple[int, bytes] | None = None
+        self.wrote = False  # a write into the board was begun: what it holds must be found out afterwards
+        self.mode = MeasurementMode.OPEN_LOOP
+        self.fit_result: FitResult | None = None
+        self.record: CalibrationRecord | None = None
+        self.held: CalibrationRecord | None = None  # what the board holds after the write
+        self.calibration_temperature_c: float | None = None
+
+    @property
+    def run_record(self) -> RunRecord:
+        """The record this run fills in."""
+        return self.outcome.run
+
+    def step(self, name: str, done: int = 0, total: int = 1, note: str = "") -> None:
+        """Announce the step (progress, the step blamed for a fault) and honour an operator's abort."""
+        self.step_now = name
+        if self.progress:
+            self.progress(name, done, total, note)
+        if self.abort is not None:
+            self.abort.check()
+
+    # --- the phases, in STEPS order --------------------------------------------------------------
+    def identify(self) -> None:
+        """Note which board this is and what calibration it holds before the run."""
+        self.step("identify", 1, 1, self.board.info.serial_number)
+        self.before = self.board.cal_read()
+
+    def connect_stage(self) -> None:
+        """Open the turntable if it is not open yet."""
+        self.step("stage")
+        connect = getattr(self.stage, "connect", None)
+        if connect is not None and not getattr(self.stage, "connected", True):
+            connect()
+
+    def self_test(self) -> None:
+        """Temperature, flip effect at two headings, coil response, ADC use."""
+        self.step("self-test")
+        _self_test(self.board, self.stage, self.collect, self.axes, self.settings.averaging)
+        self.step("self-test", 1, 1)
+        if self.collect.failed:
+            raise _StopAfterFailure("self-test")
+
+    def offset(self) -> None:
+        """The bridge offsets by flipping (AN00022 eq. 4/5)."""
+        self.step("offset")
+        info = self.board.info
+        r = self.board.read_flipped(self.axes, averaging=64)
+        _, offset = flip_signal(r.set_code, r.reset_code)
+        for i, a in enumerate(self.axes):
+            figure = info.code_to_bridge_mv_per_v(float(offset[i]))
+            self.collect.add(f"offset_{_AXIS_NAMES[a]}_mv_per_v", figure, "mV/V")
+
+    def capture(self) -> None:
+        """The rotation on the turntable, in the board's measurement mode."""
+        settings = self.settings
+        angles = [k * 360.0 / settings.capture_steps for k in range(settings.capture_steps)]
+        self.step("capture", 0, len(angles))  # announced as it starts: a fault in its first move is the capture's
+        self.mode = resolve_mode(self.board.info, settings.mode, axes=self.axes)
+        capture = capture_turntable(self.board, self.stage, angles, averaging=settings.averaging, mode=self.mode,
+                                    progress=lambda d, t, note: self.step("capture", d, t, note))
+        self.calibration_temperature_c = self.board.read_temperature_c()
+        self.outcome.capture = capture
+        self.run_record.capture_csv = capture.to_csv_text()
+
+    def fit(self) -> None:
+        """Check the stage against the capture, fit, judge the fit's figures, build the record."""
+        self.step("fit")
+        capture, settings, info = self.outcome.capture, self.settings, self.board.info
+        assert capture is not None and capture.heading_deg is not None  # a turntable capture knows its angles
+        m = capture.field_array()[:, :2]
+        check_stage_agrees(m, capture.heading_deg, capture.flagged, settings)
+        # the board's true headings: the table's angles plus the fixture's mounting
+        true_heading = [(a + settings.mounting_deg) % 360.0 for a in capture.heading_deg]
+        fit = fit_reference_angle(m, true_heading, flags=capture.flagged)
+        sv = np.linalg.svd(np.array(fit.matrix), compute_uv=False)
+        self.collect.add("field_strength_a_per_m", fit.field_strength, "A/m")
+        self.collect.add("hard_iron_pct", float(np.linalg.norm(fit.offset)) / fit.field_strength * 100, "%")
+        self.collect.add("soft_iron_axis_ratio", float(sv.max() / sv.min()))
+        self.collect.add("fit_residual_pct", fit.residual_rms * 100, "%")
+        self.outcome.raw, self.outcome.corrected = m, fit.apply(m)
+        self.outcome.field_strength = fit.field_strength
+        if self.collect.failed:
+            raise _StopAfterFailure("fit")  # a board out of limits keeps the calibration it had
+        self.fit_result = fit
+        self.record = record_from_fit(fit, created_by=f"compass-bench {__version__} station",
+                                      board_serial=info.serial_number, measurement_mode=self.mode.value,
+                                      calibration_temperature_c=self.calibration_temperature_c)
+        self.run_record.fit = {"model": fit.model.name, "offset": list(fit.offset),
+                               "matrix": [list(r) for r in fit.matrix], "field_strength": fit.field_strength,
+                               "residual_rms": fit.residual_rms, "coverage": fit.coverage,
+                               "offset_sigma": list(fit.offset_sigma)}
+
+    def write(self) -> None:
+        """Write the record into the board and read back what it holds."""
+        self.step("write")
+        assert self.record is not None
+        self.wrote = True
+        self.board.cal_write(self.record.pack(), self.record.format)
+        stored = self.board.cal_read()
+        if stored is None:
+            raise CompassError("the board holds no calibration after the write", port=self.board.port)
+        self.held = CalibrationRecord.unpack(stored[1])
+        self.run_record.calibration = self.held.to_json_dict()
+
+    def verify(self) -> None:
+        """Headings at reference angles with what the board now holds."""
+        count = self.settings.verify_angles
+        self.step("verify", 0, count)
+        assert self.held is not None
+
+        def point(k: int, angle: float, err: float) -> None:
+            self.outcome.verify.append((angle, err))
+            self.step("verify", k + 1, count, f"{angle:6.1f} deg: {err:+.3f}")
+
+        errors = verify_headings(self.board, self.stage, self.held, count, self.settings.averaging, self.axes,
+                                 self.mode, self.settings.mounting_deg, point)
+        add_verify_figures(self.collect, errors)
+
+    def judge(self) -> None:
+        """The verdict of the measured figures against the limits."""
+        self.step("judge")
+        run = self.run_record
+        run.verdict = run_verdict(r.verdict for r in self.collect.rows)
+        run.failed_step = "verify" if run.verdict is Verdict.FAIL else ""
+
+    # --- the run ----------------------------------------------------------------------------------
+    def phases(self) -> tuple[Callable[[], None], ...]:
+        """The phases in the order of STEPS (identify, stage, self-test, offset, capture, fit, write, verify,
+        judge)."""
+        return (self.identify, self.connect_stage, self.self_test, self.offset, self.capture, self.fit,
+                self.write, self.verify, self.judge)
+
+    def _record_failure(self, exc: BaseException) -> None:
+        """What an exception in a phase means for the run (the outcome model)."""
+        run, step_now = self.run_record, self.step_now
+        if isinstance(exc, _StopAfterFailure):
+            run.verdict, run.failed_step = Verdict.FAIL, str(exc)
+            run.error = f"stopped after {exc}: limits failed, no calibration written"
+            return
+        run.failed_step = step_now
+        if isinstance(exc, FitRefused):
+            run.verdict, run.error = Verdict.FAIL, f"{step_now}: {exc}"
+            self.collect.rows.append(MeasurementRow(exc.gate.name.replace(" ", "_"), exc.gate.value, "", None,
+                                                    exc.gate.threshold, Judgement.FAIL))
+        elif isinstance(exc, (RunAborted, KeyboardInterrupt)):
+            run.verdict, run.error = Verdict.ABORTED, f"{step_now}: stopped by the operator"
+        elif isinstance(exc, CompassError):  # the stage, the link, the board's replies, a reset mid-command
+            run.verdict, run.error = Verdict.ERROR, f"{step_now}: {exc}"
+            self.outcome.link_lost = isinstance(exc, LinkError) and not isinstance(exc, StageFault)
+        else:  # a bug in this tool: still a recorded run, and said so
+            run.verdict = Verdict.ERROR
+            run.error = f"{step_now}: internal error: {type(exc).__name__}: {exc}"
+
+    def run(self, finish: Finish | None = None) -> BoardOutcome:
+        """Every phase in turn; whatever happens, the run is settled, recorded through ``finish`` and returned."""
+        try:
+            for phase in self.phases():
+                phase()
+        except StageFault as exc:
+            if exc.exit_code == 2:
+                raise  # asked of the stage what it cannot do (an axis it lacks): the operator's to fix, not a run
+            self._record_failure(exc)
+        except (Exception, KeyboardInterrupt) as exc:  # every started run ends with a verdict
+            self._record_failure(exc)
+        with self.abort.deferred() if self.abort is not None else contextlib.nullcontext():
+            run = self.run_record
+            run.measurements = self.collect.rows
+            run.failed_limits = self.collect.failed
+            run.verify = list(self.outcome.verify)
+            run.calibration_state = _settle_calibration(self.board, run, self.before, self.wrote)
+            run.finished_utc = _utc()
+            if finish is not None:
+                finish(self.outcome)
+        return self.outcome
+
+
+_AXIS_NAMES = {Axis.X: "x", Axis.Y: "y"}
+
+
 def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
                     progress: Progress | None = None, abort: AbortSwitch | None = None,
                     finish: Finish | None = None) -> BoardOutcome:
@@ -227,140 +425,32 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
     is always what the record says. ``finish`` (record, report, print) runs with Ctrl-C deferred,
     together with that restore, so the database, the board and the report agree.
     """
-    started = _utc()
-    collect = _Collector(limits)
-    info = board.info
-    outcome = BoardOutcome(RunRecord(info.serial_number, info.firmware_version, __version__, settings.station_id,
-                                     settings.operator, settings.fixture, board.port, started, "", limits.version,
-                                     Verdict.ERROR, []))
-    run = outcome.run
-    step_now = "identify"
+    return StationRun(board, stage, limits, settings, progress, abort).run(finish)
 
-    def step(name: str, done: int = 0, total: int = 1, note: str = "") -> None:
-        nonlocal step_now
-        step_now = name
-        if progress:
-            progress(name, done, total, note)
-        if abort is not None:
-            abort.check()
 
-    axes = tuple(a for a in info.axes if a in (Axis.X, Axis.Y))
-    names = {Axis.X: "x", Axis.Y: "y"}
-    before: tuple[int, bytes] | None = None
-    wrote = False  # a write into the board was begun: what it holds must be found out afterwards
-    try:
-        step("identify", 1, 1, info.serial_number)
-        before = board.cal_read()
-        step("stage")
-        connect = getattr(stage, "connect", None)
-        if connect is not None and not getattr(stage, "connected", True):
-            connect()
-        # --- self-test: temperature, flip effect at two headings, coil response, ADC use
-        step("self-test")
-        _self_test(board, stage, collect, axes, settings.averaging)
-        step("self-test", 1, 1)
-        if collect.failed:
-            raise _StopAfterFailure("self-test")
-        # --- offset by flipping
-        step("offset")
-        r = board.read_flipped(axes, averaging=64)
-        _, offset = flip_signal(r.set_code, r.reset_code)
-        for i, a in enumerate(axes):
-            collect.add(f"offset_{names[a]}_mv_per_v", info.code_to_bridge_mv_per_v(float(offset[i])), "mV/V")
-        # --- rotation capture on the turntable
-        angles = [k * 360.0 / settings.capture_steps for k in range(settings.capture_steps)]
-        step("capture", 0, len(angles))  # announced as it starts: a fault in its first move is the capture's
-        mode = resolve_mode(info, settings.mode, axes=axes)
-        capture = capture_turntable(board, stage, angles, averaging=settings.averaging, mode=mode,
-                                    progress=lambda d, t, note: step("capture", d, t, note))
-        calibration_temperature_c = board.read_temperature_c()
-        outcome.capture = capture
-        run.capture_csv = capture.to_csv_text()
-        # --- fit
-        step("fit")
-        m = capture.field_array()[:, :2]
-        assert capture.heading_deg is not None  # a turntable capture knows its angles
-        check_stage_agrees(m, capture.heading_deg, capture.flagged, settings)
-        # the board's true headings: the table's angles plus the fixture's mounting
-        true_heading = [(a + settings.mounting_deg) % 360.0 for a in capture.heading_deg]
-        fit = fit_reference_angle(m, true_heading, flags=capture.flagged)
-        matrix = np.array(fit.matrix)
-        sv = np.linalg.svd(matrix, compute_uv=False)
-        collect.add("field_strength_a_per_m", fit.field_strength, "A/m")
-        collect.add("hard_iron_pct", float(np.linalg.norm(fit.offset)) / fit.field_strength * 100, "%")
-        collect.add("soft_iron_axis_ratio", float(sv.max() / sv.min()))
-        collect.add("fit_residual_pct", fit.residual_rms * 100, "%")
-        outcome.raw, outcome.corrected, outcome.field_strength = m, fit.apply(m), fit.field_strength
-        if collect.failed:
-            raise _StopAfterFailure("fit")  # a board out of limits keeps the calibration it had
-        record = record_from_fit(fit, created_by=f"compass-bench {__version__} station",
-                                 board_serial=info.serial_number, measurement_mode=mode.value,
-                                 calibration_temperature_c=calibration_temperature_c)
-        run.fit = {"model": fit.model.name, "offset": list(fit.offset), "matrix": [list(r) for r in fit.matrix],
-                   "field_strength": fit.field_strength, "residual_rms": fit.residual_rms,
-                   "coverage": fit.coverage, "offset_sigma": list(fit.offset_sigma)}
-        # --- write into the board and read back
-        step("write")
-        wrote = True
-        board.cal_write(record.pack(), record.format)
-        stored = board.cal_read()
-        if stored is None:
-            raise CompassError("the board holds no calibration after the write", port=board.port)
-        held = CalibrationRecord.unpack(stored[1])
-        run.calibration = held.to_json_dict()
-        # --- verify at reference angles with what the board now holds
-        verify_angles = [22.5 + k * 360.0 / settings.verify_angles for k in range(settings.verify_angles)]
-        step("verify", 0, len(verify_angles))
-        errors = []
-        for k, angle in enumerate(verify_angles):
-            stage.move_to(angle)
-            b = np.array(_trusted_field(board, settings.averaging, axes, mode))
-            heading = float(calibrated_heading_deg(held, b)[0])
-            err = (heading - angle - settings.mounting_deg + 180.0) % 360.0 - 180.0
-            errors.append(err)
-            outcome.verify.append((angle, err))
-            step("verify", k + 1, len(verify_angles), f"{angle:6.1f} deg: {err:+.3f}")
-        collect.add("verify_max_error_deg", float(np.max(np.abs(errors))), "deg")
-        collect.add("verify_rms_error_deg", float(np.sqrt(np.mean(np.square(errors)))), "deg")
-        stage.move_to(0.0)
-        step("judge")
-        run.verdict = run_verdict(r.verdict for r in collect.rows)
-        run.failed_step = "verify" if run.verdict is Verdict.FAIL else ""
-    except _StopAfterFailure as exc:
-        run.verdict, run.failed_step = Verdict.FAIL, str(exc)
-        run.error = f"stopped after {exc}: limits failed, no calibration written"
-    except FitRefused as exc:
-        run.verdict, run.failed_step = Verdict.FAIL, step_now
-        run.error = f"{step_now}: {exc}"
-        collect.rows.append(MeasurementRow(exc.gate.name.replace(" ", "_"), exc.gate.value, "", None,
-                                           exc.gate.threshold, Judgement.FAIL))
-    except (RunAborted, KeyboardInterrupt):
-        run.verdict, run.failed_step = Verdict.ABORTED, step_now
-        run.error = f"{step_now}: stopped by the operator"
-    except StageFault as exc:  # the turntable failed: an ERROR, never the board's FAIL nor a lost board link
-        if exc.exit_code == 2:
-            raise  # asked of the stage what it cannot do (an axis it lacks): the operator's to fix, not a run
-        run.verdict, run.failed_step = Verdict.ERROR, step_now
-        run.error = f"{step_now}: {exc}"
-    except LinkError as exc:
-        run.verdict, run.failed_step = Verdict.ERROR, step_now
-        run.error = f"{step_now}: {exc}"
-        outcome.link_lost = True  # the station waits for the port and runs the board again
-    except CompassError as exc:  # the stage, the board's replies, a board that reset mid-command
-        run.verdict, run.failed_step = Verdict.ERROR, step_now
-        run.error = f"{step_now}: {exc}"
-    except Exception as exc:  # a bug in this tool: still a recorded run, and said so
-        run.verdict, run.failed_step = Verdict.ERROR, step_now
-        run.error = f"{step_now}: internal error: {type(exc).__name__}: {exc}"
-    with abort.deferred() if abort is not None else contextlib.nullcontext():
-        run.measurements = collect.rows
-        run.failed_limits = collect.failed
-        run.verify = list(outcome.verify)
-        run.calibration_state = _settle_calibration(board, run, before, wrote)
-        run.finished_utc = _utc()
-        if finish is not None:
-            finish(outcome)
-    return outcome
+def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, count: int, averaging: int,
+                    axes: tuple[Axis, ...] | None, mode: MeasurementMode, mounting_deg: float,
+                    on_point: Callable[[int, float, float], None] | None = None) -> list[float]:
+    """Heading errors at ``count`` reference angles (22.5 deg + k * 360/count) under ``held``, table back at 0."""
+    errors = []
+    for k in range(count):
+        angle = 22.5 + k * 360.0 / count
+        stage.move_to(angle)
+        b = np.array(_trusted_field(board, averaging, axes, mode))
+        heading = float(calibrated_heading_deg(held, b[:held.dims] if held.dims == 2 else b)[0])
+        err = (heading - angle - mounting_deg + 180.0) % 360.0 - 180.0
+        errors.append(err)
+        if on_point is not None:
+            on_point(k, angle, err)
+    stage.move_to(0.0)
+    return errors
+
+
+def add_verify_figures(collect: _Collector, errors: list[float]) -> None:
+    """The verification's two judged figures: worst and RMS heading error."""
+    errs = np.array(errors)
+    collect.add("verify_max_error_deg", float(np.max(np.abs(errs))), "deg")
+    collect.add("verify_rms_error_deg", float(np.sqrt(np.mean(np.square(errs)))), "deg")
 
 
 def _settle_calibration(board: CompassBoard, run: RunRecord, before: tuple[int, bytes] | None,
@@ -397,17 +487,10 @@ def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int 
     mode = resolve_mode(board.info, mode)
     check_mode(held, mode.value, "the board's calibration")
     collect = _Collector(limits)
-    points = []
-    for k in range(angles):
-        angle = 22.5 + k * 360.0 / angles
-        stage.move_to(angle)
-        b = np.array(_trusted_field(board, averaging, None, mode))
-        heading = float(calibrated_heading_deg(held, b[:held.dims] if held.dims == 2 else b)[0])
-        points.append((angle, (heading - angle - mounting_deg + 180.0) % 360.0 - 180.0))
-    errs = np.array([e for _, e in points])
-    collect.add("verify_max_error_deg", float(np.max(np.abs(errs))), "deg")
-    collect.add("verify_rms_error_deg", float(np.sqrt(np.mean(errs ** 2))), "deg")
-    stage.move_to(0.0)
+    points: list[tuple[float, float]] = []
+    errors = verify_headings(board, stage, held, angles, averaging, None, mode, mounting_deg,
+                             lambda _k, angle, err: points.append((angle, err)))
+    add_verify_figures(collect, errors)
     return run_verdict(r.verdict for r in collect.rows), collect.rows, points
 
 
