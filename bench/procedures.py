@@ -361,7 +361,10 @@ class FeedbackTracker:
                 self.board.set_compensation(axis, 0)
             self._left_on.pop(axis, None)
 
-    def _temperature(self) -> float:
+    def _temperature(self) -> float | None:
+        """The board temperature for the coil correction (re-read once a second); None without a sensor."""
+        if not self.board.info.temperature:
+            return None  # no sensor: the coil factor as reported (25 degC), its 0.01 %/K uncorrected
         now = self.board.clock.monotonic()
         if self.temperature_c is None or now - self._temperature_at >= self.temperature_every_s:
             self.temperature_c = self.board.read_temperature_c()
@@ -431,8 +434,9 @@ class FeedbackTracker:
         if not has_compensation_coils(info, axes):
             raise ProcedureError("an axis reports no compensation coil: measure it with --open-loop", port=board.port)
         temperature = self._temperature()
-        k = np.array([coil_factor_at_a_per_m_per_ma(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)],
-                                                     temperature) for a in axes])
+        at_c = COIL_REFERENCE_TEMPERATURE_C if temperature is None else temperature
+        k = np.array([coil_factor_at_a_per_m_per_ma(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)], at_c)
+                      for a in axes])
         tolerance = (tolerance_a_per_m or self.tolerance_a_per_m) * math.sqrt(16.0 / averaging)  # noise scales so
         limit = max_iterations or self.max_iterations
         self.measurements += 1

@@ -30,6 +30,7 @@ from .procedures import (
     codes_per_a_per_m_nominal,
     measure_field,
     read_field,
+    release_compensation,
     resolve_mode,
 )
 from .results import MeasurementRow, RunRecord
@@ -189,6 +190,7 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
         collect.add("temperature_c", board.read_temperature_c(), "degC")
     else:
         collect.not_measured("temperature_c", "degC")
+    release_compensation(board)  # a coil an earlier feedback run left on would null the flip effect
     flip_effect = {a: 0.0 for a in axes}
     adc_use = {a: 0.0 for a in axes}
     for heading in (0.0, 90.0):

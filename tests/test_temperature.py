@@ -318,3 +318,15 @@ def test_a_feedback_stream_carries_the_currents_and_apply_uses_it(tmp_path, caps
     assert code == 0 and json.loads(out)["mode"] == "open_loop"
     code, _, err = run(capsys, "apply", str(stream), "--cal", str(tmp_path / "cal.json"))
     assert code == 2 and "open_loop" in err and "feedback" in err
+
+
+def test_feedback_on_a_board_without_a_temperature_sensor_uses_the_reported_coil_factor(capsys) -> None:
+    board, sim = open_sim("mock://?profile=typical&seed=4&temperature_sensor=false&heading_deg=40")
+    r = measure_field(board, mode=MeasurementMode.FEEDBACK)
+    assert r.temperature_c is None and r.converged
+    assert np.allclose(r.field_a_per_m, sim.true_field_at_sensors()[:2], atol=0.015)
+    code, out, err = run(capsys, "heading", "--port", "mock://?profile=typical&seed=4&temperature_sensor=false",
+                         "--count", "1", "--json")
+    assert code == 0, err
+    assert json.loads(out)["mode"] == "feedback"
+
