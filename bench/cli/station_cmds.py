@@ -9,6 +9,7 @@ import math
 import sys
 import threading
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -84,8 +85,29 @@ def _show_step(bar: ProgressBar, step: str, done: int, total: int, note: str) ->
     bar(done, total, f"{step} {note}".strip())
 
 
+@dataclass(frozen=True)
+class FixtureRun:
+    """A run that started at a fixture and was recorded."""
+
+    fixture: str
+    run: Any  # bench.results.RunRecord
+    run_id: int
+    cycle: int
+
+
+@dataclass(frozen=True)
+class FixtureNotRun:
+    """A fixture whose board never started a run (its port failed, or did not come back)."""
+
+    fixture: str
+    error: BaseException
+
+
+FixtureOutcome = FixtureRun | FixtureNotRun
+
+
 def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits: Limits, store: ResultsStore,
-                 out_dir: Path, settings_kw: dict, outcomes: list, lock: threading.Lock, quiet: bool,
+                 out_dir: Path, settings_kw: dict, outcomes: list[FixtureOutcome], lock: threading.Lock, quiet: bool,
                  prefix: str, abort: AbortSwitch) -> None:
     import time
 
@@ -115,7 +137,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
             if run.verdict is Verdict.ERROR:
                 say(f"compass-bench: error: {run.error} (recorded as ERROR: no verdict on the board)")
             with lock:
-                outcomes.append(("run", fixture.name, run, run_id, cycle))
+                outcomes.append(FixtureRun(fixture.name, run, run_id, cycle))
                 if args.json:
                     data = run.as_dict()
                     data["report_html"] = str(html_path)
@@ -138,14 +160,14 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                     say(f"compass-bench: error: {exc}")
                     if args.replug_wait <= 0 or not ever_opened:
                         with lock:
-                            outcomes.append(("error", fixture.name, exc))
+                            outcomes.append(FixtureNotRun(fixture.name, exc))
                         break
                     say(f"waiting up to {args.replug_wait:g} s for {port} to come back")
                     waited_since = now
                 elif now - waited_since > args.replug_wait:
                     say(f"compass-bench: error: {port} did not come back within {args.replug_wait:g} s")
                     with lock:
-                        outcomes.append(("error", fixture.name, exc))
+                        outcomes.append(FixtureNotRun(fixture.name, exc))
                     break
                 time.sleep(0.2)
                 continue
@@ -162,7 +184,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 if prefix:  # beside other fixtures; alone, the command ends with this error and its code
                     say(f"compass-bench: error: {exc}")
                 with lock:
-                    outcomes.append(("error", fixture.name, exc))
+                    outcomes.append(FixtureNotRun(fixture.name, exc))
                 return
             try:
                 settings = StationSettings(fixture=fixture.name, mounting_deg=fixture.mounting_deg, **settings_kw)
@@ -197,7 +219,57 @@ def _check_calibrate_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--replug-wait {args.replug_wait}: must be within 0..86400 seconds")
 
 
+def _settings_kw(args: argparse.Namespace, station: dict[str, Any]) -> dict[str, Any]:
+    return {"station_id": args.station_id or station.get("station_id", "station"),
+            "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps,
+            "mode": _mode_arg(args)}
+
+
+def _run_fixtures(fixtures: list[Fixture], run_one: Callable[[Fixture, str], None], errors: list[BaseException],
+                  lock: threading.Lock) -> None:
+    """One fixture in this thread; several each in a thread of its own, joined so Ctrl-C reaches this one."""
+    if len(fixtures) == 1:
+        run_one(fixtures[0], "")
+        return
+
+    def worker(fixture: Fixture) -> None:
+        try:
+            run_one(fixture, f"[fixture {fixture.name}] ")
+        except BaseException as exc:  # one fixture's failure must not stop the others
+            errors.append(exc)
+            with lock:
+                print(f"[fixture {fixture.name}] compass-bench: error: {exc}", file=sys.stderr, flush=True)
+
+    threads = [threading.Thread(target=worker, args=(f,), name=f"fixture-{f.name}") for f in fixtures]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        while thread.is_alive():  # joined in slices, so Ctrl-C reaches the main thread's handler
+            thread.join(0.2)
+
+
+def _station_exit_code(outcomes: list[FixtureOutcome], errors: list[BaseException], fixtures: list[Fixture],
+                       aborted: bool) -> int:
+    """The worst outcome of the station's runs (README, "Exit codes")."""
+    if any(isinstance(e, UsageError) for e in errors):
+        raise next(e for e in errors if isinstance(e, UsageError))
+    runs = [o for o in outcomes if isinstance(o, FixtureRun)]
+    not_run = [o.error for o in outcomes if isinstance(o, FixtureNotRun)]
+    if not runs and not_run and len(fixtures) == 1 and not aborted:
+        raise not_run[0]  # no run started: the port's own error and exit code (3, 4, 5)
+    last: dict[tuple[str, int], Verdict] = {}
+    for o in runs:  # a board run again after its link came back: its last run is its outcome
+        last[(o.fixture, o.cycle)] = o.run.verdict
+    verdicts = list(last.values())
+    # a fixture that never started or did not come back, beside others that ran: the station failed
+    verdicts += [Verdict.ERROR] * (len(not_run) + len(errors))
+    if aborted:
+        verdicts.append(Verdict.ABORTED)
+    return worst_exit_code(verdicts)
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    """The production station: every board of every fixture calibrated, recorded, reported."""
     from ..report import station_report
 
     _check_calibrate_args(args)
@@ -205,61 +277,28 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     limits = _limits(args.limits or station.get("limits"))
     out_dir = Path(args.out)
     check_output_dir(out_dir, "--out", names=("station-summary.html",))  # before any board is calibrated
-    db = args.db or station.get("db") or DEFAULT_DB_URL
-    store = _store(db)
-    settings_kw = {"station_id": args.station_id or station.get("station_id", "station"),
-                   "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps,
-                   "mode": _mode_arg(args)}
-    outcomes: list = []
+    store = _store(args.db or station.get("db") or DEFAULT_DB_URL)
+    settings_kw = _settings_kw(args, station)
+    outcomes: list[FixtureOutcome] = []
+    errors: list[BaseException] = []
     lock = threading.Lock()
     quiet = args.json or len(fixtures) > 1
-    threads = []
-    errors: list[BaseException] = []
     abort = AbortSwitch()
 
-    def worker(fixture: Fixture) -> None:
-        try:
-            _run_fixture(fixture, args.boards, args, limits, store, out_dir, settings_kw, outcomes, lock, quiet,
-                         f"[fixture {fixture.name}] " if len(fixtures) > 1 else "", abort)
-        except BaseException as exc:  # one fixture's failure must not stop the others
-            errors.append(exc)
-            with lock:
-                print(f"[fixture {fixture.name}] compass-bench: error: {exc}", file=sys.stderr, flush=True)
+    def run_one(fixture: Fixture, prefix: str) -> None:
+        _run_fixture(fixture, args.boards, args, limits, store, out_dir, settings_kw, outcomes, lock, quiet,
+                     prefix, abort)
 
     with abort:
-        if len(fixtures) == 1:
-            _run_fixture(fixtures[0], args.boards, args, limits, store, out_dir, settings_kw, outcomes, lock, quiet,
-                         "", abort)
-        else:
-            for fixture in fixtures:
-                t = threading.Thread(target=worker, args=(fixture,), name=f"fixture-{fixture.name}")
-                t.start()
-                threads.append(t)
-            for t in threads:
-                while t.is_alive():  # joined in slices, so Ctrl-C reaches the main thread's handler
-                    t.join(0.2)
-    runs = [o for o in outcomes if o[0] == "run"]
+        _run_fixtures(fixtures, run_one, errors, lock)
     if len(fixtures) > 1 or args.boards > 1:
-        mine = {o[2].run_uuid for o in runs}
+        mine = {o.run.run_uuid for o in outcomes if isinstance(o, FixtureRun)}
         rows = [r for r in store.runs() if r["run_uuid"] in mine]
         path = station_report(summarise(rows), rows, out_dir / "station-summary.html")
         if not args.json:
             print(f"station summary: {path}")
     store.close()
-    if any(isinstance(e, UsageError) for e in errors):
-        raise next(e for e in errors if isinstance(e, UsageError))
-    not_run = [o[2] for o in outcomes if o[0] == "error"]
-    if not runs and not_run and len(fixtures) == 1 and not abort.requested.is_set():
-        raise not_run[0]  # no run started: the port's own error and exit code (3, 4, 5)
-    last: dict[tuple[str, int], Verdict] = {}
-    for o in runs:  # a board run again after its link came back: its last run is its outcome
-        last[(o[1], o[4])] = o[2].verdict
-    verdicts = list(last.values())
-    # a fixture that never started or did not come back, beside others that ran: the station failed
-    verdicts += [Verdict.ERROR] * len(not_run) + [Verdict.ERROR] * len(errors)
-    if abort.requested.is_set():
-        verdicts.append(Verdict.ABORTED)
-    return worst_exit_code(verdicts)
+    return _station_exit_code(outcomes, errors, fixtures, abort.requested.is_set())
 
 
 def _mode_arg(args: argparse.Namespace) -> Any:
