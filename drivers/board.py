@@ -22,6 +22,7 @@ from .errors import (
     BoardResetError,
     CompassError,
     CompassTimeoutError,
+    DeviceError,
     NotFittedError,
     PortSpecError,
     ProtocolError,
@@ -281,6 +282,8 @@ class CompassBoard:
             self._note_reset()
         for _ in range(MAX_RESET_RECOVERIES):
             self._identify_raw()
+            if self.transport.last_flags & HeaderFlag.STREAMING:
+                self._drop_lost_stream()  # started after the reset, on the state the board had lost
             if self._reapply():
                 self._state_lost = False
                 return
@@ -293,6 +296,14 @@ class CompassBoard:
         self.stream_lost = self.stream_lost or self._streaming
         self._streaming = False
 
+    def _drop_lost_stream(self) -> None:
+        """Stop a stream that runs on lost state and forget every frame of it received so far."""
+        self.transport.request(m.StreamStop(), idempotent=True, work_s=COMMAND_SLACK_S)
+        self._streaming = False
+        forget = getattr(self.transport, "forget_stream_frames", None)
+        if forget is not None:
+            forget()
+
     def _reapply(self) -> bool:
         """Put back the flip polarity and compensation currents; False when the board reset meanwhile."""
         requests: list[m.Message] = []
@@ -300,8 +311,16 @@ class CompassBoard:
             requests.append(m.Flip(self._applied.polarity))
         requests += [m.SetCompensation(axis, code) for axis, code in self._applied.dac_codes.items()]
         for request in requests:
-            reply = self.transport.request(request, idempotent=True, work_s=COMMAND_SLACK_S + (
-                self._info.flip_settle_us * 1e-6 if self._info and isinstance(request, m.Flip) else 0.0))
+            work_s = COMMAND_SLACK_S + (self._info.flip_settle_us * 1e-6
+                                        if self._info and isinstance(request, m.Flip) else 0.0)
+            try:
+                reply = self.transport.request(request, idempotent=True, work_s=work_s)
+            except DeviceError as exc:
+                if exc.code != m.ErrorCode.STREAMING:
+                    raise
+                # a stream the host does not know of (its start's reply was lost): stopped, then on
+                self._drop_lost_stream()
+                reply = self.transport.request(request, idempotent=True, work_s=work_s)
             if reply.flags & HeaderFlag.RESET:
                 return False
         return True
@@ -554,15 +573,19 @@ class CompassBoard:
         axes = self._axes(axes)
         self._check_averaging(averaging)
         flags = m.StreamFlag.FLIP if flip else m.StreamFlag.NONE
-        discard = getattr(self.transport, "discard_stream", None)
-        if discard is not None:
-            discard()  # frames of an earlier stream that came late are not this stream's samples
-        reply = self._request(m.StreamStart(m.axes_to_mask(axes), int(flags), averaging, period_us))
+        forget = getattr(self.transport, "forget_stream_frames", None)
+        if forget is not None:
+            forget()  # frames of an earlier stream that came late are not this stream's samples
+        self._polarity_before_stream = self._applied.polarity
+        if flip:  # PROTOCOL.md §4.9: a FLIP stream leaves the polarity RESET (once it has sampled); set
+            self._applied.polarity = Polarity.RESET  # first: a start whose reply is lost may have run
+        try:
+            reply = self._request(m.StreamStart(m.axes_to_mask(axes), int(flags), averaging, period_us))
+        except DeviceError:
+            self._applied.polarity = self._polarity_before_stream  # refused: it did not start
+            raise
         assert isinstance(reply, m.StreamStartReply)
         self._streaming, self.stream_lost = True, False
-        self._polarity_before_stream = self._applied.polarity
-        if flip:  # PROTOCOL.md §4.9: a FLIP stream leaves the polarity RESET (once it has sampled)
-            self._applied.polarity = Polarity.RESET
         return StreamConfig(axes, flip, averaging, reply.period_us, reply.sample_size, reply.samples_per_frame)
 
     def stop_stream(self) -> tuple[int, int]:

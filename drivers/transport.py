@@ -234,6 +234,11 @@ class FramedTransport:
         self.stats.stream_frames += 1
         self._stream.append((data, frame.flags))
 
+    def forget_stream_frames(self) -> None:
+        """Forget stream frames kept so far (a new stream starts: the last one's tail is not its data)."""
+        self._stream.clear()
+        self._batch_carry = b""
+
     def stream_frames(self, timeout_s: float) -> list[m.StreamData]:
         """Stream frames received so far, waiting up to ``timeout_s`` if there are none yet."""
         if not self._stream:
