@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -142,3 +143,61 @@ def accel_from_pitch_roll(pitch_deg: ArrayLike, roll_deg: ArrayLike) -> np.ndarr
 
 __all__ = ["record_from_fit", "excluded_rows", "row_exclusions", "corrected_field", "calibrated_heading_deg",
            "accel_from_pitch_roll", "pitch_roll_deg"]
+
+
+# --- is this calibration fit for this board? (issue 16) ---------------------------------------------
+
+MAX_ENTRY = 1e6  # a correction matrix scales by a few at most; 1e308 would overflow the first product
+MAX_CONDITION = 1e6  # a matrix this close to singular throws the heading away
+MAX_OFFSET_A_PER_M = 1e4  # hard iron beyond this would saturate the sensor (linear to 200 A/m)
+PLAUSIBLE_FIELD_A_PER_M = (1.0, 100.0)  # the earth's field is 20..52 A/m in total, the horizontal part less
+PLAUSIBLE_SOFT_IRON_CONDITION = 2.0  # as bench.fit.FitLimits.max_axis_ratio: beyond, no fit would give it
+
+
+@dataclass(frozen=True)
+class CalibrationCheck:
+    """What is wrong with a record for a board: ``broken`` can never give a heading (refused always);
+    ``implausible`` could, but is not what a fit of this board gives (refused unless forced)."""
+
+    broken: tuple[str, ...]
+    implausible: tuple[str, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.broken and not self.implausible
+
+
+def check_calibration(record: CalibrationRecord, serial_number: str, axes: str) -> CalibrationCheck:
+    """Check a record against the board it is for: ``axes`` as the board reports them ("xy", "xyz").
+
+    Broken: non-finite or huge numbers, a singular matrix, a 3-D record for a board without a z axis.
+    Implausible: a field strength no compass on earth sees, a soft-iron correction beyond what a fit
+    accepts, another board's serial number.
+    """
+    broken: list[str] = []
+    implausible: list[str] = []
+    dims = int(record.dims)
+    if dims == 3 and "z" not in axes:
+        broken.append(f"the calibration is 3-D but the board has axes {axes}")
+    for name in ("matrix", "rotation", "accel_alignment"):
+        m = np.array(getattr(record, name), dtype=float)[:dims, :dims]
+        if not np.all(np.isfinite(m)) or float(np.max(np.abs(m))) > MAX_ENTRY:
+            broken.append(f"the {name} has entries beyond {MAX_ENTRY:g}: not a calibration of a compass")
+            continue
+        with np.errstate(all="ignore"):
+            condition = float(np.linalg.cond(m))
+        if not condition <= MAX_CONDITION:
+            broken.append(f"the {name} is singular (condition number {condition:.3g}): it cannot correct a reading")
+        elif name == "matrix" and condition > PLAUSIBLE_SOFT_IRON_CONDITION:
+            implausible.append(f"the soft-iron correction has condition number {condition:.3g}, beyond the "
+                               f"{PLAUSIBLE_SOFT_IRON_CONDITION:g} a fit accepts")
+    offset = np.array(record.offset, dtype=float)[:dims]
+    if not np.all(np.isfinite(offset)) or float(np.max(np.abs(offset))) > MAX_OFFSET_A_PER_M:
+        broken.append(f"the offset is beyond {MAX_OFFSET_A_PER_M:g} A/m: not a calibration of a compass")
+    low, high = PLAUSIBLE_FIELD_A_PER_M
+    if record.field_strength and not low <= record.field_strength <= high:
+        implausible.append(f"the field strength {record.field_strength:.4g} A/m is outside the {low:g}..{high:g} "
+                           f"A/m of the earth's field")
+    if record.board_serial and record.board_serial != serial_number:
+        implausible.append(f"it was made for board {record.board_serial}, not {serial_number}")
+    return CalibrationCheck(tuple(broken), tuple(implausible))

@@ -548,6 +548,9 @@ def read_heading(board: CompassBoard, averaging: int = 16, flip: bool = True,
         heading = float(tilt_compensated_heading_deg(b, accel))
         return HeadingReading(heading, segment_of_heading(heading), _floats(b), flip, True, float(pitch),
                               float(roll), reading.clipped, extra, accel_g=tuple(accel), upset=reading.upset)
+    if not (b[0] or b[1]):
+        why = "the ADC clipped: the field saturates the sensor" if reading.clipped else "no field at all"
+        raise ProcedureError(f"no heading: the sensor reads zero on x and y ({why})", port=board.port)
     heading = float(heading_deg(b[0], b[1]))
     return HeadingReading(heading, segment(b[0], b[1]), _floats(b), flip, False, clipped=reading.clipped,
                           extra=extra, upset=reading.upset)

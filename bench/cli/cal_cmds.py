@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -298,6 +299,24 @@ def cmd_apply(args: argparse.Namespace) -> int:
 
 # --- the board's calibration storage ------------------------------------------------------------------
 
+def _checked_for_board(record: Any, board: Any, args: argparse.Namespace) -> Any:
+    """The record to write: refused (exit 2) when broken, or implausible without --force; forced and marked."""
+    import dataclasses
+
+    from ..calibration import check_calibration
+    check = check_calibration(record, board.info.serial_number, "".join(a.name.lower() for a in board.info.axes))
+    if check.broken:
+        raise UsageError(f"cal write {args.file}: not written: {check.broken[0]}")
+    if check.implausible and not args.force:
+        raise UsageError(f"cal write {args.file}: not written: {check.implausible[0]} (--force writes it, marked "
+                         f"forced in the record)")
+    if check.implausible:
+        print(f"compass-bench: warning: writing a forced calibration: {'; '.join(check.implausible)}",
+              file=sys.stderr)
+        return dataclasses.replace(record, forced=True, format=2)
+    return record
+
+
 def cmd_cal(args: argparse.Namespace) -> int:
     record = load_cal_file(args.file) if args.action == "write" else None
     with open_from_args(args) as board:
@@ -313,6 +332,7 @@ def cmd_cal(args: argparse.Namespace) -> int:
             emit(args, json.dumps(data, indent=1), data)
         elif args.action == "write":
             assert record is not None
+            record = _checked_for_board(record, board, args)
             generation = board.cal_write(record.pack(), record.format)
             emit(args, f"calibration written to {board.info.serial_number} (generation {generation}) and read "
                         f"back identical", {"written": True, "generation": generation})
@@ -404,6 +424,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("cal", parents=[common], help="the board's stored calibration: show, write FILE, erase")
     p.add_argument("action", choices=("show", "write", "erase"))
     p.add_argument("file", nargs="?", help="with write: the calibration JSON")
+    p.add_argument("--force", action="store_true", help="with write: write an implausible calibration or "
+                   "another board's, marked forced in the record")
     p.set_defaults(func=_cal_checked)
 
     p = sub.add_parser("budget", parents=[common], help="system error budget (note Table 2, eq. 16)")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from typing import Any, NoReturn
 
 import numpy as np
@@ -22,6 +23,7 @@ EXIT_LINK = 3  # the port cannot be opened or failed
 EXIT_TIMEOUT = 4  # nothing answered in time
 EXIT_PROTOCOL = 5  # something answered, but not the protocol
 EXIT_DEVICE = 6  # the board answered with an error
+EXIT_BAD_CALIBRATION = 8  # the board's stored calibration cannot be used
 EXIT_INTERNAL = 70
 
 MOCK_HINT = "the built-in simulated board is --port mock:// (e.g. 'mock://?profile=typical&seed=1')"
@@ -167,7 +169,21 @@ def board_record(board: CompassBoard) -> Any:
     if record.format != fmt:
         raise ProtocolError(f"the board's slot says record format {fmt} but the record says {record.format}",
                             port=board.port)
+    from ..calibration import check_calibration
+    check = check_calibration(record, board.info.serial_number, "".join(a.name.lower() for a in board.info.axes))
+    if check.broken:
+        raise StoredCalibrationError(f"the board's stored calibration cannot be used: {check.broken[0]} (write a "
+                                     f"new one, or 'compass-bench cal erase')", port=board.port)
+    if check.implausible or record.forced:
+        why = "; ".join(check.implausible) or "it was written with --force"
+        print(f"compass-bench: warning: {board.port}: the stored calibration is used, but {why}", file=sys.stderr)
     return record
+
+
+class StoredCalibrationError(CompassError):
+    """The board holds a calibration that can give no heading (non-finite, singular, other axes)."""
+
+    exit_code = EXIT_BAD_CALIBRATION
 
 
 def calibration_for(board: CompassBoard, file_record: Any, args: argparse.Namespace) -> tuple[Any, str]:
