@@ -238,6 +238,7 @@ class StationRun:
         self.axes = tuple(a for a in info.axes if a in (Axis.X, Axis.Y))
         self.before: tuple[int, bytes] | None = None
         self.wrote = False  # a write into the board was begun: what it holds must be found out afterwards
+        self.known_before = False  # what the board held before the run was read
         self.mode = MeasurementMode.OPEN_LOOP
         self.fit_result: FitResult | None = None
         self.record: CalibrationRecord | None = None
@@ -260,8 +261,9 @@ class StationRun:
     # --- the phases, in STEPS order --------------------------------------------------------------
     def identify(self) -> None:
         """Note which board this is and what calibration it holds before the run."""
+        self.before = self.board.cal_read()  # before the first progress event: an abort there still knows it
+        self.known_before = True
         self.step("identify", 1, 1, self.board.info.serial_number)
-        self.before = self.board.cal_read()
 
     def connect_stage(self) -> None:
         """Open the turntable if it is not open yet."""
@@ -405,7 +407,8 @@ class StationRun:
             run.measurements = self.collect.rows
             run.failed_limits = self.collect.failed
             run.verify = list(self.outcome.verify)
-            run.calibration_state = _settle_calibration(self.board, run, self.before, self.wrote)
+            run.calibration_state = (_settle_calibration(self.board, run, self.before, self.wrote)
+                                     if self.known_before else CalibrationState.UNKNOWN)
             run.finished_utc = _utc()
             if finish is not None:
                 finish(self.outcome)
