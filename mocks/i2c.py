@@ -46,6 +46,7 @@ class I2CRegisterFile:
         self.board = board
         self.default_address = address
         self._readers, self._writers = self._dispatch_tables()
+        self._control_commands = self._control_table()
         self.reconnect()
 
     def reconnect(self) -> None:
@@ -219,6 +220,7 @@ class I2CRegisterFile:
         self.error = (int(code), request_type, detail)
 
     def _write_control(self, data: bytes) -> None:
+        """CONTROL (PROTOCOL.md §7.4): one command bit a write; refused while busy (but ACK_RESET)."""
         if len(data) != 1:
             raise Nack("CONTROL takes one byte")
         bits = data[0]
@@ -228,51 +230,69 @@ class I2CRegisterFile:
         if bin(bits).count("1") != 1:
             self._refuse(m.ErrorCode.BAD_ARGUMENT, 0, bits)
             return
-        command = Control(bits)
-        if command is Control.FLIP_SET:
-            self._run(m.Flip(m.Polarity.SET))
-        elif command is Control.FLIP_RESET:
-            self._run(m.Flip(m.Polarity.RESET))
-        elif command is Control.START_MEASUREMENT:
-            self.data_ready = False
-            mask, averaging = self.meas_config
-            reply = self._run(m.ReadRaw(mask, averaging))
-            if isinstance(reply, m.ReadRawReply) and not self.board.reset_flag:
-                self._store_levels(mask, reply.polarity, reply.clipped_mask, reply.sums, averaging)
-                self.data_ready = True
-        elif command is Control.START_SEQUENCE:
-            self.data_ready = False
-            repeat, count = self.seq_config
-            steps = tuple(self.seq_steps[:count])
-            reply = self._run(m.RunSequence(repeat, steps))
-            if isinstance(reply, m.RunSequenceReply) and not self.board.reset_flag:
-                self.result = reply.pack()
-                for i, sample in enumerate(reply.samples):
-                    mask = reply.sample_masks[i % len(reply.sample_masks)]
-                    averages = [s.arg_b for s in steps if s.op == m.SequenceOp.SAMPLE]
-                    avg = averages[(i % len(reply.sample_masks))]
-                    self._store_levels(mask, sample.polarity, sample.clipped_mask, sample.sums, avg)
-                self.data_ready = True
-        elif command is Control.RESET:
-            self._run(m.Reset())
-            self.board.complete_reset()
-            self.board.stream_sink = self._fifo_push
-            self._reboot_state()
-            self.address = self._stored_address()  # a new address takes effect at the reset
-        elif command is Control.ACK_RESET:
-            self.board.reset_flag = False
-        elif command is Control.FIFO_START:
-            mask, flags, averaging, period = self.fifo_config
-            reply = self._run(m.StreamStart(mask, flags, averaging, period))
-            if isinstance(reply, m.StreamStartReply):
-                self.fifo.clear()
-                self.fifo_dropped = 0
-                self.fifo_taken = 0
-                self.fifo_capacity = max(1, self.board.tx_buffer_bytes // reply.sample_size)
-        elif command is Control.FIFO_STOP:
-            reply = self._run(m.StreamStop())
-            if isinstance(reply, m.StreamStopReply):
-                self.fifo_taken = reply.samples_sent
+        self._control_commands[Control(bits)]()
+
+    def _control_table(self) -> dict[Control, Callable[[], None]]:
+        """What each CONTROL bit starts."""
+        return {
+            Control.FLIP_SET: lambda: self._run_quietly(m.Flip(m.Polarity.SET)),
+            Control.FLIP_RESET: lambda: self._run_quietly(m.Flip(m.Polarity.RESET)),
+            Control.START_MEASUREMENT: self._start_measurement,
+            Control.START_SEQUENCE: self._start_sequence,
+            Control.RESET: self._control_reset,
+            Control.ACK_RESET: self._ack_reset,
+            Control.FIFO_START: self._fifo_start,
+            Control.FIFO_STOP: self._fifo_stop,
+        }
+
+    def _run_quietly(self, request: m.Message) -> None:
+        self._run(request)
+
+    def _start_measurement(self) -> None:
+        self.data_ready = False
+        mask, averaging = self.meas_config
+        reply = self._run(m.ReadRaw(mask, averaging))
+        if isinstance(reply, m.ReadRawReply) and not self.board.reset_flag:
+            self._store_levels(mask, reply.polarity, reply.clipped_mask, reply.sums, averaging)
+            self.data_ready = True
+
+    def _start_sequence(self) -> None:
+        self.data_ready = False
+        repeat, count = self.seq_config
+        steps = tuple(self.seq_steps[:count])
+        reply = self._run(m.RunSequence(repeat, steps))
+        if isinstance(reply, m.RunSequenceReply) and not self.board.reset_flag:
+            self.result = reply.pack()
+            averages = [s.arg_b for s in steps if s.op == m.SequenceOp.SAMPLE]
+            for i, sample in enumerate(reply.samples):
+                k = i % len(reply.sample_masks)
+                self._store_levels(reply.sample_masks[k], sample.polarity, sample.clipped_mask, sample.sums,
+                                   averages[k])
+            self.data_ready = True
+
+    def _control_reset(self) -> None:
+        self._run(m.Reset())
+        self.board.complete_reset()
+        self.board.stream_sink = self._fifo_push
+        self._reboot_state()
+        self.address = self._stored_address()  # a new address takes effect at the reset
+
+    def _ack_reset(self) -> None:
+        self.board.reset_flag = False
+
+    def _fifo_start(self) -> None:
+        mask, flags, averaging, period = self.fifo_config
+        reply = self._run(m.StreamStart(mask, flags, averaging, period))
+        if isinstance(reply, m.StreamStartReply):
+            self.fifo.clear()
+            self.fifo_dropped = 0
+            self.fifo_taken = 0
+            self.fifo_capacity = max(1, self.board.tx_buffer_bytes // reply.sample_size)
+
+    def _fifo_stop(self) -> None:
+        reply = self._run(m.StreamStop())
+        if isinstance(reply, m.StreamStopReply):
+            self.fifo_taken = reply.samples_sent
 
     def _store_levels(self, mask: int, polarity: int, clipped: int, sums: tuple[int, ...], averaging: int) -> None:
         row = 0 if polarity == m.Polarity.SET else 1
