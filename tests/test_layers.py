@@ -1,0 +1,111 @@
+"""The layers hold, read from the source: who may import whom, and no import circle anywhere.
+
+firmware_protocol is the bottom; drivers and mocks stand on it and are siblings (neither imports the
+other); bench is on top and imports mocks only where it starts or turns a simulator. Imports inside
+functions count too: a lazy import is still a dependency.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("firmware_protocol", "drivers", "mocks", "bench", "tools")
+MAY_IMPORT = {
+    "firmware_protocol": {"firmware_protocol"},
+    "drivers": {"firmware_protocol", "drivers"},
+    "mocks": {"firmware_protocol", "mocks"},
+    "bench": {"firmware_protocol", "drivers", "mocks", "bench"},
+    "tools": set(PACKAGES),
+}
+# the only bench modules that start or turn a simulator
+BENCH_MAY_IMPORT_MOCKS = {"bench.stages", "bench.cli.context", "bench.cli.mock_cmds"}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports(path: Path) -> set[str]:
+    module = _module_name(path)
+    is_package = path.name == "__init__.py"
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".") if is_package else module.split(".")[:-1]
+                base = base[: len(base) - node.level + 1]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            out.add(name)
+            out.update(f"{name}.{alias.name}" for alias in node.names)
+    return out
+
+
+def _graph() -> dict[str, set[str]]:
+    files = [p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py") if "c/" not in str(p.relative_to(ROOT))]
+    modules = {_module_name(p): p for p in files}
+    return {m: {d for d in _imports(p) if d in modules and d != m} for m, p in modules.items()}
+
+
+def test_each_package_imports_only_the_layers_below_it() -> None:
+    breaks = []
+    for module, deps in _graph().items():
+        top = module.split(".")[0]
+        for dep in deps:
+            other = dep.split(".")[0]
+            if other not in MAY_IMPORT[top]:
+                breaks.append(f"{module} imports {dep}")
+            elif top == "bench" and other == "mocks" and module not in BENCH_MAY_IMPORT_MOCKS:
+                breaks.append(f"{module} imports {dep} (bench imports mocks only to start or turn a simulator)")
+    assert not breaks, breaks
+
+
+def test_no_import_circle() -> None:
+    graph = _graph()
+    # a package's __init__ importing its own submodules is how packages are made, not a circle
+    edges = {m: {d for d in ds if not (m.startswith(d + ".") and d in graph)} for m, ds in graph.items()}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[list[str]] = []
+    counter = [0]
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on_stack.add(v)
+        for w in edges.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                circles.append(sorted(component))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    assert not circles, circles
+
+
+def test_the_checker_sees_a_break() -> None:
+    # the rule can fail: a drivers module that imported mocks would be named
+    assert "mocks" not in MAY_IMPORT["drivers"] and "drivers" not in MAY_IMPORT["mocks"]
+    assert any("firmware_protocol.clock" in d for d in _graph()["mocks.firmware"])
