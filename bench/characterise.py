@@ -221,7 +221,7 @@ def temperature_coefficients(board: CompassBoard, out: Characterisation, probes:
     rows, loop_rows = [], []
     step_ma = 1.0
     for _ in range(probes):
-        t = board.read_temperature_c()
+        t = board.read_temperature_c() if board.info.temperature else float("nan")
         r0 = board.read_flipped(averaging=16)
         s0, o0 = flip_signal(r0.set_code, r0.reset_code)
         gains = []

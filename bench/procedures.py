@@ -366,6 +366,8 @@ class FeedbackTracker:
         if not self.board.info.temperature:
             return None  # no sensor: the coil factor as reported (25 degC), its 0.01 %/K uncorrected
         now = self.board.clock.monotonic()
+        if not self.board.info.temperature:
+            return 25.0  # no sensor (PROTOCOL.md §4.2): the coil factor stays at its IDENTIFY figure (25 degC)
         if self.temperature_c is None or now - self._temperature_at >= self.temperature_every_s:
             self.temperature_c = self.board.read_temperature_c()
             self._temperature_at = now

@@ -298,7 +298,7 @@ class StationRun:
         self.mode = resolve_mode(self.board.info, settings.mode, axes=self.axes)
         capture = capture_turntable(self.board, self.stage, angles, averaging=settings.averaging, mode=self.mode,
                                     progress=lambda d, t, note: self.step("capture", d, t, note))
-        self.calibration_temperature_c = self.board.read_temperature_c()
+        self.calibration_temperature_c = self.board.read_temperature_c() if self.board.info.temperature else None
         self.outcome.capture = capture
         self.run_record.capture_csv = capture.to_csv_text()
 

@@ -40,6 +40,8 @@ MAX_RESET_RECOVERIES = 4  # a board that resets this often in a row within one c
 DEFAULT_RESET_WAIT_S = 3.0  # boot time (PROTOCOL.md §3.5: at most 2 s) and a USB-CDC board's re-enumeration
 NVM_WORK_S = 0.05  # PROTOCOL.md §6: CAL_WRITE_BEGIN, each CAL_WRITE_DATA, CAL_WRITE_COMMIT, CAL_ERASE
 ACCEL_READING_S = 1e-3  # PROTOCOL.md §4.7: one accelerometer reading
+BACKLOG_DRAIN_S = 10.0  # a foreign stream's queued frames ahead of our replies: 64 KiB at 115200 baud is 5.7 s
+STOP_BACKLOG_S = 2.0  # a STREAM_STOP reply that does not overtake the frames queued before it (PROTOCOL.md §4.10)
 
 
 @dataclass(frozen=True)
@@ -351,22 +353,39 @@ class CompassBoard:
     def _wait_for_board(self, wait_s: float) -> BoardInfo:
         """IDENTIFY, retried for up to ``wait_s``: a board may still be booting (PROTOCOL.md §3.5)."""
         deadline = self.clock.monotonic() + wait_s
+        stopped = False
         while True:
             try:
-                return self.identify()
-            except CompassTimeoutError:
-                if self.clock.monotonic() >= deadline:
+                info = self.identify()
+            except (CompassTimeoutError, ProtocolError) as exc:
+                if not stopped and getattr(self.transport.stats, "stream_frames", False):
+                    # another process left the board streaming and its backlog holds our replies back: stop
+                    # it without waiting for the answer, which comes after the backlog (PROTOCOL.md §4.9)
+                    stopped = self._stop_blindly()
+                    deadline = max(deadline, self.clock.monotonic() + BACKLOG_DRAIN_S)
+                    continue
+                if not (stopped or isinstance(exc, CompassTimeoutError)) or self.clock.monotonic() >= deadline:
                     raise
+            else:
+                if stopped:
+                    self.foreign_stream_stopped = True
+                    self.transport.discard_stream()
+                return info
+
+    def _stop_blindly(self) -> bool:
+        send = getattr(self.transport, "send_only", None)
+        if send is None:
+            return False
+        send(m.StreamStop())
+        return True
 
     def _stop_foreign_stream(self) -> None:
         """A board left streaming (another process, an interrupted run): stop it and drop its frames."""
         if not self.transport.last_flags & HeaderFlag.STREAMING:
             return
-        self.transport.request(m.StreamStop(), idempotent=True, work_s=COMMAND_SLACK_S)
+        self.transport.request(m.StreamStop(), idempotent=True, work_s=STOP_BACKLOG_S)
         self.foreign_stream_stopped = True
-        discard = getattr(self.transport, "discard_stream", None)
-        if discard is not None:
-            discard()
+        self.transport.discard_stream()
 
     def clamp_averaging(self, averaging: int) -> int:
         """A default averaging cut to what this board allows (an explicit one is checked, not cut)."""
@@ -590,7 +609,7 @@ class CompassBoard:
 
     def stop_stream(self) -> tuple[int, int]:
         """Stop; returns (samples sent, samples dropped) as the board counted them."""
-        reply = self._request(m.StreamStop())
+        reply = self._request(m.StreamStop(), work_s=STOP_BACKLOG_S)  # §4.10: it may wait behind queued frames
         assert isinstance(reply, m.StreamStopReply)
         if self._streaming and reply.samples_sent + reply.samples_dropped == 0:
             self._applied.polarity = self._polarity_before_stream  # it never sampled, so never flipped

@@ -276,7 +276,10 @@ class RegisterTransport:
         return max(int(msg.period_us), int(minimum))
 
     def _do_stream_stop(self, msg: m.StreamStop, name: str, work_s: float) -> m.Message:
+        streaming = self._status() & Status.STREAMING
         self._command(Control.FIFO_STOP, name, work_s)
+        if not streaming:
+            return m.StreamStopReply(0, 0)  # no stream ran (PROTOCOL.md §4.10); FIFO_STATUS still counts the last
         _, _, _, dropped, taken = r.FIFO_STATUS.unpack(self.link.read(Reg.FIFO_STATUS))
         self._stream = None  # what the FIFO still holds stays readable through stream_frames
         return m.StreamStopReply(taken, dropped)

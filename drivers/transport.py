@@ -239,6 +239,10 @@ class FramedTransport:
         self._stream.clear()
         self._batch_carry = b""
 
+    def send_only(self, message: m.Message) -> None:
+        """Write a request without waiting for its answer (a STREAM_STOP to a board whose backlog is ahead)."""
+        self.link.write(m.encode_message(message, self.next_seq(), version=self.version))
+
     def stream_frames(self, timeout_s: float) -> list[m.StreamData]:
         """Stream frames received so far, waiting up to ``timeout_s`` if there are none yet."""
         if not self._stream:

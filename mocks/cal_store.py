@@ -98,6 +98,8 @@ class CalibrationStore:
         if req.offset + len(req.data) > w.length:
             raise BoardError(m.ErrorCode.BAD_ARGUMENT, w.length)
         base = storage.slot_offset(w.slot) + storage.SLOT_HEADER_SIZE
+        if req.offset != w.written and self.nvm.read(base + req.offset, len(req.data)) != req.data:
+            raise BoardError(m.ErrorCode.WRITE_SEQUENCE, w.written)  # a resend with other bytes (§4.14)
         self.nvm.write(base + req.offset, req.data)
         w.written = req.offset + len(req.data)
         return m.CalWriteDataReply(req.offset, len(req.data))

@@ -92,3 +92,33 @@ def test_calibration_written_by_the_host_is_read_by_the_firmware(tmp_path, capsy
         assert main(["heading", "--port", port, "--count", "1", "--json", "--open-loop"]) == 0
         reading = json.loads(capsys.readouterr().out)
         assert reading["calibration"] == "board"
+
+
+def test_conformance_transcripts_pass_on_the_c_firmware_over_serial() -> None:
+    from bench.cli import open_port
+    from bench.conformance import run_conformance
+    with c_board() as port:
+        board = open_port(port)
+        with board:
+            results = run_conformance(board, destructive=True)
+    failed = [r for r in results if r.result == "FAIL"]
+    assert not failed, failed
+    assert sum(r.result == "PASS" for r in results) >= 25
+
+
+def test_conformance_transcripts_pass_on_the_c_register_file_over_i2c() -> None:
+    """The host's I2C transport drives the C register file through a small bridge (host/i2c_bridge.c)."""
+    from bench.conformance import run_conformance
+    from drivers import open_board
+    from tests.c_i2c_bridge import BridgeBus
+    program = _program().with_name("kmz_i2c_bridge")
+    if not program.exists():
+        subprocess.run(["cmake", "--build", str(program.parent), "--target", "kmz_i2c_bridge"], check=True,
+                       capture_output=True)
+    bus = BridgeBus(program)
+    board = open_board("c-i2c-bridge", i2c_bus=bus)
+    with board:
+        results = run_conformance(board, destructive=True)
+    failed = [r for r in results if r.result == "FAIL"]
+    assert not failed, failed
+    assert sum(r.result == "PASS" for r in results) >= 15

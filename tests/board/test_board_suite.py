@@ -123,7 +123,7 @@ def test_heading_follows_the_stage(compass_board, compass_stage) -> None:
     headings = []
     for angle in (0.0, 90.0, 180.0, 270.0):
         compass_stage.move_to(angle)
-        headings.append(read_heading(compass_board).heading_deg)
+        headings.append(read_heading(compass_board, averaging=compass_board.clamp_averaging(16)).heading_deg)
     steps = np.diff(np.unwrap(np.radians(headings)))
     assert np.all(np.degrees(steps) > 45)  # clockwise, roughly a quarter turn each (uncalibrated)
 
