@@ -207,7 +207,7 @@ def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
         release_compensation(board)
         return None
     tracker = feedback_tracker(board)
-    reading = tracker.measure(averaging=16)
+    reading = tracker.measure(averaging=board.clamp_averaging(16))  # a small board averages less (§4.5)
     if reading.flagged or reading.current_ma is None:
         raise UsageError("the field at rest could not be nulled (a coil or the ADC at its limit): stream with "
                          "--open-loop")
