@@ -36,6 +36,7 @@ if TYPE_CHECKING:
     from .register_transport import RegisterTransport
 
 COMMAND_SLACK_S = 0.02  # PROTOCOL.md §6: response latency a board may add to the work itself
+CAL_WRITE_ATTEMPTS = 3  # whole writes tried before "not written" (each BEGIN, DATA, COMMIT retried itself)
 MAX_RESET_RECOVERIES = 4  # a board that resets this often in a row within one command is broken
 DEFAULT_RESET_WAIT_S = 3.0  # boot time (PROTOCOL.md §3.5: at most 2 s) and a USB-CDC board's re-enumeration
 NVM_WORK_S = 0.05  # PROTOCOL.md §6: CAL_WRITE_BEGIN, each CAL_WRITE_DATA, CAL_WRITE_COMMIT, CAL_ERASE
@@ -207,6 +208,10 @@ class _Applied:
 
     polarity: Polarity | None = None
     dac_codes: dict[Axis, int] = field(default_factory=dict)
+
+
+class CalNotWrittenError(CompassError):
+    """A calibration write that did not take: the board's earlier record (or none) is intact."""
 
 
 class CompassBoard:
@@ -680,18 +685,57 @@ class CompassBoard:
             raise CompassError(f"calibration record of {len(record)} bytes; this board holds 1.."
                                f"{self.info.cal_capacity}", port=self.port, command="CAL_WRITE_BEGIN")
         crc = crc16_ccitt_false(record)
-        self._request(m.CalWriteBegin(len(record), crc, record_format), idempotent=False, work_s=NVM_WORK_S)
-        limit = m.cal_chunk_limit(self.info.max_payload)  # PROTOCOL.md §2.4: this board's max_payload
-        for offset in range(0, len(record), limit):
-            chunk = record[offset:offset + limit]
-            self._request(m.CalWriteData(offset, chunk), work_s=NVM_WORK_S)
-        r = self._request(m.CalWriteCommit(), idempotent=False, work_s=NVM_WORK_S)
-        assert isinstance(r, m.CalWriteCommitReply)
+        before = self.cal_info()
+        last: CompassError | None = None
+        for _ in range(CAL_WRITE_ATTEMPTS):
+            try:
+                generation = self._cal_write_once(record, record_format, crc)
+                break
+            except (CompassTimeoutError, BoardResetError, DeviceError) as exc:
+                if isinstance(exc, DeviceError) and exc.code != m.ErrorCode.WRITE_SEQUENCE:
+                    raise
+                last = exc  # a lost reply, a reset mid-write: PROTOCOL.md §3.3 says ask CAL_INFO
+            written = self._cal_written(before, len(record), crc, record_format)
+            if written is not None:
+                generation = written
+                break
+        else:
+            assert last is not None
+            old = f"the old record (generation {before.generation}) is intact" if before.valid else \
+                "the board still holds no record"
+            error = CalNotWrittenError(f"calibration not written: {old} ({last})", port=self.port,
+                                       command="CAL_WRITE_COMMIT")
+            error.exit_code = getattr(last, "exit_code", error.exit_code)
+            raise error
         back = self.cal_read()
         if back is None or back != (record_format, record):
             raise ProtocolError("calibration read back differs from what was written", port=self.port,
                                 command="CAL_WRITE_COMMIT")
-        return r.generation
+        return generation
+
+    def _cal_write_once(self, record: bytes, record_format: int, crc: int) -> int:
+        """BEGIN, DATA, COMMIT; BEGIN and COMMIT are retried through the reply cache (PROTOCOL.md §3.3)."""
+        self._request(m.CalWriteBegin(len(record), crc, record_format), work_s=NVM_WORK_S)
+        limit = m.cal_chunk_limit(self.info.max_payload)  # PROTOCOL.md §2.4: this board's max_payload
+        for offset in range(0, len(record), limit):
+            chunk = record[offset:offset + limit]
+            self._request(m.CalWriteData(offset, chunk), work_s=NVM_WORK_S)
+        r = self._request(m.CalWriteCommit(), work_s=NVM_WORK_S)
+        assert isinstance(r, m.CalWriteCommitReply)
+        return int(r.generation)
+
+    def _cal_written(self, before: CalInfo, length: int, crc: int, record_format: int) -> int | None:
+        """The generation of our record when CAL_INFO shows it committed, else None (PROTOCOL.md §3.3)."""
+        try:
+            info = self.cal_info()
+        except CompassError as exc:
+            raise CalNotWrittenError(f"the calibration write's outcome is unknown: the board does not say ({exc})",
+                                     port=self.port, command="CAL_INFO") from None
+        expected = before.generation + 1 if before.valid else None
+        if info.valid and info.length == length and info.record_crc == crc and info.record_format == record_format \
+                and (expected is None or info.generation == expected):
+            return info.generation
+        return None
 
     def cal_erase(self) -> None:
         """Erase the stored calibration (CAL_ERASE).
