@@ -92,3 +92,18 @@ def test_schema_3_adds_the_outcome_columns(tmp_path) -> None:
     assert store.schema_version == 3
     old = store.runs()[0]
     assert old["verdict"] == "PASS" and old["failed_step"] == "" and old["calibration_state"] == ""
+
+
+def test_a_measurement_the_board_cannot_make_is_not_measured_not_passed(tmp_path, capsys) -> None:
+    db = f"sqlite:///{tmp_path / 'r.sqlite'}"
+    code = main(["calibrate", "--port", "mock://?profile=typical&seed=3&temperature_sensor=false", "--stage", "mock",
+                 "--db", db, "--out", str(tmp_path), "--json"])
+    out = capsys.readouterr().out
+    assert code == 0
+    printed = json.loads(out.strip().splitlines()[-1])
+    temperature = [m for m in printed["measurements"] if m["name"] == "temperature_c"]
+    assert temperature == [{"name": "temperature_c", "value": None, "unit": "degC", "low": 0.0, "high": 60.0,
+                            "verdict": "NOT_MEASURED"}]
+    stored = ResultsStore(db).runs()[0]["measurements"]["temperature_c"]
+    assert stored["verdict"] == "NOT_MEASURED" and stored["value"] is None
+    assert "temperature_c" not in summarise(ResultsStore(db).runs())["parameters"]
