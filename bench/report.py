@@ -125,3 +125,27 @@ def station_report(summary: dict, runs: list[dict], path: Path, title: str = "St
 
 def _cpk(p: dict) -> str:
     return "" if p["cpk"] is None else f"{p['cpk']:.2f}"
+
+
+def outcome_from_row(row: dict, capture_csv: str = "") -> BoardOutcome:
+    """A run as the database holds it, rebuilt for :func:`board_report` (a report lost to a crash
+    is regenerated from the database, the source of truth): the raw Lissajous from the stored
+    capture, the verification points, every measurement."""
+    from .outcome import CalibrationState, Judgement, Verdict
+    from .results import MeasurementRow, RunRecord
+    rows = [MeasurementRow(name, float("nan") if m["value"] is None else float(m["value"]), m["unit"], m["low"],
+                           m["high"], Judgement(m["verdict"])) for name, m in row["measurements"].items()]
+    state = row.get("calibration_state") or CalibrationState.UNKNOWN.value
+    run = RunRecord(row["board_serial"], row["firmware_version"], row["software_version"], row["station_id"],
+                    row["operator"], row["fixture"], row["port"], row["started_utc"], row["finished_utc"],
+                    row["limits_version"], Verdict(row["verdict"]), rows, list(row["failed_limits"]), row["error"],
+                    row["fit"], row["calibration"], capture_csv, row["run_uuid"], row.get("failed_step", ""),
+                    CalibrationState(state), [(p["angle_deg"], p["error_deg"]) for p in row.get("verify", [])])
+    outcome = BoardOutcome(run, verify=list(run.verify))
+    lines = [line for line in capture_csv.splitlines() if line and not line.startswith("#")]
+    if len(lines) > 1:
+        header = lines[0].split(",")
+        if "x" in header and "y" in header:
+            ix, iy = header.index("x"), header.index("y")
+            outcome.raw = np.array([[float(c.split(",")[ix]), float(c.split(",")[iy])] for c in lines[1:]])
+    return outcome

@@ -57,3 +57,20 @@ def test_ctrl_c_at_20_random_progress_events_of_calibrate(tmp_path) -> None:
         # the report of that run was written
         report = out / f"{run['board_serial']}-{run['run_uuid'][:8]}.html"
         assert report.exists() and run["verdict"] in report.read_text(), event
+
+
+def test_a_missing_report_is_regenerated_from_the_database(tmp_path, capsys) -> None:
+    from bench.cli import main
+    db = f"sqlite:///{tmp_path / 'r.sqlite'}"
+    out = tmp_path / "reports"
+    assert main(["calibrate", "--port", "mock://?profile=typical&seed=6", "--stage", "mock", "--db", db,
+                 "--out", str(out)]) == 0
+    (html,) = out.glob("*.html")
+    original = html.read_text()
+    html.unlink()
+    capsys.readouterr()
+    assert main(["results", "--db", db, "--board-reports", str(out)]) == 0
+    again = html.read_text()
+    run = ResultsStore(db).runs()[0]
+    assert run["verdict"] in again and run["board_serial"] in again
+    assert again.count("data:image/png;base64,") == original.count("data:image/png;base64,") == 2

@@ -333,6 +333,14 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return EXIT_BOARD_FAILED if verdict is Verdict.FAIL else EXIT_OK
 
 
+def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directory: Path) -> None:
+    """Write the per-board report of every run whose report is missing in ``directory``."""
+    from ..report import board_report, outcome_from_row
+    for row in runs:
+        if not (directory / f"{row['board_serial'] or 'unknown'}-{row['run_uuid'][:8]}.html").exists():
+            board_report(outcome_from_row(row, store.capture_csv(row["id"])), directory)
+
+
 def cmd_results(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise UsageError(f"--limit {args.limit}: must be 1 or more")
@@ -348,6 +356,8 @@ def cmd_results(args: argparse.Namespace) -> int:
         if args.report:
             from ..report import station_report
             station_report(summary, runs, Path(args.report))
+        if args.board_reports:
+            _regenerate_reports(store, runs, Path(args.board_reports))
     finally:
         store.close()
     data = {"runs": runs, "summary": summary}
@@ -428,4 +438,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--limit", type=int, help="at most this many runs")
     p.add_argument("--csv", metavar="FILE", help="export the runs as CSV")
     p.add_argument("--report", metavar="FILE", help="write the station summary report (HTML)")
+    p.add_argument("--board-reports", metavar="DIR", help="write the per-board report of every listed run that "
+                   "has none in DIR (regenerated from the database)")
     p.set_defaults(func=cmd_results)
