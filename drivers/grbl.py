@@ -536,6 +536,10 @@ class GrblStage:
                    "been homed ([MSG:'$H'|'$X' to unlock])")
         elif self._locked_message:
             why = ("it was reset after an alarm ([MSG:'$H'|'$X' to unlock]); the table's position may be lost")
+        elif self.settings.homing:
+            # its [MSG:'$H'|'$X' to unlock] went by at power-up, before this connection listened
+            why = ("homing is enabled ($22=1): it locks at power-up and after a reset until the table is homed "
+                   "(or an earlier alarm is active)")
         else:
             why = "an alarm is active"
         if not self.unlock:

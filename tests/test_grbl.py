@@ -260,6 +260,16 @@ def test_homing_lock_is_named_and_unlocked_only_when_asked() -> None:
     assert rig.run(rig.stage(connect=False, unlock=True)).run.verdict in (Verdict.PASS, Verdict.MARGINAL)
 
 
+def test_homing_lock_is_named_when_its_message_went_by_before_the_station_listened() -> None:
+    # real GRBL prints [MSG:'$H'|'$X' to unlock] once, at power-up; a controller powered long before
+    # the station opens its port (no reset on open) only shows an Alarm state, but $$ says $22=1
+    rig = make_rig(settings={22: 1})  # make_rig reads the power-up output away, as nobody listened
+    outcome = rig.run()
+    assert_error_nothing_written(rig, outcome, "stage", "$22=1")
+    assert "--stage-unlock" in outcome.run.error and "homed" in outcome.run.error
+    assert not any(b"$X" in data for _, data in rig.written)
+
+
 def test_soft_limit_is_alarm_2_and_the_controller_is_left_answering() -> None:
     rig = make_rig(settings={20: 1, 22: 1, 23: 1, 130: 100.0})  # travel 0..100: the capture goes past it
     outcome = rig.run(rig.stage(connect=False, unlock=True))
