@@ -15,12 +15,25 @@ DEFAULT_BAUD = 115200
 READ_CHUNK = 1 << 16  # the most one read returns; far more than a stream frame
 
 
+_TAIL_BYTES = 256
+
+
+def _last_text_line(data: bytes) -> str:
+    """The last line of readable text in ``data`` (protocol frames are not text), or ""."""
+    for raw in reversed(data.replace(b"\x00", b"\n").split(b"\n")):
+        line = raw.strip()
+        if len(line) >= 8 and all(32 <= b < 127 for b in line):
+            return line.decode("ascii")
+    return ""
+
+
 class SerialLink:
     """Bytes to and from a board on a serial port or any pyserial URL; nothing else."""
 
     def __init__(self, port: str, *, baudrate: int = DEFAULT_BAUD, serial_instance: serial.SerialBase | None = None,
                  **serial_kwargs: Any) -> None:
         self.port = port
+        self._tail = b""  # the last bytes received, to name what a far end said before it hung up
         if serial_instance is not None:
             self.serial = serial_instance
             return
@@ -58,7 +71,7 @@ class SerialLink:
             self.serial.write(data)
             self.serial.flush()
         except (serial.SerialException, OSError) as exc:
-            raise LinkError(f"write failed: {exc}", port=self.port) from None
+            raise LinkError(self._failure("write failed", exc), port=self.port) from None
 
     def _timeout(self, timeout_s: float) -> None:
         if self.serial.timeout != timeout_s:  # a posix port re-applies its termios on every change
@@ -76,11 +89,24 @@ class SerialLink:
             if not first:
                 return b""
             self._timeout(0.0)
-            return first + bytes(self.serial.read(READ_CHUNK))
+            data = first + bytes(self.serial.read(READ_CHUNK))
         except (serial.SerialException, OSError) as exc:
-            raise LinkError(f"read failed: {exc}", port=self.port) from None
+            raise LinkError(self._failure("read failed", exc), port=self.port) from None
         except TypeError:  # pyserial's posix read after the device vanished mid-call
             raise LinkError("read failed: the device disappeared", port=self.port) from None
+        self._tail = (self._tail + data)[-_TAIL_BYTES:]
+        return data
+
+    def _failure(self, what: str, exc: BaseException) -> str:
+        """The error's text once (pyserial's own already starts with it), and what the far end said last.
+
+        A server that refuses a connection (a simulator in use by another host, a terminal server)
+        often writes one line of text and hangs up; that line is the true cause, so it is named.
+        """
+        text = str(exc)
+        text = text[len(what) + 2:] if text.startswith(what + ": ") else text
+        said = _last_text_line(self._tail)
+        return f"{what}: {text}" + (f"; before closing, the other end said: {said!r}" if said else "")
 
     def discard_input(self) -> None:
         """Drop whatever the port has received and not yet read."""

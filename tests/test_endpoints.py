@@ -118,6 +118,19 @@ def test_one_host_at_a_time_and_a_closed_host_frees_the_line(tcp_mock) -> None:
     _host_heading(port)  # freed at once
 
 
+def test_a_second_host_is_told_why_it_was_refused(tcp_mock, capsys) -> None:
+    from bench.cli import main
+    port, _ = tcp_mock
+    first = open_board(port, timeout_s=2.0)
+    try:
+        code = main(["info", "--port", port, "--timeout", "1"])
+    finally:
+        first.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 3 and len(err) == 1, err
+    assert "in use by another host" in err[0] and "read failed: read failed" not in err[0], err[0]
+
+
 def test_ipv6_loopback_serves() -> None:
     if not socket.has_ipv6:
         pytest.skip("this machine has no IPv6")
