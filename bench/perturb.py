@@ -9,7 +9,7 @@ clean fit and the clean readings, corrected by it, spreading within ``SPREAD_BOU
 the clean fit's spread (or ``SPREAD_FLOOR`` of the field, for noise-limited simulated data);
 or refused naming the cause the case calls for.
 
-Used by ``tests/test_robustness.py`` (fixed seeds) and ``benchmarks/robustness.py``.
+Used by ``tests/bench/test_robustness.py`` (fixed seeds) and ``benchmarks/robustness.py``.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The simulator's configuration as a TypedDict: generated from mocks/config.py KEYS; do not edit.
 
-Regenerate with `python -m tools.gen_mock_config`; tests/test_mock_config_types.py fails when it drifts.
+Regenerate with `python -m tools.gen_mock_config`; tests/mocks/test_mock_config_types.py fails when it
+drifts.
 """
 
 from __future__ import annotations

@@ -23,7 +23,8 @@ def render() -> str:
     """The module text for the KEYS table as it is now."""
     lines = ['"""The simulator\'s configuration as a TypedDict: generated from mocks/config.py KEYS; do not edit.',
              "",
-             "Regenerate with `python -m tools.gen_mock_config`; tests/test_mock_config_types.py fails when it drifts.",
+             "Regenerate with `python -m tools.gen_mock_config`; tests/mocks/test_mock_config_types.py fails when it",
+             "drifts.",
              '"""',
              "",
              "from __future__ import annotations",

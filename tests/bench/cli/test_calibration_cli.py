@@ -1,0 +1,199 @@
+"""The calibration record, and capture -> fit -> store -> heading through the command line."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bench.cli import EXIT_USAGE, main
+from firmware_protocol.calibration import RECORD_SIZE, CalibrationRecord, CalibrationRecordError
+from mocks import simulation_for_url
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+RECORD = CalibrationRecord(model="ELLIPSOID_ALIGNED", dims=3, offset=(1.5, -2.25, 0.125),
+                           matrix=((1.01, 0.02, -0.003), (0.02, 0.97, 0.01), (-0.003, 0.01, 1.02)),
+                           rotation=((0.9998, -0.02, 0.0), (0.02, 0.9998, 0.0), (0.0, 0.0, 1.0)),
+                           heading_offset_deg=0.75, declination_deg=4.34, field_strength=47.9, residual_rms=0.0012,
+                           coverage=0.94, n_points=160, created_unix_s=1797350400.123456, unit="A/m",
+                           created_by="compass-bench test", board_serial="SIM-00000007")
+
+
+def test_record_is_lossless_between_bytes_and_json() -> None:
+    data = RECORD.pack()
+    assert len(data) == RECORD_SIZE
+    assert CalibrationRecord.unpack(data) == RECORD
+    assert CalibrationRecord.from_json_dict(json.loads(json.dumps(RECORD.to_json_dict()))) == RECORD
+    none = CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, 2.0), matrix=((1.0, 0.0), (0.0, 1.0)))
+    assert CalibrationRecord.unpack(none.pack()).declination_deg is None
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"model": "MAGIC"}, "model"),
+    ({"dims": 4}, "dims"),
+    ({"offset": [1, "a", 3]}, "offset"),
+    ({"matrix": [[1, 0], [0]]}, "matrix"),
+    ({"declination_deg": 200}, "declination"),
+    ({"unit": "furlongs/s"}, "unit"),
+    ({"surprise": 1}, "unknown key"),
+    ({"format": 9}, "format"),
+    ({"n_points": 1.5}, "n_points"),
+])
+def test_malformed_calibrations_are_named(change: dict, fragment: str) -> None:
+    data = RECORD.to_json_dict()
+    data.update(change)
+    with pytest.raises(CalibrationRecordError, match=fragment):
+        CalibrationRecord.from_json_dict(data)
+
+
+def test_truncated_record_bytes_are_refused() -> None:
+    with pytest.raises(CalibrationRecordError, match="bytes"):
+        CalibrationRecord.unpack(RECORD.pack()[:-1])
+
+
+def test_capture_fit_store_and_use(tmp_path, capsys) -> None:
+    nvm = tmp_path / "board.nvm"
+    port = f"mock://?profile=typical&seed=12&nvm_file={nvm}"
+    csv_path, cal_path = tmp_path / "cap.csv", tmp_path / "cal.json"
+    code, out, err = run(capsys, "capture", "--port", port, "--stage", "mock", "--csv", str(csv_path), "--json")
+    assert code == 0, err
+    summary = json.loads(out)
+    assert summary["rows"] == 36 and summary["fit_model"] == "REFERENCE_ANGLE"
+    assert (tmp_path / "cap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    code, out, err = run(capsys, "fit", str(csv_path), "--json", "--out", str(cal_path))
+    assert code == 0, err
+    record = json.loads(out)
+    assert record["model"] == "REFERENCE_ANGLE" and record["report"]["gates"]
+    code, _, err = run(capsys, "cal", "write", str(cal_path), "--port", port)
+    assert code == 0, err
+    code, out, err = run(capsys, "cal", "show", "--port", port, "--json")
+    assert code == 0, err
+    assert json.loads(out)["model"] == "REFERENCE_ANGLE"
+
+    truth = simulation_for_url(port.split("&nvm_file")[0])
+    for heading in (17.0, 161.0, 289.0):
+        sim_port = port + f"&heading_deg={heading}"
+        code, out, err = run(capsys, "heading", "--port", sim_port, "--count", "2", "--json")
+        assert code == 0, err
+        for line in out.splitlines():
+            reading = json.loads(line)
+            assert reading["calibration"] == "board"
+            assert abs((reading["heading_deg"] - heading + 180) % 360 - 180) < 0.1
+        code, out, err = run(capsys, "heading", "--port", sim_port, "--count", "1", "--json", "--raw")
+        assert code == 0, err
+        raw = json.loads(out)
+        assert raw["calibration"] == "none"
+    assert np.linalg.norm(truth.params.hard_iron_a_per_m) > 0.5  # a board that needed it
+
+    code, out, err = run(capsys, "heading", "--port", port, "--count", "1", "--json", "--cal", str(cal_path))
+    assert code == 0, err
+    assert json.loads(out)["calibration"] == f"file {cal_path}"
+    code, _, err = run(capsys, "cal", "erase", "--port", port)
+    assert code == 0, err
+    code, out, err = run(capsys, "cal", "show", "--port", port, "--json")
+    assert code == 0, err
+    assert json.loads(out)["calibration"] is None
+
+
+def test_apply_adds_true_heading_with_a_declination(tmp_path, capsys) -> None:
+    csv_path = tmp_path / "c.csv"
+    psi = np.arange(0, 360, 10.0)
+    rows = ["x,y,heading_deg"] + [f"{20 * math.cos(math.radians(p)) + 3},{-20 * math.sin(math.radians(p)) - 1},{p}"
+                                  for p in psi]
+    csv_path.write_text("\n".join(rows) + "\n")
+    cal = tmp_path / "cal.json"
+    code, _, err = run(capsys, "fit", str(csv_path), "--out", str(cal), "--json")
+    assert code == 0, err
+    code, out, err = run(capsys, "apply", str(csv_path), "--cal", str(cal), "--declination", "4.5", "--json")
+    assert code == 0, err
+    lines = [json.loads(line) for line in out.splitlines()]
+    assert len(lines) == 36
+    for p, row in zip(psi, lines):
+        assert abs((row["heading_deg"] - p + 180) % 360 - 180) < 1e-6
+        assert row["true_heading_deg"] == pytest.approx((p + 4.5) % 360, abs=1e-6)
+    code, out, err = run(capsys, "apply", str(csv_path), "--cal", str(cal), "--lat", "53.55", "--lon", "10",
+                         "--date", "2026-12-14", "--json")
+    assert code == 0, err
+    first = json.loads(out.splitlines()[0])
+    assert first["true_heading_deg"] == pytest.approx(4.34, abs=0.05)
+
+
+def test_fit_on_a_real_capture_from_the_command_line(capsys) -> None:
+    from tests.bench.test_fit import _datasets_dir
+    path = _datasets_dir() / "bazhin_mag_counts.csv"
+    code, out, err = run(capsys, "fit", str(path), "--unit", "counts", "--json")
+    assert code == 0, err
+    record = json.loads(out)
+    assert record["model"] == "ELLIPSOID" and record["unit"] == "counts"
+    code, _, err = run(capsys, "fit", str(path), "--expected-field", "1000", "--json")
+    assert code == EXIT_USAGE and "field strength deviation" in err
+
+
+@pytest.mark.parametrize("content, fragment", [
+    ("", "empty file"),
+    ("a,b\n1,2\n", "needs columns x and y"),
+    ("x,y\n1,2\n3\n", "line 3: 1 fields"),
+    ("x,y\n1,abc\n", "line 2: y='abc' is not a number"),
+    ("x,y\n1,nan\n", "not finite"),
+    ("x,y\n", "no readings"),
+    ("x,y,pitch_deg\n1,2,3\n", "pitch_deg and roll_deg come together"),
+    ("x,y,flagged\n1,2,maybe\n", "flagged='maybe'"),
+    ("x,y\n" + "\n".join(f"{math.cos(a)},{math.sin(a)}" for a in np.linspace(0, 1, 40)) + "\n", "coverage"),
+])
+def test_bad_capture_files_get_one_line(tmp_path, capsys, content: str, fragment: str) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_text(content)
+    code, _, err = run(capsys, "fit", str(path))
+    assert code == EXIT_USAGE
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0], err
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["fit", "/nonexistent/cap.csv"], "no such file"),
+    (["heading", "--port", "mock://", "--cal", "/nonexistent.json"], "no such file"),
+    (["cal", "write", "--port", "mock://"], "needs the calibration file"),
+    (["budget"], "at least one error source"),
+    (["budget", "--tilt-deg", "5"], "needs both"),
+    (["budget", "--signal-fs-pct", "150", "--adc-bits", "12"], "--signal-fs-pct 150"),
+    (["declination", "--lat", "95", "--lon", "0"], "latitude"),
+    (["declination", "--lat", "10", "--lon", "0", "--date", "2040-01-01"], "life span"),
+    (["capture", "--port", "mock://", "--csv", "/tmp/x.csv"], "--stage"),
+    (["capture", "--port", "/dev/null", "--stage", "mock", "--csv", "/nonexistent-dir/x.csv"], "does not exist"),
+])
+def test_calibration_commands_bad_input(capsys, argv: list[str], fragment: str) -> None:
+    code, _, err = run(capsys, *argv)
+    assert code == EXIT_USAGE
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0], err
+
+
+def test_bad_calibration_file_for_heading(tmp_path, capsys) -> None:
+    path = tmp_path / "cal.json"
+    path.write_text("{not json")
+    code, _, err = run(capsys, "heading", "--port", "mock://", "--cal", str(path), "--count", "1")
+    assert code == EXIT_USAGE and "not JSON" in err
+    path.write_text(json.dumps({"model": "ELLIPSE"}))
+    code, _, err = run(capsys, "heading", "--port", "mock://", "--cal", str(path), "--count", "1")
+    assert code == EXIT_USAGE and "lacks 'dims'" in err
+
+
+def test_budget_and_declination_json(capsys) -> None:
+    code, out, err = run(capsys, "budget", "--offset-pct", "1", "--ds-pct", "10", "--beta-deg", "1", "--json")
+    assert code == 0, err
+    result = json.loads(out)
+    assert result["terms"]["sensitivity"] == pytest.approx(2.73, abs=0.005)
+    code, out, err = run(capsys, "declination", "--lat", "-80", "--lon", "240", "--date", "2027.5", "--alt-km",
+                         "100", "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["declination_deg"] == pytest.approx(67.93, abs=0.01)
+    assert {"inclination_deg", "total_intensity_nt", "horizontal_intensity_nt"} <= data.keys()

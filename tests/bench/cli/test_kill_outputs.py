@@ -1,0 +1,182 @@
+"""SIGKILL at random progress events (issue 18): every output is absent, the old file, or whole.
+
+The kill harness is bench/progress.py's: COMPASS_PROGRESS_TRACE=1 lists a command's progress
+events (the output writer counts one just before each rename), COMPASS_KILL_AT_EVENT=N with
+COMPASS_KILL_SIGNAL=KILL kills the process at its N-th. Each command is run once to count its
+events, then killed 5 times at events drawn at random (a fixed seed, printed on failure), half of
+the time over old files that must survive whole. Temporary files (``.NAME.*.tmp``) a kill leaves
+in a folder are not outputs and are not looked at.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import sqlite3
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from tests.bad_input_cases import capture_file
+
+KILLS_PER_COMMAND = 5
+OLD = b"old content, not to be lost\n"
+SEED = 18
+
+
+def _run(argv: list[str], cwd: Path, env_extra: dict[str, str]) -> subprocess.CompletedProcess:
+    env = {**os.environ, **env_extra}
+    env.pop("COMPASS_PORT", None)
+    return subprocess.run([sys.executable, "-m", "bench", *argv], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=300)
+
+
+def _count_events(argv: list[str], cwd: Path) -> int:
+    proc = _run(argv, cwd, {"COMPASS_PROGRESS_TRACE": "1"})
+    assert proc.returncode == 0, proc.stderr
+    return sum(line.startswith("progress-event ") for line in proc.stderr.splitlines())
+
+
+def _csv_whole(data: bytes, rows: int | None = None) -> bool:
+    text = data.decode("utf-8")
+    lines = [line for line in text.splitlines() if not line.startswith("#")]  # "# key: value" metadata first
+    return (text.endswith("\n") and len(lines) >= 2 and len({line.count(",") for line in lines}) == 1
+            and (rows is None or len(lines) == rows + 1))
+
+
+def _png_whole(data: bytes) -> bool:
+    return data.startswith(b"\x89PNG\r\n\x1a\n") and data.endswith(b"IEND\xaeB`\x82")
+
+
+def _json_whole(data: bytes) -> bool:
+    try:
+        return isinstance(json.loads(data), dict)
+    except ValueError:
+        return False
+
+
+def _html_whole(data: bytes) -> bool:
+    return data.startswith(b"<!doctype html>") and data.rstrip().endswith(b"</html>")
+
+
+def _judge(path: Path, whole: Callable[[bytes], bool], old: bool) -> str:
+    """'absent', 'old' or 'whole'; anything else fails the test."""
+    if not path.exists():
+        return "absent"
+    data = path.read_bytes()
+    if old and data == OLD:
+        return "old"
+    assert whole(data), f"{path} is neither absent, the old file, nor whole: {data[:80]!r} ... {data[-80:]!r}"
+    return "whole"
+
+
+def _kills(events: int, rng: random.Random) -> list[int]:
+    """KILLS_PER_COMMAND events drawn at random (with replacement: a command with few events is still
+    killed that often)."""
+    return sorted(rng.randint(1, events) for _ in range(KILLS_PER_COMMAND))
+
+
+def _killed(argv: list[str], cwd: Path, at: int) -> int:
+    """Run until killed at event ``at``; a run with fewer events this time (a stream's events follow the
+    clock) finishes, and is run again to be killed at an earlier event. Returns the event killed at."""
+    while True:
+        proc = _run(argv, cwd, {"COMPASS_KILL_AT_EVENT": str(at), "COMPASS_KILL_SIGNAL": "KILL"})
+        if proc.returncode == -9:
+            return at
+        assert proc.returncode == 0 and at > 1, (at, proc.returncode, proc.stderr[-500:])
+        at = max(1, at // 2)
+
+
+def _prepare(folder: Path, names: list[str], old: bool) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    if old:
+        for name in names:
+            (folder / name).write_bytes(OLD)
+
+
+def test_capture_killed_anywhere(tmp_path) -> None:
+    rng = random.Random(SEED)
+    argv = ["capture", "--port", "mock://?profile=typical&seed=4", "--stage", "mock", "--csv", "c.csv", "--steps",
+            "24"]
+    (tmp_path / "count").mkdir()
+    events = _count_events(argv, tmp_path / "count")
+    seen = set()
+    for i, at in enumerate(_kills(events, rng)):
+        here = tmp_path / f"k{i}"
+        _prepare(here, ["c.csv", "c.png"], old=i % 2 == 0)
+        _killed(argv, here, at)
+        seen.add((_judge(here / "c.csv", lambda d: _csv_whole(d, 24), i % 2 == 0),
+                  _judge(here / "c.png", _png_whole, i % 2 == 0)))
+    assert seen, f"events {events}"
+
+
+def test_stream_killed_anywhere(tmp_path) -> None:
+    rng = random.Random(SEED + 1)
+    argv = ["stream", "--port", "mock://?profile=typical", "--seconds", "3", "--csv", "k.csv"]
+    (tmp_path / "count").mkdir()
+    events = _count_events(argv, tmp_path / "count")
+    partial_lines = 0
+    for i, at in enumerate(_kills(events, rng)):
+        here = tmp_path / f"k{i}"
+        _prepare(here, ["k.csv"], old=i % 2 == 0)
+        _killed(argv, here, at)
+        _judge(here / "k.csv", _csv_whole, i % 2 == 0)
+        partial = here / "k.csv.partial"
+        if partial.exists() and partial.stat().st_size:
+            data = partial.read_bytes()
+            lines = [line for line in data.decode("utf-8").splitlines() if not line.startswith("#")]  # metadata
+            assert data.endswith(b"\n") and lines[0].startswith("counter,"), data[-200:]
+            assert len({line.count(",") for line in lines}) == 1, "a torn line in the .partial"
+            partial_lines += len(lines) - 1
+    assert partial_lines > 0, "no kill left samples in the .partial: the stream never flushed while running"
+
+
+def test_fit_killed_anywhere(tmp_path) -> None:
+    rng = random.Random(SEED + 2)
+    capture_file(tmp_path)
+    argv = ["fit", str(tmp_path / "capture.csv"), "--out", "cal.json"]
+    (tmp_path / "count").mkdir()
+    events = _count_events(argv, tmp_path / "count")
+    assert events >= 3
+    for i, at in enumerate(_kills(events, rng)):
+        here = tmp_path / f"k{i}"
+        _prepare(here, ["cal.json"], old=i % 2 == 0)
+        _killed(argv, here, at)
+        _judge(here / "cal.json", _json_whole, i % 2 == 0)
+
+
+def test_calibrate_killed_anywhere(tmp_path) -> None:
+    rng = random.Random(SEED + 3)
+    argv = ["calibrate", "--port", "mock://?profile=typical", "--stage", "mock", "--boards", "2", "--db",
+            "sqlite:///r.sqlite", "--out", "reports"]
+    count = tmp_path / "count"
+    count.mkdir()
+    events = _count_events(argv, count)
+    for i, at in enumerate(_kills(events, rng)):
+        here = tmp_path / f"k{i}"
+        here.mkdir()
+        old_runs = 0
+        if i % 2 == 0:  # over an earlier station's database and reports
+            (here / "r.sqlite").write_bytes((count / "r.sqlite").read_bytes())
+            (here / "reports").mkdir()
+            for report in (count / "reports").iterdir():
+                (here / "reports" / report.name).write_bytes(report.read_bytes())
+            old_runs = 2
+        _killed(argv, here, at)
+        reports = here / "reports"
+        for path in sorted(reports.iterdir()) if reports.exists() else []:
+            if path.name.startswith("."):
+                continue  # a temporary file the kill left
+            _judge(path, _json_whole if path.suffix == ".json" else _html_whole, False)
+        if (here / "r.sqlite").exists():
+            with sqlite3.connect(here / "r.sqlite") as conn:
+                assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+                tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+                runs = (conn.execute("SELECT board_serial, run_uuid FROM runs WHERE complete = 1").fetchall()
+                        if "runs" in tables else [])
+            assert len(runs) >= old_runs
+            for serial, run_uuid in runs:  # a committed run always has its report
+                assert (reports / f"{serial}-{run_uuid[:8]}.html").exists(), (at, run_uuid)
+

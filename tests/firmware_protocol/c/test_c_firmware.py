@@ -1,0 +1,124 @@
+"""Interoperability: the C board firmware on a pty, driven by this host tool unchanged.
+
+Uses .ci/run's build (COMPASS_C_BUILD), or builds firmware_protocol/c/build itself when cmake and a
+C compiler are installed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from bench.cli import main
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def _program() -> Path:
+    """The C firmware: .ci/run's build, or one made here when cmake and a C compiler are at hand."""
+    prebuilt = os.environ.get("COMPASS_C_BUILD")  # .ci/run's fresh build of this tree
+    build = Path(prebuilt) if prebuilt else ROOT / "firmware_protocol" / "c" / "build"
+    program = build / "kmz_sim_board"
+    if prebuilt and program.exists():
+        return program
+    if shutil.which("cmake") and (shutil.which("cc") or shutil.which("gcc")):
+        # built again every run (cmake rebuilds what changed): a build left from older sources would be tested instead
+        subprocess.run(["cmake", "-S", str(ROOT / "firmware_protocol" / "c"), "-B", str(build)], check=True,
+                       capture_output=True)
+        subprocess.run(["cmake", "--build", str(build), "--target", "kmz_sim_board"], check=True, capture_output=True)
+        return program
+    if os.environ.get("CI"):
+        pytest.fail(f"the C firmware was not built: {program} (.ci/run builds it)")
+    pytest.skip("the C firmware needs cmake and a C compiler to build; neither is on this machine's PATH")
+
+
+@contextmanager
+def c_board(*args: str) -> Iterator[str]:
+    proc = subprocess.Popen([str(_program()), *args], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    port = proc.stdout.readline().strip()
+    try:
+        yield port
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_info_read_and_heading_against_the_c_firmware(capsys) -> None:
+    with c_board("30") as port:
+        assert main(["info", "--port", port, "--json"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["serial_number"] == "C-SIM-0001" and info["protocol_version"] in (1, 2)
+        assert main(["read", "--port", port, "--json"]) == 0
+        read = json.loads(capsys.readouterr().out)
+        assert read["axes"]["x"]["offset_mv_per_v"] == pytest.approx(0.4, abs=1e-3)
+        assert main(["heading", "--port", port, "--count", "2", "--json"]) == 0
+        for line in capsys.readouterr().out.splitlines():
+            assert json.loads(line)["heading_deg"] == pytest.approx(30.0, abs=0.05)
+
+
+def test_board_level_suite_against_the_c_firmware() -> None:
+    with c_board() as port:
+        result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "tests/board", "--compass-port", port,
+                                 "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "needs the simulator's truth" in result.stdout  # the tests that need the Python simulator skip
+
+
+def test_calibration_written_by_the_host_is_read_by_the_firmware(tmp_path, capsys) -> None:
+    csv_path = tmp_path / "c.csv"
+    import math
+    rows = ["x,y,heading_deg"] + [f"{18.75 * math.cos(math.radians(p)) + 1.0},{-18.75 * math.sin(math.radians(p))},{p}"
+                                  for p in range(0, 360, 10)]
+    csv_path.write_text("\n".join(rows) + "\n")
+    cal = tmp_path / "cal.json"
+    assert main(["fit", str(csv_path), "--out", str(cal), "--json"]) == 0
+    capsys.readouterr()
+    with c_board() as port:
+        assert main(["cal", "write", str(cal), "--port", port]) == 0
+        capsys.readouterr()
+        assert main(["cal", "show", "--port", port, "--json"]) == 0
+        shown = json.loads(capsys.readouterr().out)
+        assert shown["model"] == "REFERENCE_ANGLE" and shown["storage"]["generation"] == 1
+        # the CSV carries no coil currents: an open-loop record, used by an open-loop heading only
+        assert main(["heading", "--port", port, "--count", "1", "--json", "--open-loop"]) == 0
+        reading = json.loads(capsys.readouterr().out)
+        assert reading["calibration"] == "board"
+
+
+def test_conformance_transcripts_pass_on_the_c_firmware_over_serial() -> None:
+    from bench.cli import open_port
+    from bench.conformance import run_conformance
+    with c_board() as port:
+        board = open_port(port)
+        with board:
+            results = run_conformance(board, destructive=True)
+    failed = [r for r in results if r.result == "FAIL"]
+    assert not failed, failed
+    assert sum(r.result == "PASS" for r in results) >= 25
+
+
+def test_conformance_transcripts_pass_on_the_c_register_file_over_i2c() -> None:
+    """The host's I2C transport drives the C register file through a small bridge (host/i2c_bridge.c)."""
+    from bench.conformance import run_conformance
+    from drivers import open_board
+    from tests.c_i2c_bridge import BridgeBus
+    program = _program().with_name("kmz_i2c_bridge")
+    if not program.exists():
+        subprocess.run(["cmake", "--build", str(program.parent), "--target", "kmz_i2c_bridge"], check=True,
+                       capture_output=True)
+    bus = BridgeBus(program)
+    board = open_board("c-i2c-bridge", i2c_bus=bus)
+    with board:
+        results = run_conformance(board, destructive=True)
+    failed = [r for r in results if r.result == "FAIL"]
+    assert not failed, failed
+    assert sum(r.result == "PASS" for r in results) >= 15

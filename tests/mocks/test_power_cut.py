@@ -1,0 +1,46 @@
+"""A power cut at every byte of a calibration write leaves the old or the new record, never neither."""
+
+from __future__ import annotations
+
+import pytest
+
+from drivers import CompassError
+from firmware_protocol import storage
+from firmware_protocol.calibration import RECORD_FORMAT, CalibrationRecord
+from tests.conftest import open_sim
+
+OLD = CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, 2.0), matrix=((1.0, 0.0), (0.0, 1.0)),
+                        field_strength=18.0, board_serial="OLD")
+NEW = CalibrationRecord(model="REFERENCE_ANGLE", dims=2, offset=(-3.0, 0.5), matrix=((1.02, 0.01), (0.01, 0.98)),
+                        field_strength=19.0, board_serial="NEW")
+
+
+def test_power_cut_at_every_byte(link) -> None:
+    # every byte programmed: the record, its header, then the retirement of the older slot
+    total = len(NEW.pack()) + storage.SLOT_HEADER_SIZE + len(storage.RETIRED_MAGIC_UNIT)
+    outcomes = {"old": 0, "new": 0}
+    for cut in range(1, total + 1):  # every byte programmed, over serial and over I2C paged writes
+        board, sim = open_sim("mock://?profile=ideal&power_cut_at_byte=0", link=link)
+        board.cal_write(OLD.pack(), RECORD_FORMAT)
+        sim.cal_store.plan_power_cut(cut)
+        with pytest.raises(CompassError):
+            board.cal_write(NEW.pack(), RECORD_FORMAT)
+        assert not sim.powered
+        sim.power_cycle()
+        image = sim.nvm.read(0, storage.STORAGE_SIZE)
+        record = storage.active_record(image)
+        assert record is not None, f"no valid calibration after a cut at byte {cut}"
+        held = CalibrationRecord.unpack(record.data)
+        assert held in (OLD, NEW), cut
+        outcomes["old" if held == OLD else "new"] += 1
+        board.identify()
+        assert board.cal_read() == (RECORD_FORMAT, held.pack())  # and the board serves it after power-up
+    assert outcomes["old"] > 0 and outcomes["new"] > 0
+
+
+def test_power_cut_key_in_the_port_string() -> None:
+    board, sim = open_sim("mock://?profile=ideal&power_cut_at_byte=5", timeout_s=0.05)
+    with pytest.raises(CompassError):
+        board.cal_write(NEW.pack(), RECORD_FORMAT)
+    sim.power_cycle()
+    assert storage.active_record(sim.nvm.read(0, storage.STORAGE_SIZE)) is None  # there was none before
