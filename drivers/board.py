@@ -767,6 +767,8 @@ def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFA
     - with ``i2c_bus`` (any object with smbus2's ``i2c_rdwr``, e.g. a simulator's bus): I2C on that bus at
       ``i2c_address`` (default 0x2C); ``port`` is then only the name used in messages;
     - ``i2c:BUS[:ADDR]``: I2C over smbus2 on /dev/i2c-BUS (ADDR defaults to 0x2C);
+    - ``i2c-tcp://HOST:PORT[?address=ADDR]``: I2C transfers over TCP (PROTOCOL.md §7.7), e.g. the C
+      firmware's host build ``kmz_i2c_bridge``;
     - anything else: a device path or any pyserial URL (``mock://`` once ``mocks.register()`` ran).
 
     The driver knows no simulator scheme: whoever builds a bus object hands it over here.
@@ -780,13 +782,16 @@ def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFA
         raise PortSpecError("no port given")
     clock = clock or SystemClock()
     lowered = port.lower()
-    if i2c_bus is not None or lowered.startswith("i2c:"):
+    if i2c_bus is not None or lowered.startswith(("i2c:", "i2c-tcp:")):
         from firmware_protocol.registers import DEFAULT_ADDRESS
 
         from .i2c_link import I2CLink, open_smbus, parse_i2c_port
         from .register_transport import RegisterTransport
         if i2c_bus is not None:
             bus, address = i2c_bus, DEFAULT_ADDRESS if i2c_address is None else i2c_address
+        elif lowered.startswith("i2c-tcp:"):
+            from .i2c_tcp_link import open_i2c_tcp
+            bus, address = open_i2c_tcp(port)
         else:
             bus_number, address = parse_i2c_port(port)
             bus = open_smbus(bus_number, port)

@@ -13,7 +13,7 @@ from typing import Any
 from firmware_protocol import registers as r
 
 from .clock import Clock
-from .errors import LinkError, PortNotFoundError, PortSpecError, ProtocolError
+from .errors import CompassError, LinkError, PortNotFoundError, PortSpecError, ProtocolError
 
 NACK_ERRNOS = {errno.EREMOTEIO, errno.ENXIO, errno.EIO}
 
@@ -103,6 +103,8 @@ class I2CLink:
                 self.clock.sleep(0.0005 * attempt)
             try:
                 return action()
+            except CompassError:  # a bus of this package's own (I2C over TCP) names its failure itself
+                raise
             except r.IntegrityError as exc:
                 self.integrity_errors += 1
                 last = exc

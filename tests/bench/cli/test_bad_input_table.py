@@ -97,6 +97,8 @@ def _argv(name: str, tmp_path) -> list[str]:
         "port: none given": ["info"],
         "port: I2C bus missing": ["read", "--port", "i2c:17:0x2c"],
         "port: wrong I2C address": ["read", "--port", "mock-i2c://0x11"],
+        "port: I2C over TCP, no port number": ["info", "--port", "i2c-tcp://127.0.0.1"],
+        "port: I2C over TCP, nothing listening": ["info", "--port", "i2c-tcp://127.0.0.1:1"],
         "URL parameter: unknown key": ["info", "--port", "mock://?nois_a_per_m=1"],
         "URL parameter: malformed value": ["info", "--port", "mock://?noise_a_per_m=loud"],
         "URL parameter: out of range": ["info", "--port", "mock://?adc_bits=40"],

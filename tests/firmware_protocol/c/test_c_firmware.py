@@ -22,18 +22,18 @@ from bench.cli import main
 ROOT = Path(__file__).resolve().parents[3]
 
 
-def _program() -> Path:
-    """The C firmware: .ci/run's build, or one made here when cmake and a C compiler are at hand."""
+def _program(name: str = "kmz_sim_board") -> Path:
+    """A C host build (the pty firmware, or the I2C-over-TCP one): .ci/run's build, or one made here."""
     prebuilt = os.environ.get("COMPASS_C_BUILD")  # .ci/run's fresh build of this tree
     build = Path(prebuilt) if prebuilt else ROOT / "firmware_protocol" / "c" / "build"
-    program = build / "kmz_sim_board"
+    program = build / name
     if prebuilt and program.exists():
         return program
     if shutil.which("cmake") and (shutil.which("cc") or shutil.which("gcc")):
         # built again every run (cmake rebuilds what changed): a build left from older sources would be tested instead
         subprocess.run(["cmake", "-S", str(ROOT / "firmware_protocol" / "c"), "-B", str(build)], check=True,
                        capture_output=True)
-        subprocess.run(["cmake", "--build", str(build), "--target", "kmz_sim_board"], check=True, capture_output=True)
+        subprocess.run(["cmake", "--build", str(build), "--target", name], check=True, capture_output=True)
         return program
     if os.environ.get("CI"):
         pytest.fail(f"the C firmware was not built: {program} (.ci/run builds it)")
@@ -41,8 +41,9 @@ def _program() -> Path:
 
 
 @contextmanager
-def c_board(*args: str) -> Iterator[str]:
-    proc = subprocess.Popen([str(_program()), *args], stdout=subprocess.PIPE, text=True)
+def c_board(*args: str, program: str = "kmz_sim_board") -> Iterator[str]:
+    """The C firmware's host build running; yields the port string it prints (a pty, or i2c-tcp://)."""
+    proc = subprocess.Popen([str(_program(program)), *args], stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     port = proc.stdout.readline().strip()
     try:
@@ -106,19 +107,43 @@ def test_conformance_transcripts_pass_on_the_c_firmware_over_serial() -> None:
     assert sum(r.result == "PASS" for r in results) >= 25
 
 
-def test_conformance_transcripts_pass_on_the_c_register_file_over_i2c() -> None:
-    """The host's I2C transport drives the C register file through a small bridge (host/i2c_bridge.c)."""
-    from bench.conformance import run_conformance
+def test_conformance_command_passes_on_the_c_register_file_over_i2c_tcp(capsys) -> None:
+    """The user's path: run the C firmware's I2C host build, point `compass-bench conformance` at the port it prints."""
+    with c_board(program="kmz_i2c_bridge") as port:
+        assert port.startswith("i2c-tcp://127.0.0.1:")
+        assert main(["conformance", "--port", port, "--destructive", "--json"]) == 0
+        rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert not [r for r in rows if r["result"] == "FAIL"], rows
+    passed = {r["check"] for r in rows if r["result"] == "PASS"}
+    assert len(passed) >= 15
+    # the I2C-only register checks and the destructive storage and reset checks ran, not skipped
+    assert {"i2c_registers", "calibration_storage", "reset", "stream_runs_and_stops"} <= passed
+
+
+def test_info_read_heading_and_stream_over_i2c_tcp_against_the_c_firmware(capsys) -> None:
+    with c_board("30", program="kmz_i2c_bridge") as port:
+        assert main(["info", "--port", port, "--json"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["serial_number"] == "C-SIM-0001" and info["port"] == port
+        assert main(["read", "--port", port, "--json"]) == 0
+        read = json.loads(capsys.readouterr().out)
+        # the C host HAL's bridge offsets (0.4 and -0.6 mV/V), recovered by flipping over I2C
+        assert read["axes"]["x"]["offset_mv_per_v"] == pytest.approx(0.4, abs=1e-3)
+        assert read["axes"]["y"]["offset_mv_per_v"] == pytest.approx(-0.6, abs=1e-3)
+        assert main(["heading", "--port", port, "--count", "2", "--json"]) == 0
+        for line in capsys.readouterr().out.splitlines():
+            assert json.loads(line)["heading_deg"] == pytest.approx(30.0, abs=0.05)
+        # a stream slow enough for a line-per-transfer link, then the next command finds the board idle
+        assert main(["stream", "--port", port, "--seconds", "0.3", "--period-us", "20000", "--json"]) == 0
+        summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+        assert summary["samples_received"] > 0 and summary["samples_lost"] == 0
+        assert main(["info", "--port", port]) == 0
+
+
+def test_a_second_host_on_the_i2c_tcp_bridge_is_told_the_board_is_in_use(capsys) -> None:
     from drivers import open_board
-    from tests.c_i2c_bridge import BridgeBus
-    program = _program().with_name("kmz_i2c_bridge")
-    if not program.exists():
-        subprocess.run(["cmake", "--build", str(program.parent), "--target", "kmz_i2c_bridge"], check=True,
-                       capture_output=True)
-    bus = BridgeBus(program)
-    board = open_board("c-i2c-bridge", i2c_bus=bus)
-    with board:
-        results = run_conformance(board, destructive=True)
-    failed = [r for r in results if r.result == "FAIL"]
-    assert not failed, failed
-    assert sum(r.result == "PASS" for r in results) >= 15
+    with c_board(program="kmz_i2c_bridge") as port:
+        with open_board(port):
+            assert main(["info", "--port", port]) == 3
+    err = capsys.readouterr().err
+    assert "in use by another host" in err and err.count("\n") == 1
