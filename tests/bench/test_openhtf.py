@@ -1,0 +1,228 @@
+"""The OpenHTF station example (examples/openhtf_station.py) against the simulator.
+
+Its OpenHTF record is held against what ``compass-bench calibrate`` stores for the same simulated
+board and seed, run beside it: every figure within the simulated board's noise, the verdict the
+same (MARGINAL as OpenHTF's marginal pass), the calibration in the board the same, and the
+calibrated board's heading against the simulator's true heading.
+"""
+
+from __future__ import annotations
+
+import base64
+import importlib.util
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bench.cli import main
+from bench.limits import load_limits
+from bench.results import ResultsStore
+
+if os.environ.get("CI") == "true":  # CI installs the dev extra, which has OpenHTF: missing is a failure there
+    import openhtf  # noqa: F401
+else:
+    pytest.importorskip("openhtf", reason="OpenHTF is not installed: pip install -e '.[openhtf]' (or '.[dev]')")
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "examples" / "openhtf_station.py"
+
+# How far a figure of two runs of one simulated board may differ: several times what the board's
+# noise (mocks/config.py noise_a_per_m, 0.02 A/m per conversion, 16 conversions averaged) moves it,
+# in each figure's own unit. (The simulator is seeded, so the same commands give the same figures.)
+NOISE = {
+    "temperature_c": 0.5, "flip_effect_x_a_per_m": 0.05, "flip_effect_y_a_per_m": 0.05, "adc_use_x_pct": 0.1,
+    "adc_use_y_pct": 0.1, "coil_response_x_ratio": 0.02, "coil_response_y_ratio": 0.02, "offset_x_mv_per_v": 0.005,
+    "offset_y_mv_per_v": 0.005, "field_strength_a_per_m": 0.05, "hard_iron_pct": 0.3, "soft_iron_axis_ratio": 0.005,
+    "fit_residual_pct": 0.01, "verify_max_error_deg": 0.05, "verify_rms_error_deg": 0.05,
+}
+OFFSET_NOISE_A_PER_M = 0.05
+MATRIX_NOISE = 0.005
+# the station's verdict as OpenHTF records it: (outcome, marginal flag)
+AS_OPENHTF = {"PASS": ("PASS", False), "MARGINAL": ("PASS", True), "FAIL": ("FAIL", None), "ERROR": ("ERROR", None)}
+MEASUREMENT_AS_OPENHTF = {"PASS": "PASS", "MARGINAL": "PASS", "FAIL": "FAIL", "NOT_MEASURED": "SKIPPED"}
+
+
+def _example() -> Any:
+    spec = importlib.util.spec_from_file_location("openhtf_station", EXAMPLE)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _record(records: Path) -> dict[str, Any]:
+    (path,) = records.glob("*.json")
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _attachment(record: dict[str, Any], name: str) -> Any:
+    for phase in record["phases"]:
+        if name in phase["attachments"]:
+            return json.loads(base64.b64decode(phase["attachments"][name]["data"]))
+    return None
+
+
+def _measurements(record: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {name: m for phase in record["phases"] for name, m in phase["measurements"].items()}
+
+
+def _station(tmp_path: Path, capsys, port: str, *extra: str) -> tuple[int, dict[str, Any]]:
+    db = f"sqlite:///{tmp_path / 'station.sqlite'}"
+    code = main(["calibrate", "--port", port, "--stage", "mock", "--db", db, "--out", str(tmp_path / "reports"),
+                 "--replug-wait", "0", "--json", *extra])
+    capsys.readouterr()
+    (stored,) = ResultsStore(db).runs()
+    return code, stored
+
+
+def _board_calibration(port: str) -> Any:
+    from bench.cli.context import open_port
+    from firmware_protocol.calibration import CalibrationRecord
+    with open_port(port) as board:
+        held = board.cal_read()
+    return None if held is None else CalibrationRecord.unpack(held[1])
+
+
+def _same_calibration(a: dict[str, Any], b: Any) -> None:
+    assert max(abs(x - y) for x, y in zip(a["offset"], b.offset)) < OFFSET_NOISE_A_PER_M
+    assert max(abs(x - y) for ra, rb in zip(a["matrix"], b.matrix) for x, y in zip(ra, rb)) < MATRIX_NOISE
+
+
+def _compare(stored: dict[str, Any], record: dict[str, Any]) -> dict[str, float]:
+    """The OpenHTF record against the station's stored run; the figures' differences."""
+    assert (record["outcome"], record["marginal"] if stored["verdict"] in ("PASS", "MARGINAL") else None) == \
+        AS_OPENHTF[stored["verdict"]]
+    assert record["dut_id"] == stored["board_serial"]
+    ours = _measurements(record)
+    every = set(load_limits().limits) | set(NOISE)
+    # every figure of the station is declared (an ERROR ends the OpenHTF run: the phases after it are not in it)
+    assert set(ours) == every if record["outcome"] != "ERROR" else set(ours) <= every
+    differences = {}
+    for name, row in stored["measurements"].items():
+        if name not in ours:  # a refused fit's gate: in the outcome details, not a measurement
+            continue
+        m = ours[name]
+        assert m["outcome"] == MEASUREMENT_AS_OPENHTF[row["verdict"]], name
+        if row["value"] is not None and math.isfinite(row["value"]):
+            differences[name] = abs(m["measured_value"] - row["value"])
+            assert differences[name] <= NOISE[name], (name, m["measured_value"], row["value"])
+    for name, m in ours.items():  # what the station did not measure, OpenHTF did not either
+        if name not in stored["measurements"]:
+            assert m["outcome"] == "SKIPPED" and "measured_value" not in m, name
+    station = _attachment(record, "compass_run.json")  # the plug's own run record, in the OpenHTF record
+    assert station["verdict"] == stored["verdict"] and station["failed_step"] == stored["failed_step"]
+    assert station["calibration_state"] == stored["calibration_state"]
+    return differences
+
+
+def test_the_example_station_records_what_compass_bench_calibrate_stores(tmp_path, capsys) -> None:
+    station_port = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'station.nvm'}"
+    openhtf_port = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'openhtf.nvm'}"
+    code, stored = _station(tmp_path, capsys, station_port)
+    assert code == 0 and stored["verdict"] in ("PASS", "MARGINAL")
+    # run as a station operator runs it: the script, in a process of its own
+    done = subprocess.run([sys.executable, str(EXAMPLE), "--port", openhtf_port, "--stage", "mock", "--records",
+                           str(tmp_path / "records")], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    record = _record(tmp_path / "records")
+    assert done.stdout.strip().endswith(".json") and record["dut_id"] in done.stdout
+    _compare(stored, record)
+    assert [p["name"] for p in record["phases"]] == ["identify", "stage", "self_test", "offset", "capture", "fit",
+                                                     "write", "verify", "judge", "settle"]
+    # the calibration OpenHTF's run wrote into its board is the one the station wrote into its own
+    held = _board_calibration(openhtf_port)
+    assert held is not None and held.board_serial == record["dut_id"]
+    _same_calibration(stored["calibration"], held)
+    _same_calibration(_attachment(record, "calibration.json"), held)
+    # and it is right: the calibrated board reads the simulator's true heading
+    limit = load_limits().get("verify_max_error_deg")
+    assert limit is not None and limit.high is not None
+    for heading in (33.0, 187.0, 301.0):
+        capsys.readouterr()
+        assert main(["heading", "--port", openhtf_port + f"&heading_deg={heading}", "--count", "1", "--json"]) == 0
+        reading = json.loads(capsys.readouterr().out)
+        assert reading["calibration"] == "board"
+        assert abs((reading["heading_deg"] - heading + 180) % 360 - 180) < limit.high
+
+
+MARGINAL_LIMITS = """version = "test-marginal-1"
+[limits.field_strength_a_per_m]   # the simulated horizontal field is about 19 A/m: in the band below 22
+low = 10.0
+high = 40.0
+marginal = 12.0
+unit = "A/m"
+"""
+VERIFY_FAILS_LIMITS = """version = "test-verify-fails-1"
+[limits.verify_max_error_deg]     # tighter than the board's noise allows: fails after the write
+high = 0.001
+unit = "deg"
+"""
+
+
+@pytest.mark.parametrize("case, port, limits, verdict", [
+    ("marginal, no temperature sensor", "mock://?profile=typical&seed=3&temperature_sensor=false", MARGINAL_LIMITS,
+     "MARGINAL"),
+    ("dead flip coil", "mock://?profile=typical&seed=1&flip_coil=dead", None, "FAIL"),
+    ("verify fails after the write", "mock://?profile=typical&seed=3", VERIFY_FAILS_LIMITS, "FAIL"),
+    ("unplugged mid-capture", "mock://?profile=typical&seed=3&unplug_after=150", None, "ERROR"),
+])
+def test_each_outcome_maps_onto_openhtf_as_at_the_station(tmp_path, capsys, case: str, port: str,
+                                                          limits: str | None, verdict: str) -> None:
+    extra: list[str] = []
+    if limits:
+        (tmp_path / "limits.toml").write_text(limits, encoding="utf-8")
+        extra = ["--limits", str(tmp_path / "limits.toml")]
+    station_port = f"{port}&nvm_file={tmp_path / 'station.nvm'}"
+    openhtf_port = f"{port}&nvm_file={tmp_path / 'openhtf.nvm'}"
+    station_code, stored = _station(tmp_path, capsys, station_port, *extra)
+    assert stored["verdict"] == verdict, (case, stored["error"])
+    code = _example().main(["--port", openhtf_port, "--records", str(tmp_path / "records"), *extra])
+    capsys.readouterr()
+    assert code == station_code, case
+    record = _record(tmp_path / "records")
+    _compare(stored, record)
+    phases = {p["name"]: p for p in record["phases"]}
+    if case.startswith("marginal"):
+        assert phases["fit"]["marginal"] and not phases["offset"]["marginal"]
+        assert [d["code"] for d in record["outcome_details"]] == ["MARGINAL"]
+        assert "field_strength_a_per_m" in record["outcome_details"][0]["description"]
+    elif case == "dead flip coil":  # stopped after the self-test: nothing after it ran, nothing written
+        assert phases["self_test"]["outcome"] == "FAIL"
+        assert all(phases[p]["outcome"] == "SKIP" for p in ("offset", "capture", "fit", "write", "verify", "judge"))
+        assert _attachment(record, "calibration.json") is None
+    elif case.startswith("verify fails"):  # written, then put back as the station does: the board holds none
+        assert phases["verify"]["outcome"] == "FAIL" and _attachment(record, "calibration.json") is not None
+        assert _attachment(record, "compass_run.json")["calibration_state"] == "none"
+    else:
+        assert phases["capture"]["outcome"] == "ERROR"
+        assert record["outcome_details"][0]["code"] == "LinkError"
+    if verdict != "ERROR":  # what each board holds afterwards: the same calibration, or none in both
+        ours, theirs = _board_calibration(openhtf_port), _board_calibration(station_port)
+        assert (ours is None) == (theirs is None) == (verdict == "FAIL"), case
+        if ours is not None:
+            _same_calibration(theirs.to_json_dict(), ours)
+
+
+def test_a_bad_limits_file_is_one_line_and_exit_2(tmp_path, capsys) -> None:
+    (tmp_path / "limits.toml").write_text('version = "x"\n[limits.no_such_figure]\nhigh = 1\n', encoding="utf-8")
+    code = _example().main(["--port", "mock://", "--limits", str(tmp_path / "limits.toml"), "--records",
+                            str(tmp_path / "records")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "no_such_figure" in err
+    assert not (tmp_path / "records").exists()  # refused before anything was opened or made
+
+
+def test_the_base_install_works_without_openhtf() -> None:
+    """OpenHTF is an extra: the tool imports it only in bench/openhtf_plug.py, which says what to install."""
+    code = ("import sys; sys.modules['openhtf'] = None\n"  # as if it were not installed
+            "import bench.cli, bench.station, bench.limits\n"
+            "try:\n    import bench.openhtf_plug\nexcept ImportError as exc:\n    print(exc)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert "pip install 'kmz-compass-bench[openhtf]'" in done.stdout
