@@ -6,7 +6,8 @@ Figures per axis, under the key names `compass-bench mock --describe` uses for t
 - bridge_to_adc_<a>_mv_per_v_per_ka_per_m: sensor sensitivity x preamp gain (a coil sweep sees
   their product), referred through the board's nominal gain; delta_s_pct between x and y;
   linearity error, onset of saturation, hysteresis, and whether the ADC or the sensor limits;
-- noise_<a>_a_per_m (per conversion, RMS), its spectral density and Allan deviation;
+- noise_<a>_a_per_m (RMS per conversion), noise_flipped_<a>_a_per_m (RMS of the flipped signal,
+  two conversions), and the flipped signal's spectral density (Welch) and Allan deviation;
 - flip effectiveness: the offset error a strong field leaves, before and after a flip;
 - sensitivity_tempco_<a>_pct_per_k (and their mean, sensitivity_tempco_pct_per_k) and
   offset_drift_<a>_uv_per_v_per_k when the temperature moves, the data sheet's -0.31 %/K beside;
@@ -14,7 +15,12 @@ Figures per axis, under the key names `compass-bench mock --describe` uses for t
   loop (eq. 9, the host's 0.01 %/K coil correction applied) on each axis that carries a field,
   and coil_tempco_<a>_pct_per_k, the coil field factor's own tempco it implies, the data sheet's
   0.01 %/K beside (skipped with ``mode=OPEN_LOOP``, `characterise --open-loop`);
-- beta_deg and the rotation's delta_s from a stage; and the predicted error budget.
+- from a stage: beta_incl_soft_iron_deg and rotation_delta_s_incl_soft_iron_pct (the sensors behind
+  the board's soft iron, which a rotation cannot tell apart), and soft_iron_delta_s_pct, the
+  rotation's amplitude ratio over the coil sweeps' (the soft iron's share of it);
+- the predicted error budget, with the inputs each term used;
+- the traceability (date, station, operator, port, board, firmware and software versions) and the
+  board's temperature at every step.
 """
 
 from __future__ import annotations
@@ -38,6 +44,25 @@ from .procedures import MeasurementMode, codes_per_a_per_m_nominal, feedback_tra
 class Characterisation:
     figures: dict = field(default_factory=dict)
     series: dict = field(default_factory=dict)  # raw data for the CSVs and plots
+    trace: dict = field(default_factory=dict)  # who, what, when: board, firmware, software, port, date
+    temperature_log: list = field(default_factory=list)  # (seconds since the start, degC, step)
+    step: str = ""  # the step running, for the temperature log
+    started_s: float | None = None
+
+    def note_temperature(self, board: CompassBoard, temperature_c: float | None = None) -> None:
+        """Log the board's temperature now (read from it unless given); nothing without a sensor."""
+        if not board.info.temperature:
+            return
+        now = board.clock.monotonic()
+        if self.started_s is None:
+            self.started_s = now
+        t = board.read_temperature_c() if temperature_c is None else temperature_c
+        self.temperature_log.append((now - self.started_s, float(t), self.step))
+
+
+def _utc_now() -> str:
+    import datetime as _dt
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
 def _name(axis: Axis) -> str:
@@ -104,51 +129,134 @@ def coil_sweeps(board: CompassBoard, out: Characterisation, steps: int = 21, ave
         out.figures[f"hysteresis_{name}_a_per_m"] = float(np.max(np.abs(up_a[usable, 1] - down_a[usable, 1])) / slope) \
             if usable.any() else None
         out.figures[f"sweep_limit_{name}"] = "adc" if clipped_at else "coil range"
-        out.series[f"sweep_{name}"] = np.column_stack([up_a[:, 0], up_a[:, 1], down_a[:, 1]])
+        # the residual from the straight line, in A/m: linearity (its shape) and hysteresis (up against down)
+        out.series[f"sweep_{name}"] = np.column_stack([up_a[:, 0], field, up_a[:, 1], down_a[:, 1],
+                                                       (up_a[:, 1] - fitted) / slope, (down_a[:, 1] - fitted) / slope,
+                                                       up_a[:, 2], down_a[:, 2]])
     if {"bridge_to_adc_x_mv_per_v_per_ka_per_m", "bridge_to_adc_y_mv_per_v_per_ka_per_m"} <= out.figures.keys():
         sx = out.figures["bridge_to_adc_x_mv_per_v_per_ka_per_m"]
         sy = out.figures["bridge_to_adc_y_mv_per_v_per_ka_per_m"]
         out.figures["delta_s_pct"] = (sy / sx - 1.0) * 100.0
 
 
-def noise(board: CompassBoard, out: Characterisation, seconds: float = 2.0) -> None:
-    """RMS, spectral density and Allan deviation of the flipped signal from a stream."""
+WELCH_SEGMENT_SAMPLES = 256  # Welch segment: 128 ms at 2000 samples/s, 7.8 Hz resolution
+WELCH_SKIP_BINS = 2  # the lowest bins, which each segment's detrend and the Hann window attenuate
+
+
+def contiguous_runs(counter: np.ndarray) -> list[slice]:
+    """Slices of ``counter`` (the stream's sample numbers) without a gap: a dropped sample splits a run."""
+    c = np.asarray(counter, dtype=np.int64)
+    if len(c) == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(c) != 1) + 1
+    edges = [0, *breaks.tolist(), len(c)]
+    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def detrend_linear(x: np.ndarray) -> np.ndarray:
+    """``x`` less its least-squares straight line (a warming board drifts: noise is what is left)."""
+    if len(x) < 3:
+        return x - np.mean(x)
+    t = np.arange(len(x), dtype=float)
+    return x - np.polyval(np.polyfit(t, x, 1), t)
+
+
+def welch_psd(runs: list[np.ndarray], rate_hz: float, segment: int = WELCH_SEGMENT_SAMPLES
+              ) -> tuple[np.ndarray, np.ndarray, int]:
+    """One-sided power spectral density by Welch's method: (frequencies, PSD, segments averaged).
+
+    Each gap-free run is cut into Hann-windowed segments of ``segment`` samples overlapping by
+    half, each detrended (a straight line off); the PSD is the mean of the segments'
+    periodograms, 2 |X(f)|^2 / (rate sum(w^2)) (DC and Nyquist not doubled), in unit^2/Hz: the
+    variance of white noise is its integral from 0 to rate/2. The mean, not the median: the
+    periodogram of noise is exponentially distributed, its median ln 2 of its mean.
+    """
+    window = np.hanning(segment)
+    scale = rate_hz * float(np.sum(window ** 2))
+    total, count = np.zeros(segment // 2 + 1), 0
+    step = segment // 2
+    for x in runs:
+        for start in range(0, len(x) - segment + 1, step):
+            spectrum = np.abs(np.fft.rfft(detrend_linear(x[start:start + segment]) * window)) ** 2 / scale
+            spectrum[1:-1] *= 2.0  # one-sided: the negative frequencies' power folded in
+            total += spectrum
+            count += 1
+    freqs = np.fft.rfftfreq(segment, 1.0 / rate_hz)
+    return freqs, (total / count if count else total * math.nan), count
+
+
+def white_density(freqs: np.ndarray, psd: np.ndarray) -> float:
+    """sqrt of the mean PSD from the WELCH_SKIP_BINS-th bin to below Nyquist: a white floor's density."""
+    band = psd[WELCH_SKIP_BINS:-1]
+    return float(np.sqrt(np.mean(band))) if len(band) else math.nan
+
+
+def _stream(board: CompassBoard, seconds: float):
     from .streaming import stop_quietly
     config = board.start_stream(flip=True, averaging=1)
-    chunks = []
+    batches = []
     end = board.clock.monotonic() + seconds
     try:
         while board.clock.monotonic() < end:
-            result = board.read_stream_batch(0.05)
-            chunks += [b.levels for b in result.batches]
+            batches += board.read_stream_batch(0.05).batches
             board.clock.sleep(0.02)
     except BaseException:
         stop_quietly(board)  # Ctrl-C or an error: never leave the board streaming
         raise
     board.stop_stream()
-    chunks += [b.levels for b in board.read_stream_batch(0.05).batches]
-    if not chunks:
+    batches += board.read_stream_batch(0.05).batches
+    return config, batches
+
+
+def noise(board: CompassBoard, out: Characterisation, seconds: float = 2.0) -> None:
+    """Noise of each axis from a flipped stream (one SET and one RESET conversion per sample).
+
+    - noise_<a>_a_per_m: RMS per conversion (one ADC conversion of one polarity), the flipped
+      signal's RMS times sqrt(2): the flipped signal (SET - RESET)/2 averages two conversions;
+    - noise_flipped_<a>_a_per_m: RMS of the flipped signal itself, at the stream's rate;
+    - noise_density_<a>_a_per_m_per_rthz: one-sided amplitude spectral density of the flipped
+      signal, A/m/sqrt(Hz), by Welch averaging (:func:`welch_psd`) over the white floor
+      (:func:`white_density`); for white noise it is noise_flipped * sqrt(2 / rate), i.e.
+      noise per conversion / sqrt(rate);
+    - the Allan deviation of the flipped signal (not detrended: drift shows at long times).
+
+    Each run of samples without a gap (a dropped sample starts a new one) is detrended by a
+    straight line on its own, so a warming board's drift and a gap do not count as noise.
+    """
+    config, batches = _stream(board, seconds)
+    if not batches:
         return
-    levels = np.concatenate(chunks).astype(float)
+    levels = np.concatenate([b.levels for b in batches]).astype(float)
+    counter = np.concatenate([b.counter for b in batches]).astype(np.int64)
+    temperature = np.concatenate([b.temperature_centi_c for b in batches]).astype(float) / 100.0
+    runs = contiguous_runs(counter)
     rate = 1e6 / config.period_us
     for i, axis in enumerate(config.axes):
         name = _name(axis)
         signal = (levels[:, 2 * i] - levels[:, 2 * i + 1]) / 2.0
         slope = out.figures.get(f"bridge_to_adc_{name}_mv_per_v_per_ka_per_m")
         per_a_per_m = (slope / 1000.0 / _bridge_per_code(board)) if slope else codes_per_a_per_m_nominal(board.info)
-        t = np.arange(len(signal))
-        trend = np.polyval(np.polyfit(t, signal, 1), t)  # a warming board drifts: noise is what is left
-        field = (signal - trend) / per_a_per_m
-        # the flipped signal averages two conversions: one conversion's noise is sqrt(2) times it
-        out.figures[f"noise_{name}_a_per_m"] = float(field.std(ddof=1) * math.sqrt(2.0))
-        n = len(field)
-        spectrum = np.abs(np.fft.rfft(field * np.hanning(n))) ** 2 / (rate * np.sum(np.hanning(n) ** 2)) * 2
-        freqs = np.fft.rfftfreq(n, 1.0 / rate)
-        out.figures[f"noise_density_{name}_a_per_m_per_rthz"] = float(np.sqrt(np.median(spectrum[1:])))
-        taus, adev = allan_deviation(field, rate)
-        out.series[f"spectrum_{name}"] = np.column_stack([freqs[1:], np.sqrt(spectrum[1:])])
+        field = signal / per_a_per_m
+        pieces = [detrend_linear(field[r]) for r in runs if r.stop - r.start >= 3]
+        residual = np.concatenate(pieces) if pieces else field - field.mean()
+        flipped_rms = float(np.sqrt(np.sum(residual ** 2) / max(len(residual) - 2 * len(pieces), 1)))
+        out.figures[f"noise_{name}_a_per_m"] = flipped_rms * math.sqrt(2.0)
+        out.figures[f"noise_flipped_{name}_a_per_m"] = flipped_rms
+        longest = max(runs, key=lambda r: r.stop - r.start)
+        segment = WELCH_SEGMENT_SAMPLES
+        while segment > 16 and segment > longest.stop - longest.start:
+            segment //= 2  # a short record: shorter segments, coarser resolution
+        freqs, psd, segments = welch_psd([field[r] for r in runs], rate, segment)
+        out.figures[f"noise_density_{name}_a_per_m_per_rthz"] = white_density(freqs, psd)
+        taus, adev = allan_deviation(field[longest], rate)
+        out.series[f"spectrum_{name}"] = np.column_stack([freqs[1:], np.sqrt(psd[1:])])
         out.series[f"allan_{name}"] = np.column_stack([taus, adev])
+    out.figures["noise_welch_segments"] = segments
+    out.figures["noise_welch_resolution_hz"] = rate / segment
+    out.figures["noise_samples"] = int(len(counter))
+    out.figures["noise_gaps"] = len(runs) - 1
     out.figures["stream_rate_per_s"] = rate
+    out.note_temperature(board, temperature_c=float(np.mean(temperature)) if board.info.temperature else None)
 
 
 def allan_deviation(x: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
@@ -222,6 +330,7 @@ def temperature_coefficients(board: CompassBoard, out: Characterisation, probes:
     step_ma = 1.0
     for _ in range(probes):
         t = board.read_temperature_c() if board.info.temperature else float("nan")
+        out.note_temperature(board, t)
         r0 = board.read_flipped(averaging=16)
         s0, o0 = flip_signal(r0.set_code, r0.reset_code)
         gains = []
@@ -259,40 +368,102 @@ def temperature_coefficients(board: CompassBoard, out: Characterisation, probes:
 
 
 def rotation(board: CompassBoard, stage, out: Characterisation, steps: int = 36) -> None:
+    """β and ΔS from a turn on a stage: the phase and amplitude ratio of Vy and Vx (§5.3, §5.4).
+
+    What a level rotation sees is the sensors behind whatever soft iron the board carries: a
+    symmetric soft-iron matrix W adds about 2 W_xy to β and W_yy / W_xx to the amplitude
+    ratio, and no rotation can tell them from the sensors' own. So the figures are named
+    ``..._incl_soft_iron_...``. ΔS is separated where the coil sweeps measured each sensor
+    chain's own sensitivity (the coils sit on the die, inside any soft iron):
+    ``soft_iron_delta_s_pct`` is the rotation's ratio over the coils'. β is not separable
+    without a reference free of soft iron (the board out of its housing).
+
+    The turn is made there and back and each heading's two readings averaged: a sensitivity
+    drifting linearly in time (a warming board, -0.31 %/K open loop) then scales every heading
+    alike instead of leaking into the phase and the amplitude ratio.
+    """
     headings = np.arange(steps) * 360.0 / steps
-    vx, vy = [], []
-    for h in headings:
-        stage.move_to(float(h))
+    readings: dict[int, list] = {i: [] for i in range(steps)}
+    for i in [*range(steps), *reversed(range(steps))]:
+        stage.move_to(float(headings[i]))
         r = read_field(board, averaging=16)
-        vx.append(r.signal_code[0])
-        vy.append(r.signal_code[1])
+        readings[i].append([*r.signal_code[:2], *r.field_a_per_m[:2]])
+        if len(readings[i]) == 1 and i in (0, steps - 1):
+            out.note_temperature(board)
     stage.move_to(0.0)
-    fit = fit_rotation(np.array(vx), np.array(vy), headings)
-    out.figures["beta_deg"] = fit.beta_deg
-    out.figures["rotation_delta_s_pct"] = (1.0 / fit.sensitivity_ratio - 1.0) * 100.0
-    out.series["rotation"] = np.column_stack([headings, vx, vy])
+    if board.info.temperature:
+        f_t = [c for _, c, step in out.temperature_log if step == out.step]
+        if f_t:  # the temperature ΔS and β hold at: the sensors' tempcos differ a little
+            out.figures["rotation_temperature_c"] = float(np.mean([*f_t, board.read_temperature_c()]))
+    mean = np.array([np.mean(readings[i], axis=0) for i in range(steps)])
+    vx, vy, fx, fy = mean.T
+    fit = fit_rotation(vx, vy, headings)
+    f = out.figures
+    f["beta_incl_soft_iron_deg"] = fit.beta_deg
+    f["rotation_delta_s_incl_soft_iron_pct"] = (1.0 / fit.sensitivity_ratio - 1.0) * 100.0
+    coil = f.get("delta_s_pct")
+    if coil is not None:
+        f["soft_iron_delta_s_pct"] = ((1.0 + f["rotation_delta_s_incl_soft_iron_pct"] / 100.0)
+                                      / (1.0 + coil / 100.0) - 1.0) * 100.0
+    out.series["rotation"] = np.column_stack([headings, vx, vy, fx, fy])
 
 
 def predicted_budget(board: CompassBoard, out: Characterisation) -> None:
+    """The error budget (§10, Table 2) of this board uncorrected, with ``inputs`` saying what each term used.
+
+    With a rotation, ΔS and β are the rotation's, soft iron included (what a heading of the board
+    as built sees); without one, ΔS is the coil sweeps' (the sensor chains' own) and β is left out.
+    """
     f = out.figures
     kwargs = {}
+    inputs: dict[str, Any] = {}
     amplitude = 18.8 * codes_per_a_per_m_nominal(board.info)  # a typical horizontal field
     rep = [v for k, v in f.items() if k.startswith("offset_repeatability_")]
     if rep:
         kwargs["offset_pct"] = max(rep) / _bridge_per_code(board) / amplitude * 100.0
-    if f.get("delta_s_pct") is not None:
+        inputs["offset_pct"] = {"value": kwargs["offset_pct"], "source": "offset repeatability over flips, "
+                                "the worse axis, against an 18.8 A/m horizontal field"}
+    if f.get("rotation_delta_s_incl_soft_iron_pct") is not None:
+        kwargs["ds_pct"] = abs(f["rotation_delta_s_incl_soft_iron_pct"])
+        inputs["ds_pct"] = {"value": kwargs["ds_pct"], "source": "rotation_delta_s_incl_soft_iron_pct "
+                            "(the rotation, soft iron included)"}
+    elif f.get("delta_s_pct") is not None:
         kwargs["ds_pct"] = abs(f["delta_s_pct"])
-    if f.get("beta_deg") is not None:
-        kwargs["beta_deg"] = abs(f["beta_deg"])
+        inputs["ds_pct"] = {"value": kwargs["ds_pct"], "source": "delta_s_pct (the coil sweeps: the sensor "
+                            "chains' own, no soft iron)"}
+    if f.get("beta_incl_soft_iron_deg") is not None:
+        kwargs["beta_deg"] = abs(f["beta_incl_soft_iron_deg"])
+        inputs["beta_deg"] = {"value": kwargs["beta_deg"], "source": "beta_incl_soft_iron_deg (the rotation, "
+                              "soft iron included: the sensors' own beta is not separated)"}
+    else:
+        inputs["beta_deg"] = {"value": None, "source": "not measured (no --stage): no non-orthogonality term"}
     kwargs["adc_bits"] = board.info.adc_bits
     kwargs["signal_fs_pct"] = min(100.0, amplitude / board.info.adc_max_code * 100.0)
-    f["budget"] = budget(**kwargs)
+    inputs["quantisation"] = {"value": kwargs["signal_fs_pct"], "source": f"{board.info.adc_bits}-bit ADC, an "
+                              "18.8 A/m field's share of full scale (%)"}
+    f["budget"] = {**budget(**kwargs), "inputs": inputs}
 
 
-def characterise(board: CompassBoard, stage=None, progress=None, mode: MeasurementMode | None = None
-                 ) -> Characterisation:
+def traceability(board: CompassBoard, *, station: str = "", operator: str = "", stage: str = "") -> dict:
+    """Who measured what, when, with what: the head of every characterisation report."""
+    import datetime as _dt
+
+    from . import __version__
+    info = board.info
+    return {"date_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"), "station": station or "-",
+            "operator": operator or "-", "port": str(board.port), "board_serial": info.serial_number,
+            "firmware_version": info.firmware_version, "protocol_version": info.protocol_version,
+            "software_version": f"compass-bench {__version__}", "stage": stage or "none",
+            "limits_version": "none applied: characterisation judges no limits; the KMZ52 figures beside are "
+                              "AN00022's (Table 1, §5.1, §5.5.7)"}
+
+
+def characterise(board: CompassBoard, stage=None, progress=None, mode: MeasurementMode | None = None, *,
+                 station: str = "", operator: str = "", stage_name: str = "") -> Characterisation:
     """Every figure; ``mode`` None: the closed-loop figures too where the board has coils."""
     out = Characterisation()
+    out.trace = traceability(board, station=station, operator=operator,
+                             stage=stage_name or ("" if stage is None else type(stage).__name__))
     out.figures["serial_number"] = board.info.serial_number
     closed_loop = resolve_mode(board.info, mode) is MeasurementMode.FEEDBACK
     out.figures["mode"] = "feedback" if closed_loop else "open_loop"
@@ -305,7 +476,12 @@ def characterise(board: CompassBoard, stage=None, progress=None, mode: Measureme
     for i, (name, step) in enumerate(steps):
         if progress:
             progress(i, len(steps), name)
+        out.step = name
+        out.note_temperature(board)
         step()
+    out.step = "end"
+    out.note_temperature(board)
+    out.trace["finished_utc"] = _utc_now()
     if progress:
         progress(len(steps), len(steps), "done")
     return out

@@ -283,11 +283,14 @@ def cmd_characterise(args: argparse.Namespace) -> int:
         if args.stage:
             stage = open_stage(args.stage, board)
         result = characterise(board, stage, progress=lambda d, t, note: bar(d, t, note),
-                              mode=MeasurementMode.OPEN_LOOP if args.open_loop else None)
+                              mode=MeasurementMode.OPEN_LOOP if args.open_loop else None,
+                              station=args.station_id or "", operator=args.operator or "",
+                              stage_name=args.stage or "")
     paths = write_characterisation(result, Path(args.out))
     figures = _clean(result.figures)
     figures["files"] = {k: str(v) for k, v in paths.items()}
-    lines = [f"{k:44s} {v}" for k, v in figures.items() if k not in ("budget", "files")]
+    figures["traceability"] = result.trace
+    lines = [f"{k:44s} {v}" for k, v in figures.items() if k not in ("budget", "files", "traceability")]
     lines.append(f"report: {paths['html']}")
     emit(args, "\n".join(lines), figures)
     return EXIT_OK
@@ -317,8 +320,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_heading)
 
     p = sub.add_parser("characterise", parents=[common], help="bench characterisation: every figure, a report")
-    p.add_argument("--stage", help="with a stage: non-orthogonality and dS from a rotation")
+    p.add_argument("--stage", help="with a stage: non-orthogonality and dS from a rotation (soft iron included)")
     p.add_argument("--out", required=True, help="folder for report.html, figures.json and the raw CSVs")
+    p.add_argument("--operator", help="who measured: recorded in the report's traceability")
+    p.add_argument("--station-id", help="the bench or station: recorded in the report's traceability")
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_characterise)
 
