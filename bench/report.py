@@ -4,6 +4,7 @@ JSON record; per station a summary page. Pictures are embedded, so one file trav
 from __future__ import annotations
 
 import base64
+import datetime as _dt
 import html
 import io
 import json
@@ -12,12 +13,13 @@ from pathlib import Path
 import numpy as np
 
 from .output import make_dir, write_atomic
+from .results import CPK_MIN_N
 from .station import BoardOutcome
 
 STYLE = """body{font-family:sans-serif;margin:2em;max-width:70em}table{border-collapse:collapse}
 td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#eee}td.l{text-align:left}
 .PASS{background:#d8f5d8}.MARGINAL{background:#fff3c4}.FAIL{background:#f8d0d0}
-h1 span{padding:0 .4em}"""
+h1 span{padding:0 .4em}table.trace th{text-align:left;background:#f6f6f6}"""
 
 
 def _png_data(fig) -> str:
@@ -26,41 +28,122 @@ def _png_data(fig) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
+def _lissajous(plt, outcome: BoardOutcome) -> str:
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.8))
+    for ax, data, name in zip(axes, (outcome.raw, outcome.corrected), ("raw", "corrected")):
+        if data is None:
+            ax.set_axis_off()
+            ax.text(0.5, 0.5, "no calibration: nothing corrected", ha="center", va="center", transform=ax.transAxes)
+            continue
+        ax.plot(data[:, 0], data[:, 1], ".", ms=4, label="readings")
+        if outcome.field_strength:
+            t = np.linspace(0, 2 * np.pi, 361)
+            ax.plot(outcome.field_strength * np.cos(t), outcome.field_strength * np.sin(t), lw=0.8, color="gray",
+                    label=f"ideal circle, r = {outcome.field_strength:.2f} A/m")
+        centre = data[:, :2].mean(axis=0)
+        ax.plot([centre[0]], [centre[1]], "x", color="#c00", ms=8,
+                label=f"centre ({centre[0]:.2f}, {centre[1]:.2f})")
+        ax.plot([0], [0], "+", color="k", ms=12, mew=1.2, label="origin")
+        ax.axhline(0, color="#bbb", lw=0.5)
+        ax.axvline(0, color="#bbb", lw=0.5)
+        ax.grid(True, lw=0.3)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"Lissajous, {name}")
+        ax.set_xlabel("Vx (A/m)")
+        ax.set_ylabel("Vy (A/m)")
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    try:
+        return _png_data(fig)
+    finally:
+        plt.close(fig)
+
+
+def _heading_error_figure(plt, outcome: BoardOutcome):
+    """Heading error against the reference angle, the verify_max_error_deg limit at ± its USL,
+    ticks every 45°."""
+    run = outcome.run
+    limit = next((m for m in run.measurements if m.name == "verify_max_error_deg"), None)
+    fig, ax = plt.subplots(figsize=(7.5, 3.8))
+    angles, errors = zip(*outcome.verify)
+    ax.plot(angles, errors, "o-", label="heading error")
+    ax.axhline(0, color="#888", lw=0.6)
+    if limit is not None and limit.high is not None:
+        for sign in (1, -1):
+            ax.axhline(sign * limit.high, color="#c00", ls="--", lw=0.9,
+                       label=f"limit ±{limit.high:g}° (verify_max_error_deg)" if sign > 0 else None)
+        reach = max(limit.high, max(abs(e) for e in errors))
+        ax.set_ylim(-1.25 * reach, 1.25 * reach)
+    ax.set_xticks(np.arange(0, 361, 45))
+    ax.set_xlim(-5, 365)
+    ax.set_xlabel("reference angle (deg)")
+    ax.set_ylabel("heading error (deg)")
+    ax.set_title("verification with the stored calibration")
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    return fig
+
+
+def _heading_error(plt, outcome: BoardOutcome) -> str:
+    fig = _heading_error_figure(plt, outcome)
+    try:
+        return _png_data(fig)
+    finally:
+        plt.close(fig)
+
+
 def _figures(outcome: BoardOutcome) -> list[tuple[str, str]]:
     from .plots import _pyplot
     plt = _pyplot()
     out = []
     if outcome.raw is not None:
-        fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
-        for ax, data, name in zip(axes, (outcome.raw, outcome.corrected), ("raw", "corrected")):
-            if data is None:
-                continue
-            ax.plot(data[:, 0], data[:, 1], ".", ms=4)
-            if name == "corrected" and outcome.field_strength:
-                t = np.linspace(0, 2 * np.pi, 361)
-                ax.plot(outcome.field_strength * np.cos(t), outcome.field_strength * np.sin(t), lw=0.7, color="gray")
-            ax.axhline(0, color="#bbb", lw=0.5)
-            ax.axvline(0, color="#bbb", lw=0.5)
-            ax.set_aspect("equal", adjustable="datalim")
-            ax.set_title(f"Lissajous, {name}")
-            ax.set_xlabel("Vx (A/m)")
-            ax.set_ylabel("Vy (A/m)")
-        fig.tight_layout()
-        out.append(("Lissajous test diagram (AN00022 Figure 20)", _png_data(fig)))
-        plt.close(fig)
+        out.append(("Lissajous test diagram (AN00022 Figure 20)", _lissajous(plt, outcome)))
     if outcome.verify:
-        fig, ax = plt.subplots(figsize=(7, 3.6))
-        angles, errors = zip(*outcome.verify)
-        ax.plot(angles, errors, "o-")
-        ax.axhline(0, color="#888", lw=0.6)
-        ax.set_xlabel("reference angle (deg)")
-        ax.set_ylabel("heading error (deg)")
-        ax.set_title("verification with the stored calibration")
-        ax.grid(True, lw=0.3)
-        fig.tight_layout()
-        out.append(("Heading error against angle", _png_data(fig)))
-        plt.close(fig)
+        out.append(("Heading error against angle", _heading_error(plt, outcome)))
     return out
+
+
+def calibration_section(run) -> str:
+    """What the run wrote into the board and what the board holds now, in words (never a bare {})."""
+    from .outcome import CalibrationState
+    record = html.escape(json.dumps(run.calibration, indent=1)) if run.calibration else ""
+    state = run.calibration_state
+    if state is CalibrationState.NEW:
+        text = "Written into the board and read back identical: the board now holds this calibration."
+    elif state is CalibrationState.RESTORED:
+        text = ("This run wrote a calibration, then put the board's earlier record back (the run did not pass): "
+                "the record below is not in force.")
+    elif state is CalibrationState.OLD:
+        text = "Nothing written: the board keeps the calibration it had before the run."
+    elif state is CalibrationState.NONE:
+        text = "No calibration on the board: it had none and none was written (or this run's was erased again)."
+    else:
+        text = ("Unknown: the link failed during the write and the board could not be asked what it holds; "
+                "read it with `compass-bench cal` before using the board.")
+    if not record and state is not CalibrationState.NEW:
+        record_html = ""
+    else:
+        record_html = f"<pre>{record or '(no record kept)'}</pre>"
+    fit = ""
+    if run.fit and state is not CalibrationState.NEW:
+        fit = ("<p>The fit this run computed (not in force on the board):</p>"
+               f"<pre>{html.escape(json.dumps(run.fit, indent=1))}</pre>")
+    return f"<h2>Calibration</h2><p><b>{html.escape(state.value)}</b>: {html.escape(text)}</p>{record_html}{fit}"
+
+
+def _trace_rows(run) -> str:
+    items = (("date (UTC)", f"{run.started_utc} to {run.finished_utc}"), ("station", run.station_id),
+             ("fixture", run.fixture), ("operator", run.operator or "-"), ("port", run.port),
+             ("board serial", run.board_serial), ("firmware version", run.firmware_version),
+             ("software version", f"compass-bench {run.software_version}"), ("limits version", run.limits_version),
+             ("run", run.run_uuid))
+    return "".join(f"<tr><th class='l'>{html.escape(k)}</th><td class='l'>{html.escape(str(v))}</td></tr>"
+                   for k, v in items)
+
+
+def _limit(v: float | None) -> str:
+    return "" if v is None else f"{v:g}"
 
 
 def board_report(outcome: BoardOutcome, directory: Path) -> tuple[Path, Path]:
@@ -73,8 +156,8 @@ def board_report(outcome: BoardOutcome, directory: Path) -> tuple[Path, Path]:
     write_atomic(json_path, json.dumps(data, indent=1) + "\n")
     rows = "".join(
         f"<tr class='{m.verdict.value}'><td class='l'>{html.escape(m.name)}</td><td>{m.value:.5g}</td>"
-        f"<td class='l'>{html.escape(m.unit)}</td><td>{'' if m.low is None else f'{m.low:g}'}</td>"
-        f"<td>{'' if m.high is None else f'{m.high:g}'}</td><td class='l'>{m.verdict.value}</td></tr>"
+        f"<td class='l'>{html.escape(m.unit)}</td><td>{_limit(m.low)}</td><td>{_limit(m.high)}</td>"
+        f"<td class='l'>{m.verdict.value}</td></tr>"
         for m in run.measurements)
     pictures = "".join(f"<h2>{html.escape(title)}</h2>"
                        f"<img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>"
@@ -84,14 +167,12 @@ def board_report(outcome: BoardOutcome, directory: Path) -> tuple[Path, Path]:
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(stem)}</title>
 <style>{STYLE}</style></head><body>
 <h1><span class="{run.verdict.value}">{run.verdict.value}</span> board {html.escape(run.board_serial)}</h1>
-<p>firmware {html.escape(run.firmware_version)}, compass-bench {html.escape(run.software_version)}, station
-{html.escape(run.station_id)}, fixture {html.escape(run.fixture)}, operator {html.escape(run.operator or '-')},
-limits {html.escape(run.limits_version)}; {html.escape(run.started_utc)} to {html.escape(run.finished_utc)}</p>
+<table class="trace">{_trace_rows(run)}</table>
 {failed}{error}
-<h2>Measurements</h2><table><tr><th>measurement</th><th>value</th><th>unit</th><th>low</th><th>high</th>
+<h2>Measurements</h2><table><tr><th>measurement</th><th>value</th><th>unit</th><th>LSL</th><th>USL</th>
 <th>verdict</th></tr>{rows}</table>
 {pictures}
-<h2>Calibration written</h2><pre>{html.escape(json.dumps(run.calibration, indent=1))}</pre>
+{calibration_section(run)}
 </body></html>
 """
     html_path = directory / f"{stem}.html"
@@ -99,25 +180,111 @@ limits {html.escape(run.limits_version)}; {html.escape(run.started_utc)} to {htm
     return html_path, json_path
 
 
-def station_report(summary: dict, runs: list[dict], path: Path, title: str = "Station summary") -> Path:
+def _spc_figure(plt, name: str, p: dict) -> str:
+    """Histogram and individuals control chart (I chart: centre line, +/-3 sigma from the mean moving
+    range / 1.128) of one measurement, with its LSL and USL."""
+    values = np.asarray(p["values"], dtype=float)
+    fig, (hist, chart) = plt.subplots(1, 2, figsize=(10, 3.0), gridspec_kw={"width_ratios": [1, 1.6]})
+    hist.hist(values, bins=min(20, max(5, len(values) // 2)), color="#1f5fa8", alpha=0.8)
+    chart.plot(np.arange(1, len(values) + 1), values, "o-", ms=3, lw=0.8, color="#1f5fa8")
+    chart.axhline(p["mean"], color="#1a7f37", lw=0.8, label="mean")
+    if len(values) > 1:
+        sigma = float(np.mean(np.abs(np.diff(values)))) / 1.128
+        for sign in (1, -1):
+            chart.axhline(p["mean"] + sign * 3 * sigma, color="#1a7f37", ls=":", lw=0.8,
+                          label="±3σ control limits (moving range)" if sign > 0 else None)
+    for value, label in ((p["low"], "LSL"), (p["high"], "USL")):
+        if value is not None:
+            hist.axvline(value, color="#c00", ls="--", lw=0.9)
+            chart.axhline(value, color="#c00", ls="--", lw=0.9, label=f"{label} {value:g}")
+    unit = f" ({p['unit']})" if p.get("unit") else ""
+    hist.set_xlabel(f"{name}{unit}")
+    hist.set_ylabel("boards")
+    hist.set_title("histogram; dashed: LSL/USL", fontsize=9)
+    chart.set_xlabel("judged run, in order")
+    chart.set_ylabel(f"{name}{unit}", fontsize=8)
+    chart.set_title("control chart (individuals)", fontsize=9)
+    chart.legend(fontsize=6, loc="best")
+    for ax in (hist, chart):
+        ax.grid(True, lw=0.3)
+    fig.tight_layout()
+    try:
+        return _png_data(fig)
+    finally:
+        plt.close(fig)
+
+
+def cpk_text(p: dict) -> str:
+    """Cpk with its sample size and interval, flagged when n is too small to lean on."""
+    if p["cpk"] is None:
+        return "-"
+    low_high = p.get("cpk_interval")
+    interval = f", 95 % CI {low_high[0]:.2f} to {low_high[1]:.2f}" if low_high else ""
+    warn = f"; n &lt; {CPK_MIN_N}: indicative only" if p.get("cpk_small_n", p["n"] < CPK_MIN_N) else ""
+    return f"{p['cpk']:.2f} (n = {p['n']}{interval}){warn}"
+
+
+def _station_trace(runs: list[dict], source: str) -> str:
+    from . import __version__
+    stations = sorted({r["station_id"] for r in runs}) or ["-"]
+    operators = sorted({r["operator"] for r in runs if r["operator"]}) or ["-"]
+    limits = sorted({r["limits_version"] for r in runs}) or ["-"]
+    software = sorted({r["software_version"] for r in runs}) or ["-"]
+    firmware = sorted({r["firmware_version"] for r in runs}) or ["-"]
+    span = f"{runs[0]['started_utc']} to {runs[-1]['finished_utc']}" if runs else "-"
+    items = (("generated (UTC)", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")),
+             ("runs from", span), ("station", ", ".join(stations)), ("operator", ", ".join(operators)),
+             ("limits version", ", ".join(limits)), ("firmware versions", ", ".join(firmware)),
+             ("software versions of the runs", ", ".join(software)),
+             ("report by", f"compass-bench {__version__}"), ("source", source or "-"))
+    return "".join(f"<tr><th class='l'>{html.escape(k)}</th><td class='l'>{html.escape(v)}</td></tr>"
+                   for k, v in items)
+
+
+def station_report(summary: dict, runs: list[dict], path: Path, title: str = "Station summary", *,
+                   source: str = "") -> Path:
+    """The station's summary page: traceability, yield with the MARGINAL count, the failed limits, every
+    measurement's distribution (n, mean, std, min, max, LSL, USL, MARGINAL and FAIL counts, Cpk with
+    its n and interval), its histogram and control chart, and the boards."""
+    from .plots import _pyplot
     rows = "".join(
         f"<tr class='{r['verdict']}'><td>{r['id']}</td><td class='l'>{html.escape(r['board_serial'])}</td>"
         f"<td class='l'>{html.escape(r['fixture'])}</td><td class='l'>{html.escape(r['finished_utc'])}</td>"
         f"<td class='l'>{r['verdict']}</td><td class='l'>{html.escape(', '.join(r['failed_limits']))}</td></tr>"
         for r in runs)
+    parameters = summary["parameters"]
     params = "".join(
-        f"<tr><td class='l'>{html.escape(name)}</td><td>{p['n']}</td><td>{p['mean']:.5g}</td><td>{p['std']:.3g}</td>"
-        f"<td>{p['min']:.5g}</td><td>{p['max']:.5g}</td><td>{_cpk(p)}</td></tr>"
-        for name, p in summary["parameters"].items())
-    y = summary["yield"]
+        f"<tr><td class='l'>{html.escape(name)}</td><td class='l'>{html.escape(p.get('unit', ''))}</td>"
+        f"<td>{p['n']}</td><td>{p['mean']:.5g}</td><td>{p['std']:.3g}</td><td>{p['min']:.5g}</td>"
+        f"<td>{p['max']:.5g}</td><td>{_limit(p['low'])}</td><td>{_limit(p['high'])}</td>"
+        f"<td>{p.get('marginal', 0)}</td><td>{p.get('failed', 0)}</td><td class='l'>{cpk_text(p)}</td></tr>"
+        for name, p in parameters.items())
+    failures = sorted(summary.get("failures_by_limit", {}).items(), key=lambda kv: -kv[1])
+    pareto = "".join(f"<tr><td class='l'>{html.escape(k)}</td><td>{v}</td></tr>" for k, v in failures)
+    plt = _pyplot() if parameters else None
+    charts = "".join(
+        f"<h3>{html.escape(name)}</h3><img alt='{html.escape(name)}' src='data:image/png;base64,"
+        f"{_spc_figure(plt, name, p)}'>" for name, p in parameters.items() if p.get("values"))
+    y, by = summary["yield"], summary.get("by_verdict", {})
+    marginal = by.get("MARGINAL", 0)
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>{STYLE}</style></head><body><h1>{html.escape(title)}</h1>
-<p>{summary['runs']} boards, {summary['passed']} passed, {summary['failed']} failed: yield
-{'-' if y is None else f'{y:.1%}'}</p>
-<h2>Key parameters</h2><table><tr><th>measurement</th><th>n</th><th>mean</th><th>std</th><th>min</th><th>max</th>
-<th>Cpk</th></tr>{params}</table>
+<table class="trace">{_station_trace(runs, source)}</table>
+<p>{summary['runs']} runs: {by.get('PASS', 0)} PASS, {marginal} MARGINAL (passed, near a limit),
+{summary['failed']} FAIL, {summary.get('errors', 0)} ERROR, {summary.get('aborted', 0)} ABORTED.
+Yield {'-' if y is None else f'{y:.1%}'} of {summary.get('judged', 0)} judged
+(PASS and MARGINAL count as passed; ERROR and ABORTED are not judged).</p>
+<h2>Key parameters</h2>
+<p>Cpk = min(USL − mean, mean − LSL) / 3σ over the judged runs, shown with its sample size n and an approximate
+95 % interval (Bissell); below n = {CPK_MIN_N} it is marked indicative only: at n = 30 and Cpk 1.33 the
+interval still spans ±0.36.</p>
+<table><tr><th>measurement</th><th>unit</th><th>n</th><th>mean</th><th>std</th><th>min</th><th>max</th>
+<th>LSL</th><th>USL</th><th>MARGINAL</th><th>FAIL</th><th>Cpk</th></tr>{params}</table>
+<h2>Failed limits</h2>
+{"<table><tr><th>limit</th><th>runs failed</th></tr>" + pareto + "</table>" if pareto else "<p>None.</p>"}
 <h2>Boards</h2><table><tr><th>run</th><th>serial</th><th>fixture</th><th>finished</th><th>verdict</th>
-<th>failed limits</th></tr>{rows}</table></body></html>
+<th>failed limits</th></tr>{rows}</table>
+<h2>Histograms and control charts</h2>{charts or "<p>No measurements yet.</p>"}</body></html>
 """
     write_atomic(path, page)
     return path
@@ -148,4 +315,22 @@ def outcome_from_row(row: dict, capture_csv: str = "") -> BoardOutcome:
         if "x" in header and "y" in header:
             ix, iy = header.index("x"), header.index("y")
             outcome.raw = np.array([[float(c.split(",")[ix]), float(c.split(",")[iy])] for c in lines[1:]])
+    _rebuild_correction(outcome, row)
     return outcome
+
+
+def _rebuild_correction(outcome: BoardOutcome, row: dict) -> None:
+    """The corrected Lissajous and the ideal circle from the stored calibration (offset, matrix,
+    rotation, field strength), as the run drew them; nothing when the run stored none."""
+    cal = row.get("calibration") or {}
+    strength = cal.get("field_strength") or (row["measurements"].get("field_strength_a_per_m") or {}).get("value")
+    outcome.field_strength = float(strength) if strength else None
+    if outcome.raw is None or not all(k in cal for k in ("offset", "matrix", "rotation")):
+        return
+    try:
+        offset = np.asarray(cal["offset"], dtype=float)[:2]
+        matrix = np.asarray(cal["matrix"], dtype=float)[:2, :2]
+        rotation = np.asarray(cal["rotation"], dtype=float)[:2, :2]
+    except (TypeError, ValueError, IndexError):
+        return  # a record of another shape: the raw diagram only
+    outcome.corrected = (outcome.raw - offset) @ matrix.T @ rotation.T

@@ -381,17 +381,37 @@ def _first_pass_counts(runs: list[dict]) -> tuple[int, int]:
     return len(first), sum(1 for v in first.values() if v != Verdict.FAIL.value)
 
 
+CPK_MIN_N = 30  # below this many values a Cpk is shown as indicative only (the usual rule of thumb)
+
+
+def cpk_interval(value: float | None, n: int, z: float = 1.96) -> tuple[float, float] | None:
+    """Approximate 95 % confidence interval of an estimated Cpk (Bissell 1990):
+    Cpk +/- z sqrt(1 / (9 n) + Cpk^2 / (2 (n - 1))). At n = 30 and Cpk 1.33 it spans +/-0.36."""
+    if value is None or n < 2:
+        return None
+    half = z * math.sqrt(1.0 / (9.0 * n) + value * value / (2.0 * (n - 1)))
+    return value - half, value + half
+
+
 def _distribution(name: str, judged_runs: list[dict]) -> dict | None:
-    """n, mean, min, max, std, the limits and Cpk of one measurement over the judged runs that measured it."""
-    entries = [r["measurements"][name] for r in judged_runs if name in r["measurements"]]
-    values = [e["value"] for e in entries if e["value"] is not None and e["verdict"] != Judgement.NOT_MEASURED.value]
+    """n, mean, min, max, std, the limits, Cpk (with its interval and whether n is enough) of one
+    measurement over the judged runs that measured it, its MARGINAL and FAIL counts, and its values
+    in run order (for histograms and control charts)."""
+    entries = [(r.get("id", 0), r["measurements"][name]) for r in judged_runs if name in r["measurements"]]
+    measured = [(i, e) for i, e in entries if e["value"] is not None and e["verdict"] != Judgement.NOT_MEASURED.value]
+    values = [e["value"] for _, e in measured]
     if not values:
         return None
-    low, high = entries[-1]["low"], entries[-1]["high"]
+    low, high = entries[-1][1]["low"], entries[-1][1]["high"]
     mean = sum(values) / len(values)
     std = math.sqrt(sum((x - mean) ** 2 for x in values) / (len(values) - 1)) if len(values) > 1 else 0.0
+    c = cpk(values, low, high)
     return {"n": len(values), "mean": mean, "min": min(values), "max": max(values), "std": std,
-            "low": low, "high": high, "cpk": cpk(values, low, high)}
+            "low": low, "high": high, "unit": entries[-1][1].get("unit", ""), "cpk": c,
+            "cpk_interval": cpk_interval(c, len(values)), "cpk_small_n": len(values) < CPK_MIN_N,
+            "marginal": sum(1 for _, e in measured if e["verdict"] == Judgement.MARGINAL.value),
+            "failed": sum(1 for _, e in measured if e["verdict"] == Judgement.FAIL.value),
+            "run_ids": [i for i, _ in measured], "values": values}
 
 
 def summarise(runs: list[dict]) -> dict:

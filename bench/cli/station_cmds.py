@@ -294,7 +294,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if len(fixtures) > 1 or args.boards > 1:
         mine = {o.run.run_uuid for o in outcomes if isinstance(o, FixtureRun)}
         rows = [r for r in store.runs() if r["run_uuid"] in mine]
-        path = station_report(summarise(rows), rows, out_dir / "station-summary.html")
+        path = station_report(summarise(rows), rows, out_dir / "station-summary.html",
+                              source=f"this calibrate run ({len(rows)} runs)")
         if not args.json:
             print(f"station summary: {path}")
     store.close()
@@ -333,12 +334,39 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return EXIT_BOARD_FAILED if verdict is Verdict.FAIL else EXIT_OK
 
 
-def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directory: Path) -> None:
-    """Write the per-board report of every run whose report is missing in ``directory``."""
+def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directory: Path) -> int:
+    """Write the per-board report of every run whose report is missing in ``directory``; returns how many."""
     from ..report import board_report, outcome_from_row
+    written = 0
     for row in runs:
         if not (directory / f"{row['board_serial'] or 'unknown'}-{row['run_uuid'][:8]}.html").exists():
             board_report(outcome_from_row(row, store.capture_csv(row["id"])), directory)
+            written += 1
+    return written
+
+
+def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: list[str]) -> list[str]:
+    """``results``' human output: a header row, a line per run, the yield, each measurement's
+    distribution under its own header, and what the output flags wrote."""
+    from ..report import cpk_text
+    lines = [f"{'run':>5s} {'serial':16s} {'verdict':8s} {'finished (UTC)':29s} failed limits"]
+    lines += [f"{r['id']:5d} {r['board_serial']:16s} {r['verdict']:8s} {r['finished_utc']:29s} "
+              f"{', '.join(r['failed_limits'])}" for r in runs]
+    y, fpy = summary["yield"], summary["first_pass_yield"]
+    counts = ", ".join(f"{n} {v}" for v, n in summary["by_verdict"].items() if n)
+    lines.append(f"{summary['runs']} runs ({counts or 'none'}), yield {'-' if y is None else f'{y:.1%}'} of "
+                 f"{summary['judged']} judged, first-pass yield {'-' if fpy is None else f'{fpy:.1%}'} of "
+                 f"{summary['boards']} boards")
+    if summary["parameters"]:
+        lines.append(f"  {'measurement':26s} {'mean':>10s} {'std':>9s} {'LSL':>7s} {'USL':>7s} {'MARG':>4s} "
+                     f"{'FAIL':>4s}  Cpk")
+    for name, p in summary["parameters"].items():
+        lsl = "" if p["low"] is None else f"{p['low']:g}"
+        usl = "" if p["high"] is None else f"{p['high']:g}"
+        lines.append(f"  {name:26s} {p['mean']:10.5g} {p['std']:9.3g} {lsl:>7s} {usl:>7s} {p['marginal']:4d} "
+                     f"{p['failed']:4d}  {cpk_text(p).replace('&lt;', '<')}")
+    lines += wrote or ["wrote nothing (--csv FILE, --report FILE and --board-reports DIR write files)"]
+    return lines
 
 
 def cmd_results(args: argparse.Namespace) -> int:
@@ -347,31 +375,32 @@ def cmd_results(args: argparse.Namespace) -> int:
     for flag, path in (("--csv", args.csv), ("--report", args.report)):
         if path:
             check_output(path, flag)
-    store = _store(args.db or DEFAULT_DB_URL, must_exist=True)  # a typo must not become an empty database
+    db_url = args.db or DEFAULT_DB_URL
+    store = _store(db_url, must_exist=True)  # a typo must not become an empty database
+    wrote: list[str] = []
+    files: dict[str, Any] = {}
     try:
         runs = store.runs(serial=args.serial, verdict=args.verdict, station=args.station_id, limit=args.limit)
         if args.csv:
             write_atomic(Path(args.csv), runs_to_csv(runs), "--csv")
+            files["csv"] = args.csv
+            wrote.append(f"wrote {args.csv}: {len(runs)} runs, one row each (--csv)")
         summary = summarise(runs)
         if args.report:
             from ..report import station_report
-            station_report(summary, runs, Path(args.report))
+            from ..results import redact_url
+            station_report(summary, runs, Path(args.report), source=redact_url(db_url))
+            files["report"] = args.report
+            wrote.append(f"wrote {args.report}: the station report of {len(runs)} runs (--report)")
         if args.board_reports:
-            _regenerate_reports(store, runs, Path(args.board_reports))
+            count = _regenerate_reports(store, runs, Path(args.board_reports))
+            files["board_reports"] = {"dir": args.board_reports, "written": count}
+            wrote.append(f"wrote {count} board reports into {args.board_reports} ({len(runs) - count} were there "
+                         f"already) (--board-reports)")
     finally:
         store.close()
-    data = {"runs": runs, "summary": summary}
-    lines = [f"{r['id']:5d} {r['board_serial']:16s} {r['verdict']:8s} {r['finished_utc']} "
-             f"{', '.join(r['failed_limits'])}" for r in runs]
-    y, fpy = summary["yield"], summary["first_pass_yield"]
-    counts = ", ".join(f"{n} {v}" for v, n in summary["by_verdict"].items() if n)
-    lines.append(f"{summary['runs']} runs ({counts or 'none'}), yield {'-' if y is None else f'{y:.1%}'} of "
-                 f"{summary['judged']} judged, first-pass yield {'-' if fpy is None else f'{fpy:.1%}'} of "
-                 f"{summary['boards']} boards")
-    for name, p in summary["parameters"].items():
-        c = "" if p["cpk"] is None else f" Cpk {p['cpk']:.2f}"
-        lines.append(f"  {name:26s} mean {p['mean']:.5g} std {p['std']:.3g}{c}")
-    emit(args, "\n".join(lines), data)
+    data = {"runs": runs, "summary": summary, "files": files}
+    emit(args, "\n".join(_results_lines(runs, summary, wrote)), data)
     return EXIT_OK
 
 
