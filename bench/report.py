@@ -59,7 +59,7 @@ def _lissajous(plt, outcome: BoardOutcome) -> str:
         plt.close(fig)
 
 
-def _heading_error_figure(plt, outcome: BoardOutcome):
+def heading_error_figure(plt, outcome: BoardOutcome):
     """Heading error against the reference angle, the verify_max_error_deg limit at ± its USL,
     ticks every 45°."""
     run = outcome.run
@@ -86,7 +86,7 @@ def _heading_error_figure(plt, outcome: BoardOutcome):
 
 
 def _heading_error(plt, outcome: BoardOutcome) -> str:
-    fig = _heading_error_figure(plt, outcome)
+    fig = heading_error_figure(plt, outcome)
     try:
         return _png_data(fig)
     finally:

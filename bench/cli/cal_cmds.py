@@ -90,11 +90,12 @@ def cmd_capture(args: argparse.Namespace) -> int:
     data: dict[str, Any] = {"csv": str(csv_path), "rows": len(capture), "coverage": frac, "missing": missing,
                             "flagged": sum(capture.flagged), "mode": capture.mode}
     raw = capture.field_array()
-    corrected = strength = None
+    corrected = strength = matrix = offset = None
     try:
         fit = fit_capture(raw, heading_deg_known=capture.heading_deg,
                           accel_g=_accel_of(capture), flags=capture.flagged)
         corrected, strength = fit.apply(raw), fit.field_strength
+        matrix, offset = fit.matrix, fit.offset
         data["fit_model"] = fit.model.name
         data["field_strength"] = strength
         data["fit_excluded"] = fit.n_excluded
@@ -105,7 +106,8 @@ def cmd_capture(args: argparse.Namespace) -> int:
         judged = next((g for g in exc.gates if g.name == "coverage"), None)
         if judged is not None:
             frac = data["coverage"] = judged.value
-    lissajous_png(png, raw, corrected, strength=strength, title=f"Lissajous test diagram: {csv_path.name}")
+    lissajous_png(png, raw, corrected, strength=strength, title=f"Lissajous test diagram: {csv_path.name}",
+                  matrix=matrix, offset=offset)
     data["png"] = str(png)
     lines = [f"captured {len(capture)} readings to {csv_path} ({missing}, coverage {frac:.0%})",
              f"Lissajous diagram: {png}"]

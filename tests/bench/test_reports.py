@@ -12,7 +12,7 @@ import pytest
 
 from bench.cli import main
 from bench.outcome import CalibrationState, Judgement, Verdict
-from bench.report import _heading_error_figure, board_report, station_report
+from bench.report import board_report, heading_error_figure, station_report
 from bench.results import MeasurementRow, ResultsStore, RunRecord, summarise
 from bench.station import BoardOutcome
 
@@ -106,7 +106,7 @@ def test_heading_error_plot_has_the_limit_and_45_degree_ticks() -> None:
     plt = _pyplot()
     run = _run(1, 0.1, Judgement.PASS)
     outcome = BoardOutcome(run, verify=[(22.5 + 45 * k, 0.02 * (-1) ** k) for k in range(8)])
-    fig = _heading_error_figure(plt, outcome)
+    fig = heading_error_figure(plt, outcome)
     try:
         ax = fig.axes[0]
         assert list(ax.get_xticks()) == [0, 45, 90, 135, 180, 225, 270, 315, 360]
@@ -127,3 +127,31 @@ def test_results_prints_a_header_and_what_it_wrote(runs, tmp_path, capsys) -> No
     assert csv_path.read_text().count("\n") == 6 and report.is_file()
     assert main(["results", "--db", db]) == 0
     assert "wrote nothing" in capsys.readouterr().out.splitlines()[-1]
+
+
+def test_a_tumble_is_drawn_in_three_projections_with_the_soft_iron_matrix() -> None:
+    """Readings on a sphere of 48 A/m through a known soft iron W and hard iron: the figure has the
+    x-y, x-z and y-z projections raw and corrected, and prints M = W^-1 and W itself."""
+    from bench.plots import _pyplot, lissajous_figure
+    plt = _pyplot()
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(300, 3))
+    v = 48.0 * v / np.linalg.norm(v, axis=1)[:, None]
+    w = np.array([[1.05, 0.03, 0.0], [0.03, 0.97, 0.01], [0.0, 0.01, 1.0]])
+    hard = np.array([5.0, -3.0, 2.0])
+    raw = v @ w.T + hard
+    m = np.linalg.inv(w)
+    fig = lissajous_figure(plt, raw, (raw - hard) @ m.T, strength=48.0, matrix=m, offset=hard)
+    try:
+        titles = sorted(ax.get_title() for ax in fig.axes)
+        assert titles == sorted(f"{kind}, {p}" for kind in ("raw", "corrected") for p in ("x-y", "x-z", "y-z"))
+        text = "\n".join(t.get_text() for t in fig.texts)
+        assert f"{m[0][0]:+.4f}" in text and f"{m[0][1]:+.4f}" in text
+        assert "soft iron" in text and "[+1.0500, +0.0300, " in text and "+5.000, -3.000, +2.000" in text
+    finally:
+        plt.close(fig)
+    level = lissajous_figure(plt, raw[:, :2], None)
+    try:
+        assert [ax.get_title() for ax in level.axes] == ["raw, x-y"]
+    finally:
+        plt.close(level)
