@@ -33,6 +33,7 @@ import serial
 
 from .clock import Clock, SystemClock
 from .errors import CompassTimeoutError, LinkError, PortSpecError, StageFault
+from .serial_link import set_read_timeout
 
 GRBL_ERRORS = {
     1: "G-code words consist of a letter and a value; letter was not found",
@@ -272,7 +273,7 @@ class GrblStage:
             if remaining <= 0:
                 return None
             try:
-                self.serial.timeout = min(remaining, 0.02)
+                set_read_timeout(self.serial, min(remaining, 0.02))
                 chunk = self.serial.read(max(1, self.serial.in_waiting))
             except (serial.SerialException, OSError) as exc:
                 raise GrblPortError(f"grbl: read failed: {exc}", port=self.port, command=command) from None

@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 import serial
+import serial.rfc2217
 
 from .errors import LinkError, PortNotFoundError, PortSpecError
 
@@ -27,6 +28,23 @@ def _last_text_line(data: bytes) -> str:
     return ""
 
 
+def set_read_timeout(port: Any, timeout_s: float) -> None:
+    """Set a pyserial port's read timeout, with either pyserial: stock pyserial or labgrid's fork.
+
+    A posix port re-applies its termios on every change, so an unchanged value is not set again. Stock
+    pyserial's RFC 2217 client (``rfc2217://``, a ser2net or labgrid NetworkSerialPort) renegotiates baud
+    rate and format with the server on every timeout change, 50 ms at least, and ser2net flushes the line
+    each time, so replies are lost; its read only looks at the stored value, and that is all labgrid's fork
+    (pyserial-labgrid) sets, so here too.
+    """
+    if port.timeout == timeout_s:
+        return
+    if isinstance(port, serial.rfc2217.Serial):
+        port._timeout = timeout_s
+    else:
+        port.timeout = timeout_s
+
+
 class SerialLink:
     """Bytes to and from a board on a serial port or any pyserial URL; nothing else."""
 
@@ -37,9 +55,10 @@ class SerialLink:
         if serial_instance is not None:
             self.serial = serial_instance
             return
+        if not port.lower().startswith("rfc2217://"):  # pyserial's RFC 2217 client refuses a write timeout
+            serial_kwargs.setdefault("write_timeout", 2.0)
         try:
-            self.serial = serial.serial_for_url(port, baudrate=baudrate, timeout=0, write_timeout=2.0,
-                                                **serial_kwargs)
+            self.serial = serial.serial_for_url(port, baudrate=baudrate, timeout=0, **serial_kwargs)
         except ValueError as exc:
             # pyserial: unknown URL scheme or bad setting
             raise PortSpecError(f"cannot open: {exc}", port=port) from None
@@ -74,8 +93,7 @@ class SerialLink:
             raise LinkError(self._failure("write failed", exc), port=self.port) from None
 
     def _timeout(self, timeout_s: float) -> None:
-        if self.serial.timeout != timeout_s:  # a posix port re-applies its termios on every change
-            self.serial.timeout = timeout_s
+        set_read_timeout(self.serial, timeout_s)
 
     def read(self, timeout_s: float) -> bytes:
         """What has arrived, waiting up to ``timeout_s`` for the first byte.
