@@ -28,7 +28,7 @@ def _last_text_line(data: bytes) -> str:
     return ""
 
 
-def set_read_timeout(port: Any, timeout_s: float) -> None:
+def set_read_timeout(port: Any, timeout_s: float | None) -> None:
     """Set a pyserial port's read timeout, with either pyserial: stock pyserial or labgrid's fork.
 
     A posix port re-applies its termios on every change, so an unchanged value is not set again. Stock
@@ -92,22 +92,28 @@ class SerialLink:
         except (serial.SerialException, OSError) as exc:
             raise LinkError(self._failure("write failed", exc), port=self.port) from None
 
-    def _timeout(self, timeout_s: float) -> None:
+    def _timeout(self, timeout_s: float | None) -> None:
         set_read_timeout(self.serial, timeout_s)
 
     def read(self, timeout_s: float) -> bytes:
         """What has arrived, waiting up to ``timeout_s`` for the first byte.
 
         ``in_waiting`` is not a byte count on every URL (``socket://`` says 0 or 1), so the rest is
-        read without waiting: every pyserial backend returns what it holds at timeout 0.
+        read without waiting: every pyserial backend returns what it holds at timeout 0, except the
+        RFC 2217 client, which returns one byte at timeout 0 and counts its queued bytes exactly.
         """
         try:
             self._timeout(max(timeout_s, 0.0))
             first = bytes(self.serial.read(1))
             if not first:
                 return b""
-            self._timeout(0.0)
-            data = first + bytes(self.serial.read(READ_CHUNK))
+            if isinstance(self.serial, serial.rfc2217.Serial):
+                waiting = min(self.serial.in_waiting, READ_CHUNK)
+                self._timeout(None)  # the queued bytes are there: no wait, and all of them
+                data = first + (bytes(self.serial.read(waiting)) if waiting else b"")
+            else:
+                self._timeout(0.0)
+                data = first + bytes(self.serial.read(READ_CHUNK))
         except (serial.SerialException, OSError) as exc:
             raise LinkError(self._failure("read failed", exc), port=self.port) from None
         except TypeError:  # pyserial's posix read after the device vanished mid-call
