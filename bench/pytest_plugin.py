@@ -2,6 +2,7 @@
 
     pytest --compass-port /dev/ttyUSB0 tests/board      # a real board
     pytest tests/board                                   # the simulated board (the default)
+    pytest -p labgrid --lg-env env.yaml tests/board      # the board of a labgrid target (a RemotePlace)
 
 Fixtures: ``compass_port``, ``compass_board`` (an opened CompassBoard, closed afterwards) and
 ``compass_simulation`` (the simulated board behind an in-process mock:// port; skips on a
@@ -26,7 +27,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="also run the tests that write a test calibration (then put the board's back) and RESET "
                          "the board")
     group.addoption("--compass-stage", default=None, help="a stage for the tests that turn the board (mock, "
-                                                          "manual, grbl:PORT)")
+                                                          "manual, grbl:PORT, labgrid: the target's turntable)")
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -36,7 +37,19 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "destructive: writes the calibration storage or resets the board")
 
 
+def _labgrid_env(config: pytest.Config) -> str | None:
+    """The environment file labgrid's own pytest plugin was given (--lg-env or LG_ENV), if it is loaded."""
+    if config.getoption("--compass-port") or not config.pluginmanager.hasplugin("labgrid"):
+        return None
+    from labgrid.pytestplugin.hooks import LABGRID_ENV_KEY
+    env = config.stash.get(LABGRID_ENV_KEY, None)
+    return str(env.config_file) if env is not None else None
+
+
 def _port(config: pytest.Config) -> str:
+    lg_env = _labgrid_env(config)
+    if lg_env:
+        return f"labgrid:{lg_env}"
     return config.getoption("--compass-port") or DEFAULT_PORT
 
 
@@ -63,9 +76,13 @@ def compass_port(request: pytest.FixtureRequest) -> str:
 
 
 @pytest.fixture
-def compass_board(compass_port: str):
-    from bench.cli import open_port
-    board = open_port(compass_port)
+def compass_board(request: pytest.FixtureRequest, compass_port: str):
+    if compass_port.startswith("labgrid:"):  # labgrid's `target` fixture: its CompassBoardDriver opens the board
+        from bench.labgrid_driver import CompassBoardDriver
+        board = request.getfixturevalue("target").get_driver(CompassBoardDriver).open_board()
+    else:
+        from bench.cli import open_port
+        board = open_port(compass_port)
     try:
         yield board
     finally:
@@ -85,6 +102,9 @@ def compass_simulation(compass_board):
 def compass_stage(request: pytest.FixtureRequest, compass_board):
     from bench.stages import open_stage
     spec = request.config.getoption("--compass-stage") or "mock"
+    if spec == "labgrid":  # the CompassTurntableDriver of the labgrid target the board came from
+        from bench.labgrid_driver import turntable_stage
+        spec = turntable_stage(compass_board)
     stage = open_stage(spec, compass_board)
     yield stage
     stage.close()

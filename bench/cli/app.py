@@ -29,6 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--port", default=argparse.SUPPRESS,
                         help="device path or pyserial URL (mock:// for the simulator); default $COMPASS_PORT")
+    common.add_argument("--lg-env", default=argparse.SUPPRESS, metavar="FILE",
+                        help="the board of a labgrid environment file's target main (its CompassBoardDriver; a "
+                             "RemotePlace must be acquired), the same as --port labgrid:FILE; needs the labgrid extra")
     common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output")
     common.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
                         help="reply deadline per command in seconds, before work time (default 0.25)")
@@ -56,6 +59,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_USAGE
+        if getattr(args, "lg_env", None):
+            if args.port:
+                parser.error("--lg-env FILE and --port PORT both name the board: give one")
+            args.port = f"labgrid:{args.lg_env}"
         if not 0 < args.timeout < float("inf"):
             parser.error(f"--timeout {args.timeout}: must be a positive, finite number of seconds")
         if not 0 <= args.reset_wait < float("inf"):

@@ -88,6 +88,8 @@ def open_port(port: str, **kwargs: Any) -> CompassBoard:
     """Any port string the tool accepts, the simulator's included (mock://, mock-i2c://)."""
     import mocks  # the mock:// URL handler; the simulator itself loads only when such a port is opened
     mocks.register()
+    if port.lower().startswith("labgrid:"):
+        return _labgrid_module(port).open_labgrid_board(port[len("labgrid:"):], **kwargs)
     try:
         if port.lower().startswith("mock-i2c:"):
             from mocks.i2c import bus_for_url
@@ -98,10 +100,25 @@ def open_port(port: str, **kwargs: Any) -> CompassBoard:
         raise PortSpecError(str(exc), port=port) from None
 
 
+def _labgrid_module(port: str) -> Any:
+    """bench.labgrid_driver, or a usage error naming the extra to install."""
+    try:
+        from .. import labgrid_driver
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in ("labgrid", "attr"):
+            raise
+        raise PortSpecError("labgrid is not installed here: pip install 'kmz-compass-bench[labgrid]'",
+                            port=port) from None
+    return labgrid_driver
+
+
 def open_stage(spec: str, board: CompassBoard, **kwargs: Any) -> Any:
-    """The stage named by --stage; an unknown name is a usage error."""
+    """The stage named by --stage; an unknown name is a usage error. ``labgrid``: the turntable of the labgrid
+    target the board was opened through (--lg-env)."""
     from ..stages import UnknownStage
     from ..stages import open_stage as _open_stage
+    if spec == "labgrid":
+        spec = _labgrid_module(board.port).turntable_stage(board)
     try:
         return _open_stage(spec, board, **kwargs)
     except UnknownStage as exc:

@@ -434,7 +434,7 @@ def stage_flags(p: argparse.ArgumentParser) -> None:
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("calibrate", parents=[common], help="the station procedure: calibrate boards, PASS/FAIL")
-    p.add_argument("--stage", help="mock, manual or grbl:PORT")
+    p.add_argument("--stage", help="mock, manual, grbl:PORT or labgrid (the --lg-env target's turntable)")
     stage_flags(p)
     p.add_argument("--stage-settle", type=float, default=0.0, help="seconds of mechanical settling after each move")
     p.add_argument("--fixture", action="append", metavar="PORT=STAGE", help="a fixture; repeat for several")
@@ -453,7 +453,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("verify", parents=[common], help="verify a calibrated board at 8 reference angles")
-    p.add_argument("--stage", help="mock, manual or grbl:PORT")
+    p.add_argument("--stage", help="mock, manual, grbl:PORT or labgrid (the --lg-env target's turntable)")
     stage_flags(p)
     p.add_argument("--limits", metavar="FILE")
     add_open_loop_flag(p)

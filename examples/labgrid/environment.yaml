@@ -1,0 +1,24 @@
+# A compass board in a labgrid place: `compass-bench --lg-env environment.yaml info`, the station with
+# `compass-bench --lg-env environment.yaml calibrate --stage labgrid`, the board suite with
+# `pytest -p labgrid --lg-env environment.yaml tests/board` (docs/integrations.md, "labgrid").
+# The place (LG_PLACE, default compass) must be acquired first: `labgrid-client -p compass acquire`.
+# The coordinator is LG_COORDINATOR (default 127.0.0.1:20408), or options: coordinator_address below.
+targets:
+  main:
+    resources:
+      RemotePlace:
+        name: !template "$LG_PLACE"
+    drivers:
+      CompassBoardDriver:
+        bindings:
+          port: board          # the exporter's resource name (exporter.yaml)
+      CompassTurntableDriver:
+        bindings:
+          port: turntable
+      # a power switch for the board, e.g. a command that cycles it (any labgrid power driver will do):
+      # ExternalPowerDriver:
+      #   cmd_on: "..."
+      #   cmd_off: "..."
+      #   cmd_cycle: "..."
+imports:
+  - bench.labgrid_driver
