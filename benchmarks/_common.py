@@ -1,7 +1,9 @@
-"""Helpers the benchmarks share: a simulator process on a pty, and synthetic stream frames."""
+"""Helpers the benchmarks share: a simulator process on a pty, synthetic stream frames, and the one
+way a benchmark writes its table into a document (its own marked section, nothing else)."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -46,3 +48,37 @@ def stream_wire(frames: int, seed: int = 1, mask: int = 0x03, flags: int = int(m
         out.append(m.encode_message(m.StreamData(counter, per, mask, flags, 0, samples.tobytes()), i & 0xFFFF))
         counter += per
     return b"".join(out)
+
+
+class DocSectionError(ValueError):
+    """A document without (or with more than one of) the markers of the section a benchmark writes."""
+
+
+def section_markers(name: str) -> tuple[str, str]:
+    """The HTML comments that enclose the part of a document benchmark ``name`` writes."""
+    return f"<!-- begin generated: benchmarks/{name} -->", f"<!-- end generated: benchmarks/{name} -->"
+
+
+def replace_doc_section(text: str, name: str, body: str) -> str:
+    """``text`` with only the part between benchmark ``name``'s markers replaced by ``body``.
+
+    Everything outside the markers (other sections, the prose around the table) comes back byte
+    for byte. A document without exactly one pair of markers, in order, is refused: a benchmark
+    never appends or rewrites a file it cannot place its table in.
+    """
+    begin, end = section_markers(name)
+    found = [(m.start(), m.group(0)) for m in re.finditer(re.escape(begin) + "|" + re.escape(end), text)]
+    if [marker for _, marker in found] != [begin, end]:
+        raise DocSectionError(f"expected one {begin!r} followed by one {end!r}; found "
+                              f"{[marker for _, marker in found] or 'neither'}")
+    start = found[0][0] + len(begin)
+    stop = found[1][0]
+    return text[:start] + "\n" + body.strip("\n") + "\n" + text[stop:]
+
+
+def write_doc_section(path: Path, name: str, body: str) -> None:
+    """Replace benchmark ``name``'s section of the document at ``path`` (atomically)."""
+    new = replace_doc_section(path.read_text(encoding="utf-8"), name, body)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(new, encoding="utf-8")
+    tmp.replace(path)

@@ -9,7 +9,7 @@ error over the known-angle points (an ellipse cannot see a constant rotation); t
 ellipsoid takes its rotation from gravity and its yaw from 10 level readings at a known
 heading, and is scored as it stands.
 
-    python benchmarks/accuracy.py [--boards 200] [--json-only]
+    python benchmarks/accuracy.py [--boards 200] [--json-only] [--write-doc]
 
 The last line printed is one JSON object with every figure.
 """
@@ -41,6 +41,7 @@ from bench.fit import (  # noqa: E402
 )
 from bench.procedures import read_field  # noqa: E402
 from bench.tilt import tilt_compensated_heading_deg  # noqa: E402
+from benchmarks._common import ROOT, write_doc_section  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402
 
 mocks.register()
@@ -204,10 +205,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--boards", type=int, default=200)
     parser.add_argument("--json-only", action="store_true")
+    parser.add_argument("--write-doc", action="store_true",
+                        help="replace this benchmark's table in docs/accuracy.md (its marked section only)")
     args = parser.parse_args()
     result = run(args.boards, progress=not args.json_only)
     if not args.json_only:
         print(table(result))
+    if args.write_doc:
+        write_doc_section(ROOT / "docs" / "accuracy.md", "accuracy.py", table(result))
     print(json.dumps(result))
     return 0
 

@@ -16,9 +16,10 @@ instead of an error; peers never refuse. The last part times ``compass-bench fit
 12,000-row accelerometer + magnetometer capture end to end (CSV read, fit, gravity alignment,
 JSON), in process and as a fresh process.
 
-    python benchmarks/robustness.py [--seeds 10]
+    python benchmarks/robustness.py [--seeds 10] [--write-doc]
 
-The last line printed is one JSON object with every figure.
+The last line printed is one JSON object with every figure. ``--write-doc`` puts the table into
+docs/accuracy.md between this benchmark's markers and touches nothing else of the file.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from _common import ROOT  # noqa: E402
+from _common import ROOT, write_doc_section  # noqa: E402
 
 from bench.fit import _algebraic_quadric, _sqrtm_spd, fit_ellipse, fit_ellipsoid, refine_geometric
 from bench.perturb import CASES_2D, CASES_3D, Reference, judge_case
@@ -221,9 +222,13 @@ def _table(rows: list[dict]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--write-doc", action="store_true",
+                        help="replace this benchmark's table in docs/accuracy.md (its marked section only)")
     args = parser.parse_args()
     rows = real_rows(args.seeds) + simulated_rows(args.seeds)
     print(_table(rows))
+    if args.write_doc:
+        write_doc_section(ROOT / "docs" / "accuracy.md", "robustness.py", _table(rows))
     t = timing()
     outliers5 = [r for r in rows if r["case"] == "outliers 5 %"]
     summary = {

@@ -8,10 +8,11 @@ Each score is held against the noise floor at that temperature: the same reading
 with the board's *true* parameters at that temperature (bridge sensitivity S(T) open loop,
 coil field factor k(T) and the host's temperature-corrected k in feedback).
 
-    python benchmarks/temperature.py [--boards 50] [--json-only]
+    python benchmarks/temperature.py [--boards 50] [--json-only] [--write-doc]
 
 ``--boards`` is per profile (the issue's figure, 50, is the default). The last line printed
-is one JSON object with every figure.
+is one JSON object with every figure. ``--write-doc`` puts the table into docs/accuracy.md between
+this benchmark's markers and touches nothing else of the file (the prose around it is written by hand).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from bench.procedures import (  # noqa: E402
     read_field,
 )
 from bench.tilt import tilt_compensated_heading_deg  # noqa: E402
+from benchmarks._common import ROOT, write_doc_section  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402
 
 mocks.register()
@@ -48,6 +50,7 @@ TEMPERATURES_C = (-40.0, -20.0, 0.0, 25.0, 50.0, 70.0, 85.0)
 MODES = (MeasurementMode.OPEN_LOOP, MeasurementMode.FEEDBACK)
 HEADINGS = 36
 TILT_DEG = 30.0
+MODE_LABELS = {"open_loop": "open loop", "feedback": "feedback"}
 
 
 def _wrap(x: np.ndarray) -> np.ndarray:
@@ -231,10 +234,12 @@ def table(result: dict) -> str:
     lines = ["| case | mode | " + " | ".join(f"{t} °C" for t in temps) + " |",
              "|---|---|" + "---|" * len(temps)]
     for case in [k for k in result if k.endswith("_level") or k.endswith("_tilted_30deg")]:
-        for mode in ("open_loop", "feedback"):
+        profile, _, how = case.partition("_")
+        label = f"{profile}, " + ("level" if how == "level" else f"tilted ±{TILT_DEG:g}°")
+        for mode in result[case]:
             rows = result[case][mode]
             cells = [f"{rows[t]['ratio_to_floor_median']:.2f}× / {rows[t]['max_deg_worst']:.3f}°" for t in temps]
-            lines.append(f"| {case} | {mode} | " + " | ".join(cells) + " |")
+            lines.append(f"| {label} | {MODE_LABELS.get(mode, mode)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -243,12 +248,16 @@ def main() -> int:
     parser.add_argument("--boards", type=int, default=50, help="boards per profile (default 50, the issue's)")
     parser.add_argument("--no-tilt", action="store_true", help="level boards only")
     parser.add_argument("--json-only", action="store_true")
+    parser.add_argument("--write-doc", action="store_true",
+                        help="replace this benchmark's table in docs/accuracy.md (its marked section only)")
     args = parser.parse_args()
     if args.boards < 1:
         parser.error("--boards must be 1 or more")
     result = run(args.boards, progress=not args.json_only, tilted=not args.no_tilt)
     if not args.json_only:
         print(table(result))
+    if args.write_doc:
+        write_doc_section(ROOT / "docs" / "accuracy.md", "temperature.py", table(result))
     print(json.dumps(result))
     return 0
 
