@@ -89,11 +89,16 @@ class FieldReading:
         return bool(self.clipped or self.upset)
 
 
-_LAST_OFFSET: weakref.WeakKeyDictionary[CompassBoard, dict[Axis, tuple[float, float]]] = weakref.WeakKeyDictionary()
+# per board and axis: the trusted flip offset and signal, and when (board clock) they were read
+_LAST_OFFSET: weakref.WeakKeyDictionary[CompassBoard, dict[Axis, tuple[float, float, float]]] = \
+    weakref.WeakKeyDictionary()
 UPSET_MIN_A_PER_M = 0.08  # an offset jump this large (or more) is an upset: 0.25 deg of heading in 19 A/m
 UPSET_MIN_CODES = 3.0  # and at least a few ADC codes, above quantisation
 UPSET_SIGNAL_FRACTION = 0.01  # flip asymmetry moves the flipped mean by a little of the signal
 UPSET_REMEASURES = 2  # a suspect pair is flipped and measured again this many times before it is flagged
+# a trusted offset older than this is taken afresh (two agreeing pairs): Vo drifts up to 3 µV/V per kelvin,
+# 0.2 A/m, so after an idle spell in which the temperature moved it would flag every reading as an upset
+UPSET_REFERENCE_MAX_AGE_S = 5.0
 
 
 def _offset_jumped(offset: float, signal: float, ref_offset: float, ref_signal: float, min_codes: float) -> bool:
@@ -112,7 +117,7 @@ def _suspect_axes(board: CompassBoard, axes: tuple[Axis, ...], signal: np.ndarra
     """Axes whose flip offset disagrees with the trusted one of this board (none yet: none)."""
     last = _LAST_OFFSET.get(board, {})
     return tuple(a for i, a in enumerate(axes) if a in last and
-                 _offset_jumped(float(offset[i]), float(signal[i]), *last[a], _min_jump_codes(board)))
+                 _offset_jumped(float(offset[i]), float(signal[i]), *last[a][:2], _min_jump_codes(board)))
 
 
 def _flipped_pair(board: CompassBoard, axes: Iterable[Axis] | None, averaging: int
@@ -128,12 +133,15 @@ def _trusted_pair(board: CompassBoard, axes: Iterable[Axis] | None, averaging: i
 
     With a trusted offset for the board, a pair whose offset jumped is flipped and measured again
     (up to UPSET_REMEASURES times) and flagged only if it stays suspect. Without one (the first
-    reading of a process), a second pair is taken: two pairs that agree become the reference; two
-    that disagree are settled by a third (the two that agree win; no two agreeing: flagged).
+    reading of a process, or the last trusted one older than UPSET_REFERENCE_MAX_AGE_S, in which the
+    temperature may have moved the offset further than an upset would), a second pair is taken: two
+    pairs that agree become the reference; two that disagree are settled by a third (the two that
+    agree win; no two agreeing: flagged).
     """
     last = _LAST_OFFSET.setdefault(board, {})
     r, signal, offset = _flipped_pair(board, axes, averaging)
-    fresh = [a for a in r.axes if a not in last]
+    now = board.clock.monotonic()
+    fresh = [a for a in r.axes if a not in last or now - last[a][2] > UPSET_REFERENCE_MAX_AGE_S]
     if fresh:
         pairs = [(r, signal, offset)]
         pairs.append(_flipped_pair(board, axes, averaging))
@@ -145,7 +153,7 @@ def _trusted_pair(board: CompassBoard, axes: Iterable[Axis] | None, averaging: i
             r, signal, offset = pairs[agree]
             for i, a in enumerate(r.axes):
                 if a in fresh:
-                    last[a] = (float(offset[i]), float(signal[i]))
+                    last[a] = (float(offset[i]), float(signal[i]), board.clock.monotonic())
         else:
             return r, signal, offset, tuple(fresh)
     for _ in range(UPSET_REMEASURES):
@@ -156,7 +164,7 @@ def _trusted_pair(board: CompassBoard, axes: Iterable[Axis] | None, averaging: i
     suspect = _suspect_axes(board, r.axes, signal, offset)
     for i, a in enumerate(r.axes):
         if a not in suspect:
-            last[a] = (float(offset[i]), float(signal[i]))  # the reference follows the slow drift
+            last[a] = (float(offset[i]), float(signal[i]), board.clock.monotonic())  # it follows the slow drift
     return r, signal, offset, suspect
 
 
@@ -289,10 +297,42 @@ FEEDBACK_MAX_ITERATIONS = 12
 GAIN_STEP_MIN_A_PER_M = 0.5  # a current step at least this large (in field) measures the loop gain
 
 
-def coil_factor_at_a_per_m_per_ma(factor_25_a_per_m_per_ma: float, temperature_c: float) -> float:
-    """The coil's field factor at a temperature, from the note's 0.01 %/K (§5.5.7)."""
+def coil_factor_at_a_per_m_per_ma(factor_25_a_per_m_per_ma: float, temperature_c: float,
+                                  tempco_pct_per_k: float = kmz52.COIL_TEMPCO_PCT_PER_K) -> float:
+    """The coil's field factor at a temperature: the note's 0.01 %/K (§5.5.7), or the coil's own
+    tempco where it was measured (:func:`coil_tempcos_from_probes`)."""
     dt = temperature_c - COIL_REFERENCE_TEMPERATURE_C
-    return factor_25_a_per_m_per_ma * (1.0 + kmz52.COIL_TEMPCO_PCT_PER_K / 100.0 * dt)
+    return factor_25_a_per_m_per_ma * (1.0 + tempco_pct_per_k / 100.0 * dt)
+
+
+COIL_TEMPCO_MIN_FIELD_A_PER_M = 5.0  # an axis needs this much field for its closed-loop scale drift to show
+COIL_TEMPCO_MIN_SPAN_K = 20.0  # and the temperature must move this much: 0.001 %/K over 20 K is 0.02 %
+
+
+def coil_tempcos_from_probes(temperature_c: Sequence[float], field_a_per_m: Sequence[Sequence[float]],
+                             assumed_pct_per_k: Sequence[float] | float = kmz52.COIL_TEMPCO_PCT_PER_K,
+                             min_field_a_per_m: float = COIL_TEMPCO_MIN_FIELD_A_PER_M,
+                             min_span_k: float = COIL_TEMPCO_MIN_SPAN_K) -> tuple[float | None, ...]:
+    """Each coil's own field-factor tempco (%/K) from a still board's field, measured through the
+    feedback loop while the temperature moves (the earth's field is the reference: it does not
+    drift). The loop reads H k_assumed(T) / k_true(T), so its relative slope is the assumed tempco
+    minus the coil's own. None for an axis with too little field, or all None when the temperature
+    moved too little to tell 0.001 %/K apart.
+    """
+    t = np.asarray(temperature_c, dtype=float)
+    f = np.atleast_2d(np.asarray(field_a_per_m, dtype=float))
+    assumed = np.broadcast_to(np.asarray(assumed_pct_per_k, dtype=float), (f.shape[1],))
+    if len(t) < 3 or not np.all(np.isfinite(t)) or float(np.ptp(t)) < min_span_k:
+        return tuple(None for _ in range(f.shape[1]))
+    out: list[float | None] = []
+    for i in range(f.shape[1]):
+        slope, intercept = np.polyfit(t, f[:, i], 1)
+        at_ref = intercept + slope * COIL_REFERENCE_TEMPERATURE_C
+        if abs(at_ref) < min_field_a_per_m:
+            out.append(None)
+            continue
+        out.append(float(assumed[i] - slope / at_ref * 100.0))
+    return tuple(out)
 
 
 @dataclass
@@ -329,7 +369,10 @@ class FeedbackTracker:
         self.tolerance_a_per_m = tolerance_a_per_m
         self.max_iterations = max_iterations
         self.temperature_every_s = temperature_every_s
-        self.gain: dict[Axis, float] = {}
+        self.gain: dict[Axis, float] = {}  # the loop gain per axis, at the temperature of the last reading
+        self._gain_temperature_c: dict[Axis, float] = {}  # where it was (re)based
+        # each coil's own field-factor tempco where it was measured (coil_tempcos_from_probes); else 0.01 %/K
+        self.coil_tempco_pct_per_k: dict[Axis, float] = {}
         self.temperature_c: float | None = None
         self._temperature_at = -math.inf
         self._left_on: dict[Axis, int] = {}  # what this tracker set last, per axis
@@ -391,6 +434,23 @@ class FeedbackTracker:
                 g = (now.residual[i] - before.residual[i]) / d_field[i]
                 if 0.3 < g < 3.0:
                     self.gain[a] = 0.5 * self.gain.get(a, 1.0) + 0.5 * g
+                    if self.temperature_c is not None:
+                        self._gain_temperature_c[a] = self.temperature_c
+
+    def _rebase_gains(self, axes: tuple[Axis, ...], temperature_c: float | None) -> None:
+        """The loop gain follows the bridge sensitivity (-0.31 %/K, §5.5.7): a gain learned at another
+        temperature is carried to this one, so the residual r / g a reading leaves (up to the tolerance)
+        is not mis-scaled by 20 % at -40 degC when no current step has re-measured it. The nominal
+        tempco is enough: its ±0.05 %/K spread is 3 % of a residual of a few hundredths of an A/m."""
+        if temperature_c is None:
+            return
+        s = kmz52.SENSITIVITY_TEMPCO_PCT_PER_K / 100.0
+        for a in axes:
+            at = self._gain_temperature_c.get(a)
+            if a in self.gain and at is not None and at != temperature_c:
+                self.gain[a] *= (1.0 + s * (temperature_c - COIL_REFERENCE_TEMPERATURE_C)) / \
+                    (1.0 + s * (at - COIL_REFERENCE_TEMPERATURE_C))
+            self._gain_temperature_c[a] = temperature_c
 
     def _codes_for(self, wanted_ma: np.ndarray) -> tuple[list[int], list[bool]]:
         """DAC codes for the currents, and which of them the coil driver cannot reach."""
@@ -436,8 +496,10 @@ class FeedbackTracker:
         if not has_compensation_coils(info, axes):
             raise ProcedureError("an axis reports no compensation coil: measure it with --open-loop", port=board.port)
         temperature = self._temperature()
+        self._rebase_gains(axes, temperature)
         at_c = COIL_REFERENCE_TEMPERATURE_C if temperature is None else temperature
-        k = np.array([coil_factor_at_a_per_m_per_ma(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)], at_c)
+        k = np.array([coil_factor_at_a_per_m_per_ma(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)], at_c,
+                                                    self.coil_tempco_pct_per_k.get(a, kmz52.COIL_TEMPCO_PCT_PER_K))
                       for a in axes])
         tolerance = (tolerance_a_per_m or self.tolerance_a_per_m) * math.sqrt(16.0 / averaging)  # noise scales so
         limit = max_iterations or self.max_iterations

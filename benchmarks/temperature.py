@@ -8,6 +8,11 @@ Each score is held against the noise floor at that temperature: the same reading
 with the board's *true* parameters at that temperature (bridge sensitivity S(T) open loop,
 coil field factor k(T) and the host's temperature-corrected k in feedback).
 
+Three ways of measuring: open loop; feedback with the note's 0.01 %/K for every coil (what the
+tool does by default); and feedback with each coil's own tempco, measured before the calibration
+by a chamber run (the board still at two headings, its field through the loop at -40..+85 degC
+against the earth's, which does not drift; ``chamber_coil_tempcos``).
+
     python benchmarks/temperature.py [--boards 50] [--json-only] [--write-doc]
 
 ``--boards`` is per profile (the issue's figure, 50, is the default). The last line printed
@@ -33,10 +38,13 @@ from bench.calibration import calibrated_heading_deg, record_from_fit  # noqa: E
 from bench.capture import capture_turntable  # noqa: E402
 from bench.direction import heading_deg  # noqa: E402
 from bench.fit import accel_tilt_from_level, align_heading_3d, align_to_gravity, fit_ellipsoid, fit_reference_angle  # noqa: E402
+from bench.kmz52 import COIL_TEMPCO_PCT_PER_K  # noqa: E402
 from bench.procedures import (  # noqa: E402
     TEMPERATURE_EVERY_S,
     MeasurementMode,
     coil_factor_at_a_per_m_per_ma,
+    coil_tempcos_from_probes,
+    feedback_tracker,
     measure_field,
     read_field,
 )
@@ -47,10 +55,19 @@ from drivers import ManualClock, open_board  # noqa: E402
 mocks.register()
 
 TEMPERATURES_C = (-40.0, -20.0, 0.0, 25.0, 50.0, 70.0, 85.0)
-MODES = (MeasurementMode.OPEN_LOOP, MeasurementMode.FEEDBACK)
+# How the host measures: open loop, feedback with the note's 0.01 %/K for every coil, and feedback
+# with each coil's own tempco measured beforehand in the chamber (RAMP_C, the earth's field as reference)
+VARIANTS = ("open_loop", "feedback", "feedback_ramp")
+MODE_OF = {"open_loop": MeasurementMode.OPEN_LOOP, "feedback": MeasurementMode.FEEDBACK,
+           "feedback_ramp": MeasurementMode.FEEDBACK}
+RAMP_C = (-40.0, -15.0, 10.0, 35.0, 60.0, 85.0)  # the chamber's steps for the coil tempco run
+RAMP_HEADINGS_DEG = (45.0, 225.0)  # two still attitudes: hard iron cannot cancel an axis's field in both
+RAMP_AVERAGING = 64
+RAMP_PROBES = 3  # readings at each step
 HEADINGS = 36
 TILT_DEG = 30.0
-MODE_LABELS = {"open_loop": "open loop", "feedback": "feedback"}
+MODE_LABELS = {"open_loop": "open loop", "feedback": "feedback (0.01 %/K)",
+               "feedback_ramp": "feedback, coil tempco from a chamber run"}
 
 
 def _wrap(x: np.ndarray) -> np.ndarray:
@@ -90,19 +107,26 @@ def _measure(board, mode: MeasurementMode, averaging: int) -> np.ndarray:
     return np.array(read_field(board, averaging=averaging).field_a_per_m)
 
 
+CHAMBER_STEP_S = 600.0  # a climate chamber takes minutes to settle at a new temperature (simulated time)
+
+
 def set_temperature(board, sim, temperature_c: float) -> None:
-    """The chamber reaches the temperature; the host's next temperature reading sees it."""
+    """The chamber reaches the temperature while the host waits; its next temperature reading sees it."""
     sim.set_runtime("temperature_c", temperature_c)
-    board.clock.sleep(TEMPERATURE_EVERY_S * 1.5)
+    board.clock.sleep(max(CHAMBER_STEP_S, TEMPERATURE_EVERY_S * 1.5))
 
 
-def reading_matrix(sim, mode: MeasurementMode, temperature_c: float) -> np.ndarray:
-    """Readings (A/m as the host reports them) = A @ (field at the board), from the truth at a temperature."""
+def reading_matrix(sim, mode: MeasurementMode, temperature_c: float, host_tempcos: dict | None = None
+                   ) -> np.ndarray:
+    """Readings (A/m as the host reports them) = A @ (field at the board), from the truth at a temperature
+    (feedback: ``host_tempcos`` the coil tempcos the host corrects with, {axis index: %/K}; else 0.01 %/K)."""
     p = sim.params
     dt = temperature_c - 25.0
     if mode is MeasurementMode.FEEDBACK:
         measured_t = round(temperature_c * 1000) / 1000  # the board's sensor reports millidegrees
-        gains = np.array([coil_factor_at_a_per_m_per_ma(p.coil_field_factor_a_per_m_per_ma[i], measured_t)
+        host = host_tempcos or {}
+        gains = np.array([coil_factor_at_a_per_m_per_ma(p.coil_field_factor_a_per_m_per_ma[i], measured_t,
+                                                        host.get(i, COIL_TEMPCO_PCT_PER_K))
                           / (p.coil_field_factor_a_per_m_per_ma[i] * (1 + p.coil_tempco_pct_per_k[i] / 100 * dt))
                           if p.coil_field_factor_a_per_m_per_ma[i] > 0 else 1.0 for i in range(3)])
     else:
@@ -111,30 +135,68 @@ def reading_matrix(sim, mode: MeasurementMode, temperature_c: float) -> np.ndarr
     return gains[:, None] * np.array(p.sensor_directions)
 
 
-def floor_level(sim, mode: MeasurementMode, temperature_c: float, m: np.ndarray) -> np.ndarray:
+def floor_level(sim, mode: MeasurementMode, temperature_c: float, m: np.ndarray, host_tempcos: dict | None = None
+                ) -> np.ndarray:
     """Headings of level readings inverted with the true parameters at that temperature."""
     p = sim.params
-    a = reading_matrix(sim, mode, temperature_c)[:2]
+    a = reading_matrix(sim, mode, temperature_c, host_tempcos)[:2]
     aw = a @ np.array(p.soft_iron)
     rest = m - (a @ np.array(p.hard_iron_a_per_m)) - aw[:, 2] * sim.sensor.earth_field_ned()[2]
     horizontal = np.linalg.solve(aw[:, :2], rest.T).T  # (H cos psi, -H sin psi)
     return heading_deg(horizontal[:, 0], horizontal[:, 1])
 
 
-def floor_tilted(sim, mode: MeasurementMode, temperature_c: float, m: np.ndarray, accel: np.ndarray) -> np.ndarray:
+def floor_tilted(sim, mode: MeasurementMode, temperature_c: float, m: np.ndarray, accel: np.ndarray,
+                 host_tempcos: dict | None = None) -> np.ndarray:
     p = sim.params
-    a = reading_matrix(sim, mode, temperature_c)
+    a = reading_matrix(sim, mode, temperature_c, host_tempcos)
     b = np.linalg.solve(np.array(p.soft_iron), (np.linalg.solve(a, m.T).T - np.array(p.hard_iron_a_per_m)).T).T
     f = accel @ np.linalg.inv(np.array(p.accel_alignment)).T
     return tilt_compensated_heading_deg(b, f)
 
 
-def level_board(profile: str, seed: int, averaging: int = 16) -> dict:
-    """{mode: {temperature: (rms, max, floor rms)}} for one level board."""
+def chamber_coil_tempcos(board, sim, stage: _Stage) -> dict:
+    """Each coil's own tempco, {axis index: %/K}, from a chamber run before the calibration: the board
+    still at RAMP_HEADINGS_DEG, its field through the loop at each of RAMP_C (the earth's field is the
+    reference); per axis the attitude where it sees the most field. The chamber ends at 25 degC."""
+    tracker = feedback_tracker(board)
+    axes = board.info.axes
+    best: dict = {}
+    for psi in RAMP_HEADINGS_DEG:
+        stage.move_to(psi)
+        temps, fields = [], []
+        for t in RAMP_C:
+            set_temperature(board, sim, t)
+            for _ in range(RAMP_PROBES):
+                r = tracker.measure(averaging=RAMP_AVERAGING)
+                temps.append(r.temperature_c)
+                fields.append(r.field_a_per_m)
+        tempcos = coil_tempcos_from_probes(temps, fields)
+        strength = np.abs(np.mean(fields, axis=0))
+        for i, a in enumerate(axes):
+            if tempcos[i] is not None and strength[i] > best.get(int(a), (None, -1.0))[1]:
+                best[int(a)] = (tempcos[i], float(strength[i]))
+    tracker.release()
+    set_temperature(board, sim, 25.0)
+    found = {i: c for i, (c, _) in best.items()}
+    tracker.coil_tempco_pct_per_k = {a: found[int(a)] for a in axes if int(a) in found}
+    return found
+
+
+def _open_for(variant: str, url: str):
+    """The board and simulation for one variant; ``feedback_ramp`` after its chamber run ({} otherwise)."""
+    board, sim = _open(url)
+    stage = _Stage(sim)
+    host_tempcos = chamber_coil_tempcos(board, sim, stage) if variant == "feedback_ramp" else {}
+    return board, sim, stage, host_tempcos
+
+
+def level_board(profile: str, seed: int, averaging: int = 16, variants: tuple[str, ...] = VARIANTS) -> dict:
+    """{variant: {temperature: (rms, max, floor rms)}} for one level board."""
     out: dict = {}
-    for mode in MODES:
-        board, sim = _open(f"mock://?profile={profile}&seed={seed}")
-        stage = _Stage(sim)
+    for variant in variants:
+        mode = MODE_OF[variant]
+        board, sim, stage, host_tempcos = _open_for(variant, f"mock://?profile={profile}&seed={seed}")
         angles = [k * 360.0 / HEADINGS for k in range(HEADINGS)]
         capture = capture_turntable(board, stage, angles, averaging=averaging, mode=mode)
         fit = fit_reference_angle(capture.field_array()[:, :2], capture.heading_deg, flags=capture.flagged)
@@ -149,18 +211,20 @@ def level_board(profile: str, seed: int, averaging: int = 16) -> dict:
                 m.append(_measure(board, mode, averaging)[:2])
             m_a = np.array(m)
             err = _wrap(calibrated_heading_deg(record, m_a) - test_psi)
-            floor = _wrap(floor_level(sim, mode, t, m_a) - test_psi)
+            floor = _wrap(floor_level(sim, mode, t, m_a, host_tempcos) - test_psi)
             per_t[t] = (_rms(err), float(np.max(np.abs(err))), _rms(floor))
-        out[mode.value] = per_t
+        out[variant] = per_t
     return out
 
 
-def tilted_board(profile: str, seed: int, averaging: int = 16, cal_points: int = 160) -> dict:
+def tilted_board(profile: str, seed: int, averaging: int = 16, cal_points: int = 160,
+                 variants: tuple[str, ...] = VARIANTS) -> dict:
     """The same for a three-axis board with an accelerometer, scored tilted within +/-30 deg."""
     out: dict = {}
-    for mode in MODES:
-        board, sim = _open(f"mock://?profile={profile}&seed={seed}&axes=xyz&accelerometer=1")
-        stage = _Stage(sim)
+    for variant in variants:
+        mode = MODE_OF[variant]
+        board, sim, stage, host_tempcos = _open_for(variant,
+                                                    f"mock://?profile={profile}&seed={seed}&axes=xyz&accelerometer=1")
         rng = np.random.default_rng(10_000 + seed)
 
         def read_at(psi: float, pitch: float, roll: float, stage: _Stage = stage, board=board,
@@ -189,26 +253,26 @@ def tilted_board(profile: str, seed: int, averaging: int = 16, cal_points: int =
             tm = np.array([r[0] for r in readings])
             tf = np.array([r[1] for r in readings])
             err = _wrap(calibrated_heading_deg(record, tm, tf) - truth)
-            floor = _wrap(floor_tilted(sim, mode, t, tm, tf) - truth)
+            floor = _wrap(floor_tilted(sim, mode, t, tm, tf, host_tempcos) - truth)
             per_t[t] = (_rms(err), float(np.max(np.abs(err))), _rms(floor))
-        out[mode.value] = per_t
+        out[variant] = per_t
     return out
 
 
 def summarise(results: list[dict]) -> dict:
     """Per mode and temperature: median and p95 of RMS / floor over boards, worst error, median RMS."""
     out: dict = {}
-    for mode in MODES:
+    for variant in results[0]:
         rows = {}
         for t in TEMPERATURES_C:
-            cells = np.array([r[mode.value][t] for r in results])
+            cells = np.array([r[variant][t] for r in results])
             ratio = cells[:, 0] / cells[:, 2]
             rows[f"{t:g}"] = {"rms_deg_median": float(np.median(cells[:, 0])),
                               "floor_rms_deg_median": float(np.median(cells[:, 2])),
                               "ratio_to_floor_median": float(np.median(ratio)),
                               "ratio_to_floor_p95": float(np.percentile(ratio, 95)),
                               "max_deg_worst": float(np.max(cells[:, 1]))}
-        out[mode.value] = rows
+        out[variant] = rows
     return out
 
 

@@ -21,7 +21,9 @@ from bench.direction import heading_deg
 from bench.fit import fit_reference_angle
 from bench.procedures import (
     TEMPERATURE_EVERY_S,
+    UPSET_MIN_A_PER_M,
     MeasurementMode,
+    coil_tempcos_from_probes,
     feedback_tracker,
     measure_field,
     read_field,
@@ -329,3 +331,75 @@ def test_feedback_on_a_board_without_a_temperature_sensor_uses_the_reported_coil
     assert code == 0, err
     assert json.loads(out)["mode"] == "feedback"
 
+
+
+def test_the_loop_gain_follows_the_bridge_sensitivity_over_temperature() -> None:
+    """A still board in a chamber: no current step re-measures the loop gain at -40 degC (the field
+    moved by the coil's 0.01 %/K only), yet the gain the loop divides its residual by follows the
+    bridge, whose sensitivity is 20 % higher there: the true ratio within its tempco's spread."""
+    board, sim = open_sim("mock://?profile=typical&seed=8")
+    sim.set_runtime("heading_deg", 30.0)
+    measure_field(board, mode=MeasurementMode.FEEDBACK)
+    tracker = feedback_tracker(board)
+    at_25 = {a: tracker.gain[a] for a in (Axis.X, Axis.Y)}
+    sim.set_runtime("temperature_c", -40.0)
+    board.clock.sleep(600.0)  # the chamber settles while the host waits
+    measure_field(board, mode=MeasurementMode.FEEDBACK)
+    for i, a in enumerate((Axis.X, Axis.Y)):
+        true_ratio = 1 + sim.params.sensitivity_tempco_pct_per_k[i] / 100 * (-40.0 - 25.0)
+        assert true_ratio > 1.15  # the premise: a gain left at its 25 degC value would be this far off
+        assert tracker.gain[a] / at_25[a] == pytest.approx(true_ratio, abs=0.035), (a, true_ratio)
+
+
+@pytest.mark.parametrize("mode", [MeasurementMode.OPEN_LOOP, MeasurementMode.FEEDBACK])
+def test_an_idle_spell_in_which_the_temperature_moved_is_not_taken_for_an_upset(mode: MeasurementMode) -> None:
+    """The bridge offset drifts up to 3 µV/V per kelvin (`worst`: at the limit): 60 K move it by far more
+    than an upset's threshold. A host that waited through it re-takes its reference; nothing flipped
+    unprompted in the simulation, so nothing may be flagged."""
+    board, sim = open_sim("mock://?profile=worst&seed=3")
+    p = sim.params
+    drift_a_per_m = abs(p.offset_drift_uv_per_v_per_k[0]) / 1000 * 60.0 / p.sensitivity_mv_per_v_per_ka_per_m[0] * 1000
+    assert drift_a_per_m > 10 * UPSET_MIN_A_PER_M  # the premise: the offset moved by an upset's size and more
+    sim.set_runtime("heading_deg", 30.0)
+    first = measure_field(board, mode=mode)
+    assert first.upset == ()
+    sim.set_runtime("temperature_c", 85.0)
+    board.clock.sleep(600.0)
+    for psi in (30.0, 40.0, 50.0):
+        sim.set_runtime("heading_deg", psi)
+        r = measure_field(board, mode=mode)
+        assert r.upset == () and not r.flagged, (psi, r.upset)
+
+
+def test_a_chamber_run_measures_each_coils_own_tempco_and_the_loop_uses_it() -> None:
+    """What the 0.01 %/K leaves (each coil's own tempco, `worst`: at ±0.001 %/K of it) measured in situ:
+    the board still in a chamber from -40 to +85 degC, its field through the loop against the earth's,
+    which does not drift. Against the simulator's true coil tempcos, and then the field at -40 degC."""
+    from benchmarks.temperature import _Stage as ChamberStage
+    from benchmarks.temperature import chamber_coil_tempcos, set_temperature
+    board, sim = open_sim("mock://?profile=worst&seed=28&axes=xyz&accelerometer=1")
+    stage = ChamberStage(sim)
+    found = chamber_coil_tempcos(board, sim, stage)
+    true = sim.params.coil_tempco_pct_per_k
+    assert sorted(found) == [0, 1, 2]
+    for i in range(3):
+        assert abs(true[i] - 0.01) > 9e-4  # the premise: the nominal figure is 0.001 %/K off
+        assert found[i] == pytest.approx(true[i], abs=2e-4), (i, found[i], true[i])
+    stage.move_to(45.0)
+    set_temperature(board, sim, -40.0)
+    tracker = feedback_tracker(board)
+    measured = np.mean([tracker.measure(averaging=64).field_a_per_m for _ in range(4)], axis=0)
+    tracker.coil_tempco_pct_per_k = {}  # back to the note's 0.01 %/K for every coil
+    nominal = np.mean([tracker.measure(averaging=64).field_a_per_m for _ in range(4)], axis=0)
+    truth = np.array(sim.true_field_at_sensors())
+    assert np.all(np.abs(measured - truth) / np.abs(truth) < 2.5e-4), (measured, truth)
+    assert np.all(np.abs(nominal - truth) / np.abs(truth) > 4.5e-4), (nominal, truth)  # 65 K x 0.001 %/K
+
+
+def test_coil_tempcos_from_probes_need_field_and_a_temperature_span() -> None:
+    t = np.array([-40.0, 0.0, 40.0, 85.0])
+    field = np.column_stack([20.0 * (1 + 0.002 / 100 * (t - 25.0)), np.full(4, 1.0)])  # x drifts +0.002 %/K
+    x, y = coil_tempcos_from_probes(t, field)
+    assert x == pytest.approx(0.01 - 0.002, abs=1e-9)  # the loop read +0.002 %/K: the coil's is 0.008 %/K
+    assert y is None  # 1 A/m: too little field to tell
+    assert coil_tempcos_from_probes(t[:2] * 0.1, field[:2]) == (None, None)  # 4 K: too little span
