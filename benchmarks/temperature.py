@@ -276,10 +276,13 @@ def summarise(results: list[dict]) -> dict:
     return out
 
 
-def run(boards: int, progress: bool = True, tilted: bool = True) -> dict:
+PROFILES = ("typical", "worst")
+
+
+def run(boards: int, progress: bool = True, tilted: bool = True, profiles: tuple[str, ...] = PROFILES) -> dict:
     result: dict = {"boards_per_profile": boards, "averaging": 16, "headings": HEADINGS,
                     "temperatures_c": list(TEMPERATURES_C), "calibrated_at_c": 25.0}
-    for profile in ("typical", "worst"):
+    for profile in profiles:
         level, tilt = [], []
         for seed in range(1, boards + 1):
             level.append(level_board(profile, seed))
@@ -311,13 +314,16 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--boards", type=int, default=50, help="boards per profile (default 50, the issue's)")
     parser.add_argument("--no-tilt", action="store_true", help="level boards only")
+    parser.add_argument("--profile", choices=PROFILES, action="append",
+                        help="only this profile (repeatable; default both): two processes on two cores")
     parser.add_argument("--json-only", action="store_true")
     parser.add_argument("--write-doc", action="store_true",
                         help="replace this benchmark's table in docs/accuracy.md (its marked section only)")
     args = parser.parse_args()
     if args.boards < 1:
         parser.error("--boards must be 1 or more")
-    result = run(args.boards, progress=not args.json_only, tilted=not args.no_tilt)
+    result = run(args.boards, progress=not args.json_only, tilted=not args.no_tilt,
+                 profiles=tuple(args.profile or PROFILES))
     if not args.json_only:
         print(table(result))
     if args.write_doc:

@@ -375,10 +375,9 @@ def test_a_chamber_run_measures_each_coils_own_tempco_and_the_loop_uses_it() -> 
     """What the 0.01 %/K leaves (each coil's own tempco, `worst`: at ±0.001 %/K of it) measured in situ:
     the board still in a chamber from -40 to +85 degC, its field through the loop against the earth's,
     which does not drift. Against the simulator's true coil tempcos, and then the field at -40 degC."""
-    from benchmarks.temperature import _Stage as ChamberStage
     from benchmarks.temperature import chamber_coil_tempcos, set_temperature
     board, sim = open_sim("mock://?profile=worst&seed=28&axes=xyz&accelerometer=1")
-    stage = ChamberStage(sim)
+    stage = _Stage(sim)
     found = chamber_coil_tempcos(board, sim, stage)
     true = sim.params.coil_tempco_pct_per_k
     assert sorted(found) == [0, 1, 2]
