@@ -61,7 +61,7 @@ def test_the_temperature_section_holds_both_modes_at_every_temperature() -> None
     for t in ("-40", "-20", "0", "25", "50", "70", "85"):
         assert f"| {t} °C " in header
     for case in ("typical, level", "typical, tilted ±30°", "worst, level", "worst, tilted ±30°"):
-        for mode in ("open loop", "feedback"):
+        for mode in ("open loop", "feedback (0.01 %/K)"):  # the open loop beside the default feedback
             assert f"| {case} | {mode} |" in inside, (case, mode)
 
 
