@@ -343,12 +343,13 @@ def level_accel(board: CompassBoard, stage: Stage | None, readings: int = 10) ->
 
 def capture_turntable(board: CompassBoard, stage: Stage, angles_deg: Iterable[float], *, averaging: int = 16,
                       accel_tilt: np.ndarray | None = None, progress: Progress | None = None,
-                      mode: MeasurementMode | None = None) -> Capture:
+                      mode: MeasurementMode | None = None, into: Capture | None = None) -> Capture:
     """Step the stage through known headings; each row records the angle as heading_deg.
 
-    ``mode`` None: feedback where the board has compensation coils, else open loop."""
+    ``mode`` None: feedback where the board has compensation coils, else open loop. ``into``: the
+    capture to fill (a live view reads it at each progress event), else a new one."""
     angles = list(angles_deg)
-    capture = Capture()
+    capture = Capture() if into is None else into
     for i, angle in enumerate(angles):
         stage.move_to(float(angle))
         b, pitch, roll, clipped, current, temperature = _reading(board, averaging, accel_tilt, mode)
@@ -373,10 +374,12 @@ def tumble_attitudes(count: int, max_tilt_deg: float, seed: int = 0) -> list[tup
 
 def capture_free(board: CompassBoard, count: int, *, stage: Stage | None = None, max_tilt_deg: float = 0.0,
                  averaging: int = 16, interval_s: float = 0.0, accel_tilt: np.ndarray | None = None,
-                 progress: Progress | None = None, seed: int = 0, mode: MeasurementMode | None = None) -> Capture:
+                 progress: Progress | None = None, seed: int = 0, mode: MeasurementMode | None = None,
+                 into: Capture | None = None) -> Capture:
     """Readings while the board is turned by hand (no known angles). With a simulated stage the
-    'hand' follows :func:`tumble_attitudes` (level when max_tilt_deg is 0)."""
-    capture = Capture()
+    'hand' follows :func:`tumble_attitudes` (level when max_tilt_deg is 0). ``into``: the capture
+    to fill (a live view reads it, and keeps it when it stops the capture early), else a new one."""
+    capture = Capture() if into is None else into
     path = tumble_attitudes(count, max_tilt_deg, seed)
     for i in range(count):
         if stage is not None:

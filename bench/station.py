@@ -296,8 +296,10 @@ class StationRun:
         angles = [k * 360.0 / settings.capture_steps for k in range(settings.capture_steps)]
         self.step("capture", 0, len(angles))  # announced as it starts: a fault in its first move is the capture's
         self.mode = resolve_mode(self.board.info, settings.mode, axes=self.axes)
+        self.outcome.capture = Capture()  # filled as the readings arrive: a station page draws it at each step
         capture = capture_turntable(self.board, self.stage, angles, averaging=settings.averaging, mode=self.mode,
-                                    progress=lambda d, t, note: self.step("capture", d, t, note))
+                                    progress=lambda d, t, note: self.step("capture", d, t, note),
+                                    into=self.outcome.capture)
         self.calibration_temperature_c = self.board.read_temperature_c() if self.board.info.temperature else None
         self.outcome.capture = capture
         self.run_record.capture_csv = capture.to_csv_text()

@@ -58,6 +58,8 @@ def flag_table(sub: argparse.ArgumentParser) -> str:
 def render(text: str) -> str:
     """docs/cli.md with every generated block rewritten from the parser."""
     commands = _subcommands(build_parser())
+    for name, sub in list(commands.items()):  # a command with actions of its own (station serve): each its table
+        commands.update({f"{name} {verb}": action for verb, action in _subcommands(sub).items()})
     for name, sub in commands.items():
         block = f"<!-- flags:{name} -->\n{flag_table(sub)}\n<!-- /flags -->"
         pattern = re.compile(rf"<!-- flags:{re.escape(name)} -->\n.*?<!-- /flags -->", re.S)

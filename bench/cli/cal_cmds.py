@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +52,7 @@ def _check_capture_args(args: argparse.Namespace) -> None:
 
 def cmd_capture(args: argparse.Namespace) -> int:
     from ..capture import capture_free, capture_turntable, coverage, level_accel
-    from ..fit import FitRefused, accel_tilt_from_level, fit_capture
+    from ..fit import FitRefused, accel_tilt_from_level
     from ..plots import lissajous_png
 
     _check_capture_args(args)
@@ -60,24 +61,29 @@ def cmd_capture(args: argparse.Namespace) -> int:
     check_output(csv_path, "--csv")  # both before the board turns: a bad path costs nothing
     check_output(png, "--png")
     from ..procedures import MeasurementMode, release_compensation, resolve_mode
+    live = start_live(args, csv_path.name) if args.live else None  # --bind and --token checked before the board
     with open_from_args(args) as board:
         from .station_cmds import stage_options
         stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
-        progress = ProgressBar("capture", quiet=args.json)
+        progress: Any = ProgressBar("capture", quiet=args.json)
+        if live is not None:
+            progress = live.progress_hook(progress)
         mode = resolve_mode(board.info, open_loop=args.open_loop)
         if mode is MeasurementMode.OPEN_LOOP:
             release_compensation(board)
         level = level_accel(board, stage)
         tilt = accel_tilt_from_level(level) if level is not None else None
+        into = None if live is None else live.capture
         if args.free:
-            capture = capture_free(board, args.steps, stage=stage, max_tilt_deg=args.tumble_deg,
-                                   averaging=args.averaging, interval_s=args.interval, accel_tilt=tilt,
-                                   progress=progress, mode=mode)
+            capture = run_live(live, lambda: capture_free(
+                board, args.steps, stage=stage, max_tilt_deg=args.tumble_deg, averaging=args.averaging,
+                interval_s=args.interval, accel_tilt=tilt, progress=progress, mode=mode, into=into))
         else:
             assert stage is not None  # checked with the arguments above
             angles = [i * 360.0 / args.steps for i in range(args.steps)]
-            capture = capture_turntable(board, stage, angles, averaging=args.averaging, accel_tilt=tilt,
-                                        progress=progress, mode=mode)
+            capture = run_live(live, lambda: capture_turntable(board, stage, angles, averaging=args.averaging,
+                                                               accel_tilt=tilt, progress=progress, mode=mode,
+                                                               into=into))
         if stage is not None:
             stage.move_to(0.0)
         temperature = (float(np.mean(capture.temperature_c)) if capture.temperature_c
@@ -92,8 +98,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
     raw = capture.field_array()
     corrected = strength = matrix = offset = None
     try:
-        fit = fit_capture(raw, heading_deg_known=capture.heading_deg,
-                          accel_g=_accel_of(capture), flags=capture.flagged)
+        fit = capture_fit(capture)
         corrected, strength = fit.apply(raw), fit.field_strength
         matrix, offset = fit.matrix, fit.offset
         data["fit_model"] = fit.model.name
@@ -114,7 +119,28 @@ def cmd_capture(args: argparse.Namespace) -> int:
     if "fit_refused" in data:
         lines.append(data["fit_refused"])
     emit(args, "\n".join(lines), data)
+    if live is not None:
+        live.done(data)
     return EXIT_OK
+
+
+def start_live(args: argparse.Namespace, title: str) -> Any:
+    """--live: the page served, the capture held until a browser opens it (bench/web/live_capture.py)."""
+    from .web_cmds import start_live_capture
+
+    return start_live_capture(args, title, capture_fit, stop_when_passed=args.free)
+
+
+def run_live(live: Any, capture_fn: Callable[[], Any]) -> Any:
+    """The capture; with --live, stopped early (the gates passed, or the page asked) and kept."""
+    return capture_fn() if live is None else live.run(capture_fn)
+
+
+def capture_fit(capture: Any) -> Any:
+    """The fit a capture's columns call for (fit_capture): what capture reports, and what --live runs as it goes."""
+    from ..fit import fit_capture
+    return fit_capture(capture.field_array(), heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
+                       flags=capture.flagged)
 
 
 def _accel_of(capture) -> np.ndarray | None:
@@ -403,6 +429,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--interval", type=float, default=0.2, help="seconds between --free readings by hand")
     p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level")
     p.add_argument("--png", help="the Lissajous diagram (default: the CSV's name with .png)")
+    p.add_argument("--live", action="store_true", help="watch it in the browser: the readings on the projections "
+                   "and the sphere, coverage, the running fit and its gates (--free: stops once every gate passes)")
+    from .web_cmds import web_flags
+    web_flags(p, default_bind="127.0.0.1:8081")
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_capture)
 

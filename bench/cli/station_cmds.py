@@ -470,3 +470,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--board-reports", metavar="DIR", help="write the per-board report of every listed run that "
                    "has none in DIR (regenerated from the database)")
     p.set_defaults(func=cmd_results)
+
+
+def station_setup(args: argparse.Namespace) -> tuple[list[Fixture], Limits, ResultsStore, dict[str, Any]]:
+    """What a station starts from, read from its flags and station file as calibrate reads them: the
+    fixtures, the limits, the results store and the run settings (``station serve`` uses it)."""
+    fixtures, station = _fixtures(args)
+    limits = _limits(args.limits or station.get("limits"))
+    store = _store(args.db or station.get("db") or DEFAULT_DB_URL)
+    return fixtures, limits, store, _settings_kw(args, station)

@@ -1,0 +1,154 @@
+"""compass-bench station serve: the production line's page in the browser (bench/web)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..results import DEFAULT_DB_URL
+from .context import EXIT_OK, UsageError, add_open_loop_flag, open_port, open_stage
+
+
+def web_bind(args: argparse.Namespace) -> tuple[Any, str | None, bool]:
+    """--bind and --token checked: (bind, token or None, generated?); the web extra checked too."""
+    from ..web.server import parse_bind, require_web, token_for
+    require_web()
+    try:
+        bind = parse_bind(args.bind)
+        token, generated = token_for(bind, args.token)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return bind, token, generated
+
+
+def web_listen(bind: Any) -> Any:
+    from ..web.server import listen
+    try:
+        return listen(bind)
+    except OSError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def announce(what: str, bind: Any, sock: Any, token: str | None, generated: bool) -> None:
+    """Where the page is, with its token; on stderr, so --json output stays clean."""
+    url = bind.url(int(sock.getsockname()[1]))
+    if token is not None:
+        url += f"?token={token}"
+    print(f"{what}: {url}", file=sys.stderr, flush=True)
+    if generated:
+        print("  (a token was generated because the page is reachable from other machines: give the whole address "
+              "to the operators, or choose one with --token)", file=sys.stderr, flush=True)
+
+
+def cmd_station_serve(args: argparse.Namespace) -> int:
+    from ..web.app import station_asgi
+    from ..web.server import serve_foreground
+    from ..web.station import StationApp
+    from .station_cmds import stage_options, station_setup
+
+    bind, token, generated = web_bind(args)
+    if args.steps < 12 or args.steps > 3600:
+        raise UsageError(f"--steps {args.steps}: 12..3600 turntable steps (default 36)")
+    stage_kw = stage_options(args)
+    fixtures, limits, store, settings = station_setup(args)
+    out_dir = Path(args.out)
+
+    def stage_for(spec: str, board: Any) -> Any:
+        return open_stage(spec, board, connect=False, **stage_kw)
+
+    app_state = StationApp(fixtures, limits, store, out_dir, settings, open_port, stage_for, timeout_s=args.timeout)
+    sock = web_listen(bind)
+    announce(f"station page ({len(fixtures)} fixture{'s' if len(fixtures) != 1 else ''})", bind, sock, token,
+             generated)
+    try:
+        serve_foreground(station_asgi(app_state, token, out_dir), sock)
+    finally:
+        app_state.shutdown()
+        store.close()
+    return EXIT_OK
+
+
+def web_flags(p: argparse.ArgumentParser, default_bind: str = "127.0.0.1:8080") -> None:
+    p.add_argument("--bind", default=default_bind, metavar="HOST:PORT",
+                   help=f"where the page listens (default {default_bind}: this machine only; any other address "
+                        f"needs a token)")
+    p.add_argument("--token", metavar="T", help="the token every request must carry (default: none on loopback, "
+                                               "else generated and printed)")
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    from .station_cmds import stage_flags
+    p = sub.add_parser("station", parents=[common], help="the production line's page in the browser")
+    verbs = p.add_subparsers(dest="station_command", metavar="ACTION", required=True)
+    s = verbs.add_parser("serve", parents=[common], help="serve the station page: every fixture live, verdicts, "
+                                                         "history and SPC")
+    s.add_argument("--station", metavar="FILE", help="station TOML: fixtures, limits, database (as calibrate)")
+    s.add_argument("--fixture", action="append", metavar="PORT=STAGE",
+                   help="a fixture; repeat for several ({n}: the board's number at it, {serial}: the scanned serial)")
+    s.add_argument("--stage", help="the stage of --port: mock, manual (the page asks the operator) or grbl:PORT")
+    stage_flags(s)
+    s.add_argument("--limits", metavar="FILE", help="limits TOML (default: the shipped default limits)")
+    s.add_argument("--db", metavar="URL", help=f"results database (default {DEFAULT_DB_URL})")
+    s.add_argument("--station-id", help="recorded with each result; the history shown is this station's")
+    s.add_argument("--operator", help="recorded with each result when the page names no operator")
+    s.add_argument("--steps", type=int, default=36, help="turntable steps of the capture (default 36)")
+    s.add_argument("--out", default="compass-reports", help="folder for the reports (default compass-reports)")
+    web_flags(s)
+    add_open_loop_flag(s)
+    s.set_defaults(func=cmd_station_serve)
+
+
+class LiveSession:
+    """capture --live: the page in a thread of this process while the capture runs in the main one."""
+
+    def __init__(self, live: Any, server: Any) -> None:
+        self.live, self.server = live, server
+        self.capture = live.capture
+
+    def progress_hook(self, bar: Any) -> Any:
+        def hook(done: int, total: int, note: str = "") -> None:
+            bar(done, total, note)
+            self.live.progress(done, total, note)
+        return hook
+
+    def run(self, capture_fn: Any) -> Any:
+        from ..web.live_capture import LiveStop
+        try:
+            return capture_fn()
+        except LiveStop as stop:
+            print(f"capture: stopped: {stop}", file=sys.stderr, flush=True)
+            return self.capture
+
+    def done(self, data: dict[str, Any]) -> None:
+        """The capture's files are written: the page shows the end; it stays up until Ctrl-C."""
+        self.live.finish({"csv": data.get("csv", ""), "png": data.get("png", "")})
+        print("capture: done; the live page stays up until Ctrl-C", file=sys.stderr, flush=True)
+        try:
+            while self.server.thread.is_alive():
+                self.server.thread.join(0.2)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.server.stop()
+
+
+def start_live_capture(args: argparse.Namespace, title: str, fit: Any, stop_when_passed: bool) -> LiveSession:
+    """Serve the live page, print where, and wait for a browser to open it before the capture starts."""
+    from ..web.app import capture_asgi
+    from ..web.live_capture import LiveCapture
+    from ..web.server import ServerThread
+
+    bind, token, generated = web_bind(args)
+    sock = web_listen(bind)
+    live = LiveCapture(title, fit, stop_when_passed=stop_when_passed)
+    server = ServerThread(capture_asgi(live, token), sock).start()
+    announce("live capture page", bind, sock, token, generated)
+    print("capture: waiting for the page to be opened (Ctrl-C gives up)", file=sys.stderr, flush=True)
+    try:
+        live.wait_for_viewer()
+    except KeyboardInterrupt:
+        server.stop()
+        raise
+    return LiveSession(live, server)
