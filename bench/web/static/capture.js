@@ -14,8 +14,8 @@
     const pick = (i, j) => p.map((v) => [v[i] - c[i], v[j] - c[j]]);
     const opts = (a, b) => ({size: 260, xlabel: `${a} A/m (from centre)`, ylabel: `${b} A/m`, label: `${a}-${b} projection`});
     document.getElementById("xy").innerHTML = Charts.lissajous(pick(0, 1), [], d.radius, opts("x", "y"));
-    document.getElementById("xz").innerHTML = has3 ? Charts.lissajous(pick(0, 2), [], d.radius, opts("x", "z")) : "<p>no z axis</p>";
-    document.getElementById("yz").innerHTML = has3 ? Charts.lissajous(pick(1, 2), [], d.radius, opts("y", "z")) : "<p>no z axis</p>";
+    document.getElementById("xz").innerHTML = has3 ? Charts.lissajous(pick(0, 2), [], d.radius, opts("x", "z")) : "<p>x-z: this board has no z axis</p>";
+    document.getElementById("yz").innerHTML = has3 ? Charts.lissajous(pick(1, 2), [], d.radius, opts("y", "z")) : "<p>y-z: this board has no z axis</p>";
     drawSphere();
     const on = new Set(d.cells);
     let cells = "";
