@@ -121,6 +121,17 @@ def _unit_of(name: str) -> str:
     return ""
 
 
+def _marginal_bounds(limit: Limit) -> tuple[float | None, float | None]:
+    """OpenHTF's marginal bounds of a limit: low + marginal and high - marginal (None: no band there)."""
+    if not limit.marginal:
+        return None, None
+    low = None if limit.low is None else limit.low + limit.marginal
+    high = None if limit.high is None else limit.high - limit.marginal
+    if low is not None and high is not None and low > high:  # bands that overlap: all of the range is marginal
+        low = high = (low + high) / 2
+    return low, high
+
+
 class LimitValidator(validators.InRange):
     """One limit of the limits TOML as an OpenHTF range validator.
 
@@ -131,14 +142,7 @@ class LimitValidator(validators.InRange):
     """
 
     def __init__(self, limit: Limit) -> None:
-        marginal_min = limit.low + limit.marginal if limit.marginal and limit.low is not None else None
-        marginal_max = limit.high - limit.marginal if limit.marginal and limit.high is not None else None
-        if limit.low is not None and marginal_min is not None:
-            marginal_min = min(marginal_min, limit.high if limit.high is not None else marginal_min)
-        if limit.high is not None and marginal_max is not None:
-            marginal_max = max(marginal_max, limit.low if limit.low is not None else marginal_max)
-        if marginal_min is not None and marginal_max is not None and marginal_min > marginal_max:
-            marginal_min = marginal_max = (marginal_min + marginal_max) / 2  # bands that overlap: all marginal
+        marginal_min, marginal_max = _marginal_bounds(limit)
         super().__init__(minimum=limit.low, maximum=limit.high, marginal_minimum=marginal_min,
                          marginal_maximum=marginal_max)
         self.limit = limit

@@ -209,6 +209,29 @@ def test_each_outcome_maps_onto_openhtf_as_at_the_station(tmp_path, capsys, case
             _same_calibration(theirs.to_json_dict(), ours)
 
 
+@pytest.mark.parametrize("transport", ["serial pty, GRBL turntable", "I2C"])
+def test_the_plug_opens_any_port_string_the_tool_does(tmp_path, capsys, transport: str) -> None:
+    """A board on a serial port (a simulator process's pty) turned by a GRBL controller, and one on I2C."""
+    from tests.bench.cli.test_cli import mock_process
+    board = "mock://?profile=typical&seed=5"
+    if transport == "I2C":
+        code, stored = _station(tmp_path, capsys, "mock-i2c://?profile=typical&seed=5")
+        assert _example().main(["--port", "mock-i2c://?profile=typical&seed=5", "--records",
+                                str(tmp_path / "records")]) == code == 0
+    else:
+        code, stored = _station(tmp_path, capsys, board)  # the same board, in-process, on the simulated table
+        with mock_process("--pty", "--grbl", "--grbl-speed", "3600", "--grbl-accel", "36000", board,
+                          count=3) as lines:
+            port, grbl = lines[0], lines[2].split(" ", 1)[1]
+            assert port.startswith("/dev/") and grbl.startswith("/dev/")
+            assert _example().main(["--port", port, "--stage", f"grbl:{grbl}", "--records",
+                                    str(tmp_path / "records")]) == code == 0
+    capsys.readouterr()
+    record = _record(tmp_path / "records")
+    _compare(stored, record)
+    assert record["phases"][0]["name"] == "identify" and record["dut_id"] == "SIM-00000005"
+
+
 def test_a_bad_limits_file_is_one_line_and_exit_2(tmp_path, capsys) -> None:
     (tmp_path / "limits.toml").write_text('version = "x"\n[limits.no_such_figure]\nhigh = 1\n', encoding="utf-8")
     code = _example().main(["--port", "mock://", "--limits", str(tmp_path / "limits.toml"), "--records",
@@ -216,6 +239,20 @@ def test_a_bad_limits_file_is_one_line_and_exit_2(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1 and "no_such_figure" in err
     assert not (tmp_path / "records").exists()  # refused before anything was opened or made
+
+
+def test_validators_are_openhtfs_range_with_the_limits_marginal_bands(tmp_path) -> None:
+    from bench.openhtf_plug import measurement
+    shipped = load_limits()  # bench/limits/default.toml: offset -1.5..1.5 mV/V, band 0.15; hard iron <= 60 %, band 5
+    assert [str(v) for v in measurement("offset_x_mv_per_v", shipped).validators] == \
+        ["-1.5 <= Marginal:-1.35 <= x <= Marginal:1.35 <= 1.5"]
+    assert [str(v) for v in measurement("hard_iron_pct", shipped).validators] == ["x <= Marginal:55.0 <= 60.0"]
+    assert [str(v) for v in measurement("fit_residual_pct", shipped).validators] == ["x <= 0.5"]
+    (tmp_path / "wide.toml").write_text('version = "w"\n[limits.soft_iron_axis_ratio]\nlow = 1.0\nhigh = 1.2\n'
+                                        'marginal = 0.15\n', encoding="utf-8")
+    wide = measurement("soft_iron_axis_ratio", load_limits(tmp_path / "wide.toml")).validators[0]
+    assert wide(1.1) and wide.is_marginal(1.1) and wide.is_marginal(1.0) and not wide(1.21)  # bands that overlap
+    assert not wide(float("nan")) and not wide(float("inf")) and not wide(None)
 
 
 def test_the_base_install_works_without_openhtf() -> None:
