@@ -63,10 +63,7 @@ from .limits import MEASUREMENTS, Limit, Limits
 from .outcome import Judgement
 from .procedures import MeasurementMode
 from .results import MeasurementRow
-
-# the station's stop after failed limits and its settling of what the board holds are what this
-# integration must do exactly as the station does: used, not copied
-from .station import STEPS, StationRun, StationSettings, _settle_calibration, _StopAfterFailure, _utc
+from .station import STEPS, StationRun, StationSettings
 
 __all__ = ["PHASE_MEASUREMENTS", "CompassBoardPlug", "LimitValidator", "measurement", "settle_phase",
            "station_phases"]
@@ -244,16 +241,14 @@ class CompassBoardPlug(htf.BasePlug):
         result = htf.PhaseResult.CONTINUE
         try:
             self._method(step)()
-        except (_StopAfterFailure, FitRefused) as exc:  # the board is out of limits: nothing is written
-            station._record_failure(exc)
-            self.stopped_in = step
+        except BaseException as exc:
+            if not station.fail(exc):  # the station's fault, or an abort: OpenHTF's ERROR or ABORTED
+                self._record(test, step, station.collect.rows[start:])
+                raise
+            self.stopped_in = step  # the board is out of limits: the station stops here, nothing is written
             if isinstance(exc, FitRefused):
                 test.test_record.add_outcome_details("FIT_REFUSED", f"{step}: {exc}")
             result = htf.PhaseResult.FAIL_AND_CONTINUE
-        except BaseException as exc:  # the station's fault, or an abort: the station's record says which
-            station._record_failure(exc)
-            self._record(test, step, station.collect.rows[start:])
-            raise
         self._record(test, step, station.collect.rows[start:])
         return result
 
@@ -278,16 +273,10 @@ class CompassBoardPlug(htf.BasePlug):
         station = self.station
         if station is None:
             return None
-        run = station.run_record
         if not self.settled:
             self.settled = True
-            run.measurements = station.collect.rows
-            run.failed_limits = station.collect.failed
-            run.verify = list(station.outcome.verify)
-            if station.known_before:
-                run.calibration_state = _settle_calibration(self.board, run, station.before, station.wrote)
-            run.finished_utc = _utc()
-        return run.as_dict()
+            station.finish()
+        return station.run_record.as_dict()
 
     def tearDown(self) -> None:  # noqa: N802  (OpenHTF's name)
         try:

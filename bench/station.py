@@ -404,6 +404,18 @@ class StationRun:
             self._record_failure(exc)
         except (Exception, KeyboardInterrupt) as exc:  # every started run ends with a verdict
             self._record_failure(exc)
+        return self.finish(finish)
+
+    def fail(self, exc: BaseException) -> bool:
+        """Record what an exception in a phase means for the run, for a caller driving the phases itself
+        (an OpenHTF phase); True when it is the board's FAIL (limits failed, a fit refused: the run stops
+        there and nothing more is written), False for an ERROR or ABORTED."""
+        self._record_failure(exc)
+        return self.run_record.verdict is Verdict.FAIL
+
+    def finish(self, finish: Finish | None = None) -> BoardOutcome:
+        """Settle the run once its phases are over: its record filled in, what the board holds settled (a
+        written calibration of a run that did not pass is put back), ``finish`` called, Ctrl-C held off."""
         with self.abort.deferred() if self.abort is not None else contextlib.nullcontext():
             run = self.run_record
             run.measurements = self.collect.rows
