@@ -131,6 +131,39 @@ def _check_heading_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--interval {args.interval}: must be 0 or more seconds")
     if args.cal and args.raw:
         raise UsageError("--cal and --raw exclude each other: --raw uses no calibration at all")
+    if args.coil_tempco is not None and (args.open_loop or args.no_flip):
+        raise UsageError("--coil-tempco corrects the feedback loop's coils: drop --open-loop / --no-flip, or it")
+
+
+COIL_TEMPCO_RANGE_PCT_PER_K = 0.1  # the note's 0.01 %/K; a figure ten times that is not a coil's
+
+
+def _use_coil_tempcos(board: Any, text: str | None, feedback: bool) -> dict[Axis, float] | None:
+    """--coil-tempco for the board's feedback loop (None: the note's 0.01 %/K for every coil)."""
+    from ..procedures import feedback_tracker
+    if text is None:
+        return None
+    tempcos = _coil_tempcos(text, board.info.axes)
+    if not feedback:
+        raise UsageError("--coil-tempco corrects the feedback loop's coils, and this board measures open loop "
+                         "(no compensation coils)")
+    if not board.info.temperature:
+        raise UsageError("--coil-tempco needs the board's temperature sensor, and this board reports none")
+    feedback_tracker(board).coil_tempco_pct_per_k = tempcos
+    return tempcos
+
+
+def _coil_tempcos(text: str, axes: tuple[Axis, ...]) -> dict[Axis, float]:
+    """--coil-tempco X,Y[,Z]: each coil's own tempco (%/K), one per axis of the board."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    names = ",".join(a.name.lower() for a in axes)
+    if len(values) != len(axes) or not all(abs(v) < COIL_TEMPCO_RANGE_PCT_PER_K for v in values):
+        raise UsageError(f"--coil-tempco {text}: give one tempco in %/K per axis ({names}), each within "
+                         f"±{COIL_TEMPCO_RANGE_PCT_PER_K:g} (the note's figure is 0.01), e.g. 0.0105,0.0096")
+    return dict(zip(axes, values, strict=True))
 
 
 def _heading_text(data: dict[str, Any], reading: Any, source: str) -> str:
@@ -158,11 +191,14 @@ def cmd_heading(args: argparse.Namespace) -> int:
             check_mode(record, mode.value, "the board's calibration" if source == "board" else f"--cal {args.cal}")
         if mode is MeasurementMode.OPEN_LOOP:
             release_compensation(board)
+        tempcos = _use_coil_tempcos(board, args.coil_tempco, mode is MeasurementMode.FEEDBACK)
         n = 0
         while args.count is None or n < args.count:
             reading = read_heading(board, averaging=args.averaging, flip=not args.no_flip, mode=mode)
             n += 1
             data = reading.as_dict()
+            if tempcos is not None:
+                data["coil_tempco_pct_per_k"] = [tempcos[a] for a in board.info.axes]
             if record is not None:
                 data.update(apply_record_to_reading(board, record, reading))
             data["calibration"] = source
@@ -317,6 +353,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     add_open_loop_flag(p)
     p.add_argument("--cal", metavar="FILE", help="use this calibration (JSON) instead of the board's stored one")
     p.add_argument("--raw", action="store_true", help="use no calibration at all")
+    p.add_argument("--coil-tempco", metavar="X,Y[,Z]",
+                   help="each compensation coil's own field-factor tempco in %%/K, one per axis, in place of the "
+                        "note's 0.01 (characterise's coil_tempco_<axis>_pct_per_k from a chamber run)")
     p.set_defaults(func=cmd_heading)
 
     p = sub.add_parser("characterise", parents=[common], help="bench characterisation: every figure, a report")

@@ -402,3 +402,41 @@ def test_coil_tempcos_from_probes_need_field_and_a_temperature_span() -> None:
     assert x == pytest.approx(0.01 - 0.002, abs=1e-9)  # the loop read +0.002 %/K: the coil's is 0.008 %/K
     assert y is None  # 1 A/m: too little field to tell
     assert coil_tempcos_from_probes(t[:2] * 0.1, field[:2]) == (None, None)  # 4 K: too little span
+
+
+def test_heading_with_each_coils_own_tempco_reads_the_true_field_at_minus_40(capsys) -> None:
+    """`heading --coil-tempco X,Y`: the figures a chamber run gives (here the simulator's true ones) in
+    place of the note's 0.01 %/K; the field through the loop at -40 degC comes out true, where the
+    nominal figure leaves the coils' 65 K x 0.001 %/K (`worst`: at the limit)."""
+    url = "mock://?profile=worst&seed=28&temperature_c=-40&heading_deg=45"
+    sim = simulation_for_url(url)
+    truth = np.array(sim.true_field_at_sensors())[:2]
+    own = ",".join(f"{c:.6f}" for c in sim.params.coil_tempco_pct_per_k[:2])
+    fields = {}
+    for name, extra in (("nominal", []), ("own", ["--coil-tempco", own])):
+        code, out, err = run(capsys, "heading", "--port", url, "--raw", "--count", "6", "--averaging", "64",
+                             "--json", *extra)
+        assert code == 0, err
+        readings = [json.loads(line) for line in out.splitlines()]
+        assert all(r["mode"] == "feedback" for r in readings)
+        fields[name] = np.mean([r["field_a_per_m"] for r in readings], axis=0)
+    assert readings[0]["coil_tempco_pct_per_k"] == pytest.approx(sim.params.coil_tempco_pct_per_k[:2], abs=1e-6)
+    assert np.all(np.abs(fields["own"] - truth) / np.abs(truth) < 2.5e-4), (fields, truth)
+    assert np.all(np.abs(fields["nominal"] - truth) / np.abs(truth) > 4.5e-4), (fields, truth)
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["--coil-tempco", "0.01"], "one tempco in %/K per axis (x,y)"),
+    (["--coil-tempco", "0.01,nan"], "one tempco in %/K per axis (x,y)"),
+    (["--coil-tempco", "0.01,0.5"], "within ±0.1"),
+    (["--coil-tempco", "0.01,0.01", "--open-loop"], "drop --open-loop"),
+])
+def test_heading_refuses_a_coil_tempco_it_cannot_use(capsys, argv: list[str], said: str) -> None:
+    code, out, err = run(capsys, "heading", "--port", "mock://?profile=typical&seed=2", "--count", "1", *argv)
+    assert code == 2 and said in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_heading_refuses_a_coil_tempco_on_a_board_without_a_temperature_sensor(capsys) -> None:
+    code, out, err = run(capsys, "heading", "--port", "mock://?temperature_sensor=false", "--count", "1",
+                         "--coil-tempco", "0.01,0.01")
+    assert code == 2 and "temperature sensor" in err and len(err.strip().splitlines()) == 1, err
