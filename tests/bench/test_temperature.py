@@ -440,3 +440,21 @@ def test_heading_refuses_a_coil_tempco_on_a_board_without_a_temperature_sensor(c
     code, out, err = run(capsys, "heading", "--port", "mock://?temperature_sensor=false", "--count", "1",
                          "--coil-tempco", "0.01,0.01")
     assert code == 2 and "temperature sensor" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_tilted_worst_boards_reach_the_floor_at_minus_40_with_each_coils_own_tempco(monkeypatch) -> None:
+    """The Done-when's "tilted boards median <= 1.5x their floor" on three of the `worst` tilted boards
+    the benchmark finds furthest from it: with the note's 0.01 %/K for every coil they are above it
+    (the coils' own tempcos, at ±0.001 %/K), with the tempcos a chamber run measured they are within
+    it. The floor is the same readings inverted with the simulator's true parameters at -40 degC."""
+    import benchmarks.temperature as bt
+    monkeypatch.setattr(bt, "TEMPERATURES_C", (-40.0,))
+    ratios: dict[str, list[float]] = {"feedback": [], "feedback_ramp": []}
+    for seed in (4, 18, 28):
+        result = bt.tilted_board("worst", seed, variants=("feedback", "feedback_ramp"))
+        for variant, per_t in result.items():
+            rms, worst, floor = per_t[-40.0]
+            ratios[variant].append(rms / floor)
+            assert worst <= 0.3, (seed, variant, worst)
+    assert np.median(ratios["feedback"]) > 1.5, ratios
+    assert np.median(ratios["feedback_ramp"]) <= 1.5, ratios
