@@ -60,8 +60,9 @@ from drivers import CompassBoard
 
 from .fit import FitRefused
 from .limits import MEASUREMENTS, Limit, Limits
-from .outcome import Judgement
+from .outcome import Judgement, RunAborted
 from .procedures import MeasurementMode
+from .progress import progress_event
 from .results import MeasurementRow
 from .station import STEPS, StationRun, StationSettings
 
@@ -219,9 +220,14 @@ class CompassBoardPlug(htf.BasePlug):
 
     def begin(self, limits: Limits) -> StationRun:
         """A new station run of this board against ``limits`` (the ones the phases were made from)."""
-        self.station = StationRun(self.board, self.stage, limits, self.settings())
+        self.station = StationRun(self.board, self.stage, limits, self.settings(), progress=self._progress)
         self.stopped_in, self.settled = "", False
         return self.station
+
+    def _progress(self, step: str, done: int, total: int, note: str) -> None:
+        """Each step's progress into the test's log (and counted, for the kill harness: bench/progress.py)."""
+        progress_event(step, note)
+        self.logger.debug("%s %d/%d %s", step, done, total, note)
 
     def _method(self, step: str) -> Callable[[], None]:
         assert self.station is not None
@@ -242,7 +248,9 @@ class CompassBoardPlug(htf.BasePlug):
         try:
             self._method(step)()
         except BaseException as exc:
-            if not station.fail(exc):  # the station's fault, or an abort: OpenHTF's ERROR or ABORTED
+            # OpenHTF aborts a test (Ctrl-C) by ending the phase's thread with a SystemExit of its own
+            cause = RunAborted("OpenHTF aborted the test") if isinstance(exc, SystemExit) else exc
+            if not station.fail(cause):  # the station's fault, or an abort: OpenHTF's ERROR or ABORTED
                 self._record(test, step, station.collect.rows[start:])
                 raise
             self.stopped_in = step  # the board is out of limits: the station stops here, nothing is written

@@ -65,7 +65,13 @@ def main(argv: list[str] | None = None) -> int:
         json_factory.OutputToJSON(str(records / "{dut_id}.{start_time_millis}.json"), indent=2),
         written.append,
     )
-    test.execute()
+    try:
+        test.execute()
+    except KeyboardInterrupt:  # Ctrl-C: OpenHTF aborted the test and wrote its record (ABORTED), then re-raised
+        pass
+    if not written:
+        print("openhtf_station: the test ended without a record", file=sys.stderr)
+        return 7
     record = written[-1]
     path = records / f"{record.dut_id}.{record.start_time_millis}.json"
     marginal = " (marginal)" if record.marginal else ""

@@ -13,6 +13,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -171,6 +172,7 @@ unit = "deg"
     ("dead flip coil", "mock://?profile=typical&seed=1&flip_coil=dead", None, "FAIL"),
     ("verify fails after the write", "mock://?profile=typical&seed=3", VERIFY_FAILS_LIMITS, "FAIL"),
     ("unplugged mid-capture", "mock://?profile=typical&seed=3&unplug_after=150", None, "ERROR"),
+    ("unplugged after the write", "mock://?profile=typical&seed=3&unplug_after=200", None, "ERROR"),
 ])
 def test_each_outcome_maps_onto_openhtf_as_at_the_station(tmp_path, capsys, case: str, port: str,
                                                           limits: str | None, verdict: str) -> None:
@@ -199,14 +201,18 @@ def test_each_outcome_maps_onto_openhtf_as_at_the_station(tmp_path, capsys, case
     elif case.startswith("verify fails"):  # written, then put back as the station does: the board holds none
         assert phases["verify"]["outcome"] == "FAIL" and _attachment(record, "calibration.json") is not None
         assert _attachment(record, "compass_run.json")["calibration_state"] == "none"
-    else:
-        assert phases["capture"]["outcome"] == "ERROR"
-        assert record["outcome_details"][0]["code"] == "LinkError"
-    if verdict != "ERROR":  # what each board holds afterwards: the same calibration, or none in both
-        ours, theirs = _board_calibration(openhtf_port), _board_calibration(station_port)
-        assert (ours is None) == (theirs is None) == (verdict == "FAIL"), case
-        if ours is not None:
-            _same_calibration(theirs.to_json_dict(), ours)
+    else:  # the phase the link failed in is OpenHTF's ERROR, its exception named; the run's end still ran
+        assert phases["capture" if "capture" in case else "verify"]["outcome"] == "ERROR"
+        assert record["outcome_details"][0]["code"] == "LinkError" and phases["settle"]["outcome"] == "PASS"
+        assert ("calibration.json" in phases.get("write", {}).get("attachments", {})) == ("after the write" in case)
+    # what each board holds afterwards (the simulator opened afresh on its memory file): the same
+    # calibration where the run passed, none in both where it did not (never written, or put back)
+    unplugged = re.compile(r"&unplug_after=\d+")  # that simulated port stays gone in this process
+    ours = _board_calibration(unplugged.sub("", openhtf_port))
+    theirs = _board_calibration(unplugged.sub("", station_port))
+    assert (ours is None) == (theirs is None) == (verdict in ("FAIL", "ERROR")), case
+    if ours is not None:
+        _same_calibration(theirs.to_json_dict(), ours)
 
 
 @pytest.mark.parametrize("transport", ["serial pty, GRBL turntable", "I2C"])
@@ -230,6 +236,28 @@ def test_the_plug_opens_any_port_string_the_tool_does(tmp_path, capsys, transpor
     record = _record(tmp_path / "records")
     _compare(stored, record)
     assert record["phases"][0]["name"] == "identify" and record["dut_id"] == "SIM-00000005"
+
+
+def test_ctrl_c_after_the_write_is_openhtfs_abort_and_the_board_keeps_what_it_held(tmp_path) -> None:
+    """Ctrl-C (a SIGINT at the first verify reading, through the kill harness's progress events) at the
+    OpenHTF station: the record says ABORTED, and the calibration just written is taken back out."""
+    port = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'board.nvm'}"
+    argv = [sys.executable, str(EXAMPLE), "--port", port, "--stage", "mock"]
+    traced = subprocess.run(argv + ["--records", str(tmp_path / "traced")], capture_output=True, text=True,
+                            timeout=300, env={**os.environ, "COMPASS_PROGRESS_TRACE": "1"})
+    assert traced.returncode == 0, traced.stderr[-2000:]
+    events = [line.split()[1].rstrip(":") for line in traced.stderr.splitlines()
+              if line.startswith("progress-event ") and line.split()[2:3] == ["verify"] and "deg:" in line]
+    (tmp_path / "board.nvm").unlink()  # the same board again, as it was before: no calibration
+    done = subprocess.run(argv + ["--records", str(tmp_path / "records")], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "COMPASS_KILL_AT_EVENT": events[0]})
+    assert done.returncode == 130, done.stderr[-2000:]
+    record = _record(tmp_path / "records")
+    phases = {p["name"]: p["outcome"] for p in record["phases"]}
+    assert record["outcome"] == "ABORTED" and phases["write"] == "PASS" and phases["verify"] == "ERROR"
+    station = _attachment(record, "compass_run.json")
+    assert (station["verdict"], station["failed_step"], station["calibration_state"]) == ("ABORTED", "verify", "none")
+    assert _board_calibration(port) is None
 
 
 def test_a_bad_limits_file_is_one_line_and_exit_2(tmp_path, capsys) -> None:
