@@ -15,9 +15,9 @@ from .crc import crc16_ccitt_false
 SLOT_MAGIC = b"KMZC"
 SLOT_HEADER = struct.Struct("<4sIHHHH")  # magic, generation, format, length, record crc, header crc
 SLOT_HEADER_SIZE = SLOT_HEADER.size  # 16
-SLOT_SIZE = 1024
+SLOT_SIZE = 1024  # the slot of a board with the largest capacity (every version-1 board)
 SLOT_COUNT = 2
-RECORD_CAPACITY = SLOT_SIZE - SLOT_HEADER_SIZE  # 1008
+RECORD_CAPACITY = SLOT_SIZE - SLOT_HEADER_SIZE  # 1008: the largest cal_capacity
 STORAGE_SIZE = SLOT_SIZE * SLOT_COUNT
 ERASED_BYTE = 0xFF
 ERASED_GENERATION = 0xFFFFFFFF
@@ -49,21 +49,33 @@ class StoredRecord:
     data: bytes
 
 
-def slot_offset(slot: int) -> int:
+def slot_size(capacity: int = RECORD_CAPACITY) -> int:
+    """Bytes of one slot of a board whose cal_capacity is ``capacity``: the header and the record (§5)."""
+    if not 0 < capacity <= RECORD_CAPACITY:
+        raise ValueError(f"cal_capacity {capacity} is outside 1..{RECORD_CAPACITY}")
+    return SLOT_HEADER_SIZE + capacity
+
+
+def storage_size(capacity: int = RECORD_CAPACITY) -> int:
+    """Bytes of both slots: what the calibration storage occupies, slot 1 right after slot 0."""
+    return SLOT_COUNT * slot_size(capacity)
+
+
+def slot_offset(slot: int, capacity: int = RECORD_CAPACITY) -> int:
     """Where slot ``slot`` starts in the storage image."""
-    return slot * SLOT_SIZE
+    return slot * slot_size(capacity)
 
 
-def parse_slot(image: bytes, slot: int) -> StoredRecord | None:
+def parse_slot(image: bytes, slot: int, capacity: int = RECORD_CAPACITY) -> StoredRecord | None:
     """The record in ``slot`` if its header and data are intact, else None."""
-    base = slot_offset(slot)
-    raw = bytes(image[base:base + SLOT_SIZE])
+    base = slot_offset(slot, capacity)
+    raw = bytes(image[base:base + slot_size(capacity)])
     if len(raw) < SLOT_HEADER_SIZE:
         return None
     magic, generation, record_format, length, record_crc, header_crc = SLOT_HEADER.unpack_from(raw)
     if magic != SLOT_MAGIC or crc16_ccitt_false(raw[:SLOT_HEADER_SIZE - 2]) != header_crc:
         return None
-    if generation == ERASED_GENERATION or length > RECORD_CAPACITY:
+    if generation == ERASED_GENERATION or length > capacity:
         return None
     data = raw[SLOT_HEADER_SIZE:SLOT_HEADER_SIZE + length]
     if crc16_ccitt_false(data) != record_crc:
@@ -71,21 +83,21 @@ def parse_slot(image: bytes, slot: int) -> StoredRecord | None:
     return StoredRecord(slot, SlotHeader(generation, record_format, length, record_crc), data)
 
 
-def active_record(image: bytes) -> StoredRecord | None:
+def active_record(image: bytes, capacity: int = RECORD_CAPACITY) -> StoredRecord | None:
     """The valid record with the highest generation, or None when no slot is valid."""
-    records = [r for r in (parse_slot(image, s) for s in range(SLOT_COUNT)) if r is not None]
+    records = [r for r in (parse_slot(image, s, capacity) for s in range(SLOT_COUNT)) if r is not None]
     if not records:
         return None
     return max(records, key=lambda r: r.header.generation)
 
 
-def target_slot(image: bytes) -> int:
+def target_slot(image: bytes, capacity: int = RECORD_CAPACITY) -> int:
     """The slot a new record goes to: never the active one."""
-    active = active_record(image)
+    active = active_record(image, capacity)
     return 0 if active is None else 1 - active.slot
 
 
-def next_generation(image: bytes) -> int:
+def next_generation(image: bytes, capacity: int = RECORD_CAPACITY) -> int:
     """The generation the next committed record gets (one past the active one, 1 when none)."""
-    active = active_record(image)
+    active = active_record(image, capacity)
     return 1 if active is None else active.header.generation + 1

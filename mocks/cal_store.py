@@ -30,9 +30,11 @@ class _Write:
 class CalibrationStore:
     """Calibration slots over the board's NVM, with the write in progress and a planned power cut."""
 
-    def __init__(self, nvm: Nvm, *, max_payload: int, power_cut_at_byte: int = 0) -> None:
+    def __init__(self, nvm: Nvm, *, max_payload: int, power_cut_at_byte: int = 0,
+                 capacity: int = storage.RECORD_CAPACITY) -> None:
         self.nvm = nvm
         self.max_payload = max_payload
+        self.capacity = capacity  # cal_capacity: each slot is the 16-byte header and this many bytes (§5)
         self._write: _Write | None = None
         self._power_cut_at = power_cut_at_byte
         self._cache_key = -1
@@ -49,27 +51,26 @@ class CalibrationStore:
 
     def image(self) -> bytes:
         """The storage area as it is in the NVM."""
-        return self.nvm.read(0, storage.STORAGE_SIZE)
+        return self.nvm.read(0, storage.storage_size(self.capacity))
 
     def active(self) -> storage.StoredRecord | None:
         """The valid record, re-parsed only when the NVM changed (the firmware keeps it in RAM too)."""
         if self._cache_key != self.nvm.changes:
-            self._cache = storage.active_record(self.image())
+            self._cache = storage.active_record(self.image(), self.capacity)
             self._cache_key = self.nvm.changes
         return self._cache
 
     def info(self) -> m.CalInfoReply:
         """CAL_INFO (PROTOCOL.md §4.11)."""
-        record = storage.active_record(self.image())
+        record = self.active()
         if record is None:
-            return m.CalInfoReply(0, 0xFF, 0, 0, 0, 0, storage.RECORD_CAPACITY)
+            return m.CalInfoReply(0, 0xFF, 0, 0, 0, 0, self.capacity)
         h = record.header
-        return m.CalInfoReply(1, record.slot, h.generation, h.length, h.record_crc, h.record_format,
-                              storage.RECORD_CAPACITY)
+        return m.CalInfoReply(1, record.slot, h.generation, h.length, h.record_crc, h.record_format, self.capacity)
 
     def read(self, req: m.CalRead) -> m.CalReadReply:
         """CAL_READ (§4.12): a chunk of the active record."""
-        record = storage.active_record(self.image())
+        record = self.active()
         if record is None:
             raise BoardError(m.ErrorCode.NO_CALIBRATION)
         if req.length > m.cal_chunk_limit(self.max_payload) or req.offset + req.length > record.header.length:
@@ -78,10 +79,10 @@ class CalibrationStore:
 
     def begin(self, req: m.CalWriteBegin) -> m.CalWriteBeginReply:
         """CAL_WRITE_BEGIN (§4.13): erase the inactive slot and open a write into it."""
-        if not 0 < req.length <= storage.RECORD_CAPACITY:
-            raise BoardError(m.ErrorCode.BAD_ARGUMENT, storage.RECORD_CAPACITY)
-        slot = storage.target_slot(self.image())
-        self.nvm.erase(storage.slot_offset(slot), storage.SLOT_SIZE)
+        if not 0 < req.length <= self.capacity:
+            raise BoardError(m.ErrorCode.BAD_ARGUMENT, self.capacity)
+        slot = storage.target_slot(self.image(), self.capacity)
+        self.nvm.erase(self._offset(slot), storage.slot_size(self.capacity))
         if self._power_cut_at:
             self.nvm.arm_power_cut(self._power_cut_at)  # counts this write's bytes, header included
             self._power_cut_at = 0
@@ -97,7 +98,7 @@ class CalibrationStore:
             raise BoardError(m.ErrorCode.WRITE_SEQUENCE, w.written)
         if req.offset + len(req.data) > w.length:
             raise BoardError(m.ErrorCode.BAD_ARGUMENT, w.length)
-        base = storage.slot_offset(w.slot) + storage.SLOT_HEADER_SIZE
+        base = self._offset(w.slot) + storage.SLOT_HEADER_SIZE
         if req.offset != w.written and self.nvm.read(base + req.offset, len(req.data)) != req.data:
             raise BoardError(m.ErrorCode.WRITE_SEQUENCE, w.written)  # a resend with other bytes (§4.14)
         self.nvm.write(base + req.offset, req.data)
@@ -109,27 +110,33 @@ class CalibrationStore:
         w = self._write
         if w is None or w.written != w.length:
             raise BoardError(m.ErrorCode.WRITE_SEQUENCE, 0 if w is None else w.written)
-        base = storage.slot_offset(w.slot)
+        base = self._offset(w.slot)
         data = self.nvm.read(base + storage.SLOT_HEADER_SIZE, w.length)
         if crc16_ccitt_false(data) != w.crc:
             self._write = None
             raise BoardError(m.ErrorCode.CRC_MISMATCH, crc16_ccitt_false(data))
-        generation = storage.next_generation(self.image())
+        generation = storage.next_generation(self.image(), self.capacity)
+        if generation == storage.ERASED_GENERATION:  # §4.15: the top generation reads as erased memory
+            self._write = None
+            raise BoardError(m.ErrorCode.STORAGE_ERROR, 0)
         header = storage.SlotHeader(generation, w.format, w.length, w.crc)
         self._write = None
         self.nvm.write(base, header.pack())  # the header goes last: until it is whole, the old slot rules
         older = 1 - w.slot
-        if storage.parse_slot(self.image(), older) is not None:
+        if storage.parse_slot(self.image(), older, self.capacity) is not None:
             # retire the older copy (program its magic to zero, no erase needed): one valid slot remains
-            self.nvm.write(storage.slot_offset(older), storage.RETIRED_MAGIC_UNIT)
+            self.nvm.write(self._offset(older), storage.RETIRED_MAGIC_UNIT)
         self.nvm.arm_power_cut(None)  # a cut planned past this write's last byte ends with the write
         return m.CalWriteCommitReply(generation)
 
     def erase(self) -> m.CalEraseReply:
         """CAL_ERASE (§4.16): both headers, the older slot first, and any open write."""
-        active = storage.active_record(self.image())
+        active = self.active()
         order = [0, 1] if active is None else [1 - active.slot, active.slot]  # older first
         for slot in order:
-            self.nvm.erase(storage.slot_offset(slot), storage.SLOT_HEADER_SIZE)
+            self.nvm.erase(self._offset(slot), storage.SLOT_HEADER_SIZE)
         self._write = None
         return m.CalEraseReply()
+
+    def _offset(self, slot: int) -> int:
+        return storage.slot_offset(slot, self.capacity)

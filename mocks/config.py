@@ -82,6 +82,9 @@ KEYS: tuple[KeySpec, ...] = (
             "NOT_FITTED, stream samples carry -32768)"),
     KeySpec("calibration_storage", bool, True, "calibration storage is fitted (false: every CAL_ request is "
             "NOT_FITTED, cal_capacity 0)"),
+    KeySpec("cal_capacity", int, 1008, "largest calibration record the storage holds (IDENTIFY cal_capacity); "
+            "each of the two slots is the 16-byte header and this many bytes (PROTOCOL.md 5), as on a small part",
+            lambda v: 64 <= v <= 1008, "64..1008"),
     KeySpec("max_payload", int, 1024, "largest payload the board sends or accepts; below 1024 the board speaks "
             "protocol version 2 only (PROTOCOL.md 2.4)", lambda v: 74 <= v <= 1024, "74..1024"),
     KeySpec("max_averaging", int, 0, "averaging limit the board advertises (0: the most its ADC allows, "

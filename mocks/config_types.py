@@ -29,6 +29,7 @@ class MockConfig(TypedDict):
     flip_settle_us: int  # settling time after a flip pulse
     temperature_sensor: bool  # a temperature sensor is fitted (false: READ_TEMPERATURE is NOT_FITTED, stream samples ca
     calibration_storage: bool  # calibration storage is fitted (false: every CAL_ request is NOT_FITTED, cal_capacity 0)
+    cal_capacity: int  # largest calibration record the storage holds (IDENTIFY cal_capacity); each of the two slots is
     max_payload: int  # largest payload the board sends or accepts; below 1024 the board speaks protocol version 2 only
     max_averaging: int  # averaging limit the board advertises (0: the most its ADC allows, min(65535, 2^(32-adc_bits)))
     boot_ms: float  # deaf time after power-up and after RESET: bytes sent meanwhile are lost

@@ -79,7 +79,8 @@ class SimulatedBoard:
         self.max_payload = int(config.get("max_payload", MAX_PAYLOAD))
         self.streams = StreamEngine(self, self.clock)
         self.cal_store = CalibrationStore(self.nvm, max_payload=self.max_payload,
-                                          power_cut_at_byte=config["power_cut_at_byte"])
+                                          power_cut_at_byte=config["power_cut_at_byte"],
+                                          capacity=int(config.get("cal_capacity", storage.RECORD_CAPACITY)))
         self.versions = (1, 2) if self.max_payload >= MAX_PAYLOAD else (2,)  # v1 requires 1024 (§2.4)
         self.has_temperature = bool(config.get("temperature_sensor", True))
         self.has_storage = bool(config.get("calibration_storage", True))
@@ -305,7 +306,7 @@ class SimulatedBoard:
             _f32(p.adc_full_scale_v), _f32(self.config["preamp_gain"]), _f32(p.supply_v),
             _f32(p.dac_full_scale_ma), _f32(k[0]), _f32(k[1]), _f32(k[2]), _f32(p.flip_current_a),
             p.conversion_time_us, p.flip_settle_us, self.max_payload, self.max_averaging,
-            storage.RECORD_CAPACITY if self.has_storage else 0)
+            self.cal_store.capacity if self.has_storage else 0)
 
     def _on_identify(self, req: m.Identify) -> tuple[m.Message, float]:
         reply = self.identify_reply()

@@ -19,7 +19,6 @@ import numpy as np
 
 from firmware_protocol import messages as m
 from firmware_protocol import registers as r
-from firmware_protocol import storage
 from firmware_protocol.registers import Control, Reg, Status
 
 from .config import MockConfigError, parse_mock_url
@@ -445,7 +444,7 @@ class I2CRegisterFile:
     def _read_cal_data(self) -> bytes:
         if not self.board.has_storage:
             raise Nack("no calibration storage on this board")
-        record = storage.active_record(self.board.nvm.read(0, storage.STORAGE_SIZE))
+        record = self.board.cal_store.active()
         if record is None:
             return b""
         return record.data[self.cal_pointer:self.cal_pointer + r.CAL_CHUNK]
