@@ -5,8 +5,10 @@ the text, §9.2). Over serial the requests go out as raw frames with the sequenc
 versions the transcript names; over I2C they go through the register map (§7) as the host's
 RegisterTransport sends them, and the register-level steps poke registers directly. A check
 passes when every reply matches, "*" matching anything, "$name" standing for the board's own
-IDENTIFY figures. Read-only unless ``destructive``: calibration writes and RESET only then, and the
-board's calibration is put back afterwards.
+IDENTIFY figures, {"of": V, "within": T} any number within T of V. Read-only unless ``destructive``:
+calibration writes and RESET only then, and the board's calibration is put back afterwards. With
+``sensor_model`` (a board running §9.3's conformance sensor model) reading values are checked too:
+``expect_model`` overrides the wildcards of a reply, ``model_sample`` every stream sample.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import json
 import random
 import re
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -92,21 +95,30 @@ def resolve(value: Any, variables: dict[str, int]) -> Any:
     return value
 
 
+def _within(expected: Any, actual: Any) -> bool | None:
+    """{"of": V, "within": T} against a number: True or False; None when ``expected`` is not that form."""
+    if not (isinstance(expected, dict) and set(expected) == {"of", "within"}):
+        return None
+    if isinstance(actual, bool) or not isinstance(actual, (int, float)):
+        return False
+    return abs(actual - expected["of"]) <= expected["within"]
+
+
 def compare(expected: Any, actual: Any, where: str = "") -> None:
     """Raise Mismatch naming the first field that differs; "*" matches anything."""
     if isinstance(expected, str) and expected == WILDCARD:
         return
+    close = _within(expected, actual)
+    if close is not None:
+        if close:
+            return
+        raise Mismatch(f"{where or 'reply'} = {actual!r}, expected {expected['of']} ± {expected['within']} "
+                       f"(the sensor model, §9.3)")
     if isinstance(expected, dict) and isinstance(actual, dict):
-        if set(expected) != set(actual):
-            raise Mismatch(f"{where or 'reply'} has fields {sorted(actual)}, expected {sorted(expected)}")
-        for key, value in expected.items():
-            compare(value, actual[key], f"{where}.{key}" if where else key)
+        _compare_fields(expected, actual, where)
         return
     if isinstance(expected, list) and isinstance(actual, list):
-        if len(expected) != len(actual):
-            raise Mismatch(f"{where}: {len(actual)} items, expected {len(expected)}")
-        for i, (e, a) in enumerate(zip(expected, actual)):
-            compare(e, a, f"{where}[{i}]")
+        _compare_items(expected, actual, where)
         return
     if isinstance(expected, float) or isinstance(actual, float):
         if float(expected) == float(actual):
@@ -114,6 +126,20 @@ def compare(expected: Any, actual: Any, where: str = "") -> None:
     elif expected == actual:
         return
     raise Mismatch(f"{where or 'reply'} = {actual!r}, expected {expected!r}")
+
+
+def _compare_fields(expected: dict[str, Any], actual: dict[str, Any], where: str) -> None:
+    if set(expected) != set(actual):
+        raise Mismatch(f"{where or 'reply'} has fields {sorted(actual)}, expected {sorted(expected)}")
+    for key, value in expected.items():
+        compare(value, actual[key], f"{where}.{key}" if where else key)
+
+
+def _compare_items(expected: list[Any], actual: list[Any], where: str) -> None:
+    if len(expected) != len(actual):
+        raise Mismatch(f"{where}: {len(actual)} items, expected {len(expected)}")
+    for i, (e, a) in enumerate(zip(expected, actual)):
+        compare(e, a, f"{where}[{i}]")
 
 
 def _describe(message: dict[str, Any] | None) -> str:
@@ -285,11 +311,14 @@ class I2CWire:
 
 # --- one transcript ------------------------------------------------------------------------------
 
-def _needs_met(needs: list[str], board: CompassBoard) -> str | None:
+def _needs_met(needs: list[str], board: CompassBoard, sensor_model: bool = False) -> str | None:
     """None when the board has what the transcript needs, else why not."""
     info = board.info
     mask = sum(a.bit for a in info.axes)
+    if "sensor_model" in needs and not sensor_model:
+        return "needs a board running the conformance sensor model (§9.3): --sensor-model"
     have = {
+        "sensor_model": sensor_model,
         "temperature_sensor": info.temperature, "no_temperature_sensor": not info.temperature,
         "accelerometer": info.accelerometer, "no_accelerometer": not info.accelerometer,
         "calibration_storage": info.calibration_storage, "no_calibration_storage": not info.calibration_storage,
@@ -304,9 +333,10 @@ def _needs_met(needs: list[str], board: CompassBoard) -> str | None:
 class Replay:
     """Runs transcripts on one board over one wire."""
 
-    def __init__(self, board: CompassBoard, wire: SerialWire | I2CWire) -> None:
+    def __init__(self, board: CompassBoard, wire: SerialWire | I2CWire, *, sensor_model: bool = False) -> None:
         self.board = board
         self.wire = wire
+        self.sensor_model = sensor_model  # the board runs §9.3's model: reading values are checked too
         self.link = wire.link_name
         self.variables = board_variables(board, self.link, wire.version)
         self.version_range: int | None = None
@@ -318,6 +348,8 @@ class Replay:
         expect = resolve(step["expect"], self.variables)
         if self.link == "i2c" and isinstance(expect, dict) and "expect_i2c" in step:
             expect = {**expect, **resolve(step["expect_i2c"], self.variables)}
+        if self.sensor_model and isinstance(expect, dict) and "expect_model" in step:
+            expect = {**expect, **resolve(step["expect_model"], self.variables)}
         reply, flags, version = self._send(send, step)
         self._check_version_range(expect, reply, version)
         if expect is None:
@@ -400,6 +432,9 @@ class Replay:
                 raise Mismatch(f"frame {i}: {len(data.data)} bytes for {data.sample_count} samples, "
                                f"dropped {data.dropped_total}")
             expected_counter += data.sample_count
+        if self.sensor_model and "model_sample" in spec:
+            _check_model_samples(frames, spec)
+            return f"{total} samples in {len(frames)} frames, counters and seq consecutive from 0, values as §9.3"
         return f"{total} samples in {len(frames)} frames, counters and seq consecutive from 0"
 
     def _register_step(self, step: dict[str, Any]) -> str:
@@ -491,6 +526,20 @@ class Replay:
         return CheckResult(name, section, "PASS", f"{len(transcript['steps'])} steps; last: {seen}")
 
 
+def _check_model_samples(frames: list[tuple[int, m.StreamData]], spec: dict[str, Any]) -> None:
+    """Every sample's level sums and temperature (§4.9's layout) against the model's values."""
+    size = spec["sample_size"]
+    layout = struct.Struct("<" + "i" * ((size - 2) // 4) + "h")
+    wanted = spec["model_sample"]
+    for i, (_, data) in enumerate(frames):
+        for k in range(data.sample_count):
+            values = list(layout.unpack_from(data.data, k * size))
+            try:
+                compare(wanted, values, "sample")
+            except Mismatch as exc:
+                raise Mismatch(f"frame {i}, sample {data.first_counter + k}: {exc}") from None
+
+
 def _register_size(reg: int) -> int:
     from firmware_protocol import registers as r
     try:
@@ -505,10 +554,15 @@ def wire_for(board: CompassBoard) -> SerialWire | I2CWire:
 
 
 def run_conformance(board: CompassBoard, *, destructive: bool = False, transcripts: list[dict] | None = None,
-                    progress: Callable[[CheckResult], None] | None = None) -> list[CheckResult]:
-    """Every transcript for this board's link: PASS, FAIL or SKIPPED (with why), in order."""
+                    progress: Callable[[CheckResult], None] | None = None,
+                    sensor_model: bool = False) -> list[CheckResult]:
+    """Every transcript for this board's link: PASS, FAIL or SKIPPED (with why), in order.
+
+    ``sensor_model``: the board runs PROTOCOL.md §9.3's conformance sensor model (the simulator's
+    ``profile=conformance``, the C firmware's host builds), so reading values are checked as well.
+    """
     wire = wire_for(board)
-    replay = Replay(board, wire)
+    replay = Replay(board, wire, sensor_model=sensor_model)
     saved = _save_calibration(board) if destructive else None
     results: list[CheckResult] = []
     try:
@@ -528,7 +582,7 @@ def _one(replay: Replay, transcript: dict[str, Any], destructive: bool) -> Check
         return CheckResult(name, section, "SKIPPED", f"{' and '.join(transcript['links'])} only")
     if transcript.get("destructive") and not destructive:
         return CheckResult(name, section, "SKIPPED", "changes the board (calibration or reset): --destructive")
-    why = _needs_met(transcript.get("needs", []), replay.board)
+    why = _needs_met(transcript.get("needs", []), replay.board, replay.sensor_model)
     if why:
         return CheckResult(name, section, "SKIPPED", why)
     try:

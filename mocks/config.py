@@ -19,7 +19,7 @@ from typing import Any, cast
 from .config_types import MockConfig
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
-BUILTIN_PROFILES = ("ideal", "typical", "worst")
+BUILTIN_PROFILES = ("ideal", "typical", "worst", "conformance")
 
 
 class MockConfigError(ValueError):

@@ -18,7 +18,8 @@ def cmd_conformance(args: argparse.Namespace) -> int:
             if not args.json and sys.stderr.isatty():
                 print(f"  {result.result:7s} {result.check}", file=sys.stderr)
 
-        results = run_conformance(board, destructive=args.destructive, progress=note)
+        results = run_conformance(board, destructive=args.destructive, progress=note,
+                                  sensor_model=args.sensor_model)
     failed = [r for r in results if r.result == "FAIL"]
     if args.json:
         for r in results:
@@ -35,4 +36,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--destructive", action="store_true",
                    help="also the checks that write and erase the calibration storage and RESET the board (the "
                         "calibration it had is written back afterwards)")
+    p.add_argument("--sensor-model", action="store_true",
+                   help="the board runs PROTOCOL.md 9.3's conformance sensor model (the simulator's "
+                        "profile=conformance, the C firmware's host builds): check reading values too")
     p.set_defaults(func=cmd_conformance)

@@ -41,6 +41,15 @@ def _concrete(message: dict) -> dict:
     return out
 
 
+def _of(value):
+    """{"of": V, "within": T} replaced by V: the message as the sensor model's board would send it."""
+    if isinstance(value, dict):
+        return value["of"] if set(value) == {"of", "within"} else {k: _of(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_of(v) for v in value]
+    return value
+
+
 def test_every_message_in_the_transcripts_is_one_the_codec_can_encode() -> None:
     transcripts = load_transcripts()
     assert len(transcripts) >= 30
@@ -50,6 +59,8 @@ def test_every_message_in_the_transcripts_is_one_the_codec_can_encode() -> None:
         names.add(t["name"])
         steps = resolve(t["steps"], SAMPLE_VARIABLES)
         parts = [s["send"] for s in steps if "send" in s and "payload" not in s] + [s.get("expect") for s in steps]
+        parts += [_of({**s["expect"], **s["expect_model"]}) for s in steps if "expect_model" in s]  # §9.3's values
+        parts = [_of(p) for p in parts]
         for message in _messages(parts):
             if message["type"] in ("ErrorReply",) and message.get("detail") == "$version_range":
                 message = {**message, "detail": 0x0201}
@@ -120,3 +131,89 @@ def test_conformance_command_exits_1_on_a_failing_board(monkeypatch, capsys) -> 
     assert main(["conformance", "--port", "mock://?profile=ideal", "--json"]) == 1
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert any(r["result"] == "FAIL" and "polarity" in r["seen"] for r in rows)
+
+
+# --- the conformance sensor model (PROTOCOL.md §9.3) ---------------------------------------------
+
+def _model_code(magnetisation: int, field_a_per_m: float, offset_mv_per_v: float) -> int:
+    """§9.3's formula, written here from the text: S = 16 (mV/V)/(kA/m), 5 V, gain 100, 62.5 uV a code."""
+    bridge_mv_per_v = magnetisation * 16.0 * field_a_per_m / 1000.0 + offset_mv_per_v
+    return round(bridge_mv_per_v / 1000.0 * 5.0 * 100.0 / (2.048 / 32768))
+
+
+def _model_values(value):
+    if isinstance(value, dict):
+        if set(value) == {"of", "within"}:
+            yield value
+        for v in value.values():
+            yield from _model_values(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from _model_values(v)
+
+
+def test_the_transcripts_model_values_follow_the_formula_of_9_3() -> None:
+    import math
+    earth_x = 48.0 * math.cos(math.radians(67.0))
+    coil = 8192 / 32768 * 10.0 * 22.0
+    codes = {_model_code(m_, earth_x + dx, 0.4) for m_ in (1, -1) for dx in (0.0, coil)}
+    codes |= {_model_code(m_, dy, -0.6) for m_ in (1, -1) for dy in (0.0, -coil)}
+    assert codes == {5601, 799, 12641, -6241, -4800, -11840, 2240}  # §9.3's table, worked by hand
+    assert _model_code(1, earth_x + 32767 / 32768 * 220.0, 0.4) > 32767  # the clipped row
+    seen = 0
+    for t in load_transcripts():
+        for value in _model_values([s.get("expect_model") for s in t["steps"]] + [s.get("expect") for s in t["steps"]] +
+                                   [s.get("stream_check", {}).get("model_sample") for s in t["steps"]]):
+            conversions = value["within"]  # ±1 code per conversion (§9.3)
+            assert value["of"] % conversions == 0 and value["of"] // conversions in codes, (t["name"], value)
+            seen += 1
+    assert seen >= 25
+
+
+@pytest.mark.parametrize("link", ["serial", "i2c"])
+def test_the_simulator_runs_the_sensor_model_and_its_readings_are_checked(link: str) -> None:
+    board, _ = open_sim("mock://?profile=conformance", link=link)
+    with board:
+        results = {r.check: r for r in run_conformance(board, destructive=True, sensor_model=True)}
+    assert not [r for r in results.values() if r.result == "FAIL"], results
+    assert results["sensor_model_conventions"].result == "PASS"
+
+
+@pytest.mark.parametrize("query, check, says", [
+    ("offset_x_mv_per_v=0.41", "flip_sets_the_polarity", "expected 799 ± 1"),  # 80 codes off
+    ("offset_x_mv_per_v=0.41", "stream_runs_and_stops", "sample 0: sample[0] = 5681, expected 5601 ± 1"),
+    ("temperature_c=25.5", "read_temperature", "expected 25000"),
+    ("temperature_c=25.5", "stream_without_flip_keeps_the_polarity", "sample[1] = 2550, expected 2500"),
+    ("heading_deg=180", "sensor_model_conventions", "expected 22404 ± 4"),  # the field reversed
+])
+def test_a_board_off_the_sensor_model_fails_its_reading_checks(query: str, check: str, says: str) -> None:
+    board, _ = open_sim(f"mock://?profile=conformance&{query}")
+    with board:
+        results = {r.check: r for r in run_conformance(board, sensor_model=True)}
+        plain = {r.check: r for r in run_conformance(board)}
+    assert results[check].result == "FAIL" and says in results[check].seen, results[check]
+    assert plain[check].result in ("PASS", "SKIPPED")  # without the model, readings are wildcards
+
+
+def test_a_coil_pushing_the_wrong_way_fails_the_conventions_check(monkeypatch) -> None:
+    """§10: a positive DAC code adds field along +axis. A board wired the other way is caught."""
+    from mocks.physics import SensorModel
+    original = SensorModel.coil_current_ma
+    monkeypatch.setattr(SensorModel, "coil_current_ma", lambda self, axis: -original(self, axis))
+    board, _ = open_sim("mock://?profile=conformance")
+    with board:
+        results = {r.check: r for r in run_conformance(board, sensor_model=True)}
+    assert results["sensor_model_conventions"].result == "FAIL"
+    assert "sums[0]" in results["sensor_model_conventions"].seen
+    assert results["flip_sets_the_polarity"].result == "PASS"  # DAC 0: nothing else moves
+
+
+def test_conformance_command_sensor_model_flag(capsys) -> None:
+    assert main(["conformance", "--port", "mock://?profile=conformance", "--sensor-model", "--json"]) == 0
+    rows = {r["check"]: r for r in map(json.loads, capsys.readouterr().out.splitlines())}
+    assert rows["sensor_model_conventions"]["result"] == "PASS"
+    assert main(["conformance", "--port", "mock://?profile=conformance", "--json"]) == 0
+    rows = {r["check"]: r for r in map(json.loads, capsys.readouterr().out.splitlines())}
+    assert rows["sensor_model_conventions"]["result"] == "SKIPPED"
+    assert "--sensor-model" in rows["sensor_model_conventions"]["seen"]
+    assert main(["conformance", "--port", "mock://?profile=typical", "--sensor-model", "--json"]) == 1

@@ -1,4 +1,12 @@
-/* A simulated KMZ52 front end behind the HAL: nominal sensitivity, offsets, coils, flips, no noise. */
+/*
+ * A simulated KMZ52 front end behind the HAL: the conformance sensor model of PROTOCOL.md 9.3, the
+ * same model as the Python simulator's profile=conformance (mocks/profiles/conformance.toml), so the
+ * conformance transcripts check reading values on both. At heading 0 (the model's): a 48 A/m field
+ * at 67 deg inclination, S = 16 (mV/V)/(kA/m), offsets +0.4 and -0.6 mV/V, 5 V supply, gain 100, a
+ * 16-bit +/-2.048 V ADC (round to nearest, clipped), coils of 22 A/m per mA on a 16-bit +/-10 mA
+ * DAC, the bridge sign following the last flip (SET at power-up), temperature 25.000 degC, no noise.
+ * Change nothing here without changing 9.3 and the profile.
+ */
 #define _DEFAULT_SOURCE
 #include <errno.h>
 #include <math.h>
@@ -74,6 +82,7 @@ void sim_hal_setup(sim_hw *hw, kmz_hal *hal, kmz_board_config *cfg, double headi
     kmz_flash_model_init(&hw->flash, hw->nvm, sizeof hw->nvm);
     kmz_flash_model_nvm(&hw->flash, &h.nvm, SIM_PAGE, 4, SIM_PAGE, 2u * SIM_PAGE);
     hw->master = -1;
+    for (int i = 0; i < 3; i++) hw->magnetisation[i] = 1; /* as after SET (9.3), until the first flip */
     hw->field[0] = horizontal * cos(heading);
     hw->field[1] = -horizontal * sin(heading);
     hw->field[2] = 48.0 * sin(67.0 * M_PI / 180.0);

@@ -101,23 +101,25 @@ def test_conformance_transcripts_pass_on_the_c_firmware_over_serial() -> None:
     with c_board() as port:
         board = open_port(port)
         with board:
-            results = run_conformance(board, destructive=True)
+            results = run_conformance(board, destructive=True, sensor_model=True)  # the host HAL is §9.3's model
     failed = [r for r in results if r.result == "FAIL"]
     assert not failed, failed
     assert sum(r.result == "PASS" for r in results) >= 25
+    assert {r.check: r.result for r in results}["sensor_model_conventions"] == "PASS"
 
 
 def test_conformance_command_passes_on_the_c_register_file_over_i2c_tcp(capsys) -> None:
     """The user's path: run the C firmware's I2C host build, point `compass-bench conformance` at the port it prints."""
     with c_board(program="kmz_i2c_bridge") as port:
         assert port.startswith("i2c-tcp://127.0.0.1:")
-        assert main(["conformance", "--port", port, "--destructive", "--json"]) == 0
+        assert main(["conformance", "--port", port, "--destructive", "--sensor-model", "--json"]) == 0
         rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert not [r for r in rows if r["result"] == "FAIL"], rows
     passed = {r["check"] for r in rows if r["result"] == "PASS"}
     assert len(passed) >= 15
     # the I2C-only register checks and the destructive storage and reset checks ran, not skipped
-    assert {"i2c_registers", "calibration_storage", "reset", "stream_runs_and_stops"} <= passed
+    assert {"i2c_registers", "calibration_storage", "reset", "stream_runs_and_stops",
+            "sensor_model_conventions"} <= passed  # reading values checked: the host HAL is §9.3's model
 
 
 def test_info_read_heading_and_stream_over_i2c_tcp_against_the_c_firmware(capsys) -> None:
