@@ -197,9 +197,15 @@ def test_a_board_off_the_sensor_model_fails_its_reading_checks(query: str, check
 
 def test_a_coil_pushing_the_wrong_way_fails_the_conventions_check(monkeypatch) -> None:
     """§10: a positive DAC code adds field along +axis. A board wired the other way is caught."""
-    from mocks.physics import SensorModel
-    original = SensorModel.coil_current_ma
-    monkeypatch.setattr(SensorModel, "coil_current_ma", lambda self, axis: -original(self, axis))
+    from mocks.firmware import SimulatedBoard
+    original = SimulatedBoard._on_set_compensation
+
+    def wired_the_other_way(self, req):  # the reply echoes the code; the coil's current flows reversed
+        reply = original(self, req)
+        self.sensor.dac_codes[req.axis] = -req.dac_code
+        return reply
+
+    monkeypatch.setattr(SimulatedBoard, "_on_set_compensation", wired_the_other_way)
     board, _ = open_sim("mock://?profile=conformance")
     with board:
         results = {r.check: r for r in run_conformance(board, sensor_model=True)}
