@@ -20,7 +20,8 @@ from firmware_protocol.clock import Clock, SystemClock
 from .line import SerialLine
 
 STREAM_FLUSH_S = 0.02  # a partly filled stream frame goes out after this long
-MAX_CATCH_UP_S = 1.0  # the stream simulation never works off more than this much of the past at once
+MAX_CATCH_UP_S = 0.1  # the most of the past the stream simulation works off at once: a backlog that fits
+# the transmit buffer even at the fastest stream, so the catching up itself never fills it
 
 
 @dataclass
@@ -96,22 +97,23 @@ class StreamEngine:
             times.append(max(s.pending_since + STREAM_FLUSH_S, self.host.line.free_at))
         return times
 
-    def _skip_what_real_time_lost(self, s: Stream, now: float) -> None:
-        behind = now - s.next_time
-        if behind > MAX_CATCH_UP_S and isinstance(self.clock, SystemClock):
-            # the simulation fell behind real time (the host machine, not the physics): the samples it
-            # cannot take in time are lost as a real board's would be, and counted as dropped
-            missed = int(behind // s.period_s) - int(MAX_CATCH_UP_S // s.period_s)
-            s.counter += missed
-            s.dropped += missed
-            s.next_time += missed * s.period_s
+    def _slip_what_real_time_lost(self, s: Stream, now: float) -> None:
+        """The machine running the simulation fell behind real time (its CPU, not the board's physics).
+
+        A real board's firmware keeps its own time; this one's runs only while the machine runs it, so the
+        board's time stood still meanwhile: the schedule slips, no sample is skipped and none is counted
+        as dropped (the board's own drops are a full transmit buffer or FIFO). The backlog worked off at
+        once stays within MAX_CATCH_UP_S, so the simulation stays responsive.
+        """
+        if now - s.next_time > MAX_CATCH_UP_S and isinstance(self.clock, SystemClock):
+            s.next_time = now - MAX_CATCH_UP_S
 
     def service(self, now: float) -> None:
         """Take every sample due by ``now``."""
         s = self.current
         if s is None:
             return
-        self._skip_what_real_time_lost(s, now)
+        self._slip_what_real_time_lost(s, now)
         per_frame = m.stream_samples_per_frame(s.axes_mask, s.flags, self.host.max_payload)
         frame_wire = self.host.max_payload + 16  # upper bound of one full frame on the wire
         while s.next_time <= now:

@@ -43,9 +43,7 @@ def test_minimal_board_works_with_every_command(tmp_path, capsys) -> None:
     code, out, err = _run(capsys, "heading", "--port", port, "--count", "2", "--json", "--raw")
     assert code == 0, err
     assert len(out.splitlines()) == 2
-    # 200 samples/s: the in-process simulator runs on the wall clock, and at its 2000/s default a machine
-    # short of CPU makes the simulated board itself fall behind and drop samples (it counts them honestly)
-    code, out, err = _run(capsys, "stream", "--port", port, "--seconds", "1", "--period-us", "5000", "--json")
+    code, out, err = _run(capsys, "stream", "--port", port, "--seconds", "1", "--json")
     assert code == 0, err
     stream = json.loads(out)
     assert stream["samples_lost"] == 0 and stream["samples_received"] == stream["board_sent"] > 100
