@@ -144,3 +144,35 @@ def test_station_serve_elsewhere_prints_a_generated_token_and_checks_it(tmp_path
     assert proc.returncode == 130, err
     runs = ResultsStore(db).runs()
     assert [(r["board_serial"], r["verdict"]) for r in runs] == [("CB-9", "ABORTED")]
+
+
+def test_the_lissajous_fills_in_reading_by_reading(tmp_path) -> None:
+    """A manual fixture turned as the page asks (the operator sets the simulator process's heading, then presses
+    Turned): at the k-th turn of the capture the page holds k readings, and the board passes."""
+    from bench.cli.station_cmds import Fixture
+    from tests.bench.cli.test_cli import _control, mock_process
+    with mock_process("--tcp", "127.0.0.1:0", "mock://?profile=typical&seed=4") as (port, control), \
+            serve_station(tmp_path, (Fixture("1", port, "manual"),)) as station:
+        control = control.split(" ", 1)[1]
+        fixture = station.url + "api/fixtures/1/"
+        assert _post(fixture + "start", {"client": "c", "serial": "SIM-00000004", "operator": "ana"})[0] == 200
+        seen: list[tuple[str, int]] = []
+        for _ in range(20_000):
+            fx = json.loads(_get(station.url + "api/state")[1])["fixtures"][0]
+            if fx["state"] != "running":
+                break
+            if fx["prompt"]:
+                seen.append((fx["step"], len(fx["raw"])))
+                angle = float(fx["prompt"].split("turn the fixture to ")[1].split(" deg")[0])
+                assert _control(control, f"set heading_deg {angle}") == "ok"
+                assert _post(fixture + "turned", {"client": "c"})[0] == 200
+                for _ in range(2000):  # until the page has taken the turn
+                    if json.loads(_get(station.url + "api/state")[1])["fixtures"][0]["prompt"] != fx["prompt"]:
+                        break
+                    time.sleep(0.01)
+            time.sleep(0.01)
+        assert [n for step, n in seen if step == "capture"] == list(range(36)), seen
+        runs = station.store.runs()
+        assert fx["verdict"] in ("PASS", "MARGINAL"), (fx["failed"], fx["error"])
+        assert [(r["verdict"], r["board_serial"]) for r in runs] == [(fx["verdict"], "SIM-00000004")]
+        assert len(fx["raw"]) == 36
