@@ -71,11 +71,13 @@ def _station(context, tmp: Path, out: Path) -> tuple[Path, Path]:
     return board, summary_path
 
 
-def _report(context, path: Path, png: Path) -> None:
+def _report(context, path: Path, png: Path, max_height: int = 2000) -> None:
+    """The report's first ``max_height`` pixels (the station summary's charts go on for pages)."""
     page = context.new_page()
     page.goto(path.as_uri())
     page.wait_for_timeout(300)
-    page.screenshot(path=str(png), full_page=True)
+    height = min(int(page.evaluate("document.documentElement.scrollHeight")), max_height)
+    page.screenshot(path=str(png), full_page=True, clip={"x": 0, "y": 0, "width": 1400, "height": height})
     page.close()
 
 
@@ -123,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
                                                            headless=True, args=CHROMIUM_ARGS,
                                                            viewport={"width": 1400, "height": 900})
             board, summary = _station(context, tmp, out)
-            _report(context, board, out / "board-report.png")
-            _report(context, summary, out / "station-summary.png")
+            _report(context, board, out / "board-report.png", 1900)
+            _report(context, summary, out / "station-summary.png", 2600)
             _live_capture(context, out, "live-capture", "mock://?profile=typical&axes=xyz&accelerometer=true&seed=2",
                           240, 90.0)
             _live_capture(context, out, "live-capture-level", "mock://?profile=typical&seed=3", 200, 0.0)
