@@ -179,6 +179,8 @@ KEYS: tuple[KeySpec, ...] = (
             lambda v: 0 <= v <= 60_000, "0..60000", link="serial"),
     KeySpec("reset_every", int, 0, "the board resets itself after every N commands (0: never)", lambda v: v >= 0,
             "0 or more"),
+    KeySpec("hang_after", int, 0, "the firmware hangs at its Nth command (once): no answer, ever, until the "
+            "board is power-cycled (0: never)", lambda v: v >= 0, "0 or more"),
     KeySpec("upset_flip_after", int, 0, "a disturbing field flips the x sensor unprompted at the Nth reading "
             "(0: never)", lambda v: v >= 0, "0 or more"),
     KeySpec("unplug_after", int, 0, "the port goes away after N commands (0: never)", lambda v: v >= 0, "0 or more"),

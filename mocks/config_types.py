@@ -79,6 +79,7 @@ class MockConfig(TypedDict):
     byte_corrupt_rate: float  # probability that a byte on the serial line has a bit flipped
     stall_ms: float  # every reply is delayed by this long (a slow or busy board)
     reset_every: int  # the board resets itself after every N commands (0: never)
+    hang_after: int  # the firmware hangs at its Nth command (once): no answer, ever, until the board is power-cycled (0
     upset_flip_after: int  # a disturbing field flips the x sensor unprompted at the Nth reading (0: never)
     unplug_after: int  # the port goes away after N commands (0: never)
     replug_after: float  # seconds after an unplug at which the port comes back (0: never)

@@ -17,6 +17,7 @@ from .firmware import SimulatedBoard
 FIELD_LIMIT_A_PER_M = 1e5  # far past the KMZ52's range (it saturates at a few kA/m): the ADC clips long before
 
 HELP = ("commands: ping | get KEY | set KEY VALUE | field X Y Z | field none | describe | truth | stats | "
+        "power off|on|cycle|state | "
         "grbl power-cycle | grbl latency MS | grbl hold | grbl resume | grbl door open|close | grbl state | help; "
         f"keys: {', '.join(RUNTIME_KEYS + ('sensitivity_scale',))}")
 
@@ -111,6 +112,21 @@ def _grbl(board: SimulatedBoard, args: list[str]) -> str:
         return "error no simulated GRBL here: start the simulator with mock --pty --grbl"
     from .grbl import control as grbl_control
     return str(grbl_control(board.grbl, args))
+
+
+@command("power")
+def _power(board: SimulatedBoard, args: list[str]) -> str:
+    """The board's supply, as a power switch in the fixture would switch it (a hung board needs off, then on)."""
+    if len(args) != 1 or args[0] not in ("off", "on", "cycle", "state"):
+        return _usage("power off|on|cycle|state")
+    if args[0] == "off":
+        board.power_off()
+    elif args[0] == "on":
+        board.power_on()
+    elif args[0] == "cycle":
+        board.power_off()
+        board.power_on()
+    return "ok " + _json({"powered": board.powered, "hung": board.hung, "boot_counter": board.boot_counter})
 
 
 @command("describe")

@@ -13,7 +13,7 @@ from .config_types import MockConfig
 
 class FaultPlan:
     """What goes wrong on this board's line and supply, and how often (keys byte_drop_rate, byte_corrupt_rate,
-    stall_ms, reset_every)."""
+    stall_ms, reset_every, hang_after)."""
 
     def __init__(self, config: MockConfig) -> None:
         self.rng = np.random.default_rng([config["seed"], 0xFA17])
@@ -21,6 +21,7 @@ class FaultPlan:
         self.byte_corrupt_rate = float(config["byte_corrupt_rate"])
         self.stall_s = float(config["stall_ms"]) / 1000.0
         self.reset_every = int(config["reset_every"])
+        self.hang_after = int(config["hang_after"])
         self.bytes_damaged = 0
 
     def damage(self, data: bytes) -> bytes:
@@ -42,3 +43,7 @@ class FaultPlan:
     def brown_out_after(self, commands: int) -> bool:
         """True when the board browns out right after its ``commands``-th command (reset_every)."""
         return bool(self.reset_every) and commands % self.reset_every == 0
+
+    def hangs_at(self, commands: int) -> bool:
+        """True when the firmware hangs at its ``commands``-th command instead of answering it (hang_after)."""
+        return bool(self.hang_after) and commands == self.hang_after

@@ -73,6 +73,7 @@ class SimulatedBoard:
         self.turntable_motion_s: Callable[[], float] = lambda: 0.0
         self.grbl: Any = None  # the simulated GRBL turning this board (mock --pty --grbl), for control commands
         self.powered = True
+        self.hung = False  # the firmware stopped (hang_after): powered, silent, until power-cycled
         self.faults = FaultPlan(config)  # lost and damaged bytes, stalls, brown-outs: a random stream of their own
         self.commands = 0
         self.work_s_total = 0.0  # time the board spent working: the physics' share of a host's run
@@ -144,8 +145,21 @@ class SimulatedBoard:
     def power_cycle(self) -> None:
         """Switch the board off and on: volatile state is gone, the NVM keeps what was programmed."""
         self.powered = True
+        self.hung = False
         self.line.clear()
         self._power_up()
+
+    def power_off(self) -> None:
+        """Cut the supply (a power switch): the board hears and says nothing until :meth:`power_on`."""
+        self.powered = False
+        self.streams.current = None
+        self.line.clear()
+
+    def power_on(self) -> None:
+        """Restore the supply: an unpowered board boots (boot counter + 1); a powered one is left as it is,
+        hung or not (only a cycle through off clears a hang)."""
+        if not self.powered:
+            self.power_cycle()
 
     def receive(self, data: bytes) -> None:
         """Bytes from the host; answers are queued for :meth:`read_output`."""
@@ -266,7 +280,13 @@ class SimulatedBoard:
         """
         if not self.powered:
             raise PowerCut("the board has no power")
+        if self.hung:
+            raise PowerCut("the firmware hangs")  # no answer, as a board without power
         self.commands += 1
+        if self.faults.hangs_at(self.commands) and self.boot_counter_at_start():
+            self.hung = True  # once per simulation: after the power cycle that clears it, the board works
+            self.streams.current = None
+            raise PowerCut("the firmware hangs")
         if self.faults.brown_out_after(self.commands):
             self._reset_pending = True  # a brown-out right after this command: its reply still goes out
         handler = self._handlers[m.MessageType(request.TYPE)]

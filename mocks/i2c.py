@@ -113,8 +113,8 @@ class I2CRegisterFile:
 
     def write(self, wire: bytes) -> None:
         """A write message: register, data, CRC-16, PEC. Raises Nack for what a target would NACK."""
-        if not self.board.powered:
-            raise Nack("no power")
+        if not self.board.powered or self.board.hung:
+            raise Nack("no power" if not self.board.powered else "the firmware hangs")
         self.board.service()
         try:
             reg, data = r.decode_write(self.address, wire)
@@ -128,8 +128,8 @@ class I2CRegisterFile:
 
     def read(self, reg: int) -> bytes:
         """The bytes the target clocks out after the pointer ``reg``: data, CRC-16, PEC."""
-        if not self.board.powered:
-            raise Nack("no power")
+        if not self.board.powered or self.board.hung:
+            raise Nack("no power" if not self.board.powered else "the firmware hangs")
         self.board.service()
         register, handler = self._handler(reg, "read")
         data = handler()
