@@ -5,18 +5,59 @@ It only moves bytes. Framing, sequence numbers and retries live in drivers.trans
 
 from __future__ import annotations
 
+import os
+import stat
 from typing import Any
 
 import serial
 import serial.rfc2217
 
-from .errors import LinkError, PortNotFoundError, PortSpecError
+from . import portlock
+from .errors import CompassError, LinkError, PortNotFoundError, PortSpecError
 
 DEFAULT_BAUD = 115200
 READ_CHUNK = 1 << 16  # the most one read returns; far more than a stream frame
 
 
 _TAIL_BYTES = 256
+
+
+def lockable_device(port: serial.SerialBase) -> str | None:
+    """The device path behind a not yet opened pyserial port, when it is a local character device, else None."""
+    path = port.port
+    if os.name != "posix" or not isinstance(port, serial.Serial) or not isinstance(path, str):
+        return None
+    try:
+        return path if stat.S_ISCHR(os.stat(path).st_mode) else None
+    except OSError:
+        return None  # opening it will say what is wrong
+
+
+def _open_error(port: str, exc: BaseException, device: str | None) -> CompassError:
+    """The one-line error for a port that would not open."""
+    if isinstance(exc, CompassError):
+        return exc  # the lock's refusal, already worded
+    if isinstance(exc, ValueError):  # pyserial: unknown URL scheme or bad setting
+        return PortSpecError(f"cannot open: {exc}", port=port)
+    text = str(exc)
+    if isinstance(exc, serial.SerialException):
+        if "No such file" in text or "could not open port" in text and "Errno 2" in text:
+            return PortNotFoundError("no such device (is the board plugged in? 'compass-bench ports' lists the "
+                                     "serial ports found)", port=port)
+        if "no ports found matching regexp" in text:
+            return PortNotFoundError("no serial port matches (by device, description or USB identity "
+                                     "'USB VID:PID=... SER=... LOCATION=...'; 'compass-bench ports' lists them)",
+                                     port=port)
+        if "Permission denied" in text or "Errno 13" in text:
+            return LinkError("permission denied (add yourself to the 'dialout' group, or check the "
+                             "device's owner)", port=port)
+        if "exclusively lock" in text:
+            pid = portlock.flock_holder(device) if device else None
+            name = portlock.process_name(pid) if pid else ""
+            holder = f" (PID {pid}{', ' + name if name else ''})" if pid else ""
+            return portlock.PortInUseError(f"in use by another program{holder}: it holds an exclusive lock on the "
+                                           f"device", port=port, holder_pid=pid)
+    return LinkError(f"cannot open: {text}", port=port)
 
 
 def _last_text_line(data: bytes) -> str:
@@ -46,34 +87,42 @@ def set_read_timeout(port: Any, timeout_s: float | None) -> None:
 
 
 class SerialLink:
-    """Bytes to and from a board on a serial port or any pyserial URL; nothing else."""
+    """Bytes to and from a board on a serial port or any pyserial URL; nothing else.
+
+    A device (a path, or the one a ``hwgrep://`` URL finds) is locked while open (drivers.portlock): a
+    second process is refused with the holder's PID.
+    """
 
     def __init__(self, port: str, *, baudrate: int = DEFAULT_BAUD, serial_instance: serial.SerialBase | None = None,
                  **serial_kwargs: Any) -> None:
         self.port = port
         self._tail = b""  # the last bytes received, to name what a far end said before it hung up
+        self._lock_key: str | None = None
         if serial_instance is not None:
             self.serial = serial_instance
             return
         if not port.lower().startswith("rfc2217://"):  # pyserial's RFC 2217 client refuses a write timeout
             serial_kwargs.setdefault("write_timeout", 2.0)
+        device: str | None = None
         try:
-            self.serial = serial.serial_for_url(port, baudrate=baudrate, timeout=0, **serial_kwargs)
-        except ValueError as exc:
-            # pyserial: unknown URL scheme or bad setting
-            raise PortSpecError(f"cannot open: {exc}", port=port) from None
-        except serial.SerialException as exc:
-            text = str(exc)
-            if "No such file" in text or "could not open port" in text and "Errno 2" in text:
-                raise PortNotFoundError("no such device (is the board plugged in? "
-                                        "'compass-bench info' without --port lists the ports found)",
-                                        port=port) from None
-            if "Permission denied" in text or "Errno 13" in text:
-                raise LinkError("permission denied (add yourself to the 'dialout' group, or check the "
-                                "device's owner)", port=port) from None
-            raise LinkError(f"cannot open: {text}", port=port) from None
-        except OSError as exc:
-            raise LinkError(f"cannot open: {exc}", port=port) from None
+            self.serial = serial.serial_for_url(port, baudrate=baudrate, timeout=0, do_not_open=True, **serial_kwargs)
+            device = lockable_device(self.serial)
+            if device is not None:
+                first = not portlock.holds(device)
+                self._lock_key = portlock.acquire(device)
+                if first:  # this process's first hold: flock the device too (a second open here would not get it)
+                    self.serial.exclusive = True
+            self.serial.open()
+        except BaseException as exc:
+            self._release()
+            if isinstance(exc, (ValueError, serial.SerialException, OSError)):
+                raise _open_error(port, exc, device) from None
+            raise
+
+    def _release(self) -> None:
+        if self._lock_key is not None:
+            portlock.release(self._lock_key)
+            self._lock_key = None
 
     @property
     def endpoint(self) -> serial.SerialBase:
@@ -140,8 +189,10 @@ class SerialLink:
             raise LinkError(f"cannot flush input: {exc}", port=self.port) from None
 
     def close(self) -> None:
-        """Close the port."""
+        """Close the port and give up its lock."""
         try:
             self.serial.close()
         except (serial.SerialException, OSError):
             pass
+        finally:
+            self._release()

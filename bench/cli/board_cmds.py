@@ -37,6 +37,24 @@ def cmd_info(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+PORT_COLUMNS = (("DEVICE", "device"), ("VID:PID", "vid_pid"), ("SERIAL", "serial_number"),
+                ("MANUFACTURER", "manufacturer"), ("PRODUCT", "product"), ("LOCATION", "location"),
+                ("FIND IT AGAIN WITH", "hwgrep"))
+
+
+def cmd_ports(args: argparse.Namespace) -> int:
+    """The serial ports here with their USB identity, and a hwgrep:// port string for each USB one."""
+    from drivers.ports import list_serial_ports
+    ports = [p.as_dict() for p in list_serial_ports()]
+    rows = [[str(p[key] or "-") for _, key in PORT_COLUMNS] for p in ports]
+    widths = [max([len(title)] + [len(r[i]) for r in rows]) for i, (title, _) in enumerate(PORT_COLUMNS)]
+    table = [[title for title, _ in PORT_COLUMNS]] + rows
+    human = "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in table) if rows else \
+        "no serial ports found (a simulated board: compass-bench mock --pty, or --port mock://)"
+    emit(args, human, {"ports": ports})
+    return EXIT_OK
+
+
 def _axis_name(axis: Axis) -> str:
     return axis.name.lower()
 
@@ -336,6 +354,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     """Add this module's commands to the parser."""
     p = sub.add_parser("info", parents=[common], help="identify the board")
     p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("ports", parents=[common], help="list serial ports with their USB identity (VID:PID, serial "
+                       "number), to match a board with --port hwgrep://SER=...")
+    p.set_defaults(func=cmd_ports)
 
     p = sub.add_parser("read", parents=[common], help="read raw levels, offset cancelled by flipping")
     p.add_argument("--averaging", type=int, default=None,
