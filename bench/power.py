@@ -162,15 +162,25 @@ register_scheme("mock", _mock_switch)
 register_scheme("mock-control", _control_switch)
 
 
+def _factory(spec: str) -> tuple[SchemeFactory, str]:
+    scheme, _, rest = spec.partition(":")
+    factory = SCHEMES.get(scheme)
+    if factory is None:
+        known = ", ".join(f"{s}" if s == "mock" else f"{s}:..." for s in sorted(SCHEMES))
+        raise PowerSpecError(f"--power {spec!r}: unknown power switch; expected one of {known}")
+    return factory, rest
+
+
+def check_spec(spec: str) -> None:
+    """Raise PowerSpecError unless ``spec`` names a known kind of switch (nothing is opened or switched)."""
+    _factory(spec)
+
+
 def open_power_switch(spec: str, board: CompassBoard | None = None, clock: Clock | None = None) -> PowerSwitch:
     """The power switch ``spec`` names, for the board in that fixture.
 
     Raises:
         PowerSpecError: an unknown scheme or a malformed spec (names what would be right).
     """
-    scheme, _, rest = spec.partition(":")
-    factory = SCHEMES.get(scheme)
-    if factory is None:
-        known = ", ".join(f"{s}" if s == "mock" else f"{s}:..." for s in sorted(SCHEMES))
-        raise PowerSpecError(f"--power {spec!r}: unknown power switch; expected one of {known}")
+    factory, rest = _factory(spec)
     return factory(rest, board, clock if clock is not None else (board.clock if board is not None else None))

@@ -13,7 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers import CompassBoard, CompassError, LinkError, StageFault
+from drivers import BoardInfo, CompassBoard, CompassError, DeviceError, LinkError, NotFittedError, StageFault
+from drivers.board import DEFAULT_RESET_WAIT_S
+from drivers.i2c_link import I2CNackError
 from firmware_protocol.calibration import CalibrationRecord
 from firmware_protocol.messages import Axis
 
@@ -24,6 +26,7 @@ from .conditioning import flip_signal
 from .fit import DEFAULT_LIMITS, FitLimits, FitRefused, FitResult, fit_reference_angle
 from .limits import Limits
 from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
+from .power import DEFAULT_OFF_S, PowerSwitch
 from .procedures import (
     MeasurementMode,
     ProcedureError,
@@ -52,6 +55,9 @@ class StationSettings:
     mounting_deg: float = 0.0
     mounting_tolerance_deg: float = 5.0
     mode: MeasurementMode | None = None  # None: feedback where the board has compensation coils
+    # one board's run, on the board's (injectable) clock: past it the run ends as ERROR at its next step
+    deadline_s: float = 900.0
+    power_off_s: float = DEFAULT_OFF_S  # a power cycle's off time, where the fixture has a power switch
 
 
 @dataclass
@@ -71,6 +77,29 @@ def _utc() -> str:
 
 class _StopAfterFailure(Exception):
     """A phase failed its limits: the run stops there (fail fast) and nothing is written."""
+
+    error = ""  # the run's error text where "limits failed, no calibration written" is not the story
+
+
+class _LostOverPowerCycle(_StopAfterFailure):
+    error = "write: the board lost the calibration over a power cycle (its storage does not keep it)"
+
+
+class StationDeadline(CompassError):
+    """The run took longer than the station's deadline (StationSettings.deadline_s, on the board's clock)."""
+
+    exit_code = 4
+
+
+MAX_POWER_RECOVERIES = 1  # a board that stops answering twice in one run is not run on
+
+
+def _may_be_silence(exc: CompassError) -> bool:
+    """A failure a silent board could have caused: not one where it answered (an error reply, a part it lacks),
+    not the stage, the deadline, or a port that went away (the station waits for it to come back)."""
+    if isinstance(exc, I2CNackError):
+        return True  # a hung or unpowered I2C target does not acknowledge
+    return not isinstance(exc, (DeviceError, NotFittedError, StageFault, StationDeadline, LinkError))
 
 
 class StageDisagrees(StageFault):
@@ -226,9 +255,13 @@ class StationRun:
     """
 
     def __init__(self, board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
-                 progress: Progress | None = None, abort: AbortSwitch | None = None) -> None:
+                 progress: Progress | None = None, abort: AbortSwitch | None = None,
+                 power: PowerSwitch | None = None) -> None:
         self.board, self.stage, self.limits, self.settings = board, stage, limits, settings
-        self.progress, self.abort = progress, abort
+        self.progress, self.abort, self.power = progress, abort, power
+        self.deadline = board.clock.monotonic() + settings.deadline_s
+        self.power_cycles = 0  # by this run: recoveries and the check after the write
+        self.recoveries = 0  # power cycles that brought back a board that had stopped answering
         self.collect = _Collector(limits)
         info = board.info
         self.outcome = BoardOutcome(RunRecord(info.serial_number, info.firmware_version, __version__,
@@ -257,6 +290,9 @@ class StationRun:
             self.progress(name, done, total, note)
         if self.abort is not None:
             self.abort.check()
+        if self.board.clock.monotonic() > self.deadline:
+            raise StationDeadline(f"the run took longer than the station's deadline of {self.settings.deadline_s:g} s",
+                                  port=self.board.port)
 
     # --- the phases, in STEPS order --------------------------------------------------------------
     def identify(self) -> None:
@@ -343,6 +379,25 @@ class StationRun:
             raise CompassError("the board holds no calibration after the write", port=self.board.port)
         self.held = CalibrationRecord.unpack(stored[1])
         self.run_record.calibration = self.held.to_json_dict()
+        if self.power is not None:
+            self._check_kept_over_power_cycle(stored)
+
+    def _check_kept_over_power_cycle(self, stored: tuple[int, bytes]) -> None:
+        """Power-cycle the board and read it back: its boot counter must have moved (it really was off) and it
+        must still hold the record, byte for byte."""
+        assert self.power is not None
+        self.step("write", 0, 1, f"power cycle through {self.power.name}")
+        boots = self.board.info.boot_counter
+        info = self._power_cycle()
+        if info.boot_counter == boots:
+            raise CompassError(f"the power switch {self.power.name} did not power-cycle the board: its boot counter "
+                               f"stayed {boots} (wrong outlet?)", port=self.board.port)
+        kept = self.board.cal_read() == stored
+        self.collect.rows.append(MeasurementRow("calibration_kept_over_power_cycle", float(kept), "", 1.0, 1.0,
+                                                Judgement.PASS if kept else Judgement.FAIL))
+        if not kept:
+            raise _LostOverPowerCycle("write")
+        self.step("write", 1, 1, f"kept over a power cycle (boot {boots} -> {info.boot_counter})")
 
     def verify(self) -> None:
         """Headings at reference angles with what the board now holds."""
@@ -365,6 +420,71 @@ class StationRun:
         run.verdict = run_verdict(r.verdict for r in self.collect.rows)
         run.failed_step = "verify" if run.verdict is Verdict.FAIL else ""
 
+    # --- recovery by power cycle -------------------------------------------------------------------
+    def _power_cycle(self) -> BoardInfo:
+        """Off, on, and the board identified again (it may take its boot time), on the board's clock: the same
+        board, or a CompassError."""
+        assert self.power is not None
+        serial = self.board.info.serial_number
+        self.power.cycle(self.settings.power_off_s)
+        self.power_cycles += 1
+        wait_until = min(self.deadline, self.board.clock.monotonic() + max(self.board.reset_wait_s,
+                                                                            DEFAULT_RESET_WAIT_S))
+        while True:
+            try:
+                info = self.board.identify()
+                break
+            except CompassError as exc:
+                if isinstance(exc, StageFault) or self.board.clock.monotonic() >= wait_until:
+                    raise CompassError(f"power-cycled through {self.power.name}, the board does not answer: {exc}",
+                                       port=self.board.port) from None
+        if info.serial_number != serial:
+            raise CompassError(f"power-cycled through {self.power.name}, a different board answers "
+                               f"({info.serial_number}, not {serial}): check the fixture's power wiring",
+                               port=self.board.port)
+        return info
+
+    def _answers(self) -> bool:
+        try:
+            self.board.ping()
+        except CompassError:
+            return False
+        return True
+
+    def _recover(self, exc: CompassError) -> bool:
+        """After a phase failed: a board that no longer answers, at a fixture with a power switch, is power-cycled
+        and identified again (True: run the phase again). False: the failure stands (no switch, the board does
+        answer, the deadline passed, or it already had its power cycle in this run)."""
+        if (self.power is None or not _may_be_silence(exc) or self.recoveries >= MAX_POWER_RECOVERIES
+                or self.board.clock.monotonic() >= self.deadline or self._answers()):
+            return False
+        self.step(self.step_now, 0, 1, f"no answer: power-cycling through {self.power.name}")
+        self.recoveries += 1
+        try:
+            self._power_cycle()
+        except CompassError as failed:
+            error = CompassError(f"{exc}; {failed}")
+            error.exit_code = exc.exit_code
+            raise error from None
+        return True
+
+    def _run_phases(self) -> None:
+        """Every phase in turn; one that fails because the board stopped answering runs again after a power
+        cycle (where the fixture has a switch), from its start, its partial figures dropped."""
+        phases = self.phases()
+        i = 0
+        while i < len(phases):
+            rows, points = len(self.collect.rows), len(self.outcome.verify)
+            try:
+                phases[i]()
+            except CompassError as exc:
+                if not self._recover(exc):
+                    raise
+                del self.collect.rows[rows:]
+                del self.outcome.verify[points:]
+                continue
+            i += 1
+
     # --- the run ----------------------------------------------------------------------------------
     def phases(self) -> tuple[Callable[[], None], ...]:
         """The phases in the order of STEPS (identify, stage, self-test, offset, capture, fit, write, verify,
@@ -377,7 +497,7 @@ class StationRun:
         run, step_now = self.run_record, self.step_now
         if isinstance(exc, _StopAfterFailure):
             run.verdict, run.failed_step = Verdict.FAIL, str(exc)
-            run.error = f"stopped after {exc}: limits failed, no calibration written"
+            run.error = exc.error or f"stopped after {exc}: limits failed, no calibration written"
             return
         run.failed_step = step_now
         if isinstance(exc, FitRefused):
@@ -396,8 +516,7 @@ class StationRun:
     def run(self, finish: Finish | None = None) -> BoardOutcome:
         """Every phase in turn; whatever happens, the run is settled, recorded through ``finish`` and returned."""
         try:
-            for phase in self.phases():
-                phase()
+            self._run_phases()
         except StageFault as exc:
             if exc.exit_code == 2:
                 raise  # asked of the stage what it cannot do (an axis it lacks): the operator's to fix, not a run
@@ -418,6 +537,9 @@ class StationRun:
         written calibration of a run that did not pass is put back), ``finish`` called, Ctrl-C held off."""
         with self.abort.deferred() if self.abort is not None else contextlib.nullcontext():
             run = self.run_record
+            if self.power is not None:  # how often the board had to be brought back: a figure of the run
+                self.collect.rows.append(MeasurementRow("power_recoveries", float(self.recoveries), "", None, None,
+                                                        Judgement.PASS))
             run.measurements = self.collect.rows
             run.failed_limits = self.collect.failed
             run.verify = list(self.outcome.verify)
@@ -434,7 +556,7 @@ _AXIS_NAMES = {Axis.X: "x", Axis.Y: "y"}
 
 def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
                     progress: Progress | None = None, abort: AbortSwitch | None = None,
-                    finish: Finish | None = None) -> BoardOutcome:
+                    finish: Finish | None = None, power: PowerSwitch | None = None) -> BoardOutcome:
     """Run the station procedure on the board in the fixture; every run that started returns a record.
 
     The verdict is PASS or MARGINAL (the board is good), FAIL (out of limits: the failing step
@@ -443,8 +565,13 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
     and did not pass puts the board's earlier record back (``restored``), so what the board holds
     is always what the record says. ``finish`` (record, report, print) runs with Ctrl-C deferred,
     together with that restore, so the database, the board and the report agree.
+
+    With ``power`` (the fixture's power switch), a board that stops answering is power-cycled and
+    identified again (the same serial number), once per run, and the phase it stopped in runs again;
+    after the write, a power cycle proves the board keeps the record. Every wait is bounded by
+    ``settings.deadline_s`` on the board's clock: the run ends PASS, FAIL or ERROR, never hangs.
     """
-    return StationRun(board, stage, limits, settings, progress, abort).run(finish)
+    return StationRun(board, stage, limits, settings, progress, abort, power).run(finish)
 
 
 def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, count: int, averaging: int,

@@ -107,6 +107,10 @@ def _numbers(name: str, tmp: Path) -> Case:
         "number: tumble without --free": ["capture", "--port", "mock://", "--stage", "mock", "--tumble-deg", "30",
                                           "--csv", str(tmp / "c.csv")],
         "number: negative results limit": ["results", "--db", db, "--limit", "-1"],
+        "number: zero station deadline": ["calibrate", "--port", "mock://", "--stage", "mock", "--deadline", "0",
+                                          "--out", str(tmp / "rep"), "--db", db],
+        "number: negative power-off time": ["calibrate", "--port", "mock://", "--stage", "mock", "--power-off", "-1",
+                                            "--out", str(tmp / "rep"), "--db", db],
         "number: period below the board's minimum (legal, with a notice)": [
             "stream", "--port", "mock://", "--seconds", "0.2", "--period-us", "1"],
     }.get(name)
@@ -279,7 +283,28 @@ def _as_module(module: str, argv: list[str], cwd: Path) -> Any:
     return run
 
 
+def _held_pty() -> str:
+    """A simulator's pty held by a compass-bench process (a live heading, its first reading printed)."""
+    sim = subprocess.Popen([sys.executable, "-m", "bench", "mock", "--pty", "mock://?profile=ideal"],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    _LIVE.append(sim)
+    assert sim.stdout is not None
+    pty = sim.stdout.readline().strip()
+    holder = subprocess.Popen([sys.executable, "-m", "bench", "--port", pty, "heading", "--raw"],
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    _LIVE.append(holder)
+    assert holder.stdout is not None and holder.stdout.readline()
+    return pty
+
+
 def _ports(name: str, tmp: Path) -> Case:
+    if name == "port: in use by another compass-bench process":
+        return ["info", "--port", _held_pty()], None
+    if name == "port: hwgrep finds no port":
+        return ["info", "--port", "hwgrep://SER=NOPE"], None
+    if name == "port: unknown power switch":
+        return (["calibrate", "--port", "mock://", "--stage", "mock", "--power", "plug:1", "--db",
+                 f"sqlite:///{tmp / 'r.sqlite'}", "--out", str(tmp / "rep")], _absent(tmp / "rep", tmp / "r.sqlite"))
     if name == "port: a GRBL stage that does not exist":
         return (["calibrate", "--port", "mock://", "--stage", "grbl:/dev/nope", "--db", f"sqlite:///{tmp / 'r.sqlite'}",
                  "--out", str(tmp / "rep")], _absent(tmp / "rep"))
@@ -292,7 +317,8 @@ def _ports(name: str, tmp: Path) -> Case:
 def case(name: str, tmp: Path, monkeypatch: Any) -> Case | None:
     group = name.split(":")[0]
     if name in ("port: a GRBL stage that does not exist", "port: a stream over I2C (legal: it ends)",
-                "port: a characterisation over I2C (legal: it ends)"):
+                "port: a characterisation over I2C (legal: it ends)", "port: in use by another compass-bench process",
+                "port: hwgrep finds no port", "port: unknown power switch"):
         return _ports(name, tmp)
     if name == "invocation: python -m bench.cli, a usage error":
         return _as_module("bench.cli", ["capture", "--port", "mock://", "--csv", "x.csv"], tmp), _absent(tmp / "x.csv")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import math
@@ -30,6 +31,7 @@ class Fixture:
     port: str
     stage: str
     mounting_deg: float = 0.0  # the board's heading when the turntable is at 0
+    power: str = ""  # the fixture's power switch (bench.power spec), "" for none
 
 
 def _limits(path: str | None) -> Limits:
@@ -56,17 +58,11 @@ def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
             raise UsageError(f"--station {args.station}: no such file") from None
         except tomllib.TOMLDecodeError as exc:
             raise UsageError(f"--station {args.station}: not valid TOML: {exc}") from None
-        unknown = sorted(set(station) - {"station_id", "operator", "db", "limits", "fixture", "stage_axis"})
+        unknown = sorted(set(station) - {"station_id", "operator", "db", "limits", "fixture", "stage_axis",
+                                         "deadline_s"})
         if unknown:
             raise UsageError(f"--station {args.station}: unknown key {unknown[0]!r}")
-        for i, f in enumerate(station.get("fixture", []), start=1):
-            if not isinstance(f, dict) or "port" not in f or "stage" not in f:
-                raise UsageError(f"--station {args.station}: [[fixture]] {i} needs port and stage")
-            mounting = f.get("mounting_deg", 0.0)
-            if isinstance(mounting, bool) or not isinstance(mounting, (int, float)) or not -360 <= mounting <= 360:
-                raise UsageError(f"--station {args.station}: [[fixture]] {i} mounting_deg must be a number of "
-                                 f"degrees, -360..360")
-            fixtures.append(Fixture(str(f.get("name", i)), str(f["port"]), str(f["stage"]), float(mounting)))
+        fixtures += [_station_fixture(args.station, i, f) for i, f in enumerate(station.get("fixture", []), start=1)]
     for i, spec in enumerate(args.fixture or [], start=len(fixtures) + 1):
         port, sep, stage = spec.rpartition("=")
         if not sep or not port or not stage:
@@ -75,10 +71,41 @@ def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
     if args.port:
         if not args.stage:
             raise UsageError("calibrate needs --stage STAGE with --port (mock, manual or grbl:PORT)")
-        fixtures.insert(0, Fixture("1", args.port, args.stage))
+        fixtures.insert(0, Fixture("1", args.port, args.stage, power=args.power or ""))
     if not fixtures:
         raise UsageError("calibrate needs a board: --port PORT --stage STAGE, --fixture PORT=STAGE, or --station FILE")
-    return fixtures, station
+    return _with_power(fixtures, args), station
+
+
+def _station_fixture(path: str, i: int, f: Any) -> Fixture:
+    """One [[fixture]] of a station file."""
+    if not isinstance(f, dict) or "port" not in f or "stage" not in f:
+        raise UsageError(f"--station {path}: [[fixture]] {i} needs port and stage")
+    mounting = f.get("mounting_deg", 0.0)
+    if isinstance(mounting, bool) or not isinstance(mounting, (int, float)) or not -360 <= mounting <= 360:
+        raise UsageError(f"--station {path}: [[fixture]] {i} mounting_deg must be a number of degrees, -360..360")
+    power = f.get("power", "")
+    if not isinstance(power, str):
+        raise UsageError(f"--station {path}: [[fixture]] {i} power must be a string, e.g. "
+                         f"\"mock-control:127.0.0.1:4000\"")
+    return Fixture(str(f.get("name", i)), str(f["port"]), str(f["stage"]), float(mounting), power)
+
+
+def _with_power(fixtures: list[Fixture], args: argparse.Namespace) -> list[Fixture]:
+    """--power given to the only fixture; every fixture's switch spec checked before any board is opened."""
+    if args.power and not args.port:
+        if len(fixtures) != 1:
+            raise UsageError(f"--power {args.power}: with several fixtures, give each its own power = \"...\" in "
+                             f"the --station file")
+        fixtures = [dataclasses.replace(fixtures[0], power=args.power)]
+    from ..power import PowerSpecError, check_spec
+    for f in fixtures:
+        try:
+            if f.power:
+                check_spec(f.power)
+        except PowerSpecError as exc:
+            raise UsageError(str(exc)) from None
+    return fixtures
 
 
 def _show_step(bar: ProgressBar, step: str, done: int, total: int, note: str) -> None:
@@ -187,9 +214,10 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                     outcomes.append(FixtureNotRun(fixture.name, exc))
                 return
             try:
+                power = _power_switch(fixture, board)
                 settings = StationSettings(fixture=fixture.name, mounting_deg=fixture.mounting_deg, **settings_kw)
                 outcome = calibrate_board(board, stage, limits, settings, abort=abort, finish=finish,
-                                          progress=functools.partial(_show_step, bar))
+                                          progress=functools.partial(_show_step, bar), power=power)
             finally:
                 try:
                     stage.close()
@@ -201,6 +229,17 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 say(f"compass-bench: error: {outcome.run.error} (the board is run again when the port returns)")
                 waited_since = time.monotonic()
                 done = False
+
+
+def _power_switch(fixture: Fixture, board: Any) -> Any:
+    """The fixture's power switch (bench.power), or None; a spec it does not know is a usage error."""
+    if not fixture.power:
+        return None
+    from ..power import PowerSpecError, open_power_switch
+    try:
+        return open_power_switch(fixture.power, board)
+    except PowerSpecError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def _check_calibrate_args(args: argparse.Namespace) -> None:
@@ -217,12 +256,19 @@ def _check_calibrate_args(args: argparse.Namespace) -> None:
     stage_options(args)  # the --stage-* numbers, checked before anything is opened or written
     if not 0 <= args.replug_wait <= 86400:
         raise UsageError(f"--replug-wait {args.replug_wait}: must be within 0..86400 seconds")
+    if args.deadline is not None and not (math.isfinite(args.deadline) and args.deadline > 0):
+        raise UsageError(f"--deadline {args.deadline:g}: must be a positive number of seconds (default 900)")
+    if not (math.isfinite(args.power_off) and 0 <= args.power_off <= 600):
+        raise UsageError(f"--power-off {args.power_off:g}: must be within 0..600 seconds")
 
 
 def _settings_kw(args: argparse.Namespace, station: dict[str, Any]) -> dict[str, Any]:
+    deadline = args.deadline if args.deadline is not None else station.get("deadline_s", 900.0)
+    if isinstance(deadline, bool) or not isinstance(deadline, (int, float)) or not 0 < deadline < math.inf:
+        raise UsageError(f"--station {args.station}: deadline_s must be a positive number of seconds")
     return {"station_id": args.station_id or station.get("station_id", "station"),
             "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps,
-            "mode": _mode_arg(args)}
+            "mode": _mode_arg(args), "deadline_s": float(deadline), "power_off_s": args.power_off}
 
 
 def _run_fixtures(fixtures: list[Fixture], run_one: Callable[[Fixture, str], None], errors: list[BaseException],
@@ -449,6 +495,15 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--out", default="compass-reports", help="folder for the reports (default compass-reports)")
     p.add_argument("--replug-wait", type=float, default=60.0,
                    help="seconds to wait for an unplugged fixture to come back (0: give it up at once)")
+    p.add_argument("--power", metavar="SPEC",
+                   help="the board's power switch: a board that stops answering is power-cycled and run on, and the "
+                        "calibration is checked after a power cycle; mock (the in-process simulated board) or "
+                        "mock-control:HOST:PORT (a simulator process); per fixture: power = \"SPEC\" in --station")
+    p.add_argument("--power-off", type=float, default=1.0, metavar="S",
+                   help="seconds a power cycle keeps the board off (default 1)")
+    p.add_argument("--deadline", type=float, metavar="S",
+                   help="longest one board's run may take before it is ended as ERROR (default 900, or deadline_s "
+                        "in --station)")
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_calibrate)
 
