@@ -188,3 +188,24 @@ def test_station_file_gives_a_fixture_its_power_switch_and_the_deadline(tmp_path
     station.write_text('[[fixture]]\nport = "mock://"\nstage = "mock"\npower = 3\n')
     assert main(["calibrate", "--station", str(station), "--out", str(tmp_path / "reports")]) == 2
     assert "[[fixture]] 1 power must be a string" in capsys.readouterr().err
+
+
+def test_a_simulator_process_that_hangs_is_power_cycled_through_its_control_endpoint(tmp_path, capsys) -> None:
+    """Real processes and real time: the board on a pty, a simulated GRBL turning it, the switch on the
+    simulator's control endpoint; the hang comes at the same command as in the in-process twin."""
+    from tests.bench.cli.test_cli import _control, mock_process
+    _, _, steps, _ = _station(BOARD, power=None, settings=StationSettings(capture_steps=20))
+    counts = [c for s, _, _, _, c in steps if s == "capture"]
+    hang = (min(counts) + max(counts)) // 2
+    with mock_process("--pty", "--grbl", "--grbl-fast", BOARD + f"&hang_after={hang}", count=3) as lines:
+        port, control, grbl = lines[0], lines[1].split(" ", 1)[1], lines[2].split(" ", 1)[1]
+        code = main(["calibrate", "--port", port, "--stage", f"grbl:{grbl}", "--stage-reply-timeout", "5",
+                     "--power", f"mock-control:{control}", "--power-off", "0.2", "--steps", "20",
+                     "--db", f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path / "reports"), "--json"])
+        out, err = capsys.readouterr()
+        assert code == 0, err
+        run = json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
+        figures = {m["name"]: m["value"] for m in run["measurements"]}
+        assert figures["power_recoveries"] == 1 and figures["calibration_kept_over_power_cycle"] == 1
+        state = json.loads(_control(control, "power state")[3:])
+        assert state == {"powered": True, "hung": False, "boot_counter": 3}
