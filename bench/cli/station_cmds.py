@@ -71,7 +71,7 @@ def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
     if args.port:
         if not args.stage:
             raise UsageError("calibrate needs --stage STAGE with --port (mock, manual or grbl:PORT)")
-        fixtures.insert(0, Fixture("1", args.port, args.stage, power=args.power or ""))
+        fixtures.insert(0, Fixture("1", args.port, args.stage, power=getattr(args, "power", None) or ""))
     if not fixtures:
         raise UsageError("calibrate needs a board: --port PORT --stage STAGE, --fixture PORT=STAGE, or --station FILE")
     return _with_power(fixtures, args), station
@@ -93,11 +93,12 @@ def _station_fixture(path: str, i: int, f: Any) -> Fixture:
 
 def _with_power(fixtures: list[Fixture], args: argparse.Namespace) -> list[Fixture]:
     """--power given to the only fixture; every fixture's switch spec checked before any board is opened."""
-    if args.power and not args.port:
+    power = getattr(args, "power", None)  # a command without --power (station serve) reads only the station file
+    if power and not args.port:
         if len(fixtures) != 1:
-            raise UsageError(f"--power {args.power}: with several fixtures, give each its own power = \"...\" in "
+            raise UsageError(f"--power {power}: with several fixtures, give each its own power = \"...\" in "
                              f"the --station file")
-        fixtures = [dataclasses.replace(fixtures[0], power=args.power)]
+        fixtures = [dataclasses.replace(fixtures[0], power=power)]
     from ..power import PowerSpecError, check_spec
     for f in fixtures:
         try:
@@ -263,12 +264,14 @@ def _check_calibrate_args(args: argparse.Namespace) -> None:
 
 
 def _settings_kw(args: argparse.Namespace, station: dict[str, Any]) -> dict[str, Any]:
-    deadline = args.deadline if args.deadline is not None else station.get("deadline_s", 900.0)
+    flag = getattr(args, "deadline", None)
+    deadline = flag if flag is not None else station.get("deadline_s", 900.0)
     if isinstance(deadline, bool) or not isinstance(deadline, (int, float)) or not 0 < deadline < math.inf:
         raise UsageError(f"--station {args.station}: deadline_s must be a positive number of seconds")
     return {"station_id": args.station_id or station.get("station_id", "station"),
             "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps,
-            "mode": _mode_arg(args), "deadline_s": float(deadline), "power_off_s": args.power_off}
+            "mode": _mode_arg(args), "deadline_s": float(deadline),
+            "power_off_s": getattr(args, "power_off", 1.0)}
 
 
 def _run_fixtures(fixtures: list[Fixture], run_one: Callable[[Fixture, str], None], errors: list[BaseException],
