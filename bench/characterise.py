@@ -1,6 +1,7 @@
 """Bench characterisation of a board against the KMZ52's specification (knows nothing of the simulator).
 
-Figures per axis, under the key names `compass-bench mock --describe` uses for the truth:
+Figures per axis, under the key names `compass-bench mock --describe` uses for the truth (the
+rotation's too: describe gives what a rotation sees through the simulated soft iron):
 
 - offset_<a>_mv_per_v and its repeatability over many flips;
 - bridge_to_adc_<a>_mv_per_v_per_ka_per_m: sensor sensitivity x preamp gain (a coil sweep sees

@@ -110,7 +110,19 @@ class TrueParameters:
         out["beta_deg"] = self.beta_deg
         s_y, s_x = out["bridge_to_adc_y_mv_per_v_per_ka_per_m"], out["bridge_to_adc_x_mv_per_v_per_ka_per_m"]
         out["delta_s_pct"] = (s_y / s_x - 1.0) * 100.0
+        out.update(self._rotation_truth(s_x, s_y))
         return out
+
+    def _rotation_truth(self, s_x: float, s_y: float) -> dict[str, float]:
+        """What a level rotation sees: each sensor's direction behind the soft iron W (it senses
+        d . W h = (W^T d) . h), only the horizontal part turning with the heading."""
+        w = np.array(self.soft_iron)
+        e_x, e_y = (w.T @ np.array(self.sensor_directions[0]))[:2], (w.T @ np.array(self.sensor_directions[1]))[:2]
+        cos_angle = float(e_x @ e_y / np.linalg.norm(e_x) / np.linalg.norm(e_y))
+        ratio = float(s_y * np.linalg.norm(e_y) / (s_x * np.linalg.norm(e_x)))
+        return {"beta_incl_soft_iron_deg": 90.0 - math.degrees(math.acos(cos_angle)),
+                "rotation_delta_s_incl_soft_iron_pct": (ratio - 1.0) * 100.0,
+                "soft_iron_delta_s_pct": (ratio / (s_y / s_x) - 1.0) * 100.0}
 
     @property
     def n_axes(self) -> int:

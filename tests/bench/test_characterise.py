@@ -181,6 +181,9 @@ def test_rotation_figures_hold_the_soft_iron_and_say_so(seed: int, capsys) -> No
     result = _steps(board, SimulatedStage(sim), "offsets", "coil_sweeps", "rotation", "predicted_budget")
     described = _describe(url, capsys)
     beta, ds = _rotation_truth(described["parameters"])
+    # mock --describe states the same truth under characterise's names
+    assert described["beta_incl_soft_iron_deg"] == pytest.approx(beta, abs=1e-9)
+    assert described["rotation_delta_s_incl_soft_iron_pct"] == pytest.approx(ds, abs=1e-9)
     assert abs(beta - described["parameters"]["beta_deg"]) > 0.1 or abs(ds - described["delta_s_pct"]) > 0.5
     assert result["beta_incl_soft_iron_deg"] == pytest.approx(beta, abs=0.1)
     assert result["rotation_delta_s_incl_soft_iron_pct"] == pytest.approx(ds, abs=0.1)
