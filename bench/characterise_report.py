@@ -331,7 +331,8 @@ def _page(result: Characterisation, figures: dict, images: list[tuple[str, str]]
 {_trace_table(result.trace)}
 <p>Noise figures: <b>noise_&lt;axis&gt;_a_per_m</b> is per conversion (one polarity, one ADC conversion);
 the density, the Allan deviation and <b>noise_flipped_&lt;axis&gt;_a_per_m</b> are of the flipped signal
-(SET − RESET)/2 at the stream rate. β and ΔS from a rotation include the board's soft iron (a rotation cannot
+(SET − RESET)/2 at the stream rate (the Allan deviation not detrended: a drift shows at long τ).
+β and ΔS from a rotation include the board's soft iron (a rotation cannot
 separate it); delta_s_pct from the coil sweeps does not.</p>
 {_temperature_note(result)}
 <h2>Figures</h2><table><tr><th>figure</th><th>value</th><th>unit</th><th>what it is</th>

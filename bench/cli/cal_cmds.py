@@ -224,6 +224,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from ..output import write_atomic
     if args.out:
         check_output(args.out, "--out")
+    if args.png:
+        check_output(args.png, "--png")
     capture = _read_capture(args.file)
     progress_event("fit", "read")
     unit = _unit_of(args, capture)
@@ -244,6 +246,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
                                  lines=capture.lines, measurement_mode=capture.mode,
                                  calibration_temperature_c=temperature)
     except FitRefused as exc:
+        _fit_png(args, field, None, unit)  # the readings, to see why
         if args.json:
             print(json.dumps(_refusal_json(exc, capture, args.file, unit), allow_nan=False))
         raise UsageError(f"{args.file}: {exc}") from None
@@ -252,6 +255,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     except ValueError as exc:  # a field kind the capture cannot judge
         raise UsageError(f"{args.file}: {exc}") from None
     progress_event("fit", "fitted")
+    _fit_png(args, field, fit, unit)
     data = record.to_json_dict()
     if capture.ignored_columns:
         data["report"]["ignored_columns"] = list(capture.ignored_columns)
@@ -269,6 +273,19 @@ def cmd_fit(args: argparse.Namespace) -> int:
              f"offset {', '.join(f'{x:.5g}' for x in record.offset[:record.dims])} {record.unit}")
     emit(args, human, data)
     return EXIT_OK
+
+
+def _fit_png(args: argparse.Namespace, field: np.ndarray, fit, unit: str) -> None:
+    """fit --png: the readings raw and corrected (x-y, x-z, y-z for a tumble), the fit's matrix under them."""
+    if not args.png:
+        return
+    from ..plots import lissajous_png
+    title = f"Lissajous test diagram: {Path(args.file).name}" + ("" if fit is not None else " (fit refused)")
+    if fit is None:
+        lissajous_png(args.png, field, None, title=title, unit=unit)
+        return
+    lissajous_png(args.png, field, fit.apply(field), strength=fit.field_strength, title=title, unit=unit,
+                  matrix=fit.matrix, offset=fit.offset)
 
 
 def _declination_arg(args: argparse.Namespace) -> float | None:
@@ -445,6 +462,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--unit", choices=FIELD_UNITS,
                    help="the file's field unit (overrides its '# unit:' line; without either: counts)")
     p.add_argument("--out", help="also write the calibration JSON to this file")
+    p.add_argument("--png", metavar="FILE", help="also draw the readings raw and corrected (a tumble: its x-y, x-z "
+                                                 "and y-z projections) with the fit's matrix")
     p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("apply", parents=[common], help="headings of a capture file under a calibration (offline)")

@@ -155,3 +155,18 @@ def test_a_tumble_is_drawn_in_three_projections_with_the_soft_iron_matrix() -> N
         assert [ax.get_title() for ax in level.axes] == ["raw, x-y"]
     finally:
         plt.close(level)
+
+
+def test_fit_draws_a_real_tumble(tmp_path, capsys) -> None:
+    """PX4's logged magnetometer tumble (tests/data/third_party): fit --png draws it, the PNG whole."""
+    from pathlib import Path
+    data = Path(__file__).resolve().parents[1] / "data" / "third_party" / "px4_mag_gauss.csv"
+    png = tmp_path / "px4.png"
+    assert main(["fit", str(data), "--unit", "G", "--png", str(png), "--json"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    bad = tmp_path / "arc.csv"  # a quarter turn: the fit refuses, the picture still shows why
+    angles = np.radians(np.linspace(0, 80, 30))
+    bad.write_text("x,y\n" + "".join(f"{20 * math.cos(a):.4f},{20 * math.sin(a):.4f}\n" for a in angles))
+    assert main(["fit", str(bad), "--unit", "A/m", "--png", str(tmp_path / "arc.png")]) == 2
+    assert (tmp_path / "arc.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
