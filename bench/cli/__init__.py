@@ -1,6 +1,7 @@
 """The compass-bench command line as a package: context (shared), command modules, app (the parser).
 
-`bench.cli:main` is the installed entry point; `python -m bench`, `python -m bench.cli` and
+`bench.launch:main` is the installed entry point (it loads `bench.cli.app.main`, so that a Ctrl-C
+while loading is an interrupt, not a traceback); `python -m bench`, `python -m bench.cli` and
 `compass-bench` are one program. Imports run one way: app -> command modules -> context.
 """
 
