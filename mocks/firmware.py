@@ -482,9 +482,14 @@ class SimulatedBoard:
             return m.StreamStopReply(0, 0), 0.0
         return m.StreamStopReply(stream.sent, stream.dropped), 0.0
 
-    def stream_sample(self, stream: Stream) -> bytes:
-        """One stream sample taken now: the levels (flipped pairs with FLIP), then the temperature."""
-        levels = self._stream_levels(stream)
+    def stream_sample(self, stream: Stream, at_s: float | None = None) -> bytes:
+        """One stream sample taken at ``at_s`` (its due time; None: now): the levels (flipped pairs with
+        FLIP), then the temperature. A table turning the board meanwhile has it where it was then."""
+        self.env.sample_time_s = at_s
+        try:
+            levels = self._stream_levels(stream)
+        finally:
+            self.env.sample_time_s = None
         return sample_struct(stream).pack(*levels, self._stream_temperature_cdeg())
 
     def _stream_temperature_cdeg(self) -> int:

@@ -26,12 +26,15 @@ the alarm/error tables), not on what any host expects of it:
 
 The physical table angle is ``mount_deg + MPos``: a power cycle zeroes MPos where the table
 stands, so GRBL's 0 is then wherever the table was. The board's heading follows the
-physical angle. Everything runs on the board's injectable clock.
+physical angle continuously: a stream sample taken while the table turns sees the angle at the
+moment it was taken (``physical_deg_at``), whenever the simulation gets round to computing it.
+Everything runs on the board's injectable clock.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -196,9 +199,19 @@ class GrblSimulator:
         self._out: list[tuple[float, bytes]] = []  # (due time, bytes)
         self._tx_free_at = 0.0
         self.steps = [0] * axes  # sys_position: survives a soft reset, not a power cycle
+        self._motion: deque[_Block] = deque(maxlen=8)  # the blocks begun lately: where the table was, when
         self.state = IDLE
         self._boot(power_up=True, at=self.clock.monotonic(), print_banner=False)
         self._emit(self.banner + (MSG_UNLOCK if self.state == ALARM else b""))
+        board.env.heading_motion = self.physical_deg_at  # the board turns with the table, continuously
+
+    def mount(self, board: SimulatedBoard) -> None:
+        """Another board in the fixture (the operator's swap): the table stays where it is and turns it."""
+        self.board.env.heading_motion = None
+        self.board = board
+        self.clock = board.clock
+        board.env.heading_motion = self.physical_deg_at
+        board.set_runtime("heading_deg", self.physical_deg() % 360.0)
 
     # --- settings -------------------------------------------------------------------------------------
     def _spm(self, i: int) -> float:
@@ -215,6 +228,17 @@ class GrblSimulator:
 
     def physical_deg(self) -> float:
         return self.mount_deg + self.mpos()[self.turn]
+
+    def physical_deg_at(self, t: float) -> float:
+        """The table's physical angle at time ``t`` (mod 360), in whole motor steps, from the motion
+        planned: what a sensor sampled at ``t`` saw, whenever the simulation gets round to it."""
+        begun = [b for b in self._motion if b.t0 <= t]
+        if not begun:
+            return (self._motion[0].start[self.turn] + self.mount_deg if self._motion else self.physical_deg()) % 360
+        b = begun[-1]
+        s, _, _ = b.state_at(t)
+        spm = self._spm(self.turn)
+        return (self.mount_deg + round((b.start[self.turn] + b.unit[self.turn] * s) * spm) / spm) % 360.0
 
     # --- boot and reset -----------------------------------------------------------------------------------
     def _modal_defaults(self) -> None:
@@ -236,6 +260,7 @@ class GrblSimulator:
         else:
             self.state = IDLE
         self.blocks: list[_Block] = []
+        self._motion.clear()
         self.silenced = False  # a hard/soft limit alarm: only Ctrl-X is heard
         self.soft_limit_stopping = False  # a soft limit met in motion: decelerating before the alarm
         self.hold = False
@@ -286,6 +311,7 @@ class GrblSimulator:
             s, _, _ = b.state_at(now)
             self._set_position(b, s)
         self.blocks = []
+        self._motion.clear()
 
     def _set_position(self, b: _Block, s: float) -> None:
         for i in range(self.n_axes):
@@ -322,6 +348,7 @@ class GrblSimulator:
                 nxt = self.blocks[0]
                 nxt.start = self.mpos()
                 nxt.plan_from_rest(end, 0.0)
+                self._motion.append(nxt)
                 self.motion_s_total += nxt.end_time() - nxt.t0
             elif self.state in (RUN, JOG):
                 self.state = IDLE
@@ -355,6 +382,7 @@ class GrblSimulator:
         if len(self.blocks) == 1:
             block.start = self.mpos()
             block.plan_from_rest(now, 0.0)
+            self._motion.append(block)
             self.motion_s_total += block.end_time() - now
             if self.state == IDLE:
                 self.state = JOG if jog else RUN

@@ -10,6 +10,7 @@ rotations R3(heading), R2(pitch), R1(roll); h_b = W R1 R2 R3 (H_north, 0, H_down
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any, cast
 
@@ -270,6 +271,9 @@ class Environment:
     ramp_start_s: float | None = None
     clock: Clock | None = None
     field_override_a_per_m: tuple[float, float, float] | None = None  # board-frame field, replaces all
+    # a turntable that moves the board continuously: its physical heading at a time (None: heading_deg stands)
+    heading_motion: Callable[[float], float] | None = None
+    sample_time_s: float | None = None  # the time a stream sample is taken at (None: now)
 
     @classmethod
     def from_config(cls, config: MockConfig) -> Environment:
@@ -279,6 +283,14 @@ class Environment:
                   declination_deg=config["declination_deg"])
         env.temperature_ramp_c_per_s = config["temperature_ramp_c_per_s"]
         return env
+
+    def heading_now_deg(self) -> float:
+        """The heading at the moment the sensor is read: a moving table's at that very time, else heading_deg."""
+        if self.heading_motion is None:
+            return self.heading_deg
+        t = self.sample_time_s if self.sample_time_s is not None else (
+            self.clock.monotonic() if self.clock is not None else None)
+        return self.heading_deg if t is None else float(self.heading_motion(t))
 
     def now_temperature_c(self) -> float:
         """The board's temperature now: the set value, plus the ramp since the start if there is one."""
@@ -322,7 +334,7 @@ class SensorModel:
         return np.array([h * math.cos(inc), 0.0, h * math.sin(inc)])
 
     def attitude(self) -> np.ndarray:
-        return attitude_matrix(self.env.heading_deg, self.env.pitch_deg, self.env.roll_deg)
+        return attitude_matrix(self.env.heading_now_deg(), self.env.pitch_deg, self.env.roll_deg)
 
     def field_at_board(self) -> np.ndarray:
         """External field in the board frame, A/m (earth through soft iron, plus hard iron, magnet)."""

@@ -57,8 +57,8 @@ class StreamHost(Protocol):
     max_payload: int
     stream_sink: Callable[[int, bytes], bool] | None
 
-    def stream_sample(self, stream: Stream) -> bytes:
-        """One sample's bytes (levels, then temperature), taken now."""
+    def stream_sample(self, stream: Stream, at_s: float | None = None) -> bytes:
+        """One sample's bytes (levels, then temperature), taken at ``at_s`` (its due time; None: now)."""
         ...
 
     def frame_flags(self) -> int:
@@ -120,7 +120,7 @@ class StreamEngine:
             t = s.next_time
             s.next_time += s.period_s
             if self.host.stream_sink is not None:
-                self._to_fifo(s)
+                self._to_fifo(s, t)
                 continue
             room = self.host.tx_buffer_bytes - self.host.line.pending_bytes - (len(s.pending) if s.pending else 0)
             if room < frame_wire // per_frame + 16:
@@ -134,7 +134,7 @@ class StreamEngine:
                 break
             if s.pending is None:
                 s.pending, s.pending_first, s.pending_count, s.pending_since = bytearray(), s.counter, 0, t
-            s.pending += self.host.stream_sample(s)
+            s.pending += self.host.stream_sample(s, t)  # the field as it was when the sample fell due
             s.pending_count += 1
             s.counter += 1
             if s.pending_count >= per_frame:
@@ -142,9 +142,9 @@ class StreamEngine:
         if s.pending_count and now >= s.pending_since + STREAM_FLUSH_S and self.host.line.idle(now):
             self.flush(now)  # a partial frame goes out only while the line is idle
 
-    def _to_fifo(self, s: Stream) -> None:
+    def _to_fifo(self, s: Stream, t: float) -> None:
         assert self.host.stream_sink is not None
-        if self.host.stream_sink(s.counter, self.host.stream_sample(s)):
+        if self.host.stream_sink(s.counter, self.host.stream_sample(s, t)):
             s.sent += 1
         else:
             s.dropped += 1
