@@ -11,7 +11,9 @@ error tables:
   lines sent, so a stray reply (another sender's) is never taken for ours.
 - moves are ``G53 G0`` in machine coordinates (work offsets cannot shift them); positions
   come from MPos, or WPos + WCO when $10 reports work positions, in mm or inches per $13.
-- ``?`` at no more than 10 Hz; a move's deadline and the position tolerance (>= half a
+- ``?`` at 5 Hz (never more than 10 Hz); during a move each report's position is kept with the
+  time it was taken (the window between the ``?`` and its report, less the report's own line
+  time), so a turn's angles can be interpolated in time; a move's deadline and the position tolerance (>= half a
   step) come from $100/$110/$120.
 - every state handled: Idle/Run/Home as motion, Hold/Door/Jog waited on (with a line
   saying so) up to the deadline, Alarm/Check/Sleep end the move; when it gives up on a move
@@ -83,6 +85,7 @@ SETTING = re.compile(r"^\$(\d+)=(-?[\d.]+)")
 CONNECT_WAIT_S = 3.0
 RESEND_S = 0.5
 MIN_POLL_S = 0.1  # GRBL's interface notes: status reports at no more than 5-10 Hz
+STATUS_POLL_S = 0.2  # the rate the notes recommend (5 Hz): enough for a GUI, and for a turn's angles
 IDLE_OFF_TARGET_GRACE_S = 0.5
 END_MARGIN_S = 0.02  # a poll this long after a move's planned end finds it Idle
 LOCK_MESSAGE = "'$H'|'$X' to unlock"
@@ -161,6 +164,21 @@ class GrblSettings:
     soft_limits: bool
     hard_limits: bool
     homing: bool
+    homing_dir_negative: bool = False  # $23's bit for the axis: machine space 0..+$130 instead of -$130..0
+
+    @property
+    def speed_deg_per_s(self) -> float:
+        """$110 (deg/min on a rotary axis) in deg/s: G0's rate."""
+        return self.max_rate_deg_per_min / 60.0
+
+    def travel_window_deg(self) -> tuple[float, float] | None:
+        """The machine positions a move may reach with soft limits on ($20=1), or None with them off.
+
+        -$130..0, or 0..$130 when $23 homes the axis the other way (GRBL 1.1's limits_soft_check).
+        """
+        if not self.soft_limits:
+            return None
+        return (0.0, self.max_travel_deg) if self.homing_dir_negative else (-self.max_travel_deg, 0.0)
 
     def move_time_s(self, distance_deg: float) -> float:
         """Trapezoid at $110 and $120: the time GRBL's planner needs for a single-axis move from rest to rest."""
@@ -193,13 +211,41 @@ class GrblStatus:
     raw: str
 
 
+@dataclass(frozen=True)
+class PositionReport:
+    """Where the table was, and when (the host's clock).
+
+    A status report's position with the time it was taken. GRBL reads its step counter when it
+    sees the ``?`` and sends the report after it, so the reading lies between the ``?`` leaving
+    and the report starting to arrive; ``time_s`` is the middle of that window and
+    ``time_sigma_s`` its spread (a uniform window: width / sqrt 12).
+    """
+
+    time_s: float
+    time_sigma_s: float
+    position_deg: float | None
+    state: str
+
+
+@dataclass(frozen=True)
+class Move:
+    """A move sent to the controller and not yet waited for."""
+
+    target_deg: float
+    start_deg: float
+    gcode: str
+    ok_time_s: float
+    sent_time_s: float  # the table stood still at start_deg until at least then
+
+
 class GrblStage:
     """A turntable on one axis of a GRBL 1.1 controller (the Stage interface: move_to, close)."""
 
     supports_tilt = False
+    reports_position_in_motion = True  # a turn can be recorded while it turns (bench.capture)
 
     def __init__(self, port: str, *, axis: str = "X", clock: Clock | None = None, baudrate: int = 115200,
-                 reply_timeout_s: float = 2.0, move_timeout_s: float | None = None, poll_s: float = MIN_POLL_S,
+                 reply_timeout_s: float = 2.0, move_timeout_s: float | None = None, poll_s: float = STATUS_POLL_S,
                  tolerance_deg: float | None = None, settle_s: float = 0.0, unlock: bool = False,
                  connect: bool = True, serial_instance: serial.SerialBase | None = None,
                  log: Callable[[str], None] | None = None) -> None:
@@ -218,6 +264,8 @@ class GrblStage:
         self.reply_timeout_s = reply_timeout_s
         self.move_timeout_override_s = move_timeout_s
         self.poll_s = max(poll_s, MIN_POLL_S)
+        self.baudrate = baudrate
+        self.last_report: PositionReport | None = None
         self.tolerance_override_deg = tolerance_deg
         self.settle_s = settle_s
         self.unlock = unlock
@@ -389,11 +437,17 @@ class GrblStage:
         wait = self._last_poll + self.poll_s - self.clock.monotonic()
         if wait > 0:
             self.clock.sleep(wait)  # never more than 10 status requests a second, whoever asks
-        self._last_poll = self.clock.monotonic()
+        self._last_poll = sent = self.clock.monotonic()
         self.status = None
         self.status_requests += 1
         self._write(b"?", "?")
-        if not self._pump(lambda: self.status is not None, timeout_s or self.reply_timeout_s, "?"):
+        if self._pump(lambda: self.status is not None, timeout_s or self.reply_timeout_s, "?"):
+            assert self.status is not None
+            line_s = (len(self.status.raw) + 2) * 10.0 / self.baudrate  # the report's own time on the line
+            until = max(self.clock.monotonic() - line_s, sent)
+            self.last_report = PositionReport((sent + until) / 2.0, (until - sent) / math.sqrt(12.0),
+                                              self.status.mpos_deg, self.status.state)
+        else:
             raise GrblNoAnswer(f"no status report from the GRBL controller within "
                                f"{timeout_s or self.reply_timeout_s:g} s (--stage-reply-timeout)",
                                port=self.port, command="?")
@@ -465,6 +519,7 @@ class GrblStage:
             while self.clock.monotonic() < deadline:
                 self.status = None
                 self.status_requests += 1
+                self._last_poll = self.clock.monotonic()  # the polling rate holds from the first '?' on
                 self._write(b"?", "?")
                 wait = min(RESEND_S, max(deadline - self.clock.monotonic(), 0.0))
                 if self._pump(lambda: self.status is not None, wait, "?"):
@@ -517,7 +572,8 @@ class GrblStage:
         self.settings = GrblSettings(
             steps_per_deg=s[100 + i], max_rate_deg_per_min=s[110 + i], accel_deg_per_s2=s[120 + i],
             max_travel_deg=s.get(130 + i, 0.0), report_inches=bool(s.get(13, 0)), status_mask=int(s.get(10, 1)),
-            soft_limits=bool(s.get(20, 0)), hard_limits=bool(s.get(21, 0)), homing=bool(s.get(22, 0)))
+            soft_limits=bool(s.get(20, 0)), hard_limits=bool(s.get(21, 0)), homing=bool(s.get(22, 0)),
+            homing_dir_negative=bool(int(s.get(23, 0)) >> i & 1))
         floor = self.settings.half_step_deg + self.settings.report_resolution_deg / 2
         if self.tolerance_override_deg is not None:
             if self.tolerance_override_deg < self.settings.half_step_deg:
@@ -576,7 +632,20 @@ class GrblStage:
         return 1.5 * self.settings.move_time_s(distance_deg) + 2.0 + self.reply_timeout_s
 
     def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
-        """Turn to ``heading_deg`` in machine coordinates and return once Idle there."""
+        """Turn to ``heading_deg`` in machine coordinates and return once Idle there (at once if it is)."""
+        status = self.status
+        if self.connected and status is not None and status.state == "Idle" and self.position_deg is not None \
+                and abs(self.position_deg - float(heading_deg)) <= self.tolerance_deg:
+            self._drain("move")  # a reset or an alarm meanwhile is still seen
+            if self.status is status:
+                return
+        self.finish_move(self.begin_move(heading_deg))
+
+    def begin_move(self, heading_deg: float) -> Move:
+        """Send the move to ``heading_deg`` and return at its ok, while the table turns.
+
+        Machine coordinates, a rapid at $110/$120; :meth:`poll` says where it is, :meth:`finish_move` waits for the end.
+        """
         if not self.connected:
             self.connect()
         assert self.settings is not None
@@ -584,20 +653,48 @@ class GrblStage:
         gcode = f"G21 G90 G53 G0 {self.axis}{target:.4f}"
         start = self.position_deg if self.position_deg is not None else target
         self._drain(gcode)  # a banner or an alarm that came while we were not listening: before moving
+        sent = self.clock.monotonic()
         try:
             self.command(gcode)
         except GrblReset:
             self.stop()  # a controller that rebooted may run this very line from its new zero
             raise
-        limit = self.move_timeout_s(target - start)
-        t_ok = self.clock.monotonic()
+        return Move(target, start, gcode, self.clock.monotonic(), sent)
+
+    def next_poll_s(self) -> float:
+        """When the next status request is due at this stage's polling rate (the host's clock)."""
+        return self._last_poll + self.poll_s
+
+    def poll(self) -> PositionReport:
+        """One status request (waiting for its turn at the polling rate): the position and when it was taken.
+
+        A move's faults (Alarm, a reset) raise as they do in :meth:`finish_move`.
+        """
+        try:
+            status = self.query_status()
+        except GrblNoAnswer:
+            self.stop()
+            raise
+        if status.state == "Alarm":
+            raise GrblReset("the turntable controller went into Alarm during the move: its position may be lost",
+                            port=self.port, command="?")
+        assert self.last_report is not None
+        return self.last_report
+
+    def finish_move(self, move: Move) -> None:
+        """Wait until the table is Idle at the move's target (polls at the stage's rate), then settle."""
+        assert self.settings is not None
+        target, gcode, t_ok = move.target_deg, move.gcode, move.ok_time_s
+        limit = self.move_timeout_s(target - move.start_deg)
         deadline = t_ok + limit
         announced: set[str] = set()
-        # the 10 Hz polls are laid on a grid that has one just after the move's planned end
-        expected_end = t_ok + self.settings.move_time_s(target - start) + END_MARGIN_S
+        # the polls are laid on a grid that has one just after the move's planned end
+        expected_end = t_ok + self.settings.move_time_s(target - move.start_deg) + END_MARGIN_S
         next_poll = t_ok + (expected_end - t_ok) % self.poll_s
         if next_poll - t_ok < END_MARGIN_S:
             next_poll += self.poll_s
+        while next_poll < self.clock.monotonic() - self.poll_s:
+            next_poll += self.poll_s  # the caller polled during the move: stay on the grid
         while True:
             self.clock.sleep(max(next_poll - self.clock.monotonic(), 0.0))
             next_poll += self.poll_s
@@ -607,34 +704,39 @@ class GrblStage:
                 self.stop()
                 raise
             now = self.clock.monotonic()
-            position = status.mpos_deg
-            if status.state == "Idle" and position is not None:
-                if abs(position - target) <= self.tolerance_deg:
-                    if self.settle_s:
-                        self.clock.sleep(self.settle_s)
-                    return
-                if now - t_ok > IDLE_OFF_TARGET_GRACE_S:
-                    raise GrblMoveError(f"the turntable stopped at {position:.4f} deg, not {target:.4f} "
-                                        f"(tolerance {self.tolerance_deg:.4f} deg)", port=self.port, command=gcode)
-            elif status.state == "Alarm":
-                raise GrblReset("the turntable controller went into Alarm during the move: its position may be "
-                                "lost", port=self.port, command=gcode)
-            elif status.state in ("Check", "Sleep"):
-                raise GrblStateError(f"the turntable controller is {STATE_MEANING[status.state]}", status.state,
-                                     self.port, gcode)
-            elif status.state in ("Hold", "Door", "Jog"):
-                if status.state not in announced:
-                    announced.add(status.state)
-                    self.log(f"grbl: the controller is in {status.state}: {STATE_MEANING[status.state]}; waiting "
-                             f"up to {deadline - now:.0f} s more")
-            elif status.state not in ("Run", "Home", "Idle"):
-                raise GrblStateError(f"the turntable controller reports an unknown state {status.state!r}",
-                                     status.state, self.port, gcode)
+            if self._arrived(status, target, now - t_ok, gcode):
+                if self.settle_s:
+                    self.clock.sleep(self.settle_s)
+                return
+            if status.state in ("Hold", "Door", "Jog") and status.state not in announced:
+                announced.add(status.state)
+                self.log(f"grbl: the controller is in {status.state}: {STATE_MEANING[status.state]}; waiting "
+                         f"up to {deadline - now:.0f} s more")
             if now > deadline:
                 self.stop()
                 raise GrblMoveError(f"the turntable did not reach {target:.4f} deg within {limit:.1f} s (at "
-                                    f"{_fmt(position)} deg, {status.state}); stopped it (feed hold, then reset): "
-                                    f"the controller is now in Alarm", port=self.port, command=gcode)
+                                    f"{_fmt(status.mpos_deg)} deg, {status.state}); stopped it (feed hold, then "
+                                    f"reset): the controller is now in Alarm", port=self.port, command=gcode)
+
+    def _arrived(self, status: GrblStatus, target: float, since_ok_s: float, gcode: str) -> bool:
+        """True once Idle at the target; raises for a state that ends the move."""
+        position = status.mpos_deg
+        if status.state == "Idle" and position is not None:
+            if abs(position - target) <= self.tolerance_deg:
+                return True
+            if since_ok_s > IDLE_OFF_TARGET_GRACE_S:
+                raise GrblMoveError(f"the turntable stopped at {position:.4f} deg, not {target:.4f} "
+                                    f"(tolerance {self.tolerance_deg:.4f} deg)", port=self.port, command=gcode)
+        elif status.state == "Alarm":
+            raise GrblReset("the turntable controller went into Alarm during the move: its position may be "
+                            "lost", port=self.port, command=gcode)
+        elif status.state in ("Check", "Sleep"):
+            raise GrblStateError(f"the turntable controller is {STATE_MEANING[status.state]}", status.state,
+                                 self.port, gcode)
+        elif status.state not in ("Run", "Home", "Idle", "Hold", "Door", "Jog"):
+            raise GrblStateError(f"the turntable controller reports an unknown state {status.state!r}",
+                                 status.state, self.port, gcode)
+        return False
 
     def stop(self) -> None:
         """Stop the axis: a feed hold (decelerates, keeps position), then a reset (drops the rest of the move)."""
