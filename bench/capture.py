@@ -1,11 +1,12 @@
 """Rotation captures: the rows a calibration is fitted from, their CSV form, and their coverage.
 
 CSV: optional ``# key: value`` metadata lines, then a header row, then one reading per row.
-Columns x, y (required), z, pitch_deg, roll_deg, heading_deg (the known angle), flagged (1:
-saturated or upset, kept out of fits). Other columns are ignored and said so. Metadata
-keys are lower case; ``unit`` is the field unit of x, y, z (``A/m``, ``uT``, ``G``,
-``counts``...); ``capture`` also writes ``source``, ``board_serial``, ``measurement_mode``
-and, when known, ``temperature_c``. Other ``#`` lines are comments. A capture measured
+Columns x, y (required), z, pitch_deg, roll_deg, heading_deg (the known angle), weight (the
+row's relative weight in the fit: a capture taken while the table turned weighs each row by its
+angle's and field's uncertainty), flagged (1: saturated or upset, kept out of fits). Other
+columns are ignored and said so. Metadata keys are lower case; ``unit`` is the field unit of
+x, y, z (``A/m``, ``uT``, ``G``, ``counts``...); ``capture`` also writes ``source``, ``board_serial``,
+``measurement_mode`` and, when known, ``temperature_c``. Other ``#`` lines are comments. A capture measured
 through the feedback loop (``measurement_mode: feedback``) also carries current_x_ma,
 current_y_ma (current_z_ma), the compensation currents that nulled each reading, and
 temperature_c, the board temperature the coil factor was taken at; a file without the
@@ -33,7 +34,7 @@ from .procedures import MeasurementMode, measure_field
 from .tilt import pitch_roll_deg
 
 FEEDBACK_COLUMNS = ("current_x_ma", "current_y_ma", "current_z_ma", "temperature_c")
-KNOWN_COLUMNS = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "flagged") + FEEDBACK_COLUMNS
+KNOWN_COLUMNS = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "weight", "flagged") + FEEDBACK_COLUMNS
 MAX_CSV_ROWS = 2_000_000
 
 
@@ -57,6 +58,7 @@ class Capture:
     current_y_ma: list[float] | None = None
     current_z_ma: list[float] | None = None
     temperature_c: list[float] | None = None
+    weight: list[float] | None = None  # per row, relative (None: all alike)
 
     @property
     def mode(self) -> str:
@@ -85,7 +87,7 @@ class Capture:
 
     def columns(self) -> list[str]:
         out = ["x", "y"]
-        for name in ("z", "pitch_deg", "roll_deg", "heading_deg") + FEEDBACK_COLUMNS:
+        for name in ("z", "pitch_deg", "roll_deg", "heading_deg", "weight") + FEEDBACK_COLUMNS:
             if getattr(self, name) is not None:
                 out.append(name)
         return out + ["flagged"]
@@ -179,7 +181,7 @@ def _header(row: list[str], name: str, line_no: int) -> dict[str, int]:
     return index
 
 
-_NUMERIC = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", *FEEDBACK_COLUMNS)
+_NUMERIC = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "weight", *FEEDBACK_COLUMNS)
 
 
 def _csv_reading(row: list[str], index: dict[str, int], name: str, line_no: int) -> tuple[dict[str, float], bool]:
@@ -205,7 +207,7 @@ def _csv_reading(row: list[str], index: dict[str, int], name: str, line_no: int)
 
 def _new_capture(index: dict[str, int], metadata: dict[str, str]) -> Capture:
     capture = Capture(ignored_columns=tuple(n for n in index if n not in KNOWN_COLUMNS), metadata=metadata)
-    for col in ("z", "pitch_deg", "roll_deg", "heading_deg", *FEEDBACK_COLUMNS):
+    for col in ("z", "pitch_deg", "roll_deg", "heading_deg", "weight", *FEEDBACK_COLUMNS):
         if col in index:
             setattr(capture, col, [])
     return capture

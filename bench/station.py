@@ -37,6 +37,7 @@ from .procedures import (
     resolve_mode,
 )
 from .results import MeasurementRow, RunRecord
+from .turn import CaptureKind, TurnReport, capture_continuous, default_capture_kind, plan_turn, verify_order
 
 STEPS = ("identify", "stage", "self-test", "offset", "capture", "fit", "write", "verify", "judge")
 Progress = Callable[[str, int, int, str], None]  # step, done, total, note
@@ -58,6 +59,7 @@ class StationSettings:
     # one board's run, on the board's (injectable) clock: past it the run ends as ERROR at its next step
     deadline_s: float = 900.0
     power_off_s: float = DEFAULT_OFF_S  # a power cycle's off time, where the fixture has a power switch
+    capture: CaptureKind | None = None  # None: continuous on a stage that reports its position moving, else steps
 
 
 @dataclass
@@ -69,6 +71,7 @@ class BoardOutcome:
     corrected: np.ndarray | None = None
     field_strength: float | None = None
     link_lost: bool = False  # the run ended because the link failed: the board is run again when it returns
+    turn: TurnReport | None = None  # a continuous capture's figures (samples, polls, the stream's CPU)
 
 
 def _utc() -> str:
@@ -107,6 +110,7 @@ class StageDisagrees(StageFault):
 
 
 STEP_AGREEMENT_FLOOR_DEG = 1.0
+MAX_TURN_ANGLE_SIGMA_DEG = 0.5  # a turn whose angles are less certain than this is captured again at rest
 STEP_AGREEMENT_SPREAD_FACTOR = 6.0
 
 
@@ -211,8 +215,42 @@ def _trusted_field(board: CompassBoard, averaging: int, axes: tuple[Axis, ...] |
     return reading.field_a_per_m
 
 
-def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tuple[Axis, ...], averaging: int) -> None:
-    """Temperature, flip effect at two headings 90 deg apart, ADC use and the compensation coils' response."""
+def _travel_window(stage: Stage) -> tuple[tuple[float, float] | None, str]:
+    """The stage's soft-limited travel (machine degrees) and the settings that make it, or (None, "")."""
+    settings = getattr(stage, "settings", None)
+    window = getattr(settings, "travel_window_deg", None)
+    if window is None or settings is None:
+        return None, ""
+    axis = "XYZA".index(getattr(stage, "axis", "X"))
+    return window(), f" (${130 + axis}={settings.max_travel_deg:g})"
+
+
+@dataclass
+class _FlipFigures:
+    """The self-test's flip effect and ADC use per axis, the largest over the headings seen so far."""
+
+    flip_effect: dict[Axis, float]
+    adc_use: dict[Axis, float]
+
+    def see(self, axes: tuple[Axis, ...], signal_a_per_m: np.ndarray, level_pct: np.ndarray) -> None:
+        for i, a in enumerate(axes):
+            self.flip_effect[a] = max(self.flip_effect[a], abs(float(signal_a_per_m[i])))
+            self.adc_use[a] = max(self.adc_use[a], float(level_pct[i]))
+
+    def add_to(self, collect: _Collector, axes: tuple[Axis, ...]) -> None:
+        names = {Axis.X: "x", Axis.Y: "y"}
+        for a in axes:
+            collect.add(f"flip_effect_{names[a]}_a_per_m", self.flip_effect[a], "A/m")
+            collect.add(f"adc_use_{names[a]}_pct", self.adc_use[a], "%")
+
+
+def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tuple[Axis, ...], averaging: int,
+               headings: tuple[float, ...] = (0.0, 90.0)) -> _FlipFigures | None:
+    """Temperature, flip effect at two headings 90 deg apart, ADC use and the compensation coils' response.
+
+    With one heading (a continuous capture brings the second, 90 deg on in its turn) the flip
+    figures are returned to be completed, not judged yet, unless no axis shows a flip effect at
+    all (a dead flip coil: no heading can bring it back)."""
     info = board.info
     names = {Axis.X: "x", Axis.Y: "y"}
     if info.temperature:
@@ -220,19 +258,21 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
     else:
         collect.not_measured("temperature_c", "degC")
     release_compensation(board)  # a coil an earlier feedback run left on would null the flip effect
-    flip_effect = {a: 0.0 for a in axes}
-    adc_use = {a: 0.0 for a in axes}
-    for heading in (0.0, 90.0):
-        stage.move_to(heading)
+    flips = _FlipFigures({a: 0.0 for a in axes}, {a: 0.0 for a in axes})
+    for heading in headings:
+        if getattr(stage, "position_deg", None) != heading:
+            stage.move_to(heading)  # a table already there is not asked to move (a GRBL move costs a poll)
         r = board.read_flipped(axes, averaging=averaging)
         signal, _ = flip_signal(r.set_code, r.reset_code)
-        for i, a in enumerate(axes):
-            flip_effect[a] = max(flip_effect[a], abs(signal[i]) / codes_per_a_per_m_nominal(info))
-            level = max(abs(r.set_code[i]), abs(r.reset_code[i])) / info.adc_max_code * 100
-            adc_use[a] = max(adc_use[a], 100.0 if a in r.clipped else level)
-    for a in axes:
-        collect.add(f"flip_effect_{names[a]}_a_per_m", flip_effect[a], "A/m")
-        collect.add(f"adc_use_{names[a]}_pct", adc_use[a], "%")
+        levels = [100.0 if a in r.clipped else max(abs(r.set_code[i]), abs(r.reset_code[i])) / info.adc_max_code * 100
+                  for i, a in enumerate(axes)]
+        flips.see(axes, np.asarray(signal) / codes_per_a_per_m_nominal(info), np.array(levels))
+    deferred = len(headings) < 2
+    strongest = max(flips.flip_effect.values(), default=0.0)
+    limit = collect.limits.get(f"flip_effect_{names[axes[0]]}_a_per_m") if axes else None
+    if not deferred or (limit is not None and limit.judge(strongest) is Judgement.FAIL):
+        flips.add_to(collect, axes)
+        deferred = False
     if collect.failed:  # a dead flip coil reads like an upset at every pair: the flip effect names it
         raise _StopAfterFailure("self-test")
     base = np.array(_trusted_field(board, averaging, axes))
@@ -244,6 +284,7 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
         expected = info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] * \
             info.dac_code_to_ma(info.ma_to_dac_code(current_ma))
         collect.add(f"coil_response_{names[a]}_ratio", (moved[i] - base[i]) / expected if expected else math.nan)
+    return flips if deferred else None
 
 
 class StationRun:
@@ -277,6 +318,8 @@ class StationRun:
         self.record: CalibrationRecord | None = None
         self.held: CalibrationRecord | None = None  # what the board holds after the write
         self.calibration_temperature_c: float | None = None
+        self.kind = settings.capture or default_capture_kind(stage)
+        self.flips: _FlipFigures | None = None  # a self-test the capture's turn completes
 
     @property
     def run_record(self) -> RunRecord:
@@ -307,11 +350,26 @@ class StationRun:
         connect = getattr(self.stage, "connect", None)
         if connect is not None and not getattr(self.stage, "connected", True):
             connect()
+        if self.kind is CaptureKind.CONTINUOUS:
+            if not getattr(self.stage, "reports_position_in_motion", False):
+                raise StageFault("--capture continuous needs a stage that reports its position while it turns "
+                                 "(grbl:PORT); this one does not: use --capture steps")
+            self._plan_turn()  # a table that cannot turn says so now
+
+    def _plan_turn(self) -> tuple[float, float]:
+        window, settings = _travel_window(self.stage)
+        return plan_turn(self._position(), window, settings=settings)
+
+    def _position(self) -> float:
+        position = getattr(self.stage, "position_deg", None)
+        return float(position) if position is not None else 0.0
 
     def self_test(self) -> None:
         """Temperature, flip effect at two headings, coil response, ADC use."""
         self.step("self-test")
-        _self_test(self.board, self.stage, self.collect, self.axes, self.settings.averaging)
+        # a continuous capture's turn brings the second heading: the self-test moves nowhere
+        headings = (self._position(),) if self.kind is CaptureKind.CONTINUOUS else (0.0, 90.0)
+        self.flips = _self_test(self.board, self.stage, self.collect, self.axes, self.settings.averaging, headings)
         self.step("self-test", 1, 1)
         if self.collect.failed:
             raise _StopAfterFailure("self-test")
@@ -332,13 +390,58 @@ class StationRun:
         angles = [k * 360.0 / settings.capture_steps for k in range(settings.capture_steps)]
         self.step("capture", 0, len(angles))  # announced as it starts: a fault in its first move is the capture's
         self.mode = resolve_mode(self.board.info, settings.mode, axes=self.axes)
-        self.outcome.capture = Capture()  # filled as the readings arrive: a station page draws it at each step
-        capture = capture_turntable(self.board, self.stage, angles, averaging=settings.averaging, mode=self.mode,
-                                    progress=lambda d, t, note: self.step("capture", d, t, note),
-                                    into=self.outcome.capture)
+        if self.kind is CaptureKind.CONTINUOUS:
+            capture = self._capture_turning()
+        else:
+            self.outcome.capture = Capture()  # filled as the readings arrive: a station page draws it at each step
+            capture = capture_turntable(self.board, self.stage, angles, averaging=settings.averaging, mode=self.mode,
+                                        progress=lambda d, t, note: self.step("capture", d, t, note),
+                                        into=self.outcome.capture)
         self.calibration_temperature_c = self.board.read_temperature_c() if self.board.info.temperature else None
         self.outcome.capture = capture
         self.run_record.capture_csv = capture.to_csv_text()
+
+    def _capture_turning(self) -> Capture:
+        """One revolution recorded while it turns; the self-test's second heading is 90 deg into it."""
+        start, end = self._plan_turn()
+        capture, turn = capture_continuous(self.board, self.stage, start, end, mode=self.mode,  # type: ignore[arg-type]
+                                           progress=lambda d, t, note: self.step("capture", d, t, note))
+        self.outcome.turn = turn
+        if turn.angle_sigma_deg_median > MAX_TURN_ANGLE_SIGMA_DEG:
+            return self._capture_steps_instead(turn, end)
+        if self.flips is not None:
+            k = turn.near(start + math.copysign(90.0, end - start))
+            self.flips.see(self.axes, turn.bin_signal_a_per_m[k], turn.bin_level_pct[k])
+            self.flips.add_to(self.collect, self.axes)
+            if self.collect.failed:
+                raise _StopAfterFailure("self-test")
+        return capture
+
+    def _capture_steps_instead(self, turn: TurnReport, here: float) -> Capture:
+        """The turn's angles were too uncertain (status reports too far apart, or too late): the rotation
+        again at rest, step by step from where the table stands, the way back; the self-test's second
+        heading read at rest on the way."""
+        self.step("capture", 0, self.settings.capture_steps,
+                  f"the table's positions while turning are {turn.angle_sigma_deg_median:.1f} deg uncertain "
+                  f"({turn.polls} status reports in {turn.turn_s:.0f} s): capturing at rest, step by step")
+        direction = -1.0 if turn.bin_angles_deg[-1] > turn.bin_angles_deg[0] else 1.0
+        direction = -math.copysign(1.0, here) if here else direction
+        if self.flips is not None:
+            release_compensation(self.board)
+            self.stage.move_to(here + 90.0 * direction)
+            r = self.board.read_flipped(self.axes, averaging=self.settings.averaging)
+            signal, _ = flip_signal(r.set_code, r.reset_code)
+            levels = [100.0 if a in r.clipped else max(abs(r.set_code[i]), abs(r.reset_code[i]))
+                      / self.board.info.adc_max_code * 100 for i, a in enumerate(self.axes)]
+            self.flips.see(self.axes, np.asarray(signal) / codes_per_a_per_m_nominal(self.board.info),
+                           np.array(levels))
+            self.flips.add_to(self.collect, self.axes)
+            if self.collect.failed:
+                raise _StopAfterFailure("self-test")
+        n = self.settings.capture_steps
+        angles = [here + direction * k * 360.0 / n for k in range(n)]
+        return capture_turntable(self.board, self.stage, angles, averaging=self.settings.averaging, mode=self.mode,
+                                 progress=lambda d, t, note: self.step("capture", d, t, note))
 
     def fit(self) -> None:
         """Check the stage against the capture, fit, judge the fit's figures, build the record."""
@@ -349,7 +452,7 @@ class StationRun:
         check_stage_agrees(m, capture.heading_deg, capture.flagged, settings)
         # the board's true headings: the table's angles plus the fixture's mounting
         true_heading = [(a + settings.mounting_deg) % 360.0 for a in capture.heading_deg]
-        fit = fit_reference_angle(m, true_heading, flags=capture.flagged)
+        fit = fit_reference_angle(m, true_heading, flags=capture.flagged, weights=capture.weight)
         sv = np.linalg.svd(np.array(fit.matrix), compute_uv=False)
         self.collect.add("field_strength_a_per_m", fit.field_strength, "A/m")
         self.collect.add("hard_iron_pct", float(np.linalg.norm(fit.offset)) / fit.field_strength * 100, "%")
@@ -410,7 +513,7 @@ class StationRun:
             self.step("verify", k + 1, count, f"{angle:6.1f} deg: {err:+.3f}")
 
         errors = verify_headings(self.board, self.stage, self.held, count, self.settings.averaging, self.axes,
-                                 self.mode, self.settings.mounting_deg, point)
+                                 self.mode, self.settings.mounting_deg, point, window=_travel_window(self.stage)[0])
         add_verify_figures(self.collect, errors)
 
     def judge(self) -> None:
@@ -576,19 +679,25 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
 
 def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, count: int, averaging: int,
                     axes: tuple[Axis, ...] | None, mode: MeasurementMode, mounting_deg: float,
-                    on_point: Callable[[int, float, float], None] | None = None) -> list[float]:
-    """Heading errors at ``count`` reference angles (22.5 deg + k * 360/count) under ``held``, table back at 0."""
+                    on_point: Callable[[int, float, float], None] | None = None,
+                    window: tuple[float, float] | None = None) -> list[float]:
+    """Heading errors at ``count`` reference angles (22.5 deg + k * 360/count) under ``held``.
+
+    A stage that knows where it stands is taken round them in one sweep from there, the shorter
+    way, and left at the last (the next board starts there); others in order, from 22.5 deg."""
     errors = []
-    for k in range(count):
-        angle = 22.5 + k * 360.0 / count
-        stage.move_to(angle)
+    angles = [22.5 + k * 360.0 / count for k in range(count)]
+    here = getattr(stage, "position_deg", None)
+    path = verify_order(float(here), angles, window) if here is not None else angles
+    for k, position in enumerate(path):
+        angle = position % 360.0
+        stage.move_to(position)
         b = np.array(_trusted_field(board, averaging, axes, mode))
         heading = float(calibrated_heading_deg(held, b[:held.dims] if held.dims == 2 else b)[0])
         err = (heading - angle - mounting_deg + 180.0) % 360.0 - 180.0
         errors.append(err)
         if on_point is not None:
             on_point(k, angle, err)
-    stage.move_to(0.0)
     return errors
 
 

@@ -48,10 +48,36 @@ def _check_capture_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--interval {args.interval}: must be within 0..3600 seconds")
     if args.averaging < 1:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
+    if args.capture == "continuous" and args.free:
+        raise UsageError("--capture continuous records a turntable's turn: use it with --stage, not --free")
+
+
+def _capture_on_stage(board: Any, stage: Any, args: argparse.Namespace, tilt: Any, progress: Any, mode: Any,
+                      into: Any = None) -> Any:
+    """The rotation on a turntable: one continuous turn where the stage reports its position moving (or
+    --capture continuous asks), else step by step."""
+    from ..capture import capture_turntable
+    from ..turn import CaptureKind, TravelError, capture_continuous, default_capture_kind, plan_turn
+    from .station_cmds import capture_kind_arg
+    kind = capture_kind_arg(args) or default_capture_kind(stage)
+    if kind is CaptureKind.CONTINUOUS:
+        if not getattr(stage, "reports_position_in_motion", False):
+            raise UsageError(f"--capture continuous needs a stage that reports its position while it turns "
+                             f"(grbl:PORT), not --stage {args.stage}: use --capture steps")
+        settings = getattr(stage, "settings", None)
+        try:
+            start, end = plan_turn(stage.position_deg or 0.0, settings.travel_window_deg() if settings else None)
+        except TravelError as exc:
+            raise UsageError(str(exc)) from None
+        capture, _turn = capture_continuous(board, stage, start, end, mode=mode, progress=progress)
+        return capture
+    angles = [i * 360.0 / args.steps for i in range(args.steps)]
+    return capture_turntable(board, stage, angles, averaging=args.averaging, accel_tilt=tilt, progress=progress,
+                             mode=mode, into=into)
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
-    from ..capture import capture_free, capture_turntable, coverage, level_accel
+    from ..capture import capture_free, coverage, level_accel
     from ..fit import FitRefused, accel_tilt_from_level
     from ..plots import lissajous_png
 
@@ -80,10 +106,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
                 interval_s=args.interval, accel_tilt=tilt, progress=progress, mode=mode, into=into))
         else:
             assert stage is not None  # checked with the arguments above
-            angles = [i * 360.0 / args.steps for i in range(args.steps)]
-            capture = run_live(live, lambda: capture_turntable(board, stage, angles, averaging=args.averaging,
-                                                               accel_tilt=tilt, progress=progress, mode=mode,
-                                                               into=into))
+            capture = run_live(live, lambda: _capture_on_stage(board, stage, args, tilt, progress, mode, into))
         if stage is not None:
             stage.move_to(0.0)
         temperature = (float(np.mean(capture.temperature_c)) if capture.temperature_c
@@ -140,7 +163,7 @@ def capture_fit(capture: Any) -> Any:
     """The fit a capture's columns call for (fit_capture): what capture reports, and what --live runs as it goes."""
     from ..fit import fit_capture
     return fit_capture(capture.field_array(), heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
-                       flags=capture.flagged)
+                       flags=capture.flagged, weights=capture.weight)
 
 
 def _accel_of(capture) -> np.ndarray | None:
@@ -239,7 +262,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     try:
         with np.errstate(all="ignore"):
             fit = fit_capture(field, heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
-                              flags=capture.flagged, expected_strength=expected,
+                              flags=capture.flagged, weights=capture.weight, expected_strength=expected,
                               expected_kind=args.expected_field_kind, unit=unit)
         temperature = _capture_temperature(capture)
         record = record_from_fit(fit, unit=unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}", 32),
@@ -450,6 +473,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    "and the sphere, coverage, the running fit and its gates (--free: stops once every gate passes)")
     from .web_cmds import web_flags
     web_flags(p, default_bind="127.0.0.1:8081")
+    from .station_cmds import add_capture_flag
+    add_capture_flag(p)
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_capture)
 

@@ -271,7 +271,20 @@ def _settings_kw(args: argparse.Namespace, station: dict[str, Any]) -> dict[str,
     return {"station_id": args.station_id or station.get("station_id", "station"),
             "operator": args.operator or station.get("operator", ""), "capture_steps": args.steps,
             "mode": _mode_arg(args), "deadline_s": float(deadline),
-            "power_off_s": getattr(args, "power_off", 1.0)}
+            "power_off_s": getattr(args, "power_off", 1.0), "capture": capture_kind_arg(args)}
+
+
+def capture_kind_arg(args: argparse.Namespace) -> Any:
+    """--capture as a CaptureKind, or None (continuous where the stage reports its position moving)."""
+    from ..turn import CaptureKind
+    return CaptureKind(args.capture) if getattr(args, "capture", None) else None
+
+
+def add_capture_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--capture", choices=("continuous", "steps"),
+                   help="record the rotation while the table turns one revolution (continuous: the default on a "
+                        "stage that reports its position moving, GRBL) or stop at each step (steps: the default "
+                        "otherwise, e.g. manual)")
 
 
 def _run_fixtures(fixtures: list[Fixture], run_one: Callable[[Fixture, str], None], errors: list[BaseException],
@@ -495,6 +508,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--boards", type=int, default=1, help="boards per fixture, one after another ({n} in a port "
                                                           "string is the board's number)")
     p.add_argument("--steps", type=int, default=36, help="turntable steps of the capture (default 36)")
+    add_capture_flag(p)
     p.add_argument("--out", default="compass-reports", help="folder for the reports (default compass-reports)")
     p.add_argument("--replug-wait", type=float, default=60.0,
                    help="seconds to wait for an unplugged fixture to come back (0: give it up at once)")

@@ -8,6 +8,7 @@ driver, so GRBL's real timing (a 36-step capture at $110=500 takes minutes) cost
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -18,6 +19,7 @@ from bench.limits import load_limits
 from bench.outcome import CalibrationState, Verdict
 from bench.results import ResultsStore, summarise
 from bench.station import StationSettings, calibrate_board
+from bench.turn import CaptureKind
 from drivers import CompassBoard, ManualClock
 from drivers.grbl import (
     GrblAlarm,
@@ -74,6 +76,8 @@ class Rig:
         return self.grbl.read_output()
 
     def run(self, stage: GrblStage | None = None, **settings):
+        """A station run; step by step unless ``capture=`` says otherwise (issue 15's rows are about steps)."""
+        settings.setdefault("capture", CaptureKind.STEPS)
         return calibrate_board(self.board, stage or self.stage(connect=False), load_limits(),
                                StationSettings(**settings))
 
@@ -213,7 +217,12 @@ def test_a_full_station_run_at_grbl_default_settings_passes() -> None:
     outcome = rig.run()
     assert outcome.run.verdict in (Verdict.PASS, Verdict.MARGINAL), outcome.run.error
     assert rig.board.cal_read() is not None
-    assert rig.clock.monotonic() - start > 150  # GRBL's 500 deg/min and 10 deg/s^2 take minutes, simulated
+    # GRBL's 500 deg/min and 10 deg/s^2 take minutes, simulated: no less than the trapezoids of the moves
+    # (self-test 0 -> 90, back to 0, 35 steps of 10, the verification from 350: 12.5 then 7 x 45)
+    def trapezoid_s(d: float, v: float = 500.0 / 60.0, a: float = 10.0) -> float:
+        return 2.0 * math.sqrt(d / a) if d <= v * v / a else d / v + v / a
+    assert rig.clock.monotonic() - start >= (2 * trapezoid_s(90) + 35 * trapezoid_s(10) + trapezoid_s(12.5)
+                                             + 7 * trapezoid_s(45))
 
 
 def test_wpos_reports_are_read_with_the_wco() -> None:
@@ -362,7 +371,8 @@ def test_hold_and_door_are_waited_on_with_a_line(pause: str) -> None:
 
 def test_hold_never_resumed_is_an_error_with_the_table_stopped() -> None:
     rig = make_rig()
-    rig.on_move(0.0, rig.grbl.feed_hold, nth=2)  # the capture's first move is held and never resumed
+    # the capture's first move is held and never resumed (the self-test's 0 needs no move: the table is there)
+    rig.on_move(0.0, rig.grbl.feed_hold, nth=1)
     outcome = rig.run()
     assert_error_nothing_written(rig, outcome, "capture", "did not reach")
     assert rig.grbl.state == "Alarm" and not rig.grbl.blocks
@@ -455,7 +465,7 @@ def test_a_reset_in_a_move_is_alarm_3_blamed_on_the_step_it_was_in() -> None:
 
 def test_power_cycle_at_90_during_the_self_test_is_an_error_with_nothing_written() -> None:
     rig = make_rig()
-    rig.on_move(0.0, rig.grbl.power_cycle, nth=2)  # at 90 deg, before the capture's first move
+    rig.on_move(0.0, rig.grbl.power_cycle, nth=1)  # at 90 deg, before the capture's first move
     outcome = rig.run()
     assert_error_nothing_written(rig, outcome, "capture", "position is lost")
     assert rig.grbl.physical_deg() == pytest.approx(90.0)
