@@ -110,7 +110,7 @@ class StageDisagrees(StageFault):
 
 
 STEP_AGREEMENT_FLOOR_DEG = 1.0
-MAX_TURN_ANGLE_SIGMA_DEG = 0.5  # a turn whose angles are less certain than this is captured again at rest
+MAX_TURN_ANGLE_SIGMA_DEG = 2.0  # a turn whose angles are less certain than this is captured again at rest
 STEP_AGREEMENT_SPREAD_FACTOR = 6.0
 
 

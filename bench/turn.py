@@ -478,7 +478,8 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
                         (time.process_time() - cpu0) / max(int(keep.sum()), 1), offset_s,
                         float(np.median(sigma[moving])) if moving.any() else 0.0, *bins)
     capture.metadata.update({"status_poll_rate_hz": f"{report.poll_rate_hz:.3f}",
-                             "host_cpu_s_per_sample": f"{report.host_cpu_s_per_sample:.3e}"})
+                             "host_cpu_s_per_sample": f"{report.host_cpu_s_per_sample:.3e}",
+                             "angle_sigma_deg_median": f"{report.angle_sigma_deg_median:.4f}"})
     return capture, report
 
 
