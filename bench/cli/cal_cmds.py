@@ -69,8 +69,13 @@ def _capture_on_stage(board: Any, stage: Any, args: argparse.Namespace, tilt: An
             start, end = plan_turn(stage.position_deg or 0.0, settings.travel_window_deg() if settings else None)
         except TravelError as exc:
             raise UsageError(str(exc)) from None
-        capture, _turn = capture_continuous(board, stage, start, end, mode=mode, progress=progress)
-        return capture
+        capture, turn = capture_continuous(board, stage, start, end, mode=mode, progress=progress)
+        from ..station import MAX_TURN_ANGLE_SIGMA_DEG
+        if turn.angle_sigma_deg_median <= MAX_TURN_ANGLE_SIGMA_DEG:
+            return capture
+        print(f"compass-bench: notice: the table's positions while turning were {turn.angle_sigma_deg_median:.1f} "
+              f"deg uncertain ({turn.polls} status reports in {turn.turn_s:.0f} s, answered late): capturing at "
+              f"rest, step by step", file=sys.stderr)
     angles = [i * 360.0 / args.steps for i in range(args.steps)]
     return capture_turntable(board, stage, angles, averaging=args.averaging, accel_tilt=tilt, progress=progress,
                              mode=mode, into=into)
