@@ -65,6 +65,7 @@ from .procedures import MeasurementMode
 from .progress import progress_event
 from .results import MeasurementRow
 from .station import STEPS, StationRun, StationSettings
+from .turn import CaptureKind
 
 __all__ = ["PHASE_MEASUREMENTS", "CompassBoardPlug", "LimitValidator", "measurement", "settle_phase",
            "station_phases"]
@@ -216,7 +217,10 @@ class CompassBoardPlug(htf.BasePlug):
         return StationSettings(capture_steps=int(CONF.compass_capture_steps), station_id=str(CONF.compass_station_id),
                                operator=str(CONF.compass_operator), fixture=str(CONF.compass_fixture),
                                mounting_deg=float(CONF.compass_mounting_deg),
-                               mode=MeasurementMode.OPEN_LOOP if CONF.compass_open_loop else None)
+                               mode=MeasurementMode.OPEN_LOOP if CONF.compass_open_loop else None,
+                               # step by step: a continuous capture completes the self-test's flip figures in
+                               # the capture phase, which this plug's self-test phase would miss (issue 23)
+                               capture=CaptureKind.STEPS)
 
     def begin(self, limits: Limits) -> StationRun:
         """A new station run of this board against ``limits`` (the ones the phases were made from)."""

@@ -407,7 +407,7 @@ class StationRun:
         capture, turn = capture_continuous(self.board, self.stage, start, end, mode=self.mode,  # type: ignore[arg-type]
                                            progress=lambda d, t, note: self.step("capture", d, t, note))
         self.outcome.turn = turn
-        if turn.angle_sigma_deg_median > MAX_TURN_ANGLE_SIGMA_DEG:
+        if turn.too_uncertain(MAX_TURN_ANGLE_SIGMA_DEG):
             return self._capture_steps_instead(turn, end)
         if self.flips is not None:
             k = turn.near(start + math.copysign(90.0, end - start))

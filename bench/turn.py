@@ -56,6 +56,7 @@ BIN_DEG = 1.0
 READ_EVERY_S = 0.02
 GAIN_STEP_A_PER_M = 30.0  # the coil step that measures the loop gain at rest: well inside the linear range
 TURN_DEG = 360.0
+MIN_MOVING_REPORTS = 5  # fewer status reports during the turn than this: its angles are not followed
 REST_MARGIN_S = 0.15  # the stream runs this long at rest before the turn starts (the rest references)
 SAMPLES_PER_DEG = 20  # the stream's rate: this many samples per degree of the turn, up to the line's rate,
 MAX_SAMPLE_PERIOD_S = 0.005  # and at least 200 a second; the board averages as many conversions as fit in one
@@ -176,6 +177,7 @@ class TurnReport:
     host_cpu_s_per_sample: float
     time_offset_s: float  # the correction the samples at rest asked of the stream's start time
     angle_sigma_deg_median: float
+    moving_reports: int  # status reports taken while the table turned (Run)
     bin_angles_deg: np.ndarray = field(repr=False)  # machine angle of each bin (the sweep's coordinate)
     bin_signal_a_per_m: np.ndarray = field(repr=False)  # flipped signal, nominal A/m, coils off (bins, axes)
     bin_level_pct: np.ndarray = field(repr=False)  # per axis, the bin's largest level, % of the ADC's range
@@ -184,7 +186,12 @@ class TurnReport:
         return {"samples": self.samples, "samples_lost": self.samples_lost, "status_polls": self.polls,
                 "turn_s": self.turn_s, "poll_rate_hz": self.poll_rate_hz,
                 "host_cpu_s_per_sample": self.host_cpu_s_per_sample, "time_offset_s": self.time_offset_s,
-                "angle_sigma_deg_median": self.angle_sigma_deg_median}
+                "angle_sigma_deg_median": self.angle_sigma_deg_median, "moving_reports": self.moving_reports}
+
+    def too_uncertain(self, max_sigma_deg: float) -> bool:
+        """The turn's angles cannot be trusted: more uncertain than ``max_sigma_deg``, or too few reports
+        while it turned to follow it (a table faster than the polling)."""
+        return self.angle_sigma_deg_median > max_sigma_deg or self.moving_reports < MIN_MOVING_REPORTS
 
     def near(self, angle_deg: float) -> int:
         """The bin nearest a machine angle."""
@@ -476,7 +483,8 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
     turn_s = float(idle.time_s - move.sent_time_s)
     report = TurnReport(int(keep.sum()), smp.lost, polls, turn_s, polls / max(float(report_t[-1] - report_t[0]), 1e-9),
                         (time.process_time() - cpu0) / max(int(keep.sum()), 1), offset_s,
-                        float(np.median(sigma[moving])) if moving.any() else 0.0, *bins)
+                        float(np.median(sigma[moving])) if moving.any() else 0.0,
+                        sum(1 for r in rec.reports if r.state == "Run"), *bins)
     capture.metadata.update({"status_poll_rate_hz": f"{report.poll_rate_hz:.3f}",
                              "host_cpu_s_per_sample": f"{report.host_cpu_s_per_sample:.3e}",
                              "angle_sigma_deg_median": f"{report.angle_sigma_deg_median:.4f}"})

@@ -71,7 +71,7 @@ def _capture_on_stage(board: Any, stage: Any, args: argparse.Namespace, tilt: An
             raise UsageError(str(exc)) from None
         capture, turn = capture_continuous(board, stage, start, end, mode=mode, progress=progress)
         from ..station import MAX_TURN_ANGLE_SIGMA_DEG
-        if turn.angle_sigma_deg_median <= MAX_TURN_ANGLE_SIGMA_DEG:
+        if not turn.too_uncertain(MAX_TURN_ANGLE_SIGMA_DEG):
             return capture
         print(f"compass-bench: notice: the table's positions while turning were {turn.angle_sigma_deg_median:.1f} "
               f"deg uncertain ({turn.polls} status reports in {turn.turn_s:.0f} s, answered late): capturing at "
