@@ -423,14 +423,8 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
     info = board.info
     axes = tuple(a for a in info.axes if a in (Axis.X, Axis.Y, Axis.Z))
     cpu0 = time.process_time()
-    hold: FeedbackHold | None = None
-    if mode is MeasurementMode.FEEDBACK:
-        gains = measure_loop_gain(board, axes)
-        temperature = board.read_temperature_c() if info.temperature else 25.0
-        hold = FeedbackHold(tuple(0.0 for _ in axes),
-                            tuple(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] for a in axes),
-                            gains, float(temperature))
-    else:
+    hold = _feedback_hold(board, axes) if mode is MeasurementMode.FEEDBACK else None
+    if hold is None:
         release_compensation(board)
     speed = abs(end_deg - start_deg) / max(stage_move_time_s(stage, end_deg - start_deg), 1e-9)
     auto_averaging, period_us = stream_rate(info, axes, speed)
@@ -458,20 +452,15 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
     moving = ~rest & (smp.times >= report_t[0]) & (smp.times <= report_t[-1])
     noise = _sample_noise(smp.fields)
     strength = float(np.median(np.linalg.norm(smp.fields[:, :2], axis=1)))
-    speed = math.copysign(speed, end_deg - start_deg)
-    offset_s = 0.0
-    for _ in range(3):  # the stream's start time from the samples at rest (see the module's docstring)
+
+    def angles(offset_s: float) -> tuple[np.ndarray, np.ndarray]:
         psi, sigma = _angles(smp.times + offset_s, report_t, report_pos, report_sigma, profile, resolution,
                              sample_sigma_t)
-        psi = np.where(rest, np.where(smp.times < move.sent_time_s, start_deg, end_deg), psi)
-        if rest.sum() < 3 or moving.sum() < 30:
-            break
-        w = 1.0 / (noise ** 2 + (strength * np.radians(sigma)) ** 2)
-        rotation = _rest_rotation_deg(smp.fields[:, :2], psi, w, moving & ~smp.clipped, rest & ~smp.clipped)
-        offset_s -= rotation / speed
-    psi, sigma = _angles(smp.times + offset_s, report_t, report_pos, report_sigma, profile, resolution,
-                         sample_sigma_t)
-    psi = np.where(rest, np.where(smp.times < move.sent_time_s, start_deg, end_deg), psi)
+        return np.where(rest, np.where(smp.times < move.sent_time_s, start_deg, end_deg), psi), sigma
+
+    offset_s = _rest_time_offset(angles, smp, rest, moving, noise, strength,
+                                 math.copysign(speed, end_deg - start_deg))
+    psi, sigma = angles(offset_s)
     sigma = np.where(rest, resolution / math.sqrt(12.0), sigma)
     keep = rest | moving
     capture, bins = _binned(smp.fields[keep], psi[keep], sigma[keep], smp.temps[keep], smp.clipped[keep],
@@ -489,6 +478,31 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
                              "host_cpu_s_per_sample": f"{report.host_cpu_s_per_sample:.3e}",
                              "angle_sigma_deg_median": f"{report.angle_sigma_deg_median:.4f}"})
     return capture, report
+
+
+def _feedback_hold(board: CompassBoard, axes: tuple[Axis, ...]) -> FeedbackHold:
+    """A feedback stream's scale: the coils held at zero, the loop gain measured at rest."""
+    info = board.info
+    gains = measure_loop_gain(board, axes)
+    temperature = board.read_temperature_c() if info.temperature else 25.0
+    return FeedbackHold(tuple(0.0 for _ in axes),
+                        tuple(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] for a in axes),
+                        gains, float(temperature))
+
+
+def _rest_time_offset(angles: Callable[[float], tuple[np.ndarray, np.ndarray]], smp: _Samples, rest: np.ndarray,
+                      moving: np.ndarray, noise: float, strength: float, speed_deg_per_s: float) -> float:
+    """The stream's start-time correction that makes the moving samples agree with those at rest (see the
+    module's docstring); 0 without enough of either."""
+    offset_s = 0.0
+    if rest.sum() < 3 or moving.sum() < 30:
+        return offset_s
+    for _ in range(3):
+        psi, sigma = angles(offset_s)
+        w = 1.0 / (noise ** 2 + (strength * np.radians(sigma)) ** 2)
+        rotation = _rest_rotation_deg(smp.fields[:, :2], psi, w, moving & ~smp.clipped, rest & ~smp.clipped)
+        offset_s -= rotation / speed_deg_per_s
+    return offset_s
 
 
 def _sample_noise(fields: np.ndarray) -> float:
