@@ -201,6 +201,7 @@ def test_a_simulator_process_that_hangs_is_power_cycled_through_its_control_endp
         port, control, grbl = lines[0], lines[1].split(" ", 1)[1], lines[2].split(" ", 1)[1]
         code = main(["calibrate", "--port", port, "--stage", f"grbl:{grbl}", "--stage-reply-timeout", "5",
                      "--power", f"mock-control:{control}", "--power-off", "0.2", "--steps", "20",
+                     "--capture", "steps",  # the twin's capture, command for command (GRBL's default streams)
                      "--db", f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path / "reports"), "--json"])
         out, err = capsys.readouterr()
         assert code == 0, err
