@@ -56,7 +56,10 @@ def cmd_station_serve(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
 
     def stage_for(spec: str, board: Any) -> Any:
-        return open_stage(spec, board, connect=False, **stage_kw)
+        try:
+            return open_stage(spec, board, connect=False, **stage_kw)
+        except UsageError as exc:  # a fixture's stage misspelt: that fixture's card says so, the others run
+            raise ValueError(str(exc)) from None
 
     app_state = StationApp(fixtures, limits, store, out_dir, settings, open_port, stage_for, timeout_s=args.timeout)
     sock = web_listen(bind)

@@ -119,11 +119,12 @@ def test_station_serve_elsewhere_prints_a_generated_token_and_checks_it(tmp_path
     """And Ctrl-C while a board runs: the run is recorded ABORTED before the server goes."""
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
     proc = subprocess.Popen([sys.executable, "-m", "bench", "station", "serve", "--fixture",
-                             "mock://?serial_number={serial}=manual", "--bind", "0.0.0.0:0", "--db", db, "--out",
-                             str(tmp_path / "reports")], stderr=subprocess.PIPE, text=True)
+                             "mock://?serial_number={serial}=manual", "--fixture", "mock://?seed=2=turntable",
+                             "--bind", "0.0.0.0:0", "--db", db, "--out", str(tmp_path / "reports")],
+                            stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stderr.readline()
-        assert line.startswith("station page (1 fixture): http://"), line
+        assert line.startswith("station page (2 fixtures): http://"), line
         url = line.split(": ", 1)[1].strip()
         base, _, token = url.partition("?token=")
         assert len(token) >= 20
@@ -131,6 +132,14 @@ def test_station_serve_elsewhere_prints_a_generated_token_and_checks_it(tmp_path
         bearer = {"Authorization": f"Bearer {token}"}
         code, body, _ = _get(base + "api/state", bearer)
         assert code == 200 and json.loads(body)["fixtures"][0]["port"] == "mock://?..."  # its query not shown
+        # a misspelt stage: that fixture's card says what would be right, no run is recorded
+        assert _post(base + "api/fixtures/2/start", {"client": "c", "serial": ""}, bearer)[0] == 200
+        for _ in range(1200):
+            second = json.loads(_get(base + "api/state", bearer)[1])["fixtures"][1]
+            if second["state"] != "running":
+                break
+            time.sleep(0.05)
+        assert second["state"] == "refused" and "expected mock, manual or grbl:PORT" in second["message"], second
         assert _post(base + "api/fixtures/1/start", {"client": "c", "serial": "CB-9"}, bearer)[0] == 200
         for _ in range(1200):  # the manual stage asks for the first turn: the run is under way
             if json.loads(_get(base + "api/state", bearer)[1])["fixtures"][0]["prompt"]:
