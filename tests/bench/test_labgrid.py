@@ -217,6 +217,10 @@ def test_a_place_locked_by_one_client_runs_its_board_and_refuses_the_other(lab: 
     assert stock.returncode == 0, stock.stderr
     assert json.loads(stock.stdout)["serial_number"] == SERIAL
     assert "3.5.0.2" in lab.run("alice", "python", "-c", "import serial; print(serial.VERSION)").stdout
+    # and the in-process simulator's mock:// handler (serial.protocol_handler_packages) under the fork
+    mock = _json(lab.run("alice", "compass-bench", "--port", "mock://?profile=ideal&heading_deg=42", "heading",
+                         "--count", "1", "--json", "--raw"))
+    assert abs(mock["heading_deg"] - 42.0) < 0.5
 
     # the board suite through the place, with labgrid's own pytest plugin and its `target` (a few of its tests)
     suite = lab.run("alice", "python", "-m", "pytest", "-p", "labgrid", "--lg-env", env, "-q", "-p",
@@ -228,6 +232,15 @@ def test_a_place_locked_by_one_client_runs_its_board_and_refuses_the_other(lab: 
     # released, the place is bob's
     lab.run("alice", "labgrid-client", "-p", PLACE, "release")
     lab.run("bob", "labgrid-client", "-p", PLACE, "acquire")
+
+    # the same driver on a local port (RawSerialPort, no coordinator): the pty itself, while no client of the
+    # exporter's ser2net has it open
+    local = lab.work / "local.yaml"
+    local.write_text("targets:\n  main:\n    resources:\n      RawSerialPort:\n"
+                     f"        port: {lab.board_pty}\n    drivers:\n      CompassBoardDriver: {{}}\n"
+                     "imports:\n  - bench.labgrid_driver\n")
+    info = _json(lab.run("bob", "compass-bench", "--lg-env", str(local), "info", "--json"))
+    assert info["serial_number"] == SERIAL and info["port"] == lab.board_pty
 
 
 _TURN_SCRIPT = """
