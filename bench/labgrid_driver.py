@@ -23,6 +23,7 @@ from typing import Any
 import attr
 from labgrid.driver.common import Driver
 from labgrid.factory import target_factory
+from labgrid.protocol import PowerProtocol
 from labgrid.resource.base import SerialPort
 from labgrid.util.proxy import proxymanager
 
@@ -191,3 +192,27 @@ def turntable_stage(board: CompassBoard) -> str:
         raise PortSpecError(f"--stage labgrid: the labgrid target has no usable turntable: {_one_line(exc)}",
                             port=board.port) from None
     return str(turntable.stage_spec)
+
+
+# --- power: a board's labgrid power driver, for bench.power's 'labgrid' switch (--power labgrid[:FILE]) -------
+
+def power_driver(rest: str, board: CompassBoard | None) -> tuple[Any, str]:
+    """The labgrid power driver (any ``PowerProtocol``) and its name in messages, for ``--power labgrid[:FILE]``.
+
+    ``labgrid``: the one bound to the CompassBoardDriver the board was opened through; ``labgrid:FILE``: the
+    power driver of FILE's target main, for a board on a port of its own.
+
+    Raises:
+        PortSpecError: no such labgrid target, board driver or power driver.
+        LinkError: labgrid refused (the coordinator, a place not acquired by you).
+    """
+    if rest:
+        return _driver(labgrid_target(rest), PowerProtocol, f"labgrid:{rest}"), f"labgrid:{rest}"
+    driver = board_driver(board) if board is not None else None
+    if driver is None:
+        raise PortSpecError("--power labgrid switches the board opened through labgrid (--lg-env FILE); for a board "
+                            "on a port of its own use --power labgrid:FILE")
+    if driver.power is None:
+        raise PortSpecError("--power labgrid: the labgrid target binds no power driver to its CompassBoardDriver "
+                            "(add one, e.g. ExternalPowerDriver, to the environment file, before it)")
+    return driver.power, f"labgrid:{type(driver.power).__name__}"

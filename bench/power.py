@@ -158,8 +158,52 @@ def _control_switch(rest: str, board: CompassBoard | None, clock: Clock | None) 
     return ControlPowerSwitch(host, int(port_text), clock=clock)
 
 
+class DriverPowerSwitch:
+    """A supply switched by a driver with ``on()`` and ``off()``: a labgrid power driver (``PowerProtocol``:
+    ExternalPowerDriver, a PDU, a USB hub port). ``cycle`` is off, a wait on the station's clock, on."""
+
+    def __init__(self, driver: Any, clock: Clock, name: str) -> None:
+        self.driver = driver
+        self.clock = clock
+        self.name = name
+        self.cycles = 0
+
+    def _switch(self, what: str) -> None:
+        try:
+            getattr(self.driver, what)()
+        except Exception as exc:  # a labgrid driver raises what its backend raises (ExecutionError, OSError, ...)
+            text = " ".join(str(getattr(exc, "msg", None) or exc).split())
+            raise PowerError(f"power switch {self.name}: {what} failed: {type(exc).__name__}: {text}") from None
+
+    def on(self) -> None:
+        self._switch("on")
+
+    def off(self) -> None:
+        self._switch("off")
+
+    def cycle(self, off_s: float = DEFAULT_OFF_S) -> None:
+        cycle_by_off_on(self, self.clock, off_s)
+        self.cycles += 1
+
+
+def _labgrid_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
+    try:  # the labgrid extra, imported only when a labgrid switch is asked for
+        from .labgrid_driver import power_driver
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in ("labgrid", "attr"):
+            raise
+        raise PowerSpecError("--power labgrid: labgrid is not installed here: pip install "
+                             "'kmz-compass-bench[labgrid]'") from None
+    try:
+        driver, name = power_driver(rest, board)
+    except PortSpecError as exc:
+        raise PowerSpecError(f"--power labgrid:{rest}: {exc}" if rest else str(exc)) from None
+    return DriverPowerSwitch(driver, clock or (board.clock if board is not None else SystemClock()), name)
+
+
 register_scheme("mock", _mock_switch)
 register_scheme("mock-control", _control_switch)
+register_scheme("labgrid", _labgrid_switch)  # labgrid's power drivers (bench.labgrid_driver)
 
 
 def _factory(spec: str) -> tuple[SchemeFactory, str]:

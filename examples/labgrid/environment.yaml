@@ -9,16 +9,17 @@ targets:
       RemotePlace:
         name: !template "$LG_PLACE"
     drivers:
+      # power: the board's supply through any labgrid power driver (before CompassBoardDriver, which binds it);
+      # compass-bench calibrate --power labgrid then power-cycles a board that stopped answering
+      # ExternalPowerDriver:
+      #   cmd_on: "switch-tool on 3"
+      #   cmd_off: "switch-tool off 3"
+      # (power end)
       CompassBoardDriver:
         bindings:
           port: board          # the exporter's resource name (exporter.yaml)
       CompassTurntableDriver:
         bindings:
           port: turntable
-      # a power switch for the board, e.g. a command that cycles it (any labgrid power driver will do):
-      # ExternalPowerDriver:
-      #   cmd_on: "..."
-      #   cmd_off: "..."
-      #   cmd_cycle: "..."
 imports:
   - bench.labgrid_driver

@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shlex
 import shutil
 import signal
 import socket
@@ -24,9 +25,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-ENV_FILE = ROOT / "examples" / "labgrid" / "environment.yaml"  # the documented example, used as it is
+ENV_FILE = ROOT / "examples" / "labgrid" / "environment.yaml"  # the documented example; its power switch made real
 SERIAL = "LAB-0022"  # the truth the simulated board is given, and must be identified as through the place
-MOCKPORT = f"mock://?profile=typical&seed=22&serial_number={SERIAL}"
+# the firmware hangs at its 100th command, in the station's capture (commands 18 to 178 here), until power-cycled
+MOCKPORT = f"mock://?profile=typical&seed=22&serial_number={SERIAL}&hang_after=100"
 DEADLINE_S = 30.0  # for any one wait; the whole test takes 40 to 90 s (a loaded machine)
 PLACE = "compass"
 
@@ -145,6 +147,14 @@ def lab(tmp_path_factory) -> Iterator[Lab]:
                   "--hostname", "127.0.0.1", str(work / "exporter.yaml"), log="exporter.log")
         _wait_for(lambda: lab.run("alice", "labgrid-client", "resources", check=False).stdout.count(
             "lab-exporter/compass-1/NetworkSerialPort") == 2, "the exporter's two serial ports at the coordinator")
+        # the documented environment file, with its power switch made real: labgrid's ExternalPowerDriver
+        # running the simulator's power off/on through its control endpoint
+        switch = " ".join(shlex.quote(a) for a in (sys.executable, "-m", "bench", "mock-control", lab.control))
+        example = ENV_FILE.read_text()
+        start, end = example.index("      # ExternalPowerDriver:"), example.index("      # (power end)\n")
+        lab.env_file = work / "environment.yaml"
+        lab.env_file.write_text(example[:start] + f"      ExternalPowerDriver:\n        cmd_on: \"{switch} power on\"\n"
+                                f"        cmd_off: \"{switch} power off\"\n" + example[end:])
         yield lab
     finally:
         lab.stop()
@@ -165,7 +175,7 @@ def _json(done: subprocess.CompletedProcess) -> dict:
 def test_a_place_locked_by_one_client_runs_its_board_and_refuses_the_other(lab: Lab) -> None:
     lab.run("alice", "labgrid-client", "-p", PLACE, "create")
     lab.run("alice", "labgrid-client", "-p", PLACE, "add-match", "lab-exporter/compass-1/*")
-    env = str(ENV_FILE)
+    env = str(lab.env_file)
     idle = lab.run("alice", "compass-bench", "--lg-env", env, "info", check=False)  # nobody holds the place yet
     assert idle.returncode == 3 and idle.stderr.strip().endswith("labgrid: place compass is not acquired"), \
         idle.stderr
@@ -188,12 +198,20 @@ def test_a_place_locked_by_one_client_runs_its_board_and_refuses_the_other(lab: 
 
     # the station through the place: the board and its turntable (CompassTurntableDriver, --stage labgrid)
     db = f"sqlite:///{lab.work / 'results.sqlite'}"
-    station = lab.run("alice", "compass-bench", "--lg-env", env, "calibrate", "--stage", "labgrid", "--db", db,
-                      "--json", check=False)
+    # the board hangs mid-capture and is power-cycled by labgrid's power driver (--power labgrid), then again
+    # after the calibration write to see the record survive it
+    station = lab.run("alice", "compass-bench", "--lg-env", env, "calibrate", "--stage", "labgrid", "--power",
+                      "labgrid", "--power-off", "0.2", "--db", db, "--out", str(lab.work / "reports"), "--json",
+                      check=False)
     assert station.returncode == 0, station.stderr[-800:]
     run = _json(station)
     assert run["verdict"] in ("PASS", "MARGINAL") and run["board_serial"] == SERIAL
     assert run["calibration_state"] == "new"
+    figures = {m["name"]: m["value"] for m in run["measurements"]}
+    assert figures["power_recoveries"] == 1 and figures["calibration_kept_over_power_cycle"] == 1
+    state = subprocess.run([sys.executable, "-m", "bench", "mock-control", lab.control, "power", "state"],
+                           check=True, capture_output=True, text=True, timeout=DEADLINE_S).stdout
+    assert json.loads(state[3:]) == {"powered": True, "hung": False, "boot_counter": 3}  # booted, hang, check
 
     # the turntable and the board as the environment's drivers give them: the table turned to 200 deg through
     # its exported port (CompassTurntableDriver), the true heading from the simulator, the heading through the
@@ -259,7 +277,7 @@ print(json.dumps({"board": board, "stage": stage}))
 """
 
 
-def test_lg_env_without_labgrid_or_file_is_one_line(tmp_path, capsys) -> None:
+def test_lg_env_and_power_labgrid_without_labgrid_or_file_are_one_line(tmp_path, capsys) -> None:
     from bench.cli import main
     missing = tmp_path / "missing.yaml"
     assert main(["--lg-env", str(missing), "info"]) == 2
@@ -271,3 +289,11 @@ def test_lg_env_without_labgrid_or_file_is_one_line(tmp_path, capsys) -> None:
         assert f"no such labgrid environment file {str(missing)!r}" in err
     assert main(["--lg-env", str(missing), "--port", "mock://", "info"]) == 2
     assert "--lg-env FILE and --port PORT both name the board: give one" in capsys.readouterr().err
+    assert main(["calibrate", "--port", "mock://", "--stage", "mock", "--power", "labgrid", "--db",
+                 f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path / "reports")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    if importlib.util.find_spec("labgrid") is None:
+        assert "--power labgrid: labgrid is not installed here" in err
+    else:
+        assert "--power labgrid switches the board opened through labgrid (--lg-env FILE)" in err

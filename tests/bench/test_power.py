@@ -100,7 +100,7 @@ def test_a_switch_that_does_not_answer_is_an_error_not_a_hang() -> None:
 
 
 @pytest.mark.parametrize(("spec", "says"), [
-    ("plug:3", "unknown power switch; expected one of mock, mock-control:..."),
+    ("plug:3", "unknown power switch; expected one of labgrid:..., mock, mock-control:..."),
     ("mock-control:nohost", "expected mock-control:HOST:PORT"),
     ("mock-control:127.0.0.1:99999", "expected mock-control:HOST:PORT"),
     ("mock:x", "takes nothing after it"),
