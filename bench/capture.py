@@ -363,12 +363,18 @@ def capture_turntable(board: CompassBoard, stage: Stage, angles_deg: Iterable[fl
 
 
 def tumble_attitudes(count: int, max_tilt_deg: float, seed: int = 0) -> list[tuple[float, float, float]]:
-    """A deterministic path of (heading, pitch, roll) covering headings and tilts up to the limit."""
+    """A deterministic path of (heading, pitch, roll) covering headings and tilts up to the limit.
+
+    Up to 90 degrees pitch and roll both span the limit. Beyond it the hand turns the board over:
+    roll spans up to 180 degrees (upside down) and pitch stays within 90, which with every heading
+    is every attitude, so a tumble of 180 points the field in every direction of the board.
+    """
     rng = np.random.default_rng(seed)
+    pitch_limit_deg = min(max_tilt_deg, 90.0)
     out = []
     for i in range(count):
         heading = (i * 360.0 * 0.618034) % 360.0
-        pitch = float(rng.uniform(-max_tilt_deg, max_tilt_deg))
+        pitch = float(rng.uniform(-pitch_limit_deg, pitch_limit_deg))
         roll = float(rng.uniform(-max_tilt_deg, max_tilt_deg))
         out.append((heading, pitch, roll))
     return out

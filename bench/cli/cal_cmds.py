@@ -42,8 +42,9 @@ def _check_capture_args(args: argparse.Namespace) -> None:
     if args.tumble_deg and not args.free:
         raise UsageError(f"--tumble-deg {args.tumble_deg}: tumbling is for --free captures (a turntable keeps "
                          f"the board level)")
-    if not 0 <= args.tumble_deg <= 90:
-        raise UsageError(f"--tumble-deg {args.tumble_deg}: must be within 0..90 degrees")
+    if not 0 <= args.tumble_deg <= 180:
+        raise UsageError(f"--tumble-deg {args.tumble_deg}: must be within 0..180 degrees (180: turned over "
+                         "in every direction, what an ellipsoid fit needs)")
     if not 0 <= args.interval <= 3600:
         raise UsageError(f"--interval {args.interval}: must be within 0..3600 seconds")
     if args.averaging < 1:
@@ -470,7 +471,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--csv", required=True, help="the CSV file to write")
     p.add_argument("--free", action="store_true", help="turned by hand: no known angles")
     p.add_argument("--steps", type=int, default=36, help="turntable steps, or readings with --free (default 36)")
-    p.add_argument("--tumble-deg", type=float, default=0.0, help="with --free on a simulated stage: tilt up to this")
+    p.add_argument("--tumble-deg", type=float, default=0.0,
+                   help="with --free on a simulated stage: tilt up to this (pitch to 90, roll to 180: 180 "
+                   "turns the board over in every direction)")
     p.add_argument("--interval", type=float, default=0.2, help="seconds between --free readings by hand")
     p.add_argument("--averaging", type=int, default=16, help="conversions averaged per level")
     p.add_argument("--png", help="the Lissajous diagram (default: the CSV's name with .png)")
