@@ -12,7 +12,8 @@ from typing import Any
 import serial
 import serial.rfc2217
 
-from . import portlock
+import drivers.portlock as portlock  # the module, not the package (whose __init__ imports this one)
+
 from .errors import CompassError, LinkError, PortNotFoundError, PortSpecError
 
 DEFAULT_BAUD = 115200
