@@ -149,16 +149,21 @@ def test_a_run_past_the_station_deadline_is_an_error() -> None:
     assert elapsed_s < 20.0 + 10.0  # ended at the next step after the deadline, not at the end of the run
 
 
-def test_calibrate_cli_with_power_mock_recovers_a_hung_board(tmp_path, capsys) -> None:
-    first, last = _commands_in("capture")
-    port = BOARD + f"&hang_after={(first + last) // 2}"
-    code = main(["calibrate", "--port", port, "--stage", "mock", "--power", "mock", "--power-off", "0.05",
-                 "--db", f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path / "reports"), "--json"])
+def _assert_recovered_once(code: int, capsys) -> None:
+    """calibrate --json ended well, power-cycled the board once and found its record kept."""
     out, err = capsys.readouterr()
     assert code == 0, err
     run = json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
     figures = {m["name"]: m["value"] for m in run["measurements"]}
     assert figures["power_recoveries"] == 1 and figures["calibration_kept_over_power_cycle"] == 1
+
+
+def test_calibrate_cli_with_power_mock_recovers_a_hung_board(tmp_path, capsys) -> None:
+    first, last = _commands_in("capture")
+    port = BOARD + f"&hang_after={(first + last) // 2}"
+    code = main(["calibrate", "--port", port, "--stage", "mock", "--power", "mock", "--power-off", "0.05",
+                 "--db", f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path / "reports"), "--json"])
+    _assert_recovered_once(code, capsys)
 
 
 @pytest.mark.parametrize(("argv", "says"), [
@@ -203,10 +208,6 @@ def test_a_simulator_process_that_hangs_is_power_cycled_through_its_control_endp
                      "--power", f"mock-control:{control}", "--power-off", "0.2", "--steps", "20",
                      "--capture", "steps",  # the twin's capture, command for command (GRBL's default streams)
                      "--db", f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path / "reports"), "--json"])
-        out, err = capsys.readouterr()
-        assert code == 0, err
-        run = json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
-        figures = {m["name"]: m["value"] for m in run["measurements"]}
-        assert figures["power_recoveries"] == 1 and figures["calibration_kept_over_power_cycle"] == 1
+        _assert_recovered_once(code, capsys)
         state = json.loads(_control(control, "power state")[3:])
         assert state == {"powered": True, "hung": False, "boot_counter": 3}
