@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from firmware_protocol.calibration import IDENTITY3, CalibrationRecord
+from firmware_protocol.calibration import IDENTITY3, CalibrationRecord, coil_tempco_fields
 
 from . import __version__
 from .direction import heading_deg
@@ -32,9 +32,13 @@ def _pad3(matrix: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...
 def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", board_serial: str = "",
                     accel_alignment: np.ndarray | None = None, declination_deg: float | None = None,
                     now: float | None = None, lines: Sequence[int] | None = None,
-                    measurement_mode: str = "open_loop", calibration_temperature_c: float | None = None
-                    ) -> CalibrationRecord:
+                    measurement_mode: str = "open_loop", calibration_temperature_c: float | None = None,
+                    coil_tempco_pct_per_k: Mapping[str, float] | None = None) -> CalibrationRecord:
     """The calibration record of a fit; its report holds the gates, notes and the readings kept out.
+
+    ``coil_tempco_pct_per_k`` (axis 'x', 'y', 'z' -> %/K) is each compensation coil's measured
+    field-factor tempco: given (non-empty), the record is format 3 and holds them (a feedback
+    record only); left out, it is format 2 and a host uses the note's 0.01 %/K.
 
     ``lines`` maps each reading to its line in the capture file, so ``report.excluded``
     names both (``row``: the reading's index from 0, ``line``: the file line).
@@ -51,7 +55,8 @@ def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", 
         field_strength=fit.field_strength, residual_rms=fit.residual_rms, coverage=fit.coverage,
         n_points=fit.n_points, created_unix_s=time.time() if now is None else now, unit=unit,
         created_by=(created_by or f"compass-bench {__version__}")[:32], board_serial=board_serial[:16],
-        measurement_mode=measurement_mode, calibration_temperature_c=calibration_temperature_c, report=report)
+        measurement_mode=measurement_mode, calibration_temperature_c=calibration_temperature_c,
+        **coil_tempco_fields(coil_tempco_pct_per_k), report=report)
 
 
 class ModeMismatch(ValueError):

@@ -2,35 +2,65 @@
 
 PROTOCOL.md §5.1 is normative. Both forms carry the same fields and convert into each
 other losslessly (floats are binary64 in both). The record is what the two-slot storage
-(§5) keeps. Record format 2 (the one written) is format 1 plus the calibration
-temperature, the measurement mode and the record flags (FORCED); format 1 stays readable
-and counts as open loop, made at an unknown temperature, not forced.
+(§5) keeps. Record format 2 is format 1 plus the calibration temperature, the measurement
+mode and the record flags (FORCED); format 1 stays readable and counts as open loop, made at
+an unknown temperature, not forced. Format 3 is format 2 plus each compensation coil's own
+field-factor tempco; a record that holds none is written as format 2, byte for byte as before.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 RECORD_FORMAT = 2
-"""The format this tool writes."""
-RECORD_FORMATS = (1, 2)
+"""The format this tool writes for a record without a coil tempco (one with any is format 3)."""
+RECORD_FORMAT_COIL_TEMPCO = 3
+"""The format of a record that holds a coil tempco."""
+RECORD_FORMATS = (1, 2, 3)
 """The formats this tool reads."""
+AUTO_FORMAT = 0
+"""``format`` left out: the lowest format that holds the fields, 2, or 3 with a coil tempco."""
 MODEL_NAMES = ("NONE", "BIDIRECTIONAL", "ELLIPSE", "REFERENCE_ANGLE", "ELLIPSOID", "ELLIPSOID_ALIGNED")
 MEASUREMENT_MODES = ("open_loop", "feedback")
 """Record byte 360: 0 open_loop, 1 feedback (PROTOCOL.md §5.1)."""
 FLAG_FORCED = 0x01
 """Record byte 361, bit 0: written with --force past a failed check (another board's, implausible)."""
+COIL_AXES = ("x", "y", "z")
+COIL_TEMPCO_FIELDS = tuple(f"coil_tempco_{a}_pct_per_k" for a in COIL_AXES)
+"""Record format 3, bytes 364/372/380: each compensation coil's field-factor tempco (%/K), NaN = not measured."""
+COIL_TEMPCO_LIMIT_PCT_PER_K = 0.1
+"""Largest |coil tempco| a record holds: ten times the note's 0.01 %/K is no coil's."""
+NOMINAL_COIL_TEMPCO_PCT_PER_K = 0.01
+"""The note's coil field-factor tempco (AN00022 §5.3), what a host uses for a coil the record leaves null."""
 _LAYOUT_1 = struct.Struct("<HBB3d9d9d9d5dId8s32s16s")
 _EXTENSION_2 = struct.Struct("<dBBH")  # calibration_temperature_c, measurement_mode, flags, reserved (0)
-_SIZES = {1: _LAYOUT_1.size, 2: _LAYOUT_1.size + _EXTENSION_2.size}
+_EXTENSION_3 = struct.Struct("<3d")  # coil_tempco_x/y/z_pct_per_k
+_SIZES = {1: _LAYOUT_1.size, 2: _LAYOUT_1.size + _EXTENSION_2.size,
+          3: _LAYOUT_1.size + _EXTENSION_2.size + _EXTENSION_3.size}
 IDENTITY3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
 class CalibrationRecordError(ValueError):
     """A calibration record (bytes or JSON) that does not hold a valid calibration."""
+
+
+def coil_tempco_fields(tempcos: Mapping[str, float] | None) -> dict[str, Any]:
+    """The record's three coil tempco fields (float or None) for tempcos by axis ('x', 'y', 'z'; one left out: None).
+
+    Raises:
+        CalibrationRecordError: a key that is not one of the coil axes.
+    """
+    given = dict(tempcos or {})
+    unknown = sorted(set(given) - set(COIL_AXES))
+    if unknown:
+        raise CalibrationRecordError(f"coil tempco for axis {unknown[0]!r}: the coils are "
+                                     f"{', '.join(COIL_AXES)}")
+    return {name: given.get(axis) for axis, name in zip(COIL_AXES, COIL_TEMPCO_FIELDS)}
 
 
 def _matrix(value: Any, name: str) -> tuple[tuple[float, ...], ...]:
@@ -74,7 +104,10 @@ class CalibrationRecord:
     calibration_temperature_c: float | None = None
     measurement_mode: str = "open_loop"
     forced: bool = False
-    format: int = RECORD_FORMAT
+    coil_tempco_x_pct_per_k: float | None = None  # format 3: the x coil's field-factor tempco; None: not measured
+    coil_tempco_y_pct_per_k: float | None = None
+    coil_tempco_z_pct_per_k: float | None = None
+    format: int = AUTO_FORMAT  # left out: 2, or 3 when a coil tempco is set (after __post_init__ always 1, 2 or 3)
     report: dict[str, Any] = field(default_factory=dict, compare=False)  # JSON only: gates, notes; not stored
 
     def __post_init__(self) -> None:
@@ -82,9 +115,15 @@ class CalibrationRecord:
         self._check_format_fields()
         self._check_geometry()
         self._check_numbers()
+        self._check_coil_tempcos()
 
     def _check_format_fields(self) -> None:
         """Format, measurement mode, forced mark and calibration temperature (record format 2)."""
+        if isinstance(self.format, bool) or not isinstance(self.format, int):
+            raise CalibrationRecordError("format must be a whole number")
+        if self.format == AUTO_FORMAT:
+            tempco = any(getattr(self, name) is not None for name in COIL_TEMPCO_FIELDS)
+            object.__setattr__(self, "format", RECORD_FORMAT_COIL_TEMPCO if tempco else RECORD_FORMAT)
         if self.format not in RECORD_FORMATS:
             raise CalibrationRecordError(f"record format {self.format}; this tool reads formats "
                                          f"{', '.join(str(f) for f in RECORD_FORMATS)}")
@@ -105,6 +144,56 @@ class CalibrationRecord:
                                  or self.calibration_temperature_c is not None):
             raise CalibrationRecordError("record format 1 holds no calibration temperature, measurement mode "
                                          "or forced mark: use format 2")
+
+    def _check_coil_tempcos(self) -> None:
+        """Each coil's field-factor tempco (format 3): finite, within the limit, only where it means something."""
+        limit = COIL_TEMPCO_LIMIT_PCT_PER_K
+        for axis, name in zip(COIL_AXES, COIL_TEMPCO_FIELDS):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise CalibrationRecordError(f"{name} must be a number (%/K) or null")
+            value = float(value)
+            if not math.isfinite(value) or abs(value) > limit:
+                raise CalibrationRecordError(
+                    f"{name} {value:g} %/K is not within -{limit:g}..{limit:g} %/K (the note's coil tempco is "
+                    f"{NOMINAL_COIL_TEMPCO_PCT_PER_K:g} %/K); give the measured figure or null")
+            if self.format < RECORD_FORMAT_COIL_TEMPCO:
+                raise CalibrationRecordError(f"record format {self.format} holds no coil tempco ({name} is set): "
+                                             f"use format {RECORD_FORMAT_COIL_TEMPCO} or leave format out")
+            if self.measurement_mode != "feedback":
+                raise CalibrationRecordError(f"{name} is set in an {self.measurement_mode} record: a coil's tempco "
+                                             f"corrects feedback readings only; use measurement_mode feedback "
+                                             f"or leave it null")
+            if axis == "z" and self.dims == 2:
+                raise CalibrationRecordError(f"{name} is set in a 2-D record (dims 2, no z coil): leave it null "
+                                             f"or make a 3-D record")
+            object.__setattr__(self, name, value)
+
+    def measured_coil_tempcos(self) -> dict[str, float]:
+        """Each coil's measured field-factor tempco (%/K) by axis ('x', 'y', 'z'), only the ones the record holds."""
+        out: dict[str, float] = {}
+        for axis, name in zip(COIL_AXES, COIL_TEMPCO_FIELDS):
+            value = getattr(self, name)
+            if value is not None:
+                out[axis] = float(value)
+        return out
+
+    def with_coil_tempcos(self, tempcos: Mapping[str, float] | None) -> CalibrationRecord:
+        """This record holding these coil tempcos (%/K by axis 'x', 'y', 'z'; the others null), as format 3.
+
+        With none (None or empty) it holds none and is format 2 again (a format 1 record stays format 1).
+
+        Raises:
+            CalibrationRecordError: an axis other than x, y, z, or a tempco the record cannot hold.
+        """
+        values = coil_tempco_fields(tempcos)
+        if any(v is not None for v in values.values()):
+            fmt = RECORD_FORMAT_COIL_TEMPCO
+        else:
+            fmt = min(self.format, RECORD_FORMAT)
+        return dataclasses.replace(self, format=fmt, **values)
 
     def _check_geometry(self) -> None:
         """Model, dimensions, offset and the three matrices."""
@@ -168,9 +257,12 @@ class CalibrationRecord:
         if self.format == 1:
             return base
         temp = self.calibration_temperature_c
-        return base + _EXTENSION_2.pack(math.nan if temp is None else temp,
-                                        MEASUREMENT_MODES.index(self.measurement_mode),
-                                        FLAG_FORCED if self.forced else 0, 0)
+        base += _EXTENSION_2.pack(math.nan if temp is None else temp, MEASUREMENT_MODES.index(self.measurement_mode),
+                                  FLAG_FORCED if self.forced else 0, 0)
+        if self.format == 2:
+            return base
+        return base + _EXTENSION_3.pack(*(math.nan if getattr(self, n) is None else getattr(self, n)
+                                          for n in COIL_TEMPCO_FIELDS))
 
     @classmethod
     def unpack(cls, data: bytes) -> CalibrationRecord:
@@ -190,7 +282,7 @@ class CalibrationRecord:
         v = _LAYOUT_1.unpack_from(data)
         model, dims = v[1], v[2]
         extra: dict[str, Any] = {}
-        if fmt == 2:
+        if fmt >= 2:
             temp, mode, flags, _reserved = _EXTENSION_2.unpack_from(data, _LAYOUT_1.size)
             if mode >= len(MEASUREMENT_MODES):
                 raise CalibrationRecordError(f"measurement mode code {mode} is unknown")
@@ -198,6 +290,9 @@ class CalibrationRecord:
                 raise CalibrationRecordError(f"record flags 0x{flags:02x} hold bits this tool does not know")
             extra = {"calibration_temperature_c": None if math.isnan(temp) else temp,
                      "measurement_mode": MEASUREMENT_MODES[mode], "forced": bool(flags & FLAG_FORCED)}
+        if fmt >= 3:
+            tempcos = _EXTENSION_3.unpack_from(data, _LAYOUT_1.size + _EXTENSION_2.size)
+            extra.update({n: None if math.isnan(t) else t for n, t in zip(COIL_TEMPCO_FIELDS, tempcos)})
         if model >= len(MODEL_NAMES):
             raise CalibrationRecordError(f"model code {model} is unknown")
         def mat(a: int) -> Any:
@@ -224,6 +319,9 @@ class CalibrationRecord:
             out[f.name] = value
         if not self.report:
             out.pop("report")
+        if self.format < RECORD_FORMAT_COIL_TEMPCO:  # format 1/2 JSON stays as it was: no coil tempco keys
+            for name in COIL_TEMPCO_FIELDS:
+                out.pop(name)
         return out
 
     @classmethod
@@ -243,22 +341,30 @@ class CalibrationRecord:
         if missing:
             raise CalibrationRecordError(f"the calibration lacks {missing[0]!r}")
         kwargs = dict(data)
-        if not isinstance(kwargs.get("report", {}), dict):
-            raise CalibrationRecordError("report must be an object")
-        for key in ("dims", "n_points", "format"):
-            if key in kwargs and (isinstance(kwargs[key], bool) or not isinstance(kwargs[key], int)):
-                raise CalibrationRecordError(f"{key} must be a whole number")
-        if "forced" in kwargs and not isinstance(kwargs["forced"], bool):
-            raise CalibrationRecordError("forced must be true or false")
-        for key in ("model", "unit", "created_by", "board_serial", "measurement_mode"):
-            if key in kwargs and not isinstance(kwargs[key], str):
-                raise CalibrationRecordError(f"{key} must be text")
+        _check_json_kinds(kwargs)
         try:
             return cls(**kwargs)
         except (TypeError, ValueError) as exc:
             if isinstance(exc, CalibrationRecordError):
                 raise
             raise CalibrationRecordError(f"malformed calibration: {exc}") from None
+
+
+def _check_json_kinds(kwargs: dict[str, Any]) -> None:
+    """Refuse a JSON value of the wrong kind where the constructor would coerce it (a bool as a number, ...)."""
+    if not isinstance(kwargs.get("report", {}), dict):
+        raise CalibrationRecordError("report must be an object")
+    for key in ("dims", "n_points", "format"):
+        if key in kwargs and (isinstance(kwargs[key], bool) or not isinstance(kwargs[key], int)):
+            raise CalibrationRecordError(f"{key} must be a whole number")
+    if "format" in kwargs and kwargs["format"] not in RECORD_FORMATS:  # 0 (AUTO_FORMAT) is no file's format
+        raise CalibrationRecordError(f"record format {kwargs['format']}; this tool reads formats "
+                                     f"{', '.join(str(f) for f in RECORD_FORMATS)}")
+    if "forced" in kwargs and not isinstance(kwargs["forced"], bool):
+        raise CalibrationRecordError("forced must be true or false")
+    for key in ("model", "unit", "created_by", "board_serial", "measurement_mode"):
+        if key in kwargs and not isinstance(kwargs[key], str):
+            raise CalibrationRecordError(f"{key} must be text")
 
 
 RECORD_SIZE = _SIZES[RECORD_FORMAT]

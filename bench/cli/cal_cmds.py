@@ -387,7 +387,7 @@ def _checked_for_board(record: Any, board: Any, args: argparse.Namespace) -> Any
     if check.implausible:
         print(f"compass-bench: warning: writing a forced calibration: {'; '.join(check.implausible)}",
               file=sys.stderr)
-        return dataclasses.replace(record, forced=True, format=2)
+        return dataclasses.replace(record, forced=True, format=max(2, record.format))  # format 1 has no flags
     return record
 
 

@@ -1,13 +1,20 @@
-"""Calibration record formats 1 and 2 (PROTOCOL.md §5.1), checked against the table's offsets."""
+"""Calibration record formats 1, 2 and 3 (PROTOCOL.md §5.1), checked against the table's offsets."""
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 
 import pytest
 
-from firmware_protocol.calibration import RECORD_FORMAT, CalibrationRecord, CalibrationRecordError
+from firmware_protocol.calibration import (
+    RECORD_FORMAT,
+    RECORD_FORMATS,
+    RECORD_SIZES,
+    CalibrationRecord,
+    CalibrationRecordError,
+)
 
 IDENT = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
 
@@ -70,5 +77,114 @@ def test_format_1_cannot_carry_format_2_fields() -> None:
                           measurement_mode="feedback")
     with pytest.raises(CalibrationRecordError, match="352"):
         CalibrationRecord.unpack(_format1_bytes() + bytes(12))
-    with pytest.raises(CalibrationRecordError, match="format 3"):
+    with pytest.raises(CalibrationRecordError, match="format 3 has 388"):
         CalibrationRecord.unpack(b"\x03\x00" + bytes(350))
+    with pytest.raises(CalibrationRecordError, match="format 4"):
+        CalibrationRecord.unpack(b"\x04\x00" + bytes(386))
+
+
+# --- format 3: each compensation coil's own field-factor tempco ----------------------------------------
+
+def _format2_bytes(fmt: int = 2, temp: float = 24.75, mode: int = 1, flags: int = 0) -> bytes:
+    # §5.1's table: format 1's layout with the format field set, then bytes 352..363.
+    out = bytearray(_format1_bytes()) + bytearray(12)
+    struct.pack_into("<H", out, 0, fmt)
+    struct.pack_into("<d", out, 352, temp)
+    out[360], out[361] = mode, flags  # 362..363 reserved, 0
+    return bytes(out)
+
+
+def _format3_bytes(x: float, y: float, z: float, **kw: float) -> bytes:
+    # §5.1's table: format 2 with format 3 in bytes 0..1, then f64 at 364, 372 and 380, 388 bytes in all.
+    out = bytearray(_format2_bytes(3, **kw)) + bytearray(24)  # type: ignore[arg-type]
+    struct.pack_into("<d", out, 364, x)
+    struct.pack_into("<d", out, 372, y)
+    struct.pack_into("<d", out, 380, z)
+    return bytes(out)
+
+
+def _feedback(**kw: object) -> CalibrationRecord:
+    """The record _format1_bytes holds, measured in feedback mode at 24.75 degC (format left to the codec)."""
+    return CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, 2.0), matrix=((1.0, 0.0), (0.0, 1.0)),
+                             heading_offset_deg=3.5, n_points=40, board_serial="SN01", calibration_temperature_c=24.75,
+                             measurement_mode="feedback", **kw)  # type: ignore[arg-type]
+
+
+def test_format_3_fields_sit_where_the_table_says() -> None:
+    record = _feedback(coil_tempco_x_pct_per_k=0.0103, coil_tempco_y_pct_per_k=0.0097)
+    assert record.format == 3 and 3 in RECORD_FORMATS and RECORD_SIZES[3] == 388
+    assert record.pack() == _format3_bytes(0.0103, 0.0097, math.nan)
+    back = CalibrationRecord.unpack(_format3_bytes(0.0103, 0.0097, math.nan))
+    assert back == record and back.coil_tempco_z_pct_per_k is None
+    assert back.measured_coil_tempcos() == {"x": 0.0103, "y": 0.0097}
+
+
+def test_format_3_round_trips_bytes_json_record() -> None:
+    data3 = bytearray(_format3_bytes(0.0101, -0.0002, 0.0099))  # _format1_bytes is 2-D: made 3-D here
+    data3[3] = 3
+    record = CalibrationRecord.unpack(bytes(data3))
+    assert (record.coil_tempco_x_pct_per_k, record.coil_tempco_y_pct_per_k,
+            record.coil_tempco_z_pct_per_k) == (0.0101, -0.0002, 0.0099)
+    doc = json.loads(json.dumps(record.to_json_dict()))
+    assert doc["format"] == 3 and doc["coil_tempco_z_pct_per_k"] == 0.0099
+    assert CalibrationRecord.from_json_dict(doc) == record
+    assert CalibrationRecord.from_json_dict(doc).pack() == bytes(data3)
+    unset = CalibrationRecord.unpack(_format3_bytes(math.nan, math.nan, math.nan))
+    assert unset.format == 3 and unset.measured_coil_tempcos() == {}  # another writer's: read, kept as it was
+    assert unset.pack() == _format3_bytes(math.nan, math.nan, math.nan)
+    assert json.loads(json.dumps(unset.to_json_dict()))["coil_tempco_x_pct_per_k"] is None
+
+
+def test_a_record_without_coil_tempcos_is_format_2_byte_for_byte() -> None:
+    record = _feedback()
+    assert record.format == RECORD_FORMAT == 2 and record.pack() == _format2_bytes()
+    assert record.measured_coil_tempcos() == {}
+    doc = record.to_json_dict()  # a format 2 file carries no new keys: an older tool still reads it
+    assert not [k for k in doc if k.startswith("coil_tempco")]
+    assert CalibrationRecord.unpack(_format2_bytes()) == record
+    dropped = _feedback(coil_tempco_x_pct_per_k=0.01).with_coil_tempcos(None)
+    assert dropped.format == 2 and dropped.pack() == _format2_bytes()
+    assert record.with_coil_tempcos({"y": 0.0105}).pack() == _format3_bytes(math.nan, 0.0105, math.nan)
+
+
+@pytest.mark.parametrize("kw, fragment", [
+    ({"coil_tempco_x_pct_per_k": math.nan}, r"coil_tempco_x_pct_per_k nan %/K is not within -0\.1\.\.0\.1"),
+    ({"coil_tempco_y_pct_per_k": math.inf}, r"coil_tempco_y_pct_per_k inf %/K is not within"),
+    ({"coil_tempco_x_pct_per_k": 0.1001},
+     r"0\.1001 %/K is not within -0\.1\.\.0\.1 %/K \(the note's coil tempco is 0\.01"),
+    ({"coil_tempco_y_pct_per_k": -0.2}, r"-0\.2 %/K is not within"),
+    ({"coil_tempco_x_pct_per_k": "0.01"}, "coil_tempco_x_pct_per_k must be a number"),
+    ({"coil_tempco_x_pct_per_k": True}, "coil_tempco_x_pct_per_k must be a number"),
+    ({"coil_tempco_x_pct_per_k": 0.01, "measurement_mode": "open_loop"},
+     "set in an open_loop record: a coil's tempco corrects feedback readings only"),
+    ({"coil_tempco_z_pct_per_k": 0.01}, r"coil_tempco_z_pct_per_k is set in a 2-D record \(dims 2, no z coil\)"),
+    ({"coil_tempco_x_pct_per_k": 0.01, "format": 2}, "record format 2 holds no coil tempco .* use format 3"),
+    ({"coil_tempco_y_pct_per_k": 0.01, "format": 1}, "record format 1 holds no"),
+])
+def test_coil_tempcos_a_record_cannot_hold_are_refused(kw: dict, fragment: str) -> None:
+    fields = {"model": "ELLIPSE", "dims": 2, "offset": (0.0, 0.0), "matrix": ((1.0, 0.0), (0.0, 1.0)),
+              "measurement_mode": "feedback", **kw}
+    with pytest.raises(CalibrationRecordError, match=fragment) as info:
+        CalibrationRecord(**fields)
+    assert "\n" not in str(info.value)
+    doc = dict(fields, offset=[0.0, 0.0], matrix=[[1.0, 0.0], [0.0, 1.0]])
+    with pytest.raises(CalibrationRecordError, match=fragment):  # the same from a JSON file
+        CalibrationRecord.from_json_dict(doc)
+
+
+def test_format_3_bytes_a_record_cannot_hold_are_refused() -> None:
+    with pytest.raises(CalibrationRecordError, match="0.5 %/K is not within"):
+        CalibrationRecord.unpack(_format3_bytes(0.5, math.nan, math.nan))
+    with pytest.raises(CalibrationRecordError, match="open_loop record"):
+        CalibrationRecord.unpack(_format3_bytes(0.01, math.nan, math.nan, mode=0))
+    with pytest.raises(CalibrationRecordError, match="2-D record"):
+        CalibrationRecord.unpack(_format3_bytes(math.nan, math.nan, 0.01))
+    with pytest.raises(CalibrationRecordError, match="388 bytes, format 2 has 364"):
+        CalibrationRecord.unpack(_format2_bytes() + bytes(24))
+    with pytest.raises(CalibrationRecordError, match="364 bytes, format 3 has 388"):
+        CalibrationRecord.unpack(_format3_bytes(0.01, 0.01, math.nan)[:364])
+
+
+def test_coil_tempcos_for_an_unknown_axis_are_refused() -> None:
+    with pytest.raises(CalibrationRecordError, match="axis 'w': the coils are x, y, z"):
+        _feedback().with_coil_tempcos({"w": 0.01})

@@ -197,3 +197,84 @@ def test_budget_and_declination_json(capsys) -> None:
     data = json.loads(out)
     assert data["declination_deg"] == pytest.approx(67.93, abs=0.01)
     assert {"inclination_deg", "total_intensity_nt", "horizontal_intensity_nt"} <= data.keys()
+
+
+# --- record format 3: each compensation coil's own field-factor tempco ---------------------------------
+
+def _circle_fit():
+    from bench.fit import fit_ellipse
+    psi = np.radians(np.arange(0.0, 360.0, 10.0))
+    return fit_ellipse(np.column_stack([6.0 + 18.8 * np.cos(psi), -3.5 - 18.8 * np.sin(psi)]))
+
+
+def test_record_from_fit_holds_the_measured_coil_tempcos_in_format_3() -> None:
+    import struct
+
+    from bench.calibration import record_from_fit
+    fit = _circle_fit()
+    record = record_from_fit(fit, measurement_mode="feedback", coil_tempco_pct_per_k={"x": 0.0102, "y": 0.0098},
+                             now=0.0)
+    data = record.pack()
+    assert record.format == 3 and len(data) == 388  # PROTOCOL.md 5.1: x at 364, y at 372, z at 380 (NaN: null)
+    assert struct.unpack_from("<H", data, 0) == (3,)
+    x, y, z = struct.unpack_from("<ddd", data, 364)
+    assert (x, y) == (0.0102, 0.0098) and math.isnan(z)
+    assert record.measured_coil_tempcos() == {"x": 0.0102, "y": 0.0098}
+    for none in (None, {}):
+        plain = record_from_fit(fit, measurement_mode="feedback", coil_tempco_pct_per_k=none, now=0.0)
+        assert plain.format == 2 and plain.pack() == b"\x02\x00" + data[2:364]  # format 2, byte for byte
+    with pytest.raises(CalibrationRecordError, match="open_loop record"):
+        record_from_fit(fit, coil_tempco_pct_per_k={"x": 0.01})  # open loop: the coils play no part
+    with pytest.raises(CalibrationRecordError, match="axis 'q'"):
+        record_from_fit(fit, measurement_mode="feedback", coil_tempco_pct_per_k={"q": 0.01})
+
+
+def _tempco_record(serial: str) -> dict:
+    """A plausible 2-D feedback calibration of that board with measured coil tempcos (hand-written)."""
+    return {"model": "ELLIPSE", "dims": 2, "offset": [3.0, -2.0], "matrix": [[1.02, 0.01], [0.01, 0.98]],
+            "field_strength": 19.0, "board_serial": serial, "measurement_mode": "feedback",
+            "calibration_temperature_c": 25.0, "coil_tempco_x_pct_per_k": 0.0104, "coil_tempco_y_pct_per_k": 0.0096}
+
+
+def test_a_board_slot_holding_format_3_is_written_and_read_through_the_cli(tmp_path, capsys) -> None:
+    from drivers import open_board
+    nvm = tmp_path / "board.nvm"
+    port = f"mock://?profile=typical&seed=4&nvm_file={nvm}"
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(_tempco_record("SIM-00000004")))
+    code, _, err = run(capsys, "cal", "write", str(path), "--port", port)
+    assert code == 0, err
+    with open_board(port) as board:
+        stored = board.cal_read()
+    assert stored is not None and stored[0] == 3 and len(stored[1]) == 388  # the slot header says format 3
+    code, out, err = run(capsys, "cal", "show", "--port", port, "--json")
+    assert code == 0, err
+    shown = json.loads(out)
+    assert shown["format"] == 3 and shown["coil_tempco_x_pct_per_k"] == 0.0104
+    assert shown["coil_tempco_y_pct_per_k"] == 0.0096 and shown["coil_tempco_z_pct_per_k"] is None
+
+
+def test_a_slot_whose_format_disagrees_with_its_record_is_refused_in_one_line(tmp_path, capsys) -> None:
+    from drivers import open_board
+    nvm = tmp_path / "board.nvm"
+    port = f"mock://?profile=typical&seed=4&nvm_file={nvm}"
+    record = CalibrationRecord.from_json_dict(_tempco_record("SIM-00000004"))
+    with open_board(port) as board:
+        board.cal_write(record.pack(), 2)  # a writer that labels a format 3 record as format 2
+    code, out, err = run(capsys, "cal", "show", "--port", port, "--json")
+    assert code != 0 and len(err.strip().splitlines()) == 1, err
+    assert "slot says record format 2 but the record says 3" in err
+
+
+def test_a_forced_format_3_record_keeps_its_coil_tempcos(tmp_path, capsys) -> None:
+    from drivers import open_board
+    port = f"mock://?profile=typical&seed=4&nvm_file={tmp_path / 'board.nvm'}"
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(_tempco_record("SIM-00000003")))  # another board's: written only with --force
+    code, _, err = run(capsys, "cal", "write", str(path), "--port", port, "--force")
+    assert code == 0, err
+    with open_board(port) as board:
+        stored = board.cal_read()
+    assert stored is not None and stored[0] == 3
+    record = CalibrationRecord.unpack(stored[1])
+    assert record.forced and record.measured_coil_tempcos() == {"x": 0.0104, "y": 0.0096}
