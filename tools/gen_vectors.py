@@ -129,7 +129,71 @@ COBS_CASES = [  # the published examples (Cheshire and Baker; the Wikipedia tabl
 ]
 
 
+def _record_cases() -> list[dict[str, Any]]:
+    """Calibration records of every format (§5.1) and records a reader refuses, with what a reader that
+    corrects open-loop readings does with each (a board that reports its own heading)."""
+    import dataclasses
+    import math
+    import struct
+
+    from firmware_protocol.calibration import CalibrationRecord
+
+    def identity(n: int) -> tuple[tuple[float, ...], ...]:
+        return tuple(tuple(1.0 if i == j else 0.0 for j in range(n)) for i in range(n))
+
+    flat = CalibrationRecord(model="ELLIPSE", dims=2, offset=(6.0, -3.5), matrix=((1.04, 0.03), (0.03, 0.93)),
+                             heading_offset_deg=-1.25, field_strength=18.8, residual_rms=0.0011, coverage=1.0,
+                             n_points=36, created_unix_s=1797350400.0, created_by="vectors", board_serial="SIM-1",
+                             format=1)
+    solid = CalibrationRecord(model="ELLIPSOID", dims=3, offset=(6.0, -3.5, 2.25),
+                              matrix=((1.04, 0.03, -0.01), (0.03, 0.93, 0.02), (-0.01, 0.02, 1.01)),
+                              accel_alignment=((0.9999, 0.0, 0.0141), (0.0, 1.0, 0.0), (-0.0141, 0.0, 0.9999)),
+                              declination_deg=4.34, field_strength=48.0, residual_rms=0.0021, coverage=0.96,
+                              n_points=160, created_unix_s=1797350400.0, created_by="vectors", board_serial="SIM-2",
+                              calibration_temperature_c=24.5)
+    feedback = dataclasses.replace(solid, measurement_mode="feedback", forced=True, board_serial="SIM-3")
+    good = [
+        ("format1_ellipse", flat),
+        ("format2_open_loop_ellipsoid", solid),
+        ("format2_feedback_forced", feedback),
+        ("format3_feedback_coil_tempcos_xyz", feedback.with_coil_tempcos({"x": 0.0103, "y": 0.0097, "z": 0.0101})),
+        ("format3_feedback_coil_tempcos_xy", dataclasses.replace(
+            flat, format=2, measurement_mode="feedback", calibration_temperature_c=-10.0).with_coil_tempcos(
+            {"x": 0.0112, "y": 0.0088})),
+        ("format3_open_loop_no_coil_tempco", dataclasses.replace(solid, format=3)),
+    ]
+    out: list[dict[str, Any]] = []
+    for name, record in good:
+        out.append({"name": name, "record": record.pack().hex(),
+                    "open_loop_reader": "loads" if record.measurement_mode == "open_loop" else "refuses_mode",
+                    "calibration": record.to_json_dict()})
+
+    def patched(record: CalibrationRecord, *edits: tuple[str, int, Any]) -> bytes:
+        data = bytearray(record.pack())
+        for fmt, at, value in edits:
+            struct.pack_into(fmt, data, at, value)
+        return bytes(data)
+
+    xy = dict(good)["format3_feedback_coil_tempcos_xy"]
+    xyz = dict(good)["format3_feedback_coil_tempcos_xyz"]
+    bad = [
+        ("format3_coil_tempco_in_open_loop", patched(xy, ("<B", 360, 0)), "refuses", "open_loop record"),
+        ("format3_z_coil_tempco_in_2d", patched(xy, ("<d", 380, 0.01)), "refuses", "2-D record"),
+        ("format3_coil_tempco_beyond_limit", patched(xyz, ("<d", 372, 0.5)), "refuses", "0.5 %/K is not within"),
+        ("format3_coil_tempco_infinite", patched(xyz, ("<d", 364, math.inf)), "refuses", "inf %/K is not within"),
+        ("format3_cut_to_format2_size", xyz.pack()[:364], "refuses", "364 bytes, format 3 has 388"),
+        ("format2_with_format3_size", solid.pack() + bytes.fromhex("000000000000f87f") * 3, "refuses",
+         "388 bytes, format 2 has 364"),
+        ("format4_unknown", patched(xyz, ("<H", 0, 4)) + bytes(24), "refuses", "record format 4"),
+        ("format2_unknown_flag", patched(solid, ("<B", 361, 2)), "refuses", "record flags 0x02"),
+    ]
+    for name, data, reader, error in bad:
+        out.append({"name": name, "record": data.hex(), "open_loop_reader": reader, "error": error})
+    return out
+
+
 def main() -> None:
+    (HERE / "records.json").write_text(json.dumps(_record_cases(), indent=1) + "\n")
     (HERE / "messages.json").write_text(json.dumps(message_cases(), indent=1) + "\n")
     (HERE / "frame_errors.json").write_text(json.dumps(error_cases(), indent=1) + "\n")
     (HERE / "cobs.json").write_text(json.dumps([{"decoded": d, "encoded": e} for d, e in COBS_CASES],

@@ -188,3 +188,37 @@ def test_format_3_bytes_a_record_cannot_hold_are_refused() -> None:
 def test_coil_tempcos_for_an_unknown_axis_are_refused() -> None:
     with pytest.raises(CalibrationRecordError, match="axis 'w': the coils are x, y, z"):
         _feedback().with_coil_tempcos({"w": 0.01})
+
+
+# --- vectors/records.json (PROTOCOL.md §9): what other implementations are held to -------------------
+
+def _record_vectors() -> list[dict]:
+    from pathlib import Path
+
+    import firmware_protocol
+    return json.loads((Path(firmware_protocol.__file__).with_name("vectors") / "records.json").read_text())
+
+
+@pytest.mark.parametrize("case", _record_vectors(), ids=lambda c: c["name"])
+def test_record_vectors_read_and_write_as_they_say(case: dict) -> None:
+    data = bytes.fromhex(case["record"])
+    if "error" in case:
+        with pytest.raises(CalibrationRecordError, match=case["error"]):
+            CalibrationRecord.unpack(data)
+        return
+    record = CalibrationRecord.unpack(data)
+    assert record == CalibrationRecord.from_json_dict(case["calibration"])
+    assert CalibrationRecord.from_json_dict(case["calibration"]).pack() == data
+    assert len(data) == {1: 352, 2: 364, 3: 388}[struct.unpack_from("<H", data)[0]]  # §5.1's sizes
+    # what a reader of open-loop readings does follows from byte 360 (§5.1), not from the codec
+    mode = data[360] if len(data) > 352 else 0
+    assert case["open_loop_reader"] == ("loads" if mode == 0 else "refuses_mode")
+
+
+def test_record_vectors_hold_every_format_and_the_format_3_offsets() -> None:
+    cases = {c["name"]: c for c in _record_vectors()}
+    formats = {struct.unpack_from("<H", bytes.fromhex(c["record"]))[0] for c in cases.values() if "calibration" in c}
+    assert formats == {1, 2, 3}
+    xyz = bytes.fromhex(cases["format3_feedback_coil_tempcos_xyz"]["record"])
+    assert struct.unpack_from("<3d", xyz, 364) == (0.0103, 0.0097, 0.0101)  # §5.1: 364, 372, 380
+    assert xyz[360] == 1  # a feedback record

@@ -18,7 +18,14 @@ typedef struct {
     int has_declination;
 } kmz_calibration;
 
-/* Load a record (352 bytes, format 1); returns 0, or -1 for a record this code cannot use. */
+/* What kmz_calibration_load says of a record. */
+#define KMZ_CAL_LOADED 0
+#define KMZ_CAL_UNKNOWN (-1)   /* not a record of format 1 (352 bytes), 2 (364) or 3 (388), or a code it does not know */
+#define KMZ_CAL_OTHER_MODE (-2) /* made in feedback mode: this code corrects the board's open-loop readings only */
+
+/* Load a record of PROTOCOL.md 5.1, formats 1 to 3. A format 2 or 3 record made in feedback mode
+ * is refused (KMZ_CAL_OTHER_MODE): it corrects coil-current readings, not the flipped bridge output
+ * this code is given, and format 3's coil tempcos belong to such a record only. */
 int kmz_calibration_load(const uint8_t *record, uint32_t length, kmz_calibration *cal);
 
 /* A little-endian IEEE-754 binary64 decoded arithmetically (what a target with a 4-byte double uses). */

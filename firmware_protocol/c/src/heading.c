@@ -83,8 +83,23 @@ int kmz_calibration_load(const uint8_t *r, uint32_t length, kmz_calibration *cal
 {
     double m[3][3], rot[3][3], combined, hd, decl;
     int i, j, k;
-    if (length != 352 || ((unsigned)r[0] | ((unsigned)r[1] << 8)) != 1u || (r[3] != 2 && r[3] != 3)) {
-        return -1;
+    unsigned format;
+    /* the sizes of formats 1, 2 and 3: a record is read by its format number, never by its first bytes */
+    static const uint32_t SIZES[4] = {0u, 352u, 364u, 388u};
+    if (length < 4u) return KMZ_CAL_UNKNOWN;
+    format = (unsigned)r[0] | ((unsigned)r[1] << 8);
+    if (format < 1u || format > 3u || length != SIZES[format] || (r[3] != 2 && r[3] != 3)) {
+        return KMZ_CAL_UNKNOWN;
+    }
+    if (format >= 2u) { /* byte 360: measurement mode (0 open_loop, 1 feedback); 361: flags, bit 0 FORCED only */
+        if (r[360] > 1u || (r[361] & 0xFEu) != 0u) return KMZ_CAL_UNKNOWN;
+        if (r[360] == 1u) return KMZ_CAL_OTHER_MODE;
+    }
+    if (format == 3u) { /* 364, 372, 380: the coils' tempcos, set in a feedback record only (NaN: not measured) */
+        for (i = 0; i < 3; i++) {
+            decl = f64(r + 364 + 8 * i);
+            if (decl == decl) return KMZ_CAL_UNKNOWN; /* an open-loop record holding one is not a valid record */
+        }
     }
     cal->dims = r[3];
     for (i = 0; i < 3; i++) cal->offset_milli[i] = fixed(f64(r + 4 + 8 * i), 1000.0);
@@ -106,7 +121,7 @@ int kmz_calibration_load(const uint8_t *r, uint32_t length, kmz_calibration *cal
     cal->heading_offset_q16 = fixed(hd, 65536.0);
     cal->has_declination = decl == decl; /* NaN: none */
     cal->declination_q16 = cal->has_declination ? fixed(decl, 65536.0) : 0;
-    return 0;
+    return KMZ_CAL_LOADED;
 }
 
 int32_t kmz_heading_q16(const kmz_calibration *cal, int32_t x_milli, int32_t y_milli)

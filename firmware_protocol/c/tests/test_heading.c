@@ -9,12 +9,12 @@
 
 static char text[1 << 17];
 
-static int load(const char *dir)
+static int load(const char *dir, const char *name)
 {
     char path[1024];
     FILE *f;
     size_t n;
-    snprintf(path, sizeof path, "%s/heading.json", dir);
+    snprintf(path, sizeof path, "%s/%s", dir, name);
     f = fopen(path, "rb");
     if (!f) {
         fprintf(stderr, "cannot open %s\n", path);
@@ -24,6 +24,44 @@ static int load(const char *dir)
     fclose(f);
     text[n] = 0;
     return 0;
+}
+
+/* A record's hex at p (up to the closing quote) into out; returns its length in bytes. */
+static uint32_t hex_record(const char *p, uint8_t *out, uint32_t size)
+{
+    uint32_t n = 0;
+    unsigned v;
+    while (n < size && p[2 * n] != '"' && sscanf(p + 2 * n, "%2x", &v) == 1) out[n++] = (uint8_t)v;
+    return n;
+}
+
+/* vectors/records.json: every record format of PROTOCOL.md 5.1 and records a reader refuses, each with
+ * what a reader of open-loop readings does: "loads", "refuses_mode" (a feedback record) or "refuses". */
+static int records_are_read_by_their_format(const char *dir, int *cases)
+{
+    static const char *const KEY = "\"record\": \"", *const READER = "\"open_loop_reader\": \"";
+    const char *p;
+    uint8_t record[1024];
+    uint32_t length;
+    kmz_calibration cal;
+    int bad = 0, got;
+    if (load(dir, "records.json")) return 1;
+    for (p = strstr(text, KEY); p != NULL; p = strstr(p, KEY)) {
+        p += strlen(KEY);
+        length = hex_record(p, record, sizeof record);
+        p = strstr(p, READER);
+        if (p == NULL) return bad + 1;
+        p += strlen(READER);
+        got = kmz_calibration_load(record, length, &cal);
+        if (strncmp(p, "loads\"", 6) == 0 ? got != KMZ_CAL_LOADED
+            : strncmp(p, "refuses_mode\"", 13) == 0 ? got != KMZ_CAL_OTHER_MODE : got == KMZ_CAL_LOADED) {
+            fprintf(stderr, "records.json case %d (%u bytes): loader says %d, the vector %.12s\n", *cases,
+                    (unsigned)length, got, p);
+            bad++;
+        }
+        (*cases)++;
+    }
+    return bad;
 }
 
 /* The arithmetic binary64 decoder (for a 4-byte double) against the host's own binary64 bits. */
@@ -63,7 +101,9 @@ int main(int argc, char **argv)
     int cases = 0, points = 0, failures = 0;
     long xs[200], ys[200];
     int i, n;
-    if (load(dir)) {
+    int record_cases = 0;
+    failures += records_are_read_by_their_format(dir, &record_cases);
+    if (load(dir, "heading.json")) {
         return 2;
     }
     for (a = -180.0; a <= 180.0; a += 0.01) { /* CORDIC against double atan2, full circle */
@@ -74,15 +114,12 @@ int main(int argc, char **argv)
     }
     p = text;
     while ((p = strstr(p, "\"record\": \"")) != NULL) {
-        uint8_t record[352];
+        uint8_t record[1024];
+        uint32_t length;
         kmz_calibration cal;
-        unsigned v;
         p += strlen("\"record\": \"");
-        for (i = 0; i < 352; i++) {
-            sscanf(p + 2 * i, "%2x", &v);
-            record[i] = (uint8_t)v;
-        }
-        if (kmz_calibration_load(record, sizeof record, &cal) != 0) {
+        length = hex_record(p, record, sizeof record);
+        if (kmz_calibration_load(record, length, &cal) != KMZ_CAL_LOADED) {
             fprintf(stderr, "case %d: record refused\n", cases);
             failures++;
         }
@@ -112,9 +149,9 @@ int main(int argc, char **argv)
         }
         cases++;
     }
-    printf("%d calibrations, %d readings: fixed-point heading worst %.4f deg (limit 0.05); CORDIC worst %.4f deg "
-           "(limit 0.01)\n", cases, points, worst, worst_cordic);
-    if (cases < 4 || points < 100 || worst > 0.05 || worst_cordic > 0.01) failures++;
+    printf("%d records read by their format; %d calibrations, %d readings: fixed-point heading worst %.4f deg "
+           "(limit 0.05); CORDIC worst %.4f deg (limit 0.01)\n", record_cases, cases, points, worst, worst_cordic);
+    if (record_cases < 10 || cases < 4 || points < 100 || worst > 0.05 || worst_cordic > 0.01) failures++;
     failures += by_hand_decodes();
     return failures ? 1 : 0;
 }

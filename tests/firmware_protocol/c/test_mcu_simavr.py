@@ -69,6 +69,28 @@ def test_calibration_record_in_both_eeprom_slots(avr: Simavr) -> None:
         assert board.cal_read() is None
 
 
+def test_a_format_3_record_fits_the_smallest_slot_and_reads_back_through_the_cli(avr: Simavr, capsys) -> None:
+    """PROTOCOL.md §5.1: 388 bytes, within this part's cal_capacity of 464, the largest record the host writes."""
+    from bench.cli import main
+    from firmware_protocol.calibration import CalibrationRecord
+    with open_board(avr.port) as board:
+        record = CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, -2.0), matrix=((1.0, 0.0), (0.0, 1.0)),
+                                   field_strength=18.75, board_serial=board.info.serial_number,
+                                   measurement_mode="feedback", calibration_temperature_c=25.0,
+                                   coil_tempco_x_pct_per_k=0.0104, coil_tempco_y_pct_per_k=0.0096)
+        data = record.pack()
+        assert len(data) == 388 <= board.info.cal_capacity
+        board.cal_write(data, record.format)
+        assert board.cal_read() == (3, data)
+    capsys.readouterr()
+    assert main(["cal", "show", "--port", avr.port, "--json"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["format"] == 3 and shown["storage"]["length"] == 388
+    assert (shown["coil_tempco_x_pct_per_k"], shown["coil_tempco_y_pct_per_k"]) == (0.0104, 0.0096)
+    with open_board(avr.port) as board:
+        board.cal_erase()
+
+
 def test_stream_every_sample_sent_or_counted(avr: Simavr) -> None:
     with open_board(avr.port) as board:
         board.start_stream(flip=True, period_us=0)
