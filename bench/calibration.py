@@ -14,9 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from firmware_protocol.calibration import IDENTITY3, CalibrationRecord, coil_tempco_fields
+from firmware_protocol.calibration import (
+    COIL_AXES,
+    IDENTITY3,
+    CalibrationRecord,
+    coil_tempco_fields,
+)
 
-from . import __version__
+from . import __version__, kmz52
 from .direction import heading_deg
 from .fit import Exclusion, FitResult
 from .tilt import pitch_roll_deg, tilt_compensated_heading_deg
@@ -57,6 +62,22 @@ def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", 
         created_by=(created_by or f"compass-bench {__version__}")[:32], board_serial=board_serial[:16],
         measurement_mode=measurement_mode, calibration_temperature_c=calibration_temperature_c,
         **coil_tempco_fields(coil_tempco_pct_per_k), report=report)
+
+
+def coil_tempco_text(record: CalibrationRecord) -> str:
+    """For people: the coil tempcos a feedback record holds, and what is used for a coil it leaves out ('' for
+    an open-loop record, where the coils play no part)."""
+    if record.measurement_mode != "feedback":
+        return ""
+    measured = record.measured_coil_tempcos()
+    axes = COIL_AXES[:record.dims]
+    nominal = f"the note's {kmz52.COIL_TEMPCO_PCT_PER_K:g} %/K"
+    if not measured:
+        return f"coil tempcos: not measured, {nominal} per coil (record format {record.format})"
+    held = ", ".join(f"{a} {measured[a]:+.5f} %/K" for a in axes if a in measured)
+    rest = [a for a in axes if a not in measured]
+    tail = f"; {', '.join(rest)} not measured: {nominal}" if rest else ""
+    return f"coil tempcos (measured, record format {record.format}): {held}{tail}"
 
 
 class ModeMismatch(ValueError):

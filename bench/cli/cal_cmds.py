@@ -403,7 +403,9 @@ def cmd_cal(args: argparse.Namespace) -> int:
                 return EXIT_OK
             data = current.to_json_dict()
             data["storage"] = {"generation": info.generation, "slot": info.slot, "length": info.length}
-            emit(args, json.dumps(data, indent=1), data)
+            from ..calibration import coil_tempco_text
+            tempcos = coil_tempco_text(current)
+            emit(args, json.dumps(data, indent=1) + (f"\n{tempcos}" if tempcos else ""), data)
         elif args.action == "write":
             assert record is not None
             record = _checked_for_board(record, board, args)

@@ -278,3 +278,27 @@ def test_a_forced_format_3_record_keeps_its_coil_tempcos(tmp_path, capsys) -> No
     assert stored is not None and stored[0] == 3
     record = CalibrationRecord.unpack(stored[1])
     assert record.forced and record.measured_coil_tempcos() == {"x": 0.0104, "y": 0.0096}
+
+
+def test_cal_show_names_the_coil_tempcos_for_people(tmp_path, capsys) -> None:
+    port = f"mock://?profile=typical&seed=4&nvm_file={tmp_path / 'board.nvm'}"
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(_tempco_record("SIM-00000004")))
+    assert run(capsys, "cal", "write", str(path), "--port", port)[0] == 0
+    code, out, err = run(capsys, "cal", "show", "--port", port)
+    assert code == 0, err
+    assert out.strip().splitlines()[-1] == ("coil tempcos (measured, record format 3): x +0.01040 %/K, "
+                                            "y +0.00960 %/K")
+    plain = dict(_tempco_record("SIM-00000004"), coil_tempco_x_pct_per_k=None, coil_tempco_y_pct_per_k=None)
+    path.write_text(json.dumps(plain))
+    assert run(capsys, "cal", "write", str(path), "--port", port)[0] == 0
+    code, out, err = run(capsys, "cal", "show", "--port", port)
+    assert out.strip().splitlines()[-1] == "coil tempcos: not measured, the note's 0.01 %/K per coil (record format 2)"
+    half = dict(_tempco_record("SIM-00000004"), coil_tempco_y_pct_per_k=None)
+    path.write_text(json.dumps(half))
+    assert run(capsys, "cal", "write", str(path), "--port", port)[0] == 0
+    code, out, err = run(capsys, "cal", "show", "--port", port)
+    assert out.strip().splitlines()[-1] == ("coil tempcos (measured, record format 3): x +0.01040 %/K; "
+                                            "y not measured: the note's 0.01 %/K")
+    from bench.calibration import coil_tempco_text
+    assert coil_tempco_text(RECORD) == ""  # open loop: the coils play no part, nothing to say
