@@ -121,8 +121,8 @@ class CalibrationRecord:
         """Format, measurement mode, forced mark and calibration temperature (record format 2)."""
         if isinstance(self.format, bool) or not isinstance(self.format, int):
             raise CalibrationRecordError("format must be a whole number")
+        tempco = any(getattr(self, name) is not None for name in COIL_TEMPCO_FIELDS)
         if self.format == AUTO_FORMAT:
-            tempco = any(getattr(self, name) is not None for name in COIL_TEMPCO_FIELDS)
             object.__setattr__(self, "format", RECORD_FORMAT_COIL_TEMPCO if tempco else RECORD_FORMAT)
         if self.format not in RECORD_FORMATS:
             raise CalibrationRecordError(f"record format {self.format}; this tool reads formats "
@@ -143,7 +143,7 @@ class CalibrationRecord:
         if self.format == 1 and (self.measurement_mode != "open_loop" or self.forced
                                  or self.calibration_temperature_c is not None):
             raise CalibrationRecordError("record format 1 holds no calibration temperature, measurement mode "
-                                         "or forced mark: use format 2")
+                                         f"or forced mark: use format {3 if tempco else 2}")
 
     def _check_coil_tempcos(self) -> None:
         """Each coil's field-factor tempco (format 3): finite, within the limit, only where it means something."""

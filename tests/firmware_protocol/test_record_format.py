@@ -159,7 +159,9 @@ def test_a_record_without_coil_tempcos_is_format_2_byte_for_byte() -> None:
      "set in an open_loop record: a coil's tempco corrects feedback readings only"),
     ({"coil_tempco_z_pct_per_k": 0.01}, r"coil_tempco_z_pct_per_k is set in a 2-D record \(dims 2, no z coil\)"),
     ({"coil_tempco_x_pct_per_k": 0.01, "format": 2}, "record format 2 holds no coil tempco .* use format 3"),
-    ({"coil_tempco_y_pct_per_k": 0.01, "format": 1}, "record format 1 holds no"),
+    ({"coil_tempco_y_pct_per_k": 0.01, "format": 1}, "record format 1 holds no .* use format 3"),
+    ({"coil_tempco_y_pct_per_k": 0.01, "format": 1, "measurement_mode": "open_loop"},
+     "record format 1 holds no coil tempco"),
 ])
 def test_coil_tempcos_a_record_cannot_hold_are_refused(kw: dict, fragment: str) -> None:
     fields = {"model": "ELLIPSE", "dims": 2, "offset": (0.0, 0.0), "matrix": ((1.0, 0.0), (0.0, 1.0)),
