@@ -60,3 +60,17 @@ def test_the_board_itself_refuses_a_length_beyond_its_capacity(link) -> None:
     with pytest.raises(DeviceError) as caught:
         board.transport.request(m.CalWriteBegin(301, 0, RECORD_FORMAT), idempotent=True, work_s=0.1)
     assert (caught.value.code, caught.value.detail) == (m.ErrorCode.BAD_ARGUMENT, 300)
+
+
+def test_the_largest_record_fits_the_smallest_slot_the_text_shows(link) -> None:
+    """A format 3 record (PROTOCOL.md §5.1: 388 bytes) in a cal_capacity 464 slot, its header saying format 3."""
+    board, sim = open_sim("mock://?profile=ideal&cal_capacity=464", link=link)
+    record = CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, 2.0), matrix=((1.0, 0.0), (0.0, 1.0)),
+                               measurement_mode="feedback", coil_tempco_x_pct_per_k=0.0104,
+                               coil_tempco_y_pct_per_k=0.0096).pack()
+    assert len(record) == 388
+    board.cal_write(record, 3)
+    magic, generation, fmt, length, record_crc, _ = _header(sim.nvm.read(0, 16), 0)
+    assert (magic, generation, fmt, length) == (b"KMZC", 1, 3, 388) and record_crc == crc16_ccitt_false(record)
+    assert sim.nvm.read(16, 388) == record
+    assert board.cal_read() == (3, record)

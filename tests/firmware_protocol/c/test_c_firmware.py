@@ -149,3 +149,21 @@ def test_a_second_host_on_the_i2c_tcp_bridge_is_told_the_board_is_in_use(capsys)
             assert main(["info", "--port", port]) == 3
     err = capsys.readouterr().err
     assert "in use by another host" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("program", ["kmz_sim_board", "kmz_i2c_bridge"])
+def test_a_format_3_record_is_stored_and_read_back_by_the_c_firmware(tmp_path, capsys, program: str) -> None:
+    """PROTOCOL.md 5.1's largest record (388 bytes, the coils' tempcos at 364..387) through the C storage, over
+    serial and over I2C: the storage keeps it opaque, the host reads the tempcos back from the slot."""
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps({"model": "ELLIPSE", "dims": 2, "offset": [1.0, 0.0], "matrix": [[1, 0], [0, 1]],
+                               "field_strength": 18.75, "board_serial": "C-SIM-0001", "measurement_mode": "feedback",
+                               "calibration_temperature_c": 25.0, "coil_tempco_x_pct_per_k": 0.0104,
+                               "coil_tempco_y_pct_per_k": 0.0096}))
+    with c_board(program=program) as port:
+        assert main(["cal", "write", str(cal), "--port", port]) == 0
+        capsys.readouterr()
+        assert main(["cal", "show", "--port", port, "--json"]) == 0
+        shown = json.loads(capsys.readouterr().out)
+    assert shown["format"] == 3 and shown["storage"]["length"] == 388
+    assert (shown["coil_tempco_x_pct_per_k"], shown["coil_tempco_y_pct_per_k"]) == (0.0104, 0.0096)
