@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from drivers import CompassBoard, CompassError
 from drivers.board import BoardInfo, FlippedReading
@@ -309,7 +310,40 @@ COIL_TEMPCO_MIN_FIELD_A_PER_M = 5.0  # an axis needs this much field for its clo
 COIL_TEMPCO_MIN_SPAN_K = 20.0  # and the temperature must move this much: 0.001 %/K over 20 K is 0.02 %
 
 
-def coil_tempcos_from_probes(temperature_c: Sequence[float], field_a_per_m: Sequence[Sequence[float]],
+def coil_tempco_fits(temperature_c: ArrayLike, field_a_per_m: ArrayLike,
+                     assumed_pct_per_k: Sequence[float] | float = kmz52.COIL_TEMPCO_PCT_PER_K,
+                     min_field_a_per_m: float = COIL_TEMPCO_MIN_FIELD_A_PER_M,
+                     min_span_k: float = COIL_TEMPCO_MIN_SPAN_K, n_axes: int | None = None
+                     ) -> tuple[tuple[float | None, str, float], ...]:
+    """Per axis (tempco %/K or None, why not, |mean field| A/m) from a still board's field, measured
+    through the feedback loop while the temperature moves: :func:`coil_tempcos_from_probes` with
+    the reason for each None. ``n_axes`` gives the count when there are no readings at all."""
+    t = np.asarray(temperature_c, dtype=float)
+    f = np.asarray(field_a_per_m, dtype=float)
+    f = np.zeros((0, n_axes or 0)) if f.size == 0 else np.atleast_2d(f)
+    n = f.shape[1]
+    assumed = np.broadcast_to(np.asarray(assumed_pct_per_k, dtype=float), (n,))
+    strength = np.abs(np.mean(f, axis=0)) if len(f) else np.zeros(n)
+    span = float(np.ptp(t)) if len(t) else 0.0
+    if len(t) < 3 or not np.all(np.isfinite(t)):
+        return tuple((None, f"{len(t)} trusted readings with the board's temperature: a slope needs 3 or more",
+                      float(strength[i])) for i in range(n))
+    if span < min_span_k:
+        return tuple((None, f"the board's temperature moved {span:.1f} K: the span is too small to tell "
+                      f"0.001 %/K apart (needs {min_span_k:g} K)", float(strength[i])) for i in range(n))
+    out: list[tuple[float | None, str, float]] = []
+    for i in range(n):
+        slope, intercept = np.polyfit(t, f[:, i], 1)
+        at_ref = intercept + slope * COIL_REFERENCE_TEMPERATURE_C
+        if abs(at_ref) < min_field_a_per_m:
+            out.append((None, f"too little field along the axis ({abs(at_ref):.1f} A/m; needs "
+                        f"{min_field_a_per_m:g} A/m for its scale drift to show)", float(strength[i])))
+            continue
+        out.append((float(assumed[i] - slope / at_ref * 100.0), "", float(strength[i])))
+    return tuple(out)
+
+
+def coil_tempcos_from_probes(temperature_c: ArrayLike, field_a_per_m: ArrayLike,
                              assumed_pct_per_k: Sequence[float] | float = kmz52.COIL_TEMPCO_PCT_PER_K,
                              min_field_a_per_m: float = COIL_TEMPCO_MIN_FIELD_A_PER_M,
                              min_span_k: float = COIL_TEMPCO_MIN_SPAN_K) -> tuple[float | None, ...]:
@@ -317,22 +351,10 @@ def coil_tempcos_from_probes(temperature_c: Sequence[float], field_a_per_m: Sequ
     feedback loop while the temperature moves (the earth's field is the reference: it does not
     drift). The loop reads H k_assumed(T) / k_true(T), so its relative slope is the assumed tempco
     minus the coil's own. None for an axis with too little field, or all None when the temperature
-    moved too little to tell 0.001 %/K apart.
+    moved too little to tell 0.001 %/K apart (:func:`coil_tempco_fits` says why).
     """
-    t = np.asarray(temperature_c, dtype=float)
-    f = np.atleast_2d(np.asarray(field_a_per_m, dtype=float))
-    assumed = np.broadcast_to(np.asarray(assumed_pct_per_k, dtype=float), (f.shape[1],))
-    if len(t) < 3 or not np.all(np.isfinite(t)) or float(np.ptp(t)) < min_span_k:
-        return tuple(None for _ in range(f.shape[1]))
-    out: list[float | None] = []
-    for i in range(f.shape[1]):
-        slope, intercept = np.polyfit(t, f[:, i], 1)
-        at_ref = intercept + slope * COIL_REFERENCE_TEMPERATURE_C
-        if abs(at_ref) < min_field_a_per_m:
-            out.append(None)
-            continue
-        out.append(float(assumed[i] - slope / at_ref * 100.0))
-    return tuple(out)
+    return tuple(c for c, _, _ in coil_tempco_fits(temperature_c, field_a_per_m, assumed_pct_per_k,
+                                                   min_field_a_per_m, min_span_k))
 
 
 @dataclass
