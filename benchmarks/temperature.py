@@ -36,14 +36,13 @@ import serial  # noqa: E402
 import mocks  # noqa: E402
 from bench.calibration import calibrated_heading_deg, record_from_fit  # noqa: E402
 from bench.capture import capture_turntable  # noqa: E402
+from bench.chamber import SOAK_S, SimulationChamber, chamber_run  # noqa: E402
 from bench.direction import heading_deg  # noqa: E402
 from bench.fit import accel_tilt_from_level, align_heading_3d, align_to_gravity, fit_ellipsoid, fit_reference_angle  # noqa: E402
 from bench.kmz52 import COIL_TEMPCO_PCT_PER_K  # noqa: E402
 from bench.procedures import (  # noqa: E402
-    TEMPERATURE_EVERY_S,
     MeasurementMode,
     coil_factor_at_a_per_m_per_ma,
-    coil_tempcos_from_probes,
     feedback_tracker,
     measure_field,
     read_field,
@@ -56,14 +55,10 @@ mocks.register()
 
 TEMPERATURES_C = (-40.0, -20.0, 0.0, 25.0, 50.0, 70.0, 85.0)
 # How the host measures: open loop, feedback with the note's 0.01 %/K for every coil, and feedback
-# with each coil's own tempco measured beforehand in the chamber (RAMP_C, the earth's field as reference)
+# with each coil's own tempco measured beforehand in the chamber (bench.chamber, the earth's field as reference)
 VARIANTS = ("open_loop", "feedback", "feedback_ramp")
 MODE_OF = {"open_loop": MeasurementMode.OPEN_LOOP, "feedback": MeasurementMode.FEEDBACK,
            "feedback_ramp": MeasurementMode.FEEDBACK}
-RAMP_C = (-40.0, -15.0, 10.0, 35.0, 60.0, 85.0)  # the chamber's steps for the coil tempco run
-RAMP_HEADINGS_DEG = (45.0, 225.0)  # two still attitudes: hard iron cannot cancel an axis's field in both
-RAMP_AVERAGING = 64
-RAMP_PROBES = 3  # readings at each step
 HEADINGS = 36
 TILT_DEG = 30.0
 MODE_LABELS = {"open_loop": "open loop", "feedback": "feedback (0.01 %/K)",
@@ -107,13 +102,14 @@ def _measure(board, mode: MeasurementMode, averaging: int) -> np.ndarray:
     return np.array(read_field(board, averaging=averaging).field_a_per_m)
 
 
-CHAMBER_STEP_S = 600.0  # a climate chamber takes minutes to settle at a new temperature (simulated time)
+CHAMBER_STEP_S = SOAK_S  # a climate chamber takes minutes to settle at a new temperature (simulated time)
 
 
 def set_temperature(board, sim, temperature_c: float) -> None:
     """The chamber reaches the temperature while the host waits; its next temperature reading sees it."""
-    sim.set_runtime("temperature_c", temperature_c)
-    board.clock.sleep(max(CHAMBER_STEP_S, TEMPERATURE_EVERY_S * 1.5))
+    chamber = SimulationChamber(sim, board.clock, soak_s=CHAMBER_STEP_S)
+    chamber.set_temperature_c(temperature_c)
+    chamber.wait_settled()
 
 
 def reading_matrix(sim, mode: MeasurementMode, temperature_c: float, host_tempcos: dict | None = None
@@ -156,31 +152,13 @@ def floor_tilted(sim, mode: MeasurementMode, temperature_c: float, m: np.ndarray
 
 
 def chamber_coil_tempcos(board, sim, stage: _Stage) -> dict:
-    """Each coil's own tempco, {axis index: %/K}, from a chamber run before the calibration: the board
-    still at RAMP_HEADINGS_DEG, its field through the loop at each of RAMP_C (the earth's field is the
-    reference); per axis the attitude where it sees the most field. The chamber ends at 25 degC."""
-    tracker = feedback_tracker(board)
-    axes = board.info.axes
-    best: dict = {}
-    for psi in RAMP_HEADINGS_DEG:
-        stage.move_to(psi)
-        temps, fields = [], []
-        for t in RAMP_C:
-            set_temperature(board, sim, t)
-            for _ in range(RAMP_PROBES):
-                r = tracker.measure(averaging=RAMP_AVERAGING)
-                temps.append(r.temperature_c)
-                fields.append(r.field_a_per_m)
-        tempcos = coil_tempcos_from_probes(temps, fields)
-        strength = np.abs(np.mean(fields, axis=0))
-        for i, a in enumerate(axes):
-            if tempcos[i] is not None and strength[i] > best.get(int(a), (None, -1.0))[1]:
-                best[int(a)] = (tempcos[i], float(strength[i]))
-    tracker.release()
-    set_temperature(board, sim, 25.0)
-    found = {i: c for i, (c, _) in best.items()}
-    tracker.coil_tempco_pct_per_k = {a: found[int(a)] for a in axes if int(a) in found}
-    return found
+    """Each coil's own tempco, {axis index: %/K}, from the library's chamber run before the calibration
+    (bench.chamber.chamber_run: the board still at two headings, its field through the loop at -40..+85
+    degC, the earth's field the reference); the board's feedback loop uses them from then on."""
+    result = chamber_run(board, SimulationChamber(sim, board.clock, soak_s=CHAMBER_STEP_S), stage)
+    found = result.measured()
+    feedback_tracker(board).coil_tempco_pct_per_k = found
+    return {int(a): c for a, c in found.items()}
 
 
 def _open_for(variant: str, url: str):
