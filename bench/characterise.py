@@ -38,7 +38,14 @@ from firmware_protocol.messages import Axis, Polarity
 from . import kmz52
 from .budget import budget
 from .conditioning import fit_rotation, flip_signal
-from .procedures import MeasurementMode, codes_per_a_per_m_nominal, feedback_tracker, read_field, resolve_mode
+from .procedures import (
+    MeasurementMode,
+    codes_per_a_per_m_nominal,
+    coil_tempcos_from_probes,
+    feedback_tracker,
+    read_field,
+    resolve_mode,
+)
 
 
 @dataclass
@@ -293,9 +300,6 @@ def flip_effectiveness(board: CompassBoard, out: Characterisation, averaging: in
         out.figures[f"flip_residue_after_{name}_a_per_m"] = float(abs(after - reference) / per)
 
 
-CLOSED_LOOP_MIN_FIELD_A_PER_M = 5.0  # an axis needs this much field for its scale drift to show
-
-
 def _closed_loop_probe(board: CompassBoard) -> list[float]:
     """[temperature, field per axis] through the feedback loop, the coils released afterwards."""
     tracker = feedback_tracker(board)
@@ -304,20 +308,19 @@ def _closed_loop_probe(board: CompassBoard) -> list[float]:
     return [float(r.temperature_c if r.temperature_c is not None else math.nan), *r.field_a_per_m]
 
 
-def _closed_loop_tempcos(board: CompassBoard, out: Characterisation, rows: list[list[float]]) -> None:
+def _closed_loop_tempcos(board: CompassBoard, out: Characterisation, rows: list[list[float]],
+                         min_span_k: float) -> None:
+    """The closed loop's scale drift per axis and the coil tempco it implies: one calculation, the chamber
+    run's (bench.procedures.coil_tempcos_from_probes), over this run's shorter span."""
     data = np.array(rows)
     out.series["closed_loop_probes"] = data
-    for i, axis in enumerate(board.info.axes):
+    tempcos = coil_tempcos_from_probes(data[:, 0], data[:, 1:], min_span_k=min_span_k)
+    for axis, coil in zip(board.info.axes, tempcos, strict=True):
         name = _name(axis)
-        slope, intercept = np.polyfit(data[:, 0], data[:, 1 + i], 1)
-        at_25 = intercept + slope * 25.0
-        if abs(at_25) < CLOSED_LOOP_MIN_FIELD_A_PER_M:
-            out.figures[f"closed_loop_scale_tempco_{name}_pct_per_k"] = None  # too little field to tell
-            out.figures[f"coil_tempco_{name}_pct_per_k"] = None
-            continue
-        tempco = float(slope / at_25 * 100.0)
-        out.figures[f"closed_loop_scale_tempco_{name}_pct_per_k"] = tempco
-        out.figures[f"coil_tempco_{name}_pct_per_k"] = kmz52.COIL_TEMPCO_PCT_PER_K - tempco
+        # the loop's relative drift is the host's 0.01 %/K minus the coil's own; None: too little field to tell
+        out.figures[f"closed_loop_scale_tempco_{name}_pct_per_k"] = (
+            None if coil is None else kmz52.COIL_TEMPCO_PCT_PER_K - coil)
+        out.figures[f"coil_tempco_{name}_pct_per_k"] = coil
     out.figures["coil_tempco_datasheet_pct_per_k"] = kmz52.COIL_TEMPCO_PCT_PER_K
 
 
@@ -365,7 +368,7 @@ def temperature_coefficients(board: CompassBoard, out: Characterisation, probes:
         out.figures[f"offset_drift_{_name(axis)}_uv_per_v_per_k"] = float(drift * 1000.0)
     out.figures["sensitivity_tempco_pct_per_k"] = float(np.mean(tempcos))
     if loop_rows:
-        _closed_loop_tempcos(board, out, loop_rows)
+        _closed_loop_tempcos(board, out, loop_rows, min_span_k)
 
 
 def rotation(board: CompassBoard, stage, out: Characterisation, steps: int = 36) -> None:
