@@ -9,7 +9,7 @@ only by what each coil's own tempco leaves (:func:`bench.procedures.coil_tempcos
 The run needs only :class:`Chamber`; which chamber is named by a spec string (``--chamber SPEC``):
 
 - ``mock``: the in-process simulated board behind a ``mock://`` or ``mock-i2c://`` port, its
-  temperature set directly (the soak costs nothing on the simulated clock);
+  temperature set directly (it takes it at once: no soak);
 - ``mock-control:HOST:PORT``: a simulator process (``compass-bench mock --pty/--tcp``) through its
   control endpoint (the ``control:`` line it prints; PROTOCOL.md §8, ``set temperature_c VALUE``);
 - further schemes registered with :func:`register_scheme` (a real chamber's driver).
@@ -32,11 +32,11 @@ from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemCloc
 from firmware_protocol.messages import Axis
 
 from .procedures import (
-    TEMPERATURE_EVERY_S,
     FeedbackTracker,
     ProcedureError,
     coil_tempco_fits,
     feedback_tracker,
+    temperature_moved,
 )
 
 # the run's plan: six steps across the KMZ52's range, three readings at averaging 64 at each, at two
@@ -47,7 +47,7 @@ CHAMBER_AVERAGING = 64
 CHAMBER_PROBES = 3
 CHAMBER_END_C = 25.0
 SOAK_S = 600.0  # a climatic chamber and the board in it take minutes to settle at a new temperature
-CONTROL_SOAK_S = 2.0  # a simulator process steps its temperature at once: long enough for the loop to re-read it
+CONTROL_SOAK_S = 0.0  # a simulator process steps its temperature at once
 CONTROL_TIMEOUT_S = 5.0
 SETTLE_TIMEOUT_S = 3600.0  # a chamber not at its setpoint after an hour is a fault
 SETTLE_TOLERANCE_K = 0.5
@@ -109,8 +109,7 @@ class SimulationChamber:
         self.simulation.set_runtime("temperature_c", self.setpoint_c)
 
     def wait_settled(self) -> None:
-        # the host's feedback loop re-reads the board temperature every TEMPERATURE_EVERY_S: soak past it
-        self.clock.sleep(max(self.soak_s, TEMPERATURE_EVERY_S * 1.5))
+        self.clock.sleep(self.soak_s)
 
 
 class ControlChamber:
@@ -166,7 +165,7 @@ class ControlChamber:
                 raise ChamberError(f"chamber {self.name}: not at {self.setpoint_c:g} degC within "
                                    f"{self.settle_timeout_s:g} s")
             self.clock.sleep(1.0)
-        self.clock.sleep(max(self.soak_s, TEMPERATURE_EVERY_S * 1.5))
+        self.clock.sleep(self.soak_s)
 
 
 # a scheme's factory gets the text after "SCHEME:" (or "" for a bare name), the board in the chamber and a clock
@@ -190,7 +189,9 @@ def _mock_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) ->
         raise ChamberSpecError("--chamber mock sets the in-process simulated board's temperature: use it with "
                                "--port mock://... or mock-i2c://...; for a simulator process use "
                                "--chamber mock-control:HOST:PORT")
-    return SimulationChamber(sim, clock)
+    # the simulated board takes its new temperature at once: the host is told (temperature_moved) instead of
+    # waiting out a real chamber's minutes on the real clock a command line runs on
+    return SimulationChamber(sim, clock, soak_s=0.0)
 
 
 def _control_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) -> Chamber:
@@ -341,6 +342,7 @@ def chamber_run(board: CompassBoard, chamber: Chamber, stage: Any = None, *,
                 progress(done, total, f"{t:g} degC" + (f" at {psi:g} deg" if psi is not None else ""))
             chamber.set_temperature_c(t)
             chamber.wait_settled()
+            temperature_moved(board)
             flagged += _probe_at(tracker, axes, averaging, probes, temps, fields)
             done += 1
         all_temps += temps
@@ -353,6 +355,7 @@ def chamber_run(board: CompassBoard, chamber: Chamber, stage: Any = None, *,
     tracker.release()
     chamber.set_temperature_c(end_c)
     chamber.wait_settled()
+    temperature_moved(board)
     if progress is not None:
         progress(total, total, f"{end_c:g} degC")
     coils = tuple(best.get(a, CoilTempco(a, None, "no compensation coil")) for a in board.info.axes)

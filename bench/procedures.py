@@ -426,6 +426,10 @@ class FeedbackTracker:
                 self.board.set_compensation(axis, 0)
             self._left_on.pop(axis, None)
 
+    def forget_temperature(self) -> None:
+        """The board's temperature is known to have moved (a chamber step): the next reading re-reads it."""
+        self._temperature_at = -math.inf
+
     def _temperature(self) -> float | None:
         """The board temperature for the coil correction (re-read once a second); None without a sensor."""
         if not self.board.info.temperature:
@@ -556,6 +560,16 @@ def feedback_tracker(board: CompassBoard) -> FeedbackTracker:
     if tracker is None:
         tracker = _TRACKERS[board] = FeedbackTracker(board)
     return tracker
+
+
+def temperature_moved(board: CompassBoard) -> None:
+    """The host moved the board's temperature (a chamber step): its next reading takes the flip offset's trusted
+    reference afresh (Vo drifts up to 3 µV/V per kelvin: the old one would flag it as an upset) and the feedback
+    loop re-reads the temperature, as after an idle spell longer than UPSET_REFERENCE_MAX_AGE_S."""
+    _LAST_OFFSET.pop(board, None)
+    tracker = _TRACKERS.get(board)
+    if tracker is not None:
+        tracker.forget_temperature()
 
 
 def release_compensation(board: CompassBoard) -> None:

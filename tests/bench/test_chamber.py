@@ -29,8 +29,8 @@ from tests.conftest import open_sim
 @pytest.mark.parametrize("seed", [4, 28])
 def test_a_chamber_run_measures_each_coils_tempco_of_a_worst_tilted_board(seed: int) -> None:
     board, sim = open_sim(f"mock://?profile=worst&seed={seed}&axes=xyz&accelerometer=1")
-    chamber = open_chamber("mock", board)
-    assert isinstance(chamber, Chamber) and isinstance(chamber, SimulationChamber)
+    chamber = SimulationChamber(sim, board.clock)  # a real chamber's 10 minutes' soak per step, simulated
+    assert isinstance(chamber, Chamber)
     seen: list[tuple[int, int, str]] = []
     result = chamber_run(board, chamber, open_stage("mock", board), progress=lambda d, t, n: seen.append((d, t, n)))
     true = sim.params.coil_tempco_pct_per_k
@@ -68,7 +68,9 @@ def test_without_a_stage_an_axis_the_field_misses_is_reported_not_guessed() -> N
     psi = _heading_where_x_sees_no_field(sim)
     sim.set_runtime("heading_deg", psi)
     assert abs(sim.true_field_at_sensors()[0]) < 1.0  # the premise
-    result = chamber_run(board, SimulationChamber(sim, board.clock))
+    chamber = open_chamber("mock", board)  # the command line's: no soak, the host told the temperature moved
+    assert isinstance(chamber, SimulationChamber)
+    result = chamber_run(board, chamber)
     x, y = result.coils
     assert x.tempco_pct_per_k is None and "too little field" in x.reason
     assert y.tempco_pct_per_k == pytest.approx(sim.params.coil_tempco_pct_per_k[1], abs=2e-4)
@@ -114,7 +116,7 @@ def test_a_simulator_process_is_set_through_its_control_endpoint() -> None:
         assert isinstance(chamber, ControlChamber)
         chamber.set_temperature_c(-40.0)
         chamber.wait_settled()
-        assert clock.monotonic() >= 2.0 and chamber.temperature_c() == -40.0
+        assert chamber.temperature_c() == -40.0
         board = open_board(port, timeout_s=2.0)
         try:
             assert board.read_temperature_c() == pytest.approx(-40.0, abs=0.5)  # the board's own sensor sees it
