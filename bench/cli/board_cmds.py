@@ -25,6 +25,7 @@ from .context import (
     load_cal_file,
     open_from_args,
     open_stage,
+    parse_coil_tempcos,
 )
 
 
@@ -153,9 +154,6 @@ def _check_heading_args(args: argparse.Namespace) -> None:
         raise UsageError("--coil-tempco corrects the feedback loop's coils: drop --open-loop / --no-flip, or it")
 
 
-COIL_TEMPCO_RANGE_PCT_PER_K = 0.1  # the note's 0.01 %/K; a figure ten times that is not a coil's
-
-
 def _use_coil_tempcos(board: Any, text: str | None, feedback: bool) -> dict[Axis, float] | None:
     """--coil-tempco for the board's feedback loop (None: the note's 0.01 %/K for every coil)."""
     from ..procedures import feedback_tracker
@@ -173,15 +171,7 @@ def _use_coil_tempcos(board: Any, text: str | None, feedback: bool) -> dict[Axis
 
 def _coil_tempcos(text: str, axes: tuple[Axis, ...]) -> dict[Axis, float]:
     """--coil-tempco X,Y[,Z]: each coil's own tempco (%/K), one per axis of the board."""
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        values = []
-    names = ",".join(a.name.lower() for a in axes)
-    if len(values) != len(axes) or not all(abs(v) < COIL_TEMPCO_RANGE_PCT_PER_K for v in values):
-        raise UsageError(f"--coil-tempco {text}: give one tempco in %/K per axis ({names}), each within "
-                         f"±{COIL_TEMPCO_RANGE_PCT_PER_K:g} (the note's figure is 0.01), e.g. 0.0105,0.0096")
-    return dict(zip(axes, values, strict=True))
+    return parse_coil_tempcos(text, axes)
 
 
 def _heading_text(data: dict[str, Any], reading: Any, source: str) -> str:

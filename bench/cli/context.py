@@ -16,6 +16,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from drivers import CompassBoard, CompassError, PortSpecError, ProtocolError, open_board
+from firmware_protocol.calibration import COIL_TEMPCO_LIMIT_PCT_PER_K
 
 EXIT_OK = 0
 EXIT_USAGE = 2  # bad arguments, port string, profile or file
@@ -245,6 +246,24 @@ def apply_record_to_reading(board: CompassBoard, record: Any, reading: Any) -> d
         out["true_heading_deg"] = (heading + record.declination_deg) % 360.0
     return out
 
+
+
+# the note's 0.01 %/K; a figure ten times that is not a coil's (the calibration record refuses it too)
+COIL_TEMPCO_RANGE_PCT_PER_K = COIL_TEMPCO_LIMIT_PCT_PER_K
+
+
+def parse_coil_tempcos(text: str, axes: tuple[Any, ...], flag: str = "--coil-tempco") -> dict[Any, float]:
+    """X,Y[,Z]: each compensation coil's own field-factor tempco (%/K), one per axis of the board, as
+    {Axis: %/K}; anything else is a usage error naming what would be right."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    names = ",".join(a.name.lower() for a in axes)
+    if len(values) != len(axes) or not all(abs(v) < COIL_TEMPCO_RANGE_PCT_PER_K for v in values):
+        raise UsageError(f"{flag} {text}: give one tempco in %/K per axis ({names}), each within "
+                         f"±{COIL_TEMPCO_RANGE_PCT_PER_K:g} (the note's figure is 0.01), e.g. 0.0105,0.0096")
+    return dict(zip(axes, values, strict=True))
 
 
 def exit_code_for(exc: BaseException) -> int:
