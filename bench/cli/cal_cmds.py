@@ -23,6 +23,7 @@ from .context import (
     load_cal_file,
     open_from_args,
     open_stage,
+    parse_coil_tempcos,
 )
 
 
@@ -412,10 +413,75 @@ def cmd_cal(args: argparse.Namespace) -> int:
             generation = board.cal_write(record.pack(), record.format)
             emit(args, f"calibration written to {board.info.serial_number} (generation {generation}) and read "
                         f"back identical", {"written": True, "generation": generation})
+        elif args.action == "coil-tempco":
+            _store_coil_tempcos(board, args)
         else:
             board.cal_erase()
             emit(args, f"calibration erased on {board.info.serial_number}", {"erased": True})
     return EXIT_OK
+
+
+def _chamber_tempcos(board: Any, args: argparse.Namespace) -> tuple[dict[str, float], Any]:
+    """A chamber run's tempcos to store, by axis name, and the run."""
+    from .chamber_cmds import run_chamber, run_text
+    from .station_cmds import stage_options
+    stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
+    try:
+        run = run_chamber(board, args.chamber, stage, quiet=args.json)
+    finally:
+        if stage is not None:
+            stage.close()
+    if not args.json:
+        print(run_text(board, run).rsplit("\nstore them:", 1)[0], file=sys.stderr)
+    measured = {a.name.lower(): c for a, c in run.measured().items()}
+    if not measured:
+        raise UsageError("the chamber run measured no coil (" + "; ".join(
+            f"{c.axis.name.lower()}: {c.reason}" for c in run.coils) + "): the calibration is unchanged")
+    return measured, run
+
+
+def _store_coil_tempcos(board: Any, args: argparse.Namespace) -> None:
+    """cal coil-tempco: the board's stored calibration, with each coil's measured tempco, as a new generation."""
+    from firmware_protocol.calibration import CalibrationRecordError
+
+    from ..procedures import has_compensation_coils
+    serial = board.info.serial_number
+    given = None if args.coil_tempco is None else parse_coil_tempcos(args.coil_tempco, board.info.axes)
+    if not board.info.temperature:
+        raise UsageError(f"board {serial} reports no temperature sensor: a coil's tempco is corrected with it, so "
+                         f"there is nothing to store (the loop uses the coil factor as reported)")
+    if not has_compensation_coils(board.info):
+        raise UsageError(f"board {serial} reports no compensation coils: it measures open loop, and coil tempcos "
+                         f"correct the feedback loop only")
+    current = board_record(board)
+    if current is None:
+        raise UsageError(f"board {serial} holds no calibration: calibrate it first (the tempcos go into its record)")
+    if current.measurement_mode != "feedback":
+        raise UsageError(f"board {serial}'s calibration was made in {current.measurement_mode} mode: coil tempcos "
+                         f"correct the feedback loop only; calibrate it in feedback mode first")
+    tempcos, run = ({a.name.lower(): v for a, v in given.items()}, None) if given is not None else \
+        _chamber_tempcos(board, args)
+    dropped = sorted(a for a in tempcos if a == "z" and current.dims == 2)
+    if dropped:  # a 2-D (level) calibration of a three-axis board uses x and y only
+        print("compass-bench: notice: z is not stored: the calibration is 2-D (level), it uses x and y only",
+              file=sys.stderr)
+    merged = {**current.measured_coil_tempcos(), **{a: v for a, v in tempcos.items() if a not in dropped}}
+    try:
+        record = current.with_coil_tempcos(merged)
+    except CalibrationRecordError as exc:
+        raise UsageError(f"cal coil-tempco: not written: {exc}") from None
+    generation = board.cal_write(record.pack(), record.format)
+    stored = board.cal_read()
+    if stored is None or stored[1] != record.pack():
+        raise UsageError(f"cal coil-tempco: board {serial} does not hold the record just written")
+    data: dict[str, Any] = {"written": True, "generation": generation, "format": record.format,
+                            "coil_tempco_pct_per_k": record.measured_coil_tempcos(),
+                            "source": "chamber" if run is not None else "option"}
+    if run is not None:
+        data["chamber_run"] = run.as_dict()
+    figures = ", ".join(f"{a} {v:+.6f}" for a, v in record.measured_coil_tempcos().items())
+    emit(args, f"coil tempcos ({figures} %/K) stored in {serial}'s calibration (generation {generation}, record "
+               f"format {record.format}) and read back identical", data)
 
 
 # --- budget and declination ---------------------------------------------------------------------------
@@ -507,11 +573,21 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     _true_north_args(p)
     p.set_defaults(func=cmd_apply)
 
-    p = sub.add_parser("cal", parents=[common], help="the board's stored calibration: show, write FILE, erase")
-    p.add_argument("action", choices=("show", "write", "erase"))
+    p = sub.add_parser("cal", parents=[common], help="the board's stored calibration: show, write FILE, erase, "
+                       "coil-tempco (each coil's measured tempco added to it)")
+    p.add_argument("action", choices=("show", "write", "erase", "coil-tempco"))
     p.add_argument("file", nargs="?", help="with write: the calibration JSON")
     p.add_argument("--force", action="store_true", help="with write: write an implausible calibration or "
                    "another board's, marked forced in the record")
+    p.add_argument("--coil-tempco", metavar="X,Y[,Z]",
+                   help="with coil-tempco: each coil's own field-factor tempco in %%/K, one per axis (an earlier "
+                        "chamber run's or characterise's coil_tempco_<axis>_pct_per_k)")
+    from .chamber_cmds import CHAMBER_HELP
+    p.add_argument("--chamber", metavar="SPEC", help="with coil-tempco: measure them now in a chamber run, in "
+                   + CHAMBER_HELP.removeprefix("the climatic chamber the board sits in: "))
+    p.add_argument("--stage", help="with --chamber: the turntable that holds the board at 45 and 225 deg "
+                                   "(mock, manual or grbl:PORT)")
+    stage_flags(p)
     p.set_defaults(func=_cal_checked)
 
     p = sub.add_parser("budget", parents=[common], help="system error budget (note Table 2, eq. 16)")
@@ -547,4 +623,15 @@ def _cal_checked(args: argparse.Namespace) -> int:
         raise UsageError("cal write needs the calibration file: compass-bench cal write FILE")
     if args.action != "write" and args.file:
         raise UsageError(f"cal {args.action} takes no file")
+    if args.action == "coil-tempco":
+        if (args.coil_tempco is None) == (args.chamber is None):
+            raise UsageError("cal coil-tempco needs the figures: --coil-tempco X,Y[,Z] (measured earlier) or "
+                             "--chamber SPEC (measure them now), one of the two")
+        if args.stage and not args.chamber:
+            raise UsageError("--stage goes with --chamber (it holds the board during the chamber run)")
+        if args.chamber:
+            from .chamber_cmds import check_chamber_spec
+            check_chamber_spec(args.chamber)
+    elif args.coil_tempco is not None or args.chamber or args.stage:
+        raise UsageError(f"--coil-tempco, --chamber and --stage go with cal coil-tempco, not cal {args.action}")
     return cmd_cal(args)
