@@ -98,6 +98,76 @@ def check_mode(record: CalibrationRecord, mode: str, source: str = "the calibrat
                            f"mode: measure {other} or calibrate again in {mode} mode")
 
 
+COIL_SCALE_MISMATCH_MAX = 1e-5  # 0.001 % of scale: a heading error of a few 1e-4 deg (0.3 deg/% of dS)
+
+
+@dataclass(frozen=True)
+class StatedCoilTempcos:
+    """The coil tempcos a feedback file (stream or capture) says its fields were converted with."""
+
+    pct_per_k: dict[str, float]  # per axis of the file; the note's 0.01 %/K where it states none
+    source: str  # its coil_tempco_source: option | calibration | nominal | none ('nominal' if it states none)
+    nominal_axes: str = ""  # axes converted with the note's figure although the source is not 'nominal'
+
+    def measured(self) -> dict[str, float]:
+        """The given or measured ones (source option or calibration), for the record a fit of the file makes."""
+        if self.source not in ("option", "calibration"):
+            return {}
+        return {a: v for a, v in self.pct_per_k.items() if a not in self.nominal_axes and math.isfinite(v)}
+
+
+def stated_coil_tempcos(metadata: dict[str, str], axes: str) -> StatedCoilTempcos:
+    """What a file's ``# coil_tempco_<axis>_pct_per_k`` / ``# coil_tempco_source`` lines say, for ``axes``
+    ('xy', 'xyz'). A file that states none was converted with the note's 0.01 %/K, as every feedback file
+    before record format 3 was; a value that is not a number is NaN (it agrees with nothing)."""
+    out: dict[str, float] = {}
+    for a in axes:
+        text = metadata.get(f"coil_tempco_{a}_pct_per_k")
+        try:
+            out[a] = kmz52.COIL_TEMPCO_PCT_PER_K if text is None else float(text)
+        except ValueError:
+            out[a] = math.nan
+    return StatedCoilTempcos(out, metadata.get("coil_tempco_source", "nominal"),
+                             metadata.get("coil_tempco_nominal_axes", ""))
+
+
+@dataclass(frozen=True)
+class CoilTempcoCheck:
+    """A feedback file's fields against a record: the coil tempcos each was made with, and the worst
+    relative scale difference that makes at the file's temperatures (inf: temperatures unknown)."""
+
+    stated: StatedCoilTempcos
+    measured: dict[str, float]  # the record's measured ones on the file's axes
+    worst_scale: float
+
+    def describe(self) -> str:
+        def fmt(d: dict[str, float]) -> str:
+            return ", ".join(f"{a} {v:.6f}" for a, v in sorted(d.items()))
+        stated = {a: v for a, v in self.stated.pct_per_k.items() if a in self.measured}
+        return (f"its fields were converted with coil tempcos {fmt(stated)} %/K ({self.stated.source}), the "
+                f"calibration holds the measured {fmt(self.measured)} %/K")
+
+
+def coil_tempco_check(record: CalibrationRecord, metadata: dict[str, str], axes: str,
+                      temperature_c: Sequence[float] | None) -> CoilTempcoCheck | None:
+    """How a feedback file and a record with measured coil tempcos disagree, or None where they agree (or
+    the record measured none, or the file's board had no temperature sensor: neither applied a tempco).
+    The difference acts as (c_file - c_record) * (T - 25 degC) on the scale of each reading."""
+    measured = {a: v for a, v in record.measured_coil_tempcos().items() if a in axes}
+    stated = stated_coil_tempcos(metadata, axes)
+    if not measured or stated.source == "none":
+        return None
+    diffs = [abs(stated.pct_per_k[a] - measured[a]) for a in measured]
+    diff = max(diffs) if all(math.isfinite(d) for d in diffs) else math.inf  # a value no number: no agreement
+    if diff <= 5e-7:  # the file states them to 6 decimals
+        return None
+    temps = np.asarray(temperature_c if temperature_c is not None else [], dtype=float)
+    finite = temps.size and np.all(np.isfinite(temps))
+    span = float(np.max(np.abs(temps - 25.0))) if finite else math.inf  # the coils' factor is reported at 25 degC
+    worst = diff / 100.0 * span if math.isfinite(diff) else math.inf
+    return CoilTempcoCheck(stated, measured, worst)
+
+
 def _finite_dict(d: dict) -> dict:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 

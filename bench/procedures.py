@@ -395,6 +395,7 @@ class FeedbackTracker:
         self._gain_temperature_c: dict[Axis, float] = {}  # where it was (re)based
         # each coil's own field-factor tempco where it was measured (coil_tempcos_from_probes); else 0.01 %/K
         self.coil_tempco_pct_per_k: dict[Axis, float] = {}
+        self.coil_tempcos: CoilTempcos | None = None  # what use_coil_tempcos set them from, with the source
         self.temperature_c: float | None = None
         self._temperature_at = -math.inf
         self._left_on: dict[Axis, int] = {}  # what this tracker set last, per axis
@@ -549,6 +550,125 @@ class FeedbackTracker:
         return FieldReading(axes, _floats(fields), _floats(it.signal), _floats(it.offset), True, clipped,
                             it.upset, MeasurementMode.FEEDBACK,
                             _floats(it.current_ma), temperature, iterations, converged)
+
+
+class CoilTempcoSource(enum.Enum):
+    """Where the coil field-factor tempcos a feedback reading was converted with came from."""
+
+    OPTION = "option"  # given by the user (--coil-tempco): beats the record
+    CALIBRATION = "calibration"  # the record's measured ones (record format 3); 0.01 for a coil it left null
+    NOMINAL = "nominal"  # the note's 0.01 %/K for every coil (§5.5.7)
+    NONE = "none"  # no temperature sensor: the coil factor as the board reports it (25 degC), no tempco applied
+
+
+COIL_TEMPCO_RANGE_PCT_PER_K = 0.1  # the note's 0.01 %/K; a figure ten times that is not a coil's
+
+
+class CoilTempcoRefused(ProcedureError):
+    """Coil tempcos that cannot be used on this board (its axes, its sensor, out of range)."""
+
+    exit_code = 2  # what was asked for cannot be done on this board (README, "Exit codes")
+
+
+@dataclass(frozen=True)
+class CoilTempcos:
+    """The coil field-factor tempcos (%/K) a board's feedback loop converts with, per board axis."""
+
+    axes: tuple[Axis, ...]
+    pct_per_k: tuple[float, ...] | None  # None: no temperature sensor (source NONE)
+    source: CoilTempcoSource
+    nominal_axes: tuple[Axis, ...] = ()  # with source CALIBRATION: the coils the record left null (0.01 %/K)
+
+    def measured(self) -> dict[str, float]:
+        """{'x': %/K, ...} of the coils whose tempco was given or measured (not the note's figure), for a record."""
+        if self.pct_per_k is None or self.source not in (CoilTempcoSource.OPTION, CoilTempcoSource.CALIBRATION):
+            return {}
+        return {a.name.lower(): v for a, v in zip(self.axes, self.pct_per_k, strict=True)
+                if a not in self.nominal_axes}
+
+    def of(self, axis: Axis) -> float | None:
+        """The tempco one axis's coil is converted with (None: no tempco applied)."""
+        return None if self.pct_per_k is None else self.pct_per_k[self.axes.index(axis)]
+
+    def as_dict(self) -> dict[str, Any]:
+        """The output's keys: ``coil_tempco_pct_per_k`` (a list per board axis) and ``coil_tempco_source``."""
+        return {"coil_tempco_pct_per_k": None if self.pct_per_k is None else list(self.pct_per_k),
+                "coil_tempco_source": self.source.value}
+
+    def metadata(self) -> dict[str, str]:
+        """A file's ``# key: value`` lines: the source and one tempco per axis."""
+        out = {"coil_tempco_source": self.source.value}
+        for a in self.axes:
+            value = self.of(a)
+            out[f"coil_tempco_{a.name.lower()}_pct_per_k"] = "none" if value is None else f"{value:.6f}"
+        if self.nominal_axes:
+            out["coil_tempco_nominal_axes"] = "".join(a.name.lower() for a in self.nominal_axes)
+        return out
+
+    def text(self) -> str:
+        """A short human form: 'coil tempco 0.0105,0.0096 %/K (calibration)'."""
+        if self.pct_per_k is None:
+            return "coil tempco none (no temperature sensor)"
+        return f"coil tempco {','.join(f'{v:.4g}' for v in self.pct_per_k)} %/K ({self.source.value})"
+
+
+def coil_tempcos_for(info: BoardInfo, record: Any = None, override: dict[Axis, float] | None = None
+                     ) -> CoilTempcos:
+    """The coil tempcos for a board's feedback loop: ``override`` (one per board axis) > the record's
+    measured ones (``measured_coil_tempcos()``, per coil; the note's 0.01 %/K where it left one null) >
+    the note's 0.01 %/K. Raises CoilTempcoRefused for a record with a tempco for an axis the board lacks,
+    an override that is not one tempco per axis within ±0.1 %/K, or an override on a board without a
+    temperature sensor (a record's are then not applied: source NONE)."""
+    axes = info.axes
+    names = "".join(a.name.lower() for a in axes)
+    measured = dict(record.measured_coil_tempcos()) if record is not None else {}
+    foreign = sorted(set(measured) - set(names))
+    if foreign:
+        raise CoilTempcoRefused(f"the calibration holds coil tempcos for axes {''.join(sorted(measured))} but the "
+                                f"board has axes {names}: it is not this board's calibration")
+    if override is not None:
+        if set(override) != set(axes) or not all(abs(v) < COIL_TEMPCO_RANGE_PCT_PER_K for v in override.values()):
+            raise CoilTempcoRefused(f"coil tempcos: give one per axis ({names}), each within "
+                                    f"±{COIL_TEMPCO_RANGE_PCT_PER_K:g} %/K (the note's figure is 0.01)")
+        if not info.temperature:
+            raise CoilTempcoRefused("coil tempcos need the board's temperature sensor, and this board reports none")
+        return CoilTempcos(axes, tuple(float(override[a]) for a in axes), CoilTempcoSource.OPTION)
+    if not info.temperature:
+        return CoilTempcos(axes, None, CoilTempcoSource.NONE)
+    if measured:
+        return CoilTempcos(axes, tuple(measured.get(a.name.lower(), kmz52.COIL_TEMPCO_PCT_PER_K) for a in axes),
+                           CoilTempcoSource.CALIBRATION, tuple(a for a in axes if a.name.lower() not in measured))
+    return CoilTempcos(axes, tuple(kmz52.COIL_TEMPCO_PCT_PER_K for _ in axes), CoilTempcoSource.NOMINAL)
+
+
+def use_coil_tempcos(board: CompassBoard, record: Any = None, override: dict[Axis, float] | None = None
+                     ) -> CoilTempcos:
+    """Set the board's feedback loop to the coil tempcos of :func:`coil_tempcos_for` (the one place a
+    command chooses them); returns them, with their source, for the output."""
+    tempcos = coil_tempcos_for(board.info, record, override)
+    tracker = feedback_tracker(board)
+    tracker.coil_tempco_pct_per_k = {} if tempcos.pct_per_k is None else dict(zip(tempcos.axes, tempcos.pct_per_k,
+                                                                                  strict=True))
+    tracker.coil_tempcos = tempcos
+    return tempcos
+
+
+def coil_tempcos_in_use(board: CompassBoard) -> CoilTempcos:
+    """The coil tempcos the board's feedback loop converts with now (as :func:`use_coil_tempcos` set them;
+    the note's 0.01 %/K where nothing did)."""
+    info, tracker = board.info, feedback_tracker(board)
+    if not info.temperature:
+        return CoilTempcos(info.axes, None, CoilTempcoSource.NONE)
+    own = tracker.coil_tempco_pct_per_k
+    set_by = tracker.coil_tempcos
+    if set_by is not None and set_by.pct_per_k is not None and \
+            dict(zip(set_by.axes, set_by.pct_per_k, strict=True)) == own:
+        return set_by
+    if not own:
+        return CoilTempcos(info.axes, tuple(kmz52.COIL_TEMPCO_PCT_PER_K for _ in info.axes), CoilTempcoSource.NOMINAL)
+    # set directly on the tracker (a benchmark, a test): given, where set
+    return CoilTempcos(info.axes, tuple(own.get(a, kmz52.COIL_TEMPCO_PCT_PER_K) for a in info.axes),
+                       CoilTempcoSource.OPTION, tuple(a for a in info.axes if a not in own))
 
 
 _TRACKERS: weakref.WeakKeyDictionary[CompassBoard, FeedbackTracker] = weakref.WeakKeyDictionary()

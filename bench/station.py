@@ -16,7 +16,7 @@ import numpy as np
 from drivers import BoardInfo, CompassBoard, CompassError, DeviceError, LinkError, NotFittedError, StageFault
 from drivers.board import DEFAULT_RESET_WAIT_S
 from drivers.i2c_link import I2CNackError
-from firmware_protocol.calibration import CalibrationRecord
+from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
 from firmware_protocol.messages import Axis
 
 from . import __version__
@@ -28,13 +28,17 @@ from .limits import Limits
 from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
 from .power import DEFAULT_OFF_S, PowerSwitch
 from .procedures import (
+    CoilTempcoRefused,
+    CoilTempcoSource,
     MeasurementMode,
     ProcedureError,
     codes_per_a_per_m_nominal,
+    coil_tempcos_in_use,
     measure_field,
     read_field,
     release_compensation,
     resolve_mode,
+    use_coil_tempcos,
 )
 from .results import MeasurementRow, RunRecord
 from .turn import CaptureKind, TurnReport, capture_continuous, default_capture_kind, plan_turn, verify_order
@@ -390,6 +394,8 @@ class StationRun:
         angles = [k * 360.0 / settings.capture_steps for k in range(settings.capture_steps)]
         self.step("capture", 0, len(angles))  # announced as it starts: a fault in its first move is the capture's
         self.mode = resolve_mode(self.board.info, settings.mode, axes=self.axes)
+        if self.mode is MeasurementMode.FEEDBACK:
+            self._carry_coil_tempcos()
         if self.kind is CaptureKind.CONTINUOUS:
             capture = self._capture_turning()
         else:
@@ -398,8 +404,27 @@ class StationRun:
                                         progress=lambda d, t, note: self.step("capture", d, t, note),
                                         into=self.outcome.capture)
         self.calibration_temperature_c = self.board.read_temperature_c() if self.board.info.temperature else None
+        if self.mode is MeasurementMode.FEEDBACK:  # the coil scale its fields are in
+            for key, value in coil_tempcos_in_use(self.board).metadata().items():
+                capture.metadata.setdefault(key, value)
         self.outcome.capture = capture
         self.run_record.capture_csv = capture.to_csv_text()
+
+    def _carry_coil_tempcos(self) -> None:
+        """The capture converts in the coil scale the new record will hold: the coil tempcos already set on
+        the board's loop (by whoever runs the station: use_coil_tempcos), else those the board's earlier
+        record measured for this board (its coils have not changed), else the note's 0.01 %/K."""
+        if coil_tempcos_in_use(self.board).source is not CoilTempcoSource.NOMINAL or self.before is None:
+            return
+        try:
+            old = CalibrationRecord.unpack(self.before[1])
+        except CalibrationRecordError:
+            return  # an unreadable earlier record carries nothing; this run replaces it
+        if old.board_serial == self.board.info.serial_number:
+            try:
+                use_coil_tempcos(self.board, old)
+            except CoilTempcoRefused:
+                pass  # tempcos for axes this board lacks: not this board's; the note's 0.01 %/K
 
     def _capture_turning(self) -> Capture:
         """One revolution recorded while it turns; the self-test's second heading is 90 deg into it."""
@@ -465,11 +490,20 @@ class StationRun:
         self.fit_result = fit
         self.record = record_from_fit(fit, created_by=f"compass-bench {__version__} station",
                                       board_serial=info.serial_number, measurement_mode=self.mode.value,
-                                      calibration_temperature_c=self.calibration_temperature_c)
+                                      calibration_temperature_c=self.calibration_temperature_c,
+                                      coil_tempco_pct_per_k=self._measured_coil_tempcos(fit.dims))
         self.run_record.fit = {"model": fit.model.name, "offset": list(fit.offset),
                                "matrix": [list(r) for r in fit.matrix], "field_strength": fit.field_strength,
                                "residual_rms": fit.residual_rms, "coverage": fit.coverage,
                                "offset_sigma": list(fit.offset_sigma)}
+
+    def _measured_coil_tempcos(self, dims: int) -> dict[str, float] | None:
+        """The coil tempcos the capture converted with, for the record, where they were measured (given or
+        carried from the earlier record) on the record's ``dims`` axes; None: the note's 0.01 %/K (none held)."""
+        if self.mode is not MeasurementMode.FEEDBACK:
+            return None
+        measured = coil_tempcos_in_use(self.board).measured()
+        return {a: v for a, v in measured.items() if a in "xyz"[:dims]} or None
 
     def write(self) -> None:
         """Write the record into the board and read back what it holds."""
@@ -684,7 +718,10 @@ def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, 
     """Heading errors at ``count`` reference angles (22.5 deg + k * 360/count) under ``held``.
 
     A stage that knows where it stands is taken round them in one sweep from there, the shorter
-    way, and left at the last (the next board starts there); others in order, from 22.5 deg."""
+    way, and left at the last (the next board starts there); others in order, from 22.5 deg. In feedback
+    mode the coils' tempcos are ``held``'s measured ones (the note's 0.01 %/K where it has none)."""
+    if mode is MeasurementMode.FEEDBACK:
+        use_coil_tempcos(board, held)
     errors = []
     angles = [22.5 + k * 360.0 / count for k in range(count)]
     here = getattr(stage, "position_deg", None)

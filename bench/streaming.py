@@ -15,7 +15,7 @@ from drivers import CompassBoard
 from firmware_protocol.messages import Axis, StreamFlag, mask_to_axes
 
 from . import kmz52
-from .procedures import COIL_REFERENCE_TEMPERATURE_C, codes_per_a_per_m_nominal
+from .procedures import COIL_REFERENCE_TEMPERATURE_C, CoilTempcos, CoilTempcoSource, codes_per_a_per_m_nominal
 
 READ_EVERY_S = 0.02
 DRAIN_SLACK_S = 0.25  # PROTOCOL.md §4.10: after the stop, the backlog's line time + 2 periods + this
@@ -92,6 +92,13 @@ class FeedbackHold:
     coil_factor_25_a_per_m_per_ma: tuple[float, ...]
     loop_gain: tuple[float, ...]
     temperature_c: float
+    coil_tempcos: CoilTempcos | None = None  # what the coil factor is corrected with (None: the note's 0.01 %/K)
+
+    def tempcos_pct_per_k(self, axes: tuple[Axis, ...]) -> np.ndarray:
+        """Per axis, the coil tempco the fields are converted with (0 without a temperature sensor)."""
+        if self.coil_tempcos is None:
+            return np.full(len(axes), kmz52.COIL_TEMPCO_PCT_PER_K)
+        return np.array([self.coil_tempcos.of(a) or 0.0 for a in axes])
 
     def metadata(self, axes: tuple[Axis, ...]) -> str:
         names = [a.name.lower() for a in axes]
@@ -99,12 +106,16 @@ class FeedbackHold:
                  "scale_reference: held coil currents and the loop gain measured at rest before the stream",
                  f"reference_temperature_c: {self.temperature_c:.3f}"]
         lines += [f"loop_gain_{n}: {g:.6f}" for n, g in zip(names, self.loop_gain, strict=True)]
+        tempcos = self.coil_tempcos or CoilTempcos(axes, tuple(self.tempcos_pct_per_k(axes)), CoilTempcoSource.NOMINAL)
+        lines += [f"{key}: {value}" for key, value in tempcos.metadata().items()]
         return "".join(f"# {line}\n" for line in lines)
 
-    def fields(self, signal_a_per_m: np.ndarray, temperature_c: np.ndarray) -> np.ndarray:
-        """Per sample and axis: the feedback field from the nominal-scale signal and the temperature."""
+    def fields(self, signal_a_per_m: np.ndarray, temperature_c: np.ndarray, axes: tuple[Axis, ...]) -> np.ndarray:
+        """Per sample and axis (``axes``, the hold's): the feedback field from the nominal-scale signal and
+        the temperature, the coil factor corrected with the hold's coil tempcos."""
         dt = np.atleast_1d(temperature_c)[:, None] - COIL_REFERENCE_TEMPERATURE_C
-        k = np.array(self.coil_factor_25_a_per_m_per_ma)[None, :] * (1.0 + kmz52.COIL_TEMPCO_PCT_PER_K / 100.0 * dt)
+        tempco = self.tempcos_pct_per_k(axes)[None, :]
+        k = np.array(self.coil_factor_25_a_per_m_per_ma)[None, :] * (1.0 + tempco / 100.0 * dt)
         return -k * np.array(self.current_ma) + signal_a_per_m / np.array(self.loop_gain)
 
 
@@ -166,7 +177,8 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None =
                     # the levels are sums of `averaging` conversions (PROTOCOL.md): the field is of their mean
                     signal = (batch.levels[:, 0::2] - batch.levels[:, 1::2]) / 2.0 / config.averaging
                     if feedback is not None:
-                        cols.append(feedback.fields(signal / per_code, batch.temperature_centi_c / 100.0))
+                        cols.append(feedback.fields(signal / per_code, batch.temperature_centi_c / 100.0,
+                                                    config.axes))
                         cols.append(np.tile(np.array(feedback.current_ma), (n, 1)))
                         fmt += ["%.5f"] * signal.shape[1] + ["%.6f"] * signal.shape[1]
                     else:

@@ -45,9 +45,11 @@ from firmware_protocol.messages import Axis
 
 from .capture import Capture
 from .procedures import (
+    CoilTempcos,
     MeasurementMode,
     codes_per_a_per_m_nominal,
     coil_factor_at_a_per_m_per_ma,
+    coil_tempcos_in_use,
     release_compensation,
 )
 from .streaming import LINE_BYTES_PER_S, FeedbackHold, drain_deadline_s, stop_quietly
@@ -198,17 +200,22 @@ class TurnReport:
         return int(np.argmin(np.abs(self.bin_angles_deg - angle_deg)))
 
 
-def measure_loop_gain(board: CompassBoard, axes: tuple[Axis, ...], averaging: int = 64) -> tuple[float, ...]:
+def measure_loop_gain(board: CompassBoard, axes: tuple[Axis, ...], averaging: int = 64,
+                      tempcos: CoilTempcos | None = None) -> tuple[float, ...]:
     """Per axis, the bridge's response to its own coil over what the coil's factor says (the loop gain),
-    from a step of +-GAIN_STEP_A_PER_M at rest; the currents are off afterwards."""
+    from a step of +-GAIN_STEP_A_PER_M at rest; the currents are off afterwards. The coil's factor is
+    corrected to the temperature with ``tempcos`` (default: what the board's feedback loop uses), so the
+    fields this gain scales are in the same coil scale as a feedback reading's."""
     info = board.info
+    tempcos = tempcos or coil_tempcos_in_use(board)
     temperature = board.read_temperature_c() if info.temperature else 25.0
     avg = board.clamp_averaging(averaging)
     applied: dict[Axis, list[float]] = {a: [] for a in axes}
     readings = []
     for sign in (1.0, -1.0):
         for a in axes:
-            k = coil_factor_at_a_per_m_per_ma(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)], temperature)
+            k = coil_factor_at_a_per_m_per_ma(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)], temperature,
+                                              tempcos.of(a) or 0.0)
             code = board.set_compensation_ma(a, sign * GAIN_STEP_A_PER_M / k)
             applied[a].append(info.dac_code_to_ma(code) * k)
         r = board.read_flipped(axes, averaging=avg)
@@ -405,7 +412,7 @@ def _samples(rec: _Recording, config: Any, t0: float, averaging: int, info: Any,
     levels = np.concatenate(rec.levels)[order]
     temps = np.concatenate(rec.temperature)[order]
     signal = (levels[:, 0::2] - levels[:, 1::2]) / 2.0 / averaging / codes_per_a_per_m_nominal(info)
-    fields = hold.fields(signal, temps) if hold is not None else signal
+    fields = hold.fields(signal, temps, config.axes) if hold is not None else signal
     clipped = np.any(np.abs(levels) >= averaging * info.adc_max_code, axis=1)
     lost = int(counter[-1] + 1 - len(counter))
     return _Samples(t0 + counter * config.period_us * 1e-6, fields, signal, levels, temps, clipped, lost)
@@ -468,6 +475,8 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
     capture.metadata.update({"capture": "continuous", "measurement_mode": mode.value, "unit": "A/m",
                              "turn_deg": f"{start_deg:g}..{end_deg:g}", "samples": str(int(keep.sum())),
                              "time_offset_s": f"{offset_s:.6f}"})
+    if hold is not None and hold.coil_tempcos is not None:  # the coil scale the fields are in
+        capture.metadata.update(hold.coil_tempcos.metadata())
     polls = stage.status_requests - polls0
     turn_s = float(idle.time_s - move.sent_time_s)
     report = TurnReport(int(keep.sum()), smp.lost, polls, turn_s, polls / max(float(report_t[-1] - report_t[0]), 1e-9),
@@ -483,11 +492,12 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
 def _feedback_hold(board: CompassBoard, axes: tuple[Axis, ...]) -> FeedbackHold:
     """A feedback stream's scale: the coils held at zero, the loop gain measured at rest."""
     info = board.info
-    gains = measure_loop_gain(board, axes)
+    tempcos = coil_tempcos_in_use(board)
+    gains = measure_loop_gain(board, axes, tempcos=tempcos)
     temperature = board.read_temperature_c() if info.temperature else 25.0
     return FeedbackHold(tuple(0.0 for _ in axes),
                         tuple(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] for a in axes),
-                        gains, float(temperature))
+                        gains, float(temperature), tempcos)
 
 
 def _rest_time_offset(angles: Callable[[float], tuple[np.ndarray, np.ndarray]], smp: _Samples, rest: np.ndarray,

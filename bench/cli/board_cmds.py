@@ -26,6 +26,7 @@ from .context import (
     open_from_args,
     open_stage,
     parse_coil_tempcos,
+    stored_record_for_tempcos,
 )
 
 
@@ -87,7 +88,7 @@ def _read_open_loop(board: Any, args: argparse.Namespace) -> tuple[dict[str, dic
 def _read_feedback(board: Any, args: argparse.Namespace) -> tuple[dict[str, dict[str, float]], tuple]:
     from ..procedures import MeasurementMode, measure_field
     info = board.info
-    r = measure_field(board, averaging=args.averaging, mode=MeasurementMode.FEEDBACK)
+    r = measure_field(board, averaging=args.averaging, mode=MeasurementMode.FEEDBACK)  # the note's 0.01 %/K
     assert r.current_ma is not None and r.offset_code is not None
     axes: dict[str, dict[str, float]] = {}
     for i, axis in enumerate(r.axes):
@@ -100,7 +101,7 @@ def _read_feedback(board: Any, args: argparse.Namespace) -> tuple[dict[str, dict
 
 
 def cmd_read(args: argparse.Namespace) -> int:
-    from ..procedures import MeasurementMode, release_compensation, resolve_mode
+    from ..procedures import MeasurementMode, release_compensation, resolve_mode, use_coil_tempcos
     if args.averaging is not None and args.averaging < 1:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
     with open_from_args(args) as board:
@@ -109,7 +110,9 @@ def cmd_read(args: argparse.Namespace) -> int:
         mode = resolve_mode(info, open_loop=args.open_loop or args.no_flip)
         temperature = board.read_temperature_c() if info.temperature else None
         accel = board.read_accel().as_tuple() if info.accelerometer else None
-        if mode is MeasurementMode.FEEDBACK:
+        tempcos = None
+        if mode is MeasurementMode.FEEDBACK:  # read applies no calibration: the coils' tempco is the note's
+            tempcos = use_coil_tempcos(board)
             axes, clipped = _read_feedback(board, args)
         else:
             release_compensation(board)  # no coil field left on by an earlier feedback run
@@ -125,8 +128,10 @@ def cmd_read(args: argparse.Namespace) -> int:
     }
     if accel is not None:
         data["accel_g"] = list(accel)
+    if tempcos is not None:
+        data.update(tempcos.as_dict())
     how = ("single polarity, offset NOT cancelled, open loop" if args.no_flip else
-           "offset cancelled by flipping, " + ("feedback" if mode is MeasurementMode.FEEDBACK else "open loop"))
+           "offset cancelled by flipping, " + (f"feedback, {tempcos.text()}" if tempcos is not None else "open loop"))
     degc = f"{temperature:.2f} degC" if temperature is not None else "no temperature sensor"
     lines = [f"board {info.serial_number} on {board.port}: {how}, averaging {args.averaging}, {degc}"]
     keys = list(next(iter(axes.values())).keys())
@@ -154,24 +159,17 @@ def _check_heading_args(args: argparse.Namespace) -> None:
         raise UsageError("--coil-tempco corrects the feedback loop's coils: drop --open-loop / --no-flip, or it")
 
 
-def _use_coil_tempcos(board: Any, text: str | None, feedback: bool) -> dict[Axis, float] | None:
-    """--coil-tempco for the board's feedback loop (None: the note's 0.01 %/K for every coil)."""
-    from ..procedures import feedback_tracker
+def coil_tempco_override(board: Any, text: str | None, feedback: bool) -> dict[Axis, float] | None:
+    """--coil-tempco X,Y[,Z] for the board's feedback loop, one tempco (%/K) per axis; None when not given."""
     if text is None:
         return None
-    tempcos = _coil_tempcos(text, board.info.axes)
+    tempcos = parse_coil_tempcos(text, board.info.axes)
     if not feedback:
         raise UsageError("--coil-tempco corrects the feedback loop's coils, and this board measures open loop "
                          "(no compensation coils)")
     if not board.info.temperature:
         raise UsageError("--coil-tempco needs the board's temperature sensor, and this board reports none")
-    feedback_tracker(board).coil_tempco_pct_per_k = tempcos
     return tempcos
-
-
-def _coil_tempcos(text: str, axes: tuple[Axis, ...]) -> dict[Axis, float]:
-    """--coil-tempco X,Y[,Z]: each coil's own tempco (%/K), one per axis of the board."""
-    return parse_coil_tempcos(text, axes)
 
 
 def _heading_text(data: dict[str, Any], reading: Any, source: str) -> str:
@@ -181,13 +179,14 @@ def _heading_text(data: dict[str, Any], reading: Any, source: str) -> str:
                    for f in reading.flags)
     true = f"  true {data['true_heading_deg']:7.2f}" if "true_heading_deg" in data else ""
     how = "flipped" if reading.flip else "NO FLIP"
+    coils = f" (coil tempco: {data['coil_tempco_source']})" if "coil_tempco_source" in data else ""
     return (f"heading {data['heading_deg']:7.2f} deg  {data['segment']:2s}{true}{tilt}"
-            f"  {how}, {data['mode'].replace('_', ' ')}  calibration: {source}{warn}")
+            f"  {how}, {data['mode'].replace('_', ' ')}{coils}  calibration: {source}{warn}")
 
 
 def cmd_heading(args: argparse.Namespace) -> int:
     from ..calibration import check_mode
-    from ..procedures import MeasurementMode, read_heading, release_compensation, resolve_mode
+    from ..procedures import MeasurementMode, read_heading, release_compensation, resolve_mode, use_coil_tempcos
     _check_heading_args(args)
     live = args.count is None and not args.json and sys.stdout.isatty()
     file_record = load_cal_file(args.cal) if args.cal else None
@@ -199,14 +198,17 @@ def cmd_heading(args: argparse.Namespace) -> int:
             check_mode(record, mode.value, "the board's calibration" if source == "board" else f"--cal {args.cal}")
         if mode is MeasurementMode.OPEN_LOOP:
             release_compensation(board)
-        tempcos = _use_coil_tempcos(board, args.coil_tempco, mode is MeasurementMode.FEEDBACK)
+        feedback = mode is MeasurementMode.FEEDBACK
+        override = coil_tempco_override(board, args.coil_tempco, feedback)
+        # the coils' tempcos: --coil-tempco > the record's measured ones > the note's 0.01 %/K
+        tempcos = use_coil_tempcos(board, record, override) if feedback else None
         n = 0
         while args.count is None or n < args.count:
             reading = read_heading(board, averaging=args.averaging, flip=not args.no_flip, mode=mode)
             n += 1
             data = reading.as_dict()
             if tempcos is not None:
-                data["coil_tempco_pct_per_k"] = [tempcos[a] for a in board.info.axes]
+                data.update(tempcos.as_dict())
             if record is not None:
                 data.update(apply_record_to_reading(board, record, reading))
             data["calibration"] = source
@@ -243,13 +245,15 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
     """Feedback (the default where the board has coils): null the field at rest and hold the currents
-    through the stream, with the loop gain as the scale reference; None for an open-loop stream."""
-    from ..procedures import MeasurementMode, feedback_tracker, release_compensation, resolve_mode
+    through the stream, with the loop gain as the scale reference and the coil tempcos of the board's
+    stored calibration (else the note's 0.01 %/K); None for an open-loop stream."""
+    from ..procedures import MeasurementMode, feedback_tracker, release_compensation, resolve_mode, use_coil_tempcos
     from ..streaming import FeedbackHold
     info = board.info
     if resolve_mode(info, open_loop=args.open_loop or args.no_flip) is MeasurementMode.OPEN_LOOP:
         release_compensation(board)
         return None
+    tempcos = use_coil_tempcos(board, stored_record_for_tempcos(board))  # before the loop learns its gain
     tracker = feedback_tracker(board)
     reading = tracker.measure(averaging=board.clamp_averaging(16))  # a small board averages less (§4.5)
     if reading.flagged or reading.current_ma is None:
@@ -258,7 +262,7 @@ def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
     factors = tuple(info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] for a in reading.axes)
     held = tuple(info.dac_code_to_ma(tracker.code(a)) for a in reading.axes)  # the loop may have nudged them
     return FeedbackHold(held, factors, tuple(tracker.gain.get(a, 1.0) for a in reading.axes),
-                        float(reading.temperature_c if reading.temperature_c is not None else 25.0))
+                        float(reading.temperature_c if reading.temperature_c is not None else 25.0), tempcos)
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
@@ -302,14 +306,22 @@ def cmd_stream(args: argparse.Namespace) -> int:
     if args.period_us and report.sample_period_us != args.period_us:
         print(f"compass-bench: notice: --period-us {args.period_us}: the board streams at its own period, "
               f"{report.sample_period_us} us", file=sys.stderr)
+    emit(args, *_stream_summary(report, hold, args.csv))
+    return EXIT_OK
+
+
+def _stream_summary(report: Any, hold: Any, csv: str | None) -> tuple[str, dict[str, Any]]:
+    """stream's human line and JSON: the counts, the coil tempcos a feedback stream converted with, the CSV."""
     data = report.as_dict()
-    if args.csv:
-        data["csv"] = args.csv
+    tempcos = hold.coil_tempcos if hold is not None else None
+    if tempcos is not None:
+        data.update(tempcos.as_dict())
+    if csv:
+        data["csv"] = csv
     human = (f"{report.samples_received} samples in {report.seconds:.2f} s ({report.rate_per_s:.0f}/s), "
              f"{report.samples_lost} lost by the counter, {report.board_dropped} dropped by the board"
-             + (f", CSV {args.csv}" if args.csv else ""))
-    emit(args, human, data)
-    return EXIT_OK
+             + (f", {tempcos.text()}" if tempcos is not None else "") + (f", CSV {csv}" if csv else ""))
+    return human, data
 
 
 def cmd_characterise(args: argparse.Namespace) -> int:
@@ -367,7 +379,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--raw", action="store_true", help="use no calibration at all")
     p.add_argument("--coil-tempco", metavar="X,Y[,Z]",
                    help="each compensation coil's own field-factor tempco in %%/K, one per axis, in place of the "
-                        "note's 0.01 (characterise's coil_tempco_<axis>_pct_per_k from a chamber run)")
+                        "calibration's measured ones or the note's 0.01 (e.g. from a chamber run)")
     p.set_defaults(func=cmd_heading)
 
     p = sub.add_parser("characterise", parents=[common], help="bench characterisation: every figure, a report")

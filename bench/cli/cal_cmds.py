@@ -24,6 +24,7 @@ from .context import (
     open_from_args,
     open_stage,
     parse_coil_tempcos,
+    stored_record_for_tempcos,
 )
 
 
@@ -84,16 +85,15 @@ def _capture_on_stage(board: Any, stage: Any, args: argparse.Namespace, tilt: An
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
-    from ..capture import capture_free, coverage, level_accel
-    from ..fit import FitRefused, accel_tilt_from_level
-    from ..plots import lissajous_png
+    from ..capture import capture_free, level_accel
+    from ..fit import accel_tilt_from_level
 
     _check_capture_args(args)
     csv_path = Path(args.csv)
     png = Path(args.png) if args.png else csv_path.with_suffix(".png")
     check_output(csv_path, "--csv")  # both before the board turns: a bad path costs nothing
     check_output(png, "--png")
-    from ..procedures import MeasurementMode, release_compensation, resolve_mode
+    from ..procedures import MeasurementMode, release_compensation, resolve_mode, use_coil_tempcos
     live = start_live(args, csv_path.name) if args.live else None  # --bind and --token checked before the board
     with open_from_args(args) as board:
         from .station_cmds import stage_options
@@ -102,8 +102,11 @@ def cmd_capture(args: argparse.Namespace) -> int:
         if live is not None:
             progress = live.progress_hook(progress)
         mode = resolve_mode(board.info, open_loop=args.open_loop)
+        tempcos = None
         if mode is MeasurementMode.OPEN_LOOP:
             release_compensation(board)
+        else:  # the coils' tempcos the board's calibration measured (else the note's): the fit's record keeps them
+            tempcos = use_coil_tempcos(board, stored_record_for_tempcos(board))
         level = level_accel(board, stage)
         tilt = accel_tilt_from_level(level) if level is not None else None
         into = None if live is None else live.capture
@@ -120,11 +123,25 @@ def cmd_capture(args: argparse.Namespace) -> int:
                        else board.read_temperature_c())
         capture.metadata = {"unit": "A/m", "source": "compass-bench capture", "board_serial": board.info.serial_number,
                             "measurement_mode": mode.value, "temperature_c": f"{temperature:.3f}",
-                            "rotation": "free" if args.free else "turntable", **capture.metadata}
+                            "rotation": "free" if args.free else "turntable",
+                            **(tempcos.metadata() if tempcos is not None else {}), **capture.metadata}
     capture.write_csv(csv_path)
+    data, lines = _capture_report(capture, csv_path, png, tempcos)
+    emit(args, "\n".join(lines), data)
+    if live is not None:
+        live.done(data)
+    return EXIT_OK
+
+
+def _capture_report(capture: Any, csv_path: Path, png: Path, tempcos: Any) -> tuple[dict[str, Any], list[str]]:
+    """capture's JSON and human lines: coverage, the fit it allows (or why not), the Lissajous PNG written."""
+    from ..capture import coverage
+    from ..fit import FitRefused
+    from ..plots import lissajous_png
     frac, missing = coverage(capture)
     data: dict[str, Any] = {"csv": str(csv_path), "rows": len(capture), "coverage": frac, "missing": missing,
-                            "flagged": sum(capture.flagged), "mode": capture.mode}
+                            "flagged": sum(capture.flagged), "mode": capture.mode,
+                            **(tempcos.as_dict() if tempcos is not None else {})}
     raw = capture.field_array()
     corrected = strength = matrix = offset = None
     try:
@@ -144,14 +161,12 @@ def cmd_capture(args: argparse.Namespace) -> int:
     lissajous_png(png, raw, corrected, strength=strength, title=f"Lissajous test diagram: {csv_path.name}",
                   matrix=matrix, offset=offset)
     data["png"] = str(png)
-    lines = [f"captured {len(capture)} readings to {csv_path} ({missing}, coverage {frac:.0%})",
+    lines = [f"captured {len(capture)} readings to {csv_path} ({missing}, coverage {frac:.0%})"
+             + (f", {tempcos.text()}" if tempcos is not None else ""),
              f"Lissajous diagram: {png}"]
     if "fit_refused" in data:
         lines.append(data["fit_refused"])
-    emit(args, "\n".join(lines), data)
-    if live is not None:
-        live.done(data)
-    return EXIT_OK
+    return data, lines
 
 
 def start_live(args: argparse.Namespace, title: str) -> Any:
@@ -246,6 +261,16 @@ def _capture_temperature(capture: Any) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def _file_coil_tempcos(capture: Any, dims: int) -> dict[str, float] | None:
+    """The measured coil tempcos a feedback capture says its fields were converted with (``# coil_tempco_...``,
+    source calibration or option), for the record fitted from it: capture and record then share one coil
+    scale. None (the note's 0.01 %/K) for any other file."""
+    from ..calibration import stated_coil_tempcos
+    if capture.mode != "feedback":
+        return None
+    return stated_coil_tempcos(capture.metadata, "xyz"[:dims]).measured() or None
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     from firmware_protocol.calibration import CalibrationRecordError
 
@@ -274,7 +299,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         temperature = _capture_temperature(capture)
         record = record_from_fit(fit, unit=unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}", 32),
                                  lines=capture.lines, measurement_mode=capture.mode,
-                                 calibration_temperature_c=temperature)
+                                 calibration_temperature_c=temperature,
+                                 coil_tempco_pct_per_k=_file_coil_tempcos(capture, fit.dims))
     except FitRefused as exc:
         _fit_png(args, field, None, unit)  # the readings, to see why
         if args.json:
@@ -347,6 +373,7 @@ def cmd_apply(args: argparse.Namespace) -> int:
     check_mode(record, capture.mode, f"--cal {args.cal}")  # the file's mode: current columns mean feedback
     if record.dims == 3 and capture.dims != 3:
         raise UsageError(f"{args.file}: the calibration is 3-D but the file has no z column")
+    _check_coil_tempcos(record, capture, args)
     declination = _declination_arg(args)
     if declination is None:
         declination = record.declination_deg
@@ -370,6 +397,25 @@ def cmd_apply(args: argparse.Namespace) -> int:
             out = f"  excluded: {row['excluded']}" if row["excluded"] else ""
             sys.stdout.write(f"{row['heading_deg']:7.2f} deg {row['segment']:2s}{true}{out}\n")
     return EXIT_OK
+
+
+def _check_coil_tempcos(record: Any, capture: Any, args: argparse.Namespace) -> None:
+    """A feedback file is applied with the coil scale its fields were converted in: refused where the
+    record's measured coil tempcos would have given other fields (by more than 0.001 % of scale at the
+    file's temperatures), a warning where they differ by less (at 25 degC a coil's tempco does nothing)."""
+    from ..calibration import COIL_SCALE_MISMATCH_MAX, coil_tempco_check
+    if capture.mode != "feedback":
+        return
+    check = coil_tempco_check(record, capture.metadata, "xyz"[:capture.dims], capture.temperature_c)
+    if check is None:
+        return
+    if not check.worst_scale <= COIL_SCALE_MISMATCH_MAX:
+        how = (f"at its temperatures that is {check.worst_scale:.3%} of scale" if math.isfinite(check.worst_scale)
+               else "and the file states no temperatures")
+        raise UsageError(f"{args.file}: {check.describe()}, {how}; record it again with this calibration in "
+                         f"the board (cal write), or apply a calibration without measured coil tempcos")
+    print(f"compass-bench: warning: {args.file}: {check.describe()}; at its temperatures that is "
+          f"{check.worst_scale:.4%} of scale at most: applied", file=sys.stderr)
 
 
 # --- the board's calibration storage ------------------------------------------------------------------

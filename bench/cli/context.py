@@ -216,6 +216,17 @@ def calibration_for(board: CompassBoard, file_record: Any, args: argparse.Namesp
     return record, "board"
 
 
+def stored_record_for_tempcos(board: CompassBoard) -> Any:
+    """The board's stored calibration for its coils' tempcos alone (a stream, a capture: no heading is
+    corrected), or None; one that cannot be used is a warning, not a refusal: the note's 0.01 %/K then."""
+    try:
+        return board_record(board)
+    except (StoredCalibrationError, ProtocolError) as exc:
+        print(f"compass-bench: warning: {board.port}: the coils' tempcos are the note's 0.01 %/K: {exc}",
+              file=sys.stderr)
+        return None
+
+
 OPEN_LOOP_HELP = ("measure open loop, off the bridge sensitivity (it drifts -0.31 %%/K), instead of through the "
                   "electro-magnetic feedback loop, the default where the board has compensation coils")
 

@@ -384,14 +384,17 @@ def cmd_verify(args: argparse.Namespace) -> int:
         finally:
             stage.close()
         serial = board.info.serial_number
-        from ..procedures import resolve_mode
+        from ..procedures import MeasurementMode, coil_tempcos_in_use, resolve_mode
         mode = resolve_mode(board.info, _mode_arg(args))
+        tempcos = coil_tempcos_in_use(board) if mode is MeasurementMode.FEEDBACK else None
     failed = [r.name for r in rows if r.verdict.value == "FAIL"]
     data = {"serial_number": serial, "verdict": verdict.value, "failed_limits": failed, "mode": mode.value,
+            **(tempcos.as_dict() if tempcos is not None else {}),
             "measurements": {r.name: {"value": r.value, "low": r.low, "high": r.high, "verdict": r.verdict.value}
                              for r in rows},
             "points": [{"angle_deg": a, "error_deg": e} for a, e in points]}
-    human = "\n".join([f"{a:6.1f} deg: {e:+.3f}" for a, e in points] + [banner(verdict, serial, failed)])
+    human = "\n".join([f"{a:6.1f} deg: {e:+.3f}" for a, e in points] + ([tempcos.text()] if tempcos else [])
+                      + [banner(verdict, serial, failed)])
     emit(args, human, data)
     return EXIT_BOARD_FAILED if verdict is Verdict.FAIL else EXIT_OK
 

@@ -258,7 +258,8 @@ def test_sigkill_at_random_moments_loses_no_completed_record(tmp_path, db_url) -
     for r in runs:  # every stored run is whole: all its measurements, its capture, its calibration
         assert r["measurement_count"] == len(r["measurements"]) > 10
         assert r["calibration"]["model"] == "REFERENCE_ANGLE"
-        assert store.capture_csv(r["id"]).startswith("x,y,heading_deg")
+        rows = [line for line in store.capture_csv(r["id"]).splitlines() if not line.startswith("#")]
+        assert rows[0].startswith("x,y,heading_deg")  # after its "# key: value" lines (the coil tempcos)
     cur = store.conn.cursor()
     cur.execute("SELECT COUNT(*) FROM runs WHERE complete <> 1")
     assert cur.fetchone()[0] == 0
