@@ -179,7 +179,8 @@ def _heading_text(data: dict[str, Any], reading: Any, source: str) -> str:
                    for f in reading.flags)
     true = f"  true {data['true_heading_deg']:7.2f}" if "true_heading_deg" in data else ""
     how = "flipped" if reading.flip else "NO FLIP"
-    coils = f" (coil tempco: {data['coil_tempco_source']})" if "coil_tempco_source" in data else ""
+    coils = {None: "", "none": " (no temperature sensor: coil factor as reported)"}.get(
+        data.get("coil_tempco_source"), f" (coil tempco: {data.get('coil_tempco_source')})")
     return (f"heading {data['heading_deg']:7.2f} deg  {data['segment']:2s}{true}{tilt}"
             f"  {how}, {data['mode'].replace('_', ' ')}{coils}  calibration: {source}{warn}")
 
