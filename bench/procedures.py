@@ -17,6 +17,7 @@ from numpy.typing import ArrayLike
 
 from drivers import CompassBoard, CompassError
 from drivers.board import BoardInfo, FlippedReading
+from firmware_protocol.calibration import COIL_TEMPCO_LIMIT_PCT_PER_K
 from firmware_protocol.messages import Axis, Polarity
 
 from . import kmz52
@@ -561,7 +562,7 @@ class CoilTempcoSource(enum.Enum):
     NONE = "none"  # no temperature sensor: the coil factor as the board reports it (25 degC), no tempco applied
 
 
-COIL_TEMPCO_RANGE_PCT_PER_K = 0.1  # the note's 0.01 %/K; a figure ten times that is not a coil's
+COIL_TEMPCO_RANGE_PCT_PER_K = COIL_TEMPCO_LIMIT_PCT_PER_K  # the record's: ten times the note's 0.01 %/K is no coil's
 
 
 class CoilTempcoRefused(ProcedureError):
