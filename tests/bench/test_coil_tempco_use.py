@@ -295,3 +295,22 @@ def test_the_station_capture_states_its_coil_tempcos_and_fit_keeps_them(tmp_path
     record = json.loads(out)
     assert record["format"] == 3 and record["calibration_temperature_c"] == pytest.approx(60.0, abs=0.1)
     assert [record["coil_tempco_x_pct_per_k"], record["coil_tempco_y_pct_per_k"]] == pytest.approx(true, abs=1e-6)
+
+
+def test_the_users_chain_chamber_run_into_the_record_then_the_default_heading(tmp_path, capsys) -> None:
+    """As a user runs it: calibrate at 25 degC, `cal coil-tempco --chamber mock` measures each coil's tempco
+    into the stored record, then the default `heading` at -40 degC uses them: its field is within the
+    chamber run's accuracy (about 1e-4 %/K, x 65 K) and the noise of the simulator's truth, where the
+    record without them (the note's 0.01 %/K) is 0.001..0.002 %/K x 65 K off."""
+    base, true = _calibrated(tmp_path, capsys, 12, tempcos=False)
+    url = f"{base}&temperature_c=-40&heading_deg=45"
+    field, first = _heading_fields(capsys, url)
+    assert first["coil_tempco_source"] == "nominal"
+    assert np.all(np.abs(_scale_error(field, url)) > NOMINAL_MIN_SCALE)
+    code, out, err = run(capsys, "cal", "coil-tempco", "--port", base, "--chamber", "mock", "--stage", "mock", "--json")
+    assert code == 0, err
+    field, first = _heading_fields(capsys, url, count=16)
+    assert first["coil_tempco_source"] == "calibration"
+    assert first["coil_tempco_pct_per_k"] == pytest.approx(true, abs=2e-4)
+    error = _scale_error(field, url)
+    assert np.all(np.abs(error) < OWN_MAX_SCALE + 2e-4 * 65 / 100), error
