@@ -314,3 +314,17 @@ def test_the_users_chain_chamber_run_into_the_record_then_the_default_heading(tm
     assert first["coil_tempco_pct_per_k"] == pytest.approx(true, abs=2e-4)
     error = _scale_error(field, url)
     assert np.all(np.abs(error) < OWN_MAX_SCALE + 2e-4 * 65 / 100), error
+
+
+def test_heading_with_cal_file_uses_the_files_coil_tempcos_not_the_boards(tmp_path, capsys) -> None:
+    """`--cal FILE` is the calibration at hand: its tempcos, not those of the record stored in the board."""
+    base, true = _calibrated(tmp_path, capsys, 13)
+    code, out, err = run(capsys, "cal", "show", "--port", base, "--json")
+    stored = {k: v for k, v in json.loads(out).items() if k not in ("storage", "format")}
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(stored | {"coil_tempco_x_pct_per_k": 0.0105, "coil_tempco_y_pct_per_k": 0.0095}))
+    code, out, err = run(capsys, "heading", "--port", base, "--cal", str(other), "--count", "1", "--json")
+    assert code == 0, err
+    reading = json.loads(out)
+    assert reading["calibration"] == f"file {other}" and reading["coil_tempco_source"] == "calibration"
+    assert reading["coil_tempco_pct_per_k"] == [0.0105, 0.0095] != pytest.approx(true)
