@@ -328,3 +328,30 @@ def test_heading_with_cal_file_uses_the_files_coil_tempcos_not_the_boards(tmp_pa
     reading = json.loads(out)
     assert reading["calibration"] == f"file {other}" and reading["coil_tempco_source"] == "calibration"
     assert reading["coil_tempco_pct_per_k"] == [0.0105, 0.0095] != pytest.approx(true)
+
+
+def test_a_3d_record_sets_the_z_coils_tempco_too() -> None:
+    """A tilted board's z coil matters most (its field is twice the horizontal one at 67 deg dip): a 3-D
+    record holding all three true tempcos (`worst` seed 28: each coil 0.001 %/K off the note's) gives
+    the loop's field at -40 degC on x, y and z within the noise of the truth; the note's does not."""
+    from bench.chamber import SimulationChamber
+    from bench.procedures import feedback_tracker, temperature_moved
+    board, sim = open_sim("mock://?profile=worst&seed=28&axes=xyz&accelerometer=1&heading_deg=45")
+    true = sim.params.coil_tempco_pct_per_k
+    assert all(abs(c - NOTE_PCT_PER_K) > 9e-4 for c in true)  # the premise
+    record = CalibrationRecord(model="ELLIPSOID", dims=3, offset=(0.0, 0.0, 0.0), matrix=np.eye(3).tolist(),
+                               measurement_mode="feedback", coil_tempco_x_pct_per_k=true[0],
+                               coil_tempco_y_pct_per_k=true[1], coil_tempco_z_pct_per_k=true[2])
+    chamber = SimulationChamber(sim, board.clock)
+    chamber.set_temperature_c(-40.0)
+    chamber.wait_settled()
+    temperature_moved(board)
+    truth = np.array(sim.true_field_at_sensors())
+    fields = {}
+    for name, rec in (("record", record), ("nominal", None)):
+        source = use_coil_tempcos(board, rec).source
+        assert source is (CoilTempcoSource.CALIBRATION if rec else CoilTempcoSource.NOMINAL)
+        tracker = feedback_tracker(board)
+        fields[name] = np.mean([tracker.measure(averaging=64).field_a_per_m for _ in range(16)], axis=0) / truth - 1
+    assert np.all(np.abs(fields["record"]) < OWN_MAX_SCALE), fields
+    assert np.all(np.abs(fields["nominal"]) > NOMINAL_MIN_SCALE), fields
