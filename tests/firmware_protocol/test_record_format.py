@@ -224,3 +224,57 @@ def test_record_vectors_hold_every_format_and_the_format_3_offsets() -> None:
     xyz = bytes.fromhex(cases["format3_feedback_coil_tempcos_xyz"]["record"])
     assert struct.unpack_from("<3d", xyz, 364) == (0.0103, 0.0097, 0.0101)  # §5.1: 364, 372, 380
     assert xyz[360] == 1  # a feedback record
+
+
+def _spec_table() -> list[tuple[int, str, str]]:
+    """(offset, type, field) of each row of PROTOCOL.md §5.1's record table, as the text has them."""
+    from pathlib import Path
+
+    import firmware_protocol
+    text = (Path(firmware_protocol.__file__).with_name("PROTOCOL.md")).read_text(encoding="utf-8")
+    section = text.split("### 5.1 ", 1)[1].split("\n## ", 1)[0]
+    rows = []
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 3 and cells[0].isdigit():
+            rows.append((int(cells[0]), cells[1], cells[2]))
+    return rows
+
+
+_SPEC_TYPES = {"u8": "B", "u16": "H", "u32": "I", "f64": "d"}
+
+
+def test_every_field_of_a_format_3_record_sits_where_the_spec_table_says() -> None:
+    """Each row of the text's table read from the packed bytes at its offset, with its type, against the value
+    the record holds: the layout is the text's, whatever the codec's struct strings say."""
+    record = CalibrationRecord(
+        model="ELLIPSOID_ALIGNED", dims=3, offset=(1.5, -2.25, 0.125),
+        matrix=((1.01, 0.02, -0.003), (0.02, 0.97, 0.01), (-0.003, 0.01, 1.02)),
+        rotation=((0.9998, -0.02, 0.0), (0.02, 0.9998, 0.0), (0.0, 0.0, 1.0)),
+        accel_alignment=((0.999, 0.0, 0.04), (0.0, 1.0, 0.0), (-0.04, 0.0, 0.999)), heading_offset_deg=0.75,
+        declination_deg=4.34, field_strength=47.9, residual_rms=0.0012, coverage=0.94, n_points=160,
+        created_unix_s=1797350400.5, created_by="spec table", board_serial="SIM-7", calibration_temperature_c=-12.5,
+        measurement_mode="feedback", forced=True, coil_tempco_x_pct_per_k=0.0103, coil_tempco_y_pct_per_k=0.0097,
+        coil_tempco_z_pct_per_k=0.0101)
+    data = record.pack()
+    doc = record.to_json_dict()
+    rows = _spec_table()
+    assert [r[2] for r in rows[-3:]] == ["coil_tempco_x_pct_per_k", "coil_tempco_y_pct_per_k",
+                                         "coil_tempco_z_pct_per_k"]
+    end = 0
+    for offset, kind, name in rows:
+        assert offset == end, f"{name}: the table leaves a gap or an overlap at {end}"
+        if kind.startswith("char["):
+            size = int(kind[5:-1])
+            assert data[offset:offset + size].rstrip(b"\x00").decode() == doc[name], name
+        else:
+            base, _, count = kind.partition(" ×")
+            n = int(count or 1)
+            values = struct.unpack_from(f"<{n}{_SPEC_TYPES[base]}", data, offset)
+            size = struct.calcsize(f"<{n}{_SPEC_TYPES[base]}")
+            expected = {"model": 5, "measurement_mode": 1, "flags": 1, "reserved": 0}.get(name, doc.get(name))
+            if isinstance(expected, list):
+                expected = [x for row in expected for x in (row if isinstance(row, list) else [row])]
+            assert list(values) == (expected if isinstance(expected, list) else [expected]), name
+        end = offset + size
+    assert end == len(data) == 388  # §5.1: a format 3 record is 388 bytes, the table's last row ends there
