@@ -302,3 +302,21 @@ def test_cal_show_names_the_coil_tempcos_for_people(tmp_path, capsys) -> None:
                                             "y not measured: the note's 0.01 %/K")
     from bench.calibration import coil_tempco_text
     assert coil_tempco_text(RECORD) == ""  # open loop: the coils play no part, nothing to say
+
+
+def test_the_host_heading_of_each_stored_record_in_the_vectors_is_the_vectors_heading() -> None:
+    """vectors/heading.json (PROTOCOL.md §9) holds records as a board stores them and readings in milli-A/m:
+    the host reads each record back and gives the committed headings (the C fixed-point code is held to the
+    same file within 0.05 deg; rounding the readings to 1 milli-A/m moves a heading by far less)."""
+    from pathlib import Path
+
+    import firmware_protocol
+    from bench.calibration import calibrated_heading_deg
+    cases = json.loads((Path(firmware_protocol.__file__).with_name("vectors") / "heading.json").read_text())
+    assert len(cases) >= 4
+    for case in cases:
+        record = CalibrationRecord.unpack(bytes.fromhex(case["record"]))
+        assert record.measurement_mode == "open_loop"  # what a board's own heading can use (PROTOCOL.md 5.1)
+        got = calibrated_heading_deg(record, np.array(case["readings_milli"]) / 1000.0)
+        diff = (got - np.array(case["heading_deg"]) + 180.0) % 360.0 - 180.0
+        assert np.max(np.abs(diff)) < 0.01, case["name"]
