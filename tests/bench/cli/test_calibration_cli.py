@@ -320,3 +320,20 @@ def test_the_host_heading_of_each_stored_record_in_the_vectors_is_the_vectors_he
         got = calibrated_heading_deg(record, np.array(case["readings_milli"]) / 1000.0)
         diff = (got - np.array(case["heading_deg"]) + 180.0) % 360.0 - 180.0
         assert np.max(np.abs(diff)) < 0.01, case["name"]
+
+
+def test_a_format_3_record_larger_than_a_boards_slot_is_refused_and_the_old_one_kept(tmp_path, capsys) -> None:
+    """PROTOCOL.md 5.1: a format 3 record needs a cal_capacity of 388; a board with less keeps what it had."""
+    from drivers import open_board
+    port = f"mock://?profile=typical&seed=4&cal_capacity=380&nvm_file={tmp_path / 'board.nvm'}"
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(dict(_tempco_record("SIM-00000004"), coil_tempco_x_pct_per_k=None,
+                                    coil_tempco_y_pct_per_k=None)))  # format 2, 364 bytes: fits
+    assert run(capsys, "cal", "write", str(path), "--port", port)[0] == 0
+    with open_board(port) as board:
+        before = board.cal_read()
+    path.write_text(json.dumps(_tempco_record("SIM-00000004")))  # format 3, 388 bytes
+    code, _, err = run(capsys, "cal", "write", str(path), "--port", port)
+    assert code != 0 and len(err.strip().splitlines()) == 1 and "388 bytes" in err and "380" in err, err
+    with open_board(port) as board:
+        assert board.cal_read() == before and before is not None and before[0] == 2
