@@ -11,7 +11,8 @@ coil field factor k(T) and the host's temperature-corrected k in feedback).
 Three ways of measuring: open loop; feedback with the note's 0.01 %/K for every coil (what the
 tool does by default); and feedback with each coil's own tempco, measured before the calibration
 by a chamber run (the board still at two headings, its field through the loop at -40..+85 degC
-against the earth's, which does not drift; ``chamber_coil_tempcos``).
+against the earth's, which does not drift; bench.chamber.chamber_run) and carried by the calibration
+record (format 3), which the loop then converts with, as the default `heading` does.
 
     python benchmarks/temperature.py [--boards 50] [--json-only] [--write-doc]
 
@@ -161,6 +162,22 @@ def chamber_coil_tempcos(board, sim, stage: _Stage) -> dict:
     return {int(a): c for a, c in found.items()}
 
 
+AXIS_NAMES = "xyz"
+
+
+def _in_record(host_tempcos: dict, dims: int) -> dict | None:
+    """The chamber run's tempcos as the record takes them ({'x': %/K, ...}; a level record has no z)."""
+    return {AXIS_NAMES[i]: c for i, c in host_tempcos.items() if i < dims} or None
+
+
+def _loop_from_record(board, record) -> dict:
+    """The board's feedback loop converts with the record's coil tempcos from now on, as the default `heading`
+    with the stored calibration does; {axis index: %/K} for the floor (empty: the note's 0.01 %/K)."""
+    found = {AXIS_NAMES.index(a): c for a, c in record.measured_coil_tempcos().items()}
+    feedback_tracker(board).coil_tempco_pct_per_k = {a: found[int(a)] for a in board.info.axes if int(a) in found}
+    return found
+
+
 def _open_for(variant: str, url: str):
     """The board and simulation for one variant; ``feedback_ramp`` after its chamber run ({} otherwise)."""
     board, sim = _open(url)
@@ -178,7 +195,9 @@ def level_board(profile: str, seed: int, averaging: int = 16, variants: tuple[st
         angles = [k * 360.0 / HEADINGS for k in range(HEADINGS)]
         capture = capture_turntable(board, stage, angles, averaging=averaging, mode=mode)
         fit = fit_reference_angle(capture.field_array()[:, :2], capture.heading_deg, flags=capture.flagged)
-        record = record_from_fit(fit, measurement_mode=mode.value, calibration_temperature_c=25.0)
+        record = record_from_fit(fit, measurement_mode=mode.value, calibration_temperature_c=25.0,
+                                 coil_tempco_pct_per_k=_in_record(host_tempcos, 2))
+        host_tempcos = _loop_from_record(board, record)
         test_psi = (np.arange(HEADINGS) * 360.0 / HEADINGS + 5.0) % 360.0
         per_t = {}
         for t in TEMPERATURES_C:
@@ -220,7 +239,8 @@ def tilted_board(profile: str, seed: int, averaging: int = 16, cal_points: int =
         aligned, accel_alignment = align_heading_3d(align_to_gravity(symmetric, m, f), level_m, level_f, 0.0,
                                                     accel_tilt=tilt)
         record = record_from_fit(aligned, accel_alignment=accel_alignment, measurement_mode=mode.value,
-                                 calibration_temperature_c=25.0)
+                                 calibration_temperature_c=25.0, coil_tempco_pct_per_k=_in_record(host_tempcos, 3))
+        host_tempcos = _loop_from_record(board, record)
         attitudes = [((k * 360.0 / HEADINGS + 5.0) % 360.0, rng.uniform(-TILT_DEG, TILT_DEG),
                       rng.uniform(-TILT_DEG, TILT_DEG)) for k in range(HEADINGS)]
         truth = np.array([a[0] for a in attitudes])
