@@ -20,7 +20,16 @@ from ..outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
 from ..output import check_output, check_output_dir, write_atomic
 from ..progress import ProgressBar
 from ..results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
-from .context import EXIT_OK, UsageError, add_open_loop_flag, emit, open_port, open_stage, port_of
+from .context import (
+    EXIT_OK,
+    UsageError,
+    add_open_loop_flag,
+    emit,
+    open_port,
+    open_stage,
+    parse_coil_tempcos,
+    port_of,
+)
 
 EXIT_BOARD_FAILED = EXIT_FAIL  # kept for callers of the earlier name
 
@@ -216,6 +225,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 return
             try:
                 power = _power_switch(fixture, board)
+                coil_tempcos_before_capture(board, stage, args, bar)
                 settings = StationSettings(fixture=fixture.name, mounting_deg=fixture.mounting_deg, **settings_kw)
                 outcome = calibrate_board(board, stage, limits, settings, abort=abort, finish=finish,
                                           progress=functools.partial(_show_step, bar), power=power)
@@ -230,6 +240,39 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 say(f"compass-bench: error: {outcome.run.error} (the board is run again when the port returns)")
                 waited_since = time.monotonic()
                 done = False
+
+
+def coil_tempcos_before_capture(board: Any, stage: Any, args: argparse.Namespace, bar: Any = None) -> None:
+    """calibrate --coil-tempco / --chamber: each coil's own tempco set in the board's feedback loop before the
+    station runs, so the capture converts with it and the record written carries it (record format 3)."""
+    text, spec = getattr(args, "coil_tempco", None), getattr(args, "chamber", None)
+    if text is None and spec is None:
+        return
+    from ..procedures import has_compensation_coils, resolve_mode
+    flag = "--coil-tempco" if text is not None else "--chamber"
+    if not board.info.temperature:
+        raise UsageError(f"{flag}: board {board.info.serial_number} reports no temperature sensor, which a coil's "
+                         f"tempco is corrected with: calibrate it without {flag}")
+    if not has_compensation_coils(board.info) or resolve_mode(board.info, _mode_arg(args)).value != "feedback":
+        raise UsageError(f"{flag}: board {board.info.serial_number} reports no compensation coils: it measures "
+                         f"open loop, and coil tempcos correct the feedback loop only")
+    if text is not None:
+        tempcos = parse_coil_tempcos(text, board.info.axes)
+    else:
+        from .chamber_cmds import run_chamber
+        connect = getattr(stage, "connect", None)
+        if connect is not None and not getattr(stage, "connected", True):
+            connect()
+        progress = None if bar is None else (lambda d, t, note: bar(d, t, f"chamber {note}"))
+        run = run_chamber(board, str(spec), stage, quiet=True, progress=progress)
+        missing = [c for c in run.coils if c.tempco_pct_per_k is None]
+        if missing:  # the record would hold a measured figure beside the note's: say so, calibrate nothing
+            raise UsageError("--chamber: the chamber run measured no tempco for " + "; ".join(
+                f"{c.axis.name.lower()} ({c.reason})" for c in missing) + ": not calibrated; run it again on the "
+                "stage, or give --coil-tempco")
+        tempcos = run.measured()
+    from ..procedures import use_coil_tempcos
+    use_coil_tempcos(board, override=tempcos)
 
 
 def _power_switch(fixture: Fixture, board: Any) -> Any:
@@ -261,6 +304,25 @@ def _check_calibrate_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--deadline {args.deadline:g}: must be a positive number of seconds (default 900)")
     if not (math.isfinite(args.power_off) and 0 <= args.power_off <= 600):
         raise UsageError(f"--power-off {args.power_off:g}: must be within 0..600 seconds")
+    _check_coil_tempco_args(args)
+
+
+def _check_coil_tempco_args(args: argparse.Namespace) -> None:
+    """--coil-tempco and --chamber: one board's figures, for the feedback loop (checked before any board opens)."""
+    if args.coil_tempco is None and args.chamber is None:
+        return
+    flag = "--coil-tempco" if args.coil_tempco is not None else "--chamber"
+    if args.coil_tempco is not None and args.chamber is not None:
+        raise UsageError("--coil-tempco and --chamber both give the coils' tempcos: the figures measured earlier, "
+                         "or a chamber run now; give one")
+    if args.open_loop:
+        raise UsageError(f"{flag} corrects the feedback loop's coils: drop --open-loop, or {flag}")
+    if args.fixture or args.station or (args.coil_tempco is not None and args.boards > 1):
+        raise UsageError(f"{flag}: one board's figures; give it with --port PORT --stage STAGE (one fixture"
+                         + (", --boards 1)" if args.coil_tempco is not None else ")"))
+    if args.chamber is not None:
+        from .chamber_cmds import check_chamber_spec
+        check_chamber_spec(args.chamber)
 
 
 def _settings_kw(args: argparse.Namespace, station: dict[str, Any]) -> dict[str, Any]:
@@ -524,6 +586,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--deadline", type=float, metavar="S",
                    help="longest one board's run may take before it is ended as ERROR (default 900, or deadline_s "
                         "in --station)")
+    p.add_argument("--coil-tempco", metavar="X,Y[,Z]",
+                   help="each compensation coil's own field-factor tempco in %%/K, one per axis (an earlier chamber "
+                        "run's): the capture converts with them and the record written carries them (format 3)")
+    from .chamber_cmds import CHAMBER_HELP
+    p.add_argument("--chamber", metavar="SPEC", help="measure each coil's tempco in a chamber run before the capture "
+                   "(the board on the stage at 45 and 225 deg, -40..+85 degC, back at 25), as --coil-tempco; "
+                   + CHAMBER_HELP.removeprefix("the climatic chamber the board sits in: "))
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_calibrate)
 

@@ -100,3 +100,58 @@ def test_an_open_loop_calibration_takes_no_coil_tempco(tmp_path, capsys) -> None
     assert code == 0, err
     code, out, err = run(capsys, "cal", "coil-tempco", "--port", url, "--coil-tempco", "0.01,0.01")
     assert code == 2 and "open_loop mode" in err and "feedback loop only" in err, err
+
+
+def test_calibrate_with_a_chamber_run_writes_a_record_with_each_coils_tempco(tmp_path, capsys) -> None:
+    """calibrate --chamber mock: the chamber run before the capture, the capture converted with its tempcos, the
+    record written (format 3) holding them, within 0.0002 %/K of the simulator's true ones."""
+    url = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'b.nvm'}"
+    code, out, err = run(capsys, "calibrate", "--port", url, "--stage", "mock", "--chamber", "mock", "--db",
+                         f"sqlite:///{tmp_path / 'r.db'}", "--out", str(tmp_path / "reports"), "--json")
+    assert code == 0, err
+    assert json.loads(out)["verdict"] == "PASS"
+    code, out, err = run(capsys, "cal", "show", "--port", url, "--json")
+    stored = json.loads(out)
+    true = truth(capsys, url)
+    assert stored["format"] == 3 and stored["measurement_mode"] == "feedback"
+    for axis in "xy":
+        assert abs(true[f"coil_tempco_{axis}_pct_per_k"] - 0.01) > 4e-4  # the premise: 0.01 would be refused below
+        assert stored[f"coil_tempco_{axis}_pct_per_k"] == pytest.approx(true[f"coil_tempco_{axis}_pct_per_k"],
+                                                                       abs=2e-4), axis
+    code, out, err = run(capsys, "calibrate", "--port", url, "--stage", "mock", "--coil-tempco", "0.0095,0.0105",
+                         "--db", f"sqlite:///{tmp_path / 'r.db'}", "--out", str(tmp_path / "reports"), "--json")
+    assert code == 0, err
+    code, out, err = run(capsys, "cal", "show", "--port", url, "--json")
+    stored = json.loads(out)
+    assert (stored["coil_tempco_x_pct_per_k"], stored["coil_tempco_y_pct_per_k"]) == (0.0095, 0.0105)
+
+
+@pytest.mark.parametrize(("url", "argv", "says"), [
+    ("mock://?profile=typical", ["--chamber", "mock", "--open-loop"], "drop --open-loop"),
+    ("mock://?profile=typical", ["--chamber", "mock", "--coil-tempco", "0.01,0.01"], "give one"),
+    ("mock://?profile=typical", ["--chamber", "oven"], "unknown chamber"),
+    ("mock://?profile=typical", ["--coil-tempco", "0.01,0.01", "--boards", "2"], "one board's figures"),
+    ("mock://?profile=typical", ["--coil-tempco", "0.01,0.01,0.01"], "one tempco in %/K per axis (x,y)"),
+    ("mock://?profile=typical&temperature_sensor=false", ["--coil-tempco", "0.01,0.01"], "no temperature sensor"),
+])
+def test_calibrate_refuses_coil_tempcos_it_cannot_use(tmp_path, capsys, url: str, argv: list[str], says: str) -> None:
+    code, out, err = run(capsys, "calibrate", "--port", url, "--stage", "mock", *argv, "--db",
+                         f"sqlite:///{tmp_path / 'r.db'}", "--out", str(tmp_path / "reports"))
+    assert code == 2 and says in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_chamber_through_a_simulator_processs_control_endpoint(capsys) -> None:
+    """--chamber mock-control:HOST:PORT: the simulator process's temperature set through its control endpoint
+    (PROTOCOL.md §8), the board read over its pty; without a stage the board stays as it stands."""
+    from tests.bench.cli.test_cli import mock_process
+    url = "mock://?profile=worst&seed=4&heading_deg=45"
+    with mock_process("--pty", url) as (port, control):
+        address = control.split(" ", 1)[1]
+        code, out, err = run(capsys, "chamber", "--port", port, "--chamber", f"mock-control:{address}", "--json")
+        assert code == 0, err
+        result = json.loads(out)
+        code, answer, _ = run(capsys, "--json", "mock", "--describe", url)
+    true = json.loads(answer)
+    assert result["headings_deg"] == [None] and result["chamber"] == f"mock-control:{address}"
+    for axis, found in zip(result["axes"], result["coil_tempco_pct_per_k"], strict=True):
+        assert found == pytest.approx(true[f"coil_tempco_{axis}_pct_per_k"], abs=2e-4), axis
