@@ -47,6 +47,7 @@ from bench.procedures import (  # noqa: E402
     feedback_tracker,
     measure_field,
     read_field,
+    use_coil_tempcos,
 )
 from bench.tilt import tilt_compensated_heading_deg  # noqa: E402
 from benchmarks._common import ROOT, write_doc_section  # noqa: E402
@@ -173,9 +174,8 @@ def _in_record(host_tempcos: dict, dims: int) -> dict | None:
 def _loop_from_record(board, record) -> dict:
     """The board's feedback loop converts with the record's coil tempcos from now on, as the default `heading`
     with the stored calibration does; {axis index: %/K} for the floor (empty: the note's 0.01 %/K)."""
-    found = {AXIS_NAMES.index(a): c for a, c in record.measured_coil_tempcos().items()}
-    feedback_tracker(board).coil_tempco_pct_per_k = {a: found[int(a)] for a in board.info.axes if int(a) in found}
-    return found
+    use_coil_tempcos(board, record)
+    return {AXIS_NAMES.index(a): c for a, c in record.measured_coil_tempcos().items()}
 
 
 def _open_for(variant: str, url: str):
