@@ -15,15 +15,18 @@ import numpy as np
 from ..output import check_output
 from ..progress import ProgressBar, progress_event
 from .context import (
+    CHAMBER_HELP,
     EXIT_OK,
     UsageError,
     add_open_loop_flag,
     board_record,
+    check_chamber_spec,
     emit,
     load_cal_file,
     open_from_args,
     open_stage,
     parse_coil_tempcos,
+    run_chamber,
     stored_record_for_tempcos,
 )
 
@@ -469,7 +472,7 @@ def cmd_cal(args: argparse.Namespace) -> int:
 
 def _chamber_tempcos(board: Any, args: argparse.Namespace) -> tuple[dict[str, float], Any]:
     """A chamber run's tempcos to store, by axis name, and the run."""
-    from .chamber_cmds import run_chamber, run_text
+    from .chamber_cmds import run_text
     from .station_cmds import stage_options
     stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
     try:
@@ -628,7 +631,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--coil-tempco", metavar="X,Y[,Z]",
                    help="with coil-tempco: each coil's own field-factor tempco in %%/K, one per axis (an earlier "
                         "chamber run's or characterise's coil_tempco_<axis>_pct_per_k)")
-    from .chamber_cmds import CHAMBER_HELP
     p.add_argument("--chamber", metavar="SPEC", help="with coil-tempco: measure them now in a chamber run, in "
                    + CHAMBER_HELP.removeprefix("the climatic chamber the board sits in: "))
     p.add_argument("--stage", help="with --chamber: the turntable that holds the board at 45 and 225 deg "
@@ -676,7 +678,6 @@ def _cal_checked(args: argparse.Namespace) -> int:
         if args.stage and not args.chamber:
             raise UsageError("--stage goes with --chamber (it holds the board during the chamber run)")
         if args.chamber:
-            from .chamber_cmds import check_chamber_spec
             check_chamber_spec(args.chamber)
     elif args.coil_tempco is not None or args.chamber or args.stage:
         raise UsageError(f"--coil-tempco, --chamber and --stage go with cal coil-tempco, not cal {args.action}")

@@ -1,8 +1,7 @@
 """compass-bench chamber: each compensation coil's own tempco from a chamber run (bench/chamber.py).
 
-Also the shared pieces the other commands use to put measured tempcos into a calibration record
-(``cal coil-tempco``, ``calibrate --chamber / --coil-tempco``): the chamber run from the arguments,
-and the checks that say why a board cannot take them.
+The chamber run from the arguments (``context.run_chamber``) is shared with ``cal coil-tempco`` and
+``calibrate --chamber``; ``run_text`` says a run's result for a person.
 """
 
 from __future__ import annotations
@@ -11,35 +10,7 @@ import argparse
 import sys
 from typing import Any
 
-from .context import EXIT_OK, UsageError, emit, open_from_args, open_stage
-
-CHAMBER_HELP = ("the climatic chamber the board sits in: mock (the in-process simulated board's temperature) or "
-                "mock-control:HOST:PORT (a simulator process's control endpoint, the 'control:' line of "
-                "compass-bench mock)")
-
-
-def check_chamber_spec(spec: str) -> None:
-    """A --chamber spec this tool does not know is a usage error (nothing opened yet)."""
-    from ..chamber import ChamberSpecError, check_spec
-    try:
-        check_spec(spec)
-    except ChamberSpecError as exc:
-        raise UsageError(str(exc)) from None
-
-
-def run_chamber(board: Any, spec: str, stage: Any, quiet: bool, progress: Any = None) -> Any:
-    """The chamber run on ``board`` in the chamber ``spec`` names; refused with the true cause."""
-    from ..chamber import ChamberRunRefused, ChamberSpecError, chamber_run, open_chamber
-    from ..progress import ProgressBar
-    try:
-        chamber = open_chamber(spec, board)
-    except ChamberSpecError as exc:
-        raise UsageError(str(exc)) from None
-    bar = progress or ProgressBar("chamber", quiet=quiet)
-    try:
-        return chamber_run(board, chamber, stage, progress=lambda d, t, note: bar(d, t, note))
-    except ChamberRunRefused as exc:
-        raise UsageError(str(exc)) from None
+from .context import CHAMBER_HELP, EXIT_OK, check_chamber_spec, emit, open_from_args, open_stage, run_chamber
 
 
 def run_text(board: Any, run: Any) -> str:

@@ -277,6 +277,35 @@ def parse_coil_tempcos(text: str, axes: tuple[Any, ...], flag: str = "--coil-tem
     return dict(zip(axes, values, strict=True))
 
 
+CHAMBER_HELP = ("the climatic chamber the board sits in: mock (the in-process simulated board's temperature) or "
+                "mock-control:HOST:PORT (a simulator process's control endpoint, the 'control:' line of "
+                "compass-bench mock)")
+
+
+def check_chamber_spec(spec: str) -> None:
+    """A --chamber spec this tool does not know is a usage error (nothing opened yet)."""
+    from ..chamber import ChamberSpecError, check_spec
+    try:
+        check_spec(spec)
+    except ChamberSpecError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def run_chamber(board: Any, spec: str, stage: Any, quiet: bool, progress: Any = None) -> Any:
+    """The chamber run on ``board`` in the chamber ``spec`` names; refused with the true cause."""
+    from ..chamber import ChamberRunRefused, ChamberSpecError, chamber_run, open_chamber
+    from ..progress import ProgressBar
+    try:
+        chamber = open_chamber(spec, board)
+    except ChamberSpecError as exc:
+        raise UsageError(str(exc)) from None
+    bar = progress or ProgressBar("chamber", quiet=quiet)
+    try:
+        return chamber_run(board, chamber, stage, progress=lambda d, t, note: bar(d, t, note))
+    except ChamberRunRefused as exc:
+        raise UsageError(str(exc)) from None
+
+
 def exit_code_for(exc: BaseException) -> int:
     """The exit code an error carries (README, "Exit codes"); EXIT_DEVICE for a driver error without one."""
     code = getattr(exc, "exit_code", None)

@@ -21,14 +21,17 @@ from ..output import check_output, check_output_dir, write_atomic
 from ..progress import ProgressBar
 from ..results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
 from .context import (
+    CHAMBER_HELP,
     EXIT_OK,
     UsageError,
     add_open_loop_flag,
+    check_chamber_spec,
     emit,
     open_port,
     open_stage,
     parse_coil_tempcos,
     port_of,
+    run_chamber,
 )
 
 EXIT_BOARD_FAILED = EXIT_FAIL  # kept for callers of the earlier name
@@ -259,7 +262,6 @@ def coil_tempcos_before_capture(board: Any, stage: Any, args: argparse.Namespace
     if text is not None:
         tempcos = parse_coil_tempcos(text, board.info.axes)
     else:
-        from .chamber_cmds import run_chamber
         connect = getattr(stage, "connect", None)
         if connect is not None and not getattr(stage, "connected", True):
             connect()
@@ -321,7 +323,6 @@ def _check_coil_tempco_args(args: argparse.Namespace) -> None:
         raise UsageError(f"{flag}: one board's figures; give it with --port PORT --stage STAGE (one fixture"
                          + (", --boards 1)" if args.coil_tempco is not None else ")"))
     if args.chamber is not None:
-        from .chamber_cmds import check_chamber_spec
         check_chamber_spec(args.chamber)
 
 
@@ -589,7 +590,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--coil-tempco", metavar="X,Y[,Z]",
                    help="each compensation coil's own field-factor tempco in %%/K, one per axis (an earlier chamber "
                         "run's): the capture converts with them and the record written carries them (format 3)")
-    from .chamber_cmds import CHAMBER_HELP
     p.add_argument("--chamber", metavar="SPEC", help="measure each coil's tempco in a chamber run before the capture "
                    "(the board on the stage at 45 and 225 deg, -40..+85 degC, back at 25), as --coil-tempco; "
                    + CHAMBER_HELP.removeprefix("the climatic chamber the board sits in: "))
