@@ -355,3 +355,37 @@ def test_a_3d_record_sets_the_z_coils_tempco_too() -> None:
         fields[name] = np.mean([tracker.measure(averaging=64).field_a_per_m for _ in range(16)], axis=0) / truth - 1
     assert np.all(np.abs(fields["record"]) < OWN_MAX_SCALE), fields
     assert np.all(np.abs(fields["nominal"]) > NOMINAL_MIN_SCALE), fields
+
+
+def test_a_continuous_capture_states_its_coil_tempcos_and_measures_its_loop_gain_with_them() -> None:
+    """A turn recorded while the table turns (bench/turn.py), at -40 degC: its fields are the bridge signal
+    over a loop gain measured with a coil step, so they are in the scale of the coil factor the host
+    assumed, H k_assumed(T) / k_true(T). The same turn with the record's (true) tempcos and with the note's
+    differs per axis by k_true(T) / k_0.01(T), 0.1 % here; the file states which it used."""
+    from bench.procedures import MeasurementMode
+    from bench.turn import capture_continuous
+    from tests.drivers.test_grbl import make_rig
+    rig = make_rig(url=f"mock://?profile=typical&seed=14&{COILS}&temperature_c=-40")
+    true = rig.sim.params.coil_tempco_pct_per_k[:2]
+    stage = rig.stage(connect=False)
+    record = CalibrationRecord(model="REFERENCE_ANGLE", dims=2, offset=(0.0, 0.0), matrix=np.eye(2).tolist(),
+                               measurement_mode="feedback", coil_tempco_x_pct_per_k=true[0],
+                               coil_tempco_y_pct_per_k=true[1])
+    fields = {}
+    for name, rec in (("record", record), ("nominal", None)):
+        use_coil_tempcos(rig.board, rec)
+        capture, _turn = capture_continuous(rig.board, stage, 0.0, 360.0, mode=MeasurementMode.FEEDBACK)
+        assert capture.metadata["coil_tempco_source"] == ("calibration" if rec else "nominal")
+        stated = [float(capture.metadata[f"coil_tempco_{a}_pct_per_k"]) for a in "xy"]
+        assert stated == pytest.approx(true if rec else [NOTE_PCT_PER_K] * 2, abs=1e-6)
+        stage.move_to(0.0)
+        fields[name] = (np.array(capture.heading_deg), capture.field_array())
+    angles = fields["nominal"][0]
+    record_fields = np.column_stack([np.interp(angles, *[fields["record"][0], fields["record"][1][:, i]],
+                                               period=360.0) for i in range(2)])
+    nominal_fields = fields["nominal"][1]
+    scale = np.sum(record_fields * nominal_fields, axis=0) / np.sum(nominal_fields ** 2, axis=0) - 1.0
+    dt = -40.0 - 25.0
+    predicted = np.array([(1 + c / 100 * dt) / (1 + NOTE_PCT_PER_K / 100 * dt) - 1 for c in true])
+    assert np.all(np.abs(predicted) > 6e-4)  # the premise: 0.001..0.002 %/K x 65 K
+    assert scale == pytest.approx(predicted, abs=1e-4), (scale, predicted)
