@@ -8,11 +8,13 @@ Each score is held against the noise floor at that temperature: the same reading
 with the board's *true* parameters at that temperature (bridge sensitivity S(T) open loop,
 coil field factor k(T) and the host's temperature-corrected k in feedback).
 
-Three ways of measuring: open loop; feedback with the note's 0.01 %/K for every coil (what the
-tool does by default); and feedback with each coil's own tempco, measured before the calibration
-by a chamber run (the board still at two headings, its field through the loop at -40..+85 degC
-against the earth's, which does not drift; bench.chamber.chamber_run) and carried by the calibration
-record (format 3), which the loop then converts with, as the default `heading` does.
+Three ways of measuring: open loop; feedback with a calibration record that holds no coil tempco
+(the host uses the note's 0.01 %/K for every coil: a board calibrated without a chamber); and
+feedback with each coil's own tempco, measured before the calibration by a chamber run (the board
+still at two headings, its field through the loop at -40..+85 degC against the earth's, which does
+not drift; bench.chamber.chamber_run) and carried by the calibration record (format 3). Both
+feedback variants set the loop from the record with ``use_coil_tempcos``, as the default
+`heading` with the board's stored calibration does.
 
     python benchmarks/temperature.py [--boards 50] [--json-only] [--write-doc]
 
@@ -63,8 +65,8 @@ MODE_OF = {"open_loop": MeasurementMode.OPEN_LOOP, "feedback": MeasurementMode.F
            "feedback_ramp": MeasurementMode.FEEDBACK}
 HEADINGS = 36
 TILT_DEG = 30.0
-MODE_LABELS = {"open_loop": "open loop", "feedback": "feedback (0.01 %/K)",
-               "feedback_ramp": "feedback, coil tempco from a chamber run"}
+MODE_LABELS = {"open_loop": "open loop", "feedback": "feedback, record without coil tempcos (0.01 %/K)",
+               "feedback_ramp": "feedback, record with chamber-run coil tempcos"}
 
 
 def _wrap(x: np.ndarray) -> np.ndarray:

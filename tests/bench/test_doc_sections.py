@@ -61,7 +61,9 @@ def test_the_temperature_section_holds_both_modes_at_every_temperature() -> None
     for t in ("-40", "-20", "0", "25", "50", "70", "85"):
         assert f"| {t} °C " in header
     for case in ("typical, level", "typical, tilted ±30°", "worst, level", "worst, tilted ±30°"):
-        for mode in ("open loop", "feedback (0.01 %/K)"):  # the open loop beside the default feedback
+        # the open loop beside feedback, with a record with and without chamber-run coil tempcos
+        for mode in ("open loop", "feedback, record without coil tempcos (0.01 %/K)",
+                     "feedback, record with chamber-run coil tempcos"):
             assert f"| {case} | {mode} |" in inside, (case, mode)
 
 
