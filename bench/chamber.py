@@ -311,6 +311,16 @@ def _attitudes(stage: Any, headings_deg: Sequence[float]) -> tuple[float | None,
     return tuple(float(h) for h in headings_deg) if stage is not None else (None,)
 
 
+def _leave_after_failure(tracker: FeedbackTracker, chamber: Chamber, end_c: float) -> None:
+    """An interrupted run still leaves the chamber set to ``end_c`` (not at -40 degC) and the coils released;
+    a second failure here (board or chamber gone) must not hide the first, so it is dropped."""
+    for undo in (tracker.release, lambda: chamber.set_temperature_c(end_c)):
+        try:
+            undo()
+        except Exception:  # noqa: BLE001, S110 - the original error is the one to report
+            pass
+
+
 def chamber_run(board: CompassBoard, chamber: Chamber, stage: Any = None, *,
                 steps_c: Sequence[float] = CHAMBER_STEPS_C, headings_deg: Sequence[float] = CHAMBER_HEADINGS_DEG,
                 averaging: int = CHAMBER_AVERAGING, probes: int = CHAMBER_PROBES, end_c: float = CHAMBER_END_C,
@@ -332,26 +342,30 @@ def chamber_run(board: CompassBoard, chamber: Chamber, stage: Any = None, *,
     started = board.clock.monotonic()
     best: dict[Axis, CoilTempco] = {}
     all_temps: list[float] = []
-    for psi in attitudes:
-        if psi is not None:
-            stage.move_to(psi)
-        temps: list[float] = []
-        fields: list[tuple[float, ...]] = []
-        for t in steps_c:
-            if progress is not None:
-                progress(done, total, f"{t:g} degC" + (f" at {psi:g} deg" if psi is not None else ""))
-            chamber.set_temperature_c(t)
-            chamber.wait_settled()
-            temperature_moved(board)
-            flagged += _probe_at(tracker, axes, averaging, probes, temps, fields)
-            done += 1
-        all_temps += temps
-        for i, (tempco, reason, strength) in enumerate(coil_tempco_fits(temps, fields, n_axes=len(axes))):
-            a = axes[i]
-            kept = best.get(a)
-            if kept is None or (kept.tempco_pct_per_k is None and tempco is not None) or (
-                    tempco is not None and strength > kept.field_a_per_m):
-                best[a] = CoilTempco(a, tempco, reason, strength, psi)
+    try:
+        for psi in attitudes:
+            if psi is not None:
+                stage.move_to(psi)
+            temps: list[float] = []
+            fields: list[tuple[float, ...]] = []
+            for t in steps_c:
+                if progress is not None:
+                    progress(done, total, f"{t:g} degC" + (f" at {psi:g} deg" if psi is not None else ""))
+                chamber.set_temperature_c(t)
+                chamber.wait_settled()
+                temperature_moved(board)
+                flagged += _probe_at(tracker, axes, averaging, probes, temps, fields)
+                done += 1
+            all_temps += temps
+            for i, (tempco, reason, strength) in enumerate(coil_tempco_fits(temps, fields, n_axes=len(axes))):
+                a = axes[i]
+                kept = best.get(a)
+                if kept is None or (kept.tempco_pct_per_k is None and tempco is not None) or (
+                        tempco is not None and strength > kept.field_a_per_m):
+                    best[a] = CoilTempco(a, tempco, reason, strength, psi)
+    except BaseException:  # Ctrl-C or a failure mid-run: the chamber back to end_c, the coils released
+        _leave_after_failure(tracker, chamber, end_c)
+        raise
     tracker.release()
     chamber.set_temperature_c(end_c)
     chamber.wait_settled()

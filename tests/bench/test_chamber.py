@@ -147,3 +147,28 @@ def test_bad_chamber_specs_are_named(spec: str, says: str) -> None:
     with pytest.raises(ChamberSpecError) as info:
         open_chamber(spec)
     assert says in str(info.value) and info.value.exit_code == 2
+
+
+class _InterruptedAt:
+    """A chamber whose operator presses Ctrl-C as it is set to ``at_c`` (the run is then mid-way, coils on)."""
+
+    def __init__(self, inner: SimulationChamber, at_c: float) -> None:
+        self.inner, self.at_c, self.name = inner, at_c, inner.name
+
+    def set_temperature_c(self, temperature_c: float) -> None:
+        if temperature_c == self.at_c:
+            raise KeyboardInterrupt
+        self.inner.set_temperature_c(temperature_c)
+
+    def wait_settled(self) -> None:
+        self.inner.wait_settled()
+
+
+def test_ctrl_c_mid_run_leaves_the_chamber_at_25_degc_and_the_coils_off() -> None:
+    """Interrupted after -40 and -15 degC (the coils then nulling the field): the simulator's own temperature
+    is back at 25 degC, not left at -15, and no coil current is left on (the board's own DAC codes)."""
+    board, sim = open_sim("mock://?profile=worst&seed=4")
+    chamber = _InterruptedAt(SimulationChamber(sim, board.clock), at_c=10.0)
+    with pytest.raises(KeyboardInterrupt):
+        chamber_run(board, chamber, open_stage("mock", board))  # type: ignore[arg-type]
+    assert sim.env.temperature_c == 25.0 and not any(board.get_state().dac_codes)
