@@ -209,6 +209,12 @@ def calibration_for(board: CompassBoard, file_record: Any, args: argparse.Namesp
     if args.raw:
         return None, "none"
     if file_record is not None:
+        from ..calibration import check_calibration
+        check = check_calibration(file_record, board.info.serial_number,
+                                  "".join(a.name.lower() for a in board.info.axes))
+        if check.implausible:  # as for a stored record: another board's offsets and coil tempcos are not this one's
+            print(f"compass-bench: warning: --cal {args.cal} is used, but {'; '.join(check.implausible)}",
+                  file=sys.stderr)
         return file_record, f"file {args.cal}"
     record = board_record(board)
     if record is None:

@@ -330,6 +330,23 @@ def test_heading_with_cal_file_uses_the_files_coil_tempcos_not_the_boards(tmp_pa
     assert reading["coil_tempco_pct_per_k"] == [0.0105, 0.0095] != pytest.approx(true)
 
 
+def test_heading_with_another_boards_cal_file_says_whose_it_is(tmp_path, capsys) -> None:
+    """Board 13's record (its offsets, its coils' tempcos) given with --cal to board 14: used, as asked, but
+    with one warning naming both boards' serial numbers (the simulators' own), as for a stored record of
+    another board; board 13's own file on board 13 gets none."""
+    base, _ = _calibrated(tmp_path, capsys, 13)
+    code, out, err = run(capsys, "cal", "show", "--port", base, "--json")
+    own = tmp_path / "own.json"
+    own.write_text(json.dumps({k: v for k, v in json.loads(out).items() if k not in ("storage", "format")}))
+    other_board = f"mock://?profile=typical&seed=14&{COILS}"
+    serials = [simulation_for_url(url).params.serial_number for url in (base, other_board)]
+    code, out, err = run(capsys, "heading", "--port", other_board, "--cal", str(own), "--count", "1")
+    assert code == 0 and err.count("\n") == 1 and "warning" in err
+    assert f"made for board {serials[0]}, not {serials[1]}" in err
+    code, out, err = run(capsys, "heading", "--port", base, "--cal", str(own), "--count", "1")
+    assert code == 0 and err == ""
+
+
 def test_a_3d_record_sets_the_z_coils_tempco_too() -> None:
     """A tilted board's z coil matters most (its field is twice the horizontal one at 67 deg dip): a 3-D
     record holding all three true tempcos (`worst` seed 28: each coil 0.001 %/K off the note's) gives
