@@ -156,7 +156,8 @@ def _check_heading_args(args: argparse.Namespace) -> None:
     if args.cal and args.raw:
         raise UsageError("--cal and --raw exclude each other: --raw uses no calibration at all")
     if args.coil_tempco is not None and (args.open_loop or args.no_flip):
-        raise UsageError("--coil-tempco corrects the feedback loop's coils: drop --open-loop / --no-flip, or it")
+        raise UsageError("--coil-tempco corrects the feedback loop's coils: drop --open-loop / --no-flip, "
+                         "or drop --coil-tempco")
 
 
 def coil_tempco_override(board: Any, text: str | None, feedback: bool) -> dict[Axis, float] | None:

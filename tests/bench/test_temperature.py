@@ -429,7 +429,7 @@ def test_heading_with_each_coils_own_tempco_reads_the_true_field_at_minus_40(cap
     (["--coil-tempco", "0.01"], "one tempco in %/K per axis (x,y)"),
     (["--coil-tempco", "0.01,nan"], "one tempco in %/K per axis (x,y)"),
     (["--coil-tempco", "0.01,0.5"], "within ±0.1"),
-    (["--coil-tempco", "0.01,0.01", "--open-loop"], "drop --open-loop"),
+    (["--coil-tempco", "0.01,0.01", "--open-loop"], "drop --open-loop / --no-flip, or drop --coil-tempco"),
 ])
 def test_heading_refuses_a_coil_tempco_it_cannot_use(capsys, argv: list[str], said: str) -> None:
     code, out, err = run(capsys, "heading", "--port", "mock://?profile=typical&seed=2", "--count", "1", *argv)
