@@ -149,6 +149,7 @@ def _capture_report(capture: Any, csv_path: Path, png: Path, tempcos: Any) -> tu
     corrected = strength = matrix = offset = None
     try:
         fit = capture_fit(capture)
+        raw = raw[:, :fit.dims]  # a level turn of a three-axis board is fitted (and drawn) in x and y
         corrected, strength = fit.apply(raw), fit.field_strength
         matrix, offset = fit.matrix, fit.offset
         data["fit_model"] = fit.model.name

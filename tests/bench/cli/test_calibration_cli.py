@@ -126,6 +126,22 @@ def test_apply_adds_true_heading_with_a_declination(tmp_path, capsys) -> None:
     assert first["true_heading_deg"] == pytest.approx(4.34, abs=0.05)
 
 
+def test_a_level_capture_of_a_three_axis_board_is_fitted_in_x_and_y(tmp_path, capsys) -> None:
+    """A turntable turn of an xyz board (level: no tumble) is a 2-D fit of x and y; the summary and its
+    diagram are made from those (it was an internal error: the 3-column readings against a 2-D offset).
+    The fitted field is the simulated earth's horizontal one (its own field and dip), within 5 %."""
+    port = f"mock://?profile=typical&seed=12&axes=xyz&accelerometer=1&nvm_file={tmp_path / 'board.nvm'}"
+    env = simulation_for_url(port).env
+    horizontal = env.earth_field_a_per_m * math.cos(math.radians(env.inclination_deg))
+    code, out, err = run(capsys, "capture", "--port", port, "--stage", "mock", "--csv", str(tmp_path / "c.csv"),
+                         "--json")
+    assert code == 0, err
+    summary = json.loads(out)
+    assert summary["rows"] == 36 and summary["fit_model"] == "REFERENCE_ANGLE"
+    assert summary["field_strength"] == pytest.approx(horizontal, rel=0.05)
+    assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_fit_on_a_real_capture_from_the_command_line(capsys) -> None:
     from tests.bench.test_fit import _datasets_dir
     path = _datasets_dir() / "bazhin_mag_counts.csv"
