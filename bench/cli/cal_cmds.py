@@ -303,6 +303,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         temperature = _capture_temperature(capture)
         record = record_from_fit(fit, unit=unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}", 32),
                                  lines=capture.lines, measurement_mode=capture.mode,
+                                 board_serial=_ascii(capture.metadata.get("board_serial", ""), 16),
                                  calibration_temperature_c=temperature,
                                  coil_tempco_pct_per_k=_file_coil_tempcos(capture, fit.dims))
     except FitRefused as exc:

@@ -142,6 +142,24 @@ def test_a_level_capture_of_a_three_axis_board_is_fitted_in_x_and_y(tmp_path, ca
     assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_a_fitted_record_names_the_board_its_capture_came_from(tmp_path, capsys) -> None:
+    """fit keeps the capture's board (its coils' tempcos and hard iron are that board's): the record names
+    the simulator's serial number, and cal write onto another simulated board is refused naming both."""
+    port = f"mock://?profile=typical&seed=12&nvm_file={tmp_path / 'a.nvm'}"
+    other = f"mock://?profile=typical&seed=13&nvm_file={tmp_path / 'b.nvm'}"
+    serials = [simulation_for_url(p).params.serial_number for p in (port, other)]
+    csv_path, cal_path = tmp_path / "cap.csv", tmp_path / "cal.json"
+    code, out, err = run(capsys, "capture", "--port", port, "--stage", "mock", "--csv", str(csv_path), "--json")
+    assert code == 0, err
+    code, out, err = run(capsys, "fit", str(csv_path), "--json", "--out", str(cal_path))
+    assert code == 0 and json.loads(out)["board_serial"] == serials[0], err
+    code, out, err = run(capsys, "cal", "write", str(cal_path), "--port", other)
+    assert code == EXIT_USAGE and f"made for board {serials[0]}, not {serials[1]}" in err
+    assert len(err.strip().splitlines()) == 1
+    code, out, err = run(capsys, "cal", "write", str(cal_path), "--port", port)
+    assert code == 0, err
+
+
 def test_fit_on_a_real_capture_from_the_command_line(capsys) -> None:
     from tests.bench.test_fit import _datasets_dir
     path = _datasets_dir() / "bazhin_mag_counts.csv"
