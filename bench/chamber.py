@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -38,6 +37,7 @@ from .procedures import (
     feedback_tracker,
     temperature_moved,
 )
+from .schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
 
 # the run's plan: six steps across the KMZ52's range, three readings at averaging 64 at each, at two
 # still headings 180 deg apart so that hard iron cannot cancel an axis's field in both; ends at 25 degC
@@ -131,18 +131,7 @@ class ControlChamber:
 
     def request(self, line: str) -> str:
         """Send one control line; the value after ``ok``. Raises ChamberError on any failure."""
-        address = f"{self.host}:{self.port}"
-        try:
-            with socket.create_connection((self.host.strip("[]"), self.port), timeout=self.timeout_s) as sock:
-                sock.sendall(line.encode("ascii") + b"\n")
-                answer = sock.makefile("rb").readline().decode("utf-8", "replace").strip()
-        except TimeoutError:
-            raise ChamberError(f"chamber {address}: no answer within {self.timeout_s:g} s") from None
-        except OSError as exc:
-            raise ChamberError(f"chamber {address}: {exc.strerror or exc}") from None
-        if not answer.startswith("ok"):
-            raise ChamberError(f"chamber {address}: {line!r} refused: {answer or 'connection closed'}")
-        return answer[2:].strip()
+        return control_request(self.host, self.port, line, self.timeout_s, "chamber", ChamberError)
 
     def temperature_c(self) -> float:
         value = self.request("get temperature_c")
@@ -168,56 +157,36 @@ class ControlChamber:
         self.clock.sleep(self.soak_s)
 
 
-# a scheme's factory gets the text after "SCHEME:" (or "" for a bare name), the board in the chamber and a clock
-SchemeFactory = Callable[[str, CompassBoard | None, Clock | None], Chamber]
-SCHEMES: dict[str, SchemeFactory] = {}
+SchemeFactory = Factory[Chamber]
+_REGISTRY: SchemeRegistry[Chamber] = SchemeRegistry("--chamber", "chamber", ChamberSpecError)
+SCHEMES: dict[str, SchemeFactory] = _REGISTRY.schemes
 
 
 def register_scheme(scheme: str, factory: SchemeFactory) -> None:
     """Let :func:`open_chamber` open ``SCHEME:REST`` (or the bare ``SCHEME``) with ``factory``."""
-    SCHEMES[scheme] = factory
+    _REGISTRY.register(scheme, factory)
 
 
 def _mock_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) -> Chamber:
-    if rest:
-        raise ChamberSpecError("--chamber mock takes nothing after it")
-    sim = None
-    if board is not None:
-        from .stages import simulation_behind  # bench starts and turns simulators; mocks never imports bench
-        sim = simulation_behind(board)
-    if sim is None:
-        raise ChamberSpecError("--chamber mock sets the in-process simulated board's temperature: use it with "
-                               "--port mock://... or mock-i2c://...; for a simulator process use "
-                               "--chamber mock-control:HOST:PORT")
+    sim = simulation_for_mock("--chamber", rest, board, "sets the in-process simulated board's temperature",
+                              ChamberSpecError)
     # the simulated board takes its new temperature at once: the host is told (temperature_moved) instead of
     # waiting out a real chamber's minutes on the real clock a command line runs on
     return SimulationChamber(sim, clock, soak_s=0.0)
 
 
 def _control_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) -> Chamber:
-    host, sep, port_text = rest.rpartition(":")
-    if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) <= 65535:
-        raise ChamberSpecError(f"--chamber mock-control:{rest}: expected mock-control:HOST:PORT, the 'control:' "
-                               f"line of compass-bench mock")
-    return ControlChamber(host, int(port_text), clock=clock)
+    host, port = control_address("--chamber", rest, ChamberSpecError)
+    return ControlChamber(host, port, clock=clock)
 
 
 register_scheme("mock", _mock_chamber)
 register_scheme("mock-control", _control_chamber)
 
 
-def _factory(spec: str) -> tuple[SchemeFactory, str]:
-    scheme, _, rest = spec.partition(":")
-    factory = SCHEMES.get(scheme)
-    if factory is None:
-        known = ", ".join(s if s == "mock" else f"{s}:..." for s in sorted(SCHEMES))
-        raise ChamberSpecError(f"--chamber {spec!r}: unknown chamber; expected one of {known}")
-    return factory, rest
-
-
 def check_spec(spec: str) -> None:
     """Raise ChamberSpecError unless ``spec`` names a known kind of chamber (nothing is opened)."""
-    _factory(spec)
+    _REGISTRY.factory(spec)
 
 
 def open_chamber(spec: str, board: CompassBoard | None = None, clock: Clock | None = None) -> Chamber:
@@ -226,8 +195,7 @@ def open_chamber(spec: str, board: CompassBoard | None = None, clock: Clock | No
     Raises:
         ChamberSpecError: an unknown scheme or a malformed spec (names what would be right).
     """
-    factory, rest = _factory(spec)
-    return factory(rest, board, clock if clock is not None else (board.clock if board is not None else None))
+    return _REGISTRY.open(spec, board, clock)
 
 
 # --- the chamber run ------------------------------------------------------------------------------------

@@ -17,11 +17,11 @@ deadline: a switch that does not answer is a :class:`PowerError`, never a hang.
 from __future__ import annotations
 
 import json
-import socket
-from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemClock
+
+from .schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
 
 DEFAULT_OFF_S = 1.0  # long enough for a real board's supply capacitors to drain and its MCU to see a clean reset
 CONTROL_TIMEOUT_S = 5.0
@@ -98,22 +98,12 @@ class ControlPowerSwitch:
 
     def request(self, line: str) -> dict[str, Any]:
         """Send one ``power ...`` line; the endpoint's JSON state. Raises PowerError on any failure."""
-        address = f"{self.host}:{self.port}"
+        answer = control_request(self.host, self.port, line, self.timeout_s, "power switch", PowerError)
         try:
-            with socket.create_connection((self.host.strip("[]"), self.port), timeout=self.timeout_s) as sock:
-                sock.sendall(line.encode("ascii") + b"\n")
-                answer = sock.makefile("rb").readline().decode("utf-8", "replace").strip()
-        except TimeoutError:
-            raise PowerError(f"power switch {address}: no answer within {self.timeout_s:g} s") from None
-        except OSError as exc:
-            raise PowerError(f"power switch {address}: {exc.strerror or exc}") from None
-        if not answer.startswith("ok"):
-            raise PowerError(f"power switch {address}: {line!r} refused: {answer or 'connection closed'}")
-        try:
-            state = json.loads(answer[2:].strip())
+            state = json.loads(answer)
         except ValueError:
-            raise PowerError(f"power switch {address}: unexpected answer {answer!r} (not a simulator's control "
-                             f"endpoint?)") from None
+            raise PowerError(f"power switch {self.host}:{self.port}: unexpected answer {'ok ' + answer!r} (not a "
+                             f"simulator's control endpoint?)") from None
         return state if isinstance(state, dict) else {}
 
     def on(self) -> None:
@@ -127,35 +117,24 @@ class ControlPowerSwitch:
         self.cycles += 1
 
 
-# a scheme's factory gets the text after "SCHEME:" (or "" for a bare name), the board in the fixture and a clock
-SchemeFactory = Callable[[str, CompassBoard | None, Clock | None], PowerSwitch]
-SCHEMES: dict[str, SchemeFactory] = {}
+SchemeFactory = Factory[PowerSwitch]
+_REGISTRY: SchemeRegistry[PowerSwitch] = SchemeRegistry("--power", "power switch", PowerSpecError)
+SCHEMES: dict[str, SchemeFactory] = _REGISTRY.schemes
 
 
 def register_scheme(scheme: str, factory: SchemeFactory) -> None:
     """Let :func:`open_power_switch` open ``SCHEME:REST`` (or the bare ``SCHEME``) with ``factory``."""
-    SCHEMES[scheme] = factory
+    _REGISTRY.register(scheme, factory)
 
 
 def _mock_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
-    if rest:
-        raise PowerSpecError("--power mock takes nothing after it")
-    sim = None
-    if board is not None:
-        from .stages import simulation_behind  # bench starts and turns simulators; mocks never imports bench
-        sim = simulation_behind(board)
-    if sim is None:
-        raise PowerSpecError("--power mock switches the in-process simulated board: use it with --port mock://... "
-                             "or mock-i2c://...; for a simulator process use --power mock-control:HOST:PORT")
+    sim = simulation_for_mock("--power", rest, board, "switches the in-process simulated board", PowerSpecError)
     return SimulationPowerSwitch(sim, clock)
 
 
 def _control_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
-    host, sep, port_text = rest.rpartition(":")
-    if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) <= 65535:
-        raise PowerSpecError(f"--power mock-control:{rest}: expected mock-control:HOST:PORT, the 'control:' "
-                             f"line of compass-bench mock")
-    return ControlPowerSwitch(host, int(port_text), clock=clock)
+    host, port = control_address("--power", rest, PowerSpecError)
+    return ControlPowerSwitch(host, port, clock=clock)
 
 
 class DriverPowerSwitch:
@@ -206,18 +185,9 @@ register_scheme("mock-control", _control_switch)
 register_scheme("labgrid", _labgrid_switch)  # labgrid's power drivers (bench.labgrid_driver)
 
 
-def _factory(spec: str) -> tuple[SchemeFactory, str]:
-    scheme, _, rest = spec.partition(":")
-    factory = SCHEMES.get(scheme)
-    if factory is None:
-        known = ", ".join(f"{s}" if s == "mock" else f"{s}:..." for s in sorted(SCHEMES))
-        raise PowerSpecError(f"--power {spec!r}: unknown power switch; expected one of {known}")
-    return factory, rest
-
-
 def check_spec(spec: str) -> None:
     """Raise PowerSpecError unless ``spec`` names a known kind of switch (nothing is opened or switched)."""
-    _factory(spec)
+    _REGISTRY.factory(spec)
 
 
 def open_power_switch(spec: str, board: CompassBoard | None = None, clock: Clock | None = None) -> PowerSwitch:
@@ -226,5 +196,4 @@ def open_power_switch(spec: str, board: CompassBoard | None = None, clock: Clock
     Raises:
         PowerSpecError: an unknown scheme or a malformed spec (names what would be right).
     """
-    factory, rest = _factory(spec)
-    return factory(rest, board, clock if clock is not None else (board.clock if board is not None else None))
+    return _REGISTRY.open(spec, board, clock)
