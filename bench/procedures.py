@@ -628,7 +628,7 @@ def coil_tempcos_for(info: BoardInfo, record: Any = None, override: dict[Axis, f
         raise CoilTempcoRefused(f"the calibration holds coil tempcos for axes {''.join(sorted(measured))} but the "
                                 f"board has axes {names}: it is not this board's calibration")
     if override is not None:
-        if set(override) != set(axes) or not all(abs(v) < COIL_TEMPCO_RANGE_PCT_PER_K for v in override.values()):
+        if set(override) != set(axes) or not all(abs(v) <= COIL_TEMPCO_RANGE_PCT_PER_K for v in override.values()):
             raise CoilTempcoRefused(f"coil tempcos: give one per axis ({names}), each within "
                                     f"±{COIL_TEMPCO_RANGE_PCT_PER_K:g} %/K (the note's figure is 0.01)")
         if not info.temperature:

@@ -22,7 +22,8 @@ def run_text(board: Any, run: Any) -> str:
         at = f" at {c.heading_deg:g} deg" if c.heading_deg is not None else ""
         lines.append(f"{c.axis.name.lower()}: coil tempco {c.tempco_pct_per_k:+.6f} %/K ({c.field_a_per_m:.1f} A/m"
                      f"{at})" if c.tempco_pct_per_k is not None else
-                     f"{c.axis.name.lower()}: not measured: {c.reason} (the note's 0.01 %/K stays in use)")
+                     f"{c.axis.name.lower()}: not measured: {c.reason} "
+                     f"(not stored: a record keeps its earlier figure, else the note's 0.01 %/K applies)")
     measured = run.measured()
     if len(measured) == len(run.coils):
         figures = ",".join(f"{c.tempco_pct_per_k:.6f}" for c in run.coils)

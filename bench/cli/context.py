@@ -277,7 +277,7 @@ def parse_coil_tempcos(text: str, axes: tuple[Any, ...], flag: str = "--coil-tem
     except ValueError:
         values = []
     names = ",".join(a.name.lower() for a in axes)
-    if len(values) != len(axes) or not all(abs(v) < COIL_TEMPCO_RANGE_PCT_PER_K for v in values):
+    if len(values) != len(axes) or not all(abs(v) <= COIL_TEMPCO_RANGE_PCT_PER_K for v in values):
         raise UsageError(f"{flag} {text}: give one tempco in %/K per axis ({names}), each within "
                          f"±{COIL_TEMPCO_RANGE_PCT_PER_K:g} (the note's figure is 0.01), e.g. 0.0105,0.0096")
     return dict(zip(axes, values, strict=True))

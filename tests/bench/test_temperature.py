@@ -429,11 +429,23 @@ def test_heading_with_each_coils_own_tempco_reads_the_true_field_at_minus_40(cap
     (["--coil-tempco", "0.01"], "one tempco in %/K per axis (x,y)"),
     (["--coil-tempco", "0.01,nan"], "one tempco in %/K per axis (x,y)"),
     (["--coil-tempco", "0.01,0.5"], "within ±0.1"),
+    (["--coil-tempco", "0.01,0.1001"], "within ±0.1"),
     (["--coil-tempco", "0.01,0.01", "--open-loop"], "drop --open-loop / --no-flip, or drop --coil-tempco"),
 ])
 def test_heading_refuses_a_coil_tempco_it_cannot_use(capsys, argv: list[str], said: str) -> None:
     code, out, err = run(capsys, "heading", "--port", "mock://?profile=typical&seed=2", "--count", "1", *argv)
     assert code == 2 and said in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_coil_tempco_option_takes_what_a_calibration_record_may_hold(capsys) -> None:
+    """One limit, PROTOCOL.md §5.1's: a record may hold up to ±0.1 %/K, so the option takes 0.1 too."""
+    from firmware_protocol.calibration import CalibrationRecord
+    CalibrationRecord(model="ELLIPSE", dims=2, offset=(0.0, 0.0), matrix=((1.0, 0.0), (0.0, 1.0)),
+                      measurement_mode="feedback", coil_tempco_x_pct_per_k=0.1)  # valid: no exception
+    code, out, err = run(capsys, "heading", "--port", "mock://?profile=typical&seed=2", "--raw", "--count", "1",
+                         "--json", "--coil-tempco", "0.1,-0.1")
+    assert code == 0, err
+    assert json.loads(out)["coil_tempco_pct_per_k"] == [0.1, -0.1]
 
 
 def test_heading_refuses_a_coil_tempco_on_a_board_without_a_temperature_sensor(capsys) -> None:
