@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import serial
 
@@ -32,6 +33,23 @@ def open_sim(url: str = "mock://", clock: ManualClock | None = None, link: str =
     port = serial.serial_for_url(url, clock=clock)
     board = open_board(url, clock=clock, serial_instance=port, **kwargs)
     return board, port.simulation
+
+
+def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
+    """compass-bench ``argv`` in process: (exit code, stdout, stderr)."""
+    from bench.cli import main
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def wrap_deg(x) -> np.ndarray:
+    """Angle differences into -180..180 degrees."""
+    return (np.asarray(x, dtype=float) + 180.0) % 360.0 - 180.0
+
+
+def rms(x) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
 
 
 @pytest.fixture

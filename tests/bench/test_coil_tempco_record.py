@@ -14,30 +14,18 @@ import numpy as np
 import pytest
 
 from bench.calibration import accel_from_pitch_roll, record_from_fit
-from bench.cli import main
 from bench.fit import accel_tilt_from_level, align_heading_3d, align_to_gravity, fit_ellipsoid
 from bench.procedures import MeasurementMode, measure_field
 from benchmarks.temperature import floor_tilted
 from tests.conftest import open_sim
+from tests.conftest import rms as _rms
+from tests.conftest import run_cli as run
+from tests.conftest import wrap_deg as _wrap
 
 SEEDS = (4, 18, 28)  # `worst` tilted boards the benchmark finds furthest from the floor with the note's 0.01 %/K
 TILT_DEG = 30.0
 ATTITUDES = 36
 LIMIT_RATIO = 1.5  # the issue's: median RMS heading error within 1.5x the noise floor
-
-
-def run(capsys, *argv: str) -> tuple[int, str, str]:
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def _wrap(x) -> np.ndarray:
-    return (np.asarray(x, dtype=float) + 180.0) % 360.0 - 180.0
-
-
-def _rms(x) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
 
 
 def _calibrate_3d_at_25(url: str, seed: int, path) -> None:

@@ -16,7 +16,6 @@ import pytest
 
 from bench.calibration import ModeMismatch, calibrated_heading_deg, check_mode, record_from_fit
 from bench.capture import capture_turntable
-from bench.cli import main
 from bench.direction import heading_deg
 from bench.fit import fit_reference_angle
 from bench.procedures import (
@@ -33,22 +32,11 @@ from firmware_protocol.calibration import CalibrationRecord
 from firmware_protocol.messages import Axis
 from mocks import simulation_for_url
 from tests.conftest import open_sim
+from tests.conftest import rms as _rms
+from tests.conftest import run_cli as run
+from tests.conftest import wrap_deg as _wrap
 
 NOMINAL_TEMPCO_PCT_PER_K = -0.31
-
-
-def run(capsys, *argv: str) -> tuple[int, str, str]:
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def _wrap(x) -> np.ndarray:
-    return (np.asarray(x, dtype=float) + 180.0) % 360.0 - 180.0
-
-
-def _rms(x) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
 
 
 class _Stage:
