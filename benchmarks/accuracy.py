@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import serial  # noqa: E402
 
 import mocks  # noqa: E402
-from bench.direction import heading_deg  # noqa: E402
-from bench.fit import (  # noqa: E402
+from bench.algorithms.direction import heading_deg  # noqa: E402
+from bench.algorithms.fit import (  # noqa: E402
     accel_tilt_from_level,
     align_heading_3d,
     align_to_gravity,
@@ -39,8 +39,8 @@ from bench.fit import (  # noqa: E402
     fit_ellipsoid,
     fit_reference_angle,
 )
-from bench.procedures import read_field  # noqa: E402
-from bench.tilt import tilt_compensated_heading_deg  # noqa: E402
+from bench.algorithms.tilt import tilt_compensated_heading_deg  # noqa: E402
+from bench.procedures.measure import read_field  # noqa: E402
 from benchmarks._common import ROOT, write_doc_section  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402
 

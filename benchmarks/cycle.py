@@ -47,13 +47,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import serial  # noqa: E402
 
 import mocks  # noqa: E402
-from bench.calibration import calibrated_heading_deg  # noqa: E402
 from bench.cli import main as cli_main  # noqa: E402
-from bench.limits import load_limits  # noqa: E402
-from bench.procedures import measure_field  # noqa: E402
-from bench.results import ResultsStore  # noqa: E402
-from bench.station import StationRun, StationSettings  # noqa: E402
-from bench.turn import CaptureKind, plan_turn, verify_order  # noqa: E402
+from bench.procedures.measure import measure_field  # noqa: E402
+from bench.procedures.turn import CaptureKind, plan_turn, verify_order  # noqa: E402
+from bench.records.calibration import calibrated_heading_deg  # noqa: E402
+from bench.station.limits import load_limits  # noqa: E402
+from bench.station.results import ResultsStore  # noqa: E402
+from bench.station.station import StationRun, StationSettings  # noqa: E402
 from benchmarks.temperature import floor_level  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402
 from drivers.grbl import GrblStage  # noqa: E402

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import serial  # noqa: E402
 
 import mocks  # noqa: E402
-from bench.procedures import MeasurementMode, feedback_tracker, measure_field  # noqa: E402
+from bench.procedures.measure import MeasurementMode, feedback_tracker, measure_field  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402
 
 mocks.register()

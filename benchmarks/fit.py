@@ -11,7 +11,7 @@ import time
 import numpy as np
 from _common import ROOT  # noqa: F401  (puts the project on the path)
 
-from bench.fit import fit_ellipse, fit_ellipsoid
+from bench.algorithms.fit import fit_ellipse, fit_ellipsoid
 
 
 def points(n: int, dims: int, seed: int = 0) -> np.ndarray:

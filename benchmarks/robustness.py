@@ -1,9 +1,9 @@
-"""Robustness benchmark: the perturbation matrix (bench/perturb.py) with this tool and its peers side by side.
+"""Robustness benchmark: the perturbation matrix (bench/algorithms/perturb.py), this tool and its peers side by side.
 
 For each real capture in tests/data/third_party/ (3-D tumbles) and for a simulated 2-D level
 turn, every case of the matrix is applied with several seeds and fitted by:
 
-- ``ours``: bench.fit (robust start, trimmed geometric fit, gates that refuse);
+- ``ours``: bench.algorithms.fit (robust start, trimmed geometric fit, gates that refuse);
 - ``sphere``: a plain least-squares sphere/circle, hard iron only (the ArduPilot-style fit);
 - ``li_griffiths``: Li and Griffiths' ellipsoid-specific algebraic fit (as Magneto uses it),
   in 2-D the plain algebraic conic;
@@ -43,9 +43,9 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import ROOT, write_doc_section  # noqa: E402
 
-from bench.fit import _algebraic_quadric, _sqrtm_spd, fit_ellipse, fit_ellipsoid, refine_geometric
-from bench.perturb import CASES_2D, CASES_3D, Reference, judge_case
-from bench.tilt import pitch_roll_deg
+from bench.algorithms.fit import _algebraic_quadric, _sqrtm_spd, fit_ellipse, fit_ellipsoid, refine_geometric
+from bench.algorithms.perturb import CASES_2D, CASES_3D, Reference, judge_case
+from bench.algorithms.tilt import pitch_roll_deg
 
 DATA = ROOT / "tests" / "data" / "third_party"
 REAL = {"px4_mag_gauss.csv": None, "bazhin_mag_counts.csv": None, "ck_acc_mag_log.csv": (3, 4, 5)}
@@ -144,7 +144,7 @@ def simulated_rows(seeds: int) -> list[dict]:
     import serial
 
     import mocks
-    from bench.procedures import read_field
+    from bench.procedures.measure import read_field
     from drivers import ManualClock, open_board
 
     mocks.register()

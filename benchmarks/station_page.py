@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.cli import main as cli_main  # noqa: E402
 from bench.cli.context import open_port, open_stage  # noqa: E402
 from bench.cli.station_cmds import Fixture  # noqa: E402
-from bench.limits import load_limits  # noqa: E402
-from bench.results import ResultsStore  # noqa: E402
+from bench.station.limits import load_limits  # noqa: E402
+from bench.station.results import ResultsStore  # noqa: E402
 from bench.web.station import StationApp  # noqa: E402
 
 PORT = "mock://?profile=typical&seed={n}"

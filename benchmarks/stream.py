@@ -11,7 +11,7 @@ import json
 
 from _common import simulator
 
-from bench.streaming import record_stream
+from bench.procedures.streaming import record_stream
 from drivers import open_board
 from firmware_protocol import messages as m
 

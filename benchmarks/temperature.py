@@ -12,7 +12,7 @@ Three ways of measuring: open loop; feedback with a calibration record that hold
 (the host uses the note's 0.01 %/K for every coil: a board calibrated without a chamber); and
 feedback with each coil's own tempco, measured before the calibration by a chamber run (the board
 still at two headings, its field through the loop at -40..+85 degC against the earth's, which does
-not drift; bench.chamber.chamber_run) and carried by the calibration record (format 3). Both
+not drift; bench.station.chamber.chamber_run) and carried by the calibration record (format 3). Both
 feedback variants set the loop from the record with ``use_coil_tempcos``, as the default
 `heading` with the board's stored calibration does.
 
@@ -37,13 +37,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import serial  # noqa: E402
 
 import mocks  # noqa: E402
-from bench.calibration import calibrated_heading_deg, record_from_fit  # noqa: E402
-from bench.capture import capture_turntable  # noqa: E402
-from bench.chamber import SOAK_S, SimulationChamber, chamber_run  # noqa: E402
-from bench.direction import heading_deg  # noqa: E402
-from bench.fit import accel_tilt_from_level, align_heading_3d, align_to_gravity, fit_ellipsoid, fit_reference_angle  # noqa: E402
-from bench.kmz52 import COIL_TEMPCO_PCT_PER_K  # noqa: E402
-from bench.procedures import (  # noqa: E402
+from bench.algorithms.direction import heading_deg  # noqa: E402
+from bench.algorithms.fit import (  # noqa: E402
+    accel_tilt_from_level,
+    align_heading_3d,
+    align_to_gravity,
+    fit_ellipsoid,
+    fit_reference_angle,
+)
+from bench.algorithms.kmz52 import COIL_TEMPCO_PCT_PER_K  # noqa: E402
+from bench.algorithms.tilt import tilt_compensated_heading_deg  # noqa: E402
+from bench.procedures.capture import capture_turntable  # noqa: E402
+from bench.procedures.measure import (  # noqa: E402
     MeasurementMode,
     coil_factor_at_a_per_m_per_ma,
     feedback_tracker,
@@ -51,7 +56,8 @@ from bench.procedures import (  # noqa: E402
     read_field,
     use_coil_tempcos,
 )
-from bench.tilt import tilt_compensated_heading_deg  # noqa: E402
+from bench.records.calibration import calibrated_heading_deg, record_from_fit  # noqa: E402
+from bench.station.chamber import SOAK_S, SimulationChamber, chamber_run  # noqa: E402
 from benchmarks._common import ROOT, write_doc_section  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402
 
@@ -59,7 +65,8 @@ mocks.register()
 
 TEMPERATURES_C = (-40.0, -20.0, 0.0, 25.0, 50.0, 70.0, 85.0)
 # How the host measures: open loop, feedback with the note's 0.01 %/K for every coil, and feedback
-# with each coil's own tempco measured beforehand in the chamber (bench.chamber, the earth's field as reference)
+# with each coil's own tempco measured beforehand in the chamber (bench.station.chamber; the earth's field as
+# reference)
 VARIANTS = ("open_loop", "feedback", "feedback_ramp")
 MODE_OF = {"open_loop": MeasurementMode.OPEN_LOOP, "feedback": MeasurementMode.FEEDBACK,
            "feedback_ramp": MeasurementMode.FEEDBACK}
@@ -157,7 +164,7 @@ def floor_tilted(sim, mode: MeasurementMode, temperature_c: float, m: np.ndarray
 
 def chamber_coil_tempcos(board, sim, stage: _Stage) -> dict:
     """Each coil's own tempco, {axis index: %/K}, from the library's chamber run before the calibration
-    (bench.chamber.chamber_run: the board still at two headings, its field through the loop at -40..+85
+    (bench.station.chamber.chamber_run: the board still at two headings, its field through the loop at -40..+85
     degC, the earth's field the reference); the board's feedback loop uses them from then on."""
     result = chamber_run(board, SimulationChamber(sim, board.clock, soak_s=CHAMBER_STEP_S), stage)
     found = result.measured()

@@ -242,7 +242,7 @@ class GrblStage:
     """A turntable on one axis of a GRBL 1.1 controller (the Stage interface: move_to, close)."""
 
     supports_tilt = False
-    reports_position_in_motion = True  # a turn can be recorded while it turns (bench.capture)
+    reports_position_in_motion = True  # a turn can be recorded while it turns (bench.procedures.capture)
 
     def __init__(self, port: str, *, axis: str = "X", clock: Clock | None = None, baudrate: int = 115200,
                  reply_timeout_s: float = 2.0, move_timeout_s: float | None = None, poll_s: float = STATUS_POLL_S,

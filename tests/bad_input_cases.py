@@ -201,7 +201,7 @@ def _output_paths(name: str, tmp: Path) -> Case:
         return ["stream", "--port", "mock://", "--seconds", "0.2", "--csv", str(tmp / "nope" / "k.csv")], \
             _absent(tmp / "nope")
     if name == "output path: a symlink to a device":
-        from bench.results import ResultsStore
+        from bench.station.results import ResultsStore
         ResultsStore(f"sqlite:///{tmp / 'r.sqlite'}").close()
         link = tmp / "runs.csv"
         link.symlink_to("/dev/null")
@@ -265,7 +265,7 @@ def _interrupted(name: str, tmp: Path, monkeypatch: Any) -> Case:
     if name == "interrupted: a power cut planned past the write (legal)":
         return ["cal", "write", str(cal_file(tmp)), "--port", "mock://?power_cut_at_byte=100000"], None
     assert name == "interrupted: Ctrl-C during stream --csv", name
-    from bench import progress
+    from bench.common import progress
     monkeypatch.setattr(progress, "_events", 0)
     monkeypatch.setenv("COMPASS_KILL_AT_EVENT", "3")  # SIGINT to ourselves at the 3rd progress event: Ctrl-C
     csv = tmp / "k.csv"

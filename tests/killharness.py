@@ -1,5 +1,5 @@
 """The kill harness: run a compass-bench command in a child process and stop it at its N-th progress
-event (bench/progress.py: COMPASS_KILL_AT_EVENT, COMPASS_KILL_SIGNAL, COMPASS_PROGRESS_TRACE)."""
+event (bench/common/progress.py: COMPASS_KILL_AT_EVENT, COMPASS_KILL_SIGNAL, COMPASS_PROGRESS_TRACE)."""
 
 from __future__ import annotations
 

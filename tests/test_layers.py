@@ -20,7 +20,26 @@ MAY_IMPORT = {
     "tools": set(PACKAGES),
 }
 # the only bench modules that start or turn a simulator
-BENCH_MAY_IMPORT_MOCKS = {"bench.stages", "bench.cli.context", "bench.cli.mock_cmds"}
+BENCH_MAY_IMPORT_MOCKS = {"bench.station.stages", "bench.cli.context", "bench.cli.mock_cmds"}
+# bench/ itself, in packages by role (each package's docstring says the same): a package imports only these
+BENCH_PACKAGES = ("common", "algorithms", "records", "procedures", "station", "reports", "integrations", "web", "cli")
+BENCH_MAY_IMPORT = {
+    "common": {"common"},
+    "algorithms": {"algorithms"},
+    "records": {"records", "algorithms", "common"},
+    "procedures": {"procedures", "records", "algorithms", "common"},
+    "station": {"station", "procedures", "records", "algorithms", "common"},
+    "reports": {"reports", "station", "procedures", "records", "algorithms", "common"},
+    "integrations": {"integrations", "reports", "station", "procedures", "records", "algorithms", "common"},
+    "web": {"web", "integrations", "reports", "station", "procedures", "records", "algorithms", "common"},
+    "cli": set(BENCH_PACKAGES),
+}
+# breaks that one registry of "name or URL -> implementation" removes (issue 28, item 4): until then, named here
+REGISTRY_PENDING = {
+    "bench.station.power imports bench.integrations.labgrid_driver",
+    "bench.integrations.openhtf_plug imports bench.cli.context",
+    "bench.integrations.pytest_plugin imports bench.cli",
+}
 
 
 def _module_name(path: Path) -> str:
@@ -63,6 +82,27 @@ def test_each_package_imports_only_the_layers_below_it() -> None:
                 breaks.append(f"{module} imports {dep}")
             elif top == "bench" and other == "mocks" and module not in BENCH_MAY_IMPORT_MOCKS:
                 breaks.append(f"{module} imports {dep} (bench imports mocks only to start or turn a simulator)")
+    assert not breaks, breaks
+
+
+def test_bench_has_only_packages_at_its_top_level() -> None:
+    top = sorted(p.name for p in (ROOT / "bench").glob("*.py"))
+    assert top == ["__init__.py", "__main__.py"], top
+    packages = sorted(p.name for p in (ROOT / "bench").iterdir() if (p / "__init__.py").is_file())
+    assert packages == sorted(BENCH_PACKAGES), packages
+
+
+def test_each_bench_package_imports_only_the_packages_below_it() -> None:
+    breaks = []
+    for module, deps in _graph().items():
+        parts = module.split(".")
+        if parts[0] != "bench" or len(parts) < 2 or parts[1] not in BENCH_MAY_IMPORT:
+            continue
+        for dep in deps:
+            dparts = dep.split(".")
+            if dparts[0] == "bench" and len(dparts) > 1 and dparts[1] in BENCH_MAY_IMPORT:
+                if dparts[1] not in BENCH_MAY_IMPORT[parts[1]] and f"{module} imports {dep}" not in REGISTRY_PENDING:
+                    breaks.append(f"{module} imports {dep}")
     assert not breaks, breaks
 
 
@@ -109,3 +149,6 @@ def test_the_checker_sees_a_break() -> None:
     # the rule can fail: a drivers module that imported mocks would be named
     assert "mocks" not in MAY_IMPORT["drivers"] and "drivers" not in MAY_IMPORT["mocks"]
     assert any("firmware_protocol.clock" in d for d in _graph()["mocks.firmware"])
+    # and the bench rule: the algorithms are the bottom, the CLI the top
+    assert "cli" not in BENCH_MAY_IMPORT["station"] and BENCH_MAY_IMPORT["algorithms"] == {"algorithms"}
+    assert any(d.startswith("bench.algorithms") for d in _graph()["bench.procedures.measure"])

@@ -20,9 +20,9 @@ def main() -> None:
     import serial
 
     import mocks
-    from bench.calibration import calibrated_heading_deg, record_from_fit
-    from bench.fit import align_heading, fit_ellipse, fit_reference_angle
-    from bench.procedures import read_field
+    from bench.algorithms.fit import align_heading, fit_ellipse, fit_reference_angle
+    from bench.procedures.measure import read_field
+    from bench.records.calibration import calibrated_heading_deg, record_from_fit
     from drivers import ManualClock, open_board
 
     mocks.register()

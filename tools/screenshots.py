@@ -26,8 +26,8 @@ SETTLED = """([name, serial]) => {
 
 def _station(context, tmp: Path, out: Path) -> tuple[Path, Path]:
     """Five boards through four fixtures (a second PASS for the charts' sake), the page shot at the end."""
-    from bench.report import station_report
-    from bench.results import summarise
+    from bench.reports.report import station_report
+    from bench.station.results import summarise
     from tests.bench.web.station_setup import serve_station
 
     with serve_station(tmp) as station:
@@ -83,9 +83,9 @@ def _report(context, path: Path, png: Path, max_height: int = 2000) -> None:
 
 def _live_capture(context, out: Path, name: str, port: str, count: int, max_tilt_deg: float) -> None:
     """A simulated board turned by the simulated hand, watched live; shot when the capture ends."""
-    from bench.capture import capture_free
     from bench.cli.cal_cmds import capture_fit
     from bench.cli.context import open_port, open_stage
+    from bench.procedures.capture import capture_free
     from bench.web.app import capture_asgi
     from bench.web.live_capture import LiveCapture
     from bench.web.server import Bind, ServerThread, listen

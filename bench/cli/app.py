@@ -11,15 +11,15 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
-from .. import __version__
-from .board_cmds import register as register_board_cmds
-from .cal_cmds import register as register_cal_cmds
-from .chamber_cmds import register as register_chamber_cmds
-from .conformance_cmds import register as register_conformance_cmds
-from .context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for
-from .mock_cmds import register as register_mock_cmds
-from .station_cmds import register as register_station_cmds
-from .web_cmds import register as register_web_cmds
+from bench import __version__
+from bench.cli.board_cmds import register as register_board_cmds
+from bench.cli.cal_cmds import register as register_cal_cmds
+from bench.cli.chamber_cmds import register as register_chamber_cmds
+from bench.cli.conformance_cmds import register as register_conformance_cmds
+from bench.cli.context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for
+from bench.cli.mock_cmds import register as register_mock_cmds
+from bench.cli.station_cmds import register as register_station_cmds
+from bench.cli.web_cmds import register as register_web_cmds
 
 # each command module adds its commands; the order is the order of --help
 REGISTRARS = (register_board_cmds, register_cal_cmds, register_chamber_cmds, register_station_cmds, register_web_cmds,

@@ -10,11 +10,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from firmware_protocol.messages import Axis
-
-from ..conditioning import bridge_to_field_a_per_m, flip_signal
-from ..output import PartialFile
-from .context import (
+from bench.algorithms.conditioning import bridge_to_field_a_per_m, flip_signal
+from bench.cli.context import (
     EXIT_OK,
     UsageError,
     add_open_loop_flag,
@@ -28,6 +25,8 @@ from .context import (
     parse_coil_tempcos,
     stored_record_for_tempcos,
 )
+from bench.common.output import PartialFile
+from firmware_protocol.messages import Axis
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -86,7 +85,7 @@ def _read_open_loop(board: Any, args: argparse.Namespace) -> tuple[dict[str, dic
 
 
 def _read_feedback(board: Any, args: argparse.Namespace) -> tuple[dict[str, dict[str, float]], tuple]:
-    from ..procedures import MeasurementMode, measure_field
+    from bench.procedures.measure import MeasurementMode, measure_field
     info = board.info
     r = measure_field(board, averaging=args.averaging, mode=MeasurementMode.FEEDBACK)  # the note's 0.01 %/K
     assert r.current_ma is not None and r.offset_code is not None
@@ -101,7 +100,7 @@ def _read_feedback(board: Any, args: argparse.Namespace) -> tuple[dict[str, dict
 
 
 def cmd_read(args: argparse.Namespace) -> int:
-    from ..procedures import MeasurementMode, release_compensation, resolve_mode, use_coil_tempcos
+    from bench.procedures.measure import MeasurementMode, release_compensation, resolve_mode, use_coil_tempcos
     if args.averaging is not None and args.averaging < 1:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
     with open_from_args(args) as board:
@@ -187,8 +186,14 @@ def _heading_text(data: dict[str, Any], reading: Any, source: str) -> str:
 
 
 def cmd_heading(args: argparse.Namespace) -> int:
-    from ..calibration import check_mode
-    from ..procedures import MeasurementMode, read_heading, release_compensation, resolve_mode, use_coil_tempcos
+    from bench.procedures.measure import (
+        MeasurementMode,
+        read_heading,
+        release_compensation,
+        resolve_mode,
+        use_coil_tempcos,
+    )
+    from bench.records.calibration import check_mode
     _check_heading_args(args)
     live = args.count is None and not args.json and sys.stdout.isatty()
     file_record = load_cal_file(args.cal) if args.cal else None
@@ -249,8 +254,14 @@ def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
     """Feedback (the default where the board has coils): null the field at rest and hold the currents
     through the stream, with the loop gain as the scale reference and the coil tempcos of the board's
     stored calibration (else the note's 0.01 %/K); None for an open-loop stream."""
-    from ..procedures import MeasurementMode, feedback_tracker, release_compensation, resolve_mode, use_coil_tempcos
-    from ..streaming import FeedbackHold
+    from bench.procedures.measure import (
+        MeasurementMode,
+        feedback_tracker,
+        release_compensation,
+        resolve_mode,
+        use_coil_tempcos,
+    )
+    from bench.procedures.streaming import FeedbackHold
     info = board.info
     if resolve_mode(info, open_loop=args.open_loop or args.no_flip) is MeasurementMode.OPEN_LOOP:
         release_compensation(board)
@@ -268,8 +279,8 @@ def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
-    from ..progress import ProgressBar
-    from ..streaming import record_stream
+    from bench.common.progress import ProgressBar
+    from bench.procedures.streaming import record_stream
     if not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be positive")
     if (args.averaging is not None and args.averaging < 1) or args.period_us < 0:
@@ -329,11 +340,11 @@ def _stream_summary(report: Any, hold: Any, csv: str | None) -> tuple[str, dict[
 def cmd_characterise(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from ..characterise import characterise
-    from ..characterise_report import _clean, write_characterisation
-    from ..output import check_output_dir
-    from ..procedures import MeasurementMode
-    from ..progress import ProgressBar
+    from bench.common.output import check_output_dir
+    from bench.common.progress import ProgressBar
+    from bench.procedures.characterise import characterise
+    from bench.procedures.measure import MeasurementMode
+    from bench.reports.characterise_report import _clean, write_characterisation
     check_output_dir(args.out, "--out", names=("figures.json", "report.html"))  # before 11 s of measuring
     bar = ProgressBar("characterise", quiet=args.json)
     with open_from_args(args) as board:

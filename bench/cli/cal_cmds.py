@@ -12,9 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..output import check_output
-from ..progress import ProgressBar, progress_event
-from .context import (
+from bench.cli.context import (
     CHAMBER_HELP,
     EXIT_OK,
     UsageError,
@@ -29,6 +27,8 @@ from .context import (
     run_chamber,
     stored_record_for_tempcos,
 )
+from bench.common.output import check_output
+from bench.common.progress import ProgressBar, progress_event
 
 
 def _finite(value: float, flag: str) -> float:
@@ -62,9 +62,9 @@ def _capture_on_stage(board: Any, stage: Any, args: argparse.Namespace, tilt: An
                       into: Any = None) -> Any:
     """The rotation on a turntable: one continuous turn where the stage reports its position moving (or
     --capture continuous asks), else step by step."""
-    from ..capture import capture_turntable
-    from ..turn import CaptureKind, TravelError, capture_continuous, default_capture_kind, plan_turn
-    from .station_cmds import capture_kind_arg
+    from bench.cli.station_cmds import capture_kind_arg
+    from bench.procedures.capture import capture_turntable
+    from bench.procedures.turn import CaptureKind, TravelError, capture_continuous, default_capture_kind, plan_turn
     kind = capture_kind_arg(args) or default_capture_kind(stage)
     if kind is CaptureKind.CONTINUOUS:
         if not getattr(stage, "reports_position_in_motion", False):
@@ -76,7 +76,7 @@ def _capture_on_stage(board: Any, stage: Any, args: argparse.Namespace, tilt: An
         except TravelError as exc:
             raise UsageError(str(exc)) from None
         capture, turn = capture_continuous(board, stage, start, end, mode=mode, progress=progress)
-        from ..station import MAX_TURN_ANGLE_SIGMA_DEG
+        from bench.station.station import MAX_TURN_ANGLE_SIGMA_DEG
         if not turn.too_uncertain(MAX_TURN_ANGLE_SIGMA_DEG):
             return capture
         print(f"compass-bench: notice: the table's positions while turning were {turn.angle_sigma_deg_median:.1f} "
@@ -88,18 +88,18 @@ def _capture_on_stage(board: Any, stage: Any, args: argparse.Namespace, tilt: An
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
-    from ..capture import capture_free, level_accel
-    from ..fit import accel_tilt_from_level
+    from bench.algorithms.fit import accel_tilt_from_level
+    from bench.procedures.capture import capture_free, level_accel
 
     _check_capture_args(args)
     csv_path = Path(args.csv)
     png = Path(args.png) if args.png else csv_path.with_suffix(".png")
     check_output(csv_path, "--csv")  # both before the board turns: a bad path costs nothing
     check_output(png, "--png")
-    from ..procedures import MeasurementMode, release_compensation, resolve_mode, use_coil_tempcos
+    from bench.procedures.measure import MeasurementMode, release_compensation, resolve_mode, use_coil_tempcos
     live = start_live(args, csv_path.name) if args.live else None  # --bind and --token checked before the board
     with open_from_args(args) as board:
-        from .station_cmds import stage_options
+        from bench.cli.station_cmds import stage_options
         stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
         progress: Any = ProgressBar("capture", quiet=args.json)
         if live is not None:
@@ -138,9 +138,9 @@ def cmd_capture(args: argparse.Namespace) -> int:
 
 def _capture_report(capture: Any, csv_path: Path, png: Path, tempcos: Any) -> tuple[dict[str, Any], list[str]]:
     """capture's JSON and human lines: coverage, the fit it allows (or why not), the Lissajous PNG written."""
-    from ..capture import coverage
-    from ..fit import FitRefused
-    from ..plots import lissajous_png
+    from bench.algorithms.fit import FitRefused
+    from bench.procedures.capture import coverage
+    from bench.reports.plots import lissajous_png
     frac, missing = coverage(capture)
     data: dict[str, Any] = {"csv": str(csv_path), "rows": len(capture), "coverage": frac, "missing": missing,
                             "flagged": sum(capture.flagged), "mode": capture.mode,
@@ -175,7 +175,7 @@ def _capture_report(capture: Any, csv_path: Path, png: Path, tempcos: Any) -> tu
 
 def start_live(args: argparse.Namespace, title: str) -> Any:
     """--live: the page served, the capture held until a browser opens it (bench/web/live_capture.py)."""
-    from .web_cmds import start_live_capture
+    from bench.cli.web_cmds import start_live_capture
 
     return start_live_capture(args, title, capture_fit, stop_when_passed=args.free)
 
@@ -187,7 +187,7 @@ def run_live(live: Any, capture_fn: Callable[[], Any]) -> Any:
 
 def capture_fit(capture: Any) -> Any:
     """The fit a capture's columns call for (fit_capture): what capture reports, and what --live runs as it goes."""
-    from ..fit import fit_capture
+    from bench.algorithms.fit import fit_capture
     return fit_capture(capture.field_array(), heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
                        flags=capture.flagged, weights=capture.weight)
 
@@ -195,14 +195,14 @@ def capture_fit(capture: Any) -> Any:
 def _accel_of(capture) -> np.ndarray | None:
     if capture.pitch_deg is None or capture.z is None:
         return None
-    from ..calibration import accel_from_pitch_roll
+    from bench.records.calibration import accel_from_pitch_roll
     return accel_from_pitch_roll(capture.pitch_deg, capture.roll_deg)
 
 
 # --- offline fit and apply ------------------------------------------------------------------------
 
 def _read_capture(path: str):
-    from ..capture import CaptureFileError, read_csv
+    from bench.procedures.capture import CaptureFileError, read_csv
     try:
         return read_csv(path)
     except CaptureFileError as exc:
@@ -237,7 +237,7 @@ def _unit_of(args: argparse.Namespace, capture) -> str:
 
 
 def _refusal_json(exc, capture, path: str, unit: str) -> dict[str, Any]:
-    from ..calibration import excluded_rows
+    from bench.records.calibration import excluded_rows
     data = exc.as_dict()
     data["file"] = path
     data["unit"] = unit
@@ -269,18 +269,17 @@ def _file_coil_tempcos(capture: Any, dims: int) -> dict[str, float] | None:
     """The measured coil tempcos a feedback capture says its fields were converted with (``# coil_tempco_...``,
     source calibration or option), for the record fitted from it: capture and record then share one coil
     scale. None (the note's 0.01 %/K) for any other file."""
-    from ..calibration import stated_coil_tempcos
+    from bench.records.calibration import stated_coil_tempcos
     if capture.mode != "feedback":
         return None
     return stated_coil_tempcos(capture.metadata, "xyz"[:dims]).measured() or None
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    from bench.algorithms.fit import FitRefused, fit_capture
+    from bench.common.output import write_atomic
+    from bench.records.calibration import record_from_fit
     from firmware_protocol.calibration import CalibrationRecordError
-
-    from ..calibration import record_from_fit
-    from ..fit import FitRefused, fit_capture
-    from ..output import write_atomic
     if args.out:
         check_output(args.out, "--out")
     if args.png:
@@ -340,7 +339,7 @@ def _fit_png(args: argparse.Namespace, field: np.ndarray, fit, unit: str) -> Non
     """fit --png: the readings raw and corrected (x-y, x-z, y-z for a tumble), the fit's matrix under them."""
     if not args.png:
         return
-    from ..plots import lissajous_png
+    from bench.reports.plots import lissajous_png
     title = f"Lissajous test diagram: {Path(args.file).name}" + ("" if fit is not None else " (fit refused)")
     if fit is None:
         lissajous_png(args.png, field, None, title=title, unit=unit)
@@ -360,7 +359,7 @@ def _declination_arg(args: argparse.Namespace) -> float | None:
     if args.lat is not None or args.lon is not None:
         if args.lat is None or args.lon is None:
             raise UsageError("--lat and --lon come together")
-        from ..truenorth import wmm_field
+        from bench.algorithms.truenorth import wmm_field
         try:
             return wmm_field(args.lat, args.lon, args.alt_km, args.date).declination_deg
         except ValueError as exc:
@@ -371,8 +370,8 @@ def _declination_arg(args: argparse.Namespace) -> float | None:
 def cmd_apply(args: argparse.Namespace) -> int:
     import sys
 
-    from ..calibration import calibrated_heading_deg, check_mode, row_exclusions
-    from ..direction import segment_of_heading
+    from bench.algorithms.direction import segment_of_heading
+    from bench.records.calibration import calibrated_heading_deg, check_mode, row_exclusions
     record = load_cal_file(args.cal)
     capture = _read_capture(args.file)
     check_mode(record, capture.mode, f"--cal {args.cal}")  # the file's mode: current columns mean feedback
@@ -408,7 +407,7 @@ def _check_coil_tempcos(record: Any, capture: Any, args: argparse.Namespace) -> 
     """A feedback file is applied with the coil scale its fields were converted in: refused where the
     record's measured coil tempcos would have given other fields (by more than 0.001 % of scale at the
     file's temperatures), a warning where they differ by less (at 25 degC a coil's tempco does nothing)."""
-    from ..calibration import COIL_SCALE_MISMATCH_MAX, coil_tempco_check
+    from bench.records.calibration import COIL_SCALE_MISMATCH_MAX, coil_tempco_check
     if capture.mode != "feedback":
         return
     check = coil_tempco_check(record, capture.metadata, "xyz"[:capture.dims], capture.temperature_c)
@@ -429,7 +428,7 @@ def _checked_for_board(record: Any, board: Any, args: argparse.Namespace) -> Any
     """The record to write: refused (exit 2) when broken, or implausible without --force; forced and marked."""
     import dataclasses
 
-    from ..calibration import check_calibration
+    from bench.records.calibration import check_calibration
     check = check_calibration(record, board.info.serial_number, "".join(a.name.lower() for a in board.info.axes))
     if check.broken:
         raise UsageError(f"cal write {args.file}: not written: {check.broken[0]}")
@@ -455,7 +454,7 @@ def cmd_cal(args: argparse.Namespace) -> int:
                 return EXIT_OK
             data = current.to_json_dict()
             data["storage"] = {"generation": info.generation, "slot": info.slot, "length": info.length}
-            from ..calibration import coil_tempco_text
+            from bench.records.calibration import coil_tempco_text
             tempcos = coil_tempco_text(current)
             emit(args, json.dumps(data, indent=1) + (f"\n{tempcos}" if tempcos else ""), data)
         elif args.action == "write":
@@ -474,8 +473,8 @@ def cmd_cal(args: argparse.Namespace) -> int:
 
 def _chamber_tempcos(board: Any, args: argparse.Namespace) -> tuple[dict[str, float], Any]:
     """A chamber run's tempcos to store, by axis name, and the run."""
-    from .chamber_cmds import run_text
-    from .station_cmds import stage_options
+    from bench.cli.chamber_cmds import run_text
+    from bench.cli.station_cmds import stage_options
     stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
     try:
         run = run_chamber(board, args.chamber, stage, quiet=args.json)
@@ -493,9 +492,8 @@ def _chamber_tempcos(board: Any, args: argparse.Namespace) -> tuple[dict[str, fl
 
 def _store_coil_tempcos(board: Any, args: argparse.Namespace) -> None:
     """cal coil-tempco: the board's stored calibration, with each coil's measured tempco, as a new generation."""
+    from bench.procedures.measure import has_compensation_coils
     from firmware_protocol.calibration import CalibrationRecordError
-
-    from ..procedures import has_compensation_coils
     serial = board.info.serial_number
     given = None if args.coil_tempco is None else parse_coil_tempcos(args.coil_tempco, board.info.axes)
     if not board.info.temperature:
@@ -538,7 +536,7 @@ def _store_coil_tempcos(board: Any, args: argparse.Namespace) -> None:
 # --- budget and declination ---------------------------------------------------------------------------
 
 def cmd_budget(args: argparse.Namespace) -> int:
-    from ..budget import budget
+    from bench.algorithms.budget import budget
     given = {k: getattr(args, k) for k in ("offset_pct", "ds_pct", "beta_deg", "interference_pct",
                                            "declination_error_deg", "tilt_deg", "inclination_deg", "adc_bits",
                                            "signal_fs_pct")}
@@ -566,7 +564,7 @@ def cmd_budget(args: argparse.Namespace) -> int:
 def cmd_declination(args: argparse.Namespace) -> int:
     import sys
 
-    from ..truenorth import wmm_field
+    from bench.algorithms.truenorth import wmm_field
     try:
         result = wmm_field(args.lat, args.lon, args.alt_km, args.date)
     except ValueError as exc:
@@ -584,7 +582,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("capture", parents=[common],
                        help="capture a rotation (turntable or free) to CSV + Lissajous PNG")
     p.add_argument("--stage", help="the turntable: mock (the simulated one), manual or grbl:PORT")
-    from .station_cmds import stage_flags
+    from bench.cli.station_cmds import stage_flags
     stage_flags(p)
     p.add_argument("--stage-settle", type=float, default=0.0, help="seconds of mechanical settling after each move")
     p.add_argument("--csv", required=True, help="the CSV file to write")
@@ -598,9 +596,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--png", help="the Lissajous diagram (default: the CSV's name with .png)")
     p.add_argument("--live", action="store_true", help="watch it in the browser: the readings on the projections "
                    "and the sphere, coverage, the running fit and its gates (--free: stops once every gate passes)")
-    from .web_cmds import web_flags
+    from bench.cli.web_cmds import web_flags
     web_flags(p, default_bind="127.0.0.1:8081")
-    from .station_cmds import add_capture_flag
+    from bench.cli.station_cmds import add_capture_flag
     add_capture_flag(p)
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_capture)

@@ -6,13 +6,13 @@ import argparse
 import json
 import sys
 
-from .context import EXIT_OK, emit, open_from_args
+from bench.cli.context import EXIT_OK, emit, open_from_args
 
 EXIT_NONCONFORMING = 1
 
 
 def cmd_conformance(args: argparse.Namespace) -> int:
-    from ..conformance import run_conformance, table
+    from bench.integrations.conformance import run_conformance, table
     with open_from_args(args) as board:
         def note(result) -> None:
             if not args.json and sys.stderr.isatty():

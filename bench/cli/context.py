@@ -102,9 +102,9 @@ def open_port(port: str, **kwargs: Any) -> CompassBoard:
 
 
 def _labgrid_module(port: str) -> Any:
-    """bench.labgrid_driver, or a usage error naming the extra to install."""
+    """bench.integrations.labgrid_driver, or a usage error naming the extra to install."""
     try:
-        from .. import labgrid_driver
+        from bench.integrations import labgrid_driver
     except ModuleNotFoundError as exc:
         if (exc.name or "").split(".")[0] not in ("labgrid", "attr"):
             raise
@@ -116,8 +116,8 @@ def _labgrid_module(port: str) -> Any:
 def open_stage(spec: str, board: CompassBoard, **kwargs: Any) -> Any:
     """The stage named by --stage; an unknown name is a usage error. ``labgrid``: the turntable of the labgrid
     target the board was opened through (--lg-env)."""
-    from ..stages import UnknownStage
-    from ..stages import open_stage as _open_stage
+    from bench.station.stages import UnknownStage
+    from bench.station.stages import open_stage as _open_stage
     if spec == "labgrid":
         spec = _labgrid_module(board.port).turntable_stage(board)
     try:
@@ -187,7 +187,7 @@ def board_record(board: CompassBoard) -> Any:
     if record.format != fmt:
         raise ProtocolError(f"the board's slot says record format {fmt} but the record says {record.format}",
                             port=board.port)
-    from ..calibration import check_calibration
+    from bench.records.calibration import check_calibration
     check = check_calibration(record, board.info.serial_number, "".join(a.name.lower() for a in board.info.axes))
     if check.broken:
         raise StoredCalibrationError(f"the board's stored calibration cannot be used: {check.broken[0]} (write a "
@@ -209,7 +209,7 @@ def calibration_for(board: CompassBoard, file_record: Any, args: argparse.Namesp
     if args.raw:
         return None, "none"
     if file_record is not None:
-        from ..calibration import check_calibration
+        from bench.records.calibration import check_calibration
         check = check_calibration(file_record, board.info.serial_number,
                                   "".join(a.name.lower() for a in board.info.axes))
         if check.implausible:  # as for a stored record: another board's offsets and coil tempcos are not this one's
@@ -244,8 +244,8 @@ def add_open_loop_flag(p: argparse.ArgumentParser) -> None:
 
 def apply_record_to_reading(board: CompassBoard, record: Any, reading: Any) -> dict[str, Any]:
     """The calibrated heading (and true heading) of one reading under a record."""
-    from ..calibration import calibrated_heading_deg
-    from ..direction import segment_of_heading
+    from bench.algorithms.direction import segment_of_heading
+    from bench.records.calibration import calibrated_heading_deg
     b = np.array(reading.field_a_per_m)
     accel = None
     if record.dims == 3 and len(b) == 3 and board.info.accelerometer:
@@ -290,7 +290,7 @@ CHAMBER_HELP = ("the climatic chamber the board sits in: mock (the in-process si
 
 def check_chamber_spec(spec: str) -> None:
     """A --chamber spec this tool does not know is a usage error (nothing opened yet)."""
-    from ..chamber import ChamberSpecError, check_spec
+    from bench.station.chamber import ChamberSpecError, check_spec
     try:
         check_spec(spec)
     except ChamberSpecError as exc:
@@ -299,8 +299,8 @@ def check_chamber_spec(spec: str) -> None:
 
 def run_chamber(board: Any, spec: str, stage: Any, quiet: bool, progress: Any = None) -> Any:
     """The chamber run on ``board`` in the chamber ``spec`` names; refused with the true cause."""
-    from ..chamber import ChamberRunRefused, ChamberSpecError, chamber_run, open_chamber
-    from ..progress import ProgressBar
+    from bench.common.progress import ProgressBar
+    from bench.station.chamber import ChamberRunRefused, ChamberSpecError, chamber_run, open_chamber
     try:
         chamber = open_chamber(spec, board)
     except ChamberSpecError as exc:

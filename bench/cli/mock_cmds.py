@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from .context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit
+from bench.cli.context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit
 
 
 def _print_keys() -> int:

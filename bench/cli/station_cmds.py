@@ -15,12 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..limits import Limits, LimitsError, load_limits
-from ..outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
-from ..output import check_output, check_output_dir, write_atomic
-from ..progress import ProgressBar
-from ..results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
-from .context import (
+from bench.cli.context import (
     CHAMBER_HELP,
     EXIT_OK,
     UsageError,
@@ -33,6 +28,11 @@ from .context import (
     port_of,
     run_chamber,
 )
+from bench.common.output import check_output, check_output_dir, write_atomic
+from bench.common.progress import ProgressBar
+from bench.station.limits import Limits, LimitsError, load_limits
+from bench.station.outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
+from bench.station.results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
 
 EXIT_BOARD_FAILED = EXIT_FAIL  # kept for callers of the earlier name
 
@@ -43,7 +43,7 @@ class Fixture:
     port: str
     stage: str
     mounting_deg: float = 0.0  # the board's heading when the turntable is at 0
-    power: str = ""  # the fixture's power switch (bench.power spec), "" for none
+    power: str = ""  # the fixture's power switch (bench.station.power spec), "" for none
 
 
 def _limits(path: str | None) -> Limits:
@@ -111,7 +111,7 @@ def _with_power(fixtures: list[Fixture], args: argparse.Namespace) -> list[Fixtu
             raise UsageError(f"--power {power}: with several fixtures, give each its own power = \"...\" in "
                              f"the --station file")
         fixtures = [dataclasses.replace(fixtures[0], power=power)]
-    from ..power import PowerSpecError, check_spec
+    from bench.station.power import PowerSpecError, check_spec
     for f in fixtures:
         try:
             if f.power:
@@ -130,7 +130,7 @@ class FixtureRun:
     """A run that started at a fixture and was recorded."""
 
     fixture: str
-    run: Any  # bench.results.RunRecord
+    run: Any  # bench.station.results.RunRecord
     run_id: int
     cycle: int
 
@@ -151,10 +151,9 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                  prefix: str, abort: AbortSwitch) -> None:
     import time
 
+    from bench.reports.report import board_report
+    from bench.station.station import BoardOutcome, StationSettings, banner, calibrate_board
     from drivers import LinkError, StageFault
-
-    from ..report import board_report
-    from ..station import BoardOutcome, StationSettings, banner, calibrate_board
 
     def say(text: str) -> None:
         with lock:
@@ -251,7 +250,7 @@ def coil_tempcos_before_capture(board: Any, stage: Any, args: argparse.Namespace
     text, spec = getattr(args, "coil_tempco", None), getattr(args, "chamber", None)
     if text is None and spec is None:
         return
-    from ..procedures import has_compensation_coils, resolve_mode
+    from bench.procedures.measure import has_compensation_coils, resolve_mode
     flag = "--coil-tempco" if text is not None else "--chamber"
     if not board.info.temperature:
         raise UsageError(f"{flag}: board {board.info.serial_number} reports no temperature sensor, which a coil's "
@@ -273,15 +272,15 @@ def coil_tempcos_before_capture(board: Any, stage: Any, args: argparse.Namespace
                 f"{c.axis.name.lower()} ({c.reason})" for c in missing) + ": not calibrated; run it again on the "
                 "stage, or give --coil-tempco")
         tempcos = run.measured()
-    from ..procedures import use_coil_tempcos
+    from bench.procedures.measure import use_coil_tempcos
     use_coil_tempcos(board, override=tempcos)
 
 
 def _power_switch(fixture: Fixture, board: Any) -> Any:
-    """The fixture's power switch (bench.power), or None; a spec it does not know is a usage error."""
+    """The fixture's power switch (bench.station.power), or None; a spec it does not know is a usage error."""
     if not fixture.power:
         return None
-    from ..power import PowerSpecError, open_power_switch
+    from bench.station.power import PowerSpecError, open_power_switch
     try:
         return open_power_switch(fixture.power, board)
     except PowerSpecError as exc:
@@ -289,7 +288,7 @@ def _power_switch(fixture: Fixture, board: Any) -> Any:
 
 
 def _check_calibrate_args(args: argparse.Namespace) -> None:
-    from ..station import min_capture_steps
+    from bench.station.station import min_capture_steps
     if args.boards < 1:
         raise UsageError(f"--boards {args.boards}: must be 1 or more")
     if args.steps < min_capture_steps():
@@ -339,7 +338,7 @@ def _settings_kw(args: argparse.Namespace, station: dict[str, Any]) -> dict[str,
 
 def capture_kind_arg(args: argparse.Namespace) -> Any:
     """--capture as a CaptureKind, or None (continuous where the stage reports its position moving)."""
-    from ..turn import CaptureKind
+    from bench.procedures.turn import CaptureKind
     return CaptureKind(args.capture) if getattr(args, "capture", None) else None
 
 
@@ -395,7 +394,7 @@ def _station_exit_code(outcomes: list[FixtureOutcome], errors: list[BaseExceptio
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """The production station: every board of every fixture calibrated, recorded, reported."""
-    from ..report import station_report
+    from bench.reports.report import station_report
 
     _check_calibrate_args(args)
     fixtures, station = _fixtures(args)
@@ -429,12 +428,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _mode_arg(args: argparse.Namespace) -> Any:
     """--open-loop: the open-loop mode; otherwise None, the board's default (feedback where it has coils)."""
-    from ..procedures import MeasurementMode
+    from bench.procedures.measure import MeasurementMode
     return MeasurementMode.OPEN_LOOP if args.open_loop else None
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from ..station import banner, verify_board
+    from bench.station.station import banner, verify_board
 
     if not args.stage:
         raise UsageError("verify needs --stage STAGE (mock, manual or grbl:PORT)")
@@ -447,7 +446,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         finally:
             stage.close()
         serial = board.info.serial_number
-        from ..procedures import MeasurementMode, coil_tempcos_in_use, resolve_mode
+        from bench.procedures.measure import MeasurementMode, coil_tempcos_in_use, resolve_mode
         mode = resolve_mode(board.info, _mode_arg(args))
         tempcos = coil_tempcos_in_use(board) if mode is MeasurementMode.FEEDBACK else None
     failed = [r.name for r in rows if r.verdict.value == "FAIL"]
@@ -464,7 +463,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directory: Path) -> int:
     """Write the per-board report of every run whose report is missing in ``directory``; returns how many."""
-    from ..report import board_report, outcome_from_row
+    from bench.reports.report import board_report, outcome_from_row
     written = 0
     for row in runs:
         if not (directory / f"{row['board_serial'] or 'unknown'}-{row['run_uuid'][:8]}.html").exists():
@@ -476,7 +475,7 @@ def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directo
 def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: list[str]) -> list[str]:
     """``results``' human output: a header row, a line per run, the yield, each measurement's
     distribution under its own header, and what the output flags wrote."""
-    from ..report import cpk_text
+    from bench.reports.report import cpk_text
     lines = [f"{'run':>5s} {'serial':16s} {'verdict':8s} {'finished (UTC)':29s} failed limits"]
     lines += [f"{r['id']:5d} {r['board_serial']:16s} {r['verdict']:8s} {r['finished_utc']:29s} "
               f"{', '.join(r['failed_limits'])}" for r in runs]
@@ -515,8 +514,8 @@ def cmd_results(args: argparse.Namespace) -> int:
             wrote.append(f"wrote {args.csv}: {len(runs)} runs, one row each (--csv)")
         summary = summarise(runs)
         if args.report:
-            from ..report import station_report
-            from ..results import redact_url
+            from bench.reports.report import station_report
+            from bench.station.results import redact_url
             station_report(summary, runs, Path(args.report), source=redact_url(db_url))
             files["report"] = args.report
             wrote.append(f"wrote {args.report}: the station report of {len(runs)} runs (--report)")

@@ -7,13 +7,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..results import DEFAULT_DB_URL
-from .context import EXIT_OK, UsageError, add_open_loop_flag, open_port, open_stage
+from bench.cli.context import EXIT_OK, UsageError, add_open_loop_flag, open_port, open_stage
+from bench.station.results import DEFAULT_DB_URL
 
 
 def web_bind(args: argparse.Namespace) -> tuple[Any, str | None, bool]:
     """--bind and --token checked: (bind, token or None, generated?); the web extra checked too."""
-    from ..web.server import parse_bind, require_web, token_for
+    from bench.web.server import parse_bind, require_web, token_for
     require_web()
     try:
         bind = parse_bind(args.bind)
@@ -24,7 +24,7 @@ def web_bind(args: argparse.Namespace) -> tuple[Any, str | None, bool]:
 
 
 def web_listen(bind: Any) -> Any:
-    from ..web.server import listen
+    from bench.web.server import listen
     try:
         return listen(bind)
     except OSError as exc:
@@ -43,10 +43,10 @@ def announce(what: str, bind: Any, sock: Any, token: str | None, generated: bool
 
 
 def cmd_station_serve(args: argparse.Namespace) -> int:
-    from ..web.app import station_asgi
-    from ..web.server import serve_foreground
-    from ..web.station import StationApp
-    from .station_cmds import stage_options, station_setup
+    from bench.cli.station_cmds import stage_options, station_setup
+    from bench.web.app import station_asgi
+    from bench.web.server import serve_foreground
+    from bench.web.station import StationApp
 
     bind, token, generated = web_bind(args)
     if args.steps < 12 or args.steps > 3600:
@@ -82,7 +82,7 @@ def web_flags(p: argparse.ArgumentParser, default_bind: str = "127.0.0.1:8080") 
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    from .station_cmds import stage_flags
+    from bench.cli.station_cmds import stage_flags
     p = sub.add_parser("station", parents=[common], help="the production line's page in the browser")
     verbs = p.add_subparsers(dest="station_command", metavar="ACTION", required=True)
     s = verbs.add_parser("serve", parents=[common], help="serve the station page: every fixture live, verdicts, "
@@ -117,7 +117,7 @@ class LiveSession:
         return hook
 
     def run(self, capture_fn: Any) -> Any:
-        from ..web.live_capture import LiveStop
+        from bench.web.live_capture import LiveStop
         try:
             return capture_fn()
         except LiveStop as stop:
@@ -139,9 +139,9 @@ class LiveSession:
 
 def start_live_capture(args: argparse.Namespace, title: str, fit: Any, stop_when_passed: bool) -> LiveSession:
     """Serve the live page, print where, and wait for a browser to open it before the capture starts."""
-    from ..web.app import capture_asgi
-    from ..web.live_capture import LiveCapture
-    from ..web.server import ServerThread
+    from bench.web.app import capture_asgi
+    from bench.web.live_capture import LiveCapture
+    from bench.web.server import ServerThread
 
     bind, token, generated = web_bind(args)
     sock = web_listen(bind)

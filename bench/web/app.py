@@ -8,7 +8,7 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
-from .server import STATIC_DIR, json_safe, static_page, token_middleware
+from bench.web.server import STATIC_DIR, json_safe, static_page, token_middleware
 
 
 def _common_routes() -> list[Any]:
@@ -32,7 +32,7 @@ def station_asgi(station: Any, token: str | None, reports_dir: Path) -> Any:
     from starlette.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse
     from starlette.routing import Route
 
-    from .station import Refused, new_client_id
+    from bench.web.station import Refused, new_client_id
 
     async def page(request: Request) -> HTMLResponse:
         return HTMLResponse(static_page("station.html", STATION=station.station_id))

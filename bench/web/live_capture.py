@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from ..capture import Capture
-from ..fit import SPHERE_BANDS, SPHERE_SECTORS, FitRefused, FitResult, fit_sphere, sphere_cells
-from .server import ChangeFeed
+from bench.algorithms.fit import SPHERE_BANDS, SPHERE_SECTORS, FitRefused, FitResult, fit_sphere, sphere_cells
+from bench.procedures.capture import Capture
+from bench.web.server import ChangeFeed
 
 CIRCLE_SECTORS = 24  # the 2-D coverage cells: 15 deg sectors of the turn, as `capture` reports them
 

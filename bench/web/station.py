@@ -1,6 +1,6 @@
 """The station page: every fixture's run live, its verdict in large letters, and the station's history.
 
-The runs are :class:`bench.station.StationRun`, one thread per fixture, recorded in the results
+The runs are :class:`bench.station.station.StationRun`, one thread per fixture, recorded in the results
 database and reported exactly as ``calibrate`` does; the page only starts, watches and stops them.
 Several browsers may watch; a fixture is controlled by one of them at a time (the one that took
 it, until it lets go or closes its page).
@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from ..limits import Limits
-from ..outcome import AbortSwitch, RunAborted
-from ..results import ResultsStore, summarise
-from .server import ChangeFeed
+from bench.station.limits import Limits
+from bench.station.outcome import AbortSwitch, RunAborted
+from bench.station.results import ResultsStore, summarise
+from bench.web.server import ChangeFeed
 
-# what an operator reads for each measurement the station judges (bench/limits.py MEASUREMENTS)
+# what an operator reads for each measurement the station judges (bench/station/limits.py MEASUREMENTS)
 LABELS = {
     "temperature_c": "board temperature",
     "flip_effect_x_a_per_m": "x flip effect", "flip_effect_y_a_per_m": "y flip effect",
@@ -94,7 +94,7 @@ class FixtureState:
     message: str = ""  # why a start was refused
 
     def public(self) -> dict[str, Any]:
-        from ..station import STEPS
+        from bench.station.station import STEPS
         out = {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
         out["steps"] = list(STEPS)
         out["port"] = _display_port(self.port)
@@ -297,8 +297,8 @@ class StationApp:
         return self._open_stage(fx.stage, board)
 
     def _calibrate(self, fx: FixtureState, board: Any, stage: Any, abort: AbortSwitch) -> None:
-        from ..report import board_report
-        from ..station import STEPS, BoardOutcome, StationRun, StationSettings
+        from bench.reports.report import board_report
+        from bench.station.station import STEPS, BoardOutcome, StationRun, StationSettings
 
         settings = StationSettings(fixture=fx.name, mounting_deg=fx.mounting_deg,
                                    **{**self.settings_kw, "operator": fx.operator or self.settings_kw.get("operator",

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from bench.budget import (
+from bench.algorithms.budget import (
     budget,
     interference_error_deg,
     nonorthogonality_error_deg,
@@ -14,7 +14,7 @@ from bench.budget import (
     quantisation_error_deg,
     sensitivity_error_deg,
 )
-from bench.truenorth import decimal_year, declination_from_true_north_reading, true_heading_deg, wmm_field
+from bench.algorithms.truenorth import decimal_year, declination_from_true_north_reading, true_heading_deg, wmm_field
 
 
 def test_table2_linear_factors() -> None:

@@ -1,4 +1,4 @@
-"""The chamber run (bench.chamber): each compensation coil's own tempco from a board held still while a
+"""The chamber run (bench.station.chamber): each compensation coil's own tempco from a board held still while a
 climatic chamber steps from -40 to +85 degC, against the simulator's true coil tempcos; chamber specs."""
 
 from __future__ import annotations
@@ -8,7 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bench.chamber import (
+from bench.procedures.measure import coil_tempco_fits
+from bench.station.chamber import (
     Chamber,
     ChamberError,
     ChamberRunRefused,
@@ -18,8 +19,7 @@ from bench.chamber import (
     chamber_run,
     open_chamber,
 )
-from bench.procedures import coil_tempco_fits
-from bench.stages import open_stage
+from bench.station.stages import open_stage
 from drivers import ManualClock, open_board
 from firmware_protocol.messages import Axis
 from tests.bench.cli.test_cli import mock_process

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from bench.characterise import characterise
 from bench.cli import main
+from bench.procedures.characterise import characterise
 from mocks.stage import SimulatedStage
 from tests import oracle
 from tests.conftest import open_sim
@@ -71,7 +71,7 @@ def test_characterisation_recovers_the_true_parameters(url: str, capsys) -> None
 
 def test_characterise_open_loop_leaves_the_closed_loop_figures_out() -> None:
     board, _ = open_sim("mock://?profile=typical&seed=3&temperature_ramp_c_per_s=1")
-    from bench.procedures import MeasurementMode
+    from bench.procedures.measure import MeasurementMode
     result = characterise(board, mode=MeasurementMode.OPEN_LOOP).figures
     assert result["mode"] == "open_loop" and "closed_loop_scale_tempco_x_pct_per_k" not in result
     assert result["sensitivity_tempco_x_pct_per_k"] is not None
@@ -79,7 +79,7 @@ def test_characterise_open_loop_leaves_the_closed_loop_figures_out() -> None:
 
 def _steps(board, stage, *names: str) -> dict:
     """Some of characterise()'s steps, in its order: a test of one figure need not wait for all."""
-    import bench.characterise as c
+    import bench.procedures.characterise as c
     out = c.Characterisation()
     for name in names:
         step = getattr(c, name)
@@ -124,7 +124,7 @@ def test_noise_density_is_the_white_floor_the_physics_gives(url: str, capsys) ->
 def test_welch_density_of_known_white_noise_through_gaps_and_drift() -> None:
     """Gaussian noise of known sigma at 2000/s with a steep drift, cut by dropped samples: the
     density is sigma * sqrt(2 / rate) (one-sided), the gaps and the drift do not count."""
-    from bench.characterise import contiguous_runs, welch_psd, white_density
+    from bench.procedures.characterise import contiguous_runs, welch_psd, white_density
     rng = np.random.default_rng(7)
     rate, sigma = 2000.0, 0.3
     counter = np.arange(20000)
@@ -246,8 +246,8 @@ def test_the_report_holds_every_figure_and_plot(tmp_path, capsys) -> None:
 
 
 def test_a_steady_temperature_is_stated_not_plotted(tmp_path) -> None:
-    from bench.characterise import Characterisation, offsets, traceability
-    from bench.characterise_report import write_characterisation
+    from bench.procedures.characterise import Characterisation, offsets, traceability
+    from bench.reports.characterise_report import write_characterisation
     board, _ = open_sim("mock://?profile=typical")
     out = Characterisation(trace=traceability(board))
     for _ in range(3):

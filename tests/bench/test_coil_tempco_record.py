@@ -13,9 +13,9 @@ import json
 import numpy as np
 import pytest
 
-from bench.calibration import accel_from_pitch_roll, record_from_fit
-from bench.fit import accel_tilt_from_level, align_heading_3d, align_to_gravity, fit_ellipsoid
-from bench.procedures import MeasurementMode, measure_field
+from bench.algorithms.fit import accel_tilt_from_level, align_heading_3d, align_to_gravity, fit_ellipsoid
+from bench.procedures.measure import MeasurementMode, measure_field
+from bench.records.calibration import accel_from_pitch_roll, record_from_fit
 from benchmarks.temperature import floor_tilted
 from tests.conftest import open_sim
 from tests.conftest import rms as _rms

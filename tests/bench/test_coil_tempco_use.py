@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from bench.cli import main
-from bench.procedures import CoilTempcoSource, coil_tempcos_for, use_coil_tempcos
+from bench.procedures.measure import CoilTempcoSource, coil_tempcos_for, use_coil_tempcos
 from firmware_protocol.calibration import CalibrationRecord
 from firmware_protocol.messages import Axis
 from mocks import simulation_for_url
@@ -198,7 +198,7 @@ def test_a_stream_converts_with_the_records_coil_tempcos_and_apply_refuses_anoth
     """At -40 degC a feedback stream of a still board, converted with its record's tempcos (stated in the
     file), reads the true field; `apply` with that record takes it, and refuses a stream converted with
     the note's figure (one line naming both), which is off by the coils' 65 K x 0.001..0.002 %/K."""
-    from bench.capture import read_csv
+    from bench.procedures.capture import read_csv
     base, true = _calibrated(tmp_path, capsys, 7)
     url = f"{base}&temperature_c=-40&heading_deg=45"
     data, csv = _stream(capsys, tmp_path, url, "own.csv")
@@ -267,7 +267,7 @@ def test_the_station_keeps_the_boards_coil_tempcos_and_verifies_with_them(tmp_pa
     assert run_record["verdict"] == "PASS", run_record
     held = run_record["calibration"]
     assert held["calibration_temperature_c"] == 50.0
-    from bench.results import ResultsStore
+    from bench.station.results import ResultsStore
     store = ResultsStore(f"sqlite:///{tmp_path / 'results.db'}", must_exist=True)
     row = next(r for r in store.runs() if r["run_uuid"] == run_record["run_uuid"])
     capture = store.capture_csv(row["id"])
@@ -351,8 +351,8 @@ def test_a_3d_record_sets_the_z_coils_tempco_too() -> None:
     """A tilted board's z coil matters most (its field is twice the horizontal one at 67 deg dip): a 3-D
     record holding all three true tempcos (`worst` seed 28: each coil 0.001 %/K off the note's) gives
     the loop's field at -40 degC on x, y and z within the noise of the truth; the note's does not."""
-    from bench.chamber import SimulationChamber
-    from bench.procedures import feedback_tracker, temperature_moved
+    from bench.procedures.measure import feedback_tracker, temperature_moved
+    from bench.station.chamber import SimulationChamber
     board, sim = open_sim("mock://?profile=worst&seed=28&axes=xyz&accelerometer=1&heading_deg=45")
     true = sim.params.coil_tempco_pct_per_k
     assert all(abs(c - NOTE_PCT_PER_K) > 9e-4 for c in true)  # the premise
@@ -375,12 +375,12 @@ def test_a_3d_record_sets_the_z_coils_tempco_too() -> None:
 
 
 def test_a_continuous_capture_states_its_coil_tempcos_and_measures_its_loop_gain_with_them() -> None:
-    """A turn recorded while the table turns (bench/turn.py), at -40 degC: its fields are the bridge signal
+    """A turn recorded while the table turns (bench/procedures/turn.py), at -40 degC: its fields are the bridge signal
     over a loop gain measured with a coil step, so they are in the scale of the coil factor the host
     assumed, H k_assumed(T) / k_true(T). The same turn with the record's (true) tempcos and with the note's
     differs per axis by k_true(T) / k_0.01(T), 0.1 % here; the file states which it used."""
-    from bench.procedures import MeasurementMode
-    from bench.turn import capture_continuous
+    from bench.procedures.measure import MeasurementMode
+    from bench.procedures.turn import capture_continuous
     from tests.drivers.test_grbl import make_rig
     rig = make_rig(url=f"mock://?profile=typical&seed=14&{COILS}&temperature_c=-40")
     true = rig.sim.params.coil_tempco_pct_per_k[:2]

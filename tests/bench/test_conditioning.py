@@ -5,16 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.conditioning import (
+from bench.algorithms.conditioning import (
     correct_nonorthogonality,
     correct_sensitivity,
     fit_rotation,
     flip_signal,
     sensitivity_ratio_from_rotation,
 )
-from bench.direction import heading_deg
-from bench.feedback import PIController
-from bench.procedures import FeedbackSaturated, OffsetRefresher, measure_feedback, read_field
+from bench.algorithms.direction import heading_deg
+from bench.algorithms.feedback import PIController
+from bench.procedures.measure import FeedbackSaturated, OffsetRefresher, measure_feedback, read_field
 from firmware_protocol.messages import Axis
 from tests import oracle
 from tests.conftest import open_sim

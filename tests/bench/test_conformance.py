@@ -8,7 +8,7 @@ import json
 import pytest
 
 from bench.cli import main
-from bench.conformance import load_transcripts, resolve, run_conformance
+from bench.integrations.conformance import load_transcripts, resolve, run_conformance
 from firmware_protocol import messages as m
 from tests.conftest import open_sim
 

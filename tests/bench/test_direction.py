@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from bench.direction import Segment, cordic_atan2_q16, cordic_heading_deg, heading_deg, segment, segment_of_heading
+from bench.algorithms.direction import (
+    Segment,
+    cordic_atan2_q16,
+    cordic_heading_deg,
+    heading_deg,
+    segment,
+    segment_of_heading,
+)
 
 
 def note_eq11(vx: float, vy: float) -> float:

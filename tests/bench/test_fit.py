@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.direction import heading_deg
-from bench.fit import (
+from bench.algorithms.direction import heading_deg
+from bench.algorithms.fit import (
     FitLimits,
     FitRefused,
     Model,
@@ -23,7 +23,7 @@ from bench.fit import (
     fit_sphere,
     magnitude_spread,
 )
-from bench.procedures import read_field
+from bench.procedures.measure import read_field
 from mocks.physics import small_rotation
 from tests.conftest import open_sim
 

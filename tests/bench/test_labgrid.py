@@ -256,7 +256,7 @@ def test_a_place_locked_by_one_client_runs_its_board_and_refuses_the_other(lab: 
     local = lab.work / "local.yaml"
     local.write_text("targets:\n  main:\n    resources:\n      RawSerialPort:\n"
                      f"        port: {lab.board_pty}\n    drivers:\n      CompassBoardDriver: {{}}\n"
-                     "imports:\n  - bench.labgrid_driver\n")
+                     "imports:\n  - bench.integrations.labgrid_driver\n")
     info = _json(lab.run("bob", "compass-bench", "--lg-env", str(local), "info", "--json"))
     assert info["serial_number"] == SERIAL and info["port"] == lab.board_pty
 
@@ -264,7 +264,7 @@ def test_a_place_locked_by_one_client_runs_its_board_and_refuses_the_other(lab: 
 _TURN_SCRIPT = """
 import json, sys
 from labgrid import Environment
-from bench.labgrid_driver import CompassBoardDriver, CompassTurntableDriver
+from bench.integrations.labgrid_driver import CompassBoardDriver, CompassTurntableDriver
 from drivers.grbl import GrblStage
 target = Environment(config_file=sys.argv[1]).get_target("main")
 board, stage = target.get_driver(CompassBoardDriver).url, target.get_driver(CompassTurntableDriver).stage_spec

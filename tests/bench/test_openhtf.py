@@ -22,8 +22,8 @@ from typing import Any
 import pytest
 
 from bench.cli import main
-from bench.limits import load_limits
-from bench.results import ResultsStore
+from bench.station.limits import load_limits
+from bench.station.results import ResultsStore
 
 if os.environ.get("CI") == "true":  # CI installs the dev extra, which has OpenHTF: missing is a failure there
     import openhtf  # noqa: F401
@@ -270,7 +270,7 @@ def test_a_bad_limits_file_is_one_line_and_exit_2(tmp_path, capsys) -> None:
 
 
 def test_validators_are_openhtfs_range_with_the_limits_marginal_bands(tmp_path) -> None:
-    from bench.openhtf_plug import measurement
+    from bench.integrations.openhtf_plug import measurement
     shipped = load_limits()  # bench/limits/default.toml: offset -1.5..1.5 mV/V, band 0.15; hard iron <= 60 %, band 5
     assert [str(v) for v in measurement("offset_x_mv_per_v", shipped).validators] == \
         ["-1.5 <= Marginal:-1.35 <= x <= Marginal:1.35 <= 1.5"]
@@ -284,10 +284,10 @@ def test_validators_are_openhtfs_range_with_the_limits_marginal_bands(tmp_path) 
 
 
 def test_the_base_install_works_without_openhtf() -> None:
-    """OpenHTF is an extra: the tool imports it only in bench/openhtf_plug.py, which says what to install."""
+    """OpenHTF is an extra: only bench/integrations/openhtf_plug.py imports it, and it says what to install."""
     code = ("import sys; sys.modules['openhtf'] = None\n"  # as if it were not installed
-            "import bench.cli, bench.station, bench.limits\n"
-            "try:\n    import bench.openhtf_plug\nexcept ImportError as exc:\n    print(exc)\n")
+            "import bench.cli, bench.station.station, bench.station.limits\n"
+            "try:\n    import bench.integrations.openhtf_plug\nexcept ImportError as exc:\n    print(exc)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     assert "pip install 'kmz-compass-bench[openhtf]'" in done.stdout

@@ -7,8 +7,17 @@ import json
 import pytest
 
 from bench.cli import EXIT_USAGE, main
-from bench.outcome import EXIT_ABORTED, EXIT_ERROR, EXIT_FAIL, EXIT_PASS, AbortSwitch, Verdict, worst, worst_exit_code
-from bench.results import ResultsStore, summarise
+from bench.station.outcome import (
+    EXIT_ABORTED,
+    EXIT_ERROR,
+    EXIT_FAIL,
+    EXIT_PASS,
+    AbortSwitch,
+    Verdict,
+    worst,
+    worst_exit_code,
+)
+from bench.station.results import ResultsStore, summarise
 
 
 def test_exit_codes_are_the_worst_verdict() -> None:
@@ -44,7 +53,7 @@ def test_too_few_steps_is_bad_input_not_a_failed_board(tmp_path, capsys) -> None
 
 def test_an_abort_is_recorded_with_its_step_and_the_verdict_printed(tmp_path, capsys, monkeypatch) -> None:
     """An abort requested mid-capture (as the first Ctrl-C does) ends the run at the next progress event."""
-    from bench import station
+    from bench.station import station
     calls = {"n": 0}
     real = station.capture_turntable
 
@@ -74,7 +83,7 @@ def test_an_abort_is_recorded_with_its_step_and_the_verdict_printed(tmp_path, ca
 def test_schema_3_adds_the_outcome_columns(tmp_path) -> None:
     import sqlite3
 
-    from bench.results import MIGRATIONS
+    from bench.station.results import MIGRATIONS
     path = tmp_path / "v2.sqlite"
     conn = sqlite3.connect(path)
     conn.execute("CREATE TABLE schema_version (version INTEGER NOT NULL)")

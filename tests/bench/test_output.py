@@ -1,4 +1,4 @@
-"""The one output writer (bench/output.py): regular files only, atomic, umask, symlinks followed."""
+"""The one output writer (bench/common/output.py): regular files only, atomic, umask, symlinks followed."""
 
 from __future__ import annotations
 
@@ -8,7 +8,15 @@ import stat
 
 import pytest
 
-from bench.output import EXIT_BAD_PATH, EXIT_IO, OutputError, PartialFile, check_output, check_output_dir, write_atomic
+from bench.common.output import (
+    EXIT_BAD_PATH,
+    EXIT_IO,
+    OutputError,
+    PartialFile,
+    check_output,
+    check_output_dir,
+    write_atomic,
+)
 
 
 def _mode(path) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from bench.power import (
+from bench.station.power import (
     ControlPowerSwitch,
     PowerError,
     PowerSpecError,

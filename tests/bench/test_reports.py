@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from bench.cli import main
-from bench.outcome import CalibrationState, Judgement, Verdict
-from bench.report import board_report, heading_error_figure, station_report
-from bench.results import MeasurementRow, ResultsStore, RunRecord, summarise
-from bench.station import BoardOutcome
+from bench.reports.report import board_report, heading_error_figure, station_report
+from bench.station.outcome import CalibrationState, Judgement, Verdict
+from bench.station.results import MeasurementRow, ResultsStore, RunRecord, summarise
+from bench.station.station import BoardOutcome
 
 # (value, verdict) of offset_x_mv_per_v on limits -1.5..1.5 with a 0.15 marginal band
 OFFSETS = [(0.10, Judgement.PASS), (1.40, Judgement.MARGINAL), (-0.30, Judgement.PASS), (1.80, Judgement.FAIL),
@@ -102,7 +102,7 @@ def test_a_written_calibration_is_shown_as_written(tmp_path) -> None:
 
 
 def test_heading_error_plot_has_the_limit_and_45_degree_ticks() -> None:
-    from bench.plots import _pyplot
+    from bench.reports.plots import _pyplot
     plt = _pyplot()
     run = _run(1, 0.1, Judgement.PASS)
     outcome = BoardOutcome(run, verify=[(22.5 + 45 * k, 0.02 * (-1) ** k) for k in range(8)])
@@ -132,7 +132,7 @@ def test_results_prints_a_header_and_what_it_wrote(runs, tmp_path, capsys) -> No
 def test_a_tumble_is_drawn_in_three_projections_with_the_soft_iron_matrix() -> None:
     """Readings on a sphere of 48 A/m through a known soft iron W and hard iron: the figure has the
     x-y, x-z and y-z projections raw and corrected, and prints M = W^-1 and W itself."""
-    from bench.plots import _pyplot, lissajous_figure
+    from bench.reports.plots import _pyplot, lissajous_figure
     plt = _pyplot()
     rng = np.random.default_rng(1)
     v = rng.normal(size=(300, 3))

@@ -1,7 +1,7 @@
 """The perturbation matrix (issue 14): every real capture in the repository and simulated level turns.
 
 Truth here is independent of the code under test: the clean capture's own fit is the
-reference for its perturbed copies (the perturbations are known, see bench/perturb.py), and
+reference for its perturbed copies (the perturbations are known, see bench/algorithms/perturb.py), and
 the simulated turns come from the simulator. Seeds are fixed.
 """
 
@@ -10,9 +10,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.fit import Cause, FitRefused, fit_ellipse, fit_ellipsoid, fit_reference_angle
-from bench.perturb import CASES_2D, CASES_3D, HARD_IRON_BOUND, WRONG_AXIS_CASE, Reference, judge_case, outliers
-from bench.procedures import read_field
+from bench.algorithms.fit import Cause, FitRefused, fit_ellipse, fit_ellipsoid, fit_reference_angle
+from bench.algorithms.perturb import (
+    CASES_2D,
+    CASES_3D,
+    HARD_IRON_BOUND,
+    WRONG_AXIS_CASE,
+    Reference,
+    judge_case,
+    outliers,
+)
+from bench.procedures.measure import read_field
 from tests.bench.test_fit import DATASETS
 from tests.conftest import open_sim
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from bench.cli import main
-from bench.results import redact_url
+from bench.station.results import redact_url
 
 SECRET = "s3cr3t-Pa55"
 

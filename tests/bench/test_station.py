@@ -14,10 +14,10 @@ import pytest
 
 from bench.cli import EXIT_USAGE, main
 from bench.cli.station_cmds import EXIT_BOARD_FAILED
-from bench.limits import Judgement, LimitsError, load_limits
-from bench.outcome import EXIT_ERROR
-from bench.results import ResultsError, ResultsStore, cpk, parse_db_url
-from bench.stages import ManualStage, StageError
+from bench.station.limits import Judgement, LimitsError, load_limits
+from bench.station.outcome import EXIT_ERROR
+from bench.station.results import ResultsError, ResultsStore, cpk, parse_db_url
+from bench.station.stages import ManualStage, StageError
 from tests.bench.cli.test_cli import _control, mock_process
 
 
@@ -223,7 +223,7 @@ def test_station_bad_input_one_line(tmp_path, capsys) -> None:
 def test_schema_migrates_from_version_1(tmp_path) -> None:
     import sqlite3
 
-    from bench.results import MIGRATIONS, SCHEMA_VERSION
+    from bench.station.results import MIGRATIONS, SCHEMA_VERSION
     path = tmp_path / "old.sqlite"
     conn = sqlite3.connect(path)
     conn.execute("CREATE TABLE schema_version (version INTEGER NOT NULL)")
@@ -237,7 +237,7 @@ def test_schema_migrates_from_version_1(tmp_path) -> None:
 
 
 def _kill_run(db: str, out_dir: Path, boards: int, at_event: int) -> None:
-    """SIGKILL at a progress event (bench/progress.py's kill hook), not after a wall-clock delay: the
+    """SIGKILL at a progress event (bench/common/progress.py's kill hook), not after a wall-clock delay: the
     moment is the same on a loaded machine."""
     import os
     env = {**os.environ, "COMPASS_KILL_AT_EVENT": str(at_event), "COMPASS_KILL_SIGNAL": "KILL"}

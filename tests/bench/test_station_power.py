@@ -9,10 +9,10 @@ import json
 import pytest
 
 from bench.cli import main
-from bench.limits import load_limits
-from bench.outcome import CalibrationState, Verdict
-from bench.power import SimulationPowerSwitch
-from bench.station import StationSettings, calibrate_board
+from bench.station.limits import load_limits
+from bench.station.outcome import CalibrationState, Verdict
+from bench.station.power import SimulationPowerSwitch
+from bench.station.station import StationSettings, calibrate_board
 from drivers import ManualClock
 from firmware_protocol import storage
 from firmware_protocol.calibration import CalibrationRecord

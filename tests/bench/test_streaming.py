@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bench.cli import main
-from bench.streaming import record_stream
+from bench.procedures.streaming import record_stream
 from firmware_protocol import messages as m
 from firmware_protocol.batch import decode_stream_buffer
 from firmware_protocol.framing import Frame, FrameDecoder

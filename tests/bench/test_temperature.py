@@ -14,11 +14,10 @@ import math
 import numpy as np
 import pytest
 
-from bench.calibration import ModeMismatch, calibrated_heading_deg, check_mode, record_from_fit
-from bench.capture import capture_turntable
-from bench.direction import heading_deg
-from bench.fit import fit_reference_angle
-from bench.procedures import (
+from bench.algorithms.direction import heading_deg
+from bench.algorithms.fit import fit_reference_angle
+from bench.procedures.capture import capture_turntable
+from bench.procedures.measure import (
     TEMPERATURE_EVERY_S,
     UPSET_MIN_A_PER_M,
     MeasurementMode,
@@ -28,6 +27,7 @@ from bench.procedures import (
     read_field,
     read_heading,
 )
+from bench.records.calibration import ModeMismatch, calibrated_heading_deg, check_mode, record_from_fit
 from firmware_protocol.calibration import CalibrationRecord
 from firmware_protocol.messages import Axis
 from mocks import simulation_for_url

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.procedures import read_heading
-from bench.tilt import horizontal_components, pitch_roll_deg, tilt_error_eq14_deg, tilt_error_worst_deg
+from bench.algorithms.tilt import horizontal_components, pitch_roll_deg, tilt_error_eq14_deg, tilt_error_worst_deg
+from bench.procedures.measure import read_heading
 from tests import oracle
 from tests.conftest import open_sim
 

@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from bench.calibration import calibrated_heading_deg
-from bench.outcome import Verdict
-from bench.procedures import MeasurementMode, measure_field
-from bench.turn import CaptureKind, TravelError, default_capture_kind, plan_turn, verify_order
+from bench.procedures.measure import MeasurementMode, measure_field
+from bench.procedures.turn import CaptureKind, TravelError, default_capture_kind, plan_turn, verify_order
+from bench.records.calibration import calibrated_heading_deg
+from bench.station.outcome import Verdict
 from firmware_protocol.calibration import CalibrationRecord
 from tests.drivers.test_grbl import _calibrate, cli_rig, make_rig  # noqa: F401 (cli_rig: a fixture)
 
@@ -202,7 +202,7 @@ def test_the_path_round_the_table() -> None:
 
 
 def test_a_stage_that_cannot_report_its_position_captures_in_steps() -> None:
-    from bench.stages import ManualStage
+    from bench.station.stages import ManualStage
     from mocks.stage import SimulatedStage
     assert default_capture_kind(ManualStage()) is CaptureKind.STEPS
     rig = make_rig()
@@ -233,7 +233,7 @@ def test_cli_soft_limits_refused_in_one_line_and_continuous_by_default(cli_rig, 
 
 
 def _capture_text(tmp_path, run_id: int) -> str:
-    from bench.results import ResultsStore
+    from bench.station.results import ResultsStore
     store = ResultsStore(f"sqlite:///{tmp_path / 'r.sqlite'}")
     try:
         return store.capture_csv(run_id)

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from bench.cli import main
-from bench.procedures import read_field
+from bench.procedures.measure import read_field
 from tests.conftest import open_sim
 
 CLEAN = "mock://?profile=typical&seed=2&heading_deg=5"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.conditioning import flip_signal
+from bench.algorithms.conditioning import flip_signal
 from firmware_protocol import PROTOCOL_VERSIONS
 from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
 
@@ -119,7 +119,7 @@ def test_flipped_field_matches_the_truth(compass_board, compass_simulation) -> N
 
 @pytest.mark.needs_stage
 def test_heading_follows_the_stage(compass_board, compass_stage) -> None:
-    from bench.procedures import read_heading
+    from bench.procedures.measure import read_heading
     headings = []
     for angle in (0.0, 90.0, 180.0, 270.0):
         compass_stage.move_to(angle)
@@ -137,11 +137,14 @@ def test_temperature_only_where_fitted(compass_board) -> None:
             compass_board.read_temperature_c()
 
 
-@pytest.mark.parametrize("check", [t["name"] for t in __import__("bench.conformance", fromlist=["x"]).load_transcripts()
+_load_transcripts = __import__("bench.integrations.conformance", fromlist=["x"]).load_transcripts
+
+
+@pytest.mark.parametrize("check", [t["name"] for t in _load_transcripts()
                                    if not t["destructive"]])
 def test_conformance_read_only(compass_board, check: str) -> None:
     """PROTOCOL.md's transcripts that leave the board as it was (compass-bench conformance, without --destructive)."""
-    from bench.conformance import load_transcripts, run_conformance
+    from bench.integrations.conformance import load_transcripts, run_conformance
     transcript = [t for t in load_transcripts() if t["name"] == check]
     (result,) = run_conformance(compass_board, transcripts=transcript)
     if result.result == "SKIPPED":
@@ -150,11 +153,11 @@ def test_conformance_read_only(compass_board, check: str) -> None:
 
 
 @pytest.mark.destructive
-@pytest.mark.parametrize("check", [t["name"] for t in __import__("bench.conformance", fromlist=["x"]).load_transcripts()
+@pytest.mark.parametrize("check", [t["name"] for t in _load_transcripts()
                                    if t["destructive"]])
 def test_conformance_destructive(compass_board, check: str) -> None:
     """The transcripts that write the calibration storage or RESET the board; its calibration is put back."""
-    from bench.conformance import load_transcripts, run_conformance
+    from bench.integrations.conformance import load_transcripts, run_conformance
     transcript = [t for t in load_transcripts() if t["name"] == check]
     (result,) = run_conformance(compass_board, destructive=True, transcripts=transcript)
     if result.result == "SKIPPED":

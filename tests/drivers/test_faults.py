@@ -6,10 +6,10 @@ import json
 
 import pytest
 
-from bench.capture import capture_free
+from bench.algorithms.fit import fit_ellipse
 from bench.cli import EXIT_TIMEOUT, main
-from bench.fit import fit_ellipse
-from bench.procedures import MeasurementMode, read_field
+from bench.procedures.capture import capture_free
+from bench.procedures.measure import MeasurementMode, read_field
 from drivers import CompassTimeoutError
 from firmware_protocol.messages import Axis
 from tests.conftest import open_sim
@@ -82,7 +82,7 @@ def test_an_unprompted_flip_in_feedback_is_flagged_or_harmless(upset_at: int) ->
     """Nulled, the sensor sits at its zero point, where its magnetisation does not matter; caught
     mid-settling, the collapsed residual makes the flip offset jump, and the reading is flagged."""
     board, sim = open_sim(f"mock://?profile=typical&seed=2&upset_flip_after={upset_at}")
-    from bench.capture import tumble_attitudes
+    from bench.procedures.capture import tumble_attitudes
     from mocks.stage import SimulatedStage
     capture = capture_free(board, 40, stage=SimulatedStage(sim), mode=MeasurementMode.FEEDBACK)
     m = capture.field_array()
@@ -106,7 +106,7 @@ def test_station_resumes_a_fixture_when_its_port_returns(tmp_path, capsys, port:
                          str(tmp_path), "--json")
     assert code == 0, err
     assert ("device disconnected" in err or "no acknowledge" in err) and "is back: resuming" in err
-    from bench.results import ResultsStore
+    from bench.station.results import ResultsStore
     runs = ResultsStore(db).runs()
     # every run that started is recorded: the one the unplug ended (ERROR, its step named), then the whole one
     assert [r["verdict"] for r in runs[:-1]] == ["ERROR"] * (len(runs) - 1) and len(runs) >= 2

@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 import pytest
 import serial
 
-from bench.limits import load_limits
-from bench.outcome import CalibrationState, Verdict
-from bench.results import ResultsStore, summarise
-from bench.station import StationSettings, calibrate_board
-from bench.turn import CaptureKind
+from bench.procedures.turn import CaptureKind
+from bench.station.limits import load_limits
+from bench.station.outcome import CalibrationState, Verdict
+from bench.station.results import ResultsStore, summarise
+from bench.station.station import StationSettings, calibrate_board
 from drivers import CompassBoard, ManualClock
 from drivers.grbl import (
     GrblAlarm,
@@ -488,8 +488,8 @@ def test_a_constant_offset_without_a_banner_is_caught_by_the_mounting_check() ->
     rig2.clock.sleep(3)
     assert rig2.run(mounting_deg=90.0).run.verdict in (Verdict.PASS, Verdict.MARGINAL)
     # and its calibration gives the board's true heading, not the table's angle
-    from bench.calibration import calibrated_heading_deg
-    from bench.procedures import read_field
+    from bench.procedures.measure import read_field
+    from bench.records.calibration import calibrated_heading_deg
     from firmware_protocol.calibration import CalibrationRecord
     stored = rig2.board.cal_read()
     assert stored is not None

@@ -11,8 +11,8 @@ import math
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bench.capture import CaptureFileError, parse_csv
-from bench.limits import LimitsError, load_limits
+from bench.procedures.capture import CaptureFileError, parse_csv
+from bench.station.limits import LimitsError, load_limits
 from firmware_protocol import messages as m
 from firmware_protocol import registers as r
 from firmware_protocol.batch import decode_stream_buffer

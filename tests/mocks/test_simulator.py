@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.conditioning import flip_signal
+from bench.algorithms.conditioning import flip_signal
 from drivers import DeviceError
 from firmware_protocol import messages as m
 from firmware_protocol.framing import HeaderFlag

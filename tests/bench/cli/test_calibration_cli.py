@@ -236,7 +236,7 @@ def test_budget_and_declination_json(capsys) -> None:
 # --- record format 3: each compensation coil's own field-factor tempco ---------------------------------
 
 def _circle_fit():
-    from bench.fit import fit_ellipse
+    from bench.algorithms.fit import fit_ellipse
     psi = np.radians(np.arange(0.0, 360.0, 10.0))
     return fit_ellipse(np.column_stack([6.0 + 18.8 * np.cos(psi), -3.5 - 18.8 * np.sin(psi)]))
 
@@ -244,7 +244,7 @@ def _circle_fit():
 def test_record_from_fit_holds_the_measured_coil_tempcos_in_format_3() -> None:
     import struct
 
-    from bench.calibration import record_from_fit
+    from bench.records.calibration import record_from_fit
     fit = _circle_fit()
     record = record_from_fit(fit, measurement_mode="feedback", coil_tempco_pct_per_k={"x": 0.0102, "y": 0.0098},
                              now=0.0)
@@ -334,7 +334,7 @@ def test_cal_show_names_the_coil_tempcos_for_people(tmp_path, capsys) -> None:
     code, out, err = run(capsys, "cal", "show", "--port", port)
     assert out.strip().splitlines()[-1] == ("coil tempcos (measured, record format 3): x +0.01040 %/K; "
                                             "y not measured: the note's 0.01 %/K")
-    from bench.calibration import coil_tempco_text
+    from bench.records.calibration import coil_tempco_text
     assert coil_tempco_text(RECORD) == ""  # open loop: the coils play no part, nothing to say
 
 
@@ -345,7 +345,7 @@ def test_the_host_heading_of_each_stored_record_in_the_vectors_is_the_vectors_he
     from pathlib import Path
 
     import firmware_protocol
-    from bench.calibration import calibrated_heading_deg
+    from bench.records.calibration import calibrated_heading_deg
     cases = json.loads((Path(firmware_protocol.__file__).with_name("vectors") / "heading.json").read_text())
     assert len(cases) >= 4
     for case in cases:

@@ -6,8 +6,8 @@ from __future__ import annotations
 import random
 from pathlib import Path
 
-from bench.outcome import EXIT_ABORTED
-from bench.results import ResultsStore
+from bench.station.outcome import EXIT_ABORTED
+from bench.station.results import ResultsStore
 from firmware_protocol.calibration import CalibrationRecord
 from tests.killharness import count_events, run_killed
 

@@ -1,6 +1,6 @@
 """SIGKILL at random progress events (issue 18): every output is absent, the old file, or whole.
 
-The kill harness is bench/progress.py's: COMPASS_PROGRESS_TRACE=1 lists a command's progress
+The kill harness is bench/common/progress.py's: COMPASS_PROGRESS_TRACE=1 lists a command's progress
 events (the output writer counts one just before each rename), COMPASS_KILL_AT_EVENT=N with
 COMPASS_KILL_SIGNAL=KILL kills the process at its N-th. Each command is run once to count its
 events, then killed 5 times at events drawn at random (a fixed seed, printed on failure), half of

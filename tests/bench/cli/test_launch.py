@@ -5,7 +5,7 @@ from __future__ import annotations
 import builtins
 import sys
 
-from bench import launch
+from bench.cli import launch
 
 
 def test_an_interrupt_while_loading_is_one_line_and_exit_130(monkeypatch, capsys) -> None:
@@ -33,4 +33,4 @@ def test_the_installed_script_is_the_launcher() -> None:
     from importlib.metadata import entry_points
 
     (script,) = [e for e in entry_points(group="console_scripts") if e.name == "compass-bench"]
-    assert script.value == "bench.launch:main", "reinstall the project: pip install -e ."
+    assert script.value == "bench.cli.launch:main", "reinstall the project: pip install -e ."

@@ -10,8 +10,8 @@ from typing import Any
 
 from bench.cli.context import open_port, open_stage
 from bench.cli.station_cmds import Fixture
-from bench.limits import load_limits
-from bench.results import ResultsStore
+from bench.station.limits import load_limits
+from bench.station.results import ResultsStore
 from bench.web.app import station_asgi
 from bench.web.server import Bind, ServerThread, listen
 from bench.web.station import StationApp

@@ -14,7 +14,7 @@ import urllib.request
 import pytest
 
 from bench.cli import main
-from bench.results import ResultsStore
+from bench.station.results import ResultsStore
 from bench.web.server import parse_bind, token_for
 
 from .station_setup import serve_station

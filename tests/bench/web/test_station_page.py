@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import urllib.request
 
-from bench.limits import load_limits
+from bench.station.limits import load_limits
 
 from .station_setup import serve_station
 

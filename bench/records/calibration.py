@@ -14,17 +14,17 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from bench import __version__
+from bench.algorithms import kmz52
+from bench.algorithms.direction import heading_deg
+from bench.algorithms.fit import Exclusion, FitResult
+from bench.algorithms.tilt import pitch_roll_deg, tilt_compensated_heading_deg
 from firmware_protocol.calibration import (
     COIL_AXES,
     IDENTITY3,
     CalibrationRecord,
     coil_tempco_fields,
 )
-
-from . import __version__, kmz52
-from .direction import heading_deg
-from .fit import Exclusion, FitResult
-from .tilt import pitch_roll_deg, tilt_compensated_heading_deg
 
 
 def _pad3(matrix: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
@@ -247,7 +247,7 @@ MAX_ENTRY = 1e6  # a correction matrix scales by a few at most; 1e308 would over
 MAX_CONDITION = 1e6  # a matrix this close to singular throws the heading away
 MAX_OFFSET_A_PER_M = 1e4  # hard iron beyond this would saturate the sensor (linear to 200 A/m)
 PLAUSIBLE_FIELD_A_PER_M = (1.0, 100.0)  # the earth's field is 20..52 A/m in total, the horizontal part less
-PLAUSIBLE_SOFT_IRON_CONDITION = 2.0  # as bench.fit.FitLimits.max_axis_ratio: beyond, no fit would give it
+PLAUSIBLE_SOFT_IRON_CONDITION = 2.0  # as bench.algorithms.fit.FitLimits.max_axis_ratio: beyond, no fit would give it
 
 
 @dataclass(frozen=True)

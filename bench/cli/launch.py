@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from bench.outcome import EXIT_ABORTED  # light: the standard library only
+from bench.station.outcome import EXIT_ABORTED  # light: the standard library only
 
 
 def main() -> int:

@@ -32,7 +32,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .progress import progress_event
+from bench.common.progress import progress_event
 
 EXIT_BAD_PATH = 2  # the path cannot be an output: a folder, a device, a missing parent folder
 EXIT_IO = 3  # permission denied, read-only file system, disk full

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fit import Cause, FitRefused, FitResult, magnitude_spread
+from bench.algorithms.fit import Cause, FitRefused, FitResult, magnitude_spread
 
 HARD_IRON_BOUND = 0.01  # |offset - clean offset| / clean field strength
 SPREAD_BOUND = 0.10  # the clean readings' magnitude spread under the fit, relative to the clean fit's

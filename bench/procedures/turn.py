@@ -21,7 +21,7 @@ fit stands on the turn; its rotation on the table at rest.
 
 In feedback mode the coils are held at zero through the turn and each sample's field is the
 bridge signal over the loop gain, measured at rest with a coil step of +-30 A/m, so the stream's
-fields are in the coil's scale, as a feedback reading's are (bench.streaming.FeedbackHold).
+fields are in the coil's scale, as a feedback reading's are (bench.procedures.streaming.FeedbackHold).
 
 The path (``plan_turn``, ``verify_order``): the turn starts where the table stands and goes
 the way that keeps it within one turn of machine zero (cables), inside a soft-limited travel;
@@ -40,11 +40,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from drivers import CompassBoard, CompassError, StageFault
-from firmware_protocol.messages import Axis
-
-from .capture import Capture
-from .procedures import (
+from bench.procedures.capture import Capture
+from bench.procedures.measure import (
     CoilTempcos,
     MeasurementMode,
     codes_per_a_per_m_nominal,
@@ -52,7 +49,9 @@ from .procedures import (
     coil_tempcos_in_use,
     release_compensation,
 )
-from .streaming import LINE_BYTES_PER_S, FeedbackHold, drain_deadline_s, stop_quietly
+from bench.procedures.streaming import LINE_BYTES_PER_S, FeedbackHold, drain_deadline_s, stop_quietly
+from drivers import CompassBoard, CompassError, StageFault
+from firmware_protocol.messages import Axis
 
 BIN_DEG = 1.0
 READ_EVERY_S = 0.02

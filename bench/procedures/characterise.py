@@ -32,13 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from drivers import CompassBoard
-from firmware_protocol.messages import Axis, Polarity
-
-from . import kmz52
-from .budget import budget
-from .conditioning import fit_rotation, flip_signal
-from .procedures import (
+from bench.algorithms import kmz52
+from bench.algorithms.budget import budget
+from bench.algorithms.conditioning import fit_rotation, flip_signal
+from bench.procedures.measure import (
     MeasurementMode,
     codes_per_a_per_m_nominal,
     coil_tempcos_from_probes,
@@ -46,6 +43,8 @@ from .procedures import (
     read_field,
     resolve_mode,
 )
+from drivers import CompassBoard
+from firmware_protocol.messages import Axis, Polarity
 
 
 @dataclass
@@ -200,7 +199,7 @@ def white_density(freqs: np.ndarray, psd: np.ndarray) -> float:
 
 
 def _stream(board: CompassBoard, seconds: float):
-    from .streaming import stop_quietly
+    from bench.procedures.streaming import stop_quietly
     config = board.start_stream(flip=True, averaging=1)
     batches = []
     end = board.clock.monotonic() + seconds
@@ -311,7 +310,7 @@ def _closed_loop_probe(board: CompassBoard) -> list[float]:
 def _closed_loop_tempcos(board: CompassBoard, out: Characterisation, rows: list[list[float]],
                          min_span_k: float) -> None:
     """The closed loop's scale drift per axis and the coil tempco it implies: one calculation, the chamber
-    run's (bench.procedures.coil_tempcos_from_probes), over this run's shorter span."""
+    run's (bench.procedures.measure.coil_tempcos_from_probes), over this run's shorter span."""
     data = np.array(rows)
     out.series["closed_loop_probes"] = data
     tempcos = coil_tempcos_from_probes(data[:, 0], data[:, 1:], min_span_k=min_span_k)
@@ -452,7 +451,7 @@ def traceability(board: CompassBoard, *, station: str = "", operator: str = "", 
     """Who measured what, when, with what: the head of every characterisation report."""
     import datetime as _dt
 
-    from . import __version__
+    from bench import __version__
     info = board.info
     return {"date_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"), "station": station or "-",
             "operator": operator or "-", "port": str(board.port), "board_serial": info.serial_number,

@@ -4,7 +4,7 @@ The controller drives the compensation current until the flipped bridge signal i
 then the external field is the coil's field factor times the current, with the sign
 that cancels it (eq. 9): H = -k · I (+ the small residual the loop left). Pure: it is
 told the residual and answers with the next current; the loop over a board lives in
-bench.procedures.
+bench.procedures.measure.
 """
 
 from __future__ import annotations

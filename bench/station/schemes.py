@@ -50,7 +50,9 @@ def simulation_for_mock(flag: str, rest: str, board: CompassBoard | None, does: 
         raise error(f"{flag} mock takes nothing after it")
     sim = None
     if board is not None:
-        from .stages import simulation_behind  # bench starts and turns simulators; mocks never imports bench
+        from bench.station.stages import (
+            simulation_behind,  # bench starts and turns simulators; mocks never imports bench
+        )
         sim = simulation_behind(board)
     if sim is None:
         raise error(f"{flag} mock {does}: use it with --port mock://... or mock-i2c://...; for a simulator "

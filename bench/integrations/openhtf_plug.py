@@ -6,15 +6,15 @@ its own output callbacks::
     import openhtf as htf
     from openhtf.output.callbacks import json_factory
     from openhtf.util import configuration
-    from bench.limits import load_limits
-    from bench.openhtf_plug import station_phases
+    from bench.station.limits import load_limits
+    from bench.integrations.openhtf_plug import station_phases
 
     configuration.CONF.load(compass_port="/dev/ttyUSB0", compass_stage="grbl:/dev/ttyACM0")
     test = htf.Test(station_phases(load_limits()), test_name="kmz52-calibration")
     test.add_output_callbacks(json_factory.OutputToJSON("records/{dut_id}.{start_time_millis}.json"))
     test.execute()
 
-Each OpenHTF phase calls the public phase method of :class:`bench.station.StationRun` of the same
+Each OpenHTF phase calls the public phase method of :class:`bench.station.station.StationRun` of the same
 name (identify, stage, self-test, offset, capture, fit, write, verify, judge), so the board sees the
 very procedure of ``compass-bench calibrate``. Every measurement of the limits TOML is an OpenHTF
 measurement of the phase that makes it, with a validator generated from its limit.
@@ -24,7 +24,7 @@ How the station's outcome model maps onto OpenHTF's:
 - MARGINAL: OpenHTF (1.6.3) has a marginal band of its own: a measurement passes and is
   flagged ``marginal``, and so are its phase and the test record, whose outcome stays PASS. Each
   limit is an :class:`LimitValidator` (an ``InRange`` whose marginal bounds are the TOML's bands,
-  judged by :meth:`bench.limits.Limit.judge` itself), so a station MARGINAL is an OpenHTF PASS with
+  judged by :meth:`bench.station.limits.Limit.judge` itself), so a station MARGINAL is an OpenHTF PASS with
   ``marginal: true``, never a FAIL and never silently a plain PASS.
 - FAIL: the failing measurement fails its validator; where the station stops (after a failed
   self-test, at the fit), the phase ends FAIL_AND_CONTINUE and the later phases are SKIPped, so
@@ -54,18 +54,19 @@ try:
     import openhtf as htf
     from openhtf.util import configuration, units, validators
 except ImportError as _exc:  # the extra is not installed: one clear line, not a bare ModuleNotFoundError
-    raise ImportError("bench.openhtf_plug needs OpenHTF: pip install 'kmz-compass-bench[openhtf]'") from _exc
+    raise ImportError(
+        "bench.integrations.openhtf_plug needs OpenHTF: pip install 'kmz-compass-bench[openhtf]'"
+    ) from _exc
 
+from bench.algorithms.fit import FitRefused
+from bench.common.progress import progress_event
+from bench.procedures.measure import MeasurementMode
+from bench.procedures.turn import CaptureKind
+from bench.station.limits import MEASUREMENTS, Limit, Limits
+from bench.station.outcome import Judgement, RunAborted
+from bench.station.results import MeasurementRow
+from bench.station.station import STEPS, StationRun, StationSettings
 from drivers import CompassBoard
-
-from .fit import FitRefused
-from .limits import MEASUREMENTS, Limit, Limits
-from .outcome import Judgement, RunAborted
-from .procedures import MeasurementMode
-from .progress import progress_event
-from .results import MeasurementRow
-from .station import STEPS, StationRun, StationSettings
-from .turn import CaptureKind
 
 __all__ = ["PHASE_MEASUREMENTS", "CompassBoardPlug", "LimitValidator", "measurement", "settle_phase",
            "station_phases"]
@@ -86,7 +87,7 @@ CONF.declare("compass_mounting_deg", default_value=0.0, description="kmz-compass
 CONF.declare("compass_open_loop", default_value=False, description="kmz-compass-bench: measure open loop even "
              "where the board has compensation coils")
 
-# the measurements each station step makes (bench/station.py), in the order of STEPS
+# the measurements each station step makes (bench/station/station.py), in the order of STEPS
 PHASE_MEASUREMENTS: dict[str, tuple[str, ...]] = {
     "identify": (),
     "stage": (),
@@ -195,8 +196,8 @@ class CompassBoardPlug(htf.BasePlug):
     """
 
     def __init__(self) -> None:
-        from .cli.context import open_port  # the one opener of every port string the tool accepts
-        from .stages import open_stage
+        from bench.cli.context import open_port  # the one opener of every port string the tool accepts
+        from bench.station.stages import open_stage
 
         port = CONF.compass_port
         if not port:
@@ -229,7 +230,7 @@ class CompassBoardPlug(htf.BasePlug):
         return self.station
 
     def _progress(self, step: str, done: int, total: int, note: str) -> None:
-        """Each step's progress into the test's log (and counted, for the kill harness: bench/progress.py)."""
+        """Each step's progress into the test's log (and counted, for the kill harness: bench/common/progress.py)."""
         progress_event(step, note)
         self.logger.debug("%s %d/%d %s", step, done, total, note)
 
@@ -327,7 +328,7 @@ def _phase(step: str, limits: Limits) -> Any:
         return result
 
     phase.__name__ = step.replace("-", "_")
-    phase.__doc__ = f"The station's {step} step (bench.station.StationRun)."
+    phase.__doc__ = f"The station's {step} step (bench.station.station.StationRun)."
     return htf.measures(*[measurement(n, limits) for n in names])(htf.plug(compass=CompassBoardPlug)(phase))
 
 

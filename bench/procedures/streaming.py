@@ -11,11 +11,15 @@ from typing import Protocol
 
 import numpy as np
 
+from bench.algorithms import kmz52
+from bench.procedures.measure import (
+    COIL_REFERENCE_TEMPERATURE_C,
+    CoilTempcos,
+    CoilTempcoSource,
+    codes_per_a_per_m_nominal,
+)
 from drivers import CompassBoard
 from firmware_protocol.messages import Axis, StreamFlag, mask_to_axes
-
-from . import kmz52
-from .procedures import COIL_REFERENCE_TEMPERATURE_C, CoilTempcos, CoilTempcoSource, codes_per_a_per_m_nominal
 
 READ_EVERY_S = 0.02
 DRAIN_SLACK_S = 0.25  # PROTOCOL.md §4.10: after the stop, the backlog's line time + 2 periods + this
@@ -30,7 +34,7 @@ def drain_deadline_s(outstanding_samples: int, sample_size: int, period_us: int,
 
 
 class LineSink(Protocol):
-    """Where the CSV text goes: a text file, or bench.output.PartialFile."""
+    """Where the CSV text goes: a text file, or bench.common.output.PartialFile."""
 
     def write(self, text: str, /) -> int: ...
 

@@ -19,9 +19,8 @@ from __future__ import annotations
 import json
 from typing import Any, Protocol, runtime_checkable
 
+from bench.station.schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
 from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemClock
-
-from .schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
 
 DEFAULT_OFF_S = 1.0  # long enough for a real board's supply capacitors to drain and its MCU to see a clean reset
 CONTROL_TIMEOUT_S = 5.0
@@ -167,7 +166,7 @@ class DriverPowerSwitch:
 
 def _labgrid_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
     try:  # the labgrid extra, imported only when a labgrid switch is asked for
-        from .labgrid_driver import power_driver
+        from bench.integrations.labgrid_driver import power_driver
     except ModuleNotFoundError as exc:
         if (exc.name or "").split(".")[0] not in ("labgrid", "attr"):
             raise
@@ -182,7 +181,7 @@ def _labgrid_switch(rest: str, board: CompassBoard | None, clock: Clock | None) 
 
 register_scheme("mock", _mock_switch)
 register_scheme("mock-control", _control_switch)
-register_scheme("labgrid", _labgrid_switch)  # labgrid's power drivers (bench.labgrid_driver)
+register_scheme("labgrid", _labgrid_switch)  # labgrid's power drivers (bench.integrations.labgrid_driver)
 
 
 def check_spec(spec: str) -> None:

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .output import make_dir, write_atomic
-from .results import CPK_MIN_N
-from .station import BoardOutcome
+from bench.common.output import make_dir, write_atomic
+from bench.station.results import CPK_MIN_N
+from bench.station.station import BoardOutcome
 
 STYLE = """body{font-family:sans-serif;margin:2em;max-width:70em}table{border-collapse:collapse}
 td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#eee}td.l{text-align:left}
@@ -94,7 +94,7 @@ def _heading_error(plt, outcome: BoardOutcome) -> str:
 
 
 def _figures(outcome: BoardOutcome) -> list[tuple[str, str]]:
-    from .plots import _pyplot
+    from bench.reports.plots import _pyplot
     plt = _pyplot()
     out = []
     if outcome.raw is not None:
@@ -106,7 +106,7 @@ def _figures(outcome: BoardOutcome) -> list[tuple[str, str]]:
 
 def calibration_section(run) -> str:
     """What the run wrote into the board and what the board holds now, in words (never a bare {})."""
-    from .outcome import CalibrationState
+    from bench.station.outcome import CalibrationState
     record = html.escape(json.dumps(run.calibration, indent=1)) if run.calibration else ""
     state = run.calibration_state
     if state is CalibrationState.NEW:
@@ -225,7 +225,7 @@ def cpk_text(p: dict) -> str:
 
 
 def _station_trace(runs: list[dict], source: str) -> str:
-    from . import __version__
+    from bench import __version__
     stations = sorted({r["station_id"] for r in runs}) or ["-"]
     operators = sorted({r["operator"] for r in runs if r["operator"]}) or ["-"]
     limits = sorted({r["limits_version"] for r in runs}) or ["-"]
@@ -246,7 +246,7 @@ def station_report(summary: dict, runs: list[dict], path: Path, title: str = "St
     """The station's summary page: traceability, yield with the MARGINAL count, the failed limits, every
     measurement's distribution (n, mean, std, min, max, LSL, USL, MARGINAL and FAIL counts, Cpk with
     its n and interval), its histogram and control chart, and the boards."""
-    from .plots import _pyplot
+    from bench.reports.plots import _pyplot
     rows = "".join(
         f"<tr class='{r['verdict']}'><td>{r['id']}</td><td class='l'>{html.escape(r['board_serial'])}</td>"
         f"<td class='l'>{html.escape(r['fixture'])}</td><td class='l'>{html.escape(r['finished_utc'])}</td>"
@@ -298,8 +298,8 @@ def outcome_from_row(row: dict, capture_csv: str = "") -> BoardOutcome:
     """A run as the database holds it, rebuilt for :func:`board_report` (a report lost to a crash
     is regenerated from the database, the source of truth): the raw Lissajous from the stored
     capture, the verification points, every measurement."""
-    from .outcome import CalibrationState, Judgement, Verdict
-    from .results import MeasurementRow, RunRecord
+    from bench.station.outcome import CalibrationState, Judgement, Verdict
+    from bench.station.results import MeasurementRow, RunRecord
     rows = [MeasurementRow(name, float("nan") if m["value"] is None else float(m["value"]), m["unit"], m["low"],
                            m["high"], Judgement(m["verdict"])) for name, m in row["measurements"].items()]
     state = row.get("calibration_state") or CalibrationState.UNKNOWN.value

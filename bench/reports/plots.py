@@ -67,7 +67,7 @@ def lissajous_png(path: str | Path, raw: np.ndarray, corrected: np.ndarray | Non
     plt = _pyplot()
     fig = lissajous_figure(plt, raw, corrected, strength=strength, title=title, unit=unit, matrix=matrix,
                            offset=offset)
-    from .output import figure_png, write_atomic
+    from bench.common.output import figure_png, write_atomic
     try:
         png = figure_png(fig, dpi=110)
     finally:

@@ -4,7 +4,7 @@ Through the feedback loop (AN00022 eq. 9) the bridge sensitivity drops out; what
 temperature is each coil's own field-factor tempco beyond the note's 0.01 %/K (docs/algorithms.md,
 "What the tool cannot remove"). The earth's field is the reference that does not drift: a board
 held still while the chamber steps from -40 to +85 degC sees its field through the loop change
-only by what each coil's own tempco leaves (:func:`bench.procedures.coil_tempcos_from_probes`).
+only by what each coil's own tempco leaves (:func:`bench.procedures.measure.coil_tempcos_from_probes`).
 
 The run needs only :class:`Chamber`; which chamber is named by a spec string (``--chamber SPEC``):
 
@@ -27,17 +27,16 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemClock
-from firmware_protocol.messages import Axis
-
-from .procedures import (
+from bench.procedures.measure import (
     FeedbackTracker,
     ProcedureError,
     coil_tempco_fits,
     feedback_tracker,
     temperature_moved,
 )
-from .schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
+from bench.station.schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
+from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemClock
+from firmware_protocol.messages import Axis
 
 # the run's plan: six steps across the KMZ52's range, three readings at averaging 64 at each, at two
 # still headings 180 deg apart so that hard iron cannot cancel an axis's field in both; ends at 25 degC

@@ -15,15 +15,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from bench.algorithms import kmz52
+from bench.algorithms.conditioning import bridge_to_field_a_per_m, flip_signal, refresh_signal
+from bench.algorithms.direction import Segment, heading_deg, segment, segment_of_heading
+from bench.algorithms.tilt import pitch_roll_deg, tilt_compensated_heading_deg
 from drivers import CompassBoard, CompassError
 from drivers.board import BoardInfo, FlippedReading
 from firmware_protocol.calibration import COIL_TEMPCO_LIMIT_PCT_PER_K
 from firmware_protocol.messages import Axis, Polarity
-
-from . import kmz52
-from .conditioning import bridge_to_field_a_per_m, flip_signal, refresh_signal
-from .direction import Segment, heading_deg, segment, segment_of_heading
-from .tilt import pitch_roll_deg, tilt_compensated_heading_deg
 
 
 class ProcedureError(CompassError):

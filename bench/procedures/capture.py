@@ -26,12 +26,11 @@ from typing import Protocol
 
 import numpy as np
 
+from bench.algorithms.fit import coverage_2d, coverage_3d, fit_sphere, missing_directions
+from bench.algorithms.tilt import pitch_roll_deg
+from bench.procedures.measure import MeasurementMode, measure_field
 from drivers import CompassBoard
 from firmware_protocol.messages import Axis
-
-from .fit import coverage_2d, coverage_3d, fit_sphere, missing_directions
-from .procedures import MeasurementMode, measure_field
-from .tilt import pitch_roll_deg
 
 FEEDBACK_COLUMNS = ("current_x_ma", "current_y_ma", "current_z_ma", "temperature_c")
 KNOWN_COLUMNS = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "weight", "flagged") + FEEDBACK_COLUMNS
@@ -135,8 +134,8 @@ class Capture:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Kept for callers of the old name: the one output writer is bench.output.write_atomic."""
-    from .output import write_atomic as _write
+    """Kept for callers of the old name: the one output writer is bench.common.output.write_atomic."""
+    from bench.common.output import write_atomic as _write
     _write(path, text)
 
 

@@ -194,7 +194,7 @@ def turntable_stage(board: CompassBoard) -> str:
     return str(turntable.stage_spec)
 
 
-# --- power: a board's labgrid power driver, for bench.power's 'labgrid' switch (--power labgrid[:FILE]) -------
+# --- power: a board's labgrid power driver, for bench.station.power's 'labgrid' switch (--power labgrid[:FILE]) -------
 
 def power_driver(rest: str, board: CompassBoard | None) -> tuple[Any, str]:
     """The labgrid power driver (any ``PowerProtocol``) and its name in messages, for ``--power labgrid[:FILE]``.

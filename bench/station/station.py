@@ -13,21 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers import BoardInfo, CompassBoard, CompassError, DeviceError, LinkError, NotFittedError, StageFault
-from drivers.board import DEFAULT_RESET_WAIT_S
-from drivers.i2c_link import I2CNackError
-from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
-from firmware_protocol.messages import Axis
-
-from . import __version__
-from .calibration import calibrated_heading_deg, check_mode, record_from_fit
-from .capture import Capture, Stage, capture_turntable
-from .conditioning import flip_signal
-from .fit import DEFAULT_LIMITS, FitLimits, FitRefused, FitResult, fit_reference_angle
-from .limits import Limits
-from .outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
-from .power import DEFAULT_OFF_S, PowerSwitch
-from .procedures import (
+from bench import __version__
+from bench.algorithms.conditioning import flip_signal
+from bench.algorithms.fit import DEFAULT_LIMITS, FitLimits, FitRefused, FitResult, fit_reference_angle
+from bench.procedures.capture import Capture, Stage, capture_turntable
+from bench.procedures.measure import (
     CoilTempcoRefused,
     CoilTempcoSource,
     MeasurementMode,
@@ -40,8 +30,24 @@ from .procedures import (
     resolve_mode,
     use_coil_tempcos,
 )
-from .results import MeasurementRow, RunRecord
-from .turn import CaptureKind, TurnReport, capture_continuous, default_capture_kind, plan_turn, verify_order
+from bench.procedures.turn import (
+    CaptureKind,
+    TurnReport,
+    capture_continuous,
+    default_capture_kind,
+    plan_turn,
+    verify_order,
+)
+from bench.records.calibration import calibrated_heading_deg, check_mode, record_from_fit
+from bench.station.limits import Limits
+from bench.station.outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
+from bench.station.power import DEFAULT_OFF_S, PowerSwitch
+from bench.station.results import MeasurementRow, RunRecord
+from drivers import BoardInfo, CompassBoard, CompassError, DeviceError, LinkError, NotFittedError, StageFault
+from drivers.board import DEFAULT_RESET_WAIT_S
+from drivers.i2c_link import I2CNackError
+from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
+from firmware_protocol.messages import Axis
 
 STEPS = ("identify", "stage", "self-test", "offset", "capture", "fit", "write", "verify", "judge")
 Progress = Callable[[str, int, int, str], None]  # step, done, total, note
@@ -296,7 +302,7 @@ class StationRun:
 
     Each phase announces itself (``step``) before it acts, so a fault is blamed on the step it
     happened in; the phases are public so a station page or an OpenHTF phase can call them rather
-    than copy them. ``run`` turns whatever happened into the outcome model (bench/outcome.py).
+    than copy them. ``run`` turns whatever happened into the outcome model (bench/station/outcome.py).
     """
 
     def __init__(self, board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import kmz52
+from bench.algorithms import kmz52
 
 
 def flip_signal(set_level: ArrayLike, reset_level: ArrayLike) -> tuple[np.ndarray, np.ndarray]:

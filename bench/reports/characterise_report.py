@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .characterise import Characterisation
-from .output import make_dir, write_atomic
-from .report import STYLE, _png_data
+from bench.common.output import make_dir, write_atomic
+from bench.procedures.characterise import Characterisation
+from bench.reports.report import STYLE, _png_data
 
 TEMPERATURE_PLOT_MIN_SPAN_K = 0.05  # a temperature that moved less is stated, not plotted
 
@@ -270,7 +270,7 @@ def _rotation_plot(plt, result: Characterisation) -> tuple[str, str] | None:
 
 
 def write_characterisation(result: Characterisation, directory: Path) -> dict[str, Path]:
-    from .plots import _pyplot
+    from bench.reports.plots import _pyplot
     plt = _pyplot()
     make_dir(directory, "--out")
     paths: dict[str, Path] = {}

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .outcome import CalibrationState, Judgement, Verdict
+from bench.station.outcome import CalibrationState, Judgement, Verdict
 
 DEFAULT_DB_URL = "sqlite:///compass-results.sqlite"
 

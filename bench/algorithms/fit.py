@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .direction import heading_deg
+from bench.algorithms.direction import heading_deg
 
 
 class Model(enum.IntEnum):
@@ -1177,7 +1177,7 @@ def align_heading_3d(result: FitResult, m_level: ArrayLike, accel_level: ArrayLi
     with tilt, so it is applied as a rotation about z to the field *and* the accelerometer
     (not as a constant offset). Returns the new result and the accelerometer alignment.
     """
-    from .tilt import tilt_compensated_heading_deg
+    from bench.algorithms.tilt import tilt_compensated_heading_deg
 
     v = np.atleast_2d(np.asarray(m_level, dtype=float))
     f = np.atleast_2d(np.asarray(accel_level, dtype=float))

@@ -78,7 +78,7 @@ def compass_port(request: pytest.FixtureRequest) -> str:
 @pytest.fixture
 def compass_board(request: pytest.FixtureRequest, compass_port: str):
     if compass_port.startswith("labgrid:"):  # labgrid's `target` fixture: its CompassBoardDriver opens the board
-        from bench.labgrid_driver import CompassBoardDriver
+        from bench.integrations.labgrid_driver import CompassBoardDriver
         board = request.getfixturevalue("target").get_driver(CompassBoardDriver).open_board()
     else:
         from bench.cli import open_port
@@ -91,7 +91,7 @@ def compass_board(request: pytest.FixtureRequest, compass_port: str):
 
 @pytest.fixture
 def compass_simulation(compass_board):
-    from bench.stages import simulation_behind
+    from bench.station.stages import simulation_behind
     sim = simulation_behind(compass_board)
     if sim is None:
         pytest.skip("the board under test is not an in-process simulation")
@@ -100,10 +100,10 @@ def compass_simulation(compass_board):
 
 @pytest.fixture
 def compass_stage(request: pytest.FixtureRequest, compass_board):
-    from bench.stages import open_stage
+    from bench.station.stages import open_stage
     spec = request.config.getoption("--compass-stage") or "mock"
     if spec == "labgrid":  # the CompassTurntableDriver of the labgrid target the board came from
-        from bench.labgrid_driver import turntable_stage
+        from bench.integrations.labgrid_driver import turntable_stage
         spec = turntable_stage(compass_board)
     stage = open_stage(spec, compass_board)
     yield stage

@@ -8,12 +8,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .outcome import Judgement, Verdict
+from bench.station.outcome import Judgement, Verdict
 
 __all__ = ["DEFAULT_LIMITS_FILE", "MEASUREMENTS", "Judgement", "Limit", "Limits", "LimitsError", "Verdict",
            "load_limits"]
 
-DEFAULT_LIMITS_FILE = Path(__file__).with_name("limits") / "default.toml"
+DEFAULT_LIMITS_FILE = Path(__file__).with_name("limits_data") / "default.toml"
 
 
 class LimitsError(ValueError):

@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .tilt import tilt_error_eq14_deg, tilt_error_worst_deg
+from bench.algorithms.tilt import tilt_error_eq14_deg, tilt_error_worst_deg
 
 GRID = np.radians(np.linspace(0.0, 360.0, 72001))
 
