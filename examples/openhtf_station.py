@@ -1,6 +1,6 @@
 """An OpenHTF station that calibrates a KMZ52 compass board with kmz-compass-bench's procedure.
 
-Written as an OpenHTF station is: a plug for the board (bench.openhtf_plug.CompassBoardPlug,
+Written as an OpenHTF station is: a plug for the board (bench.integrations.openhtf_plug.CompassBoardPlug,
 configured through OpenHTF's configuration), the station's steps as phases with measurements and
 validators from the limits TOML, and OpenHTF's own JSON output callback writing one test record
 per board. Needs the extra: pip install -e '.[openhtf]'.
@@ -44,8 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         print("openhtf_station: needs OpenHTF: pip install 'kmz-compass-bench[openhtf]'", file=sys.stderr)
         return 2
-    from bench.limits import LimitsError, load_limits
-    from bench.openhtf_plug import station_phases
+    from bench.integrations.openhtf_plug import station_phases
+    from bench.station.limits import LimitsError, load_limits
 
     try:
         limits = load_limits(args.limits)

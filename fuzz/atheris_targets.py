@@ -46,7 +46,7 @@ def _registers(data: bytes) -> None:
 
 
 def _csv(data: bytes) -> None:
-    from bench.capture import CaptureFileError, parse_csv
+    from bench.procedures.capture import CaptureFileError, parse_csv
     try:
         parse_csv(data.decode("utf-8", "replace"))
     except CaptureFileError:

@@ -22,4 +22,4 @@ targets:
         bindings:
           port: turntable
 imports:
-  - bench.labgrid_driver
+  - bench.integrations.labgrid_driver
