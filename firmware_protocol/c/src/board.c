@@ -205,8 +205,8 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
         *error = E_NOT_FITTED;
         return 0;
     }
-    if (type >= T_CAL_READ && type <= T_CAL_ERASE && nvm->busy && nvm->busy(nvm->ctx)) {
-        *error = E_BUSY; /* the memory still writes: not executed, the host resends (PROTOCOL.md 6) */
+    if (type >= T_CAL_INFO && type <= T_CAL_ERASE && nvm->busy && nvm->busy(nvm->ctx)) {
+        *error = E_BUSY; /* every CAL_ request, CAL_INFO included: not executed, resent (PROTOCOL.md 6) */
         return 0;
     }
     switch (type) {
