@@ -6,6 +6,16 @@
 #include "kmz_board.h"
 #include "kmz_ids.h"
 
+/* The dispatch table is constant: in flash on the AVR (read with memcpy_P), where .rodata would be RAM */
+#if defined(__AVR__)
+#include <avr/pgmspace.h>
+#define KMZ_IN_FLASH PROGMEM
+#define kmz_flash_copy memcpy_P
+#else
+#define KMZ_IN_FLASH
+#define kmz_flash_copy memcpy
+#endif
+
 /* Message types and error codes are declared once, in firmware_protocol/messages.py (kmz_ids.h is generated). */
 enum {
 #define KMZ_TYPE_ENUM(name, code) T_##name = code,
@@ -30,7 +40,6 @@ enum {
 /* the largest calibration chunk: PROTOCOL.md's 512, or what a payload of this build holds */
 #define CAL_CHUNK (KMZ_MAX_PAYLOAD - 2u < 512u ? KMZ_MAX_PAYLOAD - 2u : 512u)
 #define PAYLOAD(buffer) ((buffer) + KMZ_FRAME_PAYLOAD_AT)
-#define NVM_OK(call) do { if ((call) != 0) { *error = E_STORAGE_ERROR; return 0; } } while (0)
 
 static void put16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
 static void put32(uint8_t *p, uint32_t v) { put16(p, (uint16_t)v); put16(p + 2, (uint16_t)(v >> 16)); }
@@ -104,14 +113,6 @@ uint32_t kmz_board_min_period_us(const kmz_board *b, uint8_t mask, uint8_t strea
     if (b->cfg.baud) line = (size * 10u * 1000000u + b->cfg.baud - 1u) / b->cfg.baud; /* 8N1: 10 bits a byte */
     conversions = conversions > line ? conversions : line;
     return conversions ? conversions : 1u;
-}
-
-/* PROTOCOL.md 4: an axes mask is BAD_ARGUMENT (empty, bits above 2) before NOT_FITTED; detail: the mask */
-static int axes_ok(const kmz_board *b, uint8_t mask, uint8_t *error, uint16_t *detail)
-{
-    if (mask == 0 || (mask & ~7u)) { *error = E_BAD_ARGUMENT; *detail = mask; return 0; }
-    if (mask & ~b->cfg.axes_mask) { *error = E_NOT_FITTED; *detail = mask; return 0; }
-    return 1;
 }
 
 #define FEATURE_TEMPERATURE 0x02u
@@ -189,296 +190,442 @@ static int cal_same(kmz_board *b, uint16_t offset, const uint8_t *data, uint16_t
     return 1;
 }
 
+/* --- the requests, one handler each (PROTOCOL.md 4) ----------------------------------------- */
+/* A request being answered: its payload, the reply payload being built, and the outcome. */
+typedef struct {
+    const uint8_t *p; /* the request's payload, n bytes */
+    uint16_t n;
+    uint8_t *r;       /* the reply's payload (KMZ_MAX_PAYLOAD bytes) */
+    uint8_t error;    /* 0, or the ERROR reply's code ... */
+    uint16_t detail;  /* ... and its detail */
+} request;
+
+/* An ERROR answer: returns the reply length 0 */
+static uint16_t fail(request *q, uint8_t error, uint16_t detail)
+{
+    q->error = error;
+    q->detail = detail;
+    return 0;
+}
+
+#define NVM_OK(call) do { if ((call) != 0) return fail(q, E_STORAGE_ERROR, 0); } while (0)
+
+/* PROTOCOL.md 4: an axes mask is BAD_ARGUMENT (empty, bits above 2) before NOT_FITTED; detail: the mask */
+static int axes_ok(const kmz_board *b, uint8_t mask, request *q)
+{
+    if (mask == 0 || (mask & ~7u)) { fail(q, E_BAD_ARGUMENT, mask); return 0; }
+    if (mask & ~b->cfg.axes_mask) { fail(q, E_NOT_FITTED, mask); return 0; }
+    return 1;
+}
+
+/* An averaging count 1..max_averaging, else BAD_ARGUMENT with the maximum as detail */
+static int averaging_ok(const kmz_board *b, uint16_t averaging, request *q)
+{
+    if (averaging >= 1 && averaging <= max_averaging(b)) return 1;
+    fail(q, E_BAD_ARGUMENT, (uint16_t)max_averaging(b));
+    return 0;
+}
+
+static uint16_t on_ping(kmz_board *b, request *q)
+{
+    (void)b;
+    memcpy(q->r, q->p, q->n);
+    return q->n;
+}
+
+static uint16_t on_identify(kmz_board *b, request *q)
+{
+    uint8_t *r = q->r;
+    size_t serial = strlen(b->cfg.serial_number);
+    r[0] = b->version; r[1] = b->cfg.firmware[0]; r[2] = b->cfg.firmware[1]; r[3] = b->cfg.firmware[2];
+    memset(r + 4, 0, 16);
+    memcpy(r + 4, b->cfg.serial_number, serial > 16 ? 16 : serial);
+    put32(r + 20, b->boot_counter);
+    r[24] = b->cfg.axes_mask; r[25] = b->cfg.features; r[26] = b->cfg.adc_bits; r[27] = b->cfg.dac_bits;
+    putf(r + 28, b->cfg.adc_full_scale_v); putf(r + 32, b->cfg.preamp_gain); putf(r + 36, b->cfg.sensor_supply_v);
+    putf(r + 40, b->cfg.dac_full_scale_ma);
+    putf(r + 44, b->cfg.coil_field_factor[0]); putf(r + 48, b->cfg.coil_field_factor[1]);
+    putf(r + 52, b->cfg.coil_field_factor[2]); putf(r + 56, b->cfg.flip_current_a);
+    put32(r + 60, b->cfg.conversion_time_us); put32(r + 64, b->cfg.flip_settle_us);
+    put16(r + 68, KMZ_MAX_PAYLOAD); put16(r + 70, (uint16_t)max_averaging(b));
+    put16(r + 72, KMZ_STORAGE_CAPACITY(&b->hal.nvm));
+    b->reset_flag = 0;
+    return 74;
+}
+
+static uint16_t on_flip(kmz_board *b, request *q)
+{
+    if (q->p[0] != 1 && q->p[0] != 2) return fail(q, E_BAD_ARGUMENT, q->p[0]);
+    do_flip(b, q->p[0]);
+    q->r[0] = q->p[0];
+    return 1;
+}
+
+static uint16_t on_set_compensation(kmz_board *b, request *q)
+{
+    int32_t code, half = (int32_t)((uint32_t)1 << (b->cfg.dac_bits - 1u));
+    uint8_t axis = q->p[0];
+    if (axis > 2) return fail(q, E_BAD_ARGUMENT, axis);
+    if (!(b->cfg.axes_mask & (1u << axis))) return fail(q, E_NOT_FITTED, axis);
+    code = (int32_t)get32(q->p + 1);
+    if (code < -half || code >= half) return fail(q, E_BAD_ARGUMENT, 0);
+    b->dac[axis] = code;
+    b->hal.write_dac(b->hal.ctx, axis, code);
+    memcpy(q->r, q->p, 5);
+    return 5;
+}
+
+static uint16_t on_read_raw(kmz_board *b, request *q)
+{
+    uint8_t mask = q->p[0], clipped = 0, *r = q->r;
+    uint16_t avg = get16(q->p + 1), i, k = 5;
+    if (!axes_ok(b, mask, q) || !averaging_ok(b, avg, q)) return 0;
+    r[0] = mask; put16(r + 1, avg); r[3] = b->polarity;
+    for (i = 0; i < 3; i++) {
+        if (mask & (1u << i)) { put32(r + k, (uint32_t)convert_sum(b, (uint8_t)i, avg, &clipped)); k += 4; }
+    }
+    r[4] = clipped;
+    return k;
+}
+
+static uint16_t on_read_temperature(kmz_board *b, request *q)
+{
+    if (!(b->cfg.features & FEATURE_TEMPERATURE)) return fail(q, E_NOT_FITTED, 0);
+    put32(q->r, (uint32_t)b->hal.temperature_mdeg_c(b->hal.ctx));
+    return 4;
+}
+
+/* the mean of `averaging` readings, 1..1024 (PROTOCOL.md 4.7) */
+static uint16_t on_read_accel(kmz_board *b, request *q)
+{
+    int32_t a[3];
+    int64_t total[3] = {0, 0, 0};
+    uint16_t i, avg;
+    if (b->hal.accel_ug(b->hal.ctx, a) != 0) return fail(q, E_NOT_FITTED, 0);
+    avg = get16(q->p);
+    if (avg < 1 || avg > 1024) return fail(q, E_BAD_ARGUMENT, 1024);
+    for (i = 0; i < avg; i++) {
+        if (i && b->hal.accel_ug(b->hal.ctx, a) != 0) return fail(q, E_NOT_FITTED, 0);
+        total[0] += a[0]; total[1] += a[1]; total[2] += a[2];
+    }
+    for (i = 0; i < 3; i++) {
+        int64_t mean = total[i] >= 0 ? (total[i] + avg / 2) / avg : -((-total[i] + avg / 2) / avg);
+        put32(q->r + 4u * i, (uint32_t)(int32_t)mean);
+    }
+    return 12;
+}
+
+#define STEP_FLIP 1u
+#define STEP_DELAY 2u
+#define STEP_CONVERT 3u
+
+/* RUN_SEQUENCE's steps checked before any runs: each convert step's mask goes to r[3...]; 0 when refused */
+static int sequence_ok(kmz_board *b, uint16_t repeat, uint8_t steps, request *q)
+{
+    uint16_t size;
+    uint8_t s, masks = 0;
+    for (s = 0; s < steps; s++) {
+        const uint8_t *st = q->p + 3 + 4 * s;
+        if (st[0] == STEP_FLIP) {
+            if (st[1] != 1 && st[1] != 2) { fail(q, E_BAD_ARGUMENT, st[1]); return 0; }
+        } else if (st[0] == STEP_CONVERT) {
+            if (!axes_ok(b, st[1], q) || !averaging_ok(b, get16(st + 2), q)) return 0;
+            q->r[3 + masks++] = st[1];
+        } else if (st[0] != STEP_DELAY) {
+            fail(q, E_BAD_ARGUMENT, st[0]);
+            return 0;
+        }
+    }
+    size = (uint16_t)(3u + masks);
+    for (s = 0; s < steps; s++) {
+        const uint8_t *st = q->p + 3 + 4 * s;
+        if (st[0] != STEP_CONVERT) continue;
+        if ((uint32_t)size + (uint32_t)repeat * (2u + 4u * bits3(st[1])) > KMZ_MAX_PAYLOAD) {
+            fail(q, E_PAYLOAD_TOO_LARGE, KMZ_MAX_PAYLOAD);
+            return 0;
+        }
+        size = (uint16_t)(size + repeat * (2u + 4u * bits3(st[1])));
+    }
+    return 1;
+}
+
+/* One convert step's sample at r + k: polarity, clipped mask, a sum per axis; returns the new k */
+static uint16_t sequence_sample(kmz_board *b, const uint8_t *st, uint8_t *r, uint16_t k)
+{
+    uint8_t clipped = 0, *head = r + k;
+    uint16_t i;
+    head[0] = b->polarity;
+    k = (uint16_t)(k + 2u);
+    for (i = 0; i < 3; i++) {
+        if (st[1] & (1u << i)) {
+            put32(r + k, (uint32_t)convert_sum(b, (uint8_t)i, get16(st + 2), &clipped));
+            k = (uint16_t)(k + 4u);
+        }
+    }
+    head[1] = clipped;
+    return k;
+}
+
+static uint16_t on_run_sequence(kmz_board *b, request *q)
+{
+    uint16_t repeat = get16(q->p), rep, k;
+    uint8_t steps = q->p[2], s, masks = 0;
+    if (q->n != 3u + 4u * steps) return fail(q, E_BAD_LENGTH, 0);
+    if (b->streaming) return fail(q, E_STREAMING, 0);
+    if (repeat < 1 || steps < 1 || steps > 16) return fail(q, E_BAD_ARGUMENT, 0);
+    if (!sequence_ok(b, repeat, steps, q)) return 0;
+    for (s = 0; s < steps; s++) masks = (uint8_t)(masks + (q->p[3 + 4 * s] == STEP_CONVERT));
+    put16(q->r, repeat); q->r[2] = masks;
+    k = (uint16_t)(3u + masks);
+    for (rep = 0; rep < repeat; rep++) {
+        for (s = 0; s < steps; s++) {
+            const uint8_t *st = q->p + 3 + 4 * s;
+            if (st[0] == STEP_FLIP) do_flip(b, st[1]);
+            else if (st[0] == STEP_DELAY) b->hal.delay_us(b->hal.ctx, get16(st + 2));
+            else k = sequence_sample(b, st, q->r, k);
+        }
+    }
+    return k;
+}
+
+static uint16_t on_stream_start(kmz_board *b, request *q)
+{
+    const uint8_t *p = q->p;
+    uint16_t avg = get16(p + 2);
+    uint32_t minimum;
+    if (!axes_ok(b, p[0], q)) return 0;
+    if (p[1] & ~STREAM_FLIP) return fail(q, E_BAD_ARGUMENT, p[1]);
+    if (!averaging_ok(b, avg, q)) return 0;
+    minimum = kmz_board_min_period_us(b, p[0], p[1], avg);
+    b->stream_mask = p[0]; b->stream_flags = p[1]; b->stream_averaging = avg;
+    b->stream_period_us = get32(p + 4) > minimum ? get32(p + 4) : minimum;
+    b->stream_next_us = b->hal.now_us(b->hal.ctx) + b->stream_period_us;
+    b->stream_counter = b->stream_sent = b->stream_dropped = 0;
+    b->stream_count = 0; b->stream_frame_seq = 0; b->stream_waiting = 0;
+    b->stream_version = b->version;
+    b->stream_size = (uint16_t)(4u * bits3(p[0]) * ((p[1] & STREAM_FLIP) ? 2u : 1u) + 2u);
+    b->stream_per_frame = (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / b->stream_size);
+    b->streaming = 1;
+    put16(q->r, b->stream_size); put16(q->r + 2, b->stream_per_frame);
+    put32(q->r + 4, b->stream_period_us);
+    return 8;
+}
+
+/* the same over serial and I2C: the partial frame goes out, the stream ends */
+static uint16_t on_stream_stop(kmz_board *b, request *q)
+{
+    if (!b->streaming) { put32(q->r, 0); put32(q->r + 4, 0); return 8; }
+    stop_stream(b);
+    put32(q->r, b->stream_sent); put32(q->r + 4, b->stream_dropped);
+    return 8;
+}
+
+static uint16_t on_cal_info(kmz_board *b, request *q)
+{
+    const kmz_slot_info *a = &b->active;
+    uint8_t *r = q->r;
+    r[0] = (uint8_t)a->valid; r[1] = a->valid ? a->slot : 0xFF;
+    put32(r + 2, a->valid ? a->generation : 0); put16(r + 6, a->valid ? a->length : 0);
+    put16(r + 8, a->valid ? a->record_crc : 0); put16(r + 10, a->valid ? a->format : 0);
+    put16(r + 12, KMZ_STORAGE_CAPACITY(&b->hal.nvm));
+    return 14;
+}
+
+static uint16_t on_cal_read(kmz_board *b, request *q)
+{
+    const kmz_nvm *nvm = &b->hal.nvm;
+    uint16_t off = get16(q->p), len = get16(q->p + 2);
+    if (!b->active.valid) return fail(q, E_NO_CALIBRATION, 0);
+    if (len > CAL_CHUNK || (uint32_t)off + len > b->active.length) return fail(q, E_BAD_ARGUMENT, b->active.length);
+    put16(q->r, off);
+    NVM_OK(nvm->read(nvm->ctx, record_address(b, b->active.slot) + off, q->r + 2, len));
+    return (uint16_t)(2u + len);
+}
+
+static uint16_t on_cal_write_begin(kmz_board *b, request *q)
+{
+    const kmz_nvm *nvm = &b->hal.nvm;
+    uint16_t length = get16(q->p);
+    if (length < 1 || length > KMZ_STORAGE_CAPACITY(nvm)) return fail(q, E_BAD_ARGUMENT, KMZ_STORAGE_CAPACITY(nvm));
+    b->cal_writing = 0;
+    b->cal_slot = b->active.valid ? (uint8_t)(1u - b->active.slot) : 0u;
+    /* rewritable memory needs only the header made invalid; flash needs every word erased */
+    NVM_OK(kmz_storage_erase(nvm, KMZ_STORAGE_SLOT(nvm, b->cal_slot), nvm->rewritable ? 1u : nvm->slot_size));
+    b->cal_length = length; b->cal_crc = get16(q->p + 2); b->cal_format = get16(q->p + 4);
+    b->cal_written = 0; b->cal_last_offset = 0; b->cal_tail_used = 0;
+    b->cal_writing = 1;
+    return 0;
+}
+
+static uint16_t on_cal_write_data(kmz_board *b, request *q)
+{
+    uint16_t off = get16(q->p), len = (uint16_t)(q->n - 2u);
+    if (!b->cal_writing) return fail(q, E_WRITE_SEQUENCE, 0);
+    if (off == b->cal_written) {
+        if ((uint32_t)off + len > b->cal_length) return fail(q, E_BAD_ARGUMENT, b->cal_length);
+        if (cal_append(b, q->p + 2, len)) { b->cal_writing = 0; return fail(q, E_STORAGE_ERROR, 0); }
+        b->cal_written = (uint16_t)(off + len);
+        b->cal_last_offset = off;
+    } else if (off != b->cal_last_offset || (uint32_t)off + len != b->cal_written ||
+               !cal_same(b, off, q->p + 2, len, &q->error)) {
+        if (q->error) return 0;
+        return fail(q, E_WRITE_SEQUENCE, b->cal_written); /* a gap, or a resend that differs */
+    }
+    put16(q->r, off); put16(q->r + 2, len);
+    return 4;
+}
+
+static uint16_t on_cal_write_commit(kmz_board *b, request *q)
+{
+    const kmz_nvm *nvm = &b->hal.nvm;
+    uint8_t header[KMZ_SLOT_HEADER_SIZE];
+    uint32_t generation;
+    uint16_t crc;
+    if (!b->cal_writing) return fail(q, E_WRITE_SEQUENCE, 0); /* none open (a COMMIT repeated): detail 0 */
+    if (b->cal_written != b->cal_length) return fail(q, E_WRITE_SEQUENCE, b->cal_written);
+    b->cal_writing = 0;
+    if (b->cal_tail_used) { /* the last partial word, padded as erased */
+        uint8_t pad = (uint8_t)(nvm->word_size - b->cal_tail_used);
+        memset(b->cal_tail + b->cal_tail_used, 0xFF, pad);
+        NVM_OK(nvm->program(nvm->ctx, record_address(b, b->cal_slot) + b->cal_written - b->cal_tail_used,
+                            b->cal_tail, nvm->word_size));
+        b->cal_tail_used = 0;
+    }
+    NVM_OK(kmz_storage_crc(nvm, record_address(b, b->cal_slot), b->cal_length, &crc));
+    if (crc != b->cal_crc) return fail(q, E_CRC_MISMATCH, crc);
+    if (b->active.valid && b->active.generation >= 0xFFFFFFFEu) return fail(q, E_STORAGE_ERROR, 0); /* 5: erase first */
+    generation = b->active.valid ? b->active.generation + 1u : 1u;
+    kmz_storage_header(generation, b->cal_format, b->cal_length, b->cal_crc, header);
+    NVM_OK(nvm->program(nvm->ctx, KMZ_STORAGE_SLOT(nvm, b->cal_slot), header, KMZ_SLOT_HEADER_SIZE)); /* last */
+    if (b->active.valid) NVM_OK(kmz_storage_retire(nvm, b->active.slot)); /* the new one wins already */
+    if (nvm->busy) { /* still being written: what it will hold */
+        b->active.valid = 1; b->active.slot = b->cal_slot; b->active.generation = generation;
+        b->active.format = b->cal_format; b->active.length = b->cal_length; b->active.record_crc = b->cal_crc;
+    } else {
+        NVM_OK(kmz_storage_parse(nvm, b->cal_slot, &b->active));
+        if (!b->active.valid) return fail(q, E_STORAGE_ERROR, 0); /* programmed, but does not read back */
+    }
+    put32(q->r, generation);
+    return 4;
+}
+
+static uint16_t on_cal_erase(kmz_board *b, request *q)
+{
+    const kmz_nvm *nvm = &b->hal.nvm;
+    uint8_t older = b->active.valid ? (uint8_t)(1u - b->active.slot) : 0u;
+    b->cal_writing = 0;
+    NVM_OK(kmz_storage_retire(nvm, older)); /* the older first: an interrupted erase never brings it back */
+    NVM_OK(kmz_storage_retire(nvm, (uint8_t)(1u - older)));
+    b->active.valid = 0;
+    return 0;
+}
+
+static uint16_t on_reset(kmz_board *b, request *q)
+{
+    (void)q;
+    b->reset_pending = 1;
+    return 0;
+}
+
+static uint16_t on_get_state(kmz_board *b, request *q)
+{
+    uint8_t *r = q->r;
+    r[0] = b->polarity;
+    put32(r + 1, (uint32_t)b->dac[0]); put32(r + 5, (uint32_t)b->dac[1]); put32(r + 9, (uint32_t)b->dac[2]);
+    r[13] = (uint8_t)b->streaming;
+    return 14;
+}
+
+/* --- the dispatch table ---------------------------------------------------------------------- */
+/* What the dispatcher checks before a handler runs, in this order (PROTOCOL.md 4, 6):
+ * NEEDS_STORAGE: on a board without calibration storage, BAD_LENGTH (detail 0) or NOT_FITTED;
+ * MEMORY_IDLE: BUSY while slow memory still writes (every CAL_ request, CAL_INFO included: not executed,
+ * the host resends);
+ * then the length (BAD_LENGTH; detail CAL_CHUNK with LENGTH_TELLS_CHUNK, else 0);
+ * NOT_STREAMING: STREAMING while a stream runs. */
+#define NEEDS_STORAGE 0x01u
+#define MEMORY_IDLE 0x02u
+#define NOT_STREAMING 0x04u
+#define LENGTH_TELLS_CHUNK 0x08u
+
+typedef uint16_t (*handler)(kmz_board *b, request *q);
+typedef struct {
+    handler run;
+    uint16_t min_length, max_length; /* payload bytes */
+    uint8_t checks;
+} command;
+
+#define ANY_LENGTH 0xFFFFu
+#define CAL (NEEDS_STORAGE | MEMORY_IDLE)
+/* Indexed by message type - 1 (types 0x01..0x12); a hole is an unknown type. On the AVR in flash. */
+static const command commands[] KMZ_IN_FLASH = {
+    [T_PING - 1] = {on_ping, 0, 64, 0},
+    [T_IDENTIFY - 1] = {on_identify, 0, 0, 0},
+    [T_FLIP - 1] = {on_flip, 1, 1, NOT_STREAMING},
+    [T_SET_COMPENSATION - 1] = {on_set_compensation, 5, 5, 0},
+    [T_READ_RAW - 1] = {on_read_raw, 3, 3, NOT_STREAMING},
+    [T_READ_TEMPERATURE - 1] = {on_read_temperature, 0, 0, 0},
+    [T_READ_ACCEL - 1] = {on_read_accel, 2, 2, 0},
+    [T_RUN_SEQUENCE - 1] = {on_run_sequence, 3, ANY_LENGTH, 0}, /* the exact length follows the step count */
+    [T_STREAM_START - 1] = {on_stream_start, 8, 8, NOT_STREAMING},
+    [T_STREAM_STOP - 1] = {on_stream_stop, 0, 0, 0},
+    [T_CAL_INFO - 1] = {on_cal_info, 0, 0, CAL},
+    [T_CAL_READ - 1] = {on_cal_read, 4, 4, CAL},
+    [T_CAL_WRITE_BEGIN - 1] = {on_cal_write_begin, 6, 6, CAL | NOT_STREAMING},
+    [T_CAL_WRITE_DATA - 1] = {on_cal_write_data, 2, 2u + CAL_CHUNK, CAL | LENGTH_TELLS_CHUNK},
+    [T_CAL_WRITE_COMMIT - 1] = {on_cal_write_commit, 0, 0, CAL},
+    [T_CAL_ERASE - 1] = {on_cal_erase, 0, 0, CAL | NOT_STREAMING},
+    [T_RESET - 1] = {on_reset, 0, 0, 0},
+    [T_GET_STATE - 1] = {on_get_state, 0, 0, 0},
+};
+#define COMMANDS (sizeof commands / sizeof commands[0])
+
+/* The table entry of a type, copied out of flash where it lives there; NULL for an unknown type. */
+static const command *command_of(uint8_t type, command *copy)
+{
+    if (type < 1u || type > COMMANDS) return NULL;
+    kmz_flash_copy(copy, &commands[type - 1u], sizeof *copy);
+    return copy->run ? copy : NULL;
+}
+
+/* The checks every request of a kind shares (see the table): 0 when the request may run. */
+static int admitted(const kmz_board *b, const command *c, request *q)
+{
+    const kmz_nvm *nvm = &b->hal.nvm;
+    int bad_length = q->n < c->min_length || q->n > c->max_length;
+    if ((c->checks & NEEDS_STORAGE) && !(b->cfg.features & FEATURE_CAL_STORAGE)) {
+        fail(q, bad_length ? E_BAD_LENGTH : E_NOT_FITTED, 0);
+        return 0;
+    }
+    if ((c->checks & MEMORY_IDLE) && nvm->busy && nvm->busy(nvm->ctx)) {
+        fail(q, E_BUSY, 0); /* the memory still writes: not executed, the host resends (PROTOCOL.md 6) */
+        return 0;
+    }
+    if (bad_length) {
+        fail(q, E_BAD_LENGTH, (uint16_t)((c->checks & LENGTH_TELLS_CHUNK) ? CAL_CHUNK : 0u));
+        return 0;
+    }
+    if ((c->checks & NOT_STREAMING) && b->streaming) {
+        fail(q, E_STREAMING, 0);
+        return 0;
+    }
+    return 1;
+}
+
 /* One request: fills reply (payload) and returns its length, or sets *error. */
 uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_t n, uint8_t *r, uint8_t *error,
                            uint16_t *detail)
 {
-    uint16_t i, k, avg;
-    uint8_t mask, clipped = 0;
-    const kmz_nvm *nvm = &b->hal.nvm;
-    *error = 0;
-    *detail = 0;
-    if (type >= T_CAL_INFO && type <= T_CAL_ERASE && !(b->cfg.features & FEATURE_CAL_STORAGE)) {
-        static const uint8_t cal_lengths[] = {0, 4, 6, 0xFF, 0, 0}; /* 0xFF: CAL_WRITE_DATA, 2..2 + chunk */
-        uint8_t want = cal_lengths[type - T_CAL_INFO];
-        if (want == 0xFF ? (n < 2 || n > 2u + CAL_CHUNK) : n != want) { *error = E_BAD_LENGTH; return 0; }
-        *error = E_NOT_FITTED;
-        return 0;
-    }
-    if (type >= T_CAL_INFO && type <= T_CAL_ERASE && nvm->busy && nvm->busy(nvm->ctx)) {
-        *error = E_BUSY; /* every CAL_ request, CAL_INFO included: not executed, resent (PROTOCOL.md 6) */
-        return 0;
-    }
-    switch (type) {
-    case T_PING:
-        if (n > 64) { *error = E_BAD_LENGTH; return 0; }
-        memcpy(r, p, n);
-        return n;
-    case T_IDENTIFY:
-        if (n) { *error = E_BAD_LENGTH; return 0; }
-        r[0] = b->version; r[1] = b->cfg.firmware[0]; r[2] = b->cfg.firmware[1]; r[3] = b->cfg.firmware[2];
-        memset(r + 4, 0, 16);
-        memcpy(r + 4, b->cfg.serial_number, strlen(b->cfg.serial_number) > 16 ? 16 : strlen(b->cfg.serial_number));
-        put32(r + 20, b->boot_counter);
-        r[24] = b->cfg.axes_mask; r[25] = b->cfg.features; r[26] = b->cfg.adc_bits; r[27] = b->cfg.dac_bits;
-        putf(r + 28, b->cfg.adc_full_scale_v); putf(r + 32, b->cfg.preamp_gain); putf(r + 36, b->cfg.sensor_supply_v);
-        putf(r + 40, b->cfg.dac_full_scale_ma);
-        putf(r + 44, b->cfg.coil_field_factor[0]); putf(r + 48, b->cfg.coil_field_factor[1]);
-        putf(r + 52, b->cfg.coil_field_factor[2]); putf(r + 56, b->cfg.flip_current_a);
-        put32(r + 60, b->cfg.conversion_time_us); put32(r + 64, b->cfg.flip_settle_us);
-        put16(r + 68, KMZ_MAX_PAYLOAD); put16(r + 70, (uint16_t)max_averaging(b)); put16(r + 72, KMZ_STORAGE_CAPACITY(&b->hal.nvm));
-        b->reset_flag = 0;
-        return 74;
-    case T_FLIP:
-        if (n != 1) { *error = E_BAD_LENGTH; return 0; }
-        if (b->streaming) { *error = E_STREAMING; return 0; }
-        if (p[0] != 1 && p[0] != 2) { *error = E_BAD_ARGUMENT; *detail = p[0]; return 0; }
-        do_flip(b, p[0]);
-        r[0] = p[0];
-        return 1;
-    case T_SET_COMPENSATION: {
-        int32_t code, half = (int32_t)((uint32_t)1 << (b->cfg.dac_bits - 1u));
-        if (n != 5) { *error = E_BAD_LENGTH; return 0; }
-        if (p[0] > 2) { *error = E_BAD_ARGUMENT; *detail = p[0]; return 0; }
-        if (!(b->cfg.axes_mask & (1u << p[0]))) { *error = E_NOT_FITTED; *detail = p[0]; return 0; }
-        code = (int32_t)get32(p + 1);
-        if (code < -half || code >= half) { *error = E_BAD_ARGUMENT; return 0; }
-        b->dac[p[0]] = code;
-        b->hal.write_dac(b->hal.ctx, p[0], code);
-        memcpy(r, p, 5);
-        return 5;
-    }
-    case T_READ_RAW:
-        if (n != 3) { *error = E_BAD_LENGTH; return 0; }
-        if (b->streaming) { *error = E_STREAMING; return 0; }
-        mask = p[0];
-        avg = get16(p + 1);
-        if (!axes_ok(b, mask, error, detail)) return 0;
-        if (avg < 1 || avg > max_averaging(b)) { *error = E_BAD_ARGUMENT; *detail = (uint16_t)max_averaging(b); return 0; }
-        r[0] = mask; put16(r + 1, avg); r[3] = b->polarity;
-        k = 5;
-        for (i = 0; i < 3; i++) {
-            if (mask & (1u << i)) { put32(r + k, (uint32_t)convert_sum(b, (uint8_t)i, avg, &clipped)); k += 4; }
-        }
-        r[4] = clipped;
-        return k;
-    case T_READ_TEMPERATURE:
-        if (n) { *error = E_BAD_LENGTH; return 0; }
-        if (!(b->cfg.features & FEATURE_TEMPERATURE)) { *error = E_NOT_FITTED; return 0; }
-        put32(r, (uint32_t)b->hal.temperature_mdeg_c(b->hal.ctx));
-        return 4;
-    case T_READ_ACCEL: { /* the mean of `averaging` readings, 1..1024 (PROTOCOL.md 4.7) */
-        int32_t a[3];
-        int64_t total[3] = {0, 0, 0};
-        if (n != 2) { *error = E_BAD_LENGTH; return 0; }
-        if (b->hal.accel_ug(b->hal.ctx, a) != 0) { *error = E_NOT_FITTED; return 0; }
-        avg = get16(p);
-        if (avg < 1 || avg > 1024) { *error = E_BAD_ARGUMENT; *detail = 1024; return 0; }
-        for (i = 0; i < avg; i++) {
-            if (i && b->hal.accel_ug(b->hal.ctx, a) != 0) { *error = E_NOT_FITTED; return 0; }
-            total[0] += a[0]; total[1] += a[1]; total[2] += a[2];
-        }
-        for (i = 0; i < 3; i++) {
-            int64_t q = total[i] >= 0 ? (total[i] + avg / 2) / avg : -((-total[i] + avg / 2) / avg);
-            put32(r + 4u * i, (uint32_t)(int32_t)q);
-        }
-        return 12;
-    }
-    case T_RUN_SEQUENCE: {
-        uint16_t repeat, rep, size = 3, count;
-        uint8_t steps, s, masks = 0;
-        if (n < 3) { *error = E_BAD_LENGTH; return 0; }
-        repeat = get16(p);
-        steps = p[2];
-        if (n != 3u + 4u * steps) { *error = E_BAD_LENGTH; return 0; }
-        if (b->streaming) { *error = E_STREAMING; return 0; }
-        if (repeat < 1 || steps < 1 || steps > 16) { *error = E_BAD_ARGUMENT; return 0; }
-        for (s = 0; s < steps; s++) {
-            const uint8_t *st = p + 3 + 4 * s;
-            if (st[0] == 1) { if (st[1] != 1 && st[1] != 2) { *error = E_BAD_ARGUMENT; *detail = st[1]; return 0; } }
-            else if (st[0] == 3) {
-                if (!axes_ok(b, st[1], error, detail)) return 0;
-                count = get16(st + 2);
-                if (count < 1 || count > max_averaging(b)) {
-                    *error = E_BAD_ARGUMENT; *detail = (uint16_t)max_averaging(b); return 0;
-                }
-                r[3 + masks++] = st[1];
-            } else if (st[0] != 2) { *error = E_BAD_ARGUMENT; *detail = st[0]; return 0; }
-        }
-        size = (uint16_t)(3u + masks);
-        for (s = 0; s < steps; s++) {
-            const uint8_t *st = p + 3 + 4 * s;
-            if (st[0] == 3) {
-                uint16_t bits = 0;
-                bits = bits3(st[1]);
-                if ((uint32_t)size + (uint32_t)repeat * (2u + 4u * bits) > KMZ_MAX_PAYLOAD) {
-                    *error = E_PAYLOAD_TOO_LARGE; *detail = KMZ_MAX_PAYLOAD; return 0;
-                }
-                size = (uint16_t)(size + repeat * (2u + 4u * bits));
-            }
-        }
-        put16(r, repeat); r[2] = masks;
-        k = (uint16_t)(3u + masks);
-        for (rep = 0; rep < repeat; rep++) {
-            for (s = 0; s < steps; s++) {
-                const uint8_t *st = p + 3 + 4 * s;
-                if (st[0] == 1) do_flip(b, st[1]);
-                else if (st[0] == 2) b->hal.delay_us(b->hal.ctx, get16(st + 2));
-                else {
-                    clipped = 0;
-                    r[k] = b->polarity;
-                    k = (uint16_t)(k + 2u);
-                    for (i = 0; i < 3; i++) {
-                        if (st[1] & (1u << i)) {
-                            put32(r + k, (uint32_t)convert_sum(b, (uint8_t)i, get16(st + 2), &clipped));
-                            k = (uint16_t)(k + 4u);
-                        }
-                    }
-                    /* the clipped mask sits after the polarity of this sample */
-                    {
-                        uint16_t bits = 0;
-                        bits = bits3(st[1]);
-                        r[k - 4u * bits - 1u] = clipped;
-                    }
-                }
-            }
-        }
-        return k;
-    }
-        case T_STREAM_START: {
-        uint32_t minimum;
-        if (n != 8) { *error = E_BAD_LENGTH; return 0; }
-        if (b->streaming) { *error = E_STREAMING; return 0; }
-        if (!axes_ok(b, p[0], error, detail)) return 0;
-        if (p[1] & ~STREAM_FLIP) { *error = E_BAD_ARGUMENT; *detail = p[1]; return 0; }
-        avg = get16(p + 2);
-        if (avg < 1 || avg > max_averaging(b)) { *error = E_BAD_ARGUMENT; *detail = (uint16_t)max_averaging(b); return 0; }
-        minimum = kmz_board_min_period_us(b, p[0], p[1], avg);
-        b->stream_mask = p[0]; b->stream_flags = p[1]; b->stream_averaging = avg;
-        b->stream_period_us = get32(p + 4) > minimum ? get32(p + 4) : minimum;
-        b->stream_next_us = b->hal.now_us(b->hal.ctx) + b->stream_period_us;
-        b->stream_counter = b->stream_sent = b->stream_dropped = 0;
-        b->stream_count = 0; b->stream_frame_seq = 0; b->stream_waiting = 0;
-        b->stream_version = b->version;
-        b->stream_size = (uint16_t)(4u * bits3(p[0]) * ((p[1] & STREAM_FLIP) ? 2u : 1u) + 2u);
-        b->stream_per_frame = (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / b->stream_size);
-        b->streaming = 1;
-        put16(r, b->stream_size); put16(r + 2, b->stream_per_frame);
-        put32(r + 4, b->stream_period_us);
-        return 8;
-    }
-    case T_STREAM_STOP: /* the same over serial and I2C: the partial frame goes out, the stream ends */
-        if (n) { *error = E_BAD_LENGTH; return 0; }
-        if (!b->streaming) { put32(r, 0); put32(r + 4, 0); return 8; }
-        stop_stream(b);
-        put32(r, b->stream_sent); put32(r + 4, b->stream_dropped);
-        return 8;
-    case T_CAL_INFO:
-        if (n) { *error = E_BAD_LENGTH; return 0; }
-        r[0] = (uint8_t)b->active.valid; r[1] = b->active.valid ? b->active.slot : 0xFF;
-        put32(r + 2, b->active.valid ? b->active.generation : 0); put16(r + 6, b->active.valid ? b->active.length : 0);
-        put16(r + 8, b->active.valid ? b->active.record_crc : 0); put16(r + 10, b->active.valid ? b->active.format : 0);
-        put16(r + 12, KMZ_STORAGE_CAPACITY(nvm));
-        return 14;
-    case T_CAL_READ: {
-        uint16_t off, len;
-        if (n != 4) { *error = E_BAD_LENGTH; return 0; }
-        if (!b->active.valid) { *error = E_NO_CALIBRATION; return 0; }
-        off = get16(p); len = get16(p + 2);
-        if (len > CAL_CHUNK || (uint32_t)off + len > b->active.length) {
-            *error = E_BAD_ARGUMENT; *detail = b->active.length; return 0;
-        }
-        put16(r, off);
-        NVM_OK(nvm->read(nvm->ctx, record_address(b, b->active.slot) + off, r + 2, len));
-        return (uint16_t)(2u + len);
-    }
-    case T_CAL_WRITE_BEGIN:
-        if (n != 6) { *error = E_BAD_LENGTH; return 0; }
-        if (b->streaming) { *error = E_STREAMING; return 0; }
-        if (get16(p) < 1 || get16(p) > KMZ_STORAGE_CAPACITY(nvm)) {
-            *error = E_BAD_ARGUMENT; *detail = KMZ_STORAGE_CAPACITY(nvm); return 0;
-        }
-        b->cal_writing = 0;
-        b->cal_slot = b->active.valid ? (uint8_t)(1u - b->active.slot) : 0u;
-        /* rewritable memory needs only the header made invalid; flash needs every word erased */
-        NVM_OK(kmz_storage_erase(nvm, KMZ_STORAGE_SLOT(nvm, b->cal_slot), nvm->rewritable ? 1u : nvm->slot_size));
-        b->cal_length = get16(p); b->cal_crc = get16(p + 2); b->cal_format = get16(p + 4);
-        b->cal_written = 0; b->cal_last_offset = 0; b->cal_tail_used = 0;
-        b->cal_writing = 1;
-        return 0;
-    case T_CAL_WRITE_DATA: {
-        uint16_t off, len;
-        if (n < 2 || n > 2u + CAL_CHUNK) { *error = E_BAD_LENGTH; *detail = CAL_CHUNK; return 0; }
-        if (!b->cal_writing) { *error = E_WRITE_SEQUENCE; return 0; }
-        off = get16(p); len = (uint16_t)(n - 2u);
-        if (off == b->cal_written) {
-            if ((uint32_t)off + len > b->cal_length) { *error = E_BAD_ARGUMENT; *detail = b->cal_length; return 0; }
-            if (cal_append(b, p + 2, len)) { b->cal_writing = 0; *error = E_STORAGE_ERROR; return 0; }
-            b->cal_written = (uint16_t)(off + len);
-            b->cal_last_offset = off;
-        } else if (off != b->cal_last_offset || (uint32_t)off + len != b->cal_written || !cal_same(b, off, p + 2, len, error)) {
-            if (*error) return 0;
-            *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; /* a gap, or a resend that differs */
-        }
-        put16(r, off); put16(r + 2, len);
-        return 4;
-    }
-    case T_CAL_WRITE_COMMIT: {
-        uint8_t header[KMZ_SLOT_HEADER_SIZE];
-        uint32_t generation;
-        uint16_t crc;
-        if (n) { *error = E_BAD_LENGTH; return 0; }
-        if (!b->cal_writing) { *error = E_WRITE_SEQUENCE; return 0; } /* none open (a COMMIT repeated): detail 0 */
-        if (b->cal_written != b->cal_length) { *error = E_WRITE_SEQUENCE; *detail = b->cal_written; return 0; }
-        b->cal_writing = 0;
-        if (b->cal_tail_used) { /* the last partial word, padded as erased */
-            uint8_t pad = (uint8_t)(nvm->word_size - b->cal_tail_used);
-            memset(b->cal_tail + b->cal_tail_used, 0xFF, pad);
-            NVM_OK(nvm->program(nvm->ctx, record_address(b, b->cal_slot) + b->cal_written - b->cal_tail_used,
-                                b->cal_tail, nvm->word_size));
-            b->cal_tail_used = 0;
-        }
-        NVM_OK(kmz_storage_crc(nvm, record_address(b, b->cal_slot), b->cal_length, &crc));
-        if (crc != b->cal_crc) { *error = E_CRC_MISMATCH; *detail = crc; return 0; }
-        if (b->active.valid && b->active.generation >= 0xFFFFFFFEu) { *error = E_STORAGE_ERROR; return 0; } /* 5: erase first */
-        generation = b->active.valid ? b->active.generation + 1u : 1u;
-        kmz_storage_header(generation, b->cal_format, b->cal_length, b->cal_crc, header);
-        NVM_OK(nvm->program(nvm->ctx, KMZ_STORAGE_SLOT(nvm, b->cal_slot), header, KMZ_SLOT_HEADER_SIZE)); /* last */
-        if (b->active.valid) NVM_OK(kmz_storage_retire(nvm, b->active.slot)); /* the new one wins already */
-        if (nvm->busy) { /* still being written: what it will hold */
-            b->active.valid = 1; b->active.slot = b->cal_slot; b->active.generation = generation;
-            b->active.format = b->cal_format; b->active.length = b->cal_length; b->active.record_crc = b->cal_crc;
-        } else {
-            NVM_OK(kmz_storage_parse(nvm, b->cal_slot, &b->active));
-            if (!b->active.valid) { *error = E_STORAGE_ERROR; return 0; } /* programmed, but does not read back */
-        }
-        put32(r, generation);
-        return 4;
-    }
-    case T_CAL_ERASE: {
-        uint8_t older = b->active.valid ? (uint8_t)(1u - b->active.slot) : 0u;
-        if (n) { *error = E_BAD_LENGTH; return 0; }
-        if (b->streaming) { *error = E_STREAMING; return 0; }
-        b->cal_writing = 0;
-        NVM_OK(kmz_storage_retire(nvm, older)); /* the older first: an interrupted erase never brings it back */
-        NVM_OK(kmz_storage_retire(nvm, (uint8_t)(1u - older)));
-        b->active.valid = 0;
-        return 0;
-    }
-    case T_RESET:
-        if (n) { *error = E_BAD_LENGTH; return 0; }
-        b->reset_pending = 1;
-        return 0;
-    case T_GET_STATE:
-        if (n) { *error = E_BAD_LENGTH; return 0; }
-        r[0] = b->polarity;
-        put32(r + 1, (uint32_t)b->dac[0]); put32(r + 5, (uint32_t)b->dac[1]); put32(r + 9, (uint32_t)b->dac[2]);
-        r[13] = (uint8_t)b->streaming;
-        return 14;
-    default:
-        *error = E_UNKNOWN_TYPE;
-        return 0;
-    }
+    command copy;
+    const command *c = command_of(type, &copy);
+    request q;
+    uint16_t length = 0;
+    q.p = p; q.n = n; q.r = r; q.error = 0; q.detail = 0;
+    if (c == NULL) fail(&q, E_UNKNOWN_TYPE, 0);
+    else if (admitted(b, c, &q)) length = c->run(b, &q);
+    *error = q.error;
+    *detail = q.detail;
+    return length;
 }
 
 /* --- streaming ---------------------------------------------------------------------------- */
