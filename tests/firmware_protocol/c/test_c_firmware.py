@@ -97,7 +97,7 @@ def test_calibration_written_by_the_host_is_read_by_the_firmware(tmp_path, capsy
 
 def test_conformance_transcripts_pass_on_the_c_firmware_over_serial() -> None:
     from bench.cli import open_port
-    from bench.conformance import run_conformance
+    from bench.integrations.conformance import run_conformance
     with c_board() as port:
         board = open_port(port)
         with board:
