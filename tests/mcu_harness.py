@@ -144,20 +144,19 @@ def symbol_sizes(path: Path, nm_tool: str) -> dict[str, tuple[str, int]]:
     return result
 
 
+def memory_bounds(port: str) -> dict[str, int]:
+    """The bounds firmware_protocol/c/memory.json sets for a port's figures (README.md's table shows them)."""
+    import json
+    return json.loads((ROOT / "firmware_protocol" / "c" / "memory.json").read_text())[port]["bounds"]
+
+
+def over_bounds(figures: dict[str, object], bounds: dict[str, int]) -> dict[str, tuple[object, int]]:
+    """Each bounded figure above its bound: name -> (measured, bound)."""
+    return {name: (figures[name], bound) for name, bound in bounds.items()
+            if not isinstance(figures[name], int) or figures[name] > bound}  # type: ignore[operator]
+
+
 UNLINKED = ("i2c", "heading")  # compiled by the port Makefiles for the warnings, not part of the image
-
-
-def worst_stack_frame(build_dir: Path) -> tuple[str, int]:
-    """The largest single frame -fstack-usage reports for the image's objects: (function, bytes)."""
-    worst = ("", 0)
-    for su in build_dir.glob("*.su"):
-        if su.stem in UNLINKED:
-            continue
-        for row in su.read_text().splitlines():
-            where, size, _kind = row.rsplit("\t", 2)
-            if int(size) > worst[1]:
-                worst = (where.rsplit(":", 1)[-1], int(size))
-    return worst
 
 
 class Simavr:
@@ -206,39 +205,162 @@ HAL_CALLBACKS = ("read_adc", "write_dac", "flip_pulse", "temperature", "accel", 
                  "ee_program", "ee_busy")
 
 
+def largest_stack_frames(build_dir: Path, count: int = 5) -> list[tuple[str, int]]:
+    """The ``count`` largest frames -fstack-usage reports for the image's objects, largest first."""
+    frames = []
+    for su in build_dir.glob("*.su"):
+        if su.stem in UNLINKED:
+            continue
+        for row in su.read_text().splitlines():
+            where, size, _kind = row.rsplit("\t", 2)
+            frames.append((where.rsplit(":", 1)[-1], int(size)))
+    return sorted(frames, key=lambda f: -f[1])[:count]
+
+
+_FUNCTION = re.compile(r"^([0-9a-f]+) <([^>]+)>:$")
+_INSN = re.compile(r"^\s+[0-9a-f]+:\s+(\S+)\s*(.*)$")
+_TARGET = re.compile(r"^[0-9a-f]+ <([^+>]+)>$")
+
+
+def _pushed_bytes(op: str, args: str) -> int | None:
+    """Bytes one Thumb-2 instruction takes from the stack; None when it cannot be bounded (sub sp, rN)."""
+    if op in ("push", "push.w", "stmdb", "stmdb.w", "vpush") and (op[0] != "s" or args.startswith("sp!")):
+        regs = args[args.index("{") + 1:args.index("}")].replace(" ", "").split(",")
+        count = 0
+        for reg in regs:
+            if "-" in reg:  # a range, d8-d15 or r4-r11
+                first, last = reg.split("-")
+                count += int(last[1:]) - int(first[1:]) + 1
+            else:
+                count += 1
+        return count * (8 if op == "vpush" and regs[0].startswith("d") else 4)
+    pre = re.search(r"\[sp, #-(\d+)\]!", args)
+    if pre:
+        return int(pre.group(1))
+    if op.startswith("sub") and re.match(r"sp, (sp, )?#\d+", args):
+        return int(args.rsplit("#", 1)[1].split()[0])
+    if op.startswith("sub") and re.match(r"sp, (sp, )?r", args):
+        return None
+    return 0
+
+
+def image_functions(elf: Path, objdump: str = "arm-none-eabi-objdump") -> dict[str, tuple[int | None, set[str], bool]]:
+    """Each function of the linked image, from its disassembly: (the bytes its code takes from the stack,
+    None when unbounded; the functions it calls or tail-branches to; whether it calls through a register).
+
+    This covers what -fstack-usage cannot: the library's functions (libgcc, newlib) and the calls the
+    compiler emits itself (memcpy for a struct copy, 64-bit division). Every decrement of sp in a
+    function is added up, as if no path gave any back: an upper bound."""
+    out = subprocess.run([objdump, "-d", "--no-show-raw-insn", str(elf)], check=True, capture_output=True,
+                         text=True).stdout
+    functions: dict[str, tuple[int | None, set[str], bool]] = {}
+    name = ""
+    frame: int | None = 0
+    callees: set[str] = set()
+    indirect = False
+    for line in [*out.splitlines(), "ffffffff <end>:"]:
+        head = _FUNCTION.match(line)
+        if head:
+            if name:
+                functions[name] = (frame, callees, indirect)
+            name, frame, callees, indirect = head.group(2), 0, set(), False
+            continue
+        insn = _INSN.match(line)
+        if not insn or not name:
+            continue
+        op, args = insn.group(1), insn.group(2).split(";")[0].split("@")[0].strip()
+        pushed = _pushed_bytes(op, args)
+        frame = None if pushed is None or frame is None else frame + pushed
+        target = _TARGET.match(args)
+        if (op.startswith("bl") and op != "blx") or (op.startswith("b") and target):
+            if target and target.group(1) != name:
+                callees.add(target.group(1))
+        elif op == "blx":
+            indirect = True
+    return functions
+
+
+def table_targets(elf: Path, symbol: str, nm: str = "arm-none-eabi-nm",
+                  objdump: str = "arm-none-eabi-objdump") -> set[str]:
+    """The functions whose addresses a constant table (``symbol``) holds: a dispatch table's handlers."""
+    listing = subprocess.run([nm, "-S", str(elf)], check=True, capture_output=True, text=True).stdout
+    functions, where = {}, None
+    for row in listing.splitlines():
+        parts = row.split()
+        if len(parts) >= 3 and parts[-2].lower() == "t":
+            functions[int(parts[0], 16) | 1] = parts[-1]
+        if len(parts) == 4 and parts[3] == symbol:
+            where = (int(parts[0], 16), int(parts[1], 16))
+    if where is None:
+        raise RuntimeError(f"{elf.name} has no table {symbol}")
+    dump = subprocess.run([objdump, "-s", f"--start-address={where[0]}", f"--stop-address={where[0] + where[1]}",
+                           str(elf)], check=True, capture_output=True, text=True).stdout
+    rows = (re.match(r"^ [0-9a-f]+ (.{35})", row) for row in dump.splitlines())  # 4 groups, then the text
+    data = b"".join(bytes.fromhex(row.group(1).replace(" ", "")) for row in rows if row)
+    words = {int.from_bytes(data[i:i + 4], "little") for i in range(0, len(data) - 3, 4)}
+    return {functions[w] for w in words if w in functions}
+
+
 def worst_call_path(build_dir: Path, root: str = "main", handlers: tuple[str, ...] = (),
-                    callbacks: tuple[str, ...] = HAL_CALLBACKS) -> tuple[int, list[str]]:
+                    callbacks: tuple[str, ...] = HAL_CALLBACKS, elf: Path | None = None,
+                    tables: dict[str, str] | None = None) -> tuple[int, list[str]]:
     """The deepest stack path gcc's -fcallgraph-info=su files allow, from ``root``, plus the worst handler.
 
     A call through a function pointer may reach any of ``callbacks`` (the HAL's functions), the
-    receiver's (kmz_receiver_feed) reaches the board's block handler; an interrupt handler adds its frame
-    and the 32 bytes the core stacks.
+    receiver's (kmz_receiver_feed) reaches the board's block handler, and a function named in ``tables``
+    (caller -> a constant table in ``elf``) any function that table holds; an interrupt handler adds its
+    frame and the 32 bytes the core stacks. With ``elf``, the library's functions (libgcc, newlib) and the
+    calls the compiler emits itself come from the image's disassembly (image_functions): their frames count.
     Returns (bytes, the path).
     """
     frames: dict[str, int] = {}
-    files: dict[str, str] = {}
     edges: dict[str, set[str]] = {}
     for ci in build_dir.glob("*.ci"):
         if ci.stem in UNLINKED:
             continue
         text = ci.read_text()
         node = r'node: \{ title: "([^"]+)" label: "[^\\"]*\\n([^\\"]+)\\n(\d+) bytes'
-        for title, where, size in re.findall(node, text):
+        for title, _where, size in re.findall(node, text):
             frames[title] = int(size)
-            files[title] = Path(where.split(":")[0]).name
         for src, dst in re.findall(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"', text):
             edges.setdefault(src, set()).add(dst)
     hal = {f for f in frames if f.rsplit(":", 1)[-1] in callbacks}
+    image = image_functions(elf) if elf else {}
+    by_name: dict[str, set[str]] = {}
+    for title in frames:
+        by_name.setdefault(title.rsplit(":", 1)[-1], set()).add(title)
+    for title in list(frames):  # what the disassembly calls and the call graph does not show (libcalls)
+        for callee in image.get(title.rsplit(":", 1)[-1], (0, set(), False))[1]:
+            edges.setdefault(title, set()).update(by_name.get(callee, {callee}))
+    indirect: dict[str, set[str]] = {}
+    for caller, symbol in (tables or {}).items():
+        assert elf is not None
+        indirect[caller] = {t for f in table_targets(elf, symbol) for t in by_name.get(f, {f})}
+
+    def library(fn: str, path: tuple[str, ...]) -> tuple[int, list[str]]:
+        frame, callees, through_register = image[fn]
+        if frame is None or through_register:
+            raise RuntimeError(f"{fn}: a library function whose stack cannot be bounded statically")
+        best: tuple[int, list[str]] = (0, [])
+        for callee in callees - set(path):
+            if callee in image:
+                best = max(best, library(callee, (*path, callee)), key=lambda b: b[0])
+        return frame + best[0], [fn, *best[1]]
 
     def deepest(fn: str, path: tuple[str, ...]) -> tuple[int, list[str]]:
+        if fn not in frames and fn not in edges:
+            return library(fn, path) if fn in image else (0, [fn])
         callees = edges.get(fn, set())
         if "__indirect_call" in callees:
-            targets = {f for f in frames if f.endswith(":on_block")} if fn == "kmz_receiver_feed" else hal
+            if fn.endswith("kmz_receiver_feed"):
+                targets = {f for f in frames if f.endswith(":on_block")}
+            else:
+                targets = hal | indirect.get(fn.rsplit(":", 1)[-1], set())
             callees = (callees - {"__indirect_call"}) | targets
         best: tuple[int, list[str]] = (0, [])
         for callee in callees:
-            if callee in path or (callee not in frames and callee not in edges):
-                continue  # recursion, or a library function without a frame record
+            if callee in path or (callee not in frames and callee not in edges and callee not in image):
+                continue  # recursion, or (without elf) a library function without a frame record
             best = max(best, deepest(callee, (*path, callee)), key=lambda b: b[0])
         return frames.get(fn, 0) + best[0], [fn, *best[1]]
 

@@ -21,7 +21,18 @@ from bench.cli import main
 from drivers.board import open_board
 from drivers.errors import DeviceError
 from firmware_protocol.messages import ErrorCode
-from tests.mcu_harness import ROOT, Qemu, build, need, sizes, symbol_sizes, worst_call_path, worst_stack_frame
+from tests.mcu_harness import (
+    ROOT,
+    Qemu,
+    build,
+    largest_stack_frames,
+    memory_bounds,
+    need,
+    over_bounds,
+    sizes,
+    symbol_sizes,
+    worst_call_path,
+)
 
 BAUD = 115200
 # The host's slack before a retry (PROTOCOL.md 6: 250 ms, configurable), widened for a loaded CI machine
@@ -141,7 +152,8 @@ def test_conformance_checks_pass(qemu: Qemu) -> None:
 
 
 def test_memory_budget_of_the_cortex_m3(qemu: Qemu, firmware) -> None:
-    """Issue 19's budget with max_payload 1024 (after the tests above have run the deepest paths)."""
+    """Issue 19's budget with max_payload 1024 (after the tests above have run the deepest paths), held to
+    firmware_protocol/c/memory.json's bounds; the high-water mark survives a RESET (it repaints the stack)."""
     elf = firmware / "kmz_lm3s6965.elf"
     section = sizes(elf, "arm-none-eabi-size")
     image_static = section.get(".data", 0) + section[".bss"]
@@ -149,17 +161,21 @@ def test_memory_budget_of_the_cortex_m3(qemu: Qemu, firmware) -> None:
     portable = symbols["board"][1] + sum(size for obj in PORTABLE_OBJECTS
                                          for size in (s for _, s in symbol_sizes(firmware / obj,
                                                                                 "arm-none-eabi-nm").values()))
+    before_reset = int(qemu.console.command("stack").split()[1])
+    with open_board(qemu.port) as board:
+        board.reset()
     stack = int(qemu.console.command("stack").split()[1])
-    frame_fn, frame = worst_stack_frame(firmware)
-    path_bytes, path = worst_call_path(firmware, handlers=("systick_handler", "uart0_handler"))
-    budget = json.dumps({"port": "lm3s6965", "max_payload": 1024, "static_ram_bytes": image_static,
-                      "portable_static_ram_bytes": portable, "stack_high_water_bytes": stack,
-                      "largest_stack_frame": [frame_fn, frame], "static_worst_path_bytes": path_bytes,
-                      "static_worst_path": path,
-                      "flash_bytes": section[".text"] + section.get(".data", 0)})
+    assert stack >= before_reset  # the peak of the boot before the RESET is not hidden by its repainting
+    frames = largest_stack_frames(firmware)
+    path_bytes, path = worst_call_path(firmware, handlers=("systick_handler", "uart0_handler"), elf=elf,
+                                       tables={"kmz_board_execute": "commands"})
+    figures = {"port": "lm3s6965", "max_payload": 1024, "static_ram_bytes": image_static,
+               "portable_static_ram_bytes": portable, "stack_high_water_bytes": stack,
+               "largest_stack_frames": frames, "largest_stack_frame_bytes": frames[0][1],
+               "static_worst_path_bytes": path_bytes, "static_worst_path": [p.rsplit(":", 1)[-1] for p in path],
+               "flash_bytes": section[".text"] + section.get(".data", 0)}
+    budget = json.dumps(figures)
     print(budget)
-    (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it
-    assert portable <= 4096
-    assert image_static <= 6144
-    assert stack <= 1024
+    (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it; tools.gen_memory_budget records it
+    assert not over_bounds(figures, memory_bounds("lm3s6965"))
     assert stack <= path_bytes  # the measurement stays inside what the call graph allows

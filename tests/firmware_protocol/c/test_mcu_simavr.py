@@ -18,7 +18,17 @@ import numpy as np
 import pytest
 
 from drivers.board import open_board
-from tests.mcu_harness import ROOT, Simavr, build, need, sizes, symbol_sizes
+from tests.mcu_harness import (
+    ROOT,
+    Simavr,
+    build,
+    largest_stack_frames,
+    memory_bounds,
+    need,
+    over_bounds,
+    sizes,
+    symbol_sizes,
+)
 
 PORTABLE_OBJECTS = ("crc.o", "cobs.o", "frame.o", "storage.o", "board.o")
 SRAM_BYTES = 2048
@@ -119,16 +129,26 @@ def test_conformance_checks_pass(avr: Simavr) -> None:
 
 
 def test_memory_budget_of_the_atmega328p(avr: Simavr, firmware) -> None:
-    """Static RAM plus the measured worst stack within 75 % of the 2 KiB (after the tests above ran)."""
+    """Static RAM plus the measured worst stack within 75 % of the 2 KiB (after the tests above ran), held to
+    firmware_protocol/c/memory.json's bounds; the high-water mark survives a RESET (no repainting after it).
+    avr-gcc 5.4 gives no call graph, so no static path bound: the largest frames are recorded instead."""
     elf = firmware / "kmz_atmega328p.elf"
     section = sizes(elf, "avr-size")
     static = section.get(".data", 0) + section[".bss"]
     portable = symbol_sizes(elf, "avr-nm")["board"][1] + sum(
         size for obj in PORTABLE_OBJECTS for _, size in symbol_sizes(firmware / obj, "avr-nm").values())
+    before_reset = avr.report()["stack_used_bytes"]
+    with open_board(avr.port) as board:
+        board.reset()
     stack = avr.report()["stack_used_bytes"]
-    budget = json.dumps({"port": "atmega328p", "max_payload": 140, "static_ram_bytes": static,
-                      "portable_static_ram_bytes": portable, "stack_high_water_bytes": stack,
-                      "flash_bytes": section[".text"] + section.get(".data", 0)})
+    assert stack >= before_reset  # the peak of the boot before the RESET is not hidden
+    frames = largest_stack_frames(firmware)
+    figures = {"port": "atmega328p", "max_payload": 140, "static_ram_bytes": static,
+               "portable_static_ram_bytes": portable, "stack_high_water_bytes": stack,
+               "static_plus_stack_bytes": static + stack, "largest_stack_frames": frames,
+               "largest_stack_frame_bytes": frames[0][1], "flash_bytes": section[".text"] + section.get(".data", 0)}
+    budget = json.dumps(figures)
     print(budget)
-    (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it
+    (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it; tools.gen_memory_budget records it
+    assert not over_bounds(figures, memory_bounds("atmega328p"))
     assert static + stack <= 0.75 * SRAM_BYTES

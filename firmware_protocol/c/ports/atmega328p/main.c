@@ -251,6 +251,12 @@ static void flip_pulse(void *ctx, uint8_t polarity) { (void)ctx; sensor.magnetis
 static int32_t temperature(void *ctx) { (void)ctx; return (int32_t)sensor.temperature_cdeg * 10; }
 static int accel(void *ctx, int32_t out[3]) { (void)ctx; (void)out; return -1; }
 
+/* Set before the watchdog RESET: the boot after it does not repaint the stack, so the painted
+ * high-water mark the runner reads keeps the peaks of every boot (a RESET must not hide one).
+ * In .noinit (not zeroed at start-up); a power-up leaves it random, and a false match only overstates. */
+#define KEEP_STACK_MARK 0x6B6D7A31ul
+__attribute__((section(".noinit"))) static uint32_t keep_stack_mark;
+
 static void reset(void *ctx)
 {
     uint32_t since = now_us(ctx);
@@ -258,6 +264,7 @@ static void reset(void *ctx)
     while ((reply_left || ee_busy(ctx)) && (uint32_t)(now_us(ctx) - since) < 2000000u) {
     }
     delay_us(ctx, 200u); /* the last byte leaves the shift register */
+    keep_stack_mark = KEEP_STACK_MARK;
     wdt_enable(WDTO_15MS);
     for (;;) {
     }
@@ -296,7 +303,10 @@ int main(void)
     uint8_t *p;
     MCUSR = 0; /* a watchdog reset leaves the watchdog running (15 ms: long enough to get here) */
     wdt_disable();
-    for (p = &__heap_start; p < (uint8_t *)SP - 32; p++) *p = STACK_PAINT; /* the runner reads the high-water mark */
+    if (keep_stack_mark != KEEP_STACK_MARK) { /* a power-up: paint; after a RESET the old marks stay */
+        for (p = &__heap_start; p < (uint8_t *)SP - 32; p++) *p = STACK_PAINT; /* the runner reads the high-water mark */
+    }
+    keep_stack_mark = 0;
     UCSR0A = _BV(U2X0); /* before UBRR0: simavr takes the rate when UBRR0 is written */
     UCSR0C = (uint8_t)(_BV(UCSZ01) | _BV(UCSZ00));
     UBRR0 = 7; /* 16 MHz / (8 * 8) = 250000 baud exactly */

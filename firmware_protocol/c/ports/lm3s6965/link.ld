@@ -6,6 +6,8 @@ MEMORY
 }
 
 STACK_SIZE = 2048; /* painted at reset; the measured high-water mark is what the budget states */
+/* .noinit: neither loaded nor zeroed, so a word there outlives a RESET (SYSRESETREQ): the stack's
+ * high-water mark of the boots before it (startup.c) */
 
 SECTIONS
 {
@@ -28,6 +30,11 @@ SECTIONS
         *(COMMON)
         . = ALIGN(4);
         __bss_end = .;
+    } > SRAM
+    .noinit (NOLOAD) : {
+        . = ALIGN(4);
+        *(.noinit*)
+        . = ALIGN(4);
     } > SRAM
     .stack (NOLOAD) : {
         . = ALIGN(8);

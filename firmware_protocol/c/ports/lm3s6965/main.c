@@ -175,6 +175,7 @@ static void reset(void *ctx)
     while (replies.head != replies.tail && (uint32_t)(now_us(ctx) - since) < 200000u) {
     }
     delay_us(ctx, 200u); /* the last byte leaves the shift register */
+    port_keep_stack_mark(); /* the stack is repainted at boot: its peak so far is kept */
     REG(SCB_AIRCR) = 0x05FA0004u; /* SYSRESETREQ */
     for (;;) {
     }

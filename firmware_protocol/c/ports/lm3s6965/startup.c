@@ -32,9 +32,17 @@ __attribute__((section(".vectors"), used)) static void (*const vectors[16 + 8])(
     default_handler, default_handler,
 };
 
+/* The worst mark of the boots before a RESET: RESET repaints the stack, and must not hide a peak.
+ * Valid while its check word matches (a power-up leaves both random: a false match overstates). */
+#define KEPT_CHECK(mark) ((mark) ^ 0x6B6D7A31u)
+__attribute__((section(".noinit"))) static uint32_t kept_mark, kept_check;
+
 void reset_handler(void)
 {
     uint32_t *p, *sp;
+    if (kept_check != KEPT_CHECK(kept_mark) || kept_mark > (uint32_t)((uintptr_t)__stack_top - (uintptr_t)__stack_bottom))
+        kept_mark = 0; /* a power-up */
+    kept_check = KEPT_CHECK(kept_mark);
     for (p = __data_start; p < __data_end; p++) *p = __data_load[p - __data_start];
     for (p = __bss_start; p < __bss_end; p++) *p = 0;
     /* paint the stack below the present frame: the high-water mark is the first word not painted */
@@ -47,7 +55,14 @@ void reset_handler(void)
 
 uint32_t port_stack_high_water(void)
 {
-    uint32_t *p = __stack_bottom;
+    uint32_t *p = __stack_bottom, painted;
     while (p < __stack_top && *p == STACK_PAINT) p++;
-    return (uint32_t)((uintptr_t)__stack_top - (uintptr_t)p);
+    painted = (uint32_t)((uintptr_t)__stack_top - (uintptr_t)p);
+    return painted > kept_mark ? painted : kept_mark;
+}
+
+void port_keep_stack_mark(void)
+{
+    kept_mark = port_stack_high_water();
+    kept_check = KEPT_CHECK(kept_mark);
 }
