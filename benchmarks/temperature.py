@@ -88,6 +88,10 @@ class _Stage:
     """The simulated turntable: moves the board in the simulation, costs no time."""
 
     supports_tilt = True
+    reports_position_in_motion = False
+    has_work_offset = False
+    connected = True
+    position_deg = None
 
     def __init__(self, sim) -> None:
         self.sim = sim
@@ -96,6 +100,15 @@ class _Stage:
         self.sim.set_runtime("heading_deg", float(heading_deg) % 360.0)
         self.sim.set_runtime("pitch_deg", float(pitch_deg))
         self.sim.set_runtime("roll_deg", float(roll_deg))
+
+    def connect(self) -> None:
+        pass
+
+    def travel_window(self) -> None:
+        return None
+
+    def stop(self) -> None:
+        pass
 
     def close(self) -> None:
         pass

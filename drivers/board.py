@@ -28,12 +28,10 @@ from .errors import (
     ProtocolError,
 )
 from .serial_link import SerialLink
-from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport
+from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport, Transport
 
 if TYPE_CHECKING:
     from firmware_protocol.batch import BatchResult
-
-    from .register_transport import RegisterTransport
 
 COMMAND_SLACK_S = 0.02  # PROTOCOL.md §6: response latency a board may add to the work itself
 CAL_WRITE_ATTEMPTS = 3  # whole writes tried before "not written" (each BEGIN, DATA, COMMIT retried itself)
@@ -217,7 +215,7 @@ class CalNotWrittenError(CompassError):
 class CompassBoard:
     """A compass board over a transport. Use :func:`open_board` to get one."""
 
-    def __init__(self, transport: FramedTransport | RegisterTransport, *, identify: bool = True,
+    def __init__(self, transport: Transport, *, identify: bool = True,
                  reset_wait_s: float = DEFAULT_RESET_WAIT_S) -> None:
         self.transport = transport
         self.port = transport.port
@@ -307,9 +305,7 @@ class CompassBoard:
         """Stop a stream that runs on lost state and forget every frame of it received so far."""
         self.transport.request(m.StreamStop(), idempotent=True, work_s=COMMAND_SLACK_S)
         self._streaming = False
-        forget = getattr(self.transport, "forget_stream_frames", None)
-        if forget is not None:
-            forget()
+        self.transport.forget_stream_frames()
 
     def _reapply(self) -> bool:
         """Put back the flip polarity and compensation currents; False when the board reset meanwhile."""
@@ -363,7 +359,7 @@ class CompassBoard:
             try:
                 info = self.identify()
             except (CompassTimeoutError, ProtocolError) as exc:
-                if not stopped and getattr(self.transport.stats, "stream_frames", False):
+                if not stopped and self.transport.sends_without_reply and self.transport.stats.stream_frames:
                     # another process left the board streaming and its backlog holds our replies back: stop
                     # it without waiting for the answer, which comes after the backlog (PROTOCOL.md §4.9)
                     stopped = self._stop_blindly()
@@ -378,10 +374,9 @@ class CompassBoard:
                 return info
 
     def _stop_blindly(self) -> bool:
-        send = getattr(self.transport, "send_only", None)
-        if send is None:
+        if not self.transport.sends_without_reply:
             return False
-        send(m.StreamStop())
+        self.transport.send_only(m.StreamStop())
         return True
 
     def _stop_foreign_stream(self) -> None:
@@ -597,9 +592,8 @@ class CompassBoard:
         axes = self._axes(axes)
         self._check_averaging(averaging)
         flags = m.StreamFlag.FLIP if flip else m.StreamFlag.NONE
-        forget = getattr(self.transport, "forget_stream_frames", None)
-        if forget is not None:
-            forget()  # frames of an earlier stream that came late are not this stream's samples
+        # frames of an earlier stream that came late are not this stream's samples
+        self.transport.forget_stream_frames()
         self._polarity_before_stream = self._applied.polarity
         if flip:  # PROTOCOL.md §4.9: a FLIP stream leaves the polarity RESET (once it has sampled); set
             self._applied.polarity = Polarity.RESET  # first: a start whose reply is lost may have run
@@ -795,7 +789,7 @@ def open_board(port: str, *, clock: Clock | None = None, timeout_s: float = DEFA
         else:
             bus_number, address = parse_i2c_port(port)
             bus = open_smbus(bus_number, port)
-        transport: FramedTransport | RegisterTransport = RegisterTransport(
+        transport: Transport = RegisterTransport(
             I2CLink(port, bus, address, clock), clock=clock, timeout_s=timeout_s)
     else:
         link = SerialLink(port, baudrate=baudrate, serial_instance=serial_instance)

@@ -36,6 +36,7 @@ import serial
 from .clock import Clock, SystemClock
 from .errors import CompassTimeoutError, LinkError, PortSpecError, StageFault
 from .serial_link import set_read_timeout
+from .stage import Move, PositionReport, TravelWindow
 
 GRBL_ERRORS = {
     1: "G-code words consist of a letter and a value; letter was not found",
@@ -211,38 +212,12 @@ class GrblStatus:
     raw: str
 
 
-@dataclass(frozen=True)
-class PositionReport:
-    """Where the table was, and when (the host's clock).
-
-    A status report's position with the time it was taken. GRBL reads its step counter when it
-    sees the ``?`` and sends the report after it, so the reading lies between the ``?`` leaving
-    and the report starting to arrive; ``time_s`` is the middle of that window and
-    ``time_sigma_s`` its spread (a uniform window: width / sqrt 12).
-    """
-
-    time_s: float
-    time_sigma_s: float
-    position_deg: float | None
-    state: str
-
-
-@dataclass(frozen=True)
-class Move:
-    """A move sent to the controller and not yet waited for."""
-
-    target_deg: float
-    start_deg: float
-    gcode: str
-    ok_time_s: float
-    sent_time_s: float  # the table stood still at start_deg until at least then
-
-
 class GrblStage:
     """A turntable on one axis of a GRBL 1.1 controller (the Stage interface: move_to, close)."""
 
     supports_tilt = False
-    reports_position_in_motion = True  # a turn can be recorded while it turns (bench.procedures.capture)
+    reports_position_in_motion = True  # a turn can be recorded while it turns (bench.procedures.turn)
+    has_work_offset = True  # with $10 reporting WPos, MPos is WPos + WCO; moves are G53 (machine coordinates)
 
     def __init__(self, port: str, *, axis: str = "X", clock: Clock | None = None, baudrate: int = 115200,
                  reply_timeout_s: float = 2.0, move_timeout_s: float | None = None, poll_s: float = STATUS_POLL_S,
@@ -737,6 +712,15 @@ class GrblStage:
             raise GrblStateError(f"the turntable controller reports an unknown state {status.state!r}",
                                  status.state, self.port, gcode)
         return False
+
+    def travel_window(self) -> TravelWindow | None:
+        """The soft-limited travel ($20=1: -$13x..0, or 0..$13x as $23 homes); None with soft limits off or unread."""
+        window = self.settings.travel_window_deg() if self.settings is not None else None
+        if window is None or self.settings is None:
+            return None
+        return TravelWindow(window[0], window[1], limited_by="soft limits on ($20=1)",
+                            set_by=f" (${130 + self.index}={self.settings.max_travel_deg:g})",
+                            widen="set the axis' $13x to 360 or more (or $20=0)")
 
     def stop(self) -> None:
         """Stop the axis: a feed hold (decelerates, keeps position), then a reset (drops the rest of the move)."""

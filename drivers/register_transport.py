@@ -34,10 +34,14 @@ class RegisterStats:
 
     requests: int = 0
     polls: int = 0
+    stream_frames: int = 0  # StreamData rebuilt from the FIFO
 
 
 class RegisterTransport:
     """The board's messages over the I2C register file (PROTOCOL.md §7): the same requests as serial."""
+
+    sends_without_reply = False  # every command is a write, a status poll and a read: none goes out unanswered
+    bytes_in = 0  # register reads are not a byte stream: a stream's wire figure is its payload
 
     def __init__(self, link: I2CLink, *, clock: Clock, timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
         self.link = link
@@ -309,9 +313,22 @@ class RegisterTransport:
             samples = data[5:5 + count * size]
             self.link.write(Reg.FIFO_POP, r.pack(Reg.FIFO_POP, first, count))
             out.append(m.StreamData(first, count, mask, flags, dropped, samples))
+            self.stats.stream_frames += 1
             self._stream_seq += 1
             if self.clock.monotonic() >= deadline:
                 return out  # a FIFO that refills as fast as it drains must not hold the caller forever
+
+    @property
+    def stream_running(self) -> bool:
+        """A stream this transport started and has not stopped."""
+        return self._stream is not None
+
+    def send_only(self, message: m.Message) -> None:
+        """Not on a register map (``sends_without_reply`` is False): every command waits for its status."""
+        raise NotImplementedError("the I2C register map answers every command: use request()")
+
+    def forget_stream_frames(self) -> None:
+        """Nothing is kept host-side: stream frames are rebuilt from the FIFO as they are read."""
 
     def discard_stream(self) -> int:
         """After stopping a stream this host did not start: forget it (FIFO_START empties the FIFO)."""

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING, Protocol
 if TYPE_CHECKING:
     from firmware_protocol.batch import BatchResult
 
+    from .i2c_link import I2CLink
+
 from firmware_protocol import HIGHEST_VERSION, PROTOCOL_VERSIONS
 from firmware_protocol import messages as m
 from firmware_protocol.framing import Frame, FrameDecoder, FrameError, HeaderFlag
@@ -46,6 +48,75 @@ class ByteLink(Protocol):
         """Close the link."""
 
 
+class TransportStats(Protocol):
+    """What every transport counts."""
+
+    @property
+    def requests(self) -> int:
+        """Requests carried."""
+
+    @property
+    def stream_frames(self) -> int:
+        """Stream frames received (or rebuilt from the board's FIFO)."""
+
+
+class Transport(Protocol):
+    """What CompassBoard needs of a transport, over serial or over I2C.
+
+    :class:`FramedTransport` carries requests over a byte link (serial, any pyserial URL),
+    ``RegisterTransport`` over the I2C register map (PROTOCOL.md §7). What one can do and the
+    other cannot is declared, not probed: ``sends_without_reply`` says
+    :meth:`send_only` writes a request without waiting for its answer (a framed line can; a register
+    map cannot, its every command is a write, a poll and a read).
+    """
+
+    @property
+    def port(self) -> str:
+        """The port's name, for messages."""
+
+    @property
+    def clock(self) -> Clock:
+        """The clock every deadline is on."""
+
+    @property
+    def link(self) -> ByteLink | I2CLink:
+        """What moves the bytes."""
+
+    @property
+    def last_flags(self) -> int:
+        """The header flags of the last reply (HeaderFlag)."""
+
+    @property
+    def stats(self) -> TransportStats:
+        """Its counters."""
+
+    @property
+    def bytes_in(self) -> int:
+        """Every byte read from the link (0 where the transport counts none)."""
+
+    @property
+    def sends_without_reply(self) -> bool:
+        """:meth:`send_only` is available."""
+
+    def request(self, message: m.Message, *, idempotent: bool, work_s: float = 0.0) -> Reply:
+        """Send ``message`` and return its reply (DeviceError for an ERROR reply)."""
+
+    def send_only(self, message: m.Message) -> None:
+        """Write a request without waiting for its answer (only where ``sends_without_reply``)."""
+
+    def forget_stream_frames(self) -> None:
+        """Forget the stream frames kept so far (a new stream starts)."""
+
+    def stream_frames(self, timeout_s: float) -> list[m.StreamData]:
+        """Stream frames received within ``timeout_s``."""
+
+    def discard_stream(self) -> int:
+        """After a stream stopped: drop what is still on its way; the count dropped."""
+
+    def close(self) -> None:
+        """Close the link."""
+
+
 @dataclass(frozen=True)
 class Reply:
     """A decoded reply with the frame's header flags."""
@@ -70,6 +141,8 @@ class LinkStats:
 class FramedTransport:
     """Requests and replies over a byte link (PROTOCOL.md §2-3): framing, deadlines, retries, stream frames."""
 
+    sends_without_reply = True  # a request can go out with its answer left to the stream reader (send_only)
+
     def __init__(self, link: ByteLink, *, clock: Clock | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
                  retries: int = DEFAULT_RETRIES, stream_backlog: int = 4096) -> None:
         self.link = link
@@ -90,7 +163,7 @@ class FramedTransport:
         self.version = HIGHEST_VERSION  # spoken until the board says otherwise (PROTOCOL.md §3.4)
 
     def next_seq(self) -> int:
-        """The next request's sequence number (1..255, wrapping)."""
+        """The next request's sequence number (0..65535, the u16 wrapping: PROTOCOL.md §3.3)."""
         self._seq = (self._seq + 1) & 0xFFFF
         return self._seq
 

@@ -6,7 +6,14 @@ from .firmware import SimulatedBoard
 
 
 class SimulatedStage:
+    """A stage (drivers.stage.Stage, kept structurally: mocks never import drivers) that sets the simulated
+    board's heading, pitch and roll at once: it reports no position and has nothing to stop."""
+
     supports_tilt = True
+    reports_position_in_motion = False
+    has_work_offset = False
+    connected = True
+    position_deg: float | None = None
 
     def __init__(self, board: SimulatedBoard, settle_s: float = 0.0) -> None:
         self.board = board
@@ -20,6 +27,15 @@ class SimulatedStage:
         self.moves += 1
         if self.settle_s:
             self.board.clock.sleep(self.settle_s)
+
+    def connect(self) -> None:
+        pass
+
+    def travel_window(self) -> None:
+        return None
+
+    def stop(self) -> None:
+        pass  # each move is done when move_to returns
 
     def close(self) -> None:
         pass

@@ -8,7 +8,7 @@ import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,6 +29,9 @@ from bench.cli.context import (
 )
 from bench.common.output import check_output
 from bench.common.progress import ProgressBar, progress_event
+
+if TYPE_CHECKING:
+    from drivers.stage import Stage
 
 
 def _finite(value: float, flag: str) -> float:
@@ -58,24 +61,25 @@ def _check_capture_args(args: argparse.Namespace) -> None:
         raise UsageError("--capture continuous records a turntable's turn: use it with --stage, not --free")
 
 
-def _capture_on_stage(board: Any, stage: Any, args: argparse.Namespace, tilt: Any, progress: Any, mode: Any,
+def _capture_on_stage(board: Any, stage: Stage, args: argparse.Namespace, tilt: Any, progress: Any, mode: Any,
                       into: Any = None) -> Any:
     """The rotation on a turntable: one continuous turn where the stage reports its position moving (or
     --capture continuous asks), else step by step."""
     from bench.cli.station_cmds import capture_kind_arg
     from bench.procedures.capture import capture_turntable
     from bench.procedures.turn import CaptureKind, TravelError, capture_continuous, default_capture_kind, plan_turn
+    from drivers.stage import as_turning
     kind = capture_kind_arg(args) or default_capture_kind(stage)
     if kind is CaptureKind.CONTINUOUS:
-        if not getattr(stage, "reports_position_in_motion", False):
+        turning = as_turning(stage)
+        if turning is None:
             raise UsageError(f"--capture continuous needs a stage that reports its position while it turns "
                              f"(grbl:PORT), not --stage {args.stage}: use --capture steps")
-        settings = getattr(stage, "settings", None)
         try:
-            start, end = plan_turn(stage.position_deg or 0.0, settings.travel_window_deg() if settings else None)
+            start, end = plan_turn(turning.position_deg or 0.0, turning.travel_window())
         except TravelError as exc:
             raise UsageError(str(exc)) from None
-        capture, turn = capture_continuous(board, stage, start, end, mode=mode, progress=progress)
+        capture, turn = capture_continuous(board, turning, start, end, mode=mode, progress=progress)
         from bench.station.station import MAX_TURN_ANGLE_SIGMA_DEG
         if not turn.too_uncertain(MAX_TURN_ANGLE_SIGMA_DEG):
             return capture

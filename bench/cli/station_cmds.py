@@ -13,7 +13,7 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bench.cli.context import (
     CHAMBER_HELP,
@@ -33,6 +33,9 @@ from bench.common.progress import ProgressBar
 from bench.station.limits import Limits, LimitsError, load_limits
 from bench.station.outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
 from bench.station.results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
+
+if TYPE_CHECKING:
+    from drivers.stage import Stage
 
 EXIT_BOARD_FAILED = EXIT_FAIL  # kept for callers of the earlier name
 
@@ -244,7 +247,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 done = False
 
 
-def coil_tempcos_before_capture(board: Any, stage: Any, args: argparse.Namespace, bar: Any = None) -> None:
+def coil_tempcos_before_capture(board: Any, stage: Stage, args: argparse.Namespace, bar: Any = None) -> None:
     """calibrate --coil-tempco / --chamber: each coil's own tempco set in the board's feedback loop before the
     station runs, so the capture converts with it and the record written carries it (record format 3)."""
     text, spec = getattr(args, "coil_tempco", None), getattr(args, "chamber", None)
@@ -261,9 +264,8 @@ def coil_tempcos_before_capture(board: Any, stage: Any, args: argparse.Namespace
     if text is not None:
         tempcos = parse_coil_tempcos(text, board.info.axes)
     else:
-        connect = getattr(stage, "connect", None)
-        if connect is not None and not getattr(stage, "connected", True):
-            connect()
+        if not stage.connected:
+            stage.connect()
         progress = None if bar is None else (lambda d, t, note: bar(d, t, f"chamber {note}"))
         run = run_chamber(board, str(spec), stage, quiet=True, progress=progress)
         missing = [c for c in run.coils if c.tempco_pct_per_k is None]

@@ -25,7 +25,8 @@ from typing import Any
 import firmware_protocol
 from drivers import CompassBoard, CompassError, DeviceError
 from drivers.i2c_link import I2CLink
-from drivers.transport import ByteLink
+from drivers.register_transport import RegisterTransport
+from drivers.transport import ByteLink, FramedTransport
 from firmware_protocol import messages as m
 from firmware_protocol.framing import Frame, FrameDecoder, HeaderFlag, encode_frame
 
@@ -176,7 +177,10 @@ class SerialWire:
             raise TypeError("the serial conformance wire needs a serial board")
         self.link: ByteLink = link
         self.clock = board.clock
-        self.version = int(getattr(board.transport, "version", 1))
+        transport = board.transport
+        if not isinstance(transport, FramedTransport):
+            raise TypeError("the serial conformance wire needs a serial board")
+        self.version = transport.version
         self.decoder = FrameDecoder()
         self.base = random.randrange(0x10000)
         self.counter = 1000
@@ -268,7 +272,10 @@ class I2CWire:
 
     def __init__(self, board: CompassBoard) -> None:
         self.board = board
-        self.transport = board.transport
+        transport = board.transport
+        if not isinstance(transport, RegisterTransport):
+            raise TypeError("the I2C conformance wire needs an I2C board")
+        self.transport = transport
         link = board.transport.link
         if not isinstance(link, I2CLink):
             raise TypeError("the I2C conformance wire needs an I2C board")
@@ -295,7 +302,7 @@ class I2CWire:
             self.clock.sleep(min(0.01, max(deadline - self.clock.monotonic(), 0.0)))
 
     def collect(self) -> None:
-        if self.stream.running or getattr(self.transport, "_stream", None) is not None:
+        if self.stream.running or self.transport.stream_running:
             for frame in self.transport.stream_frames(0.0):
                 self.stream.frames.append((len(self.stream.frames), frame))
 

@@ -22,7 +22,6 @@ import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 
@@ -30,6 +29,7 @@ from bench.algorithms.fit import coverage_2d, coverage_3d, fit_sphere, missing_d
 from bench.algorithms.tilt import pitch_roll_deg
 from bench.procedures.measure import MeasurementMode, measure_field
 from drivers import CompassBoard
+from drivers.stage import Stage
 from firmware_protocol.messages import Axis
 
 FEEDBACK_COLUMNS = ("current_x_ma", "current_y_ma", "current_z_ma", "temperature_c")
@@ -307,15 +307,6 @@ def _ranges(sectors: list[int]) -> str:
 
 
 # --- procedures ----------------------------------------------------------------------------------
-
-class Stage(Protocol):
-    """Something that turns the board: a turntable, a person, or the simulator."""
-
-    supports_tilt: bool
-
-    def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None: ...
-    def close(self) -> None: ...
-
 
 Progress = Callable[[int, int, str], None]
 

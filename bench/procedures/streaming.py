@@ -73,9 +73,7 @@ def stop_quietly(board: CompassBoard) -> None:
     """Stop the board's stream on the way out of an error or Ctrl-C, without hiding the first error."""
     try:
         board.stop_stream()
-        discard = getattr(board.transport, "discard_stream", None)
-        if discard is not None:
-            discard()
+        board.transport.discard_stream()
     except Exception:  # noqa: BLE001 - the original error is what the user must see
         pass
 
@@ -156,7 +154,7 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None =
     clock = board.clock
     cpu0 = time.process_time()
     start = clock.monotonic()
-    bytes0 = getattr(board.transport, "bytes_in", 0)
+    bytes0 = board.transport.bytes_in
 
     def take(result) -> None:
         nonlocal expected
@@ -218,7 +216,7 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None =
     report.board_sent, report.board_dropped = sent, dropped
     # every sample the board took is accounted for: received, or lost (a gap, or never arrived)
     report.samples_lost = (sent + dropped) - report.samples_received
-    report.wire_bytes = getattr(board.transport, "bytes_in", 0) - bytes0 or report.payload_bytes
+    report.wire_bytes = board.transport.bytes_in - bytes0 or report.payload_bytes
     report.host_cpu_s = time.process_time() - cpu0
     report.extra["mode"] = "feedback" if feedback is not None else "open_loop"
     report.extra["axes"] = "".join(a.name.lower() for a in mask_to_axes(sum(a.bit for a in config.axes)))

@@ -36,7 +36,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -51,6 +51,7 @@ from bench.procedures.measure import (
 )
 from bench.procedures.streaming import LINE_BYTES_PER_S, FeedbackHold, drain_deadline_s, stop_quietly
 from drivers import CompassBoard, CompassError, StageFault
+from drivers.stage import Stage, TravelWindow, TurningStage
 from firmware_protocol.messages import Axis
 
 BIN_DEG = 1.0
@@ -82,22 +83,9 @@ class CaptureKind(enum.Enum):
     STEPS = "steps"  # a stop at each angle, one reading at rest
 
 
-def default_capture_kind(stage: Any) -> CaptureKind:
+def default_capture_kind(stage: Stage) -> CaptureKind:
     """Continuous on a stage that reports its position while it moves (GRBL), steps otherwise."""
-    return CaptureKind.CONTINUOUS if getattr(stage, "reports_position_in_motion", False) else CaptureKind.STEPS
-
-
-class TurningStage(Protocol):
-    """A stage that reports where it is while it moves (drivers.grbl.GrblStage)."""
-
-    clock: Any
-    position_deg: float | None
-    status_requests: int
-
-    def begin_move(self, heading_deg: float) -> Any: ...
-    def finish_move(self, move: Any) -> None: ...
-    def poll(self) -> Any: ...
-    def next_poll_s(self) -> float: ...
+    return CaptureKind.CONTINUOUS if stage.reports_position_in_motion else CaptureKind.STEPS
 
 
 class TravelError(StageFault):
@@ -108,25 +96,30 @@ class TravelError(StageFault):
 
 # --- the path --------------------------------------------------------------------------------------
 
-def plan_turn(position_deg: float, window_deg: tuple[float, float] | None = None, home_deg: float = 0.0,
-              settings: str = "") -> tuple[float, float]:
+def _window(window: TravelWindow | tuple[float, float] | None) -> TravelWindow | None:
+    return TravelWindow(*window) if isinstance(window, tuple) else window
+
+
+def plan_turn(position_deg: float, window_deg: TravelWindow | tuple[float, float] | None = None,
+              home_deg: float = 0.0) -> tuple[float, float]:
     """(start, end) of the capture turn from where the table stands.
 
     The turn goes towards machine zero's side, so the table never winds more than one turn from
     it: from at or below zero it turns up, from above it turns down (the next board, starting
     where this one's verification ended, turns back). Inside a soft-limited ``window_deg`` the turn
     takes the direction that fits, starting from the nearer end of the window if neither does from
-    here; a window narrower than a turn is refused with what the stage needs.
+    here; a window narrower than a turn is refused with what the stage needs (in the stage's words).
     """
     lo, hi = (home_deg - TURN_DEG, home_deg + TURN_DEG)
-    if window_deg is not None:
-        if window_deg[1] - window_deg[0] < TURN_DEG - 1e-9:
-            raise TravelError(f"the turntable has soft limits on ($20=1) and {window_deg[1] - window_deg[0]:g} deg "
-                              f"of travel{settings}: a capture turn needs {TURN_DEG:g} deg; set the axis' $13x "
-                              f"to 360 or more (or $20=0), or use --capture steps")
-        lo, hi = max(lo, window_deg[0]), min(hi, window_deg[1])
+    window = _window(window_deg)
+    if window is not None:
+        if window.span_deg < TURN_DEG - 1e-9:
+            raise TravelError(f"the turntable has {window.limited_by} and {window.span_deg:g} deg of travel"
+                              f"{window.set_by}: a capture turn needs {TURN_DEG:g} deg; {window.widen}, or use "
+                              f"--capture steps")
+        lo, hi = max(lo, window.low_deg), min(hi, window.high_deg)
         if hi - lo < TURN_DEG - 1e-9:
-            lo, hi = window_deg[0], window_deg[0] + TURN_DEG
+            lo, hi = window.low_deg, window.low_deg + TURN_DEG
     up = position_deg <= home_deg
     for direction in ((1.0, -1.0) if up else (-1.0, 1.0)):
         end = position_deg + direction * TURN_DEG
@@ -136,7 +129,7 @@ def plan_turn(position_deg: float, window_deg: tuple[float, float] | None = None
     return start, start + (TURN_DEG if start == lo else -TURN_DEG)
 
 
-def verify_order(end_deg: float, angles_deg: list[float], window_deg: tuple[float, float] | None = None,
+def verify_order(end_deg: float, angles_deg: list[float], window_deg: TravelWindow | tuple[float, float] | None = None,
                  home_deg: float = 0.0) -> list[float]:
     """The verification angles (mod 360) as machine positions in one sweep from ``end_deg``.
 
@@ -145,8 +138,9 @@ def verify_order(end_deg: float, angles_deg: list[float], window_deg: tuple[floa
     and of the two directions takes the shorter that stays within one turn of home and the window.
     """
     lo, hi = (home_deg - TURN_DEG, home_deg + TURN_DEG)
-    if window_deg is not None:
-        lo, hi = max(lo, window_deg[0]), min(hi, window_deg[1])
+    window = _window(window_deg)
+    if window is not None:
+        lo, hi = max(lo, window.low_deg), min(hi, window.high_deg)
     best: list[float] | None = None
     best_travel = math.inf
     for direction in (-1.0, 1.0):
@@ -264,7 +258,7 @@ def _record_turn(board: CompassBoard, stage: TurningStage, axes: tuple[Axis, ...
         rec.take(board.read_stream_batch(0.0))
         move = stage.begin_move(end_deg)
         limit_s = 3.0 * stage_move_time_s(stage, end_deg - start_deg) + 5.0
-        tolerance = max(float(getattr(stage, "tolerance_deg", 0.0)), 1e-6)
+        tolerance = max(float(stage.tolerance_deg), 1e-6)
         last_note = clock.monotonic()
         while True:
             if clock.monotonic() >= stage.next_poll_s():
@@ -284,7 +278,7 @@ def _record_turn(board: CompassBoard, stage: TurningStage, axes: tuple[Axis, ...
                 progress(min(int(done), int(TURN_DEG)), int(TURN_DEG), f"turning: {done:5.1f} deg, "
                          f"{rec.samples} samples")
             clock.sleep(max(0.0, min(READ_EVERY_S, stage.next_poll_s() - clock.monotonic())))
-        clock.sleep(max(float(getattr(stage, "settle_s", 0.0)), REST_MARGIN_S))  # at rest at the end
+        clock.sleep(max(float(stage.settle_s), REST_MARGIN_S))  # at rest at the end
         rec.take(board.read_stream_batch(0.0))
     except BaseException:
         stop_quietly(board)
@@ -297,9 +291,9 @@ def _record_turn(board: CompassBoard, stage: TurningStage, axes: tuple[Axis, ...
     return rec, config, move, (sent + replied) / 2.0 + period_s, replied - sent + period_s
 
 
-def stage_move_time_s(stage: Any, distance_deg: float) -> float:
+def stage_move_time_s(stage: TurningStage, distance_deg: float) -> float:
     """The stage's own time for a move from rest to rest (GRBL's trapezoid), or a guess at 10 deg/s."""
-    settings = getattr(stage, "settings", None)
+    settings = stage.settings
     return float(settings.move_time_s(distance_deg)) if settings is not None else abs(distance_deg) / 10.0
 
 
@@ -449,7 +443,7 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
     report_t = np.array([r.time_s for r in reports])
     report_pos = np.array([r.position_deg for r in reports])
     report_sigma = np.array([r.time_sigma_s for r in reports])
-    settings = getattr(stage, "settings", None)
+    settings = stage.settings
     resolution = float(settings.report_resolution_deg) if settings is not None else 0.0
     profile = _profile(settings, start_deg, end_deg, report_t, report_pos)
     sample_sigma_t = math.hypot(t0_window / math.sqrt(12.0), config.period_us * 1e-6 / math.sqrt(12.0))

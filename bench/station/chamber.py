@@ -281,7 +281,8 @@ def _attitudes(stage: Any, headings_deg: Sequence[float]) -> tuple[float | None,
 def _leave_after_failure(tracker: FeedbackTracker, chamber: Chamber, end_c: float) -> None:
     """An interrupted run still leaves the chamber set to ``end_c`` (not at -40 degC) and the coils released;
     a second failure here (board or chamber gone) must not hide the first, so it is dropped."""
-    for undo in (tracker.release, lambda: chamber.set_temperature_c(end_c)):
+    undos: tuple[Callable[[], None], ...] = (tracker.release, lambda: chamber.set_temperature_c(end_c))
+    for undo in undos:
         try:
             undo()
         except Exception:  # noqa: BLE001, S110 - the original error is the one to report

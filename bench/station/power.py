@@ -17,6 +17,7 @@ deadline: a switch that does not answer is a :class:`PowerError`, never a hang.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 from bench.station.schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
@@ -136,28 +137,38 @@ def _control_switch(rest: str, board: CompassBoard | None, clock: Clock | None) 
     return ControlPowerSwitch(host, port, clock=clock)
 
 
+class SwitchingDriver(Protocol):
+    """A driver that switches a supply: labgrid's ``PowerProtocol`` (ExternalPowerDriver, a PDU, a USB hub port)."""
+
+    def on(self) -> None:
+        """Supply on."""
+
+    def off(self) -> None:
+        """Supply off."""
+
+
 class DriverPowerSwitch:
     """A supply switched by a driver with ``on()`` and ``off()``: a labgrid power driver (``PowerProtocol``:
     ExternalPowerDriver, a PDU, a USB hub port). ``cycle`` is off, a wait on the station's clock, on."""
 
-    def __init__(self, driver: Any, clock: Clock, name: str) -> None:
+    def __init__(self, driver: SwitchingDriver, clock: Clock, name: str) -> None:
         self.driver = driver
         self.clock = clock
         self.name = name
         self.cycles = 0
 
-    def _switch(self, what: str) -> None:
+    def _switch(self, what: str, action: Callable[[], None]) -> None:
         try:
-            getattr(self.driver, what)()
+            action()
         except Exception as exc:  # a labgrid driver raises what its backend raises (ExecutionError, OSError, ...)
             text = " ".join(str(getattr(exc, "msg", None) or exc).split())
             raise PowerError(f"power switch {self.name}: {what} failed: {type(exc).__name__}: {text}") from None
 
     def on(self) -> None:
-        self._switch("on")
+        self._switch("on", self.driver.on)
 
     def off(self) -> None:
-        self._switch("off")
+        self._switch("off", self.driver.off)
 
     def cycle(self, off_s: float = DEFAULT_OFF_S) -> None:
         cycle_by_off_on(self, self.clock, off_s)

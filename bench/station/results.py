@@ -103,15 +103,15 @@ class RunRecord:
     measurements: list[MeasurementRow]
     failed_limits: list[str] = field(default_factory=list)
     error: str = ""
-    fit: dict = field(default_factory=dict)
-    calibration: dict = field(default_factory=dict)
+    fit: dict[str, Any] = field(default_factory=dict)
+    calibration: dict[str, Any] = field(default_factory=dict)
     capture_csv: str = ""
     run_uuid: str = field(default_factory=lambda: str(uuid.uuid4()))
     failed_step: str = ""  # the step the run stopped in ("" when it ran to the end)
     calibration_state: CalibrationState = CalibrationState.OLD
     verify: list[tuple[float, float]] = field(default_factory=list)  # (reference angle, heading error), deg
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {
             "run_uuid": self.run_uuid, "board_serial": self.board_serial, "firmware_version": self.firmware_version,
             "software_version": self.software_version, "station_id": self.station_id, "operator": self.operator,
@@ -272,7 +272,7 @@ class ResultsStore:
 
     # --- reading ---------------------------------------------------------------------------------
     def runs(self, *, serial: str | None = None, verdict: str | None = None, station: str | None = None,
-             limit: int | None = None) -> list[dict]:
+             limit: int | None = None) -> list[dict[str, Any]]:
         where, params = ["complete = 1"], []
         if serial:
             where.append("board_serial = ?")
@@ -372,7 +372,7 @@ def cpk(values: Sequence[float], low: float | None, high: float | None) -> float
 _JUDGED = (Verdict.PASS.value, Verdict.MARGINAL.value, Verdict.FAIL.value)
 
 
-def _first_pass_counts(runs: list[dict]) -> tuple[int, int]:
+def _first_pass_counts(runs: list[dict[str, Any]]) -> tuple[int, int]:
     """(boards judged at least once, boards whose first judged run passed), runs in recorded order."""
     first: dict[str, str] = {}
     for r in sorted(runs, key=lambda r: r.get("id", 0)):
@@ -393,7 +393,7 @@ def cpk_interval(value: float | None, n: int, z: float = 1.96) -> tuple[float, f
     return value - half, value + half
 
 
-def _distribution(name: str, judged_runs: list[dict]) -> dict | None:
+def _distribution(name: str, judged_runs: list[dict[str, Any]]) -> dict[str, Any] | None:
     """n, mean, min, max, std, the limits, Cpk (with its interval and whether n is enough) of one
     measurement over the judged runs that measured it, its MARGINAL and FAIL counts, and its values
     in run order (for histograms and control charts)."""
@@ -414,7 +414,7 @@ def _distribution(name: str, judged_runs: list[dict]) -> dict | None:
             "run_ids": [i for i, _ in measured], "values": values}
 
 
-def summarise(runs: list[dict]) -> dict:
+def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Counts by verdict, yield and first-pass yield, and the distribution of every measurement.
 
     The yield counts the judged runs only (PASS, MARGINAL, FAIL): an ERROR or ABORTED run says
@@ -445,7 +445,7 @@ def summarise(runs: list[dict]) -> dict:
             "failures_by_limit": failures, "parameters": params}
 
 
-def runs_to_csv(runs: Iterable[dict]) -> str:
+def runs_to_csv(runs: Iterable[dict[str, Any]]) -> str:
     runs = list(runs)
     names = sorted({name for r in runs for name in r["measurements"]})
     out = io.StringIO()

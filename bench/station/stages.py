@@ -4,9 +4,11 @@ the fixture when prompted), ``grbl:PORT`` (a GRBL 1.1 controller; the axis from 
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from typing import Any, TextIO
 
-from drivers import CompassBoard, CompassError
+from drivers import Clock, CompassBoard, CompassError
+from drivers.stage import Stage, TravelWindow
 
 
 class StageError(CompassError):
@@ -14,14 +16,21 @@ class StageError(CompassError):
 
 
 class ManualStage:
-    """The operator sets each angle and confirms; 'q' aborts the run."""
+    """The operator sets each angle and confirms; 'q' aborts the run.
+
+    A :class:`drivers.stage.Stage` that reports no position (the operator's hand is not measured) and has
+    nothing to stop: it moves only when the operator is asked."""
 
     supports_tilt = False
+    reports_position_in_motion = False
+    has_work_offset = False
+    connected = True
+    position_deg: float | None = None
 
     def __init__(self, prompt_stream: TextIO | None = None, answer_stream: TextIO | None = None) -> None:
         self.out = prompt_stream or sys.stderr
         self.inp = answer_stream or sys.stdin
-        self.position: float | None = None
+        self.position: float | None = None  # the angle the operator last confirmed
 
     def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
         if self.position is not None and abs(((heading_deg - self.position) + 180) % 360 - 180) < 1e-9:
@@ -32,6 +41,15 @@ class ManualStage:
         if answer == "" or answer.strip().lower() in ("q", "quit", "abort"):
             raise StageError("the operator aborted the run at the manual stage")
         self.position = heading_deg
+
+    def connect(self) -> None:
+        pass
+
+    def travel_window(self) -> TravelWindow | None:
+        return None
+
+    def stop(self) -> None:
+        pass  # the operator turns the fixture only when asked: nothing moves by itself
 
     def close(self) -> None:
         pass
@@ -47,9 +65,10 @@ class UnknownStage(ValueError):
     pass
 
 
-def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock=None, settle_s: float = 0.0,
+def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock: Clock | None = None, settle_s: float = 0.0,
                connect: bool = True, reply_timeout_s: float = 2.0, move_timeout_s: float | None = None,
-               tolerance_deg: float | None = None, unlock: bool = False, log=None):
+               tolerance_deg: float | None = None, unlock: bool = False,
+               log: Callable[[str], None] | None = None) -> Stage:
     """The stage ``spec`` names. A GRBL stage's port is opened here (a bad port fails at once);
     with ``connect=False`` the handshake waits for the station's "stage" step."""
     if spec == "mock":

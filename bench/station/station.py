@@ -16,7 +16,7 @@ import numpy as np
 from bench import __version__
 from bench.algorithms.conditioning import flip_signal
 from bench.algorithms.fit import DEFAULT_LIMITS, FitLimits, FitRefused, FitResult, fit_reference_angle
-from bench.procedures.capture import Capture, Stage, capture_turntable
+from bench.procedures.capture import Capture, capture_turntable
 from bench.procedures.measure import (
     CoilTempcoRefused,
     CoilTempcoSource,
@@ -46,6 +46,7 @@ from bench.station.results import MeasurementRow, RunRecord
 from drivers import BoardInfo, CompassBoard, CompassError, DeviceError, LinkError, NotFittedError, StageFault
 from drivers.board import DEFAULT_RESET_WAIT_S
 from drivers.i2c_link import I2CNackError
+from drivers.stage import Stage, TravelWindow, as_turning
 from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
 from firmware_protocol.messages import Axis
 
@@ -225,16 +226,6 @@ def _trusted_field(board: CompassBoard, averaging: int, axes: tuple[Axis, ...] |
     return reading.field_a_per_m
 
 
-def _travel_window(stage: Stage) -> tuple[tuple[float, float] | None, str]:
-    """The stage's soft-limited travel (machine degrees) and the settings that make it, or (None, "")."""
-    settings = getattr(stage, "settings", None)
-    window = getattr(settings, "travel_window_deg", None)
-    if window is None or settings is None:
-        return None, ""
-    axis = "XYZA".index(getattr(stage, "axis", "X"))
-    return window(), f" (${130 + axis}={settings.max_travel_deg:g})"
-
-
 @dataclass
 class _FlipFigures:
     """The self-test's flip effect and ADC use per axis, the largest over the headings seen so far."""
@@ -270,7 +261,7 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
     release_compensation(board)  # a coil an earlier feedback run left on would null the flip effect
     flips = _FlipFigures({a: 0.0 for a in axes}, {a: 0.0 for a in axes})
     for heading in headings:
-        if getattr(stage, "position_deg", None) != heading:
+        if stage.position_deg != heading:
             stage.move_to(heading)  # a table already there is not asked to move (a GRBL move costs a poll)
         r = board.read_flipped(axes, averaging=averaging)
         signal, _ = flip_signal(r.set_code, r.reset_code)
@@ -357,21 +348,19 @@ class StationRun:
     def connect_stage(self) -> None:
         """Open the turntable if it is not open yet."""
         self.step("stage")
-        connect = getattr(self.stage, "connect", None)
-        if connect is not None and not getattr(self.stage, "connected", True):
-            connect()
+        if not self.stage.connected:
+            self.stage.connect()
         if self.kind is CaptureKind.CONTINUOUS:
-            if not getattr(self.stage, "reports_position_in_motion", False):
+            if not self.stage.reports_position_in_motion:
                 raise StageFault("--capture continuous needs a stage that reports its position while it turns "
                                  "(grbl:PORT); this one does not: use --capture steps")
             self._plan_turn()  # a table that cannot turn says so now
 
     def _plan_turn(self) -> tuple[float, float]:
-        window, settings = _travel_window(self.stage)
-        return plan_turn(self._position(), window, settings=settings)
+        return plan_turn(self._position(), self.stage.travel_window())
 
     def _position(self) -> float:
-        position = getattr(self.stage, "position_deg", None)
+        position = self.stage.position_deg
         return float(position) if position is not None else 0.0
 
     def self_test(self) -> None:
@@ -435,7 +424,9 @@ class StationRun:
     def _capture_turning(self) -> Capture:
         """One revolution recorded while it turns; the self-test's second heading is 90 deg into it."""
         start, end = self._plan_turn()
-        capture, turn = capture_continuous(self.board, self.stage, start, end, mode=self.mode,  # type: ignore[arg-type]
+        stage = as_turning(self.stage)
+        assert stage is not None  # connect_stage refused a continuous capture on any other stage
+        capture, turn = capture_continuous(self.board, stage, start, end, mode=self.mode,
                                            progress=lambda d, t, note: self.step("capture", d, t, note))
         self.outcome.turn = turn
         if turn.too_uncertain(MAX_TURN_ANGLE_SIGMA_DEG):
@@ -553,7 +544,7 @@ class StationRun:
             self.step("verify", k + 1, count, f"{angle:6.1f} deg: {err:+.3f}")
 
         errors = verify_headings(self.board, self.stage, self.held, count, self.settings.averaging, self.axes,
-                                 self.mode, self.settings.mounting_deg, point, window=_travel_window(self.stage)[0])
+                                 self.mode, self.settings.mounting_deg, point, window=self.stage.travel_window())
         add_verify_figures(self.collect, errors)
 
     def judge(self) -> None:
@@ -720,7 +711,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
 def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, count: int, averaging: int,
                     axes: tuple[Axis, ...] | None, mode: MeasurementMode, mounting_deg: float,
                     on_point: Callable[[int, float, float], None] | None = None,
-                    window: tuple[float, float] | None = None) -> list[float]:
+                    window: TravelWindow | None = None) -> list[float]:
     """Heading errors at ``count`` reference angles (22.5 deg + k * 360/count) under ``held``.
 
     A stage that knows where it stands is taken round them in one sweep from there, the shorter
@@ -730,7 +721,7 @@ def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, 
         use_coil_tempcos(board, held)
     errors = []
     angles = [22.5 + k * 360.0 / count for k in range(count)]
-    here = getattr(stage, "position_deg", None)
+    here = stage.position_deg
     path = verify_order(float(here), angles, window) if here is not None else angles
     for k, position in enumerate(path):
         angle = position % 360.0

@@ -106,9 +106,15 @@ def _display_port(port: str) -> str:
 
 
 class WebManualStage:
-    """The fixture turned by the operator when the page asks: the page's button confirms each angle."""
+    """The fixture turned by the operator when the page asks: the page's button confirms each angle.
+
+    A drivers.stage.Stage reporting no position, with nothing to stop (it moves only when the page asks)."""
 
     supports_tilt = False
+    reports_position_in_motion = False
+    has_work_offset = False
+    connected = True
+    position_deg: float | None = None
 
     def __init__(self, station: StationApp, fixture: FixtureState, abort: AbortSwitch) -> None:
         self.station, self.fixture, self.abort = station, fixture, abort
@@ -127,6 +133,15 @@ class WebManualStage:
                 raise RunAborted("stopped by the operator")
         self.position = heading_deg
         self.station.update(self.fixture, prompt="")
+
+    def connect(self) -> None:
+        pass
+
+    def travel_window(self) -> None:
+        return None
+
+    def stop(self) -> None:
+        pass  # the operator turns the fixture only when the page asks
 
     def close(self) -> None:
         pass

@@ -41,12 +41,25 @@ NOMINAL_TEMPCO_PCT_PER_K = -0.31
 
 class _Stage:
     supports_tilt = False
+    reports_position_in_motion = False
+    has_work_offset = False
+    connected = True
+    position_deg = None
 
     def __init__(self, sim) -> None:
         self.sim = sim
 
     def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
         self.sim.set_runtime("heading_deg", float(heading_deg) % 360.0)
+
+    def connect(self) -> None:
+        pass
+
+    def travel_window(self) -> None:
+        return None
+
+    def stop(self) -> None:
+        pass
 
     def close(self) -> None:
         pass
