@@ -147,9 +147,43 @@ def _files(name: str, tmp: Path) -> Case:
 
 # --- databases -------------------------------------------------------------------------------------
 
+def _foreign_sqlite(path: Path) -> Path:
+    """Another program's SQLite file: a table of its own."""
+    import sqlite3
+    conn = sqlite3.connect(path)
+    conn.execute("CREATE TABLE notes (line TEXT)")
+    conn.execute("INSERT INTO notes VALUES ('not compass-bench data')")
+    conn.commit()
+    conn.close()
+    return path
+
+
 def _databases(name: str, tmp: Path) -> Case:
     if name == "database URL: SQLite file missing":
         return ["results", "--db", f"sqlite:///{tmp / 'typo.sqlite'}"], _absent(tmp / "typo.sqlite")
+    if name in ("database URL: another program's SQLite file", "database URL: another program's SQLite file "
+                                                                 "(calibrate)"):
+        other = _foreign_sqlite(tmp / "other.sqlite")
+        unchanged, no_wal = _unchanged(other), _absent(tmp / "other.sqlite-wal", tmp / "rep")
+
+        def both() -> None:
+            unchanged()
+            no_wal()
+        if name.endswith("(calibrate)"):
+            return (["calibrate", "--port", "mock://", "--stage", "mock", "--db", f"sqlite:///{other}", "--out",
+                     str(tmp / "rep")], both)
+        return ["results", "--db", f"sqlite:///{other}"], both
+    if name == "database URL: a 0-byte file":
+        empty = tmp / "empty.sqlite"
+        empty.write_bytes(b"")
+        return ["results", "--db", f"sqlite:///{empty}"], _unchanged(empty)
+    if name == "database URL: a folder":
+        return ["results", "--db", f"sqlite:///{tmp}"], _kind_kept(tmp, stat.S_ISDIR)
+    if name == "database URL: random bytes":
+        junk = tmp / "junk.sqlite"
+        junk.write_bytes(bytes(range(256)) * 16)
+        return ["calibrate", "--port", "mock://", "--stage", "mock", "--db", f"sqlite:///{junk}", "--out",
+                str(tmp / "rep")], _unchanged(junk)
     url = {"database URL: password in the query": "postgresql://u@127.0.0.1:1/db?password=secret",
            "database URL: malformed, with a password": "postgresql://u:secret@[127.0.0.1/db"}[name]
     return ["results", "--db", url], None
@@ -216,10 +250,49 @@ def _output_paths(name: str, tmp: Path) -> Case:
                  "--db", f"sqlite:///{tmp / 'r.sqlite'}"], _absent(tmp / "nope", tmp / "r.sqlite"))
     if name == "output path: a read-only folder":
         return _read_only_run(tmp)
+    if name.startswith("output path: the same file"):
+        return _same_file(name, tmp)
     assert name == "output path: the port fails first", name
     csv = tmp / "k.csv"
     csv.write_text("the user's earlier stream\n")
     return ["stream", "--port", "/dev/ttyNOPE", "--csv", str(csv)], _unchanged(csv)
+
+
+def _same_file(name: str, tmp: Path) -> Case:
+    """An output that is one of the command's inputs, or another of its outputs (issue 29's seven ways)."""
+    capture = capture_file(tmp, "in.csv")
+    db = tmp / "db.sqlite"
+    if "--db" in name:
+        from bench.station.results import ResultsStore
+        ResultsStore(f"sqlite:///{db}").close()
+    nvm = tmp / "b.nvm"
+    if "NVM" in name:
+        from bench.cli import main
+        assert main(["info", "--port", f"mock://?nvm_file={nvm}"]) == 0  # the board's memory, kept in a file
+    link = tmp / "link.csv"
+    link.symlink_to(capture.name)
+    capture, db, nvm, link = (Path(p.name) for p in (capture, db, nvm, link))  # the test runs in tmp: names as typed
+    runs = {
+        "output path: the same file as the capture (fit --out)": (["fit", str(capture), "--out", str(capture)],
+                                                                  capture),
+        "output path: the same file as the capture (fit --png)": (["fit", str(capture), "--png", str(capture)],
+                                                                  capture),
+        "output path: the same file as the capture, through a link": (["fit", str(capture), "--out", str(link)],
+                                                                       capture),
+        "output path: the same file as --out (fit --png)": (["fit", str(capture), "--out", "x.json",
+                                                             "--png", "x.json"], None),
+        "output path: the same file as --db (results --csv)": (["results", "--db", f"sqlite:///{db}", "--csv",
+                                                                str(db)], db),
+        "output path: the same file as --db (results --report)": (["results", "--db", f"sqlite:///{db}", "--report",
+                                                                   str(db)], db),
+        "output path: the same file as the board's NVM (capture --csv)": (
+            ["capture", "--port", f"mock://?nvm_file={nvm}", "--stage", "mock", "--csv", str(nvm)], nvm),
+        "output path: the same file as --csv (capture --png)": (
+            ["capture", "--port", "mock://", "--stage", "mock", "--csv", "same.out", "--png",
+             "same.out"], None),
+    }
+    argv, kept = runs[name]
+    return argv, _unchanged(tmp / kept) if kept is not None else _absent(tmp / "x.json", tmp / "same.out")
 
 
 # --- simulator endpoints ---------------------------------------------------------------------------
@@ -336,7 +409,11 @@ def case(name: str, tmp: Path, monkeypatch: Any) -> Case | None:
         return _files(name, tmp)
     if name.startswith("database URL: ") and name in ("database URL: SQLite file missing",
                                                       "database URL: password in the query",
-                                                      "database URL: malformed, with a password"):
+                                                      "database URL: malformed, with a password",
+                                                      "database URL: another program's SQLite file",
+                                                      "database URL: another program's SQLite file (calibrate)",
+                                                      "database URL: a 0-byte file", "database URL: a folder",
+                                                      "database URL: random bytes"):
         return _databases(name, tmp)
     if group == "output path":
         return _output_paths(name, tmp)

@@ -23,9 +23,10 @@ from bench.cli.context import (
     open_from_args,
     open_stage,
     parse_coil_tempcos,
+    port_files,
     stored_record_for_tempcos,
 )
-from bench.common.output import PartialFile
+from bench.common.output import PartialFile, check_distinct
 from firmware_protocol.messages import Axis
 
 
@@ -286,6 +287,8 @@ def cmd_stream(args: argparse.Namespace) -> int:
     if (args.averaging is not None and args.averaging < 1) or args.period_us < 0:
         raise UsageError("--averaging must be 1 or more and --period-us 0 or more")
     out = PartialFile(args.csv, "--csv") if args.csv else None  # checked before the port is opened
+    if out is not None:
+        check_distinct([("--csv", args.csv), ("--csv", out.partial)], port_files(args.port))
     bar = ProgressBar("stream", quiet=not sys.stderr.isatty())
 
     def _progress(done: float, total: float, note: str) -> None:
@@ -346,6 +349,8 @@ def cmd_characterise(args: argparse.Namespace) -> int:
     from bench.procedures.measure import MeasurementMode
     from bench.reports.characterise_report import _clean, write_characterisation
     check_output_dir(args.out, "--out", names=("figures.json", "report.html"))  # before 11 s of measuring
+    check_distinct([("--out", Path(args.out) / name) for name in ("figures.json", "report.html")],
+                   port_files(args.port))
     bar = ProgressBar("characterise", quiet=args.json)
     with open_from_args(args) as board:
         stage = None

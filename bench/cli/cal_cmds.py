@@ -24,10 +24,11 @@ from bench.cli.context import (
     open_from_args,
     open_stage,
     parse_coil_tempcos,
+    port_files,
     run_chamber,
     stored_record_for_tempcos,
 )
-from bench.common.output import check_output
+from bench.common.output import check_distinct, check_output
 from bench.common.progress import ProgressBar, progress_event
 
 if TYPE_CHECKING:
@@ -100,6 +101,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
     png = Path(args.png) if args.png else csv_path.with_suffix(".png")
     check_output(csv_path, "--csv")  # both before the board turns: a bad path costs nothing
     check_output(png, "--png")
+    check_distinct([("--csv", csv_path), ("--png", png)], port_files(args.port))
     from bench.procedures.measure import MeasurementMode, release_compensation, resolve_mode, use_coil_tempcos
     live = start_live(args, csv_path.name) if args.live else None  # --bind and --token checked before the board
     with open_from_args(args) as board:
@@ -288,6 +290,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         check_output(args.out, "--out")
     if args.png:
         check_output(args.png, "--png")
+    check_distinct([("--out", args.out), ("--png", args.png)], [("the capture file", args.file)])
     capture = _read_capture(args.file)
     progress_event("fit", "read")
     unit = _unit_of(args, capture)

@@ -71,6 +71,32 @@ def port_of(args: argparse.Namespace) -> str:
     return port
 
 
+def port_files(port: str | None, flag: str = "--port") -> list[tuple[str, str]]:
+    """The files a port string names (a simulated board's nvm_file and profile file), as (label, path):
+    inputs no output of the command may be (bench.common.output.check_distinct)."""
+    port = port or os.environ.get("COMPASS_PORT", "")
+    if not port.lower().startswith(("mock:", "mock-i2c:")):
+        return []
+    import urllib.parse
+    try:
+        query = urllib.parse.parse_qs(urllib.parse.urlsplit(port).query)
+    except ValueError:
+        return []  # the port's own parser says what is wrong with it
+    return [(f"{flag} {key}=", path) for key in ("nvm_file", "profile") for path in query.get(key, []) if path]
+
+
+def sqlite_file(url: str | None) -> str | None:
+    """The file of a sqlite:/// results URL (an input of every command that takes --db), or None."""
+    if not url:
+        return None
+    from bench.station.results import ResultsError, parse_db_url
+    try:
+        kind, target = parse_db_url(url)
+    except ResultsError:
+        return None
+    return target if kind == "sqlite" else None
+
+
 def open_from_args(args: argparse.Namespace) -> CompassBoard:
     """The board named by --port, with the command's --timeout and --reset-wait."""
     return open_port(port_of(args), timeout_s=args.timeout, reset_wait_s=getattr(args, "reset_wait", 3.0))

@@ -25,14 +25,16 @@ from bench.cli.context import (
     open_port,
     open_stage,
     parse_coil_tempcos,
+    port_files,
     port_of,
     run_chamber,
+    sqlite_file,
 )
-from bench.common.output import check_output, check_output_dir, write_atomic
+from bench.common.output import check_distinct, check_output, check_output_dir, write_atomic
 from bench.common.progress import ProgressBar
 from bench.station.limits import Limits, LimitsError, load_limits
 from bench.station.outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
-from bench.station.results import DEFAULT_DB_URL, ResultsError, ResultsStore, runs_to_csv, summarise
+from bench.station.results import DEFAULT_DB_URL, ResultsBusy, ResultsError, ResultsStore, runs_to_csv, summarise
 
 if TYPE_CHECKING:
     from drivers.stage import Stage
@@ -57,8 +59,11 @@ def _limits(path: str | None) -> Limits:
 
 
 def _store(url: str, must_exist: bool = False) -> ResultsStore:
+    """The results database; must_exist: read-only (results), which never creates or changes a file."""
     try:
-        return ResultsStore(url, must_exist=must_exist)
+        return ResultsStore(url, read_only=must_exist)
+    except ResultsBusy:
+        raise  # exit 3: locked by another process past the bounded wait
     except ResultsError as exc:
         raise UsageError(str(exc)) from None
 
@@ -403,7 +408,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     limits = _limits(args.limits or station.get("limits"))
     out_dir = Path(args.out)
     check_output_dir(out_dir, "--out", names=("station-summary.html",))  # before any board is calibrated
-    store = _store(args.db or station.get("db") or DEFAULT_DB_URL)
+    db_url = args.db or station.get("db") or DEFAULT_DB_URL
+    check_distinct([("--out", out_dir / "station-summary.html")],
+                   [("--db", sqlite_file(db_url)), ("--station", args.station),
+                    ("--limits", args.limits or station.get("limits")),
+                    *(f for fixture in fixtures for f in port_files(fixture.port, f"fixture {fixture.name} port"))])
+    store = _store(db_url)
     settings_kw = _settings_kw(args, station)
     outcomes: list[FixtureOutcome] = []
     errors: list[BaseException] = []
@@ -505,6 +515,7 @@ def cmd_results(args: argparse.Namespace) -> int:
         if path:
             check_output(path, flag)
     db_url = args.db or DEFAULT_DB_URL
+    check_distinct([("--csv", args.csv), ("--report", args.report)], [("--db", sqlite_file(db_url))])
     store = _store(db_url, must_exist=True)  # a typo must not become an empty database
     wrote: list[str] = []
     files: dict[str, Any] = {}

@@ -28,7 +28,7 @@ import stat
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +119,45 @@ def check_output(path: str | os.PathLike[str], flag: str = "") -> Path:
             raise OutputError(f"{label}: the file is read-only: permission denied", EXIT_IO)
     _check_folder(target.parent, label)
     return target
+
+
+def _identity(path: Path) -> tuple[str, object]:
+    """What names one file: its device and inode when it exists (through symbolic links, hard links
+    alike), else the real path it would be created at."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return ("path", str(resolve(path)))
+    return ("inode", (st.st_dev, st.st_ino))
+
+
+Named = tuple[str, str | os.PathLike[str] | None]
+
+
+def check_distinct(outputs: Sequence[Named], inputs: Sequence[Named] = ()) -> None:
+    """The one output rule (issue 29): no output of a command is the same file as one of its inputs (a
+    capture, a calibration, limits, the board's NVM image, the results database) or as another of its
+    outputs, by device and inode through symbolic links. Checked before anything is read or written;
+    OutputError (exit 2) names both options. ``(flag, path)`` pairs; a path of None or "" is skipped."""
+    def name(flag: str, path: str | os.PathLike[str]) -> str:
+        return f"{flag}{'' if flag.endswith('=') else ' '}{os.fspath(path)}"
+
+    seen: dict[tuple[str, object], str] = {}
+    for flag, path in inputs:
+        if path:
+            seen.setdefault(_identity(Path(os.fspath(path))), name(flag, path))
+    inputs_seen = dict(seen)
+    for flag, path in outputs:
+        if not path:
+            continue
+        key = _identity(Path(os.fspath(path)))
+        other = seen.get(key)
+        if other is not None:
+            what = "an input of this command" if key in inputs_seen and seen[key] == inputs_seen[key] else \
+                "another output of this command"
+            raise OutputError(f"{name(flag, path)}: the same file as {other} ({what}): nothing read or written; "
+                              f"give {flag} a file of its own")
+        seen[key] = name(flag, path)
 
 
 def check_output_dir(path: str | os.PathLike[str], flag: str = "", names: tuple[str, ...] = ()) -> Path:

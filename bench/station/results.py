@@ -12,7 +12,9 @@ import csv
 import io
 import json
 import math
+import os
 import re
+import stat
 import threading
 import urllib.parse
 import uuid
@@ -145,45 +147,152 @@ def parse_db_url(url: str) -> tuple[str, str]:
                        f"postgresql://user@host:port/database")
 
 
-class ResultsStore:
-    """One results database; safe to share between fixture threads (one lock per store)."""
+class ResultsBusy(ResultsError):
+    """The results database stayed locked by another process past the bounded wait: exit 3 (link/IO)."""
 
-    def __init__(self, url: str = DEFAULT_DB_URL, *, must_exist: bool = False) -> None:
+    exit_code = 3
+
+
+OUR_TABLES = frozenset({"schema_version", "runs", "measurements"})
+LOCK_WAIT_S = 10.0  # how long a locked database is waited for, with a progress line, before giving up
+_BUSY_SLICE_S = 0.5  # one try's own wait (SQLite's busy timeout) inside that bound
+PG_MIGRATION_LOCK = 0x6B6D7A35  # "kmz5": the advisory lock every station takes to migrate the schema
+
+
+def _is_locked(exc: BaseException) -> bool:
+    text = str(exc).lower()
+    return "database is locked" in text or "database table is locked" in text or "busy" in text
+
+
+class ResultsStore:
+    """One results database; safe to share between fixture threads (one lock per store).
+
+    The database rule (issue 29): a file is opened only when it is new (absent or 0 bytes, and then
+    only by a writer) or holds this tool's schema (its tables, any version: a writer upgrades an
+    earlier one); anything else is refused before a byte of it changes. ``read_only`` (the
+    ``results`` command) never creates, migrates or changes a file. A locked database is waited
+    for at most :data:`LOCK_WAIT_S`, with a progress line, then :class:`ResultsBusy`.
+    """
+
+    def __init__(self, url: str = DEFAULT_DB_URL, *, must_exist: bool = False, read_only: bool | None = None,
+                 say: Any = None, lock_wait_s: float | None = None) -> None:
         self.url = url
         self.kind, target = parse_db_url(url)
+        self.read_only = must_exist if read_only is None else read_only
         self._lock = threading.Lock()
+        self._say = say
+        self.lock_wait_s = LOCK_WAIT_S if lock_wait_s is None else lock_wait_s
         if self.kind == "sqlite":
-            import sqlite3
-            path = Path(target)
-            if path.parent and not path.parent.exists():
-                raise ResultsError(f"--db {url!r}: the folder {path.parent} does not exist")
-            if must_exist and not path.is_file():
-                raise ResultsError(f"--db {url!r}: no such database file {target} (calibrate creates one; "
-                                   f"check the name)")
-            try:
-                self.conn: Any = sqlite3.connect(target, timeout=30.0, check_same_thread=False, isolation_level=None)
-                self.conn.execute("PRAGMA journal_mode=WAL")
-                self.conn.execute("PRAGMA synchronous=FULL")
-                self.conn.execute("PRAGMA foreign_keys=ON")
-            except sqlite3.Error as exc:
-                raise ResultsError(f"--db {url!r}: cannot open: {exc}") from None
+            self.conn: Any = self._open_sqlite(target)
             self._param = "?"
             self._serial = "INTEGER"
-            self._errors: tuple[type[BaseException], ...] = (sqlite3.Error,)
         else:
-            try:
-                import psycopg
-            except ImportError:
-                raise ResultsError("PostgreSQL results need psycopg: pip install 'psycopg[binary]'") from None
-            try:
-                self.conn = psycopg.connect(target, autocommit=True, connect_timeout=10)
-            except psycopg.Error as exc:
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise ResultsError(f"--db {_redact(url)}: cannot connect: {redact_text(first, url)}") from None
+            self.conn = self._open_postgresql(target)
             self._param = "%s"
             self._serial = "BIGSERIAL"
-            self._errors = (psycopg.Error,)
-        self._migrate()
+        if self.read_only:
+            self._check_readable()
+        else:
+            self._migrate()
+
+    # --- opening ---------------------------------------------------------------------------------
+    def _open_sqlite(self, target: str) -> Any:
+        import sqlite3
+        self._errors: tuple[type[BaseException], ...] = (sqlite3.Error,)
+        label = f"--db {redact_url(self.url)!r}"
+        path = Path(target)
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
+            st = None
+        except OSError as exc:
+            raise ResultsError(f"{label}: cannot open {target}: {exc.strerror or exc}") from None
+        if st is None:
+            if self.read_only:
+                raise ResultsError(f"{label}: no such database file {target} (calibrate creates one; check the "
+                                   f"name)")
+            if path.parent and not path.parent.is_dir():
+                raise ResultsError(f"{label}: the folder {path.parent} does not exist")
+        elif stat.S_ISDIR(st.st_mode):
+            raise ResultsError(f"{label}: {target} is a folder, not a database file: give a file, e.g. "
+                               f"sqlite:///{Path(target) / 'compass-results.sqlite'}")
+        elif not stat.S_ISREG(st.st_mode):
+            raise ResultsError(f"{label}: {target} is not a regular file (a device, FIFO or socket): give a "
+                               f"database file")
+        elif st.st_size == 0 and self.read_only:
+            raise ResultsError(f"{label}: {target} is empty: no results recorded in it (calibrate records them)")
+        try:
+            if self.read_only:
+                uri = "file:" + urllib.parse.quote(str(path.resolve())) + "?mode=ro"
+                conn = sqlite3.connect(uri, uri=True, timeout=_BUSY_SLICE_S, check_same_thread=False,
+                                       isolation_level=None)
+            else:
+                conn = sqlite3.connect(target, timeout=_BUSY_SLICE_S, check_same_thread=False, isolation_level=None)
+            self.conn = conn
+            self._check_ours(conn.cursor())  # before a pragma writes a byte of another program's file
+            if not self.read_only:
+                self._retry(lambda: conn.execute("PRAGMA journal_mode=WAL"), "open")
+                conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA foreign_keys=ON")
+        except sqlite3.Error as exc:
+            raise ResultsError(f"{label}: cannot open: {exc}") from None
+        return conn
+
+    def _open_postgresql(self, target: str) -> Any:
+        try:
+            import psycopg
+        except ImportError:
+            raise ResultsError("PostgreSQL results need psycopg: pip install 'psycopg[binary]'") from None
+        self._errors = (psycopg.Error,)
+        try:
+            return psycopg.connect(target, autocommit=True, connect_timeout=10)
+        except psycopg.Error as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ResultsError(f"--db {_redact(self.url)}: cannot connect: {redact_text(first, self.url)}") from None
+
+    def _tables(self, cur: Any) -> set[str]:
+        if self.kind == "sqlite":
+            cur.execute("SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'")
+        else:
+            cur.execute("SELECT table_name FROM information_schema.tables WHERE table_schema = current_schema()")
+        return {str(r[0]) for r in cur.fetchall()}
+
+    def _check_ours(self, cur: Any) -> set[str]:
+        """The tables of a database this tool may use: none (new) or this tool's own; else ResultsError."""
+        try:
+            tables = self._tables(cur)
+        except self._errors as exc:
+            if self.kind == "sqlite" and not _is_locked(exc):
+                raise ResultsError(f"--db {_redact(self.url)}: not a SQLite database ({exc}): give a results "
+                                   f"database file, or a new file name") from None
+            raise
+        foreign = sorted(tables - OUR_TABLES)
+        if foreign or (tables and "schema_version" not in tables):
+            shown = ", ".join(foreign[:4] or sorted(tables)) + (", ..." if len(foreign) > 4 else "")
+            raise ResultsError(f"--db {_redact(self.url)}: not a compass-bench results database (it holds the "
+                               f"tables {shown}): nothing changed; give this tool's database or a new file")
+        return tables
+
+    def _check_readable(self) -> None:
+        """A read-only store: this tool's schema, at this tool's version (an older one is upgraded by a writer)."""
+        cur = self.conn.cursor()
+        try:
+            tables = self._check_ours(cur)
+            if "schema_version" not in tables:
+                raise ResultsError(f"--db {_redact(self.url)}: holds no results (an empty database): calibrate "
+                                   f"records them")
+            cur.execute("SELECT version FROM schema_version")
+            row = cur.fetchone()
+        except self._errors as exc:
+            raise ResultsError(f"--db {_redact(self.url)}: cannot read: {redact_text(str(exc), self.url)}") from None
+        current = int(row[0]) if row else 0
+        if current > SCHEMA_VERSION:
+            raise ResultsError(f"--db {_redact(self.url)}: schema version {current} is newer than this tool's "
+                               f"{SCHEMA_VERSION}: upgrade compass-bench")
+        if current < SCHEMA_VERSION:
+            raise ResultsError(f"--db {_redact(self.url)}: written by an earlier compass-bench (schema {current}, "
+                               f"this tool reads {SCHEMA_VERSION}); results never changes a database: the next "
+                               f"calibrate on it upgrades it")
 
     # --- plumbing -------------------------------------------------------------------------------
     def _sql(self, text: str) -> str:
@@ -196,35 +305,69 @@ class ResultsStore:
     def _begin(self, cur: Any) -> None:
         cur.execute("BEGIN IMMEDIATE" if self.kind == "sqlite" else "BEGIN")
 
+    def _retry(self, action: Any, what: str) -> Any:
+        """``action()``, tried again while another process holds the database locked, for at most
+        ``lock_wait_s`` (one progress line when the wait begins); then ResultsBusy (exit 3)."""
+        import sys
+        import time
+        start = time.monotonic()
+        told = False
+        while True:
+            try:
+                return action()
+            except self._errors as exc:
+                if not _is_locked(exc):
+                    raise
+                waited = time.monotonic() - start
+                if waited >= self.lock_wait_s:
+                    raise ResultsBusy(f"--db {_redact(self.url)}: the results database is locked by another "
+                                      f"process (waited {waited:.0f} s to {what}): nothing was done; close the "
+                                      f"other program or give another --db") from None
+                if not told:
+                    message = (f"compass-bench: the results database is locked by another process: waiting up to "
+                               f"{self.lock_wait_s:g} s")
+                    (self._say or (lambda text: print(text, file=sys.stderr, flush=True)))(message)
+                    told = True
+                time.sleep(0.1)
+
     def _migrate(self) -> None:
         with self._lock:
-            cur = self.conn.cursor()
-            try:
-                self._begin(cur)
-                cur.execute("CREATE TABLE IF NOT EXISTS schema_version (version INTEGER NOT NULL)")
+            self._retry(self._migrate_once, "bring its schema up to date")
+
+    def _migrate_once(self) -> None:
+        cur = self.conn.cursor()
+        self._begin(cur)
+        try:
+            if self.kind == "postgresql":  # every station starting at once: one migrates, the others wait, then see it
+                cur.execute(f"SELECT pg_advisory_xact_lock({PG_MIGRATION_LOCK})")
+            tables = self._check_ours(cur)
+            current = 0
+            if "schema_version" in tables:
                 cur.execute("SELECT version FROM schema_version")
                 row = cur.fetchone()
-                current = row[0] if row else 0
-                if current > SCHEMA_VERSION:
-                    raise ResultsError(f"--db {_redact(self.url)}: schema version {current} is newer than this tool's "
-                                       f"{SCHEMA_VERSION}: upgrade compass-bench")
+                current = int(row[0]) if row else 0
+            if current > SCHEMA_VERSION:
+                raise ResultsError(f"--db {_redact(self.url)}: schema version {current} is newer than this tool's "
+                                   f"{SCHEMA_VERSION}: upgrade compass-bench")
+            if current < SCHEMA_VERSION:
+                if "schema_version" not in tables:
+                    cur.execute("CREATE TABLE schema_version (version INTEGER NOT NULL)")
                 for version, _, statements in MIGRATIONS:
-                    if version <= current:
-                        continue
-                    for statement in statements:
-                        cur.execute(statement.format(serial=self._serial))
-                if row is None:
-                    cur.execute(self._sql("INSERT INTO schema_version (version) VALUES (?)"), (SCHEMA_VERSION,))
-                else:
-                    cur.execute(self._sql("UPDATE schema_version SET version = ?"), (SCHEMA_VERSION,))
-                cur.execute("COMMIT")
-            except self._errors as exc:
+                    if version > current:
+                        for statement in statements:
+                            cur.execute(statement.format(serial=self._serial))
+                cur.execute("DELETE FROM schema_version")
+                cur.execute(self._sql("INSERT INTO schema_version (version) VALUES (?)"), (SCHEMA_VERSION,))
+            cur.execute("COMMIT")
+        except BaseException as exc:
+            try:
                 cur.execute("ROLLBACK")
+            except self._errors:
+                pass
+            if isinstance(exc, self._errors) and not _is_locked(exc):
                 raise ResultsError(f"--db {_redact(self.url)}: schema migration failed: "
                                    f"{redact_text(str(exc), self.url)}") from None
-            except BaseException:
-                cur.execute("ROLLBACK")
-                raise
+            raise
 
     @property
     def schema_version(self) -> int:
@@ -234,41 +377,51 @@ class ResultsStore:
 
     # --- writing ---------------------------------------------------------------------------------
     def record(self, run: RunRecord) -> int:
-        """Store one board's run in a single transaction; returns its id."""
+        """Store one board's run in a single transaction (its in-progress row, if any, replaced); returns its id.
+        A locked database is waited for (bounded); ResultsBusy past that."""
         with self._lock:
-            cur = self.conn.cursor()
+            return int(self._retry(lambda: self._record_once(run), "record the run"))
+
+    def _record_once(self, run: RunRecord) -> int:
+        cur = self.conn.cursor()
+        self._begin(cur)
+        try:
+            self._execute(cur, "DELETE FROM runs WHERE run_uuid = ? AND complete = 0", (run.run_uuid,))
+            values = (run.run_uuid, run.board_serial, run.firmware_version, run.software_version, run.station_id,
+                      run.operator, run.fixture, run.port, run.started_utc, run.finished_utc, run.limits_version,
+                      run.verdict.value, json.dumps(run.failed_limits), run.error, json.dumps(run.fit),
+                      json.dumps(run.calibration), run.capture_csv, 0, len(run.measurements), run.failed_step,
+                      run.calibration_state.value, json.dumps([list(p) for p in run.verify]))
+            run_id = self._insert_run(cur, values)
+            for m in run.measurements:
+                self._execute(cur, "INSERT INTO measurements (run_id, name, value, unit, low, high, verdict) "
+                                   "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                              (run_id, m.name, m.value if math.isfinite(m.value) else None, m.unit, m.low, m.high,
+                               m.verdict.value))
+            self._execute(cur, "UPDATE runs SET complete = 1 WHERE id = ?", (run_id,))
+            cur.execute("COMMIT")
+            return run_id
+        except BaseException:
             try:
-                self._begin(cur)
-                values = (run.run_uuid, run.board_serial, run.firmware_version, run.software_version, run.station_id,
-                          run.operator, run.fixture, run.port, run.started_utc, run.finished_utc, run.limits_version,
-                          run.verdict.value, json.dumps(run.failed_limits), run.error, json.dumps(run.fit),
-                          json.dumps(run.calibration), run.capture_csv, 0, len(run.measurements), run.failed_step,
-                          run.calibration_state.value, json.dumps([list(p) for p in run.verify]))
-                text = ("INSERT INTO runs (run_uuid, board_serial, firmware_version, software_version, station_id, "
-                        "operator, fixture, port, started_utc, finished_utc, limits_version, verdict, failed_limits, "
-                        "error, fit_json, calibration_json, capture_csv, complete, measurement_count, failed_step, "
-                        "calibration_state, verify_json) "
-                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
-                if self.kind == "postgresql":
-                    self._execute(cur, text + " RETURNING id", values)
-                    run_id = int(cur.fetchone()[0])
-                else:
-                    self._execute(cur, text, values)
-                    run_id = int(cur.lastrowid or 0)
-                for m in run.measurements:
-                    self._execute(cur, "INSERT INTO measurements (run_id, name, value, unit, low, high, verdict) "
-                                       "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                                  (run_id, m.name, m.value if math.isfinite(m.value) else None, m.unit, m.low, m.high,
-                                   m.verdict.value))
-                self._execute(cur, "UPDATE runs SET complete = 1 WHERE id = ?", (run_id,))
-                cur.execute("COMMIT")
-                return run_id
-            except BaseException:
-                try:
-                    cur.execute("ROLLBACK")
-                except self._errors:
-                    pass
-                raise
+                cur.execute("ROLLBACK")
+            except self._errors:
+                pass
+            raise
+
+    _RUN_COLUMNS = ("run_uuid, board_serial, firmware_version, software_version, station_id, operator, fixture, port, "
+                    "started_utc, finished_utc, limits_version, verdict, failed_limits, error, fit_json, "
+                    "calibration_json, capture_csv, complete, measurement_count, failed_step, calibration_state, "
+                    "verify_json")
+
+    def _insert_run(self, cur: Any, values: Sequence[Any], extra: dict[str, Any] | None = None) -> int:
+        names = self._RUN_COLUMNS + "".join(f", {k}" for k in (extra or {}))
+        values = tuple(values) + tuple((extra or {}).values())
+        text = f"INSERT INTO runs ({names}) VALUES ({', '.join('?' * len(values))})"
+        if self.kind == "postgresql":
+            self._execute(cur, text + " RETURNING id", values)
+            return int(cur.fetchone()[0])
+        self._execute(cur, text, values)
+        return int(cur.lastrowid or 0)
 
     # --- reading ---------------------------------------------------------------------------------
     def runs(self, *, serial: str | None = None, verdict: str | None = None, station: str | None = None,
