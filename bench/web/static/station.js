@@ -81,7 +81,7 @@
       (fx.error && fx.verdict !== "FAIL" ? `<li>${esc(fx.error)}</li>` : "") : "";
     card.facts.innerHTML = shown ? `board <b class="board">${esc(fx.serial)}</b> \u00b7 run ${fx.run_id}` +
       (fx.failed_step ? ` \u00b7 stopped in ${esc(fx.failed_step)}` : "") + ` \u00b7 calibration ${esc(fx.calibration_state)}` +
-      (fx.report ? ` \u00b7 <a href="/reports/${encodeURIComponent(fx.report)}" target="_blank">board report</a>` : "") : "";
+      (fx.report ? ` \u00b7 <a class="report" href="/reports/${encodeURIComponent(fx.report)}" target="_blank">board report</a>` : "") : "";
     card.next.hidden = !(shown || fx.state === "refused");
     card.next.textContent = fx.state === "refused" ? "Check the board, then scan its serial to try again." :
       (fx.verdict === "ERROR" ? "The station failed, not the board: check the fixture, then run the board again or scan the next one." :
@@ -110,8 +110,10 @@
         ${Charts.controlChart(c.series, c, {label: `control chart of ${c.name}`})}</div>`;
     }).join("");
     document.querySelector("#recent tbody").innerHTML = h.recent.map((r) =>
-      `<tr class="${esc(r.verdict)}" data-run="${r.id}"><td>${r.id}</td><td>${esc(r.serial)}</td><td>${esc(r.fixture)}</td>
-      <td class="v">${esc(r.verdict)}</td><td>${esc(r.failed.join("; "))}</td><td>${esc(r.operator)}</td><td>${esc(r.finished_utc)}</td></tr>`).join("");
+      `<tr class="${esc(r.verdict)}" data-run="${r.id}"><td data-label="run">${r.id}</td><td data-label="board">${esc(r.serial)}</td>
+      <td data-label="fixture">${esc(r.fixture)}</td><td class="v" data-label="verdict">${esc(r.verdict)}</td>
+      <td data-label="failed limits">${esc(r.failed.join("; "))}</td><td data-label="operator">${esc(r.operator)}</td>
+      <td data-label="finished (UTC)">${esc(r.finished_utc)}</td></tr>`).join("");
   }
 
   const conn = document.getElementById("conn");
