@@ -130,7 +130,14 @@ def _with_power(fixtures: list[Fixture], args: argparse.Namespace) -> list[Fixtu
 
 
 def _show_step(bar: ProgressBar, step: str, done: int, total: int, note: str) -> None:
-    bar(done, total, f"{step} {note}".strip())
+    """A station step's progress: a step with a count of its own (36 capture steps, 8 verify angles) by
+    that count; one without (a fit) by its place among the run's steps, not as "0/1"."""
+    from bench.station.station import STEPS
+    if total > 1:
+        bar(done, total, f"{step} {note}".strip())
+    else:
+        place = f" (step {STEPS.index(step) + 1} of {len(STEPS)})" if step in STEPS else ""
+        bar.note(f"{step}{place} {note}".strip())
 
 
 @dataclass(frozen=True)
@@ -176,9 +183,9 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
 
         def finish(outcome: BoardOutcome, bar: ProgressBar = bar, cycle: int = cycle) -> None:
             """Record, report and print one run: Ctrl-C is held off until all three are done."""
-            bar(0, 1, "report")
+            bar.note("report")
             html_path, _ = board_report(outcome, out_dir)  # first: a run in the database always has its report
-            bar(0, 1, "record")
+            bar.note("record")
             run_id = store.record(outcome.run)  # committed before the next board: the source of truth
             run = outcome.run
             if run.verdict is Verdict.ERROR:
@@ -473,22 +480,26 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return EXIT_BOARD_FAILED if verdict is Verdict.FAIL else EXIT_OK
 
 
-def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directory: Path) -> int:
+def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directory: Path, quiet: bool) -> int:
     """Write the per-board report of every run whose report is missing in ``directory``; returns how many."""
     from bench.reports.report import board_report, outcome_from_row
-    written = 0
-    for row in runs:
-        if not (directory / f"{row['board_serial'] or 'unknown'}-{row['run_uuid'][:8]}.html").exists():
-            board_report(outcome_from_row(row, store.capture_csv(row["id"])), directory)
-            written += 1
-    return written
+    missing = [row for row in runs
+               if not (directory / f"{row['board_serial'] or 'unknown'}-{row['run_uuid'][:8]}.html").exists()]
+    bar = ProgressBar("board reports", quiet=quiet)
+    for k, row in enumerate(missing):
+        bar(k, len(missing), row["board_serial"])
+        board_report(outcome_from_row(row, store.capture_csv(row["id"])), directory)
+    bar(len(missing), len(missing))
+    return len(missing)
 
 
-def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: list[str]) -> list[str]:
+def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: list[str],
+                   limit: int | None = None) -> list[str]:
     """``results``' human output: a header row, a line per run, the yield, each measurement's
     distribution under its own header, and what the output flags wrote."""
     from bench.reports.report import cpk_text
-    lines = [f"{'run':>5s} {'serial':16s} {'verdict':8s} {'finished (UTC)':29s} failed limits"]
+    order = f"(the latest {limit} that match, newest first)" if limit else "(oldest first; --limit N: the latest N)"
+    lines = [f"{'run':>5s} {'serial':16s} {'verdict':8s} {'finished (UTC)':29s} failed limits  {order}"]
     lines += [f"{r['id']:5d} {r['board_serial']:16s} {r['verdict']:8s} {r['finished_utc']:29s} "
               f"{', '.join(r['failed_limits'])}" for r in runs]
     y, fpy = summary["yield"], summary["first_pass_yield"]
@@ -529,18 +540,19 @@ def cmd_results(args: argparse.Namespace) -> int:
         if args.report:
             from bench.reports.report import station_report
             from bench.station.results import redact_url
-            station_report(summary, runs, Path(args.report), source=redact_url(db_url))
+            station_report(summary, runs, Path(args.report), source=redact_url(db_url),
+                           progress=ProgressBar("report: charts", quiet=args.json))
             files["report"] = args.report
             wrote.append(f"wrote {args.report}: the station report of {len(runs)} runs (--report)")
         if args.board_reports:
-            count = _regenerate_reports(store, runs, Path(args.board_reports))
+            count = _regenerate_reports(store, runs, Path(args.board_reports), args.json)
             files["board_reports"] = {"dir": args.board_reports, "written": count}
             wrote.append(f"wrote {count} board reports into {args.board_reports} ({len(runs) - count} were there "
                          f"already) (--board-reports)")
     finally:
         store.close()
     data = {"runs": runs, "summary": summary, "files": files}
-    emit(args, "\n".join(_results_lines(runs, summary, wrote)), data)
+    emit(args, "\n".join(_results_lines(runs, summary, wrote, args.limit)), data)
     return EXIT_OK
 
 
@@ -611,16 +623,17 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("verify", parents=[common], help="verify a calibrated board at 8 reference angles")
     p.add_argument("--stage", help="mock, manual, grbl:PORT or labgrid (the --lg-env target's turntable)")
     stage_flags(p)
-    p.add_argument("--limits", metavar="FILE")
+    p.add_argument("--limits", metavar="FILE", help="limits TOML (default: the shipped default limits)")
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("results", parents=[common], help="list, filter, export and summarise station results")
     p.add_argument("--db", metavar="URL", help=f"results database (default {DEFAULT_DB_URL})")
     p.add_argument("--serial", help="only this board")
-    p.add_argument("--verdict", choices=tuple(v.value for v in Verdict))
-    p.add_argument("--station-id")
-    p.add_argument("--limit", type=int, help="at most this many runs")
+    p.add_argument("--verdict", choices=tuple(v.value for v in Verdict), help="only runs with this verdict")
+    p.add_argument("--station-id", metavar="ID", help="only runs of this station (its station_id)")
+    p.add_argument("--limit", type=int, metavar="N", help="the latest N runs that match, newest first (default: "
+                   "every run, oldest first)")
     p.add_argument("--csv", metavar="FILE", help="export the runs as CSV")
     p.add_argument("--report", metavar="FILE", help="write the station summary report (HTML)")
     p.add_argument("--board-reports", metavar="DIR", help="write the per-board report of every listed run that "

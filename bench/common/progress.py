@@ -47,9 +47,11 @@ class ProgressBar:
         self.quiet = quiet
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self._last_tenth = -1
+        self._last_note = ""
 
     def __call__(self, done: int, total: int, note: str = "") -> None:
         progress_event(self.label, note)
+        self._last_note = ""
         if self.quiet or total <= 0:
             return
         if self.tty:
@@ -61,7 +63,21 @@ class ProgressBar:
             self.stream.flush()
             return
         tenth = int(10 * done / total)
-        if tenth != self._last_tenth or done >= total:
-            self._last_tenth = tenth
-            self.stream.write(f"{self.label}: {done}/{total} {note}\n")
-            self.stream.flush()
+        if tenth == self._last_tenth and done < total:
+            return
+        self._last_tenth = tenth
+        self.stream.write(f"{self.label}: {done}/{total} {note}\n")
+        self.stream.flush()
+
+    def note(self, text: str) -> None:
+        """A stage of the work that has no count of its own (a fit, a record): said by name, with no "0/1"."""
+        progress_event(self.label, text)
+        if self.quiet or text == self._last_note:
+            return
+        self._last_note = text
+        self._last_tenth = -1  # the next counted line shows, whatever its tenth
+        if self.tty:
+            self.stream.write(f"\r\x1b[K{self.label}: {text}")
+        else:
+            self.stream.write(f"{self.label}: {text}\n")
+        self.stream.flush()

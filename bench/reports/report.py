@@ -8,6 +8,7 @@ import datetime as _dt
 import html
 import io
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -242,10 +243,11 @@ def _station_trace(runs: list[dict], source: str) -> str:
 
 
 def station_report(summary: dict, runs: list[dict], path: Path, title: str = "Station summary", *,
-                   source: str = "") -> Path:
+                   source: str = "", progress: Callable[[int, int, str], None] | None = None) -> Path:
     """The station's summary page: traceability, yield with the MARGINAL count, the failed limits, every
     measurement's distribution (n, mean, std, min, max, LSL, USL, MARGINAL and FAIL counts, Cpk with
-    its n and interval), its histogram and control chart, and the boards."""
+    its n and interval), its histogram and control chart, and the boards. ``progress(done, total, name)``
+    is told of each measurement's chart as it is drawn (the slow part: a second or more each on a busy machine)."""
     from bench.reports.plots import _pyplot
     rows = "".join(
         f"<tr class='{r['verdict']}'><td>{r['id']}</td><td class='l'>{html.escape(r['board_serial'])}</td>"
@@ -262,9 +264,16 @@ def station_report(summary: dict, runs: list[dict], path: Path, title: str = "St
     failures = sorted(summary.get("failures_by_limit", {}).items(), key=lambda kv: -kv[1])
     pareto = "".join(f"<tr><td class='l'>{html.escape(k)}</td><td>{v}</td></tr>" for k, v in failures)
     plt = _pyplot() if parameters else None
-    charts = "".join(
-        f"<h3>{html.escape(name)}</h3><img alt='{html.escape(name)}' src='data:image/png;base64,"
-        f"{_spc_figure(plt, name, p)}'>" for name, p in parameters.items() if p.get("values"))
+    charted = [(name, p) for name, p in parameters.items() if p.get("values")]
+    figures = []
+    for k, (name, p) in enumerate(charted):
+        if progress:
+            progress(k, len(charted), name)
+        figures.append(f"<h3>{html.escape(name)}</h3><img alt='{html.escape(name)}' src='data:image/png;base64,"
+                       f"{_spc_figure(plt, name, p)}'>")
+    if progress:
+        progress(len(charted), len(charted), "")
+    charts = "".join(figures)
     y, by = summary["yield"], summary.get("by_verdict", {})
     marginal = by.get("MARGINAL", 0)
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>

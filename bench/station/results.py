@@ -426,6 +426,7 @@ class ResultsStore:
     # --- reading ---------------------------------------------------------------------------------
     def runs(self, *, serial: str | None = None, verdict: str | None = None, station: str | None = None,
              limit: int | None = None) -> list[dict[str, Any]]:
+        """The complete runs that match, oldest first; with ``limit``, the latest ``limit`` of them, newest first."""
         where, params = ["complete = 1"], []
         if serial:
             where.append("board_serial = ?")
@@ -439,9 +440,7 @@ class ResultsStore:
         text = ("SELECT id, run_uuid, board_serial, firmware_version, software_version, station_id, operator, fixture, "
                 "port, started_utc, finished_utc, limits_version, verdict, failed_limits, error, fit_json, "
                 "calibration_json, measurement_count, failed_step, calibration_state, verify_json FROM runs WHERE "
-                + " AND ".join(where) + " ORDER BY id")
-        if limit:
-            text += f" LIMIT {int(limit)}"
+                + " AND ".join(where) + (f" ORDER BY id DESC LIMIT {int(limit)}" if limit else " ORDER BY id"))
         with self._lock:
             cur = self.conn.cursor()
             rows = self._execute(cur, text, params).fetchall()

@@ -66,7 +66,8 @@
     card.steps.innerHTML = fx.steps.map((s, i) => `<span class="${running && i < fx.step_index ? "done" : running && i === fx.step_index ? "now" : ""}">${esc(s)}</span>`).join("");
     const pct = fx.total ? 100 * fx.done / fx.total : 0;
     card.bar.style.width = `${running ? pct : fx.state === "done" ? 100 : 0}%`;
-    card.note.textContent = running ? `${fx.step} ${fx.total ? `${fx.done}/${fx.total}` : ""} ${fx.note}` : "";
+    // a step with a count of its own (36 capture steps) shows it; a fit or a judgement has none, not "0/1"
+    card.note.textContent = running ? `${fx.step} ${fx.total > 1 ? `${fx.done}/${fx.total}` : ""} ${fx.note}` : "";
     card.prompt.hidden = !fx.prompt;
     card.promptText.textContent = fx.prompt;
     card.turned.disabled = !mine;
