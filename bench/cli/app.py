@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from bench import __version__
+from bench.cli import helptext
 from bench.cli.board_cmds import register as register_board_cmds
 from bench.cli.cal_cmds import register as register_cal_cmds
 from bench.cli.chamber_cmds import register as register_chamber_cmds
@@ -19,6 +20,7 @@ from bench.cli.conformance_cmds import register as register_conformance_cmds
 from bench.cli.context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for
 from bench.cli.mock_cmds import register as register_mock_cmds
 from bench.cli.station_cmds import register as register_station_cmds
+from bench.cli.suggest import MisplacedOption, options_before_command
 from bench.cli.web_cmds import register as register_web_cmds
 
 # each command module adds its commands; the order is the order of --help
@@ -42,11 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default 3)")
 
     parser = Parser(prog="compass-bench", description="Host tool for KMZ52 compass boards (AN00022).",
-                    parents=[common])
+                    epilog="Each command's own page says what it does, with examples: compass-bench COMMAND --help. "
+                           "The built-in simulated board is --port mock://.", parents=[common])
     parser.add_argument("--version", action="version", version=f"compass-bench {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for register in REGISTRARS:
         register(sub, common)
+    helptext.apply(sub)
     return parser
 
 
@@ -54,6 +58,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; returns its exit code."""
     parser = build_parser()
     try:
+        try:
+            argv = options_before_command(parser, sys.argv[1:] if argv is None else argv)
+        except MisplacedOption as exc:
+            parser.error(str(exc))
         args = parser.parse_args(argv)
         for name, default in (("port", None), ("json", False), ("timeout", 0.25), ("reset_wait", 3.0)):
             if not hasattr(args, name):

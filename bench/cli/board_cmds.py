@@ -409,7 +409,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_characterise)
 
     p = sub.add_parser("stream", parents=[common], help="record the board's stream for S seconds (CSV as it goes)")
-    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--seconds", type=float, default=10.0, metavar="S", help="how long to record, in seconds")
     p.add_argument("--csv", metavar="FILE", help="write every sample to this CSV file as it arrives")
     p.add_argument("--no-flip", action="store_true", help="one polarity per sample (no offset cancellation)")
     p.add_argument("--averaging", type=int, default=None, help="conversions averaged per level (default 1)")

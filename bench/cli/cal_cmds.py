@@ -611,7 +611,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_capture)
 
     p = sub.add_parser("fit", parents=[common], help="fit a calibration to a capture file (offline)")
-    p.add_argument("file")
+    p.add_argument("file", help="the capture: a CSV file with a header row (x, y, optional z, pitch_deg, roll_deg, "
+                                "heading_deg, flagged), '# key: value' lines before it")
     p.add_argument("--expected-field", type=float, help="the field strength expected, in the file's unit")
     p.add_argument("--expected-field-kind", choices=("horizontal", "total"),
                    help="whether --expected-field is the horizontal or the total field (default: horizontal for a "
@@ -624,14 +625,16 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("apply", parents=[common], help="headings of a capture file under a calibration (offline)")
-    p.add_argument("file")
+    p.add_argument("file", help="the capture CSV file (the columns fit reads)")
     p.add_argument("--cal", required=True, help="calibration JSON")
     _true_north_args(p)
     p.set_defaults(func=cmd_apply)
 
     p = sub.add_parser("cal", parents=[common], help="the board's stored calibration: show, write FILE, erase, "
                        "coil-tempco (each coil's measured tempco added to it)")
-    p.add_argument("action", choices=("show", "write", "erase", "coil-tempco"))
+    p.add_argument("action", choices=("show", "write", "erase", "coil-tempco"),
+                   help="show the stored record, write FILE into the board (atomic, read back), erase it, or add "
+                        "each coil's measured tempco to it")
     p.add_argument("file", nargs="?", help="with write: the calibration JSON")
     p.add_argument("--force", action="store_true", help="with write: write an implausible calibration or "
                    "another board's, marked forced in the record")
@@ -658,9 +661,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_budget)
 
     p = sub.add_parser("declination", parents=[common], help="declination and inclination from WMM2025")
-    p.add_argument("--lat", type=float, required=True)
-    p.add_argument("--lon", type=float, required=True)
-    p.add_argument("--alt-km", type=float, default=0.0)
+    p.add_argument("--lat", type=float, required=True, help="latitude in degrees, north positive (-90 to 90)")
+    p.add_argument("--lon", type=float, required=True, help="longitude in degrees, east positive (-180 to 180)")
+    p.add_argument("--alt-km", type=float, default=0.0, help="height above the WGS84 ellipsoid, km")
     p.add_argument("--date", help="YYYY-MM-DD or a decimal year (default today)")
     p.set_defaults(func=cmd_declination)
 
@@ -669,7 +672,8 @@ def _true_north_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--declination", type=float, help="declination, degrees east positive")
     p.add_argument("--lat", type=float, help="latitude for WMM2025 declination")
     p.add_argument("--lon", type=float, help="longitude for WMM2025 declination")
-    p.add_argument("--alt-km", type=float, default=0.0)
+    p.add_argument("--alt-km", type=float, default=0.0, help="with --lat/--lon: height above the WGS84 "
+                                                             "ellipsoid, km")
     p.add_argument("--date", help="YYYY-MM-DD or a decimal year (default today)")
 
 

@@ -37,10 +37,21 @@ class UsageError(Exception):
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with the tool's exit code for a usage error."""
+    """argparse with the tool's exit code for a usage error, and a 'did you mean' for a mistyped command,
+    choice or option (bench/cli/suggest.py)."""
+
+    def parse_args(self, args: Any = None, namespace: Any = None) -> Any:
+        from bench.cli.suggest import unrecognized
+        argv = list(sys.argv[1:] if args is None else args)
+        parsed, extras = self.parse_known_args(argv, namespace)
+        if extras:
+            command, message = unrecognized(self, argv, extras)
+            command.error(message)
+        return parsed
 
     def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+        from bench.cli.suggest import invalid_choice
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {invalid_choice(message)} (see '{self.prog} --help')\n")
 
 
 def emit(args: argparse.Namespace, human: str, data: dict[str, Any]) -> None:
@@ -115,6 +126,9 @@ def open_port(port: str, **kwargs: Any) -> CompassBoard:
     """Any port string the tool accepts, the simulator's included (mock://, mock-i2c://)."""
     import mocks  # the mock:// URL handler; the simulator itself loads only when such a port is opened
     mocks.register()
+    from bench.cli.suggest import unknown_scheme
+    if problem := unknown_scheme(port):
+        raise PortSpecError(problem, port=port)
     if port.lower().startswith("labgrid:"):
         return _labgrid_module(port).open_labgrid_board(port[len("labgrid:"):], **kwargs)
     try:
@@ -149,7 +163,9 @@ def open_stage(spec: str, board: CompassBoard, **kwargs: Any) -> Any:
     try:
         return _open_stage(spec, board, **kwargs)
     except UnknownStage as exc:
-        raise UsageError(str(exc)) from None
+        from bench.cli.suggest import did_you_mean
+        raise UsageError(f"{exc}{did_you_mean(spec.split(':', 1)[0], ('mock', 'manual', 'grbl', 'labgrid'))}") \
+            from None
 
 
 def load_cal_file(path: str) -> Any:

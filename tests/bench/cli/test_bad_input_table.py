@@ -94,6 +94,7 @@ def _argv(name: str, tmp_path) -> list[str]:
     fixed = {
         "port: no such device": ["info", "--port", "/dev/ttyNOPE-9"],
         "port: unknown scheme": ["info", "--port", "bogus://x"],
+        "port: a mistyped scheme": ["info", "--port", "mokc://"],
         "port: none given": ["info"],
         "port: I2C bus missing": ["read", "--port", "i2c:17:0x2c"],
         "port: wrong I2C address": ["read", "--port", "mock-i2c://0x11"],

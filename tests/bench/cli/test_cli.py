@@ -155,7 +155,7 @@ def _one_line_error(err: str) -> str:
     (["info", "--port", "mock://?noise_a_per_m=loud"], EXIT_USAGE, "noise_a_per_m='loud' is not a number"),
     (["info", "--port", "mock://?profile=nowhere.toml"], EXIT_USAGE, "neither a built-in"),
     (["info", "--port", "mock://?nose_a_per_m=1"], EXIT_USAGE, "did you mean noise_a_per_m"),
-    (["info", "--port", "bogus://x"], EXIT_USAGE, "protocol 'bogus' not known"),
+    (["info", "--port", "bogus://x"], EXIT_USAGE, "unknown scheme 'bogus://'"),
     (["read", "--port", "mock://", "--averaging", "0"], EXIT_USAGE, "--averaging 0"),
     (["read", "--port", "mock://", "--averaging", "many"], EXIT_USAGE, "invalid int value"),
     (["info", "--port", "mock://", "--timeout", "-1"], EXIT_USAGE, "--timeout"),
