@@ -61,7 +61,8 @@ def test_the_station_page_fits_the_viewport(settled_station, width: int, height:
         f"the page is {max(m['scrollWidth'], m['bodyScrollWidth'])} px wide in a {width} px viewport"
     outside = [c for c in m["controls"] if c["left"] < 0 or c["right"] > width + 0.5]
     assert not outside, f"controls beyond the {width} px viewport: {outside}"
-    small = [c for c in m["controls"] if c["tag"] != "a" and (c["height"] < MIN_TARGET_PX or c["width"] < MIN_TARGET_PX)]
+    small = [c for c in m["controls"]
+             if c["tag"] != "a" and (c["height"] < MIN_TARGET_PX or c["width"] < MIN_TARGET_PX)]
     assert not small, f"touch targets under {MIN_TARGET_PX} px: {small}"
     links = [c for c in m["controls"] if c["tag"] == "a" and c["height"] < MIN_TARGET_PX]
     assert not links, f"links under {MIN_TARGET_PX} px tall: {links}"
