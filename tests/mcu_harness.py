@@ -160,28 +160,48 @@ UNLINKED = ("i2c", "heading")  # compiled by the port Makefiles for the warnings
 
 
 class Simavr:
-    """The ATmega328P firmware under libsimavr (``kmz_simavr``); ``port`` is its UART's pty."""
+    """The ATmega328P firmware under libsimavr (``kmz_simavr``): ``port`` is its UART's pty, ``control`` its
+    control endpoint (PROTOCOL.md §8), the image the Intel HEX file a user flashes (``kmz_atmega328p.hex``)."""
 
-    def __init__(self, build_dir: Path) -> None:
-        self.proc = subprocess.Popen([str(build_dir / "kmz_simavr"), str(build_dir / "kmz_atmega328p.elf")],
+    def __init__(self, build_dir: Path, image: str = "kmz_atmega328p.hex") -> None:
+        self.proc = subprocess.Popen([str(build_dir / "kmz_simavr"), str(build_dir / image)],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         self.port = ""
+        self.control = ""
         for _ in range(10):  # simavr may say what it loaded first
             line = self.proc.stdout.readline()
             if line.startswith("/dev/"):
                 self.port = line.strip()
+            elif line.startswith("control: "):
+                self.control = line.split(" ", 1)[1].strip()
                 break
             if not line:
                 break
-        if not self.port:
+        if not self.port or not self.control:
             self.proc.kill()
             why = self.proc.stderr.read() if self.proc.stderr else ""
-            raise RuntimeError(f"kmz_simavr did not say where its UART is: {why}")
+            raise RuntimeError(f"kmz_simavr did not say where its UART and control endpoint are: {why}")
+        self._control: socket.socket | None = None
+        self._control_buffer = b""
         wait_ready(self.port)
 
+    def command(self, line: str) -> str:
+        """One control-endpoint command, its answer line (``ok ...`` or ``error ...``)."""
+        if self._control is None:
+            host, port = self.control.rsplit(":", 1)
+            self._control = socket.create_connection((host, int(port)), timeout=10.0)
+        self._control.sendall(line.encode() + b"\n")
+        while b"\n" not in self._control_buffer:
+            chunk = self._control.recv(4096)
+            if not chunk:
+                raise ConnectionError("kmz_simavr closed its control endpoint")
+            self._control_buffer += chunk
+        answer, self._control_buffer = self._control_buffer.split(b"\n", 1)
+        return answer.decode()
+
     def report(self) -> dict[str, int]:
-        """The runner's figures: the painted stack's high-water mark, UART byte counts, cycles."""
+        """The runner's figures: the painted stack's high-water mark, part-protocol violations, UART bytes, cycles."""
         assert self.proc.stdout is not None
         self.proc.send_signal(signal.SIGUSR1)
         figures: dict[str, int] = {}
@@ -192,12 +212,17 @@ class Simavr:
             figures.update({words[i]: int(words[i + 1]) for i in range(0, len(words) - 1, 2)})
         return figures
 
-    def close(self) -> None:
+    def close(self) -> tuple[int, str]:
+        """Stop the runner: its exit status (3 when the firmware broke a part's protocol) and its stderr."""
+        if self._control is not None:
+            self._control.close()
         self.proc.terminate()
         try:
-            self.proc.wait(timeout=10)
+            _, err = self.proc.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             self.proc.kill()
+            _, err = self.proc.communicate()
+        return self.proc.returncode, err or ""
 
 
 HAL_CALLBACKS = ("read_adc", "write_dac", "flip_pulse", "temperature", "accel", "delay_us", "now_us", "send",

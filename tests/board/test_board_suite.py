@@ -35,7 +35,8 @@ def test_flip_reverses_the_signal_and_keeps_the_offset(compass_board) -> None:
     down = np.array(compass_board.read_raw(averaging=n).level_code)
     signal, offset = flip_signal(up, down)
     r = compass_board.read_flipped(averaging=n)
-    assert np.allclose(flip_signal(r.set_code, r.reset_code)[1], offset, atol=20)  # the offset stays
+    lsb_per_16_bit_lsb = 2 ** max(0, compass_board.info.adc_bits - 16)  # 20 codes of a 16-bit ADC, in this one's
+    assert np.allclose(flip_signal(r.set_code, r.reset_code)[1], offset, atol=20 * lsb_per_16_bit_lsb)  # it stays
     assert np.max(np.abs(signal)) > 100  # the earth field is visible in some axis
 
 

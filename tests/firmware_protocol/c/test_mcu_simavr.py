@@ -50,7 +50,9 @@ def avr(firmware) -> Iterator[Simavr]:
     try:
         yield machine
     finally:
-        machine.close()
+        status, err = machine.close()
+    # every test of the module ran on parts that hold the firmware to their datasheets: none was broken
+    assert status == 0 and "violation" not in err, err
 
 
 def test_identify_advertises_the_sizes_set_at_build_time(avr: Simavr) -> None:

@@ -7,18 +7,18 @@ SIZE := avr-size
 MAX_PAYLOAD ?= 140
 CFLAGS := -mmcu=atmega328p -DF_CPU=16000000UL -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage -MMD -MP \
           -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Werror -DKMZ_MAX_PAYLOAD=$(MAX_PAYLOAD)u \
-          -I$(C)/include -I../common -I. $(EXTRA_CFLAGS)
+          -I$(C)/include -I. $(EXTRA_CFLAGS)
 LDFLAGS := -Wl,--gc-sections -Wl,-Map,$(BUILD)/kmz_atmega328p.map
 PORTABLE := crc.c cobs.c frame.c storage.c board.c
-SRC := $(addprefix $(C)/src/,$(PORTABLE)) ../common/sensor_model.c main.c
+SRC := $(addprefix $(C)/src/,$(PORTABLE)) frontend.c main.c
 OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
 # compiled with this toolchain's warnings as errors too, not linked (this board has no I2C, reports no heading)
 CHECKED := $(BUILD)/i2c.o $(BUILD)/heading.o
 # header changes rebuild through the .d files; after a change of MAX_PAYLOAD or EXTRA_CFLAGS: make clean
 $(OBJ): Makefile
-vpath %.c $(C)/src ../common .
+vpath %.c $(C)/src .
 
-all: $(CHECKED) $(BUILD)/kmz_atmega328p.elf $(BUILD)/kmz_simavr
+all: $(CHECKED) $(BUILD)/kmz_atmega328p.elf $(BUILD)/kmz_atmega328p.hex $(BUILD)/kmz_simavr $(BUILD)/kmz_physics_check
 
 $(BUILD)/%.o: %.c | $(BUILD)
 	$(CC) $(CFLAGS) -c $< -o $@
@@ -27,9 +27,18 @@ $(BUILD)/kmz_atmega328p.elf: $(OBJ)
 	$(CC) $(CFLAGS) $(LDFLAGS) $(OBJ) -o $@
 	$(SIZE) -A $@ > $(BUILD)/size.txt
 
-# the runner is a host program over Debian's libsimavr (libsimavr-dev)
-$(BUILD)/kmz_simavr: kmz_simavr.c | $(BUILD)
-	cc -O2 -std=c99 -Wall -Wextra -Werror -o $@ $< -lsimavr
+# the image a user flashes (README.md, "Flash an Uno"), and the one the tests run
+$(BUILD)/kmz_atmega328p.hex: $(BUILD)/kmz_atmega328p.elf
+	avr-objcopy -O ihex -R .eeprom $< $@
+
+# the runner is a host program over Debian's libsimavr (libsimavr-dev): the parts at their pins, the physics behind
+SIM := sim/kmz_simavr.c sim/parts.c sim/control.c sim/physics.c
+SIM_CFLAGS := -O2 -std=c99 -Wall -Wextra -Wshadow -Werror
+$(BUILD)/kmz_simavr: $(SIM) sim/parts.h sim/control.h sim/physics.h | $(BUILD)
+	cc $(SIM_CFLAGS) -o $@ $(SIM) -lsimavr -lm
+# the physics alone, for the vectors that pin it to mocks/physics.py
+$(BUILD)/kmz_physics_check: sim/physics_check.c sim/physics.c sim/physics.h | $(BUILD)
+	cc $(SIM_CFLAGS) -o $@ sim/physics_check.c sim/physics.c -lm
 
 $(BUILD):
 	mkdir -p $@

@@ -1,5 +1,7 @@
 /*
- * The board firmware on an 8-bit part: the ATmega328P (16 MHz, 2 KiB SRAM, 1 KiB EEPROM) under simavr.
+ * The board firmware on an 8-bit part: the ATmega328P of an Arduino Uno (16 MHz, 2 KiB SRAM, 1 KiB EEPROM),
+ * tested under simavr (sim/kmz_simavr) on the very .hex a user flashes. The front end (frontend.c: an
+ * ADS1220 ADC, a DAC8554 DAC, the flip driver) is described in README.md; no sensor model is linked.
  *
  * max_payload 140 (set at build time, advertised in IDENTIFY), so every frame buffer is 151 bytes; 7 stream samples a frame keep a 2 ms stream well inside the line.
  * UART0 at 250000 baud (U2X, UBRR 7; exact at 16 MHz): receive by interrupt into a ring; transmit by the data-register-empty
@@ -18,7 +20,7 @@
 #include <string.h>
 
 #include "kmz_board.h"
-#include "sensor_model.h"
+#include "frontend.h"
 
 #define BAUD 250000u /* exact at 16 MHz (U2X, UBRR 7): twice the bytes a 115200 line carries */
 #define TX_QUEUE (KMZ_FRAME_BUFFER_SIZE + 1u)
@@ -27,24 +29,32 @@
 #define SLOT 480u /* 16 + cal_capacity 464: two slots, a 32-byte log and the settings byte fit 1 KiB */
 #define LOG 32u
 #define STACK_PAINT 0xC5u
+/* one conversion as the board sees it: the ADS1220's 0.52 ms, the SPI frames around it, and the 100 ms
+ * temperature conversion and the board's own work spread over the samples between (measured: README.md) */
+#define CONVERSION_US 600u
 
 /* --- time ------------------------------------------------------------------------------------ */
 static volatile uint32_t ticks;
 
 ISR(TIMER1_COMPA_vect) { ticks++; }
 
-static uint32_t now_us(void *ctx)
+uint32_t port_now_us(void)
 {
     uint32_t t;
     uint16_t c;
     uint8_t s = SREG;
-    (void)ctx;
     cli();
     t = ticks;
     c = TCNT1;
     if ((TIFR1 & _BV(OCF1A)) && c < 1000u) t++; /* the tick is due but not taken yet */
     SREG = s;
     return t * 1000u + c / 2u;
+}
+
+static uint32_t now_us(void *ctx)
+{
+    (void)ctx;
+    return port_now_us();
 }
 
 static void delay_us(void *ctx, uint32_t us)
@@ -234,21 +244,11 @@ static int ee_program(void *ctx, uint32_t address, const uint8_t *data, uint16_t
     return 0;
 }
 
-/* --- sensor ---------------------------------------------------------------------------------- */
-static kmz_sensor_model sensor;
-
-static int32_t read_adc(void *ctx, uint8_t axis)
-{
-    uint32_t start = now_us(ctx);
-    int32_t code = kmz_sensor_model_convert(&sensor, axis);
-    while ((uint32_t)(now_us(ctx) - start) < 100u) {
-    } /* a conversion takes 100 us, the model's arithmetic included */
-    return code;
-}
-
-static void write_dac(void *ctx, uint8_t axis, int32_t code) { (void)ctx; sensor.dac[axis] = code; }
-static void flip_pulse(void *ctx, uint8_t polarity) { (void)ctx; sensor.magnetisation = polarity == 1 ? 1 : -1; }
-static int32_t temperature(void *ctx) { (void)ctx; return (int32_t)sensor.temperature_cdeg * 10; }
+/* --- the front end (frontend.c) ----------------------------------------------------------------- */
+static int32_t read_adc(void *ctx, uint8_t axis) { (void)ctx; return frontend_read_adc(axis); }
+static void write_dac(void *ctx, uint8_t axis, int32_t code) { (void)ctx; frontend_write_dac(axis, code); }
+static void flip_pulse(void *ctx, uint8_t polarity) { (void)ctx; frontend_flip(polarity); }
+static int32_t temperature(void *ctx) { (void)ctx; return frontend_temperature_mdeg_c(); }
 static int accel(void *ctx, int32_t out[3]) { (void)ctx; (void)out; return -1; }
 
 /* Set before the watchdog RESET: the boot after it does not repaint the stack, so the painted
@@ -281,15 +281,16 @@ static void __attribute__((noinline)) start_board(const kmz_hal *hal)
     c.firmware[1] = 2;
     c.axes_mask = 0x03;
     c.features = 0x06; /* temperature sensor, calibration storage */
-    c.adc_bits = 16;
-    c.dac_bits = 16;
-    c.adc_full_scale_v = 2.048f;
-    c.preamp_gain = 100.0f;
+    /* the figures follow from the parts (README.md) */
+    c.adc_bits = 24;                /* ADS1220 */
+    c.dac_bits = 16;                /* DAC8554 */
+    c.adc_full_scale_v = 2.048f;    /* its internal reference, gain 1 */
+    c.preamp_gain = 100.0f;         /* INA333, R_G 1.01 kOhm: 1 + 100 kOhm / R_G */
     c.sensor_supply_v = 5.0f;
-    c.dac_full_scale_ma = 10.0f;
-    c.coil_field_factor[0] = c.coil_field_factor[1] = 22.0f;
-    c.flip_current_a = 1.0f;
-    c.conversion_time_us = 100;
+    c.dac_full_scale_ma = 10.0f;    /* 2.5 V reference, x2 - 2.5 V, 250 Ohm sense resistor: +/-10 mA */
+    c.coil_field_factor[0] = c.coil_field_factor[1] = 22.0f; /* KMZ52 compensation coil, (A/m)/mA typical */
+    c.flip_current_a = 1.0f;        /* the flip driver's current limit */
+    c.conversion_time_us = CONVERSION_US;
     c.flip_settle_us = 50;
     c.baud = BAUD;
     kmz_board_init(&board, hal, &c);
@@ -316,7 +317,7 @@ int main(void)
     OCR1A = 1999;
     TIMSK1 = _BV(OCIE1A);
     sei();
-    kmz_sensor_model_init(&sensor);
+    frontend_init();
     memset(&hal, 0, sizeof hal);
     hal.read_adc = read_adc;
     hal.write_dac = write_dac;

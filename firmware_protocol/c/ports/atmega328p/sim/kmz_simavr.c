@@ -1,15 +1,19 @@
 /*
- * The ATmega328P firmware under libsimavr, its UART0 on a pseudo-terminal: the runner for the tests.
+ * The ATmega328P firmware under libsimavr, its UART0 on a pseudo-terminal, its front-end parts modelled
+ * at their pins (parts.c: ADS1220, DAC8554, flip driver; physics.c behind them): the runner for the tests.
  *
- *   kmz_simavr firmware.elf [eeprom.bin]
+ *   kmz_simavr [-p CONTROL_PORT] firmware.hex|firmware.elf [eeprom.bin]
  *
- * The first stdout line is the pty's path (pass it to --port). The simulated part runs at 16 MHz in
+ * The first stdout line is the pty's path (pass it to --port), the second `control: 127.0.0.1:PORT`,
+ * the control endpoint (PROTOCOL.md 8; control.c). The simulated part runs at 16 MHz in
  * step with the wall clock (simavr alone runs as fast as it can, which no part does): its UART's bit
- * times, timers, and the EEPROM's 3.4 ms writes take their real time. The host's bytes reach the UART
- * at the line's rate, 250000 baud (the pty itself has no rate). simavr counts a parity bit in every
- * byte (11 bits), so its line carries 10/11 of a real one's bytes.
- * SIGUSR1 prints "stack_used_bytes N" (the painted stack's high-water mark) and "rx_dropped N";
- * SIGTERM ends it, saving the EEPROM to eeprom.bin when given.
+ * times, timers, the ADC's conversions and the EEPROM's 3.4 ms writes take their real time. The host's
+ * bytes reach the UART at the line's rate, 250000 baud (the pty itself has no rate). simavr counts a
+ * parity bit in every byte (11 bits), so its line carries 10/11 of a real one's bytes.
+ * The image is the Intel HEX file a user flashes (or the .elf it was made from).
+ * SIGUSR1 prints "stack_used_bytes N", "violations N" (the parts' protocol broken by the firmware)
+ * and the UART's byte counts; SIGTERM ends it, saving the EEPROM to eeprom.bin when given. It exits 3
+ * when the firmware broke a part's protocol (each violation is also a stderr line as it happens).
  */
 #define _DEFAULT_SOURCE
 #define _XOPEN_SOURCE 600
@@ -27,6 +31,11 @@
 #include <simavr/avr_uart.h>
 #include <simavr/sim_avr.h>
 #include <simavr/sim_elf.h>
+#include <simavr/sim_hex.h>
+
+#include "control.h"
+#include "parts.h"
+#include "physics.h"
 
 #define F_CPU_HZ 16000000u
 #define PAINT 0xC5u
@@ -89,14 +98,36 @@ int main(int argc, char **argv)
     avr_cycle_count_t next_in = 0;
     avr_eeprom_desc_t ee;
     uint8_t eeprom[1024];
-    const char *eeprom_file = argc > 2 ? argv[2] : NULL;
-    if (argc < 2) {
-        fprintf(stderr, "usage: kmz_simavr firmware.elf [eeprom.bin]\n");
+    const char *eeprom_file, *image;
+    static kmz_physics physics;
+    int control_port = 0, control, polls = 0, arg = 1;
+    size_t len;
+    if (argc > 2 && strcmp(argv[1], "-p") == 0) {
+        control_port = atoi(argv[2]);
+        arg = 3;
+    }
+    if (argc - arg < 1 || argc - arg > 2) {
+        fprintf(stderr, "usage: kmz_simavr [-p CONTROL_PORT] firmware.hex|firmware.elf [eeprom.bin]\n");
         return 2;
     }
+    image = argv[arg];
+    eeprom_file = argc - arg > 1 ? argv[arg + 1] : NULL;
     memset(&firmware, 0, sizeof firmware);
-    if (elf_read_firmware(argv[1], &firmware) != 0) {
-        fprintf(stderr, "kmz_simavr: cannot read %s\n", argv[1]);
+    len = strlen(image);
+    if (len > 4 && strcmp(image + len - 4, ".hex") == 0) {
+        uint32_t size = 0, base = 0;
+        uint8_t *code = read_ihex_file(image, &size, &base);
+        if (!code || base != 0) {
+            fprintf(stderr, "kmz_simavr: cannot read %s as Intel HEX flash from address 0\n", image);
+            return 1;
+        }
+        firmware.flash = code;
+        firmware.flashsize = size;
+        firmware.flashbase = 0;
+        strcpy(firmware.mmcu, "atmega328p");
+        firmware.frequency = F_CPU_HZ;
+    } else if (elf_read_firmware(image, &firmware) != 0) {
+        fprintf(stderr, "kmz_simavr: cannot read %s\n", image);
         return 1;
     }
     avr = avr_make_mcu_by_name("atmega328p");
@@ -124,6 +155,13 @@ int main(int argc, char **argv)
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT), uart_out, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON), uart_xon, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF), uart_xoff, NULL);
+    kmz_physics_default(&physics);
+    parts_init(avr, &physics);
+    control = control_open(control_port, &physics);
+    if (control < 0) {
+        perror("kmz_simavr: control endpoint");
+        return 1;
+    }
 
     master = posix_openpt(O_RDWR | O_NOCTTY);
     if (master < 0 || grantpt(master) || unlockpt(master)) {
@@ -138,7 +176,7 @@ int main(int argc, char **argv)
     signal(SIGTERM, on_term);
     signal(SIGINT, on_term);
     signal(SIGUSR1, on_usr1);
-    printf("%s\n", ptsname(master));
+    printf("%s\ncontrol: 127.0.0.1:%d\n", ptsname(master), control);
     fflush(stdout);
 
     start = now_s();
@@ -169,9 +207,14 @@ int main(int argc, char **argv)
             bytes_in++;
             next_in += BYTE_CYCLES;
         }
+        if (++polls == 45) { /* about every millisecond */
+            polls = 0;
+            control_poll();
+        }
         if (report) {
             report = 0;
             printf("stack_used_bytes %u\n", stack_used(avr));
+            printf("violations %lu\n", parts_stats_get()->violations);
             printf("uart_bytes_in %lu uart_bytes_out %lu cycle %llu\n", bytes_in, bytes_out,
                    (unsigned long long)avr->cycle);
             fflush(stdout);
@@ -192,5 +235,9 @@ int main(int argc, char **argv)
     }
     close(slave);
     close(master);
+    if (parts_stats_get()->violations) {
+        fprintf(stderr, "kmz_simavr: the firmware broke a part's protocol %lu times\n", parts_stats_get()->violations);
+        return 3;
+    }
     return 0;
 }
