@@ -29,9 +29,12 @@
 #define SLOT 480u /* 16 + cal_capacity 464: two slots, a 32-byte log and the settings byte fit 1 KiB */
 #define LOG 32u
 #define STACK_PAINT 0xC5u
-/* one conversion as the board sees it: the ADS1220's 0.52 ms, the SPI frames around it, and the 100 ms
- * temperature conversion and the board's own work spread over the samples between (measured: README.md) */
-#define CONVERSION_US 600u
+/* one conversion as the board sees it, the figure the stream's minimum period is built from: the ADS1220's
+ * 0.52 ms and the 0.03 ms of SPI frames around it (0.55 ms measured under kmz_simavr), plus the sample's
+ * share of the frame's CRC and COBS, the UART's interrupts, the host's feedback requests between samples and
+ * the temperature conversion every 100 ms (a flipped two-axis stream measured 3.05 ms a sample, against the
+ * 4 x 0.83 + 2 x 0.05 = 3.42 ms advertised: README.md, "Stream rate") */
+#define CONVERSION_US 830u
 
 /* --- time ------------------------------------------------------------------------------------ */
 static volatile uint32_t ticks;
@@ -78,7 +81,13 @@ static volatile uint8_t rx_head, rx_tail;
 static volatile uint16_t rx_overrun;
 static uint8_t stream_mid_frame;
 
-static uint8_t used(const queue *q) { return (uint8_t)((q->tail + TX_QUEUE - q->head) % TX_QUEUE); }
+static uint8_t used(const queue *q)
+{
+    uint8_t head = q->head, tail = q->tail;
+    return (uint8_t)(tail >= head ? (unsigned)(tail - head) : (unsigned)tail + TX_QUEUE - head);
+}
+/* the next index in the ring: a compare, not a modulo (an 8-bit part divides in a 100-cycle routine) */
+static uint8_t next_at(uint8_t i) { return (uint8_t)(i + 1u == TX_QUEUE ? 0u : i + 1u); }
 
 static int send(void *ctx, const uint8_t *data, uint16_t length, int priority)
 {
@@ -98,7 +107,7 @@ static int send(void *ctx, const uint8_t *data, uint16_t length, int priority)
     if ((uint16_t)used(q) + length > TX_QUEUE - 1u) return -1;
     for (i = 0; i < length; i++) {
         q->data[tail] = data[i];
-        tail = (uint8_t)((tail + 1u) % TX_QUEUE);
+        tail = next_at(tail);
     }
     q->tail = tail;
     UCSR0B |= _BV(UDRIE0);
@@ -120,7 +129,7 @@ ISR(USART_UDRE_vect)
         return;
     }
     byte = q->data[q->head];
-    q->head = (uint8_t)((q->head + 1u) % TX_QUEUE);
+    q->head = next_at(q->head);
     if (q == &frames) stream_mid_frame = byte != 0;
     UDR0 = byte;
 }

@@ -5,6 +5,7 @@
 #include <math.h>
 #include <stdarg.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 
 #include <simavr/avr_ioport.h>
@@ -298,6 +299,7 @@ static void spdr_write(struct avr_t *a, avr_io_addr_t addr, uint8_t value, void 
     avr->data[SPSR] &= (uint8_t)~SPSR_SPIF;
     if (!(avr->data[SPCR] & 0x40u) || !(avr->data[SPCR] & SPCR_MSTR)) return; /* SPI off, or a slave: no clock */
     stats.spi_bytes++;
+    if (getenv("KMZ_SPI_DEBUG")) fprintf(stderr, "w %02x %llu\n", value, (unsigned long long)avr->cycle);
     if (adc.cs_low && dac.sync_low) violation("SPI", "ADS1220 CS and DAC8554 SYNC both low");
     if (adc.cs_low) {
         reply = adc_byte(value);
