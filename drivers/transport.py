@@ -411,6 +411,7 @@ def device_error(reply: m.ErrorReply, port: str, command: str) -> DeviceError:
         m.ErrorCode.BAD_ARGUMENT: "an argument is out of the board's range",
         m.ErrorCode.NO_CALIBRATION: "the board holds no calibration",
         m.ErrorCode.STREAMING: "stop the stream first",
+        m.ErrorCode.HARDWARE_FAULT: "a part on the board (its ADC, a bus) did not answer: check the board's front end",
         m.ErrorCode.UNSUPPORTED_VERSION: f"the board supports protocol versions {reply.detail & 0xFF}.."
                                          f"{reply.detail >> 8}",
     }

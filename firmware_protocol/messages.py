@@ -59,6 +59,7 @@ class ErrorCode(enum.IntEnum):
     WRITE_SEQUENCE = 10
     CRC_MISMATCH = 11
     STREAMING = 12
+    HARDWARE_FAULT = 13
 
 
 class Axis(enum.IntEnum):

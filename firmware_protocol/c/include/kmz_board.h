@@ -37,6 +37,9 @@ typedef struct {
     void (*reset)(void *ctx);
     kmz_nvm nvm;                                             /* calibration storage and boot log */
     void *ctx;
+    /* Optional: the port's fault bits raised since the last call, cleared (a part that did not answer within
+     * a bounded wait); nonzero after a request makes the board answer ERROR HARDWARE_FAULT, detail these bits. */
+    uint8_t (*fault)(void *ctx);
 } kmz_hal;
 
 typedef struct {

@@ -39,7 +39,8 @@
     X(NO_CALIBRATION, 9u) \
     X(WRITE_SEQUENCE, 10u) \
     X(CRC_MISMATCH, 11u) \
-    X(STREAMING, 12u)
+    X(STREAMING, 12u) \
+    X(HARDWARE_FAULT, 13u)
 
 #define KMZ_RESPONSE_BIT 0x80u
 #define KMZ_MSG_PING 0x01u
@@ -74,5 +75,6 @@
 #define KMZ_ERR_WRITE_SEQUENCE 10u
 #define KMZ_ERR_CRC_MISMATCH 11u
 #define KMZ_ERR_STREAMING 12u
+#define KMZ_ERR_HARDWARE_FAULT 13u
 
 #endif /* KMZ_IDS_H */

@@ -622,7 +622,14 @@ uint16_t kmz_board_execute(kmz_board *b, uint8_t type, const uint8_t *p, uint16_
     uint16_t length = 0;
     q.p = p; q.n = n; q.r = r; q.error = 0; q.detail = 0;
     if (c == NULL) fail(&q, E_UNKNOWN_TYPE, 0);
-    else if (admitted(b, c, &q)) length = c->run(b, &q);
+    else if (admitted(b, c, &q)) {
+        if (b->hal.fault) b->hal.fault(b->hal.ctx); /* a fault of an earlier moment is not this request's */
+        length = c->run(b, &q);
+        if (b->hal.fault) {
+            uint8_t parts = b->hal.fault(b->hal.ctx);
+            if (parts && !q.error) length = fail(&q, E_HARDWARE_FAULT, parts); /* its readings would be wrong */
+        }
+    }
     *error = q.error;
     *detail = q.detail;
     return length;

@@ -259,6 +259,7 @@ static void write_dac(void *ctx, uint8_t axis, int32_t code) { (void)ctx; fronte
 static void flip_pulse(void *ctx, uint8_t polarity) { (void)ctx; frontend_flip(polarity); }
 static int32_t temperature(void *ctx) { (void)ctx; return frontend_temperature_mdeg_c(); }
 static int accel(void *ctx, int32_t out[3]) { (void)ctx; (void)out; return -1; }
+static uint8_t fault(void *ctx) { (void)ctx; return frontend_fault(); }
 
 /* Set before the watchdog RESET: the boot after it does not repaint the stack, so the painted
  * high-water mark the runner reads keeps the peaks of every boot (a RESET must not hide one).
@@ -338,6 +339,7 @@ int main(void)
     hal.send = send;
     hal.reply_in_flight = reply_in_flight;
     hal.reset = reset;
+    hal.fault = fault;
     hal.nvm.read = ee_read;
     hal.nvm.erase_page = ee_erase;
     hal.nvm.program = ee_program;
