@@ -24,6 +24,7 @@ from typing import Any
 
 import firmware_protocol
 from drivers import CompassBoard, CompassError, DeviceError
+from drivers.board import BoardState
 from drivers.i2c_link import I2CLink
 from drivers.register_transport import RegisterTransport
 from drivers.transport import ByteLink, FramedTransport
@@ -553,6 +554,37 @@ def _register_size(reg: int) -> int:
         return r.REGISTER_SIZES[r.Reg(reg)]
     except ValueError:
         return 0
+
+
+def starting_state(board: CompassBoard) -> None:
+    """PROTOCOL.md §9.2's starting state without RESET: no stream, DAC 0 on every fitted axis, polarity SET.
+
+    However the board was left (a feedback loop's currents after ``heading``, a stream whose host
+    was interrupted or killed, a station run), this puts it where the board suite and the
+    transcripts start, and checks that GET_STATE agrees.
+
+    Raises:
+        CompassError: the board refused or did not answer; or it reports another state afterwards.
+    """
+    if _at_start(board.get_state()):
+        return  # one request when nothing needs doing (the suite calls this around every test)
+    board.stop_stream()
+    board.stream_frames(0.0)
+    discard = getattr(board.transport, "discard_stream", None)
+    if discard is not None:
+        discard()
+    for axis in board.info.axes:
+        board.set_compensation(axis, 0)
+    board.flip(m.Polarity.SET)
+    state = board.get_state()
+    if not _at_start(state):
+        raise CompassError(f"the board does not reach the starting state (PROTOCOL.md 9.2): GET_STATE reports "
+                           f"polarity {state.polarity.name}, DAC codes {state.dac_codes}, "
+                           f"streaming {state.streaming}; expected SET, all 0, no stream")
+
+
+def _at_start(state: BoardState) -> bool:
+    return not state.streaming and state.polarity == m.Polarity.SET and not any(state.dac_codes)
 
 
 def wire_for(board: CompassBoard) -> SerialWire | I2CWire:

@@ -4,7 +4,8 @@
     pytest tests/board                                   # the simulated board (the default)
     pytest -p labgrid --lg-env env.yaml tests/board      # the board of a labgrid target (a RemotePlace)
 
-Fixtures: ``compass_port``, ``compass_board`` (an opened CompassBoard, closed afterwards) and
+Fixtures: ``compass_port``, ``compass_board`` (an opened CompassBoard in PROTOCOL.md §9.2's starting state:
+no stream, polarity SET, compensation 0 on every fitted axis; put back there after the test, then closed) and
 ``compass_simulation`` (the simulated board behind an in-process mock:// port; skips on a
 real board). Markers: ``needs_simulator_truth``, ``needs_stage``, ``needs_hardware`` skip with
 the reason when what they need is absent; ``destructive`` (a test calibration write, RESET)
@@ -83,8 +84,11 @@ def compass_board(request: pytest.FixtureRequest, compass_port: str):
     else:
         from bench.cli import open_port
         board = open_port(compass_port)
+    from bench.integrations.conformance import starting_state
     try:
+        starting_state(board)  # whatever ran before (heading's loop currents, a killed stream): PROTOCOL.md 9.2
         yield board
+        starting_state(board)  # a test that changed the state leaves the next one the same start
     finally:
         board.close()
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from bench.cli import main
+from tests.suite_runner import STATE_TESTS, assert_suite_passes, heading_run, stream_stopped_by
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -67,11 +68,14 @@ def test_info_read_and_heading_against_the_c_firmware(capsys) -> None:
 
 
 def test_board_level_suite_against_the_c_firmware() -> None:
+    """After `heading --count 2` (its loop's currents left set) and after a stream host killed mid-stream (the
+    board left streaming), the suite passes: it starts from PROTOCOL.md 9.2's state without a RESET (issue 30)."""
     with c_board() as port:
-        result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "tests/board", "--compass-port", port,
-                                 "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "needs the simulator's truth" in result.stdout  # the tests that need the Python simulator skip
+        heading_run(port)
+        out = assert_suite_passes(port)
+        stream_stopped_by(port, signal.SIGKILL)
+        assert_suite_passes(port, "-k", STATE_TESTS)
+    assert "needs the simulator's truth" in out  # the tests that need the Python simulator skip
 
 
 def test_calibration_written_by_the_host_is_read_by_the_firmware(tmp_path, capsys) -> None:

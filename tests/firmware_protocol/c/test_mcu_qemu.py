@@ -33,6 +33,7 @@ from tests.mcu_harness import (
     symbol_sizes,
     worst_call_path,
 )
+from tests.suite_runner import assert_suite_passes, heading_run
 
 BAUD = 115200
 # The host's slack before a retry (PROTOCOL.md 6: 250 ms, configurable), widened for a loaded CI machine
@@ -59,10 +60,9 @@ def qemu(firmware) -> Iterator[Qemu]:
 
 
 def test_board_suite_passes_on_the_cortex_m3(qemu: Qemu) -> None:
-    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "tests/board", "--compass-port", qemu.port,
-                             "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "failed" not in result.stdout
+    """After `heading --count 2` left its loop's compensation currents set, the suite still passes (issue 30)."""
+    heading_run(qemu.port)
+    assert_suite_passes(qemu.port)
 
 
 def test_heading_follows_the_board_turned_on_the_console(qemu: Qemu, capsys) -> None:

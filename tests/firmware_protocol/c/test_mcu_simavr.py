@@ -29,6 +29,7 @@ from tests.mcu_harness import (
     sizes,
     symbol_sizes,
 )
+from tests.suite_runner import assert_suite_passes, heading_run
 
 PORTABLE_OBJECTS = ("crc.o", "cobs.o", "frame.o", "storage.o", "board.o")
 SRAM_BYTES = 2048
@@ -62,10 +63,9 @@ def test_identify_advertises_the_sizes_set_at_build_time(avr: Simavr) -> None:
 
 
 def test_board_suite_passes_on_the_atmega328p(avr: Simavr) -> None:
-    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "tests/board", "--compass-port", avr.port,
-                             "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "failed" not in result.stdout
+    """After `heading --count 2` left its loop's compensation currents set, the suite still passes (issue 30)."""
+    heading_run(avr.port)
+    assert_suite_passes(avr.port)
 
 
 def test_calibration_record_in_both_eeprom_slots(avr: Simavr) -> None:

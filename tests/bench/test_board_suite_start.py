@@ -1,0 +1,58 @@
+"""The board suite passes however the simulator was left (issue 30): after `heading --count 2`, a stream
+host stopped by SIGINT or SIGKILL, and a station run; the simulator is a separate process on a pty."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import pytest
+
+from drivers.board import open_board
+from firmware_protocol.messages import Polarity
+from tests.suite_runner import ROOT, STATE_TESTS, assert_suite_passes, compass_bench, heading_run, stream_stopped_by
+
+
+@pytest.fixture(scope="module")
+def simulator() -> Iterator[tuple[str, str]]:
+    """(board pty, turntable pty) of `compass-bench mock --pty --grbl --grbl-fast`."""
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "mock", "--pty", "--grbl", "--grbl-fast",
+                             "mock://?profile=typical&seed=3"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    lines = [proc.stdout.readline().strip() for _ in range(3)]
+    ports = {line.split(":", 1)[0]: line.split(":", 1)[1].strip() for line in lines[1:]}
+    try:
+        yield lines[0], ports["grbl"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def _state(port: str) -> tuple[Polarity, tuple[int, int, int], bool]:
+    with open_board(port) as board:
+        s = board.get_state()
+        return s.polarity, s.dac_codes, s.streaming
+
+
+def test_after_heading_the_whole_suite_passes(simulator) -> None:
+    port, _ = simulator
+    heading_run(port)
+    assert any(_state(port)[1]), "heading's feedback loop left no current: this test would prove nothing"
+    assert_suite_passes(port)
+    assert _state(port) == (Polarity.SET, (0, 0, 0), False)  # and the suite leaves the starting state behind
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
+def test_after_a_stream_host_was_stopped_the_suite_passes(simulator, sig: signal.Signals) -> None:
+    port, _ = simulator
+    stream_stopped_by(port, sig)
+    assert_suite_passes(port, "-k", STATE_TESTS)
+
+
+def test_after_a_station_run_the_suite_passes(simulator, tmp_path) -> None:
+    port, grbl = simulator
+    compass_bench("calibrate", "--port", port, "--stage", f"grbl:{grbl}", "--out", str(tmp_path), "--steps", "20",
+                  "--capture", "continuous", timeout_s=300)
+    assert_suite_passes(port, "-k", STATE_TESTS)
