@@ -672,7 +672,8 @@ class CompassBoard:
         """Write a record into the inactive slot and commit it; returns its generation.
 
         Atomic on the board: until the commit's slot header is whole, the old record stays
-        the valid one (PROTOCOL.md §5).
+        the valid one (PROTOCOL.md §5). It returns once the board reports the record committed: the
+        first non-BUSY CAL_INFO after the COMMIT reply shows it (§6 [R6-busy-commit]), and it reads back.
         """
         self._need_storage("CAL_WRITE_BEGIN")
         if not 0 < len(record) <= self.info.cal_capacity:
@@ -701,6 +702,7 @@ class CompassBoard:
                                        command="CAL_WRITE_COMMIT")
             error.exit_code = getattr(last, "exit_code", error.exit_code)
             raise error
+        self._cal_committed(generation, len(record), crc, record_format)
         back = self.cal_read()
         if back is None or back != (record_format, record):
             raise ProtocolError("calibration read back differs from what was written", port=self.port,
@@ -717,6 +719,21 @@ class CompassBoard:
         r = self._request(m.CalWriteCommit(), work_s=NVM_WORK_S)
         assert isinstance(r, m.CalWriteCommitReply)
         return int(r.generation)
+
+    def _cal_committed(self, generation: int, length: int, crc: int, record_format: int) -> None:
+        """Wait until the record is committed (PROTOCOL.md §6 [R6-busy-commit]), or raise.
+
+        The COMMIT reply says the board took the commit; the first answer to CAL_INFO after it that is not
+        BUSY (the transport resends through BUSY) reports what the memory holds. Only a record it reports
+        is called written.
+        """
+        info = self.cal_info()
+        if not (info.valid and info.generation == generation and info.length == length and info.record_crc == crc
+                and info.record_format == record_format):
+            raise CalNotWrittenError(f"the board took the commit (generation {generation}) but its memory holds "
+                                     f"another record (generation {info.generation}, CRC 0x{info.record_crc:04X})"
+                                     if info.valid else f"the board took the commit (generation {generation}) but "
+                                     "its memory holds no valid record", port=self.port, command="CAL_INFO")
 
     def _cal_written(self, before: CalInfo, length: int, crc: int, record_format: int) -> int | None:
         """The generation of our record when CAL_INFO shows it committed, else None (PROTOCOL.md §3.3)."""

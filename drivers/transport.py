@@ -136,6 +136,7 @@ class LinkStats:
     frame_errors: int = 0
     stale_replies: int = 0
     stream_frames: int = 0
+    busy: int = 0  # BUSY answers (PROTOCOL.md §6): the request was resent
 
 
 class FramedTransport:
@@ -209,6 +210,7 @@ class FramedTransport:
                     raise ProtocolError("the board keeps changing its protocol version", port=self.port,
                                         command=m.MessageType(message.TYPE).name) from None
             except _Busy as busy:
+                self.stats.busy += 1
                 self.clock.sleep(BUSY_POLL_S)  # BUSY: not executed and not cached; the same request again
                 seq = busy.seq
 

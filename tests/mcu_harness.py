@@ -161,10 +161,16 @@ UNLINKED = ("i2c", "heading")  # compiled by the port Makefiles for the warnings
 
 class Simavr:
     """The ATmega328P firmware under libsimavr (``kmz_simavr``): ``port`` is its UART's pty, ``control`` its
-    control endpoint (PROTOCOL.md §8), the image the Intel HEX file a user flashes (``kmz_atmega328p.hex``)."""
+    control endpoint (PROTOCOL.md §8), the image the Intel HEX file a user flashes (``kmz_atmega328p.hex``).
 
-    def __init__(self, build_dir: Path, image: str = "kmz_atmega328p.hex") -> None:
-        self.proc = subprocess.Popen([str(build_dir / "kmz_simavr"), str(build_dir / image)],
+    With ``eeprom`` the part's EEPROM is loaded from that file (erased when there is none), and
+    :meth:`close` is a power cut: the runner stops at once and saves the EEPROM as it is at that instant,
+    queued bytes not yet written lost, so the next runner on the same file powers up what a real part would.
+    """
+
+    def __init__(self, build_dir: Path, image: str = "kmz_atmega328p.hex", eeprom: Path | None = None) -> None:
+        argv = [str(build_dir / "kmz_simavr"), str(build_dir / image)]
+        self.proc = subprocess.Popen([*argv, str(eeprom)] if eeprom else argv,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         self.port = ""

@@ -44,3 +44,26 @@ def test_power_cut_key_in_the_port_string() -> None:
         board.cal_write(NEW.pack(), RECORD_FORMAT)
     sim.power_cycle()
     assert storage.active_record(sim.nvm.read(0, storage.STORAGE_SIZE)) is None  # there was none before
+
+
+def test_a_power_cut_right_after_the_commit_is_reported_keeps_the_new_record(link, monkeypatch) -> None:
+    """PROTOCOL.md §6 [R6-busy-commit]: once the first non-BUSY CAL_INFO after the COMMIT reply reports the
+    record, it is in non-volatile memory. The supply goes right then (before the driver's read-back)."""
+    board, sim = open_sim("mock://?profile=ideal", link=link)
+    board.cal_write(OLD.pack(), RECORD_FORMAT)
+    reported = []
+    committed = board._cal_committed
+
+    def then_cut(*args: int) -> None:
+        committed(*args)  # the board has just reported the record committed
+        reported.append(args[0])
+        sim.power_off()
+
+    monkeypatch.setattr(board, "_cal_committed", then_cut)
+    with pytest.raises(CompassError):
+        board.cal_write(NEW.pack(), RECORD_FORMAT)  # its read-back meets a board without power
+    assert reported, "the board never reported the commit"
+    sim.power_on()
+    record = storage.active_record(sim.nvm.read(0, storage.STORAGE_SIZE))
+    assert record is not None and CalibrationRecord.unpack(record.data) == NEW
+    assert record.header.generation == reported[0]

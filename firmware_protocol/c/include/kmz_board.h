@@ -89,6 +89,9 @@ typedef struct {
     uint8_t cal_writing, cal_slot, cal_tail_used;
     uint8_t cal_tail[KMZ_MAX_WORD];
     uint16_t cal_length, cal_crc, cal_format, cal_written, cal_last_offset;
+    /* a commit answered while slow memory (nvm.busy) still writes its header: until the memory is idle,
+     * CAL_VALID tells what the memory holds, cal_valid_before (PROTOCOL.md 6, R6-busy-commit) */
+    uint8_t cal_committing, cal_valid_before;
 } kmz_board;
 
 void kmz_board_init(kmz_board *board, const kmz_hal *hal, const kmz_board_config *config);

@@ -49,7 +49,8 @@ int kmz_storage_parse(const kmz_nvm *nvm, uint8_t slot, kmz_slot_info *info);
 int kmz_storage_active(const kmz_nvm *nvm, kmz_slot_info *info);
 /* CRC-16/CCITT-FALSE of length bytes at address, read in small chunks. */
 int kmz_storage_crc(const kmz_nvm *nvm, uint32_t address, uint16_t length, uint16_t *crc);
-/* Erase the pages that cover [address, address + length) and are not blank already. */
+/* Erase the pages that cover [address, address + length) and are not blank already (slow rewritable
+ * memory, busy and rewritable set: every page, unread; its port leaves a byte that already reads 0xFF). */
 int kmz_storage_erase(const kmz_nvm *nvm, uint32_t address, uint32_t length);
 /* Make a slot invalid: erase the page its header is in (no word is ever programmed twice). */
 int kmz_storage_retire(const kmz_nvm *nvm, uint8_t slot);

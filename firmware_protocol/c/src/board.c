@@ -53,12 +53,22 @@ static uint16_t get16(const uint8_t *p) { return (uint16_t)((unsigned)p[0] | ((u
 static uint32_t get32(const uint8_t *p) { return (uint32_t)get16(p) | ((uint32_t)get16(p + 2) << 16); }
 static uint16_t bits3(uint8_t mask) { return (uint16_t)((mask & 1u) + ((mask >> 1) & 1u) + ((mask >> 2) & 1u)); }
 
+/* Whether the memory holds a valid record (CAL_VALID): under BUSY-and-poll a commit's header may still be
+ * on its way to the memory, and until it is there the record before it is what the memory holds
+ * (PROTOCOL.md 6, R6-busy-commit). */
+static uint8_t cal_valid(const kmz_board *b)
+{
+    const kmz_nvm *nvm = &b->hal.nvm;
+    if (b->cal_committing && nvm->busy && nvm->busy(nvm->ctx)) return b->cal_valid_before;
+    return (uint8_t)b->active.valid;
+}
+
 static uint8_t flags(const kmz_board *b)
 {
     uint8_t f = 0;
     if (b->reset_flag) f |= FLAG_RESET;
     if (b->streaming) f |= FLAG_STREAMING;
-    if (b->active.valid) f |= FLAG_CAL_VALID;
+    if (cal_valid(b)) f |= FLAG_CAL_VALID;
     return f;
 }
 
@@ -79,6 +89,7 @@ void kmz_board_power_up(kmz_board *b)
     b->streaming = 0;
     b->stream_waiting = 0;
     b->cal_writing = 0;
+    b->cal_committing = 0;
     kmz_receiver_init(&b->rx);
 }
 
@@ -448,6 +459,7 @@ static uint16_t on_cal_write_begin(kmz_board *b, request *q)
     uint16_t length = get16(q->p);
     if (length < 1 || length > KMZ_STORAGE_CAPACITY(nvm)) return fail(q, E_BAD_ARGUMENT, KMZ_STORAGE_CAPACITY(nvm));
     b->cal_writing = 0;
+    b->cal_committing = 0; /* the memory is idle (MEMORY_IDLE): an earlier commit is in it */
     b->cal_slot = b->active.valid ? (uint8_t)(1u - b->active.slot) : 0u;
     /* rewritable memory needs only the header made invalid; flash needs every word erased */
     NVM_OK(kmz_storage_erase(nvm, KMZ_STORAGE_SLOT(nvm, b->cal_slot), nvm->rewritable ? 1u : nvm->slot_size));
@@ -498,7 +510,9 @@ static uint16_t on_cal_write_commit(kmz_board *b, request *q)
     kmz_storage_header(generation, b->cal_format, b->cal_length, b->cal_crc, header);
     NVM_OK(nvm->program(nvm->ctx, KMZ_STORAGE_SLOT(nvm, b->cal_slot), header, KMZ_SLOT_HEADER_SIZE)); /* last */
     if (b->active.valid) NVM_OK(kmz_storage_retire(nvm, b->active.slot)); /* the new one wins already */
-    if (nvm->busy) { /* still being written: what it will hold */
+    if (nvm->busy) { /* still being written: what it will hold, committed once the memory is idle (R6-busy-commit) */
+        b->cal_valid_before = (uint8_t)b->active.valid;
+        b->cal_committing = 1;
         b->active.valid = 1; b->active.slot = b->cal_slot; b->active.generation = generation;
         b->active.format = b->cal_format; b->active.length = b->cal_length; b->active.record_crc = b->cal_crc;
     } else {
@@ -514,6 +528,7 @@ static uint16_t on_cal_erase(kmz_board *b, request *q)
     const kmz_nvm *nvm = &b->hal.nvm;
     uint8_t older = b->active.valid ? (uint8_t)(1u - b->active.slot) : 0u;
     b->cal_writing = 0;
+    b->cal_committing = 0;
     NVM_OK(kmz_storage_retire(nvm, older)); /* the older first: an interrupted erase never brings it back */
     NVM_OK(kmz_storage_retire(nvm, (uint8_t)(1u - older)));
     b->active.valid = 0;

@@ -77,7 +77,9 @@ int kmz_storage_erase(const kmz_nvm *nvm, uint32_t address, uint32_t length)
     uint32_t page = address - address % nvm->page_size, end = address + length;
     int state;
     for (; page < end; page += nvm->page_size) {
-        state = blank(nvm, page, nvm->page_size);
+        /* slow rewritable memory (an EEPROM writing in the background): no blank check, whose read would
+         * wait for every write queued before it (a COMMIT's header); the port skips a byte that holds 0xFF */
+        state = nvm->busy && nvm->rewritable ? 0 : blank(nvm, page, nvm->page_size);
         if (state < 0) return -1;
         if (!state && nvm->erase_page(nvm->ctx, page)) return -1;
     }

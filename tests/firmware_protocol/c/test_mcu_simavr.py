@@ -154,3 +154,46 @@ def test_memory_budget_of_the_atmega328p(avr: Simavr, firmware) -> None:
     (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it; tools.gen_memory_budget records it
     assert not over_bounds(figures, memory_bounds("atmega328p"))
     assert static + stack <= 0.75 * SRAM_BYTES
+
+
+def test_a_power_cut_right_after_the_commit_is_reported_keeps_the_record(firmware, tmp_path: Path) -> None:
+    """PROTOCOL.md §6 [R6-busy-commit] on the part whose EEPROM takes 3.4 ms a byte: the COMMIT reply leaves
+    while the header is still queued, and the board answers BUSY until it is written; the first non-BUSY
+    CAL_INFO reports the record committed, and a power cut right after it keeps that record. A cut right
+    after the COMMIT reply may keep either record, never neither (§5)."""
+    from firmware_protocol import messages as m
+    from firmware_protocol.crc import crc16_ccitt_false
+    old, new = bytes(range(7, 207)), bytes((i * 31 + 5) & 0xFF for i in range(300))
+    eeprom = tmp_path / "eeprom.bin"
+    kept = {}
+    for cut_after in ("commit_reply", "first_not_busy_cal_info"):
+        avr = Simavr(firmware, eeprom=eeprom)
+        try:
+            with open_board(avr.port) as board:
+                board.cal_write(old, 0x7F01)
+                t = board.transport
+                t.request(m.CalWriteBegin(len(new), crc16_ccitt_false(new), 0x7F02), idempotent=True, work_s=1.0)
+                for offset in range(0, len(new), 128):
+                    t.request(m.CalWriteData(offset, new[offset:offset + 128]), idempotent=True, work_s=1.0)
+                commit = t.request(m.CalWriteCommit(), idempotent=True, work_s=1.0).message
+                assert isinstance(commit, m.CalWriteCommitReply)
+                if cut_after == "first_not_busy_cal_info":
+                    busy_before = t.stats.busy
+                    # the first answer that is not BUSY (the transport resends the BUSY ones)
+                    info = t.request(m.CalInfo(), idempotent=True, work_s=1.0).message
+                    assert isinstance(info, m.CalInfoReply)
+                    assert t.stats.busy > busy_before  # the header was still on its way: BUSY first
+                    assert info.valid and info.generation == commit.generation
+                    assert info.record_crc == crc16_ccitt_false(new)  # reported committed
+        finally:
+            avr.close()  # the power cut, right then
+        avr = Simavr(firmware, eeprom=eeprom)
+        try:
+            with open_board(avr.port) as board:
+                kept[cut_after] = board.cal_read()
+                board.cal_erase()
+        finally:
+            avr.close()
+    print("a cut right after the COMMIT reply kept", kept["commit_reply"] and hex(kept["commit_reply"][0]))
+    assert kept["commit_reply"] in ((0x7F01, old), (0x7F02, new))  # taken, not yet committed: either, never neither
+    assert kept["first_not_busy_cal_info"] == (0x7F02, new)  # reported committed: kept
