@@ -20,7 +20,7 @@ MAY_IMPORT = {
     "tools": set(PACKAGES),
 }
 # the only bench modules that start or turn a simulator
-BENCH_MAY_IMPORT_MOCKS = {"bench.station.stages", "bench.cli.context", "bench.cli.mock_cmds"}
+BENCH_MAY_IMPORT_MOCKS = {"bench.station.stages", "bench.station.ports", "bench.cli.mock_cmds"}
 # bench/ itself, in packages by role (each package's docstring says the same): a package imports only these
 BENCH_PACKAGES = ("common", "algorithms", "records", "procedures", "station", "reports", "integrations", "web", "cli")
 BENCH_MAY_IMPORT = {
@@ -34,14 +34,6 @@ BENCH_MAY_IMPORT = {
     "web": {"web", "integrations", "reports", "station", "procedures", "records", "algorithms", "common"},
     "cli": set(BENCH_PACKAGES),
 }
-# breaks that one registry of "name or URL -> implementation" removes (issue 28, item 4): until then, named here
-REGISTRY_PENDING = {
-    "bench.station.power imports bench.integrations.labgrid_driver",
-    "bench.integrations.openhtf_plug imports bench.cli.context",
-    "bench.integrations.pytest_plugin imports bench.cli",
-}
-
-
 def _module_name(path: Path) -> str:
     parts = list(path.relative_to(ROOT).with_suffix("").parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
@@ -101,7 +93,7 @@ def test_each_bench_package_imports_only_the_packages_below_it() -> None:
         for dep in deps:
             dparts = dep.split(".")
             if dparts[0] == "bench" and len(dparts) > 1 and dparts[1] in BENCH_MAY_IMPORT:
-                if dparts[1] not in BENCH_MAY_IMPORT[parts[1]] and f"{module} imports {dep}" not in REGISTRY_PENDING:
+                if dparts[1] not in BENCH_MAY_IMPORT[parts[1]]:
                     breaks.append(f"{module} imports {dep}")
     assert not breaks, breaks
 

@@ -66,7 +66,7 @@ def _capture_on_stage(board: Any, stage: Stage, args: argparse.Namespace, tilt: 
                       into: Any = None) -> Any:
     """The rotation on a turntable: one continuous turn where the stage reports its position moving (or
     --capture continuous asks), else step by step."""
-    from bench.cli.station_cmds import capture_kind_arg
+    from bench.cli.context import capture_kind_arg
     from bench.procedures.capture import capture_turntable
     from bench.procedures.turn import CaptureKind, TravelError, capture_continuous, default_capture_kind, plan_turn
     from drivers.stage import as_turning
@@ -105,7 +105,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
     from bench.procedures.measure import MeasurementMode, release_compensation, resolve_mode, use_coil_tempcos
     live = start_live(args, csv_path.name) if args.live else None  # --bind and --token checked before the board
     with open_from_args(args) as board:
-        from bench.cli.station_cmds import stage_options
+        from bench.cli.context import stage_options
         stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
         progress: Any = ProgressBar("capture", quiet=args.json)
         if live is not None:
@@ -481,7 +481,7 @@ def cmd_cal(args: argparse.Namespace) -> int:
 def _chamber_tempcos(board: Any, args: argparse.Namespace) -> tuple[dict[str, float], Any]:
     """A chamber run's tempcos to store, by axis name, and the run."""
     from bench.cli.chamber_cmds import run_text
-    from bench.cli.station_cmds import stage_options
+    from bench.cli.context import stage_options
     stage = open_stage(args.stage, board, **stage_options(args)) if args.stage else None
     try:
         run = run_chamber(board, args.chamber, stage, quiet=args.json)
@@ -589,7 +589,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("capture", parents=[common],
                        help="capture a rotation (turntable or free) to CSV + Lissajous PNG")
     p.add_argument("--stage", help="the turntable: mock (the simulated one), manual or grbl:PORT")
-    from bench.cli.station_cmds import stage_flags
+    from bench.cli.context import stage_flags
     stage_flags(p)
     p.add_argument("--stage-settle", type=float, default=0.0, help="seconds of mechanical settling after each move")
     p.add_argument("--csv", required=True, help="the CSV file to write")
@@ -605,7 +605,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    "and the sphere, coverage, the running fit and its gates (--free: stops once every gate passes)")
     from bench.cli.web_cmds import web_flags
     web_flags(p, default_bind="127.0.0.1:8081")
-    from bench.cli.station_cmds import add_capture_flag
+    from bench.cli.context import add_capture_flag
     add_capture_flag(p)
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_capture)

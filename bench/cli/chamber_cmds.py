@@ -33,7 +33,7 @@ def run_text(board: Any, run: Any) -> str:
 
 def cmd_chamber(args: argparse.Namespace) -> int:
     """Run the chamber run and print each coil's tempco; nothing is written into the board."""
-    from bench.cli.station_cmds import stage_options
+    from bench.cli.context import stage_options
     check_chamber_spec(args.chamber)
     options = stage_options(args)
     with open_from_args(args) as board:
@@ -60,6 +60,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--chamber", required=True, metavar="SPEC", help=CHAMBER_HELP)
     p.add_argument("--stage", help="the turntable (mock, manual or grbl:PORT): the board is held at 45 and 225 deg so "
                                    "that hard iron cannot cancel an axis's field at both; without, as it stands")
-    from bench.cli.station_cmds import stage_flags
+    from bench.cli.context import stage_flags
     stage_flags(p)
     p.set_defaults(func=cmd_chamber)

@@ -1,7 +1,13 @@
-"""The shared ground of every compass-bench command: exit codes, port opening, output, calibration look-up.
+"""The shared ground of every compass-bench command: exit codes, port opening, output, calibration look-up,
+the flags every command with a --stage shares.
 
-Command modules (board_cmds, cal_cmds, station_cmds, mock_cmds) import this module and nothing of each
-other; __main__ builds the parser from them. Every user mistake ends in one line on stderr and a non-zero
+Command modules (board_cmds, cal_cmds, chamber_cmds, conformance_cmds, station_cmds, mock_cmds, web_cmds)
+import this module; app builds the parser from them. Three command modules use another's work, inside the
+functions that need it: cal_cmds the live capture page and its flags (web_cmds) and the chamber run's text
+(chamber_cmds), web_cmds the station file's set-up (station_cmds). Ports and stages open through
+bench.station (ports, stages: the one registry), which integrations use too.
+
+Every user mistake ends in one line on stderr and a non-zero
 exit code (README, "Exit codes"); a traceback means a bug in this tool.
 """
 
@@ -9,13 +15,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from typing import Any, NoReturn
 
 import numpy as np
 
-from drivers import CompassBoard, CompassError, PortSpecError, ProtocolError, open_board
+from bench.station.ports import open_port as open_any_port
+from bench.station.ports import simulator_urls
+from drivers import CompassBoard, CompassError, PortSpecError, ProtocolError
 from firmware_protocol.calibration import COIL_TEMPCO_LIMIT_PCT_PER_K
 
 EXIT_OK = 0
@@ -123,49 +132,69 @@ def averaging_of(args: argparse.Namespace, board: CompassBoard, default: int) ->
 
 
 def open_port(port: str, **kwargs: Any) -> CompassBoard:
-    """Any port string the tool accepts, the simulator's included (mock://, mock-i2c://)."""
-    import mocks  # the mock:// URL handler; the simulator itself loads only when such a port is opened
-    mocks.register()
+    """Any port string the tool accepts (bench.station.ports); a mistyped URL scheme is refused with the closest
+    known one."""
     from bench.cli.suggest import unknown_scheme
+    simulator_urls()  # mock:// is a known scheme from here on
     if problem := unknown_scheme(port):
         raise PortSpecError(problem, port=port)
-    if port.lower().startswith("labgrid:"):
-        return _labgrid_module(port).open_labgrid_board(port[len("labgrid:"):], **kwargs)
-    try:
-        if port.lower().startswith("mock-i2c:"):
-            from mocks.i2c import bus_for_url
-            bus, address = bus_for_url(port, clock=kwargs.get("clock"))
-            return open_board(port, i2c_bus=bus, i2c_address=address, **kwargs)
-        return open_board(port, **kwargs)
-    except ValueError as exc:  # a mock:// string the simulator refused
-        raise PortSpecError(str(exc), port=port) from None
-
-
-def _labgrid_module(port: str) -> Any:
-    """bench.integrations.labgrid_driver, or a usage error naming the extra to install."""
-    try:
-        from bench.integrations import labgrid_driver
-    except ModuleNotFoundError as exc:
-        if (exc.name or "").split(".")[0] not in ("labgrid", "attr"):
-            raise
-        raise PortSpecError("labgrid is not installed here: pip install 'kmz-compass-bench[labgrid]'",
-                            port=port) from None
-    return labgrid_driver
+    return open_any_port(port, **kwargs)
 
 
 def open_stage(spec: str, board: CompassBoard, **kwargs: Any) -> Any:
-    """The stage named by --stage; an unknown name is a usage error. ``labgrid``: the turntable of the labgrid
-    target the board was opened through (--lg-env)."""
+    """The stage named by --stage (bench.station.registry); an unknown name is a usage error. ``labgrid``: the
+    turntable of the labgrid target the board was opened through (--lg-env)."""
     from bench.station.stages import UnknownStage
     from bench.station.stages import open_stage as _open_stage
-    if spec == "labgrid":
-        spec = _labgrid_module(board.port).turntable_stage(board)
     try:
         return _open_stage(spec, board, **kwargs)
     except UnknownStage as exc:
         from bench.cli.suggest import did_you_mean
-        raise UsageError(f"{exc}{did_you_mean(spec.split(':', 1)[0], ('mock', 'manual', 'grbl', 'labgrid'))}") \
-            from None
+        from bench.station.registry import Kind, schemes
+        raise UsageError(f"{exc}{did_you_mean(spec.split(':', 1)[0], schemes(Kind.STAGE))}") from None
+
+
+# --- flags every command that takes --stage shares (station, cal, chamber, web) -----------------------
+
+def capture_kind_arg(args: argparse.Namespace) -> Any:
+    """--capture as a CaptureKind, or None (continuous where the stage reports its position moving)."""
+    from bench.procedures.turn import CaptureKind
+    return CaptureKind(args.capture) if getattr(args, "capture", None) else None
+
+
+def add_capture_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--capture", choices=("continuous", "steps"),
+                   help="record the rotation while the table turns one revolution (continuous: the default on a "
+                        "stage that reports its position moving, GRBL) or stop at each step (steps: the default "
+                        "otherwise, e.g. manual)")
+
+
+def stage_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The --stage-* flags, as open_stage takes them (a bad number is a usage error, whatever the stage)."""
+    for flag, value in (("--stage-reply-timeout", args.stage_reply_timeout), ("--stage-timeout", args.stage_timeout),
+                        ("--stage-tolerance", args.stage_tolerance)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{flag} {value}: must be a positive, finite number")
+    return {"axis": args.stage_axis, "settle_s": getattr(args, "stage_settle", 0.0),
+            "reply_timeout_s": args.stage_reply_timeout, "move_timeout_s": args.stage_timeout,
+            "tolerance_deg": args.stage_tolerance, "unlock": args.stage_unlock}
+
+
+def stage_flags(p: argparse.ArgumentParser) -> None:
+    """The GRBL turntable's flags, for every command that takes --stage."""
+    p.add_argument("--stage-axis", default="X", type=str.upper, choices=("X", "Y", "Z", "A"),
+                   help="GRBL axis of the turntable: X (default), Y or Z; A only on a 4-axis controller (grblHAL): "
+                        "stock GRBL 1.1 has 3 axes")
+    p.add_argument("--stage-timeout", type=float, metavar="S",
+                   help="GRBL: deadline of each move in seconds (default: from the controller's $110 and $120)")
+    p.add_argument("--stage-reply-timeout", type=float, default=2.0, metavar="S",
+                   help="GRBL: seconds to wait for each ok and status report (default 2)")
+    p.add_argument("--stage-tolerance", type=float, metavar="DEG",
+                   help="GRBL: how close to the target a move must end (default and minimum: half a step, "
+                        "from $100)")
+    p.add_argument("--stage-unlock", action="store_true",
+                   help="GRBL: unlock a controller found in Alarm ($X), e.g. the $22 homing lock; only after "
+                        "checking the table")
 
 
 def load_cal_file(path: str) -> Any:

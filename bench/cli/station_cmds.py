@@ -19,7 +19,9 @@ from bench.cli.context import (
     CHAMBER_HELP,
     EXIT_OK,
     UsageError,
+    add_capture_flag,
     add_open_loop_flag,
+    capture_kind_arg,
     check_chamber_spec,
     emit,
     open_port,
@@ -29,6 +31,8 @@ from bench.cli.context import (
     port_of,
     run_chamber,
     sqlite_file,
+    stage_flags,
+    stage_options,
 )
 from bench.common.output import check_distinct, check_output, check_output_dir, write_atomic
 from bench.common.progress import ProgressBar
@@ -350,19 +354,6 @@ def _settings_kw(args: argparse.Namespace, station: dict[str, Any]) -> dict[str,
             "power_off_s": getattr(args, "power_off", 1.0), "capture": capture_kind_arg(args)}
 
 
-def capture_kind_arg(args: argparse.Namespace) -> Any:
-    """--capture as a CaptureKind, or None (continuous where the stage reports its position moving)."""
-    from bench.procedures.turn import CaptureKind
-    return CaptureKind(args.capture) if getattr(args, "capture", None) else None
-
-
-def add_capture_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--capture", choices=("continuous", "steps"),
-                   help="record the rotation while the table turns one revolution (continuous: the default on a "
-                        "stage that reports its position moving, GRBL) or stop at each step (steps: the default "
-                        "otherwise, e.g. manual)")
-
-
 def _run_fixtures(fixtures: list[Fixture], run_one: Callable[[Fixture, str], None], errors: list[BaseException],
                   lock: threading.Lock) -> None:
     """One fixture in this thread; several each in a thread of its own, joined so Ctrl-C reaches this one."""
@@ -554,34 +545,6 @@ def cmd_results(args: argparse.Namespace) -> int:
     data = {"runs": runs, "summary": summary, "files": files}
     emit(args, "\n".join(_results_lines(runs, summary, wrote, args.limit)), data)
     return EXIT_OK
-
-
-def stage_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The --stage-* flags, as open_stage takes them (a bad number is a usage error, whatever the stage)."""
-    for flag, value in (("--stage-reply-timeout", args.stage_reply_timeout), ("--stage-timeout", args.stage_timeout),
-                        ("--stage-tolerance", args.stage_tolerance)):
-        if value is not None and not (math.isfinite(value) and value > 0):
-            raise UsageError(f"{flag} {value}: must be a positive, finite number")
-    return {"axis": args.stage_axis, "settle_s": getattr(args, "stage_settle", 0.0),
-            "reply_timeout_s": args.stage_reply_timeout, "move_timeout_s": args.stage_timeout,
-            "tolerance_deg": args.stage_tolerance, "unlock": args.stage_unlock}
-
-
-def stage_flags(p: argparse.ArgumentParser) -> None:
-    """The GRBL turntable's flags, for every command that takes --stage."""
-    p.add_argument("--stage-axis", default="X", type=str.upper, choices=("X", "Y", "Z", "A"),
-                   help="GRBL axis of the turntable: X (default), Y or Z; A only on a 4-axis controller (grblHAL): "
-                        "stock GRBL 1.1 has 3 axes")
-    p.add_argument("--stage-timeout", type=float, metavar="S",
-                   help="GRBL: deadline of each move in seconds (default: from the controller's $110 and $120)")
-    p.add_argument("--stage-reply-timeout", type=float, default=2.0, metavar="S",
-                   help="GRBL: seconds to wait for each ok and status report (default 2)")
-    p.add_argument("--stage-tolerance", type=float, metavar="DEG",
-                   help="GRBL: how close to the target a move must end (default and minimum: half a step, "
-                        "from $100)")
-    p.add_argument("--stage-unlock", action="store_true",
-                   help="GRBL: unlock a controller found in Alarm ($X), e.g. the $22 homing lock; only after "
-                        "checking the table")
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

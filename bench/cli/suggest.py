@@ -129,10 +129,13 @@ def options_before_command(parser: argparse.ArgumentParser, argv: Sequence[str])
 
 def known_schemes() -> list[str]:
     """The URL schemes a port string may have here: pyserial's handlers (the simulator's included, once
-    registered) and the ones the drivers open themselves."""
+    registered), the ones the drivers open themselves and plugins' (bench.station.registry)."""
     import serial
 
-    schemes = set(DRIVER_SCHEMES)
+    from bench.station.registry import Kind
+    from bench.station.registry import schemes as registered
+
+    schemes = set(DRIVER_SCHEMES) | {n for n, s in registered(Kind.PORT).items() if s.origin != "built in"}
     for package in serial.protocol_handler_packages:
         try:
             module = __import__(package, fromlist=["__path__"])

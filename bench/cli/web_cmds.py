@@ -43,7 +43,8 @@ def announce(what: str, bind: Any, sock: Any, token: str | None, generated: bool
 
 
 def cmd_station_serve(args: argparse.Namespace) -> int:
-    from bench.cli.station_cmds import stage_options, station_setup
+    from bench.cli.context import stage_options
+    from bench.cli.station_cmds import station_setup
     from bench.web.app import station_asgi
     from bench.web.server import serve_foreground
     from bench.web.station import StationApp
@@ -82,7 +83,7 @@ def web_flags(p: argparse.ArgumentParser, default_bind: str = "127.0.0.1:8080") 
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    from bench.cli.station_cmds import stage_flags
+    from bench.cli.context import stage_flags
     p = sub.add_parser("station", parents=[common], help="the production line's page in the browser")
     verbs = p.add_subparsers(dest="station_command", metavar="ACTION", required=True)
     s = verbs.add_parser("serve", parents=[common], help="serve the station page: every fixture live, verdicts, "

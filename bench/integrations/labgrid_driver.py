@@ -27,7 +27,10 @@ from labgrid.protocol import PowerProtocol
 from labgrid.resource.base import SerialPort
 from labgrid.util.proxy import proxymanager
 
-from drivers import CompassBoard, LinkError, PortSpecError, open_board
+from bench.station.power import DriverPowerSwitch, PowerSpecError, PowerSwitch
+from bench.station.stages import open_stage
+from drivers import Clock, CompassBoard, LinkError, PortSpecError, SystemClock, open_board
+from drivers.stage import Stage
 
 TARGET = "main"  # the target labgrid's pytest plugin calls `target`, and labgrid-client's default role
 _drivers: dict[str, CompassBoardDriver] = {}  # by the board's port string: to find its target again
@@ -216,3 +219,22 @@ def power_driver(rest: str, board: CompassBoard | None) -> tuple[Any, str]:
         raise PortSpecError("--power labgrid: the labgrid target binds no power driver to its CompassBoardDriver "
                             "(add one, e.g. ExternalPowerDriver, to the environment file, before it)")
     return driver.power, f"labgrid:{type(driver.power).__name__}"
+
+
+def open_labgrid_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
+    """``--power labgrid[:FILE]`` (bench.station.registry): the labgrid power driver, on the station's clock."""
+    try:
+        driver, name = power_driver(rest, board)
+    except PortSpecError as exc:
+        raise PowerSpecError(f"--power labgrid:{rest}: {exc}" if rest else str(exc)) from None
+    return DriverPowerSwitch(driver, clock or (board.clock if board is not None else SystemClock()), name)
+
+
+def open_labgrid_port(port: str, **kwargs: Any) -> CompassBoard:
+    """``--port labgrid:FILE`` (bench.station.registry): the board of FILE's target main."""
+    return open_labgrid_board(port[len("labgrid:"):], **kwargs)
+
+
+def open_labgrid_stage(rest: str, board: CompassBoard, **options: Any) -> Stage:
+    """``--stage labgrid`` (bench.station.registry): the turntable of the target the board was opened through."""
+    return open_stage(turntable_stage(board), board, **options)

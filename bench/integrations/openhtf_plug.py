@@ -196,7 +196,7 @@ class CompassBoardPlug(htf.BasePlug):
     """
 
     def __init__(self) -> None:
-        from bench.cli.context import open_port  # the one opener of every port string the tool accepts
+        from bench.station.ports import open_port  # the one opener of every port string the tool accepts
         from bench.station.stages import open_stage
 
         port = CONF.compass_port

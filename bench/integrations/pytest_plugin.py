@@ -82,7 +82,7 @@ def compass_board(request: pytest.FixtureRequest, compass_port: str):
         from bench.integrations.labgrid_driver import CompassBoardDriver
         board = request.getfixturevalue("target").get_driver(CompassBoardDriver).open_board()
     else:
-        from bench.cli import open_port
+        from bench.station.ports import open_port
         board = open_port(compass_port)
     from bench.integrations.conformance import starting_state
     try:
@@ -105,10 +105,7 @@ def compass_simulation(compass_board):
 @pytest.fixture
 def compass_stage(request: pytest.FixtureRequest, compass_board):
     from bench.station.stages import open_stage
-    spec = request.config.getoption("--compass-stage") or "mock"
-    if spec == "labgrid":  # the CompassTurntableDriver of the labgrid target the board came from
-        from bench.integrations.labgrid_driver import turntable_stage
-        spec = turntable_stage(compass_board)
+    spec = request.config.getoption("--compass-stage") or "mock"  # labgrid: the target's CompassTurntableDriver
     stage = open_stage(spec, compass_board)
     yield stage
     stage.close()

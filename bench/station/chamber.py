@@ -12,7 +12,8 @@ The run needs only :class:`Chamber`; which chamber is named by a spec string (``
   temperature set directly (it takes it at once: no soak);
 - ``mock-control:HOST:PORT``: a simulator process (``compass-bench mock --pty/--tcp``) through its
   control endpoint (the ``control:`` line it prints; PROTOCOL.md §8, ``set temperature_c VALUE``);
-- further schemes registered with :func:`register_scheme` (a real chamber's driver).
+- further schemes from plugins (a real chamber's driver: bench.station.registry, docs/plugins.md) or
+  :func:`register_scheme`.
 
 Every wait is on the chamber's clock (the board's, injectable), and every request has a deadline.
 """
@@ -34,6 +35,7 @@ from bench.procedures.measure import (
     feedback_tracker,
     temperature_moved,
 )
+from bench.station.registry import Kind
 from bench.station.schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
 from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemClock
 from firmware_protocol.messages import Axis
@@ -157,8 +159,7 @@ class ControlChamber:
 
 
 SchemeFactory = Factory[Chamber]
-_REGISTRY: SchemeRegistry[Chamber] = SchemeRegistry("--chamber", "chamber", ChamberSpecError)
-SCHEMES: dict[str, SchemeFactory] = _REGISTRY.schemes
+_REGISTRY: SchemeRegistry[Chamber] = SchemeRegistry(Kind.CHAMBER, "--chamber", "chamber", ChamberSpecError)
 
 
 def register_scheme(scheme: str, factory: SchemeFactory) -> None:
@@ -166,7 +167,7 @@ def register_scheme(scheme: str, factory: SchemeFactory) -> None:
     _REGISTRY.register(scheme, factory)
 
 
-def _mock_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) -> Chamber:
+def open_mock_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) -> Chamber:
     sim = simulation_for_mock("--chamber", rest, board, "sets the in-process simulated board's temperature",
                               ChamberSpecError)
     # the simulated board takes its new temperature at once: the host is told (temperature_moved) instead of
@@ -174,18 +175,16 @@ def _mock_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) ->
     return SimulationChamber(sim, clock, soak_s=0.0)
 
 
-def _control_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) -> Chamber:
+def open_control_chamber(rest: str, board: CompassBoard | None, clock: Clock | None) -> Chamber:
     host, port = control_address("--chamber", rest, ChamberSpecError)
     return ControlChamber(host, port, clock=clock)
 
 
-register_scheme("mock", _mock_chamber)
-register_scheme("mock-control", _control_chamber)
 
 
 def check_spec(spec: str) -> None:
     """Raise ChamberSpecError unless ``spec`` names a known kind of chamber (nothing is opened)."""
-    _REGISTRY.factory(spec)
+    _REGISTRY.scheme(spec)
 
 
 def open_chamber(spec: str, board: CompassBoard | None = None, clock: Clock | None = None) -> Chamber:

@@ -8,7 +8,8 @@ named by a spec string (``--power SPEC``, ``power = "SPEC"`` in a station file's
 - ``mock``: the in-process simulated board behind a ``mock://`` or ``mock-i2c://`` port, switched directly;
 - ``mock-control:HOST:PORT``: a simulator process (``compass-bench mock --pty/--tcp``) through its control
   endpoint (the ``control:`` line it prints; PROTOCOL.md §8, ``power off|on|cycle|state``);
-- further schemes registered with :func:`register_scheme` (the labgrid integration adds its power drivers).
+- ``labgrid[:FILE]``: a labgrid power driver (bench.integrations.labgrid_driver, the ``labgrid`` extra);
+- further schemes from plugins (bench.station.registry, docs/plugins.md) or :func:`register_scheme`.
 
 Every wait is on the switch's clock (the board's, injectable), and every request to a switch has a
 deadline: a switch that does not answer is a :class:`PowerError`, never a hang.
@@ -20,6 +21,7 @@ import json
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
+from bench.station.registry import Kind
 from bench.station.schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
 from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemClock
 
@@ -118,8 +120,7 @@ class ControlPowerSwitch:
 
 
 SchemeFactory = Factory[PowerSwitch]
-_REGISTRY: SchemeRegistry[PowerSwitch] = SchemeRegistry("--power", "power switch", PowerSpecError)
-SCHEMES: dict[str, SchemeFactory] = _REGISTRY.schemes
+_REGISTRY: SchemeRegistry[PowerSwitch] = SchemeRegistry(Kind.POWER, "--power", "power switch", PowerSpecError)
 
 
 def register_scheme(scheme: str, factory: SchemeFactory) -> None:
@@ -127,12 +128,12 @@ def register_scheme(scheme: str, factory: SchemeFactory) -> None:
     _REGISTRY.register(scheme, factory)
 
 
-def _mock_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
+def open_mock_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
     sim = simulation_for_mock("--power", rest, board, "switches the in-process simulated board", PowerSpecError)
     return SimulationPowerSwitch(sim, clock)
 
 
-def _control_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
+def open_control_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
     host, port = control_address("--power", rest, PowerSpecError)
     return ControlPowerSwitch(host, port, clock=clock)
 
@@ -175,29 +176,9 @@ class DriverPowerSwitch:
         self.cycles += 1
 
 
-def _labgrid_switch(rest: str, board: CompassBoard | None, clock: Clock | None) -> PowerSwitch:
-    try:  # the labgrid extra, imported only when a labgrid switch is asked for
-        from bench.integrations.labgrid_driver import power_driver
-    except ModuleNotFoundError as exc:
-        if (exc.name or "").split(".")[0] not in ("labgrid", "attr"):
-            raise
-        raise PowerSpecError("--power labgrid: labgrid is not installed here: pip install "
-                             "'kmz-compass-bench[labgrid]'") from None
-    try:
-        driver, name = power_driver(rest, board)
-    except PortSpecError as exc:
-        raise PowerSpecError(f"--power labgrid:{rest}: {exc}" if rest else str(exc)) from None
-    return DriverPowerSwitch(driver, clock or (board.clock if board is not None else SystemClock()), name)
-
-
-register_scheme("mock", _mock_switch)
-register_scheme("mock-control", _control_switch)
-register_scheme("labgrid", _labgrid_switch)  # labgrid's power drivers (bench.integrations.labgrid_driver)
-
-
 def check_spec(spec: str) -> None:
     """Raise PowerSpecError unless ``spec`` names a known kind of switch (nothing is opened or switched)."""
-    _REGISTRY.factory(spec)
+    _REGISTRY.scheme(spec)
 
 
 def open_power_switch(spec: str, board: CompassBoard | None = None, clock: Clock | None = None) -> PowerSwitch:

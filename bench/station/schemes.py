@@ -1,6 +1,7 @@
 """Device specs ``SCHEME[:REST]`` for the station's other instruments (``--power``, ``--chamber``).
 
-Each kind of instrument keeps its own :class:`SchemeRegistry`; the two simulator schemes every kind
+Each kind of instrument opens its specs through a :class:`SchemeRegistry`, its view of the one
+registry (bench.station.registry, docs/plugins.md); the two simulator schemes every kind
 has (``mock``: the in-process simulated board; ``mock-control:HOST:PORT``: a simulator process's
 control endpoint, PROTOCOL.md §8) share their parsing and the endpoint's one-line request here.
 """
@@ -11,6 +12,8 @@ import socket
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
+from bench.station import registry
+from bench.station.registry import Kind
 from drivers import Clock, CompassBoard
 
 T = TypeVar("T")
@@ -19,22 +22,32 @@ Factory = Callable[[str, CompassBoard | None, Clock | None], T]
 
 
 class SchemeRegistry(Generic[T]):
-    """The schemes one kind of instrument can be opened by, e.g. ``--power mock`` or ``--power labgrid``."""
+    """One kind of instrument's view of the one registry (bench.station.registry): ``--power mock``, ``--power
+    labgrid``; ``flag``, ``noun`` and ``error`` are its words and its exception for a spec it does not know."""
 
-    def __init__(self, flag: str, noun: str, error: type[Exception]) -> None:
-        self.flag, self.noun, self.error = flag, noun, error
-        self.schemes: dict[str, Factory[T]] = {}
+    def __init__(self, kind: Kind, flag: str, noun: str, error: type[Exception]) -> None:
+        self.kind, self.flag, self.noun, self.error = kind, flag, noun, error
 
     def register(self, scheme: str, factory: Factory[T]) -> None:
-        self.schemes[scheme] = factory
+        registry.register(self.kind, scheme, factory)
+
+    def scheme(self, spec: str) -> tuple[registry.Scheme, str]:
+        """``spec``'s scheme (not loaded yet) and the text after ``SCHEME:``; raises ``error`` for an unknown one."""
+        name, rest = registry.split(spec)
+        found = registry.find(self.kind, name)
+        if found is None:
+            known = ", ".join(s if s == "mock" else f"{s}:..."
+                              for s, entry in sorted(registry.schemes(self.kind).items()) if entry.listed)
+            raise self.error(f"{self.flag} {spec!r}: unknown {self.noun}; expected one of {known}")
+        return found, rest
 
     def factory(self, spec: str) -> tuple[Factory[T], str]:
-        """The factory of ``spec``'s scheme and the text after ``SCHEME:``; raises ``error`` for an unknown one."""
-        scheme, _, rest = spec.partition(":")
-        factory = self.schemes.get(scheme)
-        if factory is None:
-            known = ", ".join(s if s == "mock" else f"{s}:..." for s in sorted(self.schemes))
-            raise self.error(f"{self.flag} {spec!r}: unknown {self.noun}; expected one of {known}")
+        """The factory of ``spec``'s scheme, imported now, and the text after ``SCHEME:``."""
+        found, rest = self.scheme(spec)
+        try:
+            factory: Factory[T] = registry.load(found)
+        except registry.MissingExtra as exc:
+            raise self.error(f"{self.flag} {found.name}: {exc}") from None
         return factory, rest
 
     def open(self, spec: str, board: CompassBoard | None, clock: Clock | None) -> T:

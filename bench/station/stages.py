@@ -1,5 +1,6 @@
 """Turntables by name: ``mock`` (the in-process simulated stage), ``manual`` (the operator turns
-the fixture when prompted), ``grbl:PORT`` (a GRBL 1.1 controller; the axis from --stage-axis)."""
+the fixture when prompted), ``grbl:PORT`` (a GRBL 1.1 controller; the axis from --stage-axis),
+``labgrid`` and plugins: the names are bench.station.registry's (docs/plugins.md)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import sys
 from collections.abc import Callable
 from typing import Any, TextIO
 
-from drivers import Clock, CompassBoard, CompassError
+from bench.station import registry
+from bench.station.registry import Kind
+from drivers import Clock, CompassBoard, CompassError, PortSpecError
 from drivers.stage import Stage, TravelWindow
 
 
@@ -69,23 +72,52 @@ def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock: Clock 
                connect: bool = True, reply_timeout_s: float = 2.0, move_timeout_s: float | None = None,
                tolerance_deg: float | None = None, unlock: bool = False,
                log: Callable[[str], None] | None = None) -> Stage:
-    """The stage ``spec`` names. A GRBL stage's port is opened here (a bad port fails at once);
-    with ``connect=False`` the handshake waits for the station's "stage" step."""
-    if spec == "mock":
-        sim = simulation_behind(board)
-        if sim is None:
-            raise UnknownStage("--stage mock turns the in-process simulated board: use it with --port mock://... "
-                               "or mock-i2c://...; for a separate simulator process use --stage grbl:PORT")
-        from mocks.stage import SimulatedStage
-        return SimulatedStage(sim, settle_s=settle_s)
-    if spec == "manual":
-        return ManualStage()
-    if spec.startswith("grbl:"):
-        port = spec[5:]
-        if not port:
-            raise UnknownStage("--stage grbl:PORT needs the controller's port, e.g. grbl:/dev/ttyACM0")
-        from drivers.grbl import GrblStage
-        return GrblStage(port, axis=axis, clock=clock or board.clock, settle_s=settle_s, connect=connect,
-                         reply_timeout_s=reply_timeout_s, move_timeout_s=move_timeout_s, tolerance_deg=tolerance_deg,
-                         unlock=unlock, log=log)
-    raise UnknownStage(f"--stage {spec!r}: expected mock, manual or grbl:PORT")
+    """The stage ``spec`` names (bench.station.registry: mock, manual, grbl:PORT, labgrid, plugins). A GRBL
+    stage's port is opened here (a bad port fails at once); with ``connect=False`` the handshake waits for the
+    station's "stage" step.
+
+    Raises:
+        UnknownStage: no such stage (names the ones there are).
+        PortSpecError: a scheme whose optional package is not installed (names the extra).
+    """
+    name, rest = registry.split(spec)
+    found = registry.find(Kind.STAGE, name)
+    if found is None or (found.origin == "built in" and (":" in found.form) != (":" in spec)):
+        listed = [s.form for s in registry.schemes(Kind.STAGE).values() if s.listed]
+        raise UnknownStage(f"--stage {spec!r}: expected {', '.join(listed[:-1])} or {listed[-1]}")
+    try:
+        opener = registry.load(found)
+    except registry.MissingExtra as exc:
+        raise PortSpecError(str(exc), port=board.port) from None
+    stage: Stage = opener(rest, board, axis=axis, clock=clock, settle_s=settle_s, connect=connect,
+                          reply_timeout_s=reply_timeout_s, move_timeout_s=move_timeout_s,
+                          tolerance_deg=tolerance_deg, unlock=unlock, log=log)
+    return stage
+
+
+def open_mock_stage(rest: str, board: CompassBoard, *, settle_s: float = 0.0, **_: Any) -> Stage:
+    """``--stage mock``: turns the in-process simulated board behind the board's port."""
+    sim = simulation_behind(board)
+    if sim is None:
+        raise UnknownStage("--stage mock turns the in-process simulated board: use it with --port mock://... "
+                           "or mock-i2c://...; for a separate simulator process use --stage grbl:PORT")
+    from mocks.stage import SimulatedStage
+    return SimulatedStage(sim, settle_s=settle_s)
+
+
+def open_manual(rest: str, board: CompassBoard, **_: Any) -> Stage:
+    """``--stage manual``: the operator turns the fixture when prompted."""
+    return ManualStage()
+
+
+def open_grbl(rest: str, board: CompassBoard, *, axis: str = "X", clock: Clock | None = None, settle_s: float = 0.0,
+              connect: bool = True, reply_timeout_s: float = 2.0, move_timeout_s: float | None = None,
+              tolerance_deg: float | None = None, unlock: bool = False,
+              log: Callable[[str], None] | None = None) -> Stage:
+    """``--stage grbl:PORT``: a GRBL 1.1 controller on PORT (any pyserial port or URL)."""
+    if not rest:
+        raise UnknownStage("--stage grbl:PORT needs the controller's port, e.g. grbl:/dev/ttyACM0")
+    from drivers.grbl import GrblStage
+    return GrblStage(rest, axis=axis, clock=clock or board.clock, settle_s=settle_s, connect=connect,
+                     reply_timeout_s=reply_timeout_s, move_timeout_s=move_timeout_s, tolerance_deg=tolerance_deg,
+                     unlock=unlock, log=log)
