@@ -48,6 +48,7 @@ def test_the_wheel_holds_every_module_and_data_file(tmp_path: Path) -> None:
     (wheel,) = out.glob("*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     wanted = _source_files()
-    assert {"bench/cli/app.py", "bench/web/__init__.py", "bench/station/limits_data/default.toml"} <= wanted  # the check sees them
+    # the check sees them
+    assert {"bench/cli/app.py", "bench/web/__init__.py", "bench/station/limits_data/default.toml"} <= wanted
     missing = sorted(wanted - names)
     assert not missing, f"the wheel leaves out {len(missing)} files, e.g. {missing[:5]}"
