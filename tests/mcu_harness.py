@@ -248,6 +248,12 @@ def largest_stack_frames(build_dir: Path, count: int = 5) -> list[tuple[str, int
     return sorted(frames, key=lambda f: -f[1])[:count]
 
 
+def object_frames(build_dir: Path, stem: str) -> dict[str, int]:
+    """Every frame -fstack-usage reports for one object of the port's build, linked or only compiled."""
+    rows = (row.rsplit("\t", 2) for row in (build_dir / f"{stem}.su").read_text().splitlines())
+    return {where.rsplit(":", 1)[-1]: int(size) for where, size, _kind in rows}
+
+
 _FUNCTION = re.compile(r"^([0-9a-f]+) <([^>]+)>:$")
 _INSN = re.compile(r"^\s+[0-9a-f]+:\s+(\S+)\s*(.*)$")
 _TARGET = re.compile(r"^[0-9a-f]+ <([^+>]+)>$")

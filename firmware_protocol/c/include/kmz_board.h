@@ -102,6 +102,9 @@ void kmz_board_poll(kmz_board *board);
 uint16_t kmz_board_execute(kmz_board *board, uint8_t type, const uint8_t *payload, uint16_t length, uint8_t *reply,
                            uint8_t *error, uint16_t *detail);
 void kmz_board_power_up(kmz_board *board);
+/* Whether the memory holds a valid record now (CAL_VALID; a commit whose header slow memory still writes
+ * does not count yet: PROTOCOL.md 6, R6-busy-commit). */
+uint8_t kmz_board_cal_valid(const kmz_board *board);
 /* The stream's minimum period: conversions and flip settling, and the sample's bytes on the UART. */
 uint32_t kmz_board_min_period_us(const kmz_board *board, uint8_t mask, uint8_t stream_flags, uint16_t averaging);
 

@@ -12,8 +12,13 @@
 #define KMZ_I2C_DEFAULT_ADDRESS 0x2Cu
 #define KMZ_I2C_WHO_AM_I 0xC5u
 #define KMZ_I2C_MAX_DATA 28u
+#ifndef KMZ_I2C_FIFO_SAMPLES /* set per build: a part short of RAM holds fewer (PROTOCOL.md 7.5) */
 #define KMZ_I2C_FIFO_SAMPLES 256u
+#endif
 #define KMZ_I2C_FIFO_SAMPLE_MAX 26u
+/* The largest command reply a register shows (IDENTIFY's 74 bytes, in INFO_0..2): the stack holds no more
+ * than that, never a frame; a sequence's reply goes to the target's result. */
+#define KMZ_I2C_REPLY_MAX 74u
 /* a changed address is kept in the first byte of the storage's settings page (kmz_storage.h) */
 
 /* Data bytes of a register (0: no such register). Wide registers (> 1 byte) carry a CRC-16. */
@@ -34,7 +39,7 @@ typedef struct {
     uint16_t meas_averaging;
     uint16_t seq_repeat;
     uint8_t seq_count;
-    uint8_t steps[64];
+    uint8_t seq_request[3 + 64]; /* RUN_SEQUENCE's request: repeat, count (set when it starts), the steps */
     uint8_t result[KMZ_MAX_PAYLOAD];
     uint16_t result_length;
     uint8_t result_page;

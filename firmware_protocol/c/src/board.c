@@ -56,7 +56,7 @@ static uint16_t bits3(uint8_t mask) { return (uint16_t)((mask & 1u) + ((mask >> 
 /* Whether the memory holds a valid record (CAL_VALID): under BUSY-and-poll a commit's header may still be
  * on its way to the memory, and until it is there the record before it is what the memory holds
  * (PROTOCOL.md 6, R6-busy-commit). */
-static uint8_t cal_valid(const kmz_board *b)
+uint8_t kmz_board_cal_valid(const kmz_board *b)
 {
     const kmz_nvm *nvm = &b->hal.nvm;
     if (b->cal_committing && nvm->busy && nvm->busy(nvm->ctx)) return b->cal_valid_before;
@@ -68,7 +68,7 @@ static uint8_t flags(const kmz_board *b)
     uint8_t f = 0;
     if (b->reset_flag) f |= FLAG_RESET;
     if (b->streaming) f |= FLAG_STREAMING;
-    if (cal_valid(b)) f |= FLAG_CAL_VALID;
+    if (kmz_board_cal_valid(b)) f |= FLAG_CAL_VALID;
     return f;
 }
 

@@ -2,6 +2,7 @@
 #include <string.h>
 
 #include "kmz_i2c.h"
+#include "kmz_ids.h"
 #include "kmz_registers.h"
 
 /* The register map is declared once, in firmware_protocol/registers.py; kmz_registers.h is generated from it. */
@@ -163,7 +164,7 @@ static void store_levels(kmz_i2c_target *t, uint8_t mask, uint8_t polarity, uint
 
 static int control(kmz_i2c_target *t, uint8_t bits)
 {
-    uint8_t req[80] = {0}, reply[KMZ_MAX_PAYLOAD];
+    uint8_t req[4] = {0}, reply[20]; /* READ_RAW's 17 bytes at most: a sequence answers into t->result */
     uint16_t n, i, k, rep;
     if (bits == 0 || (bits & (bits - 1u))) {
         t->has_error = 1; t->error_code = 3; t->error_type = 0; t->error_detail = bits;
@@ -185,26 +186,26 @@ static int control(kmz_i2c_target *t, uint8_t bits)
         break;
     case 0x08:
         t->data_ready = 0;
-        put16(req, t->seq_repeat); req[2] = t->seq_count;
-        memcpy(req + 3, t->steps, 4u * t->seq_count);
-        n = run(t, 0x08, req, (uint16_t)(3u + 4u * t->seq_count), reply);
+        put16(t->seq_request, t->seq_repeat); t->seq_request[2] = t->seq_count; /* the steps follow in place */
+        t->result_length = 0;
+        n = run(t, 0x08, t->seq_request, (uint16_t)(3u + 4u * t->seq_count), t->result);
         if (n) {
-            uint8_t per = reply[2];
-            memcpy(t->result, reply, n);
+            const uint8_t *res = t->result;
+            uint8_t per = res[2];
             t->result_length = n;
             k = (uint16_t)(3u + per);
-            for (rep = 0; rep < get16(reply); rep++) {
+            for (rep = 0; rep < get16(res); rep++) {
                 for (i = 0; i < per; i++) {
-                    uint8_t mask = reply[3 + i], bits_set = 0, s, sample_step = 0;
+                    uint8_t mask = res[3 + i], bits_set = 0, s, sample_step = 0;
                     uint16_t averaging = 1;
                     for (s = 0; s < 3; s++) bits_set = (uint8_t)(bits_set + (((unsigned)mask >> s) & 1u));
                     for (s = 0; s < t->seq_count; s++) {
-                        if (t->steps[4 * s] == 3) {
-                            if (sample_step == i) { averaging = get16(t->steps + 4 * s + 2); break; }
+                        if (t->seq_request[3 + 4 * s] == 3) {
+                            if (sample_step == i) { averaging = get16(t->seq_request + 3 + 4 * s + 2); break; }
                             sample_step++;
                         }
                     }
-                    store_levels(t, mask, reply[k], reply[k + 1], reply + k + 2, averaging);
+                    store_levels(t, mask, res[k], res[k + 1], res + k + 2, averaging);
                     k = (uint16_t)(k + 2u + 4u * bits_set);
                 }
             }
@@ -231,7 +232,7 @@ static int control(kmz_i2c_target *t, uint8_t bits)
 
 int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
 {
-    uint8_t reg, data[40], reply[KMZ_MAX_PAYLOAD], req[40] = {0};
+    uint8_t reg, data[40], reply[8], req[8] = {0}; /* the replies of DAC and CAL_ writes: 5 bytes at most */
     long n = kmz_i2c_decode_write(t->address, wire, length, &reg, data);
     uint8_t size;
     if (n < 0) return -1;
@@ -242,7 +243,7 @@ int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
     case R_MEAS_CONFIG: t->meas_mask = data[0]; t->meas_averaging = get16(data + 1); return 0;
     case R_SEQ_CONFIG: t->seq_repeat = get16(data); t->seq_count = data[2] > 16 ? 16 : data[2]; return 0;
     case R_SEQ_STEPS_0: case R_SEQ_STEPS_1: case R_SEQ_STEPS_2: case R_SEQ_STEPS_3:
-        memcpy(t->steps + 16 * (reg - R_SEQ_STEPS_0), data, 16); return 0;
+        memcpy(t->seq_request + 3 + 16 * (reg - R_SEQ_STEPS_0), data, 16); return 0;
     case R_RESULT_PAGE: t->result_page = data[0]; return 0;
     case R_DAC_X: case R_DAC_Y: case R_DAC_Z:
         req[0] = (uint8_t)(reg - R_DAC_X); memcpy(req + 1, data, 4); run(t, 0x04, req, 5, reply); return 0;
@@ -290,7 +291,7 @@ int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
 
 long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
 {
-    uint8_t data[KMZ_MAX_PAYLOAD], reply[KMZ_MAX_PAYLOAD], req[4] = {0, 0, 0, 0};
+    uint8_t data[KMZ_I2C_MAX_DATA], reply[KMZ_I2C_REPLY_MAX], req[4] = {0, 0, 0, 0};
     uint8_t length = kmz_i2c_register_size(reg), status;
     uint16_t n, i;
     if (length == 0 || size < (size_t)length + 3u) return -1;
@@ -311,8 +312,10 @@ long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
         if (t->board->reset_flag) status |= 0x04;
         if (t->has_error) status |= 0x08;
         if (t->fifo_dropped) status |= 0x10;
+        reply[0] = 0;
         kmz_board_execute(t->board, 0x0B, req, 0, reply, &data[1], &n);
-        if (reply[0]) status |= 0x20;
+        if (data[1] == KMZ_ERR_BUSY) status |= 0x01; /* slow memory still writes (PROTOCOL.md 6, 7.4) */
+        if (kmz_board_cal_valid(t->board)) status |= 0x20; /* what the memory holds, a commit still on its way or not */
         if (t->board->streaming) status |= 0x40;
         data[0] = status;
         data[1] = 0;
@@ -324,7 +327,7 @@ long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
     case R_STATE: kmz_board_execute(t->board, 0x12, req, 0, data, &status, &n); break;
     case R_SEQ_CONFIG: put16(data, t->seq_repeat); data[2] = t->seq_count; break;
     case R_SEQ_STEPS_0: case R_SEQ_STEPS_1: case R_SEQ_STEPS_2: case R_SEQ_STEPS_3:
-        memcpy(data, t->steps + 16 * (reg - R_SEQ_STEPS_0), 16); break;
+        memcpy(data, t->seq_request + 3 + 16 * (reg - R_SEQ_STEPS_0), 16); break;
     case R_RESULT_LENGTH: put16(data, t->result_length); break;
     case R_RESULT_PAGE: data[0] = t->result_page; break;
     case R_RESULT_DATA:

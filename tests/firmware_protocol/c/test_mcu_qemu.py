@@ -28,6 +28,7 @@ from tests.mcu_harness import (
     largest_stack_frames,
     memory_bounds,
     need,
+    object_frames,
     over_bounds,
     sizes,
     symbol_sizes,
@@ -179,3 +180,11 @@ def test_memory_budget_of_the_cortex_m3(qemu: Qemu, firmware) -> None:
     (firmware / "budget.json").write_text(budget + "\n")  # .ci/run prints it; tools.gen_memory_budget records it
     assert not over_bounds(figures, memory_bounds("lm3s6965"))
     assert stack <= path_bytes  # the measurement stays inside what the call graph allows
+
+
+def test_the_i2c_register_file_holds_no_frame_on_the_stack(firmware) -> None:
+    """Issue 33: kmz_i2c_read had a 2,112-byte frame on a part whose stack is 2 KiB. Every function of i2c.c
+    (compiled by this port with its toolchain) now keeps less than one frame buffer (1024 + 11 bytes) on the stack."""
+    frames = object_frames(firmware, "i2c")
+    assert frames["kmz_i2c_read"] and frames["kmz_i2c_write"]
+    assert max(frames.values()) < 1024 + 11, frames

@@ -25,6 +25,7 @@ from tests.mcu_harness import (
     largest_stack_frames,
     memory_bounds,
     need,
+    object_frames,
     over_bounds,
     sizes,
     symbol_sizes,
@@ -197,3 +198,11 @@ def test_a_power_cut_right_after_the_commit_is_reported_keeps_the_record(firmwar
     print("a cut right after the COMMIT reply kept", kept["commit_reply"] and hex(kept["commit_reply"][0]))
     assert kept["commit_reply"] in ((0x7F01, old), (0x7F02, new))  # taken, not yet committed: either, never neither
     assert kept["first_not_busy_cal_info"] == (0x7F02, new)  # reported committed: kept
+
+
+def test_the_i2c_register_file_holds_no_frame_on_the_stack(firmware) -> None:
+    """Issue 33: kmz_i2c_read had a 2,112-byte frame on a part whose stack is 2 KiB. Every function of i2c.c
+    (compiled by this port with its toolchain) now keeps less than one frame buffer (140 + 11 bytes) on the stack."""
+    frames = object_frames(firmware, "i2c")
+    assert frames["kmz_i2c_read"] and frames["kmz_i2c_write"]
+    assert max(frames.values()) < 140 + 11, frames
