@@ -193,16 +193,30 @@ class Simavr:
         wait_ready(self.port)
 
     def command(self, line: str) -> str:
-        """One control-endpoint command, its answer line (``ok ...`` or ``error ...``)."""
-        if self._control is None:
-            host, port = self.control.rsplit(":", 1)
-            self._control = socket.create_connection((host, int(port)), timeout=10.0)
-        self._control.sendall(line.encode() + b"\n")
-        while b"\n" not in self._control_buffer:
-            chunk = self._control.recv(4096)
-            if not chunk:
-                raise ConnectionError("kmz_simavr closed its control endpoint")
-            self._control_buffer += chunk
+        """One control-endpoint command, its answer line (``ok ...`` or ``error ...``); a connection the
+        endpoint closed after 10 s idle (PROTOCOL.md §8) is opened again."""
+        for _ in range(2):
+            if self._control is None:
+                host, port = self.control.rsplit(":", 1)
+                self._control = socket.create_connection((host, int(port)), timeout=10.0)
+                self._control_buffer = b""
+            answer = self._exchange(self._control, line)
+            if answer is not None and not answer.startswith("error idle"):
+                return answer
+            self._control.close()
+            self._control = None
+        raise ConnectionError("kmz_simavr's control endpoint closed the connection twice")
+
+    def _exchange(self, sock: socket.socket, line: str) -> str | None:
+        try:
+            sock.sendall(line.encode() + b"\n")
+            while b"\n" not in self._control_buffer:
+                chunk = sock.recv(4096)
+                if not chunk:
+                    return None
+                self._control_buffer += chunk
+        except (BrokenPipeError, ConnectionResetError):
+            return None
         answer, self._control_buffer = self._control_buffer.split(b"\n", 1)
         return answer.decode()
 

@@ -10,6 +10,7 @@ endpoint is read back within 0.2 deg after a calibration made on this very board
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -107,6 +108,20 @@ def test_an_adc_that_never_answers_gives_an_error_not_a_hang(avr: Simavr) -> Non
         board.read_raw(averaging=4)  # answered again once the part is back
 
 
+def test_the_stream_at_its_advertised_minimum_period_drops_nothing(avr: Simavr, capsys) -> None:
+    """`compass-bench stream --period-us 0` (flipped, two axes): the period PROTOCOL.md 4.9 builds from
+    IDENTIFY's figures, and every sample of 5 s at it sent (benchmarks/stream_rate.py runs 20 s)."""
+    from bench.cli import main
+    with open_board(avr.port) as board:
+        info = board.info
+    capsys.readouterr()
+    assert main(["--json", "stream", "--port", avr.port, "--period-us", "0", "--seconds", "5"]) == 0
+    report = json.loads([line for line in capsys.readouterr().out.splitlines() if line.startswith("{")][-1])
+    assert report["sample_period_us"] == 2 * (2 * info.conversion_time_us + info.flip_settle_us)
+    assert report["samples_received"] > 0.8 * 5e6 / report["sample_period_us"]
+    assert report["board_dropped"] == 0 and report["samples_lost"] == 0, report
+
+
 class ControlStage:
     """The runner's control endpoint as a turntable: move_to sets heading_deg."""
 
@@ -156,12 +171,15 @@ BROKEN = {
 @pytest.mark.parametrize("flag", sorted(BROKEN))
 def test_a_broken_driver_is_reported_by_the_runner(flag: str, firmware: Path, tmp_path: Path) -> None:
     """The same firmware with one driver broken: the runner names the violation and exits 3."""
-    subprocess.run(["make", "-s", "-C", str(PORT_DIR), f"BUILD={tmp_path}", f"EXTRA_CFLAGS=-D{flag}"], check=True,
+    # the tested build with only the drivers' object rebuilt under the flag (the runner and the rest as they are)
+    broken = tmp_path / "build"
+    shutil.copytree(firmware, broken, symlinks=True)
+    for stale in ("frontend.o", "kmz_atmega328p.elf", "kmz_atmega328p.hex"):
+        (broken / stale).unlink()
+    subprocess.run(["make", "-s", "-C", str(PORT_DIR), f"BUILD={broken}", f"EXTRA_CFLAGS=-D{flag}"], check=True,
                    capture_output=True, text=True)
-    for tool in ("kmz_simavr",):  # the runner is the tested one's, not rebuilt per flag
-        (tmp_path / tool).unlink(missing_ok=True)
-        (tmp_path / tool).symlink_to(firmware / tool)
-    machine = Simavr(tmp_path)
+    assert (broken / "kmz_atmega328p.hex").read_bytes() != (firmware / "kmz_atmega328p.hex").read_bytes()
+    machine = Simavr(broken)
     try:
         with open_board(machine.port) as board:
             try:

@@ -10,12 +10,14 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
+#include <time.h>
 #include <unistd.h>
 
 #include "parts.h"
 
 #define MAX_CLIENTS 4
 #define LINE 512
+#define IDLE_S 10.0 /* PROTOCOL.md 8 [R8-idle] */
 
 static kmz_physics *phys;
 static int listener = -1;
@@ -23,7 +25,15 @@ static struct {
     int fd;
     char line[LINE];
     size_t used;
+    double last_s; /* when it last sent a byte */
 } clients[MAX_CLIENTS];
+
+static double wall_s(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+}
 
 static const char *ENV_KEYS[] = {"heading_deg", "pitch_deg", "roll_deg", "temperature_c", "magnet_a_per_m",
                                  "earth_field_a_per_m", "inclination_deg", "declination_deg", "sensitivity_scale"};
@@ -226,7 +236,16 @@ static void serve(int i)
         clients[i].fd = -1;
         return;
     }
-    if (n < 0) return;
+    if (n < 0) {
+        if (wall_s() - clients[i].last_s > IDLE_S) { /* a client that hung never holds one of the few places */
+            static const char idle[] = "error idle for 10 s: connection closed\n";
+            send(clients[i].fd, idle, sizeof idle - 1, MSG_NOSIGNAL);
+            close(clients[i].fd);
+            clients[i].fd = -1;
+        }
+        return;
+    }
+    clients[i].last_s = wall_s();
     clients[i].used += (size_t)n;
     clients[i].line[clients[i].used] = 0;
     while ((nl = strchr(clients[i].line, '\n')) != NULL) {
@@ -261,6 +280,7 @@ void control_poll(void)
         fcntl(fd, F_SETFL, O_NONBLOCK);
         clients[i].fd = fd;
         clients[i].used = 0;
+        clients[i].last_s = wall_s();
     }
     for (i = 0; i < MAX_CLIENTS; i++) {
         if (clients[i].fd >= 0) serve(i);
