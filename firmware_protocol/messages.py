@@ -8,10 +8,11 @@ message's payload bytes, ``unpack(payload)`` the message; ``encode_message`` and
 from __future__ import annotations
 
 import enum
+import functools
 import struct
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, ParamSpec, Self, TypeVar
 
 from . import PROTOCOL_VERSION
 from .framing import MAX_PAYLOAD, Frame, encode_frame
@@ -124,8 +125,27 @@ class SequenceOp(enum.IntEnum):
     SAMPLE = 3  # arg_a: axes mask, arg_b: averaging count
 
 
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
 class MessageError(ValueError):
     """A payload does not match its message type's layout."""
+
+
+def _struct_errors_as_message_errors(function: Callable[P, R]) -> Callable[P, R]:
+    """``function`` with struct.error raised as the MessageError every pack/unpack documents.
+
+    struct.error is a field that does not fit its place or a payload too short for its layout.
+    """
+    @functools.wraps(function)
+    def wrapped(*args: P.args, **kwargs: P.kwargs) -> R:
+        try:
+            return function(*args, **kwargs)
+        except struct.error as exc:
+            owner = args[0] if isinstance(args[0], type) else type(args[0])
+            raise MessageError(f"{owner.__name__}: {exc}") from None
+    return wrapped
 
 
 def shortest_f32(value: float) -> float:
@@ -150,6 +170,16 @@ class Message:
     TYPE: ClassVar[int]
     STRUCT: ClassVar[struct.Struct | None] = None
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Every subclass's own pack/unpack raises MessageError, never struct.error (as their docstrings say)."""
+        super().__init_subclass__(**kwargs)
+        if "pack" in cls.__dict__:
+            cls.pack = _struct_errors_as_message_errors(cls.__dict__["pack"])  # type: ignore[method-assign]
+        unpack = cls.__dict__.get("unpack")
+        if isinstance(unpack, classmethod):
+            cls.unpack = classmethod(_struct_errors_as_message_errors(unpack.__func__))  # type: ignore[assignment]
+
+    @_struct_errors_as_message_errors
     def pack(self) -> bytes:
         """The message's payload bytes.
 
@@ -880,10 +910,7 @@ def decode_message(frame: Frame) -> Message:
     cls = ALL_MESSAGES.get(frame.msg_type)
     if cls is None:
         raise UnknownMessageType(frame.msg_type)
-    try:
-        return cls.unpack(frame.payload)
-    except struct.error as exc:
-        raise MessageError(f"{cls.__name__}: {exc}") from None
+    return cls.unpack(frame.payload)
 
 
 # --- plain-data form (test vectors, logs) -------------------------------------------------------

@@ -289,12 +289,3 @@ def decode_read_reply(address: int, reg: int, wire: bytes, data_length: int) -> 
             raise IntegrityError("CRC-16 mismatch on read")
     return data
 
-
-@dataclass(frozen=True)
-class RegisterTransaction:
-    """One register access for the test vectors: the bytes a bus analyser would show."""
-
-    address: int
-    reg: int
-    write: bytes | None  # data written (None for a read)
-    read: bytes | None  # data read back (None for a write)

@@ -15,21 +15,18 @@ from collections.abc import Callable
 
 import numpy as np
 
+from bench.algorithms.direction import wrap_deg
 from bench.algorithms.tilt import tilt_error_eq14_deg, tilt_error_worst_deg
 
 GRID = np.radians(np.linspace(0.0, 360.0, 72001))
 
 
-def _wrap_deg(x: np.ndarray) -> np.ndarray:
-    return (x + 180.0) % 360.0 - 180.0
-
-
 def _max_error_deg(measured: Callable[[np.ndarray], np.ndarray]) -> float:
     """max over α of |α - measured(α)|: a dense grid, then golden-section refinement around the peak."""
-    err = np.abs(_wrap_deg(np.degrees(GRID - measured(GRID))))
+    err = np.abs(wrap_deg(np.degrees(GRID - measured(GRID))))
     i = int(np.argmax(err))
     lo, hi = GRID[max(i - 1, 0)], GRID[min(i + 1, len(GRID) - 1)]
-    f = lambda a: float(np.abs(_wrap_deg(np.degrees(a - measured(np.array([a]))[0]))))  # noqa: E731
+    f = lambda a: float(np.abs(wrap_deg(np.degrees(a - measured(np.array([a]))[0]))))  # noqa: E731
     g = (math.sqrt(5) - 1) / 2
     a, b = lo, hi
     for _ in range(60):

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from bench.algorithms import kmz52
+from bench.algorithms.direction import wrap_deg
 
 
 def flip_signal(set_level: ArrayLike, reset_level: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -81,76 +82,30 @@ class RotationFit:
         return self.amplitude_x / self.amplitude_y
 
 
-def fit_rotation(vx: ArrayLike, vy: ArrayLike, heading_deg: ArrayLike | None = None) -> RotationFit:
-    """Offsets, amplitudes and the phase difference β of Vx and Vy over a rotation.
+def fit_rotation(vx: ArrayLike, vy: ArrayLike, heading_deg: ArrayLike) -> RotationFit:
+    """Offsets, amplitudes and the phase difference β of Vx and Vy over a rotation at known headings.
 
-    With known headings (a turntable): least squares of Vx = ox + A cos ψ + a sin ψ and
-    Vy = oy + c cos ψ + d sin ψ. The model Vy = oy - B sin(ψ - β) gives
-    c = B sin β and d = -B cos β, so β = atan2(c, -d): the phase difference of the two
-    fundamentals minus the nominal 90°. Any spacing of headings works.
-
-    Without headings (a free rotation): a conic fit. With x = (Vx-ox)/A and
-    y = (Vy-oy)/B the ellipse is x² - 2 sin β · x y + y² = cos² β, so the fitted quadratic
-    form [[p, q/2], [q/2, r]] gives sin β = -q / (2 sqrt(p r)) and B/A = sqrt(p/r).
+    Least squares of Vx = ox + A cos ψ + a sin ψ and Vy = oy + c cos ψ + d sin ψ (a turntable's
+    headings). The model Vy = oy - B sin(ψ - β) gives c = B sin β and d = -B cos β, so
+    β = atan2(c, -d): the phase difference of the two fundamentals minus the nominal 90°. Any
+    spacing of headings works. (A rotation without known headings is bench.algorithms.fit's ellipse.)
     """
     x = np.asarray(vx, dtype=float)
     y = np.asarray(vy, dtype=float)
     if x.shape != y.shape or x.ndim != 1 or len(x) < 6:
         raise ValueError("fit_rotation needs two equal 1-D arrays of at least 6 samples")
-    if heading_deg is not None:
-        psi = np.radians(np.asarray(heading_deg, dtype=float))
-        design = np.column_stack([np.ones_like(psi), np.cos(psi), np.sin(psi)])
-        (ox, ax, bx), *_ = np.linalg.lstsq(design, x, rcond=None)
-        (oy, c, d), *_ = np.linalg.lstsq(design, y, rcond=None)
-        amp_x = float(np.hypot(ax, bx))
-        amp_y = float(np.hypot(c, d))
-        beta = float(np.degrees(np.arctan2(c, -d)))
-        # the x phase is taken as the reference: a constant heading error moves both alike
-        phase_x = float(np.degrees(np.arctan2(bx, ax)))
-        beta -= phase_x
-        res = np.concatenate([x - design @ [ox, ax, bx], y - design @ [oy, c, d]])
-        return RotationFit(float(ox), float(oy), amp_x, amp_y, _wrap180(beta), float(np.sqrt(np.mean(res ** 2))))
-    conic = fit_conic(x, y)
-    p, q, r = conic.quadratic
-    sin_beta = -q / (2.0 * np.sqrt(p * r))
-    beta = float(np.degrees(np.arcsin(np.clip(sin_beta, -1.0, 1.0))))
-    amp_x, amp_y = conic.semi_amplitudes(beta)
-    return RotationFit(conic.center[0], conic.center[1], amp_x, amp_y, beta, conic.residual_rms)
-
-
-def _wrap180(angle_deg: float) -> float:
-    return float((angle_deg + 180.0) % 360.0 - 180.0)
-
-
-@dataclass(frozen=True)
-class Conic:
-    center: tuple[float, float]
-    quadratic: tuple[float, float, float]  # p, q, r of p x'^2 + q x'y' + r y'^2 = 1 about the centre
-    residual_rms: float
-
-    def semi_amplitudes(self, beta_deg: float) -> tuple[float, float]:
-        """Amplitudes A, B of the model x = A cos ψ, y = -B sin(ψ - β) for this ellipse."""
-        p, _, r = self.quadratic
-        c2 = np.cos(np.radians(beta_deg)) ** 2
-        return float(np.sqrt(c2 / p)), float(np.sqrt(c2 / r))
-
-
-def fit_conic(x: np.ndarray, y: np.ndarray) -> Conic:
-    """Least-squares ellipse a x² + b xy + c y² + d x + e y = 1, recentred."""
-    design = np.column_stack([x * x, x * y, y * y, x, y])
-    coef, *_ = np.linalg.lstsq(design, np.ones_like(x), rcond=None)
-    a, b, c, d, e = coef
-    m = np.array([[2 * a, b], [b, 2 * c]])
-    if np.linalg.det(m) <= 0 or a <= 0:
-        raise ValueError("the points do not lie on an ellipse: is this a full rotation?")
-    cx, cy = np.linalg.solve(m, [-d, -e])
-    k = 1.0 + a * cx * cx + b * cx * cy + c * cy * cy  # constant after moving the centre to 0
-    p, q, r = a / k, b / k, c / k
-    xc, yc = x - cx, y - cy
-    level = p * xc * xc + q * xc * yc + r * yc * yc
-    radius = np.sqrt(np.clip(level, 0, None))
-    residual = float(np.sqrt(np.mean((radius - 1.0) ** 2)))
-    return Conic((float(cx), float(cy)), (float(p), float(q), float(r)), residual)
+    psi = np.radians(np.asarray(heading_deg, dtype=float))
+    design = np.column_stack([np.ones_like(psi), np.cos(psi), np.sin(psi)])
+    (ox, ax, bx), *_ = np.linalg.lstsq(design, x, rcond=None)
+    (oy, c, d), *_ = np.linalg.lstsq(design, y, rcond=None)
+    amp_x = float(np.hypot(ax, bx))
+    amp_y = float(np.hypot(c, d))
+    beta = float(np.degrees(np.arctan2(c, -d)))
+    # the x phase is taken as the reference: a constant heading error moves both alike
+    phase_x = float(np.degrees(np.arctan2(bx, ax)))
+    beta -= phase_x
+    res = np.concatenate([x - design @ [ox, ax, bx], y - design @ [oy, c, d]])
+    return RotationFit(float(ox), float(oy), amp_x, amp_y, float(wrap_deg(beta)), float(np.sqrt(np.mean(res ** 2))))
 
 
 def correct_nonorthogonality(vx: ArrayLike, vy: ArrayLike, beta_deg: float) -> np.ndarray:

@@ -15,6 +15,11 @@ from numpy.typing import ArrayLike
 SIN_22_5 = math.sin(math.radians(22.5))
 
 
+def wrap_deg(angle_deg: ArrayLike) -> np.ndarray:
+    """An angle or a difference of angles into -180 <= a < 180 degrees (elementwise; 0-d for a scalar)."""
+    return (np.asarray(angle_deg, dtype=float) + 180.0) % 360.0 - 180.0
+
+
 class Segment(enum.IntEnum):
     """The eight cardinal and intermediate points, numbered clockwise from north."""
 

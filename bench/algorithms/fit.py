@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike
 
-from bench.algorithms.direction import heading_deg
+from bench.algorithms.direction import heading_deg, wrap_deg
 
 
 class Model(enum.IntEnum):
@@ -974,7 +974,7 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
     judge.at_most("residual", _residual_rms(corrected, strength, wk), limits.max_residual_rms, Cause.RESIDUAL,
                   "the kept readings do not follow the known angles: interference that changed, or angles that do "
                   "not belong to the readings")
-    heading_err = (heading_deg(corrected[:, 0], corrected[:, 1]) - np.degrees(psi[inl]) + 180.0) % 360.0 - 180.0
+    heading_err = wrap_deg(heading_deg(corrected[:, 0], corrected[:, 1]) - np.degrees(psi[inl]))
     judge.at_most("heading residual deg", float(np.sqrt(np.average(heading_err ** 2, weights=wk))),
                   limits.max_heading_residual_deg, Cause.ANGLES_DISAGREE,
                   "corrected headings miss the known angles: the angles do not belong to the readings, or the "

@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
+from bench.algorithms.direction import wrap_deg
+
 
 def pitch_roll_deg(accel_g: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Pitch and roll from specific force along board x, y, z (last axis of ``accel_g``)."""
@@ -65,7 +67,7 @@ def _uncompensated_error_deg(heading: np.ndarray, pitch: np.ndarray, roll: np.nd
     bx = r2[0]
     by = np.cos(ph) * r2[1] + np.sin(ph) * r2[2]
     measured = np.degrees(np.arctan2(-by, bx))
-    return (measured - heading + 180.0) % 360.0 - 180.0
+    return wrap_deg(measured - heading)
 
 
 def tilt_error_worst_deg(tilt_deg: float, inclination_deg: float, steps: int = 721) -> float:

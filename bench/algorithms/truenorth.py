@@ -15,12 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from bench.algorithms.direction import wrap_deg
+
 CAUTION_NT = 6000.0  # WMM: horizontal intensity below this is the caution zone
 BLACKOUT_NT = 2000.0  # and below this the blackout zone
-
-
-def wrap180(angle_deg: float) -> float:
-    return float((angle_deg + 180.0) % 360.0 - 180.0)
 
 
 def true_heading_deg(magnetic_heading_deg: ArrayLike, declination_deg: float) -> np.ndarray:
@@ -31,7 +29,7 @@ def declination_from_true_north_reading(readings_deg: ArrayLike) -> float:
     """λ from readings taken with the board pointed at true north (circular mean, then -reading)."""
     r = np.radians(np.atleast_1d(np.asarray(readings_deg, dtype=float)))
     mean = math.degrees(math.atan2(np.mean(np.sin(r)), np.mean(np.cos(r))))
-    return wrap180(-mean)
+    return float(wrap_deg(-mean))
 
 
 def decimal_year(text: str | float | None) -> float:

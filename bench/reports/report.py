@@ -299,10 +299,6 @@ interval still spans ±0.36.</p>
     return path
 
 
-def _cpk(p: dict) -> str:
-    return "" if p["cpk"] is None else f"{p['cpk']:.2f}"
-
-
 def outcome_from_row(row: dict, capture_csv: str = "") -> BoardOutcome:
     """A run as the database holds it, rebuilt for :func:`board_report` (a report lost to a crash
     is regenerated from the database, the source of truth): the raw Lissajous from the stored

@@ -8,6 +8,7 @@ import sys
 from collections.abc import Callable
 from typing import Any, TextIO
 
+from bench.algorithms.direction import wrap_deg
 from bench.station import registry
 from bench.station.registry import Kind
 from drivers import Clock, CompassBoard, CompassError, PortSpecError
@@ -36,7 +37,7 @@ class ManualStage:
         self.position: float | None = None  # the angle the operator last confirmed
 
     def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
-        if self.position is not None and abs(((heading_deg - self.position) + 180) % 360 - 180) < 1e-9:
+        if self.position is not None and abs(float(wrap_deg(heading_deg - self.position))) < 1e-9:
             return
         self.out.write(f"turn the fixture to {heading_deg % 360:.1f} deg, then press Enter (q aborts): ")
         self.out.flush()

@@ -15,6 +15,7 @@ import numpy as np
 
 from bench import __version__
 from bench.algorithms.conditioning import flip_signal
+from bench.algorithms.direction import wrap_deg
 from bench.algorithms.fit import DEFAULT_LIMITS, FitLimits, FitRefused, FitResult, fit_reference_angle
 from bench.procedures.capture import Capture, capture_turntable
 from bench.procedures.measure import (
@@ -125,10 +126,6 @@ MAX_TURN_ANGLE_SIGMA_DEG = 2.0  # a turn whose angles are less certain than this
 STEP_AGREEMENT_SPREAD_FACTOR = 6.0
 
 
-def _wrap_deg(a: np.ndarray | float) -> np.ndarray:
-    return (np.asarray(a, dtype=float) + 180.0) % 360.0 - 180.0
-
-
 def fit_mounting_deg(correction: np.ndarray) -> float:
     """The board's heading at table angle 0 that a reference-angle fit implies: the rotation part of
     its model matrix D (m - c = D (cos, -sin) of the commanded angle), by polar decomposition."""
@@ -156,7 +153,7 @@ def check_stage_agrees(m: np.ndarray, commanded_deg: list[float], flags: list[bo
     except (FitRefused, ValueError, np.linalg.LinAlgError):
         return  # too few or too poor readings to tell: the fit proper refuses them and says why
     mounting = fit_mounting_deg(np.array(fit.matrix))
-    off = float(_wrap_deg(mounting - settings.mounting_deg))
+    off = float(wrap_deg(mounting - settings.mounting_deg))
     if abs(off) > settings.mounting_tolerance_deg:
         raise StageDisagrees(f"the board sits {mounting:+.1f} deg from where the turntable says it is (the fixture's "
                              f"mounting is {settings.mounting_deg:g} deg, +-{settings.mounting_tolerance_deg:g}): "
@@ -169,7 +166,7 @@ def check_stage_agrees(m: np.ndarray, commanded_deg: list[float], flags: list[bo
     measured = measured[keep]
     if len(measured) < 3:
         return
-    step_err = _wrap_deg(np.diff(measured) - np.diff(commanded))
+    step_err = wrap_deg(np.diff(measured) - np.diff(commanded))
     # the spread of a step's error, robustly (one slipped step must not widen its own allowance)
     spread = 1.4826 * float(np.median(np.abs(step_err - np.median(step_err))))
     worst = int(np.argmax(np.abs(step_err)))
@@ -728,7 +725,7 @@ def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, 
         stage.move_to(position)
         b = np.array(_trusted_field(board, averaging, axes, mode))
         heading = float(calibrated_heading_deg(held, b[:held.dims] if held.dims == 2 else b)[0])
-        err = (heading - angle - mounting_deg + 180.0) % 360.0 - 180.0
+        err = float(wrap_deg(heading - angle - mounting_deg))
         errors.append(err)
         if on_point is not None:
             on_point(k, angle, err)

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.algorithms.direction import wrap_deg
 from bench.station.limits import Limits
 from bench.station.outcome import AbortSwitch, RunAborted
 from bench.station.results import ResultsStore, summarise
@@ -122,7 +123,7 @@ class WebManualStage:
         self.turned = threading.Event()
 
     def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
-        if self.position is not None and abs(((heading_deg - self.position) + 180) % 360 - 180) < 1e-9:
+        if self.position is not None and abs(float(wrap_deg(heading_deg - self.position))) < 1e-9:
             return
         self.turned.clear()
         self.station.update(self.fixture, prompt=f"turn the fixture to {heading_deg % 360:.1f} deg, then press "

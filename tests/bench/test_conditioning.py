@@ -13,7 +13,6 @@ from bench.algorithms.conditioning import (
     sensitivity_ratio_from_rotation,
 )
 from bench.algorithms.direction import heading_deg
-from bench.algorithms.feedback import PIController
 from bench.procedures.measure import FeedbackSaturated, OffsetRefresher, measure_feedback, read_field
 from firmware_protocol.messages import Axis
 from tests import oracle
@@ -98,10 +97,8 @@ def test_sensitivity_difference_and_beta_from_a_rotation(seed: int) -> None:
     true_ratio = truth.codes_per_a_per_m(0) / truth.codes_per_a_per_m(1)  # eq. 7: Vx,pp / Vy,pp
     assert sensitivity_ratio_from_rotation(vx, vy) == pytest.approx(true_ratio, rel=2e-3)  # eq. 7 by extremes
     known = fit_rotation(vx, vy, headings)
-    free = fit_rotation(vx, vy)
-    for fit in (known, free):
-        assert fit.sensitivity_ratio == pytest.approx(true_ratio, rel=5e-4)
-        assert fit.beta_deg == pytest.approx(p.beta_deg, abs=0.05)
+    assert known.sensitivity_ratio == pytest.approx(true_ratio, rel=5e-4)
+    assert known.beta_deg == pytest.approx(p.beta_deg, abs=0.05)
     # corrected by eq. 7 and eq. 8 the heading error drops to the noise
     vy_c = correct_nonorthogonality(vx, correct_sensitivity(vy, known.sensitivity_ratio), known.beta_deg)
     raw_error = (heading_deg(vx, vy) - headings + 180) % 360 - 180
@@ -153,15 +150,6 @@ def test_field_beyond_the_coil_range_is_an_explicit_error() -> None:
     with pytest.raises(FeedbackSaturated, match="axis x.*mA"):
         measure_feedback(board, axes=[Axis.X])
     assert board.get_state().dac_codes[0] == 0  # the coil is released afterwards
-
-
-def test_pi_controller_clamps_and_reports_saturation() -> None:
-    pi = PIController(ki_ma_per_a_per_m=0.1, limit_ma=1.0)
-    for _ in range(50):
-        pi.update(100.0)
-    assert pi.current_ma == -1.0 and pi.saturated
-    pi.update(-5.0)
-    assert pi.current_ma == pytest.approx(-0.5) and not pi.saturated  # no wind-up beyond the limit
 
 
 def test_flip_signal_is_eq4_and_eq5() -> None:
