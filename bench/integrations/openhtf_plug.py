@@ -62,7 +62,8 @@ from bench.algorithms.fit import FitRefused
 from bench.common.progress import progress_event
 from bench.procedures.measure import MeasurementMode
 from bench.procedures.turn import CaptureKind
-from bench.station.limits import MEASUREMENTS, Limit, Limits
+from bench.station.limits import Limit, Limits
+from bench.station.measurements import BY_NAME, of_step
 from bench.station.outcome import Judgement, RunAborted
 from bench.station.results import MeasurementRow
 from bench.station.station import STEPS, StationRun, StationSettings
@@ -87,22 +88,8 @@ CONF.declare("compass_mounting_deg", default_value=0.0, description="kmz-compass
 CONF.declare("compass_open_loop", default_value=False, description="kmz-compass-bench: measure open loop even "
              "where the board has compensation coils")
 
-# the measurements each station step makes (bench/station/station.py), in the order of STEPS
-PHASE_MEASUREMENTS: dict[str, tuple[str, ...]] = {
-    "identify": (),
-    "stage": (),
-    "self-test": ("temperature_c", "flip_effect_x_a_per_m", "adc_use_x_pct", "flip_effect_y_a_per_m", "adc_use_y_pct",
-                  "coil_response_x_ratio", "coil_response_y_ratio"),
-    "offset": ("offset_x_mv_per_v", "offset_y_mv_per_v"),
-    "capture": (),
-    "fit": ("field_strength_a_per_m", "hard_iron_pct", "soft_iron_axis_ratio", "fit_residual_pct"),
-    "write": (),
-    "verify": ("verify_max_error_deg", "verify_rms_error_deg"),
-    "judge": (),
-}
-assert tuple(PHASE_MEASUREMENTS) == STEPS, "a station step without its OpenHTF phase"
-assert sorted(n for ns in PHASE_MEASUREMENTS.values() for n in ns) == sorted(MEASUREMENTS), \
-    "a station measurement that no OpenHTF phase declares"
+# the measurements each station step makes (bench/station/measurements.py), in the order of STEPS
+PHASE_MEASUREMENTS: dict[str, tuple[str, ...]] = {step: tuple(m.name for m in of_step(step)) for step in STEPS}
 
 _UNITS: dict[str, Any] = {"degC": units.DEGREE_CELSIUS, "A/m": units.AMPERE_PER_METRE, "%": units.PERCENT,
                           "deg": units.DEGREE_UNIT_OF_ANGLE, "": units.NONE}
@@ -111,14 +98,6 @@ _UNITS: dict[str, Any] = {"degC": units.DEGREE_CELSIUS, "A/m": units.AMPERE_PER_
 def _unit(text: str) -> Any:
     """OpenHTF's unit descriptor for one of ours; a unit OpenHTF does not list (mV/V) keeps its symbol."""
     return _UNITS.get(text) or units.UnitDescriptor(text, None, text)
-
-
-def _unit_of(name: str) -> str:
-    """The unit a measurement's name states (for a measurement the limits file gives no limit)."""
-    for suffix, unit in (("_a_per_m", "A/m"), ("_mv_per_v", "mV/V"), ("_pct", "%"), ("_deg", "deg"), ("_c", "degC")):
-        if name.endswith(suffix):
-            return unit
-    return ""
 
 
 def _marginal_bounds(limit: Limit) -> tuple[float | None, float | None]:
@@ -179,7 +158,7 @@ class FiniteValidator(validators.ValidatorBase):
 def measurement(name: str, limits: Limits) -> Any:
     """The OpenHTF measurement of one station figure, its validator and units from ``limits``."""
     limit = limits.get(name)
-    m = htf.Measurement(name).with_units(_unit(limit.unit if limit else _unit_of(name)))
+    m = htf.Measurement(name).with_units(_unit(limit.unit if limit else BY_NAME[name].unit))
     if limit is None:
         return m.with_validator(FiniteValidator()).doc(f"{name} (limits {limits.version}: no limit)")
     band = f", marginal band {limit.marginal:g}" if limit.marginal else ""

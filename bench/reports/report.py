@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common.output import make_dir, write_atomic
+from bench.station.measurements import FIELD_STRENGTH, VERIFY_MAX_ERROR
 from bench.station.results import CPK_MIN_N
 from bench.station.station import BoardOutcome
 
@@ -64,7 +65,7 @@ def heading_error_figure(plt, outcome: BoardOutcome):
     """Heading error against the reference angle, the verify_max_error_deg limit at ± its USL,
     ticks every 45°."""
     run = outcome.run
-    limit = next((m for m in run.measurements if m.name == "verify_max_error_deg"), None)
+    limit = next((m for m in run.measurements if m.name == VERIFY_MAX_ERROR.name), None)
     fig, ax = plt.subplots(figsize=(7.5, 3.8))
     angles, errors = zip(*outcome.verify)
     ax.plot(angles, errors, "o-", label="heading error")
@@ -72,7 +73,7 @@ def heading_error_figure(plt, outcome: BoardOutcome):
     if limit is not None and limit.high is not None:
         for sign in (1, -1):
             ax.axhline(sign * limit.high, color="#c00", ls="--", lw=0.9,
-                       label=f"limit ±{limit.high:g}° (verify_max_error_deg)" if sign > 0 else None)
+                       label=f"limit ±{limit.high:g}° ({VERIFY_MAX_ERROR.name})" if sign > 0 else None)
         reach = max(limit.high, max(abs(e) for e in errors))
         ax.set_ylim(-1.25 * reach, 1.25 * reach)
     ax.set_xticks(np.arange(0, 361, 45))
@@ -328,7 +329,7 @@ def _rebuild_correction(outcome: BoardOutcome, row: dict) -> None:
     """The corrected Lissajous and the ideal circle from the stored calibration (offset, matrix,
     rotation, field strength), as the run drew them; nothing when the run stored none."""
     cal = row.get("calibration") or {}
-    strength = cal.get("field_strength") or (row["measurements"].get("field_strength_a_per_m") or {}).get("value")
+    strength = cal.get("field_strength") or (row["measurements"].get(FIELD_STRENGTH.name) or {}).get("value")
     outcome.field_strength = float(strength) if strength else None
     if outcome.raw is None or not all(k in cal for k in ("offset", "matrix", "rotation")):
         return

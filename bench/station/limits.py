@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bench.station.measurements import NAMES
 from bench.station.outcome import Judgement, Verdict
 
 __all__ = ["DEFAULT_LIMITS_FILE", "MEASUREMENTS", "Judgement", "Limit", "Limits", "LimitsError", "Verdict",
@@ -20,17 +21,9 @@ class LimitsError(ValueError):
     """A limits file that cannot be used: names the file, the measurement and the field."""
 
 
-# Every measurement the station makes. A limit for any other name could never apply, so a
-# limits file naming one (a typing error, a measurement of another tool) is refused.
-MEASUREMENTS: tuple[str, ...] = (
-    "temperature_c",
-    "flip_effect_x_a_per_m", "flip_effect_y_a_per_m",
-    "adc_use_x_pct", "adc_use_y_pct",
-    "coil_response_x_ratio", "coil_response_y_ratio",
-    "offset_x_mv_per_v", "offset_y_mv_per_v",
-    "field_strength_a_per_m", "hard_iron_pct", "soft_iron_axis_ratio", "fit_residual_pct",
-    "verify_max_error_deg", "verify_rms_error_deg",
-)
+# Every measurement the station makes (bench/station/measurements.py). A limit for any other name could
+# never apply, so a limits file naming one (a typing error, a measurement of another tool) is refused.
+MEASUREMENTS: tuple[str, ...] = NAMES
 
 
 @dataclass(frozen=True)

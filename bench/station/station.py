@@ -40,7 +40,9 @@ from bench.procedures.turn import (
     verify_order,
 )
 from bench.records.calibration import calibrated_heading_deg, check_mode, record_from_fit
+from bench.station import measurements as measured
 from bench.station.limits import Limits
+from bench.station.measurements import Measurement
 from bench.station.outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
 from bench.station.power import DEFAULT_OFF_S, PowerSwitch
 from bench.station.results import MeasurementRow, RunRecord
@@ -183,13 +185,15 @@ class _Collector:
         self.limits = limits
         self.rows: list[MeasurementRow] = []
 
-    def add(self, name: str, value: float, unit: str = "") -> None:
+    def add(self, measurement: Measurement, value: float) -> None:
+        name, unit = measurement.name, measurement.unit
         limit = self.limits.get(name)
         verdict = limit.judge(value) if limit else (Judgement.PASS if math.isfinite(value) else Judgement.FAIL)
         self.rows.append(MeasurementRow(name, float(value), limit.unit if limit else unit,
                                         limit.low if limit else None, limit.high if limit else None, verdict))
 
-    def not_measured(self, name: str, unit: str = "") -> None:
+    def not_measured(self, measurement: Measurement) -> None:
+        name, unit = measurement.name, measurement.unit
         limit = self.limits.get(name)
         self.rows.append(MeasurementRow(name, math.nan, limit.unit if limit else unit, limit.low if limit else None,
                                         limit.high if limit else None, Judgement.NOT_MEASURED))
@@ -236,10 +240,9 @@ class _FlipFigures:
             self.adc_use[a] = max(self.adc_use[a], float(level_pct[i]))
 
     def add_to(self, collect: _Collector, axes: tuple[Axis, ...]) -> None:
-        names = {Axis.X: "x", Axis.Y: "y"}
         for a in axes:
-            collect.add(f"flip_effect_{names[a]}_a_per_m", self.flip_effect[a], "A/m")
-            collect.add(f"adc_use_{names[a]}_pct", self.adc_use[a], "%")
+            collect.add(measured.FLIP_EFFECT[a], self.flip_effect[a])
+            collect.add(measured.ADC_USE[a], self.adc_use[a])
 
 
 def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tuple[Axis, ...], averaging: int,
@@ -250,11 +253,10 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
     figures are returned to be completed, not judged yet, unless no axis shows a flip effect at
     all (a dead flip coil: no heading can bring it back)."""
     info = board.info
-    names = {Axis.X: "x", Axis.Y: "y"}
     if info.temperature:
-        collect.add("temperature_c", board.read_temperature_c(), "degC")
+        collect.add(measured.TEMPERATURE, board.read_temperature_c())
     else:
-        collect.not_measured("temperature_c", "degC")
+        collect.not_measured(measured.TEMPERATURE)
     release_compensation(board)  # a coil an earlier feedback run left on would null the flip effect
     flips = _FlipFigures({a: 0.0 for a in axes}, {a: 0.0 for a in axes})
     for heading in headings:
@@ -267,7 +269,7 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
         flips.see(axes, np.asarray(signal) / codes_per_a_per_m_nominal(info), np.array(levels))
     deferred = len(headings) < 2
     strongest = max(flips.flip_effect.values(), default=0.0)
-    limit = collect.limits.get(f"flip_effect_{names[axes[0]]}_a_per_m") if axes else None
+    limit = collect.limits.get(measured.FLIP_EFFECT[axes[0]].name) if axes else None
     if not deferred or (limit is not None and limit.judge(strongest) is Judgement.FAIL):
         flips.add_to(collect, axes)
         deferred = False
@@ -281,7 +283,7 @@ def _self_test(board: CompassBoard, stage: Stage, collect: _Collector, axes: tup
         board.set_compensation(a, 0)
         expected = info.coil_field_factor_a_per_m_per_ma[info.axes.index(a)] * \
             info.dac_code_to_ma(info.ma_to_dac_code(current_ma))
-        collect.add(f"coil_response_{names[a]}_ratio", (moved[i] - base[i]) / expected if expected else math.nan)
+        collect.add(measured.COIL_RESPONSE[a], (moved[i] - base[i]) / expected if expected else math.nan)
     return flips if deferred else None
 
 
@@ -378,7 +380,7 @@ class StationRun:
         _, offset = flip_signal(r.set_code, r.reset_code)
         for i, a in enumerate(self.axes):
             figure = info.code_to_bridge_mv_per_v(float(offset[i]))
-            self.collect.add(f"offset_{_AXIS_NAMES[a]}_mv_per_v", figure, "mV/V")
+            self.collect.add(measured.OFFSET[a], figure)
 
     def capture(self) -> None:
         """The rotation on the turntable, in the board's measurement mode."""
@@ -473,10 +475,10 @@ class StationRun:
         true_heading = [(a + settings.mounting_deg) % 360.0 for a in capture.heading_deg]
         fit = fit_reference_angle(m, true_heading, flags=capture.flagged, weights=capture.weight)
         sv = np.linalg.svd(np.array(fit.matrix), compute_uv=False)
-        self.collect.add("field_strength_a_per_m", fit.field_strength, "A/m")
-        self.collect.add("hard_iron_pct", float(np.linalg.norm(fit.offset)) / fit.field_strength * 100, "%")
-        self.collect.add("soft_iron_axis_ratio", float(sv.max() / sv.min()))
-        self.collect.add("fit_residual_pct", fit.residual_rms * 100, "%")
+        self.collect.add(measured.FIELD_STRENGTH, fit.field_strength)
+        self.collect.add(measured.HARD_IRON, float(np.linalg.norm(fit.offset)) / fit.field_strength * 100)
+        self.collect.add(measured.SOFT_IRON_AXIS_RATIO, float(sv.max() / sv.min()))
+        self.collect.add(measured.FIT_RESIDUAL, fit.residual_rms * 100)
         self.outcome.raw, self.outcome.corrected = m, fit.apply(m)
         self.outcome.field_strength = fit.field_strength
         if self.collect.failed:
@@ -682,7 +684,6 @@ class StationRun:
         return self.outcome
 
 
-_AXIS_NAMES = {Axis.X: "x", Axis.Y: "y"}
 
 
 def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
@@ -735,8 +736,8 @@ def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, 
 def add_verify_figures(collect: _Collector, errors: list[float]) -> None:
     """The verification's two judged figures: worst and RMS heading error."""
     errs = np.array(errors)
-    collect.add("verify_max_error_deg", float(np.max(np.abs(errs))), "deg")
-    collect.add("verify_rms_error_deg", float(np.sqrt(np.mean(np.square(errs)))), "deg")
+    collect.add(measured.VERIFY_MAX_ERROR, float(np.max(np.abs(errs))))
+    collect.add(measured.VERIFY_RMS_ERROR, float(np.sqrt(np.mean(np.square(errs)))))
 
 
 def _settle_calibration(board: CompassBoard, run: RunRecord, before: tuple[int, bytes] | None,

@@ -20,21 +20,13 @@ import numpy as np
 
 from bench.algorithms.direction import wrap_deg
 from bench.station.limits import Limits
+from bench.station.measurements import ALL as MEASUREMENTS
 from bench.station.outcome import AbortSwitch, RunAborted
 from bench.station.results import ResultsStore, summarise
 from bench.web.server import ChangeFeed
 
-# what an operator reads for each measurement the station judges (bench/station/limits.py MEASUREMENTS)
-LABELS = {
-    "temperature_c": "board temperature",
-    "flip_effect_x_a_per_m": "x flip effect", "flip_effect_y_a_per_m": "y flip effect",
-    "adc_use_x_pct": "x ADC range used", "adc_use_y_pct": "y ADC range used",
-    "coil_response_x_ratio": "x compensation coil response", "coil_response_y_ratio": "y compensation coil response",
-    "offset_x_mv_per_v": "x bridge offset", "offset_y_mv_per_v": "y bridge offset",
-    "field_strength_a_per_m": "field strength at the fixture", "hard_iron_pct": "hard iron",
-    "soft_iron_axis_ratio": "soft-iron axis ratio", "fit_residual_pct": "fit residual",
-    "verify_max_error_deg": "worst heading error", "verify_rms_error_deg": "RMS heading error",
-}
+# what an operator reads for each measurement the station judges (bench/station/measurements.py)
+LABELS = {m.name: m.label for m in MEASUREMENTS}
 HISTORY_POINTS = 200  # the control charts show the latest this many judged runs
 CPK_MIN_N = 30  # below this a Cpk is shown with a warning: its own uncertainty is about +-0.4 at n = 10
 
