@@ -36,8 +36,9 @@ PLACE = "compass"
 def _need(what: str) -> None:
     if os.environ.get("CI") or os.environ.get("COMPASS_LABGRID_VENV"):
         pytest.fail(f"{what} (.ci/run makes the labgrid venv and installs ser2net)")
-    pytest.skip(f"{what}: make it with python3 -m venv .venv-labgrid && .venv-labgrid/bin/pip install -e "
-                f"'.[dev,labgrid]' (see docs/integrations.md, 'labgrid')")
+    pytest.skip(f"{what}: make it as docs/integrations.md, 'labgrid', says: python3 -m venv .venv-labgrid && "
+                f".venv-labgrid/bin/pip install -e '.[labgrid]' && .venv-labgrid/bin/pip install --force-reinstall "
+                f"--no-deps pyserial-labgrid (the repository's .venv-labgrid is found by itself)")
 
 
 def _labgrid_bin() -> Path:
