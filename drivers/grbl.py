@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import serial
 
 from .clock import Clock, SystemClock
-from .errors import CompassTimeoutError, LinkError, PortSpecError, StageFault
+from .errors import CompassTimeoutError, ExitCode, LinkError, PortSpecError, StageFault
 from .serial_link import set_read_timeout
 from .stage import Move, PositionReport, TravelWindow
 
@@ -100,13 +100,13 @@ class GrblFault(StageFault):
 class GrblPortError(GrblFault, LinkError):
     """The controller's port cannot be opened or failed: nothing was run on it."""
 
-    exit_code = 3
+    exit_code = ExitCode.LINK
 
 
 class GrblConfigError(GrblFault, PortSpecError):
     """What was asked cannot be done on this controller (an axis it lacks, a tolerance finer than a step)."""
 
-    exit_code = 2
+    exit_code = ExitCode.USAGE
 
 
 class GrblNoAnswer(GrblFault, CompassTimeoutError):

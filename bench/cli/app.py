@@ -22,6 +22,7 @@ from bench.cli.mock_cmds import register as register_mock_cmds
 from bench.cli.station_cmds import register as register_station_cmds
 from bench.cli.suggest import MisplacedOption, options_before_command
 from bench.cli.web_cmds import register as register_web_cmds
+from drivers import DEFAULT_RESET_WAIT_S, DEFAULT_TIMEOUT_S, ExitCode
 
 # each command module adds its commands; the order is the order of --help
 REGISTRARS = (register_board_cmds, register_cal_cmds, register_chamber_cmds, register_station_cmds, register_web_cmds,
@@ -38,10 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "RemotePlace must be acquired), the same as --port labgrid:FILE; needs the labgrid extra")
     common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output")
     common.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
-                        help="reply deadline per command in seconds, before work time (default 0.25)")
+                        help=f"reply deadline per command in seconds, before work time (default {DEFAULT_TIMEOUT_S:g})")
     common.add_argument("--reset-wait", type=float, default=argparse.SUPPRESS, metavar="S",
                         help="how long a booting or resetting board (a USB board re-enumerating) may stay silent "
-                             "(default 3)")
+                             f"(default {DEFAULT_RESET_WAIT_S:g})")
 
     parser = Parser(prog="compass-bench", description="Host tool for KMZ52 compass boards (AN00022).",
                     epilog="Each command's own page says what it does, with examples: compass-bench COMMAND --help. "
@@ -63,7 +64,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except MisplacedOption as exc:
             parser.error(str(exc))
         args = parser.parse_args(argv)
-        for name, default in (("port", None), ("json", False), ("timeout", 0.25), ("reset_wait", 3.0)):
+        for name, default in (("port", None), ("json", False), ("timeout", DEFAULT_TIMEOUT_S),
+                              ("reset_wait", DEFAULT_RESET_WAIT_S)):
             if not hasattr(args, name):
                 setattr(args, name, default)
         if args.command is None:
@@ -84,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return func(args)
     except KeyboardInterrupt:
         print("\ncompass-bench: interrupted", file=sys.stderr)
-        return 130
+        return ExitCode.ABORTED
     except BrokenPipeError:
         return EXIT_OK
     except Exception as exc:

@@ -27,6 +27,7 @@ from bench.cli.context import (
     stored_record_for_tempcos,
 )
 from bench.common.output import PartialFile, check_distinct
+from drivers.errors import ExitCode
 from firmware_protocol.messages import Axis
 
 
@@ -232,7 +233,7 @@ def cmd_heading(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-EXIT_INTERRUPTED = 130
+EXIT_INTERRUPTED = ExitCode.ABORTED
 
 
 @contextmanager

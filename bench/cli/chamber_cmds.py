@@ -11,6 +11,7 @@ import sys
 from typing import Any
 
 from bench.cli.context import CHAMBER_HELP, EXIT_OK, check_chamber_spec, emit, open_from_args, open_stage, run_chamber
+from drivers.errors import ExitCode
 
 
 def run_text(board: Any, run: Any) -> str:
@@ -49,7 +50,7 @@ def cmd_chamber(args: argparse.Namespace) -> int:
     if not run.measured():
         print("compass-bench: error: the chamber run measured no coil: "
               + "; ".join(f"{c.axis.name.lower()}: {c.reason}" for c in run.coils), file=sys.stderr)
-        return 1
+        return ExitCode.FAIL
     return EXIT_OK
 
 

@@ -7,8 +7,9 @@ import json
 import sys
 
 from bench.cli.context import EXIT_OK, emit, open_from_args
+from drivers.errors import ExitCode
 
-EXIT_NONCONFORMING = 1
+EXIT_NONCONFORMING = ExitCode.FAIL
 
 
 def cmd_conformance(args: argparse.Namespace) -> int:

@@ -24,17 +24,17 @@ import numpy as np
 
 from bench.station.ports import open_port as open_any_port
 from bench.station.ports import simulator_urls
-from drivers import CompassBoard, CompassError, PortSpecError, ProtocolError
+from drivers import DEFAULT_RESET_WAIT_S, CompassBoard, CompassError, ExitCode, PortSpecError, ProtocolError
 from firmware_protocol.calibration import COIL_TEMPCO_LIMIT_PCT_PER_K
 
-EXIT_OK = 0
-EXIT_USAGE = 2  # bad arguments, port string, profile or file
-EXIT_LINK = 3  # the port cannot be opened or failed
-EXIT_TIMEOUT = 4  # nothing answered in time
-EXIT_PROTOCOL = 5  # something answered, but not the protocol
-EXIT_DEVICE = 6  # the board answered with an error
-EXIT_BAD_CALIBRATION = 8  # the board's stored calibration cannot be used
-EXIT_INTERNAL = 70
+EXIT_OK = ExitCode.OK
+EXIT_USAGE = ExitCode.USAGE  # bad arguments, port string, profile or file
+EXIT_LINK = ExitCode.LINK  # the port cannot be opened or failed
+EXIT_TIMEOUT = ExitCode.TIMEOUT  # nothing answered in time
+EXIT_PROTOCOL = ExitCode.PROTOCOL  # something answered, but not the protocol
+EXIT_DEVICE = ExitCode.DEVICE  # the board answered with an error
+EXIT_BAD_CALIBRATION = ExitCode.BAD_CALIBRATION  # the board's stored calibration cannot be used
+EXIT_INTERNAL = ExitCode.INTERNAL
 
 MOCK_HINT = "the built-in simulated board is --port mock:// (e.g. 'mock://?profile=typical&seed=1')"
 
@@ -119,7 +119,8 @@ def sqlite_file(url: str | None) -> str | None:
 
 def open_from_args(args: argparse.Namespace) -> CompassBoard:
     """The board named by --port, with the command's --timeout and --reset-wait."""
-    return open_port(port_of(args), timeout_s=args.timeout, reset_wait_s=getattr(args, "reset_wait", 3.0))
+    return open_port(port_of(args), timeout_s=args.timeout,
+                     reset_wait_s=getattr(args, "reset_wait", DEFAULT_RESET_WAIT_S))
 
 
 def averaging_of(args: argparse.Namespace, board: CompassBoard, default: int) -> int:

@@ -39,6 +39,7 @@ from bench.common.progress import ProgressBar
 from bench.station.limits import Limits, LimitsError, load_limits
 from bench.station.outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
 from bench.station.results import DEFAULT_DB_URL, ResultsBusy, ResultsError, ResultsStore, runs_to_csv, summarise
+from drivers.errors import ExitCode
 
 if TYPE_CHECKING:
     from drivers.stage import Stage
@@ -237,7 +238,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 stage = open_stage(fixture.stage, board, connect=False, log=say, **stage_options(args))
             except StageFault as exc:  # the stage's port never opened: one line, no run, no retry
                 board.close()
-                if exc.exit_code == 2:
+                if exc.exit_code == ExitCode.USAGE:
                     raise UsageError(str(exc)) from None
                 if prefix:  # beside other fixtures; alone, the command ends with this error and its code
                     say(f"compass-bench: error: {exc}")

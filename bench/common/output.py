@@ -33,9 +33,10 @@ from pathlib import Path
 from typing import Any
 
 from bench.common.progress import progress_event
+from drivers.errors import ExitCode
 
-EXIT_BAD_PATH = 2  # the path cannot be an output: a folder, a device, a missing parent folder
-EXIT_IO = 3  # permission denied, read-only file system, disk full
+EXIT_BAD_PATH = ExitCode.USAGE  # the path cannot be an output: a folder, a device, a missing parent folder
+EXIT_IO = ExitCode.LINK  # permission denied, read-only file system, disk full
 
 PARTIAL_SUFFIX = ".partial"
 FLUSH_EVERY_S = 0.5  # a growing file gets its whole lines at least this often

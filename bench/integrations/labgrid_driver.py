@@ -29,7 +29,16 @@ from labgrid.util.proxy import proxymanager
 
 from bench.station.power import DriverPowerSwitch, PowerSpecError, PowerSwitch
 from bench.station.stages import open_stage
-from drivers import Clock, CompassBoard, LinkError, PortSpecError, SystemClock, open_board
+from drivers import (
+    DEFAULT_RESET_WAIT_S,
+    DEFAULT_TIMEOUT_S,
+    Clock,
+    CompassBoard,
+    LinkError,
+    PortSpecError,
+    SystemClock,
+    open_board,
+)
 from drivers.stage import Stage
 
 TARGET = "main"  # the target labgrid's pytest plugin calls `target`, and labgrid-client's default role
@@ -62,14 +71,14 @@ class CompassBoardDriver(Driver):
     """A KMZ52 compass board on a serial port, local or exported; optionally behind a power switch.
 
     Args (environment file):
-        timeout (float): the reply deadline per command in seconds (compass-bench's --timeout), default 0.25
-        reset_wait (float): how long a booting board may stay silent (--reset-wait), default 3
+        timeout (float): the reply deadline per command in seconds (compass-bench's --timeout, and its default)
+        reset_wait (float): how long a booting board may stay silent (--reset-wait, and its default)
     """
 
     bindings = {"port": {"SerialPort", "NetworkSerialPort"}, "power": {"PowerProtocol", None}}
 
-    timeout = attr.ib(default=0.25, converter=float)
-    reset_wait = attr.ib(default=3.0, converter=float)
+    timeout = attr.ib(default=DEFAULT_TIMEOUT_S, converter=float)
+    reset_wait = attr.ib(default=DEFAULT_RESET_WAIT_S, converter=float)
 
     @property
     def url(self) -> str:

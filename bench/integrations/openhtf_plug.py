@@ -67,7 +67,7 @@ from bench.station.measurements import BY_NAME, of_step
 from bench.station.outcome import Judgement, RunAborted
 from bench.station.results import MeasurementRow
 from bench.station.station import STEPS, StationRun, StationSettings
-from drivers import CompassBoard
+from drivers import DEFAULT_TIMEOUT_S, CompassBoard
 
 __all__ = ["PHASE_MEASUREMENTS", "CompassBoardPlug", "LimitValidator", "measurement", "settle_phase",
            "station_phases"]
@@ -77,7 +77,8 @@ CONF.declare("compass_port", default_value="",
              description="kmz-compass-bench: the board's port string (a serial port, i2c:BUS[:ADDR], mock://...)")
 CONF.declare("compass_stage", default_value="mock",
              description="kmz-compass-bench: the turntable: mock, manual or grbl:PORT")
-CONF.declare("compass_timeout_s", default_value=0.25, description="kmz-compass-bench: reply timeout of the board")
+CONF.declare("compass_timeout_s", default_value=DEFAULT_TIMEOUT_S,
+             description="kmz-compass-bench: reply timeout of the board")
 CONF.declare("compass_station_id", default_value="station", description="kmz-compass-bench: recorded with each run")
 CONF.declare("compass_operator", default_value="", description="kmz-compass-bench: recorded with each run")
 CONF.declare("compass_fixture", default_value="1", description="kmz-compass-bench: the fixture's name")

@@ -19,7 +19,7 @@ from bench.algorithms import kmz52
 from bench.algorithms.conditioning import bridge_to_field_a_per_m, flip_signal, refresh_signal
 from bench.algorithms.direction import Segment, heading_deg, segment, segment_of_heading
 from bench.algorithms.tilt import pitch_roll_deg, tilt_compensated_heading_deg
-from drivers import CompassBoard, CompassError
+from drivers import CompassBoard, CompassError, ExitCode
 from drivers.board import BoardInfo, FlippedReading
 from firmware_protocol.calibration import COIL_TEMPCO_LIMIT_PCT_PER_K
 from firmware_protocol.messages import Axis, Polarity
@@ -567,7 +567,7 @@ COIL_TEMPCO_RANGE_PCT_PER_K = COIL_TEMPCO_LIMIT_PCT_PER_K  # the record's: ten t
 class CoilTempcoRefused(ProcedureError):
     """Coil tempcos that cannot be used on this board (its axes, its sensor, out of range)."""
 
-    exit_code = 2  # what was asked for cannot be done on this board (README, "Exit codes")
+    exit_code = ExitCode.USAGE  # what was asked for cannot be done on this board (README, "Exit codes")
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,7 @@ from bench.procedures.measure import (
     release_compensation,
 )
 from bench.procedures.streaming import LINE_BYTES_PER_S, FeedbackHold, drain_deadline_s, stop_quietly
-from drivers import CompassBoard, CompassError, StageFault
+from drivers import CompassBoard, CompassError, ExitCode, StageFault
 from drivers.stage import Stage, TravelWindow, TurningStage
 from firmware_protocol.messages import Axis
 
@@ -91,7 +91,7 @@ def default_capture_kind(stage: Stage) -> CaptureKind:
 class TravelError(StageFault):
     """The stage cannot turn a full revolution within its travel (soft limits): the operator's to fix."""
 
-    exit_code = 2
+    exit_code = ExitCode.USAGE
 
 
 # --- the path --------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ from bench.algorithms import kmz52
 from bench.algorithms.direction import heading_deg
 from bench.algorithms.fit import Exclusion, FitResult
 from bench.algorithms.tilt import pitch_roll_deg, tilt_compensated_heading_deg
+from drivers.errors import ExitCode
 from firmware_protocol.calibration import (
     COIL_AXES,
     IDENTITY3,
@@ -83,7 +84,7 @@ def coil_tempco_text(record: CalibrationRecord) -> str:
 class ModeMismatch(ValueError):
     """A calibration made in one measurement mode, asked to correct readings taken in the other."""
 
-    exit_code = 2  # what was asked for cannot be done with this record (README, "Exit codes")
+    exit_code = ExitCode.USAGE  # what was asked for cannot be done with this record (README, "Exit codes")
 
 
 def check_mode(record: CalibrationRecord, mode: str, source: str = "the calibration") -> None:

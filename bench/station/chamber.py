@@ -37,7 +37,7 @@ from bench.procedures.measure import (
 )
 from bench.station.registry import Kind
 from bench.station.schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
-from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemClock
+from drivers import Clock, CompassBoard, CompassError, ExitCode, PortSpecError, SystemClock
 from firmware_protocol.messages import Axis
 
 # the run's plan: six steps across the KMZ52's range, three readings at averaging 64 at each, at two
@@ -60,7 +60,7 @@ Progress = Callable[[int, int, str], None]  # done, total, note
 class ChamberError(CompassError):
     """The chamber failed, refused or did not settle: the board's temperature is unknown."""
 
-    exit_code = 3
+    exit_code = ExitCode.LINK
 
 
 class ChamberSpecError(PortSpecError):
@@ -70,7 +70,7 @@ class ChamberSpecError(PortSpecError):
 class ChamberRunRefused(ProcedureError):
     """A chamber run cannot measure this board (no temperature sensor, no compensation coils)."""
 
-    exit_code = 2
+    exit_code = ExitCode.USAGE
 
 
 @runtime_checkable

@@ -22,6 +22,8 @@ import threading
 from collections.abc import Iterable, Iterator
 from typing import Any
 
+from drivers.errors import ExitCode
+
 
 class Verdict(enum.Enum):
     """The verdict of one run of the station on one board."""
@@ -62,10 +64,10 @@ class CalibrationState(enum.Enum):
 
 
 # Exit codes of a station command once a run has started (the README's table).
-EXIT_PASS = 0  # PASS or MARGINAL
-EXIT_FAIL = 1  # a board out of limits
-EXIT_ERROR = 7  # the station, stage or link failed after a run started
-EXIT_ABORTED = 130  # the operator pressed Ctrl-C (128 + SIGINT)
+EXIT_PASS = ExitCode.OK  # PASS or MARGINAL
+EXIT_FAIL = ExitCode.FAIL  # a board out of limits
+EXIT_ERROR = ExitCode.ERROR  # the station, stage or link failed after a run started
+EXIT_ABORTED = ExitCode.ABORTED  # the operator pressed Ctrl-C
 
 _EXIT = {Verdict.PASS: EXIT_PASS, Verdict.MARGINAL: EXIT_PASS, Verdict.FAIL: EXIT_FAIL,
          Verdict.ERROR: EXIT_ERROR, Verdict.ABORTED: EXIT_ABORTED}

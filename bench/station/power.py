@@ -23,7 +23,7 @@ from typing import Any, Protocol, runtime_checkable
 
 from bench.station.registry import Kind
 from bench.station.schemes import Factory, SchemeRegistry, control_address, control_request, simulation_for_mock
-from drivers import Clock, CompassBoard, CompassError, PortSpecError, SystemClock
+from drivers import Clock, CompassBoard, CompassError, ExitCode, PortSpecError, SystemClock
 
 DEFAULT_OFF_S = 1.0  # long enough for a real board's supply capacitors to drain and its MCU to see a clean reset
 CONTROL_TIMEOUT_S = 5.0
@@ -32,7 +32,7 @@ CONTROL_TIMEOUT_S = 5.0
 class PowerError(CompassError):
     """The power switch failed or refused: the board's supply is in an unknown state."""
 
-    exit_code = 3
+    exit_code = ExitCode.LINK
 
 
 class PowerSpecError(PortSpecError):

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.station.outcome import CalibrationState, Judgement, Verdict
+from drivers.errors import ExitCode
 
 DEFAULT_DB_URL = "sqlite:///compass-results.sqlite"
 
@@ -150,7 +151,7 @@ def parse_db_url(url: str) -> tuple[str, str]:
 class ResultsBusy(ResultsError):
     """The results database stayed locked by another process past the bounded wait: exit 3 (link/IO)."""
 
-    exit_code = 3
+    exit_code = ExitCode.LINK
 
 
 OUR_TABLES = frozenset({"schema_version", "runs", "measurements"})

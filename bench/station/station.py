@@ -46,7 +46,7 @@ from bench.station.measurements import Measurement
 from bench.station.outcome import AbortSwitch, CalibrationState, Judgement, RunAborted, Verdict, run_verdict
 from bench.station.power import DEFAULT_OFF_S, PowerSwitch
 from bench.station.results import MeasurementRow, RunRecord
-from drivers import BoardInfo, CompassBoard, CompassError, DeviceError, LinkError, NotFittedError, StageFault
+from drivers import BoardInfo, CompassBoard, CompassError, DeviceError, ExitCode, LinkError, NotFittedError, StageFault
 from drivers.board import DEFAULT_RESET_WAIT_S
 from drivers.i2c_link import I2CNackError
 from drivers.stage import Stage, TravelWindow, as_turning
@@ -105,7 +105,7 @@ class _LostOverPowerCycle(_StopAfterFailure):
 class StationDeadline(CompassError):
     """The run took longer than the station's deadline (StationSettings.deadline_s, on the board's clock)."""
 
-    exit_code = 4
+    exit_code = ExitCode.TIMEOUT
 
 
 MAX_POWER_RECOVERIES = 1  # a board that stops answering twice in one run is not run on
@@ -651,7 +651,7 @@ class StationRun:
         try:
             self._run_phases()
         except StageFault as exc:
-            if exc.exit_code == 2:
+            if exc.exit_code == ExitCode.USAGE:
                 raise  # asked of the stage what it cannot do (an axis it lacks): the operator's to fix, not a run
             self._record_failure(exc)
         except (Exception, KeyboardInterrupt) as exc:  # every started run ends with a verdict

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.errors import ExitCode
+
 STATIC_DIR = Path(__file__).with_name("static")
 TOKEN_COOKIE = "compass_bench_token"
 DEFAULT_BIND = "127.0.0.1:8080"
@@ -25,7 +27,7 @@ DEFAULT_BIND = "127.0.0.1:8080"
 class WebUnavailable(RuntimeError):
     """The web extra is not installed."""
 
-    exit_code = 2
+    exit_code = ExitCode.USAGE
 
 
 def require_web() -> None:

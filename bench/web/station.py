@@ -24,6 +24,7 @@ from bench.station.measurements import ALL as MEASUREMENTS
 from bench.station.outcome import AbortSwitch, RunAborted
 from bench.station.results import ResultsStore, summarise
 from bench.web.server import ChangeFeed
+from drivers import DEFAULT_TIMEOUT_S
 
 # what an operator reads for each measurement the station judges (bench/station/measurements.py)
 LABELS = {m.name: m.label for m in MEASUREMENTS}
@@ -148,7 +149,8 @@ class StationApp:
     """The station's fixtures, their runs and the history; the web routes call its methods."""
 
     def __init__(self, fixtures: list[Any], limits: Limits, store: ResultsStore, out_dir: Path,
-                 settings_kw: dict[str, Any], open_board: Any, open_stage: Any, timeout_s: float = 0.25) -> None:
+                 settings_kw: dict[str, Any], open_board: Any, open_stage: Any,
+                 timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
         self.fixtures = {f.name: FixtureState(f.name, f.port, f.stage, f.mounting_deg) for f in fixtures}
         self.limits, self.store, self.out_dir = limits, store, out_dir
         self.settings_kw = settings_kw
