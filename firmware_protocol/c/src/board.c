@@ -121,7 +121,12 @@ uint32_t kmz_board_min_period_us(const kmz_board *b, uint8_t mask, uint8_t strea
     uint32_t conversions = (uint32_t)bits3(mask) * (uint32_t)averaging * b->cfg.conversion_time_us, line = 0;
     uint32_t size = 4u * bits3(mask) * ((stream_flags & STREAM_FLIP) ? 2u : 1u) + 2u;
     if (stream_flags & STREAM_FLIP) conversions = 2u * (conversions + b->cfg.flip_settle_us);
-    if (b->cfg.baud) line = (size * 10u * 1000000u + b->cfg.baud - 1u) / b->cfg.baud; /* 8N1: 10 bits a byte */
+    if (b->cfg.baud) { /* a full frame's bytes on the line, its header, CRC, stuffing and delimiter shared by its samples */
+        uint32_t per = (KMZ_MAX_PAYLOAD - STREAM_HEAD) / size;
+        uint32_t raw = KMZ_HEADER_SIZE + STREAM_HEAD + per * size + KMZ_CRC_SIZE;
+        uint32_t millibits = ((raw + KMZ_COBS_OVERHEAD(raw) + 1u) * 10000u + per - 1u) / per; /* 8N1: 10 bits a byte */
+        line = (millibits * 1000u + b->cfg.baud - 1u) / b->cfg.baud;
+    }
     conversions = conversions > line ? conversions : line;
     return conversions ? conversions : 1u;
 }

@@ -20,6 +20,7 @@ import pytest
 from bench.cli import main
 from drivers.board import open_board
 from drivers.errors import DeviceError
+from firmware_protocol import messages as m
 from firmware_protocol.messages import ErrorCode
 from tests.mcu_harness import (
     ROOT,
@@ -105,9 +106,13 @@ def test_a_failing_flash_is_answered_storage_error_and_the_record_stays(qemu: Qe
 def test_stream_at_the_minimum_period_overruns_the_line_and_counts_every_drop(qemu: Qemu) -> None:
     with open_board(qemu.port, timeout_s=SLACK_S) as board:
         config = board.start_stream(flip=True, period_us=0)
-        # 2 axes, SET and RESET sums, temperature: 18 bytes a sample, 10 bits a byte on the line
+        # 2 axes, SET and RESET sums, temperature: 18 bytes a sample; a full frame of them on the line (the
+        # codec's bytes of one; the board counts COBS's worst case, a few bytes more), 10 bits a byte, shared
         assert config.sample_size == 18
-        assert config.period_us == math.ceil(18 * 10 * 1e6 / BAUD)
+        per = config.samples_per_frame
+        frame = m.encode_message(m.StreamData(1, per, 0x03, int(m.StreamFlag.FLIP), 1, b"\x55" * (per * 18)), 0x0101)
+        line_us = len(frame) * 10 * 1e6 / (BAUD * per)
+        assert line_us <= config.period_us <= math.ceil(line_us * 1.005)
         frames = []
         for i in range(60):  # replies overtake the queued stream frames, and take line time from it
             board.ping(bytes([i]) * 64)
