@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -94,6 +95,20 @@ def test_the_control_endpoint_sets_the_heading_and_tells_the_truth(avr: Simavr) 
     assert avr.command("set nonsense 1").startswith("error unknown key 'nonsense'")
     assert avr.command("set heading_deg north").startswith("error usage: set KEY VALUE")
     assert avr.command("set heading_deg 0") == "ok"
+
+
+def test_the_temperature_is_the_adcs_internal_sensor(avr: Simavr) -> None:
+    """READ_TEMPERATURE reads the ADS1220's sensor: 0.03125 degC a code, converted at most every 100 ms."""
+    with open_board(avr.port) as board:
+        try:
+            for set_c in (-12.3, 61.7):
+                assert avr.command(f"set temperature_c {set_c}") == "ok"
+                deadline = time.monotonic() + 5.0  # the firmware converts again 100 ms (its time) after the last
+                while (reading := board.read_temperature_c()) != pytest.approx(set_c, abs=0.03125):
+                    assert time.monotonic() < deadline, reading
+                    time.sleep(0.05)
+        finally:
+            assert avr.command("set temperature_c 25") == "ok"
 
 
 def test_an_adc_that_never_answers_gives_an_error_not_a_hang(avr: Simavr) -> None:
