@@ -11,20 +11,16 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from drivers.board import open_board
 from tests.mcu_harness import (
     ROOT,
     Simavr,
-    build,
     largest_stack_frames,
     memory_bounds,
-    need,
     object_frames,
     over_bounds,
     sizes,
@@ -36,25 +32,7 @@ PORTABLE_OBJECTS = ("crc.o", "cobs.o", "frame.o", "storage.o", "board.o")
 SRAM_BYTES = 2048
 
 
-@pytest.fixture(scope="module")
-def firmware(tmp_path_factory: pytest.TempPathFactory):
-    need(("avr-gcc", "gcc-avr"), ("simavr", "simavr"), ("make", "make"))
-    for header, package in (("/usr/include/simavr/sim_avr.h", "libsimavr-dev"), ("/usr/lib/avr/include/avr/io.h",
-                                                                                  "avr-libc")):
-        if not Path(header).exists():
-            need((header, package))  # reports the package as missing
-    return build("atmega328p", tmp_path_factory.mktemp("atmega328p"))
-
-
-@pytest.fixture(scope="module")
-def avr(firmware) -> Iterator[Simavr]:
-    machine = Simavr(firmware)
-    try:
-        yield machine
-    finally:
-        status, err = machine.close()
-    # every test of the module ran on parts that hold the firmware to their datasheets: none was broken
-    assert status == 0 and "violation" not in err, err
+# the fixtures firmware (the build) and avr (its .hex under kmz_simavr) are conftest.py's
 
 
 def test_identify_advertises_the_sizes_set_at_build_time(avr: Simavr) -> None:

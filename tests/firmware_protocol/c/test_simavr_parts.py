@@ -13,7 +13,6 @@ import json
 import shutil
 import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -21,32 +20,13 @@ import pytest
 from drivers.board import open_board
 from drivers.errors import DeviceError
 from firmware_protocol import messages as m
-from tests.mcu_harness import PORTS, Simavr, build, need
+from tests.mcu_harness import PORTS, Simavr
 from tools import gen_physics_vectors
 
 PORT_DIR = PORTS / "atmega328p"
 
 
-def _need_toolchain() -> None:
-    need(("avr-gcc", "gcc-avr"), ("avr-objcopy", "binutils-avr"), ("make", "make"))
-    if not Path("/usr/include/simavr/sim_avr.h").exists():
-        need(("/usr/include/simavr/sim_avr.h", "libsimavr-dev"))
-
-
-@pytest.fixture(scope="module")
-def firmware(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    _need_toolchain()
-    return build("atmega328p", tmp_path_factory.mktemp("atmega328p"))
-
-
-@pytest.fixture(scope="module")
-def avr(firmware: Path) -> Iterator[Simavr]:
-    machine = Simavr(firmware)
-    try:
-        yield machine
-    finally:
-        status, err = machine.close()
-    assert status == 0 and "violation" not in err, err
+# the fixtures firmware (the build) and avr (its .hex under kmz_simavr) are conftest.py's
 
 
 def test_the_image_links_no_sensor_model_and_the_hex_is_the_elf(firmware: Path) -> None:
