@@ -200,11 +200,18 @@ static int ee_busy(void *ctx)
     return ee_head != ee_tail || ee_left || ee_writing;
 }
 
+/* Every wait for the EEPROM bounded: the whole queue drains in EE_QUEUE x 3.4 ms = 0.5 s; twice that, and a
+ * memory that never signals ready is a STORAGE_ERROR, not a hang. */
+#define EE_WAIT_US 1000000ul
+
 static int ee_queue_write(uint16_t address, const uint8_t *data, uint8_t length, uint8_t fill)
 {
     uint8_t i;
-    while ((uint16_t)ee_used() + length + 3u > EE_QUEUE - 1u) {
-    } /* the interrupt makes room */
+    uint32_t since = port_now_us();
+    if ((uint16_t)length + 3u > EE_QUEUE - 1u) return -1; /* never fits */
+    while ((uint16_t)ee_used() + length + 3u > EE_QUEUE - 1u) { /* the interrupt makes room */
+        if ((uint32_t)(port_now_us() - since) > EE_WAIT_US) return -1;
+    }
     {
         uint8_t t = ee_tail;
         ee_queue[t] = (uint8_t)address; t = (uint8_t)((t + 1u) % EE_QUEUE);
@@ -227,9 +234,11 @@ static int ee_queue_write(uint16_t address, const uint8_t *data, uint8_t length,
 
 static int ee_read(void *ctx, uint32_t address, uint8_t *data, uint16_t length)
 {
+    uint32_t since = port_now_us();
     if (address + length > 1024u) return -1;
-    while (ee_busy(ctx)) {
-    } /* reads see every queued write */
+    while (ee_busy(ctx)) { /* reads see every queued write */
+        if ((uint32_t)(port_now_us() - since) > EE_WAIT_US) return -1;
+    }
     eeprom_read_block(data, (const void *)(uintptr_t)address, length);
     return 0;
 }
@@ -246,8 +255,8 @@ static int ee_program(void *ctx, uint32_t address, const uint8_t *data, uint16_t
     (void)ctx;
     if (address + length > 1024u) return -1;
     while (length) {
-        uint8_t n = (uint8_t)(length > 255u ? 255u : length);
-        ee_queue_write((uint16_t)address, data, n, 0);
+        uint8_t n = (uint8_t)(length > EE_QUEUE - 4u ? EE_QUEUE - 4u : length); /* what one queue record holds */
+        if (ee_queue_write((uint16_t)address, data, n, 0)) return -1;
         address += n; data += n; length = (uint16_t)(length - n);
     }
     return 0;
