@@ -25,7 +25,7 @@ from .errors import BoardError
 from .faults import FaultPlan
 from .line import SerialLine
 from .nvm import Nvm, PowerCut
-from .physics import Environment, SensorModel, TrueParameters, draw_parameters
+from .physics import Environment, HeadingTimeline, SensorModel, TrueParameters, draw_parameters
 from .stream_engine import Stream, StreamEngine, sample_struct
 
 FIRMWARE_VERSION = (0, 1, 0)
@@ -207,6 +207,13 @@ class SimulatedBoard:
         if key not in RUNTIME_KEYS:
             raise MockConfigError(f"{key!r} cannot be set at run time; settable: "
                                   f"{', '.join(RUNTIME_KEYS + ('sensitivity_scale', 'field_a_per_m'))}")
+        if key == "heading_deg" and (self.env.heading_motion is None or isinstance(self.env.heading_motion,
+                                                                                   HeadingTimeline)):
+            # set from outside: kept with its time, so samples computed later see the heading of their moment
+            # (an in-process turntable drives heading_motion itself)
+            if self.env.heading_motion is None:
+                self.env.heading_motion = HeadingTimeline(self.env.heading_deg)
+            self.env.heading_motion.add(self.clock.monotonic(), float(value))
         setattr(self.env, key, _coerce(KEY_BY_NAME[key], value, "control"))
 
     def set_field_override(self, field: tuple[float, float, float] | None) -> None:

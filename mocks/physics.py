@@ -9,6 +9,7 @@ rotations R3(heading), R2(pitch), R1(roll); h_b = W R1 R2 R3 (H_north, 0, H_down
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -252,6 +253,29 @@ def draw_parameters(config: MockConfig) -> TrueParameters:
         flip_current_a=config["flip_current_a"],
         flip_coil_ok=config["flip_coil"] == "ok",
     )
+
+
+class HeadingTimeline:
+    """The headings set from outside (a control endpoint's ``set heading_deg``) and when: a stream sample
+    the simulation computes after the fact sees the heading that stood when it was taken, not a later one
+    (a turntable in another process sends its angle as it turns: ``mock --grbl-for``)."""
+
+    def __init__(self, before_deg: float, keep: int = 512) -> None:
+        self.before_deg = before_deg  # the heading before the first set kept
+        self.keep = keep
+        self.times: list[float] = []
+        self.headings: list[float] = []
+
+    def add(self, t: float, heading_deg: float) -> None:
+        if len(self.times) >= self.keep:  # the oldest go: a sample is never computed that late
+            self.before_deg = self.headings[self.keep // 2 - 1]
+            del self.times[:self.keep // 2], self.headings[:self.keep // 2]
+        self.times.append(t)
+        self.headings.append(heading_deg)
+
+    def __call__(self, t: float) -> float:
+        at = bisect.bisect_right(self.times, t)
+        return self.headings[at - 1] if at else self.before_deg
 
 
 @dataclass

@@ -436,3 +436,32 @@ def serve_tcp(board: SimulatedBoard, host: str, port: int, out: TextIO = sys.std
     finally:
         control.close()
         listener.close()
+
+
+def serve_grbl_for(grbl: Any, remote: Any, out: TextIO = sys.stdout) -> None:
+    """Serve a GRBL simulator on a pty of its own, turning a board in another simulator process.
+
+    ``remote`` is a :class:`mocks.remote_turntable.RemoteBoard` (the board behind a control endpoint);
+    the pty's path is the first stdout line. A :class:`~mocks.remote_turntable.RemoteBoardError` (that
+    simulator ended) ends the loop: it propagates, so the command can say so.
+    """
+    selector = _selector()
+    grbl_pty = _Pty(grbl.receive, 65536, on_open=grbl.port_opened)
+    selector.register(grbl_pty.master, selectors.EVENT_READ, grbl_pty.on_readable)
+    stop = _install_stop()
+    out.write(f"{grbl_pty.path}\n")
+    out.write(f"turning: {remote.address}\n")
+    out.flush()
+    try:
+        while not stop[0]:
+            # while the table turns, its angle goes out every millisecond: a sample the board takes then
+            # sees an angle at most that old (plus the endpoint's latency); at rest a slower loop will do
+            for key, mask in selector.select(0.001 if grbl.state != "Idle" else 0.005):
+                key.data(mask)
+            reply = grbl.read_output()  # services the motion: the remote board's heading follows the table
+            if reply:
+                grbl_pty.send(reply)
+            remote.keepalive()
+    finally:
+        grbl_pty.close()
+        remote.close()

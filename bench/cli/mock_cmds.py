@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import Any, cast
 
 from bench.cli.context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit
 
@@ -45,7 +45,7 @@ def _check_serve_flags(args: argparse.Namespace, url: str) -> None:
     grbl_flags = (args.grbl_fast or args.grbl_axes != 3 or args.grbl_speed is not None or args.grbl_accel is not None
                   or args.grbl_setting or args.grbl_reset_on_open)
     if grbl_flags and not args.grbl:
-        raise UsageError("mock --grbl-* flags shape the simulated GRBL turntable: add --grbl")
+        raise UsageError("mock --grbl-* flags shape the simulated GRBL turntable: add --grbl (or use --grbl-for)")
     if args.grbl and not args.pty:
         raise UsageError("mock --grbl serves the simulated turntable on a second pty: use it with --pty")
     if url.lower().startswith("mock-i2c://"):
@@ -66,12 +66,35 @@ def _serve_tcp(board: Any, spec: str) -> int:
     return EXIT_OK
 
 
+def _serve_grbl_for(args: argparse.Namespace) -> int:
+    """A simulated GRBL on a pty of its own, turning the board behind another simulator's control endpoint."""
+    from mocks import server
+    from mocks.remote_turntable import RemoteBoard, RemoteBoardError
+    others = [flag for flag, given in (("--pty", args.pty), ("--tcp", args.tcp), ("--describe", args.describe),
+                                       ("--grbl", args.grbl), ("MOCKPORT", args.mockport)) if given]
+    if others:
+        raise UsageError(f"mock --grbl-for serves only a turntable for a simulator that runs already: drop "
+                         f"{', '.join(others)}")
+    try:
+        remote = RemoteBoard(args.grbl_for)
+        grbl = _grbl_simulator(cast(Any, remote), args, mount_deg=remote.heading_deg())  # the table stays put
+        server.serve_grbl_for(grbl, remote)
+    except ValueError as exc:
+        raise UsageError(f"--grbl-for {exc}") from None
+    except RemoteBoardError as exc:
+        print(f"compass-bench: error: mock --grbl-for: {exc}", file=sys.stderr)
+        return EXIT_LINK
+    return EXIT_OK
+
+
 def cmd_mock(args: argparse.Namespace) -> int:
     """Serve a simulated board on a pty or loopback TCP, describe one, or list the simulator's keys."""
     from mocks.firmware import SimulatedBoard
 
     if args.keys:
         return _print_keys()
+    if args.grbl_for:
+        return _serve_grbl_for(args)
     url, config = _mock_config(args)
     if args.describe:
         return _describe(args, config)
@@ -128,7 +151,7 @@ def cmd_mock_control(args: argparse.Namespace) -> int:
             print(answer, flush=True)
             failed = failed or not answer.startswith("ok")
     return EXIT_DEVICE if failed else EXIT_OK
-def _grbl_simulator(board: Any, args: argparse.Namespace) -> Any:
+def _grbl_simulator(board: Any, args: argparse.Namespace, mount_deg: float = 0.0) -> Any:
     """GRBL 1.1h as it ships ($110=500, $120=10, 3 axes), then --grbl-fast, speed/accel, --grbl-setting."""
     from mocks.grbl import DEFAULT_SETTINGS, FAST_TABLE, GrblSimulator
     settings: dict[int, float] = dict(FAST_TABLE) if args.grbl_fast else {}
@@ -147,7 +170,8 @@ def _grbl_simulator(board: Any, args: argparse.Namespace) -> Any:
         if not sep or (key not in DEFAULT_SETTINGS and not 100 <= key <= 133) or not value >= 0:
             raise UsageError(f"--grbl-setting {text!r}: expected $N=VALUE with a GRBL setting number, e.g. $110=500")
         settings[key] = value
-    return GrblSimulator(board, axes=args.grbl_axes, settings=settings, reset_on_open=args.grbl_reset_on_open)
+    return GrblSimulator(board, axes=args.grbl_axes, settings=settings, reset_on_open=args.grbl_reset_on_open,
+                         mount_deg=mount_deg)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -160,6 +184,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--keys", action="store_true", help="list every simulator key with its default")
     p.add_argument("--line-baud", type=int, help="pace the board's output as a UART at this baud rate (8N1)")
     p.add_argument("--grbl", action="store_true", help="with --pty: also a GRBL turntable turning this board")
+    p.add_argument("--grbl-for", metavar="HOST:PORT",
+                   help="serve only a simulated GRBL turntable, on a pty of its own (its path the first line), "
+                        "turning the board of the simulator whose control endpoint this is (the 'control:' line of "
+                        "compass-bench mock --pty or of kmz_simavr); the --grbl-* flags shape it")
     p.add_argument("--grbl-axes", type=int, choices=(3, 4), default=3,
                    help="3 (stock GRBL 1.1h, the default) or 4 (a grblHAL-like controller with an A axis)")
     p.add_argument("--grbl-fast", action="store_true",

@@ -95,6 +95,55 @@ def test_grbl_turntable_and_board_in_one_simulator_process(tmp_path, capsys) -> 
         assert reading["calibration"] == "board" and abs(reading["heading_deg"] - 250.0) < 0.5
 
 
+def test_grbl_for_turns_a_simulator_in_another_process_and_the_station_runs_on_it(tmp_path, capsys) -> None:
+    """`mock --grbl-for CONTROL` (issue 33, item 4): a simulated GRBL on a pty of its own turns the board of
+    another simulator process through that one's control endpoint; the whole station runs over the two ptys."""
+    from drivers.grbl import GrblStage
+    fast = ("--grbl-speed", "3600", "--grbl-accel", "36000")
+    with mock_process("--pty", "mock://?profile=typical&seed=5") as lines:
+        port, control = lines[0], lines[1].split(" ", 1)[1]
+        assert _control(control, "set heading_deg 100") == "ok"
+        with mock_process("--grbl-for", control, *fast) as (grbl, turning):
+            assert grbl.startswith("/dev/") and turning == f"turning: {control}"
+            turntable = GrblStage(grbl)
+            assert turntable.query_status().mpos_deg == pytest.approx(0.0)  # GRBL counts from where the table is
+            turntable.move_to(20.0)
+            turntable.close()
+            assert json.loads(_control(control, "truth")[3:])["heading_deg"] == pytest.approx(120.0, abs=0.01)
+        assert _control(control, "set heading_deg 0") == "ok"  # the fixture mounted at 0: GRBL's 0 is north
+        with mock_process("--grbl-for", control, *fast) as (grbl, _):
+            db = f"sqlite:///{tmp_path / 'r.sqlite'}"
+            code, out, err = run(capsys, "calibrate", "--port", port, "--stage", "grbl:" + grbl, "--db", db,
+                                 "--out", str(tmp_path), "--json")
+            assert code == 0, err
+            assert _last_json(out)["verdict"] in ("PASS", "MARGINAL")
+            turntable = GrblStage(grbl)
+            turntable.move_to(250.0)  # the simulator's own truth follows the table of the other process
+            turntable.close()
+            assert json.loads(_control(control, "truth")[3:])["heading_deg"] == pytest.approx(250.0, abs=0.01)
+            code, out, err = run(capsys, "heading", "--port", port, "--count", "1", "--json")
+            assert code == 0, err
+            assert abs(json.loads(out)["heading_deg"] - 250.0) < 0.5  # the station's calibration, in the board
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["mock", "--grbl-for", "nowhere"], "expected HOST:PORT"),
+    (["mock", "--grbl-for", "127.0.0.1:9", "--pty"], "drop --pty"),
+])
+def test_grbl_for_bad_input_is_one_line(capsys, argv: list[str], says: str) -> None:
+    code, _, err = run(capsys, *argv)
+    assert code == EXIT_USAGE and says in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_grbl_for_without_a_simulator_there_says_so(capsys) -> None:
+    import socket
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    code, _, err = run(capsys, "mock", "--grbl-for", f"127.0.0.1:{free}")
+    assert code != 0 and "cannot connect" in err and len(err.strip().splitlines()) == 1, err
+
+
 def test_manual_stage_prompts_and_can_be_aborted() -> None:
     out = io.StringIO()
     stage = ManualStage(out, io.StringIO("\n\nq\n"))

@@ -184,3 +184,38 @@ def test_the_i2c_register_file_holds_no_frame_on_the_stack(firmware) -> None:
     frames = object_frames(firmware, "i2c")
     assert frames["kmz_i2c_read"] and frames["kmz_i2c_write"]
     assert max(frames.values()) < 140 + 11, frames
+
+
+def test_the_station_calibrates_the_avr_image_on_a_simulated_grbl(firmware, tmp_path: Path, capsys) -> None:
+    """Issue 33, item 4: `mock --grbl-for` turns the runner's board through its control endpoint, the whole
+    station calibrates the AVR image to PASS over the two ptys, and then `heading --count 3` at eight angles
+    set through that endpoint is within 0.2 deg of each (the runner's default board: typical offsets,
+    sensitivities and noise). The table is fast (3600 deg/s), so the station's turns end before it measures."""
+    import json
+
+    from bench.cli import main
+    from tests.bench.cli.test_cli import mock_process
+    avr = Simavr(firmware)
+    try:
+        assert avr.command("set heading_deg 0") == "ok"  # the fixture mounted at 0: GRBL's 0 is north
+        with mock_process("--grbl-for", avr.control, "--grbl-speed", "3600", "--grbl-accel", "36000") as lines:
+            grbl = lines[0]
+            capsys.readouterr()
+            code = main(["calibrate", "--port", avr.port, "--stage", f"grbl:{grbl}", "--db",
+                         f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path), "--json"])
+            out = capsys.readouterr().out
+            assert code == 0, out[-2000:]
+            run = json.loads(out[out.index("{"):])
+            assert run["verdict"] == "PASS", run
+        errors = []
+        for angle in (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0):
+            assert avr.command(f"set heading_deg {angle!r}") == "ok"
+            capsys.readouterr()
+            assert main(["--json", "heading", "--port", avr.port, "--count", "3"]) == 0
+            readings = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+            assert len(readings) == 3 and all(r["calibration"] == "board" for r in readings)
+            errors += [(r["heading_deg"] - angle + 180.0) % 360.0 - 180.0 for r in readings]
+        assert max(abs(e) for e in errors) < 0.2, errors
+    finally:
+        status, err = avr.close()
+    assert status == 0 and "violation" not in err, err
