@@ -77,6 +77,20 @@ def test_the_control_endpoint_sets_the_heading_and_tells_the_truth(avr: Simavr) 
     assert avr.command("set heading_deg 0") == "ok"
 
 
+def test_the_dac_sets_the_coil_current(avr: Simavr) -> None:
+    """SET_COMPENSATION reaches the coil through the DAC8554 and the driver: +/-10 mA over the codes."""
+    from firmware_protocol.messages import Axis
+    with open_board(avr.port) as board:
+        try:
+            for axis, ma in ((Axis.X, 2.5), (Axis.Y, -7.25)):
+                board.set_compensation_ma(axis, ma)
+                truth = json.loads(avr.command("truth").split(" ", 1)[1])
+                assert truth["coil_current_ma"][int(axis)] == pytest.approx(ma, abs=10.0 / 32768)  # one code
+        finally:
+            board.set_compensation_ma(Axis.X, 0.0)
+            board.set_compensation_ma(Axis.Y, 0.0)
+
+
 def test_the_temperature_is_the_adcs_internal_sensor(avr: Simavr) -> None:
     """READ_TEMPERATURE reads the ADS1220's sensor: 0.03125 degC a code, converted at most every 100 ms."""
     with open_board(avr.port) as board:
@@ -113,7 +127,7 @@ def test_the_stream_at_its_advertised_minimum_period_drops_nothing(avr: Simavr, 
     assert main(["--json", "stream", "--port", avr.port, "--period-us", "0", "--seconds", "5"]) == 0
     report = json.loads([line for line in capsys.readouterr().out.splitlines() if line.startswith("{")][-1])
     assert report["sample_period_us"] == 2 * (2 * info.conversion_time_us + info.flip_settle_us)
-    assert report["samples_received"] > 0.8 * 5e6 / report["sample_period_us"]
+    assert report["samples_received"] == report["board_sent"] > 0  # what the board counted sent, all arrived
     assert report["board_dropped"] == 0 and report["samples_lost"] == 0, report
 
 
