@@ -229,6 +229,9 @@ class CompassBoard:
         self.stream_lost = False  # a reset ended a stream the host had started
         self.reset_wait_s = reset_wait_s
         self.foreign_stream_stopped = False
+        # what an application keeps about this board for as long as it holds it (bench: its procedures'
+        # BoardSession, the flip offset reference and the feedback loop); the driver never looks at it
+        self.session: object | None = None
         if identify:
             self._wait_for_board(reset_wait_s)
             self._stop_foreign_stream()

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import enum
 import math
-import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -90,9 +89,6 @@ class FieldReading:
         return bool(self.clipped or self.upset)
 
 
-# per board and axis: the trusted flip offset and signal, and when (board clock) they were read
-_LAST_OFFSET: weakref.WeakKeyDictionary[CompassBoard, dict[Axis, tuple[float, float, float]]] = \
-    weakref.WeakKeyDictionary()
 UPSET_MIN_A_PER_M = 0.08  # an offset jump this large (or more) is an upset: 0.25 deg of heading in 19 A/m
 UPSET_MIN_CODES = 3.0  # and at least a few ADC codes, above quantisation
 UPSET_SIGNAL_FRACTION = 0.01  # flip asymmetry moves the flipped mean by a little of the signal
@@ -116,7 +112,7 @@ def _min_jump_codes(board: CompassBoard) -> float:
 def _suspect_axes(board: CompassBoard, axes: tuple[Axis, ...], signal: np.ndarray, offset: np.ndarray
                   ) -> tuple[Axis, ...]:
     """Axes whose flip offset disagrees with the trusted one of this board (none yet: none)."""
-    last = _LAST_OFFSET.get(board, {})
+    last = session_of(board).offsets
     return tuple(a for i, a in enumerate(axes) if a in last and
                  _offset_jumped(float(offset[i]), float(signal[i]), *last[a][:2], _min_jump_codes(board)))
 
@@ -139,7 +135,7 @@ def _trusted_pair(board: CompassBoard, axes: Iterable[Axis] | None, averaging: i
     pairs that agree become the reference; two that disagree are settled by a third (the two that
     agree win; no two agreeing: flagged).
     """
-    last = _LAST_OFFSET.setdefault(board, {})
+    last = session_of(board).offsets
     r, signal, offset = _flipped_pair(board, axes, averaging)
     now = board.clock.monotonic()
     fresh = [a for a in r.axes if a not in last or now - last[a][2] > UPSET_REFERENCE_MAX_AGE_S]
@@ -193,7 +189,7 @@ def read_field(board: CompassBoard, averaging: int = 16, flip: bool = True,
     reading on; an axis that stays suspect after re-measuring is in ``upset``.
     """
     info = board.info
-    tracker = _TRACKERS.get(board)
+    tracker = session_of(board).feedback
     if tracker is not None:
         tracker.release()
     if flip:
@@ -671,25 +667,50 @@ def coil_tempcos_in_use(board: CompassBoard) -> CoilTempcos:
                        CoilTempcoSource.OPTION, tuple(a for a in info.axes if a not in own))
 
 
-_TRACKERS: weakref.WeakKeyDictionary[CompassBoard, FeedbackTracker] = weakref.WeakKeyDictionary()
+class BoardSession:
+    """The procedures' state of one board, kept for as long as the caller holds the board (``board.session``).
+
+    ``offsets``: per axis the trusted flip offset and signal and when (board clock) they were read, the
+    reference an upset is recognised against; ``feedback``: the feedback loop, once one has run (it starts
+    from the currents the board holds). Nothing of it is module-global: a board opened anew starts afresh.
+    """
+
+    def __init__(self, board: CompassBoard) -> None:
+        self.board = board
+        self.offsets: dict[Axis, tuple[float, float, float]] = {}
+        self.feedback: FeedbackTracker | None = None
+
+    def tracker(self) -> FeedbackTracker:
+        """The feedback loop, made on first use."""
+        if self.feedback is None:
+            self.feedback = FeedbackTracker(self.board)
+        return self.feedback
+
+    def temperature_moved(self) -> None:
+        """See :func:`temperature_moved`."""
+        self.offsets.clear()
+        if self.feedback is not None:
+            self.feedback.forget_temperature()
+
+
+def session_of(board: CompassBoard) -> BoardSession:
+    """The board's session (made with the first procedure that needs it, kept on the board the caller holds)."""
+    session = board.session
+    if not isinstance(session, BoardSession):
+        session = board.session = BoardSession(board)
+    return session
 
 
 def feedback_tracker(board: CompassBoard) -> FeedbackTracker:
     """The board's feedback loop, made on first use (starting from the currents the board holds)."""
-    tracker = _TRACKERS.get(board)
-    if tracker is None:
-        tracker = _TRACKERS[board] = FeedbackTracker(board)
-    return tracker
+    return session_of(board).tracker()
 
 
 def temperature_moved(board: CompassBoard) -> None:
     """The host moved the board's temperature (a chamber step): its next reading takes the flip offset's trusted
     reference afresh (Vo drifts up to 3 µV/V per kelvin: the old one would flag it as an upset) and the feedback
     loop re-reads the temperature, as after an idle spell longer than UPSET_REFERENCE_MAX_AGE_S."""
-    _LAST_OFFSET.pop(board, None)
-    tracker = _TRACKERS.get(board)
-    if tracker is not None:
-        tracker.forget_temperature()
+    session_of(board).temperature_moved()
 
 
 def release_compensation(board: CompassBoard) -> None:
