@@ -49,13 +49,17 @@ def cmd_ports(args: argparse.Namespace) -> int:
     """The serial ports here with their USB identity, and a hwgrep:// port string for each USB one."""
     from drivers.ports import list_serial_ports
     ports = [p.as_dict() for p in list_serial_ports()]
-    rows = [[str(p[key] or "-") for _, key in PORT_COLUMNS] for p in ports]
-    widths = [max([len(title)] + [len(r[i]) for r in rows]) for i, (title, _) in enumerate(PORT_COLUMNS)]
-    table = [[title for title, _ in PORT_COLUMNS]] + rows
-    human = "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in table) if rows else \
+    human = _ports_table(ports) if ports else \
         "no serial ports found (a simulated board: compass-bench mock --pty, or --port mock://)"
     emit(args, human, {"ports": ports})
     return EXIT_OK
+
+
+def _ports_table(ports: list[dict[str, Any]]) -> str:
+    rows = [[str(p[key] or "-") for _, key in PORT_COLUMNS] for p in ports]
+    widths = [max([len(title)] + [len(r[i]) for r in rows]) for i, (title, _) in enumerate(PORT_COLUMNS)]
+    table = [[title for title, _ in PORT_COLUMNS]] + rows
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in table)
 
 
 def _axis_name(axis: Axis) -> str:
@@ -154,6 +158,10 @@ def _check_heading_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
     if not args.interval >= 0:
         raise UsageError(f"--interval {args.interval}: must be 0 or more seconds")
+    _check_heading_combinations(args)
+
+
+def _check_heading_combinations(args: argparse.Namespace) -> None:
     if args.cal and args.raw:
         raise UsageError("--cal and --raw exclude each other: --raw uses no calibration at all")
     if args.coil_tempco is not None and (args.open_loop or args.no_flip):

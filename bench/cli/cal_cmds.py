@@ -51,6 +51,12 @@ def _check_capture_args(args: argparse.Namespace) -> None:
     if args.tumble_deg and not args.free:
         raise UsageError(f"--tumble-deg {args.tumble_deg}: tumbling is for --free captures (a turntable keeps "
                          f"the board level)")
+    _check_capture_numbers(args)
+    if args.capture == "continuous" and args.free:
+        raise UsageError("--capture continuous records a turntable's turn: use it with --stage, not --free")
+
+
+def _check_capture_numbers(args: argparse.Namespace) -> None:
     if not 0 <= args.tumble_deg <= 180:
         raise UsageError(f"--tumble-deg {args.tumble_deg}: must be within 0..180 degrees (180: turned over "
                          "in every direction, what an ellipsoid fit needs)")
@@ -58,8 +64,6 @@ def _check_capture_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--interval {args.interval}: must be within 0..3600 seconds")
     if args.averaging < 1:
         raise UsageError(f"--averaging {args.averaging}: must be 1 or more")
-    if args.capture == "continuous" and args.free:
-        raise UsageError("--capture continuous records a turntable's turn: use it with --stage, not --free")
 
 
 def _capture_on_stage(board: Any, stage: Stage, args: argparse.Namespace, tilt: Any, progress: Any, mode: Any,
@@ -375,8 +379,6 @@ def _declination_arg(args: argparse.Namespace) -> float | None:
 
 
 def cmd_apply(args: argparse.Namespace) -> int:
-    import sys
-
     from bench.algorithms.direction import segment_of_heading
     from bench.records.calibration import calibrated_heading_deg, check_mode, row_exclusions
     record = load_cal_file(args.cal)
@@ -401,13 +403,17 @@ def cmd_apply(args: argparse.Namespace) -> int:
             row["reference_heading_deg"] = capture.heading_deg[i]
         if capture.flagged[i]:
             row["flagged"] = True
-        if args.json:
-            sys.stdout.write(json.dumps(row) + "\n")
-        else:
-            true = f"  true {row['true_heading_deg']:7.2f}" if "true_heading_deg" in row else ""
-            out = f"  excluded: {row['excluded']}" if row["excluded"] else ""
-            sys.stdout.write(f"{row['heading_deg']:7.2f} deg {row['segment']:2s}{true}{out}\n")
+        _write_applied_row(args, row)
     return EXIT_OK
+
+
+def _write_applied_row(args: argparse.Namespace, row: dict[str, Any]) -> None:
+    if args.json:
+        sys.stdout.write(json.dumps(row) + "\n")
+        return
+    true = f"  true {row['true_heading_deg']:7.2f}" if "true_heading_deg" in row else ""
+    out = f"  excluded: {row['excluded']}" if row["excluded"] else ""
+    sys.stdout.write(f"{row['heading_deg']:7.2f} deg {row['segment']:2s}{true}{out}\n")
 
 
 def _check_coil_tempcos(record: Any, capture: Any, args: argparse.Namespace) -> None:
@@ -542,11 +548,7 @@ def _store_coil_tempcos(board: Any, args: argparse.Namespace) -> None:
 
 # --- budget and declination ---------------------------------------------------------------------------
 
-def cmd_budget(args: argparse.Namespace) -> int:
-    from bench.algorithms.budget import budget
-    given = {k: getattr(args, k) for k in ("offset_pct", "ds_pct", "beta_deg", "interference_pct",
-                                           "declination_error_deg", "tilt_deg", "inclination_deg", "adc_bits",
-                                           "signal_fs_pct")}
+def _check_budget_figures(args: argparse.Namespace, given: dict[str, Any]) -> None:
     for key, value in given.items():
         if value is not None:
             _finite(float(value), "--" + key.replace("_", "-"))
@@ -556,6 +558,14 @@ def cmd_budget(args: argparse.Namespace) -> int:
         raise UsageError(f"--signal-fs-pct {args.signal_fs_pct}: must be within (0, 100]")
     if args.inclination_deg is not None and not -90 <= args.inclination_deg <= 90:
         raise UsageError(f"--inclination-deg {args.inclination_deg}: must be within -90..90")
+
+
+def cmd_budget(args: argparse.Namespace) -> int:
+    from bench.algorithms.budget import budget
+    given = {k: getattr(args, k) for k in ("offset_pct", "ds_pct", "beta_deg", "interference_pct",
+                                           "declination_error_deg", "tilt_deg", "inclination_deg", "adc_bits",
+                                           "signal_fs_pct")}
+    _check_budget_figures(args, given)
     if all(v is None for v in given.values()):
         raise UsageError("budget needs at least one error source, e.g. --offset-pct 1 --ds-pct 1 --beta-deg 1")
     try:
@@ -683,13 +693,17 @@ def _cal_checked(args: argparse.Namespace) -> int:
     if args.action != "write" and args.file:
         raise UsageError(f"cal {args.action} takes no file")
     if args.action == "coil-tempco":
-        if (args.coil_tempco is None) == (args.chamber is None):
-            raise UsageError("cal coil-tempco needs the figures: --coil-tempco X,Y[,Z] (measured earlier) or "
-                             "--chamber SPEC (measure them now), one of the two")
-        if args.stage and not args.chamber:
-            raise UsageError("--stage goes with --chamber (it holds the board during the chamber run)")
-        if args.chamber:
-            check_chamber_spec(args.chamber)
+        _check_coil_tempco_action(args)
     elif args.coil_tempco is not None or args.chamber or args.stage:
         raise UsageError(f"--coil-tempco, --chamber and --stage go with cal coil-tempco, not cal {args.action}")
     return cmd_cal(args)
+
+
+def _check_coil_tempco_action(args: argparse.Namespace) -> None:
+    if (args.coil_tempco is None) == (args.chamber is None):
+        raise UsageError("cal coil-tempco needs the figures: --coil-tempco X,Y[,Z] (measured earlier) or "
+                         "--chamber SPEC (measure them now), one of the two")
+    if args.stage and not args.chamber:
+        raise UsageError("--stage goes with --chamber (it holds the board during the chamber run)")
+    if args.chamber:
+        check_chamber_spec(args.chamber)

@@ -240,15 +240,9 @@ def unusable_calibration(record: Any) -> str:
     return ""
 
 
-def board_record(board: CompassBoard) -> Any:
-    """The calibration record stored in the board, or None (also for a board without calibration storage)."""
+def _unpack_stored(board: CompassBoard, fmt: int, data: bytes) -> Any:
+    """The record in a board's calibration slot; ProtocolError for a format or contents this tool cannot read."""
     from firmware_protocol.calibration import RECORD_FORMATS, CalibrationRecord, CalibrationRecordError
-    if not board.info.calibration_storage:
-        return None
-    stored = board.cal_read()
-    if stored is None:
-        return None
-    fmt, data = stored
     if fmt not in RECORD_FORMATS:
         raise ProtocolError(f"the board holds a calibration of record format {fmt}; this tool reads "
                             f"formats {', '.join(str(f) for f in RECORD_FORMATS)}", port=board.port)
@@ -259,6 +253,17 @@ def board_record(board: CompassBoard) -> Any:
     if record.format != fmt:
         raise ProtocolError(f"the board's slot says record format {fmt} but the record says {record.format}",
                             port=board.port)
+    return record
+
+
+def board_record(board: CompassBoard) -> Any:
+    """The calibration record stored in the board, or None (also for a board without calibration storage)."""
+    if not board.info.calibration_storage:
+        return None
+    stored = board.cal_read()
+    if stored is None:
+        return None
+    record = _unpack_stored(board, *stored)
     from bench.records.calibration import check_calibration
     check = check_calibration(record, board.info.serial_number, "".join(a.name.lower() for a in board.info.axes))
     if check.broken:

@@ -38,13 +38,16 @@ def _describe(args: argparse.Namespace, config: Any) -> int:
     return EXIT_OK
 
 
+def _grbl_flags_given(args: argparse.Namespace) -> bool:
+    return bool(args.grbl_fast or args.grbl_axes != 3 or args.grbl_speed is not None or args.grbl_accel is not None
+                or args.grbl_setting or args.grbl_reset_on_open)
+
+
 def _check_serve_flags(args: argparse.Namespace, url: str) -> None:
     """One way to serve, GRBL flags only with --grbl on a pty, and a serial port string."""
     if bool(args.pty) == bool(args.tcp):
         raise UsageError("mock: give exactly one of --pty, --tcp HOST:PORT, --describe MOCKPORT, --keys")
-    grbl_flags = (args.grbl_fast or args.grbl_axes != 3 or args.grbl_speed is not None or args.grbl_accel is not None
-                  or args.grbl_setting or args.grbl_reset_on_open)
-    if grbl_flags and not args.grbl:
+    if _grbl_flags_given(args) and not args.grbl:
         raise UsageError("mock --grbl-* flags shape the simulated GRBL turntable: add --grbl (or use --grbl-for)")
     if args.grbl and not args.pty:
         raise UsageError("mock --grbl serves the simulated turntable on a second pty: use it with --pty")
@@ -151,6 +154,20 @@ def cmd_mock_control(args: argparse.Namespace) -> int:
             print(answer, flush=True)
             failed = failed or not answer.startswith("ok")
     return EXIT_DEVICE if failed else EXIT_OK
+
+
+def _grbl_setting(text: str, known: dict[int, float]) -> tuple[int, float]:
+    """--grbl-setting $N=VALUE as (N, VALUE); a usage error unless N is a GRBL setting and VALUE 0 or more."""
+    key_text, sep, value_text = text.lstrip("$").partition("=")
+    try:
+        key, value = int(key_text), float(value_text)
+    except ValueError:
+        key, value = -1, 0.0
+    if not sep or (key not in known and not 100 <= key <= 133) or not value >= 0:
+        raise UsageError(f"--grbl-setting {text!r}: expected $N=VALUE with a GRBL setting number, e.g. $110=500")
+    return key, value
+
+
 def _grbl_simulator(board: Any, args: argparse.Namespace, mount_deg: float = 0.0) -> Any:
     """GRBL 1.1h as it ships ($110=500, $120=10, 3 axes), then --grbl-fast, speed/accel, --grbl-setting."""
     from mocks.grbl import DEFAULT_SETTINGS, FAST_TABLE, GrblSimulator
@@ -162,13 +179,7 @@ def _grbl_simulator(board: Any, args: argparse.Namespace, mount_deg: float = 0.0
                 raise UsageError(f"{name} {value}: must be a positive number")
             settings[key] = value * scale
     for text in args.grbl_setting or []:
-        key_text, sep, value_text = text.lstrip("$").partition("=")
-        try:
-            key, value = int(key_text), float(value_text)
-        except ValueError:
-            key, value = -1, 0.0
-        if not sep or (key not in DEFAULT_SETTINGS and not 100 <= key <= 133) or not value >= 0:
-            raise UsageError(f"--grbl-setting {text!r}: expected $N=VALUE with a GRBL setting number, e.g. $110=500")
+        key, value = _grbl_setting(text, DEFAULT_SETTINGS)
         settings[key] = value
     return GrblSimulator(board, axes=args.grbl_axes, settings=settings, reset_on_open=args.grbl_reset_on_open,
                          mount_deg=mount_deg)

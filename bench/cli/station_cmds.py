@@ -43,6 +43,7 @@ from drivers.errors import ExitCode
 
 if TYPE_CHECKING:
     from drivers.stage import Stage
+    from firmware_protocol.messages import Axis
 
 EXIT_BOARD_FAILED = EXIT_FAIL  # kept for callers of the earlier name
 
@@ -73,26 +74,39 @@ def _store(url: str, must_exist: bool = False) -> ResultsStore:
         raise UsageError(str(exc)) from None
 
 
+def _station_file(path: str) -> dict[str, Any]:
+    """A --station file's table; a usage error for a missing file, bad TOML or a key it does not know."""
+    try:
+        station = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UsageError(f"--station {path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"--station {path}: not valid TOML: {exc}") from None
+    unknown = sorted(set(station) - {"station_id", "operator", "db", "limits", "fixture", "stage_axis",
+                                     "deadline_s"})
+    if unknown:
+        raise UsageError(f"--station {path}: unknown key {unknown[0]!r}")
+    return station
+
+
+def _fixture_flags(specs: list[str], start: int) -> list[Fixture]:
+    """--fixture PORT=STAGE flags, numbered on from ``start``."""
+    out = []
+    for i, spec in enumerate(specs, start=start):
+        port, sep, stage = spec.rpartition("=")
+        if not sep or not port or not stage:
+            raise UsageError(f"--fixture {spec!r}: expected PORT=STAGE, e.g. /dev/ttyUSB0=grbl:/dev/ttyACM0")
+        out.append(Fixture(str(i), port, stage))
+    return out
+
+
 def _fixtures(args: argparse.Namespace) -> tuple[list[Fixture], dict]:
     station: dict[str, Any] = {}
     fixtures: list[Fixture] = []
     if args.station:
-        try:
-            station = tomllib.loads(Path(args.station).read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise UsageError(f"--station {args.station}: no such file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise UsageError(f"--station {args.station}: not valid TOML: {exc}") from None
-        unknown = sorted(set(station) - {"station_id", "operator", "db", "limits", "fixture", "stage_axis",
-                                         "deadline_s"})
-        if unknown:
-            raise UsageError(f"--station {args.station}: unknown key {unknown[0]!r}")
+        station = _station_file(args.station)
         fixtures += [_station_fixture(args.station, i, f) for i, f in enumerate(station.get("fixture", []), start=1)]
-    for i, spec in enumerate(args.fixture or [], start=len(fixtures) + 1):
-        port, sep, stage = spec.rpartition("=")
-        if not sep or not port or not stage:
-            raise UsageError(f"--fixture {spec!r}: expected PORT=STAGE, e.g. /dev/ttyUSB0=grbl:/dev/ttyACM0")
-        fixtures.append(Fixture(str(i), port, stage))
+    fixtures += _fixture_flags(args.fixture or [], start=len(fixtures) + 1)
     if args.port:
         if not args.stage:
             raise UsageError("calibrate needs --stage STAGE with --port (mock, manual or grbl:PORT)")
@@ -264,6 +278,21 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 done = False
 
 
+def _chamber_tempcos(board: Any, stage: Stage, spec: str, bar: Any) -> dict[Axis, float]:
+    """Each coil's tempco from a chamber run now; a usage error when the run measured one not."""
+    if not stage.connected:
+        stage.connect()
+    progress = None if bar is None else (lambda d, t, note: bar(d, t, f"chamber {note}"))
+    run = run_chamber(board, spec, stage, quiet=True, progress=progress)
+    missing = [c for c in run.coils if c.tempco_pct_per_k is None]
+    if missing:  # the record would hold a measured figure beside the note's: say so, calibrate nothing
+        raise UsageError("--chamber: the chamber run measured no tempco for " + "; ".join(
+            f"{c.axis.name.lower()} ({c.reason})" for c in missing) + ": not calibrated; run it again on the "
+            "stage, or give --coil-tempco")
+    tempcos: dict[Axis, float] = run.measured()
+    return tempcos
+
+
 def coil_tempcos_before_capture(board: Any, stage: Stage, args: argparse.Namespace, bar: Any = None) -> None:
     """calibrate --coil-tempco / --chamber: each coil's own tempco set in the board's feedback loop before the
     station runs, so the capture converts with it and the record written carries it (record format 3)."""
@@ -278,19 +307,8 @@ def coil_tempcos_before_capture(board: Any, stage: Stage, args: argparse.Namespa
     if not has_compensation_coils(board.info) or resolve_mode(board.info, _mode_arg(args)).value != "feedback":
         raise UsageError(f"{flag}: board {board.info.serial_number} reports no compensation coils: it measures "
                          f"open loop, and coil tempcos correct the feedback loop only")
-    if text is not None:
-        tempcos = parse_coil_tempcos(text, board.info.axes)
-    else:
-        if not stage.connected:
-            stage.connect()
-        progress = None if bar is None else (lambda d, t, note: bar(d, t, f"chamber {note}"))
-        run = run_chamber(board, str(spec), stage, quiet=True, progress=progress)
-        missing = [c for c in run.coils if c.tempco_pct_per_k is None]
-        if missing:  # the record would hold a measured figure beside the note's: say so, calibrate nothing
-            raise UsageError("--chamber: the chamber run measured no tempco for " + "; ".join(
-                f"{c.axis.name.lower()} ({c.reason})" for c in missing) + ": not calibrated; run it again on the "
-                "stage, or give --coil-tempco")
-        tempcos = run.measured()
+    tempcos = parse_coil_tempcos(text, board.info.axes) if text is not None else \
+        _chamber_tempcos(board, stage, str(spec), bar)
     from bench.procedures.measure import use_coil_tempcos
     use_coil_tempcos(board, override=tempcos)
 
@@ -318,13 +336,17 @@ def _check_calibrate_args(args: argparse.Namespace) -> None:
     if not 0 <= args.stage_settle <= 600:
         raise UsageError(f"--stage-settle {args.stage_settle}: must be within 0..600 seconds")
     stage_options(args)  # the --stage-* numbers, checked before anything is opened or written
+    _check_station_waits(args)
+    _check_coil_tempco_args(args)
+
+
+def _check_station_waits(args: argparse.Namespace) -> None:
     if not 0 <= args.replug_wait <= 86400:
         raise UsageError(f"--replug-wait {args.replug_wait}: must be within 0..86400 seconds")
     if args.deadline is not None and not (math.isfinite(args.deadline) and args.deadline > 0):
         raise UsageError(f"--deadline {args.deadline:g}: must be a positive number of seconds (default 900)")
     if not (math.isfinite(args.power_off) and 0 <= args.power_off <= 600):
         raise UsageError(f"--power-off {args.power_off:g}: must be within 0..600 seconds")
-    _check_coil_tempco_args(args)
 
 
 def _check_coil_tempco_args(args: argparse.Namespace) -> None:
@@ -335,13 +357,17 @@ def _check_coil_tempco_args(args: argparse.Namespace) -> None:
     if args.coil_tempco is not None and args.chamber is not None:
         raise UsageError("--coil-tempco and --chamber both give the coils' tempcos: the figures measured earlier, "
                          "or a chamber run now; give one")
+    _check_one_feedback_board(args, flag)
+    if args.chamber is not None:
+        check_chamber_spec(args.chamber)
+
+
+def _check_one_feedback_board(args: argparse.Namespace, flag: str) -> None:
     if args.open_loop:
         raise UsageError(f"{flag} corrects the feedback loop's coils: drop --open-loop, or {flag}")
     if args.fixture or args.station or (args.coil_tempco is not None and args.boards > 1):
         raise UsageError(f"{flag}: one board's figures; give it with --port PORT --stage STAGE (one fixture"
                          + (", --boards 1)" if args.coil_tempco is not None else ")"))
-    if args.chamber is not None:
-        check_chamber_spec(args.chamber)
 
 
 def _settings_kw(args: argparse.Namespace, station: dict[str, Any]) -> dict[str, Any]:
@@ -378,19 +404,32 @@ def _run_fixtures(fixtures: list[Fixture], run_one: Callable[[Fixture, str], Non
             thread.join(0.2)
 
 
+def _last_verdicts(runs: list[FixtureRun]) -> list[Verdict]:
+    """Each board's verdict: a board run again after its link came back has its last run as its outcome."""
+    last: dict[tuple[str, int], Verdict] = {}
+    for o in runs:
+        last[(o.fixture, o.cycle)] = o.run.verdict
+    return list(last.values())
+
+
+def _raise_what_stopped_the_station(errors: list[BaseException], runs: list[FixtureRun],
+                                    not_run: list[BaseException], one_fixture_not_aborted: bool) -> None:
+    """A usage error found by a fixture's run; or, with one fixture that started no run, the port's own
+    error and exit code (3, 4, 5)."""
+    usage = [e for e in errors if isinstance(e, UsageError)]
+    if usage:
+        raise usage[0]
+    if not runs and not_run and one_fixture_not_aborted:
+        raise not_run[0]
+
+
 def _station_exit_code(outcomes: list[FixtureOutcome], errors: list[BaseException], fixtures: list[Fixture],
                        aborted: bool) -> int:
     """The worst outcome of the station's runs (README, "Exit codes")."""
-    if any(isinstance(e, UsageError) for e in errors):
-        raise next(e for e in errors if isinstance(e, UsageError))
     runs = [o for o in outcomes if isinstance(o, FixtureRun)]
     not_run = [o.error for o in outcomes if isinstance(o, FixtureNotRun)]
-    if not runs and not_run and len(fixtures) == 1 and not aborted:
-        raise not_run[0]  # no run started: the port's own error and exit code (3, 4, 5)
-    last: dict[tuple[str, int], Verdict] = {}
-    for o in runs:  # a board run again after its link came back: its last run is its outcome
-        last[(o.fixture, o.cycle)] = o.run.verdict
-    verdicts = list(last.values())
+    _raise_what_stopped_the_station(errors, runs, not_run, len(fixtures) == 1 and not aborted)
+    verdicts = _last_verdicts(runs)
     # a fixture that never started or did not come back, beside others that ran: the station failed
     verdicts += [Verdict.ERROR] * (len(not_run) + len(errors))
     if aborted:
@@ -444,7 +483,7 @@ def _mode_arg(args: argparse.Namespace) -> Any:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from bench.station.station import banner, verify_board
+    from bench.station.station import verify_board
 
     if not args.stage:
         raise UsageError("verify needs --stage STAGE (mock, manual or grbl:PORT)")
@@ -460,6 +499,13 @@ def cmd_verify(args: argparse.Namespace) -> int:
         from bench.procedures.measure import MeasurementMode, coil_tempcos_in_use, resolve_mode
         mode = resolve_mode(board.info, _mode_arg(args))
         tempcos = coil_tempcos_in_use(board) if mode is MeasurementMode.FEEDBACK else None
+    _emit_verification(args, serial, verdict, rows, points, mode, tempcos)
+    return EXIT_BOARD_FAILED if verdict is Verdict.FAIL else EXIT_OK
+
+
+def _emit_verification(args: argparse.Namespace, serial: str, verdict: Verdict, rows: list[Any],
+                       points: list[tuple[float, float]], mode: Any, tempcos: Any) -> None:
+    from bench.station.station import banner
     failed = [r.name for r in rows if r.verdict.value == "FAIL"]
     data = {"serial_number": serial, "verdict": verdict.value, "failed_limits": failed, "mode": mode.value,
             **(tempcos.as_dict() if tempcos is not None else {}),
@@ -469,7 +515,6 @@ def cmd_verify(args: argparse.Namespace) -> int:
     human = "\n".join([f"{a:6.1f} deg: {e:+.3f}" for a, e in points] + ([tempcos.text()] if tempcos else [])
                       + [banner(verdict, serial, failed)])
     emit(args, human, data)
-    return EXIT_BOARD_FAILED if verdict is Verdict.FAIL else EXIT_OK
 
 
 def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directory: Path, quiet: bool) -> int:
@@ -485,11 +530,24 @@ def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directo
     return len(missing)
 
 
+def _distribution_lines(parameters: dict[str, dict[str, Any]]) -> list[str]:
+    """Each measurement's distribution under one header (nothing without measurements)."""
+    from bench.reports.report import cpk_text
+    if not parameters:
+        return []
+    lines = [f"  {'measurement':26s} {'mean':>10s} {'std':>9s} {'LSL':>7s} {'USL':>7s} {'MARG':>4s} {'FAIL':>4s}  Cpk"]
+    for name, p in parameters.items():
+        lsl = "" if p["low"] is None else f"{p['low']:g}"
+        usl = "" if p["high"] is None else f"{p['high']:g}"
+        lines.append(f"  {name:26s} {p['mean']:10.5g} {p['std']:9.3g} {lsl:>7s} {usl:>7s} {p['marginal']:4d} "
+                     f"{p['failed']:4d}  {cpk_text(p).replace('&lt;', '<')}")
+    return lines
+
+
 def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: list[str],
                    limit: int | None = None) -> list[str]:
     """``results``' human output: a header row, a line per run, the yield, each measurement's
     distribution under its own header, and what the output flags wrote."""
-    from bench.reports.report import cpk_text
     order = f"(the latest {limit} that match, newest first)" if limit else "(oldest first; --limit N: the latest N)"
     lines = [f"{'run':>5s} {'serial':16s} {'verdict':8s} {'finished (UTC)':29s} failed limits  {order}"]
     lines += [f"{r['id']:5d} {r['board_serial']:16s} {r['verdict']:8s} {r['finished_utc']:29s} "
@@ -499,14 +557,7 @@ def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: l
     lines.append(f"{summary['runs']} runs ({counts or 'none'}), yield {'-' if y is None else f'{y:.1%}'} of "
                  f"{summary['judged']} judged, first-pass yield {'-' if fpy is None else f'{fpy:.1%}'} of "
                  f"{summary['boards']} boards")
-    if summary["parameters"]:
-        lines.append(f"  {'measurement':26s} {'mean':>10s} {'std':>9s} {'LSL':>7s} {'USL':>7s} {'MARG':>4s} "
-                     f"{'FAIL':>4s}  Cpk")
-    for name, p in summary["parameters"].items():
-        lsl = "" if p["low"] is None else f"{p['low']:g}"
-        usl = "" if p["high"] is None else f"{p['high']:g}"
-        lines.append(f"  {name:26s} {p['mean']:10.5g} {p['std']:9.3g} {lsl:>7s} {usl:>7s} {p['marginal']:4d} "
-                     f"{p['failed']:4d}  {cpk_text(p).replace('&lt;', '<')}")
+    lines += _distribution_lines(summary["parameters"])
     lines += wrote or ["wrote nothing (--csv FILE, --report FILE and --board-reports DIR write files)"]
     return lines
 
