@@ -60,6 +60,7 @@ from bench.records.calibration import calibrated_heading_deg, record_from_fit  #
 from bench.station.chamber import SOAK_S, SimulationChamber, chamber_run  # noqa: E402
 from benchmarks._common import ROOT, write_doc_section  # noqa: E402
 from drivers import ManualClock, open_board  # noqa: E402
+from mocks.stage import SimulatedStage  # noqa: E402
 
 mocks.register()
 
@@ -82,36 +83,6 @@ def _wrap(x: np.ndarray) -> np.ndarray:
 
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
-
-
-class _Stage:
-    """The simulated turntable: moves the board in the simulation, costs no time."""
-
-    supports_tilt = True
-    reports_position_in_motion = False
-    has_work_offset = False
-    connected = True
-    position_deg = None
-
-    def __init__(self, sim) -> None:
-        self.sim = sim
-
-    def move_to(self, heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> None:
-        self.sim.set_runtime("heading_deg", float(heading_deg) % 360.0)
-        self.sim.set_runtime("pitch_deg", float(pitch_deg))
-        self.sim.set_runtime("roll_deg", float(roll_deg))
-
-    def connect(self) -> None:
-        pass
-
-    def travel_window(self) -> None:
-        return None
-
-    def stop(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 def _open(url: str):
@@ -175,7 +146,7 @@ def floor_tilted(sim, mode: MeasurementMode, temperature_c: float, m: np.ndarray
     return tilt_compensated_heading_deg(b, f)
 
 
-def chamber_coil_tempcos(board, sim, stage: _Stage) -> dict:
+def chamber_coil_tempcos(board, sim, stage: SimulatedStage) -> dict:
     """Each coil's own tempco, {axis index: %/K}, from the library's chamber run before the calibration
     (bench.station.chamber.chamber_run: the board still at two headings, its field through the loop at -40..+85
     degC, the earth's field the reference); the board's feedback loop uses them from then on."""
@@ -203,7 +174,7 @@ def _loop_from_record(board, record) -> dict:
 def _open_for(variant: str, url: str):
     """The board and simulation for one variant; ``feedback_ramp`` after its chamber run ({} otherwise)."""
     board, sim = _open(url)
-    stage = _Stage(sim)
+    stage = SimulatedStage(sim)
     host_tempcos = chamber_coil_tempcos(board, sim, stage) if variant == "feedback_ramp" else {}
     return board, sim, stage, host_tempcos
 
@@ -246,7 +217,7 @@ def tilted_board(profile: str, seed: int, averaging: int = 16, cal_points: int =
                                                     f"mock://?profile={profile}&seed={seed}&axes=xyz&accelerometer=1")
         rng = np.random.default_rng(10_000 + seed)
 
-        def read_at(psi: float, pitch: float, roll: float, stage: _Stage = stage, board=board,
+        def read_at(psi: float, pitch: float, roll: float, stage: SimulatedStage = stage, board=board,
                     mode: MeasurementMode = mode) -> tuple[np.ndarray, np.ndarray]:
             stage.move_to(psi, pitch, roll)
             return _measure(board, mode, averaging), np.array(board.read_accel(4).as_tuple())
