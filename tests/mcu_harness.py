@@ -73,14 +73,25 @@ class Console:
         self.sock.close()
 
 
+# QEMU's virtual clock tied to the instructions run (shift auto-tuned to the wall clock): timers then fire at
+# their virtual deadlines and the part's clock kept up far better on a loaded machine (0.80-0.82 of the wall
+# clock while streaming, against 0.26-0.27 without: benchmarks/qemu_clock.py). But the instruction-counted
+# CPU is then slower than the part the firmware's stream periods are advertised for (the board suite's
+# streams drop samples), so the tests run QEMU's plain clock. They time nothing, but one check depends on
+# it: the conformance transcript's stream wants 10 samples of a 5 ms stream in 120 ms of wall time, so
+# it fails when the part's clock drops below 0.42 of the wall clock (a host loaded by other work).
+ICOUNT_AUTO = ("-icount", "shift=auto")
+
+
 class Qemu:
     """qemu-system-arm running the Cortex-M3 firmware; ``port`` is the protocol UART's pty."""
 
-    def __init__(self, elf: Path) -> None:
+    def __init__(self, elf: Path, qemu_args: tuple[str, ...] = ()) -> None:
         self.dir = tempfile.mkdtemp(prefix="kmz-qemu-")
         console = os.path.join(self.dir, "console.sock")
         self.proc = subprocess.Popen(
-            ["qemu-system-arm", "-M", "lm3s6965evb", "-display", "none", "-monitor", "none", "-serial", "pty",
+            ["qemu-system-arm", *qemu_args, "-M", "lm3s6965evb", "-display", "none", "-monitor", "none",
+             "-serial", "pty",
              "-chardev", f"socket,id=console,path={console},server=on,wait=off", "-serial", "chardev:console",
              "-kernel", str(elf)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         assert self.proc.stdout is not None

@@ -235,6 +235,8 @@ static void console_poll(void)
             console_number(rx_held);
             console_write(" flash_refused ");
             console_number(flash.refused);
+            console_write(" now_us ");
+            console_number(now_us(NULL)); /* the part's clock: against the host's, how far QEMU's time falls behind */
             console_write("\n");
         } else if (strncmp(line, "flash_fail ", 11) == 0) { /* the flash controller refuses from the Nth call on */
             uint32_t n = 0;
