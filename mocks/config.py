@@ -175,6 +175,8 @@ KEYS: tuple[KeySpec, ...] = (
             _rate, "0..1", link="serial"),
     KeySpec("byte_corrupt_rate", float, 0.0, "probability that a byte on the serial line has a bit flipped",
             _rate, "0..1", link="serial"),
+    KeySpec("control_idle_s", float, 10.0, "a control connection silent this long is closed (PROTOCOL.md 8 "
+            "R8-idle: 10 s)", lambda v: 0.05 <= v <= 3600, "0.05..3600"),
     KeySpec("stall_ms", float, 0.0, "every reply is delayed by this long (a slow or busy board)",
             lambda v: 0 <= v <= 60_000, "0..60000", link="serial"),
     KeySpec("reset_every", int, 0, "the board resets itself after every N commands (0: never)", lambda v: v >= 0,

@@ -16,6 +16,7 @@ import socket
 import struct
 import sys
 import termios
+import time
 import tty
 from collections.abc import Callable, Sequence
 from typing import Any, TextIO
@@ -80,6 +81,7 @@ class _ControlClient:
         self.inbox = bytearray()
         self.outbox = bytearray()
         self.writing = False
+        self.heard = time.monotonic()  # the last byte from it (PROTOCOL.md 8: silent 10 s, it is closed)
 
 
 class _ControlClients:
@@ -96,7 +98,19 @@ class _ControlClients:
         self.listener = _listen(host, 0)
         self.address = self.listener.getsockname()
         self.clients: dict[socket.socket, _ControlClient] = {}
+        self.idle_s = float(board.config.get("control_idle_s", 10.0))
         selector.register(self.listener, selectors.EVENT_READ, self._accept)
+
+    def expire_idle(self) -> None:
+        """PROTOCOL.md 8 (R8-idle): a connection silent for idle_s is told so in one line and closed."""
+        now = time.monotonic()
+        for client in list(self.clients.values()):
+            if now - client.heard >= self.idle_s:
+                try:
+                    client.conn.send(f"error idle for {self.idle_s:g} s: connection closed\n".encode())
+                except OSError:
+                    pass
+                self._drop(client)
 
     def _accept(self, _mask: int) -> None:
         try:
@@ -149,6 +163,7 @@ class _ControlClients:
         if not data:
             self._drop(client)
             return
+        client.heard = time.monotonic()
         client.inbox += data
         self._serve(client)
 
@@ -200,8 +215,10 @@ class _ControlClients:
 
 def _run_loop(board: SimulatedBoard, selector: selectors.BaseSelector, send: Callable[[bytes], None],
               stop: list[bool], tick: Callable[[], None] | None = None,
-              backlog: Callable[[], bool] | None = None) -> None:
+              backlog: Callable[[], bool] | None = None, idle: Callable[[], None] | None = None) -> None:
     while not stop[0]:
+        if idle is not None:
+            idle()
         due = board.next_output_time()
         now = board.clock.monotonic()
         wake = IDLE_WAKE_S if tick is None else 0.005
@@ -323,7 +340,7 @@ def serve_pty(board: SimulatedBoard, out: TextIO = sys.stdout, grbl=None) -> Non
         return bool(device.pending)
 
     try:
-        _run_loop(board, selector, send, stop, tick, backlog)
+        _run_loop(board, selector, send, stop, tick, backlog, control.expire_idle)
     finally:
         device.close()
         if grbl_pty is not None:
@@ -432,7 +449,7 @@ def serve_tcp(board: SimulatedBoard, host: str, port: int, out: TextIO = sys.std
     bound = listener.getsockname()
     _announce(out, f"socket://{format_address(bound)}", control.address)
     try:
-        _run_loop(board, selector, line.send, stop, backlog=line.backlog)
+        _run_loop(board, selector, line.send, stop, backlog=line.backlog, idle=control.expire_idle)
     finally:
         control.close()
         listener.close()

@@ -168,3 +168,24 @@ def test_mock_control_sends_lines_and_prints_answers(tcp_mock, capsys) -> None:
     free.close()
     assert main(["mock-control", f"127.0.0.1:{unused}", "ping"]) == 3
     assert "cannot connect" in capsys.readouterr().err
+
+
+def test_a_silent_control_connection_is_told_and_closed() -> None:
+    """PROTOCOL.md 8 (R8-idle): no byte for the idle time (10 s; 0.3 s here by the control_idle_s key) and the
+    endpoint sends one `error idle` line and closes; a connection that keeps talking stays open."""
+    with mock_process("--tcp", "127.0.0.1:0", "mock://?profile=ideal&control_idle_s=0.3") as lines:
+        address = _address(lines[1].split(" ", 1)[1])
+        with socket.create_connection(address, timeout=5.0) as talker, \
+                socket.create_connection(address, timeout=5.0) as silent:
+            reader = talker.makefile("rb")
+            started = time.monotonic()
+            while time.monotonic() - started < 0.9:  # three idle times, talking every 0.1 s
+                talker.sendall(b"ping\n")
+                assert reader.readline().strip() == b"ok pong"
+                time.sleep(0.1)
+            data = b""
+            while chunk := silent.recv(4096):
+                data += chunk
+            assert data.decode().strip() == "error idle for 0.3 s: connection closed"
+            talker.sendall(b"ping\n")
+            assert reader.readline().strip() == b"ok pong"
