@@ -264,7 +264,7 @@ class SimulatedBoard:
                         raise m.MessageError("longer than this board's max_payload")
                     request = cls.unpack(frame.payload)
                 except (m.MessageError, struct.error):
-                    reply = m.ErrorReply(frame.msg_type, m.ErrorCode.BAD_LENGTH, 0)
+                    reply = m.ErrorReply(frame.msg_type, m.ErrorCode.BAD_LENGTH, self._length_detail(frame))
                 else:
                     try:
                         self._request_version = version
@@ -444,6 +444,14 @@ class SimulatedBoard:
     def _not_streaming(self) -> None:
         if self.stream is not None:
             raise BoardError(m.ErrorCode.STREAMING)
+
+    def _length_detail(self, frame: Frame) -> int:
+        """BAD_LENGTH's detail (§4): 0, but the largest chunk for an oversize CAL_WRITE_DATA chunk within
+        max_payload (§4.14, R4.14-chunk-size)."""
+        chunk = m.cal_chunk_limit(self.max_payload)
+        if frame.msg_type == m.MessageType.CAL_WRITE_DATA and 2 + chunk < len(frame.payload) <= self.max_payload:
+            return chunk
+        return 0
 
     def _sample_time_s(self, axes: tuple[int, ...], flags: int, averaging: int) -> float:
         per = self._conversion_s(axes, averaging)

@@ -29,7 +29,9 @@ from drivers.i2c_link import I2CLink
 from drivers.register_transport import RegisterTransport
 from drivers.transport import ByteLink, FramedTransport
 from firmware_protocol import messages as m
-from firmware_protocol.framing import Frame, FrameDecoder, HeaderFlag, encode_frame
+from firmware_protocol.cobs import cobs_encode
+from firmware_protocol.crc import crc16_ccitt_false
+from firmware_protocol.framing import HEADER, MAX_PAYLOAD, Frame, FrameDecoder, HeaderFlag, encode_frame
 
 TRANSCRIPTS = Path(firmware_protocol.__file__).with_name("vectors") / "transcripts.json"
 STEP_DEADLINE_S = 1.0  # a step's reply: §6's 20 ms + work + the host's slack, generously
@@ -42,15 +44,45 @@ _VAR = re.compile(r"^\$([a-z_0-9]+)([+-]\d+)?$")
 FLAG_BITS = {"reset": HeaderFlag.RESET, "streaming": HeaderFlag.STREAMING, "cal_valid": HeaderFlag.CAL_VALID}
 
 
+WIRE_LOG_LIMIT = 4096  # bytes of a failing step's traffic kept for the report, each way
+
+
 @dataclass(frozen=True)
 class CheckResult:
+    """One transcript's outcome: the PROTOCOL.md rule ids it exercises, and on a FAIL the failing step's bytes."""
+
     check: str
     section: str
     result: str  # PASS, FAIL or SKIPPED
     seen: str
+    rules: tuple[str, ...] = ()
+    sent_hex: str = ""  # a FAIL: what went to the board in the failing step (serial: frames; I2C: the request)
+    received_hex: str = ""  # ... and what came back
 
-    def as_dict(self) -> dict[str, str]:
-        return {"check": self.check, "section": self.section, "result": self.result, "seen": self.seen}
+    def as_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"check": self.check, "section": self.section, "rules": list(self.rules),
+                               "result": self.result, "seen": self.seen}
+        if self.result == "FAIL":
+            out.update(sent_hex=self.sent_hex, received_hex=self.received_hex)
+        return out
+
+
+@dataclass
+class WireLog:
+    """The bytes of the step being run, each way (capped), for a failure's report."""
+
+    sent: bytearray = field(default_factory=bytearray)
+    received: bytearray = field(default_factory=bytearray)
+
+    def out(self, data: bytes) -> None:
+        self.sent += data[: max(0, WIRE_LOG_LIMIT - len(self.sent))]
+
+    def back(self, data: bytes) -> None:
+        self.received += data[: max(0, WIRE_LOG_LIMIT - len(self.received))]
+
+    def clear(self) -> None:
+        self.sent.clear()
+        self.received.clear()
 
 
 class Mismatch(Exception):
@@ -79,6 +111,11 @@ def board_variables(board: CompassBoard, link: str, version: int) -> dict[str, i
            "highest_version": info.protocol_version if link == "i2c" else version}
     for size in (6, 10, 14, 18, 26):
         out[f"spf_{size}"] = (info.max_payload - m.StreamData.HEAD.size) // size
+    frame = 9 + info.max_payload  # §2.4: header, payload, CRC; stuffing adds one byte in 254 (rounded up)
+    out["max_block"] = frame + -(-frame // 254)
+    out["max_chunk"] = min(512, info.max_payload - 2)
+    out["work_xy"] = 2 * info.conversion_time_us  # §4.9: one sample of x and y, averaging 1
+    out["flip_work_xy"] = 2 * (2 * info.conversion_time_us + info.flip_settle_us)  # ... with FLIP
     return out
 
 
@@ -98,11 +135,13 @@ def resolve(value: Any, variables: dict[str, int]) -> Any:
 
 
 def _within(expected: Any, actual: Any) -> bool | None:
-    """{"of": V, "within": T} against a number: True or False; None when ``expected`` is not that form."""
-    if not (isinstance(expected, dict) and set(expected) == {"of", "within"}):
+    """{"of": V, "within": T} or {"at_least": V} against a number: True or False; None for another form."""
+    if not (isinstance(expected, dict) and set(expected) in ({"of", "within"}, {"at_least"})):
         return None
     if isinstance(actual, bool) or not isinstance(actual, (int, float)):
         return False
+    if "at_least" in expected:
+        return actual >= expected["at_least"]
     return abs(actual - expected["of"]) <= expected["within"]
 
 
@@ -114,6 +153,8 @@ def compare(expected: Any, actual: Any, where: str = "") -> None:
     if close is not None:
         if close:
             return
+        if "at_least" in expected:
+            raise Mismatch(f"{where or 'reply'} = {actual!r}, expected at least {expected['at_least']}")
         raise Mismatch(f"{where or 'reply'} = {actual!r}, expected {expected['of']} ± {expected['within']} "
                        f"(the sensor model, §9.3)")
     if isinstance(expected, dict) and isinstance(actual, dict):
@@ -186,6 +227,9 @@ class SerialWire:
         self.base = random.randrange(0x10000)
         self.counter = 1000
         self.stream = StreamLog()
+        self.log = WireLog()
+        self.max_payload = board.info.max_payload
+        self.too_long: list[str] = []  # §2.4: frames whose payload exceeds the announced max_payload
 
     def _seq(self, step: dict[str, Any]) -> int:
         if "seq" in step:
@@ -196,9 +240,14 @@ class SerialWire:
     def _frames(self, timeout_s: float) -> list[Frame]:
         """The non-stream frames of one read; every stream frame in it is kept, after a reply too."""
         out = []
-        for item in self.decoder.feed(self.link.read(timeout_s)):
+        data = self.link.read(timeout_s)
+        self.log.back(data)
+        for item in self.decoder.feed(data):
             if not isinstance(item, Frame):
                 continue
+            if len(item.payload) > self.max_payload:
+                self.too_long.append(f"a frame of type 0x{item.msg_type:02X} with a {len(item.payload)}-byte payload; "
+                                     f"the board announced max_payload {self.max_payload} (§2.4)")
             if item.msg_type == m.MessageType.STREAM_DATA:
                 self._keep(item)
                 continue
@@ -217,7 +266,7 @@ class SerialWire:
         """Send one request; (reply as a dict or None, header flags, header version)."""
         seq = self._seq(step)
         version = int(step.get("version", self.version))
-        wire = encode_frame(Frame(msg_type=msg_type, seq=seq, payload=payload, version=version))
+        wire = _frame_bytes(msg_type, seq, payload, version)
         busy_until = self.clock.monotonic() + BUSY_LIMIT_S
         attempt = 0
         while attempt < ATTEMPTS:
@@ -236,6 +285,7 @@ class SerialWire:
 
     def _attempt(self, wire: bytes, seq: int, msg_type: int) -> Frame | None:
         wanted = {msg_type | m.RESPONSE_BIT, int(m.MessageType.ERROR)}
+        self.log.out(wire)
         self.link.write(wire)
         deadline = self.clock.monotonic() + STEP_DEADLINE_S
         while self.clock.monotonic() < deadline:
@@ -246,6 +296,7 @@ class SerialWire:
 
     def silent(self, wire: bytes) -> str | None:
         """Send bytes that must not be answered; what came back instead, or None."""
+        self.log.out(wire)
         self.link.write(wire)
         deadline = self.clock.monotonic() + QUIET_S
         while self.clock.monotonic() < deadline:
@@ -266,6 +317,14 @@ class SerialWire:
         self.wait(0.05)
 
 
+def _frame_bytes(msg_type: int, seq: int, payload: bytes, version: int) -> bytes:
+    """A request frame; one longer than any frame may be (§2.4: a long request) is built by hand, as no host does."""
+    if len(payload) <= MAX_PAYLOAD:
+        return encode_frame(Frame(msg_type=msg_type, seq=seq, payload=payload, version=version))
+    raw = HEADER.pack(version, msg_type, 0, seq, len(payload) & 0xFFFF) + payload
+    return cobs_encode(raw + struct.pack("<H", crc16_ccitt_false(raw))) + b"\x00"
+
+
 class I2CWire:
     """The register map through the host's RegisterTransport, and raw register access."""
 
@@ -284,8 +343,13 @@ class I2CWire:
         self.clock = board.clock
         self.version = board.info.protocol_version
         self.stream = StreamLog()
+        self.log = WireLog()
+        self.too_long: list[str] = []  # frames are a serial matter (§2.4); the FIFO's records are register-sized
 
     def exchange(self, message: m.Message) -> tuple[dict | None, int, int]:
+        """The request through the register map; the log holds its payload and the reply's (register traffic
+        itself is the transport's)."""
+        self.log.out(bytes([int(message.TYPE)]) + message.pack())
         try:
             reply = self.transport.request(message, idempotent=True, work_s=0.1).message
             if isinstance(reply, m.ErrorReply) and reply.code == 0:  # the transport saw STATUS.RESET: once more
@@ -294,6 +358,7 @@ class I2CWire:
             reply = m.ErrorReply(int(message.TYPE), exc.code, exc.detail)
         except CompassError as exc:
             raise Mismatch(f"{type(exc).__name__}: {exc}") from None
+        self.log.back(bytes([int(reply.TYPE)]) + reply.pack())
         return m.message_to_dict(reply), self.transport.last_flags, self.version
 
     def wait(self, seconds: float) -> None:
@@ -353,13 +418,15 @@ class Replay:
     # steps ---------------------------------------------------------------------------------------
     def _message_step(self, step: dict[str, Any]) -> str:
         send = resolve(step["send"], self.variables)
-        expect = resolve(step["expect"], self.variables)
+        expect = resolve(step.get("expect"), self.variables)
         if self.link == "i2c" and isinstance(expect, dict) and "expect_i2c" in step:
             expect = {**expect, **resolve(step["expect_i2c"], self.variables)}
         if self.sensor_model and isinstance(expect, dict) and "expect_model" in step:
             expect = {**expect, **resolve(step["expect_model"], self.variables)}
         reply, flags, version = self._send(send, step)
         self._check_version_range(expect, reply, version)
+        if "expect_any" in step:
+            return self._any_of(resolve(step["expect_any"], self.variables), reply)
         if expect is None:
             if reply is not None:
                 raise Mismatch(f"expected no reply, got {_describe(reply)}")
@@ -371,13 +438,29 @@ class Replay:
             compare(expect, reply)
         except Mismatch as exc:
             raise Mismatch(f"{send.get('type', 'request')}: {_describe(reply)}: {exc}") from None
-        self._check_flags(step.get("flags", {}), flags)
+        wanted_flags = step.get("flags_i2c", step.get("flags", {})) if self.link == "i2c" else step.get("flags", {})
+        self._check_flags(wanted_flags, flags)
         if "reply_version" in step and self.link == "serial":
             want = resolve(step["reply_version"], self.variables)
             if version != want:
                 raise Mismatch(f"reply written in version {version}, expected {want}")
         self._track_stream(send, reply)
         return _describe(reply)
+
+    @staticmethod
+    def _any_of(allowed: list[Any], reply: dict | None) -> str:
+        """§9.2 ``expect_any``: where PROTOCOL.md allows either, any one of the replies (``None``: no reply)."""
+        for expect in allowed:
+            if expect is None and reply is None:
+                return "no reply (allowed)"
+            if expect is not None and reply is not None:
+                try:
+                    compare(expect, reply)
+                    return f"{_describe(reply)} (allowed)"
+                except Mismatch:
+                    continue
+        wanted = " or ".join(_describe(e) for e in allowed)
+        raise Mismatch(f"{_describe(reply)}; allowed: {wanted}")
 
     def _send(self, send: dict[str, Any], step: dict[str, Any]) -> tuple[dict | None, int, int]:
         if isinstance(self.wire, SerialWire):
@@ -386,6 +469,9 @@ class Replay:
             else:
                 msg_type = int(m.MESSAGE_CLASSES[send["type"]].TYPE)
             payload = bytes.fromhex(step["payload"]) if "payload" in step else m.message_from_dict(send).pack()
+            if "payload_size" in step:  # a payload of a length the board announced (zeros after the given bytes)
+                size = int(resolve(step["payload_size"], self.variables))
+                payload = payload + bytes(max(0, size - len(payload)))
             return self.wire.exchange(msg_type, payload, step)
         return self.wire.exchange(m.message_from_dict(send))
 
@@ -430,15 +516,21 @@ class Replay:
             raise Mismatch(f"only {total} samples arrived")
         expected_counter = 0
         for i, (seq, data) in enumerate(frames):
-            if data.first_counter != expected_counter:
+            if data.first_counter != expected_counter and not (
+                    spec.get("drops_allowed") and expected_counter < data.first_counter <=
+                    expected_counter + data.dropped_total):  # a gap only of samples the board counted dropped
                 raise Mismatch(f"frame {i} starts at sample {data.first_counter}, expected {expected_counter}")
+            expected_counter = data.first_counter
             if self.link == "serial" and seq != i:
                 raise Mismatch(f"frame {i} has seq {seq}: frame seq counts from 0 (§4.9)")
             if data.axes_mask != spec["axes_mask"] or data.stream_flags != spec["stream_flags"]:
                 raise Mismatch(f"frame {i}: axes 0x{data.axes_mask:X} flags 0x{data.stream_flags:X}")
-            if len(data.data) != data.sample_count * spec["sample_size"] or data.dropped_total:
+            if len(data.data) != data.sample_count * spec["sample_size"] or \
+                    (data.dropped_total and not spec.get("drops_allowed")):
                 raise Mismatch(f"frame {i}: {len(data.data)} bytes for {data.sample_count} samples, "
                                f"dropped {data.dropped_total}")
+            if "temperature" in spec:
+                _check_temperature(i, data, spec["sample_size"], int(spec["temperature"]))
             expected_counter += data.sample_count
         if self.sensor_model and "model_sample" in spec:
             _check_model_samples(frames, spec)
@@ -503,7 +595,8 @@ class Replay:
             return self._wait_boot()
         if "raw" in step:
             assert isinstance(self.wire, SerialWire)
-            got = self.wire.silent(bytes.fromhex(step["raw"]))
+            prefix = int(resolve(step.get("prefix", 0), self.variables))
+            got = self.wire.silent(b"\xff" * prefix + bytes.fromhex(step["raw"]))
             if got:
                 raise Mismatch(f"a damaged frame was answered: {got}")
             return "not answered"
@@ -523,15 +616,20 @@ class Replay:
         self._send({"type": "Flip", "polarity": 1}, {})
 
     def run(self, transcript: dict[str, Any]) -> CheckResult:
-        name, section = transcript["name"], "§" + transcript["section"]
+        name, section, rules = transcript["name"], "§" + transcript["section"], tuple(transcript.get("rules", ()))
         self.prologue()
         seen = ""
         for i, step in enumerate(transcript["steps"], 1):
+            self.wire.log.clear()
+            self.wire.too_long.clear()
             try:
                 seen = self.run_step(step)
+                if self.wire.too_long:
+                    raise Mismatch(self.wire.too_long[0])
             except Mismatch as exc:
-                return CheckResult(name, section, "FAIL", f"step {i}: {exc}")
-        return CheckResult(name, section, "PASS", f"{len(transcript['steps'])} steps; last: {seen}")
+                return CheckResult(name, section, "FAIL", f"step {i}: {exc}", rules, self.wire.log.sent.hex(),
+                                   self.wire.log.received.hex())
+        return CheckResult(name, section, "PASS", f"{len(transcript['steps'])} steps; last: {seen}", rules)
 
 
 def _check_model_samples(frames: list[tuple[int, m.StreamData]], spec: dict[str, Any]) -> None:
@@ -546,6 +644,15 @@ def _check_model_samples(frames: list[tuple[int, m.StreamData]], spec: dict[str,
                 compare(wanted, values, "sample")
             except Mismatch as exc:
                 raise Mismatch(f"frame {i}, sample {data.first_counter + k}: {exc}") from None
+
+
+def _check_temperature(i: int, data: m.StreamData, size: int, wanted: int) -> None:
+    """Every sample's i16 temperature, the last two bytes of each sample (§4.9)."""
+    for k in range(data.sample_count):
+        (temperature,) = struct.unpack_from("<h", data.data, k * size + size - 2)
+        if temperature != wanted:
+            raise Mismatch(f"frame {i}, sample {data.first_counter + k}: temperature {temperature}, expected "
+                           f"{wanted} (§4.9)")
 
 
 def _register_size(reg: int) -> int:
@@ -616,18 +723,19 @@ def run_conformance(board: CompassBoard, *, destructive: bool = False, transcrip
 
 
 def _one(replay: Replay, transcript: dict[str, Any], destructive: bool) -> CheckResult:
-    name, section = transcript["name"], "§" + transcript["section"]
+    name, section, rules = transcript["name"], "§" + transcript["section"], tuple(transcript.get("rules", ()))
     if replay.link not in transcript["links"]:
-        return CheckResult(name, section, "SKIPPED", f"{' and '.join(transcript['links'])} only")
+        return CheckResult(name, section, "SKIPPED", f"{' and '.join(transcript['links'])} only", rules)
     if transcript.get("destructive") and not destructive:
-        return CheckResult(name, section, "SKIPPED", "changes the board (calibration or reset): --destructive")
+        return CheckResult(name, section, "SKIPPED", "changes the board (calibration or reset): --destructive", rules)
     why = _needs_met(transcript.get("needs", []), replay.board, replay.sensor_model)
     if why:
-        return CheckResult(name, section, "SKIPPED", why)
+        return CheckResult(name, section, "SKIPPED", why, rules)
     try:
         return replay.run(transcript)
     except (Mismatch, CompassError, m.MessageError) as exc:
-        return CheckResult(name, section, "FAIL", f"{type(exc).__name__}: {exc}")
+        return CheckResult(name, section, "FAIL", f"{type(exc).__name__}: {exc}", rules,
+                           replay.wire.log.sent.hex(), replay.wire.log.received.hex())
 
 
 def _save_calibration(board: CompassBoard) -> tuple[int, bytes] | None:
