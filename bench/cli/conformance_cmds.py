@@ -6,14 +6,18 @@ import argparse
 import json
 import sys
 
-from bench.cli.context import EXIT_OK, emit, open_from_args
+from bench.cli.context import EXIT_OK, emit, open_from_args, port_of
 from drivers.errors import ExitCode
 
 EXIT_NONCONFORMING = ExitCode.FAIL
 
 
 def cmd_conformance(args: argparse.Namespace) -> int:
+    from bench.common.output import check_output, write_atomic
     from bench.integrations.conformance import run_conformance, table
+    from bench.reports.conformance_report import render
+    if args.report:
+        check_output(args.report, "--report")  # a bad path is said before the board is touched
     with open_from_args(args) as board:
         def note(result) -> None:
             if not args.json and sys.stderr.isatty():
@@ -21,6 +25,12 @@ def cmd_conformance(args: argparse.Namespace) -> int:
 
         results = run_conformance(board, destructive=args.destructive, progress=note,
                                   sensor_model=args.sensor_model)
+        identity = board.info.as_dict()
+    if args.report:
+        command = "compass-bench conformance" + (" --destructive" if args.destructive else "") + \
+            (" --sensor-model" if args.sensor_model else "")
+        write_atomic(args.report, render([r.as_dict() for r in results], identity, port=str(port_of(args)),
+                                         command=command), "--report")
     failed = [r for r in results if r.result == "FAIL"]
     if args.json:
         for r in results:
@@ -40,4 +50,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--sensor-model", action="store_true",
                    help="the board runs PROTOCOL.md 9.3's conformance sensor model (the simulator's "
                         "profile=conformance, the C firmware's host builds): check reading values too")
+    p.add_argument("--report", metavar="FILE", default=None,
+                   help="also write an HTML page of the run to FILE (board, every check with its PROTOCOL.md rule "
+                        "ids and section, and a failure's bytes sent and received in hex), to attach to a ticket")
     p.set_defaults(func=cmd_conformance)

@@ -10,6 +10,7 @@ import pytest
 from bench.cli import main
 from bench.integrations.conformance import load_transcripts, resolve, run_conformance
 from firmware_protocol import messages as m
+from firmware_protocol.framing import Frame, FrameDecoder
 from tests.conftest import open_sim
 
 MINIMAL = "temperature_sensor=false&max_payload=256&max_averaging=8&reply_overtakes_stream=true&boot_ms=1500"
@@ -121,7 +122,8 @@ def test_conformance_command_table_json_and_exit_code(capsys) -> None:
     assert "calibration_storage" in out and "SKIPPED" in out and "--destructive" in out
     assert main(["conformance", "--port", "mock-i2c://?profile=ideal", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    assert rows and all(set(r) == {"check", "section", "result", "seen"} for r in rows)
+    assert rows and all(set(r) == {"check", "section", "rules", "result", "seen"} for r in rows)
+    assert all(r["rules"] and all(rule.startswith("R") for rule in r["rules"]) for r in rows)  # ids of PROTOCOL.md
     assert {r["result"] for r in rows} <= {"PASS", "SKIPPED"}
 
 
@@ -130,7 +132,28 @@ def test_conformance_command_exits_1_on_a_failing_board(monkeypatch, capsys) -> 
     monkeypatch.setattr(SimulatedBoard, "_on_get_state", lambda self, req: (m.GetStateReply(9, 0, 0, 0, 0), 0.0))
     assert main(["conformance", "--port", "mock://?profile=ideal", "--json"]) == 1
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    assert any(r["result"] == "FAIL" and "polarity" in r["seen"] for r in rows)
+    failed = [r for r in rows if r["result"] == "FAIL" and "polarity" in r["seen"]]
+    assert failed
+    for row in failed:  # the rule ids and section, and the failing step's bytes, decoded here by the codec
+        assert row["rules"] and row["section"].startswith("§")
+        sent = [f for f in FrameDecoder().feed(bytes.fromhex(row["sent_hex"])) if isinstance(f, Frame)]
+        got = [m.decode_message(f) for f in FrameDecoder().feed(bytes.fromhex(row["received_hex"]))
+               if isinstance(f, Frame)]
+        assert any(f.msg_type == m.MessageType.GET_STATE for f in sent)
+        assert any(isinstance(g, m.GetStateReply) and g.polarity == 9 for g in got)
+
+
+def test_conformance_report_page_names_rules_and_bytes(monkeypatch, tmp_path, capsys) -> None:
+    from mocks.firmware import SimulatedBoard
+    monkeypatch.setattr(SimulatedBoard, "_on_get_state", lambda self, req: (m.GetStateReply(9, 0, 0, 0, 0), 0.0))
+    page = tmp_path / "conformance.html"
+    assert main(["conformance", "--port", "mock://?profile=ideal", "--report", str(page)]) == 1
+    text = page.read_text()
+    assert "<!DOCTYPE html>" in text and "FAIL" in text and "R4.18-get-state" in text and "4.18" in text
+    assert "sent" in text and "received" in text and "92" in text  # GET_STATE's reply type 0x92, in the dump
+    code, _, err = main(["conformance", "--port", "mock://", "--report", str(tmp_path / "no" / "such" / "x.html")]), \
+        None, capsys.readouterr().err
+    assert code != 0 and "--report" in err and len(err.strip().splitlines()) == 1
 
 
 # --- the conformance sensor model (PROTOCOL.md §9.3) ---------------------------------------------
