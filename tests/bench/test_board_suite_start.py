@@ -37,6 +37,7 @@ def _state(port: str) -> tuple[Polarity, tuple[int, int, int], bool]:
 
 
 def test_after_heading_the_whole_suite_passes(simulator) -> None:
+    # PROTOCOL.md R9.2-starting-state
     port, _ = simulator
     heading_run(port)
     assert any(_state(port)[1]), "heading's feedback loop left no current: this test would prove nothing"
@@ -46,12 +47,14 @@ def test_after_heading_the_whole_suite_passes(simulator) -> None:
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
 def test_after_a_stream_host_was_stopped_the_suite_passes(simulator, sig: signal.Signals) -> None:
+    # PROTOCOL.md R9.2-starting-state R4.9-host-stops
     port, _ = simulator
     stream_stopped_by(port, sig)
     assert_suite_passes(port, "-k", STATE_TESTS)
 
 
 def test_after_a_station_run_the_suite_passes(simulator, tmp_path) -> None:
+    # PROTOCOL.md R9.2-starting-state
     port, grbl = simulator
     compass_bench("calibrate", "--port", port, "--stage", f"grbl:{grbl}", "--out", str(tmp_path), "--steps", "20",
                   "--capture", "continuous", timeout_s=300)

@@ -207,6 +207,7 @@ def test_an_open_loop_reading_after_feedback_carries_no_coil_field() -> None:
 
 
 def test_a_record_of_one_mode_is_refused_for_readings_of_the_other() -> None:
+    # PROTOCOL.md R5.1-mode
     record = CalibrationRecord(model="ELLIPSE", dims=2, offset=(0.0, 0.0, 0.0), matrix=((1, 0), (0, 1)),
                                measurement_mode="feedback", calibration_temperature_c=25.0)
     check_mode(record, "feedback")

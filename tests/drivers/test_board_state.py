@@ -45,6 +45,7 @@ def test_a_recovery_cut_short_by_a_lost_reply_is_finished_first(link: str) -> No
 
 
 def test_a_new_connection_is_never_answered_from_the_last_ones_cache(monkeypatch) -> None:
+    # PROTOCOL.md R3.3-first-ping R3.2-host-seq
     """Two host processes, one after the other, on one board: the second starts with the first's seq
     (forced here, as a fixed start at 1 always did) and sends the first's last request again. Its
     first request, a PING with random bytes, replaced the board's cached reply, so the temperature

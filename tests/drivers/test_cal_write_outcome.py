@@ -31,6 +31,7 @@ def _drop_commit(board, *, after_board_ran: bool, times: int) -> dict:
 
 
 def test_a_lost_commit_reply_is_reported_written_with_its_generation() -> None:
+    # PROTOCOL.md R3.3-commit-unknown
     board, _ = open_sim("mock://?profile=ideal")
     assert board.cal_write(RECORD_A, 2) == 1
     _drop_commit(board, after_board_ran=True, times=1)

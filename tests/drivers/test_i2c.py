@@ -27,6 +27,7 @@ def test_pec_is_crc8_smbus() -> None:
 
 @pytest.mark.parametrize("case", json.loads((VECTORS / "i2c.json").read_text()), ids=lambda c: c["name"])
 def test_register_vectors_both_ways(case: dict) -> None:
+    # PROTOCOL.md R7.2-integrity
     data, wire = bytes.fromhex(case["data"]), bytes.fromhex(case["wire"])
     if case["kind"] == "write":
         assert r.encode_write(case["address"], case["reg"], data) == wire
@@ -43,6 +44,7 @@ def test_every_transfer_fits_an_smbus_block() -> None:
 
 
 def test_single_bit_errors_and_wrong_address_are_caught() -> None:
+    # PROTOCOL.md R7.2-integrity
     wire = r.encode_read_reply(0x2C, r.Reg.LEVELS, bytes(range(28)))
     for bit in range(len(wire) * 8):
         damaged = bytearray(wire)
@@ -116,6 +118,7 @@ def test_bit_flips_never_reach_a_reading() -> None:
 
 
 def test_random_nacks_are_retried() -> None:
+    # PROTOCOL.md R7.2-host-repeats
     board, _ = open_sim("mock://?profile=ideal&nack_rate=0.05&heading_deg=10", link="i2c")
     readings = [board.read_flipped(averaging=1) for _ in range(50)]
     assert all(r_ == readings[0] for r_ in readings)
@@ -130,6 +133,7 @@ def test_mid_session_nack_is_a_typed_error_naming_the_address() -> None:
 
 
 def test_board_answering_at_another_address() -> None:
+    # PROTOCOL.md R7.1-address
     clock = ManualClock()
     bus, address = bus_for_url("mock-i2c://0x2d?board_address=0x2d", clock=clock)
     assert address == 0x2D

@@ -60,6 +60,7 @@ def _transport(clock: ManualClock, link: FaultyLink, **kw) -> FramedTransport:
 
 
 def test_lost_reply_is_retried_with_the_same_seq_and_not_executed_twice(clock: ManualClock) -> None:
+    # PROTOCOL.md R6-host-retry R3.3-cache
     link = FaultyLink(clock)
     board = CompassBoard(_transport(clock, link, timeout_s=0.1))
     boot = link.board.boot_counter
@@ -75,6 +76,7 @@ def test_lost_reply_is_retried_with_the_same_seq_and_not_executed_twice(clock: M
 
 
 def test_deadline_is_timeout_plus_work_per_attempt(clock: ManualClock) -> None:
+    # PROTOCOL.md R6-host-retry
     link = FaultyLink(clock)
     board = CompassBoard(_transport(clock, link, timeout_s=0.2, retries=2))
     link.deaf = True
@@ -100,6 +102,7 @@ def test_non_idempotent_request_is_not_retried(clock: ManualClock) -> None:
 
 
 def test_stale_reply_with_another_seq_is_ignored(clock: ManualClock) -> None:
+    # PROTOCOL.md R3.2-host-seq
     link = FaultyLink(clock)
     transport = _transport(clock, link)
     transport.request(m.Identify(), idempotent=True)
@@ -140,6 +143,7 @@ def test_error_reply_becomes_a_device_error_naming_code_and_command(clock: Manua
 
 
 def test_board_reset_mid_session_is_detected_and_state_reapplied(clock: ManualClock) -> None:
+    # PROTOCOL.md R3.5-host-reapply
     link = FaultyLink(clock, "mock://?profile=typical&noise_a_per_m=0")
     board = CompassBoard(_transport(clock, link))
     board.set_compensation(m.Axis.X, 1000)

@@ -55,6 +55,7 @@ def test_cobs_rejects_malformed(bad: bytes) -> None:
 
 @pytest.mark.parametrize("case", _load("messages.json"), ids=lambda c: c["name"])
 def test_message_vector_both_ways(case: dict) -> None:
+    # PROTOCOL.md R9-vectors
     message = m.message_from_dict(case["message"])
     wire = bytes.fromhex(case["wire"])
     assert m.encode_message(message, case["seq"], case["flags"]) == wire
@@ -80,6 +81,7 @@ def test_vectors_hold_zero_bytes_and_a_maximum_frame() -> None:
 
 @pytest.mark.parametrize("case", _load("frame_errors.json"), ids=lambda c: c["name"])
 def test_error_vectors(case: dict) -> None:
+    # PROTOCOL.md R9-frame-error-vectors R2.5-drop-order
     wire = bytes.fromhex(case["wire"])
     if case["error"] == "unknown_type":
         frame = decode_frame(wire)

@@ -120,6 +120,7 @@ def test_format_3_fields_sit_where_the_table_says() -> None:
 
 
 def test_format_3_round_trips_bytes_json_record() -> None:
+    # PROTOCOL.md R5.1-json
     data3 = bytearray(_format3_bytes(0.0101, -0.0002, 0.0099))  # _format1_bytes is 2-D: made 3-D here
     data3[3] = 3
     record = CalibrationRecord.unpack(bytes(data3))
@@ -164,6 +165,7 @@ def test_a_record_without_coil_tempcos_is_format_2_byte_for_byte() -> None:
      "record format 1 holds no coil tempco"),
 ])
 def test_coil_tempcos_a_record_cannot_hold_are_refused(kw: dict, fragment: str) -> None:
+    # PROTOCOL.md R5.1-ranges
     fields = {"model": "ELLIPSE", "dims": 2, "offset": (0.0, 0.0), "matrix": ((1.0, 0.0), (0.0, 1.0)),
               "measurement_mode": "feedback", **kw}
     with pytest.raises(CalibrationRecordError, match=fragment) as info:
@@ -203,6 +205,7 @@ def _record_vectors() -> list[dict]:
 
 @pytest.mark.parametrize("case", _record_vectors(), ids=lambda c: c["name"])
 def test_record_vectors_read_and_write_as_they_say(case: dict) -> None:
+    # PROTOCOL.md R5.1-format-read R9-record-vectors
     data = bytes.fromhex(case["record"])
     if "error" in case:
         with pytest.raises(CalibrationRecordError, match=case["error"]):

@@ -16,6 +16,7 @@ NEW = CalibrationRecord(model="REFERENCE_ANGLE", dims=2, offset=(-3.0, 0.5), mat
 
 
 def test_power_cut_at_every_byte(link) -> None:
+    # PROTOCOL.md R5-write-order R5-slot-valid
     # every byte programmed: the record, its header, then the retirement of the older slot
     total = len(NEW.pack()) + storage.SLOT_HEADER_SIZE + len(storage.RETIRED_MAGIC_UNIT)
     outcomes = {"old": 0, "new": 0}
@@ -47,6 +48,7 @@ def test_power_cut_key_in_the_port_string() -> None:
 
 
 def test_a_power_cut_right_after_the_commit_is_reported_keeps_the_new_record(link, monkeypatch) -> None:
+    # PROTOCOL.md R6-busy-commit
     """PROTOCOL.md §6 [R6-busy-commit]: once the first non-BUSY CAL_INFO after the COMMIT reply reports the
     record, it is in non-volatile memory. The supply goes right then (before the driver's read-back)."""
     board, sim = open_sim("mock://?profile=ideal", link=link)

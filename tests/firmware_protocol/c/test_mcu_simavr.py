@@ -48,6 +48,7 @@ def test_board_suite_passes_on_the_atmega328p(avr: Simavr) -> None:
 
 
 def test_calibration_record_in_both_eeprom_slots(avr: Simavr) -> None:
+    # PROTOCOL.md R6-busy R6-busy-requests
     record = bytes((i * 53 + 7) & 0xFF for i in range(352))  # a full calibration record's size
     with open_board(avr.port) as board:
         before = board.cal_info().generation
