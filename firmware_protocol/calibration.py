@@ -37,6 +37,11 @@ COIL_TEMPCO_LIMIT_PCT_PER_K = 0.1
 """Largest |coil tempco| a record holds: ten times the note's 0.01 %/K is no coil's."""
 NOMINAL_COIL_TEMPCO_PCT_PER_K = 0.01
 """The note's coil field-factor tempco (AN00022 §5.3), what a host uses for a coil the record leaves null."""
+RECORD_UNITS = ("A/m", "kA/m", "T", "mT", "uT", "nT", "G", "mG", "Oe", "counts", "codes")
+"""The field units a record may be in (PROTOCOL.md §5.1, field ranges): the units the host's fit reads; counts and
+codes are a capture's raw ADC figures when it states no physical unit."""
+MIN_ABS_DETERMINANT = 1e-12
+"""A matrix whose determinant is this close to 0 is not invertible (§5.1)."""
 _LAYOUT_1 = struct.Struct("<HBB3d9d9d9d5dId8s32s16s")
 _EXTENSION_2 = struct.Struct("<dBBH")  # calibration_temperature_c, measurement_mode, flags, reserved (0)
 _EXTENSION_3 = struct.Struct("<3d")  # coil_tempco_x/y/z_pct_per_k
@@ -237,6 +242,44 @@ class CalibrationRecord:
         _text(self.created_by, "created_by", 32)
         _text(self.board_serial, "board_serial", 16)
 
+    def range_problem(self) -> str:
+        """The first field outside its range of PROTOCOL.md §5.1, or "" for a record within them all.
+
+        Beyond what every record is checked for when made: a heading offset beyond ±180, a field strength
+        not > 0, an unknown unit, a matrix that is not invertible, text that is not printable ASCII. A host
+        reading a record from a file, or about to write one, refuses it with this.
+        """
+        if not -180.0 <= self.heading_offset_deg <= 180.0:
+            return f"heading_offset_deg {self.heading_offset_deg:.6g} is outside -180..+180 degrees"
+        if not self.field_strength > 0.0:
+            return f"field_strength {self.field_strength:.6g} must be above 0 (the field the fit found, in {self.unit})"
+        if not self.residual_rms >= 0.0:
+            return f"residual_rms {self.residual_rms:.6g} must be 0 or more"
+        if not 0.0 <= self.coverage <= 1.0:
+            return f"coverage {self.coverage:.6g} must be within 0..1"
+        if self.unit not in RECORD_UNITS:
+            return f"unit {self.unit!r} is not a field unit ({', '.join(RECORD_UNITS)})"
+        for name in ("matrix", "rotation", "accel_alignment"):
+            m = getattr(self, name)
+            det = (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+                   + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+            if not math.isfinite(det):
+                return f"the {name} has entries beyond what a determinant can be computed of ({det:.3g})"
+            if not abs(det) > MIN_ABS_DETERMINANT:
+                return f"the {name} is singular (determinant {det:.3g}): not invertible, it cannot correct a reading"
+        for name in ("created_by", "board_serial"):
+            text = getattr(self, name)
+            if any(not 0x20 <= ord(c) <= 0x7E for c in text):
+                return f"{name} {text!r} holds characters other than printable ASCII"
+        return ""
+
+    def check_ranges(self) -> CalibrationRecord:
+        """This record, or CalibrationRecordError naming the first field outside its range (§5.1)."""
+        problem = self.range_problem()
+        if problem:
+            raise CalibrationRecordError(problem)
+        return self
+
     # --- bytes -----------------------------------------------------------------------------------
     @property
     def size(self) -> int:
@@ -343,11 +386,12 @@ class CalibrationRecord:
         kwargs = dict(data)
         _check_json_kinds(kwargs)
         try:
-            return cls(**kwargs)
+            record = cls(**kwargs)
         except (TypeError, ValueError) as exc:
             if isinstance(exc, CalibrationRecordError):
                 raise
             raise CalibrationRecordError(f"malformed calibration: {exc}") from None
+        return record.check_ranges()
 
 
 def _check_json_kinds(kwargs: dict[str, Any]) -> None:

@@ -107,6 +107,8 @@ def _numbers(name: str, tmp: Path) -> Case:
         "number: tumble without --free": ["capture", "--port", "mock://", "--stage", "mock", "--tumble-deg", "30",
                                           "--csv", str(tmp / "c.csv")],
         "number: negative results limit": ["results", "--db", db, "--limit", "-1"],
+        "number: a results limit beyond what the database holds": ["results", "--db", db, "--limit",
+                                                                   "99999999999999999999999"],
         "number: a coil tempco ten times the note's": ["cal", "coil-tempco", "--port", "mock://", "--coil-tempco",
                                                       "0.01,0.5"],
         "number: an unknown chamber": ["chamber", "--port", "mock://", "--chamber", "oven"],
@@ -392,8 +394,108 @@ def _ports(name: str, tmp: Path) -> Case:
     return ["stream", "--port", "mock-i2c://", "--seconds", "0.5"], None
 
 
+# --- the input rule and the calibration field ranges (issue 29) ------------------------------------
+
+def _edited_cal(tmp: Path, **fields: Any) -> Path:
+    cal = cal_file(tmp)
+    data = json.loads(cal.read_text())
+    data.update(fields)
+    cal.write_text(json.dumps(data))
+    return cal
+
+
+def _board_nvm(tmp: Path) -> Path:
+    """A simulated board whose memory is a file: a refused write leaves it as it was."""
+    from bench.cli import main
+    nvm = tmp / "board.nvm"
+    assert main(["info", "--port", f"mock://?nvm_file={nvm}"]) == 0
+    return nvm
+
+
+def _cal_range(name: str, tmp: Path) -> Case:
+    fields = {"heading offset of 1e308": {"heading_offset_deg": 1e308}, "field strength 0": {"field_strength": 0},
+              "an unknown unit": {"unit": "furlongs"}}
+    what = next(k for k in fields if k in name)
+    cal = _edited_cal(tmp, **fields[what])
+    if name.endswith("(cal write)"):
+        nvm = _board_nvm(tmp)
+        return ["cal", "write", str(cal), "--port", f"mock://?nvm_file={nvm}"], _unchanged(nvm)
+    if name.endswith("(heading)"):
+        return ["heading", "--port", "mock://", "--cal", str(cal), "--count", "1"], _unchanged(cal)
+    return ["apply", str(capture_file(tmp)), "--cal", str(cal)], _unchanged(cal)
+
+
+def _special_file(tmp: Path, what: str) -> Path:
+    if what == "fifo":
+        path = tmp / "fifo"
+        os.mkfifo(path)
+        return path
+    if what == "loop":
+        (tmp / "loop-a").symlink_to("loop-b")
+        (tmp / "loop-b").symlink_to("loop-a")
+        return tmp / "loop-a"
+    if what == "huge":
+        path = tmp / "huge.csv"
+        with open(path, "wb") as handle:  # sparse: 300 MiB that take no disk
+            handle.truncate(300 * 1024 * 1024)
+        return path
+    if what == "deep":
+        path = tmp / "deep.json"
+        path.write_text("[" * 100_000)
+        return path
+    if what == "bigint":
+        path = tmp / "bigint.json"
+        path.write_text('{"model": "ELLIPSE", "dims": ' + "9" * 5000 + "}")
+        return path
+    assert what == "random", what
+    path = tmp / "random.toml"
+    path.write_bytes(bytes((i * 167 + 13) % 256 for i in range(4096)))
+    return path
+
+
+def _input_rule(name: str, tmp: Path) -> Case:
+    rows: dict[str, tuple[str, Callable[[Path], list[str]]]] = {
+        "capture file: /dev/zero": ("", lambda p: ["fit", "/dev/zero"]),
+        "capture file: a FIFO with no writer": ("fifo", lambda p: ["fit", str(p)]),
+        "capture file: a symbolic link loop": ("loop", lambda p: ["fit", str(p)]),
+        "capture file: beyond 256 MiB": ("huge", lambda p: ["fit", str(p)]),
+        "calibration file: /dev/zero (cal write)": ("", lambda p: ["cal", "write", "/dev/zero", "--port", "mock://"]),
+        "calibration file: a FIFO with no writer": ("fifo", lambda p: ["apply", str(capture_file(tmp)), "--cal",
+                                                                       str(p)]),
+        "calibration file: 100,000 nested brackets": ("deep", lambda p: ["heading", "--port", "mock://", "--cal",
+                                                                          str(p), "--count", "1"]),
+        "calibration file: an integer of 5,000 digits": ("bigint", lambda p: ["apply", str(capture_file(tmp)),
+                                                                               "--cal", str(p)]),
+        "limits: a FIFO with no writer": ("fifo", lambda p: ["calibrate", "--port", "mock://", "--stage", "mock",
+                                                             "--limits", str(p), "--out", str(tmp / "rep")]),
+        "file: a station file that is a FIFO": ("fifo", lambda p: ["calibrate", "--station", str(p), "--out",
+                                                                   str(tmp / "rep")]),
+        "file: a station file of random bytes": ("random", lambda p: ["calibrate", "--station", str(p), "--out",
+                                                                      str(tmp / "rep")]),
+    }
+    what, argv = rows[name]
+    path = _special_file(tmp, what) if what else Path("/dev/zero")
+    if what in ("fifo", "loop"):
+        return argv(path), _kind_kept(path, stat.S_ISFIFO if what == "fifo" else stat.S_ISLNK)
+    if what == "":
+        return argv(path), _kind_kept(path, stat.S_ISCHR)
+    return argv(path), _unchanged(path) if what != "huge" else None
+
+
+ISSUE_29_INPUT_ROWS = ("capture file: /dev/zero", "capture file: a FIFO with no writer",
+                       "capture file: a symbolic link loop", "capture file: beyond 256 MiB",
+                       "calibration file: /dev/zero (cal write)", "calibration file: a FIFO with no writer",
+                       "calibration file: 100,000 nested brackets", "calibration file: an integer of 5,000 digits",
+                       "limits: a FIFO with no writer", "file: a station file that is a FIFO",
+                       "file: a station file of random bytes")
+
+
 def case(name: str, tmp: Path, monkeypatch: Any) -> Case | None:
     group = name.split(":")[0]
+    if name in ISSUE_29_INPUT_ROWS:
+        return _input_rule(name, tmp)
+    if name.startswith("calibration file: out of range, "):
+        return _cal_range(name, tmp)
     if name in ("port: a GRBL stage that does not exist", "port: a stream over I2C (legal: it ends)",
                 "port: a characterisation over I2C (legal: it ends)", "port: in use by another compass-bench process",
                 "port: hwgrep finds no port", "port: unknown power switch"):

@@ -30,6 +30,7 @@ from bench.cli.context import (
 )
 from bench.common.output import check_distinct, check_output
 from bench.common.progress import ProgressBar, progress_event
+from firmware_protocol.calibration import RECORD_UNITS
 
 if TYPE_CHECKING:
     from drivers.stage import Stage
@@ -219,8 +220,17 @@ def _read_capture(path: str):
         raise UsageError(str(exc)) from None
 
 
+def check_capture_file(path: str) -> None:
+    """The input rule for a capture file (a regular file of at most 256 MiB), before it is opened."""
+    from bench.common.inputs import InputError, InputKind, check_input
+    try:
+        check_input(path, path, InputKind.CAPTURE)
+    except InputError as exc:
+        raise UsageError(str(exc)) from None
+
+
 MAX_FIELD_VALUE = 1e12  # beyond any field unit a capture is written in (nT, ADC codes included)
-FIELD_UNITS = ("A/m", "kA/m", "uT", "nT", "mT", "G", "mG", "Oe", "counts", "codes")
+FIELD_UNITS = RECORD_UNITS  # PROTOCOL.md 5.1: the units a calibration record may be in
 
 
 def _ascii(text: str, limit: int) -> str:
@@ -295,6 +305,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if args.png:
         check_output(args.png, "--png")
     check_distinct([("--out", args.out), ("--png", args.png)], [("the capture file", args.file)])
+    check_capture_file(args.file)
     capture = _read_capture(args.file)
     progress_event("fit", "read")
     unit = _unit_of(args, capture)
@@ -382,6 +393,7 @@ def cmd_apply(args: argparse.Namespace) -> int:
     from bench.algorithms.direction import segment_of_heading
     from bench.records.calibration import calibrated_heading_deg, check_mode, row_exclusions
     record = load_cal_file(args.cal)
+    check_capture_file(args.file)
     capture = _read_capture(args.file)
     check_mode(record, capture.mode, f"--cal {args.cal}")  # the file's mode: current columns mean feedback
     if record.dims == 3 and capture.dims != 3:
@@ -456,7 +468,7 @@ def _checked_for_board(record: Any, board: Any, args: argparse.Namespace) -> Any
 
 
 def cmd_cal(args: argparse.Namespace) -> int:
-    record = load_cal_file(args.file) if args.action == "write" else None
+    record = load_cal_file(args.file, "cal write") if args.action == "write" else None
     with open_from_args(args) as board:
         if args.action == "show":
             info = board.cal_info()

@@ -198,24 +198,19 @@ def stage_flags(p: argparse.ArgumentParser) -> None:
                         "checking the table")
 
 
-def load_cal_file(path: str) -> Any:
-    """A calibration JSON file given with --cal; a bad one is a usage error."""
+def load_cal_file(path: str, flag: str = "--cal") -> Any:
+    """A calibration JSON file given with --cal (or ``flag``); a bad one is a usage error."""
+    from bench.common.inputs import InputError, InputKind, read_json
     from firmware_protocol.calibration import CalibrationRecord, CalibrationRecordError
     try:
-        text = open(path, encoding="utf-8").read()
-    except FileNotFoundError:
-        raise UsageError(f"--cal {path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"--cal {path}: cannot read: {exc}") from None
-    try:
-        record = CalibrationRecord.from_json_dict(json.loads(text))
-    except json.JSONDecodeError as exc:
-        raise UsageError(f"--cal {path}: not JSON: {exc.msg} at line {exc.lineno}") from None
+        record = CalibrationRecord.from_json_dict(read_json(path, f"{flag} {path}", InputKind.CALIBRATION))
+    except InputError as exc:
+        raise UsageError(str(exc)) from None
     except CalibrationRecordError as exc:
-        raise UsageError(f"--cal {path}: {exc}") from None
+        raise UsageError(f"{flag} {path}: {exc}") from None
     problem = unusable_calibration(record)
     if problem:
-        raise UsageError(f"--cal {path}: {problem}")
+        raise UsageError(f"{flag} {path}: {problem}")
     return record
 
 

@@ -57,12 +57,18 @@ def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", 
         rotation=_pad3(fit.rotation),
         accel_alignment=IDENTITY3 if accel_alignment is None else tuple(tuple(float(x) for x in r)
                                                                         for r in accel_alignment),
-        heading_offset_deg=fit.heading_offset_deg, declination_deg=declination_deg,
+        heading_offset_deg=_wrap180(fit.heading_offset_deg), declination_deg=declination_deg,
         field_strength=fit.field_strength, residual_rms=fit.residual_rms, coverage=fit.coverage,
         n_points=fit.n_points, created_unix_s=time.time() if now is None else now, unit=unit,
         created_by=(created_by or f"compass-bench {__version__}")[:32], board_serial=board_serial[:16],
         measurement_mode=measurement_mode, calibration_temperature_c=calibration_temperature_c,
-        **coil_tempco_fields(coil_tempco_pct_per_k), report=report)
+        **coil_tempco_fields(coil_tempco_pct_per_k), report=report).check_ranges()  # fit --out and the station
+
+
+def _wrap180(angle_deg: float) -> float:
+    """The same heading rotation within -180..+180 (PROTOCOL.md §5.1), an angle that is not finite kept as it is."""
+    angle = float(angle_deg)
+    return (angle + 180.0) % 360.0 - 180.0 if math.isfinite(angle) and not -180.0 <= angle <= 180.0 else angle
 
 
 def coil_tempco_text(record: CalibrationRecord) -> str:
@@ -274,6 +280,9 @@ def check_calibration(record: CalibrationRecord, serial_number: str, axes: str) 
     broken: list[str] = []
     implausible: list[str] = []
     dims = int(record.dims)
+    problem = record.range_problem()  # PROTOCOL.md 5.1's field ranges: cal write, a stored record, heading --cal
+    if problem:
+        broken.append(problem)
     if dims == 3 and "z" not in axes:
         broken.append(f"the calibration is 3-D but the board has axes {axes}")
     for name in ("matrix", "rotation", "accel_alignment"):

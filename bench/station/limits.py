@@ -64,12 +64,11 @@ class Limits:
 
 def _read_toml(path: Path) -> dict[str, Any]:
     where = str(path)
+    from bench.common.inputs import InputError, InputKind, read_input_text
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LimitsError(f"limits {where}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LimitsError(f"limits {where}: cannot read: {exc}") from None
+        return tomllib.loads(read_input_text(path, f"limits {where}", InputKind.LIMITS))
+    except InputError as exc:
+        raise LimitsError(str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise LimitsError(f"limits {where}: not valid TOML: {exc}") from None
 

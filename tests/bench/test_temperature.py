@@ -239,7 +239,8 @@ def test_heading_refuses_a_stored_record_made_in_the_other_mode(tmp_path, capsys
 
 def test_a_format_1_record_counts_as_open_loop_and_is_refused_in_feedback(tmp_path, capsys) -> None:
     cal = tmp_path / "old.json"
-    record = CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, -2.0, 0.0), matrix=((1, 0), (0, 1)), format=1)
+    record = CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, -2.0, 0.0), matrix=((1, 0), (0, 1)), format=1,
+                               field_strength=20.0)
     cal.write_text(json.dumps(record.to_json_dict()))
     code, _, err = run(capsys, "heading", "--port", "mock://?profile=typical", "--cal", str(cal), "--count", "1")
     assert code == 2 and "open_loop" in err and "feedback" in err

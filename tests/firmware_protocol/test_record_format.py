@@ -29,6 +29,7 @@ def _format1_bytes() -> bytes:
     struct.pack_into("<9d", out, 172, *IDENT)
     struct.pack_into("<d", out, 244, 3.5)
     struct.pack_into("<d", out, 252, math.nan)
+    struct.pack_into("<d", out, 260, 18.8)  # field_strength: > 0 (5.1's field ranges)
     struct.pack_into("<I", out, 284, 40)
     out[296:299] = b"A/m"
     out[336:340] = b"SN01"
@@ -45,7 +46,8 @@ def test_format_1_stays_readable_and_counts_as_open_loop() -> None:
 
 def test_format_2_fields_sit_where_the_table_says() -> None:
     record = CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, 2.0), matrix=((1.0, 0.0), (0.0, 1.0)),
-                               calibration_temperature_c=24.75, measurement_mode="feedback", forced=True)
+                               field_strength=18.8, calibration_temperature_c=24.75, measurement_mode="feedback",
+                               forced=True)
     data = record.pack()
     assert RECORD_FORMAT == 2 and len(data) == 364
     assert struct.unpack_from("<H", data, 0) == (2,)
@@ -106,7 +108,8 @@ def _format3_bytes(x: float, y: float, z: float, **kw: float) -> bytes:
 def _feedback(**kw: object) -> CalibrationRecord:
     """The record _format1_bytes holds, measured in feedback mode at 24.75 degC (format left to the codec)."""
     return CalibrationRecord(model="ELLIPSE", dims=2, offset=(1.0, 2.0), matrix=((1.0, 0.0), (0.0, 1.0)),
-                             heading_offset_deg=3.5, n_points=40, board_serial="SN01", calibration_temperature_c=24.75,
+                             heading_offset_deg=3.5, field_strength=18.8, n_points=40, board_serial="SN01",
+                             calibration_temperature_c=24.75,
                              measurement_mode="feedback", **kw)  # type: ignore[arg-type]
 
 
