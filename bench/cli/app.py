@@ -7,9 +7,11 @@ one line on stderr and the exit code its class carries (README, "Exit codes"; co
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 from bench import __version__
 from bench.cli import helptext
@@ -55,6 +57,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt while a command runs (the main thread only), so every context manager
+    (the serial port's lock file, a board, a partial output) is left as after Ctrl-C, never abandoned."""
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; returns its exit code."""
     parser = build_parser()
@@ -83,7 +102,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     func: Callable[[argparse.Namespace], int] = args.func
     try:
-        return func(args)
+        with _sigterm_as_interrupt():  # a service manager's stop ends a command as Ctrl-C does: locks released
+            return func(args)
     except KeyboardInterrupt:
         print("\ncompass-bench: interrupted", file=sys.stderr)
         return ExitCode.ABORTED

@@ -37,7 +37,8 @@ from bench.cli.context import (
 from bench.common.output import check_distinct, check_output, check_output_dir, write_atomic
 from bench.common.progress import ProgressBar
 from bench.station.limits import Limits, LimitsError, load_limits
-from bench.station.outcome import EXIT_FAIL, AbortSwitch, Verdict, worst_exit_code
+from bench.station.liverun import LiveRun, reconcile
+from bench.station.outcome import EXIT_FAIL, AbortSwitch, RunAborted, Verdict, worst_exit_code
 from bench.station.results import DEFAULT_DB_URL, ResultsBusy, ResultsError, ResultsStore, runs_to_csv, summarise
 from drivers.errors import ExitCode
 
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
     from firmware_protocol.messages import Axis
 
 EXIT_BOARD_FAILED = EXIT_FAIL  # kept for callers of the earlier name
+MAX_DB_INTEGER = 2 ** 63 - 1  # SQLite's and PostgreSQL's BIGINT
 
 
 @dataclass(frozen=True)
@@ -76,10 +78,11 @@ def _store(url: str, must_exist: bool = False) -> ResultsStore:
 
 def _station_file(path: str) -> dict[str, Any]:
     """A --station file's table; a usage error for a missing file, bad TOML or a key it does not know."""
+    from bench.common.inputs import InputError, InputKind, read_input_text
     try:
-        station = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UsageError(f"--station {path}: no such file") from None
+        station = tomllib.loads(read_input_text(path, f"--station {path}", InputKind.STATION))
+    except InputError as exc:
+        raise UsageError(str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"--station {path}: not valid TOML: {exc}") from None
     unknown = sorted(set(station) - {"station_id", "operator", "db", "limits", "fixture", "stage_axis",
@@ -185,8 +188,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                  prefix: str, abort: AbortSwitch) -> None:
     import time
 
-    from bench.reports.report import board_report
-    from bench.station.station import BoardOutcome, StationSettings, banner, calibrate_board
+    from bench.station.station import StationSettings, calibrate_board
     from drivers import LinkError, StageFault
 
     def say(text: str) -> None:
@@ -196,31 +198,13 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
     ever_opened = False  # only a port seen before is waited for: a wrong name fails at once
     for cycle in range(1, cycles + 1):
         if abort.requested.is_set():
+            with lock:
+                outcomes.append(FixtureNotRun(fixture.name, RunAborted("stopped before this board's run")))
             break
         port = fixture.port.replace("{n}", str(cycle))
         bar = ProgressBar(f"{prefix}calibrate", quiet=quiet)
 
-        def finish(outcome: BoardOutcome, bar: ProgressBar = bar, cycle: int = cycle) -> None:
-            """Record, report and print one run: Ctrl-C is held off until all three are done."""
-            bar.note("report")
-            html_path, _ = board_report(outcome, out_dir)  # first: a run in the database always has its report
-            bar.note("record")
-            run_id = store.record(outcome.run)  # committed before the next board: the source of truth
-            run = outcome.run
-            if run.verdict is Verdict.ERROR:
-                say(f"compass-bench: error: {run.error} (recorded as ERROR: no verdict on the board)")
-            with lock:
-                outcomes.append(FixtureRun(fixture.name, run, run_id, cycle))
-                if args.json:
-                    data = run.as_dict()
-                    data["report_html"] = str(html_path)
-                    data["run_id"] = run_id
-                    print(json.dumps(data), flush=True)
-                else:
-                    print(banner(run.verdict, run.board_serial, run.failed_limits, run.failed_step,
-                                 run.calibration_state, run.error), flush=True)
-                    print(f"{prefix}report: {html_path}", flush=True)
-
+        finish = _finisher(fixture.name, cycle, args, store, out_dir, outcomes, lock, prefix, say, bar)
         done = False
         waited_since: float | None = None
         while not done and not abort.requested.is_set():
@@ -259,13 +243,16 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                 with lock:
                     outcomes.append(FixtureNotRun(fixture.name, exc))
                 return
+            live = LiveRun(store, say)
             try:
                 power = _power_switch(fixture, board)
-                coil_tempcos_before_capture(board, stage, args, bar)
                 settings = StationSettings(fixture=fixture.name, mounting_deg=fixture.mounting_deg, **settings_kw)
+                reconcile(store, settings.station_id, fixture.name, board, say)  # a dead run here is closed first
+                coil_tempcos_before_capture(board, stage, args, bar)
                 outcome = calibrate_board(board, stage, limits, settings, abort=abort, finish=finish,
-                                          progress=functools.partial(_show_step, bar), power=power)
+                                          progress=functools.partial(_show_step, bar), power=power, live=live)
             finally:
+                live.close()
                 try:
                     stage.close()
                 except Exception:  # the run is recorded; a stage that will not close is not a second verdict
@@ -291,6 +278,48 @@ def _chamber_tempcos(board: Any, stage: Stage, spec: str, bar: Any) -> dict[Axis
             "stage, or give --coil-tempco")
     tempcos: dict[Axis, float] = run.measured()
     return tempcos
+
+
+def _finisher(fixture: str, cycle: int, args: argparse.Namespace, store: ResultsStore, out_dir: Path,
+              outcomes: list[FixtureOutcome], lock: threading.Lock, prefix: str, say: Callable[[str], None],
+              bar: ProgressBar) -> Callable[[Any], None]:
+    """The end of one run: report, record, then print (Ctrl-C is held off until all three are done)."""
+    from bench.reports.report import board_report
+    from bench.station.station import banner
+
+    def finish(outcome: Any) -> None:
+        bar.note("report")
+        html_path, _ = board_report(outcome, out_dir)  # first: a run in the database always has its report
+        bar.note("record")
+        run_id = _record_or_journal(store, outcome.run, out_dir, say)  # before the next board: the truth
+        run = outcome.run
+        if run.verdict is Verdict.ERROR:
+            say(f"compass-bench: error: {run.error} (recorded as ERROR: no verdict on the board)")
+        with lock:
+            outcomes.append(FixtureRun(fixture, run, run_id, cycle))
+            if args.json:
+                data = run.as_dict()
+                data["report_html"] = str(html_path)
+                data["run_id"] = run_id
+                print(json.dumps(data), flush=True)
+            else:
+                print(banner(run.verdict, run.board_serial, run.failed_limits, run.failed_step,
+                             run.calibration_state, run.error), flush=True)
+                print(f"{prefix}report: {html_path}", flush=True)
+    return finish
+
+
+def _record_or_journal(store: ResultsStore, run: Any, out_dir: Path, say: Callable[[str], None]) -> int:
+    """The run committed to the database; where that fails, kept in the journal beside it and said so (0)."""
+    from bench.station.liverun import journal_path, write_journal
+    try:
+        return store.record(run)
+    except Exception as exc:  # the database gone or locked past the wait: the finished run must not be lost
+        path = journal_path(store, out_dir)
+        write_journal(path, run)
+        say(f"compass-bench: error: run {run.run_uuid[:8]} could not be recorded in the database ({exc}): kept in "
+            f"{path}, which the next calibrate writes into the database")
+        return 0
 
 
 def coil_tempcos_before_capture(board: Any, stage: Stage, args: argparse.Namespace, bar: Any = None) -> None:
@@ -428,11 +457,13 @@ def _station_exit_code(outcomes: list[FixtureOutcome], errors: list[BaseExceptio
     """The worst outcome of the station's runs (README, "Exit codes")."""
     runs = [o for o in outcomes if isinstance(o, FixtureRun)]
     not_run = [o.error for o in outcomes if isinstance(o, FixtureNotRun)]
-    _raise_what_stopped_the_station(errors, runs, not_run, len(fixtures) == 1 and not aborted)
+    _raise_what_stopped_the_station(errors, runs, not_run, len(fixtures) == 1 and not aborted
+                                    and not any(isinstance(e, RunAborted) for e in not_run))
     verdicts = _last_verdicts(runs)
     # a fixture that never started or did not come back, beside others that ran: the station failed
-    verdicts += [Verdict.ERROR] * (len(not_run) + len(errors))
-    if aborted:
+    verdicts += [Verdict.ABORTED if isinstance(e, RunAborted) else Verdict.ERROR for e in not_run]
+    verdicts += [Verdict.ERROR] * len(errors)
+    if aborted and not verdicts:  # stopped before any board: nothing recorded, and the exit says so
         verdicts.append(Verdict.ABORTED)
     return worst_exit_code(verdicts)
 
@@ -452,6 +483,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                     ("--limits", args.limits or station.get("limits")),
                     *(f for fixture in fixtures for f in port_files(fixture.port, f"fixture {fixture.name} port"))])
     store = _store(db_url)
+    from bench.station.liverun import journal_path, replay_journal
+    replay_journal(store, journal_path(store, out_dir), lambda text: print(text, file=sys.stderr, flush=True))
     settings_kw = _settings_kw(args, station)
     outcomes: list[FixtureOutcome] = []
     errors: list[BaseException] = []
@@ -563,8 +596,10 @@ def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: l
 
 
 def cmd_results(args: argparse.Namespace) -> int:
-    if args.limit is not None and args.limit < 1:
-        raise UsageError(f"--limit {args.limit}: must be 1 or more")
+    if args.limit is not None and not 1 <= args.limit <= MAX_DB_INTEGER:
+        raise UsageError(f"--limit {args.limit}: must be 1 or more" if args.limit < 1 else
+                         f"--limit {args.limit}: at most {MAX_DB_INTEGER} (the largest whole number a results "
+                         f"database holds)")
     for flag, path in (("--csv", args.csv), ("--report", args.report)):
         if path:
             check_output(path, flag)
@@ -575,6 +610,8 @@ def cmd_results(args: argparse.Namespace) -> int:
     files: dict[str, Any] = {}
     try:
         runs = store.runs(serial=args.serial, verdict=args.verdict, station=args.station_id, limit=args.limit)
+        pending = [r for r in store.in_progress(station=args.station_id)
+                   if not args.verdict and (not args.serial or r["board_serial"] == args.serial)]
         if args.csv:
             write_atomic(Path(args.csv), runs_to_csv(runs), "--csv")
             files["csv"] = args.csv
@@ -594,8 +631,13 @@ def cmd_results(args: argparse.Namespace) -> int:
                          f"already) (--board-reports)")
     finally:
         store.close()
-    data = {"runs": runs, "summary": summary, "files": files}
-    emit(args, "\n".join(_results_lines(runs, summary, wrote, args.limit)), data)
+    data = {"runs": runs, "summary": summary, "files": files, "in_progress": pending}
+    lines = _results_lines(runs, summary, wrote, args.limit)
+    lines[1 + len(runs):1 + len(runs)] = [  # read, never written: the next calibrate at that fixture closes a stale one
+        f"{'-':>5s} {r['board_serial'] or '?':16s} in progress{' (stale)' if r['stale'] else ''} since "
+        f"{r['started_utc']} (fixture {r['fixture']}, PID {r['pid']} on {r['host']}, last heartbeat "
+        f"{r['heartbeat_utc']})" for r in pending]
+    emit(args, "\n".join(lines), data)
     return EXIT_OK
 
 

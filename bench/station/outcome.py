@@ -123,8 +123,10 @@ class AbortSwitch:
     def _handler(self, signum: int, frame: object) -> None:
         if not self.requested.is_set():
             self.requested.set()
-            print("\ncompass-bench: stopping: the run ends at the next step and is recorded as ABORTED "
-                  "(Ctrl-C again to stop at once)", file=sys.stderr, flush=True)
+            what = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+            print(f"\ncompass-bench: {what}: stopping: a run still measuring ends at its next step and is recorded "
+                  f"as ABORTED; a run already being recorded keeps its verdict; each is printed as recorded "
+                  f"({what} again to stop at once)", file=sys.stderr, flush=True)
             return
         with self._lock:
             if self._deferred:
@@ -154,13 +156,15 @@ class AbortSwitch:
                 raise KeyboardInterrupt
 
     def install(self) -> AbortSwitch:
+        """Ctrl-C and SIGTERM (a service manager's stop, a kill) both ask the run to stop."""
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handler)
+            self._previous = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
         return self
 
     def uninstall(self) -> None:
         if self._previous is not None and threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, self._previous)
+            for sig, previous in self._previous.items():
+                signal.signal(sig, previous)
             self._previous = None
 
     def __enter__(self) -> AbortSwitch:

@@ -76,7 +76,14 @@ MIGRATIONS: tuple[tuple[int, str, tuple[str, ...]], ...] = (
         "ALTER TABLE runs ADD COLUMN calibration_state TEXT NOT NULL DEFAULT ''",
         "ALTER TABLE runs ADD COLUMN verify_json TEXT NOT NULL DEFAULT '[]'",
     )),
+    (4, "a run in progress (complete 0) names its process: host, PID and a heartbeat, so a dead one is told apart", (
+        "ALTER TABLE runs ADD COLUMN host TEXT NOT NULL DEFAULT ''",
+        "ALTER TABLE runs ADD COLUMN pid INTEGER NOT NULL DEFAULT 0",
+        "ALTER TABLE runs ADD COLUMN heartbeat_utc TEXT NOT NULL DEFAULT ''",
+    )),
 )
+IN_PROGRESS = "IN_PROGRESS"  # the verdict column of a run still in progress (complete 0): never a Verdict
+STALE_AFTER_S = 120.0  # a run whose heartbeat is older than this (another host), or whose process is gone, is dead
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
 
@@ -424,6 +431,70 @@ class ResultsStore:
         self._execute(cur, text, values)
         return int(cur.lastrowid or 0)
 
+    # --- runs in progress ---------------------------------------------------------------------------
+    def begin(self, run: RunRecord, host: str, pid: int) -> None:
+        """The "in progress" row of a run that has reached the board (complete 0): a SIGKILL leaves it."""
+        values = (run.run_uuid, run.board_serial, run.firmware_version, run.software_version, run.station_id,
+                  run.operator, run.fixture, run.port, run.started_utc, "", run.limits_version, IN_PROGRESS, "[]",
+                  "", "{}", "{}", "", 0, 0, "", CalibrationState.UNKNOWN.value, "[]")
+
+        def once() -> None:
+            cur = self.conn.cursor()
+            self._begin(cur)
+            try:
+                self._insert_run(cur, values, {"host": host, "pid": int(pid), "heartbeat_utc": _now_utc()})
+                cur.execute("COMMIT")
+            except BaseException:
+                cur.execute("ROLLBACK")
+                raise
+        with self._lock:
+            self._retry(once, "note the run as in progress")
+
+    def beat(self, run_uuid: str, calibration: dict[str, Any] | None = None) -> None:
+        """The run is alive (its heartbeat now); with ``calibration``, the record it is about to write."""
+        sets, params = ["heartbeat_utc = ?"], [_now_utc()]
+        if calibration is not None:
+            sets.append("calibration_json = ?")
+            params.append(json.dumps(calibration))
+        with self._lock:
+            self._retry(lambda: self._execute(self.conn.cursor(), f"UPDATE runs SET {', '.join(sets)} WHERE "
+                                              f"run_uuid = ? AND complete = 0", (*params, run_uuid)), "heartbeat")
+
+    def in_progress(self, station: str | None = None, fixture: str | None = None) -> list[dict[str, Any]]:
+        """Runs not finished (complete 0), each with ``stale``: its process is gone (this host) or its heartbeat
+        is older than STALE_AFTER_S (any host)."""
+        where, params = ["complete = 0"], []
+        for column, value in (("station_id", station), ("fixture", fixture)):
+            if value is not None:
+                where.append(f"{column} = ?")
+                params.append(value)
+        text = ("SELECT id, run_uuid, board_serial, station_id, fixture, port, started_utc, host, pid, heartbeat_utc, "
+                "calibration_json FROM runs WHERE " + " AND ".join(where) + " ORDER BY id")
+        with self._lock:
+            rows = self._execute(self.conn.cursor(), text, params).fetchall()
+        out = []
+        for r in rows:
+            row = {"id": r[0], "run_uuid": r[1], "board_serial": r[2], "station_id": r[3], "fixture": r[4],
+                   "port": r[5], "started_utc": r[6], "host": r[7], "pid": r[8], "heartbeat_utc": r[9],
+                   "calibration": json.loads(r[10] or "{}")}
+            row["stale"] = run_is_stale(row)
+            out.append(row)
+        return out
+
+    def close_stale(self, row: dict[str, Any], calibration_state: CalibrationState, note: str) -> None:
+        """A dead run's in-progress row closed as ABORTED (complete 1), saying what the board then holds."""
+        error = (f"the run's process (PID {row['pid']} on {row['host'] or 'an unknown host'}, last heartbeat "
+                 f"{row['heartbeat_utc'] or 'never'}) ended without recording it (killed?): closed as ABORTED by the "
+                 f"next start; {note}")
+
+        def once() -> None:
+            self._execute(self.conn.cursor(), "UPDATE runs SET verdict = ?, error = ?, calibration_state = ?, "
+                                              "finished_utc = ?, failed_step = ?, complete = 1 WHERE id = ? AND "
+                                              "complete = 0",
+                          (Verdict.ABORTED.value, error, calibration_state.value, _now_utc(), "unknown", row["id"]))
+        with self._lock:
+            self._retry(once, "close a dead run")
+
     # --- reading ---------------------------------------------------------------------------------
     def runs(self, *, serial: str | None = None, verdict: str | None = None, station: str | None = None,
              limit: int | None = None) -> list[dict[str, Any]]:
@@ -473,6 +544,41 @@ class ResultsStore:
             self.conn.close()
         except self._errors:
             pass
+
+
+def _now_utc() -> str:
+    import datetime as _dt
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+
+
+def this_host() -> str:
+    import socket
+    return socket.gethostname()
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def run_is_stale(row: dict[str, Any], now_utc: str | None = None) -> bool:
+    """A run in progress whose process is dead: gone from this host, or silent past STALE_AFTER_S."""
+    import datetime as _dt
+    if row.get("host") == this_host() and not _pid_alive(int(row.get("pid") or 0)):
+        return True
+    try:
+        beat = _dt.datetime.fromisoformat(row.get("heartbeat_utc") or "")
+    except ValueError:
+        return True
+    now = _dt.datetime.fromisoformat(now_utc) if now_utc else _dt.datetime.now(_dt.UTC)
+    return (now - beat).total_seconds() > STALE_AFTER_S
 
 
 _SECRET_KEYS = re.compile(r"(?i)\b((?:ssl)?pass(?:word|wd)?|pwd|secret|token)(\s*=\s*)('[^']*'|[^&;\s]*)")

@@ -10,6 +10,7 @@ import datetime as _dt
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -297,9 +298,10 @@ class StationRun:
 
     def __init__(self, board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
                  progress: Progress | None = None, abort: AbortSwitch | None = None,
-                 power: PowerSwitch | None = None) -> None:
+                 power: PowerSwitch | None = None, live: Any = None) -> None:
         self.board, self.stage, self.limits, self.settings = board, stage, limits, settings
         self.progress, self.abort, self.power = progress, abort, power
+        self.live = live  # bench.station.liverun.LiveRun: the run's in-progress row (started, writing), or None
         self.deadline = board.clock.monotonic() + settings.deadline_s
         self.power_cycles = 0  # by this run: recoveries and the check after the write
         self.recoveries = 0  # power cycles that brought back a board that had stopped answering
@@ -505,6 +507,8 @@ class StationRun:
         """Write the record into the board and read back what it holds."""
         self.step("write")
         assert self.record is not None
+        if self.live is not None:  # noted first: a kill during the write still lets the next start tell what it holds
+            self.live.writing(self.record.to_json_dict())
         self.wrote = True
         self.board.cal_write(self.record.pack(), self.record.format)
         stored = self.board.cal_read()
@@ -648,6 +652,8 @@ class StationRun:
 
     def run(self, finish: Finish | None = None) -> BoardOutcome:
         """Every phase in turn; whatever happens, the run is settled, recorded through ``finish`` and returned."""
+        if self.live is not None:
+            self.live.started(self.run_record)  # the in-progress row, before the board is asked anything
         try:
             self._run_phases()
         except StageFault as exc:
@@ -670,6 +676,10 @@ class StationRun:
         written calibration of a run that did not pass is put back), ``finish`` called, Ctrl-C held off."""
         with self.abort.deferred() if self.abort is not None else contextlib.nullcontext():
             run = self.run_record
+            if self.abort is not None and self.abort.requested.is_set() and run.verdict is not Verdict.ABORTED:
+                # asked to stop before the run was settled: ABORTED, as the stop message said (decided once, here)
+                run.verdict, run.failed_step = Verdict.ABORTED, self.step_now
+                run.error = f"{self.step_now}: stopped by the operator"
             if self.power is not None:  # how often the board had to be brought back: a figure of the run
                 self.collect.rows.append(MeasurementRow("power_recoveries", float(self.recoveries), "", None, None,
                                                         Judgement.PASS))
@@ -688,7 +698,7 @@ class StationRun:
 
 def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings: StationSettings,
                     progress: Progress | None = None, abort: AbortSwitch | None = None,
-                    finish: Finish | None = None, power: PowerSwitch | None = None) -> BoardOutcome:
+                    finish: Finish | None = None, power: PowerSwitch | None = None, live: Any = None) -> BoardOutcome:
     """Run the station procedure on the board in the fixture; every run that started returns a record.
 
     The verdict is PASS or MARGINAL (the board is good), FAIL (out of limits: the failing step
@@ -703,7 +713,7 @@ def calibrate_board(board: CompassBoard, stage: Stage, limits: Limits, settings:
     after the write, a power cycle proves the board keeps the record. Every wait is bounded by
     ``settings.deadline_s`` on the board's clock: the run ends PASS, FAIL or ERROR, never hangs.
     """
-    return StationRun(board, stage, limits, settings, progress, abort, power).run(finish)
+    return StationRun(board, stage, limits, settings, progress, abort, power, live).run(finish)
 
 
 def verify_headings(board: CompassBoard, stage: Stage, held: CalibrationRecord, count: int, averaging: int,

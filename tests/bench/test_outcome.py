@@ -83,7 +83,7 @@ def test_an_abort_is_recorded_with_its_step_and_the_verdict_printed(tmp_path, ca
 def test_schema_3_adds_the_outcome_columns(tmp_path) -> None:
     import sqlite3
 
-    from bench.station.results import MIGRATIONS
+    from bench.station.results import MIGRATIONS, SCHEMA_VERSION
     path = tmp_path / "v2.sqlite"
     conn = sqlite3.connect(path)
     conn.execute("CREATE TABLE schema_version (version INTEGER NOT NULL)")
@@ -98,7 +98,7 @@ def test_schema_3_adds_the_outcome_columns(tmp_path) -> None:
     conn.commit()
     conn.close()
     store = ResultsStore(f"sqlite:///{path}")
-    assert store.schema_version == 3
+    assert store.schema_version == SCHEMA_VERSION >= 3
     old = store.runs()[0]
     assert old["verdict"] == "PASS" and old["failed_step"] == "" and old["calibration_state"] == ""
 

@@ -305,13 +305,17 @@ def test_sigkill_at_random_moments_loses_no_completed_record(tmp_path, db_url) -
     runs = store.runs()
     assert runs, "no board finished before the kills: the test did not exercise anything"
     for r in runs:  # every stored run is whole: all its measurements, its capture, its calibration
+        if r["verdict"] == "ABORTED" and "closed as ABORTED by the next start" in r["error"]:
+            continue  # a killed run's in-progress row, closed by the next start (issue 29): no figures claimed
         assert r["measurement_count"] == len(r["measurements"]) > 10
         assert r["calibration"]["model"] == "REFERENCE_ANGLE"
         rows = [line for line in store.capture_csv(r["id"]).splitlines() if not line.startswith("#")]
         assert rows[0].startswith("x,y,heading_deg")  # after its "# key: value" lines (the coil tempcos)
     cur = store.conn.cursor()
-    cur.execute("SELECT COUNT(*) FROM runs WHERE complete <> 1")
-    assert cur.fetchone()[0] == 0
+    cur.execute("SELECT verdict, measurement_count FROM runs WHERE complete <> 1")
+    left = cur.fetchall()  # the last kill's run stays "in progress" until the next start closes it (issue 29)
+    assert len(left) <= 1 and all(v == "IN_PROGRESS" and n == 0 for v, n in left), left
+    assert all(r["stale"] for r in store.in_progress())
     cur.execute("SELECT COUNT(*) FROM measurements m WHERE NOT EXISTS (SELECT 1 FROM runs r WHERE r.id = m.run_id)")
     assert cur.fetchone()[0] == 0
 

@@ -38,10 +38,12 @@ def test_ctrl_c_at_20_random_progress_events_of_calibrate(tmp_path) -> None:
         before = _board_record(nvm)
         n_before = len(ResultsStore(db).runs())
         done = run_killed(argv, event)
-        assert done.returncode == EXIT_ABORTED, (event, done.stderr[-500:])
         runs = ResultsStore(db).runs()
         assert len(runs) == n_before + 1, (event, "every run that started is recorded, once")
         run = runs[-1]
+        # a Ctrl-C while the run is being recorded keeps its verdict (issue 29): the exit code is the record's
+        exits = {"PASS": 0, "MARGINAL": 0, "FAIL": 1, "ERROR": 7, "ABORTED": EXIT_ABORTED}  # README, "Exit codes"
+        assert done.returncode == exits[run["verdict"]], (event, done.stderr[-500:])
         assert run["measurement_count"] == len(run["measurements"])
         assert run["verdict"] in done.stdout, (event, "the verdict is printed")
         if run["verdict"] == "ABORTED":
