@@ -420,8 +420,9 @@ class GrblStage:
             assert self.status is not None
             line_s = (len(self.status.raw) + 2) * 10.0 / self.baudrate  # the report's own time on the line
             until = max(self.clock.monotonic() - line_s, sent)
+            state = self.status.state
             self.last_report = PositionReport((sent + until) / 2.0, (until - sent) / math.sqrt(12.0),
-                                              self.status.mpos_deg, self.status.state)
+                                              self.status.mpos_deg, state, idle=state == "Idle", moving=state == "Run")
         else:
             raise GrblNoAnswer(f"no status report from the GRBL controller within "
                                f"{timeout_s or self.reply_timeout_s:g} s (--stage-reply-timeout)",

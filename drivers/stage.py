@@ -60,7 +60,9 @@ class PositionReport:
     time_s: float
     time_sigma_s: float
     position_deg: float | None
-    state: str
+    state: str  # the controller's own word for it (GRBL: Idle, Run, Hold, ...), for messages
+    idle: bool = False  # it stands still and takes the next move
+    moving: bool = False  # it is turning a move as planned (not held, homing or jogging)
 
 
 @dataclass(frozen=True)

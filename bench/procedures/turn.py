@@ -31,6 +31,7 @@ ended, without reversing.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import time
@@ -264,10 +265,10 @@ def _record_turn(board: CompassBoard, stage: TurningStage, axes: tuple[Axis, ...
             if clock.monotonic() >= stage.next_poll_s():
                 report = stage.poll()
                 rec.reports.append(report)
-                if report.state == "Idle" and report.position_deg is not None and \
+                if report.idle and report.position_deg is not None and \
                         abs(report.position_deg - end_deg) <= tolerance:
                     break
-                if clock.monotonic() - move.ok_time_s > limit_s or report.state not in ("Run", "Idle"):
+                if clock.monotonic() - move.ok_time_s > limit_s or not (report.moving or report.idle):
                     stage.finish_move(move)  # waits out or raises what went wrong (a hold, a stall) in its words
                     rec.reports.append(stage.poll())
                     break
@@ -439,7 +440,8 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
     reports = [r for r in rec.reports if r.position_deg is not None]
     idle = reports[-1]
     # the table stood at the start until the move left the host: a report of that, exact
-    reports.insert(1, type(idle)(move.sent_time_s, 0.0, start_deg, "Idle"))
+    reports.insert(1, dataclasses.replace(idle, time_s=move.sent_time_s, time_sigma_s=0.0, position_deg=start_deg,
+                                          idle=True, moving=False))
     report_t = np.array([r.time_s for r in reports])
     report_pos = np.array([r.position_deg for r in reports])
     report_sigma = np.array([r.time_sigma_s for r in reports])
@@ -475,7 +477,7 @@ def capture_continuous(board: CompassBoard, stage: TurningStage, start_deg: floa
     report = TurnReport(int(keep.sum()), smp.lost, polls, turn_s, polls / max(float(report_t[-1] - report_t[0]), 1e-9),
                         (time.process_time() - cpu0) / max(int(keep.sum()), 1), offset_s,
                         float(np.median(sigma[moving])) if moving.any() else 0.0,
-                        sum(1 for r in rec.reports if r.state == "Run"), *bins)
+                        sum(1 for r in rec.reports if r.moving), *bins)
     capture.metadata.update({"status_poll_rate_hz": f"{report.poll_rate_hz:.3f}",
                              "host_cpu_s_per_sample": f"{report.host_cpu_s_per_sample:.3e}",
                              "angle_sigma_deg_median": f"{report.angle_sigma_deg_median:.4f}"})

@@ -25,6 +25,7 @@ from bench.station.outcome import AbortSwitch, RunAborted
 from bench.station.results import ResultsStore, summarise
 from bench.web.server import ChangeFeed
 from drivers import DEFAULT_TIMEOUT_S
+from drivers.stage import Stage
 
 # what an operator reads for each measurement the station judges (bench/station/measurements.py)
 LABELS = {m.name: m.label for m in MEASUREMENTS}
@@ -299,12 +300,13 @@ class StationApp:
             self._stages.pop(fx.name, None)
             board.close()
 
-    def _stage(self, fx: FixtureState, board: Any, abort: AbortSwitch) -> Any:
+    def _stage(self, fx: FixtureState, board: Any, abort: AbortSwitch) -> Stage:
         if fx.stage == "manual":
             stage = WebManualStage(self, fx, abort)
             self._stages[fx.name] = stage
-            return stage
-        return self._open_stage(fx.stage, board)
+            return stage  # mypy holds WebManualStage to the Stage contract here
+        opened: Stage = self._open_stage(fx.stage, board)
+        return opened
 
     def _calibrate(self, fx: FixtureState, board: Any, stage: Any, abort: AbortSwitch) -> None:
         from bench.reports.report import board_report
