@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import functools
+import gc
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 from bench.cli.context import EXIT_OK, UsageError, add_open_loop_flag, open_port, open_stage
+from bench.station.outcome import EXIT_ABORTED
 from bench.station.results import DEFAULT_DB_URL
 
 
@@ -46,7 +50,7 @@ def cmd_station_serve(args: argparse.Namespace) -> int:
     from bench.cli.context import stage_options
     from bench.cli.station_cmds import station_setup
     from bench.web.app import station_asgi
-    from bench.web.server import serve_foreground
+    from bench.web.server import ServerThread
     from bench.web.station import StationApp
 
     bind, token, generated = web_bind(args)
@@ -62,16 +66,50 @@ def cmd_station_serve(args: argparse.Namespace) -> int:
         except UsageError as exc:  # a fixture's stage misspelt: that fixture's card says so, the others run
             raise ValueError(str(exc)) from None
 
-    app_state = StationApp(fixtures, limits, store, out_dir, settings, open_port, stage_for, timeout_s=args.timeout)
+    app_state = StationApp(fixtures, limits, store, out_dir, settings, open_port, stage_for, timeout_s=args.timeout,
+                           announce=functools.partial(print, file=sys.stderr, flush=True))
     sock = web_listen(bind)
     announce(f"station page ({len(fixtures)} fixture{'s' if len(fixtures) != 1 else ''})", bind, sock, token,
              generated)
+    server = ServerThread(station_asgi(app_state, token, out_dir), sock, graceful_s=1).start()
     try:
-        serve_foreground(station_asgi(app_state, token, out_dir), sock)
+        try:
+            while server.thread.is_alive():  # polled: a Ctrl-C inside Thread.join can mark a live thread stopped
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            stop_station(app_state)
+            return EXIT_ABORTED
+        return EXIT_OK
     finally:
-        app_state.shutdown()
+        app_state.shutdown()  # nothing left to do after stop_station; the runs stopped if the server died
+        server.stop()
         store.close()
-    return EXIT_OK
+        # everything is recorded and closed: the interpreter's last garbage collection over this heap (numpy,
+        # matplotlib, the simulator) took 1-2 s of a stopping station on a loaded machine; frozen, the heap
+        # is left to the operating system
+        gc.freeze()
+
+
+def stop_station(station: Any) -> None:
+    """Ctrl-C on station serve: no new boards; running boards stop at their next step (a second Ctrl-C: at
+    once) and are recorded, each verdict pushed to every open page as it is recorded; then the pages are told
+    the station stopped and their streams end."""
+    running = station.begin_stop()
+    say = functools.partial(print, file=sys.stderr, flush=True)
+    if running:
+        say(f"\ncompass-bench: stopping the station: no new boards; fixture{'s' if len(running) > 1 else ''} "
+            f"{', '.join(running)} stop{'s' if len(running) == 1 else ''} at the next step and "
+            f"{'are' if len(running) > 1 else 'is'} recorded (Ctrl-C again to stop at once)")
+    try:
+        while not station.wait_runs(0.2):
+            pass
+    except KeyboardInterrupt:
+        say("compass-bench: stopping at once: each run is interrupted and recorded")
+        station.stop_now()
+        while not station.wait_runs(0.2):
+            pass
+    station.finish_stop()
+    say("compass-bench: station stopped")
 
 
 def web_flags(p: argparse.ArgumentParser, default_bind: str = "127.0.0.1:8080") -> None:

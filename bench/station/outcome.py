@@ -142,6 +142,13 @@ class AbortSwitch:
             raise RunAborted("stopped by the operator")
 
     @contextlib.contextmanager
+    def finishing_held(self) -> Iterator[bool]:
+        """Whether a run is being finished (inside :meth:`deferred`), with no run entering or leaving
+        that block until the caller's block ends."""
+        with self._lock:
+            yield self._deferred > 0
+
+    @contextlib.contextmanager
     def deferred(self) -> Iterator[None]:
         with self._lock:
             self._deferred += 1

@@ -215,6 +215,8 @@ class ChangeFeed:
                 except TimeoutError:
                     yield ": keep-alive\n\n"
                 await asyncio.sleep(self.coalesce_s)
+            for topic, text in self.changed_since(seen):  # closed: what changed last (the final verdicts), then the end
+                yield f"event: {topic.split(':', 1)[0]}\ndata: {text}\n\n"
         finally:
             self._wakers.discard(waker)
             if on_close is not None:
@@ -233,11 +235,11 @@ def static_page(name: str, **values: str) -> str:
 class ServerThread:
     """uvicorn serving ``app`` on an already listening socket, in a thread (tests, screenshots, capture --live)."""
 
-    def __init__(self, app: Any, sock: socket.socket) -> None:
+    def __init__(self, app: Any, sock: socket.socket, graceful_s: int = 2) -> None:
         import uvicorn
         self.sock = sock
         self.port = int(sock.getsockname()[1])
-        config = uvicorn.Config(app, log_level="warning", lifespan="on", timeout_graceful_shutdown=2)
+        config = uvicorn.Config(app, log_level="warning", lifespan="on", timeout_graceful_shutdown=graceful_s)
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, name="web", daemon=True)
 

@@ -12,6 +12,7 @@ import math
 import secrets
 import threading
 import urllib.parse
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -151,17 +152,19 @@ class StationApp:
 
     def __init__(self, fixtures: list[Any], limits: Limits, store: ResultsStore, out_dir: Path,
                  settings_kw: dict[str, Any], open_board: Any, open_stage: Any,
-                 timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
+                 timeout_s: float = DEFAULT_TIMEOUT_S, announce: Callable[[str], None] | None = None) -> None:
         self.fixtures = {f.name: FixtureState(f.name, f.port, f.stage, f.mounting_deg) for f in fixtures}
         self.limits, self.store, self.out_dir = limits, store, out_dir
         self.settings_kw = settings_kw
         self.station_id = str(settings_kw.get("station_id", "station"))
         self._open_board, self._open_stage, self.timeout_s = open_board, open_stage, timeout_s
+        self.announce = announce  # told of each recorded run, in a line (station serve: the terminal)
         self.feed = ChangeFeed()
         self._lock = threading.RLock()
         self._threads: dict[str, threading.Thread] = {}
         self._aborts: dict[str, AbortSwitch] = {}
         self._stages: dict[str, WebManualStage] = {}
+        self.stopping = False  # Ctrl-C on the server: no new boards
         for fx in self.fixtures.values():
             self._publish(fx)
         self.refresh_history()
@@ -219,6 +222,8 @@ class StationApp:
             raise Refused("the serial number is at most 64 printable characters")
         with self._lock:
             fx = self.fixture(name)
+            if self.stopping:
+                raise Refused("the station is stopping: no new boards")
             if not fx.controller and client:
                 self.claim(name, client, operator)
             self._check_control(fx, client)
@@ -254,13 +259,62 @@ class StationApp:
                 raise Refused(f"fixture {name} is not waiting for a turn")
             stage.turned.set()
 
+    # --- stopping the station (Ctrl-C on station serve) --------------------------------------------
+    def running(self) -> list[str]:
+        """The fixtures whose run has not been recorded yet."""
+        return [name for name, thread in self._threads.items() if thread.is_alive()]
+
+    def begin_stop(self) -> list[str]:
+        """No new boards; each running board stops at its next step and is recorded (ABORTED), its verdict
+        pushed to every page as it is recorded. Returns the fixtures still running."""
+        with self._lock:
+            if self.stopping:  # asked again (the server's own shutdown after a Ctrl-C): already under way
+                return self.running()
+            self.stopping = True
+            running = self.running()
+            for name in running:
+                self._aborts[name].request()
+                self.update(self.fixtures[name], note="the station is stopping: this run ends at its next step")
+            self.feed.put("station", {"state": "stopping", "running": running})
+        return running
+
+    def stop_now(self) -> list[str]:
+        """A second Ctrl-C: each running board's step is interrupted at once (as Ctrl-C interrupts a
+        step of `calibrate`), unless the run is being finished (restored, reported, recorded), which
+        nothing interrupts. Returns the fixtures interrupted."""
+        import ctypes
+        interrupted = []
+        for name in self.running():
+            thread, abort = self._threads[name], self._aborts[name]
+            with abort.finishing_held() as finishing:
+                if finishing or thread.ident is None:
+                    continue
+                ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread.ident),
+                                                           ctypes.py_object(KeyboardInterrupt))
+                interrupted.append(name)
+        return interrupted
+
+    def wait_runs(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for every running board to be recorded; True when none runs."""
+        import time
+        deadline = time.monotonic() + timeout_s
+        while self.running() and time.monotonic() < deadline:  # polled, not joined: a Ctrl-C inside
+            time.sleep(0.02)  # Thread.join can leave a live thread marked stopped (CPython bpo-45274)
+        return not self.running()
+
+    def finish_stop(self) -> None:
+        """Every page told the station stopped (after the last verdicts), and the event streams ended."""
+        with self._lock:
+            if self.feed.closed:
+                return
+            self.feed.put("station", {"state": "stopped", "running": self.running()})
+            self.feed.close()
+
     def shutdown(self, wait_s: float = 30.0) -> None:
         """Every running board stopped (recorded ABORTED) before the server goes."""
-        for abort in list(self._aborts.values()):
-            abort.request()
-        for thread in list(self._threads.values()):
-            thread.join(wait_s)
-        self.feed.close()
+        self.begin_stop()
+        self.wait_runs(wait_s)
+        self.finish_stop()
 
     # --- a run -----------------------------------------------------------------------------------
     def _port_for(self, fx: FixtureState, serial: str) -> str:
@@ -293,6 +347,8 @@ class StationApp:
                     stage.close()
                 except Exception:  # the run is recorded; a stage that will not close is not a second verdict
                     pass
+        except KeyboardInterrupt:  # stop_now's interrupt after the run was recorded: nothing left to stop
+            pass
         except Exception as exc:  # never a silent thread: the page says what happened
             if fx.state == "running":
                 self.update(fx, state="refused", step="", message=f"internal error: {type(exc).__name__}: {exc}")
@@ -343,11 +399,18 @@ class StationApp:
                         calibration_state=r.calibration_state.value, run_id=run_id, report=html_path.name,
                         serial=r.board_serial, raw=raw or fx.raw, corrected=corrected, strength=outcome.field_strength,
                         verify=[[a, e] for a, e in r.verify], prompt="", step="", note="")
+            if self.announce is not None:
+                self.announce(f"fixture {fx.name}: board {r.board_serial or fx.serial or '?'} {r.verdict.value}, "
+                              f"recorded as run {run_id}")
             self.refresh_history()
 
         run = StationRun(board, stage, self.limits, settings, progress=progress, abort=abort)
         holder.append(run)
-        run.run(finish)
+        try:
+            run.run(finish)
+        except KeyboardInterrupt:  # stop_now's interrupt landed as the run began to finish: finish it, whole
+            if fx.state == "running":
+                run.finish(finish)
 
     # --- history ---------------------------------------------------------------------------------
     def refresh_history(self) -> None:

@@ -128,5 +128,22 @@
   });
   source.addEventListener("fixture", (e) => renderFixture(JSON.parse(e.data)));
   source.addEventListener("history", (e) => renderHistory(JSON.parse(e.data)));
-  source.onerror = () => { conn.textContent = "connection lost: reconnecting..."; conn.className = "down"; };
+  // Ctrl-C on the server: "stopping" while running boards finish their step and are recorded (their verdicts
+  // arrive as fixture events), then "stopped": the last verdicts stay on the page, nothing reconnects
+  let stopped = false;
+  source.addEventListener("station", (e) => {
+    const s = JSON.parse(e.data);
+    document.body.dataset.station = s.state;
+    if (s.state === "stopping") {
+      conn.textContent = "station stopping: no new boards"; conn.className = "down";
+    } else if (s.state === "stopped") {
+      stopped = true; source.close();
+      conn.textContent = "station stopped"; conn.className = "stopped";
+      for (const c of Object.values(cards)) { c.serial.disabled = true; c.start.disabled = true; c.abort.disabled = true; }
+    }
+  });
+  source.onerror = () => {
+    if (stopped) return;
+    conn.textContent = "connection lost: reconnecting..."; conn.className = "down";
+  };
 })();

@@ -1,0 +1,154 @@
+"""Ctrl-C on `compass-bench station serve` with a run in progress (issue 32): no new boards, the running
+board stops at its next step and is recorded ABORTED, the page shows that verdict as it is recorded and
+then "station stopped" (not "reconnecting"), and the server exits soon after its last record. A second
+Ctrl-C stops a slow step at once. The server is a real process, stopped by a real SIGINT."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from bench.station.results import ResultsStore
+
+from .test_station_page import VERDICT_WAIT_MS, _card, _start
+
+SHOWN_AFTER_RECORD_S = 2.0  # the issue's bounds (32, "Done when"), far above what it takes
+EXIT_AFTER_RECORD_S = 3.0
+
+
+class Server:
+    """station serve in its own process; every line it prints, with when it arrived."""
+
+    def __init__(self, tmp: Path, *fixtures: str) -> None:
+        argv = [sys.executable, "-m", "bench", "station", "serve", "--db", f"sqlite:///{tmp / 'results.sqlite'}",
+                "--out", str(tmp / "reports"), "--bind", "127.0.0.1:0"]
+        for spec in fixtures:
+            argv += ["--fixture", spec]
+        self.db = f"sqlite:///{tmp / 'results.sqlite'}"
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     stdin=subprocess.DEVNULL)
+        self.lines: list[tuple[float, str]] = []
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append((time.monotonic(), line.rstrip("\n")))
+
+    def wait_line(self, pattern: str, timeout_s: float = 60.0) -> tuple[float, re.Match[str]]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for at, line in list(self.lines):
+                if m := re.search(pattern, line):
+                    return at, m
+            if self.proc.poll() is not None and not self.reader.is_alive():
+                break
+            time.sleep(0.02)
+        pytest.fail(f"station serve never printed /{pattern}/; it printed:\n" + self.text())
+
+    def text(self) -> str:
+        return "\n".join(line for _, line in self.lines)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+@pytest.fixture
+def server_factory(tmp_path):
+    made: list[Server] = []
+
+    def make(*fixtures: str) -> Server:
+        made.append(Server(tmp_path, *fixtures))
+        return made[-1]
+    yield make
+    for server in made:
+        server.close()
+
+
+def _open(browser, server: Server):
+    _, m = server.wait_line(r"station page.*: (http://\S+)")
+    page = browser.new_page()
+    page.goto(m.group(1))
+    page.locator("#conn.up").wait_for()
+    return page
+
+
+def test_ctrl_c_records_the_running_board_shows_it_and_exits(browser, console, server_factory) -> None:
+    server = server_factory("mock://?profile=typical&seed=2&serial_number={serial}=mock",
+                            "mock://?profile=typical&seed=3&serial_number={serial}=manual")
+    page = _open(browser, server)
+    console.watch(page)
+    _start(page, "1", "CB-0001")  # a board through: its verdict must still be there after the stop
+    _card(page, "1").locator(".verdict:not([hidden])").wait_for(timeout=VERDICT_WAIT_MS)
+    _start(page, "2", "CB-0002")  # the hand-turned fixture waits for the operator: a run in progress
+    _card(page, "2").locator(".prompt:not([hidden])").wait_for(timeout=VERDICT_WAIT_MS)
+
+    server.proc.send_signal(signal.SIGINT)
+    try:
+        _card(page, "2").locator(".verdict:not([hidden])").wait_for(timeout=VERDICT_WAIT_MS)
+    except Exception:
+        pytest.fail(f"the page showed no verdict for the stopped run; the server printed:\n{server.text()}")
+    shown_at = time.monotonic()
+    recorded_at, m = server.wait_line(r"fixture 2: board CB-0002 (\w+), recorded as run (\d+)")
+    code = server.proc.wait(timeout=30)
+    exited_at = time.monotonic()
+    server.reader.join(5)
+
+    print(f"shown {shown_at - recorded_at:+.2f} s, exited {exited_at - recorded_at:+.2f} s after the record")
+    assert m.group(1) == "ABORTED"
+    assert shown_at - recorded_at <= SHOWN_AFTER_RECORD_S, (shown_at - recorded_at, server.text())
+    assert exited_at - recorded_at <= EXIT_AFTER_RECORD_S, (exited_at - recorded_at, server.text())
+    assert code == 130, server.text()
+    # the page: the verdicts as recorded, then "station stopped", never "reconnecting"
+    page.locator("#conn.stopped").wait_for(timeout=5_000)
+    assert page.locator("#conn").inner_text() == "station stopped"
+    assert _card(page, "2").locator(".verdict").inner_text() == "ABORTED"
+    assert _card(page, "1").locator(".verdict").inner_text() in ("PASS", "MARGINAL")
+    assert _card(page, "1").locator("input.serial").is_disabled()  # no new boards
+    page.wait_for_timeout(1500)  # an EventSource would reconnect within its retry time (about 1 s)
+    assert "reconnecting" not in page.locator("#conn").inner_text()
+    store = ResultsStore(server.db, read_only=True)
+    runs = {r["board_serial"]: r for r in store.runs()}
+    store.close()
+    assert runs["CB-0002"]["verdict"] == "ABORTED" and int(m.group(2)) == runs["CB-0002"]["id"]
+    assert runs["CB-0002"]["error"].endswith("stopped by the operator")
+    text = server.text()
+    assert "Traceback" not in text and "CancelledError" not in text and "graceful shutdown" not in text, text
+    assert "station stopped" in text
+    page.close()
+    assert console.errors == []
+
+
+def test_a_second_ctrl_c_stops_a_slow_step_at_once(browser, server_factory) -> None:
+    # every reply of this board takes 150 ms: a station run takes a minute, its capture step most of it
+    server = server_factory("mock://?profile=typical&seed=4&stall_ms=150&serial_number={serial}=mock")
+    page = _open(browser, server)
+    _start(page, "1", "CB-0003")
+    page.wait_for_function("() => document.querySelector(\"section.card[data-fixture='1'] .steps span.now\")"
+                           "?.textContent === 'capture'", timeout=VERDICT_WAIT_MS)
+    server.proc.send_signal(signal.SIGINT)
+    server.wait_line(r"stopping the station")
+    time.sleep(0.5)
+    assert server.proc.poll() is None  # the capture step goes on: the first Ctrl-C waits for its end
+    interrupted_at = time.monotonic()
+    server.proc.send_signal(signal.SIGINT)
+    recorded_at, m = server.wait_line(r"fixture 1: board CB-0003 (\w+), recorded as run (\d+)")
+    server.proc.wait(timeout=30)
+    assert m.group(1) == "ABORTED"
+    assert recorded_at - interrupted_at <= EXIT_AFTER_RECORD_S, server.text()  # not the rest of the capture
+    store = ResultsStore(server.db, read_only=True)
+    (run,) = store.runs()
+    store.close()
+    assert run["verdict"] == "ABORTED" and run["failed_step"] == "capture"
+    assert "Traceback" not in server.text(), server.text()
+    page.close()
