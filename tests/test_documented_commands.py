@@ -356,36 +356,50 @@ def _run_block(block: Block, scratch: Path) -> str:
     return ""
 
 
-def _expected_length(block: Block) -> int:
-    """Which blocks take longest (a turn at a simulated GRBL's speed, a live capture, a power cycle)."""
-    text = " ".join(c.text for c in block.commands)
-    return 3 * ("--grbl" in text) + 3 * ("--live" in text) + 2 * ("hang_after" in text) + len(block.commands)
+def _real_time(block: Block) -> bool:
+    """A block whose simulated hardware keeps real time (a simulated GRBL turning the board): run alone, as
+    on a reader's machine; under a loaded CPU its host timestamps lag the table and a capture is refused."""
+    return any("--grbl" in c.text for c in block.commands)
 
 
-PARALLEL_BLOCKS = 4  # the blocks mostly wait on their simulators and GRBL's real time: four at once on two cores
+PARALLEL_BLOCKS = 4  # the other blocks mostly wait on their simulators: four at once on two cores
 
 
 @pytest.fixture(scope="session")
 def block_outcome(request, tmp_path_factory):
-    """The outcome of a block. The suite runs in one process (README's command): the selected blocks all
-    start together on first use, a few at a time, so the page's commands cost the suite their longest
-    block rather than their sum; under xdist (its workers share out the blocks) each runs when asked."""
+    """The outcome of a block. The suite runs in one process (README's command): on first use the selected
+    blocks run, the real-time ones alone first, then the others four at a time, so the pages' commands
+    cost the suite far less than their sum; under xdist (its workers share out the blocks) each runs when
+    asked."""
     if os.environ.get("PYTEST_XDIST_WORKER"):
         yield lambda block: _run_block(block, tmp_path_factory.mktemp("doc"))
         return
-    from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import Future, ThreadPoolExecutor
 
-    futures: dict[str, object] = {}
-    with ThreadPoolExecutor(PARALLEL_BLOCKS) as pool:
-        def outcome(block: Block) -> str:
-            if not futures:
-                selected = [item.callspec.params["block"] for item in request.session.items
-                            if item.originalname == "test_documented_block_runs_as_written"]
-                for b in sorted(selected, key=_expected_length, reverse=True):  # the longest first
-                    if not _skip_reason(b):
-                        futures[b.name] = pool.submit(_run_block, b, tmp_path_factory.mktemp("doc"))
-            return futures[block.name].result()  # type: ignore[attr-defined]
-        yield outcome
+    futures: dict[str, Future[str]] = {}
+
+    def run_all(blocks: list[Block]) -> None:
+        for block in [b for b in blocks if _real_time(b)]:
+            futures[block.name].set_result(_run_block(block, tmp_path_factory.mktemp("doc")))
+        with ThreadPoolExecutor(PARALLEL_BLOCKS) as pool:
+            for block in [b for b in blocks if not _real_time(b)]:
+                pool.submit(lambda b=block: futures[b.name].set_result(_run_block(b, tmp_path_factory.mktemp("doc"))))
+
+    coordinator: list[threading.Thread] = []
+
+    def outcome(block: Block) -> str:
+        if not coordinator:
+            selected = [item.callspec.params["block"] for item in request.session.items
+                        if item.originalname == "test_documented_block_runs_as_written"]
+            runnable = [b for b in selected if not _skip_reason(b)]
+            futures.update({b.name: Future() for b in runnable})
+            coordinator.append(threading.Thread(target=run_all, args=(runnable,), daemon=True))
+            coordinator[0].start()
+        return futures[block.name].result()
+
+    yield outcome
+    if coordinator:
+        coordinator[0].join()
 
 
 @pytest.mark.parametrize("block", BLOCKS, ids=[b.name for b in BLOCKS])
