@@ -36,6 +36,7 @@ class CalibrationStore:
         self.max_payload = max_payload
         self.capacity = capacity  # cal_capacity: each slot is the 16-byte header and this many bytes (§5)
         self._write: _Write | None = None
+        self.mutant = ""  # a planted bug of mocks/mutants.py, set by the board
         self._power_cut_at = power_cut_at_byte
         self._cache_key = -1
         self._cache: storage.StoredRecord | None = None
@@ -71,6 +72,9 @@ class CalibrationStore:
     def read(self, req: m.CalRead) -> m.CalReadReply:
         """CAL_READ (§4.12): a chunk of the active record."""
         record = self.active()
+        if self.mutant == "cal_read_open_write" and self._write is not None and record is not None:
+            base = self._offset(self._write.slot) + storage.SLOT_HEADER_SIZE
+            return m.CalReadReply(req.offset, self.nvm.read(base + req.offset, req.length))
         if record is None:
             raise BoardError(m.ErrorCode.NO_CALIBRATION)
         if req.length > m.cal_chunk_limit(self.max_payload) or req.offset + req.length > record.header.length:
@@ -115,7 +119,8 @@ class CalibrationStore:
         if crc16_ccitt_false(data) != w.crc:
             self._write = None
             raise BoardError(m.ErrorCode.CRC_MISMATCH, crc16_ccitt_false(data))
-        generation = storage.next_generation(self.image(), self.capacity)
+        generation = 1 if self.mutant == "generation_not_counted" else \
+            storage.next_generation(self.image(), self.capacity)
         if generation == storage.ERASED_GENERATION:  # §4.15: the top generation reads as erased memory
             self._write = None
             raise BoardError(m.ErrorCode.STORAGE_ERROR, 0)
@@ -135,7 +140,8 @@ class CalibrationStore:
         order = [0, 1] if active is None else [1 - active.slot, active.slot]  # older first
         for slot in order:
             self.nvm.erase(self._offset(slot), storage.SLOT_HEADER_SIZE)
-        self._write = None
+        if self.mutant != "erase_keeps_write":
+            self._write = None
         return m.CalEraseReply()
 
     def _offset(self, slot: int) -> int:

@@ -49,6 +49,11 @@ def _positive(v: float) -> bool:
     return v > 0 and math.isfinite(v)
 
 
+def _mutant_names() -> tuple[str, ...]:
+    from .mutants import MUTANTS
+    return tuple(MUTANTS)
+
+
 def _rate(v: float) -> bool:
     return 0.0 <= v <= 1.0
 
@@ -175,6 +180,8 @@ KEYS: tuple[KeySpec, ...] = (
             _rate, "0..1", link="serial"),
     KeySpec("byte_corrupt_rate", float, 0.0, "probability that a byte on the serial line has a bit flipped",
             _rate, "0..1", link="serial"),
+    KeySpec("mutant", str, "", "a planted bug for mutation testing of the conformance checker (mocks/mutants.py; "
+            "empty: none)", lambda v: v == "" or v in _mutant_names(), "empty or a name of mocks/mutants.py"),
     KeySpec("control_idle_s", float, 10.0, "a control connection silent this long is closed (PROTOCOL.md 8 "
             "R8-idle: 10 s)", lambda v: 0.05 <= v <= 3600, "0.05..3600"),
     KeySpec("stall_ms", float, 0.0, "every reply is delayed by this long (a slow or busy board)",

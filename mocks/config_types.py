@@ -77,6 +77,7 @@ class MockConfig(TypedDict):
     temperature_ramp_c_per_s: float  # the board warms (or cools) at this rate from the start, like a board in a climate
     byte_drop_rate: float  # probability that a byte on the serial line is lost (either direction)
     byte_corrupt_rate: float  # probability that a byte on the serial line has a bit flipped
+    mutant: str  # a planted bug for mutation testing of the conformance checker (mocks/mutants.py; empty: none)
     control_idle_s: float  # a control connection silent this long is closed (PROTOCOL.md 8 R8-idle: 10 s)
     stall_ms: float  # every reply is delayed by this long (a slow or busy board)
     reset_every: int  # the board resets itself after every N commands (0: never)

@@ -83,6 +83,9 @@ class SimulatedBoard:
                                           power_cut_at_byte=config["power_cut_at_byte"],
                                           capacity=int(config.get("cal_capacity", storage.RECORD_CAPACITY)))
         self.versions = (1, 2) if self.max_payload >= MAX_PAYLOAD else (2,)  # v1 requires 1024 (§2.4)
+        self.mutant = str(config.get("mutant", ""))  # a planted bug (mocks/mutants.py); empty: none
+        self.cal_store.mutant = self.mutant
+        self._block_bytes = 0  # mutant block_tail_taken: bytes since the last delimiter
         self.has_temperature = bool(config.get("temperature_sensor", True))
         self.has_storage = bool(config.get("calibration_storage", True))
         self.max_averaging = max_averaging(self.params.adc_bits, int(config.get("max_averaging", 0)))
@@ -122,7 +125,7 @@ class SimulatedBoard:
         self.sensor.upset_at = int(self.config.get("upset_flip_after", 0)) if self.boot_counter_at_start() else 0
         self.polarity = m.Polarity.SET
         self.sensor.flip(+1)
-        self.reset_flag = True
+        self.reset_flag = self.mutant != "reset_flag_not_set"
         self.decoder = FrameDecoder()
         self.streams.current = None
         self._last_request: tuple[int, int, int, bytes] | None = None  # version, type, seq, payload
@@ -167,10 +170,26 @@ class SimulatedBoard:
             return  # a board without power hears nothing
         if self.boot_s and self.clock.monotonic() < self._deaf_until:
             return  # still booting: deaf
-        for item in self.decoder.feed(self.faults.damage(data)):
+        data = self.faults.damage(data)
+        if self.mutant == "block_tail_taken":
+            data = self._wrapped_buffer(data)
+        for item in self.decoder.feed(data):
             if isinstance(item, Frame):
                 self._handle(item)
             # bad frames are dropped silently: the host retries on its deadline
+
+    def _wrapped_buffer(self, data: bytes) -> bytes:
+        """Mutant block_tail_taken: a receive buffer whose index wraps to 0 at the frame limit, so the bytes
+        after an over-long block's limit begin a block of their own."""
+        out = bytearray()
+        limit = 9 + self.max_payload + -(-(9 + self.max_payload) // 254)
+        for byte in data:
+            self._block_bytes = 0 if byte == 0 else self._block_bytes + 1
+            if self._block_bytes > limit:
+                out.append(0)
+                self._block_bytes = 1
+            out.append(byte)
+        return bytes(out)
 
     def read_output(self, max_bytes: int | None = None) -> bytes:
         """Bytes due on the line by now (stream frames generated as time passed)."""
@@ -245,17 +264,21 @@ class SimulatedBoard:
         now = self.clock.monotonic()
         start = max(now, self._busy_until)
         key = (frame.version, frame.msg_type, frame.seq, frame.payload)  # PROTOCOL.md §3.3
-        if self._last_request == key and self._last_reply:
+        if self._last_request == key and self._last_reply and self.mutant != "retry_executed_again":
             self._queue(self._last_reply, start + COMMAND_LATENCY_S)  # a retry: answer again, do not redo
             return
         work_s = 0.0
         version = frame.version
+        if self.mutant == "long_request_cut_short" and frame.msg_type == m.MessageType.PING:
+            frame = Frame(msg_type=frame.msg_type, seq=frame.seq, payload=frame.payload[:64], version=frame.version)
         if frame.version not in self.versions:
             version = max(self.versions)  # the error's header carries the board's highest version (§3.4)
             reply: m.Message = m.ErrorReply(frame.msg_type, m.ErrorCode.UNSUPPORTED_VERSION,
                                             min(self.versions) | (max(self.versions) << 8))
         else:
             cls = m.REQUESTS.get(frame.msg_type)
+            if cls is None and self.mutant == "unknown_type_dropped" and frame.msg_type >= 0x40:
+                return
             if cls is None:
                 reply = m.ErrorReply(frame.msg_type, m.ErrorCode.UNKNOWN_TYPE, 0)
             else:
@@ -267,6 +290,8 @@ class SimulatedBoard:
                     reply = m.ErrorReply(frame.msg_type, m.ErrorCode.BAD_LENGTH, self._length_detail(frame))
                 else:
                     try:
+                        if self.mutant == "reply_in_highest_version":
+                            version = max(self.versions)
                         self._request_version = version
                         reply, work_s = self.execute(request)
                     except PowerCut:
@@ -362,7 +387,7 @@ class SimulatedBoard:
         if req.axis >= self.params.n_axes:
             raise BoardError(m.ErrorCode.NOT_FITTED, req.axis)
         half = 1 << (self.params.dac_bits - 1)
-        if not -half <= req.dac_code < half:
+        if not -half <= req.dac_code < half and self.mutant != "dac_code_unchecked":
             raise BoardError(m.ErrorCode.BAD_ARGUMENT, 0)
         self.sensor.dac_codes[req.axis] = req.dac_code
         return m.SetCompensationReply(req.axis, req.dac_code), 0.0
@@ -384,6 +409,8 @@ class SimulatedBoard:
 
     def _on_read_raw(self, req: m.ReadRaw) -> tuple[m.Message, float]:
         self._not_streaming()
+        if self.mutant == "read_raw_averaging_first":
+            self._averaging(req.averaging)
         axes = self._axes(req.axes_mask)
         count = self._averaging(req.averaging)
         sums, clipped = self.sensor.convert(axes, count)
@@ -473,7 +500,8 @@ class SimulatedBoard:
         size = m.stream_sample_size(req.axes_mask, req.stream_flags)
         return m.StreamStartReply(size, m.stream_samples_per_frame(req.axes_mask, req.stream_flags,
                                                                    self.max_payload),
-                                  int(round(period * 1e6))), 0.0
+                                  0 if self.mutant == "period_zero_echoed" and req.period_us == 0
+                                  else int(round(period * 1e6))), 0.0
 
     @property
     def stream(self) -> Stream | None:
@@ -495,6 +523,8 @@ class SimulatedBoard:
         stream = self.streams.stop(self.clock.monotonic())
         if stream is None:
             return m.StreamStopReply(0, 0), 0.0
+        if self.mutant == "flip_stream_ends_set":
+            self._do_flip(m.Polarity.SET)
         return m.StreamStopReply(stream.sent, stream.dropped), 0.0
 
     def stream_sample(self, stream: Stream, at_s: float | None = None) -> bytes:
@@ -509,7 +539,7 @@ class SimulatedBoard:
 
     def _stream_temperature_cdeg(self) -> int:
         if not self.has_temperature:
-            return TEMPERATURE_ABSENT_CDEG
+            return 0 if self.mutant == "stream_temperature_zero" else TEMPERATURE_ABSENT_CDEG
         return int(round(self.env.now_temperature_c() * 100))
 
     def _stream_levels(self, s: Stream) -> list[int]:

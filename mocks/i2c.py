@@ -289,6 +289,8 @@ class I2CRegisterFile:
             self.fifo_capacity = max(1, self.board.tx_buffer_bytes // reply.sample_size)
 
     def _fifo_stop(self) -> None:
+        if self.board.mutant == "fifo_stop_keeps_streaming":
+            return
         reply = self._run(m.StreamStop())
         if isinstance(reply, m.StreamStopReply):
             self.fifo_taken = reply.samples_sent

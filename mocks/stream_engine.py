@@ -55,6 +55,7 @@ class StreamHost(Protocol):
     line: SerialLine
     tx_buffer_bytes: int
     max_payload: int
+    mutant: str  # a planted bug of mocks/mutants.py (empty: none)
     stream_sink: Callable[[int, bytes], bool] | None
 
     def stream_sample(self, stream: Stream, at_s: float | None = None) -> bytes:
@@ -114,7 +115,8 @@ class StreamEngine:
         if s is None:
             return
         self._slip_what_real_time_lost(s, now)
-        per_frame = m.stream_samples_per_frame(s.axes_mask, s.flags, self.host.max_payload)
+        per_frame = m.stream_samples_per_frame(s.axes_mask, s.flags, 1024 if self.host.mutant ==
+                                               "frame_over_max_payload" else self.host.max_payload)
         frame_wire = self.host.max_payload + 16  # upper bound of one full frame on the wire
         while s.next_time <= now:
             t = s.next_time

@@ -423,7 +423,8 @@ class Replay:
             expect = {**expect, **resolve(step["expect_i2c"], self.variables)}
         if self.sensor_model and isinstance(expect, dict) and "expect_model" in step:
             expect = {**expect, **resolve(step["expect_model"], self.variables)}
-        reply, flags, version = self._send(send, step)
+        reply, flags, version = self._send(send, {**step, **resolve(
+            {k: step[k] for k in ("version", "seq") if k in step}, self.variables)})
         self._check_version_range(expect, reply, version)
         if "expect_any" in step:
             return self._any_of(resolve(step["expect_any"], self.variables), reply)
@@ -488,6 +489,7 @@ class Replay:
             self.version_range = detail
         expect["detail"] = self.version_range
         self.variables["highest_version"] = high
+        self.variables["lowest_version"] = low
 
     def _check_flags(self, wanted: dict[str, int], flags: int) -> None:
         for name, value in wanted.items():
