@@ -3,7 +3,11 @@
  * (PROTOCOL.md 7) over the simulated hardware layer, served on a TCP port in the I2C-over-TCP
  * scheme of PROTOCOL.md 7.7, so the host tool drives it with --port i2c-tcp://127.0.0.1:PORT.
  *
- *   kmz_i2c_bridge [heading_deg] [-p PORT]
+ *   kmz_i2c_bridge [heading_deg] [-p PORT] [--twi]
+ *
+ * --twi: every transfer goes byte by byte through the ATmega328P's TWI target driver
+ * (ports/atmega328p/twi_target.c) and a register-level model of the part's TWI (twi_model.c), as the
+ * AVR image's TWI would take them, instead of straight to the register file.
  *
  * The first stdout line is the port string to use (PORT 0 or none: a free port is chosen); then it
  * serves until killed, one host at a time (a second is told so and closed). The board stays powered
@@ -28,11 +32,13 @@
 
 #include "kmz_i2c.h"
 #include "sim_hal.h"
+#include "twi_model.h"
 
 #define LINE_MAX_BYTES 600u
 #define GREETING "kmz-i2c 1\n"
 
 static volatile sig_atomic_t stop = 0;
+static int through_twi = 0; /* --twi: every transfer through the ATmega328P's TWI driver and a model of the TWI */
 static void on_signal(int sig) { (void)sig; stop = 1; }
 
 static int unhex(const char *s, uint8_t *out, size_t max)
@@ -67,6 +73,10 @@ static void answer(kmz_i2c_target *target, const char *line, char *out, size_t o
     if (line[0] == 'W' && sscanf(line + 1, " %x %n", &addr, &consumed) == 1 && consumed > 0) {
         int n = unhex(line + 1 + consumed, buffer, sizeof buffer);
         if (n <= 0) { snprintf(out, out_size, "E a write needs its bytes in hex"); return; }
+        if (through_twi) {
+            snprintf(out, out_size, addr <= 0x7Fu && twi_model_write_message((uint8_t)addr, buffer, (size_t)n) ? "A" : "N");
+            return;
+        }
         snprintf(out, out_size, addr == target->address && kmz_i2c_write(target, buffer, (size_t)n) == 0 ? "A" : "N");
         return;
     }
@@ -77,8 +87,18 @@ static void answer(kmz_i2c_target *target, const char *line, char *out, size_t o
             snprintf(out, out_size, "E a read is 1..%u bytes from a register 00..ff", (unsigned)sizeof buffer);
             return;
         }
-        if (addr != target->address) { snprintf(out, out_size, "N"); return; }
-        got = kmz_i2c_read(target, (uint8_t)reg, buffer, sizeof buffer);
+        if (through_twi) { /* the TWI clocks out what the driver loads: past its reply, an idle bus */
+            if (addr > 0x7Fu || !twi_model_read_message((uint8_t)addr, (uint8_t)reg, buffer, count)) {
+                snprintf(out, out_size, "N");
+                return;
+            }
+            got = (long)count;
+        } else if (addr != target->address) {
+            snprintf(out, out_size, "N");
+            return;
+        } else {
+            got = kmz_i2c_read(target, (uint8_t)reg, buffer, sizeof buffer);
+        }
         if (got < 0) { snprintf(out, out_size, "N"); return; }
         at = (size_t)snprintf(out, out_size, "D ");
         for (i = 0; i < count && at + 3 < out_size; i++) /* bytes past the reply read as an idle bus: 0xFF */
@@ -137,6 +157,7 @@ int main(int argc, char **argv)
     static sim_hw hw;
     static kmz_board board;
     static kmz_i2c_target target;
+    static kmz_twi twi;
     kmz_hal hal;
     kmz_board_config cfg;
     char line[LINE_MAX_BYTES + 1];
@@ -146,11 +167,14 @@ int main(int argc, char **argv)
     int i, listener, client = -1;
     for (i = 1; i < argc; i++) {
         if (strcmp(argv[i], "-p") == 0 && i + 1 < argc) port = (unsigned)strtoul(argv[++i], NULL, 10);
+        else if (strcmp(argv[i], "--twi") == 0) through_twi = 1;
         else heading = atof(argv[i]);
     }
     sim_hal_setup(&hw, &hal, &cfg, heading);
     kmz_board_init(&board, &hal, &cfg);
     kmz_i2c_init(&target, &board, KMZ_I2C_DEFAULT_ADDRESS);
+    kmz_twi_init(&twi, &target);
+    twi_model_attach(&twi);
     signal(SIGTERM, on_signal);
     signal(SIGINT, on_signal);
     listener = listen_on(port);

@@ -112,9 +112,13 @@ def test_conformance_transcripts_pass_on_the_c_firmware_over_serial() -> None:
     assert {r.check: r.result for r in results}["sensor_model_conventions"] == "PASS"
 
 
-def test_conformance_command_passes_on_the_c_register_file_over_i2c_tcp(capsys) -> None:
-    """The user's path: run the C firmware's I2C host build, point `compass-bench conformance` at the port it prints."""
-    with c_board(program="kmz_i2c_bridge") as port:
+@pytest.mark.parametrize("through", [(), ("--twi",)], ids=["register_file", "avr_twi_driver"])
+def test_conformance_command_passes_on_the_c_register_file_over_i2c_tcp(capsys, through: tuple[str, ...]) -> None:
+    """The user's path: run the C firmware's I2C host build, point `compass-bench conformance` at the port it prints.
+
+    With --twi every transfer goes byte by byte through the ATmega328P's TWI target driver and a register-level
+    model of the part's TWI (issue 33, item 8: Debian's simavr 1.6 cannot play an outside master faithfully)."""
+    with c_board(*through, program="kmz_i2c_bridge") as port:
         assert port.startswith("i2c-tcp://127.0.0.1:")
         assert main(["conformance", "--port", port, "--destructive", "--sensor-model", "--json"]) == 0
         rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]

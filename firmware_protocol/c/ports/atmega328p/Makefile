@@ -12,8 +12,10 @@ LDFLAGS := -Wl,--gc-sections -Wl,-Map,$(BUILD)/kmz_atmega328p.map
 PORTABLE := crc.c cobs.c frame.c storage.c board.c
 SRC := $(addprefix $(C)/src/,$(PORTABLE)) frontend.c main.c
 OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
-# compiled with this toolchain's warnings as errors too, not linked (this board has no I2C, reports no heading)
-CHECKED := $(BUILD)/i2c.o $(BUILD)/heading.o
+# compiled with this toolchain's warnings as errors too, not linked: no heading is reported; the I2C register file and
+# its TWI target driver (twi_target.c, tested against a model of the TWI in the host build) do not fit the 2 KiB
+# beside the UART's buffers within the memory bound (memory.json)
+CHECKED := $(BUILD)/i2c.o $(BUILD)/heading.o $(BUILD)/twi_target.o
 # header changes rebuild through the .d files; after a change of MAX_PAYLOAD or EXTRA_CFLAGS: make clean
 $(OBJ): Makefile
 vpath %.c $(C)/src .
