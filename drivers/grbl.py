@@ -93,6 +93,9 @@ LOCK_MESSAGE = "'$H'|'$X' to unlock"
 AXES = "XYZA"
 
 
+SYNC_QUIET_S = 0.25  # after a sync point's ok, the line must stay this quiet before the next reply is the next line's
+
+
 class GrblFault(StageFault):
     """Anything the GRBL turntable did wrong; the subclasses say what."""
 
@@ -250,6 +253,8 @@ class GrblStage:
         self.status: GrblStatus | None = None
         self.position_deg: float | None = None
         self.connected = False
+        self.moving = False  # a move was sent and has not been seen to end: stop() halts it
+        self._target_deg: float | None = None
         self.stray_replies: list[str] = []
         self.status_requests = 0
         self._last_poll = -math.inf
@@ -391,11 +396,39 @@ class GrblStage:
         self._write(gcode.encode("ascii") + b"\n", gcode)
         if not self._pump(lambda: seq in self._replies, timeout_s or self.reply_timeout_s, gcode):
             self._explain_silence(gcode)
-            raise GrblNoAnswer(f"no ok from the GRBL controller within {timeout_s or self.reply_timeout_s:g} s "
-                               f"(--stage-reply-timeout)", port=self.port, command=gcode)
+            if not self._resync(gcode):
+                raise GrblNoAnswer(f"no ok from the GRBL controller within {timeout_s or self.reply_timeout_s:g} s "
+                                   f"(--stage-reply-timeout)", port=self.port, command=gcode)
+            self.log(f"grbl: the reply to {gcode!r} was lost on the line; back in step after a sync point (the "
+                     f"controller answered it)")
+            return  # the controller is in step and answering: what the line did is checked by what follows it
         code = self._replies.pop(seq)
         if code is not None:
             raise GrblError(code, self.port, gcode)
+
+    def _resync(self, gcode: str) -> bool:
+        """After a reply that did not come: a sync point, then quiet on the line; True when answered.
+
+        The sync point is an empty line, which GRBL answers ok at once and in order ("for syncing purposes").
+        Every line sent before it has then been answered or its answer lost, so nothing earlier is waited
+        for any more: the next reply is the next line's.
+        """
+        if not self._pending:
+            return False
+        marker = self._sent
+        self._pending.append("")
+        self._sent += 1
+        self._write(b"\n", "sync")
+        if not self._pump(lambda: self._answered >= marker, self.reply_timeout_s, "sync"):
+            return False
+        quiet_until = self.clock.monotonic() + SYNC_QUIET_S
+        while (line := self._read_line(quiet_until, "sync")) is not None:  # a late reply still on its way
+            self._dispatch(line, "sync")
+            quiet_until = self.clock.monotonic() + SYNC_QUIET_S
+        self._pending.clear()
+        self._replies.clear()
+        self._answered = self._sent
+        return True
 
     def _explain_silence(self, gcode: str) -> None:
         """No ok: a controller asleep or in a limit lock answers '?' (or not) in a way that says why."""
@@ -630,6 +663,7 @@ class GrblStage:
         start = self.position_deg if self.position_deg is not None else target
         self._drain(gcode)  # a banner or an alarm that came while we were not listening: before moving
         sent = self.clock.monotonic()
+        self.moving, self._target_deg = True, target  # from the line's sending: an end of the run now stops the axis
         try:
             self.command(gcode)
         except GrblReset:
@@ -654,6 +688,9 @@ class GrblStage:
         if status.state == "Alarm":
             raise GrblReset("the turntable controller went into Alarm during the move: its position may be lost",
                             port=self.port, command="?")
+        if status.state == "Idle" and status.mpos_deg is not None and self._target_deg is not None and \
+                abs(status.mpos_deg - self._target_deg) <= self.tolerance_deg:
+            self.moving = False  # seen at rest at the move's target: nothing left to stop
         assert self.last_report is not None
         return self.last_report
 
@@ -681,6 +718,7 @@ class GrblStage:
                 raise
             now = self.clock.monotonic()
             if self._arrived(status, target, now - t_ok, gcode):
+                self.moving = False
                 if self.settle_s:
                     self.clock.sleep(self.settle_s)
                 return
@@ -724,15 +762,28 @@ class GrblStage:
                             widen="set the axis' $13x to 360 or more (or $20=0)")
 
     def stop(self) -> None:
-        """Stop the axis: a feed hold (decelerates, keeps position), then a reset (drops the rest of the move)."""
+        """Stop the axis: a feed hold, then a soft reset once the hold is complete.
+
+        The hold decelerates on the planner's ramp and keeps the position; once the controller reports the
+        hold complete (Hold:0), or Idle, or its deceleration time has passed, Ctrl-X drops the rest of the
+        move. The next move connects again.
+        """
+        v = (self.settings.max_rate_deg_per_min / 60.0) if self.settings else 0.0
+        a = self.settings.accel_deg_per_s2 if self.settings else 1.0
         try:
             self._write(b"!", "!")
-            v = (self.settings.max_rate_deg_per_min / 60.0) if self.settings else 0.0
-            a = self.settings.accel_deg_per_s2 if self.settings else 1.0
-            self.clock.sleep(min(v / a + 0.2, 5.0))
+            deadline = self.clock.monotonic() + min(v / a + 0.5, 5.0)
+            while self.clock.monotonic() < deadline:
+                try:
+                    status = self.query_status(timeout_s=min(self.reply_timeout_s, 0.5))
+                except (GrblNoAnswer, GrblReset, GrblAlarm):
+                    break
+                if status.state in ("Idle", "Alarm") or (status.state == "Hold" and status.substate == 0):
+                    break
             self._write(b"\x18", "ctrl-x")
         except GrblPortError:
             pass
+        self.moving = False
         self.connected = False
 
     def close(self) -> None:

@@ -26,6 +26,7 @@ from bench.cli.context import (
     parse_coil_tempcos,
     port_files,
     run_chamber,
+    stage_stopped_on_exit,
     stored_record_for_tempcos,
 )
 from bench.common.output import check_distinct, check_output
@@ -99,7 +100,7 @@ def _capture_on_stage(board: Any, stage: Stage, args: argparse.Namespace, tilt: 
 
 def cmd_capture(args: argparse.Namespace) -> int:
     from bench.algorithms.fit import accel_tilt_from_level
-    from bench.procedures.capture import capture_free, level_accel
+    from bench.procedures.capture import level_accel
 
     _check_capture_args(args)
     csv_path = Path(args.csv)
@@ -124,13 +125,8 @@ def cmd_capture(args: argparse.Namespace) -> int:
         level = level_accel(board, stage)
         tilt = accel_tilt_from_level(level) if level is not None else None
         into = None if live is None else live.capture
-        if args.free:
-            capture = run_live(live, lambda: capture_free(
-                board, args.steps, stage=stage, max_tilt_deg=args.tumble_deg, averaging=args.averaging,
-                interval_s=args.interval, accel_tilt=tilt, progress=progress, mode=mode, into=into))
-        else:
-            assert stage is not None  # checked with the arguments above
-            capture = run_live(live, lambda: _capture_on_stage(board, stage, args, tilt, progress, mode, into))
+        with stage_stopped_on_exit(stage):
+            capture = _run_capture(board, stage, args, tilt, progress, mode, live, into)
         if stage is not None:
             stage.move_to(0.0)
         temperature = (float(np.mean(capture.temperature_c)) if capture.temperature_c
@@ -145,6 +141,18 @@ def cmd_capture(args: argparse.Namespace) -> int:
     if live is not None:
         live.done(data)
     return EXIT_OK
+
+
+def _run_capture(board: Any, stage: Any, args: argparse.Namespace, tilt: Any, progress: Any, mode: Any, live: Any,
+                 into: Any) -> Any:
+    """The rotation: free (by hand) or on the turntable, with --live's page watching."""
+    from bench.procedures.capture import capture_free
+    if args.free:
+        return run_live(live, lambda: capture_free(
+            board, args.steps, stage=stage, max_tilt_deg=args.tumble_deg, averaging=args.averaging,
+            interval_s=args.interval, accel_tilt=tilt, progress=progress, mode=mode, into=into))
+    assert stage is not None  # checked with the arguments above
+    return run_live(live, lambda: _capture_on_stage(board, stage, args, tilt, progress, mode, into))
 
 
 def _capture_report(capture: Any, csv_path: Path, png: Path, tempcos: Any) -> tuple[dict[str, Any], list[str]]:

@@ -14,10 +14,12 @@ exit code (README, "Exit codes"); a traceback means a bug in this tool.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import sys
+from collections.abc import Iterator
 from typing import Any, NoReturn
 
 import numpy as np
@@ -196,6 +198,22 @@ def stage_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stage-unlock", action="store_true",
                    help="GRBL: unlock a controller found in Alarm ($X), e.g. the $22 homing lock; only after "
                         "checking the table")
+
+
+@contextlib.contextmanager
+def stage_stopped_on_exit(stage: Any) -> Iterator[None]:
+    """Whatever ends the block (Ctrl-C, SIGTERM, an error) while ``stage`` is moving stops it first (GRBL: feed
+    hold, then reset) and says so on stderr; the exception goes on."""
+    try:
+        yield
+    except BaseException:
+        if stage is not None and getattr(stage, "moving", False):
+            try:
+                stage.stop()
+                print("compass-bench: the turntable was moving: stopped (feed hold, then reset)", file=sys.stderr)
+            except Exception as exc:  # the first error is the one to report; this one is said beside it
+                print(f"compass-bench: the turntable was moving and could not be stopped: {exc}", file=sys.stderr)
+        raise
 
 
 def load_cal_file(path: str, flag: str = "--cal") -> Any:

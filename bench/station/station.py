@@ -660,9 +660,24 @@ class StationRun:
             if exc.exit_code == ExitCode.USAGE:
                 raise  # asked of the stage what it cannot do (an axis it lacks): the operator's to fix, not a run
             self._record_failure(exc)
+            self.stop_stage()
         except (Exception, KeyboardInterrupt) as exc:  # every started run ends with a verdict
             self._record_failure(exc)
+            self.stop_stage()
         return self.finish(finish)
+
+    def stop_stage(self) -> bool:
+        """A run that ends while the stage is moving (Ctrl-C, SIGTERM, an error, the deadline) stops it first
+        (GRBL: feed hold, then reset), and its record says so; True when it was stopped."""
+        if not getattr(self.stage, "moving", False):
+            return False
+        try:
+            self.stage.stop()
+        except Exception as exc:  # the run's own error stands; the stage's is added to it
+            self.run_record.error += f"; the turntable was moving and could not be stopped: {exc}"
+            return False
+        self.run_record.error += "; the turntable was moving: stopped (feed hold, then reset)"
+        return True
 
     def fail(self, exc: BaseException) -> bool:
         """Record what an exception in a phase means for the run, for a caller driving the phases itself
