@@ -5,6 +5,13 @@ set(CMAKE_C_STANDARD 99)
 set(CMAKE_C_STANDARD_REQUIRED ON)
 set(CMAKE_C_EXTENSIONS OFF)
 add_compile_options(-Wall -Wextra -Wpedantic -Wshadow -Wconversion -Werror)
+# EXTRA_CFLAGS as the ports' Makefiles take it: e.g. -DKMZ_MUTANT_<NAME> plants a bug for the checker's mutation
+# test (tests/firmware_protocol/c/test_c_mutants.py); empty in every real build
+set(EXTRA_CFLAGS "" CACHE STRING "extra compiler flags (a planted mutant, -DKMZ_MUTANT_<NAME>)")
+if(EXTRA_CFLAGS)
+  separate_arguments(KMZ_EXTRA_CFLAGS UNIX_COMMAND "${EXTRA_CFLAGS}")
+  add_compile_options(${KMZ_EXTRA_CFLAGS})
+endif()
 
 add_library(kmz_protocol src/crc.c src/cobs.c src/frame.c src/storage.c src/board.c src/heading.c src/i2c.c)
 target_include_directories(kmz_protocol PUBLIC include)

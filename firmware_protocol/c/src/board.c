@@ -284,7 +284,11 @@ static uint16_t on_set_compensation(kmz_board *b, request *q)
     if (axis > 2) return fail(q, E_BAD_ARGUMENT, axis);
     if (!(b->cfg.axes_mask & (1u << axis))) return fail(q, E_NOT_FITTED, axis);
     code = (int32_t)get32(q->p + 1);
+#ifndef KMZ_MUTANT_DAC_CODE_UNCHECKED /* a planted bug for the checker's mutation test (EXTRA_CFLAGS only) */
     if (code < -half || code >= half) return fail(q, E_BAD_ARGUMENT, 0);
+#else
+    (void)half;
+#endif
     b->dac[axis] = code;
     b->hal.write_dac(b->hal.ctx, axis, code);
     memcpy(q->r, q->p, 5);
@@ -295,7 +299,11 @@ static uint16_t on_read_raw(kmz_board *b, request *q)
 {
     uint8_t mask = q->p[0], clipped = 0, *r = q->r;
     uint16_t avg = get16(q->p + 1), i, k = 5;
+#ifdef KMZ_MUTANT_READ_RAW_AVERAGING_FIRST /* planted: the averaging checked before the mask */
+    if (!averaging_ok(b, avg, q) || !axes_ok(b, mask, q)) return 0;
+#else
     if (!axes_ok(b, mask, q) || !averaging_ok(b, avg, q)) return 0;
+#endif
     r[0] = mask; put16(r + 1, avg); r[3] = b->polarity;
     for (i = 0; i < 3; i++) {
         if (mask & (1u << i)) { put32(r + k, (uint32_t)convert_sum(b, (uint8_t)i, avg, &clipped)); k += 4; }
@@ -432,6 +440,9 @@ static uint16_t on_stream_stop(kmz_board *b, request *q)
 {
     if (!b->streaming) { put32(q->r, 0); put32(q->r + 4, 0); return 8; }
     stop_stream(b);
+#ifdef KMZ_MUTANT_FLIP_STREAM_ENDS_SET /* planted: a FLIP stream puts the polarity back to SET */
+    do_flip(b, 1);
+#endif
     put32(q->r, b->stream_sent); put32(q->r + 4, b->stream_dropped);
     return 8;
 }
@@ -454,7 +465,12 @@ static uint16_t on_cal_read(kmz_board *b, request *q)
     if (!b->active.valid) return fail(q, E_NO_CALIBRATION, 0);
     if (len > CAL_CHUNK || (uint32_t)off + len > b->active.length) return fail(q, E_BAD_ARGUMENT, b->active.length);
     put16(q->r, off);
+#ifdef KMZ_MUTANT_CAL_READ_OPEN_WRITE /* planted: during an open write, the slot being written is read */
+    NVM_OK(nvm->read(nvm->ctx, record_address(b, b->cal_writing ? b->cal_slot : b->active.slot) + off, q->r + 2,
+                     len));
+#else
     NVM_OK(nvm->read(nvm->ctx, record_address(b, b->active.slot) + off, q->r + 2, len));
+#endif
     return (uint16_t)(2u + len);
 }
 
@@ -779,12 +795,18 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
     if (overflowed || kmz_frame_decode_in_place(b->rx.buffer, length, &f) != KMZ_FRAME_OK) {
         return; /* damaged: dropped silently, the host retries */
     }
+#ifdef KMZ_MUTANT_UNKNOWN_TYPE_DROPPED /* planted: a frame of type 0x40 or above is dropped, not answered */
+    if (f.type >= 0x40u) return;
+#endif
     payload_crc = kmz_crc16(f.payload, f.length, KMZ_CRC16_INIT);
     if (b->hal.reply_in_flight) { /* the reply buffer is on the wire: wait (bounded) before touching it */
         uint32_t since = b->hal.now_us(b->hal.ctx);
         while (b->hal.reply_in_flight(b->hal.ctx) && (uint32_t)(b->hal.now_us(b->hal.ctx) - since) < REPLY_WAIT_US) {
         }
     }
+#ifdef KMZ_MUTANT_RETRY_EXECUTED_AGAIN /* planted: no reply cache, a retry runs again */
+    b->have_last = 0;
+#endif
     if (b->have_last && f.version == b->last_version && f.type == b->last_type && f.seq == b->last_seq &&
         payload_crc == b->last_payload_crc) { /* the key: version, type, seq, payload (PROTOCOL.md 3.3) */
         send_reply(b); /* a repeat: answer again, do not redo */
