@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import Any
 
 from bench.cli.context import EXIT_OK, emit, open_from_args, port_of
 from drivers.errors import ExitCode
@@ -12,10 +13,18 @@ from drivers.errors import ExitCode
 EXIT_NONCONFORMING = ExitCode.FAIL
 
 
-def cmd_conformance(args: argparse.Namespace) -> int:
-    from bench.common.output import check_output, write_atomic
-    from bench.integrations.conformance import run_conformance, table
+def _write_report(args: argparse.Namespace, results: list[Any], identity: dict[str, Any]) -> None:
+    from bench.common.output import write_atomic
     from bench.reports.conformance_report import render
+    command = "compass-bench conformance" + (" --destructive" if args.destructive else "") + \
+        (" --sensor-model" if args.sensor_model else "")
+    write_atomic(args.report, render([r.as_dict() for r in results], identity, port=str(port_of(args)),
+                                     command=command), "--report")
+
+
+def cmd_conformance(args: argparse.Namespace) -> int:
+    from bench.common.output import check_output
+    from bench.integrations.conformance import run_conformance, table
     if args.report:
         check_output(args.report, "--report")  # a bad path is said before the board is touched
     with open_from_args(args) as board:
@@ -27,10 +36,7 @@ def cmd_conformance(args: argparse.Namespace) -> int:
                                   sensor_model=args.sensor_model)
         identity = board.info.as_dict()
     if args.report:
-        command = "compass-bench conformance" + (" --destructive" if args.destructive else "") + \
-            (" --sensor-model" if args.sensor_model else "")
-        write_atomic(args.report, render([r.as_dict() for r in results], identity, port=str(port_of(args)),
-                                         command=command), "--report")
+        _write_report(args, results, identity)
     failed = [r for r in results if r.result == "FAIL"]
     if args.json:
         for r in results:

@@ -452,6 +452,13 @@ def _raise_what_stopped_the_station(errors: list[BaseException], runs: list[Fixt
         raise not_run[0]
 
 
+def _not_run_verdicts(not_run: list[BaseException], errors: list[BaseException]) -> list[Verdict]:
+    """A fixture that never started or did not come back, beside others that ran: the station failed (or was
+    stopped, for one stopped by the operator)."""
+    return [Verdict.ABORTED if isinstance(e, RunAborted) else Verdict.ERROR for e in not_run] + \
+        [Verdict.ERROR] * len(errors)
+
+
 def _station_exit_code(outcomes: list[FixtureOutcome], errors: list[BaseException], fixtures: list[Fixture],
                        aborted: bool) -> int:
     """The worst outcome of the station's runs (README, "Exit codes")."""
@@ -459,10 +466,7 @@ def _station_exit_code(outcomes: list[FixtureOutcome], errors: list[BaseExceptio
     not_run = [o.error for o in outcomes if isinstance(o, FixtureNotRun)]
     _raise_what_stopped_the_station(errors, runs, not_run, len(fixtures) == 1 and not aborted
                                     and not any(isinstance(e, RunAborted) for e in not_run))
-    verdicts = _last_verdicts(runs)
-    # a fixture that never started or did not come back, beside others that ran: the station failed
-    verdicts += [Verdict.ABORTED if isinstance(e, RunAborted) else Verdict.ERROR for e in not_run]
-    verdicts += [Verdict.ERROR] * len(errors)
+    verdicts = _last_verdicts(runs) + _not_run_verdicts(not_run, errors)
     if aborted and not verdicts:  # stopped before any board: nothing recorded, and the exit says so
         verdicts.append(Verdict.ABORTED)
     return worst_exit_code(verdicts)
@@ -595,7 +599,8 @@ def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: l
     return lines
 
 
-def cmd_results(args: argparse.Namespace) -> int:
+def _check_results_args(args: argparse.Namespace) -> str:
+    """--limit and the output paths, checked before the database is opened; the database's URL."""
     if args.limit is not None and not 1 <= args.limit <= MAX_DB_INTEGER:
         raise UsageError(f"--limit {args.limit}: must be 1 or more" if args.limit < 1 else
                          f"--limit {args.limit}: at most {MAX_DB_INTEGER} (the largest whole number a results "
@@ -603,15 +608,25 @@ def cmd_results(args: argparse.Namespace) -> int:
     for flag, path in (("--csv", args.csv), ("--report", args.report)):
         if path:
             check_output(path, flag)
-    db_url = args.db or DEFAULT_DB_URL
+    db_url: str = args.db or DEFAULT_DB_URL
     check_distinct([("--csv", args.csv), ("--report", args.report)], [("--db", sqlite_file(db_url))])
+    return db_url
+
+
+def _in_progress(store: ResultsStore, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The runs still in progress that match --serial (none when --verdict asks for a verdict)."""
+    return [r for r in store.in_progress(station=args.station_id)
+            if not args.verdict and (not args.serial or r["board_serial"] == args.serial)]
+
+
+def cmd_results(args: argparse.Namespace) -> int:
+    db_url = _check_results_args(args)
     store = _store(db_url, must_exist=True)  # a typo must not become an empty database
     wrote: list[str] = []
     files: dict[str, Any] = {}
     try:
         runs = store.runs(serial=args.serial, verdict=args.verdict, station=args.station_id, limit=args.limit)
-        pending = [r for r in store.in_progress(station=args.station_id)
-                   if not args.verdict and (not args.serial or r["board_serial"] == args.serial)]
+        pending = _in_progress(store, args)
         if args.csv:
             write_atomic(Path(args.csv), runs_to_csv(runs), "--csv")
             files["csv"] = args.csv

@@ -679,9 +679,7 @@ def starting_state(board: CompassBoard) -> None:
         return  # one request when nothing needs doing (the suite calls this around every test)
     board.stop_stream()
     board.stream_frames(0.0)
-    discard = getattr(board.transport, "discard_stream", None)
-    if discard is not None:
-        discard()
+    board.transport.discard_stream()  # every transport has it (drivers.transport.Transport)
     for axis in board.info.axes:
         board.set_compensation(axis, 0)
     board.flip(m.Polarity.SET)
