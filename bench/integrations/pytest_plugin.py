@@ -71,6 +71,23 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
         pytest.skip("needs a stage: give --compass-stage")
 
 
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """A board given with --compass-port that cannot be opened ends the run at once in one line (not one
+    traceback per test): the port is tried before the first test that needs the board."""
+    port = session.config.getoption("--compass-port")
+    if not port or _simulated(port) or port.startswith("labgrid:") or session.config.option.collectonly:
+        return
+    if not any("compass_board" in getattr(item, "fixturenames", ()) for item in session.items):
+        return
+    from bench.station.ports import open_port
+    from drivers import CompassError
+    try:
+        open_port(port).close()
+    except (CompassError, ValueError) as exc:
+        pytest.exit(f"compass-bench: the board under test cannot be opened: {exc}; without --compass-port the "
+                    f"suite runs on the simulated board", returncode=pytest.ExitCode.USAGE_ERROR)
+
+
 @pytest.fixture
 def compass_port(request: pytest.FixtureRequest) -> str:
     return _port(request.config)

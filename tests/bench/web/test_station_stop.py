@@ -1,7 +1,8 @@
 """Ctrl-C on `compass-bench station serve` with a run in progress (issue 32): no new boards, the running
 board stops at its next step and is recorded ABORTED, the page shows that verdict as it is recorded and
 then "station stopped" (not "reconnecting"), and the server exits soon after its last record. A second
-Ctrl-C stops a slow step at once. The server is a real process, stopped by a real SIGINT."""
+Ctrl-C interrupts the step in progress, and the run is still recorded whole. The server is a real process,
+stopped by a real SIGINT."""
 
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ class Server:
         for spec in fixtures:
             argv += ["--fixture", spec]
         self.db = f"sqlite:///{tmp / 'results.sqlite'}"
+        self.tmp = tmp
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      stdin=subprocess.DEVNULL)
         self.lines: list[tuple[float, str]] = []
@@ -129,8 +131,8 @@ def test_ctrl_c_records_the_running_board_shows_it_and_exits(browser, console, s
     assert console.errors == []
 
 
-def test_a_second_ctrl_c_stops_a_slow_step_at_once(browser, server_factory) -> None:
-    # every reply of this board takes 150 ms: a station run takes a minute, its capture step most of it
+def test_a_second_ctrl_c_interrupts_the_step_and_the_run_is_still_recorded_whole(browser, server_factory) -> None:
+    # every reply of this board takes 150 ms: its capture step takes half a minute
     server = server_factory("mock://?profile=typical&seed=4&stall_ms=150&serial_number={serial}=mock")
     page = _open(browser, server)
     _start(page, "1", "CB-0003")
@@ -138,17 +140,19 @@ def test_a_second_ctrl_c_stops_a_slow_step_at_once(browser, server_factory) -> N
                            "?.textContent === 'capture'", timeout=VERDICT_WAIT_MS)
     server.proc.send_signal(signal.SIGINT)
     server.wait_line(r"stopping the station")
-    time.sleep(0.5)
-    assert server.proc.poll() is None  # the capture step goes on: the first Ctrl-C waits for its end
-    interrupted_at = time.monotonic()
-    server.proc.send_signal(signal.SIGINT)
-    recorded_at, m = server.wait_line(r"fixture 1: board CB-0003 (\w+), recorded as run (\d+)")
-    server.proc.wait(timeout=30)
-    assert m.group(1) == "ABORTED"
-    assert recorded_at - interrupted_at <= EXIT_AFTER_RECORD_S, server.text()  # not the rest of the capture
+    server.proc.send_signal(signal.SIGINT)  # at once: the step in progress is interrupted where it is
+    server.wait_line(r"stopping at once")
+    _, m = server.wait_line(r"fixture 1: board CB-0003 (\w+), recorded as run (\d+)")
+    code = server.proc.wait(timeout=30)
+    assert m.group(1) == "ABORTED" and code == 130, server.text()
+    # recorded whole, as any run: its verdict, the step it stopped in, its report, and the page told
     store = ResultsStore(server.db, read_only=True)
     (run,) = store.runs()
     store.close()
     assert run["verdict"] == "ABORTED" and run["failed_step"] == "capture"
+    assert run["calibration_state"] == "none"  # a new simulated board holds no record, and none was written
+    assert list((server.tmp / "reports").glob("CB-0003-*.html"))
+    page.locator("#conn.stopped").wait_for(timeout=5_000)
+    assert _card(page, "1").locator(".verdict").inner_text() == "ABORTED"
     assert "Traceback" not in server.text(), server.text()
     page.close()
