@@ -326,7 +326,10 @@ class CalibrationRecord:
         model, dims = v[1], v[2]
         extra: dict[str, Any] = {}
         if fmt >= 2:
-            temp, mode, flags, _reserved = _EXTENSION_2.unpack_from(data, _LAYOUT_1.size)
+            temp, mode, flags, reserved = _EXTENSION_2.unpack_from(data, _LAYOUT_1.size)
+            if reserved:
+                raise CalibrationRecordError(f"reserved field (bytes 362..363) is 0x{reserved:04x}, it must be 0 "
+                                             f"(PROTOCOL.md 5.1)")
             if mode >= len(MEASUREMENT_MODES):
                 raise CalibrationRecordError(f"measurement mode code {mode} is unknown")
             if flags & ~FLAG_FORCED:

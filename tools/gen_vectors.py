@@ -110,6 +110,9 @@ def error_cases() -> list[dict[str, Any]]:
         {"name": "length_mismatch", "wire": _raw_frame(0x01, 42, b"abc", length=5).hex(), "error": "length"},
         {"name": "short", "wire": (cobs_encode(b"\x01\x02\x03") + b"\x00").hex(), "error": "short"},
         {"name": "oversize", "wire": too_big.hex(), "error": "oversize"},
+        # PROTOCOL.md 2.5: a header length above 1024 whose bytes all arrived stuffs to at least 1039 bytes
+        {"name": "length_above_1024_all_bytes_there", "wire": _raw_frame(0x01, 7, b"\x01" * 1025).hex(),
+         "error": "oversize"},
         {"name": "unknown_type", "wire": _raw_frame(0x3E, 1, b"").hex(), "error": "unknown_type"},
     ]
 
@@ -186,6 +189,7 @@ def _record_cases() -> list[dict[str, Any]]:
          "388 bytes, format 2 has 364"),
         ("format4_unknown", patched(xyz, ("<H", 0, 4)) + bytes(24), "refuses", "record format 4"),
         ("format2_unknown_flag", patched(solid, ("<B", 361, 2)), "refuses", "record flags 0x02"),
+        ("format2_reserved_not_zero", patched(solid, ("<H", 362, 1)), "refuses", "reserved field"),
     ]
     for name, data, reader, error in bad:
         out.append({"name": name, "record": data.hex(), "open_loop_reader": reader, "error": error})

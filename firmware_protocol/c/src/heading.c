@@ -92,7 +92,7 @@ int kmz_calibration_load(const uint8_t *r, uint32_t length, kmz_calibration *cal
         return KMZ_CAL_UNKNOWN;
     }
     if (format >= 2u) { /* byte 360: measurement mode (0 open_loop, 1 feedback); 361: flags, bit 0 FORCED only */
-        if (r[360] > 1u || (r[361] & 0xFEu) != 0u) return KMZ_CAL_UNKNOWN;
+        if (r[360] > 1u || (r[361] & 0xFEu) != 0u || r[362] || r[363]) return KMZ_CAL_UNKNOWN; /* 362: reserved 0 */
         if (r[360] == 1u) return KMZ_CAL_OTHER_MODE;
     }
     if (format == 3u) { /* 364, 372, 380: the coils' tempcos, set in a feedback record only (NaN: not measured) */
