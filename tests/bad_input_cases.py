@@ -187,6 +187,8 @@ def _databases(name: str, tmp: Path) -> Case:
         return ["calibrate", "--port", "mock://", "--stage", "mock", "--db", f"sqlite:///{junk}", "--out",
                 str(tmp / "rep")], _unchanged(junk)
     url = {"database URL: password in the query": "postgresql://u@127.0.0.1:1/db?password=secret",
+           "database URL: a password with a bad percent escape": "postgresql://u:secret%zz@127.0.0.1:1/x",
+           "database URL: a password in options": "postgresql://u@127.0.0.1:1/x?options=-c%20password%3Dsecret5",
            "database URL: malformed, with a password": "postgresql://u:secret@[127.0.0.1/db"}[name]
     return ["results", "--db", url], None
 
@@ -515,6 +517,8 @@ def case(name: str, tmp: Path, monkeypatch: Any) -> Case | None:
                                                       "database URL: another program's SQLite file",
                                                       "database URL: another program's SQLite file (calibrate)",
                                                       "database URL: a 0-byte file", "database URL: a folder",
+                                                      "database URL: a password with a bad percent escape",
+                                                      "database URL: a password in options",
                                                       "database URL: random bytes"):
         return _databases(name, tmp)
     if group == "output path":

@@ -57,6 +57,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _masked(text: str, args: argparse.Namespace) -> str:
+    """A message with every secret the command's --db URL carries hidden, however a library quoted it (the
+    last net under the results store's own redaction)."""
+    url = getattr(args, "db", None)
+    if not url:
+        return text
+    from bench.station.results import redact_text
+    return redact_text(text, str(url))
+
+
 @contextlib.contextmanager
 def _sigterm_as_interrupt() -> Iterator[None]:
     """SIGTERM raises KeyboardInterrupt while a command runs (the main thread only), so every context manager
@@ -112,11 +122,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:
         code = exit_code_for(exc)
         if code != EXIT_INTERNAL:  # an error this tool knows: one line, its own exit code
-            print(f"compass-bench: error: {exc}", file=sys.stderr)
+            print(f"compass-bench: error: {_masked(str(exc), args)}", file=sys.stderr)
             return code
         if os.environ.get("COMPASS_DEBUG"):  # a bug: say so in one line; COMPASS_DEBUG=1 shows the traceback
             raise
-        print(f"compass-bench: internal error: {type(exc).__name__}: {exc} (set COMPASS_DEBUG=1 for the "
-              f"traceback and please report it)", file=sys.stderr)
+        print(f"compass-bench: internal error: {type(exc).__name__}: {_masked(str(exc), args)} (set "
+              f"COMPASS_DEBUG=1 for the traceback and please report it)", file=sys.stderr)
         return EXIT_INTERNAL
 

@@ -317,7 +317,9 @@ def _record_or_journal(store: ResultsStore, run: Any, out_dir: Path, say: Callab
     except Exception as exc:  # the database gone or locked past the wait: the finished run must not be lost
         path = journal_path(store, out_dir)
         write_journal(path, run)
-        say(f"compass-bench: error: run {run.run_uuid[:8]} could not be recorded in the database ({exc}): kept in "
+        from bench.station.results import redact_text
+        say(f"compass-bench: error: run {run.run_uuid[:8]} could not be recorded in the database "
+            f"({redact_text(str(exc), store.url)}): kept in "
             f"{path}, which the next calibrate writes into the database")
         return 0
 

@@ -581,13 +581,45 @@ def run_is_stale(row: dict[str, Any], now_utc: str | None = None) -> bool:
     return (now - beat).total_seconds() > STALE_AFTER_S
 
 
-_SECRET_KEYS = re.compile(r"(?i)\b((?:ssl)?pass(?:word|wd)?|pwd|secret|token)(\s*=\s*)('[^']*'|[^&;\s]*)")
+# names of URL parts that can carry a secret: a password in any spelling, a token, a key, libpq's options (which
+# can set a password: options=-c password=...), credentials, auth
+_SECRET_NAME = r"(?:ssl)?pass(?:word|wd|phrase)?|pwd|secret\w*|\w*token|\w*key|options|credentials?|auth\w*"
+_SECRET_KEYS = re.compile(rf"(?i)\b({_SECRET_NAME})(\s*=\s*)('[^']*'|[^&;\s]*)")
+_SECRET_KEY_NAME = re.compile(rf"(?i)^(?:{_SECRET_NAME})$")
+
+
+def _secret_values(url: str) -> list[str]:
+    """Every secret a database URL carries, as written and percent-decoded: the userinfo's password and the
+    value of each query key named like a secret (longest first, so a decoded form never leaves a tail)."""
+    found: set[str] = set()
+    if not url:
+        return []
+    netloc = url.split("://", 1)[1].split("/", 1)[0] if "://" in url else ""
+    if "@" in netloc:
+        userinfo = netloc.rpartition("@")[0]
+        if ":" in userinfo:
+            found.add(userinfo.partition(":")[2])
+    query = url.split("?", 1)[1] if "?" in url else url  # a key=value connection string is all "query"
+    for piece in re.split(r"[&;\s]+", query):
+        key, sep, value = piece.partition("=")
+        if sep and _SECRET_KEY_NAME.match(urllib.parse.unquote(key).strip()):
+            found.add(value.strip("'"))
+    out = set()
+    for value in found:
+        for form in (value, urllib.parse.unquote(value), urllib.parse.unquote_plus(value)):
+            out.add(form)
+            out.update(m.group(3).strip("'") for m in _SECRET_KEYS.finditer(form))  # options=-c password=X: X
+    return sorted((v for v in out if len(v) >= 3), key=len, reverse=True)
 
 
 def redact_url(url: str) -> str:
-    """A database URL fit to print: the password of user:password@, any password= (query or key=value
-    form) replaced by ***; a URL that does not parse shows its scheme only."""
-    text = _SECRET_KEYS.sub(lambda m: f"{m.group(1)}{m.group(2)}***", url)
+    """A database URL fit to print: the password of user:password@ and the value of every key named like a
+    secret (password=, options=, token=, ... in the query or a key=value string) replaced by ***, whatever
+    their percent-encoding; a URL that does not parse shows its scheme only."""
+    text = url
+    for secret in _secret_values(url):
+        text = text.replace(secret, "***")
+    text = _SECRET_KEYS.sub(lambda m: f"{m.group(1)}{m.group(2)}***", text)
     try:
         parts = urllib.parse.urlsplit(text)
         _ = parts.port  # raises on a malformed host:port
@@ -599,6 +631,11 @@ def redact_url(url: str) -> str:
         user, sep, _password = userinfo.partition(":")
         netloc = f"{user}:***@{host}" if sep else parts.netloc
         text = urllib.parse.urlunsplit(parts._replace(netloc=netloc))
+    query = urllib.parse.urlsplit(text).query if "://" in text else ""
+    if query:  # a key named like a secret but percent-encoded (pass%77ord=...): its value too
+        masked = "&".join(f"{k}=***" if "=" in piece and _SECRET_KEY_NAME.match(urllib.parse.unquote(k).strip())
+                          else piece for piece in query.split("&") for k in [piece.partition("=")[0]])
+        text = text.replace(query, masked, 1)
     return text
 
 
@@ -607,9 +644,12 @@ def _redact(url: str) -> str:
 
 
 def redact_text(text: str, url: str) -> str:
-    """``text`` (e.g. a driver's error message) with ``url`` and any password in it hidden."""
+    """``text`` (e.g. a driver's or library's error message) with ``url``, and every secret it carries in any
+    form the message may quote (as written, percent-decoded, key=value), hidden."""
     if url:
         text = text.replace(url, redact_url(url))
+        for secret in _secret_values(url):
+            text = text.replace(secret, "***")
     return _SECRET_KEYS.sub(lambda m: f"{m.group(1)}{m.group(2)}***", text)
 
 

@@ -86,3 +86,19 @@ def test_nothing_a_station_writes_holds_the_password(db_url, tmp_path, capsys) -
         for table in tables:
             for row in conn.execute(f'SELECT * FROM "{table}"'):
                 assert SECRET not in repr(row), table
+
+
+@pytest.mark.parametrize("url, secret", [
+    ("postgresql://u:secret%zz@127.0.0.1:1/x", "secret%zz"),  # the driver's message quotes the bad escape
+    ("postgresql://u@127.0.0.1:1/x?options=-c%20password%3Dsecret5", "secret5"),  # libpq's options set a password
+    ("postgresql://u@127.0.0.1:1/x?pass%77ord=hunter22", "hunter22"),  # a key named like a secret, percent-encoded
+    ("postgresql://u@127.0.0.1:1/x?api_token=tok-123456", "tok-123456"),
+])
+def test_every_url_part_that_can_carry_a_secret_is_masked_in_what_a_library_says(url, secret, capsys) -> None:
+    code = main(["results", "--db", url])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("compass-bench: error: --db "), err
+    assert secret not in err and secret[:6] not in err and "***" in err, err
+    from bench.station.results import redact_text
+    quoted = f'invalid token: "{secret}"; connection to {url} failed; -c password={secret}'
+    assert secret not in redact_text(quoted, url)
