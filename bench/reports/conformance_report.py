@@ -46,7 +46,7 @@ def render(checks: Sequence[Mapping[str, Any]], board: Mapping[str, Any], *, por
     failed = [c for c in checks if c["result"] == "FAIL"]
     broken = sorted({r for c in failed for r in c.get("rules", ())})
     summary = (f"{counts['PASS']} passed, {counts['FAIL']} failed, {counts['SKIPPED']} skipped"
-               + (f"; rules not met: {', '.join(broken)}" if broken else ""))
+               + (f"; rules the failed checks exercise: {', '.join(broken)}" if broken else ""))
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Conformance {verdict}: {html.escape(str(board.get(
         "serial_number", "")))}</title>
