@@ -28,6 +28,7 @@ from .errors import (
     ProtocolError,
 )
 from .serial_link import SerialLink
+from .timing import DEFAULT_RESET_WAIT_S as DEFAULT_RESET_WAIT_S  # re-exported: its callers import it from here
 from .transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, FramedTransport, Transport
 
 if TYPE_CHECKING:
@@ -36,7 +37,6 @@ if TYPE_CHECKING:
 COMMAND_SLACK_S = 0.02  # PROTOCOL.md §6: response latency a board may add to the work itself
 CAL_WRITE_ATTEMPTS = 3  # whole writes tried before "not written" (each BEGIN, DATA, COMMIT retried itself)
 MAX_RESET_RECOVERIES = 4  # a board that resets this often in a row within one command is broken
-DEFAULT_RESET_WAIT_S = 3.0  # boot time (PROTOCOL.md §3.5: at most 2 s) and a USB-CDC board's re-enumeration
 NVM_WORK_S = 0.05  # PROTOCOL.md §6: CAL_WRITE_BEGIN, each CAL_WRITE_DATA, CAL_WRITE_COMMIT, CAL_ERASE
 ACCEL_READING_S = 1e-3  # PROTOCOL.md §4.7: one accelerometer reading
 BACKLOG_DRAIN_S = 10.0  # a foreign stream's queued frames ahead of our replies: 64 KiB at 115200 baud is 5.7 s

@@ -18,7 +18,6 @@ from __future__ import annotations
 import atexit
 import errno
 import os
-import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +46,10 @@ def lock_name(device: str) -> str:
 def fallback_lock_dir() -> Path:
     """Where lock files go when /var/lock is not writable: $COMPASS_LOCK_DIR, else a per-machine temp folder."""
     configured = os.environ.get(LOCK_DIR_ENV)
-    return Path(configured) if configured else Path(tempfile.gettempdir()) / "compass-bench-locks"
+    if configured:
+        return Path(configured)
+    import tempfile  # here, not at import: opening a port string that is no device (mock://) needs none
+    return Path(tempfile.gettempdir()) / "compass-bench-locks"
 
 
 def lock_dirs() -> list[Path]:
@@ -154,6 +156,7 @@ def _check_foreign(device: str, name: str) -> None:
 def _take(device: str, folder: Path, name: str) -> Path:
     """Link a whole lock file with our PID into place; a stale one (PID gone) is removed and the link tried again."""
     path = folder / name
+    import tempfile
     fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=folder)
     try:
         os.write(fd, f"{os.getpid():10d}\n".encode("ascii"))

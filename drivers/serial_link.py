@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import os
 import stat
+import sys
 from typing import Any
 
 import serial
-import serial.rfc2217
 
 import drivers.portlock as portlock  # the module, not the package (whose __init__ imports this one)
 
@@ -70,6 +70,16 @@ def _last_text_line(data: bytes) -> str:
     return ""
 
 
+def is_rfc2217(port: object) -> bool:
+    """Whether ``port`` is pyserial's RFC 2217 client.
+
+    pyserial loads that module for an ``rfc2217://`` URL only, so while it is not loaded no port is one
+    (and its import, with logging and sockets, is saved).
+    """
+    module = sys.modules.get("serial.rfc2217")
+    return module is not None and isinstance(port, module.Serial)
+
+
 def set_read_timeout(port: Any, timeout_s: float | None) -> None:
     """Set a pyserial port's read timeout, with either pyserial: stock pyserial or labgrid's fork.
 
@@ -81,7 +91,7 @@ def set_read_timeout(port: Any, timeout_s: float | None) -> None:
     """
     if port.timeout == timeout_s:
         return
-    if isinstance(port, serial.rfc2217.Serial):
+    if is_rfc2217(port):
         port._timeout = timeout_s
     else:
         port.timeout = timeout_s
@@ -157,7 +167,7 @@ class SerialLink:
             first = bytes(self.serial.read(1))
             if not first:
                 return b""
-            if isinstance(self.serial, serial.rfc2217.Serial):
+            if is_rfc2217(self.serial):
                 waiting = min(self.serial.in_waiting, READ_CHUNK)
                 self._timeout(None)  # the queued bytes are there: no wait, and all of them
                 data = first + (bytes(self.serial.read(waiting)) if waiting else b"")

@@ -10,7 +10,7 @@ cache without acting twice (PROTOCOL.md §3.3).
 
 from __future__ import annotations
 
-import secrets
+import os
 from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
@@ -26,8 +26,8 @@ from firmware_protocol.framing import Frame, FrameDecoder, FrameError, HeaderFla
 
 from .clock import Clock, SystemClock
 from .errors import CompassTimeoutError, DeviceError, ProtocolError
+from .timing import DEFAULT_TIMEOUT_S as DEFAULT_TIMEOUT_S  # re-exported: its callers import it from here
 
-DEFAULT_TIMEOUT_S = 0.25  # PROTOCOL.md §6: board answers within 20 ms plus the command's work
 DEFAULT_RETRIES = 4  # five attempts: a line losing 1 byte in 1000 still fails a command less than once in 10^5
 BUSY_POLL_S = 0.002  # PROTOCOL.md §4.20: a BUSY request is resent unchanged after at least 1 ms ...
 BUSY_LIMIT_S = 2.0  # ... for up to 2 s
@@ -155,7 +155,7 @@ class FramedTransport:
         self.stats = LinkStats()
         # PROTOCOL.md §3.3: seq starts at a random value, so a new connection's requests do not
         # repeat the previous connection's (whose last reply the board may still hold in its cache)
-        self._seq = secrets.randbelow(0x10000)
+        self._seq = int.from_bytes(os.urandom(2), "little")  # the OS's random source, as secrets uses
         self._greeted = False  # the connection's first request, a PING with random bytes, has been answered
         self._stream: deque[tuple[m.StreamData, int]] = deque(maxlen=stream_backlog)
         self.last_flags = 0
@@ -178,7 +178,7 @@ class FramedTransport:
             CompassError: the link failed, nothing answered, or the echo differs.
         """
         self._greeted = True
-        token = secrets.token_bytes(8)
+        token = os.urandom(8)
         try:
             reply = self.request(m.Ping(token), idempotent=True)
         except BaseException:

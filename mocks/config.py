@@ -7,9 +7,7 @@ malformed value raises MockConfigError naming the key and what would be right.
 
 from __future__ import annotations
 
-import difflib
 import math
-import tomllib
 import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -265,6 +263,7 @@ def _where(origin: str) -> str:
 
 
 def _unknown(key: str, origin: str) -> MockConfigError:
+    import difflib  # the suggestion is for a mistake; a right key never loads it
     close = difflib.get_close_matches(key, [k.name for k in KEYS] + ["profile"], n=3, cutoff=0.6)
     hint = f" (did you mean {' or '.join(close)}?)" if close else ""
     return MockConfigError(f"{_where(origin)}unknown key {key!r}{hint}; 'compass-bench mock --keys' lists them")
@@ -272,6 +271,7 @@ def _unknown(key: str, origin: str) -> MockConfigError:
 
 def load_profile(profile: str) -> dict[str, Any]:
     """Keys of a built-in profile name or a TOML file path, validated."""
+    import tomllib  # a profile's; a plain mock:// port needs no TOML parser
     if profile in BUILTIN_PROFILES:
         path = PROFILE_DIR / f"{profile}.toml"
         origin = f"profile {profile}"

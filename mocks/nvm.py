@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import stat
-import tempfile
 from pathlib import Path
 
 ERASED = 0xFF
@@ -80,6 +79,7 @@ class Nvm:
         if self.path is None:
             return
         directory = self.path.parent
+        import tempfile  # only a board with an NVM file persists; the in-memory one never loads it
         fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", dir=directory)
         try:
             os.fchmod(fd, self._mode)

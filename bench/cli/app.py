@@ -12,6 +12,7 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 from bench import __version__
 from bench.cli import helptext
@@ -25,6 +26,70 @@ from bench.cli.station_cmds import register as register_station_cmds
 from bench.cli.suggest import MisplacedOption, options_before_command
 from bench.cli.web_cmds import register as register_web_cmds
 from drivers import DEFAULT_RESET_WAIT_S, DEFAULT_TIMEOUT_S, ExitCode
+
+
+class _Deferred:
+    """What a deferred builder call returned (an argument group, a subparsers action): calls on it wait too."""
+
+    def __init__(self, owner: CommandParser) -> None:
+        self._owner = owner
+
+    def __getattr__(self, name: str) -> Callable[..., _Deferred]:
+        return lambda *args, **kwargs: self._owner._defer(self, name, args, kwargs)
+
+
+def _deferrable(name: str) -> Any:
+    """A builder method of CommandParser: kept for later while the parser is not built, else argparse's own."""
+    def call(self: CommandParser, *args: Any, **kwargs: Any) -> Any:
+        if "_pending" in self.__dict__:
+            return self._defer(self, name, args, kwargs)
+        return getattr(Parser, name)(self, *args, **kwargs)
+    call.__name__ = name
+    return call
+
+
+class CommandParser(Parser):
+    """A command's parser whose arguments are added when it is first used (parsed, or anything of it read).
+
+    The builder calls of a command module (add_argument, groups, set_defaults, nested commands) are kept, in
+    order, and made on the real parser then: ``compass-bench info`` builds one command's arguments and
+    ``--help`` none, instead of some two hundred arguments in twenty parsers (issue 28, start-up). Anything
+    else, argparse's own attributes included, builds the parser first, so to every caller it is the parser.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        self.__dict__["_pending"] = (kwargs, [])
+
+    def _defer(self, target: object, name: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> _Deferred:
+        result = _Deferred(self)
+        self.__dict__["_pending"][1].append((target, name, args, kwargs, result))
+        return result
+
+    def _build(self) -> None:
+        kwargs, calls = self.__dict__.pop("_pending")
+        super().__init__(**kwargs)
+        made: dict[int, Any] = {id(self): self}
+        for target, name, args, call_kwargs, result in calls:
+            made[id(result)] = getattr(made[id(target)], name)(*args, **call_kwargs)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if "_pending" in self.__dict__:  # a description or epilog given before the parser is built
+            self._defer(self, "__setattr__", (name, value), {})
+        else:
+            super().__setattr__(name, value)
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or "_pending" not in self.__dict__:
+            raise AttributeError(name)
+        self._build()
+        return getattr(self, name)
+
+    add_argument = _deferrable("add_argument")
+    add_argument_group = _deferrable("add_argument_group")
+    add_mutually_exclusive_group = _deferrable("add_mutually_exclusive_group")
+    add_subparsers = _deferrable("add_subparsers")
+    set_defaults = _deferrable("set_defaults")
+
 
 # each command module adds its commands; the order is the order of --help
 REGISTRARS = (register_board_cmds, register_cal_cmds, register_chamber_cmds, register_station_cmds, register_web_cmds,
@@ -50,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
                     epilog="Each command's own page says what it does, with examples: compass-bench COMMAND --help. "
                            "The built-in simulated board is --port mock://.", parents=[common])
     parser.add_argument("--version", action="version", version=f"compass-bench {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=CommandParser)
     for register in REGISTRARS:
         register(sub, common)
     helptext.apply(sub)

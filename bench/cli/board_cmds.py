@@ -8,9 +8,8 @@ import signal
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from bench.algorithms.conditioning import bridge_to_field_a_per_m, flip_signal
 from bench.cli.context import (
     EXIT_OK,
     UsageError,
@@ -26,9 +25,10 @@ from bench.cli.context import (
     port_files,
     stored_record_for_tempcos,
 )
-from bench.common.output import PartialFile, check_distinct
 from drivers.errors import ExitCode
-from firmware_protocol.messages import Axis
+
+if TYPE_CHECKING:  # numpy, the codec and the output files load when a command runs, not for --help
+    from firmware_protocol.messages import Axis
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -67,6 +67,7 @@ def _axis_name(axis: Axis) -> str:
 
 
 def _read_open_loop(board: Any, args: argparse.Namespace) -> tuple[dict[str, dict[str, float]], tuple]:
+    from bench.algorithms.conditioning import bridge_to_field_a_per_m, flip_signal
     info = board.info
     axes: dict[str, dict[str, float]] = {}
     if args.no_flip:
@@ -289,6 +290,7 @@ def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
+    from bench.common.output import PartialFile, check_distinct
     from bench.common.progress import ProgressBar
     from bench.procedures.streaming import record_stream
     if not args.seconds > 0:
@@ -352,7 +354,7 @@ def _stream_summary(report: Any, hold: Any, csv: str | None) -> tuple[str, dict[
 def cmd_characterise(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from bench.common.output import check_output_dir
+    from bench.common.output import check_distinct, check_output_dir
     from bench.common.progress import ProgressBar
     from bench.procedures.characterise import characterise
     from bench.procedures.measure import MeasurementMode

@@ -10,8 +10,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from bench.cli.context import (
     CHAMBER_HELP,
     EXIT_OK,
@@ -29,11 +27,12 @@ from bench.cli.context import (
     stage_stopped_on_exit,
     stored_record_for_tempcos,
 )
-from bench.common.output import check_distinct, check_output
 from bench.common.progress import ProgressBar, progress_event
 from firmware_protocol.calibration import RECORD_UNITS
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # numpy and the output files load when a command runs, not for --help (issue 28, start-up)
+    import numpy as np
+
     from drivers.stage import Stage
 
 
@@ -99,7 +98,10 @@ def _capture_on_stage(board: Any, stage: Stage, args: argparse.Namespace, tilt: 
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from bench.algorithms.fit import accel_tilt_from_level
+    from bench.common.output import check_distinct, check_output
     from bench.procedures.capture import level_accel
 
     _check_capture_args(args)
@@ -247,6 +249,7 @@ def _ascii(text: str, limit: int) -> str:
 
 
 def _check_magnitude(field: np.ndarray, name: str) -> None:
+    import numpy as np
     biggest = float(np.max(np.abs(field))) if field.size else 0.0
     if not biggest <= MAX_FIELD_VALUE:
         raise UsageError(f"{name}: a field value of {biggest:.3g} is beyond any field unit (at most "
@@ -285,6 +288,7 @@ def _refusal_json(exc, capture, path: str, unit: str) -> dict[str, Any]:
 def _capture_temperature(capture: Any) -> float | None:
     """The temperature a capture was made at: its rows' mean, else its ``# temperature_c:`` line, else None."""
     if capture.temperature_c:
+        import numpy as np
         return float(np.mean(capture.temperature_c))
     try:
         value = float(capture.metadata.get("temperature_c", "nan"))
@@ -304,8 +308,10 @@ def _file_coil_tempcos(capture: Any, dims: int) -> dict[str, float] | None:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from bench.algorithms.fit import FitRefused, fit_capture
-    from bench.common.output import write_atomic
+    from bench.common.output import check_distinct, check_output, write_atomic
     from bench.records.calibration import record_from_fit
     from firmware_protocol.calibration import CalibrationRecordError
     if args.out:

@@ -20,14 +20,15 @@ import math
 import os
 import sys
 from collections.abc import Iterator
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
-import numpy as np
+# light at import: the error classes and timing defaults alone; numpy, the ports, the driver and the codec load
+# when a command uses them (`compass-bench --help` builds its parser from these modules; issue 28, start-up)
+from drivers.errors import CompassError, ExitCode, PortSpecError, ProtocolError
+from drivers.timing import DEFAULT_RESET_WAIT_S
 
-from bench.station.ports import open_port as open_any_port
-from bench.station.ports import simulator_urls
-from drivers import DEFAULT_RESET_WAIT_S, CompassBoard, CompassError, ExitCode, PortSpecError, ProtocolError
-from firmware_protocol.calibration import COIL_TEMPCO_LIMIT_PCT_PER_K
+if TYPE_CHECKING:
+    from drivers import CompassBoard
 
 EXIT_OK = ExitCode.OK
 EXIT_USAGE = ExitCode.USAGE  # bad arguments, port string, profile or file
@@ -138,6 +139,8 @@ def open_port(port: str, **kwargs: Any) -> CompassBoard:
     """Any port string the tool accepts (bench.station.ports); a mistyped URL scheme is refused with the closest
     known one."""
     from bench.cli.suggest import unknown_scheme
+    from bench.station.ports import open_port as open_any_port
+    from bench.station.ports import simulator_urls
     simulator_urls()  # mock:// is a known scheme from here on
     if problem := unknown_scheme(port):
         raise PortSpecError(problem, port=port)
@@ -238,6 +241,7 @@ MAX_CAL_CONDITION = 1e6  # a matrix this close to singular throws the heading aw
 
 def unusable_calibration(record: Any) -> str:
     """Why a calibration record cannot give a heading (singular or huge matrix, huge offset), or ''."""
+    import numpy as np
     dims = int(record.dims)
     for name in ("matrix", "rotation", "accel_alignment"):
         m = np.array(getattr(record, name), dtype=float)[:dims, :dims]
@@ -334,6 +338,8 @@ def add_open_loop_flag(p: argparse.ArgumentParser) -> None:
 
 def apply_record_to_reading(board: CompassBoard, record: Any, reading: Any) -> dict[str, Any]:
     """The calibrated heading (and true heading) of one reading under a record."""
+    import numpy as np
+
     from bench.algorithms.direction import segment_of_heading
     from bench.records.calibration import calibrated_heading_deg
     b = np.array(reading.field_a_per_m)
@@ -355,13 +361,13 @@ def apply_record_to_reading(board: CompassBoard, record: Any, reading: Any) -> d
 
 
 
-# the note's 0.01 %/K; a figure ten times that is not a coil's (the calibration record refuses it too)
-COIL_TEMPCO_RANGE_PCT_PER_K = COIL_TEMPCO_LIMIT_PCT_PER_K
 
 
 def parse_coil_tempcos(text: str, axes: tuple[Any, ...], flag: str = "--coil-tempco") -> dict[Any, float]:
     """X,Y[,Z]: each compensation coil's own field-factor tempco (%/K), one per axis of the board, as
     {Axis: %/K}; anything else is a usage error naming what would be right."""
+    # the note's 0.01 %/K; a figure ten times that is not a coil's (the calibration record refuses it too)
+    from firmware_protocol.calibration import COIL_TEMPCO_LIMIT_PCT_PER_K as COIL_TEMPCO_RANGE_PCT_PER_K
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:

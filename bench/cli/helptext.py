@@ -142,6 +142,8 @@ def apply(sub: argparse._SubParsersAction, prefix: str = "") -> None:
         if entry is not None:
             parser.description, parser.epilog = _page(entry)
             parser.formatter_class = argparse.RawDescriptionHelpFormatter
-        for action in parser._actions:
-            if isinstance(action, argparse._SubParsersAction):
-                apply(action, f"{prefix}{name} ")
+        nested = f"{prefix}{name} "
+        if any(key.startswith(nested) for key in HELP):  # a command with actions of its own (station serve);
+            for action in parser._actions:  # the others' arguments are not built for this (bench.cli.app)
+                if isinstance(action, argparse._SubParsersAction):
+                    apply(action, nested)

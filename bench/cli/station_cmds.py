@@ -9,7 +9,6 @@ import json
 import math
 import sys
 import threading
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,15 +33,14 @@ from bench.cli.context import (
     stage_flags,
     stage_options,
 )
-from bench.common.output import check_distinct, check_output, check_output_dir, write_atomic
 from bench.common.progress import ProgressBar
-from bench.station.limits import Limits, LimitsError, load_limits
 from bench.station.liverun import LiveRun, reconcile
 from bench.station.outcome import EXIT_FAIL, AbortSwitch, RunAborted, Verdict, worst_exit_code
 from bench.station.results import DEFAULT_DB_URL, ResultsBusy, ResultsError, ResultsStore, runs_to_csv, summarise
 from drivers.errors import ExitCode
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # the limits and the output files load when a command runs, not for --help (issue 28, start-up)
+    from bench.station.limits import Limits
     from drivers.stage import Stage
     from firmware_protocol.messages import Axis
 
@@ -60,6 +58,7 @@ class Fixture:
 
 
 def _limits(path: str | None) -> Limits:
+    from bench.station.limits import LimitsError, load_limits
     try:
         return load_limits(path)
     except LimitsError as exc:
@@ -78,6 +77,8 @@ def _store(url: str, must_exist: bool = False) -> ResultsStore:
 
 def _station_file(path: str) -> dict[str, Any]:
     """A --station file's table; a usage error for a missing file, bad TOML or a key it does not know."""
+    import tomllib
+
     from bench.common.inputs import InputError, InputKind, read_input_text
     try:
         station = tomllib.loads(read_input_text(path, f"--station {path}", InputKind.STATION))
@@ -476,6 +477,7 @@ def _station_exit_code(outcomes: list[FixtureOutcome], errors: list[BaseExceptio
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """The production station: every board of every fixture calibrated, recorded, reported."""
+    from bench.common.output import check_distinct, check_output_dir
     from bench.reports.report import station_report
 
     _check_calibrate_args(args)
@@ -603,6 +605,7 @@ def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: l
 
 def _check_results_args(args: argparse.Namespace) -> str:
     """--limit and the output paths, checked before the database is opened; the database's URL."""
+    from bench.common.output import check_distinct, check_output
     if args.limit is not None and not 1 <= args.limit <= MAX_DB_INTEGER:
         raise UsageError(f"--limit {args.limit}: must be 1 or more" if args.limit < 1 else
                          f"--limit {args.limit}: at most {MAX_DB_INTEGER} (the largest whole number a results "
@@ -622,6 +625,7 @@ def _in_progress(store: ResultsStore, args: argparse.Namespace) -> list[dict[str
 
 
 def cmd_results(args: argparse.Namespace) -> int:
+    from bench.common.output import write_atomic
     db_url = _check_results_args(args)
     store = _store(db_url, must_exist=True)  # a typo must not become an empty database
     wrote: list[str] = []

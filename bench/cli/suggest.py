@@ -10,8 +10,6 @@ closeness; and a command's option given before the command name, put where it be
 from __future__ import annotations
 
 import argparse
-import difflib
-import pkgutil
 import re
 from collections.abc import Iterable, Sequence
 
@@ -21,6 +19,8 @@ DRIVER_SCHEMES = ("i2c-tcp", "mock-i2c")
 
 def did_you_mean(word: str, choices: Iterable[str]) -> str:
     """' (did you mean X?)' for the closest of ``choices``, or '' when none is close."""
+    import difflib  # for a mistake only: a right command line never loads it
+
     found = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
     return f" (did you mean {found[0]}?)" if found else ""
 
@@ -130,6 +130,8 @@ def options_before_command(parser: argparse.ArgumentParser, argv: Sequence[str])
 def known_schemes() -> list[str]:
     """The URL schemes a port string may have here: pyserial's handlers (the simulator's included, once
     registered), the ones the drivers open themselves and plugins' (bench.station.registry)."""
+    import pkgutil  # for a mistyped scheme only
+
     import serial
 
     from bench.station.registry import Kind
@@ -147,11 +149,34 @@ def known_schemes() -> list[str]:
     return sorted(schemes)
 
 
+def _opens_without_plugins(scheme: str) -> bool:
+    """A built-in scheme, one the drivers open or one of pyserial's handlers (the simulator's included)."""
+    import importlib.util
+
+    import serial
+
+    from bench.station.registry import BUILT_IN, Kind
+
+    if scheme in DRIVER_SCHEMES or any(s.kind is Kind.PORT and s.name == scheme for s in BUILT_IN):
+        return True
+    if not scheme.replace("-", "_").isidentifier():
+        return False
+    for package in serial.protocol_handler_packages:
+        try:
+            if importlib.util.find_spec(f"{package}.protocol_{scheme}") is not None:
+                return True
+        except ImportError:
+            continue
+    return False
+
+
 def unknown_scheme(port: str) -> str:
     """Why a port string's URL scheme cannot be opened here, with the closest known one; '' when it can."""
     if "://" not in port:
         return ""
     scheme = port.split("://", 1)[0].lower()
+    if _opens_without_plugins(scheme):  # the usual case, without reading every installed package's entry points
+        return ""
     schemes = known_schemes()
     if scheme in schemes:
         return ""

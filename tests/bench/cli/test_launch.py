@@ -34,3 +34,33 @@ def test_the_installed_script_is_the_launcher() -> None:
 
     (script,) = [e for e in entry_points(group="console_scripts") if e.name == "compass-bench"]
     assert script.value == "bench.cli.launch:main", "reinstall the project: pip install -e ."
+
+
+# What start-up loads (issue 28: --help within 3x a bare interpreter, info within 1.5x of importing numpy;
+# benchmarks/startup.py measures the time). Checked as the modules a fresh interpreter holds afterwards.
+_LOADED = ("import sys\nfrom bench.cli.launch import main\nsys.argv = ['compass-bench', *sys.argv[1:]]\n"
+           "code = main()\nprint('\\n'.join(sorted(sys.modules)), file=sys.stderr)\nsys.exit(code)\n")
+_WEB_AND_REPORTS = ("matplotlib", "starlette", "uvicorn", "psycopg", "sqlite3", "openhtf")
+
+
+def _modules_after(*argv: str) -> set[str]:
+    import os
+    import subprocess
+    env = {k: v for k, v in os.environ.items() if k != "COMPASS_PORT"}
+    done = subprocess.run([sys.executable, "-c", _LOADED, *argv], capture_output=True, text=True, env=env,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return {line.split(".")[0] for line in done.stderr.splitlines()} | set(done.stderr.splitlines())
+
+
+def test_help_loads_neither_numpy_nor_a_link_nor_the_web_stack() -> None:
+    loaded = _modules_after("--help")
+    assert not loaded & {"numpy", "serial", "mocks", "drivers.board", "firmware_protocol.messages",
+                         "bench.station.limits", *_WEB_AND_REPORTS}, sorted(loaded)
+
+
+def test_info_on_the_simulator_loads_no_plots_web_or_database() -> None:
+    loaded = _modules_after("--port", "mock://", "info")
+    assert "numpy" in loaded and "mocks.firmware" in loaded  # it did open the simulated board
+    assert not loaded & {*_WEB_AND_REPORTS, "serial.rfc2217", "tomllib", "bench.procedures",
+                         "bench.algorithms.fit"}, sorted(loaded)
