@@ -13,6 +13,34 @@ from mocks.firmware import SimulatedBoard
 mocks.register()
 
 
+def pytest_configure(config) -> None:
+    """Under PYTHONDONTWRITEBYTECODE, the project compiled once for every process the tests start.
+
+    Many tests run compass-bench, a simulator or a kill harness in a child process; with bytecode
+    caching off each child compiled every module it imported from source (about a third of a short
+    command's time). The controller compiles the project into a folder of its own and names it in
+    PYTHONPYCACHEPREFIX, which the xdist workers and every child inherit: nothing is written beside the
+    sources, as the setting asks, and nothing is compiled twice.
+    """
+    import os
+    import sys
+    if not sys.flags.dont_write_bytecode or hasattr(config, "workerinput") or os.environ.get("PYTHONPYCACHEPREFIX"):
+        return
+    import compileall
+    import re
+    import shutil
+    import tempfile
+    from pathlib import Path
+    prefix = tempfile.mkdtemp(prefix="compass-test-pycache.")
+    sys.pycache_prefix = prefix
+    root = Path(__file__).resolve().parents[1]
+    not_modules = re.compile(r"[/\\](build|c)[/\\]")  # the C sources and build output
+    for package in ("bench", "drivers", "firmware_protocol", "mocks", "tools", "tests", "benchmarks"):
+        compileall.compile_dir(root / package, quiet=2, rx=not_modules)
+    os.environ["PYTHONPYCACHEPREFIX"] = prefix
+    config.add_cleanup(lambda: shutil.rmtree(prefix, ignore_errors=True))
+
+
 LINKS = ("serial", "i2c")
 
 

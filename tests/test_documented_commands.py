@@ -14,8 +14,8 @@ The conventions a block's text follows (docs/documented-commands.md says them fo
 - A page's port (``--bind HOST:PORT``, or the default one) is replaced by a free one, so that runs in
   parallel do not collide.
 - ``<!-- doc-test: skip REASON -->`` on the line before a block: it needs hardware or a lab server; the
-  test is skipped with that reason. ``<!-- ci:install -->`` and ``<!-- ci:test -->`` blocks are what
-  .ci/run runs; they are not run again here. Install lines (``pip install``, ``python3 -m venv``) are
+  test is skipped with that reason. ``<!-- ci:install -->``, ``<!-- ci:test -->`` and ``<!-- ci:slow -->``
+  blocks are what .ci/run runs; they are not run again here. Install lines (``pip install``, ``python3 -m venv``) are
   not run either: the environment under test is the one installed.
 - No command may print a warning that its block does not show, and walkthroughs share no board:
   two blocks of one page never name the same ``nvm_file``.
@@ -43,7 +43,7 @@ PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 FENCE = re.compile(r"^(\s*)```(\w*)\s*$")
 SHELL = {"sh", "bash", "shell", "console"}
 SKIP = re.compile(r"<!--\s*doc-test:\s*skip\s+(.*?)\s*-->")
-CI_MARK = re.compile(r"<!--\s*ci:(install|test)\s*-->")
+CI_MARK = re.compile(r"<!--\s*ci:(install|test|slow)\s*-->")
 INSTALL = re.compile(r"\bpip install\b|-m venv\b")
 UNTIL_STOPPED = (re.compile(r"compass-bench\s+(\S+\s+)*heading\b(?!.*--count)"),
                  re.compile(r"compass-bench\s+(\S+\s+)*station\s+serve\b"),
