@@ -6,6 +6,8 @@ from __future__ import annotations
 import random
 from pathlib import Path
 
+import pytest
+
 from bench.station.outcome import EXIT_ABORTED
 from bench.station.results import ResultsStore
 from firmware_protocol.calibration import CalibrationRecord
@@ -25,7 +27,9 @@ def _board_record(nvm: Path) -> bytes | None:
     return None if stored is None else stored[1]
 
 
-def test_ctrl_c_at_20_random_progress_events_of_calibrate(tmp_path) -> None:
+@pytest.mark.parametrize("kills", [6, pytest.param(20, marks=pytest.mark.slow)])
+def test_ctrl_c_at_random_progress_events_of_calibrate(kills: int, tmp_path) -> None:
+    """6 events in the default run (a run each, in a child process), the issue's 20 in the slow tier."""
     nvm, out = tmp_path / "board.nvm", tmp_path / "reports"
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
     argv = ["calibrate", "--port", f"mock://?profile=typical&seed=6&nvm_file={nvm}", "--stage", "mock",
@@ -33,7 +37,7 @@ def test_ctrl_c_at_20_random_progress_events_of_calibrate(tmp_path) -> None:
     events = count_events(argv)  # one whole run first: the board then holds a record to be kept or restored
     assert events > 40
     rng = random.Random(16)
-    chosen = sorted(rng.sample(range(1, events + 1), 20))
+    chosen = sorted(rng.sample(range(1, events + 1), kills))
     for event in chosen:
         before = _board_record(nvm)
         n_before = len(ResultsStore(db).runs())
