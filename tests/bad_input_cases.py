@@ -256,6 +256,13 @@ def _output_paths(name: str, tmp: Path) -> Case:
         return _read_only_run(tmp)
     if name.startswith("output path: the same file"):
         return _same_file(name, tmp)
+    if name == "output path: --board-reports is a file":
+        from bench.station.results import ResultsStore
+        ResultsStore(f"sqlite:///{tmp / 'r.sqlite'}").close()
+        target = tmp / "reports.txt"
+        target.write_text("a file\n")
+        return (["results", "--db", f"sqlite:///{tmp / 'r.sqlite'}", "--board-reports", str(target)],
+                _unchanged(target))
     assert name == "output path: the port fails first", name
     csv = tmp / "k.csv"
     csv.write_text("the user's earlier stream\n")

@@ -334,6 +334,11 @@ def cmd_stream(args: argparse.Namespace) -> int:
         print(f"compass-bench: notice: --period-us {args.period_us}: the board streams at its own period, "
               f"{report.sample_period_us} us", file=sys.stderr)
     emit(args, *_stream_summary(report, hold, args.csv))
+    if report.board_sent and report.samples_received * 2 < report.board_sent:
+        print(f"compass-bench: error: received {report.samples_received} of the {report.board_sent} samples the "
+              f"board sent ({report.samples_received / report.board_sent:.0%}, {report.bad_frames} damaged frames): "
+              f"the line loses or corrupts most of them (check the cable, the baud rate, the port)", file=sys.stderr)
+        return int(ExitCode.LINK)  # README, "Exit codes": the link failed: less than half of what was sent came
     return EXIT_OK
 
 

@@ -613,6 +613,8 @@ def _check_results_args(args: argparse.Namespace) -> str:
     for flag, path in (("--csv", args.csv), ("--report", args.report)):
         if path:
             check_output(path, flag)
+    if args.board_reports:  # a folder (or one to create): a file there is refused as --board-reports, exit 2
+        check_output_dir(args.board_reports, "--board-reports")
     db_url: str = args.db or DEFAULT_DB_URL
     check_distinct([("--csv", args.csv), ("--report", args.report)], [("--db", sqlite_file(db_url))])
     return db_url

@@ -23,6 +23,7 @@ from firmware_protocol.messages import Axis, StreamFlag, mask_to_axes
 
 READ_EVERY_S = 0.02
 DRAIN_SLACK_S = 0.25  # PROTOCOL.md §4.10: after the stop, the backlog's line time + 2 periods + this
+OVERRUN_S = 1.0  # a stream ends within its seconds plus this (issue 29)
 LINE_BYTES_PER_S = 11_520  # the slowest line the host assumes when it does not know the baud rate (115200 8N1)
 
 
@@ -210,6 +211,9 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None =
     sent, dropped = board.stop_stream()
     drain_deadline = clock.monotonic() + drain_deadline_s(sent - report.samples_received, config.sample_size,
                                                           config.period_us, config.samples_per_frame)
+    # never past --seconds plus OVERRUN_S: a line that corrupts most frames would have the drain wait for
+    # samples that never arrive whole (they are counted lost)
+    drain_deadline = min(drain_deadline, start + seconds + OVERRUN_S - DRAIN_SLACK_S)
     while report.samples_received < sent and clock.monotonic() < drain_deadline:
         take(board.read_stream_batch(0.05))  # what the board queued before it answered the stop
     report.seconds = clock.monotonic() - start
