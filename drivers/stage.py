@@ -99,6 +99,13 @@ class Stage(Protocol):
     def position_deg(self) -> float | None:
         """Where it reports it stands (machine degrees), or None when it does not report its position."""
 
+    @property
+    def moving(self) -> bool:
+        """A move was sent and has not been seen to end: :meth:`stop` halts it.
+
+        Always False for a stage whose moves are done when ``move_to`` returns.
+        """
+
     def connect(self) -> None:
         """Make it ready to move (a GRBL handshake); nothing for a stage that needs none."""
 

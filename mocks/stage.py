@@ -13,6 +13,7 @@ class SimulatedStage:
     reports_position_in_motion = False
     has_work_offset = False
     connected = True
+    moving = False
     position_deg: float | None = None
 
     def __init__(self, board: SimulatedBoard, settle_s: float = 0.0) -> None:

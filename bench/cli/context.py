@@ -30,6 +30,9 @@ from drivers.timing import DEFAULT_RESET_WAIT_S
 if TYPE_CHECKING:
     from drivers import CompassBoard
 
+if TYPE_CHECKING:
+    from drivers.stage import Stage
+
 EXIT_OK = ExitCode.OK
 EXIT_USAGE = ExitCode.USAGE  # bad arguments, port string, profile or file
 EXIT_LINK = ExitCode.LINK  # the port cannot be opened or failed
@@ -204,13 +207,13 @@ def stage_flags(p: argparse.ArgumentParser) -> None:
 
 
 @contextlib.contextmanager
-def stage_stopped_on_exit(stage: Any) -> Iterator[None]:
+def stage_stopped_on_exit(stage: Stage | None) -> Iterator[None]:
     """Whatever ends the block (Ctrl-C, SIGTERM, an error) while ``stage`` is moving stops it first (GRBL: feed
     hold, then reset) and says so on stderr; the exception goes on."""
     try:
         yield
     except BaseException:
-        if stage is not None and getattr(stage, "moving", False):
+        if stage is not None and stage.moving:
             try:
                 stage.stop()
                 print("compass-bench: the turntable was moving: stopped (feed hold, then reset)", file=sys.stderr)

@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 
 from bench import __version__
 from bench.algorithms import kmz52
-from bench.algorithms.direction import heading_deg
+from bench.algorithms.direction import heading_deg, wrap_deg
 from bench.algorithms.fit import Exclusion, FitResult
 from bench.algorithms.tilt import pitch_roll_deg, tilt_compensated_heading_deg
 from drivers.errors import ExitCode
@@ -68,7 +68,7 @@ def record_from_fit(fit: FitResult, *, unit: str = "A/m", created_by: str = "", 
 def _wrap180(angle_deg: float) -> float:
     """The same heading rotation within -180..+180 (PROTOCOL.md §5.1), an angle that is not finite kept as it is."""
     angle = float(angle_deg)
-    return (angle + 180.0) % 360.0 - 180.0 if math.isfinite(angle) and not -180.0 <= angle <= 180.0 else angle
+    return float(wrap_deg(angle)) if math.isfinite(angle) and not -180.0 <= angle <= 180.0 else angle
 
 
 def coil_tempco_text(record: CalibrationRecord) -> str:

@@ -29,6 +29,7 @@ class ManualStage:
     reports_position_in_motion = False
     has_work_offset = False
     connected = True
+    moving = False
     position_deg: float | None = None
 
     def __init__(self, prompt_stream: TextIO | None = None, answer_stream: TextIO | None = None) -> None:

@@ -669,7 +669,7 @@ class StationRun:
     def stop_stage(self) -> bool:
         """A run that ends while the stage is moving (Ctrl-C, SIGTERM, an error, the deadline) stops it first
         (GRBL: feed hold, then reset), and its record says so; True when it was stopped."""
-        if not getattr(self.stage, "moving", False):
+        if not self.stage.moving:
             return False
         try:
             self.stage.stop()

@@ -110,6 +110,7 @@ class WebManualStage:
     reports_position_in_motion = False
     has_work_offset = False
     connected = True
+    moving = False
     position_deg: float | None = None
 
     def __init__(self, station: StationApp, fixture: FixtureState, abort: AbortSwitch) -> None:

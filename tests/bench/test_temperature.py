@@ -44,6 +44,7 @@ class _Stage:
     reports_position_in_motion = False
     has_work_offset = False
     connected = True
+    moving = False
     position_deg = None
 
     def __init__(self, sim) -> None:
