@@ -605,7 +605,7 @@ def _results_lines(runs: list[dict[str, Any]], summary: dict[str, Any], wrote: l
 
 def _check_results_args(args: argparse.Namespace) -> str:
     """--limit and the output paths, checked before the database is opened; the database's URL."""
-    from bench.common.output import check_distinct, check_output
+    from bench.common.output import check_distinct, check_output, check_output_dir
     if args.limit is not None and not 1 <= args.limit <= MAX_DB_INTEGER:
         raise UsageError(f"--limit {args.limit}: must be 1 or more" if args.limit < 1 else
                          f"--limit {args.limit}: at most {MAX_DB_INTEGER} (the largest whole number a results "
