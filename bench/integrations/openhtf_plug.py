@@ -299,7 +299,12 @@ def _phase(step: str, limits: Limits) -> Any:
             compass.begin(limits)
         result = compass.run_step(test, step)
         if step == "identify":
-            test.dut_id = compass.board.info.serial_number
+            serial = compass.board.info.serial_number
+            label = test.test_record.dut_id  # the label an operator scanned at a start prompt, if any
+            if label and label != serial:  # as the station page: the wrong board is not calibrated
+                raise ValueError(f"the label scanned says {label}, the board says it is {serial}: check which "
+                                 f"board this is; nothing was calibrated")
+            test.dut_id = serial
         elif step == "capture" and compass.station is not None and compass.station.outcome.capture is not None:
             test.attach("capture.csv", compass.station.run_record.capture_csv, mimetype="text/csv")
         elif step == "write" and compass.station is not None and compass.station.held is not None:
