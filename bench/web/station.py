@@ -405,13 +405,19 @@ class StationApp:
                               f"recorded as run {run_id}")
             self.refresh_history()
 
-        run = StationRun(board, stage, self.limits, settings, progress=progress, abort=abort)
+        from bench.station.liverun import LiveRun, reconcile
+        say = self.announce or (lambda text: None)
+        reconcile(self.store, settings.station_id, fx.name, board, say)  # a run killed here before is closed first
+        live = LiveRun(self.store, say)
+        run = StationRun(board, stage, self.limits, settings, progress=progress, abort=abort, live=live)
         holder.append(run)
         try:
             run.run(finish)
         except KeyboardInterrupt:  # stop_now's interrupt landed as the run began to finish: finish it, whole
             if fx.state == "running":
                 run.finish(finish)
+        finally:
+            live.close()
 
     # --- history ---------------------------------------------------------------------------------
     def refresh_history(self) -> None:
