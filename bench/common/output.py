@@ -217,6 +217,12 @@ def _mode_for(target: Path) -> int:
     return 0o666 & ~_umask()
 
 
+def _write_all(fd: int, view: memoryview) -> None:
+    while view:
+        written = os.write(fd, view)
+        view = view[written:]
+
+
 def write_atomic(path: str | os.PathLike[str], data: str | bytes, flag: str = "") -> Path:
     """Replace ``path`` (its symlink target) by ``data`` atomically; returns the real path written."""
     target = check_output(path, flag)
@@ -229,10 +235,10 @@ def write_atomic(path: str | os.PathLike[str], data: str | bytes, flag: str = ""
     try:
         try:
             os.fchmod(fd, _mode_for(target))
-            view = memoryview(payload)
-            while view:
-                written = os.write(fd, view)
-                view = view[written:]
+            half = len(payload) // 2
+            _write_all(fd, memoryview(payload)[:half])
+            progress_event("write-half", target.name)  # the kill harness may stop us mid-write, too
+            _write_all(fd, memoryview(payload)[half:])
             os.fsync(fd)
         finally:
             os.close(fd)
