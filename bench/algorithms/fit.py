@@ -21,6 +21,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from bench.algorithms.direction import heading_deg, wrap_deg
+from bench.algorithms.fit_limits import (  # noqa: F401  (the fit's API: FitLimits and its table live there)
+    DEFAULT_LIMITS,
+    LIMIT_HELP,
+    FitLimits,
+    FitLimitsError,
+    check_limit,
+    fit_limits_from_table,
+    moved_limits,
+)
 
 
 class Model(enum.IntEnum):
@@ -50,6 +59,9 @@ class Cause(enum.StrEnum):
     TOO_FEW_REFERENCE_READINGS = "too_few_reference_readings"
     ANGLES_DISAGREE = "angles_disagree"  # known angles the readings do not follow: a slipped stage, a wrong column
     NOT_ONE_ROTATION = "not_one_rotation"
+    SATURATED = "saturated"  # rows at an axis's rail: excluded, and what is left cannot be trusted
+    DRIFT = "drift"  # the offset walks over the capture (warm-up, a moving cable or magnet)
+    DEAD_AXIS = "dead_axis"  # one axis reads the same (within its noise) in every row: the sensor, not the motion
 
 
 class Exclusion(enum.StrEnum):
@@ -59,6 +71,7 @@ class Exclusion(enum.StrEnum):
     NON_FINITE = "non_finite"
     ZERO = "zero_reading"  # every component exactly 0: a failed bus read, not a field
     OUTLIER = "outlier"  # off the fitted ellipse/ellipsoid by more than FitLimits.outlier_sigmas robust sigmas
+    SATURATED = "saturated"  # at an axis's rail: one identical extreme value shared by a pile of rows
 
 
 class FieldKind(enum.StrEnum):
@@ -106,30 +119,13 @@ class FitRefused(ValueError):
                 "excluded": [{"row": i, "reason": r} for i, r in self.excluded]}
 
 
-@dataclass(frozen=True)
-class FitLimits:
-    min_points_2d: int = 12
-    min_points_3d: int = 80
-    min_coverage_2d: float = 0.8  # of the circle outside the largest gap between directions
-    min_coverage_3d: float = 0.8  # of the 32 equal-area cells of the unit sphere holding a direction
-    max_direction_imbalance: float = 0.35  # |mean unit direction|: 0 balanced, 0.5 a hemisphere, 1 one direction
-    max_flagged_fraction: float = 0.1
-    max_zero_fraction: float = 0.1
-    max_outlier_fraction: float = 0.2
-    max_still_fraction: float = 0.25  # of the readings in one spot (within 2 % of the field)
-    outlier_sigmas: float = 5.0  # robust (MAD) sigmas off the fit that make a reading an outlier
-    min_sigma_relative: float = 1e-3  # the robust sigma is never taken below this (noise-free data)
-    max_residual_rms: float = 0.05  # RMS of (|corrected| - strength) / strength over the kept readings
-    max_heading_residual_deg: float = 2.0  # reference angle: RMS of corrected heading - known angle
-    min_in_plane_fraction: float = 0.9  # reference angle with z: share of the turning field in x, y
-    min_turn_flatness_2d: float = 0.05  # 2-D: sqrt(smaller / larger scatter eigenvalue); a line is 0
-    max_field_deviation: float = 0.15  # |found - expected| / expected
-    min_reference_points: int = 10
-    min_direction_spread_3d: float = 0.2  # 3 x smallest eigenvalue of the directions' scatter (sphere: 1)
-    max_axis_ratio: float = 2.0  # longest / shortest axis of the fitted ellipse or ellipsoid
+def _moved(limits: FitLimits) -> dict:
+    """``{"gates_moved": ...}`` for a result's extra when any gate is not its default, else nothing."""
+    moved = moved_limits(limits)
+    return {"gates_moved": moved} if moved else {}
 
 
-DEFAULT_LIMITS = FitLimits()
+
 
 
 @dataclass(frozen=True)
@@ -196,6 +192,18 @@ class _Judge:
         self._add(Gate(name, float(value), float(threshold), False, rule, cause.value), hint)
 
 
+def _median(x: ArrayLike, axis: int | None = None) -> np.ndarray:
+    """np.median by np.partition (np.median's NaN check loads numpy.ma: 90 ms in a fresh process)."""
+    a = np.asarray(x, dtype=float)
+    if axis is None:
+        a, axis = a.ravel(), 0
+    n = a.shape[axis]
+    k = n // 2
+    part = np.partition(a, [k - 1, k] if n % 2 == 0 and n > 1 else k, axis=axis)
+    upper = np.take(part, k, axis=axis)
+    return upper if n % 2 else (upper + np.take(part, k - 1, axis=axis)) / 2.0
+
+
 def _weights(w: ArrayLike | None, n: int) -> np.ndarray:
     if w is None:
         return np.ones(n)
@@ -207,32 +215,28 @@ def _weights(w: ArrayLike | None, n: int) -> np.ndarray:
     return out
 
 
+_REASONS: tuple[str, ...] = ("",) + tuple(e.value for e in Exclusion)  # code 0: kept
+
+
 @dataclass
 class _Screened:
     v: np.ndarray  # every reading, as given
     w: np.ndarray  # per-reading weight
-    reason: list[str | None]  # why a reading is out, or None
+    code: np.ndarray  # why a reading is out: an index into _REASONS, 0 for none
     judge: _Judge
-
-    _cache: tuple[int, np.ndarray] | None = None
-    _version: int = 0
 
     @property
     def usable(self) -> np.ndarray:
-        """Readings with no reason against them and a weight above 0 (a fresh copy)."""
-        if self._cache is None or self._cache[0] != self._version:
-            mask = np.fromiter((r is None for r in self.reason), dtype=bool, count=len(self.reason)) & (self.w > 0)
-            self._cache = (self._version, mask)
-        return self._cache[1].copy()
+        """Readings with no reason against them and a weight above 0 (a fresh array)."""
+        return (self.code == 0) & (self.w > 0)
 
     def mark(self, indices: np.ndarray, reason: str) -> None:
-        """Set ``reason`` against these readings (change ``reason`` only through here: ``usable`` is cached)."""
-        for i in indices:
-            self.reason[int(i)] = reason
-        self._version += 1
+        """Set ``reason`` against these readings."""
+        self.code[np.asarray(indices, dtype=int)] = _REASONS.index(reason)
 
     def excluded(self) -> tuple[tuple[int, str], ...]:
-        return tuple((i, r) for i, r in enumerate(self.reason) if r is not None)
+        out = np.flatnonzero(self.code)
+        return tuple(zip(out.tolist(), [_REASONS[c] for c in self.code[out].tolist()], strict=True))
 
 
 def _screen(m: ArrayLike, dims: int, flags: ArrayLike | None, weights: ArrayLike | None, limits: FitLimits,
@@ -248,14 +252,11 @@ def _screen(m: ArrayLike, dims: int, flags: ArrayLike | None, weights: ArrayLike
         raise ValueError("one flag per reading")
     finite = np.all(np.isfinite(v), axis=1)
     zero = finite & np.all(v == 0.0, axis=1)
-    reason: list[str | None] = [None] * n
-    for i in np.flatnonzero(zero):
-        reason[i] = Exclusion.ZERO.value
-    for i in np.flatnonzero(~finite):
-        reason[i] = Exclusion.NON_FINITE.value
-    for i in np.flatnonzero(flagged):
-        reason[i] = Exclusion.FLAGGED.value
-    s = _Screened(v, w, reason, _Judge())
+    code = np.zeros(n, dtype=np.int8)
+    code[zero] = _REASONS.index(Exclusion.ZERO.value)
+    code[~finite] = _REASONS.index(Exclusion.NON_FINITE.value)
+    code[flagged] = _REASONS.index(Exclusion.FLAGGED.value)
+    s = _Screened(v, w, code, _Judge())
     s.judge.excluded = s.excluded()
     judge = s.judge
     if n == 0:
@@ -285,8 +286,10 @@ def _still_fraction(v: np.ndarray) -> float:
     """The largest share of readings within about 2 % of the field of one spot (a board left lying still)."""
     if len(v) < 2:
         return 1.0
-    med = np.median(v, axis=0)
-    scale = max(float(np.median(np.linalg.norm(v - med, axis=1))), float(np.median(np.linalg.norm(v, axis=1))))
+    if len(v) > ROUNDS_SAMPLE:  # evenly through the capture: the share of one spot is the same to a percent
+        v = v[np.linspace(0, len(v) - 1, ROUNDS_SAMPLE).astype(int)]
+    med = _median(v, axis=0)
+    scale = max(float(_median(np.linalg.norm(v - med, axis=1))), float(_median(np.linalg.norm(v, axis=1))))
     if not scale > 0:
         return 1.0
     cell = 0.02 * scale
@@ -321,7 +324,8 @@ def sphere_cells(u: np.ndarray) -> np.ndarray:
 
 
 def _sphere_coverage(u: np.ndarray) -> float:
-    return float(len(np.unique(sphere_cells(u))) / (SPHERE_BANDS * SPHERE_SECTORS))
+    cells = SPHERE_BANDS * SPHERE_SECTORS
+    return float(np.count_nonzero(np.bincount(sphere_cells(u), minlength=cells)) / cells)
 
 
 def _unit(d: np.ndarray) -> np.ndarray:
@@ -512,6 +516,17 @@ def _sphere_through(v: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndar
 _SEED = 0x4B4D5A52  # the robust starts' own fixed seed (a fit is repeatable, and no caller's seed 0 lines up)
 
 
+def _scattered_indices(seed: int, count: int, n: int) -> np.ndarray:
+    """``count`` indices in 0..n-1 spread like random draws, repeatable from ``seed`` (SplitMix64's mixer: the
+    robust start needs no generator's statistics, and numpy.random costs 70 ms to load in a fresh process)."""
+    with np.errstate(over="ignore"):
+        x = (np.arange(1, count + 1, dtype=np.uint64) + np.uint64(seed)) * np.uint64(0x9E3779B97F4A7C15)
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        x ^= x >> np.uint64(31)
+    return (x % np.uint64(n)).astype(np.int64)
+
+
 def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = _SEED,
                    quantile: float = 0.75) -> tuple[np.ndarray, float]:
     """Least-quantile sphere (circle) through random minimal sets: the robust start.
@@ -521,10 +536,9 @@ def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = _SEED,
     half of an uneven tumble (as the median would).
     """
     n, d = v.shape
-    rng = np.random.default_rng(seed)
     probe = v if n <= 800 else v[np.linspace(0, n - 1, 800).astype(int)]  # evenly through the capture
     best: tuple[float, np.ndarray, float] | None = None
-    idx = rng.integers(0, n, size=(trials, d + 1))
+    idx = _scattered_indices(seed, trials * (d + 1), n).reshape(trials, d + 1)
     a = np.concatenate([2 * v[idx], np.ones((trials, d + 1, 1))], axis=2)
     b = np.sum(v[idx] ** 2, axis=2)
     ok = np.abs(np.linalg.det(a)) > 1e-12 * np.max(np.abs(a), axis=(1, 2)) ** (d + 1)
@@ -534,12 +548,15 @@ def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = _SEED,
         r2 = coef[:, d] + np.sum(centers ** 2, axis=1)
         good = r2 > 0
         centers, radii = centers[good], np.sqrt(r2[good])
-        lo, hi = np.quantile(probe, 0.02, axis=0), np.quantile(probe, 0.98, axis=0)
+        ordered = np.sort(probe, axis=0)  # the 2nd and 98th percentiles (np.quantile loads numpy.ma: 50 ms)
+        lo, hi = ordered[int(0.02 * (len(probe) - 1))], ordered[int(0.98 * (len(probe) - 1))]
         r_max = 2.0 * float(np.linalg.norm(hi - lo))  # a sphere far larger than the data is a plane in disguise
         plausible = radii < r_max
         centers, radii = centers[plausible], radii[plausible]
         if len(radii):
-            dist = np.sqrt(np.sum((probe[None, :, :] - centers[:, None, :]) ** 2, axis=2))
+            dist2 = (np.sum(probe ** 2, axis=1)[None, :] - 2.0 * centers @ probe.T
+                     + np.sum(centers ** 2, axis=1)[:, None])  # |p - c|^2 by one product, not a 3-D array
+            dist = np.sqrt(np.maximum(dist2, 0.0))
             res = np.abs(dist - radii[:, None])
             k = min(int(quantile * probe.shape[0]), probe.shape[0] - 1)
             scores = np.partition(res, k, axis=1)[:, k]
@@ -548,9 +565,11 @@ def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = _SEED,
     if best is None:
         return _sphere_through(v)
     c, r = best[1], best[2]
-    keep = np.abs(np.linalg.norm(v - c, axis=1) / r - 1.0) < 0.5
+    # a start: the sphere through a few thousand readings evenly through the capture is as good as through all
+    near = v[np.linspace(0, n - 1, ROUNDS_SAMPLE).astype(int)] if n > ROUNDS_SAMPLE else v
+    keep = np.abs(np.linalg.norm(near - c, axis=1) / r - 1.0) < 0.5
     if keep.sum() > d + 1:
-        c, r = _sphere_through(v[keep])
+        c, r = _sphere_through(near[keep])
     return c, r
 
 
@@ -560,16 +579,40 @@ def _sym_from_params(p: np.ndarray, n: int) -> np.ndarray:
     return a + np.triu(a, 1).T
 
 
+def _geometric_jacobian(unit: np.ndarray, d: np.ndarray, am: np.ndarray) -> np.ndarray:
+    """d|A (m - c)| / d[c, upper(A)] for every reading: unit = A (m - c) / |A (m - c)|, d = m - c.
+
+    Filled column by column (d/dA_ij is E_ij + E_ji, one entry on the diagonal): fancy-indexed
+    products of whole arrays cost six times as much on a large capture.
+    """
+    n = d.shape[1]
+    jac = np.empty((n + n * (n + 1) // 2, len(d))).T  # column-major: each column one contiguous run
+    np.matmul(unit, -am, out=jac[:, :n])  # d|w|/dc = -(w/|w|)^T A
+    k = n
+    for i in range(n):
+        for j in range(i, n):
+            col = jac[:, k]
+            np.multiply(unit[:, i], d[:, j], out=col)
+            if i != j:
+                col += unit[:, j] * d[:, i]
+            k += 1
+    return jac
+
+
 def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iterations: int = 50,
-                     weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     weights: np.ndarray | None = None, gain_tol: float = 1e-12
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on sqrt(w_i) (|A (m_i - c)| - 1) over symmetric A and c.
 
-    Returns (centre, A, covariance of [c, upper(A)] in units of the residual variance).
+    Stops when a step gains less than ``gain_tol`` of the cost; ``iterations`` 0 takes one Gauss-Newton
+    step (from a start at a sample's optimum). Returns (centre, A, covariance of
+    [c, upper(A)] in units of the residual variance).
     """
     n = v.shape[1]
     iu = np.triu_indices(n)
     params = np.concatenate([center, a[iu]])
     sw = np.ones(len(v)) if weights is None else np.sqrt(np.asarray(weights, dtype=float))
+    weighted = bool(np.any(sw != 1.0))
     lam = 1e-3
 
     def residuals(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -577,21 +620,24 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
         am = _sym_from_params(p[n:], n)
         d = v - c
         w = d @ am.T
-        norm = np.linalg.norm(w, axis=1)
+        norm = np.sqrt(np.einsum("ij,ij->i", w, w))
         r = norm - 1.0
-        unit = w / norm[:, None]
-        jac_c = -(unit @ am)  # d|w|/dc = -(w/|w|)^T A
-        jac_a = []
-        for i, j in zip(*iu):
-            # dA/dA_ij is E_ij + E_ji (one entry on the diagonal)
-            col = unit[:, i] * d[:, j]
-            if i != j:
-                col = col + unit[:, j] * d[:, i]
-            jac_a.append(col)
-        return r * sw, np.column_stack([jac_c] + jac_a) * sw[:, None]
+        jac = _geometric_jacobian(w / norm[:, None], d, am)
+        if weighted:
+            return r * sw, jac * sw[:, None]
+        return r, jac
 
     r, jac = residuals(params)
     cost = float(r @ r)
+    if iterations == 0:  # one undamped Gauss-Newton step from a start already near the optimum, not re-checked
+        try:
+            jtj = jac.T @ jac
+            params = params + np.linalg.solve(jtj, -jac.T @ r)
+            dof = max(float(np.sum(sw ** 2)) * (len(r) - len(params)) / max(len(r), 1), 1.0)
+            cov = np.linalg.inv(jtj) * cost / dof
+        except np.linalg.LinAlgError:
+            cov = np.full((len(params), len(params)), np.nan)
+        return params[:n], _sym_from_params(params[n:], n), cov
     for _ in range(iterations):
         jtj = jac.T @ jac
         try:
@@ -605,7 +651,7 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
             gain = cost - cost_new
             params, r, jac, cost = trial, r_new, jac_new, cost_new
             lam = max(lam / 10, 1e-12)
-            if np.max(np.abs(step)) < 1e-10 * (1 + np.max(np.abs(params))) or gain <= 1e-12 * cost:
+            if np.max(np.abs(step)) < 1e-10 * (1 + np.max(np.abs(params))) or gain <= gain_tol * cost:
                 break
         else:
             lam *= 10
@@ -626,7 +672,7 @@ def _residual_rms(corrected: np.ndarray, strength: float, w: np.ndarray | None =
 
 
 def _robust_sigma(r: np.ndarray, limits: FitLimits) -> float:
-    return max(1.4826 * float(np.median(np.abs(r))), limits.min_sigma_relative)
+    return max(1.4826 * float(_median(np.abs(r))), limits.min_sigma_relative)
 
 
 @dataclass
@@ -636,21 +682,41 @@ class _QuadricFit:
     cov: np.ndarray
     inliers: np.ndarray  # bool over every reading
     outliers: np.ndarray  # bool over every reading: usable but off the fit
+    radial: np.ndarray | None = None  # |A (m - c)| - 1 of every reading under this fit (inf where not usable)
+
+    def residual_rms(self, v: np.ndarray, w: np.ndarray) -> float:
+        """RMS of (|corrected| - strength) / strength over the inliers: |A (m - c)| - 1, as the rounds left it."""
+        r = self.radial[self.inliers] if self.radial is not None else (
+            np.linalg.norm((v[self.inliers] - self.center) @ self.a.T, axis=1) - 1.0)
+        return float(np.sqrt(np.average(r ** 2, weights=w[self.inliers])))
 
 
-ROUNDS_SAMPLE = 3000  # the trimming rounds of a larger capture run on this many readings; the last on all
+ROUNDS_SAMPLE = 3000  # the trimming rounds of a larger capture run on this many readings
+FINAL_ROWS = 20_000  # then one Gauss-Newton step on at most this many kept readings, and every reading judged
 
 
 def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarray, center: np.ndarray,
-                 a: np.ndarray, limits: FitLimits, refine: bool, rounds: int = 8
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Fit the kept readings, keep those within ``outlier_sigmas`` robust sigmas, repeat until the set is stable."""
+                 a: np.ndarray, limits: FitLimits, refine: bool, rounds: int = 8, gain_tol: float = 1e-12,
+                 iterations: int = 50, max_rows: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fit the kept readings, keep those within ``outlier_sigmas`` robust sigmas, repeat until the set is stable.
+
+    With ``max_rows`` the refinement runs on at most that many kept readings, evenly through the capture
+    (every usable reading is still judged against the fit). Returns the centre, A, covariance, the kept
+    readings and every usable reading's |A (m - c)| - 1."""
     cov = np.full((len(center) + len(a) * (len(a) + 1) // 2,) * 2, np.nan)
+    r = np.full(len(v), np.inf)
+    stale = False  # an algebraic refit after the last residuals: they are not this fit's
     for _ in range(rounds):
         if refine:
-            center, a, cov = refine_geometric(v[inl], center, a, weights=w[inl])
+            rows = np.flatnonzero(inl)
+            if max_rows is not None and len(rows) > max_rows:
+                rows = rows[np.linspace(0, len(rows) - 1, max_rows).astype(int)]
+            center, a, cov = refine_geometric(v[rows], center, a, iterations, weights=w[rows], gain_tol=gain_tol)
         r = np.full(len(v), np.inf)
-        r[usable] = np.linalg.norm((v[usable] - center) @ a.T, axis=1) - 1.0
+        aw = (v[usable] - center) @ a.T
+        r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
+        stale = False
         sigma = _robust_sigma(r[inl], limits)
         new = usable & (np.abs(r) <= limits.outlier_sigmas * sigma)
         if np.array_equal(new, inl) or new.sum() <= v.shape[1] * 3:
@@ -659,7 +725,11 @@ def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarr
         if not refine:
             center, q = _algebraic_quadric(v[inl], w[inl])
             a = _sqrtm_spd(q)
-    return center, a, cov, inl
+            stale = True
+    if stale:
+        aw = (v[usable] - center) @ a.T
+        r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
+    return center, a, cov, inl, r
 
 
 def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
@@ -675,21 +745,33 @@ def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
     usable = s.usable
     v, w = s.v, s.w
     c0, r0 = start if start is not None else _robust_sphere(v[usable])
+    if usable.sum() > ROUNDS_SAMPLE:
+        sample = np.zeros(len(v), dtype=bool)
+        candidates = np.flatnonzero(usable)
+        sample[candidates[np.linspace(0, len(candidates) - 1, ROUNDS_SAMPLE).astype(int)]] = True
+        near = np.zeros(len(v), dtype=bool)
+        near[sample] = np.abs(np.linalg.norm(v[sample] - c0, axis=1) / r0 - 1.0) < 0.5
+        if near.sum() <= v.shape[1] * 3:
+            near = sample.copy()
+        center, q = _algebraic_quadric(v[near], w[near])
+        a = _sqrtm_spd(q)
+        center, a, _, _, _ = _trim_rounds(v, w, sample, near, center, a, limits, refine)
+        r = np.full(len(v), np.inf)
+        aw = (v[usable] - center) @ a.T
+        r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
+        inl = usable & (np.abs(r) <= limits.outlier_sigmas * _robust_sigma(r[sample], limits))
+        # from the sample's optimum more readings move the fit little: one Gauss-Newton step on up to FINAL_ROWS
+        # (beyond, the hard iron's scatter is far below any figure judged), then every reading judged once
+        center, a, cov, inl, r = _trim_rounds(v, w, usable, inl, center, a, limits, refine, rounds=1, iterations=0,
+                                              max_rows=FINAL_ROWS)
+        return _QuadricFit(center, a, cov, inl, usable & ~inl, r)
     inl = usable & (np.abs(np.linalg.norm(v - c0, axis=1) / r0 - 1.0) < 0.5)
     if inl.sum() <= v.shape[1] * 3:
         inl = usable.copy()
     center, q = _algebraic_quadric(v[inl], w[inl])
     a = _sqrtm_spd(q)
-    if usable.sum() > ROUNDS_SAMPLE:
-        sample = np.zeros(len(v), dtype=bool)
-        candidates = np.flatnonzero(usable)
-        sample[candidates[np.linspace(0, len(candidates) - 1, ROUNDS_SAMPLE).astype(int)]] = True
-        center, a, _, _ = _trim_rounds(v, w, sample, inl & sample, center, a, limits, refine)
-        r = np.full(len(v), np.inf)
-        r[usable] = np.linalg.norm((v[usable] - center) @ a.T, axis=1) - 1.0
-        inl = usable & (np.abs(r) <= limits.outlier_sigmas * _robust_sigma(r[usable & sample], limits))
-    center, a, cov, inl = _trim_rounds(v, w, usable, inl, center, a, limits, refine)
-    return _QuadricFit(center, a, cov, inl, usable & ~inl)
+    center, a, cov, inl, r = _trim_rounds(v, w, usable, inl, center, a, limits, refine)
+    return _QuadricFit(center, a, cov, inl, usable & ~inl, r)
 
 
 def _mark_outliers(s: _Screened, outliers: np.ndarray) -> None:
@@ -706,35 +788,256 @@ def _outlier_gate(s: _Screened, fit_outliers: np.ndarray, n_usable: int, limits:
 def _magnitude_outlier_limit(corrected: np.ndarray, strength: float, limits: FitLimits) -> float:
     """The |(|corrected| / strength) - 1| beyond which a reading is an outlier under this fit (for apply)."""
     r = np.linalg.norm(corrected, axis=1) / strength - 1.0
-    return float(limits.outlier_sigmas * _robust_sigma(r - np.median(r), limits))
+    return float(limits.outlier_sigmas * _robust_sigma(r - _median(r), limits))
 
 
 def _result(model: Model, s: _Screened, center: np.ndarray, a_unit: np.ndarray, cov: np.ndarray | None,
             coverage: float, limits: FitLimits, rotation: np.ndarray | None = None, heading_offset: float = 0.0,
-            notes: tuple[str, ...] = (), extra: dict | None = None) -> FitResult:
+            notes: tuple[str, ...] = (), extra: dict | None = None, radial: np.ndarray | None = None) -> FitResult:
+    """The result of a fit with unit-sphere matrix ``a_unit``; ``radial``: every reading's |A (m - c)| - 1 under it,
+    when the fit has them (else computed here)."""
     m_unit, strength = _unit_det(a_unit)
     keep = s.usable
     rot = np.eye(len(center)) if rotation is None else rotation
-    corrected = (s.v[keep] - center) @ m_unit.T
+    if radial is None:
+        aw = (s.v[keep] - center) @ a_unit.T
+        r = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
+    else:
+        r = radial[keep]
     sigma = tuple(float(math.sqrt(max(cov[i, i], 0.0))) if cov is not None and np.isfinite(cov[i, i])
                   else float("nan") for i in range(len(center)))
     excluded = s.excluded()
-    extra = {**(extra or {}), "outlier_limit": _magnitude_outlier_limit(corrected, strength, limits)}
+    extra = {**(extra or {}), "outlier_limit": float(limits.outlier_sigmas * _robust_sigma(r - _median(r), limits)),
+             **_moved(limits)}
     return FitResult(model, tuple(float(x) for x in center), tuple(tuple(float(x) for x in row) for row in m_unit),
                      tuple(tuple(float(x) for x in row) for row in rot), float(heading_offset), float(strength),
-                     _residual_rms(corrected, strength, s.w[keep]), float(coverage), int(keep.sum()),
+                     float(np.sqrt(np.average(r ** 2, weights=s.w[keep]))), float(coverage), int(keep.sum()),
                      len(excluded), sigma, tuple(s.judge.gates), notes, extra, excluded)
+
+
+AXES = "xyz"
+
+
+@dataclass(frozen=True)
+class Rail:
+    """Rows of one axis at one identical extreme value: the sensor or its ADC at the end of its range."""
+
+    axis: int
+    side: str  # "upper" or "lower"
+    value: float
+    rows: int
+
+    def describe(self, n: int) -> str:
+        return f"{AXES[self.axis]} at its {self.side} rail {self.value:.6g} in {self.rows} rows ({self.rows / n:.1%})"
+
+
+def find_rails(v: np.ndarray, limits: FitLimits = DEFAULT_LIMITS) -> tuple[list[Rail], np.ndarray]:
+    """Rails: an axis's extreme value shared exactly by at least ``min_rail_fraction`` of the rows (and 5), and by
+    more than twice as many rows as any value between the extremes, or more than the band of 2 % of the range
+    next to it holds (a pile at one value, not the dwell of a slow turn at its extreme, nor integer codes);
+    returns them and the rows at any of them."""
+    n = len(v)
+    at_any = np.zeros(n, dtype=bool)
+    rails: list[Rail] = []
+    if n == 0:
+        return rails, at_any
+    need = max(5, math.ceil(limits.min_rail_fraction * n))
+    at_max, at_min = np.count_nonzero(v == v.max(axis=0), axis=0), np.count_nonzero(v == v.min(axis=0), axis=0)
+    for k in range(v.shape[1]):
+        col = v[:, k]
+        if max(int(at_max[k]), int(at_min[k])) < need:
+            continue
+        values, counts = np.unique(col, return_counts=True)
+        if len(values) < 3:
+            continue
+        inner = int(counts[1:-1].max())
+        span = float(values[-1] - values[0])
+        for side, i in (("upper", -1), ("lower", 0)):
+            count = int(counts[i])
+            at = col == values[i]
+            band = int((np.abs(col - values[i]) <= 0.02 * span).sum()) - count
+            if count < need or (count <= 2 * inner and count <= band):
+                continue
+            if len(np.unique(v[at], axis=0)) * 2 < count:
+                continue  # one reading repeated is a still board, not a rail
+            rails.append(Rail(k, side, float(values[i]), count))
+            at_any |= at
+    return rails, at_any
+
+
+def _saturation(s: _Screened, limits: FitLimits) -> list[Rail]:
+    """Rows at a rail out (reason ``saturated``), and the share of them judged."""
+    usable = s.usable
+    rails, at = find_rails(s.v[usable], limits)
+    if not rails:
+        return rails
+    idx = np.flatnonzero(usable)[at]
+    s.mark(idx, Exclusion.SATURATED.value)
+    s.judge.excluded = s.excluded()
+    n = int(usable.sum())
+    s.judge.at_most("saturated fraction", len(idx) / n, limits.max_saturated_fraction, Cause.SATURATED,
+                    _rail_hint(rails, len(s.v)))
+    return rails
+
+
+def _rail_hint(rails: list[Rail], n: int) -> str:
+    return ("; ".join(r.describe(n) for r in rails) + ": the sensor saturated (a magnet near, or a range too small "
+            "for the field); those rows are excluded")
+
+
+def _dead_axis_gate(judge: _Judge, v: np.ndarray, limits: FitLimits) -> None:
+    """An axis that reads the same (within its noise) in every row while the others show the board turned
+    through more than a plane: a dead or stuck sensor axis, not a motion the user can mend."""
+    dims = v.shape[1]
+    spread = np.std(v, axis=0)
+    for k in range(dims):
+        others = [j for j in range(dims) if j != k]
+        ref = float(_median(spread[others]))
+        if not ref > 0 or spread[k] > limits.max_dead_axis_spread * ref:
+            continue
+        if dims == 3 and spread[k] > 0 and _lies_on_a_conic(v[:, others]):
+            continue  # a level turn: the vertical field is constant, the other two go round an ellipse
+        if dims == 2 and spread[k] > 0:
+            continue  # a turn about the wrong axis: the turn-flatness gate names it
+        judge.refuse(f"{AXES[k]} axis spread", float(spread[k] / ref), limits.max_dead_axis_spread, ">",
+                     Cause.DEAD_AXIS,
+                     f"the {AXES[k]} axis reads {float(_median(v[:, k])):.6g} (within its noise) in every row while "
+                     f"the others vary: a dead or stuck {AXES[k]} sensor (a broken bridge, an open or shorted channel, "
+                     f"a set/reset that no longer flips); check the sensor and its wiring, not the motion")
+
+
+def _lies_on_a_conic(v2: np.ndarray) -> bool:
+    """The two axes trace an ellipse (a level turn) rather than fill a disc (a tumble with the third axis dead)."""
+    try:
+        center, q = _algebraic_quadric(v2)
+        a = _sqrtm_spd(q)
+    except (_NotAQuadric, np.linalg.LinAlgError):
+        return False
+    r = np.linalg.norm((v2 - center) @ a.T, axis=1) - 1.0
+    return float(np.sqrt(np.mean(r ** 2))) < 0.1
+
+
+@dataclass(frozen=True)
+class Drift:
+    """A linear walk of the offset over the capture: ``offset(tau) = offset_mid + walk * tau``, tau -0.5 .. 0.5."""
+
+    walk: tuple[float, ...]  # the offset's change from the capture's start to its end, in the field's unit
+    fraction: float  # |walk| / field strength
+    span: float  # the capture's length: seconds with a time column, else rows
+    timed: bool
+
+    def rate_text(self, unit: str = "") -> str:
+        size = float(np.linalg.norm(self.walk))
+        u = f" {unit}" if unit else ""
+        if self.timed and self.span > 0:
+            return f"{size / self.span * 60:.4g}{u} per minute"
+        return f"{size / max(self.span, 1) * 1000:.4g}{u} per 1,000 rows"
+
+    def as_dict(self) -> dict:
+        size = float(np.linalg.norm(self.walk))
+        per = (size / self.span * 60 if self.timed and self.span > 0 else size / max(self.span, 1) * 1000)
+        return {"walk": list(self.walk), "fraction_of_field": self.fraction, "rate": per,
+                "rate_per": "minute" if self.timed else "1000 rows", "span": self.span,
+                "span_unit": "s" if self.timed else "rows"}
+
+
+def _tau(time_s: ArrayLike | None, n: int) -> tuple[np.ndarray, float, bool]:
+    """Each row's place in the capture (-0.5 at its start, 0.5 at its end), the capture's span, and whether timed."""
+    if time_s is not None:
+        t = np.asarray(time_s, dtype=float)
+        if t.shape != (n,):
+            raise ValueError(f"times must be one per reading ({n}), not shape {t.shape}")
+        lo, hi = float(np.min(t)), float(np.max(t))
+        if hi > lo and np.all(np.isfinite(t)):
+            return (t - lo) / (hi - lo) - 0.5, hi - lo, True
+    span = max(n - 1, 1)
+    return np.arange(n) / span - 0.5, float(span), False
+
+
+def estimate_drift(v: np.ndarray, tau: np.ndarray, center: np.ndarray, a: np.ndarray, iterations: int = 4,
+                   weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton on |A (m - c - d tau)| - 1 over c, symmetric A and the walk d, from d = 0 (the kept rows).
+
+    Shape and centre move with the walk, so a model error that looks like a walk in one part of the
+    tumble is not all blamed on it. Returns (c, A, d).
+    """
+    n = v.shape[1]
+    d = np.zeros(n)
+    sw = np.ones(len(v)) if weights is None else np.sqrt(weights)
+    for _ in range(iterations):
+        x = v - center - np.outer(tau, d)
+        w = x @ a.T
+        norm = np.sqrt(np.einsum("ij,ij->i", w, w))
+        shape = _geometric_jacobian(w / norm[:, None], x, a)
+        jac = np.concatenate([shape, shape[:, :n] * tau[:, None]], axis=1)
+        jw = jac * sw[:, None]
+        jtj = jw.T @ jw
+        try:  # the normal equations, scaled to unit diagonal (as lstsq, a fraction of its time)
+            scale = 1.0 / np.sqrt(np.maximum(np.diag(jtj), 1e-300))
+            step = scale * np.linalg.solve(jtj * np.outer(scale, scale), scale * (jw.T @ (-(norm - 1.0) * sw)))
+        except np.linalg.LinAlgError:
+            step, *_ = np.linalg.lstsq(jw, -(norm - 1.0) * sw, rcond=None)
+        center = center + step[:n]
+        a = a + _sym_from_params(step[n:-n], n)
+        d = d + step[-n:]
+        if np.max(np.abs(step)) < 1e-12 * (1 + np.max(np.abs(center))):
+            break
+    return center, a, d
+
+
+def _drift_step(s: _Screened, fit: _QuadricFit, limits: FitLimits, time_s: ArrayLike | None,
+                unit: str | None) -> tuple[_QuadricFit, dict, tuple[str, ...]]:
+    """The offset's walk over the capture, estimated with the shape (:func:`estimate_drift`).
+
+    Within ``max_drift_fraction`` of the field the fit stays as it is (the offset is the capture's
+    mean). Beyond it: refused as ``drift`` unless ``fit_drift`` (the default), when the readings are
+    taken to the capture's middle and the fit is the drift model's, said in a note. Returns the fit,
+    the result's extra (``drift``) and notes.
+    """
+    tau, span, timed = _tau(time_s, len(s.v))
+    inl = fit.inliers
+    rows = np.flatnonzero(inl)
+    if len(rows) > ROUNDS_SAMPLE:  # the walk is judged on readings evenly through the capture
+        rows = rows[np.linspace(0, len(rows) - 1, ROUNDS_SAMPLE).astype(int)]
+    c, a, d = estimate_drift(s.v[rows], tau[rows], fit.center, fit.a, weights=s.w[rows])
+    _, strength = _unit_det(a)
+    drift = Drift(tuple(float(x) for x in d), float(np.linalg.norm(d)) / strength, span, timed)
+    info = drift.as_dict()
+    if drift.fraction <= limits.max_drift_fraction:
+        info["fitted"], info["offset_at"] = False, "the capture's mean (a walk this small is not fitted)"
+        return fit, {"drift": info}, ()
+    if not limits.fit_drift:
+        s.judge.at_most("drift fraction", drift.fraction, limits.max_drift_fraction, Cause.DRIFT,
+                        f"the offset walks {drift.rate_text(unit or '')} ({drift.fraction:.1%} of the field over the "
+                        f"capture): a sensor warming up, a cable or magnet that moved; let it settle and capture "
+                        f"again, or fit a linear drift (fit_drift)")
+    if len(rows) < inl.sum():  # fitted: on every kept reading
+        c, a, d = estimate_drift(s.v[inl], tau[inl], fit.center, fit.a, weights=s.w[inl])
+        drift = Drift(tuple(float(x) for x in d), float(np.linalg.norm(d)) / _unit_det(a)[1], span, timed)
+        info = drift.as_dict()
+    s.v = s.v - np.outer(tau, d)  # every reading as it would have read at the capture's middle
+    info["fitted"], info["offset_at"] = True, "the capture's middle"
+    note = (f"linear drift fitted: the offset walked {', '.join(f'{x:+.4g}' for x in d)} over the capture "
+            f"({drift.rate_text(unit or '')}, {drift.fraction:.2%} of the field); the offset is the capture's "
+            f"middle, the end's is that plus half the walk")
+    return _QuadricFit(c, a, fit.cov, fit.inliers, fit.outliers), {"drift": info}, (note,)
 
 
 def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tuple[_QuadricFit, float]:
     """The robust fit and the judged coverage; a failure to find an ellipsoid is blamed on what caused it."""
     dims = s.v.shape[1]
     judge = s.judge
+    rails = _saturation(s, limits)
     usable = s.usable
-    c0, r0 = _robust_sphere(s.v[usable])
-    _points_gate(judge, int(usable.sum()), limits.min_points_2d if dims == 2 else limits.min_points_3d, dims,
-                 _unit(s.v[usable] - c0), limits)
-    judge.at_most("still fraction", _still_fraction(s.v[usable]), limits.max_still_fraction, Cause.STILL_BOARD,
+    vu = s.v[usable]
+    c0, r0 = _robust_sphere(vu)
+    n_usable = len(vu)
+    min_points = limits.min_points_2d if dims == 2 else limits.min_points_3d
+    _points_gate(judge, n_usable, min_points, dims, _unit(vu - c0) if n_usable < min_points else None, limits)
+    # the statistics of the whole capture from readings evenly through it (a large capture: a few thousand)
+    few = vu[np.linspace(0, n_usable - 1, ROUNDS_SAMPLE).astype(int)] if n_usable > ROUNDS_SAMPLE else vu
+    _dead_axis_gate(judge, few, limits)
+    judge.at_most("still fraction", _still_fraction(few), limits.max_still_fraction, Cause.STILL_BOARD,
                   "one attitude fills much of the capture: the board lay still; turn it throughout the capture")
     if dims == 2:
         x = s.v[usable] - np.average(s.v[usable], axis=0)
@@ -744,7 +1047,7 @@ def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tupl
                        "one axis hardly changes: the turn is not in the plane of these two axes (the wrong axis "
                        "pair, or the board turned about the wrong axis)")
     else:
-        judge.at_least("direction spread", direction_spread(s.v[usable], c0), limits.min_direction_spread_3d,
+        judge.at_least("direction spread", direction_spread(few, c0), limits.min_direction_spread_3d,
                        Cause.PARTIAL_COVERAGE, "the readings lie near a plane: tilt the board, not only turn it")
     try:
         fit = _robust_quadric(s, limits, refine, (c0, r0))
@@ -754,10 +1057,17 @@ def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tupl
                      Cause.NOT_ONE_ROTATION, "the readings do not lie on one ellipse/ellipsoid: interference that "
                      "changed during the capture, or readings of more than one board")
         raise AssertionError("unreachable") from None
-    n_usable = int(usable.sum())
     _mark_outliers(s, fit.outliers)
     u = _unit((s.v[fit.inliers] - fit.center) @ fit.a.T)
-    coverage = _coverage_gates(judge, u, limits)
+    try:
+        coverage = _coverage_gates(judge, u, limits)
+    except FitRefused as exc:
+        if not rails:
+            raise
+        judge.refuse(f"{exc.gate.name} without the saturated rows", exc.gate.value, exc.gate.threshold,
+                     exc.gate.rule, Cause.SATURATED,
+                     _rail_hint(rails, len(s.v)) + ", and what is left does not "
+                     "cover every direction: capture again away from magnets, or at a larger range")
     _outlier_gate(s, fit.outliers, n_usable, limits)
     judge.at_least("points kept", int(fit.inliers.sum()), limits.min_points_2d if dims == 2 else limits.min_points_3d,
                    Cause.TOO_FEW_POINTS, "too few readings are left once the outliers are out")
@@ -793,7 +1103,8 @@ def _kind(kind: FieldKind | str | None, dims: int) -> FieldKind:
 
 def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                 expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
-                limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None) -> FitResult:
+                limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None,
+                time_s: ArrayLike | None = None) -> FitResult:
     """2-D ellipse from a free rotation: hard iron, soft iron, ΔS and β in one symmetric correction.
 
     Robust: all-zero and flagged readings are out first, outliers are found against a
@@ -807,16 +1118,17 @@ def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayL
         raise ValueError("a level turn (x, y) measures the horizontal field only: expect the horizontal field")
     s = _screen(m, 2, flags, weights, limits, limits.min_points_2d)
     fit, coverage = _quadric_model(s, limits)
+    fit, extra, drift_notes = _drift_step(s, fit, limits, time_s, unit)
     judge = s.judge
     m_unit, strength = _unit_det(fit.a)
-    judge.at_most("residual", _residual_rms((s.v[fit.inliers] - fit.center) @ m_unit.T, strength, s.w[fit.inliers]),
+    judge.at_most("residual", fit.residual_rms(s.v, s.w),
                   limits.max_residual_rms, Cause.RESIDUAL,
                   "the kept readings do not lie on one ellipse: interference that changed during the turn")
     _axis_ratio_gate(judge, fit.a, limits)
     _check_strength(judge, strength, expected_strength, kind, limits, unit)
-    return _result(Model.ELLIPSE, s, fit.center, fit.a, fit.cov, coverage, limits,
-                   notes=("a constant heading rotation is invisible to an ellipse: it is taken from a reference "
-                          "heading (align_heading) or left at 0",))
+    return _result(Model.ELLIPSE, s, fit.center, fit.a, fit.cov, coverage, limits, radial=fit.radial,
+                   notes=drift_notes + ("a constant heading rotation is invisible to an ellipse: it is taken from a "
+                                        "reference heading (align_heading) or left at 0",), extra=extra)
 
 
 def align_heading(result: FitResult, m: ArrayLike, reference_heading_deg: ArrayLike,
@@ -852,7 +1164,7 @@ def _lmeds_reference(design: np.ndarray, v: np.ndarray, trials: int = 150, seed:
         det = abs(float(np.linalg.det(coef[1:, :2].T)))
         if not det > 0:
             continue
-        score = float(np.median(np.linalg.norm(v - design @ coef, axis=1))) / math.sqrt(det)
+        score = float(_median(np.linalg.norm(v - design @ coef, axis=1))) / math.sqrt(det)
         if best is None or score < best[0]:
             best = (score, coef)
     if best is None:
@@ -883,7 +1195,7 @@ def _robust_reference(design: np.ndarray, v3: np.ndarray, s: _Screened, limits: 
     for _ in range(8):
         coef = _weighted_lstsq(design[inl], v3[inl], s.w[inl])
         errors(coef)
-        sigma = max(float(np.median(err[inl])) / 1.1774, limits.min_sigma_relative)  # Rayleigh median
+        sigma = max(float(_median(err[inl])) / 1.1774, limits.min_sigma_relative)  # Rayleigh median
         new = usable & (err <= limits.outlier_sigmas * sigma)
         if np.array_equal(new, inl) or new.sum() < 3:
             break
@@ -994,12 +1306,14 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
                      strength, _residual_rms(corrected, strength, wk),
                      float(judge.gates[[g.name for g in judge.gates].index("coverage")].value), int(inl.sum()),
                      len(excluded), sigma_c, tuple(judge.gates), (),
-                     {"outlier_limit": _magnitude_outlier_limit(corrected, strength, limits)}, excluded)
+                     {"outlier_limit": _magnitude_outlier_limit(corrected, strength, limits), **_moved(limits)},
+                     excluded)
 
 
 def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                   expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
-                  limits: FitLimits = DEFAULT_LIMITS, refine: bool = True, unit: str | None = None) -> FitResult:
+                  limits: FitLimits = DEFAULT_LIMITS, refine: bool = True, unit: str | None = None,
+                  time_s: ArrayLike | None = None) -> FitResult:
     """3-D ellipsoid from a tumble: robust start, algebraic quadric, then refined geometrically (|A(m - c)| - 1).
 
     Outliers are set aside as in :func:`fit_ellipse`. A tumble measures the total field;
@@ -1011,16 +1325,18 @@ def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, weights: Arra
         raise ValueError("the horizontal field of a tumble needs the accelerometer: use fit_capture with accel_g")
     s = _screen(m, 3, flags, weights, limits, limits.min_points_3d)
     fit, coverage = _quadric_model(s, limits, refine)
+    fit, extra, drift_notes = _drift_step(s, fit, limits, time_s, unit)
     judge = s.judge
     m_unit, strength = _unit_det(fit.a)
-    judge.at_most("residual", _residual_rms((s.v[fit.inliers] - fit.center) @ m_unit.T, strength, s.w[fit.inliers]),
+    judge.at_most("residual", fit.residual_rms(s.v, s.w),
                   limits.max_residual_rms, Cause.RESIDUAL,
                   "the kept readings do not lie on one ellipsoid: interference that changed during the tumble")
     _axis_ratio_gate(judge, fit.a, limits)
     _check_strength(judge, strength, expected_strength, kind, limits, unit)
+    notes = drift_notes + ("symmetric correction: a constant misalignment rotation remains unless resolved from the "
+                           "accelerometer (align_to_gravity)",)
     return _result(Model.ELLIPSOID, s, fit.center, fit.a, fit.cov if refine else None, coverage, limits,
-                   notes=("symmetric correction: a constant misalignment rotation remains unless resolved "
-                          "from the accelerometer (align_to_gravity)",))
+                   radial=fit.radial, extra=extra, notes=notes)
 
 
 def fit_sphere(m: ArrayLike) -> tuple[np.ndarray, float]:
@@ -1123,7 +1439,8 @@ def align_to_gravity(result: FitResult, m: ArrayLike, accel_g: ArrayLike,
 def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, accel_g: ArrayLike | None = None,
                 flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                 expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
-                limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None) -> FitResult:
+                limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None,
+                time_s: ArrayLike | None = None) -> FitResult:
     """The model a capture's columns call for (the offline ``fit`` command's rule).
 
     known headings: reference-angle least squares on x, y (z, when there, checks the turn's
@@ -1145,7 +1462,10 @@ def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, acc
             raise ValueError("the horizontal field of a tumble needs the accelerometer (pitch_deg, roll_deg columns) "
                              "to split off the vertical; expect the total field instead")
         result = fit_ellipsoid(v, flags=flags, weights=weights, expected_strength=None if horizontal else
-                               expected_strength, expected_kind=FieldKind.TOTAL, limits=limits, unit=unit)
+                               expected_strength, expected_kind=FieldKind.TOTAL, limits=limits, unit=unit,
+                               time_s=time_s)
+        if accel_g is not None and result.extra["drift"]["fitted"]:  # gravity against the drift-free readings
+            v = v - np.outer(_tau(time_s, len(v))[0], result.extra["drift"]["walk"])
         if accel_g is not None:
             keep = np.ones(len(v), dtype=bool)
             keep[[i for i, _ in result.excluded]] = False
@@ -1159,7 +1479,7 @@ def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, acc
                 result = replace(result, gates=tuple(judge.gates), extra={**result.extra, "horizontal_field": h})
         return result
     return fit_ellipse(v, flags=flags, weights=weights, expected_strength=expected_strength, expected_kind=kind,
-                       limits=limits, unit=unit)
+                       limits=limits, unit=unit, time_s=time_s)
 
 
 def _rz(angle_deg: float) -> np.ndarray:

@@ -214,20 +214,51 @@ def capture_fit(capture: Any) -> Any:
 
 
 def _accel_of(capture) -> np.ndarray | None:
-    if capture.pitch_deg is None or capture.z is None:
+    """Gravity for the 3-D models: the file's accelerometer columns, else its pitch and roll, else None."""
+    if capture.z is None:
+        return None
+    accel = capture.accel_array()
+    if accel is not None:
+        return accel
+    if capture.pitch_deg is None:
         return None
     from bench.records.calibration import accel_from_pitch_roll
     return accel_from_pitch_roll(capture.pitch_deg, capture.roll_deg)
 
 
+def _gravity_text(capture) -> str:
+    """Which columns gave gravity, in the frame they are taken in (said in the fit's output)."""
+    from bench.procedures.capture_file import ACCEL_FRAME_TEXT
+    if capture.z is None:
+        return ""
+    if capture.accel_columns:
+        both = " (the pitch_deg, roll_deg columns are not used)" if capture.pitch_deg is not None else ""
+        return (f"gravity from the accelerometer columns {','.join(capture.accel_columns)}{both}, taken in the board "
+                f"frame ({ACCEL_FRAME_TEXT}; --accel-frame maps another)")
+    if capture.pitch_deg is not None:
+        return "gravity from the pitch_deg, roll_deg columns"
+    return ""
+
+
 # --- offline fit and apply ------------------------------------------------------------------------
 
-def _read_capture(path: str):
-    from bench.procedures.capture import CaptureFileError, read_csv
+def _read_capture(path: str, args: argparse.Namespace | None = None):
+    from bench.procedures.capture_file import CaptureFileError, ReadOptions, parse_accel_frame, read_csv
+    columns = tuple(c.strip() for c in (getattr(args, "columns", None) or "").split(",") if c.strip())
+    if columns and len(columns) not in (2, 3, 6):
+        raise UsageError(f"--columns {','.join(columns)}: give the field's x,y or x,y,z columns, optionally "
+                         f"followed by the accelerometer's x,y,z (2, 3 or 6 names), such as mx,my,mz,ax,ay,az")
+    frame = getattr(args, "accel_frame", None)
     try:
-        return read_csv(path)
+        options = ReadOptions(columns, parse_accel_frame(frame) if frame else None)
+        capture = read_csv(path, options)
     except CaptureFileError as exc:
         raise UsageError(str(exc)) from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if frame and not capture.accel_columns:
+        raise UsageError(f"--accel-frame {frame}: {path} has no accelerometer columns (ax,ay,az or --columns)")
+    return capture
 
 
 def check_capture_file(path: str) -> None:
@@ -257,8 +288,13 @@ def _check_magnitude(field: np.ndarray, name: str) -> None:
 
 
 def _unit_of(args: argparse.Namespace, capture) -> str:
-    """--unit, else the file's "# unit:", else "counts" (never a physical unit the file did not state)."""
+    """--unit, else the unit the file states ('# unit:' or a column suffix), else "counts" (never a physical unit
+    nobody stated); --unit against another unit the file states is refused."""
     if args.unit is not None:
+        if capture.unit is not None and capture.unit != args.unit:
+            raise UsageError(f"{args.file}: --unit {args.unit}, but the file states {capture.unit} "
+                             f"({capture.unit_source or 'its # unit: line'}): give the unit its readings are in, "
+                             f"once (drop --unit, or correct the file)")
         return str(args.unit)
     unit = capture.unit or "counts"
     if unit not in FIELD_UNITS:
@@ -320,7 +356,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         check_output(args.png, "--png")
     check_distinct([("--out", args.out), ("--png", args.png)], [("the capture file", args.file)])
     check_capture_file(args.file)
-    capture = _read_capture(args.file)
+    capture = _read_capture(args.file, args)
+    limits = _fit_limits(args)
     progress_event("fit", "read")
     unit = _unit_of(args, capture)
     expected = None if args.expected_field is None else _finite(args.expected_field, "--expected-field")
@@ -334,7 +371,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         with np.errstate(all="ignore"):
             fit = fit_capture(field, heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
                               flags=capture.flagged, weights=capture.weight, expected_strength=expected,
-                              expected_kind=args.expected_field_kind, unit=unit)
+                              expected_kind=args.expected_field_kind, unit=unit, limits=limits,
+                              time_s=capture.time_s)
         temperature = _capture_temperature(capture)
         record = record_from_fit(fit, unit=unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}", 32),
                                  lines=capture.lines, measurement_mode=capture.mode,
@@ -345,7 +383,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         _fit_png(args, field, None, unit)  # the readings, to see why
         if args.json:
             print(json.dumps(_refusal_json(exc, capture, args.file, unit), allow_nan=False))
-        raise UsageError(f"{args.file}: {exc}") from None
+        raise UsageError(f"{args.file}: {exc}{_gate_option_text(exc.gate.name)}") from None
     except CalibrationRecordError as exc:
         raise UsageError(f"{args.file}: the fit gives no usable calibration: {exc}") from None
     except ValueError as exc:  # a field kind the capture cannot judge
@@ -353,6 +391,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     progress_event("fit", "fitted")
     _fit_png(args, field, fit, unit)
     data = record.to_json_dict()
+    _file_report(data["report"], capture)
     if capture.ignored_columns:
         data["report"]["ignored_columns"] = list(capture.ignored_columns)
     if args.out:
@@ -366,9 +405,105 @@ def cmd_fit(args: argparse.Namespace) -> int:
              f"{record.residual_rms:.3%}, coverage {record.coverage:.0%}"
              f"{f' (needs {coverage.threshold:.0%})' if coverage else ''}, {record.n_points} points, "
              f"{fit.n_excluded} excluded ({kept_out})\n"
-             f"offset {', '.join(f'{x:.5g}' for x in record.offset[:record.dims])} {record.unit}")
+             f"offset {', '.join(f'{x:.5g}' for x in record.offset[:record.dims])} {record.unit}"
+             + "".join(f"\n{line}" for line in _file_lines(capture, fit, data["report"])))
     emit(args, human, data)
     return EXIT_OK
+
+
+# fit's options, one per gate: (option, the FitLimits fields it sets, metavar)
+GATE_OPTIONS = (
+    ("--max-axis-ratio", ("max_axis_ratio",), "R"),
+    ("--min-coverage", ("min_coverage_2d", "min_coverage_3d"), "F"),
+    ("--max-residual", ("max_residual_rms",), "F"),
+    ("--max-outlier-fraction", ("max_outlier_fraction",), "F"),
+    ("--outlier-sigmas", ("outlier_sigmas",), "N"),
+    ("--max-direction-imbalance", ("max_direction_imbalance",), "F"),
+    ("--max-still-fraction", ("max_still_fraction",), "F"),
+    ("--min-points", ("min_points_2d", "min_points_3d"), "N"),
+    ("--max-field-deviation", ("max_field_deviation",), "F"),
+    ("--max-saturated-fraction", ("max_saturated_fraction",), "F"),
+    ("--max-drift", ("max_drift_fraction",), "F"),
+)
+# a refusal's gate -> the option that moves it
+GATE_NAMES = {"axis ratio": "--max-axis-ratio", "coverage": "--min-coverage", "residual": "--max-residual",
+              "outlier fraction": "--max-outlier-fraction", "direction imbalance": "--max-direction-imbalance",
+              "still fraction": "--max-still-fraction", "points": "--min-points", "points kept": "--min-points",
+              "field strength deviation": "--max-field-deviation", "saturated fraction": "--max-saturated-fraction",
+              "drift fraction": "--max-drift or --fit-drift"}
+
+
+def _gate_option_text(gate: str) -> str:
+    option = GATE_NAMES.get(gate)
+    if option is None:
+        return ""
+    return (f"; this gate is {option.split(' or ')[0]} (or the --fit-limits file's [fit] table): move it only for a "
+            f"sensor that needs it, such as a third-party chip whose axes differ in gain"
+            if gate == "axis ratio" else f"; this gate is {option} (or the --fit-limits file's [fit] table)")
+
+
+def _fit_limits(args: argparse.Namespace) -> Any:
+    """FitLimits: the defaults, then --fit-limits FILE's [fit] table, then each gate's option."""
+    import dataclasses
+    import tomllib
+
+    from bench.algorithms.fit_limits import FitLimits, FitLimitsError, check_limit, fit_limits_from_table
+    limits = FitLimits()
+    try:
+        if args.fit_limits:
+            try:
+                data = tomllib.loads(Path(args.fit_limits).read_text(encoding="utf-8"))
+            except FileNotFoundError:
+                raise UsageError(f"--fit-limits {args.fit_limits}: no such file") from None
+            except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+                raise UsageError(f"--fit-limits {args.fit_limits}: not a readable TOML file: {exc}") from None
+            if "fit" not in data:
+                raise UsageError(f"--fit-limits {args.fit_limits}: no [fit] table (gate = value, such as "
+                                 f"max_axis_ratio = 3)")
+            limits = fit_limits_from_table(data["fit"], f"--fit-limits {args.fit_limits}")
+        changes: dict[str, Any] = {}
+        for option, fields, _ in GATE_OPTIONS:
+            value = getattr(args, option[2:].replace("-", "_"))
+            if value is not None:
+                for name in fields:
+                    changes[name] = check_limit(name, value, option)
+        if args.fit_drift is not None:
+            changes["fit_drift"] = args.fit_drift
+    except FitLimitsError as exc:
+        raise UsageError(str(exc)) from None
+    return dataclasses.replace(limits, **changes)
+
+
+def _file_report(report: dict[str, Any], capture: Any) -> None:
+    """What the reader did that the record's report should say: preamble skipped, columns and gravity used (the
+    fit's own report says which gates were moved from their defaults)."""
+    if capture.preamble:
+        report["preamble_lines"] = [{"line": n, "text": t} for n, t in capture.preamble]
+    report["columns"] = {"field": list(capture.field_columns), "accelerometer": list(capture.accel_columns)}
+    if capture.accel_columns:
+        from bench.procedures.capture_file import ACCEL_FRAME_TEXT
+        report["accelerometer_frame"] = ACCEL_FRAME_TEXT
+    gravity = _gravity_text(capture)
+    if gravity:
+        report["gravity"] = gravity
+
+
+def _file_lines(capture: Any, fit: Any, report: dict[str, Any]) -> list[str]:
+    out = []
+    if capture.preamble:
+        first, last = capture.preamble[0][0], capture.preamble[-1][0]
+        out.append(f"skipped {len(capture.preamble)} line(s) before the header (line {first}"
+                   + (f"-{last}" if last != first else "") + "): " + "; ".join(t for _, t in capture.preamble))
+    if report.get("gravity"):
+        out.append(report["gravity"])
+    saturated = sum(1 for _, r in fit.excluded if r == "saturated")
+    if saturated:
+        out.append(f"{saturated} row(s) excluded as saturated (an axis at its rail: reason 'saturated')")
+    out += [n for n in fit.notes if n.startswith("linear drift fitted")]
+    if report.get("gates_moved"):
+        out.append("gates moved from their defaults: " + ", ".join(
+            f"{k} {v['value']} (default {v['default']})" for k, v in report["gates_moved"].items()))
+    return [line for line in out if line]
 
 
 def _fit_png(args: argparse.Namespace, field: np.ndarray, fit, unit: str) -> None:
@@ -382,6 +517,7 @@ def _fit_png(args: argparse.Namespace, field: np.ndarray, fit, unit: str) -> Non
         return
     lissajous_png(args.png, field, fit.apply(field), strength=fit.field_strength, title=title, unit=unit,
                   matrix=fit.matrix, offset=fit.offset)
+
 
 
 def _declination_arg(args: argparse.Namespace) -> float | None:
@@ -408,7 +544,7 @@ def cmd_apply(args: argparse.Namespace) -> int:
     from bench.records.calibration import calibrated_heading_deg, check_mode, row_exclusions
     record = load_cal_file(args.cal)
     check_capture_file(args.file)
-    capture = _read_capture(args.file)
+    capture = _read_capture(args.file, args)
     check_mode(record, capture.mode, f"--cal {args.cal}")  # the file's mode: current columns mean feedback
     if record.dims == 3 and capture.dims != 3:
         raise UsageError(f"{args.file}: the calibration is 3-D but the file has no z column")
@@ -647,22 +783,46 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=cmd_capture)
 
     p = sub.add_parser("fit", parents=[common], help="fit a calibration to a capture file (offline)")
-    p.add_argument("file", help="the capture: a CSV file with a header row (x, y, optional z, pitch_deg, roll_deg, "
-                                "heading_deg, flagged), '# key: value' lines before it")
+    p.add_argument("file", help="the capture: a CSV, tab, semicolon or whitespace separated file with a header row "
+                                "(x, y, optional z or mx, mag_x, magX and the like, an accelerometer's ax, ay, az, "
+                                "pitch_deg, roll_deg, heading_deg, a time column, flagged), '# key: value' lines and "
+                                "a logger's preamble lines before it")
     p.add_argument("--expected-field", type=float, help="the field strength expected, in the file's unit")
     p.add_argument("--expected-field-kind", choices=("horizontal", "total"),
                    help="whether --expected-field is the horizontal or the total field (default: horizontal for a "
                         "level turn, total for a tumble with z)")
     p.add_argument("--unit", choices=FIELD_UNITS,
-                   help="the file's field unit (overrides its '# unit:' line; without either: counts)")
+                   help="the file's field unit, where the file states none ('# unit:' or a column suffix such as "
+                        "mx_uT; another unit than the file states is refused; without any: counts)")
     p.add_argument("--out", help="also write the calibration JSON to this file")
     p.add_argument("--png", metavar="FILE", help="also draw the readings raw and corrected (a tumble: its x-y, x-z "
                                                  "and y-z projections) with the fit's matrix")
+    capture_file_flags(p)
+    p.add_argument("--fit-limits", metavar="FILE", help="the fit's gates from a TOML file's [fit] table (gate = "
+                   "value, names as in FitLimits: max_axis_ratio = 3; a station limits file may carry it); "
+                   "the options below override it")
+    from bench.algorithms.fit_limits import DEFAULT_LIMITS, LIMIT_HELP
+    both = {"--min-coverage": "share of the circle (a level turn, outside its largest gap) or of the sphere's 32 "
+                              "equal-area cells (a tumble) the readings must cover",
+            "--min-points": "fewest readings a level turn or a tumble needs"}
+    for option, fields, metavar in GATE_OPTIONS:
+        default = " / ".join(f"{getattr(DEFAULT_LIMITS, f):g}" for f in fields)
+        what = both.get(option, LIMIT_HELP[fields[0]].replace(" (a KMZ52 board: 2)", ""))
+        p.add_argument(option, type=float, metavar=metavar,
+                       help=f"gate: {what} (default {default}" + (", level turn / tumble" if len(fields) > 1 else "")
+                            + ("; a KMZ52 board keeps 2, a third-party chip may need 3" if option == "--max-axis-ratio"
+                               else "") + ")")
+    p.add_argument("--fit-drift", dest="fit_drift", action="store_true", default=None,
+                   help="beyond --max-drift, fit a linear drift of the offset (the default; the record holds the "
+                        "capture's middle offset)")
+    p.add_argument("--no-fit-drift", dest="fit_drift", action="store_false",
+                   help="beyond --max-drift, refuse the capture as drift rather than fit it")
     p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("apply", parents=[common], help="headings of a capture file under a calibration (offline)")
     p.add_argument("file", help="the capture CSV file (the columns fit reads)")
     p.add_argument("--cal", required=True, help="calibration JSON")
+    capture_file_flags(p)
     _true_north_args(p)
     p.set_defaults(func=cmd_apply)
 
@@ -702,6 +862,19 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--alt-km", type=float, default=0.0, help="height above the WGS84 ellipsoid, km")
     p.add_argument("--date", help="YYYY-MM-DD or a decimal year (default today)")
     p.set_defaults(func=cmd_declination)
+
+
+def capture_file_flags(p: argparse.ArgumentParser) -> None:
+    """How fit and apply read a capture file beyond what its own lines say."""
+    p.add_argument("--columns", metavar="X,Y[,Z[,AX,AY,AZ]]",
+                   help="the file's columns of the field (and an accelerometer's), for names the reader does not "
+                        "know (it knows x,y,z, mx,my,mz, mag_x, magX, ax,ay,az, acc_x and the like)")
+    p.add_argument("--accel-frame", metavar="MAP",
+                   help="the board's x,y,z as the file's accelerometer axes, such as x,-y,-z (default x,y,z: the "
+                        "file's accelerometer already in the board frame, x forward, y right, z down, reading "
+                        "(0, 0, -1) g level and at rest)")
+
+
 
 
 def _true_north_args(p: argparse.ArgumentParser) -> None:

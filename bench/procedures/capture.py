@@ -1,274 +1,31 @@
-"""Rotation captures: the rows a calibration is fitted from, their CSV form, and their coverage.
+"""Rotation captures on a board, and their coverage; the file format is bench.procedures.capture_file.
 
-CSV: optional ``# key: value`` metadata lines, then a header row, then one reading per row.
-Columns x, y (required), z, pitch_deg, roll_deg, heading_deg (the known angle), weight (the
-row's relative weight in the fit: a capture taken while the table turned weighs each row by its
-angle's and field's uncertainty), flagged (1: saturated or upset, kept out of fits). Other
-columns are ignored and said so. Metadata keys are lower case; ``unit`` is the field unit of
-x, y, z (``A/m``, ``uT``, ``G``, ``counts``...); ``capture`` also writes ``source``, ``board_serial``,
-``measurement_mode`` and, when known, ``temperature_c``. Other ``#`` lines are comments. A capture measured
-through the feedback loop (``measurement_mode: feedback``) also carries current_x_ma,
-current_y_ma (current_z_ma), the compensation currents that nulled each reading, and
-temperature_c, the board temperature the coil factor was taken at; a file without the
-metadata line is a feedback capture when it has the current columns.
+The capture's rows and their CSV (reading real files as they come) live in capture_file, which
+imports numpy alone: the offline ``fit`` and ``apply`` read files without loading the drivers.
 """
 
 from __future__ import annotations
 
-import csv
-import io
-import math
-import os
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
 from bench.algorithms.fit import coverage_2d, coverage_3d, fit_sphere, missing_directions
 from bench.algorithms.tilt import pitch_roll_deg
+from bench.procedures.capture_file import (  # noqa: F401  (the capture's file format, under its old names)
+    FEEDBACK_COLUMNS,
+    KNOWN_COLUMNS,
+    MAX_CSV_ROWS,
+    Capture,
+    CaptureFileError,
+    parse_csv,
+    read_csv,
+    write_atomic,
+)
 from bench.procedures.measure import MeasurementMode, measure_field
 from drivers import CompassBoard
 from drivers.stage import Stage
 from firmware_protocol.messages import Axis
-
-FEEDBACK_COLUMNS = ("current_x_ma", "current_y_ma", "current_z_ma", "temperature_c")
-KNOWN_COLUMNS = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "weight", "flagged") + FEEDBACK_COLUMNS
-MAX_CSV_ROWS = 2_000_000
-
-
-class CaptureFileError(ValueError):
-    """A capture file that cannot be read as one: names the line and column."""
-
-
-@dataclass
-class Capture:
-    x: list[float] = field(default_factory=list)
-    y: list[float] = field(default_factory=list)
-    z: list[float] | None = None
-    pitch_deg: list[float] | None = None
-    roll_deg: list[float] | None = None
-    heading_deg: list[float] | None = None
-    flagged: list[bool] = field(default_factory=list)
-    ignored_columns: tuple[str, ...] = ()
-    metadata: dict[str, str] = field(default_factory=dict)  # the file's "# key: value" lines
-    lines: list[int] = field(default_factory=list)  # the file line of each reading (when read from a file)
-    current_x_ma: list[float] | None = None
-    current_y_ma: list[float] | None = None
-    current_z_ma: list[float] | None = None
-    temperature_c: list[float] | None = None
-    weight: list[float] | None = None  # per row, relative (None: all alike)
-
-    @property
-    def mode(self) -> str:
-        """'feedback' or 'open_loop': as the file states (``# measurement_mode:``), else 'feedback' when
-        the rows carry the coil currents that measured them."""
-        stated = self.metadata.get("measurement_mode")
-        if stated in ("feedback", "open_loop"):
-            return stated
-        return "feedback" if self.current_x_ma is not None else "open_loop"
-
-    @property
-    def unit(self) -> str | None:
-        """The field unit the capture states (``# unit:``), or None."""
-        return self.metadata.get("unit") or None
-
-    def __len__(self) -> int:
-        return len(self.x)
-
-    @property
-    def dims(self) -> int:
-        return 3 if self.z is not None else 2
-
-    def field_array(self) -> np.ndarray:
-        cols = [self.x, self.y] + ([self.z] if self.z is not None else [])
-        return np.column_stack([np.asarray(c, dtype=float) for c in cols]) if len(self) else np.zeros((0, self.dims))
-
-    def columns(self) -> list[str]:
-        out = ["x", "y"]
-        for name in ("z", "pitch_deg", "roll_deg", "heading_deg", "weight") + FEEDBACK_COLUMNS:
-            if getattr(self, name) is not None:
-                out.append(name)
-        return out + ["flagged"]
-
-    def append(self, b: Sequence[float], *, heading: float | None = None, pitch: float | None = None,
-               roll: float | None = None, flagged: bool = False, current_ma: Sequence[float] | None = None,
-               temperature_c: float | None = None) -> None:
-        self.x.append(float(b[0]))
-        self.y.append(float(b[1]))
-        if len(b) > 2:
-            if self.z is None:
-                self.z = []
-            self.z.append(float(b[2]))
-        currents = list(current_ma) if current_ma is not None else []
-        extra = [(f"current_{a}_ma", currents[i] if i < len(currents) else None) for i, a in enumerate("xyz")]
-        for name, value in [("heading_deg", heading), ("pitch_deg", pitch), ("roll_deg", roll),
-                            ("temperature_c", temperature_c), *extra]:
-            if value is not None:
-                if getattr(self, name) is None:
-                    setattr(self, name, [])
-                getattr(self, name).append(float(value))
-        self.flagged.append(bool(flagged))
-
-    # --- CSV -------------------------------------------------------------------------------------
-    def to_csv_text(self) -> str:
-        out = io.StringIO()
-        for key, value in self.metadata.items():
-            out.write(f"# {key}: {value}\n")
-        writer = csv.writer(out, lineterminator="\n")
-        names = self.columns()
-        writer.writerow(names)
-        for i in range(len(self)):
-            row: list[int | str] = []
-            for name in names:
-                if name == "flagged":
-                    row.append(int(self.flagged[i]))
-                else:
-                    row.append(repr(float(getattr(self, name)[i])))
-            writer.writerow(row)
-        return out.getvalue()
-
-    def write_csv(self, path: str | os.PathLike[str]) -> None:
-        """Atomically: a killed capture leaves the old file or the whole new one, never half."""
-        write_atomic(Path(path), self.to_csv_text())
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Kept for callers of the old name: the one output writer is bench.common.output.write_atomic."""
-    from bench.common.output import write_atomic as _write
-    _write(path, text)
-
-
-def read_csv(path: str | os.PathLike[str]) -> Capture:
-    try:
-        with open(path, newline="", encoding="utf-8") as handle:
-            return parse_csv(handle.read(), str(path))
-    except FileNotFoundError:
-        raise CaptureFileError(f"{path}: no such file") from None
-    except UnicodeDecodeError:
-        raise CaptureFileError(f"{path}: not a text (UTF-8) CSV file") from None
-    except IsADirectoryError:
-        raise CaptureFileError(f"{path}: is a directory, not a CSV file") from None
-
-
-def _metadata_line(line: str) -> tuple[str, str] | None:
-    body = line.lstrip()[1:].strip()
-    key, sep, value = body.partition(":")
-    key = key.strip().lower()
-    if not sep or not key or " " in key:
-        return None  # a comment
-    return key, value.strip()
-
-
-STREAM_FIELD_COLUMNS = {"x_field_a_per_m": "x", "y_field_a_per_m": "y", "z_field_a_per_m": "z"}
-
-
-def _header(row: list[str], name: str, line_no: int) -> dict[str, int]:
-    names = [h.strip().lower() for h in row]
-    if "x" not in names and "y" not in names:  # a `stream` CSV: its fields are <axis>_field_a_per_m
-        names = [STREAM_FIELD_COLUMNS.get(n, n) for n in names]
-    where = f"{name}: line {line_no}"
-    if "x" not in names or "y" not in names:
-        raise CaptureFileError(f"{where}: the header needs columns x and y (found {','.join(names) or 'none'})")
-    if len(set(names)) != len(names):
-        raise CaptureFileError(f"{where}: a column name appears twice")
-    index = {n: i for i, n in enumerate(names)}
-    if ("pitch_deg" in index) != ("roll_deg" in index):
-        raise CaptureFileError(f"{where}: pitch_deg and roll_deg come together")
-    if ("current_x_ma" in index) != ("current_y_ma" in index):
-        raise CaptureFileError(f"{where}: current_x_ma and current_y_ma come together")
-    return index
-
-
-_NUMERIC = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "weight", *FEEDBACK_COLUMNS)
-
-
-def _csv_reading(row: list[str], index: dict[str, int], name: str, line_no: int) -> tuple[dict[str, float], bool]:
-    if len(row) != len(index):
-        raise CaptureFileError(f"{name}: line {line_no}: {len(row)} fields, the header has {len(index)}")
-    values = {}
-    for col in _NUMERIC:
-        if col not in index:
-            continue
-        cell = row[index[col]].strip()
-        try:
-            value = float(cell)
-        except ValueError:
-            raise CaptureFileError(f"{name}: line {line_no}: {col}={cell!r} is not a number") from None
-        if not math.isfinite(value):
-            raise CaptureFileError(f"{name}: line {line_no}: {col}={cell!r} is not finite")
-        values[col] = value
-    flag = row[index["flagged"]].strip() if "flagged" in index else "0"
-    if flag not in ("0", "1", ""):
-        raise CaptureFileError(f"{name}: line {line_no}: flagged={flag!r} must be 0 or 1")
-    return values, flag == "1"
-
-
-def _new_capture(index: dict[str, int], metadata: dict[str, str]) -> Capture:
-    capture = Capture(ignored_columns=tuple(n for n in index if n not in KNOWN_COLUMNS), metadata=metadata)
-    for col in ("z", "pitch_deg", "roll_deg", "heading_deg", "weight", *FEEDBACK_COLUMNS):
-        if col in index:
-            setattr(capture, col, [])
-    return capture
-
-
-def _fill(capture: Capture, rows: list[list[str]], lines: list[int], index: dict[str, int], name: str) -> None:
-    """Every reading at once (numpy); on any bad cell, the row-by-row reader names the first bad line."""
-    try:
-        table = np.array([[row[index[c]] for c in _NUMERIC if c in index] for row in rows], dtype=float)
-        flags = [row[index["flagged"]].strip() for row in rows] if "flagged" in index else []
-        fast = bool(np.all(np.isfinite(table))) and set(flags) <= {"0", "1", ""}
-    except ValueError:
-        fast = False
-    if not fast:
-        for row, line_no in zip(rows, lines, strict=True):
-            _csv_reading(row, index, name, line_no)  # raises on the first bad row
-        raise CaptureFileError(f"{name}: unreadable readings")  # not reached: the loop names the bad row
-    for k, col in enumerate(c for c in _NUMERIC if c in index):
-        values = table[:, k].tolist() if len(rows) else []
-        if col in ("x", "y"):
-            getattr(capture, col).extend(values)
-        else:
-            setattr(capture, col, values)
-    capture.flagged = [f == "1" for f in flags] if flags else [False] * len(rows)
-    capture.lines = list(lines)
-
-
-def parse_csv(text: str, name: str = "capture") -> Capture:
-    """A capture from CSV text; every error names the line (and the column) that is wrong."""
-    metadata: dict[str, str] = {}
-    capture: Capture | None = None
-    index: dict[str, int] = {}
-    rows: list[list[str]] = []
-    lines: list[int] = []
-    try:
-        for line_no, row in enumerate(csv.reader(io.StringIO(text)), start=1):
-            if row and row[0].lstrip().startswith("#"):
-                item = _metadata_line(",".join(row)) if capture is None else None
-                if item is not None:
-                    metadata[item[0]] = item[1]
-            elif not row or all(not cell.strip() for cell in row):
-                continue
-            elif capture is None:
-                index = _header(row, name, line_no)
-                capture = _new_capture(index, metadata)
-            elif len(rows) >= MAX_CSV_ROWS:
-                raise CaptureFileError(f"{name}: more than {MAX_CSV_ROWS} rows")
-            elif len(row) != len(index):
-                raise CaptureFileError(f"{name}: line {line_no}: {len(row)} fields, the header has {len(index)}")
-            else:
-                rows.append(row)
-                lines.append(line_no)
-    except csv.Error as exc:
-        raise CaptureFileError(f"{name}: {exc}") from None
-    if capture is None:
-        raise CaptureFileError(f"{name}: empty file; expected a header row such as 'x,y' or 'x,y,z'"
-                               + (" after the # lines" if metadata else ""))
-    if not rows:
-        raise CaptureFileError(f"{name}: a header but no readings")
-    _fill(capture, rows, lines, index, name)
-    return capture
-
 
 # --- coverage ------------------------------------------------------------------------------------
 

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bench.algorithms.fit_limits import DEFAULT_LIMITS as DEFAULT_FIT_LIMITS
+from bench.algorithms.fit_limits import FitLimits, FitLimitsError, fit_limits_from_table
 from bench.station.measurements import NAMES
 from bench.station.outcome import Judgement, Verdict
 
@@ -57,6 +59,7 @@ class Limits:
     version: str
     limits: dict[str, Limit]
     source: str
+    fit: FitLimits = DEFAULT_FIT_LIMITS  # the fit's gates: the file's [fit] table over the defaults
 
     def get(self, name: str) -> Limit | None:
         return self.limits.get(name)
@@ -128,11 +131,16 @@ def load_limits(path: str | Path | None = None, known: tuple[str, ...] = MEASURE
     table = data.get("limits")
     if not isinstance(table, dict) or not table:
         raise LimitsError(f"limits {where}: needs a [limits.NAME] table per measurement")
-    unknown_top = sorted(set(data) - {"version", "limits"})
+    unknown_top = sorted(set(data) - {"version", "limits", "fit"})
     if unknown_top:
-        raise LimitsError(f"limits {where}: unknown key {unknown_top[0]!r} (expected version and [limits.*])")
+        raise LimitsError(f"limits {where}: unknown key {unknown_top[0]!r} (expected version, [limits.*] and "
+                          f"[fit])")
     out: dict[str, Limit] = {}
     for name, spec in table.items():
         _check_name(name, known, where)
         out[name] = _limit(name, spec, where)
-    return Limits(version.strip(), out, where)
+    try:
+        fit = fit_limits_from_table(data["fit"], f"limits {where}") if "fit" in data else DEFAULT_FIT_LIMITS
+    except FitLimitsError as exc:
+        raise LimitsError(str(exc)) from None
+    return Limits(version.strip(), out, where, fit)

@@ -475,7 +475,8 @@ class StationRun:
         check_stage_agrees(m, capture.heading_deg, capture.flagged, settings)
         # the board's true headings: the table's angles plus the fixture's mounting
         true_heading = [(a + settings.mounting_deg) % 360.0 for a in capture.heading_deg]
-        fit = fit_reference_angle(m, true_heading, flags=capture.flagged, weights=capture.weight)
+        fit = fit_reference_angle(m, true_heading, flags=capture.flagged, weights=capture.weight,
+                                  limits=self.limits.fit)
         sv = np.linalg.svd(np.array(fit.matrix), compute_uv=False)
         self.collect.add(measured.FIELD_STRENGTH, fit.field_strength)
         self.collect.add(measured.HARD_IRON, float(np.linalg.norm(fit.offset)) / fit.field_strength * 100)

@@ -228,10 +228,11 @@ def test_headings_from_the_simulator_after_an_ellipse_fit() -> None:
 def test_every_third_party_capture_travels_with_its_licence_and_source() -> None:
     readme = (DATASETS / "README.md").read_text(encoding="utf-8")
     captures = sorted(p.name for p in DATASETS.glob("*.csv"))
-    assert captures == ["bazhin_mag_counts.csv", "ck_acc_mag_log.csv", "px4_mag_gauss.csv"]
+    assert captures == ["bazhin_mag_counts.csv", "ck_acc_mag_log.csv", "px4_mag_gauss.csv",
+                        "tomisuarez2_qmc5883l_filtered.csv"]
     for name in captures:
         assert f"`{name}`" in readme
-    for licence in ("LICENSE-px4.txt", "LICENSE-bazhin.txt", "LICENSE-ck-explorer.txt"):
+    for licence in ("LICENSE-px4.txt", "LICENSE-bazhin.txt", "LICENSE-ck-explorer.txt", "LICENSE-tomisuarez2.txt"):
         assert (DATASETS / licence).stat().st_size > 500 and licence in readme
 
 

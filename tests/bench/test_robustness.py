@@ -126,8 +126,9 @@ def test_weights_are_honoured_and_zero_weight_is_no_reading() -> None:
     p = outliers(ref, 0.05, np.random.default_rng(7))
     bad = np.any(p.m != m, axis=1)
     weighted = fit_ellipsoid(p.m, weights=np.where(bad, 0.0, 1.0))
-    # the outliers weighted out: the same fit as a capture without those rows, to rounding
-    assert weighted.offset == pytest.approx(fit_ellipsoid(p.m[~bad]).offset, abs=1e-9)
+    # the outliers weighted out: the same fit as a capture without those rows (each kept row at its own time: the
+    # drift estimate runs over row order), to rounding
+    assert weighted.offset == pytest.approx(fit_ellipsoid(p.m[~bad], time_s=np.flatnonzero(~bad)).offset, abs=1e-9)
     heavier = fit_ellipsoid(m, weights=np.linspace(0.5, 2.0, len(m)))
     assert heavier.offset != pytest.approx(tuple(ref.center), abs=1e-9)
     assert np.linalg.norm(np.array(heavier.offset) - ref.center) / ref.strength < 0.05

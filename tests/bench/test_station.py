@@ -321,3 +321,20 @@ def test_sigkill_at_random_moments_loses_no_completed_record(tmp_path, db_url) -
 
 
 
+
+
+def test_a_limits_files_fit_table_sets_the_stations_fit_gates(tmp_path, capsys) -> None:
+    """[fit] in the station's limits file moves the fit's gates there too: a residual gate no real turn meets
+    fails the board at the fit, naming the gate; a [fit] key that is no gate is refused naming it."""
+    from bench.station.limits import DEFAULT_LIMITS_FILE
+    path = tmp_path / "limits.toml"
+    path.write_text(DEFAULT_LIMITS_FILE.read_text() + "\n[fit]\nmax_residual_rms = 1e-9\n")
+    assert load_limits(path).fit.max_residual_rms == 1e-9 and load_limits().fit.max_residual_rms == 0.05
+    code, out, err = run(capsys, "calibrate", "--port", "mock://?profile=typical&seed=3", "--stage", "mock",
+                         "--limits", str(path), "--out", str(tmp_path / "reports"), "--json",
+                         "--db", f"sqlite:///{tmp_path / 'r.db'}")
+    run_data = _last_json(out)
+    assert run_data["verdict"] == "FAIL" and "fit refused (residual)" in run_data["error"], err
+    path.write_text(DEFAULT_LIMITS_FILE.read_text() + "\n[fit]\nmax_axis_ration = 3\n")
+    with pytest.raises(LimitsError, match="fit.max_axis_ration: no such gate .did you mean 'max_axis_ratio'"):
+        load_limits(path)

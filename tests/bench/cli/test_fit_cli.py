@@ -66,7 +66,7 @@ def test_the_coverage_printed_is_the_coverage_judged(capsys) -> None:
     assert f"coverage {gate['value']:.0%} (needs {gate['threshold']:.0%})" in out
 
 
-def test_a_capture_without_a_unit_is_in_counts_and_unit_overrides_the_file(tmp_path, capsys) -> None:
+def test_a_capture_without_a_unit_is_in_counts_and_unit_states_it(tmp_path, capsys) -> None:
     code, out, _ = run(capsys, "fit", str(DATASETS / "bazhin_mag_counts.csv"))
     assert code == 0 and "counts" in out and "A/m" not in out
     path = tmp_path / "g.csv"
@@ -74,9 +74,10 @@ def test_a_capture_without_a_unit_is_in_counts_and_unit_overrides_the_file(tmp_p
     code, out, err = run(capsys, "fit", str(path), "--json")
     assert code == 0, err
     assert json.loads(out)["unit"] == "G"
-    code, out, err = run(capsys, "fit", str(path), "--json", "--unit", "uT")
-    assert code == 0, err
-    assert json.loads(out)["unit"] == "uT"
+    code, out, err = run(capsys, "fit", str(path), "--json", "--unit", "uT")  # two declarations that disagree
+    assert code == EXIT_USAGE and "--unit uT, but the file states G" in err
+    code, out, err = run(capsys, "fit", str(DATASETS / "px4_mag_gauss.csv"), "--json", "--unit", "G")
+    assert code == 0 and json.loads(out)["unit"] == "G", err
     code, _, err = run(capsys, "fit", str(path), "--unit", "furlongs")
     assert code == EXIT_USAGE and len(err.strip().splitlines()) == 1
 

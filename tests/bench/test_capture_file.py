@@ -1,0 +1,129 @@
+"""Capture files as real loggers write them (issue 31, item 5): separators, preamble, column names, units, an
+accelerometer. Each file here is written from a real capture's numbers in another dress, and must give the
+same rows (and, through `fit`, the same calibration) as the plain file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.procedures.capture_file import CaptureFileError, ReadOptions, parse_accel_frame, parse_csv
+from tests.conftest import run_cli as run
+
+DATASETS = Path(__file__).resolve().parents[1] / "data" / "third_party"
+PX4 = np.loadtxt(DATASETS / "px4_mag_gauss.csv", delimiter=",", skiprows=1)
+
+
+def _text(header: str, sep: str, rows: np.ndarray = PX4, head: str = "") -> str:
+    return head + header + "\n" + "".join(sep.join(repr(float(x)) for x in r) + "\n" for r in rows)
+
+
+@pytest.mark.parametrize("sep", [",", "\t", ";", "  ", " "])
+def test_every_separator_gives_the_same_rows(sep: str) -> None:
+    capture = parse_csv(_text(sep.join(["x", "y", "z"]) if sep.strip() else "x y z", sep))
+    assert np.array_equal(capture.field_array(), PX4)
+
+
+@pytest.mark.parametrize("names", ["mx,my,mz", "mag_x,mag_y,mag_z", "magX,magY,magZ", "Bx,By,Bz", "MX,MY,MZ",
+                                   "field_x,field_y,field_z"])
+def test_the_names_loggers_use_are_the_field(names: str) -> None:
+    capture = parse_csv(_text(names, ","))
+    assert np.array_equal(capture.field_array(), PX4) and capture.field_columns == tuple(names.split(","))
+
+
+def test_preamble_lines_and_a_byte_order_mark_are_skipped_and_the_preamble_reported() -> None:
+    capture = parse_csv("\ufeff" + _text("mx,my,mz", ",", head="Fs,50.00\nInitialization time,60\n"))
+    assert np.array_equal(capture.field_array(), PX4)
+    assert capture.preamble == ((1, "Fs,50.00"), (2, "Initialization time,60"))
+    assert capture.lines[0] == 4
+
+
+def test_columns_name_what_the_reader_does_not_know() -> None:
+    text = _text("sensor_a,sensor_b,sensor_c", ",")
+    with pytest.raises(CaptureFileError, match="needs columns x and y.*--columns"):
+        parse_csv(text)
+    capture = parse_csv(text, options=ReadOptions(("sensor_a", "sensor_b", "sensor_c")))
+    assert np.array_equal(capture.field_array(), PX4)
+    with pytest.raises(CaptureFileError, match="--columns names 'sensor_d'"):
+        parse_csv(text, options=ReadOptions(("sensor_a", "sensor_b", "sensor_d")))
+
+
+def test_two_columns_for_one_axis_are_refused_naming_both() -> None:
+    rows = np.column_stack([PX4, PX4])
+    with pytest.raises(CaptureFileError, match="'x' and 'mx' are both the field's x: name the ones to use"):
+        parse_csv(_text("x,y,z,mx,my,mz", ",", rows))
+
+
+@pytest.mark.parametrize("head, header, unit", [
+    ("# unit: G\n", "x,y,z", "G"),
+    ("", "mx_G,my_G,mz_G", "G"),
+    ("", "mag_x (uT),mag_y (uT),mag_z (uT)", "uT"),
+    ("# unit: G\n# unit: G\n", "mx_gauss,my_gauss,mz_gauss", "G"),
+])
+def test_the_unit_is_stated_by_a_unit_line_or_a_column_suffix(head: str, header: str, unit: str) -> None:
+    assert parse_csv(_text(header, ",", head=head)).unit == unit
+
+
+@pytest.mark.parametrize("head, header, fragment", [
+    ("# unit: G\n# unit: uT\n", "x,y,z", "two field units, G ('# unit: G' on line 1) and uT"),
+    ("# unit: G\n", "mx_uT,my_uT,mz_uT", "two field units"),
+    ("", "mx_uT,my_uT,mz_G", "different units"),
+])
+def test_conflicting_units_are_refused(head: str, header: str, fragment: str) -> None:
+    with pytest.raises(CaptureFileError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
+        parse_csv(_text(header, ",", head=head))
+
+
+def test_a_unit_option_against_the_files_unit_is_refused(tmp_path, capsys) -> None:
+    path = tmp_path / "g.csv"
+    path.write_text(_text("mx_G,my_G,mz_G", ","))
+    code, out, err = run(capsys, "fit", str(path), "--json")
+    assert code == 0 and json.loads(out)["unit"] == "G", err
+    code, _, err = run(capsys, "fit", str(path), "--unit", "uT")
+    assert code == 2 and "--unit uT, but the file states G (column mx_G)" in err and len(err.splitlines()) == 1
+
+
+def test_an_accelerometer_frame_maps_the_files_axes() -> None:
+    accel = np.tile([0.1, -0.2, 0.97], (len(PX4), 1))
+    text = _text("ax,ay,az,mx,my,mz", ",", np.column_stack([accel, PX4]))
+    plain = parse_csv(text)
+    assert np.array_equal(plain.accel_array(), accel) and plain.accel_columns == ("ax", "ay", "az")
+    mapped = parse_csv(text, options=ReadOptions(accel_frame=parse_accel_frame("x,-y,-z")))
+    assert np.array_equal(mapped.accel_array(), accel * [1, -1, -1])
+    swapped = parse_csv(text, options=ReadOptions(accel_frame=parse_accel_frame("y,x,-z")))
+    assert np.array_equal(swapped.accel_array(), np.column_stack([accel[:, 1], accel[:, 0], -accel[:, 2]]))
+    for bad in ("x,y", "x,x,z", "x,y,w"):
+        with pytest.raises(ValueError, match="--accel-frame"):
+            parse_accel_frame(bad)
+
+
+def test_a_time_column_is_read_in_seconds() -> None:
+    t = np.arange(len(PX4)) * 20.0  # ms
+    capture = parse_csv(_text("time_ms,mx,my,mz", ",", np.column_stack([t, PX4])))
+    assert np.allclose(capture.time_s, t / 1000.0)
+
+
+def test_a_decimal_comma_in_a_semicolon_file() -> None:
+    text = "x;y;z\n" + "".join(";".join(f"{x:.6f}".replace(".", ",") for x in r) + "\n" for r in PX4)
+    assert np.allclose(parse_csv(text).field_array(), PX4, atol=1e-6)
+
+
+def test_the_documented_12000_row_fit_uses_gravity_with_no_conversion(capsys) -> None:
+    """CK-Explorer's log as published (ax,ay,az,mx,my,mz): the gravity-aligned model, its frame stated, and the
+    same calibration as the file converted by hand to x,y,z,pitch_deg,roll_deg (as docs/accuracy.md did)."""
+    code, out, err = run(capsys, "fit", str(DATASETS / "ck_acc_mag_log.csv"), "--json")
+    assert code == 0, err
+    record = json.loads(out)
+    assert record["model"] == "ELLIPSOID_ALIGNED"
+    assert "accelerometer columns ax,ay,az" in record["report"]["gravity"]
+    assert "(0, 0, -1) g" in record["report"]["accelerometer_frame"]
+    raw = np.loadtxt(DATASETS / "ck_acc_mag_log.csv", delimiter=",", skiprows=1)
+    from bench.algorithms.fit import align_to_gravity, fit_ellipsoid
+    by_hand = align_to_gravity(fit_ellipsoid(raw[:, 3:]), raw[:, 3:], raw[:, :3])
+    assert np.allclose(record["offset"], by_hand.offset, atol=1e-9)
+    assert np.allclose(record["rotation"], by_hand.rotation, atol=1e-6)
+    code, out, err = run(capsys, "fit", str(DATASETS / "ck_acc_mag_log.csv"))
+    assert code == 0 and "gravity from the accelerometer columns ax,ay,az" in out and "--accel-frame" in out
