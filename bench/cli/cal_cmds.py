@@ -141,8 +141,35 @@ def cmd_capture(args: argparse.Namespace) -> int:
     data, lines = _capture_report(capture, csv_path, png, tempcos)
     emit(args, "\n".join(lines), data)
     if live is not None:
-        live.done(data)
+        live.done(data, _live_writer(args, capture, csv_path), capture.metadata.get("board_serial", ""))
     return EXIT_OK
+
+
+def _live_writer(args: argparse.Namespace, capture: Any, csv_path: Path) -> Any:
+    """What the live page's 'write to board' does: the capture's fit as `fit --out` makes it, written as
+    `cal write` writes a file (the same checks: another board's or an implausible record is refused; atomic,
+    read back). None when the capture gives no calibration."""
+    from bench.algorithms.fit import FitRefused
+    from bench.records.calibration import record_from_fit
+    from firmware_protocol.calibration import CalibrationRecordError
+    try:
+        fit = capture_fit(capture)
+        record = record_from_fit(fit, unit="A/m", created_by=_ascii(f"compass-bench capture {csv_path.name}", 32),
+                                 lines=capture.lines, measurement_mode=capture.mode,
+                                 board_serial=_ascii(capture.metadata.get("board_serial", ""), 16),
+                                 calibration_temperature_c=_capture_temperature(capture),
+                                 coil_tempco_pct_per_k=_file_coil_tempcos(capture, fit.dims))
+    except (FitRefused, CalibrationRecordError, ValueError):
+        return None
+    checks = argparse.Namespace(file=f"(the live capture's fit of {csv_path.name})", force=False)
+
+    def write() -> str:
+        with open_from_args(args) as board:
+            checked = _checked_for_board(record, board, checks)
+            generation = board.cal_write(checked.pack(), checked.format)
+            return (f"calibration written to {board.info.serial_number} (generation {generation}) and read back "
+                    f"identical")
+    return write
 
 
 def _run_capture(board: Any, stage: Any, args: argparse.Namespace, tilt: Any, progress: Any, mode: Any, live: Any,

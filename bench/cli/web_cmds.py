@@ -163,9 +163,15 @@ class LiveSession:
             print(f"capture: stopped: {stop}", file=sys.stderr, flush=True)
             return self.capture
 
-    def done(self, data: dict[str, Any]) -> None:
-        """The capture's files are written: the page shows the end; it stays up until Ctrl-C."""
+    def done(self, data: dict[str, Any], writer: Any = None, board_serial: str = "") -> None:
+        """The capture's files are written: the page shows the end; it stays up until Ctrl-C. With every gate
+        passed and a ``writer``, the page offers to write the calibration into the board, with a code shown
+        here that the page must give."""
         self.live.finish({"csv": data.get("csv", ""), "png": data.get("png", "")})
+        if writer is not None and self.live.result.get("passed"):
+            code = self.live.offer_write(board_serial, writer)
+            print(f"capture: every gate passed: 'Write to board' on the page writes this calibration into board "
+                  f"{board_serial}, with the code {code}", file=sys.stderr, flush=True)
         print("capture: done; the live page stays up until Ctrl-C", file=sys.stderr, flush=True)
         try:
             while self.server.thread.is_alive():

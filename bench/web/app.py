@@ -116,6 +116,23 @@ def capture_asgi(live: Any, token: str | None) -> Any:
         live.stop("stopped from the page")
         return JSONResponse({"ok": True})
 
+    async def write(request: Request) -> Any:
+        """Write the passing fit into the board: JSON from this server's own page (token_middleware: the
+        Origin and the content type), with the one-time code the terminal printed."""
+        from starlette.responses import PlainTextResponse
+
+        from bench.web.live_capture import WriteRefused
+        try:
+            body = await request.json()
+        except ValueError:
+            return PlainTextResponse("the body is not JSON", status_code=400)
+        code = str(body.get("code", "")) if isinstance(body, dict) else ""
+        try:
+            message = await asyncio.to_thread(live.write, code)
+        except WriteRefused as exc:
+            return PlainTextResponse(str(exc), status_code=403 if "code" in str(exc) else 409)
+        return JSONResponse({"ok": True, "message": message})
+
     @contextlib.asynccontextmanager
     async def lifespan(app: Any) -> AsyncIterator[None]:
         live.feed.attach(asyncio.get_running_loop())
@@ -123,5 +140,6 @@ def capture_asgi(live: Any, token: str | None) -> Any:
         live.feed.close()
 
     app = Starlette(routes=[Route("/", page), Route("/events", events), Route("/api/state", state),
-                            Route("/api/stop", stop, methods=["POST"]), *_common_routes()], lifespan=lifespan)
+                            Route("/api/stop", stop, methods=["POST"]), Route("/api/write", write, methods=["POST"]),
+                            *_common_routes()], lifespan=lifespan)
     return token_middleware(app, token)

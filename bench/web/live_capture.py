@@ -4,7 +4,10 @@ turned by hand stops by itself once every gate passes."""
 
 from __future__ import annotations
 
+import dataclasses
+import hmac
 import math
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -12,7 +15,16 @@ from typing import Any
 
 import numpy as np
 
-from bench.algorithms.fit import SPHERE_BANDS, SPHERE_SECTORS, FitRefused, FitResult, fit_sphere, sphere_cells
+from bench.algorithms.fit import (
+    DEFAULT_LIMITS,
+    SPHERE_BANDS,
+    SPHERE_SECTORS,
+    FitLimits,
+    FitRefused,
+    FitResult,
+    fit_sphere,
+    sphere_cells,
+)
 from bench.procedures.capture import Capture
 from bench.web.server import ChangeFeed
 
@@ -42,11 +54,22 @@ def _gates(gates: Any) -> list[dict[str, Any]]:
              "cause": g.cause} for g in gates]
 
 
+class WriteRefused(Exception):
+    """The page's write to the board cannot be done (no passing fit, a wrong code, written already)."""
+
+
+def moved_gates(limits: FitLimits) -> list[dict[str, Any]]:
+    """The fit's gates the user moved from their defaults (FitLimits): each with both values."""
+    return [{"name": f.name, "value": getattr(limits, f.name), "default": getattr(DEFAULT_LIMITS, f.name)}
+            for f in dataclasses.fields(FitLimits) if getattr(limits, f.name) != getattr(DEFAULT_LIMITS, f.name)]
+
+
 class LiveCapture:
-    """One capture watched in the browser: its progress hook publishes, fits and stops it."""
+    """One capture watched in the browser: its progress hook publishes, fits and stops it; once it is done
+    and every gate passed, the page may write the calibration into the board (:meth:`offer_write`)."""
 
     def __init__(self, title: str, fit: Callable[[Capture], FitResult], *, stop_when_passed: bool = True,
-                 min_points: int = 12) -> None:
+                 min_points: int = 12, limits: FitLimits = DEFAULT_LIMITS) -> None:
         self.title = title
         self.fit = fit
         self.stop_when_passed = stop_when_passed
@@ -61,7 +84,45 @@ class LiveCapture:
         self.result: dict[str, Any] = {"model": "", "refused": "", "gates": []}
         self.fit_centre: np.ndarray | None = None
         self.fit_strength: float | None = None
+        self.limits = limits
+        self._writer: Callable[[], str] | None = None
+        self._write_code = ""
+        self._write_lock = threading.Lock()
+        self.write_state = {"offered": False, "done": False, "message": "", "board": "",
+                            "moved_gates": moved_gates(limits)}
         self._publish()
+
+    # --- writing the passing fit into the board (the page's action) -----------------------------------
+    def offer_write(self, board_serial: str, writer: Callable[[], str]) -> str:
+        """Let the page write this capture's calibration into the board (``writer`` makes the same checks as
+        `cal write`, writes and reads back); only after every gate passed. Returns the one-time code the
+        terminal shows and the page must send: someone at the station, not any page that can reach it."""
+        if not self.result.get("passed"):
+            raise WriteRefused("the fit did not pass every gate: nothing to write")
+        self._writer = writer
+        self._write_code = f"{secrets.randbelow(10**4):04d}-{secrets.randbelow(10**4):04d}"
+        self.write_state.update(offered=True, board=board_serial)
+        self._publish()
+        return self._write_code
+
+    def write(self, code: str) -> str:
+        """The page's 'write to board': the code checked, the calibration written once; the result's text."""
+        with self._write_lock:
+            if self._writer is None:
+                raise WriteRefused("writing is not offered: the capture is not done, or a gate did not pass")
+            if self.write_state["done"]:
+                raise WriteRefused(f"written already: {self.write_state['message']}")
+            if not hmac.compare_digest(str(code).strip().encode(), self._write_code.encode()):
+                raise WriteRefused("that is not the code this capture printed on the terminal: nothing was written")
+            try:
+                message = self._writer()
+            except Exception as exc:  # the board refused it, or its link failed: said on the page, as cal write says
+                self.write_state.update(message=f"not written: {exc}")
+                self._publish()
+                raise WriteRefused(f"not written: {exc}") from None
+            self.write_state.update(done=True, message=message)
+            self._publish()
+            return message
 
     # --- the page side ---------------------------------------------------------------------------
     def viewer_connected(self) -> None:
@@ -122,7 +183,7 @@ class LiveCapture:
         return {"title": self.title, "state": self.state, "done": len(self.capture), "total": self.total,
                 "dims": int(m.shape[1]), "points": np.round(m, 4).tolist(), "centre": [float(c) for c in centre],
                 "radius": radius, "cells": cells, "cell_count": cell_count, "fit": self.result,
-                "stopped": self._stop_reason}
+                "stopped": self._stop_reason, "write": dict(self.write_state)}
 
     def _centre(self, m: np.ndarray) -> tuple[np.ndarray, float | None]:
         """The centre the page draws and counts cells about: the running fit's, else a plain sphere (or circle)

@@ -34,9 +34,35 @@
     }
     if (d.summary && d.summary.csv) text += `<br>written: ${esc(d.summary.csv)}, ${esc(d.summary.png || "")}`;
     document.getElementById("fit").innerHTML = text;
+    renderWrite(d.write || {}, f);
     document.querySelector("#gates tbody").innerHTML = f.gates.map((g) =>
       `<tr><td>${esc(g.name)}</td><td>${fmt(g.value)}</td><td>${esc(g.rule)} ${fmt(g.threshold)}</td><td class="${g.passed ? "ok" : "no"}">${g.passed ? "yes" : "NO"}</td></tr>`).join("");
   }
+  // once the capture is done and every gate passed: the calibration can be written into the board, with the
+  // one-time code the terminal printed (someone at the station), as `cal write` would write it
+  function renderWrite(w, f) {
+    const box = document.getElementById("write");
+    box.hidden = !w.offered;
+    if (!w.offered) return;
+    document.getElementById("writewhat").textContent = `Every gate passed (${f.model}). Write this calibration into board ` +
+      `${w.board}: the same checks as 'compass-bench cal write' (another board's or an implausible record is refused), ` +
+      `written atomically and read back.`;
+    const moved = w.moved_gates || [];
+    document.getElementById("moved").textContent = moved.length ? `Gates moved from their defaults: ` +
+      moved.map((g) => `${g.name} ${fmt(g.value)} (default ${fmt(g.default)})`).join(", ") :
+      "Every gate at its default (none moved).";
+    document.getElementById("writebtn").disabled = !!w.done;
+    document.getElementById("writecode").disabled = !!w.done;
+    if (w.message) document.getElementById("writemsg").textContent = w.message;
+  }
+  document.getElementById("writebtn").onclick = async () => {
+    const msg = document.getElementById("writemsg");
+    msg.textContent = "writing...";
+    const r = await fetch("/api/write", {method: "POST", headers: {"Content-Type": "application/json"},
+      body: JSON.stringify({code: document.getElementById("writecode").value})});
+    msg.textContent = r.ok ? (await r.json()).message : await r.text();
+    msg.className = r.ok ? "note written" : "note refused";
+  };
   function drawSphere() {
     if (!last) return;
     const d = last, canvas = document.getElementById("sphere");
