@@ -7,11 +7,9 @@ one line on stderr and the exit code its class carries (README, "Exit codes"; co
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
-import signal
 import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from bench import __version__
@@ -25,6 +23,7 @@ from bench.cli.mock_cmds import register as register_mock_cmds
 from bench.cli.station_cmds import register as register_station_cmds
 from bench.cli.suggest import MisplacedOption, options_before_command
 from bench.cli.web_cmds import register as register_web_cmds
+from bench.common.signals import sigterm_as_interrupt
 from drivers import DEFAULT_RESET_WAIT_S, DEFAULT_TIMEOUT_S, ExitCode
 
 
@@ -132,23 +131,6 @@ def _masked(text: str, args: argparse.Namespace) -> str:
     return redact_text(text, str(url))
 
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM raises KeyboardInterrupt while a command runs (the main thread only), so every context manager
-    (the serial port's lock file, a board, a partial output) is left as after Ctrl-C, never abandoned."""
-    def handler(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; returns its exit code."""
     parser = build_parser()
@@ -177,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     func: Callable[[argparse.Namespace], int] = args.func
     try:
-        with _sigterm_as_interrupt():  # a service manager's stop ends a command as Ctrl-C does: locks released
+        with sigterm_as_interrupt():  # a service manager's stop ends a command as Ctrl-C does: locks released
             return func(args)
     except KeyboardInterrupt:
         print("\ncompass-bench: interrupted", file=sys.stderr)

@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 from bench.cli.context import (
@@ -245,22 +242,6 @@ def cmd_heading(args: argparse.Namespace) -> int:
 EXIT_INTERRUPTED = ExitCode.ABORTED
 
 
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM ends the work as Ctrl-C does, so that what it recorded is kept."""
-    def handler(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread: leave signals alone
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
     """Feedback (the default where the board has coils): null the field at rest and hold the currents
     through the stream, with the loop gain as the scale reference and the coil tempcos of the board's
@@ -292,6 +273,7 @@ def _feedback_hold(board: Any, args: argparse.Namespace) -> Any:
 def cmd_stream(args: argparse.Namespace) -> int:
     from bench.common.output import PartialFile, check_distinct
     from bench.common.progress import ProgressBar
+    from bench.common.signals import sigterm_as_interrupt
     from bench.procedures.streaming import record_stream
     if not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be positive")
@@ -307,7 +289,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         if out is not None:
             out.tick()  # whole lines reach the disk at least twice a second, data or not
 
-    with _sigterm_as_interrupt():
+    with sigterm_as_interrupt():
         try:
             with open_from_args(args) as board:
                 args.averaging = averaging_of(args, board, 1)

@@ -45,18 +45,6 @@ class InputError(ValueError):
     exit_code = EXIT_BAD_INPUT
 
 
-def _kind_of(mode: int) -> str:
-    if stat.S_ISDIR(mode):
-        return "a folder"
-    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
-        return "a device"
-    if stat.S_ISFIFO(mode):
-        return "a FIFO"
-    if stat.S_ISSOCK(mode):
-        return "a socket"
-    return "not a regular file"
-
-
 def check_input(path: str | os.PathLike[str], label: str, kind: InputKind) -> os.stat_result:
     """The stat of ``path`` when it can be read as a ``kind`` file; else InputError (nothing opened)."""
     try:
@@ -68,7 +56,8 @@ def check_input(path: str | os.PathLike[str], label: str, kind: InputKind) -> os
             raise InputError(f"{label}: a loop of symbolic links: give the file itself") from None
         raise InputError(f"{label}: cannot read: {exc.strerror or exc}") from None
     if not stat.S_ISREG(st.st_mode):
-        raise InputError(f"{label}: is {_kind_of(st.st_mode)}, not a regular file: give a {kind.value} file")
+        from bench.common.output import file_kind
+        raise InputError(f"{label}: is {file_kind(st.st_mode)}, not a regular file: give a {kind.value} file")
     limit = LIMITS[kind]
     if st.st_size > limit:
         raise InputError(f"{label}: {st.st_size / MiB:.1f} MiB is too big for a {kind.value} file (at most "

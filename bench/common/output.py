@@ -56,6 +56,11 @@ def _label(path: Path, flag: str) -> str:
     return f"{flag} {path}" if flag else str(path)
 
 
+def file_kind(mode: int) -> str:
+    """What a non-regular file is, in words ("a FIFO"); the input rule (bench.common.inputs) says it too."""
+    return _kind(mode) or "a regular file"
+
+
 def _kind(mode: int) -> str | None:
     """What a non-regular file is, or None for a regular file."""
     if stat.S_ISREG(mode):

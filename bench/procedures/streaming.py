@@ -211,11 +211,14 @@ def record_stream(board: CompassBoard, seconds: float, *, csv: LineSink | None =
     sent, dropped = board.stop_stream()
     drain_deadline = clock.monotonic() + drain_deadline_s(sent - report.samples_received, config.sample_size,
                                                           config.period_us, config.samples_per_frame)
-    # never past --seconds plus OVERRUN_S: a line that corrupts most frames would have the drain wait for
-    # samples that never arrive whole (they are counted lost)
-    drain_deadline = min(drain_deadline, start + seconds + OVERRUN_S - DRAIN_SLACK_S)
+    # past --seconds plus OVERRUN_S only while samples still arrive: a line that corrupts most frames would
+    # have the drain wait for samples that never arrive whole (they are counted lost)
+    overrun_at = start + seconds + OVERRUN_S - DRAIN_SLACK_S
     while report.samples_received < sent and clock.monotonic() < drain_deadline:
+        before = report.samples_received
         take(board.read_stream_batch(0.05))  # what the board queued before it answered the stop
+        if clock.monotonic() >= overrun_at and report.samples_received == before:
+            break
     report.seconds = clock.monotonic() - start
     report.board_sent, report.board_dropped = sent, dropped
     # every sample the board took is accounted for: received, or lost (a gap, or never arrived)

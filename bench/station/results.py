@@ -556,22 +556,12 @@ def this_host() -> str:
     return socket.gethostname()
 
 
-def _pid_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def run_is_stale(row: dict[str, Any], now_utc: str | None = None) -> bool:
     """A run in progress whose process is dead: gone from this host, or silent past STALE_AFTER_S."""
     import datetime as _dt
-    if row.get("host") == this_host() and not _pid_alive(int(row.get("pid") or 0)):
+
+    from drivers.portlock import pid_alive
+    if row.get("host") == this_host() and not pid_alive(int(row.get("pid") or 0)):
         return True
     try:
         beat = _dt.datetime.fromisoformat(row.get("heartbeat_utc") or "")
