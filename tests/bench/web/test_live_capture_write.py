@@ -5,44 +5,21 @@ then holds a calibration that gives the simulator's true heading."""
 from __future__ import annotations
 
 import json
-import re
 import signal
-import subprocess
 import sys
-import threading
-import time
 import urllib.error
 import urllib.request
 from pathlib import Path
 
-import pytest
-
 from tests.conftest import run_cli, wrap_deg
 
-WAIT_S = 120.0  # ceilings for a loaded machine, never timing assertions
+from .watched import WAIT_S, Watched
 
 
-class Capture:
+class Capture(Watched):
     def __init__(self, tmp: Path, port: str, *extra: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "bench", "capture", "--port", port, "--csv",
-                                      str(tmp / "turn.csv"), "--live", "--bind", "127.0.0.1:0", *extra],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     stdin=subprocess.DEVNULL)
-        self.out: list[str] = []
-        threading.Thread(target=lambda: self.out.extend(iter(self.proc.stdout.readline, "")), daemon=True).start()
-
-    def text(self) -> str:
-        return "".join(self.out)
-
-    def wait_for(self, pattern: str) -> re.Match[str]:
-        deadline = time.monotonic() + WAIT_S
-        while time.monotonic() < deadline:
-            if m := re.search(pattern, self.text()):
-                return m
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        pytest.fail(f"capture never printed /{pattern}/:\n{self.text()}")
+        super().__init__([sys.executable, "-m", "bench", "capture", "--port", port, "--csv", str(tmp / "turn.csv"),
+                          "--live", "--bind", "127.0.0.1:0", *extra])
 
     def stop(self) -> None:
         if self.proc.poll() is None:

@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import json
 import os
-import re
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
+
+from .watched import WAIT_S, Watched
 
 if os.environ.get("CI") == "true":
     import openhtf  # noqa: F401
@@ -25,43 +24,18 @@ EXAMPLE = ROOT / "examples" / "openhtf_station.py"
 PROMPT = "Scan the board's label"
 # seed N gives the simulated board the serial number SIM- and N in hex: the truth a label is held against
 SEED, SERIAL = 3, "SIM-00000003"
-WAIT_S = 120.0  # ceilings for a loaded machine, never timing assertions
 
 
-class Station:
+class Station(Watched):
     """The example in its own process, stdin a pseudo-terminal (OpenHTF prompts on a terminal only)."""
 
     def __init__(self, tmp: Path, *extra: str) -> None:
         self.master, slave = os.openpty()
         self.records = tmp / "records"
-        self.proc = subprocess.Popen(
-            [sys.executable, str(EXAMPLE), "--port", f"mock://?profile=typical&seed={SEED}", "--records",
-             str(self.records), "--prompt", *extra], stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"}, cwd=tmp, text=True)
+        super().__init__([sys.executable, str(EXAMPLE), "--port", f"mock://?profile=typical&seed={SEED}",
+                          "--records", str(self.records), "--prompt", *extra], stdin=slave,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"}, cwd=tmp)
         os.close(slave)
-        self.out: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.out.append(line)
-
-    def text(self) -> str:
-        return "".join(self.out)
-
-    def wait_for(self, pattern: str) -> re.Match[str]:
-        deadline = time.monotonic() + WAIT_S
-        while time.monotonic() < deadline:
-            if m := re.search(pattern, self.text()):
-                return m
-            if self.proc.poll() is not None:
-                time.sleep(0.2)
-                if m := re.search(pattern, self.text()):
-                    return m
-                break
-            time.sleep(0.05)
-        pytest.fail(f"the station never printed /{pattern}/; it printed:\n{self.text()}")
 
     def scan(self, label: str) -> None:
         time.sleep(0.3)  # the prompt flushes the terminal's input when it opens
@@ -71,8 +45,7 @@ class Station:
         try:
             return self.proc.wait(timeout=WAIT_S)
         finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
+            self.kill()
             os.close(self.master)
 
     def record(self) -> dict:

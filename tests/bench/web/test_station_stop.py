@@ -6,11 +6,8 @@ stopped by a real SIGINT."""
 
 from __future__ import annotations
 
-import re
 import signal
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -19,13 +16,14 @@ import pytest
 from bench.station.results import ResultsStore
 
 from .test_station_page import VERDICT_WAIT_MS, _card, _start
+from .watched import Watched
 
 SHOWN_AFTER_RECORD_S = 2.0  # the issue's bounds (32, "Done when"), far above what it takes
 EXIT_AFTER_RECORD_S = 3.0
 
 
-class Server:
-    """station serve in its own process; every line it prints, with when it arrived."""
+class Server(Watched):
+    """station serve in its own process."""
 
     def __init__(self, tmp: Path, *fixtures: str) -> None:
         argv = [sys.executable, "-m", "bench", "station", "serve", "--db", f"sqlite:///{tmp / 'results.sqlite'}",
@@ -34,35 +32,7 @@ class Server:
             argv += ["--fixture", spec]
         self.db = f"sqlite:///{tmp / 'results.sqlite'}"
         self.tmp = tmp
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     stdin=subprocess.DEVNULL)
-        self.lines: list[tuple[float, str]] = []
-        self.reader = threading.Thread(target=self._read, daemon=True)
-        self.reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append((time.monotonic(), line.rstrip("\n")))
-
-    def wait_line(self, pattern: str, timeout_s: float = 60.0) -> tuple[float, re.Match[str]]:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for at, line in list(self.lines):
-                if m := re.search(pattern, line):
-                    return at, m
-            if self.proc.poll() is not None and not self.reader.is_alive():
-                break
-            time.sleep(0.02)
-        pytest.fail(f"station serve never printed /{pattern}/; it printed:\n" + self.text())
-
-    def text(self) -> str:
-        return "\n".join(line for _, line in self.lines)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+        super().__init__(argv)
 
 
 @pytest.fixture
@@ -74,7 +44,7 @@ def server_factory(tmp_path):
         return made[-1]
     yield make
     for server in made:
-        server.close()
+        server.kill()
 
 
 def _open(browser, server: Server):
