@@ -103,3 +103,24 @@ def test_a_locked_database_is_waited_for_boundedly_then_refused(tmp_path, monkey
     finally:
         holder.execute("ROLLBACK")
         holder.close()
+
+
+def test_a_run_in_progress_is_stale_when_its_process_is_gone_or_silent() -> None:
+    """Stations sharing one database tell a live run from a dead one: on this host by its PID, on another by
+    its heartbeat (older than STALE_AFTER_S)."""
+    import datetime as dt
+    import os
+    import subprocess
+    import sys
+
+    from bench.station.results import STALE_AFTER_S, run_is_stale, this_host
+    now = dt.datetime(2026, 12, 25, 4, 0, tzinfo=dt.UTC)
+    fresh = (now - dt.timedelta(seconds=STALE_AFTER_S / 4)).isoformat()
+    old = (now - dt.timedelta(seconds=STALE_AFTER_S * 2)).isoformat()
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(gone.stdout)  # a process that has ended
+    here = this_host()
+    assert not run_is_stale({"host": here, "pid": os.getpid(), "heartbeat_utc": fresh}, now.isoformat())
+    assert run_is_stale({"host": here, "pid": dead_pid, "heartbeat_utc": fresh}, now.isoformat())
+    assert not run_is_stale({"host": "another-station", "pid": dead_pid, "heartbeat_utc": fresh}, now.isoformat())
+    assert run_is_stale({"host": "another-station", "pid": os.getpid(), "heartbeat_utc": old}, now.isoformat())

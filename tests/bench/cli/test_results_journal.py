@@ -15,6 +15,8 @@ def test_a_run_the_database_cannot_take_is_journalled_and_written_at_the_next_st
     argv = ["calibrate", "--port", "mock://?profile=typical&seed=5", "--stage", "mock", "--db", f"sqlite:///{db}",
             "--out", str(tmp_path / "reports"), "--json"]
     real = ResultsStore.record
+    from bench.reports import report
+    monkeypatch.setattr(report, "_figures", lambda outcome: [])  # the report's drawings are no part of the record
 
     def locked(self, run):  # noqa: ANN001 - the store's own signature
         raise ResultsBusy(f"--db {self.url}: the results database is locked by another process (waited 10 s)")
