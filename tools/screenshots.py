@@ -61,6 +61,10 @@ def _station(context, tmp: Path, out: Path) -> tuple[Path, Path]:
         page.locator("section.card[data-fixture='1'] .steps span.now").wait_for()
         page.wait_for_timeout(400)
         page.screenshot(path=str(out / "station-page.png"), full_page=True)
+        page.set_viewport_size({"width": 390, "height": 844})  # the same page on a phone: the cards stacked
+        page.wait_for_timeout(300)
+        page.screenshot(path=str(out / "station-page-phone.png"))
+        page.set_viewport_size({"width": 1400, "height": 900})
         settled("1", "CB-0008")
         page.locator("section.card[data-fixture='4'] button.abort").click()
         settled("4", "CB-0103")
@@ -133,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
             context.close()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    for name in ("station-page", "live-capture", "live-capture-level", "board-report", "station-summary"):
+    for name in ("station-page", "station-page-phone", "live-capture", "live-capture-level", "board-report",
+                 "station-summary"):
         print(out / f"{name}.png")
     print(f"screenshots: {time.monotonic() - started:.1f} s", file=sys.stderr)
     return 0
