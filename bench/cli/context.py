@@ -158,9 +158,23 @@ def open_stage(spec: str, board: CompassBoard, **kwargs: Any) -> Any:
     try:
         return _open_stage(spec, board, **kwargs)
     except UnknownStage as exc:
-        from bench.cli.suggest import did_you_mean
-        from bench.station.registry import Kind, schemes
-        raise UsageError(f"{exc}{did_you_mean(spec.split(':', 1)[0], schemes(Kind.STAGE))}") from None
+        raise UsageError(f"{exc}{_stage_hint(spec)}") from None
+
+
+def _stage_hint(spec: str) -> str:
+    """' (did you mean X?)' for a --stage: the closest stage's form for a typo ('grb' -> grbl:PORT), that
+    stage's form for a known name without its part ('grbl' -> grbl:PORT), nothing for a known one written
+    as it should be (--stage mock on a port that is not the simulator: no 'did you mean mock?')."""
+    import difflib
+
+    from bench.station.registry import Kind, schemes
+    known = schemes(Kind.STAGE)
+    name = spec.split(":", 1)[0]
+    if name not in known:
+        close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+        return f" (did you mean {known[close[0]].form}?)" if close else ""
+    form = known[name].form
+    return f" (did you mean {form}?)" if ":" in form and ":" not in spec else ""
 
 
 # --- flags every command that takes --stage shares (station, cal, chamber, web) -----------------------

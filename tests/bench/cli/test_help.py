@@ -100,3 +100,29 @@ def test_a_command_option_before_a_command_that_lacks_it_names_the_commands_it_b
     assert "--stage is an option of" in err and "capture" in err and "calibrate" in err and "not of heading" in err
     code, _, err = run_cli(capsys, "--port", "mock://", "heading", "--csv", "x.csv")
     assert code == EXIT_USAGE and "an option of" in err and "capture" in err and "not of heading" in err
+
+
+@pytest.mark.parametrize(("stage", "hint"), [
+    ("grb", "(did you mean grbl:PORT?)"),
+    ("grbl", "(did you mean grbl:PORT?)"),
+    ("grbl:", None),
+    ("turbo", None),
+], ids=["typo", "without its port", "empty port", "nothing close"])
+def test_a_stage_hint_names_a_stage_that_would_be_right(stage, hint, capsys) -> None:
+    code, _, err = run_cli(capsys, "calibrate", "--port", "mock://", "--stage", stage)
+    assert code == EXIT_USAGE and err.count("\n") == 1, err
+    if hint is None:
+        assert "did you mean" not in err, err  # never 'grbl:' -> 'did you mean grbl?'
+    else:
+        assert hint in err, err
+
+
+def test_stage_mock_on_a_port_that_is_not_the_simulator_suggests_nothing_it_already_says() -> None:
+    from types import SimpleNamespace
+
+    from bench.cli.context import UsageError, open_stage
+    board = SimpleNamespace(endpoint=object(), port="/dev/pts/9")  # a pty to a simulator process
+    with pytest.raises(UsageError) as caught:
+        open_stage("mock", board)  # type: ignore[arg-type]
+    assert "use it with --port mock://" in str(caught.value)
+    assert "did you mean mock?" not in str(caught.value)
