@@ -271,7 +271,7 @@ def test_a_bad_limits_file_is_one_line_and_exit_2(tmp_path, capsys) -> None:
 
 def test_validators_are_openhtfs_range_with_the_limits_marginal_bands(tmp_path) -> None:
     from bench.integrations.openhtf_plug import measurement
-    shipped = load_limits()  # bench/station/limits_data/default.toml: offset -1.5..1.5 mV/V, band 0.15; hard iron <= 60 %, band 5
+    shipped = load_limits()  # the shipped default.toml: offset -1.5..1.5 mV/V, band 0.15; hard iron <= 60 %, band 5
     assert [str(v) for v in measurement("offset_x_mv_per_v", shipped).validators] == \
         ["-1.5 <= Marginal:-1.35 <= x <= Marginal:1.35 <= 1.5"]
     assert [str(v) for v in measurement("hard_iron_pct", shipped).validators] == ["x <= Marginal:55.0 <= 60.0"]
