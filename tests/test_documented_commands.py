@@ -263,7 +263,8 @@ class BlockRun:
         log = self.scratch / f".doc-test-{len(self.running)}.log"
         with open(log, "w") as out:
             proc = subprocess.Popen(["bash", "-c", f"exec {text}"], cwd=self.scratch, env=self.env, stdout=out,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                    preexec_fn=_die_with_parent)
         running = Running(command, text, proc, log)
         self.running.append(running)
         self.wait_started(running)
@@ -327,6 +328,14 @@ class BlockRun:
                 self.fail(running.command, f"it exited {code} on Ctrl-C (0 or 130 expected)", running.output())
             self.check_output(running.command, running.output())
         self.running.clear()
+
+
+def _die_with_parent() -> None:
+    """In the child: a background command ends when the test that started it does, even when the test is
+    killed and cannot stop it (Linux's PR_SET_PDEATHSIG; elsewhere nothing)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
 
 
 def _watch(url: str) -> None:
