@@ -64,11 +64,13 @@ def test_no_message_shows_the_password(url: str, command: str, tmp_path, capsys)
 
 
 @pytest.mark.parametrize("db_url", ["postgresql"], indirect=True)  # a SQLite URL carries no password
-def test_nothing_a_station_writes_holds_the_password(db_url, tmp_path, capsys) -> None:
+@pytest.mark.parametrize("boards", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_nothing_a_station_writes_holds_the_password(db_url, tmp_path, capsys, boards: int) -> None:
+    """A board a calibrate in the default run, two (the multi-board station's messages too) in the slow tier."""
     for i, url in enumerate(_secret_urls(db_url)):  # the test server trusts: the password is carried, not checked
         reports = tmp_path / f"reports{i}"
         code = main(["calibrate", "--port", "mock://?profile=typical", "--stage", "mock", "--db", url, "--out",
-                     str(reports), "--boards", "2", "--json"])
+                     str(reports), "--boards", str(boards), "--json"])
         out, err = capsys.readouterr()
         assert code == 0, err
         code = main(["results", "--db", url, "--json", "--csv", str(tmp_path / f"runs{i}.csv"), "--report",
@@ -76,7 +78,7 @@ def test_nothing_a_station_writes_holds_the_password(db_url, tmp_path, capsys) -
         out2, err2 = capsys.readouterr()
         assert code == 0, err2
         assert SECRET not in out + err + out2 + err2
-        assert len(json.loads(out2)["runs"]) == 2 * (i + 1)
+        assert len(json.loads(out2)["runs"]) == boards * (i + 1)
     written = _everything_written(tmp_path)
     assert "<html>" in written and SECRET not in written
     import psycopg

@@ -297,9 +297,11 @@ def _kill_run(db: str, out_dir: Path, boards: int, at_event: int) -> None:
     assert proc.returncode == -signal.SIGKILL
 
 
-def test_sigkill_at_random_moments_loses_no_completed_record(tmp_path, db_url) -> None:
+@pytest.mark.parametrize("attempts", [2, pytest.param(4, marks=pytest.mark.slow)])
+def test_sigkill_at_random_moments_loses_no_completed_record(tmp_path, db_url, attempts: int) -> None:
+    """Two killed station runs in the default run, four in the slow tier (each a child process)."""
     rng = random.Random(1)
-    for _attempt in range(4):  # a board is some 55 events: past the first, before the twelfth
+    for _attempt in range(attempts):  # a board is some 55 events: past the first, before the twelfth
         _kill_run(db_url, tmp_path, 12, rng.randint(60, 400))
     store = ResultsStore(db_url)
     runs = store.runs()

@@ -19,6 +19,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
+
 from tests.bad_input_cases import capture_file
 
 KILLS_PER_COMMAND = 5
@@ -72,10 +74,10 @@ def _judge(path: Path, whole: Callable[[bytes], bool], old: bool) -> str:
     return "whole"
 
 
-def _kills(events: int, rng: random.Random) -> list[int]:
-    """KILLS_PER_COMMAND events drawn at random (with replacement: a command with few events is still
-    killed that often)."""
-    return sorted(rng.randint(1, events) for _ in range(KILLS_PER_COMMAND))
+def _kills(events: int, rng: random.Random, kills: int = KILLS_PER_COMMAND) -> list[int]:
+    """``kills`` events drawn at random (with replacement: a command with few events is still killed that
+    often)."""
+    return sorted(rng.randint(1, events) for _ in range(kills))
 
 
 def _killed(argv: list[str], cwd: Path, at: int) -> int:
@@ -112,13 +114,15 @@ def test_capture_killed_anywhere(tmp_path) -> None:
     assert seen, f"events {events}"
 
 
-def test_stream_killed_anywhere(tmp_path) -> None:
+@pytest.mark.parametrize("kills", [3, pytest.param(KILLS_PER_COMMAND, marks=pytest.mark.slow)])
+def test_stream_killed_anywhere(tmp_path, kills: int) -> None:
+    """Three kills of a 3 s stream in the default run, five in the slow tier."""
     rng = random.Random(SEED + 1)
     argv = ["stream", "--port", "mock://?profile=typical", "--seconds", "3", "--csv", "k.csv"]
     (tmp_path / "count").mkdir()
     events = _count_events(argv, tmp_path / "count")
     partial_lines = 0
-    for i, at in enumerate(_kills(events, rng)):
+    for i, at in enumerate(_kills(events, rng, kills)):
         here = tmp_path / f"k{i}"
         _prepare(here, ["k.csv"], old=i % 2 == 0)
         _killed(argv, here, at)
@@ -147,14 +151,17 @@ def test_fit_killed_anywhere(tmp_path) -> None:
         _judge(here / "cal.json", _json_whole, i % 2 == 0)
 
 
-def test_calibrate_killed_anywhere(tmp_path) -> None:
+@pytest.mark.parametrize("boards, kills", [(1, 3), pytest.param(2, KILLS_PER_COMMAND, marks=pytest.mark.slow)])
+def test_calibrate_killed_anywhere(tmp_path, boards: int, kills: int) -> None:
+    """One board killed three times in the default run; two boards (the second's records over the first's)
+    killed five times in the slow tier."""
     rng = random.Random(SEED + 3)
-    argv = ["calibrate", "--port", "mock://?profile=typical", "--stage", "mock", "--boards", "2", "--db",
+    argv = ["calibrate", "--port", "mock://?profile=typical", "--stage", "mock", "--boards", str(boards), "--db",
             "sqlite:///r.sqlite", "--out", "reports"]
     count = tmp_path / "count"
     count.mkdir()
     events = _count_events(argv, count)
-    for i, at in enumerate(_kills(events, rng)):
+    for i, at in enumerate(_kills(events, rng, kills)):
         here = tmp_path / f"k{i}"
         here.mkdir()
         old_runs = 0
@@ -163,7 +170,7 @@ def test_calibrate_killed_anywhere(tmp_path) -> None:
             (here / "reports").mkdir()
             for report in (count / "reports").iterdir():
                 (here / "reports" / report.name).write_bytes(report.read_bytes())
-            old_runs = 2
+            old_runs = boards
         _killed(argv, here, at)
         reports = here / "reports"
         for path in sorted(reports.iterdir()) if reports.exists() else []:
