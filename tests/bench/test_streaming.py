@@ -123,11 +123,14 @@ def _full_line_period_us(baud: int) -> int:
     return int(1e6 * len(frame) / per / (baud / 10) * 1.02) + 1
 
 
-@pytest.mark.parametrize("baud", [115200, 921600])
-def test_full_line_rate_without_loss_and_little_overhead(clock, baud: int) -> None:
+@pytest.mark.parametrize("baud, seconds", [(115200, 5.0), (921600, 1.5),
+                                           pytest.param(921600, 5.0, marks=pytest.mark.slow)])
+def test_full_line_rate_without_loss_and_little_overhead(clock, baud: int, seconds: float) -> None:
+    """5 simulated seconds at 115200 baud; at 921600 (eight times the samples to simulate) 1.5 s in the
+    default run, 5 s in the slow tier."""
     board, _ = open_sim(f"mock://?profile=typical&line_baud={baud}&conversion_time_us=20&flip_settle_us=10",
                         clock=clock)
-    report = record_stream(board, 5.0, period_us=_full_line_period_us(baud))
+    report = record_stream(board, seconds, period_us=_full_line_period_us(baud))
     assert report.samples_lost == 0 == report.board_dropped
     assert report.samples_received == report.board_sent
     assert report.payload_bytes / report.wire_bytes >= 0.9

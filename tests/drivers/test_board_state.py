@@ -63,13 +63,14 @@ def test_a_new_connection_is_never_answered_from_the_last_ones_cache(monkeypatch
         second.close()
 
 
+@pytest.mark.parametrize("commands", [600, pytest.param(1200, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("link", ["serial", "i2c"])
-def test_differential_soak_combined_faults_resets_every_7_no_wrong_value(link: str) -> None:
-    """Every command kind, identify() and a short stream, against a fault-free twin (bounded here;
-    benchmarks/soak.py runs 100,000)."""
-    result = soak(1200, link, "combined")
+def test_differential_soak_combined_faults_resets_every_7_no_wrong_value(link: str, commands: int) -> None:
+    """Every command kind, identify() and a short stream, against a fault-free twin (bounded here: 600
+    commands, 1200 in the slow tier; benchmarks/soak.py runs 100,000)."""
+    result = soak(commands, link, "combined")
     assert result.wrong == 0, result.first_wrong
-    assert result.resets_detected > 100  # the resets did happen and were seen
+    assert result.resets_detected > commands // 12  # the resets did happen and were seen (one in 7 commands)
     assert result.succeeded > 0.9 * result.commands
 
 

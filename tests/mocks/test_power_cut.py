@@ -15,12 +15,15 @@ NEW = CalibrationRecord(model="REFERENCE_ANGLE", dims=2, offset=(-3.0, 0.5), mat
                         field_strength=19.0, board_serial="NEW")
 
 
-def test_power_cut_at_every_byte(link) -> None:
+@pytest.mark.parametrize("link, stride", [("serial", 1), ("i2c", 5), pytest.param("i2c", 1, marks=pytest.mark.slow)])
+def test_power_cut_at_every_byte(link: str, stride: int) -> None:
+    """Every byte over serial; over I2C's paged writes every fifth byte and the last in the default run,
+    every byte in the slow tier."""
     # PROTOCOL.md R5-write-order R5-slot-valid
     # every byte programmed: the record, its header, then the retirement of the older slot
     total = len(NEW.pack()) + storage.SLOT_HEADER_SIZE + len(storage.RETIRED_MAGIC_UNIT)
     outcomes = {"old": 0, "new": 0}
-    for cut in range(1, total + 1):  # every byte programmed, over serial and over I2C paged writes
+    for cut in sorted({*range(1, total + 1, stride), total}):
         board, sim = open_sim("mock://?profile=ideal&power_cut_at_byte=0", link=link)
         board.cal_write(OLD.pack(), RECORD_FORMAT)
         sim.cal_store.plan_power_cut(cut)

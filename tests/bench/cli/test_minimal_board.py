@@ -85,7 +85,7 @@ def _mock_pty(*keys: str) -> tuple[subprocess.Popen, str]:
     return proc, port
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow), pytest.param(3, marks=pytest.mark.slow)])
 def test_interrupted_stream_leaves_a_board_the_next_command_uses(seed: int) -> None:
     # PROTOCOL.md R4.9-host-stops
     """Ctrl-C at a random moment of `stream`; then read, heading and a new stream work, with no old frame counted."""
