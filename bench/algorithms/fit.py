@@ -204,6 +204,11 @@ def _median(x: ArrayLike, axis: int | None = None) -> np.ndarray:
     return upper if n % 2 else (upper + np.take(part, k - 1, axis=axis)) / 2.0
 
 
+def _rows(v: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``v[mask]``, without the copy when every row is in (the common case, and 2.4 MB a pass at 100,000)."""
+    return v if mask.all() else v[mask]
+
+
 def _weights(w: ArrayLike | None, n: int) -> np.ndarray:
     if w is None:
         return np.ones(n)
@@ -250,8 +255,10 @@ def _screen(m: ArrayLike, dims: int, flags: ArrayLike | None, weights: ArrayLike
     flagged = np.zeros(n, dtype=bool) if flags is None else np.asarray(flags, dtype=bool)
     if flagged.shape != (n,):
         raise ValueError("one flag per reading")
-    finite = np.all(np.isfinite(v), axis=1)
-    zero = finite & np.all(v == 0.0, axis=1)
+    # per-row checks only where the whole-array check finds something (a reduction across a row of 2 or 3
+    # costs 20 times the whole array's on a large capture)
+    finite = np.all(np.isfinite(v), axis=1) if not np.isfinite(v).all() else np.ones(n, dtype=bool)
+    zero = finite & np.all(v == 0.0, axis=1) if (v == 0.0).any() else np.zeros(n, dtype=bool)
     code = np.zeros(n, dtype=np.int8)
     code[zero] = _REASONS.index(Exclusion.ZERO.value)
     code[~finite] = _REASONS.index(Exclusion.NON_FINITE.value)
@@ -329,7 +336,7 @@ def _sphere_coverage(u: np.ndarray) -> float:
 
 
 def _unit(d: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(d, axis=1, keepdims=True)
+    n = np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
     return d / np.where(n > 0, n, 1.0)
 
 
@@ -365,7 +372,7 @@ def direction_spread(points: np.ndarray, center: np.ndarray) -> float:
 
 
 def _imbalance(u: np.ndarray) -> float:
-    return float(np.linalg.norm(u.mean(axis=0)))
+    return float(np.linalg.norm(np.ones(len(u)) @ u / len(u)))  # the mean by one product: see _screen
 
 
 def _coverage_gates(judge: _Judge, u: np.ndarray, limits: FitLimits) -> float:
@@ -536,7 +543,7 @@ def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = _SEED,
     half of an uneven tumble (as the median would).
     """
     n, d = v.shape
-    probe = v if n <= 800 else v[np.linspace(0, n - 1, 800).astype(int)]  # evenly through the capture
+    probe = v if n <= 500 else v[np.linspace(0, n - 1, 500).astype(int)]  # evenly through the capture
     best: tuple[float, np.ndarray, float] | None = None
     idx = _scattered_indices(seed, trials * (d + 1), n).reshape(trials, d + 1)
     a = np.concatenate([2 * v[idx], np.ones((trials, d + 1, 1))], axis=2)
@@ -691,7 +698,7 @@ class _QuadricFit:
         return float(np.sqrt(np.average(r ** 2, weights=w[self.inliers])))
 
 
-ROUNDS_SAMPLE = 3000  # the trimming rounds of a larger capture run on this many readings
+ROUNDS_SAMPLE = 2000  # the trimming rounds of a larger capture run on this many readings
 FINAL_ROWS = 20_000  # then one Gauss-Newton step on at most this many kept readings, and every reading judged
 
 
@@ -714,10 +721,11 @@ def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarr
                 rows = rows[np.linspace(0, len(rows) - 1, max_rows).astype(int)]
             center, a, cov = refine_geometric(v[rows], center, a, iterations, weights=w[rows], gain_tol=gain_tol)
         r = np.full(len(v), np.inf)
-        aw = (v[usable] - center) @ a.T
+        aw = (_rows(v, usable) - center) @ a.T
         r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
         stale = False
-        sigma = _robust_sigma(r[inl], limits)
+        spread_rows = inl if max_rows is None or not refine else rows  # the MAD of the rows the fit used
+        sigma = _robust_sigma(r[spread_rows], limits)
         new = usable & (np.abs(r) <= limits.outlier_sigmas * sigma)
         if np.array_equal(new, inl) or new.sum() <= v.shape[1] * 3:
             break
@@ -727,7 +735,7 @@ def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarr
             a = _sqrtm_spd(q)
             stale = True
     if stale:
-        aw = (v[usable] - center) @ a.T
+        aw = (_rows(v, usable) - center) @ a.T
         r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
     return center, a, cov, inl, r
 
@@ -757,7 +765,7 @@ def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
         a = _sqrtm_spd(q)
         center, a, _, _, _ = _trim_rounds(v, w, sample, near, center, a, limits, refine)
         r = np.full(len(v), np.inf)
-        aw = (v[usable] - center) @ a.T
+        aw = (_rows(v, usable) - center) @ a.T
         r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
         inl = usable & (np.abs(r) <= limits.outlier_sigmas * _robust_sigma(r[sample], limits))
         # from the sample's optimum more readings move the fit little: one Gauss-Newton step on up to FINAL_ROWS
@@ -765,7 +773,8 @@ def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
         center, a, cov, inl, r = _trim_rounds(v, w, usable, inl, center, a, limits, refine, rounds=1, iterations=0,
                                               max_rows=FINAL_ROWS)
         return _QuadricFit(center, a, cov, inl, usable & ~inl, r)
-    inl = usable & (np.abs(np.linalg.norm(v - c0, axis=1) / r0 - 1.0) < 0.5)
+    d0 = v - c0
+    inl = usable & (np.abs(np.sqrt(np.einsum("ij,ij->i", d0, d0)) / r0 - 1.0) < 0.5)
     if inl.sum() <= v.shape[1] * 3:
         inl = usable.copy()
     center, q = _algebraic_quadric(v[inl], w[inl])
@@ -807,7 +816,9 @@ def _result(model: Model, s: _Screened, center: np.ndarray, a_unit: np.ndarray, 
     sigma = tuple(float(math.sqrt(max(cov[i, i], 0.0))) if cov is not None and np.isfinite(cov[i, i])
                   else float("nan") for i in range(len(center)))
     excluded = s.excluded()
-    extra = {**(extra or {}), "outlier_limit": float(limits.outlier_sigmas * _robust_sigma(r - _median(r), limits)),
+    spread = r if len(r) <= FINAL_ROWS else r[np.linspace(0, len(r) - 1, FINAL_ROWS).astype(int)]  # a MAD
+    extra = {**(extra or {}), "outlier_limit": float(limits.outlier_sigmas * _robust_sigma(spread - _median(spread),
+                                                                                            limits)),
              **_moved(limits)}
     return FitResult(model, tuple(float(x) for x in center), tuple(tuple(float(x) for x in row) for row in m_unit),
                      tuple(tuple(float(x) for x in row) for row in rot), float(heading_offset), float(strength),
@@ -842,10 +853,8 @@ def find_rails(v: np.ndarray, limits: FitLimits = DEFAULT_LIMITS) -> tuple[list[
     if n == 0:
         return rails, at_any
     need = max(5, math.ceil(limits.min_rail_fraction * n))
-    at_max, at_min = np.count_nonzero(v == v.max(axis=0), axis=0), np.count_nonzero(v == v.min(axis=0), axis=0)
-    for k in range(v.shape[1]):
-        col = v[:, k]
-        if max(int(at_max[k]), int(at_min[k])) < need:
+    for k, col in enumerate(np.ascontiguousarray(v.T)):  # each axis one contiguous run: see _screen
+        if max(int(np.count_nonzero(col == col.max())), int(np.count_nonzero(col == col.min()))) < need:
             continue
         values, counts = np.unique(col, return_counts=True)
         if len(values) < 3:
@@ -868,7 +877,7 @@ def find_rails(v: np.ndarray, limits: FitLimits = DEFAULT_LIMITS) -> tuple[list[
 def _saturation(s: _Screened, limits: FitLimits) -> list[Rail]:
     """Rows at a rail out (reason ``saturated``), and the share of them judged."""
     usable = s.usable
-    rails, at = find_rails(s.v[usable], limits)
+    rails, at = find_rails(_rows(s.v, usable), limits)
     if not rails:
         return rails
     idx = np.flatnonzero(usable)[at]
@@ -1029,7 +1038,7 @@ def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tupl
     judge = s.judge
     rails = _saturation(s, limits)
     usable = s.usable
-    vu = s.v[usable]
+    vu = _rows(s.v, usable)
     c0, r0 = _robust_sphere(vu)
     n_usable = len(vu)
     min_points = limits.min_points_2d if dims == 2 else limits.min_points_3d
@@ -1058,7 +1067,7 @@ def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tupl
                      "changed during the capture, or readings of more than one board")
         raise AssertionError("unreachable") from None
     _mark_outliers(s, fit.outliers)
-    u = _unit((s.v[fit.inliers] - fit.center) @ fit.a.T)
+    u = _unit((_rows(s.v, fit.inliers) - fit.center) @ fit.a.T)
     try:
         coverage = _coverage_gates(judge, u, limits)
     except FitRefused as exc:

@@ -3,8 +3,8 @@
 A file is optional ``# key: value`` metadata lines (``unit``, ``source``, ``board_serial``,
 ``measurement_mode``, ``temperature_c``...; other ``#`` lines are comments), optional preamble
 lines a logger wrote before its header (``Fs,50.00``: skipped and reported), a header row, then one
-reading per row. Separators: comma, tab, semicolon or whitespace (``csv.Sniffer``, checked against
-the header). A UTF-8 byte-order mark is ignored.
+reading per row. Separators: comma, tab, semicolon or whitespace, the one under which the header names
+the columns (``csv.Sniffer`` decides where more than one would). A UTF-8 byte-order mark is ignored.
 
 Columns, by name (case-insensitive; ``--columns`` names them for anything else):
 
@@ -351,31 +351,45 @@ def _split(line: str, delimiter: str) -> list[str]:
     return next(csv.reader([line], delimiter=delimiter))
 
 
-def _candidates(sample: list[str]) -> list[str]:
-    """Separators to try, most likely first: csv.Sniffer's pick over the sample, then the rest."""
-    order = []
+def _sniffed(sample: list[str]) -> str | None:
+    """csv.Sniffer's separator for the sample, or None."""
     try:
-        sniffed = csv.Sniffer().sniff("\n".join(sample), delimiters=",\t; ").delimiter
-        order.append(sniffed)
+        return csv.Sniffer().sniff("\n".join(sample), delimiters=",\t; ").delimiter
     except csv.Error:
-        pass
-    return list(dict.fromkeys(order + list(_DELIMITERS) + [" "]))
+        return None
+
+
+def _header_at(line: str, sample: list[str], options: ReadOptions) -> tuple[str, _Header] | None:
+    """(separator, header) when ``line`` names the field's columns under some separator; where several would,
+    csv.Sniffer's pick over the line and the rows after it decides (its regular expressions cost a fresh
+    process 30-100 ms, so it is asked only then)."""
+    found: dict[str, _Header] = {}
+    for delimiter in (*_DELIMITERS, " "):
+        cells = _split(line, delimiter)
+        if len(cells) < 2:
+            continue
+        h = _roles(cells, options)
+        if "x" in h.index and "y" in h.index:
+            found[delimiter] = h
+    if not found:
+        return None
+    if len(found) > 1:
+        sniffed = _sniffed(sample)
+        if sniffed in found:
+            return sniffed, found[sniffed]
+    delimiter = next(iter(found))
+    return delimiter, found[delimiter]
 
 
 def _find_header(body: list[tuple[int, str]], name: str, options: ReadOptions) -> tuple[int, str, _Header]:
     """(position in ``body`` of the header, separator, header): the first of the first lines that names columns."""
     first = body[:MAX_PREAMBLE_LINES + 1]
     for pos, (_, line) in enumerate(first):
-        sample = [line] + [t for _, t in body[pos + 1:pos + 6]]
-        for delimiter in _candidates(sample):
-            cells = _split(line, delimiter)
-            if len(cells) < 2:
-                continue
-            h = _roles(cells, options)
-            if "x" in h.index and "y" in h.index:
-                return pos, delimiter, h
+        got = _header_at(line, [line] + [t for _, t in body[pos + 1:pos + 6]], options)
+        if got is not None:
+            return pos, got[0], got[1]
     line_no, line = body[0]
-    h = _roles(_split(line, _candidates([line])[0]), options)
+    h = _roles(_split(line, _sniffed([line]) or ","), options)
     _check_header(h, name, line_no, options)
     raise CaptureFileError(f"{name}: line {line_no}: no header row")  # not reached: the check names what is missing
 

@@ -187,3 +187,26 @@ def test_the_qmc5883l_capture_fits_from_a_limits_file(tmp_path, capsys) -> None:
     limits.write_text("[fit]\nmax_axis_ration = 3\n")
     code, _, err = run(capsys, "fit", str(QMC), "--fit-limits", str(limits))
     assert code == 2 and "max_axis_ration" in err and "did you mean 'max_axis_ratio'" in err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", CAPTURES)
+def test_the_fuller_sweep_drift_in_every_axis_direction_and_spikes_up_to_10pct(name: str) -> None:
+    """The slow tier: a 10 % walk along each of the six axis directions and the four body diagonals, and 1, 5 and
+    10 % spikes over three seeds; each within 1 % of the field of the clean capture's hard iron."""
+    m = _capture(name)
+    center, field = _clean(name)
+    tau = np.arange(len(m)) / (len(m) - 1) - 0.5
+    directions = [s * e for e in np.eye(3) for s in (1, -1)] + [np.array(d) / np.sqrt(3) for d in
+                                                                ([1, 1, 1], [-1, 1, 1], [1, -1, 1], [1, 1, -1])]
+    for e in directions:
+        assert _hard_iron_error(name, m + np.outer(tau, 0.10 * field * e)) < 0.01, (name, e)
+    for fraction in (0.01, 0.05, 0.10):
+        for seed in range(3):
+            rng = np.random.default_rng(seed)
+            spiked = m.copy()
+            rows = rng.choice(len(m), size=max(3, int(fraction * len(m))), replace=False)
+            u = rng.normal(size=(len(rows), 3))
+            spiked[rows] = center + field * rng.uniform(2.5, 4.0, (len(rows), 1)) * u / np.linalg.norm(u, axis=1)[:,
+                                                                                                              None]
+            assert _hard_iron_error(name, spiked) < 0.01, (name, fraction, seed)
