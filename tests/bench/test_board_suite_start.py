@@ -11,6 +11,8 @@ from collections.abc import Iterator
 import pytest
 
 from drivers.board import open_board
+from firmware_protocol import messages as m
+from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.messages import Polarity
 from tests.suite_runner import ROOT, STATE_TESTS, assert_suite_passes, compass_bench, heading_run, stream_stopped_by
 
@@ -59,3 +61,18 @@ def test_after_a_station_run_the_suite_passes(simulator, tmp_path) -> None:
     compass_bench("calibrate", "--port", port, "--stage", f"grbl:{grbl}", "--out", str(tmp_path), "--steps", "20",
                   "--capture", "continuous", timeout_s=300)
     assert_suite_passes(port, "-k", STATE_TESTS)
+
+
+def test_after_a_half_written_calibration_the_destructive_suite_passes(simulator) -> None:
+    """A host that died between CAL_WRITE_BEGIN and COMMIT leaves a write open; the destructive suite and checks
+    still pass, and the record the board had is the one it has after them (R9.2-starting-state, R4.12-during-write)."""
+    port, _ = simulator
+    record = bytes(range(40))
+    with open_board(port) as board:
+        board.cal_write(record, 2)
+        board.transport.request(m.CalWriteBegin(16, crc16_ccitt_false(bytes(16)), 2), idempotent=True, work_s=0.1)
+        board.transport.request(m.CalWriteData(0, bytes(8)), idempotent=True, work_s=0.1)  # and then it died
+    assert_suite_passes(port, "--compass-destructive", "-k", "calibration or conformance_destructive or reset")
+    with open_board(port) as board:
+        assert board.cal_read() == (2, record)
+        board.cal_erase()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -35,7 +36,7 @@ from tests.mcu_harness import (
     symbol_sizes,
     worst_call_path,
 )
-from tests.suite_runner import assert_suite_passes, heading_run
+from tests.suite_runner import STATE_TESTS, assert_suite_passes, heading_run, stream_stopped_by
 
 BAUD = 115200
 # The host's slack before a retry (PROTOCOL.md 6: 250 ms, configurable), widened for a loaded CI machine
@@ -62,9 +63,12 @@ def qemu(firmware) -> Iterator[Qemu]:
 
 
 def test_board_suite_passes_on_the_cortex_m3(qemu: Qemu) -> None:
-    """After `heading --count 2` left its loop's compensation currents set, the suite still passes (issue 30)."""
+    """After `heading --count 2` left its loop's compensation currents set, and after a stream host was killed, the
+    suite still passes (issue 30)."""
     heading_run(qemu.port)
     assert_suite_passes(qemu.port)
+    stream_stopped_by(qemu.port, signal.SIGKILL)  # a stream host killed mid-stream: the board left streaming
+    assert_suite_passes(qemu.port, "-k", STATE_TESTS)
 
 
 def test_heading_follows_the_board_turned_on_the_console(qemu: Qemu, capsys) -> None:

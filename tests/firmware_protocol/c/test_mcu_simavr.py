@@ -9,6 +9,7 @@ bytes, the boot counter log and the settings byte fit the 1 KiB EEPROM.
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -26,7 +27,7 @@ from tests.mcu_harness import (
     sizes,
     symbol_sizes,
 )
-from tests.suite_runner import assert_suite_passes, heading_run
+from tests.suite_runner import STATE_TESTS, assert_suite_passes, heading_run, stream_stopped_by
 
 PORTABLE_OBJECTS = ("crc.o", "cobs.o", "frame.o", "storage.o", "board.o")
 SRAM_BYTES = 2048
@@ -42,9 +43,12 @@ def test_identify_advertises_the_sizes_set_at_build_time(avr: Simavr) -> None:
 
 
 def test_board_suite_passes_on_the_atmega328p(avr: Simavr) -> None:
-    """After `heading --count 2` left its loop's compensation currents set, the suite still passes (issue 30)."""
+    """After `heading --count 2` left its loop's compensation currents set, and after a stream host was killed, the
+    suite still passes (issue 30)."""
     heading_run(avr.port)
     assert_suite_passes(avr.port)
+    stream_stopped_by(avr.port, signal.SIGKILL)  # a stream host killed mid-stream: the board left streaming
+    assert_suite_passes(avr.port, "-k", STATE_TESTS)
 
 
 def test_calibration_record_in_both_eeprom_slots(avr: Simavr) -> None:
