@@ -229,6 +229,7 @@ class _Screened:
     w: np.ndarray  # per-reading weight
     code: np.ndarray  # why a reading is out: an index into _REASONS, 0 for none
     judge: _Judge
+    field_range: tuple[float, float] | None = None  # a declared range of every axis (the ADC's full scale)
 
     @property
     def usable(self) -> np.ndarray:
@@ -874,10 +875,31 @@ def find_rails(v: np.ndarray, limits: FitLimits = DEFAULT_LIMITS) -> tuple[list[
     return rails, at_any
 
 
+RANGE_MARGIN = 0.005  # within this share of a declared range of its end, a reading is at the rail
+
+
+def declared_rails(v: np.ndarray, field_range: tuple[float, float]) -> tuple[list[Rail], np.ndarray]:
+    """Rows at or within RANGE_MARGIN of either end of a declared range (the ADC's full scale), per axis."""
+    lo, hi = field_range
+    margin = RANGE_MARGIN * (hi - lo)
+    at_any = np.zeros(len(v), dtype=bool)
+    rails = []
+    for k, col in enumerate(np.ascontiguousarray(v.T)):
+        for side, at, value in (("upper", col >= hi - margin, hi), ("lower", col <= lo + margin, lo)):
+            count = int(np.count_nonzero(at))
+            if count:
+                rails.append(Rail(k, side, float(value), count))
+                at_any |= at
+    return rails, at_any
+
+
 def _saturation(s: _Screened, limits: FitLimits) -> list[Rail]:
     """Rows at a rail out (reason ``saturated``), and the share of them judged."""
     usable = s.usable
     rails, at = find_rails(_rows(s.v, usable), limits)
+    if s.field_range is not None:
+        near, at_range = declared_rails(_rows(s.v, usable), s.field_range)
+        rails, at = rails + near, at | at_range
     if not rails:
         return rails
     idx = np.flatnonzero(usable)[at]
@@ -1113,7 +1135,7 @@ def _kind(kind: FieldKind | str | None, dims: int) -> FieldKind:
 def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                 expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
                 limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None,
-                time_s: ArrayLike | None = None) -> FitResult:
+                time_s: ArrayLike | None = None, field_range: tuple[float, float] | None = None) -> FitResult:
     """2-D ellipse from a free rotation: hard iron, soft iron, ΔS and β in one symmetric correction.
 
     Robust: all-zero and flagged readings are out first, outliers are found against a
@@ -1126,6 +1148,7 @@ def fit_ellipse(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayL
     if expected_strength is not None and kind is not FieldKind.HORIZONTAL:
         raise ValueError("a level turn (x, y) measures the horizontal field only: expect the horizontal field")
     s = _screen(m, 2, flags, weights, limits, limits.min_points_2d)
+    s.field_range = field_range
     fit, coverage = _quadric_model(s, limits)
     fit, extra, drift_notes = _drift_step(s, fit, limits, time_s, unit)
     judge = s.judge
@@ -1322,7 +1345,7 @@ def fit_reference_angle(m: ArrayLike, heading_deg_known: ArrayLike, *, flags: Ar
 def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                   expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
                   limits: FitLimits = DEFAULT_LIMITS, refine: bool = True, unit: str | None = None,
-                  time_s: ArrayLike | None = None) -> FitResult:
+                  time_s: ArrayLike | None = None, field_range: tuple[float, float] | None = None) -> FitResult:
     """3-D ellipsoid from a tumble: robust start, algebraic quadric, then refined geometrically (|A(m - c)| - 1).
 
     Outliers are set aside as in :func:`fit_ellipse`. A tumble measures the total field;
@@ -1333,6 +1356,7 @@ def fit_ellipsoid(m: ArrayLike, *, flags: ArrayLike | None = None, weights: Arra
     if expected_strength is not None and kind is not FieldKind.TOTAL:
         raise ValueError("the horizontal field of a tumble needs the accelerometer: use fit_capture with accel_g")
     s = _screen(m, 3, flags, weights, limits, limits.min_points_3d)
+    s.field_range = field_range
     fit, coverage = _quadric_model(s, limits, refine)
     fit, extra, drift_notes = _drift_step(s, fit, limits, time_s, unit)
     judge = s.judge
@@ -1449,7 +1473,7 @@ def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, acc
                 flags: ArrayLike | None = None, weights: ArrayLike | None = None,
                 expected_strength: float | None = None, expected_kind: FieldKind | str | None = None,
                 limits: FitLimits = DEFAULT_LIMITS, unit: str | None = None,
-                time_s: ArrayLike | None = None) -> FitResult:
+                time_s: ArrayLike | None = None, field_range: tuple[float, float] | None = None) -> FitResult:
     """The model a capture's columns call for (the offline ``fit`` command's rule).
 
     known headings: reference-angle least squares on x, y (z, when there, checks the turn's
@@ -1472,7 +1496,7 @@ def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, acc
                              "to split off the vertical; expect the total field instead")
         result = fit_ellipsoid(v, flags=flags, weights=weights, expected_strength=None if horizontal else
                                expected_strength, expected_kind=FieldKind.TOTAL, limits=limits, unit=unit,
-                               time_s=time_s)
+                               time_s=time_s, field_range=field_range)
         if accel_g is not None and result.extra["drift"]["fitted"]:  # gravity against the drift-free readings
             v = v - np.outer(_tau(time_s, len(v))[0], result.extra["drift"]["walk"])
         if accel_g is not None:
@@ -1488,7 +1512,7 @@ def fit_capture(m: ArrayLike, *, heading_deg_known: ArrayLike | None = None, acc
                 result = replace(result, gates=tuple(judge.gates), extra={**result.extra, "horizontal_field": h})
         return result
     return fit_ellipse(v, flags=flags, weights=weights, expected_strength=expected_strength, expected_kind=kind,
-                       limits=limits, unit=unit, time_s=time_s)
+                       limits=limits, unit=unit, time_s=time_s, field_range=field_range)
 
 
 def _rz(angle_deg: float) -> np.ndarray:

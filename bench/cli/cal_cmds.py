@@ -399,7 +399,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
             fit = fit_capture(field, heading_deg_known=capture.heading_deg, accel_g=_accel_of(capture),
                               flags=capture.flagged, weights=capture.weight, expected_strength=expected,
                               expected_kind=args.expected_field_kind, unit=unit, limits=limits,
-                              time_s=capture.time_s)
+                              time_s=capture.time_s, field_range=_declared_range(args, capture))
         temperature = _capture_temperature(capture)
         record = record_from_fit(fit, unit=unit, created_by=_ascii(f"compass-bench fit {Path(args.file).name}", 32),
                                  lines=capture.lines, measurement_mode=capture.mode,
@@ -458,6 +458,21 @@ GATE_NAMES = {"axis ratio": "--max-axis-ratio", "coverage": "--min-coverage", "r
               "still fraction": "--max-still-fraction", "points": "--min-points", "points kept": "--min-points",
               "field strength deviation": "--max-field-deviation", "saturated fraction": "--max-saturated-fraction",
               "drift fraction": "--max-drift or --fit-drift"}
+
+
+def _declared_range(args: argparse.Namespace, capture: Any) -> tuple[float, float] | None:
+    """--range LO,HI, else the file's '# range: LO,HI' line: every axis's full scale, in the file's unit."""
+    text, source = (args.field_range, "--range") if args.field_range else (capture.metadata.get("range"),
+                                                                           "'# range:'")
+    if not text:
+        return None
+    try:
+        lo, hi = (float(x) for x in str(text).split(","))
+    except ValueError:
+        raise UsageError(f"{args.file}: {source} {text}: give the full scale as LO,HI, such as -2048,2047") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise UsageError(f"{args.file}: {source} {text}: LO must be below HI, both finite")
+    return lo, hi
 
 
 def _gate_option_text(gate: str) -> str:
@@ -839,6 +854,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                        help=f"gate: {what} (default {default}" + (", level turn / tumble" if len(fields) > 1 else "")
                             + ("; a KMZ52 board keeps 2, a third-party chip may need 3" if option == "--max-axis-ratio"
                                else "") + ")")
+    p.add_argument("--range", dest="field_range", metavar="LO,HI",
+                   help="every axis's full scale in the file's unit (an ADC's -2048,2047): readings within 0.5 %% of "
+                        "either end are saturated (the file's '# range: LO,HI' line says the same)")
     p.add_argument("--fit-drift", dest="fit_drift", action="store_true", default=None,
                    help="beyond --max-drift, fit a linear drift of the offset (the default; the record holds the "
                         "capture's middle offset)")

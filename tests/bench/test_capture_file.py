@@ -127,3 +127,20 @@ def test_the_documented_12000_row_fit_uses_gravity_with_no_conversion(capsys) ->
     assert np.allclose(record["rotation"], by_hand.rotation, atol=1e-6)
     code, out, err = run(capsys, "fit", str(DATASETS / "ck_acc_mag_log.csv"))
     assert code == 0 and "gravity from the accelerometer columns ax,ay,az" in out and "--accel-frame" in out
+
+
+def test_a_drift_with_a_time_column_is_said_per_minute(tmp_path, capsys) -> None:
+    """PX4's tumble at 10 rows a second (a time column) with a walk of 10 % of the field along x added: fit
+    says it fitted the drift and gives the rate per minute; --no-fit-drift refuses it as drift with that rate."""
+    t = np.arange(len(PX4)) * 0.1
+    field = 0.36  # the PX4 tumble's field strength, about (README of the data)
+    walk = np.outer(t / t[-1] - 0.5, [0.10 * field, 0.0, 0.0])
+    path = tmp_path / "timed.csv"
+    path.write_text(_text("time_s,mx,my,mz", ",", np.column_stack([t, PX4 + walk])))
+    code, out, err = run(capsys, "fit", str(path), "--json")
+    assert code == 0, err
+    drift = json.loads(out)["report"]["drift"]
+    assert drift["fitted"] and drift["rate_per"] == "minute" and drift["span_unit"] == "s"
+    assert drift["span"] == pytest.approx(t[-1])
+    code, _, err = run(capsys, "fit", str(path), "--no-fit-drift")
+    assert code == 2 and "fit refused (drift)" in err and "per minute" in err and "--max-drift" in err

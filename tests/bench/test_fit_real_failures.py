@@ -210,3 +210,28 @@ def test_the_fuller_sweep_drift_in_every_axis_direction_and_spikes_up_to_10pct(n
             spiked[rows] = center + field * rng.uniform(2.5, 4.0, (len(rows), 1)) * u / np.linalg.norm(u, axis=1)[:,
                                                                                                               None]
             assert _hard_iron_error(name, spiked) < 0.01, (name, fraction, seed)
+
+
+def test_a_declared_range_marks_readings_near_its_ends_saturated(tmp_path, capsys) -> None:
+    """An ADC's full scale stated in the file ('# range: LO,HI', every axis): readings within 0.5 % of an end are
+    saturated even where noise keeps them from one identical value; the hard iron stays with the clean capture's.
+    PX4's y clipped at its 95th percentile, the highest of the three axes' (the full scale's top)."""
+    m = _capture("px4_mag_gauss.csv")
+    center, field = _clean("px4_mag_gauss.csv")
+    rail = float(np.quantile(m[:, 1], 0.95))
+    lo = float(m.min()) - 0.02  # below every reading by more than the margin
+    assert float(np.delete(m, 1, axis=1).max()) < rail - 0.005 * (rail - lo)
+    clipped = m[:, 1] > rail
+    damaged = m.copy()
+    damaged[clipped, 1] = rail - np.random.default_rng(2).uniform(0.0, 0.003 * (rail - lo), int(clipped.sum()))
+    path = tmp_path / "ranged.csv"
+    rows = "".join(",".join(repr(float(x)) for x in r) + "\n" for r in damaged)
+    path.write_text(f"# unit: G\n# range: {lo!r},{rail!r}\nx,y,z\n" + rows)
+    code, out, err = run(capsys, "fit", str(path), "--json")
+    assert code == 0, err
+    record = json.loads(out)
+    saturated = {e["row"] for e in record["report"]["excluded"] if e["reason"] == "saturated"}
+    assert set(np.flatnonzero(clipped)) <= saturated
+    assert np.linalg.norm(np.array(record["offset"]) - center) / field < 0.01
+    code, _, err = run(capsys, "fit", str(path), "--range", "5,1")
+    assert code == 2 and "LO must be below HI" in err
