@@ -66,7 +66,26 @@ static struct {
 static const double ADC_MS_NORMAL[7] = {50.01, 22.27, 11.29, 5.80, 3.07, 1.71, 1.04};
 static const double ADC_MS_TURBO[7] = {25.01, 11.14, 5.65, 2.90, 1.54, 0.86, 0.52};
 
-static void set_drdy(int level) { avr_raise_irq(drdy, stats.adc_silent ? 1u : (uint32_t)level); }
+static int drdy_level = 1; /* what the part drives on DRDY: the level outlives the MCU's resets */
+static void set_drdy(int level)
+{
+    drdy_level = stats.adc_silent ? 1 : level;
+    avr_raise_irq(drdy, (uint32_t)drdy_level);
+}
+
+/* An MCU reset (the watchdog's, as the firmware's RESET does) zeroes the I/O registers, PIND with them, but not
+ * the pins: the real part's PIN register samples DRDY again on the next clock, so a DRDY the ADS1220 holds high
+ * reads high. simavr keeps the pin's last level and filters a raise of the same level, so without this the
+ * firmware would read DRDY low (a result ready) after every RESET until the pin next changed. */
+static avr_cycle_count_t drdy_after_reset(avr_t *a, avr_cycle_count_t when, void *param)
+{
+    uint32_t flags = drdy->flags;
+    (void)a; (void)when; (void)param;
+    drdy->flags &= ~(uint32_t)IRQ_FLAG_FILTERED;
+    avr_raise_irq(drdy, (uint32_t)drdy_level);
+    drdy->flags = flags;
+    return 0;
+}
 
 /* AINp - AINn per the MUX field; the wiring: AIN0..2 = pre-amp x, y, z outputs (2.5 V + signal), AIN3 = 2.5 V */
 static int adc_input_v(uint8_t mux, double *v)
@@ -344,6 +363,15 @@ static void flip_reset(struct avr_irq_t *irq, uint32_t value, void *param) { (vo
 
 parts_stats *parts_stats_get(void) { return &stats; }
 
+/* The parts see an MCU reset only at their pins: re-apply DRDY once the reset's I/O clearing is done (a cycle on). */
+static void parts_mcu_reset(avr_io_t *io)
+{
+    (void)io;
+    avr_cycle_timer_register(avr, 1, drdy_after_reset, NULL);
+}
+
+static avr_io_t parts_io = {.kind = "kmz_parts", .reset = parts_mcu_reset};
+
 void parts_init(avr_t *a, kmz_physics *physics)
 {
     avr = a;
@@ -362,4 +390,5 @@ void parts_init(avr_t *a, kmz_physics *physics)
     adc.cs_low = 0;
     dac.sync_low = 0;
     set_drdy(1);
+    avr_register_io(avr, &parts_io);
 }
