@@ -320,7 +320,9 @@ def calibration_for(board: CompassBoard, file_record: Any, args: argparse.Namesp
     if args.raw:
         return None, "none"
     if file_record is not None:
-        from bench.records.calibration import check_calibration
+        from bench.records.calibration import check_calibration, unit_problem
+        if problem := unit_problem(file_record):  # the other broken records are refused where they fail
+            raise UsageError(f"--cal {args.cal}: {problem}")
         check = check_calibration(file_record, board.info.serial_number,
                                   "".join(a.name.lower() for a in board.info.axes))
         if check.implausible:  # as for a stored record: another board's offsets and coil tempcos are not this one's

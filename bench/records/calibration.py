@@ -253,6 +253,8 @@ __all__ = ["record_from_fit", "excluded_rows", "row_exclusions", "corrected_fiel
 MAX_ENTRY = 1e6  # a correction matrix scales by a few at most; 1e308 would overflow the first product
 MAX_CONDITION = 1e6  # a matrix this close to singular throws the heading away
 MAX_OFFSET_A_PER_M = 1e4  # hard iron beyond this would saturate the sensor (linear to 200 A/m)
+BOARD_FIELD_UNIT = "A/m"  # what every reading of a board is in (read, heading, capture's '# unit:' line)
+UNITLESS = ("counts", "codes")  # a capture that named no physical unit (bench.algorithms.fit)
 PLAUSIBLE_FIELD_A_PER_M = (1.0, 100.0)  # the earth's field is 20..52 A/m in total, the horizontal part less
 PLAUSIBLE_SOFT_IRON_CONDITION = 2.0  # as bench.algorithms.fit.FitLimits.max_axis_ratio: beyond, no fit would give it
 
@@ -270,10 +272,21 @@ class CalibrationCheck:
         return not self.broken and not self.implausible
 
 
+def unit_problem(record: CalibrationRecord) -> str:
+    """Why a record cannot correct a board's readings, which are in A/m, for its unit (a fit of another logger's
+    file in gauss or microtesla: its offsets are not A/m), or ''. Counts and codes say no unit: a capture
+    without a '# unit:' line may well be A/m, so that is left to the field strength's plausibility."""
+    if record.unit in (BOARD_FIELD_UNIT, *UNITLESS):
+        return ""
+    return (f"the calibration is in {record.unit or 'no unit'}, but the board's readings are in {BOARD_FIELD_UNIT}: "
+            f"fit a capture of this board (compass-bench capture), not another logger's file")
+
+
 def check_calibration(record: CalibrationRecord, serial_number: str, axes: str) -> CalibrationCheck:
     """Check a record against the board it is for: ``axes`` as the board reports them ("xy", "xyz").
 
-    Broken: non-finite or huge numbers, a singular matrix, a 3-D record for a board without a z axis.
+    Broken: non-finite or huge numbers, a singular matrix, a 3-D record for a board without a z axis, a
+    record in a physical unit other than the board's A/m (a fit of a file in gauss).
     Implausible: a field strength no compass on earth sees, a soft-iron correction beyond what a fit
     accepts, another board's serial number.
     """
@@ -285,6 +298,8 @@ def check_calibration(record: CalibrationRecord, serial_number: str, axes: str) 
         broken.append(problem)
     if dims == 3 and "z" not in axes:
         broken.append(f"the calibration is 3-D but the board has axes {axes}")
+    if problem := unit_problem(record):
+        broken.append(problem)
     for name in ("matrix", "rotation", "accel_alignment"):
         m = np.array(getattr(record, name), dtype=float)[:dims, :dims]
         if not np.all(np.isfinite(m)) or float(np.max(np.abs(m))) > MAX_ENTRY:
@@ -302,8 +317,8 @@ def check_calibration(record: CalibrationRecord, serial_number: str, axes: str) 
         broken.append(f"the offset is beyond {MAX_OFFSET_A_PER_M:g} A/m: not a calibration of a compass")
     low, high = PLAUSIBLE_FIELD_A_PER_M
     if record.field_strength and not low <= record.field_strength <= high:
-        implausible.append(f"the field strength {record.field_strength:.4g} A/m is outside the {low:g}..{high:g} "
-                           f"A/m of the earth's field")
+        implausible.append(f"the field strength {record.field_strength:.4g} {record.unit} is outside the "
+                           f"{low:g}..{high:g} A/m of the earth's field")
     if record.board_serial and record.board_serial != serial_number:
         implausible.append(f"it was made for board {record.board_serial}, not {serial_number}")
     return CalibrationCheck(tuple(broken), tuple(implausible))

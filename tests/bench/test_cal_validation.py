@@ -29,6 +29,9 @@ BAD = {
     "another board's": _good(board_serial="SIM-00000003"),
     "implausible field": _good(field_strength=1e6),
     "soft iron no fit gives": _good(matrix=[[5.0, 0.0], [0.0, 1.0]]),
+    # a fit of another logger's file in microtesla (24 uT = 19 A/m): its offsets are uT, the board reads
+    # A/m, so each heading would be silently wrong by the factor 0.8 on the hard iron
+    "in microtesla": _good(unit="uT", offset=[3.0, -2.0], field_strength=24.0),
 }
 
 
@@ -83,3 +86,12 @@ def test_a_structurally_bad_stored_record_gives_one_line_and_its_exit_code(tmp_p
     with pytest.raises(StoredCalibrationError, match="cannot be used") as info:
         board_record(board)
     assert info.value.exit_code == EXIT_BAD_CALIBRATION == 8
+
+
+def test_heading_refuses_a_calibration_file_in_another_unit_than_the_boards(tmp_path, capsys) -> None:
+    path = tmp_path / "gauss.json"
+    path.write_text(json.dumps(_good(unit="G", offset=[0.03, -0.02], field_strength=0.36, board_serial="")))
+    code = main(["heading", "--port", "mock://?profile=typical&seed=4", "--cal", str(path), "--count", "1"])
+    out, err = capsys.readouterr()
+    assert code == 2 and not out and len(err.strip().splitlines()) == 1, (out, err)
+    assert "in G, but the board's readings are in A/m" in err, err
