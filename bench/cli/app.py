@@ -88,6 +88,7 @@ class CommandParser(Parser):
     add_mutually_exclusive_group = _deferrable("add_mutually_exclusive_group")
     add_subparsers = _deferrable("add_subparsers")
     set_defaults = _deferrable("set_defaults")
+    configure = _deferrable("configure")
 
 
 # each command module adds its commands; the order is the order of --help

@@ -28,7 +28,6 @@ from bench.cli.context import (
     stored_record_for_tempcos,
 )
 from bench.common.progress import ProgressBar, progress_event
-from firmware_protocol.calibration import RECORD_UNITS
 
 if TYPE_CHECKING:  # numpy and the output files load when a command runs, not for --help (issue 28, start-up)
     import numpy as np
@@ -298,7 +297,6 @@ def check_capture_file(path: str) -> None:
 
 
 MAX_FIELD_VALUE = 1e12  # beyond any field unit a capture is written in (nT, ADC codes included)
-FIELD_UNITS = RECORD_UNITS  # PROTOCOL.md 5.1: the units a calibration record may be in
 
 
 def _ascii(text: str, limit: int) -> str:
@@ -323,6 +321,7 @@ def _unit_of(args: argparse.Namespace, capture) -> str:
                              f"({capture.unit_source or 'its # unit: line'}): give the unit its readings are in, "
                              f"once (drop --unit, or correct the file)")
         return str(args.unit)
+    from firmware_protocol.calibration import RECORD_UNITS as FIELD_UNITS  # PROTOCOL.md 5.1: a record's units
     unit = capture.unit or "counts"
     if unit not in FIELD_UNITS:
         raise UsageError(f"{args.file}: '# unit: {unit}' is not a field unit this tool knows "
@@ -799,6 +798,29 @@ def cmd_declination(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _unit_flag(p: argparse.ArgumentParser) -> None:
+    """fit --unit: the units a calibration record may be in (PROTOCOL.md 5.1), read when fit's parser is built."""
+    from firmware_protocol.calibration import RECORD_UNITS
+    p.add_argument("--unit", choices=RECORD_UNITS,
+                   help="the file's field unit, where the file states none ('# unit:' or a column suffix such as "
+                        "mx_uT; another unit than the file states is refused; without any: counts)")
+
+
+def _gate_flags(p: argparse.ArgumentParser) -> None:
+    """fit's gate options, with FitLimits' defaults in their help (read when fit's parser is built)."""
+    from bench.algorithms.fit_limits import DEFAULT_LIMITS, LIMIT_HELP
+    both = {"--min-coverage": "share of the circle (a level turn, outside its largest gap) or of the sphere's 32 "
+                              "equal-area cells (a tumble) the readings must cover",
+            "--min-points": "fewest readings a level turn or a tumble needs"}
+    for option, fields, metavar in GATE_OPTIONS:
+        default = " / ".join(f"{getattr(DEFAULT_LIMITS, f):g}" for f in fields)
+        what = both.get(option, LIMIT_HELP[fields[0]].replace(" (a KMZ52 board: 2)", ""))
+        p.add_argument(option, type=float, metavar=metavar,
+                       help=f"gate: {what} (default {default}" + (", level turn / tumble" if len(fields) > 1 else "")
+                            + ("; a KMZ52 board keeps 2, a third-party chip may need 3" if option == "--max-axis-ratio"
+                               else "") + ")")
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("capture", parents=[common],
                        help="capture a rotation (turntable or free) to CSV + Lissajous PNG")
@@ -833,9 +855,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--expected-field-kind", choices=("horizontal", "total"),
                    help="whether --expected-field is the horizontal or the total field (default: horizontal for a "
                         "level turn, total for a tumble with z)")
-    p.add_argument("--unit", choices=FIELD_UNITS,
-                   help="the file's field unit, where the file states none ('# unit:' or a column suffix such as "
-                        "mx_uT; another unit than the file states is refused; without any: counts)")
+    p.configure(_unit_flag)
     p.add_argument("--out", help="also write the calibration JSON to this file")
     p.add_argument("--png", metavar="FILE", help="also draw the readings raw and corrected (a tumble: its x-y, x-z "
                                                  "and y-z projections) with the fit's matrix")
@@ -843,17 +863,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--fit-limits", metavar="FILE", help="the fit's gates from a TOML file's [fit] table (gate = "
                    "value, names as in FitLimits: max_axis_ratio = 3; a station limits file may carry it); "
                    "the options below override it")
-    from bench.algorithms.fit_limits import DEFAULT_LIMITS, LIMIT_HELP
-    both = {"--min-coverage": "share of the circle (a level turn, outside its largest gap) or of the sphere's 32 "
-                              "equal-area cells (a tumble) the readings must cover",
-            "--min-points": "fewest readings a level turn or a tumble needs"}
-    for option, fields, metavar in GATE_OPTIONS:
-        default = " / ".join(f"{getattr(DEFAULT_LIMITS, f):g}" for f in fields)
-        what = both.get(option, LIMIT_HELP[fields[0]].replace(" (a KMZ52 board: 2)", ""))
-        p.add_argument(option, type=float, metavar=metavar,
-                       help=f"gate: {what} (default {default}" + (", level turn / tumble" if len(fields) > 1 else "")
-                            + ("; a KMZ52 board keeps 2, a third-party chip may need 3" if option == "--max-axis-ratio"
-                               else "") + ")")
+    p.configure(_gate_flags)
     p.add_argument("--range", dest="field_range", metavar="LO,HI",
                    help="every axis's full scale in the file's unit (an ADC's -2048,2047): readings within 0.5 %% of "
                         "either end are saturated (the file's '# range: LO,HI' line says the same)")

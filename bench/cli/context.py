@@ -19,7 +19,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any, NoReturn
 
 # light at import: the error classes and timing defaults alone; numpy, the ports, the driver and the codec load
@@ -54,6 +54,11 @@ class UsageError(Exception):
 class Parser(argparse.ArgumentParser):
     """argparse with the tool's exit code for a usage error, and a 'did you mean' for a mistyped command,
     choice or option (bench/cli/suggest.py)."""
+
+    def configure(self, add: Callable[[argparse.ArgumentParser], None]) -> None:
+        """Add arguments through ``add(self)``. A command's parser (bench.cli.app.CommandParser) calls it when
+        the command is used, so what ``add`` imports for its defaults and choices loads only then (start-up)."""
+        add(self)
 
     def parse_args(self, args: Any = None, namespace: Any = None) -> Any:
         from bench.cli.suggest import unrecognized
