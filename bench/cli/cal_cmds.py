@@ -761,6 +761,11 @@ def _check_budget_figures(args: argparse.Namespace, given: dict[str, Any]) -> No
         raise UsageError(f"--signal-fs-pct {args.signal_fs_pct}: must be within (0, 100]")
     if args.inclination_deg is not None and not -90 <= args.inclination_deg <= 90:
         raise UsageError(f"--inclination-deg {args.inclination_deg}: must be within -90..90")
+    for one, other, example in (("tilt_deg", "inclination_deg", "--tilt-deg 5 --inclination-deg 67"),
+                                ("adc_bits", "signal_fs_pct", "--adc-bits 16 --signal-fs-pct 50")):
+        if (given[one] is None) != (given[other] is None):
+            have, lack = (one, other) if given[one] is not None else (other, one)
+            raise UsageError(f"--{have.replace('_', '-')} needs --{lack.replace('_', '-')} too, e.g. {example}")
 
 
 def cmd_budget(args: argparse.Namespace) -> int:
