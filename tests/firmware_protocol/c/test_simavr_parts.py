@@ -132,20 +132,26 @@ def test_the_stream_at_its_advertised_minimum_period_drops_nothing(avr: Simavr, 
 
 
 def test_a_stream_at_the_minimum_period_right_after_reset_reads_only_finished_conversions(firmware: Path) -> None:
-    """RESET (the watchdog's reboot, as the conformance check's) and at once a flipped two-axis stream at period 0:
-    the runner's ADS1220 counts no violation, so no RDATA came before DRDY fell. A reset zeroes the MCU's PIND but
-    not the part's DRDY pin; a runner that let PIND read low after it had the firmware read stale results."""
+    """RESET (the watchdog's reboot, as the conformance check's) and at once a flipped two-axis stream at period 0,
+    from idle and from mid-stream: the runner's ADS1220 counts no violation, so no RDATA came before DRDY fell.
+    A reset zeroes the MCU's PIND but not the part's DRDY pin; a runner that let PIND read low after it had the
+    firmware read stale results."""
     machine = Simavr(firmware)
+    samples = []
     try:
         with open_board(machine.port) as board:
-            board.reset()
-            board.start_stream(flip=True, period_us=0)
-            frames = board.stream_frames(0.2)
-            board.stop_stream()
+            for streaming_at_reset in (False, True):  # idle, then mid-stream with a conversion in flight
+                if streaming_at_reset:
+                    board.start_stream(flip=True, period_us=0)
+                    board.stream_frames(0.05)
+                board.reset()
+                board.start_stream(flip=True, period_us=0)
+                samples.append(sum(f.sample_count for f in board.stream_frames(0.2)))
+                board.stop_stream()
         violations = machine.report()["violations"]
     finally:
         status, err = machine.close()
-    assert sum(f.sample_count for f in frames) > 0
+    assert min(samples) > 0, samples
     assert violations == 0 and status == 0 and "violation" not in err, err
 
 
