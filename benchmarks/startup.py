@@ -8,7 +8,9 @@ mock:// info`` (the simulator). The figures are the medians of the wall times; t
 
     {"help_over_python": ..., "info_over_numpy": ..., ...}
 
-with the targets beside them: --help within 3x a bare interpreter, info within 1.5x of importing numpy.
+with the targets beside them: --help within 3x a bare interpreter, info within 1.5x of importing numpy
+(the issue's figures are wall times on a quiet machine; the CPU ratios and the load average beside them
+say how far a busy machine moved the wall times).
 The same interpreter runs all four (the installed ``compass-bench`` script beside it, or ``-m bench.cli``
 when it is not installed as a script).
 """
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -36,15 +39,17 @@ def compass_bench() -> tuple[list[str], str]:
     return [sys.executable, "-m", "bench.cli"], "python -m bench.cli"
 
 
-def wall_s(argv: list[str], env: dict[str, str]) -> float:
-    """One run's wall time; a command that fails is an error, not a figure."""
+def timed_s(argv: list[str], env: dict[str, str]) -> tuple[float, float]:
+    """One run's wall time and CPU time (user + system); a command that fails is an error, not a figure."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, check=False)
     elapsed = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         raise SystemExit(f"startup: {' '.join(argv)} exited {done.returncode}: "
                          f"{done.stderr.decode(errors='replace').strip()[-300:]}")
-    return elapsed
+    return elapsed, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def main() -> None:
@@ -64,18 +69,27 @@ def main() -> None:
         "info": [*cli, "--port", "mock://", "info"],
     }
     for argv in commands.values():  # warm the file cache and write the bytecode once, uncounted
-        wall_s(argv, env)
-    times: dict[str, list[float]] = {name: [] for name in commands}
+        timed_s(argv, env)
+    wall: dict[str, list[float]] = {name: [] for name in commands}
+    cpu: dict[str, list[float]] = {name: [] for name in commands}
     for _ in range(args.runs):
         for name, argv in commands.items():
-            times[name].append(wall_s(argv, env))
-    median_ms = {name: statistics.median(values) * 1e3 for name, values in times.items()}
+            w, c = timed_s(argv, env)
+            wall[name].append(w)
+            cpu[name].append(c)
+    median_ms = {name: statistics.median(values) * 1e3 for name, values in wall.items()}
+    cpu_ms = {name: statistics.median(values) * 1e3 for name, values in cpu.items()}
     help_ratio = median_ms["help"] / median_ms["python"]
     info_ratio = median_ms["info"] / median_ms["numpy"]
     print(json.dumps({
         "help_over_python": round(help_ratio, 2), "help_target": HELP_TARGET, "help_meets": help_ratio <= HELP_TARGET,
         "info_over_numpy": round(info_ratio, 2), "info_target": INFO_TARGET, "info_meets": info_ratio <= INFO_TARGET,
         "median_ms": {name: round(value, 1) for name, value in median_ms.items()},
+        # CPU time too: on a busy machine the wall times wait for a core, and the CPU ratios say what the code costs
+        "cpu_help_over_python": round(cpu_ms["help"] / cpu_ms["python"], 2),
+        "cpu_info_over_numpy": round(cpu_ms["info"] / cpu_ms["numpy"], 2),
+        "cpu_median_ms": {name: round(value, 1) for name, value in cpu_ms.items()},
+        "load_1min": round(os.getloadavg()[0], 1), "cores": os.cpu_count(),
         "runs": args.runs, "command": how,
     }))
 
