@@ -9,10 +9,17 @@ from typing import Any, cast
 from bench.cli.context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit
 
 
-def _print_keys() -> int:
+def _print_keys(args: argparse.Namespace) -> int:
+    """Every simulator key, its type, default and meaning; with --json one object (a NaN default, drawn per
+    board from the seed, is null there)."""
+    import math
+
     from mocks.config import KEYS
-    for spec in KEYS:
-        print(f"{spec.name:36s} {spec.kind.__name__:6s} {spec.default!s:10s} {spec.doc}")
+    human = "\n".join(f"{spec.name:36s} {spec.kind.__name__:6s} {spec.default!s:10s} {spec.doc}" for spec in KEYS)
+    keys = [{"name": spec.name, "type": spec.kind.__name__, "doc": spec.doc,
+             "default": None if isinstance(spec.default, float) and math.isnan(spec.default) else spec.default}
+            for spec in KEYS]
+    emit(args, human, {"keys": keys})
     return EXIT_OK
 
 
@@ -95,7 +102,7 @@ def cmd_mock(args: argparse.Namespace) -> int:
     from mocks.firmware import SimulatedBoard
 
     if args.keys:
-        return _print_keys()
+        return _print_keys(args)
     if args.grbl_for:
         return _serve_grbl_for(args)
     url, config = _mock_config(args)

@@ -141,6 +141,22 @@ def test_mock_describe_prints_the_true_parameters(capsys) -> None:
     assert abs(truth["beta_deg"]) == 2.0
 
 
+def test_mock_keys_json_lists_every_key_with_the_readmes_defaults(capsys) -> None:
+    code, out, err = run(capsys, "mock", "--keys", "--json")
+    assert code == 0, err
+    keys = {k["name"]: k for k in json.loads(out)["keys"]}  # one JSON object (it printed the table before)
+    # README, "The simulated board": a 16-bit ADC, noise 0.02 A/m RMS; beta is drawn per board from the seed
+    assert keys["adc_bits"]["default"] == 16 and keys["noise_a_per_m"]["default"] == 0.02
+    assert keys["beta_deg"]["default"] is None and keys["beta_deg"]["type"] == "float"
+    refused = []
+    for name, k in keys.items():  # every listed default is one the simulator takes back
+        if k["type"] in ("int", "float") and k["default"] is not None:
+            code, _, err = run(capsys, "mock", "--describe", f"mock://?{name}={k['default']}", "--json")
+            if code != 0 and "link only" not in err:  # an I2C key on mock:// is refused as such
+                refused.append(err)
+    assert not refused, refused
+
+
 # --- bad input: one line on stderr, a non-zero exit, no traceback ------------------------------
 
 def _one_line_error(err: str) -> str:
