@@ -594,6 +594,7 @@ def cmd_apply(args: argparse.Namespace) -> int:
     if declination is None:
         declination = record.declination_deg
     m = capture.field_array()[:, :record.dims]
+    _check_scale(record, capture, m, args)
     accel = _accel_of(capture) if record.dims == 3 else None
     headings = calibrated_heading_deg(record, m, accel)
     excluded = row_exclusions(record, m, capture.flagged)
@@ -608,6 +609,30 @@ def cmd_apply(args: argparse.Namespace) -> int:
             row["flagged"] = True
         _write_applied_row(args, row)
     return EXIT_OK
+
+
+APPLY_FIELD_RATIO_MAX = 3.0  # corrected readings this far from the record's field are not the data it was made for
+
+
+def _check_scale(record: Any, capture: Any, m: Any, args: argparse.Namespace) -> None:
+    """Refuse a calibration made for other data: a unit the file states that differs from the record's, or
+    readings whose median corrected field is more than 3x from the record's field strength either way (another
+    sensor, unit or gain: its offsets would give headings that look fine and are wrong)."""
+    import numpy as np
+
+    from bench.records.calibration import UNITLESS, corrected_field
+    stated = capture.unit
+    if stated and stated not in UNITLESS and record.unit not in UNITLESS and stated != record.unit:
+        raise UsageError(f"{args.file}: its readings are in {stated} but the calibration --cal {args.cal} is in "
+                         f"{record.unit}: apply a calibration fitted from readings in {stated}")
+    magnitude = np.linalg.norm(corrected_field(record, m), axis=1)
+    median = float(np.median(magnitude[np.isfinite(magnitude)])) if len(magnitude) else float("nan")
+    ratio = median / record.field_strength
+    if not 1.0 / APPLY_FIELD_RATIO_MAX <= ratio <= APPLY_FIELD_RATIO_MAX:
+        raise UsageError(f"{args.file}: under --cal {args.cal} its readings have a median field of {median:.4g} "
+                         f"{record.unit}, {ratio:.3g} times the calibration's {record.field_strength:.4g}: the "
+                         f"calibration was made for other data (another sensor, unit or gain); fit this file "
+                         f"(compass-bench fit) or apply the calibration made from it")
 
 
 def _write_applied_row(args: argparse.Namespace, row: dict[str, Any]) -> None:

@@ -146,3 +146,28 @@ def test_capture_writes_its_unit_and_source(tmp_path, capsys) -> None:
     code, out, err = run(capsys, "fit", str(csv_path), "--json")
     assert code == 0, err
     assert json.loads(out)["unit"] == "A/m"
+
+
+def test_apply_refuses_a_calibration_made_for_another_sensors_readings(tmp_path, capsys) -> None:
+    """PX4's log is in gauss (|B| about 0.36), Bazhin's in raw counts (|B| about 200, the field strength its fit
+    reports): either file's calibration applied to the other gives headings that look fine and are wrong."""
+    px4_cal, bz_cal = tmp_path / "px4.json", tmp_path / "bz.json"
+    assert run(capsys, "fit", str(DATASETS / "px4_mag_gauss.csv"), "--out", str(px4_cal))[0] == 0
+    assert run(capsys, "fit", str(DATASETS / "bazhin_mag_counts.csv"), "--out", str(bz_cal))[0] == 0
+    code, out, err = run(capsys, "apply", str(DATASETS / "bazhin_mag_counts.csv"), "--cal", str(px4_cal))
+    assert code == EXIT_USAGE and out == ""
+    assert "made for other data" in err and "times the calibration's" in err and len(err.strip().splitlines()) == 1
+    # each file under its own calibration is applied
+    assert run(capsys, "apply", str(DATASETS / "bazhin_mag_counts.csv"), "--cal", str(bz_cal))[0] == 0
+    assert run(capsys, "apply", str(DATASETS / "px4_mag_gauss.csv"), "--cal", str(px4_cal))[0] == 0
+
+
+def test_apply_refuses_a_file_whose_stated_unit_is_not_the_calibrations(tmp_path, capsys) -> None:
+    cal = tmp_path / "px4.json"
+    gauss = tmp_path / "px4_G.csv"
+    _write(gauss, _px4(), "# unit: G\n")
+    assert run(capsys, "fit", str(gauss), "--out", str(cal))[0] == 0
+    microtesla = tmp_path / "px4_uT.csv"
+    _write(microtesla, _px4() * 100.0, "# unit: uT\n")  # the same readings, 1 G = 100 uT
+    code, out, err = run(capsys, "apply", str(microtesla), "--cal", str(cal))
+    assert code == EXIT_USAGE and "in uT" in err and "is in G" in err
