@@ -28,6 +28,7 @@ from bench.cli.context import (
     stored_record_for_tempcos,
 )
 from bench.common.progress import ProgressBar, progress_event
+from drivers.errors import ExitCode
 
 if TYPE_CHECKING:  # numpy and the output files load when a command runs, not for --help (issue 28, start-up)
     import numpy as np
@@ -137,7 +138,12 @@ def cmd_capture(args: argparse.Namespace) -> int:
                             "rotation": "free" if args.free else "turntable",
                             **(tempcos.metadata() if tempcos is not None else {}), **capture.metadata}
     capture.write_csv(csv_path)
-    data, lines = _capture_report(capture, csv_path, png, tempcos)
+    try:
+        data, lines = _capture_report(capture, csv_path, png, tempcos)
+    except KeyboardInterrupt:  # the capture is kept: say so, and how to draw what was not drawn
+        print(f"\ncompass-bench: interrupted: the capture's {len(capture)} readings are in {csv_path}; its diagram "
+              f"{png} was not drawn (compass-bench fit {csv_path} --png {png} draws it)", file=sys.stderr)
+        return ExitCode.ABORTED
     emit(args, "\n".join(lines), data)
     if live is not None:
         live.done(data, _live_writer(args, capture, csv_path), capture.metadata.get("board_serial", ""))

@@ -373,3 +373,22 @@ def test_a_format_3_record_larger_than_a_boards_slot_is_refused_and_the_old_one_
     assert code != 0 and len(err.strip().splitlines()) == 1 and "388 bytes" in err and "380" in err, err
     with open_board(port) as board:
         assert board.cal_read() == before and before is not None and before[0] == 2
+
+
+def test_capture_interrupted_while_drawing_says_the_readings_are_kept(tmp_path, capsys, monkeypatch) -> None:
+    """Ctrl-C after the turn, while the Lissajous diagram is drawn (matplotlib takes seconds to load): the CSV
+    holds the whole turn and the message says so, and how to draw the diagram (it said only 'interrupted')."""
+    import bench.cli.cal_cmds as cal_cmds
+
+    def interrupted(*_args, **_kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cal_cmds, "_capture_report", interrupted)
+    csv_path = tmp_path / "cap.csv"
+    code, out, err = run(capsys, "capture", "--port", f"mock://?seed=4&nvm_file={tmp_path / 'b.nvm'}",
+                         "--stage", "mock", "--csv", str(csv_path))
+    assert code == 130
+    rows = [line for line in csv_path.read_text().splitlines() if line and not line.startswith("#")][1:]
+    assert len(rows) == 36  # the mock stage's default turn: 36 steps of 10 deg
+    assert f"the capture's 36 readings are in {csv_path}" in err and f"--png {tmp_path / 'cap.png'}" in err
+    assert not (tmp_path / "cap.png").exists()
