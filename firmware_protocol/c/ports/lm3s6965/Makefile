@@ -7,7 +7,7 @@ SIZE := arm-none-eabi-size
 MAX_PAYLOAD ?= 1024
 CFLAGS := -mcpu=cortex-m3 -mthumb -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage -fcallgraph-info=su -MMD -MP \
           -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Werror -DKMZ_MAX_PAYLOAD=$(MAX_PAYLOAD)u \
-          -I$(C)/include -I../common -I.
+          -I$(C)/include -I../common -I. $(EXTRA_CFLAGS)
 LDFLAGS := -nostartfiles -Wl,--gc-sections -Wl,-T,link.ld -Wl,-Map,$(BUILD)/kmz_lm3s6965.map --specs=nano.specs \
            --specs=nosys.specs
 PORTABLE := crc.c cobs.c frame.c storage.c board.c
