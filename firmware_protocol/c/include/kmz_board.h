@@ -40,6 +40,10 @@ typedef struct {
     /* Optional: the port's fault bits raised since the last call, cleared (a part that did not answer within
      * a bounded wait); nonzero after a request makes the board answer ERROR HARDWARE_FAULT, detail these bits. */
     uint8_t (*fault)(void *ctx);
+    /* Optional: 1 while stream frames queued earlier are still waiting for the line (NULL: never). A partly
+     * filled frame then keeps filling past its 20 ms until they are out (PROTOCOL.md R4.9-partial-frame), so
+     * at full line speed frames leave full and the line carries what the minimum period counts. */
+    int (*stream_busy)(void *ctx);
 } kmz_hal;
 
 typedef struct {

@@ -762,7 +762,9 @@ void kmz_board_poll(kmz_board *b)
         }
         b->stream_counter++;
     }
-    if (b->stream_count && !b->stream_waiting && (uint32_t)(now - b->stream_since_us) >= FLUSH_US) close_frame(b);
+    if (b->stream_count && !b->stream_waiting && (uint32_t)(now - b->stream_since_us) >= FLUSH_US &&
+        !(b->hal.stream_busy && b->hal.stream_busy(b->hal.ctx)))
+        close_frame(b);
 }
 
 /* STREAM_STOP: what the transmit queue takes is sent, what it cannot take is dropped (a reply must not

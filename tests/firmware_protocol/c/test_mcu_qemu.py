@@ -139,6 +139,31 @@ def test_stream_at_the_minimum_period_overruns_the_line_and_counts_every_drop(qe
     assert totals == sorted(totals) and totals[-1] <= dropped
 
 
+def test_a_stream_at_the_advertised_minimum_period_drops_nothing(qemu: Qemu) -> None:
+    """Issue 33 item 5: what STREAM_START advertises (period 0: the minimum) the part sustains, with nothing else on
+    the line (the tail STREAM_STOP cannot queue aside). A partly filled frame waits past its 20 ms while earlier
+    frames are still going out (PROTOCOL.md R4.9-partial-frame); flushed at 20 ms regardless, frames of 13
+    samples, not 56, spent 7 % of the line on their headers and CRCs, and the part dropped 3-12 % of its
+    samples."""
+    with open_board(qemu.port, timeout_s=SLACK_S) as board:
+        config = board.start_stream(flip=True, period_us=0)
+        frames: list[m.StreamData] = []
+        while not frames or frames[-1].first_counter < 1000:  # 1.6 s of the part's time, 18 full frames' worth
+            frames += board.stream_frames(0.05)
+        sent, dropped = board.stop_stream()
+        quiet = 0
+        while sum(f.sample_count for f in frames) < sent and quiet < 10:
+            more = board.stream_frames(1.0)
+            quiet = 0 if more else quiet + 1
+            frames += more
+    assert frames[-1].dropped_total == 0  # none while streaming, over 1 000 samples and more
+    counters = np.concatenate([np.arange(f.first_counter, f.first_counter + f.sample_count) for f in frames])
+    assert np.array_equal(counters, np.arange(sent))  # every sample sent arrived, in order, none missing
+    # STREAM_STOP's reply does not wait for the line (PROTOCOL.md 4.10): the frame being filled is dropped when
+    # the queue still holds the one before it, so at most the samples of one frame beside a full queue
+    assert dropped <= config.samples_per_frame
+
+
 def test_reset_reboots_the_part_and_keeps_the_flash(qemu: Qemu) -> None:
     with open_board(qemu.port) as board:
         board.cal_write(b"kept across a reset", 0x7FFF)

@@ -38,6 +38,7 @@
 #define SYSCLK_HZ 12500000u /* QEMU's model at reset: 200 MHz PLL / 16 (RCC SYSDIV) */
 #define TICK_HZ 1000u
 #define BAUD 115200u
+#define UART_FIFO 16u /* bytes of the LM3S6965 UART's transmit FIFO */
 
 #ifndef TX_QUEUE
 #define TX_QUEUE (KMZ_FRAME_BUFFER_SIZE + 1u) /* each queue holds one largest frame */
@@ -60,10 +61,15 @@ static uint32_t now_us(void *ctx)
     return t * (1000000u / TICK_HZ) + (SYSCLK_HZ / TICK_HZ - 1u - v) / (SYSCLK_HZ / 1000000u);
 }
 
+/* Between two readings of SysTick a few instructions in RAM: a device register costs the emulator far more
+ * than an instruction (under QEMU's instruction counter most of all), a few cycles cost the part at most 2 us. */
 static void delay_us(void *ctx, uint32_t us)
 {
     uint32_t start = now_us(ctx);
+    volatile uint32_t spin;
     while ((uint32_t)(now_us(ctx) - start) < us) {
+        for (spin = 0; spin < 4u; spin++) {
+        }
     }
 }
 
@@ -97,6 +103,13 @@ static int send(void *ctx, const uint8_t *data, uint16_t length, int priority)
     return 0;
 }
 
+/* stream frames queued earlier still wait for the line: a partly filled frame keeps filling */
+static int stream_busy(void *ctx)
+{
+    (void)ctx;
+    return frames.head != frames.tail;
+}
+
 static int next_byte(uint8_t *byte)
 {
     queue *q;
@@ -116,7 +129,9 @@ void systick_handler(void)
     tx_credit += BAUD; /* per tick the line carries BAUD / 10 / TICK_HZ bytes */
     while (tx_credit >= 10u * TICK_HZ && !(REG(UART0 + UART_FR) & FR_TXFF)) {
         if (!next_byte(&byte)) {
-            tx_credit = tx_credit > 20u * TICK_HZ ? 20u * TICK_HZ : tx_credit; /* an idle line saves nothing up */
+            /* an idle line saves nothing up beyond the UART's FIFO, which keeps the line busy while the next
+             * frame is handed on: the pacer sends once a tick, the part's FIFO drains in between */
+            tx_credit = tx_credit > UART_FIFO * 10u * TICK_HZ ? UART_FIFO * 10u * TICK_HZ : tx_credit;
             break;
         }
         REG(UART0 + UART_DR) = byte;
@@ -290,6 +305,7 @@ int main(void)
     hal.delay_us = delay_us;
     hal.now_us = now_us;
     hal.send = send;
+    hal.stream_busy = stream_busy;
     hal.reset = reset;
     kmz_flash_model_nvm(&flash, &hal.nvm, PAGE, 4, PAGE, 2u * PAGE);
     kmz_board_init(&board, &hal, &config);
