@@ -4,10 +4,11 @@
 
 QEMU's lm3s6965evb counts the firmware's time in SysTick interrupts; when the host is loaded they come
 late or not at all and the part's clock (the console's `stats` now_us) runs slow. Printed, one JSON line:
-the guest seconds per wall second while idle and while streaming at the minimum period, with QEMU's
-plain virtual clock (the tests') and with the instruction-counted one (mcu_harness.ICOUNT_AUTO), and the
-streaming ratio of the two. The Cortex-M3 tests time nothing, but the conformance transcript's stream
-(10 samples of a 5 ms stream within 120 ms of wall time) fails once the clock falls below 0.42.
+the guest seconds per wall second while idle and while streaming at the minimum period, with QEMU's plain
+virtual clock, with the instruction counter at a fixed rate (mcu_harness.ICOUNT, shift=3,sleep=on:
+the tests') and auto-tuned (mcu_harness.ICOUNT_AUTO), and the streaming ratios against the plain clock.
+The Cortex-M3 tests time nothing, but the conformance transcript's stream (10 samples of a 5 ms stream within
+120 ms of wall time) fails once the clock falls below 0.42.
 """
 
 from __future__ import annotations
@@ -56,12 +57,16 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=3.0)
     args = parser.parse_args()
     firmware = mcu_harness.build("lm3s6965")
-    plain_idle, plain_busy = measure(firmware, (), args.seconds)
+    plain_idle, plain_busy = measure(firmware, (), args.seconds)  # QEMU's default
+    fixed_idle, fixed_busy = measure(firmware, mcu_harness.ICOUNT, args.seconds)
     icount_idle, icount_busy = measure(firmware, mcu_harness.ICOUNT_AUTO, args.seconds)
     print(json.dumps({"benchmark": "qemu_clock", "guest_per_wall_idle": round(plain_idle, 3),
                       "guest_per_wall_streaming": round(plain_busy, 3),
+                      "icount_fixed_guest_per_wall_idle": round(fixed_idle, 3),
+                      "icount_fixed_guest_per_wall_streaming": round(fixed_busy, 3),
                       "icount_guest_per_wall_idle": round(icount_idle, 3),
                       "icount_guest_per_wall_streaming": round(icount_busy, 3),
+                      "streaming_icount_fixed_over_plain": round(fixed_busy / plain_busy, 2),
                       "streaming_icount_over_plain": round(icount_busy / plain_busy, 2)}))
 
 

@@ -3,43 +3,57 @@ answers to STREAM_START with period 0, PROTOCOL.md 4.9) and the share of samples
 
     python benchmarks/stream_rate.py [--seconds 20] [--port atmega328p|lm3s6965 ...]
 
-One JSON line a port: {"port", "advertised_min_period_us", "seconds", "samples", "board_dropped",
-"samples_lost", "drop_rate"}. The ports are built with make (as .ci/run does) and run as the tests run
-them: the ATmega328P's .hex under kmz_simavr (its parts modelled at their pins), the Cortex-M3 under QEMU.
-A flipped two-axis stream, `compass-bench stream --period-us 0 --json`.
+One JSON line a port: {"port", "advertised_min_period_us", "seconds", "samples", "board_sent", "board_dropped",
+"dropped_while_streaming", "dropped_at_stop", "drop_rate"}. drop_rate is the share dropped while streaming
+(the last frame's dropped_total over the samples taken up to it); STREAM_STOP's reply does not wait for the
+line, so the frame being filled when it comes may be dropped too (dropped_at_stop, PROTOCOL.md 4.10). The ports
+are built with make (as .ci/run does) and run as the tests run them: the ATmega328P's .hex under kmz_simavr (its
+parts modelled at their pins), the Cortex-M3 under QEMU. A flipped two-axis stream at period 0.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
+import time
 from pathlib import Path
 
-from _common import ROOT
+from _common import ROOT  # noqa: F401 - puts the repository on sys.path
 
+from drivers.board import CompassBoard, open_board
+from firmware_protocol import messages as m
 from tests.mcu_harness import Qemu, Simavr, build  # the emulators as the tests start them
+
+
+def _stream(board: CompassBoard, seconds: float) -> dict:
+    config = board.start_stream(flip=True, period_us=0)
+    frames: list[m.StreamData] = []
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        frames += board.stream_frames(0.05)
+    sent, dropped = board.stop_stream()
+    quiet = 0
+    while sum(f.sample_count for f in frames) < sent and quiet < 10:
+        more = board.stream_frames(0.5)
+        quiet = 0 if more else quiet + 1
+        frames += more
+    streamed = frames[-1].first_counter + frames[-1].sample_count if frames else 0  # taken up to the last frame
+    while_streaming = frames[-1].dropped_total if frames else 0
+    return {"advertised_min_period_us": config.period_us, "seconds": seconds,
+            "samples": sum(f.sample_count for f in frames), "board_sent": sent, "board_dropped": dropped,
+            "dropped_while_streaming": while_streaming, "dropped_at_stop": dropped - while_streaming,
+            "drop_rate": while_streaming / streamed if streamed else None}
 
 
 def measure(port: str, seconds: float, build_root: Path) -> dict:
     out = build(port, build_root / port)
     machine = Simavr(out) if port == "atmega328p" else Qemu(out / "kmz_lm3s6965.elf")
     try:
-        result = subprocess.run([sys.executable, "-m", "bench.cli", "--json", "stream", "--port", machine.port,
-                                 "--period-us", "0", "--seconds", str(seconds)], cwd=ROOT, capture_output=True,
-                                text=True, timeout=seconds + 60)
+        with open_board(machine.port, timeout_s=2.0) as board:
+            return {"port": port, **_stream(board, seconds)}
     finally:
         machine.close()
-    lines = [line for line in result.stdout.splitlines() if line.startswith("{")]
-    if result.returncode != 0 or not lines:
-        raise SystemExit(f"stream_rate: {port}: compass-bench stream failed: {result.stderr.strip()}")
-    report = json.loads(lines[-1])
-    taken = report["board_sent"] + report["board_dropped"]
-    return {"port": port, "advertised_min_period_us": report["sample_period_us"], "seconds": report["seconds"],
-            "samples": report["samples_received"], "board_dropped": report["board_dropped"],
-            "samples_lost": report["samples_lost"], "drop_rate": report["board_dropped"] / taken if taken else None}
 
 
 def main() -> None:

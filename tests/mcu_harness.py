@@ -73,20 +73,25 @@ class Console:
         self.sock.close()
 
 
-# QEMU's virtual clock tied to the instructions run (shift auto-tuned to the wall clock): timers then fire at
-# their virtual deadlines and the part's clock kept up far better on a loaded machine (0.80-0.82 of the wall
-# clock while streaming, against 0.26-0.27 without: benchmarks/qemu_clock.py). But the instruction-counted
-# CPU is then slower than the part the firmware's stream periods are advertised for (the board suite's
-# streams drop samples), so the tests run QEMU's plain clock. They time nothing, but one check depends on
-# it: the conformance transcript's stream wants 10 samples of a 5 ms stream in 120 ms of wall time, so
-# it fails when the part's clock drops below 0.42 of the wall clock (a host loaded by other work).
+# QEMU's virtual clock, the part's time. The plain one is the host's clock with the guest's CPU as fast as the
+# host lets it: a loaded host delays SysTick's interrupts, their ticks are lost, and a stream at the advertised
+# minimum period dropped 1.5-6 % of its samples. The tests run the instruction counter at a fixed rate (ICOUNT:
+# one instruction each 8 ns, 125 MIPS, faster than the part's 12.5 MHz): a stretch of work takes the same
+# virtual time however busy the host is, so the firmware's budget per sample is the same on every run (0 drops
+# at the advertised period, quiet and beside two CPU hogs); sleep=on lets virtual time follow the host's clock
+# while the core sleeps in WFI. shift=auto tunes the rate to the host instead: the CPU slows with the host's
+# load, and its streams drop. The part's clock still falls behind the wall clock when the host cannot run QEMU
+# as fast as the instructions ask (benchmarks/qemu_clock.py: idle and streaming). The wall clock matters to one
+# check: the conformance transcript's stream wants 10 samples of a 5 ms stream within 120 ms of wall time, so
+# it fails when the part's clock falls below 0.42 of the wall clock (a host loaded by other work).
+ICOUNT = ("-icount", "shift=3,sleep=on")
 ICOUNT_AUTO = ("-icount", "shift=auto")
 
 
 class Qemu:
     """qemu-system-arm running the Cortex-M3 firmware; ``port`` is the protocol UART's pty."""
 
-    def __init__(self, elf: Path, qemu_args: tuple[str, ...] = ()) -> None:
+    def __init__(self, elf: Path, qemu_args: tuple[str, ...] = ICOUNT) -> None:
         self.dir = tempfile.mkdtemp(prefix="kmz-qemu-")
         console = os.path.join(self.dir, "console.sock")
         self.proc = subprocess.Popen(
