@@ -23,7 +23,7 @@ from _common import ROOT  # noqa: F401 - puts the repository on sys.path
 
 from drivers.board import CompassBoard, open_board
 from firmware_protocol import messages as m
-from tests.mcu_harness import Qemu, Simavr, build  # the emulators as the tests start them
+from tests.mcu_harness import Qemu, Simavr, build, stop_and_drain  # the emulators as the tests start them
 
 
 def _stream(board: CompassBoard, seconds: float) -> dict:
@@ -32,12 +32,7 @@ def _stream(board: CompassBoard, seconds: float) -> dict:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         frames += board.stream_frames(0.05)
-    sent, dropped = board.stop_stream()
-    quiet = 0
-    while sum(f.sample_count for f in frames) < sent and quiet < 10:
-        more = board.stream_frames(0.5)
-        quiet = 0 if more else quiet + 1
-        frames += more
+    sent, dropped = stop_and_drain(board, frames)
     streamed = frames[-1].first_counter + frames[-1].sample_count if frames else 0  # taken up to the last frame
     while_streaming = frames[-1].dropped_total if frames else 0
     return {"advertised_min_period_us": config.period_us, "seconds": seconds,

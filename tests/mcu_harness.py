@@ -20,8 +20,13 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
+
+if TYPE_CHECKING:
+    from drivers.board import CompassBoard
+    from firmware_protocol.messages import StreamData
 
 ROOT = Path(__file__).resolve().parents[1]
 PORTS = ROOT / "firmware_protocol" / "c" / "ports"
@@ -125,6 +130,18 @@ class Qemu:
             self.proc.kill()
         os.close(self._hold)
         shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def stop_and_drain(board: CompassBoard, frames: list[StreamData]) -> tuple[int, int]:
+    """STREAM_STOP, then read on (into ``frames``) until every sample its reply counts as sent has come, or
+    10 s pass with nothing (a loaded machine may be slow); the reply's (sent, dropped)."""
+    sent, dropped = board.stop_stream()
+    quiet = 0
+    while sum(f.sample_count for f in frames) < sent and quiet < 10:
+        more = board.stream_frames(1.0)
+        quiet = 0 if more else quiet + 1
+        frames += more
+    return sent, dropped
 
 
 def wait_ready(port: str) -> None:

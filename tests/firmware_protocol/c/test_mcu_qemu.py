@@ -33,6 +33,7 @@ from tests.mcu_harness import (
     object_frames,
     over_bounds,
     sizes,
+    stop_and_drain,
     symbol_sizes,
     worst_call_path,
 )
@@ -122,13 +123,8 @@ def test_stream_at_the_minimum_period_overruns_the_line_and_counts_every_drop(qe
             board.ping(bytes([i]) * 64)
             frames += board.stream_frames(0.0)
         retries = board.transport.stats.retries
-        sent, dropped = board.stop_stream()
+        sent, dropped = stop_and_drain(board, frames)
         assert board.transport.stats.retries == retries  # STREAM_STOP answered at once, no host retry
-        quiet = 0
-        while sum(f.sample_count for f in frames) < sent and quiet < 10:  # a loaded machine may be slow
-            more = board.stream_frames(1.0)
-            quiet = 0 if more else quiet + 1
-            frames += more
     counters = np.concatenate([np.arange(f.first_counter, f.first_counter + f.sample_count) for f in frames])
     assert len(counters) == sent
     assert dropped > 0  # the line cannot carry it all
@@ -150,12 +146,7 @@ def test_a_stream_at_the_advertised_minimum_period_drops_nothing(qemu: Qemu) -> 
         frames: list[m.StreamData] = []
         while not frames or frames[-1].first_counter < 1000:  # 1.6 s of the part's time, 18 full frames' worth
             frames += board.stream_frames(0.05)
-        sent, dropped = board.stop_stream()
-        quiet = 0
-        while sum(f.sample_count for f in frames) < sent and quiet < 10:
-            more = board.stream_frames(1.0)
-            quiet = 0 if more else quiet + 1
-            frames += more
+        sent, dropped = stop_and_drain(board, frames)
     assert frames[-1].dropped_total == 0  # none while streaming, over 1 000 samples and more
     counters = np.concatenate([np.arange(f.first_counter, f.first_counter + f.sample_count) for f in frames])
     assert np.array_equal(counters, np.arange(sent))  # every sample sent arrived, in order, none missing
