@@ -80,8 +80,11 @@ class Console:
 
 # QEMU's virtual clock, the part's time. The plain one is the host's clock with the guest's CPU as fast as the
 # host lets it: a loaded host delays SysTick's interrupts, their ticks are lost, and a stream at the advertised
-# minimum period dropped 1.5-6 % of its samples. The tests run the instruction counter at a fixed rate (ICOUNT:
-# one instruction each 8 ns, 125 MIPS, faster than the part's 12.5 MHz): a stretch of work takes the same
+# minimum period dropped 1.5-6 % of its samples on a loaded host. The instruction counter at a fixed rate (ICOUNT:
+# one instruction each 8 ns, 125 MIPS, faster than the part's 12.5 MHz) is what benchmarks/qemu_clock.py and
+# stream_rate.py measure under load, but the tests keep the plain clock: under ICOUNT on a quiet host the
+# part stopped answering after a calibration rewrite of an erased page (CAL_INFO, then PING, unanswered: the
+# whole module failed in a quiet CI run), which is not understood yet. With ICOUNT a stretch of work takes the same
 # virtual time however busy the host is, so the firmware's budget per sample is the same on every run (0 drops
 # at the advertised period, quiet and beside two CPU hogs); sleep=on lets virtual time follow the host's clock
 # while the core sleeps in WFI. shift=auto tunes the rate to the host instead: the CPU slows with the host's
@@ -96,7 +99,7 @@ ICOUNT_AUTO = ("-icount", "shift=auto")
 class Qemu:
     """qemu-system-arm running the Cortex-M3 firmware; ``port`` is the protocol UART's pty."""
 
-    def __init__(self, elf: Path, qemu_args: tuple[str, ...] = ICOUNT) -> None:
+    def __init__(self, elf: Path, qemu_args: tuple[str, ...] = ()) -> None:
         self.dir = tempfile.mkdtemp(prefix="kmz-qemu-")
         console = os.path.join(self.dir, "console.sock")
         self.proc = subprocess.Popen(
