@@ -8,7 +8,9 @@ One JSON line a port: {"port", "advertised_min_period_us", "seconds", "samples",
 (the last frame's dropped_total over the samples taken up to it); STREAM_STOP's reply does not wait for the
 line, so the frame being filled when it comes may be dropped too (dropped_at_stop, PROTOCOL.md 4.10). The ports
 are built with make (as .ci/run does) and run as the tests run them: the ATmega328P's .hex under kmz_simavr (its
-parts modelled at their pins), the Cortex-M3 under QEMU. A flipped two-axis stream at period 0.
+parts modelled at their pins), the Cortex-M3 under QEMU with its instruction counter at a fixed rate
+(mcu_harness.ICOUNT: the figure does not depend on the host's load; the tests use the plain clock). A flipped
+two-axis stream at period 0.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from _common import ROOT  # noqa: F401 - puts the repository on sys.path
 
 from drivers.board import CompassBoard, open_board
 from firmware_protocol import messages as m
-from tests.mcu_harness import Qemu, Simavr, build, stop_and_drain  # the emulators as the tests start them
+from tests.mcu_harness import ICOUNT, Qemu, Simavr, build, stop_and_drain  # the emulators as the tests start them
 
 
 def _stream(board: CompassBoard, seconds: float) -> dict:
@@ -43,7 +45,7 @@ def _stream(board: CompassBoard, seconds: float) -> dict:
 
 def measure(port: str, seconds: float, build_root: Path) -> dict:
     out = build(port, build_root / port)
-    machine = Simavr(out) if port == "atmega328p" else Qemu(out / "kmz_lm3s6965.elf")
+    machine = Simavr(out) if port == "atmega328p" else Qemu(out / "kmz_lm3s6965.elf", qemu_args=ICOUNT)
     try:
         with open_board(machine.port, timeout_s=2.0) as board:
             return {"port": port, **_stream(board, seconds)}
