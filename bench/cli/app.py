@@ -12,8 +12,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import bench.cli.helptext as helptext
 from bench import __version__
-from bench.cli import helptext
 from bench.cli.board_cmds import register as register_board_cmds
 from bench.cli.cal_cmds import register as register_cal_cmds
 from bench.cli.chamber_cmds import register as register_chamber_cmds
