@@ -4,6 +4,7 @@ naming the rule it breaks (mocks/mutants.py holds the same bugs for the simulato
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from concurrent.futures import ThreadPoolExecutor
@@ -37,7 +38,10 @@ def _build(out: Path, mutant: str | None) -> Path:
 @pytest.fixture(scope="module")
 def programs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     if not (shutil.which("cc") or shutil.which("gcc")):
-        pytest.skip("the C mutants need a C compiler (gcc); none is on PATH")
+        why = "the C mutants need a C compiler (gcc); none is on PATH (apt-get install gcc)"
+        if os.environ.get("CI"):
+            pytest.fail(why)  # CI has one (.ci/run builds the C firmware): a missing compiler there is a failure
+        pytest.skip(why)
     out = tmp_path_factory.mktemp("c-mutants")
     names: list[str | None] = [None, *C_MUTANTS]
     with ThreadPoolExecutor(2) as pool:
