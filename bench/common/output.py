@@ -100,6 +100,16 @@ def _check_folder(folder: Path, label: str) -> None:
         raise OutputError(f"{label}: cannot write in the folder {folder}: permission denied", EXIT_IO)
 
 
+def _stat_or_none(target: Path, label: str) -> os.stat_result | None:
+    """The file's stat, None where nothing is there yet; any other failure is OutputError naming ``label``."""
+    try:
+        return os.stat(target)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise _io_error(label, exc) from None
+
+
 def check_output(path: str | os.PathLike[str], flag: str = "") -> Path:
     """Check that ``path`` can take an output file; returns the real file to be replaced.
 
@@ -110,12 +120,7 @@ def check_output(path: str | os.PathLike[str], flag: str = "") -> Path:
     if not os.fspath(path):
         raise OutputError(f"{flag or 'output'}: an empty file name")
     target = resolve(given)
-    try:
-        st = os.stat(target)
-    except FileNotFoundError:
-        st = None
-    except OSError as exc:
-        raise _io_error(label, exc) from None
+    st = _stat_or_none(target, label)
     if st is not None:
         kind = _kind(st.st_mode)
         if kind is not None:
@@ -177,13 +182,10 @@ def check_output_dir(path: str | os.PathLike[str], flag: str = "", names: tuple[
     if not os.fspath(path):
         raise OutputError(f"{flag or 'output'}: an empty folder name")
     target = resolve(given)
-    try:
-        st = os.stat(target)
-    except FileNotFoundError:
+    st = _stat_or_none(target, label)
+    if st is None:
         _check_folder(target.parent, label)
         return target
-    except OSError as exc:
-        raise _io_error(label, exc) from None
     if not stat.S_ISDIR(st.st_mode):
         raise OutputError(f"{label}: {given} is {_kind(st.st_mode) or 'a file'}, not a folder")
     if not os.access(target, os.W_OK | os.X_OK):
