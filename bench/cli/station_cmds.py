@@ -34,13 +34,14 @@ from bench.cli.context import (
     stage_options,
 )
 from bench.common.progress import ProgressBar
-from bench.station.liverun import LiveRun, reconcile
+from bench.station import DEFAULT_DB_URL
 from bench.station.outcome import EXIT_FAIL, AbortSwitch, RunAborted, Verdict, worst_exit_code
-from bench.station.results import DEFAULT_DB_URL, ResultsBusy, ResultsError, ResultsStore, runs_to_csv, summarise
 from drivers.errors import ExitCode
 
-if TYPE_CHECKING:  # the limits and the output files load when a command runs, not for --help (issue 28, start-up)
+if TYPE_CHECKING:  # the limits, the results store and the output files load when a command runs: not for --help,
+    # nor for the other commands (`info` builds this module's parsers too; issue 28, start-up)
     from bench.station.limits import Limits
+    from bench.station.results import ResultsStore
     from drivers.stage import Stage
     from firmware_protocol.messages import Axis
 
@@ -67,6 +68,7 @@ def _limits(path: str | None) -> Limits:
 
 def _store(url: str, must_exist: bool = False) -> ResultsStore:
     """The results database; must_exist: read-only (results), which never creates or changes a file."""
+    from bench.station.results import ResultsBusy, ResultsError, ResultsStore
     try:
         return ResultsStore(url, read_only=must_exist)
     except ResultsBusy:
@@ -189,6 +191,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                  prefix: str, abort: AbortSwitch) -> None:
     import time
 
+    from bench.station.liverun import LiveRun, reconcile
     from bench.station.station import StationSettings, calibrate_board
     from drivers import LinkError, StageFault
 
@@ -479,6 +482,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     """The production station: every board of every fixture calibrated, recorded, reported."""
     from bench.common.output import check_distinct, check_output_dir
     from bench.reports.report import station_report
+    from bench.station.results import summarise
 
     _check_calibrate_args(args)
     fixtures, station = _fixtures(args)
@@ -628,6 +632,7 @@ def _in_progress(store: ResultsStore, args: argparse.Namespace) -> list[dict[str
 
 def cmd_results(args: argparse.Namespace) -> int:
     from bench.common.output import write_atomic
+    from bench.station.results import runs_to_csv, summarise
     db_url = _check_results_args(args)
     store = _store(db_url, must_exist=True)  # a typo must not become an empty database
     wrote: list[str] = []

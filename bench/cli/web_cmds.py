@@ -11,8 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from bench.cli.context import EXIT_OK, UsageError, add_open_loop_flag, open_port, open_stage
+from bench.station import DEFAULT_DB_URL
 from bench.station.outcome import EXIT_ABORTED
-from bench.station.results import DEFAULT_DB_URL
 
 
 def web_bind(args: argparse.Namespace) -> tuple[Any, str | None, bool]:

@@ -7,3 +7,6 @@ bench.procedures, bench.common), and mocks only to start or turn a simulator (st
 imports bench.reports, bench.integrations, bench.cli or bench.web: the registry names the integrations'
 schemes as ``module:function`` and loads them only when asked (docs/plugins.md).
 """
+
+DEFAULT_DB_URL = "sqlite:///compass-results.sqlite"  # the results store's (bench.station.results), here where the
+# command line's help can name it without loading the store (issue 28, start-up)

@@ -23,10 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench.station import DEFAULT_DB_URL as DEFAULT_DB_URL  # re-exported: its callers import it from here
 from bench.station.outcome import CalibrationState, Judgement, Verdict
 from drivers.errors import ExitCode
-
-DEFAULT_DB_URL = "sqlite:///compass-results.sqlite"
 
 
 class ResultsError(ValueError):

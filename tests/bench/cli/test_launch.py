@@ -41,6 +41,8 @@ def test_the_installed_script_is_the_launcher() -> None:
 _LOADED = ("import sys\nfrom bench.cli.launch import main\nsys.argv = ['compass-bench', *sys.argv[1:]]\n"
            "code = main()\nprint('\\n'.join(sorted(sys.modules)), file=sys.stderr)\nsys.exit(code)\n")
 _WEB_AND_REPORTS = ("matplotlib", "starlette", "uvicorn", "psycopg", "sqlite3", "openhtf")
+# the results store and the live run: the station's commands name the store's default URL in their help, no more
+_STATION_STORE = ("bench.station.results", "bench.station.liverun")
 
 
 def _modules_after(*argv: str) -> set[str]:
@@ -56,11 +58,11 @@ def _modules_after(*argv: str) -> set[str]:
 def test_help_loads_neither_numpy_nor_a_link_nor_the_web_stack() -> None:
     loaded = _modules_after("--help")
     assert not loaded & {"numpy", "serial", "mocks", "drivers.board", "firmware_protocol.messages",
-                         "bench.station.limits", *_WEB_AND_REPORTS}, sorted(loaded)
+                         "bench.station.limits", *_STATION_STORE, *_WEB_AND_REPORTS}, sorted(loaded)
 
 
 def test_info_on_the_simulator_loads_no_plots_web_or_database() -> None:
     loaded = _modules_after("--port", "mock://", "info")
     assert "numpy" in loaded and "mocks.firmware" in loaded  # it did open the simulated board
-    assert not loaded & {*_WEB_AND_REPORTS, "serial.rfc2217", "tomllib", "bench.procedures",
+    assert not loaded & {*_WEB_AND_REPORTS, *_STATION_STORE, "serial.rfc2217", "tomllib", "bench.procedures",
                          "bench.algorithms.fit"}, sorted(loaded)
