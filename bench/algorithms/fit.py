@@ -230,6 +230,13 @@ class _Screened:
     code: np.ndarray  # why a reading is out: an index into _REASONS, 0 for none
     judge: _Judge
     field_range: tuple[float, float] | None = None  # a declared range of every axis (the ADC's full scale)
+    _columns: tuple[np.ndarray, np.ndarray] | None = None  # (v, v axis by axis), made once for these readings
+
+    def columns(self) -> np.ndarray:
+        """The readings axis by axis ((dims, n), each axis one contiguous run), made once per set of readings."""
+        if self._columns is None or self._columns[0] is not self.v:
+            self._columns = (self.v, np.ascontiguousarray(self.v.T))
+        return self._columns[1]
 
     @property
     def usable(self) -> np.ndarray:
@@ -333,11 +340,16 @@ def sphere_cells(u: np.ndarray) -> np.ndarray:
 
 def _sphere_coverage(u: np.ndarray) -> float:
     cells = SPHERE_BANDS * SPHERE_SECTORS
+    if len(u) > ROUNDS_SAMPLE:  # a few thousand directions evenly through the capture that already fill every cell
+        few = u[np.linspace(0, len(u) - 1, ROUNDS_SAMPLE).astype(int)]  # give the whole capture's figure exactly
+        if np.count_nonzero(np.bincount(sphere_cells(few), minlength=cells)) == cells:
+            return 1.0
     return float(np.count_nonzero(np.bincount(sphere_cells(u), minlength=cells)) / cells)
 
 
-def _unit(d: np.ndarray) -> np.ndarray:
-    n = np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
+def _unit(d: np.ndarray, norm: np.ndarray | None = None) -> np.ndarray:
+    """Each row of ``d`` over its length (``norm``, when the caller has it: one pass over a large capture fewer)."""
+    n = (np.sqrt(np.einsum("ij,ij->i", d, d)) if norm is None else norm)[:, None]
     return d / np.where(n > 0, n, 1.0)
 
 
@@ -562,12 +574,17 @@ def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = _SEED,
         plausible = radii < r_max
         centers, radii = centers[plausible], radii[plausible]
         if len(radii):
-            dist2 = (np.sum(probe ** 2, axis=1)[None, :] - 2.0 * centers @ probe.T
-                     + np.sum(centers ** 2, axis=1)[:, None])  # |p - c|^2 by one product, not a 3-D array
-            dist = np.sqrt(np.maximum(dist2, 0.0))
-            res = np.abs(dist - radii[:, None])
+            # |p - c|^2 by one product, not a 3-D array; then | |p - c| - r | in place (trials x probe readings)
+            res = 2.0 * centers @ probe.T
+            np.subtract(np.sum(probe ** 2, axis=1)[None, :], res, out=res)
+            res += np.sum(centers ** 2, axis=1)[:, None]
+            np.maximum(res, 0.0, out=res)
+            np.sqrt(res, out=res)
+            res -= radii[:, None]
+            np.abs(res, out=res)
             k = min(int(quantile * probe.shape[0]), probe.shape[0] - 1)
-            scores = np.partition(res, k, axis=1)[:, k]
+            res.partition(k, axis=1)
+            scores = res[:, k]
             i = int(np.argmin(scores))
             best = (float(scores[i]), centers[i], float(radii[i]))
     if best is None:
@@ -581,28 +598,31 @@ def _robust_sphere(v: np.ndarray, trials: int = 300, seed: int = _SEED,
     return c, r
 
 
+_TRIU = {n: np.triu_indices(n) for n in (2, 3)}  # the upper triangle's indices (np.triu_indices costs 10 us a call)
+
+
 def _sym_from_params(p: np.ndarray, n: int) -> np.ndarray:
     a = np.zeros((n, n))
-    a[np.triu_indices(n)] = p
+    a[_TRIU[n]] = p
     return a + np.triu(a, 1).T
 
 
 def _geometric_jacobian(unit: np.ndarray, d: np.ndarray, am: np.ndarray) -> np.ndarray:
-    """d|A (m - c)| / d[c, upper(A)] for every reading: unit = A (m - c) / |A (m - c)|, d = m - c.
+    """d|A (m - c)| / d[c, upper(A)] for every reading, axis by axis: unit = A (m - c) / |A (m - c)| and d = m - c
+    as (dims, n) arrays; returns (parameters, n).
 
-    Filled column by column (d/dA_ij is E_ij + E_ji, one entry on the diagonal): fancy-indexed
-    products of whole arrays cost six times as much on a large capture.
-    """
-    n = d.shape[1]
-    jac = np.empty((n + n * (n + 1) // 2, len(d))).T  # column-major: each column one contiguous run
-    np.matmul(unit, -am, out=jac[:, :n])  # d|w|/dc = -(w/|w|)^T A
+    Row by row (d/dA_ij is E_ij + E_ji, one entry on the diagonal), each a contiguous run: products across rows
+    of 2 or 3 cost several times as much on a large capture."""
+    n = d.shape[0]
+    jac = np.empty((n + n * (n + 1) // 2, d.shape[1]))
+    np.matmul(-am.T, unit, out=jac[:n])  # d|w|/dc = -(w/|w|)^T A
     k = n
     for i in range(n):
         for j in range(i, n):
-            col = jac[:, k]
-            np.multiply(unit[:, i], d[:, j], out=col)
+            row = jac[k]
+            np.multiply(unit[i], d[j], out=row)
             if i != j:
-                col += unit[:, j] * d[:, i]
+                row += unit[j] * d[i]
             k += 1
     return jac
 
@@ -617,39 +637,40 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
     [c, upper(A)] in units of the residual variance).
     """
     n = v.shape[1]
-    iu = np.triu_indices(n)
-    params = np.concatenate([center, a[iu]])
+    vt = np.ascontiguousarray(v.T)  # axis by axis: every product below runs over contiguous readings
+    params = np.concatenate([center, a[_TRIU[n]]])
     sw = np.ones(len(v)) if weights is None else np.sqrt(np.asarray(weights, dtype=float))
     weighted = bool(np.any(sw != 1.0))
     lam = 1e-3
 
     def residuals(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c = p[:n]
+        """The residuals and their Jacobian, (parameters, readings)."""
         am = _sym_from_params(p[n:], n)
-        d = v - c
-        w = d @ am.T
-        norm = np.sqrt(np.einsum("ij,ij->i", w, w))
+        d = vt - p[:n, None]
+        w = am @ d
+        norm = _column_norms(w)
+        w /= norm
+        jac = _geometric_jacobian(w, d, am)
         r = norm - 1.0
-        jac = _geometric_jacobian(w / norm[:, None], d, am)
         if weighted:
-            return r * sw, jac * sw[:, None]
+            return r * sw, jac * sw
         return r, jac
 
     r, jac = residuals(params)
     cost = float(r @ r)
     if iterations == 0:  # one undamped Gauss-Newton step from a start already near the optimum, not re-checked
         try:
-            jtj = jac.T @ jac
-            params = params + np.linalg.solve(jtj, -jac.T @ r)
+            jtj = jac @ jac.T
+            params = params + np.linalg.solve(jtj, -(jac @ r))
             dof = max(float(np.sum(sw ** 2)) * (len(r) - len(params)) / max(len(r), 1), 1.0)
             cov = np.linalg.inv(jtj) * cost / dof
         except np.linalg.LinAlgError:
             cov = np.full((len(params), len(params)), np.nan)
         return params[:n], _sym_from_params(params[n:], n), cov
     for _ in range(iterations):
-        jtj = jac.T @ jac
+        jtj = jac @ jac.T
         try:
-            step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jac.T @ r)
+            step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -(jac @ r))
         except np.linalg.LinAlgError:
             break
         trial = params + step
@@ -668,10 +689,18 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
     dof = max(float(np.sum(sw ** 2)) * (len(r) - len(params)) / max(len(r), 1), 1.0)
     sigma2 = cost / dof
     try:
-        cov = np.linalg.inv(jac.T @ jac) * sigma2
+        cov = np.linalg.inv(jac @ jac.T) * sigma2
     except np.linalg.LinAlgError:
         cov = np.full((len(params), len(params)), np.nan)
     return params[:n], _sym_from_params(params[n:], n), cov
+
+
+def _column_norms(w: np.ndarray) -> np.ndarray:
+    """|w| of each column of ``w`` (dims, n): sums of contiguous runs, not a reduction across rows of 2 or 3."""
+    out = w[0] * w[0]
+    for k in range(1, len(w)):
+        out += w[k] * w[k]
+    return np.sqrt(out, out=out)
 
 
 def _residual_rms(corrected: np.ndarray, strength: float, w: np.ndarray | None = None) -> float:
@@ -691,12 +720,48 @@ class _QuadricFit:
     inliers: np.ndarray  # bool over every reading
     outliers: np.ndarray  # bool over every reading: usable but off the fit
     radial: np.ndarray | None = None  # |A (m - c)| - 1 of every reading under this fit (inf where not usable)
+    judged: _Radial | None = None  # the pass over the usable readings that gave ``radial``
 
     def residual_rms(self, v: np.ndarray, w: np.ndarray) -> float:
         """RMS of (|corrected| - strength) / strength over the inliers: |A (m - c)| - 1, as the rounds left it."""
         r = self.radial[self.inliers] if self.radial is not None else (
             np.linalg.norm((v[self.inliers] - self.center) @ self.a.T, axis=1) - 1.0)
         return float(np.sqrt(np.average(r ** 2, weights=w[self.inliers])))
+
+    def directions(self, v: np.ndarray) -> np.ndarray:
+        """The inliers' unit directions A (m - c) / |A (m - c)|, from the last pass where the fit kept it."""
+        if self.judged is None:
+            return _unit((_rows(v, self.inliers) - self.center) @ self.a.T)
+        keep = self.inliers[self.judged.usable]
+        aw, norm = (self.judged.aw, self.judged.norm) if keep.all() else (self.judged.aw[:, keep],
+                                                                          self.judged.norm[keep])
+        return (aw / np.where(norm > 0, norm, 1.0)).T  # (n, dims), each axis one contiguous run
+
+
+@dataclass(frozen=True)
+class _Radial:
+    """One pass over the usable readings under a fit: A (m - c), its length, and |A (m - c)| - 1 of every reading."""
+
+    usable: np.ndarray  # bool over every reading
+    aw: np.ndarray  # A (m - c) of the usable readings, axis by axis: (dims, n usable)
+    norm: np.ndarray  # |A (m - c)| of the usable readings
+    r: np.ndarray  # |A (m - c)| - 1 of every reading, inf where not usable
+
+
+def _radial(vt: np.ndarray, usable: np.ndarray, center: np.ndarray, a: np.ndarray) -> _Radial:
+    """|A (m - c)| - 1 of the usable readings ``vt`` (axis by axis, (dims, n)).
+
+    Computed as A m - A c over contiguous runs, in place where it can be: on a large capture each fresh
+    array costs more than the arithmetic (the pages are new to the process), and rows of 2 or 3 cost
+    many times whole runs."""
+    aw = a @ (vt if usable.all() else vt[:, usable])
+    aw -= (a @ center)[:, None]
+    norm = _column_norms(aw)
+    if usable.all():
+        return _Radial(usable, aw, norm, norm - 1.0)
+    r = np.full(vt.shape[1], np.inf)
+    r[usable] = norm - 1.0
+    return _Radial(usable, aw, norm, r)
 
 
 ROUNDS_SAMPLE = 2000  # the trimming rounds of a larger capture run on this many readings
@@ -705,15 +770,15 @@ FINAL_ROWS = 20_000  # then one Gauss-Newton step on at most this many kept read
 
 def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarray, center: np.ndarray,
                  a: np.ndarray, limits: FitLimits, refine: bool, rounds: int = 8, gain_tol: float = 1e-12,
-                 iterations: int = 50, max_rows: int | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 iterations: int = 50, max_rows: int | None = None, vt: np.ndarray | None = None) -> _QuadricFit:
     """Fit the kept readings, keep those within ``outlier_sigmas`` robust sigmas, repeat until the set is stable.
 
     With ``max_rows`` the refinement runs on at most that many kept readings, evenly through the capture
-    (every usable reading is still judged against the fit). Returns the centre, A, covariance, the kept
-    readings and every usable reading's |A (m - c)| - 1."""
+    (every usable reading is still judged against the fit). Returns the fit, with the kept readings and every
+    usable reading's |A (m - c)| - 1 under it. ``vt``: the readings axis by axis, when the caller has them."""
+    vt = np.ascontiguousarray(v.T) if vt is None else vt
     cov = np.full((len(center) + len(a) * (len(a) + 1) // 2,) * 2, np.nan)
-    r = np.full(len(v), np.inf)
+    judged = _Radial(usable, np.empty((v.shape[1], 0)), np.empty(0), np.full(len(v), np.inf))
     stale = False  # an algebraic refit after the last residuals: they are not this fit's
     for _ in range(rounds):
         if refine:
@@ -721,13 +786,11 @@ def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarr
             if max_rows is not None and len(rows) > max_rows:
                 rows = rows[np.linspace(0, len(rows) - 1, max_rows).astype(int)]
             center, a, cov = refine_geometric(v[rows], center, a, iterations, weights=w[rows], gain_tol=gain_tol)
-        r = np.full(len(v), np.inf)
-        aw = (_rows(v, usable) - center) @ a.T
-        r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
+        judged = _radial(vt, usable, center, a)
         stale = False
         spread_rows = inl if max_rows is None or not refine else rows  # the MAD of the rows the fit used
-        sigma = _robust_sigma(r[spread_rows], limits)
-        new = usable & (np.abs(r) <= limits.outlier_sigmas * sigma)
+        sigma = _robust_sigma(judged.r[spread_rows], limits)
+        new = usable & (np.abs(judged.r) <= limits.outlier_sigmas * sigma)
         if np.array_equal(new, inl) or new.sum() <= v.shape[1] * 3:
             break
         inl = new
@@ -736,9 +799,8 @@ def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarr
             a = _sqrtm_spd(q)
             stale = True
     if stale:
-        aw = (_rows(v, usable) - center) @ a.T
-        r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
-    return center, a, cov, inl, r
+        judged = _radial(vt, usable, center, a)
+    return _QuadricFit(center, a, cov, inl, usable & ~inl, judged.r, judged)
 
 
 def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
@@ -755,33 +817,30 @@ def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
     v, w = s.v, s.w
     c0, r0 = start if start is not None else _robust_sphere(v[usable])
     if usable.sum() > ROUNDS_SAMPLE:
-        sample = np.zeros(len(v), dtype=bool)
+        # the rounds on the sample's own rows (in the capture's order): no pass over the whole capture per round
         candidates = np.flatnonzero(usable)
-        sample[candidates[np.linspace(0, len(candidates) - 1, ROUNDS_SAMPLE).astype(int)]] = True
-        near = np.zeros(len(v), dtype=bool)
-        near[sample] = np.abs(np.linalg.norm(v[sample] - c0, axis=1) / r0 - 1.0) < 0.5
+        sample = candidates[np.linspace(0, len(candidates) - 1, ROUNDS_SAMPLE).astype(int)]
+        vs, ws = v[sample], w[sample]
+        near = np.abs(np.linalg.norm(vs - c0, axis=1) / r0 - 1.0) < 0.5
         if near.sum() <= v.shape[1] * 3:
-            near = sample.copy()
-        center, q = _algebraic_quadric(v[near], w[near])
+            near = np.ones(len(vs), dtype=bool)
+        center, q = _algebraic_quadric(vs[near], ws[near])
         a = _sqrtm_spd(q)
-        center, a, _, _, _ = _trim_rounds(v, w, sample, near, center, a, limits, refine)
-        r = np.full(len(v), np.inf)
-        aw = (_rows(v, usable) - center) @ a.T
-        r[usable] = np.sqrt(np.einsum("ij,ij->i", aw, aw)) - 1.0
+        rounds = _trim_rounds(vs, ws, np.ones(len(vs), dtype=bool), near, center, a, limits, refine)
+        vt = s.columns()
+        r = _radial(vt, usable, rounds.center, rounds.a).r
         inl = usable & (np.abs(r) <= limits.outlier_sigmas * _robust_sigma(r[sample], limits))
         # from the sample's optimum more readings move the fit little: one Gauss-Newton step on up to FINAL_ROWS
         # (beyond, the hard iron's scatter is far below any figure judged), then every reading judged once
-        center, a, cov, inl, r = _trim_rounds(v, w, usable, inl, center, a, limits, refine, rounds=1, iterations=0,
-                                              max_rows=FINAL_ROWS)
-        return _QuadricFit(center, a, cov, inl, usable & ~inl, r)
+        return _trim_rounds(v, w, usable, inl, rounds.center, rounds.a, limits, refine, rounds=1, iterations=0,
+                            max_rows=FINAL_ROWS, vt=vt)
     d0 = v - c0
     inl = usable & (np.abs(np.sqrt(np.einsum("ij,ij->i", d0, d0)) / r0 - 1.0) < 0.5)
     if inl.sum() <= v.shape[1] * 3:
         inl = usable.copy()
     center, q = _algebraic_quadric(v[inl], w[inl])
     a = _sqrtm_spd(q)
-    center, a, cov, inl, r = _trim_rounds(v, w, usable, inl, center, a, limits, refine)
-    return _QuadricFit(center, a, cov, inl, usable & ~inl, r)
+    return _trim_rounds(v, w, usable, inl, center, a, limits, refine, vt=s.columns())
 
 
 def _mark_outliers(s: _Screened, outliers: np.ndarray) -> None:
@@ -994,20 +1053,21 @@ def estimate_drift(v: np.ndarray, tau: np.ndarray, center: np.ndarray, a: np.nda
     """
     n = v.shape[1]
     d = np.zeros(n)
+    vt = np.ascontiguousarray(v.T)  # axis by axis, as refine_geometric
     sw = np.ones(len(v)) if weights is None else np.sqrt(weights)
     for _ in range(iterations):
-        x = v - center - np.outer(tau, d)
-        w = x @ a.T
-        norm = np.sqrt(np.einsum("ij,ij->i", w, w))
-        shape = _geometric_jacobian(w / norm[:, None], x, a)
-        jac = np.concatenate([shape, shape[:, :n] * tau[:, None]], axis=1)
-        jw = jac * sw[:, None]
-        jtj = jw.T @ jw
+        x = vt - (center[:, None] + np.outer(d, tau))
+        w = a @ x
+        norm = _column_norms(w)
+        shape = _geometric_jacobian(w / norm, x, a)
+        jw = np.concatenate([shape, shape[:n] * tau]) * sw
+        jtj = jw @ jw.T
+        rhs = jw @ (-(norm - 1.0) * sw)
         try:  # the normal equations, scaled to unit diagonal (as lstsq, a fraction of its time)
             scale = 1.0 / np.sqrt(np.maximum(np.diag(jtj), 1e-300))
-            step = scale * np.linalg.solve(jtj * np.outer(scale, scale), scale * (jw.T @ (-(norm - 1.0) * sw)))
+            step = scale * np.linalg.solve(jtj * np.outer(scale, scale), scale * rhs)
         except np.linalg.LinAlgError:
-            step, *_ = np.linalg.lstsq(jw, -(norm - 1.0) * sw, rcond=None)
+            step, *_ = np.linalg.lstsq(jw.T, -(norm - 1.0) * sw, rcond=None)
         center = center + step[:n]
         a = a + _sym_from_params(step[n:-n], n)
         d = d + step[-n:]
@@ -1089,7 +1149,7 @@ def _quadric_model(s: _Screened, limits: FitLimits, refine: bool = True) -> tupl
                      "changed during the capture, or readings of more than one board")
         raise AssertionError("unreachable") from None
     _mark_outliers(s, fit.outliers)
-    u = _unit((_rows(s.v, fit.inliers) - fit.center) @ fit.a.T)
+    u = fit.directions(s.v)
     try:
         coverage = _coverage_gates(judge, u, limits)
     except FitRefused as exc:
