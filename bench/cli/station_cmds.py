@@ -191,6 +191,7 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
                  prefix: str, abort: AbortSwitch) -> None:
     import time
 
+    from bench.reports.report import mark_reports_aborted
     from bench.station.liverun import LiveRun, reconcile
     from bench.station.station import StationSettings, calibrate_board
     from drivers import LinkError, StageFault
@@ -251,7 +252,8 @@ def _run_fixture(fixture: Fixture, cycles: int, args: argparse.Namespace, limits
             try:
                 power = _power_switch(fixture, board)
                 settings = StationSettings(fixture=fixture.name, mounting_deg=fixture.mounting_deg, **settings_kw)
-                reconcile(store, settings.station_id, fixture.name, board, say)  # a dead run here is closed first
+                # a dead run here is closed first, and its report, if it got that far, says so too
+                mark_reports_aborted(out_dir, reconcile(store, settings.station_id, fixture.name, board, say))
                 coil_tempcos_before_capture(board, stage, args, bar)
                 outcome = calibrate_board(board, stage, limits, settings, abort=abort, finish=finish,
                                           progress=functools.partial(_show_step, bar), power=power, live=live)

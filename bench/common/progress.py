@@ -4,7 +4,8 @@ Every call of a :class:`ProgressBar` is a *progress event*, numbered from 1 in a
 tests of interruption at any moment (the kill harness), two environment variables act on them:
 
 - ``COMPASS_KILL_AT_EVENT=N`` sends this process a signal at its N-th event (SIGINT, as Ctrl-C;
-  ``COMPASS_KILL_SIGNAL=TERM`` or ``KILL`` or any other name chooses another);
+  ``COMPASS_KILL_SIGNAL=TERM`` or ``KILL`` or any other name chooses another); ``=note:TEXT`` at the
+  first event whose note is TEXT (a moment by name, such as the station's ``record``);
 - ``COMPASS_PROGRESS_TRACE=1`` writes ``progress-event N: LABEL NOTE`` to stderr at each event, so a
   test can count a command's events and pick some at random.
 
@@ -33,7 +34,7 @@ def progress_event(label: str = "", note: str = "") -> int:
         sys.stderr.write(f"progress-event {n}: {label} {note}".rstrip() + "\n")
         sys.stderr.flush()
     at = os.environ.get("COMPASS_KILL_AT_EVENT")
-    if at and at.strip().isdigit() and int(at) == n:
+    if at and ((at.strip().isdigit() and int(at) == n) or (at.startswith("note:") and note == at[5:])):
         name = os.environ.get("COMPASS_KILL_SIGNAL", "INT").upper().removeprefix("SIG")
         os.kill(os.getpid(), getattr(signal, f"SIG{name}"))
     return n

@@ -10,6 +10,7 @@ import io
 import json
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from bench.station.station import BoardOutcome
 STYLE = """body{font-family:sans-serif;margin:2em;max-width:70em}table{border-collapse:collapse}
 td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#eee}td.l{text-align:left}
 .PASS{background:#d8f5d8}.MARGINAL{background:#fff3c4}.FAIL{background:#f8d0d0}
+.ERROR,.ABORTED{background:#e4e4e4}
 h1 span{padding:0 .4em}table.trace th{text-align:left;background:#f6f6f6}"""
 
 
@@ -148,11 +150,51 @@ def _limit(v: float | None) -> str:
     return "" if v is None else f"{v:g}"
 
 
+def report_stem(board_serial: str, run_uuid: str) -> str:
+    """The name a run's report files share: BOARD-UUID8."""
+    return f"{board_serial or 'unknown'}-{run_uuid[:8]}"
+
+
+def mark_reports_aborted(directory: Path, closed: list[dict[str, Any]]) -> list[Path]:
+    """``mark_report_aborted`` for each dead run ``reconcile`` closed (its rows, each with its ``note``)."""
+    return [path for row in closed for path in mark_report_aborted(
+        directory, row["board_serial"], row["run_uuid"],
+        "the run's process ended after this report was written and before the run was recorded (killed?); the "
+        f"next start at the fixture recorded it as ABORTED: {row['note']}")]
+
+
+def mark_report_aborted(directory: Path, board_serial: str, run_uuid: str, note: str) -> list[Path]:
+    """A dead run's report, written before its record (``board_report`` comes first) by a process killed before
+    the record, rewritten to say what the database now says: ABORTED, with ``note``; returns the files changed.
+
+    The figures and measurements stay (what the run saw), under a heading that no longer gives its verdict."""
+    stem = report_stem(board_serial, run_uuid)
+    changed = []
+    json_path, html_path = directory / f"{stem}.json", directory / f"{stem}.html"
+    if json_path.is_file():
+        data = json.loads(json_path.read_text(encoding="utf-8"))
+        if data.get("run_uuid") == run_uuid and data.get("verdict") != "ABORTED":
+            data["verdict_when_written"], data["verdict"] = data.get("verdict"), "ABORTED"
+            data["error"] = "; ".join(e for e in (data.get("error"), note) if e)
+            write_atomic(json_path, json.dumps(data, indent=1) + "\n")
+            changed.append(json_path)
+    if html_path.is_file():
+        page = html_path.read_text(encoding="utf-8")
+        head = page.find("<h1>")
+        end = page.find("</h1>", head)
+        if head >= 0 and end > head and "class=\"ABORTED\"" not in page[head:end]:
+            banner = (f"<h1><span class=\"ABORTED\">ABORTED</span> board {html.escape(board_serial)}</h1>"
+                      f"<p><b>Not recorded as written:</b> {html.escape(note)}</p>")
+            write_atomic(html_path, page[:head] + banner + page[end + len("</h1>"):])
+            changed.append(html_path)
+    return changed
+
+
 def board_report(outcome: BoardOutcome, directory: Path) -> tuple[Path, Path]:
     """Write BOARD-UUID.html and .json into ``directory``; returns both paths."""
     make_dir(directory, "--out")
     run = outcome.run
-    stem = f"{run.board_serial or 'unknown'}-{run.run_uuid[:8]}"
+    stem = report_stem(run.board_serial, run.run_uuid)
     data = run.as_dict()
     json_path = directory / f"{stem}.json"
     write_atomic(json_path, json.dumps(data, indent=1) + "\n")

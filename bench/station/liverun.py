@@ -79,16 +79,17 @@ def _board_holds(board: Any, row: dict[str, Any]) -> tuple[CalibrationState, str
     return CalibrationState.OLD, f"board {serial} holds a calibration other than one this run wrote"
 
 
-def reconcile(store: ResultsStore, station_id: str, fixture: str, board: Any, say: Say) -> int:
-    """Close every dead run of this station's fixture as ABORTED, noting what ``board`` holds; returns how many.
+def reconcile(store: ResultsStore, station_id: str, fixture: str, board: Any, say: Say) -> list[dict[str, Any]]:
+    """Close every dead run of this station's fixture as ABORTED, noting what ``board`` holds; returns the rows
+    closed (each with its ``note``), so the caller can bring the run's report, if it was written, into line.
     A live run (another process beating) is left alone."""
-    closed = 0
+    closed = []
     for row in store.in_progress(station=station_id, fixture=fixture):
         if not row["stale"]:
             continue
         state, note = _board_holds(board, row)
         store.close_stale(row, state, note)
-        closed += 1
+        closed.append({**row, "note": note})
         say(f"compass-bench: notice: run {row['run_uuid'][:8]} of board {row['board_serial'] or '?'} at fixture "
             f"{fixture} (PID {row['pid']} on {row['host']}) never finished: recorded as ABORTED now; {note}")
     return closed

@@ -405,9 +405,11 @@ class StationApp:
                               f"recorded as run {run_id}")
             self.refresh_history()
 
+        from bench.reports.report import mark_reports_aborted
         from bench.station.liverun import LiveRun, reconcile
         say = self.announce or (lambda text: None)
-        reconcile(self.store, settings.station_id, fx.name, board, say)  # a run killed here before is closed first
+        # a run killed here before is closed first, and its report, if it got that far, says so too
+        mark_reports_aborted(self.out_dir, reconcile(self.store, settings.station_id, fx.name, board, say))
         live = LiveRun(self.store, say)
         run = StationRun(board, stage, self.limits, settings, progress=progress, abort=abort, live=live)
         holder.append(run)
