@@ -566,9 +566,9 @@ def _emit_verification(args: argparse.Namespace, serial: str, verdict: Verdict, 
 
 def _regenerate_reports(store: ResultsStore, runs: list[dict[str, Any]], directory: Path, quiet: bool) -> int:
     """Write the per-board report of every run whose report is missing in ``directory``; returns how many."""
-    from bench.reports.report import board_report, outcome_from_row
+    from bench.reports.report import board_report, outcome_from_row, report_stem
     missing = [row for row in runs
-               if not (directory / f"{row['board_serial'] or 'unknown'}-{row['run_uuid'][:8]}.html").exists()]
+               if not (directory / f"{report_stem(row['board_serial'], row['run_uuid'])}.html").exists()]
     bar = ProgressBar("board reports", quiet=quiet)
     for k, row in enumerate(missing):
         bar(k, len(missing), row["board_serial"])

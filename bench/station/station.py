@@ -109,6 +109,12 @@ class StationDeadline(CompassError):
     exit_code = ExitCode.TIMEOUT
 
 
+class NoCalibrationToVerify(CompassError):
+    """``verify`` on a board that holds no calibration (or has no calibration storage): nothing to verify."""
+
+    exit_code = ExitCode.BAD_CALIBRATION
+
+
 MAX_POWER_RECOVERIES = 1  # a board that stops answering twice in one run is not run on
 
 
@@ -793,9 +799,14 @@ def verify_board(board: CompassBoard, stage: Stage, limits: Limits, angles: int 
     """The verification step alone, on a calibrated board, with its stored calibration, in the
     board's measurement mode (``mode`` None: feedback where it has coils); a record made in the
     other mode is refused (ModeMismatch), never applied."""
+    if not board.info.calibration_storage:
+        raise NoCalibrationToVerify(f"board {board.info.serial_number} has no calibration storage: verify checks "
+                                    "the calibration a board holds; check a calibration file with 'heading --cal "
+                                    "FILE' instead", port=board.port)
     stored = board.cal_read()
     if stored is None:
-        raise CompassError("the board holds no calibration to verify: calibrate it first", port=board.port)
+        raise NoCalibrationToVerify(f"board {board.info.serial_number} holds no calibration to verify: calibrate it "
+                                    "first ('compass-bench calibrate')", port=board.port)
     held = CalibrationRecord.unpack(stored[1])
     mode = resolve_mode(board.info, mode)
     check_mode(held, mode.value, "the board's calibration")
