@@ -695,6 +695,14 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
     return params[:n], _sym_from_params(params[n:], n), cov
 
 
+def _column_dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a . b of each column of two (dims, n) arrays, as :func:`_column_norms`."""
+    out = a[0] * b[0]
+    for k in range(1, len(a)):
+        out += a[k] * b[k]
+    return out
+
+
 def _column_norms(w: np.ndarray) -> np.ndarray:
     """|w| of each column of ``w`` (dims, n): sums of contiguous runs, not a reduction across rows of 2 or 3."""
     out = w[0] * w[0]
@@ -1490,11 +1498,16 @@ def align_to_gravity(result: FitResult, m: ArrayLike, accel_g: ArrayLike,
     f = np.asarray(accel_g, dtype=float)
     if accel_tilt is not None:
         f = f @ np.asarray(accel_tilt).T
-    down = -f / np.linalg.norm(f, axis=1, keepdims=True)
-    u = (v - np.array(result.offset)) @ np.array(result.matrix).T
-    u = u / result.field_strength
-    rows = np.column_stack([np.einsum("ij,ik->ijk", down, u).reshape(len(u), 9), -np.ones(len(u))])
-    _, vecs = np.linalg.eigh(rows.T @ rows)  # the least-squares null vector: the normal matrix's smallest
+    # axis by axis ((3, n)): each product below one contiguous run, not a row of 3
+    ft = np.ascontiguousarray(f.T)
+    down = -ft / _column_norms(ft)
+    u = np.array(result.matrix) @ (np.ascontiguousarray(v.T) - np.array(result.offset)[:, None])
+    u /= result.field_strength
+    rows = np.empty((10, u.shape[1]))  # d_i u_j (i, j = x, y, z), then -1: d . R u - k = 0 is linear in R and k
+    for i in range(3):
+        np.multiply(down[i], u, out=rows[3 * i:3 * i + 3])
+    rows[9] = -1.0
+    _, vecs = np.linalg.eigh(rows @ rows.T)  # the least-squares null vector: the normal matrix's smallest
     sol = vecs[:, 0]
     r0 = sol[:9].reshape(3, 3)
     uu, _, wt = np.linalg.svd(r0)
@@ -1505,20 +1518,22 @@ def align_to_gravity(result: FitResult, m: ArrayLike, accel_g: ArrayLike,
             uu[:, -1] *= -1
             rot = uu @ wt
     # Gauss-Newton: residual d_i . R exp([w]) u_i - k
-    k = float(np.mean(np.einsum("ij,ij->i", down, u @ rot.T)))
+    k = float(np.mean(_column_dots(down, rot @ u)))
+    jac = np.empty((4, u.shape[1]))
+    jac[3] = -1.0
     for _ in range(20):
-        ru = u @ rot.T
-        r = np.einsum("ij,ij->i", down, ru) - k
+        ru = rot @ u
+        r = _column_dots(down, ru) - k
         # d/dw of d . (R (I + [w]x) u) = d . (R [w]x u) = (R u x d) . w for left perturbation
-        jac_w = np.cross(ru, down)
-        jac = np.column_stack([jac_w, -np.ones(len(u))])
-        step, *_ = np.linalg.lstsq(jac, -r, rcond=None)
-        rot = _rotvec_matrix(step[:3]) @ rot
+        for i, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+            np.multiply(ru[a], down[b], out=jac[i])
+            jac[i] -= ru[b] * down[a]
+        step = np.linalg.solve(jac @ jac.T, -(jac @ r))  # the normal equations: 4 x 4, the -1 column keeps them
+        rot = _rotvec_matrix(step[:3]) @ rot  # well conditioned
         k += step[3]
         if np.max(np.abs(step)) < 1e-12:
             break
-    ru = u @ rot.T
-    dip_spread = float(np.std(np.degrees(np.arcsin(np.clip(np.einsum("ij,ij->i", down, ru), -1, 1)))))
+    dip_spread = float(np.std(np.degrees(np.arcsin(np.clip(_column_dots(down, rot @ u), -1, 1)))))
     dip_deg = math.degrees(math.asin(np.clip(k, -1, 1)))
     notes = result.notes[:-1] + (f"misalignment resolved from gravity: dip {dip_deg:.2f} deg, "
                                  f"spread {dip_spread:.3f} deg",)

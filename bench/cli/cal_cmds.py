@@ -492,12 +492,13 @@ def _gate_option_text(gate: str) -> str:
 def _fit_limits(args: argparse.Namespace) -> Any:
     """FitLimits: the defaults, then --fit-limits FILE's [fit] table, then each gate's option."""
     import dataclasses
-    import tomllib
 
     from bench.algorithms.fit_limits import FitLimits, FitLimitsError, check_limit, fit_limits_from_table
     limits = FitLimits()
     try:
         if args.fit_limits:
+            import tomllib  # only for a limits file: 6 ms of a fresh process's start-up otherwise
+
             try:
                 data = tomllib.loads(Path(args.fit_limits).read_text(encoding="utf-8"))
             except FileNotFoundError:
