@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import enum
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:  # numpy.typing costs a fresh process 2 ms; it is for the annotations only
+    from numpy.typing import ArrayLike
 
 SIN_22_5 = math.sin(math.radians(22.5))
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike
 
 from bench.algorithms.direction import heading_deg, wrap_deg
 from bench.algorithms.fit_limits import (  # noqa: F401  (the fit's API: FitLimits and its table live there)
@@ -30,6 +30,9 @@ from bench.algorithms.fit_limits import (  # noqa: F401  (the fit's API: FitLimi
     fit_limits_from_table,
     moved_limits,
 )
+
+if TYPE_CHECKING:  # numpy.typing costs a fresh process 2 ms; it is for the annotations only
+    from numpy.typing import ArrayLike
 
 
 class Model(enum.IntEnum):

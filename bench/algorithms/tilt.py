@@ -11,10 +11,14 @@ The note's eq. 15 is not a rotation as printed: its two rows, (cos φ, -sin φ s
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from numpy.typing import ArrayLike
 
 from bench.algorithms.direction import wrap_deg
+
+if TYPE_CHECKING:  # numpy.typing costs a fresh process 2 ms; it is for the annotations only
+    from numpy.typing import ArrayLike
 
 
 def pitch_roll_deg(accel_g: ArrayLike) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,6 @@ import errno
 import glob
 import os
 import stat
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -235,6 +234,8 @@ def write_atomic(path: str | os.PathLike[str], data: str | bytes, flag: str = ""
     target = check_output(path, flag)
     payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
     label = _label(Path(os.fspath(path)), flag)
+    import tempfile  # here, not at the top: a command that writes no file does not pay its 5 ms of start-up
+
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     except OSError as exc:

@@ -10,9 +10,9 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike
 
 from bench import __version__
 from bench.algorithms import kmz52
@@ -26,6 +26,9 @@ from firmware_protocol.calibration import (
     CalibrationRecord,
     coil_tempco_fields,
 )
+
+if TYPE_CHECKING:  # numpy.typing costs a fresh process 2 ms; it is for the annotations only
+    from numpy.typing import ArrayLike
 
 
 def _pad3(matrix: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
