@@ -164,6 +164,9 @@ KEYS: tuple[KeySpec, ...] = (
     # simulation
     KeySpec("seed", int, 1, "random seed: chooses the board's drawn values and its noise",
             lambda v: 0 <= v < 2**63, "0..2^63-1"),
+    KeySpec("simulated_time", bool, False, "the host that opens this port in its own process and the board share a "
+            "simulated clock: boot, conversions, settling, a stream's seconds and reply timeouts pass at once, none "
+            "costs real time (in-process mock:// and mock-i2c:// only; a simulator process serves in real time)"),
     KeySpec("nvm_file", str, "", "file keeping the board's non-volatile memory between runs; empty: in memory"),
     KeySpec("tx_buffer_bytes", int, 65536, "board transmit buffer (serial) or FIFO (I2C); stream samples "
             "that do not fit are dropped", lambda v: 1024 <= v <= 1 << 26, "1024..67108864"),

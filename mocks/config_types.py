@@ -70,6 +70,7 @@ class MockConfig(TypedDict):
     temperature_c: float  # board temperature
     magnet_a_per_m: float  # field of a magnet near the board, along board (x+y)/sqrt2
     seed: int  # random seed: chooses the board's drawn values and its noise
+    simulated_time: bool  # the host that opens this port in its own process and the board share a simulated clock: boot
     nvm_file: str  # file keeping the board's non-volatile memory between runs; empty: in memory
     tx_buffer_bytes: int  # board transmit buffer (serial) or FIFO (I2C); stream samples that do not fit are dropped
     power_cut_at_byte: int  # lose power at the Nth byte programmed by the next calibration write (0: never); the board

@@ -109,6 +109,8 @@ def cmd_mock(args: argparse.Namespace) -> int:
     if args.describe:
         return _describe(args, config)
     _check_serve_flags(args, url)
+    if config["simulated_time"]:
+        raise UsageError("mock --pty/--tcp serve in real time (the host is another process): drop simulated_time")
     try:
         board = SimulatedBoard(config)
     except ValueError as exc:  # e.g. an nvm_file that is not an NVM image

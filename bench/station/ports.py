@@ -46,14 +46,44 @@ def open_serial(port: str, **kwargs: Any) -> CompassBoard:
     return _refused_as_spec(port, lambda: open_board(port, **kwargs))
 
 
+def _simulated_clock(port: str, scheme: str, kwargs: dict[str, Any]) -> Any:
+    """The clock host and simulated board share: the caller's, or a ManualClock for ``simulated_time=true``
+    (mocks/config.py), or None (real time). A malformed port string is left to the simulator to refuse."""
+    if kwargs.get("clock") is not None:
+        return kwargs["clock"]
+    from mocks.config import MockConfigError, parse_mock_url
+    try:
+        simulated = parse_mock_url(port, scheme=scheme, allow_netloc=scheme == "mock-i2c")[1]["simulated_time"]
+    except MockConfigError:
+        return None
+    if not simulated:
+        return None
+    from drivers import ManualClock
+    return ManualClock()
+
+
 def open_mock(port: str, **kwargs: Any) -> CompassBoard:
-    """``mock://[?OPTIONS]``: the in-process simulated board, through pyserial's URL handler."""
-    return open_serial(port, **kwargs)
+    """``mock://[?OPTIONS]``: the in-process simulated board, through pyserial's URL handler.
+
+    The board runs on the driver's clock (``clock``, or simulated time with the key ``simulated_time=true``), as
+    ``mock-i2c://``'s does: a ManualClock makes its waits (boot, conversions, reply timeouts) cost no real time,
+    and host and board never disagree on the time.
+    """
+    clock = _simulated_clock(port, "mock", kwargs)
+    if clock is None or kwargs.get("serial_instance") is not None:
+        return open_serial(port, **kwargs)
+    simulator_urls()
+    import serial
+    kwargs["clock"] = clock
+    return _refused_as_spec(port, lambda: open_board(port, serial_instance=serial.serial_for_url(port, clock=clock),
+                                                      **kwargs))
 
 
 def open_mock_i2c(port: str, **kwargs: Any) -> CompassBoard:
-    """``mock-i2c://[?OPTIONS]``: the in-process simulated board on its simulated I2C bus."""
+    """``mock-i2c://[?OPTIONS]``: the in-process simulated board on its simulated I2C bus (on the driver's clock,
+    or simulated time with ``simulated_time=true``, as ``mock://``)."""
     simulator_urls()
+    kwargs["clock"] = _simulated_clock(port, "mock-i2c", kwargs)
 
     def opened() -> CompassBoard:
         from mocks.i2c import bus_for_url

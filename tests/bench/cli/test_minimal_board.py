@@ -19,6 +19,10 @@ from firmware_protocol.calibration import CalibrationRecord
 
 ROOT = Path(__file__).resolve().parents[3]
 MINIMAL = "temperature_sensor=false&max_payload=256&max_averaging=8&reply_overtakes_stream=true&boot_ms=1500"
+# in process, host and board on one simulated clock: the 1.5 s boot each command's open waits out (the driver
+# still has to wait for it: a board that boots longer than the reset wait fails), the conversions and the
+# stream's second cost no real time
+SIMULATED_TIME = "simulated_time=true"
 
 
 def _run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -28,7 +32,7 @@ def _run(capsys, *argv: str) -> tuple[int, str, str]:
 
 
 def test_minimal_board_works_with_every_command(tmp_path, capsys) -> None:
-    port = f"mock://?{MINIMAL}&profile=typical&seed=5&nvm_file={tmp_path / 'board.nvm'}"
+    port = f"mock://?{MINIMAL}&{SIMULATED_TIME}&profile=typical&seed=5&nvm_file={tmp_path / 'board.nvm'}"
     code, out, err = _run(capsys, "info", "--port", port, "--json")
     assert code == 0, err
     info = json.loads(out)
@@ -43,7 +47,8 @@ def test_minimal_board_works_with_every_command(tmp_path, capsys) -> None:
     code, out, err = _run(capsys, "heading", "--port", port, "--count", "2", "--json", "--raw")
     assert code == 0, err
     assert len(out.splitlines()) == 2
-    code, out, err = _run(capsys, "stream", "--port", port, "--seconds", "1", "--json")
+    # half a simulated second: some 1,000 samples at the board's fastest period, frames the stop's reply overtakes
+    code, out, err = _run(capsys, "stream", "--port", port, "--seconds", "0.5", "--json")
     assert code == 0, err
     stream = json.loads(out)
     assert stream["samples_lost"] == 0 and stream["samples_received"] == stream["board_sent"] > 100
@@ -61,8 +66,8 @@ def test_minimal_board_works_with_every_command(tmp_path, capsys) -> None:
 
 def test_minimal_board_passes_the_board_suite() -> None:
     result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "tests/board", "--compass-port",
-                             f"mock://?{MINIMAL}", "-p", "no:cacheprovider"], cwd=ROOT, capture_output=True, text=True,
-                            timeout=900)
+                             f"mock://?{MINIMAL}&{SIMULATED_TIME}", "-p", "no:cacheprovider"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     assert "failed" not in result.stdout
 
