@@ -10,7 +10,8 @@ Columns, by name (case-insensitive; ``--columns`` names them for anything else):
 
 - the field: x, y (required), z, or the names loggers use: ``mx``, ``mag_x``, ``magX``, ``bx``,
   ``hx``, ``field_x``, ``x_field_a_per_m`` (a ``stream`` CSV) and the like; a unit suffix
-  (``mx_uT``, ``mag_x (G)``) states the field unit;
+  (``mx_uT``, ``mag_x (G)``: nT, uT, mT, T, G or gauss, mG, Oe, A_per_m or A/m, kA_per_m, counts, raw,
+  lsb) states the field unit;
 - an accelerometer: ``ax``, ``acc_x``, ``accX``, ``accel_x``... (any unit: only its direction is
   used), in the board frame (x forward, y right, z down: level and at rest it reads (0, 0, -1) g;
   ``--accel-frame`` maps another);
@@ -215,11 +216,12 @@ def _metadata_line(line: str) -> tuple[str, str] | None:
 # --- column names -------------------------------------------------------------------------------
 
 # a field column's unit suffix (lower case) -> the unit's name
-_SUFFIX_UNITS = {"ut": "uT", "µt": "uT", "μt": "uT", "nt": "nT", "mt": "mT", "g": "G", "gauss": "G", "mg": "mG",
-                 "oe": "Oe", "a/m": "A/m", "a_per_m": "A/m", "apm": "A/m", "ka/m": "kA/m", "counts": "counts",
-                 "count": "counts", "lsb": "counts", "raw": "counts", "codes": "codes"}
+_SUFFIX_UNITS = {"ut": "uT", "µt": "uT", "μt": "uT", "nt": "nT", "mt": "mT", "t": "T", "tesla": "T", "g": "G",
+                 "gauss": "G", "mg": "mG", "oe": "Oe", "a/m": "A/m", "a_per_m": "A/m", "apm": "A/m", "ka/m": "kA/m",
+                 "ka_per_m": "kA/m", "counts": "counts", "count": "counts", "lsb": "counts", "raw": "counts",
+                 "codes": "codes"}
 _ACCEL_SUFFIXES = ("g", "mg", "m/s2", "m/s^2", "ms2", "mps2", "raw", "counts", "lsb")
-_SUFFIX = re.compile(r"^(?P<base>.+?)(?:\s*[(\[]\s*(?P<paren>[^)\]]+?)\s*[)\]]|_(?P<tail>[a-zµμ/^0-9]+))$")
+_PAREN_UNIT = re.compile(r"^(?P<base>.+?)\s*[(\[]\s*(?P<unit>[^)\]]+?)\s*[)\]]$")  # mx (uT), mag_x [nT]
 _TIME_SCALE = {"t": 1.0, "time": 1.0, "time_s": 1.0, "t_s": 1.0, "timestamp": 1.0, "timestamp_s": 1.0,
                "seconds": 1.0, "elapsed_s": 1.0, "time_ms": 1e-3, "t_ms": 1e-3, "timestamp_ms": 1e-3, "millis": 1e-3,
                "ms": 1e-3, "time_us": 1e-6, "t_us": 1e-6, "timestamp_us": 1e-6, "micros": 1e-6}
@@ -257,14 +259,32 @@ def _role(name: str) -> tuple[str | None, str | None]:
         return _FIELD_ALIAS[n], "A/m" if n.endswith("_field_a_per_m") else None
     if n in _ACCEL_ALIAS:
         return _ACCEL_ALIAS[n], None
-    m = _SUFFIX.match(n)
-    if m:
-        base, suffix = m.group("base").strip(), (m.group("paren") or m.group("tail") or "").strip()
+    for base, suffix in _splits(n):
         if base in _FIELD_ALIAS and suffix in _SUFFIX_UNITS:
             return _FIELD_ALIAS[base], _SUFFIX_UNITS[suffix]
         if base in _ACCEL_ALIAS and suffix in _ACCEL_SUFFIXES:
             return _ACCEL_ALIAS[base], None
     return None, None
+
+
+def _splits(n: str) -> list[tuple[str, str]]:
+    """(name, unit) readings of a lower-case column name: 'mx (ut)', or at each '_' ('mag_x_ut', 'mx_a_per_m')."""
+    m = _PAREN_UNIT.match(n)
+    if m:
+        return [(m.group("base").strip(), m.group("unit").strip())]
+    return [(n[:i], n[i + 1:]) for i, ch in enumerate(n) if ch == "_" and 0 < i < len(n) - 1]
+
+
+def _unknown_unit_suffix(names: list[str]) -> str:
+    """' (mx_furlong: ...)' for the first column that names a field axis with a unit suffix this reader does not
+    know, else ''."""
+    for name in names:
+        for base, suffix in _splits(_clean(name).lower()):
+            if base in _FIELD_ALIAS and suffix not in _SUFFIX_UNITS:
+                return (f"; {_clean(name)} names the field's {_FIELD_ALIAS[base]} with the unit {suffix!r}, which "
+                        f"this tool does not read: use one of uT, nT, mT, T, G, mG, Oe, A_per_m, kA_per_m, counts, "
+                        f"or --columns and --unit")
+    return ""
 
 
 @dataclass
@@ -322,7 +342,8 @@ def _check_header(h: _Header, name: str, line_no: int, options: ReadOptions) -> 
                                    f"(it has {','.join(h.names)})")
     if "x" not in h.index or "y" not in h.index:
         raise CaptureFileError(f"{where}: the header needs columns x and y, or names such as mx,my,mz or mag_x "
-                               f"(found {','.join(h.names) or 'none'}; --columns X,Y[,Z[,AX,AY,AZ]] names others)")
+                               f"(found {','.join(h.names) or 'none'}; --columns X,Y[,Z[,AX,AY,AZ]] names others)"
+                               + _unknown_unit_suffix(h.names))
     if ("pitch_deg" in h.index) != ("roll_deg" in h.index):
         raise CaptureFileError(f"{where}: pitch_deg and roll_deg come together")
     if ("current_x_ma" in h.index) != ("current_y_ma" in h.index):

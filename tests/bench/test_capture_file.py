@@ -67,6 +67,37 @@ def test_the_unit_is_stated_by_a_unit_line_or_a_column_suffix(head: str, header:
     assert parse_csv(_text(header, ",", head=head)).unit == unit
 
 
+# PX4's capture is in gauss; in air 1 G = 100 uT = 1e5 nT = 0.1 mT = 1e-4 T = 1000 mG = 1 Oe = 1000 / (4 pi) A/m
+GAUSS_IN = {"nT": 1e5, "uT": 100.0, "mT": 0.1, "T": 1e-4, "G": 1.0, "mG": 1000.0, "Oe": 1.0,
+            "A/m": 1000 / (4 * np.pi), "kA/m": 1 / (4 * np.pi)}
+
+
+@pytest.mark.parametrize("suffix, unit", [("nT", "nT"), ("uT", "uT"), ("mT", "mT"), ("T", "T"), ("G", "G"),
+                                          ("mG", "mG"), ("Oe", "Oe"), ("A_per_m", "A/m"), ("A/m", "A/m"),
+                                          ("kA_per_m", "kA/m")])
+def test_each_field_unit_suffix_is_the_files_unit_and_the_fit_is_in_it(tmp_path, capsys, suffix: str,
+                                                                        unit: str) -> None:
+    """mx_<unit> on PX4's readings converted to that unit: read as that unit, and the fitted field strength is
+    the gauss file's times the unit's definition."""
+    path = tmp_path / "g.csv"
+    path.write_text(_text("x,y,z", ",", head="# unit: G\n"))
+    code, out, err = run(capsys, "fit", str(path), "--json")
+    assert code == 0, err
+    gauss = json.loads(out)["field_strength"]
+    path.write_text(_text(",".join(f"{a}_{suffix}" for a in ("mx", "my", "mag_z")), ",", PX4 * GAUSS_IN[unit]))
+    assert parse_csv(path.read_text()).unit == unit
+    code, out, err = run(capsys, "fit", str(path), "--json")
+    assert code == 0, err
+    record = json.loads(out)
+    assert record["unit"] == unit and record["field_strength"] == pytest.approx(gauss * GAUSS_IN[unit], rel=1e-9)
+
+
+def test_a_field_column_with_a_unit_suffix_it_does_not_know_is_named() -> None:
+    with pytest.raises(CaptureFileError, match="mx_furlong names the field's x with the unit 'furlong', which this "
+                                               "tool does not read: use one of uT, nT, mT, T, G"):
+        parse_csv(_text("mx_furlong,my_furlong,mz_furlong", ","))
+
+
 @pytest.mark.parametrize("head, header, fragment", [
     ("# unit: G\n# unit: uT\n", "x,y,z", "two field units, G ('# unit: G' on line 1) and uT"),
     ("# unit: G\n", "mx_uT,my_uT,mz_uT", "two field units"),
