@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import urllib.parse
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -265,10 +265,15 @@ def _where(origin: str) -> str:
     return f"{origin}: " if origin else ""
 
 
+def did_you_mean(word: str, known: Sequence[str]) -> str:
+    """' (did you mean X?)' with the closest of ``known`` to a mistyped ``word``, or ''."""
+    import difflib  # the suggestion is for a mistake; a right word never loads it
+    close = difflib.get_close_matches(word, list(known), n=3, cutoff=0.6)
+    return f" (did you mean {' or '.join(close)}?)" if close else ""
+
+
 def _unknown(key: str, origin: str) -> MockConfigError:
-    import difflib  # the suggestion is for a mistake; a right key never loads it
-    close = difflib.get_close_matches(key, [k.name for k in KEYS] + ["profile"], n=3, cutoff=0.6)
-    hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+    hint = did_you_mean(key, [k.name for k in KEYS] + ["profile"])
     return MockConfigError(f"{_where(origin)}unknown key {key!r}{hint}; 'compass-bench mock --keys' lists them")
 
 

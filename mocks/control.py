@@ -11,7 +11,7 @@ import json
 import math
 from collections.abc import Callable
 
-from .config import RUNTIME_KEYS, MockConfigError
+from .config import RUNTIME_KEYS, MockConfigError, did_you_mean
 from .firmware import SimulatedBoard
 
 FIELD_LIMIT_A_PER_M = 1e5  # far past the KMZ52's range (it saturates at a few kA/m): the ADC clips long before
@@ -70,7 +70,7 @@ def _get(board: SimulatedBoard, args: list[str]) -> str:
     if key == "sensitivity_scale":
         return f"ok {board.env.sensitivity_scale!r}"
     if key not in RUNTIME_KEYS:
-        return f"error unknown key {key!r}; {HELP}"
+        return f"error unknown key {key!r}{did_you_mean(key, RUNTIME_KEYS + ('sensitivity_scale',))}; {HELP}"
     return f"ok {getattr(board.env, key)!r}"
 
 
@@ -157,7 +157,7 @@ def execute(board: SimulatedBoard, line: str) -> str:
         return "error empty command; " + HELP
     handler = COMMANDS.get(words[0].lower())
     if handler is None:
-        return f"error cannot parse {line.strip()!r}; {HELP}"
+        return f"error cannot parse {line.strip()!r}{did_you_mean(words[0].lower(), list(COMMANDS))}; {HELP}"
     try:
         return handler(board, words[1:])
     except MockConfigError as exc:

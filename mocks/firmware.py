@@ -217,15 +217,16 @@ class SimulatedBoard:
 
     # --- run-time control (not part of the board protocol) ---------------------------------
     def set_runtime(self, key: str, value: float) -> None:
-        from .config import KEY_BY_NAME, RUNTIME_KEYS, MockConfigError, _coerce
+        from .config import KEY_BY_NAME, RUNTIME_KEYS, MockConfigError, _coerce, did_you_mean
         if key == "sensitivity_scale":
             if not (1e-3 <= value <= 1e3):
                 raise MockConfigError(f"sensitivity_scale={value!r} is out of range, expected 0.001..1000")
             self.env.sensitivity_scale = float(value)
             return
         if key not in RUNTIME_KEYS:
-            raise MockConfigError(f"{key!r} cannot be set at run time; settable: "
-                                  f"{', '.join(RUNTIME_KEYS + ('sensitivity_scale', 'field_a_per_m'))}")
+            settable = RUNTIME_KEYS + ("sensitivity_scale", "field_a_per_m")
+            raise MockConfigError(f"{key!r} cannot be set at run time{did_you_mean(key, settable)}; settable: "
+                                  f"{', '.join(settable)}")
         if key == "heading_deg" and (self.env.heading_motion is None or isinstance(self.env.heading_motion,
                                                                                    HeadingTimeline)):
             # set from outside: kept with its time, so samples computed later see the heading of their moment

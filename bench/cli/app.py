@@ -18,7 +18,7 @@ from bench.cli.board_cmds import register as register_board_cmds
 from bench.cli.cal_cmds import register as register_cal_cmds
 from bench.cli.chamber_cmds import register as register_chamber_cmds
 from bench.cli.conformance_cmds import register as register_conformance_cmds
-from bench.cli.context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for
+from bench.cli.context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for, offline_options
 from bench.cli.mock_cmds import register as register_mock_cmds
 from bench.cli.station_cmds import register as register_station_cmds
 from bench.cli.suggest import MisplacedOption, options_before_command
@@ -98,13 +98,12 @@ REGISTRARS = (register_board_cmds, register_cal_cmds, register_chamber_cmds, reg
 
 def build_parser() -> argparse.ArgumentParser:
     """The whole command line: common options, then each command module's commands."""
-    common = argparse.ArgumentParser(add_help=False)
+    common = argparse.ArgumentParser(add_help=False, parents=[offline_options()])  # a board's commands: all of them
     common.add_argument("--port", default=argparse.SUPPRESS,
                         help="device path or pyserial URL (mock:// for the simulator); default $COMPASS_PORT")
     common.add_argument("--lg-env", default=argparse.SUPPRESS, metavar="FILE",
                         help="the board of a labgrid environment file's target main (its CompassBoardDriver; a "
                              "RemotePlace must be acquired), the same as --port labgrid:FILE; needs the labgrid extra")
-    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output")
     common.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
                         help=f"reply deadline per command in seconds, before work time (default {DEFAULT_TIMEOUT_S:g})")
     common.add_argument("--reset-wait", type=float, default=argparse.SUPPRESS, metavar="S",

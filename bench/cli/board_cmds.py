@@ -16,6 +16,7 @@ from bench.cli.context import (
     calibration_for,
     emit,
     load_cal_file,
+    offline_options,
     open_from_args,
     open_stage,
     parse_coil_tempcos,
@@ -373,8 +374,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("info", parents=[common], help="identify the board")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("ports", parents=[common], help="list serial ports with their USB identity (VID:PID, serial "
-                       "number), to match a board with --port hwgrep://SER=...")
+    p = sub.add_parser("ports", parents=[offline_options()],
+                       help="list serial ports with their USB identity (VID:PID, serial number), to match a board "
+                            "with --port hwgrep://SER=...")
     p.set_defaults(func=cmd_ports)
 
     p = sub.add_parser("read", parents=[common], help="read raw levels, offset cancelled by flipping")

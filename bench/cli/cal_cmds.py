@@ -19,6 +19,7 @@ from bench.cli.context import (
     check_chamber_spec,
     emit,
     load_cal_file,
+    offline_options,
     open_from_args,
     open_stage,
     parse_coil_tempcos,
@@ -883,7 +884,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_capture)
 
-    p = sub.add_parser("fit", parents=[common], help="fit a calibration to a capture file (offline)")
+    p = sub.add_parser("fit", parents=[offline_options()], help="fit a calibration to a capture file (offline)")
     p.add_argument("file", help="the capture: a CSV, tab, semicolon or whitespace separated file with a header row "
                                 "(x, y, optional z or mx, mag_x, magX and the like, an accelerometer's ax, ay, az, "
                                 "pitch_deg, roll_deg, heading_deg, a time column, flagged), '# key: value' lines and "
@@ -911,7 +912,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="beyond --max-drift, refuse the capture as drift rather than fit it")
     p.set_defaults(func=cmd_fit)
 
-    p = sub.add_parser("apply", parents=[common], help="headings of a capture file under a calibration (offline)")
+    p = sub.add_parser("apply", parents=[offline_options()],
+                       help="headings of a capture file under a calibration (offline)")
     p.add_argument("file", help="the capture CSV file (the columns fit reads)")
     p.add_argument("--cal", required=True, help="calibration JSON")
     capture_file_flags(p)
@@ -936,7 +938,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     stage_flags(p)
     p.set_defaults(func=_cal_checked)
 
-    p = sub.add_parser("budget", parents=[common], help="system error budget (note Table 2, eq. 16)")
+    p = sub.add_parser("budget", parents=[offline_options()], help="system error budget (note Table 2, eq. 16)")
     p.add_argument("--offset-pct", type=float, help="Vox = Voy = P %% of the signal amplitude")
     p.add_argument("--ds-pct", type=float, help="sensitivity difference, %%")
     p.add_argument("--beta-deg", type=float, help="non-orthogonality, degrees")
@@ -948,7 +950,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--signal-fs-pct", type=float, help="signal amplitude as %% of the ADC's positive full scale")
     p.set_defaults(func=cmd_budget)
 
-    p = sub.add_parser("declination", parents=[common], help="declination and inclination from WMM2025")
+    p = sub.add_parser("declination", parents=[offline_options()], help="declination and inclination from WMM2025")
     p.add_argument("--lat", type=float, required=True, help="latitude in degrees, north positive (-90 to 90)")
     p.add_argument("--lon", type=float, required=True, help="longitude in degrees, east positive (-180 to 180)")
     p.add_argument("--alt-km", type=float, default=0.0, help="height above the WGS84 ellipsoid, km")

@@ -93,6 +93,14 @@ def available_ports() -> str:
     return ", ".join(ports) if ports else "none found"
 
 
+def offline_options() -> argparse.ArgumentParser:
+    """The common options of a command that talks to no board (fit, apply, results, ...): --json. The others take
+    these and the board's own (--port, --timeout, ...), which such a command's help then does not list."""
+    parent = argparse.ArgumentParser(add_help=False)
+    parent.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output")
+    return parent
+
+
 def port_of(args: argparse.Namespace) -> str:
     """--port, else $COMPASS_PORT, else a usage error that lists what there is."""
     port = args.port or os.environ.get("COMPASS_PORT", "")
@@ -164,6 +172,15 @@ def open_stage(spec: str, board: CompassBoard, **kwargs: Any) -> Any:
         return _open_stage(spec, board, **kwargs)
     except UnknownStage as exc:
         raise UsageError(f"{exc}{_stage_hint(spec)}") from None
+
+
+def check_stage(spec: str, where: str = "") -> None:
+    """A stage name checked before anything is opened (a usage error, with the closest name, as open_stage)."""
+    from bench.station.stages import UnknownStage, check_stage_spec
+    try:
+        check_stage_spec(spec)
+    except UnknownStage as exc:
+        raise UsageError(f"{where}{exc}{_stage_hint(spec)}") from None
 
 
 def _stage_hint(spec: str) -> str:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any, cast
 
-from bench.cli.context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit
+from bench.cli.context import EXIT_DEVICE, EXIT_LINK, EXIT_OK, EXIT_TIMEOUT, UsageError, emit, offline_options
 
 
 def _print_keys(args: argparse.Namespace) -> int:
@@ -221,7 +221,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="an Arduino that resets (1 s in its bootloader) each time the port is opened")
     p.set_defaults(func=cmd_mock)
 
-    p = sub.add_parser("mock-control", parents=[common], help="send control lines to a running simulator")
+    p = sub.add_parser("mock-control", parents=[offline_options()], help="send control lines to a running simulator")
     p.add_argument("address", metavar="HOST:PORT", help="the 'control:' address that compass-bench mock printed")
     p.add_argument("words", nargs="+", metavar="CMD",
                    help="a control line, e.g. set heading_deg 135 (';' separates several); 'help' lists them")

@@ -23,6 +23,7 @@ from bench.cli.context import (
     capture_kind_arg,
     check_chamber_spec,
     emit,
+    offline_options,
     open_port,
     open_stage,
     parse_coil_tempcos,
@@ -714,7 +715,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     add_open_loop_flag(p)
     p.set_defaults(func=cmd_verify)
 
-    p = sub.add_parser("results", parents=[common], help="list, filter, export and summarise station results")
+    p = sub.add_parser("results", parents=[offline_options()],
+                       help="list, filter, export and summarise station results")
     p.add_argument("--db", metavar="URL", help=f"results database (default {DEFAULT_DB_URL})")
     p.add_argument("--serial", help="only this board")
     p.add_argument("--verdict", choices=tuple(v.value for v in Verdict), help="only runs with this verdict")

@@ -47,7 +47,7 @@ def announce(what: str, bind: Any, sock: Any, token: str | None, generated: bool
 
 
 def cmd_station_serve(args: argparse.Namespace) -> int:
-    from bench.cli.context import stage_options
+    from bench.cli.context import check_stage, stage_options
     from bench.cli.station_cmds import station_setup
     from bench.web.app import station_asgi
     from bench.web.server import ServerThread
@@ -58,6 +58,8 @@ def cmd_station_serve(args: argparse.Namespace) -> int:
         raise UsageError(f"--steps {args.steps}: 12..3600 turntable steps (default 36)")
     stage_kw = stage_options(args)
     fixtures, limits, store, settings = station_setup(args)
+    for fixture in fixtures:  # a stage no fixture could ever open is refused now, not on a card later
+        check_stage(fixture.stage, f"fixture {fixture.name}: ")
     out_dir = Path(args.out)
 
     def stage_for(spec: str, board: Any) -> Any:

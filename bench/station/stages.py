@@ -70,6 +70,21 @@ class UnknownStage(ValueError):
     pass
 
 
+def check_stage_spec(spec: str) -> registry.Scheme:
+    """The registered stage ``spec`` names, checked without opening anything (a station checks every fixture's
+    stage before it takes a board).
+
+    Raises:
+        UnknownStage: no such stage (names the ones there are).
+    """
+    name = registry.split(spec)[0]
+    found = registry.find(Kind.STAGE, name)
+    if found is None or (found.origin == "built in" and (":" in found.form) != (":" in spec)):
+        listed = [s.form for s in registry.schemes(Kind.STAGE).values() if s.listed]
+        raise UnknownStage(f"--stage {spec!r}: expected {', '.join(listed[:-1])} or {listed[-1]}")
+    return found
+
+
 def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock: Clock | None = None, settle_s: float = 0.0,
                connect: bool = True, reply_timeout_s: float = 2.0, move_timeout_s: float | None = None,
                tolerance_deg: float | None = None, unlock: bool = False,
@@ -82,11 +97,8 @@ def open_stage(spec: str, board: CompassBoard, *, axis: str = "X", clock: Clock 
         UnknownStage: no such stage (names the ones there are).
         PortSpecError: a scheme whose optional package is not installed (names the extra).
     """
-    name, rest = registry.split(spec)
-    found = registry.find(Kind.STAGE, name)
-    if found is None or (found.origin == "built in" and (":" in found.form) != (":" in spec)):
-        listed = [s.form for s in registry.schemes(Kind.STAGE).values() if s.listed]
-        raise UnknownStage(f"--stage {spec!r}: expected {', '.join(listed[:-1])} or {listed[-1]}")
+    found = check_stage_spec(spec)
+    rest = registry.split(spec)[1]
     try:
         opener = registry.load(found)
     except registry.MissingExtra as exc:

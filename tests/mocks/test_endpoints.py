@@ -162,6 +162,12 @@ def test_mock_control_sends_lines_and_prints_answers(tcp_mock, capsys) -> None:
     assert capsys.readouterr().out.startswith("error")
     assert main(["mock-control", address, "set heading_deg 0"]) == 0
     capsys.readouterr()
+    # a typo is answered with the closest word, for a key to set, a key to read and a command
+    for line, meant in (("set heading_dge 10", "heading_deg"), ("get temprature_c", "temperature_c"),
+                        ("sett heading_deg 10", "set")):
+        assert main(["mock-control", address, line]) == 6
+        answer = capsys.readouterr().out
+        assert answer.startswith("error") and f"(did you mean {meant}" in answer, answer  # the closest first
     free = socket.socket()
     free.bind(("127.0.0.1", 0))
     unused = free.getsockname()[1]

@@ -105,6 +105,9 @@ def test_buttons_refused_from_other_sites_and_to_other_operators(tmp_path) -> No
     (["station", "serve", "--fixture", "mock://=mock", "--bind", "0.0.0.0:1", "--token", "abc"], "--token: at least 8"),
     (["station", "serve", "--bind", "127.0.0.1:0"], "needs a board"),
     (["station", "serve", "--station", "/nonexistent/station.toml"], "no such file"),
+    # a stage no fixture could open: refused before the page is served, as calibrate does, with the closest name
+    (["station", "serve", "--fixture", "mock://=mock", "--fixture", "mock://?seed=2=mokc", "--bind", "127.0.0.1:0"],
+     "fixture 2: --stage 'mokc': expected mock, manual or grbl:PORT (did you mean mock?)"),
     (["capture", "--port", "mock://", "--stage", "mock", "--csv", "x.csv", "--live", "--bind", "example.com:80"],
      "is not an IP address"),
 ])
@@ -119,7 +122,7 @@ def test_station_serve_elsewhere_prints_a_generated_token_and_checks_it(tmp_path
     """And Ctrl-C while a board runs: the run is recorded ABORTED before the server goes."""
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
     proc = subprocess.Popen([sys.executable, "-m", "bench", "station", "serve", "--fixture",
-                             "mock://?serial_number={serial}=manual", "--fixture", "mock://?seed=2=turntable",
+                             "mock://?serial_number={serial}=manual", "--fixture", "mock://?seed=2=grbl:/dev/compass-no-turntable-here",
                              "--bind", "0.0.0.0:0", "--db", db, "--out", str(tmp_path / "reports")],
                             stderr=subprocess.PIPE, text=True)
     try:
@@ -132,14 +135,15 @@ def test_station_serve_elsewhere_prints_a_generated_token_and_checks_it(tmp_path
         bearer = {"Authorization": f"Bearer {token}"}
         code, body, _ = _get(base + "api/state", bearer)
         assert code == 200 and json.loads(body)["fixtures"][0]["port"] == "mock://?..."  # its query not shown
-        # a misspelt stage: that fixture's card says what would be right, no run is recorded
+        # a stage whose port is not there: that fixture's card says so, no run is recorded
         assert _post(base + "api/fixtures/2/start", {"client": "c", "serial": ""}, bearer)[0] == 200
         for _ in range(1200):
             second = json.loads(_get(base + "api/state", bearer)[1])["fixtures"][1]
             if second["state"] != "running":
                 break
             time.sleep(0.05)
-        assert second["state"] == "refused" and "expected mock, manual or grbl:PORT" in second["message"], second
+        assert second["state"] == "refused" and "cannot open the turntable controller's port" in second["message"] \
+            and "/dev/compass-no-turntable-here" in second["message"], second
         assert _post(base + "api/fixtures/1/start", {"client": "c", "serial": "CB-9"}, bearer)[0] == 200
         for _ in range(1200):  # the manual stage asks for the first turn: the run is under way
             if json.loads(_get(base + "api/state", bearer)[1])["fixtures"][0]["prompt"]:
