@@ -425,6 +425,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     _fit_png(args, field, fit, unit)
     data = record.to_json_dict()
     _file_report(data["report"], capture)
+    if capture.unit is None and args.unit is None:  # "counts" is what the numbers are called, not what they are
+        data["report"]["unit_stated"] = False
     if capture.ignored_columns:
         data["report"]["ignored_columns"] = list(capture.ignored_columns)
     if args.out:
@@ -545,6 +547,9 @@ def _file_lines(capture: Any, fit: Any, report: dict[str, Any]) -> list[str]:
                    + (f"-{last}" if last != first else "") + "): " + "; ".join(t for _, t in capture.preamble))
     if report.get("gravity"):
         out.append(report["gravity"])
+    if report.get("unit_stated") is False:
+        out.append("unit: the file states none (no '# unit:' line, no column suffix such as mx_uT): its numbers are "
+                   "shown as counts; give --unit if they are a field unit")
     saturated = sum(1 for _, r in fit.excluded if r == "saturated")
     if saturated:
         out.append(f"{saturated} row(s) excluded as saturated (an axis at its rail: reason 'saturated')")

@@ -5,6 +5,7 @@ same rows (and, through `fit`, the same calibration) as the plain file."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -175,3 +176,22 @@ def test_a_drift_with_a_time_column_is_said_per_minute(tmp_path, capsys) -> None
     assert drift["span"] == pytest.approx(t[-1])
     code, _, err = run(capsys, "fit", str(path), "--no-fit-drift")
     assert code == 2 and "fit refused (drift)" in err and "per minute" in err and "--max-drift" in err
+
+
+def test_a_file_that_states_no_unit_is_said_to_state_none(tmp_path, capsys) -> None:
+    """Its numbers are shown as counts (what a raw logger writes), and the output says that no unit was stated,
+    rather than letting "counts" pass for a unit the file declared; a stated one is not flagged."""
+    from bench.cli import main
+    turn = [math.radians(a) for a in range(0, 360, 5)]
+    header_only = "x,y\n" + "".join(f"{30 * math.cos(a) + 4:.4f},{30 * math.sin(a) - 2:.4f}\n" for a in turn)
+    bare, stated = tmp_path / "bare.csv", tmp_path / "stated.csv"
+    bare.write_text(header_only)
+    stated.write_text("# unit: uT\n" + header_only)
+    assert main(["fit", str(bare)]) == 0
+    out = capsys.readouterr().out
+    assert "counts" in out and "the file states none" in out and "give --unit" in out, out
+    assert main(["fit", str(bare), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["report"]["unit_stated"] is False
+    assert main(["fit", str(stated)]) == 0
+    out = capsys.readouterr().out
+    assert "uT" in out and "states none" not in out, out
