@@ -30,6 +30,7 @@ from .stream_engine import Stream, StreamEngine, sample_struct
 
 FIRMWARE_VERSION = (0, 1, 0)
 COMMAND_LATENCY_S = 50e-6  # parse, dispatch and answer
+LATE_ANSWER_S = 0.050  # mutant answer_late: a reply held back this long (PROTOCOL.md §6 allows 20 ms + the work)
 BOOT_COUNTER_OFFSET = storage.STORAGE_SIZE
 NVM_SIZE = storage.STORAGE_SIZE + 64
 
@@ -297,7 +298,7 @@ class SimulatedBoard:
                         reply, work_s = self.execute(request)
                     except PowerCut:
                         return  # dead: no answer, ever, until power_cycle()
-        ready = start + COMMAND_LATENCY_S + work_s
+        ready = start + COMMAND_LATENCY_S + work_s + (LATE_ANSWER_S if self.mutant == "answer_late" else 0.0)
         self._busy_until = ready
         self.work_s_total += COMMAND_LATENCY_S + work_s
         wire = m.encode_message(reply, frame.seq, self.frame_flags(), version=version)  # in the request's version

@@ -49,6 +49,9 @@ MUTANTS: dict[str, Mutant] = {m.name: m for m in (
     Mutant("unknown_type_dropped", "R2.5-unknown-type", "a frame of type 0x40 or above is dropped, not answered"),
     Mutant("generation_not_counted", "R4.15-commit", "COMMIT writes generation 1 every time"),
     Mutant("erase_keeps_write", "R4.15-write-ends", "CAL_ERASE leaves an open write open"),
+    Mutant("answer_late", "R6-answer-time",
+           "every reply waits 50 ms for a housekeeping task (a blocking debug print, a slow EEPROM poll) before it "
+           "goes out: PING and GET_STATE answer after 50 ms, §6 allows 20 ms plus the work"),
     Mutant("fifo_stop_keeps_streaming", "R7.4-fifo-stop", "I2C CONTROL FIFO_STOP does not stop the stream",
            link="i2c"),
 )}

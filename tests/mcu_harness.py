@@ -95,6 +95,16 @@ class Console:
 ICOUNT = ("-icount", "shift=3,sleep=on")
 ICOUNT_AUTO = ("-icount", "shift=auto")
 
+# PROTOCOL.md R6-answer-measure: the emulators' clocks run below wall time when the host is loaded, so their answer
+# times are judged at a time scale of 2 (the board's 20 ms plus the work allowed twice as long, + the 20 ms
+# allowance). Measured on this 2-core machine (tools: the timed transcript, 10-20 rounds, each answer once, less
+# the line time): quiet (load 2.5) the slowest answers were 0.5x the bound at scale 1 on both (Cortex-M3: READ_RAW
+# of 16 in 11.7 ms of 23.2; ATmega328P: 24.1 ms of 46.6); beside two CPU hogs single answers reached 1.5x
+# (Cortex-M3 35.2 ms of 23.2) and 1.1x (ATmega328P 51.0 ms of 46.6), while the fastest of three, which is what
+# counts, stayed within scale 1. A PING answered after more than 60 ms (3x §6's 20 ms) is still a FAIL.
+EMULATOR_TIMING = ("--time-scale", "2")  # compass-bench conformance
+EMULATOR_SUITE_TIMING = ("--compass-time-scale", "2")  # the board suite
+
 
 class Qemu:
     """qemu-system-arm running the Cortex-M3 firmware; ``port`` is the protocol UART's pty."""

@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from bench.cli.context import EXIT_OK, emit, open_from_args, port_of
+from bench.cli.context import EXIT_OK, UsageError, emit, open_from_args, port_of
 from drivers.errors import ExitCode
 
 EXIT_NONCONFORMING = ExitCode.FAIL
@@ -22,9 +22,23 @@ def _write_report(args: argparse.Namespace, results: list[Any], identity: dict[s
                                      command=command), "--report")
 
 
+def _timing(args: argparse.Namespace) -> Any:
+    """PROTOCOL.md §6's answer-time tolerance from --time-scale and --answer-allowance-ms."""
+    from bench.integrations.conformance import AnswerTiming
+    if not 1.0 <= args.time_scale <= 1000.0:  # NaN fails both
+        raise UsageError(f"--time-scale {args.time_scale}: must be 1 to 1000 (how many times slower than wall time "
+                         f"the board's clock runs; 1 for a real board)")
+    if args.answer_allowance_ms is None:
+        return AnswerTiming(time_scale=args.time_scale)
+    if not 0.0 <= args.answer_allowance_ms <= 10000.0:
+        raise UsageError(f"--answer-allowance-ms {args.answer_allowance_ms}: must be 0 to 10000 ms")
+    return AnswerTiming(time_scale=args.time_scale, allowance_s=args.answer_allowance_ms / 1000.0)
+
+
 def cmd_conformance(args: argparse.Namespace) -> int:
     from bench.common.output import check_output
     from bench.integrations.conformance import run_conformance, table
+    timing = _timing(args)
     if args.report:
         check_output(args.report, "--report")  # a bad path is said before the board is touched
     with open_from_args(args) as board:
@@ -33,7 +47,7 @@ def cmd_conformance(args: argparse.Namespace) -> int:
                 print(f"  {result.result:7s} {result.check}", file=sys.stderr)
 
         results = run_conformance(board, destructive=args.destructive, progress=note,
-                                  sensor_model=args.sensor_model)
+                                  sensor_model=args.sensor_model, timing=timing)
         identity = board.info.as_dict()
     if args.report:
         _write_report(args, results, identity)
@@ -56,6 +70,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--sensor-model", action="store_true",
                    help="the board runs PROTOCOL.md 9.3's conformance sensor model (the simulator's "
                         "profile=conformance, the C firmware's host builds): check reading values too")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                   help="the board's clock runs X times slower than wall time (an emulator on a loaded host): the "
+                        "board's part of PROTOCOL.md 6's answer time, 20 ms plus the work, is allowed X times as long "
+                        "(default 1, a real board)")
+    p.add_argument("--answer-allowance-ms", type=float, default=None, metavar="MS",
+                   help="what the link adds to a measured answer time (a USB serial adapter's latency timer, the "
+                        "host's scheduler), allowed on top of PROTOCOL.md 6's bound (default 20)")
     p.add_argument("--report", metavar="FILE", default=None,
                    help="also write an HTML page of the run to FILE (board, every check with its PROTOCOL.md rule "
                         "ids and section, and a failure's bytes sent and received in hex), to attach to a ticket")

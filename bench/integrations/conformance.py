@@ -24,7 +24,7 @@ from typing import Any
 
 import firmware_protocol
 from drivers import CompassBoard, CompassError, DeviceError
-from drivers.board import BoardState
+from drivers.board import BoardInfo, BoardState
 from drivers.i2c_link import I2CLink
 from drivers.register_transport import RegisterTransport
 from drivers.transport import ByteLink, FramedTransport
@@ -45,6 +45,29 @@ FLAG_BITS = {"reset": HeaderFlag.RESET, "streaming": HeaderFlag.STREAMING, "cal_
 
 
 WIRE_LOG_LIMIT = 4096  # bytes of a failing step's traffic kept for the report, each way
+ANSWER_BOUND_S = 0.020  # §6 R6-answer-time: a board starts answering within 20 ms plus the work
+ANSWER_ALLOWANCE_S = 0.020  # §6: the host's allowance for what lies between board and measurement (default)
+MEMORY_WRITE_S = 0.050  # §6: the work of CAL_WRITE_BEGIN, each CAL_WRITE_DATA, CAL_WRITE_COMMIT and CAL_ERASE
+ACCEL_READING_S = 0.001  # §6: one accelerometer reading
+LINE_BITS_PER_S = 115200 / 10  # §6's default line, 8N1: the line time of both frames is not the board's
+TIMED_TRIES = 3  # §6: a timed step over its bound is sent twice more; the fastest of the three counts
+
+
+@dataclass(frozen=True)
+class AnswerTiming:
+    """How the checker judges PROTOCOL.md §6's answer time (R6-answer-time) on the host's clock.
+
+    ``time_scale``: how many times slower than wall time the board's clock runs (1 for a real board; an
+    emulator on a loaded host runs slower); ``allowance_s``: what the path between board and host adds
+    (a USB serial adapter's latency timer, the host's scheduler).
+    """
+
+    time_scale: float = 1.0
+    allowance_s: float = ANSWER_ALLOWANCE_S
+
+    def limit_s(self, work_s: float) -> float:
+        """The longest answer time that passes: (20 ms + work) x time scale + allowance."""
+        return (ANSWER_BOUND_S + work_s) * self.time_scale + self.allowance_s
 
 
 @dataclass(frozen=True)
@@ -58,10 +81,13 @@ class CheckResult:
     rules: tuple[str, ...] = ()
     sent_hex: str = ""  # a FAIL: what went to the board in the failing step (serial: frames; I2C: the request)
     received_hex: str = ""  # ... and what came back
+    figures: tuple[tuple[str, float | str], ...] = ()  # measured figures (a timed check: the answer time, its bound)
 
     def as_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"check": self.check, "section": self.section, "rules": list(self.rules),
                                "result": self.result, "seen": self.seen}
+        if self.figures:
+            out["figures"] = dict(self.figures)
         if self.result == "FAIL":
             out.update(sent_hex=self.sent_hex, received_hex=self.received_hex)
         return out
@@ -114,6 +140,7 @@ def board_variables(board: CompassBoard, link: str, version: int) -> dict[str, i
     frame = 9 + info.max_payload  # §2.4: header, payload, CRC; stuffing adds one byte in 254 (rounded up)
     out["max_block"] = frame + -(-frame // 254)
     out["max_chunk"] = min(512, info.max_payload - 2)
+    out["averaging_16"] = min(16, info.max_averaging)  # a READ_RAW with work to time (§6), on any board
     out["work_xy"] = 2 * info.conversion_time_us  # §4.9: one sample of x and y, averaging 1
     out["flip_work_xy"] = 2 * (2 * info.conversion_time_us + info.flip_settle_us)  # ... with FLIP
     return out
@@ -197,6 +224,36 @@ def _describe(message: dict[str, Any] | None) -> str:
     return str(message.get("type"))
 
 
+def request_work_s(send: dict[str, Any], info: BoardInfo) -> float:
+    """The work PROTOCOL.md §6 grants a request on top of its 20 ms, from the board's IDENTIFY figures."""
+    conversion_s = info.conversion_time_us * 1e-6
+    kind = send.get("type")
+    if kind == "ReadRaw":
+        return int(send["axes_mask"]).bit_count() * int(send["averaging"]) * conversion_s
+    if kind == "ReadTemperature":
+        return conversion_s
+    if kind == "ReadAccel":
+        return int(send["averaging"]) * ACCEL_READING_S
+    if kind == "RunSequence":
+        return int(send["repeat"]) * sum(_sequence_step_work_s(step, info) for step in send["steps"])
+    if kind in ("CalWriteBegin", "CalWriteData", "CalWriteCommit", "CalErase"):
+        return MEMORY_WRITE_S
+    return 0.0
+
+
+def _sequence_step_work_s(step: dict[str, int], info: BoardInfo) -> float:
+    op = m.SequenceOp(int(step["op"]))
+    if op == m.SequenceOp.FLIP:
+        return info.flip_settle_us * 1e-6
+    if op == m.SequenceOp.SETTLE:
+        return int(step["arg_b"]) * 1e-6
+    return int(step["arg_a"]).bit_count() * int(step["arg_b"]) * info.conversion_time_us * 1e-6
+
+
+def _line_s(n_bytes: int) -> float:
+    return n_bytes / LINE_BITS_PER_S
+
+
 # --- the wire: how a step reaches the board ------------------------------------------------------
 
 @dataclass
@@ -230,6 +287,8 @@ class SerialWire:
         self.log = WireLog()
         self.max_payload = board.info.max_payload
         self.too_long: list[str] = []  # §2.4: frames whose payload exceeds the announced max_payload
+        self.answer_s: float | None = None  # the last exchange's answer time (§6), None without a reply
+        self._read_at = 0.0
 
     def _seq(self, step: dict[str, Any]) -> int:
         if "seq" in step:
@@ -241,6 +300,7 @@ class SerialWire:
         """The non-stream frames of one read; every stream frame in it is kept, after a reply too."""
         out = []
         data = self.link.read(timeout_s)
+        self._read_at = self.clock.monotonic()
         self.log.back(data)
         for item in self.decoder.feed(data):
             if not isinstance(item, Frame):
@@ -268,10 +328,16 @@ class SerialWire:
         version = int(step.get("version", self.version))
         wire = _frame_bytes(msg_type, seq, payload, version)
         busy_until = self.clock.monotonic() + BUSY_LIMIT_S
+        self.answer_s = None
+        first_sent: float | None = None
         attempt = 0
         while attempt < ATTEMPTS:
             attempt += 1
             frame = self._attempt(wire, seq, msg_type)
+            if first_sent is None:
+                first_sent = self._sent_at
+            if frame is not None and self.answer_s is None:  # §6: from the first send, less both frames' line time
+                self.answer_s = max(0.0, self._read_at - first_sent - _line_s(len(wire) + _wire_size(frame)))
             if frame is None:
                 continue
             reply = m.message_to_dict(m.decode_message(frame))
@@ -287,7 +353,8 @@ class SerialWire:
         wanted = {msg_type | m.RESPONSE_BIT, int(m.MessageType.ERROR)}
         self.log.out(wire)
         self.link.write(wire)
-        deadline = self.clock.monotonic() + STEP_DEADLINE_S
+        self._sent_at = self.clock.monotonic()
+        deadline = self._sent_at + STEP_DEADLINE_S
         while self.clock.monotonic() < deadline:
             for frame in self._frames(min(0.05, max(deadline - self.clock.monotonic(), 0.0))):
                 if frame.seq == seq and frame.msg_type in wanted:
@@ -315,6 +382,11 @@ class SerialWire:
         while self.clock.monotonic() < deadline and sum(d.sample_count for _, d in self.stream.frames) < samples:
             self._frames(0.02)
         self.wait(0.05)
+
+
+def _wire_size(frame: Frame) -> int:
+    """The bytes a frame took on the line (stuffed, with its delimiter)."""
+    return len(encode_frame(frame))
 
 
 def _frame_bytes(msg_type: int, seq: int, payload: bytes, version: int) -> bytes:
@@ -345,16 +417,21 @@ class I2CWire:
         self.stream = StreamLog()
         self.log = WireLog()
         self.too_long: list[str] = []  # frames are a serial matter (§2.4); the FIFO's records are register-sized
+        self.answer_s: float | None = None  # §6 over I2C: from the command's first register write to its reply read
 
     def exchange(self, message: m.Message) -> tuple[dict | None, int, int]:
         """The request through the register map; the log holds its payload and the reply's (register traffic
         itself is the transport's)."""
         self.log.out(bytes([int(message.TYPE)]) + message.pack())
+        self.answer_s = None
+        start = self.clock.monotonic()
         try:
             reply = self.transport.request(message, idempotent=True, work_s=0.1).message
+            self.answer_s = self.clock.monotonic() - start
             if isinstance(reply, m.ErrorReply) and reply.code == 0:  # the transport saw STATUS.RESET: once more
                 reply = self.transport.request(message, idempotent=True, work_s=0.1).message
         except DeviceError as exc:
+            self.answer_s = self.clock.monotonic() - start
             reply = m.ErrorReply(int(message.TYPE), exc.code, exc.detail)
         except CompassError as exc:
             raise Mismatch(f"{type(exc).__name__}: {exc}") from None
@@ -406,10 +483,13 @@ def _needs_met(needs: list[str], board: CompassBoard, sensor_model: bool = False
 class Replay:
     """Runs transcripts on one board over one wire."""
 
-    def __init__(self, board: CompassBoard, wire: SerialWire | I2CWire, *, sensor_model: bool = False) -> None:
+    def __init__(self, board: CompassBoard, wire: SerialWire | I2CWire, *, sensor_model: bool = False,
+                 timing: AnswerTiming = AnswerTiming()) -> None:
         self.board = board
         self.wire = wire
         self.sensor_model = sensor_model  # the board runs §9.3's model: reading values are checked too
+        self.timing = timing
+        self.timings: list[tuple[str, float, float]] = []  # a transcript's timed steps: (request, answer s, bound s)
         self.link = wire.link_name
         self.variables = board_variables(board, self.link, wire.version)
         self.version_range: int | None = None
@@ -446,7 +526,43 @@ class Replay:
             if version != want:
                 raise Mismatch(f"reply written in version {version}, expected {want}")
         self._track_stream(send, reply)
+        if step.get("timed"):
+            return self._judge_answer_time(send, step)
         return _describe(reply)
+
+    def _judge_answer_time(self, send: dict[str, Any], step: dict[str, Any]) -> str:
+        """§6 R6-answer-time on a timed step: a step over its bound is sent again (each time a new seq), up to
+        TIMED_TRIES in all, and the fastest answer counts."""
+        name = str(send.get("type"))
+        work_s = request_work_s(send, self.board.info)
+        bound_s = self.timing.limit_s(work_s)
+        answers = [] if self.wire.answer_s is None else [self.wire.answer_s]
+        again = {k: v for k, v in step.items() if k != "seq"}
+        tries = 1
+        while tries < TIMED_TRIES and (not answers or min(answers) > bound_s):
+            self._send(send, again)
+            tries += 1
+            if self.wire.answer_s is not None:
+                answers.append(self.wire.answer_s)
+        if not answers:
+            raise Mismatch(f"{name}: no reply to time")
+        best = min(answers)
+        self.timings.append((name, best, bound_s))
+        said = (f"{name} answered in {best * 1e3:.1f} ms (fastest of {tries}); §6 allows "
+                f"{bound_s * 1e3:.1f} ms: (20 ms + {work_s * 1e3:.1f} ms of work) x time scale "
+                f"{self.timing.time_scale:g} + allowance {self.timing.allowance_s * 1e3:g} ms")
+        if best > bound_s:
+            raise Mismatch(said)
+        return said
+
+    def timing_figures(self) -> tuple[tuple[str, float | str], ...]:
+        """The timed step closest to its bound: its request, answer time and bound (ms); () when none was timed."""
+        if not self.timings:
+            return ()
+        name, answer_s, bound_s = max(self.timings, key=lambda t: t[1] / t[2])
+        return (("request", name), ("answer_ms", round(answer_s * 1e3, 3)), ("bound_ms", round(bound_s * 1e3, 3)),
+                ("timed_steps", len(self.timings)), ("time_scale", self.timing.time_scale),
+                ("allowance_ms", round(self.timing.allowance_s * 1e3, 3)))
 
     @staticmethod
     def _any_of(allowed: list[Any], reply: dict | None) -> str:
@@ -620,6 +736,7 @@ class Replay:
     def run(self, transcript: dict[str, Any]) -> CheckResult:
         name, section, rules = transcript["name"], "§" + transcript["section"], tuple(transcript.get("rules", ()))
         self.prologue()
+        self.timings = []
         seen = ""
         for i, step in enumerate(transcript["steps"], 1):
             self.wire.log.clear()
@@ -630,8 +747,14 @@ class Replay:
                     raise Mismatch(self.wire.too_long[0])
             except Mismatch as exc:
                 return CheckResult(name, section, "FAIL", f"step {i}: {exc}", rules, self.wire.log.sent.hex(),
-                                   self.wire.log.received.hex())
-        return CheckResult(name, section, "PASS", f"{len(transcript['steps'])} steps; last: {seen}", rules)
+                                   self.wire.log.received.hex(), self.timing_figures())
+        steps = f"{len(transcript['steps'])} steps"
+        if self.timings:
+            figures = dict(self.timing_figures())
+            return CheckResult(name, section, "PASS", f"{steps}; {len(self.timings)} answers timed, the closest to "
+                               f"its bound {figures['request']} {figures['answer_ms']:.1f} ms of "
+                               f"{figures['bound_ms']:.1f} ms", rules, figures=self.timing_figures())
+        return CheckResult(name, section, "PASS", f"{steps}; last: {seen}", rules)
 
 
 def _check_model_samples(frames: list[tuple[int, m.StreamData]], spec: dict[str, Any]) -> None:
@@ -701,14 +824,15 @@ def wire_for(board: CompassBoard) -> SerialWire | I2CWire:
 
 def run_conformance(board: CompassBoard, *, destructive: bool = False, transcripts: list[dict] | None = None,
                     progress: Callable[[CheckResult], None] | None = None,
-                    sensor_model: bool = False) -> list[CheckResult]:
+                    sensor_model: bool = False, timing: AnswerTiming = AnswerTiming()) -> list[CheckResult]:
     """Every transcript for this board's link: PASS, FAIL or SKIPPED (with why), in order.
 
     ``sensor_model``: the board runs PROTOCOL.md §9.3's conformance sensor model (the simulator's
     ``profile=conformance``, the C firmware's host builds), so reading values are checked as well.
+    ``timing``: how the answer time of the timed steps is judged (§6; an emulator's slower clock).
     """
     wire = wire_for(board)
-    replay = Replay(board, wire, sensor_model=sensor_model)
+    replay = Replay(board, wire, sensor_model=sensor_model, timing=timing)
     saved = _save_calibration(board) if destructive else None
     results: list[CheckResult] = []
     try:

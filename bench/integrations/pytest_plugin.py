@@ -4,7 +4,8 @@
     pytest tests/board                                   # the simulated board (the default)
     pytest -p labgrid --lg-env env.yaml tests/board      # the board of a labgrid target (a RemotePlace)
 
-Fixtures: ``compass_port``, ``compass_board`` (an opened CompassBoard in PROTOCOL.md §9.2's starting state:
+Fixtures: ``compass_port``, ``compass_answer_timing`` (PROTOCOL.md §6's answer-time tolerance,
+``--compass-time-scale``), ``compass_board`` (an opened CompassBoard in PROTOCOL.md §9.2's starting state:
 no stream, polarity SET, compensation 0 on every fitted axis; put back there after the test, then closed) and
 ``compass_simulation`` (the simulated board behind an in-process mock:// port; skips on a
 real board). Markers: ``needs_simulator_truth``, ``needs_stage``, ``needs_hardware`` skip with
@@ -29,6 +30,10 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                          "the board")
     group.addoption("--compass-stage", default=None, help="a stage for the tests that turn the board (mock, "
                                                           "manual, grbl:PORT, labgrid: the target's turntable)")
+    group.addoption("--compass-time-scale", type=float, default=1.0,
+                    help="the board's clock runs this many times slower than wall time (an emulator on a loaded "
+                         "host): PROTOCOL.md 6's answer time is judged with it, as conformance --time-scale does "
+                         "(default 1, a real board)")
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -108,6 +113,16 @@ def compass_board(request: pytest.FixtureRequest, compass_port: str):
         starting_state(board)  # a test that changed the state leaves the next one the same start
     finally:
         board.close()
+
+
+@pytest.fixture
+def compass_answer_timing(request: pytest.FixtureRequest):
+    """How the conformance checks judge PROTOCOL.md 6's answer time (--compass-time-scale)."""
+    from bench.integrations.conformance import AnswerTiming
+    scale = request.config.getoption("--compass-time-scale")
+    if not 1.0 <= scale <= 1000.0:
+        raise pytest.UsageError(f"--compass-time-scale {scale}: must be 1 to 1000 (1 for a real board)")
+    return AnswerTiming(time_scale=scale)
 
 
 @pytest.fixture

@@ -122,7 +122,10 @@ def test_conformance_command_table_json_and_exit_code(capsys) -> None:
     assert "calibration_storage" in out and "SKIPPED" in out and "--destructive" in out
     assert main(["conformance", "--port", "mock-i2c://?profile=ideal", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    assert rows and all(set(r) == {"check", "section", "rules", "result", "seen"} for r in rows)
+    assert rows and all(set(r) - {"figures"} == {"check", "section", "rules", "result", "seen"} for r in rows)
+    timed = [r for r in rows if "figures" in r]  # the answer-time check names its measured figure
+    assert [r["check"] for r in timed] == ["answers_within_20_ms_plus_the_work"]
+    assert timed[0]["figures"]["answer_ms"] < timed[0]["figures"]["bound_ms"]
     assert all(r["rules"] and all(rule.startswith("R") for rule in r["rules"]) for r in rows)  # ids of PROTOCOL.md
     assert {r["result"] for r in rows} <= {"PASS", "SKIPPED"}
 
@@ -154,6 +157,59 @@ def test_conformance_report_page_names_rules_and_bytes(monkeypatch, tmp_path, ca
     code, _, err = main(["conformance", "--port", "mock://", "--report", str(tmp_path / "no" / "such" / "x.html")]), \
         None, capsys.readouterr().err
     assert code != 0 and "--report" in err and len(err.strip().splitlines()) == 1
+
+
+# --- the answer time (PROTOCOL.md §6) -------------------------------------------------------------
+
+ANSWER_CHECK = [t for t in load_transcripts() if t["name"] == "answers_within_20_ms_plus_the_work"]
+
+
+def _line_ms(message: m.Message, seq: int = 0) -> float:
+    """A frame's time on §6's 115200-baud line, 10 bits a byte, from its encoding."""
+    return len(m.encode_message(message, seq, 0)) * 10 / 115200 * 1e3
+
+
+@pytest.mark.parametrize("stall_ms, time_scale, result", [(0, 1.0, "PASS"), (45, 1.0, "FAIL"), (45, 2.0, "PASS")])
+def test_the_answer_time_is_measured_and_judged_with_the_time_scale(stall_ms: int, time_scale: float,
+                                                                    result: str) -> None:
+    """R6-answer-time, R6-answer-measure: a board whose every reply is held stall_ms (the simulator's stall_ms,
+    its own truth) is measured at that, less both frames' line time; PING's bound is (20 ms + no work) x S
+    + the 20 ms allowance, so 45 ms is late for a real board (40 ms) and in time for an emulator at S = 2."""
+    from bench.integrations.conformance import AnswerTiming
+    board, _ = open_sim(f"mock://?profile=typical&stall_ms={stall_ms}")
+    with board:
+        (check,) = run_conformance(board, transcripts=ANSWER_CHECK, timing=AnswerTiming(time_scale=time_scale))
+    figures = check.as_dict()["figures"]
+    assert check.result == result, check.seen
+    if result == "FAIL":  # the first step, PING, is late: its figure is the one reported
+        ping = m.Ping(bytes.fromhex("0102030405060708"))
+        line_ms = _line_ms(ping) + _line_ms(m.PingReply(ping.data))
+        assert figures["request"] == "Ping" and figures["bound_ms"] == pytest.approx(40.0)
+        assert figures["answer_ms"] == pytest.approx(stall_ms - line_ms, abs=0.2)
+    else:  # the step closest to its bound; a stalled board's every answer is the stall, less a few ms of line
+        assert stall_ms - 4.0 <= figures["answer_ms"] <= stall_ms + 0.2
+        assert figures["bound_ms"] >= 20.0 * time_scale + 20.0
+
+
+def test_conformance_command_time_scale_options(monkeypatch, capsys) -> None:
+    """The command's --json names the answer-time check's rules, section and figures; --answer-allowance-ms and
+    --time-scale widen the bound, a value out of range is one line (the stalled board runs in real time: the
+    other checks are left out)."""
+    import bench.integrations.conformance as conformance
+    monkeypatch.setattr(conformance, "load_transcripts", lambda: ANSWER_CHECK)
+    assert main(["conformance", "--port", "mock://?profile=typical&stall_ms=45", "--json"]) == 1
+    rows = {r["check"]: r for r in map(json.loads, capsys.readouterr().out.splitlines())}
+    late = rows["answers_within_20_ms_plus_the_work"]
+    assert late["result"] == "FAIL" and late["rules"] == ["R6-answer-time", "R6-answer-measure"]
+    assert late["section"] == "§6" and late["figures"]["answer_ms"] > late["figures"]["bound_ms"] == 40.0
+    assert late["sent_hex"] and late["received_hex"]
+    for widen in (("--answer-allowance-ms", "30"), ("--time-scale", "2")):  # 45 ms within 20 + 30, 20 x 2 + 20
+        assert main(["conformance", "--port", "mock://?profile=typical&stall_ms=45", "--json", *widen]) == 0
+        assert json.loads(capsys.readouterr().out)["result"] == "PASS"
+    for flag, value in (("--time-scale", "0.5"), ("--time-scale", "nan"), ("--answer-allowance-ms", "-1")):
+        assert main(["conformance", "--port", "mock://", flag, value]) == 2
+        err = capsys.readouterr().err
+        assert flag in err and "must be" in err and len(err.strip().splitlines()) == 1
 
 
 # --- the conformance sensor model (PROTOCOL.md §9.3) ---------------------------------------------

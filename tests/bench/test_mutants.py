@@ -34,8 +34,9 @@ def test_the_mutants_cover_every_rule_class_and_the_misses_of_the_issue() -> Non
     assert {"R2.4-max-payload", "R2.4-long-request", "R3.3-cache", "R4.9-no-sensor-temperature",
             "R4.12-during-write"} <= rules
     # a MUST, an error order, a field range, a state change, an I2C rule, an optional feature, a destructive one
+    # ... and a timing rule
     assert {"R2.4-oversize-block", "R4.5-errors", "R4.4-errors", "R4.9-flip-polarity", "R7.4-fifo-stop",
-            "R4.15-commit"} <= rules
+            "R4.15-commit", "R6-answer-time"} <= rules
     assert all(_checks_of(m.rule) for m in MUTANTS.values())
 
 

@@ -143,11 +143,11 @@ _load_transcripts = __import__("bench.integrations.conformance", fromlist=["x"])
 
 @pytest.mark.parametrize("check", [t["name"] for t in _load_transcripts()
                                    if not t["destructive"]])
-def test_conformance_read_only(compass_board, check: str) -> None:
+def test_conformance_read_only(compass_board, compass_answer_timing, check: str) -> None:
     """PROTOCOL.md's transcripts that leave the board as it was (compass-bench conformance, without --destructive)."""
     from bench.integrations.conformance import load_transcripts, run_conformance
     transcript = [t for t in load_transcripts() if t["name"] == check]
-    (result,) = run_conformance(compass_board, transcripts=transcript)
+    (result,) = run_conformance(compass_board, transcripts=transcript, timing=compass_answer_timing)
     if result.result == "SKIPPED":
         pytest.skip(result.seen)
     assert result.result == "PASS", result.seen
@@ -156,11 +156,12 @@ def test_conformance_read_only(compass_board, check: str) -> None:
 @pytest.mark.destructive
 @pytest.mark.parametrize("check", [t["name"] for t in _load_transcripts()
                                    if t["destructive"]])
-def test_conformance_destructive(compass_board, check: str) -> None:
+def test_conformance_destructive(compass_board, compass_answer_timing, check: str) -> None:
     """The transcripts that write the calibration storage or RESET the board; its calibration is put back."""
     from bench.integrations.conformance import load_transcripts, run_conformance
     transcript = [t for t in load_transcripts() if t["name"] == check]
-    (result,) = run_conformance(compass_board, destructive=True, transcripts=transcript)
+    (result,) = run_conformance(compass_board, destructive=True, transcripts=transcript,
+                                timing=compass_answer_timing)
     if result.result == "SKIPPED":
         pytest.skip(result.seen)
     assert result.result == "PASS", result.seen

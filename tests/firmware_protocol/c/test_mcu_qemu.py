@@ -24,6 +24,8 @@ from drivers.errors import DeviceError
 from firmware_protocol import messages as m
 from firmware_protocol.messages import ErrorCode
 from tests.mcu_harness import (
+    EMULATOR_SUITE_TIMING,
+    EMULATOR_TIMING,
     ROOT,
     Qemu,
     build,
@@ -67,9 +69,9 @@ def test_board_suite_passes_on_the_cortex_m3(qemu: Qemu) -> None:
     """After `heading --count 2` left its loop's compensation currents set, and after a stream host was killed, the
     suite still passes (issue 30)."""
     heading_run(qemu.port)
-    assert_suite_passes(qemu.port)
+    assert_suite_passes(qemu.port, *EMULATOR_SUITE_TIMING)
     stream_stopped_by(qemu.port, signal.SIGKILL)  # a stream host killed mid-stream: the board left streaming
-    assert_suite_passes(qemu.port, "-k", STATE_TESTS)
+    assert_suite_passes(qemu.port, "-k", STATE_TESTS, *EMULATOR_SUITE_TIMING)
 
 
 def test_heading_follows_the_board_turned_on_the_console(qemu: Qemu, capsys) -> None:
@@ -170,7 +172,7 @@ def test_reset_reboots_the_part_and_keeps_the_flash(qemu: Qemu) -> None:
 def test_conformance_checks_pass(qemu: Qemu) -> None:
     """``compass-bench conformance`` (issue 17), the calibration and RESET checks included."""
     result = subprocess.run([sys.executable, "-m", "bench.cli", "conformance", "--port", qemu.port, "--destructive",
-                             "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+                             *EMULATOR_TIMING, "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     checks = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
     failed = [c for c in checks if c["result"] == "FAIL"]
     assert result.returncode == 0 and not failed, failed or result.stderr

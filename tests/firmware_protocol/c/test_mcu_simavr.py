@@ -18,6 +18,8 @@ import numpy as np
 
 from drivers.board import open_board
 from tests.mcu_harness import (
+    EMULATOR_SUITE_TIMING,
+    EMULATOR_TIMING,
     ROOT,
     Simavr,
     largest_stack_frames,
@@ -46,9 +48,9 @@ def test_board_suite_passes_on_the_atmega328p(avr: Simavr) -> None:
     """After `heading --count 2` left its loop's compensation currents set, and after a stream host was killed, the
     suite still passes (issue 30)."""
     heading_run(avr.port)
-    assert_suite_passes(avr.port)
+    assert_suite_passes(avr.port, *EMULATOR_SUITE_TIMING)
     stream_stopped_by(avr.port, signal.SIGKILL)  # a stream host killed mid-stream: the board left streaming
-    assert_suite_passes(avr.port, "-k", STATE_TESTS)
+    assert_suite_passes(avr.port, "-k", STATE_TESTS, *EMULATOR_SUITE_TIMING)
 
 
 def test_calibration_record_in_both_eeprom_slots(avr: Simavr) -> None:
@@ -107,7 +109,7 @@ def test_stream_every_sample_sent_or_counted(avr: Simavr) -> None:
 def test_conformance_checks_pass(avr: Simavr) -> None:
     """``compass-bench conformance`` (issue 17), the calibration and RESET checks included."""
     result = subprocess.run([sys.executable, "-m", "bench.cli", "conformance", "--port", avr.port, "--destructive",
-                             "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+                             *EMULATOR_TIMING, "--json"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     checks = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
     failed = [c for c in checks if c["result"] == "FAIL"]
     assert result.returncode == 0 and not failed, failed or result.stderr
