@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, ParamSpec, Self, TypeVar
 
-from . import PROTOCOL_VERSION
+from . import PROTOCOL_VERSION, precompiled
 from .framing import MAX_PAYLOAD, Frame, encode_frame
 
 RESPONSE_BIT = 0x80
@@ -161,6 +161,11 @@ def shortest_f32(value: float) -> float:
 def _check_len(name: str, payload: bytes, expected: int) -> None:
     if len(payload) != expected:
         raise MessageError(f"{name} payload is {len(payload)} bytes, expected {expected}")
+
+
+# the dataclasses below take their methods' code from firmware_protocol/dataclass_code.py instead of compiling it
+# at every import (a quarter of `compass-bench info`'s start-up beyond numpy; issue 28): the same classes
+_DATACLASS_CODE = precompiled.cached()
 
 
 @dataclass(frozen=True)
@@ -856,6 +861,9 @@ class StreamData(Message):
         n = len(mask_to_axes(self.axes_mask)) * per_axis
         fmt = struct.Struct(f"<{n}ih")
         return [(values[:-1], values[-1]) for values in fmt.iter_unpack(self.data)]
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 def stream_sample_size(axes_mask: int, stream_flags: int) -> int:

@@ -1,0 +1,78 @@
+"""The codec's messages made from the precompiled method code are the classes dataclasses makes itself.
+
+Truth is the standard library: a fresh interpreter with the cache off ($COMPASS_DATACLASS_CACHE=0) makes every
+class with dataclasses' own compile, and each method's bytecode, constants, names, defaults and annotations,
+each class's fields and parameters, must be the same as with the cache.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from tools import gen_dataclass_code
+
+ROOT = Path(__file__).resolve().parents[2]
+
+_DESCRIBE = """
+import dataclasses, json, sys
+from firmware_protocol import messages
+METHODS = ("__init__", "__repr__", "__eq__", "__hash__", "__setattr__", "__delattr__")
+out = {}
+for name, cls in sorted(vars(messages).items()):
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls) and cls.__module__ == messages.__name__):
+        continue
+    methods = {}
+    for method in METHODS:
+        fn = cls.__dict__.get(method)
+        fn = getattr(fn, "__wrapped__", fn)  # __repr__ is wrapped against recursion
+        if fn is None:
+            continue
+        code = fn.__code__
+        methods[method] = {
+            "code": code.co_code.hex(), "consts": repr(code.co_consts), "names": code.co_names,
+            "varnames": code.co_varnames, "freevars": code.co_freevars, "name": code.co_name,
+            "qualname": fn.__qualname__, "defaults": repr(fn.__defaults__), "annotations": repr(fn.__annotations__),
+            "closure": repr([c.cell_contents for c in fn.__closure__ or ()]),
+            "globals": fn.__globals__ is vars(messages),
+            "file": code.co_filename,
+        }
+    out[name] = {
+        "methods": methods, "params": repr(cls.__dataclass_params__), "match_args": cls.__match_args__,
+        "fields": [(f.name, repr(f.type), "MISSING" if f.default is dataclasses.MISSING else repr(f.default), f.repr,
+                    f.compare, f.hash, f.init) for f in dataclasses.fields(cls)],
+        "hash_is_none": cls.__hash__ is None,
+    }
+print(json.dumps(out))
+"""
+
+
+def _described(cache: str) -> dict[str, dict]:
+    env = {**os.environ, "COMPASS_DATACLASS_CACHE": cache}
+    done = subprocess.run([sys.executable, "-c", _DESCRIBE], capture_output=True, text=True, env=env, cwd=ROOT,
+                          timeout=60, check=True)
+    described: dict[str, dict] = json.loads(done.stdout)
+    return described
+
+
+def test_the_messages_are_the_classes_dataclasses_makes_without_the_cache() -> None:
+    cached, compiled = _described("1"), _described("0")
+    source = (ROOT / "firmware_protocol" / "messages.py").read_text(encoding="utf-8")
+    assert len(compiled) == source.count("\n@dataclass(") and compiled.keys() == cached.keys()
+    for name, own in compiled.items():
+        ours = cached[name]
+        for method, fingerprint in own["methods"].items():
+            assert fingerprint["file"] == "<string>"  # compiled by dataclasses itself
+            assert ours["methods"][method]["file"].endswith("dataclass_code.py"), (name, method)  # from the cache
+            assert {k: v for k, v in ours["methods"][method].items() if k != "file"} == \
+                   {k: v for k, v in fingerprint.items() if k != "file"}, (name, method)
+        assert ours["methods"].keys() == own["methods"].keys()
+        assert {k: v for k, v in ours.items() if k != "methods"} == {k: v for k, v in own.items() if k != "methods"}
+
+
+def test_the_cache_is_current() -> None:
+    assert gen_dataclass_code.TARGET.read_text(encoding="utf-8") == gen_dataclass_code.render(), \
+        "firmware_protocol/dataclass_code.py is out of date: run python -m tools.gen_dataclass_code"
