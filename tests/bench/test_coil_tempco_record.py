@@ -26,6 +26,9 @@ SEEDS = (4, 18, 28)  # `worst` tilted boards the benchmark finds furthest from t
 TILT_DEG = 30.0
 ATTITUDES = 36
 LIMIT_RATIO = 1.5  # the issue's: median RMS heading error within 1.5x the noise floor
+# the commands run in process: host and board on one simulated clock (the chamber's settling, the conversions and
+# the feedback loop's waits cost no real time; the readings and the truth are the same board's)
+SIMULATED_TIME = "simulated_time=true"
 
 
 def _calibrate_3d_at_25(url: str, seed: int, path) -> None:
@@ -87,7 +90,8 @@ def test_the_default_heading_with_tempcos_from_a_chamber_run_in_the_record_keeps
     least one (the test can fail)."""
     ratios: dict[str, dict[float, list[float]]] = {"record": {-40.0: [], 85.0: []}, "nominal": {-40.0: []}}
     for seed in SEEDS:
-        url = f"mock://?profile=worst&seed={seed}&axes=xyz&accelerometer=1&nvm_file={tmp_path / f'b{seed}.nvm'}"
+        url = (f"mock://?profile=worst&seed={seed}&axes=xyz&accelerometer=1&{SIMULATED_TIME}"
+               f"&nvm_file={tmp_path / f'b{seed}.nvm'}")
         cal = tmp_path / f"cal{seed}.json"
         _calibrate_3d_at_25(url, seed, cal)
         code, _, err = run(capsys, "cal", "write", str(cal), "--port", url)

@@ -23,6 +23,9 @@ from mocks import simulation_for_url
 from tests.conftest import open_sim
 
 COILS = "coil_tempco_pct_per_k=0.0115&coil_tempco_tol_pct_per_k=0.0005"
+# commands run in process with host and board on one simulated clock: the station's turns, the chamber's settling,
+# the conversions at averaging 64 and a stream's second cost no real time (the readings are the same board's)
+SIMULATED_TIME = "simulated_time=true"
 NOTE_PCT_PER_K = 0.01  # AN00022 §5.5.7
 # the loop's noise on one axis's mean of N readings at averaging 64 on these boards: up to 1.3e-4 of scale
 # (N = 6) and 7e-5 (N = 16), found at 25 degC where no tempco acts
@@ -41,7 +44,7 @@ def _calibrated(tmp_path, capsys, seed: int, tempcos: bool = True) -> tuple[str,
     """A board calibrated at 25 degC by the station (`calibrate --stage mock`), then its stored record
     given the simulator's true coil tempcos (`cal write`): the port string and those tempcos."""
     nvm = tmp_path / f"board{seed}.nvm"
-    base = f"mock://?profile=typical&seed={seed}&{COILS}&nvm_file={nvm}"
+    base = f"mock://?profile=typical&seed={seed}&{COILS}&{SIMULATED_TIME}&nvm_file={nvm}"
     true = list(simulation_for_url(base).params.coil_tempco_pct_per_k[:2])
     assert all(0.011 <= c <= 0.012 for c in true)  # the premise: the note's figure is 0.001..0.002 %/K off
     code, out, err = run(capsys, "calibrate", "--port", base, "--stage", "mock", "--db",
@@ -234,7 +237,7 @@ def test_a_stream_converts_with_the_records_coil_tempcos_and_apply_refuses_anoth
 def test_apply_warns_but_applies_where_the_coil_scales_differ_only_at_25_degc(tmp_path, capsys) -> None:
     """At 25 degC a coil's tempco does nothing: a stream converted with the note's figure agrees with a
     record's measured tempcos to within 0.001 % of scale there, so apply applies it, with a warning."""
-    url = "mock://?profile=typical&seed=8&heading_deg=45"
+    url = f"mock://?profile=typical&seed=8&heading_deg=45&{SIMULATED_TIME}"
     data, csv = _stream(capsys, tmp_path, url, "s.csv")
     cal = _record_json(tmp_path, coil_tempco_x_pct_per_k=0.0115, coil_tempco_y_pct_per_k=0.0115)
     code, out, err = run(capsys, "apply", csv, "--cal", cal)
@@ -338,7 +341,7 @@ def test_heading_with_another_boards_cal_file_says_whose_it_is(tmp_path, capsys)
     code, out, err = run(capsys, "cal", "show", "--port", base, "--json")
     own = tmp_path / "own.json"
     own.write_text(json.dumps({k: v for k, v in json.loads(out).items() if k not in ("storage", "format")}))
-    other_board = f"mock://?profile=typical&seed=14&{COILS}"
+    other_board = f"mock://?profile=typical&seed=14&{COILS}&{SIMULATED_TIME}"
     serials = [simulation_for_url(url).params.serial_number for url in (base, other_board)]
     code, out, err = run(capsys, "heading", "--port", other_board, "--cal", str(own), "--count", "1")
     assert code == 0 and err.count("\n") == 1 and "warning" in err

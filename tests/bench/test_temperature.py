@@ -37,6 +37,9 @@ from tests.conftest import run_cli as run
 from tests.conftest import wrap_deg as _wrap
 
 NOMINAL_TEMPCO_PCT_PER_K = -0.31
+# commands run in process with host and board on one simulated clock: conversions, settling, the feedback loop's
+# waits and a stream's seconds cost no real time (the readings are the same board's; the truth is its parameters)
+SIMULATED_TIME = "simulated_time=true"
 
 
 class _Stage:
@@ -103,7 +106,7 @@ def test_the_default_heading_with_the_stored_calibration_stays_true_at_minus_40_
     ratios: dict[float, list[float]] = {-40.0: [], 85.0: []}
     for seed in SEEDS:
         nvm = tmp_path / f"board{seed}.nvm"
-        base = f"mock://?profile=typical&seed={seed}&nvm_file={nvm}"
+        base = f"mock://?profile=typical&seed={seed}&{SIMULATED_TIME}&nvm_file={nvm}"
         code, out, err = run(capsys, "calibrate", "--port", base, "--stage", "mock", "--db",
                              f"sqlite:///{tmp_path / 'results.db'}", "--out", str(tmp_path / "reports"), "--json")
         assert code == 0, err
@@ -220,7 +223,7 @@ def test_a_record_of_one_mode_is_refused_for_readings_of_the_other() -> None:
 
 def test_heading_refuses_a_stored_record_made_in_the_other_mode(tmp_path, capsys) -> None:
     nvm = tmp_path / "board.nvm"
-    base = f"mock://?profile=typical&seed=11&nvm_file={nvm}"
+    base = f"mock://?profile=typical&seed=11&{SIMULATED_TIME}&nvm_file={nvm}"
     code, _, err = run(capsys, "calibrate", "--port", base, "--stage", "mock", "--db",
                        f"sqlite:///{tmp_path / 'r.db'}", "--out", str(tmp_path / "reports"), "--json", "--open-loop")
     assert code == 0, err
@@ -252,7 +255,7 @@ def test_a_format_1_record_counts_as_open_loop_and_is_refused_in_feedback(tmp_pa
 
 def test_a_feedback_capture_carries_the_currents_and_fit_and_apply_keep_its_mode(tmp_path, capsys) -> None:
     csv = tmp_path / "cap.csv"
-    port = "mock://?profile=typical&seed=6&temperature_c=40"
+    port = f"mock://?profile=typical&seed=6&temperature_c=40&{SIMULATED_TIME}"
     code, out, err = run(capsys, "capture", "--port", port, "--stage", "mock", "--csv", str(csv), "--json")
     assert code == 0, err
     assert json.loads(out)["mode"] == "feedback"
@@ -292,7 +295,7 @@ def test_a_feedback_stream_carries_the_currents_and_apply_uses_it(tmp_path, caps
     feedback field, the currents beside it; `apply` of the stream under a feedback calibration gives the
     heading, and an open-loop stream under it is refused."""
     nvm = tmp_path / "b.nvm"
-    base = f"mock://?profile=typical&seed=13&nvm_file={nvm}"
+    base = f"mock://?profile=typical&seed=13&{SIMULATED_TIME}&nvm_file={nvm}"
     csv = tmp_path / "cap.csv"
     code, _, err = run(capsys, "capture", "--port", base, "--stage", "mock", "--csv", str(csv), "--json")
     assert code == 0, err
