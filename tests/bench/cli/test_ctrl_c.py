@@ -32,8 +32,10 @@ def test_ctrl_c_at_random_progress_events_of_calibrate(kills: int, tmp_path) -> 
     """6 events in the default run (a run each, in a child process), the issue's 20 in the slow tier."""
     nvm, out = tmp_path / "board.nvm", tmp_path / "reports"
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
-    argv = ["calibrate", "--port", f"mock://?profile=typical&seed=6&nvm_file={nvm}", "--stage", "mock",
-            "--db", db, "--out", str(out)]
+    # simulated time (host and board on one clock in the child): the kill points are progress events, not moments,
+    # so the runs are the same; the stage's moves and the conversions cost no real time
+    argv = ["calibrate", "--port", f"mock://?profile=typical&seed=6&simulated_time=true&nvm_file={nvm}", "--stage",
+            "mock", "--db", db, "--out", str(out)]
     events = count_events(argv)  # one whole run first: the board then holds a record to be kept or restored
     assert events > 40
     rng = random.Random(16)

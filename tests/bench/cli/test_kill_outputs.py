@@ -26,6 +26,10 @@ from tests.bad_input_cases import capture_file
 KILLS_PER_COMMAND = 5
 OLD = b"old content, not to be lost\n"
 SEED = 18
+# capture and calibrate run on simulated time (host and board on one clock in the child): the kill points are
+# progress events, so the runs are the same, and the turns cost no real time. The stream keeps real time: its
+# .partial is flushed by the wall clock, which is what a kill of it tests.
+SIMULATED_TIME = "simulated_time=true"
 
 
 def _run(argv: list[str], cwd: Path, env_extra: dict[str, str]) -> subprocess.CompletedProcess:
@@ -100,8 +104,8 @@ def _prepare(folder: Path, names: list[str], old: bool) -> None:
 
 def test_capture_killed_anywhere(tmp_path) -> None:
     rng = random.Random(SEED)
-    argv = ["capture", "--port", "mock://?profile=typical&seed=4", "--stage", "mock", "--csv", "c.csv", "--steps",
-            "24"]
+    argv = ["capture", "--port", f"mock://?profile=typical&seed=4&{SIMULATED_TIME}", "--stage", "mock", "--csv",
+            "c.csv", "--steps", "24"]
     (tmp_path / "count").mkdir()
     events = _count_events(argv, tmp_path / "count")
     seen = set()
@@ -156,8 +160,8 @@ def test_calibrate_killed_anywhere(tmp_path, boards: int, kills: int) -> None:
     """One board killed three times in the default run; two boards (the second's records over the first's)
     killed five times in the slow tier."""
     rng = random.Random(SEED + 3)
-    argv = ["calibrate", "--port", "mock://?profile=typical", "--stage", "mock", "--boards", str(boards), "--db",
-            "sqlite:///r.sqlite", "--out", "reports"]
+    argv = ["calibrate", "--port", f"mock://?profile=typical&{SIMULATED_TIME}", "--stage", "mock", "--boards",
+            str(boards), "--db", "sqlite:///r.sqlite", "--out", "reports"]
     count = tmp_path / "count"
     count.mkdir()
     events = _count_events(argv, count)

@@ -32,7 +32,8 @@ EXIT_OF_VERDICT = {"PASS": 0, "MARGINAL": 0, "FAIL": 1, "ERROR": 7, "ABORTED": 1
 
 
 def _port(here: Path) -> str:
-    return f"mock://?profile=typical&seed=4&nvm_file={here / 'board.nvm'}"
+    # simulated time: the kills are at progress events, so the runs are the same; the turns cost no real time
+    return f"mock://?profile=typical&seed=4&simulated_time=true&nvm_file={here / 'board.nvm'}"
 
 
 def _argv(here: Path) -> list[str]:
