@@ -16,7 +16,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -723,8 +723,9 @@ def _robust_sigma(r: np.ndarray, limits: FitLimits) -> float:
     return max(1.4826 * float(_median(np.abs(r))), limits.min_sigma_relative)
 
 
-@dataclass
-class _QuadricFit:
+class _QuadricFit(NamedTuple):
+    """A robust fit's state (internal: a NamedTuple costs a fresh process a tenth of a dataclass's 0.3 ms)."""
+
     center: np.ndarray
     a: np.ndarray
     cov: np.ndarray
@@ -749,8 +750,7 @@ class _QuadricFit:
         return (aw / np.where(norm > 0, norm, 1.0)).T  # (n, dims), each axis one contiguous run
 
 
-@dataclass(frozen=True)
-class _Radial:
+class _Radial(NamedTuple):
     """One pass over the usable readings under a fit: A (m - c), its length, and |A (m - c)| - 1 of every reading."""
 
     usable: np.ndarray  # bool over every reading

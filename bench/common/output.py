@@ -22,7 +22,6 @@ whole lines at least once a second and is renamed to ``FILE`` at the end.
 from __future__ import annotations
 
 import errno
-import glob
 import os
 import stat
 import threading
@@ -273,6 +272,8 @@ def _remove_stale_temporaries(target: Path) -> None:
     that no live writer can own them) go once the file has been written whole."""
     now = time.time()
     try:
+        import glob  # here: only a leftover's clean-up needs it
+
         candidates = list(target.parent.glob(f".{glob.escape(target.name)}.*.tmp"))
     except OSError:
         return
