@@ -417,21 +417,16 @@ class I2CWire:
         self.stream = StreamLog()
         self.log = WireLog()
         self.too_long: list[str] = []  # frames are a serial matter (§2.4); the FIFO's records are register-sized
-        self.answer_s: float | None = None  # §6 over I2C: from the command's first register write to its reply read
 
     def exchange(self, message: m.Message) -> tuple[dict | None, int, int]:
         """The request through the register map; the log holds its payload and the reply's (register traffic
         itself is the transport's)."""
         self.log.out(bytes([int(message.TYPE)]) + message.pack())
-        self.answer_s = None
-        start = self.clock.monotonic()
         try:
             reply = self.transport.request(message, idempotent=True, work_s=0.1).message
-            self.answer_s = self.clock.monotonic() - start
             if isinstance(reply, m.ErrorReply) and reply.code == 0:  # the transport saw STATUS.RESET: once more
                 reply = self.transport.request(message, idempotent=True, work_s=0.1).message
         except DeviceError as exc:
-            self.answer_s = self.clock.monotonic() - start
             reply = m.ErrorReply(int(message.TYPE), exc.code, exc.detail)
         except CompassError as exc:
             raise Mismatch(f"{type(exc).__name__}: {exc}") from None
@@ -533,6 +528,8 @@ class Replay:
     def _judge_answer_time(self, send: dict[str, Any], step: dict[str, Any]) -> str:
         """§6 R6-answer-time on a timed step: a step over its bound is sent again (each time a new seq), up to
         TIMED_TRIES in all, and the fastest answer counts."""
+        if not isinstance(self.wire, SerialWire):
+            raise Mismatch("a timed step runs on serial only (§6, R6-answer-measure)")
         name = str(send.get("type"))
         work_s = request_work_s(send, self.board.info)
         bound_s = self.timing.limit_s(work_s)

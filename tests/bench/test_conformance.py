@@ -123,9 +123,8 @@ def test_conformance_command_table_json_and_exit_code(capsys) -> None:
     assert main(["conformance", "--port", "mock-i2c://?profile=ideal", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert rows and all(set(r) - {"figures"} == {"check", "section", "rules", "result", "seen"} for r in rows)
-    timed = [r for r in rows if "figures" in r]  # the answer-time check names its measured figure
-    assert [r["check"] for r in timed] == ["answers_within_20_ms_plus_the_work"]
-    assert timed[0]["figures"]["answer_ms"] < timed[0]["figures"]["bound_ms"]
+    timed = {r["check"]: r for r in rows}["answers_within_20_ms_plus_the_work"]  # serial only (R6-answer-measure)
+    assert timed["result"] == "SKIPPED" and "figures" not in timed
     assert all(r["rules"] and all(rule.startswith("R") for rule in r["rules"]) for r in rows)  # ids of PROTOCOL.md
     assert {r["result"] for r in rows} <= {"PASS", "SKIPPED"}
 
