@@ -14,7 +14,7 @@ from drivers.board import open_board
 from firmware_protocol import messages as m
 from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.messages import Polarity
-from tests.suite_runner import ROOT, STATE_TESTS, assert_suite_passes, compass_bench, heading_run, stream_stopped_by
+from tests.suite_runner import ROOT, STATE_TESTS, assert_suite_passes, heading_run, station_calibrate, stream_stopped_by
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +58,7 @@ def test_after_a_stream_host_was_stopped_the_suite_passes(simulator, sig: signal
 def test_after_a_station_run_the_suite_passes(simulator, tmp_path) -> None:
     # PROTOCOL.md R9.2-starting-state
     port, grbl = simulator
-    compass_bench("calibrate", "--port", port, "--stage", f"grbl:{grbl}", "--out", str(tmp_path), "--steps", "20",
-                  "--capture", "continuous", timeout_s=300)
+    station_calibrate(port, grbl, tmp_path, steps=20)  # its results database in tmp_path, not the working folder
     assert_suite_passes(port, "-k", STATE_TESTS)
 
 

@@ -3,7 +3,8 @@
  * the protocol on a pseudo-terminal. The first stdout line is the pty's path (pass it to
  * --port); then it serves until killed. The simulated sensor: a KMZ52 at its nominal
  * sensitivity in a 48 A/m field at 67 deg inclination, heading 0 (or argv[1] degrees), with
- * bridge offsets, compensation coils and flip state; no noise.
+ * bridge offsets, compensation coils and flip state; no noise. With --stdin, lines "heading DEG" on
+ * stdin turn it (each answered "ok" on stdout), so a simulated turntable can drive a station run.
  */
 #define _DEFAULT_SOURCE
 #define _XOPEN_SOURCE 600
@@ -25,6 +26,31 @@
 static volatile sig_atomic_t stop = 0;
 static void on_signal(int sig) { (void)sig; stop = 1; }
 
+/* --stdin: one "heading DEG" line at a time turns the simulated sensor; 0 once stdin has ended */
+static int read_control(sim_hw *hw, char *line, size_t *used, size_t size)
+{
+    ssize_t n = read(STDIN_FILENO, line + *used, size - 1u - *used);
+    char *end;
+    if (n <= 0) return n < 0 && (errno == EAGAIN || errno == EINTR);
+    *used += (size_t)n;
+    line[*used] = '\0';
+    while ((end = strchr(line, '\n')) != NULL) {
+        double deg;
+        *end = '\0';
+        if (sscanf(line, "heading %lf", &deg) == 1) {
+            sim_hal_set_heading(hw, deg);
+            printf("ok\n");
+        } else {
+            printf("error expected: heading DEG\n");
+        }
+        fflush(stdout);
+        *used -= (size_t)(end + 1 - line);
+        memmove(line, end + 1, *used + 1u);
+    }
+    if (*used == size - 1u) *used = 0; /* a line longer than any command: dropped */
+    return 1;
+}
+
 int main(int argc, char **argv)
 {
     static sim_hw hw;
@@ -34,7 +60,15 @@ int main(int argc, char **argv)
     struct termios raw;
     int slave;
     uint8_t buffer[4096];
-    sim_hal_setup(&hw, &hal, &cfg, argc > 1 ? atof(argv[1]) : 0.0);
+    char control[128];
+    size_t control_used = 0;
+    int control_open = 0;
+    double heading = 0.0;
+    for (int i = 1; i < argc; i++) {
+        if (strcmp(argv[i], "--stdin") == 0) control_open = 1;
+        else heading = atof(argv[i]);
+    }
+    sim_hal_setup(&hw, &hal, &cfg, heading);
     hw.master = posix_openpt(O_RDWR | O_NOCTTY);
     if (hw.master < 0 || grantpt(hw.master) || unlockpt(hw.master)) {
         perror("pty");
@@ -56,9 +90,14 @@ int main(int argc, char **argv)
         ssize_t n;
         FD_ZERO(&fds);
         FD_SET(hw.master, &fds);
+        if (control_open) FD_SET(STDIN_FILENO, &fds);
         if (select(hw.master + 1, &fds, NULL, NULL, &tv) > 0) {
-            n = read(hw.master, buffer, sizeof buffer);
-            if (n > 0) kmz_board_receive(&board, buffer, (size_t)n);
+            if (FD_ISSET(hw.master, &fds)) {
+                n = read(hw.master, buffer, sizeof buffer);
+                if (n > 0) kmz_board_receive(&board, buffer, (size_t)n);
+            }
+            if (control_open && FD_ISSET(STDIN_FILENO, &fds))
+                control_open = read_control(&hw, control, &control_used, sizeof control);
         }
         kmz_board_poll(&board);
     }

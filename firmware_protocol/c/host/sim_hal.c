@@ -71,11 +71,18 @@ static int send_bytes(void *ctx, const uint8_t *data, uint16_t length, int prior
 }
 
 
+void sim_hal_set_heading(sim_hw *hw, double heading_deg)
+{
+    double heading = heading_deg * M_PI / 180.0, horizontal = 48.0 * cos(67.0 * M_PI / 180.0);
+    hw->field[0] = horizontal * cos(heading);
+    hw->field[1] = -horizontal * sin(heading);
+}
+
+
 void sim_hal_setup(sim_hw *hw, kmz_hal *hal, kmz_board_config *cfg, double heading_deg)
 {
     static const kmz_board_config config = {"C-SIM-0001", {0, 1, 0}, 0x03, 0x06, 16, 16, 2.048f, 100.0f, 5.0f,
                                             10.0f, {22.0f, 22.0f, 0.0f}, 1.0f, 100, 50, 0};
-    double heading = heading_deg * M_PI / 180.0, horizontal = 48.0 * cos(67.0 * M_PI / 180.0);
     kmz_hal h = {read_adc, write_dac, flip_pulse, temperature, accel, delay_us, now_us, send_bytes, NULL, NULL,
                  {NULL, NULL, NULL, NULL, NULL, 0, 0, 0, 0, 0}, hw, NULL, NULL};
     memset(hw, 0, sizeof *hw);
@@ -83,8 +90,7 @@ void sim_hal_setup(sim_hw *hw, kmz_hal *hal, kmz_board_config *cfg, double headi
     kmz_flash_model_nvm(&hw->flash, &h.nvm, SIM_PAGE, 4, SIM_PAGE, 2u * SIM_PAGE);
     hw->master = -1;
     for (int i = 0; i < 3; i++) hw->magnetisation[i] = 1; /* as after SET (9.3), until the first flip */
-    hw->field[0] = horizontal * cos(heading);
-    hw->field[1] = -horizontal * sin(heading);
+    sim_hal_set_heading(hw, heading_deg);
     hw->field[2] = 48.0 * sin(67.0 * M_PI / 180.0);
     hw->offset_mv_per_v[0] = 0.4;
     hw->offset_mv_per_v[1] = -0.6;

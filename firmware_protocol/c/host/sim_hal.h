@@ -20,5 +20,7 @@ typedef struct {
 } sim_hw;
 
 void sim_hal_setup(sim_hw *hw, kmz_hal *hal, kmz_board_config *cfg, double heading_deg);
+/* turn the simulated board: the horizontal field (48 A/m at 67 deg inclination) seen at this heading */
+void sim_hal_set_heading(sim_hw *hw, double heading_deg);
 
 #endif

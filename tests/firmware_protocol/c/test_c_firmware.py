@@ -8,17 +8,25 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import shutil
 import signal
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from bench.cli import main
-from tests.suite_runner import STATE_TESTS, assert_suite_passes, heading_run, stream_stopped_by
+from tests.suite_runner import (
+    STATE_TESTS,
+    assert_suite_passes,
+    heading_run,
+    station_run,
+    stream_stopped_by,
+    turned_by,
+)
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -44,11 +52,18 @@ def _program(name: str = "kmz_sim_board") -> Path:
 @contextmanager
 def c_board(*args: str, program: str = "kmz_sim_board") -> Iterator[str]:
     """The C firmware's host build running; yields the port string it prints (a pty, or i2c-tcp://)."""
-    proc = subprocess.Popen([str(_program(program)), *args], stdout=subprocess.PIPE, text=True)
+    with c_board_process(*args, program=program) as (port, _):
+        yield port
+
+
+@contextmanager
+def c_board_process(*args: str, program: str = "kmz_sim_board") -> Iterator[tuple[str, subprocess.Popen[str]]]:
+    """:func:`c_board` and the process (its stdin a pipe: ``--stdin`` reads heading lines from it)."""
+    proc = subprocess.Popen([str(_program(program)), *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     port = proc.stdout.readline().strip()
     try:
-        yield port
+        yield port, proc
     finally:
         proc.terminate()
         proc.wait(timeout=10)
@@ -76,6 +91,37 @@ def test_board_level_suite_against_the_c_firmware() -> None:
         stream_stopped_by(port, signal.SIGKILL)
         assert_suite_passes(port, "-k", STATE_TESTS)
     assert "needs the simulator's truth" in out  # the tests that need the Python simulator skip
+
+
+def _stdin_heading(proc: subprocess.Popen[str]) -> Callable[[float], None]:
+    """Turn the host build started with --stdin: one "heading DEG" line, answered "ok" within 5 s."""
+    assert proc.stdin is not None and proc.stdout is not None
+    stdin, stdout = proc.stdin, proc.stdout
+
+    def turn(heading_deg: float) -> None:
+        stdin.write(f"heading {heading_deg!r}\n")
+        stdin.flush()
+        ready, _, _ = select.select([stdout], [], [], 5.0)
+        answer = stdout.readline().strip() if ready else ""
+        assert answer == "ok", f"kmz_sim_board --stdin answered {answer!r} to a heading line, expected ok (a build " \
+                               f"older than --stdin? rebuild it: {_program()})"
+    return turn
+
+
+def test_board_level_suite_after_a_station_run_on_the_c_firmware(tmp_path: Path) -> None:
+    """Issue 30: a station run (calibrate to PASS at 20 steps, the host build turned by `mock --grbl-for` through
+    its --stdin heading lines) leaves the board as a station does, its calibration written; the suite's tests
+    that read levels pass after it (PROTOCOL.md R9.2-starting-state)."""
+    from drivers.board import open_board
+
+    with c_board_process("--stdin") as (port, proc):
+        turn = _stdin_heading(proc)
+        turn(0.0)  # a build older than --stdin fails here, naming itself
+        with turned_by(turn) as control:
+            station_run(port, control, tmp_path, steps=20)
+        with open_board(port) as board:
+            assert board.cal_info().valid  # the station wrote its calibration: the board is as a station leaves it
+        assert_suite_passes(port, "-k", STATE_TESTS)
 
 
 def test_calibration_written_by_the_host_is_read_by_the_firmware(tmp_path, capsys) -> None:

@@ -39,7 +39,14 @@ from tests.mcu_harness import (
     symbol_sizes,
     worst_call_path,
 )
-from tests.suite_runner import STATE_TESTS, assert_suite_passes, heading_run, stream_stopped_by
+from tests.suite_runner import (
+    STATE_TESTS,
+    assert_suite_passes,
+    heading_run,
+    station_run,
+    stream_stopped_by,
+    turned_by,
+)
 
 BAUD = 115200
 # The host's slack before a retry (PROTOCOL.md 6: 250 ms, configurable), widened for a loaded CI machine
@@ -72,6 +79,26 @@ def test_board_suite_passes_on_the_cortex_m3(qemu: Qemu) -> None:
     assert_suite_passes(qemu.port, *EMULATOR_SUITE_TIMING)
     stream_stopped_by(qemu.port, signal.SIGKILL)  # a stream host killed mid-stream: the board left streaming
     assert_suite_passes(qemu.port, "-k", STATE_TESTS, *EMULATOR_SUITE_TIMING)
+
+
+@pytest.mark.slow
+def test_board_suite_passes_after_a_station_run_on_the_cortex_m3(qemu: Qemu, tmp_path) -> None:
+    """Issue 30: a station run (calibrate to PASS, the default 36 steps, the part turned on its console by
+    `mock --grbl-for`) and then the suite's tests that read levels. In the slow tier: 25-30 s here; the default
+    run has the station run on the ATmega328P image and on the C host build."""
+    def turn(heading_deg: float) -> None:
+        assert qemu.console.command(f"heading {heading_deg!r}") == "ok"
+
+    try:
+        with turned_by(turn) as control:
+            station_run(qemu.port, control, tmp_path, steps=36)
+        with open_board(qemu.port, timeout_s=SLACK_S) as board:
+            assert board.cal_info().valid  # the station wrote its calibration: the board is as a station leaves it
+        assert_suite_passes(qemu.port, "-k", STATE_TESTS, *EMULATOR_SUITE_TIMING)
+    finally:
+        assert qemu.console.command("heading 0") == "ok"  # the module's other tests find the part as it booted
+        with open_board(qemu.port, timeout_s=SLACK_S) as board:
+            board.cal_erase()
 
 
 def test_heading_follows_the_board_turned_on_the_console(qemu: Qemu, capsys) -> None:

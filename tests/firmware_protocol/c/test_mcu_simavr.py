@@ -214,6 +214,8 @@ def test_the_station_calibrates_the_avr_image_on_a_simulated_grbl(firmware, tmp_
             assert code == 0, out[-2000:]
             run = json.loads(out[out.index("{"):])
             assert run["verdict"] == "PASS", run
+        # issue 30: the suite's tests that read levels pass however the station left the part (R9.2-starting-state)
+        assert_suite_passes(avr.port, "-k", STATE_TESTS, *EMULATOR_SUITE_TIMING)
         errors = []
         for angle in (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0):
             assert avr.command(f"set heading_deg {angle!r}") == "ok"
