@@ -101,7 +101,10 @@ ICOUNT_AUTO = ("-icount", "shift=auto")
 # the line time): quiet (load 2.5) the slowest answers were 0.5x the bound at scale 1 on both (Cortex-M3: READ_RAW
 # of 16 in 11.7 ms of 23.2; ATmega328P: 24.1 ms of 46.6); beside two CPU hogs single answers reached 1.5x
 # (Cortex-M3 35.2 ms of 23.2) and 1.1x (ATmega328P 51.0 ms of 46.6), while the fastest of three, which is what
-# counts, stayed within scale 1. A PING answered after more than 60 ms (3x §6's 20 ms) is still a FAIL.
+# counts, stayed within scale 1. At load 10 (the machine shared by a team's test runs) the check's own figure, the
+# fastest of three for the step closest to its bound, reached 0.96 of the scale-1 bound on the Cortex-M3
+# (RUN_SEQUENCE 43.4 ms of 45.1; at scale 2, in 8 runs, at most 33.6 ms of 70.2) and 0.47 on the ATmega328P
+# (READ_RAW 31.3 ms of 66.6). A PING answered after more than 60 ms (3x §6's 20 ms) is still a FAIL.
 EMULATOR_TIMING = ("--time-scale", "2")  # compass-bench conformance
 EMULATOR_SUITE_TIMING = ("--compass-time-scale", "2")  # the board suite
 
