@@ -306,17 +306,26 @@ class RegisterTransport:
             if fifo_size != size:
                 raise ProtocolError(f"FIFO sample size {fifo_size}, expected {size}", port=self.port,
                                     command="FIFO_DATA")
-            data = self.link.read(Reg.FIFO_DATA)
-            first, count = r.unpack(Reg.FIFO_DATA, data)
-            if count == 0:
-                continue
-            samples = data[5:5 + count * size]
-            self.link.write(Reg.FIFO_POP, r.pack(Reg.FIFO_POP, first, count))
-            out.append(m.StreamData(first, count, mask, flags, dropped, samples))
-            self.stats.stream_frames += 1
-            self._stream_seq += 1
-            if self.clock.monotonic() >= deadline:
-                return out  # a FIFO that refills as fast as it drains must not hold the caller forever
+            # every sample FIFO_STATUS counted is taken before it is read again (and before returning, even with
+            # no time left), two transfers a sample: a small FIFO drained by a caller that polls now and then
+            # does not overflow; one that refills as fast as it drains still returns (`held` bounds the loop)
+            while held > 0:
+                taken = self._take_fifo(out, mask, flags, size, dropped)
+                if taken == 0:
+                    break
+                held -= taken
+
+    def _take_fifo(self, out: list[m.StreamData], mask: int, flags: int, size: int, dropped: int) -> int:
+        """One FIFO_DATA peek and its FIFO_POP into ``out``: the samples taken (0: the FIFO had none)."""
+        data = self.link.read(Reg.FIFO_DATA)
+        first, count = r.unpack(Reg.FIFO_DATA, data)
+        if count == 0:
+            return 0
+        self.link.write(Reg.FIFO_POP, r.pack(Reg.FIFO_POP, first, count))
+        out.append(m.StreamData(first, count, mask, flags, dropped, data[5:5 + count * size]))
+        self.stats.stream_frames += 1
+        self._stream_seq += 1
+        return int(count)
 
     @property
     def stream_running(self) -> bool:
