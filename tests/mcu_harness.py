@@ -205,12 +205,18 @@ def over_bounds(figures: dict[str, object], bounds: dict[str, int]) -> dict[str,
             if not isinstance(figures[name], int) or figures[name] > bound}  # type: ignore[operator]
 
 
-UNLINKED = ("i2c", "heading")  # compiled by the port Makefiles for the warnings, not part of the image
+def unlinked(build_dir: Path) -> set[str]:
+    """The objects a port's Makefile compiles for the warnings only (the ARM port's i2c.o, both ports' heading.o):
+    those its linker map does not name."""
+    linked = "".join(m.read_text(errors="replace") for m in build_dir.glob("*.map"))
+    return {o.stem for o in build_dir.glob("*.o") if f"/{o.name}" not in linked and f" {o.name}" not in linked}
 
 
 class Simavr:
-    """The ATmega328P firmware under libsimavr (``kmz_simavr``): ``port`` is its UART's pty, ``control`` its
-    control endpoint (PROTOCOL.md §8), the image the Intel HEX file a user flashes (``kmz_atmega328p.hex``).
+    """The ATmega328P firmware under libsimavr (``kmz_simavr``): ``port`` is its UART's pty, ``i2c`` the port string
+    of its TWI with the runner as the host's I2C master (``i2c-tcp://127.0.0.1:PORT``, PROTOCOL.md §7.7),
+    ``control`` its control endpoint (PROTOCOL.md §8), the image the Intel HEX file a user flashes
+    (``kmz_atmega328p.hex``).
 
     With ``eeprom`` the part's EEPROM is loaded from that file (erased when there is none), and
     :meth:`close` is a power cut: the runner stops at once and saves the EEPROM as it is at that instant,
@@ -223,17 +229,20 @@ class Simavr:
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         self.port = ""
+        self.i2c = ""
         self.control = ""
         for _ in range(10):  # simavr may say what it loaded first
             line = self.proc.stdout.readline()
             if line.startswith("/dev/"):
                 self.port = line.strip()
+            elif line.startswith("i2c: "):
+                self.i2c = line.split(" ", 1)[1].strip()
             elif line.startswith("control: "):
                 self.control = line.split(" ", 1)[1].strip()
                 break
             if not line:
                 break
-        if not self.port or not self.control:
+        if not self.port or not self.i2c or not self.control:
             self.proc.kill()
             why = self.proc.stderr.read() if self.proc.stderr else ""
             raise RuntimeError(f"kmz_simavr did not say where its UART and control endpoint are: {why}")
@@ -302,8 +311,9 @@ HAL_CALLBACKS = ("read_adc", "write_dac", "flip_pulse", "temperature", "accel", 
 def largest_stack_frames(build_dir: Path, count: int = 5) -> list[tuple[str, int]]:
     """The ``count`` largest frames -fstack-usage reports for the image's objects, largest first."""
     frames = []
+    skip = unlinked(build_dir)
     for su in build_dir.glob("*.su"):
-        if su.stem in UNLINKED:
+        if su.stem in skip:
             continue
         for row in su.read_text().splitlines():
             where, size, _kind = row.rsplit("\t", 2)
@@ -415,8 +425,9 @@ def worst_call_path(build_dir: Path, root: str = "main", handlers: tuple[str, ..
     """
     frames: dict[str, int] = {}
     edges: dict[str, set[str]] = {}
+    skip = unlinked(build_dir)
     for ci in build_dir.glob("*.ci"):
-        if ci.stem in UNLINKED:
+        if ci.stem in skip:
             continue
         text = ci.read_text()
         node = r'node: \{ title: "([^"]+)" label: "[^\\"]*\\n([^\\"]+)\\n(\d+) bytes'

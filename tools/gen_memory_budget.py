@@ -26,6 +26,7 @@ README = ROOT / "firmware_protocol" / "c" / "README.md"
 BEGIN, END = "<!-- memory:begin -->", "<!-- memory:end -->"
 TESTS = ("tests/firmware_protocol/c/test_mcu_qemu.py", "tests/firmware_protocol/c/test_mcu_simavr.py")
 PORTS = ("lm3s6965", "atmega328p")
+SRAM_AVR_BYTES = 2048
 
 
 def load() -> dict:
@@ -38,6 +39,10 @@ def _b(value: object) -> str:
 
 def _row(label: str, measured: object, bound: object) -> str:
     return f"| {label} | {measured} | {bound} |"
+
+
+def _share(size: int) -> str:
+    return f"{100 * size / SRAM_AVR_BYTES:.0f} %"
 
 
 def _frames(frames: list) -> str:
@@ -69,7 +74,7 @@ def table(memory: dict) -> str:
              _row("worst stack, painted high-water mark kept across RESET", _b(vm.get("stack_high_water_bytes")),
                   _b(vb["stack_high_water_bytes"])),
              _row("static RAM + worst stack", _b(vm.get("static_plus_stack_bytes")),
-                  _b(vb["static_plus_stack_bytes"]) + " (75 % of the SRAM)"),
+                  _b(vb["static_plus_stack_bytes"]) + f" ({_share(vb['static_plus_stack_bytes'])} of the SRAM)"),
              _row("worst stack path, static", "none: avr-gcc 5.4 has no call graph output (-fcallgraph-info)", "-"),
              _row("largest single frames (-fstack-usage)", _frames(vm.get("largest_stack_frames", [])),
                   _b(vb["largest_stack_frame_bytes"])),

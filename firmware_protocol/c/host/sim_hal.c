@@ -84,7 +84,7 @@ void sim_hal_setup(sim_hw *hw, kmz_hal *hal, kmz_board_config *cfg, double headi
     static const kmz_board_config config = {"C-SIM-0001", {0, 1, 0}, 0x03, 0x06, 16, 16, 2.048f, 100.0f, 5.0f,
                                             10.0f, {22.0f, 22.0f, 0.0f}, 1.0f, 100, 50, 0};
     kmz_hal h = {read_adc, write_dac, flip_pulse, temperature, accel, delay_us, now_us, send_bytes, NULL, NULL,
-                 {NULL, NULL, NULL, NULL, NULL, 0, 0, 0, 0, 0}, hw, NULL, NULL};
+                 {NULL, NULL, NULL, NULL, NULL, 0, 0, 0, 0, 0}, hw, NULL, NULL, NULL};
     memset(hw, 0, sizeof *hw);
     kmz_flash_model_init(&hw->flash, hw->nvm, sizeof hw->nvm);
     kmz_flash_model_nvm(&hw->flash, &h.nvm, SIM_PAGE, 4, SIM_PAGE, 2u * SIM_PAGE);

@@ -44,6 +44,10 @@ typedef struct {
      * filled frame then keeps filling past its 20 ms until they are out (PROTOCOL.md R4.9-partial-frame), so
      * at full line speed frames leave full and the line carries what the minimum period counts. */
     int (*stream_busy)(void *ctx);
+    /* Optional, for parts short of RAM: memory the port lends an I2C stream's FIFO beside the board's stream
+     * buffer (its queue for stream frames, which an I2C stream leaves idle): its size in *bytes, or NULL while
+     * the port uses it (frames of a serial stream still going out). */
+    uint8_t *(*stream_spare)(void *ctx, uint16_t *bytes);
 } kmz_hal;
 
 typedef struct {
@@ -86,9 +90,15 @@ typedef struct {
     uint16_t stream_count, stream_frame_seq, stream_wire_length, stream_waiting_count;
     uint32_t stream_since_us;
     uint8_t stream[KMZ_FRAME_BUFFER_SIZE];
-    /* I2C: stream samples go to the register file's FIFO instead of frames (returns 0 when full) */
-    int (*stream_sink)(void *ctx, uint32_t counter, const uint8_t *sample, uint16_t size);
+    /* I2C: stream samples go to the register file's FIFO instead of frames: where the sample of this counter
+     * goes (size bytes), or NULL when the FIFO is full (the sample is dropped). Set by an I2C stream's start;
+     * a serial STREAM_START takes it away. */
+    uint8_t *(*stream_sink)(void *ctx, uint32_t counter, uint16_t size);
+    void (*stream_sink_done)(void *ctx); /* the sample is written: the FIFO may hand it out */
     void *stream_sink_ctx;
+    uint8_t polling; /* in kmz_board_poll: a poll from inside it (a register read the port serves while a
+                      * sample converts) returns at once */
+    uint16_t stream_starts; /* streams started since power-up: what else kept in stream[] knows it is gone */
     /* a calibration write in progress; bytes short of a whole word wait in cal_tail */
     uint8_t cal_writing, cal_slot, cal_tail_used;
     uint8_t cal_tail[KMZ_MAX_WORD];
@@ -109,6 +119,8 @@ void kmz_board_power_up(kmz_board *board);
 /* Whether the memory holds a valid record now (CAL_VALID; a commit whose header slow memory still writes
  * does not count yet: PROTOCOL.md 6, R6-busy-commit). */
 uint8_t kmz_board_cal_valid(const kmz_board *board);
+/* Whether a request that needs the memory idle would be answered BUSY now (PROTOCOL.md 6: STATUS.BUSY) */
+uint8_t kmz_board_memory_busy(const kmz_board *board);
 /* The stream's minimum period: conversions and flip settling, and the sample's bytes on the UART. */
 uint32_t kmz_board_min_period_us(const kmz_board *board, uint8_t mask, uint8_t stream_flags, uint16_t averaging);
 

@@ -12,12 +12,14 @@
 #define KMZ_I2C_DEFAULT_ADDRESS 0x2Cu
 #define KMZ_I2C_WHO_AM_I 0xC5u
 #define KMZ_I2C_MAX_DATA 28u
-#ifndef KMZ_I2C_FIFO_SAMPLES /* set per build: a part short of RAM holds fewer (PROTOCOL.md 7.5) */
-#define KMZ_I2C_FIFO_SAMPLES 256u
-#endif
 #define KMZ_I2C_FIFO_SAMPLE_MAX 26u
-/* The largest command reply a register shows (IDENTIFY's 74 bytes, in INFO_0..2): the stack holds no more
- * than that, never a frame; a sequence's reply goes to the target's result. */
+/* The FIFO and the last sequence's result live in the board's stream buffer (kmz_board.stream, the transmit
+ * buffer of PROTOCOL.md 7.5), which an I2C stream does not frame into: no RAM of their own. The FIFO holds
+ * KMZ_FRAME_BUFFER_SIZE / (4 + sample size) samples, each beside its u32 counter, and as many again in what
+ * the port lends (kmz_hal.stream_spare). A stream started after a sequence (over either link) takes the
+ * buffer back: RESULT_LENGTH then reads 0. */
+/* The largest command reply a register shows (IDENTIFY's 74 bytes, in INFO_0..2): built in the caller's read
+ * buffer (KMZ_I2C_READ_BUFFER), never on the stack; a sequence's reply goes to the board's stream buffer. */
 #define KMZ_I2C_REPLY_MAX 74u
 /* a changed address is kept in the first byte of the storage's settings page (kmz_storage.h) */
 
@@ -40,21 +42,19 @@ typedef struct {
     uint16_t seq_repeat;
     uint8_t seq_count;
     uint8_t seq_request[3 + 64]; /* RUN_SEQUENCE's request: repeat, count (set when it starts), the steps */
-    uint8_t result[KMZ_MAX_PAYLOAD];
-    uint16_t result_length;
+    uint16_t result_length, result_starts; /* the result, in board->stream, is the stream start number's */
     uint8_t result_page;
     int32_t levels[2][3];
     uint8_t level_polarity, level_clipped;
     uint16_t level_averaging;
-    int has_error;
+    uint8_t has_error;
     uint8_t error_code, error_type;
     uint16_t error_detail;
-    int data_ready;
+    uint8_t data_ready;
     uint16_t accel_averaging;
     uint8_t fifo_config[8];
-    uint8_t fifo[KMZ_I2C_FIFO_SAMPLES][KMZ_I2C_FIFO_SAMPLE_MAX];
-    uint32_t fifo_counter[KMZ_I2C_FIFO_SAMPLES];
-    uint16_t fifo_head, fifo_held, fifo_size;
+    uint16_t fifo_head, fifo_held, fifo_size, fifo_slots, fifo_slots_own; /* own: in board->stream */
+    uint8_t *fifo_spare;                                              /* the rest: hal.stream_spare's */
     uint32_t fifo_dropped, fifo_taken;
     uint16_t cal_pointer;
 } kmz_i2c_target;
@@ -62,7 +62,9 @@ typedef struct {
 void kmz_i2c_init(kmz_i2c_target *target, kmz_board *board, uint8_t address);
 /* A write message addressed to us: 0 to ACK, -1 to NACK (damaged, unknown or read-only register). */
 int kmz_i2c_write(kmz_i2c_target *target, const uint8_t *wire, size_t length);
-/* The bytes for a read after pointer reg: their count, or -1 to NACK. */
+/* The bytes for a read after pointer reg: their count, or -1 to NACK. The reply is built in out, which must
+ * hold KMZ_I2C_READ_BUFFER bytes (IDENTIFY's whole reply, for the INFO registers' slices of it). */
+#define KMZ_I2C_READ_BUFFER KMZ_I2C_REPLY_MAX
 long kmz_i2c_read(kmz_i2c_target *target, uint8_t reg, uint8_t *out, size_t size);
 
 #endif

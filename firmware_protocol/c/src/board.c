@@ -430,6 +430,7 @@ static uint16_t on_stream_start(kmz_board *b, request *q)
     b->stream_size = (uint16_t)(4u * bits3(p[0]) * ((p[1] & STREAM_FLIP) ? 2u : 1u) + 2u);
     b->stream_per_frame = (uint16_t)((KMZ_MAX_PAYLOAD - STREAM_HEAD) / b->stream_size);
     b->streaming = 1;
+    b->stream_starts++;
     put16(q->r, b->stream_size); put16(q->r + 2, b->stream_per_frame);
     put32(q->r + 4, b->stream_period_us);
     return 8;
@@ -625,15 +626,20 @@ static const command *command_of(uint8_t type, command *copy)
 }
 
 /* The checks every request of a kind shares (see the table): 0 when the request may run. */
-static int admitted(const kmz_board *b, const command *c, request *q)
+uint8_t kmz_board_memory_busy(const kmz_board *b)
 {
     const kmz_nvm *nvm = &b->hal.nvm;
+    return (b->cfg.features & FEATURE_CAL_STORAGE) && nvm->busy && nvm->busy(nvm->ctx);
+}
+
+static int admitted(const kmz_board *b, const command *c, request *q)
+{
     int bad_length = q->n < c->min_length || q->n > c->max_length;
     if ((c->checks & NEEDS_STORAGE) && !(b->cfg.features & FEATURE_CAL_STORAGE)) {
         fail(q, bad_length ? E_BAD_LENGTH : E_NOT_FITTED, 0);
         return 0;
     }
-    if ((c->checks & MEMORY_IDLE) && nvm->busy && nvm->busy(nvm->ctx)) {
+    if ((c->checks & MEMORY_IDLE) && kmz_board_memory_busy(b)) {
         fail(q, E_BUSY, 0); /* the memory still writes: not executed, the host resends (PROTOCOL.md 6) */
         return 0;
     }
@@ -728,7 +734,16 @@ static void take_sample(kmz_board *b, uint8_t *s)
 /* At most one sample a call, so requests are served between samples. A board that fell behind
  * catches up on at most CATCH_UP_US of samples; periods missed beyond that are counted as dropped
  * (the counter still advances for them) instead of catching up without limit. */
+static void poll_stream(kmz_board *b);
 void kmz_board_poll(kmz_board *b)
+{
+    if (b->polling) return;
+    b->polling = 1;
+    poll_stream(b);
+    b->polling = 0;
+}
+
+static void poll_stream(kmz_board *b)
 {
     uint32_t now, late;
     uint8_t *s;
@@ -745,10 +760,14 @@ void kmz_board_poll(kmz_board *b)
         }
         b->stream_next_us += b->stream_period_us;
         if (b->stream_sink) { /* I2C: one sample at a time into the register file's FIFO */
-            s = PAYLOAD(b->stream) + STREAM_HEAD;
-            take_sample(b, s);
-            if (b->stream_sink(b->stream_sink_ctx, b->stream_counter, s, b->stream_size)) b->stream_sent++;
-            else b->stream_dropped++;
+            s = b->stream_sink(b->stream_sink_ctx, b->stream_counter, b->stream_size);
+            if (s) {
+                take_sample(b, s);
+                b->stream_sink_done(b->stream_sink_ctx);
+                b->stream_sent++;
+            } else {
+                b->stream_dropped++;
+            }
         } else if (b->stream_waiting) {
             b->stream_dropped++; /* the transmit queue is full and this frame waits: no room */
         } else {
@@ -822,6 +841,7 @@ static void on_block(void *context, const uint8_t *block, size_t length, int ove
         b->version = KMZ_PROTOCOL_MAX;
     } else {
         b->version = f.version; /* the reply is written in the request's version */
+        if (f.type == T_STREAM_START && !b->streaming) b->stream_sink = NULL; /* a serial stream sends frames */
         n = kmz_board_execute(b, f.type, f.payload, f.length, r, &error, &detail);
         type = (uint8_t)(f.type | 0x80u);
         if (error) {

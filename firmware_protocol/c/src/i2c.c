@@ -44,14 +44,14 @@ size_t kmz_i2c_encode_write(uint8_t address, uint8_t reg, const uint8_t *data, s
     return n + 1;
 }
 
-long kmz_i2c_decode_write(uint8_t address, const uint8_t *wire, size_t length, uint8_t *reg, uint8_t *data_out)
+/* The data length of a write whose PEC and CRC-16 check, or -1 */
+static long write_length(uint8_t address, const uint8_t *wire, size_t length)
 {
     uint8_t a = (uint8_t)(address << 1);
     size_t data_length;
     if (length < 2 || kmz_crc8_smbus(wire, length - 1, kmz_crc8_smbus(&a, 1, 0)) != wire[length - 1]) {
         return -1;
     }
-    *reg = wire[0];
     data_length = length - 2;
     if (kmz_i2c_register_size(wire[0]) > 1) {
         if (data_length < 3 || kmz_crc16(wire, length - 3, KMZ_CRC16_INIT) != get16(wire + length - 3)) {
@@ -59,8 +59,16 @@ long kmz_i2c_decode_write(uint8_t address, const uint8_t *wire, size_t length, u
         }
         data_length -= 2;
     }
-    memcpy(data_out, wire + 1, data_length);
     return (long)data_length;
+}
+
+long kmz_i2c_decode_write(uint8_t address, const uint8_t *wire, size_t length, uint8_t *reg, uint8_t *data_out)
+{
+    long n = write_length(address, wire, length);
+    if (n < 0) return -1;
+    *reg = wire[0];
+    memcpy(data_out, wire + 1, (size_t)n);
+    return n;
 }
 
 size_t kmz_i2c_encode_read_reply(uint8_t address, uint8_t reg, const uint8_t *data, size_t length, uint8_t *out)
@@ -68,7 +76,7 @@ size_t kmz_i2c_encode_read_reply(uint8_t address, uint8_t reg, const uint8_t *da
     uint8_t head[3];
     size_t n = length;
     uint16_t crc;
-    memcpy(out, data, length);
+    memmove(out, data, length); /* data may be out itself */
     if (kmz_i2c_register_size(reg) > 1) {
         crc = kmz_crc16(&reg, 1, KMZ_CRC16_INIT);
         crc = kmz_crc16(data, length, crc);
@@ -99,21 +107,40 @@ int kmz_i2c_decode_read_reply(uint8_t address, uint8_t reg, const uint8_t *wire,
     return 0;
 }
 
-static int fifo_push(void *ctx, uint32_t counter, const uint8_t *sample, uint16_t size)
+/* The FIFO's slots in the board's stream buffer: a u32 counter, then the sample (kmz_i2c.h). */
+static uint8_t *fifo_at(const kmz_i2c_target *t, uint16_t i)
+{
+    uint16_t slot = (uint16_t)((t->fifo_head + i) % t->fifo_slots);
+    if (slot < t->fifo_slots_own) return t->board->stream + (size_t)slot * (4u + t->fifo_size);
+    return t->fifo_spare + (size_t)(slot - t->fifo_slots_own) * (4u + t->fifo_size);
+}
+
+/* A slot for the next sample, past the held ones; it is held once written (fifo_written), so a read served
+ * while the sample converts never hands out a half-written one. */
+static uint8_t *fifo_push(void *ctx, uint32_t counter, uint16_t size)
 {
     kmz_i2c_target *t = (kmz_i2c_target *)ctx;
-    uint16_t slot;
-    if (t->fifo_held >= KMZ_I2C_FIFO_SAMPLES || size > KMZ_I2C_FIFO_SAMPLE_MAX) {
+    uint8_t *slot;
+    if (t->fifo_held >= t->fifo_slots || size != t->fifo_size) {
         t->fifo_dropped++;
-        return 0;
+        return NULL;
     }
-    slot = (uint16_t)((t->fifo_head + t->fifo_held) % KMZ_I2C_FIFO_SAMPLES);
-    memcpy(t->fifo[slot], sample, size);
-    t->fifo_counter[slot] = counter;
+    slot = fifo_at(t, t->fifo_held);
+    put32(slot, counter);
+    return slot + 4;
+}
+
+static void fifo_written(void *ctx)
+{
+    kmz_i2c_target *t = (kmz_i2c_target *)ctx;
     t->fifo_held++;
     t->fifo_taken++;
-    t->fifo_size = size;
-    return 1;
+}
+
+/* Held samples: none once a serial stream has taken the buffer (board->stream_sink is no longer ours). */
+static uint16_t fifo_held(const kmz_i2c_target *t)
+{
+    return t->board->stream_sink == fifo_push ? t->fifo_held : 0u;
 }
 
 void kmz_i2c_init(kmz_i2c_target *target, kmz_board *board, uint8_t address)
@@ -127,8 +154,7 @@ void kmz_i2c_init(kmz_i2c_target *target, kmz_board *board, uint8_t address)
     target->meas_averaging = 1;
     target->seq_repeat = 1;
     target->accel_averaging = 1;
-    board->stream_sink = fifo_push;
-    board->stream_sink_ctx = target;
+    if (board->stream_sink == fifo_push) board->stream_sink = NULL; /* the FIFO is emptied */
 }
 
 static uint16_t run(kmz_i2c_target *t, uint8_t type, const uint8_t *payload, uint16_t length, uint8_t *reply)
@@ -162,9 +188,10 @@ static void store_levels(kmz_i2c_target *t, uint8_t mask, uint8_t polarity, uint
     t->level_averaging = averaging;
 }
 
-static int control(kmz_i2c_target *t, uint8_t bits)
+/* req: 4 zero bytes; reply: READ_RAW's 17 bytes at most (a sequence answers into board->stream); both the
+ * write's, so one frame holds them */
+static int control(kmz_i2c_target *t, uint8_t bits, uint8_t *req, uint8_t *reply)
 {
-    uint8_t req[4] = {0}, reply[20]; /* READ_RAW's 17 bytes at most: a sequence answers into t->result */
     uint16_t n, i, k, rep;
     if (bits == 0 || (bits & (bits - 1u))) {
         t->has_error = 1; t->error_code = 3; t->error_type = 0; t->error_detail = bits;
@@ -188,11 +215,12 @@ static int control(kmz_i2c_target *t, uint8_t bits)
         t->data_ready = 0;
         put16(t->seq_request, t->seq_repeat); t->seq_request[2] = t->seq_count; /* the steps follow in place */
         t->result_length = 0;
-        n = run(t, 0x08, t->seq_request, (uint16_t)(3u + 4u * t->seq_count), t->result);
+        n = run(t, 0x08, t->seq_request, (uint16_t)(3u + 4u * t->seq_count), t->board->stream);
         if (n) {
-            const uint8_t *res = t->result;
+            const uint8_t *res = t->board->stream;
             uint8_t per = res[2];
             t->result_length = n;
+            t->result_starts = t->board->stream_starts;
             k = (uint16_t)(3u + per);
             for (rep = 0; rep < get16(res); rep++) {
                 for (i = 0; i < per; i++) {
@@ -220,8 +248,22 @@ static int control(kmz_i2c_target *t, uint8_t bits)
         t->board->reset_flag = 0;
         break;
     case 0x40:
+        if (t->board->streaming) { run(t, 0x09, t->fifo_config, 8, reply); break; } /* refused: STREAMING */
+        t->fifo_head = 0; t->fifo_held = 0; t->fifo_dropped = 0; t->fifo_taken = 0; t->fifo_slots = 0;
+        t->board->stream_sink = fifo_push; /* before the start: the first sample may fall due at once */
+        t->board->stream_sink_done = fifo_written;
+        t->board->stream_sink_ctx = t;
         n = run(t, 0x09, t->fifo_config, 8, reply);
-        if (n) { t->fifo_head = 0; t->fifo_held = 0; t->fifo_dropped = 0; t->fifo_taken = 0; t->fifo_size = get16(reply); }
+        if (n) {
+            uint16_t spare = 0;
+            const kmz_hal *hal = &t->board->hal;
+            t->fifo_size = get16(reply);
+            t->fifo_spare = hal->stream_spare ? hal->stream_spare(hal->ctx, &spare) : NULL;
+            t->fifo_slots_own = (uint16_t)(KMZ_FRAME_BUFFER_SIZE / (4u + t->fifo_size));
+            t->fifo_slots = (uint16_t)(t->fifo_slots_own + (t->fifo_spare ? spare / (4u + t->fifo_size) : 0u));
+        } else {
+            t->board->stream_sink = NULL;
+        }
         break;
     default: /* 0x80 */
         run(t, 0x0A, req, 0, reply);
@@ -232,14 +274,16 @@ static int control(kmz_i2c_target *t, uint8_t bits)
 
 int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
 {
-    uint8_t reg, data[40], reply[8], req[8] = {0}; /* the replies of DAC and CAL_ writes: 5 bytes at most */
-    long n = kmz_i2c_decode_write(t->address, wire, length, &reg, data);
+    uint8_t reg, reply[20], req[8] = {0}; /* the replies of DAC and CAL_ writes: 5 bytes, CONTROL's 17 */
+    long n = write_length(t->address, wire, length);
+    const uint8_t *data = wire + 1; /* read where it arrived: no copy on the stack */
     uint8_t size;
     if (n < 0) return -1;
+    reg = wire[0];
     size = kmz_i2c_register_size(reg);
     if (size == 0 || (reg != R_CAL_WRITE && (size_t)n != size)) return -1;
     switch (reg) {
-    case R_CONTROL: return control(t, data[0]);
+    case R_CONTROL: return control(t, data[0], req, reply);
     case R_MEAS_CONFIG: t->meas_mask = data[0]; t->meas_averaging = get16(data + 1); return 0;
     case R_SEQ_CONFIG: t->seq_repeat = get16(data); t->seq_count = data[2] > 16 ? 16 : data[2]; return 0;
     case R_SEQ_STEPS_0: case R_SEQ_STEPS_1: case R_SEQ_STEPS_2: case R_SEQ_STEPS_3:
@@ -252,8 +296,8 @@ int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
     case R_FIFO_POP: {
         uint32_t first = get32(data);
         uint8_t count = data[4];
-        while (count && t->fifo_held && t->fifo_counter[t->fifo_head] == first) {
-            t->fifo_head = (uint16_t)((t->fifo_head + 1u) % KMZ_I2C_FIFO_SAMPLES);
+        while (count && fifo_held(t) && get32(fifo_at(t, 0)) == first) {
+            t->fifo_head = (uint16_t)((t->fifo_head + 1u) % t->fifo_slots);
             t->fifo_held--; first++; count--;
         }
         return 0;
@@ -289,21 +333,27 @@ int kmz_i2c_write(kmz_i2c_target *t, const uint8_t *wire, size_t length)
     }
 }
 
+/* The last sequence's result, while no stream has taken the buffer it is in since */
+static uint16_t result_length(const kmz_i2c_target *t)
+{
+    return t->result_starts == t->board->stream_starts ? t->result_length : 0u;
+}
+
 long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
 {
-    uint8_t data[KMZ_I2C_MAX_DATA], reply[KMZ_I2C_REPLY_MAX], req[4] = {0, 0, 0, 0};
+    uint8_t *data = out, req[4] = {0, 0, 0, 0}; /* built where it is sent from: no register-sized copy on the stack */
     uint8_t length = kmz_i2c_register_size(reg), status;
     uint16_t n, i;
-    if (length == 0 || size < (size_t)length + 3u) return -1;
-    memset(data, 0, sizeof data);
+    if (length == 0 || size < KMZ_I2C_READ_BUFFER) return -1;
+    memset(data, 0, length);
     switch (reg) {
     case R_WHO_AM_I: data[0] = KMZ_I2C_WHO_AM_I; break;
-    case R_PROTOCOL_VERSION: data[0] = KMZ_PROTOCOL_VERSION; break;
+    case R_PROTOCOL_VERSION: data[0] = t->board->version; break; /* what INFO_0's IDENTIFY says (a v2-only build: 2) */
     case R_INFO_0: case R_INFO_1: case R_INFO_2: {
         uint8_t reset = t->board->reset_flag;
-        kmz_board_execute(t->board, 0x02, req, 0, reply, &status, &n);
+        kmz_board_execute(t->board, 0x02, req, 0, out, &status, &n);
         t->board->reset_flag = reset; /* reading identification does not acknowledge a reset: ACK_RESET does */
-        memcpy(data, reply + 25 * (reg - R_INFO_0), length);
+        memmove(data, out + 25 * (reg - R_INFO_0), length);
         break;
     }
     case R_STATUS:
@@ -312,13 +362,10 @@ long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
         if (t->board->reset_flag) status |= 0x04;
         if (t->has_error) status |= 0x08;
         if (t->fifo_dropped) status |= 0x10;
-        reply[0] = 0;
-        kmz_board_execute(t->board, 0x0B, req, 0, reply, &data[1], &n);
-        if (data[1] == KMZ_ERR_BUSY) status |= 0x01; /* slow memory still writes (PROTOCOL.md 6, 7.4) */
+        if (kmz_board_memory_busy(t->board)) status |= 0x01; /* slow memory still writes (PROTOCOL.md 6, 7.4) */
         if (kmz_board_cal_valid(t->board)) status |= 0x20; /* what the memory holds, a commit still on its way or not */
         if (t->board->streaming) status |= 0x40;
         data[0] = status;
-        data[1] = 0;
         break;
     case R_ERROR:
         if (t->has_error) { data[0] = t->error_code; data[1] = t->error_type; put16(data + 2, t->error_detail); }
@@ -328,12 +375,12 @@ long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
     case R_SEQ_CONFIG: put16(data, t->seq_repeat); data[2] = t->seq_count; break;
     case R_SEQ_STEPS_0: case R_SEQ_STEPS_1: case R_SEQ_STEPS_2: case R_SEQ_STEPS_3:
         memcpy(data, t->seq_request + 3 + 16 * (reg - R_SEQ_STEPS_0), 16); break;
-    case R_RESULT_LENGTH: put16(data, t->result_length); break;
+    case R_RESULT_LENGTH: put16(data, result_length(t)); break;
     case R_RESULT_PAGE: data[0] = t->result_page; break;
     case R_RESULT_DATA:
         for (i = 0; i < KMZ_I2C_MAX_DATA; i++) {
             uint32_t at = (uint32_t)t->result_page * KMZ_I2C_MAX_DATA + i;
-            data[i] = at < t->result_length ? t->result[at] : 0;
+            data[i] = at < result_length(t) ? t->board->stream[at] : 0;
         }
         break;
     case R_LEVELS:
@@ -351,34 +398,40 @@ long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
     case R_FIFO_CONFIG: memcpy(data, t->fifo_config, 8); break;
     case R_FIFO_STATUS:
         kmz_board_poll(t->board);
-        put16(data, t->fifo_held); put16(data + 2, t->fifo_size);
-        put32(data + 4, t->fifo_held ? t->fifo_counter[t->fifo_head] : t->board->stream_counter);
+        put16(data, fifo_held(t)); put16(data + 2, t->fifo_size);
+        put32(data + 4, fifo_held(t) ? get32(fifo_at(t, 0)) : t->board->stream_counter);
         put32(data + 8, t->fifo_dropped); put32(data + 12, t->fifo_taken);
         break;
     case R_FIFO_DATA: {
         uint16_t fit = t->fifo_size ? (uint16_t)((KMZ_I2C_MAX_DATA - 5u) / t->fifo_size) : 0, take;
         kmz_board_poll(t->board);
-        take = t->fifo_held < fit ? t->fifo_held : fit;
-        put32(data, take ? t->fifo_counter[t->fifo_head] : 0);
-        data[4] = (uint8_t)take;
-        for (i = 0; i < take; i++) {
-            memcpy(data + 5 + i * t->fifo_size, t->fifo[(t->fifo_head + i) % KMZ_I2C_FIFO_SAMPLES], t->fifo_size);
+        take = fifo_held(t) < fit ? fifo_held(t) : fit;
+        put32(data, take ? get32(fifo_at(t, 0)) : 0);
+        for (i = 0; i < take; i++) { /* consecutive counters only: a gap (samples dropped) starts the next read */
+            if (get32(fifo_at(t, i)) != get32(fifo_at(t, 0)) + i) break;
+            memcpy(data + 5 + i * t->fifo_size, fifo_at(t, i) + 4, t->fifo_size);
         }
+        data[4] = (uint8_t)i;
         break;
     }
     case R_CAL_INFO: kmz_board_execute(t->board, 0x0B, req, 0, data, &status, &n); break;
     case R_CAL_POINTER: put16(data, t->cal_pointer); break;
     case R_CAL_DATA: {
-        kmz_board_execute(t->board, 0x0B, req, 0, reply, &status, &n);
-        if (reply[0]) {
-            uint16_t have = get16(reply + 6), len;
+        kmz_board_execute(t->board, 0x0B, req, 0, out, &status, &n);
+        if (out[0]) {
+            uint16_t have = get16(out + 6), len;
             len = t->cal_pointer < have ? (uint16_t)(have - t->cal_pointer) : 0;
             if (len > 24) len = 24;
+            memset(out, 0, length);
             if (len) {
                 put16(req, t->cal_pointer); put16(req + 2, len);
-                kmz_board_execute(t->board, 0x0C, req, 4, reply, &status, &n);
-                if (!status) memcpy(data, reply + 2, len);
+                kmz_board_execute(t->board, 0x0C, req, 4, out, &status, &n); /* u16 offset, then the bytes */
+                memmove(out, out + 2, len);
+                memset(out + len, 0, (size_t)(length - len));
+                if (status) memset(out, 0, length);
             }
+        } else {
+            memset(out, 0, length);
         }
         break;
     }

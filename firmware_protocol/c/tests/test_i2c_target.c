@@ -20,7 +20,7 @@ static int write_reg(uint8_t reg, const uint8_t *data, size_t n)
 
 static int read_reg(uint8_t reg, uint8_t *data)
 {
-    uint8_t wire[64];
+    uint8_t wire[KMZ_I2C_READ_BUFFER];
     long n = kmz_i2c_read(&target, reg, wire, sizeof wire);
     size_t size = kmz_i2c_register_size(reg);
     if (n < 0 || kmz_i2c_decode_read_reply(A, reg, wire, (size_t)n, size) != 0) return -1;
@@ -36,7 +36,7 @@ int main(void)
     static kmz_board board;
     kmz_hal hal;
     kmz_board_config cfg;
-    uint8_t d[64], wire[64];
+    uint8_t d[64], wire[KMZ_I2C_READ_BUFFER];
     size_t len;
     int32_t set_x, reset_x;
     sim_hal_setup(&hw, &hal, &cfg, 0.0);

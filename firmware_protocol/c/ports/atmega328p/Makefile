@@ -6,16 +6,15 @@ CC := avr-gcc
 SIZE := avr-size
 MAX_PAYLOAD ?= 140
 CFLAGS := -mmcu=atmega328p -DF_CPU=16000000UL -Os -g -std=c99 -ffunction-sections -fdata-sections -fstack-usage -MMD -MP \
+          -fno-tree-switch-conversion \
           -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Werror -DKMZ_MAX_PAYLOAD=$(MAX_PAYLOAD)u \
           -I$(C)/include -I. $(EXTRA_CFLAGS)
 LDFLAGS := -Wl,--gc-sections -Wl,-Map,$(BUILD)/kmz_atmega328p.map
-PORTABLE := crc.c cobs.c frame.c storage.c board.c
-SRC := $(addprefix $(C)/src/,$(PORTABLE)) frontend.c main.c
+PORTABLE := crc.c cobs.c frame.c storage.c board.c i2c.c
+SRC := $(addprefix $(C)/src/,$(PORTABLE)) frontend.c twi_target.c main.c
 OBJ := $(addprefix $(BUILD)/,$(notdir $(SRC:.c=.o)))
-# compiled with this toolchain's warnings as errors too, not linked: no heading is reported; the I2C register file and
-# its TWI target driver (twi_target.c, tested against a model of the TWI in the host build) do not fit the 2 KiB
-# beside the UART's buffers within the memory bound (memory.json)
-CHECKED := $(BUILD)/i2c.o $(BUILD)/heading.o $(BUILD)/twi_target.o
+# compiled with this toolchain's warnings as errors too, not linked: the board reports no heading
+CHECKED := $(BUILD)/heading.o
 # header changes rebuild through the .d files; after a change of MAX_PAYLOAD or EXTRA_CFLAGS: make clean
 $(OBJ): Makefile
 vpath %.c $(C)/src .
@@ -34,9 +33,9 @@ $(BUILD)/kmz_atmega328p.hex: $(BUILD)/kmz_atmega328p.elf
 	avr-objcopy -O ihex -R .eeprom $< $@
 
 # the runner is a host program over Debian's libsimavr (libsimavr-dev): the parts at their pins, the physics behind
-SIM := sim/kmz_simavr.c sim/parts.c sim/control.c sim/physics.c
+SIM := sim/kmz_simavr.c sim/parts.c sim/control.c sim/physics.c sim/twi.c
 SIM_CFLAGS := -O2 -std=c99 -Wall -Wextra -Wshadow -Werror
-$(BUILD)/kmz_simavr: $(SIM) sim/parts.h sim/control.h sim/physics.h | $(BUILD)
+$(BUILD)/kmz_simavr: $(SIM) sim/parts.h sim/control.h sim/physics.h sim/twi.h | $(BUILD)
 	cc $(SIM_CFLAGS) -o $@ $(SIM) -lsimavr -lm
 # the physics alone, for the vectors that pin it to mocks/physics.py
 $(BUILD)/kmz_physics_check: sim/physics_check.c sim/physics.c sim/physics.h | $(BUILD)

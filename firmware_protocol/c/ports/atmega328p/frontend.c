@@ -78,6 +78,7 @@ static int adc_wait_ready(void)
 #else
     uint32_t start = port_now_us();
     while (PIND & ADC_DRDY) {
+        port_waiting();
         if ((uint32_t)(port_now_us() - start) > ADS_TIMEOUT_US) {
             faults |= FRONTEND_FAULT_ADC;
             return -1;

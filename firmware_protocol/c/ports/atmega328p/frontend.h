@@ -27,5 +27,7 @@ uint8_t frontend_fault(void);
 
 /* the port's free-running microsecond clock (main.c) */
 uint32_t port_now_us(void);
+/* called while the front end waits for a part (main.c): the host's FIFO reads are served meanwhile */
+void port_waiting(void);
 
 #endif

@@ -20,7 +20,9 @@
 #include <string.h>
 
 #include "kmz_board.h"
+#include "kmz_i2c.h"
 #include "frontend.h"
+#include "twi_target.h"
 
 #define BAUD 250000u /* exact at 16 MHz (U2X, UBRR 7): twice the bytes a 115200 line carries */
 #define TX_QUEUE (KMZ_FRAME_BUFFER_SIZE + 1u)
@@ -64,6 +66,7 @@ static void delay_us(void *ctx, uint32_t us)
 {
     uint32_t start = now_us(ctx);
     while ((uint32_t)(now_us(ctx) - start) < us) {
+        port_waiting();
     }
 }
 
@@ -132,6 +135,15 @@ ISR(USART_UDRE_vect)
     q->head = next_at(q->head);
     if (q == &frames) stream_mid_frame = byte != 0;
     UDR0 = byte;
+}
+
+/* An I2C stream's FIFO may use the stream-frame queue while no frame waits in it (kmz_hal.stream_spare) */
+static uint8_t *stream_spare(void *ctx, uint16_t *bytes)
+{
+    (void)ctx;
+    if (frames.head != frames.tail || stream_mid_frame) return NULL;
+    *bytes = sizeof frames.data;
+    return frames.data;
 }
 
 static int reply_in_flight(void *ctx)
@@ -290,6 +302,18 @@ static void reset(void *ctx)
 }
 
 static kmz_board board;
+static kmz_i2c_target i2c; /* PROTOCOL.md 7 on the TWI (PC4 SDA, PC5 SCL): the same board as an I2C target */
+static kmz_twi twi;
+
+ISR(TWI_vect) { kmz_twi_interrupt(&twi); }
+
+/* While a stream sample converts, the host's plain register transfers (STATUS, the FIFO, the configuration
+ * registers: no part, no storage, no command's work) are served: a stream's samples are drained while the next
+ * one converts. Only then: inside a request's waits a nested one would take that request's fault bits. */
+void port_waiting(void)
+{
+    if (board.polling && kmz_twi_deferred_plain(&twi)) kmz_twi_service(&twi);
+}
 
 /* The configuration built here, not kept as initialised data: a const struct would sit in RAM twice. */
 static void __attribute__((noinline)) start_board(const kmz_hal *hal)
@@ -315,9 +339,40 @@ static void __attribute__((noinline)) start_board(const kmz_hal *hal)
     kmz_board_init(&board, hal, &c);
 }
 
-int main(void)
+/* The hardware layer and both links, built here: the hal is copied into the board, so main's frame (on every
+ * path's stack) does not keep it. */
+static void __attribute__((noinline)) start_links(void)
 {
     kmz_hal hal;
+    memset(&hal, 0, sizeof hal);
+    hal.read_adc = read_adc;
+    hal.write_dac = write_dac;
+    hal.flip_pulse = flip_pulse;
+    hal.temperature_mdeg_c = temperature;
+    hal.accel_ug = accel;
+    hal.delay_us = delay_us;
+    hal.now_us = now_us;
+    hal.send = send;
+    hal.reply_in_flight = reply_in_flight;
+    hal.stream_spare = stream_spare;
+    hal.reset = reset;
+    hal.fault = fault;
+    hal.nvm.read = ee_read;
+    hal.nvm.erase_page = ee_erase;
+    hal.nvm.program = ee_program;
+    hal.nvm.busy = ee_busy;
+    hal.nvm.page_size = 1;
+    hal.nvm.word_size = 1;
+    hal.nvm.rewritable = 1;
+    hal.nvm.slot_size = SLOT;
+    hal.nvm.log_size = LOG;
+    start_board(&hal);
+    kmz_i2c_init(&i2c, &board, KMZ_I2C_DEFAULT_ADDRESS);
+    kmz_twi_init(&twi, &i2c);
+}
+
+int main(void)
+{
     uint8_t bytes[8], n;
     extern uint8_t __heap_start;
     uint8_t *p;
@@ -337,28 +392,7 @@ int main(void)
     TIMSK1 = _BV(OCIE1A);
     sei();
     frontend_init();
-    memset(&hal, 0, sizeof hal);
-    hal.read_adc = read_adc;
-    hal.write_dac = write_dac;
-    hal.flip_pulse = flip_pulse;
-    hal.temperature_mdeg_c = temperature;
-    hal.accel_ug = accel;
-    hal.delay_us = delay_us;
-    hal.now_us = now_us;
-    hal.send = send;
-    hal.reply_in_flight = reply_in_flight;
-    hal.reset = reset;
-    hal.fault = fault;
-    hal.nvm.read = ee_read;
-    hal.nvm.erase_page = ee_erase;
-    hal.nvm.program = ee_program;
-    hal.nvm.busy = ee_busy;
-    hal.nvm.page_size = 1;
-    hal.nvm.word_size = 1;
-    hal.nvm.rewritable = 1;
-    hal.nvm.slot_size = SLOT;
-    hal.nvm.log_size = LOG;
-    start_board(&hal);
+    start_links();
     SMCR = 0; /* sleep mode: idle (the UART and Timer1 run and wake the part) */
     for (;;) {
         n = 0;
@@ -367,12 +401,13 @@ int main(void)
             rx_head = (uint8_t)((rx_head + 1u) % RX_RING);
         }
         if (n) kmz_board_receive(&board, bytes, n);
+        if (twi.deferred) kmz_twi_service(&twi); /* a write message to run or a read to load: SCL is held meanwhile */
         kmz_board_poll(&board);
         cli();
-        if (rx_head == rx_tail) {
+        if (rx_head == rx_tail && !twi.deferred) {
             sleep_enable();
             sei();
-            sleep_cpu(); /* the next tick or byte wakes us */
+            sleep_cpu(); /* the next tick, byte or TWI event wakes us */
             sleep_disable();
         }
         sei();

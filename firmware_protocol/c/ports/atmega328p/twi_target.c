@@ -60,7 +60,7 @@ static uint8_t accept_next(const kmz_twi *twi)
 {
     uint8_t size, n = twi->length;
     uint16_t crc;
-    if (n >= sizeof twi->buf) return 0;
+    if (n >= KMZ_TWI_WRITE_MAX) return 0;
     if (n == 1) return writable(twi->buf[0]);
     size = kmz_i2c_register_size(twi->buf[0]);
     if (size > 1 && twi->buf[0] != 0x73u && n == 1u + size + 2u) { /* reg, data, CRC-16: the PEC is next */
@@ -82,10 +82,47 @@ static void message_done(kmz_twi *twi)
     twi->refused = 0;
 }
 
+/* PROTOCOL.md 7.3's registers that kmz_twi_deferred_plain lets through */
+enum {
+    REG_INFO_0 = 0x10, REG_INFO_2 = 0x12, REG_STATUS = 0x20, REG_ERROR = 0x21, REG_CONTROL = 0x22,
+    REG_MEAS_CONFIG = 0x24, REG_STATE = 0x26, REG_SEQ_CONFIG = 0x30, REG_SEQ_STEPS_0 = 0x31, REG_SEQ_STEPS_3 = 0x34,
+    REG_RESULT_PAGE = 0x39, REG_FIFO_CONFIG = 0x60, REG_FIFO_STATUS = 0x61, REG_FIFO_DATA = 0x62, REG_FIFO_POP = 0x63,
+    REG_CAL_POINTER = 0x71
+};
+/* CONTROL's bits that a running stream refuses (PROTOCOL.md 7.3: FLIP_SET, FLIP_RESET, START_MEASUREMENT,
+ * START_SEQUENCE, FIFO_START): refused at once, so plain then */
+#define REFUSED_WHILE_STREAMING 0x4Fu
+
+uint8_t kmz_twi_deferred_plain(const kmz_twi *twi)
+{
+    uint8_t status = (uint8_t)(TWSR & 0xF8u), reg = twi->length == 1u ? twi->buf[0] : twi->pointer;
+    if (!twi->deferred) return 0;
+    if (status == SR_STOP) { /* a write message */
+        reg = twi->buf[0];
+        if (reg == REG_CONTROL) return twi->target->board->streaming && !(twi->buf[1] & ~REFUSED_WHILE_STREAMING);
+        return reg == REG_FIFO_POP || reg == REG_MEAS_CONFIG || reg == REG_SEQ_CONFIG || reg == REG_RESULT_PAGE ||
+               (reg >= REG_SEQ_STEPS_0 && reg <= REG_SEQ_STEPS_3) || reg == REG_FIFO_CONFIG || reg == REG_CAL_POINTER;
+    }
+    return reg == REG_STATUS || reg == REG_ERROR || reg == REG_FIFO_STATUS || reg == REG_FIFO_DATA ||
+           reg == REG_STATE || (reg >= REG_INFO_0 && reg <= REG_INFO_2); /* IDENTIFY, GET_STATE: the board's data */
+}
+
+void kmz_twi_interrupt(kmz_twi *twi)
+{
+    uint8_t status = (uint8_t)(TWSR & 0xF8u);
+    if ((status == SR_STOP && twi->length > 1u) || status == ST_ADDRESSED_R || status == ST_ADDRESSED_R_AL) {
+        TWCR = (uint8_t)(TWCR & (uint8_t)~(_BV(TWINT) | _BV(TWIE) | _BV(TWSTA) | _BV(TWSTO))); /* TWINT stays set */
+        twi->deferred = 1;
+        return;
+    }
+    kmz_twi_service(twi);
+}
+
 void kmz_twi_service(kmz_twi *twi)
 {
     uint8_t status = (uint8_t)(TWSR & 0xF8u);
     long n;
+    twi->deferred = 0;
     switch (status) {
     case SR_ADDRESSED_W: case SR_ADDRESSED_W_AL: case SR_GENERAL: case SR_GENERAL_AL:
         twi->length = 0;

@@ -2,10 +2,11 @@
  * The ATmega328P firmware under libsimavr, its UART0 on a pseudo-terminal, its front-end parts modelled
  * at their pins (parts.c: ADS1220, DAC8554, flip driver; physics.c behind them): the runner for the tests.
  *
- *   kmz_simavr [-p CONTROL_PORT] firmware.hex|firmware.elf [eeprom.bin]
+ *   kmz_simavr [-p CONTROL_PORT] [-i I2C_PORT] firmware.hex|firmware.elf [eeprom.bin]
  *
- * The first stdout line is the pty's path (pass it to --port), the second `control: 127.0.0.1:PORT`,
- * the control endpoint (PROTOCOL.md 8; control.c). The simulated part runs at 16 MHz in
+ * The first stdout line is the pty's path (pass it to --port), the second `i2c: i2c-tcp://127.0.0.1:PORT`,
+ * the part's TWI with the runner as the host's I2C master (twi.c; pass it to --port as well), the third
+ * `control: 127.0.0.1:PORT`, the control endpoint (PROTOCOL.md 8; control.c). The simulated part runs at 16 MHz in
  * step with the wall clock (simavr alone runs as fast as it can, which no part does): its UART's bit
  * times, timers, the ADC's conversions and the EEPROM's 3.4 ms writes take their real time. The host's
  * bytes reach the UART at the line's rate, 250000 baud (the pty itself has no rate). simavr counts a
@@ -23,6 +24,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/select.h>
 #include <termios.h>
 #include <time.h>
 #include <unistd.h>
@@ -36,6 +38,7 @@
 #include "control.h"
 #include "parts.h"
 #include "physics.h"
+#include "twi.h"
 
 #define F_CPU_HZ 16000000u
 #define PAINT 0xC5u
@@ -100,14 +103,14 @@ int main(int argc, char **argv)
     uint8_t eeprom[1024];
     const char *eeprom_file, *image;
     static kmz_physics physics;
-    int control_port = 0, control, polls = 0, arg = 1;
+    int control_port = 0, control, i2c_port = 0, i2c, polls = 0, arg = 1;
     size_t len;
-    if (argc > 2 && strcmp(argv[1], "-p") == 0) {
-        control_port = atoi(argv[2]);
-        arg = 3;
+    while (argc - arg > 2 && (strcmp(argv[arg], "-p") == 0 || strcmp(argv[arg], "-i") == 0)) {
+        *(argv[arg][1] == 'p' ? &control_port : &i2c_port) = atoi(argv[arg + 1]);
+        arg += 2;
     }
     if (argc - arg < 1 || argc - arg > 2) {
-        fprintf(stderr, "usage: kmz_simavr [-p CONTROL_PORT] firmware.hex|firmware.elf [eeprom.bin]\n");
+        fprintf(stderr, "usage: kmz_simavr [-p CONTROL_PORT] [-i I2C_PORT] firmware.hex|firmware.elf [eeprom.bin]\n");
         return 2;
     }
     image = argv[arg];
@@ -162,6 +165,11 @@ int main(int argc, char **argv)
         perror("kmz_simavr: control endpoint");
         return 1;
     }
+    i2c = twi_open(avr, i2c_port);
+    if (i2c < 0) {
+        perror("kmz_simavr: I2C endpoint");
+        return 1;
+    }
 
     master = posix_openpt(O_RDWR | O_NOCTTY);
     if (master < 0 || grantpt(master) || unlockpt(master)) {
@@ -176,7 +184,7 @@ int main(int argc, char **argv)
     signal(SIGTERM, on_term);
     signal(SIGINT, on_term);
     signal(SIGUSR1, on_usr1);
-    printf("%s\ncontrol: 127.0.0.1:%d\n", ptsname(master), control);
+    printf("%s\ni2c: i2c-tcp://127.0.0.1:%d\ncontrol: 127.0.0.1:%d\n", ptsname(master), i2c, control);
     fflush(stdout);
 
     start = now_s();
@@ -207,6 +215,7 @@ int main(int argc, char **argv)
             bytes_in++;
             next_in += BYTE_CYCLES;
         }
+        if (polls % 4 == 0) twi_poll(); /* every 90 us: the host's I2C transfers follow one another closely */
         if (++polls == 45) { /* about every millisecond */
             polls = 0;
             control_poll();
@@ -215,13 +224,24 @@ int main(int argc, char **argv)
             report = 0;
             printf("stack_used_bytes %u\n", stack_used(avr));
             printf("violations %lu\n", parts_stats_get()->violations);
+            printf("i2c_transfers %lu i2c_nacked %lu\n", twi_stats_get()->transfers, twi_stats_get()->nacked);
             printf("uart_bytes_in %lu uart_bytes_out %lu cycle %llu\n", bytes_in, bytes_out,
                    (unsigned long long)avr->cycle);
             fflush(stdout);
         }
         /* in step with the wall clock: never ahead of it */
         behind = (double)avr->cycle / F_CPU_HZ - (now_s() - start);
-        if (behind > 0.0005) usleep((useconds_t)(behind * 1e6));
+        /* ahead: wait, but a host's I2C request ends the wait; while a transfer clocks bytes the part may run up to
+         * 20 ms ahead, so a transfer's answer does not wait for a loaded host's oversleeping (the lead is given
+         * back when the bus is idle; a target that stretches SCL for a command's work runs in step: real time) */
+        if (behind > (twi_clocking() ? 0.020 : 0.0005)) {
+            fd_set fds;
+            struct timeval tv = {0, (suseconds_t)(behind * 1e6)};
+            int fd = twi_fd();
+            FD_ZERO(&fds);
+            if (fd >= 0) FD_SET(fd, &fds);
+            if (select(fd + 1, &fds, NULL, NULL, &tv) > 0) twi_poll();
+        }
     }
     if (eeprom_file) {
         FILE *f;

@@ -30,7 +30,7 @@ static avr_irq_t *miso, *drdy;
 
 static double now_us(void) { return (double)avr->cycle * 1e6 / (double)avr->frequency; }
 
-static void violation(const char *part, const char *fmt, ...)
+void parts_violation(const char *part, const char *fmt, ...)
 {
     va_list ap;
     stats.violations++;
@@ -40,6 +40,7 @@ static void violation(const char *part, const char *fmt, ...)
     va_end(ap);
     fprintf(stderr, " (t = %.1f us)\n", now_us());
 }
+#define violation parts_violation
 
 /* The bus's mode and clock as the ATmega328P's SPI drives them now (SPCR, SPSR). */
 static int spi_mode(void) { return ((avr->data[SPCR] & SPCR_CPOL) ? 2 : 0) | ((avr->data[SPCR] & SPCR_CPHA) ? 1 : 0); }

@@ -34,5 +34,7 @@ typedef struct {
 
 void parts_init(avr_t *avr, kmz_physics *physics);
 parts_stats *parts_stats_get(void);
+/* A violation found elsewhere in the runner (the TWI): a stderr line and a count, as the parts' own. */
+void parts_violation(const char *part, const char *fmt, ...) __attribute__((format(printf, 2, 3)));
 
 #endif
