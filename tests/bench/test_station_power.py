@@ -202,7 +202,10 @@ def test_a_simulator_process_that_hangs_is_power_cycled_through_its_control_endp
     _, _, steps, _ = _station(BOARD, power=None, settings=StationSettings(capture_steps=20))
     counts = [c for s, _, _, _, c in steps if s == "capture"]
     hang = (min(counts) + max(counts)) // 2
-    with mock_process("--pty", "--grbl", "--grbl-fast", BOARD + f"&hang_after={hang}", count=3) as lines:
+    # a table that turns a step's 18 deg in 0.05 s (0.63 s with --grbl-fast): the power cycle is under test, not the
+    # turning, and the capture is step by step, so the table's speed changes no reading
+    fast = ("--grbl-speed", "3600", "--grbl-accel", "36000")
+    with mock_process("--pty", "--grbl", *fast, BOARD + f"&hang_after={hang}", count=3) as lines:
         port, control, grbl = lines[0], lines[1].split(" ", 1)[1], lines[2].split(" ", 1)[1]
         code = main(["calibrate", "--port", port, "--stage", f"grbl:{grbl}", "--stage-reply-timeout", "5",
                      "--power", f"mock-control:{control}", "--power-off", "0.2", "--steps", "20",
