@@ -398,7 +398,9 @@ def _ports(name: str, tmp: Path) -> Case:
         return (["calibrate", "--port", "mock://", "--stage", "grbl:/dev/nope", "--db", f"sqlite:///{tmp / 'r.sqlite'}",
                  "--out", str(tmp / "rep")], _absent(tmp / "rep"))
     if name == "port: a characterisation over I2C (legal: it ends)":
-        return ["characterise", "--port", "mock-i2c://", "--out", str(tmp / "ch")], None
+        # on simulated time (host and board share one clock in process): that it ends is the row's point, and the
+        # sweeps, streams and settling it waits through cost no real time
+        return ["characterise", "--port", "mock-i2c://?simulated_time=true", "--out", str(tmp / "ch")], None
     assert name == "port: a stream over I2C (legal: it ends)", name
     return ["stream", "--port", "mock-i2c://", "--seconds", "0.5"], None
 

@@ -202,7 +202,9 @@ def test_the_report_holds_every_figure_and_plot(tmp_path, capsys) -> None:
 
     import bench
     out = tmp_path / "char"
-    url = "mock://?profile=typical&soft_iron_tol_pct=0&temperature_ramp_c_per_s=1"
+    # simulated time: the command's steps (sweeps, streams, the rotation) and the board's warming follow the one clock
+    # host and board share in process, at no real time
+    url = "mock://?profile=typical&soft_iron_tol_pct=0&temperature_ramp_c_per_s=1&simulated_time=true"
     code = main(["characterise", "--port", url, "--stage", "mock", "--out", str(out), "--json",
                  "--operator", "R. Tester", "--station-id", "bench-7"])
     printed = json.loads(capsys.readouterr().out)

@@ -65,7 +65,8 @@ def _argv(name: str, tmp_path) -> list[str]:
     if name.startswith("port: nothing answers"):
         master, slave = os.openpty()
         _argv.keep = (master, slave)  # type: ignore[attr-defined]
-        return ["info", "--port", os.ttyname(slave), "--timeout", "0.05"]
+        # short deadlines: the row is about what is said when nothing answers, not how long the defaults wait
+        return ["info", "--port", os.ttyname(slave), "--timeout", "0.05", "--reset-wait", "0.3"]
     if name.startswith("profile: not TOML"):
         path = tmp_path / "bad.toml"
         path.write_text("noise_a_per_m = \n")
@@ -112,7 +113,8 @@ def _argv(name: str, tmp_path) -> list[str]:
         "stage reply: no such device": ["calibrate", "--port", "mock://", "--stage", "grbl:/dev/ttyNOPE-9", "--out",
                                         str(tmp_path), "--db", f"sqlite:///{tmp_path / 'r.sqlite'}"],
         "stage reply: no answer": ["calibrate", "--port", "mock://", "--stage", "grbl:loop://", "--out",
-                                   str(tmp_path), "--db", f"sqlite:///{tmp_path / 'r.sqlite'}"],
+                                   str(tmp_path), "--db", f"sqlite:///{tmp_path / 'r.sqlite'}",
+                                   "--stage-reply-timeout", "0.2"],  # the message, not the default's 2 s
     }
     return fixed[name]
 
