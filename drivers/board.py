@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from firmware_protocol import messages as m
+from firmware_protocol import precompiled
 from firmware_protocol.crc import crc16_ccitt_false
 from firmware_protocol.framing import HeaderFlag
 from firmware_protocol.messages import Axis, Polarity, SequenceOp, SequenceStep
@@ -41,6 +42,9 @@ NVM_WORK_S = 0.05  # PROTOCOL.md §6: CAL_WRITE_BEGIN, each CAL_WRITE_DATA, CAL_
 ACCEL_READING_S = 1e-3  # PROTOCOL.md §4.7: one accelerometer reading
 BACKLOG_DRAIN_S = 10.0  # a foreign stream's queued frames ahead of our replies: 64 KiB at 115200 baud is 5.7 s
 STOP_BACKLOG_S = 2.0  # a STREAM_STOP reply that does not overtake the frames queued before it (PROTOCOL.md §4.10)
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass(frozen=True)
@@ -206,6 +210,9 @@ class _Applied:
 
     polarity: Polarity | None = None
     dac_codes: dict[Axis, int] = field(default_factory=dict)
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 class CalNotWrittenError(CompassError):

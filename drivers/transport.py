@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
     from .i2c_link import I2CLink
 
-from firmware_protocol import HIGHEST_VERSION, PROTOCOL_VERSIONS
+from firmware_protocol import HIGHEST_VERSION, PROTOCOL_VERSIONS, precompiled
 from firmware_protocol import messages as m
 from firmware_protocol.framing import Frame, FrameDecoder, FrameError, HeaderFlag
 
@@ -117,6 +117,9 @@ class Transport(Protocol):
         """Close the link."""
 
 
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
+
+
 @dataclass(frozen=True)
 class Reply:
     """A decoded reply with the frame's header flags."""
@@ -137,6 +140,9 @@ class LinkStats:
     stale_replies: int = 0
     stream_frames: int = 0
     busy: int = 0  # BUSY answers (PROTOCOL.md §6): the request was resent
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 class FramedTransport:

@@ -10,7 +10,7 @@ import enum
 import struct
 from dataclasses import dataclass
 
-from . import PROTOCOL_VERSION
+from . import PROTOCOL_VERSION, precompiled
 from .cobs import CobsDecodeError, cobs_decode, cobs_encode, cobs_max_encoded_length
 from .crc import crc16_ccitt_false
 
@@ -42,6 +42,9 @@ class FrameErrorKind(enum.Enum):
     OVERSIZE = "oversize"  # more bytes than the largest frame before a delimiter
 
 
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
+
+
 @dataclass(frozen=True)
 class Frame:
     """One decoded frame: header fields and the raw payload (not yet interpreted)."""
@@ -60,6 +63,9 @@ class FrameError:
     kind: FrameErrorKind
     detail: str
     length: int  # bytes dropped
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 class FrameDecodeError(ValueError):

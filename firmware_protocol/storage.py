@@ -10,6 +10,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+from . import precompiled
 from .crc import crc16_ccitt_false
 
 SLOT_MAGIC = b"KMZC"
@@ -22,6 +23,9 @@ STORAGE_SIZE = SLOT_SIZE * SLOT_COUNT
 ERASED_BYTE = 0xFF
 ERASED_GENERATION = 0xFFFFFFFF
 RETIRED_MAGIC_UNIT = bytes(8)  # programmed over the first 8 bytes of the older slot after a commit
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,9 @@ class StoredRecord:
     slot: int
     header: SlotHeader
     data: bytes
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 def slot_size(capacity: int = RECORD_CAPACITY) -> int:

@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from firmware_protocol import precompiled
+
 from .config_types import MockConfig
 
 if TYPE_CHECKING:
@@ -55,6 +57,9 @@ def small_rotation(rx: float, ry: float, rz: float) -> np.ndarray:
     k = v / angle
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass(frozen=True)
@@ -324,6 +329,9 @@ class Environment:
         if self.ramp_start_s is None:
             self.ramp_start_s = now
         return self.temperature_c + self.temperature_ramp_c_per_s * (now - self.ramp_start_s)
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 MAGNET_DIRECTION = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)

@@ -1,11 +1,11 @@
-"""Write firmware_protocol/dataclass_code.py: the method texts dataclasses compiles for the codec's messages.
+"""Write firmware_protocol/dataclass_code.py: the method texts dataclasses compiles for the start-up's dataclasses.
 
     python -m tools.gen_dataclass_code          # rewrite it
     python -m tools.gen_dataclass_code --check  # exit 1 if it is not what the classes need now
 
 A fresh interpreter imports each module of MODULES with the cache off and records every text
 ``dataclasses`` compiles there (firmware_protocol/precompiled.py); the file holds each text once, as source,
-so that its bytecode cache holds their code. Rerun it after changing a message class: a text that is not
+so that its bytecode cache holds their code. Rerun it after changing one of their dataclasses: a text that is not
 there is compiled as before (correct, only slower), and tests/firmware_protocol/test_precompiled.py fails.
 """
 
@@ -21,7 +21,10 @@ from tools import generated
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET = ROOT / "firmware_protocol" / "dataclass_code.py"
-MODULES = ("firmware_protocol.messages",)
+# the modules whose dataclasses `compass-bench info` makes on the simulator (issue 28, start-up), each opening the
+# cache around them (firmware_protocol.precompiled.cached); below bench, where classes change seldom
+MODULES = ("firmware_protocol.framing", "firmware_protocol.storage", "firmware_protocol.messages", "drivers.transport",
+           "drivers.board", "mocks.physics")
 
 _RECORD = """
 import importlib, json, sys
