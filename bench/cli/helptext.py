@@ -6,6 +6,7 @@ parses every one). The one-line summaries of `compass-bench --help` stay where e
 from __future__ import annotations
 
 import argparse
+import functools
 import textwrap
 from dataclasses import dataclass
 
@@ -135,15 +136,26 @@ def _page(entry: CommandHelp) -> tuple[str, str]:
     return paragraph, f"example{'s' if len(entry.examples) > 1 else ''}:\n{examples}"
 
 
+def _describe(entry: CommandHelp, parser: argparse.ArgumentParser) -> None:
+    parser.description, parser.epilog = _page(entry)
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+
+
+# the commands with actions of their own (station serve), as the prefix of their actions' names
+_NESTED = {key.rsplit(" ", 1)[0] + " " for key in HELP if " " in key}
+
+
 def apply(sub: argparse._SubParsersAction, prefix: str = "") -> None:
-    """Give each command of ``sub`` (and of its own actions, as station serve) its paragraph and examples."""
+    """Give each command of ``sub`` (and of its own actions, as station serve) its paragraph and examples.
+
+    The page is written when the command's parser is built (Parser.configure; bench.cli.app builds only the
+    command used), not for every command at each start (issue 28, start-up)."""
     for name, parser in sub.choices.items():
         entry = HELP.get(f"{prefix}{name}")
         if entry is not None:
-            parser.description, parser.epilog = _page(entry)
-            parser.formatter_class = argparse.RawDescriptionHelpFormatter
+            parser.configure(functools.partial(_describe, entry))
         nested = f"{prefix}{name} "
-        if any(key.startswith(nested) for key in HELP):  # a command with actions of its own (station serve);
-            for action in parser._actions:  # the others' arguments are not built for this (bench.cli.app)
+        if nested in _NESTED:  # the others' arguments are not built for this (bench.cli.app)
+            for action in parser._actions:
                 if isinstance(action, argparse._SubParsersAction):
                     apply(action, nested)
