@@ -376,6 +376,16 @@ def _file_coil_tempcos(capture: Any, dims: int) -> dict[str, float] | None:
     return stated_coil_tempcos(capture.metadata, "xyz"[:dims]).measured() or None
 
 
+def _expected_field(args: argparse.Namespace) -> float | None:
+    """--expected-field (positive, in the file's unit), with the --expected-field-kind that goes with it."""
+    expected = None if args.expected_field is None else _finite(args.expected_field, "--expected-field")
+    if expected is not None and expected <= 0:
+        raise UsageError(f"--expected-field {expected}: must be positive, in the file's unit")
+    if args.expected_field_kind is not None and expected is None:
+        raise UsageError("--expected-field-kind goes with --expected-field")
+    return expected
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -393,11 +403,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     limits = _fit_limits(args)
     progress_event("fit", "read")
     unit = _unit_of(args, capture)
-    expected = None if args.expected_field is None else _finite(args.expected_field, "--expected-field")
-    if expected is not None and expected <= 0:
-        raise UsageError(f"--expected-field {expected}: must be positive, in the file's unit")
-    if args.expected_field_kind is not None and expected is None:
-        raise UsageError("--expected-field-kind goes with --expected-field")
+    expected = _expected_field(args)
     field = capture.field_array()
     _check_magnitude(field, args.file)
     try:
