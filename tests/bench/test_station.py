@@ -20,6 +20,10 @@ from bench.station.results import ResultsError, ResultsStore, cpk, parse_db_url
 from bench.station.stages import ManualStage, StageError
 from tests.bench.cli.test_cli import _control, mock_process
 
+# the in-process station runs: host and board on one simulated clock (conversions, settling and the mock stage's
+# turns pass at once; the same boards, readings and verdicts as in real time)
+SIM = "simulated_time=true"
+
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
     code = main(list(argv))
@@ -33,7 +37,7 @@ def _last_json(out: str) -> dict:
 
 def test_typical_board_passes_writes_a_calibration_it_then_uses(tmp_path, capsys, db_url) -> None:
     nvm = tmp_path / "board.nvm"
-    port = f"mock://?profile=typical&seed=3&nvm_file={nvm}"
+    port = f"mock://?profile=typical&seed=3&{SIM}&nvm_file={nvm}"
     code, out, err = run(capsys, "calibrate", "--port", port, "--stage", "mock", "--db", db_url, "--out",
                          str(tmp_path / "reports"), "--json", "--station-id", "line-1", "--operator", "ana")
     assert code == 0, err
@@ -60,8 +64,8 @@ def test_typical_board_passes_writes_a_calibration_it_then_uses(tmp_path, capsys
 
 
 @pytest.mark.parametrize("port, failed", [
-    ("mock://?profile=typical&flip_coil=dead", "flip_effect_x_a_per_m"),
-    ("mock://?profile=worst&hard_iron_tol_pct=95&seed=4", "hard_iron_pct"),
+    (f"mock://?profile=typical&flip_coil=dead&{SIM}", "flip_effect_x_a_per_m"),
+    (f"mock://?profile=worst&hard_iron_tol_pct=95&seed=4&{SIM}", "hard_iron_pct"),
 ])
 def test_broken_boards_fail_and_name_the_limit(tmp_path, capsys, port: str, failed: str) -> None:
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
@@ -156,8 +160,8 @@ def test_manual_stage_prompts_and_can_be_aborted() -> None:
 
 def test_several_fixtures_at_once_one_of_them_unplugged(tmp_path, capsys) -> None:
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
-    code, out, err = run(capsys, "calibrate", "--fixture", "mock://?profile=typical&seed=11=mock",
-                         "--fixture", "mock://?profile=typical&seed=12=mock", "--fixture", "/dev/ttyNOPE-7=mock",
+    code, out, err = run(capsys, "calibrate", "--fixture", f"mock://?profile=typical&seed=11&{SIM}=mock",
+                         "--fixture", f"mock://?profile=typical&seed=12&{SIM}=mock", "--fixture", "/dev/ttyNOPE-7=mock",
                          "--db", db, "--out", str(tmp_path), "--json")
     assert code == EXIT_ERROR  # the missing fixture is a station error, the worst of the three ...
     assert "ttyNOPE-7" in err
@@ -171,14 +175,14 @@ def test_station_file(tmp_path, capsys) -> None:
     station = tmp_path / "station.toml"
     db = tmp_path / "s.sqlite"
     station.write_text(f'station_id = "line-9"\ndb = "sqlite:///{db}"\n'
-                       '[[fixture]]\nport = "mock://?profile=typical&seed=21"\nstage = "mock"\n')
+                       f'[[fixture]]\nport = "mock://?profile=typical&seed=21&{SIM}"\nstage = "mock"\n')
     code, out, err = run(capsys, "calibrate", "--station", str(station), "--out", str(tmp_path), "--json")
     assert code == 0, err
     assert ResultsStore(f"sqlite:///{db}").runs()[0]["station_id"] == "line-9"
 
 
 def test_verify_alone_on_a_calibrated_board(tmp_path, capsys) -> None:
-    port = f"mock://?profile=typical&seed=8&nvm_file={tmp_path / 'b.nvm'}"
+    port = f"mock://?profile=typical&seed=8&{SIM}&nvm_file={tmp_path / 'b.nvm'}"
     code, out, err = run(capsys, "verify", "--port", port, "--stage", "mock")
     assert code != 0 and "no calibration" in err
     code, _, err = run(capsys, "calibrate", "--port", port, "--stage", "mock", "--db",
@@ -191,11 +195,11 @@ def test_verify_alone_on_a_calibrated_board(tmp_path, capsys) -> None:
 
 def test_results_filters_and_csv_export(tmp_path, capsys) -> None:
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
-    code, _, err = run(capsys, "calibrate", "--port", "mock://?profile=typical&seed={n}", "--stage", "mock",
+    code, _, err = run(capsys, "calibrate", "--port", f"mock://?profile=typical&seed={{n}}&{SIM}", "--stage", "mock",
                        "--boards", "3", "--db", db, "--out", str(tmp_path))
     assert code == 0, err
-    code, _, _ = run(capsys, "calibrate", "--port", "mock://?flip_coil=dead", "--stage", "mock", "--db", db, "--out",
-                     str(tmp_path))
+    code, _, _ = run(capsys, "calibrate", "--port", f"mock://?flip_coil=dead&{SIM}", "--stage", "mock", "--db", db,
+                     "--out", str(tmp_path))
     assert code == EXIT_BOARD_FAILED
     code, out, err = run(capsys, "results", "--db", db, "--verdict", "FAIL", "--json")
     assert code == 0, err
@@ -291,7 +295,7 @@ def _kill_run(db: str, out_dir: Path, boards: int, at_event: int) -> None:
     import os
     env = {**os.environ, "COMPASS_KILL_AT_EVENT": str(at_event), "COMPASS_KILL_SIGNAL": "KILL"}
     proc = subprocess.run([sys.executable, "-m", "bench.cli", "calibrate", "--port",
-                           "mock://?profile=typical&seed={n}", "--stage", "mock", "--boards", str(boards),
+                           f"mock://?profile=typical&seed={{n}}&{SIM}", "--stage", "mock", "--boards", str(boards),
                            "--db", db, "--out", str(out_dir), "--json"], stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL, env=env, timeout=300)
     assert proc.returncode == -signal.SIGKILL
@@ -332,7 +336,7 @@ def test_a_limits_files_fit_table_sets_the_stations_fit_gates(tmp_path, capsys) 
     path = tmp_path / "limits.toml"
     path.write_text(DEFAULT_LIMITS_FILE.read_text() + "\n[fit]\nmax_residual_rms = 1e-9\n")
     assert load_limits(path).fit.max_residual_rms == 1e-9 and load_limits().fit.max_residual_rms == 0.05
-    code, out, err = run(capsys, "calibrate", "--port", "mock://?profile=typical&seed=3", "--stage", "mock",
+    code, out, err = run(capsys, "calibrate", "--port", f"mock://?profile=typical&seed=3&{SIM}", "--stage", "mock",
                          "--limits", str(path), "--out", str(tmp_path / "reports"), "--json",
                          "--db", f"sqlite:///{tmp_path / 'r.db'}")
     run_data = _last_json(out)

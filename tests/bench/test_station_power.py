@@ -20,6 +20,9 @@ from mocks.stage import SimulatedStage
 from tests.conftest import open_sim
 
 BOARD = "mock://?profile=typical&seed=7"
+# the CLI's in-process runs: host and board on one simulated clock (the hung board's reply timeouts, the power-off
+# and the boot wait pass at once); the same board and the same hang as the twins on a ManualClock above
+SIMULATED = "&simulated_time=true"
 SETTINGS = StationSettings(deadline_s=600.0)
 
 
@@ -160,7 +163,7 @@ def _assert_recovered_once(code: int, capsys) -> None:
 
 def test_calibrate_cli_with_power_mock_recovers_a_hung_board(tmp_path, capsys) -> None:
     first, last = _commands_in("capture")
-    port = BOARD + f"&hang_after={(first + last) // 2}"
+    port = BOARD + f"&hang_after={(first + last) // 2}" + SIMULATED
     code = main(["calibrate", "--port", port, "--stage", "mock", "--power", "mock", "--power-off", "0.05",
                  "--db", f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path / "reports"), "--json"])
     _assert_recovered_once(code, capsys)
@@ -183,7 +186,8 @@ def test_station_file_gives_a_fixture_its_power_switch_and_the_deadline(tmp_path
     first, last = _commands_in("capture")
     station = tmp_path / "station.toml"
     station.write_text(f'station_id = "line-2"\ndeadline_s = 600\n[[fixture]]\nname = "A"\n'
-                       f'port = "{BOARD}&hang_after={(first + last) // 2}"\nstage = "mock"\npower = "mock"\n')
+                       f'port = "{BOARD}&hang_after={(first + last) // 2}{SIMULATED}"\nstage = "mock"\n'
+                       'power = "mock"\n')
     code = main(["calibrate", "--station", str(station), "--power-off", "0", "--db",
                  f"sqlite:///{tmp_path / 'r.sqlite'}", "--out", str(tmp_path / "reports"), "--json"])
     out, err = capsys.readouterr()
