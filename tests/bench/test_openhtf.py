@@ -32,6 +32,9 @@ else:
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "openhtf_station.py"
+# the in-process simulated boards (the station's, the example's in its own process) on simulated time: conversions,
+# settling, the mock stage's turns and an unplugged board's reply timeouts pass at once; the same boards and outcomes
+SIM = "simulated_time=true"
 
 # How far a figure of two runs of one simulated board may differ: several times what the board's
 # noise (mocks/config.py noise_a_per_m, 0.02 A/m per conversion, 16 conversions averaged) moves it,
@@ -123,8 +126,8 @@ def _compare(stored: dict[str, Any], record: dict[str, Any]) -> dict[str, float]
 
 
 def test_the_example_station_records_what_compass_bench_calibrate_stores(tmp_path, capsys) -> None:
-    station_port = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'station.nvm'}"
-    openhtf_port = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'openhtf.nvm'}"
+    station_port = f"mock://?profile=typical&seed=3&{SIM}&nvm_file={tmp_path / 'station.nvm'}"
+    openhtf_port = f"mock://?profile=typical&seed=3&{SIM}&nvm_file={tmp_path / 'openhtf.nvm'}"
     code, stored = _station(tmp_path, capsys, station_port)
     assert code == 0 and stored["verdict"] in ("PASS", "MARGINAL")
     # run as a station operator runs it: the script, in a process of its own
@@ -167,12 +170,12 @@ unit = "deg"
 
 
 @pytest.mark.parametrize("case, port, limits, verdict", [
-    ("marginal, no temperature sensor", "mock://?profile=typical&seed=3&temperature_sensor=false", MARGINAL_LIMITS,
-     "MARGINAL"),
-    ("dead flip coil", "mock://?profile=typical&seed=1&flip_coil=dead", None, "FAIL"),
-    ("verify fails after the write", "mock://?profile=typical&seed=3", VERIFY_FAILS_LIMITS, "FAIL"),
-    ("unplugged mid-capture", "mock://?profile=typical&seed=3&unplug_after=150", None, "ERROR"),
-    ("unplugged after the write", "mock://?profile=typical&seed=3&unplug_after=200", None, "ERROR"),
+    ("marginal, no temperature sensor", f"mock://?profile=typical&seed=3&{SIM}&temperature_sensor=false",
+     MARGINAL_LIMITS, "MARGINAL"),
+    ("dead flip coil", f"mock://?profile=typical&seed=1&{SIM}&flip_coil=dead", None, "FAIL"),
+    ("verify fails after the write", f"mock://?profile=typical&seed=3&{SIM}", VERIFY_FAILS_LIMITS, "FAIL"),
+    ("unplugged mid-capture", f"mock://?profile=typical&seed=3&{SIM}&unplug_after=150", None, "ERROR"),
+    ("unplugged after the write", f"mock://?profile=typical&seed=3&{SIM}&unplug_after=200", None, "ERROR"),
 ])
 def test_each_outcome_maps_onto_openhtf_as_at_the_station(tmp_path, capsys, case: str, port: str,
                                                           limits: str | None, verdict: str) -> None:
@@ -221,11 +224,12 @@ def test_the_plug_opens_any_port_string_the_tool_does(tmp_path, capsys, transpor
     from tests.bench.cli.test_cli import mock_process
     board = "mock://?profile=typical&seed=5"
     if transport == "I2C":
-        code, stored = _station(tmp_path, capsys, "mock-i2c://?profile=typical&seed=5")
-        assert _example().main(["--port", "mock-i2c://?profile=typical&seed=5", "--records",
+        code, stored = _station(tmp_path, capsys, f"mock-i2c://?profile=typical&seed=5&{SIM}")
+        assert _example().main(["--port", f"mock-i2c://?profile=typical&seed=5&{SIM}", "--records",
                                 str(tmp_path / "records")]) == code == 0
     else:
-        code, stored = _station(tmp_path, capsys, board)  # the same board, in-process, on the simulated table
+        # the same board, in-process, on the simulated table and simulated time (the process's pty keeps real time)
+        code, stored = _station(tmp_path, capsys, f"{board}&{SIM}")
         with mock_process("--pty", "--grbl", "--grbl-speed", "3600", "--grbl-accel", "36000", board,
                           count=3) as lines:
             port, grbl = lines[0], lines[2].split(" ", 1)[1]
@@ -241,7 +245,7 @@ def test_the_plug_opens_any_port_string_the_tool_does(tmp_path, capsys, transpor
 def test_ctrl_c_after_the_write_is_openhtfs_abort_and_the_board_keeps_what_it_held(tmp_path) -> None:
     """Ctrl-C (a SIGINT at the first verify reading, through the kill harness's progress events) at the
     OpenHTF station: the record says ABORTED, and the calibration just written is taken back out."""
-    port = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'board.nvm'}"
+    port = f"mock://?profile=typical&seed=3&{SIM}&nvm_file={tmp_path / 'board.nvm'}"
     argv = [sys.executable, str(EXAMPLE), "--port", port, "--stage", "mock"]
     traced = subprocess.run(argv + ["--records", str(tmp_path / "traced")], capture_output=True, text=True,
                             timeout=300, env={**os.environ, "COMPASS_PROGRESS_TRACE": "1"})

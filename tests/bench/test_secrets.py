@@ -69,8 +69,9 @@ def test_nothing_a_station_writes_holds_the_password(db_url, tmp_path, capsys, b
     """A board a calibrate in the default run, two (the multi-board station's messages too) in the slow tier."""
     for i, url in enumerate(_secret_urls(db_url)):  # the test server trusts: the password is carried, not checked
         reports = tmp_path / f"reports{i}"
-        code = main(["calibrate", "--port", "mock://?profile=typical", "--stage", "mock", "--db", url, "--out",
-                     str(reports), "--boards", str(boards), "--json"])
+        # simulated time: the board's conversions and the mock stage's turns pass at once (the same board)
+        code = main(["calibrate", "--port", "mock://?profile=typical&simulated_time=true", "--stage", "mock", "--db",
+                     url, "--out", str(reports), "--boards", str(boards), "--json"])
         out, err = capsys.readouterr()
         assert code == 0, err
         code = main(["results", "--db", url, "--json", "--csv", str(tmp_path / f"runs{i}.csv"), "--report",
