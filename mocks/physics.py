@@ -382,9 +382,10 @@ class SensorModel:
         dt = self.env.now_temperature_c() - REFERENCE_TEMPERATURE_C
         return self.p.coil_field_factor_a_per_m_per_ma[axis] * (1 + self.p.coil_tempco_pct_per_k[axis] / 100 * dt)
 
-    def sensed_field(self, axis: int) -> float:
-        """Field along a sensor's sensitive axis, coil field included, noise excluded."""
-        external = float(self._directions[axis] @ self.field_at_board())
+    def sensed_field(self, axis: int, at_board: np.ndarray | None = None) -> float:
+        """Field along a sensor's sensitive axis, coil field included, noise excluded (``at_board``: the field at
+        the board this instant, when the caller has it already)."""
+        external = float(self._directions[axis] @ (self.field_at_board() if at_board is None else at_board))
         return external + self.coil_field_factor(axis) * self.coil_current_ma(axis)
 
     def _saturate(self, h: np.ndarray) -> np.ndarray:
@@ -402,8 +403,7 @@ class SensorModel:
         self.magnetisation[:] = sign
         self.residue_a_per_m[:] = 0.0
 
-    def _check_upset(self) -> None:
-        h = self.field_at_board()
+    def _check_upset(self, h: np.ndarray) -> None:
         for axis in range(3):
             along = float(EASY_AXES[axis] @ h) * self.magnetisation[axis]
             if along < -self.p.upset_field_a_per_m:
@@ -419,7 +419,8 @@ class SensorModel:
 
     def convert(self, axes: tuple[int, ...], count: int) -> tuple[list[int], int]:
         """Sum of ``count`` conversions per axis, and the mask of axes that clipped."""
-        self._check_upset()
+        at_board = self.field_at_board()  # one instant: the same field for the upset check and every axis
+        self._check_upset(at_board)
         self.conversions += 1
         if self.upset_at and self.conversions == self.upset_at:
             self.magnetisation[0] = -self.magnetisation[0]  # a disturbing field pulse, between flips
@@ -429,10 +430,15 @@ class SensorModel:
         sums: list[int] = []
         clipped = 0
         for axis in axes:
-            h = self.sensed_field(axis)
+            h = self.sensed_field(axis, at_board)
             if abs(h) > self.p.linear_range_a_per_m and self.p.hysteresis_a_per_m > 0:
                 self.residue_a_per_m[axis] = math.copysign(self.p.hysteresis_a_per_m, h)
             h += self.residue_a_per_m[axis]
+            if count == 1:  # a stream sample: the same arithmetic on one float, without numpy's per-call cost
+                code = self._one_code(axis, h, lsb)
+                clipped |= (1 << axis) if not bottom <= code <= top else 0
+                sums.append(min(max(code, bottom), top))
+                continue
             if self.p.noise_a_per_m > 0:
                 fields = h + self.rng.normal(0.0, self.p.noise_a_per_m, size=count)
             else:
@@ -443,6 +449,21 @@ class SensorModel:
                 clipped |= 1 << axis
             sums.append(int(np.clip(codes, bottom, top).astype(np.int64).sum()))
         return sums, clipped
+
+    def _one_code(self, axis: int, h: float, lsb: float) -> int:
+        """One conversion's unclipped ADC code: convert()'s array arithmetic in the same order on one float (the
+        same noise draw, rounding half to even as np.rint), the saturating curve through numpy as there."""
+        field = h + self.rng.normal(0.0, self.p.noise_a_per_m) if self.p.noise_a_per_m > 0 else h
+        if abs(field) > self.p.linear_range_a_per_m:
+            return int(np.rint(self.bridge_mv_per_v(axis, np.array([field])) * self.p.supply_v / 1000.0
+                               * self.p.preamp_gain[axis] / lsb)[0])
+        dt = self.env.now_temperature_c() - REFERENCE_TEMPERATURE_C
+        s = self.p.sensitivity_mv_per_v_per_ka_per_m[axis] * self.env.sensitivity_scale * \
+            (1 + self.p.sensitivity_tempco_pct_per_k[axis] / 100 * dt)
+        offset = self.p.offset_mv_per_v[axis] + self.p.offset_drift_uv_per_v_per_k[axis] / 1000 * dt
+        mv_per_v = self.magnetisation[axis] * s * field / 1000.0 + offset
+        code = float(mv_per_v * self.p.supply_v / 1000.0 * self.p.preamp_gain[axis] / lsb)
+        return round(code) if math.isfinite(code) else -(1 << 62) if not code > 0 else 1 << 62  # clips, as np.clip
 
     def accelerometer_g(self) -> np.ndarray:
         f = self._accel @ (self.attitude() @ np.array([0.0, 0.0, -1.0]))
