@@ -9,6 +9,10 @@ import pytest
 
 from bench.cli import main
 
+# in-process commands on simulated time (host and board on one clock): the chamber's settling at each temperature,
+# the station's turns and the conversions cost no real time; the simulator process below keeps real time
+SIMULATED_TIME = "simulated_time=true"
+
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
     code = main(list(argv))
@@ -23,7 +27,7 @@ def truth(capsys, url: str) -> dict:
 
 
 def test_chamber_prints_each_coils_tempco_within_0_0002_of_the_truth(capsys) -> None:
-    url = "mock://?profile=worst&seed=28&axes=xyz&accelerometer=1"
+    url = f"mock://?profile=worst&seed=28&axes=xyz&accelerometer=1&{SIMULATED_TIME}"
     code, out, err = run(capsys, "chamber", "--port", url, "--chamber", "mock", "--stage", "mock", "--json")
     assert code == 0, err
     result = json.loads(out)
@@ -39,7 +43,7 @@ def test_chamber_prints_each_coils_tempco_within_0_0002_of_the_truth(capsys) -> 
 
 def test_cal_coil_tempco_stores_a_chamber_runs_tempcos_in_the_board_as_a_new_generation(tmp_path, capsys) -> None:
     nvm = tmp_path / "b.nvm"
-    url = f"mock://?profile=worst&seed=4&nvm_file={nvm}"
+    url = f"mock://?profile=worst&seed=4&{SIMULATED_TIME}&nvm_file={nvm}"
     code, _, err = run(capsys, "calibrate", "--port", url, "--stage", "mock", "--db", f"sqlite:///{tmp_path / 'r.db'}",
                        "--out", str(tmp_path / "reports"), "--json")
     assert code == 0, err
@@ -94,7 +98,7 @@ def test_a_board_without_a_temperature_sensor_is_refused_with_that_cause(capsys,
 
 
 def test_an_open_loop_calibration_takes_no_coil_tempco(tmp_path, capsys) -> None:
-    url = f"mock://?profile=typical&seed=5&nvm_file={tmp_path / 'b.nvm'}"
+    url = f"mock://?profile=typical&seed=5&{SIMULATED_TIME}&nvm_file={tmp_path / 'b.nvm'}"
     code, _, err = run(capsys, "calibrate", "--port", url, "--stage", "mock", "--db", f"sqlite:///{tmp_path / 'r.db'}",
                        "--out", str(tmp_path / "reports"), "--json", "--open-loop")
     assert code == 0, err
@@ -105,7 +109,7 @@ def test_an_open_loop_calibration_takes_no_coil_tempco(tmp_path, capsys) -> None
 def test_calibrate_with_a_chamber_run_writes_a_record_with_each_coils_tempco(tmp_path, capsys) -> None:
     """calibrate --chamber mock: the chamber run before the capture, the capture converted with its tempcos, the
     record written (format 3) holding them, within 0.0002 %/K of the simulator's true ones."""
-    url = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'b.nvm'}"
+    url = f"mock://?profile=typical&seed=3&{SIMULATED_TIME}&nvm_file={tmp_path / 'b.nvm'}"
     code, out, err = run(capsys, "calibrate", "--port", url, "--stage", "mock", "--chamber", "mock", "--db",
                          f"sqlite:///{tmp_path / 'r.db'}", "--out", str(tmp_path / "reports"), "--json")
     assert code == 0, err

@@ -8,7 +8,8 @@ import json
 
 from bench.cli import EXIT_OK, main
 
-URL = "mock://?profile=typical&axes=xyz&accelerometer=true&seed=5"
+# simulated time (host and board on one clock in process): the 160 attitudes' settling and conversions cost no real time
+URL = "mock://?profile=typical&axes=xyz&accelerometer=true&seed=5&simulated_time=true"
 EARTH_FIELD_A_PER_M = 48.0  # the simulator's earth field (mocks/config.py, the note's Hamburg figure)
 
 
