@@ -2,7 +2,8 @@
 
 The suite runs on an editable install, which reads the source tree and so never shows a package
 or data file the build leaves out; a user who installs the wheel would get an ImportError (or a
-missing limits file) at the first command. Built once here, without network or build isolation.
+missing limits file) at the first command. Built once here through the build backend's PEP 517 hook, without
+network or build isolation.
 """
 
 from __future__ import annotations
@@ -40,10 +41,24 @@ def _clean_copy(into: Path) -> Path:
     return source
 
 
+# PEP 517's build_wheel hook of the backend pyproject.toml names, called in a fresh process in the source tree, as a
+# frontend (pip wheel, python -m build) calls it; the same backend and configuration, without pip's start-up and its
+# three hook processes (the test's children's CPU 6.8 -> 2.1 s, its wall time 15.6 -> 6.2 s at load 9-11)
+BUILD_WHEEL = """import importlib, sys, tomllib
+backend = tomllib.load(open("pyproject.toml", "rb"))["build-system"]["build-backend"]
+module, _, attr = backend.partition(":")
+hooks = importlib.import_module(module)
+for name in filter(None, attr.split(".")):
+    hooks = getattr(hooks, name)
+print(hooks.build_wheel(sys.argv[1]))
+"""
+
+
 def test_the_wheel_holds_every_module_and_data_file(tmp_path: Path) -> None:
     source, out = _clean_copy(tmp_path), tmp_path / "dist"
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                            "-w", str(out), str(source)], capture_output=True, text=True, timeout=300)
+    out.mkdir()
+    build = subprocess.run([sys.executable, "-c", BUILD_WHEEL, str(out)], cwd=source, capture_output=True, text=True,
+                           timeout=300)
     assert build.returncode == 0, build.stderr[-2000:]
     (wheel,) = out.glob("*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
