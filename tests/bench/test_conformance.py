@@ -13,6 +13,9 @@ from firmware_protocol import messages as m
 from firmware_protocol.framing import Frame, FrameDecoder
 from tests.conftest import open_sim
 
+# the conformance command's in-process boards on simulated time: the checks that wait out a reply which must not come
+# (a long block, a retried request) and the boards' conversions pass at once; the answer-time tests keep real time
+SIM = "simulated_time=true"
 MINIMAL = "temperature_sensor=false&max_payload=256&max_averaging=8&reply_overtakes_stream=true&boot_ms=1500"
 SAMPLE_VARIABLES = {"max_averaging": 8, "max_payload": 256, "cal_capacity": 1008, "axes_mask": 3, "unfitted_mask": 4,
                     "features": 4, "dac_half": 32768, "dac_half_neg": -32768, "version": 2, "boot_counter": 1,
@@ -117,10 +120,10 @@ def test_a_board_that_drifted_from_the_spec_fails_its_checks(monkeypatch) -> Non
 
 
 def test_conformance_command_table_json_and_exit_code(capsys) -> None:
-    assert main(["conformance", "--port", "mock://?profile=ideal"]) == 0
+    assert main(["conformance", "--port", f"mock://?profile=ideal&{SIM}"]) == 0
     out = capsys.readouterr().out
     assert "calibration_storage" in out and "SKIPPED" in out and "--destructive" in out
-    assert main(["conformance", "--port", "mock-i2c://?profile=ideal", "--json"]) == 0
+    assert main(["conformance", "--port", f"mock-i2c://?profile=ideal&{SIM}", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert rows and all(set(r) - {"figures"} == {"check", "section", "rules", "result", "seen"} for r in rows)
     timed = {r["check"]: r for r in rows}["answers_within_20_ms_plus_the_work"]  # serial only (R6-answer-measure)
@@ -132,7 +135,7 @@ def test_conformance_command_table_json_and_exit_code(capsys) -> None:
 def test_conformance_command_exits_1_on_a_failing_board(monkeypatch, capsys) -> None:
     from mocks.firmware import SimulatedBoard
     monkeypatch.setattr(SimulatedBoard, "_on_get_state", lambda self, req: (m.GetStateReply(9, 0, 0, 0, 0), 0.0))
-    assert main(["conformance", "--port", "mock://?profile=ideal", "--json"]) == 1
+    assert main(["conformance", "--port", f"mock://?profile=ideal&{SIM}", "--json"]) == 1
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     failed = [r for r in rows if r["result"] == "FAIL" and "polarity" in r["seen"]]
     assert failed
@@ -149,7 +152,7 @@ def test_conformance_report_page_names_rules_and_bytes(monkeypatch, tmp_path, ca
     from mocks.firmware import SimulatedBoard
     monkeypatch.setattr(SimulatedBoard, "_on_get_state", lambda self, req: (m.GetStateReply(9, 0, 0, 0, 0), 0.0))
     page = tmp_path / "conformance.html"
-    assert main(["conformance", "--port", "mock://?profile=ideal", "--report", str(page)]) == 1
+    assert main(["conformance", "--port", f"mock://?profile=ideal&{SIM}", "--report", str(page)]) == 1
     text = page.read_text()
     assert "<!DOCTYPE html>" in text and "FAIL" in text and "R4.18-get-state" in text and "4.18" in text
     assert "sent" in text and "received" in text and "92" in text  # GET_STATE's reply type 0x92, in the dump
@@ -293,11 +296,11 @@ def test_a_coil_pushing_the_wrong_way_fails_the_conventions_check(monkeypatch) -
 
 
 def test_conformance_command_sensor_model_flag(capsys) -> None:
-    assert main(["conformance", "--port", "mock://?profile=conformance", "--sensor-model", "--json"]) == 0
+    assert main(["conformance", "--port", f"mock://?profile=conformance&{SIM}", "--sensor-model", "--json"]) == 0
     rows = {r["check"]: r for r in map(json.loads, capsys.readouterr().out.splitlines())}
     assert rows["sensor_model_conventions"]["result"] == "PASS"
-    assert main(["conformance", "--port", "mock://?profile=conformance", "--json"]) == 0
+    assert main(["conformance", "--port", f"mock://?profile=conformance&{SIM}", "--json"]) == 0
     rows = {r["check"]: r for r in map(json.loads, capsys.readouterr().out.splitlines())}
     assert rows["sensor_model_conventions"]["result"] == "SKIPPED"
     assert "--sensor-model" in rows["sensor_model_conventions"]["seen"]
-    assert main(["conformance", "--port", "mock://?profile=typical", "--sensor-model", "--json"]) == 1
+    assert main(["conformance", "--port", f"mock://?profile=typical&{SIM}", "--sensor-model", "--json"]) == 1
