@@ -400,7 +400,9 @@ long kmz_i2c_read(kmz_i2c_target *t, uint8_t reg, uint8_t *out, size_t size)
         kmz_board_poll(t->board);
         put16(data, fifo_held(t)); put16(data + 2, t->fifo_size);
         put32(data + 4, fifo_held(t) ? get32(fifo_at(t, 0)) : t->board->stream_counter);
-        put32(data + 8, t->fifo_dropped); put32(data + 12, t->fifo_taken);
+        /* dropped since start: the FIFO's overflows and the periods a board that fell behind skipped (its counter
+         * runs on for both, PROTOCOL.md 4.9), as the serial dropped_total counts them */
+        put32(data + 8, t->board->stream_dropped); put32(data + 12, t->fifo_taken);
         break;
     case R_FIFO_DATA: {
         uint16_t fit = t->fifo_size ? (uint16_t)((KMZ_I2C_MAX_DATA - 5u) / t->fifo_size) : 0, take;

@@ -196,6 +196,32 @@ def test_info_read_heading_and_stream_over_i2c_tcp_against_the_c_firmware(capsys
         assert main(["info", "--port", port]) == 0
 
 
+def test_samples_a_stalled_board_skipped_are_counted_dropped_over_i2c() -> None:
+    """PROTOCOL.md R7.5-fifo and R4.9-frames: FIFO_STATUS's dropped since start counts every sample whose counter
+    went by unsent. The bridge is stopped (SIGSTOP) for 0.4 s mid-stream at a 10 ms period: the board, further
+    behind than it catches up on (100 ms), skips about 30 periods, as a loaded host makes it do; over I2C those
+    were not counted (FIFO_STATUS counted FIFO overflows only), so conformance saw gaps with 0 dropped."""
+    import time
+
+    from drivers.board import open_board
+    with c_board_process(program="kmz_i2c_bridge") as (port, proc), open_board(port) as board:
+        board.start_stream(flip=False, period_us=10_000)
+        frames = board.stream_frames(0.2)
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(0.4)
+        proc.send_signal(signal.SIGCONT)
+        deadline = time.monotonic() + 0.3
+        while time.monotonic() < deadline:
+            frames += board.stream_frames(0.05)
+        sent, dropped = board.stop_stream()
+        frames += board.stream_frames(0.1)
+    counters = [f.first_counter + k for f in frames for k in range(f.sample_count)]
+    missing = counters[-1] + 1 - len(counters)
+    assert len(counters) == sent and counters == sorted(set(counters))
+    assert missing >= 20  # the stop skipped periods: this test would prove nothing otherwise
+    assert dropped == missing  # every one counted
+
+
 def test_a_second_host_on_the_i2c_tcp_bridge_is_told_the_board_is_in_use(capsys) -> None:
     from drivers import open_board
     with c_board(program="kmz_i2c_bridge") as port:
