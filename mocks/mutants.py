@@ -40,6 +40,9 @@ MUTANTS: dict[str, Mutant] = {m.name: m for m in (
     Mutant("read_raw_averaging_first", "R4.5-errors",
            "READ_RAW checks the averaging before the axes mask (error order)"),
     Mutant("dac_code_unchecked", "R4.4-errors", "SET_COMPENSATION takes a DAC code outside the DAC's range"),
+    Mutant("sample_skipped_uncounted", "R4.9-frames",
+           "every 50th stream sample is lost (its counter skipped, the frame begun sent) and not counted in "
+           "dropped_total"),
     Mutant("flip_stream_ends_set", "R4.9-flip-polarity",
            "a FLIP stream puts the polarity back to SET when it stops (state change)"),
     Mutant("reset_flag_not_set", "R3.5-reset-flag", "after power-up and RESET the frames do not carry the RESET flag"),

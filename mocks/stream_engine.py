@@ -134,6 +134,10 @@ class StreamEngine:
                 s.counter += missed
                 s.next_time = t + missed * s.period_s
                 break
+            if self.host.mutant == "sample_skipped_uncounted" and s.counter % 50 == 49:
+                self.flush(t)
+                s.counter += 1  # the sample is lost and not counted in dropped_total
+                continue
             if s.pending is None:
                 s.pending, s.pending_first, s.pending_count, s.pending_since = bytearray(), s.counter, 0, t
             s.pending += self.host.stream_sample(s, t)  # the field as it was when the sample fell due

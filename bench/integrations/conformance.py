@@ -489,6 +489,7 @@ class Replay:
         self.variables = board_variables(board, self.link, wire.version)
         self.version_range: int | None = None
         self.last_stop_sent = 0
+        self.last_stop_dropped = 0
 
     # steps ---------------------------------------------------------------------------------------
     def _message_step(self, step: dict[str, Any]) -> str:
@@ -618,6 +619,7 @@ class Replay:
         elif send.get("type") == "StreamStop" and reply.get("type") == "StreamStopReply":
             if self.wire.stream.running:
                 self.last_stop_sent = int(reply["samples_sent"])
+                self.last_stop_dropped = int(reply["samples_dropped"])
                 self.wire.drain(self.last_stop_sent)
             self.wire.stream.running = False
 
@@ -629,12 +631,17 @@ class Replay:
                            f"{self.last_stop_sent} sent")
         if total < spec.get("min_samples", 1):
             raise Mismatch(f"only {total} samples arrived")
-        expected_counter = 0
+        expected_counter = missing = 0
         for i, (seq, data) in enumerate(frames):
-            if data.first_counter != expected_counter and not (
-                    spec.get("drops_allowed") and expected_counter < data.first_counter <=
-                    expected_counter + data.dropped_total):  # a gap only of samples the board counted dropped
-                raise Mismatch(f"frame {i} starts at sample {data.first_counter}, expected {expected_counter}")
+            if data.first_counter != expected_counter:
+                missing += data.first_counter - expected_counter
+                # a gap only of samples the board counted dropped by the time it stopped (a frame's own
+                # dropped_total may lag: over I2C it is read from FIFO_STATUS before the samples)
+                if not (spec.get("drops_allowed") and expected_counter < data.first_counter and
+                        missing <= self.last_stop_dropped):
+                    raise Mismatch(f"frame {i} starts at sample {data.first_counter}, expected {expected_counter} "
+                                   f"({missing} missing, the STREAM_STOP reply counts {self.last_stop_dropped} "
+                                   f"dropped)")
             expected_counter = data.first_counter
             if self.link == "serial" and seq != i:
                 raise Mismatch(f"frame {i} has seq {seq}: frame seq counts from 0 (§4.9)")
