@@ -96,17 +96,18 @@ ICOUNT = ("-icount", "shift=3,sleep=on")
 ICOUNT_AUTO = ("-icount", "shift=auto")
 
 # PROTOCOL.md R6-answer-measure: the emulators' clocks run below wall time when the host is loaded, so their answer
-# times are judged at a time scale of 2 (the board's 20 ms plus the work allowed twice as long, + the 20 ms
-# allowance). Measured on this 2-core machine (tools: the timed transcript, 10-20 rounds, each answer once, less
-# the line time): quiet (load 2.5) the slowest answers were 0.5x the bound at scale 1 on both (Cortex-M3: READ_RAW
-# of 16 in 11.7 ms of 23.2; ATmega328P: 24.1 ms of 46.6); beside two CPU hogs single answers reached 1.5x
-# (Cortex-M3 35.2 ms of 23.2) and 1.1x (ATmega328P 51.0 ms of 46.6), while the fastest of three, which is what
-# counts, stayed within scale 1. At load 10 (the machine shared by a team's test runs) the check's own figure, the
-# fastest of three for the step closest to its bound, reached 0.96 of the scale-1 bound on the Cortex-M3
-# (RUN_SEQUENCE 43.4 ms of 45.1; at scale 2, in 8 runs, at most 33.6 ms of 70.2) and 0.47 on the ATmega328P
-# (READ_RAW 31.3 ms of 66.6). A PING answered after more than 60 ms (3x §6's 20 ms) is still a FAIL.
-EMULATOR_TIMING = ("--time-scale", "2")  # compass-bench conformance
-EMULATOR_SUITE_TIMING = ("--compass-time-scale", "2")  # the board suite
+# times are judged at a time scale of 3 (the board's 20 ms plus the work allowed three times as long, + the 20 ms
+# allowance). Measured on this 2-core machine (the timed transcript, 10-20 rounds, each answer once, less the line
+# time): quiet (load 2.5) the slowest answers were 0.5x the bound at scale 1 on both (Cortex-M3: READ_RAW of 16 in
+# 11.7 ms of 23.2; ATmega328P: 24.1 ms of 46.6); beside two CPU hogs single answers reached 1.5x (Cortex-M3 35.2 ms
+# of 23.2) and 1.1x (ATmega328P 51.0 ms of 46.6). At load 10 (the machine shared by a team's test runs) the check's
+# own figure, the fastest of the tries for the step closest to its bound, reached 0.96 of the scale-1 bound on the
+# Cortex-M3 (RUN_SEQUENCE 43.4 ms of 45.1; at scale 2, in 8 runs, at most 33.6 ms of 70.2) and 0.47 on the
+# ATmega328P (READ_RAW 31.3 ms of 66.6); and once, beside the AVR module's tests at load 9, the Cortex-M3 was over
+# scale 2 on every try (a stream check failed with it: QEMU starved), hence 3. A PING answered after more than
+# 80 ms (4x §6's 20 ms) is still a FAIL.
+EMULATOR_TIMING = ("--time-scale", "3")  # compass-bench conformance
+EMULATOR_SUITE_TIMING = ("--compass-time-scale", "3")  # the board suite
 
 
 class Qemu:

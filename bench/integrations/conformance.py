@@ -50,7 +50,8 @@ ANSWER_ALLOWANCE_S = 0.020  # §6: the host's allowance for what lies between bo
 MEMORY_WRITE_S = 0.050  # §6: the work of CAL_WRITE_BEGIN, each CAL_WRITE_DATA, CAL_WRITE_COMMIT and CAL_ERASE
 ACCEL_READING_S = 0.001  # §6: one accelerometer reading
 LINE_BITS_PER_S = 115200 / 10  # §6's default line, 8N1: the line time of both frames is not the board's
-TIMED_TRIES = 3  # §6: a timed step over its bound is sent twice more; the fastest of the three counts
+TIMED_TRIES = 5  # §6: a timed step over its bound is sent up to four times more; the fastest answer counts
+TIMED_GAP_S = 0.25  # ... each at least this long after the last (a host's scheduling hiccup passes meanwhile)
 
 
 @dataclass(frozen=True)
@@ -527,8 +528,8 @@ class Replay:
         return _describe(reply)
 
     def _judge_answer_time(self, send: dict[str, Any], step: dict[str, Any]) -> str:
-        """§6 R6-answer-time on a timed step: a step over its bound is sent again (each time a new seq), up to
-        TIMED_TRIES in all, and the fastest answer counts."""
+        """§6 R6-answer-time on a timed step: a step over its bound is sent again (each time a new seq, TIMED_GAP_S
+        after the last), up to TIMED_TRIES in all, and the fastest answer counts."""
         if not isinstance(self.wire, SerialWire):
             raise Mismatch("a timed step runs on serial only (§6, R6-answer-measure)")
         name = str(send.get("type"))
@@ -538,6 +539,7 @@ class Replay:
         again = {k: v for k, v in step.items() if k != "seq"}
         tries = 1
         while tries < TIMED_TRIES and (not answers or min(answers) > bound_s):
+            self.wire.wait(TIMED_GAP_S)
             self._send(send, again)
             tries += 1
             if self.wire.answer_s is not None:
