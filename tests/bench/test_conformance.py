@@ -195,18 +195,20 @@ def test_the_answer_time_is_measured_and_judged_with_the_time_scale(stall_ms: in
 
 def test_conformance_command_time_scale_options(monkeypatch, capsys) -> None:
     """The command's --json names the answer-time check's rules, section and figures; --answer-allowance-ms and
-    --time-scale widen the bound, a value out of range is one line (the stalled board runs in real time: the
-    other checks are left out)."""
+    --time-scale widen the bound, a value out of range is one line. The stalled board runs on simulated time, so
+    45 ms against bounds of 40, 50 and 60 ms is exact however loaded the host (in real time 45 within 50 is not)."""
     import bench.integrations.conformance as conformance
     monkeypatch.setattr(conformance, "load_transcripts", lambda: ANSWER_CHECK)
-    assert main(["conformance", "--port", "mock://?profile=typical&stall_ms=45", "--json"]) == 1
+    stalled = "mock://?profile=typical&stall_ms=45&simulated_time=true"
+    assert main(["conformance", "--port", stalled, "--json"]) == 1
     rows = {r["check"]: r for r in map(json.loads, capsys.readouterr().out.splitlines())}
     late = rows["answers_within_20_ms_plus_the_work"]
     assert late["result"] == "FAIL" and late["rules"] == ["R6-answer-time", "R6-answer-measure"]
-    assert late["section"] == "§6" and late["figures"]["answer_ms"] > late["figures"]["bound_ms"] == 40.0
+    assert late["section"] == "§6" and late["figures"]["bound_ms"] == 40.0
+    assert 41.0 < late["figures"]["answer_ms"] <= 45.0  # the stall, less both PING frames' line time (3.1 ms)
     assert late["sent_hex"] and late["received_hex"]
     for widen in (("--answer-allowance-ms", "30"), ("--time-scale", "2")):  # 45 ms within 20 + 30, 20 x 2 + 20
-        assert main(["conformance", "--port", "mock://?profile=typical&stall_ms=45", "--json", *widen]) == 0
+        assert main(["conformance", "--port", stalled, "--json", *widen]) == 0
         assert json.loads(capsys.readouterr().out)["result"] == "PASS"
     for flag, value in (("--time-scale", "0.5"), ("--time-scale", "nan"), ("--answer-allowance-ms", "-1")):
         assert main(["conformance", "--port", "mock://", flag, value]) == 2
