@@ -84,8 +84,9 @@ def test_board_suite_passes_on_the_cortex_m3(qemu: Qemu) -> None:
 @pytest.mark.slow
 def test_board_suite_passes_after_a_station_run_on_the_cortex_m3(qemu: Qemu, tmp_path) -> None:
     """Issue 30: a station run (calibrate to PASS, the default 36 steps, the part turned on its console by
-    `mock --grbl-for`) and then the suite's tests that read levels. In the slow tier: 25-30 s here; the default
-    run has the station run on the ATmega328P image and on the C host build."""
+    `mock --grbl-for`) and then the suite's tests that read levels. In the slow tier (30 s at load 10, 60 s at
+    load 12 on this 2-core machine); the default run has the station run on the ATmega328P image and on the C host
+    build."""
     def turn(heading_deg: float) -> None:
         assert qemu.console.command(f"heading {heading_deg!r}") == "ok"
 
