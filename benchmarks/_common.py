@@ -50,6 +50,18 @@ def stream_wire(frames: int, seed: int = 1, mask: int = 0x03, flags: int = int(m
     return b"".join(out)
 
 
+def instructions(argv: list[str], env: dict[str, str] | None = None) -> int | None:
+    """Instructions one process executes, counted by valgrind's callgrind (the same on a loaded machine as on a
+    quiet one, where wall and CPU time are not); None where valgrind is not installed."""
+    import shutil
+    if shutil.which("valgrind") is None:
+        return None
+    done = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", *argv], cwd=ROOT,
+                          env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, check=True)
+    found = re.search(r"Collected\s*:\s*(\d+)", done.stderr)
+    return int(found.group(1)) if found else None
+
+
 class DocSectionError(ValueError):
     """A document without (or with more than one of) the markers of the section a benchmark writes."""
 
