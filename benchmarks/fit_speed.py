@@ -10,9 +10,10 @@
   ellipsoid (the general quadric with the ellipsoid constraint, benchmarks/robustness.py) of the same
   rows; target 5.
 
-Each figure is the best of ``--repeats`` runs, the two sides of a ratio interleaved so that both see the
-same load on the machine; each ratio is given in wall time and in CPU time (``_cpu``: what the machine
-to itself would take, for a machine shared with other work). ``--instructions`` adds each ratio in
+Each figure is the best of ``--repeats`` runs (the robust ratio's, of five times as many), the two
+sides of a ratio interleaved so that both see the same load on the machine; each ratio is given in
+wall time and in CPU time (``_cpu``: what the machine to itself would take, for a machine shared with
+other work). ``--instructions`` adds each ratio in
 instructions executed (``_instructions``, valgrind's callgrind: the same however loaded the machine;
 the robust fit's per call, from runs of 0 and 3 calls after a first of each side).
 """
@@ -41,6 +42,8 @@ from robustness import li_griffiths_center  # noqa: E402
 from bench.algorithms.fit import fit_ellipsoid  # noqa: E402
 
 CK = ROOT / "tests" / "data" / "third_party" / "ck_acc_mag_log.csv"
+ROBUST_REPEATS = 5  # the robust ratio's calls take milliseconds: five times --repeats of them, for the best to
+# be a run no other process cut into on a shared machine
 
 
 def _process_s(argv: list[str], cache: str) -> tuple[float, float]:
@@ -146,7 +149,7 @@ def main() -> None:
         return
     load_before = os.getloadavg()[0]
     process = process_ratio(args.repeats)
-    robust = robust_ratio(args.repeats)
+    robust = robust_ratio(args.repeats * ROBUST_REPEATS)
     out = {"ratio_fit_process_to_numpy_import": process["ratio_fit_process_to_numpy_import"],
            "ratio_fit_process_to_numpy_import_cpu": process["ratio_cpu"],
            "ratio_robust_to_algebraic_100k": robust["ratio_robust_to_algebraic_100k"],
