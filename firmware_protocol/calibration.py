@@ -17,6 +17,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from . import precompiled
+
 RECORD_FORMAT = 2
 """The format this tool writes for a record without a coil tempco (one with any is format 3)."""
 RECORD_FORMAT_COIL_TEMPCO = 3
@@ -84,6 +86,9 @@ def _text(value: Any, name: str, size: int) -> str:
     if not isinstance(value, str) or not value.isascii() or len(value) > size or "\x00" in value:
         raise CalibrationRecordError(f"{name} must be ASCII text of at most {size} characters")
     return value
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass(frozen=True)
@@ -417,3 +422,6 @@ def _check_json_kinds(kwargs: dict[str, Any]) -> None:
 RECORD_SIZE = _SIZES[RECORD_FORMAT]
 """Bytes of a record of the format this tool writes."""
 RECORD_SIZES = dict(_SIZES)
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made

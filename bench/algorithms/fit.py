@@ -30,6 +30,7 @@ from bench.algorithms.fit_limits import (  # noqa: F401  (the fit's API: FitLimi
     fit_limits_from_table,
     moved_limits,
 )
+from firmware_protocol import precompiled
 
 if TYPE_CHECKING:  # numpy.typing costs a fresh process 2 ms; it is for the annotations only
     from numpy.typing import ArrayLike
@@ -82,6 +83,9 @@ class FieldKind(enum.StrEnum):
 
     HORIZONTAL = "horizontal"
     TOTAL = "total"
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass(frozen=True)
@@ -1638,3 +1642,6 @@ def align_heading_3d(result: FitResult, m_level: ArrayLike, accel_level: ArrayLi
     aligned = replace(result, rotation=tuple(tuple(float(x) for x in row) for row in rotation), heading_offset_deg=0.0,
                       gates=result.gates + (gate,), notes=notes, extra=dict(result.extra))
     return aligned, rz @ tilt
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made

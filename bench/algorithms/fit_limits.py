@@ -9,6 +9,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+from firmware_protocol import precompiled
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
+
 
 @dataclass(frozen=True)
 class FitLimits:
@@ -121,3 +125,6 @@ def moved_limits(limits: FitLimits) -> dict[str, dict[str, float | int | bool]]:
 
 
 DEFAULT_LIMITS = FitLimits()
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_protocol import precompiled
+
 FEEDBACK_COLUMNS = ("current_x_ma", "current_y_ma", "current_z_ma", "temperature_c")
 KNOWN_COLUMNS = ("x", "y", "z", "pitch_deg", "roll_deg", "heading_deg", "weight", "flagged") + FEEDBACK_COLUMNS
 ACCEL_COLUMNS = ("ax", "ay", "az")
@@ -50,6 +52,9 @@ ACCEL_FRAME_TEXT = "x forward, y right, z down: level and at rest it reads (0, 0
 
 class CaptureFileError(ValueError):
     """A capture file that cannot be read as one: names the line and column."""
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass
@@ -604,3 +609,6 @@ def _fill(capture: Capture, table: np.ndarray, lines: list[int], h: _Header, opt
             raw = [table[:, h.index[r]] for r in ACCEL_COLUMNS]
             for board_axis, (k, sign) in zip(ACCEL_COLUMNS, options.accel_frame, strict=True):
                 setattr(capture, board_axis, (sign * raw[k]).tolist())
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made

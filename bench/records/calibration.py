@@ -20,6 +20,7 @@ from bench.algorithms.direction import heading_deg, wrap_deg
 from bench.algorithms.fit import Exclusion, FitResult
 from bench.algorithms.tilt import pitch_roll_deg, tilt_compensated_heading_deg
 from drivers.errors import ExitCode
+from firmware_protocol import precompiled
 from firmware_protocol.calibration import (
     COIL_AXES,
     IDENTITY3,
@@ -109,6 +110,9 @@ def check_mode(record: CalibrationRecord, mode: str, source: str = "the calibrat
 
 
 COIL_SCALE_MISMATCH_MAX = 1e-5  # 0.001 % of scale: a heading error of a few 1e-4 deg (0.3 deg/% of dS)
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass(frozen=True)
@@ -325,3 +329,6 @@ def check_calibration(record: CalibrationRecord, serial_number: str, axes: str) 
     if record.board_serial and record.board_serial != serial_number:
         implausible.append(f"it was made for board {record.board_serial}, not {serial_number}")
     return CalibrationCheck(tuple(broken), tuple(implausible))
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
