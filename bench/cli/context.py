@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import math
 import os
@@ -93,6 +94,7 @@ def available_ports() -> str:
     return ", ".join(ports) if ports else "none found"
 
 
+@functools.cache  # one parent for all of them, as the board's common options are: a parser costs a millisecond
 def offline_options() -> argparse.ArgumentParser:
     """The common options of a command that talks to no board (fit, apply, results, ...): --json. The others take
     these and the board's own (--port, --timeout, ...), which such a command's help then does not list."""
