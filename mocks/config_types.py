@@ -4,8 +4,6 @@ Regenerate with `python -m tools.gen_mock_config`; tests/mocks/test_mock_config_
 drifts.
 """
 
-from __future__ import annotations
-
 from typing import TypedDict
 
 

@@ -27,8 +27,8 @@ def render() -> str:
              "drifts.",
              '"""',
              "",
-             "from __future__ import annotations",
-             "",
+             # plain types, not postponed annotations: a TypedDict compiles each postponed one as a ForwardRef,
+             # which for these 78 keys was 5 % of what `compass-bench info` costs beyond numpy (issue 28, start-up)
              "from typing import TypedDict",
              "",
              "",
