@@ -224,8 +224,10 @@ class Simavr:
     queued bytes not yet written lost, so the next runner on the same file powers up what a real part would.
     """
 
-    def __init__(self, build_dir: Path, image: str = "kmz_atmega328p.hex", eeprom: Path | None = None) -> None:
-        argv = [str(build_dir / "kmz_simavr"), str(build_dir / image)]
+    def __init__(self, build_dir: Path, image: str = "kmz_atmega328p.hex", eeprom: Path | None = None,
+                 time_scale: int = 1) -> None:
+        """``time_scale``: the part's clock runs that many times slower than the wall clock (kmz_simavr -s)."""
+        argv = [str(build_dir / "kmz_simavr"), "-s", str(time_scale), str(build_dir / image)]
         self.proc = subprocess.Popen([*argv, str(eeprom)] if eeprom else argv,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None

@@ -159,7 +159,55 @@ def test_the_host_reaches_the_image_over_the_twi(avr: Simavr, capsys) -> None:
     assert answers[2].startswith("D 03")  # the page the good write set; the bad one was discarded
     assert answers[3] == "N"
     assert answers[4].startswith("D 030100")  # MEAS_CONFIG as `read` left it (x,y, averaging 1), not 3/2
+    # a stream whose FIFO is read while samples convert, a calibration commit and a RESET, from TWI steps: the I2C
+    # path's deepest stacks, which the memory budget below holds to its bound
+    assert main(["stream", "--port", avr.i2c, "--period-us", "0", "--seconds", "0.3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["samples_received"] > 0
+    record = bytes((i * 37 + 11) & 0xFF for i in range(48))
+    with open_board(avr.i2c) as board:
+        board.cal_write(record, 0x7F21)
+        assert board.cal_read() == (0x7F21, record)
+        board.cal_erase()
+        boots = board.info.boot_counter
+        board.reset()
+        assert board.identify().boot_counter == boots + 1
     assert avr.report()["i2c_transfers"] - before > 20  # it went over the TWI, not around it
+
+
+@pytest.mark.slow
+def test_conformance_checks_pass_over_the_twi(firmware: Path) -> None:
+    """The same .hex as an I2C target (issue 33, item 8): `compass-bench conformance --port i2c-tcp://...` against
+    the part's TWI, which kmz_simavr models at register level with the runner as the host's I2C master (400 kHz,
+    SCL held while TWINT is set). The register checks, the destructive storage and RESET checks and the FIFO
+    streams run and pass; none of the parts' or the TWI's rules is broken (the runner's exit status). The part's
+    clock runs at half the wall clock's rate (kmz_simavr -s 2; the checker's --time-scale 2 holds the
+    answers to bounds twice as long): the 5 ms FIFO streams need a host that takes two transfers a sample and
+    answers between checks within the FIFO's 12 samples, which a host sharing two cores with a team's test runs
+    often did not at full rate (1 to 43 samples dropped in 3 of 4 runs at load 10). At half rate, load 7-9, 21 of
+    26 runs passed; the others failed a FIFO stream check (samples dropped in stream_runs_and_stops, where seen).
+    In 1 of 4 runs of the whole module, and once each at full and a third of the rate, stream_at_the_minimum_period
+    counted one sample more than the STREAM_STOP reply (not understood yet: 45 runs of that transcript alone and
+    after i2c_registers did not show it). A third of the rate is too slow for the transcripts' wall-time windows
+    (8 samples where 10 are wanted). Slow tier: 8-14 s."""
+    avr = Simavr(firmware, time_scale=2)
+    try:
+        result = subprocess.run([sys.executable, "-m", "bench.cli", "conformance", "--port", avr.i2c, "--destructive",
+                                 "--time-scale", "2", "--json"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        figures = avr.report()
+    finally:
+        status, err = avr.close()
+    assert status == 0 and "violation" not in err, err
+    checks = {c["check"]: c for c in (json.loads(line) for line in result.stdout.splitlines() if line.startswith("{"))}
+    failed = [(c["check"], c["seen"]) for c in checks.values() if c["result"] == "FAIL"]
+    assert result.returncode == 0 and not failed, failed or result.stderr
+    passed = {name for name, c in checks.items() if c["result"] == "PASS"}
+    assert {"i2c_registers", "calibration_storage", "reset", "stream_runs_and_stops",
+            "stream_at_the_minimum_period", "identify"} <= passed
+    assert len(passed) >= 18
+    assert figures["i2c_transfers"] > 300  # it went over the TWI, not around it
+    section = sizes(firmware / "kmz_atmega328p.elf", "avr-size")  # the I2C checks' stack, held to the same bound
+    static = section.get(".data", 0) + section[".bss"]
+    assert static + figures["stack_used_bytes"] <= memory_bounds("atmega328p")["static_plus_stack_bytes"]
 
 
 def test_memory_budget_of_the_atmega328p(avr: Simavr, firmware) -> None:

@@ -2,7 +2,7 @@
  * The ATmega328P firmware under libsimavr, its UART0 on a pseudo-terminal, its front-end parts modelled
  * at their pins (parts.c: ADS1220, DAC8554, flip driver; physics.c behind them): the runner for the tests.
  *
- *   kmz_simavr [-p CONTROL_PORT] [-i I2C_PORT] firmware.hex|firmware.elf [eeprom.bin]
+ *   kmz_simavr [-p CONTROL_PORT] [-i I2C_PORT] [-s SCALE] firmware.hex|firmware.elf [eeprom.bin]
  *
  * The first stdout line is the pty's path (pass it to --port), the second `i2c: i2c-tcp://127.0.0.1:PORT`,
  * the part's TWI with the runner as the host's I2C master (twi.c; pass it to --port as well), the third
@@ -10,7 +10,10 @@
  * step with the wall clock (simavr alone runs as fast as it can, which no part does): its UART's bit
  * times, timers, the ADC's conversions and the EEPROM's 3.4 ms writes take their real time. The host's
  * bytes reach the UART at the line's rate, 250000 baud (the pty itself has no rate). simavr counts a
- * parity bit in every byte (11 bits), so its line carries 10/11 of a real one's bytes.
+ * parity bit in every byte (11 bits), so its line carries 10/11 of a real one's bytes. With -s SCALE the part's
+ * clock runs SCALE times slower than the wall clock (every time it keeps, its line's rate included), for a host
+ * that is itself slowed by a loaded machine; `compass-bench conformance --time-scale SCALE` then holds its
+ * answers to bounds as many times longer.
  * The image is the Intel HEX file a user flashes (or the .elf it was made from).
  * SIGUSR1 prints "stack_used_bytes N", "violations N" (the parts' protocol broken by the firmware)
  * and the UART's byte counts; SIGTERM ends it, saving the EEPROM to eeprom.bin when given. It exits 3
@@ -104,13 +107,16 @@ int main(int argc, char **argv)
     const char *eeprom_file, *image;
     static kmz_physics physics;
     int control_port = 0, control, i2c_port = 0, i2c, polls = 0, arg = 1;
+    double scale = 1.0; /* -s: the wall clock's seconds a second of the part's */
     size_t len;
-    while (argc - arg > 2 && (strcmp(argv[arg], "-p") == 0 || strcmp(argv[arg], "-i") == 0)) {
-        *(argv[arg][1] == 'p' ? &control_port : &i2c_port) = atoi(argv[arg + 1]);
+    while (argc - arg > 2 && argv[arg][0] == '-' && strchr("pis", argv[arg][1]) && argv[arg][2] == '\0') {
+        if (argv[arg][1] == 's') scale = atof(argv[arg + 1]);
+        else *(argv[arg][1] == 'p' ? &control_port : &i2c_port) = atoi(argv[arg + 1]);
         arg += 2;
     }
-    if (argc - arg < 1 || argc - arg > 2) {
-        fprintf(stderr, "usage: kmz_simavr [-p CONTROL_PORT] [-i I2C_PORT] firmware.hex|firmware.elf [eeprom.bin]\n");
+    if (argc - arg < 1 || argc - arg > 2 || !(scale >= 1.0 && scale <= 100.0)) {
+        fprintf(stderr, "usage: kmz_simavr [-p CONTROL_PORT] [-i I2C_PORT] [-s SCALE 1..100] firmware.hex|firmware.elf "
+                        "[eeprom.bin]\n");
         return 2;
     }
     image = argv[arg];
@@ -230,13 +236,15 @@ int main(int argc, char **argv)
             fflush(stdout);
         }
         /* in step with the wall clock: never ahead of it */
-        behind = (double)avr->cycle / F_CPU_HZ - (now_s() - start);
+        behind = (double)avr->cycle / F_CPU_HZ * scale - (now_s() - start);
         /* ahead: wait, but a host's I2C request ends the wait; while a transfer clocks bytes the part may run up to
          * 20 ms ahead, so a transfer's answer does not wait for a loaded host's oversleeping (the lead is given
          * back when the bus is idle; a target that stretches SCL for a command's work runs in step: real time) */
         if (behind > (twi_clocking() ? 0.020 : 0.0005)) {
             fd_set fds;
-            struct timeval tv = {0, (suseconds_t)(behind * 1e6)};
+            /* clocking: only back under the lead's bound, not the whole lead (no request would end that wait) */
+            double wait_s = twi_clocking() ? behind - 0.019 : behind;
+            struct timeval tv = {0, (suseconds_t)(wait_s * 1e6)};
             int fd = twi_fd();
             FD_ZERO(&fds);
             if (fd >= 0) FD_SET(fd, &fds);
