@@ -22,7 +22,8 @@ def run(capsys, *argv: str) -> tuple[int, str, str]:
 
 
 def test_heading_through_a_lossy_line(capsys) -> None:
-    port = "mock://?profile=ideal&heading_deg=200&byte_drop_rate=0.001&byte_corrupt_rate=0.001&seed=3"
+    # simulated time (host and board on one clock in process): the reply timeouts a lost byte costs pass at once
+    port = "mock://?profile=ideal&heading_deg=200&byte_drop_rate=0.001&byte_corrupt_rate=0.001&seed=3&simulated_time=true"
     code, out, err = run(capsys, "heading", "--port", port, "--count", "200", "--json", "--interval", "0")
     assert code == 0, err
     readings = [json.loads(line)["heading_deg"] for line in out.splitlines()]
@@ -57,7 +58,7 @@ def test_stalled_replies_within_and_beyond_the_deadline() -> None:
 
 
 def test_stalled_board_from_the_command_line(capsys) -> None:
-    code, _, err = run(capsys, "info", "--port", "mock://?stall_ms=2000", "--timeout", "0.05")
+    code, _, err = run(capsys, "info", "--port", "mock://?stall_ms=2000&simulated_time=true", "--timeout", "0.05")
     assert code == EXIT_TIMEOUT and len(err.strip().splitlines()) == 1
 
 

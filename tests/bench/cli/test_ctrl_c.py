@@ -29,21 +29,24 @@ def _board_record(nvm: Path) -> bytes | None:
 
 @pytest.mark.parametrize("kills", [6, pytest.param(20, marks=pytest.mark.slow)])
 def test_ctrl_c_at_random_progress_events_of_calibrate(kills: int, tmp_path) -> None:
-    """6 events in the default run (a run each, in a child process), the issue's 20 in the slow tier."""
+    """6 events in the default run (a run each, in a child process: a fork of this one, the CLI imported
+    already), the issue's 20 in the slow tier."""
     nvm, out = tmp_path / "board.nvm", tmp_path / "reports"
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
     # simulated time (host and board on one clock in the child): the kill points are progress events, not moments,
     # so the runs are the same; the stage's moves and the conversions cost no real time
     argv = ["calibrate", "--port", f"mock://?profile=typical&seed=6&simulated_time=true&nvm_file={nvm}", "--stage",
             "mock", "--db", db, "--out", str(out)]
-    events = count_events(argv)  # one whole run first: the board then holds a record to be kept or restored
+    # one whole run first (here, in process: the forks below start with everything imported): the board then holds
+    # a record to be kept or restored
+    events = count_events(argv, forked=True)
     assert events > 40
     rng = random.Random(16)
     chosen = sorted(rng.sample(range(1, events + 1), kills))
     for event in chosen:
         before = _board_record(nvm)
         n_before = len(ResultsStore(db).runs())
-        done = run_killed(argv, event)
+        done = run_killed(argv, event, forked=True)  # a forked child: the real SIGINT, no interpreter start
         runs = ResultsStore(db).runs()
         assert len(runs) == n_before + 1, (event, "every run that started is recorded, once")
         run = runs[-1]

@@ -11,17 +11,16 @@ in a folder are not outputs and are not looked at.
 from __future__ import annotations
 
 import json
-import os
 import random
 import sqlite3
 import subprocess
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from tests.bad_input_cases import capture_file
+from tests.killharness import count_events, run_forked
 
 KILLS_PER_COMMAND = 5
 OLD = b"old content, not to be lost\n"
@@ -33,16 +32,14 @@ SIMULATED_TIME = "simulated_time=true"
 
 
 def _run(argv: list[str], cwd: Path, env_extra: dict[str, str]) -> subprocess.CompletedProcess:
-    env = {**os.environ, **env_extra}
-    env.pop("COMPASS_PORT", None)
-    return subprocess.run([sys.executable, "-m", "bench", *argv], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=300)
+    """The command in a child process, a fork of this one (the command line imported already: no interpreter
+    start per kill), in ``cwd``, killed by the real signal at its event."""
+    return run_forked(argv, env_extra, timeout_s=300, cwd=cwd)
 
 
 def _count_events(argv: list[str], cwd: Path) -> int:
-    proc = _run(argv, cwd, {"COMPASS_PROGRESS_TRACE": "1"})
-    assert proc.returncode == 0, proc.stderr
-    return sum(line.startswith("progress-event ") for line in proc.stderr.splitlines())
+    """The events of one whole run, in process (so the forks find its imports done); it must succeed."""
+    return count_events(argv, forked=True, cwd=cwd)
 
 
 def _csv_whole(data: bytes, rows: int | None = None) -> bool:
