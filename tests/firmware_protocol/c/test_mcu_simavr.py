@@ -185,10 +185,11 @@ def test_conformance_checks_pass_over_the_twi(firmware: Path) -> None:
     answers between checks within the FIFO's 12 samples, which a host sharing two cores with a team's test runs
     often did not at full rate (1 to 43 samples dropped in 3 of 4 runs at load 10). At half rate, load 7-9, 21 of
     26 runs passed; the others failed a FIFO stream check (samples dropped in stream_runs_and_stops, where seen).
-    In 1 of 4 runs of the whole module, and once each at full and a third of the rate, stream_at_the_minimum_period
-    counted one sample more than the STREAM_STOP reply (not understood yet: 45 runs of that transcript alone and
-    after i2c_registers did not show it). A third of the rate is too slow for the transcripts' wall-time windows
-    (8 samples where 10 are wanted). Slow tier: 8-14 s."""
+    A third of the rate is too slow for the transcripts' wall-time windows (8 samples where 10 are wanted).
+    This test also found a race in the firmware: stream_at_the_minimum_period counted one sample more than the
+    STREAM_STOP reply (4 times in about 30 runs) when the interrupt deferred the FIFO_STOP while the main loop
+    judged a stale step "plain", so the stop and its FIFO_STATUS ran inside the last sample's conversion; fixed
+    in kmz_twi_deferred_plain (0 in 9 runs since). Slow tier: 6-14 s."""
     avr = Simavr(firmware, time_scale=2)
     try:
         result = subprocess.run([sys.executable, "-m", "bench.cli", "conformance", "--port", avr.i2c, "--destructive",

@@ -95,8 +95,13 @@ enum {
 
 uint8_t kmz_twi_deferred_plain(const kmz_twi *twi)
 {
-    uint8_t status = (uint8_t)(TWSR & 0xF8u), reg = twi->length == 1u ? twi->buf[0] : twi->pointer;
+    uint8_t status, reg;
+    /* deferred first: once it is set the interrupt is off and TWSR and the buffer stay; read before it, they
+     * could be an earlier byte's while the interrupt defers a new step (a FIFO_STOP taken for a FIFO read) */
     if (!twi->deferred) return 0;
+    __asm__ __volatile__("" ::: "memory"); /* and the buffer read after it, not hoisted above */
+    status = (uint8_t)(TWSR & 0xF8u);
+    reg = twi->length == 1u ? twi->buf[0] : twi->pointer;
     if (status == SR_STOP) { /* a write message */
         reg = twi->buf[0];
         if (reg == REG_CONTROL) return twi->target->board->streaming && !(twi->buf[1] & ~REFUSED_WHILE_STREAMING);
