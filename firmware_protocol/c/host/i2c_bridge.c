@@ -190,6 +190,10 @@ int main(int argc, char **argv)
         FD_SET(listener, &fds);
         if (client >= 0) FD_SET(client, &fds);
         if (select(top + 1, &fds, NULL, NULL, &tv) > 0) {
+            if (client >= 0 && FD_ISSET(client, &fds) && serve(&target, client, line, &held) < 0) {
+                close(client); /* first: a host that has just hung up is not "another host" to the next */
+                client = -1;
+            }
             if (FD_ISSET(listener, &fds)) {
                 int other = accept(listener, NULL, NULL);
                 if (other >= 0 && client >= 0) {
@@ -200,10 +204,6 @@ int main(int argc, char **argv)
                     held = 0;
                     send_all(client, GREETING);
                 }
-            }
-            if (client >= 0 && FD_ISSET(client, &fds) && serve(&target, client, line, &held) < 0) {
-                close(client);
-                client = -1;
             }
         }
         kmz_board_poll(&board);
