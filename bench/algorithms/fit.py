@@ -609,9 +609,11 @@ _TRIU = {n: np.triu_indices(n) for n in (2, 3)}  # the upper triangle's indices 
 
 
 def _sym_from_params(p: np.ndarray, n: int) -> np.ndarray:
-    a = np.zeros((n, n))
-    a[_TRIU[n]] = p
-    return a + np.triu(a, 1).T
+    rows, cols = _TRIU[n]
+    a = np.empty((n, n))
+    a[rows, cols] = p
+    a[cols, rows] = p
+    return a
 
 
 def _geometric_jacobian(unit: np.ndarray, d: np.ndarray, am: np.ndarray) -> np.ndarray:
@@ -676,8 +678,10 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
         return params[:n], _sym_from_params(params[n:], n), cov
     for _ in range(iterations):
         jtj = jac @ jac.T
+        damped = jtj.copy()
+        damped.flat[::len(jtj) + 1] += lam * (jtj.diagonal() + 1e-12)  # jtj + lam diag(diag(jtj) + 1e-12)
         try:
-            step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -(jac @ r))
+            step = np.linalg.solve(damped, -(jac @ r))
         except np.linalg.LinAlgError:
             break
         trial = params + step
