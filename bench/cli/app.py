@@ -7,6 +7,7 @@ one line on stderr and the exit code its class carries (README, "Exit codes"; co
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -14,15 +15,8 @@ from typing import Any
 
 import bench.cli.helptext as helptext
 from bench import __version__
-from bench.cli.board_cmds import register as register_board_cmds
-from bench.cli.cal_cmds import register as register_cal_cmds
-from bench.cli.chamber_cmds import register as register_chamber_cmds
-from bench.cli.conformance_cmds import register as register_conformance_cmds
 from bench.cli.context import EXIT_INTERNAL, EXIT_OK, EXIT_USAGE, Parser, exit_code_for, offline_options
-from bench.cli.mock_cmds import register as register_mock_cmds
-from bench.cli.station_cmds import register as register_station_cmds
 from bench.cli.suggest import MisplacedOption, options_before_command
-from bench.cli.web_cmds import register as register_web_cmds
 from bench.common.signals import sigterm_as_interrupt
 from drivers import DEFAULT_RESET_WAIT_S, DEFAULT_TIMEOUT_S, ExitCode
 
@@ -91,13 +85,56 @@ class CommandParser(Parser):
     configure = _deferrable("configure")
 
 
-# each command module adds its commands; the order is the order of --help
-REGISTRARS = (register_board_cmds, register_cal_cmds, register_chamber_cmds, register_station_cmds, register_web_cmds,
-              register_mock_cmds, register_conformance_cmds)
+# each command module (its register(sub, common) adds its commands) with the commands it adds, in the order of
+# --help; tests/bench/cli/test_launch.py holds the names against what each module adds
+COMMAND_MODULES: dict[str, tuple[str, ...]] = {
+    "bench.cli.board_cmds": ("info", "ports", "read", "heading", "characterise", "stream"),
+    "bench.cli.cal_cmds": ("capture", "fit", "apply", "cal", "budget", "declination"),
+    "bench.cli.chamber_cmds": ("chamber",),
+    "bench.cli.station_cmds": ("calibrate", "verify", "results"),
+    "bench.cli.web_cmds": ("station",),
+    "bench.cli.mock_cmds": ("mock", "mock-control"),
+    "bench.cli.conformance_cmds": ("conformance",),
+}
+_MODULE_OF = {command: module for module, commands in COMMAND_MODULES.items() for command in commands}
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The whole command line: common options, then each command module's commands."""
+class TopParser(Parser):
+    """compass-bench's own parser, which may hold one command module's commands alone (build_parser)."""
+
+    def __init__(self, *, whole: bool, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.whole = whole
+
+    def complete(self) -> argparse.ArgumentParser:
+        """The parser with every command: itself, or the whole command line built now."""
+        return self if self.whole else build_parser()
+
+
+def _named_module(argv: Sequence[str], common: argparse.ArgumentParser) -> str | None:
+    """The command module of the command ``argv`` names after common options alone (``--port mock:// info``);
+    None for anything else (an option of a command given before it, no command, a mistyped one)."""
+    takes_value = {option: action.nargs != 0 for action in common._actions for option in action.option_strings}
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        if token in _MODULE_OF:
+            return _MODULE_OF[token]
+        option = token.split("=", 1)[0]
+        if option not in takes_value:
+            return None
+        i += 2 if takes_value[option] and "=" not in token else 1
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The whole command line: common options, then each command module's commands.
+
+    Given the command line ``argv``, where it names a command after common options alone, only that command's
+    module is loaded (`compass-bench --port mock:// info` loads no station, calibration or web code; issue 28,
+    start-up); a message that needs the other commands (an option that belongs to one) builds them then
+    (Parser.complete).
+    """
     common = argparse.ArgumentParser(add_help=False, parents=[offline_options()])  # a board's commands: all of them
     common.add_argument("--port", default=argparse.SUPPRESS,
                         help="device path or pyserial URL (mock:// for the simulator); default $COMPASS_PORT")
@@ -110,13 +147,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="how long a booting or resetting board (a USB board re-enumerating) may stay silent "
                              f"(default {DEFAULT_RESET_WAIT_S:g})")
 
-    parser = Parser(prog="compass-bench", description="Host tool for KMZ52 compass boards (AN00022).",
-                    epilog="Each command's own page says what it does, with examples: compass-bench COMMAND --help. "
-                           "The built-in simulated board is --port mock://.", parents=[common])
+    named = None if argv is None else _named_module(argv, common)
+    parser = TopParser(whole=named is None, prog="compass-bench",
+                       description="Host tool for KMZ52 compass boards (AN00022).",
+                       epilog="Each command's own page says what it does, with examples: compass-bench COMMAND "
+                              "--help. The built-in simulated board is --port mock://.", parents=[common])
     parser.add_argument("--version", action="version", version=f"compass-bench {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=CommandParser)
-    for register in REGISTRARS:
-        register(sub, common)
+    for module in COMMAND_MODULES if named is None else (named,):
+        importlib.import_module(module).register(sub, common)
     helptext.apply(sub)
     return parser
 
@@ -133,10 +172,11 @@ def _masked(text: str, args: argparse.Namespace) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; returns its exit code."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     try:
         try:
-            argv = options_before_command(parser, sys.argv[1:] if argv is None else argv)
+            argv = options_before_command(parser, argv)
         except MisplacedOption as exc:
             parser.error(str(exc))
         args = parser.parse_args(argv)

@@ -61,12 +61,16 @@ class Parser(argparse.ArgumentParser):
         the command is used, so what ``add`` imports for its defaults and choices loads only then (start-up)."""
         add(self)
 
+    def complete(self) -> argparse.ArgumentParser:
+        """This parser with every command (bench.cli.app may build one with the named command's alone)."""
+        return self
+
     def parse_args(self, args: Any = None, namespace: Any = None) -> Any:
         from bench.cli.suggest import unrecognized
         argv = list(sys.argv[1:] if args is None else args)
         parsed, extras = self.parse_known_args(argv, namespace)
-        if extras:
-            command, message = unrecognized(self, argv, extras)
+        if extras:  # the other commands too: an unknown option here may be one of theirs
+            command, message = unrecognized(self.complete(), argv, extras)
             command.error(message)
         return parsed
 

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import builtins
+import importlib
 import sys
 
 from bench.cli import launch
+from bench.cli.app import COMMAND_MODULES, CommandParser
 
 
 def test_an_interrupt_while_loading_is_one_line_and_exit_130(monkeypatch, capsys) -> None:
@@ -66,3 +68,14 @@ def test_info_on_the_simulator_loads_no_plots_web_or_database() -> None:
     assert "numpy" in loaded and "mocks.firmware" in loaded  # it did open the simulated board
     assert not loaded & {*_WEB_AND_REPORTS, *_STATION_STORE, "serial.rfc2217", "tomllib", "bench.procedures",
                          "bench.algorithms.fit"}, sorted(loaded)
+    # nor the other commands' modules: info's own module alone builds its parser
+    assert not loaded & (set(COMMAND_MODULES) - {"bench.cli.board_cmds"}), sorted(loaded)
+
+
+def test_each_command_module_adds_the_commands_the_table_names() -> None:
+    import argparse
+
+    for module, commands in COMMAND_MODULES.items():
+        sub = argparse.ArgumentParser().add_subparsers(parser_class=CommandParser)
+        importlib.import_module(module).register(sub, argparse.ArgumentParser(add_help=False))
+        assert tuple(sub.choices) == commands, module
