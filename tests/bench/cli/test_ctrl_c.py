@@ -73,8 +73,8 @@ def test_a_missing_report_is_regenerated_from_the_database(tmp_path, capsys) -> 
     from bench.cli import main
     db = f"sqlite:///{tmp_path / 'r.sqlite'}"
     out = tmp_path / "reports"
-    assert main(["calibrate", "--port", "mock://?profile=typical&seed=6", "--stage", "mock", "--db", db,
-                 "--out", str(out)]) == 0
+    assert main(["calibrate", "--port", "mock://?profile=typical&seed=6&simulated_time=true", "--stage", "mock",
+                 "--db", db, "--out", str(out)]) == 0
     (html,) = out.glob("*.html")
     original = html.read_text()
     html.unlink()
