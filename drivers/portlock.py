@@ -22,6 +22,8 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from firmware_protocol import precompiled
+
 from .errors import LinkError
 
 SYSTEM_LOCK_DIR = Path("/var/lock")
@@ -117,10 +119,16 @@ def flock_holder(device: str) -> int | None:
     return None
 
 
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
+
+
 @dataclass
 class _Held:
     path: Path
     count: int
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 _held: dict[str, _Held] = {}  # device (real path) -> the lock this process holds

@@ -11,11 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from firmware_protocol import messages as m
-from firmware_protocol import storage
+from firmware_protocol import precompiled, storage
 from firmware_protocol.crc import crc16_ccitt_false
 
 from .errors import BoardError
 from .nvm import Nvm
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass
@@ -25,6 +27,9 @@ class _Write:
     crc: int
     format: int
     written: int = 0
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 class CalibrationStore:

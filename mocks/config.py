@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
 
+from firmware_protocol import precompiled
+
 from .config_types import MockConfig
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
@@ -22,6 +24,9 @@ BUILTIN_PROFILES = ("ideal", "typical", "worst", "conformance")
 
 class MockConfigError(ValueError):
     """A mock:// port string, profile or key value is not acceptable."""
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass(frozen=True)
@@ -33,6 +38,9 @@ class KeySpec:
     check: Callable[[Any], bool] | None = None
     expect: str = ""
     link: str = ""  # "serial" or "i2c" when the key means something on one link only
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 def _nonneg(v: float) -> bool:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from firmware_protocol import messages as m
+from firmware_protocol import precompiled
 from firmware_protocol.clock import Clock, SystemClock
 
 from .line import SerialLine
@@ -22,6 +23,9 @@ from .line import SerialLine
 STREAM_FLUSH_S = 0.02  # a partly filled stream frame goes out after this long
 MAX_CATCH_UP_S = 0.1  # the most of the past the stream simulation works off at once: a backlog that fits
 # the transmit buffer even at the fastest stream, so the catching up itself never fills it
+
+
+_DATACLASS_CODE = precompiled.cached()  # the dataclasses below: precompiled methods (firmware_protocol/precompiled.py)
 
 
 @dataclass
@@ -47,6 +51,9 @@ class Stream:
     def axes_mask(self) -> int:
         """The axes as a mask."""
         return sum(1 << a for a in self.axes)
+
+
+_DATACLASS_CODE.close()  # the last dataclass of this module is made
 
 
 class StreamHost(Protocol):

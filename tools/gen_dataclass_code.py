@@ -24,7 +24,8 @@ TARGET = ROOT / "firmware_protocol" / "dataclass_code.py"
 # the modules whose dataclasses `compass-bench info` makes on the simulator (issue 28, start-up), each opening the
 # cache around them (firmware_protocol.precompiled.cached); mostly below bench, where classes change seldom
 MODULES = ("firmware_protocol.framing", "firmware_protocol.storage", "firmware_protocol.messages", "drivers.transport",
-           "drivers.board", "mocks.physics",
+           "drivers.portlock", "drivers.board", "mocks.config", "mocks.cal_store", "mocks.stream_engine",
+           "mocks.physics",
            # and those `compass-bench fit` makes (issue 31, the 12,000-row fit in a fresh process)
            "firmware_protocol.calibration", "bench.algorithms.fit_limits", "bench.algorithms.fit",
            "bench.procedures.capture_file", "bench.records.calibration")
