@@ -19,11 +19,12 @@ from tests.suite_runner import ROOT, STATE_TESTS, assert_suite_passes, heading_r
 
 @pytest.fixture(scope="module")
 def simulator() -> Iterator[tuple[str, str]]:
-    """(board pty, turntable pty) of `compass-bench mock --pty --grbl` with a fast table (3600 deg/s, 36000 deg/s^2:
-    the station's turn and its eight verify moves take a second, not the 15 s of --grbl-fast; the state the station
-    leaves the board in is under test, not its timing)."""
-    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "mock", "--pty", "--grbl", "--grbl-speed", "3600",
-                             "--grbl-accel", "36000", "mock://?profile=typical&seed=3"], cwd=ROOT,
+    """(board pty, turntable pty) of `compass-bench mock --pty --grbl` with a fast table (720 deg/s, 7200 deg/s^2, as
+    test_labgrid's: the station's turn and its eight verify moves take some 2 s, not the 15 s of --grbl-fast, and the
+    continuous run still passes with the same fit; the state the station leaves the board in is under test, not its
+    timing)."""
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "mock", "--pty", "--grbl", "--grbl-speed", "720",
+                             "--grbl-accel", "7200", "mock://?profile=typical&seed=3"], cwd=ROOT,
                             stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     lines = [proc.stdout.readline().strip() for _ in range(3)]
