@@ -301,9 +301,15 @@ def _kill_run(db: str, out_dir: Path, boards: int, at_event: int) -> None:
     assert proc.returncode == -signal.SIGKILL
 
 
-@pytest.mark.parametrize("attempts", [2, pytest.param(4, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(("db_url", "attempts"), [
+    ("sqlite", 2),
+    ("postgresql", 1),  # the first kill point only (progress event 128); all four: the slow tier
+    pytest.param("sqlite", 4, marks=pytest.mark.slow),
+    pytest.param("postgresql", 4, marks=pytest.mark.slow),
+], indirect=["db_url"])
 def test_sigkill_at_random_moments_loses_no_completed_record(tmp_path, db_url, attempts: int) -> None:
-    """Two killed station runs in the default run, four in the slow tier (each a child process)."""
+    """Killed station runs (each a child process): two on SQLite and one on PostgreSQL in the default run, four on
+    each in the slow tier (the same kill points: the default's are the slow tier's first)."""
     rng = random.Random(1)
     for _attempt in range(attempts):  # a board is some 55 events: past the first, before the twelfth
         _kill_run(db_url, tmp_path, 12, rng.randint(60, 400))
