@@ -637,16 +637,16 @@ def _geometric_jacobian(unit: np.ndarray, d: np.ndarray, am: np.ndarray) -> np.n
 
 
 def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iterations: int = 50,
-                     weights: np.ndarray | None = None, gain_tol: float = 1e-12
+                     weights: np.ndarray | None = None, gain_tol: float = 1e-12, vt: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on sqrt(w_i) (|A (m_i - c)| - 1) over symmetric A and c.
 
     Stops when a step gains less than ``gain_tol`` of the cost; ``iterations`` 0 takes one Gauss-Newton
     step (from a start at a sample's optimum). Returns (centre, A, covariance of
-    [c, upper(A)] in units of the residual variance).
+    [c, upper(A)] in units of the residual variance). ``vt``: ``v`` axis by axis, where the caller has it.
     """
     n = v.shape[1]
-    vt = np.ascontiguousarray(v.T)  # axis by axis: every product below runs over contiguous readings
+    vt = np.ascontiguousarray(v.T) if vt is None else vt  # axis by axis: each product runs over contiguous readings
     params = np.concatenate([center, a[_TRIU[n]]])
     sw = np.ones(len(v)) if weights is None else np.sqrt(np.asarray(weights, dtype=float))
     weighted = bool(np.any(sw != 1.0))
@@ -822,6 +822,23 @@ def _trim_rounds(v: np.ndarray, w: np.ndarray, usable: np.ndarray, inl: np.ndarr
     return _QuadricFit(center, a, cov, inl, usable & ~inl, judged.r, judged)
 
 
+def _final_step(s: _Screened, vt: np.ndarray, usable: np.ndarray, candidates: np.ndarray, rounds: _QuadricFit,
+                limits: FitLimits) -> _QuadricFit:
+    """A capture of more than FINAL_ROWS readings, from the sample's optimum (``rounds``): one Gauss-Newton step on
+    the inliers among FINAL_ROWS readings evenly through it (judged by the sample's spread under its own fit, as
+    the whole capture's at the sample's rows would be: one pass over every reading fewer), then every usable
+    reading judged once under that fit."""
+    v, w = s.v, s.w
+    rows = candidates[np.linspace(0, len(candidates) - 1, FINAL_ROWS).astype(int)]
+    near = _radial(vt[:, rows], np.ones(len(rows), dtype=bool), rounds.center, rounds.a).r
+    assert rounds.radial is not None
+    rows = rows[np.abs(near) <= limits.outlier_sigmas * _robust_sigma(rounds.radial, limits)]
+    center, a, cov = refine_geometric(v[rows], rounds.center, rounds.a, 0, weights=w[rows], vt=vt[:, rows])
+    judged = _radial(vt, usable, center, a)
+    inl = usable & (np.abs(judged.r) <= limits.outlier_sigmas * _robust_sigma(judged.r[rows], limits))
+    return _QuadricFit(center, a, cov, inl, usable & ~inl, judged.r, judged)
+
+
 def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
                     start: tuple[np.ndarray, float] | None = None) -> _QuadricFit:
     """Trimmed geometric fit from a robust start.
@@ -847,6 +864,8 @@ def _robust_quadric(s: _Screened, limits: FitLimits, refine: bool = True,
         a = _sqrtm_spd(q)
         rounds = _trim_rounds(vs, ws, np.ones(len(vs), dtype=bool), near, center, a, limits, refine)
         vt = s.columns()
+        if refine and len(candidates) > FINAL_ROWS:
+            return _final_step(s, vt, usable, candidates, rounds, limits)
         r = _radial(vt, usable, rounds.center, rounds.a).r
         inl = usable & (np.abs(r) <= limits.outlier_sigmas * _robust_sigma(r[sample], limits))
         # from the sample's optimum more readings move the fit little: one Gauss-Newton step on up to FINAL_ROWS
@@ -921,18 +940,19 @@ class Rail:
         return f"{AXES[self.axis]} at its {self.side} rail {self.value:.6g} in {self.rows} rows ({self.rows / n:.1%})"
 
 
-def find_rails(v: np.ndarray, limits: FitLimits = DEFAULT_LIMITS) -> tuple[list[Rail], np.ndarray]:
+def find_rails(v: np.ndarray, limits: FitLimits = DEFAULT_LIMITS,
+               columns: np.ndarray | None = None) -> tuple[list[Rail], np.ndarray]:
     """Rails: an axis's extreme value shared exactly by at least ``min_rail_fraction`` of the rows (and 5), and by
     more than twice as many rows as any value between the extremes, or more than the band of 2 % of the range
     next to it holds (a pile at one value, not the dwell of a slow turn at its extreme, nor integer codes);
-    returns them and the rows at any of them."""
+    returns them and the rows at any of them. ``columns``: ``v`` axis by axis, where the caller has it."""
     n = len(v)
     at_any = np.zeros(n, dtype=bool)
     rails: list[Rail] = []
     if n == 0:
         return rails, at_any
     need = max(5, math.ceil(limits.min_rail_fraction * n))
-    for k, col in enumerate(np.ascontiguousarray(v.T)):  # each axis one contiguous run: see _screen
+    for k, col in enumerate(np.ascontiguousarray(v.T) if columns is None else columns):  # each axis one run
         if max(int(np.count_nonzero(col == col.max())), int(np.count_nonzero(col == col.min()))) < need:
             continue
         values, counts = np.unique(col, return_counts=True)
@@ -974,7 +994,7 @@ def declared_rails(v: np.ndarray, field_range: tuple[float, float]) -> tuple[lis
 def _saturation(s: _Screened, limits: FitLimits) -> list[Rail]:
     """Rows at a rail out (reason ``saturated``), and the share of them judged."""
     usable = s.usable
-    rails, at = find_rails(_rows(s.v, usable), limits)
+    rails, at = find_rails(s.v, limits, s.columns()) if usable.all() else find_rails(s.v[usable], limits)
     if s.field_range is not None:
         near, at_range = declared_rails(_rows(s.v, usable), s.field_range)
         rails, at = rails + near, at | at_range
