@@ -23,15 +23,30 @@ C_MUTANTS = ("retry_executed_again", "dac_code_unchecked", "read_raw_averaging_f
 FLAGS = ("-std=c99", "-O1", "-Wall", "-Wextra", "-Wpedantic", "-Wshadow", "-Wconversion", "-Werror")
 
 
-def _build(out: Path, mutant: str | None) -> Path:
-    """kmz_sim_board, with EXTRA_CFLAGS=-DKMZ_MUTANT_<NAME> when a mutant is given (the CMake build's sources)."""
-    sources = sorted((C / "src").glob("*.c")) + [C / "host" / "sim_hal.c", C / "ports" / "common" / "flash_model.c",
-                                                 C / "host" / "sim_board.c"]
+SOURCES = sorted((C / "src").glob("*.c")) + [C / "host" / "sim_hal.c", C / "ports" / "common" / "flash_model.c",
+                                             C / "host" / "sim_board.c"]  # the CMake build's sources
+INCLUDES = ("-I", str(C / "include"), "-I", str(C / "host"), "-I", str(C / "ports" / "common"))
+
+
+def _cc(*args: str) -> None:
+    subprocess.run([shutil.which("cc") or "gcc", *FLAGS, *INCLUDES, *args], check=True, capture_output=True, text=True)
+
+
+def _shared_objects(out: Path, pool: ThreadPoolExecutor) -> tuple[list[Path], list[Path]]:
+    """(the sources a KMZ_MUTANT_ macro appears in, compiled per program; the others' objects, compiled once here:
+    no -DKMZ_MUTANT_ can change them)."""
+    planted = [src for src in SOURCES if "KMZ_MUTANT_" in src.read_text()]
+    (out / "shared").mkdir()
+    objects = {src: out / "shared" / f"{src.parent.name}_{src.stem}.o" for src in SOURCES if src not in planted}
+    list(pool.map(lambda item: _cc("-c", str(item[0]), "-o", str(item[1])), objects.items()))
+    return planted, list(objects.values())
+
+
+def _build(out: Path, mutant: str | None, planted: list[Path], objects: list[Path]) -> Path:
+    """kmz_sim_board, with EXTRA_CFLAGS=-DKMZ_MUTANT_<NAME> when a mutant is given."""
     extra = [f"-DKMZ_MUTANT_{mutant.upper()}"] if mutant else []
     program = out / f"kmz_sim_board_{mutant or 'clean'}"
-    subprocess.run([shutil.which("cc") or "gcc", *FLAGS, *extra, "-I", str(C / "include"), "-I", str(C / "host"),
-                    "-I", str(C / "ports" / "common"), *map(str, sources), "-lm", "-o", str(program)], check=True,
-                   capture_output=True, text=True)
+    _cc(*extra, *map(str, planted), *map(str, objects), "-lm", "-o", str(program))
     return program
 
 
@@ -45,7 +60,8 @@ def programs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("c-mutants")
     names: list[str | None] = [None, *C_MUTANTS]
     with ThreadPoolExecutor(2) as pool:
-        built = list(pool.map(lambda n: _build(out, n), names))
+        planted, objects = _shared_objects(out, pool)
+        built = list(pool.map(lambda n: _build(out, n, planted, objects), names))
     return {n or "clean": p for n, p in zip(names, built)}
 
 
