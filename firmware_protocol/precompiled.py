@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 import types
 from collections.abc import Callable
 from typing import Any
@@ -75,12 +76,25 @@ class Cached:
             self._compile = None
 
 
+def _loads_compiled() -> bool:
+    """Whether dataclass_code loads from its bytecode.
+
+    Compiled from source at every start (bytecode off and none written), the whole cache costs more than the
+    methods it saves compiling.
+    """
+    if not sys.dont_write_bytecode:
+        return True  # written at its first import where it is not there yet
+    from importlib.util import cache_from_source
+    return os.path.exists(cache_from_source(os.path.join(os.path.dirname(__file__), "dataclass_code.py")))
+
+
 def cached() -> Cached:
     """The cache of firmware_protocol/dataclass_code.py, opened: ``close()`` it after the module's dataclasses.
 
-    With $COMPASS_DATACLASS_CACHE=0 every method is compiled, as without the cache.
+    With $COMPASS_DATACLASS_CACHE=0, or without its bytecode where none may be written, every method is
+    compiled, as without the cache.
     """
-    if os.environ.get(DISABLE_VARIABLE) == "0":
+    if os.environ.get(DISABLE_VARIABLE) == "0" or not _loads_compiled():
         return Cached({}).open()
     from .dataclass_code import CODE
     return Cached(CODE).open()

@@ -56,7 +56,8 @@ print(json.dumps(out))
 
 
 def _described(cache: str) -> dict[str, dict]:
-    env = {**os.environ, "COMPASS_DATACLASS_CACHE": cache}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}  # the cache loads from bytecode
+    env["COMPASS_DATACLASS_CACHE"] = cache
     done = subprocess.run([sys.executable, "-c", _DESCRIBE, *gen_dataclass_code.MODULES], capture_output=True,
                           text=True, env=env, cwd=ROOT, timeout=60, check=True)
     described: dict[str, dict] = json.loads(done.stdout)
