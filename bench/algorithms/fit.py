@@ -665,17 +665,27 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
             return r * sw, jac * sw
         return r, jac
 
-    r, jac = residuals(params)
-    cost = float(r @ r)
     if iterations == 0:  # one undamped Gauss-Newton step from a start already near the optimum, not re-checked
+        # the normal equations summed over blocks of readings: a block's Jacobian stays in the cache, where the
+        # whole one of 20,000 readings (1.4 MB) did not (a 20,000-row step took 4 times a 12,000-row one)
+        jtj, jtr, cost = np.zeros((len(params), len(params))), np.zeros(len(params)), 0.0
+        full_vt, full_sw = vt, sw
+        for start in range(0, len(v), GN_BLOCK):
+            vt, sw = full_vt[:, start:start + GN_BLOCK], full_sw[start:start + GN_BLOCK]
+            r, jac = residuals(params)
+            jtj += jac @ jac.T
+            jtr += jac @ r
+            cost += float(r @ r)
+        sw = full_sw
         try:
-            jtj = jac @ jac.T
-            params = params + np.linalg.solve(jtj, -(jac @ r))
-            dof = max(float(np.sum(sw ** 2)) * (len(r) - len(params)) / max(len(r), 1), 1.0)
+            params = params + np.linalg.solve(jtj, -jtr)
+            dof = max(float(np.sum(sw ** 2)) * (len(v) - len(params)) / max(len(v), 1), 1.0)
             cov = np.linalg.inv(jtj) * cost / dof
         except np.linalg.LinAlgError:
             cov = np.full((len(params), len(params)), np.nan)
         return params[:n], _sym_from_params(params[n:], n), cov
+    r, jac = residuals(params)
+    cost = float(r @ r)
     for _ in range(iterations):
         jtj = jac @ jac.T
         damped = jtj.copy()
@@ -704,6 +714,9 @@ def refine_geometric(v: np.ndarray, center: np.ndarray, a: np.ndarray, iteration
     except np.linalg.LinAlgError:
         cov = np.full((len(params), len(params)), np.nan)
     return params[:n], _sym_from_params(params[n:], n), cov
+
+
+GN_BLOCK = 4096  # readings per block of the one-step Gauss-Newton's normal equations
 
 
 def _column_dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -753,7 +766,7 @@ class _QuadricFit(NamedTuple):
         if self.judged is None:
             return _unit((_rows(v, self.inliers) - self.center) @ self.a.T)
         keep = self.inliers[self.judged.usable]
-        aw, norm = (self.judged.aw, self.judged.norm) if keep.all() else (self.judged.aw[:, keep],
+        aw, norm = (self.judged.aw, self.judged.norm) if keep.all() else (np.compress(keep, self.judged.aw, axis=1),
                                                                           self.judged.norm[keep])
         return (aw / np.where(norm > 0, norm, 1.0)).T  # (n, dims), each axis one contiguous run
 
@@ -773,7 +786,8 @@ def _radial(vt: np.ndarray, usable: np.ndarray, center: np.ndarray, a: np.ndarra
     Computed as A m - A c over contiguous runs, in place where it can be: on a large capture each fresh
     array costs more than the arithmetic (the pages are new to the process), and rows of 2 or 3 cost
     many times whole runs."""
-    aw = a @ (vt if usable.all() else vt[:, usable])
+    # np.compress, not vt[:, usable]: a mask on the second axis gives rows strided by the axes (four times slower)
+    aw = a @ (vt if usable.all() else np.compress(usable, vt, axis=1))
     aw -= (a @ center)[:, None]
     norm = _column_norms(aw)
     if usable.all():
@@ -830,10 +844,11 @@ def _final_step(s: _Screened, vt: np.ndarray, usable: np.ndarray, candidates: np
     reading judged once under that fit."""
     v, w = s.v, s.w
     rows = candidates[np.linspace(0, len(candidates) - 1, FINAL_ROWS).astype(int)]
-    near = _radial(vt[:, rows], np.ones(len(rows), dtype=bool), rounds.center, rounds.a).r
+    near = _radial(np.take(vt, rows, axis=1), np.ones(len(rows), dtype=bool), rounds.center, rounds.a).r
     assert rounds.radial is not None
     rows = rows[np.abs(near) <= limits.outlier_sigmas * _robust_sigma(rounds.radial, limits)]
-    center, a, cov = refine_geometric(v[rows], rounds.center, rounds.a, 0, weights=w[rows], vt=vt[:, rows])
+    center, a, cov = refine_geometric(v[rows], rounds.center, rounds.a, 0, weights=w[rows],
+                                      vt=np.take(vt, rows, axis=1))
     judged = _radial(vt, usable, center, a)
     inl = usable & (np.abs(judged.r) <= limits.outlier_sigmas * _robust_sigma(judged.r[rows], limits))
     return _QuadricFit(center, a, cov, inl, usable & ~inl, judged.r, judged)
