@@ -135,7 +135,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     start-up); a message that needs the other commands (an option that belongs to one) builds them then
     (Parser.complete).
     """
-    common = argparse.ArgumentParser(add_help=False, parents=[offline_options()])  # a board's commands: all of them
+    common = Parser(add_help=False, parents=[offline_options()])  # a board's commands: all of them
     common.add_argument("--port", default=argparse.SUPPRESS,
                         help="device path or pyserial URL (mock:// for the simulator); default $COMPASS_PORT")
     common.add_argument("--lg-env", default=argparse.SUPPRESS, metavar="FILE",
@@ -153,7 +153,8 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
                        epilog="Each command's own page says what it does, with examples: compass-bench COMMAND "
                               "--help. The built-in simulated board is --port mock://.", parents=[common])
     parser.add_argument("--version", action="version", version=f"compass-bench {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=CommandParser)
+    # prog given: argparse would format the top level's usage to find it (a formatter sized to the terminal)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=CommandParser, prog=parser.prog)
     for module in COMMAND_MODULES if named is None else (named,):
         importlib.import_module(module).register(sub, common)
     helptext.apply(sub)

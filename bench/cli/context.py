@@ -65,6 +65,23 @@ class Parser(argparse.ArgumentParser):
         """This parser with every command (bench.cli.app may build one with the named command's alone)."""
         return self
 
+    def add_argument(self, *args: Any, **kwargs: Any) -> argparse.Action:
+        """argparse's, whose check of the argument's metavar makes a formatter not sized to the terminal: sizing it
+        imported shutil, and with it bz2 and lzma, at every start (issue 28); help is sized as before."""
+        self.__dict__["_checking_metavar"] = True  # not setattr: a CommandParser defers that until it is built
+        try:
+            return super().add_argument(*args, **kwargs)
+        finally:
+            self.__dict__["_checking_metavar"] = False
+
+    def _get_formatter(self) -> argparse.HelpFormatter:
+        if self.__dict__.get("_checking_metavar"):
+            try:
+                return self.formatter_class(prog=self.prog, width=80)  # type: ignore[call-arg]
+            except TypeError:  # a formatter class that takes no width: as argparse makes it
+                pass
+        return super()._get_formatter()
+
     def parse_args(self, args: Any = None, namespace: Any = None) -> Any:
         from bench.cli.suggest import unrecognized
         argv = list(sys.argv[1:] if args is None else args)
@@ -102,7 +119,7 @@ def available_ports() -> str:
 def offline_options() -> argparse.ArgumentParser:
     """The common options of a command that talks to no board (fit, apply, results, ...): --json. The others take
     these and the board's own (--port, --timeout, ...), which such a command's help then does not list."""
-    parent = argparse.ArgumentParser(add_help=False)
+    parent = Parser(add_help=False)
     parent.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="machine-readable output")
     return parent
 

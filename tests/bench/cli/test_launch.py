@@ -70,6 +70,7 @@ def test_info_on_the_simulator_loads_no_plots_web_or_database() -> None:
                          "bench.algorithms.fit"}, sorted(loaded)
     # nor the other commands' modules: info's own module alone builds its parser
     assert not loaded & (set(COMMAND_MODULES) - {"bench.cli.board_cmds"}), sorted(loaded)
+    assert not loaded & {"shutil", "bz2", "lzma"}, sorted(loaded)  # argparse sized a formatter per argument
 
 
 def test_each_command_module_adds_the_commands_the_table_names() -> None:
