@@ -439,16 +439,21 @@ class SensorModel:
                 clipped |= (1 << axis) if not bottom <= code <= top else 0
                 sums.append(min(max(code, bottom), top))
                 continue
-            if self.p.noise_a_per_m > 0:
-                fields = h + self.rng.normal(0.0, self.p.noise_a_per_m, size=count)
-            else:
-                fields = np.full(count, h)
-            volts = self.bridge_mv_per_v(axis, fields) * self.p.supply_v / 1000.0 * self.p.preamp_gain[axis]
-            codes = np.rint(volts / lsb)
+            codes = self.codes(axis, h, count, lsb)
             if np.any(codes > top) or np.any(codes < bottom):
                 clipped |= 1 << axis
             sums.append(int(np.clip(codes, bottom, top).astype(np.int64).sum()))
         return sums, clipped
+
+    def codes(self, axis: int, h: float, count: int, lsb: float) -> np.ndarray:
+        """``count`` conversions' unclipped ADC codes of one axis at sensed field ``h`` (A/m), each with its own
+        noise draw, as floats (np.rint); what convert() sums for an averaged reading."""
+        if self.p.noise_a_per_m > 0:
+            fields = h + self.rng.normal(0.0, self.p.noise_a_per_m, size=count)
+        else:
+            fields = np.full(count, h)
+        volts = self.bridge_mv_per_v(axis, fields) * self.p.supply_v / 1000.0 * self.p.preamp_gain[axis]
+        return np.rint(volts / lsb)
 
     def _one_code(self, axis: int, h: float, lsb: float) -> int:
         """One conversion's unclipped ADC code: convert()'s array arithmetic in the same order on one float (the

@@ -295,17 +295,15 @@ def test_nvm_file_keeps_calibration_and_boot_counter(tmp_path, link) -> None:
 @pytest.mark.parametrize("url", ["mock://?profile=typical&seed=3", "mock://?profile=worst&seed=5&axes=xyz",
                                  "mock://?profile=typical&seed=9&noise_a_per_m=0&temperature_c=70"])
 def test_a_single_conversion_is_the_averaging_path_to_the_bit(url: str) -> None:
-    """A stream sample (one conversion) takes a float path (SensorModel._one_code); it gives the code numpy's array
-    path gives for the same field and noise draw: linear, saturating, clipping, hot, with coil currents."""
+    """A stream sample (one conversion) takes a float path (the sensor model's _one_code); it gives the code
+    numpy's array path gives for the same field and noise draw: linear, saturating, clipping, hot, with coil
+    currents."""
     from mocks import simulation_for_url
     sim, twin = simulation_for_url(url), simulation_for_url(url)
     model = twin.sensor
 
-    def array_path(axis: int, h: float, lsb: float) -> int:  # convert()'s arithmetic for count > 1, on one element
-        noise = model.p.noise_a_per_m
-        fields = h + model.rng.normal(0.0, noise, size=1) if noise > 0 else np.full(1, h)
-        volts = model.bridge_mv_per_v(axis, fields) * model.p.supply_v / 1000.0 * model.p.preamp_gain[axis]
-        return int(np.clip(np.rint(volts / lsb), -(1 << 62), 1 << 62).astype(np.int64)[0])
+    def array_path(axis: int, h: float, lsb: float) -> int:  # convert()'s own path for count > 1, on one element
+        return int(np.clip(model.codes(axis, h, 1, lsb), -(1 << 62), 1 << 62).astype(np.int64)[0])
 
     model._one_code = array_path  # type: ignore[method-assign]
     rng = np.random.default_rng(1)
