@@ -244,8 +244,12 @@ def test_the_plug_opens_any_port_string_the_tool_does(tmp_path, capsys, transpor
 
 def test_ctrl_c_after_the_write_is_openhtfs_abort_and_the_board_keeps_what_it_held(tmp_path) -> None:
     """Ctrl-C (a SIGINT at the first verify reading, through the kill harness's progress events) at the
-    OpenHTF station: the record says ABORTED, and the calibration just written is taken back out."""
-    port = f"mock://?profile=typical&seed=3&{SIM}&nvm_file={tmp_path / 'board.nvm'}"
+    OpenHTF station: the record says ABORTED, and the calibration just written is taken back out.
+
+    On real time, not simulated: OpenHTF runs its phases in a thread of their own and takes the SIGINT in the main
+    thread, so the abort reaches the verify phase only while it still has readings to wait for; on simulated time
+    its eight readings were done first and the phase PASSed (seen in a quiet CI run)."""
+    port = f"mock://?profile=typical&seed=3&nvm_file={tmp_path / 'board.nvm'}"
     argv = [sys.executable, str(EXAMPLE), "--port", port, "--stage", "mock"]
     traced = subprocess.run(argv + ["--records", str(tmp_path / "traced")], capture_output=True, text=True,
                             timeout=300, env={**os.environ, "COMPASS_PROGRESS_TRACE": "1"})
