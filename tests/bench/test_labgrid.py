@@ -173,6 +173,7 @@ def _json(done: subprocess.CompletedProcess) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # a whole lab of processes and a station run through it, ~75 s of real time: the slow tier's
 def test_a_place_locked_by_one_client_runs_its_board_and_refuses_the_other(lab: Lab) -> None:
     lab.run("alice", "labgrid-client", "-p", PLACE, "create")
     lab.run("alice", "labgrid-client", "-p", PLACE, "add-match", "lab-exporter/compass-1/*")

@@ -10,7 +10,9 @@ from bench.cli import main
 
 
 def test_a_stream_that_receives_less_than_half_ends_on_time_and_fails(capsys) -> None:
-    code = main(["stream", "--port", "mock://?byte_corrupt_rate=0.01&seed=2", "--seconds", "1", "--json"])
+    # on simulated time: the drain's end is the board's clock's (a loaded host's decoding cost no longer counts)
+    code = main(["stream", "--port", "mock://?byte_corrupt_rate=0.01&seed=2&simulated_time=true", "--seconds", "1",
+                 "--json"])
     out, err = capsys.readouterr()
     report = json.loads(out)
     assert code == 3, err

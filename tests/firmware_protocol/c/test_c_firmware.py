@@ -108,6 +108,7 @@ def _stdin_heading(proc: subprocess.Popen[str]) -> Callable[[float], None]:
     return turn
 
 
+@pytest.mark.slow  # a whole station run in real time (~16 s); the AVR image's station run and suite stay in the default
 def test_board_level_suite_after_a_station_run_on_the_c_firmware(tmp_path: Path) -> None:
     """Issue 30: a station run (calibrate to PASS at 20 steps, the host build turned by `mock --grbl-for` through
     its --stdin heading lines) leaves the board as a station does, its calibration written; the suite's tests
