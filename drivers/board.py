@@ -219,6 +219,38 @@ class CalNotWrittenError(CompassError):
     """A calibration write that did not take: the board's earlier record (or none) is intact."""
 
 
+def request_work_s(message: m.Message, info: BoardInfo) -> float:
+    """The work PROTOCOL.md §6 grants ``message`` beyond the 20 ms every request has.
+
+    From ``info`` (IDENTIFY's figures): the conversions it asks for, a flip's settling, a sequence's steps, a
+    memory write. The driver's deadlines and the conformance checker's answer-time check both take it from here.
+    """
+    conversion_s = info.conversion_time_us * 1e-6
+    if isinstance(message, m.ReadRaw):
+        return message.axes_mask.bit_count() * message.averaging * conversion_s
+    if isinstance(message, m.ReadTemperature):
+        return conversion_s
+    if isinstance(message, m.ReadAccel):
+        return message.averaging * ACCEL_READING_S
+    if isinstance(message, m.Flip):
+        return info.flip_settle_us * 1e-6
+    if isinstance(message, m.RunSequence):
+        return message.repeat * sum(_sequence_step_work_s(step, info) for step in message.steps)
+    if isinstance(message, (m.CalWriteBegin, m.CalWriteData, m.CalWriteCommit, m.CalErase)):
+        return NVM_WORK_S
+    return 0.0
+
+
+def _sequence_step_work_s(step: SequenceStep, info: BoardInfo) -> float:
+    if step.op == SequenceOp.FLIP:
+        return info.flip_settle_us * 1e-6
+    if step.op == SequenceOp.SETTLE:
+        return step.arg_b * 1e-6
+    if step.op == SequenceOp.SAMPLE:
+        return step.arg_a.bit_count() * step.arg_b * info.conversion_time_us * 1e-6
+    return 0.0
+
+
 class CompassBoard:
     """A compass board over a transport. Use :func:`open_board` to get one."""
 
@@ -532,15 +564,8 @@ class CompassBoard:
         Raises:
             CompassError: the link failed, nothing answered in time, or the board refused.
         """
-        work = 0.0
-        for step in steps:
-            if step.op == SequenceOp.FLIP:
-                work += self.info.flip_settle_us * 1e-6
-            elif step.op == SequenceOp.SETTLE:
-                work += step.arg_b * 1e-6
-            elif step.op == SequenceOp.SAMPLE:
-                work += self._conversion_s(bin(step.arg_a).count("1"), step.arg_b)
-        reply = self._request(m.RunSequence(repeat, tuple(steps)), work_s=work * repeat)
+        request = m.RunSequence(repeat, tuple(steps))
+        reply = self._request(request, work_s=request_work_s(request, self.info))
         assert isinstance(reply, m.RunSequenceReply)
         flips = [s.arg_a for s in steps if s.op == SequenceOp.FLIP]
         if flips:

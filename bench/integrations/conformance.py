@@ -25,6 +25,7 @@ from typing import Any
 import firmware_protocol
 from drivers import CompassBoard, CompassError, DeviceError
 from drivers.board import BoardInfo, BoardState
+from drivers.board import request_work_s as board_request_work_s
 from drivers.i2c_link import I2CLink
 from drivers.register_transport import RegisterTransport
 from drivers.transport import ByteLink, FramedTransport
@@ -47,8 +48,6 @@ FLAG_BITS = {"reset": HeaderFlag.RESET, "streaming": HeaderFlag.STREAMING, "cal_
 WIRE_LOG_LIMIT = 4096  # bytes of a failing step's traffic kept for the report, each way
 ANSWER_BOUND_S = 0.020  # §6 R6-answer-time: a board starts answering within 20 ms plus the work
 ANSWER_ALLOWANCE_S = 0.020  # §6: the host's allowance for what lies between board and measurement (default)
-MEMORY_WRITE_S = 0.050  # §6: the work of CAL_WRITE_BEGIN, each CAL_WRITE_DATA, CAL_WRITE_COMMIT and CAL_ERASE
-ACCEL_READING_S = 0.001  # §6: one accelerometer reading
 LINE_BITS_PER_S = 115200 / 10  # §6's default line, 8N1: the line time of both frames is not the board's
 TIMED_TRIES = 5  # §6: a timed step over its bound is sent up to four times more; the fastest answer counts
 TIMED_GAP_S = 0.25  # ... each at least this long after the last (a host's scheduling hiccup passes meanwhile)
@@ -226,29 +225,8 @@ def _describe(message: dict[str, Any] | None) -> str:
 
 
 def request_work_s(send: dict[str, Any], info: BoardInfo) -> float:
-    """The work PROTOCOL.md §6 grants a request on top of its 20 ms, from the board's IDENTIFY figures."""
-    conversion_s = info.conversion_time_us * 1e-6
-    kind = send.get("type")
-    if kind == "ReadRaw":
-        return int(send["axes_mask"]).bit_count() * int(send["averaging"]) * conversion_s
-    if kind == "ReadTemperature":
-        return conversion_s
-    if kind == "ReadAccel":
-        return int(send["averaging"]) * ACCEL_READING_S
-    if kind == "RunSequence":
-        return int(send["repeat"]) * sum(_sequence_step_work_s(step, info) for step in send["steps"])
-    if kind in ("CalWriteBegin", "CalWriteData", "CalWriteCommit", "CalErase"):
-        return MEMORY_WRITE_S
-    return 0.0
-
-
-def _sequence_step_work_s(step: dict[str, int], info: BoardInfo) -> float:
-    op = m.SequenceOp(int(step["op"]))
-    if op == m.SequenceOp.FLIP:
-        return info.flip_settle_us * 1e-6
-    if op == m.SequenceOp.SETTLE:
-        return int(step["arg_b"]) * 1e-6
-    return int(step["arg_a"]).bit_count() * int(step["arg_b"]) * info.conversion_time_us * 1e-6
+    """The work PROTOCOL.md §6 grants a step's request on top of its 20 ms (the driver's own figure of it)."""
+    return board_request_work_s(m.message_from_dict(send), info)
 
 
 def _line_s(n_bytes: int) -> float:
