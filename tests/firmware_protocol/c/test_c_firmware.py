@@ -46,7 +46,10 @@ def _program(name: str = "kmz_sim_board") -> Path:
         return program
     if os.environ.get("CI"):
         pytest.fail(f"the C firmware was not built: {program} (.ci/run builds it)")
-    pytest.skip("the C firmware needs cmake and a C compiler to build; neither is on this machine's PATH")
+    missing = [tool for tool, found in (("cmake", shutil.which("cmake")), ("a C compiler (cc or gcc)", shutil.which(
+        "cc") or shutil.which("gcc"))) if not found]
+    pytest.skip(f"the C firmware needs cmake and a C compiler to build; {' and '.join(missing)} is not on this "
+                "machine's PATH (apt-get install cmake gcc)")
 
 
 @contextmanager
